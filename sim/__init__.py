@@ -1,0 +1,20 @@
+"""sim: a MuJoCo suite of contact-rich manipulation tasks on a simulated Franka Panda.
+
+Public API (everything else is internal):
+    TASKS                         names of the tasks
+    make_env(task, variant=, seed=, cameras=) -> Env
+    make_expert(task, blind=, seed=) -> Expert
+    Command                       absolute TCP pose + gripper command per arm
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede `import mujoco`
+
+from sim.env import CONTROL_HZ, IMAGE_HZ, Command, Env, EnvConfig, make_env  # noqa: E402
+from sim.experts import make_expert  # noqa: E402
+from sim.tasks import REGISTRY as _TASK_REGISTRY  # noqa: E402
+
+TASKS: tuple[str, ...] = tuple(_TASK_REGISTRY)
+
+__all__ = ["CONTROL_HZ", "IMAGE_HZ", "TASKS", "Command", "Env", "EnvConfig", "make_env", "make_expert"]

@@ -1,0 +1,172 @@
+"""Cartesian impedance control of one arm at the 100 Hz control rate, with enforced safety limits.
+
+tau = J^T F + N(q) tau_null + bias(q, qd), with F = K e - D v clipped to the force limit,
+N the Jacobian null-space projector and bias MuJoCo's gravity + Coriolis terms. The command
+is first clamped to the workspace box and rate-limited to the maximum TCP speed; every
+intervention is counted and reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from sim import panda
+from sim.geometry import rotation_error, rotvec_to_matrix
+
+
+@dataclass(frozen=True)
+class ImpedanceGains:
+    translational: float = 800.0  # N/m
+    rotational: float = 40.0  # N*m/rad
+    damping_ratio: float = 1.0
+    effective_mass: float = 2.0  # kg, for the translational damping 2*zeta*sqrt(K*m)
+    effective_inertia: float = 0.05  # kg*m^2, for the rotational damping
+    nullspace_stiffness: float = 5.0
+    nullspace_damping: float = 1.0
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    workspace_low: tuple[float, float, float] = (0.2, -0.45, -0.02)
+    workspace_high: tuple[float, float, float] = (0.8, 0.45, 0.7)
+    max_speed: float = 0.25  # m/s of the commanded TCP target
+    max_angular_speed: float = 1.5  # rad/s
+    max_force: float = 60.0  # N, commanded Cartesian force
+    max_torque: float = 8.0  # N*m, commanded Cartesian moment
+
+
+@dataclass
+class SafetyReport:
+    """Counts of control ticks in which each limit was active."""
+
+    workspace: int = 0
+    speed: int = 0
+    force: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {"workspace": self.workspace, "speed": self.speed, "force": self.force}
+
+
+@dataclass
+class ArmHandles:
+    """Indices of one arm inside the MuJoCo model."""
+
+    prefix: str
+    site: int
+    qpos: np.ndarray  # (7,) qpos addresses of the arm joints
+    dof: np.ndarray  # (7,) dof addresses
+    motors: np.ndarray  # (7,) actuator ids
+    fingers: np.ndarray  # (2,) finger actuator ids
+    finger_qpos: np.ndarray  # (2,) qpos addresses of the finger joints
+    base_pos: np.ndarray  # (3,) world position of the arm base
+    base_rot: np.ndarray  # (3, 3) world rotation of the arm base
+
+    @classmethod
+    def find(cls, model: mujoco.MjModel, prefix: str) -> ArmHandles:
+        joints = [model.joint(f"{prefix}j{i + 1}") for i in range(panda.N_JOINTS)]
+        fingers = [model.joint(f"{prefix}finger_{s}") for s in ("left", "right")]
+        base = model.body(f"{prefix}base")
+        quat = base.quat
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, quat)
+        return cls(
+            prefix=prefix,
+            site=model.site(f"{prefix}tcp").id,
+            qpos=np.array([j.qposadr[0] for j in joints]),
+            dof=np.array([j.dofadr[0] for j in joints]),
+            motors=np.array([model.actuator(f"{prefix}m{i + 1}").id for i in range(panda.N_JOINTS)]),
+            fingers=np.array([model.actuator(f"{prefix}{s}_finger").id for s in ("left", "right")]),
+            finger_qpos=np.array([j.qposadr[0] for j in fingers]),
+            base_pos=base.pos.copy(),
+            base_rot=rot.reshape(3, 3),
+        )
+
+
+@dataclass
+class CartesianImpedanceController:
+    """Tracks an absolute TCP pose command (arm base frame) + gripper opening in [0, 1]."""
+
+    arm: ArmHandles
+    gains: ImpedanceGains = field(default_factory=ImpedanceGains)
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    control_dt: float = 0.01
+    report: SafetyReport = field(default_factory=SafetyReport)
+
+    def __post_init__(self):
+        g = self.gains
+        self._kd_t = 2 * g.damping_ratio * np.sqrt(g.translational * g.effective_mass)
+        self._kd_r = 2 * g.damping_ratio * np.sqrt(g.rotational * g.effective_inertia)
+        self._jacp = None
+        self._jacr = None
+        self._target_pos = None
+        self._target_rot = None
+        self._q_null = np.array(panda.READY_Q)
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Start tracking from the current TCP pose and posture."""
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        pos, rot = self.tcp_pose(data)
+        self._target_pos, self._target_rot = pos, rot
+        self._q_null = data.qpos[self.arm.qpos].copy()
+        self.report = SafetyReport()
+
+    def tcp_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position (3,) and rotation (3, 3) in the arm base frame."""
+        site = data.site(self.arm.site)
+        r = self.arm.base_rot
+        return r.T @ (site.xpos - self.arm.base_pos), r.T @ site.xmat.reshape(3, 3)
+
+    def _limit(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lim = self.limits
+        clamped = np.clip(pos, lim.workspace_low, lim.workspace_high)
+        if not np.allclose(clamped, pos):
+            self.report.workspace += 1
+        step = clamped - self._target_pos
+        max_step = lim.max_speed * self.control_dt
+        rot_step = rotation_error(rot, self._target_rot)
+        max_rot_step = lim.max_angular_speed * self.control_dt
+        dist, angle = np.linalg.norm(step), np.linalg.norm(rot_step)
+        if dist > max_step or angle > max_rot_step:
+            self.report.speed += 1
+        if dist > max_step:
+            clamped = self._target_pos + step * (max_step / dist)
+        if angle > max_rot_step:
+            rot = rotvec_to_matrix(rot_step * (max_rot_step / angle)) @ self._target_rot
+        return clamped, rot
+
+    def compute(self, model: mujoco.MjModel, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray,
+                gripper: float) -> None:
+        """Write joint torques and finger targets for one control tick into data.ctrl."""
+        self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
+        arm, r = self.arm, self.arm.base_rot
+        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
+        jac = np.vstack([self._jacp[:, arm.dof], self._jacr[:, arm.dof]])  # (6, 7) world frame
+        qd = data.qvel[arm.dof]
+        twist = jac @ qd
+        cur_pos, cur_rot = self.tcp_pose(data)
+        force = r @ (self.gains.translational * (self._target_pos - cur_pos)) - self._kd_t * twist[:3]
+        moment = self.gains.rotational * (r @ rotation_error(self._target_rot, cur_rot)) - self._kd_r * twist[3:]
+        f_norm, m_norm = np.linalg.norm(force), np.linalg.norm(moment)
+        if f_norm > self.limits.max_force or m_norm > self.limits.max_torque:
+            self.report.force += 1
+        if f_norm > self.limits.max_force:
+            force *= self.limits.max_force / f_norm
+        if m_norm > self.limits.max_torque:
+            moment *= self.limits.max_torque / m_norm
+        g = self.gains
+        q = data.qpos[arm.qpos]
+        jac_pinv_t = np.linalg.pinv(jac.T)  # (6, 7)
+        null = np.eye(panda.N_JOINTS) - jac.T @ jac_pinv_t
+        tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
+        tau = jac.T @ np.concatenate([force, moment]) + tau_null + data.qfrc_bias[arm.dof]
+        data.ctrl[arm.motors] = tau  # MuJoCo clamps to the motors' torque limits
+        data.ctrl[arm.fingers] = float(np.clip(gripper, 0.0, 1.0)) * panda.FINGER_TRAVEL
+
+    @property
+    def target(self) -> tuple[np.ndarray, np.ndarray]:
+        """The safety-limited pose target actually tracked in the last tick (base frame)."""
+        return self._target_pos.copy(), self._target_rot.copy()

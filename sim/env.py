@@ -1,0 +1,221 @@
+"""The simulated robot cell: 1 kHz physics, 100 Hz impedance control, wrench estimates, 30 Hz cameras.
+
+One `step` is one control tick (10 ms). Poses, commands and wrenches are per arm, in that
+arm's base frame, with a leading arm axis A.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from sim import panda
+from sim.cameras import CameraRig
+from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits
+from sim.geometry import rotation_error
+from sim.scene import build_mjcf
+from sim.tasks import Task, make_task
+from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
+
+CONTROL_HZ = 100
+PHYSICS_HZ = 1000
+IMAGE_HZ = 30
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    enabled: bool = True
+    height: int = 96
+    width: int = 96
+    rate_hz: float = IMAGE_HZ
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    gains: ImpedanceGains = field(default_factory=ImpedanceGains)
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    wrench_noise: WrenchNoise = field(default_factory=WrenchNoise)
+    settle_s: float = 0.15  # physics run with the controller holding the start pose before t = 0
+
+
+@dataclass
+class Command:
+    """Absolute TCP pose targets in each arm's base frame and gripper openings in [0, 1]."""
+
+    pos: np.ndarray  # (A, 3)
+    rot: np.ndarray  # (A, 3, 3)
+    gripper: np.ndarray  # (A,)
+
+    @classmethod
+    def single(cls, pos, rot, gripper: float) -> Command:
+        return cls(np.asarray(pos, float)[None], np.asarray(rot, float)[None], np.array([float(gripper)]))
+
+    def validate(self, n_arms: int) -> None:
+        shapes = {"pos": (n_arms, 3), "rot": (n_arms, 3, 3), "gripper": (n_arms,)}
+        for key, shape in shapes.items():
+            value = np.asarray(getattr(self, key))
+            if value.shape != shape:
+                raise ValueError(f"command.{key} has shape {value.shape}, expected {shape} for {n_arms} arm(s)")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"command.{key} contains NaN or inf: {value}")
+
+
+class Env:
+    """A task in the robot cell. `reset(seed)` draws a new episode; `step(command)` advances 10 ms."""
+
+    def __init__(self, task: Task, seed: int = 0, config: EnvConfig | None = None):
+        self.task, self.config, self.seed = task, config or EnvConfig(), seed
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task.arms, task.fragment(), task.name))
+        self.data = mujoco.MjData(self.model)
+        task.bind(self.model)
+        self.arms = [ArmHandles.find(self.model, arm.prefix) for arm in task.arms]
+        self._rng = np.random.default_rng(seed)
+        self.controllers = [
+            CartesianImpedanceController(arm, self.config.gains, self.config.limits, 1.0 / CONTROL_HZ)
+            for arm in self.arms
+        ]
+        self.estimators = [WrenchEstimator(self.model, arm, self.config.wrench_noise, self._rng) for arm in self.arms]
+        self.truths = [ContactWrenchTruth(self.model, arm) for arm in self.arms]
+        cam = self.config.cameras
+        self.camera_names = tuple(["external"] + [f"{arm.prefix}wrist" for arm in task.arms])
+        self.cameras = (
+            CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ)
+            if cam.enabled else None
+        )
+        self.tick = 0
+        self._substeps = PHYSICS_HZ // CONTROL_HZ
+        self._true_wrench = np.zeros((len(self.arms), 6))
+
+    @property
+    def n_arms(self) -> int:
+        return len(self.arms)
+
+    @property
+    def time(self) -> float:
+        return self.tick / CONTROL_HZ
+
+    @property
+    def params(self):
+        return self.task.params
+
+    def reset(self, seed: int | None = None) -> dict:
+        """Start a new episode (seeded when `seed` is given) and return the first observation."""
+        if seed is not None:
+            self.seed = seed
+            self._rng = np.random.default_rng(seed)
+            for est in self.estimators:
+                est.rng = self._rng
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        params = self.task.sample(self._rng)
+        self.task.params = params
+        self.task.apply(m, d, params)
+        start = self.task.start_pose(params)
+        for a, arm in enumerate(self.arms):
+            d.qpos[arm.qpos] = solve_ik(m, d, arm, start.pos[a], start.rot[a])
+            d.qpos[arm.finger_qpos] = start.gripper[a] * panda.FINGER_TRAVEL
+        mujoco.mj_forward(m, d)
+        for ctrl in self.controllers:
+            ctrl.reset(m, d)
+        for _ in range(int(round(self.config.settle_s * CONTROL_HZ))):
+            for a, ctrl in enumerate(self.controllers):
+                ctrl.compute(m, d, start.pos[a], start.rot[a], start.gripper[a])
+            mujoco.mj_step(m, d, nstep=self._substeps)
+        for ctrl in self.controllers:
+            ctrl.reset(m, d)
+        for est in self.estimators:
+            est.reset()
+        self.task.reset_progress()
+        self.tick = 0
+        self._tau = np.zeros((self.n_arms, panda.N_JOINTS))
+        if self.cameras is not None:
+            self.cameras.reset()
+        return self._observe()
+
+    def step(self, command: Command) -> dict:
+        """Apply one command for one control tick (10 physics steps) and observe."""
+        command.validate(self.n_arms)
+        m, d = self.model, self.data
+        for a, ctrl in enumerate(self.controllers):
+            ctrl.compute(m, d, command.pos[a], command.rot[a], command.gripper[a])
+            self._tau[a] = d.ctrl[self.arms[a].motors]
+        mujoco.mj_step(m, d, nstep=self._substeps)
+        self.tick += 1
+        self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
+        self.task.update(m, d, self._true_wrench)
+        return self._observe()
+
+    def _observe(self) -> dict:
+        m, d = self.model, self.data
+        poses = [ctrl.tcp_pose(d) for ctrl in self.controllers]
+        obs = {
+            "time": self.time,
+            "tcp_pos": np.stack([p for p, _ in poses]),
+            "tcp_rot": np.stack([r for _, r in poses]),
+            "gripper": np.array([d.qpos[arm.finger_qpos].mean() / panda.FINGER_TRAVEL for arm in self.arms]),
+            "q": np.stack([d.qpos[arm.qpos] for arm in self.arms]),
+            "qd": np.stack([d.qvel[arm.dof] for arm in self.arms]),
+            "tau": self._tau.copy() if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
+            "wrench": np.stack([est.estimate(m, d) for est in self.estimators]),
+            "objects": self.task.objects(m, d),
+        }
+        if self.cameras is not None and self.cameras.due(self.tick):
+            obs["images"] = self.cameras.render(d)
+        return obs
+
+    def success(self) -> bool:
+        return self.task.success(self.model, self.data)
+
+    def failed(self) -> bool:
+        return self.task.failed(self.model, self.data)
+
+    def timed_out(self) -> bool:
+        return self.time >= self.task.time_limit
+
+    def true_contact_wrench(self) -> np.ndarray:
+        """(A, 6) simulator ground-truth contact wrench on each end effector, base frame."""
+        return self._true_wrench.copy()
+
+    def safety_report(self) -> list[dict[str, int]]:
+        return [ctrl.report.as_dict() for ctrl in self.controllers]
+
+    def close(self) -> None:
+        if self.cameras is not None:
+            self.cameras.close()
+
+
+def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: np.ndarray, rot: np.ndarray,
+             iterations: int = 200, tol: float = 1e-6) -> np.ndarray:
+    """Joint positions (7,) placing the TCP at (pos, rot) in the arm base frame (damped least squares)."""
+    target_pos = arm.base_pos + arm.base_rot @ pos
+    target_rot = arm.base_rot @ rot
+    q = np.array(panda.READY_Q, float)
+    lo = model.jnt_range[[model.dof_jntid[i] for i in arm.dof], 0]
+    hi = model.jnt_range[[model.dof_jntid[i] for i in arm.dof], 1]
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    for _ in range(iterations):
+        data.qpos[arm.qpos] = q
+        mujoco.mj_kinematics(model, data)
+        site = data.site(arm.site)
+        err = np.concatenate([target_pos - site.xpos, rotation_error(target_rot, site.xmat.reshape(3, 3))])
+        if np.linalg.norm(err) < tol:
+            break
+        mujoco.mj_jacSite(model, data, jacp, jacr, arm.site)
+        jac = np.vstack([jacp[:, arm.dof], jacr[:, arm.dof]])
+        dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
+        dq += 0.1 * (np.eye(7) - np.linalg.pinv(jac) @ jac) @ (np.array(panda.READY_Q) - q)
+        q = np.clip(q + dq, lo, hi)
+    return q
+
+
+def make_env(task: str, *, variant: str = "default", seed: int = 0, cameras: bool = True,
+             config: EnvConfig | None = None) -> Env:
+    """The public constructor: `make_env("usb_insertion", seed=3).reset()`."""
+    config = config or EnvConfig()
+    if not cameras:
+        config = EnvConfig(CameraConfig(enabled=False), config.gains, config.limits, config.wrench_noise,
+                           config.settle_s)
+    return Env(make_task(task, variant), seed=seed, config=config)

@@ -1,0 +1,88 @@
+"""The task interface: fixtures, a randomized initial state, hidden physics, success and metrics.
+
+A task is instantiated once per environment. `sample` draws one episode's parameters from a
+seeded generator: `visible` values are what cameras (and a human teleoperator) can resolve,
+`hidden` values only contact reveals. `apply` writes them into the compiled model (MuJoCo
+model fields are mutable, so one compiled model serves every episode of a variant).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from sim.scene import ArmMount, TaskFragment
+
+
+@dataclass
+class EpisodeParams:
+    visible: dict[str, float] = field(default_factory=dict)
+    hidden: dict[str, float] = field(default_factory=dict)
+
+    def flat(self) -> dict[str, float]:
+        """All parameters as one flat dict, hidden ones prefixed `hidden.`, for dataset attributes."""
+        return {**{f"visible.{k}": v for k, v in self.visible.items()},
+                **{f"hidden.{k}": v for k, v in self.hidden.items()}}
+
+
+@dataclass(frozen=True)
+class StartPose:
+    """Initial TCP pose per arm (arm base frame) and gripper opening in [0, 1]."""
+
+    pos: np.ndarray  # (A, 3)
+    rot: np.ndarray  # (A, 3, 3)
+    gripper: np.ndarray  # (A,)
+
+
+class Task(ABC):
+    name: str
+    instruction: str
+    time_limit: float  # s
+    variants: tuple[str, ...] = ("default",)
+    arms: tuple[ArmMount, ...] = (ArmMount(),)
+
+    def __init__(self, variant: str = "default"):
+        if variant not in self.variants:
+            raise ValueError(f"task {self.name!r} has no variant {variant!r}; choose one of {self.variants}")
+        self.variant = variant
+        self.params = EpisodeParams()
+
+    @abstractmethod
+    def fragment(self) -> TaskFragment:
+        """MJCF of the fixtures and tools of this variant."""
+
+    def bind(self, model: mujoco.MjModel) -> None:  # noqa: B027 - optional hook
+        """Look up ids once after compilation."""
+
+    @abstractmethod
+    def sample(self, rng: np.random.Generator) -> EpisodeParams:
+        """Draw one episode's visible and hidden parameters."""
+
+    @abstractmethod
+    def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: EpisodeParams) -> None:
+        """Write the episode parameters into model/data (before the first mj_forward)."""
+
+    @abstractmethod
+    def start_pose(self, params: EpisodeParams) -> StartPose:
+        """Initial TCP pose of each arm."""
+
+    @abstractmethod
+    def objects(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Coarse object poses {name: (7,) xyz + wxyz quat} as a camera or a person would see them."""
+
+    def reset_progress(self) -> None:  # noqa: B027 - tasks with history override it
+        """Clear per-episode progress (e.g. wiped area)."""
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray) -> None:  # noqa: B027
+        """Called after every control tick with the true contact wrench (A, 6)."""
+
+    @abstractmethod
+    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        """Whether the task is accomplished in the current state (and history)."""
+
+    def failed(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        """Whether the episode is irrecoverably lost (ends it early); default never."""
+        return False

@@ -1,0 +1,113 @@
+"""External wrench at the TCP: estimated from joint torques like on a real Panda, and the truth.
+
+Estimate: tau_ext = (contact rows of the constraint Jacobian)^T (contact constraint forces),
+restricted to the arm's joints (joint limits and equality rows excluded), then
+w = (J J^T + lambda^2 I)^-1 J tau_ext, expressed in the arm base frame, plus bias and noise.
+Truth: mj_contactForce summed over every contact that touches the hand, fingers or held tool,
+as the force/torque acting on the end effector about the TCP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from sim.controller import ArmHandles
+
+CONTACT_CONSTRAINTS = (
+    mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS,
+    mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL,
+    mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC,
+)
+
+
+@dataclass(frozen=True)
+class WrenchNoise:
+    force_std: float = 0.2  # N, white noise per sample
+    torque_std: float = 0.01  # N*m
+    force_bias: float = 0.0  # N, magnitude bound of a constant per-episode bias per axis
+    torque_bias: float = 0.0  # N*m
+    damping: float = 1e-3  # lambda of the damped pseudo-inverse
+
+
+def hand_bodies(model: mujoco.MjModel, prefix: str) -> np.ndarray:
+    """Ids of the hand body and all its descendants (fingers, held tool)."""
+    hand = model.body(f"{prefix}hand").id
+    ids = [hand]
+    for body in range(model.nbody):
+        parent = body
+        while parent not in (0, hand):
+            parent = model.body_parentid[parent]
+        if parent == hand and body != hand:
+            ids.append(body)
+    return np.array(ids)
+
+
+class WrenchEstimator:
+    """Torque-based estimate of the external TCP wrench (6,) [f; tau] in the arm base frame."""
+
+    def __init__(self, model: mujoco.MjModel, arm: ArmHandles, noise: WrenchNoise, rng: np.random.Generator):
+        self.arm, self.noise, self.rng = arm, noise, rng
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        self._contact_types = np.array([int(c) for c in CONTACT_CONSTRAINTS])
+        self.bias = np.zeros(6)
+
+    def reset(self) -> None:
+        n = self.noise
+        bound = np.array([n.force_bias] * 3 + [n.torque_bias] * 3)
+        self.bias = self.rng.uniform(-1.0, 1.0, 6) * bound
+
+    def external_joint_torques(self, data: mujoco.MjData) -> np.ndarray:
+        """(7,) generalized force of all contacts on the arm's joints."""
+        if data.nefc == 0:
+            return np.zeros(len(self.arm.dof))
+        rows = np.isin(data.efc_type, self._contact_types)
+        efc_j = data.efc_J.reshape(data.nefc, -1)
+        return efc_j[rows][:, self.arm.dof].T @ data.efc_force[rows]
+
+    def estimate(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        tau_ext = self.external_joint_torques(data)
+        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self.arm.site)
+        jac = np.vstack([self._jacp[:, self.arm.dof], self._jacr[:, self.arm.dof]])
+        lam2 = self.noise.damping**2
+        wrench = np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), jac @ tau_ext)
+        n = self.noise
+        noise = self.rng.normal(0.0, 1.0, 6) * np.array([n.force_std] * 3 + [n.torque_std] * 3)
+        return self._to_base(wrench) + self.bias + noise
+
+    def _to_base(self, wrench: np.ndarray) -> np.ndarray:
+        r = self.arm.base_rot
+        return np.concatenate([r.T @ wrench[:3], r.T @ wrench[3:]])
+
+
+class ContactWrenchTruth:
+    """Ground-truth contact wrench on one arm's end effector, from mj_contactForce."""
+
+    def __init__(self, model: mujoco.MjModel, arm: ArmHandles):
+        self.arm = arm
+        self._is_hand = np.zeros(model.nbody, bool)
+        self._is_hand[hand_bodies(model, arm.prefix)] = True
+        self._buf = np.zeros(6)
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        tcp = data.site(self.arm.site).xpos
+        total = np.zeros(6)
+        for i in range(data.ncon):
+            contact = data.contact[i]
+            body1 = model.geom_bodyid[contact.geom1]
+            body2 = model.geom_bodyid[contact.geom2]
+            on1, on2 = self._is_hand[body1], self._is_hand[body2]
+            if on1 == on2:
+                continue
+            mujoco.mj_contactForce(model, data, i, self._buf)
+            frame = contact.frame.reshape(3, 3)
+            force = frame.T @ self._buf[:3]  # world frame, exerted by geom1 on geom2
+            if on1:
+                force = -force
+            total[:3] += force
+            total[3:] += np.cross(contact.pos - tcp, force)
+        r = self.arm.base_rot
+        return np.concatenate([r.T @ total[:3], r.T @ total[3:]])
