@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
+
 from sim.experts.base import Expert
 
 REGISTRY: dict[str, type[Expert]] = {}
@@ -21,6 +24,9 @@ def make_expert(task: str, *, blind: bool = False, seed: int = 0) -> Expert:
     return REGISTRY[task](blind=blind, seed=seed)
 
 
-from sim.experts import usb_insertion  # noqa: E402,F401  (registration side effect)
+# Every module of this package defines and registers the expert of one task.
+for _module in pkgutil.iter_modules(__path__):
+    if _module.name != "base":
+        importlib.import_module(f"{__name__}.{_module.name}")
 
 __all__ = ["REGISTRY", "Expert", "make_expert", "register"]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
+
 from sim.tasks.base import EpisodeParams, StartPose, Task
 
 REGISTRY: dict[str, type[Task]] = {}
@@ -18,6 +21,9 @@ def make_task(name: str, variant: str = "default") -> Task:
     return REGISTRY[name](variant)
 
 
-from sim.tasks import usb_insertion  # noqa: E402,F401  (registration side effect)
+# Every module of this package defines and registers one task.
+for _module in pkgutil.iter_modules(__path__):
+    if _module.name != "base":
+        importlib.import_module(f"{__name__}.{_module.name}")
 
 __all__ = ["REGISTRY", "EpisodeParams", "StartPose", "Task", "make_task", "register"]
