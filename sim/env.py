@@ -199,6 +199,7 @@ def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: n
     for _ in range(iterations):
         data.qpos[arm.qpos] = q
         mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)  # the Jacobian needs the com-based motion dofs
         site = data.site(arm.site)
         err = np.concatenate([target_pos - site.xpos, rotation_error(target_rot, site.xmat.reshape(3, 3))])
         if np.linalg.norm(err) < tol:
