@@ -24,7 +24,7 @@ class ImpedanceGains:
     damping_ratio: float = 1.0
     effective_mass: float = 2.0  # kg, for the translational damping 2*zeta*sqrt(K*m)
     effective_inertia: float = 0.05  # kg*m^2, for the rotational damping
-    nullspace_stiffness: float = 5.0
+    nullspace_stiffness: float = 2.0
     nullspace_damping: float = 1.0
 
 
@@ -99,8 +99,9 @@ class CartesianImpedanceController:
         g = self.gains
         self._kd_t = 2 * g.damping_ratio * np.sqrt(g.translational * g.effective_mass)
         self._kd_r = 2 * g.damping_ratio * np.sqrt(g.rotational * g.effective_inertia)
-        self._jacp = None
-        self._jacr = None
+        self._jacp = self._jacr = None
+        self.jac = np.zeros((6, panda.N_JOINTS))
+        self.pos, self.rot, self.mass = np.zeros(3), np.eye(3), np.eye(panda.N_JOINTS)
         self._target_pos = None
         self._target_rot = None
         self._q_null = np.array(panda.READY_Q)
@@ -109,21 +110,32 @@ class CartesianImpedanceController:
         """Start tracking from the current TCP pose and posture."""
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
-        pos, rot = self.tcp_pose(data)
-        self._target_pos, self._target_rot = pos, rot
+        self._mass_full = np.zeros((model.nv, model.nv))
+        self.sense(model, data)
+        self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
         self._q_null = data.qpos[self.arm.qpos].copy()
         self.report = SafetyReport()
 
-    def tcp_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        """TCP position (3,) and rotation (3, 3) in the arm base frame."""
-        site = data.site(self.arm.site)
-        r = self.arm.base_rot
-        return r.T @ (site.xpos - self.arm.base_pos), r.T @ site.xmat.reshape(3, 3)
+    def sense(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Read the arm's kinematic state once per tick (after mj_step): TCP pose and Jacobian.
+
+        Sets `pos` (3,) and `rot` (3, 3) in the arm base frame, `jac` (6, 7) in the world frame and the
+        joint-space inertia `mass` (7, 7); the controller and the wrench estimator share them.
+        """
+        arm = self.arm
+        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
+        self.jac = np.vstack([self._jacp[:, arm.dof], self._jacr[:, arm.dof]])
+        site = data.site(arm.site)
+        r = arm.base_rot
+        self.pos = r.T @ (site.xpos - arm.base_pos)
+        self.rot = r.T @ site.xmat.reshape(3, 3)
+        mujoco.mj_fullM(model, data, self._mass_full)
+        self.mass = self._mass_full[np.ix_(arm.dof, arm.dof)]
 
     def _limit(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
         clamped = np.clip(pos, lim.workspace_low, lim.workspace_high)
-        if not np.allclose(clamped, pos):
+        if np.any(clamped != pos):
             self.report.workspace += 1
         step = clamped - self._target_pos
         max_step = lim.max_speed * self.control_dt
@@ -138,18 +150,14 @@ class CartesianImpedanceController:
             rot = rotvec_to_matrix(rot_step * (max_rot_step / angle)) @ self._target_rot
         return clamped, rot
 
-    def compute(self, model: mujoco.MjModel, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray,
-                gripper: float) -> None:
-        """Write joint torques and finger targets for one control tick into data.ctrl."""
+    def compute(self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float) -> None:
+        """Write joint torques and finger targets for one control tick into data.ctrl (after `sense`)."""
         self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
-        arm, r = self.arm, self.arm.base_rot
-        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
-        jac = np.vstack([self._jacp[:, arm.dof], self._jacr[:, arm.dof]])  # (6, 7) world frame
+        arm, r, g, jac = self.arm, self.arm.base_rot, self.gains, self.jac
         qd = data.qvel[arm.dof]
         twist = jac @ qd
-        cur_pos, cur_rot = self.tcp_pose(data)
-        force = r @ (self.gains.translational * (self._target_pos - cur_pos)) - self._kd_t * twist[:3]
-        moment = self.gains.rotational * (r @ rotation_error(self._target_rot, cur_rot)) - self._kd_r * twist[3:]
+        force = r @ (g.translational * (self._target_pos - self.pos)) - self._kd_t * twist[:3]
+        moment = g.rotational * (r @ rotation_error(self._target_rot, self.rot)) - self._kd_r * twist[3:]
         f_norm, m_norm = np.linalg.norm(force), np.linalg.norm(moment)
         if f_norm > self.limits.max_force or m_norm > self.limits.max_torque:
             self.report.force += 1
@@ -157,10 +165,12 @@ class CartesianImpedanceController:
             force *= self.limits.max_force / f_norm
         if m_norm > self.limits.max_torque:
             moment *= self.limits.max_torque / m_norm
-        g = self.gains
         q = data.qpos[arm.qpos]
-        jac_pinv_t = np.linalg.pinv(jac.T)  # (6, 7)
-        null = np.eye(panda.N_JOINTS) - jac.T @ jac_pinv_t
+        # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
+        # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
+        mass_inv_jt = np.linalg.solve(self.mass, jac.T)  # (7, 6) M^-1 J^T
+        op_inertia = np.linalg.inv(jac @ mass_inv_jt + 1e-6 * np.eye(6))  # Lambda
+        null = np.eye(panda.N_JOINTS) - jac.T @ op_inertia @ mass_inv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
         tau = jac.T @ np.concatenate([force, moment]) + tau_null + data.qfrc_bias[arm.dof]
         data.ctrl[arm.motors] = tau  # MuJoCo clamps to the motors' torque limits

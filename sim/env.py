@@ -77,7 +77,7 @@ class Env:
             CartesianImpedanceController(arm, self.config.gains, self.config.limits, 1.0 / CONTROL_HZ)
             for arm in self.arms
         ]
-        self.estimators = [WrenchEstimator(self.model, arm, self.config.wrench_noise, self._rng) for arm in self.arms]
+        self.estimators = [WrenchEstimator(arm, self.config.wrench_noise, self._rng) for arm in self.arms]
         self.truths = [ContactWrenchTruth(self.model, arm) for arm in self.arms]
         cam = self.config.cameras
         self.camera_names = tuple(["external"] + [f"{arm.prefix}wrist" for arm in task.arms])
@@ -122,7 +122,8 @@ class Env:
             ctrl.reset(m, d)
         for _ in range(int(round(self.config.settle_s * CONTROL_HZ))):
             for a, ctrl in enumerate(self.controllers):
-                ctrl.compute(m, d, start.pos[a], start.rot[a], start.gripper[a])
+                ctrl.sense(m, d)
+                ctrl.compute(d, start.pos[a], start.rot[a], start.gripper[a])
             mujoco.mj_step(m, d, nstep=self._substeps)
         for ctrl in self.controllers:
             ctrl.reset(m, d)
@@ -140,9 +141,11 @@ class Env:
         command.validate(self.n_arms)
         m, d = self.model, self.data
         for a, ctrl in enumerate(self.controllers):
-            ctrl.compute(m, d, command.pos[a], command.rot[a], command.gripper[a])
+            ctrl.compute(d, command.pos[a], command.rot[a], command.gripper[a])
             self._tau[a] = d.ctrl[self.arms[a].motors]
         mujoco.mj_step(m, d, nstep=self._substeps)
+        for ctrl in self.controllers:
+            ctrl.sense(m, d)
         self.tick += 1
         self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
@@ -150,16 +153,15 @@ class Env:
 
     def _observe(self) -> dict:
         m, d = self.model, self.data
-        poses = [ctrl.tcp_pose(d) for ctrl in self.controllers]
         obs = {
             "time": self.time,
-            "tcp_pos": np.stack([p for p, _ in poses]),
-            "tcp_rot": np.stack([r for _, r in poses]),
+            "tcp_pos": np.stack([c.pos for c in self.controllers]),
+            "tcp_rot": np.stack([c.rot for c in self.controllers]),
             "gripper": np.array([d.qpos[arm.finger_qpos].mean() / panda.FINGER_TRAVEL for arm in self.arms]),
             "q": np.stack([d.qpos[arm.qpos] for arm in self.arms]),
             "qd": np.stack([d.qvel[arm.dof] for arm in self.arms]),
             "tau": self._tau.copy() if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
-            "wrench": np.stack([est.estimate(m, d) for est in self.estimators]),
+            "wrench": np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, self.controllers, strict=True)]),
             "objects": self.task.objects(m, d),
         }
         if self.cameras is not None and self.cameras.due(self.tick):

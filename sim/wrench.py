@@ -16,11 +16,9 @@ import numpy as np
 
 from sim.controller import ArmHandles
 
-CONTACT_CONSTRAINTS = (
-    mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS,
-    mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL,
-    mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC,
-)
+# Contact constraint types are the last in mjtConstraint; joint limits, friction and equality come first.
+FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
+assert FIRST_CONTACT_CONSTRAINT == max(int(c) for c in mujoco.mjtConstraint.__members__.values()) - 2
 
 
 @dataclass(frozen=True)
@@ -48,11 +46,10 @@ def hand_bodies(model: mujoco.MjModel, prefix: str) -> np.ndarray:
 class WrenchEstimator:
     """Torque-based estimate of the external TCP wrench (6,) [f; tau] in the arm base frame."""
 
-    def __init__(self, model: mujoco.MjModel, arm: ArmHandles, noise: WrenchNoise, rng: np.random.Generator):
+    def __init__(self, arm: ArmHandles, noise: WrenchNoise, rng: np.random.Generator):
         self.arm, self.noise, self.rng = arm, noise, rng
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
-        self._contact_types = np.array([int(c) for c in CONTACT_CONSTRAINTS])
+        n = noise
+        self._std = np.array([n.force_std] * 3 + [n.torque_std] * 3)
         self.bias = np.zeros(6)
 
     def reset(self) -> None:
@@ -64,19 +61,15 @@ class WrenchEstimator:
         """(7,) generalized force of all contacts on the arm's joints."""
         if data.nefc == 0:
             return np.zeros(len(self.arm.dof))
-        rows = np.isin(data.efc_type, self._contact_types)
+        rows = data.efc_type >= FIRST_CONTACT_CONSTRAINT
         efc_j = data.efc_J.reshape(data.nefc, -1)
         return efc_j[rows][:, self.arm.dof].T @ data.efc_force[rows]
 
-    def estimate(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
+        """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""
         tau_ext = self.external_joint_torques(data)
-        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self.arm.site)
-        jac = np.vstack([self._jacp[:, self.arm.dof], self._jacr[:, self.arm.dof]])
-        lam2 = self.noise.damping**2
-        wrench = np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), jac @ tau_ext)
-        n = self.noise
-        noise = self.rng.normal(0.0, 1.0, 6) * np.array([n.force_std] * 3 + [n.torque_std] * 3)
-        return self._to_base(wrench) + self.bias + noise
+        wrench = np.linalg.solve(jac @ jac.T + self.noise.damping**2 * np.eye(6), jac @ tau_ext)
+        return self._to_base(wrench) + self.bias + self.rng.normal(0.0, 1.0, 6) * self._std
 
     def _to_base(self, wrench: np.ndarray) -> np.ndarray:
         r = self.arm.base_rot
@@ -108,6 +101,8 @@ class ContactWrenchTruth:
             if on1:
                 force = -force
             total[:3] += force
-            total[3:] += np.cross(contact.pos - tcp, force)
+            lever = contact.pos - tcp
+            total[3:] += (lever[1] * force[2] - lever[2] * force[1], lever[2] * force[0] - lever[0] * force[2],
+                          lever[0] * force[1] - lever[1] * force[0])
         r = self.arm.base_rot
         return np.concatenate([r.T @ total[:3], r.T @ total[3:]])

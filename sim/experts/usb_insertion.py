@@ -13,8 +13,8 @@ from sim.tasks.usb_insertion import PLUG_LENGTH, SOCKET_TOP
 
 CONTACT_N = 2.5  # upward force that means the plug touches something
 SEARCH_FORCE_N = 3.0  # contact force held while searching
-SPIRAL_PITCH = 0.0006  # m per revolution
-SEARCH_SPEED = 0.006  # m/s along the spiral
+SPIRAL_PITCH = 0.0007  # m per revolution
+SEARCH_SPEED = 0.010  # m/s along the spiral
 
 
 @register("usb_insertion")
@@ -40,7 +40,8 @@ class UsbInsertionExpert(Expert):
                 self.goto("descend")
         elif self.phase == "descend":
             goal = np.array([*self.aim, SOCKET_TOP + PLUG_LENGTH - 0.016])
-            self.target, arrived = move_toward(self.target, goal, 0.03 * s)
+            near_rim = tip_z < SOCKET_TOP + 0.008  # slow down for the touch, as a person would
+            self.target, arrived = move_toward(self.target, goal, (0.012 if near_rim else 0.04) * s)
             if force_up > CONTACT_N:
                 self.goto("inserted" if tip_z < SOCKET_TOP - 0.004 else "search")
                 self.contact_z, self.press = tcp[2], (SEARCH_FORCE_N + 1.0) / 800.0
