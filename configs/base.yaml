@@ -1,0 +1,68 @@
+# The complete default run (the `small` profile's scale on usb_insertion).
+# Every key is declared, typed and documented in fdl/config/schema.py; overlays change a few.
+run:
+  profile: small
+  teacher: full          # full | forcevla | no_force_vla (stage-1 teacher family)
+  variant: full          # method variant of DESIGN.md sec. 6 (names the stage-3 run)
+  root: runs
+  seed: 0
+task:
+  name: usb_insertion
+  variant: default
+data:
+  root: data
+  episodes: 60
+  collect_workers: 2
+  collect_seed: 0
+  val_fraction: 0.2
+  split_seed: 0
+  cameras: [external, a0_wrist]
+  image_size: 64
+  image_hz: 30.0
+  control_hz: 100.0
+  force_history_s: 0.1
+  batch_size: 32
+  num_workers: 0
+model:
+  d_model: 96
+  n_heads: 4
+  vision_channels: [16, 32, 64]
+  vision_tokens: 16
+  prefix_layers: 2
+  expert_layers: 2
+  dropout: 0.0
+  force_encoder: tcn     # tcn | instant | none
+  tcn:
+    channels: 32
+    kernel_size: 3
+    dilations: [1, 2, 4]
+  horizon: 50
+  max_instruction_tokens: 16
+flow:
+  beta_a: 1.5
+  beta_b: 1.0
+  tau_min: 0.001
+  sample_steps: 10
+adapter:
+  rank: 8
+stage1:
+  lr: 3.0e-4
+  weight_decay: 1.0e-4
+  warmup_steps: 100
+  max_steps: 3000
+  grad_clip: 1.0
+  val_every_steps: 250
+stage2:
+  lr: 1.0e-3
+  weight_decay: 0.0
+  warmup_steps: 50
+  max_steps: 1000
+  grad_clip: 1.0
+  val_every_steps: 250
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  log_every_n_steps: 10
+  progress_bar: true
+  eval_batches: 4

@@ -1,0 +1,6 @@
+# About an hour per task on 2 CPU cores (the values of base.yaml, stated explicitly).
+run: {profile: small}
+data: {episodes: 60, image_size: 64, batch_size: 32}
+model: {d_model: 96, prefix_layers: 2, expert_layers: 2}
+stage1: {max_steps: 3000}
+stage2: {max_steps: 1000}

@@ -1,0 +1,1 @@
+task: {name: button_pressing}

@@ -1,0 +1,1 @@
+task: {name: cabinet_opening}

@@ -1,0 +1,1 @@
+task: {name: object_flipping}

@@ -1,0 +1,1 @@
+task: {name: usb_insertion}

@@ -1,0 +1,1 @@
+task: {name: whiteboard_wiping}

@@ -1,0 +1,111 @@
+"""The structured schema of a run: every key, its type and its default (configs/base.yaml mirrors it).
+
+OmegaConf validates every overlay and command-line override against these dataclasses, so a typo
+or a wrong type is an error naming the key, never a silently ignored setting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from omegaconf import MISSING
+
+
+@dataclass
+class RunConfig:
+    profile: str = MISSING  # smoke | small | paper (set by the profile overlay)
+    teacher: str = "full"  # which stage-1 teacher: full | forcevla | no_force_vla
+    variant: str = "full"  # method variant (DESIGN.md sec. 6), names the stage-3 run
+    root: str = "runs"
+    seed: int = 0
+
+
+@dataclass
+class TaskConfig:
+    name: str = "usb_insertion"
+    variant: str = "default"
+
+
+@dataclass
+class DataConfig:
+    root: str = "data"
+    episodes: int = 50  # demonstrations to collect and train on
+    collect_workers: int = 2
+    collect_seed: int = 0
+    val_fraction: float = 0.2
+    split_seed: int = 0
+    cameras: list[str] = field(default_factory=lambda: ["external", "a0_wrist"])
+    image_size: int = 96
+    image_hz: float = 30.0
+    control_hz: float = 100.0
+    force_history_s: float = 0.1  # T_F
+    batch_size: int = 32
+    num_workers: int = 0
+
+
+@dataclass
+class TCNConfig:
+    channels: int = 32
+    kernel_size: int = 3
+    dilations: list[int] = field(default_factory=lambda: [1, 2, 4])
+
+
+@dataclass
+class ModelConfig:
+    d_model: int = 128
+    n_heads: int = 4
+    vision_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
+    vision_tokens: int = 16  # spatial tokens per camera (a square number)
+    prefix_layers: int = 2
+    expert_layers: int = 2
+    dropout: float = 0.0
+    force_encoder: str = "tcn"  # tcn | instant | none
+    tcn: TCNConfig = field(default_factory=TCNConfig)
+    horizon: int = 50  # H
+    max_instruction_tokens: int = 16
+
+
+@dataclass
+class FlowConfig:
+    beta_a: float = 1.5
+    beta_b: float = 1.0
+    tau_min: float = 0.001
+    sample_steps: int = 10
+
+
+@dataclass
+class AdapterConfig:
+    rank: int = 8  # rho
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    max_steps: int = 2000
+    grad_clip: float = 1.0
+    val_every_steps: int = 250
+
+
+@dataclass
+class TrainerConfig:
+    accelerator: str = "cpu"
+    devices: int = 1
+    precision: str = "32-true"
+    log_every_n_steps: int = 10
+    progress_bar: bool = True
+    eval_batches: int = 4  # validation batches used for sampled open-loop action error
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    adapter: AdapterConfig = field(default_factory=AdapterConfig)
+    stage1: OptimConfig = field(default_factory=OptimConfig)
+    stage2: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=1000))
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)

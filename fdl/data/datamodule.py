@@ -1,0 +1,149 @@
+"""The LightningDataModule shared by all stages: demonstrations on disk -> normalized window batches.
+
+prepare_data collects the dataset if it holds fewer episodes than configured (collection resumes);
+setup loads the first `data.episodes` episodes in seed order, splits them by episode (seeded),
+builds every frame's window (fdl.data.windows), fits the normalizer on the training episodes and
+normalizes once. Batches follow the teacher's contract:
+  images (B, C, 3, S, S) uint8, tokens/token_mask (B, L), state (B, 10A), force (B, T, 6A) with
+  force_mask (B, T), actions (B, H, 10A) with action_mask (B, H), and metadata episode (B,),
+  time (B,), contact_force (B,).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from fdl.models.language import InstructionTokenizer
+from omegaconf import DictConfig
+from torch.utils.data import DataLoader, TensorDataset
+
+from fdl.data.layout import PER_ARM, WRENCH_PER_ARM
+from fdl.data.normalizer import Normalizer
+from fdl.data.windows import EpisodeWindows, episode_windows
+from sim.dataset import Dataset, Expected
+from sim.recorder import RecorderConfig, collect
+
+BATCH_KEYS = ("images", "tokens", "token_mask", "state", "force", "force_mask", "actions", "action_mask",
+              "episode", "time", "contact_force")
+REQUIRED_KEYS = ("images/time", "proprio/tcp_pos", "proprio/tcp_rot", "proprio/gripper", "wrench/estimated",
+                 "wrench/true", "action/pos", "action/rot", "action/gripper")
+
+
+def dataset_dir(cfg: DictConfig) -> Path:
+    """Where the demonstrations of this config live: one directory per task, variant and image size."""
+    return Path(cfg.data.root) / f"{cfg.task.name}-{cfg.task.variant}-{cfg.data.image_size}px"
+
+
+def ensure_dataset(cfg: DictConfig, progress: bool = True) -> Path:
+    """Collect (or extend, resuming) the dataset of this config until it holds `data.episodes` episodes."""
+    path = dataset_dir(cfg)
+    have = len(Dataset(path)) if (path / "dataset.json").is_file() else 0
+    if have < cfg.data.episodes:
+        collect(cfg.task.name, cfg.data.episodes, path, variant=cfg.task.variant, workers=cfg.data.collect_workers,
+                seed=cfg.data.collect_seed, progress=progress,
+                config=RecorderConfig.with_image_size(cfg.data.image_size))
+    return path
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Episode-level train/val split: (train indices, val indices), both sorted; at least one of each."""
+    if n < 2:
+        raise ValueError(f"need at least 2 episodes for a train/val split, got {n}: raise data.episodes")
+    order = np.random.default_rng(seed).permutation(n)
+    n_val = min(max(1, int(round(n * val_fraction))), n - 1)
+    return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+class DemoDataModule(L.LightningDataModule):
+    def __init__(self, cfg: DictConfig, normalizer_state: dict | None = None, vocab: list[str] | None = None):
+        """`normalizer_state`/`vocab` from a checkpoint reuse its statistics instead of refitting."""
+        super().__init__()
+        self.cfg = cfg
+        self._normalizer_state, self._vocab = normalizer_state, vocab
+        self.normalizer: Normalizer | None = None
+        self.tokenizer: InstructionTokenizer | None = None
+        self.train_windows: list[EpisodeWindows] = []
+        self.val_windows: list[EpisodeWindows] = []
+
+    def prepare_data(self) -> None:
+        ensure_dataset(self.cfg, progress=self.cfg.trainer.progress_bar)
+
+    def load_dataset(self) -> Dataset:
+        d = self.cfg.data
+        dataset = Dataset(dataset_dir(self.cfg), task=self.cfg.task.name)
+        dataset.validate(Expected(task=self.cfg.task.name, variant=self.cfg.task.variant, control_hz=d.control_hz,
+                                  image_hz=d.image_hz, cameras=tuple(d.cameras),
+                                  image_size=(d.image_size, d.image_size), keys=REQUIRED_KEYS))
+        if len(dataset) < d.episodes:
+            raise ValueError(f"dataset {dataset.path} has {len(dataset)} episodes, the config asks for {d.episodes}; "
+                             "run `fdl collect` (or any `make stage*`, which collects) to extend it")
+        return dataset
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.normalizer is not None:
+            return
+        d, m = self.cfg.data, self.cfg.model
+        dataset = self.load_dataset()
+        episodes = [dataset.load(i) for i in range(d.episodes)]
+        self.n_arms = episodes[0].n_arms
+        train_idx, val_idx = split_episodes(len(episodes), d.val_fraction, d.split_seed)
+        self.train_episodes, self.val_episodes = train_idx, val_idx
+
+        def windows(i):
+            return episode_windows(episodes[i], tuple(d.cameras), m.horizon, d.force_history_s, d.control_hz, d.image_hz)
+
+        self.train_windows = [windows(i) for i in train_idx]
+        self.val_windows = [windows(i) for i in val_idx]
+        self.tokenizer = InstructionTokenizer(self._vocab) if self._vocab else \
+            InstructionTokenizer.from_instructions([episodes[i].instruction for i in train_idx])
+        self.instructions = [e.instruction for e in episodes]
+        self.normalizer = Normalizer(PER_ARM * self.n_arms, PER_ARM * self.n_arms, WRENCH_PER_ARM * self.n_arms)
+        if self._normalizer_state is not None:
+            self.normalizer.load_state_dict(self._normalizer_state)
+        else:
+            self._fit_normalizer()
+        self.train_set = self._tensors(self.train_windows, train_idx)
+        self.val_set = self._tensors(self.val_windows, val_idx)
+
+    def _fit_normalizer(self) -> None:
+        w = self.train_windows
+        states = torch.from_numpy(np.concatenate([x.state for x in w]))
+        actions = torch.from_numpy(np.concatenate([x.actions[x.action_mask] for x in w]))
+        wrenches = torch.from_numpy(np.concatenate([x.force[:, -1] for x in w]))
+        self.normalizer.fit(states, actions, wrenches)
+
+    def _tensors(self, windows: list[EpisodeWindows], episode_ids: list[int]) -> TensorDataset:
+        norm = self.normalizer
+        cat = lambda name: torch.from_numpy(np.concatenate([getattr(x, name) for x in windows]))  # noqa: E731
+        instr = [self.instructions[e] for e, x in zip(episode_ids, windows, strict=True) for _ in x.time]
+        tokens, token_mask = self.tokenizer.encode(instr, self.cfg.model.max_instruction_tokens)
+        force_mask = cat("force_mask")
+        with torch.no_grad():
+            force = norm.normalize_wrenches(cat("force")) * force_mask[..., None]
+            tensors = {
+                "images": cat("images"), "tokens": tokens, "token_mask": token_mask,
+                "state": norm.normalize_states(cat("state")), "force": force, "force_mask": force_mask,
+                "actions": norm.normalize_actions(cat("actions")), "action_mask": cat("action_mask"),
+                "episode": torch.tensor([e for e, x in zip(episode_ids, windows, strict=True) for _ in x.time]),
+                "time": cat("time").float(), "contact_force": cat("contact_force"),
+            }
+        return TensorDataset(*(tensors[k] for k in BATCH_KEYS))
+
+    def _loader(self, data: TensorDataset, shuffle: bool) -> DataLoader:
+        generator = torch.Generator().manual_seed(self.cfg.run.seed)
+        return DataLoader(data, batch_size=self.cfg.data.batch_size, shuffle=shuffle, generator=generator,
+                          num_workers=self.cfg.data.num_workers, collate_fn=collate, drop_last=False)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, shuffle=False)
+
+
+def collate(rows: list[tuple[torch.Tensor, ...]]) -> dict[str, torch.Tensor]:
+    """TensorDataset rows -> the batch dict of BATCH_KEYS."""
+    return {key: torch.stack([row[i] for row in rows]) for i, key in enumerate(BATCH_KEYS)}

@@ -1,0 +1,53 @@
+"""Layout of the state and action vectors (DESIGN.md sec. 3), per arm, arms concatenated.
+
+Per arm: [p (3), R as 6D (6), gripper (1)] = 10 numbers, of which the first 9 are the pose.
+States are absolute (arm base frame); action chunks are relative to the query state S:
+dp = p_A - p_S, R_rel = R_S^T R_A, gripper absolute.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from fdl.models.rotations import absolute_pose, matrix_to_6d, relative_pose, six_d_to_matrix
+
+PER_ARM = 10
+POSE_PER_ARM = 9
+WRENCH_PER_ARM = 6
+
+
+def pose_indices(n_arms: int) -> list[int]:
+    """Indices of the pose channels in a state/action vector of `n_arms` arms."""
+    return [a * PER_ARM + i for a in range(n_arms) for i in range(POSE_PER_ARM)]
+
+
+def gripper_indices(n_arms: int) -> list[int]:
+    return [a * PER_ARM + POSE_PER_ARM for a in range(n_arms)]
+
+
+def pack(pos: torch.Tensor, rot: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
+    """(..., A, 3), (..., A, 3, 3), (..., A) -> (..., A * 10)."""
+    vec = torch.cat([pos, matrix_to_6d(rot), gripper.unsqueeze(-1)], dim=-1)
+    return vec.flatten(-2)
+
+
+def unpack(vec: torch.Tensor, n_arms: int):
+    """(..., A * 10) -> pos (..., A, 3), rot (..., A, 3, 3) via Gram-Schmidt, gripper (..., A)."""
+    per_arm = vec.unflatten(-1, (n_arms, PER_ARM))
+    return per_arm[..., :3], six_d_to_matrix(per_arm[..., 3:9]), per_arm[..., 9]
+
+
+def to_relative(state_pos, state_rot, pos, rot, gripper) -> torch.Tensor:
+    """Absolute action poses (..., A, 3)/(..., A, 3, 3) -> relative action vectors (..., A*10) w.r.t. the state.
+
+    state_pos/state_rot broadcast against pos/rot (e.g. (B, 1, A, 3) against a chunk (B, H, A, 3)).
+    """
+    dp, r_rel = relative_pose(state_pos, state_rot, pos, rot)
+    return pack(dp, r_rel, gripper)
+
+
+def to_absolute(state_pos, state_rot, vec: torch.Tensor, n_arms: int):
+    """Relative action vectors (..., A*10) -> absolute pos (..., A, 3), rot (..., A, 3, 3), gripper (..., A)."""
+    dp, r_rel, gripper = unpack(vec, n_arms)
+    pos, rot = absolute_pose(state_pos, state_rot, dp, r_rel)
+    return pos, rot, gripper

@@ -1,0 +1,92 @@
+"""Training windows of one episode, picked by timestamp (never by an assumed rate).
+
+For every image frame time t of an episode:
+  state S_t            TCP pose + gripper at t (position/gripper interpolated linearly, rotation by slerp)
+  wrench history F_t   samples of the estimated wrench on the grid s_i = t - (T-1-i)/f_c, i = 0..T-1,
+                       T = round(T_F f_c) + 1, each the latest sample at or before s_i (causal zero-order
+                       hold); grid points before the first sample are left padding (mask False, value 0)
+  action chunk         for j = 1..H the command in force at t_j = t + (j-1)/f_A (zero-order hold, as
+                       commands are piecewise constant), relative to S_t (fdl.data.layout); steps after
+                       the last command repeat it and are masked out
+  contact force        norm of the true contact force at t (for stratified analyses only, never an input)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation, Slerp
+
+from fdl.data.layout import pack, to_relative
+
+TIME_EPS = 1e-6  # s, tolerance when comparing timestamps
+
+
+@dataclass
+class EpisodeWindows:
+    """All windows of one episode, unnormalized. N frames, A arms, T history samples, H chunk steps."""
+
+    time: np.ndarray  # (N,) frame times
+    images: np.ndarray  # (N, C, 3, S, S) uint8
+    state: np.ndarray  # (N, 10A) absolute state vectors
+    state_pos: np.ndarray  # (N, A, 3)
+    state_rot: np.ndarray  # (N, A, 3, 3)
+    force: np.ndarray  # (N, T, 6A) estimated wrench history
+    force_mask: np.ndarray  # (N, T) bool
+    actions: np.ndarray  # (N, H, 10A) relative chunks
+    action_mask: np.ndarray  # (N, H) bool
+    contact_force: np.ndarray  # (N,) true contact force norm (N) at t, max over arms
+
+
+def history_grid(t: np.ndarray, history_s: float, rate_hz: float) -> np.ndarray:
+    """(N,) query times -> (N, T) causal grid, oldest first, last column = t."""
+    n = int(round(history_s * rate_hz)) + 1
+    return t[:, None] - (n - 1 - np.arange(n))[None, :] / rate_hz
+
+
+def hold_index(stream_time: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the latest sample at or before each query time, and whether one exists."""
+    idx = np.searchsorted(stream_time, query + TIME_EPS, side="right") - 1
+    return np.clip(idx, 0, len(stream_time) - 1), idx >= 0
+
+
+def interpolate_pose(stream_time, pos, rot, gripper, query):
+    """Linear position/gripper and slerp rotation of (M, A, ...) streams at (N,) query times."""
+    q = np.clip(query, stream_time[0], stream_time[-1])
+    n_arms = pos.shape[1]
+    out_pos = np.stack([np.stack([np.interp(q, stream_time, pos[:, a, k]) for k in range(3)], -1)
+                        for a in range(n_arms)], 1)
+    out_grip = np.stack([np.interp(q, stream_time, gripper[:, a]) for a in range(n_arms)], 1)
+    out_rot = np.stack([Slerp(stream_time, Rotation.from_matrix(rot[:, a]))(q).as_matrix() for a in range(n_arms)], 1)
+    return out_pos, out_rot, out_grip
+
+
+def episode_windows(episode, cameras: tuple[str, ...], horizon: int, history_s: float, control_hz: float,
+                    image_hz: float) -> EpisodeWindows:
+    """Build every frame's window of one `sim.dataset.Episode`."""
+    t = np.asarray(episode["images/time"], float)
+    images = np.stack([episode[f"images/{c}"] for c in cameras], axis=1).transpose(0, 1, 4, 2, 3)
+    pos, rot, grip = interpolate_pose(episode["proprio/time"], episode["proprio/tcp_pos"],
+                                      episode["proprio/tcp_rot"], episode["proprio/gripper"], t)
+    state = pack(torch.from_numpy(pos), torch.from_numpy(rot), torch.from_numpy(grip)).numpy()
+
+    wrench_time, wrench = episode["wrench/time"], episode["wrench/estimated"]
+    grid = history_grid(t, history_s, control_hz)
+    idx, valid = hold_index(wrench_time, grid)
+    valid &= grid >= wrench_time[0] - TIME_EPS
+    force = wrench[idx].reshape(*idx.shape, -1) * valid[..., None]
+
+    action_time = episode["action/time"]
+    steps = t[:, None] + np.arange(horizon)[None, :] / image_hz
+    a_idx, _ = hold_index(action_time, steps)
+    action_mask = steps <= action_time[-1] + TIME_EPS
+    actions = to_relative(torch.from_numpy(pos)[:, None], torch.from_numpy(rot)[:, None],
+                          torch.from_numpy(episode["action/pos"][a_idx]), torch.from_numpy(episode["action/rot"][a_idx]),
+                          torch.from_numpy(episode["action/gripper"][a_idx])).numpy()
+
+    true_idx, _ = hold_index(wrench_time, t)
+    contact = np.linalg.norm(episode["wrench/true"][true_idx][..., :3], axis=-1).max(axis=-1)
+    return EpisodeWindows(t, images, state.astype(np.float32), pos, rot, force.astype(np.float32), valid,
+                          actions.astype(np.float32), action_mask, contact.astype(np.float32))
