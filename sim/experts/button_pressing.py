@@ -17,8 +17,8 @@ from sim.experts.base import Expert, move_toward
 from sim.geometry import DOWN
 from sim.tasks.button_pressing import CAP_TOP, NOMINAL_CLICK, NOMINAL_STIFFNESS, OVERTRAVEL, PRELOAD
 
-CONTACT_N = 2.0  # upward force that means the fingertips touch the cap
-STOP_N = 12.0  # above the stiffest spring at the stop (1200 N/m * 7.5 mm = 9 N): the cap has bottomed out
+CONTACT_N = 1.5  # upward force that means the fingertips touch the cap
+STOP_N = 14.0  # above the stiffest spring at the stop (2100 N/m * 5.5 mm = 11.6 N): the cap has bottomed out
 HOVER = 0.03  # m above the cap top
 FINGERTIP = 0.004  # the closed fingertips reach this far below the TCP, m
 NOMINAL_STOP = NOMINAL_CLICK + OVERTRAVEL
@@ -45,14 +45,16 @@ class ButtonPressingExpert(Expert):
         elif self.phase == "pause":
             if self.phase_time >= self.style.pause:
                 self.goto("descend")
-        elif self.phase == "descend":
+        elif self.phase in ("descend", "dwell"):  # dwell: at the planned depth without feeling the cap yet
             goal = np.array([*self.aim, CAP_TOP + FINGERTIP - NOMINAL_PRESS])
             self.target, arrived = move_toward(self.target, goal, 0.03 * s)
             if force_up > CONTACT_N:
                 self.contact_z = obs["tcp_pos"][0, 2]
                 self.goto("press")
-            elif arrived:
-                self.goto("hold")
+            elif self.phase == "descend" and arrived:
+                self.goto("dwell")
+            elif self.phase == "dwell" and self.phase_time >= HOLD_S:
+                self.goto("retract")
         elif self.phase == "press":
             goal = np.array([*self.aim, self.contact_z - MAX_PRESS])
             self.target, arrived = move_toward(self.target, goal, 0.02 * s)

@@ -2,8 +2,8 @@
 
 The cap slides on a vertical joint against a preloaded spring and bottoms out on a hard stop
 OVERTRAVEL past the click point. Hidden per episode, and revealed only by contact: the spring
-stiffness (a factor of 3), the travel to the click and the panel height. A press to a fixed
-depth therefore under-presses a stiff, deep or low button. Success needs the click at some
+stiffness (700..2100 N/m), the travel to the click (1.5..4 mm) and the panel height (+-5 mm).
+A press to a fixed depth therefore under-presses a stiff, deep or low button. Success needs the click at some
 point, a release afterwards (cap back at rest, finger off it) and a peak contact force below
 DAMAGE_N throughout: a panel push button is rated for about that much before it breaks.
 """
@@ -25,12 +25,12 @@ CAP_RADIUS = 0.012
 CAP_HALF_HEIGHT = 0.005
 CAP_PROTRUSION = 0.008  # cap top above the panel top at rest
 CAP_TOP = PANEL_TOP + CAP_PROTRUSION  # nominal cap top above the table
-STIFFNESS = (400.0, 1200.0)  # spring rate range, N/m
+STIFFNESS = (700.0, 2100.0)  # spring rate range, N/m
 NOMINAL_STIFFNESS = float(np.sqrt(STIFFNESS[0] * STIFFNESS[1]))
-CLICK = (0.0025, 0.005)  # travel to the click point range, m
+CLICK = (0.0015, 0.004)  # travel to the click point range, m
 NOMINAL_CLICK = sum(CLICK) / 2
-OVERTRAVEL = 0.001  # hard stop beyond the click point, m
-PRELOAD = 0.0015  # spring compression at rest, m
+OVERTRAVEL = 0.0005  # hard stop beyond the click point, m
+PRELOAD = 0.001  # spring compression at rest, m
 PANEL_OFFSET = 0.005  # hidden panel height offset bound, m
 DAMAGE_N = 25.0  # peak contact force that breaks the button, N
 RELEASED = 0.0005  # cap travel below which the button counts as back at rest, m
@@ -64,7 +64,6 @@ class ButtonPressing(Task):
 
     def bind(self, model: mujoco.MjModel) -> None:
         self._panel = model.body("panel").id
-        self._button = model.body("button").id
         self._joint = model.joint("button").id
         self._qadr = model.jnt_qposadr[self._joint]
         self._cap = model.geom("button_cap").id
