@@ -7,6 +7,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_VERSION ?= 2.13.0
 TASK ?= usb_insertion
+PROFILE ?= smoke
 EPISODES ?= 20
 WORKERS ?= 2
 VARIANT ?= default
@@ -16,11 +17,12 @@ export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
 
-.PHONY: help install test test-slow lint data demo bench experts clean
+.PHONY: help install test test-slow lint data demo bench experts stage1 stage2 clean
 
 help: ## list the targets
-	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
-	@echo "  variables: TASK=$(TASK) EPISODES=$(EPISODES) WORKERS=$(WORKERS) VARIANT=$(VARIANT)"
+	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
+	@echo "  variables: TASK=$(TASK) PROFILE=$(PROFILE) EPISODES=$(EPISODES) WORKERS=$(WORKERS) VARIANT=$(VARIANT)"
+	@echo "             ARGS='overlays or key=value overrides passed to fdl train'"
 
 install: $(STAMP) ## create .venv and install fdl (CPU torch first, so no CUDA build is pulled)
 
@@ -52,6 +54,12 @@ demo: $(STAMP) ## collect a small dataset for TASK and write an inspection plot
 	$(BIN)/fdl collect --task $(TASK) --episodes 4 --workers $(WORKERS) --out $(OUT_DIR)/demo/$(TASK)
 	$(BIN)/fdl inspect $(OUT_DIR)/demo/$(TASK) --episode 0 --plot $(OUT_DIR)/demo/$(TASK).png
 	@echo "plot: $(OUT_DIR)/demo/$(TASK).png"
+
+stage1: $(STAMP) ## train the temporal teacher: make stage1 PROFILE=smoke TASK=usb_insertion (collects data first)
+	$(BIN)/fdl train stage1 $(PROFILE) tasks/$(TASK) $(ARGS)
+
+stage2: $(STAMP) ## train the force-agnostic mode (runs stage 1 first if unfinished)
+	$(BIN)/fdl train stage2 $(PROFILE) tasks/$(TASK) $(ARGS)
 
 bench: $(STAMP) ## simulator benchmarks (JSON)
 	$(BIN)/fdl bench sim --json

@@ -178,14 +178,16 @@ class Episode:
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        return tuple(k for k in self.data["images"] if k != "time")
+        return tuple(k for k in self.data.get("images", {}) if k != "time")
 
     def check(self) -> None:
         """Raise ValueError unless every stream has the layout's keys, dtypes and consistent shapes."""
         images = self.data.get("images", {})
-        problems = [] if "time" in images else ["images/time is missing"]
-        problems += [p for cam in self.cameras
-                     if (p := _frames_problem(cam, images[cam].shape, images[cam].dtype, len(images["time"])))]
+        if "time" not in images:
+            problems = ["images/time is missing"]
+        else:
+            problems = [p for cam in self.cameras
+                        if (p := _frames_problem(cam, images[cam].shape, images[cam].dtype, len(images["time"])))]
         for group, streams in ARM_STREAMS.items():
             arrays = self.data.get(group, {})
             if "time" not in arrays:
@@ -370,7 +372,7 @@ class Dataset:
                     "image_size": (info.image_height, info.image_width)}
         for name, value in declared.items():
             want = getattr(expected, name)
-            if want is not None and tuple(np.atleast_1d(want)) != tuple(np.atleast_1d(value)):
+            if want is not None and (tuple(want) if isinstance(want, (tuple, list)) else want) != value:
                 problems.append(f"{name} is {value!r}, required {want!r}")
         if not self.episodes:
             problems.append("it has no episodes")

@@ -130,6 +130,7 @@ class Env:
         for est in self.estimators:
             est.reset()
         self.task.reset_progress()
+        self._true_wrench = np.zeros((self.n_arms, 6))
         self.tick = 0
         self._tau = np.zeros((self.n_arms, panda.N_JOINTS))
         if self.cameras is not None:
@@ -171,8 +172,13 @@ class Env:
     def success(self) -> bool:
         return self.task.success(self.model, self.data)
 
+    def unstable(self) -> bool:
+        """Whether MuJoCo hit a diverging state (it then resets the data itself) during this episode."""
+        return self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+
     def failed(self) -> bool:
-        return self.task.failed(self.model, self.data)
+        """The episode is lost: the task says so, or the physics diverged."""
+        return self.unstable() or self.task.failed(self.model, self.data)
 
     def timed_out(self) -> bool:
         return self.time >= self.task.time_limit

@@ -1,0 +1,52 @@
+"""Run directories: where each stage of a config writes, and what marks it finished.
+
+    runs/<stage>/<task>-<task variant>-<profile>-<teacher or variant>/
+        config.yaml       the fully resolved config of the run
+        checkpoints/      last.ckpt (resume point) and best.ckpt (lowest validation loss)
+        tb/               TensorBoard logs
+        metrics.json      final metrics; its presence marks the run finished
+
+Stages 1 and 2 are named by the teacher family (so every stage-3 variant reuses one teacher);
+later stages by the method variant.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+TEACHER_STAGES = ("stage1", "stage2")
+
+
+def run_name(cfg: DictConfig, stage: str) -> str:
+    family = cfg.run.teacher if stage in TEACHER_STAGES else cfg.run.variant
+    return f"{cfg.task.name}-{cfg.task.variant}-{cfg.run.profile}-{family}"
+
+
+def run_dir(cfg: DictConfig, stage: str) -> Path:
+    return Path(cfg.run.root) / stage / run_name(cfg, stage)
+
+
+def checkpoint(cfg: DictConfig, stage: str, which: str = "last") -> Path:
+    return run_dir(cfg, stage) / "checkpoints" / f"{which}.ckpt"
+
+
+def finished(cfg: DictConfig, stage: str) -> bool:
+    return (run_dir(cfg, stage) / "metrics.json").is_file()
+
+
+def write_json_atomic(path: Path, payload) -> None:
+    """Write JSON via a temporary file in the same directory and os.replace (never a half file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        json.dump(payload, f, indent=2, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def read_metrics(cfg: DictConfig, stage: str) -> dict:
+    return json.loads((run_dir(cfg, stage) / "metrics.json").read_text())

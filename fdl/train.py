@@ -1,0 +1,100 @@
+"""The training entry point of every stage: seed -> datamodule -> module -> callbacks -> trainer -> fit.
+
+`ensure(stage, cfg)` trains whatever of the stage's upstream chain is not finished yet, reusing
+finished runs, then the stage itself. A rerun of an interrupted stage resumes from its last.ckpt;
+a rerun of a finished stage is a no-op that returns its metrics.
+"""
+
+from __future__ import annotations
+
+import lightning as L
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
+from omegaconf import DictConfig, OmegaConf
+
+from fdl import runs
+from fdl.config import ConfigError, to_yaml
+from fdl.data.datamodule import DemoDataModule
+
+UPSTREAM = {"stage1": None, "stage2": "stage1"}
+
+
+def _check_config(cfg: DictConfig, stage: str) -> None:
+    """A run directory belongs to one config: refuse to resume or reuse it under another."""
+    path = runs.run_dir(cfg, stage) / "config.yaml"
+    if path.is_file():
+        old = OmegaConf.load(path)
+        keys = _stage_keys(stage)
+        changed = [k for k in keys if OmegaConf.select(old, k) != OmegaConf.select(cfg, k)]
+        if changed:
+            raise ConfigError(f"{runs.run_dir(cfg, stage)} was trained with different {changed}; remove that "
+                              "directory to retrain, or set run.root to train elsewhere")
+
+
+def _stage_keys(stage: str) -> list[str]:
+    keys = ["task", "data", "model", "flow", "stage1", "run.seed", "run.teacher"]
+    return keys + (["adapter", "stage2"] if stage == "stage2" else [])
+
+
+def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
+    if stage == "stage1":
+        from fdl.stages.stage1 import TeacherModule
+
+        return TeacherModule(cfg, vocab=dm.tokenizer.vocab, n_arms=dm.n_arms, n_cameras=len(cfg.data.cameras),
+                             normalizer_state=dm.normalizer.state_dict())
+    from fdl.stages.stage2 import AgnosticModule
+
+    return AgnosticModule(cfg, teacher_ckpt=str(runs.checkpoint(cfg, "stage1")))
+
+
+def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
+    if stage == "stage1":
+        return DemoDataModule(cfg)
+    from fdl.stages.stage2 import load_teacher
+
+    teacher = load_teacher(str(runs.checkpoint(cfg, "stage1")))
+    return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
+
+
+def train(stage: str, cfg: DictConfig) -> dict:
+    """Train one stage whose upstream is finished; returns its final metrics."""
+    out = runs.run_dir(cfg, stage)
+    if runs.finished(cfg, stage):
+        _check_config(cfg, stage)
+        return runs.read_metrics(cfg, stage)
+    _check_config(cfg, stage)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(to_yaml(cfg))
+    L.seed_everything(cfg.run.seed, workers=True, verbose=False)
+    dm = _datamodule(stage, cfg)
+    dm.prepare_data()
+    dm.setup("fit")
+    module = _module(stage, cfg, dm)
+    optim = cfg[stage]
+    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor="val/flow_loss", mode="min",
+                                  save_top_k=1, save_last=True, enable_version_counter=False)
+    trainer = L.Trainer(
+        max_steps=optim.max_steps, max_epochs=-1, accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
+        precision=cfg.trainer.precision, logger=TensorBoardLogger(str(out), name="tb", version=""),
+        callbacks=[checkpoints, LearningRateMonitor(logging_interval="step")],
+        val_check_interval=optim.val_every_steps, check_val_every_n_epoch=None,  # every N global steps
+        log_every_n_steps=cfg.trainer.log_every_n_steps, enable_progress_bar=cfg.trainer.progress_bar,
+        deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
+    )
+    last = runs.checkpoint(cfg, stage)
+    trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
+    trainer.validate(module, datamodule=dm, ckpt_path=None, verbose=False)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    metrics.update(stage=stage, steps=int(trainer.global_step), train_episodes=len(dm.train_episodes),
+                   val_episodes=len(dm.val_episodes), train_samples=len(dm.train_set), val_samples=len(dm.val_set))
+    runs.write_json_atomic(out / "metrics.json", metrics)
+    return metrics
+
+
+def ensure(stage: str, cfg: DictConfig) -> dict:
+    """Train the upstream chain of `stage` where unfinished, then `stage`; returns the stage's metrics."""
+    if stage not in UPSTREAM:
+        raise ValueError(f"unknown stage {stage!r}; choose one of {sorted(UPSTREAM)}")
+    if UPSTREAM[stage] is not None:
+        ensure(UPSTREAM[stage], cfg)
+    return train(stage, cfg)

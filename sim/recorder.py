@@ -1,0 +1,295 @@
+"""Expert episodes: the episode loop, recording into the dataset format, and parallel collection.
+
+`record_episode` runs env + expert for one seed. `collect` fills a dataset directory with the
+first N kept seeds (seed, seed+1, ...) using spawned worker processes; its result does not depend
+on the worker count, and rerunning it resumes. `evaluate_expert` runs the same loop without
+cameras or recording and reports success, peak contact force and completion time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import itertools
+import multiprocessing
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.dataset import (
+    ARM_STREAMS,
+    HEADER,
+    Dataset,
+    DatasetInfo,
+    Episode,
+    commit_episode,
+    read_info,
+    remove_partials,
+    write_episode,
+    write_info,
+)
+from sim.env import CONTROL_HZ, CameraConfig, EnvConfig, make_env
+from sim.experts import make_expert
+from sim.tasks import make_task
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """How episodes are run: the env settings (camera size), the success hold and an optional time limit."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    hold_success_s: float = 0.3  # keep recording this long after success so the settled state is recorded
+    time_limit_s: float | None = None  # None: the task's own time limit
+
+    @classmethod
+    def with_image_size(cls, size: int, **kwargs) -> RecorderConfig:
+        return cls(env=EnvConfig(cameras=CameraConfig(height=size, width=size)), **kwargs)
+
+
+@dataclass
+class EpisodeRecord:
+    """The outcome of one episode; `episode` holds the recorded arrays (None when not recorded)."""
+
+    seed: int
+    success: bool
+    duration_s: float  # simulated
+    completion_s: float | None  # when the final, held success began
+    peak_force_n: float  # peak norm of the true contact force over the episode and arms
+    episode: Episode | None = None
+
+
+class _Buffers:
+    """Per-tick rows of the dataset's streams, stacked into an Episode at the end."""
+
+    def __init__(self, cameras: tuple[str, ...]):
+        self.cameras = cameras
+        self.frame_time: list[float] = []
+        self.frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+        self.time: list[float] = []
+        self.rows: dict[str, dict[str, list[np.ndarray]]] = {g: {k: [] for k in s} for g, s in ARM_STREAMS.items()}
+
+    def add(self, obs: dict, true_wrench: np.ndarray, command) -> None:
+        if "images" in obs:
+            self.frame_time.append(obs["time"])
+            for cam in self.cameras:
+                self.frames[cam].append(obs["images"][cam])
+        self.time.append(obs["time"])
+        row = {
+            "proprio": {k: obs[k] for k in ARM_STREAMS["proprio"]},
+            "wrench": {"estimated": obs["wrench"], "true": true_wrench},
+            "action": {"pos": command.pos, "rot": command.rot, "gripper": command.gripper},
+        }
+        for group, values in row.items():
+            for key, value in values.items():
+                self.rows[group][key].append(np.array(value, np.float64))  # a copy: experts may reuse arrays
+
+    def arrays(self) -> dict[str, dict[str, np.ndarray]]:
+        time_ = np.array(self.time, np.float64)
+        data = {"images": {"time": np.array(self.frame_time, np.float64),
+                           **{c: np.stack(f) for c, f in self.frames.items()}}}
+        for group, rows in self.rows.items():
+            data[group] = {"time": time_.copy(), **{k: np.stack(v) for k, v in rows.items()}}
+        return data
+
+
+def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bool = False, cameras: bool = True,
+                   config: RecorderConfig | None = None, *, record: bool = True) -> EpisodeRecord:
+    """Run the task's expert on `seed` until success held for `hold_success_s`, failure or the time limit.
+
+    A success reached within the time limit is always followed by its hold, so a kept episode ends
+    settled. With `record`, the observations, commands and frames go into `EpisodeRecord.episode`.
+    A fresh env per episode keeps every seed independent of what ran before it in this process.
+    """
+    config = config or RecorderConfig()
+    env = make_env(task, variant=variant, seed=seed, cameras=cameras, config=config.env)
+    try:
+        expert = make_expert(task, blind=blind, seed=seed)
+        obs = env.reset(seed=seed)
+        expert.reset(obs)
+        limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
+        limit_ticks, hold_ticks = round(limit * CONTROL_HZ), round(config.hold_success_s * CONTROL_HZ)
+        buffers = _Buffers(env.camera_names if cameras else ()) if record else None
+        success_tick, peak = None, 0.0
+        while True:
+            true_wrench = env.true_contact_wrench()
+            peak = max(peak, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+            if success_tick is not None and env.tick - success_tick >= hold_ticks:
+                break
+            if env.failed() or (success_tick is None and env.tick >= limit_ticks):
+                break
+            command = expert.act(obs)
+            if buffers is not None:
+                buffers.add(obs, true_wrench, command)
+            obs = env.step(command)
+            success_tick = (env.tick if success_tick is None else success_tick) if env.success() else None
+        success = success_tick is not None and not env.failed()
+        episode = None
+        if buffers is not None:
+            episode = Episode(task=task, variant=variant, instruction=env.task.instruction, seed=seed, success=success,
+                              blind=blind, duration_s=env.time, n_arms=env.n_arms, params=env.params.flat(),
+                              safety=env.safety_report(), data=buffers.arrays())
+        return EpisodeRecord(seed=seed, success=success, duration_s=env.time,
+                             completion_s=success_tick / CONTROL_HZ if success else None, peak_force_n=peak,
+                             episode=episode)
+    finally:
+        env.close()
+
+
+def ordered_map(fn: Callable, jobs: Iterable, workers: int) -> Iterator:
+    """`fn(job)` for each job, yielded in job order. `jobs` may be endless; it is consumed lazily.
+
+    With workers > 1 the calls run in "spawn" worker processes (each builds its own env and
+    renderer) with a bounded look-ahead; closing the iterator early terminates the workers.
+    """
+    jobs = iter(jobs)
+    if workers <= 1:
+        yield from map(fn, jobs)
+        return
+    pool = multiprocessing.get_context("spawn").Pool(workers)
+    try:
+        pending = deque(pool.apply_async(fn, (job,)) for job in itertools.islice(jobs, 2 * workers))
+        while pending:
+            result = pending.popleft().get()
+            pending.extend(pool.apply_async(fn, (job,)) for job in itertools.islice(jobs, 1))
+            yield result
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: str
+    variant: str
+    seed: int
+    blind: bool
+    config: RecorderConfig
+    out: str | None = None  # collection: write kept episodes here as .partial files
+    keep_failed: bool = False
+
+
+def _collect_job(job: _Job) -> EpisodeRecord:
+    """Worker: record one episode; a kept one is written under its .partial name for the parent to commit."""
+    record = record_episode(job.task, job.variant, job.seed, job.blind, cameras=True, config=job.config)
+    if record.success or job.keep_failed:
+        write_episode(job.out, record.episode, commit=False)
+    return dataclasses.replace(record, episode=None)
+
+
+def _evaluate_job(job: _Job) -> EpisodeRecord:
+    return record_episode(job.task, job.variant, job.seed, job.blind, cameras=False, config=job.config, record=False)
+
+
+def dataset_info(task: str, variant: str, seed: int, keep_failed: bool, blind: bool,
+                 config: RecorderConfig) -> DatasetInfo:
+    """The header a collection with these settings writes (cameras and arms from the task's env)."""
+    env = make_env(task, variant=variant, cameras=True, config=config.env)  # compiles the model; renders nothing
+    try:
+        cam = config.env.cameras
+        return DatasetInfo(
+            task=task, variant=variant, instruction=env.task.instruction, n_arms=env.n_arms,
+            cameras=env.camera_names, image_height=cam.height, image_width=cam.width, seed=seed,
+            keep_failed=keep_failed, blind=blind,
+            time_limit_s=env.task.time_limit if config.time_limit_s is None else config.time_limit_s,
+            control_hz=CONTROL_HZ, image_hz=cam.rate_hz,
+        )
+    finally:
+        env.close()
+
+
+def _open_dataset(out: Path, wanted: DatasetInfo) -> DatasetInfo:
+    """Create `out` with the header `wanted`, or check that the dataset already there has the same identity."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; a dataset is a directory, choose a new or empty one")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / HEADER).is_file():
+            raise ValueError(f"{out} is not empty and holds no {HEADER}, so it is not a dataset to resume; "
+                             "choose a new or empty --out directory")
+        info = read_info(out)
+        differ = info.mismatches(wanted)
+        if differ:
+            raise ValueError(f"{out} already holds a dataset collected with other settings ({'; '.join(differ)}, "
+                             "on disk != this run); rerun with the original settings to resume, or use another --out")
+        return info
+    out.mkdir(parents=True, exist_ok=True)
+    write_info(out, wanted)
+    return wanted
+
+
+def collect(task: str, episodes: int, out: str | Path, variant: str = "default", workers: int = 1, seed: int = 0,
+            keep_failed: bool = False, blind: bool = False, progress: bool = True,
+            config: RecorderConfig | None = None) -> dict:
+    """Record expert episodes into the dataset directory `out` until it holds `episodes` kept episodes.
+
+    Seeds seed, seed+1, ... are run by `workers` processes; results are committed in seed order, so
+    the dataset is the first `episodes` kept seeds whatever the worker count (episodes that raced
+    ahead are dropped). Only successful episodes are kept unless `keep_failed`; failed seeds are
+    listed in dataset.json. Rerunning resumes: seeds on disk or listed as failed are not run again
+    (a dataset that already holds enough episodes is left as it is). Returns a summary: task,
+    variant, episodes (kept in the dataset), attempted (seeds decided in the dataset), success_rate
+    (successful / attempted), sim_seconds (simulated time of the episodes this call decided) and wall_seconds.
+    """
+    if episodes < 1 or workers < 1:
+        raise ValueError(f"episodes and workers must be positive, got episodes={episodes} workers={workers}")
+    start = time.perf_counter()
+    config = config or RecorderConfig()
+    out = Path(out)
+    info = _open_dataset(out, dataset_info(task, variant, seed, keep_failed, blind, config))
+    remove_partials(out)
+    on_disk = set(Dataset(out).seeds)
+    kept, sim_s = len(on_disk), 0.0
+    decided = on_disk | set(info.failed_seeds)
+    jobs = (_Job(task, variant, s, blind, config, str(out), keep_failed)
+            for s in itertools.count(seed) if s not in decided)
+    try:
+        if kept < episodes:
+            bar = tqdm(total=episodes, initial=kept, desc=f"collect {task}", unit="ep", file=sys.stderr,
+                       disable=not progress)
+            with bar, contextlib.closing(ordered_map(_collect_job, jobs, workers)) as results:
+                for record in results:
+                    sim_s += record.duration_s
+                    if record.success or keep_failed:
+                        commit_episode(out, record.seed)
+                        kept += 1
+                        bar.update(1)
+                    else:
+                        info.failed_seeds.append(record.seed)
+                        write_info(out, info)
+                    bar.set_postfix(seed=record.seed, failed=len(info.failed_seeds))
+                    if kept >= episodes:
+                        break
+    finally:
+        remove_partials(out)  # surplus episodes, and those of an interrupted run
+    dataset = Dataset(out, task=task)
+    successes = sum(dataset.load(i, images=False).success for i in range(len(dataset))) if keep_failed else kept
+    attempted = len(dataset) + len(info.failed_seeds)
+    return {"task": task, "variant": variant, "episodes": len(dataset), "attempted": attempted,
+            "success_rate": successes / attempted if attempted else 0.0, "sim_seconds": round(sim_s, 3),
+            "wall_seconds": round(time.perf_counter() - start, 3)}
+
+
+def evaluate_expert(task: str, episodes: int, variant: str = "default", blind: bool = False, seed: int = 0,
+                    workers: int = 1, progress: bool = True, config: RecorderConfig | None = None) -> dict:
+    """Run the expert on seeds seed .. seed+episodes-1 without cameras or recording.
+
+    Returns task, variant, blind, episodes, success_rate, mean_peak_force_n (mean over episodes of
+    the peak true contact force norm) and mean_completion_s (over successful episodes; None if none).
+    """
+    if episodes < 1 or workers < 1:
+        raise ValueError(f"episodes and workers must be positive, got episodes={episodes} workers={workers}")
+    config = config or RecorderConfig()
+    make_task(task, variant)  # fail fast on an unknown task or variant, before any worker starts
+    make_expert(task)
+    jobs = [_Job(task, variant, s, blind, config) for s in range(seed, seed + episodes)]
+    records = list(tqdm(ordered_map(_evaluate_job, jobs, workers), total=episodes, desc=f"expert {task}", unit="ep",
+                        file=sys.stderr, disable=not progress))
+    done = [r.completion_s for r in records if r.success]
+    return {"task": task, "variant": variant, "blind": blind, "episodes": episodes,
+            "success_rate": len(done) / episodes, "mean_peak_force_n": float(np.mean([r.peak_force_n for r in records])),
+            "mean_completion_s": float(np.mean(done)) if done else None}
