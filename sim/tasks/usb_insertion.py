@@ -17,6 +17,10 @@ from sim.tasks import register
 from sim.tasks.base import EpisodeParams, StartPose, Task
 
 CLEARANCE = 0.0004  # per side, m
+# Slightly compliant plastic-on-metal contact: the default (stiff) contact turns a 1 cm/s touch into
+# single-tick impulses of 100+ N that no real plug insertion shows.
+CONTACT = 'solref="0.01 1" solimp="0.95 0.99 0.001"'
+
 WALL = 0.012
 SOCKET_TOP = 0.03  # z of the socket rim above the table
 PLUG_LENGTH = 0.03  # tip of the plug below the TCP
@@ -38,7 +42,8 @@ class UsbInsertion(Task):
     def fragment(self) -> TaskFragment:
         hx, hy, depth = GEOMETRY[self.variant]
         ox, oy = hx + CLEARANCE, hy + CLEARANCE  # opening half extents
-        world = f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}" friction="0.3 0.005 0.0001"'
+        world = (f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}" '
+                 f'friction="0.3 0.005 0.0001" {CONTACT}')
         floor_z = SOCKET_TOP - depth
         walls = [  # (pos, half size) of four walls around the opening and the floor block
             ((ox + WALL / 2, 0, SOCKET_TOP / 2), (WALL / 2, oy + WALL, SOCKET_TOP / 2)),
@@ -52,7 +57,7 @@ class UsbInsertion(Task):
             for p, s in walls
         )
         plug = (
-            f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}" friction="0.3 0.005 0.0001"'
+            f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}" friction="0.3 0.005 0.0001" {CONTACT}'
         )
         tip = panda.TCP_OFFSET + PLUG_LENGTH
         # Plug long side along the hand's y axis (world y when the hand points down).

@@ -1,0 +1,1 @@
+"""Networks: vision, language, prefix, force encoders, action expert, adapter, teacher, flow matching, rotations."""

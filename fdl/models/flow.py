@@ -1,0 +1,95 @@
+"""Flow matching as in pi0 (DESIGN.md sec. 4, paper Eq. 5-6).
+
+tau ~ Beta(beta_a, beta_b) scaled into (tau_min, 1): tau = tau_min + (1 - tau_min) * Beta sample.
+x_tau = tau * eps + (1 - tau) * A, target velocity u = eps - A, loss = MSE over the valid chunk steps
+(action_mask) and all channels. tau = 1 is pure noise, tau = 0 the action chunk; sampling integrates
+Euler from tau = 1 to 0 starting at a caller-supplied eps.
+
+    loss = flow_loss(model, batch, mode, generator)          # model: TemporalTeacher-like
+    chunk = euler_sample(lambda x, tau: v(x, tau), eps, steps)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+
+def _beta(n: int, a: float, b: float, generator: torch.Generator | None, device) -> torch.Tensor:
+    if a <= 0 or b <= 0:
+        raise ValueError(f"flow.beta_a and flow.beta_b must be positive, got {a}, {b}")
+    if b == 1.0:  # Beta(a, 1) has CDF x^a: exact inverse-CDF sampling, generator-driven
+        return torch.rand(n, generator=generator, device=device).pow(1.0 / a)
+    if a == 1.0:
+        return 1.0 - torch.rand(n, generator=generator, device=device).pow(1.0 / b)
+    dist = torch.distributions.Beta(torch.tensor(float(a)), torch.tensor(float(b)))
+    if generator is None:
+        return dist.sample((n,)).to(device)
+    seed = int(torch.randint(0, 2**62, (1,), generator=generator, device=generator.device).item())
+    with torch.random.fork_rng(devices=[]):  # the CPU RNG only, restored afterwards
+        torch.default_generator.manual_seed(seed)
+        return dist.sample((n,)).to(device)
+
+
+def sample_tau(n: int, flow_cfg, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+    """(n,) flow times in [tau_min, 1): tau_min + (1 - tau_min) * Beta(beta_a, beta_b)."""
+    t_min = float(flow_cfg.tau_min)
+    if not 0.0 <= t_min < 1.0:
+        raise ValueError(f"flow.tau_min must be in [0, 1), got {t_min}")
+    return t_min + (1.0 - t_min) * _beta(n, float(flow_cfg.beta_a), float(flow_cfg.beta_b), generator, device)
+
+
+def noisy_actions(actions: torch.Tensor, eps: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """x_tau = tau * eps + (1 - tau) * A for (B, H, D) chunks and (B,) times."""
+    t = tau[:, None, None]
+    return t * eps + (1.0 - t) * actions
+
+
+def target_velocity(actions: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """u = eps - A (d x_tau / d tau along the straight path)."""
+    return eps - actions
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the valid steps (mask (B, H) True) and all channels of (B, H, D) tensors."""
+    if mask.shape != pred.shape[:2]:
+        raise ValueError(f"action_mask {tuple(mask.shape)} does not match the chunk {tuple(pred.shape)}")
+    w = mask.to(pred.dtype)[..., None]
+    return ((pred - target).square() * w).sum() / (w.sum() * pred.shape[-1]).clamp_min(1.0)
+
+
+def flow_loss(model, batch: dict[str, torch.Tensor], mode: str, generator: torch.Generator | None = None,
+              prefix=None) -> torch.Tensor:
+    """The flow-matching loss of `model` (encode_prefix/velocity/flow_cfg) on a batch, in mode conditioned|agnostic.
+
+    eps and tau are drawn from `generator` (the global RNG if None). In mode "agnostic" the batch's
+    wrench history is not given to the model (it is unavailable by definition). `prefix` skips encoding.
+    """
+    actions = batch["actions"]
+    b = actions.shape[0]
+    eps = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+    tau = sample_tau(b, model.flow_cfg, generator, actions.device).to(actions.dtype)
+    if prefix is None:
+        prefix = model.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
+    if mode == "agnostic":
+        force, force_mask = None, None
+    else:
+        force, force_mask = batch["force"], batch["force_mask"]
+    v = model.velocity(prefix, batch["state"], force, force_mask, noisy_actions(actions, eps, tau), tau, mode)
+    return masked_mse(v, target_velocity(actions, eps), batch["action_mask"])
+
+
+def euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], eps: torch.Tensor,
+                 steps: int) -> torch.Tensor:
+    """Integrate dx/dtau = v(x, tau) from tau = 1 (x = eps) to tau = 0 in `steps` equal Euler steps.
+
+    velocity_fn(x (B, H, D), tau (B,)) -> (B, H, D). Step i evaluates at tau_i = 1 - i / steps.
+    """
+    if steps < 1:
+        raise ValueError(f"flow.sample_steps must be >= 1, got {steps}")
+    x, dt = eps, 1.0 / steps
+    for i in range(steps):
+        tau = torch.full((eps.shape[0],), 1.0 - i * dt, device=eps.device, dtype=eps.dtype)
+        x = x - dt * velocity_fn(x, tau)
+    return x
