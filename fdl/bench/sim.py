@@ -13,9 +13,10 @@ import tempfile
 import time
 
 import numpy as np
-from sim.recorder import record_episode
 
 import sim
+from sim.dataset import write_episode
+from sim.recorder import record_episode
 
 
 def _control_rtf(task: str, episodes: int) -> float:
@@ -39,7 +40,7 @@ def _collect_rtf(task: str, episodes: int) -> float:
         for seed in range(episodes):
             start = time.perf_counter()
             record = record_episode(task, seed=seed, cameras=True)
-            record.save(os.path.join(tmp, f"{seed}.h5"))
+            write_episode(tmp, record.episode)
             wall_s += time.perf_counter() - start
             sim_s += record.duration_s
     return sim_s / wall_s
