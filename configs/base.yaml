@@ -66,3 +66,39 @@ trainer:
   log_every_n_steps: 10
   progress_bar: true
   eval_batches: 4
+schedule:                # asynchronous schedule replay (DESIGN.md sec. 5)
+  period_min_s: 0.15
+  period_max_s: 0.40
+  latency_mean_s: 0.19   # the paper's reference forward pass (189.7 ms)
+  latency_jitter_s: 0.02
+  latency_min_s: 0.05
+  serial: true
+  correction_hz: 100.0
+  current_only: false    # true = no_schedule_replay
+targets:
+  reference: agnostic    # agnostic | zero_wrench
+  force_target: teacher  # teacher | demo
+  schedule_seed: 0
+  batch_size: 128
+student:
+  d_model: 64
+  n_heads: 4
+  n_layers: 2
+  context_tokens: 4
+  K: 5
+  heads: separate        # separate | single
+  tcn_channels: 32
+  tcn_kernel_size: 3
+  tcn_dilations: [1, 2, 4]
+  dropout: 0.0
+distill:
+  beta: 0.7
+  lambda_delay: 1.0
+  prediction: corrections  # corrections | full_action
+stage3:
+  lr: 1.0e-3
+  weight_decay: 1.0e-4
+  warmup_steps: 100
+  max_steps: 3000
+  grad_clip: 1.0
+  val_every_steps: 250

@@ -16,7 +16,14 @@ from fdl import runs
 from fdl.config import ConfigError, to_yaml
 from fdl.data.datamodule import DemoDataModule
 
-UPSTREAM = {"stage1": None, "stage2": "stage1"}
+STAGES = ("stage1", "stage2", "stage3")
+
+
+def upstream(stage: str, cfg: DictConfig) -> str | None:
+    """The stage whose checkpoint this one builds on (stage 3 on stage 1 for the zero_wrench_query ablation)."""
+    if stage == "stage3":
+        return "stage1" if cfg.targets.reference == "zero_wrench" else "stage2"
+    return {"stage1": None, "stage2": "stage1"}[stage]
 
 
 def _check_config(cfg: DictConfig, stage: str) -> None:
@@ -33,7 +40,11 @@ def _check_config(cfg: DictConfig, stage: str) -> None:
 
 def _stage_keys(stage: str) -> list[str]:
     keys = ["task", "data", "model", "flow", "stage1", "run.seed", "run.teacher"]
-    return keys + (["adapter", "stage2"] if stage == "stage2" else [])
+    if stage != "stage1":
+        keys += ["adapter", "stage2"]
+    if stage == "stage3":
+        keys += ["schedule", "targets", "student", "distill", "stage3", "run.variant"]
+    return keys
 
 
 def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
@@ -42,9 +53,14 @@ def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
 
         return TeacherModule(cfg, vocab=dm.tokenizer.vocab, n_arms=dm.n_arms, n_cameras=len(cfg.data.cameras),
                              normalizer_state=dm.normalizer.state_dict())
-    from fdl.stages.stage2 import AgnosticModule
+    if stage == "stage2":
+        from fdl.stages.stage2 import AgnosticModule
 
-    return AgnosticModule(cfg, teacher_ckpt=str(runs.checkpoint(cfg, "stage1")))
+        return AgnosticModule(cfg, teacher_ckpt=str(runs.checkpoint(cfg, "stage1")))
+    from fdl.stages.stage3 import StudentModule
+
+    return StudentModule(cfg, n_arms=dm.n_arms, d_prefix=dm.teacher.model_cfg.d_model,
+                         normalizer_state=dm.normalizer.state_dict())
 
 
 def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
@@ -52,7 +68,12 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
         return DemoDataModule(cfg)
     from fdl.stages.stage2 import load_teacher
 
-    teacher = load_teacher(str(runs.checkpoint(cfg, "stage1")))
+    ckpt = runs.checkpoint(cfg, upstream(stage, cfg))
+    teacher = load_teacher(str(ckpt))
+    if stage == "stage3":
+        from fdl.data.corrections import CorrectionDataModule
+
+        return CorrectionDataModule(cfg, teacher, ckpt)
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
 
 
@@ -71,7 +92,7 @@ def train(stage: str, cfg: DictConfig) -> dict:
     dm.setup("fit")
     module = _module(stage, cfg, dm)
     optim = cfg[stage]
-    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor="val/flow_loss", mode="min",
+    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor=module.monitor, mode="min",
                                   save_top_k=1, save_last=True, enable_version_counter=False)
     trainer = L.Trainer(
         max_steps=optim.max_steps, max_epochs=-1, accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
@@ -93,8 +114,8 @@ def train(stage: str, cfg: DictConfig) -> dict:
 
 def ensure(stage: str, cfg: DictConfig) -> dict:
     """Train the upstream chain of `stage` where unfinished, then `stage`; returns the stage's metrics."""
-    if stage not in UPSTREAM:
-        raise ValueError(f"unknown stage {stage!r}; choose one of {sorted(UPSTREAM)}")
-    if UPSTREAM[stage] is not None:
-        ensure(UPSTREAM[stage], cfg)
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; choose one of {STAGES}")
+    if upstream(stage, cfg) is not None:
+        ensure(upstream(stage, cfg), cfg)
     return train(stage, cfg)

@@ -46,7 +46,7 @@ def _collect_rtf(task: str, episodes: int) -> float:
     return sim_s / wall_s
 
 
-def measure(episodes: int = 3, tasks: list[str] | None = None) -> dict:
+def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
     tasks = tasks or list(sim.TASKS)
     per_task = {t: {"control": _control_rtf(t, episodes), "collect": _collect_rtf(t, episodes)} for t in tasks}
     return {

@@ -10,6 +10,9 @@ from dataclasses import dataclass, field
 
 from omegaconf import MISSING
 
+from fdl.data.schedule import ScheduleConfig
+from fdl.models.student import StudentConfig
+
 
 @dataclass
 class RunConfig:
@@ -89,6 +92,25 @@ class OptimConfig:
 
 
 @dataclass
+class TargetsConfig:
+    """Paired-target extraction with the frozen teacher (DESIGN.md sec. 4)."""
+
+    reference: str = "agnostic"  # agnostic (learned mode) | zero_wrench (measured-zero query, no stage 2)
+    force_target: str = "teacher"  # teacher (P(cond) - P(ref)) | demo (P(demonstrated) - P(ref))
+    schedule_seed: int = 0
+    batch_size: int = 128  # correction samples per batched teacher call
+
+
+@dataclass
+class DistillConfig:
+    """The stage-3 objective: sum_j w_j [l(dF_hat, dF) + lambda_delay l(dD_hat, dD)], w_j ~ beta^(j-1)."""
+
+    beta: float = 0.7
+    lambda_delay: float = 1.0
+    prediction: str = "corrections"  # corrections | full_action (student predicts P(cond) + Gamma directly)
+
+
+@dataclass
 class TrainerConfig:
     accelerator: str = "cpu"
     devices: int = 1
@@ -108,4 +130,9 @@ class Config:
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     stage1: OptimConfig = field(default_factory=OptimConfig)
     stage2: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=1000))
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    targets: TargetsConfig = field(default_factory=TargetsConfig)
+    student: StudentConfig = field(default_factory=StudentConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    stage3: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=3000))
     trainer: TrainerConfig = field(default_factory=TrainerConfig)

@@ -16,13 +16,13 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from fdl.models.language import InstructionTokenizer
 from omegaconf import DictConfig
 from torch.utils.data import DataLoader, TensorDataset
 
 from fdl.data.layout import PER_ARM, WRENCH_PER_ARM
 from fdl.data.normalizer import Normalizer
 from fdl.data.windows import EpisodeWindows, episode_windows
+from fdl.models.language import InstructionTokenizer
 from sim.dataset import Dataset, Expected
 from sim.recorder import RecorderConfig, collect
 
@@ -87,7 +87,7 @@ class DemoDataModule(L.LightningDataModule):
             return
         d, m = self.cfg.data, self.cfg.model
         dataset = self.load_dataset()
-        episodes = [dataset.load(i) for i in range(d.episodes)]
+        self.episodes = episodes = [dataset.load(i) for i in range(d.episodes)]
         self.n_arms = episodes[0].n_arms
         train_idx, val_idx = split_episodes(len(episodes), d.val_fraction, d.split_seed)
         self.train_episodes, self.val_episodes = train_idx, val_idx
@@ -105,8 +105,12 @@ class DemoDataModule(L.LightningDataModule):
             self.normalizer.load_state_dict(self._normalizer_state)
         else:
             self._fit_normalizer()
-        self.train_set = self._tensors(self.train_windows, train_idx)
-        self.val_set = self._tensors(self.val_windows, val_idx)
+        self.train_set, self.val_set = self.build_sets()
+
+    def build_sets(self):
+        """(train, val) datasets of this stage: the frame windows (stages 1 and 2)."""
+        return (self._tensors(self.train_windows, self.train_episodes),
+                self._tensors(self.val_windows, self.val_episodes))
 
     def _fit_normalizer(self) -> None:
         w = self.train_windows
@@ -135,7 +139,8 @@ class DemoDataModule(L.LightningDataModule):
     def _loader(self, data: TensorDataset, shuffle: bool) -> DataLoader:
         generator = torch.Generator().manual_seed(self.cfg.run.seed)
         return DataLoader(data, batch_size=self.cfg.data.batch_size, shuffle=shuffle, generator=generator,
-                          num_workers=self.cfg.data.num_workers, collate_fn=collate, drop_last=False)
+                          num_workers=self.cfg.data.num_workers, collate_fn=getattr(data, "collate", collate),
+                          drop_last=False)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True)

@@ -63,30 +63,48 @@ def interpolate_pose(stream_time, pos, rot, gripper, query):
     return out_pos, out_rot, out_grip
 
 
+def states_at(episode, times: np.ndarray):
+    """State at (N,) times: pos (N, A, 3), rot (N, A, 3, 3), gripper (N, A) and the packed vector (N, 10A)."""
+    pos, rot, grip = interpolate_pose(episode["proprio/time"], episode["proprio/tcp_pos"],
+                                      episode["proprio/tcp_rot"], episode["proprio/gripper"], times)
+    state = pack(torch.from_numpy(pos), torch.from_numpy(rot), torch.from_numpy(grip)).numpy()
+    return pos, rot, grip, state.astype(np.float32)
+
+
+def wrench_histories(episode, times: np.ndarray, history_s: float, rate_hz: float):
+    """Causal estimated-wrench histories at (N,) times: values (N, T, 6A) (0 where padded) and mask (N, T)."""
+    wrench_time, wrench = episode["wrench/time"], episode["wrench/estimated"]
+    grid = history_grid(times, history_s, rate_hz)
+    idx, valid = hold_index(wrench_time, grid)
+    valid &= grid >= wrench_time[0] - TIME_EPS
+    return (wrench[idx].reshape(*idx.shape, -1) * valid[..., None]).astype(np.float32), valid
+
+
+def demonstrated_chunks(episode, times: np.ndarray, state_pos: np.ndarray, state_rot: np.ndarray, horizon: int,
+                        image_hz: float):
+    """Commands in force at t + (j-1)/f_A, j = 1..horizon, relative to the given states: (N, H, 10A), mask (N, H)."""
+    action_time = episode["action/time"]
+    steps = times[:, None] + np.arange(horizon)[None, :] / image_hz
+    idx, _ = hold_index(action_time, steps)
+    actions = to_relative(torch.from_numpy(state_pos)[:, None], torch.from_numpy(state_rot)[:, None],
+                          torch.from_numpy(episode["action/pos"][idx]), torch.from_numpy(episode["action/rot"][idx]),
+                          torch.from_numpy(episode["action/gripper"][idx])).numpy()
+    return actions.astype(np.float32), steps <= action_time[-1] + TIME_EPS
+
+
+def contact_force_at(episode, times: np.ndarray) -> np.ndarray:
+    """(N,) norm of the true contact force at each time (latest sample), max over arms."""
+    idx, _ = hold_index(episode["wrench/time"], times)
+    return np.linalg.norm(episode["wrench/true"][idx][..., :3], axis=-1).max(axis=-1).astype(np.float32)
+
+
 def episode_windows(episode, cameras: tuple[str, ...], horizon: int, history_s: float, control_hz: float,
                     image_hz: float) -> EpisodeWindows:
     """Build every frame's window of one `sim.dataset.Episode`."""
     t = np.asarray(episode["images/time"], float)
     images = np.stack([episode[f"images/{c}"] for c in cameras], axis=1).transpose(0, 1, 4, 2, 3)
-    pos, rot, grip = interpolate_pose(episode["proprio/time"], episode["proprio/tcp_pos"],
-                                      episode["proprio/tcp_rot"], episode["proprio/gripper"], t)
-    state = pack(torch.from_numpy(pos), torch.from_numpy(rot), torch.from_numpy(grip)).numpy()
-
-    wrench_time, wrench = episode["wrench/time"], episode["wrench/estimated"]
-    grid = history_grid(t, history_s, control_hz)
-    idx, valid = hold_index(wrench_time, grid)
-    valid &= grid >= wrench_time[0] - TIME_EPS
-    force = wrench[idx].reshape(*idx.shape, -1) * valid[..., None]
-
-    action_time = episode["action/time"]
-    steps = t[:, None] + np.arange(horizon)[None, :] / image_hz
-    a_idx, _ = hold_index(action_time, steps)
-    action_mask = steps <= action_time[-1] + TIME_EPS
-    actions = to_relative(torch.from_numpy(pos)[:, None], torch.from_numpy(rot)[:, None],
-                          torch.from_numpy(episode["action/pos"][a_idx]), torch.from_numpy(episode["action/rot"][a_idx]),
-                          torch.from_numpy(episode["action/gripper"][a_idx])).numpy()
-
-    true_idx, _ = hold_index(wrench_time, t)
-    contact = np.linalg.norm(episode["wrench/true"][true_idx][..., :3], axis=-1).max(axis=-1)
-    return EpisodeWindows(t, images, state.astype(np.float32), pos, rot, force.astype(np.float32), valid,
-                          actions.astype(np.float32), action_mask, contact.astype(np.float32))
+    pos, rot, _, state = states_at(episode, t)
+    force, force_mask = wrench_histories(episode, t, history_s, control_hz)
+    actions, action_mask = demonstrated_chunks(episode, t, pos, rot, horizon, image_hz)
+    return EpisodeWindows(t, images, state, pos, rot, force, force_mask, actions, action_mask,
+                          contact_force_at(episode, t))

@@ -154,6 +154,35 @@ class TemporalTeacher(nn.Module):
                             int(self.flow_cfg.sample_steps))
 
 
+    @torch.no_grad()
+    def sample_pair(self, prefix: Prefix, state: torch.Tensor, force_history: tuple[torch.Tensor, torch.Tensor],
+                    eps: torch.Tensor, reference_history: tuple[torch.Tensor, torch.Tensor] | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(cond, ref) chunks (B, H, Da) from shared prefix, state and eps, run as ONE batch of 2B.
+
+        cond = sample(..., force_history, eps, "conditioned"); ref = sample(..., None, eps, "agnostic"),
+        or, with `reference_history` (the zero_wrench_query ablation), the conditioned mode on that
+        history. The first half of the batch never sees the adapter, the second only in agnostic mode.
+        """
+        b = state.shape[0]
+        cond_token = self.force_token(*force_history, "conditioned", b)
+        if reference_history is None:
+            ref_token = self.force_token(None, None, "agnostic", b)
+        else:
+            ref_token = self.force_token(*reference_history, "conditioned", b)
+        token = None if cond_token is None else torch.cat([cond_token, ref_token])
+        prefix2, state2 = Prefix.cat([prefix, prefix]), torch.cat([state, state])
+        adapted = torch.zeros(2 * b, dtype=torch.bool, device=state.device)
+        adapted[b:] = reference_history is None
+
+        def velocity(x, tau):
+            out = self.expert(prefix2, state2, token, x, tau)
+            return torch.where(adapted[:, None, None], self.adapter(out.velocity, out.hidden), out.velocity)
+
+        both = euler_sample(velocity, torch.cat([eps, eps]), int(self.flow_cfg.sample_steps))
+        return both[:b], both[b:]
+
+
 def random_batch(teacher: TemporalTeacher, batch_size: int, image_size: int = 16, history: int = 11,
                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """A random batch in the datamodule's contract for this teacher (tests and benchmarks)."""

@@ -113,6 +113,7 @@ class FlowModule(L.LightningModule):
 
     mode = "conditioned"
     stage = 1
+    monitor = "val/flow_loss"  # what best.ckpt minimises
 
     teacher: TemporalTeacher
     cfg: DictConfig

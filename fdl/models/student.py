@@ -1,0 +1,217 @@
+"""The correction student (DESIGN.md sec. 4 "Student", paper Eq. 11-13): cached reference + force history -> corrections.
+
+    student = CorrectionStudent(StudentConfig(d_model=64, ...), n_arms=A, d_prefix=d_E)
+    dF_hat, dD_hat = student(context, force, force_mask, state, reference, timing)
+        context    Prefix: pooled prefix E_bar_k tokens (B, N, d_E), mask (B, N) bool (>= 1 valid token per row)
+        force      (B, T, 6A) recent wrench history (normalized, oldest first), force_mask (B, T) bool
+        state      (B, 10A) normalized current state S_t
+        reference  (B, K, 9A) A_k^ref(t_1..t_K): the stored reference interpolated at the K correction step
+                   times (fdl.data.schedule.interpolate_chunk), normalized pose channels
+        timing     (B, 2) xi_{t,k} = [cache age t - t_k (s), interpolation phase] (fdl.data.schedule)
+        -> dF_hat, dD_hat (B, K, 9A) force and delay corrections in normalized pose coordinates
+
+Tokens (width d, each plus a learned type embedding): Z_ctx (context_tokens of them), u_F, P_S(S_t),
+P_A(vec A_ref(t_1:K)), P_xi(xi), q_corr, in that order.
+  Z_ctx: attention pooling with learned queries. The pooled prefix is projected to d (Linear + LayerNorm),
+         `context_tokens` learned queries attend to it under its validity mask (padded prefix tokens are
+         never read), then a feed-forward; a Perceiver-style read-out whose cost does not grow with d_E.
+  u_F:   a CausalTCN (the teacher's E_T^F architecture, own weights) over the wrench history.
+  P_S, P_A: linear maps; P_xi: a 2-layer MLP (2 numbers need a nonlinearity to become a useful token).
+Phi: n_layers pre-norm SelfAttentionBlocks over all tokens (bidirectional) and a final LayerNorm; its
+output at q_corr feeds the heads. The two evaluations of Phi (Eq. 12-13) share weights and run as ONE
+batched call of batch 2B: rows 0..B-1 see every token -> W_force -> dF_hat; rows B..2B-1 have the force
+token masked out as an attention key in every layer AND its content replaced by zeros (type embedding
+only), so dD_hat is exactly independent of the wrench history (bitwise, whatever the attention kernel)
+and the delay loss sends no gradient into the force encoder.
+heads = "single" (single_head ablation): one pass over all tokens and one head W_force predicting the
+SUM dF + dD; it is returned as dF_hat with dD_hat = zeros, so the executor's composition
+P(A_ref) + dF_hat + dD_hat is unchanged and the stage-3 loss for this variant is l(dF_hat, dF + dD).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+from fdl.data.layout import PER_ARM, POSE_PER_ARM, WRENCH_PER_ARM
+from fdl.models.force_encoders import CausalTCN
+from fdl.models.prefix import Attention, FeedForward, Prefix, SelfAttentionBlock
+
+HEADS = ("separate", "single")
+TOKEN_TYPES = ("context", "force", "state", "reference", "timing", "query")
+N_TIMING = 2
+
+
+@dataclass(frozen=True)
+class StudentConfig:
+    d_model: int = 64
+    n_heads: int = 4
+    n_layers: int = 2  # SelfAttentionBlocks of Phi
+    context_tokens: int = 4  # Z_ctx tokens read out of the pooled prefix
+    K: int = 5  # correction steps predicted per query
+    heads: str = "separate"  # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
+    tcn_channels: int = 32
+    tcn_kernel_size: int = 3
+    tcn_dilations: tuple[int, ...] = (1, 2, 4)
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
+        if self.heads not in HEADS:
+            raise ValueError(f"student.heads={self.heads!r} is not one of {HEADS}")
+        for name in ("d_model", "n_heads", "n_layers", "context_tokens", "K", "tcn_channels", "tcn_kernel_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"student.{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"student.d_model={self.d_model} is not divisible by student.n_heads={self.n_heads}")
+        if not self.tcn_dilations or min(self.tcn_dilations) < 1:
+            raise ValueError(f"student.tcn_dilations must be positive integers, got {self.tcn_dilations}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"student.dropout must be in [0, 1), got {self.dropout}")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping) -> StudentConfig:
+        """From a dict/DictConfig section; an unknown key is an error naming it."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise KeyError(f"unknown student keys {unknown}; valid keys are {sorted(known)}")
+        return cls(**{k: (tuple(v) if k == "tcn_dilations" else v) for k, v in values.items()})
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (optionally only those with requires_grad)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+class CorrectionStudent(nn.Module):
+    def __init__(self, config: StudentConfig | Mapping | None, n_arms: int, d_prefix: int):
+        super().__init__()
+        cfg = self.config = config if isinstance(config, StudentConfig) else StudentConfig.from_mapping(config or {})
+        self.n_arms, self.d_prefix = int(n_arms), int(d_prefix)
+        self.state_dim, self.pose_dim, self.wrench_dim = PER_ARM * n_arms, POSE_PER_ARM * n_arms, WRENCH_PER_ARM * n_arms
+        self.k_steps, self.d_model = cfg.K, cfg.d_model
+        d, c = cfg.d_model, cfg.context_tokens
+        self.force_slot = c  # token index of u_F
+        self.n_tokens = c + 5  # Z_ctx, u_F, state, reference, timing, q_corr
+
+        self.context_in = nn.Sequential(nn.Linear(d_prefix, d), nn.LayerNorm(d))
+        self.context_queries = nn.Parameter(torch.randn(c, d) * 0.02)
+        self.context_attn = Attention(d, cfg.n_heads, cfg.dropout)
+        self.context_norm, self.context_ff = nn.LayerNorm(d), FeedForward(d, cfg.dropout)
+        self.force_encoder = CausalTCN(self.wrench_dim, d, cfg.tcn_channels, cfg.tcn_kernel_size,
+                                       list(cfg.tcn_dilations), cfg.dropout)
+        self.state_in = nn.Linear(self.state_dim, d)
+        self.reference_in = nn.Linear(cfg.K * self.pose_dim, d)
+        self.timing_in = nn.Sequential(nn.Linear(N_TIMING, d), nn.GELU(), nn.Linear(d, d))
+        self.type_embedding = nn.Parameter(torch.randn(len(TOKEN_TYPES), d) * 0.02)
+        self.q_corr = nn.Parameter(torch.randn(d) * 0.02)
+        self.blocks = nn.ModuleList(SelfAttentionBlock(d, cfg.n_heads, cfg.dropout) for _ in range(cfg.n_layers))
+        self.norm = nn.LayerNorm(d)
+        self.force_head = nn.Linear(d, cfg.K * self.pose_dim)  # W_force (the sum's head when heads = single)
+        self.delay_head = nn.Linear(d, cfg.K * self.pose_dim) if cfg.heads == "separate" else None  # W_delay
+
+    def spec(self) -> dict:
+        """Constructor arguments as plain containers: CorrectionStudent(**student.spec()) rebuilds the architecture."""
+        config = asdict(self.config)
+        config["tcn_dilations"] = list(config["tcn_dilations"])
+        return {"config": config, "n_arms": self.n_arms, "d_prefix": self.d_prefix}
+
+    # --- tokens -----------------------------------------------------------------------------------
+    def _check(self, context: Prefix, force, force_mask, state, reference, timing) -> int:
+        b = state.shape[0]
+        expected = {"state": (state, (b, self.state_dim)), "reference": (reference, (b, self.k_steps, self.pose_dim)),
+                    "timing": (timing, (b, N_TIMING)), "context.tokens": (context.tokens, (b, context.tokens.shape[1],
+                                                                                           self.d_prefix)),
+                    "context.mask": (context.mask, (b, context.tokens.shape[1]))}
+        for name, (x, shape) in expected.items():
+            if tuple(x.shape) != shape:
+                raise ValueError(f"student input {name} must be {shape}, got {tuple(x.shape)}")
+        if force.shape[0] != b:
+            raise ValueError(f"the wrench history has batch size {force.shape[0]}, the state {b}")
+        if context.mask.dtype != torch.bool or not bool(context.mask.any(dim=1).all()):
+            raise ValueError("context.mask must be bool with at least one valid prefix token per row")
+        return b
+
+    def context_tokens(self, context: Prefix) -> torch.Tensor:
+        """Pooled prefix (B, N, d_E) + mask -> Z_ctx (B, context_tokens, d) by masked attention pooling."""
+        kv = self.context_in(context.tokens)
+        q = self.context_queries.expand(kv.shape[0], -1, -1)
+        z = q + self.context_attn(q, kv, context.mask)
+        return z + self.context_ff(self.context_norm(z))
+
+    def tokens(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
+               reference: torch.Tensor, timing: torch.Tensor) -> torch.Tensor:
+        """The conditioning set C_t and q_corr with type embeddings: (B, n_tokens, d), u_F at `force_slot`."""
+        b = self._check(context, force, force_mask, state, reference, timing)
+        te = self.type_embedding
+        parts = [self.context_tokens(context) + te[0],
+                 (self.force_encoder(force, force_mask) + te[1])[:, None],
+                 (self.state_in(state) + te[2])[:, None],
+                 (self.reference_in(reference.flatten(1)) + te[3])[:, None],
+                 (self.timing_in(timing) + te[4])[:, None],
+                 (self.q_corr + te[5]).expand(b, 1, -1)]
+        return torch.cat(parts, dim=1)
+
+    def mask_force(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mask_F(C_t): the force slot's content replaced by its type embedding alone, and the key mask (B, L)."""
+        s = self.force_slot
+        blank = self.type_embedding[1].expand(tokens.shape[0], 1, -1)
+        masked = torch.cat([tokens[:, :s], blank, tokens[:, s + 1:]], dim=1)
+        key_mask = torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
+        key_mask[:, s] = False
+        return masked, key_mask
+
+    # --- Phi and the heads ------------------------------------------------------------------------
+    def phi(self, tokens: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """One evaluation of the shared attention module: (B, L, d), key mask (B, L) | None -> q_corr output (B, d)."""
+        x = tokens
+        for block in self.blocks:
+            x = block(x, key_mask)
+        return self.norm(x[:, -1])
+
+    def _head(self, head: nn.Linear, h: torch.Tensor) -> torch.Tensor:
+        return head(h).view(h.shape[0], self.k_steps, self.pose_dim)
+
+    def forward(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
+                reference: torch.Tensor, timing: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (dF_hat, dD_hat), each (B, K, 9A); both passes of Phi in one batched call (see the module doc)."""
+        tokens = self.tokens(context, force, force_mask, state, reference, timing)
+        if self.delay_head is None:
+            total = self._head(self.force_head, self.phi(tokens))
+            return total, torch.zeros_like(total)
+        b = tokens.shape[0]
+        masked, delay_keys = self.mask_force(tokens)
+        key_mask = torch.cat([torch.ones_like(delay_keys), delay_keys])
+        h = self.phi(torch.cat([tokens, masked]), key_mask)
+        return self._head(self.force_head, h[:b]), self._head(self.delay_head, h[b:])
+
+    def forward_separate(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
+                         reference: torch.Tensor, timing: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same outputs as `forward` with the two passes of Phi run one after the other (reference/tests)."""
+        if self.delay_head is None:
+            return self.forward(context, force, force_mask, state, reference, timing)
+        tokens = self.tokens(context, force, force_mask, state, reference, timing)
+        masked, delay_keys = self.mask_force(tokens)
+        return self._head(self.force_head, self.phi(tokens)), self._head(self.delay_head, self.phi(masked, delay_keys))
+
+
+def random_inputs(student: CorrectionStudent, batch_size: int, n_context: int = 8, history: int = 11,
+                  generator: torch.Generator | None = None) -> dict:
+    """Random inputs in the student's contract (tests and benchmarks): keyword arguments of forward()."""
+    g, b = generator, batch_size
+    lengths = torch.randint(1, n_context + 1, (b,), generator=g)
+    context_mask = torch.arange(n_context)[None, :] < lengths[:, None]
+    force_mask = torch.arange(history)[None, :] >= torch.randint(0, history, (b,), generator=g)[:, None]
+    tokens = torch.randn(b, n_context, student.d_prefix, generator=g) * context_mask[..., None]
+    return {
+        "context": Prefix(tokens, context_mask),
+        "force": torch.randn(b, history, student.wrench_dim, generator=g) * force_mask[..., None],
+        "force_mask": force_mask,
+        "state": torch.randn(b, student.state_dim, generator=g),
+        "reference": torch.randn(b, student.k_steps, student.pose_dim, generator=g),
+        "timing": torch.stack([torch.rand(b, generator=g) * 0.6, torch.rand(b, generator=g)], dim=-1),
+    }
