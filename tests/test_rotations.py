@@ -53,3 +53,16 @@ def test_relative_and_absolute_poses_invert_each_other():
     np.testing.assert_allclose(rot, a_rot, atol=1e-12)
     np.testing.assert_allclose(g, grip)
     assert pose_indices(2) == list(range(9)) + list(range(10, 19))
+
+
+def test_reexpress_matches_absolute_round_trip_and_is_identity_for_equal_states():
+    from fdl.data.layout import reexpress
+
+    n = 6
+    s_pos, t_pos, a_pos = (torch.randn(n, 1, 3, dtype=torch.float64) for _ in range(3))
+    s_rot, t_rot, a_rot = (_random_rotations(n, seed).reshape(n, 1, 3, 3) for seed in (4, 5, 6))
+    vec = to_relative(s_pos, s_rot, a_pos, a_rot, torch.rand(n, 1, dtype=torch.float64))
+    np.testing.assert_allclose(reexpress(vec, s_pos, s_rot, t_pos, t_rot, 1),
+                               to_relative(t_pos, t_rot, a_pos, a_rot, vec[:, 9:]), atol=1e-12)
+    noisy = vec + 0.1 * torch.randn_like(vec)  # not a valid 6D: still the identity, no Gram-Schmidt
+    np.testing.assert_allclose(reexpress(noisy, s_pos, s_rot, s_pos, s_rot, 1), noisy, atol=1e-15)

@@ -166,15 +166,30 @@ def markdown_table(report: dict) -> str:
         f"{report['k_steps']} steps)"
 
 
-def run(cfg) -> dict:
+def run(cfg, threads: int | None = None) -> dict:
     """Ensure stage 2 of `cfg` (and stage 1) is trained, analyse its teacher on all validation windows and write
-    force_sensitivity.json into the stage-2 run directory; returns the report."""
-    from fdl import runs
-    from fdl.data.datamodule import DemoDataModule
-    from fdl.stages.stage2 import load_teacher
+    force_sensitivity.json into the stage-2 run directory; returns the report.
+
+    `threads` sets torch's CPU threads for the analysis (not for training), restored afterwards; None keeps
+    torch's default. On a small shared machine 1 thread is often much faster than several.
+    """
     from fdl.train import ensure
 
     ensure("stage2", cfg)
+    default_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        return _run_analysis(cfg)
+    finally:
+        torch.set_num_threads(default_threads)
+
+
+def _run_analysis(cfg) -> dict:
+    from fdl import runs
+    from fdl.data.datamodule import DemoDataModule
+    from fdl.stages.stage2 import load_teacher
+
     start = time.perf_counter()
     path = runs.checkpoint(cfg, "stage2")
     teacher = load_teacher(str(path), require_agnostic=True)
@@ -185,6 +200,7 @@ def run(cfg) -> dict:
                   teacher=str(cfg.run.teacher), checkpoint=str(path), trained_stage=int(teacher.trained_stage),
                   val_episodes=[int(e) for e in dm.val_episodes], seconds=time.perf_counter() - start)
     out = runs.run_dir(cfg, "stage2") / "force_sensitivity.json"
+    report["threads"] = torch.get_num_threads()
     runs.write_json_atomic(out, report)
     report["path"] = str(out)
     return report

@@ -18,6 +18,8 @@ def add_parser(sub) -> None:
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
                                                   "and key=value overrides, applied left to right")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)")
     parser.set_defaults(run=run)
 
 
@@ -25,7 +27,7 @@ def run(args) -> int:
     from fdl.analysis import force_sensitivity
 
     overlays, overrides = split_cli(args.config)
-    report = force_sensitivity.run(compose(overlays, overrides))
+    report = force_sensitivity.run(compose(overlays, overrides), threads=args.threads)
     print(f"force sensitivity of {report['checkpoint']} on {report['windows']} validation windows "
           f"(episodes {report['val_episodes']}):")
     print(force_sensitivity.markdown_table(report))

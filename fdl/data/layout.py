@@ -51,3 +51,18 @@ def to_absolute(state_pos, state_rot, vec: torch.Tensor, n_arms: int):
     dp, r_rel, gripper = unpack(vec, n_arms)
     pos, rot = absolute_pose(state_pos, state_rot, dp, r_rel)
     return pos, rot, gripper
+
+
+def reexpress(vec: torch.Tensor, from_pos, from_rot, to_pos, to_rot, n_arms: int) -> torch.Tensor:
+    """Relative action vectors (..., 10A) w.r.t. state `from` -> relative to state `to`, same absolute poses.
+
+    dp' = dp + p_from - p_to and R_rel' = R_to^T R_from R_rel, applied to the 6D columns linearly
+    (no Gram-Schmidt), so it is exact for any 6D value and the identity when the states coincide.
+    from_/to_pos (..., A, 3) and from_/to_rot (..., A, 3, 3) broadcast against vec's leading axes.
+    """
+    per_arm = vec.unflatten(-1, (n_arms, PER_ARM))
+    dp = per_arm[..., :3] + from_pos - to_pos
+    turn = to_rot.transpose(-1, -2) @ from_rot  # (..., A, 3, 3)
+    cols = per_arm[..., 3:9].unflatten(-1, (2, 3))  # (..., A, 2, 3): the two columns
+    cols = (turn[..., None, :, :] @ cols[..., None]).squeeze(-1)
+    return torch.cat([dp, cols.flatten(-2), per_arm[..., 9:]], dim=-1).flatten(-2)

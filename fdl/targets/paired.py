@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from fdl.data.layout import to_absolute, to_relative
+from fdl.data.layout import reexpress
 from fdl.data.normalizer import Normalizer
 
 
@@ -28,8 +28,8 @@ def realign(vec: torch.Tensor, normalizer: Normalizer, n_arms: int, from_pos, fr
     from_/to_pos (B, A, 3), from_/to_rot (B, A, 3, 3): absolute states (arm base frame).
     """
     raw = normalizer.unnormalize_actions(vec).double()
-    pos, rot, gripper = to_absolute(from_pos[:, None].double(), from_rot[:, None].double(), raw, n_arms)
-    moved = to_relative(to_pos[:, None].double(), to_rot[:, None].double(), pos, rot, gripper)
+    moved = reexpress(raw, from_pos[:, None].double(), from_rot[:, None].double(), to_pos[:, None].double(),
+                      to_rot[:, None].double(), n_arms)
     return normalizer.normalize_actions(moved.to(vec.dtype))
 
 

@@ -1,0 +1,107 @@
+"""Paired targets on real extracted samples: the target identity, Gamma, zero delay at t_k = t, the cache."""
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from fdl.config import compose
+from fdl.data.layout import PER_ARM, WRENCH_PER_ARM
+from fdl.data.schedule import Schedule, ScheduleConfig, sample_schedule
+from fdl.data.windows import episode_windows, states_at
+from fdl.models.language import InstructionTokenizer
+from fdl.models.teacher import TemporalTeacher
+from fdl.targets.extract import cache_key, ensure_targets, extract_episode, load_shard
+from sim.recorder import RecorderConfig, record_episode
+
+IMAGE = 16
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    cfg = compose(["smoke"], [f"data.image_size={IMAGE}", "model.d_model=16", "model.horizon=20",
+                              "schedule.correction_hz=50.0", "targets.batch_size=64"])
+    episode = record_episode("usb_insertion", seed=0, config=RecorderConfig.with_image_size(IMAGE)).episode
+    windows = episode_windows(episode, tuple(cfg.data.cameras), cfg.model.horizon, cfg.data.force_history_s,
+                              cfg.data.control_hz, cfg.data.image_hz)
+    vocab = InstructionTokenizer.from_instructions([episode.instruction]).vocab
+    teacher = TemporalTeacher.from_config(cfg, vocab, 1, 2)
+    flat = torch.from_numpy(windows.actions[windows.action_mask])
+    teacher.normalizer.fit(torch.from_numpy(windows.state), flat, torch.from_numpy(windows.force[:, -1]))
+    with torch.no_grad():  # make the adapter and null token matter, as after stage 2
+        teacher.adapter.w_out.weight.normal_(0, 0.1)
+    return cfg, episode, windows, teacher.eval()
+
+
+def test_target_identity_holds_on_extracted_samples(setup):
+    cfg, episode, windows, teacher = setup
+    s = extract_episode(teacher, episode, windows, cfg)
+    assert len(s["time"]) > 100 and s["force_target"].shape[1:] == (cfg.student.K, 9)
+    lhs = s["reference"] + s["force_target"] + s["delay_target"]
+    torch.testing.assert_close(lhs, s["cond"] + s["gamma"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(s["full_target"], s["cond"] + s["gamma"])
+    assert s["force_target"].abs().max() > 1e-4  # conditioned and agnostic modes really differ
+
+
+def test_gamma_translation_is_the_normalized_state_offset(setup):
+    cfg, episode, windows, teacher = setup
+    s = extract_episode(teacher, episode, windows, cfg)
+    p_t = states_at(episode, s["time"].numpy())[0][:, 0]
+    p_k = states_at(episode, s["query_time"][s["query"]].numpy())[0][:, 0]
+    expected = torch.from_numpy((p_t - p_k)).float() / teacher.normalizer.action_std[:3]
+    for j in range(cfg.student.K):
+        torch.testing.assert_close(s["gamma"][:, j, :3], expected, atol=1e-4, rtol=1e-4)
+
+
+def test_delay_target_vanishes_when_the_reference_is_queried_at_t(setup):
+    cfg, episode, windows, teacher = setup
+    current = OmegaConf.merge(cfg, {"schedule": {"current_only": True}})
+    s = extract_episode(teacher, episode, windows, current)
+    assert torch.equal(s["query_time"][s["query"]], s["time"])
+    assert s["delay_target"].abs().max() < 1e-4
+    assert s["gamma"].abs().max() < 1e-4
+
+
+def test_zero_wrench_query_changes_the_reference_source_only(setup):
+    cfg, episode, windows, teacher = setup
+    base = extract_episode(teacher, episode, windows, cfg)
+    zero = extract_episode(teacher, episode, windows, OmegaConf.merge(cfg, {"targets": {"reference": "zero_wrench"}}))
+    torch.testing.assert_close(zero["cond"], base["cond"], atol=1e-5, rtol=0)  # conditioned query unchanged
+    assert (zero["reference"] - base["reference"]).abs().max() > 1e-3  # A_ref from the zero-wrench query
+    torch.testing.assert_close(zero["timing"], base["timing"])  # same schedule
+
+
+def test_sample_pair_equals_two_separate_samples(setup):
+    _, _, windows, teacher = setup
+    b = 3
+    images = torch.from_numpy(windows.images[:b])
+    tokens, mask = teacher.encode_instructions(["insert the usb plug into the port"] * b)
+    prefix = teacher.encode_prefix(images, tokens, mask)
+    state = teacher.normalizer.normalize_states(torch.from_numpy(windows.state[:b]))
+    force = torch.randn(b, 11, WRENCH_PER_ARM)
+    fmask = torch.ones(b, 11, dtype=torch.bool)
+    eps = torch.randn(b, teacher.horizon, PER_ARM)
+    cond, ref = teacher.sample_pair(prefix, state, (force, fmask), eps)
+    torch.testing.assert_close(cond, teacher.sample(prefix, state, (force, fmask), eps, "conditioned"), atol=1e-5, rtol=0)
+    torch.testing.assert_close(ref, teacher.sample(prefix, state, None, eps, "agnostic"), atol=1e-5, rtol=0)
+
+
+def test_schedule_is_saved_with_the_targets_and_replays_identically(setup, tmp_path):
+    cfg, episode, windows, teacher = setup
+    cfg = OmegaConf.merge(cfg, {"run": {"root": str(tmp_path)}})
+    ckpt = tmp_path / "teacher.ckpt"
+    torch.save(teacher.state_dict(), ckpt)
+    out = ensure_targets(cfg, teacher, ckpt, {0: episode}, {0: windows}, progress=False)
+    shard_path = out / f"episode_{episode.seed:06d}.pt"
+    stamp = shard_path.stat().st_mtime_ns
+    saved = Schedule.from_dict({k: v.numpy() for k, v in load_shard(out, episode.seed)["schedule"].items()})
+    again = sample_schedule(windows.time, float(episode["action/time"][-1]), ScheduleConfig.from_mapping(cfg.schedule),
+                            seed=(cfg.targets.schedule_seed, episode.seed), image_hz=cfg.data.image_hz)
+    np.testing.assert_array_equal(saved.query_time, again.query_time)
+    np.testing.assert_array_equal(saved.selected_query, again.selected_query)
+    # Unchanged config: the cache is reused as it is; another schedule seed gets its own cache.
+    assert ensure_targets(cfg, teacher, ckpt, {0: episode}, {0: windows}, progress=False) == out
+    assert shard_path.stat().st_mtime_ns == stamp
+    other = OmegaConf.merge(cfg, {"targets": {"schedule_seed": 1}})
+    assert cache_key(other, ckpt)[0] != out.name
