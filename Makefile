@@ -17,7 +17,7 @@ export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
 
-.PHONY: help install test test-slow lint data demo bench experts stage1 stage2 clean
+.PHONY: help install test test-slow lint data demo bench experts stage1 stage2 stage3 clean
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -60,6 +60,9 @@ stage1: $(STAMP) ## train the temporal teacher: make stage1 PROFILE=smoke TASK=u
 
 stage2: $(STAMP) ## train the force-agnostic mode (runs stage 1 first if unfinished)
 	$(BIN)/fdl train stage2 $(PROFILE) tasks/$(TASK) $(ARGS)
+
+stage3: $(STAMP) ## extract paired targets and train the correction student (stages 1-2 first if unfinished)
+	$(BIN)/fdl train stage3 $(PROFILE) tasks/$(TASK) $(ARGS)
 
 bench: $(STAMP) ## simulator benchmarks (JSON)
 	$(BIN)/fdl bench sim --json

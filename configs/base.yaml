@@ -66,6 +66,7 @@ trainer:
   log_every_n_steps: 10
   progress_bar: true
   eval_batches: 4
+  threads: 0             # torch CPU threads (0 = torch default)
 schedule:                # asynchronous schedule replay (DESIGN.md sec. 5)
   period_min_s: 0.15
   period_max_s: 0.40

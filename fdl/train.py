@@ -8,6 +8,7 @@ a rerun of a finished stage is a no-op that returns its metrics.
 from __future__ import annotations
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
@@ -87,6 +88,8 @@ def train(stage: str, cfg: DictConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
     L.seed_everything(cfg.run.seed, workers=True, verbose=False)
+    if cfg.trainer.threads > 0:
+        torch.set_num_threads(cfg.trainer.threads)
     dm = _datamodule(stage, cfg)
     dm.prepare_data()
     dm.setup("fit")

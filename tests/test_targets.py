@@ -49,7 +49,7 @@ def test_gamma_translation_is_the_normalized_state_offset(setup):
     s = extract_episode(teacher, episode, windows, cfg)
     p_t = states_at(episode, s["time"].numpy())[0][:, 0]
     p_k = states_at(episode, s["query_time"][s["query"]].numpy())[0][:, 0]
-    expected = torch.from_numpy((p_t - p_k)).float() / teacher.normalizer.action_std[:3]
+    expected = torch.from_numpy(p_t - p_k).float() / teacher.normalizer.action_std[:3]
     for j in range(cfg.student.K):
         torch.testing.assert_close(s["gamma"][:, j, :3], expected, atol=1e-4, rtol=1e-4)
 

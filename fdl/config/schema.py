@@ -118,6 +118,7 @@ class TrainerConfig:
     log_every_n_steps: int = 10
     progress_bar: bool = True
     eval_batches: int = 4  # validation batches used for sampled open-loop action error
+    threads: int = 0  # torch CPU threads for training (0 = torch's default); 1 avoids contention on shared cores
 
 
 @dataclass
