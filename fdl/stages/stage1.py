@@ -207,10 +207,8 @@ class FlowModule(L.LightningModule):
         plt.close(fig)
 
     def configure_optimizers(self) -> dict:
+        """Each stage's module defines `trainable_named_parameters` (theta in stage 1, phi in stage 2)."""
         return adamw_warmup_cosine(self.trainable_named_parameters(), self.optim_cfg)
-
-    def trainable_named_parameters(self) -> list:
-        raise NotImplementedError
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         """Clip the gradient norm at stageN.grad_clip (a Trainer(gradient_clip_val=...) takes precedence)."""

@@ -12,6 +12,7 @@ from sim.geometry import DOWN
 from sim.tasks.usb_insertion import PLUG_LENGTH, SOCKET_TOP
 
 CONTACT_N = 2.5  # upward force that means the plug touches something
+INSERT_DEPTH = 0.013  # plug tip below the rim at the end (success needs 10 mm; the floor is at 15 mm)
 SEARCH_FORCE_N = 3.0  # contact force held while searching
 SPIRAL_PITCH = 0.0007  # m per revolution
 SEARCH_SPEED = 0.010  # m/s along the spiral
@@ -39,7 +40,7 @@ class UsbInsertionExpert(Expert):
             if self.phase_time >= self.style.pause:
                 self.goto("descend")
         elif self.phase == "descend":
-            goal = np.array([*self.aim, SOCKET_TOP + PLUG_LENGTH - 0.016])
+            goal = np.array([*self.aim, SOCKET_TOP + PLUG_LENGTH - INSERT_DEPTH])
             near_rim = tip_z < SOCKET_TOP + 0.008  # slow down for the touch, as a person would
             self.target, arrived = move_toward(self.target, goal, (0.012 if near_rim else 0.04) * s)
             if force_up > CONTACT_N:
@@ -56,9 +57,9 @@ class UsbInsertionExpert(Expert):
             self.target = np.array([*xy, self.contact_z - self.press])
             if tip_z < SOCKET_TOP - 0.003:
                 self.goto("insert")
-        elif self.phase == "insert":
-            goal = np.array([*tcp[:2], SOCKET_TOP + PLUG_LENGTH - 0.016])
-            self.target, _ = move_toward(self.target, goal, 0.03 * s)
+        elif self.phase == "insert":  # push home, stopping short of the socket floor
+            goal = np.array([*tcp[:2], SOCKET_TOP + PLUG_LENGTH - INSERT_DEPTH])
+            self.target, _ = move_toward(self.target, goal, 0.02 * s)
         return Command.single(self.target, DOWN, 0.0)
 
     def _radius(self) -> float:
