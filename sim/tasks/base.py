@@ -8,6 +8,7 @@ model fields are mutable, so one compiled model serves every episode of a varian
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -43,12 +44,14 @@ class Task(ABC):
     time_limit: float  # s
     variants: tuple[str, ...] = ("default",)
     arms: tuple[ArmMount, ...] = (ArmMount(),)
+    damage_limit_n: float = math.inf  # a true contact force this high damages the object: the episode is lost
 
     def __init__(self, variant: str = "default"):
         if variant not in self.variants:
             raise ValueError(f"task {self.name!r} has no variant {variant!r}; choose one of {self.variants}")
         self.variant = variant
         self.params = EpisodeParams()
+        self.peak_force = 0.0
 
     @abstractmethod
     def fragment(self) -> TaskFragment:
@@ -73,16 +76,21 @@ class Task(ABC):
     def objects(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Coarse object poses {name: (7,) xyz + wxyz quat} as a camera or a person would see them."""
 
-    def reset_progress(self) -> None:  # noqa: B027 - tasks with history override it
-        """Clear per-episode progress (e.g. wiped area)."""
+    def reset_progress(self) -> None:
+        """Clear per-episode progress; tasks with more history extend it (calling super)."""
+        self.peak_force = 0.0
 
-    def update(self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray) -> None:  # noqa: B027
-        """Called after every control tick with the true contact wrench (A, 6)."""
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray) -> None:
+        """Called after every control tick with the true contact wrench (A, 6); tracks the peak force."""
+        self.peak_force = max(self.peak_force, float(np.linalg.norm(contact_wrench[:, :3], axis=1).max()))
+
+    def damaged(self) -> bool:
+        return self.peak_force >= self.damage_limit_n
 
     @abstractmethod
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """Whether the task is accomplished in the current state (and history)."""
 
     def failed(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        """Whether the episode is irrecoverably lost (ends it early); default never."""
-        return False
+        """Whether the episode is irrecoverably lost (ends it early); default: the object was damaged."""
+        return self.damaged()

@@ -39,6 +39,7 @@ RELEASED = 0.0005  # cap travel below which the button counts as back at rest, m
 @register
 class ButtonPressing(Task):
     name = "button_pressing"
+    damage_limit_n = DAMAGE_N
     instruction = "press the button"
     time_limit = 10.0
 
@@ -102,16 +103,13 @@ class ButtonPressing(Task):
         return any(self._cap in (c.geom1, c.geom2) for c in data.contact[: data.ncon])
 
     def reset_progress(self) -> None:
+        super().reset_progress()
         self.clicked = False
-        self.peak_force = 0.0
 
     def update(self, model, data, contact_wrench) -> None:
-        self.peak_force = max(self.peak_force, float(np.linalg.norm(contact_wrench[0, :3])))
+        super().update(model, data, contact_wrench)
         self.clicked |= self.travel(data) >= self.params.hidden["click"]
 
     def success(self, model, data) -> bool:
         released = self.travel(data) < RELEASED and not self.touched(data)
-        return bool(self.clicked and released and self.peak_force < DAMAGE_N)
-
-    def failed(self, model, data) -> bool:
-        return self.peak_force >= DAMAGE_N
+        return bool(self.clicked and released and not self.damaged())

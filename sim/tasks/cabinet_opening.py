@@ -43,6 +43,7 @@ GRASP_OPENING = 0.3
 @register
 class CabinetOpening(Task):
     name = "cabinet_opening"
+    damage_limit_n = DAMAGE_N
     instruction = "open the cabinet door"
     time_limit = 15.0
 
@@ -121,14 +122,5 @@ class CabinetOpening(Task):
         """Opening angle of the door, rad (0 = closed)."""
         return float(data.qpos[self._qadr])
 
-    def reset_progress(self) -> None:
-        self.peak_force = 0.0
-
-    def update(self, model, data, contact_wrench) -> None:
-        self.peak_force = max(self.peak_force, float(np.linalg.norm(contact_wrench[0, :3])))
-
     def success(self, model, data) -> bool:
-        return bool(self.door_angle(data) >= SUCCESS_ANGLE and self.peak_force < DAMAGE_N)
-
-    def failed(self, model, data) -> bool:
-        return self.peak_force >= DAMAGE_N
+        return bool(self.door_angle(data) >= SUCCESS_ANGLE and not self.damaged())

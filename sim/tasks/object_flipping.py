@@ -64,6 +64,7 @@ SHAPES = {
 @register
 class ObjectFlipping(Task):
     name = "object_flipping"
+    damage_limit_n = DAMAGE_N
     instruction = "flip the object onto its side"
     time_limit = 12.0
     variants = ("default", "unseen")
@@ -160,20 +161,14 @@ class ObjectFlipping(Task):
         _, _, height = self.dims(self.params.hidden)
         return np.array([v["ledge_x"] + height / 2, v["object_y"]])
 
-    def reset_progress(self) -> None:
-        self.peak_force = 0.0
-
-    def update(self, model, data, contact_wrench) -> None:
-        self.peak_force = max(self.peak_force, float(np.linalg.norm(contact_wrench[0, :3])))
-
     def success(self, model, data) -> bool:
         up = data.xmat[self._body].reshape(3, 3)[:, 2]
         on_side = abs(self.tilt(data) - np.pi / 2) < TILT_TOLERANCE and up[0] > 0.0
         placed = np.linalg.norm(data.xpos[self._body][:2] - self.landing()) < PLACE_TOLERANCE
         vel = data.qvel[self._dof:self._dof + 6]
         settled = np.linalg.norm(vel[:3]) < SETTLED_SPEED and 0.1 * np.linalg.norm(vel[3:]) < SETTLED_SPEED
-        return bool(on_side and placed and settled and self.peak_force < DAMAGE_N)
+        return bool(on_side and placed and settled and not self.damaged())
 
     def failed(self, model, data) -> bool:
         thrown = self.tilt(data) > np.deg2rad(135.0) or data.xpos[self._body][2] < -0.02
-        return bool(thrown or self.peak_force >= DAMAGE_N)
+        return bool(thrown or self.damaged())

@@ -41,6 +41,7 @@ TILT = np.deg2rad(4.0)  # hidden bound about each of x and y, rad
 @register
 class WhiteboardWiping(Task):
     name = "whiteboard_wiping"
+    damage_limit_n = DAMAGE_N
     instruction = "wipe the whiteboard"
     time_limit = 15.0
 
@@ -92,13 +93,13 @@ class WhiteboardWiping(Task):
         return {"board": np.array([v["board_x"], v["board_y"], BOARD_TOP, 1.0, 0.0, 0.0, 0.0])}
 
     def reset_progress(self) -> None:
+        super().reset_progress()
         self.wiped = np.zeros(N_CELLS, bool)
-        self.peak_force = 0.0
 
     def update(self, model, data, contact_wrench) -> None:
         # The arm base is the world frame here, so the base-frame wrench meets world-frame board poses.
+        super().update(model, data, contact_wrench)
         force = contact_wrench[0, :3]
-        self.peak_force = max(self.peak_force, float(np.linalg.norm(force)))
         board_rot = data.xmat[self._board].reshape(3, 3)
         normal_force = float(force @ board_rot[:, 2])
         x, y, _ = board_rot.T @ (data.geom_xpos[self._eraser] - data.xpos[self._board])
@@ -106,7 +107,4 @@ class WhiteboardWiping(Task):
             self.wiped[int((y + PATH_HALF) / (2 * PATH_HALF) * N_CELLS)] = True
 
     def success(self, model, data) -> bool:
-        return bool(self.wiped.mean() >= SUCCESS_FRACTION and self.peak_force < DAMAGE_N)
-
-    def failed(self, model, data) -> bool:
-        return self.peak_force >= DAMAGE_N
+        return bool(self.wiped.mean() >= SUCCESS_FRACTION and not self.damaged())
