@@ -1,0 +1,11 @@
+"""Asynchronous deployment (DESIGN.md sec. 4 "Executor", paper Sec. III-E): reference cache and executor.
+
+Simulator-free: the loop that drives a simulator (or a robot) passes the clock in. See
+fdl.deploy.executor for the contract (pairing, validity, clipping, variants).
+"""
+
+from fdl.deploy.executor import VARIANTS, Command, Executor, ExecutorConfig, StudentQuery, clip_correction
+from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
+
+__all__ = ["VARIANTS", "CachedReference", "Command", "Executor", "ExecutorConfig", "Reference", "ReferenceCache",
+           "StudentQuery", "clip_correction"]

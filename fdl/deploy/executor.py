@@ -1,0 +1,373 @@
+"""The executor of asynchronous deployment (DESIGN.md sec. 4 "Executor", paper Sec. III-E), simulator-free.
+
+    ex = Executor(ExecutorConfig.for_variant("full"), normalizer, n_arms=A)   # or ExecutorConfig(...)
+    ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context), ready_time=r_k) -> reference id
+    q = ex.start_student_query(t)          -> StudentQuery | None (None while no reference is ready)
+        q.inputs: {"context": Prefix (1, N, d_E), "reference": (1, K, 9A), "timing": (1, 2)} for the student;
+        the loop adds the normalized state S_t (1, 10A) and the wrench history (1, T, 6A) + mask
+    ex.complete_student_query(q.id, (dF_hat, dD_hat) each (K, 9A) or (1, K, 9A), ready_time) -> bool
+    ex.command(t) -> Command(pos (A, 3), rot (A, 3, 3), gripper (A,), source, reference_id, query_id, step) | None
+
+Everything runs on the clock the loop passes in (episode seconds); nothing here imports the simulator or
+reads a wall clock, so tests build timelines by hand. Time never goes back (a call with an earlier t than
+one already seen is an error), and ready times may lie in the future (the loop ran the model and simulates
+its latency) but not in the past. Tensors are float64 on the CPU; the student inputs are float32.
+
+References. The latest completed reference at t is the most recently STARTED reference with r_k <= t
+(fdl.deploy.reference, the schedule-replay rule of training): a reference is never used before its ready
+time, a newer one replaces an older one exactly at its ready time, and one started before an already ready
+one is stale and never used.
+
+Student queries. `start_student_query(t_s)` pairs the query with the reference latest at t_s and keeps that
+pairing for its whole life (paper: "keeps that reference paired with its corrections throughout
+execution"); its inputs are built from that reference exactly as stage 3 builds them from the schedule
+(A_k^ref interpolated at t_j = t_s + (j-1)/f_A in normalized coordinates, xi = [t_s - t_k, phase]). Its
+result covers steps j = 1..K at t_j and becomes usable at its ready time.
+
+Validity rule (the decision DESIGN leaves open). A result is VALID at t iff it is complete (ready <= t) and
+not expired (t < t_K + 1/f_A = t_s + K/f_A). A newer reference does NOT invalidate a result paired with an
+older one: the result is executed with its own reference and converted with its own S_k until a newer valid
+result exists or its steps expire, so a superseded reference stays in use for at most K/f_A (167 ms at K = 5)
+after the first query paired with the new reference completes. "Never execute a stale reference" holds in
+the sense that a query never pairs with, and the fallback never executes, a reference older than the latest
+completed one at that moment.
+
+Command at t. Among valid results take the most recently STARTED one; its active step j is the latest
+t_j <= t (a step is held until t_{j+1} or until a newer valid result exists); expired steps are skipped. Then
+    P(A_cmd) = P(A_ref(t_j)) + clip(dF_j, clip_force) + clip(dD_j, clip_delay)   (pose channels, normalized)
+with A_ref(t_j) the paired reference interpolated at t_j (fdl.data.schedule.interpolate_chunk) and the gripper
+from A_ref(t_j); the vector is unnormalized, the rotation decoded by Gram-Schmidt and the pose converted to an
+absolute command with the paired reference's S_k (fdl.data.layout.to_absolute). With no valid result the
+executor falls back to the latest completed reference alone, interpolated at t itself (held at its last step
+past the chunk end); with no reference at all `command` returns None and the loop holds the robot.
+
+Clipping. Each correction is clipped separately before the sum, in normalized units: clip_mode = "elementwise"
+clamps every pose channel to [-clip, clip] (a per-channel bound of `clip` training standard deviations; the
+default), "norm" scales each arm's 9 pose channels of a step down to Euclidean norm <= clip. With
+prediction = "full_action" the student predicts P(cond) + Gamma itself (dF_hat, dD_hat = 0 from a single head);
+the implied total correction dF_hat - P(A_ref(t_j)) is clipped with clip_force + clip_delay, the bound the sum
+of two clipped corrections obeys, so both variants move equally far from the reference at most.
+
+Variants (ExecutorConfig.for_variant, DESIGN.md sec. 6):
+    full and every retrained variant (demo_target, zero_wrench_query, no_schedule_replay, single_head): both
+        corrections on (single_head's dD_hat = 0, so the composition is unchanged)
+    full_action: prediction = full_action (see Clipping)
+    no_force_correction / no_delay_correction: dF_hat / dD_hat (which includes Gamma) dropped at execution
+    reference_only: both off; then no student runs and command(t) = the latest reference interpolated at t,
+        re-expressed absolutely with its S_k
+    zeroed_correction_input: executed like full; the LOOP feeds the student an all-zero wrench history
+        (measured zeros, mask True), the force branch is kept
+    temporal_teacher, forcevla, no_force_vla: direct_chunks = True, the teacher's (conditioned) chunks are
+        submitted as references and executed directly at t, no student
+Workspace and speed limits are enforced by the simulator's controller, not here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+import torch
+
+from fdl.data.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
+from fdl.data.normalizer import Normalizer
+from fdl.data.schedule import chunk_time_index, interpolate_chunk, timing_features
+from fdl.data.windows import TIME_EPS
+from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
+
+CLIP_MODES = ("elementwise", "norm")
+PREDICTIONS = ("corrections", "full_action")
+_OFF = {"use_force_correction": False, "use_delay_correction": False}
+_DIRECT = {**_OFF, "direct_chunks": True}
+VARIANTS: dict[str, dict] = {
+    "full": {}, "demo_target": {}, "zero_wrench_query": {}, "no_schedule_replay": {}, "single_head": {},
+    "zeroed_correction_input": {},  # the loop zeroes the student's wrench input
+    "full_action": {"prediction": "full_action"},
+    "reference_only": dict(_OFF),
+    "no_force_correction": {"use_force_correction": False},
+    "no_delay_correction": {"use_delay_correction": False},
+    "temporal_teacher": dict(_DIRECT), "forcevla": dict(_DIRECT), "no_force_vla": dict(_DIRECT),
+}
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """How deployment composes commands; validated at construction (see the module doc)."""
+
+    use_force_correction: bool = True
+    use_delay_correction: bool = True
+    direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
+    prediction: str = "corrections"  # corrections | full_action (student output is P(cond) + Gamma)
+    clip_force: float = 3.0  # bound on dF_hat, normalized units (math.inf: no clipping)
+    clip_delay: float = 3.0  # bound on dD_hat, normalized units
+    clip_mode: str = "elementwise"  # elementwise | norm (per arm and step over its 9 pose channels)
+    image_hz: float = 30.0  # f_A, the chunk step rate
+    k_steps: int = 5  # K, correction steps per student result
+
+    def __post_init__(self):
+        for name in ("use_force_correction", "use_delay_correction", "direct_chunks"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"executor.{name} must be a bool, got {getattr(self, name)!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"executor.prediction={self.prediction!r} is not one of {PREDICTIONS}")
+        if self.clip_mode not in CLIP_MODES:
+            raise ValueError(f"executor.clip_mode={self.clip_mode!r} is not one of {CLIP_MODES}")
+        for name in ("clip_force", "clip_delay"):
+            value = float(getattr(self, name))
+            if math.isnan(value) or value <= 0:
+                raise ValueError(f"executor.{name} must be > 0 (math.inf disables clipping), got {value}")
+        if not (math.isfinite(self.image_hz) and self.image_hz > 0):
+            raise ValueError(f"executor.image_hz must be finite and > 0, got {self.image_hz}")
+        if int(self.k_steps) < 1:
+            raise ValueError(f"executor.k_steps must be >= 1, got {self.k_steps}")
+        if self.direct_chunks and (self.use_force_correction or self.use_delay_correction):
+            raise ValueError("executor.direct_chunks executes the teacher's chunks without a student: set "
+                             "use_force_correction=false and use_delay_correction=false")
+        if self.prediction == "full_action" and not (self.use_force_correction and self.use_delay_correction):
+            raise ValueError("executor.prediction=full_action executes the student's whole pose action; it has no "
+                             "separate corrections to switch off")
+
+    @property
+    def uses_student(self) -> bool:
+        """Whether student results are executed (False for direct_chunks and reference_only)."""
+        return not self.direct_chunks and (self.use_force_correction or self.use_delay_correction)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping) -> ExecutorConfig:
+        """From a dict/DictConfig section; an unknown key is an error naming it."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise KeyError(f"unknown executor keys {unknown}; valid keys are {sorted(known)}")
+        kinds = {f.name: type(getattr(cls, f.name)) for f in fields(cls)}
+        return cls(**{k: (v if kinds[k] is bool else kinds[k](v)) for k, v in values.items()})
+
+    @classmethod
+    def for_variant(cls, variant: str, **overrides) -> ExecutorConfig:
+        """The execution settings of a DESIGN.md sec. 6 variant (VARIANTS), plus overrides (clip values, f_A, K)."""
+        if variant not in VARIANTS:
+            raise KeyError(f"unknown variant {variant!r}; known variants are {sorted(VARIANTS)}")
+        return replace(cls(), **{**VARIANTS[variant], **overrides})
+
+
+@dataclass(eq=False)
+class StudentQuery:
+    """One student query: started at t_s, paired with `reference` for good, result for t_j = t_s + (j-1)/f_A."""
+
+    id: int
+    start_time: float  # t_s = t_1
+    reference: CachedReference  # the reference latest (completed) at t_s
+    k_steps: int
+    image_hz: float
+    inputs: dict  # student inputs built from the paired reference (see the module doc)
+    result: tuple[torch.Tensor, torch.Tensor] | None = None  # (dF_hat, dD_hat) (K, 9A) float64
+    ready_time: float | None = None
+
+    @property
+    def step_times(self) -> np.ndarray:
+        """(K,) t_j = t_s + (j-1)/f_A."""
+        return self.start_time + np.arange(self.k_steps) / self.image_hz
+
+    @property
+    def expiry_time(self) -> float:
+        """t_K + 1/f_A: from here on every step has expired."""
+        return self.start_time + self.k_steps / self.image_hz
+
+    def step_at(self, t: float) -> int | None:
+        """Active step j (1-based) at t: the latest t_j <= t (TIME_EPS tolerance), or None if expired."""
+        j0, _ = chunk_time_index(np.float64(t), np.float64(self.start_time), self.image_hz)
+        j0 = int(j0)
+        return j0 + 1 if j0 < self.k_steps else None
+
+    def valid_at(self, t: float) -> bool:
+        """Complete (ready <= t) and not expired."""
+        return self.ready_time is not None and self.ready_time <= t + TIME_EPS and self.step_at(t) is not None
+
+
+@dataclass(frozen=True, eq=False)
+class Command:
+    """An absolute command (arm base frame) and where it came from."""
+
+    pos: torch.Tensor  # (A, 3) float64
+    rot: torch.Tensor  # (A, 3, 3) float64, orthonormal (Gram-Schmidt)
+    gripper: torch.Tensor  # (A,) float64
+    source: str  # "student" (a student result's step) | "reference" (the reference alone)
+    reference_id: int  # the reference whose S_k converted the command
+    reference_time: float  # where the reference was evaluated: t_j (student) or t (reference alone)
+    query_id: int | None = None  # student query (source "student")
+    step: int | None = None  # its active step j, 1-based (source "student")
+
+
+def clip_correction(x: torch.Tensor, bound: float, mode: str, n_arms: int) -> torch.Tensor:
+    """Clip a correction (..., 9A) in normalized units: elementwise to [-bound, bound], or per arm by norm."""
+    if math.isinf(bound):
+        return x
+    if mode == "elementwise":
+        return x.clamp(-bound, bound)
+    if mode != "norm":
+        raise ValueError(f"clip mode must be one of {CLIP_MODES}, got {mode!r}")
+    per_arm = x.unflatten(-1, (n_arms, POSE_PER_ARM))
+    scale = (bound / per_arm.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp_max(1.0)
+    return (per_arm * scale).flatten(-2)
+
+
+class Executor:
+    """The deployment executor: reference cache, student queries and commands on an explicit clock."""
+
+    def __init__(self, config: ExecutorConfig | Mapping | None, normalizer: Normalizer, n_arms: int):
+        self.config = config if isinstance(config, ExecutorConfig) else ExecutorConfig.from_mapping(config or {})
+        self.n_arms = int(n_arms)
+        if not bool(normalizer.fitted):
+            raise RuntimeError("the executor needs a fitted normalizer (the one stored with the teacher/student)")
+        if normalizer.action_mean.numel() != PER_ARM * self.n_arms:
+            raise ValueError(f"the normalizer has {normalizer.action_mean.numel()} action channels, "
+                             f"{self.n_arms} arm(s) need {PER_ARM * self.n_arms}")
+        self._mean = normalizer.action_mean.detach().to("cpu", torch.float64).clone()
+        self._std = normalizer.action_std.detach().to("cpu", torch.float64).clone()
+        self.pose_index = torch.tensor(pose_indices(self.n_arms))
+        self.pose_dim = POSE_PER_ARM * self.n_arms
+        self.references = ReferenceCache(self.n_arms)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget references, queries and the clock (a new episode)."""
+        self.references.reset()
+        self._queries: dict[int, StudentQuery] = {}  # live queries by id (ids follow the start order)
+        self._next_query = 0
+        self._memo: tuple[int, int, Command] | None = None  # (query id, step, command) of the held step
+
+    @property
+    def now(self) -> float:
+        return self.references.now
+
+    @property
+    def uses_student(self) -> bool:
+        return self.config.uses_student
+
+    # --- references -------------------------------------------------------------------------------
+    def submit_reference(self, reference: Reference, ready_time: float) -> int:
+        """Cache a reference query (started at reference.query_time) usable from ready_time on; returns its id."""
+        if self.uses_student and reference.context is None:
+            raise ValueError("this executor runs a student: a reference needs its pooled prefix as context")
+        if reference.chunk.shape[-1:] != (PER_ARM * self.n_arms,):
+            raise ValueError(f"Reference.chunk must be (H, {PER_ARM * self.n_arms}), got {tuple(reference.chunk.shape)}")
+        return self.references.submit(reference, ready_time)
+
+    def latest_reference(self, t: float) -> CachedReference | None:
+        """The reference latest (completed) at t, or None; advances the clock."""
+        return self.references.latest(t)
+
+    # --- student queries --------------------------------------------------------------------------
+    def start_student_query(self, t_start: float) -> StudentQuery | None:
+        """Start a student query at t_start, paired with the reference latest at t_start (None if there is none)."""
+        if not self.uses_student:
+            raise RuntimeError(f"this executor runs no student (direct_chunks={self.config.direct_chunks}, "
+                               f"use_force_correction={self.config.use_force_correction}, "
+                               f"use_delay_correction={self.config.use_delay_correction})")
+        t_start = float(t_start)
+        ref = self.references.latest(t_start)
+        if ref is None:
+            return None
+        cfg = self.config
+        step_times = torch.from_numpy(t_start + np.arange(cfg.k_steps) / cfg.image_hz)
+        interp = interpolate_chunk(ref.chunk, ref.query_time, step_times, cfg.image_hz)  # (K, 10A) float64
+        timing = timing_features(np.float64(t_start), np.float64(ref.query_time), cfg.image_hz)
+        inputs = {"context": ref.context, "reference": interp.index_select(-1, self.pose_index).float()[None],
+                  "timing": torch.from_numpy(np.asarray(timing)).float()[None]}
+        query = StudentQuery(self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs)
+        self._queries[query.id] = query
+        self._next_query += 1
+        return query
+
+    def complete_student_query(self, query_id: int, result, ready_time: float) -> bool:
+        """Store the student's (dF_hat, dD_hat), usable from ready_time on.
+
+        Each of shape (K, 9A) or (1, K, 9A). Returns False (and stores nothing) when the query was already
+        dropped because its steps expired or a newer result superseded it; an id never issued is a KeyError.
+        """
+        query_id = int(query_id)
+        if query_id < 0 or query_id >= self._next_query:
+            raise KeyError(f"no student query {query_id} was started")
+        query = self._queries.get(query_id)
+        if query is None:
+            return False
+        if query.result is not None:
+            raise ValueError(f"student query {query_id} was already completed")
+        ready_time = float(ready_time)
+        if not math.isfinite(ready_time) or ready_time < query.start_time - TIME_EPS:
+            raise ValueError(f"ready_time {ready_time} must be finite and >= the query's start {query.start_time}")
+        if ready_time < self.now - TIME_EPS:
+            raise ValueError(f"ready_time {ready_time} lies before the current time {self.now}")
+        d_force, d_delay = result
+        shape = (self.config.k_steps, self.pose_dim)
+        out = []
+        for name, x in (("dF_hat", d_force), ("dD_hat", d_delay)):
+            x = torch.as_tensor(x).detach().to("cpu", torch.float64)
+            if x.ndim == 3 and x.shape[0] == 1:
+                x = x[0]
+            if tuple(x.shape) != shape:
+                raise ValueError(f"student result {name} must be {shape} (or batch 1 of it), got {tuple(x.shape)}")
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"student result {name} of query {query_id} contains NaN or inf")
+            out.append(x.clone())
+        query.result, query.ready_time = (out[0], out[1]), max(ready_time, query.start_time)
+        return True
+
+    def queries(self) -> list[StudentQuery]:
+        """The live student queries, oldest first."""
+        return list(self._queries.values())
+
+    # --- commands ---------------------------------------------------------------------------------
+    def _active(self, t: float) -> tuple[StudentQuery, int] | None:
+        """The most recently started valid result at t and its active step; drops queries never usable again."""
+        for qid in sorted(self._queries, reverse=True):
+            query = self._queries[qid]
+            if query.valid_at(t):
+                # older queries have earlier steps: they expire no later than this one, so never win again
+                self._queries = {i: q for i, q in self._queries.items() if i >= qid}
+                return query, query.step_at(t)
+        self._queries = {i: q for i, q in self._queries.items() if q.step_at(t) is not None}  # drop expired ones
+        return None
+
+    def _absolute(self, ref: CachedReference, vec: torch.Tensor):
+        raw = vec * self._std + self._mean
+        return to_absolute(ref.state_pos, ref.state_rot, raw, self.n_arms)
+
+    def _compose(self, query: StudentQuery, j: int) -> Command:
+        cfg, ref = self.config, query.reference
+        t_j = float(query.step_times[j - 1])
+        vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t_j], dtype=torch.float64), cfg.image_hz)[0]
+        ref_pose = vec[self.pose_index]
+        d_force, d_delay = query.result[0][j - 1], query.result[1][j - 1]
+        if cfg.prediction == "full_action":
+            total = clip_correction(d_force + d_delay - ref_pose, cfg.clip_force + cfg.clip_delay, cfg.clip_mode,
+                                    self.n_arms)
+        else:
+            total = torch.zeros_like(ref_pose)
+            if cfg.use_force_correction:
+                total = total + clip_correction(d_force, cfg.clip_force, cfg.clip_mode, self.n_arms)
+            if cfg.use_delay_correction:
+                total = total + clip_correction(d_delay, cfg.clip_delay, cfg.clip_mode, self.n_arms)
+        vec = vec.clone()
+        vec[self.pose_index] = ref_pose + total
+        pos, rot, gripper = self._absolute(ref, vec)
+        return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j)
+
+    def command(self, t: float) -> Command | None:
+        """The absolute command at t (see the module doc), or None when no reference is ready yet."""
+        t = float(t)
+        ref = self.references.latest(t)  # advances the clock (and checks it)
+        if self.uses_student:
+            active = self._active(t)
+            if active is not None:
+                query, j = active
+                if self._memo is None or self._memo[:2] != (query.id, j):
+                    self._memo = (query.id, j, self._compose(query, j))
+                return self._memo[2]
+        if ref is None:
+            return None
+        vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t], dtype=torch.float64), self.config.image_hz)[0]
+        pos, rot, gripper = self._absolute(ref, vec)
+        return Command(pos, rot, gripper, "reference", ref.id, t)

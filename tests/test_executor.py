@@ -1,0 +1,451 @@
+"""The deployment executor on hand-built timelines (DESIGN.md sec. 4 "Executor", paper Sec. III-E).
+
+A fake normalizer (set directly), analytic chunks (+1 cm per step in x) and an explicit clock: which result and
+step run at each tick, holding, expiry, pairing across a reference update, ready times, clipping, variants, and
+that a perfect student reproduces the teacher's force-conditioned action.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from fdl.data.layout import PER_ARM, pose_indices, to_absolute
+from fdl.data.normalizer import Normalizer
+from fdl.data.schedule import interpolate_chunk, timing_features
+from fdl.deploy import VARIANTS, Executor, ExecutorConfig, Reference, clip_correction
+from fdl.models.prefix import Prefix
+from fdl.targets.paired import alignment, delay_target, force_target
+
+F_A = 30.0
+K = 5
+H = 20
+EYE6 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # identity rotation as 6D (first two columns)
+
+
+def make_normalizer(n_arms=1, mean=None, std=None) -> Normalizer:
+    d = PER_ARM * n_arms
+    norm = Normalizer(d, d, 6 * n_arms)
+    if mean is not None:
+        norm.action_mean.copy_(torch.as_tensor(mean))
+    if std is not None:
+        norm.action_std.copy_(torch.as_tensor(std))
+    norm.fitted.fill_(True)
+    return norm
+
+
+def x_chunk(n_arms=1, step_m=0.01, gripper=0.5, horizon=H) -> torch.Tensor:
+    """(H, 10A) raw = normalized (identity normalizer): +step_m per step in x, identity rotation, fixed gripper."""
+    per_arm = torch.zeros(horizon, n_arms, PER_ARM, dtype=torch.float64)
+    per_arm[..., 0] = step_m * torch.arange(horizon, dtype=torch.float64)[:, None]
+    per_arm[..., 3:9] = torch.tensor(EYE6, dtype=torch.float64)
+    per_arm[..., 9] = gripper
+    return per_arm.flatten(-2)
+
+
+def rotation(rotvec) -> torch.Tensor:
+    return torch.from_numpy(Rotation.from_rotvec(rotvec).as_matrix())
+
+
+def context() -> Prefix:
+    return Prefix(torch.zeros(1, 3, 8), torch.ones(1, 3, dtype=torch.bool))
+
+
+def reference(t_k, pos=(0.0, 0.0, 0.0), rotvec=(0.0, 0.0, 0.0), chunk=None, n_arms=1) -> Reference:
+    pos = torch.tensor(pos, dtype=torch.float64).reshape(1, 3).expand(n_arms, 3).clone()
+    rot = rotation(rotvec)[None].expand(n_arms, 3, 3).clone()
+    return Reference(x_chunk(n_arms) if chunk is None else chunk, pos, rot, t_k, context())
+
+
+def corrections(value_f=0.0, value_d=0.0, n_arms=1, translation_only=True):
+    d_force = torch.zeros(K, 9 * n_arms, dtype=torch.float64)
+    d_delay = torch.zeros_like(d_force)
+    cols = [a * 9 + i for a in range(n_arms) for i in (range(3) if translation_only else range(9))]
+    d_force[:, cols], d_delay[:, cols] = value_f, value_d
+    return d_force, d_delay
+
+
+def executor(n_arms=1, normalizer=None, **config) -> Executor:
+    cfg = ExecutorConfig(k_steps=K, image_hz=F_A, **config)
+    return Executor(cfg, normalizer or make_normalizer(n_arms), n_arms)
+
+
+def expected_reference_command(ref: Reference, t, norm: Normalizer, n_arms=1):
+    vec = interpolate_chunk(ref.chunk.double(), ref.query_time, torch.tensor([t], dtype=torch.float64), F_A)[0]
+    raw = vec * norm.action_std.double() + norm.action_mean.double()
+    return to_absolute(ref.state_pos.double(), ref.state_rot.double(), raw, n_arms)
+
+
+# --- which result and step run at each tick ------------------------------------------------------------
+
+
+def run_timeline(ex: Executor, events):
+    """events: (t, "start", name, latency, result) | (t, "ref", name, Reference, ready) | (t, "cmd", expected)."""
+    names, refs, rows = {}, {}, []
+    for event in sorted(events, key=lambda e: e[0]):
+        t, kind = event[0], event[1]
+        if kind == "ref":
+            refs[event[2]] = ex.submit_reference(event[3], event[4])
+        elif kind == "start":
+            q = ex.start_student_query(t)
+            names[q.id] = event[2]
+            assert ex.complete_student_query(q.id, event[4], t + event[3])
+        else:
+            cmd = ex.command(t)
+            got = None if cmd is None else (cmd.source, names.get(cmd.query_id), cmd.step)
+            rows.append((t, got, event[2]))
+    return rows, names, refs
+
+
+def test_selection_table_most_recently_started_complete_result_and_its_step():
+    ex = executor()
+    res = corrections(0.1, 0.0)
+    events = [
+        (0.0, "ref", "R0", reference(0.0), 0.19),
+        (0.20, "start", "q0", 0.003, res),  # ready 0.203
+        (0.21, "start", "q1", 0.040, res),  # slow: ready 0.25
+        (0.22, "start", "q2", 0.005, res),  # ready 0.225
+    ]
+    table = [  # (t, (source, query, j)) -- j is the latest t_j = t_start + (j-1)/30 <= t
+        (0.18, None),  # no reference yet: the loop holds the robot
+        (0.19, ("reference", None, None)),  # reference ready, no student result yet
+        (0.20, ("reference", None, None)),  # q0 started, not ready
+        (0.203, ("student", "q0", 1)),
+        (0.215, ("student", "q0", 1)),  # q1 started later but is not ready
+        (0.224, ("student", "q0", 1)),
+        (0.225, ("student", "q2", 1)),  # q2 ready: the most recently started complete result
+        (0.25, ("student", "q2", 1)),  # q1 becomes ready but started before q2
+        (0.22 + 1 / 30, ("student", "q2", 2)),  # exactly t_2 of q2
+        (0.30, ("student", "q2", 3)),
+        (0.34, ("student", "q2", 4)),
+        (0.386, ("student", "q2", 5)),  # t_5 = 0.3533 .. expiry 0.38667
+        (0.3867, ("reference", None, None)),  # every result expired: the reference alone
+    ]
+    rows, _, _ = run_timeline(ex, events + [(t, "cmd", want) for t, want in table])
+    for t, got, want in rows:
+        assert got == want, f"t={t}: executed {got}, expected {want}"
+
+
+def test_a_valid_step_is_held_until_its_next_timestamp_then_the_next_step_runs():
+    ex = executor()
+    ex.submit_reference(reference(0.0), 0.0)
+    q = ex.start_student_query(0.1)
+    d_force = torch.zeros(K, 9, dtype=torch.float64)
+    d_force[:, 0] = 0.001 * torch.arange(1, K + 1, dtype=torch.float64)  # step j pushes x by j mm
+    assert ex.complete_student_query(q.id, (d_force, torch.zeros_like(d_force)), 0.1)
+    ticks = 0.1 + np.arange(0, 17) / 100.0  # 100 Hz control ticks covering all 5 steps (0.1 .. 0.26)
+    held = {}
+    for t in ticks:
+        cmd = ex.command(t)
+        j = int(math.floor((t - 0.1) * F_A + 1e-9)) + 1
+        assert (cmd.query_id, cmd.step) == (q.id, j)
+        t_j = 0.1 + (j - 1) / F_A
+        assert cmd.reference_time == pytest.approx(t_j)
+        # the reference at t_j (not at t) plus the step's correction: x = 0.01 * (t_j * 30) + j mm
+        assert float(cmd.pos[0, 0]) == pytest.approx(0.01 * t_j * F_A + 0.001 * j, abs=1e-12)
+        if j in held:
+            assert torch.equal(held[j], cmd.pos)  # held: bitwise the same command within a step
+        held[j] = cmd.pos
+    assert sorted(held) == [1, 2, 3, 4, 5]
+
+
+def test_steps_before_a_late_result_are_skipped_and_a_result_ready_after_expiry_is_never_used():
+    ex = executor()
+    ex.submit_reference(reference(0.0), 0.0)
+    late = ex.start_student_query(0.2)
+    ex.complete_student_query(late.id, corrections(0.1), 0.27)  # ready during step 3
+    too_late = ex.start_student_query(0.21)
+    ex.complete_student_query(too_late.id, corrections(0.2), 0.21 + K / F_A + 0.01)  # ready after its expiry
+    assert ex.command(0.269).source == "reference"
+    first = ex.command(0.27)
+    assert (first.query_id, first.step) == (late.id, 3)  # steps 1 and 2 expired while it was computed
+    for t in np.arange(0.27, 0.45, 0.01):
+        cmd = ex.command(t)
+        assert cmd.query_id != too_late.id
+        if t >= 0.2 + K / F_A:
+            assert cmd.source == "reference"
+            pos, _, _ = expected_reference_command(reference(0.0), t, make_normalizer())
+            torch.testing.assert_close(cmd.pos, pos)
+    assert too_late.id not in [q.id for q in ex.queries()]  # dropped once expired
+    assert ex.complete_student_query(ex.start_student_query(0.5).id, corrections(), 0.5)
+
+
+def test_a_query_stays_paired_with_its_reference_across_a_reference_update():
+    norm = make_normalizer()
+    ex = executor(normalizer=norm)
+    r0 = reference(0.0, pos=(0.3, 0.0, 0.4), rotvec=(0.0, 0.0, 0.0))
+    r1 = reference(0.2, pos=(0.35, 0.05, 0.38), rotvec=(0.0, 0.0, 0.3))
+    id0 = ex.submit_reference(r0, 0.19)
+    qa = ex.start_student_query(0.38)  # R1 not ready yet: paired with R0
+    id1 = ex.submit_reference(r1, 0.39)
+    assert qa.reference.id == id0
+    step_times = torch.from_numpy(0.38 + np.arange(K) / F_A)
+    want_ref = interpolate_chunk(r0.chunk, 0.0, step_times, F_A)[:, pose_indices(1)].float()
+    torch.testing.assert_close(qa.inputs["reference"], want_ref[None])  # the student sees R0 at t_1..t_K
+    torch.testing.assert_close(qa.inputs["timing"],
+                               torch.from_numpy(np.asarray(timing_features(0.38, 0.0, F_A))).float()[None])
+    ex.complete_student_query(qa.id, corrections(0.02), 0.395)
+
+    cmd = ex.command(0.395)  # R1 is ready, but qa's result is valid and keeps its pairing
+    assert (cmd.source, cmd.query_id, cmd.reference_id, cmd.step) == ("student", qa.id, id0, 1)
+    x0 = 0.01 * 0.38 * F_A  # R0 at t_1 = 0.38 (+1 cm per 1/30 s), relative to S_k0
+    torch.testing.assert_close(cmd.pos[0], torch.tensor([0.3 + x0 + 0.02, 0.02, 0.42], dtype=torch.float64))
+    torch.testing.assert_close(cmd.rot[0], r0.state_rot[0])  # converted with S_k0's rotation, not S_k1's
+
+    qb = ex.start_student_query(0.40)  # started after R1 became ready: adopts it
+    assert qb.reference.id == id1
+    ex.complete_student_query(qb.id, corrections(0.0), 0.405)
+    assert ex.command(0.404).query_id == qa.id
+    cmd = ex.command(0.405)
+    assert (cmd.query_id, cmd.reference_id) == (qb.id, id1)
+    x1 = 0.01 * (0.40 - 0.2) * F_A
+    torch.testing.assert_close(cmd.pos[0], torch.tensor([0.35 + x1, 0.05, 0.38], dtype=torch.float64))
+    torch.testing.assert_close(cmd.rot[0], r1.state_rot[0])
+
+
+def test_a_newer_reference_is_not_used_before_its_ready_time_and_a_stale_one_never():
+    norm = make_normalizer()
+    ex = executor(normalizer=norm)
+    r0, r1 = reference(0.0, pos=(0.1, 0, 0)), reference(0.2, pos=(0.2, 0, 0))
+    ex.submit_reference(r0, 0.19)
+    ex.submit_reference(r1, 0.39)  # submitted at once, usable only from 0.39
+    assert ex.command(0.389).reference_id == 0
+    assert ex.start_student_query(0.389).reference.id == 0
+    cmd = ex.command(0.39)
+    assert (cmd.source, cmd.reference_id) == ("reference", 1)
+    torch.testing.assert_close(cmd.pos, expected_reference_command(r1, 0.39, norm)[0])
+
+    # overlapping queries: a reference that started earlier but finishes later is stale and never executed
+    ex.reset()
+    ex.submit_reference(reference(0.0, pos=(0.1, 0, 0)), 0.5)
+    ex.submit_reference(reference(0.1, pos=(0.2, 0, 0)), 0.3)
+    assert ex.command(0.29) is None
+    assert [ex.command(t).reference_id for t in (0.3, 0.45, 0.5, 0.7)] == [1, 1, 1, 1]
+
+
+def test_clock_and_input_errors_are_loud():
+    ex = executor()
+    ex.submit_reference(reference(0.0), 0.1)
+    ex.command(0.2)
+    with pytest.raises(ValueError, match="clock went back"):
+        ex.command(0.1)
+    with pytest.raises(ValueError, match="before the current time"):
+        ex.submit_reference(reference(0.15), 0.18)
+    with pytest.raises(ValueError, match="order their queries started"):
+        ex.submit_reference(reference(-0.1), 0.3)
+    with pytest.raises(ValueError, match="needs its pooled prefix"):
+        ex.submit_reference(Reference(x_chunk(), torch.zeros(1, 3), torch.eye(3)[None], 0.2), 0.3)
+    q = ex.start_student_query(0.2)
+    with pytest.raises(KeyError):
+        ex.complete_student_query(q.id + 1, corrections(), 0.3)
+    with pytest.raises(ValueError, match="must be"):
+        ex.complete_student_query(q.id, (torch.zeros(K, 10), torch.zeros(K, 9)), 0.3)
+    with pytest.raises(ValueError, match="NaN"):
+        ex.complete_student_query(q.id, (torch.full((K, 9), math.nan), torch.zeros(K, 9)), 0.3)
+    assert ex.complete_student_query(q.id, (torch.zeros(1, K, 9), torch.zeros(1, K, 9)), 0.3)  # batch 1 accepted
+    with pytest.raises(ValueError, match="already completed"):
+        ex.complete_student_query(q.id, corrections(), 0.3)
+    bad = reference(0.3)
+    bad.chunk[2, 0] = math.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ex.submit_reference(bad, 0.4)
+
+
+# --- clipping -------------------------------------------------------------------------------------------
+
+
+def test_each_correction_is_clipped_separately_before_the_sum():
+    ex = executor(clip_force=1.0, clip_delay=2.0)
+    ex.submit_reference(reference(0.0), 0.0)
+    base = float(ex.command(0.0).pos[0, 0])
+    for (f, d), want in {(5.0, -0.5): 0.5, (5.0, -5.0): -1.0, (0.3, 0.4): 0.7, (-5.0, 5.0): 1.0}.items():
+        ex.reset()
+        ex.submit_reference(reference(0.0), 0.0)
+        q = ex.start_student_query(0.0)
+        ex.complete_student_query(q.id, corrections(f, d), 0.0)
+        cmd = ex.command(0.0)
+        # a joint clip of the sum would give clamp(f + d, -3, 3), e.g. 0 for (5, -5), not -1
+        assert float(cmd.pos[0, 0]) - base == pytest.approx(want), (f, d)
+        assert float(cmd.pos[0, 1]) == pytest.approx(want) and float(cmd.pos[0, 2]) == pytest.approx(want)
+
+
+def test_norm_clipping_scales_each_arm_and_step_separately():
+    x = torch.zeros(2, 18, dtype=torch.float64)
+    x[0, :9] = 1.0  # arm 1, step 1: norm 3
+    x[0, 9:12] = 0.1  # arm 2, step 1: small, untouched
+    x[1, 9:18] = -2.0  # arm 2, step 2: norm 6
+    y = clip_correction(x, 1.5, "norm", n_arms=2)
+    torch.testing.assert_close(y[0, :9], torch.full((9,), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(y[0, 9:], x[0, 9:])
+    torch.testing.assert_close(y[1, 9:].norm(), torch.tensor(1.5, dtype=torch.float64))
+    torch.testing.assert_close(y[1, :9], x[1, :9])
+    torch.testing.assert_close(clip_correction(x, 1.5, "elementwise", 2), x.clamp(-1.5, 1.5))
+    assert clip_correction(x, math.inf, "norm", 2) is x
+
+
+# --- execution variants ---------------------------------------------------------------------------------
+
+
+def variant_setup(variant: str, **overrides):
+    mean = torch.tensor([0.01, -0.02, 0.03] + [0.0] * 6 + [0.1], dtype=torch.float32)
+    std = torch.tensor([0.05, 0.04, 0.03] + [0.5] * 6 + [0.2], dtype=torch.float32)
+    norm = make_normalizer(mean=mean, std=std)
+    ex = Executor(ExecutorConfig.for_variant(variant, k_steps=K, image_hz=F_A, **overrides), norm, 1)
+    ref = reference(0.0, pos=(0.4, 0.1, 0.3), rotvec=(0.1, -0.2, 0.3))
+    ex.submit_reference(ref, 0.19)
+    return ex, ref, norm, std.double()
+
+
+@pytest.mark.parametrize("variant, force, delay", [
+    ("full", True, True), ("no_force_correction", False, True), ("no_delay_correction", True, False),
+    ("zeroed_correction_input", True, True), ("single_head", True, True),
+])
+def test_correction_variants_compose_the_enabled_corrections(variant, force, delay):
+    ex, ref, norm, std = variant_setup(variant)
+    q = ex.start_student_query(0.2)
+    ex.complete_student_query(q.id, corrections(0.4, 0.1), 0.2)
+    cmd = ex.command(0.2)
+    want_pos, want_rot, want_grip = expected_reference_command(ref, 0.2, norm)  # t_1 = 0.2: A_ref(t_1)
+    shift = (0.4 if force else 0.0) + (0.1 if delay else 0.0)
+    torch.testing.assert_close(cmd.pos, want_pos + shift * std[:3])  # normalized units times the std
+    torch.testing.assert_close(cmd.rot, want_rot)
+    torch.testing.assert_close(cmd.gripper, want_grip)  # the gripper always comes from the reference
+
+
+@pytest.mark.parametrize("variant", ["reference_only", "temporal_teacher", "forcevla", "no_force_vla"])
+def test_reference_only_and_direct_chunks_execute_the_interpolated_chunk_at_t(variant):
+    ex, ref, norm, _ = variant_setup(variant)
+    assert not ex.uses_student
+    with pytest.raises(RuntimeError, match="runs no student"):
+        ex.start_student_query(0.2)
+    for t in (0.19, 0.2, 0.2137, 0.5, 10.0):  # between chunk steps, and held at the last step past the end
+        cmd = ex.command(t)
+        want = expected_reference_command(ref, t, norm)
+        assert cmd.source == "reference" and cmd.reference_time == t
+        for got, exp in zip((cmd.pos, cmd.rot, cmd.gripper), want, strict=True):
+            torch.testing.assert_close(got, exp, rtol=0, atol=1e-12)
+
+
+def test_full_action_executes_the_predicted_pose_with_the_sum_bound():
+    ex, ref, norm, std = variant_setup("full_action", clip_force=0.1, clip_delay=0.2)
+    q = ex.start_student_query(0.2)
+    ref_pose = interpolate_chunk(ref.chunk, 0.0, torch.from_numpy(0.2 + np.arange(K) / F_A), F_A)[:, pose_indices(1)]
+    full = ref_pose.clone()
+    full[:, 0] += 0.25  # inside the bound 0.1 + 0.2
+    full[:, 1] += 1.0  # beyond it: clipped to 0.3
+    ex.complete_student_query(q.id, (full, torch.zeros_like(full)), 0.2)
+    cmd = ex.command(0.2)
+    want_pos, want_rot, _ = expected_reference_command(ref, 0.2, norm)
+    shift = torch.tensor([0.25, 0.3, 0.0], dtype=torch.float64) * std[:3]
+    torch.testing.assert_close(cmd.pos[0], want_pos[0] + shift)
+    torch.testing.assert_close(cmd.rot, want_rot)
+
+
+def test_variant_table_and_config_validation():
+    assert set(VARIANTS) >= {"full", "reference_only", "no_force_correction", "no_delay_correction",
+                             "zeroed_correction_input", "full_action", "temporal_teacher", "forcevla", "no_force_vla"}
+    assert ExecutorConfig.for_variant("reference_only").uses_student is False
+    assert ExecutorConfig.for_variant("no_delay_correction").uses_student is True
+    assert ExecutorConfig.for_variant("temporal_teacher").direct_chunks is True
+    with pytest.raises(KeyError, match="unknown variant"):
+        ExecutorConfig.for_variant("fulll")
+    with pytest.raises(KeyError, match="clip_forc"):
+        ExecutorConfig.from_mapping({"clip_forc": 1.0})
+    with pytest.raises(ValueError, match="direct_chunks"):
+        ExecutorConfig(direct_chunks=True)
+    with pytest.raises(ValueError, match="full_action"):
+        ExecutorConfig(prediction="full_action", use_delay_correction=False)
+    with pytest.raises(ValueError, match="clip_delay"):
+        ExecutorConfig(clip_delay=0.0)
+    cfg = ExecutorConfig.from_mapping({"clip_force": 2, "clip_mode": "norm", "use_force_correction": False})
+    assert cfg.clip_force == 2.0 and cfg.clip_mode == "norm" and not cfg.use_force_correction
+    with pytest.raises(RuntimeError, match="fitted"):
+        Executor(ExecutorConfig(), Normalizer(10, 10, 6), 1)
+
+
+# --- a perfect student reproduces the force-conditioned teacher ----------------------------------------
+
+
+def perfect_student_case(n_arms, rot_k, rot_t, cond_rotation: bool, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    d, a = PER_ARM * n_arms, n_arms
+    mean = (torch.randn(d, generator=g) * 0.02).float()
+    std = (0.02 + torch.rand(d, generator=g) * 0.1).float()
+    mean[[i * PER_ARM + 9 for i in range(a)]], std[[i * PER_ARM + 9 for i in range(a)]] = 0.5, 0.3
+    norm = make_normalizer(n_arms, mean, std)
+    pose_index = torch.tensor(pose_indices(a))
+
+    def relative_chunk(n):  # smooth raw chunks relative to a state, then normalized
+        per_arm = torch.zeros(n, a, PER_ARM, dtype=torch.float64)
+        steps = torch.arange(n, dtype=torch.float64)[:, None, None]
+        per_arm[..., :3] = 0.004 * steps * torch.randn(1, a, 3, generator=g, dtype=torch.float64) + 0.01
+        rel = rotation([0.02, -0.01, 0.03])
+        per_arm[..., 3:9] = torch.cat([rel[:, 0], rel[:, 1]]) + 0.01 * steps / n
+        per_arm[..., 9] = 0.4
+        return (per_arm.flatten(-2) - mean.double()) / std.double()
+
+    pos_k = torch.randn(a, 3, generator=g, dtype=torch.float64) * 0.1 + 0.4
+    pos_t = pos_k + torch.tensor([0.012, -0.007, 0.004], dtype=torch.float64)
+    rot_k, rot_t = rot_k[None].expand(a, 3, 3).clone(), rot_t[None].expand(a, 3, 3).clone()
+    t_k, r_k, t = 0.0, 0.19, 0.23  # t lies between chunk steps
+    chunk = relative_chunk(H)
+    ref = relative_chunk(K) + 0.05  # ref_{t|k} (K, 10A), normalized, relative to S_t
+    cond = ref.clone()
+    delta = torch.zeros(K, a, PER_ARM, dtype=torch.float64)
+    delta[..., :3] = torch.randn(K, a, 3, generator=g, dtype=torch.float64) * 0.5
+    if cond_rotation:
+        delta[..., 3:9] = torch.randn(K, a, 6, generator=g, dtype=torch.float64) * 0.05
+    cond += delta.flatten(-2)
+
+    step_times = torch.from_numpy(t + np.arange(K) / F_A)
+    ref_interp = interpolate_chunk(chunk, t_k, step_times, F_A)
+    gamma = alignment(ref[None], norm, a, pose_index, (pos_t[None], rot_t[None]), (pos_k[None], rot_k[None]))
+    d_force = force_target(cond[None], ref[None], pose_index)[0]
+    d_delay = delay_target(ref[None], ref_interp[None], gamma, pose_index)[0]
+
+    ex = Executor(ExecutorConfig(k_steps=K, image_hz=F_A, clip_force=math.inf, clip_delay=math.inf), norm, a)
+    ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context()), r_k)
+    q = ex.start_student_query(t)
+    torch.testing.assert_close(q.inputs["reference"][0], ref_interp[:, pose_index].float())
+    ex.complete_student_query(q.id, (d_force, d_delay), t + 0.002)
+    commands = [ex.command(float(t_j) + 0.004) for t_j in step_times]  # inside each step, on the 100 Hz-ish ticks
+    assert [c.step for c in commands] == list(range(1, K + 1))
+    return norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, commands
+
+
+@pytest.mark.parametrize("n_arms", [1, 2])
+@pytest.mark.parametrize("case", ["rotated_states_translation_force", "same_rotation_rotational_force"])
+def test_a_perfect_student_reproduces_the_conditioned_teacher_at_s_k(n_arms, case):
+    r_t = rotation([0.05, -0.1, 0.2])
+    r_k = rotation([0.0, 0.1, -0.15]) if case == "rotated_states_translation_force" else r_t
+    norm, (pos_t, rot_t), _, cond, _, ref_interp, commands = perfect_student_case(
+        n_arms, r_k, r_t, cond_rotation=case == "same_rotation_rotational_force")
+    raw_cond = cond * norm.action_std.double() + norm.action_mean.double()
+    want_pos, want_rot, _ = to_absolute(pos_t, rot_t, raw_cond, n_arms)  # cond_j made absolute from S_t
+    grip = (ref_interp * norm.action_std.double() + norm.action_mean.double())[:, [i * PER_ARM + 9 for i in range(n_arms)]]
+    for j, cmd in enumerate(commands):
+        torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-5)
+        torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-5)
+        torch.testing.assert_close(cmd.gripper, grip[j], rtol=0, atol=1e-9)  # gripper from A_ref(t_j)
+
+
+def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
+    """With rotated states AND a rotational force correction the executor still composes P(cond) + Gamma exactly.
+
+    (Gamma is computed from ref, so P(cond) + Gamma equals cond re-expressed at S_k only up to the rotation
+    of the force correction's 6D part by R_k^T R_t - I; the translation part is always exact.)
+    """
+    n_arms = 1
+    norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, commands = perfect_student_case(
+        n_arms, rotation([0.0, 0.1, -0.15]), rotation([0.05, -0.1, 0.2]), cond_rotation=True, seed=1)
+    vec = ref_interp.clone()
+    pose_index = pose_indices(n_arms)
+    vec[:, pose_index] = cond[:, pose_index] + gamma[0]
+    want_pos, want_rot, _ = to_absolute(pos_k, rot_k, vec * norm.action_std.double() + norm.action_mean.double(), 1)
+    exact_pos, _, _ = to_absolute(pos_t, rot_t, cond * norm.action_std.double() + norm.action_mean.double(), 1)
+    for j, cmd in enumerate(commands):
+        torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-9)
+        torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-9)
+        torch.testing.assert_close(cmd.pos, exact_pos[j], rtol=0, atol=1e-9)  # translation: exact anyway
