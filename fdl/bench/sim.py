@@ -1,8 +1,11 @@
 """Simulator speed: real-time factor of the 100 Hz control loop and of expert collection with cameras.
 
-Both run the task's scripted expert (so contacts happen as in real episodes) on one core:
+Both run the task's scripted expert (so contacts happen as in real episodes) in this one process:
 `control` without cameras and without recording, `collect` with the recorder writing an episode
-with both cameras at 30 Hz. Real-time factor = simulated seconds / wall seconds.
+with both cameras at 30 Hz. Real-time factor = simulated seconds / elapsed seconds, reported twice:
+over wall time, and over the process's CPU time (all its threads). On a shared machine the wall
+figure drops with the load; the CPU figure is what one dedicated core delivers. The headline keys
+are the CPU-time figures; the load average is recorded beside them.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import os
 import platform
 import tempfile
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -19,40 +23,58 @@ from sim.dataset import write_episode
 from sim.recorder import record_episode
 
 
-def _control_rtf(task: str, episodes: int) -> float:
+@contextmanager
+def _clock(totals: dict):
+    wall, cpu = time.perf_counter(), time.process_time()
+    yield
+    totals["wall"] += time.perf_counter() - wall
+    totals["cpu"] += time.process_time() - cpu
+
+
+def _control(task: str, episodes: int) -> dict:
     env = sim.make_env(task, cameras=False)
-    sim_s = wall_s = 0.0
+    totals = {"sim": 0.0, "wall": 0.0, "cpu": 0.0}
     for seed in range(episodes):
         obs = env.reset(seed=seed)
         expert = sim.make_expert(task, seed=seed)
         expert.reset(obs)
-        start = time.perf_counter()
-        while not (env.timed_out() or env.success() or env.failed()):
-            obs = env.step(expert.act(obs))
-        wall_s += time.perf_counter() - start
-        sim_s += env.time
-    return sim_s / wall_s
+        with _clock(totals):
+            while not (env.timed_out() or env.success() or env.failed()):
+                obs = env.step(expert.act(obs))
+        totals["sim"] += env.time
+    return totals
 
 
-def _collect_rtf(task: str, episodes: int) -> float:
-    sim_s = wall_s = 0.0
+def _collect(task: str, episodes: int) -> dict:
+    totals = {"sim": 0.0, "wall": 0.0, "cpu": 0.0}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(episodes):
-            start = time.perf_counter()
-            record = record_episode(task, seed=seed, cameras=True)
-            write_episode(tmp, record.episode)
-            wall_s += time.perf_counter() - start
-            sim_s += record.duration_s
-    return sim_s / wall_s
+            with _clock(totals):
+                record = record_episode(task, seed=seed, cameras=True)
+                write_episode(tmp, record.episode)
+            totals["sim"] += record.duration_s
+    return totals
+
+
+def _factors(totals: dict) -> dict:
+    return {"wall": totals["sim"] / totals["wall"], "cpu": totals["sim"] / totals["cpu"]}
 
 
 def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
     tasks = tasks or list(sim.TASKS)
-    per_task = {t: {"control": _control_rtf(t, episodes), "collect": _collect_rtf(t, episodes)} for t in tasks}
+    per_task = {t: {"control": _factors(_control(t, episodes)), "collect": _factors(_collect(t, episodes))}
+                for t in tasks}
+
+    def mean(kind, clock):
+        return float(np.mean([v[kind][clock] for v in per_task.values()]))
+
     return {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one process",
+        "load_average_1min": os.getloadavg()[0],
         "episodes_per_task": episodes,
         "per_task": per_task,
-        "realtime_factor_control": float(np.mean([v["control"] for v in per_task.values()])),
-        "realtime_factor_collect": float(np.mean([v["collect"] for v in per_task.values()])),
+        "realtime_factor_control": mean("control", "cpu"),
+        "realtime_factor_collect": mean("collect", "cpu"),
+        "realtime_factor_control_wall": mean("control", "wall"),
+        "realtime_factor_collect_wall": mean("collect", "wall"),
     }
