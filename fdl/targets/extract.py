@@ -40,7 +40,8 @@ def cache_key(cfg: DictConfig, teacher_ckpt: Path) -> tuple[str, dict]:
     spec = {
         "teacher": digest,
         "schedule": OmegaConf.to_container(cfg.schedule),
-        "targets": {k: v for k, v in OmegaConf.to_container(cfg.targets).items() if k != "batch_size"},
+        # Every target kind is extracted at once, so the choice of force target does not key the cache.
+        "targets": {k: v for k, v in OmegaConf.to_container(cfg.targets).items() if k not in ("batch_size", "force_target")},
         "data": {k: cfg.data[k] for k in ("episodes", "collect_seed", "val_fraction", "split_seed", "image_size",
                                            "force_history_s")},
         "task": OmegaConf.to_container(cfg.task), "K": cfg.student.K,
