@@ -4,3 +4,6 @@ data: {episodes: 60, image_size: 64, batch_size: 32}
 model: {d_model: 96, prefix_layers: 2, expert_layers: 2}
 stage1: {max_steps: 3000}
 stage2: {max_steps: 1000}
+# Target extraction runs the teacher twice per correction sample; on 2 CPU cores a 25 Hz correction
+# grid (every 4th control tick) keeps it to minutes. The paper profile uses the full 100 Hz grid.
+schedule: {correction_hz: 25.0}
