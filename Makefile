@@ -17,7 +17,7 @@ export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
 
-.PHONY: help install test test-slow lint data demo bench experts stage1 stage2 stage3 clean
+.PHONY: help install test test-slow lint data demo bench experts stage1 stage2 stage3 sweep clean
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -63,6 +63,9 @@ stage2: $(STAMP) ## train the force-agnostic mode (runs stage 1 first if unfinis
 
 stage3: $(STAMP) ## extract paired targets and train the correction student (stages 1-2 first if unfinished)
 	$(BIN)/fdl train stage3 $(PROFILE) tasks/$(TASK) $(ARGS)
+
+sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3
+	$(BIN)/fdl sweep $(or $(SWEEP),sweeps/beta_lambda.yaml) $(PROFILE) tasks/$(TASK) $(ARGS) $(if $(TRIALS),--trials $(TRIALS))
 
 bench: $(STAMP) ## simulator benchmarks (JSON)
 	$(BIN)/fdl bench sim --json

@@ -103,3 +103,25 @@ stage3:
   max_steps: 3000
   grad_clip: 1.0
   val_every_steps: 250
+deploy:                  # asynchronous deployment + evaluation in the simulator (simulated latencies)
+  checkpoint: last       # last | best
+  reference_latency_s: 0.19   # teacher forward pass (paper 189.7 ms)
+  direct_latency_s: null      # direct-chunk baselines (null: reference_latency_s)
+  latency_jitter_s: 0.0
+  additional_latency_s: 0.0   # latency-sensitivity study
+  reference_period_s: 0.0     # 0: a teacher query starts on the first frame after the previous is ready
+  student_hz: 100.0
+  student_latency_s: 0.0024   # paper 2.43 ms
+  clip_force: 3.0
+  clip_delay: 3.0
+  clip_mode: elementwise      # elementwise | norm
+  hold_success_s: 0.3
+  time_limit_s: null          # null: the task's time limit
+  env_variant: null           # null: task.variant; unseen: generalization (Table V)
+  trials: 20
+  seed_base: 100000           # seeds seed_base + 1000 * task index + trial: disjoint from training seeds
+  bootstrap_samples: 2000
+  confidence: 0.95
+  bootstrap_seed: 0
+  latency_study_s: [0.0, 0.05, 0.1, 0.2]
+  contact_threshold_n: 1.0

@@ -7,11 +7,13 @@ a rerun of a finished stage is a no-op that returns its metrics.
 
 from __future__ import annotations
 
+import json
+
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import Container, DictConfig, OmegaConf
 
 from fdl import runs
 from fdl.config import ConfigError, to_yaml
@@ -27,19 +29,26 @@ def upstream(stage: str, cfg: DictConfig) -> str | None:
     return {"stage1": None, "stage2": "stage1"}[stage]
 
 
-def _check_config(cfg: DictConfig, stage: str) -> None:
+def _plain(node):
+    """A config value as plain JSON data (tuples -> lists), so a config read back from YAML compares equal."""
+    if isinstance(node, Container):
+        node = OmegaConf.to_container(node, resolve=True)
+    return json.loads(json.dumps(node))
+
+
+def check_config(cfg: DictConfig, stage: str) -> None:
     """A run directory belongs to one config: refuse to resume or reuse it under another."""
     path = runs.run_dir(cfg, stage) / "config.yaml"
     if path.is_file():
         old = OmegaConf.load(path)
-        keys = _stage_keys(stage)
-        changed = [k for k in keys if OmegaConf.select(old, k) != OmegaConf.select(cfg, k)]
+        changed = [k for k in stage_keys(stage) if _plain(OmegaConf.select(old, k)) != _plain(OmegaConf.select(cfg, k))]
         if changed:
             raise ConfigError(f"{runs.run_dir(cfg, stage)} was trained with different {changed}; remove that "
                               "directory to retrain, or set run.root to train elsewhere")
 
 
-def _stage_keys(stage: str) -> list[str]:
+def stage_keys(stage: str) -> list[str]:
+    """The config keys a run of `stage` depends on (its own and its upstream's)."""
     keys = ["task", "data", "model", "flow", "stage1", "run.seed", "run.teacher"]
     if stage != "stage1":
         keys += ["adapter", "stage2"]
@@ -78,13 +87,13 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
 
 
-def train(stage: str, cfg: DictConfig) -> dict:
-    """Train one stage whose upstream is finished; returns its final metrics."""
+def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
+    """Train one stage whose upstream is finished; returns its final metrics. `callbacks` join the Trainer's."""
     out = runs.run_dir(cfg, stage)
     if runs.finished(cfg, stage):
-        _check_config(cfg, stage)
+        check_config(cfg, stage)
         return runs.read_metrics(cfg, stage)
-    _check_config(cfg, stage)
+    check_config(cfg, stage)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
     L.seed_everything(cfg.run.seed, workers=True, verbose=False)
@@ -100,7 +109,7 @@ def train(stage: str, cfg: DictConfig) -> dict:
     trainer = L.Trainer(
         max_steps=optim.max_steps, max_epochs=-1, accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
         precision=cfg.trainer.precision, logger=TensorBoardLogger(str(out), name="tb", version=""),
-        callbacks=[checkpoints, LearningRateMonitor(logging_interval="step")],
+        callbacks=[checkpoints, LearningRateMonitor(logging_interval="step"), *(callbacks or [])],
         val_check_interval=optim.val_every_steps, check_val_every_n_epoch=None,  # every N global steps
         log_every_n_steps=cfg.trainer.log_every_n_steps, enable_progress_bar=cfg.trainer.progress_bar,
         deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
@@ -115,10 +124,10 @@ def train(stage: str, cfg: DictConfig) -> dict:
     return metrics
 
 
-def ensure(stage: str, cfg: DictConfig) -> dict:
-    """Train the upstream chain of `stage` where unfinished, then `stage`; returns the stage's metrics."""
+def ensure(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
+    """Train the upstream chain of `stage` where unfinished, then `stage` (with `callbacks`); returns its metrics."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; choose one of {STAGES}")
     if upstream(stage, cfg) is not None:
         ensure(upstream(stage, cfg), cfg)
-    return train(stage, cfg)
+    return train(stage, cfg, callbacks)

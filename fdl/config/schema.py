@@ -122,6 +122,33 @@ class TrainerConfig:
 
 
 @dataclass
+class DeployConfig:
+    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.agent, fdl.evaluate). Simulated time."""
+
+    checkpoint: str = "last"  # last | best: which checkpoint of each run is deployed
+    reference_latency_s: float = 0.19  # teacher forward pass (paper: 189.7 ms), simulated
+    direct_latency_s: float | None = None  # direct-chunk baselines' teacher latency (null: reference_latency_s)
+    latency_jitter_s: float = 0.0  # std of a seeded normal jitter per teacher query
+    additional_latency_s: float = 0.0  # added to every teacher query (latency-sensitivity study)
+    reference_period_s: float = 0.0  # minimum time between teacher query starts (0: when the previous is ready)
+    student_hz: float = 100.0  # student query rate (must divide data.control_hz)
+    student_latency_s: float = 0.0024  # student forward pass (paper: 2.43 ms), simulated
+    clip_force: float = 3.0  # executor bound on dF_hat (normalized units)
+    clip_delay: float = 3.0  # executor bound on dD_hat (normalized units)
+    clip_mode: str = "elementwise"  # elementwise | norm
+    hold_success_s: float = 0.3  # an episode succeeds once success has held this long
+    time_limit_s: float | None = None  # null: the task's own time limit
+    env_variant: str | None = None  # task variant of the evaluation env (null: task.variant; unseen: Table V)
+    trials: int = 20  # trials per method and task
+    seed_base: int = 100000  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i (disjoint from training)
+    bootstrap_samples: int = 2000  # resamples of the 95% bootstrap confidence intervals
+    confidence: float = 0.95
+    bootstrap_seed: int = 0
+    latency_study_s: list[float] = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])  # additional latencies
+    contact_threshold_n: float = 1.0  # true contact force marking contact onset/release in the trace plot
+
+
+@dataclass
 class Config:
     run: RunConfig = field(default_factory=RunConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
@@ -137,3 +164,4 @@ class Config:
     distill: DistillConfig = field(default_factory=DistillConfig)
     stage3: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=3000))
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    deploy: DeployConfig = field(default_factory=DeployConfig)

@@ -1,0 +1,83 @@
+"""`fdl eval [overlays...] [key=value...] --methods M1 M2 ... --trials N`: evaluate methods in the simulator."""
+
+from __future__ import annotations
+
+import json
+
+from fdl.config import compose, split_cli
+
+# fdl.deploy.agent.METHODS, spelled out so building the CLI imports no torch (a test checks they agree)
+METHODS = ("full", "demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action",
+           "reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
+           "temporal_teacher", "forcevla", "no_force_vla")
+
+
+def add_parser(sub) -> None:
+    parser = sub.add_parser(
+        "eval", help="evaluate methods in the simulator (paired seeds, simulated latencies); trains what is missing",
+        description="Runs each method (a DESIGN.md sec. 6 variant) on the same evaluation seeds (deploy.seed_base + "
+                    "1000 * task index + trial, disjoint from the training seeds) with simulated teacher/student "
+                    "latencies (deploy.*), after training whatever the methods need. Writes trials.json/.csv, "
+                    "summary.json (bootstrap intervals), tables.md, plots/, traces/, videos/ and tb/ into --out "
+                    "(default <run.root>/eval/<tasks>-<env variant>-<profile>), prints the comparison tables and the "
+                    "plot paths; the last line is a JSON summary.")
+    parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, a path) and key=value "
+                                                  "overrides, applied left to right; no ablation/baseline overlays: "
+                                                  "name the methods instead")
+    parser.add_argument("--methods", nargs="+", required=True, choices=list(METHODS), metavar="METHOD",
+                        help=f"methods to compare: {', '.join(METHODS)}")
+    parser.add_argument("--trials", type=int, default=None, help="trials per method and task (default deploy.trials)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (results do not depend on it)")
+    parser.add_argument("--out", default=None, help="output directory")
+    parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: task.name); each needs its runs")
+    parser.add_argument("--traces", type=int, default=1, help="trials per method and task that record a per-tick "
+                                                              "trace (plots/trace_<method>.png uses one)")
+    parser.add_argument("--videos", type=int, default=0, help="trials per method and task saved as GIF videos")
+    parser.add_argument("--latency-study", action="store_true",
+                        help="also run full and temporal_teacher at every additional reference latency")
+    parser.add_argument("--latencies", type=float, nargs="+", default=None,
+                        help="additional latencies (s) of the study (default deploy.latency_study_s)")
+    parser.add_argument("--latency-trials", type=int, default=None, help="trials per task and latency (default --trials)")
+    parser.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from fdl.evaluate import evaluate
+
+    overlays, overrides = split_cli(args.config)
+    cfg = compose(overlays, overrides)
+    for name, value in (("--trials", args.trials), ("--workers", args.workers), ("--latency-trials", args.latency_trials)):
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if args.traces < 0 or args.videos < 0:
+        raise ValueError("--traces and --videos must be >= 0")
+    report = evaluate(cfg, args.methods, tasks=args.tasks, trials=args.trials, workers=args.workers, out=args.out,
+                      traces=args.traces, videos=args.videos, latency_study=args.latency_study,
+                      latencies=args.latencies, latency_trials=args.latency_trials, train=not args.no_train)
+    for table in report["tables"].values():
+        if table:
+            print(table)
+            print()
+    for path in report["plots"]:
+        print(f"plot: {path}")
+    print(f"written: {report['out']}")
+    mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
+    summary = {
+        "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
+        "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"],
+        "success_rate": {m: v["success_rate"]["estimate"] if v["success_rate"] else None for m, v in mean.items()},
+        "peak_force_n": {m: v["peak_force_n"]["estimate"] if v["peak_force_n"] else None for m, v in mean.items()},
+        "completion_s": {m: v["completion_s"]["estimate"] if v["completion_s"] else None for m, v in mean.items()},
+        "peak_force_all_trials_n": {m: _pooled_peak(tasks) for m, tasks in report["summaries"].items()},
+        "plots": report["plots"], "summary": report["files"]["summary"], "timing": report["timing"],
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+def _pooled_peak(per_task: dict) -> float | None:
+    """Mean peak force over ALL trials of a method (not only the successful ones), pooled over its tasks."""
+    total = sum(s["peak_force_all_n"]["mean"] * s["peak_force_all_n"]["n"] for s in per_task.values() if s["n"])
+    n = sum(s["peak_force_all_n"]["n"] for s in per_task.values())
+    return total / n if n else None

@@ -1,0 +1,316 @@
+"""Evaluation in the simulator (paper Sec. IV): paired trials -> metrics, bootstrap intervals, tables, plots, logs.
+
+    report = evaluate(cfg, ["full", "temporal_teacher", "reference_only"], trials=20, workers=2)
+    report["tables"]["success"]          # Table II markdown; report["files"] lists what was written
+
+Modules: rollouts (episodes in spawned workers, seeds), metrics (per-trial records, success / peak force /
+completion time), statistics (seeded 95% bootstrap intervals), tables (markdown in the paper's layouts),
+plots (contact trace, latency sensitivity). This module runs the pipeline:
+
+  1. ensure_methods: train whatever the methods need and is not finished (fdl.train.ensure on each
+     method's config, fdl.deploy.agent.method_config / required_stage), unless train=False
+  2. trials of every (task, seed, method) with the paired seeds of rollouts.eval_seeds; optionally the
+     latency study (full and temporal_teacher at every deploy.latency_study_s additional latency)
+  3. outputs in `out` (default <run.root>/eval/<tasks>-<env variant>-<profile>/):
+        config.yaml      the resolved base config
+        trials.json      every trial (rows) + seeds, methods, tasks;  trials.csv  the same rows
+        summary.json     per method x task summaries, bootstrap intervals, paired success differences vs full,
+                         latency curves, timings
+        tables.md        Tables II-V (where applicable), intervals, latency table
+        plots/           trace_<method>.png (one contact episode per method), latency_sensitivity.png
+        traces/          <method>-<task>-<seed>.npz per-tick traces (fdl.deploy.agent.run_episode)
+        videos/          <method>-<task>-<seed>.gif of the external camera (when videos > 0)
+        tb/              TensorBoard scalars eval/<task>/<method>/<metric>, eval/mean/<method>/<metric>,
+                         eval/latency/<method>/<metric> (step = additional latency in ms)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from fdl import runs
+from fdl.deploy.agent import method_config, method_kind, required_stage
+from fdl.evaluate import plots, statistics, tables
+from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, by_key, contact_events, summarize
+from fdl.evaluate.rollouts import check_disjoint, env_variant, eval_seeds, run_jobs, run_trials, trial_jobs, with_latency
+
+LATENCY_METHODS = ("full", "temporal_teacher")
+PREFERRED_TRACE_TASK = "button_pressing"  # the paper's qualitative figure
+
+__all__ = ["LATENCY_METHODS", "TrialResult", "ensure_methods", "eval_seeds", "evaluate", "run_trials", "task_config"]
+
+
+def task_config(cfg: DictConfig, task: str) -> DictConfig:
+    """cfg with task.name = task (the task overlays set nothing else)."""
+    return OmegaConf.merge(cfg, {"task": {"name": task}})
+
+
+def check_finished_run(cfg: DictConfig, stage: str) -> None:
+    """fdl.train's config check on a finished run and on its whole upstream chain."""
+    from fdl.train import check_config, upstream
+
+    while stage is not None:
+        check_config(cfg, stage)
+        stage = upstream(stage, cfg)
+
+
+def _chain_finished(cfg: DictConfig, stage: str) -> bool:
+    from fdl.train import upstream
+
+    while stage is not None:
+        if not runs.finished(cfg, stage):
+            return False
+        stage = upstream(stage, cfg)
+    return True
+
+
+def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> list[str]:
+    """Train (or, with train=False, require) the runs the methods deploy; returns the run directories used.
+
+    A finished chain is checked against this config like fdl.train.ensure does (check_finished_run) and reused;
+    anything unfinished is trained by fdl.train.ensure.
+    """
+    from fdl.train import ensure
+
+    done: list[str] = []
+    for method in methods:
+        mcfg, stage = method_config(cfg, method), required_stage(method)
+        run = str(runs.run_dir(mcfg, stage))
+        if run in done:
+            continue
+        if _chain_finished(mcfg, stage):
+            check_finished_run(mcfg, stage)
+        elif train:
+            print(f"[fdl eval] training {stage} (and what it needs) for {method}: {run}", file=sys.stderr)
+            ensure(stage, mcfg)
+        else:
+            raise FileNotFoundError(f"method {method!r} needs the finished run {run} and its upstream runs: run "
+                                    f"without --no-train, or `fdl train {stage} ...` first")
+        done.append(run)
+    return done
+
+
+def _output_dir(cfg: DictConfig, tasks: list[str], out: str | Path | None) -> Path:
+    if out is not None:
+        return Path(out)
+    return Path(cfg.run.root) / "eval" / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}"
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def _write_json(path: Path, payload) -> None:
+    runs.write_json_atomic(path, json.loads(json.dumps(payload, default=_json_default)))
+
+
+def write_trials(out: Path, trials: list[TrialResult], extra: dict) -> tuple[Path, Path]:
+    """trials.json (rows + extra) and trials.csv (rows)."""
+    rows = [t.row() for t in trials]
+    _write_json(out / "trials.json", {**extra, "trials": rows})
+    with open(out / "trials.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(ROW_FIELDS))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: "" if v is None else v for k, v in row.items()})
+    return out / "trials.json", out / "trials.csv"
+
+
+def _save_media(out: Path, trials: list[TrialResult]) -> None:
+    """Traces as .npz and videos as .gif; records their paths on the trials (and drops the frames)."""
+    for t in trials:
+        stem = f"{t.method}-{t.task}-{t.seed}" + (f"-lat{round(1000 * t.additional_latency_s)}ms"
+                                                 if t.study != "main" else "")
+        if t.trace is not None:
+            path = out / "traces" / f"{stem}.npz"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, **t.trace)
+            t.trace_path = str(path)
+        if t.frames:
+            from PIL import Image
+
+            path = out / "videos" / f"{stem}.gif"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            scale = max(1, 192 // max(t.frames[0].shape[:2]))
+            images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
+                      for f in t.frames]
+            images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / 30, loop=0)
+            t.video_path = str(path)
+            t.frames = None
+
+
+def _pick_trace(trials: list[TrialResult], threshold_n: float) -> TrialResult | None:
+    """A contact episode: the first traced successful trial with contact, else the traced trial with most force."""
+    traced = [t for t in trials if t.trace is not None]
+    if not traced:
+        return None
+    contact = [t for t in traced if t.peak_force_n > threshold_n]
+    ok = [t for t in contact if t.success]
+    return ok[0] if ok else max(traced, key=lambda t: t.peak_force_n)
+
+
+def trace_plots(out: Path, trials: list[TrialResult], threshold_n: float) -> dict[str, dict]:
+    """One trace plot per method (on button_pressing when evaluated, else the first task with traces)."""
+    traced = [t for t in trials if t.trace is not None and t.study == "main"]
+    if not traced:
+        return {}
+    tasks = list(dict.fromkeys(t.task for t in traced))
+    task = PREFERRED_TRACE_TASK if PREFERRED_TRACE_TASK in tasks else tasks[0]
+    made = {}
+    for (method,), group in by_key([t for t in traced if t.task == task], "method").items():
+        pick = _pick_trace(group, threshold_n)
+        path = out / "plots" / f"trace_{method}.png"
+        title = (f"{tables.method_name(method)} on {tables.task_name(task)} (seed {pick.seed}, "
+                 f"{'success' if pick.success else 'failure'}, peak {pick.peak_force_n:.1f} N)")
+        events = plots.plot_trace(pick.trace, path, title=title, threshold_n=threshold_n)
+        made[method] = {"path": str(path), "task": task, "seed": pick.seed, "events": events}
+    return made
+
+
+def latency_curves(trials: list[TrialResult], n_boot: int, confidence: float, seed: int) -> dict:
+    """Per method and additional latency: success across tasks and peak force over successful trials (+ intervals)."""
+    curves: dict = {}
+    for (method,), rows in by_key(trials, "method").items():
+        c = {"latency_s": [], "success": [], "success_ci": [], "peak_force_n": [], "peak_ci": [], "n": []}
+        for lat, group in sorted(by_key(rows, "additional_latency_s").items()):
+            per_task = [sorted(g, key=lambda t: t.trial) for g in by_key(group, "task").values()]
+            succ = [np.array([t.success for t in g], float) for g in per_task]
+            peak = [np.array([t.peak_force_n for t in g], float) for g in per_task]
+            mask = [np.array([t.success for t in g], bool) for g in per_task]
+            s_ci = statistics.stratified_ci(succ, None, n_boot, confidence, seed)
+            p_ci = statistics.stratified_ci(peak, mask, n_boot, confidence, seed)
+            c["latency_s"].append(lat[0])
+            c["success"].append(s_ci.estimate)
+            c["success_ci"].append((s_ci.low, s_ci.high))
+            c["peak_force_n"].append(None if p_ci is None else p_ci.estimate)
+            c["peak_ci"].append(None if p_ci is None else (p_ci.low, p_ci.high))
+            c["n"].append(sum(len(g) for g in per_task))
+        curves[method] = c
+    return curves
+
+
+def _tensorboard(out: Path, stats: dict, curves: dict) -> Path:
+    from torch.utils.tensorboard import SummaryWriter
+
+    path = out / "tb"
+    if path.is_dir():
+        shutil.rmtree(path)  # this evaluation's own logs: a rerun replaces them
+    writer = SummaryWriter(log_dir=str(path))
+    try:
+        for method, entry in stats.items():
+            scopes = [(task, values) for task, values in entry["tasks"].items()] + [("mean", entry["mean"])]
+            for scope, values in scopes:
+                for metric, ci in values.items():
+                    if ci is not None:
+                        writer.add_scalar(f"eval/{scope}/{method}/{metric}", ci["estimate"], 0)
+        for method, c in curves.items():
+            for i, lat in enumerate(c["latency_s"]):
+                step = int(round(1000 * lat))
+                writer.add_scalar(f"eval/latency/{method}/success_rate", c["success"][i], step)
+                if c["peak_force_n"][i] is not None:
+                    writer.add_scalar(f"eval/latency/{method}/peak_force_n", c["peak_force_n"][i], step)
+    finally:
+        writer.close()
+    return path
+
+
+def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = None, trials: int | None = None,
+             workers: int = 1, out: str | Path | None = None, traces: int = 1, videos: int = 0,
+             latency_study: bool = False, latencies: list[float] | None = None, latency_trials: int | None = None,
+             train: bool = True, progress: bool = True) -> dict:
+    """Ensure, run and report an evaluation (see the module doc); returns the report (paths, tables, numbers)."""
+    start = time.perf_counter()
+    methods = list(dict.fromkeys(methods))
+    for m in methods:
+        method_kind(m)  # unknown names fail before anything trains
+    tasks = list(dict.fromkeys(tasks or [str(cfg.task.name)]))
+    trials = int(cfg.deploy.trials if trials is None else trials)
+    d = cfg.deploy
+    study_latencies = [float(x) for x in (d.latency_study_s if latencies is None else latencies)] if latency_study else []
+    study_methods = list(LATENCY_METHODS) if latency_study else []
+    task_cfgs = {task: task_config(cfg, task) for task in tasks}
+
+    for tcfg in task_cfgs.values():
+        ensure_methods(tcfg, list(dict.fromkeys(methods + study_methods)), train=train)
+    trained = time.perf_counter()
+
+    seeds = {task: eval_seeds(tcfg, task, trials) for task, tcfg in task_cfgs.items()}
+    jobs = []
+    for task, tcfg in task_cfgs.items():
+        check_disjoint(tcfg, seeds[task])
+        jobs += trial_jobs(tcfg, methods, seeds[task], traces=traces, videos=videos)
+    base_latency = float(d.additional_latency_s)
+    latency_seeds = {task: eval_seeds(tcfg, task, int(latency_trials or trials)) for task, tcfg in task_cfgs.items()}
+    for lat in study_latencies:
+        for task, tcfg in task_cfgs.items():
+            reuse = [m for m in study_methods if m in methods and abs(lat - base_latency) < 1e-12
+                     and latency_seeds[task] == seeds[task]]
+            todo = [m for m in study_methods if m not in reuse]
+            if todo:
+                check_disjoint(tcfg, latency_seeds[task])
+                jobs += with_latency(trial_jobs(tcfg, todo, latency_seeds[task]), lat)
+    results = run_jobs(jobs, workers, progress)
+    ran = time.perf_counter()
+
+    main = [t for t in results if t.study == "main"]
+    latency_rows = []
+    if latency_study:  # the study's own trials + main trials reused at the base latency (same seeds)
+        latency_rows = [t for t in results if t.study == "latency"] + [
+            t for t in main if t.method in study_methods and t.seed in latency_seeds[t.task]
+            and any(abs(t.additional_latency_s - x) < 1e-12 for x in study_latencies)]
+
+    out = _output_dir(cfg, tasks, out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    _save_media(out, results)
+    n_boot, conf, bseed = int(d.bootstrap_samples), float(d.confidence), int(d.bootstrap_seed)
+    stats = statistics.method_statistics(main, n_boot, conf, bseed)
+    paired = statistics.paired_success_differences(main, "full", n_boot, conf, bseed) if "full" in methods else {}
+    curves = latency_curves(latency_rows, n_boot, conf, bseed) if latency_study else {}
+    made_traces = trace_plots(out, main, float(d.contact_threshold_n))
+    files: dict = {"config": str(out / "config.yaml")}
+    plot_paths = [v["path"] for v in made_traces.values()]
+    if curves:
+        lat_plot = plots.plot_latency(curves, out / "plots" / "latency_sensitivity.png",
+                                      title=f"additional reference latency ({', '.join(map(tables.task_name, tasks))})")
+        plot_paths.append(str(lat_plot))
+    md = {"success": tables.success_table(main), "interaction": tables.interaction_table(main),
+          "ablation": tables.ablation_table(main), "generalization": tables.generalization_table(main),
+          "intervals": tables.interval_table(stats), "latency": tables.latency_table(latency_rows)}
+    (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
+    timing = {"train_s": round(trained - start, 3), "eval_s": round(ran - trained, 3), "trials": len(results),
+              "sim_s": round(sum(t.duration_s for t in results), 3),
+              "trial_wall_s_mean": round(float(np.mean([t.wall_s for t in results])), 3) if results else None,
+              "workers": workers}
+    extra = {"methods": methods, "tasks": tasks, "env_variant": env_variant(cfg), "trials_per_task": trials,
+             "seeds": seeds, "latency_seeds": latency_seeds if latency_study else {},
+             "seed_rule": "deploy.seed_base + 1000 * sim.TASKS.index(task) + trial, identical for every method"}
+    files["trials_json"], files["trials_csv"] = map(str, write_trials(out, results, extra))
+    summaries = {m: {task: summarize(rows) for (task,), rows in by_key(g, "task").items()}
+                 for (m,), g in by_key(main, "method").items()}
+    files["tables"] = str(out / "tables.md")
+    files["tensorboard"] = str(_tensorboard(out, stats, curves))
+    files["summary"] = str(out / "summary.json")
+    timing["total_s"] = round(time.perf_counter() - start, 3)
+    report = {"out": str(out), **extra, "summaries": summaries, "statistics": stats, "paired_vs_full": paired,
+              "latency": curves, "traces": made_traces, "plots": plot_paths, "files": files, "timing": timing}
+    _write_json(out / "summary.json", report)
+    report["tables"] = md
+    return report
+
+
+def contact_summary(trace: dict, threshold_n: float, arm: int = 0) -> dict:
+    """Contact events of a saved trace (its true contact force norm of `arm`)."""
+    force = np.linalg.norm(np.asarray(trace["true_wrench"])[:, arm, :3], axis=-1)
+    return contact_events(np.asarray(trace["time"]), force, threshold_n)
+

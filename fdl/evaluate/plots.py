@@ -1,0 +1,113 @@
+"""PNG figures (matplotlib, Agg backend): the qualitative contact trace and the latency-sensitivity curves.
+
+    plot_trace(trace, path, title=..., threshold_n=1.0) -> events     (paper Fig. "Button Pressing" trace)
+        top: estimated force components f_x, f_y, f_z of arm 0 (N) and the true contact force norm;
+        bottom: translational correction magnitude of the executed command (mm: total, force and delay parts);
+        vertical lines at contact onset, peak force and contact release (fdl.evaluate.metrics.contact_events
+        on the TRUE contact force), the returned events.
+    plot_latency(curves, path) -> path                                 (paper Fig. "latency sensitivity")
+        curves = {method: {"latency_s": [...], "success": [...], "success_ci": [(lo, hi)...] | None,
+                           "peak_force_n": [...], "peak_ci": [...] | None}}
+        left: success rate (%) vs additional latency (ms); right: mean peak force over successful trials.
+        ForceDelta-VLA: blue solid line, circles; Temporal Teacher: gray dashed line, squares.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fdl.evaluate.metrics import contact_events  # noqa: E402
+from fdl.evaluate.tables import method_name  # noqa: E402
+
+STYLES = {"full": {"color": "tab:blue", "linestyle": "-", "marker": "o"},
+          "temporal_teacher": {"color": "gray", "linestyle": "--", "marker": "s"}}
+
+
+def plot_trace(trace: dict, path: str | Path, title: str = "", threshold_n: float = 1.0, arm: int = 0) -> dict:
+    """Force components and translational correction magnitude over one episode; returns the contact events."""
+    t = np.asarray(trace["time"], np.float64)
+    wrench = np.asarray(trace["wrench"], np.float64)[:, arm]
+    true_force = np.linalg.norm(np.asarray(trace["true_wrench"], np.float64)[:, arm, :3], axis=-1)
+    events = contact_events(t, true_force, threshold_n)
+    fig, (ax_f, ax_c) = plt.subplots(2, 1, figsize=(7.0, 4.8), sharex=True, height_ratios=[3, 2])
+    for i, (name, color) in enumerate((("$f_x$", "tab:red"), ("$f_y$", "tab:green"), ("$f_z$", "tab:blue"))):
+        ax_f.plot(t, wrench[:, i], color=color, lw=1.0, label=f"{name} (estimated)")
+    ax_f.plot(t, true_force, color="black", lw=0.8, ls=":", label="|f| (true contact)")
+    ax_f.set_ylabel("force (N)")
+    ax_f.legend(loc="upper left", fontsize=7, ncol=2)
+    mm = lambda key: 1000.0 * np.asarray(trace[key], np.float64)[:, arm]  # noqa: E731
+    total = mm("correction_m")
+    if np.isfinite(total).any():
+        ax_c.plot(t, total, color="tab:purple", lw=1.2, label="total correction")
+        ax_c.plot(t, mm("force_correction_m"), color="tab:orange", lw=0.8, label="force part (clipped dF)")
+        ax_c.plot(t, mm("delay_correction_m"), color="tab:cyan", lw=0.8, label="delay part (clipped dD)")
+        ax_c.legend(loc="upper left", fontsize=7, ncol=3)
+    else:
+        ax_c.text(0.5, 0.5, "no student corrections (direct execution or reference only)", ha="center", va="center",
+                  transform=ax_c.transAxes, fontsize=8, color="gray")
+    ax_c.set_ylabel("translational\ncorrection (mm)")
+    ax_c.set_xlabel("time (s)")
+    low, high = ax_f.get_ylim()
+    for level, (key, label, color) in enumerate((("onset_s", "contact onset", "tab:green"),
+                                                 ("peak_s", "peak force", "tab:red"),
+                                                 ("release_s", "contact release", "tab:gray"))):
+        if events[key] is not None:
+            for ax in (ax_f, ax_c):
+                ax.axvline(events[key], color=color, lw=0.9, ls="--")
+            ax_f.text(events[key], high - (0.12 + 0.3 * level) * (high - low), f" {label}", rotation=90, va="top",
+                      ha="right", fontsize=7, color=color)
+    ax_f.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return events
+
+
+def _band(intervals) -> tuple[np.ndarray, np.ndarray]:
+    """[(low, high) | None, ...] -> (low (N,), high (N,)) with NaN where an interval is missing."""
+    pairs = np.array([(np.nan, np.nan) if ci is None else ci for ci in intervals], np.float64).reshape(-1, 2)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def plot_latency(curves: dict, path: str | Path, title: str = "") -> Path:
+    """Success and mean peak force (successful trials) vs additional reference latency, one line per method."""
+    fig, (ax_s, ax_p) = plt.subplots(1, 2, figsize=(8.0, 3.2))
+    for method, c in curves.items():
+        style = STYLES.get(method, {"marker": "^", "linestyle": "-."})
+        ms = 1000.0 * np.asarray(c["latency_s"], np.float64)
+        success = 100.0 * np.asarray(c["success"], np.float64)
+        ax_s.plot(ms, success, label=method_name(method), **style)
+        if c.get("success_ci"):
+            lo, hi = _band(c["success_ci"])
+            ax_s.fill_between(ms, 100.0 * lo, 100.0 * hi, color=style.get("color"), alpha=0.15)
+        peak = np.asarray([np.nan if p is None else p for p in c["peak_force_n"]], np.float64)
+        ax_p.plot(ms, peak, label=method_name(method), **style)
+        if c.get("peak_ci"):
+            lo, hi = _band(c["peak_ci"])
+            ax_p.fill_between(ms, lo, hi, color=style.get("color"), alpha=0.15)
+    if not any(p is not None for c in curves.values() for p in c["peak_force_n"]):
+        ax_p.text(0.5, 0.5, "no successful trials", ha="center", va="center", transform=ax_p.transAxes, fontsize=8,
+                  color="gray")
+    ax_p.set_xlim(ax_s.get_xlim())
+    ax_s.set_xlabel("additional reference latency (ms)")
+    ax_s.set_ylabel("success rate (%)")
+    ax_s.set_ylim(-5, 105)
+    ax_p.set_xlabel("additional reference latency (ms)")
+    ax_p.set_ylabel("peak force, successful trials (N)")
+    ax_s.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

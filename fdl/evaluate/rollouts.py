@@ -1,0 +1,172 @@
+"""Evaluation episodes in spawned worker processes: paired seeds, one fresh env per trial, policies cached per worker.
+
+    seeds = eval_seeds(cfg, "usb_insertion", 20)           # [100000 + 1000 * TASKS.index(task) + i for i < 20]
+    trials = run_trials(cfg, ["full", "temporal_teacher"], seeds, workers=2, traces=1)   -> [TrialResult]
+    # or: jobs = trial_jobs(cfg, methods, seeds, ...); run_jobs(jobs, workers)
+
+Seeds. Trial i of a task runs initial-state seed deploy.seed_base + 1000 * TASKS.index(task) + i for EVERY
+method (paired evaluation: the same initial states, hidden physical parameters and wrench-noise stream),
+and `check_disjoint` refuses seeds that the task's training dataset used (collection starts at
+data.collect_seed = 0 and goes up by one per attempted episode, so the default base 100000 is far away).
+
+Workers. With workers > 1 the trials run in "spawn" processes (sim.recorder.ordered_map): each builds its
+own env, and its renderer lazily inside the worker, loads each method's checkpoints once (a per-process
+cache keyed by the picklable PolicySpec) and uses one torch thread. Results come back in job order and
+do not depend on the worker count (everything runs on simulated time from the trial seed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from dataclasses import dataclass, replace
+
+import torch
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from fdl.deploy.agent import AgentConfig, Policy, PolicySpec, build_policy, policy_spec, run_episode
+from fdl.evaluate.metrics import TrialResult
+from sim import TASKS, make_env  # sim sets MUJOCO_GL before mujoco is imported
+from sim.recorder import RecorderConfig, ordered_map
+
+TASK_SEED_STRIDE = 1000
+VIDEO_CAMERA = "external"
+
+
+@dataclass(frozen=True)
+class TrialJob:
+    """One trial: a method's policy, the loop settings, the env (task, variant, image size) and the seed."""
+
+    spec: PolicySpec
+    agent: AgentConfig
+    task: str
+    env_variant: str
+    seed: int
+    trial: int
+    image_size: int
+    trace: bool = False
+    video: bool = False
+    study: str = "main"
+
+
+def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = None) -> list[int]:
+    """The paired evaluation seeds of a task: deploy.seed_base + 1000 * TASKS.index(task) + i, i < trials."""
+    task = task or cfg.task.name
+    trials = int(cfg.deploy.trials if trials is None else trials)
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose from {list(TASKS)}")
+    if not 1 <= trials <= TASK_SEED_STRIDE:
+        raise ValueError(f"trials must be in [1, {TASK_SEED_STRIDE}] (seeds of different tasks must not collide), "
+                         f"got {trials}")
+    base = int(cfg.deploy.seed_base) + TASK_SEED_STRIDE * TASKS.index(task)
+    return [base + i for i in range(trials)]
+
+
+def check_disjoint(cfg: DictConfig, seeds: list[int]) -> None:
+    """Refuse evaluation seeds that the training dataset of this task used (kept or failed episodes)."""
+    from fdl.data.datamodule import dataset_dir
+    from sim.dataset import Dataset, read_info
+
+    used = set(range(int(cfg.data.collect_seed), int(cfg.data.collect_seed) + int(cfg.data.episodes)))
+    path = dataset_dir(cfg)
+    if (path / "dataset.json").is_file():
+        used |= set(int(s) for s in Dataset(path).seeds) | set(int(s) for s in read_info(path).failed_seeds)
+    clash = sorted(set(seeds) & used)
+    if clash:
+        raise ValueError(f"evaluation seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were used to collect the "
+                         f"training data in {path}: raise deploy.seed_base (now {cfg.deploy.seed_base})")
+
+
+def env_variant(cfg: DictConfig) -> str:
+    return str(cfg.deploy.env_variant if cfg.deploy.env_variant is not None else cfg.task.variant)
+
+
+def trial_jobs(cfg: DictConfig, methods: list[str], seeds: list[int], *, additional_latency_s: float | None = None,
+               traces: int = 0, videos: int = 0, study: str = "main") -> list[TrialJob]:
+    """Jobs for every (seed, method), seed-major so methods progress together; the first `traces` / `videos`
+    trials of each method record a per-tick trace / the external camera's frames."""
+    if not methods:
+        raise ValueError("no methods to evaluate")
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"methods listed twice: {methods}")
+    overrides = {} if additional_latency_s is None else {"additional_latency_s": float(additional_latency_s)}
+    agent = AgentConfig.from_run_config(cfg, **overrides)
+    specs = {m: policy_spec(cfg, m) for m in methods}
+    variant = env_variant(cfg)
+    return [TrialJob(specs[m], agent, str(cfg.task.name), variant, int(seed), i, int(cfg.data.image_size),
+                     trace=i < traces, video=i < videos, study=study)
+            for i, seed in enumerate(seeds) for m in methods]
+
+
+_POLICIES: dict[PolicySpec, Policy] = {}
+
+
+def _policy(spec: PolicySpec) -> Policy:
+    if spec not in _POLICIES:
+        _POLICIES[spec] = build_policy(spec)
+    return _POLICIES[spec]
+
+
+def run_trial(job: TrialJob) -> TrialResult:
+    """Worker: one episode of job.spec's method on a fresh env (cameras at the training image size)."""
+    policy = _policy(job.spec)
+    env = make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True,
+                   config=RecorderConfig.with_image_size(job.image_size).env)
+    try:
+        result = run_episode(env, policy, job.agent, job.seed, trace=job.trace,
+                             video_camera=VIDEO_CAMERA if job.video else None)
+        n_arms = env.n_arms
+    finally:
+        env.close()
+    return TrialResult(
+        method=job.spec.method, task=job.task, env_variant=job.env_variant, n_arms=n_arms, seed=job.seed,
+        trial=job.trial, additional_latency_s=job.agent.additional_latency_s, success=result.success,
+        failed=result.failed, completion_s=result.completion_s, peak_force_n=result.peak_force_n,
+        duration_s=result.duration_s, reference_queries=result.reference_queries,
+        student_queries=result.student_queries, student_fraction=result.student_fraction, wall_s=result.wall_s,
+        study=job.study, trace=result.trace, frames=result.frames)
+
+
+def _run_trial_one_thread(job: TrialJob) -> TrialResult:
+    torch.set_num_threads(1)
+    return run_trial(job)
+
+
+def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True) -> list[TrialResult]:
+    """Run the jobs (in order; spawned workers when workers > 1) with a tqdm bar on stderr."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    threads = torch.get_num_threads()
+    results: list[TrialResult] = []
+    try:
+        bar = tqdm(total=len(jobs), desc="eval", unit="trial", file=sys.stderr, disable=not progress)
+        with bar, contextlib.closing(ordered_map(_run_trial_one_thread, jobs, workers)) as stream:
+            for result in stream:
+                results.append(result)
+                bar.update(1)
+                bar.set_postfix(method=result.method, seed=result.seed, ok=result.success)
+    finally:
+        torch.set_num_threads(threads)
+    return results
+
+
+def run_trials(cfg: DictConfig, methods: list[str], seeds: list[int] | int | None = None, workers: int = 1, *,
+               additional_latency_s: float | None = None, traces: int = 0, videos: int = 0,
+               progress: bool = True) -> list[TrialResult]:
+    """Evaluate `methods` on cfg's task for `seeds` (a list, a count of eval_seeds, or None: deploy.trials).
+
+    The methods' checkpoints must exist (fdl.evaluate.ensure_methods trains what is missing).
+    """
+    if seeds is None or isinstance(seeds, int):
+        seeds = eval_seeds(cfg, trials=seeds)
+    check_disjoint(cfg, list(seeds))
+    jobs = trial_jobs(cfg, list(methods), list(seeds), additional_latency_s=additional_latency_s, traces=traces,
+                      videos=videos)
+    return run_jobs(jobs, workers, progress)
+
+
+def with_latency(jobs: list[TrialJob], additional_latency_s: float, study: str = "latency") -> list[TrialJob]:
+    """The same jobs with another additional reference latency (the latency-sensitivity study)."""
+    return [replace(j, agent=replace(j.agent, additional_latency_s=float(additional_latency_s)), study=study,
+                    trace=False, video=False) for j in jobs]

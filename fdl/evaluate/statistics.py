@@ -1,0 +1,169 @@
+"""Seeded percentile-bootstrap confidence intervals over episodes (default 95%, 2000 resamples).
+
+    bootstrap_ci(values, mask=None, n_boot=2000, confidence=0.95, seed=0) -> Interval | None
+    stratified_ci([values per task], [mask per task], ...) -> Interval | None      (the mean across tasks)
+    paired_difference_ci(a, b, ...) -> Interval | None                              (mean of a - b, paired)
+    method_statistics(trials, n_boot, confidence, seed) -> {method: {"tasks": {task: {metric: Interval}},
+                                                                     "mean": {metric: Interval}}}
+
+Resampling unit: the episode. A conditional metric (peak force or completion time over the SUCCESSFUL
+trials) resamples all episodes and averages the metric over the successful ones of each resample
+(`mask`), so the interval also reflects how many trials succeed; resamples without any success are left
+out. The mean across tasks resamples every task's episodes independently (stratified) and averages the
+per-task statistics (tasks without a success are left out of a conditional mean). The seed fixes the
+resample indices: with paired seeds (the same trials in the same order for every method) every method is
+resampled identically, so intervals of different methods are paired.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from fdl.evaluate.metrics import TrialResult, by_key
+
+METRICS = ("success_rate", "peak_force_n", "completion_s")
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate with its bootstrap interval [low, high] and the number of episodes behind it."""
+
+    estimate: float
+    low: float
+    high: float
+    n: int
+    confidence: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def contains(self, x: float) -> bool:
+        return self.low <= x <= self.high
+
+
+def _check(n_boot: int, confidence: float) -> None:
+    if int(n_boot) < 1:
+        raise ValueError(f"bootstrap samples must be >= 1, got {n_boot}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+
+
+def _resampled_means(values: np.ndarray, mask: np.ndarray, rng: np.random.Generator, n_boot: int) -> np.ndarray:
+    """(n_boot,) masked means of episode resamples (NaN where a resample holds no masked episode)."""
+    n = values.size
+    idx = rng.integers(0, n, size=(n_boot, n))
+    w = mask[idx].astype(np.float64)
+    total = (np.where(mask, values, 0.0)[idx] * w).sum(1)
+    count = w.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def _interval(estimate: float, stats: np.ndarray, n: int, confidence: float) -> Interval:
+    stats = stats[np.isfinite(stats)]
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha]) if stats.size else (estimate, estimate)
+    return Interval(float(estimate), float(low), float(high), int(n), float(confidence))
+
+
+def _prepare(values, mask) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(values, np.float64).reshape(-1)
+    m = np.ones(v.shape, bool) if mask is None else np.asarray(mask, bool).reshape(-1)
+    if m.shape != v.shape:
+        raise ValueError(f"mask must match the values: {m.shape} vs {v.shape}")
+    if not np.all(np.isfinite(v[m])):
+        raise ValueError("bootstrap values contain NaN or inf")
+    return v, m
+
+
+def bootstrap_ci(values, mask=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+    """Interval of the mean of values[mask] over episode resamples; None if no episode is masked in."""
+    _check(n_boot, confidence)
+    v, m = _prepare(values, mask)
+    if not m.any():
+        return None
+    rng = np.random.default_rng(seed)
+    return _interval(float(v[m].mean()), _resampled_means(v, m, rng, n_boot), int(m.sum()), confidence)
+
+
+def stratified_ci(groups, masks=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+    """Interval of the mean over groups (tasks) of the per-group masked means; groups resampled independently."""
+    _check(n_boot, confidence)
+    masks = [None] * len(groups) if masks is None else masks
+    prepared = [_prepare(v, m) for v, m in zip(groups, masks, strict=True)]
+    prepared = [(v, m) for v, m in prepared if m.any()]
+    if not prepared:
+        return None
+    rng = np.random.default_rng(seed)
+    per_group = np.stack([_resampled_means(v, m, rng, n_boot) for v, m in prepared])  # (G, n_boot)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a resample in which no group has a masked episode
+        stats = np.nanmean(per_group, axis=0)
+    estimate = float(np.mean([v[m].mean() for v, m in prepared]))
+    return _interval(estimate, stats, int(sum(m.sum() for _, m in prepared)), confidence)
+
+
+def paired_difference_ci(a, b, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+    """Interval of mean(a - b) over paired episodes (the same seeds, in the same order)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples must have the same shape, got {a.shape} and {b.shape}")
+    return bootstrap_ci(a - b, None, n_boot, confidence, seed)
+
+
+def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, np.ndarray]:
+    success = np.array([t.success for t in trials], bool)
+    if metric == "success_rate":
+        return success.astype(np.float64), np.ones(len(trials), bool)
+    if metric == "peak_force_n":
+        return np.array([t.peak_force_n for t in trials], np.float64), success
+    if metric == "completion_s":
+        return np.array([t.completion_s if t.success else 0.0 for t in trials], np.float64), success
+    raise KeyError(f"unknown metric {metric!r}; choose from {METRICS}")
+
+
+def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence: float = 0.95,
+                      seed: int = 0) -> dict:
+    """Per method: per task and mean-across-tasks intervals of every metric (None where undefined).
+
+    Trials are ordered by (task, trial index) before resampling, so paired methods resample identically.
+    """
+    out: dict = {}
+    for (method,), group in by_key(trials, "method").items():
+        tasks = by_key(sorted(group, key=lambda t: (t.task, t.trial)), "task")
+        entry = {"tasks": {}, "mean": {}}
+        for (task,), rows in tasks.items():
+            entry["tasks"][task] = {}
+            for metric in METRICS:
+                values, mask = _metric_arrays(rows, metric)
+                ci = bootstrap_ci(values, mask, n_boot, confidence, seed)
+                entry["tasks"][task][metric] = None if ci is None else ci.as_dict()
+        for metric in METRICS:
+            arrays = [_metric_arrays(rows, metric) for rows in tasks.values()]
+            ci = stratified_ci([a for a, _ in arrays], [m for _, m in arrays], n_boot, confidence, seed)
+            entry["mean"][metric] = None if ci is None else ci.as_dict()
+        out[method] = entry
+    return out
+
+
+def paired_success_differences(trials: list[TrialResult], reference: str, n_boot: int = 2000,
+                               confidence: float = 0.95, seed: int = 0) -> dict:
+    """Per method != reference and task: interval of success(method) - success(reference) over paired seeds."""
+    groups = by_key(trials, "method", "task")
+    out: dict = {}
+    for (method, task), rows in groups.items():
+        base = groups.get((reference, task))
+        if method == reference or base is None:
+            continue
+        mine = {t.seed: t.success for t in rows}
+        theirs = {t.seed: t.success for t in base}
+        seeds = sorted(set(mine) & set(theirs))
+        if not seeds:
+            continue
+        ci = paired_difference_ci([float(mine[s]) for s in seeds], [float(theirs[s]) for s in seeds], n_boot,
+                                  confidence, seed)
+        out.setdefault(method, {})[task] = ci.as_dict()
+    return out

@@ -1,0 +1,205 @@
+"""Markdown tables in the layout of the paper's tables (from TrialResult lists; empty string when not applicable).
+
+    success_table(trials)       Table II: success rate (%) per task + Avg. (mean of the per-task rates), one row per method
+    interaction_table(trials)   Table III: peak force and completion time, mean +- std over successful trials per platform
+    ablation_table(trials)      Table IV: execution / supervision ablation groups, success (%) and peak force per platform
+    generalization_table(trials) Table V: unseen objects, success across the tasks and peak force (mean +- std)
+    interval_table(stats)       every method x task (and the mean): 95% bootstrap intervals of the three metrics
+    latency_table(trials)       success and peak force per additional reference latency and method
+
+Rows follow the paper's order (baselines, Temporal Teacher, ForceDelta-VLA, then the ablations) for the
+methods present; a cell without data (e.g. peak force with no successful trial) reads "-".
+"""
+
+from __future__ import annotations
+
+from fdl.deploy.agent import METHODS
+from fdl.evaluate.metrics import TrialResult, by_key, platform, summarize
+
+METHOD_NAMES = {
+    "no_force_vla": "No-force VLA (pi0.5-like)",
+    "forcevla": "ForceVLA",
+    "temporal_teacher": "Temporal Teacher",
+    "full": "ForceDelta-VLA (full)",
+    "reference_only": "Reference action only",
+    "no_force_correction": "w/o force correction",
+    "no_delay_correction": "w/o learned delay correction",
+    "zeroed_correction_input": "Zeroed correction input",
+    "demo_target": "Demonstration-derived correction target",
+    "zero_wrench_query": "Zero-wrench teacher query",
+    "no_schedule_replay": "w/o schedule replay",
+    "single_head": "Single combined-correction head",
+    "full_action": "Fast full-action distillation",
+}
+ROW_ORDER = ("no_force_vla", "forcevla", "temporal_teacher", "full", "reference_only", "no_force_correction",
+             "no_delay_correction", "zeroed_correction_input", "demo_target", "zero_wrench_query", "no_schedule_replay",
+             "single_head", "full_action")
+assert set(ROW_ORDER) == set(METHODS) == set(METHOD_NAMES)
+EXECUTION_GROUP = ("reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input")
+SUPERVISION_GROUP = ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action")
+PLATFORM_NAMES = {"single": "Single", "bimanual": "Biman."}
+
+
+def task_name(task: str) -> str:
+    return task.replace("_", " ").title().replace("Usb", "USB")
+
+
+def method_name(method: str) -> str:
+    return METHOD_NAMES.get(method, method)
+
+
+def _methods(trials: list[TrialResult]) -> list[str]:
+    present = {t.method for t in trials}
+    return [m for m in ROW_ORDER if m in present] + sorted(present - set(ROW_ORDER))
+
+
+def _tasks(trials: list[TrialResult]) -> list[str]:
+    return list(dict.fromkeys(t.task for t in trials))
+
+
+def _platforms(trials: list[TrialResult]) -> list[str]:
+    present = {platform(t.n_arms) for t in trials}
+    return [p for p in ("single", "bimanual") if p in present]
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100.0 * x:.1f}"
+
+
+def _pm(moments: dict) -> str:
+    return "-" if moments["mean"] is None else f"{moments['mean']:.1f} ± {moments['std']:.1f}"
+
+
+def _markdown(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
+    align = align or "l" + "c" * (len(header) - 1)
+    sep = [":--" if a == "l" else ":-:" for a in align]
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(sep) + " |"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def success_table(trials: list[TrialResult]) -> str:
+    """Table II: task success rate (%) per task; Avg. is the mean across the tasks."""
+    trials = [t for t in trials if t.study == "main"]
+    if not trials:
+        return ""
+    tasks, groups = _tasks(trials), by_key(trials, "method", "task")
+    rows = []
+    for m in _methods(trials):
+        rates = [summarize(groups[(m, task)])["success_rate"] if (m, task) in groups else None for task in tasks]
+        done = [r for r in rates if r is not None]
+        avg = sum(done) / len(done) if len(done) == len(tasks) else None
+        rows.append([method_name(m)] + [_pct(r) for r in rates] + [_pct(avg)])
+    n = {len(g) for g in groups.values()}
+    per = f"{n.pop()} trials" if len(n) == 1 else "trials"
+    title = f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s)."
+    return f"**Table II.** {title}\n\n" + _markdown(["Method"] + [task_name(t) for t in tasks] + ["Avg."], rows)
+
+
+def interaction_table(trials: list[TrialResult]) -> str:
+    """Table III: peak force (N) and completion time (s), mean +- std over successful trials pooled per platform."""
+    trials = [t for t in trials if t.study == "main"]
+    if not trials:
+        return ""
+    plats = _platforms(trials)
+    header = ["Method"] + [f"Peak force (N) {PLATFORM_NAMES[p]}" for p in plats] + \
+             [f"Completion (s) {PLATFORM_NAMES[p]}" for p in plats]
+    groups = by_key(trials, "method")
+    rows = []
+    for m in _methods(trials):
+        per = {p: summarize([t for t in groups[(m,)] if platform(t.n_arms) == p]) for p in plats}
+        rows.append([method_name(m)] + [_pm(per[p]["peak_force_n"]) for p in plats] +
+                    [_pm(per[p]["completion_s"]) for p in plats])
+    return ("**Table III.** Peak force and completion time, mean ± standard deviation over successful trials pooled "
+            "across tasks within each platform.\n\n" + _markdown(header, rows))
+
+
+def ablation_table(trials: list[TrialResult]) -> str:
+    """Table IV: ablation groups (each closed by the full model) with success (%) and peak force per platform."""
+    trials = [t for t in trials if t.study == "main"]
+    present = {t.method for t in trials}
+    groups = [(name, [m for m in members if m in present]) for name, members in
+              (("Execution/component ablations", EXECUTION_GROUP),
+               ("Supervision/decomposition ablations", SUPERVISION_GROUP))]
+    groups = [(name, members) for name, members in groups if members]
+    if not groups:
+        return ""
+    plats = _platforms(trials)
+    header = ["Variant"] + [f"Success (%) {PLATFORM_NAMES[p]}" for p in plats] + \
+             [f"Peak force (N) {PLATFORM_NAMES[p]}" for p in plats]
+    by_method = by_key(trials, "method")
+    rows = []
+    for name, members in groups:
+        rows.append([f"*{name}*"] + [""] * (len(header) - 1))
+        for m in members + (["full"] if "full" in present else []):
+            per = {p: summarize([t for t in by_method[(m,)] if platform(t.n_arms) == p]) for p in plats}
+            label = f"**{method_name(m)}**" if m == "full" else method_name(m)
+            rows.append([label] + [_pct(per[p]["success_rate"]) for p in plats] +
+                        [_pm(per[p]["peak_force_n"]) for p in plats])
+    tasks = ", ".join(task_name(t) for t in _tasks(trials))
+    return (f"**Table IV.** Ablations on {tasks}. Success rate pooled over the trials of each platform; peak force: "
+            "mean ± standard deviation over successful trials.\n\n" + _markdown(header, rows))
+
+
+def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> str:
+    """Table V: trials on the `variant` (unseen objects) env: success across the tasks, peak force mean +- std."""
+    trials = [t for t in trials if t.study == "main" and t.env_variant == variant]
+    if not trials:
+        return ""
+    groups = by_key(trials, "method")
+    rows = []
+    for m in _methods(trials):
+        s = summarize(groups[(m,)])
+        rows.append([method_name(m), _pct(s["success_rate"]), _pm(s["peak_force_n"])])
+    tasks = ", ".join(task_name(t) for t in _tasks(trials))
+    return (f"**Table V.** Generalization with unseen objects ({tasks}). Success rate computed across the tasks; peak "
+            "force: mean ± standard deviation over successful trials.\n\n"
+            + _markdown(["Method", "Success rate (%)", "Peak force (N)"], rows))
+
+
+def _ci(entry: dict | None, scale: float = 1.0, digits: int = 1) -> str:
+    if entry is None:
+        return "-"
+    f = f"{{:.{digits}f}}"
+    return f"{f.format(entry['estimate'] * scale)} [{f.format(entry['low'] * scale)}, {f.format(entry['high'] * scale)}]"
+
+
+def interval_table(stats: dict, methods: list[str] | None = None) -> str:
+    """Every method x task (and the mean across tasks) with its bootstrap intervals (fdl.evaluate.statistics)."""
+    if not stats:
+        return ""
+    methods = [m for m in ROW_ORDER if m in stats] + sorted(set(stats) - set(ROW_ORDER)) if methods is None else methods
+    rows, conf = [], None
+    for m in methods:
+        entry = stats[m]
+        for task, values in list(entry["tasks"].items()) + ([("mean across tasks", entry["mean"])]
+                                                             if len(entry["tasks"]) > 1 else []):
+            conf = conf or next((v["confidence"] for v in values.values() if v), None)
+            rows.append([method_name(m), task_name(task) if task in entry["tasks"] else task,
+                         _ci(values["success_rate"], 100.0), _ci(values["peak_force_n"]),
+                         _ci(values["completion_s"], digits=2)])
+    pct = f"{100 * conf:.0f}%" if conf else "95%"
+    return (f"**Intervals.** Estimate [{pct} bootstrap interval over episodes]; peak force and completion time over "
+            "successful trials.\n\n"
+            + _markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)"], rows, "llccc"))
+
+
+def latency_table(trials: list[TrialResult]) -> str:
+    """Success (%) and peak force (N, successful trials) per additional reference latency (ms) and method."""
+    if not trials:
+        return ""
+    methods = _methods(trials)
+    groups = by_key(trials, "additional_latency_s", "method")
+    latencies = sorted({t.additional_latency_s for t in trials})
+    rows = []
+    for lat in latencies:
+        row = [f"{1000 * lat:.0f}"]
+        for m in methods:
+            s = summarize(groups.get((lat, m), []))
+            row += [_pct(s["success_rate"]), _pm(s["peak_force_n"])]
+        rows.append(row)
+    header = ["Added latency (ms)"] + [h for m in methods for h in (f"{method_name(m)} success (%)",
+                                                                   f"{method_name(m)} peak force (N)")]
+    tasks = ", ".join(task_name(t) for t in _tasks(trials))
+    return (f"**Latency sensitivity** ({tasks}): success across the tasks and peak force over successful trials vs "
+            "additional reference-action latency.\n\n" + _markdown(header, rows))

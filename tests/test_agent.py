@@ -1,0 +1,305 @@
+"""The deployment agent loop (fdl.deploy.agent): wrench histories as in training, the simulated latency model,
+seeded noise, method -> checkpoint resolution, and one real (untrained) rollout in the simulator."""
+
+import math
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from fdl.config import ConfigError, compose
+from fdl.data.layout import PER_ARM
+from fdl.data.normalizer import Normalizer
+from fdl.data.windows import wrench_histories
+from fdl.deploy import Executor, ExecutorConfig, Reference
+from fdl.deploy.agent import (
+    METHODS,
+    SOURCES,
+    AgentConfig,
+    Policy,
+    WrenchHistory,
+    method_config,
+    policy_spec,
+    reference_noise,
+    required_stage,
+    run_episode,
+)
+from fdl.models.prefix import Prefix
+
+EYE6 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+
+
+# --- wrench history ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n_arms", [1, 2])
+def test_wrench_history_matches_the_training_windows(n_arms):
+    rng = np.random.default_rng(0)
+    times = np.arange(60) / 100.0
+    wrench = rng.normal(size=(60, n_arms, 6)) * 5.0
+    episode = {"wrench/time": times, "wrench/estimated": wrench}
+    norm = Normalizer(PER_ARM * n_arms, PER_ARM * n_arms, 6 * n_arms)
+    norm.wrench_mean.copy_(torch.randn(6 * n_arms))
+    norm.wrench_std.copy_(torch.rand(6 * n_arms) + 0.5)
+    norm.fitted.fill_(True)
+    history = WrenchHistory(0.1, 100.0, n_arms)
+    assert history.length == 11
+    for i, t in enumerate(times):
+        history.append(t, wrench[i])
+        raw, mask = history.raw(t)
+        ref_raw, ref_mask = wrench_histories(episode, np.array([t]), 0.1, 100.0)
+        np.testing.assert_array_equal(raw, ref_raw[0])
+        np.testing.assert_array_equal(mask, ref_mask[0])
+        assert mask.sum() == min(i + 1, 11)  # left padding at the episode start, oldest first
+        force, fmask = history.normalized(t, norm)
+        expected = norm.normalize_wrenches(torch.from_numpy(ref_raw)) * torch.from_numpy(ref_mask)[..., None]
+        torch.testing.assert_close(force, expected, rtol=0, atol=0)
+        assert fmask.dtype == torch.bool and fmask.shape == (1, 11)
+    # the newest sample is the last grid point
+    np.testing.assert_array_equal(history.raw(times[-1])[0][-1], wrench[-1].reshape(-1).astype(np.float32))
+
+
+def test_wrench_history_rejects_bad_samples():
+    history = WrenchHistory(0.1, 100.0, 1)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        history.append(0.0, np.full((1, 6), np.nan))
+    with pytest.raises(ValueError, match=r"\(1, 6\)"):
+        history.append(0.0, np.zeros(6))
+    history.append(0.0, np.zeros((1, 6)))
+    with pytest.raises(ValueError, match="increasing time"):
+        history.append(0.0, np.zeros((1, 6)))
+
+
+def test_reference_noise_is_seeded_per_trial_and_query():
+    a = reference_noise(100000, 3, (5, 10))
+    assert a.shape == (1, 5, 10)
+    torch.testing.assert_close(a, reference_noise(100000, 3, (5, 10)))
+    assert not torch.allclose(a, reference_noise(100000, 4, (5, 10)))
+    assert not torch.allclose(a, reference_noise(100001, 3, (5, 10)))
+
+
+# --- the latency model on a fake env -----------------------------------------------------------------
+
+
+def identity_normalizer() -> Normalizer:
+    norm = Normalizer(PER_ARM, PER_ARM, 6)
+    norm.fitted.fill_(True)
+    return norm
+
+
+class FakeEnv:
+    """A 100 Hz env with frames on the 30 Hz camera ticks (sim.cameras rule) and a recorded command stream."""
+
+    n_arms = 1
+
+    def __init__(self, time_limit=0.8):
+        self.task = SimpleNamespace(time_limit=time_limit, instruction="press the button")
+        self.frame_ticks = {math.ceil(k * 100 / 30 - 1e-9) for k in range(200)}
+
+    def reset(self, seed=None):
+        self.tick, self.commands = 0, []
+        self.rng = np.random.default_rng(seed)
+        return self._obs()
+
+    def _obs(self):
+        obs = {"time": self.tick / 100, "tcp_pos": np.array([[0.4, 0.0, 0.3]]), "tcp_rot": np.eye(3)[None],
+               "gripper": np.array([0.5]), "wrench": self.rng.normal(size=(1, 6))}
+        if self.tick in self.frame_ticks:
+            obs["images"] = {"external": np.zeros((8, 8, 3), np.uint8)}
+        return obs
+
+    def step(self, command):
+        command.validate(1)
+        self.commands.append(command)
+        self.tick += 1
+        return self._obs()
+
+    def success(self):
+        return False
+
+    def failed(self):
+        return False
+
+    def true_contact_wrench(self):
+        return np.zeros((1, 6))
+
+
+class FakePolicy:
+    """The Policy interface with analytic references (x = 1 cm * query index) and zero student corrections."""
+
+    def __init__(self, variant="temporal_teacher", sleep_s=0.0, k_steps=5):
+        self.name, self.n_arms, self.horizon, self.action_dim = variant, 1, 20, PER_ARM
+        self.normalizer = identity_normalizer()
+        self.executor = Executor(ExecutorConfig.for_variant(variant, k_steps=k_steps), self.normalizer, 1)
+        self.direct = self.executor.config.direct_chunks
+        self.sleep_s, self.k_steps = sleep_s, k_steps
+        self.starts: list[float] = []
+
+    @property
+    def uses_student(self):
+        return self.executor.uses_student
+
+    def reset(self):
+        self.executor.reset()
+        self.starts = []
+
+    def history(self):
+        return WrenchHistory(0.1, 100.0, 1)
+
+    def reference(self, t, obs, instruction, history, eps):
+        assert "images" in obs and eps.shape == (1, self.horizon, self.action_dim)
+        time.sleep(self.sleep_s)  # wall time spent "computing": must change nothing
+        chunk = torch.zeros(self.horizon, PER_ARM, dtype=torch.float64)
+        chunk[:, 0] = 0.01 * len(self.starts)
+        chunk[:, 3:9] = torch.tensor(EYE6, dtype=torch.float64)
+        chunk[:, 9] = 0.5
+        self.starts.append(t)
+        context = None if self.direct else Prefix(torch.zeros(1, 2, 4), torch.ones(1, 2, dtype=torch.bool))
+        return Reference(chunk, torch.from_numpy(obs["tcp_pos"]), torch.from_numpy(obs["tcp_rot"]), t, context)
+
+    def correct(self, query, obs, history):
+        return torch.zeros(1, self.k_steps, 9), torch.zeros(1, self.k_steps, 9)
+
+
+def first_tick_of(trace, ref_id):
+    hits = np.flatnonzero(trace["reference_id"] == ref_id)
+    return int(round(trace["time"][hits[0]] * 100)) if hits.size else None
+
+
+@pytest.mark.parametrize("additional", [0.0, 0.1])
+def test_a_reference_is_used_exactly_its_latency_after_its_frame_tick(additional):
+    env, policy = FakeEnv(), FakePolicy()
+    config = AgentConfig(reference_latency_s=0.19, additional_latency_s=additional)
+    result = run_episode(env, policy, config, seed=5, trace=True)
+    trace, latency = result.trace, 0.19 + additional
+    assert result.reference_queries == len(policy.starts) >= 3
+    for k, t_k in enumerate(policy.starts):
+        tick_k = int(round(t_k * 100))
+        assert tick_k in env.frame_ticks  # queries start on image frames
+        if k:  # serial: the next query starts on the first frame at or after the previous one is ready
+            ready_prev = policy.starts[k - 1] + latency
+            assert t_k >= ready_prev - 1e-9
+            assert not [f for f in env.frame_ticks if ready_prev - 1e-9 <= f / 100 < t_k - 1e-9]
+        first = first_tick_of(trace, k)
+        if first is not None:
+            assert first == math.ceil((t_k + latency) * 100 - 1e-6)  # usable exactly `latency` later, not before
+    # nothing but holding before the first reference is ready
+    ready0 = math.ceil(latency * 100 - 1e-6)
+    assert (trace["source"][:ready0] == SOURCES.index("hold")).all()
+    assert (trace["source"][ready0:] == SOURCES.index("reference")).all()
+
+
+def test_the_timeline_does_not_depend_on_wall_time():
+    fast = run_episode(FakeEnv(), FakePolicy(sleep_s=0.0), AgentConfig(), seed=1, trace=True)
+    slow = run_episode(FakeEnv(), FakePolicy(sleep_s=0.03), AgentConfig(), seed=1, trace=True)
+    assert slow.wall_s > fast.wall_s + 0.05
+    for key in ("time", "source", "reference_id", "query_id", "step", "command_pos", "cache_age_s"):
+        np.testing.assert_array_equal(fast.trace[key], slow.trace[key])
+
+
+def test_student_results_are_used_from_the_tick_after_their_query():
+    env, policy = FakeEnv(time_limit=0.5), FakePolicy("full")
+    result = run_episode(env, policy, AgentConfig(student_latency_s=0.0024), seed=0, trace=True)
+    trace = result.trace
+    src = trace["source"]
+    assert src[19] == SOURCES.index("reference")  # t = 0.19: the reference is ready, no student result yet
+    assert (src[20:] == SOURCES.index("student")).all()
+    assert (trace["query_id"][20:] == np.arange(len(src) - 20)).all()  # the query started on the previous tick
+    assert result.student_queries == len(src) - 19
+    # a 50 Hz student: every other tick starts a query; its result is held for the tick in between
+    result = run_episode(FakeEnv(time_limit=0.5), FakePolicy("full"), AgentConfig(student_hz=50.0), seed=0, trace=True)
+    assert result.student_queries == len(range(20, 50, 2))  # even ticks once a reference is ready (t >= 0.19)
+    # a student slower than a tick: its result arrives later
+    slow = run_episode(FakeEnv(time_limit=0.5), FakePolicy("full"), AgentConfig(student_latency_s=0.025), seed=0,
+                       trace=True)
+    assert slow.trace["source"][21] == SOURCES.index("reference")
+    assert slow.trace["source"][22] == SOURCES.index("student")
+
+
+def test_agent_config_validates():
+    with pytest.raises(ValueError, match="must divide"):
+        AgentConfig(student_hz=30.0)
+    with pytest.raises(ValueError, match="reference_latency_s"):
+        AgentConfig(reference_latency_s=-0.1)
+    cfg = compose(["smoke"], ["deploy.additional_latency_s=0.05", "deploy.direct_latency_s=0.176"])
+    agent = AgentConfig.from_run_config(cfg)
+    assert agent.teacher_latency_s(direct=False) == pytest.approx(0.24)
+    assert agent.teacher_latency_s(direct=True) == pytest.approx(0.226)
+
+
+# --- methods -> runs ----------------------------------------------------------------------------------
+
+
+def test_every_method_has_a_config_and_a_stage(tmp_path):
+    from fdl import runs
+    from fdl.commands.eval import METHODS as CLI_METHODS
+
+    assert tuple(CLI_METHODS) == METHODS
+    cfg = compose(["smoke"], [f"run.root={tmp_path}"])
+    for method in METHODS:
+        mcfg = method_config(cfg, method)
+        stage = required_stage(method)
+        if method in ("forcevla", "no_force_vla"):
+            assert mcfg.run.teacher == method and stage == "stage1"
+        elif method in ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action"):
+            assert mcfg.run.variant == method and mcfg.run.teacher == "full" and stage == "stage3"
+        else:
+            assert mcfg is cfg
+        with pytest.raises(FileNotFoundError, match="fdl train"):
+            policy_spec(cfg, method)
+    assert required_stage("reference_only") == "stage2" and required_stage("temporal_teacher") == "stage1"
+    zero = method_config(cfg, "zero_wrench_query")
+    assert runs.run_dir(zero, "stage1") == runs.run_dir(cfg, "stage1")  # the full family's stage-1 teacher
+    with pytest.raises(ConfigError, match="base config"):
+        method_config(compose(["smoke", "ablations/single_head"]), "full")
+
+
+# --- a real rollout ----------------------------------------------------------------------------------
+
+
+def _untrained_policy(cfg, method="full"):
+    from fdl.models.language import InstructionTokenizer
+    from fdl.models.teacher import TemporalTeacher
+    from fdl.stages.stage3 import StudentModule
+
+    torch.manual_seed(0)
+    vocab = InstructionTokenizer.from_instructions(["insert the usb plug into the port"]).vocab
+    teacher = TemporalTeacher.from_config(cfg, vocab, n_arms=1, n_cameras=len(cfg.data.cameras)).eval()
+    norm = teacher.normalizer
+    norm.action_mean.copy_(torch.tensor([0.0, 0.0, 0.0, *EYE6, 1.0]))
+    norm.action_std.copy_(torch.tensor([0.003] * 3 + [0.01] * 6 + [0.01]))
+    norm.state_mean.copy_(torch.tensor([0.5, 0.0, 0.3, *EYE6, 1.0]))
+    norm.wrench_std.fill_(5.0)
+    norm.fitted.fill_(True)
+    student = StudentModule(cfg, 1, cfg.model.d_model, normalizer_state=norm.state_dict()).eval()
+    return Policy(method, teacher, ExecutorConfig.for_variant(method, k_steps=cfg.student.K), "agnostic",
+                  cfg.data.cameras, cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=student)
+
+
+def test_a_real_rollout_on_the_smoke_profile():
+    from sim import make_env
+    from sim.recorder import RecorderConfig
+
+    cfg = compose(["smoke"])
+    policy = _untrained_policy(cfg)
+    env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    try:
+        result = run_episode(env, policy, AgentConfig.from_run_config(cfg, time_limit_s=0.5), seed=100000, trace=True)
+    finally:
+        env.close()
+    trace = result.trace
+    assert result.duration_s == pytest.approx(0.5) and not result.success and result.completion_s is None
+    assert trace["time"].shape == (50,) and trace["wrench"].shape == (50, 1, 6)
+    assert result.reference_queries == 3  # frames at 0, 0.2, 0.4 s (serial, 0.19 s latency)
+    assert (trace["source"][:19] == 0).all() and trace["source"][19] == 1 and (trace["source"][20:] == 2).all()
+    assert np.isfinite(trace["correction_m"][20:]).all() and np.isnan(trace["correction_m"][:20]).all()
+    assert result.peak_force_n >= 0.0 and 0.0 < result.student_fraction < 1.0
+    # the same seed replays the same episode
+    env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    try:
+        again = run_episode(env, policy, AgentConfig.from_run_config(cfg, time_limit_s=0.5), seed=100000, trace=True)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(again.trace["command_pos"], trace["command_pos"])

@@ -1,0 +1,256 @@
+"""Evaluation: seeds, metrics, bootstrap intervals, tables in the paper's layouts, plots and the output files."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from fdl.config import compose
+from fdl.evaluate import latency_curves, plots, statistics, tables, write_trials
+from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, contact_events, summarize, task_average
+from fdl.evaluate.rollouts import check_disjoint, eval_seeds
+from sim import TASKS
+
+
+def trial(method, task="usb_insertion", seed=0, success=True, peak=10.0, completion=5.0, env_variant="default",
+          n_arms=1, latency=0.0, study="main"):
+    return TrialResult(method=method, task=task, env_variant=env_variant, n_arms=n_arms, seed=seed, trial=seed,
+                       additional_latency_s=latency, success=success, failed=False,
+                       completion_s=completion if success else None, peak_force_n=peak, duration_s=8.0,
+                       reference_queries=40, student_queries=700, student_fraction=0.9, wall_s=1.0, study=study)
+
+
+def synthetic(methods=("full", "temporal_teacher", "reference_only"), tasks=("usb_insertion", "button_pressing"),
+              n=10, seed=0):
+    rng = np.random.default_rng(seed)
+    p = {"full": 0.8, "temporal_teacher": 0.6, "reference_only": 0.4}
+    return [trial(m, task, i, bool(rng.random() < p.get(m, 0.5)), float(rng.uniform(5, 20)), float(rng.uniform(3, 9)))
+            for task in tasks for i in range(n) for m in methods]
+
+
+# --- seeds ------------------------------------------------------------------------------------------
+
+
+def test_eval_seeds_are_paired_per_task_and_disjoint_from_training(tmp_path):
+    cfg = compose(["smoke"], [f"data.root={tmp_path}"])
+    seeds = eval_seeds(cfg, "usb_insertion", 5)
+    assert seeds == [100000 + 1000 * TASKS.index("usb_insertion") + i for i in range(5)]
+    assert set(seeds).isdisjoint(eval_seeds(cfg, "button_pressing", 5))
+    check_disjoint(cfg, seeds)
+    with pytest.raises(ValueError, match="seed_base"):
+        check_disjoint(cfg, [0, 1])  # training collection seeds 0 .. episodes-1
+    with pytest.raises(ValueError, match="trials"):
+        eval_seeds(cfg, "usb_insertion", 1001)
+
+
+# --- metrics ----------------------------------------------------------------------------------------
+
+
+def test_summaries_condition_force_and_time_on_success():
+    rows = [trial("full", seed=0, success=True, peak=10.0, completion=4.0),
+            trial("full", seed=1, success=True, peak=14.0, completion=6.0),
+            trial("full", seed=2, success=False, peak=40.0)]
+    s = summarize(rows)
+    assert s["success_rate"] == pytest.approx(2 / 3) and s["successes"] == 2
+    assert s["peak_force_n"]["mean"] == pytest.approx(12.0) and s["peak_force_n"]["n"] == 2
+    assert s["completion_s"]["mean"] == pytest.approx(5.0)
+    assert s["peak_force_all_n"]["mean"] == pytest.approx(64 / 3)
+    assert task_average(rows + [trial("full", task="button_pressing", success=False)]) == pytest.approx(1 / 3)
+    assert summarize([trial("full", success=False)])["peak_force_n"]["mean"] is None
+
+
+def test_contact_events():
+    t = np.arange(10) / 10
+    f = np.array([0, 0, 2, 5, 9, 4, 2, 0.5, 0, 0], float)
+    e = contact_events(t, f, 1.0)
+    assert e == {"onset_s": 0.2, "peak_s": 0.4, "peak_n": 9.0, "release_s": 0.7}
+    assert contact_events(t, np.zeros(10), 1.0)["onset_s"] is None
+    assert contact_events(t, np.where(t > 0.5, 5.0, 0.0), 1.0)["release_s"] is None
+    # chatter shorter than min_gap_s is not a release
+    t = np.arange(100) / 100
+    f = np.where((t >= 0.2) & (t < 0.6), 10.0, 0.0)
+    f[[30, 31, 45]] = 0.0
+    f[25] = 20.0
+    e = contact_events(t, f, 1.0, min_gap_s=0.1)
+    assert e["onset_s"] == 0.2 and e["peak_s"] == 0.25 and e["release_s"] == 0.6
+    assert contact_events(t, f, 1.0, min_gap_s=0.01)["release_s"] == 0.3
+
+
+# --- statistics -------------------------------------------------------------------------------------
+
+
+def test_bootstrap_interval_contains_the_mean_and_is_seeded():
+    rng = np.random.default_rng(1)
+    for n in (5, 20, 100):
+        values = rng.normal(10.0, 3.0, n)
+        ci = statistics.bootstrap_ci(values, n_boot=1000, seed=3)
+        assert ci.estimate == pytest.approx(values.mean()) and ci.contains(values.mean()) and ci.low < ci.high
+        assert ci.n == n and ci.confidence == 0.95
+        assert ci == statistics.bootstrap_ci(values, n_boot=1000, seed=3)
+        assert ci != statistics.bootstrap_ci(values, n_boot=1000, seed=4)
+    narrow = statistics.bootstrap_ci(rng.normal(0, 1, 400), n_boot=500)
+    wide = statistics.bootstrap_ci(rng.normal(0, 1, 10), n_boot=500)
+    assert narrow.high - narrow.low < wide.high - wide.low
+    success = np.array([1, 0, 1, 1, 0, 1, 0, 1], float)
+    ci = statistics.bootstrap_ci(success)
+    assert 0.0 <= ci.low <= 5 / 8 <= ci.high <= 1.0
+    assert statistics.bootstrap_ci(np.zeros(4), mask=np.zeros(4, bool)) is None
+    with pytest.raises(ValueError, match="NaN"):
+        statistics.bootstrap_ci([1.0, np.nan])
+
+
+def test_conditional_and_stratified_intervals():
+    peaks = np.array([10.0, 12.0, 50.0, 11.0, 60.0])
+    ok = np.array([True, True, False, True, False])
+    ci = statistics.bootstrap_ci(peaks, ok, n_boot=500)
+    assert ci.estimate == pytest.approx(11.0) and ci.n == 3 and 10.0 <= ci.low <= 11.0 <= ci.high <= 12.0
+    a, b = np.array([1.0, 1.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0, 0.0, 1.0])
+    ci = statistics.stratified_ci([a, b], n_boot=500)
+    assert ci.estimate == pytest.approx((0.75 + 1 / 3) / 2) and ci.contains(ci.estimate)
+    ci = statistics.stratified_ci([a, b], [np.zeros(4, bool), np.ones(6, bool)], n_boot=200)
+    assert ci.estimate == pytest.approx(1 / 3)  # a group without masked episodes is left out
+    d = statistics.paired_difference_ci([1, 1, 1, 0], [0, 1, 0, 0], n_boot=500)
+    assert d.estimate == pytest.approx(0.5) and d.contains(0.5)
+
+
+def test_method_statistics_and_paired_resampling():
+    trials = synthetic()
+    stats = statistics.method_statistics(trials, n_boot=300, seed=0)
+    assert set(stats) == {"full", "temporal_teacher", "reference_only"}
+    entry = stats["full"]
+    assert set(entry["tasks"]) == {"usb_insertion", "button_pressing"}
+    for task, values in entry["tasks"].items():
+        rate = summarize([t for t in trials if t.method == "full" and t.task == task])["success_rate"]
+        assert values["success_rate"]["estimate"] == pytest.approx(rate)
+        assert values["success_rate"]["low"] <= rate <= values["success_rate"]["high"]
+    full = [t for t in trials if t.method == "full"]
+    assert entry["mean"]["success_rate"]["estimate"] == pytest.approx(task_average(full))
+    # identical data under two method names -> identical intervals (the same resamples: paired)
+    twin = [TrialResult(**{**t.row(), "method": "twin"}) for t in trials if t.method == "full"]
+    again = statistics.method_statistics(trials + twin, n_boot=300, seed=0)
+    assert again["twin"] == again["full"]
+    diffs = statistics.paired_success_differences(trials, "full", n_boot=200)
+    assert set(diffs) == {"temporal_teacher", "reference_only"}
+
+
+# --- tables -----------------------------------------------------------------------------------------
+
+
+def _table_rows(md: str) -> list[list[str]]:
+    lines = [line for line in md.splitlines() if line.startswith("|")]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+
+
+def test_success_table_has_tasks_and_avg_columns_and_method_rows():
+    trials = synthetic()
+    rows = _table_rows(tables.success_table(trials))
+    assert rows[0] == ["Method", "USB Insertion", "Button Pressing", "Avg."]
+    names = [r[0] for r in rows[2:]]
+    assert names == ["Temporal Teacher", "ForceDelta-VLA (full)", "Reference action only"]  # the paper's order
+    full = rows[2 + names.index("ForceDelta-VLA (full)")]
+    rates = [summarize([t for t in trials if t.method == "full" and t.task == task])["success_rate"]
+             for task in ("usb_insertion", "button_pressing")]
+    assert full[1:] == [f"{100 * r:.1f}" for r in rates] + [f"{100 * sum(rates) / 2:.1f}"]
+    assert "10 trials" in tables.success_table(trials)
+
+
+def test_ablation_interaction_and_generalization_tables():
+    trials = synthetic(methods=("full", "reference_only", "no_force_correction", "single_head"))
+    rows = _table_rows(tables.ablation_table(trials))
+    assert rows[0] == ["Variant", "Success (%) Single", "Peak force (N) Single"]
+    labels = [r[0] for r in rows[2:]]
+    assert labels == ["*Execution/component ablations*", "Reference action only", "w/o force correction",
+                      "**ForceDelta-VLA (full)**", "*Supervision/decomposition ablations*",
+                      "Single combined-correction head", "**ForceDelta-VLA (full)**"]
+    assert all("±" in r[2] or r[2] in ("-", "") for r in rows[2:])
+    assert tables.ablation_table(synthetic(methods=("full", "temporal_teacher"))) == ""
+    bim = trials + [trial("full", task="plug_insertion", seed=i, n_arms=2) for i in range(3)]
+    assert _table_rows(tables.ablation_table(bim))[0] == ["Variant", "Success (%) Single", "Success (%) Biman.",
+                                                          "Peak force (N) Single", "Peak force (N) Biman."]
+    assert _table_rows(tables.interaction_table(trials))[0] == ["Method", "Peak force (N) Single", "Completion (s) Single"]
+    assert tables.generalization_table(trials) == ""
+    unseen = [trial(m, env_variant="unseen", seed=i, success=i % 2 == 0) for m in ("full", "temporal_teacher")
+              for i in range(4)]
+    rows = _table_rows(tables.generalization_table(unseen))
+    assert rows[0] == ["Method", "Success rate (%)", "Peak force (N)"]
+    assert [r[0] for r in rows[2:]] == ["Temporal Teacher", "ForceDelta-VLA (full)"] and rows[2][1] == "50.0"
+
+
+def test_interval_and_latency_tables():
+    trials = synthetic()
+    stats = statistics.method_statistics(trials, n_boot=100)
+    rows = _table_rows(tables.interval_table(stats))
+    assert rows[0] == ["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)"]
+    assert len(rows) == 2 + 3 * 3  # 3 methods x (2 tasks + the mean across tasks)
+    lat = [trial(m, seed=i, latency=x, study="latency", success=(i + int(10 * x)) % 3 > 0)
+           for m in ("full", "temporal_teacher") for x in (0.0, 0.1, 0.2) for i in range(6)]
+    rows = _table_rows(tables.latency_table(lat))
+    assert [r[0] for r in rows[2:]] == ["0", "100", "200"] and len(rows[0]) == 5
+
+
+# --- plots and files --------------------------------------------------------------------------------
+
+
+def _trace(n=300):
+    t = np.arange(n) / 100
+    force = np.clip(20 * np.sin(np.pi * (t - 0.8) / 1.2), 0, None) * ((t > 0.8) & (t < 2.0))
+    wrench = np.zeros((n, 1, 6))
+    wrench[:, 0, 2] = -force + np.random.default_rng(0).normal(0, 0.2, n)
+    true = np.zeros((n, 1, 6))
+    true[:, 0, 2] = -force
+    corr = np.where(t > 0.2, 0.001 + 0.004 * force[:, None] / 20, np.nan)
+    return {"time": t, "wrench": wrench, "true_wrench": true, "correction_m": corr,
+            "force_correction_m": corr * 0.7, "delay_correction_m": corr * 0.3}
+
+
+def test_plots_write_pngs(tmp_path):
+    events = plots.plot_trace(_trace(), tmp_path / "trace.png", title="button pressing", threshold_n=1.0)
+    assert (tmp_path / "trace.png").stat().st_size > 10_000
+    assert 0.8 < events["onset_s"] < events["peak_s"] < events["release_s"] < 2.0
+    lat = [trial(m, seed=i, latency=x, study="latency", success=i % 2 == 0, peak=10 + 20 * x)
+           for m in ("full", "temporal_teacher") for x in (0.0, 0.1, 0.2) for i in range(4)]
+    curves = latency_curves(lat, n_boot=100, confidence=0.95, seed=0)
+    assert curves["full"]["latency_s"] == [0.0, 0.1, 0.2] and curves["full"]["success"] == [0.5, 0.5, 0.5]
+    path = plots.plot_latency(curves, tmp_path / "latency.png")
+    assert path.stat().st_size > 10_000
+
+
+def test_trials_are_written_as_json_and_csv(tmp_path):
+    trials = synthetic(n=3)
+    json_path, csv_path = write_trials(tmp_path, trials, {"methods": ["full"]})
+    data = json.loads(json_path.read_text())
+    assert data["methods"] == ["full"] and len(data["trials"]) == len(trials)
+    assert set(data["trials"][0]) == set(ROW_FIELDS)
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(trials) and rows[0]["method"] == trials[0].method and list(rows[0]) == list(ROW_FIELDS)
+    assert TrialResult.from_row(data["trials"][0]).row() == trials[0].row()
+
+
+# --- end to end (trains the smoke pipeline: minutes) ---------------------------------------------------
+
+
+@pytest.mark.slow
+def test_fdl_eval_end_to_end_on_the_smoke_profile(tmp_path, capsys):
+    from fdl.cli import main
+    from fdl.evaluate import run_trials
+
+    root, data, out = tmp_path / "runs", tmp_path / "data", tmp_path / "eval"
+    args = ["eval", "smoke", f"run.root={root}", f"data.root={data}", "deploy.time_limit_s=2.0", "--methods", "full",
+            "temporal_teacher", "reference_only", "--trials", "2", "--out", str(out), "--videos", "1"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["methods"] == ["full", "temporal_teacher", "reference_only"] and summary["trials_per_task"] == 2
+    rows = json.loads((out / "trials.json").read_text())["trials"]
+    assert len(rows) == 6 and {r["seed"] for r in rows} == {103000, 103001}
+    assert all(r["duration_s"] <= 2.0 + 1e-9 for r in rows)
+    for name in ("trials.csv", "summary.json", "tables.md", "plots/trace_full.png", "videos/full-usb_insertion-103000.gif"):
+        assert (out / name).is_file(), name
+    assert list((out / "tb").iterdir())
+    # the worker count does not change the outcome
+    cfg = compose(["smoke"], [f"run.root={root}", f"data.root={data}", "deploy.time_limit_s=1.0"])
+    one = run_trials(cfg, ["full"], 1, workers=1, progress=False)
+    two = run_trials(cfg, ["full"], 1, workers=2, progress=False)
+    strip = lambda r: {k: v for k, v in r.row().items() if k != "wall_s"}  # noqa: E731
+    assert [strip(r) for r in one] == [strip(r) for r in two]
