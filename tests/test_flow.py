@@ -14,12 +14,7 @@ from fdl.models.teacher import TemporalTeacher, random_batch
 FLOW = OmegaConf.structured(FlowConfig)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_tau_range_mean_and_reproducibility():

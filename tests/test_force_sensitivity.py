@@ -16,12 +16,7 @@ TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_
 FORCES = [0.2, 1.5, 3.5, 5.5, 8.0, 0.9, 3.0, 7.0]  # expected bins: free, 1-3, 3-5, 5-7, >=7, free, 3-5, >=7
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_teacher(*overlays, seed=0) -> TemporalTeacher:

@@ -18,12 +18,7 @@ TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_
         "adapter.rank=4"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_cfg(*overlays, overrides=()):

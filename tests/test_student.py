@@ -9,12 +9,7 @@ from fdl.models.student import CorrectionStudent, StudentConfig, count_parameter
 D_PREFIX = 32
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_student(seed=0, n_arms=1, **overrides) -> CorrectionStudent:

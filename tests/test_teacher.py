@@ -19,13 +19,7 @@ TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_
         "model.max_instruction_tokens=6", "data.image_size=16", "flow.sample_steps=3"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors gain nothing from threads, and the 2 shared cores make thread contention very costly."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_cfg(*overlays, overrides=()):

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from fdl.data.windows import TIME_EPS
+from fdl.sections import section_dataclass
 
 TIMING_FEATURES = ("cache_age_s", "phase")
 
@@ -82,11 +83,8 @@ class ScheduleConfig:
     @classmethod
     def from_mapping(cls, values: Mapping) -> ScheduleConfig:
         """From a dict/DictConfig section; an unknown key is an error naming it."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise KeyError(f"unknown schedule keys {unknown}; valid keys are {sorted(known)}")
-        return cls(**{k: (bool(v) if isinstance(getattr(cls, k), bool) else float(v)) for k, v in values.items()})
+        return section_dataclass(cls, values, "schedule",
+                            lambda k, v: bool(v) if isinstance(getattr(cls, k), bool) else float(v))
 
 
 # --- timing helpers (numpy or torch) ------------------------------------------------------------------

@@ -76,6 +76,7 @@ from fdl.data.normalizer import Normalizer
 from fdl.data.schedule import chunk_time_index, interpolate_chunk, timing_features
 from fdl.data.windows import TIME_EPS
 from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
+from fdl.sections import section_dataclass
 
 CLIP_MODES = ("elementwise", "norm")
 PREDICTIONS = ("corrections", "full_action")
@@ -137,12 +138,8 @@ class ExecutorConfig:
     @classmethod
     def from_mapping(cls, values: Mapping) -> ExecutorConfig:
         """From a dict/DictConfig section; an unknown key is an error naming it."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise KeyError(f"unknown executor keys {unknown}; valid keys are {sorted(known)}")
         kinds = {f.name: type(getattr(cls, f.name)) for f in fields(cls)}
-        return cls(**{k: (v if kinds[k] is bool else kinds[k](v)) for k, v in values.items()})
+        return section_dataclass(cls, values, "executor", lambda k, v: v if kinds[k] is bool else kinds[k](v))
 
     @classmethod
     def for_variant(cls, variant: str, **overrides) -> ExecutorConfig:

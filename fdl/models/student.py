@@ -36,7 +36,7 @@ fewer and larger ops (about a third of the module path's latency at batch 1 on o
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from math import isfinite
 from operator import attrgetter
 
@@ -47,6 +47,7 @@ from torch import nn
 from fdl.data.layout import PER_ARM, POSE_PER_ARM, WRENCH_PER_ARM
 from fdl.models.force_encoders import CausalTCN, _check_history
 from fdl.models.prefix import Attention, FeedForward, Prefix, SelfAttentionBlock
+from fdl.sections import section_dataclass
 
 HEADS = ("separate", "single")
 TOKEN_TYPES = ("context", "force", "state", "reference", "timing", "query")
@@ -83,11 +84,7 @@ class StudentConfig:
     @classmethod
     def from_mapping(cls, values: Mapping) -> StudentConfig:
         """From a dict/DictConfig section; an unknown key is an error naming it."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise KeyError(f"unknown student keys {unknown}; valid keys are {sorted(known)}")
-        return cls(**{k: (tuple(v) if k == "tcn_dilations" else v) for k, v in values.items()})
+        return section_dataclass(cls, values, "student", lambda k, v: tuple(v) if k == "tcn_dilations" else v)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

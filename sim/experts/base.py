@@ -68,6 +68,15 @@ class Expert(ABC):
     def goto(self, phase: str) -> None:
         self.phase, self.phase_time = phase, 0.0
 
+    def approach(self, hover: np.ndarray, speed: float = 0.12) -> None:
+        """The common opening (phases start -> pause -> descend): move to `hover`, then hesitate style.pause."""
+        if self.phase == "start":
+            self.target, arrived = move_toward(self.target, hover, speed * self.style.speed)
+            if arrived:
+                self.goto("pause")
+        elif self.phase_time >= self.style.pause:
+            self.goto("descend")
+
     @abstractmethod
     def start(self, obs: dict) -> None:
         """Plan from the first observation."""

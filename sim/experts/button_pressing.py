@@ -38,13 +38,8 @@ class ButtonPressingExpert(Expert):
     def policy(self, obs, wrench):
         s = self.style.speed
         force_up = wrench[0, 2]
-        if self.phase == "start":
-            self.target, arrived = move_toward(self.target, self.hover, 0.12 * s)
-            if arrived:
-                self.goto("pause")
-        elif self.phase == "pause":
-            if self.phase_time >= self.style.pause:
-                self.goto("descend")
+        if self.phase in ("start", "pause"):
+            self.approach(self.hover)
         elif self.phase in ("descend", "dwell"):  # dwell: at the planned depth without feeling the cap yet
             goal = np.array([*self.aim, CAP_TOP + FINGERTIP - NOMINAL_PRESS])
             self.target, arrived = move_toward(self.target, goal, 0.03 * s)

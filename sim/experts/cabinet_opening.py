@@ -50,13 +50,8 @@ class CabinetOpeningExpert(Expert):
         self.force += (wrench[0, :2] - self.force) * (DT / FORCE_TAU)
         pull = np.array([np.cos(self.heading), np.sin(self.heading)])
         resisting = -float(self.force @ pull)
-        if self.phase == "start":
-            self.target, arrived = move_toward(self.target, np.array([*self.bar, HOVER_Z]), 0.12 * s)
-            if arrived:
-                self.goto("pause")
-        elif self.phase == "pause":
-            if self.phase_time >= self.style.pause:
-                self.goto("descend")
+        if self.phase in ("start", "pause"):
+            self.approach(np.array([*self.bar, HOVER_Z]))
         elif self.phase == "descend":
             self.target, arrived = move_toward(self.target, np.array([*self.bar, HOOK_Z]), 0.05 * s)
             if arrived:

@@ -68,13 +68,8 @@ class ObjectFlippingExpert(Expert):
         s = self.style.speed
         self.force += (-wrench[0, 0] - self.force) * (DT / FORCE_TAU)
         behind = self.back_x - FINGER_HALF - 0.03
-        if self.phase == "start":
-            self.target, arrived = move_toward(self.target, np.array([behind, self.y, self.push_z + 0.06]), 0.12 * s)
-            if arrived:
-                self.goto("pause")
-        elif self.phase == "pause":
-            if self.phase_time >= self.style.pause:
-                self.goto("descend")
+        if self.phase in ("start", "pause"):
+            self.approach(np.array([behind, self.y, self.push_z + 0.06]))
         elif self.phase == "descend":
             self.target, arrived = move_toward(self.target, np.array([behind, self.y, self.push_z]), 0.05 * s)
             if arrived:

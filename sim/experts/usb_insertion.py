@@ -32,13 +32,8 @@ class UsbInsertionExpert(Expert):
         tcp = obs["tcp_pos"][0]
         force_up = wrench[0, 2]
         tip_z = tcp[2] - PLUG_LENGTH
-        if self.phase == "start":
-            self.target, arrived = move_toward(self.target, self.hover, 0.12 * s)
-            if arrived:
-                self.goto("pause")
-        elif self.phase == "pause":
-            if self.phase_time >= self.style.pause:
-                self.goto("descend")
+        if self.phase in ("start", "pause"):
+            self.approach(self.hover)
         elif self.phase == "descend":
             goal = np.array([*self.aim, SOCKET_TOP + PLUG_LENGTH - INSERT_DEPTH])
             near_rim = tip_z < SOCKET_TOP + 0.008  # slow down for the touch, as a person would

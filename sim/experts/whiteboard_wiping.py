@@ -45,13 +45,8 @@ class WhiteboardWipingExpert(Expert):
     def policy(self, obs, wrench):
         s = self.style.speed
         force_up = wrench[0, 2]
-        if self.phase == "start":
-            self.target, arrived = move_toward(self.target, self.hover, 0.12 * s)
-            if arrived:
-                self.goto("pause")
-        elif self.phase == "pause":
-            if self.phase_time >= self.style.pause:
-                self.goto("descend")
+        if self.phase in ("start", "pause"):
+            self.approach(self.hover)
         elif self.phase == "descend":
             goal = np.array([*self.centre, BOARD_TOP + ERASER_REACH - PLANNED_DEPTH])
             self.target, arrived = move_toward(self.target, goal, 0.02 * s)

@@ -1,0 +1,419 @@
+"""The variant matrix of DESIGN.md sec. 6 and its resumable runner (paper Table II and Table IV).
+
+    matrix = expand(cfg)                          # [Variant]: full, the overlay variants, the execution variants
+    plan = plan_cells(cfg, matrix, ["usb_insertion"], trials=20)    # per (variant, task): runs and cell status
+    report = run_ablations(cfg, tasks=["usb_insertion"], trials=20, workers=2)   # train, evaluate, tables
+
+Expansion. The variants are discovered, never listed here:
+  - full: ForceDelta-VLA, the run every comparison is paired with (stages 1-3 of the base config);
+  - one variant per overlay file in configs/ablations/ and configs/baselines/ (its name is the file name and
+    its run.variant). It RETRAINS from the earliest stage whose keys (fdl.train.stage_keys) the overlay
+    changes: stage 3 for the supervision ablations (on the full teacher; on stage 1 for zero_wrench_query,
+    fdl.train.upstream), stage 1 for the baselines (a new teacher family, run.teacher);
+  - every other deployment variant of fdl.deploy.VARIANTS (no overlay): EXECUTION variants, which change only
+    how the full model is executed (reference_only, no_force_correction, ..., temporal_teacher) and reuse its runs.
+The run a variant deploys is fdl.deploy.agent.required_stage(name) of fdl.deploy.agent.method_config(cfg, name).
+
+Cells. A cell is one (variant, task): `trials` paired trials on the seeds of fdl.evaluate.eval_seeds (the same
+for every variant). Each cell is evaluated by one fdl.evaluate.evaluate call into its own directory and marked
+finished by cell.json, written atomically last (rows of the trials + the inputs they depend on: seeds, env
+variant, deployment settings, and the metrics.json of every run the variant deploys). A rerun skips the cells
+whose cell.json matches the current inputs and evaluates the others (missing, killed half-way, or stale
+because a run was retrained or a deploy setting changed). Layout under <run.root>/ablations/<profile>/:
+
+    cells/<task>-<env variant>-<N>trials/<variant>/    evaluate()'s output of one cell (trials.json, plots/,
+                                                       traces/, tb/, tables.md) + cell.json
+    <tasks>-<env variant>-<N>trials/                    the comparison of all cells:
+        tables.md          Table II (main comparison: full, temporal_teacher, the baselines), Table III
+                           (interaction, main comparison), Table IV (ablations), paired success differences vs
+                           full, bootstrap intervals of every variant and task
+        summary.json       matrix, cells (status, directories, timings), statistics, paired differences
+        trials.json/.csv   every trial of every cell
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from fdl import runs
+from fdl.config import ConfigError, config_dir
+from fdl.evaluate import ensure_methods, eval_seeds, evaluate, task_config
+from fdl.evaluate.rollouts import env_variant
+
+OVERLAY_FOLDERS = ("ablations", "baselines")  # configs/<folder>/<variant>.yaml: the retrained variants
+BASE = "full"
+KINDS = ("full", "retrain", "execution")
+# deploy settings that do not change a trial's outcome (statistics, study grids, plots): not part of a cell's inputs
+NON_TRIAL_DEPLOY_KEYS = ("trials", "bootstrap_samples", "confidence", "bootstrap_seed", "latency_study_s",
+                         "contact_threshold_n")
+CELL_FILE = "cell.json"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the matrix.
+
+    kind: full | retrain | execution;  retrain: the first stage trained anew (stage1 | stage3; None unless
+    kind == retrain);  deploy_stage: the stage whose run the method executes;  overlay: configs/... path or None;
+    group: main (full, direct-execution baselines: Table II) | ablation (Table IV).
+    """
+
+    name: str
+    kind: str
+    retrain: str | None
+    deploy_stage: str
+    overlay: str | None
+    group: str
+
+    @property
+    def label(self) -> str:
+        return f"retrain {self.retrain}" if self.kind == "retrain" else self.kind
+
+
+def _leaves(cfg: DictConfig) -> dict:
+    flat: dict = {}
+
+    def walk(node, prefix):
+        for key, value in node.items():
+            if isinstance(value, dict):
+                walk(value, f"{prefix}{key}.")
+            else:
+                flat[f"{prefix}{key}"] = value
+
+    walk(OmegaConf.to_container(cfg, resolve=True), "")
+    return flat
+
+
+def _first_changed_stage(base: DictConfig, merged: DictConfig) -> str | None:
+    """The earliest stage whose keys (fdl.train.stage_keys) differ between the two configs."""
+    from fdl.train import STAGES, stage_keys
+
+    a, b = _leaves(base), _leaves(merged)
+    changed = [k for k in a if a[k] != b.get(k)]
+    for stage in STAGES:
+        keys = stage_keys(stage)
+        if any(c == k or c.startswith(f"{k}.") for c in changed for k in keys):
+            return stage
+    return None
+
+
+def _chain(cfg: DictConfig, stage: str) -> list[tuple[str, Path]]:
+    """(stage, run directory) of the run `stage` of cfg and its upstream runs, upstream first."""
+    from fdl.train import upstream
+
+    out = []
+    while stage is not None:
+        out.append((stage, runs.run_dir(cfg, stage)))
+        stage = upstream(stage, cfg)
+    return out[::-1]
+
+
+def _sort_key(name: str) -> tuple:
+    from fdl.evaluate.tables import ROW_ORDER
+
+    return (name != BASE, ROW_ORDER.index(name) if name in ROW_ORDER else len(ROW_ORDER), name)
+
+
+def _check_base(cfg: DictConfig) -> None:
+    if cfg.run.variant != BASE or cfg.run.teacher != BASE:
+        raise ConfigError(f"the ablation matrix composes each variant's overlay itself: pass the base config "
+                          f"(run.variant={BASE}, run.teacher={BASE}), not run.variant={cfg.run.variant} "
+                          f"run.teacher={cfg.run.teacher}; choose variants with --variants")
+
+
+def expand(cfg: DictConfig) -> list[Variant]:
+    """Every variant of DESIGN.md sec. 6, classified (see the module doc); full first, then the paper's row order."""
+    from fdl.deploy import VARIANTS
+    from fdl.deploy.agent import method_config, method_kind, required_stage
+
+    _check_base(cfg)
+    root = config_dir()
+    full_runs = {stage: path for stage, path in _chain(cfg, "stage3")}
+    variants: dict[str, Variant] = {}
+    for folder in OVERLAY_FOLDERS:
+        for path in sorted((root / folder).glob("*.yaml")):
+            name = path.stem
+            if name not in VARIANTS:
+                close = difflib.get_close_matches(name, list(VARIANTS), n=1)
+                raise ConfigError(f"overlay {path} names no deployment variant of fdl.deploy.VARIANTS"
+                                  f"{f' (did you mean {close[0]!r}?)' if close else ''}: add the variant there "
+                                  "(and to fdl.deploy.agent.METHODS), or move the file out of the folder")
+            if name in variants:
+                raise ConfigError(f"variant {name!r} has overlays in more than one of configs/{OVERLAY_FOLDERS}")
+            mcfg = method_config(cfg, name)  # checks run.variant == name
+            stage = _first_changed_stage(cfg, mcfg)
+            if stage is None:
+                raise ConfigError(f"overlay {path} changes no training key: it is no retrained variant")
+            deploy = required_stage(name)
+            for s, run in _chain(mcfg, deploy):
+                if s >= stage and full_runs.get(s) == run:
+                    raise ConfigError(f"overlay {path} changes {s} keys but its {s} run is the full model's ({run}): "
+                                      f"set run.teacher (stages 1-2) or run.variant (stage 3) in it")
+            group = "main" if folder == "baselines" else "ablation"
+            variants[name] = Variant(name, "retrain", stage, deploy, str(path.relative_to(root)), group)
+    for name, settings in VARIANTS.items():
+        if name in variants:
+            continue
+        deploy = required_stage(name)
+        if name == BASE:
+            variants[name] = Variant(name, "full", None, deploy, None, "main")
+            continue
+        try:
+            mcfg = method_config(cfg, name)
+        except (ConfigError, FileNotFoundError) as err:
+            raise ConfigError(f"variant {name!r} ({method_kind(name)}) has no overlay in configs/{OVERLAY_FOLDERS} "
+                              f"and is no execution variant of the full model: {err}") from None
+        shared = all(full_runs.get(s) == run for s, run in _chain(mcfg, deploy))
+        if _first_changed_stage(cfg, mcfg) is not None or not shared:
+            raise ConfigError(f"variant {name!r} has no overlay but does not execute the full model's runs")
+        group = "main" if settings.get("direct_chunks") else "ablation"
+        variants[name] = Variant(name, "execution", None, deploy, None, group)
+    return [variants[n] for n in sorted(variants, key=_sort_key)]
+
+
+def select(matrix: list[Variant], names: list[str] | None) -> list[Variant]:
+    """The variants named (full is always kept: every comparison is paired with it); all when names is None."""
+    if not names:
+        return list(matrix)
+    known = {v.name for v in matrix}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}; the matrix has {sorted(known)}")
+    keep = set(names) | {BASE}
+    return [v for v in matrix if v.name in keep]
+
+
+# --- cells ------------------------------------------------------------------------------------------------
+
+
+def ablation_root(cfg: DictConfig) -> Path:
+    return Path(cfg.run.root) / "ablations" / str(cfg.run.profile)
+
+
+def cell_dir(cfg: DictConfig, task: str, method: str, trials: int) -> Path:
+    return ablation_root(cfg) / "cells" / f"{task}-{env_variant(cfg)}-{trials}trials" / method
+
+
+def report_dir(cfg: DictConfig, tasks: list[str], trials: int) -> Path:
+    return ablation_root(cfg) / f"{'+'.join(tasks)}-{env_variant(cfg)}-{trials}trials"
+
+
+def _plain(x):
+    return json.loads(json.dumps(x))
+
+
+def cell_inputs(tcfg: DictConfig, variant: Variant, seeds: list[int]) -> dict | None:
+    """What a cell's trials depend on; None while a run the variant deploys is unfinished."""
+    from fdl.deploy.agent import method_config
+
+    mcfg = method_config(tcfg, variant.name)
+    deployed = []
+    for stage, run in _chain(mcfg, variant.deploy_stage):
+        metrics = run / "metrics.json"
+        if not metrics.is_file():
+            return None
+        deployed.append({"stage": stage, "run": runs.run_name(mcfg, stage), "metrics": json.loads(metrics.read_text())})
+    deploy = {k: v for k, v in OmegaConf.to_container(tcfg.deploy, resolve=True).items()
+              if k not in NON_TRIAL_DEPLOY_KEYS}
+    return _plain({"method": variant.name, "task": str(tcfg.task.name), "env_variant": env_variant(tcfg),
+                   "seeds": list(seeds), "image_size": int(tcfg.data.image_size), "deploy": deploy, "runs": deployed})
+
+
+def read_cell(path: Path) -> dict | None:
+    file = path / CELL_FILE
+    if not file.is_file():
+        return None
+    try:
+        return json.loads(file.read_text())
+    except json.JSONDecodeError:  # written atomically, so only a hand-edited file; treat as missing
+        return None
+
+
+@dataclass
+class Cell:
+    """One (variant, task) of the plan: its directory, runs (stage, directory, finished) and status.
+
+    status: done (cell.json matches the current inputs) | missing | stale (cell.json from other inputs) |
+    untrained (a run it deploys is unfinished: trained first).
+    """
+
+    variant: Variant
+    task: str
+    dir: Path
+    seeds: list[int]
+    runs: list[tuple[str, Path, bool]]
+    status: str
+    inputs: dict | None
+
+    @property
+    def done(self) -> bool:
+        return self.status == "done"
+
+
+def plan_cells(cfg: DictConfig, matrix: list[Variant], tasks: list[str], trials: int) -> list[Cell]:
+    """Every (variant, task) cell with its runs and status (reads files only; trains and writes nothing)."""
+    from fdl.deploy.agent import method_config
+
+    cells = []
+    for task in tasks:
+        tcfg = task_config(cfg, task)
+        seeds = eval_seeds(tcfg, task, trials)
+        for v in matrix:
+            mcfg = method_config(tcfg, v.name)
+            chain = [(s, d, runs.finished(mcfg, s)) for s, d in _chain(mcfg, v.deploy_stage)]
+            path = cell_dir(cfg, task, v.name, trials)
+            inputs = cell_inputs(tcfg, v, seeds)
+            stored = read_cell(path)
+            if inputs is None:
+                status = "untrained"
+            elif stored is None:
+                status = "missing"
+            else:
+                status = "done" if stored.get("inputs") == inputs else "stale"
+            cells.append(Cell(v, task, path, seeds, chain, status, inputs))
+    return cells
+
+
+def evaluate_cell(tcfg: DictConfig, variant: Variant, trials: int, out: Path, workers: int = 1, traces: int = 1,
+                  videos: int = 0, progress: bool = True) -> dict:
+    """Evaluate one cell with fdl.evaluate.evaluate into `out`; returns its record (written as cell.json, last)."""
+    if out.is_dir():
+        shutil.rmtree(out)  # a killed or stale attempt of this very cell
+    task = str(tcfg.task.name)
+    seeds = eval_seeds(tcfg, task, trials)
+    start = time.perf_counter()
+    report = evaluate(tcfg, [variant.name], tasks=[task], trials=trials, workers=workers, out=out, traces=traces,
+                      videos=videos, train=False, progress=progress)
+    rows = json.loads((out / "trials.json").read_text())["trials"]
+    got = sorted(r["seed"] for r in rows if r["method"] == variant.name and r.get("study", "main") == "main")
+    if got != sorted(seeds):
+        raise RuntimeError(f"cell {variant.name}/{task}: evaluated seeds {got} instead of {seeds}")
+    inputs = cell_inputs(tcfg, variant, seeds)
+    if inputs is None:
+        raise FileNotFoundError(f"cell {variant.name}/{task}: a run it deploys is unfinished after evaluation")
+    record = {"inputs": inputs, "trials": rows, "plots": list(report.get("plots", [])),
+              "eval_s": round(time.perf_counter() - start, 3)}
+    runs.write_json_atomic(out / CELL_FILE, _plain(record))
+    return record
+
+
+# --- the runner ---------------------------------------------------------------------------------------------
+
+
+def _log(msg: str) -> None:
+    print(f"[fdl ablations] {msg}", file=sys.stderr, flush=True)
+
+
+def describe(cells: list[Cell]) -> str:
+    """The matrix as text: per cell the variant, its kind, the runs it trains or reuses, and its status."""
+    lines = []
+    root = None
+    for c in cells:
+        root = root or c.dir.parents[2]
+        head = f"{c.variant.name:<24} {c.variant.label:<15} {c.task:<18} cell {c.status}"
+        lines.append(head)
+        for stage, path, finished in c.runs:
+            shared = c.variant.kind == "execution" or (c.variant.kind == "retrain" and stage < c.variant.retrain)
+            what = "reuse" if finished else ("train (shared with full)" if shared else "train")
+            lines.append(f"    {stage}  {'finished' if finished else 'unfinished'}  {what:<24} {path}")
+        lines.append(f"    cell  {c.dir}")
+    return "\n".join(lines)
+
+
+def paired_table(paired: dict) -> str:
+    """Success difference vs full (percentage points, paired seeds) with its bootstrap interval, per task."""
+    from fdl.evaluate.tables import ROW_ORDER, _markdown, method_name, task_name
+
+    rows = []
+    for m in sorted(paired, key=lambda m: ROW_ORDER.index(m) if m in ROW_ORDER else len(ROW_ORDER)):
+        for task, ci in paired[m].items():
+            rows.append([method_name(m), task_name(task), f"{100 * ci['estimate']:+.1f}",
+                         f"[{100 * ci['low']:+.1f}, {100 * ci['high']:+.1f}]", str(ci["n"])])
+    if not rows:
+        return ""
+    return ("**Paired differences.** Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
+            "with the bootstrap interval over paired episodes.\n\n"
+            + _markdown(["Variant", "Task", "Δ success (pp)", "interval", "pairs"], rows, "llccc"))
+
+
+def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int,
+                 timing: dict) -> dict:
+    """The comparison of all cells (tables.md, summary.json, trials.json/.csv); returns the report."""
+    from fdl.evaluate import statistics, tables, write_trials
+    from fdl.evaluate.metrics import TrialResult
+
+    out = report_dir(cfg, tasks, trials)
+    out.mkdir(parents=True, exist_ok=True)
+    results = [TrialResult.from_row(r) for c in cells for r in records[(c.variant.name, c.task)]["trials"]]
+    main_names = {c.variant.name for c in cells if c.variant.group == "main"}
+    main = [t for t in results if t.method in main_names]
+    d = cfg.deploy
+    n_boot, conf, bseed = int(d.bootstrap_samples), float(d.confidence), int(d.bootstrap_seed)
+    stats = statistics.method_statistics(results, n_boot, conf, bseed)
+    paired = statistics.paired_success_differences(results, BASE, n_boot, conf, bseed)
+    md = {"main": tables.success_table(main), "interaction": tables.interaction_table(main),
+          "ablation": tables.ablation_table(results), "paired": paired_table(paired),
+          "intervals": tables.interval_table(stats)}
+    (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
+    plots = [p for c in cells for p in records[(c.variant.name, c.task)].get("plots", [])]
+    matrix = list({c.variant.name: asdict(c.variant) for c in cells}.values())
+    extra = {"methods": [v["name"] for v in matrix], "tasks": tasks, "env_variant": env_variant(cfg),
+             "trials_per_task": trials, "seeds": {c.task: c.seeds for c in cells}}
+    trials_json, trials_csv = write_trials(out, results, extra)
+    cell_info = [{"variant": c.variant.name, "task": c.task, "dir": str(c.dir), "status": c.status,
+                  "eval_s": records[(c.variant.name, c.task)].get("eval_s")} for c in cells]
+    files = {"tables": str(out / "tables.md"), "summary": str(out / "summary.json"), "trials_json": str(trials_json),
+             "trials_csv": str(trials_csv)}
+    report = {"out": str(out), **extra, "matrix": matrix, "cells": cell_info, "statistics": stats,
+              "paired_vs_full": paired, "plots": plots, "files": files, "timing": timing}
+    runs.write_json_atomic(out / "summary.json", _plain(report))
+    report["tables"] = md
+    return report
+
+
+def run_ablations(cfg: DictConfig, *, tasks: list[str] | None = None, trials: int | None = None, workers: int = 1,
+                  variants: list[str] | None = None, traces: int = 1, videos: int = 0, train: bool = True,
+                  progress: bool = True) -> dict:
+    """Train what the missing cells need, evaluate only those cells, write the tables; returns the report.
+
+    The report adds to write_report's: `evaluated` and `skipped` (lists of "variant/task").
+    """
+    start = time.perf_counter()
+    tasks = list(dict.fromkeys(tasks or [str(cfg.task.name)]))
+    trials = int(cfg.deploy.trials if trials is None else trials)
+    if trials < 1 or workers < 1:
+        raise ValueError(f"trials and workers must be >= 1, got {trials} and {workers}")
+    matrix = select(expand(cfg), variants)
+    cells = plan_cells(cfg, matrix, tasks, trials)
+    todo = [c for c in cells if not c.done]
+    skipped = [c for c in cells if c.done]
+    if skipped:
+        _log(f"{len(skipped)} of {len(cells)} cells already finished: "
+             f"{', '.join(f'{c.variant.name}/{c.task}' for c in skipped)}")
+    for task in tasks:  # train only what the unfinished cells deploy (full first: the others reuse its runs)
+        need = [c.variant.name for c in todo if c.task == task]
+        if need:
+            ensure_methods(task_config(cfg, task), need, train=train)
+    trained = time.perf_counter()
+    records = {(c.variant.name, c.task): read_cell(c.dir) for c in skipped}
+    for i, c in enumerate(todo, 1):
+        why = {"stale": " (stale: its inputs changed)"}.get(c.status, "")
+        _log(f"cell {i}/{len(todo)}: {c.variant.name} ({c.variant.label}) on {c.task}, {trials} trials{why}")
+        records[(c.variant.name, c.task)] = evaluate_cell(task_config(cfg, c.task), c.variant, trials, c.dir,
+                                                          workers=workers, traces=traces, videos=videos,
+                                                          progress=progress)
+    timing = {"train_s": round(trained - start, 3), "eval_s": round(time.perf_counter() - trained, 3),
+              "cells": len(cells), "cells_evaluated": len(todo), "workers": workers}
+    timing["total_s"] = round(time.perf_counter() - start, 3)
+    report = write_report(cfg, cells, records, tasks, trials, timing)
+    report["evaluated"] = [f"{c.variant.name}/{c.task}" for c in todo]
+    report["skipped"] = [f"{c.variant.name}/{c.task}" for c in skipped]
+    return report
