@@ -11,10 +11,10 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede `import mujoco`
 
-from sim.env import CONTROL_HZ, IMAGE_HZ, Command, Env, EnvConfig, make_env  # noqa: E402
+from sim.env import CONTROL_HZ, IMAGE_HZ, CameraConfig, Command, Env, EnvConfig, make_env  # noqa: E402
 from sim.experts import make_expert  # noqa: E402
 from sim.tasks import REGISTRY as _TASK_REGISTRY  # noqa: E402
 
 TASKS: tuple[str, ...] = tuple(_TASK_REGISTRY)
 
-__all__ = ["CONTROL_HZ", "IMAGE_HZ", "TASKS", "Command", "Env", "EnvConfig", "make_env", "make_expert"]
+__all__ = ["CONTROL_HZ", "IMAGE_HZ", "TASKS", "CameraConfig", "Command", "Env", "EnvConfig", "make_env", "make_expert"]
