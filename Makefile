@@ -13,16 +13,36 @@ WORKERS ?= 2
 VARIANT ?= default
 DATA_DIR ?= data
 OUT_DIR ?= outputs
+RUN_ROOT ?= runs
+DATA_ROOT ?= data
+TRIALS ?=
+TASKS ?=
+METHODS ?= full temporal_teacher reference_only
+LATENCIES ?=
+DEMO_TRIALS ?= 3
+ROOTS = run.root=$(RUN_ROOT) data.root=$(DATA_ROOT)
+DEMO_CONFIG = smoke tasks/$(TASK) $(ROOTS) $(ARGS)
+DEMO_OUT = $(RUN_ROOT)/demo/$(TASK)-smoke
+# collects (or finds) the dataset of a config and prints its directory
+DATASET_PY = import sys; from fdl.config import compose, split_cli; from fdl.data.datamodule import ensure_dataset; \
+	o, k = split_cli(sys.argv[1:]); print(ensure_dataset(compose(o, k)))
+# study-unseen: both unseen-object tasks unless TASKS= or TASK= is given on the command line
+UNSEEN_TASKS = $(or $(TASKS),$(if $(filter command line,$(origin TASK)),$(TASK)))
 export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
 
 .PHONY: help install test test-slow lint data demo bench experts stage1 stage2 stage3 sweep clean
+.PHONY: eval ablations study-latency study-unseen
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
 	@echo "  variables: TASK=$(TASK) PROFILE=$(PROFILE) EPISODES=$(EPISODES) WORKERS=$(WORKERS) VARIANT=$(VARIANT)"
 	@echo "             ARGS='overlays or key=value overrides passed to fdl train'"
+	@echo "             RUN_ROOT=$(RUN_ROOT) DATA_ROOT=$(DATA_ROOT) (run.root / data.root of demo, eval, ablations, study-*)"
+	@echo "             TRIALS= trials per method and task (eval, ablations, study-*; Optuna trials for sweep)"
+	@echo "             TASKS='t1 t2' (ablations, study-*) METHODS='$(METHODS)' (eval) LATENCIES='0 0.1 0.2' (study-latency)"
+	@echo "             DEMO_TRIALS=$(DEMO_TRIALS) DRY_RUN=1 (ablations: print the matrix only)"
 
 install: $(STAMP) ## create .venv and install fdl (CPU torch first, so no CUDA build is pulled)
 
@@ -50,10 +70,21 @@ experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --json
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --blind --json
 
-demo: $(STAMP) ## collect a small dataset for TASK and write an inspection plot
-	$(BIN)/fdl collect --task $(TASK) --episodes 4 --workers $(WORKERS) --out $(OUT_DIR)/demo/$(TASK)
-	$(BIN)/fdl inspect $(OUT_DIR)/demo/$(TASK) --episode 0 --plot $(OUT_DIR)/demo/$(TASK).png
-	@echo "plot: $(OUT_DIR)/demo/$(TASK).png"
+demo: $(STAMP) ## whole pipeline, smoke profile (< 15 min, 2 cores): data, stages 1-3, 3 methods x DEMO_TRIALS trials
+	@echo "== 1/5 smoke dataset of $(TASK) (collected unless present) and an inspection plot"
+	$(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG)
+	$(BIN)/fdl inspect "$$($(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG))" --episode 0 --plot $(DEMO_OUT)/plots/dataset_episode0.png
+	@echo "== 2/5 stage 1: temporal force-conditioned teacher"
+	$(BIN)/fdl train stage1 $(DEMO_CONFIG)
+	@echo "== 3/5 stage 2: force-agnostic mode"
+	$(BIN)/fdl train stage2 $(DEMO_CONFIG)
+	@echo "== 4/5 stage 3: paired targets and correction student"
+	$(BIN)/fdl train stage3 $(DEMO_CONFIG)
+	@echo "== 5/5 evaluation: full, temporal_teacher, reference_only; $(DEMO_TRIALS) paired trials each"
+	$(BIN)/fdl eval $(DEMO_CONFIG) --methods full temporal_teacher reference_only --trials $(DEMO_TRIALS) \
+		--workers $(WORKERS) --out $(DEMO_OUT)
+	@echo "tables: $(DEMO_OUT)/tables.md"
+	@ls -1 $(DEMO_OUT)/plots/*.png | sed 's/^/plot: /'
 
 stage1: $(STAMP) ## train the temporal teacher: make stage1 PROFILE=smoke TASK=usb_insertion (collects data first)
 	$(BIN)/fdl train stage1 $(PROFILE) tasks/$(TASK) $(ARGS)
@@ -63,6 +94,22 @@ stage2: $(STAMP) ## train the force-agnostic mode (runs stage 1 first if unfinis
 
 stage3: $(STAMP) ## extract paired targets and train the correction student (stages 1-2 first if unfinished)
 	$(BIN)/fdl train stage3 $(PROFILE) tasks/$(TASK) $(ARGS)
+
+eval: $(STAMP) ## evaluate METHODS (trains what is missing): make eval PROFILE=smoke TASK=usb_insertion TRIALS=3
+	$(BIN)/fdl eval $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --methods $(METHODS) --workers $(WORKERS) \
+		$(if $(TRIALS),--trials $(TRIALS))
+
+ablations: $(STAMP) ## every sec. 6 variant, resumable; Tables II and IV: make ablations PROFILE=smoke TRIALS=2
+	$(BIN)/fdl ablations --profile $(PROFILE) $(ROOTS) $(ARGS) --tasks $(or $(TASKS),$(TASK)) --workers $(WORKERS) \
+		$(if $(TRIALS),--trials $(TRIALS)) $(if $(DRY_RUN),--dry-run)
+
+study-latency: $(STAMP) ## success and peak force vs added reference latency, full vs temporal_teacher (TASK)
+	$(BIN)/fdl study latency $(PROFILE) $(ROOTS) $(ARGS) --tasks $(or $(TASKS),$(TASK)) --workers $(WORKERS) \
+		$(if $(TRIALS),--trials $(TRIALS)) $(if $(LATENCIES),--latencies $(LATENCIES))
+
+study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen ones (usb_insertion, object_flipping)
+	$(BIN)/fdl study unseen $(PROFILE) $(ROOTS) $(ARGS) $(if $(UNSEEN_TASKS),--tasks $(UNSEEN_TASKS)) \
+		--workers $(WORKERS) $(if $(TRIALS),--trials $(TRIALS))
 
 sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3
 	$(BIN)/fdl sweep $(or $(SWEEP),sweeps/beta_lambda.yaml) $(PROFILE) tasks/$(TASK) $(ARGS) $(if $(TRIALS),--trials $(TRIALS))

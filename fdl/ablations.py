@@ -133,6 +133,7 @@ def expand(cfg: DictConfig) -> list[Variant]:
     """Every variant of DESIGN.md sec. 6, classified (see the module doc); full first, then the paper's row order."""
     from fdl.deploy import VARIANTS
     from fdl.deploy.agent import method_config, method_kind, required_stage
+    from fdl.train import STAGES
 
     _check_base(cfg)
     root = config_dir()
@@ -154,7 +155,7 @@ def expand(cfg: DictConfig) -> list[Variant]:
                 raise ConfigError(f"overlay {path} changes no training key: it is no retrained variant")
             deploy = required_stage(name)
             for s, run in _chain(mcfg, deploy):
-                if s >= stage and full_runs.get(s) == run:
+                if STAGES.index(s) >= STAGES.index(stage) and full_runs.get(s) == run:
                     raise ConfigError(f"overlay {path} changes {s} keys but its {s} run is the full model's ({run}): "
                                       f"set run.teacher (stages 1-2) or run.variant (stage 3) in it")
             group = "main" if folder == "baselines" else "ablation"
@@ -308,23 +309,30 @@ def evaluate_cell(tcfg: DictConfig, variant: Variant, trials: int, out: Path, wo
 # --- the runner ---------------------------------------------------------------------------------------------
 
 
+def _changed(stored: dict | None, cell: Cell) -> list[str]:
+    """The inputs of a stale cell that differ from its stored ones (top-level names)."""
+    old, new = (stored or {}).get("inputs") or {}, cell.inputs or {}
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)) or ["inputs"]
+
+
 def _log(msg: str) -> None:
     print(f"[fdl ablations] {msg}", file=sys.stderr, flush=True)
 
 
 def describe(cells: list[Cell]) -> str:
-    """The matrix as text: per cell the variant, its kind, the runs it trains or reuses, and its status."""
+    """The matrix as text: per cell the variant, its kind, the runs it trains or reuses, and the cell's status."""
+    from fdl.train import STAGES
+
     lines = []
-    root = None
     for c in cells:
-        root = root or c.dir.parents[2]
-        head = f"{c.variant.name:<24} {c.variant.label:<15} {c.task:<18} cell {c.status}"
-        lines.append(head)
+        v = c.variant
+        lines.append(f"{v.name:<24} {v.label:<15} {c.task}" + (f"  ({v.overlay})" if v.overlay else ""))
         for stage, path, finished in c.runs:
-            shared = c.variant.kind == "execution" or (c.variant.kind == "retrain" and stage < c.variant.retrain)
-            what = "reuse" if finished else ("train (shared with full)" if shared else "train")
-            lines.append(f"    {stage}  {'finished' if finished else 'unfinished'}  {what:<24} {path}")
-        lines.append(f"    cell  {c.dir}")
+            shared = v.kind == "execution" or (v.kind == "retrain" and STAGES.index(stage) < STAGES.index(v.retrain))
+            what = "reuse" if finished else ("train (full's run)" if shared else "train")
+            lines.append(f"    {stage:<7} {'finished' if finished else 'unfinished':<10}  {what:<18}  {path}")
+        what = "skip" if c.done else "evaluate"
+        lines.append(f"    {'cell':<7} {c.status:<10}  {what:<18}  {c.dir}")
     return "\n".join(lines)
 
 
@@ -398,15 +406,14 @@ def run_ablations(cfg: DictConfig, *, tasks: list[str] | None = None, trials: in
     if skipped:
         _log(f"{len(skipped)} of {len(cells)} cells already finished: "
              f"{', '.join(f'{c.variant.name}/{c.task}' for c in skipped)}")
-    for task in tasks:  # train only what the unfinished cells deploy (full first: the others reuse its runs)
-        need = [c.variant.name for c in todo if c.task == task]
-        if need:
-            ensure_methods(task_config(cfg, task), need, train=train)
+    for task in tasks:  # train what is unfinished (full first: the others reuse its runs), check the finished runs
+        ensure_methods(task_config(cfg, task), [v.name for v in matrix], train=train)
     trained = time.perf_counter()
     records = {(c.variant.name, c.task): read_cell(c.dir) for c in skipped}
     for i, c in enumerate(todo, 1):
-        why = {"stale": " (stale: its inputs changed)"}.get(c.status, "")
-        _log(f"cell {i}/{len(todo)}: {c.variant.name} ({c.variant.label}) on {c.task}, {trials} trials{why}")
+        why = f" (stale: {', '.join(_changed(read_cell(c.dir), c))} changed)" if c.status == "stale" else ""
+        n = f"{trials} trial{'s' if trials != 1 else ''}"
+        _log(f"cell {i}/{len(todo)}: {c.variant.name} ({c.variant.label}) on {c.task}, {n}{why}")
         records[(c.variant.name, c.task)] = evaluate_cell(task_config(cfg, c.task), c.variant, trials, c.dir,
                                                           workers=workers, traces=traces, videos=videos,
                                                           progress=progress)

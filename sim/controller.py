@@ -101,7 +101,8 @@ class CartesianImpedanceController:
         self._kd_r = 2 * g.damping_ratio * np.sqrt(g.rotational * g.effective_inertia)
         self._jacp = self._jacr = None
         self.jac = np.zeros((6, panda.N_JOINTS))
-        self.pos, self.rot, self.mass = np.zeros(3), np.eye(3), np.eye(panda.N_JOINTS)
+        self.pos, self.rot = np.zeros(3), np.eye(3)
+        self.minv_jt = np.zeros((panda.N_JOINTS, 6))
         self._target_pos = None
         self._target_rot = None
         self._q_null = np.array(panda.READY_Q)
@@ -110,7 +111,8 @@ class CartesianImpedanceController:
         """Start tracking from the current TCP pose and posture."""
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
-        self._mass_full = np.zeros((model.nv, model.nv))
+        self._jac_full = np.zeros((6, model.nv))
+        self._minv_jt_full = np.zeros((6, model.nv))
         self.sense(model, data)
         self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
         self._q_null = data.qpos[self.arm.qpos].copy()
@@ -119,8 +121,8 @@ class CartesianImpedanceController:
     def sense(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Read the arm's kinematic state once per tick (after mj_step): TCP pose and Jacobian.
 
-        Sets `pos` (3,) and `rot` (3, 3) in the arm base frame, `jac` (6, 7) in the world frame and the
-        joint-space inertia `mass` (7, 7); the controller and the wrench estimator share them.
+        Sets `pos` (3,) and `rot` (3, 3) in the arm base frame, `jac` (6, 7) in the world frame and
+        `minv_jt` = M^-1 J^T (7, 6); the controller and the wrench estimator share them.
         """
         arm = self.arm
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
@@ -129,8 +131,11 @@ class CartesianImpedanceController:
         r = arm.base_rot
         self.pos = r.T @ (site.xpos - arm.base_pos)
         self.rot = r.T @ site.xmat.reshape(3, 3)
-        mujoco.mj_fullM(model, data, self._mass_full)
-        self.mass = self._mass_full[np.ix_(arm.dof, arm.dof)]
+        # M^-1 J^T from MuJoCo's own factorization of the inertia (the arm's block of M is decoupled
+        # from the objects', so solving over all dofs and keeping the arm's is exact).
+        self._jac_full[:3], self._jac_full[3:] = self._jacp, self._jacr
+        mujoco.mj_solveM(model, data, self._minv_jt_full, self._jac_full)
+        self.minv_jt = self._minv_jt_full[:, arm.dof].T
 
     def _limit(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
@@ -168,9 +173,8 @@ class CartesianImpedanceController:
         q = data.qpos[arm.qpos]
         # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
         # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
-        mass_inv_jt = np.linalg.solve(self.mass, jac.T)  # (7, 6) M^-1 J^T
-        op_inertia = np.linalg.inv(jac @ mass_inv_jt + 1e-6 * np.eye(6))  # Lambda
-        null = np.eye(panda.N_JOINTS) - jac.T @ op_inertia @ mass_inv_jt.T
+        op_inertia = np.linalg.inv(jac @ self.minv_jt + 1e-6 * np.eye(6))  # Lambda
+        null = np.eye(panda.N_JOINTS) - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
         tau = jac.T @ np.concatenate([force, moment]) + tau_null + data.qfrc_bias[arm.dof]
         data.ctrl[arm.motors] = tau  # MuJoCo clamps to the motors' torque limits

@@ -1,0 +1,100 @@
+"""`fdl study latency|unseen [overlays...] [key=value...]`: the latency-sensitivity and unseen-object studies."""
+
+from __future__ import annotations
+
+import json
+
+from fdl.commands.eval import METHODS
+from fdl.config import compose, split_cli
+
+UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # fdl.studies.UNSEEN_TASKS (spelled out: no torch at CLI build)
+
+
+def _common(parser) -> None:
+    parser.add_argument("config", nargs="*", help="overlays (smoke, a path) and key=value overrides, left to right; "
+                                                  "the base config (the study names its methods)")
+    parser.add_argument("--trials", type=int, default=None, help="trials per method, task and latency "
+                                                                 "(default deploy.trials)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (results do not depend on it)")
+    parser.add_argument("--out", default=None, help="output directory (default <run.root>/studies/<study>/"
+                                                    "<tasks>-<env variant>-<profile>)")
+    parser.add_argument("--traces", type=int, default=1, help="traced trials per method and task")
+    parser.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
+
+
+def add_parser(sub) -> None:
+    parser = sub.add_parser("study", help="latency-sensitivity and unseen-object studies (paper Sec. IV)",
+                            description="Evaluation studies beside the main comparison; both train what is missing.")
+    studies = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
+    latency = studies.add_parser(
+        "latency", help="success and peak force vs additional reference latency: full vs temporal_teacher",
+        description="ForceDelta-VLA (full) and the Temporal Teacher on the insertion tasks with an additional "
+                    "reference latency (deploy.additional_latency_s) at every grid point; prints the latency table "
+                    "and writes plots/latency_sensitivity.png. The last line is a JSON summary.")
+    _common(latency)
+    latency.add_argument("--tasks", nargs="+", default=None, help="tasks (default: the insertion tasks)")
+    latency.add_argument("--latencies", type=float, nargs="+", default=None, metavar="S",
+                         help="additional latencies in seconds (default deploy.latency_study_s), e.g. 0 0.05 0.1 0.15 0.2")
+    latency.set_defaults(run=run_latency)
+    unseen = studies.add_parser(
+        "unseen", help="Table V: full, temporal_teacher, no_force_vla trained on task.variant, run on unseen objects",
+        description="Trains (or reuses) the methods on the training variant of each task (task.variant) and "
+                    "evaluates them on the `unseen` env variant (deploy.env_variant=unseen); prints Table V. The "
+                    "last line is a JSON summary.")
+    _common(unseen)
+    unseen.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default: {' '.join(UNSEEN_TASKS)})")
+    unseen.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
+                        help="methods (default: full temporal_teacher no_force_vla)")
+    unseen.set_defaults(run=run_unseen)
+
+
+def _config(args):
+    for name, value in (("--trials", args.trials), ("--workers", args.workers)):
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if args.traces < 0:
+        raise ValueError("--traces must be >= 0")
+    overlays, overrides = split_cli(args.config)
+    return compose(overlays, overrides)
+
+
+def _summary(report: dict, **extra) -> str:
+    mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
+    return json.dumps({
+        "study": extra.pop("study"), "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
+        "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"],
+        "success_rate": {m: v["success_rate"]["estimate"] if v["success_rate"] else None for m, v in mean.items()},
+        "peak_force_n": {m: v["peak_force_n"]["estimate"] if v["peak_force_n"] else None for m, v in mean.items()},
+        **extra, "plots": report["plots"], "summary": report["files"]["summary"], "timing": report["timing"]})
+
+
+def run_latency(args) -> int:
+    from fdl.studies import latency_study
+
+    report = latency_study(_config(args), tasks=args.tasks, latencies=args.latencies, trials=args.trials,
+                           workers=args.workers, out=args.out, traces=args.traces, train=not args.no_train)
+    print(report["tables"]["latency"])
+    print()
+    for path in report["plots"]:
+        print(f"plot: {path}")
+    print(f"written: {report['out']}")
+    curves = {m: {"latency_s": c["latency_s"], "success": c["success"], "peak_force_n": c["peak_force_n"]}
+              for m, c in report["latency"].items()}
+    print(_summary(report, study="latency", latency=curves))
+    return 0
+
+
+def run_unseen(args) -> int:
+    from fdl.studies import unseen_study
+
+    report = unseen_study(_config(args), tasks=args.tasks, methods=args.methods, trials=args.trials,
+                          workers=args.workers, out=args.out, traces=args.traces, train=not args.no_train)
+    for key in ("generalization", "intervals"):
+        if report["tables"][key]:
+            print(report["tables"][key])
+            print()
+    for path in report["plots"]:
+        print(f"plot: {path}")
+    print(f"written: {report['out']}")
+    print(_summary(report, study="unseen"))
+    return 0

@@ -1,0 +1,100 @@
+"""The paper's two evaluation studies beside the main comparison (Sec. IV), on top of fdl.evaluate.evaluate.
+
+    report = latency_study(cfg, tasks=["usb_insertion"], latencies=[0, 0.05, 0.1, 0.15, 0.2], trials=10)
+    report["tables"]["latency"], report["latency"] (curves), plots/latency_sensitivity.png
+    report = unseen_study(cfg, trials=10)      # Table V: report["tables"]["generalization"]
+
+Latency (paper Fig. "latency sensitivity"). ForceDelta-VLA (full) and the direct Temporal Teacher on the
+insertion tasks, with deploy.additional_latency_s added to every teacher query, at each latency of the grid;
+success across the tasks and mean peak force over successful trials per latency. This is evaluate()'s own
+latency study (latency_study=True, fdl.evaluate.LATENCY_METHODS): the main trials at the base latency are
+reused for that grid point (same seeds), every other point runs its own paired trials.
+
+Unseen objects (paper Table V). The models are trained on the training variant of each task (task.variant,
+`default`: the runs and datasets are the usual ones) and evaluated on the `unseen` env variant (a narrower,
+deeper USB-C-like port; an upright can instead of the box) through deploy.env_variant, which selects the env
+of evaluation only (fdl.evaluate.rollouts.env_variant) and is no training key. Success is pooled across the
+tasks, peak force over the successful trials.
+
+Outputs (evaluate()'s layout) in <run.root>/studies/<latency|unseen>/<tasks>-<env variant>-<profile>/ unless
+`out` is given.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from fdl.config import ConfigError
+
+UNSEEN_VARIANT = "unseen"
+UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # the paper's single-arm unseen-object tasks
+UNSEEN_METHODS = ("full", "temporal_teacher", "no_force_vla")
+
+
+def insertion_tasks() -> list[str]:
+    """The insertion tasks of the suite (the paper's latency study: USB and plug insertion)."""
+    from sim import TASKS
+
+    return [t for t in TASKS if "insertion" in t]
+
+
+def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
+    from fdl.evaluate.rollouts import env_variant
+
+    return Path(cfg.run.root) / "studies" / study / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}"
+
+
+def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies: list[float] | None = None,
+                  trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
+                  train: bool = True, progress: bool = True) -> dict:
+    """Success and peak force vs additional reference latency, full vs temporal_teacher; evaluate()'s report."""
+    from fdl.evaluate import LATENCY_METHODS, evaluate
+
+    tasks = list(dict.fromkeys(tasks or insertion_tasks()))
+    grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
+    if not grid or any(not x >= 0.0 for x in grid):
+        raise ValueError(f"latencies must be a non-empty list of seconds >= 0, got {grid}")
+    grid = sorted(set(grid))
+    out = study_dir(cfg, "latency", tasks) if out is None else out
+    return evaluate(cfg, list(LATENCY_METHODS), tasks=tasks, trials=trials, workers=workers, out=out, traces=traces,
+                    latency_study=True, latencies=grid, latency_trials=trials, train=train, progress=progress)
+
+
+def unseen_config(cfg: DictConfig) -> DictConfig:
+    """cfg evaluated on the unseen env variant (trained, as always, on task.variant)."""
+    if str(cfg.task.variant) == UNSEEN_VARIANT:
+        raise ConfigError(f"the unseen-object study trains on task.variant and evaluates on deploy.env_variant="
+                          f"{UNSEEN_VARIANT}; task.variant={UNSEEN_VARIANT} would train on the unseen objects")
+    if cfg.deploy.env_variant not in (None, UNSEEN_VARIANT):
+        raise ConfigError(f"the unseen-object study sets deploy.env_variant={UNSEEN_VARIANT} itself, got "
+                          f"deploy.env_variant={cfg.deploy.env_variant}")
+    return OmegaConf.merge(cfg, {"deploy": {"env_variant": UNSEEN_VARIANT}})
+
+
+def check_variant(tasks: list[str], variant: str = UNSEEN_VARIANT) -> None:
+    """Every task must have the env variant (built once here, so a bad task fails before anything trains)."""
+    from sim import make_env
+
+    for task in tasks:
+        try:
+            env = make_env(task, variant=variant, seed=0, cameras=False)
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"task {task!r} has no {variant!r} variant ({err}); the unseen-object tasks are "
+                             f"{list(UNSEEN_TASKS)}") from None
+        env.close()
+
+
+def unseen_study(cfg: DictConfig, *, tasks: list[str] | None = None, methods: list[str] | None = None,
+                 trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
+                 train: bool = True, progress: bool = True) -> dict:
+    """Table V: the methods trained on task.variant, evaluated on the unseen objects; evaluate()'s report."""
+    from fdl.evaluate import evaluate
+
+    tasks = list(dict.fromkeys(tasks or UNSEEN_TASKS))
+    ucfg = unseen_config(cfg)
+    check_variant(tasks)
+    out = study_dir(ucfg, "unseen", tasks) if out is None else out
+    return evaluate(ucfg, list(methods or UNSEEN_METHODS), tasks=tasks, trials=trials, workers=workers, out=out,
+                    traces=traces, train=train, progress=progress)
