@@ -11,8 +11,8 @@ PROFILE ?= smoke
 EPISODES ?= 20
 WORKERS ?= 2
 VARIANT ?= default
-DATA_DIR ?= data
 OUT_DIR ?= outputs
+IMAGE_SIZE ?= 64
 RUN_ROOT ?= runs
 DATA_ROOT ?= data
 TRIALS ?=
@@ -36,7 +36,7 @@ STAMP := $(VENV)/.installed
 .PHONY: eval ablations study-latency study-unseen
 
 help: ## list the targets
-	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
+	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-14s %s\n", $$1, $$2}'
 	@echo "  variables: TASK=$(TASK) PROFILE=$(PROFILE) EPISODES=$(EPISODES) WORKERS=$(WORKERS) VARIANT=$(VARIANT)"
 	@echo "             ARGS='overlays or key=value overrides passed to fdl train'"
 	@echo "             RUN_ROOT=$(RUN_ROOT) DATA_ROOT=$(DATA_ROOT) (run.root / data.root of demo, eval, ablations, study-*)"
@@ -62,9 +62,9 @@ test-slow: $(STAMP) ## the slow and simulation-heavy tests
 lint: $(STAMP) ## ruff
 	$(BIN)/ruff check .
 
-data: $(STAMP) ## collect demonstrations: make data TASK=usb_insertion EPISODES=20
+data: $(STAMP) ## collect demonstrations where training looks for them: make data TASK=usb_insertion EPISODES=20 IMAGE_SIZE=64
 	$(BIN)/fdl collect --task $(TASK) --episodes $(EPISODES) --variant $(VARIANT) --workers $(WORKERS) \
-		--out $(DATA_DIR)/$(TASK)-$(VARIANT)
+		--image-size $(IMAGE_SIZE) --out $(DATA_ROOT)/$(TASK)-$(VARIANT)-$(IMAGE_SIZE)px
 
 experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per task)
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --json
@@ -87,13 +87,13 @@ demo: $(STAMP) ## whole pipeline, smoke profile (< 15 min, 2 cores): data, stage
 	@ls -1 $(DEMO_OUT)/plots/*.png | sed 's/^/plot: /'
 
 stage1: $(STAMP) ## train the temporal teacher: make stage1 PROFILE=smoke TASK=usb_insertion (collects data first)
-	$(BIN)/fdl train stage1 $(PROFILE) tasks/$(TASK) $(ARGS)
+	$(BIN)/fdl train stage1 $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)
 
 stage2: $(STAMP) ## train the force-agnostic mode (runs stage 1 first if unfinished)
-	$(BIN)/fdl train stage2 $(PROFILE) tasks/$(TASK) $(ARGS)
+	$(BIN)/fdl train stage2 $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)
 
 stage3: $(STAMP) ## extract paired targets and train the correction student (stages 1-2 first if unfinished)
-	$(BIN)/fdl train stage3 $(PROFILE) tasks/$(TASK) $(ARGS)
+	$(BIN)/fdl train stage3 $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)
 
 eval: $(STAMP) ## evaluate METHODS (trains what is missing): make eval PROFILE=smoke TASK=usb_insertion TRIALS=3
 	$(BIN)/fdl eval $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --methods $(METHODS) --workers $(WORKERS) \
@@ -114,8 +114,11 @@ study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen one
 sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3
 	$(BIN)/fdl sweep $(or $(SWEEP),sweeps/beta_lambda.yaml) $(PROFILE) tasks/$(TASK) $(ARGS) $(if $(TRIALS),--trials $(TRIALS))
 
-bench: $(STAMP) ## simulator benchmarks (JSON)
+bench: $(STAMP) ## benchmarks (JSON): simulator, teacher, student, deployment
 	$(BIN)/fdl bench sim --json
+	$(BIN)/fdl bench teacher --json
+	$(BIN)/fdl bench student --json
+	$(BIN)/fdl bench deploy --json
 
 clean: ## remove outputs (keeps data and .venv)
-	rm -rf $(OUT_DIR) runs
+	rm -rf $(OUT_DIR) $(RUN_ROOT)
