@@ -36,6 +36,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from fdl import ablations
+    from fdl.evaluate import headline, print_report
 
     overlays, overrides = split_cli(args.config)
     cfg = compose(([args.profile] if args.profile else []) + overlays, overrides)
@@ -59,18 +60,10 @@ def run(args) -> int:
         return 0
     report = ablations.run_ablations(cfg, tasks=tasks, trials=trials, workers=args.workers, variants=args.variants,
                                      traces=args.traces, videos=args.videos, train=not args.no_train)
-    for table in report["tables"].values():
-        if table:
-            print(table)
-            print()
-    for path in report["plots"]:
-        print(f"plot: {path}")
-    print(f"written: {report['out']}")
-    mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
+    print_report(report)
     print(json.dumps({
         "out": report["out"], "variants": report["methods"], "tasks": report["tasks"],
         "trials_per_task": report["trials_per_task"], "evaluated": report["evaluated"], "skipped": report["skipped"],
-        "success_rate": {m: v["success_rate"]["estimate"] if v["success_rate"] else None for m, v in mean.items()},
-        "peak_force_n": {m: v["peak_force_n"]["estimate"] if v["peak_force_n"] else None for m, v in mean.items()},
+        **headline(report),
         "tables": report["files"]["tables"], "summary": report["files"]["summary"], "timing": report["timing"]}))
     return 0

@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.evaluate import evaluate
+    from fdl.evaluate import evaluate, headline, print_report
 
     overlays, overrides = split_cli(args.config)
     cfg = compose(overlays, overrides)
@@ -55,20 +55,10 @@ def run(args) -> int:
     report = evaluate(cfg, args.methods, tasks=args.tasks, trials=args.trials, workers=args.workers, out=args.out,
                       traces=args.traces, videos=args.videos, latency_study=args.latency_study,
                       latencies=args.latencies, latency_trials=args.latency_trials, train=not args.no_train)
-    for table in report["tables"].values():
-        if table:
-            print(table)
-            print()
-    for path in report["plots"]:
-        print(f"plot: {path}")
-    print(f"written: {report['out']}")
-    mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
+    print_report(report)
     summary = {
         "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
-        "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"],
-        "success_rate": {m: v["success_rate"]["estimate"] if v["success_rate"] else None for m, v in mean.items()},
-        "peak_force_n": {m: v["peak_force_n"]["estimate"] if v["peak_force_n"] else None for m, v in mean.items()},
-        "completion_s": {m: v["completion_s"]["estimate"] if v["completion_s"] else None for m, v in mean.items()},
+        "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"], **headline(report),
         "peak_force_all_trials_n": {m: _pooled_peak(tasks) for m, tasks in report["summaries"].items()},
         "plots": report["plots"], "summary": report["files"]["summary"], "timing": report["timing"],
     }

@@ -59,25 +59,21 @@ def _config(args):
 
 
 def _summary(report: dict, **extra) -> str:
-    mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
+    from fdl.evaluate import headline
+
     return json.dumps({
         "study": extra.pop("study"), "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
-        "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"],
-        "success_rate": {m: v["success_rate"]["estimate"] if v["success_rate"] else None for m, v in mean.items()},
-        "peak_force_n": {m: v["peak_force_n"]["estimate"] if v["peak_force_n"] else None for m, v in mean.items()},
+        "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"], **headline(report),
         **extra, "plots": report["plots"], "summary": report["files"]["summary"], "timing": report["timing"]})
 
 
 def run_latency(args) -> int:
+    from fdl.evaluate import print_report
     from fdl.studies import latency_study
 
     report = latency_study(_config(args), tasks=args.tasks, latencies=args.latencies, trials=args.trials,
                            workers=args.workers, out=args.out, traces=args.traces, train=not args.no_train)
-    print(report["tables"]["latency"])
-    print()
-    for path in report["plots"]:
-        print(f"plot: {path}")
-    print(f"written: {report['out']}")
+    print_report(report, tables=("latency",))
     curves = {m: {"latency_s": c["latency_s"], "success": c["success"], "peak_force_n": c["peak_force_n"]}
               for m, c in report["latency"].items()}
     print(_summary(report, study="latency", latency=curves))
@@ -85,16 +81,11 @@ def run_latency(args) -> int:
 
 
 def run_unseen(args) -> int:
+    from fdl.evaluate import print_report
     from fdl.studies import unseen_study
 
     report = unseen_study(_config(args), tasks=args.tasks, methods=args.methods, trials=args.trials,
                           workers=args.workers, out=args.out, traces=args.traces, train=not args.no_train)
-    for key in ("generalization", "intervals"):
-        if report["tables"][key]:
-            print(report["tables"][key])
-            print()
-    for path in report["plots"]:
-        print(f"plot: {path}")
-    print(f"written: {report['out']}")
+    print_report(report, tables=("generalization", "intervals"))
     print(_summary(report, study="unseen"))
     return 0

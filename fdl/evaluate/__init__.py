@@ -314,3 +314,21 @@ def contact_summary(trace: dict, threshold_n: float, arm: int = 0) -> dict:
     force = np.linalg.norm(np.asarray(trace["true_wrench"])[:, arm, :3], axis=-1)
     return contact_events(np.asarray(trace["time"]), force, threshold_n)
 
+
+
+def print_report(report: dict, tables: tuple[str, ...] | None = None) -> None:
+    """Print a report's tables (all non-empty ones, or those named), its plot paths and its directory."""
+    for name, table in report["tables"].items():
+        if table and (tables is None or name in tables):
+            print(table)
+            print()
+    for path in report["plots"]:
+        print(f"plot: {path}")
+    print(f"written: {report['out']}")
+
+
+def headline(report: dict) -> dict:
+    """Per-method mean estimates across tasks: success_rate, peak_force_n, completion_s (None where undefined)."""
+    mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
+    return {key: {m: v[key]["estimate"] if v[key] else None for m, v in mean.items()}
+            for key in ("success_rate", "peak_force_n", "completion_s")}
