@@ -12,7 +12,7 @@ direction: minimize          # minimize for val_loss, maximize for sim_success
 objective: val_loss          # val_loss: stage-3 validation error, fast | sim_success: simulator success on sim_seeds, slow
                              # (val_loss = mean unexplained target variance 1 - FVE over the force and delay heads,
                              #  val/unexplained: the training loss val/loss is scaled by the searched weights)
-sim_seeds: [0, 1, 2, 3, 4]   # initial-state seeds of the sim_success objective
+sim_seeds: [0, 1, 2, 3, 4]   # sim_success: trial indices into the evaluation seeds (disjoint from training seeds)
 n_trials: 24                 # finished (complete or pruned) trials the study reaches; a rerun continues up to it
 storage: null                # null: sqlite:///<run.root>/sweeps/<name>-<task>-<profile>/study.db; or any Optuna
                              # storage URL shared by several machines (postgresql://user@host/db, mysql+pymysql://...)

@@ -27,6 +27,7 @@ plots (contact trace, latency sensitivity). This module runs the pipeline:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import shutil
 import sys
@@ -37,10 +38,19 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
-from fdl.deploy.agent import method_config, method_kind, required_stage
+from fdl.deploy.agent import AgentConfig, method_config, method_kind, policy_spec, required_stage
 from fdl.evaluate import plots, statistics, tables
 from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, by_key, contact_events, summarize
-from fdl.evaluate.rollouts import check_disjoint, env_variant, eval_seeds, run_jobs, run_trials, trial_jobs, with_latency
+from fdl.evaluate.rollouts import (
+    TrialJob,
+    check_disjoint,
+    env_variant,
+    eval_seeds,
+    run_jobs,
+    run_trials,
+    trial_jobs,
+    with_latency,
+)
 
 LATENCY_METHODS = ("full", "temporal_teacher")
 PREFERRED_TRACE_TASK = "button_pressing"  # the paper's qualitative figure
@@ -332,3 +342,26 @@ def headline(report: dict) -> dict:
     mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
     return {key: {m: v[key]["estimate"] if v[key] else None for m, v in mean.items()}
             for key in ("success_rate", "peak_force_n", "completion_s")}
+
+
+def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> dict:
+    """Simulator success of cfg's OWN stage-3 run, executed like ForceDelta (full), on evaluation trials.
+
+    For runs whose run.variant is no method of DESIGN.md sec. 6 (e.g. a sweep trial): the teacher comes
+    from cfg's upstream runs, the student from runs/stage3/<cfg's run>. `trials` are indices into the
+    evaluation seeds (eval_seeds), so they never overlap the training seeds. The run must be finished.
+    """
+    base = OmegaConf.merge(cfg, {"run": {"variant": "full"}})
+    student = runs.checkpoint(cfg, "stage3", str(cfg.deploy.checkpoint))
+    if not student.is_file():
+        raise FileNotFoundError(f"{student} does not exist: train the run first (fdl train stage3 ...)")
+    spec = dataclasses.replace(policy_spec(base, "full"), method=str(cfg.run.variant), student_ckpt=str(student))
+    seeds = eval_seeds(cfg, trials=max(trials) + 1)
+    chosen = [seeds[i] for i in trials]
+    check_disjoint(cfg, chosen)
+    agent = AgentConfig.from_run_config(cfg)
+    jobs = [TrialJob(spec, agent, str(cfg.task.name), env_variant(cfg), int(seed), i, int(cfg.data.image_size))
+            for i, seed in enumerate(chosen)]
+    results = run_jobs(jobs, workers, progress=False)
+    return {"success_rate": float(np.mean([r.success for r in results])), "seeds": chosen,
+            "peak_force_n": [r.peak_force_n for r in results]}
