@@ -78,7 +78,8 @@ class Variant:
         return f"retrain {self.retrain}" if self.kind == "retrain" else self.kind
 
 
-def _leaves(cfg: DictConfig) -> dict:
+def leaves(cfg: DictConfig) -> dict:
+    """Every leaf of a config as {"a.b.c": value} (resolved)."""
     flat: dict = {}
 
     def walk(node, prefix):
@@ -96,7 +97,7 @@ def _first_changed_stage(base: DictConfig, merged: DictConfig) -> str | None:
     """The earliest stage whose keys (fdl.train.stage_keys) differ between the two configs."""
     from fdl.train import STAGES, stage_keys
 
-    a, b = _leaves(base), _leaves(merged)
+    a, b = leaves(base), leaves(merged)
     changed = [k for k in a if a[k] != b.get(k)]
     for stage in STAGES:
         keys = stage_keys(stage)

@@ -1,8 +1,8 @@
 """Every retrain ablation overlay changes exactly what it claims, and nothing else."""
 
 import pytest
-from omegaconf import OmegaConf
 
+from fdl.ablations import leaves
 from fdl.config import compose
 from fdl.train import upstream
 
@@ -15,24 +15,10 @@ CLAIMS = {
 }
 
 
-def _leaves(cfg) -> dict:
-    flat = {}
-
-    def walk(node, prefix):
-        for key, value in node.items():
-            if isinstance(value, dict):
-                walk(value, f"{prefix}{key}.")
-            else:
-                flat[f"{prefix}{key}"] = value
-
-    walk(OmegaConf.to_container(cfg, resolve=True), "")
-    return flat
-
-
 @pytest.mark.parametrize("name", sorted(CLAIMS))
 def test_overlay_changes_exactly_its_claim_and_names_the_run(name):
-    base = _leaves(compose(["smoke"]))
-    ablated = _leaves(compose(["smoke", f"ablations/{name}"]))
+    base = leaves(compose(["smoke"]))
+    ablated = leaves(compose(["smoke", f"ablations/{name}"]))
     changed = {k: ablated[k] for k in base if ablated[k] != base[k]}
     assert changed == {**CLAIMS[name], "run.variant": name}
 

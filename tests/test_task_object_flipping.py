@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from rollout import run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
@@ -15,15 +16,6 @@ def env(request):
     env = sim.make_env(TASK, variant=request.param, cameras=False)
     yield env
     env.close()
-
-
-def run_expert(env, seed: int, blind: bool):
-    obs = env.reset(seed=seed)
-    expert = sim.make_expert(TASK, blind=blind, seed=seed)
-    expert.reset(obs)
-    while not (env.timed_out() or env.success() or env.failed()):
-        obs = env.step(expert.act(obs))
-    return expert
 
 
 def test_sighted_expert_tips_the_object_onto_its_side(env):

@@ -1,6 +1,7 @@
 """Whiteboard wiping: force-regulated strokes wipe the strip; floating or digging in does not."""
 
 import numpy as np
+from rollout import run_expert
 
 import sim
 from sim.env import Command
@@ -13,11 +14,7 @@ TASK = "whiteboard_wiping"
 
 def _run_expert(seed: int, blind: bool):
     env = sim.make_env(TASK, cameras=False)
-    obs = env.reset(seed=seed)
-    expert = sim.make_expert(TASK, blind=blind, seed=seed)
-    expert.reset(obs)
-    while not (env.timed_out() or env.success() or env.failed()):
-        obs = env.step(expert.act(obs))
+    run_expert(env, seed, blind)
     return env
 
 
