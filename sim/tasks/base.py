@@ -44,7 +44,9 @@ class Task(ABC):
     time_limit: float  # s
     variants: tuple[str, ...] = ("default",)
     arms: tuple[ArmMount, ...] = (ArmMount(),)
-    damage_limit_n: float = math.inf  # a true contact force this high damages the object: the episode is lost
+    # A true contact force this high damages the object or the tool: the episode is lost (success by forcing is
+    # failure). Every task sets a finite value grounded in what the real parts tolerate (README's task table).
+    damage_limit_n: float
 
     def __init__(self, variant: str = "default"):
         if variant not in self.variants:

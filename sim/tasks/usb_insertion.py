@@ -3,6 +3,11 @@ cameras resolve by a few millimetres. Clearance is 0.4 mm per side, so an aligne
 while a misaligned one jams on the rim: only contact reveals the offset.
 
 Variant `unseen`: a narrower, deeper port (USB-C-like plug, 8.4 x 2.6 mm) with the same clearance.
+
+Damage: a plug forced in at DAMAGE_N or more is a lost episode. USB 2.0 rates a Standard-A connector for at
+most 35 N of insertion force (USB Type-C for 5-20 N); pressing past that bends the receptacle's contacts or
+its shell. 40 N is also twice the Cartesian collision threshold that libfranka's example setup gives a Panda
+(20 N), so a real arm would have stopped too. The expert peaks at 13.6 N on average (README).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ CONTACT = 'solref="0.01 1" solimp="0.95 0.99 0.001"'
 WALL = 0.012
 SOCKET_TOP = 0.03  # z of the socket rim above the table
 PLUG_LENGTH = 0.03  # tip of the plug below the TCP
+DAMAGE_N = 40.0  # true contact force that damages the port or the plug, N (module docstring)
 GEOMETRY = {  # variant -> plug half extents (x, y), socket depth
     "default": (0.00225, 0.006, 0.015),
     "unseen": (0.0013, 0.0042, 0.018),
@@ -35,6 +41,7 @@ class UsbInsertion(Task):
     name = "usb_insertion"
     instruction = "insert the usb plug into the port"
     time_limit = 14.0
+    damage_limit_n = DAMAGE_N
     variants = ("default", "unseen")
     max_offset = 0.0025  # hidden socket offset bound per axis, m
     success_depth = 0.010  # plug tip this far below the rim counts as inserted
@@ -102,4 +109,4 @@ class UsbInsertion(Task):
         socket = data.xpos[self._socket]
         hx, hy, _ = GEOMETRY[self.variant]
         inside = abs(tip[0] - socket[0]) < hx + CLEARANCE and abs(tip[1] - socket[1]) < hy + CLEARANCE
-        return bool(inside and tip[2] < SOCKET_TOP - self.success_depth)
+        return bool(inside and tip[2] < SOCKET_TOP - self.success_depth and not self.damaged())
