@@ -6,24 +6,31 @@ import json
 
 from fdl.config import compose, split_cli
 
-ANALYSES = ("force-sensitivity",)
+ANALYSES = ("force-sensitivity", "peak-force")
 
 
 def add_parser(sub) -> None:
-    parser = sub.add_parser("analyze", help="analyses of trained runs (force-sensitivity); writes JSON into the run",
+    parser = sub.add_parser("analyze", help="analyses of trained runs and evaluations (force-sensitivity, peak-force)",
                             description="force-sensitivity: on every validation window, how far the stage-2 "
                                         "teacher's chunk moves when the recorded wrench history is replaced by the "
                                         "agnostic mode (and, as a control, by a measured zero wrench), stratified by "
-                                        "the true contact force. Writes force_sensitivity.json into the stage-2 run.")
+                                        "the true contact force. Writes force_sensitivity.json into the stage-2 run. "
+                                        "peak-force: where and why each traced trial of an `fdl eval` output "
+                                        "directory (--eval DIR) reaches its peak contact force; writes "
+                                        "peak_force.json there.")
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
                                                   "and key=value overrides, applied left to right")
+    parser.add_argument("--eval", dest="eval_dir", default=None,
+                        help="peak-force: the output directory of an `fdl eval` run with traces (--traces N)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)")
     parser.set_defaults(run=run)
 
 
 def run(args) -> int:
+    if args.analysis == "peak-force":
+        return _peak_force(args)
     from fdl.analysis import force_sensitivity
 
     overlays, overrides = split_cli(args.config)
@@ -33,4 +40,22 @@ def run(args) -> int:
     print(force_sensitivity.markdown_table(report))
     print(f"written: {report['path']}")
     print(json.dumps(report))
+    return 0
+
+
+def _peak_force(args) -> int:
+    from pathlib import Path
+
+    from fdl.analysis import peak_force
+    from fdl.runs import write_json_atomic
+
+    if args.eval_dir is None or args.config:
+        raise SystemExit("fdl analyze peak-force takes --eval DIR (an fdl eval output directory) and no config")
+    report = peak_force.analyze(args.eval_dir)
+    path = Path(args.eval_dir) / "peak_force.json"
+    write_json_atomic(path, report)
+    print("peak contact force causes per method (successful / all traced trials):")
+    print(peak_force.markdown_table(report))
+    print(f"written: {path}")
+    print(json.dumps({m: {"all": v["all"], "success": v["success"]} for m, v in report["methods"].items()}))
     return 0

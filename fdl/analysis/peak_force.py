@@ -1,0 +1,131 @@
+"""Where each evaluated trial's peak contact force happens, and why: a breakdown from per-tick traces.
+
+    report = analyze(eval_dir)            # trials.json + traces/*.npz of an `fdl eval ... --traces N` run
+    cause, facts = classify(trace)        # one trace (fdl.deploy.agent.run_episode's arrays)
+
+The peak is the tick of the largest TRUE contact force (norm, max over arms): the signal damage limits use.
+At that tick the trace tells how the force arose; the first rule that holds names the cause:
+
+  impact            the force rose from below the contact threshold to the peak within IMPACT_S: a
+                    collision transient at contact onset (or re-contact), faster than the controller reacts
+  reference_switch  the command jumped by more than JUMP_MM within SWITCH_S before the peak, at a tick where
+                    a new reference (or a new chunk of a direct baseline) took over
+  correction_push   a student result commanded the peak tick, and its translational correction exceeds
+                    CORRECTION_MM: the correction composed onto the reference pushes into the contact
+  jam               the force stayed above half the peak for at least JAM_S while the TCP moved slower than
+                    JAM_SPEED: the tool is stuck (e.g. the plug on the rim) and the command keeps pressing
+  pressing          otherwise: a force built up over time by a command held below the contact surface
+
+`facts` also holds the commanded spring force at the peak, K |p_cmd - p_tcp| (the controller's translational
+stiffness; capped at its max force), which separates a force the policy commanded (about equal) from a
+transient the controller did not command (peak far above it).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+IMPACT_S = 0.05
+SWITCH_S = 0.05
+JUMP_MM = 2.0
+CORRECTION_MM = 2.0
+JAM_S = 0.5
+JAM_SPEED = 0.005  # m/s
+CAUSES = ("impact", "reference_switch", "correction_push", "jam", "pressing")
+
+
+def _norm_max(x: np.ndarray) -> np.ndarray:
+    """(N, A, 3+) -> (N,) the largest per-arm norm of the first three components."""
+    return np.linalg.norm(np.asarray(x, np.float64)[..., :3], axis=-1).max(axis=-1)
+
+
+def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: float = 800.0,
+             max_force_n: float = 60.0) -> tuple[str, dict]:
+    """(cause in CAUSES, facts) for one trace: time (N,), true_wrench (N, A, 6), tcp_pos / command_pos
+    (N, A, 3), source (N,), reference_id (N,), correction_m (N, A)."""
+    time = np.asarray(trace["time"], np.float64)
+    force = _norm_max(trace["true_wrench"])
+    peak = int(np.argmax(force))
+    dt = float(np.median(np.diff(time))) if time.size > 1 else 0.01
+    below = np.flatnonzero(force[:peak + 1] <= contact_threshold_n)
+    rise_s = (peak - below[-1]) * dt if below.size else peak * dt
+    command = np.asarray(trace["command_pos"], np.float64)
+    tcp = np.asarray(trace["tcp_pos"], np.float64)
+    spring = min(max_force_n, stiffness_n_per_m * float(np.linalg.norm(command[peak] - tcp[peak], axis=-1).max()))
+    window = slice(max(0, peak - int(round(SWITCH_S / dt))), peak + 1)
+    jumps = np.linalg.norm(np.diff(command[:peak + 1], axis=0), axis=-1).max(axis=-1) if peak else np.zeros(0)
+    refs = np.asarray(trace["reference_id"])
+    switched = np.flatnonzero(refs[1:peak + 1] != refs[:peak]) + 1
+    switch_jump_mm = max((1000 * jumps[i - 1] for i in switched if window.start <= i <= peak), default=0.0)
+    correction = np.asarray(trace["correction_m"], np.float64)[peak]
+    correction_mm = float(np.nanmax(correction)) * 1000 if np.isfinite(correction).any() else 0.0
+    high = force >= 0.5 * force[peak]
+    start, end = peak, peak
+    while start > 0 and high[start - 1]:
+        start -= 1
+    while end + 1 < force.size and high[end + 1]:
+        end += 1
+    speed = np.linalg.norm(np.diff(tcp[start:end + 1], axis=0), axis=-1).max(axis=-1) / dt if end > start else [0.0]
+    high_s = (end - start + 1) * dt
+    source = int(np.asarray(trace["source"])[peak])
+    facts = {"peak_n": float(force[peak]), "peak_s": float(time[peak]), "rise_s": float(rise_s),
+             "commanded_spring_n": spring, "switch_jump_mm": float(switch_jump_mm), "correction_mm": correction_mm,
+             "above_half_peak_s": float(high_s), "median_speed_above_half_peak_m_s": float(np.median(speed)),
+             "source": source}
+    if rise_s <= IMPACT_S:
+        return "impact", facts
+    if switch_jump_mm > JUMP_MM:
+        return "reference_switch", facts
+    if source == 2 and correction_mm > CORRECTION_MM:
+        return "correction_push", facts
+    if high_s >= JAM_S and float(np.median(speed)) < JAM_SPEED:
+        return "jam", facts
+    return "pressing", facts
+
+
+def analyze(eval_dir: str | Path, contact_threshold_n: float = 1.0) -> dict:
+    """Per method: cause counts over all traced trials and over the successful ones, and per-trial facts."""
+    eval_dir = Path(eval_dir)
+    listing = eval_dir / "trials.json"
+    if not listing.is_file():
+        raise FileNotFoundError(f"{listing} does not exist: point at the output directory of an `fdl eval` run")
+    rows = json.loads(listing.read_text())["trials"]
+    traced = [r for r in rows if r.get("trace_path")]
+    if not traced:
+        raise ValueError(f"no trial in {listing} has a trace: rerun fdl eval with --traces N (N = --trials for all)")
+    methods: dict[str, dict] = {}
+    for row in traced:
+        with np.load(row["trace_path"]) as data:
+            cause, facts = classify({k: data[k] for k in data.files}, contact_threshold_n)
+        m = methods.setdefault(row["method"], {"all": Counter(), "success": Counter(), "trials": []})
+        m["all"][cause] += 1
+        if row["success"]:
+            m["success"][cause] += 1
+        m["trials"].append({"seed": row["seed"], "task": row["task"], "success": row["success"], "cause": cause,
+                            **facts})
+    return {"eval_dir": str(eval_dir), "causes": list(CAUSES),
+            "methods": {k: {"all": dict(v["all"]), "success": dict(v["success"]), "trials": v["trials"],
+                            "mean_peak_success_n": _mean([t["peak_n"] for t in v["trials"] if t["success"]]),
+                            "mean_commanded_spring_success_n":
+                                _mean([t["commanded_spring_n"] for t in v["trials"] if t["success"]])}
+                        for k, v in methods.items()}}
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def markdown_table(report: dict) -> str:
+    """Cause counts per method (successful trials / all traced trials) and the mean peak of the successes."""
+    head = "| method | " + " | ".join(report["causes"]) + " | mean peak, successes (N) | commanded spring (N) |"
+    lines = [head, "|" + "---|" * (len(report["causes"]) + 3)]
+    for method, m in report["methods"].items():
+        cells = [f"{m['success'].get(c, 0)} / {m['all'].get(c, 0)}" for c in report["causes"]]
+        peak, spring = m["mean_peak_success_n"], m["mean_commanded_spring_success_n"]
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {'-' if peak is None else f'{peak:.1f}'} | "
+                     f"{'-' if spring is None else f'{spring:.1f}'} |")
+    return "\n".join(lines)
