@@ -2,8 +2,9 @@
 
 tau = J^T F + N(q) tau_null + bias(q, qd), with F = K e - D v clipped to the force limit,
 N the Jacobian null-space projector and bias MuJoCo's gravity + Coriolis terms. The command
-is first clamped to the workspace box and rate-limited to the maximum TCP speed; every
-intervention is counted and reported.
+is first clamped to the workspace box (its floor raised to the task's, see Task.floor_z) and
+rate-limited to the maximum TCP speed; every intervention is counted and reported. `halt` is the
+safety reflex: the arm holds where it is and ignores commands until the next reset.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ class SafetyLimits:
     max_angular_speed: float = 1.5  # rad/s
     max_force: float = 60.0  # N, commanded Cartesian force
     max_torque: float = 8.0  # N*m, commanded Cartesian moment
+    # A true contact force above this stops the arm for the rest of the episode (a safety stop). Far above what the
+    # experts press (mean peaks 5-15 N) and above every task's damage limit (25-40 N), so it never decides a task's
+    # outcome; it bounds what a runaway policy does after the damage, as a real arm's collision reflex does.
+    reflex_force: float = 100.0  # N
 
 
 @dataclass
@@ -105,6 +110,8 @@ class CartesianImpedanceController:
         self.minv_jt = np.zeros((panda.N_JOINTS, 6))
         self._target_pos = None
         self._target_rot = None
+        self._gripper = 0.0
+        self._held: tuple[np.ndarray, np.ndarray, float] | None = None
         self._q_null = np.array(panda.READY_Q)
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
@@ -116,7 +123,17 @@ class CartesianImpedanceController:
         self.sense(model, data)
         self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
         self._q_null = data.qpos[self.arm.qpos].copy()
+        self._held = None
         self.report = SafetyReport()
+
+    def halt(self) -> None:
+        """The safety reflex: from now on hold the current TCP pose and gripper command, ignoring commands."""
+        self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
+        self._held = (self.pos.copy(), self.rot.copy(), self._gripper)
+
+    @property
+    def halted(self) -> bool:
+        return self._held is not None
 
     def sense(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Read the arm's kinematic state once per tick (after mj_step): TCP pose and Jacobian.
@@ -157,6 +174,9 @@ class CartesianImpedanceController:
 
     def compute(self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float) -> None:
         """Write joint torques and finger targets for one control tick into data.ctrl (after `sense`)."""
+        if self._held is not None:
+            pos, rot, gripper = self._held
+        self._gripper = gripper
         self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
         arm, r, g, jac = self.arm, self.arm.base_rot, self.gains, self.jac
         qd = data.qvel[arm.dof]

@@ -6,7 +6,7 @@ arm's base frame, with a leading arm axis A.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -22,6 +22,7 @@ from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
 CONTROL_HZ = 100
 PHYSICS_HZ = 1000
 IMAGE_HZ = 30
+ROTATION_TOL = 1e-4  # a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,14 @@ class Command:
                 raise ValueError(f"command.{key} has shape {value.shape}, expected {shape} for {n_arms} arm(s)")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"command.{key} contains NaN or inf: {value}")
+        rot = np.asarray(self.rot, float)
+        orthogonality = np.abs(np.swapaxes(rot, -1, -2) @ rot - np.eye(3)).max(axis=(-2, -1))
+        det = np.linalg.det(rot)
+        for a in range(n_arms):
+            if orthogonality[a] > ROTATION_TOL or abs(det[a] - 1.0) > ROTATION_TOL:
+                raise ValueError(f"command.rot[{a}] is not a rotation matrix (needs R^T R = I and det R = +1 within "
+                                 f"{ROTATION_TOL}; max |R^T R - I| = {orthogonality[a]:.3g}, det R = {det[a]:.3g}): "
+                                 f"{rot[a].tolist()}")
 
 
 class Env:
@@ -74,7 +83,7 @@ class Env:
         self.arms = [ArmHandles.find(self.model, arm.prefix) for arm in task.arms]
         self._rng = np.random.default_rng(seed)
         self.controllers = [
-            CartesianImpedanceController(arm, self.config.gains, self.config.limits, 1.0 / CONTROL_HZ)
+            CartesianImpedanceController(arm, self.config.gains, self._arm_limits(arm), 1.0 / CONTROL_HZ)
             for arm in self.arms
         ]
         self.estimators = [WrenchEstimator(arm, self.config.wrench_noise, self._rng) for arm in self.arms]
@@ -88,6 +97,13 @@ class Env:
         self.tick = 0
         self._substeps = PHYSICS_HZ // CONTROL_HZ
         self._true_wrench = np.zeros((len(self.arms), 6))
+        self._safety_stop = False
+
+    def _arm_limits(self, arm: ArmHandles) -> SafetyLimits:
+        """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
+        low = self.config.limits.workspace_low
+        floor = max(low[2], self.task.floor_z - float(arm.base_pos[2]))
+        return replace(self.config.limits, workspace_low=(low[0], low[1], floor))
 
     @property
     def n_arms(self) -> int:
@@ -131,6 +147,7 @@ class Env:
             est.reset()
         self.task.reset_progress()
         self._true_wrench = np.zeros((self.n_arms, 6))
+        self._safety_stop = False
         self.tick = 0
         self._tau = np.zeros((self.n_arms, panda.N_JOINTS))
         if self.cameras is not None:
@@ -150,6 +167,10 @@ class Env:
         self.tick += 1
         self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
+        if np.linalg.norm(self._true_wrench[:, :3], axis=1).max() > self.config.limits.reflex_force:
+            self._safety_stop = True
+            for ctrl in self.controllers:
+                ctrl.halt()
         return self._observe()
 
     def _observe(self) -> dict:
@@ -176,9 +197,13 @@ class Env:
         """Whether MuJoCo hit a diverging state (it then resets the data itself) during this episode."""
         return self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
 
+    def safety_stopped(self) -> bool:
+        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force)."""
+        return self._safety_stop
+
     def failed(self) -> bool:
-        """The episode is lost: the task says so, or the physics diverged."""
-        return self.unstable() or self.task.failed(self.model, self.data)
+        """The episode is lost: the task says so, the safety reflex stopped the arm, or the physics diverged."""
+        return self.unstable() or self._safety_stop or self.task.failed(self.model, self.data)
 
     def timed_out(self) -> bool:
         return self.time >= self.task.time_limit

@@ -61,6 +61,7 @@ class EpisodeRecord:
     duration_s: float  # simulated
     completion_s: float | None  # when the final, held success began
     peak_force_n: float  # peak norm of the true contact force over the episode and arms
+    safety_stop: bool = False  # the safety reflex stopped the arm (Env.safety_stopped)
     episode: Episode | None = None
 
 
@@ -136,7 +137,7 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
                               safety=env.safety_report(), data=buffers.arrays())
         return EpisodeRecord(seed=seed, success=success, duration_s=env.time,
                              completion_s=success_tick / CONTROL_HZ if success else None, peak_force_n=peak,
-                             episode=episode)
+                             safety_stop=env.safety_stopped(), episode=episode)
     finally:
         env.close()
 

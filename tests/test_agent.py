@@ -122,6 +122,9 @@ class FakeEnv:
     def failed(self):
         return False
 
+    def safety_stopped(self):
+        return False
+
     def true_contact_wrench(self):
         return np.zeros((1, 6))
 

@@ -450,6 +450,7 @@ class EpisodeResult:
     completion_s: float | None  # when the final, held success began
     peak_force_n: float  # peak norm of the true contact force over the episode and arms
     duration_s: float  # simulated
+    safety_stop: bool  # the simulator's safety reflex stopped the arm (a failed episode)
     reference_queries: int
     student_queries: int
     student_fraction: float  # fraction of ticks commanded by a student result
@@ -460,7 +461,7 @@ class EpisodeResult:
     def row(self) -> dict:
         """The scalar fields (JSON/CSV friendly)."""
         return {k: getattr(self, k) for k in ("method", "seed", "success", "failed", "completion_s", "peak_force_n",
-                                               "duration_s", "reference_queries", "student_queries", "student_fraction",
+                                               "duration_s", "safety_stop", "reference_queries", "student_queries", "student_fraction",
                                                "wall_s")}
 
 
@@ -512,7 +513,7 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
                 video_camera: str | None = None) -> EpisodeResult:
     """Run one episode of `policy` in `env` from `env.reset(seed)` (see the module doc for the timeline).
 
-    env: a sim Env (or anything with reset(seed) -> obs, step(sim.Command) -> obs, success(), failed(),
+    env: a sim Env (or anything with reset(seed) -> obs, step(sim.Command) -> obs, success(), failed(), safety_stopped(),
     true_contact_wrench() (A, 6), n_arms and task.time_limit / task.instruction). With `trace`, result.trace
     holds per tick (N ticks, A arms): time (N,), wrench / true_wrench (N, A, 6) estimated and true contact
     wrench, tcp_pos / command_pos (N, A, 3), source (N,) index into SOURCES, reference_id / query_id / step
@@ -606,5 +607,5 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
     return EpisodeResult(
         method=policy.name, seed=int(seed), success=success, failed=failed,
         completion_s=success_tick / hz if success else None, peak_force_n=peak, duration_s=tick / hz,
-        reference_queries=n_refs, student_queries=n_student, student_fraction=student_ticks / max(tick, 1),
+        safety_stop=bool(env.safety_stopped()), reference_queries=n_refs, student_queries=n_student, student_fraction=student_ticks / max(tick, 1),
         wall_s=time.perf_counter() - wall_start, trace=None if recorder is None else recorder.arrays(), frames=frames)

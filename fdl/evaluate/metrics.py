@@ -19,8 +19,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 ROW_FIELDS = ("study", "method", "task", "env_variant", "n_arms", "seed", "trial", "additional_latency_s", "success",
-              "failed", "completion_s", "peak_force_n", "duration_s", "reference_queries", "student_queries",
-              "student_fraction", "wall_s", "trace_path", "video_path")
+              "failed", "completion_s", "peak_force_n", "duration_s", "safety_stop", "reference_queries",
+              "student_queries", "student_fraction", "wall_s", "trace_path", "video_path")
 
 
 @dataclass
@@ -43,6 +43,7 @@ class TrialResult:
     student_queries: int
     student_fraction: float
     wall_s: float
+    safety_stop: bool = False  # the simulator's safety reflex stopped the arm (a failed trial)
     study: str = "main"  # main | latency
     trace_path: str | None = None
     video_path: str | None = None

@@ -123,7 +123,7 @@ def run_trial(job: TrialJob) -> TrialResult:
         method=job.spec.method, task=job.task, env_variant=job.env_variant, n_arms=n_arms, seed=job.seed,
         trial=job.trial, additional_latency_s=job.agent.additional_latency_s, success=result.success,
         failed=result.failed, completion_s=result.completion_s, peak_force_n=result.peak_force_n,
-        duration_s=result.duration_s, reference_queries=result.reference_queries,
+        duration_s=result.duration_s, safety_stop=result.safety_stop, reference_queries=result.reference_queries,
         student_queries=result.student_queries, student_fraction=result.student_fraction, wall_s=result.wall_s,
         study=job.study, trace=result.trace, frames=result.frames)
 

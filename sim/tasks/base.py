@@ -17,6 +17,11 @@ import numpy as np
 
 from sim.scene import ArmMount, TaskFragment
 
+# The floor lies this far below a task's lowest working contact. A command at the floor presses that
+# surface with at most K * FLOOR_MARGIN = 24 N (K = 800 N/m), under every task's damage limit (25-40 N),
+# and still leaves the 3 cm the deepest expert press (button_pressing's MAX_PRESS) needs.
+FLOOR_MARGIN = 0.03  # m
+FINGERTIP = 0.004  # the fingertips' bottoms below the TCP (sim/panda.py's finger boxes), m
 
 @dataclass
 class EpisodeParams:
@@ -77,6 +82,15 @@ class Task(ABC):
     @abstractmethod
     def objects(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Coarse object poses {name: (7,) xyz + wxyz quat} as a camera or a person would see them."""
+
+    @abstractmethod
+    def lowest_contact(self) -> float:
+        """World height of the TCP at the lowest contact the task needs (the hand pointing down), m."""
+
+    @property
+    def floor_z(self) -> float:
+        """The lowest world height the TCP may be commanded to: FLOOR_MARGIN below `lowest_contact`."""
+        return self.lowest_contact() - FLOOR_MARGIN
 
     def reset_progress(self) -> None:
         """Clear per-episode progress; tasks with more history extend it (calling super)."""

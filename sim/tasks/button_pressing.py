@@ -17,7 +17,7 @@ from sim import panda
 from sim.geometry import DOWN
 from sim.scene import TaskFragment
 from sim.tasks import register
-from sim.tasks.base import EpisodeParams, StartPose, Task
+from sim.tasks.base import FINGERTIP, EpisodeParams, StartPose, Task
 
 PANEL_TOP = 0.04  # nominal panel top above the table, m
 PANEL_HALF = (0.04, 0.05, 0.035)  # panel box half extents; its bottom stays hidden inside the table
@@ -93,6 +93,10 @@ class ButtonPressing(Task):
     def objects(self, model, data) -> dict[str, np.ndarray]:
         v = self.params.visible
         return {"button": np.array([v["button_x"], v["button_y"], CAP_TOP, 1.0, 0.0, 0.0, 0.0])}
+
+    def lowest_contact(self) -> float:
+        """The fingertips on the cap at its hard stop, the panel at its lowest."""
+        return PANEL_TOP - PANEL_OFFSET + CAP_PROTRUSION - CLICK[1] - OVERTRAVEL + FINGERTIP
 
     def travel(self, data: mujoco.MjData) -> float:
         """How far the cap is pushed in from rest, m."""

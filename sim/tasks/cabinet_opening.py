@@ -38,6 +38,7 @@ DAMAGE_N = 40.0
 # leave about 8 mm between each finger and the bar.
 GRASP_ROT = rot_z(np.pi / 2) @ DOWN
 GRASP_OPENING = 0.3
+PALM = panda.TCP_OFFSET - 0.06  # the palm (the hand box's face toward the fingers) above the TCP, m
 
 
 @register
@@ -106,6 +107,10 @@ class CabinetOpening(Task):
         v = params.visible
         pos = np.array([self.handle_x(v) + v["start_dx"], v["handle_y"] + v["start_dy"], DOOR_TOP + 0.08])
         return StartPose(pos[None], GRASP_ROT[None], np.array([GRASP_OPENING]))
+
+    def lowest_contact(self) -> float:
+        """The palm on the top of the door and the bar (the fingers then cage the bar)."""
+        return DOOR_TOP - PALM
 
     @staticmethod
     def handle_x(visible: dict[str, float]) -> float:

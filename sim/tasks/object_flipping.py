@@ -24,7 +24,7 @@ from sim import panda
 from sim.geometry import DOWN
 from sim.scene import TaskFragment
 from sim.tasks import register
-from sim.tasks.base import EpisodeParams, StartPose, Task
+from sim.tasks.base import FINGERTIP, EpisodeParams, StartPose, Task
 
 LEDGE_HALF = (0.004, 0.09, 0.0015)  # stopper ledge half extents (x, y, z), m
 SIZE_RANGE = 0.003  # hidden size deviation bound per dimension, m
@@ -144,6 +144,10 @@ class ObjectFlipping(Task):
         v = params.visible
         pos = np.array([v["ledge_x"] - self.shape.depth - 0.06 + v["start_dx"], v["object_y"] + v["start_dy"], 0.22])
         return StartPose(pos[None], DOWN[None], np.zeros(1))
+
+    def lowest_contact(self) -> float:
+        """The fingertips halfway up the smallest object's back face: a push tips it from the upper half."""
+        return (self.shape.height - SIZE_RANGE) / 2 + FINGERTIP
 
     def objects(self, model, data) -> dict[str, np.ndarray]:
         """The upright object's centre as seen at the start, and the ledge's back edge on the table."""

@@ -100,6 +100,10 @@ class UsbInsertion(Task):
         v = self.params.visible
         return {"socket": np.array([v["socket_x"], v["socket_y"], SOCKET_TOP, 1.0, 0.0, 0.0, 0.0])}
 
+    def lowest_contact(self) -> float:
+        """The plug tip on the socket floor."""
+        return SOCKET_TOP - GEOMETRY[self.variant][2] + PLUG_LENGTH
+
     def plug_tip(self, data) -> np.ndarray:
         site = data.site(self._site)
         return site.xpos + site.xmat.reshape(3, 3)[:, 2] * PLUG_LENGTH

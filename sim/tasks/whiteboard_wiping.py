@@ -88,6 +88,11 @@ class WhiteboardWiping(Task):
         pos = np.array([v["board_x"] + v["start_dx"], v["board_y"] + v["start_dy"], 0.16])
         return StartPose(pos[None], DOWN[None], np.zeros(1))
 
+    def lowest_contact(self) -> float:
+        """The felt on the strip's lowest point: the board at its lowest and tilted most (felt corners included)."""
+        drop = (PATH_HALF + ERASER_HALF[1] + CELL_TOLERANCE + ERASER_HALF[0]) * np.sin(TILT)
+        return BOARD_TOP - HEIGHT_OFFSET - drop + ERASER_REACH
+
     def objects(self, model, data) -> dict[str, np.ndarray]:
         v = self.params.visible
         return {"board": np.array([v["board_x"], v["board_y"], BOARD_TOP, 1.0, 0.0, 0.0, 0.0])}
