@@ -14,11 +14,12 @@ from sim import TASKS
 
 
 def trial(method, task="usb_insertion", seed=0, success=True, peak=10.0, completion=5.0, env_variant="default",
-          n_arms=1, latency=0.0, study="main"):
+          n_arms=1, latency=0.0, study="main", safety_stop=False):
     return TrialResult(method=method, task=task, env_variant=env_variant, n_arms=n_arms, seed=seed, trial=seed,
                        additional_latency_s=latency, success=success, failed=False,
                        completion_s=completion if success else None, peak_force_n=peak, duration_s=8.0,
-                       reference_queries=40, student_queries=700, student_fraction=0.9, wall_s=1.0, study=study)
+                       reference_queries=40, student_queries=700, student_fraction=0.9, wall_s=1.0, study=study,
+                       safety_stop=safety_stop)
 
 
 def synthetic(methods=("full", "temporal_teacher", "reference_only"), tasks=("usb_insertion", "button_pressing"),
@@ -145,14 +146,25 @@ def _table_rows(md: str) -> list[list[str]]:
 def test_success_table_has_tasks_and_avg_columns_and_method_rows():
     trials = synthetic()
     rows = _table_rows(tables.success_table(trials))
-    assert rows[0] == ["Method", "USB Insertion", "Button Pressing", "Avg."]
+    assert rows[0] == ["Method", "USB Insertion", "Button Pressing", "Avg.", "Safety stops"]
     names = [r[0] for r in rows[2:]]
     assert names == ["Temporal Teacher", "ForceDelta-VLA (full)", "Reference action only"]  # the paper's order
     full = rows[2 + names.index("ForceDelta-VLA (full)")]
     rates = [summarize([t for t in trials if t.method == "full" and t.task == task])["success_rate"]
              for task in ("usb_insertion", "button_pressing")]
-    assert full[1:] == [f"{100 * r:.1f}" for r in rates] + [f"{100 * sum(rates) / 2:.1f}"]
+    assert full[1:] == [f"{100 * r:.1f}" for r in rates] + [f"{100 * sum(rates) / 2:.1f}", "0/20"]
     assert "10 trials" in tables.success_table(trials)
+
+
+def test_safety_stops_are_counted_per_method_and_survive_the_row_round_trip():
+    trials = synthetic()
+    stopped = [t for t in trials if t.method == "full"][:3]
+    for t in stopped:
+        t.success, t.failed, t.safety_stop = False, True, True
+    assert summarize(trials)["safety_stops"] == 3
+    rows = {r[0]: r for r in _table_rows(tables.success_table(trials))[2:]}
+    assert rows["ForceDelta-VLA (full)"][-1] == "3/20" and rows["Temporal Teacher"][-1] == "0/20"
+    assert "safety_stop" in ROW_FIELDS and TrialResult.from_row(stopped[0].row()).safety_stop is True
 
 
 def test_ablation_interaction_and_generalization_tables():

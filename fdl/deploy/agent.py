@@ -461,8 +461,8 @@ class EpisodeResult:
     def row(self) -> dict:
         """The scalar fields (JSON/CSV friendly)."""
         return {k: getattr(self, k) for k in ("method", "seed", "success", "failed", "completion_s", "peak_force_n",
-                                               "duration_s", "safety_stop", "reference_queries", "student_queries", "student_fraction",
-                                               "wall_s")}
+                                               "duration_s", "safety_stop", "reference_queries", "student_queries",
+                                               "student_fraction", "wall_s")}
 
 
 class _Trace:
@@ -607,5 +607,6 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
     return EpisodeResult(
         method=policy.name, seed=int(seed), success=success, failed=failed,
         completion_s=success_tick / hz if success else None, peak_force_n=peak, duration_s=tick / hz,
-        safety_stop=bool(env.safety_stopped()), reference_queries=n_refs, student_queries=n_student, student_fraction=student_ticks / max(tick, 1),
+        safety_stop=bool(env.safety_stopped()), reference_queries=n_refs, student_queries=n_student,
+        student_fraction=student_ticks / max(tick, 1),
         wall_s=time.perf_counter() - wall_start, trace=None if recorder is None else recorder.arrays(), frames=frames)

@@ -78,13 +78,15 @@ def _moments(values: list[float]) -> dict:
 def summarize(trials: list[TrialResult]) -> dict:
     """Success rate over all trials; peak force and completion time (mean, std, n) over the successful ones.
 
-    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success.
+    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success,
+    and the number of trials the simulator's safety reflex stopped (`safety_stops`).
     """
     ok = [t for t in trials if t.success]
     return {"n": len(trials), "successes": len(ok), "success_rate": len(ok) / len(trials) if trials else None,
             "peak_force_n": _moments([t.peak_force_n for t in ok]),
             "completion_s": _moments([t.completion_s for t in ok]),
-            "peak_force_all_n": _moments([t.peak_force_n for t in trials])}
+            "peak_force_all_n": _moments([t.peak_force_n for t in trials]),
+            "safety_stops": sum(bool(t.safety_stop) for t in trials)}
 
 
 def task_average(trials: list[TrialResult]) -> float | None:

@@ -1,6 +1,7 @@
 """Markdown tables in the layout of the paper's tables (from TrialResult lists; empty string when not applicable).
 
-    success_table(trials)       Table II: success rate (%) per task + Avg. (mean of the per-task rates), one row per method
+    success_table(trials)       Table II: success rate (%) per task + Avg. (mean of the per-task rates), one row per method,
+                                and the method's safety stops (trials the simulator's safety reflex ended) over its trials
     interaction_table(trials)   Table III: peak force and completion time, mean +- std over successful trials per platform
     ablation_table(trials)      Table IV: execution / supervision ablation groups, success (%) and peak force per platform
     generalization_table(trials) Table V: unseen objects, success across the tasks and peak force (mean +- std)
@@ -89,11 +90,15 @@ def success_table(trials: list[TrialResult]) -> str:
         rates = [summarize(groups[(m, task)])["success_rate"] if (m, task) in groups else None for task in tasks]
         done = [r for r in rates if r is not None]
         avg = sum(done) / len(done) if len(done) == len(tasks) else None
-        rows.append([method_name(m)] + [_pct(r) for r in rates] + [_pct(avg)])
+        mine = [t for t in trials if t.method == m]
+        stops = f"{summarize(mine)['safety_stops']}/{len(mine)}"
+        rows.append([method_name(m)] + [_pct(r) for r in rates] + [_pct(avg), stops])
     n = {len(g) for g in groups.values()}
     per = f"{n.pop()} trials" if len(n) == 1 else "trials"
-    title = f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s)."
-    return f"**Table II.** {title}\n\n" + _markdown(["Method"] + [task_name(t) for t in tasks] + ["Avg."], rows)
+    title = (f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s); "
+             "safety stops: trials of the method the simulator's safety reflex ended (failures).")
+    header = ["Method"] + [task_name(t) for t in tasks] + ["Avg.", "Safety stops"]
+    return f"**Table II.** {title}\n\n" + _markdown(header, rows)
 
 
 def interaction_table(trials: list[TrialResult]) -> str:

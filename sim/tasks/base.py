@@ -8,7 +8,6 @@ model fields are mutable, so one compiled model serves every episode of a varian
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
