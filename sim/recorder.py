@@ -2,7 +2,8 @@
 
 `record_episode` runs env + expert for one seed. `collect` fills a dataset directory with the
 first N kept seeds (seed, seed+1, ...) using spawned worker processes; its result does not depend
-on the worker count, and rerunning it resumes. `evaluate_expert` runs the same loop without
+on the worker count, and rerunning it resumes; a lock on the directory keeps a second collector out.
+`evaluate_expert` runs the same loop without
 cameras or recording and reports success, peak contact force and completion time.
 """
 
@@ -10,10 +11,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
+import fcntl
 import itertools
 import multiprocessing
+import os
+import socket
 import sys
 import time
+import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -29,6 +35,7 @@ from sim.dataset import (
     DatasetInfo,
     Episode,
     commit_episode,
+    episode_path,
     read_info,
     remove_partials,
     write_episode,
@@ -204,23 +211,62 @@ def dataset_info(task: str, variant: str, seed: int, keep_failed: bool, blind: b
         env.close()
 
 
-def _open_dataset(out: Path, wanted: DatasetInfo) -> DatasetInfo:
-    """Create `out` with the header `wanted`, or check that the dataset already there has the same identity."""
+LOCK = ".collect.lock"  # inside the dataset directory; flock-ed by the collector writing into it
+
+
+@contextlib.contextmanager
+def _collection_lock(out: Path) -> Iterator[None]:
+    """Hold an exclusive OS lock on the dataset directory `out` (created if missing) while collecting.
+
+    The OS releases it when the process exits, however it exits. A second collector into the same directory
+    fails at once with the holder's pid, host and start time (written into the lock file by the holder).
+    """
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; a dataset is a directory, choose a new or empty one")
-    if out.is_dir() and any(out.iterdir()):
-        if not (out / HEADER).is_file():
-            raise ValueError(f"{out} is not empty and holds no {HEADER}, so it is not a dataset to resume; "
-                             "choose a new or empty --out directory")
+    if out.is_dir() and not (out / HEADER).is_file() and any(p.name != LOCK for p in out.iterdir()):
+        raise ValueError(f"{out} is not empty and holds no {HEADER}, so it is not a dataset to resume; "
+                         "choose a new or empty --out directory")
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown holder"
+            raise RuntimeError(f"{out} is being collected into by another process ({holder}); wait for it to "
+                               "finish (rerunning then resumes) or choose another --out") from None
+        started = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on host {socket.gethostname()}, started {started}".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _open_dataset(out: Path, wanted: DatasetInfo) -> DatasetInfo:
+    """Create `out` with the header `wanted`, or check that the dataset already there has the same identity."""
+    if (out / HEADER).is_file():
         info = read_info(out)
         differ = info.mismatches(wanted)
         if differ:
             raise ValueError(f"{out} already holds a dataset collected with other settings ({'; '.join(differ)}, "
                              "on disk != this run); rerun with the original settings to resume, or use another --out")
         return info
-    out.mkdir(parents=True, exist_ok=True)
     write_info(out, wanted)
     return wanted
+
+
+def _set_aside_unreadable(out: Path) -> None:
+    """Rename episode files that cannot be read (truncated, corrupt) to <name>.unreadable, so they are re-collected."""
+    dataset = Dataset(out)
+    for i, seed in enumerate(dataset.seeds):
+        try:
+            dataset.load(i, images=False)
+        except Exception as exc:  # noqa: BLE001 - h5py raises OSError, KeyError or ValueError on a damaged file
+            path = episode_path(out, seed)
+            path.rename(path.with_name(path.name + ".unreadable"))
+            warnings.warn(f"{path} is unreadable ({exc}); moved it to {path.name}.unreadable, seed {seed} is "
+                          "collected again", stacklevel=3)
 
 
 def collect(task: str, episodes: int, out: str | Path, variant: str = "default", workers: int = 1, seed: int = 0,
@@ -241,38 +287,41 @@ def collect(task: str, episodes: int, out: str | Path, variant: str = "default",
     start = time.perf_counter()
     config = config or RecorderConfig()
     out = Path(out)
-    info = _open_dataset(out, dataset_info(task, variant, seed, keep_failed, blind, config))
-    remove_partials(out)
-    on_disk = set(Dataset(out).seeds)
-    kept, sim_s = len(on_disk), 0.0
-    decided = on_disk | set(info.failed_seeds)
-    jobs = (_Job(task, variant, s, blind, config, str(out), keep_failed)
-            for s in itertools.count(seed) if s not in decided)
-    try:
-        if kept < episodes:
-            bar = tqdm(total=episodes, initial=kept, desc=f"collect {task}", unit="ep", file=sys.stderr,
-                       disable=not progress)
-            with bar, contextlib.closing(ordered_map(_collect_job, jobs, workers)) as results:
-                for record in results:
-                    sim_s += record.duration_s
-                    if record.success or keep_failed:
-                        commit_episode(out, record.seed)
-                        kept += 1
-                        bar.update(1)
-                    else:
-                        info.failed_seeds.append(record.seed)
-                        write_info(out, info)
-                    bar.set_postfix(seed=record.seed, failed=len(info.failed_seeds))
-                    if kept >= episodes:
-                        break
-    finally:
-        remove_partials(out)  # surplus episodes, and those of an interrupted run
-    dataset = Dataset(out, task=task)
-    successes = sum(dataset.load(i, images=False).success for i in range(len(dataset))) if keep_failed else kept
-    attempted = len(dataset) + len(info.failed_seeds)
-    return {"task": task, "variant": variant, "episodes": len(dataset), "attempted": attempted,
-            "success_rate": successes / attempted if attempted else 0.0, "sim_seconds": round(sim_s, 3),
-            "wall_seconds": round(time.perf_counter() - start, 3)}
+    wanted = dataset_info(task, variant, seed, keep_failed, blind, config)
+    with _collection_lock(out):
+        info = _open_dataset(out, wanted)
+        remove_partials(out)
+        _set_aside_unreadable(out)
+        on_disk = set(Dataset(out).seeds)
+        kept, sim_s = len(on_disk), 0.0
+        decided = on_disk | set(info.failed_seeds)
+        jobs = (_Job(task, variant, s, blind, config, str(out), keep_failed)
+                for s in itertools.count(seed) if s not in decided)
+        try:
+            if kept < episodes:
+                bar = tqdm(total=episodes, initial=kept, desc=f"collect {task}", unit="ep", file=sys.stderr,
+                           disable=not progress)
+                with bar, contextlib.closing(ordered_map(_collect_job, jobs, workers)) as results:
+                    for record in results:
+                        sim_s += record.duration_s
+                        if record.success or keep_failed:
+                            commit_episode(out, record.seed)
+                            kept += 1
+                            bar.update(1)
+                        else:
+                            info.failed_seeds.append(record.seed)
+                            write_info(out, info)
+                        bar.set_postfix(seed=record.seed, failed=len(info.failed_seeds))
+                        if kept >= episodes:
+                            break
+        finally:
+            remove_partials(out)  # surplus episodes, and those of an interrupted run
+        dataset = Dataset(out, task=task)
+        successes = sum(dataset.load(i, images=False).success for i in range(len(dataset))) if keep_failed else kept
+        attempted = len(dataset) + len(info.failed_seeds)
+        return {"task": task, "variant": variant, "episodes": len(dataset), "attempted": attempted,
+                "success_rate": successes / attempted if attempted else 0.0, "sim_seconds": round(sim_s, 3),
+                "wall_seconds": round(time.perf_counter() - start, 3)}
 
 
 def evaluate_expert(task: str, episodes: int, variant: str = "default", blind: bool = False, seed: int = 0,

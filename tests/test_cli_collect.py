@@ -1,7 +1,9 @@
 """Collection end to end: the CLI's JSON line, resume, atomicity, determinism across workers, experts, inspect."""
 
 import json
+import os
 import shutil
+import socket
 
 import h5py
 import numpy as np
@@ -97,6 +99,28 @@ def test_a_crash_mid_collection_leaves_whole_episodes_and_a_rerun_completes(tmp_
     assert Dataset(tmp_path).seeds == [0, 1, 2] and not list(tmp_path.glob("*.partial"))
     assert episode_path(tmp_path, 0).stat().st_mtime_ns == first
     assert summary["episodes"] == 3 and summary["success_rate"] == 0.0  # failures kept, none successful
+    Dataset(tmp_path).validate()
+
+
+def test_a_second_collector_into_the_same_directory_is_refused_naming_the_holder(tmp_path):
+    with sim.recorder._collection_lock(tmp_path):  # what a running `fdl collect` holds
+        with pytest.raises(RuntimeError, match=rf"another process \(pid {os.getpid()} on host {socket.gethostname()}, "
+                                               r"started \d{4}-"):
+            collect("usb_insertion", 1, tmp_path, keep_failed=True, progress=False, config=SHORT)
+        assert [p.name for p in tmp_path.iterdir()] == [".collect.lock"]  # nothing collected, no header
+    assert collect("usb_insertion", 1, tmp_path, keep_failed=True, progress=False, config=SHORT)["episodes"] == 1
+
+
+def test_a_truncated_episode_is_set_aside_and_collected_again(tmp_path):
+    collect("usb_insertion", 2, tmp_path, keep_failed=True, progress=False, config=SHORT)
+    path = episode_path(tmp_path, 1)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # what a full disk or a copy cut short leaves
+    with pytest.warns(UserWarning, match="unreadable"):
+        summary = collect("usb_insertion", 2, tmp_path, keep_failed=True, progress=False, config=SHORT)
+    assert summary["episodes"] == 2 and Dataset(tmp_path).seeds == [0, 1]
+    assert (tmp_path / "episode_000001.h5.unreadable").stat().st_size == len(data) // 2
+    assert Dataset(tmp_path).load(1, images=False).seed == 1
     Dataset(tmp_path).validate()
 
 
