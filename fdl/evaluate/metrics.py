@@ -19,8 +19,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 ROW_FIELDS = ("study", "method", "task", "env_variant", "n_arms", "seed", "trial", "additional_latency_s", "success",
-              "failed", "completion_s", "peak_force_n", "duration_s", "reference_queries", "student_queries",
-              "student_fraction", "wall_s", "trace_path", "video_path")
+              "failed", "completion_s", "peak_force_n", "duration_s", "safety_stop", "reference_queries",
+              "student_queries", "student_fraction", "wall_s", "trace_path", "video_path")
 
 
 @dataclass
@@ -43,6 +43,7 @@ class TrialResult:
     student_queries: int
     student_fraction: float
     wall_s: float
+    safety_stop: bool = False  # the simulator's safety reflex stopped the arm (a failed trial)
     study: str = "main"  # main | latency
     trace_path: str | None = None
     video_path: str | None = None
@@ -77,13 +78,15 @@ def _moments(values: list[float]) -> dict:
 def summarize(trials: list[TrialResult]) -> dict:
     """Success rate over all trials; peak force and completion time (mean, std, n) over the successful ones.
 
-    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success.
+    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success,
+    and the number of trials the simulator's safety reflex stopped (`safety_stops`).
     """
     ok = [t for t in trials if t.success]
     return {"n": len(trials), "successes": len(ok), "success_rate": len(ok) / len(trials) if trials else None,
             "peak_force_n": _moments([t.peak_force_n for t in ok]),
             "completion_s": _moments([t.completion_s for t in ok]),
-            "peak_force_all_n": _moments([t.peak_force_n for t in trials])}
+            "peak_force_all_n": _moments([t.peak_force_n for t in trials]),
+            "safety_stops": sum(bool(t.safety_stop) for t in trials)}
 
 
 def task_average(trials: list[TrialResult]) -> float | None:
