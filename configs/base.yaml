@@ -67,6 +67,7 @@ trainer:
   progress_bar: true
   eval_batches: 4
   threads: 0             # torch CPU threads (0 = torch default)
+  checkpoint_every_steps: 50  # last.ckpt every N steps and after every validation (0: after validations only)
 schedule:                # asynchronous schedule replay (DESIGN.md sec. 5)
   period_min_s: 0.15
   period_max_s: 0.40

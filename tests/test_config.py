@@ -55,3 +55,67 @@ def test_no_resolver_can_evaluate_config_text():
 
 def test_cli_words_split_into_overlays_and_overrides():
     assert split_cli(["smoke", "a.b=1", "tasks/x", "c=2"]) == (["smoke", "tasks/x"], ["a.b=1", "c=2"])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("stage1.max_steps=-5", r"^stage1.max_steps=-5 is invalid: must be >= 1$"),
+        ("data.batch_size=0", r"^data.batch_size=0 is invalid: must be >= 1$"),
+        ("model.force_encoder=bogus", r"model.force_encoder='bogus' is invalid: must be one of \['tcn', 'instant'"),
+        ("data.val_fraction=1.5", r"^data.val_fraction=1.5 is invalid: must be in \(0, 1\)$"),
+        ("data.val_fraction=0", r"data.val_fraction=0.0 is invalid: must be in \(0, 1\)"),
+        ("stage2.lr=nan", r"stage2.lr=nan is invalid: must be a finite number > 0"),
+        ("run.seed=-1", r"run.seed=-1 is invalid: must be in \[0, 4.29497e\+09\]"),
+        ("run.variant=a/b", r"run.variant='a/b' is invalid: must be a name"),
+        ("data.cameras=[external,external]", r"data.cameras=.* is invalid: must be a non-empty list of distinct names"),
+        ("model.tcn.dilations=[1,0]", r"model.tcn.dilations=\[1, 0\] is invalid: every element must be >= 1"),
+        ("trainer.precision=17", r"trainer.precision='17' is invalid: must be one of"),
+        ("deploy.time_limit_s=0", r"deploy.time_limit_s=0.0 is invalid: must be > 0 \(or null\)"),
+        ("task.name=usb", r"task.name='usb' is invalid: must be one of \[.*'usb_insertion'"),
+        ("schedule.period_min_s=-1", r"schedule.period_min_s must be finite and > 0, got -1"),
+        ("student.heads=three", r"student.heads='three' is not one of"),
+        ("model.d_model=30", r"model.d_model must be divisible by model.n_heads \(got model.d_model=30, model.n_heads=4\)"),
+        ("model.vision_tokens=5", r"model.vision_tokens must be a square number"),
+        ("stage1.val_every_steps=5000", r"stage1.val_every_steps must be <= stage1.max_steps"),
+        ("deploy.student_hz=30", r"deploy.student_hz must divide data.control_hz"),
+    ],
+)
+def test_out_of_range_values_are_one_line_errors_naming_key_value_and_valid_range(override, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        compose([], [override])
+    assert "\n" not in str(info.value)
+
+
+def test_every_schema_key_declares_its_valid_values():
+    import dataclasses
+    import typing
+
+    from fdl.config import checks
+    from fdl.config.schema import Config
+
+    def leaves(cls, prefix=""):
+        types = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = types[f.name]
+            if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+                if not hasattr(tp, "from_mapping"):  # sections with from_mapping validate themselves
+                    yield from leaves(tp, f"{prefix}{f.name}.")
+            else:
+                yield f"{prefix}{f.name}", f.metadata.get(checks.RULE, "undeclared"), tp
+
+    undeclared = [key for key, rule, tp in leaves(Config) if rule == "undeclared" or (rule is None and tp is not bool)]
+    assert not undeclared
+
+
+def test_an_overlay_that_is_not_a_mapping_or_not_a_yaml_file_is_a_clear_error(tmp_path):
+    listed = tmp_path / "listed.yaml"
+    listed.write_text("- model.d_model: 64\n")
+    with pytest.raises(ConfigError, match=r"listed.yaml holds a YAML list at its top level; an overlay is a mapping"):
+        compose([str(listed)])
+    text = tmp_path / "notes.txt"
+    text.write_text("model: {d_model: 64}\n")
+    with pytest.raises(ConfigError, match=r"overlay '.*notes.txt' exists but is not a .yaml file"):
+        compose([str(text)])
+    with pytest.raises(ConfigError, match="exists but is not a .yaml file"):
+        compose([str(tmp_path)])

@@ -5,7 +5,8 @@
 Overlays merge left to right onto configs/base.yaml; names are looked up in configs/ (with or
 without `.yaml`, with or without their folder: profiles/, tasks/, ablations/, baselines/) and any
 existing file path works too. Unknown keys, wrong types and missing values raise ConfigError
-naming the key and, for a typo, the closest valid key. Only OmegaConf's own `${a.b}`
+naming the key and, for a typo, the closest valid key; a value out of its key's range or choices
+(fdl.config.checks) raises ConfigError naming the key, the value and what is valid. Only OmegaConf's own `${a.b}`
 interpolation exists: no resolver evaluates config text.
 """
 
@@ -18,6 +19,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, MissingMandatoryValue, OmegaConfBaseException, ValidationError
 
+from fdl.config import checks
 from fdl.config.schema import Config
 
 OVERLAY_FOLDERS = ("profiles", "tasks", "ablations", "baselines")
@@ -42,6 +44,9 @@ def overlay_path(name: str) -> Path:
     direct = Path(name)
     if direct.suffix in (".yaml", ".yml") and direct.is_file():
         return direct
+    if direct.exists() and (direct.is_dir() or direct.suffix not in ("", ".yaml", ".yml")):
+        raise ConfigError(f"overlay {name!r} exists but is not a .yaml file; pass an overlay file or an overlay name "
+                          f"(available: {available_overlays()})")
     root, stem = config_dir(), name.removesuffix(".yaml")
     candidates = [root / f"{stem}.yaml"] + [root / folder / f"{stem}.yaml" for folder in OVERLAY_FOLDERS]
     found = [c for c in candidates if c.is_file()]
@@ -70,11 +75,22 @@ def _explain(err: OmegaConfBaseException, cfg: DictConfig, source: str) -> Confi
     return ConfigError(f"bad config key '{key}' in {source}: {err.msg}")
 
 
+def _load_overlay(path: Path) -> DictConfig:
+    """An overlay file as a mapping of config keys (its top level must be a mapping)."""
+    try:
+        layer = OmegaConf.load(path)
+    except Exception as err:  # YAML syntax errors come from several libraries
+        raise ConfigError(f"overlay {path} is not valid YAML: {str(err).splitlines()[0]}") from None
+    if not isinstance(layer, DictConfig):
+        raise ConfigError(f"overlay {path} holds a YAML {type(layer).__name__.removesuffix('Config').lower()} at its "
+                          "top level; an overlay is a mapping of config keys, e.g. `model: {d_model: 64}`")
+    return layer
+
+
 def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
     """The validated run configuration: schema <- base.yaml <- overlays <- key=value overrides."""
     cfg = OmegaConf.structured(Config)
-    layers = [(str(config_dir() / "base.yaml"), OmegaConf.load(config_dir() / "base.yaml"))]
-    layers += [(str(p), OmegaConf.load(p)) for p in map(overlay_path, overlays)]
+    layers = [(str(p), _load_overlay(p)) for p in [config_dir() / "base.yaml", *map(overlay_path, overlays)]]
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not of the form key=value")
@@ -92,6 +108,9 @@ def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | t
         OmegaConf.resolve(cfg)
     except (OmegaConfBaseException, MissingMandatoryValue) as err:
         raise ConfigError(f"cannot resolve config: {err}") from None
+    invalid = checks.problems(Config, cfg)
+    if invalid:
+        raise ConfigError("; ".join(invalid))
     return cfg
 
 

@@ -1,7 +1,8 @@
-"""The structured schema of a run: every key, its type and its default (configs/base.yaml mirrors it).
+"""The structured schema of a run: every key, its type, its default and its valid values (configs/base.yaml mirrors it).
 
 OmegaConf validates every overlay and command-line override against these dataclasses, so a typo
-or a wrong type is an error naming the key, never a silently ignored setting.
+or a wrong type is an error naming the key, never a silently ignored setting; each key's rule
+(fdl.config.checks) then rejects an out-of-range value or an unknown choice before a run starts.
 """
 
 from __future__ import annotations
@@ -10,142 +11,166 @@ from dataclasses import dataclass, field
 
 from omegaconf import MISSING
 
+from fdl.config.checks import (
+    ANY,
+    AT_LEAST_ONE,
+    DROPOUT,
+    NON_NEGATIVE,
+    OPEN_UNIT,
+    POSITIVE,
+    SEED,
+    Name,
+    OneOf,
+    OrNone,
+    Range,
+    Text,
+    value,
+)
 from fdl.data.schedule import ScheduleConfig
+from fdl.models.force_encoders import FORCE_ENCODERS
 from fdl.models.student import StudentConfig
+from sim import TASKS
+
+ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
+PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-true", "bf16-true")
 
 
 @dataclass
 class RunConfig:
-    profile: str = MISSING  # smoke | small | paper (set by the profile overlay)
-    teacher: str = "full"  # which stage-1 teacher: full | forcevla | no_force_vla
-    variant: str = "full"  # method variant (DESIGN.md sec. 6), names the stage-3 run
-    root: str = "runs"
-    seed: int = 0
+    profile: str = value(MISSING, Name())  # smoke | small | paper (set by the profile overlay)
+    teacher: str = value("full", Name())  # which stage-1 teacher: full | forcevla | no_force_vla
+    variant: str = value("full", Name())  # method variant (DESIGN.md sec. 6), names the stage-3 run
+    root: str = value("runs", Text())
+    seed: int = value(0, SEED)
 
 
 @dataclass
 class TaskConfig:
-    name: str = "usb_insertion"
-    variant: str = "default"
+    name: str = value("usb_insertion", OneOf(TASKS))
+    variant: str = value("default", Name())
 
 
 @dataclass
 class DataConfig:
-    root: str = "data"
-    episodes: int = 50  # demonstrations to collect and train on
-    collect_workers: int = 2
-    collect_seed: int = 0
-    val_fraction: float = 0.2
-    split_seed: int = 0
-    cameras: list[str] = field(default_factory=lambda: ["external", "a0_wrist"])
-    image_size: int = 96
-    image_hz: float = 30.0
-    control_hz: float = 100.0
-    force_history_s: float = 0.1  # T_F
-    batch_size: int = 32
-    num_workers: int = 0
+    root: str = value("data", Text())
+    episodes: int = value(50, Range(2))  # demonstrations to collect and train on (>= 2: a train/val split)
+    collect_workers: int = value(2, AT_LEAST_ONE)
+    collect_seed: int = value(0, SEED)
+    val_fraction: float = value(0.2, OPEN_UNIT)
+    split_seed: int = value(0, SEED)
+    cameras: list[str] = value(["external", "a0_wrist"], Name(unique_list=True))
+    image_size: int = value(96, AT_LEAST_ONE)
+    image_hz: float = value(30.0, POSITIVE)
+    control_hz: float = value(100.0, POSITIVE)
+    force_history_s: float = value(0.1, POSITIVE)  # T_F
+    batch_size: int = value(32, AT_LEAST_ONE)
+    num_workers: int = value(0, NON_NEGATIVE)
 
 
 @dataclass
 class TCNConfig:
-    channels: int = 32
-    kernel_size: int = 3
-    dilations: list[int] = field(default_factory=lambda: [1, 2, 4])
+    channels: int = value(32, AT_LEAST_ONE)
+    kernel_size: int = value(3, AT_LEAST_ONE)
+    dilations: list[int] = value([1, 2, 4], AT_LEAST_ONE)
 
 
 @dataclass
 class ModelConfig:
-    d_model: int = 128
-    n_heads: int = 4
-    vision_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
-    vision_tokens: int = 16  # spatial tokens per camera (a square number)
-    prefix_layers: int = 2
-    expert_layers: int = 2
-    dropout: float = 0.0
-    force_encoder: str = "tcn"  # tcn | instant | none
+    d_model: int = value(128, AT_LEAST_ONE)
+    n_heads: int = value(4, AT_LEAST_ONE)
+    vision_channels: list[int] = value([16, 32, 64], AT_LEAST_ONE)
+    vision_tokens: int = value(16, AT_LEAST_ONE)  # spatial tokens per camera (a square number)
+    prefix_layers: int = value(2, AT_LEAST_ONE)
+    expert_layers: int = value(2, AT_LEAST_ONE)
+    dropout: float = value(0.0, DROPOUT)
+    force_encoder: str = value("tcn", OneOf(FORCE_ENCODERS))  # tcn | instant | none
     tcn: TCNConfig = field(default_factory=TCNConfig)
-    horizon: int = 50  # H
-    max_instruction_tokens: int = 16
+    horizon: int = value(50, AT_LEAST_ONE)  # H
+    max_instruction_tokens: int = value(16, AT_LEAST_ONE)
 
 
 @dataclass
 class FlowConfig:
-    beta_a: float = 1.5
-    beta_b: float = 1.0
-    tau_min: float = 0.001
-    sample_steps: int = 10
+    beta_a: float = value(1.5, POSITIVE)
+    beta_b: float = value(1.0, POSITIVE)
+    tau_min: float = value(0.001, Range(0, 1, high_open=True))
+    sample_steps: int = value(10, AT_LEAST_ONE)
 
 
 @dataclass
 class AdapterConfig:
-    rank: int = 8  # rho
+    rank: int = value(8, AT_LEAST_ONE)  # rho
 
 
 @dataclass
 class OptimConfig:
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    warmup_steps: int = 100
-    max_steps: int = 2000
-    grad_clip: float = 1.0
-    val_every_steps: int = 250
+    lr: float = value(3e-4, POSITIVE)
+    weight_decay: float = value(1e-4, NON_NEGATIVE)
+    warmup_steps: int = value(100, NON_NEGATIVE)
+    max_steps: int = value(2000, AT_LEAST_ONE)
+    grad_clip: float = value(1.0, NON_NEGATIVE)  # 0: no clipping
+    val_every_steps: int = value(250, AT_LEAST_ONE)  # <= max_steps
 
 
 @dataclass
 class TargetsConfig:
     """Paired-target extraction with the frozen teacher (DESIGN.md sec. 4)."""
 
-    reference: str = "agnostic"  # agnostic (learned mode) | zero_wrench (measured-zero query, no stage 2)
-    force_target: str = "teacher"  # teacher (P(cond) - P(ref)) | demo (P(demonstrated) - P(ref))
-    schedule_seed: int = 0
-    batch_size: int = 128  # correction samples per batched teacher call
+    reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench")))  # learned mode | measured-zero query
+    force_target: str = value("teacher", OneOf(("teacher", "demo")))  # P(cond) - P(ref) | P(demonstrated) - P(ref)
+    schedule_seed: int = value(0, SEED)
+    batch_size: int = value(128, AT_LEAST_ONE)  # correction samples per batched teacher call
 
 
 @dataclass
 class DistillConfig:
     """The stage-3 objective: sum_j w_j [l(dF_hat, dF) + lambda_delay l(dD_hat, dD)], w_j ~ beta^(j-1)."""
 
-    beta: float = 0.7
-    lambda_delay: float = 1.0
-    prediction: str = "corrections"  # corrections | full_action (student predicts P(cond) + Gamma directly)
+    beta: float = value(0.7, Range(0, 1, low_open=True))
+    lambda_delay: float = value(1.0, NON_NEGATIVE)
+    # corrections | full_action (student predicts P(cond) + Gamma directly)
+    prediction: str = value("corrections", OneOf(("corrections", "full_action")))
 
 
 @dataclass
 class TrainerConfig:
-    accelerator: str = "cpu"
-    devices: int = 1
-    precision: str = "32-true"
-    log_every_n_steps: int = 10
-    progress_bar: bool = True
-    eval_batches: int = 4  # validation batches used for sampled open-loop action error
-    threads: int = 0  # torch CPU threads for training (0 = torch's default); 1 avoids contention on shared cores
+    accelerator: str = value("cpu", OneOf(ACCELERATORS))
+    devices: int = value(1, AT_LEAST_ONE)
+    precision: str = value("32-true", OneOf(PRECISIONS))
+    log_every_n_steps: int = value(10, AT_LEAST_ONE)
+    progress_bar: bool = value(True, ANY)
+    eval_batches: int = value(4, NON_NEGATIVE)  # validation batches used for sampled open-loop action error
+    threads: int = value(0, NON_NEGATIVE)  # torch CPU threads for training (0 = torch's default); 1 avoids contention
+    # last.ckpt every N training steps (and after every validation), so a kill loses at most N steps; 0: only
+    # after validations. The interval never changes what is trained (a resumed run equals an uninterrupted one).
+    checkpoint_every_steps: int = value(50, NON_NEGATIVE)
 
 
 @dataclass
 class DeployConfig:
     """Asynchronous deployment and evaluation in the simulator (fdl.deploy.agent, fdl.evaluate). Simulated time."""
 
-    checkpoint: str = "last"  # last | best: which checkpoint of each run is deployed
-    reference_latency_s: float = 0.19  # teacher forward pass (paper: 189.7 ms), simulated
-    direct_latency_s: float | None = None  # direct-chunk baselines' teacher latency (null: reference_latency_s)
-    latency_jitter_s: float = 0.0  # std of a seeded normal jitter per teacher query
-    additional_latency_s: float = 0.0  # added to every teacher query (latency-sensitivity study)
-    reference_period_s: float = 0.0  # minimum time between teacher query starts (0: when the previous is ready)
-    student_hz: float = 100.0  # student query rate (must divide data.control_hz)
-    student_latency_s: float = 0.0024  # student forward pass (paper: 2.43 ms), simulated
-    clip_force: float = 3.0  # executor bound on dF_hat (normalized units)
-    clip_delay: float = 3.0  # executor bound on dD_hat (normalized units)
-    clip_mode: str = "elementwise"  # elementwise | norm
-    hold_success_s: float = 0.3  # an episode succeeds once success has held this long
-    time_limit_s: float | None = None  # null: the task's own time limit
-    env_variant: str | None = None  # task variant of the evaluation env (null: task.variant; unseen: Table V)
-    trials: int = 20  # trials per method and task
-    seed_base: int = 100000  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i (disjoint from training)
-    bootstrap_samples: int = 2000  # resamples of the 95% bootstrap confidence intervals
-    confidence: float = 0.95
-    bootstrap_seed: int = 0
-    latency_study_s: list[float] = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])  # additional latencies
-    contact_threshold_n: float = 1.0  # true contact force marking contact onset/release in the trace plot
+    checkpoint: str = value("last", OneOf(("last", "best")))  # which checkpoint of each run is deployed
+    reference_latency_s: float = value(0.19, NON_NEGATIVE)  # teacher forward pass (paper: 189.7 ms), simulated
+    direct_latency_s: float | None = value(None, OrNone(NON_NEGATIVE))  # direct-chunk baselines (null: reference)
+    latency_jitter_s: float = value(0.0, NON_NEGATIVE)  # std of a seeded normal jitter per teacher query
+    additional_latency_s: float = value(0.0, NON_NEGATIVE)  # added to every teacher query (latency study)
+    reference_period_s: float = value(0.0, NON_NEGATIVE)  # minimum time between teacher query starts (0: when ready)
+    student_hz: float = value(100.0, POSITIVE)  # student query rate (must divide data.control_hz)
+    student_latency_s: float = value(0.0024, NON_NEGATIVE)  # student forward pass (paper: 2.43 ms), simulated
+    clip_force: float = value(3.0, POSITIVE)  # executor bound on dF_hat (normalized units)
+    clip_delay: float = value(3.0, POSITIVE)  # executor bound on dD_hat (normalized units)
+    clip_mode: str = value("elementwise", OneOf(("elementwise", "norm")))
+    hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
+    time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
+    env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)
+    trials: int = value(20, AT_LEAST_ONE)  # trials per method and task
+    seed_base: int = value(100000, SEED)  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i
+    bootstrap_samples: int = value(2000, AT_LEAST_ONE)  # resamples of the 95% bootstrap confidence intervals
+    confidence: float = value(0.95, OPEN_UNIT)
+    bootstrap_seed: int = value(0, SEED)
+    latency_study_s: list[float] = value([0.0, 0.05, 0.1, 0.2], NON_NEGATIVE)  # additional latencies
+    contact_threshold_n: float = value(1.0, POSITIVE)  # true contact force marking contact onset/release in plots
 
 
 @dataclass
