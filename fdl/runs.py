@@ -48,5 +48,17 @@ def write_json_atomic(path: Path, payload) -> None:
     os.replace(tmp, path)
 
 
+class RunError(ValueError):
+    """A run directory whose files cannot be used as they are."""
+
+
 def read_metrics(cfg: DictConfig, stage: str) -> dict:
-    return json.loads((run_dir(cfg, stage) / "metrics.json").read_text())
+    path = run_dir(cfg, stage) / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise RunError(f"{path} is corrupt ({err}); remove it to finish the run again from its last.ckpt") from None
+    if not isinstance(metrics, dict):
+        raise RunError(f"{path} is corrupt (a JSON {type(metrics).__name__}, not an object); remove it to finish "
+                       "the run again from its last.ckpt")
+    return metrics

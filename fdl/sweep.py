@@ -83,8 +83,6 @@ PRUNERS = {"median": ("n_startup_trials", "n_warmup_steps", "interval_steps"), "
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 MONITOR = "val/unexplained"  # derived from val/fve_<output> (see unexplained)
 FVE = re.compile(r"val/fve_([a-z]+)")  # overall FVE per output; per-step ones end in _step<j>
-# run keys that may differ between workers of one study (paths, processes); the other run keys must match
-LOCAL_KEYS = ("data.root", "data.collect_workers", "data.num_workers")
 # hard limits of searched keys, (low, low excluded, high, high included): beyond them a trial could only fail
 LIMITS = {"distill.beta": (0.0, True, 1.0, True), "distill.lambda_delay": (0.0, False, math.inf, False)}
 HEARTBEAT_S, GRACE_S, MAX_RETRY = 60, 180, 3
@@ -319,12 +317,12 @@ def identity(spec: StudySpec, cfg: DictConfig) -> dict:
     """What a study is about: objective, space and the config keys that define its trials' runs.
 
     Those are fdl.train's stage-3 run keys (plus deploy for sim_success), less the searched keys and
-    the machine-local data.root / worker counts.
+    the machine-local keys (fdl.train.NOT_COMPARED: data.root, worker counts).
     """
-    from fdl.train import stage_keys  # the one definition of what a stage-3 run depends on
+    from fdl.train import NOT_COMPARED, stage_keys  # the one definition of what a stage-3 run depends on
 
     prefixes = [*stage_keys("stage3"), *(["deploy"] if spec.objective == "sim_success" else [])]
-    skip = {p.key for p in spec.space} | set(LOCAL_KEYS)
+    skip = {p.key for p in spec.space} | set(NOT_COMPARED)
     config = {k: v for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
               if k not in skip and any(k == p or k.startswith(f"{p}.") for p in prefixes)}
     out = {"objective": spec.objective, "direction": spec.direction, "space": [asdict(p) for p in spec.space],

@@ -1,22 +1,28 @@
 """The training entry point of every stage: seed -> datamodule -> module -> callbacks -> trainer -> fit.
 
 `ensure(stage, cfg)` trains whatever of the stage's upstream chain is not finished yet, reusing
-finished runs, then the stage itself. A rerun of an interrupted stage resumes from its last.ckpt;
-a rerun of a finished stage is a no-op that returns its metrics.
+finished runs, then the stage itself. A rerun of an interrupted stage resumes from its last.ckpt
+(written every trainer.checkpoint_every_steps steps and after every validation) and ends exactly
+where an uninterrupted run ends: the checkpoint carries the RNG states and the training loader's
+position. A rerun of a finished stage is a no-op that returns its metrics.
 """
 
 from __future__ import annotations
 
 import json
+import math
+from pathlib import Path
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import Checkpoint, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
-from omegaconf import Container, DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
+from fdl.checkpoints import RandomState, WeightsOnlyIO
 from fdl.config import ConfigError, to_yaml
+from fdl.config.schema import Config
 from fdl.data.datamodule import DemoDataModule
 
 STAGES = ("stage1", "stage2", "stage3")
@@ -29,32 +35,69 @@ def upstream(stage: str, cfg: DictConfig) -> str | None:
     return {"stage1": None, "stage2": "stage1"}[stage]
 
 
-def _plain(node):
-    """A config value as plain JSON data (tuples -> lists), so a config read back from YAML compares equal."""
-    if isinstance(node, Container):
-        node = OmegaConf.to_container(node, resolve=True)
-    return json.loads(json.dumps(node))
+# What a run directory is compared on: the config keys that determine what a stage trains, i.e. the
+# sections each stage reads (a stage also depends on its upstream's), minus NOT_COMPARED. Keys outside
+# them never change the result: run.root (where runs live), run.profile and task.name/variant (they
+# name the directory), trainer.accelerator, progress_bar, log_every_n_steps and threads (where, how
+# visibly and how fast it runs), trainer.checkpoint_every_steps (a resumed run equals an
+# uninterrupted one) and deploy.* (evaluation only).
+STAGE_SECTIONS = {
+    "stage1": ("task", "data", "model", "flow", "stage1", "run.seed", "run.teacher",
+               "trainer.devices", "trainer.precision", "trainer.eval_batches"),
+    "stage2": ("adapter", "stage2"),
+    "stage3": ("schedule", "targets", "student", "distill", "stage3", "run.variant"),
+}
+# Keys inside those sections that are machine-local: where the data lives and how many processes load it.
+NOT_COMPARED = ("data.root", "data.collect_workers", "data.num_workers")
+
+
+def _leaves(node, prefix: str) -> dict:
+    """{dotted key: plain value} of every leaf under `prefix` (lists are leaves, tuples become lists)."""
+    if isinstance(node, dict):
+        return {k: v for name, child in node.items() for k, v in _leaves(child, f"{prefix}.{name}").items()}
+    return {prefix: json.loads(json.dumps(node))}
+
+
+def _compared(cfg: DictConfig, stage: str) -> dict:
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    leaves = {}
+    for key in stage_keys(stage):
+        node = plain
+        for part in key.split("."):
+            node = node[part]
+        leaves.update(_leaves(node, key))
+    return {k: v for k, v in leaves.items() if k not in NOT_COMPARED}
+
+
+def _run_config(path: Path) -> DictConfig:
+    """The config a run directory was trained with; keys it predates take their defaults."""
+    try:
+        return OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(path))
+    except Exception as err:  # YAML or schema errors, from several libraries
+        raise ConfigError(f"{path} is unreadable or no longer matches the schema ({str(err).splitlines()[0]}); "
+                          f"remove {path.parent} to retrain, or set run.root to train elsewhere") from None
 
 
 def check_config(cfg: DictConfig, stage: str) -> None:
-    """A run directory belongs to one config: refuse to resume or reuse it under another."""
-    path = runs.run_dir(cfg, stage) / "config.yaml"
-    if path.is_file():
-        old = OmegaConf.load(path)
-        changed = [k for k in stage_keys(stage) if _plain(OmegaConf.select(old, k)) != _plain(OmegaConf.select(cfg, k))]
-        if changed:
-            raise ConfigError(f"{runs.run_dir(cfg, stage)} was trained with different {changed}; remove that "
-                              "directory to retrain, or set run.root to train elsewhere")
+    """A run directory with a checkpoint belongs to one config: refuse to resume or reuse it under another.
+
+    Only the keys that determine the result are compared (see NOT_COMPARED); a directory without a
+    checkpoint (e.g. one whose setup failed) takes any config.
+    """
+    out = runs.run_dir(cfg, stage)
+    if not (runs.checkpoint(cfg, stage).is_file() or runs.finished(cfg, stage)) or not (out / "config.yaml").is_file():
+        return
+    was, now = _compared(_run_config(out / "config.yaml"), stage), _compared(cfg, stage)
+    changed = [f"{k}: {was.get(k)!r} (run) vs {now.get(k)!r} (now)" for k in sorted(set(was) | set(now))
+               if was.get(k) != now.get(k)]
+    if changed:
+        raise ConfigError(f"{out} was trained with a different config: {'; '.join(changed)}; remove that "
+                          "directory to retrain, or set run.root to train elsewhere")
 
 
 def stage_keys(stage: str) -> list[str]:
-    """The config keys a run of `stage` depends on (its own and its upstream's)."""
-    keys = ["task", "data", "model", "flow", "stage1", "run.seed", "run.teacher"]
-    if stage != "stage1":
-        keys += ["adapter", "stage2"]
-    if stage == "stage3":
-        keys += ["schedule", "targets", "student", "distill", "stage3", "run.variant"]
-    return keys
+    """The config sections and keys a run of `stage` depends on: its own and those of the stages before it."""
+    return [key for s in STAGES[:STAGES.index(stage) + 1] for key in STAGE_SECTIONS[s]]
 
 
 def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
@@ -87,15 +130,43 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
 
 
+class LastCheckpoint(Checkpoint):
+    """Writes last.ckpt, the resume point: every `every` training steps (0: never between validations), after
+    every validation and when training ends. Not on a step that validation follows (the save after it is the
+    one to resume from, so a resume never skips a validation). A Checkpoint, so Lightning runs it after the
+    best-checkpoint callback and the saved state includes that validation's best score."""
+
+    def __init__(self, path: Path, every: int, val_every: int):
+        self.path, self.every, self.val_every, self._saved = path, every, val_every, -1
+
+    def _save(self, trainer) -> None:
+        if trainer.global_step != self._saved and not trainer.sanity_checking:
+            trainer.save_checkpoint(self.path)
+            self._saved = trainer.global_step
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        step = trainer.global_step
+        if self.every and step % self.every == 0 and step % self.val_every:
+            self._save(trainer)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if trainer.state.fn == "fit":
+            self._save(trainer)
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self._save(trainer)
+
+
 def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
-    """Train one stage whose upstream is finished; returns its final metrics. `callbacks` join the Trainer's."""
+    """Train one stage whose upstream is finished; returns its final metrics. `callbacks` join the Trainer's.
+
+    config.yaml is written once the datamodule and the module are set up, so a failing setup leaves
+    no run behind; metrics.json only when every metric is finite.
+    """
     out = runs.run_dir(cfg, stage)
-    if runs.finished(cfg, stage):
-        check_config(cfg, stage)
-        return runs.read_metrics(cfg, stage)
     check_config(cfg, stage)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(to_yaml(cfg))
+    if runs.finished(cfg, stage):
+        return runs.read_metrics(cfg, stage)
     L.seed_everything(cfg.run.seed, workers=True, verbose=False)
     if cfg.trainer.threads > 0:
         torch.set_num_threads(cfg.trainer.threads)
@@ -103,21 +174,28 @@ def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
     dm.prepare_data()
     dm.setup("fit")
     module = _module(stage, cfg, dm)
-    optim = cfg[stage]
-    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor=module.monitor, mode="min",
-                                  save_top_k=1, save_last=True, enable_version_counter=False)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(to_yaml(cfg))
+    optim, last = cfg[stage], runs.checkpoint(cfg, stage)
+    best = ModelCheckpoint(dirpath=last.parent, filename="best", monitor=module.monitor, mode="min", save_top_k=1,
+                           enable_version_counter=False)
+    resume_point = LastCheckpoint(last, cfg.trainer.checkpoint_every_steps, optim.val_every_steps)
     trainer = L.Trainer(
         max_steps=optim.max_steps, max_epochs=-1, accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
         precision=cfg.trainer.precision, logger=TensorBoardLogger(str(out), name="tb", version=""),
-        callbacks=[checkpoints, LearningRateMonitor(logging_interval="step"), *(callbacks or [])],
+        callbacks=[best, resume_point, RandomState(), LearningRateMonitor(logging_interval="step"), *(callbacks or [])],
+        plugins=[WeightsOnlyIO()],
         val_check_interval=optim.val_every_steps, check_val_every_n_epoch=None,  # every N global steps
         log_every_n_steps=cfg.trainer.log_every_n_steps, enable_progress_bar=cfg.trainer.progress_bar,
         deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
     )
-    last = runs.checkpoint(cfg, stage)
     trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
     trainer.validate(module, datamodule=dm, ckpt_path=None, verbose=False)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    bad = sorted(k for k, v in metrics.items() if not math.isfinite(v))
+    if bad:
+        raise runs.RunError(f"{out} ended with non-finite metrics {bad}, so it is not marked finished; check the "
+                            f"data for NaN/inf and the learning rate, then remove {out} to retrain")
     metrics.update(stage=stage, steps=int(trainer.global_step), train_episodes=len(dm.train_episodes),
                    val_episodes=len(dm.val_episodes), train_samples=len(dm.train_set), val_samples=len(dm.val_set))
     runs.write_json_atomic(out / "metrics.json", metrics)

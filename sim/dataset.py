@@ -204,6 +204,13 @@ class Episode:
             raise ValueError(f"episode {self.seed} is inconsistent: " + "; ".join(problems))
 
 
+    def nonfinite(self) -> list[str]:
+        """One line per numeric stream holding NaN or inf, e.g. "action/pos has 2 non-finite values (NaN/inf)"."""
+        return [f"{group}/{key} has {n} non-finite value{'s' if n > 1 else ''} (NaN/inf)"
+                for group, key in [("images", "time")] + [(g, k) for g in ARM_STREAMS for k in ("time", *ARM_STREAMS[g])]
+                if (n := int(np.size(self[f"{group}/{key}"]) - np.isfinite(self[f"{group}/{key}"]).sum()))]
+
+
 def _frames_problem(camera: str, shape: tuple, dtype, n_frames: int, size: tuple[int, int] | None = None) -> str:
     """Why frames of `shape`/`dtype` are not (n_frames, H, W, 3) uint8 (with (H, W) = size if given), or ""."""
     ok = dtype == np.uint8 and len(shape) == 4 and shape[0] == n_frames and shape[3] == 3
@@ -362,8 +369,9 @@ class Dataset:
     def validate(self, expected: Expected | None = None) -> None:
         """Check the header and every episode against the header and `expected`; ValueError lists all problems.
 
-        Checks declared task/variant/arms/rates/cameras/image size, the episodes' keys, shapes and
-        the stream rates measured from their timestamps (within 5% of the declared rates).
+        Checks declared task/variant/arms/rates/cameras/image size, the episodes' keys, shapes, that
+        every numeric stream is finite, and the stream rates measured from their timestamps (within
+        5% of the declared rates).
         """
         expected = expected or Expected()
         info, problems = self.info, []
@@ -387,6 +395,7 @@ class Dataset:
             except ValueError as err:
                 problems.append(str(err))
                 continue
+            problems += [f"{path.name}: {p}" for p in episode.nonfinite()]
             for group, rate in rates.items():
                 got = measured_rate(episode.data[group]["time"])
                 if not abs(got - rate) <= RATE_TOLERANCE * rate:

@@ -20,6 +20,7 @@ from omegaconf import DictConfig
 from torch.utils.data import DataLoader, TensorDataset
 
 from fdl.data.layout import PER_ARM, WRENCH_PER_ARM
+from fdl.data.loader import ResumableLoader
 from fdl.data.normalizer import Normalizer
 from fdl.data.windows import EpisodeWindows, episode_windows
 from fdl.models.language import InstructionTokenizer
@@ -137,10 +138,10 @@ class DemoDataModule(L.LightningDataModule):
         return TensorDataset(*(tensors[k] for k in BATCH_KEYS))
 
     def _loader(self, data: TensorDataset, shuffle: bool) -> DataLoader:
-        generator = torch.Generator().manual_seed(self.cfg.run.seed)
-        return DataLoader(data, batch_size=self.cfg.data.batch_size, shuffle=shuffle, generator=generator,
-                          num_workers=self.cfg.data.num_workers, collate_fn=getattr(data, "collate", collate),
-                          drop_last=False)
+        """Shuffled (seeded, resumable mid-epoch: fdl.data.loader) for training, in order for validation."""
+        kwargs = dict(batch_size=self.cfg.data.batch_size, generator=torch.Generator().manual_seed(self.cfg.run.seed),
+                      num_workers=self.cfg.data.num_workers, collate_fn=getattr(data, "collate", collate))
+        return ResumableLoader(data, **kwargs) if shuffle else DataLoader(data, shuffle=False, drop_last=False, **kwargs)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True)

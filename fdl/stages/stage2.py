@@ -23,6 +23,7 @@ import torch
 from lightning.fabric.utilities.warnings import PossibleUserWarning
 from omegaconf import OmegaConf
 
+from fdl import checkpoints
 from fdl.models.flow import flow_loss
 from fdl.models.teacher import TemporalTeacher
 from fdl.stages.stage1 import FlowModule, as_run_config
@@ -32,7 +33,7 @@ def _read_checkpoint(path, map_location="cpu") -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no teacher checkpoint at {path}")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    ckpt = checkpoints.load(path, map_location=map_location)
     if "teacher_spec" not in ckpt or "state_dict" not in ckpt:
         raise ValueError(f"{path} is not a stage-1/stage-2 teacher checkpoint (no teacher_spec/state_dict)")
     return ckpt

@@ -17,6 +17,7 @@ import torch
 from omegaconf import OmegaConf
 from torchmetrics import Metric
 
+from fdl import checkpoints
 from fdl.data.normalizer import Normalizer
 from fdl.models.student import CorrectionStudent, StudentConfig
 from fdl.stages.stage1 import adamw_warmup_cosine, as_run_config
@@ -150,7 +151,7 @@ class StudentModule(L.LightningModule):
 
 def load_student(path: str) -> StudentModule:
     """A trained StudentModule (student + normalizer) from a weights-only checkpoint."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = checkpoints.load(path)
     hp = ckpt["hyper_parameters"]
     module = StudentModule(hp["cfg"], hp["n_arms"], hp["d_prefix"])
     module.load_state_dict(ckpt["state_dict"])
