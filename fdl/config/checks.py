@@ -155,8 +155,6 @@ RELATIONS: list[tuple[tuple[str, ...], Callable[[DictConfig], bool], str]] = [
     (("model.vision_tokens",), lambda c: _square(c.model.vision_tokens), "model.vision_tokens must be a square number"),
     (("deploy.student_hz", "data.control_hz"), lambda c: _divides(c.deploy.student_hz, c.data.control_hz),
      "deploy.student_hz must divide data.control_hz"),
-    *[((f"{s}.val_every_steps", f"{s}.max_steps"), (lambda c, s=s: c[s].val_every_steps <= c[s].max_steps),
-       f"{s}.val_every_steps must be <= {s}.max_steps") for s in ("stage1", "stage2", "stage3")],
 ]
 
 

@@ -109,7 +109,7 @@ class OptimConfig:
     warmup_steps: int = value(100, NON_NEGATIVE)
     max_steps: int = value(2000, AT_LEAST_ONE)
     grad_clip: float = value(1.0, NON_NEGATIVE)  # 0: no clipping
-    val_every_steps: int = value(250, AT_LEAST_ONE)  # <= max_steps
+    val_every_steps: int = value(250, AT_LEAST_ONE)
 
 
 @dataclass
