@@ -3,7 +3,10 @@
 `record_episode` runs env + expert for one seed. `collect` fills a dataset directory with the
 first N kept seeds (seed, seed+1, ...) using spawned worker processes; its result does not depend
 on the worker count, and rerunning it resumes. `evaluate_expert` runs the same loop without
-cameras or recording and reports success, peak contact force and completion time.
+cameras or recording and reports success, peak contact force and completion time. The peak contact
+force is the paper's: the peak of the low-pass filtered estimated contact force (sim.wrench.
+ContactForceLowPass, as a real robot reports it); the peak of the true contact force (every solver
+transient included) is reported beside it.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from sim.dataset import (
 from sim.env import CONTROL_HZ, CameraConfig, EnvConfig, make_env
 from sim.experts import make_expert
 from sim.tasks import make_task
+from sim.wrench import ContactForceLowPass
 
 
 @dataclass(frozen=True)
@@ -60,7 +64,8 @@ class EpisodeRecord:
     success: bool
     duration_s: float  # simulated
     completion_s: float | None  # when the final, held success began
-    peak_force_n: float  # peak norm of the true contact force over the episode and arms
+    peak_force_n: float  # peak of the filtered estimated contact force norm over the episode and arms
+    peak_true_force_n: float  # peak norm of the true contact force over the episode and arms
     episode: Episode | None = None
 
 
@@ -115,10 +120,12 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
         limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
         limit_ticks, hold_ticks = round(limit * CONTROL_HZ), round(config.hold_success_s * CONTROL_HZ)
         buffers = _Buffers(env.camera_names if cameras else ()) if record else None
-        success_tick, peak = None, 0.0
+        success_tick, peak, peak_true = None, 0.0, 0.0
+        lowpass = ContactForceLowPass(env.n_arms, rate_hz=CONTROL_HZ)
         while True:
             true_wrench = env.true_contact_wrench()
-            peak = max(peak, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+            peak_true = max(peak_true, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+            peak = max(peak, float(lowpass.update(obs["wrench"]).max()))
             if success_tick is not None and env.tick - success_tick >= hold_ticks:
                 break
             if env.failed() or (success_tick is None and env.tick >= limit_ticks):
@@ -136,7 +143,7 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
                               safety=env.safety_report(), data=buffers.arrays())
         return EpisodeRecord(seed=seed, success=success, duration_s=env.time,
                              completion_s=success_tick / CONTROL_HZ if success else None, peak_force_n=peak,
-                             episode=episode)
+                             peak_true_force_n=peak_true, episode=episode)
     finally:
         env.close()
 
@@ -279,7 +286,8 @@ def evaluate_expert(task: str, episodes: int, variant: str = "default", blind: b
     """Run the expert on seeds seed .. seed+episodes-1 without cameras or recording.
 
     Returns task, variant, blind, episodes, success_rate, mean_peak_force_n (mean over episodes of
-    the peak true contact force norm) and mean_completion_s (over successful episodes; None if none).
+    the peak filtered estimated contact force norm, the paper's definition), mean_peak_true_force_n (the
+    same for the true contact force) and mean_completion_s (over successful episodes; None if none).
     """
     if episodes < 1 or workers < 1:
         raise ValueError(f"episodes and workers must be positive, got episodes={episodes} workers={workers}")
@@ -292,4 +300,5 @@ def evaluate_expert(task: str, episodes: int, variant: str = "default", blind: b
     done = [r.completion_s for r in records if r.success]
     return {"task": task, "variant": variant, "blind": blind, "episodes": episodes,
             "success_rate": len(done) / episodes, "mean_peak_force_n": float(np.mean([r.peak_force_n for r in records])),
+            "mean_peak_true_force_n": float(np.mean([r.peak_true_force_n for r in records])),
             "mean_completion_s": float(np.mean(done)) if done else None}

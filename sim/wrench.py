@@ -5,6 +5,8 @@ restricted to the arm's joints (joint limits and equality rows excluded), then
 w = (J J^T + lambda^2 I)^-1 J tau_ext, expressed in the arm base frame, plus bias and noise.
 Truth: mj_contactForce summed over every contact that touches the hand, fingers or held tool,
 as the force/torque acting on the end effector about the TCP.
+Reported contact force: the estimate low-pass filtered like a real robot's (ContactForceLowPass), the
+definition of the peak contact force of the paper; the truth keeps every impact transient of the solver.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from scipy.signal import butter
 
 from sim.controller import ArmHandles
 
@@ -106,3 +109,42 @@ class ContactWrenchTruth:
                           lever[0] * force[1] - lever[1] * force[0])
         r = self.arm.base_rot
         return np.concatenate([r.T @ total[:3], r.T @ total[3:]])
+
+
+class ContactForceLowPass:
+    """Causal 2nd-order Butterworth low-pass of the estimated contact force, per arm and force component.
+
+        lp = ContactForceLowPass(n_arms=A)            # 10 Hz cut-off at the 100 Hz control rate
+        norm (A,) = lp.update(obs["wrench"] (A, 6))   # every control tick: filtered |f| per arm, N
+
+    A real Panda's external wrench (estimated from joint torques) is noisy and every force-control pipeline
+    low-pass filters it before using or reporting it. The cut-off is 10 Hz: contact forces the impedance
+    controller can follow (K = 800 N/m, a TCP speed limit of 0.25 m/s) change on time scales of tens of ms and
+    more, while a rigid 1 kHz solver's impact transients and the 0.2 N estimate noise last about one 10 ms
+    tick, energy near the 50 Hz Nyquist rate where the (bilinear) filter has its zeros: a one-tick spike keeps
+    28 % of its height, a step passes fully after ~0.1 s. 10 Hz is a common cut-off for force/torque signals in
+    force-control loops (libfranka's first-order filter default of 100 Hz is meant for command signals at its
+    1 kHz loop and would lie above Nyquist here).
+    Unit DC gain, maximally flat pass band, starts at rest (zero force); torques are not filtered.
+    """
+
+    def __init__(self, n_arms: int, rate_hz: float = 100.0, cutoff_hz: float = 10.0):
+        if not 0.0 < cutoff_hz < rate_hz / 2.0:
+            raise ValueError(f"the cut-off must lie in (0, {rate_hz / 2.0}) Hz (Nyquist), got {cutoff_hz}")
+        self.n_arms = int(n_arms)
+        self.b, self.a = butter(2, cutoff_hz, fs=rate_hz)
+        self.reset()
+
+    def reset(self) -> None:
+        self._z = np.zeros((2, self.n_arms, 3))  # direct form II transposed state per arm and component
+
+    def update(self, wrench) -> np.ndarray:
+        """Filter one sample (A, 6) [f; tau] in N and N*m; returns the filtered force norm per arm (A,), N."""
+        x = np.asarray(wrench, np.float64)
+        if x.shape != (self.n_arms, 6):
+            raise ValueError(f"a wrench sample must be ({self.n_arms}, 6), got {x.shape}")
+        x, (b, a), z = x[:, :3], (self.b, self.a), self._z
+        y = b[0] * x + z[0]
+        z[0] = b[1] * x - a[1] * y + z[1]
+        z[1] = b[2] * x - a[2] * y
+        return np.linalg.norm(y, axis=-1)

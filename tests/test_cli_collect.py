@@ -133,7 +133,7 @@ def test_experts_prints_json(capsys, monkeypatch):
     assert main(["experts", "--task", "usb_insertion", "--episodes", "2", "--seed", "4", "--json"]) == 0
     result = _last_json(capsys)
     assert set(result) == {"task", "variant", "blind", "episodes", "success_rate", "mean_peak_force_n",
-                           "mean_completion_s"}
+                           "mean_peak_true_force_n", "mean_completion_s"}
     assert (result["episodes"], result["blind"]) == (2, False) and 0.0 <= result["success_rate"] <= 1.0
     assert result["mean_peak_force_n"] > 1.0
     monkeypatch.setattr(sim, "TASKS", ("usb_insertion",))

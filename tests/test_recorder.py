@@ -8,6 +8,7 @@ import pytest
 
 from sim.dataset import ARM_STREAMS, Dataset, measured_rate, write_episode, write_info
 from sim.recorder import RecorderConfig, dataset_info, ordered_map, record_episode
+from sim.wrench import ContactForceLowPass
 
 CONFIG = RecorderConfig.with_image_size(32)
 SEED = 4  # an episode the usb expert finishes in a few seconds
@@ -26,8 +27,10 @@ def test_a_successful_episode_is_recorded_with_its_settled_end(record):
     n = len(ep["proprio/time"])
     assert record.duration_s == pytest.approx(n / 100)  # one row per issued command
     assert ep["proprio/time"][0] == 0.0
-    assert record.peak_force_n == pytest.approx(np.linalg.norm(ep["wrench/true"][:, 0, :3], axis=1).max())
-    assert record.peak_force_n > 1.0  # the plug touched the socket
+    assert record.peak_true_force_n == pytest.approx(np.linalg.norm(ep["wrench/true"][:, 0, :3], axis=1).max())
+    lowpass = ContactForceLowPass(1)
+    filtered = [lowpass.update(w)[0] for w in ep["wrench/estimated"]]  # the recorded estimate, filtered
+    assert record.peak_force_n >= max(filtered) and record.peak_force_n > 1.0  # the plug touched the socket
     assert "hidden.offset_x" in ep.params and set(ep.safety[0]) == {"workspace", "speed", "force"}
 
 

@@ -6,7 +6,7 @@ import pytest
 import sim
 from sim.env import Command, EnvConfig
 from sim.geometry import DOWN, rot_y
-from sim.wrench import WrenchNoise
+from sim.wrench import ContactForceLowPass, WrenchNoise
 
 
 def _press(noise: WrenchNoise, rot=DOWN, depth=0.012):
@@ -53,3 +53,31 @@ def test_bias_is_constant_within_an_episode_and_redrawn_on_reset():
     assert np.abs(first[:3]).max() > 0.0
     second = env.reset(seed=2)["wrench"][0]
     assert not np.allclose(first, second)
+
+
+def _filtered(samples: np.ndarray, arms: int = 1) -> np.ndarray:
+    """(N, A, 6) wrench samples -> (N, A) filtered force norms, one update per sample."""
+    lowpass = ContactForceLowPass(arms)
+    return np.stack([lowpass.update(w) for w in samples])
+
+
+def test_the_contact_force_low_pass_has_unit_dc_gain_per_arm():
+    step = np.zeros((200, 2, 6))
+    step[:, 0, :3] = [3.0, -4.0, 12.0]  # |f| = 13 N on arm 1
+    step[:, 1, 3:] = 5.0  # arm 2: torques only, not a contact force
+    out = _filtered(step, 2)
+    np.testing.assert_allclose(out[-1], [13.0, 0.0], atol=1e-9)
+    assert out[0, 0] < 13.0  # starts at rest
+
+
+def test_the_low_pass_attenuates_a_one_tick_spike_and_is_causal():
+    spike = np.zeros((100, 1, 6))
+    spike[50, 0, 2] = 100.0  # a 10 ms solver transient
+    out = _filtered(spike)[:, 0]
+    assert (out[:50] == 0.0).all()  # nothing before the spike
+    assert out.max() < 30.0  # about 28 % of the spike survives
+    later = spike.copy()
+    later[80, 0, 2] = 50.0  # a change in the future leaves the past unchanged
+    np.testing.assert_array_equal(_filtered(later)[:80, 0], out[:80])
+    with pytest.raises(ValueError, match="Nyquist"):
+        ContactForceLowPass(1, rate_hz=100.0, cutoff_hz=60.0)

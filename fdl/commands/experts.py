@@ -13,7 +13,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("experts", help="evaluate the scripted experts (no cameras, nothing recorded)",
                               description="Run the expert of a task on seeds S .. S+N-1. With --json each task "
                                           "prints one JSON line (task, variant, blind, episodes, success_rate, "
-                                          "mean_peak_force_n, mean_completion_s); with --task all the last line is "
+                                          "mean_peak_force_n (filtered estimate), mean_peak_true_force_n, "
+                                          "mean_completion_s); with --task all the last line is "
                                           "a JSON list of every task's object.")
     p.add_argument("--task", required=True, help="a task name or 'all' (every task in sim.TASKS)")
     p.add_argument("--episodes", type=int, required=True, help="episodes per task")
@@ -41,4 +42,5 @@ def run(args: argparse.Namespace) -> int:
 def _row(r: dict) -> str:
     completion = "-" if r["mean_completion_s"] is None else f"{r['mean_completion_s']:.2f} s"
     return (f"{r['task']:<24} {r['variant']:<8} {'blind' if r['blind'] else 'force':<6} episodes {r['episodes']:>4}  "
-            f"success {r['success_rate']:6.1%}  peak force {r['mean_peak_force_n']:6.1f} N  completion {completion}")
+            f"success {r['success_rate']:6.1%}  peak force {r['mean_peak_force_n']:6.1f} N "
+            f"(true {r['mean_peak_true_force_n']:6.1f} N)  completion {completion}")
