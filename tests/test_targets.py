@@ -105,3 +105,40 @@ def test_schedule_is_saved_with_the_targets_and_replays_identically(setup, tmp_p
     assert shard_path.stat().st_mtime_ns == stamp
     other = OmegaConf.merge(cfg, {"targets": {"schedule_seed": 1}})
     assert cache_key(other, ckpt)[0] != out.name
+
+
+def test_zero_wrench_references_receive_the_normalized_physical_zero(setup, monkeypatch):
+    cfg, episode, windows, teacher = setup
+    norm = teacher.normalizer
+    assert norm.wrench_mean.abs().max() > 0.05  # so the normalized 0 (the training-mean wrench) would differ
+    seen = []
+    force_token = teacher.force_token
+
+    def spy(force, mask, mode, batch_size):
+        if force is not None:
+            seen.append((force.clone(), mask.clone()))
+        return force_token(force, mask, mode, batch_size)
+
+    monkeypatch.setattr(teacher, "force_token", spy)
+    s = extract_episode(teacher, episode, windows, OmegaConf.merge(cfg, {"targets": {"reference": "zero_wrench"}}))
+    zero = norm.normalize_wrenches(torch.zeros(WRENCH_PER_ARM))
+    measured = [(f, m) for f, m in seen if torch.allclose(f, zero.expand_as(f), rtol=0, atol=1e-6)]
+    conditioned = [f for f, _ in seen if not torch.allclose(f, zero.expand_as(f), rtol=0, atol=1e-6)]
+    n_chunks = -(-len(s["time"]) // cfg.targets.batch_size)
+    assert len(measured) == 1 + n_chunks  # A_k^ref once, then ref_{t|k} in every batched chunk
+    assert all(m.all() for _, m in measured)
+    torch.testing.assert_close(torch.cat(conditioned), s["force"])  # the recorded histories of cond_{t|k}
+    torch.testing.assert_close(norm.unnormalize_wrenches(measured[0][0]), torch.zeros_like(measured[0][0]),
+                               rtol=0, atol=1e-5)
+
+
+def test_the_cache_key_carries_the_targets_format(setup, tmp_path, monkeypatch):
+    from fdl.targets import extract
+
+    cfg, _, _, teacher = setup
+    ckpt = tmp_path / "teacher.ckpt"
+    torch.save(teacher.state_dict(), ckpt)
+    key, spec = cache_key(cfg, ckpt)
+    assert spec["format"] == extract.TARGETS_FORMAT >= 2  # 1 fed the normalized 0 as the zero-wrench query
+    monkeypatch.setattr(extract, "TARGETS_FORMAT", extract.TARGETS_FORMAT + 1)
+    assert cache_key(cfg, ckpt)[0] != key

@@ -34,8 +34,9 @@ import numpy as np
 import torch
 
 from fdl.data.layout import to_absolute, unpack
+from fdl.data.normalizer import measured_zero_history
+from fdl.models.rotations import rotation_angle
 from fdl.models.teacher import TemporalTeacher
-from fdl.stages.stage1 import rotation_angle
 
 FREE_SPACE_N = 1.0
 BIN_EDGES = (FREE_SPACE_N, 3.0, 5.0, 7.0)  # N: bin i holds BIN_EDGES[i-1] <= |f| < BIN_EDGES[i]
@@ -52,12 +53,6 @@ def force_bin(contact_force: torch.Tensor) -> torch.Tensor:
     if not bool(torch.isfinite(contact_force).all()):
         raise ValueError("contact_force contains NaN or inf")
     return torch.bucketize(contact_force.float(), torch.tensor(BIN_EDGES), right=True)
-
-
-def zero_wrench_history(teacher: TemporalTeacher, force: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A measured zero wrench at every history step (mask True), in the normalized coordinates of the inputs."""
-    zero = teacher.normalizer.normalize_wrenches(torch.zeros(teacher.wrench_dim, device=force.device, dtype=force.dtype))
-    return zero.expand_as(force).clone(), torch.ones(force.shape[:2], dtype=torch.bool, device=force.device)
 
 
 def chunk_distances(teacher: TemporalTeacher, state: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
@@ -86,8 +81,9 @@ def window_sensitivity(teacher: TemporalTeacher, batch: dict[str, torch.Tensor],
     state, force, force_mask = batch["state"], batch["force"], batch["force_mask"]
     prefix = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
     recorded = teacher.sample(prefix, state, (force, force_mask), eps, "conditioned")
+    zero = measured_zero_history(teacher.normalizer, *force.shape[:2])
     others = {"agnostic": teacher.sample(prefix, state, None, eps, "agnostic"),
-              "measured_zero": teacher.sample(prefix, state, zero_wrench_history(teacher, force), eps, "conditioned")}
+              "measured_zero": teacher.sample(prefix, state, zero, eps, "conditioned")}
     return {probe: chunk_distances(teacher, state, recorded, chunk, batch["action_mask"], k_steps)
             for probe, chunk in others.items()}
 

@@ -4,6 +4,11 @@ The normalizer is an nn.Module whose statistics are buffers, so every checkpoint
 owns one carries it (and loads with weights_only=True). P(.) of DESIGN.md is `normalize_actions`
 restricted to the pose channels; a difference of normalized poses is a raw difference divided by
 the std, which is why corrections live in normalized pose coordinates.
+
+Wrench histories reach the networks as `normalize_wrench_history(values, mask)`: every valid sample
+normalized like any reading, padded steps 0. A MEASURED zero wrench (a sensor reading 0 N and 0 N*m)
+is therefore normalize_wrenches(0) = -mean/std, not the normalized 0 (which is the training-mean
+wrench); `measured_zero_history` builds it, mask True (it is not the force-agnostic "unavailable").
 """
 
 from __future__ import annotations
@@ -58,3 +63,19 @@ class Normalizer(nn.Module):
     def normalize_wrenches(self, x: torch.Tensor) -> torch.Tensor:
         self._check()
         return (x - self.wrench_mean) / self.wrench_std
+
+    def unnormalize_wrenches(self, x: torch.Tensor) -> torch.Tensor:
+        self._check()
+        return x * self.wrench_std + self.wrench_mean
+
+    def normalize_wrench_history(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Network input of a physical history: values (..., T, Dw) in N and N*m, mask (..., T) -> 0 where padded."""
+        return self.normalize_wrenches(values) * mask[..., None]
+
+
+def measured_zero_history(normalizer: Normalizer, batch: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A measured zero wrench (0 N, 0 N*m) at every step, as the networks receive it: (B, T, Dw), mask (B, T) True."""
+    dim = normalizer.wrench_mean.numel()
+    values = torch.zeros(batch, length, dim, device=normalizer.wrench_mean.device)
+    mask = torch.ones(batch, length, dtype=torch.bool, device=values.device)
+    return normalizer.normalize_wrench_history(values, mask), mask

@@ -6,6 +6,8 @@ leading batch shape, for torch tensors.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -32,3 +34,11 @@ def relative_pose(p_ref: torch.Tensor, r_ref: torch.Tensor, p: torch.Tensor, r: 
 def absolute_pose(p_ref: torch.Tensor, r_ref: torch.Tensor, dp: torch.Tensor, r_rel: torch.Tensor):
     """Inverse of `relative_pose`: (p_ref + dp, R_ref R_rel)."""
     return p_ref + dp, r_ref @ r_rel
+
+
+def rotation_angle(r_a: torch.Tensor, r_b: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (rad) between rotation matrices (..., 3, 3), via atan2(sin, cos) of R = Ra^T Rb (exact near 0)."""
+    r = r_a.transpose(-1, -2) @ r_b
+    sin = (r - r.transpose(-1, -2)).flatten(-2).norm(dim=-1) / (2.0 * math.sqrt(2.0))
+    cos = (r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    return torch.atan2(sin, cos)

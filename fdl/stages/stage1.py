@@ -26,6 +26,7 @@ from fdl.config.schema import Config
 from fdl.data.layout import to_absolute, unpack
 from fdl.data.normalizer import Normalizer
 from fdl.models.flow import flow_loss
+from fdl.models.rotations import rotation_angle
 from fdl.models.teacher import TemporalTeacher
 
 
@@ -58,14 +59,6 @@ def adamw_warmup_cosine(named_parameters, optim_cfg) -> dict:
 
 
 # --- open-loop action error ---------------------------------------------------------------------
-def rotation_angle(r_a: torch.Tensor, r_b: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle (rad) between rotation matrices (..., 3, 3), via atan2(sin, cos) of R = Ra^T Rb (exact near 0)."""
-    r = r_a.transpose(-1, -2) @ r_b
-    sin = (r - r.transpose(-1, -2)).flatten(-2).norm(dim=-1) / (2.0 * math.sqrt(2.0))
-    cos = (r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
-    return torch.atan2(sin, cos)
-
-
 def open_loop_errors(normalizer: Normalizer, n_arms: int, state: torch.Tensor, pred: torch.Tensor,
                      target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalized state (B, Ds) and relative chunks (B, H, Da) -> per-step translation error (B, H) in mm and

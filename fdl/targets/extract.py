@@ -4,13 +4,15 @@ Per episode: sample the schedule (fdl.data.schedule), encode one prefix E_k per 
 sample A_k^ref = T(E_k, S_k, None, eps_k, agnostic); then for every correction time t with its
 selected query k, sample cond_{t|k} and ref_{t|k} as ONE batch from the shared E_k and eps_k
 (TemporalTeacher.sample_pair), and form the targets (fdl.targets.paired). With
-`targets.reference = zero_wrench` a measured-zero wrench history replaces the agnostic mode for
-A_k^ref and ref_{t|k} alike (the zero_wrench_query ablation).
+`targets.reference = zero_wrench` a measured-zero wrench history (0 N and 0 N*m normalized like any
+reading, mask True: fdl.data.normalizer.measured_zero_history) replaces the agnostic mode for A_k^ref
+and ref_{t|k} alike (the zero_wrench_query ablation).
 
 Cache: runs/targets/<key>/ with one shard per episode (`episode_<seed>.pt`, written atomically,
 so an interrupted extraction resumes) and `targets.json` (the key's contents and the ceiling
-report). The key hashes the teacher checkpoint's bytes, the schedule and target settings and the
-data selection, so any change extracts anew and an unchanged config reuses the cache.
+report). The key hashes the teacher checkpoint's bytes, the schedule and target settings, the data
+selection and TARGETS_FORMAT (the version of the extraction's semantics), so any change extracts anew
+and an unchanged config reuses the cache.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from fdl.data.normalizer import measured_zero_history
 from fdl.data.schedule import ScheduleConfig, interpolate_chunk, sample_schedule
 from fdl.data.windows import EpisodeWindows, contact_force_at, demonstrated_chunks, states_at, wrench_histories
 from fdl.models.teacher import TemporalTeacher
@@ -33,11 +36,15 @@ from fdl.targets.paired import alignment, delay_target, force_target, pose
 
 CONTACT_BINS_N = (1.0, 3.0, 5.0, 7.0)  # free space below 1 N
 AGE_BINS_S = (0.1, 0.2, 0.3, 0.4)
+# Bumped whenever the same settings would extract different targets. 2: the zero-wrench query is a
+# measured 0 N (normalize_wrenches(0)), not the normalized 0 of format 1 (the training-mean wrench).
+TARGETS_FORMAT = 2
 
 
 def cache_key(cfg: DictConfig, teacher_ckpt: Path) -> tuple[str, dict]:
     digest = hashlib.sha256(teacher_ckpt.read_bytes()).hexdigest()
     spec = {
+        "format": TARGETS_FORMAT,
         "teacher": digest,
         "schedule": OmegaConf.to_container(cfg.schedule),
         # Every target kind is extracted at once, so the choice of force target does not key the cache.
@@ -47,11 +54,6 @@ def cache_key(cfg: DictConfig, teacher_ckpt: Path) -> tuple[str, dict]:
         "task": OmegaConf.to_container(cfg.task), "K": cfg.student.K,
     }
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16], spec
-
-
-def _zeros_history(force: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A measured-zero wrench history shaped like `force` (all steps valid)."""
-    return torch.zeros_like(force), torch.ones(force.shape[:2], dtype=torch.bool)
 
 
 @torch.no_grad()
@@ -79,11 +81,9 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
     pos_k, rot_k, _, state_k = states_at(episode, sched.query_time)
     state_k = norm.normalize_states(torch.from_numpy(state_k))
     eps = torch.stack([sched.noise(k, (horizon, teacher.action_dim)) for k in range(n_q)])
-    wrench_dim = teacher.wrench_dim
     history_len = wrench_histories(episode, windows.time[:1], d.force_history_s, d.control_hz)[0].shape[1]
     if zero_ref:
-        zero_hist = _zeros_history(torch.zeros(n_q, history_len, wrench_dim))
-        a_ref = teacher.sample(prefix, state_k, zero_hist, eps, "conditioned")
+        a_ref = teacher.sample(prefix, state_k, measured_zero_history(norm, n_q, history_len), eps, "conditioned")
     else:
         a_ref = teacher.sample(prefix, state_k, None, eps, "agnostic")
 
@@ -92,12 +92,12 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
     pos_t, rot_t, _, state_t = states_at(episode, t)
     force_raw, force_mask = wrench_histories(episode, t, d.force_history_s, d.control_hz)
     force_mask = torch.from_numpy(force_mask)
-    force = norm.normalize_wrenches(torch.from_numpy(force_raw)) * force_mask[..., None]
+    force = norm.normalize_wrench_history(torch.from_numpy(force_raw), force_mask)
     state_t_n = norm.normalize_states(torch.from_numpy(state_t))
     cond, ref = [], []
     for chunk in torch.arange(len(t)).split(cfg.targets.batch_size):
         kc = k[chunk]
-        reference_history = _zeros_history(force[chunk]) if zero_ref else None
+        reference_history = measured_zero_history(norm, len(chunk), history_len) if zero_ref else None
         c, r = teacher.sample_pair(prefix.take(kc), state_t_n[chunk], (force[chunk], force_mask[chunk]), eps[kc],
                                    reference_history=reference_history)
         cond.append(c[:, :k_steps])
