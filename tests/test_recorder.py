@@ -30,7 +30,8 @@ def test_a_successful_episode_is_recorded_with_its_settled_end(record):
     assert record.peak_true_force_n == pytest.approx(np.linalg.norm(ep["wrench/true"][:, 0, :3], axis=1).max())
     lowpass = ContactForceLowPass(1)
     filtered = [lowpass.update(w)[0] for w in ep["wrench/estimated"]]  # the recorded estimate, filtered
-    assert record.peak_force_n >= max(filtered) and record.peak_force_n > 1.0  # the plug touched the socket
+    assert record.peak_force_n >= max(filtered) > 0.0
+    assert record.peak_true_force_n > 1.0  # the plug touched the socket (briefly: the filtered peak is lower)
     assert "hidden.offset_x" in ep.params and set(ep.safety[0]) == {"workspace", "speed", "force"}
 
 
