@@ -112,9 +112,14 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   reference_period_s: 0.0     # 0: a teacher query starts on the first frame after the previous is ready
   student_hz: 100.0
   student_latency_s: 0.0024   # paper 2.43 ms
-  clip_force: 3.0
-  clip_delay: 3.0
-  clip_mode: elementwise      # elementwise | norm
+  # executor bounds per arm, physical units: each correction (dF_hat, dD_hat), then the total of every variant
+  # (fdl.deploy.executor "Clipping"); above the largest target: on the smoke usb_insertion targets the 99.9th
+  # percentile is 1 mm / 0.004 deg for dF, 110 mm / 0.94 deg for dD (Gamma carries the motion since t_k) and
+  # for the total (max 114 mm / 0.95 deg); the rotation bound leaves headroom for tasks that turn the hand
+  clip_translation_mm: 150.0
+  clip_rotation_deg: 5.0
+  clip_total_translation_mm: 150.0
+  clip_total_rotation_deg: 5.0
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)

@@ -10,7 +10,7 @@ from fdl import runs
 from fdl.config import ConfigError, compose, config_dir
 
 EXECUTION = {"reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
-             "temporal_teacher"}
+             "shuffled_correction_input", "temporal_teacher"}
 TASK = "usb_insertion"
 
 
@@ -130,7 +130,8 @@ def fake_pipeline(tmp_path, monkeypatch):
         calls.append(method)
         rows = [TrialResult(method, task, "default", 1, seed, i, 0.0, success=i % 2 == 0, failed=False,
                             completion_s=3.0 if i % 2 == 0 else None, peak_force_n=5.0 + i, duration_s=4.0,
-                            reference_queries=10, student_queries=100, student_fraction=0.9, wall_s=0.1).row()
+                            reference_queries=10, student_queries=100, student_fraction=0.9, wall_s=0.1,
+                            peak_true_force_n=9.0 + i).row()
                 for i, seed in enumerate(eval_seeds(cfg, task, trials))]
         Path(out).mkdir(parents=True, exist_ok=True)
         (Path(out) / "trials.json").write_text(json.dumps({"trials": rows}))
@@ -170,14 +171,15 @@ def test_finished_cells_are_skipped_on_rerun_and_only_missing_or_stale_ones_eval
     calls.clear()
     (runs.run_dir(cfg, "stage3") / "metrics.json").write_text('{"steps": 2}')
     ab.run_ablations(cfg, trials=2, progress=False)
-    assert sorted(calls) == sorted(["full", "no_force_correction", "no_delay_correction", "zeroed_correction_input"])
+    assert sorted(calls) == sorted(["full", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
+                                    "shuffled_correction_input"])
 
     # so is a changed deployment setting for every cell; the dry run reports the finished cells
     calls.clear()
     assert main(["ablations", "--profile", "smoke", *_overrides(tmp_path), "--trials", "2", "--dry-run"]) == 0
     assert len(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["finished"]) == len(names)
-    assert main(["ablations", "--profile", "smoke", *_overrides(tmp_path), "deploy.clip_force=2.0", "--trials", "2",
-                 "--dry-run"]) == 0
+    assert main(["ablations", "--profile", "smoke", *_overrides(tmp_path), "deploy.clip_total_translation_mm=2.0",
+                 "--trials", "2", "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert json.loads(out.strip().splitlines()[-1])["finished"] == [] and " stale " in out and calls == []
 

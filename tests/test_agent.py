@@ -141,9 +141,10 @@ class FakePolicy:
     def uses_student(self):
         return self.executor.uses_student
 
-    def reset(self):
+    def reset(self, seed=None):
         self.executor.reset()
         self.starts = []
+        self.input_max = {"student": None, "teacher": None}
 
     def history(self):
         return WrenchHistory(0.1, 100.0, 1)
@@ -259,7 +260,7 @@ def test_every_method_has_a_config_and_a_stage(tmp_path):
 # --- a real rollout ----------------------------------------------------------------------------------
 
 
-def _untrained_policy(cfg, method="full"):
+def _untrained_policy(cfg, method="full", mode="agnostic", **kwargs):
     from fdl.models.language import InstructionTokenizer
     from fdl.models.teacher import TemporalTeacher
     from fdl.stages.stage3 import StudentModule
@@ -274,8 +275,8 @@ def _untrained_policy(cfg, method="full"):
     norm.wrench_std.fill_(5.0)
     norm.fitted.fill_(True)
     student = StudentModule(cfg, 1, cfg.model.d_model, normalizer_state=norm.state_dict()).eval()
-    return Policy(method, teacher, ExecutorConfig.for_variant(method, k_steps=cfg.student.K), "agnostic",
-                  cfg.data.cameras, cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=student)
+    return Policy(method, teacher, ExecutorConfig.for_variant(method, k_steps=cfg.student.K), mode, cfg.data.cameras,
+                  cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=student, **kwargs)
 
 
 def test_a_real_rollout_on_the_smoke_profile():
@@ -296,6 +297,10 @@ def test_a_real_rollout_on_the_smoke_profile():
     assert (trace["source"][:19] == 0).all() and trace["source"][19] == 1 and (trace["source"][20:] == 2).all()
     assert np.isfinite(trace["correction_m"][20:]).all() and np.isnan(trace["correction_m"][:20]).all()
     assert result.peak_force_n >= 0.0 and 0.0 < result.student_fraction < 1.0
+    # both peak figures: the filtered estimate (the trace's filtered_force_n) and the true contact force
+    assert result.peak_force_n == pytest.approx(trace["filtered_force_n"].max())
+    assert result.peak_true_force_n == pytest.approx(np.linalg.norm(trace["true_wrench"][..., :3], axis=-1).max())
+    assert result.student_wrench_input_max_n > 0.0 and result.teacher_wrench_input_max_n is None  # agnostic teacher
     # the same seed replays the same episode
     env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
     try:
@@ -303,3 +308,77 @@ def test_a_real_rollout_on_the_smoke_profile():
     finally:
         env.close()
     np.testing.assert_array_equal(again.trace["command_pos"], trace["command_pos"])
+
+
+def _rollout(policy, seed=100000, time_limit_s=0.5):
+    from sim import make_env
+    from sim.recorder import RecorderConfig
+
+    cfg = compose(["smoke"])
+    env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    try:
+        return run_episode(env, policy, AgentConfig.from_run_config(cfg, time_limit_s=time_limit_s), seed=seed,
+                           trace=True)
+    finally:
+        env.close()
+
+
+def _spy(policy) -> dict[str, list]:
+    """Record the (force, mask) every wrench input of the teacher and the student receives."""
+    seen: dict[str, list] = {"teacher": [], "student": []}
+    force_token = policy.teacher.force_token
+
+    def teacher_spy(force, mask, mode, batch_size):
+        if force is not None:
+            seen["teacher"].append((force.clone(), mask.clone()))
+        return force_token(force, mask, mode, batch_size)
+
+    policy.teacher.force_token = teacher_spy
+    policy.student.student.register_forward_pre_hook(
+        lambda module, args: seen["student"].append((args[1].clone(), args[2].clone())))
+    return seen
+
+
+def test_measured_zero_inputs_at_deployment_are_the_normalized_physical_zero():
+    cfg = compose(["smoke"])
+    policy = _untrained_policy(cfg, "zeroed_correction_input", mode="zero_wrench", student_input="zeroed")
+    norm = policy.normalizer
+    norm.wrench_mean.copy_(torch.tensor([1.5, -2.0, 3.0, 0.1, -0.2, 0.05]))  # the normalized 0 would read this
+    seen = _spy(policy)
+    result = _rollout(policy)
+    zero = norm.normalize_wrenches(torch.zeros(6))
+    for network in ("teacher", "student"):
+        assert seen[network], network
+        for force, mask in seen[network]:
+            assert mask.all()
+            torch.testing.assert_close(force, zero.expand_as(force), rtol=0, atol=1e-6)
+    assert result.student_wrench_input_max_n == 0.0 and result.teacher_wrench_input_max_n == 0.0
+
+
+def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_seed():
+    from fdl.deploy.wrench_bank import WrenchBank
+    from sim.recorder import record_episode
+
+    cfg = compose(["smoke"])
+    donor = record_episode("usb_insertion", seed=1, cameras=False).episode  # another episode (seed 1)
+    bank = WrenchBank({1: {k: donor[k] for k in ("wrench/time", "wrench/estimated")}}, cfg.data.force_history_s,
+                      cfg.data.control_hz)
+    policy = _untrained_policy(cfg, "shuffled_correction_input", student_input="shuffled", wrench_bank=bank)
+    norm = policy.normalizer
+    seen = _spy(policy)
+    result = _rollout(policy)
+    replay = bank.replay(100000)
+    assert replay == bank.replay(100000) and replay.offset_s != bank.replay(100001).offset_s
+    assert len(seen["student"]) == result.student_queries > 10
+    own = WrenchHistory(cfg.data.force_history_s, cfg.data.control_hz, 1)
+    for tick, (time_s, wrench) in enumerate(zip(result.trace["time"], result.trace["wrench"], strict=True)):
+        own.append(time_s, wrench)
+        if tick < 19:  # the first student query starts once the first reference is ready (t = 0.19 s)
+            continue
+        force, mask = seen["student"][tick - 19]
+        received = norm.unnormalize_wrenches(force[0]).numpy()
+        values, valid = replay.history(time_s)
+        assert mask.all() and valid.all()
+        np.testing.assert_allclose(received, values, rtol=1e-5, atol=1e-4)  # the donor's real history at s(t)
+        assert np.abs(received - own.raw(time_s)[0]).max() > 0.05  # not the trial's own history
+    assert result.student_wrench_input_max_n > 0.1 and result.teacher_wrench_input_max_n is None

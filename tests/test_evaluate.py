@@ -14,11 +14,13 @@ from sim import TASKS
 
 
 def trial(method, task="usb_insertion", seed=0, success=True, peak=10.0, completion=5.0, env_variant="default",
-          n_arms=1, latency=0.0, study="main"):
+          n_arms=1, latency=0.0, study="main", student_input=None, teacher_input=None):
     return TrialResult(method=method, task=task, env_variant=env_variant, n_arms=n_arms, seed=seed, trial=seed,
                        additional_latency_s=latency, success=success, failed=False,
                        completion_s=completion if success else None, peak_force_n=peak, duration_s=8.0,
-                       reference_queries=40, student_queries=700, student_fraction=0.9, wall_s=1.0, study=study)
+                       reference_queries=40, student_queries=700, student_fraction=0.9, wall_s=1.0, study=study,
+                       peak_true_force_n=2.0 * peak, student_wrench_input_max_n=student_input,
+                       teacher_wrench_input_max_n=teacher_input)
 
 
 def synthetic(methods=("full", "temporal_teacher", "reference_only"), tasks=("usb_insertion", "button_pressing"),
@@ -58,6 +60,23 @@ def test_summaries_condition_force_and_time_on_success():
     assert s["peak_force_all_n"]["mean"] == pytest.approx(64 / 3)
     assert task_average(rows + [trial("full", task="button_pressing", success=False)]) == pytest.approx(1 / 3)
     assert summarize([trial("full", success=False)])["peak_force_n"]["mean"] is None
+
+
+def test_summaries_report_the_true_peak_and_the_input_audit():
+    from fdl.evaluate import input_audit
+
+    trials = [trial("full", seed=0, peak=10.0, student_input=3.5), trial("full", seed=1, peak=14.0, student_input=7.25),
+              trial("full", seed=2, success=False, peak=40.0, student_input=1.0),
+              trial("zero_wrench_query", seed=0, student_input=2.0, teacher_input=0.0),
+              trial("temporal_teacher", seed=0, teacher_input=9.0)]
+    s = summarize(trials[:3])
+    assert s["peak_true_force_n"]["mean"] == pytest.approx(24.0)  # over the successful trials, like peak_force_n
+    assert s["student_wrench_input_max_n"] == 7.25 and s["teacher_wrench_input_max_n"] is None  # over all trials
+    report = {"summaries": {m: {"usb_insertion": summarize([t for t in trials if t.method == m])}
+                            for m in ("full", "zero_wrench_query", "temporal_teacher")}}
+    audit = input_audit(report)
+    assert audit["student_wrench_input_max_n"] == {"full": 7.25, "zero_wrench_query": 2.0, "temporal_teacher": None}
+    assert audit["teacher_wrench_input_max_n"] == {"full": None, "zero_wrench_query": 0.0, "temporal_teacher": 9.0}
 
 
 def test_contact_events():
@@ -181,7 +200,7 @@ def test_interval_and_latency_tables():
     trials = synthetic()
     stats = statistics.method_statistics(trials, n_boot=100)
     rows = _table_rows(tables.interval_table(stats))
-    assert rows[0] == ["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)"]
+    assert rows[0] == ["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)", "Peak true force (N)"]
     assert len(rows) == 2 + 3 * 3  # 3 methods x (2 tasks + the mean across tasks)
     lat = [trial(m, seed=i, latency=x, study="latency", success=(i + int(10 * x)) % 3 > 0)
            for m in ("full", "temporal_teacher") for x in (0.0, 0.1, 0.2) for i in range(6)]

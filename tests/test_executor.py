@@ -15,8 +15,10 @@ from scipy.spatial.transform import Rotation
 from fdl.data.layout import PER_ARM, pose_indices, to_absolute
 from fdl.data.normalizer import Normalizer
 from fdl.data.schedule import interpolate_chunk, timing_features
-from fdl.deploy import VARIANTS, Executor, ExecutorConfig, Reference, clip_correction
+from fdl.deploy import VARIANTS, CorrectionClip, Executor, ExecutorConfig, Reference
+from fdl.deploy.executor import CLIP_KEYS
 from fdl.models.prefix import Prefix
+from fdl.models.rotations import rotation_angle, six_d_to_matrix
 from fdl.targets.paired import alignment, delay_target, force_target
 
 F_A = 30.0
@@ -68,7 +70,8 @@ def corrections(value_f=0.0, value_d=0.0, n_arms=1, translation_only=True):
 
 
 def executor(n_arms=1, normalizer=None, **config) -> Executor:
-    cfg = ExecutorConfig(k_steps=K, image_hz=F_A, **config)
+    """No clipping unless bounds are given (timelines move by centimetres)."""
+    cfg = ExecutorConfig(k_steps=K, image_hz=F_A, **{**dict.fromkeys(CLIP_KEYS, math.inf), **config})
     return Executor(cfg, normalizer or make_normalizer(n_arms), n_arms)
 
 
@@ -256,33 +259,57 @@ def test_clock_and_input_errors_are_loud():
 # --- clipping -------------------------------------------------------------------------------------------
 
 
-def test_each_correction_is_clipped_separately_before_the_sum():
-    ex = executor(clip_force=1.0, clip_delay=2.0)
+def x_corrections(f_mm: float, d_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, 9) dF_hat, dD_hat moving x by f_mm / d_mm (identity normalizer: normalized = raw, metres)."""
+    d_force, d_delay = torch.zeros(K, 9, dtype=torch.float64), torch.zeros(K, 9, dtype=torch.float64)
+    d_force[:, 0], d_delay[:, 0] = f_mm / 1000.0, d_mm / 1000.0
+    return d_force, d_delay
+
+
+def test_each_correction_is_clipped_separately_then_the_total():
+    ex = executor(clip_translation_mm=10.0, clip_total_translation_mm=15.0)
     ex.submit_reference(reference(0.0), 0.0)
     base = float(ex.command(0.0).pos[0, 0])
-    for (f, d), want in {(5.0, -0.5): 0.5, (5.0, -5.0): -1.0, (0.3, 0.4): 0.7, (-5.0, 5.0): 1.0}.items():
+    for (f, d), want in {(50.0, -5.0): 5.0, (50.0, -50.0): 0.0, (3.0, 4.0): 7.0, (50.0, 50.0): 15.0,
+                         (-50.0, 8.0): -2.0}.items():
         ex.reset()
         ex.submit_reference(reference(0.0), 0.0)
         q = ex.start_student_query(0.0)
-        ex.complete_student_query(q.id, corrections(f, d), 0.0)
+        ex.complete_student_query(q.id, x_corrections(f, d), 0.0)
         cmd = ex.command(0.0)
-        # a joint clip of the sum would give clamp(f + d, -3, 3), e.g. 0 for (5, -5), not -1
-        assert float(cmd.pos[0, 0]) - base == pytest.approx(want), (f, d)
-        assert float(cmd.pos[0, 1]) == pytest.approx(want) and float(cmd.pos[0, 2]) == pytest.approx(want)
+        # a clip of the sum alone would give 0 for (50, -50) and 15 for (50, -5), not 0 and 5
+        assert 1000.0 * (float(cmd.pos[0, 0]) - base) == pytest.approx(want, abs=1e-9), (f, d)
 
 
-def test_norm_clipping_scales_each_arm_and_step_separately():
-    x = torch.zeros(2, 18, dtype=torch.float64)
-    x[0, :9] = 1.0  # arm 1, step 1: norm 3
-    x[0, 9:12] = 0.1  # arm 2, step 1: small, untouched
-    x[1, 9:18] = -2.0  # arm 2, step 2: norm 6
-    y = clip_correction(x, 1.5, "norm", n_arms=2)
-    torch.testing.assert_close(y[0, :9], torch.full((9,), 0.5, dtype=torch.float64))
-    torch.testing.assert_close(y[0, 9:], x[0, 9:])
-    torch.testing.assert_close(y[1, 9:].norm(), torch.tensor(1.5, dtype=torch.float64))
-    torch.testing.assert_close(y[1, :9], x[1, :9])
-    torch.testing.assert_close(clip_correction(x, 1.5, "elementwise", 2), x.clamp(-1.5, 1.5))
-    assert clip_correction(x, math.inf, "norm", 2) is x
+def floor_normalizer(n_arms: int) -> Normalizer:
+    """Translation std 5 cm, rotation channels at the normalizer's floor (1e-3), as for a task without turning."""
+    per_arm = [0.05] * 3 + [1e-3] * 6 + [0.2]
+    mean = [0.01, -0.02, 0.03] + EYE6 + [0.5]
+    return make_normalizer(n_arms, mean=torch.tensor(mean * n_arms), std=torch.tensor(per_arm * n_arms))
+
+
+def test_correction_clip_bounds_translation_and_rotation_per_arm_in_physical_units():
+    norm = floor_normalizer(2)
+    pose = pose_indices(2)
+    clip = CorrectionClip(norm.action_mean.double()[pose], norm.action_std.double()[pose], 2)
+    raw_r = torch.tensor(([0.0, 0.0, 0.0] + EYE6) * 2, dtype=torch.float64)
+    r = (raw_r - norm.action_mean.double()[pose]) / norm.action_std.double()[pose]
+    g = torch.Generator().manual_seed(0)
+    c = torch.zeros(18, dtype=torch.float64)
+    c[:9] = torch.randn(9, generator=g, dtype=torch.float64) * 1e3  # arm 1: huge translation and rotation
+    c[9:12] = 0.01  # arm 2: 0.5 mm in each axis, no rotation: untouched
+    mm, deg = clip.magnitude(c, r)
+    assert mm[0] > 1e3 and deg[0] > 45.0 and deg[1] == 0.0
+    out = clip(c, r, 20.0, 5.0)
+    mm_out, deg_out = clip.magnitude(out, r)
+    assert float(mm_out[0]) == pytest.approx(20.0) and float(deg_out[0]) == pytest.approx(5.0)
+    torch.testing.assert_close(out[9:], c[9:], rtol=0, atol=0)
+    # the clipped rotation lies on the geodesic to the unclipped one
+    raw = lambda x: (x * norm.action_std.double()[pose] + norm.action_mean.double()[pose])[3:9]  # noqa: E731
+    r0, r1, r2 = (six_d_to_matrix(raw(x)) for x in (r, r + c, r + out))
+    total, part = float(rotation_angle(r0, r1)), float(rotation_angle(r2, r1))
+    assert math.degrees(total) - math.degrees(part) == pytest.approx(5.0)
+    assert clip(c, r, math.inf, math.inf).equal(c)
 
 
 # --- execution variants ---------------------------------------------------------------------------------
@@ -300,15 +327,15 @@ def variant_setup(variant: str, **overrides):
 
 @pytest.mark.parametrize("variant, force, delay", [
     ("full", True, True), ("no_force_correction", False, True), ("no_delay_correction", True, False),
-    ("zeroed_correction_input", True, True), ("single_head", True, True),
+    ("zeroed_correction_input", True, True), ("shuffled_correction_input", True, True), ("single_head", True, True),
 ])
 def test_correction_variants_compose_the_enabled_corrections(variant, force, delay):
     ex, ref, norm, std = variant_setup(variant)
     q = ex.start_student_query(0.2)
-    ex.complete_student_query(q.id, corrections(0.4, 0.1), 0.2)
+    ex.complete_student_query(q.id, corrections(0.04, 0.01), 0.2)  # a few mm: within every bound
     cmd = ex.command(0.2)
     want_pos, want_rot, want_grip = expected_reference_command(ref, 0.2, norm)  # t_1 = 0.2: A_ref(t_1)
-    shift = (0.4 if force else 0.0) + (0.1 if delay else 0.0)
+    shift = (0.04 if force else 0.0) + (0.01 if delay else 0.0)
     torch.testing.assert_close(cmd.pos, want_pos + shift * std[:3])  # normalized units times the std
     torch.testing.assert_close(cmd.rot, want_rot)
     torch.testing.assert_close(cmd.gripper, want_grip)  # the gripper always comes from the reference
@@ -328,24 +355,63 @@ def test_reference_only_and_direct_chunks_execute_the_interpolated_chunk_at_t(va
             torch.testing.assert_close(got, exp, rtol=0, atol=1e-12)
 
 
-def test_full_action_executes_the_predicted_pose_with_the_sum_bound():
-    ex, ref, norm, std = variant_setup("full_action", clip_force=0.1, clip_delay=0.2)
+def test_full_action_executes_the_predicted_pose_within_the_total_bound():
+    ex, ref, norm, std = variant_setup("full_action", clip_translation_mm=1.0, clip_total_translation_mm=30.0)
     q = ex.start_student_query(0.2)
     ref_pose = interpolate_chunk(ref.chunk, 0.0, torch.from_numpy(0.2 + np.arange(K) / F_A), F_A)[:, pose_indices(1)]
     full = ref_pose.clone()
-    full[:, 0] += 0.25  # inside the bound 0.1 + 0.2
-    full[:, 1] += 1.0  # beyond it: clipped to 0.3
+    full[:, 0] += 0.25  # 12.5 mm
+    full[:, 1] += 1.0  # 40 mm: 41.9 mm in all, scaled to the total bound (the per-part bound does not apply)
     ex.complete_student_query(q.id, (full, torch.zeros_like(full)), 0.2)
     cmd = ex.command(0.2)
     want_pos, want_rot, _ = expected_reference_command(ref, 0.2, norm)
-    shift = torch.tensor([0.25, 0.3, 0.0], dtype=torch.float64) * std[:3]
-    torch.testing.assert_close(cmd.pos[0], want_pos[0] + shift)
+    shift = torch.tensor([0.25, 1.0, 0.0], dtype=torch.float64) * std[:3]
+    torch.testing.assert_close(cmd.pos[0], want_pos[0] + shift * 0.030 / shift.norm())
     torch.testing.assert_close(cmd.rot, want_rot)
+
+
+CORRECTING = [v for v in VARIANTS if ExecutorConfig.for_variant(v).uses_student]
+
+
+@pytest.mark.parametrize("variant", CORRECTING)
+def test_huge_corrections_respect_the_physical_bounds_per_arm_for_every_variant(variant):
+    n_arms = 2
+    norm = floor_normalizer(n_arms)
+    bounds = {"clip_translation_mm": 20.0, "clip_rotation_deg": 5.0, "clip_total_translation_mm": 30.0,
+              "clip_total_rotation_deg": 8.0}
+    ex = Executor(ExecutorConfig.for_variant(variant, k_steps=K, image_hz=F_A, **bounds), norm, n_arms)
+    chunk = x_chunk(n_arms)
+    chunk = (chunk - norm.action_mean.double()) / norm.action_std.double()  # the raw x_chunk, normalized
+    ref = reference(0.0, pos=(0.4, 0.1, 0.3), rotvec=(0.1, -0.2, 0.3), chunk=chunk, n_arms=n_arms)
+    ex.submit_reference(ref, 0.0)
+    q = ex.start_student_query(0.0)
+    g = torch.Generator().manual_seed(3)
+    huge = torch.randn(K, 9 * n_arms, generator=g, dtype=torch.float64) * 1e3
+    ex.complete_student_query(q.id, (huge, huge.clone()), 0.0)
+    alone_pos, alone_rot, _ = expected_reference_command(ref, 0.0, norm, n_arms)
+    cmd = ex.command(0.0)
+    mm = 1000.0 * (cmd.pos - alone_pos).norm(dim=-1)
+    deg = torch.rad2deg(rotation_angle(alone_rot, cmd.rot))
+    cfg = ex.config
+    both = cfg.prediction != "corrections" or (cfg.use_force_correction and cfg.use_delay_correction)
+    # both parts (or one predicted total) reach the total bound; a single part stops at its own bound
+    want_mm, want_deg = (30.0, 8.0) if both else (20.0, 5.0)
+    torch.testing.assert_close(mm, torch.full((n_arms,), want_mm, dtype=torch.float64), rtol=0, atol=1e-6)
+    torch.testing.assert_close(deg, torch.full((n_arms,), want_deg, dtype=torch.float64), rtol=0, atol=1e-6)
+
+
+def test_no_variant_sets_its_own_bounds():
+    assert not any(k in settings for settings in VARIANTS.values() for k in CLIP_KEYS)
+    bounds = dict(zip(CLIP_KEYS, (11.0, 2.0, 13.0, 3.0), strict=True))
+    for variant in VARIANTS:
+        cfg = ExecutorConfig.for_variant(variant, **bounds)
+        assert {k: getattr(cfg, k) for k in CLIP_KEYS} == bounds, variant
 
 
 def test_variant_table_and_config_validation():
     assert set(VARIANTS) >= {"full", "reference_only", "no_force_correction", "no_delay_correction",
-                             "zeroed_correction_input", "full_action", "temporal_teacher", "forcevla", "no_force_vla"}
+                             "zeroed_correction_input", "shuffled_correction_input",
+                             "full_action", "temporal_teacher", "forcevla", "no_force_vla"}
     assert ExecutorConfig.for_variant("reference_only").uses_student is False
     assert ExecutorConfig.for_variant("no_delay_correction").uses_student is True
     assert ExecutorConfig.for_variant("temporal_teacher").direct_chunks is True
@@ -357,10 +423,12 @@ def test_variant_table_and_config_validation():
         ExecutorConfig(direct_chunks=True)
     with pytest.raises(ValueError, match="full_action"):
         ExecutorConfig(prediction="full_action", use_delay_correction=False)
-    with pytest.raises(ValueError, match="clip_delay"):
-        ExecutorConfig(clip_delay=0.0)
-    cfg = ExecutorConfig.from_mapping({"clip_force": 2, "clip_mode": "norm", "use_force_correction": False})
-    assert cfg.clip_force == 2.0 and cfg.clip_mode == "norm" and not cfg.use_force_correction
+    with pytest.raises(ValueError, match="combined"):
+        ExecutorConfig(prediction="combined", use_force_correction=False)
+    with pytest.raises(ValueError, match="clip_total_rotation_deg"):
+        ExecutorConfig(clip_total_rotation_deg=0.0)
+    cfg = ExecutorConfig.from_mapping({"clip_translation_mm": 2, "use_force_correction": False})
+    assert cfg.clip_translation_mm == 2.0 and not cfg.use_force_correction
     with pytest.raises(RuntimeError, match="fitted"):
         Executor(ExecutorConfig(), Normalizer(10, 10, 6), 1)
 
@@ -405,7 +473,7 @@ def perfect_student_case(n_arms, rot_k, rot_t, cond_rotation: bool, seed=0):
     d_force = force_target(cond[None], ref[None], pose_index)[0]
     d_delay = delay_target(ref[None], ref_interp[None], gamma, pose_index)[0]
 
-    ex = Executor(ExecutorConfig(k_steps=K, image_hz=F_A, clip_force=math.inf, clip_delay=math.inf), norm, a)
+    ex = Executor(ExecutorConfig(k_steps=K, image_hz=F_A, **dict.fromkeys(CLIP_KEYS, math.inf)), norm, a)
     ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context()), r_k)
     q = ex.start_student_query(t)
     torch.testing.assert_close(q.inputs["reference"][0], ref_interp[:, pose_index].float())

@@ -9,7 +9,7 @@ from fdl.config import compose, split_cli
 # fdl.deploy.agent.METHODS, spelled out so building the CLI imports no torch (a test checks they agree)
 METHODS = ("full", "demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action",
            "reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
-           "temporal_teacher", "forcevla", "no_force_vla")
+           "shuffled_correction_input", "temporal_teacher", "forcevla", "no_force_vla")
 
 
 def add_parser(sub) -> None:
@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.evaluate import evaluate, headline, print_report
+    from fdl.evaluate import evaluate, headline, input_audit, print_report
 
     overlays, overrides = split_cli(args.config)
     cfg = compose(overlays, overrides)
@@ -60,6 +60,7 @@ def run(args) -> int:
         "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
         "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"], **headline(report),
         "peak_force_all_trials_n": {m: _pooled_peak(tasks) for m, tasks in report["summaries"].items()},
+        **input_audit(report),
         "plots": report["plots"], "summary": report["files"]["summary"], "timing": report["timing"],
     }
     print(json.dumps(summary))

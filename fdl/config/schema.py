@@ -133,9 +133,12 @@ class DeployConfig:
     reference_period_s: float = 0.0  # minimum time between teacher query starts (0: when the previous is ready)
     student_hz: float = 100.0  # student query rate (must divide data.control_hz)
     student_latency_s: float = 0.0024  # student forward pass (paper: 2.43 ms), simulated
-    clip_force: float = 3.0  # executor bound on dF_hat (normalized units)
-    clip_delay: float = 3.0  # executor bound on dD_hat (normalized units)
-    clip_mode: str = "elementwise"  # elementwise | norm
+    # Executor bounds per arm in physical units (fdl.deploy.executor, Clipping): each of dF_hat and dD_hat, then the
+    # total of every variant; above the largest smoke target (99.9th percentile 110 mm, 0.94 deg; dD carries Gamma).
+    clip_translation_mm: float = 150.0
+    clip_rotation_deg: float = 5.0
+    clip_total_translation_mm: float = 150.0
+    clip_total_rotation_deg: float = 5.0
     hold_success_s: float = 0.3  # an episode succeeds once success has held this long
     time_limit_s: float | None = None  # null: the task's own time limit
     env_variant: str | None = None  # task variant of the evaluation env (null: task.variant; unseen: Table V)

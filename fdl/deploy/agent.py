@@ -4,7 +4,7 @@
     agent = AgentConfig.from_run_config(cfg)             # latencies, rates, episode end (the `deploy` section)
     env = make_env(task, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
     result = run_episode(env, policy, agent, seed=100000, trace=True) -> EpisodeResult
-        result.success, result.peak_force_n, result.completion_s, result.trace (per-tick arrays) ...
+        result.success, result.peak_force_n, result.peak_true_force_n, result.completion_s, result.trace ...
 
 Time. Every decision runs on the episode clock t = tick / control_hz (obs["time"]); the models are
 evaluated when a query STARTS and their results are handed to the executor with a simulated ready time,
@@ -25,21 +25,30 @@ the latest ready reference), evaluates the student on those inputs, the normaliz
 history F_t, and completes it with ready time t + student_latency_s; with the paper's 2.4 ms the result
 is first used at the next control tick. The wrench history is built by `WrenchHistory` on the grid and
 with the normalization of training (fdl.data.windows.history_grid / hold_index, T = round(T_F f_c) + 1
-samples, oldest first, causal zero-order hold, left padding masked, then normalize_wrenches * mask).
+samples, oldest first, causal zero-order hold, left padding masked, then
+Normalizer.normalize_wrench_history). A measured-zero history is fdl.data.normalizer.measured_zero_history.
+
+Input audit. The policy records, per episode, the largest absolute component of the PHYSICAL wrench history
+(de-normalized from what the network received, N and N*m, padded steps excluded: wrench_input_max) over
+every student query (result.student_wrench_input_max_n) and every teacher query that reads a wrench
+(result.teacher_wrench_input_max_n); None where the network never receives a wrench.
 
 Command. `executor.command(t)` -> absolute sim.Command (gripper clipped to [0, 1]); while no reference is
 ready (the first ~0.19 s) the robot holds its initial pose. The episode ends like sim.recorder's expert
 episodes: success held for hold_success_s (success, completion time = when the held success began),
-failure (task failure or unstable physics) or the time limit; the peak true contact force (norm, max over
-arms) is taken over every observed tick.
+failure (task failure or unstable physics) or the time limit. Over every observed tick: peak_force_n, the
+peak (max over arms) of the estimated contact force norm low-pass filtered like a real robot's
+(sim.wrench.ContactForceLowPass; the paper's peak force), and peak_true_force_n, the peak of the simulator's
+true contact force norm (impact transients of the 1 kHz solver included).
 
 Methods (DESIGN.md sec. 6; `load_policy` finds the checkpoints through fdl.runs):
     full, demo_target, zero_wrench_query, no_schedule_replay, single_head, full_action: stage-2 teacher in its
         force-agnostic mode (zero_wrench_query: the stage-1 teacher on a measured-zero wrench) + the variant's
         stage-3 student
-    reference_only, no_force_correction, no_delay_correction, zeroed_correction_input: the full model (stage-2
-        teacher + full student), changed at execution only (zeroed_correction_input: the student gets an
-        all-zero wrench history with mask True)
+    reference_only, no_force_correction, no_delay_correction, zeroed_correction_input, shuffled_correction_input:
+        the full model (stage-2 teacher + full student), changed at execution only (zeroed_correction_input: the
+        student gets a measured-zero wrench history, mask True; shuffled_correction_input: the real wrench
+        history of another episode at another time, fdl.deploy.wrench_bank)
     temporal_teacher (stage-1 teacher of run.teacher=full), forcevla, no_force_vla (their own stage-1
         teachers): direct chunk execution, the teacher in its CONDITIONED mode on the wrench history at t_k
         (no_force_vla has no force input)
@@ -57,20 +66,23 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
-from fdl.data.layout import PER_ARM, pack, pose_indices, to_absolute
-from fdl.data.normalizer import Normalizer
-from fdl.data.schedule import interpolate_chunk, query_noise_seed
+from fdl.data.layout import pack
+from fdl.data.normalizer import Normalizer, measured_zero_history
+from fdl.data.schedule import query_noise_seed
 from fdl.data.windows import TIME_EPS, history_grid, hold_index
-from fdl.deploy.executor import VARIANTS, Executor, ExecutorConfig, StudentQuery, clip_correction
+from fdl.deploy.executor import CLIP_KEYS, VARIANTS, Executor, ExecutorConfig, StudentQuery
 from fdl.deploy.reference import Reference
+from fdl.deploy.wrench_bank import WrenchBank
 from fdl.models.prefix import Prefix
 
 FORCEDELTA_METHODS = ("full", "demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action")
-EXECUTION_ABLATIONS = ("reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input")
+EXECUTION_ABLATIONS = ("reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
+                       "shuffled_correction_input")
 DIRECT_METHODS = ("temporal_teacher", "forcevla", "no_force_vla")
 METHODS = FORCEDELTA_METHODS + EXECUTION_ABLATIONS + DIRECT_METHODS
 assert set(METHODS) == set(VARIANTS), "every executor variant is an evaluable method"
 REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
+STUDENT_INPUTS = ("measured", "zeroed", "shuffled")  # the student's wrench: own history | measured zero | another's
 SOURCES = ("hold", "reference", "student")  # trace codes 0, 1, 2: what commanded a tick
 _JITTER_STREAM = 7  # SeedSequence spawn key of the per-trial latency jitter
 
@@ -190,16 +202,20 @@ class WrenchHistory:
 
     def normalized(self, t: float, normalizer: Normalizer) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, T, 6A) normalized history (0 where padded) and mask (1, T), as stage 3 builds them."""
-        values, mask = self.raw(t)
-        mask_t = torch.from_numpy(mask)
+        values, mask = (torch.from_numpy(x)[None] for x in self.raw(t))
         with torch.no_grad():
-            force = normalizer.normalize_wrenches(torch.from_numpy(values)) * mask_t[..., None]
-        return force[None], mask_t[None]
+            return normalizer.normalize_wrench_history(values, mask), mask
 
 
-def zero_history(length: int, wrench_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """A measured-zero wrench history (1, T, 6A) with mask all True (NOT the force-agnostic 'unavailable')."""
-    return torch.zeros(1, length, wrench_dim), torch.ones(1, length, dtype=torch.bool)
+def wrench_input_max(normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor) -> float:
+    """Largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T), de-normalized, padding excluded.
+
+    De-normalized in float64 and rounded to 1e-6 (1 uN, far below the 0.2 N estimate noise), so the float32
+    round trip of a measured 0 N reads exactly 0.0; 0.0 when every step is padded.
+    """
+    raw = force.double() * normalizer.wrench_std.double() + normalizer.wrench_mean.double()
+    valid = raw[mask.bool()]
+    return round(float(valid.abs().max()), 6) if valid.numel() else 0.0
 
 
 def state_vector(obs: dict) -> torch.Tensor:
@@ -238,17 +254,25 @@ def reference_noise(seed: int, k: int, shape: tuple[int, ...]) -> torch.Tensor:
 class Policy:
     """One evaluated method: how teacher queries produce references and whether a student corrects them.
 
+    reset(seed)                                          (a new episode: the trial seed picks a shuffled donor)
     reference(t, obs, history, eps) -> Reference          (teacher query at frame tick t; eps (1, H, Da))
     correct(query, obs, history) -> (dF_hat, dD_hat)     (student query; only when `uses_student`)
+    input_max: {"student": float | None, "teacher": float | None} this episode's wrench_input_max per network
     `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk baselines.
+    student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
     """
 
     def __init__(self, name: str, teacher, executor_config: ExecutorConfig, reference_mode: str, cameras, image_size: int,
-                 history_s: float, control_hz: float, student=None, zero_student_input: bool = False):
+                 history_s: float, control_hz: float, student=None, student_input: str = "measured",
+                 wrench_bank: WrenchBank | None = None):
         if reference_mode not in REFERENCE_MODES:
             raise ValueError(f"reference_mode must be one of {REFERENCE_MODES}, got {reference_mode!r}")
+        if student_input not in STUDENT_INPUTS:
+            raise ValueError(f"student_input must be one of {STUDENT_INPUTS}, got {student_input!r}")
+        if (student_input == "shuffled") != (wrench_bank is not None):
+            raise ValueError("student_input=shuffled needs a wrench_bank, and only it uses one")
         self.name, self.teacher, self.student = name, teacher, student
-        self.reference_mode, self.zero_student_input = reference_mode, bool(zero_student_input)
+        self.reference_mode, self.student_input, self.wrench_bank = reference_mode, student_input, wrench_bank
         self.cameras, self.image_size = tuple(cameras), int(image_size)
         self.history_s, self.control_hz = float(history_s), float(control_hz)
         self.n_arms = int(teacher.n_arms)
@@ -263,6 +287,7 @@ class Policy:
             raise ValueError(f"method {name!r} executes student corrections: it needs a student")
         self.direct = executor_config.direct_chunks
         self._instruction: tuple[str, tuple[torch.Tensor, torch.Tensor]] | None = None
+        self.reset()
 
     @property
     def uses_student(self) -> bool:
@@ -279,9 +304,17 @@ class Policy:
     def history(self) -> WrenchHistory:
         return WrenchHistory(self.history_s, self.control_hz, self.n_arms)
 
-    def reset(self) -> None:
-        """A new episode: forget references and student queries."""
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode (of the trial with this seed): forget references, queries and the input audit."""
         self.executor.reset()
+        self.input_max: dict[str, float | None] = {"student": None, "teacher": None}
+        self._replay = None if self.wrench_bank is None or seed is None else self.wrench_bank.replay(seed)
+
+    def _audit(self, network: str, force: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Record what `network` receives (wrench_input_max) and pass the input through."""
+        value, seen = wrench_input_max(self.normalizer, force, mask), self.input_max[network]
+        self.input_max[network] = value if seen is None else max(seen, value)
+        return force, mask
 
     def _tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         if self._instruction is None or self._instruction[0] != instruction:
@@ -298,9 +331,12 @@ class Policy:
         if self.reference_mode == "agnostic":
             chunk = teacher.sample(prefix, state, None, eps, "agnostic")
         elif self.reference_mode == "zero_wrench":
-            chunk = teacher.sample(prefix, state, zero_history(history.length, teacher.wrench_dim), eps, "conditioned")
+            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
+            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
         else:  # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
-            force = history.normalized(t, self.normalizer) if teacher.force_encoder is not None else None
+            force = None
+            if teacher.force_encoder is not None:
+                force = self._audit("teacher", *history.normalized(t, self.normalizer))
             chunk = teacher.sample(prefix, state, force, eps, "conditioned")
         pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
         rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
@@ -311,10 +347,16 @@ class Policy:
     def correct(self, query: StudentQuery, obs: dict, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
         """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time (= the current tick)."""
         t = query.start_time
-        if self.zero_student_input:
-            force, mask = zero_history(history.length, 6 * self.n_arms)
+        if self.student_input == "zeroed":
+            force, mask = measured_zero_history(self.normalizer, 1, history.length)
+        elif self.student_input == "shuffled":
+            if self._replay is None:
+                raise RuntimeError("student_input=shuffled: call reset(seed) first (the trial seed picks the donor)")
+            values, mask = (torch.from_numpy(x)[None] for x in self._replay.history(t))
+            force = self.normalizer.normalize_wrench_history(values, mask)
         else:
             force, mask = history.normalized(t, self.normalizer)
+        self._audit("student", force, mask)
         state = self.normalizer.normalize_states(state_vector(obs))
         inputs = query.inputs
         return self.student.student(inputs["context"], force, mask, state, inputs["reference"], inputs["timing"])
@@ -341,7 +383,8 @@ class PolicySpec:
     image_size: int
     history_s: float
     control_hz: float
-    zero_student_input: bool = False
+    student_input: str = "measured"  # STUDENT_INPUTS
+    wrench_bank: str | None = None  # dataset directory of the shuffled donors (student_input=shuffled)
 
     @property
     def direct(self) -> bool:
@@ -392,13 +435,15 @@ def required_stage(method: str) -> str:
 
 def policy_spec(cfg: DictConfig, method: str) -> PolicySpec:
     """Find a method's checkpoints (fdl.runs, deploy.checkpoint = last | best) and its execution settings."""
+    from fdl.data.datamodule import dataset_dir
     from fdl.train import upstream
 
     kind, mcfg = method_kind(method), method_config(cfg, method)
+    student_input = {"zeroed_correction_input": "zeroed", "shuffled_correction_input": "shuffled"}.get(method,
+                                                                                                       "measured")
     which = str(cfg.deploy.checkpoint)
-    d = cfg.deploy
-    executor = ExecutorConfig.for_variant(method, clip_force=float(d.clip_force), clip_delay=float(d.clip_delay),
-                                          clip_mode=str(d.clip_mode), image_hz=float(cfg.data.image_hz),
+    clips = {k: float(cfg.deploy[k]) for k in CLIP_KEYS}
+    executor = ExecutorConfig.for_variant(method, **clips, image_hz=float(cfg.data.image_hz),
                                           k_steps=int(mcfg.student.K))
     if kind == "direct":
         teacher, student, mode = runs.checkpoint(mcfg, "stage1", which), None, "conditioned"
@@ -415,7 +460,8 @@ def policy_spec(cfg: DictConfig, method: str) -> PolicySpec:
     return PolicySpec(method=method, teacher_ckpt=str(teacher), student_ckpt=None if student is None else str(student),
                       reference_mode=mode, executor=executor, cameras=tuple(cfg.data.cameras),
                       image_size=int(cfg.data.image_size), history_s=float(cfg.data.force_history_s),
-                      control_hz=float(cfg.data.control_hz), zero_student_input=method == "zeroed_correction_input")
+                      control_hz=float(cfg.data.control_hz), student_input=student_input,
+                      wrench_bank=str(dataset_dir(cfg)) if student_input == "shuffled" else None)
 
 
 def build_policy(spec: PolicySpec) -> Policy:
@@ -427,8 +473,11 @@ def build_policy(spec: PolicySpec) -> Policy:
     student = load_student(spec.student_ckpt) if spec.student_ckpt is not None else None
     if student is not None:
         student.requires_grad_(False)
+    bank = None if spec.wrench_bank is None else WrenchBank.from_dataset(spec.wrench_bank, spec.history_s,
+                                                                          spec.control_hz)
     return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
-                  spec.history_s, spec.control_hz, student=student, zero_student_input=spec.zero_student_input)
+                  spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
+                  wrench_bank=bank)
 
 
 def load_policy(cfg: DictConfig, method: str) -> Policy:
@@ -448,12 +497,15 @@ class EpisodeResult:
     success: bool
     failed: bool  # the task failed or the physics diverged
     completion_s: float | None  # when the final, held success began
-    peak_force_n: float  # peak norm of the true contact force over the episode and arms
+    peak_force_n: float  # peak of the filtered estimated contact force norm (ContactForceLowPass), max over arms
     duration_s: float  # simulated
     reference_queries: int
     student_queries: int
     student_fraction: float  # fraction of ticks commanded by a student result
     wall_s: float  # evaluating machine, for information only
+    peak_true_force_n: float = math.nan  # peak norm of the true contact force over the episode and arms
+    student_wrench_input_max_n: float | None = None  # Policy.input_max (None: the network got no wrench)
+    teacher_wrench_input_max_n: float | None = None
     trace: dict[str, np.ndarray] | None = None
     frames: list[np.ndarray] | None = field(default=None, repr=False)
 
@@ -461,7 +513,8 @@ class EpisodeResult:
         """The scalar fields (JSON/CSV friendly)."""
         return {k: getattr(self, k) for k in ("method", "seed", "success", "failed", "completion_s", "peak_force_n",
                                                "duration_s", "reference_queries", "student_queries", "student_fraction",
-                                               "wall_s")}
+                                               "wall_s", "peak_true_force_n", "student_wrench_input_max_n",
+                                               "teacher_wrench_input_max_n")}
 
 
 class _Trace:
@@ -469,7 +522,7 @@ class _Trace:
         self.n_arms = n_arms
         self.rows: dict[str, list] = {k: [] for k in (
             "time", "wrench", "true_wrench", "tcp_pos", "command_pos", "source", "reference_id", "query_id", "step",
-            "cache_age_s", "correction_m", "force_correction_m", "delay_correction_m")}
+            "cache_age_s", "filtered_force_n", "correction_m", "force_correction_m", "delay_correction_m")}
 
     def add(self, **row) -> None:
         for k, v in row.items():
@@ -482,30 +535,19 @@ class _Trace:
 
 
 def _corrections(policy: Policy, cmd, queries: dict[int, StudentQuery]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Translational correction of a student command per arm (m): total, force part, delay part (NaN if unknown)."""
-    a = policy.n_arms
-    nan = np.full(a, np.nan)
+    """Translational correction of a student command per arm (m): total, force part, delay part (NaN if unknown).
+
+    The executor's own composition (Executor.composition), so the trace shows the clipped parts it executed.
+    """
+    nan = np.full(policy.n_arms, np.nan)
     query = queries.get(cmd.query_id)
     if query is None or query.result is None:
         return nan, nan, nan
-    ref, cfg = query.reference, policy.executor.config
-    mean = policy.normalizer.action_mean.double()
-    std = policy.normalizer.action_std.double()
-    vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([cmd.reference_time], dtype=torch.float64),
-                            cfg.image_hz)[0]
-    ref_pos, _, _ = to_absolute(ref.state_pos, ref.state_rot, vec * std + mean, a)
-    total = (cmd.pos - ref_pos).norm(dim=-1).numpy()
-    if cfg.prediction == "full_action":
-        return total, nan, nan
-    pos_index = [arm * PER_ARM + i for arm in range(a) for i in range(3)]
-    pose_pos = [pose_indices(a).index(i) for i in pos_index]
-    pos_std = std[pos_index].view(a, 3)
-    parts = []
-    for x, bound, on in ((query.result[0][cmd.step - 1], cfg.clip_force, cfg.use_force_correction),
-                         (query.result[1][cmd.step - 1], cfg.clip_delay, cfg.use_delay_correction)):
-        clipped = clip_correction(x, bound, cfg.clip_mode, a) if on else torch.zeros_like(x)
-        parts.append((clipped[pose_pos].view(a, 3) * pos_std).norm(dim=-1).numpy())
-    return total, parts[0], parts[1]
+    executor = policy.executor
+    parts = executor.composition(query, cmd.step)
+    metres = [nan if x is None else executor.clip.magnitude(x, parts.reference)[0].numpy() / 1000.0
+              for x in (parts.total, parts.force, parts.delay)]
+    return metres[0], metres[1], metres[2]
 
 
 def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: bool = False,
@@ -516,17 +558,20 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
     true_contact_wrench() (A, 6), n_arms and task.time_limit / task.instruction). With `trace`, result.trace
     holds per tick (N ticks, A arms): time (N,), wrench / true_wrench (N, A, 6) estimated and true contact
     wrench, tcp_pos / command_pos (N, A, 3), source (N,) index into SOURCES, reference_id / query_id / step
-    (N,) (-1 where none), cache_age_s (N,) t - t_k of the reference in use (NaN while holding), and the
-    translational correction of student commands (N, A) in m: correction_m (command minus the reference alone
-    at t_j), force_correction_m / delay_correction_m (the clipped dF_hat / dD_hat parts; NaN elsewhere).
+    (N,) (-1 where none), cache_age_s (N,) t - t_k of the reference in use (NaN while holding), the filtered
+    estimated contact force norm filtered_force_n (N, A) (ContactForceLowPass), and the translational correction
+    of student commands (N, A) in m: correction_m (command minus the reference alone at t_j),
+    force_correction_m / delay_correction_m (the clipped dF_hat / dD_hat parts; NaN elsewhere).
     With `video_camera`, result.frames holds that camera's frames (H, W, 3) uint8.
     """
     from sim import Command as SimCommand
+    from sim.wrench import ContactForceLowPass
 
     wall_start = time.perf_counter()
     hz = config.control_hz
     obs = env.reset(seed=seed)
-    policy.reset()
+    policy.reset(seed)
+    lowpass = ContactForceLowPass(policy.n_arms, rate_hz=hz)
     executor, history = policy.executor, policy.history()
     instruction = env.task.instruction
     limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
@@ -540,10 +585,12 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
     query_times: dict[int, float] = {}
     n_refs = n_student = student_ticks = 0
     last_ref_start, ref_ready, student_ready = -math.inf, -math.inf, -math.inf
-    success_tick, peak, tick = None, 0.0, 0
+    success_tick, peak, peak_true, tick = None, 0.0, 0.0, 0
     while True:
         true_wrench = np.asarray(env.true_contact_wrench(), float)
-        peak = max(peak, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+        peak_true = max(peak_true, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+        filtered = lowpass.update(obs["wrench"])
+        peak = max(peak, float(filtered.max()))
         if success_tick is not None and tick - success_tick >= hold_ticks:
             break
         if env.failed() or (success_tick is None and tick >= limit_ticks):
@@ -597,6 +644,7 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
                          query_id=-1 if cmd is None or cmd.query_id is None else cmd.query_id,
                          step=-1 if cmd is None or cmd.step is None else cmd.step,
                          cache_age_s=np.nan if cmd is None else t - query_times[cmd.reference_id],
+                         filtered_force_n=filtered,
                          correction_m=total, force_correction_m=force_part, delay_correction_m=delay_part)
         obs = env.step(command)
         tick += 1
@@ -607,4 +655,6 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
         method=policy.name, seed=int(seed), success=success, failed=failed,
         completion_s=success_tick / hz if success else None, peak_force_n=peak, duration_s=tick / hz,
         reference_queries=n_refs, student_queries=n_student, student_fraction=student_ticks / max(tick, 1),
-        wall_s=time.perf_counter() - wall_start, trace=None if recorder is None else recorder.arrays(), frames=frames)
+        wall_s=time.perf_counter() - wall_start, peak_true_force_n=peak_true,
+        student_wrench_input_max_n=policy.input_max["student"], teacher_wrench_input_max_n=policy.input_max["teacher"],
+        trace=None if recorder is None else recorder.arrays(), frames=frames)

@@ -34,29 +34,41 @@ completed one at that moment.
 
 Command at t. Among valid results take the most recently STARTED one; its active step j is the latest
 t_j <= t (a step is held until t_{j+1} or until a newer valid result exists); expired steps are skipped. Then
-    P(A_cmd) = P(A_ref(t_j)) + clip(dF_j, clip_force) + clip(dD_j, clip_delay)   (pose channels, normalized)
+    P(A_cmd) = P(A_ref(t_j)) + clip_total(clip(dF_j) + clip(dD_j))   (pose channels, normalized; see Clipping)
 with A_ref(t_j) the paired reference interpolated at t_j (fdl.data.schedule.interpolate_chunk) and the gripper
 from A_ref(t_j); the vector is unnormalized, the rotation decoded by Gram-Schmidt and the pose converted to an
 absolute command with the paired reference's S_k (fdl.data.layout.to_absolute). With no valid result the
 executor falls back to the latest completed reference alone, interpolated at t itself (held at its last step
 past the chunk end); with no reference at all `command` returns None and the loop holds the robot.
 
-Clipping. Each correction is clipped separately before the sum, in normalized units: clip_mode = "elementwise"
-clamps every pose channel to [-clip, clip] (a per-channel bound of `clip` training standard deviations; the
-default), "norm" scales each arm's 9 pose channels of a step down to Euclidean norm <= clip. With
-prediction = "full_action" the student predicts P(cond) + Gamma itself (dF_hat, dD_hat = 0 from a single head);
-the implied total correction dF_hat - P(A_ref(t_j)) is clipped with clip_force + clip_delay, the bound the sum
-of two clipped corrections obeys, so both variants move equally far from the reference at most.
+Clipping, in PHYSICAL units per arm (CorrectionClip). A correction c (normalized pose channels) applied to the
+reference pose r = P(A_ref(t_j)) moves each arm's TCP by its translation |c_p * std_p| (mm, the relative
+translation of the S_k frame, a rotation away from the base frame) and turns it by the geodesic angle between
+the Gram-Schmidt decodings of r and r + c (de-normalized 6D columns; deg). A bound scales the translation down
+to its norm bound and, where the angle exceeds its bound, replaces the corrected rotation by the one on the
+geodesic from R(r) to R(r + c) at exactly the bound (6D columns of that rotation minus r), arm by arm; a
+correction within its bounds passes unchanged. The separate corrections dF_hat and dD_hat are each clipped with
+(clip_translation_mm, clip_rotation_deg); then the TOTAL correction is clipped with (clip_total_translation_mm,
+clip_total_rotation_deg) for EVERY prediction type: prediction = "corrections" (the sum of the clipped parts),
+"combined" (single_head: dF_hat is the whole correction, dD_hat = 0) and "full_action" (the student predicts
+P(cond) + Gamma, the total is dF_hat + dD_hat - P(A_ref(t_j))), so no variant can move further from the
+reference than another by construction. The defaults (configs/base.yaml deploy.clip_*: 150 mm and 5 deg per
+part and in total) lie above the largest target the student is trained on: on the smoke usb_insertion targets
+(1070 samples x K steps) the 99.9th percentile is 1 mm / 0.004 deg for dF, 110 mm / 0.94 deg for dD (Gamma
+carries the TCP motion since t_k) and 110 mm / 0.94 deg for the total (max 114 mm / 0.95 deg), so they stop
+outliers only; the rotation bound leaves headroom for the tasks that turn the hand (in z-units, rotation
+channels whose std sat at the normalizer's floor allowed +-0.17 deg while translations allowed centimetres).
 
 Variants (ExecutorConfig.for_variant, DESIGN.md sec. 6):
-    full and every retrained variant (demo_target, zero_wrench_query, no_schedule_replay, single_head): both
-        corrections on (single_head's dD_hat = 0, so the composition is unchanged)
-    full_action: prediction = full_action (see Clipping)
+    full and every retrained variant (demo_target, zero_wrench_query, no_schedule_replay): both corrections on
+    single_head: prediction = combined (its one head predicts the total); full_action: prediction = full_action
     no_force_correction / no_delay_correction: dF_hat / dD_hat (which includes Gamma) dropped at execution
     reference_only: both off; then no student runs and command(t) = the latest reference interpolated at t,
         re-expressed absolutely with its S_k
-    zeroed_correction_input: executed like full; the LOOP feeds the student an all-zero wrench history
-        (measured zeros, mask True), the force branch is kept
+    zeroed_correction_input: executed like full; the LOOP feeds the student a measured-zero wrench history
+        (0 N and 0 N*m normalized like any reading, mask True), the force branch is kept
+    shuffled_correction_input: executed like full; the LOOP feeds the student a real estimated-wrench history of
+        another episode at another time (fdl.deploy.wrench_bank), the force branch is kept
     temporal_teacher, forcevla, no_force_vla: direct_chunks = True, the teacher's (conditioned) chunks are
         submitted as references and executed directly at t, no student
 Workspace and speed limits are enforced by the simulator's controller, not here.
@@ -70,21 +82,25 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from fdl.data.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
 from fdl.data.normalizer import Normalizer
 from fdl.data.schedule import chunk_time_index, interpolate_chunk, timing_features
 from fdl.data.windows import TIME_EPS
 from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
+from fdl.models.rotations import matrix_to_6d, rotation_angle, six_d_to_matrix
 from fdl.sections import section_dataclass
 
-CLIP_MODES = ("elementwise", "norm")
-PREDICTIONS = ("corrections", "full_action")
+PREDICTIONS = ("corrections", "combined", "full_action")
+CLIP_KEYS = ("clip_translation_mm", "clip_rotation_deg", "clip_total_translation_mm", "clip_total_rotation_deg")
 _OFF = {"use_force_correction": False, "use_delay_correction": False}
 _DIRECT = {**_OFF, "direct_chunks": True}
 VARIANTS: dict[str, dict] = {
-    "full": {}, "demo_target": {}, "zero_wrench_query": {}, "no_schedule_replay": {}, "single_head": {},
-    "zeroed_correction_input": {},  # the loop zeroes the student's wrench input
+    "full": {}, "demo_target": {}, "zero_wrench_query": {}, "no_schedule_replay": {},
+    "single_head": {"prediction": "combined"},
+    "zeroed_correction_input": {},  # the loop feeds the student a measured zero wrench
+    "shuffled_correction_input": {},  # the loop feeds the student another episode's wrench
     "full_action": {"prediction": "full_action"},
     "reference_only": dict(_OFF),
     "no_force_correction": {"use_force_correction": False},
@@ -100,10 +116,11 @@ class ExecutorConfig:
     use_force_correction: bool = True
     use_delay_correction: bool = True
     direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
-    prediction: str = "corrections"  # corrections | full_action (student output is P(cond) + Gamma)
-    clip_force: float = 3.0  # bound on dF_hat, normalized units (math.inf: no clipping)
-    clip_delay: float = 3.0  # bound on dD_hat, normalized units
-    clip_mode: str = "elementwise"  # elementwise | norm (per arm and step over its 9 pose channels)
+    prediction: str = "corrections"  # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
+    clip_translation_mm: float = 150.0  # per arm, each of dF_hat and dD_hat (math.inf: no clipping)
+    clip_rotation_deg: float = 5.0  # per arm, each of dF_hat and dD_hat
+    clip_total_translation_mm: float = 150.0  # per arm, the composed correction of every prediction type
+    clip_total_rotation_deg: float = 5.0  # per arm, the composed correction of every prediction type
     image_hz: float = 30.0  # f_A, the chunk step rate
     k_steps: int = 5  # K, correction steps per student result
 
@@ -113,9 +130,7 @@ class ExecutorConfig:
                 raise TypeError(f"executor.{name} must be a bool, got {getattr(self, name)!r}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"executor.prediction={self.prediction!r} is not one of {PREDICTIONS}")
-        if self.clip_mode not in CLIP_MODES:
-            raise ValueError(f"executor.clip_mode={self.clip_mode!r} is not one of {CLIP_MODES}")
-        for name in ("clip_force", "clip_delay"):
+        for name in CLIP_KEYS:
             value = float(getattr(self, name))
             if math.isnan(value) or value <= 0:
                 raise ValueError(f"executor.{name} must be > 0 (math.inf disables clipping), got {value}")
@@ -126,9 +141,9 @@ class ExecutorConfig:
         if self.direct_chunks and (self.use_force_correction or self.use_delay_correction):
             raise ValueError("executor.direct_chunks executes the teacher's chunks without a student: set "
                              "use_force_correction=false and use_delay_correction=false")
-        if self.prediction == "full_action" and not (self.use_force_correction and self.use_delay_correction):
-            raise ValueError("executor.prediction=full_action executes the student's whole pose action; it has no "
-                             "separate corrections to switch off")
+        if self.prediction != "corrections" and not (self.use_force_correction and self.use_delay_correction):
+            raise ValueError(f"executor.prediction={self.prediction} executes one predicted total correction; it "
+                             "has no separate corrections to switch off")
 
     @property
     def uses_student(self) -> bool:
@@ -197,17 +212,49 @@ class Command:
     step: int | None = None  # its active step j, 1-based (source "student")
 
 
-def clip_correction(x: torch.Tensor, bound: float, mode: str, n_arms: int) -> torch.Tensor:
-    """Clip a correction (..., 9A) in normalized units: elementwise to [-bound, bound], or per arm by norm."""
-    if math.isinf(bound):
-        return x
-    if mode == "elementwise":
-        return x.clamp(-bound, bound)
-    if mode != "norm":
-        raise ValueError(f"clip mode must be one of {CLIP_MODES}, got {mode!r}")
-    per_arm = x.unflatten(-1, (n_arms, POSE_PER_ARM))
-    scale = (bound / per_arm.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp_max(1.0)
-    return (per_arm * scale).flatten(-2)
+class CorrectionClip:
+    """Per-arm physical bounds on pose corrections (see Clipping in the module doc); float64 throughout.
+
+        clip = CorrectionClip(pose_mean (9A,), pose_std (9A,), n_arms)   # the normalizer's pose channels
+        mm (A,), deg (A,) = clip.magnitude(c (9A,), r (9A,))   # what correction c applies to reference pose r
+        c' (9A,) = clip(c, r, translation_mm, rotation_deg)    # within both bounds, arm by arm
+    """
+
+    def __init__(self, pose_mean: torch.Tensor, pose_std: torch.Tensor, n_arms: int):
+        self.mean, self.std, self.n_arms = pose_mean.double(), pose_std.double(), int(n_arms)
+
+    def _raw(self, c: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(A, 9) raw correction and raw reference pose (translation in m, 6D columns)."""
+        shape = (self.n_arms, POSE_PER_ARM)
+        return (c * self.std).view(shape), (r * self.std + self.mean).view(shape)
+
+    def magnitude(self, c: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Translation (mm) and rotation (deg) that correction c applies to reference pose r, per arm: (A,), (A,)."""
+        raw_c, raw_r = self._raw(c, r)
+        angle = rotation_angle(six_d_to_matrix(raw_r[:, 3:]), six_d_to_matrix(raw_r[:, 3:] + raw_c[:, 3:]))
+        return raw_c[:, :3].norm(dim=-1) * 1000.0, torch.rad2deg(angle)
+
+    def __call__(self, c: torch.Tensor, r: torch.Tensor, translation_mm: float, rotation_deg: float) -> torch.Tensor:
+        mm, deg = self.magnitude(c, r)
+        raw_c, raw_r = self._raw(c, r)
+        out = raw_c.clone()
+        out[:, :3] *= (translation_mm / mm.clamp_min(1e-12)).clamp_max(1.0)[:, None]
+        for arm in torch.nonzero(deg > rotation_deg).flatten().tolist():
+            r0 = six_d_to_matrix(raw_r[arm, 3:])
+            turn = Rotation.from_matrix((r0.T @ six_d_to_matrix(raw_r[arm, 3:] + raw_c[arm, 3:])).numpy())
+            step = Rotation.from_rotvec(turn.as_rotvec() * (rotation_deg / float(deg[arm]))).as_matrix()
+            out[arm, 3:] = matrix_to_6d(r0 @ torch.from_numpy(step)) - raw_r[arm, 3:]
+        return out.flatten() / self.std
+
+
+@dataclass(frozen=True)
+class Composition:
+    """The corrections of one student step, normalized pose channels (9A,), clipped as executed."""
+
+    reference: torch.Tensor  # P(A_ref(t_j))
+    force: torch.Tensor | None  # the clipped dF_hat part (0 when switched off; None: no separate parts)
+    delay: torch.Tensor | None  # the clipped dD_hat part (likewise)
+    total: torch.Tensor  # the clipped total: P(A_cmd) = reference + total
 
 
 class Executor:
@@ -225,6 +272,7 @@ class Executor:
         self._std = normalizer.action_std.detach().to("cpu", torch.float64).clone()
         self.pose_index = torch.tensor(pose_indices(self.n_arms))
         self.pose_dim = POSE_PER_ARM * self.n_arms
+        self.clip = CorrectionClip(self._mean[self.pose_index], self._std[self.pose_index], self.n_arms)
         self.references = ReferenceCache(self.n_arms)
         self.reset()
 
@@ -332,23 +380,31 @@ class Executor:
         raw = vec * self._std + self._mean
         return to_absolute(ref.state_pos, ref.state_rot, raw, self.n_arms)
 
+    def composition(self, query: StudentQuery, j: int) -> Composition:
+        """The clipped corrections of step j (1-based) of a completed query (see Clipping in the module doc)."""
+        cfg, ref, clip = self.config, query.reference, self.clip
+        t_j = torch.tensor([float(query.step_times[j - 1])], dtype=torch.float64)
+        reference = interpolate_chunk(ref.chunk, ref.query_time, t_j, cfg.image_hz)[0][self.pose_index]
+        d_force, d_delay = query.result[0][j - 1], query.result[1][j - 1]
+        force = delay = None
+        if cfg.prediction == "full_action":
+            total = d_force + d_delay - reference
+        elif cfg.prediction == "combined":
+            total = d_force + d_delay
+        else:
+            force, delay = (clip(x, reference, cfg.clip_translation_mm, cfg.clip_rotation_deg) if on
+                            else torch.zeros_like(x)
+                            for x, on in ((d_force, cfg.use_force_correction), (d_delay, cfg.use_delay_correction)))
+            total = force + delay
+        total = clip(total, reference, cfg.clip_total_translation_mm, cfg.clip_total_rotation_deg)
+        return Composition(reference, force, delay, total)
+
     def _compose(self, query: StudentQuery, j: int) -> Command:
         cfg, ref = self.config, query.reference
         t_j = float(query.step_times[j - 1])
-        vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t_j], dtype=torch.float64), cfg.image_hz)[0]
-        ref_pose = vec[self.pose_index]
-        d_force, d_delay = query.result[0][j - 1], query.result[1][j - 1]
-        if cfg.prediction == "full_action":
-            total = clip_correction(d_force + d_delay - ref_pose, cfg.clip_force + cfg.clip_delay, cfg.clip_mode,
-                                    self.n_arms)
-        else:
-            total = torch.zeros_like(ref_pose)
-            if cfg.use_force_correction:
-                total = total + clip_correction(d_force, cfg.clip_force, cfg.clip_mode, self.n_arms)
-            if cfg.use_delay_correction:
-                total = total + clip_correction(d_delay, cfg.clip_delay, cfg.clip_mode, self.n_arms)
-        vec = vec.clone()
-        vec[self.pose_index] = ref_pose + total
+        vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t_j], dtype=torch.float64), cfg.image_hz)[0].clone()
+        composed = self.composition(query, j)
+        vec[self.pose_index] = composed.reference + composed.total
         pos, rot, gripper = self._absolute(ref, vec)
         return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j)
 

@@ -3,9 +3,10 @@
     report = evaluate(cfg, ["full", "temporal_teacher", "reference_only"], trials=20, workers=2)
     report["tables"]["success"]          # Table II markdown; report["files"] lists what was written
 
-Modules: rollouts (episodes in spawned workers, seeds), metrics (per-trial records, success / peak force /
-completion time), statistics (seeded 95% bootstrap intervals), tables (markdown in the paper's layouts),
-plots (contact trace, latency sensitivity). This module runs the pipeline:
+Modules: rollouts (episodes in spawned workers, seeds), metrics (per-trial records, success / peak force
+(filtered estimate) / completion time / peak true force / the wrench-input audit), statistics (seeded 95%
+bootstrap intervals), tables (markdown in the paper's layouts), plots (contact trace, latency sensitivity).
+This module runs the pipeline:
 
   1. ensure_methods: train whatever the methods need and is not finished (fdl.train.ensure on each
      method's config, fdl.deploy.agent.method_config / required_stage), unless train=False
@@ -338,10 +339,25 @@ def print_report(report: dict, tables: tuple[str, ...] | None = None) -> None:
 
 
 def headline(report: dict) -> dict:
-    """Per-method mean estimates across tasks: success_rate, peak_force_n, completion_s (None where undefined)."""
+    """Per-method mean estimates across tasks: success_rate, peak_force_n, completion_s, peak_true_force_n."""
     mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
     return {key: {m: v[key]["estimate"] if v[key] else None for m, v in mean.items()}
-            for key in ("success_rate", "peak_force_n", "completion_s")}
+            for key in ("success_rate", "peak_force_n", "completion_s", "peak_true_force_n")}
+
+
+def input_audit(report: dict) -> dict:
+    """Per method, the largest physical wrench component (N, N*m) the student / teacher received over all trials.
+
+    {"student_wrench_input_max_n": {method: float | None}, "teacher_wrench_input_max_n": {...}}; None where that
+    network received no wrench (no student, a force-agnostic or force-free teacher).
+    """
+    out = {}
+    for key in ("student_wrench_input_max_n", "teacher_wrench_input_max_n"):
+        out[key] = {}
+        for m, per_task in report["summaries"].items():
+            values = [s[key] for s in per_task.values() if s[key] is not None]
+            out[key][m] = max(values) if values else None
+    return out
 
 
 def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> dict:

@@ -1,18 +1,24 @@
 """Per-trial records and the paper's metrics (Sec. IV): success rate, peak contact force, completion time.
 
     trial = TrialResult(method, task, env_variant, n_arms, seed, trial, additional_latency_s, success, ...)
-    summarize(trials) -> {"n", "successes", "success_rate", "peak_force_n": {mean, std, n}, "completion_s": {...}}
+    summarize(trials) -> {"n", "successes", "success_rate", "peak_force_n": {mean, std, n}, "completion_s": {...},
+                          "peak_true_force_n": {...}, "student_wrench_input_max_n", "teacher_wrench_input_max_n", ...}
     by_key(trials, "method", "task") -> {(method, task): [trials]}
     contact_events(time, force_n, threshold_n) -> {"onset_s", "peak_s", "peak_n", "release_s"}
 
 Conventions of the paper: the success rate is over all trials; peak contact force (the episode's peak norm
-of the TRUE contact force, N, max over arms) and completion time (s, when the final held success began)
-are means (and standard deviations) over the SUCCESSFUL trials only. Pooled values (a platform, "across
+of the robot's estimated contact force low-pass filtered like a real robot's, sim.wrench.ContactForceLowPass,
+N, max over arms) and completion time (s, when the final held success began) are means (and standard
+deviations) over the SUCCESSFUL trials only. peak_true_force_n is the same peak of the simulator's TRUE
+contact force (solver impact transients included), reported beside it. The input audit
+(student_/teacher_wrench_input_max_n: the largest physical wrench component a network received, N and
+N*m; None where it received none) is a maximum over trials. Pooled values (a platform, "across
 tasks") pool the trials of the tasks; the "Avg." of Table II is the mean of the per-task success rates.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 
@@ -20,7 +26,8 @@ import numpy as np
 
 ROW_FIELDS = ("study", "method", "task", "env_variant", "n_arms", "seed", "trial", "additional_latency_s", "success",
               "failed", "completion_s", "peak_force_n", "duration_s", "reference_queries", "student_queries",
-              "student_fraction", "wall_s", "trace_path", "video_path")
+              "student_fraction", "wall_s", "peak_true_force_n", "student_wrench_input_max_n",
+              "teacher_wrench_input_max_n", "trace_path", "video_path")
 
 
 @dataclass
@@ -46,6 +53,9 @@ class TrialResult:
     study: str = "main"  # main | latency
     trace_path: str | None = None
     video_path: str | None = None
+    peak_true_force_n: float = math.nan  # peak of the true contact force norm (N)
+    student_wrench_input_max_n: float | None = None  # largest physical wrench component the student received
+    teacher_wrench_input_max_n: float | None = None  # the same for the teacher (None: it received no wrench)
     trace: dict | None = field(default=None, repr=False)
     frames: list | None = field(default=None, repr=False)
 
@@ -74,16 +84,26 @@ def _moments(values: list[float]) -> dict:
     return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0, "n": int(a.size)}
 
 
-def summarize(trials: list[TrialResult]) -> dict:
-    """Success rate over all trials; peak force and completion time (mean, std, n) over the successful ones.
+def input_max(trials: Iterable[TrialResult], network: str) -> float | None:
+    """The largest `<network>_wrench_input_max_n` (student | teacher) over the trials; None where none got a wrench."""
+    values = [v for t in trials if (v := getattr(t, f"{network}_wrench_input_max_n")) is not None]
+    return max(values) if values else None
 
-    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success.
+
+def summarize(trials: list[TrialResult]) -> dict:
+    """Success rate over all trials; peak forces and completion time (mean, std, n) over the successful ones.
+
+    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success,
+    and the input audit over all trials (input_max).
     """
     ok = [t for t in trials if t.success]
     return {"n": len(trials), "successes": len(ok), "success_rate": len(ok) / len(trials) if trials else None,
             "peak_force_n": _moments([t.peak_force_n for t in ok]),
             "completion_s": _moments([t.completion_s for t in ok]),
-            "peak_force_all_n": _moments([t.peak_force_n for t in trials])}
+            "peak_force_all_n": _moments([t.peak_force_n for t in trials]),
+            "peak_true_force_n": _moments([t.peak_true_force_n for t in ok]),
+            "student_wrench_input_max_n": input_max(trials, "student"),
+            "teacher_wrench_input_max_n": input_max(trials, "teacher")}
 
 
 def task_average(trials: list[TrialResult]) -> float | None:

@@ -125,7 +125,9 @@ def run_trial(job: TrialJob) -> TrialResult:
         failed=result.failed, completion_s=result.completion_s, peak_force_n=result.peak_force_n,
         duration_s=result.duration_s, reference_queries=result.reference_queries,
         student_queries=result.student_queries, student_fraction=result.student_fraction, wall_s=result.wall_s,
-        study=job.study, trace=result.trace, frames=result.frames)
+        study=job.study, peak_true_force_n=result.peak_true_force_n,
+        student_wrench_input_max_n=result.student_wrench_input_max_n,
+        teacher_wrench_input_max_n=result.teacher_wrench_input_max_n, trace=result.trace, frames=result.frames)
 
 
 def _run_trial_one_thread(job: TrialJob) -> TrialResult:

@@ -24,7 +24,7 @@ import numpy as np
 
 from fdl.evaluate.metrics import TrialResult, by_key
 
-METRICS = ("success_rate", "peak_force_n", "completion_s")
+METRICS = ("success_rate", "peak_force_n", "completion_s", "peak_true_force_n")
 
 
 @dataclass(frozen=True)
@@ -118,8 +118,8 @@ def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, 
     success = np.array([t.success for t in trials], bool)
     if metric == "success_rate":
         return success.astype(np.float64), np.ones(len(trials), bool)
-    if metric == "peak_force_n":
-        return np.array([t.peak_force_n for t in trials], np.float64), success
+    if metric in ("peak_force_n", "peak_true_force_n"):
+        return np.array([getattr(t, metric) for t in trials], np.float64), success
     if metric == "completion_s":
         return np.array([t.completion_s if t.success else 0.0 for t in trials], np.float64), success
     raise KeyError(f"unknown metric {metric!r}; choose from {METRICS}")

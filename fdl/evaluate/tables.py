@@ -7,8 +7,9 @@
     interval_table(stats)       every method x task (and the mean): 95% bootstrap intervals of the three metrics
     latency_table(trials)       success and peak force per additional reference latency and method
 
-Rows follow the paper's order (baselines, Temporal Teacher, ForceDelta-VLA, then the ablations) for the
-methods present; a cell without data (e.g. peak force with no successful trial) reads "-".
+Peak force is the filtered estimated contact force of the paper (fdl.evaluate.metrics); the interval table
+also reports the true-contact peak. Rows follow the paper's order (baselines, Temporal Teacher, ForceDelta-VLA,
+then the ablations) for the methods present; a cell without data (e.g. peak force with no successful trial) reads "-".
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ METHOD_NAMES = {
     "no_force_correction": "w/o force correction",
     "no_delay_correction": "w/o learned delay correction",
     "zeroed_correction_input": "Zeroed correction input",
+    "shuffled_correction_input": "Shuffled correction input",
     "demo_target": "Demonstration-derived correction target",
     "zero_wrench_query": "Zero-wrench teacher query",
     "no_schedule_replay": "w/o schedule replay",
@@ -32,10 +34,11 @@ METHOD_NAMES = {
     "full_action": "Fast full-action distillation",
 }
 ROW_ORDER = ("no_force_vla", "forcevla", "temporal_teacher", "full", "reference_only", "no_force_correction",
-             "no_delay_correction", "zeroed_correction_input", "demo_target", "zero_wrench_query", "no_schedule_replay",
-             "single_head", "full_action")
+             "no_delay_correction", "zeroed_correction_input", "shuffled_correction_input", "demo_target",
+             "zero_wrench_query", "no_schedule_replay", "single_head", "full_action")
 assert set(ROW_ORDER) == set(METHODS) == set(METHOD_NAMES)
-EXECUTION_GROUP = ("reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input")
+EXECUTION_GROUP = ("reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
+                   "shuffled_correction_input")
 SUPERVISION_GROUP = ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action")
 PLATFORM_NAMES = {"single": "Single", "bimanual": "Biman."}
 
@@ -177,11 +180,12 @@ def interval_table(stats: dict, methods: list[str] | None = None) -> str:
             conf = conf or next((v["confidence"] for v in values.values() if v), None)
             rows.append([method_name(m), task_name(task) if task in entry["tasks"] else task,
                          _ci(values["success_rate"], 100.0), _ci(values["peak_force_n"]),
-                         _ci(values["completion_s"], digits=2)])
+                         _ci(values["completion_s"], digits=2), _ci(values.get("peak_true_force_n"))])
     pct = f"{100 * conf:.0f}%" if conf else "95%"
-    return (f"**Intervals.** Estimate [{pct} bootstrap interval over episodes]; peak force and completion time over "
-            "successful trials.\n\n"
-            + _markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)"], rows, "llccc"))
+    return (f"**Intervals.** Estimate [{pct} bootstrap interval over episodes]; peak force (filtered estimate), "
+            "completion time and peak true contact force over successful trials.\n\n"
+            + _markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)", "Peak true force (N)"],
+                        rows, "llcccc"))
 
 
 def latency_table(trials: list[TrialResult]) -> str:
