@@ -327,7 +327,7 @@ def describe(cells: list[Cell]) -> str:
     lines = []
     for c in cells:
         v = c.variant
-        lines.append(f"{v.name:<24} {v.label:<15} {c.task}" + (f"  ({v.overlay})" if v.overlay else ""))
+        lines.append(f"{v.name:<26} {v.label:<15} {c.task}" + (f"  ({v.overlay})" if v.overlay else ""))
         for stage, path, finished in c.runs:
             shared = v.kind == "execution" or (v.kind == "retrain" and STAGES.index(stage) < STAGES.index(v.retrain))
             what = "reuse" if finished else ("train (full's run)" if shared else "train")
