@@ -158,9 +158,12 @@ class DeployConfig:
     reference_period_s: float = value(0.0, NON_NEGATIVE)  # minimum time between teacher query starts (0: when ready)
     student_hz: float = value(100.0, POSITIVE)  # student query rate (must divide data.control_hz)
     student_latency_s: float = value(0.0024, NON_NEGATIVE)  # student forward pass (paper: 2.43 ms), simulated
-    clip_force: float = value(3.0, POSITIVE)  # executor bound on dF_hat (normalized units)
-    clip_delay: float = value(3.0, POSITIVE)  # executor bound on dD_hat (normalized units)
-    clip_mode: str = value("elementwise", OneOf(("elementwise", "norm")))
+    # Executor bounds per arm in physical units (fdl.deploy.executor, Clipping): each of dF_hat and dD_hat,
+    # then the total of every variant that composes corrections (one bound for all of them).
+    clip_translation_mm: float = value(150.0, POSITIVE)
+    clip_rotation_deg: float = value(5.0, POSITIVE)
+    clip_total_translation_mm: float = value(150.0, POSITIVE)
+    clip_total_rotation_deg: float = value(5.0, POSITIVE)
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)
