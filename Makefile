@@ -73,6 +73,7 @@ experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per
 demo: $(STAMP) ## whole pipeline, smoke profile (< 15 min, 2 cores): data, stages 1-3, 3 methods x DEMO_TRIALS trials
 	@echo "== 1/5 smoke dataset of $(TASK) (collected unless present) and an inspection plot"
 	$(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG)
+	mkdir -p "$(DEMO_OUT)/plots"
 	$(BIN)/fdl inspect "$$($(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG))" --episode 0 --plot $(DEMO_OUT)/plots/dataset_episode0.png
 	@echo "== 2/5 stage 1: temporal force-conditioned teacher"
 	$(BIN)/fdl train stage1 $(DEMO_CONFIG)

@@ -45,7 +45,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
 from fdl.config import ConfigError, config_dir
-from fdl.evaluate import ensure_methods, eval_seeds, evaluate, task_config
+from fdl.evaluate import check_tasks, ensure_methods, eval_seeds, evaluate, task_config
 from fdl.evaluate.rollouts import env_variant
 
 OVERLAY_FOLDERS = ("ablations", "baselines")  # configs/<folder>/<variant>.yaml: the retrained variants
@@ -265,7 +265,7 @@ def plan_cells(cfg: DictConfig, matrix: list[Variant], tasks: list[str], trials:
     from fdl.deploy.agent import method_config
 
     cells = []
-    for task in tasks:
+    for task in check_tasks(cfg, tasks):
         tcfg = task_config(cfg, task)
         seeds = eval_seeds(tcfg, task, trials)
         for v in matrix:
@@ -396,7 +396,7 @@ def run_ablations(cfg: DictConfig, *, tasks: list[str] | None = None, trials: in
     The report adds to write_report's: `evaluated` and `skipped` (lists of "variant/task").
     """
     start = time.perf_counter()
-    tasks = list(dict.fromkeys(tasks or [str(cfg.task.name)]))
+    tasks = check_tasks(cfg, tasks or [str(cfg.task.name)])
     trials = int(cfg.deploy.trials if trials is None else trials)
     if trials < 1 or workers < 1:
         raise ValueError(f"trials and workers must be >= 1, got {trials} and {workers}")

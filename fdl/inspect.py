@@ -73,9 +73,33 @@ def contact_onset(episode: Episode, threshold: float = CONTACT_ONSET_N) -> float
     return float(episode["wrench/time"][above[0]]) if len(above) else None
 
 
+def check_episode(dataset: Dataset, index: int) -> int:
+    """`index` if it is an episode position of the dataset (0 .. len - 1, seed order), else ValueError with the range."""
+    if not len(dataset):
+        raise ValueError(f"dataset {dataset.path} has no episodes: there is no episode {index}")
+    if not 0 <= index < len(dataset):
+        raise ValueError(f"episode {index} is out of range: dataset {dataset.path} has {len(dataset)} episodes, "
+                         f"valid --episode values are 0..{len(dataset) - 1}")
+    return index
+
+
+def check_plot_path(out: str | Path) -> Path:
+    """`out` as a Path if a PNG can be written there: its directory must already exist (no directory is created)."""
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"{out} is a directory: pass the path of the PNG file to write")
+    parent = out.parent
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist: create it first"
+        raise FileNotFoundError(f"directory {parent} {what} (the plot's directory is never created)")
+    return out
+
+
 def plot_episode(episode: Episode, out: str | Path, n_frames: int = 6) -> Path:
     """PNG: estimated (solid) and true (dashed) force components per arm with the contact onset marked,
-    above a strip of `n_frames` evenly spaced frames of each camera."""
+    above a strip of `n_frames` evenly spaced frames of each camera. The directory of `out` must exist
+    (check_plot_path): nothing but the file is created."""
+    out = check_plot_path(out)
     cameras, n_arms = episode.cameras, episode.n_arms
     fig = Figure(figsize=(2.0 * n_frames, 3.0 * n_arms + 2.0 * len(cameras)), layout="constrained")
     FigureCanvasAgg(fig)
@@ -100,7 +124,5 @@ def plot_episode(episode: Episode, out: str | Path, n_frames: int = 6) -> Path:
             ax.imshow(episode.data["images"][cam][k])
             ax.set_title(f"{cam} {frame_time[k]:.2f} s", fontsize=8)
             ax.set_axis_off()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     return out

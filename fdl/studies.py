@@ -50,9 +50,9 @@ def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies:
                   trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
                   train: bool = True, progress: bool = True) -> dict:
     """Success and peak force vs additional reference latency, full vs temporal_teacher; evaluate()'s report."""
-    from fdl.evaluate import LATENCY_METHODS, evaluate
+    from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
 
-    tasks = list(dict.fromkeys(tasks or insertion_tasks()))
+    tasks = check_tasks(cfg, tasks or insertion_tasks())
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
     if not grid or any(not x >= 0.0 for x in grid):
         raise ValueError(f"latencies must be a non-empty list of seconds >= 0, got {grid}")
@@ -73,28 +73,14 @@ def unseen_config(cfg: DictConfig) -> DictConfig:
     return OmegaConf.merge(cfg, {"deploy": {"env_variant": UNSEEN_VARIANT}})
 
 
-def check_variant(tasks: list[str], variant: str = UNSEEN_VARIANT) -> None:
-    """Every task must have the env variant (built once here, so a bad task fails before anything trains)."""
-    from sim import make_env
-
-    for task in tasks:
-        try:
-            env = make_env(task, variant=variant, seed=0, cameras=False)
-        except (KeyError, ValueError) as err:
-            raise ValueError(f"task {task!r} has no {variant!r} variant ({err}); the unseen-object tasks are "
-                             f"{list(UNSEEN_TASKS)}") from None
-        env.close()
-
-
 def unseen_study(cfg: DictConfig, *, tasks: list[str] | None = None, methods: list[str] | None = None,
                  trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
                  train: bool = True, progress: bool = True) -> dict:
     """Table V: the methods trained on task.variant, evaluated on the unseen objects; evaluate()'s report."""
-    from fdl.evaluate import evaluate
+    from fdl.evaluate import check_tasks, evaluate
 
-    tasks = list(dict.fromkeys(tasks or UNSEEN_TASKS))
     ucfg = unseen_config(cfg)
-    check_variant(tasks)
+    tasks = check_tasks(ucfg, tasks or UNSEEN_TASKS)  # each needs the unseen variant; fails before anything trains
     out = study_dir(ucfg, "unseen", tasks) if out is None else out
     return evaluate(ucfg, list(methods or UNSEEN_METHODS), tasks=tasks, trials=trials, workers=workers, out=out,
                     traces=traces, train=train, progress=progress)

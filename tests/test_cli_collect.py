@@ -175,6 +175,36 @@ def test_inspect_summarizes_and_plots(collected, tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
 
+def test_inspect_an_episode_out_of_range_is_an_error_with_the_valid_range(collected, tmp_path, capsys):
+    png = tmp_path / "episode.png"
+    for extra in ([], ["--plot", str(png)]):
+        for index in ("99", "2", "-1"):
+            assert main(["inspect", str(collected), "--episode", index, *extra]) == 2
+            out, err = capsys.readouterr()
+            assert f"episode {index} is out of range" in err and "valid --episode values are 0..1" in err, err
+            assert out == ""  # checked before the summary
+    assert not png.exists()
+    assert main(["inspect", str(collected), "--episode", "1"]) == 0  # in range, no plot: the summary only
+    assert "episodes   2" in capsys.readouterr().out
+
+
+def test_inspect_plot_creates_no_directory(collected, tmp_path, capsys):
+    missing = tmp_path / "a" / "b"
+    assert main(["inspect", str(collected), "--plot", str(missing / "episode.png")]) == 2
+    out, err = capsys.readouterr()
+    assert f"directory {missing} does not exist: create it first" in err and out == ""
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "file").write_text("")
+    assert main(["inspect", str(collected), "--plot", str(tmp_path / "file" / "episode.png")]) == 2
+    assert f"directory {tmp_path / 'file'} is not a directory" in capsys.readouterr().err
+    assert main(["inspect", str(collected), "--plot", str(tmp_path)]) == 2
+    assert "is a directory: pass the path of the PNG file" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["file"]
+    missing.mkdir(parents=True)  # the rule: the directory exists (make demo creates it first)
+    assert main(["inspect", str(collected), "--plot", str(missing / "episode.png")]) == 0
+    assert (missing / "episode.png").is_file()
+
+
 def test_inspect_a_bad_dataset_is_a_clear_error(tmp_path, capsys):
     assert main(["inspect", str(tmp_path)]) == 2
     assert "dataset.json is missing" in capsys.readouterr().err

@@ -51,15 +51,48 @@ from fdl.evaluate.rollouts import (
     trial_jobs,
     with_latency,
 )
+from sim import TASKS, make_env
 
 LATENCY_METHODS = ("full", "temporal_teacher")
 PREFERRED_TRACE_TASK = "button_pressing"  # the paper's qualitative figure
 
-__all__ = ["LATENCY_METHODS", "TrialResult", "ensure_methods", "eval_seeds", "evaluate", "run_trials", "task_config"]
+__all__ = ["LATENCY_METHODS", "TrialResult", "check_tasks", "ensure_methods", "eval_seeds", "evaluate", "run_trials",
+           "task_config"]
+
+
+def _has_variant(task: str, variant: str) -> bool:
+    try:
+        make_env(task, variant=variant, seed=0, cameras=False).close()
+    except ValueError:
+        return False
+    return True
+
+
+def check_tasks(cfg: DictConfig, tasks: list[str]) -> list[str]:
+    """The tasks (duplicates dropped) once each is a task of sim.TASKS with the env variants cfg needs: task.variant
+    (training data) and the evaluation's env variant (deploy.env_variant, else task.variant).
+
+    Raises ValueError naming the bad tasks and listing the valid ones; every entry point that takes task names
+    (evaluate, the studies, the ablation matrix, task_config) checks here before it trains or writes anything.
+    """
+    tasks = list(dict.fromkeys(str(t) for t in tasks))
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"unknown task{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+                         f"valid tasks: {', '.join(TASKS)}")
+    for variant, key in ((str(cfg.task.variant), "task.variant"), (env_variant(cfg), "the evaluation env variant")):
+        missing = [t for t in tasks if not _has_variant(t, variant)]
+        if missing:
+            having = [t for t in TASKS if _has_variant(t, variant)]
+            raise ValueError(f"task{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
+                             f"{'have' if len(missing) > 1 else 'has'} no {variant!r} env variant ({key}); "
+                             f"valid tasks for it: {', '.join(having) or 'none'}")
+    return tasks
 
 
 def task_config(cfg: DictConfig, task: str) -> DictConfig:
-    """cfg with task.name = task (the task overlays set nothing else)."""
+    """cfg with task.name = task (the task overlays set nothing else); the task is checked first (check_tasks)."""
+    check_tasks(cfg, [task])
     return OmegaConf.merge(cfg, {"task": {"name": task}})
 
 
@@ -243,7 +276,7 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
     methods = list(dict.fromkeys(methods))
     for m in methods:
         method_kind(m)  # unknown names fail before anything trains
-    tasks = list(dict.fromkeys(tasks or [str(cfg.task.name)]))
+    tasks = check_tasks(cfg, tasks or [str(cfg.task.name)])  # before anything trains or is written
     trials = int(cfg.deploy.trials if trials is None else trials)
     d = cfg.deploy
     study_latencies = [float(x) for x in (d.latency_study_s if latencies is None else latencies)] if latency_study else []
