@@ -114,13 +114,12 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   student_hz: 100.0
   student_latency_s: 0.0024   # paper 2.43 ms
   # executor bounds per arm, physical units: each correction (dF_hat, dD_hat), then the total of every variant
-  # (fdl.deploy.executor "Clipping"); above the largest target: on the smoke usb_insertion targets the 99.9th
-  # percentile is 1 mm / 0.004 deg for dF, 110 mm / 0.94 deg for dD (Gamma carries the motion since t_k) and
-  # for the total (max 114 mm / 0.95 deg); the rotation bound leaves headroom for tasks that turn the hand
-  clip_translation_mm: 150.0
-  clip_rotation_deg: 5.0
-  clip_total_translation_mm: 150.0
-  clip_total_rotation_deg: 5.0
+  # (fdl.deploy.executor "Clipping"); from the small-profile usb_insertion targets: 99.9th percentile 2.8 mm for
+  # dF, 25.6 mm / 0.18 deg for dD and the total (max 34 mm / 0.29 deg), so only outliers are clipped
+  clip_translation_mm: 30.0
+  clip_rotation_deg: 2.0
+  clip_total_translation_mm: 30.0
+  clip_total_rotation_deg: 2.0
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)

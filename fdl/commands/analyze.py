@@ -6,7 +6,7 @@ import json
 
 from fdl.config import compose, split_cli
 
-ANALYSES = ("force-sensitivity", "peak-force")
+ANALYSES = ("force-sensitivity", "peak-force", "target-magnitudes")
 
 
 def add_parser(sub) -> None:
@@ -17,7 +17,9 @@ def add_parser(sub) -> None:
                                         "the true contact force. Writes force_sensitivity.json into the stage-2 run. "
                                         "peak-force: where and why each traced trial of an `fdl eval` output "
                                         "directory (--eval DIR) reaches its peak contact force; writes "
-                                        "peak_force.json there.")
+                                        "peak_force.json there. target-magnitudes: percentiles of the "
+                                        "translation (mm) and rotation (deg) of the extracted stage-3 targets, the "
+                                        "figures the executor's clipping bounds are derived from.")
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
                                                   "and key=value overrides, applied left to right")
@@ -31,6 +33,11 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     if args.analysis == "peak-force":
         return _peak_force(args)
+    if args.analysis == "target-magnitudes":
+        from fdl.analysis import target_magnitudes
+
+        print(json.dumps(target_magnitudes.run(compose(*split_cli(args.config)))))
+        return 0
     from fdl.analysis import force_sensitivity
 
     overlays, overrides = split_cli(args.config)

@@ -160,10 +160,10 @@ class DeployConfig:
     student_latency_s: float = value(0.0024, NON_NEGATIVE)  # student forward pass (paper: 2.43 ms), simulated
     # Executor bounds per arm in physical units (fdl.deploy.executor, Clipping): each of dF_hat and dD_hat,
     # then the total of every variant that composes corrections (one bound for all of them).
-    clip_translation_mm: float = value(150.0, POSITIVE)
-    clip_rotation_deg: float = value(5.0, POSITIVE)
-    clip_total_translation_mm: float = value(150.0, POSITIVE)
-    clip_total_rotation_deg: float = value(5.0, POSITIVE)
+    clip_translation_mm: float = value(30.0, POSITIVE)
+    clip_rotation_deg: float = value(2.0, POSITIVE)
+    clip_total_translation_mm: float = value(30.0, POSITIVE)
+    clip_total_rotation_deg: float = value(2.0, POSITIVE)
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)

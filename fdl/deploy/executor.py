@@ -52,12 +52,13 @@ correction within its bounds passes unchanged. The separate corrections dF_hat a
 clip_total_rotation_deg) for EVERY prediction type: prediction = "corrections" (the sum of the clipped parts),
 "combined" (single_head: dF_hat is the whole correction, dD_hat = 0) and "full_action" (the student predicts
 P(cond) + Gamma, the total is dF_hat + dD_hat - P(A_ref(t_j))), so no variant can move further from the
-reference than another by construction. The defaults (configs/base.yaml deploy.clip_*: 150 mm and 5 deg per
-part and in total) lie above the largest target the student is trained on: on the smoke usb_insertion targets
-(1070 samples x K steps) the 99.9th percentile is 1 mm / 0.004 deg for dF, 110 mm / 0.94 deg for dD (Gamma
-carries the TCP motion since t_k) and 110 mm / 0.94 deg for the total (max 114 mm / 0.95 deg), so they stop
-outliers only; the rotation bound leaves headroom for the tasks that turn the hand (in z-units, rotation
-channels whose std sat at the normalizer's floor allowed +-0.17 deg while translations allowed centimetres).
+reference than another by construction. The defaults (configs/base.yaml deploy.clip_*: 30 mm and 2 deg per
+part and in total) come from the targets the student is trained on: on the small-profile usb_insertion targets
+(9106 samples x K = 5 steps, measured as in RESULTS.md) the 99.9th percentile is 2.8 mm /
+0.014 deg for dF (max 3.4 mm), 25.6 mm / 0.18 deg for dD (max 34 mm / 0.29 deg) and 25.5 mm / 0.18 deg for
+the total, so the bounds stop outliers only; the rotation bound leaves headroom for tasks that turn the hand
+(in z-units, rotation channels whose std sat at the normalizer's floor allowed +-0.17 deg, while translation
+channels allowed +-21 to +-70 mm).
 
 Variants (ExecutorConfig.for_variant, DESIGN.md sec. 6):
     full and every retrained variant (demo_target, zero_wrench_query, no_schedule_replay): both corrections on
@@ -117,10 +118,10 @@ class ExecutorConfig:
     use_delay_correction: bool = True
     direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
     prediction: str = "corrections"  # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
-    clip_translation_mm: float = 150.0  # per arm, each of dF_hat and dD_hat (math.inf: no clipping)
-    clip_rotation_deg: float = 5.0  # per arm, each of dF_hat and dD_hat
-    clip_total_translation_mm: float = 150.0  # per arm, the composed correction of every prediction type
-    clip_total_rotation_deg: float = 5.0  # per arm, the composed correction of every prediction type
+    clip_translation_mm: float = 30.0  # per arm, each of dF_hat and dD_hat (math.inf: no clipping)
+    clip_rotation_deg: float = 2.0  # per arm, each of dF_hat and dD_hat
+    clip_total_translation_mm: float = 30.0  # per arm, the composed correction of every prediction type
+    clip_total_rotation_deg: float = 2.0  # per arm, the composed correction of every prediction type
     image_hz: float = 30.0  # f_A, the chunk step rate
     k_steps: int = 5  # K, correction steps per student result
 
