@@ -70,9 +70,18 @@ def _compared(cfg: DictConfig, stage: str) -> dict:
 
 
 def _run_config(path: Path) -> DictConfig:
-    """The config a run directory was trained with; keys it predates take their defaults."""
+    """The config a run directory was trained with: its compared sections (STAGE_SECTIONS), keys they predate
+    taking their defaults; sections that never change a result (e.g. deploy) are not read, so a later change
+    of their keys does not orphan a trained run."""
     try:
-        return OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(path))
+        saved = OmegaConf.load(path)
+        keys = [k for stage in STAGES for k in STAGE_SECTIONS[stage]]
+        kept = OmegaConf.create()
+        for key in keys:
+            value = OmegaConf.select(saved, key)
+            if value is not None:
+                OmegaConf.update(kept, key, value, force_add=True)
+        return OmegaConf.merge(OmegaConf.structured(Config), kept)
     except Exception as err:  # YAML or schema errors, from several libraries
         raise ConfigError(f"{path} is unreadable or no longer matches the schema ({str(err).splitlines()[0]}); "
                           f"remove {path.parent} to retrain, or set run.root to train elsewhere") from None

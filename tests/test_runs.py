@@ -98,9 +98,11 @@ def test_same_config_rule_compares_result_keys_and_names_each_difference(tmp_pat
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     metrics = train("stage1", cfg)
     out = runs.run_dir(cfg, "stage1")
-    # what today's code wrote: the full resolved config, without keys added since
+    # what earlier code wrote: the full resolved config, without keys added since and with keys since removed
+    # from sections that never change a result (deploy)
     old = OmegaConf.to_container(cfg, resolve=True)
     del old["trainer"]["checkpoint_every_steps"]
+    old["deploy"]["clip_force"] = 3.0
     (out / "config.yaml").write_text(OmegaConf.to_yaml(old))
     machine_local = ["data.collect_workers=1", "data.num_workers=1", "trainer.progress_bar=true",
                      "trainer.log_every_n_steps=3", "trainer.threads=1", "trainer.checkpoint_every_steps=2"]
