@@ -150,7 +150,7 @@ class LastCheckpoint(Checkpoint):
 
     def _save(self, trainer) -> None:
         if trainer.global_step != self._saved and not trainer.sanity_checking:
-            trainer.save_checkpoint(self.path)
+            trainer.save_checkpoint(self.path, weights_only=False)  # the full resume state
             self._saved = trainer.global_step
 
     def on_train_batch_end(self, trainer, *args) -> None:
