@@ -3,7 +3,7 @@
 run:
   profile: small
   teacher: full          # full | forcevla | no_force_vla (stage-1 teacher family)
-  variant: full          # method variant of DESIGN.md sec. 6 (names the stage-3 run)
+  variant: full          # method variant of docs/architecture.md sec. 6 (names the stage-3 run)
   root: runs
   seed: 0
 task:
@@ -68,7 +68,7 @@ trainer:
   eval_batches: 4
   threads: 0             # torch CPU threads (0 = torch default)
   checkpoint_every_steps: 50  # last.ckpt every N steps and after every validation (0: after validations only)
-schedule:                # asynchronous schedule replay (DESIGN.md sec. 5)
+schedule:                # asynchronous schedule replay (docs/architecture.md sec. 5)
   period_min_s: 0.15
   period_max_s: 0.40
   latency_mean_s: 0.19   # the paper's reference forward pass (189.7 ms)

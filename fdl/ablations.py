@@ -1,4 +1,4 @@
-"""The variant matrix of DESIGN.md sec. 6 and its resumable runner (paper Table II and Table IV).
+"""The variant matrix of docs/architecture.md sec. 6 and its resumable runner (paper Table II and Table IV).
 
     matrix = expand(cfg)                          # [Variant]: full, the overlay variants, the execution variants
     plan = plan_cells(cfg, matrix, ["usb_insertion"], trials=20)    # per (variant, task): runs and cell status
@@ -131,7 +131,7 @@ def _check_base(cfg: DictConfig) -> None:
 
 
 def expand(cfg: DictConfig) -> list[Variant]:
-    """Every variant of DESIGN.md sec. 6, classified (see the module doc); full first, then the paper's row order."""
+    """Every variant of docs/architecture.md sec. 6, classified (see the module doc); full first, then the paper's rows."""
     from fdl.deploy import VARIANTS
     from fdl.deploy.agent import method_config, method_kind, required_stage
     from fdl.train import STAGES

@@ -1,4 +1,4 @@
-"""The deployment executor on hand-built timelines (DESIGN.md sec. 4 "Executor", paper Sec. III-E).
+"""The deployment executor on hand-built timelines (docs/architecture.md sec. 4 "Executor", paper Sec. III-E).
 
 A fake normalizer (set directly), analytic chunks (+1 cm per step in x) and an explicit clock: which result and
 step run at each tick, holding, expiry, pairing across a reference update, ready times, clipping, variants, and

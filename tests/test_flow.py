@@ -1,4 +1,4 @@
-"""Flow matching (DESIGN.md sec. 4): tau distribution, interpolation identities, masked loss, Euler sampling."""
+"""Flow matching (docs/architecture.md sec. 4): tau distribution, interpolation identities, masked loss, Euler sampling."""
 
 import math
 

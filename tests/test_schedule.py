@@ -1,4 +1,4 @@
-"""Asynchronous schedule replay (DESIGN.md sec. 5): determinism, timeline rules, selection, interpolation, features."""
+"""Asynchronous schedule replay (docs/architecture.md sec. 5): determinism, timeline, selection, interpolation, features."""
 
 import numpy as np
 import pytest

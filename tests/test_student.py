@@ -1,4 +1,4 @@
-"""The correction student (DESIGN.md sec. 4, Eq. 11-13): shapes, force masking, batched two-pass Phi, overfit."""
+"""The correction student (docs/architecture.md sec. 4, Eq. 11-13): shapes, force masking, batched two-pass Phi, overfit."""
 
 import pytest
 import torch

@@ -1,4 +1,4 @@
-"""Correction-student speed on one CPU thread (DESIGN.md sec. 9), with the teacher reference and target extraction.
+"""Correction-student speed on one CPU thread (docs/architecture.md sec. 9), with the teacher reference and extraction.
 
 Everything uses the small profile (configs/profiles/small.yaml composed with fdl.config.compose), random
 weights and random inputs in the batch contract (fdl.models.teacher.random_batch):

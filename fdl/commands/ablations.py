@@ -9,7 +9,7 @@ from fdl.config import compose, split_cli
 
 def add_parser(sub) -> None:
     parser = sub.add_parser(
-        "ablations", help="the DESIGN.md sec. 6 variant matrix: train what is missing, evaluate, Tables II and IV",
+        "ablations", help="the variant matrix (docs/architecture.md sec. 6): train what is missing, evaluate, Tables II, IV",
         description="Expands the variants (full; one per overlay in configs/ablations/ and configs/baselines/, "
                     "retrained from stage 3 or stage 1; the execution-only variants of fdl.deploy.VARIANTS, which "
                     "reuse the full model), trains only the runs that are unfinished, evaluates every (variant, task) "

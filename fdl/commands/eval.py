@@ -15,7 +15,7 @@ METHODS = ("full", "demo_target", "zero_wrench_query", "no_schedule_replay", "si
 def add_parser(sub) -> None:
     parser = sub.add_parser(
         "eval", help="evaluate methods in the simulator (paired seeds, simulated latencies); trains what is missing",
-        description="Runs each method (a DESIGN.md sec. 6 variant) on the same evaluation seeds (deploy.seed_base + "
+        description="Runs each method (docs/architecture.md sec. 6) on the same evaluation seeds (deploy.seed_base + "
                     "1000 * task index + trial, disjoint from the training seeds) with simulated teacher/student "
                     "latencies (deploy.*), after training whatever the methods need. Writes trials.json/.csv, "
                     "summary.json (bootstrap intervals), tables.md, plots/, traces/, videos/ and tb/ into --out "

@@ -39,7 +39,7 @@ PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-tr
 class RunConfig:
     profile: str = value(MISSING, Name())  # smoke | small | paper (set by the profile overlay)
     teacher: str = value("full", Name())  # which stage-1 teacher: full | forcevla | no_force_vla
-    variant: str = value("full", Name())  # method variant (DESIGN.md sec. 6), names the stage-3 run
+    variant: str = value("full", Name())  # method variant (docs/architecture.md sec. 6), names the stage-3 run
     root: str = value("runs", Text())
     seed: int = value(0, SEED)
 
@@ -114,7 +114,7 @@ class OptimConfig:
 
 @dataclass
 class TargetsConfig:
-    """Paired-target extraction with the frozen teacher (DESIGN.md sec. 4)."""
+    """Paired-target extraction with the frozen teacher (docs/architecture.md sec. 4)."""
 
     reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench")))  # learned mode | measured-zero query
     force_target: str = value("teacher", OneOf(("teacher", "demo")))  # P(cond) - P(ref) | P(demonstrated) - P(ref)

@@ -1,4 +1,4 @@
-"""Layout of the state and action vectors (DESIGN.md sec. 3), per arm, arms concatenated.
+"""Layout of the state and action vectors (docs/architecture.md sec. 3), per arm, arms concatenated.
 
 Per arm: [p (3), R as 6D (6), gripper (1)] = 10 numbers, of which the first 9 are the pose.
 States are absolute (arm base frame); action chunks are relative to the query state S:

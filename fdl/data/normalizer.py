@@ -1,7 +1,7 @@
 """z-score normalization of states, relative actions and wrenches, fitted on training episodes.
 
 The normalizer is an nn.Module whose statistics are buffers, so every checkpoint of a model that
-owns one carries it (and loads with weights_only=True). P(.) of DESIGN.md is `normalize_actions`
+owns one carries it (and loads with weights_only=True). P(.) of docs/architecture.md sec. 3 is `normalize_actions`
 restricted to the pose channels; a difference of normalized poses is a raw difference divided by
 the std, which is why corrections live in normalized pose coordinates.
 

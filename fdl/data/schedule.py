@@ -1,4 +1,4 @@
-"""Asynchronous schedule replay (DESIGN.md sec. 5, paper Sec. III-D): which cached reference each correction time sees.
+"""Asynchronous schedule replay (docs/architecture.md sec. 5, paper Sec. III-D): the cached reference each correction sees.
 
     cfg = ScheduleConfig(period_min_s=0.15, period_max_s=0.40, latency_mean_s=0.19, ...)
     sched = sample_schedule(frame_times (N,), episode_end_s, cfg, seed, image_hz=30.0) -> Schedule

@@ -1,6 +1,6 @@
 """The agent loop of asynchronous deployment: a policy drives a simulator env at the control rate on SIMULATED time.
 
-    policy = load_policy(cfg, "full")                    # or any DESIGN.md sec. 6 method (VARIANTS)
+    policy = load_policy(cfg, "full")                    # or any docs/architecture.md sec. 6 method (VARIANTS)
     agent = AgentConfig.from_run_config(cfg)             # latencies, rates, episode end (the `deploy` section)
     env = make_env(task, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
     result = run_episode(env, policy, agent, seed=100000, trace=True) -> EpisodeResult
@@ -41,7 +41,7 @@ peak (max over arms) of the estimated contact force norm low-pass filtered like 
 (sim.wrench.ContactForceLowPass; the paper's peak force), and peak_true_force_n, the peak of the simulator's
 true contact force norm (impact transients of the 1 kHz solver included).
 
-Methods (DESIGN.md sec. 6; `load_policy` finds the checkpoints through fdl.runs):
+Methods (docs/architecture.md sec. 6; `load_policy` finds the checkpoints through fdl.runs):
     full, demo_target, zero_wrench_query, no_schedule_replay, single_head, full_action: stage-2 teacher in its
         force-agnostic mode (zero_wrench_query: the stage-1 teacher on a measured-zero wrench) + the variant's
         stage-3 student
@@ -481,7 +481,7 @@ def build_policy(spec: PolicySpec) -> Policy:
 
 
 def load_policy(cfg: DictConfig, method: str) -> Policy:
-    """The policy of a method (a DESIGN.md sec. 6 variant name) from the finished runs of `cfg`."""
+    """The policy of a method (a docs/architecture.md sec. 6 variant name) from the finished runs of `cfg`."""
     return build_policy(policy_spec(cfg, method))
 
 

@@ -1,4 +1,4 @@
-"""The executor of asynchronous deployment (DESIGN.md sec. 4 "Executor", paper Sec. III-E), simulator-free.
+"""The executor of asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E), simulator-free.
 
     ex = Executor(ExecutorConfig.for_variant("full"), normalizer, n_arms=A)   # or ExecutorConfig(...)
     ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context), ready_time=r_k) -> reference id
@@ -24,8 +24,8 @@ execution"); its inputs are built from that reference exactly as stage 3 builds 
 (A_k^ref interpolated at t_j = t_s + (j-1)/f_A in normalized coordinates, xi = [t_s - t_k, phase]). Its
 result covers steps j = 1..K at t_j and becomes usable at its ready time.
 
-Validity rule (the decision DESIGN leaves open). A result is VALID at t iff it is complete (ready <= t) and
-not expired (t < t_K + 1/f_A = t_s + K/f_A). A newer reference does NOT invalidate a result paired with an
+Validity rule (the decision docs/architecture.md sec. 4 leaves open). A result is VALID at t iff it is complete
+(ready <= t) and not expired (t < t_K + 1/f_A = t_s + K/f_A). A newer reference does NOT invalidate a result paired with an
 older one: the result is executed with its own reference and converted with its own S_k until a newer valid
 result exists or its steps expire, so a superseded reference stays in use for at most K/f_A (167 ms at K = 5)
 after the first query paired with the new reference completes. "Never execute a stale reference" holds in
@@ -59,7 +59,7 @@ carries the TCP motion since t_k) and 110 mm / 0.94 deg for the total (max 114 m
 outliers only; the rotation bound leaves headroom for the tasks that turn the hand (in z-units, rotation
 channels whose std sat at the normalizer's floor allowed +-0.17 deg while translations allowed centimetres).
 
-Variants (ExecutorConfig.for_variant, DESIGN.md sec. 6):
+Variants (ExecutorConfig.for_variant, docs/architecture.md sec. 6):
     full and every retrained variant (demo_target, zero_wrench_query, no_schedule_replay): both corrections on
     single_head: prediction = combined (its one head predicts the total); full_action: prediction = full_action
     no_force_correction / no_delay_correction: dF_hat / dD_hat (which includes Gamma) dropped at execution
@@ -158,7 +158,7 @@ class ExecutorConfig:
 
     @classmethod
     def for_variant(cls, variant: str, **overrides) -> ExecutorConfig:
-        """The execution settings of a DESIGN.md sec. 6 variant (VARIANTS), plus overrides (clip values, f_A, K)."""
+        """The execution settings of a docs/architecture.md sec. 6 variant (VARIANTS) plus overrides (clips, f_A, K)."""
         if variant not in VARIANTS:
             raise KeyError(f"unknown variant {variant!r}; known variants are {sorted(VARIANTS)}")
         return replace(cls(), **{**VARIANTS[variant], **overrides})

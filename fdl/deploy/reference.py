@@ -1,4 +1,4 @@
-"""The reference cache of asynchronous deployment (DESIGN.md sec. 4 "Executor", paper Sec. III-E).
+"""The reference cache of asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E).
 
     ref = Reference(chunk (H, 10A), state_pos (A, 3), state_rot (A, 3, 3), query_time=t_k, context=Prefix | None)
     cache = ReferenceCache(n_arms=A)

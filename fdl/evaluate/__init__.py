@@ -396,7 +396,7 @@ def input_audit(report: dict) -> dict:
 def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> dict:
     """Simulator success of cfg's OWN stage-3 run, executed like ForceDelta (full), on evaluation trials.
 
-    For runs whose run.variant is no method of DESIGN.md sec. 6 (e.g. a sweep trial): the teacher comes
+    For runs whose run.variant is no method of docs/architecture.md sec. 6 (e.g. a sweep trial): the teacher comes
     from cfg's upstream runs, the student from runs/stage3/<cfg's run>. `trials` are indices into the
     evaluation seeds (eval_seeds), so they never overlap the training seeds. The run must be finished.
     """

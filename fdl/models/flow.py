@@ -1,4 +1,4 @@
-"""Flow matching as in pi0 (DESIGN.md sec. 4, paper Eq. 5-6).
+"""Flow matching as in pi0 (docs/architecture.md sec. 4, paper Eq. 5-6).
 
 tau ~ Beta(beta_a, beta_b) scaled into (tau_min, 1): tau = tau_min + (1 - tau_min) * Beta sample.
 x_tau = tau * eps + (1 - tau) * A, target velocity u = eps - A, loss = MSE over the valid chunk steps

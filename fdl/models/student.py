@@ -1,4 +1,4 @@
-"""The correction student (DESIGN.md sec. 4 "Student", paper Eq. 11-13): cached reference + force history -> corrections.
+"""The correction student (docs/architecture.md sec. 4 "Student", paper Eq. 11-13): reference + force history -> corrections.
 
     student = CorrectionStudent(StudentConfig(d_model=64, ...), n_arms=A, d_prefix=d_E)
     dF_hat, dD_hat = student(context, force, force_mask, state, reference, timing)

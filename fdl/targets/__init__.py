@@ -1,1 +1,1 @@
-"""Paired correction targets (DESIGN.md sec. 4): the equations in `paired`, offline extraction in `extract`."""
+"""Paired correction targets (docs/architecture.md sec. 4): the equations in `paired`, offline extraction in `extract`."""
