@@ -124,7 +124,7 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     ckpt = runs.checkpoint(cfg, upstream(stage, cfg))
     teacher = load_teacher(str(ckpt))
     if stage == "stage3":
-        from fdl.data.corrections import CorrectionDataModule
+        from fdl.targets.corrections import CorrectionDataModule
 
         return CorrectionDataModule(cfg, teacher, ckpt)
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)

@@ -66,7 +66,7 @@ def test_student_module_trains_the_outputs_of_its_variant(name, outputs):
 def test_demo_target_selects_the_demonstration_force_target_in_the_data():
     import torch
 
-    from fdl.data.corrections import CorrectionSamples
+    from fdl.targets.corrections import CorrectionSamples
 
     shard = {k: v for k, v in _batch().items() if k != "context"}
     shard.update(query_prefix=torch.zeros(2, 6, 32), query_mask=torch.ones(2, 6, dtype=torch.bool),

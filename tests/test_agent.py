@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from fdl.config import ConfigError, compose
-from fdl.data.layout import PER_ARM
-from fdl.data.normalizer import Normalizer
+from fdl.conventions.layout import PER_ARM
+from fdl.conventions.normalizer import Normalizer
 from fdl.data.windows import wrench_histories
 from fdl.deploy import Executor, ExecutorConfig, Reference
 from fdl.deploy.agent import (

@@ -12,13 +12,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdl.data.layout import PER_ARM, pose_indices, to_absolute
-from fdl.data.normalizer import Normalizer
-from fdl.data.schedule import interpolate_chunk, timing_features
+from fdl.conventions.layout import PER_ARM, pose_indices, to_absolute
+from fdl.conventions.normalizer import Normalizer
+from fdl.conventions.rotations import rotation_angle, six_d_to_matrix
+from fdl.conventions.timing import interpolate_chunk, timing_features
 from fdl.deploy import VARIANTS, CorrectionClip, Executor, ExecutorConfig, Reference
 from fdl.deploy.executor import CLIP_KEYS
 from fdl.models.prefix import Prefix
-from fdl.models.rotations import rotation_angle, six_d_to_matrix
 from fdl.targets.paired import alignment, delay_target, force_target
 
 F_A = 30.0

@@ -4,8 +4,8 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdl.data.layout import pose_indices, to_absolute, to_relative
-from fdl.models.rotations import matrix_to_6d, six_d_to_matrix
+from fdl.conventions.layout import pose_indices, to_absolute, to_relative
+from fdl.conventions.rotations import matrix_to_6d, six_d_to_matrix
 
 
 def _random_rotations(n, seed=0):
@@ -56,7 +56,7 @@ def test_relative_and_absolute_poses_invert_each_other():
 
 
 def test_reexpress_matches_absolute_round_trip_and_is_identity_for_equal_states():
-    from fdl.data.layout import reexpress
+    from fdl.conventions.layout import reexpress
 
     n = 6
     s_pos, t_pos, a_pos = (torch.randn(n, 1, 3, dtype=torch.float64) for _ in range(3))

@@ -4,16 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from fdl.data.schedule import (
-    Schedule,
-    ScheduleConfig,
-    chunk_time_index,
-    interpolate_chunk,
-    sample_schedule,
-    select_query,
-    timing_features,
-)
-from fdl.data.windows import TIME_EPS
+from fdl.config.schema import ScheduleConfig
+from fdl.conventions.timing import TIME_EPS, chunk_time_index, interpolate_chunk, timing_features
+from fdl.data.schedule import Schedule, sample_schedule, select_query
 
 F_A = 30.0
 FRAMES = np.arange(0, 300) / F_A  # a 10 s episode at 30 Hz

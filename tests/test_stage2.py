@@ -6,7 +6,7 @@ from lightning import Callback, Trainer
 from torch.utils.data import DataLoader
 
 from fdl.config import compose
-from fdl.data.normalizer import Normalizer
+from fdl.conventions.normalizer import Normalizer
 from fdl.models.language import InstructionTokenizer
 from fdl.models.teacher import random_batch
 from fdl.stages.stage1 import TeacherModule

@@ -6,8 +6,9 @@ import torch
 from omegaconf import OmegaConf
 
 from fdl.config import compose
-from fdl.data.layout import PER_ARM, WRENCH_PER_ARM
-from fdl.data.schedule import Schedule, ScheduleConfig, sample_schedule
+from fdl.config.schema import ScheduleConfig
+from fdl.conventions.layout import PER_ARM, WRENCH_PER_ARM
+from fdl.data.schedule import Schedule, sample_schedule
 from fdl.data.windows import episode_windows, states_at
 from fdl.models.language import InstructionTokenizer
 from fdl.models.teacher import TemporalTeacher

@@ -6,7 +6,7 @@ from lightning import Trainer
 from torch.utils.data import DataLoader
 
 from fdl.config import compose
-from fdl.data.normalizer import Normalizer
+from fdl.conventions.normalizer import Normalizer
 from fdl.models.force_encoders import CausalTCN, InstantForceEncoder
 from fdl.models.language import InstructionTokenizer
 from fdl.models.teacher import TemporalTeacher, random_batch

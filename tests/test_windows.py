@@ -7,8 +7,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdl.data.normalizer import Normalizer
-from fdl.data.windows import episode_windows, history_grid
+from fdl.conventions.normalizer import Normalizer
+from fdl.conventions.timing import history_grid
+from fdl.data.windows import episode_windows
 
 H, HISTORY_S, CONTROL_HZ, IMAGE_HZ = 12, 0.1, 100.0, 30.0
 

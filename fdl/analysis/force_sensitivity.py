@@ -17,7 +17,7 @@ and per window three distances:
   pose_norm       mean |difference| over the pose channels and the valid chunk steps, in normalized
                   (z-scored) relative-pose coordinates, the coordinates of the corrections
   translation_mm  mean over the valid ones of the first K chunk steps (and over arms) of the distance
-                  between the absolute TCP positions (unnormalized, fdl.data.layout.to_absolute), mm
+                  between the absolute TCP positions (unnormalized, fdl.conventions.layout.to_absolute), mm
   rotation_deg    the same for the geodesic angle between the absolute TCP rotations, degrees
 
 Windows are stratified by the true contact force norm at t (batch "contact_force", never a model
@@ -33,9 +33,9 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
-from fdl.data.layout import to_absolute, unpack
-from fdl.data.normalizer import measured_zero_history
-from fdl.models.rotations import rotation_angle
+from fdl.conventions.layout import to_absolute, unpack
+from fdl.conventions.normalizer import measured_zero_history
+from fdl.conventions.rotations import rotation_angle
 from fdl.models.teacher import TemporalTeacher
 
 FREE_SPACE_N = 1.0

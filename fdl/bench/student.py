@@ -65,7 +65,8 @@ def _teacher(cfg):
 
 
 def _student_figures(cfg, teacher, history: int, warmup: int, passes: int) -> dict:
-    from fdl.models.student import CorrectionStudent, StudentConfig, count_parameters, random_inputs
+    from fdl.config.schema import StudentConfig
+    from fdl.models.student import CorrectionStudent, count_parameters, random_inputs
     from fdl.models.teacher import random_batch
 
     student = CorrectionStudent(StudentConfig.from_mapping(cfg.student), N_ARMS, int(cfg.model.d_model)).eval()

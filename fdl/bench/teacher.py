@@ -35,7 +35,7 @@ INSTRUCTION = "insert the usb plug into the port"  # the default task's (usb_ins
 
 
 def _normalizer_state(n_arms: int, seed: int = 0) -> dict:
-    from fdl.data.normalizer import Normalizer
+    from fdl.conventions.normalizer import Normalizer
 
     g = torch.Generator().manual_seed(seed)
     norm = Normalizer(10 * n_arms, 10 * n_arms, 6 * n_arms)

@@ -7,6 +7,8 @@ or a wrong type is an error naming the key, never a silently ignored setting; ea
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from omegaconf import MISSING
@@ -26,12 +28,12 @@ from fdl.config.checks import (
     Text,
     value,
 )
-from fdl.data.schedule import ScheduleConfig
-from fdl.models.force_encoders import FORCE_ENCODERS
-from fdl.models.student import StudentConfig
+from fdl.config.sections import section_dataclass
 from sim import TASKS
 
 ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
+FORCE_ENCODERS = ("tcn", "instant", "none")  # TCN over the history | latest wrench only | no force input
+HEADS = ("separate", "single")  # student heads: W_force + W_delay | one head on dF + dD
 PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-true", "bf16-true")
 
 
@@ -112,6 +114,38 @@ class OptimConfig:
     val_every_steps: int = value(250, AT_LEAST_ONE)
 
 
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """Distributions of the reference-query schedule (seconds); validated at construction."""
+
+    period_min_s: float = 0.15
+    period_max_s: float = 0.40
+    latency_mean_s: float = 0.19
+    latency_jitter_s: float = 0.02  # std of the normal latency distribution
+    latency_min_s: float = 0.05  # the latency distribution is clipped below at this value
+    serial: bool = True  # a new reference query starts only once the previous one is ready
+    correction_hz: float = 100.0
+    current_only: bool = False  # no_schedule_replay ablation: t_k = t, zero latency
+
+    def __post_init__(self):
+        for name in ("period_min_s", "period_max_s", "latency_min_s", "correction_hz"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"schedule.{name} must be finite and > 0, got {getattr(self, name)}")
+        if self.period_max_s < self.period_min_s:
+            raise ValueError(f"schedule.period_max_s={self.period_max_s} < schedule.period_min_s={self.period_min_s}")
+        if not (math.isfinite(self.latency_jitter_s) and self.latency_jitter_s >= 0):
+            raise ValueError(f"schedule.latency_jitter_s must be finite and >= 0, got {self.latency_jitter_s}")
+        if not (math.isfinite(self.latency_mean_s) and self.latency_mean_s >= self.latency_min_s):
+            raise ValueError(f"schedule.latency_mean_s={self.latency_mean_s} must be >= "
+                             f"schedule.latency_min_s={self.latency_min_s}")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping) -> ScheduleConfig:
+        """From a dict/DictConfig section; an unknown key is an error naming it."""
+        return section_dataclass(cls, values, "schedule",
+                            lambda k, v: bool(v) if isinstance(getattr(cls, k), bool) else float(v))
+
+
 @dataclass
 class TargetsConfig:
     """Paired-target extraction with the frozen teacher (docs/architecture.md sec. 4)."""
@@ -120,6 +154,39 @@ class TargetsConfig:
     force_target: str = value("teacher", OneOf(("teacher", "demo")))  # P(cond) - P(ref) | P(demonstrated) - P(ref)
     schedule_seed: int = value(0, SEED)
     batch_size: int = value(128, AT_LEAST_ONE)  # correction samples per batched teacher call
+
+
+@dataclass(frozen=True)
+class StudentConfig:
+    d_model: int = 64
+    n_heads: int = 4
+    n_layers: int = 2  # SelfAttentionBlocks of Phi
+    context_tokens: int = 4  # Z_ctx tokens read out of the pooled prefix
+    K: int = 5  # correction steps predicted per query
+    heads: str = "separate"  # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
+    tcn_channels: int = 32
+    tcn_kernel_size: int = 3
+    tcn_dilations: tuple[int, ...] = (1, 2, 4)
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
+        if self.heads not in HEADS:
+            raise ValueError(f"student.heads={self.heads!r} is not one of {HEADS}")
+        for name in ("d_model", "n_heads", "n_layers", "context_tokens", "K", "tcn_channels", "tcn_kernel_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"student.{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"student.d_model={self.d_model} is not divisible by student.n_heads={self.n_heads}")
+        if not self.tcn_dilations or min(self.tcn_dilations) < 1:
+            raise ValueError(f"student.tcn_dilations must be positive integers, got {self.tcn_dilations}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"student.dropout must be in [0, 1), got {self.dropout}")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping) -> StudentConfig:
+        """From a dict/DictConfig section; an unknown key is an error naming it."""
+        return section_dataclass(cls, values, "student", lambda k, v: tuple(v) if k == "tcn_dilations" else v)
 
 
 @dataclass

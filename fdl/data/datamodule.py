@@ -19,9 +19,9 @@ import torch
 from omegaconf import DictConfig
 from torch.utils.data import DataLoader, TensorDataset
 
-from fdl.data.layout import PER_ARM, WRENCH_PER_ARM
+from fdl.conventions.layout import PER_ARM, WRENCH_PER_ARM
+from fdl.conventions.normalizer import Normalizer
 from fdl.data.loader import ResumableLoader
-from fdl.data.normalizer import Normalizer
 from fdl.data.windows import EpisodeWindows, episode_windows
 from fdl.models.language import InstructionTokenizer
 from sim.dataset import Dataset, Expected

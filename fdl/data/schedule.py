@@ -24,20 +24,10 @@ frame to the episode end has its own query with t_k = t and zero latency, prefix
 frame at or before t (what a zero-latency query at t would see). Cache age and phase are then 0,
 S_k = S_t (Gamma = 0) and every t_j falls on a chunk step, so the delay target is identically 0.
 
-Timing features xi_{t,k} = [cache age t - t_k (s), interpolation phase ((t - t_k) f_A) mod 1]. They are
-never collinear: the age grows linearly with t while the phase is a sawtooth that wraps every chunk
-step 1/f_A, so no affine map relates them (one value of the age has one phase, but the same phase
-recurs at ages 1/f_A apart). On the 100 Hz grid with queries on 30 Hz frames the phase takes the
-values {0, 0.1, ..., 0.9} (t - t_k is a multiple of 1/300 s), never a constant. Only in the
-current_only ablation are both identically 0, which is the point of that ablation.
-
 Noise. eps_k is regenerated, never stored: query k's seed is drawn from SeedSequence(seed,
 spawn_key=(1, k)); the timing draws use the separate stream SeedSequence(seed, spawn_key=(0,)), so
 changing the timing distributions never changes the noise of query k.
 
-Chunk time. Step j = 1..H of a chunk queried at t_k is the command for t_k + (j-1)/f_A (index j-1).
-`chunk_time_index` gives the fractional index of any time in that chunk and `interpolate_chunk` the
-linear interpolation A_k^ref(t) in normalized coordinates, held at the last step past the chunk end.
 """
 
 from __future__ import annotations
@@ -49,43 +39,8 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 import torch
 
-from fdl.data.windows import TIME_EPS
-from fdl.sections import section_dataclass
-
-TIMING_FEATURES = ("cache_age_s", "phase")
-
-
-@dataclass(frozen=True)
-class ScheduleConfig:
-    """Distributions of the reference-query schedule (seconds); validated at construction."""
-
-    period_min_s: float = 0.15
-    period_max_s: float = 0.40
-    latency_mean_s: float = 0.19
-    latency_jitter_s: float = 0.02  # std of the normal latency distribution
-    latency_min_s: float = 0.05  # the latency distribution is clipped below at this value
-    serial: bool = True  # a new reference query starts only once the previous one is ready
-    correction_hz: float = 100.0
-    current_only: bool = False  # no_schedule_replay ablation: t_k = t, zero latency
-
-    def __post_init__(self):
-        for name in ("period_min_s", "period_max_s", "latency_min_s", "correction_hz"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"schedule.{name} must be finite and > 0, got {getattr(self, name)}")
-        if self.period_max_s < self.period_min_s:
-            raise ValueError(f"schedule.period_max_s={self.period_max_s} < schedule.period_min_s={self.period_min_s}")
-        if not (math.isfinite(self.latency_jitter_s) and self.latency_jitter_s >= 0):
-            raise ValueError(f"schedule.latency_jitter_s must be finite and >= 0, got {self.latency_jitter_s}")
-        if not (math.isfinite(self.latency_mean_s) and self.latency_mean_s >= self.latency_min_s):
-            raise ValueError(f"schedule.latency_mean_s={self.latency_mean_s} must be >= "
-                             f"schedule.latency_min_s={self.latency_min_s}")
-
-    @classmethod
-    def from_mapping(cls, values: Mapping) -> ScheduleConfig:
-        """From a dict/DictConfig section; an unknown key is an error naming it."""
-        return section_dataclass(cls, values, "schedule",
-                            lambda k, v: bool(v) if isinstance(getattr(cls, k), bool) else float(v))
-
+from fdl.config.schema import ScheduleConfig
+from fdl.conventions.timing import TIME_EPS, timing_features
 
 # --- timing helpers (numpy or torch) ------------------------------------------------------------------
 
@@ -108,67 +63,6 @@ def select_query(query_time, ready_time, times) -> np.ndarray:
     newest = np.maximum.accumulate(order)  # newest started query among the first i+1 ready ones
     n_ready = np.searchsorted(ready[order], t + TIME_EPS, side="right")
     return np.where(n_ready > 0, newest[np.maximum(n_ready - 1, 0)], -1).astype(np.int64)
-
-
-def timing_features(times, query_time, image_hz: float):
-    """xi_{t,k} = [t - t_k (s), ((t - t_k) f_A) mod 1] (..., 2), numpy float64 in -> float64, torch -> float32.
-
-    The phase is snapped to 0 within TIME_EPS of a chunk step so it does not jump to ~1 on round-off.
-    """
-    is_torch = torch.is_tensor(times) or torch.is_tensor(query_time)
-    t = torch.as_tensor(times, dtype=torch.float64)
-    t_k = torch.as_tensor(query_time, dtype=torch.float64, device=t.device)
-    age = t - t_k
-    steps = age * image_hz
-    steps = torch.where((steps - steps.round()).abs() < TIME_EPS * image_hz, steps.round(), steps)
-    xi = torch.stack([age, steps - steps.floor()], dim=-1)
-    return xi.float() if is_torch else xi.numpy()
-
-
-def chunk_time_index(t_query, t_k, image_hz: float, horizon: int | None = None):
-    """Fractional position of t_query in a chunk queried at t_k: (j0, w) with A(t) = (1-w) A[j0] + w A[j0+1].
-
-    Indices are 0-based (A[0] is step j=1, the command for t_k). Within TIME_EPS of a chunk step w is
-    exactly 0. With `horizon` H the position is clamped at the chunk end (j0 = H-1, w = 0: the last step
-    is held). t_query < t_k (beyond TIME_EPS) is an error: a query's chunk cannot serve earlier times.
-    numpy in -> numpy out (int64, float64); torch in -> torch out (int64, float64) on the input's device.
-    """
-    is_torch = torch.is_tensor(t_query) or torch.is_tensor(t_k)
-    t = torch.as_tensor(t_query, dtype=torch.float64)
-    start = torch.as_tensor(t_k, dtype=torch.float64, device=t.device)
-    s = (t - start) * image_hz
-    if bool((s < -TIME_EPS * image_hz).any()):
-        raise ValueError("chunk_time_index: a time lies before its chunk's query time t_k")
-    s = torch.where((s - s.round()).abs() < TIME_EPS * image_hz, s.round(), s).clamp_min(0.0)
-    if horizon is not None:
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
-        s = s.clamp_max(horizon - 1)
-    j0 = s.floor()
-    w = s - j0
-    j0 = j0.long()
-    return (j0, w) if is_torch else (j0.numpy(), w.numpy())
-
-
-def interpolate_chunk(chunk: torch.Tensor, t_k, times: torch.Tensor, image_hz: float) -> torch.Tensor:
-    """A_k(t) by linear interpolation between chunk steps (normalized coordinates), held past the chunk end.
-
-    chunk (..., H, D) queried at t_k (...) (tensor or float), times (..., K) -> (..., K, D) in chunk's dtype.
-    At exact chunk steps the result is the chunk row itself (w = 0 exactly).
-    """
-    h, d = chunk.shape[-2:]
-    times = torch.as_tensor(times, dtype=torch.float64, device=chunk.device)
-    t_k = torch.as_tensor(t_k, dtype=torch.float64, device=chunk.device)
-    j0, w = chunk_time_index(times, t_k[..., None], image_hz, horizon=h)
-    batch = torch.broadcast_shapes(chunk.shape[:-2], j0.shape[:-1])
-    k = j0.shape[-1]
-    src = chunk.expand(*batch, h, d)
-    j0 = j0.expand(*batch, k)
-    j1 = (j0 + 1).clamp_max(h - 1)
-    a0 = src.gather(-2, j0[..., None].expand(*batch, k, d))
-    a1 = src.gather(-2, j1[..., None].expand(*batch, k, d))
-    w = w.expand(*batch, k)[..., None].to(chunk.dtype)
-    return torch.where(w == 0, a0, (1 - w) * a0 + w * a1)
 
 
 # --- the schedule -------------------------------------------------------------------------------------

@@ -6,7 +6,7 @@ For every image frame time t of an episode:
                        T = round(T_F f_c) + 1, each the latest sample at or before s_i (causal zero-order
                        hold); grid points before the first sample are left padding (mask False, value 0)
   action chunk         for j = 1..H the command in force at t_j = t + (j-1)/f_A (zero-order hold, as
-                       commands are piecewise constant), relative to S_t (fdl.data.layout); steps after
+                       commands are piecewise constant), relative to S_t (fdl.conventions.layout); steps after
                        the last command repeat it and are masked out
   contact force        norm of the true contact force at t (for stratified analyses only, never an input)
 """
@@ -19,9 +19,8 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation, Slerp
 
-from fdl.data.layout import pack, to_relative
-
-TIME_EPS = 1e-6  # s, tolerance when comparing timestamps
+from fdl.conventions.layout import pack, to_relative
+from fdl.conventions.timing import TIME_EPS, history_grid, hold_index
 
 
 @dataclass
@@ -38,18 +37,6 @@ class EpisodeWindows:
     actions: np.ndarray  # (N, H, 10A) relative chunks
     action_mask: np.ndarray  # (N, H) bool
     contact_force: np.ndarray  # (N,) true contact force norm (N) at t, max over arms
-
-
-def history_grid(t: np.ndarray, history_s: float, rate_hz: float) -> np.ndarray:
-    """(N,) query times -> (N, T) causal grid, oldest first, last column = t."""
-    n = int(round(history_s * rate_hz)) + 1
-    return t[:, None] - (n - 1 - np.arange(n))[None, :] / rate_hz
-
-
-def hold_index(stream_time: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the latest sample at or before each query time, and whether one exists."""
-    idx = np.searchsorted(stream_time, query + TIME_EPS, side="right") - 1
-    return np.clip(idx, 0, len(stream_time) - 1), idx >= 0
 
 
 def interpolate_pose(stream_time, pos, rot, gripper, query):

@@ -24,9 +24,9 @@ student result is ready, the loop starts `executor.start_student_query(t)` (whic
 the latest ready reference), evaluates the student on those inputs, the normalized S_t and the wrench
 history F_t, and completes it with ready time t + student_latency_s; with the paper's 2.4 ms the result
 is first used at the next control tick. The wrench history is built by `WrenchHistory` on the grid and
-with the normalization of training (fdl.data.windows.history_grid / hold_index, T = round(T_F f_c) + 1
+with the normalization of training (fdl.conventions.timing.history_grid / hold_index, T = round(T_F f_c) + 1
 samples, oldest first, causal zero-order hold, left padding masked, then
-Normalizer.normalize_wrench_history). A measured-zero history is fdl.data.normalizer.measured_zero_history.
+Normalizer.normalize_wrench_history). A measured-zero history is fdl.conventions.normalizer.measured_zero_history.
 
 Input audit. The policy records, per episode, the largest absolute component of the PHYSICAL wrench history
 (de-normalized from what the network received, N and N*m, padded steps excluded: wrench_input_max) over
@@ -66,10 +66,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
-from fdl.data.layout import pack
-from fdl.data.normalizer import Normalizer, measured_zero_history
+from fdl.conventions.layout import pack
+from fdl.conventions.normalizer import Normalizer, measured_zero_history
+from fdl.conventions.timing import TIME_EPS, history_grid, hold_index
 from fdl.data.schedule import query_noise_seed
-from fdl.data.windows import TIME_EPS, history_grid, hold_index
 from fdl.deploy.executor import CLIP_KEYS, VARIANTS, Executor, ExecutorConfig, StudentQuery
 from fdl.deploy.reference import Reference
 from fdl.deploy.wrench_bank import WrenchBank

@@ -35,9 +35,9 @@ completed one at that moment.
 Command at t. Among valid results take the most recently STARTED one; its active step j is the latest
 t_j <= t (a step is held until t_{j+1} or until a newer valid result exists); expired steps are skipped. Then
     P(A_cmd) = P(A_ref(t_j)) + clip_total(clip(dF_j) + clip(dD_j))   (pose channels, normalized; see Clipping)
-with A_ref(t_j) the paired reference interpolated at t_j (fdl.data.schedule.interpolate_chunk) and the gripper
+with A_ref(t_j) the paired reference interpolated at t_j (fdl.conventions.timing.interpolate_chunk) and the gripper
 from A_ref(t_j); the vector is unnormalized, the rotation decoded by Gram-Schmidt and the pose converted to an
-absolute command with the paired reference's S_k (fdl.data.layout.to_absolute). With no valid result the
+absolute command with the paired reference's S_k (fdl.conventions.layout.to_absolute). With no valid result the
 executor falls back to the latest completed reference alone, interpolated at t itself (held at its last step
 past the chunk end); with no reference at all `command` returns None and the loop holds the robot.
 
@@ -84,13 +84,12 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdl.data.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
-from fdl.data.normalizer import Normalizer
-from fdl.data.schedule import chunk_time_index, interpolate_chunk, timing_features
-from fdl.data.windows import TIME_EPS
+from fdl.config.sections import section_dataclass
+from fdl.conventions.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
+from fdl.conventions.normalizer import Normalizer
+from fdl.conventions.rotations import matrix_to_6d, rotation_angle, six_d_to_matrix
+from fdl.conventions.timing import TIME_EPS, chunk_time_index, interpolate_chunk, timing_features
 from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
-from fdl.models.rotations import matrix_to_6d, rotation_angle, six_d_to_matrix
-from fdl.sections import section_dataclass
 
 PREDICTIONS = ("corrections", "combined", "full_action")
 CLIP_KEYS = ("clip_translation_mm", "clip_rotation_deg", "clip_total_translation_mm", "clip_total_rotation_deg")

@@ -6,7 +6,7 @@
     cache.latest(t) -> CachedReference | None      # the most recently STARTED reference with r_k <= t
 
 A reference is the force-agnostic teacher's chunk queried at t_k from the state S_k: the chunk in
-normalized coordinates relative to S_k (fdl.data.layout, fdl.data.normalizer), S_k itself as absolute
+normalized coordinates relative to S_k (fdl.conventions.layout, fdl.conventions.normalizer), S_k itself as absolute
 (pos, rot) and the pooled prefix E_bar_k with its mask (the student's context; None for the baselines
 that execute chunks directly). It becomes usable at its ready time r_k = t_k + latency_k.
 
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import torch
 
-from fdl.data.layout import PER_ARM
-from fdl.data.windows import TIME_EPS
+from fdl.conventions.layout import PER_ARM
+from fdl.conventions.timing import TIME_EPS
 from fdl.models.prefix import Prefix
 
 

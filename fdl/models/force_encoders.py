@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-FORCE_ENCODERS = ("tcn", "instant", "none")
+from fdl.config.schema import FORCE_ENCODERS
 
 
 def _check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> None:

@@ -6,7 +6,7 @@
         force      (B, T, 6A) recent wrench history (normalized, oldest first), force_mask (B, T) bool
         state      (B, 10A) normalized current state S_t
         reference  (B, K, 9A) A_k^ref(t_1..t_K): the stored reference interpolated at the K correction step
-                   times (fdl.data.schedule.interpolate_chunk), normalized pose channels
+                   times (fdl.conventions.timing.interpolate_chunk), normalized pose channels
         timing     (B, 2) xi_{t,k} = [cache age t - t_k (s), interpolation phase] (fdl.data.schedule)
         -> dF_hat, dD_hat (B, K, 9A) force and delay corrections in normalized pose coordinates
 
@@ -36,7 +36,7 @@ fewer and larger ops (about a third of the module path's latency at batch 1 on o
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from math import isfinite
 from operator import attrgetter
 
@@ -44,47 +44,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fdl.data.layout import PER_ARM, POSE_PER_ARM, WRENCH_PER_ARM
+from fdl.config.schema import StudentConfig
+from fdl.conventions.layout import PER_ARM, POSE_PER_ARM, WRENCH_PER_ARM
 from fdl.models.force_encoders import CausalTCN, _check_history
 from fdl.models.prefix import Attention, FeedForward, Prefix, SelfAttentionBlock
-from fdl.sections import section_dataclass
 
-HEADS = ("separate", "single")
 TOKEN_TYPES = ("context", "force", "state", "reference", "timing", "query")
 N_TIMING = 2
-
-
-@dataclass(frozen=True)
-class StudentConfig:
-    d_model: int = 64
-    n_heads: int = 4
-    n_layers: int = 2  # SelfAttentionBlocks of Phi
-    context_tokens: int = 4  # Z_ctx tokens read out of the pooled prefix
-    K: int = 5  # correction steps predicted per query
-    heads: str = "separate"  # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
-    tcn_channels: int = 32
-    tcn_kernel_size: int = 3
-    tcn_dilations: tuple[int, ...] = (1, 2, 4)
-    dropout: float = 0.0
-
-    def __post_init__(self):
-        object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
-        if self.heads not in HEADS:
-            raise ValueError(f"student.heads={self.heads!r} is not one of {HEADS}")
-        for name in ("d_model", "n_heads", "n_layers", "context_tokens", "K", "tcn_channels", "tcn_kernel_size"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"student.{name} must be >= 1, got {getattr(self, name)}")
-        if self.d_model % self.n_heads:
-            raise ValueError(f"student.d_model={self.d_model} is not divisible by student.n_heads={self.n_heads}")
-        if not self.tcn_dilations or min(self.tcn_dilations) < 1:
-            raise ValueError(f"student.tcn_dilations must be positive integers, got {self.tcn_dilations}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"student.dropout must be in [0, 1), got {self.dropout}")
-
-    @classmethod
-    def from_mapping(cls, values: Mapping) -> StudentConfig:
-        """From a dict/DictConfig section; an unknown key is an error naming it."""
-        return section_dataclass(cls, values, "student", lambda k, v: tuple(v) if k == "tcn_dilations" else v)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

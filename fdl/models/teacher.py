@@ -22,8 +22,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from fdl.config.schema import AdapterConfig, FlowConfig, ModelConfig
-from fdl.data.layout import PER_ARM, WRENCH_PER_ARM, pose_indices
-from fdl.data.normalizer import Normalizer
+from fdl.conventions.layout import PER_ARM, WRENCH_PER_ARM, pose_indices
+from fdl.conventions.normalizer import Normalizer
 from fdl.models.action_expert import ActionExpert
 from fdl.models.adapter import PoseAdapter
 from fdl.models.flow import euler_sample

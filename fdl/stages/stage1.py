@@ -23,10 +23,10 @@ from omegaconf import DictConfig, OmegaConf
 from torchmetrics import Metric
 
 from fdl.config.schema import Config
-from fdl.data.layout import to_absolute, unpack
-from fdl.data.normalizer import Normalizer
+from fdl.conventions.layout import to_absolute, unpack
+from fdl.conventions.normalizer import Normalizer
+from fdl.conventions.rotations import rotation_angle
 from fdl.models.flow import flow_loss
-from fdl.models.rotations import rotation_angle
 from fdl.models.teacher import TemporalTeacher
 
 

@@ -18,8 +18,9 @@ from omegaconf import OmegaConf
 from torchmetrics import Metric
 
 from fdl import checkpoints
-from fdl.data.normalizer import Normalizer
-from fdl.models.student import CorrectionStudent, StudentConfig
+from fdl.config.schema import StudentConfig
+from fdl.conventions.normalizer import Normalizer
+from fdl.models.student import CorrectionStudent
 from fdl.stages.stage1 import adamw_warmup_cosine, as_run_config
 
 

@@ -5,7 +5,7 @@ sample A_k^ref = T(E_k, S_k, None, eps_k, agnostic); then for every correction t
 selected query k, sample cond_{t|k} and ref_{t|k} as ONE batch from the shared E_k and eps_k
 (TemporalTeacher.sample_pair), and form the targets (fdl.targets.paired). With
 `targets.reference = zero_wrench` a measured-zero wrench history (0 N and 0 N*m normalized like any
-reading, mask True: fdl.data.normalizer.measured_zero_history) replaces the agnostic mode for A_k^ref
+reading, mask True: fdl.conventions.normalizer.measured_zero_history) replaces the agnostic mode for A_k^ref
 and ref_{t|k} alike (the zero_wrench_query ablation).
 
 Cache: runs/targets/<key>/ with one shard per episode (`episode_<seed>.pt`, written atomically,
@@ -27,8 +27,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from fdl.data.normalizer import measured_zero_history
-from fdl.data.schedule import ScheduleConfig, interpolate_chunk, sample_schedule
+from fdl.config.schema import ScheduleConfig
+from fdl.conventions.normalizer import measured_zero_history
+from fdl.conventions.timing import interpolate_chunk
+from fdl.data.schedule import sample_schedule
 from fdl.data.windows import EpisodeWindows, contact_force_at, demonstrated_chunks, states_at, wrench_histories
 from fdl.models.teacher import TemporalTeacher
 from fdl.runs import write_json_atomic

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import torch
 
-from fdl.data.layout import reexpress
-from fdl.data.normalizer import Normalizer
+from fdl.conventions.layout import reexpress
+from fdl.conventions.normalizer import Normalizer
 
 
 def pose(vec: torch.Tensor, pose_index: torch.Tensor) -> torch.Tensor:

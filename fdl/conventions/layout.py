@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from fdl.models.rotations import absolute_pose, matrix_to_6d, relative_pose, six_d_to_matrix
+from fdl.conventions.rotations import absolute_pose, matrix_to_6d, relative_pose, six_d_to_matrix
 
 PER_ARM = 10
 POSE_PER_ARM = 9

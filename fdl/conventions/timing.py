@@ -1,0 +1,100 @@
+"""Time conventions (docs/architecture.md sec. 3): timestamp tolerance, causal history grids, chunk time.
+
+    idx, valid = hold_index(stream_time (M,), query (N,))    # latest sample at or before each query time
+    grid = history_grid(t (N,), history_s, rate_hz)          # (N, T) causal grid, oldest first
+    j0, w = chunk_time_index(t, t_k, f_A, horizon=H)        # fractional chunk step of t
+    A_k(t) = interpolate_chunk(chunk (..., H, D), t_k, times (..., K), f_A) -> (..., K, D)
+    xi = timing_features(t, t_k, f_A)                       # (..., 2) [cache age, phase]
+
+Chunk time. Step j = 1..H of a chunk queried at t_k is the command for t_k + (j-1)/f_A (index j-1).
+`chunk_time_index` gives the fractional index of any time in that chunk and `interpolate_chunk` the
+linear interpolation A_k^ref(t) in normalized coordinates, held at the last step past the chunk end.
+
+Timing features xi_{t,k} = [cache age t - t_k (s), interpolation phase ((t - t_k) f_A) mod 1]. They are
+never collinear: the age grows linearly with t while the phase is a sawtooth that wraps every chunk
+step 1/f_A, so no affine map relates them (one value of the age has one phase, but the same phase
+recurs at ages 1/f_A apart). On the 100 Hz grid with queries on 30 Hz frames the phase takes the
+values {0, 0.1, ..., 0.9} (t - t_k is a multiple of 1/300 s), never a constant. Only in the
+current_only ablation are both identically 0, which is the point of that ablation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+TIME_EPS = 1e-6  # s, tolerance when comparing timestamps
+TIMING_FEATURES = ("cache_age_s", "phase")
+
+
+def history_grid(t: np.ndarray, history_s: float, rate_hz: float) -> np.ndarray:
+    """(N,) query times -> (N, T) causal grid, oldest first, last column = t."""
+    n = int(round(history_s * rate_hz)) + 1
+    return t[:, None] - (n - 1 - np.arange(n))[None, :] / rate_hz
+
+
+def hold_index(stream_time: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the latest sample at or before each query time, and whether one exists."""
+    idx = np.searchsorted(stream_time, query + TIME_EPS, side="right") - 1
+    return np.clip(idx, 0, len(stream_time) - 1), idx >= 0
+
+
+def timing_features(times, query_time, image_hz: float):
+    """xi_{t,k} = [t - t_k (s), ((t - t_k) f_A) mod 1] (..., 2), numpy float64 in -> float64, torch -> float32.
+
+    The phase is snapped to 0 within TIME_EPS of a chunk step so it does not jump to ~1 on round-off.
+    """
+    is_torch = torch.is_tensor(times) or torch.is_tensor(query_time)
+    t = torch.as_tensor(times, dtype=torch.float64)
+    t_k = torch.as_tensor(query_time, dtype=torch.float64, device=t.device)
+    age = t - t_k
+    steps = age * image_hz
+    steps = torch.where((steps - steps.round()).abs() < TIME_EPS * image_hz, steps.round(), steps)
+    xi = torch.stack([age, steps - steps.floor()], dim=-1)
+    return xi.float() if is_torch else xi.numpy()
+
+
+def chunk_time_index(t_query, t_k, image_hz: float, horizon: int | None = None):
+    """Fractional position of t_query in a chunk queried at t_k: (j0, w) with A(t) = (1-w) A[j0] + w A[j0+1].
+
+    Indices are 0-based (A[0] is step j=1, the command for t_k). Within TIME_EPS of a chunk step w is
+    exactly 0. With `horizon` H the position is clamped at the chunk end (j0 = H-1, w = 0: the last step
+    is held). t_query < t_k (beyond TIME_EPS) is an error: a query's chunk cannot serve earlier times.
+    numpy in -> numpy out (int64, float64); torch in -> torch out (int64, float64) on the input's device.
+    """
+    is_torch = torch.is_tensor(t_query) or torch.is_tensor(t_k)
+    t = torch.as_tensor(t_query, dtype=torch.float64)
+    start = torch.as_tensor(t_k, dtype=torch.float64, device=t.device)
+    s = (t - start) * image_hz
+    if bool((s < -TIME_EPS * image_hz).any()):
+        raise ValueError("chunk_time_index: a time lies before its chunk's query time t_k")
+    s = torch.where((s - s.round()).abs() < TIME_EPS * image_hz, s.round(), s).clamp_min(0.0)
+    if horizon is not None:
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        s = s.clamp_max(horizon - 1)
+    j0 = s.floor()
+    w = s - j0
+    j0 = j0.long()
+    return (j0, w) if is_torch else (j0.numpy(), w.numpy())
+
+
+def interpolate_chunk(chunk: torch.Tensor, t_k, times: torch.Tensor, image_hz: float) -> torch.Tensor:
+    """A_k(t) by linear interpolation between chunk steps (normalized coordinates), held past the chunk end.
+
+    chunk (..., H, D) queried at t_k (...) (tensor or float), times (..., K) -> (..., K, D) in chunk's dtype.
+    At exact chunk steps the result is the chunk row itself (w = 0 exactly).
+    """
+    h, d = chunk.shape[-2:]
+    times = torch.as_tensor(times, dtype=torch.float64, device=chunk.device)
+    t_k = torch.as_tensor(t_k, dtype=torch.float64, device=chunk.device)
+    j0, w = chunk_time_index(times, t_k[..., None], image_hz, horizon=h)
+    batch = torch.broadcast_shapes(chunk.shape[:-2], j0.shape[:-1])
+    k = j0.shape[-1]
+    src = chunk.expand(*batch, h, d)
+    j0 = j0.expand(*batch, k)
+    j1 = (j0 + 1).clamp_max(h - 1)
+    a0 = src.gather(-2, j0[..., None].expand(*batch, k, d))
+    a1 = src.gather(-2, j1[..., None].expand(*batch, k, d))
+    w = w.expand(*batch, k)[..., None].to(chunk.dtype)
+    return torch.where(w == 0, a0, (1 - w) * a0 + w * a1)
