@@ -1,5 +1,6 @@
 # The complete default run (the `small` profile's scale on usb_insertion).
-# Every key is declared, typed and documented in fdl/config/schema.py; overlays change a few.
+# Every key is declared, typed, documented and given its default in fdl/config/schema.py; this file states
+# the same values (tests/test_config.py checks that they agree). Overlays change a few.
 run:
   profile: small
   teacher: full          # full | forcevla | no_force_vla (stage-1 teacher family)

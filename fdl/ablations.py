@@ -4,15 +4,15 @@
     plan = plan_cells(cfg, matrix, ["usb_insertion"], trials=20)    # per (variant, task): runs and cell status
     report = run_ablations(cfg, tasks=["usb_insertion"], trials=20, workers=2)   # train, evaluate, tables
 
-Expansion. The variants are discovered, never listed here:
+Expansion. One variant per method of the methods table (fdl.methods), never listed here:
   - full: ForceDelta-VLA, the run every comparison is paired with (stages 1-3 of the base config);
-  - one variant per overlay file in configs/ablations/ and configs/baselines/ (its name is the file name and
-    its run.variant). It RETRAINS from the earliest stage whose keys (fdl.train.stage_keys) the overlay
-    changes: stage 3 for the supervision ablations (on the full teacher; on stage 1 for zero_wrench_query,
-    fdl.train.upstream), stage 1 for the baselines (a new teacher family, run.teacher);
-  - every other deployment variant of fdl.deploy.VARIANTS (no overlay): EXECUTION variants, which change only
-    how the full model is executed (reference_only, no_force_correction, ..., temporal_teacher) and reuse its runs.
-The run a variant deploys is fdl.deploy.agent.required_stage(name) of fdl.deploy.agent.method_config(cfg, name).
+  - each method with an overlay (configs/ablations/, configs/baselines/; every file there must belong to a
+    method, and sets run.variant to its name). It RETRAINS from the earliest stage whose keys
+    (fdl.train.stage_keys) the overlay changes: stage 3 for the supervision ablations (on the full teacher; on
+    stage 1 for zero_wrench_query, fdl.train.upstream), stage 1 for the baselines (a new teacher family, run.teacher);
+  - every other method (no overlay): EXECUTION variants, which change only how the full model is executed (the
+    execution ablations and temporal_teacher) and reuse its runs.
+The run a variant deploys is the stage fdl.methods names of fdl.evaluate.specs.method_config(cfg, name).
 
 Cells. A cell is one (variant, task): `trials` paired trials on the seeds of fdl.evaluate.eval_seeds (the same
 for every variant). Each cell is evaluated by one fdl.evaluate.evaluate call into its own directory and marked
@@ -45,8 +45,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
 from fdl.config import ConfigError, config_dir
-from fdl.evaluate import check_tasks, ensure_methods, eval_seeds, evaluate, task_config
+from fdl.evaluate import check_tasks, ensure_methods, eval_seeds, evaluate, statistics, tables, task_config, write_trials
+from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.rollouts import env_variant
+from fdl.evaluate.specs import method_config
+from fdl.evaluate.tables import _markdown, method_name, task_name
+from fdl.methods import METHODS, NAMES
+from fdl.train import STAGES, stage_keys, upstream
 
 OVERLAY_FOLDERS = ("ablations", "baselines")  # configs/<folder>/<variant>.yaml: the retrained variants
 BASE = "full"
@@ -95,8 +100,6 @@ def leaves(cfg: DictConfig) -> dict:
 
 def _first_changed_stage(base: DictConfig, merged: DictConfig) -> str | None:
     """The earliest stage whose keys (fdl.train.stage_keys) differ between the two configs."""
-    from fdl.train import STAGES, stage_keys
-
     a, b = leaves(base), leaves(merged)
     changed = [k for k in a if a[k] != b.get(k)]
     for stage in STAGES:
@@ -108,8 +111,6 @@ def _first_changed_stage(base: DictConfig, merged: DictConfig) -> str | None:
 
 def _chain(cfg: DictConfig, stage: str) -> list[tuple[str, Path]]:
     """(stage, run directory) of the run `stage` of cfg and its upstream runs, upstream first."""
-    from fdl.train import upstream
-
     out = []
     while stage is not None:
         out.append((stage, runs.run_dir(cfg, stage)))
@@ -118,9 +119,7 @@ def _chain(cfg: DictConfig, stage: str) -> list[tuple[str, Path]]:
 
 
 def _sort_key(name: str) -> tuple:
-    from fdl.evaluate.tables import ROW_ORDER
-
-    return (name != BASE, ROW_ORDER.index(name) if name in ROW_ORDER else len(ROW_ORDER), name)
+    return (name != BASE, NAMES.index(name) if name in NAMES else len(NAMES), name)
 
 
 def _check_base(cfg: DictConfig) -> None:
@@ -130,54 +129,47 @@ def _check_base(cfg: DictConfig) -> None:
                           f"run.teacher={cfg.run.teacher}; choose variants with --variants")
 
 
-def expand(cfg: DictConfig) -> list[Variant]:
-    """Every variant of docs/architecture.md sec. 6, classified (see the module doc); full first, then the paper's rows."""
-    from fdl.deploy import VARIANTS
-    from fdl.deploy.agent import method_config, method_kind, required_stage
-    from fdl.train import STAGES
-
-    _check_base(cfg)
-    root = config_dir()
-    full_runs = {stage: path for stage, path in _chain(cfg, "stage3")}
-    variants: dict[str, Variant] = {}
+def _check_overlays(root: Path) -> None:
+    """Every overlay file in configs/ablations/ and configs/baselines/ is the overlay of a method of fdl.methods."""
+    known = {m.overlay for m in METHODS.values() if m.overlay is not None}
     for folder in OVERLAY_FOLDERS:
         for path in sorted((root / folder).glob("*.yaml")):
-            name = path.stem
-            if name not in VARIANTS:
-                close = difflib.get_close_matches(name, list(VARIANTS), n=1)
-                raise ConfigError(f"overlay {path} names no deployment variant of fdl.deploy.VARIANTS"
-                                  f"{f' (did you mean {close[0]!r}?)' if close else ''}: add the variant there "
-                                  "(and to fdl.deploy.agent.METHODS), or move the file out of the folder")
-            if name in variants:
-                raise ConfigError(f"variant {name!r} has overlays in more than one of configs/{OVERLAY_FOLDERS}")
-            mcfg = method_config(cfg, name)  # checks run.variant == name
-            stage = _first_changed_stage(cfg, mcfg)
-            if stage is None:
-                raise ConfigError(f"overlay {path} changes no training key: it is no retrained variant")
-            deploy = required_stage(name)
-            for s, run in _chain(mcfg, deploy):
-                if STAGES.index(s) >= STAGES.index(stage) and full_runs.get(s) == run:
-                    raise ConfigError(f"overlay {path} changes {s} keys but its {s} run is the full model's ({run}): "
-                                      f"set run.teacher (stages 1-2) or run.variant (stage 3) in it")
-            group = "main" if folder == "baselines" else "ablation"
-            variants[name] = Variant(name, "retrain", stage, deploy, str(path.relative_to(root)), group)
-    for name, settings in VARIANTS.items():
-        if name in variants:
+            overlay = f"{folder}/{path.stem}"
+            if overlay not in known:
+                close = difflib.get_close_matches(path.stem, list(NAMES), n=1)
+                raise ConfigError(f"overlay {path} is the overlay of no method of fdl.methods"
+                                  f"{f' (did you mean {close[0]!r}?)' if close else ''}: add the method's row there, "
+                                  "or move the file out of the folder")
+
+
+def expand(cfg: DictConfig) -> list[Variant]:
+    """Every method of fdl.methods, classified (see the module doc); full first, then the paper's rows."""
+    _check_base(cfg)
+    root = config_dir()
+    _check_overlays(root)
+    full_runs = {stage: path for stage, path in _chain(cfg, "stage3")}
+    variants: dict[str, Variant] = {}
+    for name, row in METHODS.items():
+        group = "main" if row.group == "main" else "ablation"
+        if row.kind == "full":
+            variants[name] = Variant(name, "full", None, row.deploys, None, group)
             continue
-        deploy = required_stage(name)
-        if name == BASE:
-            variants[name] = Variant(name, "full", None, deploy, None, "main")
+        mcfg = method_config(cfg, name)  # checks run.variant == name
+        stage = _first_changed_stage(cfg, mcfg)
+        chain = _chain(mcfg, row.deploys)
+        if row.overlay is None:
+            if stage is not None or not all(full_runs.get(s) == run for s, run in chain):
+                raise ConfigError(f"variant {name!r} has no overlay but does not execute the full model's runs")
+            variants[name] = Variant(name, "execution", None, row.deploys, None, group)
             continue
-        try:
-            mcfg = method_config(cfg, name)
-        except (ConfigError, FileNotFoundError) as err:
-            raise ConfigError(f"variant {name!r} ({method_kind(name)}) has no overlay in configs/{OVERLAY_FOLDERS} "
-                              f"and is no execution variant of the full model: {err}") from None
-        shared = all(full_runs.get(s) == run for s, run in _chain(mcfg, deploy))
-        if _first_changed_stage(cfg, mcfg) is not None or not shared:
-            raise ConfigError(f"variant {name!r} has no overlay but does not execute the full model's runs")
-        group = "main" if settings.get("direct_chunks") else "ablation"
-        variants[name] = Variant(name, "execution", None, deploy, None, group)
+        path = root / f"{row.overlay}.yaml"
+        if stage is None:
+            raise ConfigError(f"overlay {path} changes no training key: it is no retrained variant")
+        for s, run in chain:
+            if STAGES.index(s) >= STAGES.index(stage) and full_runs.get(s) == run:
+                raise ConfigError(f"overlay {path} changes {s} keys but its {s} run is the full model's ({run}): "
+                                  f"set run.teacher (stages 1-2) or run.variant (stage 3) in it")
+        variants[name] = Variant(name, "retrain", stage, row.deploys, f"{row.overlay}.yaml", group)
     return [variants[n] for n in sorted(variants, key=_sort_key)]
 
 
@@ -214,8 +206,6 @@ def _plain(x):
 
 def cell_inputs(tcfg: DictConfig, variant: Variant, seeds: list[int]) -> dict | None:
     """What a cell's trials depend on; None while a run the variant deploys is unfinished."""
-    from fdl.deploy.agent import method_config
-
     mcfg = method_config(tcfg, variant.name)
     deployed = []
     for stage, run in _chain(mcfg, variant.deploy_stage):
@@ -262,8 +252,6 @@ class Cell:
 
 def plan_cells(cfg: DictConfig, matrix: list[Variant], tasks: list[str], trials: int) -> list[Cell]:
     """Every (variant, task) cell with its runs and status (reads files only; trains and writes nothing)."""
-    from fdl.deploy.agent import method_config
-
     cells = []
     for task in check_tasks(cfg, tasks):
         tcfg = task_config(cfg, task)
@@ -322,8 +310,6 @@ def _log(msg: str) -> None:
 
 def describe(cells: list[Cell]) -> str:
     """The matrix as text: per cell the variant, its kind, the runs it trains or reuses, and the cell's status."""
-    from fdl.train import STAGES
-
     lines = []
     for c in cells:
         v = c.variant
@@ -339,10 +325,8 @@ def describe(cells: list[Cell]) -> str:
 
 def paired_table(paired: dict) -> str:
     """Success difference vs full (percentage points, paired seeds) with its bootstrap interval, per task."""
-    from fdl.evaluate.tables import ROW_ORDER, _markdown, method_name, task_name
-
     rows = []
-    for m in sorted(paired, key=lambda m: ROW_ORDER.index(m) if m in ROW_ORDER else len(ROW_ORDER)):
+    for m in sorted(paired, key=lambda m: NAMES.index(m) if m in NAMES else len(NAMES)):
         for task, ci in paired[m].items():
             rows.append([method_name(m), task_name(task), f"{100 * ci['estimate']:+.1f}",
                          f"[{100 * ci['low']:+.1f}, {100 * ci['high']:+.1f}]", str(ci["n"])])
@@ -356,9 +340,6 @@ def paired_table(paired: dict) -> str:
 def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int,
                  timing: dict) -> dict:
     """The comparison of all cells (tables.md, summary.json, trials.json/.csv); returns the report."""
-    from fdl.evaluate import statistics, tables, write_trials
-    from fdl.evaluate.metrics import TrialResult
-
     out = report_dir(cfg, tasks, trials)
     out.mkdir(parents=True, exist_ok=True)
     results = [TrialResult.from_row(r) for c in cells for r in records[(c.variant.name, c.task)]["trials"]]

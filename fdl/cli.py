@@ -1,4 +1,7 @@
-"""The `fdl` command line: one subcommand per module in fdl/commands (each exposes `add_parser`)."""
+"""The `fdl` command line: one subcommand per module in fdl/commands (each exposes `add_parser`).
+
+The subcommands import their heavy modules lazily, inside `run` (see fdl/commands/__init__.py).
+"""
 
 from __future__ import annotations
 

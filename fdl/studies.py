@@ -27,6 +27,9 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from fdl.config import ConfigError
+from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
+from fdl.evaluate.rollouts import env_variant
+from sim import TASKS
 
 UNSEEN_VARIANT = "unseen"
 UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # the paper's single-arm unseen-object tasks
@@ -35,14 +38,10 @@ UNSEEN_METHODS = ("full", "temporal_teacher", "no_force_vla")
 
 def insertion_tasks() -> list[str]:
     """The insertion tasks of the suite (the paper's latency study: USB and plug insertion)."""
-    from sim import TASKS
-
     return [t for t in TASKS if "insertion" in t]
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
-    from fdl.evaluate.rollouts import env_variant
-
     return Path(cfg.run.root) / "studies" / study / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}"
 
 
@@ -50,8 +49,6 @@ def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies:
                   trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
                   train: bool = True, progress: bool = True) -> dict:
     """Success and peak force vs additional reference latency, full vs temporal_teacher; evaluate()'s report."""
-    from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
-
     tasks = check_tasks(cfg, tasks or insertion_tasks())
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
     if not grid or any(not x >= 0.0 for x in grid):
@@ -77,8 +74,6 @@ def unseen_study(cfg: DictConfig, *, tasks: list[str] | None = None, methods: li
                  trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
                  train: bool = True, progress: bool = True) -> dict:
     """Table V: the methods trained on task.variant, evaluated on the unseen objects; evaluate()'s report."""
-    from fdl.evaluate import check_tasks, evaluate
-
     ucfg = unseen_config(cfg)
     tasks = check_tasks(ucfg, tasks or UNSEEN_TASKS)  # each needs the unseen variant; fails before anything trains
     out = study_dir(ucfg, "unseen", tasks) if out is None else out

@@ -75,6 +75,7 @@ from optuna_integration import PyTorchLightningPruningCallback
 from fdl import runs
 from fdl.config import ConfigError, compose
 from fdl.config.schema import Config
+from fdl.train import NOT_COMPARED, ensure, stage_keys, upstream
 
 OBJECTIVES = {"val_loss": "minimize", "sim_success": "maximize"}  # each objective's only sensible direction
 DISTRIBUTIONS = ("uniform", "log_uniform", "int_uniform", "categorical")
@@ -319,8 +320,6 @@ def identity(spec: StudySpec, cfg: DictConfig) -> dict:
     Those are fdl.train's stage-3 run keys (plus deploy for sim_success), less the searched keys and
     the machine-local keys (fdl.train.NOT_COMPARED: data.root, worker counts).
     """
-    from fdl.train import NOT_COMPARED, stage_keys  # the one definition of what a stage-3 run depends on
-
     prefixes = [*stage_keys("stage3"), *(["deploy"] if spec.objective == "sim_success" else [])]
     skip = {p.key for p in spec.space} | set(NOT_COMPARED)
     config = {k: v for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
@@ -487,8 +486,6 @@ class Objective:
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
 
     def __call__(self, trial: optuna.Trial) -> float:
-        from fdl.train import ensure
-
         values = suggest(trial, self.spec.space)
         number = original_number(trial)
         variant = trial_variant(self.spec, self.base_variant, number)
@@ -573,8 +570,6 @@ def run_sweep(spec_path: str | Path, overlays=(), overrides=(), trials: int | No
     if todo > 0:
         if spec.objective == "sim_success":
             sim_evaluator()  # fail before any training
-        from fdl.train import ensure, upstream
-
         ensure(upstream("stage3", base), base)  # the shared stage-1/2 runs, once, before the first trial
         objective = Objective(spec, [*overlays], [*overrides], base_variant=base.run.variant, log=log)
         study.optimize(objective, n_trials=todo, callbacks=[optuna.study.MaxTrialsCallback(target, states=FINISHED)])

@@ -24,6 +24,10 @@ from fdl.checkpoints import RandomState, WeightsOnlyIO
 from fdl.config import ConfigError, to_yaml
 from fdl.config.schema import Config
 from fdl.data.datamodule import DemoDataModule
+from fdl.stages.stage1 import TeacherModule
+from fdl.stages.stage2 import AgnosticModule, load_teacher
+from fdl.stages.stage3 import StudentModule
+from fdl.targets.corrections import CorrectionDataModule
 
 STAGES = ("stage1", "stage2", "stage3")
 
@@ -102,15 +106,12 @@ def stage_keys(stage: str) -> list[str]:
 
 def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
     if stage == "stage1":
-        from fdl.stages.stage1 import TeacherModule
 
         return TeacherModule(cfg, vocab=dm.tokenizer.vocab, n_arms=dm.n_arms, n_cameras=len(cfg.data.cameras),
                              normalizer_state=dm.normalizer.state_dict())
     if stage == "stage2":
-        from fdl.stages.stage2 import AgnosticModule
 
         return AgnosticModule(cfg, teacher_ckpt=str(runs.checkpoint(cfg, "stage1")))
-    from fdl.stages.stage3 import StudentModule
 
     return StudentModule(cfg, n_arms=dm.n_arms, d_prefix=dm.teacher.model_cfg.d_model,
                          normalizer_state=dm.normalizer.state_dict())
@@ -119,12 +120,10 @@ def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
 def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     if stage == "stage1":
         return DemoDataModule(cfg)
-    from fdl.stages.stage2 import load_teacher
 
     ckpt = runs.checkpoint(cfg, upstream(stage, cfg))
     teacher = load_teacher(str(ckpt))
     if stage == "stage3":
-        from fdl.targets.corrections import CorrectionDataModule
 
         return CorrectionDataModule(cfg, teacher, ckpt)
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)

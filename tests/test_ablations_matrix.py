@@ -206,7 +206,7 @@ def test_fdl_ablations_end_to_end_on_the_smoke_profile_resumes(tmp_path, capsys)
 
 @pytest.fixture
 def fake_evaluate(monkeypatch):
-    import fdl.evaluate
+    import fdl.studies
 
     calls = []
 
@@ -217,7 +217,7 @@ def fake_evaluate(monkeypatch):
                 "files": {"summary": "s"}, "timing": {}, "tables": {"latency": "L", "generalization": "G",
                                                                    "intervals": ""}}
 
-    monkeypatch.setattr(fdl.evaluate, "evaluate", evaluate)
+    monkeypatch.setattr(fdl.studies, "evaluate", evaluate)
     return calls
 
 

@@ -1,5 +1,5 @@
-"""The deployment agent loop (fdl.deploy.agent): wrench histories as in training, the simulated latency model,
-seeded noise, method -> checkpoint resolution, and one real (untrained) rollout in the simulator."""
+"""The deployment loop (fdl.deploy.loop, inputs, policy, trace): wrench histories as in training, the simulated
+latency model, seeded noise, method -> checkpoint resolution, and one real (untrained) rollout in the simulator."""
 
 import math
 import time
@@ -14,18 +14,12 @@ from fdl.conventions.layout import PER_ARM
 from fdl.conventions.normalizer import Normalizer
 from fdl.data.windows import wrench_histories
 from fdl.deploy import Executor, ExecutorConfig, Reference
-from fdl.deploy.agent import (
-    METHODS,
-    SOURCES,
-    AgentConfig,
-    Policy,
-    WrenchHistory,
-    method_config,
-    policy_spec,
-    reference_noise,
-    required_stage,
-    run_episode,
-)
+from fdl.deploy.inputs import WrenchHistory, reference_noise
+from fdl.deploy.loop import AgentConfig, run_episode
+from fdl.deploy.policy import Policy
+from fdl.deploy.trace import SOURCES
+from fdl.evaluate.specs import method_config, policy_spec
+from fdl.methods import METHODS
 from fdl.models.prefix import Prefix
 
 EYE6 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
@@ -135,7 +129,7 @@ class FakePolicy:
     def __init__(self, variant="temporal_teacher", sleep_s=0.0, k_steps=5):
         self.name, self.n_arms, self.horizon, self.action_dim = variant, 1, 20, PER_ARM
         self.normalizer = identity_normalizer()
-        self.executor = Executor(ExecutorConfig.for_variant(variant, k_steps=k_steps), self.normalizer, 1)
+        self.executor = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=k_steps), self.normalizer, 1)
         self.direct = self.executor.config.direct_chunks
         self.sleep_s, self.k_steps = sleep_s, k_steps
         self.starts: list[float] = []
@@ -238,13 +232,11 @@ def test_agent_config_validates():
 
 def test_every_method_has_a_config_and_a_stage(tmp_path):
     from fdl import runs
-    from fdl.commands.eval import METHODS as CLI_METHODS
 
-    assert tuple(CLI_METHODS) == METHODS
     cfg = compose(["smoke"], [f"run.root={tmp_path}"])
     for method in METHODS:
         mcfg = method_config(cfg, method)
-        stage = required_stage(method)
+        stage = METHODS[method].deploys
         if method in ("forcevla", "no_force_vla"):
             assert mcfg.run.teacher == method and stage == "stage1"
         elif method in ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action"):
@@ -253,7 +245,7 @@ def test_every_method_has_a_config_and_a_stage(tmp_path):
             assert mcfg is cfg
         with pytest.raises(FileNotFoundError, match="fdl train"):
             policy_spec(cfg, method)
-    assert required_stage("reference_only") == "stage2" and required_stage("temporal_teacher") == "stage1"
+    assert METHODS["reference_only"].deploys == "stage2" and METHODS["temporal_teacher"].deploys == "stage1"
     zero = method_config(cfg, "zero_wrench_query")
     assert runs.run_dir(zero, "stage1") == runs.run_dir(cfg, "stage1")  # the full family's stage-1 teacher
     with pytest.raises(ConfigError, match="base config"):
@@ -278,7 +270,7 @@ def _untrained_policy(cfg, method="full", mode="agnostic", **kwargs):
     norm.wrench_std.fill_(5.0)
     norm.fitted.fill_(True)
     student = StudentModule(cfg, 1, cfg.model.d_model, normalizer_state=norm.state_dict()).eval()
-    return Policy(method, teacher, ExecutorConfig.for_variant(method, k_steps=cfg.student.K), mode, cfg.data.cameras,
+    return Policy(method, teacher, ExecutorConfig(**METHODS[method].executor, k_steps=cfg.student.K), mode, cfg.data.cameras,
                   cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=student, **kwargs)
 
 
@@ -336,9 +328,14 @@ def _spy(policy) -> dict[str, list]:
             seen["teacher"].append((force.clone(), mask.clone()))
         return force_token(force, mask, mode, batch_size)
 
+    fused_student = policy.fused_student
+
+    def student_spy(context, force, mask, *args):
+        seen["student"].append((force.clone(), mask.clone()))
+        return fused_student(context, force, mask, *args)
+
     policy.teacher.force_token = teacher_spy
-    policy.student.student.register_forward_pre_hook(
-        lambda module, args: seen["student"].append((args[1].clone(), args[2].clone())))
+    policy.fused_student = student_spy
     return seen
 
 

@@ -41,11 +41,41 @@ def test_an_overlay_file_with_a_typo_is_reported_with_its_path(tmp_path):
         compose([str(bad)])
 
 
-def test_a_value_left_missing_is_an_error(tmp_path, monkeypatch):
-    (tmp_path / "base.yaml").write_text("task:\n  name: usb_insertion\n")  # a base that forgets run.profile
+def test_a_base_that_omits_keys_gets_the_schema_defaults(tmp_path, monkeypatch):
+    (tmp_path / "base.yaml").write_text("task:\n  name: usb_insertion\n")
     monkeypatch.setenv("FDL_CONFIG_DIR", str(tmp_path))
-    with pytest.raises(ConfigError, match=r"without a value.*run.profile"):
-        compose()
+    assert compose().run.profile == "small"
+
+
+def _plain(node):
+    """A config container with tuples as lists (the schema's tuple defaults are YAML lists)."""
+    if isinstance(node, dict):
+        return {k: _plain(v) for k, v in node.items()}
+    return [_plain(v) for v in node] if isinstance(node, (list, tuple)) else node
+
+
+def test_base_yaml_states_exactly_the_schema_defaults():
+    from omegaconf import OmegaConf
+
+    from fdl.config import config_dir
+    from fdl.config.schema import Config
+
+    schema = _plain(OmegaConf.to_container(OmegaConf.structured(Config)))
+    base = _plain(OmegaConf.to_container(OmegaConf.load(config_dir() / "base.yaml")))
+    assert base == schema
+    assert _plain(OmegaConf.to_container(compose())) == schema
+
+
+def test_deployment_settings_take_the_schema_defaults():
+    from fdl.deploy.executor import ExecutorConfig
+    from fdl.deploy.loop import AgentConfig
+
+    cfg = compose()
+    assert AgentConfig() == AgentConfig.from_run_config(cfg)
+    assert ExecutorConfig() == ExecutorConfig.from_run_config(cfg)
+    smoke = compose(["smoke"], ["deploy.student_latency_s=0.01", "deploy.clip_rotation_deg=2.0"])
+    assert AgentConfig.from_run_config(smoke).student_latency_s == 0.01
+    assert ExecutorConfig.from_run_config(smoke, use_force_correction=False).clip_rotation_deg == 2.0
 
 
 def test_no_resolver_can_evaluate_config_text():

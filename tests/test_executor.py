@@ -16,8 +16,9 @@ from fdl.conventions.layout import PER_ARM, pose_indices, to_absolute
 from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.rotations import rotation_angle, six_d_to_matrix
 from fdl.conventions.timing import interpolate_chunk, timing_features
-from fdl.deploy import VARIANTS, CorrectionClip, Executor, ExecutorConfig, Reference
+from fdl.deploy import CorrectionClip, Executor, ExecutorConfig, Reference
 from fdl.deploy.executor import CLIP_KEYS
+from fdl.methods import METHODS, method
 from fdl.models.prefix import Prefix
 from fdl.targets.paired import alignment, delay_target, force_target
 
@@ -319,7 +320,7 @@ def variant_setup(variant: str, **overrides):
     mean = torch.tensor([0.01, -0.02, 0.03] + [0.0] * 6 + [0.1], dtype=torch.float32)
     std = torch.tensor([0.05, 0.04, 0.03] + [0.5] * 6 + [0.2], dtype=torch.float32)
     norm = make_normalizer(mean=mean, std=std)
-    ex = Executor(ExecutorConfig.for_variant(variant, k_steps=K, image_hz=F_A, **overrides), norm, 1)
+    ex = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=K, image_hz=F_A, **overrides), norm, 1)
     ref = reference(0.0, pos=(0.4, 0.1, 0.3), rotvec=(0.1, -0.2, 0.3))
     ex.submit_reference(ref, 0.19)
     return ex, ref, norm, std.double()
@@ -370,7 +371,7 @@ def test_full_action_executes_the_predicted_pose_within_the_total_bound():
     torch.testing.assert_close(cmd.rot, want_rot)
 
 
-CORRECTING = [v for v in VARIANTS if ExecutorConfig.for_variant(v).uses_student]
+CORRECTING = [v for v in METHODS if ExecutorConfig(**METHODS[v].executor).uses_student]
 
 
 @pytest.mark.parametrize("variant", CORRECTING)
@@ -379,7 +380,7 @@ def test_huge_corrections_respect_the_physical_bounds_per_arm_for_every_variant(
     norm = floor_normalizer(n_arms)
     bounds = {"clip_translation_mm": 20.0, "clip_rotation_deg": 5.0, "clip_total_translation_mm": 30.0,
               "clip_total_rotation_deg": 8.0}
-    ex = Executor(ExecutorConfig.for_variant(variant, k_steps=K, image_hz=F_A, **bounds), norm, n_arms)
+    ex = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=K, image_hz=F_A, **bounds), norm, n_arms)
     chunk = x_chunk(n_arms)
     chunk = (chunk - norm.action_mean.double()) / norm.action_std.double()  # the raw x_chunk, normalized
     ref = reference(0.0, pos=(0.4, 0.1, 0.3), rotvec=(0.1, -0.2, 0.3), chunk=chunk, n_arms=n_arms)
@@ -401,22 +402,22 @@ def test_huge_corrections_respect_the_physical_bounds_per_arm_for_every_variant(
 
 
 def test_no_variant_sets_its_own_bounds():
-    assert not any(k in settings for settings in VARIANTS.values() for k in CLIP_KEYS)
+    assert not any(k in m.executor for m in METHODS.values() for k in CLIP_KEYS)
     bounds = dict(zip(CLIP_KEYS, (11.0, 2.0, 13.0, 3.0), strict=True))
-    for variant in VARIANTS:
-        cfg = ExecutorConfig.for_variant(variant, **bounds)
+    for variant in METHODS:
+        cfg = ExecutorConfig(**METHODS[variant].executor, **bounds)
         assert {k: getattr(cfg, k) for k in CLIP_KEYS} == bounds, variant
 
 
 def test_variant_table_and_config_validation():
-    assert set(VARIANTS) >= {"full", "reference_only", "no_force_correction", "no_delay_correction",
+    assert set(METHODS) >= {"full", "reference_only", "no_force_correction", "no_delay_correction",
                              "zeroed_correction_input", "shuffled_correction_input",
                              "full_action", "temporal_teacher", "forcevla", "no_force_vla"}
-    assert ExecutorConfig.for_variant("reference_only").uses_student is False
-    assert ExecutorConfig.for_variant("no_delay_correction").uses_student is True
-    assert ExecutorConfig.for_variant("temporal_teacher").direct_chunks is True
-    with pytest.raises(KeyError, match="unknown variant"):
-        ExecutorConfig.for_variant("fulll")
+    assert ExecutorConfig(**METHODS["reference_only"].executor).uses_student is False
+    assert ExecutorConfig(**METHODS["no_delay_correction"].executor).uses_student is True
+    assert ExecutorConfig(**METHODS["temporal_teacher"].executor).direct_chunks is True
+    with pytest.raises(KeyError, match="unknown method"):
+        method("fulll")
     with pytest.raises(KeyError, match="clip_forc"):
         ExecutorConfig.from_mapping({"clip_forc": 1.0})
     with pytest.raises(ValueError, match="direct_chunks"):

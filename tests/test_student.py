@@ -127,32 +127,37 @@ def test_tiny_overfit_on_four_fixed_samples():
     assert final < 0.01 * initial, (initial, final)
 
 
-# --- the fused inference path (eval mode without autograd) ---------------------------------------------------------
-def _fused_ran(student) -> bool:
-    return student.__dict__.get("_fused") is not None
-
-
+# --- the fused inference path (CorrectionStudent.compile_inference) -------------------------------------------------
 @pytest.mark.parametrize("heads", ["separate", "single"])
 def test_fused_inference_path_matches_the_module_path(heads):
     for n_arms, batch, history, n_context in ((1, 1, 11, 48), (2, 3, 5, 8), (1, 2, 1, 3), (1, 1, 20, 8)):
         student = make_student(n_arms=n_arms, heads=heads)
         x = random_inputs(student, batch, n_context=n_context, history=history,
                           generator=torch.Generator().manual_seed(history))
-        reference = student(**x)  # autograd on: the module-by-module path
-        assert not _fused_ran(student)
-        for context in (torch.inference_mode, torch.no_grad):
+        reference = student(**x)  # the module-by-module path
+        fused_student = student.compile_inference()
+        for context in (torch.inference_mode, torch.no_grad, torch.enable_grad):
             with context():
-                fused = student(**x)
-            assert _fused_ran(student)
+                fused = fused_student(**x)
             for a, b in zip(reference, fused, strict=True):
-                assert a.shape == b.shape
+                assert a.shape == b.shape and not b.requires_grad
                 torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
         if heads == "single":
             assert torch.equal(fused[1], torch.zeros_like(fused[1]))
 
 
+def test_forward_is_always_the_module_path():
+    student = make_student()
+    x = random_inputs(student, 2, generator=torch.Generator().manual_seed(5))
+    with torch.inference_mode():
+        d_f, d_d = student(**x)
+    d_f_grad, d_d_grad = student(**x)
+    assert torch.equal(d_f, d_f_grad) and torch.equal(d_d, d_d_grad)
+
+
 def test_fused_path_keeps_the_exact_properties_and_the_errors():
     student = make_student()
+    fused_student = student.compile_inference()
     x = random_inputs(student, 4, generator=torch.Generator().manual_seed(7))
     other = dict(x, force=x["force"] * -3.0 + 5.0 * x["force_mask"][..., None],
                  force_mask=torch.ones_like(x["force_mask"]))
@@ -160,63 +165,57 @@ def test_fused_path_keeps_the_exact_properties_and_the_errors():
     mask[:, 0], mask[:, -1] = True, False
     tokens = x["context"].tokens.clone()
     with torch.inference_mode():
-        d_f, d_d = student(**x)
-        d_f2, d_d2 = student(**other)
+        d_f, d_d = fused_student(**x)
+        d_f2, d_d2 = fused_student(**other)
         assert torch.equal(d_d, d_d2)  # the delay pass never sees the wrench history, bitwise
         assert (d_f - d_f2).abs().amax(dim=(1, 2)).min() > 1e-4
-        a = student(**dict(x, context=Prefix(tokens, mask)))
+        a = fused_student(**dict(x, context=Prefix(tokens, mask)))
         tokens[:, -1] = 1e3  # a padded prefix token's content is never read
-        b = student(**dict(x, context=Prefix(tokens, mask)))
+        b = fused_student(**dict(x, context=Prefix(tokens, mask)))
         assert all(torch.equal(u, v) for u, v in zip(a, b, strict=True))
         # non-finite values at padded history steps are ignored, as in CausalTCN
         padded = ~x["force_mask"]
         assert padded.any()
         nan_pad = x["force"].masked_fill(padded[..., None], float("nan"))
-        assert all(torch.equal(u, v) for u, v in zip(student(**x), student(**dict(x, force=nan_pad)), strict=True))
+        assert all(torch.equal(u, v) for u, v in zip(fused_student(**x), fused_student(**dict(x, force=nan_pad)),
+                                                     strict=True))
         with pytest.raises(ValueError, match="at least one valid"):
-            student(**dict(x, context=Prefix(tokens, torch.zeros_like(mask))))
+            fused_student(**dict(x, context=Prefix(tokens, torch.zeros_like(mask))))
         with pytest.raises(ValueError, match="reference"):
-            student(**dict(x, reference=x["reference"][:, :3]))
+            fused_student(**dict(x, reference=x["reference"][:, :3]))
         with pytest.raises(ValueError, match="NaN"):
-            student(**dict(x, force=torch.full_like(x["force"], float("nan")), force_mask=torch.ones_like(padded)))
+            fused_student(**dict(x, force=torch.full_like(x["force"], float("nan")),
+                                 force_mask=torch.ones_like(padded)))
         with pytest.raises(ValueError, match="force_mask"):
-            student(**dict(x, force_mask=x["force_mask"].float()))
-    assert _fused_ran(student)
+            fused_student(**dict(x, force_mask=x["force_mask"].float()))
 
 
-def test_fused_weights_follow_parameter_updates_loads_and_dtype_changes():
-    import copy
-
+def test_a_compiled_student_is_a_snapshot_of_the_weights_and_their_dtype():
     student = make_student()
     x = random_inputs(student, 2, generator=torch.Generator().manual_seed(8))
-
-    def check(model, inputs):
-        model.eval()
-        reference = model(**inputs)
-        with torch.inference_mode():
-            fused = model(**inputs)
-        for a, b in zip(reference, fused, strict=True):
-            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
-
-    check(student, x)
-    opt = torch.optim.Adam(student.parameters(), lr=1e-2)  # in-place updates bump the version counters
-    for _ in range(2):
-        student.train()
-        opt.zero_grad()
-        sum(out.square().mean() for out in student(**x)).backward()
-        opt.step()
-    check(student, x)
-    student.load_state_dict(make_student(seed=1).state_dict())
-    check(student, x)
+    before = student.compile_inference()
+    expected = student(**x)
+    opt = torch.optim.Adam(student.parameters(), lr=1e-2)
+    student.train()
+    opt.zero_grad()
+    sum(out.square().mean() for out in student(**x)).backward()
+    opt.step()
+    student.eval()
+    for a, b in zip(expected, before(**x), strict=True):  # the snapshot does not follow the update
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+    for a, b in zip(student(**x), student.compile_inference()(**x), strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
     student.double()
-    check(student, {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in x.items()}
-          | {"context": Prefix(x["context"].tokens.double(), x["context"].mask)})
-    assert copy.deepcopy(student).__dict__["_fused"] is None  # derived state is never copied or pickled
+    x64 = {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in x.items()}
+    x64["context"] = Prefix(x["context"].tokens.double(), x["context"].mask)
+    for a, b in zip(student(**x64), student.compile_inference()(**x64), strict=True):
+        assert b.dtype == torch.float64
+        torch.testing.assert_close(b, a)
 
 
-def test_parameters_made_under_inference_mode_use_the_module_path():
+def test_parameters_made_under_inference_mode_compile():
     with torch.inference_mode():
         student = CorrectionStudent(StudentConfig(), n_arms=1, d_prefix=D_PREFIX).eval()
         x = random_inputs(student, 2, generator=torch.Generator().manual_seed(9))
-        d_f, d_d = student(**x)  # inference tensors have no version counter: no fused weights
-    assert student.fused() is None and d_f.shape == d_d.shape == (2, 5, 9)
+        for a, b in zip(student(**x), student.compile_inference()(**x), strict=True):
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)

@@ -33,10 +33,14 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
+from fdl import runs
 from fdl.conventions.layout import to_absolute, unpack
 from fdl.conventions.normalizer import measured_zero_history
 from fdl.conventions.rotations import rotation_angle
+from fdl.data.datamodule import DemoDataModule
 from fdl.models.teacher import TemporalTeacher
+from fdl.stages.stage2 import load_teacher
+from fdl.train import ensure
 
 FREE_SPACE_N = 1.0
 BIN_EDGES = (FREE_SPACE_N, 3.0, 5.0, 7.0)  # N: bin i holds BIN_EDGES[i-1] <= |f| < BIN_EDGES[i]
@@ -169,8 +173,6 @@ def run(cfg, threads: int | None = None) -> dict:
     `threads` sets torch's CPU threads for the analysis (not for training), restored afterwards; None keeps
     torch's default. On a small shared machine 1 thread is often much faster than several.
     """
-    from fdl.train import ensure
-
     ensure("stage2", cfg)
     default_threads = torch.get_num_threads()
     if threads is not None:
@@ -182,10 +184,6 @@ def run(cfg, threads: int | None = None) -> dict:
 
 
 def _run_analysis(cfg) -> dict:
-    from fdl import runs
-    from fdl.data.datamodule import DemoDataModule
-    from fdl.stages.stage2 import load_teacher
-
     start = time.perf_counter()
     path = runs.checkpoint(cfg, "stage2")
     teacher = load_teacher(str(path), require_agnostic=True)

@@ -1,7 +1,7 @@
 """Where each evaluated trial's peak contact force happens, and why: a breakdown from per-tick traces.
 
     report = analyze(eval_dir)            # trials.json + traces/*.npz of an `fdl eval ... --traces N` run
-    cause, facts = classify(trace)        # one trace (fdl.deploy.agent.run_episode's arrays)
+    cause, facts = classify(trace)        # one trace (fdl.deploy.trace's arrays)
 
 The peak is the tick of the largest TRUE contact force (norm, max over arms): the signal damage limits use.
 At that tick the trace tells how the force arose; the first rule that holds names the cause:

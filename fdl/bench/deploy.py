@@ -21,8 +21,10 @@ import torch
 
 import sim
 from fdl.config import compose
-from fdl.deploy.agent import AgentConfig, Policy, run_episode
 from fdl.deploy.executor import ExecutorConfig
+from fdl.deploy.loop import AgentConfig, run_episode
+from fdl.deploy.policy import Policy
+from fdl.methods import METHODS
 from fdl.models.language import InstructionTokenizer
 from fdl.models.teacher import TemporalTeacher, random_batch
 from fdl.stages.stage3 import StudentModule
@@ -51,10 +53,11 @@ def _policies(cfg):
                             normalizer_state=teacher.normalizer.state_dict()).eval().requires_grad_(False)
     d = cfg.data
     common = dict(cameras=tuple(d.cameras), image_size=d.image_size, history_s=d.force_history_s, control_hz=d.control_hz)
-    full = Policy("full", teacher, ExecutorConfig.for_variant("full", k_steps=cfg.student.K), "agnostic",
+    full, direct = METHODS["full"], METHODS["temporal_teacher"]
+    full = Policy(full.name, teacher, ExecutorConfig.from_run_config(cfg, **full.executor), full.reference_mode,
                   student=student, **common)
-    direct = Policy("temporal_teacher", teacher, ExecutorConfig.for_variant("temporal_teacher"), "conditioned",
-                    **common)
+    direct = Policy(direct.name, teacher, ExecutorConfig.from_run_config(cfg, **direct.executor),
+                    direct.reference_mode, **common)
     return full, direct
 
 

@@ -3,8 +3,9 @@
 Everything uses the small profile (configs/profiles/small.yaml composed with fdl.config.compose), random
 weights and random inputs in the batch contract (fdl.models.teacher.random_batch):
 
-  student      CorrectionStudent(cfg.student, n_arms, d_prefix = model.d_model) at batch 1 in eval mode under
-               torch.inference_mode: both passes of Phi in one forward call; its context is a prefix of the
+  student      CorrectionStudent(cfg.student, n_arms, d_prefix = model.d_model) at batch 1, its fused inference
+               path (compile_inference, what deployment runs) under torch.inference_mode: both passes of Phi in
+               one call; its context is a prefix of the
                small teacher (cameras x model.vision_tokens + model.max_instruction_tokens tokens), the wrench
                history data.force_history_s * data.control_hz + 1 steps. Median wall time over `passes`
                (>= 1000) after `warmup_passes`; also p90 and the median under torch.no_grad.
@@ -34,6 +35,13 @@ import time
 
 import torch
 
+from fdl.bench.teacher import INSTRUCTION
+from fdl.config import compose
+from fdl.config.schema import StudentConfig
+from fdl.models.language import InstructionTokenizer
+from fdl.models.student import CorrectionStudent, count_parameters, random_inputs
+from fdl.models.teacher import TemporalTeacher, random_batch
+
 N_ARMS = 1  # the default task (usb_insertion) has one arm
 
 
@@ -56,19 +64,11 @@ def _timed(fn, warmup: int, passes: int) -> list[float]:
 
 
 def _teacher(cfg):
-    from fdl.bench.teacher import INSTRUCTION
-    from fdl.models.language import InstructionTokenizer
-    from fdl.models.teacher import TemporalTeacher
-
     vocab = InstructionTokenizer.from_instructions([INSTRUCTION]).vocab
     return TemporalTeacher.from_config(cfg, vocab, n_arms=N_ARMS, n_cameras=len(cfg.data.cameras)).eval()
 
 
 def _student_figures(cfg, teacher, history: int, warmup: int, passes: int) -> dict:
-    from fdl.config.schema import StudentConfig
-    from fdl.models.student import CorrectionStudent, count_parameters, random_inputs
-    from fdl.models.teacher import random_batch
-
     student = CorrectionStudent(StudentConfig.from_mapping(cfg.student), N_ARMS, int(cfg.model.d_model)).eval()
     g = torch.Generator().manual_seed(1)
     batch = random_batch(teacher, 1, image_size=int(cfg.data.image_size), history=history, generator=g)
@@ -76,11 +76,12 @@ def _student_figures(cfg, teacher, history: int, warmup: int, passes: int) -> di
         context = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
     inputs = random_inputs(student, 1, n_context=context.tokens.shape[1], history=history, generator=g)
     inputs.update(context=context, force=batch["force"], force_mask=batch["force_mask"], state=batch["state"])
+    fused = student.compile_inference()  # the path deployment runs
     with torch.inference_mode():
-        seconds = _timed(lambda: student(**inputs), warmup, passes)
-        d_f, d_d = student(**inputs)
+        seconds = _timed(lambda: fused(**inputs), warmup, passes)
+        d_f, d_d = fused(**inputs)
     with torch.no_grad():
-        no_grad = _timed(lambda: student(**inputs), warmup, passes)
+        no_grad = _timed(lambda: fused(**inputs), warmup, passes)
     if not (bool(torch.isfinite(d_f).all()) and bool(torch.isfinite(d_d).all())):
         raise RuntimeError("the student's corrections are not finite")
     return {
@@ -93,8 +94,6 @@ def _student_figures(cfg, teacher, history: int, warmup: int, passes: int) -> di
 
 
 def _reference_seconds(cfg, teacher, history: int, warmup: int, passes: int) -> list[float]:
-    from fdl.models.teacher import random_batch
-
     batch = random_batch(teacher, 1, image_size=int(cfg.data.image_size), history=history,
                          generator=torch.Generator().manual_seed(0))
     eps = torch.randn(1, teacher.horizon, teacher.action_dim, generator=torch.Generator().manual_seed(0))
@@ -112,8 +111,6 @@ def _reference_seconds(cfg, teacher, history: int, warmup: int, passes: int) -> 
 
 def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats: int) -> dict:
     """Wall seconds of the extraction's teacher work with the prefix reused per query vs recomputed per sample."""
-    from fdl.models.teacher import random_batch
-
     size, chunk = int(cfg.data.image_size), int(cfg.targets.batch_size)
     g = torch.Generator().manual_seed(2)
     query = random_batch(teacher, queries, image_size=size, history=history, generator=g)
@@ -166,8 +163,6 @@ def measure(warmup_passes: int = 200, passes: int = 2000, reference_warmup: int 
 
     Other keyword arguments of `fdl bench` (episodes, tasks) do not apply and are ignored.
     """
-    from fdl.config import compose
-
     if passes < 1000 or reference_passes < 50 or extraction_repeats < 1 or not 1 <= queries <= samples:
         raise ValueError(f"need passes >= 1000, reference_passes >= 50, extraction_repeats >= 1 and "
                          f"1 <= queries <= samples, got {passes}, {reference_passes}, {extraction_repeats}, "

@@ -30,13 +30,17 @@ import warnings
 import lightning as L
 import torch
 
+from fdl.config import compose
+from fdl.conventions.normalizer import Normalizer
+from fdl.models.language import InstructionTokenizer
+from fdl.models.teacher import random_batch
+from fdl.stages.stage1 import TeacherModule
+
 PROFILES = ("smoke", "small")
 INSTRUCTION = "insert the usb plug into the port"  # the default task's (usb_insertion) instruction
 
 
 def _normalizer_state(n_arms: int, seed: int = 0) -> dict:
-    from fdl.conventions.normalizer import Normalizer
-
     g = torch.Generator().manual_seed(seed)
     norm = Normalizer(10 * n_arms, 10 * n_arms, 6 * n_arms)
     norm.fit(torch.randn(256, 10 * n_arms, generator=g), torch.randn(256, 10 * n_arms, generator=g) * 0.01,
@@ -45,17 +49,12 @@ def _normalizer_state(n_arms: int, seed: int = 0) -> dict:
 
 
 def _module(cfg, n_arms: int):
-    from fdl.models.language import InstructionTokenizer
-    from fdl.stages.stage1 import TeacherModule
-
     vocab = InstructionTokenizer.from_instructions([INSTRUCTION]).vocab
     return TeacherModule(cfg, vocab, n_arms=n_arms, n_cameras=len(cfg.data.cameras),
                          normalizer_state=_normalizer_state(n_arms))
 
 
 def _batches(teacher, cfg, n: int, seed: int) -> list[dict[str, torch.Tensor]]:
-    from fdl.models.teacher import random_batch
-
     history = int(round(cfg.data.force_history_s * cfg.data.control_hz)) + 1
     return [random_batch(teacher, int(cfg.data.batch_size), image_size=int(cfg.data.image_size), history=history,
                          generator=torch.Generator().manual_seed(seed + i)) for i in range(n)]
@@ -114,8 +113,6 @@ def _reference_seconds(cfg, n_arms: int, warmup_passes: int, passes: int) -> tup
 
 
 def _profile(name: str, n_arms: int, warmup_steps: int, steps: int, warmup_passes: int, passes: int) -> dict:
-    from fdl.config import compose
-
     cfg = compose([name])
     step_s, n_params = _train_step_seconds(cfg, n_arms, warmup_steps, steps)
     prefix_s, reference_s = _reference_seconds(cfg, n_arms, warmup_passes, passes)

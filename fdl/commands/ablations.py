@@ -11,7 +11,7 @@ def add_parser(sub) -> None:
     parser = sub.add_parser(
         "ablations", help="the variant matrix (docs/architecture.md sec. 6): train what is missing, evaluate, Tables II, IV",
         description="Expands the variants (full; one per overlay in configs/ablations/ and configs/baselines/, "
-                    "retrained from stage 3 or stage 1; the execution-only variants of fdl.deploy.VARIANTS, which "
+                    "retrained from stage 3 or stage 1; the execution-only methods of fdl.methods, which "
                     "reuse the full model), trains only the runs that are unfinished, evaluates every (variant, task) "
                     "cell on the same paired seeds and writes Table II (main comparison), Table IV (ablations), "
                     "paired differences and intervals under <run.root>/ablations/<profile>/. Finished cells are "

@@ -5,11 +5,7 @@ from __future__ import annotations
 import json
 
 from fdl.config import compose, split_cli
-
-# fdl.deploy.agent.METHODS, spelled out so building the CLI imports no torch (a test checks they agree)
-METHODS = ("full", "demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action",
-           "reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
-           "shuffled_correction_input", "temporal_teacher", "forcevla", "no_force_vla")
+from fdl.methods import NAMES
 
 
 def add_parser(sub) -> None:
@@ -24,8 +20,8 @@ def add_parser(sub) -> None:
     parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, a path) and key=value "
                                                   "overrides, applied left to right; no ablation/baseline overlays: "
                                                   "name the methods instead")
-    parser.add_argument("--methods", nargs="+", required=True, choices=list(METHODS), metavar="METHOD",
-                        help=f"methods to compare: {', '.join(METHODS)}")
+    parser.add_argument("--methods", nargs="+", required=True, choices=list(NAMES), metavar="METHOD",
+                        help=f"methods to compare: {', '.join(NAMES)}")
     parser.add_argument("--trials", type=int, default=None, help="trials per method and task (default deploy.trials)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (results do not depend on it)")
     parser.add_argument("--out", default=None, help="output directory")

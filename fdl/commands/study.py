@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from fdl.commands.eval import METHODS
 from fdl.config import compose, split_cli
+from fdl.methods import NAMES
 
 UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # fdl.studies.UNSEEN_TASKS (spelled out: no torch at CLI build)
 
@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
                     "last line is a JSON summary.")
     _common(unseen)
     unseen.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default: {' '.join(UNSEEN_TASKS)})")
-    unseen.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
+    unseen.add_argument("--methods", nargs="+", default=None, choices=list(NAMES), metavar="METHOD",
                         help="methods (default: full temporal_teacher no_force_vla)")
     unseen.set_defaults(run=run_unseen)
 

@@ -4,7 +4,7 @@
 
 Overlays merge left to right onto configs/base.yaml; names are looked up in configs/ (with or
 without `.yaml`, with or without their folder: profiles/, tasks/, ablations/, baselines/) and any
-existing file path works too. Unknown keys, wrong types and missing values raise ConfigError
+existing file path works too. Unknown keys and wrong types raise ConfigError
 naming the key and, for a typo, the closest valid key; a value out of its key's range or choices
 (fdl.config.checks) raises ConfigError naming the key, the value and what is valid. Only OmegaConf's own `${a.b}`
 interpolation exists: no resolver evaluates config text.
@@ -101,9 +101,6 @@ def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | t
             cfg = OmegaConf.merge(cfg, layer)
         except OmegaConfBaseException as err:
             raise _explain(err, cfg, source) from None
-    missing = sorted(OmegaConf.missing_keys(cfg))
-    if missing:
-        raise ConfigError(f"config keys without a value: {missing}; set them in an overlay or as key=value")
     try:
         OmegaConf.resolve(cfg)
     except (OmegaConfBaseException, MissingMandatoryValue) as err:

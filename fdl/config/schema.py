@@ -1,4 +1,7 @@
-"""The structured schema of a run: every key, its type, its default and its valid values (configs/base.yaml mirrors it).
+"""The structured schema of a run: every key, its type, its default and its valid values; every section's dataclass.
+
+The defaults here are the one source: configs/base.yaml states the same values (tests/test_config.py keeps the
+two equal), and the deployment settings (fdl.deploy AgentConfig, ExecutorConfig) take theirs from these sections.
 
 OmegaConf validates every overlay and command-line override against these dataclasses, so a typo
 or a wrong type is an error naming the key, never a silently ignored setting; each key's rule
@@ -10,8 +13,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-
-from omegaconf import MISSING
 
 from fdl.config.checks import (
     ANY,
@@ -39,7 +40,7 @@ PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-tr
 
 @dataclass
 class RunConfig:
-    profile: str = value(MISSING, Name())  # smoke | small | paper (set by the profile overlay)
+    profile: str = value("small", Name())  # smoke | small | paper (the profile overlays set it)
     teacher: str = value("full", Name())  # which stage-1 teacher: full | forcevla | no_force_vla
     variant: str = value("full", Name())  # method variant (docs/architecture.md sec. 6), names the stage-3 run
     root: str = value("runs", Text())
@@ -55,13 +56,13 @@ class TaskConfig:
 @dataclass
 class DataConfig:
     root: str = value("data", Text())
-    episodes: int = value(50, Range(2))  # demonstrations to collect and train on (>= 2: a train/val split)
+    episodes: int = value(60, Range(2))  # demonstrations to collect and train on (>= 2: a train/val split)
     collect_workers: int = value(2, AT_LEAST_ONE)
     collect_seed: int = value(0, SEED)
     val_fraction: float = value(0.2, OPEN_UNIT)
     split_seed: int = value(0, SEED)
     cameras: list[str] = value(["external", "a0_wrist"], Name(unique_list=True))
-    image_size: int = value(96, AT_LEAST_ONE)
+    image_size: int = value(64, AT_LEAST_ONE)
     image_hz: float = value(30.0, POSITIVE)
     control_hz: float = value(100.0, POSITIVE)
     force_history_s: float = value(0.1, POSITIVE)  # T_F
@@ -78,7 +79,7 @@ class TCNConfig:
 
 @dataclass
 class ModelConfig:
-    d_model: int = value(128, AT_LEAST_ONE)
+    d_model: int = value(96, AT_LEAST_ONE)
     n_heads: int = value(4, AT_LEAST_ONE)
     vision_channels: list[int] = value([16, 32, 64], AT_LEAST_ONE)
     vision_tokens: int = value(16, AT_LEAST_ONE)  # spatial tokens per camera (a square number)
@@ -109,7 +110,7 @@ class OptimConfig:
     lr: float = value(3e-4, POSITIVE)
     weight_decay: float = value(1e-4, NON_NEGATIVE)
     warmup_steps: int = value(100, NON_NEGATIVE)
-    max_steps: int = value(2000, AT_LEAST_ONE)
+    max_steps: int = value(3000, AT_LEAST_ONE)
     grad_clip: float = value(1.0, NON_NEGATIVE)  # 0: no clipping
     val_every_steps: int = value(250, AT_LEAST_ONE)
 
@@ -215,7 +216,7 @@ class TrainerConfig:
 
 @dataclass
 class DeployConfig:
-    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.agent, fdl.evaluate). Simulated time."""
+    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.loop, fdl.evaluate). Simulated time."""
 
     checkpoint: str = value("last", OneOf(("last", "best")))  # which checkpoint of each run is deployed
     reference_latency_s: float = value(0.19, NON_NEGATIVE)  # teacher forward pass (paper: 189.7 ms), simulated
@@ -252,11 +253,12 @@ class Config:
     flow: FlowConfig = field(default_factory=FlowConfig)
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     stage1: OptimConfig = field(default_factory=OptimConfig)
-    stage2: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=1000))
+    stage2: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, weight_decay=0.0, warmup_steps=50,
+                                                                    max_steps=1000))
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     targets: TargetsConfig = field(default_factory=TargetsConfig)
     student: StudentConfig = field(default_factory=StudentConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
-    stage3: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=3000))
+    stage3: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3))
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     deploy: DeployConfig = field(default_factory=DeployConfig)

@@ -1,12 +1,13 @@
 """The executor of asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E), simulator-free.
 
-    ex = Executor(ExecutorConfig.for_variant("full"), normalizer, n_arms=A)   # or ExecutorConfig(...)
+    ex = Executor(ExecutorConfig(use_delay_correction=False, ...), normalizer, n_arms=A)
     ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context), ready_time=r_k) -> reference id
     q = ex.start_student_query(t)          -> StudentQuery | None (None while no reference is ready)
         q.inputs: {"context": Prefix (1, N, d_E), "reference": (1, K, 9A), "timing": (1, 2)} for the student;
         the loop adds the normalized state S_t (1, 10A) and the wrench history (1, T, 6A) + mask
     ex.complete_student_query(q.id, (dF_hat, dD_hat) each (K, 9A) or (1, K, 9A), ready_time) -> bool
-    ex.command(t) -> Command(pos (A, 3), rot (A, 3, 3), gripper (A,), source, reference_id, query_id, step) | None
+    ex.command(t) -> Command(pos (A, 3), rot (A, 3, 3), gripper (A,), source, reference_id, query_id, step,
+                             composition) | None   (composition: the clipped correction parts it executed)
 
 Everything runs on the clock the loop passes in (episode seconds); nothing here imports the simulator or
 reads a wall clock, so tests build timelines by hand. Time never goes back (a call with an earlier t than
@@ -59,18 +60,15 @@ carries the TCP motion since t_k) and 110 mm / 0.94 deg for the total (max 114 m
 outliers only; the rotation bound leaves headroom for the tasks that turn the hand (in z-units, rotation
 channels whose std sat at the normalizer's floor allowed +-0.17 deg while translations allowed centimetres).
 
-Variants (ExecutorConfig.for_variant, docs/architecture.md sec. 6):
-    full and every retrained variant (demo_target, zero_wrench_query, no_schedule_replay): both corrections on
-    single_head: prediction = combined (its one head predicts the total); full_action: prediction = full_action
-    no_force_correction / no_delay_correction: dF_hat / dD_hat (which includes Gamma) dropped at execution
-    reference_only: both off; then no student runs and command(t) = the latest reference interpolated at t,
-        re-expressed absolutely with its S_k
-    zeroed_correction_input: executed like full; the LOOP feeds the student a measured-zero wrench history
-        (0 N and 0 N*m normalized like any reading, mask True), the force branch is kept
-    shuffled_correction_input: executed like full; the LOOP feeds the student a real estimated-wrench history of
-        another episode at another time (fdl.deploy.wrench_bank), the force branch is kept
-    temporal_teacher, forcevla, no_force_vla: direct_chunks = True, the teacher's (conditioned) chunks are
-        submitted as references and executed directly at t, no student
+Flags (ExecutorConfig; fdl.methods sets them per method, docs/architecture.md sec. 6):
+    use_force_correction / use_delay_correction: dF_hat / dD_hat (which includes Gamma) executed or dropped; with
+        both off no student runs and command(t) = the latest reference interpolated at t, re-expressed absolutely
+        with its S_k
+    prediction: corrections (dF_hat and dD_hat) | combined (dF_hat is the total, dD_hat = 0) | full_action (the
+        student predicts P(cond) + Gamma)
+    direct_chunks: the submitted chunks (a teacher's, conditioned) are executed directly at t, no student
+What the student receives (its own wrench history, a measured zero, another episode's) is the policy's business
+(fdl.deploy.policy), not the executor's.
 Workspace and speed limits are enforced by the simulator's controller, not here.
 """
 
@@ -78,12 +76,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from fdl.config.schema import DataConfig, DeployConfig, StudentConfig
 from fdl.config.sections import section_dataclass
 from fdl.conventions.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
 from fdl.conventions.normalizer import Normalizer
@@ -93,35 +92,25 @@ from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
 
 PREDICTIONS = ("corrections", "combined", "full_action")
 CLIP_KEYS = ("clip_translation_mm", "clip_rotation_deg", "clip_total_translation_mm", "clip_total_rotation_deg")
-_OFF = {"use_force_correction": False, "use_delay_correction": False}
-_DIRECT = {**_OFF, "direct_chunks": True}
-VARIANTS: dict[str, dict] = {
-    "full": {}, "demo_target": {}, "zero_wrench_query": {}, "no_schedule_replay": {},
-    "single_head": {"prediction": "combined"},
-    "zeroed_correction_input": {},  # the loop feeds the student a measured zero wrench
-    "shuffled_correction_input": {},  # the loop feeds the student another episode's wrench
-    "full_action": {"prediction": "full_action"},
-    "reference_only": dict(_OFF),
-    "no_force_correction": {"use_force_correction": False},
-    "no_delay_correction": {"use_delay_correction": False},
-    "temporal_teacher": dict(_DIRECT), "forcevla": dict(_DIRECT), "no_force_vla": dict(_DIRECT),
-}
 
 
 @dataclass(frozen=True)
 class ExecutorConfig:
-    """How deployment composes commands; validated at construction (see the module doc)."""
+    """How deployment composes commands; validated at construction (see the module doc).
+
+    The flags come from the methods table (fdl.methods), the bounds from the `deploy` section, f_A from `data`
+    and K from `student`, with the schema's defaults (from_run_config reads them from a run config)."""
 
     use_force_correction: bool = True
     use_delay_correction: bool = True
     direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
     prediction: str = "corrections"  # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
-    clip_translation_mm: float = 150.0  # per arm, each of dF_hat and dD_hat (math.inf: no clipping)
-    clip_rotation_deg: float = 5.0  # per arm, each of dF_hat and dD_hat
-    clip_total_translation_mm: float = 150.0  # per arm, the composed correction of every prediction type
-    clip_total_rotation_deg: float = 5.0  # per arm, the composed correction of every prediction type
-    image_hz: float = 30.0  # f_A, the chunk step rate
-    k_steps: int = 5  # K, correction steps per student result
+    clip_translation_mm: float = DeployConfig.clip_translation_mm  # per arm, each of dF_hat and dD_hat (math.inf: off)
+    clip_rotation_deg: float = DeployConfig.clip_rotation_deg  # per arm, each of dF_hat and dD_hat
+    clip_total_translation_mm: float = DeployConfig.clip_total_translation_mm  # per arm, the composed correction
+    clip_total_rotation_deg: float = DeployConfig.clip_total_rotation_deg  # per arm, the composed correction
+    image_hz: float = DataConfig.image_hz  # f_A, the chunk step rate
+    k_steps: int = StudentConfig.K  # K, correction steps per student result
 
     def __post_init__(self):
         for name in ("use_force_correction", "use_delay_correction", "direct_chunks"):
@@ -146,21 +135,20 @@ class ExecutorConfig:
 
     @property
     def uses_student(self) -> bool:
-        """Whether student results are executed (False for direct_chunks and reference_only)."""
+        """Whether student results are executed (False for direct_chunks and with both corrections off)."""
         return not self.direct_chunks and (self.use_force_correction or self.use_delay_correction)
+
+    @classmethod
+    def from_run_config(cls, cfg, **flags) -> ExecutorConfig:
+        """The bounds, f_A and K of a run config (deploy.clip_*, data.image_hz, student.K) with these flags."""
+        return cls(**flags, **{k: float(cfg.deploy[k]) for k in CLIP_KEYS}, image_hz=float(cfg.data.image_hz),
+                   k_steps=int(cfg.student.K))
 
     @classmethod
     def from_mapping(cls, values: Mapping) -> ExecutorConfig:
         """From a dict/DictConfig section; an unknown key is an error naming it."""
         kinds = {f.name: type(getattr(cls, f.name)) for f in fields(cls)}
         return section_dataclass(cls, values, "executor", lambda k, v: v if kinds[k] is bool else kinds[k](v))
-
-    @classmethod
-    def for_variant(cls, variant: str, **overrides) -> ExecutorConfig:
-        """The execution settings of a docs/architecture.md sec. 6 variant (VARIANTS) plus overrides (clips, f_A, K)."""
-        if variant not in VARIANTS:
-            raise KeyError(f"unknown variant {variant!r}; known variants are {sorted(VARIANTS)}")
-        return replace(cls(), **{**VARIANTS[variant], **overrides})
 
 
 @dataclass(eq=False)
@@ -197,6 +185,16 @@ class StudentQuery:
         return self.ready_time is not None and self.ready_time <= t + TIME_EPS and self.step_at(t) is not None
 
 
+@dataclass(frozen=True)
+class Composition:
+    """The corrections of one student step, normalized pose channels (9A,), clipped as executed."""
+
+    reference: torch.Tensor  # P(A_ref(t_j))
+    force: torch.Tensor | None  # the clipped dF_hat part (0 when switched off; None: no separate parts)
+    delay: torch.Tensor | None  # the clipped dD_hat part (likewise)
+    total: torch.Tensor  # the clipped total: P(A_cmd) = reference + total
+
+
 @dataclass(frozen=True, eq=False)
 class Command:
     """An absolute command (arm base frame) and where it came from."""
@@ -209,6 +207,7 @@ class Command:
     reference_time: float  # where the reference was evaluated: t_j (student) or t (reference alone)
     query_id: int | None = None  # student query (source "student")
     step: int | None = None  # its active step j, 1-based (source "student")
+    composition: Composition | None = None  # the clipped correction parts executed (source "student")
 
 
 class CorrectionClip:
@@ -244,16 +243,6 @@ class CorrectionClip:
             step = Rotation.from_rotvec(turn.as_rotvec() * (rotation_deg / float(deg[arm]))).as_matrix()
             out[arm, 3:] = matrix_to_6d(r0 @ torch.from_numpy(step)) - raw_r[arm, 3:]
         return out.flatten() / self.std
-
-
-@dataclass(frozen=True)
-class Composition:
-    """The corrections of one student step, normalized pose channels (9A,), clipped as executed."""
-
-    reference: torch.Tensor  # P(A_ref(t_j))
-    force: torch.Tensor | None  # the clipped dF_hat part (0 when switched off; None: no separate parts)
-    delay: torch.Tensor | None  # the clipped dD_hat part (likewise)
-    total: torch.Tensor  # the clipped total: P(A_cmd) = reference + total
 
 
 class Executor:
@@ -379,7 +368,7 @@ class Executor:
         raw = vec * self._std + self._mean
         return to_absolute(ref.state_pos, ref.state_rot, raw, self.n_arms)
 
-    def composition(self, query: StudentQuery, j: int) -> Composition:
+    def _composition(self, query: StudentQuery, j: int) -> Composition:
         """The clipped corrections of step j (1-based) of a completed query (see Clipping in the module doc)."""
         cfg, ref, clip = self.config, query.reference, self.clip
         t_j = torch.tensor([float(query.step_times[j - 1])], dtype=torch.float64)
@@ -402,10 +391,10 @@ class Executor:
         cfg, ref = self.config, query.reference
         t_j = float(query.step_times[j - 1])
         vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t_j], dtype=torch.float64), cfg.image_hz)[0].clone()
-        composed = self.composition(query, j)
+        composed = self._composition(query, j)
         vec[self.pose_index] = composed.reference + composed.total
         pos, rot, gripper = self._absolute(ref, vec)
-        return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j)
+        return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j, composed)
 
     def command(self, t: float) -> Command | None:
         """The absolute command at t (see the module doc), or None when no reference is ready yet."""

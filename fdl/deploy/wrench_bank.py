@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from fdl.data.windows import wrench_histories
+from sim.dataset import Dataset
 
 SHUFFLE_STREAM = 11  # SeedSequence spawn key of the per-trial donor draw
 
@@ -65,8 +66,6 @@ class WrenchBank:
     @classmethod
     def from_dataset(cls, path: str | Path, history_s: float, rate_hz: float) -> WrenchBank:
         """Every episode of a sim.dataset directory (the wrench streams only)."""
-        from sim.dataset import Dataset
-
         dataset = Dataset(path)
         streams = {}
         for i in range(len(dataset)):

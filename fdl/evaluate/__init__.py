@@ -9,7 +9,8 @@ bootstrap intervals), tables (markdown in the paper's layouts), plots (contact t
 This module runs the pipeline:
 
   1. ensure_methods: train whatever the methods need and is not finished (fdl.train.ensure on each
-     method's config, fdl.deploy.agent.method_config / required_stage), unless train=False
+     method's config, fdl.evaluate.specs.method_config and the stage fdl.methods says it deploys), unless
+     train=False
   2. trials of every (task, seed, method) with the paired seeds of rollouts.eval_seeds; optionally the
      latency study (full and temporal_teacher at every deploy.latency_study_s additional latency)
   3. outputs in `out` (default <run.root>/eval/<tasks>-<env variant>-<profile>/):
@@ -19,7 +20,7 @@ This module runs the pipeline:
                          latency curves, timings
         tables.md        Tables II-V (where applicable), intervals, latency table
         plots/           trace_<method>.png (one contact episode per method), latency_sensitivity.png
-        traces/          <method>-<task>-<seed>.npz per-tick traces (fdl.deploy.agent.run_episode)
+        traces/          <method>-<task>-<seed>.npz per-tick traces (fdl.deploy.trace)
         videos/          <method>-<task>-<seed>.gif of the external camera (when videos > 0)
         tb/              TensorBoard scalars eval/<task>/<method>/<metric>, eval/mean/<method>/<metric>,
                          eval/latency/<method>/<metric> (step = additional latency in ms)
@@ -39,7 +40,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
-from fdl.deploy.agent import AgentConfig, method_config, method_kind, policy_spec, required_stage
+from fdl.deploy.loop import AgentConfig
 from fdl.evaluate import plots, statistics, tables
 from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, by_key, contact_events, summarize
 from fdl.evaluate.rollouts import (
@@ -52,6 +53,9 @@ from fdl.evaluate.rollouts import (
     trial_jobs,
     with_latency,
 )
+from fdl.evaluate.specs import method_config, policy_spec
+from fdl.methods import method as fdl_method
+from fdl.train import check_config, ensure, upstream
 from sim import TASKS, make_env
 
 LATENCY_METHODS = ("full", "temporal_teacher")
@@ -99,16 +103,12 @@ def task_config(cfg: DictConfig, task: str) -> DictConfig:
 
 def check_finished_run(cfg: DictConfig, stage: str) -> None:
     """fdl.train's config check on a finished run and on its whole upstream chain."""
-    from fdl.train import check_config, upstream
-
     while stage is not None:
         check_config(cfg, stage)
         stage = upstream(stage, cfg)
 
 
 def _chain_finished(cfg: DictConfig, stage: str) -> bool:
-    from fdl.train import upstream
-
     while stage is not None:
         if not runs.finished(cfg, stage):
             return False
@@ -122,11 +122,9 @@ def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> l
     A finished chain is checked against this config like fdl.train.ensure does (check_finished_run) and reused;
     anything unfinished is trained by fdl.train.ensure.
     """
-    from fdl.train import ensure
-
     done: list[str] = []
     for method in methods:
-        mcfg, stage = method_config(cfg, method), required_stage(method)
+        mcfg, stage = method_config(cfg, method), fdl_method(method).deploys
         run = str(runs.run_dir(mcfg, stage))
         if run in done:
             continue
@@ -276,7 +274,7 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
     start = time.perf_counter()
     methods = list(dict.fromkeys(methods))
     for m in methods:
-        method_kind(m)  # unknown names fail before anything trains
+        fdl_method(m)  # unknown names fail before anything trains
     tasks = check_tasks(cfg, tasks or [str(cfg.task.name)])  # before anything trains or is written
     trials = int(cfg.deploy.trials if trials is None else trials)
     d = cfg.deploy
@@ -404,7 +402,9 @@ def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> di
     student = runs.checkpoint(cfg, "stage3", str(cfg.deploy.checkpoint))
     if not student.is_file():
         raise FileNotFoundError(f"{student} does not exist: train the run first (fdl train stage3 ...)")
-    spec = dataclasses.replace(policy_spec(base, "full"), method=str(cfg.run.variant), student_ckpt=str(student))
+    mode = "zero_wrench" if cfg.targets.reference == "zero_wrench" else "agnostic"  # the teacher it was trained on
+    spec = dataclasses.replace(policy_spec(base, "full"), method=str(cfg.run.variant), student_ckpt=str(student),
+                               reference_mode=mode)
     seeds = eval_seeds(cfg, trials=max(trials) + 1)
     chosen = [seeds[i] for i in trials]
     check_disjoint(cfg, chosen)

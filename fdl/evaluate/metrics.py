@@ -32,7 +32,7 @@ ROW_FIELDS = ("study", "method", "task", "env_variant", "n_arms", "seed", "trial
 
 @dataclass
 class TrialResult:
-    """One evaluated trial; `trace` / `frames` (optional, not part of the row) from fdl.deploy.agent.run_episode."""
+    """One evaluated trial; `trace` / `frames` (optional, not part of the row) from fdl.deploy.loop.run_episode."""
 
     method: str
     task: str

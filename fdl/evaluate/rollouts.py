@@ -25,9 +25,13 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from fdl.deploy.agent import AgentConfig, Policy, PolicySpec, build_policy, policy_spec, run_episode
+from fdl.data.datamodule import dataset_dir
+from fdl.deploy.loop import AgentConfig, run_episode
+from fdl.deploy.policy import Policy, PolicySpec, build_policy
 from fdl.evaluate.metrics import TrialResult
+from fdl.evaluate.specs import policy_spec
 from sim import TASKS, make_env  # sim sets MUJOCO_GL before mujoco is imported
+from sim.dataset import Dataset, read_info
 from sim.recorder import RecorderConfig, ordered_map
 
 TASK_SEED_STRIDE = 1000
@@ -65,9 +69,6 @@ def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = No
 
 def check_disjoint(cfg: DictConfig, seeds: list[int]) -> None:
     """Refuse evaluation seeds that the training dataset of this task used (kept or failed episodes)."""
-    from fdl.data.datamodule import dataset_dir
-    from sim.dataset import Dataset, read_info
-
     used = set(range(int(cfg.data.collect_seed), int(cfg.data.collect_seed) + int(cfg.data.episodes)))
     path = dataset_dir(cfg)
     if (path / "dataset.json").is_file():

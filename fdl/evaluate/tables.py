@@ -15,32 +15,11 @@ then the ablations) for the methods present; a cell without data (e.g. peak forc
 
 from __future__ import annotations
 
-from fdl.deploy.agent import METHODS
 from fdl.evaluate.metrics import TrialResult, by_key, platform, summarize
+from fdl.methods import METHODS, NAMES
 
-METHOD_NAMES = {
-    "no_force_vla": "No-force VLA (pi0.5-like)",
-    "forcevla": "ForceVLA",
-    "temporal_teacher": "Temporal Teacher",
-    "full": "ForceDelta-VLA (full)",
-    "reference_only": "Reference action only",
-    "no_force_correction": "w/o force correction",
-    "no_delay_correction": "w/o learned delay correction",
-    "zeroed_correction_input": "Zeroed correction input",
-    "shuffled_correction_input": "Shuffled correction input",
-    "demo_target": "Demonstration-derived correction target",
-    "zero_wrench_query": "Zero-wrench teacher query",
-    "no_schedule_replay": "w/o schedule replay",
-    "single_head": "Single combined-correction head",
-    "full_action": "Fast full-action distillation",
-}
-ROW_ORDER = ("no_force_vla", "forcevla", "temporal_teacher", "full", "reference_only", "no_force_correction",
-             "no_delay_correction", "zeroed_correction_input", "shuffled_correction_input", "demo_target",
-             "zero_wrench_query", "no_schedule_replay", "single_head", "full_action")
-assert set(ROW_ORDER) == set(METHODS) == set(METHOD_NAMES)
-EXECUTION_GROUP = ("reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
-                   "shuffled_correction_input")
-SUPERVISION_GROUP = ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action")
+ROW_ORDER = NAMES  # the paper's row order: the methods table's
+GROUP_TITLES = (("execution", "Execution/component ablations"), ("supervision", "Supervision/decomposition ablations"))
 PLATFORM_NAMES = {"single": "Single", "bimanual": "Biman."}
 
 
@@ -49,7 +28,7 @@ def task_name(task: str) -> str:
 
 
 def method_name(method: str) -> str:
-    return METHOD_NAMES.get(method, method)
+    return METHODS[method].label if method in METHODS else method
 
 
 def _methods(trials: list[TrialResult]) -> list[str]:
@@ -126,9 +105,8 @@ def ablation_table(trials: list[TrialResult]) -> str:
     """Table IV: ablation groups (each closed by the full model) with success (%) and peak force per platform."""
     trials = [t for t in trials if t.study == "main"]
     present = {t.method for t in trials}
-    groups = [(name, [m for m in members if m in present]) for name, members in
-              (("Execution/component ablations", EXECUTION_GROUP),
-               ("Supervision/decomposition ablations", SUPERVISION_GROUP))]
+    groups = [(title, [m for m in ROW_ORDER if METHODS[m].group == group and m in present])
+              for group, title in GROUP_TITLES]
     groups = [(name, members) for name, members in groups if members]
     if not groups:
         return ""

@@ -93,21 +93,22 @@ class StudentModule(L.LightningModule):
             raise ValueError(f"distill.prediction must be corrections or full_action, got {self.cfg.distill.prediction!r}")
         return ("sum",) if self.cfg.student.heads == "single" else ("force", "delay")
 
-    def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.student(batch["context"], batch["force"], batch["force_mask"], batch["state"], batch["reference"],
-                            batch["timing"])
+    def forward(self, batch: dict, student=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The student's (dF_hat, dD_hat) on a batch: the module path, or `student` (its compiled inference path)."""
+        return (student or self.student)(batch["context"], batch["force"], batch["force_mask"], batch["state"],
+                                         batch["reference"], batch["timing"])
 
-    def pairs(self, batch: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    def pairs(self, batch: dict, student=None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """{output name: (prediction, target)} (B, K, 9A) for this variant."""
-        d_force, d_delay = self(batch)
+        d_force, d_delay = self(batch, student)
         if self.outputs == ("full",):
             return {"full": (d_force, batch["full_target"])}
         if self.outputs == ("sum",):
             return {"sum": (d_force, batch["force_target"] + batch["delay_target"])}
         return {"force": (d_force, batch["force_target"]), "delay": (d_delay, batch["delay_target"])}
 
-    def _losses(self, batch: dict) -> tuple[torch.Tensor, dict, dict]:
-        pairs = self.pairs(batch)
+    def _losses(self, batch: dict, student=None) -> tuple[torch.Tensor, dict, dict]:
+        pairs = self.pairs(batch, student)
         mse = {name: weighted_mse(p, t, self.weights, batch["step_mask"]) for name, (p, t) in pairs.items()}
         total = sum(mse[n] * (float(self.cfg.distill.lambda_delay) if n == "delay" else 1.0) for n in mse)
         return total, mse, pairs
@@ -120,8 +121,11 @@ class StudentModule(L.LightningModule):
             self.log(f"train/{name}_mse", value, batch_size=size)
         return total
 
+    def on_validation_epoch_start(self) -> None:
+        self._inference = self.student.compile_inference()  # validate the path deployment runs
+
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        total, mse, pairs = self._losses(batch)
+        total, mse, pairs = self._losses(batch, self._inference)
         size = batch["state"].shape[0]
         self.log("val/loss", total, prog_bar=True, batch_size=size)
         for name, value in mse.items():

@@ -1,0 +1,120 @@
+"""The inputs of the deployed networks, built from the loop's observations as training builds them.
+
+    h = WrenchHistory(history_s=0.1, rate_hz=100.0, n_arms=A)   # the causal wrench history F_t (see the class)
+    state_vector(obs) -> (1, 10A) float32 absolute state;  image_batch(obs, cameras, size) -> (1, C, 3, S, S) uint8
+    reference_noise(seed, k, (H, Da)) -> eps_k (1, H, Da) of reference query k of a trial
+    wrench_input_max(normalizer, force (B, T, Dw), mask (B, T)) -> the largest physical component a network received
+
+The wrench history uses the grid and the normalization of training (fdl.conventions.timing.history_grid /
+hold_index, T = round(T_F f_c) + 1 samples, oldest first, causal zero-order hold, left padding masked, then
+Normalizer.normalize_wrench_history). A measured-zero history is fdl.conventions.normalizer.measured_zero_history.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from fdl.conventions.layout import pack
+from fdl.conventions.normalizer import Normalizer
+from fdl.conventions.timing import TIME_EPS, history_grid, hold_index
+from fdl.data.schedule import query_noise_seed
+
+
+class WrenchHistory:
+    """The causal estimated-wrench history of training (fdl.data.windows) from samples streamed at the control rate.
+
+        h = WrenchHistory(history_s=0.1, rate_hz=100.0, n_arms=A)
+        h.append(t, obs["wrench"] (A, 6))              # every control tick, in time order
+        values (T, 6A) float32, mask (T,) bool = h.raw(t)   # == fdl.data.windows.wrench_histories at t
+        force (1, T, 6A), mask (1, T) = h.normalized(t, normalizer)   # normalize_wrenches(values) * mask
+
+    Only the last T + 8 samples are kept: exact as long as samples come at least at the grid rate (the loop
+    appends one per control tick). Grid points before the first sample of the episode are padding.
+    """
+
+    def __init__(self, history_s: float, rate_hz: float, n_arms: int):
+        if not (history_s >= 0 and rate_hz > 0):
+            raise ValueError(f"history_s must be >= 0 and rate_hz > 0, got {history_s} and {rate_hz}")
+        self.history_s, self.rate_hz, self.n_arms = float(history_s), float(rate_hz), int(n_arms)
+        self.length = int(round(self.history_s * self.rate_hz)) + 1
+        self.reset()
+
+    def reset(self) -> None:
+        self._times: deque[float] = deque(maxlen=self.length + 8)
+        self._values: deque[np.ndarray] = deque(maxlen=self.length + 8)
+        self._first: float | None = None
+
+    def append(self, t: float, wrench) -> None:
+        w = np.asarray(wrench, np.float64)
+        if w.shape != (self.n_arms, 6):
+            raise ValueError(f"a wrench sample must be ({self.n_arms}, 6), got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError(f"the wrench estimate at t={t:.3f} s contains NaN or inf: {w.tolist()}")
+        t = float(t)
+        if self._times and t <= self._times[-1] + TIME_EPS:
+            raise ValueError(f"wrench samples must come in increasing time order: t={t} after {self._times[-1]}")
+        if self._first is None:
+            self._first = t
+        self._times.append(t)
+        self._values.append(w.copy())
+
+    def raw(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 6A) float32 unnormalized history at t (0 where padded) and its mask (T,) bool."""
+        grid = history_grid(np.array([float(t)]), self.history_s, self.rate_hz)[0]
+        if not self._times:
+            return np.zeros((self.length, 6 * self.n_arms), np.float32), np.zeros(self.length, bool)
+        times = np.fromiter(self._times, np.float64, len(self._times))
+        idx, valid = hold_index(times, grid)
+        valid &= grid >= self._first - TIME_EPS
+        values = np.stack(self._values)[idx].reshape(self.length, -1)
+        return (values * valid[:, None]).astype(np.float32), valid
+
+    def normalized(self, t: float, normalizer: Normalizer) -> tuple[torch.Tensor, torch.Tensor]:
+        """(1, T, 6A) normalized history (0 where padded) and mask (1, T), as stage 3 builds them."""
+        values, mask = (torch.from_numpy(x)[None] for x in self.raw(t))
+        with torch.no_grad():
+            return normalizer.normalize_wrench_history(values, mask), mask
+
+
+def wrench_input_max(normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor) -> float:
+    """Largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T), de-normalized, padding excluded.
+
+    De-normalized in float64 and rounded to 1e-6 (1 uN, far below the 0.2 N estimate noise), so the float32
+    round trip of a measured 0 N reads exactly 0.0; 0.0 when every step is padded.
+    """
+    raw = force.double() * normalizer.wrench_std.double() + normalizer.wrench_mean.double()
+    valid = raw[mask.bool()]
+    return round(float(valid.abs().max()), 6) if valid.numel() else 0.0
+
+
+def state_vector(obs: dict) -> torch.Tensor:
+    """(1, 10A) float32 absolute state [p, R as 6D, gripper] per arm from an observation (unnormalized)."""
+    pos, rot, grip = (torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot", "gripper"))
+    return pack(pos, rot, grip).float()[None]
+
+
+def image_batch(obs: dict, cameras: tuple[str, ...], size: int) -> torch.Tensor:
+    """(1, C, 3, S, S) uint8 from obs["images"] in the training camera order; a clear error for a missing camera."""
+    images = obs.get("images")
+    if images is None:
+        raise ValueError(f"no camera frame in the observation at t={obs.get('time')}: a teacher query needs one")
+    missing = [c for c in cameras if c not in images]
+    if missing:
+        raise ValueError(f"cameras {missing} (data.cameras) are not rendered by this env; it renders {sorted(images)}")
+    frames = []
+    for cam in cameras:
+        frame = np.asarray(images[cam])
+        if frame.shape != (size, size, 3) or frame.dtype != np.uint8:
+            raise ValueError(f"camera {cam!r} gives {frame.dtype} {frame.shape}, the models were trained on uint8 "
+                             f"({size}, {size}, 3) (data.image_size)")
+        frames.append(frame)
+    return torch.from_numpy(np.stack(frames).transpose(0, 3, 1, 2).copy())[None]
+
+
+def reference_noise(seed: int, k: int, shape: tuple[int, ...]) -> torch.Tensor:
+    """eps_k (1, H, Da) of reference query k of the trial with this seed (deterministic)."""
+    g = torch.Generator().manual_seed(query_noise_seed(int(seed), int(k)))
+    return torch.randn((1, *shape), generator=g)

@@ -1,0 +1,261 @@
+"""The agent loop of asynchronous deployment: a policy drives a simulator env at the control rate on SIMULATED time.
+
+    policy = build_policy(fdl.evaluate.specs.policy_spec(cfg, "full"))   # any method of fdl.methods
+    agent = AgentConfig.from_run_config(cfg)             # latencies, rates, episode end (the `deploy` section)
+    env = make_env(task, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    result = run_episode(env, policy, agent, seed=100000, trace=True) -> EpisodeResult
+        result.success, result.peak_force_n, result.peak_true_force_n, result.completion_s, result.trace ...
+
+Time. Every decision runs on the episode clock t = tick / control_hz (obs["time"]); the models are
+evaluated when a query STARTS and their results are handed to the executor with a simulated ready time,
+so the outcome never depends on how fast the evaluating machine is (wall time is only reported).
+
+Teacher (reference) queries, serial like the paper's ~5 Hz teacher. A query k starts on an image-frame
+tick t_k when the previous query is ready (r_{k-1} <= t_k) and at least deploy.reference_period_s after
+the previous start; it uses that frame's images, the instruction and S_k = the state at t_k, with noise
+eps_k from torch.Generator(query_noise_seed(trial seed, k)) (fdl.data.schedule), and becomes ready at
+    r_k = t_k + latency,  latency = reference_latency_s (direct_latency_s for the direct baselines, when set)
+                                    + additional_latency_s + jitter (N(0, latency_jitter_s), seeded per trial)
+so with the defaults (0.19 s, frames at 30 Hz) the references refresh every 0.2 s and the first one is
+used from t = 0.19 s. The executor (fdl.deploy.executor) never uses a reference before its ready time.
+
+Student queries. On every control tick that is a multiple of control_hz / student_hz, when the previous
+student result is ready, the loop starts `executor.start_student_query(t)` (which pairs the query with
+the latest ready reference), evaluates the student on those inputs, the normalized S_t and the wrench
+history F_t (fdl.deploy.inputs.WrenchHistory), and completes it with ready time t + student_latency_s; with
+the paper's 2.4 ms the result is first used at the next control tick.
+
+Input audit. The policy records, per episode, the largest absolute component of the PHYSICAL wrench history
+(de-normalized from what the network received, N and N*m, padded steps excluded: wrench_input_max) over
+every student query (result.student_wrench_input_max_n) and every teacher query that reads a wrench
+(result.teacher_wrench_input_max_n); None where the network never receives a wrench.
+
+Command. `executor.command(t)` -> absolute sim.Command (gripper clipped to [0, 1]); while no reference is
+ready (the first ~0.19 s) the robot holds its initial pose. The episode ends like sim.recorder's expert
+episodes: success held for hold_success_s (success, completion time = when the held success began),
+failure (task failure or unstable physics) or the time limit. Over every observed tick: peak_force_n, the
+peak (max over arms) of the estimated contact force norm low-pass filtered like a real robot's
+(sim.wrench.ContactForceLowPass; the paper's peak force), and peak_true_force_n, the peak of the simulator's
+true contact force norm (impact transients of the 1 kHz solver included).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from omegaconf import DictConfig
+
+from fdl.config.schema import DataConfig, DeployConfig
+from fdl.conventions.timing import TIME_EPS
+from fdl.deploy.inputs import reference_noise
+from fdl.deploy.policy import Policy
+from fdl.deploy.trace import Trace, source_code
+from sim import Command as SimCommand
+from sim.wrench import ContactForceLowPass
+
+_RATES = ("control_hz", "image_hz")  # AgentConfig fields from the `data` section
+_JITTER_STREAM = 7  # SeedSequence spawn key of the per-trial latency jitter
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Rates, simulated latencies and the episode end of the loop (seconds); validated at construction.
+
+    The fields are keys of the run config's `deploy` section (the rates: `data`) with the schema's defaults."""
+
+    control_hz: float = DataConfig.control_hz
+    image_hz: float = DataConfig.image_hz
+    reference_latency_s: float = DeployConfig.reference_latency_s  # teacher forward pass (paper: 189.7 ms)
+    direct_latency_s: float | None = DeployConfig.direct_latency_s  # the direct baselines' (None: reference_latency_s)
+    latency_jitter_s: float = DeployConfig.latency_jitter_s  # std of a normal jitter per teacher query, clipped at >= 0
+    additional_latency_s: float = DeployConfig.additional_latency_s  # added to every teacher query (latency study)
+    reference_period_s: float = DeployConfig.reference_period_s  # minimum time between teacher query starts
+    student_hz: float = DeployConfig.student_hz  # student query rate; control_hz / student_hz must be an integer
+    student_latency_s: float = DeployConfig.student_latency_s  # student forward pass (paper: 2.43 ms)
+    hold_success_s: float = DeployConfig.hold_success_s
+    time_limit_s: float | None = DeployConfig.time_limit_s  # None: the task's own limit
+
+    def __post_init__(self):
+        for name in ("control_hz", "image_hz", "student_hz"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"deploy/agent {name} must be finite and > 0, got {getattr(self, name)}")
+        for name in ("reference_latency_s", "latency_jitter_s", "additional_latency_s", "reference_period_s",
+                     "student_latency_s", "hold_success_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"deploy.{name} must be finite and >= 0, got {getattr(self, name)}")
+        if self.direct_latency_s is not None and not (math.isfinite(self.direct_latency_s) and self.direct_latency_s >= 0):
+            raise ValueError(f"deploy.direct_latency_s must be null or finite and >= 0, got {self.direct_latency_s}")
+        if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
+            raise ValueError(f"deploy.time_limit_s must be null or > 0, got {self.time_limit_s}")
+        ratio = self.control_hz / self.student_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(f"deploy.student_hz={self.student_hz} must divide the control rate {self.control_hz} "
+                             "(a student query starts on a control tick)")
+
+    @property
+    def student_every(self) -> int:
+        """Control ticks between student query starts."""
+        return int(round(self.control_hz / self.student_hz))
+
+    def teacher_latency_s(self, direct: bool) -> float:
+        """Nominal latency of one teacher query (before jitter), additional latency included."""
+        base = self.direct_latency_s if direct and self.direct_latency_s is not None else self.reference_latency_s
+        return base + self.additional_latency_s
+
+    @classmethod
+    def from_run_config(cls, cfg: DictConfig, **overrides) -> AgentConfig:
+        """From a run config: rates from `data`, latencies and the episode end from `deploy` (same key names)."""
+        values = {f.name: cfg.data[f.name] if f.name in _RATES else cfg.deploy[f.name] for f in fields(cls)}
+        values = {k: None if v is None else float(v) for k, v in values.items()}
+        return cls(**{**values, **overrides})
+
+
+@dataclass
+class EpisodeResult:
+    """One evaluated episode. `trace` (when asked): per-tick arrays, see `run_episode`."""
+
+    method: str
+    seed: int
+    success: bool
+    failed: bool  # the task failed or the physics diverged
+    completion_s: float | None  # when the final, held success began
+    peak_force_n: float  # peak of the filtered estimated contact force norm (ContactForceLowPass), max over arms
+    duration_s: float  # simulated
+    safety_stop: bool  # the simulator's safety reflex stopped the arm (a failed episode)
+    reference_queries: int
+    student_queries: int
+    student_fraction: float  # fraction of ticks commanded by a student result
+    wall_s: float  # evaluating machine, for information only
+    peak_true_force_n: float = math.nan  # peak norm of the true contact force over the episode and arms
+    student_wrench_input_max_n: float | None = None  # Policy.input_max (None: the network got no wrench)
+    teacher_wrench_input_max_n: float | None = None
+    trace: dict[str, np.ndarray] | None = None
+    frames: list[np.ndarray] | None = field(default=None, repr=False)
+
+    def row(self) -> dict:
+        """The scalar fields (JSON/CSV friendly)."""
+        return {k: getattr(self, k) for k in ("method", "seed", "success", "failed", "completion_s", "peak_force_n",
+                                               "duration_s", "safety_stop", "reference_queries", "student_queries",
+                                               "student_fraction", "wall_s", "peak_true_force_n",
+                                               "student_wrench_input_max_n", "teacher_wrench_input_max_n")}
+
+
+class _TeacherClock:
+    """When serial teacher queries start and become ready (see the module doc), with the trial's seeded jitter."""
+
+    def __init__(self, config: AgentConfig, direct: bool, seed: int):
+        self.config, self.latency = config, config.teacher_latency_s(direct)
+        self.jitter = np.random.default_rng(np.random.SeedSequence([int(seed)], spawn_key=(_JITTER_STREAM,)))
+        self.last_start, self.ready, self.count = -math.inf, -math.inf, 0
+        self.start_times: dict[int, float] = {}  # reference id -> t_k
+
+    def due(self, t: float, obs: dict) -> bool:
+        return ("images" in obs and self.ready <= t + TIME_EPS
+                and t - self.last_start >= self.config.reference_period_s - TIME_EPS)
+
+    def start(self, t: float) -> float:
+        """A query starts at t: count it and return its ready time."""
+        latency = self.latency
+        if self.config.latency_jitter_s > 0:
+            latency = max(0.0, latency + float(self.jitter.normal(0.0, self.config.latency_jitter_s)))
+        self.last_start, self.ready = t, t + latency
+        self.count += 1
+        return self.ready
+
+
+class _Peaks:
+    """Peak contact forces over the observed ticks: the filtered estimate (ContactForceLowPass) and the truth."""
+
+    def __init__(self, n_arms: int, rate_hz: float):
+        self.lowpass = ContactForceLowPass(n_arms, rate_hz=rate_hz)
+        self.filtered, self.true = 0.0, 0.0
+
+    def update(self, wrench, true_wrench: np.ndarray) -> np.ndarray:
+        """One tick's estimated (A, 6) and true (A, 6) wrench -> the filtered force norm per arm (A,)."""
+        self.true = max(self.true, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+        filtered = self.lowpass.update(wrench)
+        self.filtered = max(self.filtered, float(filtered.max()))
+        return filtered
+
+
+def _hold_command(obs: dict) -> SimCommand:
+    """Hold the observed pose (gripper clipped to [0, 1])."""
+    return SimCommand(np.asarray(obs["tcp_pos"], float).copy(), np.asarray(obs["tcp_rot"], float).copy(),
+                      np.clip(np.asarray(obs["gripper"], float), 0.0, 1.0).copy())
+
+
+def _sim_command(cmd) -> SimCommand:
+    return SimCommand(cmd.pos.numpy().copy(), cmd.rot.numpy().copy(), np.clip(cmd.gripper.numpy(), 0.0, 1.0).copy())
+
+
+def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: bool = False,
+                video_camera: str | None = None) -> EpisodeResult:
+    """Run one episode of `policy` in `env` from `env.reset(seed)` (see the module doc for the timeline).
+
+    env: a sim Env (or anything with reset(seed) -> obs, step(sim.Command) -> obs, success(), failed(), safety_stopped(),
+    true_contact_wrench() (A, 6), n_arms and task.time_limit / task.instruction). With `trace`, result.trace
+    holds the per-tick arrays of fdl.deploy.trace. With `video_camera`, result.frames holds that camera's
+    frames (H, W, 3) uint8.
+    """
+    wall_start, hz = time.perf_counter(), config.control_hz
+    obs = env.reset(seed=seed)
+    policy.reset(seed)
+    executor, history = policy.executor, policy.history()
+    limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
+    limit_ticks, hold_ticks = round(limit * hz), round(config.hold_success_s * hz)
+    teacher, peaks, hold = _TeacherClock(config, policy.direct, seed), _Peaks(policy.n_arms, hz), _hold_command(obs)
+    recorder = Trace(executor) if trace else None
+    frames = [] if video_camera is not None else None
+    n_student = student_ticks = tick = 0
+    student_ready, success_tick = -math.inf, None
+    while True:
+        true_wrench = np.asarray(env.true_contact_wrench(), float)
+        filtered = peaks.update(obs["wrench"], true_wrench)
+        if success_tick is not None and tick - success_tick >= hold_ticks:
+            break
+        if env.failed() or (success_tick is None and tick >= limit_ticks):
+            break
+        t = float(obs["time"])
+        if abs(t * hz - tick) > 1e-6:
+            raise ValueError(f"the env's clock reads {t} s at control tick {tick}: it does not step at {hz} Hz")
+        history.append(t, obs["wrench"])
+        if frames is not None and "images" in obs:
+            frames.append(np.asarray(obs["images"][video_camera]).copy())
+
+        # teacher: serial queries on frame ticks; the chunk is computed now and usable `latency` later
+        if teacher.due(t, obs):
+            eps = reference_noise(seed, teacher.count, (policy.horizon, policy.action_dim))
+            ready = teacher.start(t)
+            ref = policy.reference(t, obs, env.task.instruction, history, eps)
+            teacher.start_times[executor.submit_reference(ref, ready_time=ready)] = t
+
+        # student: queries on its tick grid, usable from t + student_latency on (the next tick at 2.4 ms)
+        if policy.uses_student and tick % config.student_every == 0 and student_ready <= t + TIME_EPS:
+            query = executor.start_student_query(t)
+            if query is not None:
+                student_ready = t + config.student_latency_s
+                executor.complete_student_query(query.id, policy.correct(query, obs, history), ready_time=student_ready)
+                n_student += 1
+
+        cmd = executor.command(t)
+        command = hold if cmd is None else _sim_command(cmd)
+        student_ticks += source_code(cmd) == 2
+        if recorder is not None:
+            age = np.nan if cmd is None else t - teacher.start_times[cmd.reference_id]
+            recorder.add(t, obs, true_wrench, command.pos, cmd, age, filtered)
+        obs = env.step(command)
+        tick += 1
+        success_tick = (tick if success_tick is None else success_tick) if env.success() else None
+    failed = bool(env.failed())
+    success = success_tick is not None and not failed
+    return EpisodeResult(
+        method=policy.name, seed=int(seed), success=success, failed=failed,
+        completion_s=success_tick / hz if success else None, peak_force_n=peaks.filtered, duration_s=tick / hz,
+        safety_stop=bool(env.safety_stopped()), reference_queries=teacher.count, student_queries=n_student,
+        student_fraction=student_ticks / max(tick, 1),
+        wall_s=time.perf_counter() - wall_start, peak_true_force_n=peaks.true,
+        student_wrench_input_max_n=policy.input_max["student"], teacher_wrench_input_max_n=policy.input_max["teacher"],
+        trace=None if recorder is None else recorder.arrays(), frames=frames)

@@ -1,0 +1,184 @@
+"""A deployed method: how teacher queries produce references and whether (and on what) a student corrects them.
+
+    spec = PolicySpec(method, teacher_ckpt, student_ckpt, reference_mode, executor, cameras, ...)   # picklable
+    policy = build_policy(spec)              # loads the checkpoints (CPU, eval mode)
+    policy.reference(t, obs, instruction, history, eps) -> Reference;  policy.correct(query, obs, history)
+
+Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run directories);
+a policy only executes them. reference_mode and student_input take the values of the methods table (fdl.methods):
+the teacher in its agnostic mode, on a measured-zero wrench, or conditioned on the wrench history (direct
+execution; no_force_vla-like teachers have no force input); the student on the episode's own wrench history,
+a measured zero (mask True) or another episode's real history (fdl.deploy.wrench_bank). The student runs its
+fused inference path (CorrectionStudent.compile_inference), built once when the policy is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fdl.conventions.normalizer import Normalizer, measured_zero_history
+from fdl.deploy.executor import Executor, ExecutorConfig, StudentQuery
+from fdl.deploy.inputs import WrenchHistory, image_batch, state_vector, wrench_input_max
+from fdl.deploy.reference import Reference
+from fdl.deploy.wrench_bank import WrenchBank
+from fdl.methods import REFERENCE_MODES, STUDENT_INPUTS
+from fdl.models.prefix import Prefix
+from fdl.stages.stage2 import load_teacher
+from fdl.stages.stage3 import load_student
+
+
+class Policy:
+    """One evaluated method: how teacher queries produce references and whether a student corrects them.
+
+    reset(seed)                                          (a new episode: the trial seed picks a shuffled donor)
+    reference(t, obs, history, eps) -> Reference          (teacher query at frame tick t; eps (1, H, Da))
+    correct(query, obs, history) -> (dF_hat, dD_hat)     (student query; only when `uses_student`)
+    input_max: {"student": float | None, "teacher": float | None} this episode's wrench_input_max per network
+    `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk baselines.
+    student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
+    """
+
+    def __init__(self, name: str, teacher, executor_config: ExecutorConfig, reference_mode: str, cameras, image_size: int,
+                 history_s: float, control_hz: float, student=None, student_input: str = "measured",
+                 wrench_bank: WrenchBank | None = None):
+        if reference_mode not in REFERENCE_MODES:
+            raise ValueError(f"reference_mode must be one of {REFERENCE_MODES}, got {reference_mode!r}")
+        if student_input not in STUDENT_INPUTS:
+            raise ValueError(f"student_input must be one of {STUDENT_INPUTS}, got {student_input!r}")
+        if (student_input == "shuffled") != (wrench_bank is not None):
+            raise ValueError("student_input=shuffled needs a wrench_bank, and only it uses one")
+        self.name, self.teacher, self.student = name, teacher, student
+        self.reference_mode, self.student_input, self.wrench_bank = reference_mode, student_input, wrench_bank
+        self.cameras, self.image_size = tuple(cameras), int(image_size)
+        self.history_s, self.control_hz = float(history_s), float(control_hz)
+        self.n_arms = int(teacher.n_arms)
+        self.normalizer: Normalizer = teacher.normalizer
+        if student is not None:
+            _check_same_normalizer(teacher.normalizer, student.normalizer)
+            if student.student.k_steps != executor_config.k_steps:
+                raise ValueError(f"the student predicts K={student.student.k_steps} steps, the executor composes "
+                                 f"K={executor_config.k_steps}")
+        self.fused_student = None if student is None else student.student.compile_inference()  # what correct() runs
+        self.executor = Executor(executor_config, self.normalizer, self.n_arms)
+        if self.uses_student and student is None:
+            raise ValueError(f"method {name!r} executes student corrections: it needs a student")
+        self.direct = executor_config.direct_chunks
+        self._instruction: tuple[str, tuple[torch.Tensor, torch.Tensor]] | None = None
+        self.reset()
+
+    @property
+    def uses_student(self) -> bool:
+        return self.executor.uses_student
+
+    @property
+    def horizon(self) -> int:
+        return int(self.teacher.horizon)
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.teacher.action_dim)
+
+    def history(self) -> WrenchHistory:
+        return WrenchHistory(self.history_s, self.control_hz, self.n_arms)
+
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode (of the trial with this seed): forget references, queries and the input audit."""
+        self.executor.reset()
+        self.input_max: dict[str, float | None] = {"student": None, "teacher": None}
+        self._replay = None if self.wrench_bank is None or seed is None else self.wrench_bank.replay(seed)
+
+    def _audit(self, network: str, force: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Record what `network` receives (wrench_input_max) and pass the input through."""
+        value, seen = wrench_input_max(self.normalizer, force, mask), self.input_max[network]
+        self.input_max[network] = value if seen is None else max(seen, value)
+        return force, mask
+
+    def _tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._instruction is None or self._instruction[0] != instruction:
+            self._instruction = (instruction, self.teacher.encode_instructions([instruction]))
+        return self._instruction[1]
+
+    @torch.no_grad()
+    def reference(self, t: float, obs: dict, instruction: str, history: WrenchHistory, eps: torch.Tensor) -> Reference:
+        """The teacher query started at frame tick t: its chunk relative to S_k = the state at t."""
+        teacher = self.teacher
+        tokens, token_mask = self._tokens(instruction)
+        prefix = teacher.encode_prefix(image_batch(obs, self.cameras, self.image_size), tokens, token_mask)
+        state = self.normalizer.normalize_states(state_vector(obs))
+        if self.reference_mode == "agnostic":
+            chunk = teacher.sample(prefix, state, None, eps, "agnostic")
+        elif self.reference_mode == "zero_wrench":
+            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
+            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
+        else:  # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
+            force = None
+            if teacher.force_encoder is not None:
+                force = self._audit("teacher", *history.normalized(t, self.normalizer))
+            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
+        pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
+        rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
+        context = Prefix(prefix.tokens, prefix.mask) if self.uses_student else None
+        return Reference(chunk[0].double(), pos, rot, float(t), context)
+
+    @torch.no_grad()
+    def correct(self, query: StudentQuery, obs: dict, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
+        """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time (= the current tick)."""
+        t = query.start_time
+        if self.student_input == "zeroed":
+            force, mask = measured_zero_history(self.normalizer, 1, history.length)
+        elif self.student_input == "shuffled":
+            if self._replay is None:
+                raise RuntimeError("student_input=shuffled: call reset(seed) first (the trial seed picks the donor)")
+            values, mask = (torch.from_numpy(x)[None] for x in self._replay.history(t))
+            force = self.normalizer.normalize_wrench_history(values, mask)
+        else:
+            force, mask = history.normalized(t, self.normalizer)
+        self._audit("student", force, mask)
+        state = self.normalizer.normalize_states(state_vector(obs))
+        inputs = query.inputs
+        return self.fused_student(inputs["context"], force, mask, state, inputs["reference"], inputs["timing"])
+
+
+def _check_same_normalizer(a: Normalizer, b: Normalizer) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    bad = [k for k in sa if k not in sb or sa[k].shape != sb[k].shape or not torch.allclose(sa[k].float(), sb[k].float())]
+    if bad:
+        raise ValueError(f"the student's normalizer differs from the teacher's in {bad}: the student was trained on "
+                         "another teacher (retrain stage 3, or point run.root at the matching runs)")
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """Everything a worker process needs to rebuild a method's policy (picklable, hashable)."""
+
+    method: str
+    teacher_ckpt: str
+    student_ckpt: str | None
+    reference_mode: str
+    executor: ExecutorConfig
+    cameras: tuple[str, ...]
+    image_size: int
+    history_s: float
+    control_hz: float
+    student_input: str = "measured"  # STUDENT_INPUTS
+    wrench_bank: str | None = None  # dataset directory of the shuffled donors (student_input=shuffled)
+
+    @property
+    def direct(self) -> bool:
+        return self.executor.direct_chunks
+
+
+def build_policy(spec: PolicySpec) -> Policy:
+    """Load the checkpoints of a PolicySpec (CPU, eval mode) into a Policy."""
+    teacher = load_teacher(spec.teacher_ckpt, require_agnostic=spec.reference_mode == "agnostic")
+    student = load_student(spec.student_ckpt) if spec.student_ckpt is not None else None
+    if student is not None:
+        student.requires_grad_(False)
+    bank = None if spec.wrench_bank is None else WrenchBank.from_dataset(spec.wrench_bank, spec.history_s,
+                                                                          spec.control_hz)
+    return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
+                  spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
+                  wrench_bank=bank)

@@ -1,0 +1,108 @@
+"""The methods of docs/architecture.md sec. 6: one row per method, plain data (no heavy import, the CLI reads it).
+
+    METHODS["single_head"]    -> Method(name, kind, label, group, deploys, overlay, executor, ...)
+    method("fulll")           -> KeyError naming the valid methods
+    NAMES                     the names in the paper's row order (baselines, Temporal Teacher, ForceDelta, ablations)
+
+Columns:
+  kind            full (ForceDelta-VLA) | execution (an execution ablation of the full model's runs) | retrain (a
+                  retrain ablation: its overlay changes training keys) | baseline (a teacher executed directly)
+  label, group    its row in the tables; group main (Table II) | execution | supervision (the Table IV groups)
+  deploys         the stage whose finished run it executes (stage1: the teacher alone; stage2: the agnostic
+                  teacher alone; stage3: teacher and student); its upstream comes from fdl.train.upstream
+  overlay         configs/<overlay>.yaml composed onto the base config (retrain ablations and baselines with a
+                  teacher of their own), or None: the full model's runs
+  executor        the fdl.deploy.executor.ExecutorConfig flags it sets (use_force_correction,
+                  use_delay_correction, direct_chunks, prediction); the rest come from the deploy section
+  student_input   what the student's wrench history is: measured (the episode's own) | zeroed (a measured zero,
+                  fdl.conventions.normalizer.measured_zero_history) | shuffled (another episode's,
+                  fdl.deploy.wrench_bank)
+  reference_mode  how teacher queries run: agnostic (the learned force-agnostic mode) | zero_wrench (conditioned
+                  on a measured-zero wrench) | conditioned (on the wrench history: direct execution)
+
+Adding an execution ablation is one row; adding a retrained one is one row plus its overlay file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+KINDS = ("full", "execution", "retrain", "baseline")
+GROUPS = ("main", "execution", "supervision")
+STAGES = ("stage1", "stage2", "stage3")
+STUDENT_INPUTS = ("measured", "zeroed", "shuffled")
+REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
+EXECUTOR_FLAGS = ("use_force_correction", "use_delay_correction", "direct_chunks", "prediction")
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method (see the module doc for the columns)."""
+
+    name: str
+    kind: str
+    label: str
+    group: str
+    deploys: str
+    overlay: str | None = None
+    executor: dict = field(default_factory=dict)
+    student_input: str = "measured"
+    reference_mode: str = "agnostic"
+
+    def __post_init__(self):
+        for column, value, valid in (("kind", self.kind, KINDS), ("group", self.group, GROUPS),
+                                     ("deploys", self.deploys, STAGES), ("student_input", self.student_input,
+                                                                         STUDENT_INPUTS),
+                                     ("reference_mode", self.reference_mode, REFERENCE_MODES)):
+            if value not in valid:
+                raise ValueError(f"method {self.name!r}: {column}={value!r} is not one of {valid}")
+        unknown = sorted(set(self.executor) - set(EXECUTOR_FLAGS))
+        if unknown:
+            raise ValueError(f"method {self.name!r}: unknown executor flags {unknown}; valid: {EXECUTOR_FLAGS}")
+        if (self.kind == "retrain") > (self.overlay is not None) or (self.kind in ("full", "execution")
+                                                                     and self.overlay is not None):
+            raise ValueError(f"method {self.name!r}: a retrain ablation needs an overlay, the full method and the "
+                             "execution ablations run the full model's runs without one")
+
+
+_OFF = {"use_force_correction": False, "use_delay_correction": False}
+_DIRECT = {**_OFF, "direct_chunks": True}
+
+_ROWS = (
+    Method("no_force_vla", "baseline", "No-force VLA (pi0.5-like)", "main", "stage1", "baselines/no_force_vla",
+           _DIRECT, reference_mode="conditioned"),
+    Method("forcevla", "baseline", "ForceVLA", "main", "stage1", "baselines/forcevla", _DIRECT,
+           reference_mode="conditioned"),
+    Method("temporal_teacher", "baseline", "Temporal Teacher", "main", "stage1", None, _DIRECT,
+           reference_mode="conditioned"),
+    Method("full", "full", "ForceDelta-VLA (full)", "main", "stage3"),
+    Method("reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF),
+    Method("no_force_correction", "execution", "w/o force correction", "execution", "stage3", None,
+           {"use_force_correction": False}),
+    Method("no_delay_correction", "execution", "w/o learned delay correction", "execution", "stage3", None,
+           {"use_delay_correction": False}),
+    Method("zeroed_correction_input", "execution", "Zeroed correction input", "execution", "stage3",
+           student_input="zeroed"),
+    Method("shuffled_correction_input", "execution", "Shuffled correction input", "execution", "stage3",
+           student_input="shuffled"),
+    Method("demo_target", "retrain", "Demonstration-derived correction target", "supervision", "stage3",
+           "ablations/demo_target"),
+    Method("zero_wrench_query", "retrain", "Zero-wrench teacher query", "supervision", "stage3",
+           "ablations/zero_wrench_query", reference_mode="zero_wrench"),
+    Method("no_schedule_replay", "retrain", "w/o schedule replay", "supervision", "stage3",
+           "ablations/no_schedule_replay"),
+    Method("single_head", "retrain", "Single combined-correction head", "supervision", "stage3",
+           "ablations/single_head", {"prediction": "combined"}),
+    Method("full_action", "retrain", "Fast full-action distillation", "supervision", "stage3",
+           "ablations/full_action", {"prediction": "full_action"}),
+)
+METHODS: dict[str, Method] = {m.name: m for m in _ROWS}
+NAMES: tuple[str, ...] = tuple(METHODS)
+
+
+def method(name: str) -> Method:
+    """The row of a method; an unknown name is a KeyError listing the valid ones."""
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise KeyError(f"unknown method {name!r}; choose from {list(NAMES)}") from None
