@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig
 
 from fdl import runs
-from fdl.data.layout import pose_indices
+from fdl.conventions.layout import pose_indices
 from fdl.deploy.executor import CorrectionClip
 from fdl.stages.stage2 import load_teacher
 from fdl.targets.extract import cache_key
