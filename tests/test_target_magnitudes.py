@@ -5,8 +5,8 @@ import math
 import torch
 
 from fdl.analysis.target_magnitudes import magnitudes
+from fdl.conventions.rotations import matrix_to_6d
 from fdl.deploy.executor import CorrectionClip
-from fdl.models.rotations import matrix_to_6d
 
 
 def test_magnitudes_are_millimetres_and_degrees_of_each_part_and_their_sum():

@@ -1,4 +1,7 @@
-"""The structured schema of a run: every key, its type, its default and its valid values (configs/base.yaml mirrors it).
+"""The structured schema of a run: every key, its type, its default and its valid values; every section's dataclass.
+
+The defaults here are the one source: configs/base.yaml states the same values (tests/test_config.py keeps the
+two equal), and the deployment settings (fdl.deploy AgentConfig, ExecutorConfig) take theirs from these sections.
 
 OmegaConf validates every overlay and command-line override against these dataclasses, so a typo
 or a wrong type is an error naming the key, never a silently ignored setting; each key's rule
@@ -7,9 +10,9 @@ or a wrong type is an error naming the key, never a silently ignored setting; ea
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-
-from omegaconf import MISSING
 
 from fdl.config.checks import (
     ANY,
@@ -26,20 +29,20 @@ from fdl.config.checks import (
     Text,
     value,
 )
-from fdl.data.schedule import ScheduleConfig
-from fdl.models.force_encoders import FORCE_ENCODERS
-from fdl.models.student import StudentConfig
+from fdl.config.sections import section_dataclass
 from sim import TASKS
 
 ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
+FORCE_ENCODERS = ("tcn", "instant", "none")  # TCN over the history | latest wrench only | no force input
+HEADS = ("separate", "single")  # student heads: W_force + W_delay | one head on dF + dD
 PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-true", "bf16-true")
 
 
 @dataclass
 class RunConfig:
-    profile: str = value(MISSING, Name())  # smoke | small | paper (set by the profile overlay)
+    profile: str = value("small", Name())  # smoke | small | paper (the profile overlays set it)
     teacher: str = value("full", Name())  # which stage-1 teacher: full | forcevla | no_force_vla
-    variant: str = value("full", Name())  # method variant (DESIGN.md sec. 6), names the stage-3 run
+    variant: str = value("full", Name())  # method variant (docs/architecture.md sec. 6), names the stage-3 run
     root: str = value("runs", Text())
     seed: int = value(0, SEED)
 
@@ -53,13 +56,13 @@ class TaskConfig:
 @dataclass
 class DataConfig:
     root: str = value("data", Text())
-    episodes: int = value(50, Range(2))  # demonstrations to collect and train on (>= 2: a train/val split)
+    episodes: int = value(60, Range(2))  # demonstrations to collect and train on (>= 2: a train/val split)
     collect_workers: int = value(2, AT_LEAST_ONE)
     collect_seed: int = value(0, SEED)
     val_fraction: float = value(0.2, OPEN_UNIT)
     split_seed: int = value(0, SEED)
     cameras: list[str] = value(["external", "a0_wrist"], Name(unique_list=True))
-    image_size: int = value(96, AT_LEAST_ONE)
+    image_size: int = value(64, AT_LEAST_ONE)
     image_hz: float = value(30.0, POSITIVE)
     control_hz: float = value(100.0, POSITIVE)
     force_history_s: float = value(0.1, POSITIVE)  # T_F
@@ -76,7 +79,7 @@ class TCNConfig:
 
 @dataclass
 class ModelConfig:
-    d_model: int = value(128, AT_LEAST_ONE)
+    d_model: int = value(96, AT_LEAST_ONE)
     n_heads: int = value(4, AT_LEAST_ONE)
     vision_channels: list[int] = value([16, 32, 64], AT_LEAST_ONE)
     vision_tokens: int = value(16, AT_LEAST_ONE)  # spatial tokens per camera (a square number)
@@ -107,19 +110,84 @@ class OptimConfig:
     lr: float = value(3e-4, POSITIVE)
     weight_decay: float = value(1e-4, NON_NEGATIVE)
     warmup_steps: int = value(100, NON_NEGATIVE)
-    max_steps: int = value(2000, AT_LEAST_ONE)
+    max_steps: int = value(3000, AT_LEAST_ONE)
     grad_clip: float = value(1.0, NON_NEGATIVE)  # 0: no clipping
     val_every_steps: int = value(250, AT_LEAST_ONE)
 
 
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """Distributions of the reference-query schedule (seconds); validated at construction."""
+
+    period_min_s: float = 0.15
+    period_max_s: float = 0.40
+    latency_mean_s: float = 0.19
+    latency_jitter_s: float = 0.02  # std of the normal latency distribution
+    latency_min_s: float = 0.05  # the latency distribution is clipped below at this value
+    serial: bool = True  # a new reference query starts only once the previous one is ready
+    correction_hz: float = 100.0
+    current_only: bool = False  # no_schedule_replay ablation: t_k = t, zero latency
+
+    def __post_init__(self):
+        for name in ("period_min_s", "period_max_s", "latency_min_s", "correction_hz"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"schedule.{name} must be finite and > 0, got {getattr(self, name)}")
+        if self.period_max_s < self.period_min_s:
+            raise ValueError(f"schedule.period_max_s={self.period_max_s} < schedule.period_min_s={self.period_min_s}")
+        if not (math.isfinite(self.latency_jitter_s) and self.latency_jitter_s >= 0):
+            raise ValueError(f"schedule.latency_jitter_s must be finite and >= 0, got {self.latency_jitter_s}")
+        if not (math.isfinite(self.latency_mean_s) and self.latency_mean_s >= self.latency_min_s):
+            raise ValueError(f"schedule.latency_mean_s={self.latency_mean_s} must be >= "
+                             f"schedule.latency_min_s={self.latency_min_s}")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping) -> ScheduleConfig:
+        """From a dict/DictConfig section; an unknown key is an error naming it."""
+        return section_dataclass(cls, values, "schedule",
+                            lambda k, v: bool(v) if isinstance(getattr(cls, k), bool) else float(v))
+
+
 @dataclass
 class TargetsConfig:
-    """Paired-target extraction with the frozen teacher (DESIGN.md sec. 4)."""
+    """Paired-target extraction with the frozen teacher (docs/architecture.md sec. 4)."""
 
     reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench")))  # learned mode | measured-zero query
     force_target: str = value("teacher", OneOf(("teacher", "demo")))  # P(cond) - P(ref) | P(demonstrated) - P(ref)
     schedule_seed: int = value(0, SEED)
     batch_size: int = value(128, AT_LEAST_ONE)  # correction samples per batched teacher call
+
+
+@dataclass(frozen=True)
+class StudentConfig:
+    d_model: int = 64
+    n_heads: int = 4
+    n_layers: int = 2  # SelfAttentionBlocks of Phi
+    context_tokens: int = 4  # Z_ctx tokens read out of the pooled prefix
+    K: int = 5  # correction steps predicted per query
+    heads: str = "separate"  # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
+    tcn_channels: int = 32
+    tcn_kernel_size: int = 3
+    tcn_dilations: tuple[int, ...] = (1, 2, 4)
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
+        if self.heads not in HEADS:
+            raise ValueError(f"student.heads={self.heads!r} is not one of {HEADS}")
+        for name in ("d_model", "n_heads", "n_layers", "context_tokens", "K", "tcn_channels", "tcn_kernel_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"student.{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"student.d_model={self.d_model} is not divisible by student.n_heads={self.n_heads}")
+        if not self.tcn_dilations or min(self.tcn_dilations) < 1:
+            raise ValueError(f"student.tcn_dilations must be positive integers, got {self.tcn_dilations}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"student.dropout must be in [0, 1), got {self.dropout}")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping) -> StudentConfig:
+        """From a dict/DictConfig section; an unknown key is an error naming it."""
+        return section_dataclass(cls, values, "student", lambda k, v: tuple(v) if k == "tcn_dilations" else v)
 
 
 @dataclass
@@ -148,7 +216,7 @@ class TrainerConfig:
 
 @dataclass
 class DeployConfig:
-    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.agent, fdl.evaluate). Simulated time."""
+    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.loop, fdl.evaluate). Simulated time."""
 
     checkpoint: str = value("last", OneOf(("last", "best")))  # which checkpoint of each run is deployed
     reference_latency_s: float = value(0.19, NON_NEGATIVE)  # teacher forward pass (paper: 189.7 ms), simulated
@@ -185,11 +253,12 @@ class Config:
     flow: FlowConfig = field(default_factory=FlowConfig)
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     stage1: OptimConfig = field(default_factory=OptimConfig)
-    stage2: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=1000))
+    stage2: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, weight_decay=0.0, warmup_steps=50,
+                                                                    max_steps=1000))
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     targets: TargetsConfig = field(default_factory=TargetsConfig)
     student: StudentConfig = field(default_factory=StudentConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
-    stage3: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, max_steps=3000))
+    stage3: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3))
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     deploy: DeployConfig = field(default_factory=DeployConfig)
