@@ -63,3 +63,12 @@ def test_a_large_student_correction_at_the_peak_is_a_correction_push():
     assert cause == "correction_push" and abs(facts["correction_mm"] - 3.0) < 1e-9
     trace["correction_m"][:, 0] = 0.001  # a small correction does not explain the peak
     assert classify(trace)[0] == "pressing"
+
+
+def test_the_approach_speed_is_the_tcp_speed_just_before_the_peak():
+    tcp_z = np.full(N, 0.05)
+    tcp_z[:151] = 0.05 + 0.02 * (150 - np.arange(151)) * DT  # descending at 20 mm/s until the hit at tick 150
+    force = np.zeros(N)
+    force[150] = 30.0
+    cause, facts = classify(_trace(force, tcp_z=tcp_z))
+    assert cause == "impact" and abs(facts["approach_speed_m_s"] - 0.02) < 1e-9

@@ -18,7 +18,8 @@ At that tick the trace tells how the force arose; the first rule that holds name
 
 `facts` also holds the commanded spring force at the peak, K |p_cmd - p_tcp| (the controller's translational
 stiffness; capped at its max force), which separates a force the policy commanded (about equal) from a
-transient the controller did not command (peak far above it).
+transient the controller did not command (peak far above it), and the approach speed: the TCP's mean speed
+over the APPROACH_S before the peak, the speed at which an impact hits.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ JUMP_MM = 2.0
 CORRECTION_MM = 2.0
 JAM_S = 0.5
 JAM_SPEED = 0.005  # m/s
+APPROACH_S = 0.05
 CAUSES = ("impact", "reference_switch", "correction_push", "jam", "pressing")
 
 
@@ -72,7 +74,10 @@ def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: f
     speed = np.linalg.norm(np.diff(tcp[start:end + 1], axis=0), axis=-1).max(axis=-1) / dt if end > start else [0.0]
     high_s = (end - start + 1) * dt
     source = int(np.asarray(trace["source"])[peak])
-    facts = {"peak_n": float(force[peak]), "peak_s": float(time[peak]), "rise_s": float(rise_s),
+    before = max(0, peak - int(round(APPROACH_S / dt)))
+    approach = float(np.linalg.norm(tcp[peak] - tcp[before], axis=-1).max() / ((peak - before) * dt)) if peak else 0.0
+    facts = {"approach_speed_m_s": approach, "peak_n": float(force[peak]), "peak_s": float(time[peak]),
+             "rise_s": float(rise_s),
              "commanded_spring_n": spring, "switch_jump_mm": float(switch_jump_mm), "correction_mm": correction_mm,
              "above_half_peak_s": float(high_s), "median_speed_above_half_peak_m_s": float(np.median(speed)),
              "source": source}
@@ -87,8 +92,26 @@ def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: f
     return "pressing", facts
 
 
-def analyze(eval_dir: str | Path, contact_threshold_n: float = 1.0) -> dict:
-    """Per method: cause counts over all traced trials and over the successful ones, and per-trial facts."""
+def demonstration_trace(episode) -> dict:
+    """The classify() inputs of a recorded sim.dataset episode (the expert's commands; no references)."""
+    n = len(episode["proprio/time"])
+    return {"time": episode["proprio/time"], "true_wrench": episode["wrench/true"], "tcp_pos": episode["proprio/tcp_pos"],
+            "command_pos": episode["action/pos"], "source": np.ones(n, int), "reference_id": np.zeros(n, int),
+            "correction_m": np.full((n, episode.n_arms), np.nan)}
+
+
+def _add(methods: dict, method: str, row: dict, trace: dict, contact_threshold_n: float) -> None:
+    cause, facts = classify(trace, contact_threshold_n)
+    m = methods.setdefault(method, {"all": Counter(), "success": Counter(), "trials": []})
+    m["all"][cause] += 1
+    if row["success"]:
+        m["success"][cause] += 1
+    m["trials"].append({"seed": row["seed"], "task": row["task"], "success": row["success"], "cause": cause, **facts})
+
+
+def analyze(eval_dir: str | Path, dataset: str | Path | None = None, contact_threshold_n: float = 1.0) -> dict:
+    """Per method (and "expert", the demonstrations of `dataset`): cause counts over all traced trials and over
+    the successful ones, per-trial facts, and the means over successes."""
     eval_dir = Path(eval_dir)
     listing = eval_dir / "trials.json"
     if not listing.is_file():
@@ -100,18 +123,21 @@ def analyze(eval_dir: str | Path, contact_threshold_n: float = 1.0) -> dict:
     methods: dict[str, dict] = {}
     for row in traced:
         with np.load(row["trace_path"]) as data:
-            cause, facts = classify({k: data[k] for k in data.files}, contact_threshold_n)
-        m = methods.setdefault(row["method"], {"all": Counter(), "success": Counter(), "trials": []})
-        m["all"][cause] += 1
-        if row["success"]:
-            m["success"][cause] += 1
-        m["trials"].append({"seed": row["seed"], "task": row["task"], "success": row["success"], "cause": cause,
-                            **facts})
-    return {"eval_dir": str(eval_dir), "causes": list(CAUSES),
+            _add(methods, row["method"], row, {k: data[k] for k in data.files}, contact_threshold_n)
+    if dataset is not None:
+        from sim.dataset import Dataset
+
+        demos = Dataset(dataset)
+        for i in range(len(demos)):
+            episode = demos.load(i, images=False)
+            row = {"seed": int(episode.seed), "task": episode.task, "success": bool(episode.success)}
+            _add(methods, "expert", row, demonstration_trace(episode), contact_threshold_n)
+    success_mean = lambda v, key: _mean([t[key] for t in v["trials"] if t["success"]])  # noqa: E731
+    return {"eval_dir": str(eval_dir), "dataset": None if dataset is None else str(dataset), "causes": list(CAUSES),
             "methods": {k: {"all": dict(v["all"]), "success": dict(v["success"]), "trials": v["trials"],
-                            "mean_peak_success_n": _mean([t["peak_n"] for t in v["trials"] if t["success"]]),
-                            "mean_commanded_spring_success_n":
-                                _mean([t["commanded_spring_n"] for t in v["trials"] if t["success"]])}
+                            "mean_peak_success_n": success_mean(v, "peak_n"),
+                            "mean_commanded_spring_success_n": success_mean(v, "commanded_spring_n"),
+                            "mean_approach_speed_success_m_s": success_mean(v, "approach_speed_m_s")}
                         for k, v in methods.items()}}
 
 
@@ -121,11 +147,12 @@ def _mean(values: list[float]) -> float | None:
 
 def markdown_table(report: dict) -> str:
     """Cause counts per method (successful trials / all traced trials) and the mean peak of the successes."""
-    head = "| method | " + " | ".join(report["causes"]) + " | mean peak, successes (N) | commanded spring (N) |"
-    lines = [head, "|" + "---|" * (len(report["causes"]) + 3)]
+    head = ("| method | " + " | ".join(report["causes"]) +
+            " | mean peak, successes (N) | commanded spring (N) | approach speed (mm/s) |")
+    lines = [head, "|" + "---|" * (len(report["causes"]) + 4)]
+    fmt = lambda x, scale=1.0: "-" if x is None else f"{scale * x:.1f}"  # noqa: E731
     for method, m in report["methods"].items():
         cells = [f"{m['success'].get(c, 0)} / {m['all'].get(c, 0)}" for c in report["causes"]]
-        peak, spring = m["mean_peak_success_n"], m["mean_commanded_spring_success_n"]
-        lines.append(f"| {method} | " + " | ".join(cells) + f" | {'-' if peak is None else f'{peak:.1f}'} | "
-                     f"{'-' if spring is None else f'{spring:.1f}'} |")
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {fmt(m['mean_peak_success_n'])} | "
+                     f"{fmt(m['mean_commanded_spring_success_n'])} | {fmt(m['mean_approach_speed_success_m_s'], 1000)} |")
     return "\n".join(lines)

@@ -25,6 +25,8 @@ def add_parser(sub) -> None:
                                                   "and key=value overrides, applied left to right")
     parser.add_argument("--eval", dest="eval_dir", default=None,
                         help="peak-force: the output directory of an `fdl eval` run with traces (--traces N)")
+    parser.add_argument("--dataset", default=None,
+                        help="peak-force: a demonstration dataset directory, analysed as the row 'expert'")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)")
     parser.set_defaults(run=run)
@@ -58,7 +60,7 @@ def _peak_force(args) -> int:
 
     if args.eval_dir is None or args.config:
         raise SystemExit("fdl analyze peak-force takes --eval DIR (an fdl eval output directory) and no config")
-    report = peak_force.analyze(args.eval_dir)
+    report = peak_force.analyze(args.eval_dir, args.dataset)
     path = Path(args.eval_dir) / "peak_force.json"
     write_json_atomic(path, report)
     print("peak contact force causes per method (successful / all traced trials):")
