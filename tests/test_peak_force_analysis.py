@@ -72,3 +72,10 @@ def test_the_approach_speed_is_the_tcp_speed_just_before_the_peak():
     force[150] = 30.0
     cause, facts = classify(_trace(force, tcp_z=tcp_z))
     assert cause == "impact" and abs(facts["approach_speed_m_s"] - 0.02) < 1e-9
+
+
+def test_a_peak_on_the_tick_that_ended_the_episode_counts_though_the_trace_stops_before_it():
+    trace = _trace(np.zeros(N))  # free space until the end of the trace
+    assert classify(trace)[1]["peak_n"] == 0.0
+    cause, facts = classify(trace, final_peak_n=84.0)  # the trial's peak: the damaging hit after the last row
+    assert cause == "impact" and facts["peak_n"] == 84.0 and abs(facts["peak_s"] - N * DT) < 1e-9

@@ -45,10 +45,24 @@ def _norm_max(x: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(x, np.float64)[..., :3], axis=-1).max(axis=-1)
 
 
+def _with_final_tick(trace: dict, final_peak_n: float) -> dict:
+    """The trace plus the observation that ended the episode (a trace row is taken before each step, so the
+    tick whose force damaged the object is not in it): its true force is the trial's peak, its state the last."""
+    out = {k: np.concatenate([np.asarray(v), np.asarray(v)[-1:]]) for k, v in trace.items() if k != "true_wrench"}
+    out["time"][-1] += float(np.median(np.diff(trace["time"]))) if len(trace["time"]) > 1 else 0.01
+    final = np.zeros_like(np.asarray(trace["true_wrench"])[-1:])
+    final[0, 0, 2] = final_peak_n
+    out["true_wrench"] = np.concatenate([np.asarray(trace["true_wrench"]), final])
+    return out
+
+
 def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: float = 800.0,
-             max_force_n: float = 60.0) -> tuple[str, dict]:
+             max_force_n: float = 60.0, final_peak_n: float | None = None) -> tuple[str, dict]:
     """(cause in CAUSES, facts) for one trace: time (N,), true_wrench (N, A, 6), tcp_pos / command_pos
-    (N, A, 3), source (N,), reference_id (N,), correction_m (N, A)."""
+    (N, A, 3), source (N,), reference_id (N,), correction_m (N, A). `final_peak_n`: the trial's peak true
+    force; when the trace does not reach it, the peak is the tick that ended the episode (see _with_final_tick)."""
+    if final_peak_n is not None and final_peak_n > _norm_max(trace["true_wrench"]).max() + 1e-9:
+        trace = _with_final_tick(trace, final_peak_n)
     time = np.asarray(trace["time"], np.float64)
     force = _norm_max(trace["true_wrench"])
     peak = int(np.argmax(force))
@@ -101,7 +115,7 @@ def demonstration_trace(episode) -> dict:
 
 
 def _add(methods: dict, method: str, row: dict, trace: dict, contact_threshold_n: float) -> None:
-    cause, facts = classify(trace, contact_threshold_n)
+    cause, facts = classify(trace, contact_threshold_n, final_peak_n=row.get("peak_true_force_n"))
     m = methods.setdefault(method, {"all": Counter(), "success": Counter(), "trials": []})
     m["all"][cause] += 1
     if row["success"]:
