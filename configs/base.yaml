@@ -75,6 +75,7 @@ schedule:                # asynchronous schedule replay (docs/architecture.md se
   latency_mean_s: 0.19   # the paper's reference forward pass (189.7 ms)
   latency_jitter_s: 0.02
   latency_min_s: 0.05
+  latency_extra_max_s: 0.0  # + U(0, max) s per query to cover deployment's cache ages (0: the paper's schedule)
   serial: true
   correction_hz: 100.0
   current_only: false    # true = no_schedule_replay

@@ -7,7 +7,9 @@
         metrics.json      final metrics; its presence marks the run finished
 
 Stages 1 and 2 are named by the teacher family (so every stage-3 variant reuses one teacher);
-later stages by the method variant.
+later stages by the method variant. A stage-3 run trained on a widened schedule (schedule.latency_extra_max_s
+= X > 0, fdl.data.schedule) is its own run, `...-<variant>-extra<X in ms>ms`, beside the default one and on the
+same teacher, so `fdl eval` / `fdl study latency` with that override train and deploy the covering student.
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ TEACHER_STAGES = ("stage1", "stage2")
 
 def run_name(cfg: DictConfig, stage: str) -> str:
     family = cfg.run.teacher if stage in TEACHER_STAGES else cfg.run.variant
-    return f"{cfg.task.name}-{cfg.task.variant}-{cfg.run.profile}-{family}"
+    name = f"{cfg.task.name}-{cfg.task.variant}-{cfg.run.profile}-{family}"
+    extra = float(cfg.schedule.latency_extra_max_s)
+    return name if stage in TEACHER_STAGES or extra == 0 else f"{name}-extra{round(1000 * extra)}ms"
 
 
 def run_dir(cfg: DictConfig, stage: str) -> Path:

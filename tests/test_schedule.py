@@ -167,3 +167,67 @@ def test_config_validation_fails_fast():
                                                                                                   period_min_s=0.2)
     with pytest.raises(ValueError, match="increasing"):
         sample_schedule(FRAMES[::-1], END, CFG, seed=0)
+
+
+# --- the widened latency distribution (schedule.latency_extra_max_s) ----------------------------------------
+
+# sha256 over (query_time, ready_time, period, query_frame, noise_seed, correction_time, selected_query) of the
+# schedule sampled before latency_extra_max_s existed: the default must reproduce it bit for bit.
+GOLDEN = {7: (34, 978, "cab8502d42ca0f462bedf186ad484ad8e542cf8e17c61be5e315e26dfd66677c"),
+          (0, 12): (33, 982, "fa19042a27798e5f5aced9d35879698f3a19bb3085f19af8faa4beb0223374de")}
+
+
+def _fingerprint(sched: Schedule) -> tuple[int, int, str]:
+    import hashlib
+
+    d, h = sched.to_dict(), hashlib.sha256()
+    for k in ("query_time", "ready_time", "period", "query_frame", "noise_seed", "correction_time", "selected_query"):
+        h.update(np.ascontiguousarray(d[k]).tobytes())
+    return sched.n_queries, len(sched), h.hexdigest()
+
+
+@pytest.mark.parametrize("seed", list(GOLDEN))
+def test_the_default_schedule_is_bit_identical_to_the_schedule_before_latency_widening(seed):
+    assert CFG.latency_extra_max_s == 0.0
+    assert _fingerprint(sample_schedule(FRAMES, END, CFG, seed=seed)) == GOLDEN[seed]
+    assert _fingerprint(sample_schedule(FRAMES, END, ScheduleConfig(latency_extra_max_s=0.0), seed=seed)) == GOLDEN[seed]
+
+
+def test_a_widened_latency_covers_the_asked_range_and_keeps_the_noise():
+    base = [sample_schedule(FRAMES, END, CFG, seed=s) for s in range(10)]
+    wide = [sample_schedule(FRAMES, END, ScheduleConfig(latency_extra_max_s=0.2), seed=s) for s in range(10)]
+    extra = np.concatenate([w.latency for w in wide]) - CFG.latency_mean_s
+    # base latency N(0.19, 0.02) plus U(0, 0.2): the added part spans the whole interval
+    assert extra.min() < 0.02 and extra.max() > 0.18 and extra.max() < 0.2 + 5 * CFG.latency_jitter_s
+    ages = np.concatenate([w.cache_age() for w in wide])
+    base_max = max(b.cache_age().max() for b in base)
+    assert base_max < 0.7 and ages.max() > 0.79  # +200 ms deployment (L = 0.39 s) reaches 2 L = 0.78 s
+    assert np.mean(ages > base_max) > 0.02
+    for b, w in zip(base, wide, strict=True):  # eps_k of query k does not depend on the timing distributions
+        n = min(b.n_queries, w.n_queries)
+        assert np.array_equal(b.noise_seed[:n], w.noise_seed[:n])
+    with pytest.raises(ValueError, match="latency_extra_max_s"):
+        ScheduleConfig(latency_extra_max_s=-0.1)
+
+
+def test_a_schedule_saved_before_latency_widening_loads_with_the_default(tmp_path):
+    d = sample_schedule(FRAMES, END, CFG, seed=7).to_dict()
+    del d["config_latency_extra_max_s"]
+    assert Schedule.from_dict(d).config == CFG
+    with pytest.raises(KeyError, match="config_serial"):
+        Schedule.from_dict({k: v for k, v in d.items() if k != "config_serial"})
+
+
+def test_the_default_schedule_keys_the_same_targets_and_runs_as_before():
+    from fdl import runs
+    from fdl.config import compose
+    from fdl.data.schedule import schedule_spec
+
+    cfg = compose(["smoke"], [])
+    before = {k: v for k, v in dict(cfg.schedule).items() if k != "latency_extra_max_s"}
+    assert schedule_spec(cfg.schedule) == before  # the targets cache key of today's configs is unchanged
+    assert runs.run_name(cfg, "stage3") == "usb_insertion-default-smoke-full"
+    wide = compose(["smoke"], ["schedule.latency_extra_max_s=0.2"])
+    assert schedule_spec(wide.schedule)["latency_extra_max_s"] == 0.2
+    assert runs.run_name(wide, "stage3") == "usb_insertion-default-smoke-full-extra200ms"
+    assert runs.run_name(wide, "stage2") == runs.run_name(cfg, "stage2")  # the same teacher

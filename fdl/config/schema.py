@@ -124,6 +124,7 @@ class ScheduleConfig:
     latency_mean_s: float = 0.19
     latency_jitter_s: float = 0.02  # std of the normal latency distribution
     latency_min_s: float = 0.05  # the latency distribution is clipped below at this value
+    latency_extra_max_s: float = 0.0  # + U(0, max) per query: widens the ages to deployment's (0: today's schedule)
     serial: bool = True  # a new reference query starts only once the previous one is ready
     correction_hz: float = 100.0
     current_only: bool = False  # no_schedule_replay ablation: t_k = t, zero latency
@@ -134,8 +135,9 @@ class ScheduleConfig:
                 raise ValueError(f"schedule.{name} must be finite and > 0, got {getattr(self, name)}")
         if self.period_max_s < self.period_min_s:
             raise ValueError(f"schedule.period_max_s={self.period_max_s} < schedule.period_min_s={self.period_min_s}")
-        if not (math.isfinite(self.latency_jitter_s) and self.latency_jitter_s >= 0):
-            raise ValueError(f"schedule.latency_jitter_s must be finite and >= 0, got {self.latency_jitter_s}")
+        for name in ("latency_jitter_s", "latency_extra_max_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"schedule.{name} must be finite and >= 0, got {getattr(self, name)}")
         if not (math.isfinite(self.latency_mean_s) and self.latency_mean_s >= self.latency_min_s):
             raise ValueError(f"schedule.latency_mean_s={self.latency_mean_s} must be >= "
                              f"schedule.latency_min_s={self.latency_min_s}")

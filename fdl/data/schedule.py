@@ -1,6 +1,6 @@
 """Asynchronous schedule replay (docs/architecture.md sec. 5, paper Sec. III-D): the cached reference each correction sees.
 
-    cfg = ScheduleConfig(period_min_s=0.15, period_max_s=0.40, latency_mean_s=0.19, ...)
+    cfg = ScheduleConfig(period_min_s=0.15, period_max_s=0.40, latency_mean_s=0.19, latency_extra_max_s=0.0, ...)
     sched = sample_schedule(frame_times (N,), episode_end_s, cfg, seed, image_hz=30.0) -> Schedule
     sched.query_time (Q,) t_k   sched.ready_time (Q,) r_k   sched.query_frame (Q,)   sched.noise_seed (Q,)
     sched.correction_time (M,) t   sched.selected_query (M,) k(t)   sched.timing_features() (M, 2)
@@ -18,6 +18,15 @@ not interpolations) from the first ready time to the episode end, both inclusive
 time t uses k(t) = the most recently STARTED query with r_k <= t (TIME_EPS tolerance); a later
 query that has started but is not ready yet is never used. Correction times before the first ready
 time are dropped (there is no reference to correct).
+
+Cache ages. With serial queries a correction at t sees the age t - t_k in [latency_k, start_{k+1} - t_k +
+latency_{k+1}), start_{k+1} - t_k = max(period_k, latency_k) rounded up to a frame: the defaults (latency
+0.19 +- 0.02 s, periods 0.15-0.40 s) train on ages of about 0.13-0.62 s. Deployment with a serial teacher of
+latency L that queries again once ready (deploy.reference_period_s = 0) sees ages in [L, 2L + 1/f_A): at
++200 ms (L = 0.39 s) up to about 0.8 s, beyond the trained range. latency_extra_max_s = X adds U(0, X) to
+every query's latency (drawn after the base latency, from the same timing stream), so the ages reach
+about 2 (0.19 + X) + 1/f_A: X = 0.2 covers the +200 ms study point. X = 0 (the default) draws nothing
+extra and is today's schedule exactly (same seed, same arrays).
 
 Ablation no_schedule_replay (current_only=True): every correction time t on the grid from the first
 frame to the episode end has its own query with t_k = t and zero latency, prefix from the latest
@@ -41,6 +50,16 @@ import torch
 
 from fdl.config.schema import ScheduleConfig
 from fdl.conventions.timing import TIME_EPS, timing_features
+
+# Schedule keys added after targets were first cached, with the value that reproduces the schedule without them:
+# a config at these values keys the same target cache as before they existed (fdl.targets.extract.cache_key).
+NEUTRAL_KEYS = {"latency_extra_max_s": 0.0}
+
+
+def schedule_spec(config: Mapping) -> dict:
+    """The schedule section as it keys cached targets: NEUTRAL_KEYS at their neutral value left out."""
+    return {k: v for k, v in dict(config).items() if not (k in NEUTRAL_KEYS and v == NEUTRAL_KEYS[k])}
+
 
 # --- timing helpers (numpy or torch) ------------------------------------------------------------------
 
@@ -139,12 +158,14 @@ class Schedule:
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Schedule:
+        """The inverse of to_dict; config fields a saved schedule predates (NEUTRAL_KEYS) take their defaults."""
         names = [f.name for f in fields(ScheduleConfig)]
         missing = [k for k in [f.name for f in fields(cls) if f.name != "config"] + [f"config_{n}" for n in names]
-                   if k not in data]
+                   if k not in data and k.removeprefix("config_") not in NEUTRAL_KEYS]
         if missing:
             raise KeyError(f"not a saved Schedule: missing keys {missing}")
-        config = ScheduleConfig.from_mapping({n: np.asarray(data[f"config_{n}"]).item() for n in names})
+        config = ScheduleConfig.from_mapping({n: np.asarray(data[f"config_{n}"]).item() for n in names
+                                              if f"config_{n}" in data})
         arrays = {
             "seed": np.asarray(data["seed"], np.int64), "image_hz": float(np.asarray(data["image_hz"])),
             "query_time": np.asarray(data["query_time"], np.float64),
@@ -197,6 +218,8 @@ def sample_schedule(frame_times, episode_end_s: float, config: ScheduleConfig, s
             t_k = frames[idx]
             period = rng.uniform(config.period_min_s, config.period_max_s)
             latency = max(config.latency_min_s, rng.normal(config.latency_mean_s, config.latency_jitter_s))
+            if config.latency_extra_max_s > 0:  # no draw at 0: the default schedule stays bit-identical
+                latency += rng.uniform(0.0, config.latency_extra_max_s)
             starts.append(idx)
             readies.append(t_k + latency)
             periods.append(period)

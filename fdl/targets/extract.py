@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from fdl.config.schema import ScheduleConfig
 from fdl.conventions.normalizer import measured_zero_history
 from fdl.conventions.timing import interpolate_chunk
-from fdl.data.schedule import sample_schedule
+from fdl.data.schedule import sample_schedule, schedule_spec
 from fdl.data.windows import EpisodeWindows, contact_force_at, demonstrated_chunks, states_at, wrench_histories
 from fdl.models.teacher import TemporalTeacher
 from fdl.runs import write_json_atomic
@@ -48,7 +48,7 @@ def cache_key(cfg: DictConfig, teacher_ckpt: Path) -> tuple[str, dict]:
     spec = {
         "format": TARGETS_FORMAT,
         "teacher": digest,
-        "schedule": OmegaConf.to_container(cfg.schedule),
+        "schedule": schedule_spec(OmegaConf.to_container(cfg.schedule)),
         # Every target kind is extracted at once, so the choice of force target does not key the cache.
         "targets": {k: v for k, v in OmegaConf.to_container(cfg.targets).items() if k not in ("batch_size", "force_target")},
         "data": {k: cfg.data[k] for k in ("episodes", "collect_seed", "val_fraction", "split_seed", "image_size",
