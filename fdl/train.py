@@ -123,7 +123,7 @@ def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
         return AgnosticModule(cfg, teacher_ckpt=str(runs.checkpoint(cfg, "stage1")))
 
     return StudentModule(cfg, n_arms=dm.n_arms, d_prefix=dm.teacher.model_cfg.d_model,
-                         normalizer_state=dm.normalizer.state_dict())
+                         normalizer_state=dm.normalizer.state_dict(), cache_ages=dm.train_set.tensors["cache_age"])
 
 
 def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:

@@ -518,3 +518,125 @@ def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
         torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-9)
         torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-9)
         torch.testing.assert_close(cmd.pos, exact_pos[j], rtol=0, atol=1e-9)  # translation: exact anyway
+
+
+# --- stale references: queries older than the student's trained cache ages ----------------------------------
+
+TRAINED_MAX = 0.3  # s: the student saw ages up to 0.3 s
+R0_POS, R1_POS = (0.3, 0.0, 0.4), (0.35, 0.05, 0.38)
+
+
+def stale_timeline(rule: str, trained_max: float = TRAINED_MAX):
+    """The loop's pattern on a hand-built timeline: R0 (t_k = 0, ready 0.19), R1 (t_k = 0.4, ready 0.6); a student
+    query on every 10 ms tick from 0.19 (ready 2.4 ms later, +2 cm in x), a command on every tick up to 0.7 s.
+    Returns the executor, {tick: command}, {start time: query}."""
+    ex = executor(stale_reference=rule, trained_max_age_s=trained_max)
+    ex.submit_reference(reference(0.0, pos=R0_POS), 0.19)
+    commands, queries = {}, {}
+    for i in range(19, 71):
+        t = i / 100
+        if i == 40:
+            ex.submit_reference(reference(0.4, pos=R1_POS), 0.6)
+        q = ex.start_student_query(t)
+        queries[round(t, 2)] = q
+        assert ex.complete_student_query(q.id, corrections(0.02), t + 0.0024)
+        commands[round(t, 2)] = ex.command(t)
+    return ex, commands, queries
+
+
+def _beyond(t_s: float) -> bool:
+    """Whether the query started at t_s (paired with R0 before 0.6, R1 from 0.6) is older than TRAINED_MAX."""
+    return t_s - (0.0 if t_s < 0.6 - 1e-9 else 0.4) > TRAINED_MAX + 1e-9
+
+
+@pytest.mark.parametrize("rule", ["extrapolate", "clamp", "reference_only", "hold"])
+def test_every_rule_flags_the_queries_beyond_the_trained_ages_alike(rule):
+    _, commands, queries = stale_timeline(rule)
+    for t_s, q in queries.items():
+        assert q.cache_age_s == pytest.approx(t_s - (0.0 if t_s < 0.6 - 1e-9 else 0.4))
+        assert q.beyond_range == _beyond(t_s), t_s
+    for t, cmd in commands.items():
+        active = round(t - 0.01, 2)  # the query of the previous tick commands (ready 2.4 ms after its start)
+        if t == 0.19:
+            assert cmd.source == "reference" and cmd.cache_age_s is None and not cmd.beyond_range
+            continue
+        assert cmd.cache_age_s == pytest.approx(queries[active].cache_age_s)
+        assert cmd.beyond_range == _beyond(active), t
+
+
+def test_extrapolate_is_todays_behaviour_and_the_default():
+    assert ExecutorConfig().stale_reference == "extrapolate" and math.isinf(ExecutorConfig().trained_max_age_s)
+    _, bounded, queries = stale_timeline("extrapolate")
+    _, unbounded, plain = stale_timeline("extrapolate", trained_max=math.inf)
+    for t in bounded:
+        a, b = bounded[t], unbounded[t]
+        assert (a.source, a.query_id, a.step) == (b.source, b.query_id, b.step)
+        assert torch.equal(a.pos, b.pos) and torch.equal(a.rot, b.rot)
+        assert not b.beyond_range  # no trained range known: nothing is beyond it
+        assert a.source == ("reference" if t == 0.19 else "student")
+    for t_s in queries:  # the student is given its true (extrapolated) age
+        assert torch.equal(queries[t_s].inputs["timing"], plain[t_s].inputs["timing"])
+        assert float(queries[t_s].inputs["timing"][0, 0]) == pytest.approx(queries[t_s].cache_age_s, abs=1e-6)
+
+
+def test_clamp_feeds_the_trained_max_age_with_the_true_phase_and_executes_the_correction():
+    _, commands, queries = stale_timeline("clamp")
+    _, extrapolated, _ = stale_timeline("extrapolate")
+    for t_s, q in queries.items():
+        age, phase = (float(x) for x in q.inputs["timing"][0])
+        true = timing_features(np.float64(t_s), np.float64(t_s - q.cache_age_s), F_A)
+        assert age == pytest.approx(TRAINED_MAX if q.beyond_range else q.cache_age_s, abs=1e-6)
+        assert phase == pytest.approx(float(true[1]), abs=1e-6)  # where t_j falls between chunk steps
+    for t, cmd in commands.items():  # a perfect-in-range student: the same commands as extrapolate
+        assert cmd.source == extrapolated[t].source and torch.equal(cmd.pos, extrapolated[t].pos)
+
+
+def test_reference_only_executes_the_latest_reference_alone_for_beyond_range_results():
+    norm = make_normalizer()
+    _, commands, _ = stale_timeline("reference_only")
+    for t, cmd in commands.items():
+        if cmd.beyond_range:
+            assert cmd.source == "reference" and cmd.query_id is None and cmd.composition is None
+            latest = reference(0.0, pos=R0_POS) if t < 0.6 else reference(0.4, pos=R1_POS)  # R1 ready at 0.6
+            pos, rot, _ = expected_reference_command(latest, t, norm)
+            torch.testing.assert_close(cmd.pos, pos)
+            torch.testing.assert_close(cmd.rot, rot)
+        elif t > 0.19:
+            assert cmd.source == "student"
+    assert [t for t, c in commands.items() if c.beyond_range] == [round(0.32 + i / 100, 2) for i in range(29)]
+    assert commands[0.61].source == "student" and commands[0.61].reference_id == 1  # R1 brings the ages back
+
+
+def test_hold_repeats_the_last_command_while_the_active_result_is_beyond_range():
+    _, commands, _ = stale_timeline("hold")
+    last_in_range = commands[0.31]  # the query of 0.30 s: age 0.30 = the trained max, still in range
+    assert last_in_range.source == "student" and not last_in_range.beyond_range
+    for t in [round(0.32 + i / 100, 2) for i in range(29)]:  # 0.32 .. 0.60
+        cmd = commands[t]
+        assert cmd.source == "held" and cmd.beyond_range
+        assert torch.equal(cmd.pos, last_in_range.pos) and torch.equal(cmd.rot, last_in_range.rot)
+        assert torch.equal(cmd.gripper, last_in_range.gripper)
+    assert commands[0.61].source == "student" and not commands[0.61].beyond_range
+
+
+def test_hold_without_a_previous_command_executes_the_reference_alone():
+    ex = executor(stale_reference="hold", trained_max_age_s=0.1)
+    ex.submit_reference(reference(0.0), 0.19)
+    q = ex.start_student_query(0.19)  # age 0.19 > 0.1 from the start
+    ex.complete_student_query(q.id, corrections(0.02), 0.19)
+    first = ex.command(0.19)
+    assert first.source == "reference" and first.beyond_range
+    second = ex.command(0.2)
+    assert second.source == "held" and torch.equal(second.pos, first.pos)
+
+
+def test_stale_reference_settings_are_validated_and_read_from_the_deploy_section():
+    with pytest.raises(ValueError, match="stale_reference"):
+        ExecutorConfig(stale_reference="freeze")
+    with pytest.raises(ValueError, match="trained_max_age_s"):
+        ExecutorConfig(trained_max_age_s=0.0)
+    from fdl.config import compose
+
+    cfg = compose(["smoke"], ["deploy.stale_reference=clamp"])
+    assert ExecutorConfig.from_run_config(cfg).stale_reference == "clamp"
+    assert ExecutorConfig.from_run_config(compose(["smoke"])).stale_reference == "extrapolate"

@@ -216,6 +216,9 @@ class TrainerConfig:
     checkpoint_every_steps: int = value(50, NON_NEGATIVE)
 
 
+STALE_REFERENCE_RULES = ("extrapolate", "clamp", "reference_only", "hold")
+
+
 @dataclass
 class DeployConfig:
     """Asynchronous deployment and evaluation in the simulator (fdl.deploy.loop, fdl.evaluate). Simulated time."""
@@ -234,6 +237,9 @@ class DeployConfig:
     clip_rotation_deg: float = value(2.0, POSITIVE)
     clip_total_translation_mm: float = value(30.0, POSITIVE)
     clip_total_rotation_deg: float = value(2.0, POSITIVE)
+    # What the executor does with a student query whose reference is older than the student's trained cache ages
+    # (the max recorded in its checkpoint): extrapolate | clamp | reference_only | hold (fdl.deploy.executor).
+    stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)

@@ -7,7 +7,9 @@
         the loop adds the normalized state S_t (1, 10A) and the wrench history (1, T, 6A) + mask
     ex.complete_student_query(q.id, (dF_hat, dD_hat) each (K, 9A) or (1, K, 9A), ready_time) -> bool
     ex.command(t) -> Command(pos (A, 3), rot (A, 3, 3), gripper (A,), source, reference_id, query_id, step,
-                             composition) | None   (composition: the clipped correction parts it executed)
+                             composition, cache_age_s, beyond_range) | None
+                     (composition: the clipped correction parts it executed; cache_age_s: the age t_s - t_k its
+                      student query was given; beyond_range: older than the student's trained ages)
 
 Everything runs on the clock the loop passes in (episode seconds); nothing here imports the simulator or
 reads a wall clock, so tests build timelines by hand. Time never goes back (a call with an earlier t than
@@ -61,6 +63,22 @@ the total, so the bounds stop outliers only; the rotation bound leaves headroom 
 (in z-units, rotation channels whose std sat at the normalizer's floor allowed +-0.17 deg, while translation
 channels allowed +-21 to +-70 mm).
 
+Stale references (ExecutorConfig.stale_reference = deploy.stale_reference, trained_max_age_s = the largest cache
+age of the student's training samples, recorded in its checkpoint: fdl.stages.stage3). A student query is
+BEYOND RANGE when its age t_s - t_k exceeds trained_max_age_s (TIME_EPS tolerance; never with the default
+math.inf, e.g. a checkpoint that predates the record). Its results are executed by the same validity and step
+rules as any other, and when the active result at t is beyond range:
+    extrapolate      (default, today's behaviour) executed as usual: the student extrapolates its timing features
+    clamp            the query's timing age is clamped to trained_max_age_s when it starts (xi = [max, phase], the
+                     phase of the true age, so it still says where t_j falls between chunk steps); executed as usual
+    reference_only   the correction is not executed: the command is the latest reference alone at t (the
+                     reference_only method's command), source "reference"
+    hold             the last command is held (the same pose, gripper included), source "held"; with no command yet,
+                     the latest reference alone at t
+Every command of a beyond-range active result carries beyond_range=True and the query's true age (cache_age_s),
+so the loop counts the corrections executed beyond the trained range (extrapolate, clamp) and the ticks the rule
+replaced (reference_only, hold).
+
 Flags (ExecutorConfig; fdl.methods sets them per method, docs/architecture.md sec. 6):
     use_force_correction / use_delay_correction: dF_hat / dD_hat (which includes Gamma) executed or dropped; with
         both off no student runs and command(t) = the latest reference interpolated at t, re-expressed absolutely
@@ -77,13 +95,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from fdl.config.schema import DataConfig, DeployConfig, StudentConfig
+from fdl.config.schema import STALE_REFERENCE_RULES, DataConfig, DeployConfig, StudentConfig
 from fdl.config.sections import section_dataclass
 from fdl.conventions.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
 from fdl.conventions.normalizer import Normalizer
@@ -110,6 +128,8 @@ class ExecutorConfig:
     clip_rotation_deg: float = DeployConfig.clip_rotation_deg  # per arm, each of dF_hat and dD_hat
     clip_total_translation_mm: float = DeployConfig.clip_total_translation_mm  # per arm, the composed correction
     clip_total_rotation_deg: float = DeployConfig.clip_total_rotation_deg  # per arm, the composed correction
+    stale_reference: str = DeployConfig.stale_reference  # STALE_REFERENCE_RULES, for queries beyond the trained ages
+    trained_max_age_s: float = math.inf  # the student's largest trained cache age (its checkpoint; inf: unknown)
     image_hz: float = DataConfig.image_hz  # f_A, the chunk step rate
     k_steps: int = StudentConfig.K  # K, correction steps per student result
 
@@ -123,6 +143,10 @@ class ExecutorConfig:
             value = float(getattr(self, name))
             if math.isnan(value) or value <= 0:
                 raise ValueError(f"executor.{name} must be > 0 (math.inf disables clipping), got {value}")
+        if self.stale_reference not in STALE_REFERENCE_RULES:
+            raise ValueError(f"executor.stale_reference={self.stale_reference!r} is not one of {STALE_REFERENCE_RULES}")
+        if math.isnan(self.trained_max_age_s) or self.trained_max_age_s <= 0:
+            raise ValueError(f"executor.trained_max_age_s must be > 0 (math.inf: no bound), got {self.trained_max_age_s}")
         if not (math.isfinite(self.image_hz) and self.image_hz > 0):
             raise ValueError(f"executor.image_hz must be finite and > 0, got {self.image_hz}")
         if int(self.k_steps) < 1:
@@ -141,9 +165,10 @@ class ExecutorConfig:
 
     @classmethod
     def from_run_config(cls, cfg, **flags) -> ExecutorConfig:
-        """The bounds, f_A and K of a run config (deploy.clip_*, data.image_hz, student.K) with these flags."""
+        """The bounds, stale rule, f_A and K of a run config (deploy.clip_*, deploy.stale_reference, data.image_hz,
+        student.K) with these flags; trained_max_age_s comes from the student (fdl.deploy.policy)."""
         return cls(**flags, **{k: float(cfg.deploy[k]) for k in CLIP_KEYS}, image_hz=float(cfg.data.image_hz),
-                   k_steps=int(cfg.student.K))
+                   k_steps=int(cfg.student.K), stale_reference=str(cfg.deploy.stale_reference))
 
     @classmethod
     def from_mapping(cls, values: Mapping) -> ExecutorConfig:
@@ -162,8 +187,14 @@ class StudentQuery:
     k_steps: int
     image_hz: float
     inputs: dict  # student inputs built from the paired reference (see the module doc)
+    beyond_range: bool = False  # its cache age exceeds the student's trained ages (see Stale references)
     result: tuple[torch.Tensor, torch.Tensor] | None = None  # (dF_hat, dD_hat) (K, 9A) float64
     ready_time: float | None = None
+
+    @property
+    def cache_age_s(self) -> float:
+        """t_s - t_k, the true age of its reference when it started (before any clamp)."""
+        return self.start_time - self.reference.query_time
 
     @property
     def step_times(self) -> np.ndarray:
@@ -203,12 +234,14 @@ class Command:
     pos: torch.Tensor  # (A, 3) float64
     rot: torch.Tensor  # (A, 3, 3) float64, orthonormal (Gram-Schmidt)
     gripper: torch.Tensor  # (A,) float64
-    source: str  # "student" (a student result's step) | "reference" (the reference alone)
+    source: str  # "student" (a student result's step) | "reference" (the reference alone) | "held" (stale rule hold)
     reference_id: int  # the reference whose S_k converted the command
     reference_time: float  # where the reference was evaluated: t_j (student) or t (reference alone)
     query_id: int | None = None  # student query (source "student")
     step: int | None = None  # its active step j, 1-based (source "student")
     composition: Composition | None = None  # the clipped correction parts executed (source "student")
+    cache_age_s: float | None = None  # the age t_s - t_k of the active student query (None: no active result)
+    beyond_range: bool = False  # the active student query is beyond the trained ages (see Stale references)
 
 
 class CorrectionClip:
@@ -271,6 +304,7 @@ class Executor:
         self._queries: dict[int, StudentQuery] = {}  # live queries by id (ids follow the start order)
         self._next_query = 0
         self._memo: tuple[int, int, Command] | None = None  # (query id, step, command) of the held step
+        self._last: Command | None = None  # the last command returned (stale rule hold)
 
     @property
     def now(self) -> float:
@@ -307,10 +341,13 @@ class Executor:
         cfg = self.config
         step_times = torch.from_numpy(t_start + np.arange(cfg.k_steps) / cfg.image_hz)
         interp = interpolate_chunk(ref.chunk, ref.query_time, step_times, cfg.image_hz)  # (K, 10A) float64
-        timing = timing_features(np.float64(t_start), np.float64(ref.query_time), cfg.image_hz)
+        timing = np.array(timing_features(np.float64(t_start), np.float64(ref.query_time), cfg.image_hz))
+        beyond = bool(timing[0] > cfg.trained_max_age_s + TIME_EPS)
+        if beyond and cfg.stale_reference == "clamp":
+            timing[0] = cfg.trained_max_age_s
         inputs = {"context": ref.context, "reference": interp.index_select(-1, self.pose_index).float()[None],
-                  "timing": torch.from_numpy(np.asarray(timing)).float()[None]}
-        query = StudentQuery(self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs)
+                  "timing": torch.from_numpy(timing).float()[None]}
+        query = StudentQuery(self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs, beyond)
         self._queries[query.id] = query
         self._next_query += 1
         return query
@@ -395,21 +432,36 @@ class Executor:
         composed = self._composition(query, j)
         vec[self.pose_index] = composed.reference + composed.total
         pos, rot, gripper = self._absolute(ref, vec)
-        return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j, composed)
+        return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j, composed, query.cache_age_s,
+                       query.beyond_range)
+
+    def _reference_alone(self, ref: CachedReference, t: float, query: StudentQuery | None = None) -> Command:
+        """The reference interpolated at t (held past its end), re-expressed with its S_k; tagged with `query`."""
+        vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t], dtype=torch.float64), self.config.image_hz)[0]
+        pos, rot, gripper = self._absolute(ref, vec)
+        if query is None:
+            return Command(pos, rot, gripper, "reference", ref.id, t)
+        return Command(pos, rot, gripper, "reference", ref.id, t, cache_age_s=query.cache_age_s,
+                       beyond_range=query.beyond_range)
+
+    def _stale(self, t: float, query: StudentQuery, ref: CachedReference) -> Command:
+        """The command replacing a beyond-range result under stale_reference = reference_only | hold."""
+        if self.config.stale_reference == "hold" and self._last is not None:
+            return replace(self._last, source="held", cache_age_s=query.cache_age_s, beyond_range=True)
+        return self._reference_alone(ref, t, query)
 
     def command(self, t: float) -> Command | None:
         """The absolute command at t (see the module doc), or None when no reference is ready yet."""
         t = float(t)
         ref = self.references.latest(t)  # advances the clock (and checks it)
-        if self.uses_student:
-            active = self._active(t)
-            if active is not None:
-                query, j = active
-                if self._memo is None or self._memo[:2] != (query.id, j):
-                    self._memo = (query.id, j, self._compose(query, j))
-                return self._memo[2]
-        if ref is None:
-            return None
-        vec = interpolate_chunk(ref.chunk, ref.query_time, torch.tensor([t], dtype=torch.float64), self.config.image_hz)[0]
-        pos, rot, gripper = self._absolute(ref, vec)
-        return Command(pos, rot, gripper, "reference", ref.id, t)
+        active = self._active(t) if self.uses_student else None
+        if active is None:
+            cmd = None if ref is None else self._reference_alone(ref, t)
+        elif active[0].beyond_range and self.config.stale_reference in ("reference_only", "hold"):
+            cmd = self._stale(t, active[0], ref)
+        else:
+            if self._memo is None or self._memo[:2] != (active[0].id, active[1]):
+                self._memo = (active[0].id, active[1], self._compose(*active))
+            cmd = self._memo[2]
+        self._last = cmd if cmd is not None else self._last
+        return cmd

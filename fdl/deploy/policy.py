@@ -9,12 +9,15 @@ a policy only executes them. reference_mode and student_input take the values of
 the teacher in its agnostic mode, on a measured-zero wrench, or conditioned on the wrench history (direct
 execution; no_force_vla-like teachers have no force input); the student on the episode's own wrench history,
 a measured zero (mask True) or another episode's real history (fdl.deploy.wrench_bank). The student runs its
-fused inference path (CorrectionStudent.compile_inference), built once when the policy is.
+fused inference path (CorrectionStudent.compile_inference), built once when the policy is. The student's
+trained cache-age range (recorded in its checkpoint) bounds the executor: an ExecutorConfig left unbounded
+(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -62,6 +65,9 @@ class Policy:
                 raise ValueError(f"the student predicts K={student.student.k_steps} steps, the executor composes "
                                  f"K={executor_config.k_steps}")
         self.fused_student = None if student is None else student.student.compile_inference()  # what correct() runs
+        trained = None if student is None else student.cache_age
+        if trained is not None and math.isinf(executor_config.trained_max_age_s):
+            executor_config = replace(executor_config, trained_max_age_s=float(trained["max"]))
         self.executor = Executor(executor_config, self.normalizer, self.n_arms)
         if self.uses_student and student is None:
             raise ValueError(f"method {name!r} executes student corrections: it needs a student")

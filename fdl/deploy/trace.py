@@ -18,7 +18,7 @@ import numpy as np
 
 from fdl.deploy.executor import Command, Executor
 
-SOURCES = ("hold", "reference", "student")  # trace codes 0, 1, 2: what commanded a tick
+SOURCES = ("hold", "reference", "student", "held")  # trace codes 0-3: what commanded a tick (held: stale rule hold)
 FIELDS = ("time", "wrench", "true_wrench", "tcp_pos", "command_pos", "source", "reference_id", "query_id", "step",
           "cache_age_s", "filtered_force_n", "correction_m", "force_correction_m", "delay_correction_m")
 

@@ -8,6 +8,12 @@ and l the mean squared error over the pose channels (normalized coordinates). Va
 student.heads = single trains one head on dF + dD; distill.prediction = full_action trains the
 (single) head on P(cond) + Gamma directly. Validation logs val/loss, the per-head MSE and the
 fraction of target variance explained (FVE = 1 - SSE / SST) overall and per chunk step.
+
+Trained cache ages. The module is given the training samples' cache ages t - t_k (the datamodule's
+train_set `cache_age`, (N,) s) and every checkpoint records their summary under `cache_age`
+(fdl.conventions.cache_age.age_summary: min, max, quantiles, histogram); `load_student(...).cache_age`
+reads it back (None for a checkpoint that predates it). Deployment bounds the executor with its max
+(fdl.deploy.executor, deploy.stale_reference) and the latency study compares deployed ages with it.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from torchmetrics import Metric
 
 from fdl import checkpoints
 from fdl.config.schema import StudentConfig
+from fdl.conventions.cache_age import age_summary
 from fdl.conventions.normalizer import Normalizer
 from fdl.models.student import CorrectionStudent
 from fdl.stages.stage1 import adamw_warmup_cosine, as_run_config
@@ -68,8 +75,11 @@ class ExplainedVariance(Metric):
 class StudentModule(L.LightningModule):
     monitor = "val/loss"
 
-    def __init__(self, cfg, n_arms: int, d_prefix: int, normalizer_state: dict | None = None):
+    def __init__(self, cfg, n_arms: int, d_prefix: int, normalizer_state: dict | None = None,
+                 cache_ages: torch.Tensor | None = None):
+        """cache_ages (N,): the training samples' t - t_k (s), summarized into self.cache_age (None: unknown)."""
         super().__init__()
+        self.cache_age = None if cache_ages is None else age_summary(torch.as_tensor(cache_ages).double().numpy())
         self.cfg = as_run_config(cfg)
         self.save_hyperparameters({"cfg": OmegaConf.to_container(self.cfg, resolve=True), "n_arms": int(n_arms),
                                    "d_prefix": int(d_prefix)})
@@ -152,6 +162,8 @@ class StudentModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["student_spec"] = self.student.spec()
         checkpoint["fdl_stage"] = 3
+        if self.cache_age is not None:
+            checkpoint["cache_age"] = self.cache_age
 
 
 def load_student(path: str) -> StudentModule:
@@ -160,4 +172,5 @@ def load_student(path: str) -> StudentModule:
     hp = ckpt["hyper_parameters"]
     module = StudentModule(hp["cfg"], hp["n_arms"], hp["d_prefix"])
     module.load_state_dict(ckpt["state_dict"])
+    module.cache_age = ckpt.get("cache_age")
     return module.eval()
