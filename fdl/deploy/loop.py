@@ -30,6 +30,12 @@ Input audit. The policy records, per episode, the largest absolute component of 
 every student query (result.student_wrench_input_max_n) and every teacher query that reads a wrench
 (result.teacher_wrench_input_max_n); None where the network never receives a wrench.
 
+Cache ages. On every tick a student result commands, the age t_s - t_k its query was given (Command.cache_age_s)
+joins result.correction_cache_ages_s, the deployed counterpart of the stage-3 training ages (the latency study
+compares them); result.corrections_beyond_range counts those ticks whose query was older than the student's
+trained ages, result.stale_reference_ticks the ticks deploy.stale_reference replaced such a correction
+(reference_only, hold; fdl.deploy.executor).
+
 Command. `executor.command(t)` -> absolute sim.Command (gripper clipped to [0, 1]); while no reference is
 ready (the first ~0.19 s) the robot holds its initial pose. The episode ends like sim.recorder's expert
 episodes: success held for hold_success_s (success, completion time = when the held success began),
@@ -132,6 +138,9 @@ class EpisodeResult:
     peak_true_force_n: float = math.nan  # peak norm of the true contact force over the episode and arms
     student_wrench_input_max_n: float | None = None  # Policy.input_max (None: the network got no wrench)
     teacher_wrench_input_max_n: float | None = None
+    corrections_beyond_range: int = 0  # student-commanded ticks whose query was older than the trained ages
+    stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction
+    correction_cache_ages_s: np.ndarray | None = field(default=None, repr=False)  # (ticks commanded by a student,)
     trace: dict[str, np.ndarray] | None = None
     frames: list[np.ndarray] | None = field(default=None, repr=False)
 
@@ -140,7 +149,8 @@ class EpisodeResult:
         return {k: getattr(self, k) for k in ("method", "seed", "success", "failed", "completion_s", "peak_force_n",
                                                "duration_s", "safety_stop", "reference_queries", "student_queries",
                                                "student_fraction", "wall_s", "peak_true_force_n",
-                                               "student_wrench_input_max_n", "teacher_wrench_input_max_n")}
+                                               "student_wrench_input_max_n", "teacher_wrench_input_max_n",
+                                               "corrections_beyond_range", "stale_reference_ticks")}
 
 
 class _TeacherClock:
@@ -209,7 +219,8 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
     teacher, peaks, hold = _TeacherClock(config, policy.direct, seed), _Peaks(policy.n_arms, hz), _hold_command(obs)
     recorder = Trace(executor) if trace else None
     frames = [] if video_camera is not None else None
-    n_student = student_ticks = tick = 0
+    n_student = student_ticks = tick = beyond_ticks = stale_ticks = 0
+    ages: list[float] = []
     student_ready, success_tick = -math.inf, None
     while True:
         true_wrench = np.asarray(env.true_contact_wrench(), float)
@@ -243,6 +254,10 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
         cmd = executor.command(t)
         command = hold if cmd is None else _sim_command(cmd)
         student_ticks += source_code(cmd) == 2
+        if cmd is not None and cmd.source == "student":
+            ages.append(cmd.cache_age_s)
+            beyond_ticks += cmd.beyond_range
+        stale_ticks += cmd is not None and cmd.beyond_range and cmd.source != "student"
         if recorder is not None:
             age = np.nan if cmd is None else t - teacher.start_times[cmd.reference_id]
             recorder.add(t, obs, true_wrench, command.pos, cmd, age, filtered)
@@ -258,4 +273,6 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
         student_fraction=student_ticks / max(tick, 1),
         wall_s=time.perf_counter() - wall_start, peak_true_force_n=peaks.true,
         student_wrench_input_max_n=policy.input_max["student"], teacher_wrench_input_max_n=policy.input_max["teacher"],
+        corrections_beyond_range=int(beyond_ticks), stale_reference_ticks=int(stale_ticks),
+        correction_cache_ages_s=np.asarray(ages, np.float64),
         trace=None if recorder is None else recorder.arrays(), frames=frames)

@@ -19,7 +19,10 @@ This module runs the pipeline:
         summary.json     per method x task summaries, bootstrap intervals, paired success differences vs full,
                          latency curves, timings
         tables.md        Tables II-V (where applicable), intervals, latency table
-        plots/           trace_<method>.png (one contact episode per method), latency_sensitivity.png
+        plots/           trace_<method>.png (one contact episode per method), latency_sensitivity.png,
+                         cache_age.png (latency study: deployed vs trained cache ages, fdl.evaluate.cache_age)
+        cache_age.json   latency study: per study point the cache ages of the executed student corrections
+                         (quantiles, histogram, fraction outside the trained range) beside the training ones
         traces/          <method>-<task>-<seed>.npz per-tick traces (fdl.deploy.trace)
         videos/          <method>-<task>-<seed>.gif of the external camera (when videos > 0)
         tb/              TensorBoard scalars eval/<task>/<method>/<metric>, eval/mean/<method>/<metric>,
@@ -42,6 +45,7 @@ from omegaconf import DictConfig, OmegaConf
 from fdl import runs
 from fdl.deploy.loop import AgentConfig
 from fdl.evaluate import plots, statistics, tables
+from fdl.evaluate.cache_age import cache_age_report, trained_cache_age
 from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, by_key, contact_events, summarize
 from fdl.evaluate.rollouts import (
     TrialJob,
@@ -326,6 +330,14 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
         lat_plot = plots.plot_latency(curves, out / "plots" / "latency_sensitivity.png",
                                       title=f"additional reference latency ({', '.join(map(tables.task_name, tasks))})")
         plot_paths.append(str(lat_plot))
+    ages: dict = {}
+    if latency_study:
+        trained = {(m, task): trained_cache_age(policy_spec(tcfg, m).student_ckpt) for task, tcfg in task_cfgs.items()
+                   for m in study_methods if fdl_method(m).deploys == "stage3"}
+        ages = cache_age_report(latency_rows, trained)
+        _write_json(out / "cache_age.json", ages)
+        files["cache_age"] = str(out / "cache_age.json")
+        plot_paths.append(str(plots.plot_cache_age(ages, out / "plots" / "cache_age.png")))
     md = {"success": tables.success_table(main), "interaction": tables.interaction_table(main),
           "ablation": tables.ablation_table(main), "generalization": tables.generalization_table(main),
           "intervals": tables.interval_table(stats), "latency": tables.latency_table(latency_rows)}
@@ -345,7 +357,8 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
     files["summary"] = str(out / "summary.json")
     timing["total_s"] = round(time.perf_counter() - start, 3)
     report = {"out": str(out), **extra, "summaries": summaries, "statistics": stats, "paired_vs_full": paired,
-              "latency": curves, "traces": made_traces, "plots": plot_paths, "files": files, "timing": timing}
+              "latency": curves, "cache_age": ages, "traces": made_traces, "plots": plot_paths, "files": files,
+              "timing": timing}
     _write_json(out / "summary.json", report)
     report["tables"] = md
     return report

@@ -12,7 +12,9 @@ N, max over arms) and completion time (s, when the final held success began) are
 deviations) over the SUCCESSFUL trials only. peak_true_force_n is the same peak of the simulator's TRUE
 contact force (solver impact transients included), reported beside it. The input audit
 (student_/teacher_wrench_input_max_n: the largest physical wrench component a network received, N and
-N*m; None where it received none) is a maximum over trials. Pooled values (a platform, "across
+N*m; None where it received none) is a maximum over trials; corrections_beyond_range and
+stale_reference_ticks (student corrections older than the student's trained cache ages, and the ticks
+deploy.stale_reference replaced them) are sums over trials. Pooled values (a platform, "across
 tasks") pool the trials of the tasks; the "Avg." of Table II is the mean of the per-task success rates.
 """
 
@@ -27,7 +29,8 @@ import numpy as np
 ROW_FIELDS = ("study", "method", "task", "env_variant", "n_arms", "seed", "trial", "additional_latency_s", "success",
               "failed", "completion_s", "peak_force_n", "duration_s", "safety_stop", "reference_queries",
               "student_queries", "student_fraction", "wall_s", "peak_true_force_n", "student_wrench_input_max_n",
-              "teacher_wrench_input_max_n", "trace_path", "video_path")
+              "teacher_wrench_input_max_n", "corrections_beyond_range", "stale_reference_ticks", "trace_path",
+              "video_path")
 
 
 @dataclass
@@ -57,6 +60,9 @@ class TrialResult:
     peak_true_force_n: float = math.nan  # peak of the true contact force norm (N)
     student_wrench_input_max_n: float | None = None  # largest physical wrench component the student received
     teacher_wrench_input_max_n: float | None = None  # the same for the teacher (None: it received no wrench)
+    corrections_beyond_range: int = 0  # ticks a student correction older than its trained cache ages commanded
+    stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction (reference_only, hold)
+    cache_ages: np.ndarray | None = field(default=None, repr=False)  # (ticks a student commanded,) s: t_s - t_k
     trace: dict | None = field(default=None, repr=False)
     frames: list | None = field(default=None, repr=False)
 
@@ -66,7 +72,7 @@ class TrialResult:
 
     @classmethod
     def from_row(cls, row: dict) -> TrialResult:
-        known = {f.name for f in fields(cls)} - {"trace", "frames"}
+        known = {f.name for f in fields(cls)} - {"trace", "frames", "cache_ages"}
         return cls(**{k: v for k, v in row.items() if k in known})
 
 
@@ -95,8 +101,8 @@ def summarize(trials: list[TrialResult]) -> dict:
     """Success rate over all trials; peak forces and completion time (mean, std, n) over the successful ones.
 
     Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success,
-    the input audit over all trials (input_max) and the number of trials the simulator's safety reflex
-    stopped (`safety_stops`).
+    the input audit over all trials (input_max), the number of trials the simulator's safety reflex
+    stopped (`safety_stops`) and the stale-reference counts summed over trials.
     """
     ok = [t for t in trials if t.success]
     return {"n": len(trials), "successes": len(ok), "success_rate": len(ok) / len(trials) if trials else None,
@@ -106,7 +112,9 @@ def summarize(trials: list[TrialResult]) -> dict:
             "peak_true_force_n": _moments([t.peak_true_force_n for t in ok]),
             "student_wrench_input_max_n": input_max(trials, "student"),
             "teacher_wrench_input_max_n": input_max(trials, "teacher"),
-            "safety_stops": sum(bool(t.safety_stop) for t in trials)}
+            "safety_stops": sum(bool(t.safety_stop) for t in trials),
+            "corrections_beyond_range": sum(int(t.corrections_beyond_range) for t in trials),
+            "stale_reference_ticks": sum(int(t.stale_reference_ticks) for t in trials)}
 
 
 def task_average(trials: list[TrialResult]) -> float | None:

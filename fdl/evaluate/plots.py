@@ -10,6 +10,10 @@
                            "peak_force_n": [...], "peak_ci": [...] | None}}
         left: success rate (%) vs additional latency (ms); right: mean peak force over successful trials.
         ForceDelta-VLA: blue solid line, circles; Temporal Teacher: gray dashed line, squares.
+    plot_cache_age(report, path) -> path                               (the latency study's cache ages)
+        report = fdl.evaluate.cache_age.cache_age_report(...); one row per (method, task) with a student: the
+        training histogram, then one per study point (fraction of corrections per BIN_S bin), the trained
+        [min, max] marked, each point titled with its share of corrections beyond the trained max.
 """
 
 from __future__ import annotations
@@ -69,6 +73,50 @@ def plot_trace(trace: dict, path: str | Path, title: str = "", threshold_n: floa
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return events
+
+
+def _histogram(ax, summary: dict | None, color: str, title: str, trained: dict | None) -> None:
+    """One cache-age histogram (fractions per bin) with the trained range marked."""
+    counts = np.asarray(summary["histogram"]["counts"] if summary else [], np.float64)
+    if counts.sum() > 0:
+        edges = np.asarray(summary["histogram"]["edges"], np.float64)
+        ax.stairs(counts / counts.sum(), edges, fill=True, color=color, alpha=0.7)
+    else:
+        ax.text(0.5, 0.5, "no ages", ha="center", va="center", transform=ax.transAxes, fontsize=8, color="gray")
+    if trained is not None and trained.get("max") is not None:
+        for x in (trained["min"], trained["max"]):
+            ax.axvline(x, color="black", lw=0.8, ls="--")
+    ax.set_title(title, fontsize=8)
+    ax.set_xlabel("cache age t - t_k (s)", fontsize=7)
+    ax.tick_params(labelsize=7)
+
+
+def plot_cache_age(report: dict, path: str | Path) -> Path:
+    """Training vs deployed cache ages per study point (see the module doc)."""
+    groups = report["groups"]
+    n_cols = 1 + max([len(g["points"]) for g in groups], default=0)
+    fig, axes = plt.subplots(max(len(groups), 1), n_cols, figsize=(2.4 * n_cols, 2.2 * max(len(groups), 1)),
+                             sharex=True, squeeze=False)
+    for row, group in zip(axes, groups, strict=False):
+        trained = group["training"]
+        name = f"{method_name(group['method'])}, {group['task']}"
+        _histogram(row[0], trained, "tab:green", f"trained ({name})" if trained else "trained: not recorded",
+                   trained)
+        row[0].set_ylabel("fraction of corrections", fontsize=7)
+        for ax, point in zip(row[1:], group["points"], strict=False):
+            above = point["fraction"]["above"]
+            beyond = "" if above is None else f", {100 * above:.0f} % beyond"
+            _histogram(ax, point["deployed"], "tab:blue",
+                       f"+{1000 * point['additional_latency_s']:.0f} ms{beyond}", trained)
+    for ax in axes.flat:
+        if not ax.has_data() and not ax.texts:
+            ax.set_visible(False)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
 
 
 def _band(intervals) -> tuple[np.ndarray, np.ndarray]:

@@ -128,7 +128,9 @@ def run_trial(job: TrialJob) -> TrialResult:
         student_queries=result.student_queries, student_fraction=result.student_fraction, wall_s=result.wall_s,
         study=job.study, peak_true_force_n=result.peak_true_force_n,
         student_wrench_input_max_n=result.student_wrench_input_max_n,
-        teacher_wrench_input_max_n=result.teacher_wrench_input_max_n, trace=result.trace, frames=result.frames)
+        teacher_wrench_input_max_n=result.teacher_wrench_input_max_n, trace=result.trace, frames=result.frames,
+        corrections_beyond_range=result.corrections_beyond_range, stale_reference_ticks=result.stale_reference_ticks,
+        cache_ages=result.correction_cache_ages_s)
 
 
 def _run_trial_one_thread(job: TrialJob) -> TrialResult:
