@@ -382,3 +382,29 @@ def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_se
         np.testing.assert_allclose(received, values, rtol=1e-5, atol=1e-4)  # the donor's real history at s(t)
         assert np.abs(received - own.raw(time_s)[0]).max() > 0.05  # not the trial's own history
     assert result.student_wrench_input_max_n > 0.1 and result.teacher_wrench_input_max_n is None
+
+
+@pytest.mark.parametrize("rule", ["extrapolate", "reference_only"])
+def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_trained_ones(rule):
+    from dataclasses import replace
+
+    from fdl.conventions.cache_age import age_summary
+
+    cfg = compose(["smoke"])
+    base = _untrained_policy(cfg)
+    base.student.cache_age = age_summary([0.15, 0.25])  # as recorded by a stage-3 checkpoint
+    policy = Policy("full", base.teacher, replace(base.executor.config, stale_reference=rule), "agnostic",
+                    cfg.data.cameras, cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz,
+                    student=base.student)
+    assert policy.executor.config.trained_max_age_s == 0.25  # the student's record bounds the executor
+    result = _rollout(policy, time_limit_s=0.8)
+    source, ages = result.trace["source"], result.correction_cache_ages_s
+    assert len(ages) == int((source == SOURCES.index("student")).sum()) > 0
+    assert ages.min() >= 0.19 - 1e-9  # a reference is used from its ready time, 0.19 s after its frame
+    beyond = int((ages > 0.25 + 1e-6).sum())
+    assert result.corrections_beyond_range == beyond
+    if rule == "extrapolate":
+        assert beyond > 0 and ages.max() > 0.3 and result.stale_reference_ticks == 0
+    else:  # beyond-range corrections are replaced by the reference alone, never executed
+        assert beyond == 0 and result.stale_reference_ticks > 0
+        assert result.row()["stale_reference_ticks"] == result.stale_reference_ticks

@@ -332,9 +332,9 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
         plot_paths.append(str(lat_plot))
     ages: dict = {}
     if latency_study:
-        trained = {(m, task): trained_cache_age(policy_spec(tcfg, m).student_ckpt) for task, tcfg in task_cfgs.items()
-                   for m in study_methods if fdl_method(m).deploys == "stage3"}
-        ages = cache_age_report(latency_rows, trained)
+        trained_ages = {(m, task): trained_cache_age(policy_spec(tcfg, m).student_ckpt)
+                        for task, tcfg in task_cfgs.items() for m in study_methods if fdl_method(m).deploys == "stage3"}
+        ages = cache_age_report(latency_rows, trained_ages)
         _write_json(out / "cache_age.json", ages)
         files["cache_age"] = str(out / "cache_age.json")
         plot_paths.append(str(plots.plot_cache_age(ages, out / "plots" / "cache_age.png")))
