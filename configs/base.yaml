@@ -122,7 +122,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   clip_rotation_deg: 2.0
   clip_total_translation_mm: 30.0
   clip_total_rotation_deg: 2.0
-  stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_only | hold
+  stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_alone | hold
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)

@@ -384,7 +384,7 @@ def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_se
     assert result.student_wrench_input_max_n > 0.1 and result.teacher_wrench_input_max_n is None
 
 
-@pytest.mark.parametrize("rule", ["extrapolate", "reference_only"])
+@pytest.mark.parametrize("rule", ["extrapolate", "reference_alone"])
 def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_trained_ones(rule):
     from dataclasses import replace
 

@@ -549,7 +549,7 @@ def _beyond(t_s: float) -> bool:
     return t_s - (0.0 if t_s < 0.6 - 1e-9 else 0.4) > TRAINED_MAX + 1e-9
 
 
-@pytest.mark.parametrize("rule", ["extrapolate", "clamp", "reference_only", "hold"])
+@pytest.mark.parametrize("rule", ["extrapolate", "clamp", "reference_alone", "hold"])
 def test_every_rule_flags_the_queries_beyond_the_trained_ages_alike(rule):
     _, commands, queries = stale_timeline(rule)
     for t_s, q in queries.items():
@@ -591,9 +591,9 @@ def test_clamp_feeds_the_trained_max_age_with_the_true_phase_and_executes_the_co
         assert cmd.source == extrapolated[t].source and torch.equal(cmd.pos, extrapolated[t].pos)
 
 
-def test_reference_only_executes_the_latest_reference_alone_for_beyond_range_results():
+def test_reference_alone_executes_the_latest_reference_alone_for_beyond_range_results():
     norm = make_normalizer()
-    _, commands, _ = stale_timeline("reference_only")
+    _, commands, _ = stale_timeline("reference_alone")
     for t, cmd in commands.items():
         if cmd.beyond_range:
             assert cmd.source == "reference" and cmd.query_id is None and cmd.composition is None

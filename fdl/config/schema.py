@@ -216,7 +216,7 @@ class TrainerConfig:
     checkpoint_every_steps: int = value(50, NON_NEGATIVE)
 
 
-STALE_REFERENCE_RULES = ("extrapolate", "clamp", "reference_only", "hold")
+STALE_REFERENCE_RULES = ("extrapolate", "clamp", "reference_alone", "hold")
 
 
 @dataclass
@@ -238,7 +238,7 @@ class DeployConfig:
     clip_total_translation_mm: float = value(30.0, POSITIVE)
     clip_total_rotation_deg: float = value(2.0, POSITIVE)
     # What the executor does with a student query whose reference is older than the student's trained cache ages
-    # (the max recorded in its checkpoint): extrapolate | clamp | reference_only | hold (fdl.deploy.executor).
+    # (the max recorded in its checkpoint): extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit

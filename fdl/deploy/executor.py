@@ -71,13 +71,13 @@ rules as any other, and when the active result at t is beyond range:
     extrapolate      (default, today's behaviour) executed as usual: the student extrapolates its timing features
     clamp            the query's timing age is clamped to trained_max_age_s when it starts (xi = [max, phase], the
                      phase of the true age, so it still says where t_j falls between chunk steps); executed as usual
-    reference_only   the correction is not executed: the command is the latest reference alone at t (the
-                     reference_only method's command), source "reference"
+    reference_alone  the correction is not executed: the command is the latest reference alone at t (what the
+                     reference-only method commands), source "reference"
     hold             the last command is held (the same pose, gripper included), source "held"; with no command yet,
                      the latest reference alone at t
 Every command of a beyond-range active result carries beyond_range=True and the query's true age (cache_age_s),
 so the loop counts the corrections executed beyond the trained range (extrapolate, clamp) and the ticks the rule
-replaced (reference_only, hold).
+replaced (reference_alone, hold).
 
 Flags (ExecutorConfig; fdl.methods sets them per method, docs/architecture.md sec. 6):
     use_force_correction / use_delay_correction: dF_hat / dD_hat (which includes Gamma) executed or dropped; with
@@ -445,7 +445,7 @@ class Executor:
                        beyond_range=query.beyond_range)
 
     def _stale(self, t: float, query: StudentQuery, ref: CachedReference) -> Command:
-        """The command replacing a beyond-range result under stale_reference = reference_only | hold."""
+        """The command replacing a beyond-range result under stale_reference = reference_alone | hold."""
         if self.config.stale_reference == "hold" and self._last is not None:
             return replace(self._last, source="held", cache_age_s=query.cache_age_s, beyond_range=True)
         return self._reference_alone(ref, t, query)
@@ -457,7 +457,7 @@ class Executor:
         active = self._active(t) if self.uses_student else None
         if active is None:
             cmd = None if ref is None else self._reference_alone(ref, t)
-        elif active[0].beyond_range and self.config.stale_reference in ("reference_only", "hold"):
+        elif active[0].beyond_range and self.config.stale_reference in ("reference_alone", "hold"):
             cmd = self._stale(t, active[0], ref)
         else:
             if self._memo is None or self._memo[:2] != (active[0].id, active[1]):

@@ -34,7 +34,7 @@ Cache ages. On every tick a student result commands, the age t_s - t_k its query
 joins result.correction_cache_ages_s, the deployed counterpart of the stage-3 training ages (the latency study
 compares them); result.corrections_beyond_range counts those ticks whose query was older than the student's
 trained ages, result.stale_reference_ticks the ticks deploy.stale_reference replaced such a correction
-(reference_only, hold; fdl.deploy.executor).
+(reference_alone, hold; fdl.deploy.executor).
 
 Command. `executor.command(t)` -> absolute sim.Command (gripper clipped to [0, 1]); while no reference is
 ready (the first ~0.19 s) the robot holds its initial pose. The episode ends like sim.recorder's expert

@@ -61,7 +61,7 @@ class TrialResult:
     student_wrench_input_max_n: float | None = None  # largest physical wrench component the student received
     teacher_wrench_input_max_n: float | None = None  # the same for the teacher (None: it received no wrench)
     corrections_beyond_range: int = 0  # ticks a student correction older than its trained cache ages commanded
-    stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction (reference_only, hold)
+    stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction (reference_alone, hold)
     cache_ages: np.ndarray | None = field(default=None, repr=False)  # (ticks a student commanded,) s: t_s - t_k
     trace: dict | None = field(default=None, repr=False)
     frames: list | None = field(default=None, repr=False)
