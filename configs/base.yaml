@@ -75,6 +75,7 @@ schedule:                # asynchronous schedule replay (docs/architecture.md se
   latency_mean_s: 0.19   # the paper's reference forward pass (189.7 ms)
   latency_jitter_s: 0.02
   latency_min_s: 0.05
+  latency_extra_max_s: 0.0  # + U(0, max) s per query to cover deployment's cache ages (0: the paper's schedule)
   serial: true
   correction_hz: 100.0
   current_only: false    # true = no_schedule_replay
@@ -121,6 +122,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   clip_rotation_deg: 2.0
   clip_total_translation_mm: 30.0
   clip_total_rotation_deg: 2.0
+  stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_alone | hold
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)
