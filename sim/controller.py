@@ -9,6 +9,7 @@ safety reflex: the arm holds where it is and ignores commands until the next res
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -16,6 +17,28 @@ import numpy as np
 
 from sim import panda
 from sim.geometry import rotation_error, rotvec_to_matrix
+
+try:  # np.linalg.inv without its per-call Python checks: the same LAPACK routine, the same floats
+    from numpy.linalg import _umath_linalg as _umath_linalg
+except ImportError:  # pragma: no cover - a numpy without the private module
+    _umath_linalg = None
+
+
+def _norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D float vector (numpy computes it as sqrt(v . v)), without its Python overhead."""
+    return math.sqrt(v.dot(v))
+
+
+def _inv(a: np.ndarray) -> np.ndarray:
+    """np.linalg.inv of a float64 square matrix."""
+    if _umath_linalg is None:
+        return np.linalg.inv(a)
+    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.inv(a, signature="d->d")
+
+
+def _singular(err, flag):
+    raise np.linalg.LinAlgError("Singular matrix")
 
 
 @dataclass(frozen=True)
@@ -101,7 +124,7 @@ class CartesianImpedanceController:
     report: SafetyReport = field(default_factory=SafetyReport)
 
     def __post_init__(self):
-        g = self.gains
+        g, lim = self.gains, self.limits
         self._kd_t = 2 * g.damping_ratio * np.sqrt(g.translational * g.effective_mass)
         self._kd_r = 2 * g.damping_ratio * np.sqrt(g.rotational * g.effective_inertia)
         self._jacp = self._jacr = None
@@ -113,12 +136,19 @@ class CartesianImpedanceController:
         self._gripper = 0.0
         self._held: tuple[np.ndarray, np.ndarray, float] | None = None
         self._q_null = np.array(panda.READY_Q)
+        # Constants of the per-tick arithmetic, built once (the same values the expressions would build).
+        self._workspace_low = np.array(lim.workspace_low, float)
+        self._workspace_high = np.array(lim.workspace_high, float)
+        self._max_step = lim.max_speed * self.control_dt
+        self._max_rot_step = lim.max_angular_speed * self.control_dt
+        self._regularizer = 1e-6 * np.eye(6)
+        self._eye = np.eye(panda.N_JOINTS)
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
+        # One (6, nv) site Jacobian: mj_jacSite writes its translational and rotational rows in place.
         self._jac_full = np.zeros((6, model.nv))
+        self._jacp, self._jacr = self._jac_full[:3], self._jac_full[3:]
         self._minv_jt_full = np.zeros((6, model.nv))
         self.sense(model, data)
         self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
@@ -143,27 +173,23 @@ class CartesianImpedanceController:
         """
         arm = self.arm
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
-        self.jac = np.vstack([self._jacp[:, arm.dof], self._jacr[:, arm.dof]])
-        site = data.site(arm.site)
+        self.jac = self._jac_full[:, arm.dof]
         r = arm.base_rot
-        self.pos = r.T @ (site.xpos - arm.base_pos)
-        self.rot = r.T @ site.xmat.reshape(3, 3)
+        self.pos = r.T @ (data.site_xpos[arm.site] - arm.base_pos)
+        self.rot = r.T @ data.site_xmat[arm.site].reshape(3, 3)
         # M^-1 J^T from MuJoCo's own factorization of the inertia (the arm's block of M is decoupled
         # from the objects', so solving over all dofs and keeping the arm's is exact).
-        self._jac_full[:3], self._jac_full[3:] = self._jacp, self._jacr
         mujoco.mj_solveM(model, data, self._minv_jt_full, self._jac_full)
         self.minv_jt = self._minv_jt_full[:, arm.dof].T
 
     def _limit(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lim = self.limits
-        clamped = np.clip(pos, lim.workspace_low, lim.workspace_high)
-        if np.any(clamped != pos):
+        clamped = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)  # np.clip's values
+        if (clamped != pos).any():
             self.report.workspace += 1
         step = clamped - self._target_pos
-        max_step = lim.max_speed * self.control_dt
+        max_step, max_rot_step = self._max_step, self._max_rot_step
         rot_step = rotation_error(rot, self._target_rot)
-        max_rot_step = lim.max_angular_speed * self.control_dt
-        dist, angle = np.linalg.norm(step), np.linalg.norm(rot_step)
+        dist, angle = _norm(step), _norm(rot_step)
         if dist > max_step or angle > max_rot_step:
             self.report.speed += 1
         if dist > max_step:
@@ -178,27 +204,31 @@ class CartesianImpedanceController:
             pos, rot, gripper = self._held
         self._gripper = gripper
         self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
-        arm, r, g, jac = self.arm, self.arm.base_rot, self.gains, self.jac
+        arm, r, g, jac, lim = self.arm, self.arm.base_rot, self.gains, self.jac, self.limits
         qd = data.qvel[arm.dof]
         twist = jac @ qd
-        force = r @ (g.translational * (self._target_pos - self.pos)) - self._kd_t * twist[:3]
-        moment = g.rotational * (r @ rotation_error(self._target_rot, self.rot)) - self._kd_r * twist[3:]
-        f_norm, m_norm = np.linalg.norm(force), np.linalg.norm(moment)
-        if f_norm > self.limits.max_force or m_norm > self.limits.max_torque:
+        wrench = np.empty(6)
+        force, moment = wrench[:3], wrench[3:]
+        np.subtract(r @ (g.translational * (self._target_pos - self.pos)), self._kd_t * twist[:3], out=force)
+        np.subtract(g.rotational * (r @ rotation_error(self._target_rot, self.rot)), self._kd_r * twist[3:], out=moment)
+        f_norm, m_norm = _norm(force), _norm(moment)
+        if f_norm > lim.max_force or m_norm > lim.max_torque:
             self.report.force += 1
-        if f_norm > self.limits.max_force:
-            force *= self.limits.max_force / f_norm
-        if m_norm > self.limits.max_torque:
-            moment *= self.limits.max_torque / m_norm
+        if f_norm > lim.max_force:
+            force *= lim.max_force / f_norm
+        if m_norm > lim.max_torque:
+            moment *= lim.max_torque / m_norm
         q = data.qpos[arm.qpos]
         # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
         # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
-        op_inertia = np.linalg.inv(jac @ self.minv_jt + 1e-6 * np.eye(6))  # Lambda
-        null = np.eye(panda.N_JOINTS) - jac.T @ op_inertia @ self.minv_jt.T
+        op_inertia = _inv(jac @ self.minv_jt + self._regularizer)  # Lambda
+        null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
-        tau = jac.T @ np.concatenate([force, moment]) + tau_null + data.qfrc_bias[arm.dof]
+        tau = jac.T @ wrench + tau_null + data.qfrc_bias[arm.dof]
         data.ctrl[arm.motors] = tau  # MuJoCo clamps to the motors' torque limits
-        data.ctrl[arm.fingers] = float(np.clip(gripper, 0.0, 1.0)) * panda.FINGER_TRAVEL
+        opening = float(gripper)  # np.clip(gripper, 0, 1) for a finite opening
+        opening = opening if opening > 0.0 else 0.0
+        data.ctrl[arm.fingers] = (opening if opening < 1.0 else 1.0) * panda.FINGER_TRAVEL
 
     @property
     def target(self) -> tuple[np.ndarray, np.ndarray]:

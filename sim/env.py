@@ -6,6 +6,7 @@ arm's base frame, with a leading arm axis A.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import mujoco
@@ -22,6 +23,7 @@ from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
 CONTROL_HZ = 100
 PHYSICS_HZ = 1000
 IMAGE_HZ = 30
+_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 ROTATION_TOL = 1e-4  # a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
 
 
@@ -55,6 +57,33 @@ class Command:
         return cls(np.asarray(pos, float)[None], np.asarray(rot, float)[None], np.array([float(gripper)]))
 
     def validate(self, n_arms: int) -> None:
+        if not self._plainly_valid(n_arms):
+            self._check(n_arms)
+
+    def _plainly_valid(self, n_arms: int) -> bool:
+        """A quick acceptance of the common command (float arrays, finite, rotations far inside ROTATION_TOL).
+
+        Never accepts what `_check` rejects: anything it does not accept plainly goes through `_check`.
+        """
+        pos, rot, gripper = self.pos, self.rot, self.gripper
+        if not (type(pos) is np.ndarray and type(rot) is np.ndarray and type(gripper) is np.ndarray
+                and pos.dtype == np.float64 and rot.dtype == np.float64 and gripper.dtype == np.float64
+                and pos.shape == (n_arms, 3) and rot.shape == (n_arms, 3, 3) and gripper.shape == (n_arms,)):
+            return False
+        if not math.isfinite(pos.sum() + rot.sum() + gripper.sum()):  # a finite sum: every entry is finite
+            return False
+        values = rot.ravel().tolist()
+        bound = 0.5 * ROTATION_TOL  # far from the tolerance: rounding cannot decide
+        for k in range(0, 9 * n_arms, 9):
+            a, b, c, d, e, f, g, h, i = values[k:k + 9]
+            if max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
+                   abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i)) > bound:
+                return False
+            if abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0) > bound:
+                return False
+        return True
+
+    def _check(self, n_arms: int) -> None:
         shapes = {"pos": (n_arms, 3), "rot": (n_arms, 3, 3), "gripper": (n_arms,)}
         for key, shape in shapes.items():
             value = np.asarray(getattr(self, key))
@@ -98,6 +127,12 @@ class Env:
         self._substeps = PHYSICS_HZ // CONTROL_HZ
         self._true_wrench = np.zeros((len(self.arms), 6))
         self._safety_stop = False
+        # Index arrays (A, k) of all arms, so one fancy index reads a per-arm stream for every arm.
+        self._motors = np.stack([arm.motors for arm in self.arms])
+        self._qpos = np.stack([arm.qpos for arm in self.arms])
+        self._dof = np.stack([arm.dof for arm in self.arms])
+        self._finger_qpos = np.stack([arm.finger_qpos for arm in self.arms])
+        self._warnings = self.data.warning.number  # a live view of MuJoCo's warning counters
 
     def _arm_limits(self, arm: ArmHandles) -> SafetyLimits:
         """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
@@ -160,12 +195,15 @@ class Env:
         m, d = self.model, self.data
         for a, ctrl in enumerate(self.controllers):
             ctrl.compute(d, command.pos[a], command.rot[a], command.gripper[a])
-            self._tau[a] = d.ctrl[self.arms[a].motors]
+        self._tau = d.ctrl[self._motors]
         mujoco.mj_step(m, d, nstep=self._substeps)
         for ctrl in self.controllers:
             ctrl.sense(m, d)
         self.tick += 1
-        self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
+        if len(self.truths) == 1:
+            self._true_wrench = self.truths[0](m, d)[None]
+        else:
+            self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
         if np.linalg.norm(self._true_wrench[:, :3], axis=1).max() > self.config.limits.reflex_force:
             self._safety_stop = True
@@ -175,15 +213,24 @@ class Env:
 
     def _observe(self) -> dict:
         m, d = self.model, self.data
+        ctrls = self.controllers
+        if len(ctrls) == 1:
+            c = ctrls[0]
+            tcp_pos, tcp_rot = c.pos[None].copy(), c.rot[None].copy()
+            wrench = self.estimators[0].estimate(d, c.jac)[None]
+        else:
+            tcp_pos, tcp_rot = np.stack([c.pos for c in ctrls]), np.stack([c.rot for c in ctrls])
+            wrench = np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, ctrls, strict=True)])
+        fingers = d.qpos[self._finger_qpos]
         obs = {
             "time": self.time,
-            "tcp_pos": np.stack([c.pos for c in self.controllers]),
-            "tcp_rot": np.stack([c.rot for c in self.controllers]),
-            "gripper": np.array([d.qpos[arm.finger_qpos].mean() / panda.FINGER_TRAVEL for arm in self.arms]),
-            "q": np.stack([d.qpos[arm.qpos] for arm in self.arms]),
-            "qd": np.stack([d.qvel[arm.dof] for arm in self.arms]),
-            "tau": self._tau.copy() if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
-            "wrench": np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, self.controllers, strict=True)]),
+            "tcp_pos": tcp_pos,
+            "tcp_rot": tcp_rot,
+            "gripper": (fingers[:, 0] + fingers[:, 1]) / 2 / panda.FINGER_TRAVEL,  # the mean of the two fingers
+            "q": d.qpos[self._qpos],
+            "qd": d.qvel[self._dof],
+            "tau": self._tau if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
+            "wrench": wrench,
             "objects": self.task.objects(m, d),
         }
         if self.cameras is not None and self.cameras.due(self.tick):
@@ -195,7 +242,7 @@ class Env:
 
     def unstable(self) -> bool:
         """Whether MuJoCo hit a diverging state (it then resets the data itself) during this episode."""
-        return self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+        return bool(self._warnings[_BADQACC] > 0)
 
     def safety_stopped(self) -> bool:
         """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force)."""

@@ -23,6 +23,23 @@ from sim.controller import ArmHandles
 FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
 assert FIRST_CONTACT_CONSTRAINT == max(int(c) for c in mujoco.mjtConstraint.__members__.values()) - 2
 
+try:  # np.linalg.solve without its per-call Python checks: the same LAPACK routine, the same floats
+    from numpy.linalg import _umath_linalg as _umath_linalg
+except ImportError:  # pragma: no cover - a numpy without the private module
+    _umath_linalg = None
+
+
+def _singular(err, flag):
+    raise np.linalg.LinAlgError("Singular matrix")
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.linalg.solve(a, b) for a float64 square matrix a and a vector b."""
+    if _umath_linalg is None:
+        return np.linalg.solve(a, b)
+    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.solve1(a, b, signature="dd->d")
+
 
 @dataclass(frozen=True)
 class WrenchNoise:
@@ -53,6 +70,8 @@ class WrenchEstimator:
         self.arm, self.noise, self.rng = arm, noise, rng
         n = noise
         self._std = np.array([n.force_std] * 3 + [n.torque_std] * 3)
+        self._damping = n.damping**2 * np.eye(6)
+        self._zero = np.zeros(len(arm.dof))
         self.bias = np.zeros(6)
 
     def reset(self) -> None:
@@ -62,21 +81,26 @@ class WrenchEstimator:
 
     def external_joint_torques(self, data: mujoco.MjData) -> np.ndarray:
         """(7,) generalized force of all contacts on the arm's joints."""
-        if data.nefc == 0:
-            return np.zeros(len(self.arm.dof))
-        rows = data.efc_type >= FIRST_CONTACT_CONSTRAINT
-        efc_j = data.efc_J.reshape(data.nefc, -1)
-        return efc_j[rows][:, self.arm.dof].T @ data.efc_force[rows]
+        # MuJoCo orders the constraint rows equality, friction, limits, then contacts: the contact rows are
+        # the last nefc - (ne + nf + nl).
+        nefc = data.nefc
+        first = data.ne + data.nf + data.nl
+        if first == nefc:
+            return self._zero.copy()
+        efc_j = data.efc_J.reshape(nefc, -1)
+        return efc_j[first:][:, self.arm.dof].T @ data.efc_force[first:].copy()
 
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
         """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""
         tau_ext = self.external_joint_torques(data)
-        wrench = np.linalg.solve(jac @ jac.T + self.noise.damping**2 * np.eye(6), jac @ tau_ext)
+        wrench = _solve(jac @ jac.T + self._damping, jac @ tau_ext)
         return self._to_base(wrench) + self.bias + self.rng.normal(0.0, 1.0, 6) * self._std
 
     def _to_base(self, wrench: np.ndarray) -> np.ndarray:
         r = self.arm.base_rot
-        return np.concatenate([r.T @ wrench[:3], r.T @ wrench[3:]])
+        out = np.empty(6)
+        out[:3], out[3:] = r.T @ wrench[:3], r.T @ wrench[3:]
+        return out
 
 
 class ContactWrenchTruth:
@@ -86,29 +110,35 @@ class ContactWrenchTruth:
         self.arm = arm
         self._is_hand = np.zeros(model.nbody, bool)
         self._is_hand[hand_bodies(model, arm.prefix)] = True
+        self._geom_on_hand = self._is_hand[model.geom_bodyid]
         self._buf = np.zeros(6)
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        tcp = data.site(self.arm.site).xpos
-        total = np.zeros(6)
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            body1 = model.geom_bodyid[contact.geom1]
-            body2 = model.geom_bodyid[contact.geom2]
-            on1, on2 = self._is_hand[body1], self._is_hand[body2]
-            if on1 == on2:
-                continue
-            mujoco.mj_contactForce(model, data, i, self._buf)
-            frame = contact.frame.reshape(3, 3)
-            force = frame.T @ self._buf[:3]  # world frame, exerted by geom1 on geom2
-            if on1:
+        if data.ncon == 0:
+            return np.zeros(6)
+        contacts = data.contact
+        on1, on2 = self._geom_on_hand[contacts.geom1], self._geom_on_hand[contacts.geom2]
+        touching = np.flatnonzero(on1 != on2)  # contacts between the hand (or its tool) and anything else
+        if touching.size == 0:
+            return np.zeros(6)
+        tcp = data.site_xpos[self.arm.site]
+        frames, points = contacts.frame, contacts.pos
+        buf = self._buf
+        f0 = f1 = f2 = t0 = t1 = t2 = 0.0
+        for i in touching.tolist():
+            mujoco.mj_contactForce(model, data, i, buf)
+            force = frames[i].reshape(3, 3).T @ buf[:3]  # world frame, exerted by geom1 on geom2
+            if on1[i]:
                 force = -force
-            total[:3] += force
-            lever = contact.pos - tcp
-            total[3:] += (lever[1] * force[2] - lever[2] * force[1], lever[2] * force[0] - lever[0] * force[2],
-                          lever[0] * force[1] - lever[1] * force[0])
+            x, y, z = force.tolist()
+            lx, ly, lz = (points[i] - tcp).tolist()
+            f0, f1, f2 = f0 + x, f1 + y, f2 + z
+            t0, t1, t2 = t0 + (ly * z - lz * y), t1 + (lz * x - lx * z), t2 + (lx * y - ly * x)
+        total = np.array([f0, f1, f2, t0, t1, t2])
         r = self.arm.base_rot
-        return np.concatenate([r.T @ total[:3], r.T @ total[3:]])
+        out = np.empty(6)
+        out[:3], out[3:] = r.T @ total[:3], r.T @ total[3:]
+        return out
 
 
 class ContactForceLowPass:
