@@ -41,6 +41,14 @@ def _singular(err, flag):
     raise np.linalg.LinAlgError("Singular matrix")
 
 
+def as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """A run of consecutive indices as the slice that reads the same elements (a view, not a fancy-index copy)."""
+    index = np.asarray(index)
+    if index.ndim == 1 and index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
+
+
 @dataclass(frozen=True)
 class ImpedanceGains:
     translational: float = 800.0  # N/m
@@ -143,6 +151,10 @@ class CartesianImpedanceController:
         self._max_rot_step = lim.max_angular_speed * self.control_dt
         self._regularizer = 1e-6 * np.eye(6)
         self._eye = np.eye(panda.N_JOINTS)
+        self._low, self._high = tuple(self._workspace_low.tolist()), tuple(self._workspace_high.tolist())
+        arm = self.arm
+        self._dof, self._qpos = as_slice(arm.dof), as_slice(arm.qpos)
+        self._motors, self._fingers = as_slice(arm.motors), as_slice(arm.fingers)
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
@@ -171,25 +183,37 @@ class CartesianImpedanceController:
         Sets `pos` (3,) and `rot` (3, 3) in the arm base frame, `jac` (6, 7) in the world frame and
         `minv_jt` = M^-1 J^T (7, 6); the controller and the wrench estimator share them.
         """
-        arm = self.arm
+        arm, dof = self.arm, self._dof
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
-        self.jac = self._jac_full[:, arm.dof]
+        # The layouts numpy gives [:, index] (F order) and [:, index].T (C order): BLAS's rounding depends on them.
+        self.jac = np.asfortranarray(self._jac_full[:, dof])
         r = arm.base_rot
         self.pos = r.T @ (data.site_xpos[arm.site] - arm.base_pos)
         self.rot = r.T @ data.site_xmat[arm.site].reshape(3, 3)
         # M^-1 J^T from MuJoCo's own factorization of the inertia (the arm's block of M is decoupled
         # from the objects', so solving over all dofs and keeping the arm's is exact).
         mujoco.mj_solveM(model, data, self._minv_jt_full, self._jac_full)
-        self.minv_jt = self._minv_jt_full[:, arm.dof].T
+        self.minv_jt = np.ascontiguousarray(self._minv_jt_full[:, dof].T)
 
     def _limit(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        clamped = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)  # np.clip's values
-        if (clamped != pos).any():
+        (x, y, z), low, high = pos.tolist(), self._low, self._high
+        if low[0] <= x <= high[0] and low[1] <= y <= high[1] and low[2] <= z <= high[2]:
+            clamped = pos.copy()
+        else:
+            clamped = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)  # np.clip's values
             self.report.workspace += 1
         step = clamped - self._target_pos
         max_step, max_rot_step = self._max_step, self._max_rot_step
+        dist = _norm(step)
+        if rot.tobytes() == self._target_rot.tobytes():
+            # Holding the tracked rotation: its step rotation_error(R, R) is rounding (~1e-16 rad), never above
+            # the limit, and the rotation is kept as it is.
+            if dist > max_step:
+                self.report.speed += 1
+                clamped = self._target_pos + step * (max_step / dist)
+            return clamped, rot
         rot_step = rotation_error(rot, self._target_rot)
-        dist, angle = _norm(step), _norm(rot_step)
+        angle = _norm(rot_step)
         if dist > max_step or angle > max_rot_step:
             self.report.speed += 1
         if dist > max_step:
@@ -204,8 +228,8 @@ class CartesianImpedanceController:
             pos, rot, gripper = self._held
         self._gripper = gripper
         self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
-        arm, r, g, jac, lim = self.arm, self.arm.base_rot, self.gains, self.jac, self.limits
-        qd = data.qvel[arm.dof]
+        r, g, jac, lim = self.arm.base_rot, self.gains, self.jac, self.limits
+        qd = data.qvel[self._dof]
         twist = jac @ qd
         wrench = np.empty(6)
         force, moment = wrench[:3], wrench[3:]
@@ -218,17 +242,16 @@ class CartesianImpedanceController:
             force *= lim.max_force / f_norm
         if m_norm > lim.max_torque:
             moment *= lim.max_torque / m_norm
-        q = data.qpos[arm.qpos]
+        q = data.qpos[self._qpos]
         # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
         # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
         op_inertia = _inv(jac @ self.minv_jt + self._regularizer)  # Lambda
         null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
-        tau = jac.T @ wrench + tau_null + data.qfrc_bias[arm.dof]
-        data.ctrl[arm.motors] = tau  # MuJoCo clamps to the motors' torque limits
+        data.ctrl[self._motors] = jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]  # MuJoCo clamps to the limits
         opening = float(gripper)  # np.clip(gripper, 0, 1) for a finite opening
         opening = opening if opening > 0.0 else 0.0
-        data.ctrl[arm.fingers] = (opening if opening < 1.0 else 1.0) * panda.FINGER_TRAVEL
+        data.ctrl[self._fingers] = (opening if opening < 1.0 else 1.0) * panda.FINGER_TRAVEL
 
     @property
     def target(self) -> tuple[np.ndarray, np.ndarray]:

@@ -14,8 +14,8 @@ import numpy as np
 
 from sim import panda
 from sim.cameras import CameraRig
-from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits
-from sim.geometry import rotation_error
+from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits, as_slice
+from sim.geometry import force_norms, rotation_error
 from sim.scene import build_mjcf
 from sim.tasks import Task, make_task
 from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
@@ -127,11 +127,11 @@ class Env:
         self._substeps = PHYSICS_HZ // CONTROL_HZ
         self._true_wrench = np.zeros((len(self.arms), 6))
         self._safety_stop = False
-        # Index arrays (A, k) of all arms, so one fancy index reads a per-arm stream for every arm.
-        self._motors = np.stack([arm.motors for arm in self.arms])
-        self._qpos = np.stack([arm.qpos for arm in self.arms])
-        self._dof = np.stack([arm.dof for arm in self.arms])
-        self._finger_qpos = np.stack([arm.finger_qpos for arm in self.arms])
+        # Where each per-arm stream lies in MuJoCo's arrays, for all arms at once (_read).
+        self._motors = _arm_index([arm.motors for arm in self.arms])
+        self._qpos = _arm_index([arm.qpos for arm in self.arms])
+        self._dof = _arm_index([arm.dof for arm in self.arms])
+        self._finger_qpos = _arm_index([arm.finger_qpos for arm in self.arms])
         self._warnings = self.data.warning.number  # a live view of MuJoCo's warning counters
 
     def _arm_limits(self, arm: ArmHandles) -> SafetyLimits:
@@ -195,7 +195,7 @@ class Env:
         m, d = self.model, self.data
         for a, ctrl in enumerate(self.controllers):
             ctrl.compute(d, command.pos[a], command.rot[a], command.gripper[a])
-        self._tau = d.ctrl[self._motors]
+        self._tau = _read(d.ctrl, self._motors)
         mujoco.mj_step(m, d, nstep=self._substeps)
         for ctrl in self.controllers:
             ctrl.sense(m, d)
@@ -205,7 +205,7 @@ class Env:
         else:
             self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
-        if np.linalg.norm(self._true_wrench[:, :3], axis=1).max() > self.config.limits.reflex_force:
+        if force_norms(self._true_wrench).max() > self.config.limits.reflex_force:
             self._safety_stop = True
             for ctrl in self.controllers:
                 ctrl.halt()
@@ -221,14 +221,14 @@ class Env:
         else:
             tcp_pos, tcp_rot = np.stack([c.pos for c in ctrls]), np.stack([c.rot for c in ctrls])
             wrench = np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, ctrls, strict=True)])
-        fingers = d.qpos[self._finger_qpos]
+        fingers = _read(d.qpos, self._finger_qpos)
         obs = {
             "time": self.time,
             "tcp_pos": tcp_pos,
             "tcp_rot": tcp_rot,
             "gripper": (fingers[:, 0] + fingers[:, 1]) / 2 / panda.FINGER_TRAVEL,  # the mean of the two fingers
-            "q": d.qpos[self._qpos],
-            "qd": d.qvel[self._dof],
+            "q": _read(d.qpos, self._qpos),
+            "qd": _read(d.qvel, self._dof),
             "tau": self._tau if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
             "wrench": wrench,
             "objects": self.task.objects(m, d),
@@ -265,6 +265,17 @@ class Env:
     def close(self) -> None:
         if self.cameras is not None:
             self.cameras.close()
+
+
+def _arm_index(indices: list[np.ndarray]) -> slice | np.ndarray:
+    """One arm's consecutive indices as a slice, else the (A, k) index array of all arms."""
+    index = as_slice(indices[0]) if len(indices) == 1 else None
+    return index if isinstance(index, slice) else np.stack(indices)
+
+
+def _read(values: np.ndarray, index: slice | np.ndarray) -> np.ndarray:
+    """(A, k) copy of a per-arm stream of a MuJoCo array (`_arm_index`)."""
+    return values[index][None].copy() if isinstance(index, slice) else values[index]
 
 
 def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: np.ndarray, rot: np.ndarray,

@@ -28,6 +28,13 @@ def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
+def force_norms(wrench: np.ndarray) -> np.ndarray:
+    """(A,) norms of the forces of (A, 6) wrenches [f; tau]: np.linalg.norm(wrench[:, :3], axis=1), the same floats
+    (numpy computes it as this sum of squares), without its per-call Python overhead."""
+    force = wrench[:, :3]
+    return np.sqrt(np.add.reduce(force * force, axis=1))
+
+
 def rot_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

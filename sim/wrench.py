@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from scipy.signal import butter
 
-from sim.controller import ArmHandles
+from sim.controller import ArmHandles, as_slice
 
 # Contact constraint types are the last in mjtConstraint; joint limits, friction and equality come first.
 FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
@@ -72,6 +72,7 @@ class WrenchEstimator:
         self._std = np.array([n.force_std] * 3 + [n.torque_std] * 3)
         self._damping = n.damping**2 * np.eye(6)
         self._zero = np.zeros(len(arm.dof))
+        self._dof = as_slice(arm.dof)
         self.bias = np.zeros(6)
 
     def reset(self) -> None:
@@ -88,7 +89,8 @@ class WrenchEstimator:
         if first == nefc:
             return self._zero.copy()
         efc_j = data.efc_J.reshape(nefc, -1)
-        return efc_j[first:][:, self.arm.dof].T @ data.efc_force[first:].copy()
+        # (7, n) in C order, the layout of numpy's efc_j[rows][:, index].T (the layouts decide BLAS's rounding)
+        return efc_j[first:, self._dof].T.copy() @ data.efc_force[first:].copy()
 
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
         """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""
@@ -111,7 +113,6 @@ class ContactWrenchTruth:
         self._is_hand = np.zeros(model.nbody, bool)
         self._is_hand[hand_bodies(model, arm.prefix)] = True
         self._geom_on_hand = self._is_hand[model.geom_bodyid]
-        self._buf = np.zeros(6)
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         if data.ncon == 0:
@@ -119,19 +120,20 @@ class ContactWrenchTruth:
         contacts = data.contact
         on1, on2 = self._geom_on_hand[contacts.geom1], self._geom_on_hand[contacts.geom2]
         touching = np.flatnonzero(on1 != on2)  # contacts between the hand (or its tool) and anything else
-        if touching.size == 0:
+        n = touching.size
+        if n == 0:
             return np.zeros(6)
-        tcp = data.site_xpos[self.arm.site]
-        frames, points = contacts.frame, contacts.pos
-        buf = self._buf
+        local = np.empty((n, 6))  # contact frame [normal, tangent, tangent; torques]
+        for row, i in enumerate(touching.tolist()):
+            mujoco.mj_contactForce(model, data, i, local[row])
+        frames = contacts.frame[touching].reshape(n, 3, 3)
+        # frame^T f per contact: the world-frame force exerted by geom1 on geom2 (matmul's per-matrix product)
+        forces = (frames.transpose(0, 2, 1) @ local[:, :3, None]).reshape(n, 3).tolist()
+        levers = (contacts.pos[touching] - data.site_xpos[self.arm.site]).tolist()
         f0 = f1 = f2 = t0 = t1 = t2 = 0.0
-        for i in touching.tolist():
-            mujoco.mj_contactForce(model, data, i, buf)
-            force = frames[i].reshape(3, 3).T @ buf[:3]  # world frame, exerted by geom1 on geom2
-            if on1[i]:
-                force = -force
-            x, y, z = force.tolist()
-            lx, ly, lz = (points[i] - tcp).tolist()
+        for (x, y, z), (lx, ly, lz), flip in zip(forces, levers, on1[touching].tolist(), strict=True):
+            if flip:  # the hand is geom1: the force on it is the opposite
+                x, y, z = -x, -y, -z
             f0, f1, f2 = f0 + x, f1 + y, f2 + z
             t0, t1, t2 = t0 + (ly * z - lz * y), t1 + (lz * x - lx * z), t2 + (lx * y - ly * x)
         total = np.array([f0, f1, f2, t0, t1, t2])

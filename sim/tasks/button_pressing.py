@@ -104,7 +104,10 @@ class ButtonPressing(Task):
 
     def touched(self, data: mujoco.MjData) -> bool:
         """Whether anything touches the cap."""
-        return any(self._cap in (c.geom1, c.geom2) for c in data.contact[: data.ncon])
+        if data.ncon == 0:
+            return False
+        contacts = data.contact
+        return bool(((contacts.geom1 == self._cap) | (contacts.geom2 == self._cap)).any())
 
     def reset_progress(self) -> None:
         super().reset_progress()
