@@ -9,24 +9,18 @@ safety reflex: the arm holds where it is and ignores commands until the next res
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
 from sim import panda
-from sim.geometry import rotation_error, rotvec_to_matrix
+from sim.geometry import norm, rotation_error, rotvec_to_matrix
 
 try:  # np.linalg.inv without its per-call Python checks: the same LAPACK routine, the same floats
     from numpy.linalg import _umath_linalg as _umath_linalg
 except ImportError:  # pragma: no cover - a numpy without the private module
     _umath_linalg = None
-
-
-def _norm(v: np.ndarray) -> float:
-    """np.linalg.norm of a 1-D float vector (numpy computes it as sqrt(v . v)), without its Python overhead."""
-    return math.sqrt(v.dot(v))
 
 
 def _inv(a: np.ndarray) -> np.ndarray:
@@ -204,7 +198,7 @@ class CartesianImpedanceController:
             self.report.workspace += 1
         step = clamped - self._target_pos
         max_step, max_rot_step = self._max_step, self._max_rot_step
-        dist = _norm(step)
+        dist = norm(step)
         if rot.tobytes() == self._target_rot.tobytes():
             # Holding the tracked rotation: its step rotation_error(R, R) is rounding (~1e-16 rad), never above
             # the limit, and the rotation is kept as it is.
@@ -213,7 +207,7 @@ class CartesianImpedanceController:
                 clamped = self._target_pos + step * (max_step / dist)
             return clamped, rot
         rot_step = rotation_error(rot, self._target_rot)
-        angle = _norm(rot_step)
+        angle = norm(rot_step)
         if dist > max_step or angle > max_rot_step:
             self.report.speed += 1
         if dist > max_step:
@@ -235,7 +229,7 @@ class CartesianImpedanceController:
         force, moment = wrench[:3], wrench[3:]
         np.subtract(r @ (g.translational * (self._target_pos - self.pos)), self._kd_t * twist[:3], out=force)
         np.subtract(g.rotational * (r @ rotation_error(self._target_rot, self.rot)), self._kd_r * twist[3:], out=moment)
-        f_norm, m_norm = _norm(force), _norm(moment)
+        f_norm, m_norm = norm(force), norm(moment)
         if f_norm > lim.max_force or m_norm > lim.max_torque:
             self.report.force += 1
         if f_norm > lim.max_force:

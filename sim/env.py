@@ -44,6 +44,9 @@ class EnvConfig:
     settle_s: float = 0.15  # physics run with the controller holding the start pose before t = 0
 
 
+_PLAIN_ROTATIONS: set[bytes] = set()  # rotation stacks (their bytes) that Command._plainly_valid accepted
+
+
 @dataclass
 class Command:
     """Absolute TCP pose targets in each arm's base frame and gripper openings in [0, 1]."""
@@ -70,9 +73,14 @@ class Command:
                 and pos.dtype == np.float64 and rot.dtype == np.float64 and gripper.dtype == np.float64
                 and pos.shape == (n_arms, 3) and rot.shape == (n_arms, 3, 3) and gripper.shape == (n_arms,)):
             return False
-        if not math.isfinite(pos.sum() + rot.sum() + gripper.sum()):  # a finite sum: every entry is finite
+        if not math.isfinite(sum(pos.ravel().tolist()) + sum(gripper.tolist())):  # finite sum: finite entries
             return False
+        key = rot.tobytes()
+        if key in _PLAIN_ROTATIONS:
+            return True
         values = rot.ravel().tolist()
+        if not math.isfinite(sum(values)):
+            return False
         bound = 0.5 * ROTATION_TOL  # far from the tolerance: rounding cannot decide
         for k in range(0, 9 * n_arms, 9):
             a, b, c, d, e, f, g, h, i = values[k:k + 9]
@@ -81,6 +89,9 @@ class Command:
                 return False
             if abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0) > bound:
                 return False
+        if len(_PLAIN_ROTATIONS) >= 256:
+            _PLAIN_ROTATIONS.clear()
+        _PLAIN_ROTATIONS.add(key)
         return True
 
     def _check(self, n_arms: int) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -26,6 +28,20 @@ def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     mat = np.empty(9)
     mujoco.mju_quat2Mat(mat, quat)
     return mat.reshape(3, 3)
+
+
+def clip(x: float, low: float, high: float) -> float:
+    """np.clip of one number, the same value (NaN passes), without the ufunc call's overhead."""
+    if x > low:
+        return x if x < high else high
+    if x != x:  # NaN
+        return x
+    return low if low < high else high
+
+
+def norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D float vector, the same float (numpy computes it as sqrt(v . v)), without its overhead."""
+    return math.sqrt(v.dot(v))
 
 
 def force_norms(wrench: np.ndarray) -> np.ndarray:

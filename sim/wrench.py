@@ -72,6 +72,7 @@ class WrenchEstimator:
         self._std = np.array([n.force_std] * 3 + [n.torque_std] * 3)
         self._damping = n.damping**2 * np.eye(6)
         self._zero = np.zeros(len(arm.dof))
+        self._zero6 = np.zeros(6)
         self._dof = as_slice(arm.dof)
         self.bias = np.zeros(6)
 
@@ -82,18 +83,27 @@ class WrenchEstimator:
 
     def external_joint_torques(self, data: mujoco.MjData) -> np.ndarray:
         """(7,) generalized force of all contacts on the arm's joints."""
-        # MuJoCo orders the constraint rows equality, friction, limits, then contacts: the contact rows are
-        # the last nefc - (ne + nf + nl).
-        nefc = data.nefc
-        first = data.ne + data.nf + data.nl
-        if first == nefc:
+        rows = self._contact_rows(data)
+        if rows is None:
             return self._zero.copy()
+        nefc, first = rows
         efc_j = data.efc_J.reshape(nefc, -1)
         # (7, n) in C order, the layout of numpy's efc_j[rows][:, index].T (the layouts decide BLAS's rounding)
         return efc_j[first:, self._dof].T.copy() @ data.efc_force[first:].copy()
 
+    @staticmethod
+    def _contact_rows(data: mujoco.MjData) -> tuple[int, int] | None:
+        """(nefc, first contact row), None without contact rows. MuJoCo orders the constraint rows equality,
+        friction, limits, then contacts: the contact rows are the last nefc - (ne + nf + nl)."""
+        nefc, first = data.nefc, data.ne + data.nf + data.nl
+        return None if first == nefc else (nefc, first)
+
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
         """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""
+        if self._contact_rows(data) is None:
+            # No contact: tau_ext = 0 and the damped solve gives exactly 0 (a signed zero), so the estimate is
+            # 0 + bias + noise, with the same draws and the same additions.
+            return (self._zero6 + self.bias) + self.rng.normal(0.0, 1.0, 6) * self._std
         tau_ext = self.external_joint_torques(data)
         wrench = _solve(jac @ jac.T + self._damping, jac @ tau_ext)
         return self._to_base(wrench) + self.bias + self.rng.normal(0.0, 1.0, 6) * self._std
@@ -119,7 +129,7 @@ class ContactWrenchTruth:
             return np.zeros(6)
         contacts = data.contact
         on1, on2 = self._geom_on_hand[contacts.geom1], self._geom_on_hand[contacts.geom2]
-        touching = np.flatnonzero(on1 != on2)  # contacts between the hand (or its tool) and anything else
+        touching = (on1 != on2).nonzero()[0]  # contacts between the hand (or its tool) and anything else
         n = touching.size
         if n == 0:
             return np.zeros(6)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.env import CONTROL_HZ, Command
+from sim.geometry import norm
 
 DT = 1.0 / CONTROL_HZ
 
@@ -38,7 +39,7 @@ class HumanStyle:
 def move_toward(current: np.ndarray, goal: np.ndarray, speed: float) -> tuple[np.ndarray, bool]:
     """One tick of straight-line motion at `speed` m/s; returns (next point, arrived)."""
     delta = goal - current
-    dist = float(np.linalg.norm(delta))
+    dist = norm(delta)
     step = speed * DT
     if dist <= step:
         return goal.copy(), True

@@ -17,7 +17,7 @@ from sim import panda
 from sim.env import Command
 from sim.experts import register
 from sim.experts.base import DT, Expert, move_toward
-from sim.geometry import DOWN, rot_z
+from sim.geometry import DOWN, clip, norm, rot_z
 from sim.tasks.cabinet_opening import BAR_RADIUS, DOOR_THICKNESS, DOOR_TOP, GRASP_OPENING, RADIUS, STANDOFF
 
 INNER_HALF_GAP = 0.003 + panda.FINGER_TRAVEL * GRASP_OPENING  # TCP to each finger pad's inner face, m
@@ -44,6 +44,7 @@ class CabinetOpeningExpert(Expert):
         self.heading = np.pi  # pull direction (yaw of the horizontal unit vector), initially -x
         self.yaw = np.pi  # the hand's yaw follows the heading at a human rate
         self.force = np.zeros(2)
+        self._rot, self._rot_yaw = None, None
 
     def policy(self, obs, wrench):
         s = self.style.speed
@@ -70,13 +71,15 @@ class CabinetOpeningExpert(Expert):
             self.target, arrived = move_toward(self.target, self.release, 0.05 * s)
             if arrived:
                 self.goto("done")
-        self.yaw += np.clip(self.heading - self.yaw, -TURN_RATE * DT, TURN_RATE * DT)
-        return Command.single(self.target, rot_z(self.yaw - np.pi / 2) @ DOWN, GRASP_OPENING)
+        self.yaw += clip(self.heading - self.yaw, -TURN_RATE * DT, TURN_RATE * DT)
+        if self.yaw != self._rot_yaw:  # the hand's rotation, rebuilt when its yaw changed
+            self._rot, self._rot_yaw = rot_z(self.yaw - np.pi / 2) @ DOWN, self.yaw
+        return Command.single(self.target, self._rot, GRASP_OPENING)
 
     def _start_arc(self) -> None:
         """Aim the pull along the tangent of the nominal arc through the current target."""
         radial = self.target[:2] - self.hinge
-        self.radius = float(np.linalg.norm(radial))
+        self.radius = norm(radial)
         self.heading = self.start_heading = float(np.arctan2(-radial[0], radial[1]))
         self.goto("pull")
 

@@ -19,7 +19,7 @@ import numpy as np
 from sim.env import Command
 from sim.experts import register
 from sim.experts.base import DT, Expert, move_toward
-from sim.geometry import DOWN
+from sim.geometry import DOWN, clip
 
 FINGER_HALF = 0.009  # closed fingertips' half thickness along the push (hand x), m
 PUSH_HEIGHT = 0.75  # fingertip height as a fraction of the seen object height
@@ -104,7 +104,7 @@ class ObjectFlippingExpert(Expert):
         limit = self.contact_x + (MAX_PUSH if self.felt else self.nominal_push)
         self.target[0] = min(self.target[0] + speed * s * DT, limit)
         rise = RIDE_GAIN * wrench[0, 2] if wrench[0, 2] > RIDE_N else -SINK_SPEED
-        self.target[2] = np.clip(self.target[2] + rise * DT, self.push_z, self.push_z + MAX_RIDE)
+        self.target[2] = clip(self.target[2] + rise * DT, self.push_z, self.push_z + MAX_RIDE)
         if self.quiet >= TIPPED_S:
             self.last_touch_x = self.target[0]
             self.goto("nudge")

@@ -8,7 +8,7 @@ import numpy as np
 from sim.env import Command
 from sim.experts import register
 from sim.experts.base import DT, Expert, move_toward
-from sim.geometry import DOWN
+from sim.geometry import DOWN, clip
 from sim.tasks.usb_insertion import PLUG_LENGTH, SOCKET_TOP
 
 CONTACT_N = 2.5  # upward force that means the plug touches something
@@ -48,7 +48,7 @@ class UsbInsertionExpert(Expert):
             self.spiral_angle += SEARCH_SPEED * s * DT / r
             xy = self.aim + self._radius() * np.array([np.cos(self.spiral_angle), np.sin(self.spiral_angle)])
             # Regulate a light contact force: press deeper when it fades, back off when it grows.
-            self.press = float(np.clip(self.press + 2e-5 * (SEARCH_FORCE_N - force_up), 0.0, 0.008))
+            self.press = float(clip(self.press + 2e-5 * (SEARCH_FORCE_N - force_up), 0.0, 0.008))
             self.target = np.array([*xy, self.contact_z - self.press])
             if tip_z < SOCKET_TOP - 0.003:
                 self.goto("insert")

@@ -41,6 +41,7 @@ class WhiteboardWipingExpert(Expert):
         self.hover = np.array([*self.centre, BOARD_TOP + ERASER_REACH + HOVER])
         self.touched = False
         self.tilt = np.zeros(2)  # estimated board tilt about world x and y, rad
+        self._rot, self._rot_tilt = None, None
 
     def policy(self, obs, wrench):
         s = self.style.speed
@@ -67,7 +68,10 @@ class WhiteboardWipingExpert(Expert):
                     self.goto("lift")
         elif self.phase == "lift":
             self.target, _ = move_toward(self.target, np.array([*self.target[:2], self.hover[2]]), 0.05 * s)
-        return Command.single(self.target, rot_y(self.tilt[1]) @ rot_x(self.tilt[0]) @ DOWN, 0.0)
+        tilt = self.tilt.tobytes()
+        if tilt != self._rot_tilt:  # the eraser's rotation, rebuilt when its tilt changed
+            self._rot, self._rot_tilt = rot_y(self.tilt[1]) @ rot_x(self.tilt[0]) @ DOWN, tilt
+        return Command.single(self.target, self._rot, 0.0)
 
     def _align(self, wrench: np.ndarray) -> None:
         """Tilt the eraser toward the felt centre of pressure until its face lies flat on the board."""

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from sim import panda
-from sim.geometry import DOWN
+from sim.geometry import DOWN, clip, norm
 from sim.scene import TaskFragment
 from sim.tasks import register
 from sim.tasks.base import FINGERTIP, EpisodeParams, StartPose, Task
@@ -157,7 +157,7 @@ class ObjectFlipping(Task):
 
     def tilt(self, data: mujoco.MjData) -> float:
         """Angle between the object's up axis and the world's, rad."""
-        return float(np.arccos(np.clip(data.xmat[self._body][8], -1.0, 1.0)))
+        return float(np.arccos(clip(float(data.xmat[self._body, 8]), -1.0, 1.0)))
 
     def landing(self) -> np.ndarray:
         """(2,) where a clean tip about the ledge puts the object's centre on the table."""
@@ -166,12 +166,15 @@ class ObjectFlipping(Task):
         return np.array([v["ledge_x"] + height / 2, v["object_y"]])
 
     def success(self, model, data) -> bool:
-        up = data.xmat[self._body].reshape(3, 3)[:, 2]
-        on_side = abs(self.tilt(data) - np.pi / 2) < TILT_TOLERANCE and up[0] > 0.0
-        placed = np.linalg.norm(data.xpos[self._body][:2] - self.landing()) < PLACE_TOLERANCE
+        # Each test only when the ones before it hold (they read the state and change nothing).
+        up_x = data.xmat[self._body, 2]  # the object's up axis, world x
+        if not (abs(self.tilt(data) - np.pi / 2) < TILT_TOLERANCE and up_x > 0.0):
+            return False  # not on its side
+        if not norm(data.xpos[self._body, :2] - self.landing()) < PLACE_TOLERANCE:
+            return False  # not placed
         vel = data.qvel[self._dof:self._dof + 6]
-        settled = np.linalg.norm(vel[:3]) < SETTLED_SPEED and 0.1 * np.linalg.norm(vel[3:]) < SETTLED_SPEED
-        return bool(on_side and placed and settled and not self.damaged())
+        settled = norm(vel[:3]) < SETTLED_SPEED and 0.1 * norm(vel[3:]) < SETTLED_SPEED
+        return bool(settled and not self.damaged())
 
     def failed(self, model, data) -> bool:
         thrown = self.tilt(data) > np.deg2rad(135.0) or data.xpos[self._body][2] < -0.02
