@@ -6,6 +6,7 @@ arm's base frame, with a leading arm axis A.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field, replace
 
@@ -117,7 +118,7 @@ class Env:
 
     def __init__(self, task: Task, seed: int = 0, config: EnvConfig | None = None):
         self.task, self.config, self.seed = task, config or EnvConfig(), seed
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task.arms, task.fragment(), task.name))
+        self.model = compile_model(build_mjcf(task.arms, task.fragment(), task.name))
         self.data = mujoco.MjData(self.model)
         task.bind(self.model)
         self.arms = [ArmHandles.find(self.model, arm.prefix) for arm in task.arms]
@@ -276,6 +277,18 @@ class Env:
     def close(self) -> None:
         if self.cameras is not None:
             self.cameras.close()
+
+
+_COMPILED: dict[str, mujoco.MjModel] = {}  # MJCF text -> its compiled model, never handed out (only copies)
+
+
+def compile_model(mjcf: str) -> mujoco.MjModel:
+    """The compiled model of an MJCF text: a copy (mj_copyModel, every field) of the model compiled the first time
+    this process saw the text. Envs change their model per episode (Task.apply), so each gets its own copy."""
+    model = _COMPILED.get(mjcf)
+    if model is None:
+        model = _COMPILED[mjcf] = mujoco.MjModel.from_xml_string(mjcf)
+    return copy.copy(model)
 
 
 def _arm_index(indices: list[np.ndarray]) -> slice | np.ndarray:

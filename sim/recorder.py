@@ -45,6 +45,7 @@ from sim.dataset import (
 )
 from sim.env import CONTROL_HZ, CameraConfig, EnvConfig, make_env
 from sim.experts import make_expert
+from sim.geometry import force_norms
 from sim.tasks import make_task
 from sim.wrench import ContactForceLowPass
 
@@ -85,6 +86,10 @@ class _Buffers:
         self.frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         self.time: list[float] = []
         self.rows: dict[str, dict[str, list[np.ndarray]]] = {g: {k: [] for k in s} for g, s in ARM_STREAMS.items()}
+        self._proprio = [(k, self.rows["proprio"][k]) for k in ARM_STREAMS["proprio"]]
+        self._estimated, self._true = self.rows["wrench"]["estimated"], self.rows["wrench"]["true"]
+        action = self.rows["action"]
+        self._pos, self._rot, self._gripper = action["pos"], action["rot"], action["gripper"]
 
     def add(self, obs: dict, true_wrench: np.ndarray, command) -> None:
         if "images" in obs:
@@ -92,14 +97,14 @@ class _Buffers:
             for cam in self.cameras:
                 self.frames[cam].append(obs["images"][cam])
         self.time.append(obs["time"])
-        row = {
-            "proprio": {k: obs[k] for k in ARM_STREAMS["proprio"]},
-            "wrench": {"estimated": obs["wrench"], "true": true_wrench},
-            "action": {"pos": command.pos, "rot": command.rot, "gripper": command.gripper},
-        }
-        for group, values in row.items():
-            for key, value in values.items():
-                self.rows[group][key].append(np.array(value, np.float64))  # a copy: experts may reuse arrays
+        # Copies: experts may reuse (and later change) the arrays they hand over.
+        for key, rows in self._proprio:
+            rows.append(np.array(obs[key], np.float64))
+        self._estimated.append(np.array(obs["wrench"], np.float64))
+        self._true.append(np.array(true_wrench, np.float64))
+        self._pos.append(np.array(command.pos, np.float64))
+        self._rot.append(np.array(command.rot, np.float64))
+        self._gripper.append(np.array(command.gripper, np.float64))
 
     def arrays(self) -> dict[str, dict[str, np.ndarray]]:
         time_ = np.array(self.time, np.float64)
@@ -131,7 +136,7 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
         lowpass = ContactForceLowPass(env.n_arms, rate_hz=CONTROL_HZ)
         while True:
             true_wrench = env.true_contact_wrench()
-            peak_true = max(peak_true, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
+            peak_true = max(peak_true, float(force_norms(true_wrench).max()))
             peak = max(peak, float(lowpass.update(obs["wrench"]).max()))
             if success_tick is not None and env.tick - success_tick >= hold_ticks:
                 break

@@ -189,4 +189,4 @@ class ContactForceLowPass:
         y = b[0] * x + z[0]
         z[0] = b[1] * x - a[1] * y + z[1]
         z[1] = b[2] * x - a[2] * y
-        return np.linalg.norm(y, axis=-1)
+        return np.sqrt(np.add.reduce(y * y, axis=-1))  # np.linalg.norm(y, axis=-1), the same floats
