@@ -118,7 +118,8 @@ class Env:
 
     def __init__(self, task: Task, seed: int = 0, config: EnvConfig | None = None):
         self.task, self.config, self.seed = task, config or EnvConfig(), seed
-        self.model = compile_model(build_mjcf(task.arms, task.fragment(), task.name))
+        mjcf = build_mjcf(task.arms, task.fragment(), task.name)
+        self.model = compile_model(mjcf)
         self.data = mujoco.MjData(self.model)
         task.bind(self.model)
         self.arms = [ArmHandles.find(self.model, arm.prefix) for arm in task.arms]
@@ -132,7 +133,7 @@ class Env:
         cam = self.config.cameras
         self.camera_names = tuple(["external"] + [f"{arm.prefix}wrist" for arm in task.arms])
         self.cameras = (
-            CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ)
+            CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ, reuse_key=mjcf)
             if cam.enabled else None
         )
         self.tick = 0
