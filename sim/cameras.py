@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 
 MAX_GEOM = 10000  # scene capacity (mujoco.Renderer's default)
-MAX_IDLE = 4  # renderers kept for reuse per process
+MAX_IDLE = 8  # renderers kept for reuse per process
 
 
 class _Renderer:
@@ -26,7 +26,14 @@ class _Renderer:
         self.pid = os.getpid()
         self.gl = mujoco.GLContext(width, height)
         self.gl.make_current()
-        self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        # The offscreen framebuffer only as large as the images (the model's may be larger): the frames do not
+        # change (they are drawn in the same viewport at the origin), each clear and read touches less memory.
+        size = buffer.offwidth, buffer.offheight
+        buffer.offwidth, buffer.offheight = width, height
+        try:
+            self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        finally:
+            buffer.offwidth, buffer.offheight = size
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self.context)
         self.scene = mujoco.MjvScene(model=model, maxgeom=MAX_GEOM)
         self.option = mujoco.MjvOption()
