@@ -16,7 +16,7 @@ import numpy as np
 from sim import panda
 from sim.cameras import CameraRig
 from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits, as_slice
-from sim.geometry import force_norms, rotation_error
+from sim.geometry import max_force_norm, rotation_error
 from sim.scene import build_mjcf
 from sim.tasks import Task, make_task
 from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
@@ -218,7 +218,7 @@ class Env:
         else:
             self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
-        if force_norms(self._true_wrench).max() > self.config.limits.reflex_force:
+        if max_force_norm(self._true_wrench) > self.config.limits.reflex_force:
             self._safety_stop = True
             for ctrl in self.controllers:
                 ctrl.halt()

@@ -51,6 +51,14 @@ def force_norms(wrench: np.ndarray) -> np.ndarray:
     return np.sqrt(np.add.reduce(force * force, axis=1))
 
 
+def max_force_norm(wrench: np.ndarray) -> float:
+    """float(force_norms(wrench).max()): the largest force norm over the arms of (A, 6) wrenches."""
+    if wrench.shape == (1, 6):  # one arm: numpy's sum of three squares, in its order, on Python floats
+        x, y, z = wrench[0, :3].tolist()
+        return math.sqrt((x * x + y * y) + z * z)
+    return float(force_norms(wrench).max())
+
+
 def rot_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

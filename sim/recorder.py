@@ -45,7 +45,7 @@ from sim.dataset import (
 )
 from sim.env import CONTROL_HZ, CameraConfig, EnvConfig, make_env
 from sim.experts import make_expert
-from sim.geometry import force_norms
+from sim.geometry import max_force_norm
 from sim.tasks import make_task
 from sim.wrench import ContactForceLowPass
 
@@ -136,7 +136,7 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
         lowpass = ContactForceLowPass(env.n_arms, rate_hz=CONTROL_HZ)
         while True:
             true_wrench = env.true_contact_wrench()
-            peak_true = max(peak_true, float(force_norms(true_wrench).max()))
+            peak_true = max(peak_true, max_force_norm(true_wrench))
             peak = max(peak, float(lowpass.update(obs["wrench"]).max()))
             if success_tick is not None and env.tick - success_tick >= hold_ticks:
                 break

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from sim.geometry import force_norms
+from sim.geometry import max_force_norm
 from sim.scene import ArmMount, TaskFragment
 
 # The floor lies this far below a task's lowest working contact. A command at the floor presses that
@@ -98,7 +98,7 @@ class Task(ABC):
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray) -> None:
         """Called after every control tick with the true contact wrench (A, 6); tracks the peak force."""
-        self.peak_force = max(self.peak_force, float(force_norms(contact_wrench).max()))
+        self.peak_force = max(self.peak_force, max_force_norm(contact_wrench))
 
     def damaged(self) -> bool:
         return self.peak_force >= self.damage_limit_n

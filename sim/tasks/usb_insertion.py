@@ -105,8 +105,7 @@ class UsbInsertion(Task):
         return SOCKET_TOP - GEOMETRY[self.variant][2] + PLUG_LENGTH
 
     def plug_tip(self, data) -> np.ndarray:
-        site = data.site(self._site)
-        return site.xpos + site.xmat.reshape(3, 3)[:, 2] * PLUG_LENGTH
+        return data.site_xpos[self._site] + data.site_xmat[self._site].reshape(3, 3)[:, 2] * PLUG_LENGTH
 
     def success(self, model, data) -> bool:
         tip = self.plug_tip(data)

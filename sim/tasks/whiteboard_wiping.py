@@ -112,4 +112,4 @@ class WhiteboardWiping(Task):
             self.wiped[int((y + PATH_HALF) / (2 * PATH_HALF) * N_CELLS)] = True
 
     def success(self, model, data) -> bool:
-        return bool(self.wiped.mean() >= SUCCESS_FRACTION and not self.damaged())
+        return bool(np.count_nonzero(self.wiped) / N_CELLS >= SUCCESS_FRACTION and not self.damaged())  # the mean
