@@ -114,6 +114,14 @@ class ArmHandles:
             base_rot=rot.reshape(3, 3),
         )
 
+    @property
+    def world_frame(self) -> bool:
+        """Whether the base frame is the world frame (the base at the origin, not rotated).
+
+        Then a change of frame r^T v is v + 0.0, to the bit: BLAS's product with the identity adds zeros (a
+        -0.0 becomes +0.0), nothing else."""
+        return bool(np.array_equal(self.base_rot, np.eye(3)) and not self.base_pos.any())
+
 
 @dataclass
 class CartesianImpedanceController:
@@ -149,6 +157,7 @@ class CartesianImpedanceController:
         arm = self.arm
         self._dof, self._qpos = as_slice(arm.dof), as_slice(arm.qpos)
         self._motors, self._fingers = as_slice(arm.motors), as_slice(arm.fingers)
+        self._world_frame = arm.world_frame
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
@@ -181,9 +190,11 @@ class CartesianImpedanceController:
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
         # The layouts numpy gives [:, index] (F order) and [:, index].T (C order): BLAS's rounding depends on them.
         self.jac = np.asfortranarray(self._jac_full[:, dof])
-        r = arm.base_rot
-        self.pos = r.T @ (data.site_xpos[arm.site] - arm.base_pos)
-        self.rot = r.T @ data.site_xmat[arm.site].reshape(3, 3)
+        r, offset = arm.base_rot, data.site_xpos[arm.site] - arm.base_pos
+        if self._world_frame:
+            self.pos, self.rot = offset + 0.0, data.site_xmat[arm.site].reshape(3, 3) + 0.0
+        else:
+            self.pos, self.rot = r.T @ offset, r.T @ data.site_xmat[arm.site].reshape(3, 3)
         # M^-1 J^T from MuJoCo's own factorization of the inertia (the arm's block of M is decoupled
         # from the objects', so solving over all dofs and keeping the arm's is exact).
         mujoco.mj_solveM(model, data, self._minv_jt_full, self._jac_full)

@@ -73,6 +73,7 @@ class WrenchEstimator:
         self._damping = n.damping**2 * np.eye(6)
         self._zero = np.zeros(len(arm.dof))
         self._zero6 = np.zeros(6)
+        self._world_frame = arm.world_frame
         self._dof = as_slice(arm.dof)
         self.bias = np.zeros(6)
 
@@ -109,6 +110,8 @@ class WrenchEstimator:
         return self._to_base(wrench) + self.bias + self.rng.normal(0.0, 1.0, 6) * self._std
 
     def _to_base(self, wrench: np.ndarray) -> np.ndarray:
+        if self._world_frame:
+            return wrench + 0.0  # r^T w, to the bit (ArmHandles.world_frame)
         r = self.arm.base_rot
         out = np.empty(6)
         out[:3], out[3:] = r.T @ wrench[:3], r.T @ wrench[3:]
@@ -123,6 +126,7 @@ class ContactWrenchTruth:
         self._is_hand = np.zeros(model.nbody, bool)
         self._is_hand[hand_bodies(model, arm.prefix)] = True
         self._geom_on_hand = self._is_hand[model.geom_bodyid]
+        self._world_frame = arm.world_frame
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         if data.ncon == 0:
@@ -147,6 +151,8 @@ class ContactWrenchTruth:
             f0, f1, f2 = f0 + x, f1 + y, f2 + z
             t0, t1, t2 = t0 + (ly * z - lz * y), t1 + (lz * x - lx * z), t2 + (lx * y - ly * x)
         total = np.array([f0, f1, f2, t0, t1, t2])
+        if self._world_frame:
+            return total + 0.0  # r^T total, to the bit (ArmHandles.world_frame)
         r = self.arm.base_rot
         out = np.empty(6)
         out[:3], out[3:] = r.T @ total[:3], r.T @ total[3:]
