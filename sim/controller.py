@@ -14,25 +14,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from sim import panda
+from sim import linalg, panda
 from sim.geometry import norm, rotation_error, rotvec_to_matrix
-
-try:  # np.linalg.inv without its per-call Python checks: the same LAPACK routine, the same floats
-    from numpy.linalg import _umath_linalg as _umath_linalg
-except ImportError:  # pragma: no cover - a numpy without the private module
-    _umath_linalg = None
-
-
-def _inv(a: np.ndarray) -> np.ndarray:
-    """np.linalg.inv of a float64 square matrix."""
-    if _umath_linalg is None:
-        return np.linalg.inv(a)
-    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
-        return _umath_linalg.inv(a, signature="d->d")
-
-
-def _singular(err, flag):
-    raise np.linalg.LinAlgError("Singular matrix")
 
 
 def as_slice(index: np.ndarray) -> slice | np.ndarray:
@@ -250,7 +233,7 @@ class CartesianImpedanceController:
         q = data.qpos[self._qpos]
         # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
         # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
-        op_inertia = _inv(jac @ self.minv_jt + self._regularizer)  # Lambda
+        op_inertia = linalg.inv(jac @ self.minv_jt + self._regularizer)  # Lambda
         null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
         data.ctrl[self._motors] = jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]  # MuJoCo clamps to the limits

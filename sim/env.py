@@ -234,12 +234,17 @@ class Env:
         else:
             tcp_pos, tcp_rot = np.stack([c.pos for c in ctrls]), np.stack([c.rot for c in ctrls])
             wrench = np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, ctrls, strict=True)])
-        fingers = _read(d.qpos, self._finger_qpos)
+        if isinstance(self._finger_qpos, slice):  # one arm: the mean of its two fingers
+            left, right = d.qpos[self._finger_qpos].tolist()
+            gripper = np.array([(left + right) / 2 / panda.FINGER_TRAVEL])
+        else:
+            fingers = d.qpos[self._finger_qpos]
+            gripper = (fingers[:, 0] + fingers[:, 1]) / 2 / panda.FINGER_TRAVEL
         obs = {
             "time": self.time,
             "tcp_pos": tcp_pos,
             "tcp_rot": tcp_rot,
-            "gripper": (fingers[:, 0] + fingers[:, 1]) / 2 / panda.FINGER_TRAVEL,  # the mean of the two fingers
+            "gripper": gripper,  # the mean of the two fingers (np.mean's sum and division)
             "q": _read(d.qpos, self._qpos),
             "qd": _read(d.qvel, self._dof),
             "tau": self._tau if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),

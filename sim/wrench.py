@@ -17,29 +17,12 @@ import mujoco
 import numpy as np
 from scipy.signal import butter
 
+from sim import linalg
 from sim.controller import ArmHandles, as_slice
 
 # Contact constraint types are the last in mjtConstraint; joint limits, friction and equality come first.
 FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
 assert FIRST_CONTACT_CONSTRAINT == max(int(c) for c in mujoco.mjtConstraint.__members__.values()) - 2
-
-try:  # np.linalg.solve without its per-call Python checks: the same LAPACK routine, the same floats
-    from numpy.linalg import _umath_linalg as _umath_linalg
-except ImportError:  # pragma: no cover - a numpy without the private module
-    _umath_linalg = None
-
-
-def _singular(err, flag):
-    raise np.linalg.LinAlgError("Singular matrix")
-
-
-def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.linalg.solve(a, b) for a float64 square matrix a and a vector b."""
-    if _umath_linalg is None:
-        return np.linalg.solve(a, b)
-    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
-        return _umath_linalg.solve1(a, b, signature="dd->d")
-
 
 @dataclass(frozen=True)
 class WrenchNoise:
@@ -106,7 +89,7 @@ class WrenchEstimator:
             # 0 + bias + noise, with the same draws and the same additions.
             return (self._zero6 + self.bias) + self.rng.normal(0.0, 1.0, 6) * self._std
         tau_ext = self.external_joint_torques(data)
-        wrench = _solve(jac @ jac.T + self._damping, jac @ tau_ext)
+        wrench = linalg.solve(jac @ jac.T + self._damping, jac @ tau_ext)
         return self._to_base(wrench) + self.bias + self.rng.normal(0.0, 1.0, 6) * self._std
 
     def _to_base(self, wrench: np.ndarray) -> np.ndarray:
