@@ -11,6 +11,7 @@ definition of the peak contact force of the paper; the truth keeps every impact 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -164,6 +165,7 @@ class ContactForceLowPass:
             raise ValueError(f"the cut-off must lie in (0, {rate_hz / 2.0}) Hz (Nyquist), got {cutoff_hz}")
         self.n_arms = int(n_arms)
         self.b, self.a = butter(2, cutoff_hz, fs=rate_hz)
+        self._coefficients = (*self.b.tolist(), *self.a.tolist()[1:])  # b0, b1, b2, a1, a2
         self.reset()
 
     def reset(self) -> None:
@@ -174,8 +176,21 @@ class ContactForceLowPass:
         x = np.asarray(wrench, np.float64)
         if x.shape != (self.n_arms, 6):
             raise ValueError(f"a wrench sample must be ({self.n_arms}, 6), got {x.shape}")
+        if self.n_arms == 1:
+            return self._update_one(x)
         x, (b, a), z = x[:, :3], (self.b, self.a), self._z
         y = b[0] * x + z[0]
         z[0] = b[1] * x - a[1] * y + z[1]
         z[1] = b[2] * x - a[2] * y
         return np.sqrt(np.add.reduce(y * y, axis=-1))  # np.linalg.norm(y, axis=-1), the same floats
+
+    def _update_one(self, x: np.ndarray) -> np.ndarray:
+        """`update` for one arm: the same operations in the same order, on Python floats."""
+        b0, b1, b2, a1, a2 = self._coefficients
+        z = self._z
+        (p0, p1, p2), (q0, q1, q2) = z[0, 0].tolist(), z[1, 0].tolist()
+        x0, x1, x2 = x[0, :3].tolist()
+        y0, y1, y2 = b0 * x0 + p0, b0 * x1 + p1, b0 * x2 + p2
+        z[0, 0] = (b1 * x0 - a1 * y0 + q0, b1 * x1 - a1 * y1 + q1, b1 * x2 - a1 * y2 + q2)
+        z[1, 0] = (b2 * x0 - a2 * y0, b2 * x1 - a2 * y1, b2 * x2 - a2 * y2)
+        return np.array([math.sqrt((y0 * y0 + y1 * y1) + y2 * y2)])
