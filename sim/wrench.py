@@ -109,29 +109,34 @@ class ContactWrenchTruth:
         self.arm = arm
         self._is_hand = np.zeros(model.nbody, bool)
         self._is_hand[hand_bodies(model, arm.prefix)] = True
-        self._geom_on_hand = self._is_hand[model.geom_bodyid]
+        self._hand_geoms = frozenset(np.flatnonzero(self._is_hand[model.geom_bodyid]).tolist())
         self._world_frame = arm.world_frame
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         if data.ncon == 0:
             return np.zeros(6)
-        contacts = data.contact
-        on1, on2 = self._geom_on_hand[contacts.geom1], self._geom_on_hand[contacts.geom2]
-        touching = (on1 != on2).nonzero()[0]  # contacts between the hand (or its tool) and anything else
-        n = touching.size
+        contacts, hand = data.contact, self._hand_geoms
+        touching, flips = [], []  # contacts between the hand (or its tool) and anything else
+        for i, (geom1, geom2) in enumerate(zip(contacts.geom1.tolist(), contacts.geom2.tolist(), strict=True)):
+            on1 = geom1 in hand
+            if on1 != (geom2 in hand):
+                touching.append(i)
+                flips.append(on1)  # the hand is geom1: the force on it is the opposite
+        n = len(touching)
         if n == 0:
             return np.zeros(6)
         local = np.empty((n, 6))  # contact frame [normal, tangent, tangent; torques]
-        for row, i in enumerate(touching.tolist()):
+        for row, i in enumerate(touching):
             mujoco.mj_contactForce(model, data, i, local[row])
         frames = contacts.frame[touching].reshape(n, 3, 3)
         # frame^T f per contact: the world-frame force exerted by geom1 on geom2 (matmul's per-matrix product)
         forces = (frames.transpose(0, 2, 1) @ local[:, :3, None]).reshape(n, 3).tolist()
-        levers = (contacts.pos[touching] - data.site_xpos[self.arm.site]).tolist()
+        cx, cy, cz = data.site_xpos[self.arm.site].tolist()
         f0 = f1 = f2 = t0 = t1 = t2 = 0.0
-        for (x, y, z), (lx, ly, lz), flip in zip(forces, levers, on1[touching].tolist(), strict=True):
-            if flip:  # the hand is geom1: the force on it is the opposite
+        for (x, y, z), (px, py, pz), flip in zip(forces, contacts.pos[touching].tolist(), flips, strict=True):
+            if flip:
                 x, y, z = -x, -y, -z
+            lx, ly, lz = px - cx, py - cy, pz - cz  # lever from the TCP
             f0, f1, f2 = f0 + x, f1 + y, f2 + z
             t0, t1, t2 = t0 + (ly * z - lz * y), t1 + (lz * x - lx * z), t2 + (lx * y - ly * x)
         total = np.array([f0, f1, f2, t0, t1, t2])
