@@ -14,8 +14,16 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from sim import panda
-from sim.geometry import rotation_error, rotvec_to_matrix
+from sim import linalg, panda
+from sim.geometry import norm, rotation_error, rotvec_to_matrix
+
+
+def as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """A run of consecutive indices as the slice that reads the same elements (a view, not a fancy-index copy)."""
+    index = np.asarray(index)
+    if index.ndim == 1 and index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
 
 
 @dataclass(frozen=True)
@@ -89,6 +97,14 @@ class ArmHandles:
             base_rot=rot.reshape(3, 3),
         )
 
+    @property
+    def world_frame(self) -> bool:
+        """Whether the base frame is the world frame (the base at the origin, not rotated).
+
+        Then a change of frame r^T v is v + 0.0, to the bit: BLAS's product with the identity adds zeros (a
+        -0.0 becomes +0.0), nothing else."""
+        return bool(np.array_equal(self.base_rot, np.eye(3)) and not self.base_pos.any())
+
 
 @dataclass
 class CartesianImpedanceController:
@@ -101,7 +117,7 @@ class CartesianImpedanceController:
     report: SafetyReport = field(default_factory=SafetyReport)
 
     def __post_init__(self):
-        g = self.gains
+        g, lim = self.gains, self.limits
         self._kd_t = 2 * g.damping_ratio * np.sqrt(g.translational * g.effective_mass)
         self._kd_r = 2 * g.damping_ratio * np.sqrt(g.rotational * g.effective_inertia)
         self._jacp = self._jacr = None
@@ -113,12 +129,24 @@ class CartesianImpedanceController:
         self._gripper = 0.0
         self._held: tuple[np.ndarray, np.ndarray, float] | None = None
         self._q_null = np.array(panda.READY_Q)
+        # Constants of the per-tick arithmetic, built once (the same values the expressions would build).
+        self._workspace_low = np.array(lim.workspace_low, float)
+        self._workspace_high = np.array(lim.workspace_high, float)
+        self._max_step = lim.max_speed * self.control_dt
+        self._max_rot_step = lim.max_angular_speed * self.control_dt
+        self._regularizer = 1e-6 * np.eye(6)
+        self._eye = np.eye(panda.N_JOINTS)
+        self._low, self._high = tuple(self._workspace_low.tolist()), tuple(self._workspace_high.tolist())
+        arm = self.arm
+        self._dof, self._qpos = as_slice(arm.dof), as_slice(arm.qpos)
+        self._motors, self._fingers = as_slice(arm.motors), as_slice(arm.fingers)
+        self._world_frame = arm.world_frame
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
+        # One (6, nv) site Jacobian: mj_jacSite writes its translational and rotational rows in place.
         self._jac_full = np.zeros((6, model.nv))
+        self._jacp, self._jacr = self._jac_full[:3], self._jac_full[3:]
         self._minv_jt_full = np.zeros((6, model.nv))
         self.sense(model, data)
         self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
@@ -141,29 +169,39 @@ class CartesianImpedanceController:
         Sets `pos` (3,) and `rot` (3, 3) in the arm base frame, `jac` (6, 7) in the world frame and
         `minv_jt` = M^-1 J^T (7, 6); the controller and the wrench estimator share them.
         """
-        arm = self.arm
+        arm, dof = self.arm, self._dof
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
-        self.jac = np.vstack([self._jacp[:, arm.dof], self._jacr[:, arm.dof]])
-        site = data.site(arm.site)
-        r = arm.base_rot
-        self.pos = r.T @ (site.xpos - arm.base_pos)
-        self.rot = r.T @ site.xmat.reshape(3, 3)
+        # The layouts numpy gives [:, index] (F order) and [:, index].T (C order): BLAS's rounding depends on them.
+        self.jac = np.asfortranarray(self._jac_full[:, dof])
+        r, offset = arm.base_rot, data.site_xpos[arm.site] - arm.base_pos
+        if self._world_frame:
+            self.pos, self.rot = offset + 0.0, data.site_xmat[arm.site].reshape(3, 3) + 0.0
+        else:
+            self.pos, self.rot = r.T @ offset, r.T @ data.site_xmat[arm.site].reshape(3, 3)
         # M^-1 J^T from MuJoCo's own factorization of the inertia (the arm's block of M is decoupled
         # from the objects', so solving over all dofs and keeping the arm's is exact).
-        self._jac_full[:3], self._jac_full[3:] = self._jacp, self._jacr
         mujoco.mj_solveM(model, data, self._minv_jt_full, self._jac_full)
-        self.minv_jt = self._minv_jt_full[:, arm.dof].T
+        self.minv_jt = np.ascontiguousarray(self._minv_jt_full[:, dof].T)
 
     def _limit(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lim = self.limits
-        clamped = np.clip(pos, lim.workspace_low, lim.workspace_high)
-        if np.any(clamped != pos):
+        (x, y, z), low, high = pos.tolist(), self._low, self._high
+        if low[0] <= x <= high[0] and low[1] <= y <= high[1] and low[2] <= z <= high[2]:
+            clamped = pos.copy()
+        else:
+            clamped = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)  # np.clip's values
             self.report.workspace += 1
         step = clamped - self._target_pos
-        max_step = lim.max_speed * self.control_dt
+        max_step, max_rot_step = self._max_step, self._max_rot_step
+        dist = norm(step)
+        if rot.tobytes() == self._target_rot.tobytes():
+            # Holding the tracked rotation: its step rotation_error(R, R) is rounding (~1e-16 rad), never above
+            # the limit, and the rotation is kept as it is.
+            if dist > max_step:
+                self.report.speed += 1
+                clamped = self._target_pos + step * (max_step / dist)
+            return clamped, rot
         rot_step = rotation_error(rot, self._target_rot)
-        max_rot_step = lim.max_angular_speed * self.control_dt
-        dist, angle = np.linalg.norm(step), np.linalg.norm(rot_step)
+        angle = norm(rot_step)
         if dist > max_step or angle > max_rot_step:
             self.report.speed += 1
         if dist > max_step:
@@ -178,27 +216,30 @@ class CartesianImpedanceController:
             pos, rot, gripper = self._held
         self._gripper = gripper
         self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
-        arm, r, g, jac = self.arm, self.arm.base_rot, self.gains, self.jac
-        qd = data.qvel[arm.dof]
+        r, g, jac, lim = self.arm.base_rot, self.gains, self.jac, self.limits
+        qd = data.qvel[self._dof]
         twist = jac @ qd
-        force = r @ (g.translational * (self._target_pos - self.pos)) - self._kd_t * twist[:3]
-        moment = g.rotational * (r @ rotation_error(self._target_rot, self.rot)) - self._kd_r * twist[3:]
-        f_norm, m_norm = np.linalg.norm(force), np.linalg.norm(moment)
-        if f_norm > self.limits.max_force or m_norm > self.limits.max_torque:
+        wrench = np.empty(6)
+        force, moment = wrench[:3], wrench[3:]
+        np.subtract(r @ (g.translational * (self._target_pos - self.pos)), self._kd_t * twist[:3], out=force)
+        np.subtract(g.rotational * (r @ rotation_error(self._target_rot, self.rot)), self._kd_r * twist[3:], out=moment)
+        f_norm, m_norm = norm(force), norm(moment)
+        if f_norm > lim.max_force or m_norm > lim.max_torque:
             self.report.force += 1
-        if f_norm > self.limits.max_force:
-            force *= self.limits.max_force / f_norm
-        if m_norm > self.limits.max_torque:
-            moment *= self.limits.max_torque / m_norm
-        q = data.qpos[arm.qpos]
+        if f_norm > lim.max_force:
+            force *= lim.max_force / f_norm
+        if m_norm > lim.max_torque:
+            moment *= lim.max_torque / m_norm
+        q = data.qpos[self._qpos]
         # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
         # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
-        op_inertia = np.linalg.inv(jac @ self.minv_jt + 1e-6 * np.eye(6))  # Lambda
-        null = np.eye(panda.N_JOINTS) - jac.T @ op_inertia @ self.minv_jt.T
+        op_inertia = linalg.inv(jac @ self.minv_jt + self._regularizer)  # Lambda
+        null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
-        tau = jac.T @ np.concatenate([force, moment]) + tau_null + data.qfrc_bias[arm.dof]
-        data.ctrl[arm.motors] = tau  # MuJoCo clamps to the motors' torque limits
-        data.ctrl[arm.fingers] = float(np.clip(gripper, 0.0, 1.0)) * panda.FINGER_TRAVEL
+        data.ctrl[self._motors] = jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]  # MuJoCo clamps to the limits
+        opening = float(gripper)  # np.clip(gripper, 0, 1) for a finite opening
+        opening = opening if opening > 0.0 else 0.0
+        data.ctrl[self._fingers] = (opening if opening < 1.0 else 1.0) * panda.FINGER_TRAVEL
 
     @property
     def target(self) -> tuple[np.ndarray, np.ndarray]:

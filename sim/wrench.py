@@ -11,18 +11,19 @@ definition of the peak contact force of the paper; the truth keeps every impact 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 from scipy.signal import butter
 
-from sim.controller import ArmHandles
+from sim import linalg
+from sim.controller import ArmHandles, as_slice
 
 # Contact constraint types are the last in mjtConstraint; joint limits, friction and equality come first.
 FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
 assert FIRST_CONTACT_CONSTRAINT == max(int(c) for c in mujoco.mjtConstraint.__members__.values()) - 2
-
 
 @dataclass(frozen=True)
 class WrenchNoise:
@@ -53,6 +54,11 @@ class WrenchEstimator:
         self.arm, self.noise, self.rng = arm, noise, rng
         n = noise
         self._std = np.array([n.force_std] * 3 + [n.torque_std] * 3)
+        self._damping = n.damping**2 * np.eye(6)
+        self._zero = np.zeros(len(arm.dof))
+        self._zero6 = np.zeros(6)
+        self._world_frame = arm.world_frame
+        self._dof = as_slice(arm.dof)
         self.bias = np.zeros(6)
 
     def reset(self) -> None:
@@ -62,21 +68,38 @@ class WrenchEstimator:
 
     def external_joint_torques(self, data: mujoco.MjData) -> np.ndarray:
         """(7,) generalized force of all contacts on the arm's joints."""
-        if data.nefc == 0:
-            return np.zeros(len(self.arm.dof))
-        rows = data.efc_type >= FIRST_CONTACT_CONSTRAINT
-        efc_j = data.efc_J.reshape(data.nefc, -1)
-        return efc_j[rows][:, self.arm.dof].T @ data.efc_force[rows]
+        rows = self._contact_rows(data)
+        if rows is None:
+            return self._zero.copy()
+        nefc, first = rows
+        efc_j = data.efc_J.reshape(nefc, -1)
+        # (7, n) in C order, the layout of numpy's efc_j[rows][:, index].T (the layouts decide BLAS's rounding)
+        return efc_j[first:, self._dof].T.copy() @ data.efc_force[first:].copy()
+
+    @staticmethod
+    def _contact_rows(data: mujoco.MjData) -> tuple[int, int] | None:
+        """(nefc, first contact row), None without contact rows. MuJoCo orders the constraint rows equality,
+        friction, limits, then contacts: the contact rows are the last nefc - (ne + nf + nl)."""
+        nefc, first = data.nefc, data.ne + data.nf + data.nl
+        return None if first == nefc else (nefc, first)
 
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
         """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""
+        if self._contact_rows(data) is None:
+            # No contact: tau_ext = 0 and the damped solve gives exactly 0 (a signed zero), so the estimate is
+            # 0 + bias + noise, with the same draws and the same additions.
+            return (self._zero6 + self.bias) + self.rng.normal(0.0, 1.0, 6) * self._std
         tau_ext = self.external_joint_torques(data)
-        wrench = np.linalg.solve(jac @ jac.T + self.noise.damping**2 * np.eye(6), jac @ tau_ext)
+        wrench = linalg.solve(jac @ jac.T + self._damping, jac @ tau_ext)
         return self._to_base(wrench) + self.bias + self.rng.normal(0.0, 1.0, 6) * self._std
 
     def _to_base(self, wrench: np.ndarray) -> np.ndarray:
+        if self._world_frame:
+            return wrench + 0.0  # r^T w, to the bit (ArmHandles.world_frame)
         r = self.arm.base_rot
-        return np.concatenate([r.T @ wrench[:3], r.T @ wrench[3:]])
+        out = np.empty(6)
+        out[:3], out[3:] = r.T @ wrench[:3], r.T @ wrench[3:]
+        return out
 
 
 class ContactWrenchTruth:
@@ -86,29 +109,43 @@ class ContactWrenchTruth:
         self.arm = arm
         self._is_hand = np.zeros(model.nbody, bool)
         self._is_hand[hand_bodies(model, arm.prefix)] = True
-        self._buf = np.zeros(6)
+        self._hand_geoms = frozenset(np.flatnonzero(self._is_hand[model.geom_bodyid]).tolist())
+        self._world_frame = arm.world_frame
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        tcp = data.site(self.arm.site).xpos
-        total = np.zeros(6)
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            body1 = model.geom_bodyid[contact.geom1]
-            body2 = model.geom_bodyid[contact.geom2]
-            on1, on2 = self._is_hand[body1], self._is_hand[body2]
-            if on1 == on2:
-                continue
-            mujoco.mj_contactForce(model, data, i, self._buf)
-            frame = contact.frame.reshape(3, 3)
-            force = frame.T @ self._buf[:3]  # world frame, exerted by geom1 on geom2
-            if on1:
-                force = -force
-            total[:3] += force
-            lever = contact.pos - tcp
-            total[3:] += (lever[1] * force[2] - lever[2] * force[1], lever[2] * force[0] - lever[0] * force[2],
-                          lever[0] * force[1] - lever[1] * force[0])
+        if data.ncon == 0:
+            return np.zeros(6)
+        contacts, hand = data.contact, self._hand_geoms
+        touching, flips = [], []  # contacts between the hand (or its tool) and anything else
+        for i, (geom1, geom2) in enumerate(zip(contacts.geom1.tolist(), contacts.geom2.tolist(), strict=True)):
+            on1 = geom1 in hand
+            if on1 != (geom2 in hand):
+                touching.append(i)
+                flips.append(on1)  # the hand is geom1: the force on it is the opposite
+        n = len(touching)
+        if n == 0:
+            return np.zeros(6)
+        local = np.empty((n, 6))  # contact frame [normal, tangent, tangent; torques]
+        for row, i in enumerate(touching):
+            mujoco.mj_contactForce(model, data, i, local[row])
+        frames = contacts.frame[touching].reshape(n, 3, 3)
+        # frame^T f per contact: the world-frame force exerted by geom1 on geom2 (matmul's per-matrix product)
+        forces = (frames.transpose(0, 2, 1) @ local[:, :3, None]).reshape(n, 3).tolist()
+        cx, cy, cz = data.site_xpos[self.arm.site].tolist()
+        f0 = f1 = f2 = t0 = t1 = t2 = 0.0
+        for (x, y, z), (px, py, pz), flip in zip(forces, contacts.pos[touching].tolist(), flips, strict=True):
+            if flip:
+                x, y, z = -x, -y, -z
+            lx, ly, lz = px - cx, py - cy, pz - cz  # lever from the TCP
+            f0, f1, f2 = f0 + x, f1 + y, f2 + z
+            t0, t1, t2 = t0 + (ly * z - lz * y), t1 + (lz * x - lx * z), t2 + (lx * y - ly * x)
+        total = np.array([f0, f1, f2, t0, t1, t2])
+        if self._world_frame:
+            return total + 0.0  # r^T total, to the bit (ArmHandles.world_frame)
         r = self.arm.base_rot
-        return np.concatenate([r.T @ total[:3], r.T @ total[3:]])
+        out = np.empty(6)
+        out[:3], out[3:] = r.T @ total[:3], r.T @ total[3:]
+        return out
 
 
 class ContactForceLowPass:
@@ -133,6 +170,7 @@ class ContactForceLowPass:
             raise ValueError(f"the cut-off must lie in (0, {rate_hz / 2.0}) Hz (Nyquist), got {cutoff_hz}")
         self.n_arms = int(n_arms)
         self.b, self.a = butter(2, cutoff_hz, fs=rate_hz)
+        self._coefficients = (*self.b.tolist(), *self.a.tolist()[1:])  # b0, b1, b2, a1, a2
         self.reset()
 
     def reset(self) -> None:
@@ -143,8 +181,21 @@ class ContactForceLowPass:
         x = np.asarray(wrench, np.float64)
         if x.shape != (self.n_arms, 6):
             raise ValueError(f"a wrench sample must be ({self.n_arms}, 6), got {x.shape}")
+        if self.n_arms == 1:
+            return self._update_one(x)
         x, (b, a), z = x[:, :3], (self.b, self.a), self._z
         y = b[0] * x + z[0]
         z[0] = b[1] * x - a[1] * y + z[1]
         z[1] = b[2] * x - a[2] * y
-        return np.linalg.norm(y, axis=-1)
+        return np.sqrt(np.add.reduce(y * y, axis=-1))  # np.linalg.norm(y, axis=-1), the same floats
+
+    def _update_one(self, x: np.ndarray) -> np.ndarray:
+        """`update` for one arm: the same operations in the same order, on Python floats."""
+        b0, b1, b2, a1, a2 = self._coefficients
+        z = self._z
+        (p0, p1, p2), (q0, q1, q2) = z[0, 0].tolist(), z[1, 0].tolist()
+        x0, x1, x2 = x[0, :3].tolist()
+        y0, y1, y2 = b0 * x0 + p0, b0 * x1 + p1, b0 * x2 + p2
+        z[0, 0] = (b1 * x0 - a1 * y0 + q0, b1 * x1 - a1 * y1 + q1, b1 * x2 - a1 * y2 + q2)
+        z[1, 0] = (b2 * x0 - a2 * y0, b2 * x1 - a2 * y1, b2 * x2 - a2 * y2)
+        return np.array([math.sqrt((y0 * y0 + y1 * y1) + y2 * y2)])
