@@ -103,7 +103,7 @@ class Env:
         """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
         low = self.config.limits.workspace_low
         floor = max(low[2], self.task.floor_z - float(arm.base_pos[2]))
-        return replace(self.config.limits, workspace_low=(low[0], low[1], floor))
+        return self.task.arm_limits(arm.prefix, replace(self.config.limits, workspace_low=(low[0], low[1], floor)))
 
     @property
     def n_arms(self) -> int:
@@ -167,7 +167,8 @@ class Env:
         self.tick += 1
         self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
-        if np.linalg.norm(self._true_wrench[:, :3], axis=1).max() > self.config.limits.reflex_force:
+        if (np.linalg.norm(self._true_wrench[:, :3], axis=1).max() > self.config.limits.reflex_force
+                or self.task.safety_violation(m, d)):
             self._safety_stop = True
             for ctrl in self.controllers:
                 ctrl.halt()
@@ -198,7 +199,8 @@ class Env:
         return self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
 
     def safety_stopped(self) -> bool:
-        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force)."""
+        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force, or
+        the task's own safety check, e.g. the two arms of the bimanual platform touching: Task.safety_violation)."""
         return self._safety_stop
 
     def failed(self) -> bool:

@@ -58,6 +58,9 @@ N_JOINTS = len(LINKS)
 # Collision bits: arm geoms collide with the world but never with each other.
 ARM_CONTYPE, ARM_CONAFFINITY = 2, 1
 WORLD_CONTYPE, WORLD_CONAFFINITY = 1, 3
+# A second arm in the same scene: its geoms collide with the world (bit 1) and with the first arm (bit 2),
+# never with each other (4 & 3 == 0), so two arms that touch produce contacts a task can detect.
+SECOND_ARM_CONTYPE, SECOND_ARM_CONAFFINITY = 4, 3
 
 
 def _fmt(values) -> str:
@@ -69,13 +72,15 @@ def _euler_attr(rpy) -> str:
     return f'euler="{_fmt(rpy)}"'
 
 
-def arm_mjcf(prefix: str, tool_xml: str = "") -> str:
+def arm_mjcf(prefix: str, tool_xml: str = "", contype: int = ARM_CONTYPE, conaffinity: int = ARM_CONAFFINITY) -> str:
     """MJCF bodies of one arm (link1 .. fingers) to be placed inside its base body.
 
     Names are prefixed with `prefix` (e.g. "a0_"), so several arms coexist in one model.
     `tool_xml` is inserted into the hand body: a rigidly held tool (plug, wiper, hook).
+    `contype` / `conaffinity` are the collision bits of the arm's geoms (a second arm gets bits that
+    collide with the first arm but not with itself, see sim/scene.py).
     """
-    geom = f'contype="{ARM_CONTYPE}" conaffinity="{ARM_CONAFFINITY}" group="1"'
+    geom = f'contype="{contype}" conaffinity="{conaffinity}" group="1"'
     xml, closing = [], []
     for link in LINKS:
         (fx, fy, fz), (tx, ty, tz), radius = link.capsule
@@ -90,7 +95,7 @@ def arm_mjcf(prefix: str, tool_xml: str = "") -> str:
         closing.append("</body>")
     finger = (
         'type="box" size="0.009 0.006 0.022" friction="1.2 0.02 0.001" condim="4" '
-        f'rgba="0.2 0.2 0.2 1" contype="{ARM_CONTYPE}" conaffinity="{ARM_CONAFFINITY}"'
+        f'rgba="0.2 0.2 0.2 1" contype="{contype}" conaffinity="{conaffinity}"'
     )
     xml.append(
         f'<body name="{prefix}hand" pos="{_fmt(HAND_POS)}" {_euler_attr(HAND_RPY)}>'

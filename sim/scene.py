@@ -14,6 +14,14 @@ class ArmMount:
     prefix: str = "a0_"
     pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw: float = 0.0
+    # Collision bits of the arm's geoms (and of the tools a task gives it: `tool_bits`).
+    contype: int = panda.ARM_CONTYPE
+    conaffinity: int = panda.ARM_CONAFFINITY
+
+    @property
+    def tool_bits(self) -> str:
+        """The MJCF collision attributes a tool held by this arm uses (it then never collides with its own arm)."""
+        return f'contype="{self.contype}" conaffinity="{self.conaffinity}"'
 
 
 @dataclass(frozen=True)
@@ -47,7 +55,7 @@ def build_mjcf(arms: tuple[ArmMount, ...], task: TaskFragment, name: str = "fdl"
             f'<body name="{arm.prefix}base" pos="{panda._fmt(arm.pos)}" euler="0 0 {arm.yaw}">'
             f'<geom type="cylinder" size="0.06 0.03" pos="0 0 0.03" rgba="0.9 0.9 0.92 1" '
             f'contype="0" conaffinity="0"/>'
-            f'{panda.arm_mjcf(arm.prefix, task.tools.get(arm.prefix, ""))}</body>'
+            f'{panda.arm_mjcf(arm.prefix, task.tools.get(arm.prefix, ""), arm.contype, arm.conaffinity)}</body>'
         )
         actuators.append(panda.arm_actuators_mjcf(arm.prefix))
     world = (

@@ -14,14 +14,14 @@ def _plunge(env, seconds: float = 2.0):
     """Command the TCP 0.3 m below the table from the initial state; returns the peak true contact force and the
     lowest tracked (safety-limited) target height."""
     obs = env.reset(seed=0)
-    pos, rot = obs["tcp_pos"][0].copy(), obs["tcp_rot"][0].copy()
-    gripper = env.task.start_pose(env.params).gripper[0]
-    pos[2] = -0.3
+    pos, rot = obs["tcp_pos"].copy(), obs["tcp_rot"].copy()  # every arm plunges
+    gripper = env.task.start_pose(env.params).gripper
+    pos[:, 2] = -0.3
     peak, lowest = 0.0, np.inf
     for _ in range(int(seconds * sim.CONTROL_HZ)):
-        env.step(Command.single(pos, rot, gripper))
-        peak = max(peak, float(np.linalg.norm(env.true_contact_wrench()[0, :3])))
-        lowest = min(lowest, env.controllers[0].target[0][2])
+        env.step(Command(pos, rot, gripper))
+        peak = max(peak, float(np.linalg.norm(env.true_contact_wrench()[:, :3], axis=1).max()))
+        lowest = min(lowest, min(ctrl.target[0][2] for ctrl in env.controllers))
     return peak, lowest
 
 
@@ -32,12 +32,16 @@ def test_a_plunge_below_the_table_stops_at_the_task_floor(task):
     assert floor == pytest.approx(env.task.lowest_contact() - 0.03)
     peak, lowest = _plunge(env)
     assert lowest >= floor - 1e-12 and env.safety_report()[0]["workspace"] > 0  # not the box's -0.02 under the table
-    assert env.safety_stopped() == (peak > env.config.limits.reflex_force)
+    collided = getattr(env.task, "arm_collision", False)  # bimanual: the two arms touched (a safety stop too)
+    assert env.safety_stopped() == (peak > env.config.limits.reflex_force or collided)
     if env.safety_stopped():  # the reflex ended the episode and holds the arm still
         assert env.failed()
-        assert np.linalg.norm(env.step(Command.single([0.5, 0.0, 0.4], DOWN, 1.0))["qd"]) < 0.05
+        n = env.n_arms
+        away = Command(np.tile([0.5, 0.0, 0.4], (n, 1)), np.stack([DOWN] * n), np.ones(n))
+        assert np.linalg.norm(env.step(away)["qd"]) < 0.05
     else:
-        assert env.controllers[0].target[0][2] == pytest.approx(floor)
+        for ctrl in env.controllers:
+            assert ctrl.target[0][2] == pytest.approx(floor)
 
 
 def test_the_reflex_fires_above_its_threshold_holds_the_arm_and_ends_the_episode():

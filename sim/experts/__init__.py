@@ -25,7 +25,7 @@ def make_expert(task: str, *, blind: bool = False, seed: int = 0) -> Expert:
 
 
 # Every module of this package defines and registers the expert of one task.
-for _module in pkgutil.iter_modules(__path__):
+for _module in sorted(pkgutil.iter_modules(__path__), key=lambda m: (m.ispkg, m.name)):
     if _module.name != "base":
         importlib.import_module(f"{__name__}.{_module.name}")
 

@@ -1,4 +1,8 @@
-"""The single-arm contact-rich task suite, one module per task."""
+"""The contact-rich task suite, one module per task: the single-arm tasks here, the bimanual ones in `bimanual/`.
+
+Registration order is the order of sim.TASKS (evaluation seeds depend on a task's index in it): the
+single-arm modules first, then the bimanual package, so adding bimanual tasks moves no single-arm index.
+"""
 
 from __future__ import annotations
 
@@ -27,8 +31,8 @@ def make_task(name: str, variant: str = "default") -> Task:
     return REGISTRY[name](variant)
 
 
-# Every module of this package defines and registers one task.
-for _module in pkgutil.iter_modules(__path__):
+# Every module of this package defines and registers one task; the bimanual package (its own modules) comes last.
+for _module in sorted(pkgutil.iter_modules(__path__), key=lambda m: (m.ispkg, m.name)):
     if _module.name != "base":
         importlib.import_module(f"{__name__}.{_module.name}")
 

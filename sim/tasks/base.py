@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from sim.controller import SafetyLimits
 from sim.scene import ArmMount, TaskFragment
 
 # The floor lies this far below a task's lowest working contact. A command at the floor presses that
@@ -105,6 +106,15 @@ class Task(ABC):
     @abstractmethod
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """Whether the task is accomplished in the current state (and history)."""
+
+    def arm_limits(self, prefix: str, limits: SafetyLimits) -> SafetyLimits:
+        """The safety limits of the arm `prefix` (its floor already set): a bimanual task narrows each arm's box."""
+        return limits
+
+    def safety_violation(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        """Checked every control tick: True stops the arms and ends the episode as a safety stop (e.g. the arms
+        touching each other on the bimanual platform). Single-arm tasks have none."""
+        return False
 
     def failed(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """Whether the episode is irrecoverably lost (ends it early); default: the object was damaged."""
