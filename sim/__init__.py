@@ -1,4 +1,4 @@
-"""sim: a MuJoCo suite of contact-rich manipulation tasks on a simulated Franka Panda.
+"""sim: a MuJoCo suite of contact-rich manipulation tasks on one simulated Franka Panda or two (bimanual).
 
 Public API (everything else is internal):
     TASKS                         names of the tasks

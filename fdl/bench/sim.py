@@ -2,10 +2,13 @@
 
 Both run the task's scripted expert (so contacts happen as in real episodes) in this one process:
 `control` without cameras and without recording, `collect` with the recorder writing an episode
-with both cameras at 30 Hz. Real-time factor = simulated seconds / elapsed seconds, reported twice:
-over wall time, and over the process's CPU time (all its threads). On a shared machine the wall
-figure drops with the load; the CPU figure is what one dedicated core delivers. The headline keys
-are the CPU-time figures; the load average is recorded beside them.
+with every camera at 30 Hz (two for a single-arm task, three for a bimanual one). Real-time
+factor = simulated seconds / elapsed seconds, reported twice: over wall time, and over the process's
+CPU time (all its threads). On a shared machine the wall figure drops with the load; the CPU figure is
+what one dedicated core delivers. The headline keys are the CPU-time figures; the load average is
+recorded beside them. `realtime_factor_control` and `realtime_factor_collect` are the means over the
+single-arm tasks; the `_bimanual` keys the means over the two-arm tasks (each task's arm count is in
+`per_task`).
 """
 
 from __future__ import annotations
@@ -29,6 +32,14 @@ def _clock(totals: dict):
     yield
     totals["wall"] += time.perf_counter() - wall
     totals["cpu"] += time.process_time() - cpu
+
+
+def _arms(task: str) -> int:
+    env = sim.make_env(task, cameras=False)
+    try:
+        return env.n_arms
+    finally:
+        env.close()
 
 
 def _control(task: str, episodes: int) -> dict:
@@ -62,11 +73,12 @@ def _factors(totals: dict) -> dict:
 
 def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
     tasks = tasks or list(sim.TASKS)
-    per_task = {t: {"control": _factors(_control(t, episodes)), "collect": _factors(_collect(t, episodes))}
-                for t in tasks}
+    per_task = {t: {"arms": _arms(t), "control": _factors(_control(t, episodes)),
+                    "collect": _factors(_collect(t, episodes))} for t in tasks}
 
-    def mean(kind, clock):
-        return float(np.mean([v[kind][clock] for v in per_task.values()]))
+    def mean(kind, clock, bimanual=False):
+        values = [v[kind][clock] for v in per_task.values() if (v["arms"] > 1) == bimanual]
+        return float(np.mean(values)) if values else None
 
     return {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one process",
@@ -77,4 +89,8 @@ def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
         "realtime_factor_collect": mean("collect", "cpu"),
         "realtime_factor_control_wall": mean("control", "wall"),
         "realtime_factor_collect_wall": mean("collect", "wall"),
+        "realtime_factor_control_bimanual": mean("control", "cpu", bimanual=True),
+        "realtime_factor_collect_bimanual": mean("collect", "cpu", bimanual=True),
+        "realtime_factor_control_bimanual_wall": mean("control", "wall", bimanual=True),
+        "realtime_factor_collect_bimanual_wall": mean("collect", "wall", bimanual=True),
     }
