@@ -34,3 +34,13 @@ def test_a_forced_usb_insertion_is_a_failure():
     env.task.peak_force = USB_DAMAGE_N + 1.0  # the same state reached by pressing past the damage limit
     assert not env.success()
     assert env.failed()
+
+
+def test_bimanual_tasks_come_after_the_single_arm_ones():
+    """Evaluation seeds depend on a task's index in sim.TASKS: the bimanual tasks must not move a single-arm one."""
+    arms = [len(REGISTRY[name].arms) for name in sim.TASKS]
+    assert sim.TASKS[:5] == ("button_pressing", "cabinet_opening", "object_flipping", "usb_insertion",
+                             "whiteboard_wiping")
+    assert arms == sorted(arms) and set(sim.TASKS[5:]) == {"plug_insertion", "drawer_opening",
+                                                           "bimanual_whiteboard_wiping", "plug_removal"}
+    assert all(n == 2 for n in arms[5:])
