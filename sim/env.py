@@ -151,7 +151,7 @@ class Env:
         """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
         low = self.config.limits.workspace_low
         floor = max(low[2], self.task.floor_z - float(arm.base_pos[2]))
-        return replace(self.config.limits, workspace_low=(low[0], low[1], floor))
+        return self.task.arm_limits(arm.prefix, replace(self.config.limits, workspace_low=(low[0], low[1], floor)))
 
     @property
     def n_arms(self) -> int:
@@ -218,7 +218,8 @@ class Env:
         else:
             self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
-        if max_force_norm(self._true_wrench) > self.config.limits.reflex_force:
+        if (max_force_norm(self._true_wrench) > self.config.limits.reflex_force
+                or self.task.safety_violation(m, d)):
             self._safety_stop = True
             for ctrl in self.controllers:
                 ctrl.halt()
@@ -263,7 +264,8 @@ class Env:
         return bool(self._warnings[_BADQACC] > 0)
 
     def safety_stopped(self) -> bool:
-        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force)."""
+        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force, or
+        the task's own safety check, e.g. the two arms of the bimanual platform touching: Task.safety_violation)."""
         return self._safety_stop
 
     def failed(self) -> bool:
