@@ -32,6 +32,7 @@ from fdl.config import ConfigError
 from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
 from fdl.evaluate.rollouts import env_variant
 from sim import TASKS
+from sim.tasks import REGISTRY
 
 UNSEEN_VARIANT = "unseen"
 UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # the paper's single-arm unseen-object tasks
@@ -39,8 +40,10 @@ UNSEEN_METHODS = ("full", "temporal_teacher", "no_force_vla")
 
 
 def insertion_tasks() -> list[str]:
-    """The insertion tasks of the suite (the paper's latency study: USB and plug insertion)."""
-    return [t for t in TASKS if "insertion" in t]
+    """The single-arm insertion tasks of the suite. The paper's latency study also runs plug insertion, a
+    two-arm task: it joins the default once the learning side trains two-arm policies (pass --tasks to
+    choose)."""
+    return [t for t in TASKS if "insertion" in t and len(REGISTRY[t].arms) == 1]
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:

@@ -228,8 +228,8 @@ def test_latency_study_runs_full_and_the_temporal_teacher_over_the_latency_grid(
     assert main(args) == 0
     (call,) = fake_evaluate
     assert call["methods"] == ["full", "temporal_teacher"] and call["latency_study"] is True
-    # By default the study runs every insertion task of the suite (the paper's: USB and, bimanual, plug insertion).
-    assert call["latencies"] == [0.0, 0.1, 0.2] and call["tasks"] == [TASK, "plug_insertion"]
+    # By default the study runs the single-arm insertion tasks (plug insertion joins with two-arm learning).
+    assert call["latencies"] == [0.0, 0.1, 0.2] and call["tasks"] == [TASK]
     assert call["latency_trials"] == 2
     assert Path(call["out"]).parent == tmp_path / "runs" / "studies" / "latency"
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["study"] == "latency"
