@@ -6,7 +6,9 @@
 
 Latency (paper Fig. "latency sensitivity"). ForceDelta-VLA (full) and the direct Temporal Teacher on the
 insertion tasks, with deploy.additional_latency_s added to every teacher query, at each latency of the grid;
-success across the tasks and mean peak force over successful trials per latency. This is evaluate()'s own
+success across the tasks and mean peak force over successful trials per latency; cache_age.json and
+plots/cache_age.png compare, per latency, the cache ages of the executed student corrections with the ones the
+student was trained on (fdl.evaluate.cache_age). This is evaluate()'s own
 latency study (latency_study=True, fdl.evaluate.LATENCY_METHODS): the main trials at the base latency are
 reused for that grid point (same seeds), every other point runs its own paired trials.
 
@@ -30,6 +32,7 @@ from fdl.config import ConfigError
 from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
 from fdl.evaluate.rollouts import env_variant
 from sim import TASKS
+from sim.tasks import REGISTRY
 
 UNSEEN_VARIANT = "unseen"
 UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # the paper's single-arm unseen-object tasks
@@ -37,8 +40,10 @@ UNSEEN_METHODS = ("full", "temporal_teacher", "no_force_vla")
 
 
 def insertion_tasks() -> list[str]:
-    """The insertion tasks of the suite (the paper's latency study: USB and plug insertion)."""
-    return [t for t in TASKS if "insertion" in t]
+    """The single-arm insertion tasks of the suite. The paper's latency study also runs plug insertion, a
+    two-arm task: it joins the default once the learning side trains two-arm policies (pass --tasks to
+    choose)."""
+    return [t for t in TASKS if "insertion" in t and len(REGISTRY[t].arms) == 1]
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:

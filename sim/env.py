@@ -6,6 +6,8 @@ arm's base frame, with a leading arm axis A.
 
 from __future__ import annotations
 
+import copy
+import math
 from dataclasses import dataclass, field, replace
 
 import mujoco
@@ -13,8 +15,8 @@ import numpy as np
 
 from sim import panda
 from sim.cameras import CameraRig
-from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits
-from sim.geometry import rotation_error
+from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits, as_slice
+from sim.geometry import max_force_norm, rotation_error
 from sim.scene import build_mjcf
 from sim.tasks import Task, make_task
 from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
@@ -22,6 +24,7 @@ from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
 CONTROL_HZ = 100
 PHYSICS_HZ = 1000
 IMAGE_HZ = 30
+_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 ROTATION_TOL = 1e-4  # a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
 
 
@@ -42,6 +45,9 @@ class EnvConfig:
     settle_s: float = 0.15  # physics run with the controller holding the start pose before t = 0
 
 
+_PLAIN_ROTATIONS: set[bytes] = set()  # rotation stacks (their bytes) that Command._plainly_valid accepted
+
+
 @dataclass
 class Command:
     """Absolute TCP pose targets in each arm's base frame and gripper openings in [0, 1]."""
@@ -55,6 +61,41 @@ class Command:
         return cls(np.asarray(pos, float)[None], np.asarray(rot, float)[None], np.array([float(gripper)]))
 
     def validate(self, n_arms: int) -> None:
+        if not self._plainly_valid(n_arms):
+            self._check(n_arms)
+
+    def _plainly_valid(self, n_arms: int) -> bool:
+        """A quick acceptance of the common command (float arrays, finite, rotations far inside ROTATION_TOL).
+
+        Never accepts what `_check` rejects: anything it does not accept plainly goes through `_check`.
+        """
+        pos, rot, gripper = self.pos, self.rot, self.gripper
+        if not (type(pos) is np.ndarray and type(rot) is np.ndarray and type(gripper) is np.ndarray
+                and pos.dtype == np.float64 and rot.dtype == np.float64 and gripper.dtype == np.float64
+                and pos.shape == (n_arms, 3) and rot.shape == (n_arms, 3, 3) and gripper.shape == (n_arms,)):
+            return False
+        if not math.isfinite(sum(pos.ravel().tolist()) + sum(gripper.tolist())):  # finite sum: finite entries
+            return False
+        key = rot.tobytes()
+        if key in _PLAIN_ROTATIONS:
+            return True
+        values = rot.ravel().tolist()
+        if not math.isfinite(sum(values)):
+            return False
+        bound = 0.5 * ROTATION_TOL  # far from the tolerance: rounding cannot decide
+        for k in range(0, 9 * n_arms, 9):
+            a, b, c, d, e, f, g, h, i = values[k:k + 9]
+            if max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
+                   abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i)) > bound:
+                return False
+            if abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0) > bound:
+                return False
+        if len(_PLAIN_ROTATIONS) >= 256:
+            _PLAIN_ROTATIONS.clear()
+        _PLAIN_ROTATIONS.add(key)
+        return True
+
+    def _check(self, n_arms: int) -> None:
         shapes = {"pos": (n_arms, 3), "rot": (n_arms, 3, 3), "gripper": (n_arms,)}
         for key, shape in shapes.items():
             value = np.asarray(getattr(self, key))
@@ -77,7 +118,8 @@ class Env:
 
     def __init__(self, task: Task, seed: int = 0, config: EnvConfig | None = None):
         self.task, self.config, self.seed = task, config or EnvConfig(), seed
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task.arms, task.fragment(), task.name))
+        mjcf = build_mjcf(task.arms, task.fragment(), task.name)
+        self.model = compile_model(mjcf)
         self.data = mujoco.MjData(self.model)
         task.bind(self.model)
         self.arms = [ArmHandles.find(self.model, arm.prefix) for arm in task.arms]
@@ -91,19 +133,25 @@ class Env:
         cam = self.config.cameras
         self.camera_names = tuple(["external"] + [f"{arm.prefix}wrist" for arm in task.arms])
         self.cameras = (
-            CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ)
+            CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ, reuse_key=mjcf)
             if cam.enabled else None
         )
         self.tick = 0
         self._substeps = PHYSICS_HZ // CONTROL_HZ
         self._true_wrench = np.zeros((len(self.arms), 6))
         self._safety_stop = False
+        # Where each per-arm stream lies in MuJoCo's arrays, for all arms at once (_read).
+        self._motors = _arm_index([arm.motors for arm in self.arms])
+        self._qpos = _arm_index([arm.qpos for arm in self.arms])
+        self._dof = _arm_index([arm.dof for arm in self.arms])
+        self._finger_qpos = _arm_index([arm.finger_qpos for arm in self.arms])
+        self._warnings = self.data.warning.number  # a live view of MuJoCo's warning counters
 
     def _arm_limits(self, arm: ArmHandles) -> SafetyLimits:
         """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
         low = self.config.limits.workspace_low
         floor = max(low[2], self.task.floor_z - float(arm.base_pos[2]))
-        return replace(self.config.limits, workspace_low=(low[0], low[1], floor))
+        return self.task.arm_limits(arm.prefix, replace(self.config.limits, workspace_low=(low[0], low[1], floor)))
 
     @property
     def n_arms(self) -> int:
@@ -160,14 +208,18 @@ class Env:
         m, d = self.model, self.data
         for a, ctrl in enumerate(self.controllers):
             ctrl.compute(d, command.pos[a], command.rot[a], command.gripper[a])
-            self._tau[a] = d.ctrl[self.arms[a].motors]
+        self._tau = _read(d.ctrl, self._motors)
         mujoco.mj_step(m, d, nstep=self._substeps)
         for ctrl in self.controllers:
             ctrl.sense(m, d)
         self.tick += 1
-        self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
+        if len(self.truths) == 1:
+            self._true_wrench = self.truths[0](m, d)[None]
+        else:
+            self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
-        if np.linalg.norm(self._true_wrench[:, :3], axis=1).max() > self.config.limits.reflex_force:
+        if (max_force_norm(self._true_wrench) > self.config.limits.reflex_force
+                or self.task.safety_violation(m, d)):
             self._safety_stop = True
             for ctrl in self.controllers:
                 ctrl.halt()
@@ -175,15 +227,29 @@ class Env:
 
     def _observe(self) -> dict:
         m, d = self.model, self.data
+        ctrls = self.controllers
+        if len(ctrls) == 1:
+            c = ctrls[0]
+            tcp_pos, tcp_rot = c.pos[None].copy(), c.rot[None].copy()
+            wrench = self.estimators[0].estimate(d, c.jac)[None]
+        else:
+            tcp_pos, tcp_rot = np.stack([c.pos for c in ctrls]), np.stack([c.rot for c in ctrls])
+            wrench = np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, ctrls, strict=True)])
+        if isinstance(self._finger_qpos, slice):  # one arm: the mean of its two fingers
+            left, right = d.qpos[self._finger_qpos].tolist()
+            gripper = np.array([(left + right) / 2 / panda.FINGER_TRAVEL])
+        else:
+            fingers = d.qpos[self._finger_qpos]
+            gripper = (fingers[:, 0] + fingers[:, 1]) / 2 / panda.FINGER_TRAVEL
         obs = {
             "time": self.time,
-            "tcp_pos": np.stack([c.pos for c in self.controllers]),
-            "tcp_rot": np.stack([c.rot for c in self.controllers]),
-            "gripper": np.array([d.qpos[arm.finger_qpos].mean() / panda.FINGER_TRAVEL for arm in self.arms]),
-            "q": np.stack([d.qpos[arm.qpos] for arm in self.arms]),
-            "qd": np.stack([d.qvel[arm.dof] for arm in self.arms]),
-            "tau": self._tau.copy() if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
-            "wrench": np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, self.controllers, strict=True)]),
+            "tcp_pos": tcp_pos,
+            "tcp_rot": tcp_rot,
+            "gripper": gripper,  # the mean of the two fingers (np.mean's sum and division)
+            "q": _read(d.qpos, self._qpos),
+            "qd": _read(d.qvel, self._dof),
+            "tau": self._tau if self.tick else np.zeros((self.n_arms, panda.N_JOINTS)),
+            "wrench": wrench,
             "objects": self.task.objects(m, d),
         }
         if self.cameras is not None and self.cameras.due(self.tick):
@@ -195,10 +261,11 @@ class Env:
 
     def unstable(self) -> bool:
         """Whether MuJoCo hit a diverging state (it then resets the data itself) during this episode."""
-        return self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+        return bool(self._warnings[_BADQACC] > 0)
 
     def safety_stopped(self) -> bool:
-        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force)."""
+        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force, or
+        the task's own safety check, e.g. the two arms of the bimanual platform touching: Task.safety_violation)."""
         return self._safety_stop
 
     def failed(self) -> bool:
@@ -218,6 +285,29 @@ class Env:
     def close(self) -> None:
         if self.cameras is not None:
             self.cameras.close()
+
+
+_COMPILED: dict[str, mujoco.MjModel] = {}  # MJCF text -> its compiled model, never handed out (only copies)
+
+
+def compile_model(mjcf: str) -> mujoco.MjModel:
+    """The compiled model of an MJCF text: a copy (mj_copyModel, every field) of the model compiled the first time
+    this process saw the text. Envs change their model per episode (Task.apply), so each gets its own copy."""
+    model = _COMPILED.get(mjcf)
+    if model is None:
+        model = _COMPILED[mjcf] = mujoco.MjModel.from_xml_string(mjcf)
+    return copy.copy(model)
+
+
+def _arm_index(indices: list[np.ndarray]) -> slice | np.ndarray:
+    """One arm's consecutive indices as a slice, else the (A, k) index array of all arms."""
+    index = as_slice(indices[0]) if len(indices) == 1 else None
+    return index if isinstance(index, slice) else np.stack(indices)
+
+
+def _read(values: np.ndarray, index: slice | np.ndarray) -> np.ndarray:
+    """(A, k) copy of a per-arm stream of a MuJoCo array (`_arm_index`)."""
+    return values[index][None].copy() if isinstance(index, slice) else values[index]
 
 
 def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: np.ndarray, rot: np.ndarray,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -26,6 +28,35 @@ def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     mat = np.empty(9)
     mujoco.mju_quat2Mat(mat, quat)
     return mat.reshape(3, 3)
+
+
+def clip(x: float, low: float, high: float) -> float:
+    """np.clip of one number, the same value (NaN passes), without the ufunc call's overhead."""
+    if x > low:
+        return x if x < high else high
+    if x != x:  # NaN
+        return x
+    return low if low < high else high
+
+
+def norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D float vector, the same float (numpy computes it as sqrt(v . v)), without its overhead."""
+    return math.sqrt(v.dot(v))
+
+
+def force_norms(wrench: np.ndarray) -> np.ndarray:
+    """(A,) norms of the forces of (A, 6) wrenches [f; tau]: np.linalg.norm(wrench[:, :3], axis=1), the same floats
+    (numpy computes it as this sum of squares), without its per-call Python overhead."""
+    force = wrench[:, :3]
+    return np.sqrt(np.add.reduce(force * force, axis=1))
+
+
+def max_force_norm(wrench: np.ndarray) -> float:
+    """float(force_norms(wrench).max()): the largest force norm over the arms of (A, 6) wrenches."""
+    if wrench.shape == (1, 6):  # one arm: numpy's sum of three squares, in its order, on Python floats
+        x, y, z = wrench[0, :3].tolist()
+        return math.sqrt((x * x + y * y) + z * z)
+    return float(force_norms(wrench).max())
 
 
 def rot_z(angle: float) -> np.ndarray:
