@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from fdl.models.prefix import Attention, FeedForward, Prefix
+from fdl.models.rowwise import rows
 
 
 def sinusoidal_embedding(tau: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -65,7 +66,8 @@ class ActionExpert(nn.Module):
         self.head = nn.Linear(d_model, action_dim)
 
     def forward(self, prefix: Prefix, state: torch.Tensor, force_token: torch.Tensor | None, x_tau: torch.Tensor,
-                tau: torch.Tensor) -> ExpertOutput:
+                tau: torch.Tensor, rowwise: bool = False) -> ExpertOutput:
+        """`rowwise`: every row gets bit for bit its batch-1 result (fdl.models.rowwise; inference only)."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim):
             raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
@@ -76,12 +78,16 @@ class ActionExpert(nn.Module):
             raise ValueError(f"tau must be (B,) = ({b},), got {tuple(tau.shape)}")
         if prefix.batch_size != b:
             raise ValueError(f"the prefix has batch size {prefix.batch_size}, the state {b}")
-        suffix = [(self.state_in(state) + self.type_embedding[0])[:, None]]
+        row = rows(rowwise)
+        suffix = [(row(self.state_in, state) + self.type_embedding[0])[:, None]]
         if force_token is not None:
             if force_token.shape != (b, self.d_model):
                 raise ValueError(f"force_token must be (B, d) = ({b}, {self.d_model}), got {tuple(force_token.shape)}")
             suffix.append((force_token + self.type_embedding[1])[:, None])
-        time = self.time_mlp(sinusoidal_embedding(tau, self.d_model))
+        if rowwise and b > 1 and bool((tau == tau[0]).all()):  # one flow time (sampling): its batch-1 embedding
+            time = self.time_mlp(sinusoidal_embedding(tau[:1], self.d_model)).expand(b, -1)
+        else:
+            time = row(lambda t: self.time_mlp(sinusoidal_embedding(t, self.d_model)), tau)
         actions = self.action_in(x_tau) + time[:, None] + self.step_embedding + self.type_embedding[2]
         x = torch.cat(suffix + [actions], dim=1)
         for block in self.blocks:

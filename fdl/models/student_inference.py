@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from fdl.config.schema import StudentConfig
 from fdl.models.force_encoders import _check_history
 from fdl.models.prefix import Prefix
+from fdl.models.rowwise import rows
 
 if TYPE_CHECKING:
     from fdl.models.student import CorrectionStudent
@@ -186,16 +187,54 @@ class FusedStudent:
             self._tcn[steps] = layers
         return layers
 
+    def _force_token(self, force: torch.Tensor, force_mask: torch.Tensor) -> torch.Tensor:
+        """u_F (B, d): the TCN on the scaled residual stream (B, T * channels)."""
+        b, steps, ch, wd = force.shape[0], force.shape[1], self.tcn_channels, self.wrench_dim
+        w_f, b_valid, b_pad = self.tcn_in
+        x = torch.where(force_mask.reshape(b * steps, 1), torch.addmm(b_valid, force.reshape(b * steps, wd), w_f), b_pad)
+        x = x.view(b, steps * ch)
+        layers = self.tcn(steps)
+        for big, bias, keep, mix_w, mix_b in layers[:-1]:
+            v = _erf_gelu(torch.addmm(bias, _erf_gelu(x), big))
+            n_rows = b * (v.shape[1] // ch)
+            res = x if keep is None else x.index_select(1, keep)
+            x = torch.addmm(res.view(n_rows, ch), v.view(n_rows, ch), mix_w).add_(mix_b).view(v.shape)
+        big, bias, _, _, _ = layers[-1]
+        v = _erf_gelu(torch.addmm(bias, _erf_gelu(x), big))  # (B, channels): the last step only
+        w_res, w_mix, b_out = self.tcn_out
+        g, beta, eps = self.tcn_ln
+        return torch.layer_norm(torch.addmm(torch.addmm(b_out, x[:, -ch:], w_res), v, w_mix), (self.d,), g, beta, eps)
+
+    def _inputs(self, state: torch.Tensor, reference: torch.Tensor, timing: torch.Tensor) -> torch.Tensor:
+        """[P_S(S_t), P_A(A_ref), u_xi] (B, 3d): one block-diagonal map, then the timing MLP's second layer."""
+        b, d = state.shape[0], self.d
+        wide, b_wide = self.inputs
+        y = torch.addmm(b_wide, torch.cat([state, reference.reshape(b, -1), timing], dim=1), wide)
+        w_t, b_t = self.timing
+        u_timing = torch.addmm(b_t, _erf_gelu(y[:, 2 * d:]), w_t)
+        return torch.cat([y[:, :2 * d], u_timing], dim=1)
+
+    def _heads(self, h: torch.Tensor) -> torch.Tensor:
+        """(passes, B, d) normalized q_corr rows -> (passes, B, K * 9A)."""
+        if not self.two_pass:
+            return torch.addmm(self.head_b[0], h[0], self.head_w[0])[None]
+        return torch.baddbmm(self.head_b, h, self.head_w)
+
     @torch.no_grad()
     def __call__(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
-                 reference: torch.Tensor, timing: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """CorrectionStudent.forward's contract: -> (dF_hat, dD_hat), each (B, K, 9A)."""
+                 reference: torch.Tensor, timing: torch.Tensor, rowwise: bool = False
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """CorrectionStudent.forward's contract: -> (dF_hat, dD_hat), each (B, K, 9A).
+
+        `rowwise`: each row's result is bit for bit its result at batch 1 (fdl.models.rowwise): the parts with one
+        matrix row per sample (the TCN, the input projections, the heads) run one row at a time."""
         b = self._check(context, force, force_mask, state, reference, timing)
         d, heads, c = self.d, self.heads, self.n_ctx
         wd = self.wrench_dim
         if (force.ndim != 3 or force.shape[-1] != wd or force_mask.shape != force.shape[:2]
                 or force_mask.dtype != torch.bool or not isfinite(force.sum())):  # a finite sum: all finite
             _check_history(force, force_mask, wd)  # raises, unless non-finite values sit only at padded steps
+        row = rows(rowwise)
 
         # Z_ctx: attention pooling of the projected prefix with constant queries
         tokens = context.tokens
@@ -212,55 +251,43 @@ class FusedStudent:
         hidden = _erf_gelu(torch.addmm(b1, torch.layer_norm(z, (d,), g, beta, eps), w1))
         z_ctx = torch.addmm(z + b2, hidden, w2).view(b, c, d)
 
-        # u_F: the TCN, scaled residual stream (B, T * channels)
-        steps, ch = force.shape[1], self.tcn_channels
-        w_f, b_valid, b_pad = self.tcn_in
-        x = torch.where(force_mask.reshape(b * steps, 1), torch.addmm(b_valid, force.reshape(b * steps, wd), w_f), b_pad)
-        x = x.view(b, steps * ch)
-        layers = self.tcn(steps)
-        for big, bias, keep, mix_w, mix_b in layers[:-1]:
-            v = _erf_gelu(torch.addmm(bias, _erf_gelu(x), big))
-            rows = b * (v.shape[1] // ch)
-            res = x if keep is None else x.index_select(1, keep)
-            x = torch.addmm(res.view(rows, ch), v.view(rows, ch), mix_w).add_(mix_b).view(v.shape)
-        big, bias, _, _, _ = layers[-1]
-        v = _erf_gelu(torch.addmm(bias, _erf_gelu(x), big))  # (B, channels): the last step only
-        w_res, w_mix, b_out = self.tcn_out
-        g, beta, eps = self.tcn_ln
-        u_force = torch.layer_norm(torch.addmm(torch.addmm(b_out, x[:, -ch:], w_res), v, w_mix), (d,), g, beta, eps)
-
-        # P_S, P_A, P_xi
-        wide, b_wide = self.inputs
-        y = torch.addmm(b_wide, torch.cat([state, reference.reshape(b, -1), timing], dim=1), wide)
-        w_t, b_t = self.timing
-        u_timing = torch.addmm(b_t, _erf_gelu(y[:, 2 * d:]), w_t)
-        x = torch.cat([z_ctx, u_force.view(b, 1, d), y[:, :2 * d].view(b, 2, d), u_timing.view(b, 1, d),
-                       self.query.expand(b, 1, d)], dim=1)  # (B, L, d)
+        # u_F, then P_S, P_A, P_xi
+        u_force = row(self._force_token, force, force_mask)
+        y = row(self._inputs, state, reference, timing)
+        x = torch.cat([z_ctx, u_force.view(b, 1, d), y.view(b, 3, d), self.query.expand(b, 1, d)], dim=1)  # (B, L, d)
         n_tok = x.shape[1]
         if self.two_pass:
             x = torch.where(self.blank_rows, self.force_blank, x).view(2 * b, n_tok, d)
             keys = self.keys if b == 1 else self.keys.repeat_interleave(b, dim=0)
         else:
             keys = None
-        rows = x.shape[0]
+        n_rows = x.shape[0]
 
         # Phi
-        x = x.view(rows * n_tok, d)
+        x = x.view(n_rows * n_tok, d)
         last = len(self.blocks) - 1
         for i, (g1, be1, eps1, w_qkv, b_qkv, w_o, b_o, g2, be2, eps2, w1, b1, w2, b2) in enumerate(self.blocks):
             qkv = torch.addmm(b_qkv, torch.layer_norm(x, (d,), g1, be1, eps1), w_qkv)
-            q, k, v = qkv.view(rows, n_tok, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
+            q, k, v = qkv.view(n_rows, n_tok, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
             if i == last:  # only the q_corr row feeds the heads
-                q, x = q[:, :, -1:], x.view(rows, n_tok, d)[:, -1]
-            att = F.scaled_dot_product_attention(q, k, v, attn_mask=keys)
-            x = torch.addmm(x, att.transpose(1, 2).reshape(x.shape[0], d), w_o).add_(b_o)
-            hidden = _erf_gelu(torch.addmm(b1, torch.layer_norm(x, (d,), g2, be2, eps2), w1))
-            x = torch.addmm(x, hidden, w2).add_(b2)
+                q, x = q[:, :, -1:], x.view(n_rows, n_tok, d)[:, -1]
+            att = F.scaled_dot_product_attention(q, k, v, attn_mask=keys).transpose(1, 2).reshape(x.shape[0], d)
+
+            def tail(x, att, w_o=w_o, b_o=b_o, g2=g2, be2=be2, eps2=eps2, w1=w1, b1=b1, w2=w2, b2=b2):
+                x = torch.addmm(x, att, w_o).add_(b_o)
+                hidden = _erf_gelu(torch.addmm(b1, torch.layer_norm(x, (d,), g2, be2, eps2), w1))
+                return torch.addmm(x, hidden, w2).add_(b2)
+
+            # one pass: the last block has one q_corr row per sample (a matrix row each: row-wise)
+            x = row(tail, x, att) if i == last and not self.two_pass else tail(x, att)
         g, beta, eps = self.norm
-        h = torch.layer_norm(x, (d,), g, beta, eps)
+        h = torch.layer_norm(x, (d,), g, beta, eps).view(n_rows // b, b, d)
+        if rowwise and b > 1:
+            out = torch.cat([self._heads(h[:, i:i + 1].contiguous()) for i in range(b)], dim=1)
+        else:
+            out = self._heads(h)
         shape = (b, self.k_steps, self.pose_dim)
         if not self.two_pass:
-            total = torch.addmm(self.head_b[0], h, self.head_w[0]).view(shape)
+            total = out[0].view(shape)
             return total, torch.zeros_like(total)
-        out = torch.baddbmm(self.head_b, h.view(2, b, d), self.head_w)
         return out[0].view(shape), out[1].view(shape)
