@@ -323,16 +323,16 @@ def _spy(policy) -> dict[str, list]:
     seen: dict[str, list] = {"teacher": [], "student": []}
     force_token = policy.teacher.force_token
 
-    def teacher_spy(force, mask, mode, batch_size):
+    def teacher_spy(force, mask, mode, batch_size, **kwargs):
         if force is not None:
             seen["teacher"].append((force.clone(), mask.clone()))
-        return force_token(force, mask, mode, batch_size)
+        return force_token(force, mask, mode, batch_size, **kwargs)
 
     fused_student = policy.fused_student
 
-    def student_spy(context, force, mask, *args):
+    def student_spy(context, force, mask, *args, **kwargs):
         seen["student"].append((force.clone(), mask.clone()))
-        return fused_student(context, force, mask, *args)
+        return fused_student(context, force, mask, *args, **kwargs)
 
     policy.teacher.force_token = teacher_spy
     policy.fused_student = student_spy
@@ -382,3 +382,59 @@ def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_se
         np.testing.assert_allclose(received, values, rtol=1e-5, atol=1e-4)  # the donor's real history at s(t)
         assert np.abs(received - own.raw(time_s)[0]).max() > 0.05  # not the trial's own history
     assert result.student_wrench_input_max_n > 0.1 and result.teacher_wrench_input_max_n is None
+
+
+# --- lockstep batches ---------------------------------------------------------------------------------
+
+
+def test_teacher_period_ticks():
+    from fdl.deploy.loop import teacher_period_ticks
+
+    assert teacher_period_ticks(AgentConfig()) == 20  # 0.19 s latency, 30 Hz frames: a query every 0.2 s
+    assert teacher_period_ticks(AgentConfig(latency_jitter_s=0.01)) == 1
+    assert teacher_period_ticks(AgentConfig(additional_latency_s=0.01)) == 20
+    assert teacher_period_ticks(AgentConfig(additional_latency_s=0.05)) == 1  # 0.24 s: the gaps alternate
+
+
+@pytest.mark.parametrize(("method", "mode", "kwargs"), [("full", "agnostic", {}),
+                                                        ("zeroed_correction_input", "zero_wrench",
+                                                         {"student_input": "zeroed"}),
+                                                        ("temporal_teacher", "conditioned", {})])
+def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thread, method, mode, kwargs):
+    from fdl.deploy.loop import EpisodeStart, run_episodes
+    from sim import make_env
+    from sim.recorder import RecorderConfig
+
+    cfg = compose(["smoke"])
+    policy = _untrained_policy(cfg, method, mode=mode, **kwargs)
+    env_config = RecorderConfig.with_image_size(cfg.data.image_size).env
+    new_env = lambda: make_env(cfg.task.name, cameras=True, config=env_config)  # noqa: E731
+    # different lengths (slots are refilled), another latency in the middle (its teacher queries fall elsewhere)
+    agents = [AgentConfig.from_run_config(cfg, time_limit_s=limit, additional_latency_s=extra)
+              for limit, extra in ((0.6, 0.0), (0.9, 0.0), (0.45, 0.05), (0.8, 0.0), (0.7, 0.0))]
+    seeds = [100000 + i for i in range(len(agents))]
+    calls = {"reference": [], "correct": []}
+    reference_batch, correct_batch = policy.reference_batch, policy.correct_batch
+    policy.reference_batch = lambda ps, qs: calls["reference"].append(len(qs)) or reference_batch(ps, qs)
+    policy.correct_batch = lambda ps, qs: calls["correct"].append(len(qs)) or correct_batch(ps, qs)
+    starts = [EpisodeStart(new_env, agent, seed, trace=True) for agent, seed in zip(agents, seeds, strict=True)]
+    batched = dict(run_episodes(policy, starts, width=3, align_ticks=20))
+    assert sorted(batched) == list(range(len(agents)))
+    assert max(calls["reference"]) == 3  # the teacher queries of a tick ran as one call
+    if policy.uses_student:
+        assert max(calls["correct"]) == 3
+    for i, (agent, seed) in enumerate(zip(agents, seeds, strict=True)):
+        env = new_env()
+        try:
+            alone = run_episode(env, policy, agent, seed, trace=True)
+        finally:
+            env.close()
+        together = batched[i]
+        assert together.duration_s == pytest.approx(agent.time_limit_s)
+        for key in ("success", "failed", "completion_s", "peak_force_n", "peak_true_force_n", "duration_s",
+                    "safety_stop", "reference_queries", "student_queries", "student_fraction",
+                    "student_wrench_input_max_n", "teacher_wrench_input_max_n"):
+            assert getattr(together, key) == getattr(alone, key), (i, key)
+        assert together.trace.keys() == alone.trace.keys()
+        for key, value in alone.trace.items():
+            np.testing.assert_array_equal(together.trace[key], value, err_msg=f"trial {i}: {key}")

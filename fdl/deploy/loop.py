@@ -43,7 +43,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 from omegaconf import DictConfig
@@ -191,6 +193,108 @@ def _sim_command(cmd) -> SimCommand:
     return SimCommand(cmd.pos.numpy().copy(), cmd.rot.numpy().copy(), np.clip(cmd.gripper.numpy(), 0.0, 1.0).copy())
 
 
+class _Episode:
+    """One episode's per-tick logic (the timeline of the module doc), shared by run_episode and run_episodes.
+
+    A tick: observe() (False: the episode has ended) -> teacher_query() -> submit(reference) when a query started
+    -> student_query() -> complete(result) when a query started -> act(); result() at the end. The networks are
+    evaluated by the caller between these steps, for one env (run_episode) or for a lockstep batch (run_episodes).
+    """
+
+    def __init__(self, env, policy: Policy, config: AgentConfig, seed: int, trace: bool = False,
+                 video_camera: str | None = None):
+        self.wall_start, self.hz = time.perf_counter(), config.control_hz
+        self.env, self.policy, self.config, self.seed = env, policy, config, seed
+        self.obs = env.reset(seed=seed)
+        policy.reset(seed)
+        self.executor, self.history = policy.executor, policy.history()
+        limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
+        self.limit_ticks, self.hold_ticks = round(limit * self.hz), round(config.hold_success_s * self.hz)
+        self.teacher = _TeacherClock(config, policy.direct, seed)
+        self.peaks, self.hold = _Peaks(policy.n_arms, self.hz), _hold_command(self.obs)
+        self.recorder = Trace(self.executor) if trace else None
+        self.video_camera = video_camera
+        self.frames = [] if video_camera is not None else None
+        self.n_student = self.student_ticks = self.tick = 0
+        self.student_ready, self.success_tick = -math.inf, None
+        self.t, self.true_wrench, self.filtered = 0.0, None, None
+        self._reference_ready, self._query = math.nan, None
+
+    def observe(self) -> bool:
+        """The start of a tick: peaks, the episode end, the clock, the wrench history, the video frame."""
+        obs, env, hz, tick = self.obs, self.env, self.hz, self.tick
+        self.true_wrench = np.asarray(env.true_contact_wrench(), float)
+        self.filtered = self.peaks.update(obs["wrench"], self.true_wrench)
+        if self.success_tick is not None and tick - self.success_tick >= self.hold_ticks:
+            return False
+        if env.failed() or (self.success_tick is None and tick >= self.limit_ticks):
+            return False
+        t = self.t = float(obs["time"])
+        if abs(t * hz - tick) > 1e-6:
+            raise ValueError(f"the env's clock reads {t} s at control tick {tick}: it does not step at {hz} Hz")
+        self.history.append(t, obs["wrench"])
+        if self.frames is not None and "images" in obs:
+            self.frames.append(np.asarray(obs["images"][self.video_camera]).copy())
+        return True
+
+    def teacher_query(self) -> tuple | None:
+        """policy.reference's arguments when a teacher query starts on this tick (serial queries on frame ticks; the
+        chunk is computed now and usable `latency` later), else None."""
+        teacher, policy = self.teacher, self.policy
+        if not teacher.due(self.t, self.obs):
+            return None
+        eps = reference_noise(self.seed, teacher.count, (policy.horizon, policy.action_dim))
+        self._reference_ready = teacher.start(self.t)
+        return self.t, self.obs, self.env.task.instruction, self.history, eps
+
+    def submit(self, reference) -> None:
+        """The reference of this tick's teacher query."""
+        self.teacher.start_times[self.executor.submit_reference(reference, ready_time=self._reference_ready)] = self.t
+
+    def student_query(self) -> tuple | None:
+        """policy.correct's arguments when a student query starts on this tick (on its tick grid, usable from
+        t + student_latency on: the next tick at 2.4 ms), else None."""
+        t = self.t
+        if not (self.policy.uses_student and self.tick % self.config.student_every == 0
+                and self.student_ready <= t + TIME_EPS):
+            return None
+        self._query = self.executor.start_student_query(t)
+        return None if self._query is None else (self._query, self.obs, self.history)
+
+    def complete(self, result) -> None:
+        """The result (dF_hat, dD_hat) of this tick's student query."""
+        self.student_ready = self.t + self.config.student_latency_s
+        self.executor.complete_student_query(self._query.id, result, ready_time=self.student_ready)
+        self.n_student += 1
+
+    def act(self) -> None:
+        """The command of this tick, its trace row, and the env step to the next tick."""
+        t, env = self.t, self.env
+        cmd = self.executor.command(t)
+        command = self.hold if cmd is None else _sim_command(cmd)
+        self.student_ticks += source_code(cmd) == 2
+        if self.recorder is not None:
+            age = np.nan if cmd is None else t - self.teacher.start_times[cmd.reference_id]
+            self.recorder.add(t, self.obs, self.true_wrench, command.pos, cmd, age, self.filtered)
+        self.obs = env.step(command)
+        self.tick += 1
+        self.success_tick = (self.tick if self.success_tick is None else self.success_tick) if env.success() else None
+
+    def result(self) -> EpisodeResult:
+        env, policy, hz, tick = self.env, self.policy, self.hz, self.tick
+        failed = bool(env.failed())
+        success = self.success_tick is not None and not failed
+        return EpisodeResult(
+            method=policy.name, seed=int(self.seed), success=success, failed=failed,
+            completion_s=self.success_tick / hz if success else None, peak_force_n=self.peaks.filtered,
+            duration_s=tick / hz, safety_stop=bool(env.safety_stopped()), reference_queries=self.teacher.count,
+            student_queries=self.n_student, student_fraction=self.student_ticks / max(tick, 1),
+            wall_s=time.perf_counter() - self.wall_start, peak_true_force_n=self.peaks.true,
+            student_wrench_input_max_n=policy.input_max["student"],
+            teacher_wrench_input_max_n=policy.input_max["teacher"],
+            trace=None if self.recorder is None else self.recorder.arrays(), frames=self.frames)
+
+
 def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: bool = False,
                 video_camera: str | None = None) -> EpisodeResult:
     """Run one episode of `policy` in `env` from `env.reset(seed)` (see the module doc for the timeline).
@@ -200,62 +304,111 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
     holds the per-tick arrays of fdl.deploy.trace. With `video_camera`, result.frames holds that camera's
     frames (H, W, 3) uint8.
     """
-    wall_start, hz = time.perf_counter(), config.control_hz
-    obs = env.reset(seed=seed)
-    policy.reset(seed)
-    executor, history = policy.executor, policy.history()
-    limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
-    limit_ticks, hold_ticks = round(limit * hz), round(config.hold_success_s * hz)
-    teacher, peaks, hold = _TeacherClock(config, policy.direct, seed), _Peaks(policy.n_arms, hz), _hold_command(obs)
-    recorder = Trace(executor) if trace else None
-    frames = [] if video_camera is not None else None
-    n_student = student_ticks = tick = 0
-    student_ready, success_tick = -math.inf, None
-    while True:
-        true_wrench = np.asarray(env.true_contact_wrench(), float)
-        filtered = peaks.update(obs["wrench"], true_wrench)
-        if success_tick is not None and tick - success_tick >= hold_ticks:
-            break
-        if env.failed() or (success_tick is None and tick >= limit_ticks):
-            break
-        t = float(obs["time"])
-        if abs(t * hz - tick) > 1e-6:
-            raise ValueError(f"the env's clock reads {t} s at control tick {tick}: it does not step at {hz} Hz")
-        history.append(t, obs["wrench"])
-        if frames is not None and "images" in obs:
-            frames.append(np.asarray(obs["images"][video_camera]).copy())
+    episode = _Episode(env, policy, config, seed, trace, video_camera)
+    while episode.observe():
+        query = episode.teacher_query()
+        if query is not None:
+            episode.submit(policy.reference(*query))
+        query = episode.student_query()
+        if query is not None:
+            episode.complete(policy.correct(*query))
+        episode.act()
+    return episode.result()
 
-        # teacher: serial queries on frame ticks; the chunk is computed now and usable `latency` later
-        if teacher.due(t, obs):
-            eps = reference_noise(seed, teacher.count, (policy.horizon, policy.action_dim))
-            ready = teacher.start(t)
-            ref = policy.reference(t, obs, env.task.instruction, history, eps)
-            teacher.start_times[executor.submit_reference(ref, ready_time=ready)] = t
 
-        # student: queries on its tick grid, usable from t + student_latency on (the next tick at 2.4 ms)
-        if policy.uses_student and tick % config.student_every == 0 and student_ready <= t + TIME_EPS:
-            query = executor.start_student_query(t)
-            if query is not None:
-                student_ready = t + config.student_latency_s
-                executor.complete_student_query(query.id, policy.correct(query, obs, history), ready_time=student_ready)
-                n_student += 1
+@dataclass(frozen=True)
+class EpisodeStart:
+    """One episode of run_episodes: `make_env()` builds its env when a slot opens (run_episodes closes it)."""
 
-        cmd = executor.command(t)
-        command = hold if cmd is None else _sim_command(cmd)
-        student_ticks += source_code(cmd) == 2
-        if recorder is not None:
-            age = np.nan if cmd is None else t - teacher.start_times[cmd.reference_id]
-            recorder.add(t, obs, true_wrench, command.pos, cmd, age, filtered)
-        obs = env.step(command)
-        tick += 1
-        success_tick = (tick if success_tick is None else success_tick) if env.success() else None
-    failed = bool(env.failed())
-    success = success_tick is not None and not failed
-    return EpisodeResult(
-        method=policy.name, seed=int(seed), success=success, failed=failed,
-        completion_s=success_tick / hz if success else None, peak_force_n=peaks.filtered, duration_s=tick / hz,
-        safety_stop=bool(env.safety_stopped()), reference_queries=teacher.count, student_queries=n_student,
-        student_fraction=student_ticks / max(tick, 1),
-        wall_s=time.perf_counter() - wall_start, peak_true_force_n=peaks.true,
-        student_wrench_input_max_n=policy.input_max["student"], teacher_wrench_input_max_n=policy.input_max["teacher"],
-        trace=None if recorder is None else recorder.arrays(), frames=frames)
+    make_env: Callable[[], Any]
+    config: AgentConfig
+    seed: int
+    trace: bool = False
+    video_camera: str | None = None
+
+
+def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
+                 align_ticks: int = 1) -> Iterator[tuple[int, EpisodeResult]]:
+    """Episodes of one policy, `width` envs stepped in lockstep, the networks batched across them.
+
+    Yields (index into `episodes`, result) as episodes end. Every tick, the teacher queries that start on it run as
+    one call (Policy.reference_batch) and so do the student queries (Policy.correct_batch), in row-wise mode
+    (fdl.models.rowwise): each episode's outcome and trace are bit for bit run_episode's, whichever episodes share
+    the batch. Each env keeps its own executor (Policy.replica), renderer and clocks; a freed slot takes the next
+    episode on a tick that is a multiple of `align_ticks` (teacher_period_ticks: the teacher queries of the
+    episodes then fall on the same ticks). result.wall_s is the wall time the batch ran while the episode did.
+    """
+    if width < 1 or align_ticks < 1:
+        raise ValueError(f"width and align_ticks must be >= 1, got {width} and {align_ticks}")
+    replicas = [policy.replica() for _ in range(width)]
+    pending = enumerate(episodes)
+    slots: list[tuple[int, Any, _Episode] | None] = [None] * width
+    tick, exhausted = 0, False
+    try:
+        while True:
+            if not exhausted and tick % align_ticks == 0:
+                for s in range(width):
+                    if slots[s] is None:
+                        nxt = next(pending, None)
+                        if nxt is None:
+                            exhausted = True
+                            break
+                        i, start = nxt
+                        env = start.make_env()
+                        slots[s] = (i, env, None)  # closed by the `finally` should the reset fail
+                        slots[s] = (i, env, _Episode(env, replicas[s], start.config, start.seed, start.trace,
+                                                     start.video_camera))
+            if all(slot is None for slot in slots):
+                if exhausted:
+                    return
+                tick = -(-tick // align_ticks) * align_ticks  # nothing runs: straight to the next start tick
+                continue
+            live = []
+            for s, slot in enumerate(slots):
+                if slot is None:
+                    continue
+                i, env, episode = slot
+                if episode.observe():
+                    live.append(episode)
+                    continue
+                result = episode.result()
+                slots[s] = None
+                env.close()
+                yield i, result
+            teacher = [(e, q) for e in live if (q := e.teacher_query()) is not None]
+            if teacher:
+                references = policy.reference_batch([e.policy for e, _ in teacher], [q for _, q in teacher])
+                for (episode, _), reference in zip(teacher, references, strict=True):
+                    episode.submit(reference)
+            student = [(e, q) for e in live if (q := e.student_query()) is not None]
+            if student:
+                results = policy.correct_batch([e.policy for e, _ in student], [q for _, q in student])
+                for (episode, _), result in zip(student, results, strict=True):
+                    episode.complete(result)
+            for episode in live:
+                episode.act()
+            tick += 1
+    finally:
+        for slot in slots:
+            if slot is not None:
+                slot[1].close()
+
+
+def teacher_period_ticks(config: AgentConfig, direct: bool = False) -> int:
+    """Control ticks between teacher query starts when they repeat with a fixed period (no jitter; frames on the
+    image-rate grid of sim.cameras), else 1: run_episodes' align_ticks."""
+    if config.latency_jitter_s > 0:
+        return 1
+    hz, latency = config.control_hz, config.teacher_latency_s(direct)
+    frame = 0
+    starts: list[int] = []
+    ready, last = -math.inf, -math.inf
+    while len(starts) < 5 and frame < 10000:
+        tick = math.ceil(frame * hz / config.image_hz - 1e-9)
+        t = tick / hz
+        if ready <= t + TIME_EPS and t - last >= config.reference_period_s - TIME_EPS:
+            starts.append(tick)
+            last, ready = t, t + latency
+        frame += 1
+    gaps = set(np.diff(starts).tolist())
+    return int(gaps.pop()) if len(gaps) == 1 else 1

@@ -14,6 +14,7 @@ fused inference path (CorrectionStudent.compile_inference), built once when the 
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,31 +102,58 @@ class Policy:
             self._instruction = (instruction, self.teacher.encode_instructions([instruction]))
         return self._instruction[1]
 
-    @torch.no_grad()
+    def replica(self) -> Policy:
+        """A policy that shares this one's networks and keeps its own episode state (executor, input audit, donor):
+        one per environment of a lockstep batch (fdl.deploy.loop.run_episodes)."""
+        twin = copy.copy(self)
+        twin.executor = Executor(self.executor.config, self.normalizer, self.n_arms)
+        twin.reset()
+        return twin
+
     def reference(self, t: float, obs: dict, instruction: str, history: WrenchHistory, eps: torch.Tensor) -> Reference:
         """The teacher query started at frame tick t: its chunk relative to S_k = the state at t."""
-        teacher = self.teacher
-        tokens, token_mask = self._tokens(instruction)
-        prefix = teacher.encode_prefix(image_batch(obs, self.cameras, self.image_size), tokens, token_mask)
-        state = self.normalizer.normalize_states(state_vector(obs))
-        if self.reference_mode == "agnostic":
-            chunk = teacher.sample(prefix, state, None, eps, "agnostic")
-        elif self.reference_mode == "zero_wrench":
-            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
-            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
-        else:  # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
-            force = None
-            if teacher.force_encoder is not None:
-                force = self._audit("teacher", *history.normalized(t, self.normalizer))
-            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
-        pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
-        rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
-        context = Prefix(prefix.tokens, prefix.mask) if self.uses_student else None
-        return Reference(chunk[0].double(), pos, rot, float(t), context)
+        return self.reference_batch([self], [(t, obs, instruction, history, eps)])[0]
 
-    @torch.no_grad()
     def correct(self, query: StudentQuery, obs: dict, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
         """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time (= the current tick)."""
+        return self.correct_batch([self], [(query, obs, history)])[0]
+
+    def _teacher_inputs(self, t: float, obs: dict, instruction: str, history: WrenchHistory):
+        """One teacher query's (images, tokens, token mask, normalized state, force history | None), batch 1."""
+        tokens, token_mask = self._tokens(instruction)
+        images = image_batch(obs, self.cameras, self.image_size)
+        state = self.normalizer.normalize_states(state_vector(obs))
+        force = None
+        if self.reference_mode == "zero_wrench":
+            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
+        elif self.reference_mode != "agnostic" and self.teacher.force_encoder is not None:
+            # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
+            force = self._audit("teacher", *history.normalized(t, self.normalizer))
+        return images, tokens, token_mask, state, force
+
+    @torch.no_grad()
+    def reference_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
+        """The teacher queries (t, obs, instruction, history, eps) of `policies` (replicas of this policy, one per
+        query) in one network call; each reference is bit for bit the one its policy's `reference` gives alone."""
+        teacher = self.teacher
+        inputs = [p._teacher_inputs(t, obs, instruction, history) for p, (t, obs, instruction, history, _) in
+                  zip(policies, queries, strict=True)]
+        images, tokens, token_mask, state = (_stack([x[i] for x in inputs]) for i in range(4))
+        eps = _stack([q[4] for q in queries])
+        prefix = teacher.encode_prefix(images, tokens, token_mask)
+        force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]) for i in range(2))
+        mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
+        chunks = teacher.sample(prefix, state, force, eps, mode, rowwise=len(queries) > 1)
+        out = []
+        for i, (t, obs, _, _, _) in enumerate(queries):
+            pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
+            rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
+            context = Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]) if self.uses_student else None
+            out.append(Reference(chunks[i].double(), pos, rot, float(t), context))
+        return out
+
+    def _student_inputs(self, query: StudentQuery, obs: dict, history: WrenchHistory):
+        """One student query's (force, mask, normalized state), batch 1 (the input audit recorded)."""
         t = query.start_time
         if self.student_input == "zeroed":
             force, mask = measured_zero_history(self.normalizer, 1, history.length)
@@ -137,9 +165,24 @@ class Policy:
         else:
             force, mask = history.normalized(t, self.normalizer)
         self._audit("student", force, mask)
-        state = self.normalizer.normalize_states(state_vector(obs))
-        inputs = query.inputs
-        return self.fused_student(inputs["context"], force, mask, state, inputs["reference"], inputs["timing"])
+        return force, mask, self.normalizer.normalize_states(state_vector(obs))
+
+    @torch.no_grad()
+    def correct_batch(self, policies: list[Policy], queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The student queries (query, obs, history) of `policies` (replicas of this policy, one per query) in one
+        network call; each result is bit for bit the one its policy's `correct` gives alone."""
+        inputs = [p._student_inputs(*q) for p, q in zip(policies, queries, strict=True)]
+        force, mask, state = (_stack([x[i] for x in inputs]) for i in range(3))
+        given = [q[0].inputs for q in queries]
+        context = Prefix(_stack([g["context"].tokens for g in given]), _stack([g["context"].mask for g in given]))
+        reference, timing = _stack([g["reference"] for g in given]), _stack([g["timing"] for g in given])
+        d_force, d_delay = self.fused_student(context, force, mask, state, reference, timing, rowwise=len(queries) > 1)
+        return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
+
+
+def _stack(rows: list[torch.Tensor]) -> torch.Tensor:
+    """Batch-1 tensors -> one batch (the tensor itself for one row: the unbatched call is unchanged)."""
+    return rows[0] if len(rows) == 1 else torch.cat(rows)
 
 
 def _check_same_normalizer(a: Normalizer, b: Normalizer) -> None:
