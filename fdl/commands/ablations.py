@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from fdl.commands.eval import batch_override
 from fdl.config import compose, split_cli
 
 
@@ -23,6 +24,9 @@ def add_parser(sub) -> None:
     parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: task.name)")
     parser.add_argument("--trials", type=int, default=None, help="trials per variant and task (default deploy.trials)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes per cell (results do not depend on it)")
+    parser.add_argument("--batch", type=int, default=None,
+                        help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
+                             "time, the unbatched path); results do not depend on it")
     parser.add_argument("--variants", nargs="+", default=None, metavar="VARIANT",
                         help="evaluate only these variants (full is always included)")
     parser.add_argument("--traces", type=int, default=1, help="traced trials per cell (trace plot per variant)")
@@ -39,7 +43,7 @@ def run(args) -> int:
     from fdl.evaluate import headline, print_report
 
     overlays, overrides = split_cli(args.config)
-    cfg = compose(([args.profile] if args.profile else []) + overlays, overrides)
+    cfg = compose(([args.profile] if args.profile else []) + overlays, overrides + batch_override(args))
     for name, value in (("--trials", args.trials), ("--workers", args.workers)):
         if value is not None and value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")

@@ -24,6 +24,9 @@ def add_parser(sub) -> None:
                         help=f"methods to compare: {', '.join(NAMES)}")
     parser.add_argument("--trials", type=int, default=None, help="trials per method and task (default deploy.trials)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (results do not depend on it)")
+    parser.add_argument("--batch", type=int, default=None,
+                        help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
+                             "time, the unbatched path); results do not depend on it")
     parser.add_argument("--out", default=None, help="output directory")
     parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: task.name); each needs its runs")
     parser.add_argument("--traces", type=int, default=1, help="trials per method and task that record a per-tick "
@@ -42,7 +45,7 @@ def run(args) -> int:
     from fdl.evaluate import evaluate, headline, input_audit, print_report
 
     overlays, overrides = split_cli(args.config)
-    cfg = compose(overlays, overrides)
+    cfg = compose(overlays, overrides + batch_override(args))
     for name, value in (("--trials", args.trials), ("--workers", args.workers), ("--latency-trials", args.latency_trials)):
         if value is not None and value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
@@ -68,3 +71,8 @@ def _pooled_peak(per_task: dict) -> float | None:
     total = sum(s["peak_force_all_n"]["mean"] * s["peak_force_all_n"]["n"] for s in per_task.values() if s["n"])
     n = sum(s["peak_force_all_n"]["n"] for s in per_task.values())
     return total / n if n else None
+
+
+def batch_override(args) -> list[str]:
+    """--batch as the deploy.batch override (validated by the schema)."""
+    return [] if args.batch is None else [f"deploy.batch={args.batch}"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from fdl.commands.eval import batch_override
 from fdl.config import compose, split_cli
 from fdl.methods import NAMES
 
@@ -16,6 +17,9 @@ def _common(parser) -> None:
     parser.add_argument("--trials", type=int, default=None, help="trials per method, task and latency "
                                                                  "(default deploy.trials)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (results do not depend on it)")
+    parser.add_argument("--batch", type=int, default=None,
+                        help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
+                             "time, the unbatched path); results do not depend on it")
     parser.add_argument("--out", default=None, help="output directory (default <run.root>/studies/<study>/"
                                                     "<tasks>-<env variant>-<profile>)")
     parser.add_argument("--traces", type=int, default=1, help="traced trials per method and task")
@@ -55,7 +59,7 @@ def _config(args):
     if args.traces < 0:
         raise ValueError("--traces must be >= 0")
     overlays, overrides = split_cli(args.config)
-    return compose(overlays, overrides)
+    return compose(overlays, overrides + batch_override(args))
 
 
 def _summary(report: dict, **extra) -> str:

@@ -225,3 +225,56 @@ def build_policy(spec: PolicySpec) -> Policy:
     return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
                   spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
                   wrench_bank=bank)
+
+
+@torch.no_grad()
+def check_batch_invariance(policy: Policy, width: int, seed: int = 0) -> None:
+    """Raise RuntimeError unless this machine gives each row of a batch of `width` (and of 2 and 3) bit for bit its
+    batch-1 result in the policy's networks (row-wise mode, fdl.models.rowwise), on synthetic inputs of the
+    deployed shapes: what batched evaluation relies on (kernels are chosen by shape, not by value)."""
+    width = int(width)
+    if width < 2:
+        return
+    g = torch.Generator().manual_seed(seed)
+    teacher, n = policy.teacher, width
+    size, cams = policy.image_size, len(policy.cameras)
+    images = torch.randint(0, 256, (n, cams, 3, size, size), generator=g, dtype=torch.uint8)
+    tokens, token_mask = (x.expand(n, -1) for x in teacher.encode_instructions([" ".join(teacher.vocab[2:6])]))
+    state = torch.randn(n, teacher.state_dim, generator=g)
+    eps = torch.randn(n, policy.horizon, policy.action_dim, generator=g)
+    length = policy.history().length
+    force = (torch.randn(n, length, teacher.wrench_dim, generator=g), torch.ones(n, length, dtype=torch.bool))
+    mode = "agnostic" if policy.reference_mode == "agnostic" else "conditioned"
+    history = None if mode == "agnostic" else force
+
+    def rows(x, idx):
+        return None if x is None else tuple(v[idx] for v in x) if isinstance(x, tuple) else x[idx]
+
+    def teacher_out(idx, rowwise):
+        prefix = teacher.encode_prefix(images[idx], tokens[idx], token_mask[idx])
+        return prefix.tokens, teacher.sample(prefix, state[idx], rows(history, idx), eps[idx], mode, rowwise=rowwise)
+
+    alone = [teacher_out(slice(i, i + 1), False) for i in range(n)]
+    widths = sorted({w for w in (2, 3, n) if w <= n})
+    student = policy.fused_student
+    if student is not None:
+        k, pose = student.k_steps, student.pose_dim
+        context = torch.cat([a[0] for a in alone])
+        inputs = (Prefix(context, torch.ones(context.shape[:2], dtype=torch.bool)), *force,
+                  torch.randn(n, student.state_dim, generator=g), torch.randn(n, k, pose, generator=g),
+                  torch.rand(n, 2, generator=g))
+        take = lambda idx: [Prefix(x.tokens[idx], x.mask[idx]) if isinstance(x, Prefix) else x[idx]  # noqa: E731
+                            for x in inputs]
+        student_alone = [student(*take(slice(i, i + 1))) for i in range(n)]
+    for w in widths:
+        idx = slice(0, w)
+        tokens_w, chunks = teacher_out(idx, True)
+        same = all(torch.equal(tokens_w[i:i + 1], alone[i][0]) and torch.equal(chunks[i:i + 1], alone[i][1])
+                   for i in range(w))
+        if same and student is not None:
+            out = student(*take(idx), rowwise=True)
+            same = all(torch.equal(out[j][i:i + 1], student_alone[i][j]) for i in range(w) for j in range(2))
+        if not same:
+            raise RuntimeError(f"on this machine a batch of {w} does not give every row its batch-1 result in the "
+                               f"networks of {policy.name!r} (BLAS/kernel behaviour, fdl.models.rowwise): evaluate "
+                               "with deploy.batch=1 (--batch 1), the unbatched path")

@@ -301,7 +301,7 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
             if todo:
                 check_disjoint(tcfg, latency_seeds[task])
                 jobs += with_latency(trial_jobs(tcfg, todo, latency_seeds[task]), lat)
-    results = run_jobs(jobs, workers, progress)
+    results = run_jobs(jobs, workers, progress, int(d.batch))
     ran = time.perf_counter()
 
     main = [t for t in results if t.study == "main"]
@@ -333,7 +333,7 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
     timing = {"train_s": round(trained - start, 3), "eval_s": round(ran - trained, 3), "trials": len(results),
               "sim_s": round(sum(t.duration_s for t in results), 3),
               "trial_wall_s_mean": round(float(np.mean([t.wall_s for t in results])), 3) if results else None,
-              "workers": workers}
+              "workers": workers, "batch": int(d.batch)}
     extra = {"methods": methods, "tasks": tasks, "env_variant": env_variant(cfg), "trials_per_task": trials,
              "seeds": seeds, "latency_seeds": latency_seeds if latency_study else {},
              "seed_rule": "deploy.seed_base + 1000 * sim.TASKS.index(task) + trial, identical for every method"}
@@ -411,6 +411,6 @@ def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> di
     agent = AgentConfig.from_run_config(cfg)
     jobs = [TrialJob(spec, agent, str(cfg.task.name), env_variant(cfg), int(seed), i, int(cfg.data.image_size))
             for i, seed in enumerate(chosen)]
-    results = run_jobs(jobs, workers, progress=False)
+    results = run_jobs(jobs, workers, progress=False, batch=int(cfg.deploy.batch))
     return {"success_rate": float(np.mean([r.success for r in results])), "seeds": chosen,
             "peak_force_n": [r.peak_force_n for r in results]}

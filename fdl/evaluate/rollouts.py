@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
 import torch
@@ -26,8 +27,8 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from fdl.data.datamodule import dataset_dir
-from fdl.deploy.loop import AgentConfig, run_episode
-from fdl.deploy.policy import Policy, PolicySpec, build_policy
+from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
+from fdl.deploy.policy import Policy, PolicySpec, build_policy, check_batch_invariance
 from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.specs import policy_spec
 from sim import TASKS, make_env  # sim sets MUJOCO_GL before mujoco is imported
@@ -109,17 +110,12 @@ def _policy(spec: PolicySpec) -> Policy:
     return _POLICIES[spec]
 
 
-def run_trial(job: TrialJob) -> TrialResult:
-    """Worker: one episode of job.spec's method on a fresh env (cameras at the training image size)."""
-    policy = _policy(job.spec)
-    env = make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True,
-                   config=RecorderConfig.with_image_size(job.image_size).env)
-    try:
-        result = run_episode(env, policy, job.agent, job.seed, trace=job.trace,
-                             video_camera=VIDEO_CAMERA if job.video else None)
-        n_arms = env.n_arms
-    finally:
-        env.close()
+def _env(job: TrialJob):
+    return make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True,
+                    config=RecorderConfig.with_image_size(job.image_size).env)
+
+
+def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
     return TrialResult(
         method=job.spec.method, task=job.task, env_variant=job.env_variant, n_arms=n_arms, seed=job.seed,
         trial=job.trial, additional_latency_s=job.agent.additional_latency_s, success=result.success,
@@ -131,24 +127,107 @@ def run_trial(job: TrialJob) -> TrialResult:
         teacher_wrench_input_max_n=result.teacher_wrench_input_max_n, trace=result.trace, frames=result.frames)
 
 
+def run_trial(job: TrialJob) -> TrialResult:
+    """Worker: one episode of job.spec's method on a fresh env (cameras at the training image size)."""
+    policy = _policy(job.spec)
+    env = _env(job)
+    try:
+        result = run_episode(env, policy, job.agent, job.seed, trace=job.trace,
+                             video_camera=VIDEO_CAMERA if job.video else None)
+        n_arms = env.n_arms
+    finally:
+        env.close()
+    return _trial_result(job, result, n_arms)
+
+
+_CHECKED: set[tuple[PolicySpec, int]] = set()
+
+
+def run_batch(jobs: list[TrialJob], width: int) -> Iterator[tuple[int, TrialResult]]:
+    """Trials of ONE policy spec, `width` at a time in lockstep (fdl.deploy.loop.run_episodes): (index, result) as
+    they end. The outcomes are run_trial's bit for bit; the machine is checked for that first (once per process)."""
+    spec = jobs[0].spec
+    if any(job.spec != spec for job in jobs):
+        raise ValueError("a lockstep batch runs one policy: group the jobs by spec")
+    policy = _policy(spec)
+    width = max(1, min(int(width), len(jobs)))
+    if (spec, width) not in _CHECKED:
+        check_batch_invariance(policy, width)
+        _CHECKED.add((spec, width))
+    n_arms: dict[int, int] = {}
+
+    def start(i: int, job: TrialJob) -> EpisodeStart:
+        def new_env():
+            env = _env(job)
+            n_arms[i] = env.n_arms
+            return env
+        return EpisodeStart(new_env, job.agent, job.seed, trace=job.trace,
+                            video_camera=VIDEO_CAMERA if job.video else None)
+
+    align = teacher_period_ticks(jobs[0].agent, spec.direct)
+    starts = (start(i, job) for i, job in enumerate(jobs))
+    for i, result in run_episodes(policy, starts, width, align_ticks=align):
+        yield i, _trial_result(jobs[i], result, n_arms.pop(i))
+
+
 def _run_trial_one_thread(job: TrialJob) -> TrialResult:
     torch.set_num_threads(1)
     return run_trial(job)
 
 
-def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True) -> list[TrialResult]:
-    """Run the jobs (in order; spawned workers when workers > 1) with a tqdm bar on stderr."""
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+def _run_batch_one_thread(item: tuple[list[TrialJob], int]) -> list[tuple[int, TrialResult]]:
+    torch.set_num_threads(1)
+    return list(run_batch(*item))
+
+
+def batch_groups(jobs: list[TrialJob], workers: int, batch: int) -> list[list[int]]:
+    """Indices of the jobs grouped for lockstep batches: one policy spec per group, in job order, each spec's jobs
+    split into max(batch, ceil(n / workers)) per group so that every worker gets work."""
+    by_spec: dict[PolicySpec, list[int]] = {}
+    for i, job in enumerate(jobs):
+        by_spec.setdefault(job.spec, []).append(i)
+    groups = []
+    for indices in by_spec.values():
+        size = max(batch, -(-len(indices) // workers))
+        groups += [indices[k:k + size] for k in range(0, len(indices), size)]
+    return groups
+
+
+def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True, batch: int = 1) -> list[TrialResult]:
+    """Run the jobs (results in job order; spawned workers when workers > 1) with a tqdm bar on stderr.
+
+    batch > 1: the trials of each method run `batch` at a time in lockstep, the networks batched across them
+    (run_batch); batch = 1: one trial at a time (run_trial). The results do not depend on either setting.
+    """
+    if workers < 1 or batch < 1:
+        raise ValueError(f"workers and batch must be >= 1, got {workers} and {batch}")
     threads = torch.get_num_threads()
-    results: list[TrialResult] = []
+    results: list[TrialResult | None] = [None] * len(jobs)
     try:
         bar = tqdm(total=len(jobs), desc="eval", unit="trial", file=sys.stderr, disable=not progress)
-        with bar, contextlib.closing(ordered_map(_run_trial_one_thread, jobs, workers)) as stream:
-            for result in stream:
-                results.append(result)
-                bar.update(1)
-                bar.set_postfix(method=result.method, seed=result.seed, ok=result.success)
+
+        def done(i: int, result: TrialResult) -> None:
+            results[i] = result
+            bar.update(1)
+            bar.set_postfix(method=result.method, seed=result.seed, ok=result.success)
+
+        with bar:
+            if batch == 1:
+                with contextlib.closing(ordered_map(_run_trial_one_thread, jobs, workers)) as stream:
+                    for i, result in enumerate(stream):
+                        done(i, result)
+            elif workers == 1:  # in this process: the bar moves with every trial
+                torch.set_num_threads(1)
+                for group in batch_groups(jobs, workers, batch):
+                    for j, result in run_batch([jobs[i] for i in group], batch):
+                        done(group[j], result)
+            else:
+                groups = batch_groups(jobs, workers, batch)
+                items = [([jobs[i] for i in group], batch) for group in groups]
+                with contextlib.closing(ordered_map(_run_batch_one_thread, items, workers)) as stream:
+                    for group, finished in zip(groups, stream, strict=True):
+                        for j, result in finished:
+                            done(group[j], result)
     finally:
         torch.set_num_threads(threads)
     return results
@@ -156,8 +235,9 @@ def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True) -> l
 
 def run_trials(cfg: DictConfig, methods: list[str], seeds: list[int] | int | None = None, workers: int = 1, *,
                additional_latency_s: float | None = None, traces: int = 0, videos: int = 0,
-               progress: bool = True) -> list[TrialResult]:
-    """Evaluate `methods` on cfg's task for `seeds` (a list, a count of eval_seeds, or None: deploy.trials).
+               progress: bool = True, batch: int | None = None) -> list[TrialResult]:
+    """Evaluate `methods` on cfg's task for `seeds` (a list, a count of eval_seeds, or None: deploy.trials),
+    `batch` trials in lockstep (None: deploy.batch; the results do not depend on it).
 
     The methods' checkpoints must exist (fdl.evaluate.ensure_methods trains what is missing).
     """
@@ -166,7 +246,7 @@ def run_trials(cfg: DictConfig, methods: list[str], seeds: list[int] | int | Non
     check_disjoint(cfg, list(seeds))
     jobs = trial_jobs(cfg, list(methods), list(seeds), additional_latency_s=additional_latency_s, traces=traces,
                       videos=videos)
-    return run_jobs(jobs, workers, progress)
+    return run_jobs(jobs, workers, progress, int(cfg.deploy.batch if batch is None else batch))
 
 
 def with_latency(jobs: list[TrialJob], additional_latency_s: float, study: str = "latency") -> list[TrialJob]:
