@@ -3,11 +3,17 @@
     executor_tick_ms      one Executor.command(t) with a reference and a fresh student result each tick
     student_query_ms      one student query as the agent loop runs it (inputs + both passes)
     reference_query_ms    one teacher reference query (prefix + 10 Euler steps, agnostic mode)
-    rollout_sim_s_per_wall_s   simulated seconds per wall second of whole usb_insertion episodes
-                          (cameras on, latencies simulated) for ForceDelta and the Temporal Teacher
+    rollout_sim_s_per_wall_s             simulated seconds per wall second of usb_insertion episodes (cameras on,
+                          latencies simulated) for ForceDelta, deploy.batch episodes in lockstep with the networks
+                          batched across them (fdl.deploy.loop.run_episodes)
+    rollout_sim_s_per_wall_s_unbatched   the same for one episode at a time (fdl.deploy.loop.run_episode)
+    rollout_speedup_batched              their ratio
+    rollout_by_method     both figures for ForceDelta and the Temporal Teacher (direct chunks)
+    rollout_outcomes_identical           whether the episodes run both ways have the same outcomes
 
-Medians over repeated calls. The networks are untrained (timing does not depend on the weights),
-so the rollouts mostly time out: throughput is over fixed-length episodes.
+Medians over repeated calls. The networks are untrained (timing barely depends on the weights) with the
+normalizer of one expert demonstration (corrections at a demonstration's scale, clipped as rarely as
+a trained student's), so the rollouts time out: throughput is over episodes of a fixed length (EPISODE_S).
 """
 
 from __future__ import annotations
@@ -21,15 +27,18 @@ import torch
 
 import sim
 from fdl.config import compose
+from fdl.data.windows import episode_windows
 from fdl.deploy.executor import ExecutorConfig
-from fdl.deploy.loop import AgentConfig, run_episode
+from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
 from fdl.deploy.policy import Policy
 from fdl.methods import METHODS
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import TemporalTeacher, random_batch
+from fdl.models.teacher import TemporalTeacher
 from fdl.stages.stage3 import StudentModule
+from sim.recorder import RecorderConfig, record_episode
 
 TASK = "usb_insertion"
+EPISODE_S = 6.0  # simulated seconds per rollout episode (untrained networks never succeed)
 
 
 def _median_ms(fn, repeats: int, warmup: int = 5) -> float:
@@ -47,11 +56,16 @@ def _policies(cfg):
     instruction = sim.make_env(TASK, cameras=False).task.instruction
     vocab = InstructionTokenizer.from_instructions([instruction]).vocab
     teacher = TemporalTeacher.from_config(cfg, vocab, n_arms=1, n_cameras=len(cfg.data.cameras)).eval()
-    batch = random_batch(teacher, 64, image_size=cfg.data.image_size, generator=torch.Generator().manual_seed(0))
-    teacher.normalizer.fit(batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1))
+    # the statistics of one expert demonstration: corrections of an untrained student then have a demonstration's
+    # scale and the executor clips them as rarely as a trained student's (with statistics of random data every
+    # correction is metres and radians, and the clip's rotation path would run on every tick)
+    d = cfg.data
+    demo = record_episode(TASK, seed=0, cameras=True, config=RecorderConfig.with_image_size(d.image_size)).episode
+    w = episode_windows(demo, tuple(d.cameras), teacher.horizon, d.force_history_s, d.control_hz, d.image_hz)
+    teacher.normalizer.fit(torch.from_numpy(w.state), torch.from_numpy(w.actions[w.action_mask]),
+                           torch.from_numpy(w.force[:, -1]))
     student = StudentModule(cfg, n_arms=1, d_prefix=cfg.model.d_model,
                             normalizer_state=teacher.normalizer.state_dict()).eval().requires_grad_(False)
-    d = cfg.data
     common = dict(cameras=tuple(d.cameras), image_size=d.image_size, history_s=d.force_history_s, control_hz=d.control_hz)
     full, direct = METHODS["full"], METHODS["temporal_teacher"]
     full = Policy(full.name, teacher, ExecutorConfig.from_run_config(cfg, **full.executor), full.reference_mode,
@@ -61,15 +75,16 @@ def _policies(cfg):
     return full, direct
 
 
-def measure(repeats: int = 200, episodes: int = 2, **_) -> dict:
-    threads = torch.get_num_threads()
+def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_) -> dict:
+    threads, env = torch.get_num_threads(), None
     torch.set_num_threads(1)
     try:
         cfg = compose(["small", f"tasks/{TASK}"])
         full, direct = _policies(cfg)
         env = sim.make_env(TASK, cameras=True, config=sim.EnvConfig(
             cameras=sim.CameraConfig(height=cfg.data.image_size, width=cfg.data.image_size)))
-        agent = AgentConfig.from_run_config(cfg)
+        agent = AgentConfig.from_run_config(cfg, time_limit_s=EPISODE_S)
+        width = int(cfg.deploy.batch if batch is None else batch)
         obs = env.reset(seed=0)
         history = full.history()
         for tick in range(12):
@@ -86,18 +101,42 @@ def measure(repeats: int = 200, episodes: int = 2, **_) -> dict:
             full.executor.complete_student_query(query.id, result, ready_time=0.11)
             ticks = iter(np.arange(0.11, 100.0, 1e-4))
             executor_ms = _median_ms(lambda: full.executor.command(float(next(ticks))), repeats)
-            rollout = {}
-            for policy in (full, direct):
-                sim_s = wall_s = 0.0
-                for seed in range(episodes):
-                    res = run_episode(env, policy, agent, seed)
-                    sim_s, wall_s = sim_s + res.duration_s, wall_s + res.wall_s
-                rollout[policy.name] = sim_s / wall_s
+            rollout = {policy.name: _rollouts(env, policy, agent, episodes, width) for policy in (full, direct)}
     finally:
         torch.set_num_threads(threads)
+        if env is not None:
+            env.close()
+    ours = rollout["full"]
     return {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
         "threads": 1, "load_average_1min": os.getloadavg()[0], "profile": "small",
         "executor_tick_ms": executor_ms, "student_query_ms": student_ms, "reference_query_ms": reference_ms,
-        "rollout_sim_s_per_wall_s": rollout,
+        "rollout_sim_s_per_wall_s": ours["batched"], "rollout_sim_s_per_wall_s_unbatched": ours["unbatched"],
+        "rollout_speedup_batched": ours["batched"] / ours["unbatched"], "rollout_batch": width,
+        "rollout_episode_s": EPISODE_S, "rollout_episodes": {"batched": max(width, episodes), "unbatched": episodes},
+        "rollout_by_method": {k: {"batched": v["batched"], "unbatched": v["unbatched"]} for k, v in rollout.items()},
+        "rollout_outcomes_identical": all(v["identical"] for v in rollout.values()),
     }
+
+
+def _rollouts(env, policy, agent, episodes: int, width: int) -> dict:
+    """Throughput (sim s / wall s) of `episodes` episodes one at a time and of max(width, episodes) in lockstep
+    batches of `width` (the same seeds first), and whether the shared episodes came out the same."""
+    unbatched, start = [], time.perf_counter()
+    for seed in range(episodes):
+        unbatched.append(run_episode(env, policy, agent, seed))
+    unbatched_s = time.perf_counter() - start
+    make = lambda: sim.make_env(TASK, cameras=True, config=env.config)  # noqa: E731
+    starts = [EpisodeStart(make, agent, seed) for seed in range(max(width, episodes))]
+    start = time.perf_counter()
+    batched = dict(run_episodes(policy, starts, width, teacher_period_ticks(agent, policy.direct)))
+    batched_s = time.perf_counter() - start
+    identical = all(_same(batched[i], r) for i, r in enumerate(unbatched))
+    return {"unbatched": sum(r.duration_s for r in unbatched) / unbatched_s,
+            "batched": sum(r.duration_s for r in batched.values()) / batched_s, "identical": identical}
+
+
+def _same(a, b) -> bool:
+    """Equal outcomes: every field but the wall time (success, peak forces, duration, query counts, ...)."""
+    strip = lambda r: {k: v for k, v in r.row().items() if k != "wall_s"}  # noqa: E731
+    return strip(a) == strip(b)

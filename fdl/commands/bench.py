@@ -19,13 +19,15 @@ def add_parser(sub) -> None:
     parser.add_argument("--json", action="store_true", help="end with one JSON line (always printed)")
     parser.add_argument("--episodes", type=int, default=3, help="episodes per task where applicable")
     parser.add_argument("--tasks", nargs="*", default=None, help="tasks to measure (default: all)")
+    parser.add_argument("--batch", type=int, default=None, help="lockstep batch width where applicable "
+                                                                 "(default deploy.batch)")
     parser.set_defaults(run=run)
 
 
 def run(args) -> int:
     module = importlib.import_module(f"{bench.__name__}.{args.target}")
     # every bench module's measure(**kwargs) takes the command's options and ignores those it does not use
-    result = module.measure(episodes=args.episodes, tasks=args.tasks)
+    result = module.measure(episodes=args.episodes, tasks=args.tasks, batch=args.batch)
     for key, value in result.items():
         if not isinstance(value, dict):
             print(f"{key}: {value}")

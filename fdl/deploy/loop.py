@@ -5,6 +5,13 @@
     env = make_env(task, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
     result = run_episode(env, policy, agent, seed=100000, trace=True) -> EpisodeResult
         result.success, result.peak_force_n, result.peak_true_force_n, result.completion_s, result.trace ...
+    for i, result in run_episodes(policy, [EpisodeStart(make_env_fn, agent, seed), ...], width=8): ...
+
+Batches. run_episodes steps `width` envs in lockstep in one process: on every tick the teacher queries that start
+on it run as one network call, and so do the student queries, in the networks' row-wise mode
+(fdl.models.rowwise), so every episode's outcome and trace are bit for bit those of run_episode, whichever
+episodes share its batch (tests/test_agent.py, tests/test_rowwise.py). Both drive the same per-env tick logic
+(_Episode); each env keeps its own executor (Policy.replica), renderer, clocks and seeds.
 
 Time. Every decision runs on the episode clock t = tick / control_hz (obs["time"]); the models are
 evaluated when a query STARTS and their results are handed to the executor with a simulated ready time,

@@ -2,7 +2,7 @@
 
     seeds = eval_seeds(cfg, "usb_insertion", 20)           # [100000 + 1000 * TASKS.index(task) + i for i < 20]
     trials = run_trials(cfg, ["full", "temporal_teacher"], seeds, workers=2, traces=1)   -> [TrialResult]
-    # or: jobs = trial_jobs(cfg, methods, seeds, ...); run_jobs(jobs, workers)
+    # or: jobs = trial_jobs(cfg, methods, seeds, ...); run_jobs(jobs, workers, batch=cfg.deploy.batch)
 
 Seeds. Trial i of a task runs initial-state seed deploy.seed_base + 1000 * TASKS.index(task) + i for EVERY
 method (paired evaluation: the same initial states, hidden physical parameters and wrench-noise stream),
@@ -13,6 +13,12 @@ Workers. With workers > 1 the trials run in "spawn" processes (sim.recorder.orde
 own env, and its renderer lazily inside the worker, loads each method's checkpoints once (a per-process
 cache keyed by the picklable PolicySpec) and uses one torch thread. Results come back in job order and
 do not depend on the worker count (everything runs on simulated time from the trial seed).
+
+Batches. With batch > 1 (deploy.batch, default 8) each process runs the trials of a method `batch` at a time
+in lockstep with the networks batched across them (run_batch, fdl.deploy.loop.run_episodes); a trial's outcome
+and trace are bit for bit those of batch = 1 (one trial at a time, run_trial), whatever trials share its
+batch, which the process checks on its machine before the first batch of a method
+(fdl.deploy.policy.check_batch_invariance). Jobs of one method are grouped in job order (batch_groups).
 """
 
 from __future__ import annotations
