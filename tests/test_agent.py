@@ -401,6 +401,7 @@ def test_teacher_period_ticks():
                                                          {"student_input": "zeroed"}),
                                                         ("temporal_teacher", "conditioned", {})])
 def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thread, method, mode, kwargs):
+    from fdl.deploy.frames import on_demand_frames
     from fdl.deploy.loop import EpisodeStart, run_episodes
     from sim import make_env
     from sim.recorder import RecorderConfig
@@ -408,7 +409,8 @@ def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thre
     cfg = compose(["smoke"])
     policy = _untrained_policy(cfg, method, mode=mode, **kwargs)
     env_config = RecorderConfig.with_image_size(cfg.data.image_size).env
-    new_env = lambda: make_env(cfg.task.name, cameras=True, config=env_config)  # noqa: E731
+    eager_env = lambda: make_env(cfg.task.name, cameras=True, config=env_config)  # noqa: E731
+    new_env = lambda: on_demand_frames(eager_env())  # noqa: E731
     # different lengths (slots are refilled), another latency in the middle (its teacher queries fall elsewhere)
     agents = [AgentConfig.from_run_config(cfg, time_limit_s=limit, additional_latency_s=extra)
               for limit, extra in ((0.6, 0.0), (0.9, 0.0), (0.45, 0.05), (0.8, 0.0), (0.7, 0.0))]
@@ -424,7 +426,7 @@ def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thre
     if policy.uses_student:
         assert max(calls["correct"]) == 3
     for i, (agent, seed) in enumerate(zip(agents, seeds, strict=True)):
-        env = new_env()
+        env = eager_env()  # every frame rendered, one episode at a time: the unbatched path
         try:
             alone = run_episode(env, policy, agent, seed, trace=True)
         finally:
@@ -438,3 +440,39 @@ def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thre
         assert together.trace.keys() == alone.trace.keys()
         for key, value in alone.trace.items():
             np.testing.assert_array_equal(together.trace[key], value, err_msg=f"trial {i}: {key}")
+
+
+def test_on_demand_frames_are_the_frames_the_env_draws():
+    from fdl.deploy.frames import on_demand_frames
+    from sim import Command, make_env
+    from sim.recorder import RecorderConfig
+
+    config = RecorderConfig.with_image_size(32).env
+    eager, lazy = make_env("usb_insertion", cameras=True, config=config), None
+    try:
+        lazy = on_demand_frames(make_env("usb_insertion", cameras=True, config=config))
+        renders = []
+        draw = lazy.cameras.rig.render
+        lazy.cameras.rig.render = lambda data: renders.append(1) or draw(data)
+        a, b = eager.reset(seed=3), lazy.reset(seed=3)
+        hold = Command(a["tcp_pos"].copy(), a["tcp_rot"].copy(), a["gripper"].copy())
+        frame_ticks, stale = [], None
+        for tick in range(25):
+            assert ("images" in a) == ("images" in b)
+            if "images" in a:
+                frame_ticks.append(tick)
+                assert sorted(b["images"]) == sorted(a["images"]) and "external" in b["images"]
+                if tick % 2 == 0:  # read every other frame: the frame the eager env drew
+                    for name, image in a["images"].items():
+                        np.testing.assert_array_equal(b["images"][name], image)
+                else:
+                    stale = b["images"]
+            a, b = eager.step(hold), lazy.step(hold)
+        assert frame_ticks == [0, 4, 7, 10, 14, 17, 20, 24]
+        assert len(renders) == sum(t % 2 == 0 for t in frame_ticks)  # only the frames read were drawn
+        with pytest.raises(RuntimeError, match="before the env steps"):
+            stale["external"]
+    finally:
+        eager.close()
+        if lazy is not None:
+            lazy.close()

@@ -5,9 +5,13 @@
     reference_query_ms    one teacher reference query (prefix + 10 Euler steps, agnostic mode)
     rollout_sim_s_per_wall_s             simulated seconds per wall second of usb_insertion episodes (cameras on,
                           latencies simulated) for ForceDelta, deploy.batch episodes in lockstep with the networks
-                          batched across them (fdl.deploy.loop.run_episodes)
-    rollout_sim_s_per_wall_s_unbatched   the same for one episode at a time (fdl.deploy.loop.run_episode)
+                          batched across them (fdl.deploy.loop.run_episodes), frames drawn only when read, as
+                          `fdl eval` runs them
+    rollout_sim_s_per_wall_s_unbatched   the same for one episode at a time on an env rendering every frame
+                          (fdl.deploy.loop.run_episode): the path before batching
     rollout_speedup_batched              their ratio
+    rollout_sim_s_per_wall_s_unbatched_on_demand_frames   one at a time, but frames drawn only when read
+                          (fdl.deploy.frames, as the batched envs do): what batching the networks adds on top
     rollout_by_method     both figures for ForceDelta and the Temporal Teacher (direct chunks)
     rollout_outcomes_identical           whether the episodes run both ways have the same outcomes
 
@@ -29,6 +33,7 @@ import sim
 from fdl.config import compose
 from fdl.data.windows import episode_windows
 from fdl.deploy.executor import ExecutorConfig
+from fdl.deploy.frames import on_demand_frames
 from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
 from fdl.deploy.policy import Policy
 from fdl.methods import METHODS
@@ -101,7 +106,8 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
             full.executor.complete_student_query(query.id, result, ready_time=0.11)
             ticks = iter(np.arange(0.11, 100.0, 1e-4))
             executor_ms = _median_ms(lambda: full.executor.command(float(next(ticks))), repeats)
-            rollout = {policy.name: _rollouts(env, policy, agent, episodes, width) for policy in (full, direct)}
+            rollout = {policy.name: _rollouts(env, policy, agent, episodes, width, on_demand=policy is full)
+                       for policy in (full, direct)}
     finally:
         torch.set_num_threads(threads)
         if env is not None:
@@ -114,26 +120,40 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
         "rollout_sim_s_per_wall_s": ours["batched"], "rollout_sim_s_per_wall_s_unbatched": ours["unbatched"],
         "rollout_speedup_batched": ours["batched"] / ours["unbatched"], "rollout_batch": width,
         "rollout_episode_s": EPISODE_S, "rollout_episodes": {"batched": max(width, episodes), "unbatched": episodes},
+        "rollout_sim_s_per_wall_s_unbatched_on_demand_frames": ours["unbatched_on_demand_frames"],
         "rollout_by_method": {k: {"batched": v["batched"], "unbatched": v["unbatched"]} for k, v in rollout.items()},
         "rollout_outcomes_identical": all(v["identical"] for v in rollout.values()),
     }
 
 
-def _rollouts(env, policy, agent, episodes: int, width: int) -> dict:
-    """Throughput (sim s / wall s) of `episodes` episodes one at a time and of max(width, episodes) in lockstep
-    batches of `width` (the same seeds first), and whether the shared episodes came out the same."""
-    unbatched, start = [], time.perf_counter()
-    for seed in range(episodes):
-        unbatched.append(run_episode(env, policy, agent, seed))
-    unbatched_s = time.perf_counter() - start
-    make = lambda: sim.make_env(TASK, cameras=True, config=env.config)  # noqa: E731
+def _rollouts(env, policy, agent, episodes: int, width: int, on_demand: bool = False) -> dict:
+    """Throughput (sim s / wall s) of `episodes` episodes one at a time on `env` (every frame rendered: today's
+    path), with `on_demand` also on an env drawing only the frames read (fdl.deploy.frames), and of
+    max(width, episodes) episodes in lockstep batches of `width` on such envs (the same seeds first); whether the
+    episodes run more than one way came out the same."""
+    def one_at_a_time(env):
+        results, start = [], time.perf_counter()
+        for seed in range(episodes):
+            results.append(run_episode(env, policy, agent, seed))
+        return results, sum(r.duration_s for r in results) / (time.perf_counter() - start)
+
+    unbatched, out = one_at_a_time(env)
+    out = {"unbatched": out}
+    make = lambda: on_demand_frames(sim.make_env(TASK, cameras=True, config=env.config))  # noqa: E731
+    runs = [unbatched]
+    if on_demand:
+        lazy = make()
+        try:
+            results, out["unbatched_on_demand_frames"] = one_at_a_time(lazy)
+        finally:
+            lazy.close()
+        runs.append(results)
     starts = [EpisodeStart(make, agent, seed) for seed in range(max(width, episodes))]
     start = time.perf_counter()
     batched = dict(run_episodes(policy, starts, width, teacher_period_ticks(agent, policy.direct)))
-    batched_s = time.perf_counter() - start
-    identical = all(_same(batched[i], r) for i, r in enumerate(unbatched))
-    return {"unbatched": sum(r.duration_s for r in unbatched) / unbatched_s,
-            "batched": sum(r.duration_s for r in batched.values()) / batched_s, "identical": identical}
+    out["batched"] = sum(r.duration_s for r in batched.values()) / (time.perf_counter() - start)
+    out["identical"] = all(_same(batched[i], r[i]) for r in runs for i in range(episodes))
+    return out
 
 
 def _same(a, b) -> bool:

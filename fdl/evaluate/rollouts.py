@@ -33,6 +33,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from fdl.data.datamodule import dataset_dir
+from fdl.deploy.frames import on_demand_frames
 from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
 from fdl.deploy.policy import Policy, PolicySpec, build_policy, check_batch_invariance
 from fdl.evaluate.metrics import TrialResult
@@ -117,8 +118,9 @@ def _policy(spec: PolicySpec) -> Policy:
 
 
 def _env(job: TrialJob):
-    return make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True,
-                    config=RecorderConfig.with_image_size(job.image_size).env)
+    """The trial's env, cameras at the training image size, frames drawn only when read (fdl.deploy.frames)."""
+    return on_demand_frames(make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True,
+                                     config=RecorderConfig.with_image_size(job.image_size).env))
 
 
 def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
