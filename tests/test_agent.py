@@ -476,3 +476,20 @@ def test_on_demand_frames_are_the_frames_the_env_draws():
         eager.close()
         if lazy is not None:
             lazy.close()
+
+
+def test_the_batch_invariance_check_passes_here_and_catches_a_batch_dependent_network(one_torch_thread):
+    from fdl.deploy.policy import check_batch_invariance
+
+    cfg = compose(["smoke"])
+    policy = _untrained_policy(cfg)
+    check_batch_invariance(policy, 4)
+    fused = policy.fused_student
+
+    def batch_dependent(*args, rowwise=False):
+        d_force, d_delay = fused(*args, rowwise=rowwise)
+        return d_force * (1 + 1e-6 * (d_force.shape[0] > 1)), d_delay
+
+    policy.fused_student = batch_dependent
+    with pytest.raises(RuntimeError, match="batch=1"):
+        check_batch_invariance(policy, 4)

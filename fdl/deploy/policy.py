@@ -258,10 +258,10 @@ def check_batch_invariance(policy: Policy, width: int, seed: int = 0) -> None:
     widths = sorted({w for w in (2, 3, n) if w <= n})
     student = policy.fused_student
     if student is not None:
-        k, pose = student.k_steps, student.pose_dim
+        dims = policy.student.student
         context = torch.cat([a[0] for a in alone])
         inputs = (Prefix(context, torch.ones(context.shape[:2], dtype=torch.bool)), *force,
-                  torch.randn(n, student.state_dim, generator=g), torch.randn(n, k, pose, generator=g),
+                  torch.randn(n, dims.state_dim, generator=g), torch.randn(n, dims.k_steps, dims.pose_dim, generator=g),
                   torch.rand(n, 2, generator=g))
         take = lambda idx: [Prefix(x.tokens[idx], x.mask[idx]) if isinstance(x, Prefix) else x[idx]  # noqa: E731
                             for x in inputs]
