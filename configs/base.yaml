@@ -125,7 +125,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)
   trials: 20
-  batch: 8                    # trials stepped in lockstep, networks batched (1: unbatched); same outcomes
+  batch: 16                   # trials stepped in lockstep, networks batched (1: unbatched); same outcomes
   seed_base: 100000           # seeds seed_base + 1000 * task index + trial: disjoint from training seeds
   bootstrap_samples: 2000
   confidence: 0.95

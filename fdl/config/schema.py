@@ -238,7 +238,7 @@ class DeployConfig:
     trials: int = value(20, AT_LEAST_ONE)  # trials per method and task
     # trials of a method stepped in lockstep per process, the networks batched across them (1: one trial at a
     # time, the unbatched path); outcomes are bit for bit the same at every width (fdl.deploy.loop.run_episodes)
-    batch: int = value(8, AT_LEAST_ONE)
+    batch: int = value(16, AT_LEAST_ONE)
     seed_base: int = value(100000, SEED)  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i
     bootstrap_samples: int = value(2000, AT_LEAST_ONE)  # resamples of the 95% bootstrap confidence intervals
     confidence: float = value(0.95, OPEN_UNIT)

@@ -14,7 +14,7 @@ own env, and its renderer lazily inside the worker, loads each method's checkpoi
 cache keyed by the picklable PolicySpec) and uses one torch thread. Results come back in job order and
 do not depend on the worker count (everything runs on simulated time from the trial seed).
 
-Batches. With batch > 1 (deploy.batch, default 8) each process runs the trials of a method `batch` at a time
+Batches. With batch > 1 (deploy.batch, default 16) each process runs the trials of a method `batch` at a time
 in lockstep with the networks batched across them (run_batch, fdl.deploy.loop.run_episodes); a trial's outcome
 and trace are bit for bit those of batch = 1 (one trial at a time, run_trial), whatever trials share its
 batch, which the process checks on its machine before the first batch of a method
