@@ -154,7 +154,9 @@ class TemporalTeacher(nn.Module):
         b = state.shape[0]
         if eps.shape != (b, self.horizon, self.action_dim):
             raise ValueError(f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}")
-        token = self.force_token(force, force_mask, mode, b, rowwise=rowwise)  # once: it does not depend on tau
+        # once: it does not depend on tau
+        token = (self.force_token(force, force_mask, mode, b, rowwise=True) if rowwise
+                 else self.force_token(force, force_mask, mode, b))
         use_adapter = mode == "agnostic"
         return euler_sample(lambda x, tau: self.velocity_with_token(prefix, state, token, x, tau, use_adapter, rowwise),
                             eps, int(self.flow_cfg.sample_steps))
