@@ -3,6 +3,8 @@
     spec = PolicySpec(method, teacher_ckpt, student_ckpt, reference_mode, executor, cameras, ...)   # picklable
     policy = build_policy(spec)              # loads the checkpoints (CPU, eval mode)
     policy.reference(t, obs, instruction, history, eps) -> Reference;  policy.correct(query, obs, history)
+    policy.reference_batch(replicas, queries), policy.correct_batch(replicas, queries)   # one call for many envs
+    check_batch_invariance(policy, width)    # raises unless a batch gives every row its batch-1 result here
 
 Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run directories);
 a policy only executes them. reference_mode and student_input take the values of the methods table (fdl.methods):
@@ -38,6 +40,8 @@ class Policy:
     reference(t, obs, history, eps) -> Reference          (teacher query at frame tick t; eps (1, H, Da))
     correct(query, obs, history) -> (dF_hat, dD_hat)     (student query; only when `uses_student`)
     input_max: {"student": float | None, "teacher": float | None} this episode's wrench_input_max per network
+    replica() -> a policy sharing the networks with its own episode state (one per env of a lockstep batch);
+    reference_batch / correct_batch evaluate the queries of several replicas in one row-wise network call.
     `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk baselines.
     student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
     """
