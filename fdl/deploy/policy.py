@@ -3,6 +3,8 @@
     spec = PolicySpec(method, teacher_ckpt, student_ckpt, reference_mode, executor, cameras, ...)   # picklable
     policy = build_policy(spec)              # loads the checkpoints (CPU, eval mode)
     policy.reference(t, obs, instruction, history, eps) -> Reference;  policy.correct(query, obs, history)
+    policy.reference_batch(replicas, queries), policy.correct_batch(replicas, queries)   # one call for many envs
+    check_batch_invariance(policy, width)    # raises unless a batch gives every row its batch-1 result here
 
 Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run directories);
 a policy only executes them. reference_mode and student_input take the values of the methods table (fdl.methods):
@@ -16,6 +18,7 @@ trained cache-age range (recorded in its checkpoint) bounds the executor: an Exe
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, replace
 
@@ -40,6 +43,8 @@ class Policy:
     reference(t, obs, history, eps) -> Reference          (teacher query at frame tick t; eps (1, H, Da))
     correct(query, obs, history) -> (dF_hat, dD_hat)     (student query; only when `uses_student`)
     input_max: {"student": float | None, "teacher": float | None} this episode's wrench_input_max per network
+    replica() -> a policy sharing the networks with its own episode state (one per env of a lockstep batch);
+    reference_batch / correct_batch evaluate the queries of several replicas in one row-wise network call.
     `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk baselines.
     student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
     """
@@ -107,31 +112,58 @@ class Policy:
             self._instruction = (instruction, self.teacher.encode_instructions([instruction]))
         return self._instruction[1]
 
-    @torch.no_grad()
+    def replica(self) -> Policy:
+        """A policy that shares this one's networks and keeps its own episode state (executor, input audit, donor):
+        one per environment of a lockstep batch (fdl.deploy.loop.run_episodes)."""
+        twin = copy.copy(self)
+        twin.executor = Executor(self.executor.config, self.normalizer, self.n_arms)
+        twin.reset()
+        return twin
+
     def reference(self, t: float, obs: dict, instruction: str, history: WrenchHistory, eps: torch.Tensor) -> Reference:
         """The teacher query started at frame tick t: its chunk relative to S_k = the state at t."""
-        teacher = self.teacher
-        tokens, token_mask = self._tokens(instruction)
-        prefix = teacher.encode_prefix(image_batch(obs, self.cameras, self.image_size), tokens, token_mask)
-        state = self.normalizer.normalize_states(state_vector(obs))
-        if self.reference_mode == "agnostic":
-            chunk = teacher.sample(prefix, state, None, eps, "agnostic")
-        elif self.reference_mode == "zero_wrench":
-            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
-            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
-        else:  # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
-            force = None
-            if teacher.force_encoder is not None:
-                force = self._audit("teacher", *history.normalized(t, self.normalizer))
-            chunk = teacher.sample(prefix, state, force, eps, "conditioned")
-        pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
-        rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
-        context = Prefix(prefix.tokens, prefix.mask) if self.uses_student else None
-        return Reference(chunk[0].double(), pos, rot, float(t), context)
+        return self.reference_batch([self], [(t, obs, instruction, history, eps)])[0]
 
-    @torch.no_grad()
     def correct(self, query: StudentQuery, obs: dict, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
         """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time (= the current tick)."""
+        return self.correct_batch([self], [(query, obs, history)])[0]
+
+    def _teacher_inputs(self, t: float, obs: dict, instruction: str, history: WrenchHistory):
+        """One teacher query's (images, tokens, token mask, normalized state, force history | None), batch 1."""
+        tokens, token_mask = self._tokens(instruction)
+        images = image_batch(obs, self.cameras, self.image_size)
+        state = self.normalizer.normalize_states(state_vector(obs))
+        force = None
+        if self.reference_mode == "zero_wrench":
+            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
+        elif self.reference_mode != "agnostic" and self.teacher.force_encoder is not None:
+            # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
+            force = self._audit("teacher", *history.normalized(t, self.normalizer))
+        return images, tokens, token_mask, state, force
+
+    @torch.no_grad()
+    def reference_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
+        """The teacher queries (t, obs, instruction, history, eps) of `policies` (replicas of this policy, one per
+        query) in one network call; each reference is bit for bit the one its policy's `reference` gives alone."""
+        teacher = self.teacher
+        inputs = [p._teacher_inputs(t, obs, instruction, history) for p, (t, obs, instruction, history, _) in
+                  zip(policies, queries, strict=True)]
+        images, tokens, token_mask, state = (_stack([x[i] for x in inputs]) for i in range(4))
+        eps = _stack([q[4] for q in queries])
+        prefix = teacher.encode_prefix(images, tokens, token_mask)
+        force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]) for i in range(2))
+        mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
+        chunks = teacher.sample(prefix, state, force, eps, mode, rowwise=len(queries) > 1)
+        out = []
+        for i, (t, obs, _, _, _) in enumerate(queries):
+            pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
+            rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
+            context = Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]) if self.uses_student else None
+            out.append(Reference(chunks[i].double(), pos, rot, float(t), context))
+        return out
+
+    def _student_inputs(self, query: StudentQuery, obs: dict, history: WrenchHistory):
+        """One student query's (force, mask, normalized state), batch 1 (the input audit recorded)."""
         t = query.start_time
         if self.student_input == "zeroed":
             force, mask = measured_zero_history(self.normalizer, 1, history.length)
@@ -143,9 +175,24 @@ class Policy:
         else:
             force, mask = history.normalized(t, self.normalizer)
         self._audit("student", force, mask)
-        state = self.normalizer.normalize_states(state_vector(obs))
-        inputs = query.inputs
-        return self.fused_student(inputs["context"], force, mask, state, inputs["reference"], inputs["timing"])
+        return force, mask, self.normalizer.normalize_states(state_vector(obs))
+
+    @torch.no_grad()
+    def correct_batch(self, policies: list[Policy], queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The student queries (query, obs, history) of `policies` (replicas of this policy, one per query) in one
+        network call; each result is bit for bit the one its policy's `correct` gives alone."""
+        inputs = [p._student_inputs(*q) for p, q in zip(policies, queries, strict=True)]
+        force, mask, state = (_stack([x[i] for x in inputs]) for i in range(3))
+        given = [q[0].inputs for q in queries]
+        context = Prefix(_stack([g["context"].tokens for g in given]), _stack([g["context"].mask for g in given]))
+        reference, timing = _stack([g["reference"] for g in given]), _stack([g["timing"] for g in given])
+        d_force, d_delay = self.fused_student(context, force, mask, state, reference, timing, rowwise=len(queries) > 1)
+        return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
+
+
+def _stack(rows: list[torch.Tensor]) -> torch.Tensor:
+    """Batch-1 tensors -> one batch (the tensor itself for one row: the unbatched call is unchanged)."""
+    return rows[0] if len(rows) == 1 else torch.cat(rows)
 
 
 def _check_same_normalizer(a: Normalizer, b: Normalizer) -> None:
@@ -188,3 +235,56 @@ def build_policy(spec: PolicySpec) -> Policy:
     return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
                   spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
                   wrench_bank=bank)
+
+
+@torch.no_grad()
+def check_batch_invariance(policy: Policy, width: int, seed: int = 0) -> None:
+    """Raise RuntimeError unless this machine gives each row of a batch of `width` (and of 2 and 3) bit for bit its
+    batch-1 result in the policy's networks (row-wise mode, fdl.models.rowwise), on synthetic inputs of the
+    deployed shapes: what batched evaluation relies on (kernels are chosen by shape, not by value)."""
+    width = int(width)
+    if width < 2:
+        return
+    g = torch.Generator().manual_seed(seed)
+    teacher, n = policy.teacher, width
+    size, cams = policy.image_size, len(policy.cameras)
+    images = torch.randint(0, 256, (n, cams, 3, size, size), generator=g, dtype=torch.uint8)
+    tokens, token_mask = (x.expand(n, -1) for x in teacher.encode_instructions([" ".join(teacher.vocab[2:6])]))
+    state = torch.randn(n, teacher.state_dim, generator=g)
+    eps = torch.randn(n, policy.horizon, policy.action_dim, generator=g)
+    length = policy.history().length
+    force = (torch.randn(n, length, teacher.wrench_dim, generator=g), torch.ones(n, length, dtype=torch.bool))
+    mode = "agnostic" if policy.reference_mode == "agnostic" else "conditioned"
+    history = None if mode == "agnostic" else force
+
+    def rows(x, idx):
+        return None if x is None else tuple(v[idx] for v in x) if isinstance(x, tuple) else x[idx]
+
+    def teacher_out(idx, rowwise):
+        prefix = teacher.encode_prefix(images[idx], tokens[idx], token_mask[idx])
+        return prefix.tokens, teacher.sample(prefix, state[idx], rows(history, idx), eps[idx], mode, rowwise=rowwise)
+
+    alone = [teacher_out(slice(i, i + 1), False) for i in range(n)]
+    widths = sorted({w for w in (2, 3, n) if w <= n})
+    student = policy.fused_student
+    if student is not None:
+        dims = policy.student.student
+        context = torch.cat([a[0] for a in alone])
+        inputs = (Prefix(context, torch.ones(context.shape[:2], dtype=torch.bool)), *force,
+                  torch.randn(n, dims.state_dim, generator=g), torch.randn(n, dims.k_steps, dims.pose_dim, generator=g),
+                  torch.rand(n, 2, generator=g))
+        take = lambda idx: [Prefix(x.tokens[idx], x.mask[idx]) if isinstance(x, Prefix) else x[idx]  # noqa: E731
+                            for x in inputs]
+        student_alone = [student(*take(slice(i, i + 1))) for i in range(n)]
+    for w in widths:
+        idx = slice(0, w)
+        tokens_w, chunks = teacher_out(idx, True)
+        same = all(torch.equal(tokens_w[i:i + 1], alone[i][0]) and torch.equal(chunks[i:i + 1], alone[i][1])
+                   for i in range(w))
+        if same and student is not None:
+            out = student(*take(idx), rowwise=True)
+            same = all(torch.equal(out[j][i:i + 1], student_alone[i][j]) for i in range(w) for j in range(2))
+        if not same:
+            raise RuntimeError(f"on this machine a batch of {w} does not give every row its batch-1 result in the "
+                               f"networks of {policy.name!r} (BLAS/kernel behaviour, fdl.models.rowwise): evaluate "
+                               "with deploy.batch=1 (--batch 1), the unbatched path")
