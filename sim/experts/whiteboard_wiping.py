@@ -60,7 +60,7 @@ class WhiteboardWipingExpert(Expert):
             self.touched |= force_up > CONTACT_N
             if self.touched:  # regulate the felt force: press deeper when it fades, back off when it grows
                 z += FORCE_GAIN * (force_up - TARGET_N) * DT
-                self._align(wrench[0])
+                align_tilt(self.tilt, wrench[0])
             self.target = np.array([*xy, z])
             if arrived:
                 self.stroke += 1
@@ -73,12 +73,14 @@ class WhiteboardWipingExpert(Expert):
             self._rot, self._rot_tilt = rot_y(self.tilt[1]) @ rot_x(self.tilt[0]) @ DOWN, tilt
         return Command.single(self.target, self._rot, 0.0)
 
-    def _align(self, wrench: np.ndarray) -> None:
-        """Tilt the eraser toward the felt centre of pressure until its face lies flat on the board."""
-        fx, fy, fz, tx, ty, _ = wrench
-        if fz < CONTACT_N:
-            return
-        # Moment about the TCP of a force at the felt face (x, y, -ERASER_REACH) relative to it.
-        x = -(ty + ERASER_REACH * fx) / fz
-        y = (tx - ERASER_REACH * fy) / fz
-        self.tilt += TILT_GAIN * np.array([y, -x]) * DT
+
+def align_tilt(tilt: np.ndarray, wrench: np.ndarray) -> None:
+    """Tilt (2,) the eraser, in place, toward the felt centre of pressure until its face lies flat on the board
+    (wrench (6,) in the base frame; nothing without contact)."""
+    fx, fy, fz, tx, ty, _ = wrench
+    if fz < CONTACT_N:
+        return
+    # Moment about the TCP of a force at the felt face (x, y, -ERASER_REACH) relative to it.
+    x = -(ty + ERASER_REACH * fx) / fz
+    y = (tx - ERASER_REACH * fy) / fz
+    tilt += TILT_GAIN * np.array([y, -x]) * DT

@@ -15,7 +15,7 @@ from sim.controller import ImpedanceGains
 from sim.experts import register
 from sim.experts.base import DT, move_toward
 from sim.experts.bimanual.base import BimanualExpert
-from sim.experts.whiteboard_wiping import CONTACT_N, FORCE_GAIN, HOVER, LEAD, PLANNED_DEPTH, TARGET_N, TILT_GAIN
+from sim.experts.whiteboard_wiping import CONTACT_N, FORCE_GAIN, HOVER, LEAD, PLANNED_DEPTH, TARGET_N, align_tilt
 from sim.geometry import rot_x, rot_y, rotvec_to_matrix
 from sim.tasks.bimanual.bimanual_whiteboard_wiping import HAND_ROT
 from sim.tasks.whiteboard_wiping import ERASER_REACH
@@ -61,7 +61,7 @@ class BimanualWhiteboardWipingExpert(BimanualExpert):
             self.touched |= force_up > CONTACT_N
             if self.touched:
                 z += FORCE_GAIN * (force_up - TARGET_N) * DT
-                self._align(wrench[1])
+                align_tilt(self.tilt, wrench[1])
             self.target = np.array([*xy, z])
             if arrived:
                 self.stroke += 1
@@ -73,11 +73,3 @@ class BimanualWhiteboardWipingExpert(BimanualExpert):
         wiper_rot = rot_y(self.tilt[1]) @ rot_x(self.tilt[0]) @ HAND_ROT
         return self.command(np.stack([holder, self.target]), np.stack([holder_rot, wiper_rot]), np.array([0.2, 0.0]))
 
-    def _align(self, wrench: np.ndarray) -> None:
-        """Tilt the eraser toward the felt centre of pressure until its face lies flat on the board."""
-        fx, fy, fz, tx, ty, _ = wrench
-        if fz < CONTACT_N:
-            return
-        x = -(ty + ERASER_REACH * fx) / fz
-        y = (tx - ERASER_REACH * fy) / fz
-        self.tilt += TILT_GAIN * np.array([y, -x]) * DT
