@@ -11,3 +11,12 @@ def run_expert(env, seed: int, blind: bool):
     while not (env.timed_out() or env.success() or env.failed()):
         obs = env.step(expert.act(obs))
     return expert
+
+
+def expert_wins(env, seeds) -> int:
+    """How many of `seeds` the sighted expert of `env`'s task succeeds on."""
+    wins = 0
+    for seed in seeds:
+        run_expert(env, seed, blind=False)
+        wins += env.success()
+    return wins

@@ -2,20 +2,13 @@
 
 import numpy as np
 import pytest
-from rollout import run_expert
+from rollout import expert_wins, run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
 from sim.tasks.bimanual.bimanual_whiteboard_wiping import DAMAGE_N, SUCCESS_FRACTION
 
 TASK = "bimanual_whiteboard_wiping"
-
-
-@pytest.fixture(scope="module")
-def env():
-    env = sim.make_env(TASK, cameras=False)
-    yield env
-    env.close()
 
 
 def test_sighted_expert_wipes_and_blind_misses_a_low_board(env):
@@ -70,8 +63,4 @@ def test_a_wipe_that_damages_the_board_is_a_failure(env):
 
 @pytest.mark.sim
 def test_sighted_expert_succeeds_on_most_seeds(env):
-    wins = 0
-    for seed in range(10):
-        run_expert(env, seed, blind=False)
-        wins += env.success()
-    assert wins >= 9
+    assert expert_wins(env, range(10)) >= 9

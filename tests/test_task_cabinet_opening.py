@@ -2,20 +2,13 @@
 
 import numpy as np
 import pytest
-from rollout import run_expert
+from rollout import expert_wins, run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
 from sim.tasks.cabinet_opening import DAMAGE_N, SUCCESS_ANGLE
 
 TASK = "cabinet_opening"
-
-
-@pytest.fixture(scope="module")
-def env():
-    env = sim.make_env(TASK, cameras=False)
-    yield env
-    env.close()
 
 
 def test_sighted_expert_opens_the_door(env):
@@ -76,8 +69,4 @@ def test_seeds_draw_different_hidden_hinges(env):
 
 @pytest.mark.sim
 def test_sighted_expert_succeeds_on_most_seeds(env):
-    wins = 0
-    for seed in range(10):
-        run_expert(env, seed, blind=False)
-        wins += env.success()
-    assert wins >= 9
+    assert expert_wins(env, range(10)) >= 9

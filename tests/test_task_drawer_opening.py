@@ -2,20 +2,13 @@
 
 import numpy as np
 import pytest
-from rollout import run_expert
+from rollout import expert_wins, run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
 from sim.tasks.bimanual.drawer_opening import DAMAGE_N, MAX_DISPLACEMENT, SUCCESS_OPEN
 
 TASK = "drawer_opening"
-
-
-@pytest.fixture(scope="module")
-def env():
-    env = sim.make_env(TASK, cameras=False)
-    yield env
-    env.close()
 
 
 def test_sighted_expert_opens_the_drawer_and_holds_the_cabinet(env):
@@ -72,8 +65,4 @@ def test_damage_and_displacement_rules(env):
 
 @pytest.mark.sim
 def test_sighted_expert_succeeds_on_most_seeds(env):
-    wins = 0
-    for seed in range(10):
-        run_expert(env, seed, blind=False)
-        wins += env.success()
-    assert wins >= 9
+    assert expert_wins(env, range(10)) >= 9

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from rollout import run_expert
+from rollout import expert_wins, run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
@@ -98,8 +98,4 @@ def test_unseen_variant_is_another_shape():
 
 @pytest.mark.sim
 def test_sighted_expert_succeeds_on_most_seeds(env):
-    wins = 0
-    for seed in range(10):
-        run_expert(env, seed, blind=False)
-        wins += env.success()
-    assert wins >= 9
+    assert expert_wins(env, range(10)) >= 9

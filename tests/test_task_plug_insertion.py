@@ -2,20 +2,13 @@
 
 import numpy as np
 import pytest
-from rollout import run_expert
+from rollout import expert_wins, run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
 from sim.tasks.bimanual.plug_insertion import DAMAGE_N, SUCCESS_DEPTH
 
 TASK = "plug_insertion"
-
-
-@pytest.fixture(scope="module")
-def env():
-    env = sim.make_env(TASK, cameras=False)
-    yield env
-    env.close()
 
 
 def test_two_arms_each_with_its_own_controller_limits_and_wrench(env):
@@ -78,8 +71,4 @@ def test_the_arms_touching_is_a_safety_stop(env):
 
 @pytest.mark.sim
 def test_sighted_expert_succeeds_on_most_seeds(env):
-    wins = 0
-    for seed in range(10):
-        run_expert(env, seed, blind=False)
-        wins += env.success()
-    assert wins >= 9
+    assert expert_wins(env, range(10)) >= 9

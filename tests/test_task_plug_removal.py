@@ -2,20 +2,13 @@
 
 import numpy as np
 import pytest
-from rollout import run_expert
+from rollout import expert_wins, run_expert
 
 import sim
 from sim.tasks.base import EpisodeParams
 from sim.tasks.bimanual.plug_removal import DAMAGE_N, LIFTED, MAX_DISPLACEMENT, PINS_OUT
 
 TASK = "plug_removal"
-
-
-@pytest.fixture(scope="module")
-def env():
-    env = sim.make_env(TASK, cameras=False)
-    yield env
-    env.close()
 
 
 def test_sighted_expert_pulls_the_plug_and_blind_lifts_the_strip(env):
@@ -65,8 +58,4 @@ def test_damage_and_displacement_rules(env):
 
 @pytest.mark.sim
 def test_sighted_expert_succeeds_on_most_seeds(env):
-    wins = 0
-    for seed in range(10):
-        run_expert(env, seed, blind=False)
-        wins += env.success()
-    assert wins >= 9
+    assert expert_wins(env, range(10)) >= 9

@@ -68,10 +68,7 @@ def plot_trace(trace: dict, path: str | Path, title: str = "", threshold_n: floa
                       ha="right", fontsize=7, color=color)
     ax_f.set_title(title, fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    path = _save(fig, path)
     return events
 
 
@@ -112,10 +109,7 @@ def plot_cache_age(report: dict, path: str | Path) -> Path:
         if not ax.has_data() and not ax.texts:
             ax.set_visible(False)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    path = _save(fig, path)
     return path
 
 
@@ -154,6 +148,12 @@ def plot_latency(curves: dict, path: str | Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
+    path = _save(fig, path)
+    return path
+
+
+def _save(fig, path) -> Path:
+    """Write the figure as a PNG at path (its directory created) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
