@@ -189,7 +189,7 @@ def select(matrix: list[Variant], names: list[str] | None) -> list[Variant]:
 
 
 def ablation_root(cfg: DictConfig) -> Path:
-    return Path(cfg.run.root) / "ablations" / str(cfg.run.profile)
+    return Path(cfg.run.root) / "ablations" / f"{cfg.run.profile}{runs.model_suffix(cfg)}"
 
 
 def cell_dir(cfg: DictConfig, task: str, method: str, trials: int) -> Path:

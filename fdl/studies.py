@@ -28,6 +28,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from fdl import runs
 from fdl.config import ConfigError
 from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
 from fdl.evaluate.rollouts import env_variant
@@ -47,7 +48,7 @@ def insertion_tasks() -> list[str]:
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
-    return Path(cfg.run.root) / "studies" / study / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}"
+    return Path(cfg.run.root) / "studies" / study / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}"
 
 
 def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies: list[float] | None = None,

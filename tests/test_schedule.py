@@ -231,3 +231,6 @@ def test_the_default_schedule_keys_the_same_targets_and_runs_as_before():
     assert schedule_spec(wide.schedule)["latency_extra_max_s"] == 0.2
     assert runs.run_name(wide, "stage3") == "usb_insertion-default-smoke-full-extra200ms"
     assert runs.run_name(wide, "stage2") == runs.run_name(cfg, "stage2")  # the same teacher
+    seeded = compose(["smoke"], ["schedule.latency_extra_max_s=0.2", "run.seed=1"])
+    assert runs.run_name(seeded, "stage1") == "usb_insertion-default-smoke-full-seed1"  # a chain from stage 1
+    assert runs.run_name(seeded, "stage3") == "usb_insertion-default-smoke-full-extra200ms-seed1"

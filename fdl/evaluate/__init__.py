@@ -147,7 +147,7 @@ def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> l
 def _output_dir(cfg: DictConfig, tasks: list[str], out: str | Path | None) -> Path:
     if out is not None:
         return Path(out)
-    return Path(cfg.run.root) / "eval" / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}"
+    return Path(cfg.run.root) / "eval" / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}"
 
 
 def _json_default(x):
