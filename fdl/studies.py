@@ -48,7 +48,8 @@ def insertion_tasks() -> list[str]:
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
-    return Path(cfg.run.root) / "studies" / study / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}"
+    name = f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}"
+    return Path(cfg.run.root) / "studies" / study / name
 
 
 def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies: list[float] | None = None,

@@ -26,6 +26,19 @@ def as_slice(index: np.ndarray) -> slice | np.ndarray:
     return index
 
 
+def hand_bodies(model: mujoco.MjModel, prefix: str) -> np.ndarray:
+    """Ids of the hand body and all its descendants (fingers, held tool)."""
+    hand = model.body(f"{prefix}hand").id
+    ids = [hand]
+    for body in range(model.nbody):
+        parent = body
+        while parent not in (0, hand):
+            parent = model.body_parentid[parent]
+        if parent == hand and body != hand:
+            ids.append(body)
+    return np.array(ids)
+
+
 @dataclass(frozen=True)
 class ImpedanceGains:
     translational: float = 800.0  # N/m
@@ -49,6 +62,18 @@ class SafetyLimits:
     # experts press (mean peaks 5-15 N) and above every task's damage limit (25-40 N), so it never decides a task's
     # outcome; it bounds what a runaway policy does after the damage, as a real arm's collision reflex does.
     reflex_force: float = 100.0  # N
+    # Approach guard (CartesianImpedanceController._guard_approach), on with approach_guard: while the hand, its
+    # fingers and held tool touch nothing, the target may lead the TCP towards a surface nearer than approach_zone
+    # only by the lead that drives the impedance at approach_speed (lead = D v / K); within braking_distance of the
+    # surface that is approach_speed, from there it rises linearly to max_speed at approach_zone. A rigid impact
+    # scales with the speed: a plunge at max_speed hit a panel, a door, a box or the table with 200-420 N for a
+    # tick, with the guard every task stays under 100 N. It is off by default: the experts move towards objects
+    # within the zone faster than it allows, so it changes their demonstrations, and the datasets and models of
+    # record were made without it.
+    approach_guard: bool = False
+    approach_speed: float = 0.06  # m/s
+    braking_distance: float = 0.03  # m
+    approach_zone: float = 0.08  # m
 
 
 @dataclass
@@ -58,9 +83,10 @@ class SafetyReport:
     workspace: int = 0
     speed: int = 0
     force: int = 0
+    approach: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        return {"workspace": self.workspace, "speed": self.speed, "force": self.force}
+        return {"workspace": self.workspace, "speed": self.speed, "force": self.force, "approach": self.approach}
 
 
 @dataclass
@@ -141,9 +167,14 @@ class CartesianImpedanceController:
         self._dof, self._qpos = as_slice(arm.dof), as_slice(arm.qpos)
         self._motors, self._fingers = as_slice(arm.motors), as_slice(arm.fingers)
         self._world_frame = arm.world_frame
+        self._lead_per_speed = self._kd_t / g.translational  # s: the target lead that drives the TCP at 1 m/s
+        self._model: mujoco.MjModel | None = None
+        self._fromto = np.zeros(6)  # mj_geomDistance's nearest points, geom1's then geom2's
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
+        if self._model is not model:
+            self._model, self._guard_pairs, self._bounds = model, *self._approach_pairs(model)
         # One (6, nv) site Jacobian: mj_jacSite writes its translational and rotational rows in place.
         self._jac_full = np.zeros((6, model.nv))
         self._jacp, self._jacr = self._jac_full[:3], self._jac_full[3:]
@@ -153,6 +184,16 @@ class CartesianImpedanceController:
         self._q_null = data.qpos[self.arm.qpos].copy()
         self._held = None
         self.report = SafetyReport()
+
+    def _approach_pairs(self, model: mujoco.MjModel) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+        """(hand geom ids (P,), other geom ids (P,)): every pair of a hand, finger or held-tool geom of this arm
+        and a geom it can collide with, and the pairs' bounding-sphere radii summed (P,)."""
+        on_hand = np.isin(model.geom_bodyid, hand_bodies(model, self.arm.prefix))
+        hand = np.flatnonzero(on_hand & ((model.geom_contype != 0) | (model.geom_conaffinity != 0)))
+        pairs = [(h, g) for h in hand.tolist() for g in np.flatnonzero(~on_hand).tolist()
+                 if model.geom_contype[h] & model.geom_conaffinity[g] or model.geom_contype[g] & model.geom_conaffinity[h]]
+        h, g = (np.array(ids, int) for ids in zip(*pairs, strict=True)) if pairs else (np.zeros(0, int),) * 2
+        return (h, g), model.geom_rbound[h] + model.geom_rbound[g]
 
     def halt(self) -> None:
         """The safety reflex: from now on hold the current TCP pose and gripper command, ignoring commands."""
@@ -210,12 +251,45 @@ class CartesianImpedanceController:
             rot = rotvec_to_matrix(rot_step * (max_rot_step / angle)) @ self._target_rot
         return clamped, rot
 
+    def _guard_approach(self, data: mujoco.MjData, target: np.ndarray) -> np.ndarray:
+        """The target (3,) with its lead over the TCP towards each surface nearer than approach_zone capped
+        (SafetyLimits: approach guard). Distances are MuJoCo's (mj_geomDistance) between the hand's geoms and
+        every geom they can collide with; while any of them touches, the guard is off: pressing is the task's."""
+        lim, (hand, other) = self.limits, self._guard_pairs
+        lead = target - self.pos
+        if norm(lead) <= self._lead_per_speed * lim.approach_speed or not hand.size:
+            return target  # no lead that could be too fast
+        zone = lim.approach_zone
+        gap = np.linalg.norm(data.geom_xpos[hand] - data.geom_xpos[other], axis=1) - self._bounds
+        towards, speeds = [], []
+        for g1, g2 in zip(hand[gap < zone].tolist(), other[gap < zone].tolist(), strict=True):
+            dist = mujoco.mj_geomDistance(self._model, data, g1, g2, zone, self._fromto)
+            if dist <= 0.0:
+                return target
+            if dist < zone:
+                ramp = (dist - lim.braking_distance) / (zone - lim.braking_distance)
+                speeds.append(lim.approach_speed + (lim.max_speed - lim.approach_speed) * min(max(ramp, 0.0), 1.0))
+                towards.append((self._fromto[3:] - self._fromto[:3]) / dist)
+        capped = False
+        for speed, normal in sorted(zip(speeds, towards, strict=True), key=lambda pair: pair[0]):
+            normal = normal @ self.arm.base_rot  # world -> base frame
+            excess = float(lead @ normal) - self._lead_per_speed * speed
+            if excess > 0.0:
+                lead = lead - excess * normal
+                capped = True
+        if not capped:
+            return target
+        self.report.approach += 1
+        return self.pos + lead
+
     def compute(self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float) -> None:
         """Write joint torques and finger targets for one control tick into data.ctrl (after `sense`)."""
         if self._held is not None:
             pos, rot, gripper = self._held
         self._gripper = gripper
-        self._target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
+        target_pos, self._target_rot = self._limit(np.asarray(pos, float), np.asarray(rot, float))
+        guarded = self.limits.approach_guard and self._held is None
+        self._target_pos = self._guard_approach(data, target_pos) if guarded else target_pos
         r, g, jac, lim = self.arm.base_rot, self.gains, self.jac, self.limits
         qd = data.qvel[self._dof]
         twist = jac @ qd

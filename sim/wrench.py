@@ -19,7 +19,7 @@ import numpy as np
 from scipy.signal import butter
 
 from sim import linalg
-from sim.controller import ArmHandles, as_slice
+from sim.controller import ArmHandles, as_slice, hand_bodies
 
 # Contact constraint types are the last in mjtConstraint; joint limits, friction and equality come first.
 FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
@@ -32,19 +32,6 @@ class WrenchNoise:
     force_bias: float = 0.0  # N, magnitude bound of a constant per-episode bias per axis
     torque_bias: float = 0.0  # N*m
     damping: float = 1e-3  # lambda of the damped pseudo-inverse
-
-
-def hand_bodies(model: mujoco.MjModel, prefix: str) -> np.ndarray:
-    """Ids of the hand body and all its descendants (fingers, held tool)."""
-    hand = model.body(f"{prefix}hand").id
-    ids = [hand]
-    for body in range(model.nbody):
-        parent = body
-        while parent not in (0, hand):
-            parent = model.body_parentid[parent]
-        if parent == hand and body != hand:
-            ids.append(body)
-    return np.array(ids)
 
 
 class WrenchEstimator:

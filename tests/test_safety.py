@@ -44,6 +44,38 @@ def test_a_plunge_below_the_table_stops_at_the_task_floor(task):
             assert ctrl.target[0][2] == pytest.approx(floor)
 
 
+@pytest.mark.parametrize("task", sim.TASKS)
+def test_with_the_approach_guard_a_plunge_hits_no_surface_hard(task):
+    # the reflex lifted out of the way: what the guard alone makes of a full-speed plunge onto whatever lies below
+    limits = SafetyLimits(approach_guard=True, reflex_force=np.inf)
+    env = sim.make_env(task, cameras=False, config=EnvConfig(limits=limits))
+    peak, _ = _plunge(env, seconds=2.5)
+    assert peak < 150.0  # without the guard: up to 420 N on button_pressing, usb_insertion, object_flipping, ...
+
+
+def test_the_approach_guard_caps_only_the_lead_towards_a_near_surface():
+    def env(guard):
+        env = sim.make_env("button_pressing", cameras=False, config=EnvConfig(limits=SafetyLimits(approach_guard=guard)))
+        return env, env.reset(seed=0)
+
+    (free, obs), (guarded, _) = env(False), env(True)
+    aside = Command.single(obs["tcp_pos"][0] + [0.0, 0.05, 0.0], obs["tcp_rot"][0], 0.0)
+    for e in (free, guarded):
+        e.step(aside)  # sideways, far above the panel: nothing near
+    assert guarded.controllers[0].report.approach == 0
+    plunge = Command.single(obs["tcp_pos"][0] + [0.0, 0.3, -0.5], obs["tcp_rot"][0], 0.0)  # down and aside
+    for _ in range(200):
+        for e in (free, guarded):
+            e.step(plunge)
+        if guarded.controllers[0].report.approach:
+            break
+    ctrl = guarded.controllers[0]
+    assert ctrl.report.approach == 1  # the first tick it acted: both arms were identical until now
+    (x0, y0, z0), (x1, y1, z1) = free.controllers[0].target[0], ctrl.target[0]
+    assert (x1, y1) == pytest.approx((x0, y0), abs=1e-9) and z1 > z0  # only the lead towards the panel, cut
+    assert ctrl.pos[2] - z1 <= ctrl._lead_per_speed * ctrl.limits.max_speed + 1e-9
+
+
 def test_the_reflex_fires_above_its_threshold_holds_the_arm_and_ends_the_episode():
     def press(reflex_force):
         env = sim.make_env("usb_insertion", cameras=False, config=EnvConfig(limits=SafetyLimits(reflex_force=reflex_force)))
@@ -90,3 +122,13 @@ def test_a_command_rotation_must_be_a_rotation(rot):
 def test_float32_rotations_are_accepted():
     rot = (rot_z(0.3) @ DOWN).astype(np.float32).astype(np.float64)
     Command.single([0.5, 0.0, 0.2], rot, 0.0).validate(1)
+
+
+def test_deploy_approach_guard_reaches_the_evaluation_env():
+    from fdl.evaluate.rollouts import TrialJob, _env
+
+    for guard in (False, True):
+        job = TrialJob(None, None, "usb_insertion", "default", 0, 0, 32, approach_guard=guard)
+        env = _env(job)
+        assert [c.limits.approach_guard for c in env.controllers] == [guard]
+        env.close()

@@ -240,6 +240,9 @@ class DeployConfig:
     # What the executor does with a student query whose reference is older than the student's trained cache ages
     # (the max recorded in its checkpoint): extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
+    # The simulator's approach guard (sim.controller.SafetyLimits): caps a command's approach speed near surfaces.
+    # Off by default, like the demonstrations and models of record (it changes what the experts demonstrate).
+    approach_guard: bool = False
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)

@@ -60,6 +60,7 @@ class TrialJob:
     trace: bool = False
     video: bool = False
     study: str = "main"
+    approach_guard: bool = False  # deploy.approach_guard
 
 
 def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = None) -> list[int]:
@@ -104,7 +105,7 @@ def trial_jobs(cfg: DictConfig, methods: list[str], seeds: list[int], *, additio
     specs = {m: policy_spec(cfg, m) for m in methods}
     variant = env_variant(cfg)
     return [TrialJob(specs[m], agent, str(cfg.task.name), variant, int(seed), i, int(cfg.data.image_size),
-                     trace=i < traces, video=i < videos, study=study)
+                     trace=i < traces, video=i < videos, study=study, approach_guard=bool(cfg.deploy.approach_guard))
             for i, seed in enumerate(seeds) for m in methods]
 
 
@@ -119,8 +120,9 @@ def _policy(spec: PolicySpec) -> Policy:
 
 def _env(job: TrialJob):
     """The trial's env, cameras at the training image size, frames drawn only when read (fdl.deploy.frames)."""
-    return on_demand_frames(make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True,
-                                     config=RecorderConfig.with_image_size(job.image_size).env))
+    config = RecorderConfig.with_image_size(job.image_size).env
+    config = replace(config, limits=replace(config.limits, approach_guard=job.approach_guard))
+    return on_demand_frames(make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True, config=config))
 
 
 def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
