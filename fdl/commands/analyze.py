@@ -6,7 +6,7 @@ import json
 
 from fdl.config import compose, split_cli
 
-ANALYSES = ("force-sensitivity", "peak-force", "target-magnitudes")
+ANALYSES = ("force-sensitivity", "model-seeds", "peak-force", "target-magnitudes")
 
 
 def add_parser(sub) -> None:
@@ -19,12 +19,17 @@ def add_parser(sub) -> None:
                                         "directory (--eval DIR) reaches its peak contact force; writes "
                                         "peak_force.json there. target-magnitudes: percentiles of the "
                                         "translation (mm) and rotation (deg) of the extracted stage-3 targets, the "
-                                        "figures the executor's clipping bounds are derived from.")
+                                        "figures the executor's clipping bounds are derived from. model-seeds: "
+                                        "the evaluations of several model seeds (--eval DIR DIR ..., one `fdl eval` "
+                                        "or `fdl study latency` output each) side by side and pooled; writes "
+                                        "model_seeds.md/.json and plots/model_seeds.png under --out.")
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
                                                   "and key=value overrides, applied left to right")
-    parser.add_argument("--eval", dest="eval_dir", default=None,
-                        help="peak-force: the output directory of an `fdl eval` run with traces (--traces N)")
+    parser.add_argument("--eval", dest="eval_dirs", nargs="+", default=None, metavar="DIR",
+                        help="peak-force: the output directory of an `fdl eval` run with traces (--traces N); "
+                             "model-seeds: one evaluation directory per model seed")
+    parser.add_argument("--out", default=None, help="model-seeds: where to write the comparison")
     parser.add_argument("--dataset", default=None,
                         help="peak-force: a demonstration dataset directory, analysed as the row 'expert'")
     parser.add_argument("--threads", type=int, default=None,
@@ -33,6 +38,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    if args.analysis == "model-seeds":
+        return _model_seeds(args)
     if args.analysis == "peak-force":
         return _peak_force(args)
     if args.analysis == "target-magnitudes":
@@ -58,13 +65,30 @@ def _peak_force(args) -> int:
     from fdl.analysis import peak_force
     from fdl.runs import write_json_atomic
 
-    if args.eval_dir is None or args.config:
-        raise SystemExit("fdl analyze peak-force takes --eval DIR (an fdl eval output directory) and no config")
-    report = peak_force.analyze(args.eval_dir, args.dataset)
-    path = Path(args.eval_dir) / "peak_force.json"
+    if args.eval_dirs is None or len(args.eval_dirs) != 1 or args.config:
+        raise SystemExit("fdl analyze peak-force takes --eval DIR (one fdl eval output directory) and no config")
+    report = peak_force.analyze(args.eval_dirs[0], args.dataset)
+    path = Path(args.eval_dirs[0]) / "peak_force.json"
     write_json_atomic(path, report)
     print("peak contact force causes per method (successful / all traced trials):")
     print(peak_force.markdown_table(report))
     print(f"written: {path}")
     print(json.dumps({m: {"all": v["all"], "success": v["success"]} for m, v in report["methods"].items()}))
+    return 0
+
+
+def _model_seeds(args) -> int:
+    from fdl.analysis import model_seeds
+
+    if not args.eval_dirs or args.out is None or args.config:
+        raise SystemExit("fdl analyze model-seeds takes --eval DIR DIR ... (one evaluation per model seed), --out DIR "
+                         "and no config")
+    try:
+        report = model_seeds.run(args.eval_dirs, args.out)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"fdl analyze model-seeds: {err}") from err
+    print(model_seeds.markdown_table(report))
+    print(f"written: {args.out}/model_seeds.md, model_seeds.json, plots/model_seeds.png")
+    print(json.dumps({m: {"latency_s": c["latency_s"], "pooled": c["pooled"], "spread": c["spread"]}
+                      for m, c in report["methods"].items()}))
     return 0
