@@ -17,7 +17,7 @@ data:
   collect_seed: 0
   val_fraction: 0.2
   split_seed: 0
-  cameras: [external, a0_wrist]
+  cameras: null           # the task's cameras: external + every arm's wrist (two arms: three cameras)
   image_size: 64
   image_hz: 30.0
   control_hz: 100.0
@@ -123,6 +123,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   clip_total_translation_mm: 30.0
   clip_total_rotation_deg: 2.0
   stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_alone | hold
+  approach_guard: false   # the simulator's approach guard (sim.controller.SafetyLimits); off like the data of record
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)

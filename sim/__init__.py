@@ -4,6 +4,7 @@ Public API (everything else is internal):
     TASKS                         names of the tasks
     make_env(task, variant=, seed=, cameras=) -> Env
     make_expert(task, blind=, seed=) -> Expert
+    task_cameras(task) -> names    the cameras an env of the task renders: external, then each arm's wrist
     Command                       absolute TCP pose + gripper command per arm
 """
 
@@ -11,10 +12,11 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede `import mujoco`
 
-from sim.env import CONTROL_HZ, IMAGE_HZ, CameraConfig, Command, Env, EnvConfig, make_env  # noqa: E402
+from sim.env import CONTROL_HZ, IMAGE_HZ, CameraConfig, Command, Env, EnvConfig, make_env, task_cameras  # noqa: E402
 from sim.experts import make_expert  # noqa: E402
 from sim.tasks import REGISTRY as _TASK_REGISTRY  # noqa: E402
 
 TASKS: tuple[str, ...] = tuple(_TASK_REGISTRY)
 
-__all__ = ["CONTROL_HZ", "IMAGE_HZ", "TASKS", "CameraConfig", "Command", "Env", "EnvConfig", "make_env", "make_expert"]
+__all__ = ["CONTROL_HZ", "IMAGE_HZ", "TASKS", "CameraConfig", "Command", "Env", "EnvConfig", "make_env", "make_expert",
+           "task_cameras"]

@@ -18,7 +18,7 @@ from sim.cameras import CameraRig
 from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits, as_slice
 from sim.geometry import max_force_norm, rotation_error
 from sim.scene import build_mjcf
-from sim.tasks import Task, make_task
+from sim.tasks import REGISTRY, Task, make_task
 from sim.wrench import ContactWrenchTruth, WrenchEstimator, WrenchNoise
 
 CONTROL_HZ = 100
@@ -131,7 +131,7 @@ class Env:
         self.estimators = [WrenchEstimator(arm, self.config.wrench_noise, self._rng) for arm in self.arms]
         self.truths = [ContactWrenchTruth(self.model, arm) for arm in self.arms]
         cam = self.config.cameras
-        self.camera_names = tuple(["external"] + [f"{arm.prefix}wrist" for arm in task.arms])
+        self.camera_names = _camera_names(task)
         self.cameras = (
             CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ, reuse_key=mjcf)
             if cam.enabled else None
@@ -285,6 +285,17 @@ class Env:
     def close(self) -> None:
         if self.cameras is not None:
             self.cameras.close()
+
+
+def _camera_names(task: Task) -> tuple[str, ...]:
+    return ("external", *(f"{arm.prefix}wrist" for arm in task.arms))
+
+
+def task_cameras(task: str) -> tuple[str, ...]:
+    """The cameras an env of `task` renders: the shared external camera, then each arm's wrist camera."""
+    if task not in REGISTRY:
+        raise ValueError(f"unknown task {task!r}; choose from {sorted(REGISTRY)}")
+    return _camera_names(REGISTRY[task])
 
 
 _COMPILED: dict[str, mujoco.MjModel] = {}  # MJCF text -> its compiled model, never handed out (only copies)

@@ -63,7 +63,21 @@ def test_base_yaml_states_exactly_the_schema_defaults():
     schema = _plain(OmegaConf.to_container(OmegaConf.structured(Config)))
     base = _plain(OmegaConf.to_container(OmegaConf.load(config_dir() / "base.yaml")))
     assert base == schema
-    assert _plain(OmegaConf.to_container(compose())) == schema
+    composed = _plain(OmegaConf.to_container(compose()))
+    assert schema["data"]["cameras"] is None and composed["data"]["cameras"] == ["external", "a0_wrist"]
+    composed["data"]["cameras"] = None  # null in the schema: the task's cameras, filled in by compose
+    assert composed == schema
+
+
+def test_the_cameras_follow_the_task_unless_the_config_names_them():
+    from fdl.config import for_task
+
+    assert list(compose(["smoke"], ["task.name=plug_insertion"]).data.cameras) == ["external", "a0_wrist", "a1_wrist"]
+    usb = compose(["smoke"], [])
+    assert list(for_task(usb, "drawer_opening").data.cameras) == ["external", "a0_wrist", "a1_wrist"]
+    assert list(for_task(for_task(usb, "drawer_opening"), "usb_insertion").data.cameras) == ["external", "a0_wrist"]
+    external_only = compose(["smoke"], ["data.cameras=[external]"])
+    assert list(for_task(external_only, "plug_insertion").data.cameras) == ["external"]  # the user's choice stays
 
 
 def test_deployment_settings_take_the_schema_defaults():

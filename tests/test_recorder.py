@@ -32,7 +32,7 @@ def test_a_successful_episode_is_recorded_with_its_settled_end(record):
     filtered = [lowpass.update(w)[0] for w in ep["wrench/estimated"]]  # the recorded estimate, filtered
     assert record.peak_force_n >= max(filtered) > 0.0
     assert record.peak_true_force_n > 1.0  # the plug touched the socket (briefly: the filtered peak is lower)
-    assert "hidden.offset_x" in ep.params and set(ep.safety[0]) == {"workspace", "speed", "force"}
+    assert "hidden.offset_x" in ep.params and set(ep.safety[0]) == {"workspace", "speed", "force", "approach"}
 
 
 def test_recorded_streams_have_the_format_layout_and_rates(record):

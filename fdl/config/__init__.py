@@ -21,6 +21,7 @@ from omegaconf.errors import ConfigKeyError, MissingMandatoryValue, OmegaConfBas
 
 from fdl.config import checks
 from fdl.config.schema import Config
+from sim import TASKS, task_cameras
 
 OVERLAY_FOLDERS = ("profiles", "tasks", "ablations", "baselines")
 
@@ -105,10 +106,22 @@ def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | t
         OmegaConf.resolve(cfg)
     except (OmegaConfBaseException, MissingMandatoryValue) as err:
         raise ConfigError(f"cannot resolve config: {err}") from None
+    if cfg.data.cameras is None and cfg.task.name in TASKS:  # an unknown task is reported by the checks below
+        cfg.data.cameras = list(task_cameras(cfg.task.name))
     invalid = checks.problems(Config, cfg)
     if invalid:
         raise ConfigError("; ".join(invalid))
     return cfg
+
+
+def for_task(cfg: DictConfig, task: str) -> DictConfig:
+    """cfg with task.name = task; cameras that are the config's task's own (data.cameras: null) become the new
+    task's (a two-arm task renders a second wrist camera), any other camera list is kept."""
+    follows = cfg.data.cameras is None or list(cfg.data.cameras) == list(task_cameras(cfg.task.name))
+    update = {"task": {"name": task}}
+    if follows:
+        update["data"] = {"cameras": list(task_cameras(task))}
+    return OmegaConf.merge(cfg, update)
 
 
 def split_cli(args: list[str]) -> tuple[list[str], list[str]]:

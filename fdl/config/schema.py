@@ -61,7 +61,8 @@ class DataConfig:
     collect_seed: int = value(0, SEED)
     val_fraction: float = value(0.2, OPEN_UNIT)
     split_seed: int = value(0, SEED)
-    cameras: list[str] = value(["external", "a0_wrist"], Name(unique_list=True))
+    # null: the task's own cameras (sim.task_cameras: external, then each arm's wrist), filled in by compose
+    cameras: list[str] | None = value(None, OrNone(Name(unique_list=True)))
     image_size: int = value(64, AT_LEAST_ONE)
     image_hz: float = value(30.0, POSITIVE)
     control_hz: float = value(100.0, POSITIVE)
@@ -242,7 +243,7 @@ class DeployConfig:
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
     # The simulator's approach guard (sim.controller.SafetyLimits): caps a command's approach speed near surfaces.
     # Off by default, like the demonstrations and models of record (it changes what the experts demonstrate).
-    approach_guard: bool = False
+    approach_guard: bool = value(False, ANY)
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)

@@ -43,6 +43,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
+from fdl.config import for_task
 from fdl.deploy.loop import AgentConfig
 from fdl.evaluate import plots, statistics, tables
 from fdl.evaluate.cache_age import cache_age_report, trained_cache_age
@@ -100,9 +101,9 @@ def check_tasks(cfg: DictConfig, tasks: list[str]) -> list[str]:
 
 
 def task_config(cfg: DictConfig, task: str) -> DictConfig:
-    """cfg with task.name = task (the task overlays set nothing else); the task is checked first (check_tasks)."""
+    """cfg for `task` (fdl.config.for_task: the task's cameras follow it); the task is checked first (check_tasks)."""
     check_tasks(cfg, [task])
-    return OmegaConf.merge(cfg, {"task": {"name": task}})
+    return for_task(cfg, task)
 
 
 def check_finished_run(cfg: DictConfig, stage: str) -> None:
