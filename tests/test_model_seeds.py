@@ -29,6 +29,7 @@ def test_seeds_side_by_side_pooled_and_paired_against_the_reference(tmp_path):
     b = _write(tmp_path / "seed1", {("full", 0.0): [1, 0, 0, 0], ("temporal_teacher", 0.0): [0, 0, 0, 0],
                                     ("full", 0.2): [1, 1, 0, 0], ("temporal_teacher", 0.2): [1, 1, 1, 0]})
     report = model_seeds.run([a, b], tmp_path / "out", n_boot=200)
+    assert list(model_seeds.load([a, b], ["s0", "s1"])) == ["s0", "s1"]
     full = report["methods"]["full"]
     assert full["latency_s"] == [0.0, 0.2]
     assert full["seeds"] == {"seed0": [0.75, 0.25], "seed1": [0.25, 0.5]}
@@ -48,6 +49,8 @@ def test_bad_inputs_name_the_problem(tmp_path):
     a = _write(tmp_path / "seed0", {("full", 0.0): [1, 0]})
     with pytest.raises(ValueError, match="at least two"):
         model_seeds.load([a])
+    with pytest.raises(ValueError, match="one label per directory"):
+        model_seeds.load([a, a], ["only"])
     with pytest.raises(FileNotFoundError, match="trials.json"):
         model_seeds.load([a, tmp_path / "missing"])
     other = _write(tmp_path / "seed1", {("full", 0.1): [1, 0]})

@@ -28,10 +28,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 REFERENCE = "temporal_teacher"
 
 
-def load(dirs: list[str | Path]) -> dict[str, list[TrialResult]]:
-    """{label (the directory's name): its trials}; a clear error for a directory without trials.json."""
+def load(dirs: list[str | Path], labels: list[str] | None = None) -> dict[str, list[TrialResult]]:
+    """{label (default: the directory's name): its trials}; a clear error for a directory without trials.json."""
+    if labels is not None and len(labels) != len(dirs):
+        raise ValueError(f"{len(labels)} labels for {len(dirs)} directories: give one label per directory")
     runs: dict[str, list[TrialResult]] = {}
-    for d in map(Path, dirs):
+    for d, label in zip(map(Path, dirs), labels or [Path(d).name for d in dirs], strict=True):
         path = d / "trials.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path} does not exist: pass the output directories of `fdl eval` or "
@@ -40,9 +42,9 @@ def load(dirs: list[str | Path]) -> dict[str, list[TrialResult]]:
             rows = json.loads(path.read_text())["trials"]
         except (json.JSONDecodeError, KeyError) as err:
             raise ValueError(f"{path} is not an evaluation's trials.json ({err}): rerun that evaluation") from err
-        if d.name in runs:
-            raise ValueError(f"two directories are named {d.name!r}: pass each model seed's directory once")
-        runs[d.name] = [TrialResult.from_row(r) for r in rows]
+        if label in runs:
+            raise ValueError(f"two directories are labelled {label!r}: pass each model seed's directory once")
+        runs[label] = [TrialResult.from_row(r) for r in rows]
     if len(runs) < 2:
         raise ValueError("pass at least two evaluation directories (one per model seed)")
     return runs
@@ -130,12 +132,13 @@ def plot(report: dict, path: str | Path) -> Path:
     return _save(fig, path)
 
 
-def run(dirs: list[str | Path], out: str | Path, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> dict:
+def run(dirs: list[str | Path], out: str | Path, labels: list[str] | None = None, n_boot: int = 2000,
+        confidence: float = 0.95, seed: int = 0) -> dict:
     """Compare, write model_seeds.json, model_seeds.md and plots/model_seeds.png under out; returns the report."""
     from fdl.runs import write_json_atomic
 
     out = Path(out)
-    report = compare(load(dirs), n_boot, confidence, seed)
+    report = compare(load(dirs, labels), n_boot, confidence, seed)
     out.mkdir(parents=True, exist_ok=True)
     (out / "model_seeds.md").write_text(markdown_table(report) + "\n")
     report["plot"] = str(plot(report, out / "plots" / "model_seeds.png"))

@@ -30,6 +30,8 @@ def add_parser(sub) -> None:
                         help="peak-force: the output directory of an `fdl eval` run with traces (--traces N); "
                              "model-seeds: one evaluation directory per model seed")
     parser.add_argument("--out", default=None, help="model-seeds: where to write the comparison")
+    parser.add_argument("--labels", nargs="+", default=None, help="model-seeds: a name per --eval directory "
+                                                                   "(default: the directories' names)")
     parser.add_argument("--dataset", default=None,
                         help="peak-force: a demonstration dataset directory, analysed as the row 'expert'")
     parser.add_argument("--threads", type=int, default=None,
@@ -84,7 +86,7 @@ def _model_seeds(args) -> int:
         raise SystemExit("fdl analyze model-seeds takes --eval DIR DIR ... (one evaluation per model seed), --out DIR "
                          "and no config")
     try:
-        report = model_seeds.run(args.eval_dirs, args.out)
+        report = model_seeds.run(args.eval_dirs, args.out, args.labels)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"fdl analyze model-seeds: {err}") from err
     print(model_seeds.markdown_table(report))
