@@ -26,8 +26,9 @@ DEMO_OUT = $(RUN_ROOT)/demo/$(TASK)-smoke
 # collects (or finds) the dataset of a config and prints its directory
 DATASET_PY = import sys; from fdl.config import compose, split_cli; from fdl.data.datamodule import ensure_dataset; \
 	o, k = split_cli(sys.argv[1:]); print(ensure_dataset(compose(o, k)))
-# study-unseen: both unseen-object tasks unless TASKS= or TASK= is given on the command line
-UNSEEN_TASKS = $(or $(TASKS),$(if $(filter command line,$(origin TASK)),$(TASK)))
+# ablations, study-latency, study-unseen: the paper's tasks of that experiment (fdl.experiments) unless TASKS= or
+# TASK= is given on the command line
+CHOSEN_TASKS = $(or $(TASKS),$(if $(filter command line,$(origin TASK)),$(TASK)))
 export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
@@ -100,16 +101,16 @@ eval: $(STAMP) ## evaluate METHODS (trains what is missing): make eval PROFILE=s
 	$(BIN)/fdl eval $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --methods $(METHODS) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS))
 
-ablations: $(STAMP) ## every sec. 6 variant, resumable; Tables II and IV: make ablations PROFILE=smoke TRIALS=2
-	$(BIN)/fdl ablations --profile $(PROFILE) $(ROOTS) $(ARGS) --tasks $(or $(TASKS),$(TASK)) --workers $(WORKERS) \
+ablations: $(STAMP) ## every sec. 6 variant on the paper's 4 ablation tasks (or TASK=), resumable; Tables II, IV
+	$(BIN)/fdl ablations --profile $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS)) $(if $(DRY_RUN),--dry-run)
 
-study-latency: $(STAMP) ## success and peak force vs added reference latency, full vs temporal_teacher (TASK)
-	$(BIN)/fdl study latency $(PROFILE) $(ROOTS) $(ARGS) --tasks $(or $(TASKS),$(TASK)) --workers $(WORKERS) \
+study-latency: $(STAMP) ## success and peak force vs added reference latency, full vs temporal_teacher (usb, plug insertion)
+	$(BIN)/fdl study latency $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS)) $(if $(LATENCIES),--latencies $(LATENCIES))
 
-study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen ones (usb_insertion, object_flipping)
-	$(BIN)/fdl study unseen $(PROFILE) $(ROOTS) $(ARGS) $(if $(UNSEEN_TASKS),--tasks $(UNSEEN_TASKS)) \
+study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen ones (usb, object flipping, biman. wiping)
+	$(BIN)/fdl study unseen $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) \
 		--workers $(WORKERS) $(if $(TRIALS),--trials $(TRIALS))
 
 sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3

@@ -32,19 +32,10 @@ from fdl import runs
 from fdl.config import ConfigError
 from fdl.evaluate import LATENCY_METHODS, check_tasks, evaluate
 from fdl.evaluate.rollouts import env_variant
-from sim import TASKS
-from sim.tasks import REGISTRY
+from fdl.experiments import LATENCY_TASKS, UNSEEN_TASKS
 
 UNSEEN_VARIANT = "unseen"
-UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # the paper's single-arm unseen-object tasks
 UNSEEN_METHODS = ("full", "temporal_teacher", "no_force_vla")
-
-
-def insertion_tasks() -> list[str]:
-    """The single-arm insertion tasks of the suite. The paper's latency study also runs plug insertion, a
-    two-arm task: it joins the default once the learning side trains two-arm policies (pass --tasks to
-    choose)."""
-    return [t for t in TASKS if "insertion" in t and len(REGISTRY[t].arms) == 1]
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
@@ -56,7 +47,7 @@ def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies:
                   trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
                   train: bool = True, progress: bool = True) -> dict:
     """Success and peak force vs additional reference latency, full vs temporal_teacher; evaluate()'s report."""
-    tasks = check_tasks(cfg, tasks or insertion_tasks())
+    tasks = check_tasks(cfg, list(tasks or LATENCY_TASKS))
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
     if not grid or any(not x >= 0.0 for x in grid):
         raise ValueError(f"latencies must be a non-empty list of seconds >= 0, got {grid}")
@@ -82,7 +73,7 @@ def unseen_study(cfg: DictConfig, *, tasks: list[str] | None = None, methods: li
                  train: bool = True, progress: bool = True) -> dict:
     """Table V: the methods trained on task.variant, evaluated on the unseen objects; evaluate()'s report."""
     ucfg = unseen_config(cfg)
-    tasks = check_tasks(ucfg, tasks or UNSEEN_TASKS)  # each needs the unseen variant; fails before anything trains
+    tasks = check_tasks(ucfg, list(tasks or UNSEEN_TASKS))  # each needs the unseen variant; fails before anything trains
     out = study_dir(ucfg, "unseen", tasks) if out is None else out
     return evaluate(ucfg, list(methods or UNSEEN_METHODS), tasks=tasks, trials=trials, workers=workers, out=out,
                     traces=traces, train=train, progress=progress)

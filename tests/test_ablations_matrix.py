@@ -99,7 +99,10 @@ def test_dry_run_prints_the_matrix_and_ends_with_the_variant_names(tmp_path, cap
     lines = capsys.readouterr().out.strip().splitlines()
     summary = json.loads(lines[-1])
     names = [v.name for v in expand(_cfg(tmp_path))]
-    assert summary["variants"] == names and summary["tasks"] == [TASK] and summary["finished"] == []
+    assert summary["variants"] == names and summary["finished"] == []
+    assert summary["tasks"] == ["usb_insertion", "whiteboard_wiping", "plug_insertion", "drawer_opening"]  # the paper's
+    assert main(["ablations", "--profile", "smoke", "tasks/usb_insertion", *_overrides(tmp_path), "--dry-run"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tasks"] == [TASK]  # the task the config names
     assert summary["kinds"]["single_head"] == "retrain stage3" and summary["kinds"]["forcevla"] == "retrain stage1"
     assert summary["kinds"]["reference_only"] == "execution"
     heads = {line.split()[0]: line for line in lines[:-1] if line and not line.startswith(" ")}
@@ -228,8 +231,8 @@ def test_latency_study_runs_full_and_the_temporal_teacher_over_the_latency_grid(
     assert main(args) == 0
     (call,) = fake_evaluate
     assert call["methods"] == ["full", "temporal_teacher"] and call["latency_study"] is True
-    # By default the study runs the single-arm insertion tasks (plug insertion joins with two-arm learning).
-    assert call["latencies"] == [0.0, 0.1, 0.2] and call["tasks"] == [TASK]
+    # By default the study runs the paper's insertion tasks, one per platform.
+    assert call["latencies"] == [0.0, 0.1, 0.2] and call["tasks"] == ["usb_insertion", "plug_insertion"]
     assert call["latency_trials"] == 2
     assert Path(call["out"]).parent == tmp_path / "runs" / "studies" / "latency"
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["study"] == "latency"
@@ -244,7 +247,7 @@ def test_unseen_study_trains_on_the_default_objects_and_evaluates_on_the_unseen_
     unseen_study(cfg, trials=2)
     (call,) = fake_evaluate
     assert call["methods"] == ["full", "temporal_teacher", "no_force_vla"]
-    assert call["tasks"] == ["usb_insertion", "object_flipping"]
+    assert call["tasks"] == ["usb_insertion", "object_flipping", "bimanual_whiteboard_wiping"]
     ucfg = call["cfg"]
     assert ucfg.deploy.env_variant == "unseen" and ucfg.task.variant == "default"
     for stage in ("stage1", "stage2", "stage3"):  # the very runs trained on the default objects

@@ -174,6 +174,16 @@ def test_success_table_has_tasks_and_avg_columns_and_method_rows():
     assert "10 trials" in tables.success_table(trials)
 
 
+def test_success_table_groups_tasks_by_platform_with_a_mean_each_and_one_across_all():
+    outcomes = {"plug_insertion": [1, 0], "usb_insertion": [1, 1], "drawer_opening": [0, 0], "button_pressing": [1, 0]}
+    trials = [trial("full", task, i, bool(s), n_arms=2 if task in ("plug_insertion", "drawer_opening") else 1)
+              for task, ss in outcomes.items() for i, s in enumerate(ss)]
+    rows = _table_rows(tables.success_table(trials))
+    assert rows[0] == ["Method", "USB Insertion", "Button Pressing", "Plug Insertion", "Drawer Opening",
+                       "Single avg.", "Biman. avg.", "Avg.", "Safety stops"]
+    assert rows[2][1:] == ["100.0", "50.0", "50.0", "0.0", "75.0", "25.0", "50.0", "0/8"]
+
+
 def test_safety_stops_are_counted_per_method_and_survive_the_row_round_trip():
     trials = synthetic()
     stopped = [t for t in trials if t.method == "full"][:3]

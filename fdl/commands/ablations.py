@@ -6,6 +6,7 @@ import json
 
 from fdl.commands.eval import batch_override
 from fdl.config import compose, split_cli
+from fdl.experiments import ABLATION_TASKS
 
 
 def add_parser(sub) -> None:
@@ -21,7 +22,9 @@ def add_parser(sub) -> None:
                                                   "applied left to right after --profile; no ablation/baseline "
                                                   "overlays (the matrix adds them; use --variants to choose)")
     parser.add_argument("--profile", default=None, help="profile overlay applied first (smoke, small, paper)")
-    parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: task.name)")
+    parser.add_argument("--tasks", nargs="+", default=None,
+                        help="tasks (default: the task the config names with a tasks/ overlay or task.name=, else "
+                             f"the paper's ablation tasks: {' '.join(ABLATION_TASKS)})")
     parser.add_argument("--trials", type=int, default=None, help="trials per variant and task (default deploy.trials)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes per cell (results do not depend on it)")
     parser.add_argument("--batch", type=int, default=None,
@@ -49,7 +52,8 @@ def run(args) -> int:
             raise ValueError(f"{name} must be >= 1, got {value}")
     if args.traces < 0 or args.videos < 0:
         raise ValueError("--traces and --videos must be >= 0")
-    tasks = list(dict.fromkeys(args.tasks or [str(cfg.task.name)]))
+    named = any(c.startswith(("tasks/", "task.name=")) for c in args.config)
+    tasks = list(dict.fromkeys(args.tasks or ([str(cfg.task.name)] if named else ABLATION_TASKS)))
     trials = int(cfg.deploy.trials if args.trials is None else args.trials)
     matrix = ablations.select(ablations.expand(cfg), args.variants)
     if args.dry_run:

@@ -6,9 +6,8 @@ import json
 
 from fdl.commands.eval import batch_override
 from fdl.config import compose, split_cli
+from fdl.experiments import LATENCY_TASKS, UNSEEN_TASKS
 from fdl.methods import NAMES
-
-UNSEEN_TASKS = ("usb_insertion", "object_flipping")  # fdl.studies.UNSEEN_TASKS (spelled out: no torch at CLI build)
 
 
 def _common(parser) -> None:
@@ -32,11 +31,11 @@ def add_parser(sub) -> None:
     studies = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
     latency = studies.add_parser(
         "latency", help="success and peak force vs additional reference latency: full vs temporal_teacher",
-        description="ForceDelta-VLA (full) and the Temporal Teacher on the insertion tasks with an additional "
+        description="ForceDelta-VLA (full) and the Temporal Teacher on the insertion tasks (one per platform), an added "
                     "reference latency (deploy.additional_latency_s) at every grid point; prints the latency table "
                     "and writes plots/latency_sensitivity.png. The last line is a JSON summary.")
     _common(latency)
-    latency.add_argument("--tasks", nargs="+", default=None, help="tasks (default: the insertion tasks)")
+    latency.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default: {' '.join(LATENCY_TASKS)})")
     latency.add_argument("--latencies", type=float, nargs="+", default=None, metavar="S",
                          help="additional latencies in seconds (default deploy.latency_study_s), e.g. 0 0.05 0.1 0.15 0.2")
     latency.set_defaults(run=run_latency)

@@ -66,20 +66,30 @@ def success_table(trials: list[TrialResult]) -> str:
     trials = [t for t in trials if t.study == "main"]
     if not trials:
         return ""
-    tasks, groups = _tasks(trials), by_key(trials, "method", "task")
+    arms = {t.task: platform(t.n_arms) for t in trials}
+    plats = _platforms(trials)
+    tasks = sorted(_tasks(trials), key=lambda task: plats.index(arms[task]))  # single-arm tasks first (stable)
+    groups = by_key(trials, "method", "task")
+    split = len(plats) > 1  # both platforms: a mean per platform before the mean across all tasks
+
+    def mean(rates: list[float | None]) -> float | None:
+        return sum(rates) / len(rates) if rates and None not in rates else None
+
     rows = []
     for m in _methods(trials):
-        rates = [summarize(groups[(m, task)])["success_rate"] if (m, task) in groups else None for task in tasks]
-        done = [r for r in rates if r is not None]
-        avg = sum(done) / len(done) if len(done) == len(tasks) else None
+        rates = {task: summarize(groups[(m, task)])["success_rate"] if (m, task) in groups else None for task in tasks}
+        means = [mean([rates[t] for t in tasks if arms[t] == p]) for p in plats] if split else []
         mine = [t for t in trials if t.method == m]
         stops = f"{summarize(mine)['safety_stops']}/{len(mine)}"
-        rows.append([method_name(m)] + [_pct(r) for r in rates] + [_pct(avg), stops])
+        rows.append([method_name(m)] + [_pct(rates[t]) for t in tasks] + [_pct(x) for x in means] +
+                    [_pct(mean(list(rates.values()))), stops])
     n = {len(g) for g in groups.values()}
     per = f"{n.pop()} trials" if len(n) == 1 else "trials"
+    layout = " Tasks are grouped by platform (single-arm, then bimanual), each with its mean." if split else ""
     title = (f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s); "
-             "safety stops: trials of the method the simulator's safety reflex ended (failures).")
-    header = ["Method"] + [task_name(t) for t in tasks] + ["Avg.", "Safety stops"]
+             f"safety stops: trials of the method the simulator's safety reflex ended (failures).{layout}")
+    header = (["Method"] + [task_name(t) for t in tasks] + [f"{PLATFORM_NAMES[p]} avg." for p in plats if split] +
+              ["Avg.", "Safety stops"])
     return f"**Table II.** {title}\n\n" + _markdown(header, rows)
 
 
