@@ -113,7 +113,8 @@ def stage_keys(stage: str) -> list[str]:
     return [key for s in STAGES[:STAGES.index(stage) + 1] for key in STAGE_SECTIONS[s]]
 
 
-def _module(stage: str, cfg: DictConfig, dm: DemoDataModule):
+def stage_module(stage: str, cfg: DictConfig, dm: DemoDataModule) -> L.LightningModule:
+    """A fresh LightningModule of `stage` for the data of `dm` (set up)."""
     if stage == "stage1":
 
         return TeacherModule(cfg, vocab=dm.tokenizer.vocab, n_arms=dm.n_arms, n_cameras=len(cfg.data.cameras),
@@ -136,6 +137,15 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
 
         return CorrectionDataModule(cfg, teacher, ckpt)
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
+
+
+def setup_stage(stage: str, cfg: DictConfig) -> tuple[DemoDataModule, L.LightningModule]:
+    """The datamodule (data prepared and set up for fit) and the fresh module of `stage`; its upstream stage must
+    be finished (its checkpoint is read)."""
+    dm = _datamodule(stage, cfg)
+    dm.prepare_data()
+    dm.setup("fit")
+    return dm, stage_module(stage, cfg, dm)
 
 
 class LastCheckpoint(Checkpoint):
@@ -178,10 +188,7 @@ def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
     L.seed_everything(cfg.run.seed, workers=True, verbose=False)
     if cfg.trainer.threads > 0:
         torch.set_num_threads(cfg.trainer.threads)
-    dm = _datamodule(stage, cfg)
-    dm.prepare_data()
-    dm.setup("fit")
-    module = _module(stage, cfg, dm)
+    dm, module = setup_stage(stage, cfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
     optim, last = cfg[stage], runs.checkpoint(cfg, stage)
