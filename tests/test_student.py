@@ -35,6 +35,18 @@ def test_shapes_parameter_count_and_spec_round_trip():
     assert all(torch.equal(a, b) for a, b in zip(student(**x), rebuilt(**x), strict=True))
 
 
+def test_two_arms_delay_output_ignores_either_arms_wrench_and_the_force_output_feels_each():
+    student = make_student(n_arms=2)
+    x = random_inputs(student, 4, generator=torch.Generator().manual_seed(3))
+    d_f, d_d = student(**x)
+    for arm in (0, 1):
+        force = x["force"].clone()
+        force[..., 6 * arm:6 * arm + 6] = force[..., 6 * arm:6 * arm + 6] * -3.0 + 5.0  # only this arm's wrench
+        d_f2, d_d2 = student(**dict(x, force=force))
+        assert torch.equal(d_d, d_d2)
+        assert (d_f - d_f2).abs().amax(dim=(1, 2)).min() > 1e-4
+
+
 def test_delay_output_ignores_the_wrench_history_and_the_force_output_does_not():
     student = make_student()
     x = random_inputs(student, 4, generator=torch.Generator().manual_seed(2))

@@ -45,6 +45,43 @@ def test_target_identity_holds_on_extracted_samples(setup):
     assert s["force_target"].abs().max() > 1e-4  # conditioned and agnostic modes really differ
 
 
+@pytest.fixture(scope="module")
+def two_arms():
+    """A recorded plug_insertion episode (two arms, three cameras) and a fitted two-arm teacher."""
+    torch.manual_seed(0)
+    cfg = compose(["smoke"], ["task.name=plug_insertion", f"data.image_size={IMAGE}", "model.d_model=16",
+                              "model.horizon=20", "schedule.correction_hz=50.0", "targets.batch_size=64"])
+    episode = record_episode("plug_insertion", seed=0, config=RecorderConfig.with_image_size(IMAGE)).episode
+    windows = episode_windows(episode, tuple(cfg.data.cameras), cfg.model.horizon, cfg.data.force_history_s,
+                              cfg.data.control_hz, cfg.data.image_hz)
+    vocab = InstructionTokenizer.from_instructions([episode.instruction]).vocab
+    teacher = TemporalTeacher.from_config(cfg, vocab, 2, len(cfg.data.cameras))
+    flat = torch.from_numpy(windows.actions[windows.action_mask])
+    teacher.normalizer.fit(torch.from_numpy(windows.state), flat, torch.from_numpy(windows.force[:, -1]))
+    with torch.no_grad():
+        teacher.adapter.w_out.weight.normal_(0, 0.1)
+    return cfg, episode, windows, teacher.eval()
+
+
+def test_two_arms_the_target_identity_holds_per_arm(two_arms):
+    cfg, episode, windows, teacher = two_arms
+    assert episode.n_arms == 2 and list(cfg.data.cameras) == ["external", "a0_wrist", "a1_wrist"]
+    s = extract_episode(teacher, episode, windows, cfg)
+    assert s["force_target"].shape[1:] == (cfg.student.K, 18) and s["force"].shape[-1] == 12
+    lhs = s["reference"] + s["force_target"] + s["delay_target"]
+    for arm in (0, 1):
+        cols = slice(9 * arm, 9 * arm + 9)
+        torch.testing.assert_close(lhs[..., cols], (s["cond"] + s["gamma"])[..., cols], atol=1e-5, rtol=0)
+        assert s["force_target"][..., cols].abs().max() > 1e-4  # each arm's chunk differs between the modes
+    # Gamma per arm: each arm's own normalized TCP offset between t and t_k
+    p_t = states_at(episode, s["time"].numpy())[0]
+    p_k = states_at(episode, s["query_time"][s["query"]].numpy())[0]
+    for arm in (0, 1):
+        expected = torch.from_numpy(p_t[:, arm] - p_k[:, arm]).float() / teacher.normalizer.action_std[
+            arm * PER_ARM:arm * PER_ARM + 3]
+        torch.testing.assert_close(s["gamma"][:, 0, 9 * arm:9 * arm + 3], expected, atol=1e-4, rtol=1e-4)
+
+
 def test_gamma_translation_is_the_normalized_state_offset(setup):
     cfg, episode, windows, teacher = setup
     s = extract_episode(teacher, episode, windows, cfg)
