@@ -1,0 +1,1 @@
+task: {name: bimanual_whiteboard_wiping}

@@ -1,0 +1,1 @@
+task: {name: drawer_opening}

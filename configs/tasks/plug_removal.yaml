@@ -1,0 +1,1 @@
+task: {name: plug_removal}
