@@ -19,6 +19,9 @@ Columns:
                   fdl.deploy.wrench_bank)
   reference_mode  how teacher queries run: agnostic (the learned force-agnostic mode) | zero_wrench (conditioned
                   on a measured-zero wrench) | conditioned (on the wrench history: direct execution)
+  sampler         how a teacher query samples its chunk: plain (Euler, fdl.models.flow.euler_sample) | rtc
+                  (real-time chunking: guided towards the previous chunk's committed steps, fdl.deploy.rtc;
+                  directly executed chunks only)
 
 Adding an execution ablation is one row; adding a retrained one is one row plus its overlay file.
 """
@@ -32,6 +35,7 @@ GROUPS = ("main", "execution", "supervision")
 STAGES = ("stage1", "stage2", "stage3")
 STUDENT_INPUTS = ("measured", "zeroed", "shuffled")
 REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
+SAMPLERS = ("plain", "rtc")
 EXECUTOR_FLAGS = ("use_force_correction", "use_delay_correction", "direct_chunks", "prediction")
 
 
@@ -48,17 +52,21 @@ class Method:
     executor: dict = field(default_factory=dict)
     student_input: str = "measured"
     reference_mode: str = "agnostic"
+    sampler: str = "plain"
 
     def __post_init__(self):
         for column, value, valid in (("kind", self.kind, KINDS), ("group", self.group, GROUPS),
                                      ("deploys", self.deploys, STAGES), ("student_input", self.student_input,
                                                                          STUDENT_INPUTS),
-                                     ("reference_mode", self.reference_mode, REFERENCE_MODES)):
+                                     ("reference_mode", self.reference_mode, REFERENCE_MODES),
+                                     ("sampler", self.sampler, SAMPLERS)):
             if value not in valid:
                 raise ValueError(f"method {self.name!r}: {column}={value!r} is not one of {valid}")
         unknown = sorted(set(self.executor) - set(EXECUTOR_FLAGS))
         if unknown:
             raise ValueError(f"method {self.name!r}: unknown executor flags {unknown}; valid: {EXECUTOR_FLAGS}")
+        if self.sampler == "rtc" and not self.executor.get("direct_chunks"):
+            raise ValueError(f"method {self.name!r}: real-time chunking guides directly executed chunks")
         if (self.kind == "retrain") > (self.overlay is not None) or (self.kind in ("full", "execution")
                                                                      and self.overlay is not None):
             raise ValueError(f"method {self.name!r}: a retrain ablation needs an overlay, the full method and the "
@@ -75,6 +83,8 @@ _ROWS = (
            reference_mode="conditioned"),
     Method("temporal_teacher", "baseline", "Temporal Teacher", "main", "stage1", None, _DIRECT,
            reference_mode="conditioned"),
+    Method("rtc", "baseline", "Real-time chunking (on the Temporal Teacher)", "main", "stage1", None, _DIRECT,
+           reference_mode="conditioned", sampler="rtc"),
     Method("full", "full", "ForceDelta-VLA (full)", "main", "stage3"),
     Method("reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF),
     Method("no_force_correction", "execution", "w/o force correction", "execution", "stage3", None,

@@ -10,7 +10,7 @@ from fdl import runs
 from fdl.config import ConfigError, compose, config_dir
 
 EXECUTION = {"reference_only", "no_force_correction", "no_delay_correction", "zeroed_correction_input",
-             "shuffled_correction_input", "temporal_teacher"}
+             "shuffled_correction_input", "temporal_teacher", "rtc"}
 TASK = "usb_insertion"
 
 

@@ -131,6 +131,7 @@ class FakePolicy:
         self.normalizer = identity_normalizer()
         self.executor = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=k_steps), self.normalizer, 1)
         self.direct = self.executor.config.direct_chunks
+        self.latency_factor = 1.0  # plain teacher queries (Policy.latency_factor)
         self.sleep_s, self.k_steps = sleep_s, k_steps
         self.starts: list[float] = []
 

@@ -34,13 +34,17 @@ def test_the_executor_flags_and_inputs_of_every_method_are_consistent():
 
 
 def test_rows_are_validated_and_unknown_names_are_errors():
-    assert NAMES[:4] == ("no_force_vla", "forcevla", "temporal_teacher", "full")  # the paper's row order
+    assert NAMES[:5] == ("no_force_vla", "forcevla", "temporal_teacher", "rtc", "full")  # the paper's row order
     with pytest.raises(KeyError, match="unknown method 'fulll'"):
         method("fulll")
     with pytest.raises(ValueError, match="student_input"):
         Method("x", "execution", "X", "execution", "stage3", student_input="random")
     with pytest.raises(ValueError, match="needs an overlay"):
         Method("x", "retrain", "X", "supervision", "stage3")
+    with pytest.raises(ValueError, match="real-time chunking guides directly executed chunks"):
+        Method("x", "baseline", "X", "main", "stage1", sampler="rtc")
+    with pytest.raises(ValueError, match="sampler"):
+        Method("x", "baseline", "X", "main", "stage1", sampler="ddim")
     with pytest.raises(ValueError, match="unknown executor flags"):
         Method("x", "execution", "X", "execution", "stage3", executor={"clip_rotation_deg": 1.0})
 

@@ -3,6 +3,10 @@
     executor_tick_ms      one Executor.command(t) with a reference and a fresh student result each tick
     student_query_ms      one student query as the agent loop runs it (inputs + both passes)
     reference_query_ms    one teacher reference query (prefix + 10 Euler steps, agnostic mode)
+    direct_query_ms       one direct (force-conditioned) teacher query, as the Temporal Teacher runs it
+    rtc_query_ms          the same query guided by real-time chunking (a vector-Jacobian product through the
+                          action expert at every Euler step, fdl.deploy.rtc) with a previous chunk committed
+    rtc_latency_factor    rtc_query_ms / direct_query_ms: the value for deploy.rtc_latency_factor
     rollout_sim_s_per_wall_s             simulated seconds per wall second of usb_insertion episodes (cameras on,
                           latencies simulated) for ForceDelta, deploy.batch episodes in lockstep with the networks
                           batched across them (fdl.deploy.loop.run_episodes), frames drawn only when read, as
@@ -36,6 +40,7 @@ from fdl.deploy.executor import ExecutorConfig
 from fdl.deploy.frames import on_demand_frames
 from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
 from fdl.deploy.policy import Policy
+from fdl.evaluate.specs import rtc_settings
 from fdl.methods import METHODS
 from fdl.models.language import InstructionTokenizer
 from fdl.models.teacher import TemporalTeacher
@@ -77,7 +82,17 @@ def _policies(cfg):
                   student=student, **common)
     direct = Policy(direct.name, teacher, ExecutorConfig.from_run_config(cfg, **direct.executor),
                     direct.reference_mode, **common)
-    return full, direct
+    rtc = METHODS["rtc"]
+    rtc = Policy(rtc.name, teacher, ExecutorConfig.from_run_config(cfg, **rtc.executor), rtc.reference_mode,
+                 rtc=rtc_settings(cfg), **common)
+    return full, direct, rtc
+
+
+def _guided_query_ms(rtc: Policy, obs, instruction, history, eps, repeats: int) -> float:
+    """Median ms of an RTC teacher query guided by a committed previous chunk (autograd on: not inference mode)."""
+    rtc.reset()
+    rtc.executor.submit_reference(rtc.reference(0.11, obs, instruction, history, eps), ready_time=0.3)
+    return _median_ms(lambda: rtc.reference(0.31, obs, instruction, history, eps), repeats)
 
 
 def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_) -> dict:
@@ -85,7 +100,7 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
     torch.set_num_threads(1)
     try:
         cfg = compose(["small", f"tasks/{TASK}"])
-        full, direct = _policies(cfg)
+        full, direct, rtc = _policies(cfg)
         env = sim.make_env(TASK, cameras=True, config=sim.EnvConfig(
             cameras=sim.CameraConfig(height=cfg.data.image_size, width=cfg.data.image_size)))
         agent = AgentConfig.from_run_config(cfg, time_limit_s=EPISODE_S)
@@ -96,8 +111,11 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
             history.append(tick / 100, obs["wrench"])
         eps = torch.randn(1, full.horizon, full.action_dim, generator=torch.Generator().manual_seed(0))
         instruction = env.task.instruction
+        few = max(20, repeats // 10)
+        rtc_ms = _guided_query_ms(rtc, obs, instruction, history, eps, few)
         with torch.inference_mode():
-            reference_ms = _median_ms(lambda: full.reference(0.11, obs, instruction, history, eps), max(20, repeats // 10))
+            reference_ms = _median_ms(lambda: full.reference(0.11, obs, instruction, history, eps), few)
+            direct_ms = _median_ms(lambda: direct.reference(0.11, obs, instruction, history, eps), few)
             full.reset()
             full.executor.submit_reference(full.reference(0.11, obs, instruction, history, eps), ready_time=0.11)
             query = full.executor.start_student_query(0.11)
@@ -117,6 +135,7 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
         "threads": 1, "load_average_1min": os.getloadavg()[0], "profile": "small",
         "executor_tick_ms": executor_ms, "student_query_ms": student_ms, "reference_query_ms": reference_ms,
+        "direct_query_ms": direct_ms, "rtc_query_ms": rtc_ms, "rtc_latency_factor": rtc_ms / direct_ms,
         "rollout_sim_s_per_wall_s": ours["batched"], "rollout_sim_s_per_wall_s_unbatched": ours["unbatched"],
         "rollout_speedup_batched": ours["batched"] / ours["unbatched"], "rollout_batch": width,
         "rollout_episode_s": EPISODE_S, "rollout_episodes": {"batched": max(width, episodes), "unbatched": episodes},

@@ -241,6 +241,12 @@ class DeployConfig:
     # What the executor does with a student query whose reference is older than the student's trained cache ages
     # (the max recorded in its checkpoint): extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
+    # Real-time chunking (method rtc, fdl.deploy.rtc): the guidance weight clip beta and the soft mask over the
+    # overlap, the authors' defaults (5, exp); rtc_latency_factor scales its simulated latency by a guided query's
+    # cost over a plain one's, measured by `fdl bench deploy` (rtc_latency_factor) on this machine.
+    rtc_max_guidance: float = value(5.0, NON_NEGATIVE)
+    rtc_mask: str = value("exp", OneOf(("exp", "linear", "hard")))
+    rtc_latency_factor: float = value(1.9, Range(1.0))
     # The simulator's approach guard (sim.controller.SafetyLimits): caps a command's approach speed near surfaces.
     # Off by default, like the demonstrations and models of record (it changes what the experts demonstrate).
     approach_guard: bool = value(False, ANY)

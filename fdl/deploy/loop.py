@@ -22,6 +22,7 @@ tick t_k when the previous query is ready (r_{k-1} <= t_k) and at least deploy.r
 the previous start; it uses that frame's images, the instruction and S_k = the state at t_k, with noise
 eps_k from torch.Generator(query_noise_seed(trial seed, k)) (fdl.data.schedule), and becomes ready at
     r_k = t_k + latency,  latency = reference_latency_s (direct_latency_s for the direct baselines, when set)
+                                    x Policy.latency_factor (real-time chunking's guidance; else 1)
                                     + additional_latency_s + jitter (N(0, latency_jitter_s), seeded per trial)
 so with the defaults (0.19 s, frames at 30 Hz) the references refresh every 0.2 s and the first one is
 used from t = 0.19 s. The executor (fdl.deploy.executor) never uses a reference before its ready time.
@@ -115,10 +116,11 @@ class AgentConfig:
         """Control ticks between student query starts."""
         return int(round(self.control_hz / self.student_hz))
 
-    def teacher_latency_s(self, direct: bool) -> float:
-        """Nominal latency of one teacher query (before jitter), additional latency included."""
+    def teacher_latency_s(self, direct: bool, factor: float = 1.0) -> float:
+        """Nominal latency of one teacher query (before jitter), additional latency included; `factor` scales the
+        forward pass (Policy.latency_factor: real-time chunking's guided sampling)."""
         base = self.direct_latency_s if direct and self.direct_latency_s is not None else self.reference_latency_s
-        return base + self.additional_latency_s
+        return base * factor + self.additional_latency_s
 
     @classmethod
     def from_run_config(cls, cfg: DictConfig, **overrides) -> AgentConfig:
@@ -165,8 +167,8 @@ class EpisodeResult:
 class _TeacherClock:
     """When serial teacher queries start and become ready (see the module doc), with the trial's seeded jitter."""
 
-    def __init__(self, config: AgentConfig, direct: bool, seed: int):
-        self.config, self.latency = config, config.teacher_latency_s(direct)
+    def __init__(self, config: AgentConfig, direct: bool, seed: int, factor: float = 1.0):
+        self.config, self.latency = config, config.teacher_latency_s(direct, factor)
         self.jitter = np.random.default_rng(np.random.SeedSequence([int(seed)], spawn_key=(_JITTER_STREAM,)))
         self.last_start, self.ready, self.count = -math.inf, -math.inf, 0
         self.start_times: dict[int, float] = {}  # reference id -> t_k
@@ -227,7 +229,7 @@ class _Episode:
         self.executor, self.history = policy.executor, policy.history()
         limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
         self.limit_ticks, self.hold_ticks = round(limit * self.hz), round(config.hold_success_s * self.hz)
-        self.teacher = _TeacherClock(config, policy.direct, seed)
+        self.teacher = _TeacherClock(config, policy.direct, seed, policy.latency_factor)
         self.peaks, self.hold = _Peaks(policy.n_arms, self.hz), _hold_command(self.obs)
         self.recorder = Trace(self.executor) if trace else None
         self.video_camera = video_camera
@@ -418,12 +420,12 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
                 slot[1].close()
 
 
-def teacher_period_ticks(config: AgentConfig, direct: bool = False) -> int:
+def teacher_period_ticks(config: AgentConfig, direct: bool = False, factor: float = 1.0) -> int:
     """Control ticks between teacher query starts when they repeat with a fixed period (no jitter; frames on the
     image-rate grid of sim.cameras), else 1: run_episodes' align_ticks."""
     if config.latency_jitter_s > 0:
         return 1
-    hz, latency = config.control_hz, config.teacher_latency_s(direct)
+    hz, latency = config.control_hz, config.teacher_latency_s(direct, factor)
     frame = 0
     starts: list[int] = []
     ready, last = -math.inf, -math.inf

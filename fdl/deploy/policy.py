@@ -29,6 +29,7 @@ from fdl.conventions.normalizer import Normalizer, measured_zero_history
 from fdl.deploy.executor import Executor, ExecutorConfig, StudentQuery
 from fdl.deploy.inputs import WrenchHistory, image_batch, state_vector, wrench_input_max
 from fdl.deploy.reference import Reference
+from fdl.deploy.rtc import RtcSettings, guidance
 from fdl.deploy.wrench_bank import WrenchBank
 from fdl.methods import REFERENCE_MODES, STUDENT_INPUTS
 from fdl.models.prefix import Prefix
@@ -51,7 +52,7 @@ class Policy:
 
     def __init__(self, name: str, teacher, executor_config: ExecutorConfig, reference_mode: str, cameras, image_size: int,
                  history_s: float, control_hz: float, student=None, student_input: str = "measured",
-                 wrench_bank: WrenchBank | None = None):
+                 wrench_bank: WrenchBank | None = None, rtc: RtcSettings | None = None):
         if reference_mode not in REFERENCE_MODES:
             raise ValueError(f"reference_mode must be one of {REFERENCE_MODES}, got {reference_mode!r}")
         if student_input not in STUDENT_INPUTS:
@@ -77,6 +78,9 @@ class Policy:
         if self.uses_student and student is None:
             raise ValueError(f"method {name!r} executes student corrections: it needs a student")
         self.direct = executor_config.direct_chunks
+        if rtc is not None and not self.direct:
+            raise ValueError(f"method {name!r}: real-time chunking guides directly executed chunks (direct_chunks)")
+        self.rtc = rtc
         self._instruction: tuple[str, tuple[torch.Tensor, torch.Tensor]] | None = None
         self.reset()
 
@@ -153,14 +157,36 @@ class Policy:
         prefix = teacher.encode_prefix(images, tokens, token_mask)
         force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]) for i in range(2))
         mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
-        chunks = teacher.sample(prefix, state, force, eps, mode, rowwise=len(queries) > 1)
+        if self.rtc is None:
+            chunks = teacher.sample(prefix, state, force, eps, mode, rowwise=len(queries) > 1)
+        else:  # one row at a time, as at batch 1: each guided by its own episode's committed prefix
+            chunks = torch.cat([p._guided_chunk(Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
+                                                None if force is None else (force[0][i:i + 1], force[1][i:i + 1]),
+                                                eps[i:i + 1], mode, q[0], q[1])
+                                for i, (p, q) in enumerate(zip(policies, queries, strict=True))])
         out = []
         for i, (t, obs, _, _, _) in enumerate(queries):
-            pos = torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64))
-            rot = torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64))
+            pos, rot = _state_pose(obs)
             context = Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]) if self.uses_student else None
             out.append(Reference(chunks[i].double(), pos, rot, float(t), context))
         return out
+
+    def _guided_chunk(self, prefix: Prefix, state: torch.Tensor, force, eps: torch.Tensor, mode: str, t: float,
+                      obs: dict) -> torch.Tensor:
+        """Real-time chunking (fdl.deploy.rtc): the chunk (1, H, Da) guided towards the previous chunk's committed
+        steps; the plain sampler for the first query of an episode."""
+        previous = self.executor.references.peek(t)
+        if previous is None:
+            return self.teacher.sample(prefix, state, force, eps, mode)
+        target, weights = guidance(previous, t, *_state_pose(obs), self.normalizer, self.n_arms, self.horizon,
+                                   self.rtc)
+        return self.teacher.sample_guided(prefix, state, force, eps, mode, target[None], weights[None],
+                                          self.rtc.max_guidance)
+
+    @property
+    def latency_factor(self) -> float:
+        """The simulated teacher latency relative to a plain query's: RTC's guidance costs backward passes."""
+        return 1.0 if self.rtc is None else self.rtc.latency_factor
 
     def _student_inputs(self, query: StudentQuery, obs: dict, history: WrenchHistory):
         """One student query's (force, mask, normalized state), batch 1 (the input audit recorded)."""
@@ -188,6 +214,12 @@ class Policy:
         reference, timing = _stack([g["reference"] for g in given]), _stack([g["timing"] for g in given])
         d_force, d_delay = self.fused_student(context, force, mask, state, reference, timing, rowwise=len(queries) > 1)
         return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
+
+
+def _state_pose(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """S = (tcp_pos (A, 3), tcp_rot (A, 3, 3)) of an observation, float64."""
+    return (torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64)),
+            torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64)))
 
 
 def _stack(rows: list[torch.Tensor]) -> torch.Tensor:
@@ -218,6 +250,7 @@ class PolicySpec:
     control_hz: float
     student_input: str = "measured"  # STUDENT_INPUTS
     wrench_bank: str | None = None  # dataset directory of the shuffled donors (student_input=shuffled)
+    rtc: RtcSettings | None = None  # real-time chunking's settings (sampler rtc), else None
 
     @property
     def direct(self) -> bool:
@@ -234,7 +267,7 @@ def build_policy(spec: PolicySpec) -> Policy:
                                                                           spec.control_hz)
     return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
                   spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
-                  wrench_bank=bank)
+                  wrench_bank=bank, rtc=spec.rtc)
 
 
 @torch.no_grad()

@@ -177,6 +177,10 @@ class ReferenceCache:
         self.advance(t)
         return self._select(float(t))
 
+    def peek(self, t: float) -> CachedReference | None:
+        """What latest(t) would answer, without moving the clock (t >= the current time)."""
+        return self._select(max(float(t), self._now))
+
     def pending(self) -> list[CachedReference]:
         """Submitted references not ready at the current time (oldest first)."""
         return [e for e in self._entries if not e.ready_at(self._now)]

@@ -18,6 +18,7 @@ from fdl.config import ConfigError, overlay_path
 from fdl.data.datamodule import dataset_dir
 from fdl.deploy.executor import ExecutorConfig
 from fdl.deploy.policy import PolicySpec
+from fdl.deploy.rtc import RtcSettings
 from fdl.methods import method
 from fdl.train import upstream
 
@@ -58,4 +59,12 @@ def policy_spec(cfg: DictConfig, name: str) -> PolicySpec:
                       reference_mode=row.reference_mode, executor=executor, cameras=tuple(cfg.data.cameras),
                       image_size=int(cfg.data.image_size), history_s=float(cfg.data.force_history_s),
                       control_hz=float(cfg.data.control_hz), student_input=row.student_input,
-                      wrench_bank=str(dataset_dir(cfg)) if row.student_input == "shuffled" else None)
+                      wrench_bank=str(dataset_dir(cfg)) if row.student_input == "shuffled" else None,
+                      rtc=rtc_settings(cfg) if row.sampler == "rtc" else None)
+
+
+def rtc_settings(cfg: DictConfig) -> RtcSettings:
+    """Real-time chunking's settings from deploy.rtc_* and the chunk rate (data.image_hz)."""
+    d = cfg.deploy
+    return RtcSettings(max_guidance=float(d.rtc_max_guidance), mask=str(d.rtc_mask), chunk_hz=float(cfg.data.image_hz),
+                       latency_factor=float(d.rtc_latency_factor))

@@ -7,6 +7,7 @@ Euler from tau = 1 to 0 starting at a caller-supplied eps.
 
     loss = flow_loss(model, batch, mode, generator)          # model: TemporalTeacher-like
     chunk = euler_sample(lambda x, tau: v(x, tau), eps, steps)
+    chunk = guided_euler_sample(v, eps, steps, target, weights, max_guidance)   # real-time chunking (inpainting)
 """
 
 from __future__ import annotations
@@ -93,3 +94,41 @@ def euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
         tau = torch.full((eps.shape[0],), 1.0 - i * dt, device=eps.device, dtype=eps.dtype)
         x = x - dt * velocity_fn(x, tau)
     return x
+
+
+def guided_euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], eps: torch.Tensor,
+                        steps: int, target: torch.Tensor, weights: torch.Tensor, max_guidance: float) -> torch.Tensor:
+    """euler_sample guided towards `target` where `weights` > 0: real-time chunking's inpainting (Black et al. 2025).
+
+    target (B, H, D) the actions already committed (and, with decaying weight, the rest of the previous chunk);
+    weights (B, H) in [0, 1], the soft mask. At every step the denoised estimate A1 = x - tau v(x, tau) is pulled
+    towards the target by the vector-Jacobian product g = (dA1/dx)^T (W (target - A1)) (pseudo-inverse guidance),
+    v <- v - w(tau) g with w = min(max_guidance, tau / ((1 - tau) r^2)), r^2 = tau^2 / (tau^2 + (1 - tau)^2), the
+    authors' weight in this module's time (tau = 1 noise). max_guidance = 0 is euler_sample, bit for bit.
+    Needs gradients through velocity_fn (run it outside torch.no_grad); returns a detached chunk.
+    """
+    if steps < 1:
+        raise ValueError(f"flow.sample_steps must be >= 1, got {steps}")
+    if not max_guidance >= 0.0:
+        raise ValueError(f"the guidance weight must be >= 0, got {max_guidance}")
+    if target.shape != eps.shape or weights.shape != eps.shape[:2]:
+        raise ValueError(f"target must be {tuple(eps.shape)} and weights {tuple(eps.shape[:2])}, got "
+                         f"{tuple(target.shape)} and {tuple(weights.shape)}")
+    x, dt, w = eps.detach(), 1.0 / steps, weights[..., None].to(eps.dtype)
+    for i in range(steps):
+        tau_value = 1.0 - i * dt
+        tau = torch.full((eps.shape[0],), tau_value, device=eps.device, dtype=eps.dtype)
+        if max_guidance == 0.0:
+            with torch.no_grad():
+                v = velocity_fn(x, tau)
+        else:
+            with torch.enable_grad():
+                x_in = x.detach().requires_grad_(True)
+                v = velocity_fn(x_in, tau)
+                denoised = x_in - tau_value * v
+                (g,) = torch.autograd.grad(denoised, x_in, grad_outputs=w * (target - denoised))
+            r2 = tau_value ** 2 / (tau_value ** 2 + (1.0 - tau_value) ** 2)
+            weight = max_guidance if tau_value >= 1.0 else min(max_guidance, tau_value / ((1.0 - tau_value) * r2))
+            v = v.detach() - weight * g
+        x = x - dt * v
+    return x.detach()

@@ -26,7 +26,7 @@ from fdl.conventions.layout import PER_ARM, WRENCH_PER_ARM, pose_indices
 from fdl.conventions.normalizer import Normalizer
 from fdl.models.action_expert import ActionExpert
 from fdl.models.adapter import PoseAdapter
-from fdl.models.flow import euler_sample
+from fdl.models.flow import euler_sample, guided_euler_sample
 from fdl.models.force_encoders import build_force_encoder
 from fdl.models.language import InstructionTokenizer
 from fdl.models.prefix import Prefix, PrefixEncoder
@@ -161,6 +161,19 @@ class TemporalTeacher(nn.Module):
         return euler_sample(lambda x, tau: self.velocity_with_token(prefix, state, token, x, tau, use_adapter, rowwise),
                             eps, int(self.flow_cfg.sample_steps))
 
+
+    def sample_guided(self, prefix: Prefix, state: torch.Tensor,
+                      force_history: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor, mode: str,
+                      target: torch.Tensor, weights: torch.Tensor, max_guidance: float) -> torch.Tensor:
+        """`sample` guided towards the committed `target` (B, H, Da) under the soft mask `weights` (B, H)
+        (real-time chunking, fdl.models.flow.guided_euler_sample); max_guidance = 0 gives `sample`'s chunk."""
+        force, force_mask = (None, None) if force_history is None else force_history
+        b = state.shape[0]
+        with torch.no_grad():
+            token = self.force_token(force, force_mask, mode, b)
+        use_adapter = mode == "agnostic"
+        return guided_euler_sample(lambda x, tau: self.velocity_with_token(prefix, state, token, x, tau, use_adapter),
+                                   eps, int(self.flow_cfg.sample_steps), target, weights, max_guidance)
 
     @torch.no_grad()
     def sample_pair(self, prefix: Prefix, state: torch.Tensor, force_history: tuple[torch.Tensor, torch.Tensor],
