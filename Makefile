@@ -20,9 +20,10 @@ TASKS ?=
 METHODS ?= full temporal_teacher reference_only
 LATENCIES ?=
 DEMO_TRIALS ?= 3
+DEMO_PROFILE ?= smoke
 ROOTS = run.root=$(RUN_ROOT) data.root=$(DATA_ROOT)
-DEMO_CONFIG = smoke tasks/$(TASK) $(ROOTS) $(ARGS)
-DEMO_OUT = $(RUN_ROOT)/demo/$(TASK)-smoke
+DEMO_CONFIG = $(DEMO_PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)
+DEMO_OUT = $(RUN_ROOT)/demo/$(TASK)-$(DEMO_PROFILE)
 # collects (or finds) the dataset of a config and prints its directory
 DATASET_PY = import sys; from fdl.config import compose, split_cli; from fdl.data.datamodule import ensure_dataset; \
 	o, k = split_cli(sys.argv[1:]); print(ensure_dataset(compose(o, k)))
@@ -72,7 +73,7 @@ experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --blind --json
 
 demo: $(STAMP) ## whole pipeline, smoke profile (< 15 min, 2 cores): data, stages 1-3, 3 methods x DEMO_TRIALS trials
-	@echo "== 1/5 smoke dataset of $(TASK) (collected unless present) and an inspection plot"
+	@echo "== 1/5 $(DEMO_PROFILE) dataset of $(TASK) (collected unless present) and an inspection plot"
 	$(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG)
 	mkdir -p "$(DEMO_OUT)/plots"
 	$(BIN)/fdl inspect "$$($(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG))" --episode 0 --plot $(DEMO_OUT)/plots/dataset_episode0.png
@@ -84,7 +85,7 @@ demo: $(STAMP) ## whole pipeline, smoke profile (< 15 min, 2 cores): data, stage
 	$(BIN)/fdl train stage3 $(DEMO_CONFIG)
 	@echo "== 5/5 evaluation: full, temporal_teacher, reference_only; $(DEMO_TRIALS) paired trials each"
 	$(BIN)/fdl eval $(DEMO_CONFIG) --methods full temporal_teacher reference_only --trials $(DEMO_TRIALS) \
-		--workers $(WORKERS) --out $(DEMO_OUT)
+		--workers $(WORKERS) --videos 1 --out $(DEMO_OUT)
 	@echo "tables: $(DEMO_OUT)/tables.md"
 	@ls -1 $(DEMO_OUT)/plots/*.png | sed 's/^/plot: /'
 
