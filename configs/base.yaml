@@ -125,7 +125,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_alone | hold
   rtc_max_guidance: 5.0   # real-time chunking (method rtc): guidance weight clip (authors: 5)
   rtc_mask: exp           # soft mask over the overlap: exp (authors) | linear | hard
-  rtc_latency_factor: 1.9 # a guided query's cost over a plain one's (fdl bench deploy: 1.9 here)
+  rtc_latency_factor: 2.2 # a guided query's cost over a plain one's (fdl bench deploy: 2.2 here)
   approach_guard: false   # the simulator's approach guard (sim.controller.SafetyLimits); off like the data of record
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit

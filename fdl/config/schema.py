@@ -246,7 +246,7 @@ class DeployConfig:
     # cost over a plain one's, measured by `fdl bench deploy` (rtc_latency_factor) on this machine.
     rtc_max_guidance: float = value(5.0, NON_NEGATIVE)
     rtc_mask: str = value("exp", OneOf(("exp", "linear", "hard")))
-    rtc_latency_factor: float = value(1.9, Range(1.0))
+    rtc_latency_factor: float = value(2.2, Range(1.0))
     # The simulator's approach guard (sim.controller.SafetyLimits): caps a command's approach speed near surfaces.
     # Off by default, like the demonstrations and models of record (it changes what the experts demonstrate).
     approach_guard: bool = value(False, ANY)
