@@ -19,8 +19,8 @@ TRIALS ?=
 TASKS ?=
 METHODS ?= full temporal_teacher reference_only
 LATENCIES ?=
-DEMO_TRIALS ?= 3
-DEMO_PROFILE ?= smoke
+DEMO_TRIALS ?= 20
+DEMO_PROFILE ?= small
 ROOTS = run.root=$(RUN_ROOT) data.root=$(DATA_ROOT)
 DEMO_CONFIG = $(DEMO_PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)
 DEMO_OUT = $(RUN_ROOT)/demo/$(TASK)-$(DEMO_PROFILE)
@@ -72,7 +72,7 @@ experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --json
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --blind --json
 
-demo: $(STAMP) ## whole pipeline, smoke profile (< 15 min, 2 cores): data, stages 1-3, 3 methods x DEMO_TRIALS trials
+demo: $(STAMP) ## whole pipeline, small profile (about 16 min, 2 cores; DEMO_PROFILE=smoke: 1 min): data, stages 1-3, 3 methods x DEMO_TRIALS trials
 	@echo "== 1/5 $(DEMO_PROFILE) dataset of $(TASK) (collected unless present) and an inspection plot"
 	$(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG)
 	mkdir -p "$(DEMO_OUT)/plots"
