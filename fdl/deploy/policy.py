@@ -13,7 +13,9 @@ execution; no_force_vla-like teachers have no force input); the student on the e
 a measured zero (mask True) or another episode's real history (fdl.deploy.wrench_bank). The student runs its
 fused inference path (CorrectionStudent.compile_inference), built once when the policy is. The student's
 trained cache-age range (recorded in its checkpoint) bounds the executor: an ExecutorConfig left unbounded
-(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it.
+(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it. With `rtc` settings
+(the rtc method, fdl.deploy.rtc) a direct policy guides each query towards its episode's previous chunk, one
+row at a time, and its simulated latency is scaled by `latency_factor`.
 """
 
 from __future__ import annotations
