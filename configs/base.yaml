@@ -63,6 +63,8 @@ stage2:
 trainer:
   accelerator: cpu
   devices: 1
+  strategy: auto         # Lightning strategy: auto | ddp | ddp_spawn (data-parallel over devices x num_nodes)
+  num_nodes: 1
   precision: 32-true
   log_every_n_steps: 10
   progress_bar: true

@@ -42,12 +42,12 @@ def upstream(stage: str, cfg: DictConfig) -> str | None:
 # What a run directory is compared on: the config keys that determine what a stage trains, i.e. the
 # sections each stage reads (a stage also depends on its upstream's), minus NOT_COMPARED. Keys outside
 # them never change the result: run.root (where runs live), run.profile and task.name/variant (they
-# name the directory), trainer.accelerator, progress_bar, log_every_n_steps and threads (where, how
-# visibly and how fast it runs), trainer.checkpoint_every_steps (a resumed run equals an
-# uninterrupted one) and deploy.* (evaluation only).
+# name the directory), trainer.accelerator, strategy, progress_bar, log_every_n_steps and threads (where,
+# how visibly and how fast it runs; the number of processes, devices x num_nodes, is compared),
+# trainer.checkpoint_every_steps (a resumed run equals an uninterrupted one) and deploy.* (evaluation only).
 STAGE_SECTIONS = {
     "stage1": ("task", "data", "model", "flow", "stage1", "run.seed", "run.teacher",
-               "trainer.devices", "trainer.precision", "trainer.eval_batches"),
+               "trainer.devices", "trainer.num_nodes", "trainer.precision", "trainer.eval_batches"),
     "stage2": ("adapter", "stage2"),
     "stage3": ("schedule", "targets", "student", "distill", "stage3", "run.variant"),
 }
@@ -139,6 +139,12 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
 
 
+def _strategy(name: str) -> str:
+    """Lightning's strategy name: DDP finds unused parameters, since every stage holds some its loss does not reach
+    (stage 1 the agnostic adapter, stage 2 the frozen teacher's conditioned path)."""
+    return {"ddp": "ddp_find_unused_parameters_true", "ddp_spawn": "ddp_spawn_find_unused_parameters_true"}.get(name, name)
+
+
 def setup_stage(stage: str, cfg: DictConfig) -> tuple[DemoDataModule, L.LightningModule]:
     """The datamodule (data prepared and set up for fit) and the fresh module of `stage`; its upstream stage must
     be finished (its checkpoint is read)."""
@@ -197,6 +203,8 @@ def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
     resume_point = LastCheckpoint(last, cfg.trainer.checkpoint_every_steps, optim.val_every_steps)
     trainer = L.Trainer(
         max_steps=optim.max_steps, max_epochs=-1, accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
+        strategy=_strategy(cfg.trainer.strategy), num_nodes=cfg.trainer.num_nodes,
+        use_distributed_sampler=False,  # the ResumableLoader shards each epoch itself (fdl.data.loader)
         precision=cfg.trainer.precision, logger=TensorBoardLogger(str(out), name="tb", version=""),
         callbacks=[best, resume_point, RandomState(), LearningRateMonitor(logging_interval="step"), *(callbacks or [])],
         plugins=[WeightsOnlyIO()],
@@ -213,7 +221,8 @@ def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
                             f"data for NaN/inf and the learning rate, then remove {out} to retrain")
     metrics.update(stage=stage, steps=int(trainer.global_step), train_episodes=len(dm.train_episodes),
                    val_episodes=len(dm.val_episodes), train_samples=len(dm.train_set), val_samples=len(dm.val_set))
-    runs.write_json_atomic(out / "metrics.json", metrics)
+    if trainer.is_global_zero:  # data-parallel: one writer (every rank holds the same synced figures)
+        runs.write_json_atomic(out / "metrics.json", metrics)
     return metrics
 
 

@@ -206,7 +206,9 @@ class DistillConfig:
 @dataclass
 class TrainerConfig:
     accelerator: str = value("cpu", OneOf(ACCELERATORS))
-    devices: int = value(1, AT_LEAST_ONE)
+    devices: int = value(1, AT_LEAST_ONE)  # per node; > 1 (or num_nodes > 1) trains data-parallel
+    strategy: str = value("auto", OneOf(("auto", "ddp", "ddp_spawn")))  # Lightning's strategy (auto: one device)
+    num_nodes: int = value(1, AT_LEAST_ONE)
     precision: str = value("32-true", OneOf(PRECISIONS))
     log_every_n_steps: int = value(10, AT_LEAST_ONE)
     progress_bar: bool = value(True, ANY)

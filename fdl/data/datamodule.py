@@ -141,7 +141,11 @@ class DemoDataModule(L.LightningDataModule):
         """Shuffled (seeded, resumable mid-epoch: fdl.data.loader) for training, in order for validation."""
         kwargs = dict(batch_size=self.cfg.data.batch_size, generator=torch.Generator().manual_seed(self.cfg.run.seed),
                       num_workers=self.cfg.data.num_workers, collate_fn=getattr(data, "collate", collate))
-        return ResumableLoader(data, **kwargs) if shuffle else DataLoader(data, shuffle=False, drop_last=False, **kwargs)
+        if not shuffle:  # every rank validates on all of it (the same figures on each, averaged by sync_dist)
+            return DataLoader(data, shuffle=False, drop_last=False, **kwargs)
+        trainer = self.trainer  # data-parallel: this rank's share of each epoch (None outside a Trainer)
+        rank, world = (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
+        return ResumableLoader(data, rank=rank, world_size=world, **kwargs)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True)

@@ -7,32 +7,48 @@ RandomSampler drawing one `torch.randperm` per epoch from `generator` (and the l
 base seed from it when an epoch starts). Lightning saves `state_dict()` with every checkpoint and
 calls `load_state_dict()` before resuming (its protocol for stateful loaders): the state is the
 generator's state when the current epoch started plus the number of batches served in it, and the
-resumed epoch replays that epoch's permutation from the first batch not yet served.
+resumed epoch replays that epoch's permutation from the first batch not yet served. Data-parallel (rank,
+world_size), each rank serves its share of the same permutation; Lightning must not replace the sampler
+(Trainer(use_distributed_sampler=False), as fdl.train sets it).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 
 import torch
 from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 
 class _OffsetRandomSampler(RandomSampler):
-    """RandomSampler whose next epoch starts `skip` samples into its permutation (once)."""
+    """RandomSampler whose next epoch starts `skip` samples into its permutation (once), and, data-parallel, one
+    rank's share of it: every rank draws the same permutation (the same seeded generator), padded by its first
+    samples to a multiple of world_size, and takes every world_size-th sample from its rank on, as torch's
+    DistributedSampler does."""
 
-    def __init__(self, data: Dataset, generator: torch.Generator):
+    def __init__(self, data: Dataset, generator: torch.Generator, rank: int = 0, world_size: int = 1):
         super().__init__(data, generator=generator)
-        self.skip = 0
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not one of world_size {world_size}")
+        self.skip, self.rank, self.world_size = 0, rank, world_size
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.data_source) / self.world_size)
 
     def __iter__(self):
         skip, self.skip = self.skip, 0
-        return itertools.islice(super().__iter__(), skip, None)
+        order = super().__iter__()
+        if self.world_size > 1:
+            order = list(order)
+            order = (order + order[:len(self) * self.world_size - len(order)])[self.rank::self.world_size]
+        return itertools.islice(order, skip, None)
 
 
 class ResumableLoader(DataLoader):
-    def __init__(self, data: Dataset, *, batch_size: int, generator: torch.Generator, **kwargs):
-        super().__init__(data, batch_size=batch_size, sampler=_OffsetRandomSampler(data, generator),
+    def __init__(self, data: Dataset, *, batch_size: int, generator: torch.Generator, rank: int = 0,
+                 world_size: int = 1, **kwargs):
+        super().__init__(data, batch_size=batch_size, sampler=_OffsetRandomSampler(data, generator, rank, world_size),
                          generator=generator, drop_last=False, **kwargs)
         self._epoch_start, self._served, self._resume_at = generator.get_state(), 0, 0
 

@@ -168,10 +168,10 @@ class FlowModule(L.LightningModule):
             if not bool((metric.count > 0).any()):
                 continue
             overall, curve = metric.compute()
-            self.log(f"val/{name}", overall)
+            self.log(f"val/{name}", overall, sync_dist=True)  # the metric is synced already: the mean of equals
             for j in report_steps(curve.numel()):
                 if bool(torch.isfinite(curve[j - 1])):  # no valid sample reached step j in the eval batches
-                    self.log(f"val/{name}_step{j}", curve[j - 1])
+                    self.log(f"val/{name}_step{j}", curve[j - 1], sync_dist=True)
             curves[name] = curve.cpu()
             metric.reset()
         if curves and not self.trainer.sanity_checking:

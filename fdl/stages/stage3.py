@@ -137,18 +137,18 @@ class StudentModule(L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         total, mse, pairs = self._losses(batch, self._inference)
         size = batch["state"].shape[0]
-        self.log("val/loss", total, prog_bar=True, batch_size=size)
+        self.log("val/loss", total, prog_bar=True, batch_size=size, sync_dist=True)
         for name, value in mse.items():
-            self.log(f"val/{name}_mse", value, batch_size=size)
+            self.log(f"val/{name}_mse", value, batch_size=size, sync_dist=True)
         for name, (pred, target) in pairs.items():
             self.fve[name].update(pred, target, batch["step_mask"])
 
     def on_validation_epoch_end(self) -> None:
         for name, metric in self.fve.items():
             overall, per_step = metric.compute()
-            self.log(f"val/fve_{name}", overall)
+            self.log(f"val/fve_{name}", overall, sync_dist=True)  # the metric is synced already: the mean of equals
             for j, value in enumerate(per_step, start=1):
-                self.log(f"val/fve_{name}_step{j}", value)
+                self.log(f"val/fve_{name}_step{j}", value, sync_dist=True)
             metric.reset()
 
     def configure_optimizers(self) -> dict:
