@@ -173,7 +173,7 @@ class CartesianImpedanceController:
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
-        if self._model is not model:
+        if self.limits.approach_guard and self._model is not model:  # the pairs the approach guard measures
             self._model, self._guard_pairs, self._bounds = model, *self._approach_pairs(model)
         # One (6, nv) site Jacobian: mj_jacSite writes its translational and rotational rows in place.
         self._jac_full = np.zeros((6, model.nv))
