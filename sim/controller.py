@@ -260,9 +260,9 @@ class CartesianImpedanceController:
         if norm(lead) <= self._lead_per_speed * lim.approach_speed or not hand.size:
             return target  # no lead that could be too fast
         zone = lim.approach_zone
-        gap = np.linalg.norm(data.geom_xpos[hand] - data.geom_xpos[other], axis=1) - self._bounds
+        near = np.linalg.norm(data.geom_xpos[hand] - data.geom_xpos[other], axis=1) - self._bounds < zone
         towards, speeds = [], []
-        for g1, g2 in zip(hand[gap < zone].tolist(), other[gap < zone].tolist(), strict=True):
+        for g1, g2 in zip(hand[near].tolist(), other[near].tolist(), strict=True):
             dist = mujoco.mj_geomDistance(self._model, data, g1, g2, zone, self._fromto)
             if dist <= 0.0:
                 return target

@@ -52,10 +52,6 @@ def _step_ms(stage: str, cfg, dm, warmup_steps: int, steps: int) -> float:
     return 1000.0 * statistics.median(b - a for a, b in zip(starts, starts[1:], strict=False))
 
 
-def _settings(threads: list[int], workers: list[int]) -> list[tuple[int, int]]:
-    return [(t, w) for t in threads for w in workers]
-
-
 def measure(threads: list[int] | None = None, workers: list[int] | None = None, warmup_steps: int = 5,
             steps: int = 30, overrides: list[str] | None = None, **_) -> dict:
     """Per stage and (threads, loader workers): step ms and samples/s; the fastest and the default's at top level.
@@ -83,7 +79,7 @@ def measure(threads: list[int] | None = None, workers: list[int] | None = None, 
                     continue
                 dm, _ = setup_stage(stage, cfg)
                 figures = {}
-                for t, w in _settings(threads, workers):
+                for t, w in ((t, w) for t in threads for w in workers):
                     torch.set_num_threads(t)
                     dm.cfg.data.num_workers = w  # read when the loaders are built, at every fit
                     ms = _step_ms(stage, cfg, dm, warmup_steps, steps)
