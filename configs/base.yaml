@@ -19,6 +19,7 @@ data:
   split_seed: 0
   cameras: null           # the task's cameras: external + every arm's wrist (two arms: three cameras)
   image_size: 64
+  approach_guard: true    # the controller's approach guard while the experts demonstrate (false: `-unguarded` data and runs)
   image_hz: 30.0
   control_hz: 100.0
   force_history_s: 0.1
@@ -141,7 +142,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   implicit_rdp_latency_ratio: 0.0678   # ImplicitRDP's latency / reference_latency_s (paper 12.86 / 189.7 ms)
   implicit_rdp_chunk_period_s: 0.2     # a new chunk (images, state) this often
   implicit_rdp_regen_every_ticks: 1    # re-generation within the chunk: every N ticks the serial process is free
-  approach_guard: false   # the simulator's approach guard (sim.controller.SafetyLimits); off like the data of record
+  approach_guard: null    # the approach guard in evaluation; null: as the data was collected (data.approach_guard)
   hold_success_s: 0.3
   time_limit_s: null          # null: the task's time limit
   env_variant: null           # null: task.variant; unseen: generalization (Table V)

@@ -11,7 +11,8 @@ later stages by the method variant. A stage-3 run trained on a widened schedule 
 = X > 0, fdl.data.schedule) is its own run, `...-<variant>-extra<X in ms>ms`, beside the default one and on the
 same teacher, so `fdl eval` / `fdl study latency` with that override train and deploy the covering student.
 A model seed other than 0 (run.seed = N) names every stage's run `...-seedN`: a second seed of models is a
-second chain from stage 1, beside the first (evaluation and study directories carry the same suffixes).
+second chain from stage 1, beside the first; models of demonstrations collected without the approach guard
+(data.approach_guard = false) are `...-unguarded` (evaluation and study directories carry the same suffixes).
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ TEACHER_STAGES = ("stage1", "stage2")
 
 def model_suffix(cfg: DictConfig, stage: str = "stage3") -> str:
     """What distinguishes a chain of models beyond task, profile and method: `-extra<ms>ms` for a stage-3 run on
-    a widened schedule, `-seed<N>` for model seed N != 0 ("" for the default chain)."""
+    a widened schedule, `-seed<N>` for model seed N != 0, `-unguarded` for demonstrations collected without the
+    approach guard (data.approach_guard = false); "" for the default chain."""
     extra = float(cfg.schedule.latency_extra_max_s)
     widened = f"-extra{round(1000 * extra)}ms" if extra and stage not in TEACHER_STAGES else ""
     seed = int(cfg.run.seed)
-    return widened + (f"-seed{seed}" if seed else "")
+    return widened + (f"-seed{seed}" if seed else "") + ("" if cfg.data.approach_guard else "-unguarded")
 
 
 def run_name(cfg: DictConfig, stage: str) -> str:

@@ -67,10 +67,10 @@ class SafetyLimits:
     # only by the lead that drives the impedance at approach_speed (lead = D v / K); within braking_distance of the
     # surface that is approach_speed, from there it rises linearly to max_speed at approach_zone. A rigid impact
     # scales with the speed: a plunge at max_speed hit a panel, a door, a box or the table with 200-420 N for a
-    # tick, with the guard every task stays under 100 N. It is off by default: the experts move towards objects
-    # within the zone faster than it allows, so it changes their demonstrations, and the datasets and models of
-    # record were made without it.
-    approach_guard: bool = False
+    # tick, with the guard every task stays under 100 N. On by default, in collection as in deployment: the experts
+    # move towards objects within the zone faster than it allows, so their demonstrations with it differ from
+    # those without it (fdl bench guard; a dataset records which controller made it).
+    approach_guard: bool = True
     approach_speed: float = 0.06  # m/s
     braking_distance: float = 0.03  # m
     approach_zone: float = 0.08  # m
@@ -280,7 +280,8 @@ class CartesianImpedanceController:
         if not capped:
             return target
         self.report.approach += 1
-        return self.pos + lead
+        # the TCP may sit just outside the workspace box (a press below the floor): the guarded target stays inside
+        return np.clip(self.pos + lead, self._workspace_low, self._workspace_high)
 
     def compute(self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float) -> None:
         """Write joint torques and finger targets for one control tick into data.ctrl (after `sense`)."""

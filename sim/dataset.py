@@ -15,6 +15,8 @@ dataset.json keys:
     cameras (names in model order, e.g. ["external", "a0_wrist"]), image_height, image_width,
     seed (the base seed: episodes are seeds seed, seed+1, ...), keep_failed (failed episodes are
     stored too), blind (the expert ran without force feedback), time_limit_s (episode limit used),
+    approach_guard (the controller's approach guard was on; a header written before the key existed
+    reads false: those datasets were collected without it),
     failed_seeds (seeds attempted whose failed episode was not stored, so a resumed run skips them).
 
 Episode file, attributes:
@@ -101,6 +103,7 @@ class DatasetInfo:
     time_limit_s: float
     control_hz: float
     image_hz: float
+    approach_guard: bool
     failed_seeds: list[int] = field(default_factory=list)
     format: str = FORMAT
     format_version: int = FORMAT_VERSION
@@ -136,6 +139,7 @@ def read_info(directory: str | Path) -> DatasetInfo:
     if raw.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path} has format_version {raw.get('format_version')!r}, this reader reads "
                          f"{FORMAT_VERSION}; collect the data again with this version of `fdl collect`")
+    raw.setdefault("approach_guard", False)  # headers from before the guard existed: collected without it
     names = {f.name for f in dataclasses.fields(DatasetInfo)}
     missing, unknown = sorted(names - set(raw)), sorted(set(raw) - names)
     if missing or unknown:
@@ -316,6 +320,7 @@ class Expected:
     image_hz: float | None = None
     cameras: tuple[str, ...] | None = None
     image_size: tuple[int, int] | None = None  # (height, width)
+    approach_guard: bool | None = None  # the controller's approach guard during collection
     keys: tuple[str, ...] = ()  # dataset paths the consumer reads, e.g. ("wrench/estimated",)
 
 
@@ -369,7 +374,7 @@ class Dataset:
     def validate(self, expected: Expected | None = None) -> None:
         """Check the header and every episode against the header and `expected`; ValueError lists all problems.
 
-        Checks declared task/variant/arms/rates/cameras/image size, the episodes' keys, shapes, that
+        Checks declared task/variant/arms/rates/cameras/image size/approach guard, the episodes' keys, shapes, that
         every numeric stream is finite, and the stream rates measured from their timestamps (within
         5% of the declared rates).
         """
@@ -377,7 +382,7 @@ class Dataset:
         info, problems = self.info, []
         declared = {"task": info.task, "variant": info.variant, "n_arms": info.n_arms, "control_hz": info.control_hz,
                     "image_hz": info.image_hz, "cameras": info.cameras,
-                    "image_size": (info.image_height, info.image_width)}
+                    "image_size": (info.image_height, info.image_width), "approach_guard": info.approach_guard}
         for name, value in declared.items():
             want = getattr(expected, name)
             if want is not None and (tuple(want) if isinstance(want, (tuple, list)) else want) != value:

@@ -43,6 +43,7 @@ from sim.dataset import (
     write_episode,
     write_info,
 )
+from sim.controller import SafetyLimits
 from sim.env import CONTROL_HZ, CameraConfig, EnvConfig, make_env
 from sim.experts import make_expert
 from sim.geometry import max_force_norm
@@ -59,8 +60,10 @@ class RecorderConfig:
     time_limit_s: float | None = None  # None: the task's own time limit
 
     @classmethod
-    def with_image_size(cls, size: int, **kwargs) -> RecorderConfig:
-        return cls(env=EnvConfig(cameras=CameraConfig(height=size, width=size)), **kwargs)
+    def with_image_size(cls, size: int, approach_guard: bool = True, **kwargs) -> RecorderConfig:
+        """Square camera images of `size` pixels, the controller's approach guard on or off."""
+        return cls(env=EnvConfig(cameras=CameraConfig(height=size, width=size),
+                                 limits=SafetyLimits(approach_guard=approach_guard)), **kwargs)
 
 
 @dataclass
@@ -216,7 +219,7 @@ def dataset_info(task: str, variant: str, seed: int, keep_failed: bool, blind: b
             cameras=env.camera_names, image_height=cam.height, image_width=cam.width, seed=seed,
             keep_failed=keep_failed, blind=blind,
             time_limit_s=env.task.time_limit if config.time_limit_s is None else config.time_limit_s,
-            control_hz=CONTROL_HZ, image_hz=cam.rate_hz,
+            control_hz=CONTROL_HZ, image_hz=cam.rate_hz, approach_guard=config.env.limits.approach_guard,
         )
     finally:
         env.close()

@@ -165,3 +165,20 @@ def test_partial_files_are_not_episodes(root, episode):
     dataset = Dataset(root)
     assert dataset.seeds == [3]
     np.testing.assert_array_equal(dataset.load(seed=3)["wrench/estimated"], episode["wrench/estimated"])
+
+
+def test_the_header_records_the_collections_approach_guard_and_a_consumer_can_require_it(root):
+    assert json.loads((root / HEADER).read_text())["approach_guard"] is True  # the controller's default
+    Dataset(root).validate(Expected(approach_guard=True))
+    with pytest.raises(ValueError, match="approach_guard is True, required False"):
+        Dataset(root).validate(Expected(approach_guard=False))
+
+
+def test_a_header_from_before_the_approach_guard_reads_as_collected_without_it(root):
+    raw = json.loads((root / HEADER).read_text())
+    del raw["approach_guard"]
+    (root / HEADER).write_text(json.dumps(raw))
+    assert read_info(root).approach_guard is False
+    unguarded = RecorderConfig.with_image_size(16, approach_guard=False, time_limit_s=0.4)
+    assert dataset_info("usb_insertion", "default", 0, True, False, unguarded) == dataclasses.replace(
+        read_info(root), failed_seeds=[])

@@ -31,9 +31,10 @@ def test_a_plunge_below_the_table_stops_at_the_task_floor(task):
 
 
 @pytest.mark.parametrize("task", sim.TASKS)
-def test_with_the_approach_guard_a_plunge_hits_no_surface_hard(task):
-    # the reflex lifted out of the way: what the guard alone makes of a full-speed plunge onto whatever lies below
-    limits = SafetyLimits(approach_guard=True, reflex_force=np.inf)
+def test_by_default_a_plunge_hits_no_surface_hard(task):
+    # the reflex lifted out of the way: what the default approach guard alone makes of a full-speed plunge onto
+    # whatever lies below
+    limits = SafetyLimits(reflex_force=np.inf)
     env = sim.make_env(task, cameras=False, config=EnvConfig(limits=limits))
     peak, _ = plunge(env, seconds=2.5)
     assert peak < 150.0  # without the guard: up to 420 N on button_pressing, usb_insertion, object_flipping, ...
@@ -108,6 +109,23 @@ def test_a_command_rotation_must_be_a_rotation(rot):
 def test_float32_rotations_are_accepted():
     rot = (rot_z(0.3) @ DOWN).astype(np.float32).astype(np.float64)
     Command.single([0.5, 0.0, 0.2], rot, 0.0).validate(1)
+
+
+def test_one_setting_guards_collection_and_evaluation_and_unguarded_data_and_runs_are_named_apart():
+    from fdl import runs
+    from fdl.config import compose
+    from fdl.data.datamodule import dataset_dir
+    from fdl.evaluate.rollouts import deployed_approach_guard
+
+    default = compose(["smoke", "tasks/usb_insertion"])
+    assert default.data.approach_guard and default.deploy.approach_guard is None and deployed_approach_guard(default)
+    off = compose(["smoke", "tasks/usb_insertion"], ["data.approach_guard=false"])
+    assert not deployed_approach_guard(off)  # evaluation follows the controller that made the data
+    assert dataset_dir(off).name == dataset_dir(default).name + "-unguarded"
+    for stage in ("stage1", "stage2", "stage3"):
+        assert runs.run_name(off, stage) == runs.run_name(default, stage) + "-unguarded"
+    assert deployed_approach_guard(compose(["smoke"], ["data.approach_guard=false", "deploy.approach_guard=true"]))
+    assert not deployed_approach_guard(compose(["smoke"], ["deploy.approach_guard=false"]))
 
 
 def test_deploy_approach_guard_reaches_the_evaluation_env():

@@ -7,7 +7,7 @@ For every setting (approach_speed m/s, braking_distance m, approach_zone m; "off
                              the figure is what the guard alone makes of a full-speed descent onto what lies below
   expert_guard_ticks         per expert episode (seeds 0 .. episodes-1, no cameras), the control ticks in which the
                              guard capped the expert's command: any tick means other trajectories than the
-                             unguarded demonstrations of the datasets of record
+                             expert's without the guard
   expert_success             expert episodes that succeeded
 Headline per setting: the worst plunge over the tasks and the number of tasks whose experts the guard touched.
 """
@@ -46,7 +46,7 @@ def plunge(env, seed: int = 0, seconds: float = 2.0) -> tuple[float, float]:
 
 def _limits(setting, **kwargs) -> SafetyLimits:
     if setting == "off":
-        return SafetyLimits(**kwargs)
+        return SafetyLimits(approach_guard=False, **kwargs)
     speed, braking, zone = setting
     return SafetyLimits(approach_guard=True, approach_speed=speed, braking_distance=braking, approach_zone=zone,
                         **kwargs)

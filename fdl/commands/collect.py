@@ -23,6 +23,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-failed", action="store_true", help="store failed episodes too (success=False)")
     p.add_argument("--blind", action="store_true", help="the expert runs without force feedback")
     p.add_argument("--image-size", type=int, default=96, help="square camera image size in pixels")
+    p.add_argument("--no-approach-guard", dest="approach_guard", action="store_false",
+                   help="collect with the controller's approach guard off (sim.controller.SafetyLimits; on by default)")
     p.set_defaults(run=run)
 
 
@@ -31,6 +33,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--image-size must be at least 8 pixels, got {args.image_size}")
     summary = collect(args.task, args.episodes, args.out, variant=args.variant, workers=args.workers, seed=args.seed,
                       keep_failed=args.keep_failed, blind=args.blind, progress=True,
-                      config=RecorderConfig.with_image_size(args.image_size))
+                      config=RecorderConfig.with_image_size(args.image_size, args.approach_guard))
     print(json.dumps(summary))
     return 0

@@ -22,8 +22,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, required=True, help="episodes per task")
     p.add_argument("--variant", default="default")
     p.add_argument("--blind", action="store_true", help="replace the wrench the expert feels by zeros")
-    p.add_argument("--approach-guard", action="store_true",
-                   help="run with the controller's approach guard on (sim.controller.SafetyLimits.approach_guard)")
+    p.add_argument("--no-approach-guard", dest="approach_guard", action="store_false",
+                   help="run with the controller's approach guard off (sim.controller.SafetyLimits; on by default)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
@@ -32,7 +32,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     tasks = list(sim.TASKS) if args.task == "all" else [args.task]
-    config = RecorderConfig(env=EnvConfig(limits=SafetyLimits(approach_guard=True))) if args.approach_guard else None
+    config = RecorderConfig(env=EnvConfig(limits=SafetyLimits(approach_guard=args.approach_guard)))
     results = []
     for task in tasks:
         result = evaluate_expert(task, args.episodes, variant=args.variant, blind=args.blind, seed=args.seed,

@@ -68,6 +68,9 @@ class DataConfig:
     # null: the task's own cameras (sim.task_cameras: external, then each arm's wrist), filled in by compose
     cameras: list[str] | None = value(None, OrNone(Name(unique_list=True)))
     image_size: int = value(64, AT_LEAST_ONE)
+    # The controller's approach guard (sim.controller.SafetyLimits) while the experts demonstrate; false collects
+    # into `<task>-<variant>-<size>px-unguarded` and names every run of it `...-unguarded` (fdl.runs)
+    approach_guard: bool = value(True, ANY)
     image_hz: float = value(30.0, POSITIVE)
     control_hz: float = value(100.0, POSITIVE)
     force_history_s: float = value(0.1, POSITIVE)  # T_F
@@ -286,9 +289,9 @@ class DeployConfig:
     implicit_rdp_latency_ratio: float = value(0.0678, Range(0.0, 1.0, low_open=True))  # 12.86 / 189.7
     implicit_rdp_chunk_period_s: float = value(0.2, POSITIVE)
     implicit_rdp_regen_every_ticks: int = value(1, AT_LEAST_ONE)
-    # The simulator's approach guard (sim.controller.SafetyLimits): caps a command's approach speed near surfaces.
-    # Off by default, like the demonstrations and models of record (it changes what the experts demonstrate).
-    approach_guard: bool = value(False, ANY)
+    # The simulator's approach guard (sim.controller.SafetyLimits) in evaluation: caps a command's approach speed
+    # near surfaces. null: as the demonstrations were collected (data.approach_guard); fdl.evaluate.approach_guard
+    approach_guard: bool | None = value(None, OrNone(OneOf((True, False))))
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)

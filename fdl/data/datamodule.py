@@ -39,8 +39,10 @@ REQUIRED_KEYS = ("images/time", "proprio/tcp_pos", "proprio/tcp_rot", "proprio/g
 
 
 def dataset_dir(cfg: DictConfig) -> Path:
-    """Where the demonstrations of this config live: one directory per task, variant and image size."""
-    return Path(cfg.data.root) / f"{cfg.task.name}-{cfg.task.variant}-{cfg.data.image_size}px"
+    """Where the demonstrations of this config live: one directory per task, variant, image size and controller
+    (`-unguarded`: collected with data.approach_guard = false)."""
+    unguarded = "" if cfg.data.approach_guard else "-unguarded"
+    return Path(cfg.data.root) / f"{cfg.task.name}-{cfg.task.variant}-{cfg.data.image_size}px{unguarded}"
 
 
 def ensure_dataset(cfg: DictConfig, progress: bool = True) -> Path:
@@ -50,7 +52,7 @@ def ensure_dataset(cfg: DictConfig, progress: bool = True) -> Path:
     if have < cfg.data.episodes:
         collect(cfg.task.name, cfg.data.episodes, path, variant=cfg.task.variant, workers=cfg.data.collect_workers,
                 seed=cfg.data.collect_seed, progress=progress,
-                config=RecorderConfig.with_image_size(cfg.data.image_size))
+                config=RecorderConfig.with_image_size(cfg.data.image_size, cfg.data.approach_guard))
     return path
 
 
@@ -82,7 +84,8 @@ class DemoDataModule(L.LightningDataModule):
         dataset = Dataset(dataset_dir(self.cfg), task=self.cfg.task.name)
         dataset.validate(Expected(task=self.cfg.task.name, variant=self.cfg.task.variant, control_hz=d.control_hz,
                                   image_hz=d.image_hz, cameras=tuple(d.cameras),
-                                  image_size=(d.image_size, d.image_size), keys=REQUIRED_KEYS))
+                                  image_size=(d.image_size, d.image_size), approach_guard=d.approach_guard,
+                                  keys=REQUIRED_KEYS))
         if len(dataset) < d.episodes:
             raise ValueError(f"dataset {dataset.path} has {len(dataset)} episodes, the config asks for {d.episodes}; "
                              "run `fdl collect` (or any `make stage*`, which collects) to extend it")

@@ -66,7 +66,7 @@ class TrialJob:
     trace: bool = False
     video: bool = False
     study: str = "main"
-    approach_guard: bool = False  # deploy.approach_guard
+    approach_guard: bool = True  # deployed_approach_guard(cfg)
 
 
 def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = None) -> list[int]:
@@ -98,6 +98,13 @@ def env_variant(cfg: DictConfig) -> str:
     return str(cfg.deploy.env_variant if cfg.deploy.env_variant is not None else cfg.task.variant)
 
 
+def deployed_approach_guard(cfg: DictConfig) -> bool:
+    """Whether the evaluation's controller runs the approach guard: deploy.approach_guard, or (null) as the
+    demonstrations were collected (data.approach_guard)."""
+    guard = cfg.deploy.approach_guard
+    return bool(cfg.data.approach_guard if guard is None else guard)
+
+
 def trial_jobs(cfg: DictConfig, methods: list[str], seeds: list[int], *, additional_latency_s: float | None = None,
                traces: int = 0, videos: int = 0, study: str = "main") -> list[TrialJob]:
     """Jobs for every (seed, method), seed-major so methods progress together; the first `traces` / `videos`
@@ -111,7 +118,7 @@ def trial_jobs(cfg: DictConfig, methods: list[str], seeds: list[int], *, additio
     specs = {m: policy_spec(cfg, m) for m in methods}
     variant = env_variant(cfg)
     return [TrialJob(specs[m], agent, str(cfg.task.name), variant, int(seed), i, int(cfg.data.image_size),
-                     trace=i < traces, video=i < videos, study=study, approach_guard=bool(cfg.deploy.approach_guard))
+                     trace=i < traces, video=i < videos, study=study, approach_guard=deployed_approach_guard(cfg))
             for i, seed in enumerate(seeds) for m in methods]
 
 
@@ -126,8 +133,7 @@ def _policy(spec: PolicySpec) -> Policy:
 
 def env_config(image_size: int, approach_guard: bool) -> EnvConfig:
     """The evaluation's env settings: cameras at the training image size, the approach guard on or off."""
-    config = RecorderConfig.with_image_size(image_size).env
-    return replace(config, limits=replace(config.limits, approach_guard=approach_guard))
+    return RecorderConfig.with_image_size(image_size, approach_guard).env
 
 
 def _env(job: TrialJob):

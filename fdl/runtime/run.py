@@ -42,7 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from fdl import runs
 from fdl.deploy.policy import build_policy
 from fdl.evaluate import plots
-from fdl.evaluate.rollouts import check_disjoint, env_variant, eval_seeds
+from fdl.evaluate.rollouts import check_disjoint, deployed_approach_guard, env_variant, eval_seeds
 from fdl.evaluate.specs import policy_spec
 from fdl.methods import method as fdl_method
 from fdl.runtime.control import NO_RTC, ControlLoop, LoopResult, LoopSettings
@@ -143,7 +143,7 @@ def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = N
     seconds = cfg.realtime.seconds if seconds is None else seconds
     settings = LoopSettings.from_run_config(cfg)
     cell = SimulatedCell(str(cfg.task.name), env_variant(cfg), seed, int(cfg.data.image_size),
-                         bool(cfg.deploy.approach_guard), settings.agent, settings.tick_phase_s,
+                         deployed_approach_guard(cfg), settings.agent, settings.tick_phase_s,
                          settings.command_deadline_s)
     load = os.getloadavg()
     deployed = run_realtime(functools.partial(build_policy, spec), SimulatedRobot(cell), cfg.realtime, settings, seed,
