@@ -180,3 +180,30 @@ def test_the_cache_key_carries_the_targets_format(setup, tmp_path, monkeypatch):
     assert spec["format"] == extract.TARGETS_FORMAT >= 2  # 1 fed the normalized 0 as the zero-wrench query
     monkeypatch.setattr(extract, "TARGETS_FORMAT", extract.TARGETS_FORMAT + 1)
     assert cache_key(cfg, ckpt)[0] != key
+
+
+def test_processes_needing_the_same_targets_take_turns_and_extract_each_episode_once(setup, tmp_path, monkeypatch):
+    import fcntl
+    import os
+    import threading
+
+    import fdl.targets.extract as extract
+
+    cfg, episode, windows, teacher = setup
+    cfg = OmegaConf.merge(cfg, {"run": {"root": str(tmp_path)}})
+    ckpt = tmp_path / "teacher.ckpt"
+    torch.save(teacher.state_dict(), ckpt)
+    calls = []
+    monkeypatch.setattr(extract, "extract_episode", lambda *args: calls.append(args) or extract_episode(*args))
+    out = tmp_path / "targets" / cache_key(cfg, ckpt)[0]
+    out.mkdir(parents=True)
+    holder = os.open(out / extract.EXTRACT_LOCK, os.O_RDWR | os.O_CREAT)  # another rank, extracting
+    fcntl.flock(holder, fcntl.LOCK_EX)
+    waiting = threading.Thread(target=ensure_targets, args=(cfg, teacher, ckpt, {0: episode}, {0: windows}, False))
+    waiting.start()
+    waiting.join(0.5)
+    assert waiting.is_alive() and not calls  # it waits for the holder
+    torch.save(extract_episode(teacher, episode, windows, cfg), out / f"episode_{episode.seed:06d}.pt")
+    os.close(holder)  # the holder is done
+    waiting.join(60)
+    assert not waiting.is_alive() and not calls and (out / "targets.json").is_file()  # it used the holder's shard

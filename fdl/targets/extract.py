@@ -17,10 +17,13 @@ and an unchanged config reuses the cache.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -144,13 +147,32 @@ def ensure_targets(cfg: DictConfig, teacher: TemporalTeacher, teacher_ckpt: Path
     teacher.eval()
     from tqdm import tqdm
 
-    todo = [i for i in episodes if not (out / f"episode_{episodes[i].seed:06d}.pt").is_file()]
-    for i in tqdm(todo, desc="targets", disable=not progress or not todo, unit="episode"):
-        shard = extract_episode(teacher, episodes[i], windows[i], cfg)
-        _save_atomic(out / f"episode_{episodes[i].seed:06d}.pt", shard)
-    if not (out / "targets.json").is_file() or todo:
-        write_json_atomic(out / "targets.json", {"key": key, "spec": spec})
+    with _extraction_lock(out):
+        todo = [i for i in episodes if not (out / f"episode_{episodes[i].seed:06d}.pt").is_file()]
+        for i in tqdm(todo, desc="targets", disable=not progress or not todo, unit="episode"):
+            shard = extract_episode(teacher, episodes[i], windows[i], cfg)
+            _save_atomic(out / f"episode_{episodes[i].seed:06d}.pt", shard)
+        if not (out / "targets.json").is_file() or todo:
+            write_json_atomic(out / "targets.json", {"key": key, "spec": spec})
     return out
+
+
+EXTRACT_LOCK = ".extract.lock"  # inside a target cache directory
+
+
+@contextlib.contextmanager
+def _extraction_lock(out: Path) -> Iterator[None]:
+    """Wait for an exclusive OS lock on the cache directory `out` (released by the OS however the holder exits).
+
+    Processes that need the same targets at once take turns: the first extracts, the next finds its shards. That
+    is the case of data-parallel ranks started each on its own (torchrun, SLURM), which set up their data before
+    any process group exists; Lightning's own launcher starts the other ranks after rank 0 has set up."""
+    fd = os.open(out / EXTRACT_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def load_shard(directory: Path, seed: int) -> dict:
