@@ -14,4 +14,6 @@ def test_bench_reports_single_arm_and_bimanual_means_apart():
     assert result["realtime_factor_collect"] == per["usb_insertion"]["collect"]["cpu"]
     assert result["realtime_factor_control_bimanual"] == per["plug_insertion"]["control"]["cpu"]
     assert result["realtime_factor_collect_bimanual"] == per["plug_insertion"]["collect"]["cpu"]
+    assert result["realtime_factor_control_unguarded"] == per["usb_insertion"]["control_unguarded"]["cpu"]
+    assert result["realtime_factor_control_bimanual_unguarded"] == per["plug_insertion"]["control_unguarded"]["cpu"]
     assert all(result[k] > 0 for k in ("realtime_factor_control_bimanual_wall", "realtime_factor_collect_bimanual_wall"))

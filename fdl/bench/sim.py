@@ -8,7 +8,8 @@ CPU time (all its threads). On a shared machine the wall figure drops with the l
 what one dedicated core delivers. The headline keys are the CPU-time figures; the load average is
 recorded beside them. `realtime_factor_control` and `realtime_factor_collect` are the means over the
 single-arm tasks; the `_bimanual` keys the means over the two-arm tasks (each task's arm count is in
-`per_task`).
+`per_task`). Both run the default controller, its approach guard on; `realtime_factor_control_unguarded`
+(and `_bimanual_unguarded`) time the control loop with the guard off, so the guard's cost is their ratio.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from contextlib import contextmanager
 import numpy as np
 
 import sim
+from sim.controller import SafetyLimits
 from sim.dataset import write_episode
+from sim.env import EnvConfig
 from sim.recorder import record_episode
 
 
@@ -42,8 +45,8 @@ def _arms(task: str) -> int:
         env.close()
 
 
-def _control(task: str, episodes: int) -> dict:
-    env = sim.make_env(task, cameras=False)
+def _control(task: str, episodes: int, approach_guard: bool = True) -> dict:
+    env = sim.make_env(task, cameras=False, config=EnvConfig(limits=SafetyLimits(approach_guard=approach_guard)))
     totals = {"sim": 0.0, "wall": 0.0, "cpu": 0.0}
     for seed in range(episodes):
         obs = env.reset(seed=seed)
@@ -74,6 +77,7 @@ def _factors(totals: dict) -> dict:
 def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
     tasks = tasks or list(sim.TASKS)
     per_task = {t: {"arms": _arms(t), "control": _factors(_control(t, episodes)),
+                    "control_unguarded": _factors(_control(t, episodes, approach_guard=False)),
                     "collect": _factors(_collect(t, episodes))} for t in tasks}
 
     def mean(kind, clock, bimanual=False):
@@ -93,4 +97,6 @@ def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
         "realtime_factor_collect_bimanual": mean("collect", "cpu", bimanual=True),
         "realtime_factor_control_bimanual_wall": mean("control", "wall", bimanual=True),
         "realtime_factor_collect_bimanual_wall": mean("collect", "wall", bimanual=True),
+        "realtime_factor_control_unguarded": mean("control_unguarded", "cpu"),
+        "realtime_factor_control_bimanual_unguarded": mean("control_unguarded", "cpu", bimanual=True),
     }
