@@ -367,6 +367,10 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
                     cfg.data.cameras, cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz,
                     student=base.student)
     assert policy.executor.config.trained_max_age_s == 0.25  # the student's record bounds the executor
+    base.student.cache_age = age_summary([0.0, 0.0])  # no_schedule_replay: trained on fresh references only
+    fresh = Policy("no_schedule_replay", base.teacher, base.executor.config, "agnostic", cfg.data.cameras,
+                   cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=base.student)
+    assert math.isinf(fresh.executor.config.trained_max_age_s)  # no range to bound it
     result = rollout(policy, time_limit_s=0.8)
     source, ages = result.trace["source"], result.correction_cache_ages_s
     assert len(ages) == int((source == SOURCES.index("student")).sum()) > 0

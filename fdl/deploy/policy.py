@@ -16,7 +16,8 @@ names an exported student (deploy.student_backend=onnx, deploy.student_onnx), on
 (fdl.deploy.onnx_student.OnnxStudent, checked to hold the checkpoint's weights); the rest of the policy
 (normalizer, trained cache ages) still comes from the checkpoint. The student's
 trained cache-age range (recorded in its checkpoint) bounds the executor: an ExecutorConfig left unbounded
-(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it. With `rtc` settings
+(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it (a max of 0, a student
+trained on fresh references only, leaves it unbounded). With `rtc` settings
 (the rtc method, fdl.deploy.rtc) a direct policy guides each query towards its episode's previous chunk, one
 row at a time, and its simulated latency is scaled by `latency_factor`. An ImplicitRDP policy
 (fdl.models.implicit_rdp) reads the chunk's wrench stream (its history is that long) and, with `regeneration`
@@ -96,7 +97,9 @@ class Policy:
             student_inference = student.student.compile_inference()
         self.student_inference = student_inference
         trained = None if student is None else student.cache_age
-        if trained is not None and math.isinf(executor_config.trained_max_age_s):
+        # A student trained on fresh references only (every cache age 0: no_schedule_replay) has no range to bound
+        # it: it is executed at every age, as that ablation means, instead of every query counting as beyond it.
+        if trained is not None and trained["max"] > 0 and math.isinf(executor_config.trained_max_age_s):
             executor_config = replace(executor_config, trained_max_age_s=float(trained["max"]))
         self.executor = Executor(executor_config, self.normalizer, self.n_arms)
         if self.uses_student and student is None:
