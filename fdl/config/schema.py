@@ -290,7 +290,7 @@ class DeployConfig:
     implicit_rdp_chunk_period_s: float = value(0.2, POSITIVE)
     implicit_rdp_regen_every_ticks: int = value(1, AT_LEAST_ONE)
     # The simulator's approach guard (sim.controller.SafetyLimits) in evaluation: caps a command's approach speed
-    # near surfaces. null: as the demonstrations were collected (data.approach_guard); fdl.evaluate.approach_guard
+    # near surfaces. null: as the demonstrations were collected (data.approach_guard); rollouts.deployed_approach_guard
     approach_guard: bool | None = value(None, OrNone(OneOf((True, False))))
     hold_success_s: float = value(0.3, NON_NEGATIVE)  # an episode succeeds once success has held this long
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
