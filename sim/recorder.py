@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sim.controller import SafetyLimits
 from sim.dataset import (
     ARM_STREAMS,
     HEADER,
@@ -43,7 +44,6 @@ from sim.dataset import (
     write_episode,
     write_info,
 )
-from sim.controller import SafetyLimits
 from sim.env import CONTROL_HZ, CameraConfig, EnvConfig, make_env
 from sim.experts import make_expert
 from sim.geometry import max_force_norm
