@@ -217,6 +217,53 @@ def test_the_emulated_delay_holds_each_reply_until_its_time(slow_server):
     assert all(r.latency_s >= 0.7 and r.compute_ms + r.held_ms >= 699.9 and r.held_ms > 500.0 for r in replies)
 
 
+def test_real_time_scheduling_is_applied_inside_its_block_and_restored_or_refused_by_name():
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    with processes.realtime_priority(None):
+        assert os.sched_getscheduler(0) == before[0]
+    try:
+        with processes.realtime_priority(7):
+            inside = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+            seen = []
+            thread = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+            thread.start()
+            thread.join()
+        assert inside == (os.SCHED_FIFO, 7) and seen == [os.SCHED_FIFO]  # threads started inside inherit it
+        threads = lambda: {int(t.name) for t in Path("/proc/self/task").iterdir()}  # noqa: E731
+        others = threads()
+        context = processes.zmq_context(7)  # the transport's I/O threads too (started with the first socket)
+        context.socket(zmq.PUSH).close()
+        io = threads() - others
+        fifo = lambda: all((os.sched_getscheduler(t), os.sched_getparam(t).sched_priority) == (os.SCHED_FIFO, 7)  # noqa: E731
+                           for t in io)
+        deadline = time.perf_counter() + 5.0  # each I/O thread applies it as it starts
+        while not fifo() and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        assert io and fifo()
+        context.term()
+    except ValueError as err:  # a user without CAP_SYS_NICE or an rtprio limit
+        assert "realtime.control_priority=7" in str(err) and "realtime.control_priority=null" in str(err)
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    for bad in (0, 100):
+        with pytest.raises(ConfigError, match="control_priority"):
+            compose([], [f"realtime.control_priority={bad}"])
+
+
+@pytest.mark.parametrize("device, problem", [("gpu0", "Invalid device string"), (f"cuda:{torch.cuda.device_count()}",
+                                                                                  "is not usable here")])
+def test_a_teacher_device_this_machine_lacks_is_refused_before_anything_starts(device, problem, capsys):
+    from fdl.cli import main
+    from fdl.deploy.policy import usable_device
+
+    assert usable_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=problem):
+        usable_device(device)
+    with pytest.raises(ValueError, match=problem):
+        run_realtime(FakePolicy, FakeRobot(), realtime_section(teacher_device=device), settings(), 0, seconds=1.0)
+    assert main(["deploy", "teacher-server", "smoke", "--device", device]) == 2
+    assert problem in capsys.readouterr().err
+
+
 # --- the control loop on the wall clock -----------------------------------------------------------------------------
 
 

@@ -47,6 +47,8 @@ def add_parser(sub) -> None:
     server.add_argument("--method", default="full", choices=list(NAMES), metavar="METHOD")
     server.add_argument("--reference-delay-ms", type=float, default=None, help="as for realtime")
     server.add_argument("--threads", type=int, default=None, help="torch threads (default realtime.teacher_threads)")
+    server.add_argument("--device", default=None, help="where the teacher's networks run: cpu, cuda, cuda:1 "
+                                                       "(default realtime.teacher_device)")
     server.set_defaults(run=teacher_server_command)
 
 
@@ -76,7 +78,7 @@ def realtime_command(args) -> int:
 
 
 def teacher_server_command(args) -> int:
-    from fdl.deploy.policy import build_policy
+    from fdl.deploy.policy import build_policy, usable_device
     from fdl.evaluate.specs import policy_spec
     from fdl.runtime.teacher_server import serve
 
@@ -84,10 +86,11 @@ def teacher_server_command(args) -> int:
     threads = int(cfg.realtime.teacher_threads if args.threads is None else args.threads)
     if threads < 1:
         raise ValueError(f"--threads must be >= 1, got {threads}")
+    device = str(usable_device(cfg.realtime.teacher_device if args.device is None else args.device))
     spec = policy_spec(cfg, args.method)
-    print(f"serving the teacher of {args.method} on {args.bind} (Ctrl-C ends it)")
+    print(f"serving the teacher of {args.method} on {args.bind}, its networks on {device} (Ctrl-C ends it)")
     try:
-        serve(lambda: build_policy(spec), args.bind, float(cfg.realtime.reference_delay_ms), threads)
+        serve(lambda: build_policy(spec), args.bind, float(cfg.realtime.reference_delay_ms), threads, device=device)
     except KeyboardInterrupt:
         pass
     return 0

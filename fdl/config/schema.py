@@ -326,6 +326,11 @@ class RealtimeConfig:
     # null: a teacher server process of the run's own; tcp://host:port: one started with `fdl deploy teacher-server`
     teacher_endpoint: str | None = value(None, OrNone(Text()))
     teacher_threads: int = value(1, AT_LEAST_ONE)  # torch threads of the run's own teacher server
+    # where the teacher's networks run (cpu, cuda, cuda:1): the run's own server, and `fdl deploy teacher-server`
+    teacher_device: str = value("cpu", Text())
+    # SCHED_FIFO priority (1-99) of the control loop and the simulated robot, as a robot's control loop runs; the
+    # teacher keeps the normal scheduler. null: the normal scheduler for all (needs no privilege)
+    control_priority: int | None = value(None, OrNone(Range(1, 99)))
 
 
 @dataclass

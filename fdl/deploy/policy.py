@@ -4,6 +4,7 @@
     policy = build_policy(spec)              # loads the checkpoints (CPU, eval mode)
     policy.reference(t, obs, instruction, history, eps) -> Reference;  policy.correct(query, obs, history)
     policy.reference_batch(replicas, queries), policy.correct_batch(replicas, queries)   # one call for many envs
+    policy.place_teacher("cuda")             # the teacher's networks on an accelerator (a policy server's)
     check_batch_invariance(policy, width)    # raises unless a batch gives every row its batch-1 result here
 
 Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run directories);
@@ -63,6 +64,7 @@ class Policy:
     reference_batch / correct_batch evaluate the queries of several replicas in one row-wise network call.
     `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk baselines;
     `student_inference` runs the student (its fused path, or the OnnxStudent build_policy passes in).
+    `device`: where the teacher's networks run (place_teacher); everything else runs on the host CPU.
     student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
     """
 
@@ -113,8 +115,22 @@ class Policy:
             raise ValueError(f"method {name!r}: re-generation within a chunk executes an ImplicitRDP policy's chunks "
                              "directly (direct_chunks)")
         self.regeneration = regeneration
+        self.device = torch.device("cpu")
         self._instruction: tuple[str, tuple[torch.Tensor, torch.Tensor]] | None = None
         self.reset()
+
+    def place_teacher(self, device: str) -> None:
+        """Run the teacher's networks on `device` (e.g. cuda on a policy server's GPU). Queries are still prepared
+        on the host and references come back to it: the normalizer (a host copy), the executor and the student stay
+        on the CPU, and on the CPU itself nothing changes."""
+        device = usable_device(device)
+        if device == self.device:
+            return
+        host = copy.deepcopy(self.normalizer)  # the teacher's own moves with it
+        self.teacher.to(device)
+        self.normalizer = host
+        self.executor = Executor(self.executor.config, host, self.n_arms)
+        self.device, self._instruction = device, None
 
     @property
     def uses_student(self) -> bool:
@@ -195,10 +211,11 @@ class Policy:
         teacher = self.teacher
         inputs = [p._teacher_inputs(t, obs, instruction, history) for p, (t, obs, instruction, history, _) in
                   zip(policies, queries, strict=True)]
-        images, tokens, token_mask, state = (_stack([x[i] for x in inputs]) for i in range(4))
-        eps = _stack([q[4] for q in queries])
+        on = self.device
+        images, tokens, token_mask, state = (_stack([x[i] for x in inputs]).to(on) for i in range(4))
+        eps = _stack([q[4] for q in queries]).to(on)
         prefix = teacher.encode_prefix(images, tokens, token_mask)
-        force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]) for i in range(2))
+        force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]).to(on) for i in range(2))
         mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
         if self.rtc is None:
             chunks = teacher.sample(prefix, state, force, eps, mode, rowwise=len(queries) > 1)
@@ -207,13 +224,15 @@ class Policy:
                                                 None if force is None else (force[0][i:i + 1], force[1][i:i + 1]),
                                                 eps[i:i + 1], mode, q[0], q[1])
                                 for i, (p, q) in enumerate(zip(policies, queries, strict=True))])
+        chunks, host = chunks.cpu(), Prefix(prefix.tokens.cpu(), prefix.mask.cpu())
         out = []
         for i, (p, (t, obs, _, _, _)) in enumerate(zip(policies, queries, strict=True)):
             pos, rot = _state_pose(obs)
             row = Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1])
             if self.regeneration is not None:
                 p._chunk = ChunkInputs(row, state[i:i + 1], eps[i:i + 1], float(t), pos, rot)
-            out.append(Reference(chunks[i].double(), pos, rot, float(t), row if self.uses_student else None))
+            student_row = Prefix(host.tokens[i:i + 1], host.mask[i:i + 1]) if self.uses_student else None
+            out.append(Reference(chunks[i].double(), pos, rot, float(t), student_row))
         return out
 
     def regenerates_at(self, t: float) -> bool:
@@ -237,10 +256,10 @@ class Policy:
                 raise RuntimeError(f"policy {self.name!r} has no chunk to re-generate at t={t}: a chunk query first, "
                                    "within its steps")
         inputs = [p._force_input(c.query_time, h) for p, c, (_, h) in zip(policies, chunks, queries, strict=True)]
-        force = tuple(_stack([x[i] for x in inputs]) for i in range(2))
+        force = tuple(_stack([x[i] for x in inputs]).to(self.device) for i in range(2))
         prefix = Prefix.cat([c.prefix for c in chunks]) if len(chunks) > 1 else chunks[0].prefix
         state, eps = _stack([c.state for c in chunks]), _stack([c.eps for c in chunks])
-        out = self.teacher.sample(prefix, state, force, eps, "conditioned", rowwise=len(queries) > 1)
+        out = self.teacher.sample(prefix, state, force, eps, "conditioned", rowwise=len(queries) > 1).cpu()
         return [Reference(out[i].double(), c.state_pos, c.state_rot, c.query_time) for i, c in enumerate(chunks)]
 
     def _guided_chunk(self, prefix: Prefix, state: torch.Tensor, force, eps: torch.Tensor, mode: str, t: float,
@@ -252,8 +271,8 @@ class Policy:
             return self.teacher.sample(prefix, state, force, eps, mode)
         target, weights = guidance(previous, t, *_state_pose(obs), self.normalizer, self.n_arms, self.horizon,
                                    self.rtc)
-        return self.teacher.sample_guided(prefix, state, force, eps, mode, target[None], weights[None],
-                                          self.rtc.max_guidance)
+        return self.teacher.sample_guided(prefix, state, force, eps, mode, target[None].to(self.device),
+                                          weights[None].to(self.device), self.rtc.max_guidance)
 
     @property
     def latency_factor(self) -> float:
@@ -290,6 +309,20 @@ class Policy:
         d_force, d_delay = self.student_inference(context, force, mask, state, reference, timing,
                                                   rowwise=len(queries) > 1)
         return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
+
+
+def usable_device(name: str) -> torch.device:
+    """The torch device `name` names (cpu, cuda, cuda:1, mps), or a ValueError saying why this machine cannot use it
+    (checked without creating a context on it)."""
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"device {name!r}: {err}; name cpu, cuda, cuda:<index> or mps") from None
+    counts = {"cpu": 1, "cuda": torch.cuda.device_count(), "mps": int(torch.backends.mps.is_available())}
+    if counts.get(device.type, 0) <= (device.index or 0):
+        raise ValueError(f"device {name!r} is not usable here: this machine's torch has {counts['cuda']} CUDA and "
+                         f"{counts['mps']} MPS device(s); name cpu, or serve the teacher on a machine that has the device")
+    return device
 
 
 def _state_pose(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:

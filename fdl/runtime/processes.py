@@ -5,6 +5,8 @@
     end_child(process)                          # join, then terminate, then kill: nothing is left behind
     parent_alive() -> bool                      # in a child: False once the parent is gone (it then ends itself)
     with interrupt_on_sigterm(): ...            # SIGTERM raises KeyboardInterrupt like Ctrl-C (main thread)
+    with realtime_priority(80): ...             # this thread (and threads it starts) under SCHED_FIFO 80
+    context = zmq_context(80)                   # a zmq context whose I/O threads run so too (None: normally)
 
 Ctrl-C sends SIGINT to the whole foreground process group, children included. They ignore it, so the parent's
 shutdown (stop the robot, close the sockets, end every child) runs in its order; a child whose parent was killed
@@ -15,9 +17,12 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import signal
 from collections.abc import Callable, Iterator
 from multiprocessing.connection import wait
+
+import zmq
 
 # Children are forked from a fork server (started once per process, with the runtime's modules imported): each
 # starts in a fraction of a second instead of importing torch, MuJoCo and the models again, and still starts clean
@@ -72,3 +77,33 @@ def interrupt_on_sigterm() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def realtime_priority(priority: int | None, key: str = "realtime.control_priority") -> Iterator[None]:
+    """Run the block in this thread under SCHED_FIFO at `priority` (1-99; None: unchanged); threads started inside it
+    inherit it, and the thread's previous scheduling is restored after it. Needs CAP_SYS_NICE or an rtprio limit."""
+    if priority is None:
+        yield
+        return
+    previous = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except PermissionError:
+        raise ValueError(f"{key}={priority}: this user may not schedule in real time (SCHED_FIFO needs CAP_SYS_NICE or "
+                         "an rtprio limit, e.g. '@realtime - rtprio 99' in /etc/security/limits.conf); set "
+                         f"{key}=null for the normal scheduler") from None
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, *previous)
+
+
+def zmq_context(priority: int | None) -> zmq.Context:
+    """A zmq context whose I/O threads run under SCHED_FIFO at `priority` (None: the normal scheduler): the messages
+    of a loop scheduled so are then not held up behind other work in the threads that carry them."""
+    context = zmq.Context()
+    if priority is not None:
+        context.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)
+        context.set(zmq.THREAD_PRIORITY, int(priority))
+    return context

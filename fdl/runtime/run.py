@@ -40,13 +40,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import runs
-from fdl.deploy.policy import build_policy
+from fdl.deploy.policy import build_policy, usable_device
 from fdl.evaluate import plots
 from fdl.evaluate.rollouts import check_disjoint, deployed_approach_guard, env_variant, eval_seeds
 from fdl.evaluate.specs import policy_spec
 from fdl.methods import method as fdl_method
 from fdl.runtime.control import NO_RTC, ControlLoop, LoopResult, LoopSettings
-from fdl.runtime.processes import interrupt_on_sigterm
+from fdl.runtime.processes import interrupt_on_sigterm, realtime_priority
 from fdl.runtime.simulated import SimulatedCell, SimulatedRobot
 from fdl.runtime.teacher_server import TeacherClient, fingerprint, start_local_server
 
@@ -64,7 +64,7 @@ def _teacher(realtime: DictConfig, build: Callable, expected: str) -> TeacherCli
     """The run's own teacher server process, or the remote server at realtime.teacher_endpoint, ready."""
     if realtime.teacher_endpoint is None:
         return start_local_server(build, float(realtime.reference_delay_ms), int(realtime.teacher_threads),
-                                  float(realtime.startup_timeout_s), expected)
+                                  float(realtime.startup_timeout_s), expected, str(usable_device(realtime.teacher_device)))
     client = TeacherClient(str(realtime.teacher_endpoint))
     try:
         client.wait_ready(float(realtime.startup_timeout_s), expected)
@@ -106,7 +106,8 @@ def run_realtime(build: Callable, robot, realtime: DictConfig, settings: LoopSet
                                ground_truth=robot.true_contact_wrench)
             loop.warm_up(float(realtime.startup_timeout_s))
             begun = time.perf_counter()
-            result = loop.run(seconds=seconds, until=robot.episode_ended if seconds is None else None)
+            with realtime_priority(realtime.control_priority):
+                result = loop.run(seconds=seconds, until=robot.episode_ended if seconds is None else None)
             return RealtimeRun(result, robot.outcome() or {}, robot.status(), time.perf_counter() - begun)
 
 
@@ -141,10 +142,12 @@ def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = N
     seed = eval_seeds(cfg, trials=1)[0] if seed is None else int(seed)
     check_disjoint(cfg, [seed])
     seconds = cfg.realtime.seconds if seconds is None else seconds
+    with realtime_priority(cfg.realtime.control_priority):
+        pass  # where this user may not schedule in real time, refused here, before any process starts
     settings = LoopSettings.from_run_config(cfg)
     cell = SimulatedCell(str(cfg.task.name), env_variant(cfg), seed, int(cfg.data.image_size),
                          deployed_approach_guard(cfg), settings.agent, settings.tick_phase_s,
-                         settings.command_deadline_s)
+                         settings.command_deadline_s, cfg.realtime.control_priority)
     load = os.getloadavg()
     deployed = run_realtime(functools.partial(build_policy, spec), SimulatedRobot(cell), cfg.realtime, settings, seed,
                             None if seconds is None else float(seconds))

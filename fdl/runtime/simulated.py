@@ -61,6 +61,7 @@ class SimulatedCell:
     agent: AgentConfig  # control rate and the episode end (hold_success_s, time_limit_s)
     tick_phase_s: float  # a state later than this after its tick is late
     command_deadline_s: float  # when after its state tick the robot takes the latest command
+    priority: int | None = None  # the robot process's SCHED_FIFO priority (realtime.control_priority; None: normal)
 
 
 class _Cell:
@@ -161,7 +162,7 @@ class _Cell:
 def _run_cell(cell: SimulatedCell, state_endpoint: str, command_endpoints: tuple[str, ...]) -> None:
     """The robot process's main function. It connects to the parent's sockets (a connecting socket queues what it
     sends until the connection stands, so no message of the start is lost)."""
-    context = zmq.Context()
+    context = processes.zmq_context(cell.priority)
     state, commands = context.socket(zmq.PUSH), context.socket(zmq.PULL)
     for socket in (state, commands):
         socket.setsockopt(zmq.LINGER, 0)
@@ -171,7 +172,8 @@ def _run_cell(cell: SimulatedCell, state_endpoint: str, command_endpoints: tuple
     cell_loop = None
     try:
         cell_loop = _Cell(cell, state, commands)
-        cell_loop.run()
+        with processes.realtime_priority(cell.priority):
+            cell_loop.run()
     finally:
         if cell_loop is not None:
             cell_loop.env.close()
@@ -187,7 +189,7 @@ class SimulatedRobot:
         self.cell = cell
         self._folder = tempfile.mkdtemp(prefix="fdl-robot-")
         endpoints = {name: f"ipc://{self._folder}/{name}" for name in ("state", "command", "stop")}
-        self._context = zmq.Context()
+        self._context = processes.zmq_context(cell.priority)
         self._state = self._socket(zmq.PULL, endpoints["state"])
         self._commands = self._socket(zmq.PUSH, endpoints["command"])
         self._stops = self._socket(zmq.PUSH, endpoints["stop"])  # stop() may come from the watchdog's thread

@@ -1,7 +1,7 @@
 """The teacher as a policy server in a process of its own, reached over zmq (messages of fdl.runtime.wire).
 
-    serve(build, "tcp://*:5555", delay_ms=190.0)          # the server: build() -> a Policy; answers until closed
-    client = start_local_server(build, delay_ms, threads, timeout_s, fingerprint(policy))   # a server of the run's own
+    serve(build, "tcp://*:5555", delay_ms=190.0, device="cuda")   # the server: build() -> a Policy; until closed
+    client = start_local_server(build, delay_ms, threads, timeout_s, fingerprint(policy), device)   # the run's own
     client = TeacherClient("tcp://gpu-host:5555"); client.wait_ready(timeout_s, fingerprint(policy))   # a remote one
     client.send(k, t, obs, instruction, history, seed)    # one query; serial: the next one once its reply arrived
     reply = client.poll()                                 # non-blocking: a TeacherReply once the reference arrived
@@ -14,6 +14,9 @@ history (history_times, history_values, history_first: fdl.deploy.inputs.WrenchH
 force-conditioned teachers of the direct baselines read. The reply is the Reference (reference_arrays: the
 chunk, S_k and the pooled prefix the student reads) with its id, the server's compute_ms (wall), cpu_ms and
 held_ms.
+
+`device` places the teacher's networks (Policy.place_teacher: cuda on a GPU host); queries are prepared and
+references returned on the host CPU.
 
 Latency emulation: with delay_ms = X the server holds each reply until X ms after its query arrived (when the
 forward pass took less), so a fast machine answers like the paper's 190 ms teacher; measured on the server, it
@@ -77,11 +80,14 @@ def _answer(policy, message: Message, delay_s: float, received: float) -> list[b
 
 
 def serve(build: Callable[[], object], endpoint: str, delay_ms: float = 0.0, threads: int = 1,
-          closable: bool = False) -> None:
-    """Answer queries on `endpoint` (bound, e.g. tcp://*:5555) with the Policy build() returns, until a `close`
-    message (closable servers only: a run's own) or, in a child process, until its parent is gone."""
+          closable: bool = False, device: str = "cpu") -> None:
+    """Answer queries on `endpoint` (bound, e.g. tcp://*:5555) with the Policy build() returns, its teacher on
+    `device`, until a `close` message (closable servers only: a run's own) or, in a child process, until its parent
+    is gone."""
     torch.set_num_threads(int(threads))
     policy = build()
+    if device != "cpu":  # where a Policy is built (a test's fake policy has no networks to place)
+        policy.place_teacher(device)
     context = zmq.Context()
     socket = context.socket(zmq.ROUTER)
     socket.setsockopt(zmq.LINGER, 0)
@@ -207,11 +213,11 @@ class TeacherClient:
 
 
 def start_local_server(build: Callable[[], object], delay_ms: float, threads: int, timeout_s: float,
-                       expected: str) -> TeacherClient:
+                       expected: str, device: str = "cpu") -> TeacherClient:
     """A teacher server process of this run's own (ipc socket in a fresh temporary directory), ready."""
     folder = tempfile.mkdtemp(prefix="fdl-teacher-")
     endpoint = f"ipc://{folder}/teacher"
-    process = processes.start_child(serve, (build, endpoint, delay_ms, threads, True), "fdl-teacher-server")
+    process = processes.start_child(serve, (build, endpoint, delay_ms, threads, True, device), "fdl-teacher-server")
     client = TeacherClient(endpoint, process, cleanup=folder)
     try:
         client.wait_ready(timeout_s, expected)
