@@ -22,10 +22,12 @@ LATENCIES ?=
 SECONDS ?= 30
 DELAY ?=
 DEMO_TRIALS ?= 20
-DEMO_PROFILE ?= small
+DEMO_PROFILE ?= demo
+# the demo's task: where the demo profile shows the method working within 15 minutes (README "The two commands")
+DEMO_TASK ?= plug_insertion
 ROOTS = run.root=$(RUN_ROOT) data.root=$(DATA_ROOT)
-DEMO_CONFIG = $(DEMO_PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)
-DEMO_OUT = $(RUN_ROOT)/demo/$(TASK)-$(DEMO_PROFILE)
+DEMO_CONFIG = $(DEMO_PROFILE) tasks/$(DEMO_TASK) $(ROOTS) $(ARGS)
+DEMO_OUT = $(RUN_ROOT)/demo/$(DEMO_TASK)-$(DEMO_PROFILE)
 # collects (or finds) the dataset of a config and prints its directory
 DATASET_PY = import sys; from fdl.config import compose, split_cli; from fdl.data.datamodule import ensure_dataset; \
 	o, k = split_cli(sys.argv[1:]); print(ensure_dataset(compose(o, k)))
@@ -48,7 +50,7 @@ help: ## list the targets
 	@echo "             RUN_ROOT=$(RUN_ROOT) DATA_ROOT=$(DATA_ROOT) (run.root / data.root of demo, eval, ablations, study-*)"
 	@echo "             TRIALS= trials per method and task (eval, ablations, study-*; Optuna trials for sweep)"
 	@echo "             TASKS='t1 t2' (ablations, study-*) METHODS='$(METHODS)' (eval) LATENCIES='0 0.1 0.2' (study-latency)"
-	@echo "             DEMO_TRIALS=$(DEMO_TRIALS) DRY_RUN=1 (ablations: print the matrix only)"
+	@echo "             DEMO_TASK=$(DEMO_TASK) DEMO_PROFILE=$(DEMO_PROFILE) DEMO_TRIALS=$(DEMO_TRIALS) (demo) DRY_RUN=1 (ablations: print the matrix only)"
 	@echo "             SECONDS=$(SECONDS) DELAY=190 (realtime: run length; emulated reference latency, ms)"
 
 install: $(STAMP) ## create .venv and install fdl (CPU torch first, so no CUDA build is pulled)
@@ -84,8 +86,8 @@ experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --json
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --blind --json
 
-demo: $(STAMP) ## whole pipeline, small profile (about 16 min, 2 cores; DEMO_PROFILE=smoke: 1 min): data, stages 1-3, 3 methods x DEMO_TRIALS trials
-	@echo "== 1/5 $(DEMO_PROFILE) dataset of $(TASK) (collected unless present) and an inspection plot"
+demo: $(STAMP) ## whole pipeline, demo profile on DEMO_TASK (about 12 min, 2 cores; DEMO_PROFILE=smoke: 1 min): data, stages 1-3, 3 methods x DEMO_TRIALS trials
+	@echo "== 1/5 $(DEMO_PROFILE) dataset of $(DEMO_TASK) (collected unless present) and an inspection plot"
 	$(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG)
 	mkdir -p "$(DEMO_OUT)/plots"
 	$(BIN)/fdl inspect "$$($(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG))" --episode 0 --plot $(DEMO_OUT)/plots/dataset_episode0.png
