@@ -102,6 +102,7 @@ demo: $(STAMP) ## whole pipeline, demo profile on DEMO_TASK (about 12 min, 2 cor
 		--workers $(WORKERS) --videos 1 --out $(DEMO_OUT)
 	@echo "tables: $(DEMO_OUT)/tables.md"
 	@ls -1 $(DEMO_OUT)/plots/*.png | sed 's/^/plot: /'
+	@ls -1 $(DEMO_OUT)/videos/*.gif | sed 's/^/video: /'
 
 stage1: $(STAMP) ## train the temporal teacher: make stage1 PROFILE=smoke TASK=usb_insertion (collects data first)
 	$(BIN)/fdl train stage1 $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS)

@@ -1,5 +1,10 @@
 """The simulator's per-tick shortcuts compute what the plain numpy and MuJoCo expressions compute, to the bit."""
 
+import hashlib
+import os
+import subprocess
+import sys
+
 import mujoco
 import numpy as np
 
@@ -75,3 +80,27 @@ def test_camera_frames_are_mujoco_renderers_also_when_a_renderer_is_reused():
         frames.append(obs["images"])
         env.close()
     assert not np.array_equal(frames[0]["external"], frames[1]["external"])  # different episodes, different frames
+
+
+FRAMES_DIGEST = """
+import hashlib, sim
+env = sim.make_env("plug_insertion", seed=3)
+obs, digest = env.reset(seed=3), hashlib.sha256()
+for name in sorted(obs["images"]):
+    digest.update(obs["images"][name].tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_the_software_rasterizer_draws_the_same_frames_in_one_thread_as_in_several():
+    """sim sets LP_NUM_THREADS=0 (llvmpipe draws in the renderer's thread) for speed; the pixels stay llvmpipe's."""
+    digests = set()
+    for threads in ("0", "2"):
+        env = {**os.environ, "LP_NUM_THREADS": threads, "MUJOCO_GL": "egl"}
+        out = subprocess.run([sys.executable, "-c", FRAMES_DIGEST], env=env, capture_output=True, text=True, check=True)
+        digests.add(out.stdout.strip().splitlines()[-1])
+    obs = sim.make_env("plug_insertion", seed=3).reset(seed=3)
+    here = hashlib.sha256()
+    for name in sorted(obs["images"]):
+        here.update(obs["images"][name].tobytes())
+    assert digests == {here.hexdigest()}
