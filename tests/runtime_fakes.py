@@ -51,6 +51,11 @@ class FakePolicy:
     def history(self):
         return WrenchHistory(0.1, 100.0, 1)
 
+    def place_teacher(self, device):
+        """Analytic networks run where they are called: only the host's CPU is accepted."""
+        if device != "cpu":
+            raise ValueError(f"the fake policy has no networks to place on {device}")
+
     def reference(self, t, obs, instruction, history, eps):
         time.sleep(self.reference_s)
         chunk = torch.zeros(self.horizon, PER_ARM, dtype=torch.float64)

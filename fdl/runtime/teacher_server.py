@@ -86,8 +86,7 @@ def serve(build: Callable[[], object], endpoint: str, delay_ms: float = 0.0, thr
     is gone."""
     torch.set_num_threads(int(threads))
     policy = build()
-    if device != "cpu":  # where a Policy is built (a test's fake policy has no networks to place)
-        policy.place_teacher(device)
+    policy.place_teacher(device)
     context = zmq.Context()
     socket = context.socket(zmq.ROUTER)
     socket.setsockopt(zmq.LINGER, 0)
