@@ -5,7 +5,7 @@
                                                                  # JointTorqueHistory (TA-VLA's J(q)^T w)
     state_vector(obs) -> (1, 10A) float32 absolute state;  image_batch(obs, cameras, size) -> (1, C, 3, S, S) uint8
     reference_noise(seed, k, (H, Da)) -> eps_k (1, H, Da) of reference query k of a trial
-    wrench_input_max(normalizer, force (B, T, Dw), mask (B, T)) -> the largest physical component a network received
+    wrench_input_max(normalizer, force (B, T, Dw), mask (B, T)) -> per row, the largest physical component received
 
 The wrench history uses the grid and the normalization of training (fdl.conventions.timing.history_grid /
 hold_index, T = round(T_F f_c) + 1 samples, oldest first, causal zero-order hold, left padding masked, then
@@ -15,6 +15,7 @@ The loop feeds every observation to `history.observe(t, obs)`.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -157,15 +158,16 @@ def force_history(signal: str, history_s: float, rate_hz: float, n_arms: int) ->
     return kinds[signal](history_s, rate_hz, n_arms)
 
 
-def wrench_input_max(normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor) -> float:
-    """Largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T), de-normalized, padding excluded.
+def wrench_input_max(normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor) -> list[float]:
+    """Per row, the largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T), de-normalized,
+    padding excluded: B floats.
 
     De-normalized in float64 and rounded to 1e-6 (1 uN, far below the 0.2 N estimate noise), so the float32
-    round trip of a measured 0 N reads exactly 0.0; 0.0 when every step is padded.
+    round trip of a measured 0 N reads exactly 0.0; 0.0 for a row whose every step is padded.
     """
-    raw = force.double() * normalizer.wrench_std.double() + normalizer.wrench_mean.double()
-    valid = raw[mask.bool()]
-    return round(float(valid.abs().max()), 6) if valid.numel() else 0.0
+    raw = (force.double() * normalizer.wrench_std.double() + normalizer.wrench_mean.double()).abs()
+    peaks = torch.where(mask.bool()[..., None], raw, -math.inf).amax(dim=(1, 2))
+    return [round(p, 6) if p > -math.inf else 0.0 for p in peaks.tolist()]
 
 
 def state_vector(obs: dict) -> torch.Tensor:

@@ -165,10 +165,13 @@ class Policy:
         self._chunk: ChunkInputs | None = None  # the chunk re-generation reads (regeneration settings)
 
     def _audit(self, network: str, force: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Record what `network` receives (wrench_input_max) and pass the input through."""
-        value, seen = wrench_input_max(self.normalizer, force, mask), self.input_max[network]
-        self.input_max[network] = value if seen is None else max(seen, value)
+        """Record what `network` receives (batch 1; wrench_input_max) and pass the input through."""
+        self._record_input_max(network, wrench_input_max(self.normalizer, force, mask)[0])
         return force, mask
+
+    def _record_input_max(self, network: str, value: float) -> None:
+        seen = self.input_max[network]
+        self.input_max[network] = value if seen is None else max(seen, value)
 
     def _tokens(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         if self._instruction is None or self._instruction[0] != instruction:
@@ -282,27 +285,28 @@ class Policy:
             return self.regeneration.latency_ratio
         return 1.0 if self.rtc is None else self.rtc.latency_factor
 
-    def _student_inputs(self, query: StudentQuery, obs: dict, history: WrenchHistory):
-        """One student query's (force, mask, normalized state), batch 1 (the input audit recorded)."""
-        t = query.start_time
+    def _student_history(self, t: float, history: WrenchHistory) -> tuple[np.ndarray, np.ndarray]:
+        """One student query's physical wrench input at t: (T, Dw) float32 (0 where padded) and its mask (T,) bool,
+        by student_input: the episode's own history, a measured zero at every step, or the trial's donor."""
         if self.student_input == "zeroed":
-            force, mask = measured_zero_history(self.normalizer, 1, history.length)
-        elif self.student_input == "shuffled":
+            return np.zeros((history.length, self.normalizer.wrench_mean.numel()), np.float32), np.ones(history.length, bool)
+        if self.student_input == "shuffled":
             if self._replay is None:
                 raise RuntimeError("student_input=shuffled: call reset(seed) first (the trial seed picks the donor)")
-            values, mask = (torch.from_numpy(x)[None] for x in self._replay.history(t))
-            force = self.normalizer.normalize_wrench_history(values, mask)
-        else:
-            force, mask = history.normalized(t, self.normalizer)
-        self._audit("student", force, mask)
-        return force, mask, self.normalizer.normalize_states(state_vector(obs))
+            return self._replay.history(t)
+        return history.raw(t)
 
     @torch.no_grad()
     def correct_batch(self, policies: list[Policy], queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The student queries (query, obs, history) of `policies` (replicas of this policy, one per query) in one
-        network call; each result is bit for bit the one its policy's `correct` gives alone."""
-        inputs = [p._student_inputs(*q) for p, q in zip(policies, queries, strict=True)]
-        force, mask, state = (_stack([x[i] for x in inputs]) for i in range(3))
+        network call; each result is bit for bit the one its policy's `correct` gives alone (the inputs are
+        normalized and audited element for element, the network runs row-wise)."""
+        raw = [p._student_history(q.start_time, history) for p, (q, _, history) in zip(policies, queries, strict=True)]
+        values, mask = (torch.from_numpy(np.stack([r[i] for r in raw])) for i in range(2))
+        force = self.normalizer.normalize_wrench_history(values, mask)
+        for p, value in zip(policies, wrench_input_max(self.normalizer, force, mask), strict=True):
+            p._record_input_max("student", value)
+        state = self.normalizer.normalize_states(_stack([state_vector(obs) for _, obs, _ in queries]))
         given = [q[0].inputs for q in queries]
         context = Prefix(_stack([g["context"].tokens for g in given]), _stack([g["context"].mask for g in given]))
         reference, timing = _stack([g["reference"] for g in given]), _stack([g["timing"] for g in given])
