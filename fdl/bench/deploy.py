@@ -25,9 +25,10 @@
     rollout_by_method     both figures for ForceDelta and the Temporal Teacher (direct chunks)
     rollout_outcomes_identical           whether the episodes run both ways have the same outcomes
 
-Medians over repeated calls. The networks are untrained (timing barely depends on the weights) with the
-normalizer of one expert demonstration (corrections at a demonstration's scale, clipped as rarely as
-a trained student's), so the rollouts time out: throughput is over episodes of a fixed length (EPISODE_S).
+Medians over repeated calls. The networks are untrained (timing barely depends on the weights; seeded, so every
+run rolls out the same episodes) with the normalizer of one expert demonstration (corrections at a demonstration's
+scale, clipped as rarely as a trained student's), so the rollouts time out: throughput is over episodes of a fixed
+length (EPISODE_S).
 """
 
 from __future__ import annotations
@@ -134,7 +135,9 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
     torch.set_num_threads(1)
     try:
         cfg = compose(["small", f"tasks/{TASK}"])
-        full, direct, rtc, ta_vla, implicit_rdp = _policies(cfg)
+        with torch.random.fork_rng():  # the same untrained networks in every run: rollouts comparable across runs
+            torch.manual_seed(0)
+            full, direct, rtc, ta_vla, implicit_rdp = _policies(cfg)
         env = sim.make_env(TASK, cameras=True, config=sim.EnvConfig(
             cameras=sim.CameraConfig(height=cfg.data.image_size, width=cfg.data.image_size)))
         agent = AgentConfig.from_run_config(cfg, time_limit_s=EPISODE_S)
