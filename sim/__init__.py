@@ -13,7 +13,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede `import mujoco`
 # Where EGL falls back to Mesa's software rasterizer (llvmpipe: a machine without a GPU), it splits every frame
 # among helper threads; for images of 32-128 px the hand-off costs more than it saves, and drawing in the
-# renderer's own thread gives the same pixels in about a fifth less time (BENCHMARKS.md, "Simulator"). Hardware drivers
+# renderer's own thread gives the same pixels in 13-40 % less CPU time (BENCHMARKS.md, "Simulator"). Hardware drivers
 # ignore the variable; a value already set wins. Read when the first GL context is made, which is always later.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
