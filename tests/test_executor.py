@@ -311,6 +311,38 @@ def test_the_clip_screen_is_the_tensor_angle_and_never_changes_a_clip():
         assert float(clip.magnitude(turned, r)[1]) == pytest.approx(0.5 * float(deg))
 
 
+def _tensor_clip(clip: CorrectionClip, c, r, translation_mm: float, rotation_deg: float):
+    """The clip computed on tensors throughout, without the float screens: what CorrectionClip must equal."""
+    raw_c, raw_r = clip._raw(c, r)
+    mm, deg = clip.magnitude(c, r)
+    out = raw_c.clone()
+    out[:, :3] *= (translation_mm / mm.clamp_min(1e-12)).clamp_max(1.0)[:, None]
+    clip.turn_back(out, raw_c, raw_r, deg, rotation_deg)
+    return out.flatten() / clip.std
+
+
+def test_the_clip_screens_change_no_bit_whichever_bound_acts():
+    norm = floor_normalizer(2)
+    pose = pose_indices(2)
+    mean, std = norm.action_mean.double()[pose], norm.action_std.double()[pose]
+    clip = CorrectionClip(mean, std, 2)
+    g = torch.Generator().manual_seed(2)
+    acted = set()
+    for i in range(400):
+        raw_r = torch.cat([torch.cat([torch.randn(3, generator=g, dtype=torch.float64) * 0.1, torch.from_numpy(
+            Rotation.random(random_state=2 * i + a).as_matrix()[:, :2].T.reshape(6))]) for a in range(2)])
+        r = (raw_r - mean) / std
+        scale = torch.tensor([10 ** (-3 + 3 * torch.rand(1, generator=g).item()) for _ in range(2)],
+                             dtype=torch.float64).repeat_interleave(9)
+        c = torch.randn(18, generator=g, dtype=torch.float64) * scale
+        for translation_mm, rotation_deg in ((30.0, 2.0), (5.0, 2.0), (30.0, 0.05), (1.0, 0.01), (30.0, math.inf)):
+            want = _tensor_clip(clip, c, r, translation_mm, rotation_deg)
+            assert clip(c, r, translation_mm, rotation_deg).equal(want), (i, translation_mm, rotation_deg)
+            mm, deg = clip.magnitude(c, r)
+            acted.add((bool((mm > translation_mm).any()), bool((deg > rotation_deg).any())))
+    assert acted == {(False, False), (True, False), (False, True), (True, True)}  # every case was exercised
+
+
 def test_correction_clip_bounds_translation_and_rotation_per_arm_in_physical_units():
     norm = floor_normalizer(2)
     pose = pose_indices(2)

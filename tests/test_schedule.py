@@ -11,7 +11,9 @@ from fdl.conventions.timing import (
     chunk_time_index,
     interpolate_chunk,
     interpolate_chunk_at,
+    interpolate_chunk_times,
     timing_features,
+    timing_features_at,
 )
 from fdl.data.schedule import Schedule, sample_schedule, select_query
 
@@ -161,6 +163,27 @@ def test_interpolate_chunk_at_one_time_is_interpolate_chunk_bit_for_bit():
         assert interpolate_chunk_at(chunk, t_k, t, F_A).equal(expected)
     with pytest.raises(ValueError, match="float64 chunk"):
         interpolate_chunk_at(chunk.float(), t_k, t_k, F_A)
+
+
+def test_interpolate_chunk_times_is_interpolate_chunk_bit_for_bit():
+    g = torch.Generator().manual_seed(1)
+    chunk = torch.randn(10, 7, generator=g, dtype=torch.float64)
+    for t_k in (0.1 + 1e-9, 0.0, 3.4 - 1e-7):
+        for start in (t_k, t_k - 0.5 * TIME_EPS, t_k + 0.0137, t_k + 8.7 / F_A,
+                      *(t_k + torch.rand(50, generator=g, dtype=torch.float64) * 0.4).tolist()):
+            times = [start + j / F_A for j in range(5)]
+            expected = interpolate_chunk(chunk, t_k, torch.tensor(times, dtype=torch.float64), F_A)
+            assert interpolate_chunk_times(chunk, t_k, times, F_A).equal(expected)
+    with pytest.raises(ValueError, match="float64 chunk"):
+        interpolate_chunk_times(chunk.float(), 0.0, [0.0], F_A)
+
+
+def test_timing_features_at_one_time_are_timing_features_bit_for_bit():
+    g = np.random.default_rng(1)
+    t_k = np.round(g.uniform(0, 20, 4000) * F_A) / F_A + g.choice([0.0, 1e-7, -1e-7, 1e-3], 4000)
+    t = t_k + g.integers(0, 300, 4000) / 100 + g.choice([0.0, 1e-7, -1e-7, 0.5 / F_A, 2.5 / F_A, -0.4 * TIME_EPS], 4000)
+    for a, b in zip(t, t_k, strict=True):
+        assert timing_features_at(a, b, F_A) == tuple(timing_features(np.float64(a), np.float64(b), F_A).tolist())
 
 
 def test_chunk_time_index_and_interpolation():

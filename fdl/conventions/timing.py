@@ -116,6 +116,16 @@ def timing_features(times, query_time, image_hz: float):
     return xi.float() if is_torch else xi.numpy()
 
 
+def timing_features_at(t: float, t_k: float, image_hz: float) -> tuple[float, float]:
+    """timing_features for one time in Python floats: the same IEEE operations in the same order, so bit for bit
+    its float64 figures (tests/test_schedule.py), at a fraction of the cost of tensor ops on scalars."""
+    age = float(t) - float(t_k)
+    steps = age * image_hz
+    if abs(steps - round(steps)) < TIME_EPS * image_hz:  # round: half to even, as torch.round
+        steps = float(round(steps))
+    return age, steps - math.floor(steps)
+
+
 def chunk_time_index(t_query, t_k, image_hz: float, horizon: int | None = None):
     """Fractional position of t_query in a chunk queried at t_k: (j0, w) with A(t) = (1-w) A[j0] + w A[j0+1].
 
@@ -168,6 +178,20 @@ def interpolate_chunk_at(chunk: torch.Tensor, t_k: float, t: float, image_hz: fl
     if w == 0:
         return chunk[j0].clone()
     return (1 - w) * chunk[j0] + w * chunk[min(j0 + 1, chunk.shape[0] - 1)]
+
+
+def interpolate_chunk_times(chunk: torch.Tensor, t_k: float, times: list[float], image_hz: float) -> torch.Tensor:
+    """interpolate_chunk at a few times for one float64 chunk (H, D) -> (N, D), bit for bit (its weights computed
+    in Python floats by the same operations, the rows by the same tensor operations)."""
+    if chunk.dtype != torch.float64 or chunk.ndim != 2:
+        raise ValueError(f"interpolate_chunk_times takes one float64 chunk (H, D), got {chunk.dtype} "
+                         f"{tuple(chunk.shape)}")
+    last = chunk.shape[0] - 1
+    s = [min(_chunk_position(t, t_k, image_hz), last) for t in times]
+    j0 = [math.floor(x) for x in s]
+    w = torch.tensor([x - j for x, j in zip(s, j0, strict=True)], dtype=torch.float64)[:, None]
+    a0, a1 = chunk[j0], chunk[[min(j + 1, last) for j in j0]]
+    return torch.where(w == 0, a0, (1 - w) * a0 + w * a1)
 
 
 def interpolate_chunk(chunk: torch.Tensor, t_k, times: torch.Tensor, image_hz: float) -> torch.Tensor:

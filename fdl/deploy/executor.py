@@ -97,7 +97,6 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 
-import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -106,7 +105,13 @@ from fdl.config.sections import section_dataclass
 from fdl.conventions.layout import PER_ARM, POSE_PER_ARM, pose_indices, to_absolute
 from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.rotations import matrix_to_6d, rotation_angle, six_d_to_matrix
-from fdl.conventions.timing import TIME_EPS, chunk_step, interpolate_chunk, interpolate_chunk_at, timing_features
+from fdl.conventions.timing import (
+    TIME_EPS,
+    chunk_step,
+    interpolate_chunk_at,
+    interpolate_chunk_times,
+    timing_features_at,
+)
 from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
 
 PREDICTIONS = ("corrections", "combined", "full_action")
@@ -177,6 +182,11 @@ class ExecutorConfig:
         return section_dataclass(cls, values, "executor", lambda k, v: v if kinds[k] is bool else kinds[k](v))
 
 
+def step_times(start_time: float, k_steps: int, image_hz: float) -> list[float]:
+    """A student query's step times t_j = t_s + (j-1)/f_A, j = 1..K."""
+    return [start_time + j / image_hz for j in range(k_steps)]
+
+
 @dataclass(eq=False)
 class StudentQuery:
     """One student query: started at t_s, paired with `reference` for good, result for t_j = t_s + (j-1)/f_A."""
@@ -187,6 +197,7 @@ class StudentQuery:
     k_steps: int
     image_hz: float
     inputs: dict  # student inputs built from the paired reference (see the module doc)
+    reference_steps: torch.Tensor  # (K, 10A) float64: the paired reference interpolated at t_1..t_K
     beyond_range: bool = False  # its cache age exceeds the student's trained ages (see Stale references)
     result: tuple[torch.Tensor, torch.Tensor] | None = None  # (dF_hat, dD_hat) (K, 9A) float64
     ready_time: float | None = None
@@ -197,9 +208,9 @@ class StudentQuery:
         return self.start_time - self.reference.query_time
 
     @property
-    def step_times(self) -> np.ndarray:
-        """(K,) t_j = t_s + (j-1)/f_A."""
-        return self.start_time + np.arange(self.k_steps) / self.image_hz
+    def step_times(self) -> list[float]:
+        """(K,) t_j = t_s + (j-1)/f_A (the figures of numpy's t_s + arange(K) / f_A)."""
+        return step_times(self.start_time, self.k_steps, self.image_hz)
 
     @property
     def expiry_time(self) -> float:
@@ -244,17 +255,22 @@ class Command:
 
 
 # Most corrections lie well within both bounds, and then clipping returns them as they are (through the same tensor
-# operations). CorrectionClip first decides that on Python floats (_within_bounds): the translation norm and the
-# turn angle agree with the tensor figures of `magnitude` to ~1e-13 (tests/test_executor.py), so a figure below its
-# bound by the relative margin below means the tensor figure is below it too; anything closer to a bound takes the
-# tensor path, which decides as it always did. The outcome is bit for bit the tensor path's in every case.
+# operations). CorrectionClip first decides that on Python floats, bound by bound (_moves_within, _turns_within), and
+# computes on tensors only a bound that may act: the translation norm and the turn angle agree with the tensor
+# figures of `magnitude` to ~1e-13 (tests/test_executor.py), so a figure below its bound by the relative margin below
+# means the tensor figure is below it too; anything closer to a bound takes the tensor path, which decides as it
+# always did. The outcome is bit for bit the tensor path's in every case.
 _SCREEN_MARGIN = 1e-9
 
 
-def _within_bounds(c: list[float], r: list[float], translation_mm: float, rotation_deg: float) -> bool:
-    """Whether a correction (9 raw floats of one arm) on raw reference pose r clearly stays within both bounds."""
-    if math.hypot(c[0], c[1], c[2]) * 1000.0 >= translation_mm * (1.0 - _SCREEN_MARGIN):
-        return False
+def _moves_within(c: list[float], translation_mm: float) -> bool:
+    """Whether a correction (9 raw floats of one arm) clearly stays within the translation bound."""
+    return math.hypot(c[0], c[1], c[2]) * 1000.0 < translation_mm * (1.0 - _SCREEN_MARGIN)
+
+
+def _turns_within(c: list[float], r: list[float], rotation_deg: float) -> bool:
+    """Whether a correction (9 raw floats of one arm) on raw reference pose r clearly stays within the rotation
+    bound."""
     if math.isinf(rotation_deg):
         return True
     limit = rotation_deg * (1.0 - _SCREEN_MARGIN)
@@ -331,19 +347,30 @@ class CorrectionClip:
 
     def __call__(self, c: torch.Tensor, r: torch.Tensor, translation_mm: float, rotation_deg: float) -> torch.Tensor:
         raw_c, raw_r = self._raw(c, r)
-        if all(_within_bounds(arm_c, arm_r, translation_mm, rotation_deg)
-               for arm_c, arm_r in zip(raw_c.tolist(), raw_r.tolist(), strict=True)):
+        arms = list(zip(raw_c.tolist(), raw_r.tolist(), strict=True))
+        moves = all(_moves_within(arm_c, translation_mm) for arm_c, _ in arms)
+        turns = all(_turns_within(arm_c, arm_r, rotation_deg) for arm_c, arm_r in arms)
+        if moves and turns:
             return raw_c.flatten() / self.std  # what the lines below give when no bound acts
-        mm, deg = self.magnitude(c, r)
         out = raw_c.clone()
-        out[:, :3] *= (translation_mm / mm.clamp_min(1e-12)).clamp_max(1.0)[:, None]
-        beyond = torch.nonzero(deg > rotation_deg).flatten().tolist()
-        for arm in beyond:
+        if not moves:  # within the bound the factor is exactly 1.0: the multiplication changes no bit
+            mm = raw_c[:, :3].norm(dim=-1) * 1000.0  # magnitude's translation
+            out[:, :3] *= (translation_mm / mm.clamp_min(1e-12)).clamp_max(1.0)[:, None]
+        if turns:  # every arm's angle is clearly below the bound: no arm would turn back
+            return out.flatten() / self.std
+        self.turn_back(out, raw_c, raw_r, self.magnitude(c, r)[1], rotation_deg)
+        return out.flatten() / self.std
+
+    @staticmethod
+    def turn_back(out: torch.Tensor, raw_c: torch.Tensor, raw_r: torch.Tensor, deg: torch.Tensor,
+                  rotation_deg: float) -> None:
+        """Replace the rotation columns of `out` (A, 9) for each arm whose turn deg (A,) exceeds the bound by the
+        rotation on the geodesic from R(raw_r) to R(raw_r + raw_c) at exactly the bound (minus raw_r)."""
+        for arm in torch.nonzero(deg > rotation_deg).flatten().tolist():
             r0 = six_d_to_matrix(raw_r[arm, 3:])
             turn = Rotation.from_matrix((r0.T @ six_d_to_matrix(raw_r[arm, 3:] + raw_c[arm, 3:])).numpy())
             step = Rotation.from_rotvec(turn.as_rotvec() * (rotation_deg / float(deg[arm]))).as_matrix()
             out[arm, 3:] = matrix_to_6d(r0 @ torch.from_numpy(step)) - raw_r[arm, 3:]
-        return out.flatten() / self.std
 
 
 class Executor:
@@ -406,15 +433,15 @@ class Executor:
         if ref is None:
             return None
         cfg = self.config
-        step_times = torch.from_numpy(t_start + np.arange(cfg.k_steps) / cfg.image_hz)
-        interp = interpolate_chunk(ref.chunk, ref.query_time, step_times, cfg.image_hz)  # (K, 10A) float64
-        timing = np.array(timing_features(np.float64(t_start), np.float64(ref.query_time), cfg.image_hz))
-        beyond = bool(timing[0] > cfg.trained_max_age_s + TIME_EPS)
+        times = step_times(t_start, cfg.k_steps, cfg.image_hz)
+        interp = interpolate_chunk_times(ref.chunk, ref.query_time, times, cfg.image_hz)  # (K, 10A) float64
+        age, phase = timing_features_at(t_start, ref.query_time, cfg.image_hz)
+        beyond = age > cfg.trained_max_age_s + TIME_EPS
         if beyond and cfg.stale_reference == "clamp":
-            timing[0] = cfg.trained_max_age_s
+            age = cfg.trained_max_age_s
         inputs = {"context": ref.context, "reference": interp.index_select(-1, self.pose_index).float()[None],
-                  "timing": torch.from_numpy(timing).float()[None]}
-        query = StudentQuery(self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs, beyond)
+                  "timing": torch.tensor([[age, phase]], dtype=torch.float32)}  # rounded as .float() rounds
+        query = StudentQuery(self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs, interp, beyond)
         self._queries[query.id] = query
         self._next_query += 1
         return query
@@ -492,9 +519,9 @@ class Executor:
         return Composition(reference, force, delay, total)
 
     def _compose(self, query: StudentQuery, j: int) -> Command:
-        cfg, ref = self.config, query.reference
-        t_j = float(query.step_times[j - 1])
-        vec = interpolate_chunk_at(ref.chunk, ref.query_time, t_j, cfg.image_hz)
+        ref = query.reference
+        t_j = query.start_time + (j - 1) / query.image_hz  # step_times[j - 1]
+        vec = query.reference_steps[j - 1].clone()  # interpolate_chunk_at(ref.chunk, ref.query_time, t_j) to the bit
         composed = self._composition(query, j, vec[self.pose_index])
         vec[self.pose_index] = composed.reference + composed.total
         pos, rot, gripper = self._absolute(ref, vec)
