@@ -289,12 +289,16 @@ def floor_normalizer(n_arms: int) -> Normalizer:
     return make_normalizer(n_arms, mean=torch.tensor(mean * n_arms), std=torch.tensor(per_arm * n_arms))
 
 
+def floor_clip(n_arms: int) -> tuple[CorrectionClip, torch.Tensor, torch.Tensor]:
+    """The clip of floor_normalizer(n_arms) and its pose channels' mean and std (9A,)."""
+    norm, pose = floor_normalizer(n_arms), pose_indices(n_arms)
+    mean, std = norm.action_mean.double()[pose], norm.action_std.double()[pose]
+    return CorrectionClip(mean, std, n_arms), mean, std
+
+
 def test_the_clip_screen_is_the_tensor_angle_and_never_changes_a_clip():
     from fdl.deploy.executor import _turn_deg, _turn_deg_bound
-    norm = floor_normalizer(1)
-    pose = pose_indices(1)
-    mean, std = norm.action_mean.double()[pose], norm.action_std.double()[pose]
-    clip = CorrectionClip(mean, std, 1)
+    clip, mean, std = floor_clip(1)
     g = torch.Generator().manual_seed(1)
     for i in range(300):
         raw_r = torch.cat([torch.zeros(3, dtype=torch.float64),
@@ -312,7 +316,7 @@ def test_the_clip_screen_is_the_tensor_angle_and_never_changes_a_clip():
 
 
 def _tensor_clip(clip: CorrectionClip, c, r, translation_mm: float, rotation_deg: float):
-    """The clip computed on tensors throughout, without the float screens: what CorrectionClip must equal."""
+    """The clip without the float screens: both magnitudes on tensors, then both bounds applied."""
     raw_c, raw_r = clip._raw(c, r)
     mm, deg = clip.magnitude(c, r)
     out = raw_c.clone()
@@ -322,10 +326,7 @@ def _tensor_clip(clip: CorrectionClip, c, r, translation_mm: float, rotation_deg
 
 
 def test_the_clip_screens_change_no_bit_whichever_bound_acts():
-    norm = floor_normalizer(2)
-    pose = pose_indices(2)
-    mean, std = norm.action_mean.double()[pose], norm.action_std.double()[pose]
-    clip = CorrectionClip(mean, std, 2)
+    clip, mean, std = floor_clip(2)
     g = torch.Generator().manual_seed(2)
     acted = set()
     for i in range(400):
