@@ -7,7 +7,7 @@ import torch
 from fdl.config import compose
 from fdl.models.language import InstructionTokenizer
 from fdl.models.prefix import Prefix
-from fdl.models.rowwise import per_row
+from fdl.models.rowwise import addmm_rows, per_row
 from fdl.models.student import random_inputs
 from fdl.models.teacher import TemporalTeacher, random_batch
 from fdl.stages.stage3 import StudentModule
@@ -38,6 +38,23 @@ def test_per_row_is_the_call_itself_at_batch_1():
     assert per_row(lambda t: calls.append(t) or t * 2, x).equal(x * 2) and calls[0] is x
 
 
+def test_addmm_rows_gives_every_row_its_batch_1_product(one_torch_thread):
+    g = torch.Generator().manual_seed(4)
+    for k, n in ((352, 192), (96, 32), (40, 64)):
+        weight, bias = torch.randn(k, n, generator=g), torch.randn(n, generator=g)
+        x = torch.randn(ROWS, 2 * k, generator=g)[:, ::2]  # a strided view, as the student slices its streams
+        row_bias = torch.randn(ROWS, n, generator=g)
+        alone = [torch.addmm(bias, x[i:i + 1], weight) for i in range(ROWS)]
+        alone_row_bias = [torch.addmm(row_bias[i:i + 1], x[i:i + 1], weight) for i in range(ROWS)]
+        for width in (2, 3, 16):
+            for rows in _slots(width):
+                idx = torch.tensor(rows)
+                for got, want in ((addmm_rows(bias, x[idx], weight), alone),
+                                  (addmm_rows(row_bias[idx], x[idx], weight), alone_row_bias)):
+                    assert all(torch.equal(got[j:j + 1], want[i]) for j, i in enumerate(rows)), (k, n, rows)
+    assert addmm_rows(bias, x[:1], weight).equal(torch.addmm(bias, x[:1], weight))
+
+
 @pytest.mark.parametrize(("profile", "force_encoder"), [("smoke", "tcn"), ("smoke", "instant"), ("smoke", "none"),
                                                         ("small", "tcn")])
 def test_teacher_rows_are_their_batch_1_results(one_torch_thread, profile, force_encoder):
@@ -64,8 +81,10 @@ def test_teacher_rows_are_their_batch_1_results(one_torch_thread, profile, force
                         assert torch.equal(out[j:j + 1], chunks[i]), (mode, width, rows, i)
 
 
-@pytest.mark.parametrize(("profile", "heads"), [("smoke", "separate"), ("smoke", "single"), ("small", "separate")])
-def test_student_rows_are_their_batch_1_results(one_torch_thread, profile, heads):
+@pytest.mark.parametrize(("profile", "heads", "history"), [("smoke", "separate", 11), ("smoke", "single", 11),
+                                                           ("small", "separate", 11), ("small", "separate", 3)])
+def test_student_rows_are_their_batch_1_results(one_torch_thread, profile, heads, history):
+    """history 3: the TCN's middle layer (dilation 2) feeds one step per sample, a one-row product too."""
     cfg = compose([profile], [f"student.heads={heads}"])
     _, teacher, _ = _teacher(profile)
     student = StudentModule(cfg, n_arms=1, d_prefix=cfg.model.d_model,
@@ -74,7 +93,8 @@ def test_student_rows_are_their_batch_1_results(one_torch_thread, profile, heads
         if p.ndim > 1:
             torch.nn.init.normal_(p, std=0.2)
     fused = student.student.compile_inference()
-    inputs = random_inputs(student.student, ROWS, n_context=40, generator=torch.Generator().manual_seed(3))
+    inputs = random_inputs(student.student, ROWS, n_context=40, history=history,
+                           generator=torch.Generator().manual_seed(3))
 
     def take(idx):
         return {k: Prefix(v.tokens[idx], v.mask[idx]) if isinstance(v, Prefix) else v[idx] for k, v in inputs.items()}
