@@ -17,7 +17,7 @@ from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.rotations import rotation_angle, six_d_to_matrix
 from fdl.conventions.timing import interpolate_chunk, timing_features
 from fdl.deploy import CorrectionClip, Executor, ExecutorConfig, Reference
-from fdl.deploy.executor import CLIP_KEYS
+from fdl.deploy.executor import CLIP_KEYS, commands
 from fdl.methods import METHODS, method
 from fdl.models.prefix import Prefix
 from fdl.targets.paired import alignment, delay_target, force_target
@@ -280,6 +280,37 @@ def test_each_correction_is_clipped_separately_then_the_total():
         cmd = ex.command(0.0)
         # a clip of the sum alone would give 0 for (50, -50) and 15 for (50, -5), not 0 and 5
         assert 1000.0 * (float(cmd.pos[0, 0]) - base) == pytest.approx(want, abs=1e-9), (f, d)
+
+
+def test_commands_of_many_executors_are_each_executors_own_commands_bit_for_bit():
+    norm = floor_normalizer(2)
+    g = torch.Generator().manual_seed(6)
+
+    def replica(i):
+        ex = Executor(ExecutorConfig(k_steps=K, image_hz=F_A, clip_translation_mm=8.0), norm, 2)
+        if i % 4:  # one in four has no reference yet: its command is None
+            chunk = torch.randn(H, 20, generator=torch.Generator().manual_seed(i), dtype=torch.float64) * 0.1
+            ex.submit_reference(reference(0.0, pos=(0.1 * i, 0.0, 0.2), rotvec=(0.0, 0.1 * i, 0.0), chunk=chunk,
+                                          n_arms=2), 0.0)
+        return ex
+
+    together, alone = [replica(i) for i in range(8)], [replica(i) for i in range(8)]
+    for tick in range(12):
+        t = tick / 100
+        if tick % 3 == 0:  # a student result every third tick; the commands between hold or re-step it
+            result = [torch.randn(K, 18, generator=g, dtype=torch.float64) * 0.3 for _ in range(2)]
+            for ex in together[1::2] + alone[1::2]:
+                q = ex.start_student_query(t)
+                if q is not None:
+                    ex.complete_student_query(q.id, result, t)
+        got = commands(together, [t] * len(together))
+        for cmd, ex in zip(got, alone, strict=True):
+            want = ex.command(t)
+            assert (cmd is None) == (want is None)
+            if want is not None:
+                assert (cmd.source, cmd.query_id, cmd.step) == (want.source, want.query_id, want.step)
+                assert cmd.pos.equal(want.pos) and cmd.rot.equal(want.rot) and cmd.gripper.equal(want.gripper)
+    assert {c.source for c in got if c is not None} == {"student", "reference"}
 
 
 def floor_normalizer(n_arms: int) -> Normalizer:

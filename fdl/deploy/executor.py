@@ -518,15 +518,22 @@ class Executor:
         total = clip(total, reference, cfg.clip_total_translation_mm, cfg.clip_total_rotation_deg)
         return Composition(reference, force, delay, total)
 
-    def _compose(self, query: StudentQuery, j: int) -> Command:
-        ref = query.reference
-        t_j = query.start_time + (j - 1) / query.image_hz  # step_times[j - 1]
+    def _compose(self, query: StudentQuery, j: int) -> _Composed:
+        """Step j of a completed query up to its absolute pose: the clipped corrections and the raw vector."""
         vec = query.reference_steps[j - 1].clone()  # interpolate_chunk_at(ref.chunk, ref.query_time, t_j) to the bit
         composed = self._composition(query, j, vec[self.pose_index])
         vec[self.pose_index] = composed.reference + composed.total
-        pos, rot, gripper = self._absolute(ref, vec)
-        return Command(pos, rot, gripper, "student", ref.id, t_j, query.id, j, composed, query.cache_age_s,
-                       query.beyond_range)
+        return _Composed(self, query, j, composed, vec * self._std + self._mean)
+
+    def _finish(self, step: _Composed, pos: torch.Tensor, rot: torch.Tensor, gripper: torch.Tensor) -> Command:
+        """The command of a composed step from its absolute pose (A, 3), (A, 3, 3) and gripper (A,); held until the
+        active step changes."""
+        query, j = step.query, step.step
+        t_j = query.start_time + (j - 1) / query.image_hz  # step_times[j - 1]
+        cmd = Command(pos, rot, gripper, "student", query.reference.id, t_j, query.id, j, step.composition,
+                      query.cache_age_s, query.beyond_range)
+        self._memo, self._last = (query.id, j, cmd), cmd
+        return cmd
 
     def _reference_alone(self, ref: CachedReference, t: float, query: StudentQuery | None = None) -> Command:
         """The reference interpolated at t (held past its end), re-expressed with its S_k; tagged with `query`."""
@@ -545,6 +552,10 @@ class Executor:
 
     def command(self, t: float) -> Command | None:
         """The absolute command at t (see the module doc), or None when no reference is ready yet."""
+        return commands([self], [t])[0]
+
+    def _begin(self, t: float) -> Command | _Composed | None:
+        """command(t), or the newly composed student step it executes, whose absolute pose `commands` converts."""
         t = float(t)
         ref = self.references.latest(t)  # advances the clock (and checks it)
         active = self._active(t) if self.uses_student else None
@@ -552,9 +563,37 @@ class Executor:
             cmd = None if ref is None else self._reference_alone(ref, t)
         elif active[0].beyond_range and self.config.stale_reference in ("reference_alone", "hold"):
             cmd = self._stale(t, active[0], ref)
+        elif self._memo is None or self._memo[:2] != (active[0].id, active[1]):
+            return self._compose(*active)
         else:
-            if self._memo is None or self._memo[:2] != (active[0].id, active[1]):
-                self._memo = (active[0].id, active[1], self._compose(*active))
             cmd = self._memo[2]
         self._last = cmd if cmd is not None else self._last
         return cmd
+
+
+@dataclass(frozen=True, eq=False)
+class _Composed:
+    """A student step composed up to its absolute pose: `raw` (10A,) the de-normalized relative action."""
+
+    executor: Executor
+    query: StudentQuery
+    step: int
+    composition: Composition
+    raw: torch.Tensor
+
+
+def commands(executors: list[Executor], times: list[float]) -> list[Command | None]:
+    """Executor.command(t) of each executor at its time, the newly composed student steps of them all converted to
+    absolute poses in one call (to_absolute on a stack of rows: each row's figures are those of its own call).
+
+    The executors control arms of the same count (replicas of one policy's executor)."""
+    out = [ex._begin(t) for ex, t in zip(executors, times, strict=True)]
+    due = [(i, step) for i, step in enumerate(out) if isinstance(step, _Composed)]
+    if due:
+        steps = [step for _, step in due]
+        refs = [step.query.reference for step in steps]
+        pos, rot, gripper = to_absolute(torch.stack([r.state_pos for r in refs]), torch.stack([r.state_rot for r in refs]),
+                                        torch.stack([step.raw for step in steps]), steps[0].executor.n_arms)
+        for k, (i, step) in enumerate(due):
+            out[i] = step.executor._finish(step, pos[k], rot[k], gripper[k])
+    return out

@@ -74,6 +74,7 @@ from omegaconf import DictConfig
 
 from fdl.config.schema import DataConfig, DeployConfig
 from fdl.conventions.timing import TIME_EPS
+from fdl.deploy.executor import commands
 from fdl.deploy.inputs import reference_noise
 from fdl.deploy.policy import Policy
 from fdl.deploy.regeneration import RegenerationSettings
@@ -344,10 +345,10 @@ class _Episode:
         self.executor.complete_student_query(self._query.id, result, ready_time=self.student_ready)
         self.n_student += 1
 
-    def act(self) -> None:
-        """The command of this tick, its trace row, and the env step to the next tick."""
+    def act(self, cmd) -> None:
+        """The command of this tick (executor.command(t): an executor Command, or None while no reference is ready),
+        its trace row, and the env step to the next tick."""
         t, env = self.t, self.env
-        cmd = self.executor.command(t)
         command = self.hold if cmd is None else sim_command(cmd)
         self.student_ticks += source_code(cmd) == 2
         if cmd is not None and cmd.source == "student":
@@ -398,7 +399,7 @@ def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: b
         query = episode.student_query()
         if query is not None:
             episode.complete(policy.correct(*query))
-        episode.act()
+        episode.act(episode.executor.command(episode.t))
     return episode.result()
 
 
@@ -469,8 +470,8 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
                     for (episode, _), out in zip(due, network([e.policy for e, _ in due], [q for _, q in due]),
                                                  strict=True):
                         deliver(episode, out)
-            for episode in live:
-                episode.act()
+            for episode, cmd in zip(live, commands([e.executor for e in live], [e.t for e in live]), strict=True):
+                episode.act(cmd)
             tick += 1
     finally:
         for slot in slots:
