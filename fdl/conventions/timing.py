@@ -190,7 +190,11 @@ def interpolate_chunk_times(chunk: torch.Tensor, t_k: float, times: list[float],
     s = [min(_chunk_position(t, t_k, image_hz), last) for t in times]
     j0 = [math.floor(x) for x in s]
     w = torch.tensor([x - j for x, j in zip(s, j0, strict=True)], dtype=torch.float64)[:, None]
-    a0, a1 = chunk[j0], chunk[[min(j + 1, last) for j in j0]]
+    first, n = j0[0], len(j0)
+    if j0 == list(range(first, first + n)) and first + n <= last:  # consecutive steps (times 1/f_A apart): slices
+        a0, a1 = chunk[first:first + n], chunk[first + 1:first + n + 1]
+    else:
+        a0, a1 = chunk[j0], chunk[[min(j + 1, last) for j in j0]]
     return torch.where(w == 0, a0, (1 - w) * a0 + w * a1)
 
 
