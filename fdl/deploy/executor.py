@@ -10,6 +10,8 @@
                              composition, cache_age_s, beyond_range) | None
                      (composition: the clipped correction parts it executed; cache_age_s: the age t_s - t_k its
                       student query was given; beyond_range: older than the student's trained ages)
+    commands([ex, ...], [t, ...])          -> each executor's command(t), the poses of a lockstep batch converted
+                                              in one call (bit for bit each one's own)
 
 Everything runs on the clock the loop passes in (episode seconds); nothing here imports the simulator or
 reads a wall clock, so tests build timelines by hand. Time never goes back (a call with an earlier t than
