@@ -311,6 +311,8 @@ def test_commands_of_many_executors_are_each_executors_own_commands_bit_for_bit(
                 assert (cmd.source, cmd.query_id, cmd.step) == (want.source, want.query_id, want.step)
                 assert cmd.pos.equal(want.pos) and cmd.rot.equal(want.rot) and cmd.gripper.equal(want.gripper)
     assert {c.source for c in got if c is not None} == {"student", "reference"}
+    with pytest.raises(ValueError, match="one arm count"):
+        commands([executor(1), executor(2)], [0.0, 0.0])
 
 
 def floor_normalizer(n_arms: int) -> Normalizer:

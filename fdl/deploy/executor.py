@@ -589,6 +589,9 @@ def commands(executors: list[Executor], times: list[float]) -> list[Command | No
     absolute poses in one call (to_absolute on a stack of rows: each row's figures are those of its own call).
 
     The executors control arms of the same count (replicas of one policy's executor)."""
+    if len({ex.n_arms for ex in executors}) > 1:
+        raise ValueError(f"commands() converts the poses of executors of one arm count, got "
+                         f"{sorted({ex.n_arms for ex in executors})}: call it once per arm count")
     out = [ex._begin(t) for ex, t in zip(executors, times, strict=True)]
     due = [(i, step) for i, step in enumerate(out) if isinstance(step, _Composed)]
     if due:
