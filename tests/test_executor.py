@@ -567,9 +567,9 @@ def perfect_student_case(n_arms, rot_k, rot_t, cond_rotation: bool, seed=0):
     q = ex.start_student_query(t)
     torch.testing.assert_close(q.inputs["reference"][0], ref_interp[:, pose_index].float())
     ex.complete_student_query(q.id, (d_force, d_delay), t + 0.002)
-    commands = [ex.command(float(t_j) + 0.004) for t_j in step_times]  # inside each step, on the 100 Hz-ish ticks
-    assert [c.step for c in commands] == list(range(1, K + 1))
-    return norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, commands
+    cmds = [ex.command(float(t_j) + 0.004) for t_j in step_times]  # inside each step, on the 100 Hz-ish ticks
+    assert [c.step for c in cmds] == list(range(1, K + 1))
+    return norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, cmds
 
 
 @pytest.mark.parametrize("n_arms", [1, 2])

@@ -498,9 +498,12 @@ class Executor:
         self._queries = {i: q for i, q in self._queries.items() if q.step_at(t) is not None}  # drop expired ones
         return None
 
+    def _raw_action(self, vec: torch.Tensor) -> torch.Tensor:
+        """A normalized relative action (10A,) de-normalized."""
+        return vec * self._std + self._mean
+
     def _absolute(self, ref: CachedReference, vec: torch.Tensor):
-        raw = vec * self._std + self._mean
-        return to_absolute(ref.state_pos, ref.state_rot, raw, self.n_arms)
+        return to_absolute(ref.state_pos, ref.state_rot, self._raw_action(vec), self.n_arms)
 
     def _composition(self, query: StudentQuery, j: int, reference: torch.Tensor) -> Composition:
         """The clipped corrections of step j (1-based) of a completed query on its reference pose (9A,) at t_j (see
@@ -525,13 +528,13 @@ class Executor:
         vec = query.reference_steps[j - 1].clone()  # interpolate_chunk_at(ref.chunk, ref.query_time, t_j) to the bit
         composed = self._composition(query, j, vec[self.pose_index])
         vec[self.pose_index] = composed.reference + composed.total
-        return _Composed(self, query, j, composed, vec * self._std + self._mean)
+        return _Composed(self, query, j, composed, self._raw_action(vec))
 
     def _finish(self, step: _Composed, pos: torch.Tensor, rot: torch.Tensor, gripper: torch.Tensor) -> Command:
         """The command of a composed step from its absolute pose (A, 3), (A, 3, 3) and gripper (A,); held until the
         active step changes."""
         query, j = step.query, step.step
-        t_j = query.start_time + (j - 1) / query.image_hz  # step_times[j - 1]
+        t_j = query.step_times[j - 1]
         cmd = Command(pos, rot, gripper, "student", query.reference.id, t_j, query.id, j, step.composition,
                       query.cache_age_s, query.beyond_range)
         self._memo, self._last = (query.id, j, cmd), cmd
