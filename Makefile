@@ -5,7 +5,12 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-TORCH_VERSION ?= 2.13.0
+# every distribution of the venv at an exact version with its hashes (pip-tools; README "Install")
+LOCK := requirements.lock
+# the torch build the lock holds (the CPU build): make lock keeps it unless TORCH_VERSION= names another
+TORCH_VERSION ?= $(shell sed -n 's/^torch==\([^ ]*\).*/\1/p' $(LOCK))
+LOCK_TOOLS := .venv-lock
+LATEST_VENV := .venv-latest
 TASK ?= usb_insertion
 PROFILE ?= smoke
 EPISODES ?= 20
@@ -40,7 +45,7 @@ STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
 REALTIME_STAMP := $(VENV)/.installed-realtime
 
-.PHONY: help install test test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
+.PHONY: help install lock test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
 .PHONY: eval ablations study-latency study-unseen realtime
 
 help: ## list the targets
@@ -52,18 +57,40 @@ help: ## list the targets
 	@echo "             TASKS='t1 t2' (ablations, study-*) METHODS='$(METHODS)' (eval) LATENCIES='0 0.1 0.2' (study-latency)"
 	@echo "             DEMO_TASK=$(DEMO_TASK) DEMO_PROFILE=$(DEMO_PROFILE) DEMO_TRIALS=$(DEMO_TRIALS) (demo) DRY_RUN=1 (ablations: print the matrix only)"
 	@echo "             SECONDS=$(SECONDS) DELAY=190 (realtime: run length; emulated reference latency, ms)"
+	@echo "             TORCH_VERSION=$(TORCH_VERSION) UPGRADE=1 (lock: the torch build; move every pin to the newest allowed)"
 
-install: $(STAMP) ## create .venv and install fdl (CPU torch first, so no CUDA build is pulled)
+install: $(STAMP) ## create .venv from requirements.lock (exact versions and hashes, CPU torch) and install fdl
 
-$(STAMP): pyproject.toml
+# --no-deps: the lock is the whole environment, resolved already; pip check proves it is consistent
+$(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install --quiet torch==$(TORCH_VERSION)
-	$(BIN)/pip install --quiet -e '.[dev,onnx]'
+	$(BIN)/pip install --quiet --require-hashes --no-deps -r $(LOCK)
+	$(BIN)/pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/pip check
 	touch $@
+
+lock: ## re-resolve requirements.lock from pyproject.toml's ranges (keeps pins that still fit; UPGRADE=1: newest)
+	@test -n "$(TORCH_VERSION)" || { echo "no torch pin in $(LOCK): name the build, make lock TORCH_VERSION=2.13.0+cpu"; exit 2; }
+	test -x $(LOCK_TOOLS)/bin/pip-compile || { $(PYTHON) -m venv $(LOCK_TOOLS) && $(LOCK_TOOLS)/bin/pip install --quiet pip-tools==7.7.0; }
+	echo "torch==$(TORCH_VERSION)" > $(LOCK_TOOLS)/torch.txt
+	$(LOCK_TOOLS)/bin/pip-compile --quiet --generate-hashes --extra dev --extra onnx --strip-extras --unsafe-package fdl \
+		--no-emit-find-links --no-emit-index-url --no-emit-trusted-host $(if $(UPGRADE),--upgrade) \
+		--constraint $(LOCK_TOOLS)/torch.txt --output-file $(LOCK) pyproject.toml
 
 test: $(STAMP) ## the fast test suite (under 10 minutes on 2 cores)
 	$(BIN)/pytest -q
+
+test-numerics: $(STAMP) ## the tests that touch float kernels, on the AVX2 kernels (what an AVX2-only CPU runs)
+	ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 $(BIN)/pytest -q -m "numerics and not slow and not sim and not ray"
+
+# torch stays the lock's CPU build (a newer one from the index is a multi-GB CUDA build); everything else moves
+test-latest: ## the fast suite in .venv-latest, every other dependency at the newest version its range allows
+	test -x $(LATEST_VENV)/bin/python || $(PYTHON) -m venv $(LATEST_VENV)
+	echo "torch==$(TORCH_VERSION)" > $(LATEST_VENV)/torch.txt
+	$(LATEST_VENV)/bin/pip install --quiet --upgrade --upgrade-strategy eager --constraint $(LATEST_VENV)/torch.txt \
+		-e '.[dev,onnx]'
+	$(LATEST_VENV)/bin/pip list --format=freeze | grep -i -E '^(mujoco|numpy|torch|lightning|scipy)=='
+	$(LATEST_VENV)/bin/pytest -q
 
 test-slow: $(STAMP) ## the slow and simulation-heavy tests
 	$(BIN)/pytest -q -m "slow or sim"

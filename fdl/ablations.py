@@ -25,7 +25,8 @@ batch group) and the trials of ALL pending cells are submitted at once, so a clu
 a time as it has CPUs (a cell alone is only `trials` trials, a few batch groups), and every cell is written, cell.json
 last, on this machine as soon as its last trial is back: a killed run keeps every finished cell. A cell is no Ray
 task of its own because it would then run its trials in a row on one CPU and write its outputs on a worker (which
-would need a writable shared run.root); the trials are bit for bit the same either way (fdl.evaluate.rollouts).
+would need a writable shared run.root); the batches, and so the trials, are the same either way
+(fdl.evaluate.rollouts.batch_groups).
 Layout under <run.root>/ablations/<profile>/:
 
     cells/<task>-<env variant>-<N>trials/<variant>/    evaluate()'s output of one cell (trials.json, plots/,
@@ -34,7 +35,8 @@ Layout under <run.root>/ablations/<profile>/:
         tables.md          Table II (main comparison: full, temporal_teacher, the baselines), Table III
                            (interaction, main comparison), Table IV (ablations), paired success differences vs
                            full, bootstrap intervals of every variant and task
-        summary.json       matrix, cells (status, directories, timings), statistics, paired differences
+        summary.json       matrix, cells (status, directories, timings), statistics, paired differences,
+                           the environment (fdl.provenance); paths relative to run.root
         trials.json/.csv   every trial of every cell
 """
 
@@ -42,6 +44,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import os
 import shutil
 import sys
 import time
@@ -50,7 +53,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from fdl import runs
+from fdl import provenance, runs
 from fdl.config import ConfigError, config_dir
 from fdl.evaluate import (
     check_tasks,
@@ -78,6 +81,7 @@ KINDS = ("full", "retrain", "execution")
 NON_TRIAL_DEPLOY_KEYS = ("trials", "bootstrap_samples", "confidence", "bootstrap_seed", "latency_study_s",
                          "contact_threshold_n")
 CELL_FILE = "cell.json"
+MEDIA_FIELDS = ("trace_path", "video_path")  # trial-row paths, relative to the directory of their trials.json
 
 
 @dataclass(frozen=True)
@@ -218,6 +222,11 @@ def report_dir(cfg: DictConfig, tasks: list[str], trials: int) -> Path:
     return ablation_root(cfg) / f"{'+'.join(tasks)}-{env_variant(cfg)}-{trials}trials"
 
 
+def _rebased(row: dict, cell_dir: Path, out: Path) -> dict:
+    """A cell's trial row with its media paths (relative to the cell's directory) relative to `out` instead."""
+    return {k: os.path.relpath(cell_dir / v, out) if k in MEDIA_FIELDS and v else v for k, v in row.items()}
+
+
 def _plain(x):
     return json.loads(json.dumps(x))
 
@@ -306,7 +315,7 @@ def _cell_record(tcfg: DictConfig, variant: Variant, trials: int, out: Path, rep
     inputs = cell_inputs(tcfg, variant, seeds)
     if inputs is None:
         raise FileNotFoundError(f"cell {variant.name}/{task}: a run it deploys is unfinished after evaluation")
-    record = {"inputs": inputs, "trials": rows, "plots": list(report.get("plots", [])),
+    record = {"inputs": inputs, "trials": rows, "plots": provenance.portable(list(report.get("plots", [])), tcfg.run.root),
               "eval_s": round(time.perf_counter() - start, 3)}
     runs.write_json_atomic(out / CELL_FILE, _plain(record))
     return record
@@ -397,9 +406,10 @@ def paired_table(paired: dict) -> str:
 def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int,
                  timing: dict) -> dict:
     """The comparison of all cells (tables.md, summary.json, trials.json/.csv); returns the report."""
-    out = report_dir(cfg, tasks, trials)
+    out = report_dir(cfg, tasks, trials).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    results = [TrialResult.from_row(r) for c in cells for r in records[(c.variant.name, c.task)]["trials"]]
+    results = [TrialResult.from_row(_rebased(r, Path(c.dir).resolve(), out)) for c in cells
+               for r in records[(c.variant.name, c.task)]["trials"]]
     main_names = {c.variant.name for c in cells if c.variant.group == "main"}
     main = [t for t in results if t.method in main_names]
     d = cfg.deploy
@@ -415,13 +425,14 @@ def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[
     extra = {"methods": [v["name"] for v in matrix], "tasks": tasks, "env_variant": env_variant(cfg),
              "trials_per_task": trials, "seeds": {c.task: c.seeds for c in cells}}
     trials_json, trials_csv = write_trials(out, results, extra)
-    cell_info = [{"variant": c.variant.name, "task": c.task, "dir": str(c.dir), "status": c.status,
+    cell_info = [{"variant": c.variant.name, "task": c.task, "dir": str(Path(c.dir).resolve()), "status": c.status,
                   "eval_s": records[(c.variant.name, c.task)].get("eval_s")} for c in cells]
     files = {"tables": str(out / "tables.md"), "summary": str(out / "summary.json"), "trials_json": str(trials_json),
              "trials_csv": str(trials_csv)}
     report = {"out": str(out), **extra, "matrix": matrix, "cells": cell_info, "statistics": stats,
-              "paired_vs_full": paired, "plots": plots, "files": files, "timing": timing}
-    runs.write_json_atomic(out / "summary.json", _plain(report))
+              "paired_vs_full": paired, "plots": plots, "files": files, "timing": timing,
+              "environment": provenance.environment(int(d.batch))}
+    runs.write_json_atomic(out / "summary.json", provenance.portable(_plain(report), cfg.run.root))
     report["tables"] = md
     return report
 

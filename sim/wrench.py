@@ -21,9 +21,18 @@ from scipy.signal import butter
 from sim import linalg
 from sim.controller import ArmHandles, as_slice, hand_bodies
 
-# Contact constraint types are the last in mjtConstraint; joint limits, friction and equality come first.
-FIRST_CONTACT_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
-assert FIRST_CONTACT_CONSTRAINT == max(int(c) for c in mujoco.mjtConstraint.__members__.values()) - 2
+# The contact constraint types, by name: their values and their place in mjtConstraint change between MuJoCo
+# releases (4.2 added mjCNSTR_FRICTION_CAPSTAN after them).
+CONTACT_CONSTRAINTS = tuple(int(mujoco.mjtConstraint.__members__[name]) for name in (
+    "mjCNSTR_CONTACT_FRICTIONLESS", "mjCNSTR_CONTACT_PYRAMIDAL", "mjCNSTR_CONTACT_ELLIPTIC"))
+_IS_CONTACT = np.isin(np.arange(max(int(c) for c in mujoco.mjtConstraint.__members__.values()) + 1),
+                      CONTACT_CONSTRAINTS)  # indexed by constraint type: a look-up, cheaper than isin every tick
+
+
+def contact_rows(data: mujoco.MjData) -> np.ndarray:
+    """(nefc,) bool: which constraint rows are contacts (any cone), by constraint type."""
+    return _IS_CONTACT[data.efc_type[:data.nefc]]
+
 
 @dataclass(frozen=True)
 class WrenchNoise:
@@ -58,17 +67,23 @@ class WrenchEstimator:
         rows = self._contact_rows(data)
         if rows is None:
             return self._zero.copy()
-        nefc, first = rows
-        efc_j = data.efc_J.reshape(nefc, -1)
+        efc_j = data.efc_J.reshape(data.nefc, -1)
         # (7, n) in C order, the layout of numpy's efc_j[rows][:, index].T (the layouts decide BLAS's rounding)
-        return efc_j[first:, self._dof].T.copy() @ data.efc_force[first:].copy()
+        return efc_j[rows, self._dof].T.copy() @ data.efc_force[rows].copy()
 
     @staticmethod
-    def _contact_rows(data: mujoco.MjData) -> tuple[int, int] | None:
-        """(nefc, first contact row), None without contact rows. MuJoCo orders the constraint rows equality,
-        friction, limits, then contacts: the contact rows are the last nefc - (ne + nf + nl)."""
-        nefc, first = data.nefc, data.ne + data.nf + data.nl
-        return None if first == nefc else (nefc, first)
+    def _contact_rows(data: mujoco.MjData) -> slice | np.ndarray | None:
+        """The contact rows of the constraint arrays, None without any. MuJoCo stores them as one block after the
+        equality, friction and limit rows: that block as a slice, found by type (contact_rows); any other
+        arrangement as the index array of the contact rows."""
+        first = data.ne + data.nf + data.nl
+        if first == data.nefc:
+            return None
+        is_contact = contact_rows(data)
+        if is_contact[first:].all() and not is_contact[:first].any():
+            return slice(first, data.nefc)
+        index = np.flatnonzero(is_contact)
+        return index if len(index) else None
 
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
         """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""

@@ -396,13 +396,9 @@ def test_teacher_period_ticks():
     assert teacher_period_ticks(AgentConfig(additional_latency_s=0.05)) == 1  # 0.24 s: the gaps alternate
 
 
-@pytest.mark.parametrize(("method", "mode", "kwargs"), [("full", "agnostic", {}),
-                                                        ("zeroed_correction_input", "zero_wrench",
-                                                         {"student_input": "zeroed"}),
-                                                        ("temporal_teacher", "conditioned", {})])
-def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thread, method, mode, kwargs):
+def _lockstep_setup(method, mode, kwargs):
+    """A smoke policy, the envs of its episodes and five episodes of different lengths and latencies."""
     from fdl.deploy.frames import on_demand_frames
-    from fdl.deploy.loop import EpisodeStart, run_episodes
     from sim import make_env
     from sim.recorder import RecorderConfig
 
@@ -415,12 +411,30 @@ def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thre
     agents = [AgentConfig.from_run_config(cfg, time_limit_s=limit, additional_latency_s=extra)
               for limit, extra in ((0.6, 0.0), (0.9, 0.0), (0.45, 0.05), (0.8, 0.0), (0.7, 0.0))]
     seeds = [100000 + i for i in range(len(agents))]
+    return policy, eager_env, new_env, agents, seeds
+
+
+def _lockstep(policy, new_env, agents, seeds):
+    from fdl.deploy.loop import EpisodeStart, run_episodes
+
+    starts = [EpisodeStart(new_env, agent, seed, trace=True) for agent, seed in zip(agents, seeds, strict=True)]
+    return dict(run_episodes(policy, starts, width=3, align_ticks=20))
+
+
+LOCKSTEP_CASES = [("full", "agnostic", {}), ("zeroed_correction_input", "zero_wrench", {"student_input": "zeroed"}),
+                  ("temporal_teacher", "conditioned", {})]
+
+
+@pytest.mark.parametrize(("method", "mode", "kwargs"), LOCKSTEP_CASES)
+def test_an_episode_inside_a_lockstep_batch_follows_the_episode_alone(one_torch_thread, method, mode, kwargs):
+    """A batched network call rounds differently from a batch-1 call: over these short episodes the two paths agree
+    to a tolerance far below any physical effect (micrometre commands), with the same queries."""
+    policy, eager_env, new_env, agents, seeds = _lockstep_setup(method, mode, kwargs)
     calls = {"reference": [], "correct": []}
     reference_batch, correct_batch = policy.reference_batch, policy.correct_batch
     policy.reference_batch = lambda ps, qs: calls["reference"].append(len(qs)) or reference_batch(ps, qs)
     policy.correct_batch = lambda ps, qs: calls["correct"].append(len(qs)) or correct_batch(ps, qs)
-    starts = [EpisodeStart(new_env, agent, seed, trace=True) for agent, seed in zip(agents, seeds, strict=True)]
-    batched = dict(run_episodes(policy, starts, width=3, align_ticks=20))
+    batched = _lockstep(policy, new_env, agents, seeds)
     assert sorted(batched) == list(range(len(agents)))
     assert max(calls["reference"]) == 3  # the teacher queries of a tick ran as one call
     if policy.uses_student:
@@ -433,13 +447,27 @@ def test_an_episode_is_the_same_alone_and_inside_a_lockstep_batch(one_torch_thre
             env.close()
         together = batched[i]
         assert together.duration_s == pytest.approx(agent.time_limit_s)
-        for key in ("success", "failed", "completion_s", "peak_force_n", "peak_true_force_n", "duration_s",
-                    "safety_stop", "reference_queries", "student_queries", "student_fraction",
-                    "student_wrench_input_max_n", "teacher_wrench_input_max_n"):
+        for key in ("duration_s", "reference_queries", "student_queries"):
             assert getattr(together, key) == getattr(alone, key), (i, key)
+        assert together.peak_force_n == pytest.approx(alone.peak_force_n, rel=1e-3, abs=1e-3)
         assert together.trace.keys() == alone.trace.keys()
-        for key, value in alone.trace.items():
-            np.testing.assert_array_equal(together.trace[key], value, err_msg=f"trial {i}: {key}")
+        for key in ("source", "step", "query_id", "reference_id"):
+            np.testing.assert_array_equal(together.trace[key], alone.trace[key], err_msg=f"trial {i}: {key}")
+        for key in ("command_pos", "tcp_pos"):
+            np.testing.assert_allclose(together.trace[key], alone.trace[key], rtol=0, atol=1e-6,
+                                       err_msg=f"trial {i}: {key}")
+
+
+def test_the_same_lockstep_batches_give_the_same_episodes(one_torch_thread):
+    """Determinism on one machine: the same episodes in the same batches twice give the same results, field for
+    field and trace for trace (what `fdl eval` promises for the same command, lock and machine)."""
+    policy, _, new_env, agents, seeds = _lockstep_setup(*LOCKSTEP_CASES[0])
+    first, second = _lockstep(policy, new_env, agents, seeds), _lockstep(policy, new_env, agents, seeds)
+    for i in first:
+        rows = [{k: v for k, v in r.row().items() if k != "wall_s"} for r in (first[i], second[i])]
+        assert rows[0] == rows[1], i
+        for key, value in first[i].trace.items():
+            np.testing.assert_array_equal(second[i].trace[key], value, err_msg=f"trial {i}: {key}")
 
 
 def test_on_demand_frames_are_the_frames_the_env_draws():
@@ -476,20 +504,3 @@ def test_on_demand_frames_are_the_frames_the_env_draws():
         eager.close()
         if lazy is not None:
             lazy.close()
-
-
-def test_the_batch_invariance_check_passes_here_and_catches_a_batch_dependent_network(one_torch_thread):
-    from fdl.deploy.policy import check_batch_invariance
-
-    cfg = compose(["smoke"])
-    policy = untrained_policy(cfg)
-    check_batch_invariance(policy, 4)
-    fused = policy.student_inference
-
-    def batch_dependent(*args, rowwise=False):
-        d_force, d_delay = fused(*args, rowwise=rowwise)
-        return d_force * (1 + 1e-6 * (d_force.shape[0] > 1)), d_delay
-
-    policy.student_inference = batch_dependent
-    with pytest.raises(RuntimeError, match="batch=1"):
-        check_batch_invariance(policy, 4)

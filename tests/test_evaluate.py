@@ -2,9 +2,11 @@
 
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
+import torch
 
 from fdl.config import compose
 from fdl.evaluate import latency_curves, plots, statistics, tables, write_trials
@@ -288,14 +290,21 @@ def test_fdl_eval_end_to_end_on_the_smoke_profile(tmp_path, capsys):
     for name in ("trials.csv", "summary.json", "tables.md", "plots/trace_full.png", "videos/full-usb_insertion-103000.gif"):
         assert (out / name).is_file(), name
     assert list((out / "tb").iterdir())
-    # neither the worker count nor the lockstep batches change the outcome or the trace of a trial
+    # the summary records its environment and names no directory of this machine
+    report = json.loads((out / "summary.json").read_text())
+    env = report["environment"]
+    assert env["batch"] == 16 and env["packages"]["torch"] == torch.__version__ and env["cpu"]["model"]
+    assert env["lock"]["sha256"] and env["lock"]["mismatches"] == []
+    assert str(tmp_path) not in (out / "summary.json").read_text()
+    assert report["files"]["summary"] == os.path.relpath(out / "summary.json", root)
+    # the worker count does not change the outcome or the trace of a trial at a given batch width
     cfg = compose(["smoke"], [f"run.root={root}", f"data.root={data}", "deploy.time_limit_s=1.0"])
     methods = ["full", "temporal_teacher"]
-    alone = run_trials(cfg, methods, 3, workers=1, progress=False, batch=1, traces=3)
     strip = lambda r: {k: v for k, v in r.row().items() if k != "wall_s"}  # noqa: E731
-    for workers, batch in ((1, 3), (1, 2), (2, 8)):
-        together = run_trials(cfg, methods, 3, workers=workers, progress=False, batch=batch, traces=3)
-        assert [strip(r) for r in together] == [strip(r) for r in alone], (workers, batch)
-        for a, b in zip(alone, together, strict=True):
+    for batch in (1, 2):
+        one = run_trials(cfg, methods, 3, workers=1, progress=False, batch=batch, traces=3)
+        two = run_trials(cfg, methods, 3, workers=2, progress=False, batch=batch, traces=3)
+        assert [strip(r) for r in one] == [strip(r) for r in two], batch
+        for a, b in zip(one, two, strict=True):
             for key, value in a.trace.items():
                 np.testing.assert_array_equal(b.trace[key], value, err_msg=f"{a.method} {a.seed} {key}")

@@ -16,7 +16,7 @@ from fdl import runs
 from fdl.cli import main
 from fdl.config import ConfigError, compose
 from fdl.deploy.onnx_student import EXPORT_TOLERANCE, OnnxStudent, export_student
-from fdl.deploy.policy import build_policy, check_batch_invariance
+from fdl.deploy.policy import build_policy
 from fdl.evaluate.specs import policy_spec
 from fdl.models.prefix import Prefix
 from fdl.models.student import CorrectionStudent, random_inputs
@@ -69,8 +69,8 @@ def test_onnxruntime_matches_torch_on_the_inputs_of_a_simulated_episode(exported
     calls = []
     onnx_student = policy.student_inference
 
-    def recorded(*args, rowwise=False):
-        out = onnx_student(*args, rowwise=rowwise)
+    def recorded(*args):
+        out = onnx_student(*args)
         calls.append((args, out))
         return out
 
@@ -87,16 +87,12 @@ def test_onnxruntime_matches_torch_on_the_inputs_of_a_simulated_episode(exported
     assert largest > 0.1  # corrections of a size at which the tolerance means something
     assert torch.cat([args[1] for args, _ in calls]).abs().max() > 0  # the episode's wrench reached the student
 
-    # a batch of those inputs: row-wise, every row bit for bit its own call; in one call, within the tolerance
+    # a batch of those inputs in one call: every row within the tolerance of its own call
     batch = [Prefix.cat([args[0] for args, _ in calls[:5]])] + [torch.cat([args[i] for args, _ in calls[:5]])
                                                                  for i in range(1, 6)]
     alone = [torch.cat([out[j] for _, out in calls[:5]]) for j in range(2)]
-    for a, b in zip(onnx_student(*batch, rowwise=True), alone, strict=True):
-        assert torch.equal(a, b)
     for a, b in zip(onnx_student(*batch), alone, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=EXPORT_TOLERANCE)
-    policy.student_inference = onnx_student
-    check_batch_invariance(policy, 4)  # what a batched evaluation checks before it starts
 
 
 def test_the_file_records_what_a_runtime_checks_and_refuses_other_students_and_inputs(exported):

@@ -71,21 +71,21 @@ def _same_trials(local, remote) -> None:
 
 
 @pytest.mark.ray
-def test_ray_trials_are_the_local_backends_bit_for_bit_and_arrive_one_by_one(trained, one_torch_thread):
+def test_ray_trials_are_the_local_backends_for_the_same_batches_and_arrive_one_by_one(trained, one_torch_thread):
     from fdl.evaluate.ray_backend import RayBackend
-    from fdl.evaluate.rollouts import eval_seeds, run_jobs, run_trials, trial_jobs
+    from fdl.evaluate.rollouts import eval_seeds, run_jobs, trial_jobs
 
     cfg = compose(["smoke"], _overrides(trained))
-    alone = run_trials(cfg, METHODS, 3, workers=1, progress=False, batch=1, traces=3)  # unbatched, in this process
-    assert len({r.peak_force_n for r in alone}) > 1  # the trials differ: equality below is no coincidence
     jobs = trial_jobs(cfg, METHODS, eval_seeds(cfg, trials=3), traces=3)
     with RayBackend(num_cpus=2) as backend:
         assert backend.slots == 2
         for batch in (2, 1):  # lockstep groups of 2 and 1 trial (two tasks per method), and one trial per task
+            local = run_jobs(jobs, progress=False, batch=batch)  # the same groups in this process
+            assert len({r.peak_force_n for r in local}) > 1  # the trials differ: equality below is no coincidence
             arrived: list[tuple[int, str, int]] = []
             remote = run_jobs(jobs, progress=False, batch=batch, backend=backend,
                               on_result=lambda i, result, seen=arrived: seen.append((i, result.method, result.seed)))
-            _same_trials(alone, remote)
+            _same_trials(local, remote)
             assert sorted(arrived) == [(i, j.spec.method, j.seed) for i, j in enumerate(jobs)]
         # a node that does not see the runs (no shared filesystem): one line naming the path and the node
         elsewhere = dataclasses.replace(jobs[0], spec=dataclasses.replace(jobs[0].spec, teacher_ckpt="/nowhere/x.ckpt"))
@@ -116,7 +116,7 @@ def test_fdl_eval_with_the_ray_backend_writes_the_local_backends_trials_traces_a
         rows = json.loads((out / "trials.json").read_text())["trials"]
         results = [TrialResult.from_row(r) for r in rows]
         for r in results:
-            r.trace = dict(np.load(r.trace_path))
+            r.trace = dict(np.load(out / r.trace_path))
         outputs[backend] = summary, results, (out / "tables.md").read_text()
     (local, local_trials, local_tables), (ray, ray_trials, ray_tables) = outputs["local"], outputs["ray"]
     _same_trials(local_trials, ray_trials)

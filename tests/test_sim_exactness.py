@@ -10,7 +10,7 @@ import numpy as np
 
 import sim
 from sim.geometry import max_force_norm
-from sim.wrench import FIRST_CONTACT_CONSTRAINT, ContactForceLowPass
+from sim.wrench import ContactForceLowPass, contact_rows
 
 
 def _pushing_states(ticks: int = 500):
@@ -47,7 +47,7 @@ def test_contact_torques_and_truth_match_the_plain_expressions():
     touched = 0
     for env in _pushing_states():
         m, d, est = env.model, env.data, env.estimators[0]
-        rows = d.efc_type >= FIRST_CONTACT_CONSTRAINT  # the contact rows, whatever their order
+        rows = contact_rows(d)  # the contact rows, whatever their order
         plain = d.efc_J.reshape(d.nefc, -1)[rows][:, est.arm.dof].T @ d.efc_force[rows] if d.nefc else np.zeros(7)
         assert est.external_joint_torques(d).tobytes() == plain.tobytes()
         assert env.truths[0](m, d).tobytes() == _truth_by_loop(m, d, env.truths[0]).tobytes()

@@ -136,7 +136,7 @@ def analyze(eval_dir: str | Path, dataset: str | Path | None = None, contact_thr
         raise ValueError(f"no trial in {listing} has a trace: rerun fdl eval with --traces N (N = --trials for all)")
     methods: dict[str, dict] = {}
     for row in traced:
-        with np.load(row["trace_path"]) as data:
+        with np.load(eval_dir / row["trace_path"]) as data:
             _add(methods, row["method"], row, {k: data[k] for k in data.files}, contact_threshold_n)
     if dataset is not None:
         from sim.dataset import Dataset

@@ -23,7 +23,11 @@
     rollout_sim_s_per_wall_s_unbatched_on_demand_frames   one at a time, but frames drawn only when read
                           (fdl.deploy.frames, as the batched envs do): what batching the networks adds on top
     rollout_by_method     both figures for ForceDelta and the Temporal Teacher (direct chunks)
-    rollout_outcomes_identical           whether the episodes run both ways have the same outcomes
+    rollout_unbatched_identical          whether the unbatched episodes on both kinds of env are the same, field for
+                          field (the frames on demand are the frames every-frame envs draw)
+    rollout_batched_peak_force_max_diff_n  the largest difference in peak force between an episode in a lockstep
+                          batch and the same episode alone: a batched call rounds differently from a batch-1
+                          call (docs/reproducibility.md), so the two agree to a tolerance, not bit for bit
 
 Medians over repeated calls. The networks are untrained (timing barely depends on the weights; seeded, so every
 run rolls out the same episodes) with the normalizer of one expert demonstration (corrections at a demonstration's
@@ -184,7 +188,8 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
         "rollout_episode_s": EPISODE_S, "rollout_episodes": {"batched": max(width, episodes), "unbatched": episodes},
         "rollout_sim_s_per_wall_s_unbatched_on_demand_frames": ours["unbatched_on_demand_frames"],
         "rollout_by_method": {k: {"batched": v["batched"], "unbatched": v["unbatched"]} for k, v in rollout.items()},
-        "rollout_outcomes_identical": all(v["identical"] for v in rollout.values()),
+        "rollout_unbatched_identical": all(v["unbatched_identical"] for v in rollout.values()),
+        "rollout_batched_peak_force_max_diff_n": max(v["batched_peak_force_max_diff_n"] for v in rollout.values()),
     }
 
 
@@ -192,7 +197,7 @@ def _rollouts(env, policy, agent, episodes: int, width: int, on_demand: bool = F
     """Throughput (sim s / wall s) of `episodes` episodes one at a time on `env` (every frame rendered: today's
     path), with `on_demand` also on an env drawing only the frames read (fdl.deploy.frames), and of
     max(width, episodes) episodes in lockstep batches of `width` on such envs (the same seeds first); whether the
-    episodes run more than one way came out the same."""
+    unbatched episodes came out the same both ways, and how far the batched ones are from them in peak force."""
     def one_at_a_time(env):
         results, start = [], time.perf_counter()
         for seed in range(episodes):
@@ -214,7 +219,9 @@ def _rollouts(env, policy, agent, episodes: int, width: int, on_demand: bool = F
     start = time.perf_counter()
     batched = dict(run_episodes(policy, starts, width, teacher_period_ticks(agent, policy.direct)))
     out["batched"] = sum(r.duration_s for r in batched.values()) / (time.perf_counter() - start)
-    out["identical"] = all(_same(batched[i], r[i]) for r in runs for i in range(episodes))
+    out["unbatched_identical"] = all(_same(a, b) for a, b in zip(*runs, strict=True)) if len(runs) > 1 else True
+    out["batched_peak_force_max_diff_n"] = max(abs(batched[i].peak_force_n - unbatched[i].peak_force_n)
+                                               for i in range(episodes))
     return out
 
 

@@ -297,7 +297,8 @@ class DeployConfig:
     env_variant: str | None = value(None, OrNone(Name()))  # evaluation env variant (null: task.variant; unseen)
     trials: int = value(20, AT_LEAST_ONE)  # trials per method and task
     # trials of a method stepped in lockstep per process, the networks batched across them (1: one trial at a
-    # time, the unbatched path); outcomes are bit for bit the same at every width (fdl.deploy.loop.run_episodes)
+    # time, the unbatched path); a width is part of the result: other widths give other trials of the same
+    # distribution (docs/reproducibility.md)
     batch: int = value(16, AT_LEAST_ONE)
     seed_base: int = value(100000, SEED)  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i
     bootstrap_samples: int = value(2000, AT_LEAST_ONE)  # resamples of the 95% bootstrap confidence intervals

@@ -8,9 +8,10 @@
     for i, result in run_episodes(policy, [EpisodeStart(make_env_fn, agent, seed), ...], width=8): ...
 
 Batches. run_episodes steps `width` envs in lockstep in one process: on every tick the teacher queries that start
-on it run as one network call, and so do the student queries, in the networks' row-wise mode
-(fdl.models.rowwise), so every episode's outcome and trace are bit for bit those of run_episode, whichever
-episodes share its batch (tests/test_agent.py, tests/test_rowwise.py). Both drive the same per-env tick logic
+on it run as one network call, and so do the student queries. A batched call rounds differently from a batch-1
+call, so an episode of a batch follows run_episode's to float rounding, and a contact rollout can then diverge
+from it; the same episodes in the same batches give the same results on one machine and lock (tests/test_agent.py,
+docs/reproducibility.md). Both drive the same per-env tick logic
 (_Episode); each env keeps its own executor (Policy.replica), renderer, clocks and seeds.
 
 Time. Every decision runs on the episode clock t = tick / control_hz (obs["time"]); the models are
@@ -419,11 +420,11 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
     """Episodes of one policy, `width` envs stepped in lockstep, the networks batched across them.
 
     Yields (index into `episodes`, result) as episodes end. Every tick, the teacher queries that start on it run as
-    one call (Policy.reference_batch) and so do the student queries (Policy.correct_batch), in row-wise mode
-    (fdl.models.rowwise): each episode's outcome and trace are bit for bit run_episode's, whichever episodes share
-    the batch. Each env keeps its own executor (Policy.replica), renderer and clocks; a freed slot takes the next
-    episode on a tick that is a multiple of `align_ticks` (teacher_period_ticks: the teacher queries of the
-    episodes then fall on the same ticks). result.wall_s is the wall time the batch ran while the episode did.
+    one call (Policy.reference_batch) and so do the student queries (Policy.correct_batch): each episode follows
+    run_episode's to float rounding. Each env keeps its own executor (Policy.replica), renderer and clocks; a freed
+    slot takes the next episode on a tick that is a multiple of `align_ticks` (teacher_period_ticks: the teacher
+    queries of the episodes then fall on the same ticks). result.wall_s is the wall time the batch ran while the
+    episode did.
     """
     if width < 1 or align_ticks < 1:
         raise ValueError(f"width and align_ticks must be >= 1, got {width} and {align_ticks}")

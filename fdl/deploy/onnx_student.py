@@ -3,7 +3,7 @@
     metadata = export_run("runs/stage3/usb_insertion-default-smoke-full", "student.onnx")   # fdl export student
     student = OnnxStudent("student.onnx")            # onnxruntime on one intra-op thread
     student.check_matches(module.student, "CKPT")    # ValueError unless the file was exported from these weights
-    dF_hat, dD_hat = student(context, force, force_mask, state, reference, timing, rowwise=False)
+    dF_hat, dD_hat = student(context, force, force_mask, state, reference, timing)
 
 What the file holds. CorrectionStudent.forward, both passes of Phi (dF_hat and dD_hat) in one graph, exported
 with torch.onnx's dynamo exporter: the module path traces into one clean graph, while the fused inference path
@@ -29,11 +29,7 @@ its directory and renamed, so a reader never sees half a file.
 
 Values. The exported graph checks no values (an exporter cannot branch on them: fdl.models.student.check_inputs);
 OnnxStudent checks the same shapes, the context mask and the finite wrench history in Python before each call,
-with the torch paths' errors. Batches: with `rowwise` (what batched evaluation passes for batch > 1,
-fdl.deploy.policy.correct_batch) the rows run one at a time, each through the batch-1 call, so every row
-gets bit for bit its batch-1 result and evaluation's batch invariance (fdl.models.rowwise) holds for this
-backend as well (fdl.deploy.policy.check_batch_invariance verifies it before a batched evaluation); without it a
-batch is one onnxruntime call.
+with the torch paths' errors. A batch is one onnxruntime call.
 
 onnx, onnxruntime and onnxscript (torch.onnx's exporter needs it) are the optional extra `onnx` of the package:
 pip install -e '.[onnx]'; without them the functions that need them raise a ModuleNotFoundError that says so.
@@ -262,11 +258,10 @@ class OnnxStudent:
         return self.runtime.run(list(OUTPUTS), feeds)
 
     def __call__(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
-                 reference: torch.Tensor, timing: torch.Tensor, rowwise: bool = False
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """FusedStudent's contract: -> (dF_hat, dD_hat), each (B, K, 9A) float32; `rowwise`: one row at a time."""
-        b = check_inputs(context, force, state, reference, timing, self.state_dim, self.k_steps, self.pose_dim,
-                         self.d_prefix)
+                 reference: torch.Tensor, timing: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """FusedStudent's contract: -> (dF_hat, dD_hat), each (B, K, 9A) float32."""
+        check_inputs(context, force, state, reference, timing, self.state_dim, self.k_steps, self.pose_dim,
+                     self.d_prefix)
         check_history(force, force_mask, self.wrench_dim)
         if context.tokens.shape[1] != self.n_context or force.shape[1] != self.history:
             raise ValueError(f"{self.path} takes {self.n_context} prefix tokens and a wrench history of "
@@ -276,10 +271,5 @@ class OnnxStudent:
         for name, x in zip(INPUTS, tensors, strict=True):
             if str(x.dtype).removeprefix("torch.") != self.metadata["inputs"][name]["dtype"]:
                 raise ValueError(f"student input {name} must be {self.metadata['inputs'][name]['dtype']}, got {x.dtype}")
-        feeds = _feeds(tensors)
-        if rowwise and b > 1:
-            rows = [self._run({name: x[i:i + 1] for name, x in feeds.items()}) for i in range(b)]
-            out = [np.concatenate([row[j] for row in rows]) for j in range(len(OUTPUTS))]
-        else:
-            out = self._run(feeds)
+        out = self._run(_feeds(tensors))
         return torch.from_numpy(out[0]), torch.from_numpy(out[1])

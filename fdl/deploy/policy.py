@@ -5,7 +5,6 @@
     policy.reference(t, obs, instruction, history, eps) -> Reference;  policy.correct(query, obs, history)
     policy.reference_batch(replicas, queries), policy.correct_batch(replicas, queries)   # one call for many envs
     policy.place_teacher("cuda")             # the teacher's networks on an accelerator (a policy server's)
-    check_batch_invariance(policy, width)    # raises unless a batch gives every row its batch-1 result here
 
 Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run directories);
 a policy only executes them. reference_mode and student_input take the values of the methods table (fdl.methods):
@@ -210,7 +209,8 @@ class Policy:
     @torch.no_grad()
     def reference_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
         """The teacher queries (t, obs, instruction, history, eps) of `policies` (replicas of this policy, one per
-        query) in one network call; each reference is bit for bit the one its policy's `reference` gives alone."""
+        query) in one network call; each reference is the one its policy's `reference` gives alone up to float rounding
+        (the kernels a batch gets are not the batch-1 ones: docs/reproducibility.md)."""
         teacher = self.teacher
         inputs = [p._teacher_inputs(t, obs, instruction, history) for p, (t, obs, instruction, history, _) in
                   zip(policies, queries, strict=True)]
@@ -221,7 +221,7 @@ class Policy:
         force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]).to(on) for i in range(2))
         mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
         if self.rtc is None:
-            chunks = teacher.sample(prefix, state, force, eps, mode, rowwise=len(queries) > 1)
+            chunks = teacher.sample(prefix, state, force, eps, mode)
         else:  # one row at a time, as at batch 1: each guided by its own episode's committed prefix
             chunks = torch.cat([p._guided_chunk(Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
                                                 None if force is None else (force[0][i:i + 1], force[1][i:i + 1]),
@@ -252,7 +252,7 @@ class Policy:
     @torch.no_grad()
     def regenerate_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
         """The re-generations (t, history) of `policies` (replicas of this policy, one per query) in one network
-        call; each is bit for bit the one its policy's `regenerate` gives alone (see fdl.deploy.regeneration)."""
+        call; each is the one its policy's `regenerate` gives alone up to float rounding (see fdl.deploy.regeneration)."""
         chunks = [p._chunk for p in policies]
         for p, (t, _) in zip(policies, queries, strict=True):
             if not p.regenerates_at(t):
@@ -262,7 +262,7 @@ class Policy:
         force = tuple(_stack([x[i] for x in inputs]).to(self.device) for i in range(2))
         prefix = Prefix.cat([c.prefix for c in chunks]) if len(chunks) > 1 else chunks[0].prefix
         state, eps = _stack([c.state for c in chunks]), _stack([c.eps for c in chunks])
-        out = self.teacher.sample(prefix, state, force, eps, "conditioned", rowwise=len(queries) > 1).cpu()
+        out = self.teacher.sample(prefix, state, force, eps, "conditioned").cpu()
         return [Reference(out[i].double(), c.state_pos, c.state_rot, c.query_time) for i, c in enumerate(chunks)]
 
     def _guided_chunk(self, prefix: Prefix, state: torch.Tensor, force, eps: torch.Tensor, mode: str, t: float,
@@ -299,8 +299,8 @@ class Policy:
     @torch.no_grad()
     def correct_batch(self, policies: list[Policy], queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The student queries (query, obs, history) of `policies` (replicas of this policy, one per query) in one
-        network call; each result is bit for bit the one its policy's `correct` gives alone (the inputs are
-        normalized and audited element for element, the network runs row-wise)."""
+        network call; each result is the one its policy's `correct` gives alone up to float rounding (the inputs are
+        normalized and audited element for element)."""
         raw = [p._student_history(q.start_time, history) for p, (q, _, history) in zip(policies, queries, strict=True)]
         values, mask = (torch.from_numpy(np.stack([r[i] for r in raw])) for i in range(2))
         force = self.normalizer.normalize_wrench_history(values, mask)
@@ -310,8 +310,7 @@ class Policy:
         given = [q[0].inputs for q in queries]
         context = Prefix(_stack([g["context"].tokens for g in given]), _stack([g["context"].mask for g in given]))
         reference, timing = _stack([g["reference"] for g in given]), _stack([g["timing"] for g in given])
-        d_force, d_delay = self.student_inference(context, force, mask, state, reference, timing,
-                                                  rowwise=len(queries) > 1)
+        d_force, d_delay = self.student_inference(context, force, mask, state, reference, timing)
         return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
 
 
@@ -387,56 +386,3 @@ def build_policy(spec: PolicySpec) -> Policy:
     return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
                   spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
                   wrench_bank=bank, rtc=spec.rtc, student_inference=inference, regeneration=spec.regeneration)
-
-
-@torch.no_grad()
-def check_batch_invariance(policy: Policy, width: int, seed: int = 0) -> None:
-    """Raise RuntimeError unless this machine gives each row of a batch of `width` (and of 2 and 3) bit for bit its
-    batch-1 result in the policy's networks (row-wise mode, fdl.models.rowwise), on synthetic inputs of the
-    deployed shapes: what batched evaluation relies on (kernels are chosen by shape, not by value)."""
-    width = int(width)
-    if width < 2:
-        return
-    g = torch.Generator().manual_seed(seed)
-    teacher, n = policy.teacher, width
-    size, cams = policy.image_size, len(policy.cameras)
-    images = torch.randint(0, 256, (n, cams, 3, size, size), generator=g, dtype=torch.uint8)
-    tokens, token_mask = (x.expand(n, -1) for x in teacher.encode_instructions([" ".join(teacher.vocab[2:6])]))
-    state = torch.randn(n, teacher.state_dim, generator=g)
-    eps = torch.randn(n, policy.horizon, policy.action_dim, generator=g)
-    length = policy.history().length
-    force = (torch.randn(n, length, teacher.force_dim, generator=g), torch.ones(n, length, dtype=torch.bool))
-    mode = "agnostic" if policy.reference_mode == "agnostic" else "conditioned"
-    history = None if mode == "agnostic" else force
-
-    def rows(x, idx):
-        return None if x is None else tuple(v[idx] for v in x) if isinstance(x, tuple) else x[idx]
-
-    def teacher_out(idx, rowwise):
-        prefix = teacher.encode_prefix(images[idx], tokens[idx], token_mask[idx])
-        return prefix.tokens, teacher.sample(prefix, state[idx], rows(history, idx), eps[idx], mode, rowwise=rowwise)
-
-    alone = [teacher_out(slice(i, i + 1), False) for i in range(n)]
-    widths = sorted({w for w in (2, 3, n) if w <= n})
-    student = policy.student_inference
-    if student is not None:
-        dims = policy.student.student
-        context = torch.cat([a[0] for a in alone])
-        inputs = (Prefix(context, torch.ones(context.shape[:2], dtype=torch.bool)), *force,
-                  torch.randn(n, dims.state_dim, generator=g), torch.randn(n, dims.k_steps, dims.pose_dim, generator=g),
-                  torch.rand(n, 2, generator=g))
-        take = lambda idx: [Prefix(x.tokens[idx], x.mask[idx]) if isinstance(x, Prefix) else x[idx]  # noqa: E731
-                            for x in inputs]
-        student_alone = [student(*take(slice(i, i + 1))) for i in range(n)]
-    for w in widths:
-        idx = slice(0, w)
-        tokens_w, chunks = teacher_out(idx, True)
-        same = all(torch.equal(tokens_w[i:i + 1], alone[i][0]) and torch.equal(chunks[i:i + 1], alone[i][1])
-                   for i in range(w))
-        if same and student is not None:
-            out = student(*take(idx), rowwise=True)
-            same = all(torch.equal(out[j][i:i + 1], student_alone[i][j]) for i in range(w) for j in range(2))
-        if not same:
-            raise RuntimeError(f"on this machine a batch of {w} does not give every row its batch-1 result in the "
-                               f"networks of {policy.name!r} (BLAS/kernel behaviour, fdl.models.rowwise): evaluate "
-                               "with deploy.batch=1 (--batch 1), the unbatched path")

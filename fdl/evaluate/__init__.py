@@ -17,9 +17,11 @@ writes step 3 from the results, for callers that run the trials of several evalu
      latency study (full and temporal_teacher at every deploy.latency_study_s additional latency)
   3. outputs in `out` (default <run.root>/eval/<tasks>-<env variant>-<profile>/):
         config.yaml      the resolved base config
-        trials.json      every trial (rows) + seeds, methods, tasks;  trials.csv  the same rows
+        trials.json      every trial (rows) + seeds, methods, tasks;  trials.csv  the same rows (trace_path and
+                         video_path relative to this directory)
         summary.json     per method x task summaries, bootstrap intervals, paired success differences vs full,
-                         latency curves, timings
+                         latency curves, timings, the environment (fdl.provenance); its paths are relative to
+                         run.root
         tables.md        Tables II-V (where applicable), intervals, latency table
         plots/           trace_<method>.png (one contact episode per method), latency_sensitivity.png,
                          cache_age.png (latency study: deployed vs trained cache ages, fdl.evaluate.cache_age)
@@ -44,7 +46,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from fdl import runs
+from fdl import provenance, runs
 from fdl.config import for_task
 from fdl.deploy.loop import AgentConfig
 from fdl.evaluate import plots, statistics, tables
@@ -177,7 +179,8 @@ def write_trials(out: Path, trials: list[TrialResult], extra: dict) -> tuple[Pat
 
 
 def _save_media(out: Path, trials: list[TrialResult]) -> None:
-    """Traces as .npz and videos as .gif; records their paths on the trials (and drops the frames)."""
+    """Traces as .npz and videos as .gif; records their paths, relative to `out`, on the trials (and drops the
+    frames)."""
     for t in trials:
         stem = f"{t.method}-{t.task}-{t.seed}" + (f"-lat{round(1000 * t.additional_latency_s)}ms"
                                                  if t.study != "main" else "")
@@ -185,7 +188,7 @@ def _save_media(out: Path, trials: list[TrialResult]) -> None:
             path = out / "traces" / f"{stem}.npz"
             path.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(path, **t.trace)
-            t.trace_path = str(path)
+            t.trace_path = str(path.relative_to(out))
         if t.frames:
             from PIL import Image
 
@@ -195,7 +198,7 @@ def _save_media(out: Path, trials: list[TrialResult]) -> None:
             images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
                       for f in t.frames]
             images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / 30, loop=0)
-            t.video_path = str(path)
+            t.video_path = str(path.relative_to(out))
             t.frames = None
 
 
@@ -348,7 +351,7 @@ def plan_evaluation(cfg: DictConfig, methods: list[str], *, tasks: list[str] | N
 def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     """Step 3 of an evaluation: the outputs of a plan's results (in plan.jobs order) in plan.out; returns the report."""
     ran = time.perf_counter()
-    cfg, out, latency_study = plan.cfg, plan.out, plan.latency_study
+    cfg, out, latency_study = plan.cfg, plan.out.resolve(), plan.latency_study
     study_methods = list(LATENCY_METHODS) if latency_study else []
     d = cfg.deploy
     main = [t for t in results if t.study == "main"]
@@ -403,8 +406,8 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     timing["total_s"] = round(time.perf_counter() - plan.started, 3)
     report = {"out": str(out), **extra, "summaries": summaries, "statistics": stats, "paired_vs_full": paired,
               "latency": curves, "cache_age": ages, "traces": made_traces, "plots": plot_paths, "files": files,
-              "timing": timing}
-    _write_json(out / "summary.json", report)
+              "timing": timing, "environment": provenance.environment(int(d.batch))}
+    _write_json(out / "summary.json", provenance.portable(report, cfg.run.root))
     report["tables"] = md
     return report
 

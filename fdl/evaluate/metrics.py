@@ -55,7 +55,7 @@ class TrialResult:
     wall_s: float
     safety_stop: bool = False  # the simulator's safety reflex stopped the arm (a failed trial)
     study: str = "main"  # main | latency
-    trace_path: str | None = None
+    trace_path: str | None = None  # relative to the directory of the trials.json that lists the trial
     video_path: str | None = None
     peak_true_force_n: float = math.nan  # peak of the true contact force norm (N)
     student_wrench_input_max_n: float | None = None  # largest physical wrench component the student received

@@ -1,12 +1,11 @@
 """Evaluation trials as Ray tasks, on a cluster or on a local Ray (`--backend ray [--address ADDR]`).
 
     with RayBackend(address=None, num_cpus=2) as backend:       # a local Ray, started when first needed
-        results = run_jobs(jobs, batch=16, backend=backend)      # the local backend's TrialResults, bit for bit
+        results = run_jobs(jobs, batch=16, backend=backend)      # the local backend's TrialResults
 
 Units. The jobs are cut as the local backend cuts them (fdl.evaluate.rollouts): with batch = 1 one trial per task,
-else one lockstep group of batch_groups(jobs, slots, batch) per task, slots being the cluster's CPUs. A trial's
-outcome and trace do not depend on the group it runs in (the batch invariance rollouts relies on, checked in every
-worker process before its first batch), so the results are those of the local backend for the same seeds. Each
+else one lockstep group of batch_groups(jobs, batch) per task: the groups of the local backend, so on workers of
+the same machine kind and lock the results are the local backend's for the same seeds and batch width. Each
 task takes one CPU and runs on one torch thread; the results stream back as the tasks finish (ray.wait).
 
 Weights travel by path, on a shared filesystem. A task carries the trials' PolicySpec (checkpoint paths, the
@@ -135,7 +134,7 @@ class RayBackend:
         if not jobs:
             return
         ray = self._connect()
-        groups = [[i] for i in range(len(jobs))] if batch == 1 else batch_groups(jobs, self.slots, batch)
+        groups = [[i] for i in range(len(jobs))] if batch == 1 else batch_groups(jobs, batch)
         pending = {self._task.remote(batch, [jobs[i] for i in group]): group for group in groups}
         try:
             while pending:

@@ -15,10 +15,11 @@ cache keyed by the picklable PolicySpec) and uses one torch thread. Results come
 do not depend on the worker count (everything runs on simulated time from the trial seed).
 
 Batches. With batch > 1 (deploy.batch, default 16) each process runs the trials of a method `batch` at a time
-in lockstep with the networks batched across them (run_batch, fdl.deploy.loop.run_episodes); a trial's outcome
-and trace are bit for bit those of batch = 1 (one trial at a time, run_trial), whatever trials share its
-batch, which the process checks on its machine before the first batch of a method
-(fdl.deploy.policy.check_batch_invariance). Jobs of one method are grouped in job order (batch_groups).
+in lockstep with the networks batched across them (run_batch, fdl.deploy.loop.run_episodes). Jobs of one method are
+grouped in job order (batch_groups), so the same command gives the same batches and, on one machine and lock, the
+same trials. A batched network call rounds differently from batch-1 calls, so a trial's outcome can differ from
+its outcome at batch = 1 (run_trial, one trial at a time) or in another batch: both sample the same distribution
+of outcomes (docs/reproducibility.md).
 
 Backends. The units of work (a trial with batch = 1, a batch group otherwise) run in this process or in spawned
 workers (local_stream, results in job order), or on a Backend: Ray tasks on a cluster or a local Ray
@@ -41,7 +42,7 @@ from tqdm import tqdm
 from fdl.data.datamodule import dataset_dir
 from fdl.deploy.frames import on_demand_frames
 from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
-from fdl.deploy.policy import Policy, PolicySpec, build_policy, check_batch_invariance
+from fdl.deploy.policy import Policy, PolicySpec, build_policy
 from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.specs import policy_spec
 from sim import TASKS, EnvConfig, make_env  # sim sets MUJOCO_GL before mujoco is imported
@@ -169,20 +170,14 @@ def run_trial(job: TrialJob) -> TrialResult:
     return _trial_result(job, result, n_arms)
 
 
-_CHECKED: set[tuple[PolicySpec, int]] = set()
-
-
 def run_batch(jobs: list[TrialJob], width: int) -> Iterator[tuple[int, TrialResult]]:
     """Trials of ONE policy spec, `width` at a time in lockstep (fdl.deploy.loop.run_episodes): (index, result) as
-    they end. The outcomes are run_trial's bit for bit; the machine is checked for that first (once per process)."""
+    they end."""
     spec = jobs[0].spec
     if any(job.spec != spec for job in jobs):
         raise ValueError("a lockstep batch runs one policy: group the jobs by spec")
     policy = _policy(spec)
     width = max(1, min(int(width), len(jobs)))
-    if (spec, width) not in _CHECKED:
-        check_batch_invariance(policy, width)
-        _CHECKED.add((spec, width))
     n_arms: dict[int, int] = {}
 
     def start(i: int, job: TrialJob) -> EpisodeStart:
@@ -211,16 +206,16 @@ def run_batch_one_thread(item: tuple[list[TrialJob], int]) -> list[tuple[int, Tr
     return list(run_batch(*item))
 
 
-def batch_groups(jobs: list[TrialJob], workers: int, batch: int) -> list[list[int]]:
+def batch_groups(jobs: list[TrialJob], batch: int) -> list[list[int]]:
     """Indices of the jobs grouped for lockstep batches: one policy spec per group, in job order, each spec's jobs
-    split into max(batch, ceil(n / workers)) per group so that every worker gets work."""
+    split into groups of `batch` (the last one shorter). The groups depend on the jobs and the batch width only,
+    never on the worker count or the backend, so neither changes which trials share a batch."""
     by_spec: dict[PolicySpec, list[int]] = {}
     for i, job in enumerate(jobs):
         by_spec.setdefault(job.spec, []).append(i)
     groups = []
     for indices in by_spec.values():
-        size = max(batch, -(-len(indices) // workers))
-        groups += [indices[k:k + size] for k in range(0, len(indices), size)]
+        groups += [indices[k:k + batch] for k in range(0, len(indices), batch)]
     return groups
 
 
@@ -238,11 +233,11 @@ def local_stream(jobs: list[TrialJob], workers: int, batch: int) -> Iterator[tup
             yield from enumerate(stream)
     elif workers == 1:  # in this process: results come out trial by trial
         torch.set_num_threads(1)
-        for group in batch_groups(jobs, workers, batch):
+        for group in batch_groups(jobs, batch):
             for j, result in run_batch([jobs[i] for i in group], batch):
                 yield group[j], result
     else:
-        groups = batch_groups(jobs, workers, batch)
+        groups = batch_groups(jobs, batch)
         items = [([jobs[i] for i in group], batch) for group in groups]
         with contextlib.closing(ordered_map(run_batch_one_thread, items, workers)) as stream:
             for group, finished in zip(groups, stream, strict=True):
@@ -257,7 +252,8 @@ def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True, batc
 
     batch > 1: the trials of each method run `batch` at a time in lockstep, the networks batched across them
     (run_batch); batch = 1: one trial at a time (run_trial). backend None: this process, or `workers` spawned
-    worker processes; else the backend's (Ray tasks). The results depend on none of these settings.
+    worker processes; else the backend's (Ray tasks). The results depend on the batch width (batch_groups), not on
+    the worker count or the backend.
     """
     if workers < 1 or batch < 1:
         raise ValueError(f"workers and batch must be >= 1, got {workers} and {batch}")

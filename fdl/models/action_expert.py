@@ -18,7 +18,6 @@ import torch
 from torch import nn
 
 from fdl.models.prefix import Attention, FeedForward, Prefix
-from fdl.models.rowwise import rows
 
 
 def sinusoidal_embedding(tau: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -31,11 +30,9 @@ def sinusoidal_embedding(tau: torch.Tensor, dim: int, min_period: float = 4e-3, 
     return torch.cat([angle.sin(), angle.cos()], dim=-1).to(tau.dtype)
 
 
-def flow_time_embedding(time_mlp: nn.Module, tau: torch.Tensor, d_model: int, rowwise: bool = False) -> torch.Tensor:
-    """(B,) flow times -> (B, d) time_mlp(sinusoid(tau)); `rowwise`: each row's batch-1 result (fdl.models.rowwise)."""
-    if rowwise and tau.shape[0] > 1 and bool((tau == tau[0]).all()):  # one flow time (sampling): its batch-1 embedding
-        return time_mlp(sinusoidal_embedding(tau[:1], d_model)).expand(tau.shape[0], -1)
-    return rows(rowwise)(lambda t: time_mlp(sinusoidal_embedding(t, d_model)), tau)
+def flow_time_embedding(time_mlp: nn.Module, tau: torch.Tensor, d_model: int) -> torch.Tensor:
+    """(B,) flow times -> (B, d) time_mlp(sinusoid(tau))."""
+    return time_mlp(sinusoidal_embedding(tau, d_model))
 
 
 class ExpertOutput(NamedTuple):
@@ -73,8 +70,9 @@ class ActionExpert(nn.Module):
         self.head = nn.Linear(d_model, action_dim)
 
     def forward(self, prefix: Prefix, state: torch.Tensor, force_token: torch.Tensor | None, x_tau: torch.Tensor,
-                tau: torch.Tensor, rowwise: bool = False) -> ExpertOutput:
-        """`rowwise`: every row gets bit for bit its batch-1 result (fdl.models.rowwise; inference only)."""
+                tau: torch.Tensor) -> ExpertOutput:
+        """The flow velocity (B, H, Da) and the action tokens' final hidden states (B, H, d) for state (B, Ds),
+        force_token (B, d) or None, x_tau (B, H, Da) and flow times tau (B,)."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim):
             raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
@@ -85,13 +83,12 @@ class ActionExpert(nn.Module):
             raise ValueError(f"tau must be (B,) = ({b},), got {tuple(tau.shape)}")
         if prefix.batch_size != b:
             raise ValueError(f"the prefix has batch size {prefix.batch_size}, the state {b}")
-        row = rows(rowwise)
-        suffix = [(row(self.state_in, state) + self.type_embedding[0])[:, None]]
+        suffix = [(self.state_in(state) + self.type_embedding[0])[:, None]]
         if force_token is not None:
             if force_token.shape != (b, self.d_model):
                 raise ValueError(f"force_token must be (B, d) = ({b}, {self.d_model}), got {tuple(force_token.shape)}")
             suffix.append((force_token + self.type_embedding[1])[:, None])
-        time = flow_time_embedding(self.time_mlp, tau, self.d_model, rowwise)
+        time = flow_time_embedding(self.time_mlp, tau, self.d_model)
         actions = self.action_in(x_tau) + time[:, None] + self.step_embedding + self.type_embedding[2]
         x = torch.cat(suffix + [actions], dim=1)
         for block in self.blocks:

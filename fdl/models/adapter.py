@@ -14,8 +14,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fdl.models.rowwise import rows
-
 
 class PoseAdapter(nn.Module):
     def __init__(self, d_model: int, rank: int, pose_index: list[int], action_dim: int):
@@ -34,6 +32,6 @@ class PoseAdapter(nn.Module):
         """(B, H, d) -> (B, H, |pose|): the pose-channel increment."""
         return self.w_out(F.gelu(self.w_in(h)))
 
-    def forward(self, v: torch.Tensor, h: torch.Tensor, rowwise: bool = False) -> torch.Tensor:
-        """`rowwise`: the increment of each row computed alone (fdl.models.rowwise; inference only)."""
-        return v.index_add(-1, self.pose_index, rows(rowwise)(self.delta, h))
+    def forward(self, v: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """v (B, H, Da) plus the pose-channel increment of the hidden states h (B, H, d) -> (B, H, Da)."""
+        return v.index_add(-1, self.pose_index, self.delta(h))

@@ -45,7 +45,6 @@ from fdl.models.flow import euler_sample, flow_matching_loss, masked_mse
 from fdl.models.force_encoders import CausalTCN
 from fdl.models.language import InstructionTokenizer
 from fdl.models.prefix import Prefix, PrefixEncoder
-from fdl.models.rowwise import rows
 
 ARCHITECTURE = "implicit_rdp"  # model.architecture of this policy
 
@@ -152,22 +151,21 @@ class ImplicitRDP(nn.Module):
         """The slow visual-language tokens E: (B, N, d) + mask; computed once per chunk."""
         return self.prefix_encoder(images, tokens, token_mask)
 
-    def force_tokens(self, force: torch.Tensor, force_mask: torch.Tensor, rowwise: bool = False) -> torch.Tensor:
+    def force_tokens(self, force: torch.Tensor, force_mask: torch.Tensor) -> torch.Tensor:
         """The chunk's wrench stream (B, Ls, 6A) + mask (B, Ls) -> force tokens (B, H, d), token j from samples <= t_j."""
         shape = (force.shape[0], self.stream.length, self.force_dim)
         if tuple(force.shape) != shape:
             raise ValueError(f"the chunk's wrench stream must be (B, Ls, 6A) = {shape}, got {tuple(force.shape)}")
-        return rows(rowwise)(self.force_encoder.stream, force, force_mask)[:, self.step_ends]
+        return self.force_encoder.stream(force, force_mask)[:, self.step_ends]
 
-    def context(self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor, force_mask: torch.Tensor,
-                rowwise: bool = False) -> Context:
+    def context(self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor, force_mask: torch.Tensor) -> Context:
         """The state and force tokens through the causal layers (see the module doc); once per (re-)generation."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim) or prefix.batch_size != b:
             raise ValueError(f"state must be (B, {self.state_dim}) with a prefix of the same batch, got "
                              f"{tuple(state.shape)} and a prefix of {prefix.batch_size}")
-        fast = self.force_tokens(force, force_mask, rowwise) + self.step_embedding + self.type_embedding[1]
-        x = torch.cat([(rows(rowwise)(self.state_in, state) + self.type_embedding[0])[:, None], fast], dim=1)
+        fast = self.force_tokens(force, force_mask) + self.step_embedding + self.type_embedding[1]
+        x = torch.cat([(self.state_in(state) + self.type_embedding[0])[:, None], fast], dim=1)
         keys = []
         for block in self.blocks:
             h = block.norm_self(x)
@@ -175,8 +173,8 @@ class ImplicitRDP(nn.Module):
             x = block(x, h, h, self.context_mask, prefix)
         return Context(keys, self.force_norm(x[:, 1:]))
 
-    def velocity_with_context(self, prefix: Prefix, context: Context, x_tau: torch.Tensor, tau: torch.Tensor | float,
-                              rowwise: bool = False) -> torch.Tensor:
+    def velocity_with_context(self, prefix: Prefix, context: Context, x_tau: torch.Tensor,
+                              tau: torch.Tensor | float) -> torch.Tensor:
         """v(x_tau, tau | E, S_t, force tokens) (B, H, Da); step j sees force tokens <= j and action tokens <= j."""
         b = x_tau.shape[0]
         if x_tau.shape != (b, self.horizon, self.action_dim):
@@ -184,7 +182,7 @@ class ImplicitRDP(nn.Module):
                              f"got {tuple(x_tau.shape)}")
         if not torch.is_tensor(tau) or tau.ndim == 0:
             tau = torch.as_tensor(tau, dtype=x_tau.dtype, device=x_tau.device).expand(b)
-        time = flow_time_embedding(self.time_mlp, tau, self.d_model, rowwise)
+        time = flow_time_embedding(self.time_mlp, tau, self.d_model)
         x = self.action_in(x_tau) + time[:, None] + self.step_embedding + self.type_embedding[2]
         for block, keys in zip(self.blocks, context.keys, strict=True):
             h = block.norm_self(x)
@@ -209,15 +207,15 @@ class ImplicitRDP(nn.Module):
 
     @torch.no_grad()
     def sample(self, prefix: Prefix, state: torch.Tensor, force_history: tuple[torch.Tensor, torch.Tensor],
-               eps: torch.Tensor, mode: str = "conditioned", rowwise: bool = False) -> torch.Tensor:
+               eps: torch.Tensor, mode: str = "conditioned") -> torch.Tensor:
         """A normalized relative chunk (B, H, Da) by flow.sample_steps Euler steps from eps: deterministic given
-        (prefix, state, stream, eps). `rowwise`: each row bit for bit its batch-1 chunk (fdl.models.rowwise)."""
+        (prefix, state, stream, eps)."""
         self._check_mode(mode)
         b = state.shape[0]
         if eps.shape != (b, self.horizon, self.action_dim):
             raise ValueError(f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}")
-        context = self.context(prefix, state, *force_history, rowwise=rowwise)
-        return euler_sample(lambda x, tau: self.velocity_with_context(prefix, context, x, tau, rowwise), eps,
+        context = self.context(prefix, state, *force_history)
+        return euler_sample(lambda x, tau: self.velocity_with_context(prefix, context, x, tau), eps,
                             int(self.flow_cfg.sample_steps))
 
     def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,

@@ -18,7 +18,6 @@ import torch.nn.functional as F
 from fdl.config.schema import StudentConfig
 from fdl.models.force_encoders import check_history
 from fdl.models.prefix import Prefix
-from fdl.models.rowwise import addmm_rows
 
 if TYPE_CHECKING:
     from fdl.models.student import CorrectionStudent
@@ -186,55 +185,46 @@ class FusedStudent:
             self._tcn[steps] = layers
         return layers
 
-    def _force_token(self, force: torch.Tensor, force_mask: torch.Tensor, mm=torch.addmm) -> torch.Tensor:
-        """u_F (B, d): the TCN on the scaled residual stream (B, T * channels). `mm` makes the products with one
-        matrix row per sample (torch.addmm, or addmm_rows for batch-invariant rows)."""
+    def _force_token(self, force: torch.Tensor, force_mask: torch.Tensor) -> torch.Tensor:
+        """u_F (B, d): the TCN on the scaled residual stream (B, T * channels)."""
         b, steps, ch, wd = force.shape[0], force.shape[1], self.tcn_channels, self.wrench_dim
         w_f, b_valid, b_pad = self.tcn_in
         x = torch.where(force_mask.reshape(b * steps, 1), torch.addmm(b_valid, force.reshape(b * steps, wd), w_f), b_pad)
         x = x.view(b, steps * ch)
         layers = self.tcn(steps)
         for big, bias, keep, mix_w, mix_b in layers[:-1]:
-            v = _erf_gelu(mm(bias, _erf_gelu(x), big))
+            v = _erf_gelu(torch.addmm(bias, _erf_gelu(x), big))
             n_rows = b * (v.shape[1] // ch)
             res = x if keep is None else x.index_select(1, keep)
-            mix = mm if n_rows == b else torch.addmm  # one step per sample: one matrix row per sample
-            x = mix(res.view(n_rows, ch), v.view(n_rows, ch), mix_w).add_(mix_b).view(v.shape)
+            x = torch.addmm(res.view(n_rows, ch), v.view(n_rows, ch), mix_w).add_(mix_b).view(v.shape)
         big, bias, _, _, _ = layers[-1]
-        v = _erf_gelu(mm(bias, _erf_gelu(x), big))  # (B, channels): the last step only
+        v = _erf_gelu(torch.addmm(bias, _erf_gelu(x), big))  # (B, channels): the last step only
         w_res, w_mix, b_out = self.tcn_out
         g, beta, eps = self.tcn_ln
-        return torch.layer_norm(mm(mm(b_out, x[:, -ch:], w_res), v, w_mix), (self.d,), g, beta, eps)
+        return torch.layer_norm(torch.addmm(torch.addmm(b_out, x[:, -ch:], w_res), v, w_mix), (self.d,), g, beta, eps)
 
-    def _inputs(self, state: torch.Tensor, reference: torch.Tensor, timing: torch.Tensor, mm=torch.addmm) -> torch.Tensor:
+    def _inputs(self, state: torch.Tensor, reference: torch.Tensor, timing: torch.Tensor) -> torch.Tensor:
         """[P_S(S_t), P_A(A_ref), u_xi] (B, 3d): one block-diagonal map, then the timing MLP's second layer."""
         b, d = state.shape[0], self.d
         wide, b_wide = self.inputs
-        y = mm(b_wide, torch.cat([state, reference.reshape(b, -1), timing], dim=1), wide)
+        y = torch.addmm(b_wide, torch.cat([state, reference.reshape(b, -1), timing], dim=1), wide)
         w_t, b_t = self.timing
-        u_timing = mm(b_t, _erf_gelu(y[:, 2 * d:]), w_t)
+        u_timing = torch.addmm(b_t, _erf_gelu(y[:, 2 * d:]), w_t)
         return torch.cat([y[:, :2 * d], u_timing], dim=1)
 
-    def _heads(self, h: torch.Tensor, rowwise: bool = False) -> torch.Tensor:
+    def _heads(self, h: torch.Tensor) -> torch.Tensor:
         """(passes, B, d) normalized q_corr rows -> (passes, B, K * 9A)."""
         if not self.two_pass:
-            return (addmm_rows if rowwise else torch.addmm)(self.head_b[0], h[0], self.head_w[0])[None]
-        if rowwise and h.shape[1] > 1:  # each pass's rows as one-row products, as batch 1 computes both passes
-            return torch.stack([addmm_rows(self.head_b[p, 0], h[p], self.head_w[p]) for p in range(h.shape[0])])
+            return torch.addmm(self.head_b[0], h[0], self.head_w[0])[None]
         return torch.baddbmm(self.head_b, h, self.head_w)
 
     @torch.no_grad()
     def __call__(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
-                 reference: torch.Tensor, timing: torch.Tensor, rowwise: bool = False
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """CorrectionStudent.forward's contract: -> (dF_hat, dD_hat), each (B, K, 9A).
-
-        `rowwise`: each row's result is bit for bit its result at batch 1 (fdl.models.rowwise): the products with one
-        matrix row per sample (the TCN, the input projections, the heads) are one-row products (addmm_rows)."""
+                 reference: torch.Tensor, timing: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """CorrectionStudent.forward's contract: -> (dF_hat, dD_hat), each (B, K, 9A)."""
         b = self._check(context, force, force_mask, state, reference, timing)
         d, heads, c = self.d, self.heads, self.n_ctx
         check_history(force, force_mask, self.wrench_dim)
-        mm = addmm_rows if rowwise else torch.addmm
 
         # Z_ctx: attention pooling of the projected prefix with constant queries
         tokens = context.tokens
@@ -252,8 +242,8 @@ class FusedStudent:
         z_ctx = torch.addmm(z + b2, hidden, w2).view(b, c, d)
 
         # u_F, then P_S, P_A, P_xi
-        u_force = self._force_token(force, force_mask, mm)
-        y = self._inputs(state, reference, timing, mm)
+        u_force = self._force_token(force, force_mask)
+        y = self._inputs(state, reference, timing)
         x = torch.cat([z_ctx, u_force.view(b, 1, d), y.view(b, 3, d), self.query.expand(b, 1, d)], dim=1)  # (B, L, d)
         n_tok = x.shape[1]
         if self.two_pass:
@@ -272,14 +262,11 @@ class FusedStudent:
             if i == last:  # only the q_corr row feeds the heads
                 q, x = q[:, :, -1:], x.view(n_rows, n_tok, d)[:, -1]
             att = F.scaled_dot_product_attention(q, k, v, attn_mask=keys).transpose(1, 2).reshape(x.shape[0], d)
-
-            # one pass: the last block has one q_corr row per sample (a matrix row each: one-row products)
-            block_mm = mm if i == last and not self.two_pass else torch.addmm
-            x = block_mm(x, att, w_o).add_(b_o)
-            hidden = _erf_gelu(block_mm(b1, torch.layer_norm(x, (d,), g2, be2, eps2), w1))
-            x = block_mm(x, hidden, w2).add_(b2)
+            x = torch.addmm(x, att, w_o).add_(b_o)
+            hidden = _erf_gelu(torch.addmm(b1, torch.layer_norm(x, (d,), g2, be2, eps2), w1))
+            x = torch.addmm(x, hidden, w2).add_(b2)
         g, beta, eps = self.norm
-        out = self._heads(torch.layer_norm(x, (d,), g, beta, eps).view(n_rows // b, b, d), rowwise)
+        out = self._heads(torch.layer_norm(x, (d,), g, beta, eps).view(n_rows // b, b, d))
         shape = (b, self.k_steps, self.pose_dim)
         if not self.two_pass:
             total = out[0].view(shape)

@@ -38,7 +38,6 @@ from fdl.models.flow import euler_sample, guided_euler_sample
 from fdl.models.force_encoders import build_force_encoder
 from fdl.models.language import InstructionTokenizer
 from fdl.models.prefix import Prefix, PrefixEncoder
-from fdl.models.rowwise import rows
 
 MODES = ("conditioned", "agnostic")
 
@@ -113,10 +112,8 @@ class TemporalTeacher(nn.Module):
         return self.prefix_encoder(images, tokens, token_mask)
 
     def force_token(self, force: torch.Tensor | None, force_mask: torch.Tensor | None, mode: str,
-                    batch_size: int, rowwise: bool = False) -> torch.Tensor | None:
-        """The token in the force slot: E(F_t) (conditioned), z_nullF (agnostic) or None (no force encoder).
-
-        `rowwise`: E(F_t) of each row computed alone (fdl.models.rowwise; inference only)."""
+                    batch_size: int) -> torch.Tensor | None:
+        """The token in the force slot (B, d): E(F_t) (conditioned), z_nullF (agnostic) or None (no force encoder)."""
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "agnostic":
@@ -131,25 +128,22 @@ class TemporalTeacher(nn.Module):
                              "use mode 'agnostic' when it is unavailable")
         if force.shape[0] != batch_size:
             raise ValueError(f"the wrench history has batch size {force.shape[0]}, the state {batch_size}")
-        return rows(rowwise)(self.force_encoder, force, force_mask)
+        return self.force_encoder(force, force_mask)
 
     # --- flow -------------------------------------------------------------------------------------
     def output_with_token(self, prefix: Prefix, state: torch.Tensor, force_token: torch.Tensor | None,
-                          x_tau: torch.Tensor, tau: torch.Tensor | float, adapter: bool,
-                          rowwise: bool = False) -> ExpertOutput:
+                          x_tau: torch.Tensor, tau: torch.Tensor | float, adapter: bool) -> ExpertOutput:
         """The flow velocity (B, H, Da) with an explicit force-slot token (`adapter` adds the pose adapter) and the
         action tokens' final hidden states (B, H, d)."""
         if not torch.is_tensor(tau) or tau.ndim == 0:
             tau = torch.as_tensor(tau, dtype=x_tau.dtype, device=x_tau.device).expand(x_tau.shape[0])
-        out = self.expert(prefix, state, force_token, x_tau, tau, rowwise=rowwise)
-        return ExpertOutput(self.adapter(out.velocity, out.hidden, rowwise=rowwise) if adapter else out.velocity,
-                            out.hidden)
+        out = self.expert(prefix, state, force_token, x_tau, tau)
+        return ExpertOutput(self.adapter(out.velocity, out.hidden) if adapter else out.velocity, out.hidden)
 
     def velocity_with_token(self, prefix: Prefix, state: torch.Tensor, force_token: torch.Tensor | None,
-                            x_tau: torch.Tensor, tau: torch.Tensor | float, adapter: bool,
-                            rowwise: bool = False) -> torch.Tensor:
+                            x_tau: torch.Tensor, tau: torch.Tensor | float, adapter: bool) -> torch.Tensor:
         """The flow velocity (B, H, Da) of `output_with_token`."""
-        return self.output_with_token(prefix, state, force_token, x_tau, tau, adapter, rowwise).velocity
+        return self.output_with_token(prefix, state, force_token, x_tau, tau, adapter).velocity
 
     def output(self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor | None, force_mask: torch.Tensor | None,
                x_tau: torch.Tensor, tau: torch.Tensor | float, mode: str) -> ExpertOutput:
@@ -174,23 +168,20 @@ class TemporalTeacher(nn.Module):
 
     @torch.no_grad()
     def sample(self, prefix: Prefix, state: torch.Tensor,
-               force_history: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor, mode: str,
-               rowwise: bool = False) -> torch.Tensor:
+               force_history: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor, mode: str) -> torch.Tensor:
         """A normalized relative action chunk (B, H, Da): Euler from tau = 1 (x = eps) to 0, flow.sample_steps steps.
 
         force_history = (force (B, T, 6A), force_mask (B, T)) or None (required in mode agnostic).
-        Deterministic given eps: the same (prefix, state, history, eps) give the same chunk. `rowwise`: each
-        row's chunk is bit for bit its chunk at batch 1 (fdl.models.rowwise; batched deployment).
+        Deterministic given eps: the same (prefix, state, history, eps) give the same chunk.
         """
         force, force_mask = (None, None) if force_history is None else force_history
         b = state.shape[0]
         if eps.shape != (b, self.horizon, self.action_dim):
             raise ValueError(f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}")
         # once: it does not depend on tau
-        token = (self.force_token(force, force_mask, mode, b, rowwise=True) if rowwise
-                 else self.force_token(force, force_mask, mode, b))
+        token = self.force_token(force, force_mask, mode, b)
         use_adapter = mode == "agnostic"
-        return euler_sample(lambda x, tau: self.velocity_with_token(prefix, state, token, x, tau, use_adapter, rowwise),
+        return euler_sample(lambda x, tau: self.velocity_with_token(prefix, state, token, x, tau, use_adapter),
                             eps, int(self.flow_cfg.sample_steps))
 
 
