@@ -163,6 +163,7 @@ realtime:                # the wall-clock runtime (`fdl deploy realtime`, fdl.ru
   teacher_timeout_s: 2.0      # an unanswered teacher query this old stops the robot
   startup_timeout_s: 120.0    # the teacher server and the robot must be ready within this
   teacher_endpoint: null      # null: the run's own teacher server process; tcp://host:port: `fdl deploy teacher-server`
+  teacher_server_key: null    # DIR/teacher-server.key of `fdl deploy keys DIR`: pinned; needed off loopback
   teacher_threads: 1          # torch threads of the run's own teacher server
   teacher_device: cpu         # where the teacher's networks run (cuda on a GPU host), the run's own server too
   control_priority: null      # SCHED_FIFO priority of the control loop and the robot (null: normal scheduling)

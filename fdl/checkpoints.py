@@ -1,12 +1,14 @@
-"""Checkpoint files: always loaded weights-only, and carrying every random state training draws from.
+"""Checkpoint files: always loaded weights-only, verified, and carrying every random state training draws from.
 
     ckpt = load(path)                                    # every read of a checkpoint file
     Trainer(plugins=[WeightsOnlyIO()], callbacks=[RandomState(), ...])
 
 `load` passes weights_only=True explicitly, which torch honours even with
 TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD set, so a crafted pickle never runs; a refused, truncated or
-otherwise unreadable file is a CheckpointError naming it and what to do. WeightsOnlyIO is the
-CheckpointIO through which Lightning reads the checkpoint it resumes from. RandomState puts the
+otherwise unreadable file is a CheckpointError naming it and what to do. Every checkpoint is written with a
+content digest beside it (fdl.digests: last.ckpt.sha256), which `load` verifies first, and a checkpoint whose
+weights hold NaN or inf is refused. WeightsOnlyIO is the CheckpointIO through which Lightning writes every
+checkpoint and reads the one it resumes from. RandomState puts the
 global torch RNG (flow-matching noise and flow times, dropout) into the checkpoint; the training
 loader's generator and position are saved by fdl.data.loader.ResumableLoader.
 """
@@ -21,6 +23,8 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from fdl.digests import DigestError, remove_digest, verify, write_digest
+
 FIX = "remove it to retrain from scratch, or replace it with a trusted copy (e.g. the run's best.ckpt to resume from there)"
 
 
@@ -29,21 +33,40 @@ class CheckpointError(ValueError):
 
 
 def load(path, map_location="cpu") -> dict:
-    """The checkpoint at `path`, unpickled weights-only whatever the environment says."""
+    """The checkpoint at `path`, verified against its digest, unpickled weights-only whatever the environment
+    says, its weights finite."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        verify(path, FIX)
+    except DigestError as err:
+        raise CheckpointError(str(err)) from None
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:  # objects a weights-only load refuses (or garbage)
         reason = str(err).splitlines()[0]
         raise CheckpointError(f"untrusted or corrupt checkpoint: {path} ({reason}); {FIX}") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError) as err:  # truncated or not a torch file
         raise CheckpointError(f"corrupt checkpoint: {path} ({str(err).splitlines()[0]}); {FIX}") from None
+    for name, value in (ckpt.get("state_dict") or {}).items():
+        if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"checkpoint {path} holds non-finite weights ({name}): a diverged or corrupt run; "
+                                  f"{FIX}")
+    return ckpt
 
 
 class WeightsOnlyIO(TorchCheckpointIO):
-    """Lightning's checkpoint reader and writer, reading through `load` (weights-only, clear errors)."""
+    """Lightning's checkpoint reader and writer: every file written with its digest, read through `load`
+    (verified, weights-only, clear errors)."""
+
+    def save_checkpoint(self, checkpoint: dict, path, storage_options=None) -> None:
+        super().save_checkpoint(checkpoint, path, storage_options)
+        write_digest(path)
+
+    def remove_checkpoint(self, path) -> None:
+        super().remove_checkpoint(path)
+        remove_digest(path)
 
     def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict:
         return load(path, map_location=map_location)

@@ -25,8 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args) or 0)
-    # bad input or a missing optional package (fdl.deploy.onnx_student.require): one clear line, no traceback
-    except (ValueError, FileNotFoundError, ModuleNotFoundError) as err:
+    # bad input, a missing optional package (fdl.deploy.onnx_student.require) or a peer that never answered (a
+    # teacher server): one clear line, no traceback
+    except (ValueError, FileNotFoundError, ModuleNotFoundError, TimeoutError) as err:
         print(f"fdl {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -4,7 +4,7 @@
         config.yaml       the fully resolved config of the run
         checkpoints/      last.ckpt (resume point) and best.ckpt (lowest validation loss)
         tb/               TensorBoard logs
-        metrics.json      final metrics; its presence marks the run finished
+        metrics.json      final metrics; present, readable and finite, it marks the run finished
 
 Stages 1 and 2 are named by the teacher family (so every stage-3 variant reuses one teacher);
 later stages by the method variant. A stage-3 run trained on a widened schedule (schedule.latency_extra_max_s
@@ -18,6 +18,7 @@ second chain from stage 1, beside the first; models of demonstrations collected 
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -51,7 +52,12 @@ def checkpoint(cfg: DictConfig, stage: str, which: str = "last") -> Path:
 
 
 def finished(cfg: DictConfig, stage: str) -> bool:
-    return (run_dir(cfg, stage) / "metrics.json").is_file()
+    """Whether the run wrote its final metrics; a RunError where metrics.json is corrupt or not finite (such a file
+    never marks a run finished)."""
+    if not (run_dir(cfg, stage) / "metrics.json").is_file():
+        return False
+    read_metrics(cfg, stage)
+    return True
 
 
 def write_json_atomic(path: Path, payload) -> None:
@@ -76,4 +82,8 @@ def read_metrics(cfg: DictConfig, stage: str) -> dict:
     if not isinstance(metrics, dict):
         raise RunError(f"{path} is corrupt (a JSON {type(metrics).__name__}, not an object); remove it to finish "
                        "the run again from its last.ckpt")
+    bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v))
+    if bad:
+        raise RunError(f"{path} holds non-finite metrics ({', '.join(bad)}): the run did not finish; remove it to "
+                       "finish the run again from its last.ckpt")
     return metrics

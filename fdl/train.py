@@ -82,6 +82,13 @@ def _run_config(path: Path) -> DictConfig:
     of their keys does not orphan a trained run."""
     try:
         saved = OmegaConf.load(path)
+    except Exception as err:  # YAML errors, from several libraries
+        raise ConfigError(f"{path} is corrupt, not a different config ({str(err).splitlines()[0]}): restore it from a "
+                          f"copy (the run's checkpoints are intact), or remove {path.parent} to retrain") from None
+    if not isinstance(saved, DictConfig) or len(saved) == 0:
+        raise ConfigError(f"{path} is empty or corrupt, not a different config: restore it from a copy (the run's "
+                          f"checkpoints are intact), or remove {path.parent} to retrain")
+    try:
         keys = [k for stage in STAGES for k in STAGE_SECTIONS[stage]]
         kept = OmegaConf.create()
         for key in keys:
@@ -89,8 +96,8 @@ def _run_config(path: Path) -> DictConfig:
             if value is not None:
                 OmegaConf.update(kept, key, value, force_add=True)
         return OmegaConf.merge(OmegaConf.structured(Config), kept)
-    except Exception as err:  # YAML or schema errors, from several libraries
-        raise ConfigError(f"{path} is unreadable or no longer matches the schema ({str(err).splitlines()[0]}); "
+    except Exception as err:  # schema errors, from several libraries
+        raise ConfigError(f"{path} no longer matches the schema ({str(err).splitlines()[0]}); "
                           f"remove {path.parent} to retrain, or set run.root to train elsewhere") from None
 
 

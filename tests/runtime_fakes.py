@@ -26,16 +26,18 @@ class FakePolicy:
 
     reference(): x of the chunk = 1 cm per second of its query time t_k, y = eps[:, 1] / 1000 (the seeded noise),
     and context tokens built from the images, the wrench history and the instruction, so a served reference shows
-    whether every input arrived intact; `reference_s` of sleep first. correct(): zero corrections, each query's
-    (id, start time) recorded; `hang` maps a query id to a sleep (s), `fail_at` raises at that query id."""
+    whether every input arrived intact; `reference_s` of sleep first; `corrupt` "nan" or "state" serves a chunk of
+    NaN or one relative to another state (what a hostile server could send). correct(): zero corrections, each
+    query's (id, start time) recorded; `hang` maps a query id to a sleep (s), `fail_at` raises at that query id."""
 
     name, n_arms, horizon, action_dim, rtc = "full", 1, 20, PER_ARM, None
+    cameras, image_size = ("external",), 4  # what its queries carry: one 4 x 4 frame
 
-    def __init__(self, reference_s=0.0, hang=None, fail_at=None):
+    def __init__(self, reference_s=0.0, hang=None, fail_at=None, corrupt=None):
         self.normalizer = Normalizer(PER_ARM, PER_ARM, 6)
         self.normalizer.fitted.fill_(True)
         self.executor = Executor(ExecutorConfig(**METHODS["full"].executor, k_steps=5), self.normalizer, 1)
-        self.reference_s, self.hang, self.fail_at = reference_s, hang or {}, fail_at
+        self.reference_s, self.hang, self.fail_at, self.corrupt = reference_s, hang or {}, fail_at, corrupt
         self.queries: list[tuple[int, float]] = []
         self.reset()
 
@@ -68,6 +70,10 @@ class FakePolicy:
         tokens = torch.tensor([[[image.mean(), image.std(), float(values.sum()), float(mask.sum())],
                                 [float(len(instruction)), float(obs["gripper"][0]), 0.0, 0.0]]], dtype=torch.float32)
         pos, rot = (torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot"))
+        if self.corrupt == "nan":
+            chunk[:, 2] = math.nan
+        elif self.corrupt == "state":
+            pos = pos - 2.0  # 2 m below: the chunk would be executed from a state the robot is not in
         return Reference(chunk, pos, rot, float(t), Prefix(tokens, torch.ones(1, 2, dtype=torch.bool)))
 
     def correct(self, query, obs, history):

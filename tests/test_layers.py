@@ -8,7 +8,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # docs/architecture.md sec. 2, bottom up: a package may import its own layer's packages or lower ones
 LAYERS = (
     ("fdl.conventions",),
-    ("fdl.config", "fdl.methods", "fdl.experiments", "fdl.runs", "fdl.checkpoints", "fdl.provenance"),
+    ("fdl.config", "fdl.methods", "fdl.experiments", "fdl.runs", "fdl.checkpoints", "fdl.provenance", "fdl.digests"),
     ("fdl.models", "fdl.data"),
     ("fdl.targets",),
     ("fdl.stages", "fdl.train"),

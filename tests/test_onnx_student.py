@@ -17,6 +17,7 @@ from fdl.cli import main
 from fdl.config import ConfigError, compose
 from fdl.deploy.onnx_student import EXPORT_TOLERANCE, OnnxStudent, export_student
 from fdl.deploy.policy import build_policy
+from fdl.digests import DigestError, digest_path, verify
 from fdl.evaluate.specs import policy_spec
 from fdl.models.prefix import Prefix
 from fdl.models.student import CorrectionStudent, random_inputs
@@ -104,6 +105,15 @@ def test_the_file_records_what_a_runtime_checks_and_refuses_other_students_and_i
     assert meta["inputs"]["force"]["shape"] == ["batch", 11, 6] and meta["outputs"]["d_delay"]["shape"] == ["batch", 5, 9]
     assert meta["max_abs_diff"] <= EXPORT_TOLERANCE
     assert not list(path.parent.glob(".*"))  # no temporary file left beside it
+    assert verify(path, "")  # written with its digest
+    changed = path.parent / "changed" / path.name
+    changed.parent.mkdir(exist_ok=True)
+    data = bytearray(path.read_bytes())
+    data[-64:-48] = bytes(16)  # 16 bytes of the file altered
+    changed.write_bytes(bytes(data))
+    shutil.copy(digest_path(path), digest_path(changed))
+    with pytest.raises(DigestError, match=rf"^{changed} is not the file that was written.*export it again"):
+        OnnxStudent(changed)
 
     _, other = untrained_networks(cfg, seed=1)
     with pytest.raises(ValueError, match="exported from another student"):

@@ -11,6 +11,8 @@ from omegaconf import OmegaConf
 from fdl import runs
 from fdl.checkpoints import CheckpointError
 from fdl.config import ConfigError, compose, to_yaml
+from fdl.digests import digest_path, verify, write_digest
+from fdl.stages.stage2 import load_teacher
 from fdl.train import train
 from sim.dataset import write_episode, write_info
 from sim.recorder import RecorderConfig, dataset_info, record_episode
@@ -132,7 +134,11 @@ def test_corrupt_run_files_are_named_with_what_to_do(tmp_path, data_root):
         train("stage1", cfg, callbacks=[KillAt(6)])
     last = runs.checkpoint(cfg, "stage1")
     last.write_bytes(last.read_bytes()[:1000])  # truncated
-    with pytest.raises(CheckpointError, match=rf"corrupt checkpoint: {last} .*remove it to retrain"):
+    with pytest.raises(CheckpointError, match=rf"^{last} is not the file that was written .*remove it to retrain"):
+        train("stage1", cfg)
+    digest_path(last).unlink()  # without its digest: the truncated file is still named
+    with pytest.warns(UserWarning, match="no digest"), \
+            pytest.raises(CheckpointError, match=rf"corrupt checkpoint: {last} .*remove it to retrain"):
         train("stage1", cfg)
     last.unlink()
     train("stage1", cfg)
@@ -140,6 +146,33 @@ def test_corrupt_run_files_are_named_with_what_to_do(tmp_path, data_root):
     metrics.write_text('{"val/flow_loss": 1.0')
     with pytest.raises(runs.RunError, match=rf"{metrics} is corrupt .*remove it"):
         train("stage1", cfg)
+    metrics.write_text('{"val/flow_loss": NaN, "train/flow_loss": 1.0}')  # valid JSON to Python, never finished
+    with pytest.raises(runs.RunError, match=r"non-finite metrics \(val/flow_loss\): the run did not finish"):
+        runs.finished(cfg, "stage1")
+    metrics.write_text('{"val/flow_loss": 1.0}')
+    config = runs.run_dir(cfg, "stage1") / "config.yaml"
+    config.write_text("")
+    with pytest.raises(ConfigError, match=r"config.yaml is empty or corrupt, not a different config: restore it"):
+        train("stage1", cfg)
+
+
+def test_a_checkpoint_whose_bytes_changed_or_whose_weights_are_not_finite_is_refused(tmp_path, data_root):
+    cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
+    train("stage1", cfg)
+    best = runs.checkpoint(cfg, "stage1", "best")
+    assert verify(best, "") and verify(runs.checkpoint(cfg, "stage1"), "")  # both written with their digests
+    ckpt = torch.load(best, weights_only=True)
+    data = bytearray(best.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 16] = bytes(16)  # 16 bytes flipped inside the weights
+    best.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=rf"^{best} is not the file that was written"):
+        load_teacher(best)
+    name = next(k for k, v in ckpt["state_dict"].items() if v.is_floating_point())
+    ckpt["state_dict"][name].view(-1)[0] = float("inf")  # what a diverged run would save, with a valid digest
+    torch.save(ckpt, best)
+    write_digest(best)
+    with pytest.raises(CheckpointError, match=rf"checkpoint {best} holds non-finite weights \({name}\)"):
+        load_teacher(best)
 
 
 class Payload:
@@ -161,6 +194,9 @@ def test_a_crafted_checkpoint_never_runs_even_when_the_environment_allows_pickle
     ckpt["payload"] = Payload(str(marker))
     torch.save(ckpt, last)
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    with pytest.raises(CheckpointError, match=rf"^{last} is not the file that was written"):
+        train("stage1", cfg)  # its digest tells first
+    write_digest(last)  # a crafted file with a digest to match: the weights-only load still refuses it
     with pytest.raises(CheckpointError, match=rf"untrusted or corrupt checkpoint: {last}"):
         train("stage1", cfg)
     assert not marker.exists()

@@ -207,3 +207,17 @@ def test_processes_needing_the_same_targets_take_turns_and_extract_each_episode_
     os.close(holder)  # the holder is done
     waiting.join(60)
     assert not waiting.is_alive() and not calls and (out / "targets.json").is_file()  # it used the holder's shard
+
+
+def test_a_target_shard_is_written_with_its_digest_and_refused_once_changed(tmp_path):
+    from fdl.digests import DigestError, verify
+    from fdl.targets.extract import _save_atomic, load_shard
+
+    path = tmp_path / "episode_000007.pt"
+    _save_atomic(path, {"force_target": torch.arange(12.0).view(3, 4)})
+    assert verify(path, "") and load_shard(tmp_path, 7)["force_target"].equal(torch.arange(12.0).view(3, 4))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte
+    path.write_bytes(bytes(data))
+    with pytest.raises(DigestError, match=r"episode_000007.pt is not the file that was written.*extract that episode"):
+        load_shard(tmp_path, 7)

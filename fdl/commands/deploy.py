@@ -1,4 +1,5 @@
-"""`fdl deploy realtime|teacher-server [overlays...] [key=value...]`: deployment on the wall clock (fdl.runtime)."""
+"""`fdl deploy realtime|teacher-server [overlays...] [key=value...]`, `fdl deploy keys DIR`: deployment on the wall
+clock (fdl.runtime)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import json
 
 from fdl.config import compose, split_cli
 from fdl.methods import NAMES
+
+DEFAULT_BIND = "tcp://127.0.0.1:5555"
 
 
 def add_parser(sub) -> None:
@@ -41,15 +44,27 @@ def add_parser(sub) -> None:
     server = modes.add_parser("teacher-server", help="serve a method's teacher to real-time runs (e.g. on a GPU host)",
                               description="Serves the teacher of --method for `fdl deploy realtime ... "
                                           "realtime.teacher_endpoint=tcp://HOST:PORT` runs of the same config, until "
-                                          "Ctrl-C.")
+                                          "Ctrl-C. It binds loopback unless --bind names another interface, which "
+                                          "needs --keys (CURVE: clients pin the public key with "
+                                          "realtime.teacher_server_key).")
     server.add_argument("config", **common)
-    server.add_argument("--bind", default="tcp://*:5555", help="the zmq endpoint to bind (default tcp://*:5555)")
+    server.add_argument("--bind", default=DEFAULT_BIND, help=f"the zmq endpoint to bind (default {DEFAULT_BIND}; "
+                                                             "tcp://0.0.0.0:5555 for every interface, with --keys)")
+    server.add_argument("--keys", default=None, help="the directory of `fdl deploy keys DIR`: serve with CURVE")
     server.add_argument("--method", default="full", choices=list(NAMES), metavar="METHOD")
     server.add_argument("--reference-delay-ms", type=float, default=None, help="as for realtime")
     server.add_argument("--threads", type=int, default=None, help="torch threads (default realtime.teacher_threads)")
     server.add_argument("--device", default=None, help="where the teacher's networks run: cpu, cuda, cuda:1 "
                                                        "(default realtime.teacher_device)")
     server.set_defaults(run=teacher_server_command)
+
+    keys = modes.add_parser("keys", help="write the teacher server's CURVE key pair (for a non-loopback --bind)",
+                            description="Writes DIR/teacher-server.key (public: give it to the clients, "
+                                        "realtime.teacher_server_key) and DIR/teacher-server.key_secret (mode 0600: "
+                                        "keep it on the server, `fdl deploy teacher-server --keys DIR`). Refuses to "
+                                        "replace an existing pair.")
+    keys.add_argument("directory")
+    keys.set_defaults(run=keys_command)
 
 
 def _config(args):
@@ -80,17 +95,34 @@ def realtime_command(args) -> int:
 def teacher_server_command(args) -> int:
     from fdl.deploy.policy import build_policy, usable_device
     from fdl.evaluate.specs import policy_spec
-    from fdl.runtime.teacher_server import serve
+    from fdl.runtime.teacher_server import check_endpoint, serve
 
     cfg = _config(args)
+    check_endpoint(args.bind, args.keys)  # before anything loads
     threads = int(cfg.realtime.teacher_threads if args.threads is None else args.threads)
     if threads < 1:
         raise ValueError(f"--threads must be >= 1, got {threads}")
     device = str(usable_device(cfg.realtime.teacher_device if args.device is None else args.device))
     spec = policy_spec(cfg, args.method)
-    print(f"serving the teacher of {args.method} on {args.bind}, its networks on {device} (Ctrl-C ends it)")
+    secured = "CURVE" if args.keys is not None else "loopback, unencrypted"
+    print(f"serving the teacher of {args.method} on {args.bind} ({secured}), its networks on {device} (Ctrl-C ends it)")
     try:
-        serve(lambda: build_policy(spec), args.bind, float(cfg.realtime.reference_delay_ms), threads, device=device)
+        serve(lambda: build_policy(spec), args.bind, float(cfg.realtime.reference_delay_ms), threads, device=device,
+              keys=args.keys)
     except KeyboardInterrupt:
         pass
+    return 0
+
+
+def keys_command(args) -> int:
+    if importlib.util.find_spec("zmq") is None:
+        raise ValueError("the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make realtime installs it)")
+    from fdl.runtime.endpoints import write_keys
+
+    try:
+        public, secret = write_keys(args.directory)
+    except FileExistsError as err:
+        raise ValueError(str(err)) from None
+    print(f"public key: {public} (clients: realtime.teacher_server_key={public})")
+    print(f"secret key: {secret} (the server: fdl deploy teacher-server ... --keys {args.directory})")
     return 0

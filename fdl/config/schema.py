@@ -326,6 +326,9 @@ class RealtimeConfig:
     startup_timeout_s: float = value(120.0, POSITIVE)  # the teacher server and the robot must be ready within this
     # null: a teacher server process of the run's own; tcp://host:port: one started with `fdl deploy teacher-server`
     teacher_endpoint: str | None = value(None, OrNone(Text()))
+    # the public key file (DIR/teacher-server.key of `fdl deploy keys DIR`) a remote server must hold the secret of;
+    # needed for any endpoint that is not loopback (fdl.runtime.endpoints)
+    teacher_server_key: str | None = value(None, OrNone(Text()))
     teacher_threads: int = value(1, AT_LEAST_ONE)  # torch threads of the run's own teacher server
     # where the teacher's networks run (cpu, cuda, cuda:1): the run's own server, and `fdl deploy teacher-server`
     teacher_device: str = value("cpu", Text())

@@ -54,6 +54,7 @@ from torch import nn
 
 from fdl import checkpoints
 from fdl.deploy.inputs import WrenchHistory
+from fdl.digests import verify, write_digest
 from fdl.models.force_encoders import check_history
 from fdl.models.prefix import Prefix
 from fdl.models.student import CorrectionStudent, check_inputs, random_inputs
@@ -179,6 +180,7 @@ def export_student(student: CorrectionStudent, path, n_context: int, history: in
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    write_digest(path)
     return metadata
 
 
@@ -233,6 +235,7 @@ class OnnxStudent:
             raise FileNotFoundError(f"no exported student at {self.path}: write it with `fdl export student RUN "
                                     f"--onnx {self.path}`")
         ort = require("onnxruntime")
+        verify(self.path, f"export it again with `fdl export student RUN --onnx {self.path}`")
         self.runtime = _runtime(ort, str(self.path), threads)
         raw = self.runtime.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         metadata = json.loads(raw) if raw else {}

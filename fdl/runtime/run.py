@@ -60,18 +60,29 @@ def _output_dir(cfg: DictConfig, method: str, seed: int, out) -> Path:
     return Path(cfg.run.root) / "realtime" / name
 
 
-def _teacher(realtime: DictConfig, build: Callable, expected: str) -> TeacherClient:
-    """The run's own teacher server process, or the remote server at realtime.teacher_endpoint, ready."""
+def _remote_teacher(realtime: DictConfig) -> TeacherClient | None:
+    """A client of the remote server at realtime.teacher_endpoint once it answers (its key pinned), None for the
+    run's own server: checked before the run builds its networks, so a missing server ends it at once."""
     if realtime.teacher_endpoint is None:
-        return start_local_server(build, float(realtime.reference_delay_ms), int(realtime.teacher_threads),
-                                  float(realtime.startup_timeout_s), expected, str(usable_device(realtime.teacher_device)))
-    client = TeacherClient(str(realtime.teacher_endpoint))
+        return None
+    client = TeacherClient(str(realtime.teacher_endpoint), server_key=realtime.teacher_server_key)
     try:
-        client.wait_ready(float(realtime.startup_timeout_s), expected)
+        client.wait_ready(float(realtime.startup_timeout_s))
     except BaseException:
         client.close()
         raise
     return client
+
+
+def _teacher(realtime: DictConfig, remote: TeacherClient | None, build: Callable, policy) -> TeacherClient:
+    """The run's own teacher server process, or the remote one, ready and serving this policy's models."""
+    expected, shape = fingerprint(policy), (int(policy.horizon), int(policy.action_dim))
+    if remote is None:
+        return start_local_server(build, float(realtime.reference_delay_ms), int(realtime.teacher_threads),
+                                  float(realtime.startup_timeout_s), expected, str(usable_device(realtime.teacher_device)),
+                                  shape)
+    remote.wait_ready(float(realtime.startup_timeout_s), expected, shape)
+    return remote
 
 
 @dataclass
@@ -98,9 +109,13 @@ def run_realtime(build: Callable, robot, realtime: DictConfig, settings: LoopSet
         children.callback(torch.set_num_threads, threads)
         torch.set_num_threads(1)  # the control process: the student at batch 1 gains nothing from threads
         with interrupt_on_sigterm():
+            remote = _remote_teacher(realtime)
+            if remote is not None:
+                children.callback(remote.close)
             policy = build()
-            teacher = _teacher(realtime, build, fingerprint(policy))
-            children.callback(teacher.close)
+            teacher = _teacher(realtime, remote, build, policy)
+            if remote is None:
+                children.callback(teacher.close)
             robot.wait_ready(float(realtime.startup_timeout_s))
             loop = ControlLoop(robot, teacher, policy, settings, robot.instruction, seed,
                                ground_truth=robot.true_contact_wrench)

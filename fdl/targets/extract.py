@@ -35,6 +35,7 @@ from fdl.conventions.normalizer import measured_zero_history
 from fdl.conventions.timing import interpolate_chunk
 from fdl.data.schedule import sample_schedule, schedule_spec
 from fdl.data.windows import EpisodeWindows, contact_force_at, demonstrated_chunks, states_at, wrench_histories
+from fdl.digests import verify, write_digest
 from fdl.models.teacher import TemporalTeacher
 from fdl.runs import write_json_atomic
 from fdl.targets.paired import alignment, delay_target, force_target, pose
@@ -132,10 +133,12 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
 
 
 def _save_atomic(path: Path, payload: dict) -> None:
+    """The shard written to a temporary name, renamed, then its digest beside it (fdl.digests)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     os.close(fd)
     torch.save(payload, tmp)
     os.replace(tmp, path)
+    write_digest(path)
 
 
 def ensure_targets(cfg: DictConfig, teacher: TemporalTeacher, teacher_ckpt: Path, episodes: dict[int, object],
@@ -176,7 +179,10 @@ def _extraction_lock(out: Path) -> Iterator[None]:
 
 
 def load_shard(directory: Path, seed: int) -> dict:
-    return torch.load(directory / f"episode_{seed:06d}.pt", weights_only=True)
+    """One episode's targets, verified against their digest."""
+    path = directory / f"episode_{seed:06d}.pt"
+    verify(path, f"remove it and its .sha256 to extract that episode again ({directory} keeps the others)")
+    return torch.load(path, weights_only=True)
 
 
 def _binned(values: np.ndarray, by: np.ndarray, edges: tuple[float, ...], unit: str) -> list[dict]:
