@@ -149,6 +149,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   trials: 20
   batch: 16                   # trials stepped in lockstep, networks batched (1: unbatched); same outcomes
   seed_base: 100000           # seeds seed_base + 1000 * task index + trial: disjoint from training seeds
+  seed_split: test            # test: tables of record; validation (seeds + 50000): sweeps, defaults, choices
   bootstrap_samples: 2000
   confidence: 0.95
   bootstrap_seed: 0

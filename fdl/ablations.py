@@ -70,7 +70,6 @@ from fdl.evaluate import (
 from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.rollouts import Backend, env_variant, run_jobs
 from fdl.evaluate.specs import method_config
-from fdl.evaluate.tables import _markdown, method_name, task_name
 from fdl.methods import METHODS, NAMES
 from fdl.train import STAGES, stage_keys, upstream
 
@@ -389,20 +388,6 @@ def describe(cells: list[Cell]) -> str:
     return "\n".join(lines)
 
 
-def paired_table(paired: dict) -> str:
-    """Success difference vs full (percentage points, paired seeds) with its bootstrap interval, per task."""
-    rows = []
-    for m in sorted(paired, key=lambda m: NAMES.index(m) if m in NAMES else len(NAMES)):
-        for task, ci in paired[m].items():
-            rows.append([method_name(m), task_name(task), f"{100 * ci['estimate']:+.1f}",
-                         f"[{100 * ci['low']:+.1f}, {100 * ci['high']:+.1f}]", str(ci["n"])])
-    if not rows:
-        return ""
-    return ("**Paired differences.** Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
-            "with the bootstrap interval over paired episodes.\n\n"
-            + _markdown(["Variant", "Task", "Δ success (pp)", "interval", "pairs"], rows, "llccc"))
-
-
 def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int,
                  timing: dict) -> dict:
     """The comparison of all cells (tables.md, summary.json, trials.json/.csv); returns the report."""
@@ -417,7 +402,7 @@ def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[
     stats = statistics.method_statistics(results, n_boot, conf, bseed)
     paired = statistics.paired_success_differences(results, BASE, n_boot, conf, bseed)
     md = {"main": tables.success_table(main), "interaction": tables.interaction_table(main),
-          "ablation": tables.ablation_table(results), "paired": paired_table(paired),
+          "ablation": tables.ablation_table(results), "paired": tables.paired_table(paired),
           "intervals": tables.interval_table(stats)}
     (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
     plots = [p for c in cells for p in records[(c.variant.name, c.task)].get("plots", [])]

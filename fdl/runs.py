@@ -17,10 +17,15 @@ second chain from stage 1, beside the first; models of demonstrations collected 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
+import socket
 import tempfile
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -71,6 +76,27 @@ def write_json_atomic(path: Path, payload) -> None:
 
 class RunError(ValueError):
     """A run directory whose files cannot be used as they are."""
+
+
+@contextlib.contextmanager
+def exclusive(lock: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive OS lock on the file `lock` (created, with its folder) for `what` (e.g. "training of
+    DIR"), released however this process ends; a RunError naming the holder (pid, host, start) where another
+    process holds it."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
+            raise RunError(f"another {what} is running ({holder}): wait for it to end") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}"
+                  .encode(), 0)
+        yield
+    finally:
+        os.close(fd)
 
 
 def read_metrics(cfg: DictConfig, stage: str) -> dict:

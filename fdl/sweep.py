@@ -18,7 +18,8 @@ own stage-3 run directory and all share the upstream stage-1/2 runs and the extr
                val/loss itself weighs the heads by lambda_delay and the steps by beta, the very values
                searched: minimising it would just pick the smallest lambda_delay. Trials are pruned on
                val/unexplained, reported at each validation with the training step as the step.
-  sim_success  simulator success rate on `sim_seeds` via `fdl.evaluate.evaluate_success(cfg, seeds)`
+  sim_success  simulator success rate on `sim_seeds` (trial indices into the validation split of the evaluation
+               seeds, deploy.seed_split=validation) via `fdl.evaluate.evaluate_success(cfg, seeds)`
                (needs the deployment module fdl.evaluate); no pruning.
 A pruned trial's run directory keeps config.yaml and checkpoints, gets `pruned.json` and never a
 metrics.json, so nothing mistakes it for a finished run.
@@ -28,7 +29,9 @@ variant, method variant and teacher where not the default) and lives, unless the
 `--storage` says otherwise, in `<run.root>/sweeps/<study>/study.db` (SQLite). Rerunning the same
 command reopens it (load_if_exists) and runs trials until `n_trials` trials (complete or pruned)
 exist; a trial killed mid-way is failed by Optuna's heartbeat after a grace period and retried
-under its original number, so it resumes its run from last.ckpt. The study remembers its objective,
+under its original number, so it resumes its run from last.ckpt. Each trial records the process that runs it
+(user attr `holder`: pid and host); a rerun on the same host fails, and retries, every running trial whose
+holder is dead at once (fail_dead_trials), without waiting for the grace period. The study remembers its objective,
 space and base config and refuses to continue under different ones.
 
 Several machines, one study: give every worker the same storage URL of a database server, e.g.
@@ -51,6 +54,7 @@ with the default weights).
 
 from __future__ import annotations
 
+import copy
 import difflib
 import importlib
 import importlib.util
@@ -58,6 +62,7 @@ import json
 import math
 import os
 import re
+import socket
 import sys
 import tempfile
 import warnings
@@ -401,6 +406,37 @@ def open_study(spec: StudySpec, name: str, storage: str | optuna.storages.BaseSt
     return study
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: alive
+        return True
+    return True
+
+
+def fail_dead_trials(study: optuna.Study) -> list[int]:
+    """Fail the running trials whose holder process (user attr `holder`) on this host is gone, and hand each to the
+    storage's stale-trial callback (the retry of make_storage), as Optuna's heartbeat does after its grace period;
+    returns their numbers."""
+    here, failed = socket.gethostname(), []
+    for trial in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        holder = trial.user_attrs.get("holder") or {}
+        pid = holder.get("pid")
+        if holder.get("host") == here and isinstance(pid, int) and pid > 0 and not _alive(pid):
+            try:
+                if study._storage.set_trial_state_values(trial._trial_id, state=optuna.trial.TrialState.FAIL):
+                    failed.append(trial)
+            except optuna.exceptions.UpdateFinishedTrialError:  # another process failed it first
+                pass
+    callback = getattr(study._storage, "get_heartbeat_stale_trial_callback", lambda: None)()
+    for trial in failed:
+        if callback is not None:
+            callback(study, copy.deepcopy(study._storage.get_trial(trial._trial_id)))
+    return [t.number for t in failed]
+
+
 def finished_trials(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=FINISHED))
 
@@ -488,6 +524,7 @@ class Objective:
     def __call__(self, trial: optuna.Trial) -> float:
         values = suggest(trial, self.spec.space)
         number = original_number(trial)
+        trial.set_user_attr("holder", {"pid": os.getpid(), "host": socket.gethostname()})
         variant = trial_variant(self.spec, self.base_variant, number)
         cfg = trial_config(self.spec, self.overlays, self.overrides, values, variant)
         out = runs.run_dir(cfg, "stage3")
@@ -498,7 +535,9 @@ class Objective:
         if self.spec.objective == "sim_success":
             evaluate = sim_evaluator()
             ensure("stage3", cfg)
-            return success_rate(evaluate(cfg, list(self.spec.sim_seeds)))
+            # on the validation seeds: a sweep is a choice, and no choice is made on the test seeds of the tables
+            validation = OmegaConf.merge(cfg, {"deploy": {"seed_split": "validation"}})
+            return success_rate(evaluate(validation, list(self.spec.sim_seeds)))
         pruning = StepPruningCallback(trial, MONITOR)
         try:
             metrics = ensure("stage3", cfg, callbacks=[pruning])
@@ -565,6 +604,9 @@ def run_sweep(spec_path: str | Path, overlays=(), overrides=(), trials: int | No
         Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     name = study_name(spec, base)
     study = open_study(spec, name, make_storage(url), identity(spec, base), seed=sampler_seed)
+    dead = fail_dead_trials(study)
+    if dead:
+        log(f"sweep: trials {dead} were running in processes that are gone: failed, and retried")
     todo = target - finished_trials(study)
     log(f"sweep: study {name} in {display_url(url)}: {finished_trials(study)} finished trials, {max(todo, 0)} to run")
     if todo > 0:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import lightning as L
@@ -195,12 +196,30 @@ def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
     """Train one stage whose upstream is finished; returns its final metrics. `callbacks` join the Trainer's.
 
     config.yaml is written once the datamodule and the module are set up, so a failing setup leaves
-    no run behind; metrics.json only when every metric is finite.
+    no run behind; metrics.json only when every metric is finite. One process trains a run directory at a time
+    (a lock beside it, runs/<stage>/.<run>.lock; the other ranks of a data-parallel run train under rank 0's).
     """
     out = runs.run_dir(cfg, stage)
     check_config(cfg, stage)
     if runs.finished(cfg, stage):
         return runs.read_metrics(cfg, stage)
+    if _global_rank() > 0:
+        return _train(stage, cfg, out, callbacks)
+    with runs.exclusive(out.parent / f".{out.name}.lock", f"training of {out}"):
+        if runs.finished(cfg, stage):  # it finished between the check above and the lock
+            return runs.read_metrics(cfg, stage)
+        return _train(stage, cfg, out, callbacks)
+
+
+def _global_rank() -> int:
+    """This process's rank in a data-parallel run started by torchrun, SLURM or Lightning's launcher (else 0)."""
+    for variable in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
+        if variable in os.environ:
+            return int(os.environ[variable])
+    return 0
+
+
+def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
     L.seed_everything(cfg.run.seed, workers=True, verbose=False)
     if cfg.trainer.threads > 0:
         torch.set_num_threads(cfg.trainer.threads)

@@ -41,6 +41,7 @@ import dataclasses
 import json
 import os
 import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -224,15 +225,41 @@ def _frames_problem(camera: str, shape: tuple, dtype, n_frames: int, size: tuple
     return f"images/{camera} is {dtype} {tuple(shape)}, expected uint8 ({n_frames}, {hw}, 3)"
 
 
+DISK_MARGIN = 64 * 1024 * 1024  # bytes kept free beyond an episode's arrays (HDF5 metadata, other writers)
+
+
+class DiskFullError(ValueError):
+    """The dataset's disk cannot take the next episode."""
+
+
 def write_episode(directory: str | Path, episode: Episode, *, commit: bool = True) -> Path:
     """Write `episode` to <directory>/episode_<seed>.h5 atomically and return that path.
 
     The file is written under a `.partial` name first; with commit=False it is left there for
-    `commit_episode` (collection commits in seed order), otherwise it is renamed into place.
+    `commit_episode` (collection commits in seed order), otherwise it is renamed into place. A disk without room
+    for the episode's arrays (uncompressed, plus DISK_MARGIN) is a DiskFullError before anything is written (HDF5
+    may crash when a write runs out of space), and any failed write removes the partial file.
     """
     episode.check()
     final = episode_path(directory, episode.seed)
     tmp = _partial(final)
+    needed = sum(np.asarray(v).nbytes for arrays in episode.data.values() for v in arrays.values()) + DISK_MARGIN
+    free = shutil.disk_usage(Path(directory)).free
+    if free < needed:
+        raise DiskFullError(f"{directory} has {free / 1e6:.0f} MB free, an episode needs up to {needed / 1e6:.0f} MB: "
+                            "free space (or choose another --out) and rerun the same command, which resumes")
+    try:
+        _write_h5(tmp, episode)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise DiskFullError(f"writing {tmp.name} into {directory} failed ({err}); nothing of that episode was kept: "
+                            "free space (or choose another --out) and rerun the same command, which resumes") from None
+    if commit:
+        return commit_episode(directory, episode.seed)
+    return tmp
+
+
+def _write_h5(tmp: Path, episode: Episode) -> None:
     with h5py.File(tmp, "w") as f:
         for key in ("task", "variant", "instruction", "seed", "success", "blind", "duration_s", "n_arms"):
             f.attrs[key] = getattr(episode, key)
@@ -245,9 +272,6 @@ def write_episode(directory: str | Path, episode: Episode, *, commit: bool = Tru
                     f.create_dataset(f"{group}/{key}", data=value, chunks=(1, *value.shape[1:]), compression="lzf")
                 else:
                     f.create_dataset(f"{group}/{key}", data=np.asarray(value, np.float64))
-    if commit:
-        return commit_episode(directory, episode.seed)
-    return tmp
 
 
 def commit_episode(directory: str | Path, seed: int) -> Path:
@@ -394,17 +418,22 @@ class Dataset:
         if unknown:
             problems.append(f"required keys {unknown} are not part of this dataset (it has {sorted(known)})")
         rates = {"images": info.image_hz, **{g: info.control_hz for g in ARM_STREAMS}}
+        bad: list[str] = []  # episode files with a problem of their own: re-recording them repairs the dataset
         for index, path in enumerate(self.episodes):
             try:
                 episode = self.load(index, images=False)  # frame shapes are checked from the file's metadata
             except ValueError as err:
                 problems.append(str(err))
                 continue
-            problems += [f"{path.name}: {p}" for p in episode.nonfinite()]
+            found = [f"{path.name}: {p}" for p in episode.nonfinite()]
             for group, rate in rates.items():
                 got = measured_rate(episode.data[group]["time"])
                 if not abs(got - rate) <= RATE_TOLERANCE * rate:
-                    problems.append(f"{path.name}: {group} measured at {got:.2f} Hz, declared {rate} Hz")
+                    found.append(f"{path.name}: {group} measured at {got:.2f} Hz, declared {rate} Hz")
+            problems += found
+            bad += [path.name] if found else []
         if problems:
-            raise ValueError(f"dataset {self.path} does not match what is required: " + "; ".join(problems)
-                             + "; collect a dataset with the required settings (`fdl collect`)")
+            fix = (f"delete {', '.join(bad)} and rerun the same `fdl collect` command to record "
+                   f"{'it' if len(bad) == 1 else 'them'} again" if bad and len(bad) == len(problems) else
+                   "collect a dataset with the required settings (`fdl collect`)")
+            raise ValueError(f"dataset {self.path} does not match what is required: " + "; ".join(problems) + "; " + fix)

@@ -10,6 +10,7 @@ import pytest
 from sim.dataset import (
     HEADER,
     Dataset,
+    DiskFullError,
     Expected,
     commit_episode,
     episode_path,
@@ -64,6 +65,30 @@ def test_a_crash_mid_write_leaves_no_episode_under_the_final_name(tmp_path, epis
     partial = write_episode(tmp_path, episode, commit=False)
     assert partial.exists() and not episode_path(tmp_path, 3).exists()
     assert commit_episode(tmp_path, 3) == episode_path(tmp_path, 3) and not partial.exists()
+
+
+def test_a_full_disk_is_a_clear_error_and_leaves_no_partial_episode(tmp_path, episode, monkeypatch):
+    import shutil
+
+    import sim.dataset
+
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(sim.dataset.shutil, "disk_usage", lambda path: usage._replace(free=10_000_000))
+    with pytest.raises(DiskFullError, match=r"has 10 MB free, an episode needs up to \d+ MB: free space"):
+        write_episode(tmp_path, episode)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+    monkeypatch.undo()
+    original = h5py.Group.create_dataset
+
+    def out_of_space(self, name, *args, **kwargs):  # the disk fills up during the write
+        if name == "action/pos":
+            raise OSError(28, "No space left on device")
+        return original(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", out_of_space)
+    with pytest.raises(DiskFullError, match=r"writing episode_000003.h5.partial .* failed .*nothing of that episode"):
+        write_episode(tmp_path, episode)
+    assert list(tmp_path.iterdir()) == []  # the partial file removed
 
 
 def test_inconsistent_buffers_are_refused(tmp_path, episode):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from fdl.config import compose
+from fdl.config import ConfigError, compose
 from fdl.evaluate import latency_curves, plots, statistics, tables, write_trials
 from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, contact_events, summarize, task_average
 from fdl.evaluate.rollouts import check_disjoint, eval_seeds
@@ -153,6 +153,28 @@ def test_method_statistics_and_paired_resampling():
     assert again["twin"] == again["full"]
     diffs = statistics.paired_success_differences(trials, "full", n_boot=200)
     assert set(diffs) == {"temporal_teacher", "reference_only"}
+
+
+def test_success_intervals_never_collapse_and_paired_comparisons_are_corrected_as_a_family():
+    always = [trial("full", seed=s, success=True) for s in range(20)]
+    never = [trial("reference_only", seed=s, success=False) for s in range(20)]
+    half = [trial("temporal_teacher", seed=s, success=s % 2 == 0) for s in range(20)]
+    stats = statistics.method_statistics(always + never + half, n_boot=100)
+    ci = stats["full"]["tasks"]["usb_insertion"]["success_rate"]
+    assert ci["estimate"] == ci["high"] == 1.0 and ci["low"] < 0.85  # 20/20 is not certainty
+    assert stats["reference_only"]["tasks"]["usb_insertion"]["success_rate"]["high"] > 0.15
+    diffs = statistics.paired_success_differences(always + never + half + [trial("full", seed=99)], "full")
+    worst, middle = diffs["reference_only"]["usb_insertion"], diffs["temporal_teacher"]["usb_insertion"]
+    assert worst["estimate"] == -1.0 and worst["low"] < worst["high"] < -0.75  # wide even at 0 against n
+    assert worst["only_reference"] == 20 and worst["p"] == pytest.approx(2 * 0.5**20)
+    assert worst["unpaired"] == 1  # seed 99: full only, counted
+    # Holm over the family of two: the smaller p doubled, the larger one at least as large as that
+    assert worst["p_holm"] == pytest.approx(2 * worst["p"]) and middle["p_holm"] >= worst["p_holm"]
+    assert worst["firm"] and worst["firm_holm"] and middle["firm"] and middle["firm_holm"]
+    rows = _table_rows(tables.paired_table(diffs))
+    assert rows[0][-2:] == ["p", "p (Holm)"] and any(r[-1].endswith("(firm)") for r in rows[1:])
+    with pytest.raises(ValueError, match="share no seed"):
+        statistics.paired_success_differences(always + [trial("forcevla", seed=50)], "full")
 
 
 # --- tables -----------------------------------------------------------------------------------------
@@ -308,3 +330,18 @@ def test_fdl_eval_end_to_end_on_the_smoke_profile(tmp_path, capsys):
         for a, b in zip(one, two, strict=True):
             for key, value in a.trace.items():
                 np.testing.assert_array_equal(b.trace[key], value, err_msg=f"{a.method} {a.seed} {key}")
+
+
+def test_the_test_and_validation_seeds_and_the_demonstration_seeds_are_disjoint(tmp_path):
+    from fdl.evaluate.rollouts import SPLIT_OFFSETS
+
+    assert set(SPLIT_OFFSETS) == {"test", "validation"}
+    cfg = compose(["smoke"], [f"data.root={tmp_path}"])
+    demos = set(range(int(cfg.data.collect_seed), int(cfg.data.collect_seed) + int(cfg.data.episodes)))
+    splits = {split: {s for task in TASKS for s in eval_seeds(compose(["smoke"], [f"deploy.seed_split={split}"]),
+                                                               task, 1000)} for split in SPLIT_OFFSETS}
+    assert len(splits["test"]) == len(splits["validation"]) == 1000 * len(TASKS)  # no collision between tasks
+    assert not splits["test"] & splits["validation"] and not (splits["test"] | splits["validation"]) & demos
+    assert eval_seeds(compose(["smoke"], ["deploy.seed_split=validation"]), "usb_insertion", 2) == [153000, 153001]
+    with pytest.raises(ConfigError, match="seed_split"):
+        compose(["smoke"], ["deploy.seed_split=train"])

@@ -15,7 +15,7 @@ from fdl.digests import digest_path, verify, write_digest
 from fdl.stages.stage2 import load_teacher
 from fdl.train import train
 from sim.dataset import write_episode, write_info
-from sim.recorder import RecorderConfig, dataset_info, record_episode
+from sim.recorder import RecorderConfig, collect, dataset_info, record_episode
 
 IMAGE = 16
 TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",
@@ -220,3 +220,21 @@ def test_non_finite_data_fails_validation_naming_the_episode_and_stream(tmp_path
     with pytest.raises(ValueError, match=rf"{path.name}: action/pos has 1 non-finite value"):
         train("stage1", cfg_of(tmp_path, root, "stage1.max_steps=6"))
     assert not runs.run_dir(cfg_of(tmp_path, root), "stage1").exists()
+    with pytest.raises(ValueError, match=rf"delete {path.name} and rerun the same `fdl collect` command to record it"):
+        Dataset(path.parent).validate()
+    path.unlink()  # the advice, followed: the collection resumes and records that seed again
+    collect("usb_insertion", 3, path.parent, keep_failed=True, progress=False,
+            config=RecorderConfig.with_image_size(IMAGE, time_limit_s=0.6))
+    Dataset(path.parent).validate()
+    assert path.is_file()
+
+
+def test_one_process_trains_a_run_directory_at_a_time(tmp_path, data_root):
+    cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
+    out = runs.run_dir(cfg, "stage1")
+    with runs.exclusive(out.parent / f".{out.name}.lock", "training"):  # as another `fdl train` would hold it
+        with pytest.raises(runs.RunError, match=rf"another training of {out} is running \(pid {os.getpid()} on "):
+            train("stage1", cfg)
+    assert not (out / "config.yaml").exists()  # the refused process wrote nothing
+    train("stage1", cfg)
+    assert runs.finished(cfg, "stage1")

@@ -3,6 +3,7 @@
 import copy
 import json
 import math
+import os
 from pathlib import Path
 
 import lightning as L
@@ -320,3 +321,25 @@ def test_sweep_end_to_end_and_a_pruned_run_is_never_finished(tmp_path, capsys):
     assert (out / "config.yaml").is_file() and (out / "pruned.json").is_file()
     assert not (out / "metrics.json").exists()
     assert json.loads((out / "pruned.json").read_text())["step"] == 2
+
+
+def test_a_trial_whose_process_is_gone_is_failed_and_retried_at_once(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from fdl.sweep import fail_dead_trials, make_storage
+
+    study = optuna.create_study(storage=make_storage(f"sqlite:///{tmp_path}/study.db"), study_name="s")
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(gone.stdout)  # a process that has exited
+    killed, running = study.ask({"beta": optuna.distributions.FloatDistribution(0.0, 1.0)}), study.ask()
+    killed.set_user_attr("holder", {"pid": dead_pid, "host": socket.gethostname()})
+    running.set_user_attr("holder", {"pid": os.getpid(), "host": socket.gethostname()})  # alive: left alone
+    assert fail_dead_trials(study) == [killed.number]
+    states = {t.number: t.state for t in study.trials}
+    assert states[killed.number] == optuna.trial.TrialState.FAIL
+    assert states[running.number] == optuna.trial.TrialState.RUNNING
+    retry = [t for t in study.trials if t.number not in (killed.number, running.number)]
+    assert len(retry) == 1 and retry[0].state == optuna.trial.TrialState.WAITING
+    assert retry[0].params == killed.params  # the retry runs the killed trial's values

@@ -300,7 +300,10 @@ class DeployConfig:
     # time, the unbatched path); a width is part of the result: other widths give other trials of the same
     # distribution (docs/reproducibility.md)
     batch: int = value(16, AT_LEAST_ONE)
-    seed_base: int = value(100000, SEED)  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i
+    seed_base: int = value(100000, SEED)  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i (+ the split's)
+    # which disjoint set of evaluation seeds: test (every table of record) or validation (+50000: sweeps, defaults,
+    # checkpoint and demo choices), fdl.evaluate.rollouts.eval_seeds
+    seed_split: str = value("test", OneOf(("test", "validation")))
     bootstrap_samples: int = value(2000, AT_LEAST_ONE)  # resamples of the 95% bootstrap confidence intervals
     confidence: float = value(0.95, OPEN_UNIT)
     bootstrap_seed: int = value(0, SEED)

@@ -49,7 +49,7 @@ from omegaconf import DictConfig, OmegaConf
 from fdl import provenance, runs
 from fdl.config import for_task
 from fdl.deploy.loop import AgentConfig
-from fdl.evaluate import plots, statistics, tables
+from fdl.evaluate import journal, plots, statistics, tables
 from fdl.evaluate.cache_age import cache_age_report, trained_cache_age
 from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, by_key, contact_events, summarize
 from fdl.evaluate.rollouts import (
@@ -180,8 +180,10 @@ def write_trials(out: Path, trials: list[TrialResult], extra: dict) -> tuple[Pat
 
 def _save_media(out: Path, trials: list[TrialResult]) -> None:
     """Traces as .npz and videos as .gif; records their paths, relative to `out`, on the trials (and drops the
-    frames)."""
+    frames). A trial whose media are saved already (its trace_path set: a journaled trial) is left as it is."""
     for t in trials:
+        if t.trace_path is not None:
+            continue
         stem = f"{t.method}-{t.task}-{t.seed}" + (f"-lat{round(1000 * t.additional_latency_s)}ms"
                                                  if t.study != "main" else "")
         if t.trace is not None:
@@ -200,6 +202,20 @@ def _save_media(out: Path, trials: list[TrialResult]) -> None:
             images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / 30, loop=0)
             t.video_path = str(path.relative_to(out))
             t.frames = None
+
+
+# what an evaluation writes into its output directory besides its tables (other files there are left alone, e.g. the
+# dataset plot `make demo` puts into plots/)
+MEDIA = ("traces/*.npz", "videos/*.gif", "plots/trace_*.png", "plots/latency_sensitivity.png", "plots/cache_age.png")
+
+
+def _remove_stale_media(out: Path, written: set[Path]) -> None:
+    """Remove the traces, videos and plots an earlier evaluation left in `out` that this one did not write (the
+    media of methods, tasks or seeds it does not evaluate)."""
+    for pattern in MEDIA:
+        for path in out.glob(pattern):
+            if path not in written:
+                path.unlink()
 
 
 def _pick_trace(trials: list[TrialResult], threshold_n: float) -> TrialResult | None:
@@ -306,7 +322,25 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
     plan = plan_evaluation(cfg, methods, tasks=tasks, trials=trials, workers=workers, out=out, traces=traces,
                            videos=videos, latency_study=latency_study, latencies=latencies,
                            latency_trials=latency_trials, train=train)
-    return write_evaluation(plan, run_jobs(plan.jobs, workers, progress, int(cfg.deploy.batch), backend))
+    batch = int(cfg.deploy.batch)
+    with journal.claim(plan.out):
+        record = journal.Journal(plan.out, journal.plan_key(plan.jobs, batch))
+        results = record.finished()
+        todo = journal.pending(plan.jobs, batch, results)
+
+        def keep(j: int, result: TrialResult) -> None:  # as each trial ends: its media, then its journal line
+            _save_media(plan.out, [result])
+            record.append(todo[j], result)
+
+        ran = run_jobs([plan.jobs[i] for i in todo], workers, progress, batch, backend, on_result=keep)
+        for i, result in results.items():  # resumed trials: their traces from the files they were saved to
+            if result.trace_path is not None and i not in todo:
+                with np.load(plan.out / result.trace_path) as saved:
+                    result.trace = {k: saved[k] for k in saved.files}
+        results |= dict(zip(todo, ran, strict=True))
+        report = write_evaluation(plan, [results[i] for i in range(len(plan.jobs))])
+        record.remove()
+    return report
 
 
 def plan_evaluation(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = None, trials: int | None = None,
@@ -386,7 +420,8 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
         plot_paths.append(str(plots.plot_cache_age(ages, out / "plots" / "cache_age.png")))
     md = {"success": tables.success_table(main), "interaction": tables.interaction_table(main),
           "ablation": tables.ablation_table(main), "generalization": tables.generalization_table(main),
-          "intervals": tables.interval_table(stats), "latency": tables.latency_table(latency_rows)}
+          "paired": tables.paired_table(paired), "intervals": tables.interval_table(stats),
+          "latency": tables.latency_table(latency_rows)}
     (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
     timing = {"train_s": round(plan.trained - plan.started, 3), "eval_s": round(ran - plan.trained, 3),
               "trials": len(results),
@@ -396,13 +431,17 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     extra = {"methods": plan.methods, "tasks": plan.tasks, "env_variant": env_variant(cfg),
              "trials_per_task": plan.trials,
              "seeds": plan.seeds, "latency_seeds": plan.latency_seeds if latency_study else {},
-             "seed_rule": "deploy.seed_base + 1000 * sim.TASKS.index(task) + trial, identical for every method"}
+             "seed_split": str(d.seed_split),
+             "seed_rule": "deploy.seed_base + split offset (test 0, validation 50000) + 1000 * sim.TASKS.index(task) "
+                          "+ trial, identical for every method"}
     files["trials_json"], files["trials_csv"] = map(str, write_trials(out, results, extra))
     summaries = {m: {task: summarize(rows) for (task,), rows in by_key(g, "task").items()}
                  for (m,), g in by_key(main, "method").items()}
     files["tables"] = str(out / "tables.md")
     files["tensorboard"] = str(_tensorboard(out, stats, curves))
     files["summary"] = str(out / "summary.json")
+    written = {out / p for t in results for p in (t.trace_path, t.video_path) if p} | {Path(p) for p in plot_paths}
+    _remove_stale_media(out, written)
     timing["total_s"] = round(time.perf_counter() - plan.started, 3)
     report = {"out": str(out), **extra, "summaries": summaries, "statistics": stats, "paired_vs_full": paired,
               "latency": curves, "cache_age": ages, "traces": made_traces, "plots": plot_paths, "files": files,

@@ -4,7 +4,8 @@
     trials = run_trials(cfg, ["full", "temporal_teacher"], seeds, workers=2, traces=1)   -> [TrialResult]
     # or: jobs = trial_jobs(cfg, methods, seeds, ...); run_jobs(jobs, workers, batch=cfg.deploy.batch)
 
-Seeds. Trial i of a task runs initial-state seed deploy.seed_base + 1000 * TASKS.index(task) + i for EVERY
+Seeds. Trial i of a task runs initial-state seed deploy.seed_base + 1000 * TASKS.index(task) + i (plus 50000 in
+the validation split, deploy.seed_split=validation: the seeds every choice is made on) for EVERY
 method (paired evaluation: the same initial states, hidden physical parameters and wrench-noise stream),
 and `check_disjoint` refuses seeds that the task's training dataset used (collection starts at
 data.collect_seed = 0 and goes up by one per attempted episode, so the default base 100000 is far away).
@@ -50,6 +51,8 @@ from sim.dataset import Dataset, read_info
 from sim.recorder import RecorderConfig, ordered_map
 
 TASK_SEED_STRIDE = 1000
+# where each split's seeds start beyond deploy.seed_base: far enough apart for every task's stride of seeds
+SPLIT_OFFSETS = {"test": 0, "validation": 50_000}
 VIDEO_CAMERA = "external"
 
 
@@ -71,7 +74,9 @@ class TrialJob:
 
 
 def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = None) -> list[int]:
-    """The paired evaluation seeds of a task: deploy.seed_base + 1000 * TASKS.index(task) + i, i < trials."""
+    """The paired evaluation seeds of a task in split deploy.seed_split: deploy.seed_base + SPLIT_OFFSETS[split] +
+    1000 * TASKS.index(task) + i, i < trials. The test and validation sets never overlap (nor the training seeds:
+    check_disjoint)."""
     task = task or cfg.task.name
     trials = int(cfg.deploy.trials if trials is None else trials)
     if task not in TASKS:
@@ -79,7 +84,7 @@ def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = No
     if not 1 <= trials <= TASK_SEED_STRIDE:
         raise ValueError(f"trials must be in [1, {TASK_SEED_STRIDE}] (seeds of different tasks must not collide), "
                          f"got {trials}")
-    base = int(cfg.deploy.seed_base) + TASK_SEED_STRIDE * TASKS.index(task)
+    base = int(cfg.deploy.seed_base) + SPLIT_OFFSETS[str(cfg.deploy.seed_split)] + TASK_SEED_STRIDE * TASKS.index(task)
     return [base + i for i in range(trials)]
 
 

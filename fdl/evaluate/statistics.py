@@ -1,10 +1,17 @@
-"""Seeded percentile-bootstrap confidence intervals over episodes (default 95%, 2000 resamples).
+"""Confidence intervals of the evaluation's metrics (default 95%): exact for success rates, seeded percentile
+bootstraps over episodes (2000 resamples) for the rest, and the corrected paired comparison of success.
 
     bootstrap_ci(values, mask=None, n_boot=2000, confidence=0.95, seed=0) -> Interval | None
     stratified_ci([values per task], [mask per task], ...) -> Interval | None      (the mean across tasks)
     paired_difference_ci(a, b, ...) -> Interval | None                              (mean of a - b, paired)
+    rate_interval(successes (n,) bool, confidence) -> Interval                     (Clopper-Pearson)
     method_statistics(trials, n_boot, confidence, seed) -> {method: {"tasks": {task: {metric: Interval}},
                                                                      "mean": {metric: Interval}}}
+    paired_success_differences(trials, reference, ...) -> {method: {task: comparison}}   (Newcombe, McNemar, Holm)
+
+Success rates (fdl.evaluate.proportions, which says why): a task's rate has the exact Clopper-Pearson interval,
+wide at 0/n and n/n; the mean across tasks of a paired design (every task the same number of trials) is the
+pooled rate with its exact interval, and falls back to the stratified bootstrap where task sizes differ.
 
 Resampling unit: the episode. A conditional metric (peak force or completion time over the SUCCESSFUL
 trials) resamples all episodes and averages the metric over the successful ones of each resample
@@ -22,6 +29,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from fdl.evaluate import proportions
 from fdl.evaluate.metrics import TrialResult, by_key
 
 METRICS = ("success_rate", "peak_force_n", "completion_s", "peak_true_force_n")
@@ -114,6 +122,14 @@ def paired_difference_ci(a, b, n_boot: int = 2000, confidence: float = 0.95, see
     return bootstrap_ci(a - b, None, n_boot, confidence, seed)
 
 
+def rate_interval(successes, confidence: float = 0.95) -> Interval:
+    """The rate of a (n,) bool array of outcomes with its exact interval."""
+    outcomes = np.asarray(successes, bool).reshape(-1)
+    k, n = int(outcomes.sum()), int(outcomes.size)
+    low, high = proportions.clopper_pearson(k, n, confidence)
+    return Interval(k / n, low, high, n, float(confidence))
+
+
 def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, np.ndarray]:
     success = np.array([t.success for t in trials], bool)
     if metric == "success_rate":
@@ -139,11 +155,16 @@ def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence:
             entry["tasks"][task] = {}
             for metric in METRICS:
                 values, mask = _metric_arrays(rows, metric)
-                ci = bootstrap_ci(values, mask, n_boot, confidence, seed)
+                ci = (rate_interval(values, confidence) if metric == "success_rate" else
+                      bootstrap_ci(values, mask, n_boot, confidence, seed))
                 entry["tasks"][task][metric] = None if ci is None else ci.as_dict()
+        sizes = {len(rows) for rows in tasks.values()}
         for metric in METRICS:
             arrays = [_metric_arrays(rows, metric) for rows in tasks.values()]
-            ci = stratified_ci([a for a, _ in arrays], [m for _, m in arrays], n_boot, confidence, seed)
+            if metric == "success_rate" and len(sizes) == 1:  # equal tasks: the mean of rates is the pooled rate
+                ci = rate_interval(np.concatenate([a for a, _ in arrays]), confidence)
+            else:
+                ci = stratified_ci([a for a, _ in arrays], [m for _, m in arrays], n_boot, confidence, seed)
             entry["mean"][metric] = None if ci is None else ci.as_dict()
         out[method] = entry
     return out
@@ -151,19 +172,35 @@ def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence:
 
 def paired_success_differences(trials: list[TrialResult], reference: str, n_boot: int = 2000,
                                confidence: float = 0.95, seed: int = 0) -> dict:
-    """Per method != reference and task: interval of success(method) - success(reference) over paired seeds."""
+    """Per method != reference and task: success(method) - success(reference) over the paired seeds.
+
+    Each comparison: estimate, low and high (Newcombe's paired interval), n (pairs), the discordant counts
+    (only_method, only_reference), p (McNemar's exact test), p_holm (Holm-adjusted over every comparison of the
+    returned family), firm (the interval excludes 0) and firm_holm (p_holm < 1 - confidence), and `unpaired`: the
+    seeds either method ran without the other (counted, never dropped silently). A method or task without any
+    pair with the reference is a ValueError. n_boot and seed are accepted for the signature of the bootstrap
+    statistics and not used: the comparison is exact."""
     groups = by_key(trials, "method", "task")
     out: dict = {}
     for (method, task), rows in groups.items():
         base = groups.get((reference, task))
         if method == reference or base is None:
             continue
-        mine = {t.seed: t.success for t in rows}
-        theirs = {t.seed: t.success for t in base}
+        mine = {t.seed: bool(t.success) for t in rows}
+        theirs = {t.seed: bool(t.success) for t in base}
         seeds = sorted(set(mine) & set(theirs))
         if not seeds:
-            continue
-        ci = paired_difference_ci([float(mine[s]) for s in seeds], [float(theirs[s]) for s in seeds], n_boot,
-                                  confidence, seed)
-        out.setdefault(method, {})[task] = ci.as_dict()
+            raise ValueError(f"{method} and {reference} share no seed on {task}: a paired comparison needs the "
+                             "same trials (evaluate both with the same deploy.seed_base and trials)")
+        a, b = np.array([mine[s] for s in seeds]), np.array([theirs[s] for s in seeds])
+        both, only_a, only_b = int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum())
+        low, high = proportions.newcombe_paired(both, only_a, only_b, len(seeds) - both - only_a - only_b, confidence)
+        out.setdefault(method, {})[task] = {
+            "estimate": float(a.mean() - b.mean()), "low": low, "high": high, "n": len(seeds),
+            "confidence": float(confidence), "only_method": only_a, "only_reference": only_b,
+            "p": proportions.mcnemar_p(only_a, only_b), "firm": not low <= 0.0 <= high,
+            "unpaired": len(set(mine) ^ set(theirs))}
+    family = [entry for per_task in out.values() for entry in per_task.values()]
+    for entry, adjusted in zip(family, proportions.holm([e["p"] for e in family]), strict=True):
+        entry["p_holm"], entry["firm_holm"] = adjusted, adjusted < 1.0 - confidence
     return out

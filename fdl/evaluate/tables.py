@@ -175,10 +175,28 @@ def interval_table(stats: dict, methods: list[str] | None = None) -> str:
                          _ci(values["success_rate"], 100.0), _ci(values["peak_force_n"]),
                          _ci(values["completion_s"], digits=2), _ci(values.get("peak_true_force_n"))])
     pct = f"{100 * conf:.0f}%" if conf else "95%"
-    return (f"**Intervals.** Estimate [{pct} bootstrap interval over episodes]; peak force (filtered estimate), "
-            "completion time and peak true contact force over successful trials.\n\n"
+    return (f"**Intervals.** Estimate [{pct} interval]: exact (Clopper-Pearson) for success, a bootstrap over "
+            "episodes for peak force (filtered estimate), completion time and peak true contact force over successful "
+            "trials.\n\n"
             + _markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)", "Peak true force (N)"],
                         rows, "llcccc"))
+
+
+def paired_table(paired: dict) -> str:
+    """Success difference vs full (percentage points, paired seeds) with its interval, McNemar's p raw and
+    Holm-corrected over the table, per task (fdl.evaluate.statistics.paired_success_differences)."""
+    rows = []
+    for m in sorted(paired, key=lambda m: ROW_ORDER.index(m) if m in ROW_ORDER else len(ROW_ORDER)):
+        for task, ci in paired[m].items():
+            rows.append([method_name(m), task_name(task), f"{100 * ci['estimate']:+.1f}",
+                         f"[{100 * ci['low']:+.1f}, {100 * ci['high']:+.1f}]", str(ci["n"]),
+                         f"{ci['p']:.3f}", f"{ci['p_holm']:.3f}{' (firm)' if ci['firm_holm'] else ''}"])
+    if not rows:
+        return ""
+    return ("**Paired differences.** Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
+            "with Newcombe's paired interval and McNemar's exact p, raw and Holm-corrected over this table (firm: "
+            "the corrected p is below 0.05).\n\n"
+            + _markdown(["Method", "Task", "Δ success (pp)", "interval", "pairs", "p", "p (Holm)"], rows, "llccccc"))
 
 
 def latency_table(trials: list[TrialResult]) -> str:
