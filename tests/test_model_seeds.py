@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from fdl.analysis import model_seeds
@@ -56,3 +57,19 @@ def test_bad_inputs_name_the_problem(tmp_path):
     other = _write(tmp_path / "seed1", {("full", 0.1): [1, 0]})
     with pytest.raises(ValueError, match="share no"):
         model_seeds.compare(model_seeds.load([a, other]))
+
+
+def test_pooling_model_seeds_keeps_the_spread_between_them_in_the_interval():
+    from fdl.evaluate import statistics
+
+    weak, strong = np.r_[np.ones(6), np.zeros(14)], np.r_[np.ones(13), np.zeros(7)]  # 30 % and 65 %: 35 apart
+    two_stage = statistics.model_seed_ci([[weak], [strong]], n_boot=4000)
+    trials_only = statistics.stratified_ci([weak, strong], None, n_boot=4000)
+    assert two_stage.estimate == pytest.approx(0.475) == pytest.approx(trials_only.estimate)
+    assert two_stage.high - two_stage.low > 1.3 * (trials_only.high - trials_only.low)
+    assert two_stage.low < 0.35 and two_stage.high > 0.6  # both models' rates stay inside
+    same = statistics.model_seed_ci([[weak], [weak.copy()]], n_boot=4000)  # identical models: no extra width
+    pooled = statistics.stratified_ci([weak, weak.copy()], None, n_boot=4000)
+    assert same.high - same.low == pytest.approx(pooled.high - pooled.low, abs=0.05)
+    with pytest.raises(ValueError, match="two or more seeds"):
+        statistics.model_seed_ci([[weak]])

@@ -3,10 +3,11 @@
 Each DIR is the output of one `fdl eval` / `fdl study latency` run (its trials.json) for one chain of models
 (run.seed = N names it `...-seedN`, fdl.runs.model_suffix); every run must use the same trials, methods and
 latencies. Per method and additional latency the report gives each seed's success rate, the spread between
-seeds, and the pooled rate with a bootstrap interval stratified by (seed, task): the interval covers the
-trial-to-trial variation given these models, the spread shows how much the models themselves vary. The paired
-difference of every method against a reference method (the Temporal Teacher when present) is pooled the same way
-(trials are paired within a seed: the same environment seeds for every method).
+seeds, and the pooled rate with a two-stage bootstrap interval (statistics.model_seed_ci: model seeds resampled,
+then trials within each), so the interval holds how much the models themselves vary as well as the trials; with
+two seeds it is wide by design. The paired difference of every method against a reference method (the Temporal
+Teacher when present) is pooled the same way (trials are paired within a seed: the same environment seeds for
+every method); a method whose trials do not pair with the reference's is an error, not a blank.
 """
 
 from __future__ import annotations
@@ -70,22 +71,25 @@ def compare(runs: dict[str, list[TrialResult]], n_boot: int = 2000, confidence: 
         c = {"latency_s": [], "seeds": {label: [] for label in labels}, "pooled": [], "pooled_ci": [], "spread": [],
              "difference": [], "difference_ci": [], "n": []}
         for lat in sorted(lat for m, lat in cells if m == method):
-            groups = [a for label in labels for a in _arrays(keyed[label][(method, lat)])]
-            for label in labels:
-                c["seeds"][label].append(float(np.mean(np.concatenate(_arrays(keyed[label][(method, lat)])))))
-            ci = statistics.stratified_ci(groups, None, n_boot, confidence, seed)
+            per_seed = [_arrays(keyed[label][(method, lat)]) for label in labels]
+            for label, tasks in zip(labels, per_seed, strict=True):
+                c["seeds"][label].append(float(np.mean(np.concatenate(tasks))))
+            ci = statistics.model_seed_ci(per_seed, n_boot, confidence, seed)
             rates = [c["seeds"][label][-1] for label in labels]
             c["latency_s"].append(lat)
             c["pooled"].append(ci.estimate)
             c["pooled_ci"].append((ci.low, ci.high))
             c["spread"].append(max(rates) - min(rates))
-            c["n"].append(int(sum(len(g) for g in groups)))
+            c["n"].append(int(sum(len(a) for tasks in per_seed for a in tasks)))
             diff = None
             if reference and method != reference and (reference, lat) in cells:
-                ours = np.concatenate(groups)
-                theirs = np.concatenate([a for label in labels for a in _arrays(keyed[label][(reference, lat)])])
-                if ours.shape == theirs.shape:
-                    diff = statistics.paired_difference_ci(ours, theirs, n_boot, confidence, seed)
+                theirs = [_arrays(keyed[label][(reference, lat)]) for label in labels]
+                if [[a.shape for a in t] for t in per_seed] != [[a.shape for a in t] for t in theirs]:
+                    raise ValueError(f"{method} and {reference} at +{1000 * lat:.0f} ms ran different trials: "
+                                     "evaluate every method on the same trials to compare them")
+                differences = [[a - b for a, b in zip(ours, ref, strict=True)]
+                               for ours, ref in zip(per_seed, theirs, strict=True)]
+                diff = statistics.model_seed_ci(differences, n_boot, confidence, seed)
             c["difference"].append(None if diff is None else diff.estimate)
             c["difference_ci"].append(None if diff is None else (diff.low, diff.high))
         report[method] = c
@@ -108,7 +112,7 @@ def markdown_table(report: dict) -> str:
                 row.append("" if d is None else f"{100 * d:+.0f} [{100 * ci[0]:+.0f}, {100 * ci[1]:+.0f}]")
             rows.append(row)
     return (f"**Model seeds** ({', '.join(labels)}): success per seed of models, the spread between them, and pooled "
-            f"with a {100 * report['confidence']:.0f}% bootstrap interval stratified by seed and task.\n\n"
+            f"with a {100 * report['confidence']:.0f}% two-stage bootstrap interval (model seeds, then trials).\n\n"
             + _markdown(header, rows))
 
 

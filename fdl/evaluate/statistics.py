@@ -4,6 +4,7 @@ bootstraps over episodes (2000 resamples) for the rest, and the corrected paired
     bootstrap_ci(values, mask=None, n_boot=2000, confidence=0.95, seed=0) -> Interval | None
     stratified_ci([values per task], [mask per task], ...) -> Interval | None      (the mean across tasks)
     paired_difference_ci(a, b, ...) -> Interval | None                              (mean of a - b, paired)
+    model_seed_ci([[values per task] per model seed], ...) -> Interval              (two-stage: seeds, then episodes)
     rate_interval(successes (n,) bool, confidence) -> Interval                     (Clopper-Pearson)
     method_statistics(trials, n_boot, confidence, seed) -> {method: {"tasks": {task: {metric: Interval}},
                                                                      "mean": {metric: Interval}}}
@@ -128,6 +129,30 @@ def rate_interval(successes, confidence: float = 0.95) -> Interval:
     k, n = int(outcomes.sum()), int(outcomes.size)
     low, high = proportions.clopper_pearson(k, n, confidence)
     return Interval(k / n, low, high, n, float(confidence))
+
+
+def model_seed_ci(seeds: list[list], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval:
+    """Interval of the mean over model seeds of the mean over tasks of each task's mean, by a two-stage bootstrap:
+    each resample draws the model seeds with replacement, then every drawn seed's episodes within each task (anew
+    for each draw), so the interval holds the model-to-model variance as well as the trial-to-trial one. `seeds`:
+    per model seed, its per-task arrays of values (e.g. 0/1 success, or paired differences), the same tasks for
+    every seed."""
+    _check(n_boot, confidence)
+    if len(seeds) < 2 or len({len(tasks) for tasks in seeds}) != 1 or not seeds[0]:
+        raise ValueError("a model-seed interval needs two or more seeds with the same tasks")
+    prepared = [[_prepare(v, None)[0] for v in tasks] for tasks in seeds]
+    if any(v.size == 0 for tasks in prepared for v in tasks):
+        raise ValueError("a model seed has a task without trials")
+    rng = np.random.default_rng(seed)
+    n_seeds = len(prepared)
+    draws = rng.integers(0, n_seeds, size=(n_boot, n_seeds))
+    stats = np.zeros(n_boot)
+    for d in range(n_seeds):  # draw d: every seed resampled independently, then the drawn one picked per resample
+        every = np.stack([np.mean([_resampled_means(v, np.ones(v.size, bool), rng, n_boot) for v in tasks], axis=0)
+                          for tasks in prepared])  # (seeds, n_boot)
+        stats += every[draws[:, d], np.arange(n_boot)]
+    estimate = float(np.mean([np.mean([v.mean() for v in tasks]) for tasks in prepared]))
+    return _interval(estimate, stats / n_seeds, int(sum(v.size for tasks in prepared for v in tasks)), confidence)
 
 
 def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, np.ndarray]:
