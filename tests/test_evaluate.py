@@ -345,3 +345,17 @@ def test_the_test_and_validation_seeds_and_the_demonstration_seeds_are_disjoint(
     assert eval_seeds(compose(["smoke"], ["deploy.seed_split=validation"]), "usb_insertion", 2) == [153000, 153001]
     with pytest.raises(ConfigError, match="seed_split"):
         compose(["smoke"], ["deploy.seed_split=train"])
+
+
+def test_peak_force_is_compared_over_the_seeds_both_methods_succeed_in():
+    full = [trial("full", seed=s, success=s < 16, peak=10.0 + 0.01 * s) for s in range(20)]
+    harder = [trial("temporal_teacher", seed=s, success=s % 2 == 0, peak=12.0 + 0.02 * s) for s in range(20)]
+    never = [trial("reference_only", seed=s, success=False) for s in range(20)]
+    diffs = statistics.paired_peak_force_differences(full + harder + never, "full", n_boot=500)
+    entry = diffs["temporal_teacher"]["usb_insertion"]
+    assert entry["n"] == 8 and entry["unpaired"] == 12  # even seeds below 16 pair; the other 12 are counted
+    assert entry["estimate"] == pytest.approx(np.mean([2.0 + 0.01 * s for s in range(0, 16, 2)]))
+    assert entry["low"] > 1.9 and entry["p"] < 0.01 and entry["p_holm"] == entry["p"]  # a family of one
+    assert diffs["reference_only"]["usb_insertion"] == {"n": 0, "unpaired": 20, "confidence": 0.95}
+    rows = _table_rows(tables.paired_table(diffs, "peak_force"))
+    assert rows[0][2] == "Δ peak force (N)" and ["Reference action only", "USB Insertion", "", "", "0", "", ""] in rows

@@ -401,6 +401,8 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     n_boot, conf, bseed = int(d.bootstrap_samples), float(d.confidence), int(d.bootstrap_seed)
     stats = statistics.method_statistics(main, n_boot, conf, bseed)
     paired = statistics.paired_success_differences(main, "full", n_boot, conf, bseed) if "full" in plan.methods else {}
+    paired_force = (statistics.paired_peak_force_differences(main, "full", n_boot, conf, bseed)
+                    if "full" in plan.methods else {})
     curves = latency_curves(latency_rows, n_boot, conf, bseed) if latency_study else {}
     made_traces = trace_plots(out, main, float(d.contact_threshold_n))
     files: dict = {"config": str(out / "config.yaml")}
@@ -420,7 +422,8 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
         plot_paths.append(str(plots.plot_cache_age(ages, out / "plots" / "cache_age.png")))
     md = {"success": tables.success_table(main), "interaction": tables.interaction_table(main),
           "ablation": tables.ablation_table(main), "generalization": tables.generalization_table(main),
-          "paired": tables.paired_table(paired), "intervals": tables.interval_table(stats),
+          "paired": tables.paired_table(paired), "paired_force": tables.paired_table(paired_force, "peak_force"),
+          "intervals": tables.interval_table(stats),
           "latency": tables.latency_table(latency_rows)}
     (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
     timing = {"train_s": round(plan.trained - plan.started, 3), "eval_s": round(ran - plan.trained, 3),
@@ -444,6 +447,7 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     _remove_stale_media(out, written)
     timing["total_s"] = round(time.perf_counter() - plan.started, 3)
     report = {"out": str(out), **extra, "summaries": summaries, "statistics": stats, "paired_vs_full": paired,
+              "paired_peak_force_vs_full": paired_force,
               "latency": curves, "cache_age": ages, "traces": made_traces, "plots": plot_paths, "files": files,
               "timing": timing, "environment": provenance.environment(int(d.batch))}
     _write_json(out / "summary.json", provenance.portable(report, cfg.run.root))

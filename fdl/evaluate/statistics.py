@@ -9,6 +9,7 @@ bootstraps over episodes (2000 resamples) for the rest, and the corrected paired
     method_statistics(trials, n_boot, confidence, seed) -> {method: {"tasks": {task: {metric: Interval}},
                                                                      "mean": {metric: Interval}}}
     paired_success_differences(trials, reference, ...) -> {method: {task: comparison}}   (Newcombe, McNemar, Holm)
+    paired_peak_force_differences(trials, reference, ...) -> {method: {task: comparison}}   (both succeed; Holm)
 
 Success rates (fdl.evaluate.proportions, which says why): a task's rate has the exact Clopper-Pearson interval,
 wide at 0/n and n/n; the mean across tasks of a paired design (every task the same number of trials) is the
@@ -225,7 +226,42 @@ def paired_success_differences(trials: list[TrialResult], reference: str, n_boot
             "confidence": float(confidence), "only_method": only_a, "only_reference": only_b,
             "p": proportions.mcnemar_p(only_a, only_b), "firm": not low <= 0.0 <= high,
             "unpaired": len(set(mine) ^ set(theirs))}
-    family = [entry for per_task in out.values() for entry in per_task.values()]
+    _correct(out, confidence)
+    return out
+
+
+def _correct(comparisons: dict, confidence: float) -> None:
+    """Holm-adjust the p of every comparison of one family ({method: {task: comparison}}) in place."""
+    family = [entry for per_task in comparisons.values() for entry in per_task.values()]
     for entry, adjusted in zip(family, proportions.holm([e["p"] for e in family]), strict=True):
         entry["p_holm"], entry["firm_holm"] = adjusted, adjusted < 1.0 - confidence
+
+
+def paired_peak_force_differences(trials: list[TrialResult], reference: str, n_boot: int = 2000,
+                                  confidence: float = 0.95, seed: int = 0) -> dict:
+    """Per method != reference and task: peak force (N, filtered estimate) of method minus reference over the seeds
+    both succeed in: estimate, low, high (a bootstrap of the paired differences), n (such pairs), p (Wilcoxon's
+    signed-rank test, exact at these sizes; 1.0 where every difference is 0), p_holm and firm_holm over the
+    family, and `unpaired`: seeds where only one of the two succeeded or ran. A comparison without any seed both
+    succeed in is left out of the family and listed with n = 0."""
+    from scipy.stats import wilcoxon
+
+    groups = by_key(trials, "method", "task")
+    out: dict = {}
+    for (method, task), rows in groups.items():
+        base = groups.get((reference, task))
+        if method == reference or base is None:
+            continue
+        mine = {t.seed: t.peak_force_n for t in rows if t.success}
+        theirs = {t.seed: t.peak_force_n for t in base if t.success}
+        seeds = sorted(set(mine) & set(theirs))
+        everyone = {t.seed for t in rows} | {t.seed for t in base}
+        entry = {"n": len(seeds), "unpaired": len(everyone) - len(seeds), "confidence": float(confidence)}
+        if seeds:
+            d = np.array([mine[s] - theirs[s] for s in seeds])
+            ci = bootstrap_ci(d, None, n_boot, confidence, seed)
+            p = 1.0 if not np.any(d) else float(wilcoxon(d).pvalue)
+            entry |= {"estimate": ci.estimate, "low": ci.low, "high": ci.high, "p": p}
+        out.setdefault(method, {})[task] = entry
+    _correct({m: {t: e for t, e in per.items() if e["n"]} for m, per in out.items()}, confidence)
     return out

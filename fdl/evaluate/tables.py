@@ -182,21 +182,32 @@ def interval_table(stats: dict, methods: list[str] | None = None) -> str:
                         rows, "llcccc"))
 
 
-def paired_table(paired: dict) -> str:
-    """Success difference vs full (percentage points, paired seeds) with its interval, McNemar's p raw and
-    Holm-corrected over the table, per task (fdl.evaluate.statistics.paired_success_differences)."""
+PAIRED = {  # quantity -> (scale, column, caption) of paired_table
+    "success": (100.0, "Δ success (pp)", "Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
+                "with Newcombe's paired interval and McNemar's exact p"),
+    "peak_force": (1.0, "Δ peak force (N)", "Peak force (filtered estimate) minus ForceDelta-VLA's over the seeds both "
+                   "succeed in, N, with a bootstrap interval of the paired differences and Wilcoxon's signed-rank p")}
+
+
+def paired_table(paired: dict, quantity: str = "success") -> str:
+    """Differences vs full per method and task with their interval and p, raw and Holm-corrected over the table
+    (fdl.evaluate.statistics.paired_success_differences / paired_peak_force_differences); comparisons without a
+    pair are listed with 0 pairs."""
+    scale, column, caption = PAIRED[quantity]
     rows = []
     for m in sorted(paired, key=lambda m: ROW_ORDER.index(m) if m in ROW_ORDER else len(ROW_ORDER)):
         for task, ci in paired[m].items():
-            rows.append([method_name(m), task_name(task), f"{100 * ci['estimate']:+.1f}",
-                         f"[{100 * ci['low']:+.1f}, {100 * ci['high']:+.1f}]", str(ci["n"]),
+            if not ci["n"]:
+                rows.append([method_name(m), task_name(task), "", "", "0", "", ""])
+                continue
+            rows.append([method_name(m), task_name(task), f"{scale * ci['estimate']:+.1f}",
+                         f"[{scale * ci['low']:+.1f}, {scale * ci['high']:+.1f}]", str(ci["n"]),
                          f"{ci['p']:.3f}", f"{ci['p_holm']:.3f}{' (firm)' if ci['firm_holm'] else ''}"])
     if not rows:
         return ""
-    return ("**Paired differences.** Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
-            "with Newcombe's paired interval and McNemar's exact p, raw and Holm-corrected over this table (firm: "
-            "the corrected p is below 0.05).\n\n"
-            + _markdown(["Method", "Task", "Δ success (pp)", "interval", "pairs", "p", "p (Holm)"], rows, "llccccc"))
+    return (f"**Paired differences.** {caption}, raw and Holm-corrected over this table (firm: the corrected p is "
+            "below 0.05).\n\n" + _markdown(["Method", "Task", column, "interval", "pairs", "p", "p (Holm)"], rows,
+                                            "llccccc"))
 
 
 def latency_table(trials: list[TrialResult]) -> str:
