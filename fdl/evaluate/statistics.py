@@ -196,6 +196,15 @@ def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence:
     return out
 
 
+def _against(trials: list[TrialResult], reference: str):
+    """(method, task, its trials, the reference's trials on that task) for every method != reference."""
+    groups = by_key(trials, "method", "task")
+    for (method, task), rows in groups.items():
+        base = groups.get((reference, task))
+        if method != reference and base is not None:
+            yield method, task, rows, base
+
+
 def paired_success_differences(trials: list[TrialResult], reference: str, n_boot: int = 2000,
                                confidence: float = 0.95, seed: int = 0) -> dict:
     """Per method != reference and task: success(method) - success(reference) over the paired seeds.
@@ -206,12 +215,8 @@ def paired_success_differences(trials: list[TrialResult], reference: str, n_boot
     seeds either method ran without the other (counted, never dropped silently). A method or task without any
     pair with the reference is a ValueError. n_boot and seed are accepted for the signature of the bootstrap
     statistics and not used: the comparison is exact."""
-    groups = by_key(trials, "method", "task")
     out: dict = {}
-    for (method, task), rows in groups.items():
-        base = groups.get((reference, task))
-        if method == reference or base is None:
-            continue
+    for method, task, rows, base in _against(trials, reference):
         mine = {t.seed: bool(t.success) for t in rows}
         theirs = {t.seed: bool(t.success) for t in base}
         seeds = sorted(set(mine) & set(theirs))
@@ -246,12 +251,8 @@ def paired_peak_force_differences(trials: list[TrialResult], reference: str, n_b
     succeed in is left out of the family and listed with n = 0."""
     from scipy.stats import wilcoxon
 
-    groups = by_key(trials, "method", "task")
     out: dict = {}
-    for (method, task), rows in groups.items():
-        base = groups.get((reference, task))
-        if method == reference or base is None:
-            continue
+    for method, task, rows, base in _against(trials, reference):
         mine = {t.seed: t.peak_force_n for t in rows if t.success}
         theirs = {t.seed: t.peak_force_n for t in base if t.success}
         seeds = sorted(set(mine) & set(theirs))
