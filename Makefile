@@ -7,6 +7,8 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 # every distribution of the venv at an exact version with its hashes (pip-tools; README "Install")
 LOCK := requirements.lock
+# the same with the ray extra (make test-ray)
+RAY_LOCK := requirements-ray.lock
 # the torch build the lock holds (the CPU build): make lock keeps it unless TORCH_VERSION= names another
 TORCH_VERSION ?= $(shell sed -n 's/^torch==\([^ ]*\).*/\1/p' $(LOCK))
 LOCK_TOOLS := .venv-lock
@@ -43,7 +45,6 @@ export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
-REALTIME_STAMP := $(VENV)/.installed-realtime
 
 .PHONY: help install lock test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
 .PHONY: eval ablations study-latency study-unseen realtime
@@ -69,13 +70,16 @@ $(STAMP): pyproject.toml $(LOCK)
 	$(BIN)/pip check
 	touch $@
 
-lock: ## re-resolve requirements.lock from pyproject.toml's ranges (keeps pins that still fit; UPGRADE=1: newest)
+COMPILE = $(LOCK_TOOLS)/bin/pip-compile --quiet --generate-hashes --strip-extras --unsafe-package fdl \
+	--no-emit-find-links --no-emit-index-url --no-emit-trusted-host $(if $(UPGRADE),--upgrade) \
+	--constraint $(LOCK_TOOLS)/torch.txt
+
+lock: ## re-resolve both locks from pyproject.toml's ranges (keeps pins that still fit; UPGRADE=1: newest)
 	@test -n "$(TORCH_VERSION)" || { echo "no torch pin in $(LOCK): name the build, make lock TORCH_VERSION=2.13.0+cpu"; exit 2; }
 	test -x $(LOCK_TOOLS)/bin/pip-compile || { $(PYTHON) -m venv $(LOCK_TOOLS) && $(LOCK_TOOLS)/bin/pip install --quiet pip-tools==7.7.0; }
 	echo "torch==$(TORCH_VERSION)" > $(LOCK_TOOLS)/torch.txt
-	$(LOCK_TOOLS)/bin/pip-compile --quiet --generate-hashes --extra dev --extra onnx --strip-extras --unsafe-package fdl \
-		--no-emit-find-links --no-emit-index-url --no-emit-trusted-host $(if $(UPGRADE),--upgrade) \
-		--constraint $(LOCK_TOOLS)/torch.txt --output-file $(LOCK) pyproject.toml
+	$(COMPILE) --extra dev --extra onnx --output-file $(LOCK) pyproject.toml
+	$(COMPILE) --extra dev --extra onnx --extra ray --output-file $(RAY_LOCK) pyproject.toml
 
 test: $(STAMP) ## the fast test suite (under 10 minutes on 2 cores)
 	$(BIN)/pytest -q
@@ -95,8 +99,9 @@ test-latest: ## the fast suite in .venv-latest, every other dependency at the ne
 test-slow: $(STAMP) ## the slow and simulation-heavy tests
 	$(BIN)/pytest -q -m "slow or sim"
 
-$(RAY_STAMP): $(STAMP)
-	$(BIN)/pip install --quiet -e '.[dev,onnx,ray]'
+$(RAY_STAMP): $(STAMP) $(RAY_LOCK)
+	$(BIN)/pip install --quiet --require-hashes --no-deps -r $(RAY_LOCK)
+	$(BIN)/pip check
 	touch $@
 
 test-ray: $(RAY_STAMP) ## the Ray backend's tests (installs the ray extra first; starts a local Ray of 2 CPUs)
@@ -113,7 +118,7 @@ experts: $(STAMP) ## expert and blind-expert success on every task (EPISODES per
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --json
 	$(BIN)/fdl experts --task all --episodes $(EPISODES) --workers $(WORKERS) --blind --json
 
-demo: $(STAMP) ## whole pipeline, demo profile on DEMO_TASK (about 12 min, 2 cores; DEMO_PROFILE=smoke: 1 min): data, stages 1-3, 3 methods x DEMO_TRIALS trials
+demo: $(STAMP) ## whole pipeline, demo profile on DEMO_TASK (12-20 min, 2 cores; DEMO_PROFILE=smoke: 1 min): data, stages 1-3, 3 methods x DEMO_TRIALS trials
 	@echo "== 1/5 $(DEMO_PROFILE) dataset of $(DEMO_TASK) (collected unless present) and an inspection plot"
 	$(BIN)/python -c "$(DATASET_PY)" $(DEMO_CONFIG)
 	mkdir -p "$(DEMO_OUT)/plots"
@@ -159,11 +164,7 @@ study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen one
 sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3
 	$(BIN)/fdl sweep $(or $(SWEEP),sweeps/beta_lambda.yaml) $(PROFILE) tasks/$(TASK) $(ARGS) $(if $(TRIALS),--trials $(TRIALS))
 
-$(REALTIME_STAMP): $(STAMP) pyproject.toml
-	$(BIN)/pip install --quiet -e '.[realtime]'
-	touch $@
-
-realtime: $(REALTIME_STAMP) ## the method on the wall clock (after make stage3): SECONDS on PROFILE's TASK model, DELAY=190 ms
+realtime: $(STAMP) ## the method on the wall clock (after make stage3): SECONDS on PROFILE's TASK model, DELAY=190 ms
 	$(BIN)/fdl deploy realtime $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --seconds $(SECONDS) --json \
 		$(if $(DELAY),--reference-delay-ms $(DELAY))
 

@@ -69,7 +69,7 @@ def add_parser(sub) -> None:
 
 def _config(args):
     if importlib.util.find_spec("zmq") is None:
-        raise ValueError("the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make realtime installs it)")
+        raise ValueError("the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install installs it)")
     overlays, overrides = split_cli(args.config)
     if args.reference_delay_ms is not None:
         overrides = overrides + [f"realtime.reference_delay_ms={args.reference_delay_ms}"]
@@ -116,7 +116,7 @@ def teacher_server_command(args) -> int:
 
 def keys_command(args) -> int:
     if importlib.util.find_spec("zmq") is None:
-        raise ValueError("the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make realtime installs it)")
+        raise ValueError("the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install installs it)")
     from fdl.runtime.endpoints import write_keys
 
     try:
