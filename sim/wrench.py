@@ -73,16 +73,17 @@ class WrenchEstimator:
 
     @staticmethod
     def _contact_rows(data: mujoco.MjData) -> slice | np.ndarray | None:
-        """The contact rows of the constraint arrays, None without any. MuJoCo stores them as one block after the
-        equality, friction and limit rows: that block as a slice, found by type (contact_rows); any other
-        arrangement as the index array of the contact rows."""
-        first = data.ne + data.nf + data.nl
-        if first == data.nefc:
+        """The contact rows of the constraint arrays, None without any. MuJoCo groups the rows by type, contacts after
+        the equality, friction and limit rows: when the rows from there to the end start and end with a contact type,
+        they are that block (a slice); any other arrangement (rows of another type after the contacts) gives the
+        index array of the rows whose type is a contact type (contact_rows)."""
+        first, nefc = data.ne + data.nf + data.nl, data.nefc
+        if first == nefc:
             return None
-        is_contact = contact_rows(data)
-        if is_contact[first:].all() and not is_contact[:first].any():
-            return slice(first, data.nefc)
-        index = np.flatnonzero(is_contact)
+        types = data.efc_type
+        if _IS_CONTACT[types[first]] and _IS_CONTACT[types[nefc - 1]]:
+            return slice(first, nefc)
+        index = np.flatnonzero(contact_rows(data))
         return index if len(index) else None
 
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:

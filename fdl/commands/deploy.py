@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
     parser = sub.add_parser("deploy", help="deployment as on a robot: the real-time runtime and its teacher server",
                             description="Runs a trained method on the wall clock (fdl.runtime): the control loop "
                                         "at data.control_hz, the teacher as a server in its own process, the "
-                                        "simulator as the robot in real time (README 'Real-time deployment').")
+                                        "simulator as the robot in real time (docs/realtime.md).")
     modes = parser.add_subparsers(dest="mode", required=True, metavar="MODE")
     common = dict(nargs="*", help="overlays (smoke, tasks/usb_insertion, a path) and key=value overrides")
 

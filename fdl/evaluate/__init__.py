@@ -253,10 +253,9 @@ def latency_curves(trials: list[TrialResult], n_boot: int, confidence: float, se
         c = {"latency_s": [], "success": [], "success_ci": [], "peak_force_n": [], "peak_ci": [], "n": []}
         for lat, group in sorted(by_key(rows, "additional_latency_s").items()):
             per_task = [sorted(g, key=lambda t: t.trial) for g in by_key(group, "task").values()]
-            succ = [np.array([t.success for t in g], float) for g in per_task]
             peak = [np.array([t.peak_force_n for t in g], float) for g in per_task]
             mask = [np.array([t.success for t in g], bool) for g in per_task]
-            s_ci = statistics.stratified_ci(succ, None, n_boot, confidence, seed)
+            s_ci = statistics.success_across_tasks(mask, n_boot, confidence, seed)
             p_ci = statistics.stratified_ci(peak, mask, n_boot, confidence, seed)
             c["latency_s"].append(lat[0])
             c["success"].append(s_ci.estimate)

@@ -6,6 +6,7 @@ bootstraps over episodes (2000 resamples) for the rest, and the corrected paired
     paired_difference_ci(a, b, ...) -> Interval | None                              (mean of a - b, paired)
     model_seed_ci([[values per task] per model seed], ...) -> Interval              (two-stage: seeds, then episodes)
     rate_interval(successes (n,) bool, confidence) -> Interval                     (Clopper-Pearson)
+    success_across_tasks([successes per task], ...) -> Interval                     (the mean of the task rates)
     method_statistics(trials, n_boot, confidence, seed) -> {method: {"tasks": {task: {metric: Interval}},
                                                                      "mean": {metric: Interval}}}
     paired_success_differences(trials, reference, ...) -> {method: {task: comparison}}   (Newcombe, McNemar, Holm)
@@ -116,20 +117,20 @@ def stratified_ci(groups, masks=None, n_boot: int = 2000, confidence: float = 0.
     return _interval(estimate, stats, int(sum(m.sum() for _, m in prepared)), confidence)
 
 
-def paired_difference_ci(a, b, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
-    """Interval of mean(a - b) over paired episodes (the same seeds, in the same order)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if a.shape != b.shape:
-        raise ValueError(f"paired samples must have the same shape, got {a.shape} and {b.shape}")
-    return bootstrap_ci(a - b, None, n_boot, confidence, seed)
-
-
 def rate_interval(successes, confidence: float = 0.95) -> Interval:
     """The rate of a (n,) bool array of outcomes with its exact interval."""
     outcomes = np.asarray(successes, bool).reshape(-1)
     k, n = int(outcomes.sum()), int(outcomes.size)
     low, high = proportions.clopper_pearson(k, n, confidence)
     return Interval(k / n, low, high, n, float(confidence))
+
+
+def paired_difference_ci(a, b, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+    """Interval of mean(a - b) over paired episodes (the same seeds, in the same order)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples must have the same shape, got {a.shape} and {b.shape}")
+    return bootstrap_ci(a - b, None, n_boot, confidence, seed)
 
 
 def model_seed_ci(seeds: list[list], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval:
@@ -154,6 +155,14 @@ def model_seed_ci(seeds: list[list], n_boot: int = 2000, confidence: float = 0.9
         stats += every[draws[:, d], np.arange(n_boot)]
     estimate = float(np.mean([np.mean([v.mean() for v in tasks]) for tasks in prepared]))
     return _interval(estimate, stats / n_seeds, int(sum(v.size for tasks in prepared for v in tasks)), confidence)
+
+
+def success_across_tasks(per_task, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval:
+    """The mean over tasks of their success rates (per_task: (n_task,) outcome arrays): with every task the same
+    size (the paired design) the pooled rate with its exact interval, else the stratified bootstrap."""
+    if len({np.size(a) for a in per_task}) == 1:
+        return rate_interval(np.concatenate([np.asarray(a, bool) for a in per_task]), confidence)
+    return stratified_ci([np.asarray(a, np.float64) for a in per_task], None, n_boot, confidence, seed)
 
 
 def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -184,11 +193,10 @@ def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence:
                 ci = (rate_interval(values, confidence) if metric == "success_rate" else
                       bootstrap_ci(values, mask, n_boot, confidence, seed))
                 entry["tasks"][task][metric] = None if ci is None else ci.as_dict()
-        sizes = {len(rows) for rows in tasks.values()}
         for metric in METRICS:
             arrays = [_metric_arrays(rows, metric) for rows in tasks.values()]
-            if metric == "success_rate" and len(sizes) == 1:  # equal tasks: the mean of rates is the pooled rate
-                ci = rate_interval(np.concatenate([a for a, _ in arrays]), confidence)
+            if metric == "success_rate":
+                ci = success_across_tasks([a for a, _ in arrays], n_boot, confidence, seed)
             else:
                 ci = stratified_ci([a for a, _ in arrays], [m for _, m in arrays], n_boot, confidence, seed)
             entry["mean"][metric] = None if ci is None else ci.as_dict()
@@ -259,9 +267,9 @@ def paired_peak_force_differences(trials: list[TrialResult], reference: str, n_b
         everyone = {t.seed for t in rows} | {t.seed for t in base}
         entry = {"n": len(seeds), "unpaired": len(everyone) - len(seeds), "confidence": float(confidence)}
         if seeds:
-            d = np.array([mine[s] - theirs[s] for s in seeds])
-            ci = bootstrap_ci(d, None, n_boot, confidence, seed)
-            p = 1.0 if not np.any(d) else float(wilcoxon(d).pvalue)
+            ours, ref = np.array([mine[s] for s in seeds]), np.array([theirs[s] for s in seeds])
+            ci = paired_difference_ci(ours, ref, n_boot, confidence, seed)
+            p = 1.0 if not np.any(ours - ref) else float(wilcoxon(ours - ref).pvalue)
             entry |= {"estimate": ci.estimate, "low": ci.low, "high": ci.high, "p": p}
         out.setdefault(method, {})[task] = entry
     _correct({m: {t: e for t, e in per.items() if e["n"]} for m, per in out.items()}, confidence)

@@ -1,4 +1,4 @@
-"""Deployment as on a robot, on the wall clock (`fdl deploy realtime`, README "Real-time deployment").
+"""Deployment as on a robot, on the wall clock (`fdl deploy realtime`, docs/realtime.md).
 
 Modules: run (one run: the processes, the loop, the outputs), control (the control loop), clock (absolute-deadline
 ticks), watchdog, teacher_server (the teacher's process and its client), robot (the protocol the runtime needs of a

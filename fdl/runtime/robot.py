@@ -15,7 +15,7 @@ robot with; a driver whose robot keeps its own clock maps it onto the host clock
 follow sim.Command: rotations are rotation matrices, grippers in [0, 1]; the robot's own controller enforces its
 workspace, speed and force limits. None means no reading has arrived yet.
 
-A Franka Panda (README "The robot interface") implements it with a Cartesian impedance controller (franka_ros'
+A Franka Panda (docs/realtime.md, "The robot interface") implements it with a Cartesian impedance controller (franka_ros'
 cartesian_impedance_example_controller, or libfranka's torque interface running the same law) whose equilibrium
 pose is the command; O_T_EE for the TCP pose, O_F_ext_hat_K for the external wrench estimate (from joint torques,
 in the base frame, as the simulator estimates it) and the gripper width from franka_gripper; camera frames from

@@ -1,4 +1,4 @@
-"""One run of the wall-clock runtime (`fdl deploy realtime`, README "Real-time deployment").
+"""One run of the wall-clock runtime (`fdl deploy realtime`, docs/realtime.md).
 
     report = realtime(cfg, "full", seconds=30.0)     # the run's figures (and the paths of what it wrote)
     deployed = run_realtime(build, robot, cfg.realtime, settings, seed, seconds)   # the same with any policy / robot

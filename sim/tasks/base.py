@@ -51,7 +51,8 @@ class Task(ABC):
     variants: tuple[str, ...] = ("default",)
     arms: tuple[ArmMount, ...] = (ArmMount(),)
     # A true contact force this high damages the object or the tool: the episode is lost (success by forcing is
-    # failure). Every task sets a finite value grounded in what the real parts tolerate (README's task table).
+    # failure). Every task sets a finite value grounded in what the real parts tolerate (docs/simulator.md's task
+    # table).
     damage_limit_n: float
 
     def __init__(self, variant: str = "default"):

@@ -7,7 +7,7 @@ Variant `unseen`: a narrower, deeper port (USB-C-like plug, 8.4 x 2.6 mm) with t
 Damage: a plug forced in at DAMAGE_N or more is a lost episode. USB 2.0 rates a Standard-A connector for at
 most 35 N of insertion force (USB Type-C for 5-20 N); pressing past that bends the receptacle's contacts or
 its shell. 40 N is also twice the Cartesian collision threshold that libfranka's example setup gives a Panda
-(20 N), so a real arm would have stopped too. The expert peaks at 13.6 N on average (README).
+(20 N), so a real arm would have stopped too. The expert peaks at 13.6 N on average (docs/simulator.md).
 """
 
 from __future__ import annotations
