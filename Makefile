@@ -47,7 +47,7 @@ STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
 
 .PHONY: help install lock test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
-.PHONY: eval ablations study-latency study-unseen realtime
+.PHONY: eval table2 report ablations study-latency study-unseen realtime
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-14s %s\n", $$1, $$2}'
@@ -148,6 +148,16 @@ stage3: $(STAMP) ## extract paired targets and train the correction student (sta
 eval: $(STAMP) ## evaluate METHODS (trains what is missing): make eval PROFILE=smoke TASK=usb_insertion TRIALS=3
 	$(BIN)/fdl eval $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --methods $(METHODS) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS))
+
+# Table II's methods, and the profile of the tables of record (docs/evaluation.md, "Records and RESULTS.md")
+TABLE2_METHODS := no_force_vla forcevla ta_vla implicit_rdp temporal_teacher rtc full
+RECORD_PROFILE ?= small
+table2: $(STAMP) ## Table II row of record of TASK (RECORD_PROFILE, 20 trials; trains what is missing): records under results/
+	$(BIN)/fdl eval $(RECORD_PROFILE) tasks/$(TASK) $(ROOTS) trainer.threads=1 $(ARGS) --methods $(TABLE2_METHODS) \
+		--trials $(or $(TRIALS),20) --workers $(WORKERS) --traces 2 --record table2
+
+report: $(STAMP) ## RESULTS.md's tables from the records under results/ (CHECK=1: only check that it is current)
+	$(BIN)/fdl report $(if $(CHECK),--check)
 
 ablations: $(STAMP) ## every sec. 6 variant on the paper's 4 ablation tasks (or TASK=), resumable; Tables II, IV
 	$(BIN)/fdl ablations --profile $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \

@@ -22,7 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv  # the command as given (a record names the command that made it)
     try:
         return int(args.run(args) or 0)
     # bad input, a missing optional package (fdl.deploy.onnx_student.require) or a peer that never answered (a

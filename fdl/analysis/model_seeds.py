@@ -20,8 +20,8 @@ import numpy as np
 
 from fdl.evaluate import statistics
 from fdl.evaluate.metrics import TrialResult, by_key
-from fdl.evaluate.plots import STYLES, _save
-from fdl.evaluate.tables import _markdown, _pct, method_name
+from fdl.evaluate.plots import STYLES, save
+from fdl.evaluate.tables import markdown, method_name, percent
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -105,7 +105,7 @@ def markdown_table(report: dict) -> str:
     for method, c in report["methods"].items():
         for i, lat in enumerate(c["latency_s"]):
             lo, hi = c["pooled_ci"][i]
-            row = [method_name(method), f"{1000 * lat:.0f}"] + [_pct(c["seeds"][label][i]) for label in labels]
+            row = [method_name(method), f"{1000 * lat:.0f}"] + [percent(c["seeds"][label][i]) for label in labels]
             row += [f"{100 * c['spread'][i]:.0f}", f"{100 * c['pooled'][i]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"]
             if reference:
                 d, ci = c["difference"][i], c["difference_ci"][i]
@@ -113,7 +113,7 @@ def markdown_table(report: dict) -> str:
             rows.append(row)
     return (f"**Model seeds** ({', '.join(labels)}): success per seed of models, the spread between them, and pooled "
             f"with a {100 * report['confidence']:.0f}% two-stage bootstrap interval (model seeds, then trials).\n\n"
-            + _markdown(header, rows))
+            + markdown(header, rows))
 
 
 def plot(report: dict, path: str | Path) -> Path:
@@ -133,7 +133,7 @@ def plot(report: dict, path: str | Path) -> Path:
     ax.legend(fontsize=7)
     ax.set_title(f"model seeds: {', '.join(report['seeds'])} (thin: each seed)", fontsize=8)
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def run(dirs: list[str | Path], out: str | Path, labels: list[str] | None = None, n_boot: int = 2000,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shlex
 
 from fdl.config import compose, split_cli
 from fdl.methods import NAMES
@@ -40,6 +41,10 @@ def add_parser(sub) -> None:
                         help="additional latencies (s) of the study (default deploy.latency_study_s)")
     parser.add_argument("--latency-trials", type=int, default=None, help="trials per task and latency (default --trials)")
     parser.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
+    parser.add_argument("--record", default=None, choices=("table2", "table4", "latency", "unseen"),
+                        help="also write each cell's committed record under --results (fdl report builds "
+                             "RESULTS.md from them)")
+    parser.add_argument("--results", default="results", help="the records' directory (default results)")
     parser.set_defaults(run=run)
 
 
@@ -59,6 +64,12 @@ def run(args) -> int:
                           latencies=args.latencies, latency_trials=args.latency_trials, train=not args.no_train,
                           backend=backend)
     print_report(report)
+    if args.record:
+        from fdl.evaluate import records
+
+        command = shlex.join(["fdl", *args.argv])
+        for path in records.write(report["out"], args.record, args.results, command):
+            print(f"recorded {path}")
     summary = {
         "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
         "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"], **headline(report),

@@ -59,7 +59,7 @@ clip_total_rotation_deg) for EVERY prediction type: prediction = "corrections" (
 P(cond) + Gamma, the total is dF_hat + dD_hat - P(A_ref(t_j))), so no variant can move further from the
 reference than another by construction. The defaults (configs/base.yaml deploy.clip_*: 30 mm and 2 deg per
 part and in total) come from the targets the student is trained on: on the small-profile usb_insertion targets
-(9106 samples x K = 5 steps, measured as in RESULTS.md) the 99.9th percentile is 2.8 mm /
+(9106 samples x K = 5 steps, `fdl analyze target-magnitudes`) the 99.9th percentile is 2.8 mm /
 0.014 deg for dF (max 3.4 mm), 25.6 mm / 0.18 deg for dD (max 34 mm / 0.29 deg) and 25.5 mm / 0.18 deg for
 the total, so the bounds stop outliers only; the rotation bound leaves headroom for tasks that turn the hand
 (in z-units, rotation channels whose std sat at the normalizer's floor allowed +-0.17 deg, while translation

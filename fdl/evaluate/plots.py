@@ -73,7 +73,7 @@ def plot_trace(trace: dict, path: str | Path, title: str = "", threshold_n: floa
                       ha="right", fontsize=7, color=color)
     ax_f.set_title(title, fontsize=9)
     fig.tight_layout()
-    path = _save(fig, path)
+    path = save(fig, path)
     return events
 
 
@@ -114,7 +114,7 @@ def plot_cache_age(report: dict, path: str | Path) -> Path:
         if not ax.has_data() and not ax.texts:
             ax.set_visible(False)
     fig.tight_layout()
-    path = _save(fig, path)
+    path = save(fig, path)
     return path
 
 
@@ -145,7 +145,7 @@ def plot_timing(timing: dict, path: str | Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def _band(intervals) -> tuple[np.ndarray, np.ndarray]:
@@ -183,11 +183,11 @@ def plot_latency(curves: dict, path: str | Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path = _save(fig, path)
+    path = save(fig, path)
     return path
 
 
-def _save(fig, path) -> Path:
+def save(fig, path) -> Path:
     """Write the figure as a PNG at path (its directory created) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ bootstraps over episodes (2000 resamples) for the rest, and the corrected paired
                                                                      "mean": {metric: Interval}}}
     paired_success_differences(trials, reference, ...) -> {method: {task: comparison}}   (Newcombe, McNemar, Holm)
     paired_peak_force_differences(trials, reference, ...) -> {method: {task: comparison}}   (both succeed; Holm)
+    correct_family([comparison, ...], confidence)     Holm over a family made of several calls' comparisons
 
 Success rates (fdl.evaluate.proportions, which says why): a task's rate has the exact Clopper-Pearson interval,
 wide at 0/n and n/n; the mean across tasks of a paired design (every task the same number of trials) is the
@@ -245,7 +246,11 @@ def paired_success_differences(trials: list[TrialResult], reference: str, n_boot
 
 def _correct(comparisons: dict, confidence: float) -> None:
     """Holm-adjust the p of every comparison of one family ({method: {task: comparison}}) in place."""
-    family = [entry for per_task in comparisons.values() for entry in per_task.values()]
+    correct_family([entry for per_task in comparisons.values() for entry in per_task.values()], confidence)
+
+
+def correct_family(family: list[dict], confidence: float) -> None:
+    """Set p_holm (Holm-adjusted over the list) and firm_holm (p_holm < 1 - confidence) on every comparison."""
     for entry, adjusted in zip(family, proportions.holm([e["p"] for e in family]), strict=True):
         entry["p_holm"], entry["firm_holm"] = adjusted, adjusted < 1.0 - confidence
 

@@ -45,7 +45,7 @@ def _platforms(trials: list[TrialResult]) -> list[str]:
     return [p for p in ("single", "bimanual") if p in present]
 
 
-def _pct(x: float | None) -> str:
+def percent(x: float | None) -> str:
     return "-" if x is None else f"{100.0 * x:.1f}"
 
 
@@ -53,7 +53,7 @@ def _pm(moments: dict) -> str:
     return "-" if moments["mean"] is None else f"{moments['mean']:.1f} ± {moments['std']:.1f}"
 
 
-def _markdown(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
+def markdown(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
     align = align or "l" + "c" * (len(header) - 1)
     sep = [":--" if a == "l" else ":-:" for a in align]
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(sep) + " |"]
@@ -81,8 +81,8 @@ def success_table(trials: list[TrialResult]) -> str:
         means = [mean([rates[t] for t in tasks if arms[t] == p]) for p in plats] if split else []
         mine = [t for t in trials if t.method == m]
         stops = f"{summarize(mine)['safety_stops']}/{len(mine)}"
-        rows.append([method_name(m)] + [_pct(rates[t]) for t in tasks] + [_pct(x) for x in means] +
-                    [_pct(mean(list(rates.values()))), stops])
+        rows.append([method_name(m)] + [percent(rates[t]) for t in tasks] + [percent(x) for x in means] +
+                    [percent(mean(list(rates.values()))), stops])
     n = {len(g) for g in groups.values()}
     per = f"{n.pop()} trials" if len(n) == 1 else "trials"
     layout = " Tasks are grouped by platform (single-arm, then bimanual), each with its mean." if split else ""
@@ -90,7 +90,7 @@ def success_table(trials: list[TrialResult]) -> str:
              f"safety stops: trials of the method the simulator's safety reflex ended (failures).{layout}")
     header = (["Method"] + [task_name(t) for t in tasks] + [f"{PLATFORM_NAMES[p]} avg." for p in plats if split] +
               ["Avg.", "Safety stops"])
-    return f"**Table II.** {title}\n\n" + _markdown(header, rows)
+    return f"**Table II.** {title}\n\n" + markdown(header, rows)
 
 
 def interaction_table(trials: list[TrialResult]) -> str:
@@ -108,7 +108,7 @@ def interaction_table(trials: list[TrialResult]) -> str:
         rows.append([method_name(m)] + [_pm(per[p]["peak_force_n"]) for p in plats] +
                     [_pm(per[p]["completion_s"]) for p in plats])
     return ("**Table III.** Peak force and completion time, mean ± standard deviation over successful trials pooled "
-            "across tasks within each platform.\n\n" + _markdown(header, rows))
+            "across tasks within each platform.\n\n" + markdown(header, rows))
 
 
 def ablation_table(trials: list[TrialResult]) -> str:
@@ -130,11 +130,11 @@ def ablation_table(trials: list[TrialResult]) -> str:
         for m in members + (["full"] if "full" in present else []):
             per = {p: summarize([t for t in by_method[(m,)] if platform(t.n_arms) == p]) for p in plats}
             label = f"**{method_name(m)}**" if m == "full" else method_name(m)
-            rows.append([label] + [_pct(per[p]["success_rate"]) for p in plats] +
+            rows.append([label] + [percent(per[p]["success_rate"]) for p in plats] +
                         [_pm(per[p]["peak_force_n"]) for p in plats])
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
     return (f"**Table IV.** Ablations on {tasks}. Success rate pooled over the trials of each platform; peak force: "
-            "mean ± standard deviation over successful trials.\n\n" + _markdown(header, rows))
+            "mean ± standard deviation over successful trials.\n\n" + markdown(header, rows))
 
 
 def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> str:
@@ -146,11 +146,11 @@ def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> 
     rows = []
     for m in _methods(trials):
         s = summarize(groups[(m,)])
-        rows.append([method_name(m), _pct(s["success_rate"]), _pm(s["peak_force_n"])])
+        rows.append([method_name(m), percent(s["success_rate"]), _pm(s["peak_force_n"])])
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
     return (f"**Table V.** Generalization with unseen objects ({tasks}). Success rate computed across the tasks; peak "
             "force: mean ± standard deviation over successful trials.\n\n"
-            + _markdown(["Method", "Success rate (%)", "Peak force (N)"], rows))
+            + markdown(["Method", "Success rate (%)", "Peak force (N)"], rows))
 
 
 def _ci(entry: dict | None, scale: float = 1.0, digits: int = 1) -> str:
@@ -178,7 +178,7 @@ def interval_table(stats: dict, methods: list[str] | None = None) -> str:
     return (f"**Intervals.** Estimate [{pct} interval]: exact (Clopper-Pearson) for success, a bootstrap over "
             "episodes for peak force (filtered estimate), completion time and peak true contact force over successful "
             "trials.\n\n"
-            + _markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)", "Peak true force (N)"],
+            + markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)", "Peak true force (N)"],
                         rows, "llcccc"))
 
 
@@ -206,7 +206,7 @@ def paired_table(paired: dict, quantity: str = "success") -> str:
     if not rows:
         return ""
     return (f"**Paired differences.** {caption}, raw and Holm-corrected over this table (firm: the corrected p is "
-            "below 0.05).\n\n" + _markdown(["Method", "Task", column, "interval", "pairs", "p", "p (Holm)"], rows,
+            "below 0.05).\n\n" + markdown(["Method", "Task", column, "interval", "pairs", "p", "p (Holm)"], rows,
                                             "llccccc"))
 
 
@@ -222,10 +222,10 @@ def latency_table(trials: list[TrialResult]) -> str:
         row = [f"{1000 * lat:.0f}"]
         for m in methods:
             s = summarize(groups.get((lat, m), []))
-            row += [_pct(s["success_rate"]), _pm(s["peak_force_n"])]
+            row += [percent(s["success_rate"]), _pm(s["peak_force_n"])]
         rows.append(row)
     header = ["Added latency (ms)"] + [h for m in methods for h in (f"{method_name(m)} success (%)",
                                                                    f"{method_name(m)} peak force (N)")]
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
     return (f"**Latency sensitivity** ({tasks}): success across the tasks and peak force over successful trials vs "
-            "additional reference-action latency.\n\n" + _markdown(header, rows))
+            "additional reference-action latency.\n\n" + markdown(header, rows))

@@ -1,0 +1,306 @@
+"""RESULTS.md's generated tables, built from the committed records alone (fdl.evaluate.records).
+
+    found = records.load("results")
+    summary(found)                 -> the JSON object of `fdl report --json` (shape: docs/evaluation.md, "Records")
+    blocks(found)                  -> {block name: markdown}, one per block of BLOCKS
+    render(text, blocks(found))    -> RESULTS.md's text with every generated block replaced (or appended)
+
+A block sits between `<!-- fdl report: NAME begin -->` and `<!-- fdl report: NAME end -->`; everything outside
+the markers is prose that the report leaves alone. In every table a method is compared with ForceDelta (`full`)
+of the same task, latency and model seed over the evaluation seeds both ran: success by Newcombe's paired interval
+and McNemar's exact test, Holm-corrected over the table's whole family (every task, latency, model seed and
+method); peak force over the seeds both succeed in (Wilcoxon, Holm over its own family). Where two or more model
+seeds exist, a pooled row gives the two-stage bootstrap (model seeds, then trials) of the paired difference,
+at 95 % and at the Bonferroni level of the table's pooled family; a cell of one model seed says `single seed`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections import defaultdict
+
+import numpy as np
+
+from fdl.evaluate import statistics
+from fdl.evaluate.metrics import TrialResult
+from fdl.evaluate.records import TABLES, Record
+from fdl.evaluate.tables import markdown, method_name, task_name
+from fdl.methods import NAMES
+
+REFERENCE = "full"
+BLOCKS = ("records", "table2", "table3", "table4", "latency", "unseen")
+TITLES = {"table2": "Table II: success", "table3": "Table III: peak force and completion time (Table II's trials)",
+          "table4": "Table IV: the ablation matrix", "latency": "Fig. 4: added reference latency",
+          "unseen": "Table V: unseen variants"}
+CONFIDENCE = 0.95
+BOOTSTRAP = 2000
+MARKER = re.compile(r"<!-- fdl report: (\w+) begin -->\n.*?<!-- fdl report: \1 end -->", re.DOTALL)
+
+
+def _cells(found: list[Record], table: str) -> dict:
+    """{(task, latency ms): {method: {model seed: record}}} of one table."""
+    out: dict = defaultdict(lambda: defaultdict(dict))
+    for r in found:
+        if r.table == table:
+            out[(r.task, r.additional_latency_ms)][r.method][r.model_seed] = r
+    return out
+
+
+def _per_seed(by_seed: dict[int, Record]) -> dict:
+    return {str(seed): {"trials": len(r.trials), "successes": r.successes,
+                        "peak_force_n": _mean([t.peak_force_n for t in r.trials if t.success])}
+            for seed, r in sorted(by_seed.items())}
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def summary(found: list[Record]) -> dict:
+    """{"records": N, "table2": {task: {method: {"per_seed": ...}}}, "table4", "latency" (a level of latency ms
+    between method and per_seed), "unseen"}; a table without records is {}."""
+    out: dict = {"records": len(found)}
+    for table in TABLES:
+        entry: dict = {}
+        for (task, latency), methods in sorted(_cells(found, table).items()):
+            for method, by_seed in methods.items():
+                cell = {"per_seed": _per_seed(by_seed)}
+                if table == "latency":
+                    entry.setdefault(task, {}).setdefault(method, {})[str(latency)] = cell
+                else:
+                    entry.setdefault(task, {})[method] = cell
+        out[table] = entry
+    return out
+
+
+def _ordered(methods) -> list[str]:
+    return [m for m in NAMES if m in methods]
+
+
+@dataclasses.dataclass
+class Comparisons:
+    """The comparisons of one table with ForceDelta: success and peak force per (task, latency, seed, method), the
+    pooled success difference per (task, latency, method) with two or more model seeds."""
+
+    success: dict = dataclasses.field(default_factory=dict)
+    force: dict = dataclasses.field(default_factory=dict)
+    pooled: dict = dataclasses.field(default_factory=dict)
+
+
+def _trials(records: dict[str, Record], task: str) -> list[TrialResult]:
+    return [dataclasses.replace(t, task=task) for r in records.values() for t in r.trials]
+
+
+def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comparisons:
+    """Every comparison of a table with ForceDelta, corrected over the table (see the module doc); across_tasks:
+    also the mean over the tasks (key task "mean"), per model seed, for the methods evaluated on every task."""
+    cells, out = _cells(found, table), Comparisons()
+    groups = {key: {seed: {m: by[seed] for m, by in methods.items() if seed in by}
+                    for seed in {s for by in methods.values() for s in by}} for key, methods in cells.items()}
+    for (task, latency), seeds in groups.items():
+        for seed, records in seeds.items():
+            if REFERENCE not in records or len(records) < 2:
+                continue
+            trials = _trials(records, task)
+            for method, entry in statistics.paired_success_differences(trials, REFERENCE).items():
+                out.success[(task, latency, seed, method)] = entry[task]
+            for method, entry in statistics.paired_peak_force_differences(trials, REFERENCE).items():
+                out.force[(task, latency, seed, method)] = entry[task]
+    if across_tasks:
+        _across_tasks(groups, out)
+    statistics.correct_family(list(out.success.values()), CONFIDENCE)
+    statistics.correct_family([e for e in out.force.values() if e["n"]], CONFIDENCE)
+    _pool(groups, out)
+    return out
+
+
+def _across_tasks(groups: dict, out: Comparisons) -> None:
+    tasks = sorted({task for task, _ in groups})
+    if len(tasks) < 2:
+        return
+    for seed in sorted({s for per in groups.values() for s in per}):
+        per_task = [groups[(task, 0)].get(seed, {}) for task in tasks if (task, 0) in groups]
+        if len(per_task) < len(tasks):
+            continue
+        shared = set.intersection(*(set(records) for records in per_task))
+        if REFERENCE not in shared or len(shared) < 2:
+            continue
+        trials = [t for records in per_task for t in _trials({m: records[m] for m in shared}, "mean")]
+        for method, entry in statistics.paired_success_differences(trials, REFERENCE).items():
+            out.success[("mean", 0, seed, method)] = entry["mean"]
+
+
+def _pool(groups: dict, out: Comparisons) -> None:
+    """Two-stage bootstrap of the paired success difference over the model seeds of each (task, latency, method)."""
+    pooled: dict = defaultdict(dict)
+    for (task, latency, seed, method) in out.success:
+        if task != "mean":
+            pooled[(task, latency, method)][seed] = groups[(task, latency)][seed]
+    family = {k: v for k, v in pooled.items() if len(v) >= 2}
+    corrected = 1.0 - (1.0 - CONFIDENCE) / max(1, len(family))
+    for (task, latency, method), seeds in family.items():
+        differences = [[_paired(records[method], records[REFERENCE])] for _, records in sorted(seeds.items())]
+        raw = statistics.model_seed_ci(differences, BOOTSTRAP, CONFIDENCE)
+        strict = statistics.model_seed_ci(differences, BOOTSTRAP, corrected)
+        out.pooled[(task, latency, method)] = {"estimate": raw.estimate, "low": raw.low, "high": raw.high,
+                                               "low_corrected": strict.low, "high_corrected": strict.high,
+                                               "seeds": sorted(seeds), "family": len(family)}
+
+
+def _paired(ours: Record, reference: Record) -> np.ndarray:
+    theirs = {t.seed: t.success for t in reference.trials}
+    return np.array([float(t.success) - float(theirs[t.seed]) for t in ours.trials if t.seed in theirs])
+
+
+def _points(x: float) -> str:
+    return f"{100.0 * x:+.0f}"
+
+
+def _rate(r: Record) -> str:
+    ci = statistics.rate_interval(np.array([t.success for t in r.trials]), CONFIDENCE)
+    return f"{100 * ci.estimate:.0f} [{100 * ci.low:.0f}, {100 * ci.high:.0f}]"
+
+
+def _ends(r: Record) -> str:
+    stops = sum(bool(t.safety_stop) for t in r.trials)
+    damage = sum(bool(t.failed) and not t.safety_stop for t in r.trials)
+    return f"{r.successes} / {stops} / {damage} / {len(r.trials) - r.successes - stops - damage}"
+
+
+def _verdict(firm: bool) -> str:
+    return "firm" if firm else "-"
+
+
+def _success_row(method: str, seed: str, rate: str, ends: str, force: str, c: dict | None) -> list[str]:
+    if c is None:
+        return [method_name(method), seed, rate, ends, force, "", "", "", ""]
+    return [method_name(method), seed, rate, ends, force,
+            f"{_points(c['estimate'])} [{_points(c['low'])}, {_points(c['high'])}]", f"{c['p']:.3f}",
+            f"{c['p_holm']:.3f}", f"{_verdict(c['firm'])} / {_verdict(c['firm_holm'])}"]
+
+
+SUCCESS_HEADER = ["Method", "model seed", "success % [95 % exact]", "ends", "peak force (N)",
+                  "vs ForceDelta (pts) [95 % Newcombe]", "p (McNemar)", "p (Holm)", "firm: raw / Holm"]
+
+
+def success_block(found: list[Record], table: str) -> str:
+    """A table's success comparison, one markdown table per (task, latency); "" without records."""
+    cells = _cells(found, table)
+    if not cells:
+        return ""
+    comparisons = compare(found, table, across_tasks=table == "table2")
+    parts = []
+    for (task, latency), methods in sorted(cells.items()):
+        rows = []
+        for method in _ordered(methods):
+            by_seed = methods[method]
+            single = " (single seed)" if len(by_seed) == 1 else ""
+            for seed, r in sorted(by_seed.items()):
+                force = _mean([t.peak_force_n for t in r.trials if t.success])
+                rows.append(_success_row(method, f"{seed}{single}", _rate(r), _ends(r),
+                                         "-" if force is None else f"{force:.1f}",
+                                         comparisons.success.get((task, latency, seed, method))))
+            pooled = comparisons.pooled.get((task, latency, method))
+            if pooled:
+                rows.append([method_name(method), "+".join(map(str, pooled["seeds"])) + " (two-stage)", "", "", "",
+                             f"{_points(pooled['estimate'])} [{_points(pooled['low'])}, {_points(pooled['high'])}]",
+                             "", f"[{_points(pooled['low_corrected'])}, {_points(pooled['high_corrected'])}] "
+                                 f"(Bonferroni, {pooled['family']})",
+                             f"{_verdict(not pooled['low'] <= 0 <= pooled['high'])} / "
+                             f"{_verdict(not pooled['low_corrected'] <= 0 <= pooled['high_corrected'])}"])
+        heading = task_name(task) + (f", +{latency} ms" if table == "latency" else "")
+        parts.append(f"{heading}:\n\n" + markdown(SUCCESS_HEADER, rows))
+    means = {k: v for k, v in comparisons.success.items() if k[0] == "mean"}
+    if means:
+        rows = [_success_row(method, str(seed), "", "", "", c) for (_, _, seed, method), c in
+                sorted(means.items(), key=lambda kv: (NAMES.index(kv[0][3]), kv[0][2]))]
+        parts.append("Mean over the tasks (the pairs of every task together):\n\n" + markdown(SUCCESS_HEADER, rows))
+    parts.append(_verdicts(comparisons.success))
+    return "\n\n".join(parts)
+
+
+def _verdicts(success: dict) -> str:
+    def names(firm: list) -> str:
+        return "; ".join(f"{method_name(m)} on {task_name(t) if t != 'mean' else 'the mean'}"
+                         f"{f' +{lat} ms' if lat else ''} (seed {s}, {_points(c['estimate'])} pts)"
+                         for (t, lat, s, m), c in firm) or "none"
+
+    firm = [(k, c) for k, c in sorted(success.items()) if c["firm_holm"]]
+    raw_only = [(k, c) for k, c in sorted(success.items()) if c["firm"] and not c["firm_holm"]]
+    return (f"Differences from ForceDelta that hold after Holm's correction over the table's {len(success)} "
+            f"comparisons: {names(firm)}. Firm before the correction only: {names(raw_only)}.")
+
+
+FORCE_HEADER = ["Method", "model seed", "peak force (N), successes", "true peak (N)", "completion (s)",
+                "vs ForceDelta (N) [95 % bootstrap]", "pairs (both succeed)", "p (Wilcoxon)", "p (Holm)"]
+
+
+def force_block(found: list[Record]) -> str:
+    """Table III from Table II's records: peak force (filtered estimate), true peak and completion time over the
+    successful trials, and the paired peak-force difference to ForceDelta."""
+    cells = _cells(found, "table2")
+    if not cells:
+        return ""
+    comparisons = compare(found, "table2")
+    parts = []
+    for (task, latency), methods in sorted(cells.items()):
+        rows = []
+        for method in _ordered(methods):
+            for seed, r in sorted(methods[method].items()):
+                ok = [t for t in r.trials if t.success]
+                values = [_mean([getattr(t, k) for t in ok]) for k in ("peak_force_n", "peak_true_force_n",
+                                                                          "completion_s")]
+                row = [method_name(method), str(seed)] + ["-" if v is None else f"{v:.1f}" for v in values]
+                c = comparisons.force.get((task, latency, seed, method))
+                if c is None:
+                    row += ["", "", "", ""]
+                elif not c["n"]:
+                    row += ["-", "0", "", ""]
+                else:
+                    row += [f"{c['estimate']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}]", str(c["n"]),
+                            f"{c['p']:.3f}", f"{c['p_holm']:.3f}"]
+                rows.append(row)
+        parts.append(f"{task_name(task)}:\n\n" + markdown(FORCE_HEADER, rows))
+    return "\n\n".join(parts)
+
+
+def records_block(found: list[Record]) -> str:
+    """One line per evaluation behind the records: table, task, profile, split, model seed, methods, commit, CPU."""
+    if not found:
+        return "No records yet."
+    groups: dict = defaultdict(list)
+    for r in found:
+        git = r.environment.get("git") or {}
+        key = (r.table, r.task, r.env_variant, r.profile, r.seed_split, r.model_seed,
+               (git.get("commit") or "?")[:7] + ("+dirty" if git.get("dirty") else ""),
+               r.environment.get("cpu", {}).get("model", "?"), r.environment.get("packages", {}).get("mujoco", "?"))
+        groups[key].append(r)
+    rows = [[table, task_name(task), variant, profile, split, str(seed), commit, cpu, mujoco,
+             ", ".join(_ordered({r.method for r in rs})), str(len(rs[0].trials))]
+            for (table, task, variant, profile, split, seed, commit, cpu, mujoco), rs in sorted(groups.items())]
+    return markdown(["table", "task", "variant", "profile", "seed split", "model seed", "commit", "CPU", "MuJoCo",
+                     "methods", "trials per method"], rows)
+
+
+def blocks(found: list[Record]) -> dict[str, str]:
+    """Every generated block's markdown ("No records yet." for a table without records)."""
+    made = {"records": records_block(found), "table2": success_block(found, "table2"), "table3": force_block(found),
+            "table4": success_block(found, "table4"), "latency": success_block(found, "latency"),
+            "unseen": success_block(found, "unseen")}
+    return {name: text or "No records yet." for name, text in made.items()}
+
+
+def _block(name: str, text: str) -> str:
+    return f"<!-- fdl report: {name} begin -->\n{text}\n<!-- fdl report: {name} end -->"
+
+
+def render(text: str, made: dict[str, str]) -> str:
+    """`text` with each block's markers enclosing its new markdown; a block without markers in `text` is appended
+    under a heading of its own."""
+    present = set(MARKER.findall(text))
+    out = MARKER.sub(lambda m: _block(m.group(1), made[m.group(1)]) if m.group(1) in made else m.group(0), text)
+    for name in BLOCKS:
+        if name not in present:
+            out = out.rstrip("\n") + f"\n\n## {TITLES.get(name, 'Records')}\n\n{_block(name, made[name])}\n"
+    return out
