@@ -57,7 +57,7 @@ help: ## list the targets
 	@echo "             TRIALS= trials per method and task (eval, ablations, study-*; Optuna trials for sweep)"
 	@echo "             TASKS='t1 t2' (ablations, study-*) METHODS='$(METHODS)' (eval) LATENCIES='0 0.1 0.2' (study-latency)"
 	@echo "             DEMO_TASK=$(DEMO_TASK) DEMO_PROFILE=$(DEMO_PROFILE) DEMO_TRIALS=$(DEMO_TRIALS) (demo) DRY_RUN=1 (ablations: print the matrix only)"
-	@echo "             SECONDS=$(SECONDS) DELAY=190 (realtime: run length; emulated reference latency, ms)"
+	@echo "             SECONDS=$(SECONDS) DELAY=0.19 (realtime: run length; emulated reference latency, s)"
 	@echo "             TORCH_VERSION=$(TORCH_VERSION) UPGRADE=1 (lock: the torch build; move every pin to the newest allowed)"
 
 install: $(STAMP) ## create .venv from requirements.lock (exact versions and hashes, CPU torch) and install fdl
@@ -174,9 +174,9 @@ study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen one
 sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3
 	$(BIN)/fdl sweep $(or $(SWEEP),sweeps/beta_lambda.yaml) $(PROFILE) tasks/$(TASK) $(ARGS) $(if $(TRIALS),--trials $(TRIALS))
 
-realtime: $(STAMP) ## the method on the wall clock (after make stage3): SECONDS on PROFILE's TASK model, DELAY=190 ms
+realtime: $(STAMP) ## the method on the wall clock (after make stage3): SECONDS on PROFILE's TASK model, DELAY=0.19 s
 	$(BIN)/fdl deploy realtime $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --seconds $(SECONDS) --json \
-		$(if $(DELAY),--reference-delay-ms $(DELAY))
+		$(if $(DELAY),--reference-delay-s $(DELAY))
 
 bench: $(STAMP) ## benchmarks (JSON): simulator, teacher, student, deployment
 	$(BIN)/fdl bench sim --json

@@ -157,7 +157,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   contact_threshold_n: 1.0
 realtime:                # the wall-clock runtime (`fdl deploy realtime`, fdl.runtime); evaluation only
   seconds: null          # how long a run commands the robot (null: one episode, until it ends)
-  reference_delay_ms: 0.0     # teacher replies held until this long after the query (190: the paper's latency)
+  reference_delay_s: 0.0      # teacher replies held until this long after the query (0.19: the paper's latency)
   tick_phase_ms: 1.0          # a control tick starts this long after the robot's state tick
   command_deadline_ms: 5.0    # a tick's command must reach the robot by then (else: a missed deadline)
   watchdog_missed_ticks: 10   # missed deadlines in a row that stop the robot

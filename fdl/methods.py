@@ -9,7 +9,7 @@ Columns:
                   retrain ablation: its overlay changes training keys) | baseline (a teacher executed directly)
   label, group    its row in the tables; group main (Table II) | execution | supervision (the Table IV groups)
   deploys         the stage whose finished run it executes (stage1: the teacher alone; stage2: the agnostic
-                  teacher alone; stage3: teacher and student); its upstream comes from fdl.train.upstream
+                  teacher alone; stage3: teacher and student); its upstream comes from fdl.training.upstream
   overlay         configs/<overlay>.yaml composed onto the base config (retrain ablations and baselines with a
                   teacher of their own), or None: the full model's runs
   executor        the fdl.deploy.executor.ExecutorConfig flags it sets (use_force_correction,
@@ -31,9 +31,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from fdl.runs import STAGES
+
 KINDS = ("full", "execution", "retrain", "baseline")
 GROUPS = ("main", "execution", "supervision")
-STAGES = ("stage1", "stage2", "stage3")
 STUDENT_INPUTS = ("measured", "zeroed", "shuffled")
 REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
 SAMPLERS = ("plain", "rtc", "regenerate")

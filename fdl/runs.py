@@ -30,7 +30,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-TEACHER_STAGES = ("stage1", "stage2")
+STAGES = ("stage1", "stage2", "stage3")  # teacher, force-agnostic mode, correction student
+TEACHER_STAGES = STAGES[:2]
 
 
 def model_suffix(cfg: DictConfig, stage: str = "stage3") -> str:

@@ -8,7 +8,7 @@ Latency (paper Fig. "latency sensitivity"). ForceDelta-VLA (full) and the direct
 insertion tasks, with deploy.additional_latency_s added to every teacher query, at each latency of the grid;
 success across the tasks and mean peak force over successful trials per latency; cache_age.json and
 plots/cache_age.png compare, per latency, the cache ages of the executed student corrections with the ones the
-student was trained on (fdl.evaluate.cache_age). This is evaluate()'s own
+student was trained on (fdl.evaluate.age_report). This is evaluate()'s own
 latency study (latency_study=True, fdl.evaluate.LATENCY_METHODS): the main trials at the base latency are
 reused for that grid point (same seeds), every other point runs its own paired trials.
 

@@ -4,7 +4,7 @@
 #   fdl sweep sweeps/beta_lambda.yaml smoke tasks/usb_insertion [key=value...] [--trials N] [--storage URL]
 #   make sweep PROFILE=smoke TASK=usb_insertion [TRIALS=N] [ARGS="run.root=/tmp/runs"]
 #
-# Every key is checked (fdl/sweep.py): a typo is an error naming the key. Each trial trains stage 3
+# Every key is checked (fdl/sweeps.py): a typo is an error naming the key. Each trial trains stage 3
 # as its own run (run.variant = sweep-<name>-t<trial>); all trials share the upstream stage-1/2 runs
 # and the extracted targets.
 name: beta_lambda

@@ -2,9 +2,9 @@
 
 import pytest
 
-from fdl.ablations import leaves
+from fdl.ablation_matrix import leaves
 from fdl.config import compose
-from fdl.train import upstream
+from fdl.training import upstream
 
 CLAIMS = {
     "demo_target": {"targets.force_target": "demo"},
@@ -50,7 +50,7 @@ def _batch(k=5, b=4):
 def test_student_module_trains_the_outputs_of_its_variant(name, outputs):
     import torch
 
-    from fdl.stages.stage3 import StudentModule
+    from fdl.stages.student import StudentModule
 
     cfg = compose(["smoke"] + ([f"ablations/{name}"] if name else []))
     module = StudentModule(cfg, n_arms=1, d_prefix=32)

@@ -1,4 +1,5 @@
-"""The ablation matrix (fdl.ablations): expansion from the overlay folders, classification, dry run, resumable cells."""
+"""The ablation matrix (fdl.ablation_matrix): expansion from the overlay folders, classification, dry run,
+resumable cells."""
 
 import json
 import shutil
@@ -27,7 +28,7 @@ def _overlays(folder: str) -> set[str]:
 
 
 def test_expansion_lists_every_overlay_and_the_execution_variants_classified(tmp_path):
-    from fdl.ablations import expand
+    from fdl.ablation_matrix import expand
 
     matrix = {v.name: v for v in expand(_cfg(tmp_path))}
     ablations, baselines = _overlays("ablations"), _overlays("baselines")
@@ -50,7 +51,7 @@ def test_expansion_lists_every_overlay_and_the_execution_variants_classified(tmp
 
 
 def test_runs_are_shared_exactly_where_a_variant_reuses_the_full_model(tmp_path):
-    from fdl.ablations import expand, plan_cells
+    from fdl.ablation_matrix import expand, plan_cells
 
     cfg = _cfg(tmp_path)
     cells = {c.variant.name: c for c in plan_cells(cfg, expand(cfg), [TASK], 2)}
@@ -70,7 +71,7 @@ def test_runs_are_shared_exactly_where_a_variant_reuses_the_full_model(tmp_path)
 
 
 def test_variants_are_discovered_from_the_overlay_folders(tmp_path, monkeypatch):
-    from fdl.ablations import expand
+    from fdl.ablation_matrix import expand
 
     configs = tmp_path / "configs"
     shutil.copytree(config_dir(), configs)
@@ -85,14 +86,14 @@ def test_variants_are_discovered_from_the_overlay_folders(tmp_path, monkeypatch)
 
 
 def test_the_matrix_refuses_an_ablation_overlay_as_base(tmp_path):
-    from fdl.ablations import expand
+    from fdl.ablation_matrix import expand
 
     with pytest.raises(ConfigError, match="base config"):
         expand(compose(["smoke", "ablations/single_head"], _overrides(tmp_path)))
 
 
 def test_dry_run_prints_the_matrix_and_ends_with_the_variant_names(tmp_path, capsys):
-    from fdl.ablations import expand
+    from fdl.ablation_matrix import expand
     from fdl.cli import main
 
     assert main(["ablations", "--profile", "smoke", *_overrides(tmp_path), "--trials", "2", "--dry-run"]) == 0
@@ -117,7 +118,7 @@ def test_dry_run_prints_the_matrix_and_ends_with_the_variant_names(tmp_path, cap
 @pytest.fixture
 def fake_pipeline(tmp_path, monkeypatch):
     """Finished (fake) runs for every variant, no training, and an evaluate() that counts its calls."""
-    import fdl.ablations as ab
+    import fdl.ablation_matrix as ab
     from fdl.evaluate import eval_seeds
     from fdl.evaluate.metrics import TrialResult
 
@@ -146,7 +147,7 @@ def fake_pipeline(tmp_path, monkeypatch):
 
 
 def test_finished_cells_are_skipped_on_rerun_and_only_missing_or_stale_ones_evaluated(fake_pipeline, tmp_path, capsys):
-    import fdl.ablations as ab
+    import fdl.ablation_matrix as ab
     from fdl.cli import main
 
     cfg, calls = fake_pipeline

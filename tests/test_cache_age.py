@@ -9,7 +9,7 @@ import torch
 from fdl.config import compose
 from fdl.conventions.cache_age import BIN_S, age_summary, histogram_edges, outside_range
 from fdl.evaluate import plots
-from fdl.evaluate.cache_age import cache_age_report
+from fdl.evaluate.age_report import cache_age_report
 from fdl.evaluate.metrics import ROW_FIELDS, TrialResult, summarize
 
 
@@ -36,7 +36,7 @@ def test_fractions_outside_the_trained_range():
 
 
 def test_the_stage3_checkpoint_records_the_trained_cache_ages(tmp_path):
-    from fdl.stages.stage3 import StudentModule, load_student
+    from fdl.stages.student import StudentModule, load_student
 
     cfg = compose(["smoke"])
     ages = torch.tensor([0.2, 0.3, 0.45, 0.62])

@@ -63,7 +63,7 @@ def test_ablations_with_an_unknown_task_fail_clearly_and_create_nothing(tmp_path
 
 
 def test_the_python_entry_points_check_their_tasks_too(tmp_path):
-    from fdl import ablations
+    from fdl import ablation_matrix
     from fdl.evaluate import check_tasks, evaluate, task_config
     from fdl.studies import latency_study, unseen_study
 
@@ -73,8 +73,8 @@ def test_the_python_entry_points_check_their_tasks_too(tmp_path):
              lambda: evaluate(cfg, ["full"], tasks=["no_such_task"]),
              lambda: latency_study(cfg, tasks=["no_such_task"]),
              lambda: unseen_study(cfg, tasks=["no_such_task"]),
-             lambda: ablations.plan_cells(cfg, ablations.expand(cfg), ["no_such_task"], 1),
-             lambda: ablations.run_ablations(cfg, tasks=["no_such_task"], trials=1)]
+             lambda: ablation_matrix.plan_cells(cfg, ablation_matrix.expand(cfg), ["no_such_task"], 1),
+             lambda: ablation_matrix.run_ablations(cfg, tasks=["no_such_task"], trials=1)]
     for call in calls:
         with pytest.raises(ValueError, match="unknown task 'no_such_task'; valid tasks: "):
             call()

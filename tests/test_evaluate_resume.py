@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-import fdl.evaluate as evaluation
+import fdl.evaluate.pipeline as evaluation
 from fdl.config import compose
 from fdl.evaluate import evaluate
 from fdl.evaluate.journal import JOURNAL, JournalError, claim, pending

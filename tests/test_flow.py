@@ -9,7 +9,7 @@ from omegaconf import OmegaConf
 from fdl.config import compose
 from fdl.config.schema import FlowConfig
 from fdl.models.flow import euler_sample, flow_loss, masked_mse, noisy_actions, sample_tau, target_velocity
-from fdl.models.teacher import TemporalTeacher, random_batch
+from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 
 FLOW = OmegaConf.structured(FlowConfig)
 

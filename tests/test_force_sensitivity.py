@@ -8,7 +8,7 @@ from fdl.analysis.force_sensitivity import BINS, METRICS, PROBES, analyze, force
 from fdl.cli import build_parser
 from fdl.config import compose
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import TemporalTeacher, random_batch
+from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 
 VOCAB = InstructionTokenizer.from_instructions(["insert the usb plug"]).vocab
 TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",

@@ -18,8 +18,8 @@ from fdl.evaluate.specs import regeneration_settings
 from fdl.methods import METHODS
 from fdl.models.implicit_rdp import ImplicitRDP
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import random_batch
-from fdl.stages.stage2 import load_teacher
+from fdl.models.temporal_teacher import random_batch
+from fdl.stages.agnostic import load_teacher
 from sim.controller import ImpedanceGains
 from sim.recorder import RecorderConfig, record_episode
 
@@ -229,7 +229,7 @@ def test_the_episode_loop_regenerates_between_chunk_queries_at_the_latency_ratio
 
 
 def test_a_stage_1_checkpoint_loads_the_policy_and_it_trains_in_stage_1_alone(tmp_path):
-    from fdl.train import ensure
+    from fdl.training import ensure
 
     model = tiny_policy()
     path = tmp_path / "last.ckpt"

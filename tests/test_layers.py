@@ -11,9 +11,9 @@ LAYERS = (
     ("fdl.config", "fdl.methods", "fdl.experiments", "fdl.runs", "fdl.checkpoints", "fdl.provenance", "fdl.digests"),
     ("fdl.models", "fdl.data"),
     ("fdl.targets",),
-    ("fdl.stages", "fdl.train"),
+    ("fdl.stages", "fdl.training"),
     ("fdl.deploy",),
-    ("fdl.evaluate", "fdl.ablations", "fdl.studies", "fdl.sweep", "fdl.analysis", "fdl.bench", "fdl.inspect"),
+    ("fdl.evaluate", "fdl.ablation_matrix", "fdl.studies", "fdl.sweeps", "fdl.analysis", "fdl.bench", "fdl.inspection"),
     ("fdl.runtime",),
     ("fdl.cli", "fdl.commands"),
 )

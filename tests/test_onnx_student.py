@@ -19,8 +19,8 @@ from fdl.deploy.onnx_student import EXPORT_TOLERANCE, OnnxStudent, export_studen
 from fdl.deploy.policy import build_policy
 from fdl.digests import DigestError, digest_path, verify
 from fdl.evaluate.specs import policy_spec
+from fdl.models.correction_student import CorrectionStudent, random_inputs
 from fdl.models.prefix import Prefix
-from fdl.models.student import CorrectionStudent, random_inputs
 from fdl.models.student_inference import FusedStudent
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

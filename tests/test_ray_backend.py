@@ -127,7 +127,7 @@ def test_fdl_eval_with_the_ray_backend_writes_the_local_backends_trials_traces_a
 
 @pytest.mark.ray
 def test_the_matrix_on_ray_evaluates_its_cells_together_and_stays_resumable(trained, capsys):
-    from fdl import ablations
+    from fdl import ablation_matrix
     from fdl.cli import main
 
     args = ["ablations", "--profile", "smoke", "tasks/usb_insertion", *_overrides(trained), "--trials", "2",
@@ -135,11 +135,11 @@ def test_the_matrix_on_ray_evaluates_its_cells_together_and_stays_resumable(trai
     assert main(args) == 0
     local = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     cfg = compose(["smoke"], _overrides(trained))
-    cells = [ablations.cell_dir(cfg, "usb_insertion", name, 2) for name in ("full", "reference_only")]
-    local_rows = [ablations.read_cell(c)["trials"] for c in cells]
+    cells = [ablation_matrix.cell_dir(cfg, "usb_insertion", name, 2) for name in ("full", "reference_only")]
+    local_rows = [ablation_matrix.read_cell(c)["trials"] for c in cells]
     local_tables = open(local["tables"]).read()
     for cell in cells:  # as if the local run had been killed before either cell was written
-        (cell / ablations.CELL_FILE).unlink()
+        (cell / ablation_matrix.CELL_FILE).unlink()
 
     assert main([*args, "--backend", "ray", "--workers", "2"]) == 0
     out, err = capsys.readouterr()
@@ -148,7 +148,7 @@ def test_the_matrix_on_ray_evaluates_its_cells_together_and_stays_resumable(trai
     assert "cell 1/2 queued" in err and "cell 2/2 finished" in err  # both queued before either was written
     strip = lambda rows: [{k: v for k, v in r.items() if k not in ("wall_s", "trace_path")} for r in rows]  # noqa: E731
     for cell, rows in zip(cells, local_rows, strict=True):
-        assert strip(ablations.read_cell(cell)["trials"]) == strip(rows), cell
+        assert strip(ablation_matrix.read_cell(cell)["trials"]) == strip(rows), cell
     assert open(remote["tables"]).read() == local_tables
     assert remote["success_rate"] == local["success_rate"]
 

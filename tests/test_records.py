@@ -12,7 +12,7 @@ import pytest
 from omegaconf import OmegaConf
 from test_evaluate_resume import Trials, placeholder_runs
 
-import fdl.evaluate as evaluation
+import fdl.evaluate.pipeline as evaluation
 from fdl.cli import main
 from fdl.config import compose
 from fdl.evaluate import proportions, records, report

@@ -12,7 +12,7 @@ from fdl.deploy.reference import CachedReference
 from fdl.deploy.rtc import RtcSettings, guidance, mask_weights
 from fdl.models.flow import guided_euler_sample
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import TemporalTeacher, random_batch
+from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

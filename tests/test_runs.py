@@ -12,8 +12,8 @@ from fdl import runs
 from fdl.checkpoints import CheckpointError
 from fdl.config import ConfigError, compose, to_yaml
 from fdl.digests import digest_path, verify, write_digest
-from fdl.stages.stage2 import load_teacher
-from fdl.train import train
+from fdl.stages.agnostic import load_teacher
+from fdl.training import train
 from sim.dataset import write_episode, write_info
 from sim.recorder import RecorderConfig, collect, dataset_info, record_episode
 

@@ -567,7 +567,7 @@ def test_the_realtime_section_is_validated():
     with pytest.raises(ConfigError, match="realtime.tick_phase_ms < realtime.command_deadline_ms"):
         compose([], ["realtime.command_deadline_ms=12"])
     with pytest.raises(ConfigError, match="teacher_timeout_s must exceed"):
-        compose([], ["realtime.reference_delay_ms=3000"])
+        compose([], ["realtime.reference_delay_s=3.0"])
     with pytest.raises(ConfigError, match="realtime.watchdog_missed_ticks=0 is invalid"):
         compose([], ["realtime.watchdog_missed_ticks=0"])
     s = LoopSettings.from_run_config(compose([], ["realtime.command_deadline_ms=4", "deploy.student_hz=50"]))

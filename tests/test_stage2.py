@@ -8,9 +8,9 @@ from torch.utils.data import DataLoader
 from fdl.config import compose
 from fdl.conventions.normalizer import Normalizer
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import random_batch
-from fdl.stages.stage1 import TeacherModule
-from fdl.stages.stage2 import AgnosticModule, load_teacher
+from fdl.models.temporal_teacher import random_batch
+from fdl.stages.agnostic import AgnosticModule, load_teacher
+from fdl.stages.teacher import TeacherModule
 
 VOCAB = InstructionTokenizer.from_instructions(["insert the usb plug"]).vocab
 TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",

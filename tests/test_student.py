@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from fdl.config.schema import StudentConfig
+from fdl.models.correction_student import CorrectionStudent, count_parameters, random_inputs
 from fdl.models.prefix import Prefix
-from fdl.models.student import CorrectionStudent, count_parameters, random_inputs
 
 D_PREFIX = 32
 

@@ -1,4 +1,4 @@
-"""Optuna sweeps (fdl.sweep): study-file validation, sampling bounds, resumption, the best overlay, pruning."""
+"""Optuna sweeps (fdl.sweeps): study-file validation, sampling bounds, resumption, the best overlay, pruning."""
 
 import copy
 import json
@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from fdl import runs
 from fdl.config import compose
-from fdl.sweep import (
+from fdl.sweeps import (
     Objective,
     StepPruningCallback,
     SweepError,
@@ -82,8 +82,9 @@ def test_shipped_study_file():
     ({"base__overlay": []}, "unknown key 'base.overlay'"),
     ({"space__distill.betta": {"distribution": "uniform", "low": 0.1, "high": 0.9}},
      "unknown config key 'distill.betta' in space.distill.betta of test.yaml; did you mean 'distill.beta'"),
-    ({"space__distill.beta__high": 1.5}, "valid range (0.0, 1.0] of distill.beta"),
-    ({"space__distill.beta__low": 0.0}, "valid range"),
+    ({"space__distill.beta__high": 1.5}, "leaves the valid values of distill.beta (distill.beta must be in (0, 1])"),
+    ({"space__distill.beta__low": 0.0}, "leaves the valid values of distill.beta"),
+    ({"space__stage3.lr": {"distribution": "uniform", "low": 0.0, "high": 0.1}}, "stage3.lr must be > 0"),
     ({"space__distill.lambda_delay__low": 0.0}, "log_uniform range needs low > 0"),
     ({"space__distill.beta__low": 0.9, "space__distill.beta__high": 0.2}, "must be below high"),
     ({"space__distill.beta__distribution": "normal"}, "space.distill.beta.distribution"),
@@ -111,21 +112,11 @@ def test_study_file_errors_name_the_key(changes, message):
     assert message in str(err.value)
 
 
-def test_sim_objective_needs_the_deployment_module():
-    import importlib
-    import importlib.util
-
-    from fdl.sweep import sim_evaluator, success_rate
+def test_the_sim_objective_maximizes_a_success_rate():
+    from fdl.sweeps import success_rate
 
     spec = spec_with(objective="sim_success", direction="maximize")
     assert spec.direction == "maximize" and spec.sim_seeds == (0, 1, 2, 3, 4)
-    has_api = importlib.util.find_spec("fdl.evaluate") is not None and \
-        callable(getattr(importlib.import_module("fdl.evaluate"), "evaluate_success", None))
-    if has_api:
-        assert callable(sim_evaluator())
-    else:
-        with pytest.raises(SweepError, match=r"the simulator objective needs fdl.evaluate \(deployment\)"):
-            sim_evaluator()
     assert success_rate(0.4) == 0.4 and success_rate({"success_rate": 0.6, "n": 5}) == 0.6
     with pytest.raises(SweepError, match="success_rate"):
         success_rate({"success": 1})
@@ -194,7 +185,7 @@ def test_resumed_study_continues_its_trial_count(tmp_path):
 def test_a_killed_trial_is_retried_under_its_own_number(tmp_path, monkeypatch):
     import time
 
-    import fdl.sweep as sweep
+    import fdl.sweeps as sweep
 
     monkeypatch.setattr(sweep, "HEARTBEAT_S", 1)
     monkeypatch.setattr(sweep, "GRACE_S", 1)
@@ -269,7 +260,7 @@ def tiny_fit(tmp_path, trial, steps=6):
                         callbacks=[StepPruningCallback(trial, "val/loss")])
     module = Tiny()
     trainer.fit(module, data, data)
-    trainer.validate(module, data, verbose=False)  # as fdl.train.train does after fit: must not report or prune
+    trainer.validate(module, data, verbose=False)  # as fdl.training.train does after fit: must not report or prune
     return trainer
 
 
@@ -328,7 +319,7 @@ def test_a_trial_whose_process_is_gone_is_failed_and_retried_at_once(tmp_path):
     import subprocess
     import sys
 
-    from fdl.sweep import fail_dead_trials, make_storage
+    from fdl.sweeps import fail_dead_trials, make_storage
 
     study = optuna.create_study(storage=make_storage(f"sqlite:///{tmp_path}/study.db"), study_name="s")
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)

@@ -20,8 +20,8 @@ from fdl.deploy.loop import AgentConfig, run_episode
 from fdl.deploy.policy import Policy
 from fdl.methods import METHODS
 from fdl.models.flow import masked_mse
-from fdl.models.teacher import random_batch
-from fdl.stages.stage1 import TeacherModule
+from fdl.models.temporal_teacher import random_batch
+from fdl.stages.teacher import TeacherModule
 from sim.dataset import write_episode, write_info
 from sim.recorder import RecorderConfig, dataset_info, record_episode
 

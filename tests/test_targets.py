@@ -11,7 +11,7 @@ from fdl.conventions.layout import PER_ARM, WRENCH_PER_ARM
 from fdl.data.schedule import Schedule, sample_schedule
 from fdl.data.windows import episode_windows, states_at
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import TemporalTeacher
+from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.targets.extract import cache_key, ensure_targets, extract_episode, load_shard
 from sim.recorder import RecorderConfig, record_episode
 

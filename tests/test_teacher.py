@@ -9,10 +9,10 @@ from fdl.config import compose
 from fdl.conventions.normalizer import Normalizer
 from fdl.models.force_encoders import CausalTCN, InstantForceEncoder
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import TemporalTeacher, random_batch
+from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 from fdl.models.vision import adaptive_pool_matrix
-from fdl.stages.stage1 import StepwiseMean, TeacherModule, open_loop_errors, report_steps, warmup_cosine
-from fdl.stages.stage2 import load_teacher
+from fdl.stages.agnostic import load_teacher
+from fdl.stages.teacher import StepwiseMean, TeacherModule, open_loop_errors, report_steps, warmup_cosine
 
 VOCAB = InstructionTokenizer.from_instructions(["Insert the USB plug into the socket.", "press the button"]).vocab
 TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",

@@ -11,8 +11,8 @@ def untrained_networks(cfg, seed: int = 0):
     """(TemporalTeacher, StudentModule) of `cfg` with seeded random weights, one arm, sharing a hand-set normalizer
     (actions of millimetres, states about the usb_insertion workspace, wrenches of 5 N)."""
     from fdl.models.language import InstructionTokenizer
-    from fdl.models.teacher import TemporalTeacher
-    from fdl.stages.stage3 import StudentModule
+    from fdl.models.temporal_teacher import TemporalTeacher
+    from fdl.stages.student import StudentModule
 
     torch.manual_seed(seed)
     vocab = InstructionTokenizer.from_instructions(["insert the usb plug into the port"]).vocab

@@ -38,9 +38,9 @@ from fdl.conventions.layout import to_absolute, unpack
 from fdl.conventions.normalizer import measured_zero_history
 from fdl.conventions.rotations import rotation_angle
 from fdl.data.datamodule import DemoDataModule
-from fdl.models.teacher import TemporalTeacher
-from fdl.stages.stage2 import load_teacher
-from fdl.train import ensure
+from fdl.models.temporal_teacher import TemporalTeacher
+from fdl.stages.agnostic import load_teacher
+from fdl.training import ensure
 
 FREE_SPACE_N = 1.0
 BIN_EDGES = (FREE_SPACE_N, 3.0, 5.0, 7.0)  # N: bin i holds BIN_EDGES[i-1] <= |f| < BIN_EDGES[i]

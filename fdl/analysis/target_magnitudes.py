@@ -20,9 +20,9 @@ from omegaconf import DictConfig
 from fdl import runs
 from fdl.conventions.layout import pose_indices
 from fdl.deploy.executor import CorrectionClip
-from fdl.stages.stage2 import load_teacher
+from fdl.stages.agnostic import load_teacher
 from fdl.targets.extract import cache_key
-from fdl.train import upstream
+from fdl.training import upstream
 
 PARTS = ("force", "delay", "total")
 QUANTILES = (50.0, 99.0, 99.9, 100.0)

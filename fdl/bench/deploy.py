@@ -55,8 +55,8 @@ from fdl.evaluate.specs import method_config, regeneration_settings, rtc_setting
 from fdl.methods import METHODS
 from fdl.models.implicit_rdp import ImplicitRDP
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import TemporalTeacher
-from fdl.stages.stage3 import StudentModule
+from fdl.models.temporal_teacher import TemporalTeacher
+from fdl.stages.student import StudentModule
 from sim.recorder import RecorderConfig, record_episode
 
 TASK = "usb_insertion"

@@ -21,11 +21,11 @@ from fdl import runs
 from fdl.bench.training import OVERLAYS
 from fdl.config import compose
 from fdl.data.datamodule import DemoDataModule
-from fdl.stages.stage2 import load_teacher
+from fdl.stages.agnostic import load_teacher
 from fdl.targets.extract import extract_episode
 
 TEACHER_FILE = os.path.join("fdl", "models", "teacher.py")
-# (part, method of fdl.models.teacher.TemporalTeacher): the teacher calls extract_episode makes
+# (part, method of fdl.models.temporal_teacher.TemporalTeacher): the teacher calls extract_episode makes
 PARTS = (("prefix encoding (images, instruction)", "encode_prefix"), ("reference chunks A_ref", "sample"),
          ("paired cond / ref sampling", "sample_pair"))
 

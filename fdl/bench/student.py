@@ -1,7 +1,7 @@
 """Correction-student speed on one CPU thread (docs/architecture.md sec. 9), with the teacher reference and extraction.
 
 Everything uses the small profile (configs/profiles/small.yaml composed with fdl.config.compose), random
-weights and random inputs in the batch contract (fdl.models.teacher.random_batch):
+weights and random inputs in the batch contract (fdl.models.temporal_teacher.random_batch):
 
   student      CorrectionStudent(cfg.student, n_arms, d_prefix = model.d_model) at batch 1, its fused inference
                path (compile_inference, what deployment runs) under torch.inference_mode: both passes of Phi in
@@ -46,9 +46,9 @@ from fdl.bench.teacher import INSTRUCTION
 from fdl.config import compose
 from fdl.config.schema import StudentConfig
 from fdl.deploy.onnx_student import OPSET, OnnxStudent, export_student, require
+from fdl.models.correction_student import CorrectionStudent, count_parameters, random_inputs
 from fdl.models.language import InstructionTokenizer
-from fdl.models.student import CorrectionStudent, count_parameters, random_inputs
-from fdl.models.teacher import TemporalTeacher, random_batch
+from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 
 N_ARMS = 1  # the default task (usb_insertion) has one arm
 

@@ -2,9 +2,9 @@
 
 For each profile (configs/profiles/<name>.yaml composed with fdl.config.compose) a fresh stage-1
 TeacherModule (random weights, a fitted random normalizer) is measured on random batches in the
-datamodule's contract (fdl.models.teacher.random_batch) at the profile's batch and image size:
+datamodule's contract (fdl.models.temporal_teacher.random_batch) at the profile's batch and image size:
 
-  train       a Lightning Trainer configured as fdl.train does (cpu, 32-true precision,
+  train       a Lightning Trainer configured as fdl.training does (cpu, 32-true precision,
               deterministic, gradient clipping at stage1.grad_clip) fits on pre-built batches; each
               optimizer step (forward, backward, clip, AdamW and scheduler step; no data loading) is
               timed from on_train_batch_start to on_train_batch_end. samples/s = batch size / median
@@ -33,8 +33,8 @@ import torch
 from fdl.config import compose
 from fdl.conventions.normalizer import Normalizer
 from fdl.models.language import InstructionTokenizer
-from fdl.models.teacher import random_batch
-from fdl.stages.stage1 import TeacherModule
+from fdl.models.temporal_teacher import random_batch
+from fdl.stages.teacher import TeacherModule
 
 PROFILES = ("smoke", "small")
 INSTRUCTION = "insert the usb plug into the port"  # the default task's (usb_insertion) instruction

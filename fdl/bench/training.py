@@ -1,6 +1,6 @@
 """Training throughput on this machine against torch threads and data-loader workers (`fdl bench training`).
 
-On the small profile's usb_insertion data (collected if missing) a fresh module of each stage trains as fdl.train
+On the small profile's usb_insertion data (collected if missing) a fresh module of each stage trains as fdl.training
 configures it (cpu, 32-true, deterministic, real batches from the datamodule), nothing written: after `warmup_steps`
 untimed steps, the wall time between the starts of consecutive optimizer steps is taken for `steps` steps, so
 data loading (collation, the workers' hand-over) counts with the forward, backward and optimizer step.
@@ -23,9 +23,9 @@ import torch
 
 from fdl import runs
 from fdl.config import compose
-from fdl.train import setup_stage, stage_module, upstream
+from fdl.training import setup_stage, stage_module, upstream
 
-STAGES = ("stage1", "stage3")
+BENCHED_STAGES = ("stage1", "stage3")
 OVERLAYS = ("small", "tasks/usb_insertion")
 
 
@@ -72,7 +72,7 @@ def measure(threads: list[int] | None = None, workers: list[int] | None = None, 
             lg.setLevel(logging.ERROR)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            for stage in STAGES:
+            for stage in BENCHED_STAGES:
                 before = upstream(stage, cfg)
                 if before is not None and not runs.finished(cfg, before):
                     per_stage[stage] = {"skipped": f"no finished {before} run under {cfg.run.root}"}

@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl import ablations
+    from fdl import ablation_matrix
     from fdl.evaluate import headline, print_report
 
     overlays, overrides = split_cli(args.config)
@@ -56,19 +56,19 @@ def run(args) -> int:
     named = any(c.startswith(("tasks/", "task.name=")) for c in args.config)
     tasks = list(dict.fromkeys(args.tasks or ([str(cfg.task.name)] if named else ABLATION_TASKS)))
     trials = int(cfg.deploy.trials if args.trials is None else args.trials)
-    matrix = ablations.select(ablations.expand(cfg), args.variants)
+    matrix = ablation_matrix.select(ablation_matrix.expand(cfg), args.variants)
     if args.dry_run:
-        cells = ablations.plan_cells(cfg, matrix, tasks, trials)
-        print(ablations.describe(cells))
+        cells = ablation_matrix.plan_cells(cfg, matrix, tasks, trials)
+        print(ablation_matrix.describe(cells))
         done = [f"{c.variant.name}/{c.task}" for c in cells if c.done]
         print(f"{len(cells)} cells ({len(done)} finished), {trials} trials each; tables in "
-              f"{ablations.report_dir(cfg, tasks, trials)}")
+              f"{ablation_matrix.report_dir(cfg, tasks, trials)}")
         print(json.dumps({"variants": [v.name for v in matrix], "kinds": {v.name: v.label for v in matrix},
                           "tasks": tasks, "trials_per_task": trials, "profile": str(cfg.run.profile),
-                          "finished": done, "out": str(ablations.report_dir(cfg, tasks, trials))}))
+                          "finished": done, "out": str(ablation_matrix.report_dir(cfg, tasks, trials))}))
         return 0
     with open_backend(args) as backend:
-        report = ablations.run_ablations(cfg, tasks=tasks, trials=trials, workers=args.workers, variants=args.variants,
+        report = ablation_matrix.run_ablations(cfg, tasks=tasks, trials=trials, workers=args.workers, variants=args.variants,
                                          traces=args.traces, videos=args.videos, train=not args.no_train,
                                          backend=backend)
     print_report(report)

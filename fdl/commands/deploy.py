@@ -32,9 +32,9 @@ def add_parser(sub) -> None:
     run.add_argument("config", **common)
     run.add_argument("--seconds", type=float, default=None, help="how long to command the robot (s)")
     run.add_argument("--method", default="full", choices=list(NAMES), metavar="METHOD", help="the method (default full)")
-    run.add_argument("--reference-delay-ms", type=float, default=None,
-                     help="hold every teacher reply until this long after its query (190: the paper's latency; "
-                          "default realtime.reference_delay_ms)")
+    run.add_argument("--reference-delay-s", type=float, default=None,
+                     help="hold every teacher reply until this long after its query (0.19: the paper's latency; "
+                          "default realtime.reference_delay_s)")
     run.add_argument("--seed", type=int, default=None, help="the robot's episode seed (default: the first evaluation "
                                                             "seed of the task, the one `fdl eval --trials 1` runs)")
     run.add_argument("--out", default=None, help="output directory")
@@ -52,7 +52,7 @@ def add_parser(sub) -> None:
                                                              "tcp://0.0.0.0:5555 for every interface, with --keys)")
     server.add_argument("--keys", default=None, help="the directory of `fdl deploy keys DIR`: serve with CURVE")
     server.add_argument("--method", default="full", choices=list(NAMES), metavar="METHOD")
-    server.add_argument("--reference-delay-ms", type=float, default=None, help="as for realtime")
+    server.add_argument("--reference-delay-s", type=float, default=None, help="as for realtime")
     server.add_argument("--threads", type=int, default=None, help="torch threads (default realtime.teacher_threads)")
     server.add_argument("--device", default=None, help="where the teacher's networks run: cpu, cuda, cuda:1 "
                                                        "(default realtime.teacher_device)")
@@ -71,8 +71,8 @@ def _config(args):
     if importlib.util.find_spec("zmq") is None:
         raise ValueError("the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install installs it)")
     overlays, overrides = split_cli(args.config)
-    if args.reference_delay_ms is not None:
-        overrides = overrides + [f"realtime.reference_delay_ms={args.reference_delay_ms}"]
+    if args.reference_delay_s is not None:
+        overrides = overrides + [f"realtime.reference_delay_s={args.reference_delay_s}"]
     return compose(overlays, overrides)
 
 
@@ -107,7 +107,7 @@ def teacher_server_command(args) -> int:
     secured = "CURVE" if args.keys is not None else "loopback, unencrypted"
     print(f"serving the teacher of {args.method} on {args.bind} ({secured}), its networks on {device} (Ctrl-C ends it)")
     try:
-        serve(lambda: build_policy(spec), args.bind, float(cfg.realtime.reference_delay_ms), threads, device=device,
+        serve(lambda: build_policy(spec), args.bind, 1000.0 * float(cfg.realtime.reference_delay_s), threads, device=device,
               keys=args.keys)
     except KeyboardInterrupt:
         pass

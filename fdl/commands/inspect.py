@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from fdl.inspect import check_episode, check_plot_path, format_summary, plot_episode, summarize
+from fdl.inspection import check_episode, check_plot_path, format_summary, plot_episode, summarize
 from sim.dataset import Dataset
 
 

@@ -1,4 +1,4 @@
-"""`fdl sweep <study.yaml> [overlays...] [key=value...] [--trials N] [--storage URL]`: an Optuna study (fdl.sweep)."""
+"""`fdl sweep <study.yaml> [overlays...] [key=value...] [--trials N] [--storage URL]`: an Optuna study (fdl.sweeps)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.sweep import run_sweep
+    from fdl.sweeps import run_sweep
 
     overlays, overrides = split_cli(args.config)
     summary = run_sweep(args.study, overlays, overrides, trials=args.trials, storage=args.storage,

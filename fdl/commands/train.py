@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.train import ensure
+    from fdl.training import ensure
 
     overlays, overrides = split_cli(args.config)
     metrics = ensure(args.stage, compose(overlays, overrides))

@@ -23,7 +23,8 @@ from fdl.config import checks
 from fdl.config.schema import Config
 from sim import TASKS, task_cameras
 
-OVERLAY_FOLDERS = ("profiles", "tasks", "ablations", "baselines")
+METHOD_OVERLAY_FOLDERS = ("ablations", "baselines")  # configs/<folder>/<name>.yaml: a method's own overlay
+OVERLAY_FOLDERS = ("profiles", "tasks", *METHOD_OVERLAY_FOLDERS)
 
 
 class ConfigError(ValueError):

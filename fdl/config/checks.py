@@ -170,9 +170,9 @@ RELATIONS: list[tuple[tuple[str, ...], Callable[[DictConfig], bool], str]] = [
     (("realtime.tick_phase_ms", "realtime.command_deadline_ms", "data.control_hz"),
      lambda c: c.realtime.tick_phase_ms < c.realtime.command_deadline_ms <= 1000.0 / c.data.control_hz,
      "realtime.tick_phase_ms < realtime.command_deadline_ms <= the control period (1000 / data.control_hz ms) must hold"),
-    (("realtime.teacher_timeout_s", "realtime.reference_delay_ms"),
-     lambda c: 1000.0 * c.realtime.teacher_timeout_s > c.realtime.reference_delay_ms,
-     "realtime.teacher_timeout_s must exceed the emulated reference delay realtime.reference_delay_ms"),
+    (("realtime.teacher_timeout_s", "realtime.reference_delay_s"),
+     lambda c: c.realtime.teacher_timeout_s > c.realtime.reference_delay_s,
+     "realtime.teacher_timeout_s must exceed the emulated reference delay realtime.reference_delay_s"),
 ]
 
 

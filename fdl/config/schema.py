@@ -10,6 +10,7 @@ or a wrong type is an error naming the key, never a silently ignored setting; ea
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from fdl.config.checks import (
     NON_NEGATIVE,
     OPEN_UNIT,
     POSITIVE,
+    RULE,
     SEED,
     Name,
     OneOf,
@@ -116,7 +118,7 @@ class ModelConfig:
     tcn: TCNConfig = field(default_factory=TCNConfig)
     horizon: int = value(50, AT_LEAST_ONE)  # H
     max_instruction_tokens: int = value(16, AT_LEAST_ONE)
-    # teacher: the temporal teacher (fdl.models.teacher) | implicit_rdp: the ImplicitRDP baseline's slow-fast
+    # teacher: the temporal teacher (fdl.models.temporal_teacher) | implicit_rdp: the ImplicitRDP baseline's slow-fast
     # policy (fdl.models.implicit_rdp), a stage-1 run of its own
     architecture: str = value("teacher", OneOf(ARCHITECTURES))
     implicit_rdp: ImplicitRDPConfig = field(default_factory=ImplicitRDPConfig)
@@ -317,9 +319,9 @@ class RealtimeConfig:
     data.control_hz, the teacher in its own process, the robot behind fdl.runtime.robot. Evaluation only."""
 
     seconds: float | None = value(None, OrNone(POSITIVE))  # how long a run commands the robot (null: one episode)
-    # the teacher server holds every reply until this long after its query arrived (190: the paper's latency on a
+    # the teacher server holds every reply until this long after its query arrived (0.19: the paper's latency on a
     # machine that computes faster; 0: as fast as the teacher runs)
-    reference_delay_ms: float = value(0.0, NON_NEGATIVE)
+    reference_delay_s: float = value(0.0, NON_NEGATIVE)
     tick_phase_ms: float = value(1.0, POSITIVE)  # a control tick starts this long after the robot's state tick
     # a tick's command must reach the robot this long after the state tick (the simulated robot applies its latest
     # command then); a later one is a missed deadline, and the robot keeps the previous command for that tick
@@ -359,3 +361,20 @@ class Config:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     deploy: DeployConfig = field(default_factory=DeployConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+
+
+def rule_of(key: str):
+    """The rule (fdl.config.checks) of a dotted run-config key, e.g. rule_of("distill.beta") -> Range(0, 1, ...);
+    None for a key of a section that validates itself (StudentConfig, ScheduleConfig: their __post_init__); a key
+    the schema does not hold is a KeyError naming it."""
+    section = Config
+    *path, name = key.split(".")
+    for part in path:
+        fields = {f.name: f for f in dataclasses.fields(section)}
+        if part not in fields or not dataclasses.is_dataclass(fields[part].default_factory()):
+            raise KeyError(f"{key!r} is not a key of the run config")
+        section = type(fields[part].default_factory())
+    fields = {f.name: f for f in dataclasses.fields(section)}
+    if name not in fields:
+        raise KeyError(f"{key!r} is not a key of the run config")
+    return fields[name].metadata.get(RULE)

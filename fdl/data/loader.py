@@ -9,7 +9,7 @@ calls `load_state_dict()` before resuming (its protocol for stateful loaders): t
 generator's state when the current epoch started plus the number of batches served in it, and the
 resumed epoch replays that epoch's permutation from the first batch not yet served. Data-parallel (rank,
 world_size), each rank serves its share of the same permutation; Lightning must not replace the sampler
-(Trainer(use_distributed_sampler=False), as fdl.train sets it).
+(Trainer(use_distributed_sampler=False), as fdl.training sets it).
 """
 
 from __future__ import annotations

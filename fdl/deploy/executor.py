@@ -66,7 +66,7 @@ the total, so the bounds stop outliers only; the rotation bound leaves headroom 
 channels allowed +-21 to +-70 mm).
 
 Stale references (ExecutorConfig.stale_reference = deploy.stale_reference, trained_max_age_s = the largest cache
-age of the student's training samples, recorded in its checkpoint: fdl.stages.stage3). A student query is
+age of the student's training samples, recorded in its checkpoint: fdl.stages.student). A student query is
 BEYOND RANGE when its age t_s - t_k exceeds trained_max_age_s (TIME_EPS tolerance; never with the default
 math.inf, e.g. a checkpoint that predates the record). Its results are executed by the same validity and step
 rules as any other, and when the active result at t is beyond range:

@@ -73,7 +73,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig
 
-from fdl.config.schema import DataConfig, DeployConfig
+from fdl.config.schema import DataConfig, DeployConfig, rule_of
 from fdl.conventions.timing import TIME_EPS
 from fdl.deploy.executor import commands
 from fdl.deploy.inputs import reference_noise
@@ -91,7 +91,8 @@ _JITTER_STREAM = 7  # SeedSequence spawn key of the per-trial latency jitter
 class AgentConfig:
     """Rates, simulated latencies and the episode end of the loop (seconds); validated at construction.
 
-    The fields are keys of the run config's `deploy` section (the rates: `data`) with the schema's defaults."""
+    The fields are keys of the run config's `deploy` section (the rates: `data`) with the schema's defaults and
+    rules (fdl.config.schema.rule_of); the one rule of their own: student_hz divides control_hz."""
 
     control_hz: float = DataConfig.control_hz
     image_hz: float = DataConfig.image_hz
@@ -106,17 +107,10 @@ class AgentConfig:
     time_limit_s: float | None = DeployConfig.time_limit_s  # None: the task's own limit
 
     def __post_init__(self):
-        for name in ("control_hz", "image_hz", "student_hz"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"deploy/agent {name} must be finite and > 0, got {getattr(self, name)}")
-        for name in ("reference_latency_s", "latency_jitter_s", "additional_latency_s", "reference_period_s",
-                     "student_latency_s", "hold_success_s"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"deploy.{name} must be finite and >= 0, got {getattr(self, name)}")
-        if self.direct_latency_s is not None and not (math.isfinite(self.direct_latency_s) and self.direct_latency_s >= 0):
-            raise ValueError(f"deploy.direct_latency_s must be null or finite and >= 0, got {self.direct_latency_s}")
-        if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
-            raise ValueError(f"deploy.time_limit_s must be null or > 0, got {self.time_limit_s}")
+        for f in fields(self):  # each value by its key's rule in the schema
+            key = f"{'data' if f.name in _RATES else 'deploy'}.{f.name}"
+            if (problem := rule_of(key).problem(getattr(self, f.name))) is not None:
+                raise ValueError(f"{key} {problem}, got {getattr(self, f.name)}")
         ratio = self.control_hz / self.student_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"deploy.student_hz={self.student_hz} must divide the control rate {self.control_hz} "

@@ -27,7 +27,7 @@ config.yaml) and `max_abs_diff`, the largest difference from the fused path meas
 inputs (the export refuses to write a file above EXPORT_TOLERANCE). The file is written to a temporary name in
 its directory and renamed, so a reader never sees half a file.
 
-Values. The exported graph checks no values (an exporter cannot branch on them: fdl.models.student.check_inputs);
+Values. The exported graph checks no values (an exporter cannot branch on them: fdl.models.correction_student.check_inputs);
 OnnxStudent checks the same shapes, the context mask and the finite wrench history in Python before each call,
 with the torch paths' errors. A batch is one onnxruntime call.
 
@@ -55,10 +55,10 @@ from torch import nn
 from fdl import checkpoints
 from fdl.deploy.inputs import WrenchHistory
 from fdl.digests import verify, write_digest
+from fdl.models.correction_student import CorrectionStudent, check_inputs, random_inputs
 from fdl.models.force_encoders import check_history
 from fdl.models.prefix import Prefix
-from fdl.models.student import CorrectionStudent, check_inputs, random_inputs
-from fdl.stages.stage3 import load_student
+from fdl.stages.student import load_student
 
 OPSET = 18
 EXPORT_TOLERANCE = 1e-4  # max |onnxruntime - fused path| accepted at export, in normalized pose coordinates

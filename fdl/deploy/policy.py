@@ -48,8 +48,8 @@ from fdl.deploy.wrench_bank import WrenchBank
 from fdl.methods import REFERENCE_MODES, STUDENT_INPUTS
 from fdl.models.implicit_rdp import ImplicitRDP
 from fdl.models.prefix import Prefix
-from fdl.stages.stage2 import load_teacher
-from fdl.stages.stage3 import load_student
+from fdl.stages.agnostic import load_teacher
+from fdl.stages.student import load_student
 
 
 class Policy:

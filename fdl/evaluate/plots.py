@@ -16,7 +16,7 @@
         period (the nominal period marked), of when each command was sent after its state tick (the command
         deadline marked), of the reference and of the student latency; the median marked on each.
     plot_cache_age(report, path) -> path                               (the latency study's cache ages)
-        report = fdl.evaluate.cache_age.cache_age_report(...); one row per (method, task) with a student: the
+        report = fdl.evaluate.age_report.cache_age_report(...); one row per (method, task) with a student: the
         training histogram, then one per study point (fraction of corrections per BIN_S bin), the trained
         [min, max] marked, each point titled with its share of corrections beyond the trained max.
 """

@@ -5,7 +5,7 @@
 
 Everything a method is comes from its row of fdl.methods: its overlay, the stage it deploys, its executor flags,
 its student input and its teacher's reference mode. The checkpoints are those of the run directories of
-fdl.runs (deploy.checkpoint = last | best); the teacher of a student is the stage fdl.train.upstream names
+fdl.runs (deploy.checkpoint = last | best); the teacher of a student is the stage fdl.training.upstream names
 (stage 2, or stage 1 where the method has no stage 2, e.g. zero_wrench_query).
 """
 
@@ -21,7 +21,7 @@ from fdl.deploy.policy import PolicySpec
 from fdl.deploy.regeneration import RegenerationSettings
 from fdl.deploy.rtc import RtcSettings
 from fdl.methods import method
-from fdl.train import upstream
+from fdl.training import upstream
 
 
 def method_config(cfg: DictConfig, name: str) -> DictConfig:

@@ -20,7 +20,7 @@ from fdl.models.force_encoders import check_history
 from fdl.models.prefix import Prefix
 
 if TYPE_CHECKING:
-    from fdl.models.student import CorrectionStudent
+    from fdl.models.correction_student import CorrectionStudent
 
 _S = 0.7071067811865476  # 1 / sqrt(2)
 

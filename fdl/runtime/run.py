@@ -78,7 +78,7 @@ def _teacher(realtime: DictConfig, remote: TeacherClient | None, build: Callable
     """The run's own teacher server process, or the remote one, ready and serving this policy's models."""
     expected, shape = fingerprint(policy), (int(policy.horizon), int(policy.action_dim))
     if remote is None:
-        return start_local_server(build, float(realtime.reference_delay_ms), int(realtime.teacher_threads),
+        return start_local_server(build, 1000.0 * float(realtime.reference_delay_s), int(realtime.teacher_threads),
                                   float(realtime.startup_timeout_s), expected, str(usable_device(realtime.teacher_device)),
                                   shape)
     remote.wait_ready(float(realtime.startup_timeout_s), expected, shape)
@@ -134,7 +134,7 @@ def _write(out: Path, cfg: DictConfig, report: dict, result, settings: LoopSetti
     np.savez_compressed(out / "trace.npz", **trace)
     files = {"config": str(out / "config.yaml"), "report": str(out / "report.json"), "trace": str(out / "trace.npz")}
     title = (f"{report['method']} on {report['task']} in real time (seed {report['seed']}, "
-             f"+{report['reference_delay_ms']:g} ms emulated reference delay)")
+             f"+{report['reference_delay_s']:g} s emulated reference delay)")
     if result.trace["time"].size:
         plots.plot_trace(result.trace, out / "plots" / "trace.png", title=title,
                          threshold_n=float(cfg.deploy.contact_threshold_n))
@@ -170,7 +170,7 @@ def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = N
     out = _output_dir(cfg, method, seed, out)
     report = {"method": method, "task": str(cfg.task.name), "env_variant": env_variant(cfg), "seed": seed,
               "seconds": seconds, "wall_s": round(deployed.wall_s, 3),
-              "reference_delay_ms": float(cfg.realtime.reference_delay_ms),
+              "reference_delay_s": float(cfg.realtime.reference_delay_s),
               "teacher_endpoint": cfg.realtime.teacher_endpoint, **deployed.result.summary(),
               "success": bool(outcome.get("success", False)), "episode": outcome,
               "peak_force_n": outcome.get("peak_force_n"), "peak_true_force_n": outcome.get("peak_true_force_n"),

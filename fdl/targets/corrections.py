@@ -20,7 +20,7 @@ from torch.utils.data import Dataset
 
 from fdl.data.datamodule import DemoDataModule
 from fdl.models.prefix import Prefix
-from fdl.models.teacher import TemporalTeacher
+from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.runs import write_json_atomic
 from fdl.targets.extract import ceiling, ensure_targets, load_shard
 

@@ -36,7 +36,7 @@ from fdl.conventions.timing import interpolate_chunk
 from fdl.data.schedule import sample_schedule, schedule_spec
 from fdl.data.windows import EpisodeWindows, contact_force_at, demonstrated_chunks, states_at, wrench_histories
 from fdl.digests import verify, write_digest
-from fdl.models.teacher import TemporalTeacher
+from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.runs import write_json_atomic
 from fdl.targets.paired import alignment, delay_target, force_target, pose
 

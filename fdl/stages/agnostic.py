@@ -26,8 +26,8 @@ from omegaconf import OmegaConf
 from fdl import checkpoints
 from fdl.models.flow import flow_loss
 from fdl.models.implicit_rdp import ImplicitRDP, is_implicit_rdp
-from fdl.models.teacher import TemporalTeacher
-from fdl.stages.stage1 import FlowModule, as_run_config
+from fdl.models.temporal_teacher import TemporalTeacher
+from fdl.stages.teacher import FlowModule, as_run_config
 
 
 def _read_checkpoint(path, map_location="cpu") -> dict:

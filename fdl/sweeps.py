@@ -9,7 +9,7 @@ number of trials, the storage, base overlays/overrides and where the best overla
 
 Each trial composes profile + task + the file's `base` + the command line's overlays/overrides +
 its sampled values, under its own `run.variant` (`sweep-<name>-t<trial>`, prefixed by the base
-variant when that is not `full`), and trains stage 3 through `fdl.train.ensure`: every trial has its
+variant when that is not `full`), and trains stage 3 through `fdl.training.ensure`: every trial has its
 own stage-3 run directory and all share the upstream stage-1/2 runs and the extracted targets
 (trained once, before the first trial). Objectives:
   val_loss     the stage-3 validation error in a form comparable across trials, `val/unexplained`:
@@ -56,10 +56,7 @@ from __future__ import annotations
 
 import copy
 import difflib
-import importlib
-import importlib.util
 import json
-import math
 import os
 import re
 import socket
@@ -79,8 +76,8 @@ from optuna_integration import PyTorchLightningPruningCallback
 
 from fdl import runs
 from fdl.config import ConfigError, compose
-from fdl.config.schema import Config
-from fdl.train import NOT_COMPARED, ensure, stage_keys, upstream
+from fdl.config.schema import Config, rule_of
+from fdl.training import NOT_COMPARED, ensure, stage_keys, upstream
 
 OBJECTIVES = {"val_loss": "minimize", "sim_success": "maximize"}  # each objective's only sensible direction
 DISTRIBUTIONS = ("uniform", "log_uniform", "int_uniform", "categorical")
@@ -89,8 +86,6 @@ PRUNERS = {"median": ("n_startup_trials", "n_warmup_steps", "interval_steps"), "
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 MONITOR = "val/unexplained"  # derived from val/fve_<output> (see unexplained)
 FVE = re.compile(r"val/fve_([a-z]+)")  # overall FVE per output; per-step ones end in _step<j>
-# hard limits of searched keys, (low, low excluded, high, high included): beyond them a trial could only fail
-LIMITS = {"distill.beta": (0.0, True, 1.0, True), "distill.lambda_delay": (0.0, False, math.inf, False)}
 HEARTBEAT_S, GRACE_S, MAX_RETRY = 60, 180, 3
 
 
@@ -195,11 +190,10 @@ def _param(key: str, raw, source: str, leaves: dict) -> Param:
         raise SweepError(f"{where} in {source}: low ({low}) must be below high ({high})")
     if dist == "log_uniform" and low <= 0:
         raise SweepError(f"{where} in {source}: a log_uniform range needs low > 0, got {low}")
-    if key in LIMITS:
-        lo, lo_open, hi, hi_closed = LIMITS[key]
-        if low < lo or (lo_open and low == lo) or high > hi or (not hi_closed and high == hi):
-            span = f"{'(' if lo_open else '['}{lo}, {hi}{']' if hi_closed else ')'}"
-            raise SweepError(f"{where} in {source}: [{low}, {high}] leaves the valid range {span} of {key}")
+    rule = rule_of(key)  # the schema's own rule of the key: a range leaving it could only give failed trials
+    for end in (low, high) if rule is not None else ():
+        if (problem := rule.problem(end)) is not None:
+            raise SweepError(f"{where} in {source}: [{low}, {high}] leaves the valid values of {key} ({key} {problem})")
     return Param(key, dist, low=low, high=high)
 
 
@@ -322,8 +316,8 @@ def default_storage(spec: StudySpec, cfg: DictConfig) -> str:
 def identity(spec: StudySpec, cfg: DictConfig) -> dict:
     """What a study is about: objective, space and the config keys that define its trials' runs.
 
-    Those are fdl.train's stage-3 run keys (plus deploy for sim_success), less the searched keys and
-    the machine-local keys (fdl.train.NOT_COMPARED: data.root, worker counts).
+    Those are fdl.training's stage-3 run keys (plus deploy for sim_success), less the searched keys and
+    the machine-local keys (fdl.training.NOT_COMPARED: data.root, worker counts).
     """
     prefixes = [*stage_keys("stage3"), *(["deploy"] if spec.objective == "sim_success" else [])]
     skip = {p.key for p in spec.space} | set(NOT_COMPARED)
@@ -494,18 +488,6 @@ class StepPruningCallback(PyTorchLightningPruningCallback):
             raise optuna.TrialPruned(f"pruned at step {step} ({self.monitor} = {value:.6g})")
 
 
-def sim_evaluator():
-    """fdl.evaluate.evaluate_success, looked up at run time (the deployment module may not exist yet)."""
-    if importlib.util.find_spec("fdl.evaluate") is None:
-        raise SweepError("the simulator objective needs fdl.evaluate (deployment), which does not exist yet; "
-                         "use objective: val_loss")
-    fn = getattr(importlib.import_module("fdl.evaluate"), "evaluate_success", None)
-    if not callable(fn):
-        raise SweepError("the simulator objective needs fdl.evaluate (deployment) with evaluate_success(cfg, seeds) "
-                         "-> success rate in [0, 1]; fdl.evaluate has no such function yet; use objective: val_loss")
-    return fn
-
-
 def success_rate(result) -> float:
     if isinstance(result, Mapping):
         if "success_rate" not in result:
@@ -533,11 +515,12 @@ class Objective:
             trial.set_user_attr("retry_of", number)
         self.log(f"sweep: trial {trial.number} {values} -> {out}")
         if self.spec.objective == "sim_success":
-            evaluate = sim_evaluator()
+            from fdl.evaluate.pipeline import evaluate_success
+
             ensure("stage3", cfg)
             # on the validation seeds: a sweep is a choice, and no choice is made on the test seeds of the tables
             validation = OmegaConf.merge(cfg, {"deploy": {"seed_split": "validation"}})
-            return success_rate(evaluate(validation, list(self.spec.sim_seeds)))
+            return success_rate(evaluate_success(validation, list(self.spec.sim_seeds)))
         pruning = StepPruningCallback(trial, MONITOR)
         try:
             metrics = ensure("stage3", cfg, callbacks=[pruning])
@@ -610,8 +593,6 @@ def run_sweep(spec_path: str | Path, overlays=(), overrides=(), trials: int | No
     todo = target - finished_trials(study)
     log(f"sweep: study {name} in {display_url(url)}: {finished_trials(study)} finished trials, {max(todo, 0)} to run")
     if todo > 0:
-        if spec.objective == "sim_success":
-            sim_evaluator()  # fail before any training
         ensure(upstream("stage3", base), base)  # the shared stage-1/2 runs, once, before the first trial
         objective = Objective(spec, [*overlays], [*overrides], base_variant=base.run.variant, log=log)
         study.optimize(objective, n_trials=todo, callbacks=[optuna.study.MaxTrialsCallback(target, states=FINISHED)])

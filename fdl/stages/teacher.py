@@ -32,7 +32,7 @@ from fdl.conventions.layout import to_absolute, unpack
 from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.rotations import rotation_angle
 from fdl.models.flow import flow_loss, flow_terms, masked_mse
-from fdl.models.teacher import TemporalTeacher
+from fdl.models.temporal_teacher import TemporalTeacher
 
 
 def as_run_config(cfg) -> DictConfig:

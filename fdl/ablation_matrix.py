@@ -8,8 +8,8 @@ Expansion. One variant per method of the methods table (fdl.methods), never list
   - full: ForceDelta-VLA, the run every comparison is paired with (stages 1-3 of the base config);
   - each method with an overlay (configs/ablations/, configs/baselines/; every file there must belong to a
     method, and sets run.variant to its name). It RETRAINS from the earliest stage whose keys
-    (fdl.train.stage_keys) the overlay changes: stage 3 for the supervision ablations (on the full teacher; on
-    stage 1 for zero_wrench_query, fdl.train.upstream), stage 1 for the baselines (a new teacher family, run.teacher);
+    (fdl.training.stage_keys) the overlay changes: stage 3 for the supervision ablations (on the full teacher; on
+    stage 1 for zero_wrench_query, fdl.training.upstream), stage 1 for the baselines (a new teacher family, run.teacher);
   - every other method (no overlay): EXECUTION variants, which change only how the full model is executed (the
     execution ablations and temporal_teacher) and reuse its runs.
 The run a variant deploys is the stage fdl.methods names of fdl.evaluate.specs.method_config(cfg, name).
@@ -54,7 +54,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from fdl import provenance, runs
-from fdl.config import ConfigError, config_dir
+from fdl.config import METHOD_OVERLAY_FOLDERS, ConfigError, config_dir
 from fdl.evaluate import (
     check_tasks,
     ensure_methods,
@@ -71,11 +71,10 @@ from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.rollouts import Backend, env_variant, run_jobs
 from fdl.evaluate.specs import method_config
 from fdl.methods import METHODS, NAMES
-from fdl.train import STAGES, stage_keys, upstream
+from fdl.runs import STAGES
+from fdl.training import stage_keys, upstream
 
-OVERLAY_FOLDERS = ("ablations", "baselines")  # configs/<folder>/<variant>.yaml: the retrained variants
 BASE = "full"
-KINDS = ("full", "retrain", "execution")
 # deploy settings that do not change a trial's outcome (statistics, study grids, plots): not part of a cell's inputs
 NON_TRIAL_DEPLOY_KEYS = ("trials", "bootstrap_samples", "confidence", "bootstrap_seed", "latency_study_s",
                          "contact_threshold_n")
@@ -120,7 +119,7 @@ def leaves(cfg: DictConfig) -> dict:
 
 
 def _first_changed_stage(base: DictConfig, merged: DictConfig) -> str | None:
-    """The earliest stage whose keys (fdl.train.stage_keys) differ between the two configs."""
+    """The earliest stage whose keys (fdl.training.stage_keys) differ between the two configs."""
     a, b = leaves(base), leaves(merged)
     changed = [k for k in a if a[k] != b.get(k)]
     for stage in STAGES:
@@ -153,7 +152,7 @@ def _check_base(cfg: DictConfig) -> None:
 def _check_overlays(root: Path) -> None:
     """Every overlay file in configs/ablations/ and configs/baselines/ is the overlay of a method of fdl.methods."""
     known = {m.overlay for m in METHODS.values() if m.overlay is not None}
-    for folder in OVERLAY_FOLDERS:
+    for folder in METHOD_OVERLAY_FOLDERS:
         for path in sorted((root / folder).glob("*.yaml")):
             overlay = f"{folder}/{path.stem}"
             if overlay not in known:

@@ -24,17 +24,17 @@ from omegaconf import OmegaConf
 from torchmetrics import Metric
 
 from fdl import checkpoints
-from fdl.config.schema import StudentConfig
+from fdl.config.schema import StudentConfig, rule_of
 from fdl.conventions.cache_age import age_summary
 from fdl.conventions.normalizer import Normalizer
-from fdl.models.student import CorrectionStudent
-from fdl.stages.stage1 import adamw_warmup_cosine, as_run_config
+from fdl.models.correction_student import CorrectionStudent
+from fdl.stages.teacher import adamw_warmup_cosine, as_run_config
 
 
 def temporal_weights(beta: float, k_steps: int) -> torch.Tensor:
     """(K,) w_j proportional to beta^(j-1), summing to 1."""
-    if not 0.0 < beta <= 1.0:
-        raise ValueError(f"distill.beta must be in (0, 1], got {beta}")
+    if (problem := rule_of("distill.beta").problem(beta)) is not None:
+        raise ValueError(f"distill.beta {problem}, got {beta}")
     w = beta ** torch.arange(k_steps, dtype=torch.float64)
     return (w / w.sum()).float()
 

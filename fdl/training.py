@@ -27,13 +27,12 @@ from fdl.config.schema import Config
 from fdl.data.datamodule import DemoDataModule
 from fdl.data.implicit_rdp import ImplicitRDPDataModule
 from fdl.models.implicit_rdp import ARCHITECTURE as IMPLICIT_RDP
+from fdl.runs import STAGES
+from fdl.stages.agnostic import AgnosticModule, load_teacher
 from fdl.stages.implicit_rdp import ImplicitRDPModule
-from fdl.stages.stage1 import TeacherModule
-from fdl.stages.stage2 import AgnosticModule, load_teacher
-from fdl.stages.stage3 import StudentModule
+from fdl.stages.student import StudentModule
+from fdl.stages.teacher import TeacherModule
 from fdl.targets.corrections import CorrectionDataModule
-
-STAGES = ("stage1", "stage2", "stage3")
 
 
 def upstream(stage: str, cfg: DictConfig) -> str | None:
