@@ -46,7 +46,7 @@ export MUJOCO_GL ?= egl
 STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
 
-.PHONY: help install lock test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
+.PHONY: help install lock graph test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
 .PHONY: eval table2 report ablations study-latency study-unseen realtime
 
 help: ## list the targets
@@ -106,6 +106,9 @@ $(RAY_STAMP): $(STAMP) $(RAY_LOCK)
 
 test-ray: $(RAY_STAMP) ## the Ray backend's tests (installs the ray extra first; starts a local Ray of 2 CPUs)
 	$(BIN)/pytest -q -m ray
+
+graph: $(STAMP) ## print fdl's package graph layer by layer (tests/test_layers.py keeps it acyclic and downward)
+	$(BIN)/python tests/test_layers.py
 
 lint: $(STAMP) ## ruff
 	$(BIN)/ruff check .

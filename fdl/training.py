@@ -25,11 +25,9 @@ from fdl.checkpoints import RandomState, WeightsOnlyIO
 from fdl.config import ConfigError, to_yaml
 from fdl.config.schema import Config
 from fdl.data.datamodule import DemoDataModule
-from fdl.data.implicit_rdp import ImplicitRDPDataModule
-from fdl.models.implicit_rdp import ARCHITECTURE as IMPLICIT_RDP
+from fdl.methods import CORE_ARCHITECTURE, network_package
 from fdl.runs import STAGES
 from fdl.stages.agnostic import AgnosticModule, load_teacher
-from fdl.stages.implicit_rdp import ImplicitRDPModule
 from fdl.stages.student import StudentModule
 from fdl.stages.teacher import TeacherModule
 from fdl.targets.corrections import CorrectionDataModule
@@ -126,7 +124,8 @@ def stage_keys(stage: str) -> list[str]:
 def stage_module(stage: str, cfg: DictConfig, dm: DemoDataModule) -> L.LightningModule:
     """A fresh LightningModule of `stage` for the data of `dm` (set up)."""
     if stage == "stage1":
-        module = ImplicitRDPModule if cfg.model.architecture == IMPLICIT_RDP else TeacherModule
+        owner = network_package(cfg.model.architecture)  # a method's own stage-1 network, or the temporal teacher
+        module = TeacherModule if owner is None else owner.TrainingModule
         return module(cfg, vocab=dm.tokenizer.vocab, n_arms=dm.n_arms, n_cameras=len(cfg.data.cameras),
                       normalizer_state=dm.normalizer.state_dict())
     if stage == "stage2":
@@ -139,7 +138,8 @@ def stage_module(stage: str, cfg: DictConfig, dm: DemoDataModule) -> L.Lightning
 
 def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     if stage == "stage1":
-        return ImplicitRDPDataModule(cfg) if cfg.model.architecture == IMPLICIT_RDP else DemoDataModule(cfg)
+        owner = network_package(cfg.model.architecture)
+        return DemoDataModule(cfg) if owner is None else owner.DataModule(cfg)
 
     ckpt = runs.checkpoint(cfg, upstream(stage, cfg))
     teacher = load_teacher(str(ckpt))
@@ -258,9 +258,10 @@ def ensure(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
     """Train the upstream chain of `stage` where unfinished, then `stage` (with `callbacks`); returns its metrics."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; choose one of {STAGES}")
-    if stage != "stage1" and cfg.model.architecture == IMPLICIT_RDP:
-        raise ConfigError(f"model.architecture={IMPLICIT_RDP} trains in stage 1 alone (the policy is executed "
-                          f"directly); {stage} builds on the temporal teacher: drop baselines/implicit_rdp")
+    architecture = cfg.model.architecture
+    if stage != "stage1" and architecture != CORE_ARCHITECTURE:
+        raise ConfigError(f"model.architecture={architecture} trains in stage 1 alone (the policy is executed "
+                          f"directly); {stage} builds on the temporal teacher: drop baselines/{architecture}")
     if upstream(stage, cfg) is not None:
         ensure(upstream(stage, cfg), cfg)
     return train(stage, cfg, callbacks)

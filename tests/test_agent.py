@@ -15,6 +15,7 @@ from fdl.conventions.layout import PER_ARM
 from fdl.conventions.normalizer import Normalizer
 from fdl.data.windows import wrench_histories
 from fdl.deploy import Executor, ExecutorConfig, Reference
+from fdl.deploy.chunk_sampler import ChunkSampler
 from fdl.deploy.inputs import WrenchHistory, reference_noise
 from fdl.deploy.loop import AgentConfig, run_episode
 from fdl.deploy.policy import Policy
@@ -131,8 +132,8 @@ class FakePolicy:
         self.normalizer = identity_normalizer()
         self.executor = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=k_steps), self.normalizer, 1)
         self.direct = self.executor.config.direct_chunks
-        self.latency_factor = 1.0  # plain teacher queries (Policy.latency_factor)
-        self.regeneration = None  # no re-generation within a chunk (Policy.regeneration)
+        self.sampler = ChunkSampler()  # plain teacher queries (Policy.sampler)
+        self.latency_factor = 1.0
         self.sleep_s, self.k_steps = sleep_s, k_steps
         self.starts: list[float] = []
 

@@ -1,4 +1,4 @@
-"""ImplicitRDP (fdl.models.implicit_rdp, fdl.data.implicit_rdp, fdl.deploy.regeneration): causality to the bit, the
+"""ImplicitRDP (fdl.methods.implicit_rdp: slow_fast, chunk_data, regeneration): causality to the bit, the
 re-generation within a chunk, the virtual-target regularization and its targets."""
 
 import math
@@ -9,14 +9,14 @@ import torch
 
 from fdl.config import ConfigError, compose
 from fdl.conventions.timing import ChunkForceStream
-from fdl.data.implicit_rdp import virtual_targets, wrench_streams
 from fdl.deploy.executor import ExecutorConfig
 from fdl.deploy.loop import AgentConfig, run_episode, teacher_period_ticks
 from fdl.deploy.policy import Policy
-from fdl.deploy.regeneration import RegenerationSettings
-from fdl.evaluate.specs import regeneration_settings
+from fdl.evaluate.specs import chunk_sampler
 from fdl.methods import METHODS
-from fdl.models.implicit_rdp import ImplicitRDP
+from fdl.methods.implicit_rdp.chunk_data import virtual_targets, wrench_streams
+from fdl.methods.implicit_rdp.regeneration import Regeneration
+from fdl.methods.implicit_rdp.slow_fast import ImplicitRDP
 from fdl.models.language import InstructionTokenizer
 from fdl.models.temporal_teacher import random_batch
 from fdl.stages.agnostic import load_teacher
@@ -147,10 +147,10 @@ def test_the_virtual_target_regularization_is_computed_and_trained():
     assert virtual.item() < 0.3 * first.item()
 
 
-def policy_of(model: ImplicitRDP, settings: RegenerationSettings | None = None) -> Policy:
+def policy_of(model: ImplicitRDP, sampler: Regeneration | None = None) -> Policy:
     row = METHODS["implicit_rdp"]
     return Policy(row.name, model, ExecutorConfig(**row.executor), row.reference_mode, cameras=CAMERAS,
-                  image_size=32, history_s=0.1, control_hz=100.0, regeneration=settings or RegenerationSettings())
+                  image_size=32, history_s=0.1, control_hz=100.0, sampler=sampler or Regeneration())
 
 
 def observation(t: float, rng) -> dict:
@@ -215,7 +215,7 @@ def test_the_episode_loop_regenerates_between_chunk_queries_at_the_latency_ratio
             return obs
 
     model = tiny_policy(horizon=12)
-    policy = policy_of(model, regeneration_settings(compose([])))
+    policy = policy_of(model, chunk_sampler(compose([]), "implicit_rdp"))
     config = AgentConfig(reference_latency_s=0.19, direct_latency_s=0.5, time_limit_s=1.0)
     assert config.teacher_latency_s(False, policy.latency_factor) == pytest.approx(0.19 * 0.0678)  # not direct_latency_s
     result = run_episode(Frames32(), policy, config, seed=3, trace=True)
@@ -225,7 +225,7 @@ def test_the_episode_loop_regenerates_between_chunk_queries_at_the_latency_ratio
     starts = np.flatnonzero(np.diff(ref) > 0) + 1
     assert ref[0] == -1 and starts[0] == 2 and set(np.diff(starts)) == {2}  # each result used 13 ms after its tick
     assert age[21] == pytest.approx(0.21) and age[22] == pytest.approx(0.02)  # the chunk of t = 0.2 s from 0.213 s on
-    assert teacher_period_ticks(config, True, policy.latency_factor, policy.regeneration) == 20
+    assert teacher_period_ticks(config, True, policy.sampler) == 20
 
 
 def test_a_stage_1_checkpoint_loads_the_policy_and_it_trains_in_stage_1_alone(tmp_path):

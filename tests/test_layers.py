@@ -3,6 +3,8 @@
 import ast
 from pathlib import Path
 
+from fdl.methods import PACKAGES
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # docs/architecture.md sec. 2, bottom up: a package may import its own layer's packages or lower ones
@@ -13,6 +15,7 @@ LAYERS = (
     ("fdl.targets",),
     ("fdl.stages", "fdl.training"),
     ("fdl.deploy",),
+    tuple(f"fdl.methods.{name}" for name in PACKAGES),  # each method's own package, reached below via the registry
     ("fdl.evaluate", "fdl.ablation_matrix", "fdl.studies", "fdl.sweeps", "fdl.analysis", "fdl.bench", "fdl.inspection"),
     ("fdl.runtime",),
     ("fdl.cli", "fdl.commands"),
@@ -41,7 +44,10 @@ def _imports(path: Path) -> set[str]:
 
 
 def _package(name: str) -> str:
-    return ".".join(name.split(".")[:2])
+    """The package of a dotted module name: its first two components, three for a method's package."""
+    parts = name.split(".")
+    return ".".join(parts[:3] if parts[:2] == ["fdl", "methods"] and parts[2:3] and parts[2] in PACKAGES
+                    else parts[:2])
 
 
 def package_graph() -> dict[str, set[str]]:
@@ -99,7 +105,40 @@ def test_only_the_command_line_imports_the_runtime():
     assert importers == ["fdl.commands"], importers
 
 
+def test_nothing_outside_a_method_package_imports_inside_it():
+    inside = [f"{path.relative_to(ROOT)}: {name}" for path in sorted((ROOT / "fdl").rglob("*.py"))
+              for name in _imports(path) for pkg in PACKAGES
+              if name.startswith(f"fdl.methods.{pkg}.") and (ROOT / "fdl" / "methods" / pkg) not in path.parents]
+    assert not inside, f"import a method package's face (fdl.methods.<name>), not its modules: {inside}"
+
+
+def test_every_method_package_is_registered_and_every_registered_one_exists():
+    folders = {p.parent.name for p in (ROOT / "fdl" / "methods").glob("*/__init__.py")}
+    assert folders == set(PACKAGES)
+
+
 def test_sim_imports_nothing_of_fdl():
     offending = [f"{path.relative_to(ROOT)}: {name}" for path in sorted((ROOT / "sim").rglob("*.py"))
                  for name in _imports(path) if name == "fdl" or name.startswith("fdl.")]
     assert not offending, offending
+
+
+def describe(graph: dict[str, set[str]]) -> str:
+    """The package graph layer by layer, top first: each package and what it imports."""
+    layer = {package: i for i, packages in enumerate(LAYERS) for package in packages}
+    lines = []
+    for i in reversed(range(len(LAYERS))):
+        lines.append(f"layer {i}")
+        for package in LAYERS[i]:
+            targets = sorted(graph.get(package, ()), key=lambda b: (-layer.get(b, -1), b))
+            lines.append(f"  {package} -> {', '.join(targets) or '(nothing of fdl)'}")
+    return "\n".join(lines)
+
+
+def test_the_graph_description_names_every_package_once():
+    text = describe(package_graph())
+    assert all(text.count(f"  {package} ->") == 1 for packages in LAYERS for package in packages)
+
+
+if __name__ == "__main__":  # make graph
+    print(describe(package_graph()))

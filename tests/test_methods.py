@@ -8,7 +8,7 @@ import pytest
 from fdl.config import compose, config_dir
 from fdl.deploy.executor import ExecutorConfig
 from fdl.evaluate.specs import method_config
-from fdl.methods import METHODS, NAMES, Method, method
+from fdl.methods import METHODS, NAMES, Method, method, package
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,12 +42,12 @@ def test_rows_are_validated_and_unknown_names_are_errors():
         Method("x", "execution", "X", "execution", "stage3", student_input="random")
     with pytest.raises(ValueError, match="needs an overlay"):
         Method("x", "retrain", "X", "supervision", "stage3")
-    with pytest.raises(ValueError, match="real-time chunking guides directly executed chunks"):
-        Method("x", "baseline", "X", "main", "stage1", sampler="rtc")
-    with pytest.raises(ValueError, match="re-generation within a chunk executes its chunks directly"):
-        Method("x", "baseline", "X", "main", "stage1", sampler="regenerate")
-    with pytest.raises(ValueError, match="sampler"):
-        Method("x", "baseline", "X", "main", "stage1", sampler="ddim")
+    with pytest.raises(ValueError, match="the methods of a package execute their chunks directly"):
+        Method("x", "baseline", "X", "main", "stage1", package="rtc")
+    with pytest.raises(ValueError, match="package"):
+        Method("x", "baseline", "X", "main", "stage1", {"direct_chunks": True}, package="ddim")
+    with pytest.raises(KeyError, match="no method package 'ddim'"):
+        package("ddim")
     with pytest.raises(ValueError, match="unknown executor flags"):
         Method("x", "execution", "X", "execution", "stage3", executor={"clip_rotation_deg": 1.0})
 
@@ -57,4 +57,4 @@ def test_an_execution_only_method_is_named_in_the_table_and_at_most_one_other_mo
     for name in execution:
         files = subprocess.run(["git", "grep", "-l", "-w", name, "--", "fdl/*.py"], cwd=ROOT, capture_output=True,
                                text=True).stdout.split()
-        assert "fdl/methods.py" in files and len(files) <= 2, (name, files)
+        assert "fdl/methods/__init__.py" in files and len(files) <= 2, (name, files)

@@ -1,4 +1,4 @@
-"""Real-time chunking (fdl.deploy.rtc, fdl.models.flow.guided_euler_sample): guidance, mask, committed prefix."""
+"""Real-time chunking (fdl.methods.rtc.guidance, fdl.models.flow.guided_euler_sample): guidance, mask, committed prefix."""
 
 import math
 
@@ -9,7 +9,7 @@ from fdl.config import compose
 from fdl.conventions.layout import PER_ARM
 from fdl.conventions.normalizer import Normalizer
 from fdl.deploy.reference import CachedReference
-from fdl.deploy.rtc import RtcSettings, guidance, mask_weights
+from fdl.methods.rtc.guidance import RtcSettings, guidance, mask_weights
 from fdl.models.flow import guided_euler_sample
 from fdl.models.language import InstructionTokenizer
 from fdl.models.temporal_teacher import TemporalTeacher, random_batch
@@ -97,12 +97,14 @@ def test_the_committed_target_is_the_previous_chunk_at_the_new_steps_re_expresse
 
 def test_rtc_is_simulated_with_its_guidance_overhead_and_reads_its_settings_from_the_config():
     from fdl.deploy.loop import AgentConfig
-    from fdl.evaluate.specs import rtc_settings
+    from fdl.evaluate.specs import chunk_sampler
 
     cfg = compose(["smoke"], ["deploy.rtc_latency_factor=2.0", "deploy.additional_latency_s=0.1"])
-    settings = rtc_settings(cfg)
-    assert (settings.max_guidance, settings.mask, settings.latency_factor) == (5.0, "exp", 2.0)
+    sampler = chunk_sampler(cfg, "rtc")
+    settings = sampler.settings
+    assert (settings.max_guidance, settings.mask, sampler.latency_factor) == (5.0, "exp", 2.0)
+    assert sampler.not_in_realtime and not sampler.own_latency and sampler.regen_every_ticks is None
     agent = AgentConfig.from_run_config(cfg)
-    assert agent.teacher_latency_s(True, settings.latency_factor) == pytest.approx(0.19 * 2.0 + 0.1)
+    assert agent.teacher_latency_s(True, sampler.latency_factor) == pytest.approx(0.19 * 2.0 + 0.1)
     with pytest.raises(ValueError, match="rtc_mask"):
         RtcSettings(mask="cosine")

@@ -5,13 +5,13 @@
     reference_query_ms    one teacher reference query (prefix + 10 Euler steps, agnostic mode)
     direct_query_ms       one direct (force-conditioned) teacher query, as the Temporal Teacher runs it
     rtc_query_ms          the same query guided by real-time chunking (a vector-Jacobian product through the
-                          action expert at every Euler step, fdl.deploy.rtc) with a previous chunk committed
+                          action expert at every Euler step, fdl.methods.rtc.guidance) with a previous chunk committed
     rtc_latency_factor    rtc_query_ms / direct_query_ms: the value for deploy.rtc_latency_factor
     ta_vla_query_ms       one direct query of the TA-VLA teacher (baselines/ta_vla): the external joint torques
                           J(q)^T w of its history's held samples, their token, prefix and 10 Euler steps
     implicit_rdp_chunk_ms one ImplicitRDP chunk query as the loop runs it (prefix, the chunk's wrench stream, the
-                          state and force tokens, 10 Euler steps; fdl.models.implicit_rdp, its small-profile network)
-    implicit_rdp_regeneration_ms  one re-generation of that chunk from its cached slow tokens (fdl.deploy.regeneration)
+                          state and force tokens, 10 Euler steps; fdl.methods.implicit_rdp's small-profile network)
+    implicit_rdp_regeneration_ms  one re-generation of that chunk from its cached slow tokens (fdl.methods.implicit_rdp)
     implicit_rdp_chunk_vs_reference  implicit_rdp_chunk_ms / reference_query_ms (paper: 12.86 / 189.7 = 0.068)
     rollout_sim_s_per_wall_s             simulated seconds per wall second of usb_insertion episodes (cameras on,
                           latencies simulated) for ForceDelta, deploy.batch episodes in lockstep with the networks
@@ -51,9 +51,8 @@ from fdl.deploy.executor import ExecutorConfig
 from fdl.deploy.frames import on_demand_frames
 from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
 from fdl.deploy.policy import Policy
-from fdl.evaluate.specs import method_config, regeneration_settings, rtc_settings
-from fdl.methods import METHODS
-from fdl.models.implicit_rdp import ImplicitRDP
+from fdl.evaluate.specs import chunk_sampler, method_config
+from fdl.methods import METHODS, package
 from fdl.models.language import InstructionTokenizer
 from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.stages.student import StudentModule
@@ -104,16 +103,17 @@ def _policies(cfg):
                     direct.reference_mode, **common)
     rtc = METHODS["rtc"]
     rtc = Policy(rtc.name, teacher, ExecutorConfig.from_run_config(cfg, **rtc.executor), rtc.reference_mode,
-                 rtc=rtc_settings(cfg), **common)
+                 sampler=chunk_sampler(cfg, rtc.name), **common)
     ta_vla = METHODS["ta_vla"]
     ta_vla = Policy(ta_vla.name, _teacher(method_config(cfg, ta_vla.name), vocab, demo),
                     ExecutorConfig.from_run_config(cfg, **ta_vla.executor), ta_vla.reference_mode, **common)
     row = METHODS["implicit_rdp"]
-    slow_fast = ImplicitRDP.from_config(compose(["small", f"tasks/{TASK}", row.overlay]), vocab, n_arms=1,
-                                        n_cameras=len(d.cameras)).eval()
+    network = package(row.package).Network
+    slow_fast = network.from_config(compose(["small", f"tasks/{TASK}", row.overlay]), vocab, n_arms=1,
+                                    n_cameras=len(d.cameras)).eval()
     slow_fast.normalizer.load_state_dict(teacher.normalizer.state_dict())
     implicit_rdp = Policy(row.name, slow_fast, ExecutorConfig.from_run_config(cfg, **row.executor), row.reference_mode,
-                          regeneration=regeneration_settings(cfg), **common)
+                          sampler=chunk_sampler(cfg, row.name), **common)
     return full, direct, rtc, ta_vla, implicit_rdp
 
 

@@ -89,7 +89,7 @@ class TCNConfig:
 
 @dataclass
 class ImplicitRDPConfig:
-    """The implicit_rdp policy's virtual-target regularization (fdl.models.implicit_rdp): its loss weight and the
+    """The implicit_rdp policy's virtual-target regularization (fdl.methods.implicit_rdp.slow_fast): its loss weight and the
     impedance model's stiffness K, the simulated controller's (sim.controller.ImpedanceGains; a test keeps them equal)."""
 
     virtual_target_weight: float = value(1.0, NON_NEGATIVE)
@@ -119,7 +119,7 @@ class ModelConfig:
     horizon: int = value(50, AT_LEAST_ONE)  # H
     max_instruction_tokens: int = value(16, AT_LEAST_ONE)
     # teacher: the temporal teacher (fdl.models.temporal_teacher) | implicit_rdp: the ImplicitRDP baseline's slow-fast
-    # policy (fdl.models.implicit_rdp), a stage-1 run of its own
+    # policy (fdl.methods.implicit_rdp.slow_fast), a stage-1 run of its own
     architecture: str = value("teacher", OneOf(ARCHITECTURES))
     implicit_rdp: ImplicitRDPConfig = field(default_factory=ImplicitRDPConfig)
 
@@ -278,13 +278,13 @@ class DeployConfig:
     # What the executor does with a student query whose reference is older than the student's trained cache ages
     # (the max recorded in its checkpoint): extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
-    # Real-time chunking (method rtc, fdl.deploy.rtc): the guidance weight clip beta and the soft mask over the
+    # Real-time chunking (method rtc, fdl.methods.rtc.guidance): the guidance weight clip beta and the soft mask over the
     # overlap, the authors' defaults (5, exp); rtc_latency_factor scales its simulated latency by a guided query's
     # cost over a plain one's, measured by `fdl bench deploy` (rtc_latency_factor) on this machine.
     rtc_max_guidance: float = value(5.0, NON_NEGATIVE)
     rtc_mask: str = value("exp", OneOf(("exp", "linear", "hard")))
     rtc_latency_factor: float = value(2.2, Range(1.0))
-    # ImplicitRDP (method implicit_rdp, fdl.deploy.regeneration): its simulated latency is this ratio of
+    # ImplicitRDP (method implicit_rdp, fdl.methods.implicit_rdp.regeneration): its simulated latency is this ratio of
     # reference_latency_s (the paper's measured 12.86 ms against the reference action's 189.7 ms: 13 ms at 0.19 s),
     # a new chunk (fresh images and state) every chunk_period_s, in between the chunk re-generated every
     # regen_every_ticks control ticks whenever the serial inference process is free (at 13 ms: every 2nd tick, 50 Hz)
@@ -378,3 +378,20 @@ def rule_of(key: str):
     if name not in fields:
         raise KeyError(f"{key!r} is not a key of the run config")
     return fields[name].metadata.get(RULE)
+
+
+# Keys the schema renamed: (stored key, key now, factor). A stored config (a checkpoint's hyper-parameters) that
+# holds a stored key loads with its value carried over, so finished runs keep loading.
+RENAMED_KEYS = (("realtime.reference_delay_ms", "realtime.reference_delay_s", 0.001),)
+
+
+def carry_renamed(stored: dict) -> dict:
+    """A stored config (a plain dict, changed in place and returned) with every key of RENAMED_KEYS under its
+    present name."""
+    for old, new, factor in RENAMED_KEYS:
+        (section, old_name), (_, new_name) = old.split("."), new.split(".")
+        values = stored.get(section)
+        if isinstance(values, dict) and old_name in values:
+            value = values.pop(old_name)
+            values.setdefault(new_name, None if value is None else value * factor)
+    return stored

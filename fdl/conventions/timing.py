@@ -20,7 +20,7 @@ recurs at ages 1/f_A apart). On the 100 Hz grid with queries on 30 Hz frames the
 values {0, 0.1, ..., 0.9} (t - t_k is a multiple of 1/300 s), never a constant. Only in the
 current_only ablation are both identically 0, which is the point of that ablation.
 
-Chunk force stream (the implicit_rdp policy, fdl.models.implicit_rdp). The wrench of a chunk queried at t lives on
+Chunk force stream (the implicit_rdp policy, fdl.methods.implicit_rdp.slow_fast). The wrench of a chunk queried at t lives on
 the rate grid s_i = t - (T-1)/f_c + i/f_c, i = 0..L-1: the teacher's history before t, then the chunk's own time
 window up to its last step (L = T + floor((H-1) f_c / f_A)). Step j's force token reads the samples up to the latest
 grid point at or before t_j = t + (j-1)/f_A (`step_ends`), never a later one. The stream is a history grid itself:

@@ -176,6 +176,17 @@ def state_vector(obs: dict) -> torch.Tensor:
     return pack(pos, rot, grip).float()[None]
 
 
+def stack_rows(rows: list[torch.Tensor]) -> torch.Tensor:
+    """Batch-1 tensors -> one batch (the tensor itself for one row: the unbatched call is unchanged)."""
+    return rows[0] if len(rows) == 1 else torch.cat(rows)
+
+
+def state_pose(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """S = (tcp_pos (A, 3), tcp_rot (A, 3, 3)) of an observation, float64."""
+    return (torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64)),
+            torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64)))
+
+
 def image_batch(obs: dict, cameras: tuple[str, ...], size: int) -> torch.Tensor:
     """(1, C, 3, S, S) uint8 from obs["images"] in the training camera order; a clear error for a missing camera."""
     images = obs.get("images")

@@ -28,7 +28,7 @@ eps_k from torch.Generator(query_noise_seed(trial seed, k)) (fdl.data.schedule),
 so with the defaults (0.19 s, frames at 30 Hz) the references refresh every 0.2 s and the first one is
 used from t = 0.19 s. The executor (fdl.deploy.executor) never uses a reference before its ready time.
 
-Re-generation (the implicit_rdp method, fdl.deploy.regeneration). Its chunk queries start every
+Re-generation (the implicit_rdp method, fdl.methods.implicit_rdp.regeneration). Its chunk queries start every
 deploy.implicit_rdp_chunk_period_s instead (on a frame tick, the process free), every call's latency is
 deploy.implicit_rdp_latency_ratio x reference_latency_s (never direct_latency_s: the ratio is the paper's against
 the reference action) + additional_latency_s + jitter, and on the ticks between them (every
@@ -75,15 +75,16 @@ from omegaconf import DictConfig
 
 from fdl.config.schema import DataConfig, DeployConfig, rule_of
 from fdl.conventions.timing import TIME_EPS
+from fdl.deploy.chunk_sampler import ChunkSampler
 from fdl.deploy.executor import commands
 from fdl.deploy.inputs import reference_noise
 from fdl.deploy.policy import Policy
-from fdl.deploy.regeneration import RegenerationSettings
 from fdl.deploy.trace import Trace, source_code
 from sim import Command as SimCommand
 from sim.wrench import ContactForceLowPass
 
 _RATES = ("control_hz", "image_hz")  # AgentConfig fields from the `data` section
+PLAIN = ChunkSampler()  # the plain sampler of a policy that names none
 _JITTER_STREAM = 7  # SeedSequence spawn key of the per-trial latency jitter
 
 
@@ -174,12 +175,12 @@ class _TeacherClock:
     """When serial teacher queries (and re-generations) start and become ready (see the module doc), with the trial's
     seeded jitter."""
 
-    def __init__(self, config: AgentConfig, direct: bool, seed: int, factor: float = 1.0,
-                 regeneration: RegenerationSettings | None = None):
-        # ImplicitRDP's latency is its ratio of the reference latency, never of direct_latency_s
-        self.config, self.latency = config, config.teacher_latency_s(direct and regeneration is None, factor)
-        self.regeneration = regeneration
-        self.period = config.reference_period_s if regeneration is None else regeneration.chunk_period_s
+    def __init__(self, config: AgentConfig, direct: bool, seed: int, sampler: ChunkSampler = PLAIN):
+        # a sampler with its own latency scales the reference latency, never direct_latency_s
+        self.config = config
+        self.latency = config.teacher_latency_s(direct and not sampler.own_latency, sampler.latency_factor)
+        self.regen_every = sampler.regen_every_ticks
+        self.period = config.reference_period_s if sampler.chunk_period_s is None else sampler.chunk_period_s
         self.jitter = np.random.default_rng(np.random.SeedSequence([int(seed)], spawn_key=(_JITTER_STREAM,)))
         self.last_start, self.ready, self.count, self.regenerations = -math.inf, -math.inf, 0, 0
         self.start_times: dict[int, float] = {}  # reference id -> t_k
@@ -189,8 +190,8 @@ class _TeacherClock:
 
     def regeneration_due(self, t: float, tick: int) -> bool:
         """A re-generation may start: a re-generating policy, a chunk started, its tick, the process free."""
-        r = self.regeneration
-        return r is not None and self.count > 0 and tick % r.every_ticks == 0 and self.ready <= t + TIME_EPS
+        every = self.regen_every
+        return every is not None and self.count > 0 and tick % every == 0 and self.ready <= t + TIME_EPS
 
     def start(self, t: float, regeneration: bool = False) -> float:
         """A query (or a re-generation) starts at t: count it and return its ready time."""
@@ -276,7 +277,7 @@ class _Episode:
         policy.reset(seed)
         self.executor, self.history = policy.executor, policy.history()
         self.end = EpisodeEnd(env, config)
-        self.teacher = _TeacherClock(config, policy.direct, seed, policy.latency_factor, policy.regeneration)
+        self.teacher = _TeacherClock(config, policy.direct, seed, policy.sampler)
         self.peaks, self.hold = ContactPeaks(policy.n_arms, self.hz), hold_command(self.obs)
         self.recorder = Trace(self.executor) if trace else None
         self.video_camera = video_camera
@@ -474,14 +475,13 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
                 slot[1].close()
 
 
-def teacher_period_ticks(config: AgentConfig, direct: bool = False, factor: float = 1.0,
-                         regeneration: RegenerationSettings | None = None) -> int:
+def teacher_period_ticks(config: AgentConfig, direct: bool = False, sampler: ChunkSampler = PLAIN) -> int:
     """Control ticks between teacher query starts when they repeat with a fixed period (no jitter; frames on the
     image-rate grid of sim.cameras; re-generations in between, as the episode clock runs them), else 1:
     run_episodes' align_ticks."""
     if config.latency_jitter_s > 0:
         return 1
-    clock, hz = _TeacherClock(config, direct, 0, factor, regeneration), config.control_hz
+    clock, hz = _TeacherClock(config, direct, 0, sampler), config.control_hz
     starts: list[int] = []
     frame = tick = 0
     while len(starts) < 5 and tick < 100000:

@@ -17,14 +17,11 @@ names an exported student (deploy.student_backend=onnx, deploy.student_onnx), on
 (normalizer, trained cache ages) still comes from the checkpoint. The student's
 trained cache-age range (recorded in its checkpoint) bounds the executor: an ExecutorConfig left unbounded
 (trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it (a max of 0, a student
-trained on fresh references only, leaves it unbounded). With `rtc` settings
-(the rtc method, fdl.deploy.rtc) a direct policy guides each query towards its episode's previous chunk, one
-row at a time, and its simulated latency is scaled by `latency_factor`. An ImplicitRDP policy
-(fdl.models.implicit_rdp) reads the chunk's wrench stream (its history is that long) and, with `regeneration`
-settings (the implicit_rdp method, fdl.deploy.regeneration), caches each chunk's slow inputs and noise so that
-`regenerate` re-generates the chunk as wrench samples arrive; its latency is that ratio of the reference's.
-
-    policy.regenerate(t, history) -> Reference;  policy.regenerate_batch(replicas, queries)   # implicit_rdp
+trained on fresh references only, leaves it unbounded). How queries become chunks is the policy's `sampler`
+(fdl.deploy.chunk_sampler: the plain one, or a method's own, e.g. fdl.methods.rtc's guidance or
+fdl.methods.implicit_rdp's re-generation, whose `regenerate_batch` the loop calls between queries). A network
+whose force input is a chunk's wrench stream exposes `stream` (fdl.conventions.timing.ChunkForceStream), and the
+policy's history is then that long.
 """
 
 from __future__ import annotations
@@ -37,16 +34,21 @@ import numpy as np
 import torch
 
 from fdl.conventions.normalizer import Normalizer, measured_zero_history
-from fdl.conventions.timing import TIME_EPS
+from fdl.deploy.chunk_sampler import ChunkSampler
 from fdl.deploy.executor import Executor, ExecutorConfig, StudentQuery
-from fdl.deploy.inputs import WrenchHistory, force_history, image_batch, state_vector, wrench_input_max
+from fdl.deploy.inputs import (
+    WrenchHistory,
+    force_history,
+    image_batch,
+    stack_rows,
+    state_pose,
+    state_vector,
+    wrench_input_max,
+)
 from fdl.deploy.onnx_student import OnnxStudent
 from fdl.deploy.reference import Reference
-from fdl.deploy.regeneration import ChunkInputs, RegenerationSettings
-from fdl.deploy.rtc import RtcSettings, guidance
 from fdl.deploy.wrench_bank import WrenchBank
 from fdl.methods import REFERENCE_MODES, STUDENT_INPUTS
-from fdl.models.implicit_rdp import ImplicitRDP
 from fdl.models.prefix import Prefix
 from fdl.stages.agnostic import load_teacher
 from fdl.stages.student import load_student
@@ -69,8 +71,8 @@ class Policy:
 
     def __init__(self, name: str, teacher, executor_config: ExecutorConfig, reference_mode: str, cameras, image_size: int,
                  history_s: float, control_hz: float, student=None, student_input: str = "measured",
-                 wrench_bank: WrenchBank | None = None, rtc: RtcSettings | None = None, student_inference=None,
-                 regeneration: RegenerationSettings | None = None):
+                 wrench_bank: WrenchBank | None = None, student_inference=None,
+                 sampler: ChunkSampler | None = None):
         if reference_mode not in REFERENCE_MODES:
             raise ValueError(f"reference_mode must be one of {REFERENCE_MODES}, got {reference_mode!r}")
         if student_input not in STUDENT_INPUTS:
@@ -106,14 +108,9 @@ class Policy:
         if self.uses_student and student is None:
             raise ValueError(f"method {name!r} executes student corrections: it needs a student")
         self.direct = executor_config.direct_chunks
-        if rtc is not None and not self.direct:
-            raise ValueError(f"method {name!r}: real-time chunking guides directly executed chunks (direct_chunks)")
-        self.rtc = rtc
-        self.stream = teacher.stream if isinstance(teacher, ImplicitRDP) else None  # its force input: a chunk's stream
-        if regeneration is not None and (self.stream is None or not self.direct):
-            raise ValueError(f"method {name!r}: re-generation within a chunk executes an ImplicitRDP policy's chunks "
-                             "directly (direct_chunks)")
-        self.regeneration = regeneration
+        self.stream = getattr(teacher, "stream", None)  # a network whose force input is a chunk's wrench stream
+        self.sampler = ChunkSampler() if sampler is None else sampler
+        self.sampler.check(self)
         self.device = torch.device("cpu")
         self._instruction: tuple[str, tuple[torch.Tensor, torch.Tensor]] | None = None
         self.reset()
@@ -145,13 +142,13 @@ class Policy:
 
     def history(self) -> WrenchHistory:
         """The live force samples the networks read: the teacher's signal (the wrench; TA-VLA: the external joint
-        torques) over T_F, or for ImplicitRDP a whole chunk's wrench stream."""
+        torques) over T_F, or for a network that reads a chunk's wrench stream (`stream`) that whole stream."""
         if self.stream is not None:
             return WrenchHistory(self.stream.window_s, self.control_hz, self.n_arms)
         return force_history(self.teacher.force_signal, self.history_s, self.control_hz, self.n_arms)
 
-    def _force_input(self, t: float, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
-        """The normalized teacher force input of a chunk queried at t: its history, or ImplicitRDP's chunk stream
+    def force_input(self, t: float, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
+        """The normalized teacher force input of a chunk queried at t: its history, or a network's chunk stream
         (whose not yet measured part holds the latest sample), the input audit recorded."""
         lead = 0.0 if self.stream is None else self.stream.lead_s
         return self._audit("teacher", *history.normalized(t + lead, self.normalizer))
@@ -161,7 +158,7 @@ class Policy:
         self.executor.reset()
         self.input_max: dict[str, float | None] = {"student": None, "teacher": None}
         self._replay = None if self.wrench_bank is None or seed is None else self.wrench_bank.replay(seed)
-        self._chunk: ChunkInputs | None = None  # the chunk re-generation reads (regeneration settings)
+        self.sampler_state = None  # what the sampler keeps of this episode (ChunkSampler.keep)
 
     def _audit(self, network: str, force: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Record what `network` receives (batch 1; wrench_input_max) and pass the input through."""
@@ -203,7 +200,7 @@ class Policy:
             force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
         elif self.reference_mode != "agnostic" and self.teacher.force_encoder is not None:
             # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
-            force = self._force_input(t, history)
+            force = self.force_input(t, history)
         return images, tokens, token_mask, state, force
 
     @torch.no_grad()
@@ -215,75 +212,38 @@ class Policy:
         inputs = [p._teacher_inputs(t, obs, instruction, history) for p, (t, obs, instruction, history, _) in
                   zip(policies, queries, strict=True)]
         on = self.device
-        images, tokens, token_mask, state = (_stack([x[i] for x in inputs]).to(on) for i in range(4))
-        eps = _stack([q[4] for q in queries]).to(on)
+        images, tokens, token_mask, state = (stack_rows([x[i] for x in inputs]).to(on) for i in range(4))
+        eps = stack_rows([q[4] for q in queries]).to(on)
         prefix = teacher.encode_prefix(images, tokens, token_mask)
-        force = None if inputs[0][4] is None else tuple(_stack([x[4][i] for x in inputs]).to(on) for i in range(2))
+        force = None if inputs[0][4] is None else tuple(stack_rows([x[4][i] for x in inputs]).to(on) for i in range(2))
         mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
-        if self.rtc is None:
-            chunks = teacher.sample(prefix, state, force, eps, mode)
-        else:  # one row at a time, as at batch 1: each guided by its own episode's committed prefix
-            chunks = torch.cat([p._guided_chunk(Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
-                                                None if force is None else (force[0][i:i + 1], force[1][i:i + 1]),
-                                                eps[i:i + 1], mode, q[0], q[1])
-                                for i, (p, q) in enumerate(zip(policies, queries, strict=True))])
+        chunks = self.sampler.sample(self, policies, queries, prefix, state, force, eps, mode)
         chunks, host = chunks.cpu(), Prefix(prefix.tokens.cpu(), prefix.mask.cpu())
         out = []
         for i, (p, (t, obs, _, _, _)) in enumerate(zip(policies, queries, strict=True)):
-            pos, rot = _state_pose(obs)
-            row = Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1])
-            if self.regeneration is not None:
-                p._chunk = ChunkInputs(row, state[i:i + 1], eps[i:i + 1], float(t), pos, rot)
+            pos, rot = state_pose(obs)
+            self.sampler.keep(p, Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
+                              eps[i:i + 1], float(t), pos, rot)
             student_row = Prefix(host.tokens[i:i + 1], host.mask[i:i + 1]) if self.uses_student else None
             out.append(Reference(chunks[i].double(), pos, rot, float(t), student_row))
         return out
 
     def regenerates_at(self, t: float) -> bool:
-        """Whether this policy re-generates its current chunk at t: re-generation settings, a chunk, and its last
-        step still ahead (its wrench stream ends there)."""
-        chunk = self._chunk
-        return (self.regeneration is not None and chunk is not None
-                and t < chunk.query_time + self.stream.lead_s - TIME_EPS)
+        """Whether this policy re-generates its current chunk at t (its sampler's rule)."""
+        return self.sampler.regenerates_at(self, t)
 
     def regenerate(self, t: float, history: WrenchHistory) -> Reference:
-        """The current chunk re-generated at t from its cached slow inputs and noise and the wrench measured so far."""
+        """The current chunk re-generated at t from what the sampler kept and the wrench measured so far."""
         return self.regenerate_batch([self], [(t, history)])[0]
 
-    @torch.no_grad()
     def regenerate_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
-        """The re-generations (t, history) of `policies` (replicas of this policy, one per query) in one network
-        call; each is the one its policy's `regenerate` gives alone up to float rounding (see fdl.deploy.regeneration)."""
-        chunks = [p._chunk for p in policies]
-        for p, (t, _) in zip(policies, queries, strict=True):
-            if not p.regenerates_at(t):
-                raise RuntimeError(f"policy {self.name!r} has no chunk to re-generate at t={t}: a chunk query first, "
-                                   "within its steps")
-        inputs = [p._force_input(c.query_time, h) for p, c, (_, h) in zip(policies, chunks, queries, strict=True)]
-        force = tuple(_stack([x[i] for x in inputs]).to(self.device) for i in range(2))
-        prefix = Prefix.cat([c.prefix for c in chunks]) if len(chunks) > 1 else chunks[0].prefix
-        state, eps = _stack([c.state for c in chunks]), _stack([c.eps for c in chunks])
-        out = self.teacher.sample(prefix, state, force, eps, "conditioned").cpu()
-        return [Reference(out[i].double(), c.state_pos, c.state_rot, c.query_time) for i, c in enumerate(chunks)]
-
-    def _guided_chunk(self, prefix: Prefix, state: torch.Tensor, force, eps: torch.Tensor, mode: str, t: float,
-                      obs: dict) -> torch.Tensor:
-        """Real-time chunking (fdl.deploy.rtc): the chunk (1, H, Da) guided towards the previous chunk's committed
-        steps; the plain sampler for the first query of an episode."""
-        previous = self.executor.references.peek(t)
-        if previous is None:
-            return self.teacher.sample(prefix, state, force, eps, mode)
-        target, weights = guidance(previous, t, *_state_pose(obs), self.normalizer, self.n_arms, self.horizon,
-                                   self.rtc)
-        return self.teacher.sample_guided(prefix, state, force, eps, mode, target[None].to(self.device),
-                                          weights[None].to(self.device), self.rtc.max_guidance)
+        """The re-generations (t, history) of `policies` (replicas of this policy) in one network call."""
+        return self.sampler.regenerate_batch(self, policies, queries)
 
     @property
     def latency_factor(self) -> float:
-        """The simulated teacher latency relative to a plain query's: RTC's guidance costs backward passes;
-        ImplicitRDP's calls take its measured ratio of the reference's (fdl.deploy.regeneration)."""
-        if self.regeneration is not None:
-            return self.regeneration.latency_ratio
-        return 1.0 if self.rtc is None else self.rtc.latency_factor
+        """The simulated teacher latency relative to a plain query's (its sampler's)."""
+        return self.sampler.latency_factor
 
     def _student_history(self, t: float, history: WrenchHistory) -> tuple[np.ndarray, np.ndarray]:
         """One student query's physical wrench input at t: (T, Dw) float32 (0 where padded) and its mask (T,) bool,
@@ -306,10 +266,10 @@ class Policy:
         force = self.normalizer.normalize_wrench_history(values, mask)
         for p, value in zip(policies, wrench_input_max(self.normalizer, force, mask), strict=True):
             p._record_input_max("student", value)
-        state = self.normalizer.normalize_states(_stack([state_vector(obs) for _, obs, _ in queries]))
+        state = self.normalizer.normalize_states(stack_rows([state_vector(obs) for _, obs, _ in queries]))
         given = [q[0].inputs for q in queries]
-        context = Prefix(_stack([g["context"].tokens for g in given]), _stack([g["context"].mask for g in given]))
-        reference, timing = _stack([g["reference"] for g in given]), _stack([g["timing"] for g in given])
+        context = Prefix(stack_rows([g["context"].tokens for g in given]), stack_rows([g["context"].mask for g in given]))
+        reference, timing = stack_rows([g["reference"] for g in given]), stack_rows([g["timing"] for g in given])
         d_force, d_delay = self.student_inference(context, force, mask, state, reference, timing)
         return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
 
@@ -326,17 +286,6 @@ def usable_device(name: str) -> torch.device:
         raise ValueError(f"device {name!r} is not usable here: this machine's torch has {counts['cuda']} CUDA and "
                          f"{counts['mps']} MPS device(s); name cpu, or serve the teacher on a machine that has the device")
     return device
-
-
-def _state_pose(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """S = (tcp_pos (A, 3), tcp_rot (A, 3, 3)) of an observation, float64."""
-    return (torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64)),
-            torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64)))
-
-
-def _stack(rows: list[torch.Tensor]) -> torch.Tensor:
-    """Batch-1 tensors -> one batch (the tensor itself for one row: the unbatched call is unchanged)."""
-    return rows[0] if len(rows) == 1 else torch.cat(rows)
 
 
 def _check_same_normalizer(a: Normalizer, b: Normalizer) -> None:
@@ -362,9 +311,8 @@ class PolicySpec:
     control_hz: float
     student_input: str = "measured"  # STUDENT_INPUTS
     wrench_bank: str | None = None  # dataset directory of the shuffled donors (student_input=shuffled)
-    rtc: RtcSettings | None = None  # real-time chunking's settings (sampler rtc), else None
     student_onnx: str | None = None  # the student exported to ONNX, run by onnxruntime instead of the fused path
-    regeneration: RegenerationSettings | None = None  # ImplicitRDP's re-generation (sampler regenerate), else None
+    sampler: ChunkSampler = ChunkSampler()  # how queries become chunks (a method's own, e.g. fdl.methods.rtc)
 
     @property
     def direct(self) -> bool:
@@ -385,4 +333,4 @@ def build_policy(spec: PolicySpec) -> Policy:
                                                                           spec.control_hz)
     return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
                   spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
-                  wrench_bank=bank, rtc=spec.rtc, student_inference=inference, regeneration=spec.regeneration)
+                  wrench_bank=bank, student_inference=inference, sampler=spec.sampler)

@@ -1,6 +1,6 @@
 """Evaluation in the simulator (paper Sec. IV): paired trials -> metrics, intervals, tables, plots, records.
 
-    report = evaluate(cfg, ["full", "temporal_teacher", "reference_only"], trials=20, workers=2)
+    report = evaluate(cfg, ["full", "temporal_teacher"], trials=20, workers=2)     # fdl.evaluate.pipeline
 
 Modules: pipeline (evaluate: ensure, run, write; its doc lists the outputs), rollouts (episodes in spawned
 workers, seeds), ray_backend (the same episodes as Ray tasks), journal (trials kept as they end; resumption),

@@ -193,7 +193,7 @@ def run_batch(jobs: list[TrialJob], width: int) -> Iterator[tuple[int, TrialResu
         return EpisodeStart(new_env, job.agent, job.seed, trace=job.trace,
                             video_camera=VIDEO_CAMERA if job.video else None)
 
-    align = teacher_period_ticks(jobs[0].agent, spec.direct, policy.latency_factor, policy.regeneration)
+    align = teacher_period_ticks(jobs[0].agent, spec.direct, policy.sampler)
     starts = (start(i, job) for i, job in enumerate(jobs))
     for i, result in run_episodes(policy, starts, width, align_ticks=align):
         yield i, _trial_result(jobs[i], result, n_arms.pop(i))

@@ -16,11 +16,10 @@ from omegaconf import DictConfig, OmegaConf
 from fdl import runs
 from fdl.config import ConfigError, overlay_path
 from fdl.data.datamodule import dataset_dir
+from fdl.deploy.chunk_sampler import ChunkSampler
 from fdl.deploy.executor import ExecutorConfig
 from fdl.deploy.policy import PolicySpec
-from fdl.deploy.regeneration import RegenerationSettings
-from fdl.deploy.rtc import RtcSettings
-from fdl.methods import method
+from fdl.methods import method, package
 from fdl.training import upstream
 
 
@@ -61,22 +60,12 @@ def policy_spec(cfg: DictConfig, name: str) -> PolicySpec:
                       image_size=int(cfg.data.image_size), history_s=float(cfg.data.force_history_s),
                       control_hz=float(cfg.data.control_hz), student_input=row.student_input,
                       wrench_bank=str(dataset_dir(cfg)) if row.student_input == "shuffled" else None,
-                      rtc=rtc_settings(cfg) if row.sampler == "rtc" else None,
                       student_onnx=str(cfg.deploy.student_onnx) if student is not None and
-                      cfg.deploy.student_backend == "onnx" else None,
-                      regeneration=regeneration_settings(cfg) if row.sampler == "regenerate" else None)
+                      cfg.deploy.student_backend == "onnx" else None, sampler=chunk_sampler(cfg, name))
 
 
-def rtc_settings(cfg: DictConfig) -> RtcSettings:
-    """Real-time chunking's settings from deploy.rtc_* and the chunk rate (data.image_hz)."""
-    d = cfg.deploy
-    return RtcSettings(max_guidance=float(d.rtc_max_guidance), mask=str(d.rtc_mask), chunk_hz=float(cfg.data.image_hz),
-                       latency_factor=float(d.rtc_latency_factor))
 
-
-def regeneration_settings(cfg: DictConfig) -> RegenerationSettings:
-    """ImplicitRDP's re-generation settings from deploy.implicit_rdp_*."""
-    d = cfg.deploy
-    return RegenerationSettings(latency_ratio=float(d.implicit_rdp_latency_ratio),
-                                chunk_period_s=float(d.implicit_rdp_chunk_period_s),
-                                every_ticks=int(d.implicit_rdp_regen_every_ticks))
+def chunk_sampler(cfg: DictConfig, name: str) -> ChunkSampler:
+    """How the method's queries become chunks: its package's sampler (fdl.methods.package), else the plain one."""
+    row = method(name)
+    return ChunkSampler() if row.package is None else package(row.package).sampler(cfg)

@@ -57,8 +57,6 @@ from fdl.deploy.trace import Trace
 from fdl.runtime.clock import Tick, TickClock
 from fdl.runtime.watchdog import Watchdog
 
-NO_RTC = ("real-time chunking (method rtc) guides each teacher query towards the previous chunk, which the "
-          "real-time teacher server does not keep: deploy another method")
 # per-tick timing arrays (times in episode seconds): the tick's index, when it was due, started and sent its command,
 # whether it missed its deadline, its student query's wall time (ms) and the time its result was ready (NaN: none)
 TIMING = ("index", "due_s", "started_s", "sent_s", "missed", "student_ms", "student_ready_s")
@@ -147,8 +145,8 @@ class ControlLoop:
     def __init__(self, robot, teacher, policy, settings: LoopSettings, instruction: str, seed: int, *,
                  ground_truth: Callable[[], np.ndarray | None] | None = None,
                  clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
-        if getattr(policy, "rtc", None) is not None:
-            raise ValueError(NO_RTC)
+        if policy.sampler.not_in_realtime:
+            raise ValueError(policy.sampler.not_in_realtime)
         self.robot, self.teacher, self.policy, self.settings = robot, teacher, policy, settings
         self.instruction, self.seed, self.ground_truth = instruction, int(seed), ground_truth
         self.clock, self.sleep = clock, sleep

@@ -44,8 +44,7 @@ from fdl.deploy.policy import build_policy, usable_device
 from fdl.evaluate import plots
 from fdl.evaluate.rollouts import check_disjoint, deployed_approach_guard, env_variant, eval_seeds
 from fdl.evaluate.specs import policy_spec
-from fdl.methods import method as fdl_method
-from fdl.runtime.control import NO_RTC, ControlLoop, LoopResult, LoopSettings
+from fdl.runtime.control import ControlLoop, LoopResult, LoopSettings
 from fdl.runtime.processes import interrupt_on_sigterm, realtime_priority
 from fdl.runtime.simulated import SimulatedCell, SimulatedRobot
 from fdl.runtime.teacher_server import TeacherClient, fingerprint, start_local_server
@@ -151,9 +150,9 @@ def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = N
              out: str | Path | None = None) -> dict:
     """Run `method` (its trained runs: fdl.evaluate.specs) in real time on the simulated robot of cfg's task for
     `seconds` (None: realtime.seconds; null there: until the episode ends); the report (see the module doc)."""
-    if fdl_method(method).sampler == "rtc":
-        raise ValueError(NO_RTC)  # before anything loads
     spec = policy_spec(cfg, method)
+    if spec.sampler.not_in_realtime:
+        raise ValueError(spec.sampler.not_in_realtime)  # before anything loads
     seed = eval_seeds(cfg, trials=1)[0] if seed is None else int(seed)
     check_disjoint(cfg, [seed])
     seconds = cfg.realtime.seconds if seconds is None else seconds

@@ -24,8 +24,8 @@ from lightning.fabric.utilities.warnings import PossibleUserWarning
 from omegaconf import OmegaConf
 
 from fdl import checkpoints
+from fdl.methods import CORE_ARCHITECTURE, network_package
 from fdl.models.flow import flow_loss
-from fdl.models.implicit_rdp import ImplicitRDP, is_implicit_rdp
 from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.stages.teacher import FlowModule, as_run_config
 
@@ -44,9 +44,10 @@ def _teacher_state(ckpt: dict) -> dict[str, torch.Tensor]:
     return {k.removeprefix("teacher."): v for k, v in ckpt["state_dict"].items() if k.startswith("teacher.")}
 
 
-def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> TemporalTeacher | ImplicitRDP:
-    """The TemporalTeacher (normalizer included) of a stage-1 or stage-2 checkpoint, frozen and in eval mode; the
-    ImplicitRDP policy for a stage-1 checkpoint of model.architecture = implicit_rdp (it has no agnostic mode).
+def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> TemporalTeacher:
+    """The TemporalTeacher (normalizer included) of a stage-1 or stage-2 checkpoint, frozen and in eval mode; for a
+    stage-1 checkpoint of another model.architecture, that method's network (fdl.methods.network_package; it has
+    no agnostic mode).
 
     `teacher.trained_stage` says which stage wrote it; a stage-1 teacher's agnostic mode is untrained,
     so pass require_agnostic=True where the agnostic mode will be used.
@@ -54,11 +55,13 @@ def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> Te
     ckpt = _read_checkpoint(path, map_location)
     stage = int(ckpt.get("fdl_stage", 1))
     spec = ckpt["teacher_spec"]
-    if require_agnostic and is_implicit_rdp(spec):
-        raise ValueError(f"{path} holds an ImplicitRDP policy, which has no force-agnostic mode")
+    architecture = spec.get("model", {}).get("architecture", CORE_ARCHITECTURE)
+    owner = network_package(architecture)  # a method's own stage-1 network, or None: the temporal teacher
+    if require_agnostic and owner is not None:
+        raise ValueError(f"{path} holds a {architecture} network, which has no force-agnostic mode")
     if require_agnostic and stage < 2:
         raise ValueError(f"{path} is a stage-{stage} checkpoint: its force-agnostic mode is untrained; run stage 2")
-    teacher = (ImplicitRDP if is_implicit_rdp(spec) else TemporalTeacher)(**spec)
+    teacher = (TemporalTeacher if owner is None else owner.Network)(**spec)
     teacher.load_state_dict(_teacher_state(ckpt))
     teacher.trained_stage = stage
     return teacher.eval().requires_grad_(False)

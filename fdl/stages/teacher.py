@@ -19,6 +19,7 @@ val/torque_loss and train/loss (the sum that is minimised). best.ckpt still mini
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 
@@ -27,7 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchmetrics import Metric
 
-from fdl.config.schema import Config
+from fdl.config.schema import Config, carry_renamed
 from fdl.conventions.layout import to_absolute, unpack
 from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.rotations import rotation_angle
@@ -36,7 +37,10 @@ from fdl.models.temporal_teacher import TemporalTeacher
 
 
 def as_run_config(cfg) -> DictConfig:
-    """A full run config (DictConfig or the plain dict stored in a checkpoint) validated against the schema."""
+    """A full run config (DictConfig or the plain dict stored in a checkpoint, its renamed keys carried over:
+    fdl.config.schema.RENAMED_KEYS) validated against the schema."""
+    if not isinstance(cfg, DictConfig):
+        cfg = carry_renamed(copy.deepcopy(dict(cfg)))
     return OmegaConf.merge(OmegaConf.structured(Config), cfg)
 
 
@@ -240,7 +244,7 @@ class TeacherModule(FlowModule):
 
     mode = "conditioned"
     stage = 1
-    network = TemporalTeacher  # what stage 1 trains (fdl.stages.implicit_rdp: the ImplicitRDP policy)
+    network = TemporalTeacher  # what stage 1 trains (fdl.methods.implicit_rdp.training_module: the ImplicitRDP policy)
 
     def __init__(self, cfg, vocab: list[str], n_arms: int, n_cameras: int, normalizer_state: dict | None = None):
         super().__init__()

@@ -1,4 +1,4 @@
-"""Training samples of the implicit_rdp policy (fdl.models.implicit_rdp): the teacher's frame windows with the chunk's
+"""Training samples of the implicit_rdp policy (slow_fast): the teacher's frame windows with the chunk's
 own wrench stream as the force input, and the virtual targets of its steps.
 
     dm = ImplicitRDPDataModule(cfg)   # a DemoDataModule: the same episodes, split and normalizer; batches are

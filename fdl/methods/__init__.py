@@ -19,17 +19,20 @@ Columns:
                   fdl.deploy.wrench_bank)
   reference_mode  how teacher queries run: agnostic (the learned force-agnostic mode) | zero_wrench (conditioned
                   on a measured-zero wrench) | conditioned (on the wrench history: direct execution)
-  sampler         how a teacher query samples its chunk: plain (Euler, fdl.models.flow.euler_sample) | rtc
-                  (real-time chunking: guided towards the previous chunk's committed steps, fdl.deploy.rtc;
-                  directly executed chunks only) | regenerate (ImplicitRDP: the chunk re-generated within itself
-                  as wrench samples arrive, fdl.deploy.regeneration; directly executed chunks only)
+  package         the method's own package under fdl/methods/ (PACKAGES), or None: the core's code alone. The
+                  core (data, models, targets, stages, deploy) knows ForceDelta and the plain chunk-executing
+                  teacher; a package adds what its method needs (a chunk sampler, a network, its training) behind
+                  the interfaces the core calls (fdl.deploy.chunk_sampler, the stage-1 architecture registry
+                  `network_package`), and the core reaches it only through `package(name)`.
 
 Adding an execution ablation is one row; adding a retrained one is one row plus its overlay file.
 """
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
+from types import ModuleType
 
 from fdl.runs import STAGES
 
@@ -37,7 +40,8 @@ KINDS = ("full", "execution", "retrain", "baseline")
 GROUPS = ("main", "execution", "supervision")
 STUDENT_INPUTS = ("measured", "zeroed", "shuffled")
 REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
-SAMPLERS = ("plain", "rtc", "regenerate")
+PACKAGES = ("implicit_rdp", "rtc")  # fdl/methods/<package>/: each method with code of its own
+CORE_ARCHITECTURE = "teacher"  # model.architecture of the core's temporal teacher; any other names its package
 EXECUTOR_FLAGS = ("use_force_correction", "use_delay_correction", "direct_chunks", "prediction")
 
 
@@ -54,23 +58,21 @@ class Method:
     executor: dict = field(default_factory=dict)
     student_input: str = "measured"
     reference_mode: str = "agnostic"
-    sampler: str = "plain"
+    package: str | None = None
 
     def __post_init__(self):
         for column, value, valid in (("kind", self.kind, KINDS), ("group", self.group, GROUPS),
                                      ("deploys", self.deploys, STAGES), ("student_input", self.student_input,
                                                                          STUDENT_INPUTS),
                                      ("reference_mode", self.reference_mode, REFERENCE_MODES),
-                                     ("sampler", self.sampler, SAMPLERS)):
+                                     ("package", self.package, (None, *PACKAGES))):
             if value not in valid:
                 raise ValueError(f"method {self.name!r}: {column}={value!r} is not one of {valid}")
         unknown = sorted(set(self.executor) - set(EXECUTOR_FLAGS))
         if unknown:
             raise ValueError(f"method {self.name!r}: unknown executor flags {unknown}; valid: {EXECUTOR_FLAGS}")
-        if self.sampler == "rtc" and not self.executor.get("direct_chunks"):
-            raise ValueError(f"method {self.name!r}: real-time chunking guides directly executed chunks")
-        if self.sampler == "regenerate" and not self.executor.get("direct_chunks"):
-            raise ValueError(f"method {self.name!r}: re-generation within a chunk executes its chunks directly")
+        if self.package is not None and not self.executor.get("direct_chunks"):
+            raise ValueError(f"method {self.name!r}: the methods of a package execute their chunks directly")
         if (self.kind == "retrain") > (self.overlay is not None) or (self.kind in ("full", "execution")
                                                                      and self.overlay is not None):
             raise ValueError(f"method {self.name!r}: a retrain ablation needs an overlay, the full method and the "
@@ -87,11 +89,11 @@ _ROWS = (
            reference_mode="conditioned"),
     Method("ta_vla", "baseline", "TA-VLA", "main", "stage1", "baselines/ta_vla", _DIRECT, reference_mode="conditioned"),
     Method("implicit_rdp", "baseline", "ImplicitRDP", "main", "stage1", "baselines/implicit_rdp", _DIRECT,
-           reference_mode="conditioned", sampler="regenerate"),
+           reference_mode="conditioned", package="implicit_rdp"),
     Method("temporal_teacher", "baseline", "Temporal Teacher", "main", "stage1", None, _DIRECT,
            reference_mode="conditioned"),
     Method("rtc", "baseline", "Real-time chunking (on the Temporal Teacher)", "main", "stage1", None, _DIRECT,
-           reference_mode="conditioned", sampler="rtc"),
+           reference_mode="conditioned", package="rtc"),
     Method("full", "full", "ForceDelta-VLA (full)", "main", "stage3"),
     Method("reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF),
     Method("no_force_correction", "execution", "w/o force correction", "execution", "stage3", None,
@@ -123,3 +125,17 @@ def method(name: str) -> Method:
         return METHODS[name]
     except KeyError:
         raise KeyError(f"unknown method {name!r}; choose from {list(NAMES)}") from None
+
+
+def package(name: str) -> ModuleType:
+    """fdl.methods.<name> (one of PACKAGES), imported on first use: the registry through which the core reaches a
+    method's own code without importing it (its face lists what it provides)."""
+    if name not in PACKAGES:
+        raise KeyError(f"no method package {name!r}; the packages are {PACKAGES}")
+    return importlib.import_module(f"{__name__}.{name}")
+
+
+def network_package(architecture: str) -> ModuleType | None:
+    """The package that owns a stage-1 `model.architecture` (its Network, TrainingModule, DataModule), or None for
+    the core's temporal teacher."""
+    return None if architecture == CORE_ARCHITECTURE else package(architecture)

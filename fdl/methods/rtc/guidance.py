@@ -2,6 +2,7 @@
 
     settings = RtcSettings(max_guidance=5.0, mask="exp", chunk_hz=30.0)
     target, weights = guidance(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, settings)
+    policy = Policy(..., sampler=RealTimeChunking(settings=settings))   # the rtc method's chunk sampler
 
 While query k runs, the arm keeps executing the previous chunk: its steps that fall inside the inference delay
 are committed, and the new chunk should agree with them and, less and less, with the rest of the overlap. The
@@ -25,8 +26,13 @@ import torch
 from fdl.conventions.layout import reexpress
 from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.timing import TIME_EPS, interpolate_chunk
+from fdl.deploy.chunk_sampler import ChunkSampler
+from fdl.deploy.inputs import state_pose
+from fdl.models.prefix import Prefix
 
 MASKS = ("exp", "linear", "hard")
+NOT_IN_REALTIME = ("real-time chunking (method rtc) guides each teacher query towards the previous chunk, which the "
+                   "real-time teacher server does not keep: deploy another method")
 
 
 @dataclass(frozen=True)
@@ -70,3 +76,37 @@ def guidance(previous, t_k: float, pos_k: torch.Tensor, rot_k: torch.Tensor, nor
     target = normalizer.normalize_actions(moved.float())
     delay = math.ceil((previous.ready_time - previous.query_time) * f - 1e-9)
     return target, mask_weights(horizon, delay, overlap, settings.mask).float()
+
+
+@dataclass(frozen=True, kw_only=True)
+class RealTimeChunking(ChunkSampler):
+    """The rtc method's sampler: every query after an episode's first is guided towards its previous chunk, one row
+    at a time as at batch 1 (each row its own episode's committed prefix); latency scaled by the guidance's cost."""
+
+    settings: RtcSettings = RtcSettings()
+    not_in_realtime: str | None = NOT_IN_REALTIME
+
+    def __post_init__(self):
+        object.__setattr__(self, "latency_factor", float(self.settings.latency_factor))
+
+    def check(self, policy) -> None:
+        if not policy.direct:
+            raise ValueError(f"method {policy.name!r}: real-time chunking guides directly executed chunks "
+                             "(direct_chunks)")
+
+    def sample(self, policy, policies, queries, prefix, state, force, eps, mode):
+        rows = []
+        for i, (p, (t, obs, *_)) in enumerate(zip(policies, queries, strict=True)):
+            row_force = None if force is None else (force[0][i:i + 1], force[1][i:i + 1])
+            rows.append(self._guided(p, Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
+                                     row_force, eps[i:i + 1], mode, t, obs))
+        return torch.cat(rows)
+
+    def _guided(self, p, prefix, state, force, eps, mode, t: float, obs: dict) -> torch.Tensor:
+        """The chunk (1, H, Da) guided towards p's previous chunk; the plain sampler for an episode's first query."""
+        previous = p.executor.references.peek(t)
+        if previous is None:
+            return p.teacher.sample(prefix, state, force, eps, mode)
+        target, weights = guidance(previous, t, *state_pose(obs), p.normalizer, p.n_arms, p.horizon, self.settings)
+        return p.teacher.sample_guided(prefix, state, force, eps, mode, target[None].to(p.device),
+                                       weights[None].to(p.device), self.settings.max_guidance)

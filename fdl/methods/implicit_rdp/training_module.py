@@ -1,4 +1,4 @@
-"""Stage 1 of model.architecture = implicit_rdp: train the ImplicitRDP baseline's slow-fast policy (fdl.models.implicit_rdp).
+"""Stage 1 of model.architecture = implicit_rdp: train the ImplicitRDP baseline's slow-fast policy (slow_fast).
 
     module = ImplicitRDPModule(cfg, vocab, n_arms, n_cameras, normalizer_state=datamodule.normalizer.state_dict())
     trainer.fit(module, ImplicitRDPDataModule(cfg))          # fdl.training picks both by model.architecture
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from fdl.models.implicit_rdp import ImplicitRDP
+from fdl.methods.implicit_rdp.slow_fast import ImplicitRDP
 from fdl.stages.teacher import TeacherModule
 
 

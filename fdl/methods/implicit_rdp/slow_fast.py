@@ -20,12 +20,12 @@ normalized per-layer keys (`context`) are computed once per chunk and reused by 
 Virtual-target regularization. A linear head on the final state of force token j predicts the virtual target of an
 impedance model at t_j, x_vt = x - K^-1 w (the rest pose of the controller's spring that holds the measured wrench w
 on the end effector; K = model.implicit_rdp.stiffness_*), relative to S_t in normalized action coordinates (pose
-channels): the force mapped into the space of the actions (the targets: fdl.data.implicit_rdp).
+channels): the force mapped into the space of the actions (the targets: fdl.methods.implicit_rdp.chunk_data).
 
 Deviations from the paper: flow matching with Euler steps (ours) instead of DDIM diffusion (both deterministic from
 a fixed noise); the teacher's causal TCN instead of a GRU as the causal force encoder (the masked attention over the
 force tokens carries the longer memory); the regularization target from our controller's fixed stiffness instead of
-the paper's force-adaptive one. Deployment re-generates the chunk as wrench samples arrive (fdl.deploy.regeneration).
+the paper's force-adaptive one. Deployment re-generates the chunk as wrench samples arrive (regeneration).
 """
 
 from __future__ import annotations
@@ -220,7 +220,7 @@ class ImplicitRDP(nn.Module):
 
     def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
                prefix: Prefix | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(flow-matching loss, virtual-target loss) on a batch (fdl.data.implicit_rdp), from one context pass.
+        """(flow-matching loss, virtual-target loss) on a batch (fdl.methods.implicit_rdp.chunk_data), from one context pass.
 
         Teacher forcing: the stream holds the wrench recorded over the chunk's own window."""
         if prefix is None:
