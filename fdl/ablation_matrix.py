@@ -14,30 +14,7 @@ Expansion. One variant per method of the methods table (fdl.methods), never list
     execution ablations and temporal_teacher) and reuse its runs.
 The run a variant deploys is the stage fdl.methods names of fdl.evaluate.specs.method_config(cfg, name).
 
-Cells. A cell is one (variant, task): `trials` paired trials on the seeds of fdl.evaluate.eval_seeds (the same
-for every variant). Each cell is evaluated by one fdl.evaluate.evaluate call into its own directory and marked
-finished by cell.json, written atomically last (rows of the trials + the inputs they depend on: seeds, env
-variant, deployment settings, and the metrics.json of every run the variant deploys). A rerun skips the cells
-whose cell.json matches the current inputs and evaluates the others (missing, killed half-way, or stale
-because a run was retrained or a deploy setting changed). On this machine the cells are evaluated one after the
-other, each over the worker processes; on a backend (`--backend ray`) the unit of work stays the trial (or lockstep
-batch group) and the trials of ALL pending cells are submitted at once, so a cluster runs as much of the matrix at
-a time as it has CPUs (a cell alone is only `trials` trials, a few batch groups), and every cell is written, cell.json
-last, on this machine as soon as its last trial is back: a killed run keeps every finished cell. A cell is no Ray
-task of its own because it would then run its trials in a row on one CPU and write its outputs on a worker (which
-would need a writable shared run.root); the batches, and so the trials, are the same either way
-(fdl.evaluate.rollouts.batch_groups).
-Layout under <run.root>/ablations/<profile>/:
-
-    cells/<task>-<env variant>-<N>trials/<variant>/    evaluate()'s output of one cell (trials.json, plots/,
-                                                       traces/, tb/, tables.md) + cell.json
-    <tasks>-<env variant>-<N>trials/                    the comparison of all cells:
-        tables.md          Table II (main comparison: full, temporal_teacher, the baselines), Table III
-                           (interaction, main comparison), Table IV (ablations), paired success differences vs
-                           full, bootstrap intervals of every variant and task
-        summary.json       matrix, cells (status, directories, timings), statistics, paired differences,
-                           the environment (fdl.provenance); paths relative to run.root
-        trials.json/.csv   every trial of every cell
+More: docs/evaluation.md, "The ablation matrix".
 """
 
 from __future__ import annotations

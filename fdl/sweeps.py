@@ -24,32 +24,7 @@ own stage-3 run directory and all share the upstream stage-1/2 runs and the extr
 A pruned trial's run directory keeps config.yaml and checkpoints, gets `pruned.json` and never a
 metrics.json, so nothing mistakes it for a finished run.
 
-Study, storage, resumption. The Optuna study is named `<name>-<task>-<profile>` (plus the task
-variant, method variant and teacher where not the default) and lives, unless the file or
-`--storage` says otherwise, in `<run.root>/sweeps/<study>/study.db` (SQLite). Rerunning the same
-command reopens it (load_if_exists) and runs trials until `n_trials` trials (complete or pruned)
-exist; a trial killed mid-way is failed by Optuna's heartbeat after a grace period and retried
-under its original number, so it resumes its run from last.ckpt. Each trial records the process that runs it
-(user attr `holder`: pid and host); a rerun on the same host fails, and retries, every running trial whose
-holder is dead at once (fail_dead_trials), without waiting for the grace period. The study remembers its objective,
-space and base config and refuses to continue under different ones.
-
-Several machines, one study: give every worker the same storage URL of a database server, e.g.
-
-    fdl sweep sweeps/beta_lambda.yaml paper tasks/usb_insertion --storage postgresql://user:pw@db-host/fdl \\
-        --sampler-seed 1000        # a different seed per worker, or they draw the same first trials
-    # (or `storage: postgresql://...` in the study file; MySQL: mysql+pymysql://...; the driver
-    #  package, psycopg2 or pymysql, must be installed on each worker)
-
-Trials are comparable only on one teacher: train stages 1-2 once (`make stage2 PROFILE=paper`) and
-give every worker that run.root, on a shared file system or as a copy of runs/stage1, runs/stage2
-(and runs/targets, to skip re-extraction). Trial numbers come from the database, so run
-directories never collide. The workers stop together once the study holds `n_trials` finished
-trials. SQLite files are for one machine only (never on NFS). The best overlay (`best.yaml`: the
-best trial's values as `distill: {beta: ..., lambda_delay: ...}`) is written by whichever worker
-finishes; `fdl train stage3 smoke tasks/usb_insertion runs/sweeps/<study>/best.yaml
-run.variant=tuned` trains with it (a new variant name, since the default `full` run already exists
-with the default weights).
+More: docs/training.md, "Sweeps: the study file and its trials".
 """
 
 from __future__ import annotations

@@ -140,5 +140,13 @@ def test_the_graph_description_names_every_package_once():
     assert all(text.count(f"  {package} ->") == 1 for packages in LAYERS for package in packages)
 
 
+
+def test_module_docstrings_state_usage_and_contract_in_at_most_30_lines():
+    long = {str(path.relative_to(ROOT)): n for path in sorted((ROOT / "fdl").rglob("*.py"))
+            if (doc := ast.get_docstring(ast.parse(path.read_text()), clean=False))
+            and (n := doc.count("\n") + 1) > 30}
+    assert not long, f"move the reasoning to docs/: {long}"
+
+
 if __name__ == "__main__":  # make graph
     print(describe(package_graph()))

@@ -1,38 +1,6 @@
 """Deployment cost on this CPU (small profile, one thread, freshly initialised networks):
 
-    executor_tick_ms      one Executor.command(t) with a reference and a fresh student result each tick
-    student_query_ms      one student query as the agent loop runs it (inputs + both passes)
-    reference_query_ms    one teacher reference query (prefix + 10 Euler steps, agnostic mode)
-    direct_query_ms       one direct (force-conditioned) teacher query, as the Temporal Teacher runs it
-    rtc_query_ms          the same query guided by real-time chunking (a vector-Jacobian product through the
-                          action expert at every Euler step, fdl.methods.rtc.guidance) with a previous chunk committed
-    rtc_latency_factor    rtc_query_ms / direct_query_ms: the value for deploy.rtc_latency_factor
-    ta_vla_query_ms       one direct query of the TA-VLA teacher (baselines/ta_vla): the external joint torques
-                          J(q)^T w of its history's held samples, their token, prefix and 10 Euler steps
-    implicit_rdp_chunk_ms one ImplicitRDP chunk query as the loop runs it (prefix, the chunk's wrench stream, the
-                          state and force tokens, 10 Euler steps; fdl.methods.implicit_rdp's small-profile network)
-    implicit_rdp_regeneration_ms  one re-generation of that chunk from its cached slow tokens (fdl.methods.implicit_rdp)
-    implicit_rdp_chunk_vs_reference  implicit_rdp_chunk_ms / reference_query_ms (paper: 12.86 / 189.7 = 0.068)
-    rollout_sim_s_per_wall_s             simulated seconds per wall second of usb_insertion episodes (cameras on,
-                          latencies simulated) for ForceDelta, deploy.batch episodes in lockstep with the networks
-                          batched across them (fdl.deploy.loop.run_episodes), frames drawn only when read, as
-                          `fdl eval` runs them
-    rollout_sim_s_per_wall_s_unbatched   the same for one episode at a time on an env rendering every frame
-                          (fdl.deploy.loop.run_episode): the path before batching
-    rollout_speedup_batched              their ratio
-    rollout_sim_s_per_wall_s_unbatched_on_demand_frames   one at a time, but frames drawn only when read
-                          (fdl.deploy.frames, as the batched envs do): what batching the networks adds on top
-    rollout_by_method     both figures for ForceDelta and the Temporal Teacher (direct chunks)
-    rollout_unbatched_identical          whether the unbatched episodes on both kinds of env are the same, field for
-                          field (the frames on demand are the frames every-frame envs draw)
-    rollout_batched_peak_force_max_diff_n  the largest difference in peak force between an episode in a lockstep
-                          batch and the same episode alone: a batched call rounds differently from a batch-1
-                          call (docs/reproducibility.md), so the two agree to a tolerance, not bit for bit
-
-Medians over repeated calls. The networks are untrained (timing barely depends on the weights; seeded, so every
-run rolls out the same episodes) with the normalizer of one expert demonstration (corrections at a demonstration's
-scale, clipped as rarely as a trained student's), so the rollouts time out: throughput is over episodes of a fixed
-length (EPISODE_S).
+More: BENCHMARKS.md, "How `fdl bench deploy` measures".
 """
 
 from __future__ import annotations

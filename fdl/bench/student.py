@@ -26,9 +26,7 @@ weights and random inputs in the batch contract (fdl.models.temporal_teacher.ran
                speedup = recompute / reuse time. The 2B-row Euler sampling of sample_pair dominates both, so
                the speedup is about 1 + (prefix of every sample) / (whole extraction).
 
-torch runs on one thread (torch.set_num_threads(1)); the thread count and the global RNG state are
-restored afterwards. Other processes on the machine make the figures noisier: load_average_1min is
-reported (at the end; load_average_1min_start at the start).
+More: BENCHMARKS.md, "How `fdl bench student` measures".
 """
 
 from __future__ import annotations

@@ -19,24 +19,7 @@ time t uses k(t) = the most recently STARTED query with r_k <= t (TIME_EPS toler
 query that has started but is not ready yet is never used. Correction times before the first ready
 time are dropped (there is no reference to correct).
 
-Cache ages. With serial queries a correction at t sees the age t - t_k in [latency_k, start_{k+1} - t_k +
-latency_{k+1}), start_{k+1} - t_k = max(period_k, latency_k) rounded up to a frame: the defaults (latency
-0.19 +- 0.02 s, periods 0.15-0.40 s) train on ages of about 0.13-0.62 s. Deployment with a serial teacher of
-latency L that queries again once ready (deploy.reference_period_s = 0) sees ages in [L, 2L + 1/f_A): at
-+200 ms (L = 0.39 s) up to about 0.8 s, beyond the trained range. latency_extra_max_s = X adds U(0, X) to
-every query's latency (drawn after the base latency, from the same timing stream), so the ages reach
-about 2 (0.19 + X) + 1/f_A: X = 0.2 covers the +200 ms study point. X = 0 (the default) draws nothing
-extra and is today's schedule exactly (same seed, same arrays).
-
-Ablation no_schedule_replay (current_only=True): every correction time t on the grid from the first
-frame to the episode end has its own query with t_k = t and zero latency, prefix from the latest
-frame at or before t (what a zero-latency query at t would see). Cache age and phase are then 0,
-S_k = S_t (Gamma = 0) and every t_j falls on a chunk step, so the delay target is identically 0.
-
-Noise. eps_k is regenerated, never stored: query k's seed is drawn from SeedSequence(seed,
-spawn_key=(1, k)); the timing draws use the separate stream SeedSequence(seed, spawn_key=(0,)), so
-changing the timing distributions never changes the noise of query k.
-
+More: docs/training.md, "The schedule of stage 3".
 """
 
 from __future__ import annotations

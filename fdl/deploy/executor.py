@@ -13,84 +13,8 @@
     commands([ex, ...], [t, ...])          -> each executor's command(t), the poses of a lockstep batch converted
                                               in one call (bit for bit each one's own)
 
-Everything runs on the clock the loop passes in (episode seconds); nothing here imports the simulator or
-reads a wall clock, so tests build timelines by hand. Time never goes back (a call with an earlier t than
-one already seen is an error), and ready times may lie in the future (the loop ran the model and simulates
-its latency) but not in the past. Tensors are float64 on the CPU; the student inputs are float32.
-
-References. The latest completed reference at t is the most recently STARTED reference with r_k <= t
-(fdl.deploy.reference, the schedule-replay rule of training): a reference is never used before its ready
-time, a newer one replaces an older one exactly at its ready time, and one started before an already ready
-one is stale and never used.
-
-Student queries. `start_student_query(t_s)` pairs the query with the reference latest at t_s and keeps that
-pairing for its whole life (paper: "keeps that reference paired with its corrections throughout
-execution"); its inputs are built from that reference exactly as stage 3 builds them from the schedule
-(A_k^ref interpolated at t_j = t_s + (j-1)/f_A in normalized coordinates, xi = [t_s - t_k, phase]). Its
-result covers steps j = 1..K at t_j and becomes usable at its ready time.
-
-Validity rule (the decision docs/architecture.md sec. 4 leaves open). A result is VALID at t iff it is complete
-(ready <= t) and not expired (t < t_K + 1/f_A = t_s + K/f_A). A newer reference does NOT invalidate a result paired with an
-older one: the result is executed with its own reference and converted with its own S_k until a newer valid
-result exists or its steps expire, so a superseded reference stays in use for at most K/f_A (167 ms at K = 5)
-after the first query paired with the new reference completes. "Never execute a stale reference" holds in
-the sense that a query never pairs with, and the fallback never executes, a reference older than the latest
-completed one at that moment.
-
-Command at t. Among valid results take the most recently STARTED one; its active step j is the latest
-t_j <= t (a step is held until t_{j+1} or until a newer valid result exists); expired steps are skipped. Then
-    P(A_cmd) = P(A_ref(t_j)) + clip_total(clip(dF_j) + clip(dD_j))   (pose channels, normalized; see Clipping)
-with A_ref(t_j) the paired reference interpolated at t_j (fdl.conventions.timing.interpolate_chunk) and the gripper
-from A_ref(t_j); the vector is unnormalized, the rotation decoded by Gram-Schmidt and the pose converted to an
-absolute command with the paired reference's S_k (fdl.conventions.layout.to_absolute). With no valid result the
-executor falls back to the latest completed reference alone, interpolated at t itself (held at its last step
-past the chunk end); with no reference at all `command` returns None and the loop holds the robot.
-
-Clipping, in PHYSICAL units per arm (CorrectionClip). A correction c (normalized pose channels) applied to the
-reference pose r = P(A_ref(t_j)) moves each arm's TCP by its translation |c_p * std_p| (mm, the relative
-translation of the S_k frame, a rotation away from the base frame) and turns it by the geodesic angle between
-the Gram-Schmidt decodings of r and r + c (de-normalized 6D columns; deg). A bound scales the translation down
-to its norm bound and, where the angle exceeds its bound, replaces the corrected rotation by the one on the
-geodesic from R(r) to R(r + c) at exactly the bound (6D columns of that rotation minus r), arm by arm; a
-correction within its bounds passes unchanged. The separate corrections dF_hat and dD_hat are each clipped with
-(clip_translation_mm, clip_rotation_deg); then the TOTAL correction is clipped with (clip_total_translation_mm,
-clip_total_rotation_deg) for EVERY prediction type: prediction = "corrections" (the sum of the clipped parts),
-"combined" (single_head: dF_hat is the whole correction, dD_hat = 0) and "full_action" (the student predicts
-P(cond) + Gamma, the total is dF_hat + dD_hat - P(A_ref(t_j))), so no variant can move further from the
-reference than another by construction. The defaults (configs/base.yaml deploy.clip_*: 30 mm and 2 deg per
-part and in total) come from the targets the student is trained on: on the small-profile usb_insertion targets
-(9106 samples x K = 5 steps, `fdl analyze target-magnitudes`) the 99.9th percentile is 2.8 mm /
-0.014 deg for dF (max 3.4 mm), 25.6 mm / 0.18 deg for dD (max 34 mm / 0.29 deg) and 25.5 mm / 0.18 deg for
-the total, so the bounds stop outliers only; the rotation bound leaves headroom for tasks that turn the hand
-(in z-units, rotation channels whose std sat at the normalizer's floor allowed +-0.17 deg, while translation
-channels allowed +-21 to +-70 mm).
-
-Stale references (ExecutorConfig.stale_reference = deploy.stale_reference, trained_max_age_s = the largest cache
-age of the student's training samples, recorded in its checkpoint: fdl.stages.student). A student query is
-BEYOND RANGE when its age t_s - t_k exceeds trained_max_age_s (TIME_EPS tolerance; never with the default
-math.inf, e.g. a checkpoint that predates the record). Its results are executed by the same validity and step
-rules as any other, and when the active result at t is beyond range:
-    extrapolate      (default, today's behaviour) executed as usual: the student extrapolates its timing features
-    clamp            the query's timing age is clamped to trained_max_age_s when it starts (xi = [max, phase], the
-                     phase of the true age, so it still says where t_j falls between chunk steps); executed as usual
-    reference_alone  the correction is not executed: the command is the latest reference alone at t (what the
-                     reference-only method commands), source "reference"
-    hold             the last command is held (the same pose, gripper included), source "held"; with no command yet,
-                     the latest reference alone at t
-Every command of a beyond-range active result carries beyond_range=True and the query's true age (cache_age_s),
-so the loop counts the corrections executed beyond the trained range (extrapolate, clamp) and the ticks the rule
-replaced (reference_alone, hold).
-
-Flags (ExecutorConfig; fdl.methods sets them per method, docs/architecture.md sec. 6):
-    use_force_correction / use_delay_correction: dF_hat / dD_hat (which includes Gamma) executed or dropped; with
-        both off no student runs and command(t) = the latest reference interpolated at t, re-expressed absolutely
-        with its S_k
-    prediction: corrections (dF_hat and dD_hat) | combined (dF_hat is the total, dD_hat = 0) | full_action (the
-        student predicts P(cond) + Gamma)
-    direct_chunks: the submitted chunks (a teacher's, conditioned) are executed directly at t, no student
-What the student receives (its own wrench history, a measured zero, another episode's) is the policy's business
-(fdl.deploy.policy), not the executor's.
-Workspace and speed limits are enforced by the simulator's controller, not here.
+Its rules (references, student queries, validity, the command, clipping, stale references, flags):
+docs/evaluation.md, "The executor".
 """
 
 from __future__ import annotations

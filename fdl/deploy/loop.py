@@ -14,52 +14,8 @@ from it; the same episodes in the same batches give the same results on one mach
 docs/reproducibility.md). Both drive the same per-env tick logic
 (_Episode); each env keeps its own executor (Policy.replica), renderer, clocks and seeds.
 
-Time. Every decision runs on the episode clock t = tick / control_hz (obs["time"]); the models are
-evaluated when a query STARTS and their results are handed to the executor with a simulated ready time,
-so the outcome never depends on how fast the evaluating machine is (wall time is only reported).
-
-Teacher (reference) queries, serial like the paper's ~5 Hz teacher. A query k starts on an image-frame
-tick t_k when the previous query is ready (r_{k-1} <= t_k) and at least deploy.reference_period_s after
-the previous start; it uses that frame's images, the instruction and S_k = the state at t_k, with noise
-eps_k from torch.Generator(query_noise_seed(trial seed, k)) (fdl.data.schedule), and becomes ready at
-    r_k = t_k + latency,  latency = reference_latency_s (direct_latency_s for the direct baselines, when set)
-                                    x Policy.latency_factor (real-time chunking's guidance; else 1)
-                                    + additional_latency_s + jitter (N(0, latency_jitter_s), seeded per trial)
-so with the defaults (0.19 s, frames at 30 Hz) the references refresh every 0.2 s and the first one is
-used from t = 0.19 s. The executor (fdl.deploy.executor) never uses a reference before its ready time.
-
-Re-generation (the implicit_rdp method, fdl.methods.implicit_rdp.regeneration). Its chunk queries start every
-deploy.implicit_rdp_chunk_period_s instead (on a frame tick, the process free), every call's latency is
-deploy.implicit_rdp_latency_ratio x reference_latency_s (never direct_latency_s: the ratio is the paper's against
-the reference action) + additional_latency_s + jitter, and on the ticks between them (every
-implicit_rdp_regen_every_ticks-th, when the previous call is ready and the chunk's last step lies ahead) the policy
-re-generates its chunk from the wrench measured so far (Policy.regenerate), submitted like a teacher query's result
-with the chunk's t_k and S_k. result.regenerations counts them.
-
-Student queries. On every control tick that is a multiple of control_hz / student_hz, when the previous
-student result is ready, the loop starts `executor.start_student_query(t)` (which pairs the query with
-the latest ready reference), evaluates the student on those inputs, the normalized S_t and the wrench
-history F_t (fdl.deploy.inputs.WrenchHistory), and completes it with ready time t + student_latency_s; with
-the paper's 2.4 ms the result is first used at the next control tick.
-
-Input audit. The policy records, per episode, the largest absolute component of the PHYSICAL wrench history
-(de-normalized from what the network received, N and N*m, padded steps excluded: wrench_input_max) over
-every student query (result.student_wrench_input_max_n) and every teacher query that reads a wrench
-(result.teacher_wrench_input_max_n); None where the network never receives a wrench.
-
-Cache ages. On every tick a student result commands, the age t_s - t_k its query was given (Command.cache_age_s)
-joins result.correction_cache_ages_s, the deployed counterpart of the stage-3 training ages (the latency study
-compares them); result.corrections_beyond_range counts those ticks whose query was older than the student's
-trained ages, result.stale_reference_ticks the ticks deploy.stale_reference replaced such a correction
-(reference_alone, hold; fdl.deploy.executor).
-
-Command. `executor.command(t)` -> absolute sim.Command (gripper clipped to [0, 1]); while no reference is
-ready (the first ~0.19 s) the robot holds its initial pose. The episode ends like sim.recorder's expert
-episodes: success held for hold_success_s (success, completion time = when the held success began),
-failure (task failure or unstable physics) or the time limit. Over every observed tick: peak_force_n, the
-peak (max over arms) of the estimated contact force norm low-pass filtered like a real robot's
-(sim.wrench.ContactForceLowPass; the paper's peak force), and peak_true_force_n, the peak of the simulator's
-true contact force norm (impact transients of the 1 kHz solver included).
+Its clock and rules (time, teacher queries and their latency, a sampler's own period and re-generations, student
+queries, the input audit, cache ages, the command and the episode end): docs/evaluation.md, "The agent loop".
 """
 
 from __future__ import annotations

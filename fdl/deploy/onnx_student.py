@@ -19,20 +19,7 @@ Opset 18 (OPSET): onnxruntime has run it since 1.14, and it keeps scaled_dot_pro
 MatMul/Softmax. From opset 23 the exporter emits ONNX's Attention operator instead, whose CPU kernel in
 onnxruntime 1.32 rejects the student's broadcast key mask (B, 1, 1, L) at run time.
 
-Metadata (the model's metadata_props, key `fdl`, JSON), what a runtime checks before it trusts the file:
-the input and output names, dtypes and shapes ("batch" for the dynamic one), the student's architecture
-(CorrectionStudent.spec()), `weights_sha256` (fingerprint() of the exported weights; check_matches compares it
-with the deployed checkpoint's student), the run it came from (directory name, checkpoint, sha256 of its
-config.yaml) and `max_abs_diff`, the largest difference from the fused path measured at export on the export's
-inputs (the export refuses to write a file above EXPORT_TOLERANCE). The file is written to a temporary name in
-its directory and renamed, so a reader never sees half a file.
-
-Values. The exported graph checks no values (an exporter cannot branch on them: fdl.models.correction_student.check_inputs);
-OnnxStudent checks the same shapes, the context mask and the finite wrench history in Python before each call,
-with the torch paths' errors. A batch is one onnxruntime call.
-
-onnx, onnxruntime and onnxscript (torch.onnx's exporter needs it) are the optional extra `onnx` of the package:
-pip install -e '.[onnx]'; without them the functions that need them raise a ModuleNotFoundError that says so.
+More: docs/evaluation.md, "The exported student's contract".
 """
 
 from __future__ import annotations

@@ -10,27 +10,7 @@
         timing     (B, 2) xi_{t,k} = [cache age t - t_k (s), interpolation phase] (fdl.data.schedule)
         -> dF_hat, dD_hat (B, K, 9A) force and delay corrections in normalized pose coordinates
 
-Tokens (width d, each plus a learned type embedding): Z_ctx (context_tokens of them), u_F, P_S(S_t),
-P_A(vec A_ref(t_1:K)), P_xi(xi), q_corr, in that order.
-  Z_ctx: attention pooling with learned queries. The pooled prefix is projected to d (Linear + LayerNorm),
-         `context_tokens` learned queries attend to it under its validity mask (padded prefix tokens are
-         never read), then a feed-forward; a Perceiver-style read-out whose cost does not grow with d_E.
-  u_F:   a CausalTCN (the teacher's E_T^F architecture, own weights) over the wrench history.
-  P_S, P_A: linear maps; P_xi: a 2-layer MLP (2 numbers need a nonlinearity to become a useful token).
-Phi: n_layers pre-norm SelfAttentionBlocks over all tokens (bidirectional) and a final LayerNorm; its
-output at q_corr feeds the heads. The two evaluations of Phi (Eq. 12-13) share weights and run as ONE
-batched call of batch 2B: rows 0..B-1 see every token -> W_force -> dF_hat; rows B..2B-1 have the force
-token masked out as an attention key in every layer AND its content replaced by zeros (type embedding
-only), so dD_hat is exactly independent of the wrench history (bitwise, whatever the attention kernel)
-and the delay loss sends no gradient into the force encoder.
-heads = "single" (single_head ablation): one pass over all tokens and one head W_force predicting the
-SUM dF + dD; it is returned as dF_hat with dD_hat = zeros, so the executor's composition
-P(A_ref) + dF_hat + dD_hat is unchanged and the stage-3 loss for this variant is l(dF_hat, dF + dD).
-
-Inference: `student.compile_inference()` returns the fused path (fdl.models.student_inference), the same
-function with the weights precomputed into fewer and larger ops (about a third of the module path's latency
-at batch 1 on one CPU thread; `fdl bench student`), equal to forward() up to float rounding. Deployment and
-stage-3 validation call it explicitly; forward() is always the module-by-module path.
+More: docs/training.md, "The correction student's network".
 """
 
 from __future__ import annotations

@@ -7,37 +7,7 @@ clock, teacher queries in flight to their server, commands to the robot (fdl.run
     result = loop.run(seconds=30.0)        # or loop.run(until=robot.episode_ended)
     result.summary() -> {"ticks", "missed_ticks", "tick_period_ms_p50", ...};  result.trace: per-tick arrays
 
-Timeline (period P = 1 / data.control_hz; the robot's state tick n is due at epoch + n P). Tick k starts at
-epoch + k P + realtime.tick_phase_ms (fdl.runtime.clock: absolute deadlines, no drift, late ticks skipped) and
-runs at episode time t = k P, the time of the robot's state tick k:
-  1. the latest proprioception, wrench and frames are read; a wrench sample newer than the last joins the history
-     (fdl.deploy.inputs.WrenchHistory, at its timestamp); a frame taken since the previous tick makes this a frame
-     tick;
-  2. a teacher reply that has arrived is submitted to the executor, ready at t;
-  3. command: executor.command(t) under the executor's unchanged rules (a tick without a fresh result holds the
-     valid step, expired steps are skipped, stale references never used), or the pose of the first state until a
-     reference is ready, sent to the robot. The tick's deadline is epoch + k P + realtime.command_deadline_ms; a
-     later command is a missed deadline (the robot keeps its previous command for that tick), and so is a skipped
-     tick and one before the robot's first state;
-  4. teacher: a new query starts when the previous one has been answered, at least deploy.reference_period_s
-     after the previous start and on a frame tick: fdl.deploy.loop's rules, with the real reply in place of the
-     simulated latency, and its noise eps_k of the trial seed;
-  5. student: on its tick grid (deploy.student_hz), once the previous result is ready, a query starts at t (the
-     executor pairs it) and runs here; its result is ready when it finished, so the executor uses it from the next
-     tick on, as the simulated loop does with its 2.4 ms.
-The simulated loop starts the queries before it commands; here they come after the command, which changes no
-decision (a query started at t is ready after t, so command(t) cannot use it) and keeps their compute off the
-deadline. For the same reason the next tick's command is composed at the end of this one: the executor memoizes a
-student step's composition, so at the next tick only a reference that arrived meanwhile (it changes the command
-when no student result is valid) costs anything before the command goes out; the command is the executor's
-command(t) at that tick either way.
-The watchdog (fdl.runtime.watchdog) stops the robot on missed deadlines in a row or a lost teacher. A robot fault,
-a watchdog trip, Ctrl-C (KeyboardInterrupt) or the end of the run ends the loop (`stopped_by`), and the robot is
-told to stop whenever the loop ends, an error included.
-
-Latencies as the loop sees them: a reference's is from its query's send to the tick that received it (so it is
-a multiple of the tick grid's resolution), the student's is the wall time of its query (inputs, both passes and
-the executor's bookkeeping).
+More: docs/realtime.md, "The control loop's timeline".
 """
 
 from __future__ import annotations

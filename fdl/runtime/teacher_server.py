@@ -25,16 +25,7 @@ forward pass took less), so a fast machine answers like the paper's 190 ms teach
 holds across a network. A failed query is answered with an error message, never fatal to the server. The
 client's `pending_since` (host clock) and `exited()` are what the watchdog reads from its own thread.
 
-`fingerprint(policy)`: a digest of the method name, the chunk shape and the normalizer, checked at start-up, so a
-remote server of another run is refused instead of sending references in another normalization.
-
-Exposure (fdl.runtime.endpoints, fdl.runtime.queries). A server binds loopback unless told otherwise, and binding
-any other interface needs CURVE keys, whose public half its clients pin. Before the policy is built the endpoint and
-the keys are checked and a probe socket binds the endpoint, so a bad endpoint, a port in use or a missing key is a
-one-line error at once. The listening socket drops any frame larger than the served policy's largest query frame
-(zmq.MAXMSGSIZE, before it is read) and queues at most RECEIVE_QUEUE messages per peer; every query is checked
-(check_query) before the policy sees it and a bad one is answered with a one-line error. The client checks every
-reply (check_reply: a finite chunk of the run's shape, relative to the S_k it sent).
+More: docs/realtime.md, "The teacher server".
 """
 
 from __future__ import annotations
