@@ -25,6 +25,7 @@ data:
   force_history_s: 0.1
   batch_size: 32
   num_workers: 0
+  augment_shift_px: 0        # random shift of training images, px (stages 1-2; 0: off)
 model:
   d_model: 96
   n_heads: 4
@@ -62,6 +63,7 @@ stage1:
   max_steps: 3000
   grad_clip: 1.0
   val_every_steps: 250
+  ema_decay: 0.0              # EMA of the weights, deployed (0: off)
 stage2:
   lr: 1.0e-3
   weight_decay: 0.0
@@ -69,6 +71,7 @@ stage2:
   max_steps: 1000
   grad_clip: 1.0
   val_every_steps: 250
+  ema_decay: 0.0              # EMA of the weights, deployed (0: off)
 trainer:
   accelerator: cpu
   devices: 1
@@ -117,6 +120,7 @@ stage3:
   max_steps: 3000
   grad_clip: 1.0
   val_every_steps: 250
+  ema_decay: 0.0              # EMA of the weights, deployed (0: off)
 deploy:                  # asynchronous deployment + evaluation in the simulator (simulated latencies)
   checkpoint: last       # last | best
   reference_latency_s: 0.19   # teacher forward pass (paper 189.7 ms)

@@ -28,6 +28,7 @@ from fdl.data.datamodule import DemoDataModule
 from fdl.methods import CORE_ARCHITECTURE, network_package
 from fdl.runs import STAGES
 from fdl.stages.agnostic import AgnosticModule, load_teacher
+from fdl.stages.recipe import weight_averaging
 from fdl.stages.student import StudentModule
 from fdl.stages.teacher import TeacherModule
 from fdl.targets.corrections import CorrectionDataModule
@@ -234,7 +235,8 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
         strategy=_strategy(cfg.trainer.strategy), num_nodes=cfg.trainer.num_nodes,
         use_distributed_sampler=False,  # the ResumableLoader shards each epoch itself (fdl.data.loader)
         precision=cfg.trainer.precision, logger=TensorBoardLogger(str(out), name="tb", version=""),
-        callbacks=[best, resume_point, RandomState(), LearningRateMonitor(logging_interval="step"), *(callbacks or [])],
+        callbacks=[best, resume_point, RandomState(), LearningRateMonitor(logging_interval="step"),
+                   *filter(None, [weight_averaging(optim)]), *(callbacks or [])],
         plugins=[WeightsOnlyIO()],
         val_check_interval=optim.val_every_steps, check_val_every_n_epoch=None,  # every N global steps
         log_every_n_steps=cfg.trainer.log_every_n_steps, enable_progress_bar=cfg.trainer.progress_bar,

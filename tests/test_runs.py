@@ -62,12 +62,15 @@ def final_state(cfg, stage="stage1"):
     return torch.load(runs.checkpoint(cfg, stage), weights_only=True)["state_dict"]
 
 
-def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_root):
-    whole = cfg_of(tmp_path / "whole", data_root)
+# the recipe's weight average and image shift resume too: the average and its count from the checkpoint, the
+# shifts from the run seed and the global step
+@pytest.mark.parametrize("recipe", [(), ("stage1.ema_decay=0.9", "data.augment_shift_px=2")], ids=["plain", "recipe"])
+def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_root, recipe):
+    whole = cfg_of(tmp_path / "whole", data_root, *recipe)
     expected = train("stage1", whole)
     assert expected["steps"] == 12 and expected["train_samples"] % 8 != 0  # epochs end in a partial batch
 
-    cut = cfg_of(tmp_path / "cut", data_root)
+    cut = cfg_of(tmp_path / "cut", data_root, *recipe)
     # killed at 7: resumes after the validation at step 6 (mid-epoch); killed at 11: resumes from the
     # step checkpoint at 10 (an epoch boundary), so both kinds of resume point are crossed
     for step in (7, 11):
@@ -79,6 +82,20 @@ def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_r
     assert not [w for w in caught if "not resumable" in str(w.message)]
     a, b = final_state(whole), final_state(cut)  # last.ckpt: the final step of both
     assert [k for k in a if not torch.equal(a[k], b[k])] == []
+
+
+def test_the_weight_average_is_what_a_checkpoint_deploys_and_the_raw_weights_ride_beside_it(tmp_path, data_root):
+    cfg = cfg_of(tmp_path, data_root, "stage1.ema_decay=0.9")
+    train("stage1", cfg)
+    ckpt = torch.load(runs.checkpoint(cfg, "stage1"), weights_only=True)
+    average, raw = ckpt["state_dict"], ckpt["current_model_state"]
+    weights = [k for k in average if k.endswith(".weight")]
+    assert weights and any(not torch.equal(average[k], raw[k]) for k in weights)
+    assert int(ckpt["averaging_state"]["n_averaged"]) == 12  # one update per optimizer step
+    teacher = load_teacher(runs.checkpoint(cfg, "stage1"))
+    deployed = teacher.state_dict()
+    assert all(torch.equal(deployed[k.removeprefix("teacher.")], v) for k, v in average.items()
+               if k.startswith("teacher.") and k.removeprefix("teacher.") in deployed)
 
 
 def test_a_config_error_writes_nothing_and_a_failed_setup_locks_nothing(tmp_path, data_root):

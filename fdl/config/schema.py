@@ -78,6 +78,8 @@ class DataConfig:
     force_history_s: float = value(0.1, POSITIVE)  # T_F
     batch_size: int = value(32, AT_LEAST_ONE)
     num_workers: int = value(0, NON_NEGATIVE)
+    # random shift of the training images by up to this many pixels (stages 1-2; fdl.stages.recipe); 0: off
+    augment_shift_px: int = value(0, NON_NEGATIVE)
 
 
 @dataclass
@@ -145,6 +147,8 @@ class OptimConfig:
     max_steps: int = value(3000, AT_LEAST_ONE)
     grad_clip: float = value(1.0, NON_NEGATIVE)  # 0: no clipping
     val_every_steps: int = value(250, AT_LEAST_ONE)
+    # exponential moving average of the weights, validated, checkpointed and deployed (fdl.stages.recipe); 0: off
+    ema_decay: float = value(0.0, Range(0.0, 1.0, high_open=True))
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from fdl.conventions.normalizer import Normalizer
 from fdl.conventions.rotations import rotation_angle
 from fdl.models.flow import flow_loss, flow_terms, masked_mse
 from fdl.models.temporal_teacher import TemporalTeacher
+from fdl.stages.recipe import random_shift
 
 
 def as_run_config(cfg) -> DictConfig:
@@ -152,6 +153,16 @@ class FlowModule(L.LightningModule):
     def loss_weights(self) -> dict[str, float]:
         """The weight of every loss term of `losses` beside "flow" in the minimised sum (none here)."""
         return {}
+
+    def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
+        """Training batches get the recipe's random image shift (data.augment_shift_px; validation's never do),
+        drawn from the run seed and the global step."""
+        pad = int(self.cfg.data.augment_shift_px)
+        if pad and self.trainer is not None and self.trainer.training and "images" in batch:
+            seed = int(self.cfg.run.seed) * 1_000_003 + 104_729 + int(self.trainer.global_step)
+            generator = torch.Generator(device=batch["images"].device).manual_seed(seed)
+            batch = {**batch, "images": random_shift(batch["images"], pad, generator)}
+        return batch
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         b = batch["actions"].shape[0]
