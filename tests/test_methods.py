@@ -35,7 +35,8 @@ def test_the_executor_flags_and_inputs_of_every_method_are_consistent():
 
 def test_rows_are_validated_and_unknown_names_are_errors():
     # the paper's row order
-    assert NAMES[:7] == ("no_force_vla", "forcevla", "ta_vla", "implicit_rdp", "temporal_teacher", "rtc", "full")
+    assert NAMES[:8] == ("no_force_vla", "forcevla", "ta_vla", "implicit_rdp", "temporal_teacher", "rtc", "rtc_trained",
+                         "full")
     with pytest.raises(KeyError, match="unknown method 'fulll'"):
         method("fulll")
     with pytest.raises(ValueError, match="student_input"):

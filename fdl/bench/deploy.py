@@ -1,6 +1,9 @@
-"""Deployment cost on this CPU (small profile, one thread, freshly initialised networks):
+"""Deployment cost on this CPU (small profile, one thread, freshly initialised networks).
 
-More: BENCHMARKS.md, "How `fdl bench deploy` measures".
+    figures = measure(repeats=200, episodes=2, batch=None)   # the JSON object `fdl bench deploy --json` prints
+
+Every figure (query and tick costs per method, rollout throughput batched and not) is defined in BENCHMARKS.md,
+"How `fdl bench deploy` measures".
 """
 
 from __future__ import annotations
@@ -75,14 +78,19 @@ def _policies(cfg):
     ta_vla = METHODS["ta_vla"]
     ta_vla = Policy(ta_vla.name, _teacher(method_config(cfg, ta_vla.name), vocab, demo),
                     ExecutorConfig.from_run_config(cfg, **ta_vla.executor), ta_vla.reference_mode, **common)
-    row = METHODS["implicit_rdp"]
-    network = package(row.package).Network
-    slow_fast = network.from_config(compose(["small", f"tasks/{TASK}", row.overlay]), vocab, n_arms=1,
-                                    n_cameras=len(d.cameras)).eval()
-    slow_fast.normalizer.load_state_dict(teacher.normalizer.state_dict())
-    implicit_rdp = Policy(row.name, slow_fast, ExecutorConfig.from_run_config(cfg, **row.executor), row.reference_mode,
-                          sampler=chunk_sampler(cfg, row.name), **common)
-    return full, direct, rtc, ta_vla, implicit_rdp
+    implicit_rdp, rtc_trained = (_package_policy(cfg, name, vocab, teacher, common)
+                                 for name in ("implicit_rdp", "rtc_trained"))
+    return full, direct, rtc, ta_vla, implicit_rdp, rtc_trained
+
+
+def _package_policy(cfg, name: str, vocab, teacher, common: dict) -> Policy:
+    """The policy of a method whose package owns its network (freshly initialised, the teacher's normalizer)."""
+    row = METHODS[name]
+    network = package(row.package).Network.from_config(compose(["small", f"tasks/{TASK}", row.overlay]), vocab,
+                                                        n_arms=1, n_cameras=len(common["cameras"])).eval()
+    network.normalizer.load_state_dict(teacher.normalizer.state_dict())
+    return Policy(row.name, network, ExecutorConfig.from_run_config(cfg, **row.executor), row.reference_mode,
+                  sampler=chunk_sampler(cfg, row.name), **common)
 
 
 def _implicit_rdp_ms(policy: Policy, obs, instruction, repeats: int) -> tuple[float, float]:
@@ -95,11 +103,12 @@ def _implicit_rdp_ms(policy: Policy, obs, instruction, repeats: int) -> tuple[fl
     return chunk_ms, _median_ms(lambda: policy.regenerate(0.2, history), repeats)
 
 
-def _guided_query_ms(rtc: Policy, obs, instruction, history, eps, repeats: int) -> float:
-    """Median ms of an RTC teacher query guided by a committed previous chunk (autograd on: not inference mode)."""
-    rtc.reset()
-    rtc.executor.submit_reference(rtc.reference(0.11, obs, instruction, history, eps), ready_time=0.3)
-    return _median_ms(lambda: rtc.reference(0.31, obs, instruction, history, eps), repeats)
+def _committed_query_ms(policy: Policy, obs, instruction, history, eps, repeats: int) -> float:
+    """Median ms of a teacher query that follows a committed previous chunk (RTC's guidance needs autograd: call it
+    outside inference mode)."""
+    policy.reset()
+    policy.executor.submit_reference(policy.reference(0.11, obs, instruction, history, eps), ready_time=0.3)
+    return _median_ms(lambda: policy.reference(0.31, obs, instruction, history, eps), repeats)
 
 
 def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_) -> dict:
@@ -109,7 +118,7 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
         cfg = compose(["small", f"tasks/{TASK}"])
         with torch.random.fork_rng():  # the same untrained networks in every run: rollouts comparable across runs
             torch.manual_seed(0)
-            full, direct, rtc, ta_vla, implicit_rdp = _policies(cfg)
+            full, direct, rtc, ta_vla, implicit_rdp, rtc_trained = _policies(cfg)
         env = sim.make_env(TASK, cameras=True, config=sim.EnvConfig(
             cameras=sim.CameraConfig(height=cfg.data.image_size, width=cfg.data.image_size)))
         agent = AgentConfig.from_run_config(cfg, time_limit_s=EPISODE_S)
@@ -122,8 +131,9 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
         eps = torch.randn(1, full.horizon, full.action_dim, generator=torch.Generator().manual_seed(0))
         instruction = env.task.instruction
         few = max(20, repeats // 10)
-        rtc_ms = _guided_query_ms(rtc, obs, instruction, history, eps, few)
+        rtc_ms = _committed_query_ms(rtc, obs, instruction, history, eps, few)
         with torch.inference_mode():
+            rtc_trained_ms = _committed_query_ms(rtc_trained, obs, instruction, history, eps, few)
             reference_ms = _median_ms(lambda: full.reference(0.11, obs, instruction, history, eps), few)
             direct_ms = _median_ms(lambda: direct.reference(0.11, obs, instruction, history, eps), few)
             ta_vla_ms = _median_ms(lambda: ta_vla.reference(0.11, obs, instruction, torques, eps), few)
@@ -148,6 +158,7 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
         "threads": 1, "load_average_1min": os.getloadavg()[0], "profile": "small",
         "executor_tick_ms": executor_ms, "student_query_ms": student_ms, "reference_query_ms": reference_ms,
         "direct_query_ms": direct_ms, "rtc_query_ms": rtc_ms, "rtc_latency_factor": rtc_ms / direct_ms,
+        "rtc_trained_query_ms": rtc_trained_ms,
         "ta_vla_query_ms": ta_vla_ms,
         "implicit_rdp_chunk_ms": chunk_ms, "implicit_rdp_regeneration_ms": regeneration_ms,
         "implicit_rdp_chunk_vs_reference": chunk_ms / reference_ms,

@@ -33,12 +33,14 @@ from fdl.config.checks import (
 )
 from fdl.config.sections import section_dataclass
 from fdl.conventions.layout import FORCE_PER_ARM
+from fdl.methods import CORE_ARCHITECTURE, NETWORK_PACKAGES
 from sim import TASKS
 
 ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
 FORCE_ENCODERS = ("tcn", "instant", "none")  # TCN over the history | latest wrench only | no force input
 FORCE_SIGNALS = tuple(FORCE_PER_ARM)  # the force history's signal: TCP wrench | external joint torques J(q)^T w
-ARCHITECTURES = ("teacher", "implicit_rdp")  # the stage-1 model: temporal teacher | ImplicitRDP's slow-fast policy
+# the stage-1 model: the core's temporal teacher, or a method package's own network (fdl.methods.network_package)
+ARCHITECTURES = (CORE_ARCHITECTURE, *NETWORK_PACKAGES)
 HEADS = ("separate", "single")  # student heads: W_force + W_delay | one head on dF + dD
 STUDENT_BACKENDS = ("torch", "onnx")  # what runs the deployed student: its fused torch path | onnxruntime
 PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-true", "bf16-true")

@@ -4,6 +4,7 @@
     cache = ReferenceCache(n_arms=A)
     rid = cache.submit(ref, ready_time=r_k)        # usable from r_k on, never before
     cache.latest(t) -> CachedReference | None      # the most recently STARTED reference with r_k <= t
+    seen = previous_chunk_at(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, chunk_hz)   # by query k
 
 A reference is the force-agnostic teacher's chunk queried at t_k from the state S_k: the chunk in
 normalized coordinates relative to S_k (fdl.conventions.layout, fdl.conventions.normalizer), S_k itself as absolute
@@ -29,8 +30,9 @@ from dataclasses import dataclass
 
 import torch
 
-from fdl.conventions.layout import PER_ARM
-from fdl.conventions.timing import TIME_EPS
+from fdl.conventions.layout import PER_ARM, reexpress
+from fdl.conventions.normalizer import Normalizer
+from fdl.conventions.timing import TIME_EPS, interpolate_chunk
 from fdl.models.prefix import Prefix
 
 
@@ -187,3 +189,30 @@ class ReferenceCache:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+
+@dataclass(frozen=True)
+class PreviousChunk:
+    """The previous reference as a new query k sees it (previous_chunk_at)."""
+
+    chunk: torch.Tensor  # (H, 10A) float32 normalized, its steps read at t_k + i / f_A, relative to S_k
+    overlap: int  # the new chunk's steps the previous one still covers
+    delay_steps: int  # d = ceil(delay f_A): the new chunk's steps that execute while query k runs
+
+
+def previous_chunk_at(previous: CachedReference, t_k: float, pos_k: torch.Tensor, rot_k: torch.Tensor,
+                      normalizer: Normalizer, n_arms: int, horizon: int, chunk_hz: float) -> PreviousChunk:
+    """What a query started at t_k from S_k = (pos_k, rot_k) inherits of the previous reference: its chunk read at
+    the new chunk's step times as the executor reads it (interpolate_chunk) and re-expressed relative to S_k, the
+    steps it still covers, and the inference delay in steps, estimated as on a robot by the previous query's own
+    (r_{k-1} - t_{k-1}). Real-time chunking guides towards it; training-time RTC commits its first d steps."""
+    f = chunk_hz
+    times = t_k + torch.arange(horizon, dtype=torch.float64) / f  # the new chunk's step times
+    last = previous.query_time + (previous.chunk.shape[0] - 1) / f  # the previous chunk's last step
+    overlap = int((times <= last + TIME_EPS).sum())
+    committed = interpolate_chunk(previous.chunk.double(), previous.query_time, times, f)  # A_{k-1}(t_k + i / f)
+    raw = normalizer.unnormalize_actions(committed)
+    moved = reexpress(raw, previous.state_pos.double(), previous.state_rot.double(), pos_k.double(), rot_k.double(),
+                      n_arms)
+    delay = math.ceil((previous.ready_time - previous.query_time) * f - 1e-9)
+    return PreviousChunk(normalizer.normalize_actions(moved.float()), overlap, delay)

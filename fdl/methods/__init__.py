@@ -40,7 +40,8 @@ KINDS = ("full", "execution", "retrain", "baseline")
 GROUPS = ("main", "execution", "supervision")
 STUDENT_INPUTS = ("measured", "zeroed", "shuffled")
 REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
-PACKAGES = ("implicit_rdp", "rtc")  # fdl/methods/<package>/: each method with code of its own
+PACKAGES = ("implicit_rdp", "rtc", "rtc_trained")  # fdl/methods/<package>/: each method with code of its own
+NETWORK_PACKAGES = ("implicit_rdp", "rtc_trained")  # those that train a stage-1 network of their own
 CORE_ARCHITECTURE = "teacher"  # model.architecture of the core's temporal teacher; any other names its package
 EXECUTOR_FLAGS = ("use_force_correction", "use_delay_correction", "direct_chunks", "prediction")
 
@@ -94,6 +95,8 @@ _ROWS = (
            reference_mode="conditioned"),
     Method("rtc", "baseline", "Real-time chunking (on the Temporal Teacher)", "main", "stage1", None, _DIRECT,
            reference_mode="conditioned", package="rtc"),
+    Method("rtc_trained", "baseline", "Training-time RTC", "main", "stage1", "baselines/rtc_trained", _DIRECT,
+           reference_mode="conditioned", package="rtc_trained"),
     Method("full", "full", "ForceDelta-VLA (full)", "main", "stage3"),
     Method("reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF),
     Method("no_force_correction", "execution", "w/o force correction", "execution", "stage3", None,

@@ -1,12 +1,12 @@
 """The action expert: [state token, force token?, H noisy action tokens] attending to the prefix -> velocity.
 
     expert = ActionExpert(state_dim, action_dim, horizon, d_model, n_heads, n_layers)
-    out = expert(prefix, state (B, Ds), force_token (B, d) or None, x_tau (B, H, Da), tau (B,))
+    out = expert(prefix, state (B, Ds), force_token (B, d) or None, x_tau (B, H, Da), tau (B,) or (B, H))
     out.velocity (B, H, Da), out.hidden (B, H, d)   # final hidden states of the action tokens
 
-Action token j = W_a x_tau,j + MLP(sinusoid(tau)) + step embedding j. Each layer: self-attention
-among the suffix tokens (bidirectional), cross-attention to the prefix tokens (prefix mask
-respected), feed-forward; pre-norm; final LayerNorm; linear velocity head.
+Action token j = W_a x_tau,j + MLP(sinusoid(tau_j)) + step embedding j (tau_j = tau, or its own per step).
+Each layer: self-attention among the suffix tokens (bidirectional), cross-attention to the prefix tokens
+(prefix mask respected), feed-forward; pre-norm; final LayerNorm; linear velocity head.
 """
 
 from __future__ import annotations
@@ -72,15 +72,15 @@ class ActionExpert(nn.Module):
     def forward(self, prefix: Prefix, state: torch.Tensor, force_token: torch.Tensor | None, x_tau: torch.Tensor,
                 tau: torch.Tensor) -> ExpertOutput:
         """The flow velocity (B, H, Da) and the action tokens' final hidden states (B, H, d) for state (B, Ds),
-        force_token (B, d) or None, x_tau (B, H, Da) and flow times tau (B,)."""
+        force_token (B, d) or None, x_tau (B, H, Da) and flow times tau (B,), or one per chunk step (B, H)."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim):
             raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
         if x_tau.shape != (b, self.horizon, self.action_dim):
             raise ValueError(f"x_tau must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), "
                              f"got {tuple(x_tau.shape)}")
-        if tau.shape != (b,):
-            raise ValueError(f"tau must be (B,) = ({b},), got {tuple(tau.shape)}")
+        if tau.shape not in ((b,), (b, self.horizon)):
+            raise ValueError(f"tau must be (B,) = ({b},) or (B, H) = ({b}, {self.horizon}), got {tuple(tau.shape)}")
         if prefix.batch_size != b:
             raise ValueError(f"the prefix has batch size {prefix.batch_size}, the state {b}")
         suffix = [(self.state_in(state) + self.type_embedding[0])[:, None]]
@@ -88,8 +88,8 @@ class ActionExpert(nn.Module):
             if force_token.shape != (b, self.d_model):
                 raise ValueError(f"force_token must be (B, d) = ({b}, {self.d_model}), got {tuple(force_token.shape)}")
             suffix.append((force_token + self.type_embedding[1])[:, None])
-        time = flow_time_embedding(self.time_mlp, tau, self.d_model)
-        actions = self.action_in(x_tau) + time[:, None] + self.step_embedding + self.type_embedding[2]
+        time = flow_time_embedding(self.time_mlp, tau.reshape(-1), self.d_model).reshape(b, -1, self.d_model)
+        actions = self.action_in(x_tau) + time + self.step_embedding + self.type_embedding[2]
         x = torch.cat(suffix + [actions], dim=1)
         for block in self.blocks:
             x = block(x, prefix)

@@ -23,11 +23,10 @@ from dataclasses import dataclass
 
 import torch
 
-from fdl.conventions.layout import reexpress
 from fdl.conventions.normalizer import Normalizer
-from fdl.conventions.timing import TIME_EPS, interpolate_chunk
 from fdl.deploy.chunk_sampler import ChunkSampler
 from fdl.deploy.inputs import state_pose
+from fdl.deploy.reference import previous_chunk_at
 from fdl.models.prefix import Prefix
 
 MASKS = ("exp", "linear", "hard")
@@ -64,18 +63,9 @@ def mask_weights(horizon: int, delay_steps: int, overlap: int, mask: str) -> tor
 def guidance(previous, t_k: float, pos_k: torch.Tensor, rot_k: torch.Tensor, normalizer: Normalizer, n_arms: int,
              horizon: int, settings: RtcSettings) -> tuple[torch.Tensor, torch.Tensor]:
     """(target (H, 10A), weights (H,)) for query k from the previous reference (a CachedReference: its ready time
-    gives the delay)."""
-    f = settings.chunk_hz
-    times = t_k + torch.arange(horizon, dtype=torch.float64) / f  # the new chunk's step times
-    last = previous.query_time + (previous.chunk.shape[0] - 1) / f  # the previous chunk's last step
-    overlap = int((times <= last + TIME_EPS).sum())
-    committed = interpolate_chunk(previous.chunk.double(), previous.query_time, times, f)  # A_{k-1}(t_k + i / f)
-    raw = normalizer.unnormalize_actions(committed)
-    moved = reexpress(raw, previous.state_pos.double(), previous.state_rot.double(), pos_k.double(), rot_k.double(),
-                      n_arms)
-    target = normalizer.normalize_actions(moved.float())
-    delay = math.ceil((previous.ready_time - previous.query_time) * f - 1e-9)
-    return target, mask_weights(horizon, delay, overlap, settings.mask).float()
+    gives the delay; fdl.deploy.reference.previous_chunk_at reads it)."""
+    seen = previous_chunk_at(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, settings.chunk_hz)
+    return seen.chunk, mask_weights(horizon, seen.delay_steps, seen.overlap, settings.mask).float()
 
 
 @dataclass(frozen=True, kw_only=True)
