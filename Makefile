@@ -153,7 +153,7 @@ eval: $(STAMP) ## evaluate METHODS (trains what is missing): make eval PROFILE=s
 		$(if $(TRIALS),--trials $(TRIALS))
 
 # Table II's methods, and the profile of the tables of record (docs/evaluation.md, "Records and RESULTS.md")
-TABLE2_METHODS := no_force_vla forcevla ta_vla implicit_rdp temporal_teacher rtc full
+TABLE2_METHODS := no_force_vla forcevla ta_vla implicit_rdp temporal_teacher rtc rtc_trained a2c2 full
 RECORD_PROFILE ?= small
 table2: $(STAMP) ## Table II row of record of TASK (RECORD_PROFILE, 20 trials; trains what is missing): records under results/
 	$(BIN)/fdl eval $(RECORD_PROFILE) tasks/$(TASK) $(ROOTS) trainer.threads=1 $(ARGS) --methods $(TABLE2_METHODS) \
@@ -166,7 +166,7 @@ ablations: $(STAMP) ## every sec. 6 variant on the paper's 4 ablation tasks (or 
 	$(BIN)/fdl ablations --profile $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS)) $(if $(DRY_RUN),--dry-run)
 
-study-latency: $(STAMP) ## success and peak force vs added reference latency, full vs temporal_teacher (usb, plug insertion)
+study-latency: $(STAMP) ## success and peak force vs added reference latency, ForceDelta, the Temporal Teacher, rtc, rtc_trained, a2c2 (usb, plug insertion)
 	$(BIN)/fdl study latency $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS)) $(if $(LATENCIES),--latencies $(LATENCIES))
 

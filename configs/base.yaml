@@ -94,7 +94,7 @@ schedule:                # asynchronous schedule replay (docs/architecture.md se
   correction_hz: 100.0
   current_only: false    # true = no_schedule_replay
 targets:
-  reference: agnostic    # agnostic | zero_wrench
+  reference: agnostic    # agnostic | zero_wrench | conditioned (the teacher on F_k: a2c2)
   force_target: teacher  # teacher | demo
   schedule_seed: 0
   batch_size: 128
@@ -105,6 +105,7 @@ student:
   context_tokens: 4
   K: 5
   heads: separate        # separate | single
+  force_input: true      # false: the one head never reads the wrench (student.heads=single; a2c2)
   tcn_channels: 32
   tcn_kernel_size: 3
   tcn_dilations: [1, 2, 4]

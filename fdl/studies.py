@@ -47,7 +47,7 @@ def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
 def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies: list[float] | None = None,
                   trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
                   train: bool = True, progress: bool = True, backend: Backend | None = None) -> dict:
-    """Success and peak force vs additional reference latency, full vs temporal_teacher; evaluate()'s report."""
+    """Success and peak force vs additional reference latency of fdl.evaluate.LATENCY_METHODS; evaluate()'s report."""
     tasks = check_tasks(cfg, list(tasks or LATENCY_TASKS))
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
     if not grid or any(not x >= 0.0 for x in grid):

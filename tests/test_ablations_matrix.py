@@ -226,13 +226,13 @@ def fake_evaluate(monkeypatch):
     return calls
 
 
-def test_latency_study_runs_full_and_the_temporal_teacher_over_the_latency_grid(tmp_path, fake_evaluate, capsys):
+def test_latency_study_runs_its_methods_over_the_latency_grid(tmp_path, fake_evaluate, capsys):
     from fdl.cli import main
 
     args = ["study", "latency", "smoke", *_overrides(tmp_path), "--trials", "2", "--latencies", "0.2", "0", "0.1"]
     assert main(args) == 0
     (call,) = fake_evaluate
-    assert call["methods"] == ["full", "temporal_teacher"] and call["latency_study"] is True
+    assert call["methods"] == ["full", "temporal_teacher", "rtc", "rtc_trained", "a2c2"] and call["latency_study"] is True
     # By default the study runs the paper's insertion tasks, one per platform.
     assert call["latencies"] == [0.0, 0.1, 0.2] and call["tasks"] == ["usb_insertion", "plug_insertion"]
     assert call["latency_trials"] == 2

@@ -4,6 +4,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from fdl.config import compose, config_dir
 from fdl.deploy.executor import ExecutorConfig
@@ -29,14 +30,19 @@ def test_the_executor_flags_and_inputs_of_every_method_are_consistent():
     for m in METHODS.values():
         config = ExecutorConfig(**m.executor)
         assert config.uses_student == (m.deploys == "stage3"), m.name
-        assert config.direct_chunks == (m.reference_mode == "conditioned") == (m.deploys == "stage1"), m.name
+        assert config.direct_chunks == (m.deploys == "stage1"), m.name
         assert m.student_input == "measured" or config.uses_student, m.name
+        if m.reference_mode == "conditioned" and not config.direct_chunks:  # a conditioned chunk that is corrected:
+            overlay = OmegaConf.load(ROOT / "configs" / f"{m.overlay}.yaml")  # only by a head blind to the wrench
+            assert overlay.student.force_input is False and overlay.targets.reference == "conditioned", m.name
+        elif not config.direct_chunks:
+            assert m.reference_mode in ("agnostic", "zero_wrench"), m.name
 
 
 def test_rows_are_validated_and_unknown_names_are_errors():
     # the paper's row order
-    assert NAMES[:8] == ("no_force_vla", "forcevla", "ta_vla", "implicit_rdp", "temporal_teacher", "rtc", "rtc_trained",
-                         "full")
+    assert NAMES[:9] == ("no_force_vla", "forcevla", "ta_vla", "implicit_rdp", "temporal_teacher", "rtc", "rtc_trained",
+                         "a2c2", "full")
     with pytest.raises(KeyError, match="unknown method 'fulll'"):
         method("fulll")
     with pytest.raises(ValueError, match="student_input"):

@@ -36,7 +36,8 @@ def add_parser(sub) -> None:
                                                               "trace (plots/trace_<method>.png uses one)")
     parser.add_argument("--videos", type=int, default=0, help="trials per method and task saved as GIF videos")
     parser.add_argument("--latency-study", action="store_true",
-                        help="also run full and temporal_teacher at every additional reference latency")
+                        help="also run the latency study's methods (full, temporal_teacher, rtc, rtc_trained, a2c2) "
+                             "at every additional latency")
     parser.add_argument("--latencies", type=float, nargs="+", default=None,
                         help="additional latencies (s) of the study (default deploy.latency_study_s)")
     parser.add_argument("--latency-trials", type=int, default=None, help="trials per task and latency (default --trials)")

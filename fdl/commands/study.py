@@ -31,8 +31,8 @@ def add_parser(sub) -> None:
                             description="Evaluation studies beside the main comparison; both train what is missing.")
     studies = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
     latency = studies.add_parser(
-        "latency", help="success and peak force vs additional reference latency: full vs temporal_teacher",
-        description="ForceDelta-VLA (full) and the Temporal Teacher on the insertion tasks (one per platform), an added "
+        "latency", help="success and peak force vs additional reference latency: full, temporal_teacher and the rivals",
+        description="ForceDelta-VLA (full), the Temporal Teacher, RTC, training-time RTC and A2C2 on the insertion tasks (one per platform), an added "
                     "reference latency (deploy.additional_latency_s) at every grid point; prints the latency table "
                     "and writes plots/latency_sensitivity.png. The last line is a JSON summary.")
     _common(latency)

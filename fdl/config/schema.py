@@ -191,7 +191,9 @@ class ScheduleConfig:
 class TargetsConfig:
     """Paired-target extraction with the frozen teacher (docs/architecture.md sec. 4)."""
 
-    reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench")))  # learned mode | measured-zero query
+    # the reference A_k^ref the corrections are relative to: the learned agnostic mode | a measured-zero query |
+    # the teacher conditioned on the wrench history at t_k, the chunk the Temporal Teacher executes (a2c2)
+    reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench", "conditioned")))
     force_target: str = value("teacher", OneOf(("teacher", "demo")))  # P(cond) - P(ref) | P(demonstrated) - P(ref)
     schedule_seed: int = value(0, SEED)
     batch_size: int = value(128, AT_LEAST_ONE)  # correction samples per batched teacher call
@@ -205,6 +207,7 @@ class StudentConfig:
     context_tokens: int = 4  # Z_ctx tokens read out of the pooled prefix
     K: int = 5  # correction steps predicted per query
     heads: str = "separate"  # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
+    force_input: bool = True  # false: the force token is masked in its pass, a head blind to the wrench (a2c2)
     tcn_channels: int = 32
     tcn_kernel_size: int = 3
     tcn_dilations: tuple[int, ...] = (1, 2, 4)
@@ -214,6 +217,9 @@ class StudentConfig:
         object.__setattr__(self, "tcn_dilations", tuple(int(d) for d in self.tcn_dilations))
         if self.heads not in HEADS:
             raise ValueError(f"student.heads={self.heads!r} is not one of {HEADS}")
+        if not self.force_input and self.heads != "single":
+            raise ValueError("student.force_input=false makes one head that never reads the wrench: set "
+                             "student.heads=single")
         for name in ("d_model", "n_heads", "n_layers", "context_tokens", "K", "tcn_channels", "tcn_kernel_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"student.{name} must be >= 1, got {getattr(self, name)}")

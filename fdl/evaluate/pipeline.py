@@ -10,7 +10,7 @@ from the results (for callers that run the trials of several evaluations togethe
      method's config, fdl.evaluate.specs.method_config and the stage fdl.methods says it deploys), unless
      train=False
   2. trials of every (task, seed, method) with the paired seeds of rollouts.eval_seeds; optionally the
-     latency study (full and temporal_teacher at every deploy.latency_study_s additional latency)
+     latency study (LATENCY_METHODS at every deploy.latency_study_s additional latency)
   3. outputs in `out` (default <run.root>/eval/<tasks>-<env variant>-<profile>/):
         config.yaml      the resolved base config
         trials.json      every trial (rows) + seeds, methods, tasks;  trials.csv  the same rows (trace_path and
@@ -63,7 +63,8 @@ from fdl.methods import method as fdl_method
 from fdl.training import check_config, ensure, upstream
 from sim import TASKS, make_env
 
-LATENCY_METHODS = ("full", "temporal_teacher")
+# the methods of the latency study (Fig. 4): ForceDelta, the Temporal Teacher and the three rivals built against delay
+LATENCY_METHODS = ("full", "temporal_teacher", "rtc", "rtc_trained", "a2c2")
 PREFERRED_TRACE_TASK = "button_pressing"  # the paper's qualitative figure
 
 def _has_variant(task: str, variant: str) -> bool:

@@ -97,6 +97,8 @@ _ROWS = (
            reference_mode="conditioned", package="rtc"),
     Method("rtc_trained", "baseline", "Training-time RTC", "main", "stage1", "baselines/rtc_trained", _DIRECT,
            reference_mode="conditioned", package="rtc_trained"),
+    Method("a2c2", "baseline", "A2C2 (correction head without force)", "main", "stage3", "baselines/a2c2",
+           {"prediction": "combined"}, reference_mode="conditioned"),
     Method("full", "full", "ForceDelta-VLA (full)", "main", "stage3"),
     Method("reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF),
     Method("no_force_correction", "execution", "w/o force correction", "execution", "stage3", None,

@@ -9,6 +9,8 @@
                    times (fdl.conventions.timing.interpolate_chunk), normalized pose channels
         timing     (B, 2) xi_{t,k} = [cache age t - t_k (s), interpolation phase] (fdl.data.schedule)
         -> dF_hat, dD_hat (B, K, 9A) force and delay corrections in normalized pose coordinates
+    With heads = single, dF_hat is the one head's total and dD_hat zeros; with force_input = false that head runs on
+    Mask_F(C_t) (the wrench never enters: the a2c2 method).
 
 More: docs/training.md, "The correction student's network".
 """
@@ -125,6 +127,10 @@ class CorrectionStudent(nn.Module):
         key_mask[:, s] = False
         return masked, key_mask
 
+    def _single_pass(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The one pass of a single head: every token, or (student.force_input = false) Mask_F of them."""
+        return (tokens, None) if self.config.force_input else self.mask_force(tokens)
+
     # --- Phi and the heads ------------------------------------------------------------------------
     def phi(self, tokens: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
         """One evaluation of the shared attention module: (B, L, d), key mask (B, L) | None -> q_corr output (B, d)."""
@@ -141,7 +147,7 @@ class CorrectionStudent(nn.Module):
         """-> (dF_hat, dD_hat), each (B, K, 9A); both passes of Phi in one batched call (see the module doc)."""
         tokens = self.tokens(context, force, force_mask, state, reference, timing)
         if self.delay_head is None:
-            total = self._head(self.force_head, self.phi(tokens))
+            total = self._head(self.force_head, self.phi(*self._single_pass(tokens)))
             return total, torch.zeros_like(total)
         b = tokens.shape[0]
         masked, delay_keys = self.mask_force(tokens)

@@ -144,6 +144,7 @@ class FusedStudent:
         # the two passes: rows B..2B-1 hold the force slot's type embedding and never attend to it
         n = student.n_tokens
         self.two_pass = student.delay_head is not None
+        self.blind = not student.config.force_input  # one pass on the masked row (the delay pass's)
         self.force_blank = o(te[1])
         self.blank_rows = torch.zeros(2, 1, n, 1, dtype=torch.bool, device=te.device)
         self.blank_rows[1, 0, self.slot] = True
@@ -249,6 +250,9 @@ class FusedStudent:
         if self.two_pass:
             x = torch.where(self.blank_rows, self.force_blank, x).view(2 * b, n_tok, d)
             keys = self.keys if b == 1 else self.keys.repeat_interleave(b, dim=0)
+        elif self.blind:
+            x = torch.where(self.blank_rows[1], self.force_blank, x)
+            keys = self.keys[1:]
         else:
             keys = None
         n_rows = x.shape[0]

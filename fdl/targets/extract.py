@@ -6,7 +6,8 @@ selected query k, sample cond_{t|k} and ref_{t|k} as ONE batch from the shared E
 (TemporalTeacher.sample_pair), and form the targets (fdl.targets.paired). With
 `targets.reference = zero_wrench` a measured-zero wrench history (0 N and 0 N*m normalized like any
 reading, mask True: fdl.conventions.normalizer.measured_zero_history) replaces the agnostic mode for A_k^ref
-and ref_{t|k} alike (the zero_wrench_query ablation).
+and ref_{t|k} alike (the zero_wrench_query ablation); with `conditioned` A_k^ref is the teacher conditioned on
+the wrench history at t_k (the chunk the Temporal Teacher executes: the a2c2 method's base).
 
 Cache: runs/targets/<key>/ with one shard per episode (`episode_<seed>.pt`, written atomically,
 so an interrupted extraction resumes) and `targets.json` (the key's contents and the ceiling
@@ -90,6 +91,11 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
     history_len = wrench_histories(episode, windows.time[:1], d.force_history_s, d.control_hz)[0].shape[1]
     if zero_ref:
         a_ref = teacher.sample(prefix, state_k, measured_zero_history(norm, n_q, history_len), eps, "conditioned")
+    elif cfg.targets.reference == "conditioned":  # the chunk a directly executed teacher runs: on F_k at t_k
+        raw_k, mask_k = wrench_histories(episode, sched.query_time, d.force_history_s, d.control_hz)
+        mask_k = torch.from_numpy(mask_k)
+        history_k = (norm.normalize_wrench_history(torch.from_numpy(raw_k), mask_k), mask_k)
+        a_ref = teacher.sample(prefix, state_k, history_k, eps, "conditioned")
     else:
         a_ref = teacher.sample(prefix, state_k, None, eps, "agnostic")
 
