@@ -39,10 +39,12 @@ def test_expansion_lists_every_overlay_and_the_execution_variants_classified(tmp
         v = matrix[name]
         assert (v.kind, v.retrain, v.deploy_stage, v.label) == ("retrain", "stage3", "stage3", "retrain stage3"), name
         assert v.overlay == f"ablations/{name}.yaml" and v.group == "ablation"
-    for name in baselines:  # other teacher families, executed directly
+    for name in baselines - {"a2c2"}:  # other teacher families, executed directly
         v = matrix[name]
         assert (v.kind, v.retrain, v.deploy_stage, v.label) == ("retrain", "stage1", "stage1", "retrain stage1"), name
         assert v.overlay == f"baselines/{name}.yaml" and v.group == "main"
+    v = matrix["a2c2"]  # a new correction head on the full teacher: a stage-3 run of its own, in Table II
+    assert (v.kind, v.retrain, v.deploy_stage, v.group) == ("retrain", "stage3", "stage3", "main")
     for name in EXECUTION:  # the full model, executed differently
         v = matrix[name]
         assert (v.kind, v.retrain, v.overlay, v.label) == ("execution", None, None, "execution"), name

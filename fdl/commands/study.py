@@ -32,9 +32,10 @@ def add_parser(sub) -> None:
     studies = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
     latency = studies.add_parser(
         "latency", help="success and peak force vs additional reference latency: full, temporal_teacher and the rivals",
-        description="ForceDelta-VLA (full), the Temporal Teacher, RTC, training-time RTC and A2C2 on the insertion tasks (one per platform), an added "
-                    "reference latency (deploy.additional_latency_s) at every grid point; prints the latency table "
-                    "and writes plots/latency_sensitivity.png. The last line is a JSON summary.")
+        description="ForceDelta-VLA (full), the Temporal Teacher, RTC, training-time RTC and A2C2 on the insertion "
+                    "tasks (one per platform), an added reference latency (deploy.additional_latency_s) at every "
+                    "grid point; prints the latency table and writes plots/latency_sensitivity.png. The last line is "
+                    "a JSON summary.")
     _common(latency)
     latency.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default: {' '.join(LATENCY_TASKS)})")
     latency.add_argument("--latencies", type=float, nargs="+", default=None, metavar="S",
