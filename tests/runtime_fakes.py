@@ -12,6 +12,7 @@ import torch
 from fdl.conventions.layout import PER_ARM
 from fdl.conventions.normalizer import Normalizer
 from fdl.deploy import Executor, ExecutorConfig, Reference
+from fdl.deploy.chunk_sampler import ChunkSampler
 from fdl.deploy.inputs import WrenchHistory
 from fdl.methods import METHODS
 from fdl.models.prefix import Prefix
@@ -30,7 +31,7 @@ class FakePolicy:
     NaN or one relative to another state (what a hostile server could send). correct(): zero corrections, each
     query's (id, start time) recorded; `hang` maps a query id to a sleep (s), `fail_at` raises at that query id."""
 
-    name, n_arms, horizon, action_dim, rtc = "full", 1, 20, PER_ARM, None
+    name, n_arms, horizon, action_dim, sampler = "full", 1, 20, PER_ARM, ChunkSampler()
     cameras, image_size = ("external",), 4  # what its queries carry: one 4 x 4 frame
 
     def __init__(self, reference_s=0.0, hang=None, fail_at=None, corrupt=None):

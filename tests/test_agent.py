@@ -240,9 +240,10 @@ def test_every_method_has_a_config_and_a_stage(tmp_path):
     for method in METHODS:
         mcfg = method_config(cfg, method)
         stage = METHODS[method].deploys
-        if method in ("forcevla", "no_force_vla", "ta_vla", "implicit_rdp"):
+        if method in ("forcevla", "no_force_vla", "ta_vla", "implicit_rdp", "rtc_trained"):
             assert mcfg.run.teacher == method and stage == "stage1"
-        elif method in ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action"):
+        elif method in ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action",
+                        "a2c2"):
             assert mcfg.run.variant == method and mcfg.run.teacher == "full" and stage == "stage3"
         else:
             assert mcfg is cfg

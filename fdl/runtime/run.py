@@ -43,7 +43,7 @@ from fdl import runs
 from fdl.deploy.policy import build_policy, usable_device
 from fdl.evaluate import plots
 from fdl.evaluate.rollouts import check_disjoint, deployed_approach_guard, env_variant, eval_seeds
-from fdl.evaluate.specs import policy_spec
+from fdl.evaluate.specs import chunk_sampler, policy_spec
 from fdl.runtime.control import ControlLoop, LoopResult, LoopSettings
 from fdl.runtime.processes import interrupt_on_sigterm, realtime_priority
 from fdl.runtime.simulated import SimulatedCell, SimulatedRobot
@@ -150,9 +150,10 @@ def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = N
              out: str | Path | None = None) -> dict:
     """Run `method` (its trained runs: fdl.evaluate.specs) in real time on the simulated robot of cfg's task for
     `seconds` (None: realtime.seconds; null there: until the episode ends); the report (see the module doc)."""
+    refused = chunk_sampler(cfg, method).not_in_realtime  # before anything loads
+    if refused:
+        raise ValueError(refused)
     spec = policy_spec(cfg, method)
-    if spec.sampler.not_in_realtime:
-        raise ValueError(spec.sampler.not_in_realtime)  # before anything loads
     seed = eval_seeds(cfg, trials=1)[0] if seed is None else int(seed)
     check_disjoint(cfg, [seed])
     seconds = cfg.realtime.seconds if seconds is None else seconds
