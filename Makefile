@@ -56,6 +56,7 @@ help: ## list the targets
 	@echo "             RUN_ROOT=$(RUN_ROOT) DATA_ROOT=$(DATA_ROOT) (run.root / data.root of demo, eval, ablations, study-*)"
 	@echo "             TRIALS= trials per method and task (eval, ablations, study-*; Optuna trials for sweep)"
 	@echo "             TASKS='t1 t2' (ablations, study-*) METHODS='$(METHODS)' (eval) LATENCIES='0 0.1 0.2' (study-latency)"
+	@echo "             RECORD=1 (ablations, study-*: also write the committed records under results/)"
 	@echo "             DEMO_TASK=$(DEMO_TASK) DEMO_PROFILE=$(DEMO_PROFILE) DEMO_TRIALS=$(DEMO_TRIALS) (demo) DRY_RUN=1 (ablations: print the matrix only)"
 	@echo "             SECONDS=$(SECONDS) DELAY=0.19 (realtime: run length; emulated reference latency, s)"
 	@echo "             TORCH_VERSION=$(TORCH_VERSION) UPGRADE=1 (lock: the torch build; move every pin to the newest allowed)"
@@ -164,15 +165,15 @@ report: $(STAMP) ## RESULTS.md's tables from the records under results/ (CHECK=1
 
 ablations: $(STAMP) ## every sec. 6 variant on the paper's 4 ablation tasks (or TASK=), resumable; Tables II, IV
 	$(BIN)/fdl ablations --profile $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \
-		$(if $(TRIALS),--trials $(TRIALS)) $(if $(DRY_RUN),--dry-run)
+		$(if $(TRIALS),--trials $(TRIALS)) $(if $(DRY_RUN),--dry-run) $(if $(RECORD),--record)
 
 study-latency: $(STAMP) ## success and peak force vs added reference latency, ForceDelta, the Temporal Teacher, rtc, rtc_trained, a2c2 (usb, plug insertion)
 	$(BIN)/fdl study latency $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) --workers $(WORKERS) \
-		$(if $(TRIALS),--trials $(TRIALS)) $(if $(LATENCIES),--latencies $(LATENCIES))
+		$(if $(TRIALS),--trials $(TRIALS)) $(if $(LATENCIES),--latencies $(LATENCIES)) $(if $(RECORD),--record)
 
 study-unseen: $(STAMP) ## Table V: trained on default objects, run on unseen ones (usb, object flipping, biman. wiping)
 	$(BIN)/fdl study unseen $(PROFILE) $(ROOTS) $(ARGS) $(if $(CHOSEN_TASKS),--tasks $(CHOSEN_TASKS)) \
-		--workers $(WORKERS) $(if $(TRIALS),--trials $(TRIALS))
+		--workers $(WORKERS) $(if $(TRIALS),--trials $(TRIALS)) $(if $(RECORD),--record)
 
 sweep: $(STAMP) ## Optuna study over beta, lambda_delay (resumable): make sweep PROFILE=smoke TRIALS=3
 	$(BIN)/fdl sweep $(or $(SWEEP),sweeps/beta_lambda.yaml) $(PROFILE) tasks/$(TASK) $(ARGS) $(if $(TRIALS),--trials $(TRIALS))

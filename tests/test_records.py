@@ -180,3 +180,17 @@ def test_results_md_is_what_the_committed_records_give():
     root = Path(__file__).resolve().parents[1]
     text = (root / "RESULTS.md").read_text()
     assert report.render(text, report.blocks(records.load(root / "results"))) == text, "run fdl report (make report)"
+
+
+def test_fdl_eval_record_writes_the_cells_of_its_evaluation_with_its_command(tmp_path, monkeypatch, capsys):
+    cfg = compose(["smoke"], [f"run.root={tmp_path}/runs", f"data.root={tmp_path}/data", "deploy.batch=4"])
+    placeholder_runs(cfg, METHODS)
+    monkeypatch.setattr(evaluation, "ensure_methods", lambda *args, **kwargs: [])
+    monkeypatch.setattr(evaluation, "run_jobs", Trials())
+    argv = ["eval", "smoke", f"run.root={tmp_path}/runs", f"data.root={tmp_path}/data", "deploy.batch=4", "--methods",
+            *METHODS, "--trials", "6", "--traces", "0", "--out", str(tmp_path / "e"), "--record", "table2",
+            "--results", str(tmp_path / "results")]
+    assert main(argv) == 0
+    assert capsys.readouterr().out.count("recorded ") == 2
+    found = records.load(tmp_path / "results")
+    assert {r.method for r in found} == set(METHODS) and {r.command for r in found} == {"fdl " + " ".join(argv)}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from fdl.commands.eval import add_backend_arguments, batch_override, open_backend
+from fdl.commands.eval import add_backend_arguments, add_record_arguments, batch_override, open_backend, record
 from fdl.config import compose, split_cli
 from fdl.experiments import ABLATION_TASKS
 
@@ -31,6 +31,7 @@ def add_parser(sub) -> None:
                         help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
                              "time, the unbatched path); results do not depend on it")
     add_backend_arguments(parser)
+    add_record_arguments(parser, ("table4",))
     parser.add_argument("--variants", nargs="+", default=None, metavar="VARIANT",
                         help="evaluate only these variants (full is always included)")
     parser.add_argument("--traces", type=int, default=1, help="traced trials per cell (trace plot per variant)")
@@ -72,6 +73,7 @@ def run(args) -> int:
                                          traces=args.traces, videos=args.videos, train=not args.no_train,
                                          backend=backend)
     print_report(report)
+    record(args, [c["dir"] for c in report["cells"]])
     print(json.dumps({
         "out": report["out"], "variants": report["methods"], "tasks": report["tasks"],
         "trials_per_task": report["trials_per_task"], "evaluated": report["evaluated"], "skipped": report["skipped"],

@@ -42,10 +42,7 @@ def add_parser(sub) -> None:
                         help="additional latencies (s) of the study (default deploy.latency_study_s)")
     parser.add_argument("--latency-trials", type=int, default=None, help="trials per task and latency (default --trials)")
     parser.add_argument("--no-train", action="store_true", help="fail instead of training missing runs")
-    parser.add_argument("--record", default=None, choices=("table2", "table4", "latency", "unseen"),
-                        help="also write each cell's committed record under --results (fdl report builds "
-                             "RESULTS.md from them)")
-    parser.add_argument("--results", default="results", help="the records' directory (default results)")
+    add_record_arguments(parser, ("table2", "table4", "latency", "unseen"))
     parser.set_defaults(run=run)
 
 
@@ -65,12 +62,7 @@ def run(args) -> int:
                           latencies=args.latencies, latency_trials=args.latency_trials, train=not args.no_train,
                           backend=backend)
     print_report(report)
-    if args.record:
-        from fdl.evaluate import records
-
-        command = shlex.join(["fdl", *args.argv])
-        for path in records.write(report["out"], args.record, args.results, command):
-            print(f"recorded {path}")
+    record(args, [report["out"]])
     summary = {
         "out": report["out"], "methods": report["methods"], "tasks": report["tasks"],
         "env_variant": report["env_variant"], "trials_per_task": report["trials_per_task"], **headline(report),
@@ -87,6 +79,28 @@ def _pooled_peak(per_task: dict) -> float | None:
     total = sum(s["peak_force_all_n"]["mean"] * s["peak_force_all_n"]["n"] for s in per_task.values() if s["n"])
     n = sum(s["peak_force_all_n"]["n"] for s in per_task.values())
     return total / n if n else None
+
+
+def add_record_arguments(parser, tables: tuple[str, ...]) -> None:
+    """--record TABLE and --results DIR (fdl eval, fdl ablations, fdl study): the committed records of the run."""
+    what = "also write each cell's committed record under --results (fdl report builds RESULTS.md from them)"
+    if len(tables) == 1:  # the command's own table
+        parser.add_argument("--record", action="store_const", const=tables[0], default=None, help=f"{what}, {tables[0]}")
+    else:
+        parser.add_argument("--record", default=None, choices=tables, help=f"{what}, as cells of this table")
+    parser.add_argument("--results", default="results", help="the records' directory (default results)")
+
+
+def record(args, eval_dirs: list[str]) -> None:
+    """Write the records of the finished evaluations in eval_dirs when --record names a table."""
+    if not args.record:
+        return
+    from fdl.evaluate import records
+
+    command = shlex.join(["fdl", *args.argv])
+    for eval_dir in eval_dirs:
+        for path in records.write(eval_dir, args.record, args.results, command):
+            print(f"recorded {path}")
 
 
 def add_backend_arguments(parser) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from fdl.commands.eval import add_backend_arguments, batch_override, open_backend
+from fdl.commands.eval import add_backend_arguments, add_record_arguments, batch_override, open_backend, record
 from fdl.config import compose, split_cli
 from fdl.experiments import LATENCY_TASKS, UNSEEN_TASKS
 from fdl.methods import NAMES
@@ -37,6 +37,7 @@ def add_parser(sub) -> None:
                     "grid point; prints the latency table and writes plots/latency_sensitivity.png. The last line is "
                     "a JSON summary.")
     _common(latency)
+    add_record_arguments(latency, ("latency",))
     latency.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default: {' '.join(LATENCY_TASKS)})")
     latency.add_argument("--latencies", type=float, nargs="+", default=None, metavar="S",
                          help="additional latencies in seconds (default deploy.latency_study_s), e.g. 0 0.05 0.1 0.15 0.2")
@@ -47,6 +48,7 @@ def add_parser(sub) -> None:
                     "evaluates them on the `unseen` env variant (deploy.env_variant=unseen); prints Table V. The "
                     "last line is a JSON summary.")
     _common(unseen)
+    add_record_arguments(unseen, ("unseen",))
     unseen.add_argument("--tasks", nargs="+", default=None, help=f"tasks (default: {' '.join(UNSEEN_TASKS)})")
     unseen.add_argument("--methods", nargs="+", default=None, choices=list(NAMES), metavar="METHOD",
                         help="methods (default: full temporal_teacher no_force_vla)")
@@ -82,6 +84,7 @@ def run_latency(args) -> int:
                                workers=args.workers, out=args.out, traces=args.traces, train=not args.no_train,
                                backend=backend)
     print_report(report, tables=("latency",))
+    record(args, [report["out"]])
     curves = {m: {"latency_s": c["latency_s"], "success": c["success"], "peak_force_n": c["peak_force_n"]}
               for m, c in report["latency"].items()}
     print(_summary(report, study="latency", latency=curves))
@@ -98,5 +101,6 @@ def run_unseen(args) -> int:
                               workers=args.workers, out=args.out, traces=args.traces, train=not args.no_train,
                               backend=backend)
     print_report(report, tables=("generalization", "intervals"))
+    record(args, [report["out"]])
     print(_summary(report, study="unseen"))
     return 0
