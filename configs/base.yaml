@@ -141,6 +141,7 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   clip_total_translation_mm: 30.0
   clip_total_rotation_deg: 2.0
   stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_alone | hold
+  oracle: null                  # a diagnostic: force | delay | both corrections true, computed live (fdl.deploy.oracle)
   rtc_max_guidance: 5.0   # real-time chunking (method rtc): guidance weight clip (authors: 5)
   rtc_mask: exp           # soft mask over the overlap: exp (authors) | linear | hard
   rtc_latency_factor: 2.2 # a guided query's cost over a plain one's (fdl bench deploy: 2.2 here)

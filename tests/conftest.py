@@ -11,7 +11,7 @@ import sim  # noqa: E402
 # MuJoCo's solver): marked `numerics`, which CI runs a second time on the AVX2 kernels (make test-numerics).
 NUMERICS_MODULES = frozenset({
     "test_agent", "test_executor", "test_flow", "test_implicit_rdp", "test_onnx_student", "test_rotations", "test_rtc",
-    "test_rtc_trained", "test_sim_exactness", "test_stage2", "test_student", "test_ta_vla", "test_targets", "test_teacher",
+    "test_oracle", "test_rtc_trained", "test_sim_exactness", "test_stage2", "test_student", "test_ta_vla", "test_targets", "test_teacher",
     "test_wrench"})
 
 

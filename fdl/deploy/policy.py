@@ -225,7 +225,8 @@ class Policy:
             self.sampler.keep(p, Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
                               eps[i:i + 1], float(t), pos, rot)
             student_row = Prefix(host.tokens[i:i + 1], host.mask[i:i + 1]) if self.uses_student else None
-            out.append(Reference(chunks[i].double(), pos, rot, float(t), student_row))
+            out.append(Reference(chunks[i].double(), pos, rot, float(t), student_row,
+                                 eps[i:i + 1].cpu() if self.uses_student else None))
         return out
 
     def regenerates_at(self, t: float) -> bool:
@@ -313,6 +314,12 @@ class PolicySpec:
     wrench_bank: str | None = None  # dataset directory of the shuffled donors (student_input=shuffled)
     student_onnx: str | None = None  # the student exported to ONNX, run by onnxruntime instead of the fused path
     sampler: ChunkSampler = ChunkSampler()  # how queries become chunks (a method's own, e.g. fdl.methods.rtc)
+    oracle: str | None = None  # force | delay | both: a diagnostic whose corrections are true (fdl.deploy.oracle)
+
+    @property
+    def label(self) -> str:
+        """What its trials are called: the method's name, or `<method>:oracle_<which>` for a diagnostic."""
+        return self.method if self.oracle is None else f"{self.method}:oracle_{self.oracle}"
 
     @property
     def direct(self) -> bool:
@@ -331,6 +338,12 @@ def build_policy(spec: PolicySpec) -> Policy:
             inference.check_matches(student.student, spec.student_ckpt)
     bank = None if spec.wrench_bank is None else WrenchBank.from_dataset(spec.wrench_bank, spec.history_s,
                                                                           spec.control_hz)
-    return Policy(spec.method, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size,
-                  spec.history_s, spec.control_hz, student=student, student_input=spec.student_input,
-                  wrench_bank=bank, student_inference=inference, sampler=spec.sampler)
+    args = (spec.label, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size, spec.history_s,
+            spec.control_hz)
+    kwargs = dict(student=student, student_input=spec.student_input, wrench_bank=bank, student_inference=inference,
+                  sampler=spec.sampler)
+    if spec.oracle is None:
+        return Policy(*args, **kwargs)
+    from fdl.deploy.oracle import OraclePolicy  # it subclasses Policy: imported where it is built
+
+    return OraclePolicy(*args, oracle=spec.oracle, **kwargs)

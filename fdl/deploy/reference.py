@@ -46,6 +46,7 @@ class Reference:
     query_time  t_k (s, episode time)
     context     pooled prefix E_bar_k: tokens (1, N, d_E) or (N, d_E), mask alike, bool (student context); None when
                 no student is run (direct execution of chunks)
+    noise       eps_k (1, H, Da), the query's noise (what an oracle re-queries the teacher with), or None
     """
 
     chunk: torch.Tensor
@@ -53,6 +54,7 @@ class Reference:
     state_rot: torch.Tensor
     query_time: float
     context: Prefix | None = None
+    noise: torch.Tensor | None = None
 
     @property
     def horizon(self) -> int:
@@ -70,6 +72,7 @@ class CachedReference:
     query_time: float  # t_k
     ready_time: float  # r_k >= t_k
     context: Prefix | None  # tokens (1, N, d_E), mask (1, N) bool, or None
+    noise: torch.Tensor | None = None  # eps_k (1, H, Da), or None
 
     def ready_at(self, t: float) -> bool:
         return self.ready_time <= t + TIME_EPS
@@ -164,7 +167,8 @@ class ReferenceCache:
             id=self._next_id, chunk=reference.chunk.detach().to("cpu", torch.float64).clone(),
             state_pos=reference.state_pos.detach().to("cpu", torch.float64).clone(),
             state_rot=reference.state_rot.detach().to("cpu", torch.float64).clone(),
-            query_time=t_k, ready_time=max(r_k, t_k), context=_check_context(reference.context))
+            query_time=t_k, ready_time=max(r_k, t_k), context=_check_context(reference.context),
+            noise=reference.noise)
         self._next_id += 1
         self._last_query_time = max(self._last_query_time, t_k)
         self._entries.append(entry)

@@ -405,8 +405,9 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
         plot_paths.append(str(lat_plot))
     ages: dict = {}
     if latency_study:
-        trained_ages = {(m, task): trained_cache_age(policy_spec(tcfg, m).student_ckpt) for task, tcfg in
-                        plan.task_cfgs.items() for m in study_methods if fdl_method(m).deploys == "stage3"}
+        specs = {(m, task): policy_spec(tcfg, m) for task, tcfg in plan.task_cfgs.items() for m in study_methods
+                 if fdl_method(m).deploys == "stage3"}
+        trained_ages = {(spec.label, task): trained_cache_age(spec.student_ckpt) for (_, task), spec in specs.items()}
         ages = cache_age_report(latency_rows, trained_ages)
         _write_json(out / "cache_age.json", ages)
         files["cache_age"] = str(out / "cache_age.json")

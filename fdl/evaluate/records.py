@@ -84,9 +84,12 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
     if missing:
         raise FileNotFoundError(f"{eval_dir} is not a finished evaluation (no {', '.join(missing)}): run fdl eval "
                                 "with --out there first")
+    config = OmegaConf.to_container(OmegaConf.load(eval_dir / "config.yaml"), resolve=True)
+    if config.get("deploy", {}).get("oracle") is not None:
+        raise ValueError(f"{eval_dir} ran with deploy.oracle={config['deploy']['oracle']}: an oracle is a diagnostic "
+                         "and makes no record")
     listing = json.loads((eval_dir / "trials.json").read_text())
     environment = json.loads((eval_dir / "summary.json").read_text())["environment"]
-    config = OmegaConf.to_container(OmegaConf.load(eval_dir / "config.yaml"), resolve=True)
     trials = [TrialResult.from_row(row) for row in listing["trials"]]
     if table != "latency":
         trials = [t for t in trials if t.study == "main"]

@@ -150,7 +150,7 @@ def _env(job: TrialJob):
 
 def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
     return TrialResult(
-        method=job.spec.method, task=job.task, env_variant=job.env_variant, n_arms=n_arms, seed=job.seed,
+        method=job.spec.label, task=job.task, env_variant=job.env_variant, n_arms=n_arms, seed=job.seed,
         trial=job.trial, additional_latency_s=job.agent.additional_latency_s, success=result.success,
         failed=result.failed, completion_s=result.completion_s, peak_force_n=result.peak_force_n,
         duration_s=result.duration_s, safety_stop=result.safety_stop, reference_queries=result.reference_queries,
