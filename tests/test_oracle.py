@@ -91,14 +91,14 @@ def test_one_true_correction_keeps_the_students_other_one():
 
 def test_oracles_are_labelled_refused_where_they_do_not_apply_and_never_recorded(tmp_path):
     from fdl.evaluate.records import from_evaluation
-    from fdl.evaluate.specs import _oracle
+    from fdl.evaluate.specs import applied_oracle
     from fdl.methods import METHODS
 
     spec = PolicySpec("full", "t.ckpt", "s.ckpt", "agnostic", ExecutorConfig(), CAMERAS, 16, 0.1, 100.0,
                       oracle="delay")
     assert spec.label == "full:oracle_delay" and PolicySpec(**{**spec.__dict__, "oracle": None}).label == "full"
     cfg = compose(["smoke"], ["deploy.oracle=both"])
-    assert {m for m, row in METHODS.items() if _oracle(cfg, row)} == {
+    assert {m for m, row in METHODS.items() if applied_oracle(cfg, row)} == {
         "full", "no_force_correction", "no_delay_correction", "zeroed_correction_input", "shuffled_correction_input",
         "demo_target", "no_schedule_replay"}
     teacher, student = parts()

@@ -62,10 +62,10 @@ def policy_spec(cfg: DictConfig, name: str) -> PolicySpec:
                       wrench_bank=str(dataset_dir(cfg)) if row.student_input == "shuffled" else None,
                       student_onnx=str(cfg.deploy.student_onnx) if student is not None and
                       cfg.deploy.student_backend == "onnx" else None, sampler=chunk_sampler(cfg, name),
-                      oracle=_oracle(cfg, row))
+                      oracle=applied_oracle(cfg, row))
 
 
-def _oracle(cfg: DictConfig, row) -> str | None:
+def applied_oracle(cfg: DictConfig, row) -> str | None:
     """deploy.oracle for the methods it applies to (a student correcting an agnostic reference), else None."""
     applies = (row.deploys == "stage3" and row.reference_mode == "agnostic"
                and row.executor.get("prediction", "corrections") == "corrections")
