@@ -12,6 +12,8 @@ and McNemar's exact test, Holm-corrected over the table's whole family (every ta
 method); peak force over the seeds both succeed in (Wilcoxon, Holm over its own family). Where two or more model
 seeds exist, a pooled row gives the two-stage bootstrap (model seeds, then trials) of the paired difference,
 at 95 % and at the Bonferroni level of the table's pooled family; a cell of one model seed says `single seed`.
+"Firm" on a model seed's row: McNemar's p (raw) or its Holm adjustment (corrected) below 0.05; on a pooled row:
+the 95 % or the Bonferroni interval excludes 0.
 """
 
 from __future__ import annotations
@@ -177,11 +179,16 @@ def _success_row(method: str, seed: str, rate: str, ends: str, force: str, c: di
         return [method_name(method), seed, rate, ends, force, "", "", "", ""]
     return [method_name(method), seed, rate, ends, force,
             f"{_points(c['estimate'])} [{_points(c['low'])}, {_points(c['high'])}]", f"{c['p']:.3f}",
-            f"{c['p_holm']:.3f}", f"{_verdict(c['firm'])} / {_verdict(c['firm_holm'])}"]
+            f"{c['p_holm']:.3f}", f"{_verdict(_raw_firm(c))} / {_verdict(c['firm_holm'])}"]
+
+
+def _raw_firm(c: dict) -> bool:
+    """The uncorrected verdict on the same test as the corrected one: McNemar's p below 1 - confidence."""
+    return c["p"] < 1.0 - CONFIDENCE
 
 
 SUCCESS_HEADER = ["Method", "model seed", "success % [95 % exact]", "ends", "peak force (N)",
-                  "vs ForceDelta (pts) [95 % Newcombe]", "p (McNemar)", "p (Holm)", "firm: raw / Holm"]
+                  "vs ForceDelta (pts) [95 % Newcombe]", "p (McNemar)", "p (Holm)", "firm: raw / corrected"]
 
 
 def success_block(found: list[Record], table: str) -> str:
@@ -227,7 +234,7 @@ def _verdicts(success: dict) -> str:
                          for (t, lat, s, m), c in firm) or "none"
 
     firm = [(k, c) for k, c in sorted(success.items()) if c["firm_holm"]]
-    raw_only = [(k, c) for k, c in sorted(success.items()) if c["firm"] and not c["firm_holm"]]
+    raw_only = [(k, c) for k, c in sorted(success.items()) if _raw_firm(c) and not c["firm_holm"]]
     return (f"Differences from ForceDelta that hold after Holm's correction over the table's {len(success)} "
             f"comparisons: {names(firm)}. Firm before the correction only: {names(raw_only)}.")
 
