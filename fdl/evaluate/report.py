@@ -220,11 +220,21 @@ def success_block(found: list[Record], table: str) -> str:
         parts.append(f"{heading}:\n\n" + markdown(SUCCESS_HEADER, rows))
     means = {k: v for k, v in comparisons.success.items() if k[0] == "mean"}
     if means:
-        rows = [_success_row(method, str(seed), "", "", "", c) for (_, _, seed, method), c in
-                sorted(means.items(), key=lambda kv: (NAMES.index(kv[0][3]), kv[0][2]))]
+        seeds = {seed for _, _, seed, _ in means}
+        rows = [_success_row(method, str(seed), _mean_rate(cells, method, seed), "", "",
+                             means.get(("mean", 0, seed, method)))
+                for method in _ordered({m for *_, m in means} | {REFERENCE}) for seed in sorted(seeds)]
         parts.append("Mean over the tasks (the pairs of every task together):\n\n" + markdown(SUCCESS_HEADER, rows))
     parts.append(_verdicts(comparisons.success))
     return "\n\n".join(parts)
+
+
+def _mean_rate(cells: dict, method: str, seed: int) -> str:
+    """The pooled success of a method over the tasks at one model seed (every task the same size: exact)."""
+    per_task = [np.array([t.success for t in by[method][seed].trials]) for (task, latency), by in sorted(cells.items())
+                if latency == 0 and seed in by.get(method, {})]
+    ci = statistics.success_across_tasks(per_task, BOOTSTRAP, CONFIDENCE)
+    return f"{100 * ci.estimate:.0f} [{100 * ci.low:.0f}, {100 * ci.high:.0f}]"
 
 
 def _verdicts(success: dict) -> str:
