@@ -191,12 +191,11 @@ SUCCESS_HEADER = ["Method", "model seed", "success % [95 % exact]", "ends", "pea
                   "vs ForceDelta (pts) [95 % Newcombe]", "p (McNemar)", "p (Holm)", "firm: raw / corrected"]
 
 
-def success_block(found: list[Record], table: str) -> str:
-    """A table's success comparison, one markdown table per (task, latency); "" without records."""
+def success_block(found: list[Record], table: str, comparisons: Comparisons) -> str:
+    """A table's success comparison (compare's), one markdown table per (task, latency); "" without records."""
     cells = _cells(found, table)
     if not cells:
         return ""
-    comparisons = compare(found, table, across_tasks=table == "table2")
     parts = []
     for (task, latency), methods in sorted(cells.items()):
         rows = []
@@ -253,13 +252,12 @@ FORCE_HEADER = ["Method", "model seed", "peak force (N), successes", "true peak 
                 "vs ForceDelta (N) [95 % bootstrap]", "pairs (both succeed)", "p (Wilcoxon)", "p (Holm)"]
 
 
-def force_block(found: list[Record]) -> str:
+def force_block(found: list[Record], comparisons: Comparisons) -> str:
     """Table III from Table II's records: peak force (filtered estimate), true peak and completion time over the
     successful trials, and the paired peak-force difference to ForceDelta."""
     cells = _cells(found, "table2")
     if not cells:
         return ""
-    comparisons = compare(found, "table2")
     parts = []
     for (task, latency), methods in sorted(cells.items()):
         rows = []
@@ -302,9 +300,10 @@ def records_block(found: list[Record]) -> str:
 
 def blocks(found: list[Record]) -> dict[str, str]:
     """Every generated block's markdown ("No records yet." for a table without records)."""
-    made = {"records": records_block(found), "table2": success_block(found, "table2"), "table3": force_block(found),
-            "table4": success_block(found, "table4"), "latency": success_block(found, "latency"),
-            "unseen": success_block(found, "unseen")}
+    table2 = compare(found, "table2", across_tasks=True)  # Table III reads the same comparisons' peak forces
+    made = {"records": records_block(found), "table2": success_block(found, "table2", table2),
+            "table3": force_block(found, table2),
+            **{t: success_block(found, t, compare(found, t)) for t in ("table4", "latency", "unseen")}}
     return {name: text or "No records yet." for name, text in made.items()}
 
 
