@@ -53,10 +53,19 @@ from fdl.training import stage_keys, upstream
 
 BASE = "full"
 # deploy settings that do not change a trial's outcome (statistics, study grids, plots): not part of a cell's inputs
-NON_TRIAL_DEPLOY_KEYS = ("trials", "bootstrap_samples", "confidence", "bootstrap_seed", "latency_study_s",
-                         "contact_threshold_n")
+NON_TRIAL_DEPLOY_KEYS = (
+    "trials",
+    "bootstrap_samples",
+    "confidence",
+    "bootstrap_seed",
+    "latency_study_s",
+    "contact_threshold_n",
+)
 CELL_FILE = "cell.json"
-MEDIA_FIELDS = ("trace_path", "video_path")  # trial-row paths, relative to the directory of their trials.json
+MEDIA_FIELDS = (
+    "trace_path",
+    "video_path",
+)  # trial-row paths, relative to the directory of their trials.json
 
 
 @dataclass(frozen=True)
@@ -121,9 +130,11 @@ def _sort_key(name: str) -> tuple:
 
 def _check_base(cfg: DictConfig) -> None:
     if cfg.run.variant != BASE or cfg.run.teacher != BASE:
-        raise ConfigError(f"the ablation matrix composes each variant's overlay itself: pass the base config "
-                          f"(run.variant={BASE}, run.teacher={BASE}), not run.variant={cfg.run.variant} "
-                          f"run.teacher={cfg.run.teacher}; choose variants with --variants")
+        raise ConfigError(
+            f"the ablation matrix composes each variant's overlay itself: pass the base config "
+            f"(run.variant={BASE}, run.teacher={BASE}), not run.variant={cfg.run.variant} "
+            f"run.teacher={cfg.run.teacher}; choose variants with --variants"
+        )
 
 
 def _check_overlays(root: Path) -> None:
@@ -134,9 +145,11 @@ def _check_overlays(root: Path) -> None:
             overlay = f"{folder}/{path.stem}"
             if overlay not in known:
                 close = difflib.get_close_matches(path.stem, list(NAMES), n=1)
-                raise ConfigError(f"overlay {path} is the overlay of no method of fdl.methods"
-                                  f"{f' (did you mean {close[0]!r}?)' if close else ''}: add the method's row there, "
-                                  "or move the file out of the folder")
+                raise ConfigError(
+                    f"overlay {path} is the overlay of no method of fdl.methods"
+                    f"{f' (did you mean {close[0]!r}?)' if close else ''}: add the method's row there, "
+                    "or move the file out of the folder"
+                )
 
 
 def expand(cfg: DictConfig) -> list[Variant]:
@@ -156,7 +169,9 @@ def expand(cfg: DictConfig) -> list[Variant]:
         chain = _chain(mcfg, row.deploys)
         if row.overlay is None:
             if stage is not None or not all(full_runs.get(s) == run for s, run in chain):
-                raise ConfigError(f"variant {name!r} has no overlay but does not execute the full model's runs")
+                raise ConfigError(
+                    f"variant {name!r} has no overlay but does not execute the full model's runs"
+                )
             variants[name] = Variant(name, "execution", None, row.deploys, None, group)
             continue
         path = root / f"{row.overlay}.yaml"
@@ -164,8 +179,10 @@ def expand(cfg: DictConfig) -> list[Variant]:
             raise ConfigError(f"overlay {path} changes no training key: it is no retrained variant")
         for s, run in chain:
             if STAGES.index(s) >= STAGES.index(stage) and full_runs.get(s) == run:
-                raise ConfigError(f"overlay {path} changes {s} keys but its {s} run is the full model's ({run}): "
-                                  f"set run.teacher (stages 1-2) or run.variant (stage 3) in it")
+                raise ConfigError(
+                    f"overlay {path} changes {s} keys but its {s} run is the full model's ({run}): "
+                    f"set run.teacher (stages 1-2) or run.variant (stage 3) in it"
+                )
         variants[name] = Variant(name, "retrain", stage, row.deploys, f"{row.overlay}.yaml", group)
     return [variants[n] for n in sorted(variants, key=_sort_key)]
 
@@ -199,7 +216,10 @@ def report_dir(cfg: DictConfig, tasks: list[str], trials: int) -> Path:
 
 def _rebased(row: dict, cell_dir: Path, out: Path) -> dict:
     """A cell's trial row with its media paths (relative to the cell's directory) relative to `out` instead."""
-    return {k: os.path.relpath(cell_dir / v, out) if k in MEDIA_FIELDS and v else v for k, v in row.items()}
+    return {
+        k: os.path.relpath(cell_dir / v, out) if k in MEDIA_FIELDS and v else v
+        for k, v in row.items()
+    }
 
 
 def _plain(x):
@@ -214,11 +234,29 @@ def cell_inputs(tcfg: DictConfig, variant: Variant, seeds: list[int]) -> dict | 
         metrics = run / "metrics.json"
         if not metrics.is_file():
             return None
-        deployed.append({"stage": stage, "run": runs.run_name(mcfg, stage), "metrics": json.loads(metrics.read_text())})
-    deploy = {k: v for k, v in OmegaConf.to_container(tcfg.deploy, resolve=True).items()
-              if k not in NON_TRIAL_DEPLOY_KEYS}
-    return _plain({"method": variant.name, "task": str(tcfg.task.name), "env_variant": env_variant(tcfg),
-                   "seeds": list(seeds), "image_size": int(tcfg.data.image_size), "deploy": deploy, "runs": deployed})
+        deployed.append(
+            {
+                "stage": stage,
+                "run": runs.run_name(mcfg, stage),
+                "metrics": json.loads(metrics.read_text()),
+            }
+        )
+    deploy = {
+        k: v
+        for k, v in OmegaConf.to_container(tcfg.deploy, resolve=True).items()
+        if k not in NON_TRIAL_DEPLOY_KEYS
+    }
+    return _plain(
+        {
+            "method": variant.name,
+            "task": str(tcfg.task.name),
+            "env_variant": env_variant(tcfg),
+            "seeds": list(seeds),
+            "image_size": int(tcfg.data.image_size),
+            "deploy": deploy,
+            "runs": deployed,
+        }
+    )
 
 
 def read_cell(path: Path) -> dict | None:
@@ -279,43 +317,90 @@ def _clear(out: Path) -> None:
         shutil.rmtree(out)  # a killed or stale attempt of this very cell
 
 
-def _cell_record(tcfg: DictConfig, variant: Variant, trials: int, out: Path, report: dict, start: float) -> dict:
+def _cell_record(
+    tcfg: DictConfig, variant: Variant, trials: int, out: Path, report: dict, start: float
+) -> dict:
     """The record of a cell evaluate() (or write_evaluation) has just written into `out`, written as cell.json, last."""
     task = str(tcfg.task.name)
     seeds = eval_seeds(tcfg, task, trials)
     rows = json.loads((out / "trials.json").read_text())["trials"]
-    got = sorted(r["seed"] for r in rows if r["method"] == variant.name and r.get("study", "main") == "main")
+    got = sorted(
+        r["seed"] for r in rows if r["method"] == variant.name and r.get("study", "main") == "main"
+    )
     if got != sorted(seeds):
         raise RuntimeError(f"cell {variant.name}/{task}: evaluated seeds {got} instead of {seeds}")
     inputs = cell_inputs(tcfg, variant, seeds)
     if inputs is None:
-        raise FileNotFoundError(f"cell {variant.name}/{task}: a run it deploys is unfinished after evaluation")
-    record = {"inputs": inputs, "trials": rows, "plots": provenance.portable(list(report.get("plots", [])), tcfg.run.root),
-              "eval_s": round(time.perf_counter() - start, 3)}
+        raise FileNotFoundError(
+            f"cell {variant.name}/{task}: a run it deploys is unfinished after evaluation"
+        )
+    record = {
+        "inputs": inputs,
+        "trials": rows,
+        "plots": provenance.portable(list(report.get("plots", [])), tcfg.run.root),
+        "eval_s": round(time.perf_counter() - start, 3),
+    }
     runs.write_json_atomic(out / CELL_FILE, _plain(record))
     return record
 
 
-def evaluate_cell(tcfg: DictConfig, variant: Variant, trials: int, out: Path, workers: int = 1, traces: int = 1,
-                  videos: int = 0, progress: bool = True) -> dict:
+def evaluate_cell(
+    tcfg: DictConfig,
+    variant: Variant,
+    trials: int,
+    out: Path,
+    workers: int = 1,
+    traces: int = 1,
+    videos: int = 0,
+    progress: bool = True,
+) -> dict:
     """Evaluate one cell with fdl.evaluate.evaluate into `out`; returns its record (written as cell.json, last)."""
     _clear(out)
     start = time.perf_counter()
-    report = evaluate(tcfg, [variant.name], tasks=[str(tcfg.task.name)], trials=trials, workers=workers, out=out,
-                      traces=traces, videos=videos, train=False, progress=progress)
+    report = evaluate(
+        tcfg,
+        [variant.name],
+        tasks=[str(tcfg.task.name)],
+        trials=trials,
+        workers=workers,
+        out=out,
+        traces=traces,
+        videos=videos,
+        train=False,
+        progress=progress,
+    )
     return _cell_record(tcfg, variant, trials, out, report, start)
 
 
-def evaluate_cells(cfg: DictConfig, cells: list[Cell], trials: int, backend: Backend, workers: int = 1,
-                   traces: int = 1, videos: int = 0, progress: bool = True) -> dict[tuple[str, str], dict]:
+def evaluate_cells(
+    cfg: DictConfig,
+    cells: list[Cell],
+    trials: int,
+    backend: Backend,
+    workers: int = 1,
+    traces: int = 1,
+    videos: int = 0,
+    progress: bool = True,
+) -> dict[tuple[str, str], dict]:
     """Evaluate the cells together on `backend`: the trials of all of them in one stream, so a cluster runs the whole
     matrix at once, and each cell written (cell.json last) as soon as its last trial is back; {(variant, task): record}.
     A cell's trials, outputs and record are evaluate_cell's."""
     tcfgs, plans = [task_config(cfg, c.task) for c in cells], []
     for c, tcfg in zip(cells, tcfgs, strict=True):
         _clear(c.dir)
-        plans.append(plan_evaluation(tcfg, [c.variant.name], tasks=[c.task], trials=trials, workers=workers,
-                                     out=c.dir, traces=traces, videos=videos, train=False))
+        plans.append(
+            plan_evaluation(
+                tcfg,
+                [c.variant.name],
+                tasks=[c.task],
+                trials=trials,
+                workers=workers,
+                out=c.dir,
+                traces=traces,
+                videos=videos,
+                train=False,
+            )
+        )
     owner = [(k, j) for k, plan in enumerate(plans) for j in range(len(plan.jobs))]
     results: list[list] = [[None] * len(plan.jobs) for plan in plans]
     left = [len(plan.jobs) for plan in plans]
@@ -327,12 +412,22 @@ def evaluate_cells(cfg: DictConfig, cells: list[Cell], trials: int, backend: Bac
         left[k] -= 1
         if left[k] == 0:
             c, plan = cells[k], plans[k]
-            record = _cell_record(tcfgs[k], c.variant, trials, c.dir, write_evaluation(plan, results[k]), plan.started)
+            record = _cell_record(
+                tcfgs[k], c.variant, trials, c.dir, write_evaluation(plan, results[k]), plan.started
+            )
             records[(c.variant.name, c.task)] = record
-            _log(f"cell {len(records)}/{len(cells)} finished: {c.variant.name} on {c.task} ({record['eval_s']:.0f} s)")
+            _log(
+                f"cell {len(records)}/{len(cells)} finished: {c.variant.name} on {c.task} ({record['eval_s']:.0f} s)"
+            )
 
-    run_jobs([job for plan in plans for job in plan.jobs], workers, progress, int(cfg.deploy.batch), backend,
-             on_result=arrived)
+    run_jobs(
+        [job for plan in plans for job in plan.jobs],
+        workers,
+        progress,
+        int(cfg.deploy.batch),
+        backend,
+        on_result=arrived,
+    )
     return records
 
 
@@ -354,53 +449,103 @@ def describe(cells: list[Cell]) -> str:
     lines = []
     for c in cells:
         v = c.variant
-        lines.append(f"{v.name:<26} {v.label:<15} {c.task}" + (f"  ({v.overlay})" if v.overlay else ""))
+        lines.append(
+            f"{v.name:<26} {v.label:<15} {c.task}" + (f"  ({v.overlay})" if v.overlay else "")
+        )
         for stage, path, finished in c.runs:
-            shared = v.kind == "execution" or (v.kind == "retrain" and STAGES.index(stage) < STAGES.index(v.retrain))
+            shared = v.kind == "execution" or (
+                v.kind == "retrain" and STAGES.index(stage) < STAGES.index(v.retrain)
+            )
             what = "reuse" if finished else ("train (full's run)" if shared else "train")
-            lines.append(f"    {stage:<7} {'finished' if finished else 'unfinished':<10}  {what:<18}  {path}")
+            lines.append(
+                f"    {stage:<7} {'finished' if finished else 'unfinished':<10}  {what:<18}  {path}"
+            )
         what = "skip" if c.done else "evaluate"
         lines.append(f"    {'cell':<7} {c.status:<10}  {what:<18}  {c.dir}")
     return "\n".join(lines)
 
 
-def write_report(cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int,
-                 timing: dict) -> dict:
+def write_report(
+    cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int, timing: dict
+) -> dict:
     """The comparison of all cells (tables.md, summary.json, trials.json/.csv); returns the report."""
     out = report_dir(cfg, tasks, trials).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    results = [TrialResult.from_row(_rebased(r, Path(c.dir).resolve(), out)) for c in cells
-               for r in records[(c.variant.name, c.task)]["trials"]]
+    results = [
+        TrialResult.from_row(_rebased(r, Path(c.dir).resolve(), out))
+        for c in cells
+        for r in records[(c.variant.name, c.task)]["trials"]
+    ]
     main_names = {c.variant.name for c in cells if c.variant.group == "main"}
     main = [t for t in results if t.method in main_names]
     d = cfg.deploy
     n_boot, conf, bseed = int(d.bootstrap_samples), float(d.confidence), int(d.bootstrap_seed)
     stats = statistics.method_statistics(results, n_boot, conf, bseed)
     paired = statistics.paired_success_differences(results, BASE, n_boot, conf, bseed)
-    md = {"main": tables.success_table(main), "interaction": tables.interaction_table(main),
-          "ablation": tables.ablation_table(results), "paired": tables.paired_table(paired),
-          "intervals": tables.interval_table(stats)}
+    md = {
+        "main": tables.success_table(main),
+        "interaction": tables.interaction_table(main),
+        "ablation": tables.ablation_table(results),
+        "paired": tables.paired_table(paired),
+        "intervals": tables.interval_table(stats),
+    }
     (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
     plots = [p for c in cells for p in records[(c.variant.name, c.task)].get("plots", [])]
     matrix = list({c.variant.name: asdict(c.variant) for c in cells}.values())
-    extra = {"methods": [v["name"] for v in matrix], "tasks": tasks, "env_variant": env_variant(cfg),
-             "trials_per_task": trials, "seeds": {c.task: c.seeds for c in cells}}
+    extra = {
+        "methods": [v["name"] for v in matrix],
+        "tasks": tasks,
+        "env_variant": env_variant(cfg),
+        "trials_per_task": trials,
+        "seeds": {c.task: c.seeds for c in cells},
+    }
     trials_json, trials_csv = write_trials(out, results, extra)
-    cell_info = [{"variant": c.variant.name, "task": c.task, "dir": str(Path(c.dir).resolve()), "status": c.status,
-                  "eval_s": records[(c.variant.name, c.task)].get("eval_s")} for c in cells]
-    files = {"tables": str(out / "tables.md"), "summary": str(out / "summary.json"), "trials_json": str(trials_json),
-             "trials_csv": str(trials_csv)}
-    report = {"out": str(out), **extra, "matrix": matrix, "cells": cell_info, "statistics": stats,
-              "paired_vs_full": paired, "plots": plots, "files": files, "timing": timing,
-              "environment": provenance.environment(int(d.batch))}
+    cell_info = [
+        {
+            "variant": c.variant.name,
+            "task": c.task,
+            "dir": str(Path(c.dir).resolve()),
+            "status": c.status,
+            "eval_s": records[(c.variant.name, c.task)].get("eval_s"),
+        }
+        for c in cells
+    ]
+    files = {
+        "tables": str(out / "tables.md"),
+        "summary": str(out / "summary.json"),
+        "trials_json": str(trials_json),
+        "trials_csv": str(trials_csv),
+    }
+    report = {
+        "out": str(out),
+        **extra,
+        "matrix": matrix,
+        "cells": cell_info,
+        "statistics": stats,
+        "paired_vs_full": paired,
+        "plots": plots,
+        "files": files,
+        "timing": timing,
+        "environment": provenance.environment(int(d.batch)),
+    }
     runs.write_json_atomic(out / "summary.json", provenance.portable(_plain(report), cfg.run.root))
     report["tables"] = md
     return report
 
 
-def run_ablations(cfg: DictConfig, *, tasks: list[str] | None = None, trials: int | None = None, workers: int = 1,
-                  variants: list[str] | None = None, traces: int = 1, videos: int = 0, train: bool = True,
-                  progress: bool = True, backend: Backend | None = None) -> dict:
+def run_ablations(
+    cfg: DictConfig,
+    *,
+    tasks: list[str] | None = None,
+    trials: int | None = None,
+    workers: int = 1,
+    variants: list[str] | None = None,
+    traces: int = 1,
+    videos: int = 0,
+    train: bool = True,
+    progress: bool = True,
+    backend: Backend | None = None,
+) -> dict:
     """Train what the missing cells need, evaluate only those cells, write the tables; returns the report.
 
     backend None: the cells one after the other, each over `workers` processes of this machine; a backend (Ray):
@@ -417,26 +562,58 @@ def run_ablations(cfg: DictConfig, *, tasks: list[str] | None = None, trials: in
     todo = [c for c in cells if not c.done]
     skipped = [c for c in cells if c.done]
     if skipped:
-        _log(f"{len(skipped)} of {len(cells)} cells already finished: "
-             f"{', '.join(f'{c.variant.name}/{c.task}' for c in skipped)}")
-    for task in tasks:  # train what is unfinished (full first: the others reuse its runs), check the finished runs
+        _log(
+            f"{len(skipped)} of {len(cells)} cells already finished: "
+            f"{', '.join(f'{c.variant.name}/{c.task}' for c in skipped)}"
+        )
+    for task in (
+        tasks
+    ):  # train what is unfinished (full first: the others reuse its runs), check the finished runs
         ensure_methods(task_config(cfg, task), [v.name for v in matrix], train=train)
     trained = time.perf_counter()
     records = {(c.variant.name, c.task): read_cell(c.dir) for c in skipped}
     n = f"{trials} trial{'s' if trials != 1 else ''}"
     for i, c in enumerate(todo, 1):
-        why = f" (stale: {', '.join(_changed(read_cell(c.dir), c))} changed)" if c.status == "stale" else ""
-        _log(f"cell {i}/{len(todo)}{'' if backend is None else ' queued'}: {c.variant.name} ({c.variant.label}) on "
-             f"{c.task}, {n}{why}")
+        why = (
+            f" (stale: {', '.join(_changed(read_cell(c.dir), c))} changed)"
+            if c.status == "stale"
+            else ""
+        )
+        _log(
+            f"cell {i}/{len(todo)}{'' if backend is None else ' queued'}: {c.variant.name} ({c.variant.label}) on "
+            f"{c.task}, {n}{why}"
+        )
         if backend is None:
-            records[(c.variant.name, c.task)] = evaluate_cell(task_config(cfg, c.task), c.variant, trials, c.dir,
-                                                              workers=workers, traces=traces, videos=videos,
-                                                              progress=progress)
+            records[(c.variant.name, c.task)] = evaluate_cell(
+                task_config(cfg, c.task),
+                c.variant,
+                trials,
+                c.dir,
+                workers=workers,
+                traces=traces,
+                videos=videos,
+                progress=progress,
+            )
     if backend is not None and todo:
-        records.update(evaluate_cells(cfg, todo, trials, backend, workers=workers, traces=traces, videos=videos,
-                                      progress=progress))
-    timing = {"train_s": round(trained - start, 3), "eval_s": round(time.perf_counter() - trained, 3),
-              "cells": len(cells), "cells_evaluated": len(todo), "workers": workers}
+        records.update(
+            evaluate_cells(
+                cfg,
+                todo,
+                trials,
+                backend,
+                workers=workers,
+                traces=traces,
+                videos=videos,
+                progress=progress,
+            )
+        )
+    timing = {
+        "train_s": round(trained - start, 3),
+        "eval_s": round(time.perf_counter() - trained, 3),
+        "cells": len(cells),
+        "cells_evaluated": len(todo),
+        "workers": workers,
+    }
     timing["total_s"] = round(time.perf_counter() - start, 3)
     report = write_report(cfg, cells, records, tasks, trials, timing)
     report["evaluated"] = [f"{c.variant.name}/{c.task}" for c in todo]

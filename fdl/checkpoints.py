@@ -46,13 +46,28 @@ def load(path, map_location="cpu") -> dict:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:  # objects a weights-only load refuses (or garbage)
         reason = str(err).splitlines()[0]
-        raise CheckpointError(f"untrusted or corrupt checkpoint: {path} ({reason}); {FIX}") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError) as err:  # truncated or not a torch file
-        raise CheckpointError(f"corrupt checkpoint: {path} ({str(err).splitlines()[0]}); {FIX}") from None
+        raise CheckpointError(
+            f"untrusted or corrupt checkpoint: {path} ({reason}); {FIX}"
+        ) from None
+    except (
+        RuntimeError,
+        EOFError,
+        zipfile.BadZipFile,
+        ValueError,
+    ) as err:  # truncated or not a torch file
+        raise CheckpointError(
+            f"corrupt checkpoint: {path} ({str(err).splitlines()[0]}); {FIX}"
+        ) from None
     for name, value in (ckpt.get("state_dict") or {}).items():
-        if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            raise CheckpointError(f"checkpoint {path} holds non-finite weights ({name}): a diverged or corrupt run; "
-                                  f"{FIX}")
+        if (
+            torch.is_tensor(value)
+            and value.is_floating_point()
+            and not bool(torch.isfinite(value).all())
+        ):
+            raise CheckpointError(
+                f"checkpoint {path} holds non-finite weights ({name}): a diverged or corrupt run; "
+                f"{FIX}"
+            )
     return ckpt
 
 

@@ -65,8 +65,12 @@ def verify(path: str | Path, fix: str) -> bool:
     try:
         expected = record.read_text().split()[0]
     except (OSError, UnicodeDecodeError, IndexError):
-        raise DigestError(f"{record} is unreadable: the content of {path} cannot be verified; {fix}") from None
+        raise DigestError(
+            f"{record} is unreadable: the content of {path} cannot be verified; {fix}"
+        ) from None
     if sha256(path) != expected:
-        raise DigestError(f"{path} is not the file that was written (its sha256 differs from {record.name}): the "
-                          f"file is corrupt or was changed; {fix}")
+        raise DigestError(
+            f"{path} is not the file that was written (its sha256 differs from {record.name}): the "
+            f"file is corrupt or was changed; {fix}"
+        )
     return True

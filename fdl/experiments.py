@@ -5,6 +5,15 @@ Single-arm and bimanual tasks side by side, as in the paper's tables; `--tasks` 
 
 from __future__ import annotations
 
-ABLATION_TASKS = ("usb_insertion", "whiteboard_wiping", "plug_insertion", "drawer_opening")  # Table IV
+ABLATION_TASKS = (
+    "usb_insertion",
+    "whiteboard_wiping",
+    "plug_insertion",
+    "drawer_opening",
+)  # Table IV
 LATENCY_TASKS = ("usb_insertion", "plug_insertion")  # the latency-sensitivity study
-UNSEEN_TASKS = ("usb_insertion", "object_flipping", "bimanual_whiteboard_wiping")  # Table V, `unseen` variants
+UNSEEN_TASKS = (
+    "usb_insertion",
+    "object_flipping",
+    "bimanual_whiteboard_wiping",
+)  # Table V, `unseen` variants

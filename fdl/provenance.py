@@ -24,7 +24,9 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]  # the checkout (an editable install) holding requirements.lock
+ROOT = (
+    Path(__file__).resolve().parents[1]
+)  # the checkout (an editable install) holding requirements.lock
 LOCK_FILE = "requirements.lock"
 PACKAGES = ("torch", "mujoco", "numpy", "scipy", "lightning", "onnxruntime", "pyzmq")
 _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)", re.MULTILINE)
@@ -34,13 +36,24 @@ def cpu() -> dict:
     """The CPU's model name, the vector kernels torch dispatches to and the variables that choose them."""
     model = platform.processor() or platform.machine()
     try:
-        names = re.findall(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
+        names = re.findall(
+            r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE
+        )
         model = names[0].strip() if names else model
     except OSError:
         pass
-    chosen = {k: os.environ[k] for k in ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS") if k in os.environ}
-    return {"model": model, "machine": platform.machine(), "torch_capability": torch.backends.cpu.get_cpu_capability(),
-            "logical_cpus": os.cpu_count(), "kernel_variables": chosen}
+    chosen = {
+        k: os.environ[k]
+        for k in ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS")
+        if k in os.environ
+    }
+    return {
+        "model": model,
+        "machine": platform.machine(),
+        "torch_capability": torch.backends.cpu.get_cpu_capability(),
+        "logical_cpus": os.cpu_count(),
+        "kernel_variables": chosen,
+    }
 
 
 def _version(name: str) -> str | None:
@@ -66,20 +79,33 @@ def lock(root: Path = ROOT) -> dict:
 
 def git(root: Path = ROOT) -> dict | None:
     """{"commit", "dirty"} of the checkout, None where it is no git checkout (or git is missing)."""
+
     def run(*args: str) -> str:
-        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, check=True,
-                              timeout=10).stdout.strip()
+        return subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+
     try:
-        return {"commit": run("rev-parse", "HEAD"), "dirty": bool(run("status", "--porcelain", "--untracked-files=no"))}
+        return {
+            "commit": run("rev-parse", "HEAD"),
+            "dirty": bool(run("status", "--porcelain", "--untracked-files=no")),
+        }
     except (OSError, subprocess.SubprocessError):
         return None
 
 
 def environment(batch: int) -> dict:
     """What a result depends on besides its config and seeds (see the module doc); `batch`: its lockstep width."""
-    return {"cpu": cpu(), "python": platform.python_version(), "platform": sys.platform,
-            "packages": {name: _version(name) for name in PACKAGES}, "lock": lock(), "git": git(),
-            "batch": int(batch), "torch_threads": torch.get_num_threads()}
+    return {
+        "cpu": cpu(),
+        "python": platform.python_version(),
+        "platform": sys.platform,
+        "packages": {name: _version(name) for name in PACKAGES},
+        "lock": lock(),
+        "git": git(),
+        "batch": int(batch),
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 def portable(obj, root: str | Path):

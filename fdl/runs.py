@@ -41,12 +41,18 @@ def model_suffix(cfg: DictConfig, stage: str = "stage3") -> str:
     extra = float(cfg.schedule.latency_extra_max_s)
     widened = f"-extra{round(1000 * extra)}ms" if extra and stage not in TEACHER_STAGES else ""
     seed = int(cfg.run.seed)
-    return widened + (f"-seed{seed}" if seed else "") + ("" if cfg.data.approach_guard else "-unguarded")
+    return (
+        widened
+        + (f"-seed{seed}" if seed else "")
+        + ("" if cfg.data.approach_guard else "-unguarded")
+    )
 
 
 def run_name(cfg: DictConfig, stage: str) -> str:
     family = cfg.run.teacher if stage in TEACHER_STAGES else cfg.run.variant
-    return f"{cfg.task.name}-{cfg.task.variant}-{cfg.run.profile}-{family}{model_suffix(cfg, stage)}"
+    return (
+        f"{cfg.task.name}-{cfg.task.variant}-{cfg.run.profile}-{family}{model_suffix(cfg, stage)}"
+    )
 
 
 def run_dir(cfg: DictConfig, stage: str) -> Path:
@@ -93,8 +99,11 @@ def exclusive(lock: Path, what: str) -> Iterator[None]:
             holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
             raise RunError(f"another {what} is running ({holder}): wait for it to end") from None
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}"
-                  .encode(), 0)
+        os.pwrite(
+            fd,
+            f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode(),
+            0,
+        )
         yield
     finally:
         os.close(fd)
@@ -105,12 +114,18 @@ def read_metrics(cfg: DictConfig, stage: str) -> dict:
     try:
         metrics = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise RunError(f"{path} is corrupt ({err}); remove it to finish the run again from its last.ckpt") from None
+        raise RunError(
+            f"{path} is corrupt ({err}); remove it to finish the run again from its last.ckpt"
+        ) from None
     if not isinstance(metrics, dict):
-        raise RunError(f"{path} is corrupt (a JSON {type(metrics).__name__}, not an object); remove it to finish "
-                       "the run again from its last.ckpt")
+        raise RunError(
+            f"{path} is corrupt (a JSON {type(metrics).__name__}, not an object); remove it to finish "
+            "the run again from its last.ckpt"
+        )
     bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v))
     if bad:
-        raise RunError(f"{path} holds non-finite metrics ({', '.join(bad)}): the run did not finish; remove it to "
-                       "finish the run again from its last.ckpt")
+        raise RunError(
+            f"{path} holds non-finite metrics ({', '.join(bad)}): the run did not finish; remove it to "
+            "finish the run again from its last.ckpt"
+        )
     return metrics

@@ -44,9 +44,19 @@ def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
     return Path(cfg.run.root) / "studies" / study / name
 
 
-def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies: list[float] | None = None,
-                  trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
-                  train: bool = True, progress: bool = True, backend: Backend | None = None) -> dict:
+def latency_study(
+    cfg: DictConfig,
+    *,
+    tasks: list[str] | None = None,
+    latencies: list[float] | None = None,
+    trials: int | None = None,
+    workers: int = 1,
+    out: str | Path | None = None,
+    traces: int = 1,
+    train: bool = True,
+    progress: bool = True,
+    backend: Backend | None = None,
+) -> dict:
     """Success and peak force vs additional reference latency of fdl.evaluate.LATENCY_METHODS; evaluate()'s report."""
     tasks = check_tasks(cfg, list(tasks or LATENCY_TASKS))
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
@@ -54,28 +64,66 @@ def latency_study(cfg: DictConfig, *, tasks: list[str] | None = None, latencies:
         raise ValueError(f"latencies must be a non-empty list of seconds >= 0, got {grid}")
     grid = sorted(set(grid))
     out = study_dir(cfg, "latency", tasks) if out is None else out
-    return evaluate(cfg, list(LATENCY_METHODS), tasks=tasks, trials=trials, workers=workers, out=out, traces=traces,
-                    latency_study=True, latencies=grid, latency_trials=trials, train=train, progress=progress,
-                    backend=backend)
+    return evaluate(
+        cfg,
+        list(LATENCY_METHODS),
+        tasks=tasks,
+        trials=trials,
+        workers=workers,
+        out=out,
+        traces=traces,
+        latency_study=True,
+        latencies=grid,
+        latency_trials=trials,
+        train=train,
+        progress=progress,
+        backend=backend,
+    )
 
 
 def unseen_config(cfg: DictConfig) -> DictConfig:
     """cfg evaluated on the unseen env variant (trained, as always, on task.variant)."""
     if str(cfg.task.variant) == UNSEEN_VARIANT:
-        raise ConfigError(f"the unseen-object study trains on task.variant and evaluates on deploy.env_variant="
-                          f"{UNSEEN_VARIANT}; task.variant={UNSEEN_VARIANT} would train on the unseen objects")
+        raise ConfigError(
+            f"the unseen-object study trains on task.variant and evaluates on deploy.env_variant="
+            f"{UNSEEN_VARIANT}; task.variant={UNSEEN_VARIANT} would train on the unseen objects"
+        )
     if cfg.deploy.env_variant not in (None, UNSEEN_VARIANT):
-        raise ConfigError(f"the unseen-object study sets deploy.env_variant={UNSEEN_VARIANT} itself, got "
-                          f"deploy.env_variant={cfg.deploy.env_variant}")
+        raise ConfigError(
+            f"the unseen-object study sets deploy.env_variant={UNSEEN_VARIANT} itself, got "
+            f"deploy.env_variant={cfg.deploy.env_variant}"
+        )
     return OmegaConf.merge(cfg, {"deploy": {"env_variant": UNSEEN_VARIANT}})
 
 
-def unseen_study(cfg: DictConfig, *, tasks: list[str] | None = None, methods: list[str] | None = None,
-                 trials: int | None = None, workers: int = 1, out: str | Path | None = None, traces: int = 1,
-                 train: bool = True, progress: bool = True, backend: Backend | None = None) -> dict:
+def unseen_study(
+    cfg: DictConfig,
+    *,
+    tasks: list[str] | None = None,
+    methods: list[str] | None = None,
+    trials: int | None = None,
+    workers: int = 1,
+    out: str | Path | None = None,
+    traces: int = 1,
+    train: bool = True,
+    progress: bool = True,
+    backend: Backend | None = None,
+) -> dict:
     """Table V: the methods trained on task.variant, evaluated on the unseen objects; evaluate()'s report."""
     ucfg = unseen_config(cfg)
-    tasks = check_tasks(ucfg, list(tasks or UNSEEN_TASKS))  # each needs the unseen variant; fails before anything trains
+    tasks = check_tasks(
+        ucfg, list(tasks or UNSEEN_TASKS)
+    )  # each needs the unseen variant; fails before anything trains
     out = study_dir(ucfg, "unseen", tasks) if out is None else out
-    return evaluate(ucfg, list(methods or UNSEEN_METHODS), tasks=tasks, trials=trials, workers=workers, out=out,
-                    traces=traces, train=train, progress=progress, backend=backend)
+    return evaluate(
+        ucfg,
+        list(methods or UNSEEN_METHODS),
+        tasks=tasks,
+        trials=trials,
+        workers=workers,
+        out=out,
+        traces=traces,
+        train=train,
+        progress=progress,
+        backend=backend,
+    )

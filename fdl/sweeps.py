@@ -54,7 +54,10 @@ from fdl.config import ConfigError, compose
 from fdl.config.schema import Config, rule_of
 from fdl.training import NOT_COMPARED, ensure, stage_keys, upstream
 
-OBJECTIVES = {"val_loss": "minimize", "sim_success": "maximize"}  # each objective's only sensible direction
+OBJECTIVES = {
+    "val_loss": "minimize",
+    "sim_success": "maximize",
+}  # each objective's only sensible direction
 DISTRIBUTIONS = ("uniform", "log_uniform", "int_uniform", "categorical")
 SAMPLERS = {"tpe": ("seed", "n_startup_trials", "multivariate"), "random": ("seed",)}
 PRUNERS = {"median": ("n_startup_trials", "n_warmup_steps", "interval_steps"), "none": ()}
@@ -98,8 +101,19 @@ class StudySpec:
 
 # ---------------------------------------------------------------------------------------------- the study file
 
-TOP_KEYS = {"name": str, "direction": str, "objective": str, "n_trials": int, "space": dict, "storage": (str, None),
-            "sim_seeds": list, "sampler": dict, "pruner": dict, "base": dict, "best_overlay": (str, None)}
+TOP_KEYS = {
+    "name": str,
+    "direction": str,
+    "objective": str,
+    "n_trials": int,
+    "space": dict,
+    "storage": (str, None),
+    "sim_seeds": list,
+    "sampler": dict,
+    "pruner": dict,
+    "base": dict,
+    "best_overlay": (str, None),
+}
 REQUIRED = ("name", "direction", "objective", "n_trials", "space")
 
 
@@ -107,7 +121,11 @@ def _unknown(keys, valid, prefix: str, source: str) -> None:
     for key in keys:
         if key not in valid:
             close = difflib.get_close_matches(str(key), list(valid), n=1, cutoff=0.5)
-            hint = f"did you mean '{prefix}{close[0]}'?" if close else f"valid keys here: {sorted(valid)}"
+            hint = (
+                f"did you mean '{prefix}{close[0]}'?"
+                if close
+                else f"valid keys here: {sorted(valid)}"
+            )
             raise SweepError(f"unknown key '{prefix}{key}' in {source}; {hint}")
 
 
@@ -115,7 +133,11 @@ def _typed(value, types, key: str, source: str):
     types = types if isinstance(types, tuple) else (types,)
     allowed = tuple(type(None) if t is None else t for t in types)
     numeric = float in allowed and isinstance(value, int)  # an integer is a fine float
-    if isinstance(value, bool) and bool not in allowed or not (isinstance(value, allowed) or numeric):
+    if (
+        isinstance(value, bool)
+        and bool not in allowed
+        or not (isinstance(value, allowed) or numeric)
+    ):
         names = "/".join("null" if t is None else t.__name__ for t in types)
         raise SweepError(f"wrong type for key '{key}' in {source}: expected {names}, got {value!r}")
     return float(value) if numeric and not isinstance(value, allowed) else value
@@ -137,19 +159,29 @@ def _param(key: str, raw, source: str, leaves: dict) -> Param:
     where = f"space.{key}"
     if key not in leaves:
         close = difflib.get_close_matches(key, list(leaves), n=1, cutoff=0.6)
-        hint = f"did you mean '{close[0]}'?" if close else "it must name a run-config key, e.g. distill.beta"
+        hint = (
+            f"did you mean '{close[0]}'?"
+            if close
+            else "it must name a run-config key, e.g. distill.beta"
+        )
         raise SweepError(f"unknown config key '{key}' in {where} of {source}; {hint}")
     if key == "run.variant":
-        raise SweepError(f"{where} in {source}: run.variant names each trial's run and cannot be searched")
+        raise SweepError(
+            f"{where} in {source}: run.variant names each trial's run and cannot be searched"
+        )
     _typed(raw, dict, where, source)
     dist = raw.get("distribution")
     if dist not in DISTRIBUTIONS:
-        raise SweepError(f"{where}.distribution in {source} must be one of {DISTRIBUTIONS}, got {dist!r}")
+        raise SweepError(
+            f"{where}.distribution in {source} must be one of {DISTRIBUTIONS}, got {dist!r}"
+        )
     if dist == "categorical":
         _unknown(raw, ("distribution", "choices"), f"{where}.", source)
         choices = _typed(raw.get("choices"), list, f"{where}.choices", source)
         if not choices or any(isinstance(c, (dict, list)) for c in choices):
-            raise SweepError(f"{where}.choices in {source} must be a non-empty list of plain values")
+            raise SweepError(
+                f"{where}.choices in {source} must be a non-empty list of plain values"
+            )
         return Param(key, dist, choices=tuple(choices))
     _unknown(raw, ("distribution", "low", "high"), f"{where}.", source)
     for bound in ("low", "high"):
@@ -159,16 +191,22 @@ def _param(key: str, raw, source: str, leaves: dict) -> Param:
     low, high = (_typed(raw[b], kind, f"{where}.{b}", source) for b in ("low", "high"))
     default = leaves[key]
     if isinstance(default, bool) or not isinstance(default, kind):
-        raise SweepError(f"{where} in {source}: {dist} gives {kind.__name__} values but '{key}' holds "
-                         f"{type(default).__name__} (default {default!r})")
+        raise SweepError(
+            f"{where} in {source}: {dist} gives {kind.__name__} values but '{key}' holds "
+            f"{type(default).__name__} (default {default!r})"
+        )
     if not low < high:
         raise SweepError(f"{where} in {source}: low ({low}) must be below high ({high})")
     if dist == "log_uniform" and low <= 0:
         raise SweepError(f"{where} in {source}: a log_uniform range needs low > 0, got {low}")
-    rule = rule_of(key)  # the schema's own rule of the key: a range leaving it could only give failed trials
+    rule = rule_of(
+        key
+    )  # the schema's own rule of the key: a range leaving it could only give failed trials
     for end in (low, high) if rule is not None else ():
         if (problem := rule.problem(end)) is not None:
-            raise SweepError(f"{where} in {source}: [{low}, {high}] leaves the valid values of {key} ({key} {problem})")
+            raise SweepError(
+                f"{where} in {source}: [{low}, {high}] leaves the valid values of {key} ({key} {problem})"
+            )
     return Param(key, dist, low=low, high=high)
 
 
@@ -183,13 +221,19 @@ def parse_spec(raw, source: str = "<study>") -> StudySpec:
     values = {k: _typed(v, TOP_KEYS[k], k, source) for k, v in raw.items()}
     name = values["name"]
     if not re.fullmatch(r"[A-Za-z0-9_.]+", name):
-        raise SweepError(f"name in {source} must be letters, digits, '_' or '.' (it names files and runs), got {name!r}")
+        raise SweepError(
+            f"name in {source} must be letters, digits, '_' or '.' (it names files and runs), got {name!r}"
+        )
     objective, direction = values["objective"], values["direction"]
     if objective not in OBJECTIVES:
-        raise SweepError(f"objective in {source} must be one of {sorted(OBJECTIVES)}, got {objective!r}")
+        raise SweepError(
+            f"objective in {source} must be one of {sorted(OBJECTIVES)}, got {objective!r}"
+        )
     if direction != OBJECTIVES[objective]:
-        raise SweepError(f"direction in {source} must be {OBJECTIVES[objective]!r} for objective {objective!r}, "
-                         f"got {direction!r}")
+        raise SweepError(
+            f"direction in {source} must be {OBJECTIVES[objective]!r} for objective {objective!r}, "
+            f"got {direction!r}"
+        )
     if values["n_trials"] < 1:
         raise SweepError(f"n_trials in {source} must be at least 1, got {values['n_trials']}")
     leaves = _schema_leaves()
@@ -198,13 +242,17 @@ def parse_spec(raw, source: str = "<study>") -> StudySpec:
     space = tuple(_param(str(k), v, source, leaves) for k, v in values["space"].items())
     seeds = values.get("sim_seeds", [0, 1, 2, 3, 4])
     if not seeds or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
-        raise SweepError(f"sim_seeds in {source} must be a non-empty list of integers, got {seeds!r}")
+        raise SweepError(
+            f"sim_seeds in {source} must be a non-empty list of integers, got {seeds!r}"
+        )
     sampler = dict(values.get("sampler", {"type": "tpe", "seed": 0}))
     pruner = dict(values.get("pruner", {"type": "median"}))
     for section, table in (("sampler", SAMPLERS), ("pruner", PRUNERS)):
         conf = sampler if section == "sampler" else pruner
         if conf.get("type") not in table:
-            raise SweepError(f"{section}.type in {source} must be one of {sorted(table)}, got {conf.get('type')!r}")
+            raise SweepError(
+                f"{section}.type in {source} must be one of {sorted(table)}, got {conf.get('type')!r}"
+            )
         _unknown(conf, ("type", *table[conf["type"]]), f"{section}.", source)
         for key, value in conf.items():
             if key == "multivariate":
@@ -223,10 +271,21 @@ def parse_spec(raw, source: str = "<study>") -> StudySpec:
         if "=" not in item:
             raise SweepError(f"base.overrides in {source}: {item!r} is not of the form key=value")
     _check_not_searched(overrides, space, f"base.overrides of {source}")
-    return StudySpec(name=name, direction=direction, objective=objective, n_trials=values["n_trials"], space=space,
-                     storage=values.get("storage"), sim_seeds=tuple(seeds), sampler=sampler, pruner=pruner,
-                     overlays=tuple(overlays), overrides=tuple(overrides), best_overlay=values.get("best_overlay"),
-                     source=source)
+    return StudySpec(
+        name=name,
+        direction=direction,
+        objective=objective,
+        n_trials=values["n_trials"],
+        space=space,
+        storage=values.get("storage"),
+        sim_seeds=tuple(seeds),
+        sampler=sampler,
+        pruner=pruner,
+        overlays=tuple(overlays),
+        overrides=tuple(overrides),
+        best_overlay=values.get("best_overlay"),
+        source=source,
+    )
 
 
 def load_spec(path: str | Path) -> StudySpec:
@@ -249,6 +308,7 @@ def _check_not_searched(overrides, space, where: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- trials and configs
 
+
 def suggest(trial: optuna.Trial, space: tuple[Param, ...]) -> dict:
     """{config key: value} drawn by the trial (the Optuna parameter names are the config keys)."""
     values = {}
@@ -258,14 +318,23 @@ def suggest(trial: optuna.Trial, space: tuple[Param, ...]) -> dict:
         elif p.distribution == "int_uniform":
             values[p.key] = trial.suggest_int(p.key, int(p.low), int(p.high))
         else:
-            values[p.key] = trial.suggest_float(p.key, p.low, p.high, log=p.distribution == "log_uniform")
+            values[p.key] = trial.suggest_float(
+                p.key, p.low, p.high, log=p.distribution == "log_uniform"
+            )
     return values
 
 
 def study_name(spec: StudySpec, cfg: DictConfig) -> str:
     """`<name>-<task>-<profile>`, plus the task variant, method variant and teacher where not the default."""
-    extra = [v for v, default in ((cfg.task.variant, "default"), (cfg.run.variant, "full"), (cfg.run.teacher, "full"))
-             if v != default]
+    extra = [
+        v
+        for v, default in (
+            (cfg.task.variant, "default"),
+            (cfg.run.variant, "full"),
+            (cfg.run.teacher, "full"),
+        )
+        if v != default
+    ]
     return "-".join([spec.name, cfg.task.name, cfg.run.profile, *extra])
 
 
@@ -277,7 +346,9 @@ def trial_variant(spec: StudySpec, base_variant: str, number: int) -> str:
 def trial_config(spec: StudySpec, overlays, overrides, values: dict, variant: str) -> DictConfig:
     """The run config of one trial: base.yaml <- spec base <- overlays <- overrides <- trial values, variant."""
     trial = [f"{k}={json.dumps(v) if isinstance(v, str) else v}" for k, v in values.items()]
-    return compose([*spec.overlays, *overlays], [*spec.overrides, *overrides, *trial, f"run.variant={variant}"])
+    return compose(
+        [*spec.overlays, *overlays], [*spec.overrides, *overrides, *trial, f"run.variant={variant}"]
+    )
 
 
 def sweep_dir(spec: StudySpec, cfg: DictConfig) -> Path:
@@ -296,10 +367,17 @@ def identity(spec: StudySpec, cfg: DictConfig) -> dict:
     """
     prefixes = [*stage_keys("stage3"), *(["deploy"] if spec.objective == "sim_success" else [])]
     skip = {p.key for p in spec.space} | set(NOT_COMPARED)
-    config = {k: v for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
-              if k not in skip and any(k == p or k.startswith(f"{p}.") for p in prefixes)}
-    out = {"objective": spec.objective, "direction": spec.direction, "space": [asdict(p) for p in spec.space],
-           "config": config}
+    config = {
+        k: v
+        for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
+        if k not in skip and any(k == p or k.startswith(f"{p}.") for p in prefixes)
+    }
+    out = {
+        "objective": spec.objective,
+        "direction": spec.direction,
+        "space": [asdict(p) for p in spec.space],
+        "config": config,
+    }
     if spec.objective == "sim_success":
         out["sim_seeds"] = list(spec.sim_seeds)
     return json.loads(json.dumps(out))  # as the storage returns it (tuples -> lists)
@@ -317,21 +395,27 @@ def display_url(url: str) -> str:
 
 # ---------------------------------------------------------------------------------------------- the Optuna study
 
+
 def make_sampler(spec: StudySpec, seed: int | None) -> optuna.samplers.BaseSampler:
     conf = spec.sampler
     if conf["type"] == "random":
         return optuna.samplers.RandomSampler(seed=seed)
-    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=conf.get("n_startup_trials", 10),
-                                      multivariate=conf.get("multivariate", False))
+    return optuna.samplers.TPESampler(
+        seed=seed,
+        n_startup_trials=conf.get("n_startup_trials", 10),
+        multivariate=conf.get("multivariate", False),
+    )
 
 
 def make_pruner(spec: StudySpec) -> optuna.pruners.BasePruner:
     conf = spec.pruner
     if conf["type"] == "none":
         return optuna.pruners.NopPruner()
-    return optuna.pruners.MedianPruner(n_startup_trials=conf.get("n_startup_trials", 5),
-                                       n_warmup_steps=conf.get("n_warmup_steps", 0),
-                                       interval_steps=conf.get("interval_steps", 1))
+    return optuna.pruners.MedianPruner(
+        n_startup_trials=conf.get("n_startup_trials", 5),
+        n_warmup_steps=conf.get("n_warmup_steps", 0),
+        interval_steps=conf.get("interval_steps", 1),
+    )
 
 
 def make_storage(url: str) -> optuna.storages.BaseStorage:
@@ -340,38 +424,70 @@ def make_storage(url: str) -> optuna.storages.BaseStorage:
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         retry = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None)  # optuna >= 4.9
         if retry is not None:
-            kw = {"heartbeat_stale_trial_callback": retry(max_retry=MAX_RETRY, inherit_intermediate_values=True)}
+            kw = {
+                "heartbeat_stale_trial_callback": retry(
+                    max_retry=MAX_RETRY, inherit_intermediate_values=True
+                )
+            }
         else:
-            kw = {"failed_trial_callback": optuna.storages.RetryFailedTrialCallback(
-                max_retry=MAX_RETRY, inherit_intermediate_values=True)}
-        return optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S, **kw)
+            kw = {
+                "failed_trial_callback": optuna.storages.RetryFailedTrialCallback(
+                    max_retry=MAX_RETRY, inherit_intermediate_values=True
+                )
+            }
+        return optuna.storages.RDBStorage(
+            url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S, **kw
+        )
 
 
-def open_study(spec: StudySpec, name: str, storage: str | optuna.storages.BaseStorage, about: dict | None = None,
-               seed: int | None = None) -> optuna.Study:
+def open_study(
+    spec: StudySpec,
+    name: str,
+    storage: str | optuna.storages.BaseStorage,
+    about: dict | None = None,
+    seed: int | None = None,
+) -> optuna.Study:
     """Create or reopen (load_if_exists) the study; refuse to continue one that is about something else.
 
     The sampler's seed is `seed` (default: the file's sampler.seed) plus the number of trials already
     in the study, so a resumed study does not redraw the first trials' values.
     """
     seed = spec.sampler.get("seed") if seed is None else seed
-    study = optuna.create_study(storage=storage, study_name=name, direction=spec.direction, load_if_exists=True,
-                                sampler=make_sampler(spec, seed), pruner=make_pruner(spec))
+    study = optuna.create_study(
+        storage=storage,
+        study_name=name,
+        direction=spec.direction,
+        load_if_exists=True,
+        sampler=make_sampler(spec, seed),
+        pruner=make_pruner(spec),
+    )
     if about is not None:
         stored = study.user_attrs.get("fdl_identity")
         if stored is None:
             study.set_user_attr("fdl_identity", about)
         else:
-            changed = [k for k in ("objective", "direction", "space", "sim_seeds") if stored.get(k) != about.get(k)]
+            changed = [
+                k
+                for k in ("objective", "direction", "space", "sim_seeds")
+                if stored.get(k) != about.get(k)
+            ]
             old, new = stored.get("config", {}), about["config"]
-            changed += sorted(k for k in set(old) & set(new) if old[k] != new[k])  # keys only one schema has: not compared
+            changed += sorted(
+                k for k in set(old) & set(new) if old[k] != new[k]
+            )  # keys only one schema has: not compared
             if changed:
-                raise SweepError(f"study {name!r} was created with different {changed}; use another study name (the "
-                                 f"file's name), another storage or another run.root")
+                raise SweepError(
+                    f"study {name!r} was created with different {changed}; use another study name (the "
+                    f"file's name), another storage or another run.root"
+                )
     existing = len(study.trials)
     if existing and seed is not None:  # continue with a fresh random stream
-        study = optuna.load_study(study_name=name, storage=storage, sampler=make_sampler(spec, seed + existing),
-                                  pruner=make_pruner(spec))
+        study = optuna.load_study(
+            study_name=name,
+            storage=storage,
+            sampler=make_sampler(spec, seed + existing),
+            pruner=make_pruner(spec),
+        )
     return study
 
 
@@ -395,7 +511,9 @@ def fail_dead_trials(study: optuna.Study) -> list[int]:
         pid = holder.get("pid")
         if holder.get("host") == here and isinstance(pid, int) and pid > 0 and not _alive(pid):
             try:
-                if study._storage.set_trial_state_values(trial._trial_id, state=optuna.trial.TrialState.FAIL):
+                if study._storage.set_trial_state_values(
+                    trial._trial_id, state=optuna.trial.TrialState.FAIL
+                ):
                     failed.append(trial)
             except optuna.exceptions.UpdateFinishedTrialError:  # another process failed it first
                 pass
@@ -413,7 +531,11 @@ def finished_trials(study: optuna.Study) -> int:
 def original_number(trial: optuna.Trial) -> int:
     """The trial's number, or for a retry of a killed trial the number of the trial it retries."""
     frozen = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == trial.number)
-    retry = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", optuna.storages.RetryFailedTrialCallback)
+    retry = getattr(
+        optuna.storages,
+        "RetryHeartbeatStaleTrialCallback",
+        optuna.storages.RetryFailedTrialCallback,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         retried = retry.retried_trial_number(frozen)
@@ -424,7 +546,9 @@ def unexplained(metrics: Mapping) -> float:
     """Mean over the student's outputs of 1 - FVE: independent of the loss weights beta and lambda_delay."""
     values = [1.0 - float(v) for k, v in metrics.items() if FVE.fullmatch(k)]
     if not values:
-        raise RuntimeError(f"no val/fve_<output> metric to compute {MONITOR} from; logged: {sorted(metrics)}")
+        raise RuntimeError(
+            f"no val/fve_<output> metric to compute {MONITOR} from; logged: {sorted(metrics)}"
+        )
     return sum(values) / len(values)
 
 
@@ -466,7 +590,9 @@ class StepPruningCallback(PyTorchLightningPruningCallback):
 def success_rate(result) -> float:
     if isinstance(result, Mapping):
         if "success_rate" not in result:
-            raise SweepError(f"fdl.evaluate.evaluate_success returned a mapping without 'success_rate': {sorted(result)}")
+            raise SweepError(
+                f"fdl.evaluate.evaluate_success returned a mapping without 'success_rate': {sorted(result)}"
+            )
         result = result["success_rate"]
     return float(result)
 
@@ -474,8 +600,15 @@ def success_rate(result) -> float:
 class Objective:
     """Train (or reuse) one trial's stage-3 run and return its objective value."""
 
-    def __init__(self, spec: StudySpec, overlays=(), overrides=(), base_variant: str = "full", log=None):
-        self.spec, self.overlays, self.overrides, self.base_variant = spec, list(overlays), list(overrides), base_variant
+    def __init__(
+        self, spec: StudySpec, overlays=(), overrides=(), base_variant: str = "full", log=None
+    ):
+        self.spec, self.overlays, self.overrides, self.base_variant = (
+            spec,
+            list(overlays),
+            list(overrides),
+            base_variant,
+        )
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
 
     def __call__(self, trial: optuna.Trial) -> float:
@@ -502,8 +635,16 @@ class Objective:
             pruning.check_pruned()
         except optuna.TrialPruned:
             step, value = pruning.pruned_at or (None, None)
-            runs.write_json_atomic(out / "pruned.json", {"study": trial.study.study_name, "trial": trial.number,
-                                                         "monitor": MONITOR, "step": step, "value": value})
+            runs.write_json_atomic(
+                out / "pruned.json",
+                {
+                    "study": trial.study.study_name,
+                    "trial": trial.number,
+                    "monitor": MONITOR,
+                    "step": step,
+                    "value": value,
+                },
+            )
             raise
         if "val/loss" in metrics:  # for reference only: not comparable across trials
             trial.set_user_attr("val_loss_training_weights", float(metrics["val/loss"]))
@@ -512,23 +653,30 @@ class Objective:
 
 # ---------------------------------------------------------------------------------------------- results
 
+
 def best_overlay(study: optuna.Study) -> tuple[optuna.trial.FrozenTrial, str]:
     """The best complete trial and its values as overlay YAML (`distill: {beta: ..., lambda_delay: ...}`)."""
     try:
         best = study.best_trial
     except ValueError:
         states = {s.name: len(study.get_trials(deepcopy=False, states=(s,))) for s in TrialState}
-        raise SweepError(f"study {study.study_name!r} has no complete trial yet ({states}); nothing to write") from None
+        raise SweepError(
+            f"study {study.study_name!r} has no complete trial yet ({states}); nothing to write"
+        ) from None
     layer = OmegaConf.create({})
     for key, value in best.params.items():
         OmegaConf.update(layer, key, value, force_add=True)
     return best, OmegaConf.to_yaml(layer)
 
 
-def write_best_overlay(study: optuna.Study, path: Path, storage: str, usage: str = "") -> optuna.trial.FrozenTrial:
+def write_best_overlay(
+    study: optuna.Study, path: Path, storage: str, usage: str = ""
+) -> optuna.trial.FrozenTrial:
     best, body = best_overlay(study)
-    header = (f"# Best trial of Optuna study {study.study_name} ({display_url(storage)}): trial {best.number}, "
-              f"objective value {best.value:.6g}.\n# Run dir of that trial: {best.user_attrs.get('run_dir', '?')}\n")
+    header = (
+        f"# Best trial of Optuna study {study.study_name} ({display_url(storage)}): trial {best.number}, "
+        f"objective value {best.value:.6g}.\n# Run dir of that trial: {best.user_attrs.get('run_dir', '?')}\n"
+    )
     if usage:
         header += f"# {usage}\n"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -539,16 +687,42 @@ def write_best_overlay(study: optuna.Study, path: Path, storage: str, usage: str
     return best
 
 
-def summary(study: optuna.Study, storage: str, overlay: Path, best: optuna.trial.FrozenTrial, spec: StudySpec) -> dict:
-    states = {s.name.lower(): n for s in TrialState if (n := len(study.get_trials(deepcopy=False, states=(s,))))}
-    return {"study": study.study_name, "objective": spec.objective, "direction": spec.direction,
-            "best_params": best.params, "best_value": best.value, "best_trial": best.number,
-            "best_run": best.user_attrs.get("run_dir"), "n_trials": len(study.trials), "states": states,
-            "storage": display_url(storage), "best_overlay": str(overlay)}
+def summary(
+    study: optuna.Study,
+    storage: str,
+    overlay: Path,
+    best: optuna.trial.FrozenTrial,
+    spec: StudySpec,
+) -> dict:
+    states = {
+        s.name.lower(): n
+        for s in TrialState
+        if (n := len(study.get_trials(deepcopy=False, states=(s,))))
+    }
+    return {
+        "study": study.study_name,
+        "objective": spec.objective,
+        "direction": spec.direction,
+        "best_params": best.params,
+        "best_value": best.value,
+        "best_trial": best.number,
+        "best_run": best.user_attrs.get("run_dir"),
+        "n_trials": len(study.trials),
+        "states": states,
+        "storage": display_url(storage),
+        "best_overlay": str(overlay),
+    }
 
 
-def run_sweep(spec_path: str | Path, overlays=(), overrides=(), trials: int | None = None, storage: str | None = None,
-              sampler_seed: int | None = None, log=None) -> dict:
+def run_sweep(
+    spec_path: str | Path,
+    overlays=(),
+    overrides=(),
+    trials: int | None = None,
+    storage: str | None = None,
+    sampler_seed: int | None = None,
+    log=None,
+) -> dict:
     """Run (or continue) the study until it holds `trials` (default n_trials) finished trials; returns the summary."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     spec = load_spec(spec_path)
@@ -566,12 +740,22 @@ def run_sweep(spec_path: str | Path, overlays=(), overrides=(), trials: int | No
     if dead:
         log(f"sweep: trials {dead} were running in processes that are gone: failed, and retried")
     todo = target - finished_trials(study)
-    log(f"sweep: study {name} in {display_url(url)}: {finished_trials(study)} finished trials, {max(todo, 0)} to run")
+    log(
+        f"sweep: study {name} in {display_url(url)}: {finished_trials(study)} finished trials, {max(todo, 0)} to run"
+    )
     if todo > 0:
-        ensure(upstream("stage3", base), base)  # the shared stage-1/2 runs, once, before the first trial
-        objective = Objective(spec, [*overlays], [*overrides], base_variant=base.run.variant, log=log)
-        study.optimize(objective, n_trials=todo, callbacks=[optuna.study.MaxTrialsCallback(target, states=FINISHED)])
+        ensure(
+            upstream("stage3", base), base
+        )  # the shared stage-1/2 runs, once, before the first trial
+        objective = Objective(
+            spec, [*overlays], [*overrides], base_variant=base.run.variant, log=log
+        )
+        study.optimize(
+            objective,
+            n_trials=todo,
+            callbacks=[optuna.study.MaxTrialsCallback(target, states=FINISHED)],
+        )
     path = Path(spec.best_overlay) if spec.best_overlay else sweep_dir(spec, base) / "best.yaml"
-    usage = (f"Use: fdl train stage3 {' '.join([*spec.overlays, *overlays, str(path)])} run.variant=<a new name>")
+    usage = f"Use: fdl train stage3 {' '.join([*spec.overlays, *overlays, str(path)])} run.variant=<a new name>"
     best = write_best_overlay(study, path, url, usage)
     return summary(study, url, path, best, spec)

@@ -48,8 +48,19 @@ def upstream(stage: str, cfg: DictConfig) -> str | None:
 # how visibly and how fast it runs; the number of processes, devices x num_nodes, is compared),
 # trainer.checkpoint_every_steps (a resumed run equals an uninterrupted one) and deploy.* (evaluation only).
 STAGE_SECTIONS = {
-    "stage1": ("task", "data", "model", "flow", "stage1", "run.seed", "run.teacher",
-               "trainer.devices", "trainer.num_nodes", "trainer.precision", "trainer.eval_batches"),
+    "stage1": (
+        "task",
+        "data",
+        "model",
+        "flow",
+        "stage1",
+        "run.seed",
+        "run.teacher",
+        "trainer.devices",
+        "trainer.num_nodes",
+        "trainer.precision",
+        "trainer.eval_batches",
+    ),
     "stage2": ("adapter", "stage2"),
     "stage3": ("schedule", "targets", "student", "distill", "stage3", "run.variant"),
 }
@@ -60,7 +71,11 @@ NOT_COMPARED = ("data.root", "data.collect_workers", "data.num_workers")
 def _leaves(node, prefix: str) -> dict:
     """{dotted key: plain value} of every leaf under `prefix` (lists are leaves, tuples become lists)."""
     if isinstance(node, dict):
-        return {k: v for name, child in node.items() for k, v in _leaves(child, f"{prefix}.{name}").items()}
+        return {
+            k: v
+            for name, child in node.items()
+            for k, v in _leaves(child, f"{prefix}.{name}").items()
+        }
     return {prefix: json.loads(json.dumps(node))}
 
 
@@ -82,11 +97,15 @@ def _run_config(path: Path) -> DictConfig:
     try:
         saved = OmegaConf.load(path)
     except Exception as err:  # YAML errors, from several libraries
-        raise ConfigError(f"{path} is corrupt, not a different config ({str(err).splitlines()[0]}): restore it from a "
-                          f"copy (the run's checkpoints are intact), or remove {path.parent} to retrain") from None
+        raise ConfigError(
+            f"{path} is corrupt, not a different config ({str(err).splitlines()[0]}): restore it from a "
+            f"copy (the run's checkpoints are intact), or remove {path.parent} to retrain"
+        ) from None
     if not isinstance(saved, DictConfig) or len(saved) == 0:
-        raise ConfigError(f"{path} is empty or corrupt, not a different config: restore it from a copy (the run's "
-                          f"checkpoints are intact), or remove {path.parent} to retrain")
+        raise ConfigError(
+            f"{path} is empty or corrupt, not a different config: restore it from a copy (the run's "
+            f"checkpoints are intact), or remove {path.parent} to retrain"
+        )
     try:
         keys = [k for stage in STAGES for k in STAGE_SECTIONS[stage]]
         kept = OmegaConf.create()
@@ -96,8 +115,10 @@ def _run_config(path: Path) -> DictConfig:
                 OmegaConf.update(kept, key, value, force_add=True)
         return OmegaConf.merge(OmegaConf.structured(Config), kept)
     except Exception as err:  # schema errors, from several libraries
-        raise ConfigError(f"{path} no longer matches the schema ({str(err).splitlines()[0]}); "
-                          f"remove {path.parent} to retrain, or set run.root to train elsewhere") from None
+        raise ConfigError(
+            f"{path} no longer matches the schema ({str(err).splitlines()[0]}); "
+            f"remove {path.parent} to retrain, or set run.root to train elsewhere"
+        ) from None
 
 
 def check_config(cfg: DictConfig, stage: str) -> None:
@@ -107,34 +128,53 @@ def check_config(cfg: DictConfig, stage: str) -> None:
     checkpoint (e.g. one whose setup failed) takes any config.
     """
     out = runs.run_dir(cfg, stage)
-    if not (runs.checkpoint(cfg, stage).is_file() or runs.finished(cfg, stage)) or not (out / "config.yaml").is_file():
+    if (
+        not (runs.checkpoint(cfg, stage).is_file() or runs.finished(cfg, stage))
+        or not (out / "config.yaml").is_file()
+    ):
         return
     was, now = _compared(_run_config(out / "config.yaml"), stage), _compared(cfg, stage)
-    changed = [f"{k}: {was.get(k)!r} (run) vs {now.get(k)!r} (now)" for k in sorted(set(was) | set(now))
-               if was.get(k) != now.get(k)]
+    changed = [
+        f"{k}: {was.get(k)!r} (run) vs {now.get(k)!r} (now)"
+        for k in sorted(set(was) | set(now))
+        if was.get(k) != now.get(k)
+    ]
     if changed:
-        raise ConfigError(f"{out} was trained with a different config: {'; '.join(changed)}; remove that "
-                          "directory to retrain, or set run.root to train elsewhere")
+        raise ConfigError(
+            f"{out} was trained with a different config: {'; '.join(changed)}; remove that "
+            "directory to retrain, or set run.root to train elsewhere"
+        )
 
 
 def stage_keys(stage: str) -> list[str]:
     """The config sections and keys a run of `stage` depends on: its own and those of the stages before it."""
-    return [key for s in STAGES[:STAGES.index(stage) + 1] for key in STAGE_SECTIONS[s]]
+    return [key for s in STAGES[: STAGES.index(stage) + 1] for key in STAGE_SECTIONS[s]]
 
 
 def stage_module(stage: str, cfg: DictConfig, dm: DemoDataModule) -> L.LightningModule:
     """A fresh LightningModule of `stage` for the data of `dm` (set up)."""
     if stage == "stage1":
-        owner = network_package(cfg.model.architecture)  # a method's own stage-1 network, or the temporal teacher
+        owner = network_package(
+            cfg.model.architecture
+        )  # a method's own stage-1 network, or the temporal teacher
         module = TeacherModule if owner is None else owner.TrainingModule
-        return module(cfg, vocab=dm.tokenizer.vocab, n_arms=dm.n_arms, n_cameras=len(cfg.data.cameras),
-                      normalizer_state=dm.normalizer.state_dict())
+        return module(
+            cfg,
+            vocab=dm.tokenizer.vocab,
+            n_arms=dm.n_arms,
+            n_cameras=len(cfg.data.cameras),
+            normalizer_state=dm.normalizer.state_dict(),
+        )
     if stage == "stage2":
-
         return AgnosticModule(cfg, teacher_ckpt=str(runs.checkpoint(cfg, "stage1")))
 
-    return StudentModule(cfg, n_arms=dm.n_arms, d_prefix=dm.teacher.model_cfg.d_model,
-                         normalizer_state=dm.normalizer.state_dict(), cache_ages=dm.train_set.tensors["cache_age"])
+    return StudentModule(
+        cfg,
+        n_arms=dm.n_arms,
+        d_prefix=dm.teacher.model_cfg.d_model,
+        normalizer_state=dm.normalizer.state_dict(),
+        cache_ages=dm.train_set.tensors["cache_age"],
+    )
 
 
 def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
@@ -145,15 +185,19 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
     ckpt = runs.checkpoint(cfg, upstream(stage, cfg))
     teacher = load_teacher(str(ckpt))
     if stage == "stage3":
-
         return CorrectionDataModule(cfg, teacher, ckpt)
-    return DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
+    return DemoDataModule(
+        cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab
+    )
 
 
 def _strategy(name: str) -> str:
     """Lightning's strategy name: DDP finds unused parameters, since every stage holds some its loss does not reach
     (stage 1 the agnostic adapter, stage 2 the frozen teacher's conditioned path)."""
-    return {"ddp": "ddp_find_unused_parameters_true", "ddp_spawn": "ddp_spawn_find_unused_parameters_true"}.get(name, name)
+    return {
+        "ddp": "ddp_find_unused_parameters_true",
+        "ddp_spawn": "ddp_spawn_find_unused_parameters_true",
+    }.get(name, name)
 
 
 def setup_stage(stage: str, cfg: DictConfig) -> tuple[DemoDataModule, L.LightningModule]:
@@ -227,31 +271,62 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
     optim, last = cfg[stage], runs.checkpoint(cfg, stage)
-    best = ModelCheckpoint(dirpath=last.parent, filename="best", monitor=module.monitor, mode="min", save_top_k=1,
-                           enable_version_counter=False)
+    best = ModelCheckpoint(
+        dirpath=last.parent,
+        filename="best",
+        monitor=module.monitor,
+        mode="min",
+        save_top_k=1,
+        enable_version_counter=False,
+    )
     resume_point = LastCheckpoint(last, cfg.trainer.checkpoint_every_steps, optim.val_every_steps)
     trainer = L.Trainer(
-        max_steps=optim.max_steps, max_epochs=-1, accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
-        strategy=_strategy(cfg.trainer.strategy), num_nodes=cfg.trainer.num_nodes,
+        max_steps=optim.max_steps,
+        max_epochs=-1,
+        accelerator=cfg.trainer.accelerator,
+        devices=cfg.trainer.devices,
+        strategy=_strategy(cfg.trainer.strategy),
+        num_nodes=cfg.trainer.num_nodes,
         use_distributed_sampler=False,  # the ResumableLoader shards each epoch itself (fdl.data.loader)
-        precision=cfg.trainer.precision, logger=TensorBoardLogger(str(out), name="tb", version=""),
-        callbacks=[best, resume_point, RandomState(), LearningRateMonitor(logging_interval="step"),
-                   *filter(None, [weight_averaging(optim)]), *(callbacks or [])],
+        precision=cfg.trainer.precision,
+        logger=TensorBoardLogger(str(out), name="tb", version=""),
+        callbacks=[
+            best,
+            resume_point,
+            RandomState(),
+            LearningRateMonitor(logging_interval="step"),
+            *filter(None, [weight_averaging(optim)]),
+            *(callbacks or []),
+        ],
         plugins=[WeightsOnlyIO()],
-        val_check_interval=optim.val_every_steps, check_val_every_n_epoch=None,  # every N global steps
-        log_every_n_steps=cfg.trainer.log_every_n_steps, enable_progress_bar=cfg.trainer.progress_bar,
-        deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
+        val_check_interval=optim.val_every_steps,
+        check_val_every_n_epoch=None,  # every N global steps
+        log_every_n_steps=cfg.trainer.log_every_n_steps,
+        enable_progress_bar=cfg.trainer.progress_bar,
+        deterministic=True,
+        num_sanity_val_steps=0,
+        enable_model_summary=False,
     )
     trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
     trainer.validate(module, datamodule=dm, ckpt_path=None, verbose=False)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     bad = sorted(k for k, v in metrics.items() if not math.isfinite(v))
     if bad:
-        raise runs.RunError(f"{out} ended with non-finite metrics {bad}, so it is not marked finished; check the "
-                            f"data for NaN/inf and the learning rate, then remove {out} to retrain")
-    metrics.update(stage=stage, steps=int(trainer.global_step), train_episodes=len(dm.train_episodes),
-                   val_episodes=len(dm.val_episodes), train_samples=len(dm.train_set), val_samples=len(dm.val_set))
-    if trainer.is_global_zero:  # data-parallel: one writer (every rank holds the same synced figures)
+        raise runs.RunError(
+            f"{out} ended with non-finite metrics {bad}, so it is not marked finished; check the "
+            f"data for NaN/inf and the learning rate, then remove {out} to retrain"
+        )
+    metrics.update(
+        stage=stage,
+        steps=int(trainer.global_step),
+        train_episodes=len(dm.train_episodes),
+        val_episodes=len(dm.val_episodes),
+        train_samples=len(dm.train_set),
+        val_samples=len(dm.val_set),
+    )
+    if (
+        trainer.is_global_zero
+    ):  # data-parallel: one writer (every rank holds the same synced figures)
         runs.write_json_atomic(out / "metrics.json", metrics)
     return metrics
 
@@ -262,8 +337,10 @@ def ensure(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
         raise ValueError(f"unknown stage {stage!r}; choose one of {STAGES}")
     architecture = cfg.model.architecture
     if stage != "stage1" and architecture != CORE_ARCHITECTURE:
-        raise ConfigError(f"model.architecture={architecture} trains in stage 1 alone (the policy is executed "
-                          f"directly); {stage} builds on the temporal teacher: drop baselines/{architecture}")
+        raise ConfigError(
+            f"model.architecture={architecture} trains in stage 1 alone (the policy is executed "
+            f"directly); {stage} builds on the temporal teacher: drop baselines/{architecture}"
+        )
     if upstream(stage, cfg) is not None:
         ensure(upstream(stage, cfg), cfg)
     return train(stage, cfg, callbacks)

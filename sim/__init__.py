@@ -17,11 +17,30 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede `i
 # ignore the variable; a value already set wins. Read when the first GL context is made, which is always later.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
-from sim.env import CONTROL_HZ, IMAGE_HZ, CameraConfig, Command, Env, EnvConfig, make_env, task_cameras  # noqa: E402
+from sim.env import (
+    CONTROL_HZ,
+    IMAGE_HZ,
+    CameraConfig,
+    Command,
+    Env,
+    EnvConfig,
+    make_env,
+    task_cameras,
+)  # noqa: E402
 from sim.experts import make_expert  # noqa: E402
 from sim.tasks import REGISTRY as _TASK_REGISTRY  # noqa: E402
 
 TASKS: tuple[str, ...] = tuple(_TASK_REGISTRY)
 
-__all__ = ["CONTROL_HZ", "IMAGE_HZ", "TASKS", "CameraConfig", "Command", "Env", "EnvConfig", "make_env", "make_expert",
-           "task_cameras"]
+__all__ = [
+    "CONTROL_HZ",
+    "IMAGE_HZ",
+    "TASKS",
+    "CameraConfig",
+    "Command",
+    "Env",
+    "EnvConfig",
+    "make_env",
+    "make_expert",
+    "task_cameras",
+]

@@ -21,8 +21,10 @@ class _Renderer:
     def __init__(self, model: mujoco.MjModel, height: int, width: int):
         buffer = model.vis.global_
         if width > buffer.offwidth or height > buffer.offheight:
-            raise ValueError(f"images of {height}x{width} exceed the offscreen framebuffer "
-                             f"({buffer.offheight}x{buffer.offwidth}: visual/global offheight and offwidth)")
+            raise ValueError(
+                f"images of {height}x{width} exceed the offscreen framebuffer "
+                f"({buffer.offheight}x{buffer.offwidth}: visual/global offheight and offwidth)"
+            )
         self.pid = os.getpid()
         self.gl = mujoco.GLContext(width, height)
         self.gl.make_current()
@@ -59,8 +61,16 @@ _IDLE: dict[tuple, list[_Renderer]] = {}
 def _assets(model: mujoco.MjModel) -> str:
     """A digest of the model data a render context uploads."""
     digest = hashlib.sha1()
-    for array in (model.mesh_vert, model.mesh_face, model.mesh_normal, model.mesh_texcoord, model.tex_data,
-                  model.hfield_data, model.skin_vert, model.skin_face):
+    for array in (
+        model.mesh_vert,
+        model.mesh_face,
+        model.mesh_normal,
+        model.mesh_texcoord,
+        model.tex_data,
+        model.hfield_data,
+        model.skin_vert,
+        model.skin_face,
+    ):
         digest.update(np.ascontiguousarray(array).tobytes())
     return digest.hexdigest()
 
@@ -73,11 +83,21 @@ class CameraRig:
     MJCF text) lets a rig take over the renderer a closed rig of the same model left behind.
     """
 
-    def __init__(self, model: mujoco.MjModel, names: tuple[str, ...], height: int, width: int,
-                 rate_hz: float, control_hz: float, reuse_key: str | None = None):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        names: tuple[str, ...],
+        height: int,
+        width: int,
+        rate_hz: float,
+        control_hz: float,
+        reuse_key: str | None = None,
+    ):
         missing = [n for n in names if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, n) < 0]
         if missing:
-            raise ValueError(f"cameras {missing} are not in the model; available: {camera_names(model)}")
+            raise ValueError(
+                f"cameras {missing} are not in the model; available: {camera_names(model)}"
+            )
         self.model, self.names, self.height, self.width = model, names, height, width
         self.rate_hz, self.control_hz = rate_hz, control_hz
         self._reuse_key = reuse_key
@@ -116,10 +136,18 @@ class CameraRig:
             self._renderer = self._open()
         renderer = self._renderer
         renderer.gl.make_current()
-        model, scene, context, rect, pixels = self.model, renderer.scene, renderer.context, renderer.rect, renderer.pixels
+        model, scene, context, rect, pixels = (
+            self.model,
+            renderer.scene,
+            renderer.context,
+            renderer.rect,
+            renderer.pixels,
+        )
         frames = {}
         for name, camera in zip(self.names, self._cameras, strict=True):
-            mujoco.mjv_updateScene(model, data, renderer.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL.value, scene)
+            mujoco.mjv_updateScene(
+                model, data, renderer.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL.value, scene
+            )
             mujoco.mjr_render(rect, scene, context)
             mujoco.mjr_readPixels(pixels, None, rect, context)
             frames[name] = pixels[::-1].copy()  # OpenGL's rows run bottom-up

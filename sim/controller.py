@@ -21,7 +21,11 @@ from sim.geometry import norm, rotation_error, rotvec_to_matrix
 def as_slice(index: np.ndarray) -> slice | np.ndarray:
     """A run of consecutive indices as the slice that reads the same elements (a view, not a fancy-index copy)."""
     index = np.asarray(index)
-    if index.ndim == 1 and index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+    if (
+        index.ndim == 1
+        and index.size
+        and np.array_equal(index, np.arange(index[0], index[0] + index.size))
+    ):
         return slice(int(index[0]), int(index[0]) + index.size)
     return index
 
@@ -86,7 +90,12 @@ class SafetyReport:
     approach: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        return {"workspace": self.workspace, "speed": self.speed, "force": self.force, "approach": self.approach}
+        return {
+            "workspace": self.workspace,
+            "speed": self.speed,
+            "force": self.force,
+            "approach": self.approach,
+        }
 
 
 @dataclass
@@ -116,7 +125,9 @@ class ArmHandles:
             site=model.site(f"{prefix}tcp").id,
             qpos=np.array([j.qposadr[0] for j in joints]),
             dof=np.array([j.dofadr[0] for j in joints]),
-            motors=np.array([model.actuator(f"{prefix}m{i + 1}").id for i in range(panda.N_JOINTS)]),
+            motors=np.array(
+                [model.actuator(f"{prefix}m{i + 1}").id for i in range(panda.N_JOINTS)]
+            ),
             fingers=np.array([model.actuator(f"{prefix}{s}_finger").id for s in ("left", "right")]),
             finger_qpos=np.array([j.qposadr[0] for j in fingers]),
             base_pos=base.pos.copy(),
@@ -162,18 +173,25 @@ class CartesianImpedanceController:
         self._max_rot_step = lim.max_angular_speed * self.control_dt
         self._regularizer = 1e-6 * np.eye(6)
         self._eye = np.eye(panda.N_JOINTS)
-        self._low, self._high = tuple(self._workspace_low.tolist()), tuple(self._workspace_high.tolist())
+        self._low, self._high = (
+            tuple(self._workspace_low.tolist()),
+            tuple(self._workspace_high.tolist()),
+        )
         arm = self.arm
         self._dof, self._qpos = as_slice(arm.dof), as_slice(arm.qpos)
         self._motors, self._fingers = as_slice(arm.motors), as_slice(arm.fingers)
         self._world_frame = arm.world_frame
-        self._lead_per_speed = self._kd_t / g.translational  # s: the target lead that drives the TCP at 1 m/s
+        self._lead_per_speed = (
+            self._kd_t / g.translational
+        )  # s: the target lead that drives the TCP at 1 m/s
         self._model: mujoco.MjModel | None = None
         self._fromto = np.zeros(6)  # mj_geomDistance's nearest points, geom1's then geom2's
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Start tracking from the current TCP pose and posture."""
-        if self.limits.approach_guard and self._model is not model:  # the pairs the approach guard measures
+        if (
+            self.limits.approach_guard and self._model is not model
+        ):  # the pairs the approach guard measures
             self._model, self._guard_pairs, self._bounds = model, *self._approach_pairs(model)
         # One (6, nv) site Jacobian: mj_jacSite writes its translational and rotational rows in place.
         self._jac_full = np.zeros((6, model.nv))
@@ -185,14 +203,25 @@ class CartesianImpedanceController:
         self._held = None
         self.report = SafetyReport()
 
-    def _approach_pairs(self, model: mujoco.MjModel) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    def _approach_pairs(
+        self, model: mujoco.MjModel
+    ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
         """(hand geom ids (P,), other geom ids (P,)): every pair of a hand, finger or held-tool geom of this arm
         and a geom it can collide with, and the pairs' bounding-sphere radii summed (P,)."""
         on_hand = np.isin(model.geom_bodyid, hand_bodies(model, self.arm.prefix))
         hand = np.flatnonzero(on_hand & ((model.geom_contype != 0) | (model.geom_conaffinity != 0)))
-        pairs = [(h, g) for h in hand.tolist() for g in np.flatnonzero(~on_hand).tolist()
-                 if model.geom_contype[h] & model.geom_conaffinity[g] or model.geom_contype[g] & model.geom_conaffinity[h]]
-        h, g = (np.array(ids, int) for ids in zip(*pairs, strict=True)) if pairs else (np.zeros(0, int),) * 2
+        pairs = [
+            (h, g)
+            for h in hand.tolist()
+            for g in np.flatnonzero(~on_hand).tolist()
+            if model.geom_contype[h] & model.geom_conaffinity[g]
+            or model.geom_contype[g] & model.geom_conaffinity[h]
+        ]
+        h, g = (
+            (np.array(ids, int) for ids in zip(*pairs, strict=True))
+            if pairs
+            else (np.zeros(0, int),) * 2
+        )
         return (h, g), model.geom_rbound[h] + model.geom_rbound[g]
 
     def halt(self) -> None:
@@ -229,7 +258,9 @@ class CartesianImpedanceController:
         if low[0] <= x <= high[0] and low[1] <= y <= high[1] and low[2] <= z <= high[2]:
             clamped = pos.copy()
         else:
-            clamped = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)  # np.clip's values
+            clamped = np.minimum(
+                np.maximum(pos, self._workspace_low), self._workspace_high
+            )  # np.clip's values
             self.report.workspace += 1
         step = clamped - self._target_pos
         max_step, max_rot_step = self._max_step, self._max_rot_step
@@ -260,7 +291,10 @@ class CartesianImpedanceController:
         if norm(lead) <= self._lead_per_speed * lim.approach_speed or not hand.size:
             return target  # no lead that could be too fast
         zone = lim.approach_zone
-        near = np.linalg.norm(data.geom_xpos[hand] - data.geom_xpos[other], axis=1) - self._bounds < zone
+        near = (
+            np.linalg.norm(data.geom_xpos[hand] - data.geom_xpos[other], axis=1) - self._bounds
+            < zone
+        )
         towards, speeds = [], []
         for g1, g2 in zip(hand[near].tolist(), other[near].tolist(), strict=True):
             dist = mujoco.mj_geomDistance(self._model, data, g1, g2, zone, self._fromto)
@@ -268,7 +302,10 @@ class CartesianImpedanceController:
                 return target
             if dist < zone:
                 ramp = (dist - lim.braking_distance) / (zone - lim.braking_distance)
-                speeds.append(lim.approach_speed + (lim.max_speed - lim.approach_speed) * min(max(ramp, 0.0), 1.0))
+                speeds.append(
+                    lim.approach_speed
+                    + (lim.max_speed - lim.approach_speed) * min(max(ramp, 0.0), 1.0)
+                )
                 towards.append((self._fromto[3:] - self._fromto[:3]) / dist)
         capped = False
         for speed, normal in sorted(zip(speeds, towards, strict=True), key=lambda pair: pair[0]):
@@ -283,7 +320,9 @@ class CartesianImpedanceController:
         # the TCP may sit just outside the workspace box (a press below the floor): the guarded target stays inside
         return np.clip(self.pos + lead, self._workspace_low, self._workspace_high)
 
-    def compute(self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float) -> None:
+    def compute(
+        self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float
+    ) -> None:
         """Write joint torques and finger targets for one control tick into data.ctrl (after `sense`)."""
         if self._held is not None:
             pos, rot, gripper = self._held
@@ -296,8 +335,14 @@ class CartesianImpedanceController:
         twist = jac @ qd
         wrench = np.empty(6)
         force, moment = wrench[:3], wrench[3:]
-        np.subtract(r @ (g.translational * (self._target_pos - self.pos)), self._kd_t * twist[:3], out=force)
-        np.subtract(g.rotational * (r @ rotation_error(self._target_rot, self.rot)), self._kd_r * twist[3:], out=moment)
+        np.subtract(
+            r @ (g.translational * (self._target_pos - self.pos)), self._kd_t * twist[:3], out=force
+        )
+        np.subtract(
+            g.rotational * (r @ rotation_error(self._target_rot, self.rot)),
+            self._kd_r * twist[3:],
+            out=moment,
+        )
         f_norm, m_norm = norm(force), norm(moment)
         if f_norm > lim.max_force or m_norm > lim.max_torque:
             self.report.force += 1
@@ -311,7 +356,9 @@ class CartesianImpedanceController:
         op_inertia = linalg.inv(jac @ self.minv_jt + self._regularizer)  # Lambda
         null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
-        data.ctrl[self._motors] = jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]  # MuJoCo clamps to the limits
+        data.ctrl[self._motors] = (
+            jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]
+        )  # MuJoCo clamps to the limits
         opening = float(gripper)  # np.clip(gripper, 0, 1) for a finite opening
         opening = opening if opening > 0.0 else 0.0
         data.ctrl[self._fingers] = (opening if opening < 1.0 else 1.0) * panda.FINGER_TRAVEL

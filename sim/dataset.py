@@ -58,13 +58,30 @@ RATE_TOLERANCE = 0.05  # relative deviation of a measured stream rate from the d
 
 # group -> key -> per-arm trailing shape; every array is (N, A, *shape) with N = len(group/time).
 ARM_STREAMS: dict[str, dict[str, tuple[int, ...]]] = {
-    "proprio": {"tcp_pos": (3,), "tcp_rot": (3, 3), "gripper": (), "q": (N_JOINTS,), "qd": (N_JOINTS,),
-                "tau": (N_JOINTS,)},
+    "proprio": {
+        "tcp_pos": (3,),
+        "tcp_rot": (3, 3),
+        "gripper": (),
+        "q": (N_JOINTS,),
+        "qd": (N_JOINTS,),
+        "tau": (N_JOINTS,),
+    },
     "wrench": {"estimated": (6,), "true": (6,)},
     "action": {"pos": (3,), "rot": (3, 3), "gripper": ()},
 }
-ATTRS = ("task", "variant", "instruction", "seed", "success", "blind", "duration_s", "n_arms", "params", "safety",
-         "format_version")
+ATTRS = (
+    "task",
+    "variant",
+    "instruction",
+    "seed",
+    "success",
+    "blind",
+    "duration_s",
+    "n_arms",
+    "params",
+    "safety",
+    "format_version",
+)
 _EPISODE_NAME = re.compile(r"^episode_(\d{6,})\.h5$")
 
 
@@ -114,39 +131,59 @@ class DatasetInfo:
 
     def mismatches(self, other: DatasetInfo) -> list[str]:
         """Identity fields that differ, as "name: self value != other value"."""
-        return [f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}"
-                for f in dataclasses.fields(self)
-                if f.name != "failed_seeds" and getattr(self, f.name) != getattr(other, f.name)]
+        return [
+            f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}"
+            for f in dataclasses.fields(self)
+            if f.name != "failed_seeds" and getattr(self, f.name) != getattr(other, f.name)
+        ]
 
 
 def read_info(directory: str | Path) -> DatasetInfo:
     """Read and validate `directory`/dataset.json; every problem is a ValueError naming its fix."""
     directory = Path(directory)
     if not directory.exists():
-        raise FileNotFoundError(f"dataset {directory} does not exist; create it with `fdl collect --out {directory}`")
+        raise FileNotFoundError(
+            f"dataset {directory} does not exist; create it with `fdl collect --out {directory}`"
+        )
     if not directory.is_dir():
-        raise ValueError(f"{directory} is a file; a dataset is a directory holding {HEADER} (pass that directory)")
+        raise ValueError(
+            f"{directory} is a file; a dataset is a directory holding {HEADER} (pass that directory)"
+        )
     path = directory / HEADER
     if not path.is_file():
-        raise ValueError(f"{directory} is not an fdl dataset: {HEADER} is missing; "
-                         f"collect one with `fdl collect --out {directory}` or pass the dataset's directory")
+        raise ValueError(
+            f"{directory} is not an fdl dataset: {HEADER} is missing; "
+            f"collect one with `fdl collect --out {directory}` or pass the dataset's directory"
+        )
     try:
         raw = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path} is corrupt ({err}); delete the directory and collect again") from None
+        raise ValueError(
+            f"{path} is corrupt ({err}); delete the directory and collect again"
+        ) from None
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         found = raw.get("format") if isinstance(raw, dict) else type(raw).__name__
-        raise ValueError(f"{path} is not an {FORMAT} header (format {found!r}); pass a directory made by `fdl collect`")
+        raise ValueError(
+            f"{path} is not an {FORMAT} header (format {found!r}); pass a directory made by `fdl collect`"
+        )
     if raw.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path} has format_version {raw.get('format_version')!r}, this reader reads "
-                         f"{FORMAT_VERSION}; collect the data again with this version of `fdl collect`")
-    raw.setdefault("approach_guard", False)  # headers from before the guard existed: collected without it
+        raise ValueError(
+            f"{path} has format_version {raw.get('format_version')!r}, this reader reads "
+            f"{FORMAT_VERSION}; collect the data again with this version of `fdl collect`"
+        )
+    raw.setdefault(
+        "approach_guard", False
+    )  # headers from before the guard existed: collected without it
     names = {f.name for f in dataclasses.fields(DatasetInfo)}
     missing, unknown = sorted(names - set(raw)), sorted(set(raw) - names)
     if missing or unknown:
-        raise ValueError(f"{path} is corrupt: missing keys {missing}, unknown keys {unknown}; "
-                         "delete the directory and collect again")
-    return DatasetInfo(**{**raw, "cameras": tuple(raw["cameras"]), "failed_seeds": list(raw["failed_seeds"])})
+        raise ValueError(
+            f"{path} is corrupt: missing keys {missing}, unknown keys {unknown}; "
+            "delete the directory and collect again"
+        )
+    return DatasetInfo(
+        **{**raw, "cameras": tuple(raw["cameras"]), "failed_seeds": list(raw["failed_seeds"])}
+    )
 
 
 def write_info(directory: str | Path, info: DatasetInfo) -> None:
@@ -191,8 +228,15 @@ class Episode:
         if "time" not in images:
             problems = ["images/time is missing"]
         else:
-            problems = [p for cam in self.cameras
-                        if (p := _frames_problem(cam, images[cam].shape, images[cam].dtype, len(images["time"])))]
+            problems = [
+                p
+                for cam in self.cameras
+                if (
+                    p := _frames_problem(
+                        cam, images[cam].shape, images[cam].dtype, len(images["time"])
+                    )
+                )
+            ]
         for group, streams in ARM_STREAMS.items():
             arrays = self.data.get(group, {})
             if "time" not in arrays:
@@ -204,19 +248,29 @@ class Episode:
                 if key not in arrays:
                     problems.append(f"{group}/{key} is missing")
                 elif arrays[key].shape != expected:
-                    problems.append(f"{group}/{key} has shape {arrays[key].shape}, expected {expected}")
+                    problems.append(
+                        f"{group}/{key} has shape {arrays[key].shape}, expected {expected}"
+                    )
         if problems:
             raise ValueError(f"episode {self.seed} is inconsistent: " + "; ".join(problems))
 
-
     def nonfinite(self) -> list[str]:
         """One line per numeric stream holding NaN or inf, e.g. "action/pos has 2 non-finite values (NaN/inf)"."""
-        return [f"{group}/{key} has {n} non-finite value{'s' if n > 1 else ''} (NaN/inf)"
-                for group, key in [("images", "time")] + [(g, k) for g in ARM_STREAMS for k in ("time", *ARM_STREAMS[g])]
-                if (n := int(np.size(self[f"{group}/{key}"]) - np.isfinite(self[f"{group}/{key}"]).sum()))]
+        return [
+            f"{group}/{key} has {n} non-finite value{'s' if n > 1 else ''} (NaN/inf)"
+            for group, key in [("images", "time")]
+            + [(g, k) for g in ARM_STREAMS for k in ("time", *ARM_STREAMS[g])]
+            if (
+                n := int(
+                    np.size(self[f"{group}/{key}"]) - np.isfinite(self[f"{group}/{key}"]).sum()
+                )
+            )
+        ]
 
 
-def _frames_problem(camera: str, shape: tuple, dtype, n_frames: int, size: tuple[int, int] | None = None) -> str:
+def _frames_problem(
+    camera: str, shape: tuple, dtype, n_frames: int, size: tuple[int, int] | None = None
+) -> str:
     """Why frames of `shape`/`dtype` are not (n_frames, H, W, 3) uint8 (with (H, W) = size if given), or ""."""
     ok = dtype == np.uint8 and len(shape) == 4 and shape[0] == n_frames and shape[3] == 3
     if ok and (size is None or tuple(shape[1:3]) == tuple(size)):
@@ -225,7 +279,9 @@ def _frames_problem(camera: str, shape: tuple, dtype, n_frames: int, size: tuple
     return f"images/{camera} is {dtype} {tuple(shape)}, expected uint8 ({n_frames}, {hw}, 3)"
 
 
-DISK_MARGIN = 64 * 1024 * 1024  # bytes kept free beyond an episode's arrays (HDF5 metadata, other writers)
+DISK_MARGIN = (
+    64 * 1024 * 1024
+)  # bytes kept free beyond an episode's arrays (HDF5 metadata, other writers)
 
 
 class DiskFullError(ValueError):
@@ -243,17 +299,24 @@ def write_episode(directory: str | Path, episode: Episode, *, commit: bool = Tru
     episode.check()
     final = episode_path(directory, episode.seed)
     tmp = _partial(final)
-    needed = sum(np.asarray(v).nbytes for arrays in episode.data.values() for v in arrays.values()) + DISK_MARGIN
+    needed = (
+        sum(np.asarray(v).nbytes for arrays in episode.data.values() for v in arrays.values())
+        + DISK_MARGIN
+    )
     free = shutil.disk_usage(Path(directory)).free
     if free < needed:
-        raise DiskFullError(f"{directory} has {free / 1e6:.0f} MB free, an episode needs up to {needed / 1e6:.0f} MB: "
-                            "free space (or choose another --out) and rerun the same command, which resumes")
+        raise DiskFullError(
+            f"{directory} has {free / 1e6:.0f} MB free, an episode needs up to {needed / 1e6:.0f} MB: "
+            "free space (or choose another --out) and rerun the same command, which resumes"
+        )
     try:
         _write_h5(tmp, episode)
     except OSError as err:
         tmp.unlink(missing_ok=True)
-        raise DiskFullError(f"writing {tmp.name} into {directory} failed ({err}); nothing of that episode was kept: "
-                            "free space (or choose another --out) and rerun the same command, which resumes") from None
+        raise DiskFullError(
+            f"writing {tmp.name} into {directory} failed ({err}); nothing of that episode was kept: "
+            "free space (or choose another --out) and rerun the same command, which resumes"
+        ) from None
     if commit:
         return commit_episode(directory, episode.seed)
     return tmp
@@ -261,7 +324,16 @@ def write_episode(directory: str | Path, episode: Episode, *, commit: bool = Tru
 
 def _write_h5(tmp: Path, episode: Episode) -> None:
     with h5py.File(tmp, "w") as f:
-        for key in ("task", "variant", "instruction", "seed", "success", "blind", "duration_s", "n_arms"):
+        for key in (
+            "task",
+            "variant",
+            "instruction",
+            "seed",
+            "success",
+            "blind",
+            "duration_s",
+            "n_arms",
+        ):
             f.attrs[key] = getattr(episode, key)
         f.attrs["params"] = json.dumps(episode.params)
         f.attrs["safety"] = json.dumps(episode.safety)
@@ -269,7 +341,12 @@ def _write_h5(tmp: Path, episode: Episode) -> None:
         for group, arrays in episode.data.items():
             for key, value in arrays.items():
                 if group == "images" and key != "time":
-                    f.create_dataset(f"{group}/{key}", data=value, chunks=(1, *value.shape[1:]), compression="lzf")
+                    f.create_dataset(
+                        f"{group}/{key}",
+                        data=value,
+                        chunks=(1, *value.shape[1:]),
+                        compression="lzf",
+                    )
                 else:
                     f.create_dataset(f"{group}/{key}", data=np.asarray(value, np.float64))
 
@@ -289,8 +366,9 @@ def remove_partials(directory: str | Path) -> list[Path]:
     return stale
 
 
-def read_episode(path: str | Path, cameras: tuple[str, ...], image_size: tuple[int, int], *,
-                 images: bool = True) -> Episode:
+def read_episode(
+    path: str | Path, cameras: tuple[str, ...], image_size: tuple[int, int], *, images: bool = True
+) -> Episode:
     """Read one episode file, checking its version, attributes, keys and shapes (`images=False` skips the frames)."""
     path = Path(path)
     fix = f"delete {path.name} and rerun the same `fdl collect` command to record it again"
@@ -301,17 +379,28 @@ def read_episode(path: str | Path, cameras: tuple[str, ...], image_size: tuple[i
     except OSError as err:
         raise ValueError(f"{path} is not a readable HDF5 episode ({err}); {fix}") from None
     with f:
-        missing = [k for k in ATTRS if k not in f.attrs] + [k for k in required_keys(cameras) if k not in f]
+        missing = [k for k in ATTRS if k not in f.attrs] + [
+            k for k in required_keys(cameras) if k not in f
+        ]
         if missing:
             raise ValueError(f"{path} lacks {missing}; {fix}")
         if int(f.attrs["format_version"]) != FORMAT_VERSION:
-            raise ValueError(f"{path} has format_version {f.attrs['format_version']}, this reader reads "
-                             f"{FORMAT_VERSION}; {fix}")
+            raise ValueError(
+                f"{path} has format_version {f.attrs['format_version']}, this reader reads "
+                f"{FORMAT_VERSION}; {fix}"
+            )
         a = f.attrs
         data = {"images": {"time": f["images/time"][()]}}
         n_frames = len(data["images"]["time"])
-        bad = [p for c in cameras if (p := _frames_problem(c, f[f"images/{c}"].shape, f[f"images/{c}"].dtype,
-                                                             n_frames, image_size))]
+        bad = [
+            p
+            for c in cameras
+            if (
+                p := _frames_problem(
+                    c, f[f"images/{c}"].shape, f[f"images/{c}"].dtype, n_frames, image_size
+                )
+            )
+        ]
         if bad:
             raise ValueError(f"{path}: {'; '.join(bad)}; {fix}")
         if images:
@@ -319,9 +408,17 @@ def read_episode(path: str | Path, cameras: tuple[str, ...], image_size: tuple[i
         for group, streams in ARM_STREAMS.items():
             data[group] = {k: f[f"{group}/{k}"][()] for k in ("time", *streams)}
         episode = Episode(
-            task=str(a["task"]), variant=str(a["variant"]), instruction=str(a["instruction"]), seed=int(a["seed"]),
-            success=bool(a["success"]), blind=bool(a["blind"]), duration_s=float(a["duration_s"]),
-            n_arms=int(a["n_arms"]), params=json.loads(a["params"]), safety=json.loads(a["safety"]), data=data,
+            task=str(a["task"]),
+            variant=str(a["variant"]),
+            instruction=str(a["instruction"]),
+            seed=int(a["seed"]),
+            success=bool(a["success"]),
+            blind=bool(a["blind"]),
+            duration_s=float(a["duration_s"]),
+            n_arms=int(a["n_arms"]),
+            params=json.loads(a["params"]),
+            safety=json.loads(a["safety"]),
+            data=data,
         )
     try:
         episode.check()
@@ -351,7 +448,11 @@ class Expected:
 def measured_rate(times: np.ndarray) -> float:
     """Mean sample rate (Hz) from timestamps; nan with fewer than two samples."""
     times = np.asarray(times, float)
-    return float((len(times) - 1) / (times[-1] - times[0])) if len(times) > 1 and times[-1] > times[0] else float("nan")
+    return (
+        float((len(times) - 1) / (times[-1] - times[0]))
+        if len(times) > 1 and times[-1] > times[0]
+        else float("nan")
+    )
 
 
 class Dataset:
@@ -361,39 +462,56 @@ class Dataset:
         self.path = Path(path)
         self.info = read_info(self.path)
         if task is not None and task != self.info.task:
-            raise ValueError(f"dataset {self.path} holds task {self.info.task!r}, not {task!r}; "
-                             f"pass a dataset of {task!r} or collect one with `fdl collect --task {task}`")
-        found = [(int(m.group(1)), p) for p in self.path.iterdir() if (m := _EPISODE_NAME.match(p.name))]
+            raise ValueError(
+                f"dataset {self.path} holds task {self.info.task!r}, not {task!r}; "
+                f"pass a dataset of {task!r} or collect one with `fdl collect --task {task}`"
+            )
+        found = [
+            (int(m.group(1)), p) for p in self.path.iterdir() if (m := _EPISODE_NAME.match(p.name))
+        ]
         self.episodes: list[Path] = [p for _, p in sorted(found)]
         self.seeds: list[int] = [s for s, _ in sorted(found)]
 
     def __len__(self) -> int:
         return len(self.episodes)
 
-    def load(self, index: int | None = None, *, seed: int | None = None, images: bool = True) -> Episode:
+    def load(
+        self, index: int | None = None, *, seed: int | None = None, images: bool = True
+    ) -> Episode:
         """The episode at position `index` in seed order, or the one recorded with `seed`."""
         if (index is None) == (seed is None):
             raise ValueError("pass exactly one of index or seed")
         if seed is not None:
             if seed not in self.seeds:
-                raise ValueError(f"dataset {self.path} has no episode with seed {seed}; seeds: {self.seeds}")
+                raise ValueError(
+                    f"dataset {self.path} has no episode with seed {seed}; seeds: {self.seeds}"
+                )
             index = self.seeds.index(seed)
         if not -len(self) <= index < len(self):
-            raise ValueError(f"episode index {index} is out of range: dataset {self.path} has {len(self)} episodes")
+            raise ValueError(
+                f"episode index {index} is out of range: dataset {self.path} has {len(self)} episodes"
+            )
         info = self.info
-        episode = read_episode(self.episodes[index], info.cameras, (info.image_height, info.image_width), images=images)
+        episode = read_episode(
+            self.episodes[index], info.cameras, (info.image_height, info.image_width), images=images
+        )
         self._check_attrs(episode, self.episodes[index])
         return episode
 
     def _check_attrs(self, episode: Episode, path: Path) -> None:
         info = self.info
-        wrong = [f"{k}={getattr(episode, k)!r} (header {getattr(info, k)!r})"
-                 for k in ("task", "variant", "n_arms", "blind") if getattr(episode, k) != getattr(info, k)]
+        wrong = [
+            f"{k}={getattr(episode, k)!r} (header {getattr(info, k)!r})"
+            for k in ("task", "variant", "n_arms", "blind")
+            if getattr(episode, k) != getattr(info, k)
+        ]
         if episode.seed != self.seeds[self.episodes.index(path)]:
             wrong.append(f"seed={episode.seed} (file name {path.name})")
         if wrong:
-            raise ValueError(f"{path} does not belong to dataset {self.path}: {', '.join(wrong)}; "
-                             "remove the file or collect into a separate directory")
+            raise ValueError(
+                f"{path} does not belong to dataset {self.path}: {', '.join(wrong)}; "
+                "remove the file or collect into a separate directory"
+            )
 
     def validate(self, expected: Expected | None = None) -> None:
         """Check the header and every episode against the header and `expected`; ValueError lists all problems.
@@ -404,24 +522,40 @@ class Dataset:
         """
         expected = expected or Expected()
         info, problems = self.info, []
-        declared = {"task": info.task, "variant": info.variant, "n_arms": info.n_arms, "control_hz": info.control_hz,
-                    "image_hz": info.image_hz, "cameras": info.cameras,
-                    "image_size": (info.image_height, info.image_width), "approach_guard": info.approach_guard}
+        declared = {
+            "task": info.task,
+            "variant": info.variant,
+            "n_arms": info.n_arms,
+            "control_hz": info.control_hz,
+            "image_hz": info.image_hz,
+            "cameras": info.cameras,
+            "image_size": (info.image_height, info.image_width),
+            "approach_guard": info.approach_guard,
+        }
         for name, value in declared.items():
             want = getattr(expected, name)
-            if want is not None and (tuple(want) if isinstance(want, (tuple, list)) else want) != value:
+            if (
+                want is not None
+                and (tuple(want) if isinstance(want, (tuple, list)) else want) != value
+            ):
                 problems.append(f"{name} is {value!r}, required {want!r}")
         if not self.episodes:
             problems.append("it has no episodes")
         known = set(required_keys(info.cameras))
         unknown = [k for k in expected.keys if k not in known]
         if unknown:
-            problems.append(f"required keys {unknown} are not part of this dataset (it has {sorted(known)})")
+            problems.append(
+                f"required keys {unknown} are not part of this dataset (it has {sorted(known)})"
+            )
         rates = {"images": info.image_hz, **{g: info.control_hz for g in ARM_STREAMS}}
-        bad: list[str] = []  # episode files with a problem of their own: re-recording them repairs the dataset
+        bad: list[
+            str
+        ] = []  # episode files with a problem of their own: re-recording them repairs the dataset
         for index, path in enumerate(self.episodes):
             try:
-                episode = self.load(index, images=False)  # frame shapes are checked from the file's metadata
+                episode = self.load(
+                    index, images=False
+                )  # frame shapes are checked from the file's metadata
             except ValueError as err:
                 problems.append(str(err))
                 continue
@@ -429,11 +563,21 @@ class Dataset:
             for group, rate in rates.items():
                 got = measured_rate(episode.data[group]["time"])
                 if not abs(got - rate) <= RATE_TOLERANCE * rate:
-                    found.append(f"{path.name}: {group} measured at {got:.2f} Hz, declared {rate} Hz")
+                    found.append(
+                        f"{path.name}: {group} measured at {got:.2f} Hz, declared {rate} Hz"
+                    )
             problems += found
             bad += [path.name] if found else []
         if problems:
-            fix = (f"delete {', '.join(bad)} and rerun the same `fdl collect` command to record "
-                   f"{'it' if len(bad) == 1 else 'them'} again" if bad and len(bad) == len(problems) else
-                   "collect a dataset with the required settings (`fdl collect`)")
-            raise ValueError(f"dataset {self.path} does not match what is required: " + "; ".join(problems) + "; " + fix)
+            fix = (
+                f"delete {', '.join(bad)} and rerun the same `fdl collect` command to record "
+                f"{'it' if len(bad) == 1 else 'them'} again"
+                if bad and len(bad) == len(problems)
+                else "collect a dataset with the required settings (`fdl collect`)"
+            )
+            raise ValueError(
+                f"dataset {self.path} does not match what is required: "
+                + "; ".join(problems)
+                + "; "
+                + fix
+            )

@@ -15,7 +15,13 @@ import numpy as np
 
 from sim import panda
 from sim.cameras import CameraRig
-from sim.controller import ArmHandles, CartesianImpedanceController, ImpedanceGains, SafetyLimits, as_slice
+from sim.controller import (
+    ArmHandles,
+    CartesianImpedanceController,
+    ImpedanceGains,
+    SafetyLimits,
+    as_slice,
+)
 from sim.geometry import max_force_norm, rotation_error
 from sim.scene import build_mjcf
 from sim.tasks import REGISTRY, Task, make_task
@@ -25,7 +31,9 @@ CONTROL_HZ = 100
 PHYSICS_HZ = 1000
 IMAGE_HZ = 30
 _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
-ROTATION_TOL = 1e-4  # a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
+ROTATION_TOL = (
+    1e-4  # a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
+)
 
 
 @dataclass(frozen=True)
@@ -45,7 +53,9 @@ class EnvConfig:
     settle_s: float = 0.15  # physics run with the controller holding the start pose before t = 0
 
 
-_PLAIN_ROTATIONS: set[bytes] = set()  # rotation stacks (their bytes) that Command._plainly_valid accepted
+_PLAIN_ROTATIONS: set[bytes] = (
+    set()
+)  # rotation stacks (their bytes) that Command._plainly_valid accepted
 
 
 @dataclass
@@ -58,7 +68,9 @@ class Command:
 
     @classmethod
     def single(cls, pos, rot, gripper: float) -> Command:
-        return cls(np.asarray(pos, float)[None], np.asarray(rot, float)[None], np.array([float(gripper)]))
+        return cls(
+            np.asarray(pos, float)[None], np.asarray(rot, float)[None], np.array([float(gripper)])
+        )
 
     def validate(self, n_arms: int) -> None:
         if not self._plainly_valid(n_arms):
@@ -70,11 +82,21 @@ class Command:
         Never accepts what `_check` rejects: anything it does not accept plainly goes through `_check`.
         """
         pos, rot, gripper = self.pos, self.rot, self.gripper
-        if not (type(pos) is np.ndarray and type(rot) is np.ndarray and type(gripper) is np.ndarray
-                and pos.dtype == np.float64 and rot.dtype == np.float64 and gripper.dtype == np.float64
-                and pos.shape == (n_arms, 3) and rot.shape == (n_arms, 3, 3) and gripper.shape == (n_arms,)):
+        if not (
+            type(pos) is np.ndarray
+            and type(rot) is np.ndarray
+            and type(gripper) is np.ndarray
+            and pos.dtype == np.float64
+            and rot.dtype == np.float64
+            and gripper.dtype == np.float64
+            and pos.shape == (n_arms, 3)
+            and rot.shape == (n_arms, 3, 3)
+            and gripper.shape == (n_arms,)
+        ):
             return False
-        if not math.isfinite(sum(pos.ravel().tolist()) + sum(gripper.tolist())):  # finite sum: finite entries
+        if not math.isfinite(
+            sum(pos.ravel().tolist()) + sum(gripper.tolist())
+        ):  # finite sum: finite entries
             return False
         key = rot.tobytes()
         if key in _PLAIN_ROTATIONS:
@@ -84,9 +106,18 @@ class Command:
             return False
         bound = 0.5 * ROTATION_TOL  # far from the tolerance: rounding cannot decide
         for k in range(0, 9 * n_arms, 9):
-            a, b, c, d, e, f, g, h, i = values[k:k + 9]
-            if max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
-                   abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i)) > bound:
+            a, b, c, d, e, f, g, h, i = values[k : k + 9]
+            if (
+                max(
+                    abs(a * a + d * d + g * g - 1.0),
+                    abs(b * b + e * e + h * h - 1.0),
+                    abs(c * c + f * f + i * i - 1.0),
+                    abs(a * b + d * e + g * h),
+                    abs(a * c + d * f + g * i),
+                    abs(b * c + e * f + h * i),
+                )
+                > bound
+            ):
                 return False
             if abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0) > bound:
                 return False
@@ -100,7 +131,9 @@ class Command:
         for key, shape in shapes.items():
             value = np.asarray(getattr(self, key))
             if value.shape != shape:
-                raise ValueError(f"command.{key} has shape {value.shape}, expected {shape} for {n_arms} arm(s)")
+                raise ValueError(
+                    f"command.{key} has shape {value.shape}, expected {shape} for {n_arms} arm(s)"
+                )
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"command.{key} contains NaN or inf: {value}")
         rot = np.asarray(self.rot, float)
@@ -108,9 +141,11 @@ class Command:
         det = np.linalg.det(rot)
         for a in range(n_arms):
             if orthogonality[a] > ROTATION_TOL or abs(det[a] - 1.0) > ROTATION_TOL:
-                raise ValueError(f"command.rot[{a}] is not a rotation matrix (needs R^T R = I and det R = +1 within "
-                                 f"{ROTATION_TOL}; max |R^T R - I| = {orthogonality[a]:.3g}, det R = {det[a]:.3g}): "
-                                 f"{rot[a].tolist()}")
+                raise ValueError(
+                    f"command.rot[{a}] is not a rotation matrix (needs R^T R = I and det R = +1 within "
+                    f"{ROTATION_TOL}; max |R^T R - I| = {orthogonality[a]:.3g}, det R = {det[a]:.3g}): "
+                    f"{rot[a].tolist()}"
+                )
 
 
 class Env:
@@ -125,16 +160,29 @@ class Env:
         self.arms = [ArmHandles.find(self.model, arm.prefix) for arm in task.arms]
         self._rng = np.random.default_rng(seed)
         self.controllers = [
-            CartesianImpedanceController(arm, self.config.gains, self._arm_limits(arm), 1.0 / CONTROL_HZ)
+            CartesianImpedanceController(
+                arm, self.config.gains, self._arm_limits(arm), 1.0 / CONTROL_HZ
+            )
             for arm in self.arms
         ]
-        self.estimators = [WrenchEstimator(arm, self.config.wrench_noise, self._rng) for arm in self.arms]
+        self.estimators = [
+            WrenchEstimator(arm, self.config.wrench_noise, self._rng) for arm in self.arms
+        ]
         self.truths = [ContactWrenchTruth(self.model, arm) for arm in self.arms]
         cam = self.config.cameras
         self.camera_names = _camera_names(task)
         self.cameras = (
-            CameraRig(self.model, self.camera_names, cam.height, cam.width, cam.rate_hz, CONTROL_HZ, reuse_key=mjcf)
-            if cam.enabled else None
+            CameraRig(
+                self.model,
+                self.camera_names,
+                cam.height,
+                cam.width,
+                cam.rate_hz,
+                CONTROL_HZ,
+                reuse_key=mjcf,
+            )
+            if cam.enabled
+            else None
         )
         self.tick = 0
         self._substeps = PHYSICS_HZ // CONTROL_HZ
@@ -151,7 +199,9 @@ class Env:
         """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
         low = self.config.limits.workspace_low
         floor = max(low[2], self.task.floor_z - float(arm.base_pos[2]))
-        return self.task.arm_limits(arm.prefix, replace(self.config.limits, workspace_low=(low[0], low[1], floor)))
+        return self.task.arm_limits(
+            arm.prefix, replace(self.config.limits, workspace_low=(low[0], low[1], floor))
+        )
 
     @property
     def n_arms(self) -> int:
@@ -218,8 +268,9 @@ class Env:
         else:
             self._true_wrench = np.stack([truth(m, d) for truth in self.truths])
         self.task.update(m, d, self._true_wrench)
-        if (max_force_norm(self._true_wrench) > self.config.limits.reflex_force
-                or self.task.safety_violation(m, d)):
+        if max_force_norm(
+            self._true_wrench
+        ) > self.config.limits.reflex_force or self.task.safety_violation(m, d):
             self._safety_stop = True
             for ctrl in self.controllers:
                 ctrl.halt()
@@ -234,7 +285,9 @@ class Env:
             wrench = self.estimators[0].estimate(d, c.jac)[None]
         else:
             tcp_pos, tcp_rot = np.stack([c.pos for c in ctrls]), np.stack([c.rot for c in ctrls])
-            wrench = np.stack([est.estimate(d, c.jac) for est, c in zip(self.estimators, ctrls, strict=True)])
+            wrench = np.stack(
+                [est.estimate(d, c.jac) for est, c in zip(self.estimators, ctrls, strict=True)]
+            )
         if isinstance(self._finger_qpos, slice):  # one arm: the mean of its two fingers
             left, right = d.qpos[self._finger_qpos].tolist()
             gripper = np.array([(left + right) / 2 / panda.FINGER_TRAVEL])
@@ -298,7 +351,9 @@ def task_cameras(task: str) -> tuple[str, ...]:
     return _camera_names(REGISTRY[task])
 
 
-_COMPILED: dict[str, mujoco.MjModel] = {}  # MJCF text -> its compiled model, never handed out (only copies)
+_COMPILED: dict[
+    str, mujoco.MjModel
+] = {}  # MJCF text -> its compiled model, never handed out (only copies)
 
 
 def compile_model(mjcf: str) -> mujoco.MjModel:
@@ -321,8 +376,15 @@ def _read(values: np.ndarray, index: slice | np.ndarray) -> np.ndarray:
     return values[index][None].copy() if isinstance(index, slice) else values[index]
 
 
-def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: np.ndarray, rot: np.ndarray,
-             iterations: int = 200, tol: float = 1e-6) -> np.ndarray:
+def solve_ik(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    arm: ArmHandles,
+    pos: np.ndarray,
+    rot: np.ndarray,
+    iterations: int = 200,
+    tol: float = 1e-6,
+) -> np.ndarray:
     """Joint positions (7,) placing the TCP at (pos, rot) in the arm base frame (damped least squares)."""
     target_pos = arm.base_pos + arm.base_rot @ pos
     target_rot = arm.base_rot @ rot
@@ -335,7 +397,9 @@ def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: n
         mujoco.mj_kinematics(model, data)
         mujoco.mj_comPos(model, data)  # the Jacobian needs the com-based motion dofs
         site = data.site(arm.site)
-        err = np.concatenate([target_pos - site.xpos, rotation_error(target_rot, site.xmat.reshape(3, 3))])
+        err = np.concatenate(
+            [target_pos - site.xpos, rotation_error(target_rot, site.xmat.reshape(3, 3))]
+        )
         if np.linalg.norm(err) < tol:
             break
         mujoco.mj_jacSite(model, data, jacp, jacr, arm.site)
@@ -346,11 +410,22 @@ def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, arm: ArmHandles, pos: n
     return q
 
 
-def make_env(task: str, *, variant: str = "default", seed: int = 0, cameras: bool = True,
-             config: EnvConfig | None = None) -> Env:
+def make_env(
+    task: str,
+    *,
+    variant: str = "default",
+    seed: int = 0,
+    cameras: bool = True,
+    config: EnvConfig | None = None,
+) -> Env:
     """The public constructor: `make_env("usb_insertion", seed=3).reset()`."""
     config = config or EnvConfig()
     if not cameras:
-        config = EnvConfig(CameraConfig(enabled=False), config.gains, config.limits, config.wrench_noise,
-                           config.settle_s)
+        config = EnvConfig(
+            CameraConfig(enabled=False),
+            config.gains,
+            config.limits,
+            config.wrench_noise,
+            config.settle_s,
+        )
     return Env(make_task(task, variant), seed=seed, config=config)

@@ -53,7 +53,10 @@ def force_norms(wrench: np.ndarray) -> np.ndarray:
 
 def max_force_norm(wrench: np.ndarray) -> float:
     """float(force_norms(wrench).max()): the largest force norm over the arms of (A, 6) wrenches."""
-    if wrench.shape == (1, 6):  # one arm: numpy's sum of three squares, in its order, on Python floats
+    if wrench.shape == (
+        1,
+        6,
+    ):  # one arm: numpy's sum of three squares, in its order, on Python floats
         x, y, z = wrench[0, :3].tolist()
         return math.sqrt((x * x + y * y) + z * z)
     return float(force_norms(wrench).max())

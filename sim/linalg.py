@@ -20,7 +20,9 @@ try:  # numpy's internals (2.x); without them, numpy's public functions
     from numpy._core._ufunc_config import _extobj_contextvar
     from numpy.linalg import _umath_linalg
 
-    _ERRORS = _make_extobj(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore")
+    _ERRORS = _make_extobj(
+        call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"
+    )
 except (ImportError, AttributeError, TypeError):  # pragma: no cover
     _umath_linalg = None
 

@@ -56,14 +56,21 @@ class RecorderConfig:
     """How episodes are run: the env settings (camera size), the success hold and an optional time limit."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
-    hold_success_s: float = 0.3  # keep recording this long after success so the settled state is recorded
+    hold_success_s: float = (
+        0.3  # keep recording this long after success so the settled state is recorded
+    )
     time_limit_s: float | None = None  # None: the task's own time limit
 
     @classmethod
     def with_image_size(cls, size: int, approach_guard: bool = True, **kwargs) -> RecorderConfig:
         """Square camera images of `size` pixels, the controller's approach guard on or off."""
-        return cls(env=EnvConfig(cameras=CameraConfig(height=size, width=size),
-                                 limits=SafetyLimits(approach_guard=approach_guard)), **kwargs)
+        return cls(
+            env=EnvConfig(
+                cameras=CameraConfig(height=size, width=size),
+                limits=SafetyLimits(approach_guard=approach_guard),
+            ),
+            **kwargs,
+        )
 
 
 @dataclass
@@ -74,7 +81,9 @@ class EpisodeRecord:
     success: bool
     duration_s: float  # simulated
     completion_s: float | None  # when the final, held success began
-    peak_force_n: float  # peak of the filtered estimated contact force norm over the episode and arms
+    peak_force_n: (
+        float  # peak of the filtered estimated contact force norm over the episode and arms
+    )
     peak_true_force_n: float  # peak norm of the true contact force over the episode and arms
     safety_stop: bool = False  # the safety reflex stopped the arm (Env.safety_stopped)
     episode: Episode | None = None
@@ -88,7 +97,9 @@ class _Buffers:
         self.frame_time: list[float] = []
         self.frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         self.time: list[float] = []
-        self.rows: dict[str, dict[str, list[np.ndarray]]] = {g: {k: [] for k in s} for g, s in ARM_STREAMS.items()}
+        self.rows: dict[str, dict[str, list[np.ndarray]]] = {
+            g: {k: [] for k in s} for g, s in ARM_STREAMS.items()
+        }
         self._proprio = [(k, self.rows["proprio"][k]) for k in ARM_STREAMS["proprio"]]
         self._estimated, self._true = self.rows["wrench"]["estimated"], self.rows["wrench"]["true"]
         action = self.rows["action"]
@@ -111,15 +122,27 @@ class _Buffers:
 
     def arrays(self) -> dict[str, dict[str, np.ndarray]]:
         time_ = np.array(self.time, np.float64)
-        data = {"images": {"time": np.array(self.frame_time, np.float64),
-                           **{c: np.stack(f) for c, f in self.frames.items()}}}
+        data = {
+            "images": {
+                "time": np.array(self.frame_time, np.float64),
+                **{c: np.stack(f) for c, f in self.frames.items()},
+            }
+        }
         for group, rows in self.rows.items():
             data[group] = {"time": time_.copy(), **{k: np.stack(v) for k, v in rows.items()}}
         return data
 
 
-def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bool = False, cameras: bool = True,
-                   config: RecorderConfig | None = None, *, record: bool = True) -> EpisodeRecord:
+def record_episode(
+    task: str,
+    variant: str = "default",
+    seed: int = 0,
+    blind: bool = False,
+    cameras: bool = True,
+    config: RecorderConfig | None = None,
+    *,
+    record: bool = True,
+) -> EpisodeRecord:
     """Run the task's expert on `seed` until success held for `hold_success_s`, failure or the time limit.
 
     A success reached within the time limit is always followed by its hold, so a kept episode ends
@@ -133,7 +156,10 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
         obs = env.reset(seed=seed)
         expert.reset(obs)
         limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
-        limit_ticks, hold_ticks = round(limit * CONTROL_HZ), round(config.hold_success_s * CONTROL_HZ)
+        limit_ticks, hold_ticks = (
+            round(limit * CONTROL_HZ),
+            round(config.hold_success_s * CONTROL_HZ),
+        )
         buffers = _Buffers(env.camera_names if cameras else ()) if record else None
         success_tick, peak, peak_true = None, 0.0, 0.0
         lowpass = ContactForceLowPass(env.n_arms, rate_hz=CONTROL_HZ)
@@ -149,16 +175,35 @@ def record_episode(task: str, variant: str = "default", seed: int = 0, blind: bo
             if buffers is not None:
                 buffers.add(obs, true_wrench, command)
             obs = env.step(command)
-            success_tick = (env.tick if success_tick is None else success_tick) if env.success() else None
+            success_tick = (
+                (env.tick if success_tick is None else success_tick) if env.success() else None
+            )
         success = success_tick is not None and not env.failed()
         episode = None
         if buffers is not None:
-            episode = Episode(task=task, variant=variant, instruction=env.task.instruction, seed=seed, success=success,
-                              blind=blind, duration_s=env.time, n_arms=env.n_arms, params=env.params.flat(),
-                              safety=env.safety_report(), data=buffers.arrays())
-        return EpisodeRecord(seed=seed, success=success, duration_s=env.time,
-                             completion_s=success_tick / CONTROL_HZ if success else None, peak_force_n=peak,
-                             peak_true_force_n=peak_true, safety_stop=env.safety_stopped(), episode=episode)
+            episode = Episode(
+                task=task,
+                variant=variant,
+                instruction=env.task.instruction,
+                seed=seed,
+                success=success,
+                blind=blind,
+                duration_s=env.time,
+                n_arms=env.n_arms,
+                params=env.params.flat(),
+                safety=env.safety_report(),
+                data=buffers.arrays(),
+            )
+        return EpisodeRecord(
+            seed=seed,
+            success=success,
+            duration_s=env.time,
+            completion_s=success_tick / CONTROL_HZ if success else None,
+            peak_force_n=peak,
+            peak_true_force_n=peak_true,
+            safety_stop=env.safety_stopped(),
+            episode=episode,
+        )
     finally:
         env.close()
 
@@ -198,28 +243,46 @@ class _Job:
 
 def _collect_job(job: _Job) -> EpisodeRecord:
     """Worker: record one episode; a kept one is written under its .partial name for the parent to commit."""
-    record = record_episode(job.task, job.variant, job.seed, job.blind, cameras=True, config=job.config)
+    record = record_episode(
+        job.task, job.variant, job.seed, job.blind, cameras=True, config=job.config
+    )
     if record.success or job.keep_failed:
         write_episode(job.out, record.episode, commit=False)
     return dataclasses.replace(record, episode=None)
 
 
 def _evaluate_job(job: _Job) -> EpisodeRecord:
-    return record_episode(job.task, job.variant, job.seed, job.blind, cameras=False, config=job.config, record=False)
+    return record_episode(
+        job.task, job.variant, job.seed, job.blind, cameras=False, config=job.config, record=False
+    )
 
 
-def dataset_info(task: str, variant: str, seed: int, keep_failed: bool, blind: bool,
-                 config: RecorderConfig) -> DatasetInfo:
+def dataset_info(
+    task: str, variant: str, seed: int, keep_failed: bool, blind: bool, config: RecorderConfig
+) -> DatasetInfo:
     """The header a collection with these settings writes (cameras and arms from the task's env)."""
-    env = make_env(task, variant=variant, cameras=True, config=config.env)  # compiles the model; renders nothing
+    env = make_env(
+        task, variant=variant, cameras=True, config=config.env
+    )  # compiles the model; renders nothing
     try:
         cam = config.env.cameras
         return DatasetInfo(
-            task=task, variant=variant, instruction=env.task.instruction, n_arms=env.n_arms,
-            cameras=env.camera_names, image_height=cam.height, image_width=cam.width, seed=seed,
-            keep_failed=keep_failed, blind=blind,
-            time_limit_s=env.task.time_limit if config.time_limit_s is None else config.time_limit_s,
-            control_hz=CONTROL_HZ, image_hz=cam.rate_hz, approach_guard=config.env.limits.approach_guard,
+            task=task,
+            variant=variant,
+            instruction=env.task.instruction,
+            n_arms=env.n_arms,
+            cameras=env.camera_names,
+            image_height=cam.height,
+            image_width=cam.width,
+            seed=seed,
+            keep_failed=keep_failed,
+            blind=blind,
+            time_limit_s=env.task.time_limit
+            if config.time_limit_s is None
+            else config.time_limit_s,
+            control_hz=CONTROL_HZ,
+            image_hz=cam.rate_hz,
+            approach_guard=config.env.limits.approach_guard,
         )
     finally:
         env.close()
@@ -236,10 +299,14 @@ def _collection_lock(out: Path) -> Iterator[None]:
     fails at once with the holder's pid, host and start time (written into the lock file by the holder).
     """
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; a dataset is a directory, choose a new or empty one")
+        raise ValueError(
+            f"--out {out} is a file; a dataset is a directory, choose a new or empty one"
+        )
     if out.is_dir() and not (out / HEADER).is_file() and any(p.name != LOCK for p in out.iterdir()):
-        raise ValueError(f"{out} is not empty and holds no {HEADER}, so it is not a dataset to resume; "
-                         "choose a new or empty --out directory")
+        raise ValueError(
+            f"{out} is not empty and holds no {HEADER}, so it is not a dataset to resume; "
+            "choose a new or empty --out directory"
+        )
     out.mkdir(parents=True, exist_ok=True)
     fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -247,11 +314,15 @@ def _collection_lock(out: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown holder"
-            raise RuntimeError(f"{out} is being collected into by another process ({holder}); wait for it to "
-                               "finish (rerunning then resumes) or choose another --out") from None
+            raise RuntimeError(
+                f"{out} is being collected into by another process ({holder}); wait for it to "
+                "finish (rerunning then resumes) or choose another --out"
+            ) from None
         started = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"pid {os.getpid()} on host {socket.gethostname()}, started {started}".encode(), 0)
+        os.pwrite(
+            fd, f"pid {os.getpid()} on host {socket.gethostname()}, started {started}".encode(), 0
+        )
         yield
     finally:
         os.close(fd)  # releases the lock
@@ -263,8 +334,10 @@ def _open_dataset(out: Path, wanted: DatasetInfo) -> DatasetInfo:
         info = read_info(out)
         differ = info.mismatches(wanted)
         if differ:
-            raise ValueError(f"{out} already holds a dataset collected with other settings ({'; '.join(differ)}, "
-                             "on disk != this run); rerun with the original settings to resume, or use another --out")
+            raise ValueError(
+                f"{out} already holds a dataset collected with other settings ({'; '.join(differ)}, "
+                "on disk != this run); rerun with the original settings to resume, or use another --out"
+            )
         return info
     write_info(out, wanted)
     return wanted
@@ -279,13 +352,25 @@ def _set_aside_unreadable(out: Path) -> None:
         except Exception as exc:  # noqa: BLE001 - h5py raises OSError, KeyError or ValueError on a damaged file
             path = episode_path(out, seed)
             path.rename(path.with_name(path.name + ".unreadable"))
-            warnings.warn(f"{path} is unreadable ({exc}); moved it to {path.name}.unreadable, seed {seed} is "
-                          "collected again", stacklevel=3)
+            warnings.warn(
+                f"{path} is unreadable ({exc}); moved it to {path.name}.unreadable, seed {seed} is "
+                "collected again",
+                stacklevel=3,
+            )
 
 
-def collect(task: str, episodes: int, out: str | Path, variant: str = "default", workers: int = 1, seed: int = 0,
-            keep_failed: bool = False, blind: bool = False, progress: bool = True,
-            config: RecorderConfig | None = None) -> dict:
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    variant: str = "default",
+    workers: int = 1,
+    seed: int = 0,
+    keep_failed: bool = False,
+    blind: bool = False,
+    progress: bool = True,
+    config: RecorderConfig | None = None,
+) -> dict:
     """Record expert episodes into the dataset directory `out` until it holds `episodes` kept episodes.
 
     Seeds seed, seed+1, ... are run by `workers` processes; results are committed in seed order, so
@@ -297,7 +382,9 @@ def collect(task: str, episodes: int, out: str | Path, variant: str = "default",
     (successful / attempted), sim_seconds (simulated time of the episodes this call decided) and wall_seconds.
     """
     if episodes < 1 or workers < 1:
-        raise ValueError(f"episodes and workers must be positive, got episodes={episodes} workers={workers}")
+        raise ValueError(
+            f"episodes and workers must be positive, got episodes={episodes} workers={workers}"
+        )
     start = time.perf_counter()
     config = config or RecorderConfig()
     out = Path(out)
@@ -309,12 +396,21 @@ def collect(task: str, episodes: int, out: str | Path, variant: str = "default",
         on_disk = set(Dataset(out).seeds)
         kept, sim_s = len(on_disk), 0.0
         decided = on_disk | set(info.failed_seeds)
-        jobs = (_Job(task, variant, s, blind, config, str(out), keep_failed)
-                for s in itertools.count(seed) if s not in decided)
+        jobs = (
+            _Job(task, variant, s, blind, config, str(out), keep_failed)
+            for s in itertools.count(seed)
+            if s not in decided
+        )
         try:
             if kept < episodes:
-                bar = tqdm(total=episodes, initial=kept, desc=f"collect {task}", unit="ep", file=sys.stderr,
-                           disable=not progress)
+                bar = tqdm(
+                    total=episodes,
+                    initial=kept,
+                    desc=f"collect {task}",
+                    unit="ep",
+                    file=sys.stderr,
+                    disable=not progress,
+                )
                 with bar, contextlib.closing(ordered_map(_collect_job, jobs, workers)) as results:
                     for record in results:
                         sim_s += record.duration_s
@@ -331,15 +427,33 @@ def collect(task: str, episodes: int, out: str | Path, variant: str = "default",
         finally:
             remove_partials(out)  # surplus episodes, and those of an interrupted run
         dataset = Dataset(out, task=task)
-        successes = sum(dataset.load(i, images=False).success for i in range(len(dataset))) if keep_failed else kept
+        successes = (
+            sum(dataset.load(i, images=False).success for i in range(len(dataset)))
+            if keep_failed
+            else kept
+        )
         attempted = len(dataset) + len(info.failed_seeds)
-        return {"task": task, "variant": variant, "episodes": len(dataset), "attempted": attempted,
-                "success_rate": successes / attempted if attempted else 0.0, "sim_seconds": round(sim_s, 3),
-                "wall_seconds": round(time.perf_counter() - start, 3)}
+        return {
+            "task": task,
+            "variant": variant,
+            "episodes": len(dataset),
+            "attempted": attempted,
+            "success_rate": successes / attempted if attempted else 0.0,
+            "sim_seconds": round(sim_s, 3),
+            "wall_seconds": round(time.perf_counter() - start, 3),
+        }
 
 
-def evaluate_expert(task: str, episodes: int, variant: str = "default", blind: bool = False, seed: int = 0,
-                    workers: int = 1, progress: bool = True, config: RecorderConfig | None = None) -> dict:
+def evaluate_expert(
+    task: str,
+    episodes: int,
+    variant: str = "default",
+    blind: bool = False,
+    seed: int = 0,
+    workers: int = 1,
+    progress: bool = True,
+    config: RecorderConfig | None = None,
+) -> dict:
     """Run the expert on seeds seed .. seed+episodes-1 without cameras or recording.
 
     Returns task, variant, blind, episodes, success_rate, mean_peak_force_n (mean over episodes of
@@ -347,15 +461,31 @@ def evaluate_expert(task: str, episodes: int, variant: str = "default", blind: b
     same for the true contact force) and mean_completion_s (over successful episodes; None if none).
     """
     if episodes < 1 or workers < 1:
-        raise ValueError(f"episodes and workers must be positive, got episodes={episodes} workers={workers}")
+        raise ValueError(
+            f"episodes and workers must be positive, got episodes={episodes} workers={workers}"
+        )
     config = config or RecorderConfig()
     make_task(task, variant)  # fail fast on an unknown task or variant, before any worker starts
     make_expert(task)
     jobs = [_Job(task, variant, s, blind, config) for s in range(seed, seed + episodes)]
-    records = list(tqdm(ordered_map(_evaluate_job, jobs, workers), total=episodes, desc=f"expert {task}", unit="ep",
-                        file=sys.stderr, disable=not progress))
+    records = list(
+        tqdm(
+            ordered_map(_evaluate_job, jobs, workers),
+            total=episodes,
+            desc=f"expert {task}",
+            unit="ep",
+            file=sys.stderr,
+            disable=not progress,
+        )
+    )
     done = [r.completion_s for r in records if r.success]
-    return {"task": task, "variant": variant, "blind": blind, "episodes": episodes,
-            "success_rate": len(done) / episodes, "mean_peak_force_n": float(np.mean([r.peak_force_n for r in records])),
-            "mean_peak_true_force_n": float(np.mean([r.peak_true_force_n for r in records])),
-            "mean_completion_s": float(np.mean(done)) if done else None}
+    return {
+        "task": task,
+        "variant": variant,
+        "blind": blind,
+        "episodes": episodes,
+        "success_rate": len(done) / episodes,
+        "mean_peak_force_n": float(np.mean([r.peak_force_n for r in records])),
+        "mean_peak_true_force_n": float(np.mean([r.peak_true_force_n for r in records])),
+        "mean_completion_s": float(np.mean(done)) if done else None,
+    }

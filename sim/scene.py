@@ -33,7 +33,9 @@ class TaskFragment:
     assets: str = ""
     equality: str = ""
     tendon: str = ""
-    external_camera: str = '<camera name="external" pos="1.25 0.0 0.55" xyaxes="0 1 0 -0.4 0 0.92" fovy="50"/>'
+    external_camera: str = (
+        '<camera name="external" pos="1.25 0.0 0.55" xyaxes="0 1 0 -0.4 0 0.92" fovy="50"/>'
+    )
 
 
 PHYSICS_OPTIONS = (
@@ -55,7 +57,7 @@ def build_mjcf(arms: tuple[ArmMount, ...], task: TaskFragment, name: str = "fdl"
             f'<body name="{arm.prefix}base" pos="{panda._fmt(arm.pos)}" euler="0 0 {arm.yaw}">'
             f'<geom type="cylinder" size="0.06 0.03" pos="0 0 0.03" rgba="0.9 0.9 0.92 1" '
             f'contype="0" conaffinity="0"/>'
-            f'{panda.arm_mjcf(arm.prefix, task.tools.get(arm.prefix, ""), arm.contype, arm.conaffinity)}</body>'
+            f"{panda.arm_mjcf(arm.prefix, task.tools.get(arm.prefix, ''), arm.contype, arm.conaffinity)}</body>"
         )
         actuators.append(panda.arm_actuators_mjcf(arm.prefix))
     world = (

@@ -23,15 +23,23 @@ from sim.controller import ArmHandles, as_slice, hand_bodies
 
 # The contact constraint types, by name: their values and their place in mjtConstraint change between MuJoCo
 # releases (4.2 added mjCNSTR_FRICTION_CAPSTAN after them).
-CONTACT_CONSTRAINTS = tuple(int(mujoco.mjtConstraint.__members__[name]) for name in (
-    "mjCNSTR_CONTACT_FRICTIONLESS", "mjCNSTR_CONTACT_PYRAMIDAL", "mjCNSTR_CONTACT_ELLIPTIC"))
-_IS_CONTACT = np.isin(np.arange(max(int(c) for c in mujoco.mjtConstraint.__members__.values()) + 1),
-                      CONTACT_CONSTRAINTS)  # indexed by constraint type: a look-up, cheaper than isin every tick
+CONTACT_CONSTRAINTS = tuple(
+    int(mujoco.mjtConstraint.__members__[name])
+    for name in (
+        "mjCNSTR_CONTACT_FRICTIONLESS",
+        "mjCNSTR_CONTACT_PYRAMIDAL",
+        "mjCNSTR_CONTACT_ELLIPTIC",
+    )
+)
+_IS_CONTACT = np.isin(
+    np.arange(max(int(c) for c in mujoco.mjtConstraint.__members__.values()) + 1),
+    CONTACT_CONSTRAINTS,
+)  # indexed by constraint type: a look-up, cheaper than isin every tick
 
 
 def contact_rows(data: mujoco.MjData) -> np.ndarray:
     """(nefc,) bool: which constraint rows are contacts (any cone), by constraint type."""
-    return _IS_CONTACT[data.efc_type[:data.nefc]]
+    return _IS_CONTACT[data.efc_type[: data.nefc]]
 
 
 @dataclass(frozen=True)
@@ -120,7 +128,9 @@ class ContactWrenchTruth:
             return np.zeros(6)
         contacts, hand = data.contact, self._hand_geoms
         touching, flips = [], []  # contacts between the hand (or its tool) and anything else
-        for i, (geom1, geom2) in enumerate(zip(contacts.geom1.tolist(), contacts.geom2.tolist(), strict=True)):
+        for i, (geom1, geom2) in enumerate(
+            zip(contacts.geom1.tolist(), contacts.geom2.tolist(), strict=True)
+        ):
             on1 = geom1 in hand
             if on1 != (geom2 in hand):
                 touching.append(i)
@@ -136,7 +146,9 @@ class ContactWrenchTruth:
         forces = (frames.transpose(0, 2, 1) @ local[:, :3, None]).reshape(n, 3).tolist()
         cx, cy, cz = data.site_xpos[self.arm.site].tolist()
         f0 = f1 = f2 = t0 = t1 = t2 = 0.0
-        for (x, y, z), (px, py, pz), flip in zip(forces, contacts.pos[touching].tolist(), flips, strict=True):
+        for (x, y, z), (px, py, pz), flip in zip(
+            forces, contacts.pos[touching].tolist(), flips, strict=True
+        ):
             if flip:
                 x, y, z = -x, -y, -z
             lx, ly, lz = px - cx, py - cy, pz - cz  # lever from the TCP
@@ -170,14 +182,18 @@ class ContactForceLowPass:
 
     def __init__(self, n_arms: int, rate_hz: float = 100.0, cutoff_hz: float = 10.0):
         if not 0.0 < cutoff_hz < rate_hz / 2.0:
-            raise ValueError(f"the cut-off must lie in (0, {rate_hz / 2.0}) Hz (Nyquist), got {cutoff_hz}")
+            raise ValueError(
+                f"the cut-off must lie in (0, {rate_hz / 2.0}) Hz (Nyquist), got {cutoff_hz}"
+            )
         self.n_arms = int(n_arms)
         self.b, self.a = butter(2, cutoff_hz, fs=rate_hz)
         self._coefficients = (*self.b.tolist(), *self.a.tolist()[1:])  # b0, b1, b2, a1, a2
         self.reset()
 
     def reset(self) -> None:
-        self._z = np.zeros((2, self.n_arms, 3))  # direct form II transposed state per arm and component
+        self._z = np.zeros(
+            (2, self.n_arms, 3)
+        )  # direct form II transposed state per arm and component
 
     def update(self, wrench) -> np.ndarray:
         """Filter one sample (A, 6) [f; tau] in N and N*m; returns the filtered force norm per arm (A,), N."""

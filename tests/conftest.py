@@ -9,10 +9,26 @@ import sim  # noqa: E402
 
 # The modules whose results run through float kernels that differ between CPUs (torch's AVX2 / AVX-512 paths, BLAS,
 # MuJoCo's solver): marked `numerics`, which CI runs a second time on the AVX2 kernels (make test-numerics).
-NUMERICS_MODULES = frozenset({
-    "test_agent", "test_executor", "test_flow", "test_implicit_rdp", "test_onnx_student", "test_oracle",
-    "test_rotations", "test_rtc", "test_rtc_trained", "test_sim_exactness", "test_stage2", "test_student", "test_ta_vla",
-    "test_targets", "test_teacher", "test_wrench"})
+NUMERICS_MODULES = frozenset(
+    {
+        "test_agent",
+        "test_executor",
+        "test_flow",
+        "test_implicit_rdp",
+        "test_onnx_student",
+        "test_oracle",
+        "test_rotations",
+        "test_rtc",
+        "test_rtc_trained",
+        "test_sim_exactness",
+        "test_stage2",
+        "test_student",
+        "test_ta_vla",
+        "test_targets",
+        "test_teacher",
+        "test_wrench",
+    }
+)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -37,8 +37,15 @@ class FakePolicy:
     def __init__(self, reference_s=0.0, hang=None, fail_at=None, corrupt=None):
         self.normalizer = Normalizer(PER_ARM, PER_ARM, 6)
         self.normalizer.fitted.fill_(True)
-        self.executor = Executor(ExecutorConfig(**METHODS["full"].executor, k_steps=5), self.normalizer, 1)
-        self.reference_s, self.hang, self.fail_at, self.corrupt = reference_s, hang or {}, fail_at, corrupt
+        self.executor = Executor(
+            ExecutorConfig(**METHODS["full"].executor, k_steps=5), self.normalizer, 1
+        )
+        self.reference_s, self.hang, self.fail_at, self.corrupt = (
+            reference_s,
+            hang or {},
+            fail_at,
+            corrupt,
+        )
         self.queries: list[tuple[int, float]] = []
         self.reset()
 
@@ -68,14 +75,27 @@ class FakePolicy:
         chunk[:, 9] = 0.5
         values, mask = history.raw(t)
         image = np.stack([np.asarray(v, np.float64) for _, v in sorted(obs["images"].items())])
-        tokens = torch.tensor([[[image.mean(), image.std(), float(values.sum()), float(mask.sum())],
-                                [float(len(instruction)), float(obs["gripper"][0]), 0.0, 0.0]]], dtype=torch.float32)
-        pos, rot = (torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot"))
+        tokens = torch.tensor(
+            [
+                [
+                    [image.mean(), image.std(), float(values.sum()), float(mask.sum())],
+                    [float(len(instruction)), float(obs["gripper"][0]), 0.0, 0.0],
+                ]
+            ],
+            dtype=torch.float32,
+        )
+        pos, rot = (
+            torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot")
+        )
         if self.corrupt == "nan":
             chunk[:, 2] = math.nan
         elif self.corrupt == "state":
-            pos = pos - 2.0  # 2 m below: the chunk would be executed from a state the robot is not in
-        return Reference(chunk, pos, rot, float(t), Prefix(tokens, torch.ones(1, 2, dtype=torch.bool)))
+            pos = (
+                pos - 2.0
+            )  # 2 m below: the chunk would be executed from a state the robot is not in
+        return Reference(
+            chunk, pos, rot, float(t), Prefix(tokens, torch.ones(1, 2, dtype=torch.bool))
+        )
 
     def correct(self, query, obs, history):
         self.queries.append((query.id, query.start_time))
@@ -96,7 +116,13 @@ class FakeRobot:
 
     def __init__(self, period=0.01, interrupt_at=None, slow_from=None):
         self.period, self.interrupt_at, self.slow_from = period, interrupt_at, slow_from
-        self.created, self.epoch, self.sent, self.stops, self.closed = time.perf_counter(), None, [], [], False
+        self.created, self.epoch, self.sent, self.stops, self.closed = (
+            time.perf_counter(),
+            None,
+            [],
+            [],
+            False,
+        )
 
     def wait_ready(self, timeout_s):
         pass
@@ -106,7 +132,11 @@ class FakeRobot:
 
     def _reading(self) -> tuple[float, int]:
         """(stamp, tick) of the latest state."""
-        n = -1 if self.epoch is None else math.floor((time.perf_counter() - self.epoch) / self.period + 1e-9)
+        n = (
+            -1
+            if self.epoch is None
+            else math.floor((time.perf_counter() - self.epoch) / self.period + 1e-9)
+        )
         return (self.created, 0) if n < 0 else (self.epoch + n * self.period, n)
 
     def proprio(self):
@@ -123,7 +153,9 @@ class FakeRobot:
 
     def frames(self):
         stamp, n = self._reading()
-        frame = math.floor(n * 30 / 100)  # the latest camera frame k (due at tick ceil(k * 100 / 30)) at tick n
+        frame = math.floor(
+            n * 30 / 100
+        )  # the latest camera frame k (due at tick ceil(k * 100 / 30)) at tick n
         frame_stamp = stamp + (math.ceil(frame * 100 / 30 - 1e-9) - n) * self.period
         return Frames(frame_stamp, {"external": np.full((4, 4, 3), frame % 251, np.uint8)})
 

@@ -18,14 +18,20 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def blind(n_arms=1) -> CorrectionStudent:
     torch.manual_seed(0)
-    return CorrectionStudent(StudentConfig(heads="single", force_input=False), n_arms=n_arms, d_prefix=32).eval()
+    return CorrectionStudent(
+        StudentConfig(heads="single", force_input=False), n_arms=n_arms, d_prefix=32
+    ).eval()
 
 
 @pytest.mark.parametrize("n_arms", [1, 2])
 def test_the_head_never_reads_the_wrench_in_either_path(n_arms):
     student = blind(n_arms)
     x = random_inputs(student, 3, generator=torch.Generator().manual_seed(1))
-    other = {**x, "force": 50.0 * torch.randn_like(x["force"]), "force_mask": torch.ones_like(x["force_mask"])}
+    other = {
+        **x,
+        "force": 50.0 * torch.randn_like(x["force"]),
+        "force_mask": torch.ones_like(x["force_mask"]),
+    }
     fused = student.compile_inference()
     for run in (student, fused):
         a, b = run(**x), run(**other)
@@ -33,7 +39,9 @@ def test_the_head_never_reads_the_wrench_in_either_path(n_arms):
     torch.testing.assert_close(fused(**x)[0], student(**x)[0], rtol=1e-5, atol=1e-5)
     seeing = CorrectionStudent(StudentConfig(heads="single"), n_arms=n_arms, d_prefix=32).eval()
     seeing.load_state_dict(student.state_dict())
-    assert not torch.equal(seeing(**x)[0], seeing(**other)[0])  # the same weights with the force token do read it
+    assert not torch.equal(
+        seeing(**x)[0], seeing(**other)[0]
+    )  # the same weights with the force token do read it
 
 
 def test_a_blind_head_needs_the_single_head():
@@ -46,16 +54,26 @@ def test_its_reference_is_the_executed_chunk_and_its_target_the_demonstrated_res
     a2c2 = OmegaConf.merge(cfg, OmegaConf.load("configs/baselines/a2c2.yaml"))
     base = extract_episode(teacher, episode, windows, cfg)
     s = extract_episode(teacher, episode, windows, a2c2)
-    assert (s["reference"] - base["reference"]).abs().max() > 1e-3  # the conditioned chunk, not the agnostic one
-    torch.testing.assert_close(s["cond"], base["cond"], atol=1e-5, rtol=0)  # the same schedule and queries
+    assert (
+        s["reference"] - base["reference"]
+    ).abs().max() > 1e-3  # the conditioned chunk, not the agnostic one
+    torch.testing.assert_close(
+        s["cond"], base["cond"], atol=1e-5, rtol=0
+    )  # the same schedule and queries
     # the summed target a2c2's one head learns is the demonstrated command's residual from the executed chunk:
     # P(demo(t_j), relative to S_t) + Gamma - P(A_k(t_j)), on the steps the demonstration covers
     pos_t, rot_t, _, _ = states_at(episode, s["time"].numpy())
-    demo, mask = demonstrated_chunks(episode, s["time"].numpy(), pos_t, rot_t, cfg.student.K, cfg.data.image_hz)
+    demo, mask = demonstrated_chunks(
+        episode, s["time"].numpy(), pos_t, rot_t, cfg.student.K, cfg.data.image_hz
+    )
     demo = teacher.normalizer.normalize_actions(torch.from_numpy(demo))[..., teacher.pose_index]
     residual = demo + s["gamma"] - s["reference"]
     total = s["demo_force_target"] + s["delay_target"]
     covered = torch.from_numpy(mask)
     torch.testing.assert_close(total[covered], residual[covered], atol=1e-5, rtol=0)
     row = METHODS["a2c2"]
-    assert (row.reference_mode, row.executor, row.deploys) == ("conditioned", {"prediction": "combined"}, "stage3")
+    assert (row.reference_mode, row.executor, row.deploys) == (
+        "conditioned",
+        {"prediction": "combined"},
+        "stage3",
+    )

@@ -37,16 +37,27 @@ def _batch(k=5, b=4):
     g = torch.Generator().manual_seed(0)
     return {
         "context": Prefix(torch.randn(b, 6, 32, generator=g), torch.ones(b, 6, dtype=torch.bool)),
-        "force": torch.randn(b, 11, 6, generator=g), "force_mask": torch.ones(b, 11, dtype=torch.bool),
-        "state": torch.randn(b, 10, generator=g), "reference": torch.randn(b, k, 9, generator=g),
-        "timing": torch.rand(b, 2, generator=g), "force_target": torch.randn(b, k, 9, generator=g),
-        "delay_target": torch.randn(b, k, 9, generator=g), "full_target": torch.randn(b, k, 9, generator=g),
+        "force": torch.randn(b, 11, 6, generator=g),
+        "force_mask": torch.ones(b, 11, dtype=torch.bool),
+        "state": torch.randn(b, 10, generator=g),
+        "reference": torch.randn(b, k, 9, generator=g),
+        "timing": torch.rand(b, 2, generator=g),
+        "force_target": torch.randn(b, k, 9, generator=g),
+        "delay_target": torch.randn(b, k, 9, generator=g),
+        "full_target": torch.randn(b, k, 9, generator=g),
         "step_mask": torch.ones(b, k),
     }
 
 
-@pytest.mark.parametrize("name, outputs", [(None, ("force", "delay")), ("single_head", ("sum",)),
-                                           ("full_action", ("full",)), ("demo_target", ("force", "delay"))])
+@pytest.mark.parametrize(
+    "name, outputs",
+    [
+        (None, ("force", "delay")),
+        ("single_head", ("sum",)),
+        ("full_action", ("full",)),
+        ("demo_target", ("force", "delay")),
+    ],
+)
 def test_student_module_trains_the_outputs_of_its_variant(name, outputs):
     import torch
 
@@ -57,8 +68,12 @@ def test_student_module_trains_the_outputs_of_its_variant(name, outputs):
     batch = _batch()
     pairs = module.pairs(batch)
     assert tuple(pairs) == outputs
-    expected = {"force": batch["force_target"], "delay": batch["delay_target"], "full": batch["full_target"],
-                "sum": batch["force_target"] + batch["delay_target"]}
+    expected = {
+        "force": batch["force_target"],
+        "delay": batch["delay_target"],
+        "full": batch["full_target"],
+        "sum": batch["force_target"] + batch["delay_target"],
+    }
     for key, (pred, target) in pairs.items():
         assert pred.shape == target.shape and torch.equal(target, expected[key])
 
@@ -69,12 +84,21 @@ def test_demo_target_selects_the_demonstration_force_target_in_the_data():
     from fdl.targets.corrections import CorrectionSamples
 
     shard = {k: v for k, v in _batch().items() if k != "context"}
-    shard.update(query_prefix=torch.zeros(2, 6, 32), query_mask=torch.ones(2, 6, dtype=torch.bool),
-                 query=torch.tensor([0, 1, 1, 0]), demo_force_target=torch.full((4, 5, 9), 7.0),
-                 contact_force=torch.zeros(4),
-                 demo_mask=torch.tensor([[True] * 5] * 3 + [[True, True, False, False, False]]))
-    teacher_samples, demo_samples = CorrectionSamples([shard], "teacher"), CorrectionSamples([shard], "demo")
+    shard.update(
+        query_prefix=torch.zeros(2, 6, 32),
+        query_mask=torch.ones(2, 6, dtype=torch.bool),
+        query=torch.tensor([0, 1, 1, 0]),
+        demo_force_target=torch.full((4, 5, 9), 7.0),
+        contact_force=torch.zeros(4),
+        demo_mask=torch.tensor([[True] * 5] * 3 + [[True, True, False, False, False]]),
+    )
+    teacher_samples, demo_samples = (
+        CorrectionSamples([shard], "teacher"),
+        CorrectionSamples([shard], "demo"),
+    )
     assert torch.equal(teacher_samples.tensors["force_target"], shard["force_target"])
     assert torch.equal(demo_samples.tensors["force_target"], shard["demo_force_target"])
     assert demo_samples.tensors["step_mask"][3].tolist() == [True, True, False, False, False]
-    assert torch.equal(demo_samples.tensors["delay_target"], teacher_samples.tensors["delay_target"])
+    assert torch.equal(
+        demo_samples.tensors["delay_target"], teacher_samples.tensors["delay_target"]
+    )

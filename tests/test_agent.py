@@ -47,12 +47,19 @@ def test_wrench_history_matches_the_training_windows(n_arms):
         np.testing.assert_array_equal(mask, ref_mask[0])
         assert mask.sum() == min(i + 1, 11)  # left padding at the episode start, oldest first
         force, fmask = history.normalized(t, norm)
-        expected = norm.normalize_wrenches(torch.from_numpy(ref_raw)) * torch.from_numpy(ref_mask)[..., None]
+        expected = (
+            norm.normalize_wrenches(torch.from_numpy(ref_raw))
+            * torch.from_numpy(ref_mask)[..., None]
+        )
         torch.testing.assert_close(force, expected, rtol=0, atol=0)
         assert fmask.dtype == torch.bool and fmask.shape == (1, 11)
     # the newest sample is the last grid point
-    np.testing.assert_array_equal(history.raw(times[-1])[0][-1], wrench[-1].reshape(-1).astype(np.float32))
-    with pytest.raises(ValueError, match="reaches past the samples"):  # older samples were dropped: never padding
+    np.testing.assert_array_equal(
+        history.raw(times[-1])[0][-1], wrench[-1].reshape(-1).astype(np.float32)
+    )
+    with pytest.raises(
+        ValueError, match="reaches past the samples"
+    ):  # older samples were dropped: never padding
         history.raw(times[20])
 
 
@@ -99,8 +106,13 @@ class FakeEnv:
         return self._obs()
 
     def _obs(self):
-        obs = {"time": self.tick / 100, "tcp_pos": np.array([[0.4, 0.0, 0.3]]), "tcp_rot": np.eye(3)[None],
-               "gripper": np.array([0.5]), "wrench": self.rng.normal(size=(1, 6))}
+        obs = {
+            "time": self.tick / 100,
+            "tcp_pos": np.array([[0.4, 0.0, 0.3]]),
+            "tcp_rot": np.eye(3)[None],
+            "gripper": np.array([0.5]),
+            "wrench": self.rng.normal(size=(1, 6)),
+        }
         if self.tick in self.frame_ticks:
             obs["images"] = {"external": np.zeros((8, 8, 3), np.uint8)}
         return obs
@@ -130,7 +142,9 @@ class FakePolicy:
     def __init__(self, variant="temporal_teacher", sleep_s=0.0, k_steps=5):
         self.name, self.n_arms, self.horizon, self.action_dim = variant, 1, 20, PER_ARM
         self.normalizer = identity_normalizer()
-        self.executor = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=k_steps), self.normalizer, 1)
+        self.executor = Executor(
+            ExecutorConfig(**METHODS[variant].executor, k_steps=k_steps), self.normalizer, 1
+        )
         self.direct = self.executor.config.direct_chunks
         self.sampler = ChunkSampler()  # plain teacher queries (Policy.sampler)
         self.latency_factor = 1.0
@@ -157,8 +171,14 @@ class FakePolicy:
         chunk[:, 3:9] = torch.tensor(EYE6, dtype=torch.float64)
         chunk[:, 9] = 0.5
         self.starts.append(t)
-        context = None if self.direct else Prefix(torch.zeros(1, 2, 4), torch.ones(1, 2, dtype=torch.bool))
-        return Reference(chunk, torch.from_numpy(obs["tcp_pos"]), torch.from_numpy(obs["tcp_rot"]), t, context)
+        context = (
+            None
+            if self.direct
+            else Prefix(torch.zeros(1, 2, 4), torch.ones(1, 2, dtype=torch.bool))
+        )
+        return Reference(
+            chunk, torch.from_numpy(obs["tcp_pos"]), torch.from_numpy(obs["tcp_rot"]), t, context
+        )
 
     def correct(self, query, obs, history):
         return torch.zeros(1, self.k_steps, 9), torch.zeros(1, self.k_steps, 9)
@@ -179,13 +199,17 @@ def test_a_reference_is_used_exactly_its_latency_after_its_frame_tick(additional
     for k, t_k in enumerate(policy.starts):
         tick_k = int(round(t_k * 100))
         assert tick_k in env.frame_ticks  # queries start on image frames
-        if k:  # serial: the next query starts on the first frame at or after the previous one is ready
+        if (
+            k
+        ):  # serial: the next query starts on the first frame at or after the previous one is ready
             ready_prev = policy.starts[k - 1] + latency
             assert t_k >= ready_prev - 1e-9
             assert not [f for f in env.frame_ticks if ready_prev - 1e-9 <= f / 100 < t_k - 1e-9]
         first = first_tick_of(trace, k)
         if first is not None:
-            assert first == math.ceil((t_k + latency) * 100 - 1e-6)  # usable exactly `latency` later, not before
+            assert first == math.ceil(
+                (t_k + latency) * 100 - 1e-6
+            )  # usable exactly `latency` later, not before
     # nothing but holding before the first reference is ready
     ready0 = math.ceil(latency * 100 - 1e-6)
     assert (trace["source"][:ready0] == SOURCES.index("hold")).all()
@@ -205,16 +229,33 @@ def test_student_results_are_used_from_the_tick_after_their_query():
     result = run_episode(env, policy, AgentConfig(student_latency_s=0.0024), seed=0, trace=True)
     trace = result.trace
     src = trace["source"]
-    assert src[19] == SOURCES.index("reference")  # t = 0.19: the reference is ready, no student result yet
+    assert src[19] == SOURCES.index(
+        "reference"
+    )  # t = 0.19: the reference is ready, no student result yet
     assert (src[20:] == SOURCES.index("student")).all()
-    assert (trace["query_id"][20:] == np.arange(len(src) - 20)).all()  # the query started on the previous tick
+    assert (
+        trace["query_id"][20:] == np.arange(len(src) - 20)
+    ).all()  # the query started on the previous tick
     assert result.student_queries == len(src) - 19
     # a 50 Hz student: every other tick starts a query; its result is held for the tick in between
-    result = run_episode(FakeEnv(time_limit=0.5), FakePolicy("full"), AgentConfig(student_hz=50.0), seed=0, trace=True)
-    assert result.student_queries == len(range(20, 50, 2))  # even ticks once a reference is ready (t >= 0.19)
+    result = run_episode(
+        FakeEnv(time_limit=0.5),
+        FakePolicy("full"),
+        AgentConfig(student_hz=50.0),
+        seed=0,
+        trace=True,
+    )
+    assert result.student_queries == len(
+        range(20, 50, 2)
+    )  # even ticks once a reference is ready (t >= 0.19)
     # a student slower than a tick: its result arrives later
-    slow = run_episode(FakeEnv(time_limit=0.5), FakePolicy("full"), AgentConfig(student_latency_s=0.025), seed=0,
-                       trace=True)
+    slow = run_episode(
+        FakeEnv(time_limit=0.5),
+        FakePolicy("full"),
+        AgentConfig(student_latency_s=0.025),
+        seed=0,
+        trace=True,
+    )
     assert slow.trace["source"][21] == SOURCES.index("reference")
     assert slow.trace["source"][22] == SOURCES.index("student")
 
@@ -242,16 +283,27 @@ def test_every_method_has_a_config_and_a_stage(tmp_path):
         stage = METHODS[method].deploys
         if method in ("forcevla", "no_force_vla", "ta_vla", "implicit_rdp", "rtc_trained"):
             assert mcfg.run.teacher == method and stage == "stage1"
-        elif method in ("demo_target", "zero_wrench_query", "no_schedule_replay", "single_head", "full_action",
-                        "a2c2"):
+        elif method in (
+            "demo_target",
+            "zero_wrench_query",
+            "no_schedule_replay",
+            "single_head",
+            "full_action",
+            "a2c2",
+        ):
             assert mcfg.run.variant == method and mcfg.run.teacher == "full" and stage == "stage3"
         else:
             assert mcfg is cfg
         with pytest.raises(FileNotFoundError, match="fdl train"):
             policy_spec(cfg, method)
-    assert METHODS["reference_only"].deploys == "stage2" and METHODS["temporal_teacher"].deploys == "stage1"
+    assert (
+        METHODS["reference_only"].deploys == "stage2"
+        and METHODS["temporal_teacher"].deploys == "stage1"
+    )
     zero = method_config(cfg, "zero_wrench_query")
-    assert runs.run_dir(zero, "stage1") == runs.run_dir(cfg, "stage1")  # the full family's stage-1 teacher
+    assert runs.run_dir(zero, "stage1") == runs.run_dir(
+        cfg, "stage1"
+    )  # the full family's stage-1 teacher
     with pytest.raises(ConfigError, match="base config"):
         method_config(compose(["smoke", "ablations/single_head"]), "full")
 
@@ -265,26 +317,48 @@ def test_a_real_rollout_on_the_smoke_profile():
 
     cfg = compose(["smoke"])
     policy = untrained_policy(cfg)
-    env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    env = make_env(
+        cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env
+    )
     try:
-        result = run_episode(env, policy, AgentConfig.from_run_config(cfg, time_limit_s=0.5), seed=100000, trace=True)
+        result = run_episode(
+            env, policy, AgentConfig.from_run_config(cfg, time_limit_s=0.5), seed=100000, trace=True
+        )
     finally:
         env.close()
     trace = result.trace
-    assert result.duration_s == pytest.approx(0.5) and not result.success and result.completion_s is None
+    assert (
+        result.duration_s == pytest.approx(0.5)
+        and not result.success
+        and result.completion_s is None
+    )
     assert trace["time"].shape == (50,) and trace["wrench"].shape == (50, 1, 6)
     assert result.reference_queries == 3  # frames at 0, 0.2, 0.4 s (serial, 0.19 s latency)
-    assert (trace["source"][:19] == 0).all() and trace["source"][19] == 1 and (trace["source"][20:] == 2).all()
-    assert np.isfinite(trace["correction_m"][20:]).all() and np.isnan(trace["correction_m"][:20]).all()
+    assert (
+        (trace["source"][:19] == 0).all()
+        and trace["source"][19] == 1
+        and (trace["source"][20:] == 2).all()
+    )
+    assert (
+        np.isfinite(trace["correction_m"][20:]).all() and np.isnan(trace["correction_m"][:20]).all()
+    )
     assert result.peak_force_n >= 0.0 and 0.0 < result.student_fraction < 1.0
     # both peak figures: the filtered estimate (the trace's filtered_force_n) and the true contact force
     assert result.peak_force_n == pytest.approx(trace["filtered_force_n"].max())
-    assert result.peak_true_force_n == pytest.approx(np.linalg.norm(trace["true_wrench"][..., :3], axis=-1).max())
-    assert result.student_wrench_input_max_n > 0.0 and result.teacher_wrench_input_max_n is None  # agnostic teacher
+    assert result.peak_true_force_n == pytest.approx(
+        np.linalg.norm(trace["true_wrench"][..., :3], axis=-1).max()
+    )
+    assert (
+        result.student_wrench_input_max_n > 0.0 and result.teacher_wrench_input_max_n is None
+    )  # agnostic teacher
     # the same seed replays the same episode
-    env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    env = make_env(
+        cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env
+    )
     try:
-        again = run_episode(env, policy, AgentConfig.from_run_config(cfg, time_limit_s=0.5), seed=100000, trace=True)
+        again = run_episode(
+            env, policy, AgentConfig.from_run_config(cfg, time_limit_s=0.5), seed=100000, trace=True
+        )
     finally:
         env.close()
     np.testing.assert_array_equal(again.trace["command_pos"], trace["command_pos"])
@@ -313,9 +387,13 @@ def _spy(policy) -> dict[str, list]:
 
 def test_measured_zero_inputs_at_deployment_are_the_normalized_physical_zero():
     cfg = compose(["smoke"])
-    policy = untrained_policy(cfg, "zeroed_correction_input", mode="zero_wrench", student_input="zeroed")
+    policy = untrained_policy(
+        cfg, "zeroed_correction_input", mode="zero_wrench", student_input="zeroed"
+    )
     norm = policy.normalizer
-    norm.wrench_mean.copy_(torch.tensor([1.5, -2.0, 3.0, 0.1, -0.2, 0.05]))  # the normalized 0 would read this
+    norm.wrench_mean.copy_(
+        torch.tensor([1.5, -2.0, 3.0, 0.1, -0.2, 0.05])
+    )  # the normalized 0 would read this
     seen = _spy(policy)
     result = rollout(policy)
     zero = norm.normalize_wrenches(torch.zeros(6))
@@ -332,10 +410,17 @@ def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_se
     from sim.recorder import record_episode
 
     cfg = compose(["smoke"])
-    donor = record_episode("usb_insertion", seed=1, cameras=False).episode  # another episode (seed 1)
-    bank = WrenchBank({1: {k: donor[k] for k in ("wrench/time", "wrench/estimated")}}, cfg.data.force_history_s,
-                      cfg.data.control_hz)
-    policy = untrained_policy(cfg, "shuffled_correction_input", student_input="shuffled", wrench_bank=bank)
+    donor = record_episode(
+        "usb_insertion", seed=1, cameras=False
+    ).episode  # another episode (seed 1)
+    bank = WrenchBank(
+        {1: {k: donor[k] for k in ("wrench/time", "wrench/estimated")}},
+        cfg.data.force_history_s,
+        cfg.data.control_hz,
+    )
+    policy = untrained_policy(
+        cfg, "shuffled_correction_input", student_input="shuffled", wrench_bank=bank
+    )
     norm = policy.normalizer
     seen = _spy(policy)
     result = rollout(policy)
@@ -343,15 +428,21 @@ def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_se
     assert replay == bank.replay(100000) and replay.offset_s != bank.replay(100001).offset_s
     assert len(seen["student"]) == result.student_queries > 10
     own = WrenchHistory(cfg.data.force_history_s, cfg.data.control_hz, 1)
-    for tick, (time_s, wrench) in enumerate(zip(result.trace["time"], result.trace["wrench"], strict=True)):
+    for tick, (time_s, wrench) in enumerate(
+        zip(result.trace["time"], result.trace["wrench"], strict=True)
+    ):
         own.append(time_s, wrench)
-        if tick < 19:  # the first student query starts once the first reference is ready (t = 0.19 s)
+        if (
+            tick < 19
+        ):  # the first student query starts once the first reference is ready (t = 0.19 s)
             continue
         force, mask = seen["student"][tick - 19]
         received = norm.unnormalize_wrenches(force[0]).numpy()
         values, valid = replay.history(time_s)
         assert mask.all() and valid.all()
-        np.testing.assert_allclose(received, values, rtol=1e-5, atol=1e-4)  # the donor's real history at s(t)
+        np.testing.assert_allclose(
+            received, values, rtol=1e-5, atol=1e-4
+        )  # the donor's real history at s(t)
         assert np.abs(received - own.raw(time_s)[0]).max() > 0.05  # not the trial's own history
     assert result.student_wrench_input_max_n > 0.1 and result.teacher_wrench_input_max_n is None
 
@@ -365,18 +456,41 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
     cfg = compose(["smoke"])
     base = untrained_policy(cfg)
     base.student.cache_age = age_summary([0.15, 0.25])  # as recorded by a stage-3 checkpoint
-    policy = Policy("full", base.teacher, replace(base.executor.config, stale_reference=rule), "agnostic",
-                    cfg.data.cameras, cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz,
-                    student=base.student)
-    assert policy.executor.config.trained_max_age_s == 0.25  # the student's record bounds the executor
-    base.student.cache_age = age_summary([0.0, 0.0])  # no_schedule_replay: trained on fresh references only
-    fresh = Policy("no_schedule_replay", base.teacher, base.executor.config, "agnostic", cfg.data.cameras,
-                   cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=base.student)
+    policy = Policy(
+        "full",
+        base.teacher,
+        replace(base.executor.config, stale_reference=rule),
+        "agnostic",
+        cfg.data.cameras,
+        cfg.data.image_size,
+        cfg.data.force_history_s,
+        cfg.data.control_hz,
+        student=base.student,
+    )
+    assert (
+        policy.executor.config.trained_max_age_s == 0.25
+    )  # the student's record bounds the executor
+    base.student.cache_age = age_summary(
+        [0.0, 0.0]
+    )  # no_schedule_replay: trained on fresh references only
+    fresh = Policy(
+        "no_schedule_replay",
+        base.teacher,
+        base.executor.config,
+        "agnostic",
+        cfg.data.cameras,
+        cfg.data.image_size,
+        cfg.data.force_history_s,
+        cfg.data.control_hz,
+        student=base.student,
+    )
     assert math.isinf(fresh.executor.config.trained_max_age_s)  # no range to bound it
     result = rollout(policy, time_limit_s=0.8)
     source, ages = result.trace["source"], result.correction_cache_ages_s
     assert len(ages) == int((source == SOURCES.index("student")).sum()) > 0
-    assert ages.min() >= 0.19 - 1e-9  # a reference is used from its ready time, 0.19 s after its frame
+    assert (
+        ages.min() >= 0.19 - 1e-9
+    )  # a reference is used from its ready time, 0.19 s after its frame
     beyond = int((ages > 0.25 + 1e-6).sum())
     assert result.corrections_beyond_range == beyond
     if rule == "extrapolate":
@@ -392,10 +506,14 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
 def test_teacher_period_ticks():
     from fdl.deploy.loop import teacher_period_ticks
 
-    assert teacher_period_ticks(AgentConfig()) == 20  # 0.19 s latency, 30 Hz frames: a query every 0.2 s
+    assert (
+        teacher_period_ticks(AgentConfig()) == 20
+    )  # 0.19 s latency, 30 Hz frames: a query every 0.2 s
     assert teacher_period_ticks(AgentConfig(latency_jitter_s=0.01)) == 1
     assert teacher_period_ticks(AgentConfig(additional_latency_s=0.01)) == 20
-    assert teacher_period_ticks(AgentConfig(additional_latency_s=0.05)) == 1  # 0.24 s: the gaps alternate
+    assert (
+        teacher_period_ticks(AgentConfig(additional_latency_s=0.05)) == 1
+    )  # 0.24 s: the gaps alternate
 
 
 def _lockstep_setup(method, mode, kwargs):
@@ -410,8 +528,10 @@ def _lockstep_setup(method, mode, kwargs):
     eager_env = lambda: make_env(cfg.task.name, cameras=True, config=env_config)  # noqa: E731
     new_env = lambda: on_demand_frames(eager_env())  # noqa: E731
     # different lengths (slots are refilled), another latency in the middle (its teacher queries fall elsewhere)
-    agents = [AgentConfig.from_run_config(cfg, time_limit_s=limit, additional_latency_s=extra)
-              for limit, extra in ((0.6, 0.0), (0.9, 0.0), (0.45, 0.05), (0.8, 0.0), (0.7, 0.0))]
+    agents = [
+        AgentConfig.from_run_config(cfg, time_limit_s=limit, additional_latency_s=extra)
+        for limit, extra in ((0.6, 0.0), (0.9, 0.0), (0.45, 0.05), (0.8, 0.0), (0.7, 0.0))
+    ]
     seeds = [100000 + i for i in range(len(agents))]
     return policy, eager_env, new_env, agents, seeds
 
@@ -419,22 +539,32 @@ def _lockstep_setup(method, mode, kwargs):
 def _lockstep(policy, new_env, agents, seeds):
     from fdl.deploy.loop import EpisodeStart, run_episodes
 
-    starts = [EpisodeStart(new_env, agent, seed, trace=True) for agent, seed in zip(agents, seeds, strict=True)]
+    starts = [
+        EpisodeStart(new_env, agent, seed, trace=True)
+        for agent, seed in zip(agents, seeds, strict=True)
+    ]
     return dict(run_episodes(policy, starts, width=3, align_ticks=20))
 
 
-LOCKSTEP_CASES = [("full", "agnostic", {}), ("zeroed_correction_input", "zero_wrench", {"student_input": "zeroed"}),
-                  ("temporal_teacher", "conditioned", {})]
+LOCKSTEP_CASES = [
+    ("full", "agnostic", {}),
+    ("zeroed_correction_input", "zero_wrench", {"student_input": "zeroed"}),
+    ("temporal_teacher", "conditioned", {}),
+]
 
 
 @pytest.mark.parametrize(("method", "mode", "kwargs"), LOCKSTEP_CASES)
-def test_an_episode_inside_a_lockstep_batch_follows_the_episode_alone(one_torch_thread, method, mode, kwargs):
+def test_an_episode_inside_a_lockstep_batch_follows_the_episode_alone(
+    one_torch_thread, method, mode, kwargs
+):
     """A batched network call rounds differently from a batch-1 call: over these short episodes the two paths agree
     to a tolerance far below any physical effect (micrometre commands), with the same queries."""
     policy, eager_env, new_env, agents, seeds = _lockstep_setup(method, mode, kwargs)
     calls = {"reference": [], "correct": []}
     reference_batch, correct_batch = policy.reference_batch, policy.correct_batch
-    policy.reference_batch = lambda ps, qs: calls["reference"].append(len(qs)) or reference_batch(ps, qs)
+    policy.reference_batch = lambda ps, qs: (
+        calls["reference"].append(len(qs)) or reference_batch(ps, qs)
+    )
     policy.correct_batch = lambda ps, qs: calls["correct"].append(len(qs)) or correct_batch(ps, qs)
     batched = _lockstep(policy, new_env, agents, seeds)
     assert sorted(batched) == list(range(len(agents)))
@@ -454,17 +584,27 @@ def test_an_episode_inside_a_lockstep_batch_follows_the_episode_alone(one_torch_
         assert together.peak_force_n == pytest.approx(alone.peak_force_n, rel=1e-3, abs=1e-3)
         assert together.trace.keys() == alone.trace.keys()
         for key in ("source", "step", "query_id", "reference_id"):
-            np.testing.assert_array_equal(together.trace[key], alone.trace[key], err_msg=f"trial {i}: {key}")
+            np.testing.assert_array_equal(
+                together.trace[key], alone.trace[key], err_msg=f"trial {i}: {key}"
+            )
         for key in ("command_pos", "tcp_pos"):
-            np.testing.assert_allclose(together.trace[key], alone.trace[key], rtol=0, atol=1e-6,
-                                       err_msg=f"trial {i}: {key}")
+            np.testing.assert_allclose(
+                together.trace[key],
+                alone.trace[key],
+                rtol=0,
+                atol=1e-6,
+                err_msg=f"trial {i}: {key}",
+            )
 
 
 def test_the_same_lockstep_batches_give_the_same_episodes(one_torch_thread):
     """Determinism on one machine: the same episodes in the same batches twice give the same results, field for
     field and trace for trace (what `fdl eval` promises for the same command, lock and machine)."""
     policy, _, new_env, agents, seeds = _lockstep_setup(*LOCKSTEP_CASES[0])
-    first, second = _lockstep(policy, new_env, agents, seeds), _lockstep(policy, new_env, agents, seeds)
+    first, second = (
+        _lockstep(policy, new_env, agents, seeds),
+        _lockstep(policy, new_env, agents, seeds),
+    )
     for i in first:
         rows = [{k: v for k, v in r.row().items() if k != "wall_s"} for r in (first[i], second[i])]
         assert rows[0] == rows[1], i
@@ -499,7 +639,9 @@ def test_on_demand_frames_are_the_frames_the_env_draws():
                     stale = b["images"]
             a, b = eager.step(hold), lazy.step(hold)
         assert frame_ticks == [0, 4, 7, 10, 14, 17, 20, 24]
-        assert len(renders) == sum(t % 2 == 0 for t in frame_ticks)  # only the frames read were drawn
+        assert len(renders) == sum(
+            t % 2 == 0 for t in frame_ticks
+        )  # only the frames read were drawn
         with pytest.raises(RuntimeError, match="before the env steps"):
             stale["external"]
     finally:

@@ -31,7 +31,10 @@ def test_a_two_arm_episode_is_recorded_with_a_leading_arm_axis(record):
     world = ep["proprio/tcp_pos"] + np.array([m.pos for m in ARMS])[None]
     assert (world[:, 1, 1] - world[:, 0, 1]).min() > 0.06
     # Both arms felt contact: the inserter the plug on the rim, the holder the push through the socket.
-    assert np.abs(ep["wrench/true"][:, 1, :3]).max() > 1.0 and np.abs(ep["wrench/true"][:, 0, :3]).max() > 1.0
+    assert (
+        np.abs(ep["wrench/true"][:, 1, :3]).max() > 1.0
+        and np.abs(ep["wrench/true"][:, 0, :3]).max() > 1.0
+    )
     assert len(ep.safety) == 2 and not record.safety_stop
 
 

@@ -53,11 +53,27 @@ def test_the_stage3_checkpoint_records_the_trained_cache_ages(tmp_path):
 
 
 def _trial(latency, ages, beyond=0, stale=0, method="full"):
-    return TrialResult(method=method, task="usb_insertion", env_variant="default", n_arms=1, seed=0, trial=0,
-                       additional_latency_s=latency, success=True, failed=False, completion_s=5.0, peak_force_n=1.0,
-                       duration_s=8.0, reference_queries=40, student_queries=700, student_fraction=0.9, wall_s=1.0,
-                       corrections_beyond_range=beyond, stale_reference_ticks=stale,
-                       cache_ages=np.asarray(ages, np.float64))
+    return TrialResult(
+        method=method,
+        task="usb_insertion",
+        env_variant="default",
+        n_arms=1,
+        seed=0,
+        trial=0,
+        additional_latency_s=latency,
+        success=True,
+        failed=False,
+        completion_s=5.0,
+        peak_force_n=1.0,
+        duration_s=8.0,
+        reference_queries=40,
+        student_queries=700,
+        student_fraction=0.9,
+        wall_s=1.0,
+        corrections_beyond_range=beyond,
+        stale_reference_ticks=stale,
+        cache_ages=np.asarray(ages, np.float64),
+    )
 
 
 def test_the_counts_are_trial_columns_and_summed_in_the_summaries():
@@ -65,25 +81,39 @@ def test_the_counts_are_trial_columns_and_summed_in_the_summaries():
     assert {"corrections_beyond_range", "stale_reference_ticks"} <= set(ROW_FIELDS)
     assert "cache_ages" not in ROW_FIELDS
     back = TrialResult.from_row(trials[0].row())
-    assert (back.corrections_beyond_range, back.stale_reference_ticks, back.cache_ages) == (3, 1, None)
+    assert (back.corrections_beyond_range, back.stale_reference_ticks, back.cache_ages) == (
+        3,
+        1,
+        None,
+    )
     s = summarize(trials)
     assert (s["corrections_beyond_range"], s["stale_reference_ticks"]) == (7, 1)
 
 
 def test_the_report_compares_every_study_point_with_the_training_ages(tmp_path):
     trained = age_summary(np.linspace(0.15, 0.6, 50))
-    trials = [_trial(0.0, np.linspace(0.19, 0.4, 30)), _trial(0.0, np.linspace(0.2, 0.41, 30)),
-              _trial(0.2, np.linspace(0.39, 0.79, 40), beyond=18), _trial(0.2, [], method="temporal_teacher")]
+    trials = [
+        _trial(0.0, np.linspace(0.19, 0.4, 30)),
+        _trial(0.0, np.linspace(0.2, 0.41, 30)),
+        _trial(0.2, np.linspace(0.39, 0.79, 40), beyond=18),
+        _trial(0.2, [], method="temporal_teacher"),
+    ]
     report = cache_age_report(trials, {("full", "usb_insertion"): trained})
     (group,) = report["groups"]
-    assert group["training"] == trained and [p["additional_latency_s"] for p in group["points"]] == [0.0, 0.2]
+    assert group["training"] == trained and [
+        p["additional_latency_s"] for p in group["points"]
+    ] == [0.0, 0.2]
     base, late = group["points"]
-    assert base["trials"] == 2 and base["deployed"]["n"] == 60 and base["fraction"]["outside"] == 0.0
+    assert (
+        base["trials"] == 2 and base["deployed"]["n"] == 60 and base["fraction"]["outside"] == 0.0
+    )
     assert late["deployed"]["max"] == pytest.approx(0.79) and late["corrections_beyond_range"] == 18
     assert late["fraction"]["above"] == pytest.approx(np.mean(np.linspace(0.39, 0.79, 40) > 0.6))
     json.dumps(report)
     path = plots.plot_cache_age(report, tmp_path / "plots" / "cache_age.png")
     assert path.is_file() and path.stat().st_size > 1000
-    unknown = cache_age_report(trials, {("full", "usb_insertion"): None})  # a checkpoint without the record
+    unknown = cache_age_report(
+        trials, {("full", "usb_insertion"): None}
+    )  # a checkpoint without the record
     assert unknown["groups"][0]["points"][1]["fraction"]["above"] is None
     assert plots.plot_cache_age(unknown, tmp_path / "unknown.png").is_file()

@@ -15,8 +15,12 @@ from fdl.cli import main
 from sim.dataset import Dataset, episode_path, read_info
 from sim.recorder import RecorderConfig, collect
 
-SHORT = RecorderConfig.with_image_size(16, time_limit_s=0.3)  # keep_failed runs: 0.3 s episodes, all failures
-LIMITED = RecorderConfig.with_image_size(16, time_limit_s=5.0)  # the usb expert finishes some seeds, not all
+SHORT = RecorderConfig.with_image_size(
+    16, time_limit_s=0.3
+)  # keep_failed runs: 0.3 s episodes, all failures
+LIMITED = RecorderConfig.with_image_size(
+    16, time_limit_s=5.0
+)  # the usb expert finishes some seeds, not all
 
 
 def _last_json(capsys) -> object:
@@ -24,8 +28,20 @@ def _last_json(capsys) -> object:
 
 
 def _collect_cli(out, *extra) -> int:
-    return main(["collect", "--task", "usb_insertion", "--episodes", "2", "--out", str(out), "--image-size", "32",
-                 *extra])
+    return main(
+        [
+            "collect",
+            "--task",
+            "usb_insertion",
+            "--episodes",
+            "2",
+            "--out",
+            str(out),
+            "--image-size",
+            "32",
+            *extra,
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +57,11 @@ def test_collect_prints_its_summary_as_the_last_json_line(tmp_path, capsys):
     summary = _last_json(capsys)
     assert set(summary) >= {"task", "episodes", "success_rate", "sim_seconds", "wall_seconds"}
     assert (summary["task"], summary["episodes"], summary["attempted"]) == ("usb_insertion", 1, 1)
-    assert summary["success_rate"] == 1.0 and summary["sim_seconds"] > 1.0 and summary["wall_seconds"] > 0
+    assert (
+        summary["success_rate"] == 1.0
+        and summary["sim_seconds"] > 1.0
+        and summary["wall_seconds"] > 0
+    )
     assert Dataset(tmp_path).seeds == [4]
 
 
@@ -55,7 +75,9 @@ def test_rerun_adds_only_the_missing_episodes(collected, tmp_path, capsys):
     assert _last_json(capsys)["episodes"] == 3
     dataset = Dataset(out)
     assert dataset.seeds[:2] == seeds and len(dataset.seeds) == 3 and dataset.seeds[2] > seeds[1]
-    assert all(p.stat().st_mtime_ns == before[p.name] for p in dataset.episodes[:2])  # not rewritten
+    assert all(
+        p.stat().st_mtime_ns == before[p.name] for p in dataset.episodes[:2]
+    )  # not rewritten
     assert _collect_cli(out, "--episodes", "3") == 0  # nothing left to do
     assert _last_json(capsys)["sim_seconds"] == 0 and Dataset(out).seeds == dataset.seeds
     dataset.validate()
@@ -94,21 +116,35 @@ def test_a_crash_mid_collection_leaves_whole_episodes_and_a_rerun_completes(tmp_
     monkeypatch.undo()
     assert Dataset(tmp_path).seeds == [0] and not episode_path(tmp_path, 1).exists()
     first = episode_path(tmp_path, 0).stat().st_mtime_ns
-    (tmp_path / "episode_000001.h5.partial").write_bytes(b"left by a kill")  # what a SIGKILL leaves behind
+    (tmp_path / "episode_000001.h5.partial").write_bytes(
+        b"left by a kill"
+    )  # what a SIGKILL leaves behind
     summary = collect("usb_insertion", 3, tmp_path, keep_failed=True, progress=False, config=SHORT)
     assert Dataset(tmp_path).seeds == [0, 1, 2] and not list(tmp_path.glob("*.partial"))
     assert episode_path(tmp_path, 0).stat().st_mtime_ns == first
-    assert summary["episodes"] == 3 and summary["success_rate"] == 0.0  # failures kept, none successful
+    assert (
+        summary["episodes"] == 3 and summary["success_rate"] == 0.0
+    )  # failures kept, none successful
     Dataset(tmp_path).validate()
 
 
 def test_a_second_collector_into_the_same_directory_is_refused_naming_the_holder(tmp_path):
     with sim.recorder._collection_lock(tmp_path):  # what a running `fdl collect` holds
-        with pytest.raises(RuntimeError, match=rf"another process \(pid {os.getpid()} on host {socket.gethostname()}, "
-                                               r"started \d{4}-"):
+        with pytest.raises(
+            RuntimeError,
+            match=rf"another process \(pid {os.getpid()} on host {socket.gethostname()}, "
+            r"started \d{4}-",
+        ):
             collect("usb_insertion", 1, tmp_path, keep_failed=True, progress=False, config=SHORT)
-        assert [p.name for p in tmp_path.iterdir()] == [".collect.lock"]  # nothing collected, no header
-    assert collect("usb_insertion", 1, tmp_path, keep_failed=True, progress=False, config=SHORT)["episodes"] == 1
+        assert [p.name for p in tmp_path.iterdir()] == [
+            ".collect.lock"
+        ]  # nothing collected, no header
+    assert (
+        collect("usb_insertion", 1, tmp_path, keep_failed=True, progress=False, config=SHORT)[
+            "episodes"
+        ]
+        == 1
+    )
 
 
 def test_a_truncated_episode_is_set_aside_and_collected_again(tmp_path):
@@ -117,7 +153,9 @@ def test_a_truncated_episode_is_set_aside_and_collected_again(tmp_path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])  # what a full disk or a copy cut short leaves
     with pytest.warns(UserWarning, match="unreadable"):
-        summary = collect("usb_insertion", 2, tmp_path, keep_failed=True, progress=False, config=SHORT)
+        summary = collect(
+            "usb_insertion", 2, tmp_path, keep_failed=True, progress=False, config=SHORT
+        )
     assert summary["episodes"] == 2 and Dataset(tmp_path).seeds == [0, 1]
     assert (tmp_path / "episode_000001.h5.unreadable").stat().st_size == len(data) // 2
     assert Dataset(tmp_path).load(1, images=False).seed == 1
@@ -131,8 +169,14 @@ def test_failed_seeds_are_recorded_and_never_rerun(tmp_path, monkeypatch):
     assert sorted(kept + info.failed_seeds) == list(range(first["attempted"]))
     assert first["success_rate"] == pytest.approx(2 / first["attempted"])
     calls, record = [], sim.recorder.record_episode
-    monkeypatch.setattr(sim.recorder, "record_episode", lambda task, variant, seed, *a, **k: (
-        calls.append(seed), record(task, variant, seed, *a, **k))[1])
+    monkeypatch.setattr(
+        sim.recorder,
+        "record_episode",
+        lambda task, variant, seed, *a, **k: (
+            calls.append(seed),
+            record(task, variant, seed, *a, **k),
+        )[1],
+    )
     collect("usb_insertion", 3, tmp_path, progress=False, config=LIMITED)
     start = first["attempted"]
     assert calls == list(range(start, start + len(calls)))  # decided seeds were skipped
@@ -154,14 +198,30 @@ def test_kept_seeds_do_not_depend_on_the_worker_count(tmp_path):
 
 
 def test_experts_prints_json(capsys, monkeypatch):
-    assert main(["experts", "--task", "usb_insertion", "--episodes", "2", "--seed", "4", "--json"]) == 0
+    assert (
+        main(["experts", "--task", "usb_insertion", "--episodes", "2", "--seed", "4", "--json"])
+        == 0
+    )
     result = _last_json(capsys)
-    assert set(result) == {"task", "variant", "blind", "episodes", "success_rate", "mean_peak_force_n",
-                           "mean_peak_true_force_n", "mean_completion_s"}
-    assert (result["episodes"], result["blind"]) == (2, False) and 0.0 <= result["success_rate"] <= 1.0
+    assert set(result) == {
+        "task",
+        "variant",
+        "blind",
+        "episodes",
+        "success_rate",
+        "mean_peak_force_n",
+        "mean_peak_true_force_n",
+        "mean_completion_s",
+    }
+    assert (result["episodes"], result["blind"]) == (2, False) and 0.0 <= result[
+        "success_rate"
+    ] <= 1.0
     assert result["mean_peak_force_n"] > 1.0
     monkeypatch.setattr(sim, "TASKS", ("usb_insertion",))
-    assert main(["experts", "--task", "all", "--episodes", "1", "--seed", "4", "--blind", "--json"]) == 0
+    assert (
+        main(["experts", "--task", "all", "--episodes", "1", "--seed", "4", "--blind", "--json"])
+        == 0
+    )
     lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert lines[-1] == lines[:-1] and lines[0]["blind"] is True
 
@@ -171,20 +231,31 @@ def test_inspect_summarizes_and_plots(collected, tmp_path, capsys):
     assert main(["inspect", str(collected), "--episode", "1", "--plot", str(png)]) == 0
     out = capsys.readouterr().out
     assert "episodes   2 (2 successful)" in out and "external, a0_wrist" in out
-    assert "proprio              100.00" in out and "(declared 30)" in out and "wrench/estimated" in out
+    assert (
+        "proprio              100.00" in out
+        and "(declared 30)" in out
+        and "wrench/estimated" in out
+    )
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
 
-def test_inspect_an_episode_out_of_range_is_an_error_with_the_valid_range(collected, tmp_path, capsys):
+def test_inspect_an_episode_out_of_range_is_an_error_with_the_valid_range(
+    collected, tmp_path, capsys
+):
     png = tmp_path / "episode.png"
     for extra in ([], ["--plot", str(png)]):
         for index in ("99", "2", "-1"):
             assert main(["inspect", str(collected), "--episode", index, *extra]) == 2
             out, err = capsys.readouterr()
-            assert f"episode {index} is out of range" in err and "valid --episode values are 0..1" in err, err
+            assert (
+                f"episode {index} is out of range" in err
+                and "valid --episode values are 0..1" in err
+            ), err
             assert out == ""  # checked before the summary
     assert not png.exists()
-    assert main(["inspect", str(collected), "--episode", "1"]) == 0  # in range, no plot: the summary only
+    assert (
+        main(["inspect", str(collected), "--episode", "1"]) == 0
+    )  # in range, no plot: the summary only
     assert "episodes   2" in capsys.readouterr().out
 
 

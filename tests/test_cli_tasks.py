@@ -22,23 +22,55 @@ def _assert_names_the_bad_task_and_the_valid_ones(err: str, bad: str = "no_such_
 
 @pytest.mark.parametrize("no_train", [[], ["--no-train"]])
 def test_eval_with_an_unknown_task_fails_clearly_and_creates_nothing(tmp_path, capsys, no_train):
-    args = ["eval", "smoke", *_roots(tmp_path), "--methods", "reference_only", "--tasks", "no_such_task", *no_train]
+    args = [
+        "eval",
+        "smoke",
+        *_roots(tmp_path),
+        "--methods",
+        "reference_only",
+        "--tasks",
+        "no_such_task",
+        *no_train,
+    ]
     assert main(args) == 2
     _assert_names_the_bad_task_and_the_valid_ones(capsys.readouterr().err)
     assert _created(tmp_path) == []
 
 
 def test_eval_lists_every_unknown_task_and_accepts_none_of_them(tmp_path, capsys):
-    args = ["eval", "smoke", *_roots(tmp_path), "--methods", "full", "--tasks", "usb_insertion", "nope", "no_such_task"]
+    args = [
+        "eval",
+        "smoke",
+        *_roots(tmp_path),
+        "--methods",
+        "full",
+        "--tasks",
+        "usb_insertion",
+        "nope",
+        "no_such_task",
+    ]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "unknown tasks 'nope', 'no_such_task'" in err and "usb_insertion" in err.split("valid tasks: ")[1]
+    assert (
+        "unknown tasks 'nope', 'no_such_task'" in err
+        and "usb_insertion" in err.split("valid tasks: ")[1]
+    )
     assert _created(tmp_path) == []
 
 
 def test_eval_needs_the_env_variant_of_every_task(tmp_path, capsys):
-    args = ["eval", "smoke", *_roots(tmp_path), "deploy.env_variant=unseen", "--methods", "full",
-            "--tasks", "usb_insertion", "cabinet_opening", "--no-train"]
+    args = [
+        "eval",
+        "smoke",
+        *_roots(tmp_path),
+        "deploy.env_variant=unseen",
+        "--methods",
+        "full",
+        "--tasks",
+        "usb_insertion",
+        "cabinet_opening",
+        "--no-train",
+    ]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "'cabinet_opening' has no 'unseen' env variant" in err, err
@@ -49,14 +81,27 @@ def test_eval_needs_the_env_variant_of_every_task(tmp_path, capsys):
 
 @pytest.mark.parametrize("study", ["latency", "unseen"])
 def test_studies_with_an_unknown_task_fail_clearly_and_create_nothing(tmp_path, capsys, study):
-    assert main(["study", study, "smoke", *_roots(tmp_path), "--tasks", "no_such_task", "--no-train"]) == 2
+    assert (
+        main(["study", study, "smoke", *_roots(tmp_path), "--tasks", "no_such_task", "--no-train"])
+        == 2
+    )
     _assert_names_the_bad_task_and_the_valid_ones(capsys.readouterr().err)
     assert _created(tmp_path) == []
 
 
 @pytest.mark.parametrize("dry_run", [[], ["--dry-run"]])
 def test_ablations_with_an_unknown_task_fail_clearly_and_create_nothing(tmp_path, capsys, dry_run):
-    args = ["ablations", "--profile", "smoke", *_roots(tmp_path), "--tasks", "no_such_task", "--trials", "1", *dry_run]
+    args = [
+        "ablations",
+        "--profile",
+        "smoke",
+        *_roots(tmp_path),
+        "--tasks",
+        "no_such_task",
+        "--trials",
+        "1",
+        *dry_run,
+    ]
     assert main(args) == 2
     _assert_names_the_bad_task_and_the_valid_ones(capsys.readouterr().err)
     assert _created(tmp_path) == []
@@ -68,18 +113,25 @@ def test_the_python_entry_points_check_their_tasks_too(tmp_path):
     from fdl.studies import latency_study, unseen_study
 
     cfg = compose(["smoke"], _roots(tmp_path))
-    assert check_tasks(cfg, ["usb_insertion", "button_pressing", "usb_insertion"]) == ["usb_insertion", "button_pressing"]
-    calls = [lambda: task_config(cfg, "no_such_task"),
-             lambda: evaluate(cfg, ["full"], tasks=["no_such_task"]),
-             lambda: latency_study(cfg, tasks=["no_such_task"]),
-             lambda: unseen_study(cfg, tasks=["no_such_task"]),
-             lambda: ablation_matrix.plan_cells(cfg, ablation_matrix.expand(cfg), ["no_such_task"], 1),
-             lambda: ablation_matrix.run_ablations(cfg, tasks=["no_such_task"], trials=1)]
+    assert check_tasks(cfg, ["usb_insertion", "button_pressing", "usb_insertion"]) == [
+        "usb_insertion",
+        "button_pressing",
+    ]
+    calls = [
+        lambda: task_config(cfg, "no_such_task"),
+        lambda: evaluate(cfg, ["full"], tasks=["no_such_task"]),
+        lambda: latency_study(cfg, tasks=["no_such_task"]),
+        lambda: unseen_study(cfg, tasks=["no_such_task"]),
+        lambda: ablation_matrix.plan_cells(cfg, ablation_matrix.expand(cfg), ["no_such_task"], 1),
+        lambda: ablation_matrix.run_ablations(cfg, tasks=["no_such_task"], trials=1),
+    ]
     for call in calls:
         with pytest.raises(ValueError, match="unknown task 'no_such_task'; valid tasks: "):
             call()
     with pytest.raises(ValueError, match="'button_pressing' has no 'unseen' env variant"):
         unseen_study(cfg, tasks=["button_pressing"])
     with pytest.raises(ValueError, match=r"has no 'unseen' env variant \(task.variant\)"):
-        check_tasks(compose(["smoke"], [*_roots(tmp_path), "task.variant=unseen"]), ["cabinet_opening"])
+        check_tasks(
+            compose(["smoke"], [*_roots(tmp_path), "task.variant=unseen"]), ["cabinet_opening"]
+        )
     assert _created(tmp_path) == []

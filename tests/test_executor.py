@@ -72,12 +72,16 @@ def corrections(value_f=0.0, value_d=0.0, n_arms=1, translation_only=True):
 
 def executor(n_arms=1, normalizer=None, **config) -> Executor:
     """No clipping unless bounds are given (timelines move by centimetres)."""
-    cfg = ExecutorConfig(k_steps=K, image_hz=F_A, **{**dict.fromkeys(CLIP_KEYS, math.inf), **config})
+    cfg = ExecutorConfig(
+        k_steps=K, image_hz=F_A, **{**dict.fromkeys(CLIP_KEYS, math.inf), **config}
+    )
     return Executor(cfg, normalizer or make_normalizer(n_arms), n_arms)
 
 
 def expected_reference_command(ref: Reference, t, norm: Normalizer, n_arms=1):
-    vec = interpolate_chunk(ref.chunk.double(), ref.query_time, torch.tensor([t], dtype=torch.float64), F_A)[0]
+    vec = interpolate_chunk(
+        ref.chunk.double(), ref.query_time, torch.tensor([t], dtype=torch.float64), F_A
+    )[0]
     raw = vec * norm.action_std.double() + norm.action_mean.double()
     return to_absolute(ref.state_pos.double(), ref.state_rot.double(), raw, n_arms)
 
@@ -139,7 +143,9 @@ def test_a_valid_step_is_held_until_its_next_timestamp_then_the_next_step_runs()
     d_force = torch.zeros(K, 9, dtype=torch.float64)
     d_force[:, 0] = 0.001 * torch.arange(1, K + 1, dtype=torch.float64)  # step j pushes x by j mm
     assert ex.complete_student_query(q.id, (d_force, torch.zeros_like(d_force)), 0.1)
-    ticks = 0.1 + np.arange(0, 17) / 100.0  # 100 Hz control ticks covering all 5 steps (0.1 .. 0.26)
+    ticks = (
+        0.1 + np.arange(0, 17) / 100.0
+    )  # 100 Hz control ticks covering all 5 steps (0.1 .. 0.26)
     held = {}
     for t in ticks:
         cmd = ex.command(t)
@@ -161,10 +167,15 @@ def test_steps_before_a_late_result_are_skipped_and_a_result_ready_after_expiry_
     late = ex.start_student_query(0.2)
     ex.complete_student_query(late.id, corrections(0.1), 0.27)  # ready during step 3
     too_late = ex.start_student_query(0.21)
-    ex.complete_student_query(too_late.id, corrections(0.2), 0.21 + K / F_A + 0.01)  # ready after its expiry
+    ex.complete_student_query(
+        too_late.id, corrections(0.2), 0.21 + K / F_A + 0.01
+    )  # ready after its expiry
     assert ex.command(0.269).source == "reference"
     first = ex.command(0.27)
-    assert (first.query_id, first.step) == (late.id, 3)  # steps 1 and 2 expired while it was computed
+    assert (first.query_id, first.step) == (
+        late.id,
+        3,
+    )  # steps 1 and 2 expired while it was computed
     for t in np.arange(0.27, 0.45, 0.01):
         cmd = ex.command(t)
         assert cmd.query_id != too_late.id
@@ -187,16 +198,24 @@ def test_a_query_stays_paired_with_its_reference_across_a_reference_update():
     assert qa.reference.id == id0
     step_times = torch.from_numpy(0.38 + np.arange(K) / F_A)
     want_ref = interpolate_chunk(r0.chunk, 0.0, step_times, F_A)[:, pose_indices(1)].float()
-    torch.testing.assert_close(qa.inputs["reference"], want_ref[None])  # the student sees R0 at t_1..t_K
-    torch.testing.assert_close(qa.inputs["timing"],
-                               torch.from_numpy(np.asarray(timing_features(0.38, 0.0, F_A))).float()[None])
+    torch.testing.assert_close(
+        qa.inputs["reference"], want_ref[None]
+    )  # the student sees R0 at t_1..t_K
+    torch.testing.assert_close(
+        qa.inputs["timing"],
+        torch.from_numpy(np.asarray(timing_features(0.38, 0.0, F_A))).float()[None],
+    )
     ex.complete_student_query(qa.id, corrections(0.02), 0.395)
 
     cmd = ex.command(0.395)  # R1 is ready, but qa's result is valid and keeps its pairing
     assert (cmd.source, cmd.query_id, cmd.reference_id, cmd.step) == ("student", qa.id, id0, 1)
     x0 = 0.01 * 0.38 * F_A  # R0 at t_1 = 0.38 (+1 cm per 1/30 s), relative to S_k0
-    torch.testing.assert_close(cmd.pos[0], torch.tensor([0.3 + x0 + 0.02, 0.02, 0.42], dtype=torch.float64))
-    torch.testing.assert_close(cmd.rot[0], r0.state_rot[0])  # converted with S_k0's rotation, not S_k1's
+    torch.testing.assert_close(
+        cmd.pos[0], torch.tensor([0.3 + x0 + 0.02, 0.02, 0.42], dtype=torch.float64)
+    )
+    torch.testing.assert_close(
+        cmd.rot[0], r0.state_rot[0]
+    )  # converted with S_k0's rotation, not S_k1's
 
     qb = ex.start_student_query(0.40)  # started after R1 became ready: adopts it
     assert qb.reference.id == id1
@@ -205,7 +224,9 @@ def test_a_query_stays_paired_with_its_reference_across_a_reference_update():
     cmd = ex.command(0.405)
     assert (cmd.query_id, cmd.reference_id) == (qb.id, id1)
     x1 = 0.01 * (0.40 - 0.2) * F_A
-    torch.testing.assert_close(cmd.pos[0], torch.tensor([0.35 + x1, 0.05, 0.38], dtype=torch.float64))
+    torch.testing.assert_close(
+        cmd.pos[0], torch.tensor([0.35 + x1, 0.05, 0.38], dtype=torch.float64)
+    )
     torch.testing.assert_close(cmd.rot[0], r1.state_rot[0])
 
 
@@ -248,7 +269,9 @@ def test_clock_and_input_errors_are_loud():
         ex.complete_student_query(q.id, (torch.zeros(K, 10), torch.zeros(K, 9)), 0.3)
     with pytest.raises(ValueError, match="NaN"):
         ex.complete_student_query(q.id, (torch.full((K, 9), math.nan), torch.zeros(K, 9)), 0.3)
-    assert ex.complete_student_query(q.id, (torch.zeros(1, K, 9), torch.zeros(1, K, 9)), 0.3)  # batch 1 accepted
+    assert ex.complete_student_query(
+        q.id, (torch.zeros(1, K, 9), torch.zeros(1, K, 9)), 0.3
+    )  # batch 1 accepted
     with pytest.raises(ValueError, match="already completed"):
         ex.complete_student_query(q.id, corrections(), 0.3)
     bad = reference(0.3)
@@ -262,7 +285,10 @@ def test_clock_and_input_errors_are_loud():
 
 def x_corrections(f_mm: float, d_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(K, 9) dF_hat, dD_hat moving x by f_mm / d_mm (identity normalizer: normalized = raw, metres)."""
-    d_force, d_delay = torch.zeros(K, 9, dtype=torch.float64), torch.zeros(K, 9, dtype=torch.float64)
+    d_force, d_delay = (
+        torch.zeros(K, 9, dtype=torch.float64),
+        torch.zeros(K, 9, dtype=torch.float64),
+    )
     d_force[:, 0], d_delay[:, 0] = f_mm / 1000.0, d_mm / 1000.0
     return d_force, d_delay
 
@@ -271,8 +297,13 @@ def test_each_correction_is_clipped_separately_then_the_total():
     ex = executor(clip_translation_mm=10.0, clip_total_translation_mm=15.0)
     ex.submit_reference(reference(0.0), 0.0)
     base = float(ex.command(0.0).pos[0, 0])
-    for (f, d), want in {(50.0, -5.0): 5.0, (50.0, -50.0): 0.0, (3.0, 4.0): 7.0, (50.0, 50.0): 15.0,
-                         (-50.0, 8.0): -2.0}.items():
+    for (f, d), want in {
+        (50.0, -5.0): 5.0,
+        (50.0, -50.0): 0.0,
+        (3.0, 4.0): 7.0,
+        (50.0, 50.0): 15.0,
+        (-50.0, 8.0): -2.0,
+    }.items():
         ex.reset()
         ex.submit_reference(reference(0.0), 0.0)
         q = ex.start_student_query(0.0)
@@ -289,15 +320,24 @@ def test_commands_of_many_executors_are_each_executors_own_commands_bit_for_bit(
     def replica(i):
         ex = Executor(ExecutorConfig(k_steps=K, image_hz=F_A, clip_translation_mm=8.0), norm, 2)
         if i % 4:  # one in four has no reference yet: its command is None
-            chunk = torch.randn(H, 20, generator=torch.Generator().manual_seed(i), dtype=torch.float64) * 0.1
-            ex.submit_reference(reference(0.0, pos=(0.1 * i, 0.0, 0.2), rotvec=(0.0, 0.1 * i, 0.0), chunk=chunk,
-                                          n_arms=2), 0.0)
+            chunk = (
+                torch.randn(H, 20, generator=torch.Generator().manual_seed(i), dtype=torch.float64)
+                * 0.1
+            )
+            ex.submit_reference(
+                reference(
+                    0.0, pos=(0.1 * i, 0.0, 0.2), rotvec=(0.0, 0.1 * i, 0.0), chunk=chunk, n_arms=2
+                ),
+                0.0,
+            )
         return ex
 
     together, alone = [replica(i) for i in range(8)], [replica(i) for i in range(8)]
     for tick in range(12):
         t = tick / 100
-        if tick % 3 == 0:  # a student result every third tick; the commands between hold or re-step it
+        if (
+            tick % 3 == 0
+        ):  # a student result every third tick; the commands between hold or re-step it
             result = [torch.randn(K, 18, generator=g, dtype=torch.float64) * 0.3 for _ in range(2)]
             for ex in together[1::2] + alone[1::2]:
                 q = ex.start_student_query(t)
@@ -308,8 +348,16 @@ def test_commands_of_many_executors_are_each_executors_own_commands_bit_for_bit(
             want = ex.command(t)
             assert (cmd is None) == (want is None)
             if want is not None:
-                assert (cmd.source, cmd.query_id, cmd.step) == (want.source, want.query_id, want.step)
-                assert cmd.pos.equal(want.pos) and cmd.rot.equal(want.rot) and cmd.gripper.equal(want.gripper)
+                assert (cmd.source, cmd.query_id, cmd.step) == (
+                    want.source,
+                    want.query_id,
+                    want.step,
+                )
+                assert (
+                    cmd.pos.equal(want.pos)
+                    and cmd.rot.equal(want.rot)
+                    and cmd.gripper.equal(want.gripper)
+                )
     assert {c.source for c in got if c is not None} == {"student", "reference"}
     with pytest.raises(ValueError, match="one arm count"):
         commands([executor(1), executor(2)], [0.0, 0.0])
@@ -319,7 +367,9 @@ def floor_normalizer(n_arms: int) -> Normalizer:
     """Translation std 5 cm, rotation channels at the normalizer's floor (1e-3), as for a task without turning."""
     per_arm = [0.05] * 3 + [1e-3] * 6 + [0.2]
     mean = [0.01, -0.02, 0.03] + EYE6 + [0.5]
-    return make_normalizer(n_arms, mean=torch.tensor(mean * n_arms), std=torch.tensor(per_arm * n_arms))
+    return make_normalizer(
+        n_arms, mean=torch.tensor(mean * n_arms), std=torch.tensor(per_arm * n_arms)
+    )
 
 
 def floor_clip(n_arms: int) -> tuple[CorrectionClip, torch.Tensor, torch.Tensor]:
@@ -331,18 +381,30 @@ def floor_clip(n_arms: int) -> tuple[CorrectionClip, torch.Tensor, torch.Tensor]
 
 def test_the_clip_screen_is_the_tensor_angle_and_never_changes_a_clip():
     from fdl.deploy.executor import _turn_deg, _turn_deg_bound
+
     clip, mean, std = floor_clip(1)
     g = torch.Generator().manual_seed(1)
     for i in range(300):
-        raw_r = torch.cat([torch.zeros(3, dtype=torch.float64),
-                           torch.from_numpy(Rotation.random(random_state=i).as_matrix()[:, :2].T.reshape(6))])
+        raw_r = torch.cat(
+            [
+                torch.zeros(3, dtype=torch.float64),
+                torch.from_numpy(Rotation.random(random_state=i).as_matrix()[:, :2].T.reshape(6)),
+            ]
+        )
         r = (raw_r - mean) / std
-        c = torch.randn(9, generator=g, dtype=torch.float64) * 10 ** (-4 + 4 * torch.rand(1, generator=g).item())
+        c = torch.randn(9, generator=g, dtype=torch.float64) * 10 ** (
+            -4 + 4 * torch.rand(1, generator=g).item()
+        )
         _, deg = clip.magnitude(c, r)
         r6, c6 = raw_r[3:].tolist(), (c * std)[3:].tolist()
-        assert _turn_deg(r6, c6) == pytest.approx(float(deg), abs=1e-11) and _turn_deg_bound(r6, c6) >= float(deg)
+        assert _turn_deg(r6, c6) == pytest.approx(float(deg), abs=1e-11) and _turn_deg_bound(
+            r6, c6
+        ) >= float(deg)
         unturned = clip(c, r, 30.0, math.inf)  # the translation bound alone
-        for bound in (2.0 * float(deg), float(deg)):  # within the bound, and exactly on it: not turned back
+        for bound in (
+            2.0 * float(deg),
+            float(deg),
+        ):  # within the bound, and exactly on it: not turned back
             assert clip(c, r, 30.0, bound).equal(unturned)
         turned = clip(c, r, 30.0, 0.5 * float(deg))
         assert float(clip.magnitude(turned, r)[1]) == pytest.approx(0.5 * float(deg))
@@ -363,18 +425,46 @@ def test_the_clip_screens_change_no_bit_whichever_bound_acts():
     g = torch.Generator().manual_seed(2)
     acted = set()
     for i in range(400):
-        raw_r = torch.cat([torch.cat([torch.randn(3, generator=g, dtype=torch.float64) * 0.1, torch.from_numpy(
-            Rotation.random(random_state=2 * i + a).as_matrix()[:, :2].T.reshape(6))]) for a in range(2)])
+        raw_r = torch.cat(
+            [
+                torch.cat(
+                    [
+                        torch.randn(3, generator=g, dtype=torch.float64) * 0.1,
+                        torch.from_numpy(
+                            Rotation.random(random_state=2 * i + a).as_matrix()[:, :2].T.reshape(6)
+                        ),
+                    ]
+                )
+                for a in range(2)
+            ]
+        )
         r = (raw_r - mean) / std
-        scale = torch.tensor([10 ** (-3 + 3 * torch.rand(1, generator=g).item()) for _ in range(2)],
-                             dtype=torch.float64).repeat_interleave(9)
+        scale = torch.tensor(
+            [10 ** (-3 + 3 * torch.rand(1, generator=g).item()) for _ in range(2)],
+            dtype=torch.float64,
+        ).repeat_interleave(9)
         c = torch.randn(18, generator=g, dtype=torch.float64) * scale
-        for translation_mm, rotation_deg in ((30.0, 2.0), (5.0, 2.0), (30.0, 0.05), (1.0, 0.01), (30.0, math.inf)):
+        for translation_mm, rotation_deg in (
+            (30.0, 2.0),
+            (5.0, 2.0),
+            (30.0, 0.05),
+            (1.0, 0.01),
+            (30.0, math.inf),
+        ):
             want = _tensor_clip(clip, c, r, translation_mm, rotation_deg)
-            assert clip(c, r, translation_mm, rotation_deg).equal(want), (i, translation_mm, rotation_deg)
+            assert clip(c, r, translation_mm, rotation_deg).equal(want), (
+                i,
+                translation_mm,
+                rotation_deg,
+            )
             mm, deg = clip.magnitude(c, r)
             acted.add((bool((mm > translation_mm).any()), bool((deg > rotation_deg).any())))
-    assert acted == {(False, False), (True, False), (False, True), (True, True)}  # every case was exercised
+    assert acted == {
+        (False, False),
+        (True, False),
+        (False, True),
+        (True, True),
+    }  # every case was exercised
 
 
 def test_correction_clip_bounds_translation_and_rotation_per_arm_in_physical_units():
@@ -385,7 +475,9 @@ def test_correction_clip_bounds_translation_and_rotation_per_arm_in_physical_uni
     r = (raw_r - norm.action_mean.double()[pose]) / norm.action_std.double()[pose]
     g = torch.Generator().manual_seed(0)
     c = torch.zeros(18, dtype=torch.float64)
-    c[:9] = torch.randn(9, generator=g, dtype=torch.float64) * 1e3  # arm 1: huge translation and rotation
+    c[:9] = (
+        torch.randn(9, generator=g, dtype=torch.float64) * 1e3
+    )  # arm 1: huge translation and rotation
     c[9:12] = 0.01  # arm 2: 0.5 mm in each axis, no rotation: untouched
     mm, deg = clip.magnitude(c, r)
     assert mm[0] > 1e3 and deg[0] > 45.0 and deg[1] == 0.0
@@ -408,35 +500,58 @@ def variant_setup(variant: str, **overrides):
     mean = torch.tensor([0.01, -0.02, 0.03] + [0.0] * 6 + [0.1], dtype=torch.float32)
     std = torch.tensor([0.05, 0.04, 0.03] + [0.5] * 6 + [0.2], dtype=torch.float32)
     norm = make_normalizer(mean=mean, std=std)
-    ex = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=K, image_hz=F_A, **overrides), norm, 1)
+    ex = Executor(
+        ExecutorConfig(**METHODS[variant].executor, k_steps=K, image_hz=F_A, **overrides), norm, 1
+    )
     ref = reference(0.0, pos=(0.4, 0.1, 0.3), rotvec=(0.1, -0.2, 0.3))
     ex.submit_reference(ref, 0.19)
     return ex, ref, norm, std.double()
 
 
-@pytest.mark.parametrize("variant, force, delay", [
-    ("full", True, True), ("no_force_correction", False, True), ("no_delay_correction", True, False),
-    ("zeroed_correction_input", True, True), ("shuffled_correction_input", True, True), ("single_head", True, True),
-])
+@pytest.mark.parametrize(
+    "variant, force, delay",
+    [
+        ("full", True, True),
+        ("no_force_correction", False, True),
+        ("no_delay_correction", True, False),
+        ("zeroed_correction_input", True, True),
+        ("shuffled_correction_input", True, True),
+        ("single_head", True, True),
+    ],
+)
 def test_correction_variants_compose_the_enabled_corrections(variant, force, delay):
     ex, ref, norm, std = variant_setup(variant)
     q = ex.start_student_query(0.2)
     ex.complete_student_query(q.id, corrections(0.04, 0.01), 0.2)  # a few mm: within every bound
     cmd = ex.command(0.2)
-    want_pos, want_rot, want_grip = expected_reference_command(ref, 0.2, norm)  # t_1 = 0.2: A_ref(t_1)
+    want_pos, want_rot, want_grip = expected_reference_command(
+        ref, 0.2, norm
+    )  # t_1 = 0.2: A_ref(t_1)
     shift = (0.04 if force else 0.0) + (0.01 if delay else 0.0)
-    torch.testing.assert_close(cmd.pos, want_pos + shift * std[:3])  # normalized units times the std
+    torch.testing.assert_close(
+        cmd.pos, want_pos + shift * std[:3]
+    )  # normalized units times the std
     torch.testing.assert_close(cmd.rot, want_rot)
-    torch.testing.assert_close(cmd.gripper, want_grip)  # the gripper always comes from the reference
+    torch.testing.assert_close(
+        cmd.gripper, want_grip
+    )  # the gripper always comes from the reference
 
 
-@pytest.mark.parametrize("variant", ["reference_only", "temporal_teacher", "forcevla", "no_force_vla"])
+@pytest.mark.parametrize(
+    "variant", ["reference_only", "temporal_teacher", "forcevla", "no_force_vla"]
+)
 def test_reference_only_and_direct_chunks_execute_the_interpolated_chunk_at_t(variant):
     ex, ref, norm, _ = variant_setup(variant)
     assert not ex.uses_student
     with pytest.raises(RuntimeError, match="runs no student"):
         ex.start_student_query(0.2)
-    for t in (0.19, 0.2, 0.2137, 0.5, 10.0):  # between chunk steps, and held at the last step past the end
+    for t in (
+        0.19,
+        0.2,
+        0.2137,
+        0.5,
+        10.0,
+    ):  # between chunk steps, and held at the last step past the end
         cmd = ex.command(t)
         want = expected_reference_command(ref, t, norm)
         assert cmd.source == "reference" and cmd.reference_time == t
@@ -445,12 +560,18 @@ def test_reference_only_and_direct_chunks_execute_the_interpolated_chunk_at_t(va
 
 
 def test_full_action_executes_the_predicted_pose_within_the_total_bound():
-    ex, ref, norm, std = variant_setup("full_action", clip_translation_mm=1.0, clip_total_translation_mm=30.0)
+    ex, ref, norm, std = variant_setup(
+        "full_action", clip_translation_mm=1.0, clip_total_translation_mm=30.0
+    )
     q = ex.start_student_query(0.2)
-    ref_pose = interpolate_chunk(ref.chunk, 0.0, torch.from_numpy(0.2 + np.arange(K) / F_A), F_A)[:, pose_indices(1)]
+    ref_pose = interpolate_chunk(ref.chunk, 0.0, torch.from_numpy(0.2 + np.arange(K) / F_A), F_A)[
+        :, pose_indices(1)
+    ]
     full = ref_pose.clone()
     full[:, 0] += 0.25  # 12.5 mm
-    full[:, 1] += 1.0  # 40 mm: 41.9 mm in all, scaled to the total bound (the per-part bound does not apply)
+    full[:, 1] += (
+        1.0  # 40 mm: 41.9 mm in all, scaled to the total bound (the per-part bound does not apply)
+    )
     ex.complete_student_query(q.id, (full, torch.zeros_like(full)), 0.2)
     cmd = ex.command(0.2)
     want_pos, want_rot, _ = expected_reference_command(ref, 0.2, norm)
@@ -466,11 +587,19 @@ CORRECTING = [v for v in METHODS if ExecutorConfig(**METHODS[v].executor).uses_s
 def test_huge_corrections_respect_the_physical_bounds_per_arm_for_every_variant(variant):
     n_arms = 2
     norm = floor_normalizer(n_arms)
-    bounds = {"clip_translation_mm": 20.0, "clip_rotation_deg": 5.0, "clip_total_translation_mm": 30.0,
-              "clip_total_rotation_deg": 8.0}
-    ex = Executor(ExecutorConfig(**METHODS[variant].executor, k_steps=K, image_hz=F_A, **bounds), norm, n_arms)
+    bounds = {
+        "clip_translation_mm": 20.0,
+        "clip_rotation_deg": 5.0,
+        "clip_total_translation_mm": 30.0,
+        "clip_total_rotation_deg": 8.0,
+    }
+    ex = Executor(
+        ExecutorConfig(**METHODS[variant].executor, k_steps=K, image_hz=F_A, **bounds), norm, n_arms
+    )
     chunk = x_chunk(n_arms)
-    chunk = (chunk - norm.action_mean.double()) / norm.action_std.double()  # the raw x_chunk, normalized
+    chunk = (
+        chunk - norm.action_mean.double()
+    ) / norm.action_std.double()  # the raw x_chunk, normalized
     ref = reference(0.0, pos=(0.4, 0.1, 0.3), rotvec=(0.1, -0.2, 0.3), chunk=chunk, n_arms=n_arms)
     ex.submit_reference(ref, 0.0)
     q = ex.start_student_query(0.0)
@@ -482,11 +611,17 @@ def test_huge_corrections_respect_the_physical_bounds_per_arm_for_every_variant(
     mm = 1000.0 * (cmd.pos - alone_pos).norm(dim=-1)
     deg = torch.rad2deg(rotation_angle(alone_rot, cmd.rot))
     cfg = ex.config
-    both = cfg.prediction != "corrections" or (cfg.use_force_correction and cfg.use_delay_correction)
+    both = cfg.prediction != "corrections" or (
+        cfg.use_force_correction and cfg.use_delay_correction
+    )
     # both parts (or one predicted total) reach the total bound; a single part stops at its own bound
     want_mm, want_deg = (30.0, 8.0) if both else (20.0, 5.0)
-    torch.testing.assert_close(mm, torch.full((n_arms,), want_mm, dtype=torch.float64), rtol=0, atol=1e-6)
-    torch.testing.assert_close(deg, torch.full((n_arms,), want_deg, dtype=torch.float64), rtol=0, atol=1e-6)
+    torch.testing.assert_close(
+        mm, torch.full((n_arms,), want_mm, dtype=torch.float64), rtol=0, atol=1e-6
+    )
+    torch.testing.assert_close(
+        deg, torch.full((n_arms,), want_deg, dtype=torch.float64), rtol=0, atol=1e-6
+    )
 
 
 def test_no_variant_sets_its_own_bounds():
@@ -498,9 +633,18 @@ def test_no_variant_sets_its_own_bounds():
 
 
 def test_variant_table_and_config_validation():
-    assert set(METHODS) >= {"full", "reference_only", "no_force_correction", "no_delay_correction",
-                             "zeroed_correction_input", "shuffled_correction_input",
-                             "full_action", "temporal_teacher", "forcevla", "no_force_vla"}
+    assert set(METHODS) >= {
+        "full",
+        "reference_only",
+        "no_force_correction",
+        "no_delay_correction",
+        "zeroed_correction_input",
+        "shuffled_correction_input",
+        "full_action",
+        "temporal_teacher",
+        "forcevla",
+        "no_force_vla",
+    }
     assert ExecutorConfig(**METHODS["reference_only"].executor).uses_student is False
     assert ExecutorConfig(**METHODS["no_delay_correction"].executor).uses_student is True
     assert ExecutorConfig(**METHODS["temporal_teacher"].executor).direct_chunks is True
@@ -537,7 +681,9 @@ def perfect_student_case(n_arms, rot_k, rot_t, cond_rotation: bool, seed=0):
     def relative_chunk(n):  # smooth raw chunks relative to a state, then normalized
         per_arm = torch.zeros(n, a, PER_ARM, dtype=torch.float64)
         steps = torch.arange(n, dtype=torch.float64)[:, None, None]
-        per_arm[..., :3] = 0.004 * steps * torch.randn(1, a, 3, generator=g, dtype=torch.float64) + 0.01
+        per_arm[..., :3] = (
+            0.004 * steps * torch.randn(1, a, 3, generator=g, dtype=torch.float64) + 0.01
+        )
         rel = rotation([0.02, -0.01, 0.03])
         per_arm[..., 3:9] = torch.cat([rel[:, 0], rel[:, 1]]) + 0.01 * steps / n
         per_arm[..., 9] = 0.4
@@ -558,34 +704,49 @@ def perfect_student_case(n_arms, rot_k, rot_t, cond_rotation: bool, seed=0):
 
     step_times = torch.from_numpy(t + np.arange(K) / F_A)
     ref_interp = interpolate_chunk(chunk, t_k, step_times, F_A)
-    gamma = alignment(ref[None], norm, a, pose_index, (pos_t[None], rot_t[None]), (pos_k[None], rot_k[None]))
+    gamma = alignment(
+        ref[None], norm, a, pose_index, (pos_t[None], rot_t[None]), (pos_k[None], rot_k[None])
+    )
     d_force = force_target(cond[None], ref[None], pose_index)[0]
     d_delay = delay_target(ref[None], ref_interp[None], gamma, pose_index)[0]
 
-    ex = Executor(ExecutorConfig(k_steps=K, image_hz=F_A, **dict.fromkeys(CLIP_KEYS, math.inf)), norm, a)
+    ex = Executor(
+        ExecutorConfig(k_steps=K, image_hz=F_A, **dict.fromkeys(CLIP_KEYS, math.inf)), norm, a
+    )
     ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context()), r_k)
     q = ex.start_student_query(t)
     torch.testing.assert_close(q.inputs["reference"][0], ref_interp[:, pose_index].float())
     ex.complete_student_query(q.id, (d_force, d_delay), t + 0.002)
-    cmds = [ex.command(float(t_j) + 0.004) for t_j in step_times]  # inside each step, on the 100 Hz-ish ticks
+    cmds = [
+        ex.command(float(t_j) + 0.004) for t_j in step_times
+    ]  # inside each step, on the 100 Hz-ish ticks
     assert [c.step for c in cmds] == list(range(1, K + 1))
     return norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, cmds
 
 
 @pytest.mark.parametrize("n_arms", [1, 2])
-@pytest.mark.parametrize("case", ["rotated_states_translation_force", "same_rotation_rotational_force"])
+@pytest.mark.parametrize(
+    "case", ["rotated_states_translation_force", "same_rotation_rotational_force"]
+)
 def test_a_perfect_student_reproduces_the_conditioned_teacher_at_s_k(n_arms, case):
     r_t = rotation([0.05, -0.1, 0.2])
     r_k = rotation([0.0, 0.1, -0.15]) if case == "rotated_states_translation_force" else r_t
     norm, (pos_t, rot_t), _, cond, _, ref_interp, commands = perfect_student_case(
-        n_arms, r_k, r_t, cond_rotation=case == "same_rotation_rotational_force")
+        n_arms, r_k, r_t, cond_rotation=case == "same_rotation_rotational_force"
+    )
     raw_cond = cond * norm.action_std.double() + norm.action_mean.double()
-    want_pos, want_rot, _ = to_absolute(pos_t, rot_t, raw_cond, n_arms)  # cond_j made absolute from S_t
-    grip = (ref_interp * norm.action_std.double() + norm.action_mean.double())[:, [i * PER_ARM + 9 for i in range(n_arms)]]
+    want_pos, want_rot, _ = to_absolute(
+        pos_t, rot_t, raw_cond, n_arms
+    )  # cond_j made absolute from S_t
+    grip = (ref_interp * norm.action_std.double() + norm.action_mean.double())[
+        :, [i * PER_ARM + 9 for i in range(n_arms)]
+    ]
     for j, cmd in enumerate(commands):
         torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-5)
         torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-5)
-        torch.testing.assert_close(cmd.gripper, grip[j], rtol=0, atol=1e-9)  # gripper from A_ref(t_j)
+        torch.testing.assert_close(
+            cmd.gripper, grip[j], rtol=0, atol=1e-9
+        )  # gripper from A_ref(t_j)
 
 
 def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
@@ -596,16 +757,23 @@ def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
     """
     n_arms = 1
     norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, commands = perfect_student_case(
-        n_arms, rotation([0.0, 0.1, -0.15]), rotation([0.05, -0.1, 0.2]), cond_rotation=True, seed=1)
+        n_arms, rotation([0.0, 0.1, -0.15]), rotation([0.05, -0.1, 0.2]), cond_rotation=True, seed=1
+    )
     vec = ref_interp.clone()
     pose_index = pose_indices(n_arms)
     vec[:, pose_index] = cond[:, pose_index] + gamma[0]
-    want_pos, want_rot, _ = to_absolute(pos_k, rot_k, vec * norm.action_std.double() + norm.action_mean.double(), 1)
-    exact_pos, _, _ = to_absolute(pos_t, rot_t, cond * norm.action_std.double() + norm.action_mean.double(), 1)
+    want_pos, want_rot, _ = to_absolute(
+        pos_k, rot_k, vec * norm.action_std.double() + norm.action_mean.double(), 1
+    )
+    exact_pos, _, _ = to_absolute(
+        pos_t, rot_t, cond * norm.action_std.double() + norm.action_mean.double(), 1
+    )
     for j, cmd in enumerate(commands):
         torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-9)
         torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-9)
-        torch.testing.assert_close(cmd.pos, exact_pos[j], rtol=0, atol=1e-9)  # translation: exact anyway
+        torch.testing.assert_close(
+            cmd.pos, exact_pos[j], rtol=0, atol=1e-9
+        )  # translation: exact anyway
 
 
 # --- stale references: queries older than the student's trained cache ages ----------------------------------
@@ -644,7 +812,9 @@ def test_every_rule_flags_the_queries_beyond_the_trained_ages_alike(rule):
         assert q.cache_age_s == pytest.approx(t_s - (0.0 if t_s < 0.6 - 1e-9 else 0.4))
         assert q.beyond_range == _beyond(t_s), t_s
     for t, cmd in commands.items():
-        active = round(t - 0.01, 2)  # the query of the previous tick commands (ready 2.4 ms after its start)
+        active = round(
+            t - 0.01, 2
+        )  # the query of the previous tick commands (ready 2.4 ms after its start)
         if t == 0.19:
             assert cmd.source == "reference" and cmd.cache_age_s is None and not cmd.beyond_range
             continue
@@ -653,7 +823,9 @@ def test_every_rule_flags_the_queries_beyond_the_trained_ages_alike(rule):
 
 
 def test_extrapolate_is_todays_behaviour_and_the_default():
-    assert ExecutorConfig().stale_reference == "extrapolate" and math.isinf(ExecutorConfig().trained_max_age_s)
+    assert ExecutorConfig().stale_reference == "extrapolate" and math.isinf(
+        ExecutorConfig().trained_max_age_s
+    )
     _, bounded, queries = stale_timeline("extrapolate")
     _, unbounded, plain = stale_timeline("extrapolate", trained_max=math.inf)
     for t in bounded:
@@ -664,7 +836,9 @@ def test_extrapolate_is_todays_behaviour_and_the_default():
         assert a.source == ("reference" if t == 0.19 else "student")
     for t_s in queries:  # the student is given its true (extrapolated) age
         assert torch.equal(queries[t_s].inputs["timing"], plain[t_s].inputs["timing"])
-        assert float(queries[t_s].inputs["timing"][0, 0]) == pytest.approx(queries[t_s].cache_age_s, abs=1e-6)
+        assert float(queries[t_s].inputs["timing"][0, 0]) == pytest.approx(
+            queries[t_s].cache_age_s, abs=1e-6
+        )
 
 
 def test_clamp_feeds_the_trained_max_age_with_the_true_phase_and_executes_the_correction():
@@ -674,7 +848,9 @@ def test_clamp_feeds_the_trained_max_age_with_the_true_phase_and_executes_the_co
         age, phase = (float(x) for x in q.inputs["timing"][0])
         true = timing_features(np.float64(t_s), np.float64(t_s - q.cache_age_s), F_A)
         assert age == pytest.approx(TRAINED_MAX if q.beyond_range else q.cache_age_s, abs=1e-6)
-        assert phase == pytest.approx(float(true[1]), abs=1e-6)  # where t_j falls between chunk steps
+        assert phase == pytest.approx(
+            float(true[1]), abs=1e-6
+        )  # where t_j falls between chunk steps
     for t, cmd in commands.items():  # a perfect-in-range student: the same commands as extrapolate
         assert cmd.source == extrapolated[t].source and torch.equal(cmd.pos, extrapolated[t].pos)
 
@@ -685,19 +861,27 @@ def test_reference_alone_executes_the_latest_reference_alone_for_beyond_range_re
     for t, cmd in commands.items():
         if cmd.beyond_range:
             assert cmd.source == "reference" and cmd.query_id is None and cmd.composition is None
-            latest = reference(0.0, pos=R0_POS) if t < 0.6 else reference(0.4, pos=R1_POS)  # R1 ready at 0.6
+            latest = (
+                reference(0.0, pos=R0_POS) if t < 0.6 else reference(0.4, pos=R1_POS)
+            )  # R1 ready at 0.6
             pos, rot, _ = expected_reference_command(latest, t, norm)
             torch.testing.assert_close(cmd.pos, pos)
             torch.testing.assert_close(cmd.rot, rot)
         elif t > 0.19:
             assert cmd.source == "student"
-    assert [t for t, c in commands.items() if c.beyond_range] == [round(0.32 + i / 100, 2) for i in range(29)]
-    assert commands[0.61].source == "student" and commands[0.61].reference_id == 1  # R1 brings the ages back
+    assert [t for t, c in commands.items() if c.beyond_range] == [
+        round(0.32 + i / 100, 2) for i in range(29)
+    ]
+    assert (
+        commands[0.61].source == "student" and commands[0.61].reference_id == 1
+    )  # R1 brings the ages back
 
 
 def test_hold_repeats_the_last_command_while_the_active_result_is_beyond_range():
     _, commands, _ = stale_timeline("hold")
-    last_in_range = commands[0.31]  # the query of 0.30 s: age 0.30 = the trained max, still in range
+    last_in_range = commands[
+        0.31
+    ]  # the query of 0.30 s: age 0.30 = the trained max, still in range
     assert last_in_range.source == "student" and not last_in_range.beyond_range
     for t in [round(0.32 + i / 100, 2) for i in range(29)]:  # 0.32 .. 0.60
         cmd = commands[t]

@@ -8,7 +8,14 @@ from omegaconf import OmegaConf
 
 from fdl.config import compose
 from fdl.config.schema import FlowConfig
-from fdl.models.flow import euler_sample, flow_loss, masked_mse, noisy_actions, sample_tau, target_velocity
+from fdl.models.flow import (
+    euler_sample,
+    flow_loss,
+    masked_mse,
+    noisy_actions,
+    sample_tau,
+    target_velocity,
+)
 from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 
 FLOW = OmegaConf.structured(FlowConfig)
@@ -43,16 +50,22 @@ def test_tau_general_beta_uses_the_generator_and_leaves_the_global_rng_alone():
 
 def test_interpolation_and_target_identities():
     g = torch.Generator().manual_seed(0)
-    actions, eps = torch.randn(4, 5, 10, generator=g, dtype=torch.float64), torch.randn(4, 5, 10, generator=g,
-                                                                                         dtype=torch.float64)
+    actions, eps = (
+        torch.randn(4, 5, 10, generator=g, dtype=torch.float64),
+        torch.randn(4, 5, 10, generator=g, dtype=torch.float64),
+    )
     u = target_velocity(actions, eps)
     assert torch.equal(u, eps - actions)
     assert torch.equal(noisy_actions(actions, eps, torch.ones(4, dtype=torch.float64)), eps)
     assert torch.equal(noisy_actions(actions, eps, torch.zeros(4, dtype=torch.float64)), actions)
     tau = torch.tensor([0.1, 0.4, 0.7, 0.95], dtype=torch.float64)
     x = noisy_actions(actions, eps, tau)
-    assert torch.allclose(x, tau[:, None, None] * eps + (1 - tau[:, None, None]) * actions, atol=1e-15)
-    assert torch.allclose(x, actions + tau[:, None, None] * u, atol=1e-14)  # straight path, velocity u
+    assert torch.allclose(
+        x, tau[:, None, None] * eps + (1 - tau[:, None, None]) * actions, atol=1e-15
+    )
+    assert torch.allclose(
+        x, actions + tau[:, None, None] * u, atol=1e-14
+    )  # straight path, velocity u
     x2 = noisy_actions(actions, eps, tau + 0.01)
     assert torch.allclose((x2 - x) / 0.01, u, atol=1e-10)
 
@@ -88,15 +101,27 @@ def test_euler_with_the_true_velocity_recovers_the_actions(steps):
 
 
 def test_flow_loss_is_seeded_and_agnostic_mode_never_reads_the_force():
-    cfg = compose(["smoke"], ["model.d_model=16", "model.horizon=4", "model.vision_channels=[4,8]",
-                              "model.tcn.channels=8", "model.max_instruction_tokens=4"])
+    cfg = compose(
+        ["smoke"],
+        [
+            "model.d_model=16",
+            "model.horizon=4",
+            "model.vision_channels=[4,8]",
+            "model.tcn.channels=8",
+            "model.max_instruction_tokens=4",
+        ],
+    )
     torch.manual_seed(0)
-    teacher = TemporalTeacher.from_config(cfg, ["[PAD]", "[UNK]", "insert", "plug"], n_arms=1, n_cameras=2)
+    teacher = TemporalTeacher.from_config(
+        cfg, ["[PAD]", "[UNK]", "insert", "plug"], n_arms=1, n_cameras=2
+    )
     batch = random_batch(teacher, 2, image_size=16, generator=torch.Generator().manual_seed(0))
     a = flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(5))
     b = flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(5))
     assert torch.equal(a, b) and math.isfinite(a.detach().item())
     batch["force"] = torch.full_like(batch["force"], float("nan"))
-    flow_loss(teacher, batch, "agnostic", torch.Generator().manual_seed(5))  # force unused: no error
+    flow_loss(
+        teacher, batch, "agnostic", torch.Generator().manual_seed(5)
+    )  # force unused: no error
     with pytest.raises(ValueError, match="NaN"):
         flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(5))

@@ -4,16 +4,42 @@ import pytest
 import torch
 
 from fdl.analysis import force_sensitivity
-from fdl.analysis.force_sensitivity import BINS, METRICS, PROBES, analyze, force_bin, markdown_table, stratify
+from fdl.analysis.force_sensitivity import (
+    BINS,
+    METRICS,
+    PROBES,
+    analyze,
+    force_bin,
+    markdown_table,
+    stratify,
+)
 from fdl.cli import build_parser
 from fdl.config import compose
 from fdl.models.language import InstructionTokenizer
 from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 
 VOCAB = InstructionTokenizer.from_instructions(["insert the usb plug"]).vocab
-TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",
-        "model.max_instruction_tokens=4", "data.image_size=16", "flow.sample_steps=3", "adapter.rank=4"]
-FORCES = [0.2, 1.5, 3.5, 5.5, 8.0, 0.9, 3.0, 7.0]  # expected bins: free, 1-3, 3-5, 5-7, >=7, free, 3-5, >=7
+TINY = [
+    "model.d_model=16",
+    "model.n_heads=2",
+    "model.horizon=6",
+    "model.vision_channels=[4,8]",
+    "model.tcn.channels=8",
+    "model.max_instruction_tokens=4",
+    "data.image_size=16",
+    "flow.sample_steps=3",
+    "adapter.rank=4",
+]
+FORCES = [
+    0.2,
+    1.5,
+    3.5,
+    5.5,
+    8.0,
+    0.9,
+    3.0,
+    7.0,
+]  # expected bins: free, 1-3, 3-5, 5-7, >=7, free, 3-5, >=7
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -24,13 +50,18 @@ def tiny_teacher(*overlays, seed=0) -> TemporalTeacher:
     cfg = compose(["smoke", *overlays], TINY)
     teacher = TemporalTeacher.from_config(cfg, VOCAB, n_arms=1, n_cameras=len(cfg.data.cameras))
     g = torch.Generator().manual_seed(seed)
-    teacher.normalizer.fit(torch.randn(64, 10, generator=g), torch.randn(64, 10, generator=g) * 0.01,
-                           torch.randn(64, 6, generator=g) * 3.0)
+    teacher.normalizer.fit(
+        torch.randn(64, 10, generator=g),
+        torch.randn(64, 10, generator=g) * 0.01,
+        torch.randn(64, 6, generator=g) * 3.0,
+    )
     return teacher.eval().requires_grad_(False)
 
 
 def batch_of(teacher, seed=0):
-    b = random_batch(teacher, len(FORCES), image_size=16, generator=torch.Generator().manual_seed(seed))
+    b = random_batch(
+        teacher, len(FORCES), image_size=16, generator=torch.Generator().manual_seed(seed)
+    )
     b["contact_force"] = torch.tensor(FORCES)
     return b
 
@@ -69,16 +100,25 @@ def test_windows_land_in_their_bins_and_batching_does_not_change_the_report():
     for probe in PROBES:
         for metric in METRICS:
             stats = report[probe]["groups"]["free"][metric]
-            assert stats["mean"] == pytest.approx(per_window[probe][metric][free].double().mean().item(), rel=1e-6)
+            assert stats["mean"] == pytest.approx(
+                per_window[probe][metric][free].double().mean().item(), rel=1e-6
+            )
             assert stats["mean"] > 0  # this teacher reads the wrench: both probes move the chunk
-    again = analyze(teacher, split(batch, 3), seed=3)  # eps follow the window order, not the batches
+    again = analyze(
+        teacher, split(batch, 3), seed=3
+    )  # eps follow the window order, not the batches
     for probe in PROBES:
         for name in (*BINS, "all"):
             for metric in METRICS:
-                a, b = report[probe]["groups"][name][metric]["mean"], again[probe]["groups"][name][metric]["mean"]
+                a, b = (
+                    report[probe]["groups"][name][metric]["mean"],
+                    again[probe]["groups"][name][metric]["mean"],
+                )
                 assert a == pytest.approx(b, rel=1e-4, abs=1e-9)
     table = markdown_table(report)
-    assert table.count("\n| ") == len(BINS) + 2  # after the header: one row per bin, "contact" and "all"
+    assert (
+        table.count("\n| ") == len(BINS) + 2
+    )  # after the header: one row per bin, "contact" and "all"
 
 
 def test_sensitivity_is_zero_without_a_force_input():

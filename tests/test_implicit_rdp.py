@@ -31,19 +31,40 @@ CAMERAS = ("external", "wrist")
 def tiny_policy(n_arms: int = 1, horizon: int = 8, steps: int = 3) -> ImplicitRDP:
     """An untrained ImplicitRDP (a real network's velocity field) with a fitted normalizer."""
     torch.manual_seed(0)
-    cfg = compose(["smoke", "baselines/implicit_rdp"],  # the smoke profile's widths, whose kernels are batch-invariant
-                  [f"model.horizon={horizon}", f"flow.sample_steps={steps}"])
+    cfg = compose(
+        [
+            "smoke",
+            "baselines/implicit_rdp",
+        ],  # the smoke profile's widths, whose kernels are batch-invariant
+        [f"model.horizon={horizon}", f"flow.sample_steps={steps}"],
+    )
     vocab = InstructionTokenizer.from_instructions([INSTRUCTION]).vocab
     model = ImplicitRDP.from_config(cfg, vocab, n_arms=n_arms, n_cameras=len(CAMERAS)).eval()
-    batch = random_batch(model, 8, image_size=32, history=model.stream.length, generator=torch.Generator().manual_seed(5))
-    model.normalizer.fit(batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1))
+    batch = random_batch(
+        model,
+        8,
+        image_size=32,
+        history=model.stream.length,
+        generator=torch.Generator().manual_seed(5),
+    )
+    model.normalizer.fit(
+        batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1)
+    )
     return model
 
 
 def inputs(model: ImplicitRDP, b: int = 2, seed: int = 0):
-    x = random_batch(model, b, image_size=32, history=model.stream.length, generator=torch.Generator().manual_seed(seed))
+    x = random_batch(
+        model,
+        b,
+        image_size=32,
+        history=model.stream.length,
+        generator=torch.Generator().manual_seed(seed),
+    )
     prefix = model.encode_prefix(x["images"], x["tokens"], x["token_mask"])
-    eps = torch.randn(b, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(seed + 1))
+    eps = torch.randn(
+        b, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(seed + 1)
+    )
     return x, prefix, eps
 
 
@@ -57,11 +78,17 @@ def test_a_step_is_independent_of_the_force_after_it_bit_for_bit(n_arms):
     chunk = model.sample(prefix, x["state"], (force, mask), eps)
     for s in (0, 3, model.horizon - 2):
         later = force.clone()
-        later[:, int(model.step_ends[s]) + 1:] += 5.0 * torch.randn_like(later[:, int(model.step_ends[s]) + 1:])
+        later[:, int(model.step_ends[s]) + 1 :] += 5.0 * torch.randn_like(
+            later[:, int(model.step_ends[s]) + 1 :]
+        )
         v = model.velocity(prefix, x["state"], later, mask, eps, tau)
         c = model.sample(prefix, x["state"], (later, mask), eps)
-        assert torch.equal(v[:, :s + 1], velocity[:, :s + 1]) and torch.equal(c[:, :s + 1], chunk[:, :s + 1]), s
-        assert not torch.allclose(c[:, s + 1:], chunk[:, s + 1:]), s  # the later steps do read that force
+        assert torch.equal(v[:, : s + 1], velocity[:, : s + 1]) and torch.equal(
+            c[:, : s + 1], chunk[:, : s + 1]
+        ), s
+        assert not torch.allclose(c[:, s + 1 :], chunk[:, s + 1 :]), (
+            s
+        )  # the later steps do read that force
     # an action step does not read the later noisy actions either (causal action tokens)
     noisy = eps.clone()
     noisy[:, 4:] += 1.0
@@ -81,14 +108,18 @@ def test_the_force_stream_grid_and_each_tokens_last_sample():
     assert grid[0] == pytest.approx(0.4) and grid[stream.history_samples] == pytest.approx(0.5)
     steps = 0.5 + np.arange(50) / 30.0
     ends = stream.step_ends
-    assert np.all(grid[ends] <= steps + 1e-9) and np.all(grid[np.minimum(ends + 1, stream.length - 1)][:-1] > steps[:-1])
+    assert np.all(grid[ends] <= steps + 1e-9) and np.all(
+        grid[np.minimum(ends + 1, stream.length - 1)][:-1] > steps[:-1]
+    )
     with pytest.raises(ValueError, match="whole samples"):
         ChunkForceStream(0.105, 50, 30.0, 100.0)
 
 
 @pytest.fixture(scope="module")
 def episode():
-    return record_episode("usb_insertion", seed=0, config=RecorderConfig.with_image_size(16)).episode
+    return record_episode(
+        "usb_insertion", seed=0, config=RecorderConfig.with_image_size(16)
+    ).episode
 
 
 def test_the_training_stream_is_the_recorded_wrench_over_the_chunks_window(episode):
@@ -98,11 +129,19 @@ def test_the_training_stream_is_the_recorded_wrench_over_the_chunks_window(episo
     assert values.shape == (3, stream.length, 6) and mask.shape == (3, stream.length)
     times, wrench = episode["wrench/time"], episode["wrench/estimated"][:, 0]
     grid = stream.grid(t)
-    assert not mask[0, :stream.history_samples].any() and mask[0, stream.history_samples:].all()  # left padding
+    assert (
+        not mask[0, : stream.history_samples].any() and mask[0, stream.history_samples :].all()
+    )  # left padding
     inside = np.flatnonzero(grid[1] <= times[-1])
-    for i in inside[::17]:  # the sample at or before each grid point: teacher forcing over the chunk's window
-        np.testing.assert_allclose(values[1, i], wrench[np.searchsorted(times, grid[1, i] + 1e-6) - 1], rtol=1e-6)
-    np.testing.assert_allclose(values[2, -1], wrench[-1], rtol=1e-6)  # past the episode: the last sample held
+    for i in inside[
+        ::17
+    ]:  # the sample at or before each grid point: teacher forcing over the chunk's window
+        np.testing.assert_allclose(
+            values[1, i], wrench[np.searchsorted(times, grid[1, i] + 1e-6) - 1], rtol=1e-6
+        )
+    np.testing.assert_allclose(
+        values[2, -1], wrench[-1], rtol=1e-6
+    )  # past the episode: the last sample held
 
 
 def test_virtual_targets_explain_the_commanded_pose_in_contact(episode):
@@ -110,11 +149,28 @@ def test_virtual_targets_explain_the_commanded_pose_in_contact(episode):
     gains = ImpedanceGains()
     stream = ChunkForceStream(0.1, 1, 30.0, 100.0)
     times = np.asarray(episode["wrench/time"], float)
-    pos0, rot0 = episode["proprio/tcp_pos"][:1], episode["proprio/tcp_rot"][:1]  # one fixed reference state
-    vt = virtual_targets(episode, times, np.repeat(pos0, len(times), 0), np.repeat(rot0, len(times), 0), stream,
-                         gains.translational, gains.rotational)[:, 0]
-    x = virtual_targets(episode, times, np.repeat(pos0, len(times), 0), np.repeat(rot0, len(times), 0), stream,
-                        math.inf, math.inf)[:, 0]
+    pos0, rot0 = (
+        episode["proprio/tcp_pos"][:1],
+        episode["proprio/tcp_rot"][:1],
+    )  # one fixed reference state
+    vt = virtual_targets(
+        episode,
+        times,
+        np.repeat(pos0, len(times), 0),
+        np.repeat(rot0, len(times), 0),
+        stream,
+        gains.translational,
+        gains.rotational,
+    )[:, 0]
+    x = virtual_targets(
+        episode,
+        times,
+        np.repeat(pos0, len(times), 0),
+        np.repeat(rot0, len(times), 0),
+        stream,
+        math.inf,
+        math.inf,
+    )[:, 0]
     idx = np.searchsorted(episode["action/time"], times + 1e-6) - 1
     command = episode["action/pos"][idx, 0] - pos0[0]
     force = np.linalg.norm(episode["wrench/estimated"][:, 0, :3], axis=-1)
@@ -123,21 +179,32 @@ def test_virtual_targets_explain_the_commanded_pose_in_contact(episode):
     miss_vt = np.median(np.linalg.norm(vt[contact, :3] - command[contact], axis=-1))
     miss_x = np.median(np.linalg.norm(x[contact, :3] - command[contact], axis=-1))
     assert miss_vt < 0.5 * miss_x
-    measured = episode["proprio/tcp_pos"][np.searchsorted(episode["proprio/time"], times + 1e-6) - 1, 0] - pos0[0]
+    measured = (
+        episode["proprio/tcp_pos"][np.searchsorted(episode["proprio/time"], times + 1e-6) - 1, 0]
+        - pos0[0]
+    )
     np.testing.assert_allclose(x[:, :3], measured, atol=1e-6)
-    assert gains.translational == compose([]).model.implicit_rdp.stiffness_translation  # the config's K is the controller's
+    assert (
+        gains.translational == compose([]).model.implicit_rdp.stiffness_translation
+    )  # the config's K is the controller's
     assert gains.rotational == compose([]).model.implicit_rdp.stiffness_rotation
 
 
 def test_the_virtual_target_regularization_is_computed_and_trained():
     model = tiny_policy().train()
     x, _, _ = inputs(model, b=4, seed=3)
-    x["virtual_target"] = torch.randn(4, model.horizon, model.pose_dim, generator=torch.Generator().manual_seed(4))
+    x["virtual_target"] = torch.randn(
+        4, model.horizon, model.pose_dim, generator=torch.Generator().manual_seed(4)
+    )
     x["force_mask"] = torch.ones_like(x["force_mask"])
     first = model.losses(x, torch.Generator().manual_seed(0))[1]
     first.backward()
-    assert model.force_encoder.inp.weight.grad.abs().sum() > 0  # it reaches the force encoder through the tokens
-    assert model.action_in.weight.grad is None  # and only the state/force side (tokens never read the actions)
+    assert (
+        model.force_encoder.inp.weight.grad.abs().sum() > 0
+    )  # it reaches the force encoder through the tokens
+    assert (
+        model.action_in.weight.grad is None
+    )  # and only the state/force side (tokens never read the actions)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     for step in range(80):
         optimizer.zero_grad()
@@ -149,13 +216,27 @@ def test_the_virtual_target_regularization_is_computed_and_trained():
 
 def policy_of(model: ImplicitRDP, sampler: Regeneration | None = None) -> Policy:
     row = METHODS["implicit_rdp"]
-    return Policy(row.name, model, ExecutorConfig(**row.executor), row.reference_mode, cameras=CAMERAS,
-                  image_size=32, history_s=0.1, control_hz=100.0, sampler=sampler or Regeneration())
+    return Policy(
+        row.name,
+        model,
+        ExecutorConfig(**row.executor),
+        row.reference_mode,
+        cameras=CAMERAS,
+        image_size=32,
+        history_s=0.1,
+        control_hz=100.0,
+        sampler=sampler or Regeneration(),
+    )
 
 
 def observation(t: float, rng) -> dict:
-    return {"time": t, "tcp_pos": np.array([[0.4, 0.0, 0.3]]), "tcp_rot": np.eye(3)[None], "gripper": np.array([0.5]),
-            "images": {c: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for c in CAMERAS}}
+    return {
+        "time": t,
+        "tcp_pos": np.array([[0.4, 0.0, 0.3]]),
+        "tcp_rot": np.eye(3)[None],
+        "gripper": np.array([0.5]),
+        "images": {c: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for c in CAMERAS},
+    }
 
 
 def test_regeneration_keeps_the_steps_whose_force_was_measured():
@@ -163,7 +244,9 @@ def test_regeneration_keeps_the_steps_whose_force_was_measured():
     policy, rng = policy_of(model), np.random.default_rng(0)
     history = policy.history()
     assert history.length == model.stream.length
-    eps = torch.randn(1, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(1))
+    eps = torch.randn(
+        1, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(1)
+    )
     for tick in range(11):  # 100 ms of history before the chunk starts at t = 0.1 s
         history.append(tick / 100, rng.normal(size=(1, 6)))
     original = policy.reference(0.1, observation(0.1, rng), INSTRUCTION, history, eps)
@@ -174,12 +257,18 @@ def test_regeneration_keeps_the_steps_whose_force_was_measured():
             again = policy.regenerate(tick / 100, history)
             assert again.query_time == 0.1 and torch.equal(again.state_pos, original.state_pos)
             chunks[tick / 100] = again.chunk
-    measured = {t: int(np.sum(0.1 + np.arange(model.horizon) / 30.0 <= t + 1e-9)) for t in chunks}  # steps measured
+    measured = {
+        t: int(np.sum(0.1 + np.arange(model.horizon) / 30.0 <= t + 1e-9)) for t in chunks
+    }  # steps measured
     times = sorted(chunks)
     for earlier, later in zip(times[:-1], times[1:], strict=True):
-        n = measured[earlier]  # the steps whose force samples were all measured at the earlier re-generation
+        n = measured[
+            earlier
+        ]  # the steps whose force samples were all measured at the earlier re-generation
         assert torch.equal(chunks[later][:n], chunks[earlier][:n]), (earlier, later)
-        assert not torch.allclose(chunks[later][n:measured[later]], chunks[earlier][n:measured[later]])
+        assert not torch.allclose(
+            chunks[later][n : measured[later]], chunks[earlier][n : measured[later]]
+        )
     assert not policy.regenerates_at(0.1 + model.stream.lead_s)  # the chunk's last step has passed
     fresh = policy_of(model).replica()
     with pytest.raises(RuntimeError, match="chunk query first"):
@@ -195,12 +284,16 @@ def test_regenerations_of_a_batch_are_each_their_own():
         h = p.history()
         for tick in range(20):
             h.append(tick / 100, (i + 1) * rng.normal(size=(1, 6)))
-        eps = torch.randn(1, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(i))
+        eps = torch.randn(
+            1, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(i)
+        )
         p.reference(0.1, observation(0.1, rng), INSTRUCTION, h, eps)
         histories.append(h)
         alone.append(p.regenerate(0.19, h).chunk)
     batched = base.regenerate_batch(replicas, [(0.19, h) for h in histories])
-    for r, a in zip(batched, alone, strict=True):  # a batched call rounds differently from a batch-1 call
+    for r, a in zip(
+        batched, alone, strict=True
+    ):  # a batched call rounds differently from a batch-1 call
         torch.testing.assert_close(r.chunk, a, rtol=0, atol=1e-5)
 
 
@@ -217,14 +310,20 @@ def test_the_episode_loop_regenerates_between_chunk_queries_at_the_latency_ratio
     model = tiny_policy(horizon=12)
     policy = policy_of(model, chunk_sampler(compose([]), "implicit_rdp"))
     config = AgentConfig(reference_latency_s=0.19, direct_latency_s=0.5, time_limit_s=1.0)
-    assert config.teacher_latency_s(False, policy.latency_factor) == pytest.approx(0.19 * 0.0678)  # not direct_latency_s
+    assert config.teacher_latency_s(False, policy.latency_factor) == pytest.approx(
+        0.19 * 0.0678
+    )  # not direct_latency_s
     result = run_episode(Frames32(), policy, config, seed=3, trace=True)
     ref, age = result.trace["reference_id"], result.trace["cache_age_s"]
     assert result.reference_queries == 5  # a new chunk every 0.2 s
     assert result.regenerations == 100 // 2 - 5  # every second tick (13 ms outlasts one) is a call
     starts = np.flatnonzero(np.diff(ref) > 0) + 1
-    assert ref[0] == -1 and starts[0] == 2 and set(np.diff(starts)) == {2}  # each result used 13 ms after its tick
-    assert age[21] == pytest.approx(0.21) and age[22] == pytest.approx(0.02)  # the chunk of t = 0.2 s from 0.213 s on
+    assert (
+        ref[0] == -1 and starts[0] == 2 and set(np.diff(starts)) == {2}
+    )  # each result used 13 ms after its tick
+    assert age[21] == pytest.approx(0.21) and age[22] == pytest.approx(
+        0.02
+    )  # the chunk of t = 0.2 s from 0.213 s on
     assert teacher_period_ticks(config, True, policy.sampler) == 20
 
 
@@ -233,13 +332,20 @@ def test_a_stage_1_checkpoint_loads_the_policy_and_it_trains_in_stage_1_alone(tm
 
     model = tiny_policy()
     path = tmp_path / "last.ckpt"
-    torch.save({"teacher_spec": model.spec(), "fdl_stage": 1,
-                "state_dict": {f"teacher.{k}": v for k, v in model.state_dict().items()}}, path)
+    torch.save(
+        {
+            "teacher_spec": model.spec(),
+            "fdl_stage": 1,
+            "state_dict": {f"teacher.{k}": v for k, v in model.state_dict().items()},
+        },
+        path,
+    )
     loaded = load_teacher(path)
     x, prefix, eps = inputs(model)
     assert isinstance(loaded, ImplicitRDP) and torch.equal(
         loaded.sample(prefix, x["state"], (x["force"], x["force_mask"]), eps),
-        model.sample(prefix, x["state"], (x["force"], x["force_mask"]), eps))
+        model.sample(prefix, x["state"], (x["force"], x["force_mask"]), eps),
+    )
     with pytest.raises(ValueError, match="no force-agnostic mode"):
         load_teacher(path, require_agnostic=True)
     with pytest.raises(ValueError, match="no force-agnostic mode"):

@@ -10,7 +10,9 @@ from sim.scene import ArmMount, TaskFragment, build_mjcf
 
 
 def _models():
-    chain = pk.build_serial_chain_from_urdf(panda.panda_urdf().encode(), "tcp").to(dtype=torch.float64)
+    chain = pk.build_serial_chain_from_urdf(panda.panda_urdf().encode(), "tcp").to(
+        dtype=torch.float64
+    )
     model = mujoco.MjModel.from_xml_string(build_mjcf((ArmMount(),), TaskFragment()))
     return chain, model, mujoco.MjData(model)
 

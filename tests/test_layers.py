@@ -10,13 +10,31 @@ ROOT = Path(__file__).resolve().parents[1]
 # docs/architecture.md sec. 2, bottom up: a package may import its own layer's packages or lower ones
 LAYERS = (
     ("fdl.conventions",),
-    ("fdl.config", "fdl.methods", "fdl.experiments", "fdl.runs", "fdl.checkpoints", "fdl.provenance", "fdl.digests"),
+    (
+        "fdl.config",
+        "fdl.methods",
+        "fdl.experiments",
+        "fdl.runs",
+        "fdl.checkpoints",
+        "fdl.provenance",
+        "fdl.digests",
+    ),
     ("fdl.models", "fdl.data"),
     ("fdl.targets",),
     ("fdl.stages", "fdl.training"),
     ("fdl.deploy",),
-    tuple(f"fdl.methods.{name}" for name in PACKAGES),  # each method's own package, reached below via the registry
-    ("fdl.evaluate", "fdl.ablation_matrix", "fdl.studies", "fdl.sweeps", "fdl.analysis", "fdl.bench", "fdl.inspection"),
+    tuple(
+        f"fdl.methods.{name}" for name in PACKAGES
+    ),  # each method's own package, reached below via the registry
+    (
+        "fdl.evaluate",
+        "fdl.ablation_matrix",
+        "fdl.studies",
+        "fdl.sweeps",
+        "fdl.analysis",
+        "fdl.bench",
+        "fdl.inspection",
+    ),
     ("fdl.runtime",),
     ("fdl.cli", "fdl.commands"),
 )
@@ -37,7 +55,7 @@ def _imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package[:len(package) - node.level + 1] + ([base] if base else []))
+                base = ".".join(package[: len(package) - node.level + 1] + ([base] if base else []))
             found.add(base)
             found |= {f"{base}.{alias.name}" for alias in node.names}  # `from fdl import runs`
     return found
@@ -46,8 +64,11 @@ def _imports(path: Path) -> set[str]:
 def _package(name: str) -> str:
     """The package of a dotted module name: its first two components, three for a method's package."""
     parts = name.split(".")
-    return ".".join(parts[:3] if parts[:2] == ["fdl", "methods"] and parts[2:3] and parts[2] in PACKAGES
-                    else parts[:2])
+    return ".".join(
+        parts[:3]
+        if parts[:2] == ["fdl", "methods"] and parts[2:3] and parts[2] in PACKAGES
+        else parts[:2]
+    )
 
 
 def package_graph() -> dict[str, set[str]]:
@@ -70,7 +91,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         state[node] = "open"
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == "open":
-                return path[path.index(nxt):] + [nxt]
+                return path[path.index(nxt) :] + [nxt]
             if nxt not in state and (found := visit(nxt, path + [nxt])):
                 return found
         state[node] = "done"
@@ -95,7 +116,9 @@ def test_the_cycle_finder_finds_cycles():
 def test_dependencies_run_down_the_layers():
     layer = {package: i for i, packages in enumerate(LAYERS) for package in packages}
     graph = package_graph()
-    assert set(graph) <= set(layer), f"packages missing from the layer table: {sorted(set(graph) - set(layer))}"
+    assert set(graph) <= set(layer), (
+        f"packages missing from the layer table: {sorted(set(graph) - set(layer))}"
+    )
     upward = [f"{a} -> {b}" for a, targets in graph.items() for b in targets if layer[b] > layer[a]]
     assert not upward, f"imports against the layers: {upward}"
 
@@ -106,10 +129,17 @@ def test_only_the_command_line_imports_the_runtime():
 
 
 def test_nothing_outside_a_method_package_imports_inside_it():
-    inside = [f"{path.relative_to(ROOT)}: {name}" for path in sorted((ROOT / "fdl").rglob("*.py"))
-              for name in _imports(path) for pkg in PACKAGES
-              if name.startswith(f"fdl.methods.{pkg}.") and (ROOT / "fdl" / "methods" / pkg) not in path.parents]
-    assert not inside, f"import a method package's face (fdl.methods.<name>), not its modules: {inside}"
+    inside = [
+        f"{path.relative_to(ROOT)}: {name}"
+        for path in sorted((ROOT / "fdl").rglob("*.py"))
+        for name in _imports(path)
+        for pkg in PACKAGES
+        if name.startswith(f"fdl.methods.{pkg}.")
+        and (ROOT / "fdl" / "methods" / pkg) not in path.parents
+    ]
+    assert not inside, (
+        f"import a method package's face (fdl.methods.<name>), not its modules: {inside}"
+    )
 
 
 def test_every_method_package_is_registered_and_every_registered_one_exists():
@@ -118,8 +148,12 @@ def test_every_method_package_is_registered_and_every_registered_one_exists():
 
 
 def test_sim_imports_nothing_of_fdl():
-    offending = [f"{path.relative_to(ROOT)}: {name}" for path in sorted((ROOT / "sim").rglob("*.py"))
-                 for name in _imports(path) if name == "fdl" or name.startswith("fdl.")]
+    offending = [
+        f"{path.relative_to(ROOT)}: {name}"
+        for path in sorted((ROOT / "sim").rglob("*.py"))
+        for name in _imports(path)
+        if name == "fdl" or name.startswith("fdl.")
+    ]
     assert not offending, offending
 
 
@@ -140,11 +174,13 @@ def test_the_graph_description_names_every_package_once():
     assert all(text.count(f"  {package} ->") == 1 for packages in LAYERS for package in packages)
 
 
-
 def test_module_docstrings_state_usage_and_contract_in_at_most_30_lines():
-    long = {str(path.relative_to(ROOT)): n for path in sorted((ROOT / "fdl").rglob("*.py"))
-            if (doc := ast.get_docstring(ast.parse(path.read_text()), clean=False))
-            and (n := doc.count("\n") + 1) > 30}
+    long = {
+        str(path.relative_to(ROOT)): n
+        for path in sorted((ROOT / "fdl").rglob("*.py"))
+        if (doc := ast.get_docstring(ast.parse(path.read_text()), clean=False))
+        and (n := doc.count("\n") + 1) > 30
+    }
     assert not long, f"move the reasoning to docs/: {long}"
 
 

@@ -14,11 +14,25 @@ from fdl.methods import METHODS, NAMES
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("contract")
-    cfg = compose(["smoke"], [f"run.root={root}/runs", f"data.root={root}/data", "data.episodes=4",
-                              "stage1.max_steps=2", "stage1.warmup_steps=1", "stage1.val_every_steps=2",
-                              "stage2.max_steps=2", "stage2.warmup_steps=1", "stage2.val_every_steps=2",
-                              "stage3.max_steps=2", "stage3.warmup_steps=1", "stage3.val_every_steps=2",
-                              "deploy.time_limit_s=0.4", "trainer.threads=1"])
+    cfg = compose(
+        ["smoke"],
+        [
+            f"run.root={root}/runs",
+            f"data.root={root}/data",
+            "data.episodes=4",
+            "stage1.max_steps=2",
+            "stage1.warmup_steps=1",
+            "stage1.val_every_steps=2",
+            "stage2.max_steps=2",
+            "stage2.warmup_steps=1",
+            "stage2.val_every_steps=2",
+            "stage3.max_steps=2",
+            "stage3.warmup_steps=1",
+            "stage3.val_every_steps=2",
+            "deploy.time_limit_s=0.4",
+            "trainer.threads=1",
+        ],
+    )
     return evaluate(cfg, list(NAMES), trials=1, out=root / "eval", traces=0, progress=False)
 
 

@@ -15,8 +15,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_every_overlay_belongs_to_a_method_and_names_it():
-    overlays = {f"{p.parent.name}/{p.stem}" for folder in ("ablations", "baselines")
-                for p in (config_dir() / folder).glob("*.yaml")}
+    overlays = {
+        f"{p.parent.name}/{p.stem}"
+        for folder in ("ablations", "baselines")
+        for p in (config_dir() / folder).glob("*.yaml")
+    }
     assert overlays == {m.overlay for m in METHODS.values() if m.overlay}
     cfg = compose(["smoke"])
     for m in METHODS.values():
@@ -32,17 +35,32 @@ def test_the_executor_flags_and_inputs_of_every_method_are_consistent():
         assert config.uses_student == (m.deploys == "stage3"), m.name
         assert config.direct_chunks == (m.deploys == "stage1"), m.name
         assert m.student_input == "measured" or config.uses_student, m.name
-        if m.reference_mode == "conditioned" and not config.direct_chunks:  # a conditioned chunk that is corrected:
-            overlay = OmegaConf.load(ROOT / "configs" / f"{m.overlay}.yaml")  # only by a head blind to the wrench
-            assert overlay.student.force_input is False and overlay.targets.reference == "conditioned", m.name
+        if (
+            m.reference_mode == "conditioned" and not config.direct_chunks
+        ):  # a conditioned chunk that is corrected:
+            overlay = OmegaConf.load(
+                ROOT / "configs" / f"{m.overlay}.yaml"
+            )  # only by a head blind to the wrench
+            assert (
+                overlay.student.force_input is False and overlay.targets.reference == "conditioned"
+            ), m.name
         elif not config.direct_chunks:
             assert m.reference_mode in ("agnostic", "zero_wrench"), m.name
 
 
 def test_rows_are_validated_and_unknown_names_are_errors():
     # the paper's row order
-    assert NAMES[:9] == ("no_force_vla", "forcevla", "ta_vla", "implicit_rdp", "temporal_teacher", "rtc", "rtc_trained",
-                         "a2c2", "full")
+    assert NAMES[:9] == (
+        "no_force_vla",
+        "forcevla",
+        "ta_vla",
+        "implicit_rdp",
+        "temporal_teacher",
+        "rtc",
+        "rtc_trained",
+        "a2c2",
+        "full",
+    )
     with pytest.raises(KeyError, match="unknown method 'fulll'"):
         method("fulll")
     with pytest.raises(ValueError, match="student_input"):
@@ -62,6 +80,10 @@ def test_rows_are_validated_and_unknown_names_are_errors():
 def test_an_execution_only_method_is_named_in_the_table_and_at_most_one_other_module():
     execution = [m.name for m in METHODS.values() if m.kind == "execution"]
     for name in execution:
-        files = subprocess.run(["git", "grep", "-l", "-w", name, "--", "fdl/*.py"], cwd=ROOT, capture_output=True,
-                               text=True).stdout.split()
+        files = subprocess.run(
+            ["git", "grep", "-l", "-w", name, "--", "fdl/*.py"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        ).stdout.split()
         assert "fdl/methods/__init__.py" in files and len(files) <= 2, (name, files)

@@ -19,8 +19,12 @@ from fdl.stages.student import StudentModule
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 CAMERAS, INSTRUCTION = ("external", "wrist"), "insert the usb plug into the port"
-UNCLIPPED = dict(clip_translation_mm=math.inf, clip_rotation_deg=math.inf, clip_total_translation_mm=math.inf,
-                 clip_total_rotation_deg=math.inf)
+UNCLIPPED = dict(
+    clip_translation_mm=math.inf,
+    clip_rotation_deg=math.inf,
+    clip_total_translation_mm=math.inf,
+    clip_total_rotation_deg=math.inf,
+)
 
 
 def parts():
@@ -29,27 +33,45 @@ def parts():
     vocab = InstructionTokenizer.from_instructions([INSTRUCTION]).vocab
     teacher = TemporalTeacher.from_config(cfg, vocab, 1, len(CAMERAS)).eval()
     batch = random_batch(teacher, 8, image_size=16, generator=torch.Generator().manual_seed(1))
-    teacher.normalizer.fit(batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1))
+    teacher.normalizer.fit(
+        batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1)
+    )
     with torch.no_grad():  # the agnostic mode differs from the conditioned one, as after stage 2
         teacher.adapter.w_out.weight.normal_(0, 0.1)
     teacher.trained_stage = 2
-    student = StudentModule(cfg, n_arms=1, d_prefix=cfg.model.d_model,
-                            normalizer_state=teacher.normalizer.state_dict()).eval().requires_grad_(False)
+    student = (
+        StudentModule(
+            cfg,
+            n_arms=1,
+            d_prefix=cfg.model.d_model,
+            normalizer_state=teacher.normalizer.state_dict(),
+        )
+        .eval()
+        .requires_grad_(False)
+    )
     return teacher, student
 
 
 def observe(t, x, rng):
-    return {"time": t, "tcp_pos": np.array([[x, 0.02, 0.3]]), "tcp_rot": np.eye(3)[None], "gripper": np.array([0.5]),
-            "images": {c: rng.integers(0, 256, (16, 16, 3), dtype=np.uint8) for c in CAMERAS}}
+    return {
+        "time": t,
+        "tcp_pos": np.array([[x, 0.02, 0.3]]),
+        "tcp_rot": np.eye(3)[None],
+        "gripper": np.array([0.5]),
+        "images": {c: rng.integers(0, 256, (16, 16, 3), dtype=np.uint8) for c in CAMERAS},
+    }
 
 
 def run(policy, rng):
     """A reference queried at t = 0 and a student query at t = 0.25 from another state; the command at 0.25."""
     history = policy.history()
     history.append(0.0, rng.normal(size=(1, 6)))
-    eps = torch.randn(1, policy.horizon, policy.action_dim, generator=torch.Generator().manual_seed(3))
-    policy.executor.submit_reference(policy.reference(0.0, observe(0.0, 0.40, rng), INSTRUCTION, history, eps),
-                                     ready_time=0.19)
+    eps = torch.randn(
+        1, policy.horizon, policy.action_dim, generator=torch.Generator().manual_seed(3)
+    )
+    policy.executor.submit_reference(
+        policy.reference(0.0, observe(0.0, 0.40, rng), INSTRUCTION, history, eps), ready_time=0.19
+    )
     for tick in range(1, 26):
         history.append(tick / 100, 5.0 * rng.normal(size=(1, 6)))
     now = observe(0.25, 0.43, rng)
@@ -61,17 +83,40 @@ def run(policy, rng):
 
 def test_both_true_corrections_command_the_conditioned_teachers_fresh_chunk():
     teacher, student = parts()
-    policy = OraclePolicy("full", teacher, ExecutorConfig(**UNCLIPPED), "agnostic", CAMERAS, 16, 0.1, 100.0,
-                          student=student, oracle="both")
+    policy = OraclePolicy(
+        "full",
+        teacher,
+        ExecutorConfig(**UNCLIPPED),
+        "agnostic",
+        CAMERAS,
+        16,
+        0.1,
+        100.0,
+        student=student,
+        oracle="both",
+    )
     command, now, history, eps, query, _ = run(policy, np.random.default_rng(0))
     prefix = query.reference.context
-    state = policy.normalizer.normalize_states(torch.from_numpy(np.concatenate(
-        [now["tcp_pos"][0], now["tcp_rot"][0][:, :2].T.reshape(-1), now["gripper"]])).float()[None])
+    state = policy.normalizer.normalize_states(
+        torch.from_numpy(
+            np.concatenate(
+                [now["tcp_pos"][0], now["tcp_rot"][0][:, :2].T.reshape(-1), now["gripper"]]
+            )
+        ).float()[None]
+    )
     raw, mask = history.raw(0.25)
-    force = policy.normalizer.normalize_wrench_history(torch.from_numpy(raw)[None], torch.from_numpy(mask)[None])
-    fresh = teacher.sample(prefix, state, (force, torch.from_numpy(mask)[None]), eps, "conditioned")  # at S_t
-    pos, rot, _ = to_absolute(torch.from_numpy(now["tcp_pos"]), torch.from_numpy(now["tcp_rot"]),
-                              policy.normalizer.unnormalize_actions(fresh[0, 0].double()), 1)
+    force = policy.normalizer.normalize_wrench_history(
+        torch.from_numpy(raw)[None], torch.from_numpy(mask)[None]
+    )
+    fresh = teacher.sample(
+        prefix, state, (force, torch.from_numpy(mask)[None]), eps, "conditioned"
+    )  # at S_t
+    pos, rot, _ = to_absolute(
+        torch.from_numpy(now["tcp_pos"]),
+        torch.from_numpy(now["tcp_rot"]),
+        policy.normalizer.unnormalize_actions(fresh[0, 0].double()),
+        1,
+    )
     assert command.source == "student"
     torch.testing.assert_close(command.pos, pos, atol=1e-4, rtol=0)
     torch.testing.assert_close(command.rot, rot, atol=1e-4, rtol=0)
@@ -79,14 +124,35 @@ def test_both_true_corrections_command_the_conditioned_teachers_fresh_chunk():
 
 def test_one_true_correction_keeps_the_students_other_one():
     teacher, student = parts()
-    learned = Policy("full", teacher, ExecutorConfig(**UNCLIPPED), "agnostic", CAMERAS, 16, 0.1, 100.0,
-                     student=student)
+    learned = Policy(
+        "full",
+        teacher,
+        ExecutorConfig(**UNCLIPPED),
+        "agnostic",
+        CAMERAS,
+        16,
+        0.1,
+        100.0,
+        student=student,
+    )
     *_, students = run(learned, np.random.default_rng(0))
     for which, kept in (("force", 1), ("delay", 0)):
-        oracle = OraclePolicy("full", teacher, ExecutorConfig(**UNCLIPPED), "agnostic", CAMERAS, 16, 0.1, 100.0,
-                              student=student, oracle=which)
+        oracle = OraclePolicy(
+            "full",
+            teacher,
+            ExecutorConfig(**UNCLIPPED),
+            "agnostic",
+            CAMERAS,
+            16,
+            0.1,
+            100.0,
+            student=student,
+            oracle=which,
+        )
         *_, result = run(oracle, np.random.default_rng(0))
-        assert torch.equal(result[kept], students[kept]) and not torch.equal(result[1 - kept], students[1 - kept])
+        assert torch.equal(result[kept], students[kept]) and not torch.equal(
+            result[1 - kept], students[1 - kept]
+        )
 
 
 def test_oracles_are_labelled_refused_where_they_do_not_apply_and_never_recorded(tmp_path):
@@ -94,18 +160,47 @@ def test_oracles_are_labelled_refused_where_they_do_not_apply_and_never_recorded
     from fdl.evaluate.specs import applied_oracle
     from fdl.methods import METHODS
 
-    spec = PolicySpec("full", "t.ckpt", "s.ckpt", "agnostic", ExecutorConfig(), CAMERAS, 16, 0.1, 100.0,
-                      oracle="delay")
-    assert spec.label == "full:oracle_delay" and PolicySpec(**{**spec.__dict__, "oracle": None}).label == "full"
+    spec = PolicySpec(
+        "full",
+        "t.ckpt",
+        "s.ckpt",
+        "agnostic",
+        ExecutorConfig(),
+        CAMERAS,
+        16,
+        0.1,
+        100.0,
+        oracle="delay",
+    )
+    assert (
+        spec.label == "full:oracle_delay"
+        and PolicySpec(**{**spec.__dict__, "oracle": None}).label == "full"
+    )
     cfg = compose(["smoke"], ["deploy.oracle=both"])
     assert {m for m, row in METHODS.items() if applied_oracle(cfg, row)} == {
-        "full", "no_force_correction", "no_delay_correction", "zeroed_correction_input", "shuffled_correction_input",
-        "demo_target", "no_schedule_replay"}
+        "full",
+        "no_force_correction",
+        "no_delay_correction",
+        "zeroed_correction_input",
+        "shuffled_correction_input",
+        "demo_target",
+        "no_schedule_replay",
+    }
     teacher, student = parts()
     with pytest.raises(ValueError, match="an oracle replaces the force and delay corrections"):
-        OraclePolicy("temporal_teacher", teacher, ExecutorConfig(direct_chunks=True, use_force_correction=False,
-                                                                 use_delay_correction=False), "conditioned", CAMERAS,
-                     16, 0.1, 100.0, oracle="both")
+        OraclePolicy(
+            "temporal_teacher",
+            teacher,
+            ExecutorConfig(
+                direct_chunks=True, use_force_correction=False, use_delay_correction=False
+            ),
+            "conditioned",
+            CAMERAS,
+            16,
+            0.1,
+            100.0,
+            oracle="both",
+        )
     (tmp_path / "trials.json").write_text("{}")
     (tmp_path / "summary.json").write_text("{}")
     (tmp_path / "config.yaml").write_text("deploy: {oracle: delay}\n")

@@ -13,9 +13,15 @@ def _trace(force: np.ndarray, tcp_z: np.ndarray | None = None) -> dict:
     tcp[:, 0, 2] = np.linspace(0.1, 0.05, N) if tcp_z is None else tcp_z
     wrench = np.zeros((N, 1, 6))
     wrench[:, 0, 2] = force
-    return {"time": np.arange(N) * DT, "true_wrench": wrench, "tcp_pos": tcp, "command_pos": tcp.copy(),
-            "source": np.ones(N, int), "reference_id": np.repeat(np.arange(N // 20), 20),
-            "correction_m": np.full((N, 1), np.nan)}
+    return {
+        "time": np.arange(N) * DT,
+        "true_wrench": wrench,
+        "tcp_pos": tcp,
+        "command_pos": tcp.copy(),
+        "source": np.ones(N, int),
+        "reference_id": np.repeat(np.arange(N // 20), 20),
+        "correction_m": np.full((N, 1), np.nan),
+    }
 
 
 def _ramp(start: int, stop: int, peak: float) -> np.ndarray:
@@ -51,7 +57,9 @@ def test_a_long_plateau_without_motion_is_a_jam():
 
 def test_a_command_jump_at_a_reference_switch_before_the_peak_is_named():
     trace = _trace(_ramp(100, 203, 30.0))
-    trace["command_pos"][200:, 0, 2] -= 0.005  # 5 mm jump exactly where reference 10 takes over (tick 200)
+    trace["command_pos"][200:, 0, 2] -= (
+        0.005  # 5 mm jump exactly where reference 10 takes over (tick 200)
+    )
     assert classify(trace)[0] == "reference_switch"
 
 
@@ -67,7 +75,9 @@ def test_a_large_student_correction_at_the_peak_is_a_correction_push():
 
 def test_the_approach_speed_is_the_tcp_speed_just_before_the_peak():
     tcp_z = np.full(N, 0.05)
-    tcp_z[:151] = 0.05 + 0.02 * (150 - np.arange(151)) * DT  # descending at 20 mm/s until the hit at tick 150
+    tcp_z[:151] = (
+        0.05 + 0.02 * (150 - np.arange(151)) * DT
+    )  # descending at 20 mm/s until the hit at tick 150
     force = np.zeros(N)
     force[150] = 30.0
     cause, facts = classify(_trace(force, tcp_z=tcp_z))
@@ -77,5 +87,7 @@ def test_the_approach_speed_is_the_tcp_speed_just_before_the_peak():
 def test_a_peak_on_the_tick_that_ended_the_episode_counts_though_the_trace_stops_before_it():
     trace = _trace(np.zeros(N))  # free space until the end of the trace
     assert classify(trace)[1]["peak_n"] == 0.0
-    cause, facts = classify(trace, final_peak_n=84.0)  # the trial's peak: the damaging hit after the last row
+    cause, facts = classify(
+        trace, final_peak_n=84.0
+    )  # the trial's peak: the damaging hit after the last row
     assert cause == "impact" and facts["peak_n"] == 84.0 and abs(facts["peak_s"] - N * DT) < 1e-9

@@ -29,7 +29,9 @@ def test_the_rate_interval_is_wide_at_0_and_n():
         clopper_pearson(21, N)
 
 
-@pytest.mark.parametrize(("p_a", "p_b", "rho"), [(0.5, 0.5, 0.0), (0.7, 0.4, 0.3), (0.95, 0.9, 0.5), (0.1, 0.05, 0.0)])
+@pytest.mark.parametrize(
+    ("p_a", "p_b", "rho"), [(0.5, 0.5, 0.0), (0.7, 0.4, 0.3), (0.95, 0.9, 0.5), (0.1, 0.05, 0.0)]
+)
 def test_the_paired_difference_interval_covers_the_difference(p_a, p_b, rho):
     """Paired Bernoulli outcomes of two methods on the same seeds, correlated through a shared latent draw."""
     rng = np.random.default_rng(1)
@@ -40,7 +42,9 @@ def test_the_paired_difference_interval_covers_the_difference(p_a, p_b, rho):
     truth = p_a - p_b
     covered = 0
     for x, y in zip(a, b, strict=True):
-        low, high = newcombe_paired(int((x & y).sum()), int((x & ~y).sum()), int((~x & y).sum()), int((~x & ~y).sum()))
+        low, high = newcombe_paired(
+            int((x & y).sum()), int((x & ~y).sum()), int((~x & y).sum()), int((~x & ~y).sum())
+        )
         covered += low <= truth <= high
     assert covered / REPS >= 0.93, covered / REPS
 
@@ -56,7 +60,9 @@ def test_mcnemar_and_holm():
     assert mcnemar_p(0, 6) == pytest.approx(2 * 0.5**6) and mcnemar_p(0, 0) == 1.0
     assert mcnemar_p(3, 3) == 1.0
     adjusted = holm([0.01, 0.04, 0.03, 0.005])
-    assert adjusted == pytest.approx([0.03, 0.06, 0.06, 0.02])  # 4 x 0.005, 3 x 0.01, then max(2 x 0.03, ...)
+    assert adjusted == pytest.approx(
+        [0.03, 0.06, 0.06, 0.02]
+    )  # 4 x 0.005, 3 x 0.01, then max(2 x 0.03, ...)
     assert holm([]) == []
     with pytest.raises(ValueError, match="p-values"):
         holm([1.5])

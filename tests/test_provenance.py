@@ -12,8 +12,13 @@ from fdl import provenance
 def test_the_environment_names_the_cpu_kernels_libraries_lock_and_batch():
     env = provenance.environment(batch=3)
     assert env["batch"] == 3 and env["torch_threads"] == torch.get_num_threads()
-    assert env["packages"]["torch"] == torch.__version__ and env["packages"]["numpy"] == np.__version__
-    assert env["cpu"]["torch_capability"] == torch.backends.cpu.get_cpu_capability() and env["cpu"]["model"]
+    assert (
+        env["packages"]["torch"] == torch.__version__ and env["packages"]["numpy"] == np.__version__
+    )
+    assert (
+        env["cpu"]["torch_capability"] == torch.backends.cpu.get_cpu_capability()
+        and env["cpu"]["model"]
+    )
     lock_file = provenance.ROOT / provenance.LOCK_FILE
     assert env["lock"]["sha256"] == hashlib.sha256(lock_file.read_bytes()).hexdigest()
     assert isinstance(env["lock"]["mismatches"], list)
@@ -28,10 +33,13 @@ def test_installed_versions_that_differ_from_the_lock_are_listed(tmp_path):
     (tmp_path / provenance.LOCK_FILE).write_text(
         f"numpy=={np.__version__} \\\n    --hash=sha256:00\n"
         "torch==0.0.1 \\\n    --hash=sha256:00\n    # via fdl\n"
-        "not-a-distribution-here==1.0 ; python_version >= '3'\n")
+        "not-a-distribution-here==1.0 ; python_version >= '3'\n"
+    )
     found = provenance.lock(tmp_path)
-    assert found["mismatches"] == [{"package": "torch", "lock": "0.0.1", "installed": torch.__version__},
-                                   {"package": "not-a-distribution-here", "lock": "1.0", "installed": None}]
+    assert found["mismatches"] == [
+        {"package": "torch", "lock": "0.0.1", "installed": torch.__version__},
+        {"package": "not-a-distribution-here", "lock": "1.0", "installed": None},
+    ]
     assert provenance.lock(tmp_path / "nowhere") == {"sha256": None, "mismatches": []}
 
 
@@ -43,11 +51,21 @@ def test_a_directory_outside_any_checkout_has_no_commit(tmp_path):
 
 def test_portable_records_name_no_directory_of_the_machine(tmp_path):
     root = tmp_path / "runs"
-    report = {"out": str(root / "eval" / "x"), "files": {"summary": str(root / "eval" / "x" / "summary.json")},
-              "plots": [str(root / "a.png"), "relative/b.png"], "method": "full", "n": 3,
-              "elsewhere": str(tmp_path / "other" / "c.npz")}
+    report = {
+        "out": str(root / "eval" / "x"),
+        "files": {"summary": str(root / "eval" / "x" / "summary.json")},
+        "plots": [str(root / "a.png"), "relative/b.png"],
+        "method": "full",
+        "n": 3,
+        "elsewhere": str(tmp_path / "other" / "c.npz"),
+    }
     got = provenance.portable(report, root)
-    assert got == {"out": os.path.join("eval", "x"), "files": {"summary": os.path.join("eval", "x", "summary.json")},
-                   "plots": ["a.png", "relative/b.png"], "method": "full", "n": 3,
-                   "elsewhere": os.path.join("..", "other", "c.npz")}
+    assert got == {
+        "out": os.path.join("eval", "x"),
+        "files": {"summary": os.path.join("eval", "x", "summary.json")},
+        "plots": ["a.png", "relative/b.png"],
+        "method": "full",
+        "n": 3,
+        "elsewhere": os.path.join("..", "other", "c.npz"),
+    }
     assert str(tmp_path) not in repr(got)

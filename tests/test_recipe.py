@@ -12,7 +12,9 @@ from fdl.stages.recipe import random_shift, weight_averaging
 
 
 def images(seed=0, b=3, c=2, s=8):
-    return torch.randint(0, 256, (b, c, 3, s, s), generator=torch.Generator().manual_seed(seed), dtype=torch.uint8)
+    return torch.randint(
+        0, 256, (b, c, 3, s, s), generator=torch.Generator().manual_seed(seed), dtype=torch.uint8
+    )
 
 
 def test_a_shift_is_a_crop_of_the_replicate_padded_image_at_a_seeded_offset():
@@ -22,12 +24,18 @@ def test_a_shift_is_a_crop_of_the_replicate_padded_image_at_a_seeded_offset():
     padded = F.pad(x.reshape(6, 3, 8, 8).float(), (pad,) * 4, mode="replicate").to(torch.uint8)
     offsets = set()
     for i, image in enumerate(out.reshape(6, 3, 8, 8)):
-        found = [(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
-                 if torch.equal(padded[i, :, dy:dy + 8, dx:dx + 8], image)]
+        found = [
+            (dy, dx)
+            for dy in range(2 * pad + 1)
+            for dx in range(2 * pad + 1)
+            if torch.equal(padded[i, :, dy : dy + 8, dx : dx + 8], image)
+        ]
         assert found, f"image {i} is no crop of its padded image"
         offsets.add(found[0])
     assert len(offsets) > 1  # the images of a batch move independently
-    assert torch.equal(out, random_shift(x, pad, torch.Generator().manual_seed(5)))  # the same seed, the same shifts
+    assert torch.equal(
+        out, random_shift(x, pad, torch.Generator().manual_seed(5))
+    )  # the same seed, the same shifts
     assert not torch.equal(out, random_shift(x, pad, torch.Generator().manual_seed(6)))
     assert random_shift(x, 0, torch.Generator()) is x
 
@@ -36,8 +44,9 @@ def test_only_training_batches_are_shifted():
     from fdl.stages.teacher import FlowModule
 
     module = FlowModule()
-    module.cfg = types.SimpleNamespace(data=types.SimpleNamespace(augment_shift_px=2),
-                                       run=types.SimpleNamespace(seed=0))
+    module.cfg = types.SimpleNamespace(
+        data=types.SimpleNamespace(augment_shift_px=2), run=types.SimpleNamespace(seed=0)
+    )
     batch = {"images": images(), "state": torch.zeros(3, 10)}
     for training in (False, True):
         module._trainer = types.SimpleNamespace(training=training, global_step=4)
@@ -45,7 +54,9 @@ def test_only_training_batches_are_shifted():
         assert torch.equal(out["state"], batch["state"])
         assert torch.equal(out["images"], batch["images"]) != training
     again = module.on_after_batch_transfer(batch, 0)
-    assert torch.equal(again["images"], out["images"])  # drawn from the run seed and the global step
+    assert torch.equal(
+        again["images"], out["images"]
+    )  # drawn from the run seed and the global step
 
 
 @pytest.mark.parametrize("decay, made", [(0.0, False), (0.99, True)])

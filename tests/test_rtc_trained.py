@@ -24,26 +24,47 @@ HZ = 30.0
 
 def tiny(steps: int = 3, horizon: int = 8) -> PrefixTeacher:
     torch.manual_seed(0)
-    cfg = compose(["smoke", "baselines/rtc_trained"],
-                  ["model.d_model=16", "model.n_heads=2", f"model.horizon={horizon}", "model.vision_channels=[4,8]",
-                   "model.tcn.channels=8", "data.image_size=16", f"flow.sample_steps={steps}"])
+    cfg = compose(
+        ["smoke", "baselines/rtc_trained"],
+        [
+            "model.d_model=16",
+            "model.n_heads=2",
+            f"model.horizon={horizon}",
+            "model.vision_channels=[4,8]",
+            "model.tcn.channels=8",
+            "data.image_size=16",
+            f"flow.sample_steps={steps}",
+        ],
+    )
     vocab = InstructionTokenizer.from_instructions(["insert the usb plug into the port"]).vocab
     return PrefixTeacher.from_config(cfg, vocab, n_arms=1, n_cameras=len(cfg.data.cameras))
 
 
 def schedule(**changes):
-    base = dict(latency_mean_s=0.19, latency_jitter_s=0.02, latency_min_s=0.05, latency_extra_max_s=0.0)
+    base = dict(
+        latency_mean_s=0.19, latency_jitter_s=0.02, latency_min_s=0.05, latency_extra_max_s=0.0
+    )
     return types.SimpleNamespace(**{**base, **changes})
 
 
 def test_delays_are_the_schedules_latencies_in_chunk_steps():
     g = torch.Generator().manual_seed(0)
-    assert delay_steps(5, schedule(latency_jitter_s=0.0), HZ, 8, g).tolist() == [6] * 5  # ceil(0.19 * 30)
-    assert delay_steps(3, schedule(latency_mean_s=0.06, latency_jitter_s=0.0, latency_min_s=0.1), HZ, 8, g).tolist() \
-        == [3] * 3  # clipped below at latency_min: ceil(0.1 * 30)
+    assert (
+        delay_steps(5, schedule(latency_jitter_s=0.0), HZ, 8, g).tolist() == [6] * 5
+    )  # ceil(0.19 * 30)
+    assert (
+        delay_steps(
+            3, schedule(latency_mean_s=0.06, latency_jitter_s=0.0, latency_min_s=0.1), HZ, 8, g
+        ).tolist()
+        == [3] * 3
+    )  # clipped below at latency_min: ceil(0.1 * 30)
     d = delay_steps(4000, schedule(), HZ, 8, g)
-    assert set(d.tolist()) <= {4, 5, 6, 7} and 5.7 < d.double().mean().item() < 6.7  # ceil(30 L), L ~ N(0.19, 0.02)
-    assert delay_steps(100, schedule(latency_mean_s=2.0), HZ, 8, g).max().item() == 7  # never the whole chunk
+    assert (
+        set(d.tolist()) <= {4, 5, 6, 7} and 5.7 < d.double().mean().item() < 6.7
+    )  # ceil(30 L), L ~ N(0.19, 0.02)
+    assert (
+        delay_steps(100, schedule(latency_mean_s=2.0), HZ, 8, g).max().item() == 7
+    )  # never the whole chunk
 
 
 def test_the_loss_leaves_the_committed_steps_out():
@@ -55,10 +76,14 @@ def test_the_loss_leaves_the_committed_steps_out():
     def loss(poison: float) -> torch.Tensor:
         real = teacher.output
 
-        def output(prefix, state, force, mask, x, times, mode):  # the committed steps' velocity made arbitrary
+        def output(
+            prefix, state, force, mask, x, times, mode
+        ):  # the committed steps' velocity made arbitrary
             out = real(prefix, state, force, mask, x, times, mode)
             committed = (times == 0)[..., None]
-            return out._replace(velocity=torch.where(committed, out.velocity + poison, out.velocity))
+            return out._replace(
+                velocity=torch.where(committed, out.velocity + poison, out.velocity)
+            )
 
         teacher.output = output
         try:
@@ -113,29 +138,69 @@ def test_the_policy_commits_what_executes_while_its_query_runs():
     from fdl.methods import METHODS
     from fdl.methods.rtc_trained.committed_prefix import CommittedPrefix
 
-    teacher = tiny(steps=3, horizon=12).eval()  # 12 steps at 30 Hz: the chunk of t = 0 still covers 6 at t = 0.2
+    teacher = tiny(
+        steps=3, horizon=12
+    ).eval()  # 12 steps at 30 Hz: the chunk of t = 0 still covers 6 at t = 0.2
     batch = random_batch(teacher, 8, image_size=16, generator=torch.Generator().manual_seed(6))
-    teacher.normalizer.fit(batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1))
+    teacher.normalizer.fit(
+        batch["state"], batch["actions"].flatten(0, 1), batch["force"].flatten(0, 1)
+    )
     row = METHODS["rtc_trained"]
-    policy = Policy(row.name, teacher, ExecutorConfig(**row.executor), row.reference_mode, cameras=("external", "wrist"),
-                    image_size=16, history_s=0.1, control_hz=100.0, sampler=CommittedPrefix(chunk_hz=HZ))
+    policy = Policy(
+        row.name,
+        teacher,
+        ExecutorConfig(**row.executor),
+        row.reference_mode,
+        cameras=("external", "wrist"),
+        image_size=16,
+        history_s=0.1,
+        control_hz=100.0,
+        sampler=CommittedPrefix(chunk_hz=HZ),
+    )
     rng = np.random.default_rng(0)
 
     def obs(t, x):
-        return {"time": t, "tcp_pos": np.array([[x, 0.0, 0.3]]), "tcp_rot": np.eye(3)[None], "gripper": np.array([0.5]),
-                "images": {c: rng.integers(0, 256, (16, 16, 3), dtype=np.uint8) for c in ("external", "wrist")}}
+        return {
+            "time": t,
+            "tcp_pos": np.array([[x, 0.0, 0.3]]),
+            "tcp_rot": np.eye(3)[None],
+            "gripper": np.array([0.5]),
+            "images": {
+                c: rng.integers(0, 256, (16, 16, 3), dtype=np.uint8) for c in ("external", "wrist")
+            },
+        }
 
     history = policy.history()
     history.append(0.0, rng.normal(size=(1, 6)))
-    eps = [torch.randn(1, teacher.horizon, teacher.action_dim, generator=torch.Generator().manual_seed(k)) for k in (7, 8)]
-    first = policy.reference(0.0, obs(0.0, 0.40), "insert the usb plug into the port", history, eps[0])
-    policy.executor.submit_reference(first, ready_time=0.19)  # a 0.19 s query: 6 steps of the next chunk committed
+    eps = [
+        torch.randn(
+            1, teacher.horizon, teacher.action_dim, generator=torch.Generator().manual_seed(k)
+        )
+        for k in (7, 8)
+    ]
+    first = policy.reference(
+        0.0, obs(0.0, 0.40), "insert the usb plug into the port", history, eps[0]
+    )
+    policy.executor.submit_reference(
+        first, ready_time=0.19
+    )  # a 0.19 s query: 6 steps of the next chunk committed
     for tick in range(1, 21):
         history.append(tick / 100, rng.normal(size=(1, 6)))
-    second = policy.reference(0.2, obs(0.2, 0.41), "insert the usb plug into the port", history, eps[1])
-    seen = previous_chunk_at(policy.executor.references.peek(0.2), 0.2, *[torch.from_numpy(a) for a in (
-        np.array([[0.41, 0.0, 0.3]]), np.eye(3)[None])], policy.normalizer, 1, teacher.horizon, HZ)
+    second = policy.reference(
+        0.2, obs(0.2, 0.41), "insert the usb plug into the port", history, eps[1]
+    )
+    seen = previous_chunk_at(
+        policy.executor.references.peek(0.2),
+        0.2,
+        *[torch.from_numpy(a) for a in (np.array([[0.41, 0.0, 0.3]]), np.eye(3)[None])],
+        policy.normalizer,
+        1,
+        teacher.horizon,
+        HZ,
+    )
     assert (seen.delay_steps, seen.overlap) == (6, 6)
-    assert torch.equal(second.chunk[:6], seen.chunk[:6].double())  # the steps executing during the query, exactly
+    assert torch.equal(
+        second.chunk[:6], seen.chunk[:6].double()
+    )  # the steps executing during the query, exactly
     assert not torch.equal(second.chunk[6:], seen.chunk[6:].double())  # the rest is the network's
     assert policy.latency_factor == 1.0  # no guidance: a plain query's latency

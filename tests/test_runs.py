@@ -18,10 +18,23 @@ from sim.dataset import write_episode, write_info
 from sim.recorder import RecorderConfig, collect, dataset_info, record_episode
 
 IMAGE = 16
-TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",
-        "model.max_instruction_tokens=8", f"data.image_size={IMAGE}", "flow.sample_steps=2", "data.episodes=3",
-        "data.batch_size=8", "trainer.progress_bar=false", "stage1.max_steps=12", "stage1.val_every_steps=6",
-        "stage1.warmup_steps=2", "trainer.checkpoint_every_steps=5"]
+TINY = [
+    "model.d_model=16",
+    "model.n_heads=2",
+    "model.horizon=6",
+    "model.vision_channels=[4,8]",
+    "model.tcn.channels=8",
+    "model.max_instruction_tokens=8",
+    f"data.image_size={IMAGE}",
+    "flow.sample_steps=2",
+    "data.episodes=3",
+    "data.batch_size=8",
+    "trainer.progress_bar=false",
+    "stage1.max_steps=12",
+    "stage1.val_every_steps=6",
+    "stage1.warmup_steps=2",
+    "trainer.checkpoint_every_steps=5",
+]
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -40,7 +53,9 @@ def data_root(tmp_path_factory):
 
 
 def cfg_of(tmp_path, data_root, *overrides):
-    return compose(["smoke"], [*TINY, f"run.root={tmp_path}/runs", f"data.root={data_root}", *overrides])
+    return compose(
+        ["smoke"], [*TINY, f"run.root={tmp_path}/runs", f"data.root={data_root}", *overrides]
+    )
 
 
 class Killed(Exception):
@@ -64,11 +79,15 @@ def final_state(cfg, stage="stage1"):
 
 # the recipe's weight average and image shift resume too: the average and its count from the checkpoint, the
 # shifts from the run seed and the global step
-@pytest.mark.parametrize("recipe", [(), ("stage1.ema_decay=0.9", "data.augment_shift_px=2")], ids=["plain", "recipe"])
+@pytest.mark.parametrize(
+    "recipe", [(), ("stage1.ema_decay=0.9", "data.augment_shift_px=2")], ids=["plain", "recipe"]
+)
 def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_root, recipe):
     whole = cfg_of(tmp_path / "whole", data_root, *recipe)
     expected = train("stage1", whole)
-    assert expected["steps"] == 12 and expected["train_samples"] % 8 != 0  # epochs end in a partial batch
+    assert (
+        expected["steps"] == 12 and expected["train_samples"] % 8 != 0
+    )  # epochs end in a partial batch
 
     cut = cfg_of(tmp_path / "cut", data_root, *recipe)
     # killed at 7: resumes after the validation at step 6 (mid-epoch); killed at 11: resumes from the
@@ -84,7 +103,9 @@ def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_r
     assert [k for k in a if not torch.equal(a[k], b[k])] == []
 
 
-def test_the_weight_average_is_what_a_checkpoint_deploys_and_the_raw_weights_ride_beside_it(tmp_path, data_root):
+def test_the_weight_average_is_what_a_checkpoint_deploys_and_the_raw_weights_ride_beside_it(
+    tmp_path, data_root
+):
     cfg = cfg_of(tmp_path, data_root, "stage1.ema_decay=0.9")
     train("stage1", cfg)
     ckpt = torch.load(runs.checkpoint(cfg, "stage1"), weights_only=True)
@@ -94,8 +115,11 @@ def test_the_weight_average_is_what_a_checkpoint_deploys_and_the_raw_weights_rid
     assert int(ckpt["averaging_state"]["n_averaged"]) == 12  # one update per optimizer step
     teacher = load_teacher(runs.checkpoint(cfg, "stage1"))
     deployed = teacher.state_dict()
-    assert all(torch.equal(deployed[k.removeprefix("teacher.")], v) for k, v in average.items()
-               if k.startswith("teacher.") and k.removeprefix("teacher.") in deployed)
+    assert all(
+        torch.equal(deployed[k.removeprefix("teacher.")], v)
+        for k, v in average.items()
+        if k.startswith("teacher.") and k.removeprefix("teacher.") in deployed
+    )
 
 
 def test_a_config_error_writes_nothing_and_a_failed_setup_locks_nothing(tmp_path, data_root):
@@ -123,12 +147,26 @@ def test_same_config_rule_compares_result_keys_and_names_each_difference(tmp_pat
     del old["trainer"]["checkpoint_every_steps"]
     old["deploy"]["clip_force"] = 3.0
     (out / "config.yaml").write_text(OmegaConf.to_yaml(old))
-    machine_local = ["data.collect_workers=1", "data.num_workers=1", "trainer.progress_bar=true",
-                     "trainer.log_every_n_steps=3", "trainer.threads=1", "trainer.checkpoint_every_steps=2"]
-    assert train("stage1", cfg_of(tmp_path, data_root, "stage1.max_steps=6", *machine_local)) == metrics
-    changed = cfg_of(tmp_path, data_root, "stage1.max_steps=6", "stage1.lr=0.001", "model.dropout=0.1")
-    with pytest.raises(ConfigError, match=r"different config: model.dropout: 0.0 \(run\) vs 0.1 \(now\); "
-                                          r"stage1.lr: 0.0003 \(run\) vs 0.001 \(now\); remove"):
+    machine_local = [
+        "data.collect_workers=1",
+        "data.num_workers=1",
+        "trainer.progress_bar=true",
+        "trainer.log_every_n_steps=3",
+        "trainer.threads=1",
+        "trainer.checkpoint_every_steps=2",
+    ]
+    assert (
+        train("stage1", cfg_of(tmp_path, data_root, "stage1.max_steps=6", *machine_local))
+        == metrics
+    )
+    changed = cfg_of(
+        tmp_path, data_root, "stage1.max_steps=6", "stage1.lr=0.001", "model.dropout=0.1"
+    )
+    with pytest.raises(
+        ConfigError,
+        match=r"different config: model.dropout: 0.0 \(run\) vs 0.1 \(now\); "
+        r"stage1.lr: 0.0003 \(run\) vs 0.001 \(now\); remove",
+    ):
         train("stage1", changed)
 
 
@@ -140,7 +178,9 @@ def test_non_finite_metrics_never_mark_a_run_finished(tmp_path, data_root):
                     p.fill_(float("nan"))
 
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
-    with pytest.raises(runs.RunError, match=r"non-finite metrics \[.*'val/flow_loss'.*not marked finished"):
+    with pytest.raises(
+        runs.RunError, match=r"non-finite metrics \[.*'val/flow_loss'.*not marked finished"
+    ):
         train("stage1", cfg, callbacks=[Poison()])
     assert not runs.finished(cfg, "stage1")
 
@@ -151,11 +191,15 @@ def test_corrupt_run_files_are_named_with_what_to_do(tmp_path, data_root):
         train("stage1", cfg, callbacks=[KillAt(6)])
     last = runs.checkpoint(cfg, "stage1")
     last.write_bytes(last.read_bytes()[:1000])  # truncated
-    with pytest.raises(CheckpointError, match=rf"^{last} is not the file that was written .*remove it to retrain"):
+    with pytest.raises(
+        CheckpointError, match=rf"^{last} is not the file that was written .*remove it to retrain"
+    ):
         train("stage1", cfg)
     digest_path(last).unlink()  # without its digest: the truncated file is still named
-    with pytest.warns(UserWarning, match="no digest"), \
-            pytest.raises(CheckpointError, match=rf"corrupt checkpoint: {last} .*remove it to retrain"):
+    with (
+        pytest.warns(UserWarning, match="no digest"),
+        pytest.raises(CheckpointError, match=rf"corrupt checkpoint: {last} .*remove it to retrain"),
+    ):
         train("stage1", cfg)
     last.unlink()
     train("stage1", cfg)
@@ -163,32 +207,46 @@ def test_corrupt_run_files_are_named_with_what_to_do(tmp_path, data_root):
     metrics.write_text('{"val/flow_loss": 1.0')
     with pytest.raises(runs.RunError, match=rf"{metrics} is corrupt .*remove it"):
         train("stage1", cfg)
-    metrics.write_text('{"val/flow_loss": NaN, "train/flow_loss": 1.0}')  # valid JSON to Python, never finished
-    with pytest.raises(runs.RunError, match=r"non-finite metrics \(val/flow_loss\): the run did not finish"):
+    metrics.write_text(
+        '{"val/flow_loss": NaN, "train/flow_loss": 1.0}'
+    )  # valid JSON to Python, never finished
+    with pytest.raises(
+        runs.RunError, match=r"non-finite metrics \(val/flow_loss\): the run did not finish"
+    ):
         runs.finished(cfg, "stage1")
     metrics.write_text('{"val/flow_loss": 1.0}')
     config = runs.run_dir(cfg, "stage1") / "config.yaml"
     config.write_text("")
-    with pytest.raises(ConfigError, match=r"config.yaml is empty or corrupt, not a different config: restore it"):
+    with pytest.raises(
+        ConfigError, match=r"config.yaml is empty or corrupt, not a different config: restore it"
+    ):
         train("stage1", cfg)
 
 
-def test_a_checkpoint_whose_bytes_changed_or_whose_weights_are_not_finite_is_refused(tmp_path, data_root):
+def test_a_checkpoint_whose_bytes_changed_or_whose_weights_are_not_finite_is_refused(
+    tmp_path, data_root
+):
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     train("stage1", cfg)
     best = runs.checkpoint(cfg, "stage1", "best")
-    assert verify(best, "") and verify(runs.checkpoint(cfg, "stage1"), "")  # both written with their digests
+    assert verify(best, "") and verify(
+        runs.checkpoint(cfg, "stage1"), ""
+    )  # both written with their digests
     ckpt = torch.load(best, weights_only=True)
     data = bytearray(best.read_bytes())
-    data[len(data) // 2:len(data) // 2 + 16] = bytes(16)  # 16 bytes flipped inside the weights
+    data[len(data) // 2 : len(data) // 2 + 16] = bytes(16)  # 16 bytes flipped inside the weights
     best.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match=rf"^{best} is not the file that was written"):
         load_teacher(best)
     name = next(k for k, v in ckpt["state_dict"].items() if v.is_floating_point())
-    ckpt["state_dict"][name].view(-1)[0] = float("inf")  # what a diverged run would save, with a valid digest
+    ckpt["state_dict"][name].view(-1)[0] = float(
+        "inf"
+    )  # what a diverged run would save, with a valid digest
     torch.save(ckpt, best)
     write_digest(best)
-    with pytest.raises(CheckpointError, match=rf"checkpoint {best} holds non-finite weights \({name}\)"):
+    with pytest.raises(
+        CheckpointError, match=rf"checkpoint {best} holds non-finite weights \({name}\)"
+    ):
         load_teacher(best)
 
 
@@ -202,7 +260,9 @@ class Payload:
         return (open, (self.marker, "w"))
 
 
-def test_a_crafted_checkpoint_never_runs_even_when_the_environment_allows_pickles(tmp_path, data_root, monkeypatch):
+def test_a_crafted_checkpoint_never_runs_even_when_the_environment_allows_pickles(
+    tmp_path, data_root, monkeypatch
+):
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     with pytest.raises(Killed):
         train("stage1", cfg, callbacks=[KillAt(6)])
@@ -213,7 +273,9 @@ def test_a_crafted_checkpoint_never_runs_even_when_the_environment_allows_pickle
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     with pytest.raises(CheckpointError, match=rf"^{last} is not the file that was written"):
         train("stage1", cfg)  # its digest tells first
-    write_digest(last)  # a crafted file with a digest to match: the weights-only load still refuses it
+    write_digest(
+        last
+    )  # a crafted file with a digest to match: the weights-only load still refuses it
     with pytest.raises(CheckpointError, match=rf"untrusted or corrupt checkpoint: {last}"):
         train("stage1", cfg)
     assert not marker.exists()
@@ -237,11 +299,20 @@ def test_non_finite_data_fails_validation_naming_the_episode_and_stream(tmp_path
     with pytest.raises(ValueError, match=rf"{path.name}: action/pos has 1 non-finite value"):
         train("stage1", cfg_of(tmp_path, root, "stage1.max_steps=6"))
     assert not runs.run_dir(cfg_of(tmp_path, root), "stage1").exists()
-    with pytest.raises(ValueError, match=rf"delete {path.name} and rerun the same `fdl collect` command to record it"):
+    with pytest.raises(
+        ValueError,
+        match=rf"delete {path.name} and rerun the same `fdl collect` command to record it",
+    ):
         Dataset(path.parent).validate()
     path.unlink()  # the advice, followed: the collection resumes and records that seed again
-    collect("usb_insertion", 3, path.parent, keep_failed=True, progress=False,
-            config=RecorderConfig.with_image_size(IMAGE, time_limit_s=0.6))
+    collect(
+        "usb_insertion",
+        3,
+        path.parent,
+        keep_failed=True,
+        progress=False,
+        config=RecorderConfig.with_image_size(IMAGE, time_limit_s=0.6),
+    )
     Dataset(path.parent).validate()
     assert path.is_file()
 
@@ -249,8 +320,12 @@ def test_non_finite_data_fails_validation_naming_the_episode_and_stream(tmp_path
 def test_one_process_trains_a_run_directory_at_a_time(tmp_path, data_root):
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     out = runs.run_dir(cfg, "stage1")
-    with runs.exclusive(out.parent / f".{out.name}.lock", "training"):  # as another `fdl train` would hold it
-        with pytest.raises(runs.RunError, match=rf"another training of {out} is running \(pid {os.getpid()} on "):
+    with runs.exclusive(
+        out.parent / f".{out.name}.lock", "training"
+    ):  # as another `fdl train` would hold it
+        with pytest.raises(
+            runs.RunError, match=rf"another training of {out} is running \(pid {os.getpid()} on "
+        ):
             train("stage1", cfg)
     assert not (out / "config.yaml").exists()  # the refused process wrote nothing
     train("stage1", cfg)

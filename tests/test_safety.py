@@ -17,8 +17,12 @@ def test_a_plunge_below_the_table_stops_at_the_task_floor(task):
     floor = env.task.floor_z
     assert floor == pytest.approx(env.task.lowest_contact() - 0.03)
     peak, lowest = plunge(env)
-    assert lowest >= floor - 1e-12 and env.safety_report()[0]["workspace"] > 0  # not the box's -0.02 under the table
-    collided = getattr(env.task, "arm_collision", False)  # bimanual: the two arms touched (a safety stop too)
+    assert (
+        lowest >= floor - 1e-12 and env.safety_report()[0]["workspace"] > 0
+    )  # not the box's -0.02 under the table
+    collided = getattr(
+        env.task, "arm_collision", False
+    )  # bimanual: the two arms touched (a safety stop too)
     assert env.safety_stopped() == (peak > env.config.limits.reflex_force or collided)
     if env.safety_stopped():  # the reflex ended the episode and holds the arm still
         assert env.failed()
@@ -37,12 +41,18 @@ def test_by_default_a_plunge_hits_no_surface_hard(task):
     limits = SafetyLimits(reflex_force=np.inf)
     env = sim.make_env(task, cameras=False, config=EnvConfig(limits=limits))
     peak, _ = plunge(env, seconds=2.5)
-    assert peak < 150.0  # without the guard: up to 420 N on button_pressing, usb_insertion, object_flipping, ...
+    assert (
+        peak < 150.0
+    )  # without the guard: up to 420 N on button_pressing, usb_insertion, object_flipping, ...
 
 
 def test_the_approach_guard_caps_only_the_lead_towards_a_near_surface():
     def env(guard):
-        env = sim.make_env("button_pressing", cameras=False, config=EnvConfig(limits=SafetyLimits(approach_guard=guard)))
+        env = sim.make_env(
+            "button_pressing",
+            cameras=False,
+            config=EnvConfig(limits=SafetyLimits(approach_guard=guard)),
+        )
         return env, env.reset(seed=0)
 
     (free, obs), (guarded, _) = env(False), env(True)
@@ -50,7 +60,9 @@ def test_the_approach_guard_caps_only_the_lead_towards_a_near_surface():
     for e in (free, guarded):
         e.step(aside)  # sideways, far above the panel: nothing near
     assert guarded.controllers[0].report.approach == 0
-    plunge = Command.single(obs["tcp_pos"][0] + [0.0, 0.3, -0.5], obs["tcp_rot"][0], 0.0)  # down and aside
+    plunge = Command.single(
+        obs["tcp_pos"][0] + [0.0, 0.3, -0.5], obs["tcp_rot"][0], 0.0
+    )  # down and aside
     for _ in range(200):
         for e in (free, guarded):
             e.step(plunge)
@@ -59,13 +71,19 @@ def test_the_approach_guard_caps_only_the_lead_towards_a_near_surface():
     ctrl = guarded.controllers[0]
     assert ctrl.report.approach == 1  # the first tick it acted: both arms were identical until now
     (x0, y0, z0), (x1, y1, z1) = free.controllers[0].target[0], ctrl.target[0]
-    assert (x1, y1) == pytest.approx((x0, y0), abs=1e-9) and z1 > z0  # only the lead towards the panel, cut
+    assert (x1, y1) == pytest.approx(
+        (x0, y0), abs=1e-9
+    ) and z1 > z0  # only the lead towards the panel, cut
     assert ctrl.pos[2] - z1 <= ctrl._lead_per_speed * ctrl.limits.max_speed + 1e-9
 
 
 def test_the_reflex_fires_above_its_threshold_holds_the_arm_and_ends_the_episode():
     def press(reflex_force):
-        env = sim.make_env("usb_insertion", cameras=False, config=EnvConfig(limits=SafetyLimits(reflex_force=reflex_force)))
+        env = sim.make_env(
+            "usb_insertion",
+            cameras=False,
+            config=EnvConfig(limits=SafetyLimits(reflex_force=reflex_force)),
+        )
         env.reset(seed=0)
         for _ in range(100):
             env.step(Command.single([0.35, 0.25, 0.08], DOWN, 0.0))
@@ -80,7 +98,7 @@ def test_the_reflex_fires_above_its_threshold_holds_the_arm_and_ends_the_episode
     env, forces = press(8.0)
     assert env.safety_stopped() and env.failed()
     stop = next(i for i, f in enumerate(forces) if f > 8.0)
-    assert max(forces[stop + 1:]) < forces[stop] + 1.0  # stopped: no further pressing
+    assert max(forces[stop + 1 :]) < forces[stop] + 1.0  # stopped: no further pressing
     held = env.controllers[0].target[0].copy()
     obs = env.step(Command.single([0.5, 0.0, 0.4], DOWN, 1.0))  # commands are ignored from now on
     np.testing.assert_allclose(env.controllers[0].target[0], held)
@@ -97,8 +115,10 @@ def test_a_safety_stop_ends_a_recorded_episode_and_is_recorded():
     assert normal.success and not normal.safety_stop
 
 
-@pytest.mark.parametrize("rot", [5 * np.eye(3), np.zeros((3, 3)), np.diag([1.0, 1.0, -1.0]), DOWN * -1.0,
-                                 np.eye(3) + 1e-3])
+@pytest.mark.parametrize(
+    "rot",
+    [5 * np.eye(3), np.zeros((3, 3)), np.diag([1.0, 1.0, -1.0]), DOWN * -1.0, np.eye(3) + 1e-3],
+)
 def test_a_command_rotation_must_be_a_rotation(rot):
     env = sim.make_env("usb_insertion", cameras=False)
     env.reset(seed=0)
@@ -118,13 +138,19 @@ def test_one_setting_guards_collection_and_evaluation_and_unguarded_data_and_run
     from fdl.evaluate.rollouts import deployed_approach_guard
 
     default = compose(["smoke", "tasks/usb_insertion"])
-    assert default.data.approach_guard and default.deploy.approach_guard is None and deployed_approach_guard(default)
+    assert (
+        default.data.approach_guard
+        and default.deploy.approach_guard is None
+        and deployed_approach_guard(default)
+    )
     off = compose(["smoke", "tasks/usb_insertion"], ["data.approach_guard=false"])
     assert not deployed_approach_guard(off)  # evaluation follows the controller that made the data
     assert dataset_dir(off).name == dataset_dir(default).name + "-unguarded"
     for stage in ("stage1", "stage2", "stage3"):
         assert runs.run_name(off, stage) == runs.run_name(default, stage) + "-unguarded"
-    assert deployed_approach_guard(compose(["smoke"], ["data.approach_guard=false", "deploy.approach_guard=true"]))
+    assert deployed_approach_guard(
+        compose(["smoke"], ["data.approach_guard=false", "deploy.approach_guard=true"])
+    )
     assert not deployed_approach_guard(compose(["smoke"], ["deploy.approach_guard=false"]))
 
 

@@ -37,8 +37,11 @@ def _truth_by_loop(model, data, truth):
         force = -force if on1 else force
         total[:3] += force
         lever = contact.pos - tcp
-        total[3:] += (lever[1] * force[2] - lever[2] * force[1], lever[2] * force[0] - lever[0] * force[2],
-                      lever[0] * force[1] - lever[1] * force[0])
+        total[3:] += (
+            lever[1] * force[2] - lever[2] * force[1],
+            lever[2] * force[0] - lever[0] * force[2],
+            lever[0] * force[1] - lever[1] * force[0],
+        )
     r = truth.arm.base_rot
     return np.concatenate([r.T @ total[:3], r.T @ total[3:]])
 
@@ -48,7 +51,11 @@ def test_contact_torques_and_truth_match_the_plain_expressions():
     for env in _pushing_states():
         m, d, est = env.model, env.data, env.estimators[0]
         rows = contact_rows(d)  # the contact rows, whatever their order
-        plain = d.efc_J.reshape(d.nefc, -1)[rows][:, est.arm.dof].T @ d.efc_force[rows] if d.nefc else np.zeros(7)
+        plain = (
+            d.efc_J.reshape(d.nefc, -1)[rows][:, est.arm.dof].T @ d.efc_force[rows]
+            if d.nefc
+            else np.zeros(7)
+        )
         assert est.external_joint_torques(d).tobytes() == plain.tobytes()
         assert env.truths[0](m, d).tobytes() == _truth_by_loop(m, d, env.truths[0]).tobytes()
         touched += len({c.geom1 for c in d.contact} | {c.geom2 for c in d.contact}) > 3
@@ -79,7 +86,9 @@ def test_camera_frames_are_mujoco_renderers_also_when_a_renderer_is_reused():
         renderer.close()
         frames.append(obs["images"])
         env.close()
-    assert not np.array_equal(frames[0]["external"], frames[1]["external"])  # different episodes, different frames
+    assert not np.array_equal(
+        frames[0]["external"], frames[1]["external"]
+    )  # different episodes, different frames
 
 
 FRAMES_DIGEST = """
@@ -97,7 +106,13 @@ def test_the_software_rasterizer_draws_the_same_frames_in_one_thread_as_in_sever
     digests = set()
     for threads in ("0", "2"):
         env = {**os.environ, "LP_NUM_THREADS": threads, "MUJOCO_GL": "egl"}
-        out = subprocess.run([sys.executable, "-c", FRAMES_DIGEST], env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", FRAMES_DIGEST],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         digests.add(out.stdout.strip().splitlines()[-1])
     obs = sim.make_env("plug_insertion", seed=3).reset(seed=3)
     here = hashlib.sha256()

@@ -13,9 +13,18 @@ from fdl.stages.agnostic import AgnosticModule, load_teacher
 from fdl.stages.teacher import TeacherModule
 
 VOCAB = InstructionTokenizer.from_instructions(["insert the usb plug"]).vocab
-TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",
-        "model.max_instruction_tokens=4", "data.image_size=16", "flow.sample_steps=3", "trainer.eval_batches=1",
-        "adapter.rank=4"]
+TINY = [
+    "model.d_model=16",
+    "model.n_heads=2",
+    "model.horizon=6",
+    "model.vision_channels=[4,8]",
+    "model.tcn.channels=8",
+    "model.max_instruction_tokens=4",
+    "data.image_size=16",
+    "flow.sample_steps=3",
+    "trainer.eval_batches=1",
+    "adapter.rank=4",
+]
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -28,18 +37,34 @@ def tiny_cfg(*overlays, overrides=()):
 def normalizer_state() -> dict:
     g = torch.Generator().manual_seed(0)
     norm = Normalizer(10, 10, 6)
-    norm.fit(torch.randn(64, 10, generator=g), torch.randn(64, 10, generator=g) * 0.01, torch.randn(64, 6, generator=g))
+    norm.fit(
+        torch.randn(64, 10, generator=g),
+        torch.randn(64, 10, generator=g) * 0.01,
+        torch.randn(64, 6, generator=g),
+    )
     return norm.state_dict()
 
 
 def trainer(tmp_path, steps, callbacks=()) -> Trainer:
-    return Trainer(max_steps=steps, accelerator="cpu", logger=False, enable_checkpointing=False,
-                   enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=1,
-                   default_root_dir=tmp_path, callbacks=list(callbacks))
+    return Trainer(
+        max_steps=steps,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=1,
+        default_root_dir=tmp_path,
+        callbacks=list(callbacks),
+    )
 
 
 def batches(teacher, n=2, b=2):
-    out = [random_batch(teacher, b, image_size=16, generator=torch.Generator().manual_seed(10 + s)) for s in range(n)]
+    out = [
+        random_batch(teacher, b, image_size=16, generator=torch.Generator().manual_seed(10 + s))
+        for s in range(n)
+    ]
     out[0]["action_mask"][:] = True  # the eval batch reaches every chunk step
     return out
 
@@ -47,8 +72,13 @@ def batches(teacher, n=2, b=2):
 def stage1_checkpoint(tmp_path, *overlays, overrides=()) -> tuple[str, TeacherModule]:
     """A (briefly trained) stage-1 checkpoint written by Lightning."""
     torch.manual_seed(0)
-    module = TeacherModule(tiny_cfg(*overlays, overrides=overrides), VOCAB, n_arms=1, n_cameras=2,
-                           normalizer_state=normalizer_state())
+    module = TeacherModule(
+        tiny_cfg(*overlays, overrides=overrides),
+        VOCAB,
+        n_arms=1,
+        n_cameras=2,
+        normalizer_state=normalizer_state(),
+    )
     data = batches(module.teacher)
     t = trainer(tmp_path, 2)
     t.fit(module, DataLoader(data, batch_size=None), DataLoader(data, batch_size=None))
@@ -66,19 +96,25 @@ def inputs(teacher, seed=0):
 
 class AssertTeacherFrozen(Callback):
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-        assert not any(m.training for m in pl_module.teacher.modules()), "the frozen teacher must stay in eval mode"
+        assert not any(m.training for m in pl_module.teacher.modules()), (
+            "the frozen teacher must stay in eval mode"
+        )
         self.seen = getattr(self, "seen", 0) + 1
 
 
 def test_stage2_trains_phi_only_and_round_trips(tmp_path):
     path, stage1 = stage1_checkpoint(tmp_path, overrides=["model.dropout=0.1"])
-    module = AgnosticModule(tiny_cfg(overrides=["model.dropout=0.1", "stage2.warmup_steps=1"]), teacher_ckpt=path)
+    module = AgnosticModule(
+        tiny_cfg(overrides=["model.dropout=0.1", "stage2.warmup_steps=1"]), teacher_ckpt=path
+    )
     phi = {n for n, _ in module.teacher.phi_named_parameters()}
     assert phi == {"null_force", "adapter.w_in.weight", "adapter.w_out.weight"}
     assert all(p.requires_grad == (n in phi) for n, p in module.teacher.named_parameters())
     stage1_state = {k.removeprefix("teacher."): v for k, v in stage1.state_dict().items()}
     before = {k: v.clone() for k, v in module.teacher.state_dict().items()}
-    assert all(torch.equal(before[k], stage1_state[k]) for k in before if k not in phi)  # theta from stage 1
+    assert all(
+        torch.equal(before[k], stage1_state[k]) for k in before if k not in phi
+    )  # theta from stage 1
     assert torch.count_nonzero(before["adapter.w_out.weight"]) == 0
 
     data = batches(module.teacher)
@@ -92,8 +128,13 @@ def test_stage2_trains_phi_only_and_round_trips(tmp_path):
             assert not torch.equal(before[k], after[k]), f"phi {k} did not train"
         else:
             assert torch.equal(before[k], after[k]), f"theta {k} changed"
-    for key in ("train/flow_loss", "val/flow_loss", "val/flow_loss_conditioned", "val/translation_error_mm",
-                "val/rotation_error_deg_step6"):
+    for key in (
+        "train/flow_loss",
+        "val/flow_loss",
+        "val/flow_loss_conditioned",
+        "val/translation_error_mm",
+        "val/rotation_error_deg_step6",
+    ):
         assert key in t.callback_metrics and torch.isfinite(t.callback_metrics[key]), key
 
     ckpt_path = tmp_path / "stage2.ckpt"
@@ -118,7 +159,9 @@ def test_adapter_is_inactive_in_conditioned_mode_and_identity_at_init(tmp_path):
     # at initialisation (W_out = 0) the agnostic mode is the conditioned network with the null token in the force slot
     null = teacher.null_force.expand(3, -1)
     agnostic = teacher.velocity(prefix, s, None, None, x, tau, "agnostic")
-    assert torch.equal(agnostic, teacher.velocity_with_token(prefix, s, null, x, tau, adapter=False))
+    assert torch.equal(
+        agnostic, teacher.velocity_with_token(prefix, s, null, x, tau, adapter=False)
+    )
     eps = torch.randn(3, 6, 10, generator=torch.Generator().manual_seed(7))
     chunk = teacher.sample(prefix, s, None, eps, "agnostic")
     # the null token is not a measured zero wrench history
@@ -129,14 +172,18 @@ def test_adapter_is_inactive_in_conditioned_mode_and_identity_at_init(tmp_path):
     conditioned = teacher.velocity(prefix, s, f, m, x, tau, "conditioned")
     with torch.no_grad():
         teacher.adapter.w_out.weight.normal_()
-    assert torch.equal(teacher.velocity(prefix, s, f, m, x, tau, "conditioned"), conditioned)  # adapter off
+    assert torch.equal(
+        teacher.velocity(prefix, s, f, m, x, tau, "conditioned"), conditioned
+    )  # adapter off
     moved = teacher.velocity(prefix, s, None, None, x, tau, "agnostic")
     assert not torch.allclose(moved[..., :9], agnostic[..., :9])  # adapter on: pose channels move
     assert torch.equal(moved[..., 9:], agnostic[..., 9:])  # the gripper channel never does
 
     # the architecture comes from the stage-1 checkpoint; a differing run config is reported, not silently used
     with pytest.warns(UserWarning, match="flow.sample_steps"):
-        other = AgnosticModule(tiny_cfg(overrides=["flow.sample_steps=5", "adapter.rank=2"]), teacher_ckpt=path)
+        other = AgnosticModule(
+            tiny_cfg(overrides=["flow.sample_steps=5", "adapter.rank=2"]), teacher_ckpt=path
+        )
     assert other.teacher.flow_cfg.sample_steps == 3 and other.teacher.adapter.w_in.out_features == 2
 
 
@@ -144,10 +191,17 @@ def test_no_force_teacher_stage2_trains_the_adapter_only(tmp_path):
     path, _ = stage1_checkpoint(tmp_path, "baselines/no_force_vla")
     module = AgnosticModule(tiny_cfg("baselines/no_force_vla"), teacher_ckpt=path)
     assert module.teacher.null_force is None
-    assert {n for n, _ in module.teacher.phi_named_parameters()} == {"adapter.w_in.weight", "adapter.w_out.weight"}
+    assert {n for n, _ in module.teacher.phi_named_parameters()} == {
+        "adapter.w_in.weight",
+        "adapter.w_out.weight",
+    }
     b, prefix, x, tau = inputs(module.teacher)
-    assert torch.equal(module.teacher.velocity(prefix, b["state"], None, None, x, tau, "agnostic"),
-                       module.teacher.velocity(prefix, b["state"], b["force"], b["force_mask"], x, tau, "conditioned"))
+    assert torch.equal(
+        module.teacher.velocity(prefix, b["state"], None, None, x, tau, "agnostic"),
+        module.teacher.velocity(
+            prefix, b["state"], b["force"], b["force_mask"], x, tau, "conditioned"
+        ),
+    )
     opt = module.configure_optimizers()["optimizer"]
     assert sum(len(g["params"]) for g in opt.param_groups) == 2
 

@@ -41,7 +41,9 @@ def test_two_arms_delay_output_ignores_either_arms_wrench_and_the_force_output_f
     d_f, d_d = student(**x)
     for arm in (0, 1):
         force = x["force"].clone()
-        force[..., 6 * arm:6 * arm + 6] = force[..., 6 * arm:6 * arm + 6] * -3.0 + 5.0  # only this arm's wrench
+        force[..., 6 * arm : 6 * arm + 6] = (
+            force[..., 6 * arm : 6 * arm + 6] * -3.0 + 5.0
+        )  # only this arm's wrench
         d_f2, d_d2 = student(**dict(x, force=force))
         assert torch.equal(d_d, d_d2)
         assert (d_f - d_f2).abs().amax(dim=(1, 2)).min() > 1e-4
@@ -51,8 +53,11 @@ def test_delay_output_ignores_the_wrench_history_and_the_force_output_does_not()
     student = make_student()
     x = random_inputs(student, 4, generator=torch.Generator().manual_seed(2))
     d_f, d_d = student(**x)
-    other = dict(x, force=x["force"] * -3.0 + 5.0 * x["force_mask"][..., None],
-                 force_mask=torch.ones_like(x["force_mask"]))
+    other = dict(
+        x,
+        force=x["force"] * -3.0 + 5.0 * x["force_mask"][..., None],
+        force_mask=torch.ones_like(x["force_mask"]),
+    )
     d_f2, d_d2 = student(**other)
     assert torch.equal(d_d, d_d2)
     assert (d_f - d_f2).abs().amax(dim=(1, 2)).min() > 1e-4  # every sample's force correction moved
@@ -92,7 +97,13 @@ def test_context_padding_is_never_read_and_an_empty_context_is_an_error():
     with pytest.raises(ValueError, match="reference"):
         student(**dict(x, reference=x["reference"][:, :3]))
     with pytest.raises(ValueError, match="NaN"):
-        student(**dict(x, force=torch.full_like(x["force"], float("nan")), force_mask=torch.ones_like(x["force_mask"])))
+        student(
+            **dict(
+                x,
+                force=torch.full_like(x["force"], float("nan")),
+                force_mask=torch.ones_like(x["force_mask"]),
+            )
+        )
 
 
 def test_single_head_predicts_the_sum_from_the_all_token_pass():
@@ -101,7 +112,9 @@ def test_single_head_predicts_the_sum_from_the_all_token_pass():
     x = random_inputs(student, 3, generator=torch.Generator().manual_seed(5))
     total, zeros = student(**x)
     assert total.shape == (3, 5, 9) and torch.equal(zeros, torch.zeros_like(total))
-    changed, _ = student(**dict(x, force=x["force"] + 1.0, force_mask=torch.ones_like(x["force_mask"])))
+    changed, _ = student(
+        **dict(x, force=x["force"] + 1.0, force_mask=torch.ones_like(x["force_mask"]))
+    )
     assert not torch.allclose(total, changed)
     assert count_parameters(student) < count_parameters(make_student())
 
@@ -142,10 +155,20 @@ def test_tiny_overfit_on_four_fixed_samples():
 # --- the fused inference path (CorrectionStudent.compile_inference) -------------------------------------------------
 @pytest.mark.parametrize("heads", ["separate", "single"])
 def test_fused_inference_path_matches_the_module_path(heads):
-    for n_arms, batch, history, n_context in ((1, 1, 11, 48), (2, 3, 5, 8), (1, 2, 1, 3), (1, 1, 20, 8)):
+    for n_arms, batch, history, n_context in (
+        (1, 1, 11, 48),
+        (2, 3, 5, 8),
+        (1, 2, 1, 3),
+        (1, 1, 20, 8),
+    ):
         student = make_student(n_arms=n_arms, heads=heads)
-        x = random_inputs(student, batch, n_context=n_context, history=history,
-                          generator=torch.Generator().manual_seed(history))
+        x = random_inputs(
+            student,
+            batch,
+            n_context=n_context,
+            history=history,
+            generator=torch.Generator().manual_seed(history),
+        )
         reference = student(**x)  # the module-by-module path
         fused_student = student.compile_inference()
         for context in (torch.inference_mode, torch.no_grad, torch.enable_grad):
@@ -171,8 +194,11 @@ def test_fused_path_keeps_the_exact_properties_and_the_errors():
     student = make_student()
     fused_student = student.compile_inference()
     x = random_inputs(student, 4, generator=torch.Generator().manual_seed(7))
-    other = dict(x, force=x["force"] * -3.0 + 5.0 * x["force_mask"][..., None],
-                 force_mask=torch.ones_like(x["force_mask"]))
+    other = dict(
+        x,
+        force=x["force"] * -3.0 + 5.0 * x["force_mask"][..., None],
+        force_mask=torch.ones_like(x["force_mask"]),
+    )
     mask = x["context"].mask.clone()
     mask[:, 0], mask[:, -1] = True, False
     tokens = x["context"].tokens.clone()
@@ -189,15 +215,24 @@ def test_fused_path_keeps_the_exact_properties_and_the_errors():
         padded = ~x["force_mask"]
         assert padded.any()
         nan_pad = x["force"].masked_fill(padded[..., None], float("nan"))
-        assert all(torch.equal(u, v) for u, v in zip(fused_student(**x), fused_student(**dict(x, force=nan_pad)),
-                                                     strict=True))
+        assert all(
+            torch.equal(u, v)
+            for u, v in zip(
+                fused_student(**x), fused_student(**dict(x, force=nan_pad)), strict=True
+            )
+        )
         with pytest.raises(ValueError, match="at least one valid"):
             fused_student(**dict(x, context=Prefix(tokens, torch.zeros_like(mask))))
         with pytest.raises(ValueError, match="reference"):
             fused_student(**dict(x, reference=x["reference"][:, :3]))
         with pytest.raises(ValueError, match="NaN"):
-            fused_student(**dict(x, force=torch.full_like(x["force"], float("nan")),
-                                 force_mask=torch.ones_like(padded)))
+            fused_student(
+                **dict(
+                    x,
+                    force=torch.full_like(x["force"], float("nan")),
+                    force_mask=torch.ones_like(padded),
+                )
+            )
         with pytest.raises(ValueError, match="force_mask"):
             fused_student(**dict(x, force_mask=x["force_mask"].float()))
 
@@ -218,7 +253,9 @@ def test_a_compiled_student_is_a_snapshot_of_the_weights_and_their_dtype():
     for a, b in zip(student(**x), student.compile_inference()(**x), strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
     student.double()
-    x64 = {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in x.items()}
+    x64 = {
+        k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in x.items()
+    }
     x64["context"] = Prefix(x["context"].tokens.double(), x["context"].mask)
     for a, b in zip(student(**x64), student.compile_inference()(**x64), strict=True):
         assert b.dtype == torch.float64

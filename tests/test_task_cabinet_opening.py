@@ -21,11 +21,15 @@ def test_sighted_expert_opens_the_door(env):
 def test_blind_expert_slips_off_where_feel_follows_the_hinge(env):
     seed = 3
     run_expert(env, seed, blind=False)
-    assert env.params.hidden["radius"] < 0.22  # the hinge sits over 2 cm closer to the handle than nominal
+    assert (
+        env.params.hidden["radius"] < 0.22
+    )  # the hinge sits over 2 cm closer to the handle than nominal
     assert env.success()
     expert = run_expert(env, seed, blind=True)
     assert not env.success()
-    assert expert.phase == "done"  # it pulled its whole nominal arc: the bar slipped off the fingertip
+    assert (
+        expert.phase == "done"
+    )  # it pulled its whole nominal arc: the bar slipped off the fingertip
     assert env.task.door_angle(env.data) < SUCCESS_ANGLE
 
 
@@ -44,13 +48,21 @@ def test_hidden_hinge_changes_the_model_but_not_what_is_seen(env):
     env.reset(seed=0)
     visible = dict(env.params.visible)
     models = []
-    for hidden in ({"radius": 0.22, "frictionloss": 0.4, "damping": 0.3},
-                   {"radius": 0.26, "frictionloss": 1.2, "damping": 1.1}):
+    for hidden in (
+        {"radius": 0.22, "frictionloss": 0.4, "damping": 0.3},
+        {"radius": 0.26, "frictionloss": 1.2, "damping": 1.1},
+    ):
         env.task.params = EpisodeParams(visible, hidden)
         env.task.apply(env.model, env.data, env.task.params)
         hinge = env.task._hinge, env.task._dof
-        models.append((env.model.jnt_pos[hinge[0]].copy(), env.model.dof_frictionloss[hinge[1]],
-                       env.model.dof_damping[hinge[1]], env.task.objects(env.model, env.data)))
+        models.append(
+            (
+                env.model.jnt_pos[hinge[0]].copy(),
+                env.model.dof_frictionloss[hinge[1]],
+                env.model.dof_damping[hinge[1]],
+                env.task.objects(env.model, env.data),
+            )
+        )
     (pos_a, fric_a, damp_a, seen_a), (pos_b, fric_b, damp_b, seen_b) = models
     assert np.isclose(pos_b[1] - pos_a[1], 0.04)
     assert fric_a != fric_b and damp_a != damp_b
@@ -62,7 +74,9 @@ def test_seeds_draw_different_hidden_hinges(env):
     drawn = []
     for seed in (0, 1):
         env.reset(seed=seed)
-        drawn.append((env.model.jnt_pos[env.task._hinge].copy(), env.model.dof_frictionloss[env.task._dof]))
+        drawn.append(
+            (env.model.jnt_pos[env.task._hinge].copy(), env.model.dof_frictionloss[env.task._dof])
+        )
     assert not np.allclose(drawn[0][0], drawn[1][0])
     assert drawn[0][1] != drawn[1][1]
 

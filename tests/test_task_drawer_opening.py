@@ -24,7 +24,9 @@ def test_blind_brace_lets_the_cabinet_move(env, seed, how):
     assert not env.success() and env.failed() and not env.safety_stopped()
     assert env.task.max_displacement > MAX_DISPLACEMENT
     cabinet_x = env.data.qpos[env.task._cab_qpos[0]]
-    assert (cabinet_x < 0) if how == "dragged" else (cabinet_x > 0)  # toward the puller, or pushed away
+    assert (
+        (cabinet_x < 0) if how == "dragged" else (cabinet_x > 0)
+    )  # toward the puller, or pushed away
     if how == "shoved":
         assert env.task.opening(env.data) < 0.001  # before the pull began
 
@@ -41,12 +43,20 @@ def test_hidden_physics_changes_the_model_but_not_what_is_seen(env):
     env.reset(seed=0)
     visible = dict(env.params.visible)
     models = []
-    for hidden in ({"mass": 3.0, "mu": 0.05, "drawer_friction": 3.0, "catch": 2.0, "front_offset": -0.004},
-                   {"mass": 10.0, "mu": 0.1, "drawer_friction": 9.0, "catch": 10.0, "front_offset": 0.004}):
+    for hidden in (
+        {"mass": 3.0, "mu": 0.05, "drawer_friction": 3.0, "catch": 2.0, "front_offset": -0.004},
+        {"mass": 10.0, "mu": 0.1, "drawer_friction": 9.0, "catch": 10.0, "front_offset": 0.004},
+    ):
         env.task.params = EpisodeParams(visible, hidden)
         env.task.apply(env.model, env.data, env.task.params)
-        models.append((env.model.body_pos[env.task._cabinet].copy(), env.model.body_mass[env.task._cabinet],
-                       env.model.dof_frictionloss[env.task._drawer_dof], env.task.objects(env.model, env.data)))
+        models.append(
+            (
+                env.model.body_pos[env.task._cabinet].copy(),
+                env.model.body_mass[env.task._cabinet],
+                env.model.dof_frictionloss[env.task._drawer_dof],
+                env.task.objects(env.model, env.data),
+            )
+        )
     (pos_a, mass_a, fric_a, seen_a), (pos_b, mass_b, fric_b, seen_b) = models
     assert np.isclose(pos_b[0] - pos_a[0], 0.008) and mass_a != mass_b and fric_a != fric_b
     for name in seen_a:
@@ -59,7 +69,9 @@ def test_damage_and_displacement_rules(env):
     env.task.peak_force = DAMAGE_N + 1.0
     assert not env.success() and env.failed()
     env.task.peak_force = 0.0
-    env.task.max_displacement = MAX_DISPLACEMENT + 0.001  # the same state after the cabinet had slid away
+    env.task.max_displacement = (
+        MAX_DISPLACEMENT + 0.001
+    )  # the same state after the cabinet had slid away
     assert not env.success() and env.failed()
 
 

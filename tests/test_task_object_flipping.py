@@ -32,7 +32,9 @@ def test_blind_push_leaves_a_back_heavy_object_standing(env):
     assert env.params.hidden["com_z"] < -0.1
     run_expert(env, seed, blind=True)
     assert not env.success()
-    assert env.task.tilt(env.data) < np.deg2rad(5)  # pushed short of its tipping point, it fell back
+    assert env.task.tilt(env.data) < np.deg2rad(
+        5
+    )  # pushed short of its tipping point, it fell back
 
 
 def test_motion_that_never_touches_the_object_fails(env):
@@ -50,16 +52,36 @@ def test_hidden_contents_change_the_model_but_not_what_is_seen(env):
     env.reset(seed=0)
     visible, task, body = dict(env.params.visible), env.task, env.task._body
     shape = task.shape
-    light = {"mass": 0.4, "friction": 0.5, "com_x": shape.com_x[0], "com_z": shape.com_z[0],
-             "d_depth": -0.002, "d_width": 0.0, "d_height": -0.002}
-    heavy = {"mass": 1.2, "friction": 0.9, "com_x": shape.com_x[1], "com_z": shape.com_z[1],
-             "d_depth": 0.002, "d_width": 0.002, "d_height": 0.002}
+    light = {
+        "mass": 0.4,
+        "friction": 0.5,
+        "com_x": shape.com_x[0],
+        "com_z": shape.com_z[0],
+        "d_depth": -0.002,
+        "d_width": 0.0,
+        "d_height": -0.002,
+    }
+    heavy = {
+        "mass": 1.2,
+        "friction": 0.9,
+        "com_x": shape.com_x[1],
+        "com_z": shape.com_z[1],
+        "d_depth": 0.002,
+        "d_width": 0.002,
+        "d_height": 0.002,
+    }
     seen, fields = [], []
     for hidden in (light, heavy):
         task.params = EpisodeParams(visible, hidden)
         task.apply(env.model, env.data, task.params)
-        fields.append((env.model.body_mass[body], env.model.body_ipos[body].copy(),
-                       env.model.geom_size[task._geom].copy(), env.model.geom_friction[task._geom, 0]))
+        fields.append(
+            (
+                env.model.body_mass[body],
+                env.model.body_ipos[body].copy(),
+                env.model.geom_size[task._geom].copy(),
+                env.model.geom_friction[task._geom, 0],
+            )
+        )
         seen.append(task.objects(env.model, env.data))
     (mass_a, com_a, size_a, fric_a), (mass_b, com_b, size_b, fric_b) = fields
     assert np.isclose(mass_b, 3 * mass_a) and fric_a != fric_b
@@ -74,7 +96,13 @@ def test_seeds_draw_different_hidden_objects(env):
     for seed in (0, 1):
         env.reset(seed=seed)
         m, task = env.model, env.task
-        drawn.append((m.body_mass[task._body], m.body_ipos[task._body].copy(), m.geom_size[task._geom].copy()))
+        drawn.append(
+            (
+                m.body_mass[task._body],
+                m.body_ipos[task._body].copy(),
+                m.geom_size[task._geom].copy(),
+            )
+        )
     assert drawn[0][0] != drawn[1][0]
     assert not np.allclose(drawn[0][1], drawn[1][1])
     assert not np.allclose(drawn[0][2], drawn[1][2])
@@ -88,7 +116,11 @@ def test_unseen_variant_is_another_shape():
         env = sim.make_env(TASK, variant=variant, cameras=False)
         obs = env.reset(seed=0)
         geom = env.task._geom
-        geoms[variant] = (int(env.model.geom_type[geom]), env.model.geom_size[geom].copy(), obs["objects"]["object"])
+        geoms[variant] = (
+            int(env.model.geom_type[geom]),
+            env.model.geom_size[geom].copy(),
+            obs["objects"]["object"],
+        )
         env.close()
     assert geoms["default"][0] == mujoco.mjtGeom.mjGEOM_BOX
     assert geoms["unseen"][0] == mujoco.mjtGeom.mjGEOM_CYLINDER

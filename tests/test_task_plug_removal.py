@@ -17,21 +17,34 @@ def test_sighted_expert_pulls_the_plug_and_blind_lifts_the_strip(env):
     assert env.success() and env.task.rise(env.data) >= LIFTED > PINS_OUT
     assert env.task.max_displacement < MAX_DISPLACEMENT / 5 and env.task.peak_force < DAMAGE_N
     hidden = env.params.hidden
-    assert hidden["retention"] > hidden["mass"] * 9.81 + 10.0  # holds tighter than the weight and a nominal press
+    assert (
+        hidden["retention"] > hidden["mass"] * 9.81 + 10.0
+    )  # holds tighter than the weight and a nominal press
     run_expert(env, seed, blind=True)
     assert not env.success() and env.failed() and not env.safety_stopped()
-    assert env.task.max_displacement > MAX_DISPLACEMENT and env.task.rise(env.data) < PINS_OUT  # came up with it
+    assert (
+        env.task.max_displacement > MAX_DISPLACEMENT and env.task.rise(env.data) < PINS_OUT
+    )  # came up with it
 
 
 def test_hidden_physics_changes_the_model_but_not_what_is_seen(env):
     env.reset(seed=0)
     visible = dict(env.params.visible)
     models = []
-    for hidden in ({"retention": 8.0, "mass": 0.3, "mu": 0.2}, {"retention": 20.0, "mass": 0.6, "mu": 0.5}):
+    for hidden in (
+        {"retention": 8.0, "mass": 0.3, "mu": 0.2},
+        {"retention": 20.0, "mass": 0.6, "mu": 0.5},
+    ):
         env.task.params = EpisodeParams(visible, hidden)
         env.task.apply(env.model, env.data, env.task.params)
-        models.append((env.model.body_mass[env.task._strip], env.model.geom_friction[env.task._strip_geom, 0],
-                       env.data.qfrc_applied[env.task._plug_dof], env.task.objects(env.model, env.data)))
+        models.append(
+            (
+                env.model.body_mass[env.task._strip],
+                env.model.geom_friction[env.task._strip_geom, 0],
+                env.data.qfrc_applied[env.task._plug_dof],
+                env.task.objects(env.model, env.data),
+            )
+        )
     (mass_a, mu_a, hold_a, seen_a), (mass_b, mu_b, hold_b, seen_b) = models
     assert mass_a != mass_b and mu_a != mu_b and hold_a == -8.0 and hold_b == -20.0
     for name in seen_a:

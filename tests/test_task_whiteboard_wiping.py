@@ -7,7 +7,13 @@ import sim
 from sim.env import Command
 from sim.experts.base import move_toward
 from sim.geometry import DOWN
-from sim.tasks.whiteboard_wiping import BOARD_TOP, DAMAGE_N, ERASER_REACH, PATH_HALF, SUCCESS_FRACTION
+from sim.tasks.whiteboard_wiping import (
+    BOARD_TOP,
+    DAMAGE_N,
+    ERASER_REACH,
+    PATH_HALF,
+    SUCCESS_FRACTION,
+)
 
 TASK = "whiteboard_wiping"
 

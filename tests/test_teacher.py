@@ -12,11 +12,27 @@ from fdl.models.language import InstructionTokenizer
 from fdl.models.temporal_teacher import TemporalTeacher, random_batch
 from fdl.models.vision import adaptive_pool_matrix
 from fdl.stages.agnostic import load_teacher
-from fdl.stages.teacher import StepwiseMean, TeacherModule, open_loop_errors, report_steps, warmup_cosine
+from fdl.stages.teacher import (
+    StepwiseMean,
+    TeacherModule,
+    open_loop_errors,
+    report_steps,
+    warmup_cosine,
+)
 
-VOCAB = InstructionTokenizer.from_instructions(["Insert the USB plug into the socket.", "press the button"]).vocab
-TINY = ["model.d_model=16", "model.n_heads=2", "model.horizon=6", "model.vision_channels=[4,8]", "model.tcn.channels=8",
-        "model.max_instruction_tokens=6", "data.image_size=16", "flow.sample_steps=3"]
+VOCAB = InstructionTokenizer.from_instructions(
+    ["Insert the USB plug into the socket.", "press the button"]
+).vocab
+TINY = [
+    "model.d_model=16",
+    "model.n_heads=2",
+    "model.horizon=6",
+    "model.vision_channels=[4,8]",
+    "model.tcn.channels=8",
+    "model.max_instruction_tokens=6",
+    "data.image_size=16",
+    "flow.sample_steps=3",
+]
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -39,8 +55,11 @@ def batch_of(teacher, b=3, seed=0):
 def fitted_normalizer_state(n_arms=1, seed=0) -> dict:
     g = torch.Generator().manual_seed(seed)
     norm = Normalizer(10 * n_arms, 10 * n_arms, 6 * n_arms)
-    norm.fit(torch.randn(64, 10 * n_arms, generator=g), torch.randn(64, 10 * n_arms, generator=g) * 0.01,
-             torch.randn(64, 6 * n_arms, generator=g))
+    norm.fit(
+        torch.randn(64, 10 * n_arms, generator=g),
+        torch.randn(64, 10 * n_arms, generator=g) * 0.01,
+        torch.randn(64, 6 * n_arms, generator=g),
+    )
     return norm.state_dict()
 
 
@@ -62,11 +81,19 @@ def test_shapes_and_mode_contract():
     assert prefix.tokens.shape == (3, n, 16) and prefix.mask.shape == (3, n)
     assert torch.equal(prefix.mask[:, -6:], batch["token_mask"])
     x, tau = torch.randn(3, 6, 10), torch.rand(3)
-    v = teacher.velocity(prefix, batch["state"], batch["force"], batch["force_mask"], x, tau, "conditioned")
+    v = teacher.velocity(
+        prefix, batch["state"], batch["force"], batch["force_mask"], x, tau, "conditioned"
+    )
     assert v.shape == (3, 6, 10)
-    assert teacher.velocity(prefix, batch["state"], None, None, x, tau, "agnostic").shape == (3, 6, 10)
+    assert teacher.velocity(prefix, batch["state"], None, None, x, tau, "agnostic").shape == (
+        3,
+        6,
+        10,
+    )
     history = (batch["force"], batch["force_mask"])
-    assert teacher.sample(prefix, batch["state"], history, torch.randn(3, 6, 10), "conditioned").shape == (3, 6, 10)
+    assert teacher.sample(
+        prefix, batch["state"], history, torch.randn(3, 6, 10), "conditioned"
+    ).shape == (3, 6, 10)
     with pytest.raises(ValueError, match="agnostic"):
         teacher.sample(prefix, batch["state"], history, torch.randn(3, 6, 10), "agnostic")
     with pytest.raises(ValueError, match="conditioned"):
@@ -78,7 +105,10 @@ def test_shapes_and_mode_contract():
     with pytest.raises(ValueError, match="uint8"):
         teacher.encode_prefix(batch["images"].float(), batch["tokens"], batch["token_mask"])
     assert teacher.pose_index.tolist() == list(range(9))
-    assert isinstance(teacher.normalizer, Normalizer) and "normalizer.action_std" in teacher.state_dict()
+    assert (
+        isinstance(teacher.normalizer, Normalizer)
+        and "normalizer.action_std" in teacher.state_dict()
+    )
 
 
 def test_cached_prefix_equals_recomputed_prefix_bit_for_bit():
@@ -92,8 +122,13 @@ def test_cached_prefix_equals_recomputed_prefix_bit_for_bit():
         outs = []
         for state in states:
             reused = teacher.sample(cached, state, hist, eps, mode)
-            fresh = teacher.sample(teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"]),
-                                   state, hist, eps, mode)
+            fresh = teacher.sample(
+                teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"]),
+                state,
+                hist,
+                eps,
+                mode,
+            )
             assert torch.equal(reused, fresh)
             outs.append(reused)
         assert not torch.equal(outs[0], outs[1])  # the state is an input
@@ -103,7 +138,9 @@ def test_vision_pooling_matches_adaptive_average_pooling():
     for h, w, grid in [(8, 8, 4), (12, 12, 4), (7, 5, 3), (3, 3, 4)]:
         x = torch.randn(2, 5, h, w, dtype=torch.float64)
         ref = torch.nn.functional.adaptive_avg_pool2d(x, grid).flatten(2)
-        assert torch.allclose(x.flatten(2) @ adaptive_pool_matrix(h, w, grid, torch.float64), ref, atol=1e-12)
+        assert torch.allclose(
+            x.flatten(2) @ adaptive_pool_matrix(h, w, grid, torch.float64), ref, atol=1e-12
+        )
 
 
 def test_tcn_masks_padding_and_distinguishes_unavailable_from_zero():
@@ -134,14 +171,18 @@ def test_tcn_masks_padding_and_distinguishes_unavailable_from_zero():
     assert torch.equal(inst(later, mask), inst(force, mask))
 
 
-@pytest.mark.parametrize("baseline, kind", [("baselines/forcevla", "instant"), ("baselines/no_force_vla", "none")])
+@pytest.mark.parametrize(
+    "baseline, kind", [("baselines/forcevla", "instant"), ("baselines/no_force_vla", "none")]
+)
 def test_baseline_teachers_build_and_run_from_config(baseline, kind):
     teacher = tiny_teacher(baseline)
     assert teacher.force_kind == kind
     batch = batch_of(teacher)
     prefix = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
     eps = torch.randn(3, 6, 10, generator=torch.Generator().manual_seed(2))
-    out = teacher.sample(prefix, batch["state"], (batch["force"], batch["force_mask"]), eps, "conditioned")
+    out = teacher.sample(
+        prefix, batch["state"], (batch["force"], batch["force_mask"]), eps, "conditioned"
+    )
     assert out.shape == (3, 6, 10) and torch.isfinite(out).all()
     other = (torch.randn_like(batch["force"]) * 5, torch.ones_like(batch["force_mask"]))
     changed = teacher.sample(prefix, batch["state"], other, eps, "conditioned")
@@ -162,7 +203,13 @@ def test_tiny_overfit_drives_the_flow_loss_down():
 
     def eval_loss():
         with torch.no_grad():
-            return sum(flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(s)) for s in range(8)) / 8
+            return (
+                sum(
+                    flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(s))
+                    for s in range(8)
+                )
+                / 8
+            )
 
     initial = eval_loss()
     opt = torch.optim.AdamW([p for _, p in teacher.theta_named_parameters()], lr=5e-3)
@@ -179,7 +226,9 @@ def test_warmup_cosine_schedule():
     assert warmup_cosine(9, 10, 100) == pytest.approx(1.0)
     assert warmup_cosine(10, 10, 100) == pytest.approx(1.0)
     assert warmup_cosine(55, 10, 100) == pytest.approx(0.5)
-    assert warmup_cosine(100, 10, 100) == pytest.approx(0.0) and warmup_cosine(500, 10, 100) == pytest.approx(0.0)
+    assert warmup_cosine(100, 10, 100) == pytest.approx(0.0) and warmup_cosine(
+        500, 10, 100
+    ) == pytest.approx(0.0)
 
 
 def test_stepwise_mean_counts_valid_entries_only():
@@ -202,7 +251,9 @@ def test_open_loop_errors_in_absolute_coordinates():
     target[0, 1, 0] = 0.002  # 2 mm
     c, s = torch.cos(torch.tensor(0.1)), torch.sin(torch.tensor(0.1))
     target[0, 1, 3:9] = torch.tensor([c, s, 0, -s, c, 0])  # 0.1 rad about z
-    trans, rot = open_loop_errors(norm, 1, state, norm.normalize_actions(rel), norm.normalize_actions(target))
+    trans, rot = open_loop_errors(
+        norm, 1, state, norm.normalize_actions(rel), norm.normalize_actions(target)
+    )
     assert trans.shape == (1, 2) and rot.shape == (1, 2)
     assert trans[0, 0] < 1e-2 and rot[0, 0] < 1e-2
     assert trans[0, 1].item() == pytest.approx(2.0, abs=1e-3)
@@ -210,23 +261,46 @@ def test_open_loop_errors_in_absolute_coordinates():
 
 
 def test_teacher_module_trains_logs_and_round_trips_a_weights_only_checkpoint(tmp_path):
-    cfg = tiny_cfg(overrides=["stage1.max_steps=2", "stage1.warmup_steps=1", "trainer.eval_batches=1"])
+    cfg = tiny_cfg(
+        overrides=["stage1.max_steps=2", "stage1.warmup_steps=1", "trainer.eval_batches=1"]
+    )
     torch.manual_seed(0)
-    module = TeacherModule(cfg, VOCAB, n_arms=1, n_cameras=2, normalizer_state=fitted_normalizer_state())
+    module = TeacherModule(
+        cfg, VOCAB, n_arms=1, n_cameras=2, normalizer_state=fitted_normalizer_state()
+    )
     batches = [batch_of(module.teacher, b=2, seed=s) for s in range(2)]
     batches[0]["action_mask"][:] = True  # the eval batch reaches every chunk step
-    trainer = Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=False,
-                      enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                      limit_val_batches=2, default_root_dir=tmp_path)
+    trainer = Trainer(
+        max_steps=2,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=2,
+        default_root_dir=tmp_path,
+    )
     trainer.fit(module, DataLoader(batches, batch_size=None), DataLoader(batches, batch_size=None))
     metrics = trainer.callback_metrics
-    for key in ("train/flow_loss", "val/flow_loss", "val/translation_error_mm", "val/rotation_error_deg",
-                "val/translation_error_mm_step1", "val/translation_error_mm_step3", "val/rotation_error_deg_step6"):
+    for key in (
+        "train/flow_loss",
+        "val/flow_loss",
+        "val/translation_error_mm",
+        "val/rotation_error_deg",
+        "val/translation_error_mm_step1",
+        "val/translation_error_mm_step3",
+        "val/rotation_error_deg_step6",
+    ):
         assert key in metrics and torch.isfinite(metrics[key]), key
     path = tmp_path / "stage1.ckpt"
     trainer.save_checkpoint(path)
     ckpt = torch.load(path, weights_only=True)
-    assert ckpt["hyper_parameters"]["vocab"] == VOCAB and ckpt["fdl_stage"] == 1 and module.vocab == VOCAB
+    assert (
+        ckpt["hyper_parameters"]["vocab"] == VOCAB
+        and ckpt["fdl_stage"] == 1
+        and module.vocab == VOCAB
+    )
     assert isinstance(ckpt["hyper_parameters"]["cfg"], dict)
     reloaded = TeacherModule.load_from_checkpoint(path)
     state, again = module.state_dict(), reloaded.state_dict()
@@ -236,9 +310,19 @@ def test_teacher_module_trains_logs_and_round_trips_a_weights_only_checkpoint(tm
     assert teacher.vocab == VOCAB and teacher.spec() == ckpt["teacher_spec"]
     b = batches[0]
     eps = torch.randn(2, 6, 10, generator=torch.Generator().manual_seed(0))
-    module.teacher.eval().requires_grad_(False)  # same kernels as the frozen copy (CPU GEMM paths differ in the last bit)
-    outs = [t.sample(t.encode_prefix(b["images"], b["tokens"], b["token_mask"]), b["state"],
-                     (b["force"], b["force_mask"]), eps, "conditioned") for t in (module.teacher, teacher)]
+    module.teacher.eval().requires_grad_(
+        False
+    )  # same kernels as the frozen copy (CPU GEMM paths differ in the last bit)
+    outs = [
+        t.sample(
+            t.encode_prefix(b["images"], b["tokens"], b["token_mask"]),
+            b["state"],
+            (b["force"], b["force_mask"]),
+            eps,
+            "conditioned",
+        )
+        for t in (module.teacher, teacher)
+    ]
     assert torch.equal(outs[0], outs[1])
     with pytest.raises(ValueError, match="stage 2"):
         load_teacher(path, require_agnostic=True)

@@ -19,19 +19,30 @@ class FakeEpisode:
 
     def __init__(self, proprio_hz=100.0, duration=1.0):
         t = np.round(np.arange(0, duration + 1e-9, 0.01), 10)
-        frames = np.array(sorted({math.ceil(k * 100 / 30 - 1e-9) for k in range(int(duration * 30) + 1)})) / 100
+        frames = (
+            np.array(
+                sorted({math.ceil(k * 100 / 30 - 1e-9) for k in range(int(duration * 30) + 1)})
+            )
+            / 100
+        )
         tp = np.round(np.arange(0, duration + 1e-9, 1 / proprio_hz), 10)
         yaw = Rotation.from_euler("z", tp[:, None]).as_matrix()
         self.data = {
             "images/time": frames,
-            "images/cam": np.broadcast_to(np.arange(len(frames), dtype=np.uint8)[:, None, None, None],
-                                          (len(frames), 4, 4, 3)),
-            "proprio/time": tp, "proprio/tcp_pos": np.stack([tp, 0 * tp, 0 * tp + 0.2], -1)[:, None],
-            "proprio/tcp_rot": yaw[:, None], "proprio/gripper": (tp > 0.5).astype(float)[:, None],
-            "wrench/time": t, "wrench/estimated": np.repeat(np.arange(len(t), dtype=float)[:, None, None], 6, -1),
+            "images/cam": np.broadcast_to(
+                np.arange(len(frames), dtype=np.uint8)[:, None, None, None], (len(frames), 4, 4, 3)
+            ),
+            "proprio/time": tp,
+            "proprio/tcp_pos": np.stack([tp, 0 * tp, 0 * tp + 0.2], -1)[:, None],
+            "proprio/tcp_rot": yaw[:, None],
+            "proprio/gripper": (tp > 0.5).astype(float)[:, None],
+            "wrench/time": t,
+            "wrench/estimated": np.repeat(np.arange(len(t), dtype=float)[:, None, None], 6, -1),
             "wrench/true": np.zeros((len(t), 1, 6)),
-            "action/time": t, "action/pos": np.stack([t + 0.001, 0 * t, 0 * t + 0.2], -1)[:, None],
-            "action/rot": Rotation.from_euler("z", t[:, None]).as_matrix()[:, None], "action/gripper": np.ones((len(t), 1)),
+            "action/time": t,
+            "action/pos": np.stack([t + 0.001, 0 * t, 0 * t + 0.2], -1)[:, None],
+            "action/rot": Rotation.from_euler("z", t[:, None]).as_matrix()[:, None],
+            "action/gripper": np.ones((len(t), 1)),
         }
 
     def __getitem__(self, key):
@@ -72,7 +83,9 @@ def test_chunk_steps_are_the_commands_in_force_at_t_plus_j_over_30_relative_to_t
     frame = 3  # t = 0.10
     t_j = 0.10 + np.arange(H) / IMAGE_HZ
     held = np.floor(t_j * 100 + 1e-6) / 100  # command issued at or before t_j
-    np.testing.assert_allclose(w.actions[frame, :, 0], held + 0.001 - 0.10, atol=1e-9)  # dp_x in base frame
+    np.testing.assert_allclose(
+        w.actions[frame, :, 0], held + 0.001 - 0.10, atol=1e-9
+    )  # dp_x in base frame
     # R_rel = R_S^T R_A: a yaw difference of (held - t), expressed in 6D columns.
     yaw = np.arctan2(w.actions[frame, :, 4], w.actions[frame, :, 3])
     np.testing.assert_allclose(yaw, held - 0.10, atol=1e-9)

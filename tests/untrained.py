@@ -16,14 +16,18 @@ def untrained_networks(cfg, seed: int = 0):
 
     torch.manual_seed(seed)
     vocab = InstructionTokenizer.from_instructions(["insert the usb plug into the port"]).vocab
-    teacher = TemporalTeacher.from_config(cfg, vocab, n_arms=1, n_cameras=len(cfg.data.cameras)).eval()
+    teacher = TemporalTeacher.from_config(
+        cfg, vocab, n_arms=1, n_cameras=len(cfg.data.cameras)
+    ).eval()
     norm = teacher.normalizer
     norm.action_mean.copy_(torch.tensor([0.0, 0.0, 0.0, *EYE6, 1.0]))
     norm.action_std.copy_(torch.tensor([0.003] * 3 + [0.01] * 6 + [0.01]))
     norm.state_mean.copy_(torch.tensor([0.5, 0.0, 0.3, *EYE6, 1.0]))
     norm.wrench_std.fill_(5.0)
     norm.fitted.fill_(True)
-    return teacher, StudentModule(cfg, 1, cfg.model.d_model, normalizer_state=norm.state_dict()).eval()
+    return teacher, StudentModule(
+        cfg, 1, cfg.model.d_model, normalizer_state=norm.state_dict()
+    ).eval()
 
 
 def untrained_policy(cfg, method="full", mode="agnostic", **kwargs):
@@ -33,8 +37,18 @@ def untrained_policy(cfg, method="full", mode="agnostic", **kwargs):
     from fdl.methods import METHODS
 
     teacher, student = untrained_networks(cfg)
-    return Policy(method, teacher, ExecutorConfig(**METHODS[method].executor, k_steps=cfg.student.K), mode, cfg.data.cameras,
-                  cfg.data.image_size, cfg.data.force_history_s, cfg.data.control_hz, student=student, **kwargs)
+    return Policy(
+        method,
+        teacher,
+        ExecutorConfig(**METHODS[method].executor, k_steps=cfg.student.K),
+        mode,
+        cfg.data.cameras,
+        cfg.data.image_size,
+        cfg.data.force_history_s,
+        cfg.data.control_hz,
+        student=student,
+        **kwargs,
+    )
 
 
 def rollout(policy, seed=100000, time_limit_s=0.5):
@@ -44,9 +58,16 @@ def rollout(policy, seed=100000, time_limit_s=0.5):
     from sim.recorder import RecorderConfig
 
     cfg = compose(["smoke"])
-    env = make_env(cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    env = make_env(
+        cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env
+    )
     try:
-        return run_episode(env, policy, AgentConfig.from_run_config(cfg, time_limit_s=time_limit_s), seed=seed,
-                           trace=True)
+        return run_episode(
+            env,
+            policy,
+            AgentConfig.from_run_config(cfg, time_limit_s=time_limit_s),
+            seed=seed,
+            trace=True,
+        )
     finally:
         env.close()

@@ -45,7 +45,13 @@ from fdl.training import ensure
 FREE_SPACE_N = 1.0
 BIN_EDGES = (FREE_SPACE_N, 3.0, 5.0, 7.0)  # N: bin i holds BIN_EDGES[i-1] <= |f| < BIN_EDGES[i]
 BINS = ("free", "1-3N", "3-5N", "5-7N", ">=7N")
-BIN_RANGES = {"free": [0.0, 1.0], "1-3N": [1.0, 3.0], "3-5N": [3.0, 5.0], "5-7N": [5.0, 7.0], ">=7N": [7.0, None]}
+BIN_RANGES = {
+    "free": [0.0, 1.0],
+    "1-3N": [1.0, 3.0],
+    "3-5N": [3.0, 5.0],
+    "5-7N": [5.0, 7.0],
+    ">=7N": [7.0, None],
+}
 PROBES = ("agnostic", "measured_zero")
 METRICS = ("pose_norm", "translation_mm", "rotation_deg")
 K_STEPS = 5
@@ -59,8 +65,14 @@ def force_bin(contact_force: torch.Tensor) -> torch.Tensor:
     return torch.bucketize(contact_force.float(), torch.tensor(BIN_EDGES), right=True)
 
 
-def chunk_distances(teacher: TemporalTeacher, state: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
-                    action_mask: torch.Tensor, k_steps: int = K_STEPS) -> dict[str, torch.Tensor]:
+def chunk_distances(
+    teacher: TemporalTeacher,
+    state: torch.Tensor,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    action_mask: torch.Tensor,
+    k_steps: int = K_STEPS,
+) -> dict[str, torch.Tensor]:
     """Per-window distances (B,) between two normalized relative chunks (B, H, Da) of the query state (B, Ds)."""
     pose = teacher.pose_index
     valid = action_mask.to(a.dtype)
@@ -79,17 +91,25 @@ def chunk_distances(teacher: TemporalTeacher, state: torch.Tensor, a: torch.Tens
 
 
 @torch.no_grad()
-def window_sensitivity(teacher: TemporalTeacher, batch: dict[str, torch.Tensor], eps: torch.Tensor,
-                       k_steps: int = K_STEPS) -> dict[str, dict[str, torch.Tensor]]:
+def window_sensitivity(
+    teacher: TemporalTeacher,
+    batch: dict[str, torch.Tensor],
+    eps: torch.Tensor,
+    k_steps: int = K_STEPS,
+) -> dict[str, dict[str, torch.Tensor]]:
     """{probe: {metric: (B,)}} for one batch; eps (B, H, Da) is shared by every chunk of a window."""
     state, force, force_mask = batch["state"], batch["force"], batch["force_mask"]
     prefix = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
     recorded = teacher.sample(prefix, state, (force, force_mask), eps, "conditioned")
     zero = measured_zero_history(teacher.normalizer, *force.shape[:2])
-    others = {"agnostic": teacher.sample(prefix, state, None, eps, "agnostic"),
-              "measured_zero": teacher.sample(prefix, state, zero, eps, "conditioned")}
-    return {probe: chunk_distances(teacher, state, recorded, chunk, batch["action_mask"], k_steps)
-            for probe, chunk in others.items()}
+    others = {
+        "agnostic": teacher.sample(prefix, state, None, eps, "agnostic"),
+        "measured_zero": teacher.sample(prefix, state, zero, eps, "conditioned"),
+    }
+    return {
+        probe: chunk_distances(teacher, state, recorded, chunk, batch["action_mask"], k_steps)
+        for probe, chunk in others.items()
+    }
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -104,12 +124,18 @@ def stratify(per_window: dict[str, np.ndarray], contact_force: torch.Tensor) -> 
     bins = force_bin(contact_force).numpy()
     groups = {name: bins == i for i, name in enumerate(BINS)}
     groups.update(contact=bins > 0, all=np.ones_like(bins, dtype=bool))
-    return {name: {"count": int(sel.sum()), **{m: _stats(v[sel]) for m, v in per_window.items()}}
-            for name, sel in groups.items()}
+    return {
+        name: {"count": int(sel.sum()), **{m: _stats(v[sel]) for m, v in per_window.items()}}
+        for name, sel in groups.items()
+    }
 
 
-def analyze(teacher: TemporalTeacher, batches: Iterable[dict[str, torch.Tensor]], seed: int = 0,
-            k_steps: int = K_STEPS) -> dict:
+def analyze(
+    teacher: TemporalTeacher,
+    batches: Iterable[dict[str, torch.Tensor]],
+    seed: int = 0,
+    k_steps: int = K_STEPS,
+) -> dict:
     """The force-sensitivity report of `teacher` on `batches` (the datamodule's batch contract, "contact_force" in N).
 
     Each window's eps (H, Da) is drawn in turn from one generator seeded with `seed`, in window order,
@@ -121,7 +147,9 @@ def analyze(teacher: TemporalTeacher, batches: Iterable[dict[str, torch.Tensor]]
     contact, episodes = [], []
     for batch in batches:
         b = batch["actions"].shape[0]
-        eps = torch.stack([torch.randn((teacher.horizon, teacher.action_dim), generator=g) for _ in range(b)])
+        eps = torch.stack(
+            [torch.randn((teacher.horizon, teacher.action_dim), generator=g) for _ in range(b)]
+        )
         eps = eps.to(batch["actions"])
         out = window_sensitivity(teacher, batch, eps, k_steps)
         for p in PROBES:
@@ -137,18 +165,29 @@ def analyze(teacher: TemporalTeacher, batches: Iterable[dict[str, torch.Tensor]]
         per_window = {m: torch.cat(v).numpy() for m, v in values[p].items()}
         groups = stratify(per_window, force)
         free, touch = groups["free"], groups["contact"]
-        ratio = {m: (touch[m]["mean"] / free[m]["mean"]) if touch[m]["mean"] is not None and free[m]["mean"] else None
-                 for m in METRICS}
+        ratio = {
+            m: (touch[m]["mean"] / free[m]["mean"])
+            if touch[m]["mean"] is not None and free[m]["mean"]
+            else None
+            for m in METRICS
+        }
         probes[p] = {"groups": groups, "contact_over_free_mean": ratio}
     return {
-        "windows": int(force.numel()), "episodes": sorted({int(e) for e in torch.cat(episodes).tolist()}),
-        "k_steps": int(k_steps), "seed": int(seed), "bins": BIN_RANGES,
+        "windows": int(force.numel()),
+        "episodes": sorted({int(e) for e in torch.cat(episodes).tolist()}),
+        "k_steps": int(k_steps),
+        "seed": int(seed),
+        "bins": BIN_RANGES,
         "contact_force_n": {"mean": float(force.mean()), "max": float(force.max())},
-        "metrics": {"pose_norm": "mean |dP| over pose channels and valid chunk steps (normalized coordinates)",
-                    "translation_mm": f"mean TCP position distance over the valid of the first {k_steps} steps, mm",
-                    "rotation_deg": f"mean TCP rotation angle over the valid of the first {k_steps} steps, deg"},
-        "probes": {"agnostic": "conditioned (recorded wrench) vs agnostic (no wrench history)",
-                   "measured_zero": "conditioned (recorded wrench) vs conditioned (measured zero wrench, mask True)"},
+        "metrics": {
+            "pose_norm": "mean |dP| over pose channels and valid chunk steps (normalized coordinates)",
+            "translation_mm": f"mean TCP position distance over the valid of the first {k_steps} steps, mm",
+            "rotation_deg": f"mean TCP rotation angle over the valid of the first {k_steps} steps, deg",
+        },
+        "probes": {
+            "agnostic": "conditioned (recorded wrench) vs agnostic (no wrench history)",
+            "measured_zero": "conditioned (recorded wrench) vs conditioned (measured zero wrench, mask True)",
+        },
         **{p: probes[p] for p in PROBES},
     }
 
@@ -160,10 +199,17 @@ def markdown_table(report: dict) -> str:
     fmt = lambda s: "-" if s["mean"] is None else f"{s['mean']:.4g} / {s['median']:.4g}"  # noqa: E731
     for name in (*BINS, "contact", "all"):
         row = [name, str(report["agnostic"]["groups"][name]["count"])]
-        row += [fmt(report[p]["groups"][name][m]) for p in PROBES for m in ("pose_norm", "translation_mm")]
+        row += [
+            fmt(report[p]["groups"][name][m])
+            for p in PROBES
+            for m in ("pose_norm", "translation_mm")
+        ]
         lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines) + "\n(mean / median; pose_norm in normalized units, translation_mm over the first " \
+    return (
+        "\n".join(lines)
+        + "\n(mean / median; pose_norm in normalized units, translation_mm over the first "
         f"{report['k_steps']} steps)"
+    )
 
 
 def run(cfg, threads: int | None = None) -> dict:
@@ -190,9 +236,16 @@ def _run_analysis(cfg) -> dict:
     dm = DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
     dm.setup("validate")
     report = analyze(teacher, dm.val_dataloader(), seed=int(cfg.run.seed))
-    report.update(task=str(cfg.task.name), variant=str(cfg.task.variant), profile=str(cfg.run.profile),
-                  teacher=str(cfg.run.teacher), checkpoint=str(path), trained_stage=int(teacher.trained_stage),
-                  val_episodes=[int(e) for e in dm.val_episodes], seconds=time.perf_counter() - start)
+    report.update(
+        task=str(cfg.task.name),
+        variant=str(cfg.task.variant),
+        profile=str(cfg.run.profile),
+        teacher=str(cfg.run.teacher),
+        checkpoint=str(path),
+        trained_stage=int(teacher.trained_stage),
+        val_episodes=[int(e) for e in dm.val_episodes],
+        seconds=time.perf_counter() - start,
+    )
     out = runs.run_dir(cfg, "stage2") / "force_sensitivity.json"
     report["threads"] = torch.get_num_threads()
     runs.write_json_atomic(out, report)

@@ -48,7 +48,11 @@ def _norm_max(x: np.ndarray) -> np.ndarray:
 def _with_final_tick(trace: dict, final_peak_n: float) -> dict:
     """The trace plus the observation that ended the episode (a trace row is taken before each step, so the
     tick whose force damaged the object is not in it): its true force is the trial's peak, its state the last."""
-    out = {k: np.concatenate([np.asarray(v), np.asarray(v)[-1:]]) for k, v in trace.items() if k != "true_wrench"}
+    out = {
+        k: np.concatenate([np.asarray(v), np.asarray(v)[-1:]])
+        for k, v in trace.items()
+        if k != "true_wrench"
+    }
     out["time"][-1] += float(np.median(np.diff(trace["time"]))) if len(trace["time"]) > 1 else 0.01
     final = np.zeros_like(np.asarray(trace["true_wrench"])[-1:])
     final[0, 0, 2] = final_peak_n
@@ -56,8 +60,13 @@ def _with_final_tick(trace: dict, final_peak_n: float) -> dict:
     return out
 
 
-def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: float = 800.0,
-             max_force_n: float = 60.0, final_peak_n: float | None = None) -> tuple[str, dict]:
+def classify(
+    trace: dict,
+    contact_threshold_n: float = 1.0,
+    stiffness_n_per_m: float = 800.0,
+    max_force_n: float = 60.0,
+    final_peak_n: float | None = None,
+) -> tuple[str, dict]:
     """(cause in CAUSES, facts) for one trace: time (N,), true_wrench (N, A, 6), tcp_pos / command_pos
     (N, A, 3), source (N,), reference_id (N,), correction_m (N, A). `final_peak_n`: the trial's peak true
     force; when the trace does not reach it, the peak is the tick that ended the episode (see _with_final_tick)."""
@@ -67,16 +76,25 @@ def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: f
     force = _norm_max(trace["true_wrench"])
     peak = int(np.argmax(force))
     dt = float(np.median(np.diff(time))) if time.size > 1 else 0.01
-    below = np.flatnonzero(force[:peak + 1] <= contact_threshold_n)
+    below = np.flatnonzero(force[: peak + 1] <= contact_threshold_n)
     rise_s = (peak - below[-1]) * dt if below.size else peak * dt
     command = np.asarray(trace["command_pos"], np.float64)
     tcp = np.asarray(trace["tcp_pos"], np.float64)
-    spring = min(max_force_n, stiffness_n_per_m * float(np.linalg.norm(command[peak] - tcp[peak], axis=-1).max()))
+    spring = min(
+        max_force_n,
+        stiffness_n_per_m * float(np.linalg.norm(command[peak] - tcp[peak], axis=-1).max()),
+    )
     window = slice(max(0, peak - int(round(SWITCH_S / dt))), peak + 1)
-    jumps = np.linalg.norm(np.diff(command[:peak + 1], axis=0), axis=-1).max(axis=-1) if peak else np.zeros(0)
+    jumps = (
+        np.linalg.norm(np.diff(command[: peak + 1], axis=0), axis=-1).max(axis=-1)
+        if peak
+        else np.zeros(0)
+    )
     refs = np.asarray(trace["reference_id"])
-    switched = np.flatnonzero(refs[1:peak + 1] != refs[:peak]) + 1
-    switch_jump_mm = max((1000 * jumps[i - 1] for i in switched if window.start <= i <= peak), default=0.0)
+    switched = np.flatnonzero(refs[1 : peak + 1] != refs[:peak]) + 1
+    switch_jump_mm = max(
+        (1000 * jumps[i - 1] for i in switched if window.start <= i <= peak), default=0.0
+    )
     correction = np.asarray(trace["correction_m"], np.float64)[peak]
     correction_mm = float(np.nanmax(correction)) * 1000 if np.isfinite(correction).any() else 0.0
     high = force >= 0.5 * force[peak]
@@ -85,16 +103,31 @@ def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: f
         start -= 1
     while end + 1 < force.size and high[end + 1]:
         end += 1
-    speed = np.linalg.norm(np.diff(tcp[start:end + 1], axis=0), axis=-1).max(axis=-1) / dt if end > start else [0.0]
+    speed = (
+        np.linalg.norm(np.diff(tcp[start : end + 1], axis=0), axis=-1).max(axis=-1) / dt
+        if end > start
+        else [0.0]
+    )
     high_s = (end - start + 1) * dt
     source = int(np.asarray(trace["source"])[peak])
     before = max(0, peak - int(round(APPROACH_S / dt)))
-    approach = float(np.linalg.norm(tcp[peak] - tcp[before], axis=-1).max() / ((peak - before) * dt)) if peak else 0.0
-    facts = {"approach_speed_m_s": approach, "peak_n": float(force[peak]), "peak_s": float(time[peak]),
-             "rise_s": float(rise_s),
-             "commanded_spring_n": spring, "switch_jump_mm": float(switch_jump_mm), "correction_mm": correction_mm,
-             "above_half_peak_s": float(high_s), "median_speed_above_half_peak_m_s": float(np.median(speed)),
-             "source": source}
+    approach = (
+        float(np.linalg.norm(tcp[peak] - tcp[before], axis=-1).max() / ((peak - before) * dt))
+        if peak
+        else 0.0
+    )
+    facts = {
+        "approach_speed_m_s": approach,
+        "peak_n": float(force[peak]),
+        "peak_s": float(time[peak]),
+        "rise_s": float(rise_s),
+        "commanded_spring_n": spring,
+        "switch_jump_mm": float(switch_jump_mm),
+        "correction_mm": correction_mm,
+        "above_half_peak_s": float(high_s),
+        "median_speed_above_half_peak_m_s": float(np.median(speed)),
+        "source": source,
+    }
     if rise_s <= IMPACT_S:
         return "impact", facts
     if switch_jump_mm > JUMP_MM:
@@ -109,9 +142,15 @@ def classify(trace: dict, contact_threshold_n: float = 1.0, stiffness_n_per_m: f
 def demonstration_trace(episode) -> dict:
     """The classify() inputs of a recorded sim.dataset episode (the expert's commands; no references)."""
     n = len(episode["proprio/time"])
-    return {"time": episode["proprio/time"], "true_wrench": episode["wrench/true"], "tcp_pos": episode["proprio/tcp_pos"],
-            "command_pos": episode["action/pos"], "source": np.ones(n, int), "reference_id": np.zeros(n, int),
-            "correction_m": np.full((n, episode.n_arms), np.nan)}
+    return {
+        "time": episode["proprio/time"],
+        "true_wrench": episode["wrench/true"],
+        "tcp_pos": episode["proprio/tcp_pos"],
+        "command_pos": episode["action/pos"],
+        "source": np.ones(n, int),
+        "reference_id": np.zeros(n, int),
+        "correction_m": np.full((n, episode.n_arms), np.nan),
+    }
 
 
 def _add(methods: dict, method: str, row: dict, trace: dict, contact_threshold_n: float) -> None:
@@ -120,20 +159,34 @@ def _add(methods: dict, method: str, row: dict, trace: dict, contact_threshold_n
     m["all"][cause] += 1
     if row["success"]:
         m["success"][cause] += 1
-    m["trials"].append({"seed": row["seed"], "task": row["task"], "success": row["success"], "cause": cause, **facts})
+    m["trials"].append(
+        {
+            "seed": row["seed"],
+            "task": row["task"],
+            "success": row["success"],
+            "cause": cause,
+            **facts,
+        }
+    )
 
 
-def analyze(eval_dir: str | Path, dataset: str | Path | None = None, contact_threshold_n: float = 1.0) -> dict:
+def analyze(
+    eval_dir: str | Path, dataset: str | Path | None = None, contact_threshold_n: float = 1.0
+) -> dict:
     """Per method (and "expert", the demonstrations of `dataset`): cause counts over all traced trials and over
     the successful ones, per-trial facts, and the means over successes."""
     eval_dir = Path(eval_dir)
     listing = eval_dir / "trials.json"
     if not listing.is_file():
-        raise FileNotFoundError(f"{listing} does not exist: point at the output directory of an `fdl eval` run")
+        raise FileNotFoundError(
+            f"{listing} does not exist: point at the output directory of an `fdl eval` run"
+        )
     rows = json.loads(listing.read_text())["trials"]
     traced = [r for r in rows if r.get("trace_path")]
     if not traced:
-        raise ValueError(f"no trial in {listing} has a trace: rerun fdl eval with --traces N (N = --trials for all)")
+        raise ValueError(
+            f"no trial in {listing} has a trace: rerun fdl eval with --traces N (N = --trials for all)"
+        )
     methods: dict[str, dict] = {}
     for row in traced:
         with np.load(eval_dir / row["trace_path"]) as data:
@@ -144,15 +197,29 @@ def analyze(eval_dir: str | Path, dataset: str | Path | None = None, contact_thr
         demos = Dataset(dataset)
         for i in range(len(demos)):
             episode = demos.load(i, images=False)
-            row = {"seed": int(episode.seed), "task": episode.task, "success": bool(episode.success)}
+            row = {
+                "seed": int(episode.seed),
+                "task": episode.task,
+                "success": bool(episode.success),
+            }
             _add(methods, "expert", row, demonstration_trace(episode), contact_threshold_n)
     success_mean = lambda v, key: _mean([t[key] for t in v["trials"] if t["success"]])  # noqa: E731
-    return {"eval_dir": str(eval_dir), "dataset": None if dataset is None else str(dataset), "causes": list(CAUSES),
-            "methods": {k: {"all": dict(v["all"]), "success": dict(v["success"]), "trials": v["trials"],
-                            "mean_peak_success_n": success_mean(v, "peak_n"),
-                            "mean_commanded_spring_success_n": success_mean(v, "commanded_spring_n"),
-                            "mean_approach_speed_success_m_s": success_mean(v, "approach_speed_m_s")}
-                        for k, v in methods.items()}}
+    return {
+        "eval_dir": str(eval_dir),
+        "dataset": None if dataset is None else str(dataset),
+        "causes": list(CAUSES),
+        "methods": {
+            k: {
+                "all": dict(v["all"]),
+                "success": dict(v["success"]),
+                "trials": v["trials"],
+                "mean_peak_success_n": success_mean(v, "peak_n"),
+                "mean_commanded_spring_success_n": success_mean(v, "commanded_spring_n"),
+                "mean_approach_speed_success_m_s": success_mean(v, "approach_speed_m_s"),
+            }
+            for k, v in methods.items()
+        },
+    }
 
 
 def _mean(values: list[float]) -> float | None:
@@ -161,12 +228,17 @@ def _mean(values: list[float]) -> float | None:
 
 def markdown_table(report: dict) -> str:
     """Cause counts per method (successful trials / all traced trials) and the mean peak of the successes."""
-    head = ("| method | " + " | ".join(report["causes"]) +
-            " | mean peak, successes (N) | commanded spring (N) | approach speed (mm/s) |")
+    head = (
+        "| method | "
+        + " | ".join(report["causes"])
+        + " | mean peak, successes (N) | commanded spring (N) | approach speed (mm/s) |"
+    )
     lines = [head, "|" + "---|" * (len(report["causes"]) + 4)]
     fmt = lambda x, scale=1.0: "-" if x is None else f"{scale * x:.1f}"  # noqa: E731
     for method, m in report["methods"].items():
         cells = [f"{m['success'].get(c, 0)} / {m['all'].get(c, 0)}" for c in report["causes"]]
-        lines.append(f"| {method} | " + " | ".join(cells) + f" | {fmt(m['mean_peak_success_n'])} | "
-                     f"{fmt(m['mean_commanded_spring_success_n'])} | {fmt(m['mean_approach_speed_success_m_s'], 1000)} |")
+        lines.append(
+            f"| {method} | " + " | ".join(cells) + f" | {fmt(m['mean_peak_success_n'])} | "
+            f"{fmt(m['mean_commanded_spring_success_n'])} | {fmt(m['mean_approach_speed_success_m_s'], 1000)} |"
+        )
     return "\n".join(lines)

@@ -28,7 +28,9 @@ PARTS = ("force", "delay", "total")
 QUANTILES = (50.0, 99.0, 99.9, 100.0)
 
 
-def magnitudes(shards: list[dict], clip: CorrectionClip) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def magnitudes(
+    shards: list[dict], clip: CorrectionClip
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """part -> (mm, deg), each (samples * K * A,), for dF, dD and dF + dD of the shards."""
     out = {part: ([], []) for part in PARTS}
     for shard in shards:
@@ -46,18 +48,35 @@ def run(cfg: DictConfig) -> dict:
     """Percentiles of the physical target magnitudes of this config's extracted targets (see the module doc)."""
     teacher_ckpt = runs.checkpoint(cfg, upstream("stage3", cfg))
     if not teacher_ckpt.is_file():
-        raise FileNotFoundError(f"{teacher_ckpt} does not exist: train stage 3 of this config first "
-                                "(`fdl train stage3 ...`)")
+        raise FileNotFoundError(
+            f"{teacher_ckpt} does not exist: train stage 3 of this config first "
+            "(`fdl train stage3 ...`)"
+        )
     key, _ = cache_key(cfg, teacher_ckpt)
     directory = Path(cfg.run.root) / "targets" / key
     files = sorted(glob.glob(str(directory / "episode_*.pt")))
     if not files:
-        raise FileNotFoundError(f"no extracted targets in {directory}: train stage 3 of this config first")
+        raise FileNotFoundError(
+            f"no extracted targets in {directory}: train stage 3 of this config first"
+        )
     normalizer = load_teacher(str(teacher_ckpt)).normalizer
     n_arms = normalizer.action_mean.numel() // 10
     index = torch.tensor(pose_indices(n_arms))
-    clip = CorrectionClip(normalizer.action_mean.double()[index], normalizer.action_std.double()[index], n_arms)
+    clip = CorrectionClip(
+        normalizer.action_mean.double()[index], normalizer.action_std.double()[index], n_arms
+    )
     mags = magnitudes([torch.load(f, weights_only=True) for f in files], clip)
-    quantiles = lambda v: dict(zip(("p50", "p99", "p99.9", "max"), np.percentile(v, QUANTILES).tolist(), strict=True))  # noqa: E731
-    return {"targets": str(directory), "episodes": len(files), "values": int(mags["force"][0].size),
-            **{part: {"translation_mm": quantiles(mm), "rotation_deg": quantiles(deg)} for part, (mm, deg) in mags.items()}}
+
+    def quantiles(v):
+        names = ("p50", "p99", "p99.9", "max")
+        return dict(zip(names, np.percentile(v, QUANTILES).tolist(), strict=True))
+
+    return {
+        "targets": str(directory),
+        "episodes": len(files),
+        "values": int(mags["force"][0].size),
+        **{
+            part: {"translation_mm": quantiles(mm), "rotation_deg": quantiles(deg)}
+            for part, (mm, deg) in mags.items()
+        },
+    }

@@ -26,27 +26,37 @@ from fdl.targets.extract import extract_episode
 
 TEACHER_FILE = os.path.join("fdl", "models", "teacher.py")
 # (part, method of fdl.models.temporal_teacher.TemporalTeacher): the teacher calls extract_episode makes
-PARTS = (("prefix encoding (images, instruction)", "encode_prefix"), ("reference chunks A_ref", "sample"),
-         ("paired cond / ref sampling", "sample_pair"))
+PARTS = (
+    ("prefix encoding (images, instruction)", "encode_prefix"),
+    ("reference chunks A_ref", "sample"),
+    ("paired cond / ref sampling", "sample_pair"),
+)
 
 
 def _cumulative(stats: pstats.Stats, function: str) -> float:
     """Cumulative seconds spent in the teacher's `function` (none of them calls another of PARTS)."""
-    return sum(entry[3] for (path, _, name), entry in stats.stats.items()
-               if name == function and path.endswith(TEACHER_FILE))
+    return sum(
+        entry[3]
+        for (path, _, name), entry in stats.stats.items()
+        if name == function and path.endswith(TEACHER_FILE)
+    )
 
 
 def measure(episodes: int = 3, **_) -> dict:
     """Samples/s and the time shares of extract_episode's parts; other `fdl bench` options are ignored."""
     cfg = compose(list(OVERLAYS), [])
     if not runs.finished(cfg, "stage2"):
-        raise FileNotFoundError(f"no finished stage-2 run at {runs.run_dir(cfg, 'stage2')}: train it first "
-                                "(`fdl train stage2 small tasks/usb_insertion`)")
+        raise FileNotFoundError(
+            f"no finished stage-2 run at {runs.run_dir(cfg, 'stage2')}: train it first "
+            "(`fdl train stage2 small tasks/usb_insertion`)"
+        )
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         teacher = load_teacher(str(runs.checkpoint(cfg, "stage2"))).eval()
-        dm = DemoDataModule(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
+        dm = DemoDataModule(
+            cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab
+        )
         dm.prepare_data()
         dm.setup("fit")
         chosen = list(range(min(episodes, len(dm.train_episodes))))
@@ -54,7 +64,9 @@ def measure(episodes: int = 3, **_) -> dict:
         start = time.perf_counter()
         profiler.enable()
         for j in chosen:
-            shard = extract_episode(teacher, dm.episodes[dm.train_episodes[j]], dm.train_windows[j], cfg)
+            shard = extract_episode(
+                teacher, dm.episodes[dm.train_episodes[j]], dm.train_windows[j], cfg
+            )
             samples += int(shard["time"].numel())
         profiler.disable()
         wall = time.perf_counter() - start

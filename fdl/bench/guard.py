@@ -25,7 +25,13 @@ from sim.env import Command, EnvConfig
 from sim.recorder import RecorderConfig, record_episode
 
 # (approach_speed, braking_distance, approach_zone): the default first, then looser ones
-SETTINGS = ((0.06, 0.03, 0.08), (0.08, 0.03, 0.12), (0.10, 0.03, 0.10), (0.12, 0.03, 0.08), (0.20, 0.03, 0.08))
+SETTINGS = (
+    (0.06, 0.03, 0.08),
+    (0.08, 0.03, 0.12),
+    (0.10, 0.03, 0.10),
+    (0.12, 0.03, 0.08),
+    (0.20, 0.03, 0.08),
+)
 PLUNGE_SEEDS = (0, 1, 2)
 
 
@@ -48,21 +54,32 @@ def _limits(setting, **kwargs) -> SafetyLimits:
     if setting == "off":
         return SafetyLimits(approach_guard=False, **kwargs)
     speed, braking, zone = setting
-    return SafetyLimits(approach_guard=True, approach_speed=speed, braking_distance=braking, approach_zone=zone,
-                        **kwargs)
+    return SafetyLimits(
+        approach_guard=True,
+        approach_speed=speed,
+        braking_distance=braking,
+        approach_zone=zone,
+        **kwargs,
+    )
 
 
 def _task(task: str, setting, episodes: int) -> dict:
-    env = sim.make_env(task, cameras=False, config=EnvConfig(limits=_limits(setting, reflex_force=np.inf)))
+    env = sim.make_env(
+        task, cameras=False, config=EnvConfig(limits=_limits(setting, reflex_force=np.inf))
+    )
     try:
         peak = max(plunge(env, seed, seconds=2.5)[0] for seed in PLUNGE_SEEDS)
     finally:
         env.close()
     config = RecorderConfig(env=EnvConfig(limits=_limits(setting)))
-    records = [record_episode(task, seed=seed, cameras=False, config=config) for seed in range(episodes)]
-    return {"plunge_peak_true_force_n": peak,
-            "expert_guard_ticks": [sum(arm["approach"] for arm in r.episode.safety) for r in records],
-            "expert_success": sum(r.success for r in records)}
+    records = [
+        record_episode(task, seed=seed, cameras=False, config=config) for seed in range(episodes)
+    ]
+    return {
+        "plunge_peak_true_force_n": peak,
+        "expert_guard_ticks": [sum(arm["approach"] for arm in r.episode.safety) for r in records],
+        "expert_success": sum(r.success for r in records),
+    }
 
 
 def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
@@ -71,8 +88,18 @@ def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
     for setting in ("off", *SETTINGS):
         per_task = {task: _task(task, setting, episodes) for task in tasks}
         name = setting if setting == "off" else "speed {}, braking {}, zone {}".format(*setting)
-        out[name] = {"worst_plunge_true_force_n": max(v["plunge_peak_true_force_n"] for v in per_task.values()),
-                     "tasks_with_changed_demonstrations": sum(any(v["expert_guard_ticks"]) for v in per_task.values()),
-                     "per_task": per_task}
-    return {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-            "episodes": episodes, "tasks": tasks, "settings": out}
+        out[name] = {
+            "worst_plunge_true_force_n": max(
+                v["plunge_peak_true_force_n"] for v in per_task.values()
+            ),
+            "tasks_with_changed_demonstrations": sum(
+                any(v["expert_guard_ticks"]) for v in per_task.values()
+            ),
+            "per_task": per_task,
+        }
+    return {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "episodes": episodes,
+        "tasks": tasks,
+        "settings": out,
+    }

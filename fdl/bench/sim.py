@@ -46,7 +46,9 @@ def _arms(task: str) -> int:
 
 
 def _control(task: str, episodes: int, approach_guard: bool = True) -> dict:
-    env = sim.make_env(task, cameras=False, config=EnvConfig(limits=SafetyLimits(approach_guard=approach_guard)))
+    env = sim.make_env(
+        task, cameras=False, config=EnvConfig(limits=SafetyLimits(approach_guard=approach_guard))
+    )
     totals = {"sim": 0.0, "wall": 0.0, "cpu": 0.0}
     for seed in range(episodes):
         obs = env.reset(seed=seed)
@@ -76,9 +78,15 @@ def _factors(totals: dict) -> dict:
 
 def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
     tasks = tasks or list(sim.TASKS)
-    per_task = {t: {"arms": _arms(t), "control": _factors(_control(t, episodes)),
-                    "control_unguarded": _factors(_control(t, episodes, approach_guard=False)),
-                    "collect": _factors(_collect(t, episodes))} for t in tasks}
+    per_task = {
+        t: {
+            "arms": _arms(t),
+            "control": _factors(_control(t, episodes)),
+            "control_unguarded": _factors(_control(t, episodes, approach_guard=False)),
+            "collect": _factors(_collect(t, episodes)),
+        }
+        for t in tasks
+    }
 
     def mean(kind, clock, bimanual=False):
         values = [v[kind][clock] for v in per_task.values() if (v["arms"] > 1) == bimanual]
@@ -98,5 +106,7 @@ def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
         "realtime_factor_control_bimanual_wall": mean("control", "wall", bimanual=True),
         "realtime_factor_collect_bimanual_wall": mean("collect", "wall", bimanual=True),
         "realtime_factor_control_unguarded": mean("control_unguarded", "cpu"),
-        "realtime_factor_control_bimanual_unguarded": mean("control_unguarded", "cpu", bimanual=True),
+        "realtime_factor_control_bimanual_unguarded": mean(
+            "control_unguarded", "cpu", bimanual=True
+        ),
     }

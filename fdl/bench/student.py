@@ -82,46 +82,77 @@ def _timed_together(fns: list, warmup: int, passes: int, block: int = 100) -> li
 
 def _teacher(cfg):
     vocab = InstructionTokenizer.from_instructions([INSTRUCTION]).vocab
-    return TemporalTeacher.from_config(cfg, vocab, n_arms=N_ARMS, n_cameras=len(cfg.data.cameras)).eval()
+    return TemporalTeacher.from_config(
+        cfg, vocab, n_arms=N_ARMS, n_cameras=len(cfg.data.cameras)
+    ).eval()
 
 
 def _student_figures(cfg, teacher, history: int, warmup: int, passes: int) -> dict:
-    student = CorrectionStudent(StudentConfig.from_mapping(cfg.student), N_ARMS, int(cfg.model.d_model)).eval()
+    student = CorrectionStudent(
+        StudentConfig.from_mapping(cfg.student), N_ARMS, int(cfg.model.d_model)
+    ).eval()
     g = torch.Generator().manual_seed(1)
-    batch = random_batch(teacher, 1, image_size=int(cfg.data.image_size), history=history, generator=g)
+    batch = random_batch(
+        teacher, 1, image_size=int(cfg.data.image_size), history=history, generator=g
+    )
     with torch.inference_mode():
         context = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
-    inputs = random_inputs(student, 1, n_context=context.tokens.shape[1], history=history, generator=g)
-    inputs.update(context=context, force=batch["force"], force_mask=batch["force_mask"], state=batch["state"])
+    inputs = random_inputs(
+        student, 1, n_context=context.tokens.shape[1], history=history, generator=g
+    )
+    inputs.update(
+        context=context, force=batch["force"], force_mask=batch["force_mask"], state=batch["state"]
+    )
     fused = student.compile_inference()  # the path deployment runs
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "student.onnx"
         export_student(student, path, n_context=int(context.tokens.shape[1]), history=history)
         exported = OnnxStudent(path, threads=1)  # what deploy.student_backend=onnx runs
         with torch.inference_mode():
-            seconds, onnx_seconds = _timed_together([lambda: fused(**inputs), lambda: exported(**inputs)], warmup,
-                                                    passes)
+            seconds, onnx_seconds = _timed_together(
+                [lambda: fused(**inputs), lambda: exported(**inputs)], warmup, passes
+            )
             d_f, d_d = fused(**inputs)
-            onnx_diff = max(float((a - b).abs().max()) for a, b in zip(exported(**inputs), (d_f, d_d), strict=True))
+            onnx_diff = max(
+                float((a - b).abs().max())
+                for a, b in zip(exported(**inputs), (d_f, d_d), strict=True)
+            )
     with torch.no_grad():
         no_grad = _timed(lambda: fused(**inputs), warmup, passes)
     if not (bool(torch.isfinite(d_f).all()) and bool(torch.isfinite(d_d).all())):
         raise RuntimeError("the student's corrections are not finite")
     return {
-        "d_model": student.d_model, "d_prefix": student.d_prefix, "prefix_tokens": int(context.tokens.shape[1]),
-        "history_steps": history, "K": student.k_steps, "heads": student.config.heads,
-        "parameters": count_parameters(student), "passes": len(seconds),
-        "ms_median": _ms(seconds), "ms_p10": _ms(seconds, 0.1), "ms_p90": _ms(seconds, 0.9),
+        "d_model": student.d_model,
+        "d_prefix": student.d_prefix,
+        "prefix_tokens": int(context.tokens.shape[1]),
+        "history_steps": history,
+        "K": student.k_steps,
+        "heads": student.config.heads,
+        "parameters": count_parameters(student),
+        "passes": len(seconds),
+        "ms_median": _ms(seconds),
+        "ms_p10": _ms(seconds, 0.1),
+        "ms_p90": _ms(seconds, 0.9),
         "no_grad_ms_median": _ms(no_grad),
-        "onnx_ms_median": _ms(onnx_seconds), "onnx_ms_p90": _ms(onnx_seconds, 0.9), "onnx_max_abs_diff": onnx_diff,
-        "onnx_opset": OPSET, "onnxruntime": require("onnxruntime").__version__,
+        "onnx_ms_median": _ms(onnx_seconds),
+        "onnx_ms_p90": _ms(onnx_seconds, 0.9),
+        "onnx_max_abs_diff": onnx_diff,
+        "onnx_opset": OPSET,
+        "onnxruntime": require("onnxruntime").__version__,
     }
 
 
 def _reference_seconds(cfg, teacher, history: int, warmup: int, passes: int) -> list[float]:
-    batch = random_batch(teacher, 1, image_size=int(cfg.data.image_size), history=history,
-                         generator=torch.Generator().manual_seed(0))
-    eps = torch.randn(1, teacher.horizon, teacher.action_dim, generator=torch.Generator().manual_seed(0))
+    batch = random_batch(
+        teacher,
+        1,
+        image_size=int(cfg.data.image_size),
+        history=history,
+        generator=torch.Generator().manual_seed(0),
+    )
+    eps = torch.randn(
+        1, teacher.horizon, teacher.action_dim, generator=torch.Generator().manual_seed(0)
+    )
 
     def reference():
         prefix = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
@@ -140,7 +171,9 @@ def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats:
     g = torch.Generator().manual_seed(2)
     query = random_batch(teacher, queries, image_size=size, history=history, generator=g)
     corr = random_batch(teacher, samples, image_size=size, history=history, generator=g)
-    k = torch.arange(samples) * queries // samples  # the query selected by each correction sample (sorted in time)
+    k = (
+        torch.arange(samples) * queries // samples
+    )  # the query selected by each correction sample (sorted in time)
     eps = torch.randn(queries, teacher.horizon, teacher.action_dim, generator=g)
     chunks = torch.arange(samples).split(chunk)
 
@@ -155,10 +188,13 @@ def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats:
             if reuse:
                 p = prefix.take(kc)
             else:
-                p = teacher.encode_prefix(query["images"][kc], query["tokens"][kc], query["token_mask"][kc])
+                p = teacher.encode_prefix(
+                    query["images"][kc], query["tokens"][kc], query["token_mask"][kc]
+                )
             prefix_s += time.perf_counter() - start
-            cond, ref = teacher.sample_pair(p, corr["state"][index], (corr["force"][index], corr["force_mask"][index]),
-                                            eps[kc])
+            cond, ref = teacher.sample_pair(
+                p, corr["state"][index], (corr["force"][index], corr["force_mask"][index]), eps[kc]
+            )
         if not (bool(torch.isfinite(cond).all()) and bool(torch.isfinite(ref).all())):
             raise RuntimeError("the paired chunks are not finite")
         return prefix_s
@@ -174,24 +210,48 @@ def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats:
                 prefix_seconds[reuse].append(run(reuse))
                 seconds[reuse].append(time.perf_counter() - start)
     reuse_s, recompute_s = statistics.median(seconds[True]), statistics.median(seconds[False])
-    return {"queries": queries, "samples": samples, "chunk": chunk, "repeats": repeats,
-            "reuse_s_median": reuse_s, "recompute_s_median": recompute_s,
-            "sample_prefixes_reuse_s_median": statistics.median(prefix_seconds[True]),  # prefix.take
-            "sample_prefixes_recompute_s_median": statistics.median(prefix_seconds[False]),  # encode_prefix
-            "samples_per_s": samples / reuse_s, "recompute_samples_per_s": samples / recompute_s,
-            "speedup": recompute_s / reuse_s}
+    return {
+        "queries": queries,
+        "samples": samples,
+        "chunk": chunk,
+        "repeats": repeats,
+        "reuse_s_median": reuse_s,
+        "recompute_s_median": recompute_s,
+        "sample_prefixes_reuse_s_median": statistics.median(prefix_seconds[True]),  # prefix.take
+        "sample_prefixes_recompute_s_median": statistics.median(
+            prefix_seconds[False]
+        ),  # encode_prefix
+        "samples_per_s": samples / reuse_s,
+        "recompute_samples_per_s": samples / recompute_s,
+        "speedup": recompute_s / reuse_s,
+    }
 
 
-def measure(warmup_passes: int = 200, passes: int = 2000, reference_warmup: int = 5, reference_passes: int = 50,
-            queries: int = 4, samples: int = 64, extraction_repeats: int = 5, **_) -> dict:
+def measure(
+    warmup_passes: int = 200,
+    passes: int = 2000,
+    reference_warmup: int = 5,
+    reference_passes: int = 50,
+    queries: int = 4,
+    samples: int = 64,
+    extraction_repeats: int = 5,
+    **_,
+) -> dict:
     """Student, reference and extraction figures of the small profile; the headline keys at top level.
 
     Other keyword arguments of `fdl bench` (episodes, tasks) do not apply and are ignored.
     """
-    if passes < 1000 or reference_passes < 50 or extraction_repeats < 1 or not 1 <= queries <= samples:
-        raise ValueError(f"need passes >= 1000, reference_passes >= 50, extraction_repeats >= 1 and "
-                         f"1 <= queries <= samples, got {passes}, {reference_passes}, {extraction_repeats}, "
-                         f"{queries}, {samples}")
+    if (
+        passes < 1000
+        or reference_passes < 50
+        or extraction_repeats < 1
+        or not 1 <= queries <= samples
+    ):
+        raise ValueError(
+            f"need passes >= 1000, reference_passes >= 50, extraction_repeats >= 1 and "
+            f"1 <= queries <= samples, got {passes}, {reference_passes}, {extraction_repeats}, "
+            f"{queries}, {samples}"
+        )
     threads, rng = torch.get_num_threads(), torch.get_rng_state()
     load_start = os.getloadavg()[0]
     torch.set_num_threads(1)
@@ -206,8 +266,13 @@ def measure(warmup_passes: int = 200, passes: int = 2000, reference_warmup: int 
     finally:
         torch.set_num_threads(threads)
         torch.set_rng_state(rng)
-    reference = {"passes": len(reference_s), "sample_steps": int(cfg.flow.sample_steps), "d_model": int(cfg.model.d_model),
-                 "ms_median": _ms(reference_s), "ms_p90": _ms(reference_s, 0.9)}
+    reference = {
+        "passes": len(reference_s),
+        "sample_steps": int(cfg.flow.sample_steps),
+        "d_model": int(cfg.model.d_model),
+        "ms_median": _ms(reference_s),
+        "ms_p90": _ms(reference_s, 0.9),
+    }
     return {
         "profile": "small",
         "student": student,
@@ -224,5 +289,7 @@ def measure(warmup_passes: int = 200, passes: int = 2000, reference_warmup: int 
         "extraction_speedup": extraction["speedup"],
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
         "threads": 1,
-        "load_average_1min": os.getloadavg()[0],  # other processes on the machine make the figures noisier
+        "load_average_1min": os.getloadavg()[
+            0
+        ],  # other processes on the machine make the figures noisier
     }

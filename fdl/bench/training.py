@@ -43,17 +43,34 @@ def _step_ms(stage: str, cfg, dm, warmup_steps: int, steps: int) -> float:
     """Median wall ms between consecutive step starts after the warmup, for a fresh module of `stage`."""
     L.seed_everything(0, verbose=False)
     timer = StepTimer()
-    trainer = L.Trainer(max_steps=warmup_steps + steps + 1, max_epochs=-1, accelerator="cpu", devices=1,
-                        precision=cfg.trainer.precision, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
-                        num_sanity_val_steps=0, deterministic=True, callbacks=[timer])
+    trainer = L.Trainer(
+        max_steps=warmup_steps + steps + 1,
+        max_epochs=-1,
+        accelerator="cpu",
+        devices=1,
+        precision=cfg.trainer.precision,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        deterministic=True,
+        callbacks=[timer],
+    )
     trainer.fit(stage_module(stage, cfg, dm), datamodule=dm)
     starts = timer.starts[warmup_steps:]
     return 1000.0 * statistics.median(b - a for a, b in zip(starts, starts[1:], strict=False))
 
 
-def measure(threads: list[int] | None = None, workers: list[int] | None = None, warmup_steps: int = 5,
-            steps: int = 30, overrides: list[str] | None = None, **_) -> dict:
+def measure(
+    threads: list[int] | None = None,
+    workers: list[int] | None = None,
+    warmup_steps: int = 5,
+    steps: int = 30,
+    overrides: list[str] | None = None,
+    **_,
+) -> dict:
     """Per stage and (threads, loader workers): step ms and samples/s; the fastest and the default's at top level.
 
     Other keyword arguments of `fdl bench` (episodes, tasks, batch) do not apply and are ignored.
@@ -83,22 +100,36 @@ def measure(threads: list[int] | None = None, workers: list[int] | None = None, 
                     torch.set_num_threads(t)
                     dm.cfg.data.num_workers = w  # read when the loaders are built, at every fit
                     ms = _step_ms(stage, cfg, dm, warmup_steps, steps)
-                    figures[f"threads{t}_workers{w}"] = {"threads": t, "workers": w, "step_ms_median": round(ms, 2),
-                                                         "samples_per_s": round(cfg.data.batch_size * 1000.0 / ms, 1)}
+                    figures[f"threads{t}_workers{w}"] = {
+                        "threads": t,
+                        "workers": w,
+                        "step_ms_median": round(ms, 2),
+                        "samples_per_s": round(cfg.data.batch_size * 1000.0 / ms, 1),
+                    }
                 best = max(figures, key=lambda k: figures[k]["samples_per_s"])
                 mine = figures.get(f"threads{default[0]}_workers{default[1]}")
-                per_stage[stage] = {"batch_size": int(cfg.data.batch_size), "settings": figures, "fastest": best,
-                                    "default": mine and f"threads{default[0]}_workers{default[1]}"}
+                per_stage[stage] = {
+                    "batch_size": int(cfg.data.batch_size),
+                    "settings": figures,
+                    "fastest": best,
+                    "default": mine and f"threads{default[0]}_workers{default[1]}",
+                }
     finally:
         torch.set_num_threads(saved_threads)
         for lg, level in zip(quiet, levels, strict=True):
             lg.setLevel(level)
-    headline = {f"{s}_samples_per_s_{which}": per_stage[s]["settings"][per_stage[s][which]]["samples_per_s"]
-                for s in per_stage if "settings" in per_stage[s] for which in ("fastest", "default")
-                if per_stage[s][which]}
+    headline = {
+        f"{s}_samples_per_s_{which}": per_stage[s]["settings"][per_stage[s][which]]["samples_per_s"]
+        for s in per_stage
+        if "settings" in per_stage[s]
+        for which in ("fastest", "default")
+        if per_stage[s][which]
+    }
     return {
         "machine": f"{platform.processor() or platform.machine()}, {cpus} cores",
-        "load_average_1min": os.getloadavg()[0],  # other processes on the machine make the figures noisier
+        "load_average_1min": os.getloadavg()[
+            0
+        ],  # other processes on the machine make the figures noisier
         "torch": torch.__version__,
         "profile": OVERLAYS[0],
         "stages": per_stage,

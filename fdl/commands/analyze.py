@@ -10,32 +10,56 @@ ANALYSES = ("force-sensitivity", "model-seeds", "peak-force", "target-magnitudes
 
 
 def add_parser(sub) -> None:
-    parser = sub.add_parser("analyze", help="analyses of trained runs and evaluations (force-sensitivity, peak-force)",
-                            description="force-sensitivity: on every validation window, how far the stage-2 "
-                                        "teacher's chunk moves when the recorded wrench history is replaced by the "
-                                        "agnostic mode (and, as a control, by a measured zero wrench), stratified by "
-                                        "the true contact force. Writes force_sensitivity.json into the stage-2 run. "
-                                        "peak-force: where and why each traced trial of an `fdl eval` output "
-                                        "directory (--eval DIR) reaches its peak contact force; writes "
-                                        "peak_force.json there. target-magnitudes: percentiles of the "
-                                        "translation (mm) and rotation (deg) of the extracted stage-3 targets, the "
-                                        "figures the executor's clipping bounds are derived from. model-seeds: "
-                                        "the evaluations of several model seeds (--eval DIR DIR ..., one `fdl eval` "
-                                        "or `fdl study latency` output each) side by side and pooled; writes "
-                                        "model_seeds.md/.json and plots/model_seeds.png under --out.")
+    parser = sub.add_parser(
+        "analyze",
+        help="analyses of trained runs and evaluations (force-sensitivity, peak-force)",
+        description="force-sensitivity: on every validation window, how far the stage-2 "
+        "teacher's chunk moves when the recorded wrench history is replaced by the "
+        "agnostic mode (and, as a control, by a measured zero wrench), stratified by "
+        "the true contact force. Writes force_sensitivity.json into the stage-2 run. "
+        "peak-force: where and why each traced trial of an `fdl eval` output "
+        "directory (--eval DIR) reaches its peak contact force; writes "
+        "peak_force.json there. target-magnitudes: percentiles of the "
+        "translation (mm) and rotation (deg) of the extracted stage-3 targets, the "
+        "figures the executor's clipping bounds are derived from. model-seeds: "
+        "the evaluations of several model seeds (--eval DIR DIR ..., one `fdl eval` "
+        "or `fdl study latency` output each) side by side and pooled; writes "
+        "model_seeds.md/.json and plots/model_seeds.png under --out.",
+    )
     parser.add_argument("analysis", choices=ANALYSES)
-    parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
-                                                  "and key=value overrides, applied left to right")
-    parser.add_argument("--eval", dest="eval_dirs", nargs="+", default=None, metavar="DIR",
-                        help="peak-force: the output directory of an `fdl eval` run with traces (--traces N); "
-                             "model-seeds: one evaluation directory per model seed")
+    parser.add_argument(
+        "config",
+        nargs="*",
+        help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
+        "and key=value overrides, applied left to right",
+    )
+    parser.add_argument(
+        "--eval",
+        dest="eval_dirs",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="peak-force: the output directory of an `fdl eval` run with traces (--traces N); "
+        "model-seeds: one evaluation directory per model seed",
+    )
     parser.add_argument("--out", default=None, help="model-seeds: where to write the comparison")
-    parser.add_argument("--labels", nargs="+", default=None, help="model-seeds: a name per --eval directory "
-                                                                   "(default: the directories' names)")
-    parser.add_argument("--dataset", default=None,
-                        help="peak-force: a demonstration dataset directory, analysed as the row 'expert'")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)")
+    parser.add_argument(
+        "--labels",
+        nargs="+",
+        default=None,
+        help="model-seeds: a name per --eval directory (default: the directories' names)",
+    )
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        help="peak-force: a demonstration dataset directory, analysed as the row 'expert'",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -53,8 +77,10 @@ def run(args) -> int:
 
     overlays, overrides = split_cli(args.config)
     report = force_sensitivity.run(compose(overlays, overrides), threads=args.threads)
-    print(f"force sensitivity of {report['checkpoint']} on {report['windows']} validation windows "
-          f"(episodes {report['val_episodes']}):")
+    print(
+        f"force sensitivity of {report['checkpoint']} on {report['windows']} validation windows "
+        f"(episodes {report['val_episodes']}):"
+    )
     print(force_sensitivity.markdown_table(report))
     print(f"written: {report['path']}")
     print(json.dumps(report))
@@ -68,14 +94,20 @@ def _peak_force(args) -> int:
     from fdl.runs import write_json_atomic
 
     if args.eval_dirs is None or len(args.eval_dirs) != 1 or args.config:
-        raise SystemExit("fdl analyze peak-force takes --eval DIR (one fdl eval output directory) and no config")
+        raise SystemExit(
+            "fdl analyze peak-force takes --eval DIR (one fdl eval output directory) and no config"
+        )
     report = peak_force.analyze(args.eval_dirs[0], args.dataset)
     path = Path(args.eval_dirs[0]) / "peak_force.json"
     write_json_atomic(path, report)
     print("peak contact force causes per method (successful / all traced trials):")
     print(peak_force.markdown_table(report))
     print(f"written: {path}")
-    print(json.dumps({m: {"all": v["all"], "success": v["success"]} for m, v in report["methods"].items()}))
+    print(
+        json.dumps(
+            {m: {"all": v["all"], "success": v["success"]} for m, v in report["methods"].items()}
+        )
+    )
     return 0
 
 
@@ -83,14 +115,22 @@ def _model_seeds(args) -> int:
     from fdl.analysis import model_seeds
 
     if not args.eval_dirs or args.out is None or args.config:
-        raise SystemExit("fdl analyze model-seeds takes --eval DIR DIR ... (one evaluation per model seed), --out DIR "
-                         "and no config")
+        raise SystemExit(
+            "fdl analyze model-seeds takes --eval DIR DIR ... (one evaluation per model seed), --out DIR "
+            "and no config"
+        )
     try:
         report = model_seeds.run(args.eval_dirs, args.out, args.labels)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"fdl analyze model-seeds: {err}") from err
     print(model_seeds.markdown_table(report))
     print(f"written: {args.out}/model_seeds.md, model_seeds.json, plots/model_seeds.png")
-    print(json.dumps({m: {"latency_s": c["latency_s"], "pooled": c["pooled"], "spread": c["spread"]}
-                      for m, c in report["methods"].items()}))
+    print(
+        json.dumps(
+            {
+                m: {"latency_s": c["latency_s"], "pooled": c["pooled"], "spread": c["spread"]}
+                for m, c in report["methods"].items()
+            }
+        )
+    )
     return 0

@@ -16,11 +16,19 @@ def _targets() -> list[str]:
 def add_parser(sub) -> None:
     parser = sub.add_parser("bench", help="benchmarks that print JSON")
     parser.add_argument("target", choices=_targets())
-    parser.add_argument("--json", action="store_true", help="end with one JSON line (always printed)")
-    parser.add_argument("--episodes", type=int, default=3, help="episodes per task where applicable")
+    parser.add_argument(
+        "--json", action="store_true", help="end with one JSON line (always printed)"
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=3, help="episodes per task where applicable"
+    )
     parser.add_argument("--tasks", nargs="*", default=None, help="tasks to measure (default: all)")
-    parser.add_argument("--batch", type=int, default=None, help="lockstep batch width where applicable "
-                                                                 "(default deploy.batch)")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        help="lockstep batch width where applicable (default deploy.batch)",
+    )
     parser.set_defaults(run=run)
 
 

@@ -9,16 +9,26 @@ from sim.dataset import Dataset
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("inspect", help="summarize a dataset; --plot draws forces and camera frames",
-                              description="Validate a dataset, print its episodes, durations, measured stream rates, "
-                                          "keys and cameras; with --plot write a PNG of one episode.")
+    p = subparsers.add_parser(
+        "inspect",
+        help="summarize a dataset; --plot draws forces and camera frames",
+        description="Validate a dataset, print its episodes, durations, measured stream rates, "
+        "keys and cameras; with --plot write a PNG of one episode.",
+    )
     p.add_argument("path", help="dataset directory")
-    p.add_argument("--episode", type=int, default=None,
-                   help="episode index to plot, 0..episodes-1 in seed order (default 0); an index out of range is "
-                        "an error, with or without --plot")
-    p.add_argument("--plot", metavar="OUT.png",
-                   help="write a PNG of the episode's forces and camera frames; OUT.png's directory must already "
-                        "exist (no directory is created: an error says which one is missing)")
+    p.add_argument(
+        "--episode",
+        type=int,
+        default=None,
+        help="episode index to plot, 0..episodes-1 in seed order (default 0); an index out of range is "
+        "an error, with or without --plot",
+    )
+    p.add_argument(
+        "--plot",
+        metavar="OUT.png",
+        help="write a PNG of the episode's forces and camera frames; OUT.png's directory must already "
+        "exist (no directory is created: an error says which one is missing)",
+    )
     p.set_defaults(run=run)
 
 

@@ -10,22 +10,42 @@ from pathlib import Path
 
 def add_parser(sub) -> None:
     parser = sub.add_parser(
-        "report", help="rebuild RESULTS.md's tables from the records under results/ (no run directory needed)",
+        "report",
+        help="rebuild RESULTS.md's tables from the records under results/ (no run directory needed)",
         description="Reads every record under --results (fdl eval --record TABLE writes them; --add turns a "
-                    "finished evaluation into records) and rewrites the generated blocks of --out (Table II, "
-                    "Table III, Table IV, the latency study, Table V, the list of records) with exact intervals, "
-                    "paired comparisons with ForceDelta and Holm's correction; prose outside the blocks is kept. "
-                    "--check writes nothing and exits 1 when --out differs from what the records give.")
-    parser.add_argument("--results", default="results", help="the records' directory (default results)")
-    parser.add_argument("--out", default="RESULTS.md", help="the document holding the blocks (default RESULTS.md)")
-    parser.add_argument("--check", action="store_true", help="exit 1 if --out is not what the records give")
-    parser.add_argument("--json", action="store_true",
-                        help="print the records' per-seed counts as one JSON object on the last line")
-    parser.add_argument("--add", metavar="EVAL_DIR", default=None,
-                        help="first write the records of a finished evaluation (its --out directory)")
-    parser.add_argument("--table", default=None, help="with --add: the table its cells belong to "
-                                                      "(table2, table4, latency, unseen)")
-    parser.add_argument("--command", default=None, help="with --add: the command that made the evaluation")
+        "finished evaluation into records) and rewrites the generated blocks of --out (Table II, "
+        "Table III, Table IV, the latency study, Table V, the list of records) with exact intervals, "
+        "paired comparisons with ForceDelta and Holm's correction; prose outside the blocks is kept. "
+        "--check writes nothing and exits 1 when --out differs from what the records give.",
+    )
+    parser.add_argument(
+        "--results", default="results", help="the records' directory (default results)"
+    )
+    parser.add_argument(
+        "--out", default="RESULTS.md", help="the document holding the blocks (default RESULTS.md)"
+    )
+    parser.add_argument(
+        "--check", action="store_true", help="exit 1 if --out is not what the records give"
+    )
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print the records' per-seed counts as one JSON object on the last line",
+    )
+    parser.add_argument(
+        "--add",
+        metavar="EVAL_DIR",
+        default=None,
+        help="first write the records of a finished evaluation (its --out directory)",
+    )
+    parser.add_argument(
+        "--table",
+        default=None,
+        help="with --add: the table its cells belong to (table2, table4, latency, unseen)",
+    )
+    parser.add_argument(
+        "--command", default=None, help="with --add: the command that made the evaluation"
+    )
     parser.set_defaults(run=run)
 
 
@@ -33,7 +53,9 @@ def run(args) -> int:
     from fdl.evaluate import records, report
 
     if (args.add is None) != (args.table is None):
-        raise ValueError("--add and --table go together: fdl report --add runs/eval/<dir> --table table2")
+        raise ValueError(
+            "--add and --table go together: fdl report --add runs/eval/<dir> --table table2"
+        )
     if args.add is not None:
         for path in records.write(args.add, args.table, args.results, args.command):
             print(f"recorded {path}")
@@ -43,9 +65,18 @@ def run(args) -> int:
     made = report.render(current, report.blocks(found))
     if args.check:
         if made != current:
-            sys.stdout.writelines(difflib.unified_diff(current.splitlines(True), made.splitlines(True),
-                                                       str(out), "from the records", n=1))
-            print(f"{out} is not what the {len(found)} records under {args.results} give: run fdl report")
+            sys.stdout.writelines(
+                difflib.unified_diff(
+                    current.splitlines(True),
+                    made.splitlines(True),
+                    str(out),
+                    "from the records",
+                    n=1,
+                )
+            )
+            print(
+                f"{out} is not what the {len(found)} records under {args.results} give: run fdl report"
+            )
             return 1
         print(f"{out} is what the {len(found)} records under {args.results} give")
     elif made != current:

@@ -10,8 +10,12 @@ from fdl.config import compose, split_cli
 def add_parser(sub) -> None:
     parser = sub.add_parser("train", help="train a stage; upstream stages run first if unfinished")
     parser.add_argument("stage", choices=["stage1", "stage2", "stage3"])
-    parser.add_argument("config", nargs="*", help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
-                                                  "and key=value overrides, applied left to right")
+    parser.add_argument(
+        "config",
+        nargs="*",
+        help="overlays (smoke, tasks/usb_insertion, baselines/forcevla, a path) "
+        "and key=value overrides, applied left to right",
+    )
     parser.set_defaults(run=run)
 
 

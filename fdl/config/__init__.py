@@ -17,13 +17,21 @@ import os
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, MissingMandatoryValue, OmegaConfBaseException, ValidationError
+from omegaconf.errors import (
+    ConfigKeyError,
+    MissingMandatoryValue,
+    OmegaConfBaseException,
+    ValidationError,
+)
 
 from fdl.config import checks
 from fdl.config.schema import Config
 from sim import TASKS, task_cameras
 
-METHOD_OVERLAY_FOLDERS = ("ablations", "baselines")  # configs/<folder>/<name>.yaml: a method's own overlay
+METHOD_OVERLAY_FOLDERS = (
+    "ablations",
+    "baselines",
+)  # configs/<folder>/<name>.yaml: a method's own overlay
 OVERLAY_FOLDERS = ("profiles", "tasks", *METHOD_OVERLAY_FOLDERS)
 
 
@@ -38,7 +46,11 @@ def config_dir() -> Path:
 
 def available_overlays() -> list[str]:
     root = config_dir()
-    return sorted(str(p.relative_to(root).with_suffix("")) for f in OVERLAY_FOLDERS for p in (root / f).glob("*.yaml"))
+    return sorted(
+        str(p.relative_to(root).with_suffix(""))
+        for f in OVERLAY_FOLDERS
+        for p in (root / f).glob("*.yaml")
+    )
 
 
 def overlay_path(name: str) -> Path:
@@ -47,16 +59,25 @@ def overlay_path(name: str) -> Path:
     if direct.suffix in (".yaml", ".yml") and direct.is_file():
         return direct
     if direct.exists() and (direct.is_dir() or direct.suffix not in ("", ".yaml", ".yml")):
-        raise ConfigError(f"overlay {name!r} exists but is not a .yaml file; pass an overlay file or an overlay name "
-                          f"(available: {available_overlays()})")
+        raise ConfigError(
+            f"overlay {name!r} exists but is not a .yaml file; pass an overlay file or an overlay name "
+            f"(available: {available_overlays()})"
+        )
     root, stem = config_dir(), name.removesuffix(".yaml")
-    candidates = [root / f"{stem}.yaml"] + [root / folder / f"{stem}.yaml" for folder in OVERLAY_FOLDERS]
+    candidates = [root / f"{stem}.yaml"] + [
+        root / folder / f"{stem}.yaml" for folder in OVERLAY_FOLDERS
+    ]
     found = [c for c in candidates if c.is_file()]
     if len(found) > 1:
-        raise ConfigError(f"overlay {name!r} is ambiguous: {[str(f.relative_to(root)) for f in found]}; name its folder")
+        raise ConfigError(
+            f"overlay {name!r} is ambiguous: {[str(f.relative_to(root)) for f in found]}; name its folder"
+        )
     if not found:
         by_name = {Path(o).name: o for o in available_overlays()}
-        close = [by_name.get(c, c) for c in difflib.get_close_matches(Path(stem).name, list(by_name), n=3, cutoff=0.6)]
+        close = [
+            by_name.get(c, c)
+            for c in difflib.get_close_matches(Path(stem).name, list(by_name), n=3, cutoff=0.6)
+        ]
         hint = f"; did you mean {close}?" if close else f"; available: {available_overlays()}"
         raise ConfigError(f"no overlay named {name!r} in {root}{hint}")
     return found[0]
@@ -73,7 +94,9 @@ def _explain(err: OmegaConfBaseException, cfg: DictConfig, source: str) -> Confi
         hint = f"did you mean '{prefix}{close[0]}'?" if close else f"valid keys here: {valid}"
         return ConfigError(f"unknown config key '{key}' in {source}; {hint}")
     if isinstance(err, ValidationError):
-        return ConfigError(f"wrong type for config key '{key}' in {source}: {err.msg.splitlines()[0]}")
+        return ConfigError(
+            f"wrong type for config key '{key}' in {source}: {err.msg.splitlines()[0]}"
+        )
     return ConfigError(f"bad config key '{key}' in {source}: {err.msg}")
 
 
@@ -84,15 +107,22 @@ def _load_overlay(path: Path) -> DictConfig:
     except Exception as err:  # YAML syntax errors come from several libraries
         raise ConfigError(f"overlay {path} is not valid YAML: {str(err).splitlines()[0]}") from None
     if not isinstance(layer, DictConfig):
-        raise ConfigError(f"overlay {path} holds a YAML {type(layer).__name__.removesuffix('Config').lower()} at its "
-                          "top level; an overlay is a mapping of config keys, e.g. `model: {d_model: 64}`")
+        raise ConfigError(
+            f"overlay {path} holds a YAML {type(layer).__name__.removesuffix('Config').lower()} at its "
+            "top level; an overlay is a mapping of config keys, e.g. `model: {d_model: 64}`"
+        )
     return layer
 
 
-def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
+def compose(
+    overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | tuple[str, ...] = ()
+) -> DictConfig:
     """The validated run configuration: schema <- base.yaml <- overlays <- key=value overrides."""
     cfg = OmegaConf.structured(Config)
-    layers = [(str(p), _load_overlay(p)) for p in [config_dir() / "base.yaml", *map(overlay_path, overlays)]]
+    layers = [
+        (str(p), _load_overlay(p))
+        for p in [config_dir() / "base.yaml", *map(overlay_path, overlays)]
+    ]
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not of the form key=value")
@@ -107,7 +137,9 @@ def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | t
         OmegaConf.resolve(cfg)
     except (OmegaConfBaseException, MissingMandatoryValue) as err:
         raise ConfigError(f"cannot resolve config: {err}") from None
-    if cfg.data.cameras is None and cfg.task.name in TASKS:  # an unknown task is reported by the checks below
+    if (
+        cfg.data.cameras is None and cfg.task.name in TASKS
+    ):  # an unknown task is reported by the checks below
         cfg.data.cameras = list(task_cameras(cfg.task.name))
     invalid = checks.problems(Config, cfg)
     if invalid:
@@ -118,7 +150,9 @@ def compose(overlays: list[str] | tuple[str, ...] = (), overrides: list[str] | t
 def for_task(cfg: DictConfig, task: str) -> DictConfig:
     """cfg with task.name = task; cameras that are the config's task's own (data.cameras: null) become the new
     task's (a two-arm task renders a second wrist camera), any other camera list is kept."""
-    follows = cfg.data.cameras is None or list(cfg.data.cameras) == list(task_cameras(cfg.task.name))
+    follows = cfg.data.cameras is None or list(cfg.data.cameras) == list(
+        task_cameras(cfg.task.name)
+    )
     update = {"task": {"name": task}}
     if follows:
         update["data"] = {"cameras": list(task_cameras(task))}

@@ -34,17 +34,25 @@ class Range:
             return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
         if self.low is not None:
             return f"{'>' if self.low_open else '>='} {self.low:g}"
-        return f"{'<' if self.high_open else '<='} {self.high:g}" if self.high is not None else "finite"
+        return (
+            f"{'<' if self.high_open else '<='} {self.high:g}"
+            if self.high is not None
+            else "finite"
+        )
 
     def problem(self, value) -> str | None:
-        items = list(value) if isinstance(value, Sequence) and not isinstance(value, str) else [value]
+        items = (
+            list(value) if isinstance(value, Sequence) and not isinstance(value, str) else [value]
+        )
         if not items:
             return "must not be empty"
         for x in items:
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
                 return f"must be a finite number {self}"
             too_low = self.low is not None and (x <= self.low if self.low_open else x < self.low)
-            too_high = self.high is not None and (x >= self.high if self.high_open else x > self.high)
+            too_high = self.high is not None and (
+                x >= self.high if self.high_open else x > self.high
+            )
             if too_low or too_high:
                 return f"must be {self}" if len(items) == 1 else f"every element must be {self}"
         return None
@@ -149,30 +157,58 @@ def _divides(rate, base) -> bool:
 
 # (keys, holds(cfg), what must hold): rules tying keys together, checked once every key is in range.
 RELATIONS: list[tuple[tuple[str, ...], Callable[[DictConfig], bool], str]] = [
-    (("model.d_model", "model.n_heads"), lambda c: c.model.d_model % c.model.n_heads == 0,
-     "model.d_model must be divisible by model.n_heads"),
-    (("model.d_model",), lambda c: c.model.d_model % 2 == 0, "model.d_model must be even (sinusoidal flow-time embedding)"),
-    (("model.vision_tokens",), lambda c: _square(c.model.vision_tokens), "model.vision_tokens must be a square number"),
-    (("model.force_signal", "model.force_encoder"),
-     lambda c: c.model.force_signal == "wrench" or c.model.force_encoder != "none",
-     "model.force_signal=joint_torque needs a force encoder (model.force_encoder=tcn or instant)"),
-    (("model.torque_head", "model.force_signal"),
-     lambda c: not c.model.torque_head or c.model.force_signal == "joint_torque",
-     "model.torque_head=true predicts joint torques: set model.force_signal=joint_torque"),
-    (("deploy.student_hz", "data.control_hz"), lambda c: _divides(c.deploy.student_hz, c.data.control_hz),
-     "deploy.student_hz must divide data.control_hz"),
-    (("deploy.student_backend", "deploy.student_onnx"),
-     lambda c: c.deploy.student_backend != "onnx" or c.deploy.student_onnx is not None,
-     "deploy.student_backend=onnx needs deploy.student_onnx=PATH, the file `fdl export student RUN --onnx PATH` writes"),
-    (("deploy.student_backend", "deploy.student_onnx"),
-     lambda c: c.deploy.student_backend == "onnx" or c.deploy.student_onnx is None,
-     "deploy.student_onnx is read only with deploy.student_backend=onnx: set that too, or drop deploy.student_onnx"),
-    (("realtime.tick_phase_ms", "realtime.command_deadline_ms", "data.control_hz"),
-     lambda c: c.realtime.tick_phase_ms < c.realtime.command_deadline_ms <= 1000.0 / c.data.control_hz,
-     "realtime.tick_phase_ms < realtime.command_deadline_ms <= the control period (1000 / data.control_hz ms) must hold"),
-    (("realtime.teacher_timeout_s", "realtime.reference_delay_s"),
-     lambda c: c.realtime.teacher_timeout_s > c.realtime.reference_delay_s,
-     "realtime.teacher_timeout_s must exceed the emulated reference delay realtime.reference_delay_s"),
+    (
+        ("model.d_model", "model.n_heads"),
+        lambda c: c.model.d_model % c.model.n_heads == 0,
+        "model.d_model must be divisible by model.n_heads",
+    ),
+    (
+        ("model.d_model",),
+        lambda c: c.model.d_model % 2 == 0,
+        "model.d_model must be even (sinusoidal flow-time embedding)",
+    ),
+    (
+        ("model.vision_tokens",),
+        lambda c: _square(c.model.vision_tokens),
+        "model.vision_tokens must be a square number",
+    ),
+    (
+        ("model.force_signal", "model.force_encoder"),
+        lambda c: c.model.force_signal == "wrench" or c.model.force_encoder != "none",
+        "model.force_signal=joint_torque needs a force encoder (model.force_encoder=tcn or instant)",
+    ),
+    (
+        ("model.torque_head", "model.force_signal"),
+        lambda c: not c.model.torque_head or c.model.force_signal == "joint_torque",
+        "model.torque_head=true predicts joint torques: set model.force_signal=joint_torque",
+    ),
+    (
+        ("deploy.student_hz", "data.control_hz"),
+        lambda c: _divides(c.deploy.student_hz, c.data.control_hz),
+        "deploy.student_hz must divide data.control_hz",
+    ),
+    (
+        ("deploy.student_backend", "deploy.student_onnx"),
+        lambda c: c.deploy.student_backend != "onnx" or c.deploy.student_onnx is not None,
+        "deploy.student_backend=onnx needs deploy.student_onnx=PATH, the file `fdl export student RUN --onnx PATH` writes",
+    ),
+    (
+        ("deploy.student_backend", "deploy.student_onnx"),
+        lambda c: c.deploy.student_backend == "onnx" or c.deploy.student_onnx is None,
+        "deploy.student_onnx is read only with deploy.student_backend=onnx: set that too, or drop deploy.student_onnx",
+    ),
+    (
+        ("realtime.tick_phase_ms", "realtime.command_deadline_ms", "data.control_hz"),
+        lambda c: (
+            c.realtime.tick_phase_ms < c.realtime.command_deadline_ms <= 1000.0 / c.data.control_hz
+        ),
+        "realtime.tick_phase_ms < realtime.command_deadline_ms <= the control period (1000 / data.control_hz ms) must hold",
+    ),
+    (
+        ("realtime.teacher_timeout_s", "realtime.reference_delay_s"),
+        lambda c: c.realtime.teacher_timeout_s > c.realtime.reference_delay_s,
+        "realtime.teacher_timeout_s must exceed the emulated reference delay realtime.reference_delay_s",
+    ),
 ]
 
 
@@ -181,5 +217,8 @@ def problems(schema, cfg: DictConfig) -> list[str]:
     found = field_problems(schema, cfg)
     if found:
         return found
-    return [f"{rule} (got {', '.join(f'{k}={OmegaConf.select(cfg, k)!r}' for k in keys)})"
-            for keys, holds, rule in RELATIONS if not holds(cfg)]
+    return [
+        f"{rule} (got {', '.join(f'{k}={OmegaConf.select(cfg, k)!r}' for k in keys)})"
+        for keys, holds, rule in RELATIONS
+        if not holds(cfg)
+    ]

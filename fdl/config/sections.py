@@ -6,7 +6,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import fields
 
 
-def section_dataclass(cls, values: Mapping, section: str, convert: Callable[[str, object], object] | None = None):
+def section_dataclass(
+    cls, values: Mapping, section: str, convert: Callable[[str, object], object] | None = None
+):
     """cls(**values) after rejecting unknown keys with an error that names them and the valid ones.
 
     `convert(key, value)` may coerce a value first (e.g. a YAML list into a tuple).

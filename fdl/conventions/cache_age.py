@@ -29,13 +29,24 @@ def age_summary(ages) -> dict:
     """Count, range, QUANTILES and the BIN_S histogram of (N,) ages in s; min/max/quantiles None when N = 0."""
     a = np.asarray(ages, np.float64).reshape(-1)
     if a.size == 0:
-        return {"n": 0, "min": None, "max": None, "quantiles": {str(q): None for q in QUANTILES},
-                "histogram": {"edges": [], "counts": []}}
+        return {
+            "n": 0,
+            "min": None,
+            "max": None,
+            "quantiles": {str(q): None for q in QUANTILES},
+            "histogram": {"edges": [], "counts": []},
+        }
     edges = histogram_edges(a.max())
     counts, _ = np.histogram(a, bins=edges)
-    return {"n": int(a.size), "min": float(a.min()), "max": float(a.max()),
-            "quantiles": {str(q): float(v) for q, v in zip(QUANTILES, np.quantile(a, QUANTILES), strict=True)},
-            "histogram": {"edges": [round(float(e), 6) for e in edges], "counts": counts.tolist()}}
+    return {
+        "n": int(a.size),
+        "min": float(a.min()),
+        "max": float(a.max()),
+        "quantiles": {
+            str(q): float(v) for q, v in zip(QUANTILES, np.quantile(a, QUANTILES), strict=True)
+        },
+        "histogram": {"edges": [round(float(e), 6) for e in edges], "counts": counts.tolist()},
+    }
 
 
 def outside_range(ages, trained: dict | None, tol: float = 1e-6) -> dict:
@@ -44,4 +55,8 @@ def outside_range(ages, trained: dict | None, tol: float = 1e-6) -> dict:
     if trained is None or trained.get("max") is None or a.size == 0:
         return {"below": None, "above": None, "outside": None}
     below, above = a < trained["min"] - tol, a > trained["max"] + tol
-    return {"below": float(below.mean()), "above": float(above.mean()), "outside": float((below | above).mean())}
+    return {
+        "below": float(below.mean()),
+        "above": float(above.mean()),
+        "outside": float((below | above).mean()),
+    }

@@ -16,7 +16,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-MIN_STD = 1e-3  # channels that never vary (e.g. a gripper kept closed) are scaled as if std were this
+MIN_STD = (
+    1e-3  # channels that never vary (e.g. a gripper kept closed) are scaled as if std were this
+)
 
 
 class Normalizer(nn.Module):
@@ -28,13 +30,17 @@ class Normalizer(nn.Module):
         self.register_buffer("fitted", torch.tensor(False))
 
     @torch.no_grad()
-    def fit(self, states: torch.Tensor, actions: torch.Tensor, wrenches: torch.Tensor) -> Normalizer:
+    def fit(
+        self, states: torch.Tensor, actions: torch.Tensor, wrenches: torch.Tensor
+    ) -> Normalizer:
         """Fit on (N, Ds) states, (N, Da) relative action steps and (N, Dw) wrench samples."""
         for name, values in (("state", states), ("action", actions), ("wrench", wrenches)):
             if values.ndim != 2 or values.shape[1] != getattr(self, f"{name}_mean").numel():
                 raise ValueError(f"cannot fit the {name} statistics on shape {tuple(values.shape)}")
             if not torch.isfinite(values).all():
-                raise ValueError(f"the {name} samples contain NaN or inf: fix or drop the offending episodes")
+                raise ValueError(
+                    f"the {name} samples contain NaN or inf: fix or drop the offending episodes"
+                )
             getattr(self, f"{name}_mean").copy_(values.double().mean(0).float())
             getattr(self, f"{name}_std").copy_(values.double().std(0).float().clamp_min(MIN_STD))
         self.fitted.fill_(True)
@@ -42,7 +48,9 @@ class Normalizer(nn.Module):
 
     def _check(self):
         if not bool(self.fitted):
-            raise RuntimeError("the normalizer has not been fitted (fit it on the training episodes first)")
+            raise RuntimeError(
+                "the normalizer has not been fitted (fit it on the training episodes first)"
+            )
 
     def normalize_states(self, x: torch.Tensor) -> torch.Tensor:
         self._check()
@@ -73,7 +81,9 @@ class Normalizer(nn.Module):
         return self.normalize_wrenches(values) * mask[..., None]
 
 
-def measured_zero_history(normalizer: Normalizer, batch: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+def measured_zero_history(
+    normalizer: Normalizer, batch: int, length: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A measured zero wrench (0 N, 0 N*m) at every step, as the networks receive it: (B, T, Dw), mask (B, T) True."""
     dim = normalizer.wrench_mean.numel()
     values = torch.zeros(batch, length, dim, device=normalizer.wrench_mean.device)

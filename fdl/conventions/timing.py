@@ -55,10 +55,16 @@ class ChunkForceStream:
     rate_hz: float  # f_c, the wrench grid's rate
 
     def __post_init__(self):
-        if not (self.horizon >= 1 and self.image_hz > 0 and self.rate_hz > 0
-                and math.isclose(self.history_s * self.rate_hz, round(self.history_s * self.rate_hz))):
-            raise ValueError(f"a chunk force stream needs H >= 1, positive rates and a history of whole samples, got "
-                             f"H={self.horizon}, f_A={self.image_hz}, f_c={self.rate_hz}, T_F={self.history_s}")
+        if not (
+            self.horizon >= 1
+            and self.image_hz > 0
+            and self.rate_hz > 0
+            and math.isclose(self.history_s * self.rate_hz, round(self.history_s * self.rate_hz))
+        ):
+            raise ValueError(
+                f"a chunk force stream needs H >= 1, positive rates and a history of whole samples, got "
+                f"H={self.horizon}, f_A={self.image_hz}, f_c={self.rate_hz}, T_F={self.history_s}"
+            )
 
     @property
     def history_samples(self) -> int:
@@ -68,7 +74,9 @@ class ChunkForceStream:
     @property
     def step_offsets(self) -> np.ndarray:
         """(H,) grid points from t to the latest one at or before each step time t_j."""
-        return np.floor(np.arange(self.horizon) * self.rate_hz / self.image_hz + 1e-9).astype(np.int64)
+        return np.floor(np.arange(self.horizon) * self.rate_hz / self.image_hz + 1e-9).astype(
+            np.int64
+        )
 
     @property
     def step_ends(self) -> np.ndarray:
@@ -167,11 +175,15 @@ def chunk_step(t_query: float, t_k: float, image_hz: float) -> int:
     return math.floor(_chunk_position(t_query, t_k, image_hz))
 
 
-def interpolate_chunk_at(chunk: torch.Tensor, t_k: float, t: float, image_hz: float) -> torch.Tensor:
+def interpolate_chunk_at(
+    chunk: torch.Tensor, t_k: float, t: float, image_hz: float
+) -> torch.Tensor:
     """interpolate_chunk at one time t for one float64 chunk (H, D) -> (D,), bit for bit (its weights computed in
     Python floats by the same operations); a new tensor."""
     if chunk.dtype != torch.float64 or chunk.ndim != 2:
-        raise ValueError(f"interpolate_chunk_at takes one float64 chunk (H, D), got {chunk.dtype} {tuple(chunk.shape)}")
+        raise ValueError(
+            f"interpolate_chunk_at takes one float64 chunk (H, D), got {chunk.dtype} {tuple(chunk.shape)}"
+        )
     s = min(_chunk_position(t, t_k, image_hz), chunk.shape[0] - 1)
     j0 = math.floor(s)
     w = s - j0
@@ -180,25 +192,33 @@ def interpolate_chunk_at(chunk: torch.Tensor, t_k: float, t: float, image_hz: fl
     return (1 - w) * chunk[j0] + w * chunk[min(j0 + 1, chunk.shape[0] - 1)]
 
 
-def interpolate_chunk_times(chunk: torch.Tensor, t_k: float, times: list[float], image_hz: float) -> torch.Tensor:
+def interpolate_chunk_times(
+    chunk: torch.Tensor, t_k: float, times: list[float], image_hz: float
+) -> torch.Tensor:
     """interpolate_chunk at a few times for one float64 chunk (H, D) -> (N, D), bit for bit (its weights computed
     in Python floats by the same operations, the rows by the same tensor operations)."""
     if chunk.dtype != torch.float64 or chunk.ndim != 2:
-        raise ValueError(f"interpolate_chunk_times takes one float64 chunk (H, D), got {chunk.dtype} "
-                         f"{tuple(chunk.shape)}")
+        raise ValueError(
+            f"interpolate_chunk_times takes one float64 chunk (H, D), got {chunk.dtype} "
+            f"{tuple(chunk.shape)}"
+        )
     last = chunk.shape[0] - 1
     s = [min(_chunk_position(t, t_k, image_hz), last) for t in times]
     j0 = [math.floor(x) for x in s]
     w = torch.tensor([x - j for x, j in zip(s, j0, strict=True)], dtype=torch.float64)[:, None]
     first, n = j0[0], len(j0)
-    if j0 == list(range(first, first + n)) and first + n <= last:  # consecutive steps (times 1/f_A apart): slices
-        a0, a1 = chunk[first:first + n], chunk[first + 1:first + n + 1]
+    if (
+        j0 == list(range(first, first + n)) and first + n <= last
+    ):  # consecutive steps (times 1/f_A apart): slices
+        a0, a1 = chunk[first : first + n], chunk[first + 1 : first + n + 1]
     else:
         a0, a1 = chunk[j0], chunk[[min(j + 1, last) for j in j0]]
     return torch.where(w == 0, a0, (1 - w) * a0 + w * a1)
 
 
-def interpolate_chunk(chunk: torch.Tensor, t_k, times: torch.Tensor, image_hz: float) -> torch.Tensor:
+def interpolate_chunk(
+    chunk: torch.Tensor, t_k, times: torch.Tensor, image_hz: float
+) -> torch.Tensor:
     """A_k(t) by linear interpolation between chunk steps (normalized coordinates), held past the chunk end.
 
     chunk (..., H, D) queried at t_k (...) (tensor or float), times (..., K) -> (..., K, D) in chunk's dtype.

@@ -38,7 +38,9 @@ TCP_FRAME = "tcp"  # the URDF's end link: the TCP the wrench is expressed at
 @functools.lru_cache(maxsize=1)
 def panda_chain() -> pk.SerialChain:
     """The Panda chain base -> tcp from sim.panda's URDF, float64 on the CPU (built once per process)."""
-    return pk.build_serial_chain_from_urdf(panda.panda_urdf().encode(), TCP_FRAME).to(dtype=torch.float64)
+    return pk.build_serial_chain_from_urdf(panda.panda_urdf().encode(), TCP_FRAME).to(
+        dtype=torch.float64
+    )
 
 
 def external_joint_torques(q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
@@ -46,8 +48,10 @@ def external_joint_torques(q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
     frame at its TCP -> (..., A, 7) N*m, float64; one batched Jacobian call for all of them."""
     q, wrench = np.asarray(q, np.float64), np.asarray(wrench, np.float64)
     if q.shape[-1] != panda.N_JOINTS or wrench.shape[-1] != 6 or q.shape[:-1] != wrench.shape[:-1]:
-        raise ValueError(f"joint positions (..., A, {panda.N_JOINTS}) and wrenches (..., A, 6) must agree, got "
-                         f"{q.shape} and {wrench.shape}")
+        raise ValueError(
+            f"joint positions (..., A, {panda.N_JOINTS}) and wrenches (..., A, 6) must agree, got "
+            f"{q.shape} and {wrench.shape}"
+        )
     lead = q.shape[:-1]
     if not q.size:
         return np.zeros((*lead, panda.N_JOINTS))
@@ -61,4 +65,6 @@ def joint_torque_stream(episode) -> tuple[np.ndarray, np.ndarray]:
     from the wrench estimate and the joint positions of the same control tick (the latest q at or before it)."""
     wrench_time = np.asarray(episode["wrench/time"], np.float64)
     idx, _ = hold_index(np.asarray(episode["proprio/time"], np.float64), wrench_time)
-    return wrench_time, external_joint_torques(episode["proprio/q"][idx], episode["wrench/estimated"])
+    return wrench_time, external_joint_torques(
+        episode["proprio/q"][idx], episode["wrench/estimated"]
+    )

@@ -27,7 +27,9 @@ class _OffsetRandomSampler(RandomSampler):
     samples to a multiple of world_size, and takes every world_size-th sample from its rank on, as torch's
     DistributedSampler does."""
 
-    def __init__(self, data: Dataset, generator: torch.Generator, rank: int = 0, world_size: int = 1):
+    def __init__(
+        self, data: Dataset, generator: torch.Generator, rank: int = 0, world_size: int = 1
+    ):
         super().__init__(data, generator=generator)
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not one of world_size {world_size}")
@@ -41,15 +43,31 @@ class _OffsetRandomSampler(RandomSampler):
         order = super().__iter__()
         if self.world_size > 1:
             order = list(order)
-            order = (order + order[:len(self) * self.world_size - len(order)])[self.rank::self.world_size]
+            order = (order + order[: len(self) * self.world_size - len(order)])[
+                self.rank :: self.world_size
+            ]
         return itertools.islice(order, skip, None)
 
 
 class ResumableLoader(DataLoader):
-    def __init__(self, data: Dataset, *, batch_size: int, generator: torch.Generator, rank: int = 0,
-                 world_size: int = 1, **kwargs):
-        super().__init__(data, batch_size=batch_size, sampler=_OffsetRandomSampler(data, generator, rank, world_size),
-                         generator=generator, drop_last=False, **kwargs)
+    def __init__(
+        self,
+        data: Dataset,
+        *,
+        batch_size: int,
+        generator: torch.Generator,
+        rank: int = 0,
+        world_size: int = 1,
+        **kwargs,
+    ):
+        super().__init__(
+            data,
+            batch_size=batch_size,
+            sampler=_OffsetRandomSampler(data, generator, rank, world_size),
+            generator=generator,
+            drop_last=False,
+            **kwargs,
+        )
         self._epoch_start, self._served, self._resume_at = generator.get_state(), 0, 0
 
     def __iter__(self):
@@ -57,14 +75,20 @@ class ResumableLoader(DataLoader):
 
     def _epoch(self):
         """One epoch's batches; the generator state is taken when the first batch is requested."""
-        self._epoch_start, self._served, self._resume_at = self.generator.get_state(), self._resume_at, 0
+        self._epoch_start, self._served, self._resume_at = (
+            self.generator.get_state(),
+            self._resume_at,
+            0,
+        )
         self.sampler.skip = self._served * self.batch_size
         for batch in super().__iter__():
             self._served += 1
             yield batch
 
     def state_dict(self) -> dict:
-        if self._served >= len(self):  # the epoch is served: the next one starts from the current state
+        if self._served >= len(
+            self
+        ):  # the epoch is served: the next one starts from the current state
             return {"epoch_start": self.generator.get_state(), "served": 0}
         return {"epoch_start": self._epoch_start, "served": self._served}
 

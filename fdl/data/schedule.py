@@ -41,7 +41,9 @@ NEUTRAL_KEYS = {"latency_extra_max_s": 0.0}
 
 def schedule_spec(config: Mapping) -> dict:
     """The schedule section as it keys cached targets: NEUTRAL_KEYS at their neutral value left out."""
-    return {k: v for k, v in dict(config).items() if not (k in NEUTRAL_KEYS and v == NEUTRAL_KEYS[k])}
+    return {
+        k: v for k, v in dict(config).items() if not (k in NEUTRAL_KEYS and v == NEUTRAL_KEYS[k])
+    }
 
 
 # --- timing helpers (numpy or torch) ------------------------------------------------------------------
@@ -56,9 +58,13 @@ def select_query(query_time, ready_time, times) -> np.ndarray:
     start, ready = np.asarray(query_time, np.float64), np.asarray(ready_time, np.float64)
     t = np.atleast_1d(np.asarray(times, np.float64))
     if start.shape != ready.shape or start.ndim != 1:
-        raise ValueError(f"query_time and ready_time must be (Q,) alike, got {start.shape} and {ready.shape}")
+        raise ValueError(
+            f"query_time and ready_time must be (Q,) alike, got {start.shape} and {ready.shape}"
+        )
     if np.any(np.diff(start) < 0) or np.any(ready < start - TIME_EPS):
-        raise ValueError("query start times must be non-decreasing and no query may be ready before it starts")
+        raise ValueError(
+            "query start times must be non-decreasing and no query may be ready before it starts"
+        )
     if start.size == 0:
         return np.full(t.shape, -1, np.int64)
     order = np.argsort(ready, kind="stable")  # queries in the order they become ready
@@ -83,10 +89,14 @@ class Schedule:
 
     seed: np.ndarray  # (S,) int64 entropy of the schedule's SeedSequence
     image_hz: float  # f_A, the chunk step rate used by the timing features
-    query_time: np.ndarray  # (Q,) float64 t_k, on image frame times (current_only: = correction time)
+    query_time: (
+        np.ndarray
+    )  # (Q,) float64 t_k, on image frame times (current_only: = correction time)
     ready_time: np.ndarray  # (Q,) float64 r_k = t_k + latency_k
     period: np.ndarray  # (Q,) float64 sampled period_k (current_only: 1 / correction_hz)
-    query_frame: np.ndarray  # (Q,) int64 index of the image frame of query k (its prefix E_k, state S_k)
+    query_frame: (
+        np.ndarray
+    )  # (Q,) int64 index of the image frame of query k (its prefix E_k, state S_k)
     noise_seed: np.ndarray  # (Q,) int64 torch seed of eps_k
     correction_time: np.ndarray  # (M,) float64 t on the correction grid
     selected_query: np.ndarray  # (M,) int64 k(t)
@@ -94,9 +104,17 @@ class Schedule:
 
     def __post_init__(self):
         q, m = self.query_time.shape[0], self.correction_time.shape[0]
-        for name, n in (("ready_time", q), ("period", q), ("query_frame", q), ("noise_seed", q), ("selected_query", m)):
+        for name, n in (
+            ("ready_time", q),
+            ("period", q),
+            ("query_frame", q),
+            ("noise_seed", q),
+            ("selected_query", m),
+        ):
             if getattr(self, name).shape != (n,):
-                raise ValueError(f"Schedule.{name} must have shape ({n},), got {getattr(self, name).shape}")
+                raise ValueError(
+                    f"Schedule.{name} must have shape ({n},), got {getattr(self, name).shape}"
+                )
         if m and (self.selected_query.min() < 0 or self.selected_query.max() >= q):
             raise ValueError("Schedule.selected_query holds an index outside the queries")
 
@@ -121,20 +139,26 @@ class Schedule:
 
     def timing_features(self) -> np.ndarray:
         """(M, 2) float64 [cache age (s), interpolation phase in [0, 1)] (TIMING_FEATURES)."""
-        return timing_features(self.correction_time, self.query_time[self.selected_query], self.image_hz)
+        return timing_features(
+            self.correction_time, self.query_time[self.selected_query], self.image_hz
+        )
 
     def step_times(self, k_steps: int) -> np.ndarray:
         """(M, K) t_j = t + (j-1)/f_A, the times of the K correction steps."""
         return self.correction_time[:, None] + np.arange(k_steps)[None, :] / self.image_hz
 
-    def noise(self, k: int, shape: Sequence[int], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def noise(
+        self, k: int, shape: Sequence[int], dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """eps_k ~ N(0, I) of the given shape, regenerated identically from query k's seed."""
         g = torch.Generator().manual_seed(int(self.noise_seed[k]))
         return torch.randn(tuple(shape), generator=g, dtype=dtype)
 
     def to_dict(self) -> dict[str, np.ndarray]:
         """Plain arrays (np.savez / torch.save(weights_only) friendly); config fields as 'config_<name>'."""
-        out = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "config"}
+        out = {
+            f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "config"
+        }
         out["image_hz"] = np.asarray(self.image_hz, np.float64)
         out.update({f"config_{k}": np.asarray(v) for k, v in asdict(self.config).items()})
         return out
@@ -143,14 +167,20 @@ class Schedule:
     def from_dict(cls, data: Mapping) -> Schedule:
         """The inverse of to_dict; config fields a saved schedule predates (NEUTRAL_KEYS) take their defaults."""
         names = [f.name for f in fields(ScheduleConfig)]
-        missing = [k for k in [f.name for f in fields(cls) if f.name != "config"] + [f"config_{n}" for n in names]
-                   if k not in data and k.removeprefix("config_") not in NEUTRAL_KEYS]
+        missing = [
+            k
+            for k in [f.name for f in fields(cls) if f.name != "config"]
+            + [f"config_{n}" for n in names]
+            if k not in data and k.removeprefix("config_") not in NEUTRAL_KEYS
+        ]
         if missing:
             raise KeyError(f"not a saved Schedule: missing keys {missing}")
-        config = ScheduleConfig.from_mapping({n: np.asarray(data[f"config_{n}"]).item() for n in names
-                                              if f"config_{n}" in data})
+        config = ScheduleConfig.from_mapping(
+            {n: np.asarray(data[f"config_{n}"]).item() for n in names if f"config_{n}" in data}
+        )
         arrays = {
-            "seed": np.asarray(data["seed"], np.int64), "image_hz": float(np.asarray(data["image_hz"])),
+            "seed": np.asarray(data["seed"], np.int64),
+            "image_hz": float(np.asarray(data["image_hz"])),
             "query_time": np.asarray(data["query_time"], np.float64),
             "ready_time": np.asarray(data["ready_time"], np.float64),
             "period": np.asarray(data["period"], np.float64),
@@ -168,8 +198,13 @@ def _correction_grid(start_s: float, end_s: float, hz: float) -> np.ndarray:
     return np.arange(first, last + 1, dtype=np.float64) / hz
 
 
-def sample_schedule(frame_times, episode_end_s: float, config: ScheduleConfig, seed: int | Sequence[int],
-                    image_hz: float = 30.0) -> Schedule:
+def sample_schedule(
+    frame_times,
+    episode_end_s: float,
+    config: ScheduleConfig,
+    seed: int | Sequence[int],
+    image_hz: float = 30.0,
+) -> Schedule:
     """Sample one episode's schedule (see the module docstring). Deterministic in (frame_times, end, config, seed).
 
     frame_times (N,) image frame times (s, increasing), episode_end_s the last time corrections may be
@@ -182,7 +217,9 @@ def sample_schedule(frame_times, episode_end_s: float, config: ScheduleConfig, s
     if not np.all(np.isfinite(frames)) or np.any(np.diff(frames) <= 0):
         raise ValueError("frame_times must be finite and strictly increasing")
     if not (math.isfinite(episode_end_s) and episode_end_s >= frames[0]):
-        raise ValueError(f"episode_end_s={episode_end_s} must be finite and >= the first frame time {frames[0]}")
+        raise ValueError(
+            f"episode_end_s={episode_end_s} must be finite and >= the first frame time {frames[0]}"
+        )
     if not (image_hz > 0):
         raise ValueError(f"image_hz must be > 0, got {image_hz}")
     entropy = np.array([int(s) for s in np.atleast_1d(seed)], np.int64)
@@ -200,8 +237,12 @@ def sample_schedule(frame_times, episode_end_s: float, config: ScheduleConfig, s
         while True:
             t_k = frames[idx]
             period = rng.uniform(config.period_min_s, config.period_max_s)
-            latency = max(config.latency_min_s, rng.normal(config.latency_mean_s, config.latency_jitter_s))
-            if config.latency_extra_max_s > 0:  # no draw at 0: the default schedule stays bit-identical
+            latency = max(
+                config.latency_min_s, rng.normal(config.latency_mean_s, config.latency_jitter_s)
+            )
+            if (
+                config.latency_extra_max_s > 0
+            ):  # no draw at 0: the default schedule stays bit-identical
                 latency += rng.uniform(0.0, config.latency_extra_max_s)
             starts.append(idx)
             readies.append(t_k + latency)
@@ -209,7 +250,9 @@ def sample_schedule(frame_times, episode_end_s: float, config: ScheduleConfig, s
             earliest = t_k + period
             if config.serial:
                 earliest = max(earliest, t_k + latency)
-            idx = int(np.searchsorted(frames, earliest - TIME_EPS, side="left"))  # first frame at or after it
+            idx = int(
+                np.searchsorted(frames, earliest - TIME_EPS, side="left")
+            )  # first frame at or after it
             if idx >= frames.size or frames[idx] > episode_end_s + TIME_EPS:
                 break
         query_frame = np.asarray(starts, np.int64)
@@ -220,6 +263,15 @@ def sample_schedule(frame_times, episode_end_s: float, config: ScheduleConfig, s
     selected = select_query(query_time, ready_time, times)
     keep = selected >= 0
     noise = np.array([query_noise_seed(entropy, k) for k in range(query_time.size)], np.int64)
-    return Schedule(seed=entropy, image_hz=float(image_hz), query_time=query_time, ready_time=ready_time,
-                    period=period, query_frame=query_frame, noise_seed=noise, correction_time=times[keep],
-                    selected_query=selected[keep], config=config)
+    return Schedule(
+        seed=entropy,
+        image_hz=float(image_hz),
+        query_time=query_time,
+        ready_time=ready_time,
+        period=period,
+        query_frame=query_frame,
+        noise_seed=noise,
+        correction_time=times[keep],
+        selected_query=selected[keep],
+        config=config,
+    )

@@ -42,24 +42,39 @@ class EpisodeWindows:
     actions: np.ndarray  # (N, H, 10A) relative chunks
     action_mask: np.ndarray  # (N, H) bool
     contact_force: np.ndarray  # (N,) true contact force norm (N) at t, max over arms
-    future_force: np.ndarray | None = None  # (N, H, DA) the force signal at the chunk's step times (future=True)
+    future_force: np.ndarray | None = (
+        None  # (N, H, DA) the force signal at the chunk's step times (future=True)
+    )
 
 
 def interpolate_pose(stream_time, pos, rot, gripper, query):
     """Linear position/gripper and slerp rotation of (M, A, ...) streams at (N,) query times."""
     q = np.clip(query, stream_time[0], stream_time[-1])
     n_arms = pos.shape[1]
-    out_pos = np.stack([np.stack([np.interp(q, stream_time, pos[:, a, k]) for k in range(3)], -1)
-                        for a in range(n_arms)], 1)
+    out_pos = np.stack(
+        [
+            np.stack([np.interp(q, stream_time, pos[:, a, k]) for k in range(3)], -1)
+            for a in range(n_arms)
+        ],
+        1,
+    )
     out_grip = np.stack([np.interp(q, stream_time, gripper[:, a]) for a in range(n_arms)], 1)
-    out_rot = np.stack([Slerp(stream_time, Rotation.from_matrix(rot[:, a]))(q).as_matrix() for a in range(n_arms)], 1)
+    out_rot = np.stack(
+        [Slerp(stream_time, Rotation.from_matrix(rot[:, a]))(q).as_matrix() for a in range(n_arms)],
+        1,
+    )
     return out_pos, out_rot, out_grip
 
 
 def states_at(episode, times: np.ndarray):
     """State at (N,) times: pos (N, A, 3), rot (N, A, 3, 3), gripper (N, A) and the packed vector (N, 10A)."""
-    pos, rot, grip = interpolate_pose(episode["proprio/time"], episode["proprio/tcp_pos"],
-                                      episode["proprio/tcp_rot"], episode["proprio/gripper"], times)
+    pos, rot, grip = interpolate_pose(
+        episode["proprio/time"],
+        episode["proprio/tcp_pos"],
+        episode["proprio/tcp_rot"],
+        episode["proprio/gripper"],
+        times,
+    )
     state = pack(torch.from_numpy(pos), torch.from_numpy(rot), torch.from_numpy(grip)).numpy()
     return pos, rot, grip, state.astype(np.float32)
 
@@ -73,8 +88,9 @@ def force_stream(episode, signal: str = "wrench") -> tuple[np.ndarray, np.ndarra
     raise ValueError(f"model.force_signal={signal!r} is not one of {tuple(FORCE_PER_ARM)}")
 
 
-def causal_histories(stream_time: np.ndarray, stream: np.ndarray, times: np.ndarray, history_s: float,
-                     rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+def causal_histories(
+    stream_time: np.ndarray, stream: np.ndarray, times: np.ndarray, history_s: float, rate_hz: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Causal histories of a (Nc, A, D) stream at (N,) times: values (N, T, AD) (0 where padded) and mask (N, T)."""
     grid = history_grid(times, history_s, rate_hz)
     idx, valid = hold_index(stream_time, grid)
@@ -92,26 +108,48 @@ def chunk_step_times(times: np.ndarray, horizon: int, image_hz: float) -> np.nda
     return times[:, None] + np.arange(horizon)[None, :] / image_hz
 
 
-def demonstrated_chunks(episode, times: np.ndarray, state_pos: np.ndarray, state_rot: np.ndarray, horizon: int,
-                        image_hz: float):
+def demonstrated_chunks(
+    episode,
+    times: np.ndarray,
+    state_pos: np.ndarray,
+    state_rot: np.ndarray,
+    horizon: int,
+    image_hz: float,
+):
     """Commands in force at t + (j-1)/f_A, j = 1..horizon, relative to the given states: (N, H, 10A), mask (N, H)."""
     action_time = episode["action/time"]
     steps = chunk_step_times(times, horizon, image_hz)
     idx, _ = hold_index(action_time, steps)
-    actions = to_relative(torch.from_numpy(state_pos)[:, None], torch.from_numpy(state_rot)[:, None],
-                          torch.from_numpy(episode["action/pos"][idx]), torch.from_numpy(episode["action/rot"][idx]),
-                          torch.from_numpy(episode["action/gripper"][idx])).numpy()
+    actions = to_relative(
+        torch.from_numpy(state_pos)[:, None],
+        torch.from_numpy(state_rot)[:, None],
+        torch.from_numpy(episode["action/pos"][idx]),
+        torch.from_numpy(episode["action/rot"][idx]),
+        torch.from_numpy(episode["action/gripper"][idx]),
+    ).numpy()
     return actions.astype(np.float32), steps <= action_time[-1] + TIME_EPS
 
 
 def contact_force_at(episode, times: np.ndarray) -> np.ndarray:
     """(N,) norm of the true contact force at each time (latest sample), max over arms."""
     idx, _ = hold_index(episode["wrench/time"], times)
-    return np.linalg.norm(episode["wrench/true"][idx][..., :3], axis=-1).max(axis=-1).astype(np.float32)
+    return (
+        np.linalg.norm(episode["wrench/true"][idx][..., :3], axis=-1)
+        .max(axis=-1)
+        .astype(np.float32)
+    )
 
 
-def episode_windows(episode, cameras: tuple[str, ...], horizon: int, history_s: float, control_hz: float,
-                    image_hz: float, force_signal: str = "wrench", future: bool = False) -> EpisodeWindows:
+def episode_windows(
+    episode,
+    cameras: tuple[str, ...],
+    horizon: int,
+    history_s: float,
+    control_hz: float,
+    image_hz: float,
+    force_signal: str = "wrench",
+    future: bool = False,
+) -> EpisodeWindows:
     """Build every frame's window of one `sim.dataset.Episode` (`future`: with the future force signal)."""
     t = np.asarray(episode["images/time"], float)
     images = np.stack([episode[f"images/{c}"] for c in cameras], axis=1).transpose(0, 1, 4, 2, 3)
@@ -123,5 +161,16 @@ def episode_windows(episode, cameras: tuple[str, ...], horizon: int, history_s: 
     if future:
         idx, _ = hold_index(stream_time, chunk_step_times(t, horizon, image_hz))
         future_force = stream[idx].reshape(*idx.shape, -1).astype(np.float32)
-    return EpisodeWindows(t, images, state, pos, rot, force, force_mask, actions, action_mask,
-                          contact_force_at(episode, t), future_force)
+    return EpisodeWindows(
+        t,
+        images,
+        state,
+        pos,
+        rot,
+        force,
+        force_mask,
+        actions,
+        action_mask,
+        contact_force_at(episode, t),
+        future_force,
+    )

@@ -4,8 +4,24 @@ Simulator-free: the loop that drives a simulator (or a robot) passes the clock i
 fdl.deploy.executor for the contract (pairing, validity, clipping, variants).
 """
 
-from fdl.deploy.executor import Command, Composition, CorrectionClip, Executor, ExecutorConfig, StudentQuery
+from fdl.deploy.executor import (
+    Command,
+    Composition,
+    CorrectionClip,
+    Executor,
+    ExecutorConfig,
+    StudentQuery,
+)
 from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
 
-__all__ = ["CachedReference", "Command", "Composition", "CorrectionClip", "Executor", "ExecutorConfig",
-           "Reference", "ReferenceCache", "StudentQuery"]
+__all__ = [
+    "CachedReference",
+    "Command",
+    "Composition",
+    "CorrectionClip",
+    "Executor",
+    "ExecutorConfig",
+    "Reference",
+    "ReferenceCache",
+    "StudentQuery",
+]

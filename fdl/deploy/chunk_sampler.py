@@ -41,14 +41,31 @@ class ChunkSampler:
     def check(self, policy) -> None:
         """Raise a ValueError naming the method when `policy` cannot run this sampler (the plain one: any)."""
 
-    def sample(self, policy, policies: list, queries: list[tuple], prefix, state: torch.Tensor, force,
-               eps: torch.Tensor, mode: str) -> torch.Tensor:
+    def sample(
+        self,
+        policy,
+        policies: list,
+        queries: list[tuple],
+        prefix,
+        state: torch.Tensor,
+        force,
+        eps: torch.Tensor,
+        mode: str,
+    ) -> torch.Tensor:
         """(N, H, Da) chunks of the N queries (t, obs, instruction, history, eps) of `policies` (replicas of
         `policy`), from the batched prefix, state (N, Ds), force input (or None) and noise (N, H, Da)."""
         return policy.teacher.sample(prefix, state, force, eps, mode)
 
-    def keep(self, policy, prefix, state: torch.Tensor, eps: torch.Tensor, t: float, pos: torch.Tensor,
-             rot: torch.Tensor) -> None:
+    def keep(
+        self,
+        policy,
+        prefix,
+        state: torch.Tensor,
+        eps: torch.Tensor,
+        t: float,
+        pos: torch.Tensor,
+        rot: torch.Tensor,
+    ) -> None:
         """After `policy`'s reference of a query at t (its batch-1 prefix, state (1, Ds), noise (1, H, Da) and
         absolute S_k): keep what a later re-generation needs in policy.sampler_state (the plain one: nothing)."""
 

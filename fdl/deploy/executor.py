@@ -41,7 +41,12 @@ from fdl.conventions.timing import (
 from fdl.deploy.reference import CachedReference, Reference, ReferenceCache
 
 PREDICTIONS = ("corrections", "combined", "full_action")
-CLIP_KEYS = ("clip_translation_mm", "clip_rotation_deg", "clip_total_translation_mm", "clip_total_rotation_deg")
+CLIP_KEYS = (
+    "clip_translation_mm",
+    "clip_rotation_deg",
+    "clip_total_translation_mm",
+    "clip_total_rotation_deg",
+)
 
 
 @dataclass(frozen=True)
@@ -55,12 +60,22 @@ class ExecutorConfig:
     use_delay_correction: bool = True
     direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
     prediction: str = "corrections"  # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
-    clip_translation_mm: float = DeployConfig.clip_translation_mm  # per arm, each of dF_hat and dD_hat (math.inf: off)
+    clip_translation_mm: float = (
+        DeployConfig.clip_translation_mm
+    )  # per arm, each of dF_hat and dD_hat (math.inf: off)
     clip_rotation_deg: float = DeployConfig.clip_rotation_deg  # per arm, each of dF_hat and dD_hat
-    clip_total_translation_mm: float = DeployConfig.clip_total_translation_mm  # per arm, the composed correction
-    clip_total_rotation_deg: float = DeployConfig.clip_total_rotation_deg  # per arm, the composed correction
-    stale_reference: str = DeployConfig.stale_reference  # STALE_REFERENCE_RULES, for queries beyond the trained ages
-    trained_max_age_s: float = math.inf  # the student's largest trained cache age (its checkpoint; inf: unknown)
+    clip_total_translation_mm: float = (
+        DeployConfig.clip_total_translation_mm
+    )  # per arm, the composed correction
+    clip_total_rotation_deg: float = (
+        DeployConfig.clip_total_rotation_deg
+    )  # per arm, the composed correction
+    stale_reference: str = (
+        DeployConfig.stale_reference
+    )  # STALE_REFERENCE_RULES, for queries beyond the trained ages
+    trained_max_age_s: float = (
+        math.inf
+    )  # the student's largest trained cache age (its checkpoint; inf: unknown)
     image_hz: float = DataConfig.image_hz  # f_A, the chunk step rate
     k_steps: int = StudentConfig.K  # K, correction steps per student result
 
@@ -73,21 +88,33 @@ class ExecutorConfig:
         for name in CLIP_KEYS:
             value = float(getattr(self, name))
             if math.isnan(value) or value <= 0:
-                raise ValueError(f"executor.{name} must be > 0 (math.inf disables clipping), got {value}")
+                raise ValueError(
+                    f"executor.{name} must be > 0 (math.inf disables clipping), got {value}"
+                )
         if self.stale_reference not in STALE_REFERENCE_RULES:
-            raise ValueError(f"executor.stale_reference={self.stale_reference!r} is not one of {STALE_REFERENCE_RULES}")
+            raise ValueError(
+                f"executor.stale_reference={self.stale_reference!r} is not one of {STALE_REFERENCE_RULES}"
+            )
         if math.isnan(self.trained_max_age_s) or self.trained_max_age_s <= 0:
-            raise ValueError(f"executor.trained_max_age_s must be > 0 (math.inf: no bound), got {self.trained_max_age_s}")
+            raise ValueError(
+                f"executor.trained_max_age_s must be > 0 (math.inf: no bound), got {self.trained_max_age_s}"
+            )
         if not (math.isfinite(self.image_hz) and self.image_hz > 0):
             raise ValueError(f"executor.image_hz must be finite and > 0, got {self.image_hz}")
         if int(self.k_steps) < 1:
             raise ValueError(f"executor.k_steps must be >= 1, got {self.k_steps}")
         if self.direct_chunks and (self.use_force_correction or self.use_delay_correction):
-            raise ValueError("executor.direct_chunks executes the teacher's chunks without a student: set "
-                             "use_force_correction=false and use_delay_correction=false")
-        if self.prediction != "corrections" and not (self.use_force_correction and self.use_delay_correction):
-            raise ValueError(f"executor.prediction={self.prediction} executes one predicted total correction; it "
-                             "has no separate corrections to switch off")
+            raise ValueError(
+                "executor.direct_chunks executes the teacher's chunks without a student: set "
+                "use_force_correction=false and use_delay_correction=false"
+            )
+        if self.prediction != "corrections" and not (
+            self.use_force_correction and self.use_delay_correction
+        ):
+            raise ValueError(
+                f"executor.prediction={self.prediction} executes one predicted total correction; it "
+                "has no separate corrections to switch off"
+            )
 
     @property
     def uses_student(self) -> bool:
@@ -98,14 +125,21 @@ class ExecutorConfig:
     def from_run_config(cls, cfg, **flags) -> ExecutorConfig:
         """The bounds, stale rule, f_A and K of a run config (deploy.clip_*, deploy.stale_reference, data.image_hz,
         student.K) with these flags; trained_max_age_s comes from the student (fdl.deploy.policy)."""
-        return cls(**flags, **{k: float(cfg.deploy[k]) for k in CLIP_KEYS}, image_hz=float(cfg.data.image_hz),
-                   k_steps=int(cfg.student.K), stale_reference=str(cfg.deploy.stale_reference))
+        return cls(
+            **flags,
+            **{k: float(cfg.deploy[k]) for k in CLIP_KEYS},
+            image_hz=float(cfg.data.image_hz),
+            k_steps=int(cfg.student.K),
+            stale_reference=str(cfg.deploy.stale_reference),
+        )
 
     @classmethod
     def from_mapping(cls, values: Mapping) -> ExecutorConfig:
         """From a dict/DictConfig section; an unknown key is an error naming it."""
         kinds = {f.name: type(getattr(cls, f.name)) for f in fields(cls)}
-        return section_dataclass(cls, values, "executor", lambda k, v: v if kinds[k] is bool else kinds[k](v))
+        return section_dataclass(
+            cls, values, "executor", lambda k, v: v if kinds[k] is bool else kinds[k](v)
+        )
 
 
 def step_times(start_time: float, k_steps: int, image_hz: float) -> list[float]:
@@ -124,7 +158,9 @@ class StudentQuery:
     image_hz: float
     inputs: dict  # student inputs built from the paired reference (see the module doc)
     reference_steps: torch.Tensor  # (K, 10A) float64: the paired reference interpolated at t_1..t_K
-    beyond_range: bool = False  # its cache age exceeds the student's trained ages (see Stale references)
+    beyond_range: bool = (
+        False  # its cache age exceeds the student's trained ages (see Stale references)
+    )
     result: tuple[torch.Tensor, torch.Tensor] | None = None  # (dF_hat, dD_hat) (K, 9A) float64
     ready_time: float | None = None
 
@@ -150,7 +186,11 @@ class StudentQuery:
 
     def valid_at(self, t: float) -> bool:
         """Complete (ready <= t) and not expired."""
-        return self.ready_time is not None and self.ready_time <= t + TIME_EPS and self.step_at(t) is not None
+        return (
+            self.ready_time is not None
+            and self.ready_time <= t + TIME_EPS
+            and self.step_at(t) is not None
+        )
 
 
 @dataclass(frozen=True)
@@ -158,7 +198,9 @@ class Composition:
     """The corrections of one student step, normalized pose channels (9A,), clipped as executed."""
 
     reference: torch.Tensor  # P(A_ref(t_j))
-    force: torch.Tensor | None  # the clipped dF_hat part (0 when switched off; None: no separate parts)
+    force: (
+        torch.Tensor | None
+    )  # the clipped dF_hat part (0 when switched off; None: no separate parts)
     delay: torch.Tensor | None  # the clipped dD_hat part (likewise)
     total: torch.Tensor  # the clipped total: P(A_cmd) = reference + total
 
@@ -175,9 +217,15 @@ class Command:
     reference_time: float  # where the reference was evaluated: t_j (student) or t (reference alone)
     query_id: int | None = None  # student query (source "student")
     step: int | None = None  # its active step j, 1-based (source "student")
-    composition: Composition | None = None  # the clipped correction parts executed (source "student")
-    cache_age_s: float | None = None  # the age t_s - t_k of the active student query (None: no active result)
-    beyond_range: bool = False  # the active student query is beyond the trained ages (see Stale references)
+    composition: Composition | None = (
+        None  # the clipped correction parts executed (source "student")
+    )
+    cache_age_s: float | None = (
+        None  # the age t_s - t_k of the active student query (None: no active result)
+    )
+    beyond_range: bool = (
+        False  # the active student query is beyond the trained ages (see Stale references)
+    )
 
 
 # Most corrections lie well within both bounds, and then clipping returns them as they are (through the same tensor
@@ -227,8 +275,12 @@ def _turn_deg(r6: list[float], c6: list[float]) -> float:
     rot_a, rot_b = _gram_schmidt(r6), _gram_schmidt([x + y for x, y in zip(r6, c6, strict=True)])
     if rot_a is None or rot_b is None:
         return math.inf
-    rel = [[sum(rot_a[i][k] * rot_b[j][k] for k in range(3)) for j in range(3)] for i in range(3)]  # Ra^T Rb
-    sin = math.sqrt(sum((rel[i][j] - rel[j][i]) ** 2 for i in range(3) for j in range(3))) / (2.0 * math.sqrt(2.0))
+    rel = [
+        [sum(rot_a[i][k] * rot_b[j][k] for k in range(3)) for j in range(3)] for i in range(3)
+    ]  # Ra^T Rb
+    sin = math.sqrt(sum((rel[i][j] - rel[j][i]) ** 2 for i in range(3) for j in range(3))) / (
+        2.0 * math.sqrt(2.0)
+    )
     cos = (rel[0][0] + rel[1][1] + rel[2][2] - 1.0) / 2.0
     return math.degrees(math.atan2(sin, cos))
 
@@ -246,15 +298,23 @@ def _gram_schmidt(six: list[float]) -> list[list[float]] | None:
     if n2 < 1e-6:
         return None
     b2 = [x / n2 for x in a2]
-    return [b1, b2, [b1[1] * b2[2] - b1[2] * b2[1], b1[2] * b2[0] - b1[0] * b2[2], b1[0] * b2[1] - b1[1] * b2[0]]]
+    return [
+        b1,
+        b2,
+        [
+            b1[1] * b2[2] - b1[2] * b2[1],
+            b1[2] * b2[0] - b1[0] * b2[2],
+            b1[0] * b2[1] - b1[1] * b2[0],
+        ],
+    ]
 
 
 class CorrectionClip:
     """Per-arm physical bounds on pose corrections (see Clipping in the module doc); float64 throughout.
 
-        clip = CorrectionClip(pose_mean (9A,), pose_std (9A,), n_arms)   # the normalizer's pose channels
-        mm (A,), deg (A,) = clip.magnitude(c (9A,), r (9A,))   # what correction c applies to reference pose r
-        c' (9A,) = clip(c, r, translation_mm, rotation_deg)    # within both bounds, arm by arm
+    clip = CorrectionClip(pose_mean (9A,), pose_std (9A,), n_arms)   # the normalizer's pose channels
+    mm (A,), deg (A,) = clip.magnitude(c (9A,), r (9A,))   # what correction c applies to reference pose r
+    c' (9A,) = clip(c, r, translation_mm, rotation_deg)    # within both bounds, arm by arm
     """
 
     def __init__(self, pose_mean: torch.Tensor, pose_std: torch.Tensor, n_arms: int):
@@ -268,10 +328,14 @@ class CorrectionClip:
     def magnitude(self, c: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Translation (mm) and rotation (deg) that correction c applies to reference pose r, per arm: (A,), (A,)."""
         raw_c, raw_r = self._raw(c, r)
-        angle = rotation_angle(six_d_to_matrix(raw_r[:, 3:]), six_d_to_matrix(raw_r[:, 3:] + raw_c[:, 3:]))
+        angle = rotation_angle(
+            six_d_to_matrix(raw_r[:, 3:]), six_d_to_matrix(raw_r[:, 3:] + raw_c[:, 3:])
+        )
         return raw_c[:, :3].norm(dim=-1) * 1000.0, torch.rad2deg(angle)
 
-    def __call__(self, c: torch.Tensor, r: torch.Tensor, translation_mm: float, rotation_deg: float) -> torch.Tensor:
+    def __call__(
+        self, c: torch.Tensor, r: torch.Tensor, translation_mm: float, rotation_deg: float
+    ) -> torch.Tensor:
         raw_c, raw_r = self._raw(c, r)
         arms = list(zip(raw_c.tolist(), raw_r.tolist(), strict=True))
         moves = all(_moves_within(arm_c, translation_mm) for arm_c, _ in arms)
@@ -279,7 +343,9 @@ class CorrectionClip:
         if moves and turns:
             return raw_c.flatten() / self.std  # what the lines below give when no bound acts
         out = raw_c.clone()
-        if not moves:  # within the bound the factor is exactly 1.0: the multiplication changes no bit
+        if (
+            not moves
+        ):  # within the bound the factor is exactly 1.0: the multiplication changes no bit
             mm = raw_c[:, :3].norm(dim=-1) * 1000.0  # magnitude's translation
             out[:, :3] *= (translation_mm / mm.clamp_min(1e-12)).clamp_max(1.0)[:, None]
         if turns:  # every arm's angle is clearly below the bound: no arm would turn back
@@ -288,42 +354,67 @@ class CorrectionClip:
         return out.flatten() / self.std
 
     @staticmethod
-    def turn_back(out: torch.Tensor, raw_c: torch.Tensor, raw_r: torch.Tensor, deg: torch.Tensor,
-                  rotation_deg: float) -> None:
+    def turn_back(
+        out: torch.Tensor,
+        raw_c: torch.Tensor,
+        raw_r: torch.Tensor,
+        deg: torch.Tensor,
+        rotation_deg: float,
+    ) -> None:
         """Replace the rotation columns of `out` (A, 9) for each arm whose turn deg (A,) exceeds the bound by the
         rotation on the geodesic from R(raw_r) to R(raw_r + raw_c) at exactly the bound (minus raw_r)."""
         for arm in torch.nonzero(deg > rotation_deg).flatten().tolist():
             r0 = six_d_to_matrix(raw_r[arm, 3:])
-            turn = Rotation.from_matrix((r0.T @ six_d_to_matrix(raw_r[arm, 3:] + raw_c[arm, 3:])).numpy())
-            step = Rotation.from_rotvec(turn.as_rotvec() * (rotation_deg / float(deg[arm]))).as_matrix()
+            turn = Rotation.from_matrix(
+                (r0.T @ six_d_to_matrix(raw_r[arm, 3:] + raw_c[arm, 3:])).numpy()
+            )
+            step = Rotation.from_rotvec(
+                turn.as_rotvec() * (rotation_deg / float(deg[arm]))
+            ).as_matrix()
             out[arm, 3:] = matrix_to_6d(r0 @ torch.from_numpy(step)) - raw_r[arm, 3:]
 
 
 class Executor:
     """The deployment executor: reference cache, student queries and commands on an explicit clock."""
 
-    def __init__(self, config: ExecutorConfig | Mapping | None, normalizer: Normalizer, n_arms: int):
-        self.config = config if isinstance(config, ExecutorConfig) else ExecutorConfig.from_mapping(config or {})
+    def __init__(
+        self, config: ExecutorConfig | Mapping | None, normalizer: Normalizer, n_arms: int
+    ):
+        self.config = (
+            config
+            if isinstance(config, ExecutorConfig)
+            else ExecutorConfig.from_mapping(config or {})
+        )
         self.n_arms = int(n_arms)
         if not bool(normalizer.fitted):
-            raise RuntimeError("the executor needs a fitted normalizer (the one stored with the teacher/student)")
+            raise RuntimeError(
+                "the executor needs a fitted normalizer (the one stored with the teacher/student)"
+            )
         if normalizer.action_mean.numel() != PER_ARM * self.n_arms:
-            raise ValueError(f"the normalizer has {normalizer.action_mean.numel()} action channels, "
-                             f"{self.n_arms} arm(s) need {PER_ARM * self.n_arms}")
+            raise ValueError(
+                f"the normalizer has {normalizer.action_mean.numel()} action channels, "
+                f"{self.n_arms} arm(s) need {PER_ARM * self.n_arms}"
+            )
         self._mean = normalizer.action_mean.detach().to("cpu", torch.float64).clone()
         self._std = normalizer.action_std.detach().to("cpu", torch.float64).clone()
         self.pose_index = torch.tensor(pose_indices(self.n_arms))
         self.pose_dim = POSE_PER_ARM * self.n_arms
-        self.clip = CorrectionClip(self._mean[self.pose_index], self._std[self.pose_index], self.n_arms)
+        self.clip = CorrectionClip(
+            self._mean[self.pose_index], self._std[self.pose_index], self.n_arms
+        )
         self.references = ReferenceCache(self.n_arms)
         self.reset()
 
     def reset(self) -> None:
         """Forget references, queries and the clock (a new episode)."""
         self.references.reset()
-        self._queries: dict[int, StudentQuery] = {}  # live queries by id (ids follow the start order)
+        self._queries: dict[
+            int, StudentQuery
+        ] = {}  # live queries by id (ids follow the start order)
         self._next_query = 0
-        self._memo: tuple[int, int, Command] | None = None  # (query id, step, command) of the held step
+        self._memo: tuple[int, int, Command] | None = (
+            None  # (query id, step, command) of the held step
+        )
         self._last: Command | None = None  # the last command returned (stale rule hold)
 
     @property
@@ -338,9 +429,13 @@ class Executor:
     def submit_reference(self, reference: Reference, ready_time: float) -> int:
         """Cache a reference query (started at reference.query_time) usable from ready_time on; returns its id."""
         if self.uses_student and reference.context is None:
-            raise ValueError("this executor runs a student: a reference needs its pooled prefix as context")
+            raise ValueError(
+                "this executor runs a student: a reference needs its pooled prefix as context"
+            )
         if reference.chunk.shape[-1:] != (PER_ARM * self.n_arms,):
-            raise ValueError(f"Reference.chunk must be (H, {PER_ARM * self.n_arms}), got {tuple(reference.chunk.shape)}")
+            raise ValueError(
+                f"Reference.chunk must be (H, {PER_ARM * self.n_arms}), got {tuple(reference.chunk.shape)}"
+            )
         return self.references.submit(reference, ready_time)
 
     def latest_reference(self, t: float) -> CachedReference | None:
@@ -351,23 +446,32 @@ class Executor:
     def start_student_query(self, t_start: float) -> StudentQuery | None:
         """Start a student query at t_start, paired with the reference latest at t_start (None if there is none)."""
         if not self.uses_student:
-            raise RuntimeError(f"this executor runs no student (direct_chunks={self.config.direct_chunks}, "
-                               f"use_force_correction={self.config.use_force_correction}, "
-                               f"use_delay_correction={self.config.use_delay_correction})")
+            raise RuntimeError(
+                f"this executor runs no student (direct_chunks={self.config.direct_chunks}, "
+                f"use_force_correction={self.config.use_force_correction}, "
+                f"use_delay_correction={self.config.use_delay_correction})"
+            )
         t_start = float(t_start)
         ref = self.references.latest(t_start)
         if ref is None:
             return None
         cfg = self.config
         times = step_times(t_start, cfg.k_steps, cfg.image_hz)
-        interp = interpolate_chunk_times(ref.chunk, ref.query_time, times, cfg.image_hz)  # (K, 10A) float64
+        interp = interpolate_chunk_times(
+            ref.chunk, ref.query_time, times, cfg.image_hz
+        )  # (K, 10A) float64
         age, phase = timing_features_at(t_start, ref.query_time, cfg.image_hz)
         beyond = age > cfg.trained_max_age_s + TIME_EPS
         if beyond and cfg.stale_reference == "clamp":
             age = cfg.trained_max_age_s
-        inputs = {"context": ref.context, "reference": interp.index_select(-1, self.pose_index).float()[None],
-                  "timing": torch.tensor([[age, phase]], dtype=torch.float32)}  # rounded as .float() rounds
-        query = StudentQuery(self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs, interp, beyond)
+        inputs = {
+            "context": ref.context,
+            "reference": interp.index_select(-1, self.pose_index).float()[None],
+            "timing": torch.tensor([[age, phase]], dtype=torch.float32),
+        }  # rounded as .float() rounds
+        query = StudentQuery(
+            self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs, interp, beyond
+        )
         self._queries[query.id] = query
         self._next_query += 1
         return query
@@ -388,7 +492,9 @@ class Executor:
             raise ValueError(f"student query {query_id} was already completed")
         ready_time = float(ready_time)
         if not math.isfinite(ready_time) or ready_time < query.start_time - TIME_EPS:
-            raise ValueError(f"ready_time {ready_time} must be finite and >= the query's start {query.start_time}")
+            raise ValueError(
+                f"ready_time {ready_time} must be finite and >= the query's start {query.start_time}"
+            )
         if ready_time < self.now - TIME_EPS:
             raise ValueError(f"ready_time {ready_time} lies before the current time {self.now}")
         d_force, d_delay = result
@@ -399,7 +505,9 @@ class Executor:
             if x.ndim == 3 and x.shape[0] == 1:
                 x = x[0]
             if tuple(x.shape) != shape:
-                raise ValueError(f"student result {name} must be {shape} (or batch 1 of it), got {tuple(x.shape)}")
+                raise ValueError(
+                    f"student result {name} must be {shape} (or batch 1 of it), got {tuple(x.shape)}"
+                )
             if not bool(torch.isfinite(x).all()):
                 raise ValueError(f"student result {name} of query {query_id} contains NaN or inf")
             out.append(x.clone())
@@ -419,7 +527,9 @@ class Executor:
                 # older queries have earlier steps: they expire no later than this one, so never win again
                 self._queries = {i: q for i, q in self._queries.items() if i >= qid}
                 return query, query.step_at(t)
-        self._queries = {i: q for i, q in self._queries.items() if q.step_at(t) is not None}  # drop expired ones
+        self._queries = {
+            i: q for i, q in self._queries.items() if q.step_at(t) is not None
+        }  # drop expired ones
         return None
 
     def _raw_action(self, vec: torch.Tensor) -> torch.Tensor:
@@ -440,43 +550,76 @@ class Executor:
         elif cfg.prediction == "combined":
             total = d_force + d_delay
         else:
-            force, delay = (clip(x, reference, cfg.clip_translation_mm, cfg.clip_rotation_deg) if on
-                            else torch.zeros_like(x)
-                            for x, on in ((d_force, cfg.use_force_correction), (d_delay, cfg.use_delay_correction)))
+            force, delay = (
+                clip(x, reference, cfg.clip_translation_mm, cfg.clip_rotation_deg)
+                if on
+                else torch.zeros_like(x)
+                for x, on in (
+                    (d_force, cfg.use_force_correction),
+                    (d_delay, cfg.use_delay_correction),
+                )
+            )
             total = force + delay
         total = clip(total, reference, cfg.clip_total_translation_mm, cfg.clip_total_rotation_deg)
         return Composition(reference, force, delay, total)
 
     def _compose(self, query: StudentQuery, j: int) -> _Composed:
         """Step j of a completed query up to its absolute pose: the clipped corrections and the raw vector."""
-        vec = query.reference_steps[j - 1].clone()  # interpolate_chunk_at(ref.chunk, ref.query_time, t_j) to the bit
+        vec = query.reference_steps[
+            j - 1
+        ].clone()  # interpolate_chunk_at(ref.chunk, ref.query_time, t_j) to the bit
         composed = self._composition(query, j, vec[self.pose_index])
         vec[self.pose_index] = composed.reference + composed.total
         return _Composed(self, query, j, composed, self._raw_action(vec))
 
-    def _finish(self, step: _Composed, pos: torch.Tensor, rot: torch.Tensor, gripper: torch.Tensor) -> Command:
+    def _finish(
+        self, step: _Composed, pos: torch.Tensor, rot: torch.Tensor, gripper: torch.Tensor
+    ) -> Command:
         """The command of a composed step from its absolute pose (A, 3), (A, 3, 3) and gripper (A,); held until the
         active step changes."""
         query, j = step.query, step.step
         t_j = query.step_times[j - 1]
-        cmd = Command(pos, rot, gripper, "student", query.reference.id, t_j, query.id, j, step.composition,
-                      query.cache_age_s, query.beyond_range)
+        cmd = Command(
+            pos,
+            rot,
+            gripper,
+            "student",
+            query.reference.id,
+            t_j,
+            query.id,
+            j,
+            step.composition,
+            query.cache_age_s,
+            query.beyond_range,
+        )
         self._memo, self._last = (query.id, j, cmd), cmd
         return cmd
 
-    def _reference_alone(self, ref: CachedReference, t: float, query: StudentQuery | None = None) -> Command:
+    def _reference_alone(
+        self, ref: CachedReference, t: float, query: StudentQuery | None = None
+    ) -> Command:
         """The reference interpolated at t (held past its end), re-expressed with its S_k; tagged with `query`."""
         vec = interpolate_chunk_at(ref.chunk, ref.query_time, t, self.config.image_hz)
         pos, rot, gripper = self._absolute(ref, vec)
         if query is None:
             return Command(pos, rot, gripper, "reference", ref.id, t)
-        return Command(pos, rot, gripper, "reference", ref.id, t, cache_age_s=query.cache_age_s,
-                       beyond_range=query.beyond_range)
+        return Command(
+            pos,
+            rot,
+            gripper,
+            "reference",
+            ref.id,
+            t,
+            cache_age_s=query.cache_age_s,
+            beyond_range=query.beyond_range,
+        )
 
     def _stale(self, t: float, query: StudentQuery, ref: CachedReference) -> Command:
         """The command replacing a beyond-range result under stale_reference = reference_alone | hold."""
         if self.config.stale_reference == "hold" and self._last is not None:
-            return replace(self._last, source="held", cache_age_s=query.cache_age_s, beyond_range=True)
+            return replace(
+                self._last, source="held", cache_age_s=query.cache_age_s, beyond_range=True
+            )
         return self._reference_alone(ref, t, query)
 
     def command(self, t: float) -> Command | None:
@@ -517,15 +660,21 @@ def commands(executors: list[Executor], times: list[float]) -> list[Command | No
 
     The executors control arms of the same count (replicas of one policy's executor)."""
     if len({ex.n_arms for ex in executors}) > 1:
-        raise ValueError(f"commands() converts the poses of executors of one arm count, got "
-                         f"{sorted({ex.n_arms for ex in executors})}: call it once per arm count")
+        raise ValueError(
+            f"commands() converts the poses of executors of one arm count, got "
+            f"{sorted({ex.n_arms for ex in executors})}: call it once per arm count"
+        )
     out = [ex._begin(t) for ex, t in zip(executors, times, strict=True)]
     due = [(i, step) for i, step in enumerate(out) if isinstance(step, _Composed)]
     if due:
         steps = [step for _, step in due]
         refs = [step.query.reference for step in steps]
-        pos, rot, gripper = to_absolute(torch.stack([r.state_pos for r in refs]), torch.stack([r.state_rot for r in refs]),
-                                        torch.stack([step.raw for step in steps]), steps[0].executor.n_arms)
+        pos, rot, gripper = to_absolute(
+            torch.stack([r.state_pos for r in refs]),
+            torch.stack([r.state_rot for r in refs]),
+            torch.stack([step.raw for step in steps]),
+            steps[0].executor.n_arms,
+        )
         for k, (i, step) in enumerate(due):
             out[i] = step.executor._finish(step, pos[k], rot[k], gripper[k])
     return out

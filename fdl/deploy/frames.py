@@ -29,8 +29,10 @@ class DeferredFrames(Mapping):
     def _render(self) -> dict[str, np.ndarray]:
         if self._frames is None:
             if self._env.tick != self._tick:
-                raise RuntimeError(f"the frame of tick {self._tick} was first read at tick {self._env.tick}: a "
-                                   "deferred frame must be read before the env steps")
+                raise RuntimeError(
+                    f"the frame of tick {self._tick} was first read at tick {self._env.tick}: a "
+                    "deferred frame must be read before the env steps"
+                )
             self._frames = self._rig.render(self._data)
         return self._frames
 

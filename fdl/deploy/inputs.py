@@ -45,7 +45,9 @@ class WrenchHistory:
 
     def __init__(self, history_s: float, rate_hz: float, n_arms: int):
         if not (history_s >= 0 and rate_hz > 0):
-            raise ValueError(f"history_s must be >= 0 and rate_hz > 0, got {history_s} and {rate_hz}")
+            raise ValueError(
+                f"history_s must be >= 0 and rate_hz > 0, got {history_s} and {rate_hz}"
+            )
         self.history_s, self.rate_hz, self.n_arms = float(history_s), float(rate_hz), int(n_arms)
         self.length = int(round(self.history_s * self.rate_hz)) + 1
         self.reset()
@@ -64,10 +66,14 @@ class WrenchHistory:
         if w.shape != (self.n_arms, 6):
             raise ValueError(f"a wrench sample must be ({self.n_arms}, 6), got {w.shape}")
         if not np.all(np.isfinite(w)):
-            raise ValueError(f"the wrench estimate at t={t:.3f} s contains NaN or inf: {w.tolist()}")
+            raise ValueError(
+                f"the wrench estimate at t={t:.3f} s contains NaN or inf: {w.tolist()}"
+            )
         t = float(t)
         if self._times and t <= self._times[-1] + TIME_EPS:
-            raise ValueError(f"wrench samples must come in increasing time order: t={t} after {self._times[-1]}")
+            raise ValueError(
+                f"wrench samples must come in increasing time order: t={t} after {self._times[-1]}"
+            )
         if self._first is None:
             self._first = t
         self._times.append(t)
@@ -78,15 +84,22 @@ class WrenchHistory:
         () (NaN before any); `load` on a history of the same settings makes it answer exactly as this one does."""
         values = np.stack(self._values) if self._values else np.zeros((0, self.n_arms, 6))
         first = np.nan if self._first is None else self._first
-        return {"times": np.fromiter(self._times, np.float64, len(self._times)), "values": values,
-                "first": np.array(first, np.float64)}
+        return {
+            "times": np.fromiter(self._times, np.float64, len(self._times)),
+            "values": values,
+            "first": np.array(first, np.float64),
+        }
 
     def load(self, snapshot: dict[str, np.ndarray]) -> None:
         """Replace the samples by a `snapshot` (of another process's history, e.g. a teacher query's)."""
-        times, values, first = (np.asarray(snapshot[k], np.float64) for k in ("times", "values", "first"))
+        times, values, first = (
+            np.asarray(snapshot[k], np.float64) for k in ("times", "values", "first")
+        )
         if times.ndim != 1 or values.shape != (times.size, self.n_arms, 6) or first.shape != ():
-            raise ValueError(f"a wrench history snapshot holds times (n,), values (n, {self.n_arms}, 6) and first (), "
-                             f"got {times.shape}, {values.shape} and {first.shape}")
+            raise ValueError(
+                f"a wrench history snapshot holds times (n,), values (n, {self.n_arms}, 6) and first (), "
+                f"got {times.shape}, {values.shape} and {first.shape}"
+            )
         self.reset()
         for t, w in zip(times.tolist(), values, strict=True):
             self.append(t, w)
@@ -96,11 +109,15 @@ class WrenchHistory:
         """(T, DA) float32 unnormalized history at t (0 where padded) and its mask (T,) bool, D = `width`."""
         grid = history_grid(np.array([float(t)]), self.history_s, self.rate_hz)[0]
         if not self._times:
-            return np.zeros((self.length, self.width * self.n_arms), np.float32), np.zeros(self.length, bool)
+            return np.zeros((self.length, self.width * self.n_arms), np.float32), np.zeros(
+                self.length, bool
+            )
         times = np.fromiter(self._times, np.float64, len(self._times))
         if len(times) == self._times.maxlen and grid[0] < times[0] - TIME_EPS:
-            raise ValueError(f"a grid from t={grid[0]:.3f} s reaches past the samples this history keeps (from "
-                             f"t={times[0]:.3f} s): make its history_s cover the grid")
+            raise ValueError(
+                f"a grid from t={grid[0]:.3f} s reaches past the samples this history keeps (from "
+                f"t={times[0]:.3f} s): make its history_s cover the grid"
+            )
         idx, valid = hold_index(times, grid)
         valid &= grid >= self._first - TIME_EPS
         values = self._signal(idx).reshape(self.length, -1)
@@ -141,8 +158,10 @@ class JointTorqueHistory(WrenchHistory):
     def append(self, t: float, wrench, q) -> None:
         q = np.asarray(q, np.float64)
         if q.shape != (self.n_arms, JOINTS_PER_ARM) or not np.all(np.isfinite(q)):
-            raise ValueError(f"joint positions must be finite ({self.n_arms}, {JOINTS_PER_ARM}), got {q.shape}: "
-                             f"{q.tolist()}")
+            raise ValueError(
+                f"joint positions must be finite ({self.n_arms}, {JOINTS_PER_ARM}), got {q.shape}: "
+                f"{q.tolist()}"
+            )
         super().append(t, wrench)
         self._q.append(q.copy())
 
@@ -158,7 +177,9 @@ def force_history(signal: str, history_s: float, rate_hz: float, n_arms: int) ->
     return kinds[signal](history_s, rate_hz, n_arms)
 
 
-def wrench_input_max(normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor) -> list[float]:
+def wrench_input_max(
+    normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor
+) -> list[float]:
     """Per row, the largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T), de-normalized,
     padding excluded: B floats.
 
@@ -172,7 +193,9 @@ def wrench_input_max(normalizer: Normalizer, force: torch.Tensor, mask: torch.Te
 
 def state_vector(obs: dict) -> torch.Tensor:
     """(1, 10A) float32 absolute state [p, R as 6D, gripper] per arm from an observation (unnormalized)."""
-    pos, rot, grip = (torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot", "gripper"))
+    pos, rot, grip = (
+        torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot", "gripper")
+    )
     return pack(pos, rot, grip).float()[None]
 
 
@@ -183,24 +206,32 @@ def stack_rows(rows: list[torch.Tensor]) -> torch.Tensor:
 
 def state_pose(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """S = (tcp_pos (A, 3), tcp_rot (A, 3, 3)) of an observation, float64."""
-    return (torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64)),
-            torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64)))
+    return (
+        torch.from_numpy(np.asarray(obs["tcp_pos"], np.float64)),
+        torch.from_numpy(np.asarray(obs["tcp_rot"], np.float64)),
+    )
 
 
 def image_batch(obs: dict, cameras: tuple[str, ...], size: int) -> torch.Tensor:
     """(1, C, 3, S, S) uint8 from obs["images"] in the training camera order; a clear error for a missing camera."""
     images = obs.get("images")
     if images is None:
-        raise ValueError(f"no camera frame in the observation at t={obs.get('time')}: a teacher query needs one")
+        raise ValueError(
+            f"no camera frame in the observation at t={obs.get('time')}: a teacher query needs one"
+        )
     missing = [c for c in cameras if c not in images]
     if missing:
-        raise ValueError(f"cameras {missing} (data.cameras) are not rendered by this env; it renders {sorted(images)}")
+        raise ValueError(
+            f"cameras {missing} (data.cameras) are not rendered by this env; it renders {sorted(images)}"
+        )
     frames = []
     for cam in cameras:
         frame = np.asarray(images[cam])
         if frame.shape != (size, size, 3) or frame.dtype != np.uint8:
-            raise ValueError(f"camera {cam!r} gives {frame.dtype} {frame.shape}, the models were trained on uint8 "
-                             f"({size}, {size}, 3) (data.image_size)")
+            raise ValueError(
+                f"camera {cam!r} gives {frame.dtype} {frame.shape}, the models were trained on uint8 "
+                f"({size}, {size}, 3) (data.image_size)"
+            )
         frames.append(frame)
     return torch.from_numpy(np.stack(frames).transpose(0, 3, 1, 2).copy())[None]
 

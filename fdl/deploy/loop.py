@@ -53,13 +53,27 @@ class AgentConfig:
 
     control_hz: float = DataConfig.control_hz
     image_hz: float = DataConfig.image_hz
-    reference_latency_s: float = DeployConfig.reference_latency_s  # teacher forward pass (paper: 189.7 ms)
-    direct_latency_s: float | None = DeployConfig.direct_latency_s  # the direct baselines' (None: reference_latency_s)
-    latency_jitter_s: float = DeployConfig.latency_jitter_s  # std of a normal jitter per teacher query, clipped at >= 0
-    additional_latency_s: float = DeployConfig.additional_latency_s  # added to every teacher query (latency study)
-    reference_period_s: float = DeployConfig.reference_period_s  # minimum time between teacher query starts
-    student_hz: float = DeployConfig.student_hz  # student query rate; control_hz / student_hz must be an integer
-    student_latency_s: float = DeployConfig.student_latency_s  # student forward pass (paper: 2.43 ms)
+    reference_latency_s: float = (
+        DeployConfig.reference_latency_s
+    )  # teacher forward pass (paper: 189.7 ms)
+    direct_latency_s: float | None = (
+        DeployConfig.direct_latency_s
+    )  # the direct baselines' (None: reference_latency_s)
+    latency_jitter_s: float = (
+        DeployConfig.latency_jitter_s
+    )  # std of a normal jitter per teacher query, clipped at >= 0
+    additional_latency_s: float = (
+        DeployConfig.additional_latency_s
+    )  # added to every teacher query (latency study)
+    reference_period_s: float = (
+        DeployConfig.reference_period_s
+    )  # minimum time between teacher query starts
+    student_hz: float = (
+        DeployConfig.student_hz
+    )  # student query rate; control_hz / student_hz must be an integer
+    student_latency_s: float = (
+        DeployConfig.student_latency_s
+    )  # student forward pass (paper: 2.43 ms)
     hold_success_s: float = DeployConfig.hold_success_s
     time_limit_s: float | None = DeployConfig.time_limit_s  # None: the task's own limit
 
@@ -70,8 +84,10 @@ class AgentConfig:
                 raise ValueError(f"{key} {problem}, got {getattr(self, f.name)}")
         ratio = self.control_hz / self.student_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(f"deploy.student_hz={self.student_hz} must divide the control rate {self.control_hz} "
-                             "(a student query starts on a control tick)")
+            raise ValueError(
+                f"deploy.student_hz={self.student_hz} must divide the control rate {self.control_hz} "
+                "(a student query starts on a control tick)"
+            )
 
     @property
     def student_every(self) -> int:
@@ -81,13 +97,20 @@ class AgentConfig:
     def teacher_latency_s(self, direct: bool, factor: float = 1.0) -> float:
         """Nominal latency of one teacher query (before jitter), additional latency included; `factor` scales the
         forward pass (Policy.latency_factor: real-time chunking's guided sampling)."""
-        base = self.direct_latency_s if direct and self.direct_latency_s is not None else self.reference_latency_s
+        base = (
+            self.direct_latency_s
+            if direct and self.direct_latency_s is not None
+            else self.reference_latency_s
+        )
         return base * factor + self.additional_latency_s
 
     @classmethod
     def from_run_config(cls, cfg: DictConfig, **overrides) -> AgentConfig:
         """From a run config: rates from `data`, latencies and the episode end from `deploy` (same key names)."""
-        values = {f.name: cfg.data[f.name] if f.name in _RATES else cfg.deploy[f.name] for f in fields(cls)}
+        values = {
+            f.name: cfg.data[f.name] if f.name in _RATES else cfg.deploy[f.name]
+            for f in fields(cls)
+        }
         values = {k: None if v is None else float(v) for k, v in values.items()}
         return cls(**{**values, **overrides})
 
@@ -108,23 +131,48 @@ class EpisodeResult:
     student_queries: int
     student_fraction: float  # fraction of ticks commanded by a student result
     wall_s: float  # evaluating machine, for information only
-    peak_true_force_n: float = math.nan  # peak norm of the true contact force over the episode and arms
-    student_wrench_input_max_n: float | None = None  # Policy.input_max (None: the network got no wrench)
+    peak_true_force_n: float = (
+        math.nan
+    )  # peak norm of the true contact force over the episode and arms
+    student_wrench_input_max_n: float | None = (
+        None  # Policy.input_max (None: the network got no wrench)
+    )
     teacher_wrench_input_max_n: float | None = None
-    corrections_beyond_range: int = 0  # student-commanded ticks whose query was older than the trained ages
+    corrections_beyond_range: int = (
+        0  # student-commanded ticks whose query was older than the trained ages
+    )
     stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction
-    correction_cache_ages_s: np.ndarray | None = field(default=None, repr=False)  # (ticks commanded by a student,)
+    correction_cache_ages_s: np.ndarray | None = field(
+        default=None, repr=False
+    )  # (ticks commanded by a student,)
     trace: dict[str, np.ndarray] | None = None
     frames: list[np.ndarray] | None = field(default=None, repr=False)
     regenerations: int = 0  # chunk re-generations (implicit_rdp)
 
     def row(self) -> dict:
         """The scalar fields (JSON/CSV friendly)."""
-        return {k: getattr(self, k) for k in ("method", "seed", "success", "failed", "completion_s", "peak_force_n",
-                                               "duration_s", "safety_stop", "reference_queries", "student_queries",
-                                               "student_fraction", "wall_s", "peak_true_force_n",
-                                               "student_wrench_input_max_n", "teacher_wrench_input_max_n",
-                                               "corrections_beyond_range", "stale_reference_ticks")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "method",
+                "seed",
+                "success",
+                "failed",
+                "completion_s",
+                "peak_force_n",
+                "duration_s",
+                "safety_stop",
+                "reference_queries",
+                "student_queries",
+                "student_fraction",
+                "wall_s",
+                "peak_true_force_n",
+                "student_wrench_input_max_n",
+                "teacher_wrench_input_max_n",
+                "corrections_beyond_range",
+                "stale_reference_ticks",
+            )
+        }
 
 
 class _TeacherClock:
@@ -134,26 +182,43 @@ class _TeacherClock:
     def __init__(self, config: AgentConfig, direct: bool, seed: int, sampler: ChunkSampler = PLAIN):
         # a sampler with its own latency scales the reference latency, never direct_latency_s
         self.config = config
-        self.latency = config.teacher_latency_s(direct and not sampler.own_latency, sampler.latency_factor)
+        self.latency = config.teacher_latency_s(
+            direct and not sampler.own_latency, sampler.latency_factor
+        )
         self.regen_every = sampler.regen_every_ticks
-        self.period = config.reference_period_s if sampler.chunk_period_s is None else sampler.chunk_period_s
-        self.jitter = np.random.default_rng(np.random.SeedSequence([int(seed)], spawn_key=(_JITTER_STREAM,)))
+        self.period = (
+            config.reference_period_s if sampler.chunk_period_s is None else sampler.chunk_period_s
+        )
+        self.jitter = np.random.default_rng(
+            np.random.SeedSequence([int(seed)], spawn_key=(_JITTER_STREAM,))
+        )
         self.last_start, self.ready, self.count, self.regenerations = -math.inf, -math.inf, 0, 0
         self.start_times: dict[int, float] = {}  # reference id -> t_k
 
     def due(self, t: float, obs: dict) -> bool:
-        return "images" in obs and self.ready <= t + TIME_EPS and t - self.last_start >= self.period - TIME_EPS
+        return (
+            "images" in obs
+            and self.ready <= t + TIME_EPS
+            and t - self.last_start >= self.period - TIME_EPS
+        )
 
     def regeneration_due(self, t: float, tick: int) -> bool:
         """A re-generation may start: a re-generating policy, a chunk started, its tick, the process free."""
         every = self.regen_every
-        return every is not None and self.count > 0 and tick % every == 0 and self.ready <= t + TIME_EPS
+        return (
+            every is not None
+            and self.count > 0
+            and tick % every == 0
+            and self.ready <= t + TIME_EPS
+        )
 
     def start(self, t: float, regeneration: bool = False) -> float:
         """A query (or a re-generation) starts at t: count it and return its ready time."""
         latency = self.latency
         if self.config.latency_jitter_s > 0:
-            latency = max(0.0, latency + float(self.jitter.normal(0.0, self.config.latency_jitter_s)))
+            latency = max(
+                0.0, latency + float(self.jitter.normal(0.0, self.config.latency_jitter_s))
+            )
         self.ready = t + latency
         if regeneration:
             self.regenerations += 1
@@ -180,13 +245,20 @@ class ContactPeaks:
 
 def hold_command(obs: dict) -> SimCommand:
     """Hold the observed pose (gripper clipped to [0, 1])."""
-    return SimCommand(np.asarray(obs["tcp_pos"], float).copy(), np.asarray(obs["tcp_rot"], float).copy(),
-                      np.clip(np.asarray(obs["gripper"], float), 0.0, 1.0).copy())
+    return SimCommand(
+        np.asarray(obs["tcp_pos"], float).copy(),
+        np.asarray(obs["tcp_rot"], float).copy(),
+        np.clip(np.asarray(obs["gripper"], float), 0.0, 1.0).copy(),
+    )
 
 
 def sim_command(cmd) -> SimCommand:
     """An executor Command (fdl.deploy.executor) as the sim.Command the robot receives (gripper clipped to [0, 1])."""
-    return SimCommand(cmd.pos.numpy().copy(), cmd.rot.numpy().copy(), np.clip(cmd.gripper.numpy(), 0.0, 1.0).copy())
+    return SimCommand(
+        cmd.pos.numpy().copy(),
+        cmd.rot.numpy().copy(),
+        np.clip(cmd.gripper.numpy(), 0.0, 1.0).copy(),
+    )
 
 
 class EpisodeEnd:
@@ -197,7 +269,10 @@ class EpisodeEnd:
     def __init__(self, env, config: AgentConfig):
         limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
         self.env, self.hz = env, config.control_hz
-        self.limit_ticks, self.hold_ticks = round(limit * self.hz), round(config.hold_success_s * self.hz)
+        self.limit_ticks, self.hold_ticks = (
+            round(limit * self.hz),
+            round(config.hold_success_s * self.hz),
+        )
         self.success_tick: int | None = None
 
     def over(self, tick: int) -> bool:
@@ -208,7 +283,11 @@ class EpisodeEnd:
 
     def stepped(self, tick: int) -> None:
         """The env has stepped to control tick `tick`: a success begins, holds or is lost."""
-        self.success_tick = (tick if self.success_tick is None else self.success_tick) if self.env.success() else None
+        self.success_tick = (
+            (tick if self.success_tick is None else self.success_tick)
+            if self.env.success()
+            else None
+        )
 
     def outcome(self) -> tuple[bool, bool, float | None]:
         """(success, failed, completion_s) of the episode so far."""
@@ -225,8 +304,15 @@ class _Episode:
     evaluated by the caller between these steps, for one env (run_episode) or for a lockstep batch (run_episodes).
     """
 
-    def __init__(self, env, policy: Policy, config: AgentConfig, seed: int, trace: bool = False,
-                 video_camera: str | None = None):
+    def __init__(
+        self,
+        env,
+        policy: Policy,
+        config: AgentConfig,
+        seed: int,
+        trace: bool = False,
+        video_camera: str | None = None,
+    ):
         self.wall_start, self.hz = time.perf_counter(), config.control_hz
         self.env, self.policy, self.config, self.seed = env, policy, config, seed
         self.obs = env.reset(seed=seed)
@@ -253,7 +339,9 @@ class _Episode:
             return False
         t = self.t = float(obs["time"])
         if abs(t * hz - tick) > 1e-6:
-            raise ValueError(f"the env's clock reads {t} s at control tick {tick}: it does not step at {hz} Hz")
+            raise ValueError(
+                f"the env's clock reads {t} s at control tick {tick}: it does not step at {hz} Hz"
+            )
         self.history.observe(t, obs)
         if self.frames is not None and "images" in obs:
             self.frames.append(np.asarray(obs["images"][self.video_camera]).copy())
@@ -271,7 +359,9 @@ class _Episode:
 
     def regeneration_query(self) -> tuple | None:
         """policy.regenerate's arguments when the chunk is re-generated on this tick (see the module doc), else None."""
-        if not (self.teacher.regeneration_due(self.t, self.tick) and self.policy.regenerates_at(self.t)):
+        if not (
+            self.teacher.regeneration_due(self.t, self.tick) and self.policy.regenerates_at(self.t)
+        ):
             return None
         self._reference_ready = self.teacher.start(self.t, regeneration=True)
         return self.t, self.history
@@ -285,8 +375,11 @@ class _Episode:
         """policy.correct's arguments when a student query starts on this tick (on its tick grid, usable from
         t + student_latency on: the next tick at 2.4 ms), else None."""
         t = self.t
-        if not (self.policy.uses_student and self.tick % self.config.student_every == 0
-                and self.student_ready <= t + TIME_EPS):
+        if not (
+            self.policy.uses_student
+            and self.tick % self.config.student_every == 0
+            and self.student_ready <= t + TIME_EPS
+        ):
             return None
         self._query = self.executor.start_student_query(t)
         return None if self._query is None else (self._query, self.obs, self.history)
@@ -318,21 +411,39 @@ class _Episode:
         env, policy, hz, tick = self.env, self.policy, self.hz, self.tick
         success, failed, completion_s = self.end.outcome()
         return EpisodeResult(
-            method=policy.name, seed=int(self.seed), success=success, failed=failed,
-            completion_s=completion_s, peak_force_n=self.peaks.filtered,
-            duration_s=tick / hz, safety_stop=bool(env.safety_stopped()), reference_queries=self.teacher.count,
-            student_queries=self.n_student, student_fraction=self.student_ticks / max(tick, 1),
-            wall_s=time.perf_counter() - self.wall_start, peak_true_force_n=self.peaks.true,
+            method=policy.name,
+            seed=int(self.seed),
+            success=success,
+            failed=failed,
+            completion_s=completion_s,
+            peak_force_n=self.peaks.filtered,
+            duration_s=tick / hz,
+            safety_stop=bool(env.safety_stopped()),
+            reference_queries=self.teacher.count,
+            student_queries=self.n_student,
+            student_fraction=self.student_ticks / max(tick, 1),
+            wall_s=time.perf_counter() - self.wall_start,
+            peak_true_force_n=self.peaks.true,
             student_wrench_input_max_n=policy.input_max["student"],
             teacher_wrench_input_max_n=policy.input_max["teacher"],
-            corrections_beyond_range=int(self.beyond_ticks), stale_reference_ticks=int(self.stale_ticks),
+            corrections_beyond_range=int(self.beyond_ticks),
+            stale_reference_ticks=int(self.stale_ticks),
             correction_cache_ages_s=np.asarray(self.ages, np.float64),
-            trace=None if self.recorder is None else self.recorder.arrays(), frames=self.frames,
-            regenerations=self.teacher.regenerations)
+            trace=None if self.recorder is None else self.recorder.arrays(),
+            frames=self.frames,
+            regenerations=self.teacher.regenerations,
+        )
 
 
-def run_episode(env, policy: Policy, config: AgentConfig, seed: int, *, trace: bool = False,
-                video_camera: str | None = None) -> EpisodeResult:
+def run_episode(
+    env,
+    policy: Policy,
+    config: AgentConfig,
+    seed: int,
+    *,
+    trace: bool = False,
+    video_camera: str | None = None,
+) -> EpisodeResult:
     """Run one episode of `policy` in `env` from `env.reset(seed)` (see the module doc for the timeline).
 
     env: a sim Env (or anything with reset(seed) -> obs, step(sim.Command) -> obs, success(), failed(), safety_stopped(),
@@ -366,8 +477,9 @@ class EpisodeStart:
     video_camera: str | None = None
 
 
-def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
-                 align_ticks: int = 1) -> Iterator[tuple[int, EpisodeResult]]:
+def run_episodes(
+    policy: Policy, episodes: Iterable[EpisodeStart], width: int, align_ticks: int = 1
+) -> Iterator[tuple[int, EpisodeResult]]:
     """Episodes of one policy, `width` envs stepped in lockstep, the networks batched across them.
 
     Yields (index into `episodes`, result) as episodes end. Every tick, the teacher queries that start on it run as
@@ -395,12 +507,24 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
                         i, start = nxt
                         env = start.make_env()
                         slots[s] = (i, env, None)  # closed by the `finally` should the reset fail
-                        slots[s] = (i, env, _Episode(env, replicas[s], start.config, start.seed, start.trace,
-                                                     start.video_camera))
+                        slots[s] = (
+                            i,
+                            env,
+                            _Episode(
+                                env,
+                                replicas[s],
+                                start.config,
+                                start.seed,
+                                start.trace,
+                                start.video_camera,
+                            ),
+                        )
             if all(slot is None for slot in slots):
                 if exhausted:
                     return
-                tick = -(-tick // align_ticks) * align_ticks  # nothing runs: straight to the next start tick
+                tick = (
+                    -(-tick // align_ticks) * align_ticks
+                )  # nothing runs: straight to the next start tick
                 continue
             live = []
             for s, slot in enumerate(slots):
@@ -414,15 +538,20 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
                 slots[s] = None
                 env.close()
                 yield i, result
-            for query_of, network, deliver in ((_Episode.teacher_query, policy.reference_batch, _Episode.submit),
-                                               (_Episode.regeneration_query, policy.regenerate_batch, _Episode.submit),
-                                               (_Episode.student_query, policy.correct_batch, _Episode.complete)):
+            for query_of, network, deliver in (
+                (_Episode.teacher_query, policy.reference_batch, _Episode.submit),
+                (_Episode.regeneration_query, policy.regenerate_batch, _Episode.submit),
+                (_Episode.student_query, policy.correct_batch, _Episode.complete),
+            ):
                 due = [(e, q) for e in live if (q := query_of(e)) is not None]
                 if due:
-                    for (episode, _), out in zip(due, network([e.policy for e, _ in due], [q for _, q in due]),
-                                                 strict=True):
+                    for (episode, _), out in zip(
+                        due, network([e.policy for e, _ in due], [q for _, q in due]), strict=True
+                    ):
                         deliver(episode, out)
-            for episode, cmd in zip(live, commands([e.executor for e in live], [e.t for e in live]), strict=True):
+            for episode, cmd in zip(
+                live, commands([e.executor for e in live], [e.t for e in live]), strict=True
+            ):
                 episode.act(cmd)
             tick += 1
     finally:
@@ -431,7 +560,9 @@ def run_episodes(policy: Policy, episodes: Iterable[EpisodeStart], width: int,
                 slot[1].close()
 
 
-def teacher_period_ticks(config: AgentConfig, direct: bool = False, sampler: ChunkSampler = PLAIN) -> int:
+def teacher_period_ticks(
+    config: AgentConfig, direct: bool = False, sampler: ChunkSampler = PLAIN
+) -> int:
     """Control ticks between teacher query starts when they repeat with a fixed period (no jitter; frames on the
     image-rate grid of sim.cameras; re-generations in between, as the episode clock runs them), else 1:
     run_episodes' align_ticks."""

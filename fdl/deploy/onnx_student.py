@@ -48,7 +48,9 @@ from fdl.models.prefix import Prefix
 from fdl.stages.student import load_student
 
 OPSET = 18
-EXPORT_TOLERANCE = 1e-4  # max |onnxruntime - fused path| accepted at export, in normalized pose coordinates
+EXPORT_TOLERANCE = (
+    1e-4  # max |onnxruntime - fused path| accepted at export, in normalized pose coordinates
+)
 INPUTS = ("context", "context_mask", "force", "force_mask", "state", "reference", "timing")
 OUTPUTS = ("d_force", "d_delay")
 METADATA_KEY = "fdl"
@@ -61,7 +63,9 @@ def require(name: str):
     try:
         return importlib.import_module(name)
     except ImportError:
-        raise ModuleNotFoundError(f"the exported student needs {name}, in fdl's optional extra onnx: {INSTALL}") from None
+        raise ModuleNotFoundError(
+            f"the exported student needs {name}, in fdl's optional extra onnx: {INSTALL}"
+        ) from None
 
 
 def fingerprint(student: CorrectionStudent) -> str:
@@ -81,7 +85,9 @@ class _Graph(nn.Module):
         self.student = student
 
     def forward(self, context, context_mask, force, force_mask, state, reference, timing):
-        return self.student(Prefix(context, context_mask), force, force_mask, state, reference, timing)
+        return self.student(
+            Prefix(context, context_mask), force, force_mask, state, reference, timing
+        )
 
 
 @contextlib.contextmanager
@@ -102,14 +108,25 @@ def _quiet_exporter():
 def _io(student: CorrectionStudent, n_context: int, history: int) -> tuple[dict, dict]:
     """{name: {"dtype", "shape"}} of the graph's inputs and outputs ("batch" marks the dynamic dimension)."""
     k, pose, f32 = student.k_steps, student.pose_dim, "float32"
-    inputs = {"context": (f32, [n_context, student.d_prefix]), "context_mask": ("bool", [n_context]),
-              "force": (f32, [history, student.wrench_dim]), "force_mask": ("bool", [history]),
-              "state": (f32, [student.state_dim]), "reference": (f32, [k, pose]), "timing": (f32, [2])}
+    inputs = {
+        "context": (f32, [n_context, student.d_prefix]),
+        "context_mask": ("bool", [n_context]),
+        "force": (f32, [history, student.wrench_dim]),
+        "force_mask": ("bool", [history]),
+        "state": (f32, [student.state_dim]),
+        "reference": (f32, [k, pose]),
+        "timing": (f32, [2]),
+    }
     spec = lambda dtype, dims: {"dtype": dtype, "shape": ["batch", *dims]}  # noqa: E731
-    return ({name: spec(*inputs[name]) for name in INPUTS}, {name: spec(f32, [k, pose]) for name in OUTPUTS})
+    return (
+        {name: spec(*inputs[name]) for name in INPUTS},
+        {name: spec(f32, [k, pose]) for name in OUTPUTS},
+    )
 
 
-def _tensors(context: Prefix, force, force_mask, state, reference, timing) -> tuple[torch.Tensor, ...]:
+def _tensors(
+    context: Prefix, force, force_mask, state, reference, timing
+) -> tuple[torch.Tensor, ...]:
     """The student's arguments as the graph's inputs, in INPUTS order."""
     return context.tokens, context.mask, force, force_mask, state, reference, timing
 
@@ -119,11 +136,14 @@ def _feeds(tensors: tuple[torch.Tensor, ...]) -> dict[str, np.ndarray]:
 
 
 def _max_abs_diff(a, b) -> float:
-    return max(float(np.abs(np.asarray(x) - np.asarray(y)).max()) for x, y in zip(a, b, strict=True))
+    return max(
+        float(np.abs(np.asarray(x) - np.asarray(y)).max()) for x, y in zip(a, b, strict=True)
+    )
 
 
-def export_student(student: CorrectionStudent, path, n_context: int, history: int,
-                   provenance: dict | None = None) -> dict:
+def export_student(
+    student: CorrectionStudent, path, n_context: int, history: int, provenance: dict | None = None
+) -> dict:
     """Write `student` (eval mode, float32) to the ONNX file `path` atomically; returns the metadata it stores.
 
     n_context: the prefix length N the deployed teacher gives; history: the wrench history length T. The graph is
@@ -133,27 +153,59 @@ def export_student(student: CorrectionStudent, path, n_context: int, history: in
     onnx, ort = require("onnx"), require("onnxruntime")
     require("onnxscript")
     student = student.eval()
-    example = random_inputs(student, 2, n_context=n_context, history=history, generator=torch.Generator().manual_seed(0))
+    example = random_inputs(
+        student, 2, n_context=n_context, history=history, generator=torch.Generator().manual_seed(0)
+    )
     batch = torch.export.Dim("batch", min=1)
     with _quiet_exporter():
-        program = torch.onnx.export(_Graph(student).eval(), _tensors(**example), dynamo=True, opset_version=OPSET,
-                                    input_names=list(INPUTS), output_names=list(OUTPUTS),
-                                    dynamic_shapes=tuple({0: batch} for _ in INPUTS), verbose=False)
+        program = torch.onnx.export(
+            _Graph(student).eval(),
+            _tensors(**example),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=list(INPUTS),
+            output_names=list(OUTPUTS),
+            dynamic_shapes=tuple({0: batch} for _ in INPUTS),
+            verbose=False,
+        )
     proto = program.model_proto
     onnx.checker.check_model(proto)
     runtime = _runtime(ort, proto.SerializeToString(), threads=1)
     fused = student.compile_inference()
     diff = 0.0
-    for inputs in (example, random_inputs(student, 1, n_context=n_context, history=history,
-                                          generator=torch.Generator().manual_seed(1))):
-        diff = max(diff, _max_abs_diff(runtime.run(list(OUTPUTS), _feeds(_tensors(**inputs))), fused(**inputs)))
+    for inputs in (
+        example,
+        random_inputs(
+            student,
+            1,
+            n_context=n_context,
+            history=history,
+            generator=torch.Generator().manual_seed(1),
+        ),
+    ):
+        diff = max(
+            diff,
+            _max_abs_diff(runtime.run(list(OUTPUTS), _feeds(_tensors(**inputs))), fused(**inputs)),
+        )
     if not diff <= EXPORT_TOLERANCE:
-        raise RuntimeError(f"the exported graph differs from the fused student by {diff:.3g} > {EXPORT_TOLERANCE:g}; "
-                           "not written")
+        raise RuntimeError(
+            f"the exported graph differs from the fused student by {diff:.3g} > {EXPORT_TOLERANCE:g}; "
+            "not written"
+        )
     inputs, outputs = _io(student, n_context, history)
-    metadata = {"format": FORMAT, "version": 1, "opset": OPSET, "inputs": inputs, "outputs": outputs,
-                "student": student.spec(), "weights_sha256": fingerprint(student), "max_abs_diff": diff,
-                "torch": torch.__version__, "onnx": onnx.__version__, **(provenance or {})}
+    metadata = {
+        "format": FORMAT,
+        "version": 1,
+        "opset": OPSET,
+        "inputs": inputs,
+        "outputs": outputs,
+        "student": student.spec(),
+        "weights_sha256": fingerprint(student),
+        "max_abs_diff": diff,
+        "torch": torch.__version__,
+        "onnx": onnx.__version__,
+        **(provenance or {}),
+    }
     entry = proto.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, json.dumps(metadata, sort_keys=True)
     path = Path(path)
@@ -179,14 +231,18 @@ def stage3_checkpoint(run_dir, which: str = "last") -> Path:
         raise FileNotFoundError(f"{run} is not a directory: {hint}")
     ckpt = run / "checkpoints" / f"{which}.ckpt"
     if not (run / "config.yaml").is_file() or not ckpt.is_file():
-        raise FileNotFoundError(f"{run} is not a run directory with a {which} checkpoint (no config.yaml or "
-                                f"checkpoints/{which}.ckpt): {hint}")
+        raise FileNotFoundError(
+            f"{run} is not a run directory with a {which} checkpoint (no config.yaml or "
+            f"checkpoints/{which}.ckpt): {hint}"
+        )
     stage = int(checkpoints.load(ckpt).get("fdl_stage", 1))
     if stage != 3:
         raise ValueError(f"{run} is a stage-{stage} run: the student is trained by stage 3; {hint}")
     if not (run / "metrics.json").is_file():
-        raise ValueError(f"{run} is not finished (no metrics.json): finish it with `fdl train stage3 ...` (a rerun "
-                         "resumes it), then export")
+        raise ValueError(
+            f"{run} is not finished (no metrics.json): finish it with `fdl train stage3 ...` (a rerun "
+            "resumes it), then export"
+        )
     return ckpt
 
 
@@ -196,10 +252,17 @@ def export_run(run_dir, path, which: str = "last") -> dict:
     run = Path(run_dir)
     module = load_student(str(ckpt))
     cfg = OmegaConf.load(run / "config.yaml")
-    n_context = len(cfg.data.cameras) * int(cfg.model.vision_tokens) + int(cfg.model.max_instruction_tokens)
-    history = WrenchHistory(float(cfg.data.force_history_s), float(cfg.data.control_hz), module.student.n_arms).length
-    provenance = {"run": run.resolve().name, "checkpoint": which,
-                  "config_sha256": hashlib.sha256((run / "config.yaml").read_bytes()).hexdigest()}
+    n_context = len(cfg.data.cameras) * int(cfg.model.vision_tokens) + int(
+        cfg.model.max_instruction_tokens
+    )
+    history = WrenchHistory(
+        float(cfg.data.force_history_s), float(cfg.data.control_hz), module.student.n_arms
+    ).length
+    provenance = {
+        "run": run.resolve().name,
+        "checkpoint": which,
+        "config_sha256": hashlib.sha256((run / "config.yaml").read_bytes()).hexdigest(),
+    }
     return export_student(module.student, path, n_context, history, provenance)
 
 
@@ -219,16 +282,20 @@ class OnnxStudent:
     def __init__(self, path, threads: int = 1):
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"no exported student at {self.path}: write it with `fdl export student RUN "
-                                    f"--onnx {self.path}`")
+            raise FileNotFoundError(
+                f"no exported student at {self.path}: write it with `fdl export student RUN "
+                f"--onnx {self.path}`"
+            )
         ort = require("onnxruntime")
         verify(self.path, f"export it again with `fdl export student RUN --onnx {self.path}`")
         self.runtime = _runtime(ort, str(self.path), threads)
         raw = self.runtime.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         metadata = json.loads(raw) if raw else {}
         if metadata.get("format") != FORMAT:
-            raise ValueError(f"{self.path} is not a student written by `fdl export student` (no {METADATA_KEY!r} "
-                              "metadata): export it again")
+            raise ValueError(
+                f"{self.path} is not a student written by `fdl export student` (no {METADATA_KEY!r} "
+                "metadata): export it again"
+            )
         self.metadata = metadata
         shapes = {name: spec["shape"][1:] for name, spec in metadata["inputs"].items()}
         self.n_context, self.d_prefix = shapes["context"]
@@ -240,26 +307,48 @@ class OnnxStudent:
         """Raise ValueError unless this file was exported from `student`'s weights (`source`: where they are)."""
         if fingerprint(student) != self.metadata["weights_sha256"]:
             m = self.metadata
-            raise ValueError(f"{self.path} was exported from another student (run {m.get('run')}, checkpoint "
-                              f"{m.get('checkpoint')}) than the one deployed ({source}): export that run again with "
-                              f"`fdl export student RUN --onnx {self.path}`")
+            raise ValueError(
+                f"{self.path} was exported from another student (run {m.get('run')}, checkpoint "
+                f"{m.get('checkpoint')}) than the one deployed ({source}): export that run again with "
+                f"`fdl export student RUN --onnx {self.path}`"
+            )
 
     def _run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         return self.runtime.run(list(OUTPUTS), feeds)
 
-    def __call__(self, context: Prefix, force: torch.Tensor, force_mask: torch.Tensor, state: torch.Tensor,
-                 reference: torch.Tensor, timing: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def __call__(
+        self,
+        context: Prefix,
+        force: torch.Tensor,
+        force_mask: torch.Tensor,
+        state: torch.Tensor,
+        reference: torch.Tensor,
+        timing: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """FusedStudent's contract: -> (dF_hat, dD_hat), each (B, K, 9A) float32."""
-        check_inputs(context, force, state, reference, timing, self.state_dim, self.k_steps, self.pose_dim,
-                     self.d_prefix)
+        check_inputs(
+            context,
+            force,
+            state,
+            reference,
+            timing,
+            self.state_dim,
+            self.k_steps,
+            self.pose_dim,
+            self.d_prefix,
+        )
         check_history(force, force_mask, self.wrench_dim)
         if context.tokens.shape[1] != self.n_context or force.shape[1] != self.history:
-            raise ValueError(f"{self.path} takes {self.n_context} prefix tokens and a wrench history of "
-                             f"{self.history} steps, got {context.tokens.shape[1]} and {force.shape[1]}: export the "
-                             "student of the run that is deployed")
+            raise ValueError(
+                f"{self.path} takes {self.n_context} prefix tokens and a wrench history of "
+                f"{self.history} steps, got {context.tokens.shape[1]} and {force.shape[1]}: export the "
+                "student of the run that is deployed"
+            )
         tensors = _tensors(context, force, force_mask, state, reference, timing)
         for name, x in zip(INPUTS, tensors, strict=True):
             if str(x.dtype).removeprefix("torch.") != self.metadata["inputs"][name]["dtype"]:
-                raise ValueError(f"student input {name} must be {self.metadata['inputs'][name]['dtype']}, got {x.dtype}")
+                raise ValueError(
+                    f"student input {name} must be {self.metadata['inputs'][name]['dtype']}, got {x.dtype}"
+                )
         out = self._run(_feeds(tensors))
         return torch.from_numpy(out[0]), torch.from_numpy(out[1])

@@ -33,10 +33,15 @@ class OraclePolicy(Policy):
         super().__init__(*args, **kwargs)
         if oracle not in ORACLES:
             raise ValueError(f"oracle must be one of {ORACLES}, got {oracle!r}")
-        if not self.uses_student or self.reference_mode != "agnostic" or self.executor.config.prediction != \
-                "corrections":
-            raise ValueError(f"method {self.name!r}: an oracle replaces the force and delay corrections of an "
-                             "agnostic reference (ForceDelta and its execution ablations)")
+        if (
+            not self.uses_student
+            or self.reference_mode != "agnostic"
+            or self.executor.config.prediction != "corrections"
+        ):
+            raise ValueError(
+                f"method {self.name!r}: an oracle replaces the force and delay corrections of an "
+                "agnostic reference (ForceDelta and its execution ablations)"
+            )
         self.oracle = oracle
 
     @torch.no_grad()
@@ -44,8 +49,15 @@ class OraclePolicy(Policy):
         """(dF, dD) (1, K, 9A) of each (query, obs, history), from the teacher re-queried live."""
         refs = [q.reference for q, _, _ in queries]
         if any(r.noise is None or r.context is None for r in refs):
-            raise RuntimeError("an oracle needs each reference's prefix and noise (Reference.context, .noise)")
-        on, norm, n_arms, k = self.device, self.normalizer, self.n_arms, self.executor.config.k_steps
+            raise RuntimeError(
+                "an oracle needs each reference's prefix and noise (Reference.context, .noise)"
+            )
+        on, norm, n_arms, k = (
+            self.device,
+            self.normalizer,
+            self.n_arms,
+            self.executor.config.k_steps,
+        )
         prefix = Prefix.cat([r.context for r in refs]) if len(refs) > 1 else refs[0].context
         prefix = Prefix(prefix.tokens.to(on), prefix.mask.to(on))
         eps = stack_rows([r.noise for r in refs]).to(on)
@@ -56,19 +68,31 @@ class OraclePolicy(Policy):
         cond, ref = self.teacher.sample_pair(prefix, state.to(on), (force.to(on), mask.to(on)), eps)
         cond, ref = cond[:, :k].cpu(), ref[:, :k].cpu()
         pose_index = self.teacher.pose_index.cpu()
-        now = tuple(torch.from_numpy(np.stack([np.asarray(obs[key], np.float64) for _, obs, _ in queries]))
-                    for key in ("tcp_pos", "tcp_rot"))
-        then = tuple(torch.stack([getattr(r, key) for r in refs]) for key in ("state_pos", "state_rot"))
+        now = tuple(
+            torch.from_numpy(np.stack([np.asarray(obs[key], np.float64) for _, obs, _ in queries]))
+            for key in ("tcp_pos", "tcp_rot")
+        )
+        then = tuple(
+            torch.stack([getattr(r, key) for r in refs]) for key in ("state_pos", "state_rot")
+        )
         gamma = alignment(ref, norm, n_arms, pose_index, now, then)
         steps = torch.stack([q.reference_steps for q, _, _ in queries]).to(ref.dtype)
-        d_force, d_delay = force_target(cond, ref, pose_index), delay_target(ref, steps, gamma, pose_index)
-        return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
+        d_force, d_delay = (
+            force_target(cond, ref, pose_index),
+            delay_target(ref, steps, gamma, pose_index),
+        )
+        return [(d_force[i : i + 1], d_delay[i : i + 1]) for i in range(len(queries))]
 
-    def correct_batch(self, policies: list[Policy], queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def correct_batch(
+        self, policies: list[Policy], queries: list[tuple]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The student's corrections with the oracle's in place of those it names."""
         true = self.true_corrections(queries)
         if self.oracle == "both":
             return true
         learned = super().correct_batch(policies, queries)
         pick = 0 if self.oracle == "force" else 1
-        return [tuple(t[j] if j == pick else s[j] for j in range(2)) for t, s in zip(true, learned, strict=True)]
+        return [
+            tuple(t[j] if j == pick else s[j] for j in range(2))
+            for t, s in zip(true, learned, strict=True)
+        ]

@@ -69,30 +69,54 @@ class Policy:
     student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
     """
 
-    def __init__(self, name: str, teacher, executor_config: ExecutorConfig, reference_mode: str, cameras, image_size: int,
-                 history_s: float, control_hz: float, student=None, student_input: str = "measured",
-                 wrench_bank: WrenchBank | None = None, student_inference=None,
-                 sampler: ChunkSampler | None = None):
+    def __init__(
+        self,
+        name: str,
+        teacher,
+        executor_config: ExecutorConfig,
+        reference_mode: str,
+        cameras,
+        image_size: int,
+        history_s: float,
+        control_hz: float,
+        student=None,
+        student_input: str = "measured",
+        wrench_bank: WrenchBank | None = None,
+        student_inference=None,
+        sampler: ChunkSampler | None = None,
+    ):
         if reference_mode not in REFERENCE_MODES:
-            raise ValueError(f"reference_mode must be one of {REFERENCE_MODES}, got {reference_mode!r}")
+            raise ValueError(
+                f"reference_mode must be one of {REFERENCE_MODES}, got {reference_mode!r}"
+            )
         if student_input not in STUDENT_INPUTS:
-            raise ValueError(f"student_input must be one of {STUDENT_INPUTS}, got {student_input!r}")
+            raise ValueError(
+                f"student_input must be one of {STUDENT_INPUTS}, got {student_input!r}"
+            )
         if (student_input == "shuffled") != (wrench_bank is not None):
             raise ValueError("student_input=shuffled needs a wrench_bank, and only it uses one")
         self.name, self.teacher, self.student = name, teacher, student
-        self.reference_mode, self.student_input, self.wrench_bank = reference_mode, student_input, wrench_bank
+        self.reference_mode, self.student_input, self.wrench_bank = (
+            reference_mode,
+            student_input,
+            wrench_bank,
+        )
         self.cameras, self.image_size = tuple(cameras), int(image_size)
         self.history_s, self.control_hz = float(history_s), float(control_hz)
         self.n_arms = int(teacher.n_arms)
         self.normalizer: Normalizer = teacher.normalizer
         if student is not None:
             if teacher.force_signal != "wrench":
-                raise ValueError(f"method {name!r}: the student reads the wrench history, its teacher conditions on "
-                                 f"{teacher.force_signal}; a joint-torque teacher (ta_vla) is executed directly")
+                raise ValueError(
+                    f"method {name!r}: the student reads the wrench history, its teacher conditions on "
+                    f"{teacher.force_signal}; a joint-torque teacher (ta_vla) is executed directly"
+                )
             _check_same_normalizer(teacher.normalizer, student.normalizer)
             if student.student.k_steps != executor_config.k_steps:
-                raise ValueError(f"the student predicts K={student.student.k_steps} steps, the executor composes "
-                                 f"K={executor_config.k_steps}")
+                raise ValueError(
+                    f"the student predicts K={student.student.k_steps} steps, the executor composes "
+                    f"K={executor_config.k_steps}"
+                )
         if student_inference is not None and student is None:
             raise ValueError("a student_inference runs a student: give its checkpoint's module too")
         # what correct() runs: the fused path, or the exported student's runtime (same contract)
@@ -102,13 +126,19 @@ class Policy:
         trained = None if student is None else student.cache_age
         # A student trained on fresh references only (every cache age 0: no_schedule_replay) has no range to bound
         # it: it is executed at every age, as that ablation means, instead of every query counting as beyond it.
-        if trained is not None and trained["max"] > 0 and math.isinf(executor_config.trained_max_age_s):
+        if (
+            trained is not None
+            and trained["max"] > 0
+            and math.isinf(executor_config.trained_max_age_s)
+        ):
             executor_config = replace(executor_config, trained_max_age_s=float(trained["max"]))
         self.executor = Executor(executor_config, self.normalizer, self.n_arms)
         if self.uses_student and student is None:
             raise ValueError(f"method {name!r} executes student corrections: it needs a student")
         self.direct = executor_config.direct_chunks
-        self.stream = getattr(teacher, "stream", None)  # a network whose force input is a chunk's wrench stream
+        self.stream = getattr(
+            teacher, "stream", None
+        )  # a network whose force input is a chunk's wrench stream
         self.sampler = ChunkSampler() if sampler is None else sampler
         self.sampler.check(self)
         self.device = torch.device("cpu")
@@ -145,7 +175,9 @@ class Policy:
         torques) over T_F, or for a network that reads a chunk's wrench stream (`stream`) that whole stream."""
         if self.stream is not None:
             return WrenchHistory(self.stream.window_s, self.control_hz, self.n_arms)
-        return force_history(self.teacher.force_signal, self.history_s, self.control_hz, self.n_arms)
+        return force_history(
+            self.teacher.force_signal, self.history_s, self.control_hz, self.n_arms
+        )
 
     def force_input(self, t: float, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
         """The normalized teacher force input of a chunk queried at t: its history, or a network's chunk stream
@@ -157,10 +189,14 @@ class Policy:
         """A new episode (of the trial with this seed): forget references, queries and the input audit."""
         self.executor.reset()
         self.input_max: dict[str, float | None] = {"student": None, "teacher": None}
-        self._replay = None if self.wrench_bank is None or seed is None else self.wrench_bank.replay(seed)
+        self._replay = (
+            None if self.wrench_bank is None or seed is None else self.wrench_bank.replay(seed)
+        )
         self.sampler_state = None  # what the sampler keeps of this episode (ChunkSampler.keep)
 
-    def _audit(self, network: str, force: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _audit(
+        self, network: str, force: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Record what `network` receives (batch 1; wrench_input_max) and pass the input through."""
         self._record_input_max(network, wrench_input_max(self.normalizer, force, mask)[0])
         return force, mask
@@ -182,11 +218,15 @@ class Policy:
         twin.reset()
         return twin
 
-    def reference(self, t: float, obs: dict, instruction: str, history: WrenchHistory, eps: torch.Tensor) -> Reference:
+    def reference(
+        self, t: float, obs: dict, instruction: str, history: WrenchHistory, eps: torch.Tensor
+    ) -> Reference:
         """The teacher query started at frame tick t: its chunk relative to S_k = the state at t."""
         return self.reference_batch([self], [(t, obs, instruction, history, eps)])[0]
 
-    def correct(self, query: StudentQuery, obs: dict, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
+    def correct(
+        self, query: StudentQuery, obs: dict, history: WrenchHistory
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time (= the current tick)."""
         return self.correct_batch([self], [(query, obs, history)])[0]
 
@@ -197,7 +237,9 @@ class Policy:
         state = self.normalizer.normalize_states(state_vector(obs))
         force = None
         if self.reference_mode == "zero_wrench":
-            force = self._audit("teacher", *measured_zero_history(self.normalizer, 1, history.length))
+            force = self._audit(
+                "teacher", *measured_zero_history(self.normalizer, 1, history.length)
+            )
         elif self.reference_mode != "agnostic" and self.teacher.force_encoder is not None:
             # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
             force = self.force_input(t, history)
@@ -209,24 +251,49 @@ class Policy:
         query) in one network call; each reference is the one its policy's `reference` gives alone up to float rounding
         (the kernels a batch gets are not the batch-1 ones: docs/reproducibility.md)."""
         teacher = self.teacher
-        inputs = [p._teacher_inputs(t, obs, instruction, history) for p, (t, obs, instruction, history, _) in
-                  zip(policies, queries, strict=True)]
+        inputs = [
+            p._teacher_inputs(t, obs, instruction, history)
+            for p, (t, obs, instruction, history, _) in zip(policies, queries, strict=True)
+        ]
         on = self.device
-        images, tokens, token_mask, state = (stack_rows([x[i] for x in inputs]).to(on) for i in range(4))
+        images, tokens, token_mask, state = (
+            stack_rows([x[i] for x in inputs]).to(on) for i in range(4)
+        )
         eps = stack_rows([q[4] for q in queries]).to(on)
         prefix = teacher.encode_prefix(images, tokens, token_mask)
-        force = None if inputs[0][4] is None else tuple(stack_rows([x[4][i] for x in inputs]).to(on) for i in range(2))
+        force = (
+            None
+            if inputs[0][4] is None
+            else tuple(stack_rows([x[4][i] for x in inputs]).to(on) for i in range(2))
+        )
         mode = "agnostic" if self.reference_mode == "agnostic" else "conditioned"
         chunks = self.sampler.sample(self, policies, queries, prefix, state, force, eps, mode)
         chunks, host = chunks.cpu(), Prefix(prefix.tokens.cpu(), prefix.mask.cpu())
         out = []
         for i, (p, (t, obs, _, _, _)) in enumerate(zip(policies, queries, strict=True)):
             pos, rot = state_pose(obs)
-            self.sampler.keep(p, Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
-                              eps[i:i + 1], float(t), pos, rot)
-            student_row = Prefix(host.tokens[i:i + 1], host.mask[i:i + 1]) if self.uses_student else None
-            out.append(Reference(chunks[i].double(), pos, rot, float(t), student_row,
-                                 eps[i:i + 1].cpu() if self.uses_student else None))
+            self.sampler.keep(
+                p,
+                Prefix(prefix.tokens[i : i + 1], prefix.mask[i : i + 1]),
+                state[i : i + 1],
+                eps[i : i + 1],
+                float(t),
+                pos,
+                rot,
+            )
+            student_row = (
+                Prefix(host.tokens[i : i + 1], host.mask[i : i + 1]) if self.uses_student else None
+            )
+            out.append(
+                Reference(
+                    chunks[i].double(),
+                    pos,
+                    rot,
+                    float(t),
+                    student_row,
+                    eps[i : i + 1].cpu() if self.uses_student else None,
+                )
+            )
         return out
 
     def regenerates_at(self, t: float) -> bool:
@@ -250,29 +317,46 @@ class Policy:
         """One student query's physical wrench input at t: (T, Dw) float32 (0 where padded) and its mask (T,) bool,
         by student_input: the episode's own history, a measured zero at every step, or the trial's donor."""
         if self.student_input == "zeroed":
-            return np.zeros((history.length, self.normalizer.wrench_mean.numel()), np.float32), np.ones(history.length, bool)
+            return np.zeros(
+                (history.length, self.normalizer.wrench_mean.numel()), np.float32
+            ), np.ones(history.length, bool)
         if self.student_input == "shuffled":
             if self._replay is None:
-                raise RuntimeError("student_input=shuffled: call reset(seed) first (the trial seed picks the donor)")
+                raise RuntimeError(
+                    "student_input=shuffled: call reset(seed) first (the trial seed picks the donor)"
+                )
             return self._replay.history(t)
         return history.raw(t)
 
     @torch.no_grad()
-    def correct_batch(self, policies: list[Policy], queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def correct_batch(
+        self, policies: list[Policy], queries: list[tuple]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The student queries (query, obs, history) of `policies` (replicas of this policy, one per query) in one
         network call; each result is the one its policy's `correct` gives alone up to float rounding (the inputs are
         normalized and audited element for element)."""
-        raw = [p._student_history(q.start_time, history) for p, (q, _, history) in zip(policies, queries, strict=True)]
+        raw = [
+            p._student_history(q.start_time, history)
+            for p, (q, _, history) in zip(policies, queries, strict=True)
+        ]
         values, mask = (torch.from_numpy(np.stack([r[i] for r in raw])) for i in range(2))
         force = self.normalizer.normalize_wrench_history(values, mask)
         for p, value in zip(policies, wrench_input_max(self.normalizer, force, mask), strict=True):
             p._record_input_max("student", value)
-        state = self.normalizer.normalize_states(stack_rows([state_vector(obs) for _, obs, _ in queries]))
+        state = self.normalizer.normalize_states(
+            stack_rows([state_vector(obs) for _, obs, _ in queries])
+        )
         given = [q[0].inputs for q in queries]
-        context = Prefix(stack_rows([g["context"].tokens for g in given]), stack_rows([g["context"].mask for g in given]))
-        reference, timing = stack_rows([g["reference"] for g in given]), stack_rows([g["timing"] for g in given])
+        context = Prefix(
+            stack_rows([g["context"].tokens for g in given]),
+            stack_rows([g["context"].mask for g in given]),
+        )
+        reference, timing = (
+            stack_rows([g["reference"] for g in given]),
+            stack_rows([g["timing"] for g in given]),
+        )
         d_force, d_delay = self.student_inference(context, force, mask, state, reference, timing)
-        return [(d_force[i:i + 1], d_delay[i:i + 1]) for i in range(len(queries))]
+        return [(d_force[i : i + 1], d_delay[i : i + 1]) for i in range(len(queries))]
 
 
 def usable_device(name: str) -> torch.device:
@@ -282,19 +366,33 @@ def usable_device(name: str) -> torch.device:
         device = torch.device(name)
     except RuntimeError as err:
         raise ValueError(f"device {name!r}: {err}; name cpu, cuda, cuda:<index> or mps") from None
-    counts = {"cpu": 1, "cuda": torch.cuda.device_count(), "mps": int(torch.backends.mps.is_available())}
+    counts = {
+        "cpu": 1,
+        "cuda": torch.cuda.device_count(),
+        "mps": int(torch.backends.mps.is_available()),
+    }
     if counts.get(device.type, 0) <= (device.index or 0):
-        raise ValueError(f"device {name!r} is not usable here: this machine's torch has {counts['cuda']} CUDA and "
-                         f"{counts['mps']} MPS device(s); name cpu, or serve the teacher on a machine that has the device")
+        raise ValueError(
+            f"device {name!r} is not usable here: this machine's torch has {counts['cuda']} CUDA and "
+            f"{counts['mps']} MPS device(s); name cpu, or serve the teacher on a machine that has the device"
+        )
     return device
 
 
 def _check_same_normalizer(a: Normalizer, b: Normalizer) -> None:
     sa, sb = a.state_dict(), b.state_dict()
-    bad = [k for k in sa if k not in sb or sa[k].shape != sb[k].shape or not torch.allclose(sa[k].float(), sb[k].float())]
+    bad = [
+        k
+        for k in sa
+        if k not in sb
+        or sa[k].shape != sb[k].shape
+        or not torch.allclose(sa[k].float(), sb[k].float())
+    ]
     if bad:
-        raise ValueError(f"the student's normalizer differs from the teacher's in {bad}: the student was trained on "
-                         "another teacher (retrain stage 3, or point run.root at the matching runs)")
+        raise ValueError(
+            f"the student's normalizer differs from the teacher's in {bad}: the student was trained on "
+            "another teacher (retrain stage 3, or point run.root at the matching runs)"
+        )
 
 
 @dataclass(frozen=True)
@@ -311,10 +409,18 @@ class PolicySpec:
     history_s: float
     control_hz: float
     student_input: str = "measured"  # STUDENT_INPUTS
-    wrench_bank: str | None = None  # dataset directory of the shuffled donors (student_input=shuffled)
-    student_onnx: str | None = None  # the student exported to ONNX, run by onnxruntime instead of the fused path
-    sampler: ChunkSampler = ChunkSampler()  # how queries become chunks (a method's own, e.g. fdl.methods.rtc)
-    oracle: str | None = None  # force | delay | both: a diagnostic whose corrections are true (fdl.deploy.oracle)
+    wrench_bank: str | None = (
+        None  # dataset directory of the shuffled donors (student_input=shuffled)
+    )
+    student_onnx: str | None = (
+        None  # the student exported to ONNX, run by onnxruntime instead of the fused path
+    )
+    sampler: ChunkSampler = (
+        ChunkSampler()
+    )  # how queries become chunks (a method's own, e.g. fdl.methods.rtc)
+    oracle: str | None = (
+        None  # force | delay | both: a diagnostic whose corrections are true (fdl.deploy.oracle)
+    )
 
     @property
     def label(self) -> str:
@@ -336,12 +442,28 @@ def build_policy(spec: PolicySpec) -> Policy:
         if spec.student_onnx is not None:
             inference = OnnxStudent(spec.student_onnx)
             inference.check_matches(student.student, spec.student_ckpt)
-    bank = None if spec.wrench_bank is None else WrenchBank.from_dataset(spec.wrench_bank, spec.history_s,
-                                                                          spec.control_hz)
-    args = (spec.label, teacher, spec.executor, spec.reference_mode, spec.cameras, spec.image_size, spec.history_s,
-            spec.control_hz)
-    kwargs = dict(student=student, student_input=spec.student_input, wrench_bank=bank, student_inference=inference,
-                  sampler=spec.sampler)
+    bank = (
+        None
+        if spec.wrench_bank is None
+        else WrenchBank.from_dataset(spec.wrench_bank, spec.history_s, spec.control_hz)
+    )
+    args = (
+        spec.label,
+        teacher,
+        spec.executor,
+        spec.reference_mode,
+        spec.cameras,
+        spec.image_size,
+        spec.history_s,
+        spec.control_hz,
+    )
+    kwargs = dict(
+        student=student,
+        student_input=spec.student_input,
+        wrench_bank=bank,
+        student_inference=inference,
+        sampler=spec.sampler,
+    )
     if spec.oracle is None:
         return Policy(*args, **kwargs)
     from fdl.deploy.oracle import OraclePolicy  # it subclasses Policy: imported where it is built

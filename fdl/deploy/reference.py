@@ -80,18 +80,27 @@ class CachedReference:
 
 def _check_reference(ref: Reference, n_arms: int) -> None:
     a = n_arms
-    shapes = {"chunk": (ref.chunk, 2, PER_ARM * a), "state_pos": (ref.state_pos, None, (a, 3)),
-              "state_rot": (ref.state_rot, None, (a, 3, 3))}
+    shapes = {
+        "chunk": (ref.chunk, 2, PER_ARM * a),
+        "state_pos": (ref.state_pos, None, (a, 3)),
+        "state_rot": (ref.state_rot, None, (a, 3, 3)),
+    }
     for name, (x, ndim, shape) in shapes.items():
         if not torch.is_tensor(x):
             raise TypeError(f"Reference.{name} must be a torch tensor, got {type(x).__name__}")
         if ndim is not None:  # the chunk: (H, 10A), H >= 1
             if x.ndim != 2 or x.shape[1] != shape or x.shape[0] < 1:
-                raise ValueError(f"Reference.chunk must be (H, {shape}) with H >= 1 for {a} arm(s), got {tuple(x.shape)}")
+                raise ValueError(
+                    f"Reference.chunk must be (H, {shape}) with H >= 1 for {a} arm(s), got {tuple(x.shape)}"
+                )
         elif tuple(x.shape) != shape:
-            raise ValueError(f"Reference.{name} must be {shape} for {a} arm(s), got {tuple(x.shape)}")
+            raise ValueError(
+                f"Reference.{name} must be {shape} for {a} arm(s), got {tuple(x.shape)}"
+            )
         if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"Reference.{name} contains NaN or inf: the teacher query produced an unusable reference")
+            raise ValueError(
+                f"Reference.{name} contains NaN or inf: the teacher query produced an unusable reference"
+            )
     if not math.isfinite(float(ref.query_time)):
         raise ValueError(f"Reference.query_time must be finite, got {ref.query_time}")
 
@@ -103,8 +112,10 @@ def _check_context(context: Prefix | None) -> Prefix | None:
     if tokens.ndim == 2:
         tokens, mask = tokens[None], mask[None]
     if tokens.ndim != 3 or tokens.shape[0] != 1 or tuple(mask.shape) != tuple(tokens.shape[:2]):
-        raise ValueError(f"Reference.context must hold tokens (N, d_E) or (1, N, d_E) and a mask of their first axes, "
-                         f"got tokens {tuple(context.tokens.shape)} and mask {tuple(context.mask.shape)}")
+        raise ValueError(
+            f"Reference.context must hold tokens (N, d_E) or (1, N, d_E) and a mask of their first axes, "
+            f"got tokens {tuple(context.tokens.shape)} and mask {tuple(context.mask.shape)}"
+        )
     if mask.dtype != torch.bool or not bool(mask.any()):
         raise ValueError("Reference.context.mask must be bool with at least one valid token")
     if not bool(torch.isfinite(tokens).all()):
@@ -142,8 +153,12 @@ class ReferenceCache:
             raise ValueError(f"the clock went back: t={t} after t={self._now}")
         self._now = max(self._now, t)
         current = self._select(self._now)
-        if current is not None:  # anything that started before the current one can never be selected again
-            self._entries = [e for e in self._entries if e.id >= current.id]  # ids follow the start order
+        if (
+            current is not None
+        ):  # anything that started before the current one can never be selected again
+            self._entries = [
+                e for e in self._entries if e.id >= current.id
+            ]  # ids follow the start order
 
     def submit(self, reference: Reference, ready_time: float) -> int:
         """Add reference k, usable from `ready_time` = r_k on; returns its id (0, 1, ... in submission order).
@@ -156,19 +171,29 @@ class ReferenceCache:
         if not math.isfinite(r_k):
             raise ValueError(f"ready_time must be finite, got {ready_time}")
         if r_k < t_k - TIME_EPS:
-            raise ValueError(f"a reference cannot be ready (r_k={r_k}) before its query started (t_k={t_k})")
+            raise ValueError(
+                f"a reference cannot be ready (r_k={r_k}) before its query started (t_k={t_k})"
+            )
         if t_k < self._last_query_time - TIME_EPS:
-            raise ValueError(f"references must be submitted in the order their queries started: t_k={t_k} after "
-                             f"t_k={self._last_query_time}")
+            raise ValueError(
+                f"references must be submitted in the order their queries started: t_k={t_k} after "
+                f"t_k={self._last_query_time}"
+            )
         if r_k < self._now - TIME_EPS:
-            raise ValueError(f"ready_time r_k={r_k} lies before the current time {self._now}: submit a reference no "
-                             f"later than it becomes ready")
+            raise ValueError(
+                f"ready_time r_k={r_k} lies before the current time {self._now}: submit a reference no "
+                f"later than it becomes ready"
+            )
         entry = CachedReference(
-            id=self._next_id, chunk=reference.chunk.detach().to("cpu", torch.float64).clone(),
+            id=self._next_id,
+            chunk=reference.chunk.detach().to("cpu", torch.float64).clone(),
             state_pos=reference.state_pos.detach().to("cpu", torch.float64).clone(),
             state_rot=reference.state_rot.detach().to("cpu", torch.float64).clone(),
-            query_time=t_k, ready_time=max(r_k, t_k), context=_check_context(reference.context),
-            noise=reference.noise)
+            query_time=t_k,
+            ready_time=max(r_k, t_k),
+            context=_check_context(reference.context),
+            noise=reference.noise,
+        )
         self._next_id += 1
         self._last_query_time = max(self._last_query_time, t_k)
         self._entries.append(entry)
@@ -199,13 +224,23 @@ class ReferenceCache:
 class PreviousChunk:
     """The previous reference as a new query k sees it (previous_chunk_at)."""
 
-    chunk: torch.Tensor  # (H, 10A) float32 normalized, its steps read at t_k + i / f_A, relative to S_k
+    chunk: (
+        torch.Tensor
+    )  # (H, 10A) float32 normalized, its steps read at t_k + i / f_A, relative to S_k
     overlap: int  # the new chunk's steps the previous one still covers
     delay_steps: int  # d = ceil(delay f_A): the new chunk's steps that execute while query k runs
 
 
-def previous_chunk_at(previous: CachedReference, t_k: float, pos_k: torch.Tensor, rot_k: torch.Tensor,
-                      normalizer: Normalizer, n_arms: int, horizon: int, chunk_hz: float) -> PreviousChunk:
+def previous_chunk_at(
+    previous: CachedReference,
+    t_k: float,
+    pos_k: torch.Tensor,
+    rot_k: torch.Tensor,
+    normalizer: Normalizer,
+    n_arms: int,
+    horizon: int,
+    chunk_hz: float,
+) -> PreviousChunk:
     """What a query started at t_k from S_k = (pos_k, rot_k) inherits of the previous reference: its chunk read at
     the new chunk's step times as the executor reads it (interpolate_chunk) and re-expressed relative to S_k, the
     steps it still covers, and the inference delay in steps, estimated as on a robot by the previous query's own
@@ -214,9 +249,17 @@ def previous_chunk_at(previous: CachedReference, t_k: float, pos_k: torch.Tensor
     times = t_k + torch.arange(horizon, dtype=torch.float64) / f  # the new chunk's step times
     last = previous.query_time + (previous.chunk.shape[0] - 1) / f  # the previous chunk's last step
     overlap = int((times <= last + TIME_EPS).sum())
-    committed = interpolate_chunk(previous.chunk.double(), previous.query_time, times, f)  # A_{k-1}(t_k + i / f)
+    committed = interpolate_chunk(
+        previous.chunk.double(), previous.query_time, times, f
+    )  # A_{k-1}(t_k + i / f)
     raw = normalizer.unnormalize_actions(committed)
-    moved = reexpress(raw, previous.state_pos.double(), previous.state_rot.double(), pos_k.double(), rot_k.double(),
-                      n_arms)
+    moved = reexpress(
+        raw,
+        previous.state_pos.double(),
+        previous.state_rot.double(),
+        pos_k.double(),
+        rot_k.double(),
+        n_arms,
+    )
     delay = math.ceil((previous.ready_time - previous.query_time) * f - 1e-9)
     return PreviousChunk(normalizer.normalize_actions(moved.float()), overlap, delay)

@@ -18,9 +18,28 @@ import numpy as np
 
 from fdl.deploy.executor import Command, Executor
 
-SOURCES = ("hold", "reference", "student", "held")  # trace codes 0-3: what commanded a tick (held: stale rule hold)
-FIELDS = ("time", "wrench", "true_wrench", "tcp_pos", "command_pos", "source", "reference_id", "query_id", "step",
-          "cache_age_s", "filtered_force_n", "correction_m", "force_correction_m", "delay_correction_m")
+SOURCES = (
+    "hold",
+    "reference",
+    "student",
+    "held",
+)  # trace codes 0-3: what commanded a tick (held: stale rule hold)
+FIELDS = (
+    "time",
+    "wrench",
+    "true_wrench",
+    "tcp_pos",
+    "command_pos",
+    "source",
+    "reference_id",
+    "query_id",
+    "step",
+    "cache_age_s",
+    "filtered_force_n",
+    "correction_m",
+    "force_correction_m",
+    "delay_correction_m",
+)
 
 
 def source_code(cmd: Command | None) -> int:
@@ -42,19 +61,38 @@ class Trace:
         if parts is None:
             return [nan, nan, nan]
         magnitude = self.executor.clip.magnitude
-        return [nan if x is None else magnitude(x, parts.reference)[0].numpy() / 1000.0
-                for x in (parts.total, parts.force, parts.delay)]
+        return [
+            nan if x is None else magnitude(x, parts.reference)[0].numpy() / 1000.0
+            for x in (parts.total, parts.force, parts.delay)
+        ]
 
-    def add(self, t: float, obs: dict, true_wrench: np.ndarray, command_pos: np.ndarray, cmd: Command | None,
-            cache_age_s: float, filtered_force_n: np.ndarray) -> None:
+    def add(
+        self,
+        t: float,
+        obs: dict,
+        true_wrench: np.ndarray,
+        command_pos: np.ndarray,
+        cmd: Command | None,
+        cache_age_s: float,
+        filtered_force_n: np.ndarray,
+    ) -> None:
         total, force, delay = self._corrections(cmd)
-        row = dict(time=t, wrench=np.asarray(obs["wrench"], float).copy(), true_wrench=true_wrench,
-                   tcp_pos=np.asarray(obs["tcp_pos"], float).copy(), command_pos=command_pos.copy(),
-                   source=source_code(cmd), reference_id=-1 if cmd is None else cmd.reference_id,
-                   query_id=-1 if cmd is None or cmd.query_id is None else cmd.query_id,
-                   step=-1 if cmd is None or cmd.step is None else cmd.step, cache_age_s=cache_age_s,
-                   filtered_force_n=filtered_force_n, correction_m=total, force_correction_m=force,
-                   delay_correction_m=delay)
+        row = dict(
+            time=t,
+            wrench=np.asarray(obs["wrench"], float).copy(),
+            true_wrench=true_wrench,
+            tcp_pos=np.asarray(obs["tcp_pos"], float).copy(),
+            command_pos=command_pos.copy(),
+            source=source_code(cmd),
+            reference_id=-1 if cmd is None else cmd.reference_id,
+            query_id=-1 if cmd is None or cmd.query_id is None else cmd.query_id,
+            step=-1 if cmd is None or cmd.step is None else cmd.step,
+            cache_age_s=cache_age_s,
+            filtered_force_n=filtered_force_n,
+            correction_m=total,
+            force_correction_m=force,
+            delay_correction_m=delay,
+        )
         for k, v in row.items():
             self.rows[k].append(v)
 

@@ -48,7 +48,9 @@ class WrenchReplay:
 
     def history(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(T, 6A) float32 donor history at s(t) (N and N*m) and its mask (T,) bool (all True)."""
-        values, mask = wrench_histories(self.stream, np.array([self.donor_time(t)]), self.history_s, self.rate_hz)
+        values, mask = wrench_histories(
+            self.stream, np.array([self.donor_time(t)]), self.history_s, self.rate_hz
+        )
         return values[0], mask[0]
 
 
@@ -58,10 +60,15 @@ class WrenchBank:
     def __init__(self, streams: dict[int, dict], history_s: float, rate_hz: float):
         self.history_s, self.rate_hz = float(history_s), float(rate_hz)
         min_len = self.history_s + 1.0 / self.rate_hz
-        self.streams = {s: v for s, v in sorted(streams.items())
-                        if float(v["wrench/time"][-1]) - float(v["wrench/time"][0]) > min_len}
+        self.streams = {
+            s: v
+            for s, v in sorted(streams.items())
+            if float(v["wrench/time"][-1]) - float(v["wrench/time"][0]) > min_len
+        }
         if not self.streams:
-            raise ValueError(f"no recorded episode is longer than the {self.history_s} s wrench history")
+            raise ValueError(
+                f"no recorded episode is longer than the {self.history_s} s wrench history"
+            )
 
     @classmethod
     def from_dataset(cls, path: str | Path, history_s: float, rate_hz: float) -> WrenchBank:
@@ -70,12 +77,16 @@ class WrenchBank:
         streams = {}
         for i in range(len(dataset)):
             episode = dataset.load(i, images=False)
-            streams[int(episode.seed)] = {k: np.asarray(episode[k]) for k in ("wrench/time", "wrench/estimated")}
+            streams[int(episode.seed)] = {
+                k: np.asarray(episode[k]) for k in ("wrench/time", "wrench/estimated")
+            }
         return cls(streams, history_s, rate_hz)
 
     def replay(self, seed: int) -> WrenchReplay:
         """The donor of the trial with this seed: an episode and an offset drawn from the seed alone."""
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed)], spawn_key=(SHUFFLE_STREAM,)))
+        rng = np.random.default_rng(
+            np.random.SeedSequence([int(seed)], spawn_key=(SHUFFLE_STREAM,))
+        )
         seeds = list(self.streams)
         donor = seeds[int(rng.integers(len(seeds)))]
         stream = self.streams[donor]

@@ -28,6 +28,21 @@ from fdl.evaluate.pipeline import (
 )
 from fdl.evaluate.rollouts import eval_seeds, run_trials
 
-__all__ = ["LATENCY_METHODS", "check_tasks", "contact_summary", "ensure_methods", "eval_seeds", "evaluate",
-           "evaluate_success", "headline", "input_audit", "latency_curves", "plan_evaluation", "print_report",
-           "run_trials", "task_config", "write_evaluation", "write_trials"]
+__all__ = [
+    "LATENCY_METHODS",
+    "check_tasks",
+    "contact_summary",
+    "ensure_methods",
+    "eval_seeds",
+    "evaluate",
+    "evaluate_success",
+    "headline",
+    "input_audit",
+    "latency_curves",
+    "plan_evaluation",
+    "print_report",
+    "run_trials",
+    "task_config",
+    "write_evaluation",
+    "write_trials",
+]

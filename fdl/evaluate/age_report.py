@@ -27,18 +27,30 @@ def trained_cache_age(student_ckpt: str | None) -> dict | None:
     return None if student_ckpt is None else checkpoints.load(student_ckpt).get("cache_age")
 
 
-def cache_age_report(trials: list[TrialResult], trained: dict[tuple[str, str], dict | None]) -> dict:
+def cache_age_report(
+    trials: list[TrialResult], trained: dict[tuple[str, str], dict | None]
+) -> dict:
     """Per (method, task) of `trained` (the methods with a student): training ages and each latency point's."""
     groups = []
     for (method, task), training in trained.items():
         rows = [t for t in trials if t.method == method and t.task == task]
         points = []
         for (lat,), group in sorted(by_key(rows, "additional_latency_s").items()):
-            ages = np.concatenate([np.asarray(t.cache_ages if t.cache_ages is not None else [], np.float64)
-                                   for t in group])
-            points.append({"additional_latency_s": lat, "trials": len(group), "deployed": age_summary(ages),
-                           "fraction": outside_range(ages, training),
-                           "corrections_beyond_range": sum(int(t.corrections_beyond_range) for t in group),
-                           "stale_reference_ticks": sum(int(t.stale_reference_ticks) for t in group)})
+            ages = np.concatenate(
+                [
+                    np.asarray(t.cache_ages if t.cache_ages is not None else [], np.float64)
+                    for t in group
+                ]
+            )
+            points.append(
+                {
+                    "additional_latency_s": lat,
+                    "trials": len(group),
+                    "deployed": age_summary(ages),
+                    "fraction": outside_range(ages, training),
+                    "corrections_beyond_range": sum(int(t.corrections_beyond_range) for t in group),
+                    "stale_reference_ticks": sum(int(t.stale_reference_ticks) for t in group),
+                }
+            )
         groups.append({"method": method, "task": task, "training": training, "points": points})
     return {"bin_s": BIN_S, "quantiles": list(QUANTILES), "groups": groups}

@@ -89,7 +89,9 @@ class Journal:
                 rows.append(json.loads(line))
             except json.JSONDecodeError:
                 if n == 0:
-                    raise JournalError(f"{self.path} is unreadable: remove it to evaluate from the first trial") from None
+                    raise JournalError(
+                        f"{self.path} is unreadable: remove it to evaluate from the first trial"
+                    ) from None
                 break  # a line cut by a kill: the trials before it are kept
         return rows
 
@@ -97,8 +99,10 @@ class Journal:
         """{job index: result} of the trials earlier attempts of this plan finished."""
         lines = self._lines()
         if not lines or lines[0].get("plan") != self.key:
-            raise JournalError(f"{self.path} holds the trials of another evaluation (another config, batch width or "
-                               "trained runs): remove it, or choose another --out, to evaluate this one")
+            raise JournalError(
+                f"{self.path} holds the trials of another evaluation (another config, batch width or "
+                "trained runs): remove it, or choose another --out, to evaluate this one"
+            )
         return {int(line["index"]): _result(line) for line in lines[1:]}
 
     def _write_line(self, record: dict) -> None:
@@ -109,7 +113,11 @@ class Journal:
 
     def append(self, index: int, result: TrialResult) -> None:
         """Record one finished trial (its media already saved and its paths set on it) with its cache ages."""
-        ages = None if result.cache_ages is None else np.asarray(result.cache_ages, np.float64).tolist()
+        ages = (
+            None
+            if result.cache_ages is None
+            else np.asarray(result.cache_ages, np.float64).tolist()
+        )
         self._write_line({"index": int(index), "row": result.row(), "cache_ages": ages})
 
     def remove(self) -> None:
@@ -129,7 +137,9 @@ def claim(out: Path) -> Iterator[None]:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as err:
-        raise ValueError(f"cannot write the evaluation's outputs to {out} ({err.strerror}): choose a writable --out "
-                         "or run.root") from None
+        raise ValueError(
+            f"cannot write the evaluation's outputs to {out} ({err.strerror}): choose a writable --out "
+            "or run.root"
+        ) from None
     with runs.exclusive(out / LOCK, f"evaluation into {out} (choose another --out to run both)"):
         yield

@@ -26,11 +26,33 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-ROW_FIELDS = ("study", "method", "task", "env_variant", "n_arms", "seed", "trial", "additional_latency_s", "success",
-              "failed", "completion_s", "peak_force_n", "duration_s", "safety_stop", "reference_queries",
-              "student_queries", "student_fraction", "wall_s", "peak_true_force_n", "student_wrench_input_max_n",
-              "teacher_wrench_input_max_n", "corrections_beyond_range", "stale_reference_ticks", "trace_path",
-              "video_path")
+ROW_FIELDS = (
+    "study",
+    "method",
+    "task",
+    "env_variant",
+    "n_arms",
+    "seed",
+    "trial",
+    "additional_latency_s",
+    "success",
+    "failed",
+    "completion_s",
+    "peak_force_n",
+    "duration_s",
+    "safety_stop",
+    "reference_queries",
+    "student_queries",
+    "student_fraction",
+    "wall_s",
+    "peak_true_force_n",
+    "student_wrench_input_max_n",
+    "teacher_wrench_input_max_n",
+    "corrections_beyond_range",
+    "stale_reference_ticks",
+    "trace_path",
+    "video_path",
+)
 
 
 @dataclass
@@ -55,14 +77,26 @@ class TrialResult:
     wall_s: float
     safety_stop: bool = False  # the simulator's safety reflex stopped the arm (a failed trial)
     study: str = "main"  # main | latency
-    trace_path: str | None = None  # relative to the directory of the trials.json that lists the trial
+    trace_path: str | None = (
+        None  # relative to the directory of the trials.json that lists the trial
+    )
     video_path: str | None = None
     peak_true_force_n: float = math.nan  # peak of the true contact force norm (N)
-    student_wrench_input_max_n: float | None = None  # largest physical wrench component the student received
-    teacher_wrench_input_max_n: float | None = None  # the same for the teacher (None: it received no wrench)
-    corrections_beyond_range: int = 0  # ticks a student correction older than its trained cache ages commanded
-    stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction (reference_alone, hold)
-    cache_ages: np.ndarray | None = field(default=None, repr=False)  # (ticks a student commanded,) s: t_s - t_k
+    student_wrench_input_max_n: float | None = (
+        None  # largest physical wrench component the student received
+    )
+    teacher_wrench_input_max_n: float | None = (
+        None  # the same for the teacher (None: it received no wrench)
+    )
+    corrections_beyond_range: int = (
+        0  # ticks a student correction older than its trained cache ages commanded
+    )
+    stale_reference_ticks: int = (
+        0  # ticks deploy.stale_reference replaced such a correction (reference_alone, hold)
+    )
+    cache_ages: np.ndarray | None = field(
+        default=None, repr=False
+    )  # (ticks a student commanded,) s: t_s - t_k
     trace: dict | None = field(default=None, repr=False)
     frames: list | None = field(default=None, repr=False)
 
@@ -88,7 +122,11 @@ def _moments(values: list[float]) -> dict:
     if not values:
         return {"mean": None, "std": None, "n": 0}
     a = np.asarray(values, np.float64)
-    return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0, "n": int(a.size)}
+    return {
+        "mean": float(a.mean()),
+        "std": float(a.std(ddof=1)) if a.size > 1 else 0.0,
+        "n": int(a.size),
+    }
 
 
 def input_max(trials: Iterable[TrialResult], network: str) -> float | None:
@@ -105,16 +143,20 @@ def summarize(trials: list[TrialResult]) -> dict:
     stopped (`safety_stops`) and the stale-reference counts summed over trials.
     """
     ok = [t for t in trials if t.success]
-    return {"n": len(trials), "successes": len(ok), "success_rate": len(ok) / len(trials) if trials else None,
-            "peak_force_n": _moments([t.peak_force_n for t in ok]),
-            "completion_s": _moments([t.completion_s for t in ok]),
-            "peak_force_all_n": _moments([t.peak_force_n for t in trials]),
-            "peak_true_force_n": _moments([t.peak_true_force_n for t in ok]),
-            "student_wrench_input_max_n": input_max(trials, "student"),
-            "teacher_wrench_input_max_n": input_max(trials, "teacher"),
-            "safety_stops": sum(bool(t.safety_stop) for t in trials),
-            "corrections_beyond_range": sum(int(t.corrections_beyond_range) for t in trials),
-            "stale_reference_ticks": sum(int(t.stale_reference_ticks) for t in trials)}
+    return {
+        "n": len(trials),
+        "successes": len(ok),
+        "success_rate": len(ok) / len(trials) if trials else None,
+        "peak_force_n": _moments([t.peak_force_n for t in ok]),
+        "completion_s": _moments([t.completion_s for t in ok]),
+        "peak_force_all_n": _moments([t.peak_force_n for t in trials]),
+        "peak_true_force_n": _moments([t.peak_true_force_n for t in ok]),
+        "student_wrench_input_max_n": input_max(trials, "student"),
+        "teacher_wrench_input_max_n": input_max(trials, "teacher"),
+        "safety_stops": sum(bool(t.safety_stop) for t in trials),
+        "corrections_beyond_range": sum(int(t.corrections_beyond_range) for t in trials),
+        "stale_reference_ticks": sum(int(t.stale_reference_ticks) for t in trials),
+    }
 
 
 def task_average(trials: list[TrialResult]) -> float | None:
@@ -127,7 +169,9 @@ def platform(n_arms: int) -> str:
     return "single" if int(n_arms) == 1 else "bimanual"
 
 
-def contact_events(time: np.ndarray, force_n: np.ndarray, threshold_n: float, min_gap_s: float = 0.1) -> dict:
+def contact_events(
+    time: np.ndarray, force_n: np.ndarray, threshold_n: float, min_gap_s: float = 0.1
+) -> dict:
     """Contact onset, peak force and contact release of one episode (time (N,) s, contact force norm (N,) N).
 
     onset: the first time the force exceeds the threshold; peak: its argmax; release: the first time at or
@@ -140,8 +184,12 @@ def contact_events(time: np.ndarray, force_n: np.ndarray, threshold_n: float, mi
         raise ValueError(f"time and force must be (N,) alike, got {time.shape} and {force_n.shape}")
     above = force_n > threshold_n
     if not above.any():
-        return {"onset_s": None, "peak_s": None, "peak_n": float(force_n.max()) if force_n.size else None,
-                "release_s": None}
+        return {
+            "onset_s": None,
+            "peak_s": None,
+            "peak_n": float(force_n.max()) if force_n.size else None,
+            "release_s": None,
+        }
     onset, peak = int(np.argmax(above)), int(np.argmax(force_n))
     release = None
     later = np.flatnonzero(above[peak:]) + peak  # contact ticks from the peak on
@@ -150,5 +198,9 @@ def contact_events(time: np.ndarray, force_n: np.ndarray, threshold_n: float, mi
         if nxt.size == 0 or time[nxt[0]] - time[i] >= min_gap_s - 1e-9:
             release = float(time[i])
             break
-    return {"onset_s": float(time[onset]), "peak_s": float(time[peak]), "peak_n": float(force_n[peak]),
-            "release_s": release}
+    return {
+        "onset_s": float(time[onset]),
+        "peak_s": float(time[peak]),
+        "peak_n": float(force_n[peak]),
+        "release_s": release,
+    }

@@ -67,6 +67,7 @@ from sim import TASKS, make_env
 LATENCY_METHODS = ("full", "temporal_teacher", "rtc", "rtc_trained", "a2c2")
 PREFERRED_TRACE_TASK = "button_pressing"  # the paper's qualitative figure
 
+
 def _has_variant(task: str, variant: str) -> bool:
     try:
         make_env(task, variant=variant, seed=0, cameras=False).close()
@@ -85,15 +86,22 @@ def check_tasks(cfg: DictConfig, tasks: list[str]) -> list[str]:
     tasks = list(dict.fromkeys(str(t) for t in tasks))
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:
-        raise ValueError(f"unknown task{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
-                         f"valid tasks: {', '.join(TASKS)}")
-    for variant, key in ((str(cfg.task.variant), "task.variant"), (env_variant(cfg), "the evaluation env variant")):
+        raise ValueError(
+            f"unknown task{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+            f"valid tasks: {', '.join(TASKS)}"
+        )
+    for variant, key in (
+        (str(cfg.task.variant), "task.variant"),
+        (env_variant(cfg), "the evaluation env variant"),
+    ):
         missing = [t for t in tasks if not _has_variant(t, variant)]
         if missing:
             having = [t for t in TASKS if _has_variant(t, variant)]
-            raise ValueError(f"task{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
-                             f"{'have' if len(missing) > 1 else 'has'} no {variant!r} env variant ({key}); "
-                             f"valid tasks for it: {', '.join(having) or 'none'}")
+            raise ValueError(
+                f"task{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
+                f"{'have' if len(missing) > 1 else 'has'} no {variant!r} env variant ({key}); "
+                f"valid tasks for it: {', '.join(having) or 'none'}"
+            )
     return tasks
 
 
@@ -133,11 +141,16 @@ def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> l
         if _chain_finished(mcfg, stage):
             check_finished_run(mcfg, stage)
         elif train:
-            print(f"[fdl eval] training {stage} (and what it needs) for {method}: {run}", file=sys.stderr)
+            print(
+                f"[fdl eval] training {stage} (and what it needs) for {method}: {run}",
+                file=sys.stderr,
+            )
             ensure(stage, mcfg)
         else:
-            raise FileNotFoundError(f"method {method!r} needs the finished run {run} and its upstream runs: run "
-                                    f"without --no-train, or `fdl train {stage} ...` first")
+            raise FileNotFoundError(
+                f"method {method!r} needs the finished run {run} and its upstream runs: run "
+                f"without --no-train, or `fdl train {stage} ...` first"
+            )
         done.append(run)
     return done
 
@@ -145,7 +158,11 @@ def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> l
 def _output_dir(cfg: DictConfig, tasks: list[str], out: str | Path | None) -> Path:
     if out is not None:
         return Path(out)
-    return Path(cfg.run.root) / "eval" / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}"
+    return (
+        Path(cfg.run.root)
+        / "eval"
+        / f"{'+'.join(tasks)}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}"
+    )
 
 
 def _json_default(x):
@@ -176,8 +193,9 @@ def _save_media(out: Path, trials: list[TrialResult]) -> None:
     for t in trials:
         if t.trace_path is not None:
             continue
-        stem = f"{t.method}-{t.task}-{t.seed}" + (f"-lat{round(1000 * t.additional_latency_s)}ms"
-                                                 if t.study != "main" else "")
+        stem = f"{t.method}-{t.task}-{t.seed}" + (
+            f"-lat{round(1000 * t.additional_latency_s)}ms" if t.study != "main" else ""
+        )
         if t.trace is not None:
             path = out / "traces" / f"{stem}.npz"
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -189,16 +207,26 @@ def _save_media(out: Path, trials: list[TrialResult]) -> None:
             path = out / "videos" / f"{stem}.gif"
             path.parent.mkdir(parents=True, exist_ok=True)
             scale = max(1, 192 // max(t.frames[0].shape[:2]))
-            images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
-                      for f in t.frames]
-            images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / 30, loop=0)
+            images = [
+                Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
+                for f in t.frames
+            ]
+            images[0].save(
+                path, save_all=True, append_images=images[1:], duration=1000 / 30, loop=0
+            )
             t.video_path = str(path.relative_to(out))
             t.frames = None
 
 
 # what an evaluation writes into its output directory besides its tables (other files there are left alone, e.g. the
 # dataset plot `make demo` puts into plots/)
-MEDIA = ("traces/*.npz", "videos/*.gif", "plots/trace_*.png", "plots/latency_sensitivity.png", "plots/cache_age.png")
+MEDIA = (
+    "traces/*.npz",
+    "videos/*.gif",
+    "plots/trace_*.png",
+    "plots/latency_sensitivity.png",
+    "plots/cache_age.png",
+)
 
 
 def _remove_stale_media(out: Path, written: set[Path]) -> None:
@@ -231,8 +259,10 @@ def trace_plots(out: Path, trials: list[TrialResult], threshold_n: float) -> dic
     for (method,), group in by_key([t for t in traced if t.task == task], "method").items():
         pick = _pick_trace(group, threshold_n)
         path = out / "plots" / f"trace_{method}.png"
-        title = (f"{tables.method_name(method)} on {tables.task_name(task)} (seed {pick.seed}, "
-                 f"{'success' if pick.success else 'failure'}, peak {pick.peak_force_n:.1f} N)")
+        title = (
+            f"{tables.method_name(method)} on {tables.task_name(task)} (seed {pick.seed}, "
+            f"{'success' if pick.success else 'failure'}, peak {pick.peak_force_n:.1f} N)"
+        )
         events = plots.plot_trace(pick.trace, path, title=title, threshold_n=threshold_n)
         made[method] = {"path": str(path), "task": task, "seed": pick.seed, "events": events}
     return made
@@ -242,7 +272,14 @@ def latency_curves(trials: list[TrialResult], n_boot: int, confidence: float, se
     """Per method and additional latency: success across tasks and peak force over successful trials (+ intervals)."""
     curves: dict = {}
     for (method,), rows in by_key(trials, "method").items():
-        c = {"latency_s": [], "success": [], "success_ci": [], "peak_force_n": [], "peak_ci": [], "n": []}
+        c = {
+            "latency_s": [],
+            "success": [],
+            "success_ci": [],
+            "peak_force_n": [],
+            "peak_ci": [],
+            "n": [],
+        }
         for lat, group in sorted(by_key(rows, "additional_latency_s").items()):
             per_task = [sorted(g, key=lambda t: t.trial) for g in by_key(group, "task").values()]
             peak = [np.array([t.peak_force_n for t in g], float) for g in per_task]
@@ -268,7 +305,9 @@ def _tensorboard(out: Path, stats: dict, curves: dict) -> Path:
     writer = SummaryWriter(log_dir=str(path))
     try:
         for method, entry in stats.items():
-            scopes = [(task, values) for task, values in entry["tasks"].items()] + [("mean", entry["mean"])]
+            scopes = [(task, values) for task, values in entry["tasks"].items()] + [
+                ("mean", entry["mean"])
+            ]
             for scope, values in scopes:
                 for metric, ci in values.items():
                     if ci is not None:
@@ -278,7 +317,9 @@ def _tensorboard(out: Path, stats: dict, curves: dict) -> Path:
                 step = int(round(1000 * lat))
                 writer.add_scalar(f"eval/latency/{method}/success_rate", c["success"][i], step)
                 if c["peak_force_n"][i] is not None:
-                    writer.add_scalar(f"eval/latency/{method}/peak_force_n", c["peak_force_n"][i], step)
+                    writer.add_scalar(
+                        f"eval/latency/{method}/peak_force_n", c["peak_force_n"][i], step
+                    )
     finally:
         writer.close()
     return path
@@ -304,27 +345,58 @@ class Evaluation:
     trained: float
 
 
-def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = None, trials: int | None = None,
-             workers: int = 1, out: str | Path | None = None, traces: int = 1, videos: int = 0,
-             latency_study: bool = False, latencies: list[float] | None = None, latency_trials: int | None = None,
-             train: bool = True, progress: bool = True, backend: Backend | None = None) -> dict:
+def evaluate(
+    cfg: DictConfig,
+    methods: list[str],
+    *,
+    tasks: list[str] | None = None,
+    trials: int | None = None,
+    workers: int = 1,
+    out: str | Path | None = None,
+    traces: int = 1,
+    videos: int = 0,
+    latency_study: bool = False,
+    latencies: list[float] | None = None,
+    latency_trials: int | None = None,
+    train: bool = True,
+    progress: bool = True,
+    backend: Backend | None = None,
+) -> dict:
     """Ensure, run and report an evaluation (see the module doc) on `backend` (None: this machine's processes,
     else fdl.evaluate.ray_backend's; the results do not depend on it); returns the report (paths, tables, numbers)."""
-    plan = plan_evaluation(cfg, methods, tasks=tasks, trials=trials, workers=workers, out=out, traces=traces,
-                           videos=videos, latency_study=latency_study, latencies=latencies,
-                           latency_trials=latency_trials, train=train)
+    plan = plan_evaluation(
+        cfg,
+        methods,
+        tasks=tasks,
+        trials=trials,
+        workers=workers,
+        out=out,
+        traces=traces,
+        videos=videos,
+        latency_study=latency_study,
+        latencies=latencies,
+        latency_trials=latency_trials,
+        train=train,
+    )
     batch = int(cfg.deploy.batch)
     with journal.claim(plan.out):
         record = journal.Journal(plan.out, journal.plan_key(plan.jobs, batch))
         results = record.finished()
         todo = journal.pending(plan.jobs, batch, results)
 
-        def keep(j: int, result: TrialResult) -> None:  # as each trial ends: its media, then its journal line
+        def keep(
+            j: int, result: TrialResult
+        ) -> None:  # as each trial ends: its media, then its journal line
             _save_media(plan.out, [result])
             record.append(todo[j], result)
 
-        ran = run_jobs([plan.jobs[i] for i in todo], workers, progress, batch, backend, on_result=keep)
-        for i, result in results.items():  # resumed trials: their traces from the files they were saved to
+        ran = run_jobs(
+            [plan.jobs[i] for i in todo], workers, progress, batch, backend, on_result=keep
+        )
+        for (
+            i,
+            result,
+        ) in results.items():  # resumed trials: their traces from the files they were saved to
             if result.trace_path is not None and i not in todo:
                 with np.load(plan.out / result.trace_path) as saved:
                     result.trace = {k: saved[k] for k in saved.files}
@@ -334,10 +406,21 @@ def evaluate(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = N
     return report
 
 
-def plan_evaluation(cfg: DictConfig, methods: list[str], *, tasks: list[str] | None = None, trials: int | None = None,
-                    workers: int = 1, out: str | Path | None = None, traces: int = 1, videos: int = 0,
-                    latency_study: bool = False, latencies: list[float] | None = None,
-                    latency_trials: int | None = None, train: bool = True) -> Evaluation:
+def plan_evaluation(
+    cfg: DictConfig,
+    methods: list[str],
+    *,
+    tasks: list[str] | None = None,
+    trials: int | None = None,
+    workers: int = 1,
+    out: str | Path | None = None,
+    traces: int = 1,
+    videos: int = 0,
+    latency_study: bool = False,
+    latencies: list[float] | None = None,
+    latency_trials: int | None = None,
+    train: bool = True,
+) -> Evaluation:
     """Steps 1-2 of an evaluation without running a trial: the runs ensured, the jobs of every trial (evaluate's args)."""
     start = time.perf_counter()
     methods = list(dict.fromkeys(methods))
@@ -346,7 +429,11 @@ def plan_evaluation(cfg: DictConfig, methods: list[str], *, tasks: list[str] | N
     tasks = check_tasks(cfg, tasks or [str(cfg.task.name)])  # before anything trains or is written
     trials = int(cfg.deploy.trials if trials is None else trials)
     d = cfg.deploy
-    study_latencies = [float(x) for x in (d.latency_study_s if latencies is None else latencies)] if latency_study else []
+    study_latencies = (
+        [float(x) for x in (d.latency_study_s if latencies is None else latencies)]
+        if latency_study
+        else []
+    )
     study_methods = list(LATENCY_METHODS) if latency_study else []
     task_cfgs = {task: task_config(cfg, task) for task in tasks}
 
@@ -360,17 +447,39 @@ def plan_evaluation(cfg: DictConfig, methods: list[str], *, tasks: list[str] | N
         check_disjoint(tcfg, seeds[task])
         jobs += trial_jobs(tcfg, methods, seeds[task], traces=traces, videos=videos)
     base_latency = float(d.additional_latency_s)
-    latency_seeds = {task: eval_seeds(tcfg, task, int(latency_trials or trials)) for task, tcfg in task_cfgs.items()}
+    latency_seeds = {
+        task: eval_seeds(tcfg, task, int(latency_trials or trials))
+        for task, tcfg in task_cfgs.items()
+    }
     for lat in study_latencies:
         for task, tcfg in task_cfgs.items():
-            reuse = [m for m in study_methods if m in methods and abs(lat - base_latency) < 1e-12
-                     and latency_seeds[task] == seeds[task]]
+            reuse = [
+                m
+                for m in study_methods
+                if m in methods
+                and abs(lat - base_latency) < 1e-12
+                and latency_seeds[task] == seeds[task]
+            ]
             todo = [m for m in study_methods if m not in reuse]
             if todo:
                 check_disjoint(tcfg, latency_seeds[task])
                 jobs += with_latency(trial_jobs(tcfg, todo, latency_seeds[task]), lat)
-    return Evaluation(cfg, methods, tasks, trials, task_cfgs, seeds, latency_seeds, latency_study, study_latencies,
-                      _output_dir(cfg, tasks, out), jobs, workers, start, trained)
+    return Evaluation(
+        cfg,
+        methods,
+        tasks,
+        trials,
+        task_cfgs,
+        seeds,
+        latency_seeds,
+        latency_study,
+        study_latencies,
+        _output_dir(cfg, tasks, out),
+        jobs,
+        workers,
+        start,
+        trained,
+    )
 
 
 def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
@@ -381,67 +490,121 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     d = cfg.deploy
     main = [t for t in results if t.study == "main"]
     latency_rows = []
-    if latency_study:  # the study's own trials + main trials reused at the base latency (same seeds)
+    if (
+        latency_study
+    ):  # the study's own trials + main trials reused at the base latency (same seeds)
         latency_rows = [t for t in results if t.study == "latency"] + [
-            t for t in main if t.method in study_methods and t.seed in plan.latency_seeds[t.task]
-            and any(abs(t.additional_latency_s - x) < 1e-12 for x in plan.study_latencies)]
+            t
+            for t in main
+            if t.method in study_methods
+            and t.seed in plan.latency_seeds[t.task]
+            and any(abs(t.additional_latency_s - x) < 1e-12 for x in plan.study_latencies)
+        ]
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     _save_media(out, results)
     n_boot, conf, bseed = int(d.bootstrap_samples), float(d.confidence), int(d.bootstrap_seed)
     stats = statistics.method_statistics(main, n_boot, conf, bseed)
-    paired = statistics.paired_success_differences(main, "full", n_boot, conf, bseed) if "full" in plan.methods else {}
-    paired_force = (statistics.paired_peak_force_differences(main, "full", n_boot, conf, bseed)
-                    if "full" in plan.methods else {})
+    paired = (
+        statistics.paired_success_differences(main, "full", n_boot, conf, bseed)
+        if "full" in plan.methods
+        else {}
+    )
+    paired_force = (
+        statistics.paired_peak_force_differences(main, "full", n_boot, conf, bseed)
+        if "full" in plan.methods
+        else {}
+    )
     curves = latency_curves(latency_rows, n_boot, conf, bseed) if latency_study else {}
     made_traces = trace_plots(out, main, float(d.contact_threshold_n))
     files: dict = {"config": str(out / "config.yaml")}
     plot_paths = [v["path"] for v in made_traces.values()]
     if curves:
         names = ", ".join(map(tables.task_name, plan.tasks))
-        lat_plot = plots.plot_latency(curves, out / "plots" / "latency_sensitivity.png",
-                                      title=f"additional reference latency ({names})")
+        lat_plot = plots.plot_latency(
+            curves,
+            out / "plots" / "latency_sensitivity.png",
+            title=f"additional reference latency ({names})",
+        )
         plot_paths.append(str(lat_plot))
     ages: dict = {}
     if latency_study:
-        specs = {(m, task): policy_spec(tcfg, m) for task, tcfg in plan.task_cfgs.items() for m in study_methods
-                 if fdl_method(m).deploys == "stage3"}
-        trained_ages = {(spec.label, task): trained_cache_age(spec.student_ckpt) for (_, task), spec in specs.items()}
+        specs = {
+            (m, task): policy_spec(tcfg, m)
+            for task, tcfg in plan.task_cfgs.items()
+            for m in study_methods
+            if fdl_method(m).deploys == "stage3"
+        }
+        trained_ages = {
+            (spec.label, task): trained_cache_age(spec.student_ckpt)
+            for (_, task), spec in specs.items()
+        }
         ages = cache_age_report(latency_rows, trained_ages)
         _write_json(out / "cache_age.json", ages)
         files["cache_age"] = str(out / "cache_age.json")
         plot_paths.append(str(plots.plot_cache_age(ages, out / "plots" / "cache_age.png")))
-    md = {"success": tables.success_table(main), "interaction": tables.interaction_table(main),
-          "ablation": tables.ablation_table(main), "generalization": tables.generalization_table(main),
-          "paired": tables.paired_table(paired), "paired_force": tables.paired_table(paired_force, "peak_force"),
-          "intervals": tables.interval_table(stats),
-          "latency": tables.latency_table(latency_rows)}
+    md = {
+        "success": tables.success_table(main),
+        "interaction": tables.interaction_table(main),
+        "ablation": tables.ablation_table(main),
+        "generalization": tables.generalization_table(main),
+        "paired": tables.paired_table(paired),
+        "paired_force": tables.paired_table(paired_force, "peak_force"),
+        "intervals": tables.interval_table(stats),
+        "latency": tables.latency_table(latency_rows),
+    }
     (out / "tables.md").write_text("\n\n".join(v for v in md.values() if v) + "\n")
-    timing = {"train_s": round(plan.trained - plan.started, 3), "eval_s": round(ran - plan.trained, 3),
-              "trials": len(results),
-              "sim_s": round(sum(t.duration_s for t in results), 3),
-              "trial_wall_s_mean": round(float(np.mean([t.wall_s for t in results])), 3) if results else None,
-              "workers": plan.workers, "batch": int(d.batch)}
-    extra = {"methods": plan.methods, "tasks": plan.tasks, "env_variant": env_variant(cfg),
-             "trials_per_task": plan.trials,
-             "seeds": plan.seeds, "latency_seeds": plan.latency_seeds if latency_study else {},
-             "seed_split": str(d.seed_split),
-             "seed_rule": "deploy.seed_base + split offset (test 0, validation 50000) + 1000 * sim.TASKS.index(task) "
-                          "+ trial, identical for every method"}
+    timing = {
+        "train_s": round(plan.trained - plan.started, 3),
+        "eval_s": round(ran - plan.trained, 3),
+        "trials": len(results),
+        "sim_s": round(sum(t.duration_s for t in results), 3),
+        "trial_wall_s_mean": round(float(np.mean([t.wall_s for t in results])), 3)
+        if results
+        else None,
+        "workers": plan.workers,
+        "batch": int(d.batch),
+    }
+    extra = {
+        "methods": plan.methods,
+        "tasks": plan.tasks,
+        "env_variant": env_variant(cfg),
+        "trials_per_task": plan.trials,
+        "seeds": plan.seeds,
+        "latency_seeds": plan.latency_seeds if latency_study else {},
+        "seed_split": str(d.seed_split),
+        "seed_rule": "deploy.seed_base + split offset (test 0, validation 50000) + 1000 * sim.TASKS.index(task) "
+        "+ trial, identical for every method",
+    }
     files["trials_json"], files["trials_csv"] = map(str, write_trials(out, results, extra))
-    summaries = {m: {task: summarize(rows) for (task,), rows in by_key(g, "task").items()}
-                 for (m,), g in by_key(main, "method").items()}
+    summaries = {
+        m: {task: summarize(rows) for (task,), rows in by_key(g, "task").items()}
+        for (m,), g in by_key(main, "method").items()
+    }
     files["tables"] = str(out / "tables.md")
     files["tensorboard"] = str(_tensorboard(out, stats, curves))
     files["summary"] = str(out / "summary.json")
-    written = {out / p for t in results for p in (t.trace_path, t.video_path) if p} | {Path(p) for p in plot_paths}
+    written = {out / p for t in results for p in (t.trace_path, t.video_path) if p} | {
+        Path(p) for p in plot_paths
+    }
     _remove_stale_media(out, written)
     timing["total_s"] = round(time.perf_counter() - plan.started, 3)
-    report = {"out": str(out), **extra, "summaries": summaries, "statistics": stats, "paired_vs_full": paired,
-              "paired_peak_force_vs_full": paired_force,
-              "latency": curves, "cache_age": ages, "traces": made_traces, "plots": plot_paths, "files": files,
-              "timing": timing, "environment": provenance.environment(int(d.batch))}
+    report = {
+        "out": str(out),
+        **extra,
+        "summaries": summaries,
+        "statistics": stats,
+        "paired_vs_full": paired,
+        "paired_peak_force_vs_full": paired_force,
+        "latency": curves,
+        "cache_age": ages,
+        "traces": made_traces,
+        "plots": plot_paths,
+        "files": files,
+        "timing": timing,
+        "environment": provenance.environment(int(d.batch)),
+    }
     _write_json(out / "summary.json", provenance.portable(report, cfg.run.root))
     report["tables"] = md
     return report
@@ -451,7 +614,6 @@ def contact_summary(trace: dict, threshold_n: float, arm: int = 0) -> dict:
     """Contact events of a saved trace (its true contact force norm of `arm`)."""
     force = np.linalg.norm(np.asarray(trace["true_wrench"])[:, arm, :3], axis=-1)
     return contact_events(np.asarray(trace["time"]), force, threshold_n)
-
 
 
 def print_report(report: dict, tables: tuple[str, ...] | None = None) -> None:
@@ -468,8 +630,10 @@ def print_report(report: dict, tables: tuple[str, ...] | None = None) -> None:
 def headline(report: dict) -> dict:
     """Per-method mean estimates across tasks: success_rate, peak_force_n, completion_s, peak_true_force_n."""
     mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
-    return {key: {m: v[key]["estimate"] if v[key] else None for m, v in mean.items()}
-            for key in ("success_rate", "peak_force_n", "completion_s", "peak_true_force_n")}
+    return {
+        key: {m: v[key]["estimate"] if v[key] else None for m, v in mean.items()}
+        for key in ("success_rate", "peak_force_n", "completion_s", "peak_true_force_n")
+    }
 
 
 def input_audit(report: dict) -> dict:
@@ -497,16 +661,37 @@ def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> di
     base = OmegaConf.merge(cfg, {"run": {"variant": "full"}})
     student = runs.checkpoint(cfg, "stage3", str(cfg.deploy.checkpoint))
     if not student.is_file():
-        raise FileNotFoundError(f"{student} does not exist: train the run first (fdl train stage3 ...)")
-    mode = "zero_wrench" if cfg.targets.reference == "zero_wrench" else "agnostic"  # the teacher it was trained on
-    spec = dataclasses.replace(policy_spec(base, "full"), method=str(cfg.run.variant), student_ckpt=str(student),
-                               reference_mode=mode)
+        raise FileNotFoundError(
+            f"{student} does not exist: train the run first (fdl train stage3 ...)"
+        )
+    mode = (
+        "zero_wrench" if cfg.targets.reference == "zero_wrench" else "agnostic"
+    )  # the teacher it was trained on
+    spec = dataclasses.replace(
+        policy_spec(base, "full"),
+        method=str(cfg.run.variant),
+        student_ckpt=str(student),
+        reference_mode=mode,
+    )
     seeds = eval_seeds(cfg, trials=max(trials) + 1)
     chosen = [seeds[i] for i in trials]
     check_disjoint(cfg, chosen)
     agent = AgentConfig.from_run_config(cfg)
-    jobs = [TrialJob(spec, agent, str(cfg.task.name), env_variant(cfg), int(seed), i, int(cfg.data.image_size))
-            for i, seed in enumerate(chosen)]
+    jobs = [
+        TrialJob(
+            spec,
+            agent,
+            str(cfg.task.name),
+            env_variant(cfg),
+            int(seed),
+            i,
+            int(cfg.data.image_size),
+        )
+        for i, seed in enumerate(chosen)
+    ]
     results = run_jobs(jobs, workers, progress=False, batch=int(cfg.deploy.batch))
-    return {"success_rate": float(np.mean([r.success for r in results])), "seeds": chosen,
-            "peak_force_n": [r.peak_force_n for r in results]}
+    return {
+        "success_rate": float(np.mean([r.success for r in results])),
+        "seeds": chosen,
+        "peak_force_n": [r.peak_force_n for r in results],
+    }

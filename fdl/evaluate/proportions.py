@@ -56,11 +56,14 @@ def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, flo
     return max(0.0, (centre - spread) / scale), min(1.0, (centre + spread) / scale)
 
 
-def newcombe_paired(both: int, only_a: int, only_b: int, neither: int,
-                    confidence: float = 0.95) -> tuple[float, float]:
+def newcombe_paired(
+    both: int, only_a: int, only_b: int, neither: int, confidence: float = 0.95
+) -> tuple[float, float]:
     """Interval of rate(a) - rate(b) from paired outcomes: trials both succeed in, only a, only b, neither."""
-    a, b, c, d = (_count(k, v) for k, v in (("both", both), ("only_a", only_a), ("only_b", only_b),
-                                              ("neither", neither)))
+    a, b, c, d = (
+        _count(k, v)
+        for k, v in (("both", both), ("only_a", only_a), ("only_b", only_b), ("neither", neither))
+    )
     n = a + b + c + d
     if n == 0:
         raise ValueError("no paired trials")

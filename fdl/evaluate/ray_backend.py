@@ -39,7 +39,7 @@ from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.rollouts import TrialJob, batch_groups, run_batch_one_thread, run_trial_one_thread
 
 INSTALL_HINT = "pip install -e '.[ray]'"
-LOCAL_OBJECT_STORE_BYTES = 256 * 1024 ** 2
+LOCAL_OBJECT_STORE_BYTES = 256 * 1024**2
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
@@ -48,13 +48,17 @@ def import_ray():
     try:
         import ray
     except ImportError as err:
-        raise ValueError(f"--backend ray needs Ray, which cannot be imported ({err}): {INSTALL_HINT}") from None
+        raise ValueError(
+            f"--backend ray needs Ray, which cannot be imported ({err}): {INSTALL_HINT}"
+        ) from None
     return ray
 
 
 def _no_cluster(address: str, why) -> ValueError:
-    return ValueError(f"no Ray cluster at --address {address} ({why}): start one with `ray start --head`, or leave "
-                      "--address out for a local Ray")
+    return ValueError(
+        f"no Ray cluster at --address {address} ({why}): start one with `ray start --head`, or leave "
+        "--address out for a local Ray"
+    )
 
 
 def _check_reachable(address: str) -> None:
@@ -70,15 +74,25 @@ def _check_reachable(address: str) -> None:
 
 
 def _needed_paths(spec: PolicySpec) -> list[str]:
-    return [p for p in (spec.teacher_ckpt, spec.student_ckpt, spec.student_onnx, spec.wrench_bank) if p is not None]
+    return [
+        p
+        for p in (spec.teacher_ckpt, spec.student_ckpt, spec.student_onnx, spec.wrench_bank)
+        if p is not None
+    ]
 
 
 def _run_unit(batch: int, jobs: list[TrialJob]) -> list[tuple[int, TrialResult]]:
     """A task: the trials of one unit, (index within the unit, result); first checks that this node sees the runs."""
-    missing = [p for p in dict.fromkeys(p for job in jobs for p in _needed_paths(job.spec)) if not Path(p).exists()]
+    missing = [
+        p
+        for p in dict.fromkeys(p for job in jobs for p in _needed_paths(job.spec))
+        if not Path(p).exists()
+    ]
     if missing:
-        raise FileNotFoundError(f"{missing[0]} is not on Ray node {socket.gethostname()}: every node must see "
-                                "run.root (and data.root) at the same path, a shared filesystem")
+        raise FileNotFoundError(
+            f"{missing[0]} is not on Ray node {socket.gethostname()}: every node must see "
+            "run.root (and data.root) at the same path, a shared filesystem"
+        )
     if batch == 1:
         return [(0, run_trial_one_thread(jobs[0]))]
     return run_batch_one_thread((jobs, batch))
@@ -113,8 +127,14 @@ class RayBackend:
             return ray
         runtime_env = {"env_vars": {**WORKER_ENV, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}}
         if self.address is None:
-            ray.init(address="local", num_cpus=self.num_cpus, include_dashboard=False,
-                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, runtime_env=runtime_env, logging_level="WARNING")
+            ray.init(
+                address="local",
+                num_cpus=self.num_cpus,
+                include_dashboard=False,
+                object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                runtime_env=runtime_env,
+                logging_level="WARNING",
+            )
         else:
             _check_reachable(self.address)
             try:
@@ -143,7 +163,9 @@ class RayBackend:
                 try:
                     finished = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
-                    if isinstance(err.cause, (ValueError, FileNotFoundError)):  # bad input: its one line
+                    if isinstance(
+                        err.cause, (ValueError, FileNotFoundError)
+                    ):  # bad input: its one line
                         raise err.cause from None
                     raise
                 for j, result in finished:

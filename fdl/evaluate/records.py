@@ -30,8 +30,18 @@ SCHEMA = 1
 TABLES = ("table2", "table4", "latency", "unseen")
 LEFT_OUT = ("trace_path", "video_path")  # media of the run directory, not committed
 CELL_FIELDS = ("table", "task", "method", "model_seed", "additional_latency_ms")
-FIELDS = ("schema", *CELL_FIELDS, "env_variant", "profile", "seed_split", "seeds", "config_sha256", "command",
-          "environment", "trials")
+FIELDS = (
+    "schema",
+    *CELL_FIELDS,
+    "env_variant",
+    "profile",
+    "seed_split",
+    "seeds",
+    "config_sha256",
+    "command",
+    "environment",
+    "trials",
+)
 
 
 @dataclass(frozen=True)
@@ -62,8 +72,12 @@ class Record:
 
     def as_json(self) -> dict:
         rows = [{k: v for k, v in t.row().items() if k not in LEFT_OUT} for t in self.trials]
-        return {"schema": SCHEMA, **{k: getattr(self, k) for k in FIELDS[1:-1]}, "seeds": list(self.seeds),
-                "trials": rows}
+        return {
+            "schema": SCHEMA,
+            **{k: getattr(self, k) for k in FIELDS[1:-1]},
+            "seeds": list(self.seeds),
+            "trials": rows,
+        }
 
 
 def config_digest(config: dict) -> str:
@@ -71,7 +85,9 @@ def config_digest(config: dict) -> str:
     what = json.loads(json.dumps(config))
     what.get("run", {}).pop("root", None)
     what.get("data", {}).pop("root", None)
-    return hashlib.sha256(json.dumps(what, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return hashlib.sha256(
+        json.dumps(what, sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()
 
 
 def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None) -> list[Record]:
@@ -80,14 +96,20 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
     if table not in TABLES:
         raise ValueError(f"unknown table {table!r}; choose from {TABLES}")
     eval_dir = Path(eval_dir)
-    missing = [n for n in ("trials.json", "summary.json", "config.yaml") if not (eval_dir / n).is_file()]
+    missing = [
+        n for n in ("trials.json", "summary.json", "config.yaml") if not (eval_dir / n).is_file()
+    ]
     if missing:
-        raise FileNotFoundError(f"{eval_dir} is not a finished evaluation (no {', '.join(missing)}): run fdl eval "
-                                "with --out there first")
+        raise FileNotFoundError(
+            f"{eval_dir} is not a finished evaluation (no {', '.join(missing)}): run fdl eval "
+            "with --out there first"
+        )
     config = OmegaConf.to_container(OmegaConf.load(eval_dir / "config.yaml"), resolve=True)
     if config.get("deploy", {}).get("oracle") is not None:
-        raise ValueError(f"{eval_dir} ran with deploy.oracle={config['deploy']['oracle']}: an oracle is a diagnostic "
-                         "and makes no record")
+        raise ValueError(
+            f"{eval_dir} ran with deploy.oracle={config['deploy']['oracle']}: an oracle is a diagnostic "
+            "and makes no record"
+        )
     listing = json.loads((eval_dir / "trials.json").read_text())
     environment = json.loads((eval_dir / "summary.json").read_text())["environment"]
     trials = [TrialResult.from_row(row) for row in listing["trials"]]
@@ -96,14 +118,29 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
     cells: dict[tuple, list[TrialResult]] = {}
     for t in trials:
         cells.setdefault((t.task, t.method, round(1000.0 * t.additional_latency_s)), []).append(t)
-    return [Record(table, task, method, int(config["run"]["seed"]), latency, str(listing["env_variant"]),
-                   str(config["run"]["profile"]), str(listing["seed_split"]),
-                   tuple(sorted({t.seed for t in rows})), config_digest(config), command, environment,
-                   tuple(sorted(rows, key=lambda t: t.trial)))
-            for (task, method, latency), rows in cells.items()]
+    return [
+        Record(
+            table,
+            task,
+            method,
+            int(config["run"]["seed"]),
+            latency,
+            str(listing["env_variant"]),
+            str(config["run"]["profile"]),
+            str(listing["seed_split"]),
+            tuple(sorted({t.seed for t in rows})),
+            config_digest(config),
+            command,
+            environment,
+            tuple(sorted(rows, key=lambda t: t.trial)),
+        )
+        for (task, method, latency), rows in cells.items()
+    ]
 
 
-def write(eval_dir: str | Path, table: str, root: str | Path = "results", command: str | None = None) -> list[Path]:
+def write(
+    eval_dir: str | Path, table: str, root: str | Path = "results", command: str | None = None
+) -> list[Path]:
     """Write the records of an evaluation's cells under root (replacing those of the same cells); their paths."""
     paths = []
     for record in from_evaluation(eval_dir, table, command):
@@ -116,7 +153,9 @@ def write(eval_dir: str | Path, table: str, root: str | Path = "results", comman
 
 def _parse(path: Path, root: Path) -> Record:
     def bad(problem: str) -> ValueError:
-        return ValueError(f"record {path}: {problem}; re-make it with fdl eval --record or delete it")
+        return ValueError(
+            f"record {path}: {problem}; re-make it with fdl eval --record or delete it"
+        )
 
     try:
         payload = json.loads(path.read_text())
@@ -140,8 +179,11 @@ def _parse(path: Path, root: Path) -> Record:
     wrong = [t.seed for t in trials if (t.task, t.method) != (payload["task"], payload["method"])]
     if wrong or sorted(t.seed for t in trials) != sorted(payload["seeds"]):
         raise bad("its trials must be the task's and method's, one per listed seed")
-    record = Record(**{k: payload[k] for k in FIELDS if k not in ("schema", "seeds", "trials")},
-                    seeds=tuple(payload["seeds"]), trials=trials)
+    record = Record(
+        **{k: payload[k] for k in FIELDS if k not in ("schema", "seeds", "trials")},
+        seeds=tuple(payload["seeds"]),
+        trials=trials,
+    )
     if path.relative_to(root) != record.relative_path():
         raise bad(f"its cell belongs at {record.relative_path()}")
     return record

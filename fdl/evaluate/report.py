@@ -32,9 +32,13 @@ from fdl.methods import NAMES
 
 REFERENCE = "full"
 BLOCKS = ("records", "table2", "table3", "table4", "latency", "unseen")
-TITLES = {"table2": "Table II: success", "table3": "Table III: peak force and completion time (Table II's trials)",
-          "table4": "Table IV: the ablation matrix", "latency": "Fig. 4: added reference latency",
-          "unseen": "Table V: unseen variants"}
+TITLES = {
+    "table2": "Table II: success",
+    "table3": "Table III: peak force and completion time (Table II's trials)",
+    "table4": "Table IV: the ablation matrix",
+    "latency": "Fig. 4: added reference latency",
+    "unseen": "Table V: unseen variants",
+}
 CONFIDENCE = 0.95
 BOOTSTRAP = 2000
 MARKER = re.compile(r"<!-- fdl report: (\w+) begin -->\n.*?<!-- fdl report: \1 end -->", re.DOTALL)
@@ -50,9 +54,14 @@ def _cells(found: list[Record], table: str) -> dict:
 
 
 def _per_seed(by_seed: dict[int, Record]) -> dict:
-    return {str(seed): {"trials": len(r.trials), "successes": r.successes,
-                        "peak_force_n": _mean([t.peak_force_n for t in r.trials if t.success])}
-            for seed, r in sorted(by_seed.items())}
+    return {
+        str(seed): {
+            "trials": len(r.trials),
+            "successes": r.successes,
+            "peak_force_n": _mean([t.peak_force_n for t in r.trials if t.success]),
+        }
+        for seed, r in sorted(by_seed.items())
+    }
 
 
 def _mean(values: list[float]) -> float | None:
@@ -98,8 +107,13 @@ def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comp
     """Every comparison of a table with ForceDelta, corrected over the table (see the module doc); across_tasks:
     also the mean over the tasks (key task "mean"), per model seed, for the methods evaluated on every task."""
     cells, out = _cells(found, table), Comparisons()
-    groups = {key: {seed: {m: by[seed] for m, by in methods.items() if seed in by}
-                    for seed in {s for by in methods.values() for s in by}} for key, methods in cells.items()}
+    groups = {
+        key: {
+            seed: {m: by[seed] for m, by in methods.items() if seed in by}
+            for seed in {s for by in methods.values() for s in by}
+        }
+        for key, methods in cells.items()
+    }
     for (task, latency), seeds in groups.items():
         for seed, records in seeds.items():
             if REFERENCE not in records or len(records) < 2:
@@ -107,7 +121,9 @@ def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comp
             trials = _trials(records, task)
             for method, entry in statistics.paired_success_differences(trials, REFERENCE).items():
                 out.success[(task, latency, seed, method)] = entry[task]
-            for method, entry in statistics.paired_peak_force_differences(trials, REFERENCE).items():
+            for method, entry in statistics.paired_peak_force_differences(
+                trials, REFERENCE
+            ).items():
                 out.force[(task, latency, seed, method)] = entry[task]
     if across_tasks:
         _across_tasks(groups, out)
@@ -128,7 +144,9 @@ def _across_tasks(groups: dict, out: Comparisons) -> None:
         shared = set.intersection(*(set(records) for records in per_task))
         if REFERENCE not in shared or len(shared) < 2:
             continue
-        trials = [t for records in per_task for t in _trials({m: records[m] for m in shared}, "mean")]
+        trials = [
+            t for records in per_task for t in _trials({m: records[m] for m in shared}, "mean")
+        ]
         for method, entry in statistics.paired_success_differences(trials, REFERENCE).items():
             out.success[("mean", 0, seed, method)] = entry["mean"]
 
@@ -136,23 +154,33 @@ def _across_tasks(groups: dict, out: Comparisons) -> None:
 def _pool(groups: dict, out: Comparisons) -> None:
     """Two-stage bootstrap of the paired success difference over the model seeds of each (task, latency, method)."""
     pooled: dict = defaultdict(dict)
-    for (task, latency, seed, method) in out.success:
+    for task, latency, seed, method in out.success:
         if task != "mean":
             pooled[(task, latency, method)][seed] = groups[(task, latency)][seed]
     family = {k: v for k, v in pooled.items() if len(v) >= 2}
     corrected = 1.0 - (1.0 - CONFIDENCE) / max(1, len(family))
     for (task, latency, method), seeds in family.items():
-        differences = [[_paired(records[method], records[REFERENCE])] for _, records in sorted(seeds.items())]
+        differences = [
+            [_paired(records[method], records[REFERENCE])] for _, records in sorted(seeds.items())
+        ]
         raw = statistics.model_seed_ci(differences, BOOTSTRAP, CONFIDENCE)
         strict = statistics.model_seed_ci(differences, BOOTSTRAP, corrected)
-        out.pooled[(task, latency, method)] = {"estimate": raw.estimate, "low": raw.low, "high": raw.high,
-                                               "low_corrected": strict.low, "high_corrected": strict.high,
-                                               "seeds": sorted(seeds), "family": len(family)}
+        out.pooled[(task, latency, method)] = {
+            "estimate": raw.estimate,
+            "low": raw.low,
+            "high": raw.high,
+            "low_corrected": strict.low,
+            "high_corrected": strict.high,
+            "seeds": sorted(seeds),
+            "family": len(family),
+        }
 
 
 def _paired(ours: Record, reference: Record) -> np.ndarray:
     theirs = {t.seed: t.success for t in reference.trials}
-    return np.array([float(t.success) - float(theirs[t.seed]) for t in ours.trials if t.seed in theirs])
+    return np.array(
+        [float(t.success) - float(theirs[t.seed]) for t in ours.trials if t.seed in theirs]
+    )
 
 
 def _points(x: float) -> str:
@@ -174,12 +202,22 @@ def _verdict(firm: bool) -> str:
     return "firm" if firm else "-"
 
 
-def _success_row(method: str, seed: str, rate: str, ends: str, force: str, c: dict | None) -> list[str]:
+def _success_row(
+    method: str, seed: str, rate: str, ends: str, force: str, c: dict | None
+) -> list[str]:
     if c is None:
         return [method_name(method), seed, rate, ends, force, "", "", "", ""]
-    return [method_name(method), seed, rate, ends, force,
-            f"{_points(c['estimate'])} [{_points(c['low'])}, {_points(c['high'])}]", f"{c['p']:.3f}",
-            f"{c['p_holm']:.3f}", f"{_verdict(_raw_firm(c))} / {_verdict(c['firm_holm'])}"]
+    return [
+        method_name(method),
+        seed,
+        rate,
+        ends,
+        force,
+        f"{_points(c['estimate'])} [{_points(c['low'])}, {_points(c['high'])}]",
+        f"{c['p']:.3f}",
+        f"{c['p_holm']:.3f}",
+        f"{_verdict(_raw_firm(c))} / {_verdict(c['firm_holm'])}",
+    ]
 
 
 def _raw_firm(c: dict) -> bool:
@@ -187,8 +225,17 @@ def _raw_firm(c: dict) -> bool:
     return c["p"] < 1.0 - CONFIDENCE
 
 
-SUCCESS_HEADER = ["Method", "model seed", "success % [95 % exact]", "ends", "peak force (N)",
-                  "vs ForceDelta (pts) [95 % Newcombe]", "p (McNemar)", "p (Holm)", "firm: raw / corrected"]
+SUCCESS_HEADER = [
+    "Method",
+    "model seed",
+    "success % [95 % exact]",
+    "ends",
+    "peak force (N)",
+    "vs ForceDelta (pts) [95 % Newcombe]",
+    "p (McNemar)",
+    "p (Holm)",
+    "firm: raw / corrected",
+]
 
 
 def success_block(found: list[Record], table: str, comparisons: Comparisons) -> str:
@@ -204,52 +251,99 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
             single = " (single seed)" if len(by_seed) == 1 else ""
             for seed, r in sorted(by_seed.items()):
                 force = _mean([t.peak_force_n for t in r.trials if t.success])
-                rows.append(_success_row(method, f"{seed}{single}", _rate(r), _ends(r),
-                                         "-" if force is None else f"{force:.1f}",
-                                         comparisons.success.get((task, latency, seed, method))))
+                rows.append(
+                    _success_row(
+                        method,
+                        f"{seed}{single}",
+                        _rate(r),
+                        _ends(r),
+                        "-" if force is None else f"{force:.1f}",
+                        comparisons.success.get((task, latency, seed, method)),
+                    )
+                )
             pooled = comparisons.pooled.get((task, latency, method))
             if pooled:
-                rows.append([method_name(method), "+".join(map(str, pooled["seeds"])) + " (two-stage)", "", "", "",
-                             f"{_points(pooled['estimate'])} [{_points(pooled['low'])}, {_points(pooled['high'])}]",
-                             "", f"[{_points(pooled['low_corrected'])}, {_points(pooled['high_corrected'])}] "
-                                 f"(Bonferroni, {pooled['family']})",
-                             f"{_verdict(not pooled['low'] <= 0 <= pooled['high'])} / "
-                             f"{_verdict(not pooled['low_corrected'] <= 0 <= pooled['high_corrected'])}"])
+                rows.append(
+                    [
+                        method_name(method),
+                        "+".join(map(str, pooled["seeds"])) + " (two-stage)",
+                        "",
+                        "",
+                        "",
+                        f"{_points(pooled['estimate'])} [{_points(pooled['low'])}, {_points(pooled['high'])}]",
+                        "",
+                        f"[{_points(pooled['low_corrected'])}, {_points(pooled['high_corrected'])}] "
+                        f"(Bonferroni, {pooled['family']})",
+                        f"{_verdict(not pooled['low'] <= 0 <= pooled['high'])} / "
+                        f"{_verdict(not pooled['low_corrected'] <= 0 <= pooled['high_corrected'])}",
+                    ]
+                )
         heading = task_name(task) + (f", +{latency} ms" if table == "latency" else "")
         parts.append(f"{heading}:\n\n" + markdown(SUCCESS_HEADER, rows))
     means = {k: v for k, v in comparisons.success.items() if k[0] == "mean"}
     if means:
         seeds = {seed for _, _, seed, _ in means}
-        rows = [_success_row(method, str(seed), _mean_rate(cells, method, seed), "", "",
-                             means.get(("mean", 0, seed, method)))
-                for method in _ordered({m for *_, m in means} | {REFERENCE}) for seed in sorted(seeds)]
-        parts.append("Mean over the tasks (the pairs of every task together):\n\n" + markdown(SUCCESS_HEADER, rows))
+        rows = [
+            _success_row(
+                method,
+                str(seed),
+                _mean_rate(cells, method, seed),
+                "",
+                "",
+                means.get(("mean", 0, seed, method)),
+            )
+            for method in _ordered({m for *_, m in means} | {REFERENCE})
+            for seed in sorted(seeds)
+        ]
+        parts.append(
+            "Mean over the tasks (the pairs of every task together):\n\n"
+            + markdown(SUCCESS_HEADER, rows)
+        )
     parts.append(_verdicts(comparisons.success))
     return "\n\n".join(parts)
 
 
 def _mean_rate(cells: dict, method: str, seed: int) -> str:
     """The pooled success of a method over the tasks at one model seed (every task the same size: exact)."""
-    per_task = [np.array([t.success for t in by[method][seed].trials]) for (task, latency), by in sorted(cells.items())
-                if latency == 0 and seed in by.get(method, {})]
+    per_task = [
+        np.array([t.success for t in by[method][seed].trials])
+        for (task, latency), by in sorted(cells.items())
+        if latency == 0 and seed in by.get(method, {})
+    ]
     ci = statistics.success_across_tasks(per_task, BOOTSTRAP, CONFIDENCE)
     return f"{100 * ci.estimate:.0f} [{100 * ci.low:.0f}, {100 * ci.high:.0f}]"
 
 
 def _verdicts(success: dict) -> str:
     def names(firm: list) -> str:
-        return "; ".join(f"{method_name(m)} on {task_name(t) if t != 'mean' else 'the mean'}"
-                         f"{f' +{lat} ms' if lat else ''} (seed {s}, {_points(c['estimate'])} pts)"
-                         for (t, lat, s, m), c in firm) or "none"
+        return (
+            "; ".join(
+                f"{method_name(m)} on {task_name(t) if t != 'mean' else 'the mean'}"
+                f"{f' +{lat} ms' if lat else ''} (seed {s}, {_points(c['estimate'])} pts)"
+                for (t, lat, s, m), c in firm
+            )
+            or "none"
+        )
 
     firm = [(k, c) for k, c in sorted(success.items()) if c["firm_holm"]]
     raw_only = [(k, c) for k, c in sorted(success.items()) if _raw_firm(c) and not c["firm_holm"]]
-    return (f"Differences from ForceDelta that hold after Holm's correction over the table's {len(success)} "
-            f"comparisons: {names(firm)}. Firm before the correction only: {names(raw_only)}.")
+    return (
+        f"Differences from ForceDelta that hold after Holm's correction over the table's {len(success)} "
+        f"comparisons: {names(firm)}. Firm before the correction only: {names(raw_only)}."
+    )
 
 
-FORCE_HEADER = ["Method", "model seed", "peak force (N), successes", "true peak (N)", "completion (s)",
-                "vs ForceDelta (N) [95 % bootstrap]", "pairs (both succeed)", "p (Wilcoxon)", "p (Holm)"]
+FORCE_HEADER = [
+    "Method",
+    "model seed",
+    "peak force (N), successes",
+    "true peak (N)",
+    "completion (s)",
+    "vs ForceDelta (N) [95 % bootstrap]",
+    "pairs (both succeed)",
+    "p (Wilcoxon)",
+    "p (Holm)",
+]
 
 
 def force_block(found: list[Record], comparisons: Comparisons) -> str:
@@ -264,17 +358,25 @@ def force_block(found: list[Record], comparisons: Comparisons) -> str:
         for method in _ordered(methods):
             for seed, r in sorted(methods[method].items()):
                 ok = [t for t in r.trials if t.success]
-                values = [_mean([getattr(t, k) for t in ok]) for k in ("peak_force_n", "peak_true_force_n",
-                                                                          "completion_s")]
-                row = [method_name(method), str(seed)] + ["-" if v is None else f"{v:.1f}" for v in values]
+                values = [
+                    _mean([getattr(t, k) for t in ok])
+                    for k in ("peak_force_n", "peak_true_force_n", "completion_s")
+                ]
+                row = [method_name(method), str(seed)] + [
+                    "-" if v is None else f"{v:.1f}" for v in values
+                ]
                 c = comparisons.force.get((task, latency, seed, method))
                 if c is None:
                     row += ["", "", "", ""]
                 elif not c["n"]:
                     row += ["-", "0", "", ""]
                 else:
-                    row += [f"{c['estimate']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}]", str(c["n"]),
-                            f"{c['p']:.3f}", f"{c['p_holm']:.3f}"]
+                    row += [
+                        f"{c['estimate']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}]",
+                        str(c["n"]),
+                        f"{c['p']:.3f}",
+                        f"{c['p_holm']:.3f}",
+                    ]
                 rows.append(row)
         parts.append(f"{task_name(task)}:\n\n" + markdown(FORCE_HEADER, rows))
     return "\n\n".join(parts)
@@ -287,23 +389,65 @@ def records_block(found: list[Record]) -> str:
     groups: dict = defaultdict(list)
     for r in found:
         git = r.environment.get("git") or {}
-        key = (r.table, r.task, r.env_variant, r.profile, r.seed_split, r.model_seed,
-               (git.get("commit") or "?")[:7] + ("+dirty" if git.get("dirty") else ""),
-               r.environment.get("cpu", {}).get("model", "?"), r.environment.get("packages", {}).get("mujoco", "?"))
+        key = (
+            r.table,
+            r.task,
+            r.env_variant,
+            r.profile,
+            r.seed_split,
+            r.model_seed,
+            (git.get("commit") or "?")[:7] + ("+dirty" if git.get("dirty") else ""),
+            r.environment.get("cpu", {}).get("model", "?"),
+            r.environment.get("packages", {}).get("mujoco", "?"),
+        )
         groups[key].append(r)
-    rows = [[table, task_name(task), variant, profile, split, str(seed), commit, cpu, mujoco,
-             ", ".join(_ordered({r.method for r in rs})), str(len(rs[0].trials))]
-            for (table, task, variant, profile, split, seed, commit, cpu, mujoco), rs in sorted(groups.items())]
-    return markdown(["table", "task", "variant", "profile", "seed split", "model seed", "commit", "CPU", "MuJoCo",
-                     "methods", "trials per method"], rows)
+    rows = [
+        [
+            table,
+            task_name(task),
+            variant,
+            profile,
+            split,
+            str(seed),
+            commit,
+            cpu,
+            mujoco,
+            ", ".join(_ordered({r.method for r in rs})),
+            str(len(rs[0].trials)),
+        ]
+        for (table, task, variant, profile, split, seed, commit, cpu, mujoco), rs in sorted(
+            groups.items()
+        )
+    ]
+    return markdown(
+        [
+            "table",
+            "task",
+            "variant",
+            "profile",
+            "seed split",
+            "model seed",
+            "commit",
+            "CPU",
+            "MuJoCo",
+            "methods",
+            "trials per method",
+        ],
+        rows,
+    )
 
 
 def blocks(found: list[Record]) -> dict[str, str]:
     """Every generated block's markdown ("No records yet." for a table without records)."""
-    table2 = compare(found, "table2", across_tasks=True)  # Table III reads the same comparisons' peak forces
-    made = {"records": records_block(found), "table2": success_block(found, "table2", table2),
-            "table3": force_block(found, table2),
-            **{t: success_block(found, t, compare(found, t)) for t in ("table4", "latency", "unseen")}}
+    table2 = compare(
+        found, "table2", across_tasks=True
+    )  # Table III reads the same comparisons' peak forces
+    made = {
+        "records": records_block(found),
+        "table2": success_block(found, "table2", table2),
+        "table3": force_block(found, table2),
+        **{t: success_block(found, t, compare(found, t)) for t in ("table4", "latency", "unseen")},
+    }
     return {name: text or "No records yet." for name, text in made.items()}
 
 
@@ -315,8 +459,13 @@ def render(text: str, made: dict[str, str]) -> str:
     """`text` with each block's markers enclosing its new markdown; a block without markers in `text` is appended
     under a heading of its own."""
     present = set(MARKER.findall(text))
-    out = MARKER.sub(lambda m: _block(m.group(1), made[m.group(1)]) if m.group(1) in made else m.group(0), text)
+    out = MARKER.sub(
+        lambda m: _block(m.group(1), made[m.group(1)]) if m.group(1) in made else m.group(0), text
+    )
     for name in BLOCKS:
         if name not in present:
-            out = out.rstrip("\n") + f"\n\n## {TITLES.get(name, 'Records')}\n\n{_block(name, made[name])}\n"
+            out = (
+                out.rstrip("\n")
+                + f"\n\n## {TITLES.get(name, 'Records')}\n\n{_block(name, made[name])}\n"
+            )
     return out

@@ -42,7 +42,13 @@ from tqdm import tqdm
 
 from fdl.data.datamodule import dataset_dir
 from fdl.deploy.frames import on_demand_frames
-from fdl.deploy.loop import AgentConfig, EpisodeStart, run_episode, run_episodes, teacher_period_ticks
+from fdl.deploy.loop import (
+    AgentConfig,
+    EpisodeStart,
+    run_episode,
+    run_episodes,
+    teacher_period_ticks,
+)
 from fdl.deploy.policy import Policy, PolicySpec, build_policy
 from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.specs import policy_spec
@@ -82,22 +88,34 @@ def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = No
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose from {list(TASKS)}")
     if not 1 <= trials <= TASK_SEED_STRIDE:
-        raise ValueError(f"trials must be in [1, {TASK_SEED_STRIDE}] (seeds of different tasks must not collide), "
-                         f"got {trials}")
-    base = int(cfg.deploy.seed_base) + SPLIT_OFFSETS[str(cfg.deploy.seed_split)] + TASK_SEED_STRIDE * TASKS.index(task)
+        raise ValueError(
+            f"trials must be in [1, {TASK_SEED_STRIDE}] (seeds of different tasks must not collide), "
+            f"got {trials}"
+        )
+    base = (
+        int(cfg.deploy.seed_base)
+        + SPLIT_OFFSETS[str(cfg.deploy.seed_split)]
+        + TASK_SEED_STRIDE * TASKS.index(task)
+    )
     return [base + i for i in range(trials)]
 
 
 def check_disjoint(cfg: DictConfig, seeds: list[int]) -> None:
     """Refuse evaluation seeds that the training dataset of this task used (kept or failed episodes)."""
-    used = set(range(int(cfg.data.collect_seed), int(cfg.data.collect_seed) + int(cfg.data.episodes)))
+    used = set(
+        range(int(cfg.data.collect_seed), int(cfg.data.collect_seed) + int(cfg.data.episodes))
+    )
     path = dataset_dir(cfg)
     if (path / "dataset.json").is_file():
-        used |= set(int(s) for s in Dataset(path).seeds) | set(int(s) for s in read_info(path).failed_seeds)
+        used |= set(int(s) for s in Dataset(path).seeds) | set(
+            int(s) for s in read_info(path).failed_seeds
+        )
     clash = sorted(set(seeds) & used)
     if clash:
-        raise ValueError(f"evaluation seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were used to collect the "
-                         f"training data in {path}: raise deploy.seed_base (now {cfg.deploy.seed_base})")
+        raise ValueError(
+            f"evaluation seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were used to collect the "
+            f"training data in {path}: raise deploy.seed_base (now {cfg.deploy.seed_base})"
+        )
 
 
 def env_variant(cfg: DictConfig) -> str:
@@ -111,21 +129,47 @@ def deployed_approach_guard(cfg: DictConfig) -> bool:
     return bool(cfg.data.approach_guard if guard is None else guard)
 
 
-def trial_jobs(cfg: DictConfig, methods: list[str], seeds: list[int], *, additional_latency_s: float | None = None,
-               traces: int = 0, videos: int = 0, study: str = "main") -> list[TrialJob]:
+def trial_jobs(
+    cfg: DictConfig,
+    methods: list[str],
+    seeds: list[int],
+    *,
+    additional_latency_s: float | None = None,
+    traces: int = 0,
+    videos: int = 0,
+    study: str = "main",
+) -> list[TrialJob]:
     """Jobs for every (seed, method), seed-major so methods progress together; the first `traces` / `videos`
     trials of each method record a per-tick trace / the external camera's frames."""
     if not methods:
         raise ValueError("no methods to evaluate")
     if len(set(methods)) != len(methods):
         raise ValueError(f"methods listed twice: {methods}")
-    overrides = {} if additional_latency_s is None else {"additional_latency_s": float(additional_latency_s)}
+    overrides = (
+        {}
+        if additional_latency_s is None
+        else {"additional_latency_s": float(additional_latency_s)}
+    )
     agent = AgentConfig.from_run_config(cfg, **overrides)
     specs = {m: policy_spec(cfg, m) for m in methods}
     variant = env_variant(cfg)
-    return [TrialJob(specs[m], agent, str(cfg.task.name), variant, int(seed), i, int(cfg.data.image_size),
-                     trace=i < traces, video=i < videos, study=study, approach_guard=deployed_approach_guard(cfg))
-            for i, seed in enumerate(seeds) for m in methods]
+    return [
+        TrialJob(
+            specs[m],
+            agent,
+            str(cfg.task.name),
+            variant,
+            int(seed),
+            i,
+            int(cfg.data.image_size),
+            trace=i < traces,
+            video=i < videos,
+            study=study,
+            approach_guard=deployed_approach_guard(cfg),
+        )
+        for i, seed in enumerate(seeds)
+        for m in methods
+    ]
 
 
 _POLICIES: dict[PolicySpec, Policy] = {}
@@ -145,21 +189,40 @@ def env_config(image_size: int, approach_guard: bool) -> EnvConfig:
 def _env(job: TrialJob):
     """The trial's env (env_config), frames drawn only when read (fdl.deploy.frames)."""
     config = env_config(job.image_size, job.approach_guard)
-    return on_demand_frames(make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True, config=config))
+    return on_demand_frames(
+        make_env(job.task, variant=job.env_variant, seed=job.seed, cameras=True, config=config)
+    )
 
 
 def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
     return TrialResult(
-        method=job.spec.label, task=job.task, env_variant=job.env_variant, n_arms=n_arms, seed=job.seed,
-        trial=job.trial, additional_latency_s=job.agent.additional_latency_s, success=result.success,
-        failed=result.failed, completion_s=result.completion_s, peak_force_n=result.peak_force_n,
-        duration_s=result.duration_s, safety_stop=result.safety_stop, reference_queries=result.reference_queries,
-        student_queries=result.student_queries, student_fraction=result.student_fraction, wall_s=result.wall_s,
-        study=job.study, peak_true_force_n=result.peak_true_force_n,
+        method=job.spec.label,
+        task=job.task,
+        env_variant=job.env_variant,
+        n_arms=n_arms,
+        seed=job.seed,
+        trial=job.trial,
+        additional_latency_s=job.agent.additional_latency_s,
+        success=result.success,
+        failed=result.failed,
+        completion_s=result.completion_s,
+        peak_force_n=result.peak_force_n,
+        duration_s=result.duration_s,
+        safety_stop=result.safety_stop,
+        reference_queries=result.reference_queries,
+        student_queries=result.student_queries,
+        student_fraction=result.student_fraction,
+        wall_s=result.wall_s,
+        study=job.study,
+        peak_true_force_n=result.peak_true_force_n,
         student_wrench_input_max_n=result.student_wrench_input_max_n,
-        teacher_wrench_input_max_n=result.teacher_wrench_input_max_n, trace=result.trace, frames=result.frames,
-        corrections_beyond_range=result.corrections_beyond_range, stale_reference_ticks=result.stale_reference_ticks,
-        cache_ages=result.correction_cache_ages_s)
+        teacher_wrench_input_max_n=result.teacher_wrench_input_max_n,
+        trace=result.trace,
+        frames=result.frames,
+        corrections_beyond_range=result.corrections_beyond_range,
+        stale_reference_ticks=result.stale_reference_ticks,
+        cache_ages=result.correction_cache_ages_s,
+    )
 
 
 def run_trial(job: TrialJob) -> TrialResult:
@@ -167,8 +230,14 @@ def run_trial(job: TrialJob) -> TrialResult:
     policy = _policy(job.spec)
     env = _env(job)
     try:
-        result = run_episode(env, policy, job.agent, job.seed, trace=job.trace,
-                             video_camera=VIDEO_CAMERA if job.video else None)
+        result = run_episode(
+            env,
+            policy,
+            job.agent,
+            job.seed,
+            trace=job.trace,
+            video_camera=VIDEO_CAMERA if job.video else None,
+        )
         n_arms = env.n_arms
     finally:
         env.close()
@@ -190,8 +259,14 @@ def run_batch(jobs: list[TrialJob], width: int) -> Iterator[tuple[int, TrialResu
             env = _env(job)
             n_arms[i] = env.n_arms
             return env
-        return EpisodeStart(new_env, job.agent, job.seed, trace=job.trace,
-                            video_camera=VIDEO_CAMERA if job.video else None)
+
+        return EpisodeStart(
+            new_env,
+            job.agent,
+            job.seed,
+            trace=job.trace,
+            video_camera=VIDEO_CAMERA if job.video else None,
+        )
 
     align = teacher_period_ticks(jobs[0].agent, spec.direct, policy.sampler)
     starts = (start(i, job) for i, job in enumerate(jobs))
@@ -220,7 +295,7 @@ def batch_groups(jobs: list[TrialJob], batch: int) -> list[list[int]]:
         by_spec.setdefault(job.spec, []).append(i)
     groups = []
     for indices in by_spec.values():
-        groups += [indices[k:k + batch] for k in range(0, len(indices), batch)]
+        groups += [indices[k : k + batch] for k in range(0, len(indices), batch)]
     return groups
 
 
@@ -231,7 +306,9 @@ class Backend(Protocol):
         """(job index, result) for every job, in the order the trials finish; the results are run_trial's."""
 
 
-def local_stream(jobs: list[TrialJob], workers: int, batch: int) -> Iterator[tuple[int, TrialResult]]:
+def local_stream(
+    jobs: list[TrialJob], workers: int, batch: int
+) -> Iterator[tuple[int, TrialResult]]:
     """(job index, result) in job order: this process (workers = 1) or spawned worker processes."""
     if batch == 1:
         with contextlib.closing(ordered_map(run_trial_one_thread, jobs, workers)) as stream:
@@ -250,9 +327,14 @@ def local_stream(jobs: list[TrialJob], workers: int, batch: int) -> Iterator[tup
                     yield group[j], result
 
 
-def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True, batch: int = 1,
-             backend: Backend | None = None,
-             on_result: Callable[[int, TrialResult], None] | None = None) -> list[TrialResult]:
+def run_jobs(
+    jobs: list[TrialJob],
+    workers: int = 1,
+    progress: bool = True,
+    batch: int = 1,
+    backend: Backend | None = None,
+    on_result: Callable[[int, TrialResult], None] | None = None,
+) -> list[TrialResult]:
     """Run the jobs (results in job order) with a tqdm bar on stderr; `on_result(index, result)` as each one ends.
 
     batch > 1: the trials of each method run `batch` at a time in lockstep, the networks batched across them
@@ -266,8 +348,12 @@ def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True, batc
     results: list[TrialResult | None] = [None] * len(jobs)
     stream = local_stream(jobs, workers, batch) if backend is None else backend.stream(jobs, batch)
     try:
-        with tqdm(total=len(jobs), desc="eval", unit="trial", file=sys.stderr, disable=not progress) as bar, \
-                contextlib.closing(stream):
+        with (
+            tqdm(
+                total=len(jobs), desc="eval", unit="trial", file=sys.stderr, disable=not progress
+            ) as bar,
+            contextlib.closing(stream),
+        ):
             for i, result in stream:
                 results[i] = result
                 bar.update(1)
@@ -279,9 +365,19 @@ def run_jobs(jobs: list[TrialJob], workers: int = 1, progress: bool = True, batc
     return results
 
 
-def run_trials(cfg: DictConfig, methods: list[str], seeds: list[int] | int | None = None, workers: int = 1, *,
-               additional_latency_s: float | None = None, traces: int = 0, videos: int = 0,
-               progress: bool = True, batch: int | None = None, backend: Backend | None = None) -> list[TrialResult]:
+def run_trials(
+    cfg: DictConfig,
+    methods: list[str],
+    seeds: list[int] | int | None = None,
+    workers: int = 1,
+    *,
+    additional_latency_s: float | None = None,
+    traces: int = 0,
+    videos: int = 0,
+    progress: bool = True,
+    batch: int | None = None,
+    backend: Backend | None = None,
+) -> list[TrialResult]:
     """Evaluate `methods` on cfg's task for `seeds` (a list, a count of eval_seeds, or None: deploy.trials),
     `batch` trials in lockstep (None: deploy.batch), on `backend` (None: this machine; the results depend on neither).
 
@@ -290,12 +386,30 @@ def run_trials(cfg: DictConfig, methods: list[str], seeds: list[int] | int | Non
     if seeds is None or isinstance(seeds, int):
         seeds = eval_seeds(cfg, trials=seeds)
     check_disjoint(cfg, list(seeds))
-    jobs = trial_jobs(cfg, list(methods), list(seeds), additional_latency_s=additional_latency_s, traces=traces,
-                      videos=videos)
-    return run_jobs(jobs, workers, progress, int(cfg.deploy.batch if batch is None else batch), backend)
+    jobs = trial_jobs(
+        cfg,
+        list(methods),
+        list(seeds),
+        additional_latency_s=additional_latency_s,
+        traces=traces,
+        videos=videos,
+    )
+    return run_jobs(
+        jobs, workers, progress, int(cfg.deploy.batch if batch is None else batch), backend
+    )
 
 
-def with_latency(jobs: list[TrialJob], additional_latency_s: float, study: str = "latency") -> list[TrialJob]:
+def with_latency(
+    jobs: list[TrialJob], additional_latency_s: float, study: str = "latency"
+) -> list[TrialJob]:
     """The same jobs with another additional reference latency (the latency-sensitivity study)."""
-    return [replace(j, agent=replace(j.agent, additional_latency_s=float(additional_latency_s)), study=study,
-                    trace=False, video=False) for j in jobs]
+    return [
+        replace(
+            j,
+            agent=replace(j.agent, additional_latency_s=float(additional_latency_s)),
+            study=study,
+            trace=False,
+            video=False,
+        )
+        for j in jobs
+    ]

@@ -32,14 +32,18 @@ def method_config(cfg: DictConfig, name: str) -> DictConfig:
     """
     row = method(name)
     if cfg.run.variant != "full" or cfg.run.teacher != "full":
-        raise ConfigError(f"fdl eval composes each method's overlay itself: pass the base config (run.variant=full, "
-                          f"run.teacher=full), not run.variant={cfg.run.variant} run.teacher={cfg.run.teacher} "
-                          f"(drop the ablation/baseline overlay and list the method in --methods)")
+        raise ConfigError(
+            f"fdl eval composes each method's overlay itself: pass the base config (run.variant=full, "
+            f"run.teacher=full), not run.variant={cfg.run.variant} run.teacher={cfg.run.teacher} "
+            f"(drop the ablation/baseline overlay and list the method in --methods)"
+        )
     if row.overlay is None:
         return cfg
     merged = OmegaConf.merge(cfg, OmegaConf.load(overlay_path(row.overlay)))
     if merged.run.variant != name:
-        raise ConfigError(f"configs/{row.overlay}.yaml must set run.variant={name}, got {merged.run.variant}")
+        raise ConfigError(
+            f"configs/{row.overlay}.yaml must set run.variant={name}, got {merged.run.variant}"
+        )
     return merged
 
 
@@ -53,24 +57,38 @@ def policy_spec(cfg: DictConfig, name: str) -> PolicySpec:
     student = runs.checkpoint(mcfg, "stage3", which) if row.deploys == "stage3" else None
     for path, stage in ((teacher, row.deploys), (student, "stage3")):
         if path is not None and not path.is_file():
-            raise FileNotFoundError(f"method {name!r} needs {path}, which does not exist: train it with `fdl train "
-                                    f"{stage} ...` (fdl eval trains what is missing unless --no-train)")
-    return PolicySpec(method=name, teacher_ckpt=str(teacher), student_ckpt=None if student is None else str(student),
-                      reference_mode=row.reference_mode, executor=executor, cameras=tuple(cfg.data.cameras),
-                      image_size=int(cfg.data.image_size), history_s=float(cfg.data.force_history_s),
-                      control_hz=float(cfg.data.control_hz), student_input=row.student_input,
-                      wrench_bank=str(dataset_dir(cfg)) if row.student_input == "shuffled" else None,
-                      student_onnx=str(cfg.deploy.student_onnx) if student is not None and
-                      cfg.deploy.student_backend == "onnx" else None, sampler=chunk_sampler(cfg, name),
-                      oracle=applied_oracle(cfg, row))
+            raise FileNotFoundError(
+                f"method {name!r} needs {path}, which does not exist: train it with `fdl train "
+                f"{stage} ...` (fdl eval trains what is missing unless --no-train)"
+            )
+    return PolicySpec(
+        method=name,
+        teacher_ckpt=str(teacher),
+        student_ckpt=None if student is None else str(student),
+        reference_mode=row.reference_mode,
+        executor=executor,
+        cameras=tuple(cfg.data.cameras),
+        image_size=int(cfg.data.image_size),
+        history_s=float(cfg.data.force_history_s),
+        control_hz=float(cfg.data.control_hz),
+        student_input=row.student_input,
+        wrench_bank=str(dataset_dir(cfg)) if row.student_input == "shuffled" else None,
+        student_onnx=str(cfg.deploy.student_onnx)
+        if student is not None and cfg.deploy.student_backend == "onnx"
+        else None,
+        sampler=chunk_sampler(cfg, name),
+        oracle=applied_oracle(cfg, row),
+    )
 
 
 def applied_oracle(cfg: DictConfig, row) -> str | None:
     """deploy.oracle for the methods it applies to (a student correcting an agnostic reference), else None."""
-    applies = (row.deploys == "stage3" and row.reference_mode == "agnostic"
-               and row.executor.get("prediction", "corrections") == "corrections")
+    applies = (
+        row.deploys == "stage3"
+        and row.reference_mode == "agnostic"
+        and row.executor.get("prediction", "corrections") == "corrections"
+    )
     return None if cfg.deploy.oracle is None or not applies else str(cfg.deploy.oracle)
-
 
 
 def chunk_sampler(cfg: DictConfig, name: str) -> ChunkSampler:

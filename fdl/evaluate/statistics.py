@@ -63,7 +63,9 @@ def _check(n_boot: int, confidence: float) -> None:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
 
 
-def _resampled_means(values: np.ndarray, mask: np.ndarray, rng: np.random.Generator, n_boot: int) -> np.ndarray:
+def _resampled_means(
+    values: np.ndarray, mask: np.ndarray, rng: np.random.Generator, n_boot: int
+) -> np.ndarray:
     """(n_boot,) masked means of episode resamples (NaN where a resample holds no masked episode)."""
     n = values.size
     idx = rng.integers(0, n, size=(n_boot, n))
@@ -91,17 +93,23 @@ def _prepare(values, mask) -> tuple[np.ndarray, np.ndarray]:
     return v, m
 
 
-def bootstrap_ci(values, mask=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+def bootstrap_ci(
+    values, mask=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> Interval | None:
     """Interval of the mean of values[mask] over episode resamples; None if no episode is masked in."""
     _check(n_boot, confidence)
     v, m = _prepare(values, mask)
     if not m.any():
         return None
     rng = np.random.default_rng(seed)
-    return _interval(float(v[m].mean()), _resampled_means(v, m, rng, n_boot), int(m.sum()), confidence)
+    return _interval(
+        float(v[m].mean()), _resampled_means(v, m, rng, n_boot), int(m.sum()), confidence
+    )
 
 
-def stratified_ci(groups, masks=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+def stratified_ci(
+    groups, masks=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> Interval | None:
     """Interval of the mean over groups (tasks) of the per-group masked means; groups resampled independently."""
     _check(n_boot, confidence)
     masks = [None] * len(groups) if masks is None else masks
@@ -112,7 +120,9 @@ def stratified_ci(groups, masks=None, n_boot: int = 2000, confidence: float = 0.
     rng = np.random.default_rng(seed)
     per_group = np.stack([_resampled_means(v, m, rng, n_boot) for v, m in prepared])  # (G, n_boot)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a resample in which no group has a masked episode
+        warnings.simplefilter(
+            "ignore", RuntimeWarning
+        )  # a resample in which no group has a masked episode
         stats = np.nanmean(per_group, axis=0)
     estimate = float(np.mean([v[m].mean() for v, m in prepared]))
     return _interval(estimate, stats, int(sum(m.sum() for _, m in prepared)), confidence)
@@ -126,7 +136,9 @@ def rate_interval(successes, confidence: float = 0.95) -> Interval:
     return Interval(k / n, low, high, n, float(confidence))
 
 
-def paired_difference_ci(a, b, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval | None:
+def paired_difference_ci(
+    a, b, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> Interval | None:
     """Interval of mean(a - b) over paired episodes (the same seeds, in the same order)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape:
@@ -134,7 +146,9 @@ def paired_difference_ci(a, b, n_boot: int = 2000, confidence: float = 0.95, see
     return bootstrap_ci(a - b, None, n_boot, confidence, seed)
 
 
-def model_seed_ci(seeds: list[list], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval:
+def model_seed_ci(
+    seeds: list[list], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> Interval:
     """Interval of the mean over model seeds of the mean over tasks of each task's mean, by a two-stage bootstrap:
     each resample draws the model seeds with replacement, then every drawn seed's episodes within each task (anew
     for each draw), so the interval holds the model-to-model variance as well as the trial-to-trial one. `seeds`:
@@ -150,20 +164,34 @@ def model_seed_ci(seeds: list[list], n_boot: int = 2000, confidence: float = 0.9
     n_seeds = len(prepared)
     draws = rng.integers(0, n_seeds, size=(n_boot, n_seeds))
     stats = np.zeros(n_boot)
-    for d in range(n_seeds):  # draw d: every seed resampled independently, then the drawn one picked per resample
-        every = np.stack([np.mean([_resampled_means(v, np.ones(v.size, bool), rng, n_boot) for v in tasks], axis=0)
-                          for tasks in prepared])  # (seeds, n_boot)
+    for d in range(
+        n_seeds
+    ):  # draw d: every seed resampled independently, then the drawn one picked per resample
+        every = np.stack(
+            [
+                np.mean(
+                    [_resampled_means(v, np.ones(v.size, bool), rng, n_boot) for v in tasks], axis=0
+                )
+                for tasks in prepared
+            ]
+        )  # (seeds, n_boot)
         stats += every[draws[:, d], np.arange(n_boot)]
     estimate = float(np.mean([np.mean([v.mean() for v in tasks]) for tasks in prepared]))
-    return _interval(estimate, stats / n_seeds, int(sum(v.size for tasks in prepared for v in tasks)), confidence)
+    return _interval(
+        estimate, stats / n_seeds, int(sum(v.size for tasks in prepared for v in tasks)), confidence
+    )
 
 
-def success_across_tasks(per_task, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> Interval:
+def success_across_tasks(
+    per_task, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> Interval:
     """The mean over tasks of their success rates (per_task: (n_task,) outcome arrays): with every task the same
     size (the paired design) the pooled rate with its exact interval, else the stratified bootstrap."""
     if len({np.size(a) for a in per_task}) == 1:
         return rate_interval(np.concatenate([np.asarray(a, bool) for a in per_task]), confidence)
-    return stratified_ci([np.asarray(a, np.float64) for a in per_task], None, n_boot, confidence, seed)
+    return stratified_ci(
+        [np.asarray(a, np.float64) for a in per_task], None, n_boot, confidence, seed
+    )
 
 
 def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -177,8 +205,9 @@ def _metric_arrays(trials: list[TrialResult], metric: str) -> tuple[np.ndarray, 
     raise KeyError(f"unknown metric {metric!r}; choose from {METRICS}")
 
 
-def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence: float = 0.95,
-                      seed: int = 0) -> dict:
+def method_statistics(
+    trials: list[TrialResult], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> dict:
     """Per method: per task and mean-across-tasks intervals of every metric (None where undefined).
 
     Trials are ordered by (task, trial index) before resampling, so paired methods resample identically.
@@ -191,15 +220,20 @@ def method_statistics(trials: list[TrialResult], n_boot: int = 2000, confidence:
             entry["tasks"][task] = {}
             for metric in METRICS:
                 values, mask = _metric_arrays(rows, metric)
-                ci = (rate_interval(values, confidence) if metric == "success_rate" else
-                      bootstrap_ci(values, mask, n_boot, confidence, seed))
+                ci = (
+                    rate_interval(values, confidence)
+                    if metric == "success_rate"
+                    else bootstrap_ci(values, mask, n_boot, confidence, seed)
+                )
                 entry["tasks"][task][metric] = None if ci is None else ci.as_dict()
         for metric in METRICS:
             arrays = [_metric_arrays(rows, metric) for rows in tasks.values()]
             if metric == "success_rate":
                 ci = success_across_tasks([a for a, _ in arrays], n_boot, confidence, seed)
             else:
-                ci = stratified_ci([a for a, _ in arrays], [m for _, m in arrays], n_boot, confidence, seed)
+                ci = stratified_ci(
+                    [a for a, _ in arrays], [m for _, m in arrays], n_boot, confidence, seed
+                )
             entry["mean"][metric] = None if ci is None else ci.as_dict()
         out[method] = entry
     return out
@@ -214,8 +248,13 @@ def _against(trials: list[TrialResult], reference: str):
             yield method, task, rows, base
 
 
-def paired_success_differences(trials: list[TrialResult], reference: str, n_boot: int = 2000,
-                               confidence: float = 0.95, seed: int = 0) -> dict:
+def paired_success_differences(
+    trials: list[TrialResult],
+    reference: str,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict:
     """Per method != reference and task: success(method) - success(reference) over the paired seeds.
 
     Each comparison: estimate, low and high (Newcombe's paired interval), n (pairs), the discordant counts
@@ -230,23 +269,36 @@ def paired_success_differences(trials: list[TrialResult], reference: str, n_boot
         theirs = {t.seed: bool(t.success) for t in base}
         seeds = sorted(set(mine) & set(theirs))
         if not seeds:
-            raise ValueError(f"{method} and {reference} share no seed on {task}: a paired comparison needs the "
-                             "same trials (evaluate both with the same deploy.seed_base and trials)")
+            raise ValueError(
+                f"{method} and {reference} share no seed on {task}: a paired comparison needs the "
+                "same trials (evaluate both with the same deploy.seed_base and trials)"
+            )
         a, b = np.array([mine[s] for s in seeds]), np.array([theirs[s] for s in seeds])
         both, only_a, only_b = int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum())
-        low, high = proportions.newcombe_paired(both, only_a, only_b, len(seeds) - both - only_a - only_b, confidence)
+        low, high = proportions.newcombe_paired(
+            both, only_a, only_b, len(seeds) - both - only_a - only_b, confidence
+        )
         out.setdefault(method, {})[task] = {
-            "estimate": float(a.mean() - b.mean()), "low": low, "high": high, "n": len(seeds),
-            "confidence": float(confidence), "only_method": only_a, "only_reference": only_b,
-            "p": proportions.mcnemar_p(only_a, only_b), "firm": not low <= 0.0 <= high,
-            "unpaired": len(set(mine) ^ set(theirs))}
+            "estimate": float(a.mean() - b.mean()),
+            "low": low,
+            "high": high,
+            "n": len(seeds),
+            "confidence": float(confidence),
+            "only_method": only_a,
+            "only_reference": only_b,
+            "p": proportions.mcnemar_p(only_a, only_b),
+            "firm": not low <= 0.0 <= high,
+            "unpaired": len(set(mine) ^ set(theirs)),
+        }
     _correct(out, confidence)
     return out
 
 
 def _correct(comparisons: dict, confidence: float) -> None:
     """Holm-adjust the p of every comparison of one family ({method: {task: comparison}}) in place."""
-    correct_family([entry for per_task in comparisons.values() for entry in per_task.values()], confidence)
+    correct_family(
+        [entry for per_task in comparisons.values() for entry in per_task.values()], confidence
+    )
 
 
 def correct_family(family: list[dict], confidence: float) -> None:
@@ -255,8 +307,13 @@ def correct_family(family: list[dict], confidence: float) -> None:
         entry["p_holm"], entry["firm_holm"] = adjusted, adjusted < 1.0 - confidence
 
 
-def paired_peak_force_differences(trials: list[TrialResult], reference: str, n_boot: int = 2000,
-                                  confidence: float = 0.95, seed: int = 0) -> dict:
+def paired_peak_force_differences(
+    trials: list[TrialResult],
+    reference: str,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict:
     """Per method != reference and task: peak force (N, filtered estimate) of method minus reference over the seeds
     both succeed in: estimate, low, high (a bootstrap of the paired differences), n (such pairs), p (Wilcoxon's
     signed-rank test, exact at these sizes; 1.0 where every difference is 0), p_holm and firm_holm over the
@@ -270,7 +327,11 @@ def paired_peak_force_differences(trials: list[TrialResult], reference: str, n_b
         theirs = {t.seed: t.peak_force_n for t in base if t.success}
         seeds = sorted(set(mine) & set(theirs))
         everyone = {t.seed for t in rows} | {t.seed for t in base}
-        entry = {"n": len(seeds), "unpaired": len(everyone) - len(seeds), "confidence": float(confidence)}
+        entry = {
+            "n": len(seeds),
+            "unpaired": len(everyone) - len(seeds),
+            "confidence": float(confidence),
+        }
         if seeds:
             ours, ref = np.array([mine[s] for s in seeds]), np.array([theirs[s] for s in seeds])
             ci = paired_difference_ci(ours, ref, n_boot, confidence, seed)

@@ -19,7 +19,10 @@ from fdl.evaluate.metrics import TrialResult, by_key, platform, summarize
 from fdl.methods import METHODS, NAMES
 
 ROW_ORDER = NAMES  # the paper's row order: the methods table's
-GROUP_TITLES = (("execution", "Execution/component ablations"), ("supervision", "Supervision/decomposition ablations"))
+GROUP_TITLES = (
+    ("execution", "Execution/component ablations"),
+    ("supervision", "Supervision/decomposition ablations"),
+)
 PLATFORM_NAMES = {"single": "Single", "bimanual": "Biman."}
 
 
@@ -68,7 +71,9 @@ def success_table(trials: list[TrialResult]) -> str:
         return ""
     arms = {t.task: platform(t.n_arms) for t in trials}
     plats = _platforms(trials)
-    tasks = sorted(_tasks(trials), key=lambda task: plats.index(arms[task]))  # single-arm tasks first (stable)
+    tasks = sorted(
+        _tasks(trials), key=lambda task: plats.index(arms[task])
+    )  # single-arm tasks first (stable)
     groups = by_key(trials, "method", "task")
     split = len(plats) > 1  # both platforms: a mean per platform before the mean across all tasks
 
@@ -77,19 +82,36 @@ def success_table(trials: list[TrialResult]) -> str:
 
     rows = []
     for m in _methods(trials):
-        rates = {task: summarize(groups[(m, task)])["success_rate"] if (m, task) in groups else None for task in tasks}
+        rates = {
+            task: summarize(groups[(m, task)])["success_rate"] if (m, task) in groups else None
+            for task in tasks
+        }
         means = [mean([rates[t] for t in tasks if arms[t] == p]) for p in plats] if split else []
         mine = [t for t in trials if t.method == m]
         stops = f"{summarize(mine)['safety_stops']}/{len(mine)}"
-        rows.append([method_name(m)] + [percent(rates[t]) for t in tasks] + [percent(x) for x in means] +
-                    [percent(mean(list(rates.values()))), stops])
+        rows.append(
+            [method_name(m)]
+            + [percent(rates[t]) for t in tasks]
+            + [percent(x) for x in means]
+            + [percent(mean(list(rates.values()))), stops]
+        )
     n = {len(g) for g in groups.values()}
     per = f"{n.pop()} trials" if len(n) == 1 else "trials"
-    layout = " Tasks are grouped by platform (single-arm, then bimanual), each with its mean." if split else ""
-    title = (f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s); "
-             f"safety stops: trials of the method the simulator's safety reflex ended (failures).{layout}")
-    header = (["Method"] + [task_name(t) for t in tasks] + [f"{PLATFORM_NAMES[p]} avg." for p in plats if split] +
-              ["Avg.", "Safety stops"])
+    layout = (
+        " Tasks are grouped by platform (single-arm, then bimanual), each with its mean."
+        if split
+        else ""
+    )
+    title = (
+        f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s); "
+        f"safety stops: trials of the method the simulator's safety reflex ended (failures).{layout}"
+    )
+    header = (
+        ["Method"]
+        + [task_name(t) for t in tasks]
+        + [f"{PLATFORM_NAMES[p]} avg." for p in plats if split]
+        + ["Avg.", "Safety stops"]
+    )
     return f"**Table II.** {title}\n\n" + markdown(header, rows)
 
 
@@ -99,42 +121,62 @@ def interaction_table(trials: list[TrialResult]) -> str:
     if not trials:
         return ""
     plats = _platforms(trials)
-    header = ["Method"] + [f"Peak force (N) {PLATFORM_NAMES[p]}" for p in plats] + \
-             [f"Completion (s) {PLATFORM_NAMES[p]}" for p in plats]
+    header = (
+        ["Method"]
+        + [f"Peak force (N) {PLATFORM_NAMES[p]}" for p in plats]
+        + [f"Completion (s) {PLATFORM_NAMES[p]}" for p in plats]
+    )
     groups = by_key(trials, "method")
     rows = []
     for m in _methods(trials):
         per = {p: summarize([t for t in groups[(m,)] if platform(t.n_arms) == p]) for p in plats}
-        rows.append([method_name(m)] + [_pm(per[p]["peak_force_n"]) for p in plats] +
-                    [_pm(per[p]["completion_s"]) for p in plats])
-    return ("**Table III.** Peak force and completion time, mean ± standard deviation over successful trials pooled "
-            "across tasks within each platform.\n\n" + markdown(header, rows))
+        rows.append(
+            [method_name(m)]
+            + [_pm(per[p]["peak_force_n"]) for p in plats]
+            + [_pm(per[p]["completion_s"]) for p in plats]
+        )
+    return (
+        "**Table III.** Peak force and completion time, mean ± standard deviation over successful trials pooled "
+        "across tasks within each platform.\n\n" + markdown(header, rows)
+    )
 
 
 def ablation_table(trials: list[TrialResult]) -> str:
     """Table IV: ablation groups (each closed by the full model) with success (%) and peak force per platform."""
     trials = [t for t in trials if t.study == "main"]
     present = {t.method for t in trials}
-    groups = [(title, [m for m in ROW_ORDER if METHODS[m].group == group and m in present])
-              for group, title in GROUP_TITLES]
+    groups = [
+        (title, [m for m in ROW_ORDER if METHODS[m].group == group and m in present])
+        for group, title in GROUP_TITLES
+    ]
     groups = [(name, members) for name, members in groups if members]
     if not groups:
         return ""
     plats = _platforms(trials)
-    header = ["Variant"] + [f"Success (%) {PLATFORM_NAMES[p]}" for p in plats] + \
-             [f"Peak force (N) {PLATFORM_NAMES[p]}" for p in plats]
+    header = (
+        ["Variant"]
+        + [f"Success (%) {PLATFORM_NAMES[p]}" for p in plats]
+        + [f"Peak force (N) {PLATFORM_NAMES[p]}" for p in plats]
+    )
     by_method = by_key(trials, "method")
     rows = []
     for name, members in groups:
         rows.append([f"*{name}*"] + [""] * (len(header) - 1))
         for m in members + (["full"] if "full" in present else []):
-            per = {p: summarize([t for t in by_method[(m,)] if platform(t.n_arms) == p]) for p in plats}
+            per = {
+                p: summarize([t for t in by_method[(m,)] if platform(t.n_arms) == p]) for p in plats
+            }
             label = f"**{method_name(m)}**" if m == "full" else method_name(m)
-            rows.append([label] + [percent(per[p]["success_rate"]) for p in plats] +
-                        [_pm(per[p]["peak_force_n"]) for p in plats])
+            rows.append(
+                [label]
+                + [percent(per[p]["success_rate"]) for p in plats]
+                + [_pm(per[p]["peak_force_n"]) for p in plats]
+            )
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
-    return (f"**Table IV.** Ablations on {tasks}. Success rate pooled over the trials of each platform; peak force: "
-            "mean ± standard deviation over successful trials.\n\n" + markdown(header, rows))
+    return (
+        f"**Table IV.** Ablations on {tasks}. Success rate pooled over the trials of each platform; peak force: "
+        "mean ± standard deviation over successful trials.\n\n" + markdown(header, rows)
+    )
 
 
 def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> str:
@@ -148,9 +190,11 @@ def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> 
         s = summarize(groups[(m,)])
         rows.append([method_name(m), percent(s["success_rate"]), _pm(s["peak_force_n"])])
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
-    return (f"**Table V.** Generalization with unseen objects ({tasks}). Success rate computed across the tasks; peak "
-            "force: mean ± standard deviation over successful trials.\n\n"
-            + markdown(["Method", "Success rate (%)", "Peak force (N)"], rows))
+    return (
+        f"**Table V.** Generalization with unseen objects ({tasks}). Success rate computed across the tasks; peak "
+        "force: mean ± standard deviation over successful trials.\n\n"
+        + markdown(["Method", "Success rate (%)", "Peak force (N)"], rows)
+    )
 
 
 def _ci(entry: dict | None, scale: float = 1.0, digits: int = 1) -> str:
@@ -164,29 +208,62 @@ def interval_table(stats: dict, methods: list[str] | None = None) -> str:
     """Every method x task (and the mean across tasks) with its bootstrap intervals (fdl.evaluate.statistics)."""
     if not stats:
         return ""
-    methods = [m for m in ROW_ORDER if m in stats] + sorted(set(stats) - set(ROW_ORDER)) if methods is None else methods
+    methods = (
+        [m for m in ROW_ORDER if m in stats] + sorted(set(stats) - set(ROW_ORDER))
+        if methods is None
+        else methods
+    )
     rows, conf = [], None
     for m in methods:
         entry = stats[m]
-        for task, values in list(entry["tasks"].items()) + ([("mean across tasks", entry["mean"])]
-                                                             if len(entry["tasks"]) > 1 else []):
+        for task, values in list(entry["tasks"].items()) + (
+            [("mean across tasks", entry["mean"])] if len(entry["tasks"]) > 1 else []
+        ):
             conf = conf or next((v["confidence"] for v in values.values() if v), None)
-            rows.append([method_name(m), task_name(task) if task in entry["tasks"] else task,
-                         _ci(values["success_rate"], 100.0), _ci(values["peak_force_n"]),
-                         _ci(values["completion_s"], digits=2), _ci(values.get("peak_true_force_n"))])
+            rows.append(
+                [
+                    method_name(m),
+                    task_name(task) if task in entry["tasks"] else task,
+                    _ci(values["success_rate"], 100.0),
+                    _ci(values["peak_force_n"]),
+                    _ci(values["completion_s"], digits=2),
+                    _ci(values.get("peak_true_force_n")),
+                ]
+            )
     pct = f"{100 * conf:.0f}%" if conf else "95%"
-    return (f"**Intervals.** Estimate [{pct} interval]: exact (Clopper-Pearson) for success, a bootstrap over "
-            "episodes for peak force (filtered estimate), completion time and peak true contact force over successful "
-            "trials.\n\n"
-            + markdown(["Method", "Task", "Success (%)", "Peak force (N)", "Completion (s)", "Peak true force (N)"],
-                        rows, "llcccc"))
+    return (
+        f"**Intervals.** Estimate [{pct} interval]: exact (Clopper-Pearson) for success, a bootstrap over "
+        "episodes for peak force (filtered estimate), completion time and peak true contact force over successful "
+        "trials.\n\n"
+        + markdown(
+            [
+                "Method",
+                "Task",
+                "Success (%)",
+                "Peak force (N)",
+                "Completion (s)",
+                "Peak true force (N)",
+            ],
+            rows,
+            "llcccc",
+        )
+    )
 
 
 PAIRED = {  # quantity -> (scale, column, caption) of paired_table
-    "success": (100.0, "Δ success (pp)", "Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
-                "with Newcombe's paired interval and McNemar's exact p"),
-    "peak_force": (1.0, "Δ peak force (N)", "Peak force (filtered estimate) minus ForceDelta-VLA's over the seeds both "
-                   "succeed in, N, with a bootstrap interval of the paired differences and Wilcoxon's signed-rank p")}
+    "success": (
+        100.0,
+        "Δ success (pp)",
+        "Success rate minus ForceDelta-VLA (full) on the same seeds, percentage points, "
+        "with Newcombe's paired interval and McNemar's exact p",
+    ),
+    "peak_force": (
+        1.0,
+        "Δ peak force (N)",
+        "Peak force (filtered estimate) minus ForceDelta-VLA's over the seeds both "
+        "succeed in, N, with a bootstrap interval of the paired differences and Wilcoxon's signed-rank p",
+    ),
+}
 
 
 def paired_table(paired: dict, quantity: str = "success") -> str:
@@ -200,14 +277,26 @@ def paired_table(paired: dict, quantity: str = "success") -> str:
             if not ci["n"]:
                 rows.append([method_name(m), task_name(task), "", "", "0", "", ""])
                 continue
-            rows.append([method_name(m), task_name(task), f"{scale * ci['estimate']:+.1f}",
-                         f"[{scale * ci['low']:+.1f}, {scale * ci['high']:+.1f}]", str(ci["n"]),
-                         f"{ci['p']:.3f}", f"{ci['p_holm']:.3f}{' (firm)' if ci['firm_holm'] else ''}"])
+            rows.append(
+                [
+                    method_name(m),
+                    task_name(task),
+                    f"{scale * ci['estimate']:+.1f}",
+                    f"[{scale * ci['low']:+.1f}, {scale * ci['high']:+.1f}]",
+                    str(ci["n"]),
+                    f"{ci['p']:.3f}",
+                    f"{ci['p_holm']:.3f}{' (firm)' if ci['firm_holm'] else ''}",
+                ]
+            )
     if not rows:
         return ""
-    return (f"**Paired differences.** {caption}, raw and Holm-corrected over this table (firm: the corrected p is "
-            "below 0.05).\n\n" + markdown(["Method", "Task", column, "interval", "pairs", "p", "p (Holm)"], rows,
-                                            "llccccc"))
+    return (
+        f"**Paired differences.** {caption}, raw and Holm-corrected over this table (firm: the corrected p is "
+        "below 0.05).\n\n"
+        + markdown(
+            ["Method", "Task", column, "interval", "pairs", "p", "p (Holm)"], rows, "llccccc"
+        )
+    )
 
 
 def latency_table(trials: list[TrialResult]) -> str:
@@ -224,8 +313,13 @@ def latency_table(trials: list[TrialResult]) -> str:
             s = summarize(groups.get((lat, m), []))
             row += [percent(s["success_rate"]), _pm(s["peak_force_n"])]
         rows.append(row)
-    header = ["Added latency (ms)"] + [h for m in methods for h in (f"{method_name(m)} success (%)",
-                                                                   f"{method_name(m)} peak force (N)")]
+    header = ["Added latency (ms)"] + [
+        h
+        for m in methods
+        for h in (f"{method_name(m)} success (%)", f"{method_name(m)} peak force (N)")
+    ]
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
-    return (f"**Latency sensitivity** ({tasks}): success across the tasks and peak force over successful trials vs "
-            "additional reference-action latency.\n\n" + markdown(header, rows))
+    return (
+        f"**Latency sensitivity** ({tasks}): success across the tasks and peak force over successful trials vs "
+        "additional reference-action latency.\n\n" + markdown(header, rows)
+    )

@@ -40,9 +40,18 @@ KINDS = ("full", "execution", "retrain", "baseline")
 GROUPS = ("main", "execution", "supervision")
 STUDENT_INPUTS = ("measured", "zeroed", "shuffled")
 REFERENCE_MODES = ("agnostic", "zero_wrench", "conditioned")
-PACKAGES = ("implicit_rdp", "rtc", "rtc_trained")  # fdl/methods/<package>/: each method with code of its own
-NETWORK_PACKAGES = ("implicit_rdp", "rtc_trained")  # those that train a stage-1 network of their own
-CORE_ARCHITECTURE = "teacher"  # model.architecture of the core's temporal teacher; any other names its package
+PACKAGES = (
+    "implicit_rdp",
+    "rtc",
+    "rtc_trained",
+)  # fdl/methods/<package>/: each method with code of its own
+NETWORK_PACKAGES = (
+    "implicit_rdp",
+    "rtc_trained",
+)  # those that train a stage-1 network of their own
+CORE_ARCHITECTURE = (
+    "teacher"  # model.architecture of the core's temporal teacher; any other names its package
+)
 EXECUTOR_FLAGS = ("use_force_correction", "use_delay_correction", "direct_chunks", "prediction")
 
 
@@ -62,63 +71,202 @@ class Method:
     package: str | None = None
 
     def __post_init__(self):
-        for column, value, valid in (("kind", self.kind, KINDS), ("group", self.group, GROUPS),
-                                     ("deploys", self.deploys, STAGES), ("student_input", self.student_input,
-                                                                         STUDENT_INPUTS),
-                                     ("reference_mode", self.reference_mode, REFERENCE_MODES),
-                                     ("package", self.package, (None, *PACKAGES))):
+        for column, value, valid in (
+            ("kind", self.kind, KINDS),
+            ("group", self.group, GROUPS),
+            ("deploys", self.deploys, STAGES),
+            ("student_input", self.student_input, STUDENT_INPUTS),
+            ("reference_mode", self.reference_mode, REFERENCE_MODES),
+            ("package", self.package, (None, *PACKAGES)),
+        ):
             if value not in valid:
                 raise ValueError(f"method {self.name!r}: {column}={value!r} is not one of {valid}")
         unknown = sorted(set(self.executor) - set(EXECUTOR_FLAGS))
         if unknown:
-            raise ValueError(f"method {self.name!r}: unknown executor flags {unknown}; valid: {EXECUTOR_FLAGS}")
+            raise ValueError(
+                f"method {self.name!r}: unknown executor flags {unknown}; valid: {EXECUTOR_FLAGS}"
+            )
         if self.package is not None and not self.executor.get("direct_chunks"):
-            raise ValueError(f"method {self.name!r}: the methods of a package execute their chunks directly")
-        if (self.kind == "retrain") > (self.overlay is not None) or (self.kind in ("full", "execution")
-                                                                     and self.overlay is not None):
-            raise ValueError(f"method {self.name!r}: a retrain ablation needs an overlay, the full method and the "
-                             "execution ablations run the full model's runs without one")
+            raise ValueError(
+                f"method {self.name!r}: the methods of a package execute their chunks directly"
+            )
+        if (self.kind == "retrain") > (self.overlay is not None) or (
+            self.kind in ("full", "execution") and self.overlay is not None
+        ):
+            raise ValueError(
+                f"method {self.name!r}: a retrain ablation needs an overlay, the full method and the "
+                "execution ablations run the full model's runs without one"
+            )
 
 
 _OFF = {"use_force_correction": False, "use_delay_correction": False}
 _DIRECT = {**_OFF, "direct_chunks": True}
 
 _ROWS = (
-    Method("no_force_vla", "baseline", "No-force VLA (pi0.5-like)", "main", "stage1", "baselines/no_force_vla",
-           _DIRECT, reference_mode="conditioned"),
-    Method("forcevla", "baseline", "ForceVLA", "main", "stage1", "baselines/forcevla", _DIRECT,
-           reference_mode="conditioned"),
-    Method("ta_vla", "baseline", "TA-VLA", "main", "stage1", "baselines/ta_vla", _DIRECT, reference_mode="conditioned"),
-    Method("implicit_rdp", "baseline", "ImplicitRDP", "main", "stage1", "baselines/implicit_rdp", _DIRECT,
-           reference_mode="conditioned", package="implicit_rdp"),
-    Method("temporal_teacher", "baseline", "Temporal Teacher", "main", "stage1", None, _DIRECT,
-           reference_mode="conditioned"),
-    Method("rtc", "baseline", "Real-time chunking (on the Temporal Teacher)", "main", "stage1", None, _DIRECT,
-           reference_mode="conditioned", package="rtc"),
-    Method("rtc_trained", "baseline", "Training-time RTC", "main", "stage1", "baselines/rtc_trained", _DIRECT,
-           reference_mode="conditioned", package="rtc_trained"),
-    Method("a2c2", "baseline", "A2C2 (correction head without force)", "main", "stage3", "baselines/a2c2",
-           {"prediction": "combined"}, reference_mode="conditioned"),
+    Method(
+        "no_force_vla",
+        "baseline",
+        "No-force VLA (pi0.5-like)",
+        "main",
+        "stage1",
+        "baselines/no_force_vla",
+        _DIRECT,
+        reference_mode="conditioned",
+    ),
+    Method(
+        "forcevla",
+        "baseline",
+        "ForceVLA",
+        "main",
+        "stage1",
+        "baselines/forcevla",
+        _DIRECT,
+        reference_mode="conditioned",
+    ),
+    Method(
+        "ta_vla",
+        "baseline",
+        "TA-VLA",
+        "main",
+        "stage1",
+        "baselines/ta_vla",
+        _DIRECT,
+        reference_mode="conditioned",
+    ),
+    Method(
+        "implicit_rdp",
+        "baseline",
+        "ImplicitRDP",
+        "main",
+        "stage1",
+        "baselines/implicit_rdp",
+        _DIRECT,
+        reference_mode="conditioned",
+        package="implicit_rdp",
+    ),
+    Method(
+        "temporal_teacher",
+        "baseline",
+        "Temporal Teacher",
+        "main",
+        "stage1",
+        None,
+        _DIRECT,
+        reference_mode="conditioned",
+    ),
+    Method(
+        "rtc",
+        "baseline",
+        "Real-time chunking (on the Temporal Teacher)",
+        "main",
+        "stage1",
+        None,
+        _DIRECT,
+        reference_mode="conditioned",
+        package="rtc",
+    ),
+    Method(
+        "rtc_trained",
+        "baseline",
+        "Training-time RTC",
+        "main",
+        "stage1",
+        "baselines/rtc_trained",
+        _DIRECT,
+        reference_mode="conditioned",
+        package="rtc_trained",
+    ),
+    Method(
+        "a2c2",
+        "baseline",
+        "A2C2 (correction head without force)",
+        "main",
+        "stage3",
+        "baselines/a2c2",
+        {"prediction": "combined"},
+        reference_mode="conditioned",
+    ),
     Method("full", "full", "ForceDelta-VLA (full)", "main", "stage3"),
-    Method("reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF),
-    Method("no_force_correction", "execution", "w/o force correction", "execution", "stage3", None,
-           {"use_force_correction": False}),
-    Method("no_delay_correction", "execution", "w/o learned delay correction", "execution", "stage3", None,
-           {"use_delay_correction": False}),
-    Method("zeroed_correction_input", "execution", "Zeroed correction input", "execution", "stage3",
-           student_input="zeroed"),
-    Method("shuffled_correction_input", "execution", "Shuffled correction input", "execution", "stage3",
-           student_input="shuffled"),
-    Method("demo_target", "retrain", "Demonstration-derived correction target", "supervision", "stage3",
-           "ablations/demo_target"),
-    Method("zero_wrench_query", "retrain", "Zero-wrench teacher query", "supervision", "stage3",
-           "ablations/zero_wrench_query", reference_mode="zero_wrench"),
-    Method("no_schedule_replay", "retrain", "w/o schedule replay", "supervision", "stage3",
-           "ablations/no_schedule_replay"),
-    Method("single_head", "retrain", "Single combined-correction head", "supervision", "stage3",
-           "ablations/single_head", {"prediction": "combined"}),
-    Method("full_action", "retrain", "Fast full-action distillation", "supervision", "stage3",
-           "ablations/full_action", {"prediction": "full_action"}),
+    Method(
+        "reference_only", "execution", "Reference action only", "execution", "stage2", None, _OFF
+    ),
+    Method(
+        "no_force_correction",
+        "execution",
+        "w/o force correction",
+        "execution",
+        "stage3",
+        None,
+        {"use_force_correction": False},
+    ),
+    Method(
+        "no_delay_correction",
+        "execution",
+        "w/o learned delay correction",
+        "execution",
+        "stage3",
+        None,
+        {"use_delay_correction": False},
+    ),
+    Method(
+        "zeroed_correction_input",
+        "execution",
+        "Zeroed correction input",
+        "execution",
+        "stage3",
+        student_input="zeroed",
+    ),
+    Method(
+        "shuffled_correction_input",
+        "execution",
+        "Shuffled correction input",
+        "execution",
+        "stage3",
+        student_input="shuffled",
+    ),
+    Method(
+        "demo_target",
+        "retrain",
+        "Demonstration-derived correction target",
+        "supervision",
+        "stage3",
+        "ablations/demo_target",
+    ),
+    Method(
+        "zero_wrench_query",
+        "retrain",
+        "Zero-wrench teacher query",
+        "supervision",
+        "stage3",
+        "ablations/zero_wrench_query",
+        reference_mode="zero_wrench",
+    ),
+    Method(
+        "no_schedule_replay",
+        "retrain",
+        "w/o schedule replay",
+        "supervision",
+        "stage3",
+        "ablations/no_schedule_replay",
+    ),
+    Method(
+        "single_head",
+        "retrain",
+        "Single combined-correction head",
+        "supervision",
+        "stage3",
+        "ablations/single_head",
+        {"prediction": "combined"},
+    ),
+    Method(
+        "full_action",
+        "retrain",
+        "Fast full-action distillation",
+        "supervision",
+        "stage3",
+        "ablations/full_action",
+        {"prediction": "full_action"},
+    ),
 )
 METHODS: dict[str, Method] = {m.name: m for m in _ROWS}
 NAMES: tuple[str, ...] = tuple(METHODS)

@@ -21,12 +21,16 @@ class PoseAdapter(nn.Module):
         if rank < 1:
             raise ValueError(f"adapter.rank must be >= 1, got {rank}")
         if not pose_index or min(pose_index) < 0 or max(pose_index) >= action_dim:
-            raise ValueError(f"pose channels {pose_index} do not fit an action of {action_dim} channels")
+            raise ValueError(
+                f"pose channels {pose_index} do not fit an action of {action_dim} channels"
+            )
         self.action_dim = action_dim
         self.w_in = nn.Linear(d_model, rank, bias=False)
         self.w_out = nn.Linear(rank, len(pose_index), bias=False)
         nn.init.zeros_(self.w_out.weight)
-        self.register_buffer("pose_index", torch.tensor(pose_index, dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "pose_index", torch.tensor(pose_index, dtype=torch.long), persistent=False
+        )
 
     def delta(self, h: torch.Tensor) -> torch.Tensor:
         """(B, H, d) -> (B, H, |pose|): the pose-channel increment."""

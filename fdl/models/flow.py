@@ -36,12 +36,16 @@ def _beta(n: int, a: float, b: float, generator: torch.Generator | None, device)
         return dist.sample((n,)).to(device)
 
 
-def sample_tau(n: int, flow_cfg, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+def sample_tau(
+    n: int, flow_cfg, generator: torch.Generator | None = None, device=None
+) -> torch.Tensor:
     """(n,) flow times in [tau_min, 1): tau_min + (1 - tau_min) * Beta(beta_a, beta_b)."""
     t_min = float(flow_cfg.tau_min)
     if not 0.0 <= t_min < 1.0:
         raise ValueError(f"flow.tau_min must be in [0, 1), got {t_min}")
-    return t_min + (1.0 - t_min) * _beta(n, float(flow_cfg.beta_a), float(flow_cfg.beta_b), generator, device)
+    return t_min + (1.0 - t_min) * _beta(
+        n, float(flow_cfg.beta_a), float(flow_cfg.beta_b), generator, device
+    )
 
 
 def noisy_actions(actions: torch.Tensor, eps: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -58,24 +62,35 @@ def target_velocity(actions: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean squared error over the valid steps (mask (B, H) True) and all channels of (B, H, D) tensors."""
     if mask.shape != pred.shape[:2]:
-        raise ValueError(f"action_mask {tuple(mask.shape)} does not match the chunk {tuple(pred.shape)}")
+        raise ValueError(
+            f"action_mask {tuple(mask.shape)} does not match the chunk {tuple(pred.shape)}"
+        )
     w = mask.to(pred.dtype)[..., None]
     return ((pred - target).square() * w).sum() / (w.sum() * pred.shape[-1]).clamp_min(1.0)
 
 
 def _noise_and_time(actions: torch.Tensor, flow_cfg, generator: torch.Generator | None):
     """eps (B, H, D), then tau (B,), drawn from `generator` in that order (every flow loss draws them so)."""
-    eps = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+    eps = torch.randn(
+        actions.shape, generator=generator, device=actions.device, dtype=actions.dtype
+    )
     return eps, sample_tau(actions.shape[0], flow_cfg, generator, actions.device).to(actions.dtype)
 
 
 class FlowTerms(NamedTuple):
     loss: torch.Tensor  # the flow-matching MSE
-    hidden: torch.Tensor  # (B, H, d) the action tokens' final hidden states of the same pass (auxiliary heads)
+    hidden: (
+        torch.Tensor
+    )  # (B, H, d) the action tokens' final hidden states of the same pass (auxiliary heads)
 
 
-def flow_matching_loss(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], actions: torch.Tensor,
-                       action_mask: torch.Tensor, flow_cfg, generator: torch.Generator | None = None) -> torch.Tensor:
+def flow_matching_loss(
+    velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    actions: torch.Tensor,
+    action_mask: torch.Tensor,
+    flow_cfg,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """The flow-matching loss of velocity_fn(x_tau (B, H, D), tau (B,)) on demonstrated chunks (B, H, D), mask (B, H).
 
     eps, then tau, are drawn from `generator` (the global RNG if None) before velocity_fn is called."""
@@ -84,8 +99,13 @@ def flow_matching_loss(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch
     return masked_mse(v, target_velocity(actions, eps), action_mask)
 
 
-def flow_loss(model, batch: dict[str, torch.Tensor], mode: str, generator: torch.Generator | None = None,
-              prefix=None) -> torch.Tensor:
+def flow_loss(
+    model,
+    batch: dict[str, torch.Tensor],
+    mode: str,
+    generator: torch.Generator | None = None,
+    prefix=None,
+) -> torch.Tensor:
     """The flow-matching loss of `model` (encode_prefix/output/flow_cfg) on a batch, in mode conditioned|agnostic.
 
     eps and tau are drawn from `generator` (the global RNG if None). In mode "agnostic" the batch's
@@ -94,8 +114,13 @@ def flow_loss(model, batch: dict[str, torch.Tensor], mode: str, generator: torch
     return flow_terms(model, batch, mode, generator, prefix).loss
 
 
-def flow_terms(model, batch: dict[str, torch.Tensor], mode: str, generator: torch.Generator | None = None,
-               prefix=None) -> FlowTerms:
+def flow_terms(
+    model,
+    batch: dict[str, torch.Tensor],
+    mode: str,
+    generator: torch.Generator | None = None,
+    prefix=None,
+) -> FlowTerms:
     """`flow_loss` and the hidden states of its forward pass (the same draws of eps and tau)."""
     actions = batch["actions"]
     eps, tau = _noise_and_time(actions, model.flow_cfg, generator)
@@ -105,12 +130,17 @@ def flow_terms(model, batch: dict[str, torch.Tensor], mode: str, generator: torc
         force, force_mask = None, None
     else:
         force, force_mask = batch["force"], batch["force_mask"]
-    out = model.output(prefix, batch["state"], force, force_mask, noisy_actions(actions, eps, tau), tau, mode)
-    return FlowTerms(masked_mse(out.velocity, target_velocity(actions, eps), batch["action_mask"]), out.hidden)
+    out = model.output(
+        prefix, batch["state"], force, force_mask, noisy_actions(actions, eps, tau), tau, mode
+    )
+    return FlowTerms(
+        masked_mse(out.velocity, target_velocity(actions, eps), batch["action_mask"]), out.hidden
+    )
 
 
-def euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], eps: torch.Tensor,
-                 steps: int) -> torch.Tensor:
+def euler_sample(
+    velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], eps: torch.Tensor, steps: int
+) -> torch.Tensor:
     """Integrate dx/dtau = v(x, tau) from tau = 1 (x = eps) to tau = 0 in `steps` equal Euler steps.
 
     velocity_fn(x (B, H, D), tau (B,)) -> (B, H, D). Step i evaluates at tau_i = 1 - i / steps.
@@ -124,8 +154,14 @@ def euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
     return x
 
 
-def guided_euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], eps: torch.Tensor,
-                        steps: int, target: torch.Tensor, weights: torch.Tensor, max_guidance: float) -> torch.Tensor:
+def guided_euler_sample(
+    velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    eps: torch.Tensor,
+    steps: int,
+    target: torch.Tensor,
+    weights: torch.Tensor,
+    max_guidance: float,
+) -> torch.Tensor:
     """euler_sample guided towards `target` where `weights` > 0: real-time chunking's inpainting (Black et al. 2025).
 
     target (B, H, D) the actions already committed (and, with decaying weight, the rest of the previous chunk);
@@ -140,8 +176,10 @@ def guided_euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torc
     if not max_guidance >= 0.0:
         raise ValueError(f"the guidance weight must be >= 0, got {max_guidance}")
     if target.shape != eps.shape or weights.shape != eps.shape[:2]:
-        raise ValueError(f"target must be {tuple(eps.shape)} and weights {tuple(eps.shape[:2])}, got "
-                         f"{tuple(target.shape)} and {tuple(weights.shape)}")
+        raise ValueError(
+            f"target must be {tuple(eps.shape)} and weights {tuple(eps.shape[:2])}, got "
+            f"{tuple(target.shape)} and {tuple(weights.shape)}"
+        )
     x, dt, w = eps.detach(), 1.0 / steps, weights[..., None].to(eps.dtype)
     for i in range(steps):
         tau_value = 1.0 - i * dt
@@ -155,8 +193,12 @@ def guided_euler_sample(velocity_fn: Callable[[torch.Tensor, torch.Tensor], torc
                 v = velocity_fn(x_in, tau)
                 denoised = x_in - tau_value * v
                 (g,) = torch.autograd.grad(denoised, x_in, grad_outputs=w * (target - denoised))
-            r2 = tau_value ** 2 / (tau_value ** 2 + (1.0 - tau_value) ** 2)
-            weight = max_guidance if tau_value >= 1.0 else min(max_guidance, tau_value / ((1.0 - tau_value) * r2))
+            r2 = tau_value**2 / (tau_value**2 + (1.0 - tau_value) ** 2)
+            weight = (
+                max_guidance
+                if tau_value >= 1.0
+                else min(max_guidance, tau_value / ((1.0 - tau_value) * r2))
+            )
             v = v.detach() - weight * g
         x = x - dt * v
     return x.detach()

@@ -25,17 +25,28 @@ def _check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> 
     if force.ndim != 3 or force.shape[-1] != wrench_dim:
         raise ValueError(f"force must be (B, T, {wrench_dim}), got {tuple(force.shape)}")
     if mask.shape != force.shape[:2] or mask.dtype != torch.bool:
-        raise ValueError(f"force_mask must be bool (B, T) = {tuple(force.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}")
-    if not torch.compiler.is_exporting() and not torch.isfinite(force[mask]).all():  # an exported graph: its runtime checks
+        raise ValueError(
+            f"force_mask must be bool (B, T) = {tuple(force.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}"
+        )
+    if (
+        not torch.compiler.is_exporting() and not torch.isfinite(force[mask]).all()
+    ):  # an exported graph: its runtime checks
         raise ValueError("the wrench history contains NaN or inf at valid steps")
 
 
 def check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> None:
     """The same checks, fast where every value is finite (a finite sum: all finite), as on almost every query: what
     the per-query inference paths call (fdl.models.student_inference, fdl.deploy.onnx_student)."""
-    if (force.ndim != 3 or force.shape[-1] != wrench_dim or mask.shape != force.shape[:2] or mask.dtype != torch.bool
-            or not isfinite(force.sum())):
-        _check_history(force, mask, wrench_dim)  # raises, unless non-finite values sit only at padded steps
+    if (
+        force.ndim != 3
+        or force.shape[-1] != wrench_dim
+        or mask.shape != force.shape[:2]
+        or mask.dtype != torch.bool
+        or not isfinite(force.sum())
+    ):
+        _check_history(
+            force, mask, wrench_dim
+        )  # raises, unless non-finite values sit only at padded steps
 
 
 def _masked_input(force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -58,16 +69,27 @@ class CausalConv1d(nn.Conv1d):
 class CausalTCN(nn.Module):
     """Dilated causal residual TCN; the feature of the last step (time t) -> Linear -> LayerNorm -> (B, d)."""
 
-    def __init__(self, wrench_dim: int, d_model: int, channels: int = 32, kernel_size: int = 3,
-                 dilations: list[int] | tuple[int, ...] = (1, 2, 4), dropout: float = 0.0):
+    def __init__(
+        self,
+        wrench_dim: int,
+        d_model: int,
+        channels: int = 32,
+        kernel_size: int = 3,
+        dilations: list[int] | tuple[int, ...] = (1, 2, 4),
+        dropout: float = 0.0,
+    ):
         super().__init__()
         self.wrench_dim = wrench_dim
         self.inp = nn.Conv1d(wrench_dim + 1, channels, 1)
-        self.convs = nn.ModuleList(CausalConv1d(channels, channels, kernel_size, d) for d in dilations)
+        self.convs = nn.ModuleList(
+            CausalConv1d(channels, channels, kernel_size, d) for d in dilations
+        )
         self.mixes = nn.ModuleList(nn.Conv1d(channels, channels, 1) for _ in dilations)
         self.drop = nn.Dropout(dropout)
         self.out = nn.Sequential(nn.Linear(channels, d_model), nn.LayerNorm(d_model))
-        self.receptive_field = 1 + (kernel_size - 1) * sum(dilations)  # history steps that reach the output
+        self.receptive_field = 1 + (kernel_size - 1) * sum(
+            dilations
+        )  # history steps that reach the output
 
     def _features(self, force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, c, T): the causal feature of every step."""
@@ -93,14 +115,22 @@ class InstantForceEncoder(nn.Module):
         super().__init__()
         self.wrench_dim = wrench_dim
         hidden = hidden or d_model
-        self.mlp = nn.Sequential(nn.Linear(wrench_dim + 1, hidden), nn.GELU(), nn.Linear(hidden, d_model),
-                                 nn.LayerNorm(d_model))
+        self.mlp = nn.Sequential(
+            nn.Linear(wrench_dim + 1, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, d_model),
+            nn.LayerNorm(d_model),
+        )
 
     def forward(self, force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         _check_history(force, mask, self.wrench_dim)
         steps = torch.arange(mask.shape[1], device=mask.device)
-        last = torch.where(mask, steps, -1).amax(dim=1).clamp_min(0)  # latest valid step (0 if none)
-        x = _masked_input(force, mask)[torch.arange(force.shape[0], device=force.device), last]  # (B, D + 1)
+        last = (
+            torch.where(mask, steps, -1).amax(dim=1).clamp_min(0)
+        )  # latest valid step (0 if none)
+        x = _masked_input(force, mask)[
+            torch.arange(force.shape[0], device=force.device), last
+        ]  # (B, D + 1)
         return self.mlp(x)
 
 
@@ -109,7 +139,14 @@ def build_force_encoder(model_cfg, wrench_dim: int) -> nn.Module | None:
     kind = model_cfg.force_encoder
     if kind == "tcn":
         t = model_cfg.tcn
-        return CausalTCN(wrench_dim, model_cfg.d_model, t.channels, t.kernel_size, list(t.dilations), model_cfg.dropout)
+        return CausalTCN(
+            wrench_dim,
+            model_cfg.d_model,
+            t.channels,
+            t.kernel_size,
+            list(t.dilations),
+            model_cfg.dropout,
+        )
     if kind == "instant":
         return InstantForceEncoder(wrench_dim, model_cfg.d_model)
     if kind == "none":

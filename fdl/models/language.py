@@ -48,8 +48,10 @@ class InstructionTokenizer:
         for row, text in enumerate(instructions):
             seq = [self._ids.get(w, UNK_ID) for w in words(text)]
             if len(seq) > max_len:
-                raise ValueError(f"instruction {text!r} has {len(seq)} words, more than "
-                                 f"model.max_instruction_tokens={max_len}: raise it")
+                raise ValueError(
+                    f"instruction {text!r} has {len(seq)} words, more than "
+                    f"model.max_instruction_tokens={max_len}: raise it"
+                )
             ids[row, : len(seq)] = torch.tensor(seq, dtype=torch.long)
         return ids, ids != PAD_ID
 

@@ -34,7 +34,9 @@ class Prefix(NamedTuple):
 
     @staticmethod
     def cat(prefixes: list[Prefix]) -> Prefix:
-        return Prefix(torch.cat([p.tokens for p in prefixes]), torch.cat([p.mask for p in prefixes]))
+        return Prefix(
+            torch.cat([p.tokens for p in prefixes]), torch.cat([p.mask for p in prefixes])
+        )
 
     def detach(self) -> Prefix:
         return Prefix(self.tokens.detach(), self.mask)
@@ -56,22 +58,35 @@ class Attention(nn.Module):
         self.kv = nn.Linear(d_model, 2 * d_model)
         self.out = nn.Linear(d_model, d_model)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor, key_mask: torch.Tensor | None = None,
-                allowed: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor,
+        key_mask: torch.Tensor | None = None,
+        allowed: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         b, n, d = x.shape
         q = self.q(x).view(b, n, self.n_heads, -1).transpose(1, 2)
-        k, v = self.kv(context).view(b, context.shape[1], 2, self.n_heads, -1).permute(2, 0, 3, 1, 4)
+        k, v = (
+            self.kv(context).view(b, context.shape[1], 2, self.n_heads, -1).permute(2, 0, 3, 1, 4)
+        )
         mask = None if key_mask is None else key_mask[:, None, None, :]
         if allowed is not None:
             mask = allowed if mask is None else mask & allowed
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
         return self.out(y.transpose(1, 2).reshape(b, n, d))
 
 
 class FeedForward(nn.Sequential):
     def __init__(self, d_model: int, dropout: float = 0.0, mult: int = 4):
-        super().__init__(nn.Linear(d_model, mult * d_model), nn.GELU(), nn.Dropout(dropout),
-                         nn.Linear(mult * d_model, d_model))
+        super().__init__(
+            nn.Linear(d_model, mult * d_model),
+            nn.GELU(),
+            nn.Dropout(dropout),
+            nn.Linear(mult * d_model, d_model),
+        )
 
 
 class SelfAttentionBlock(nn.Module):
@@ -90,21 +105,41 @@ class SelfAttentionBlock(nn.Module):
 
 
 class PrefixEncoder(nn.Module):
-    def __init__(self, n_cameras: int, vocab_size: int, d_model: int, n_heads: int, n_layers: int,
-                 vision_channels: list[int], vision_tokens: int, max_instruction_tokens: int, dropout: float = 0.0):
+    def __init__(
+        self,
+        n_cameras: int,
+        vocab_size: int,
+        d_model: int,
+        n_heads: int,
+        n_layers: int,
+        vision_channels: list[int],
+        vision_tokens: int,
+        max_instruction_tokens: int,
+        dropout: float = 0.0,
+    ):
         super().__init__()
         self.vision = VisionEncoder(n_cameras, list(vision_channels), d_model, vision_tokens)
         self.language = InstructionEmbedding(vocab_size, d_model, max_instruction_tokens)
-        self.type_embedding = nn.Parameter(torch.randn(2, d_model) * 0.02)  # 0 = vision, 1 = language
-        self.blocks = nn.ModuleList(SelfAttentionBlock(d_model, n_heads, dropout) for _ in range(n_layers))
+        self.type_embedding = nn.Parameter(
+            torch.randn(2, d_model) * 0.02
+        )  # 0 = vision, 1 = language
+        self.blocks = nn.ModuleList(
+            SelfAttentionBlock(d_model, n_heads, dropout) for _ in range(n_layers)
+        )
         self.norm = nn.LayerNorm(d_model)
 
-    def forward(self, images: torch.Tensor, tokens: torch.Tensor, token_mask: torch.Tensor) -> Prefix:
+    def forward(
+        self, images: torch.Tensor, tokens: torch.Tensor, token_mask: torch.Tensor
+    ) -> Prefix:
         if token_mask.shape != tokens.shape or token_mask.dtype != torch.bool:
-            raise ValueError(f"token_mask must be bool of the tokens' shape {tuple(tokens.shape)}, "
-                             f"got {token_mask.dtype} {tuple(token_mask.shape)}")
+            raise ValueError(
+                f"token_mask must be bool of the tokens' shape {tuple(tokens.shape)}, "
+                f"got {token_mask.dtype} {tuple(token_mask.shape)}"
+            )
         if images.shape[0] != tokens.shape[0]:
-            raise ValueError(f"images and tokens disagree on the batch size: {images.shape[0]} vs {tokens.shape[0]}")
+            raise ValueError(
+                f"images and tokens disagree on the batch size: {images.shape[0]} vs {tokens.shape[0]}"
+            )
         vis = self.vision(images) + self.type_embedding[0]
         lang = self.language(tokens) + self.type_embedding[1]
         x = torch.cat([vis, lang], dim=1)

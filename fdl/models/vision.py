@@ -23,7 +23,9 @@ def _norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(math.gcd(8, channels), channels)
 
 
-def adaptive_pool_matrix(height: int, width: int, grid: int, dtype=torch.float32, device=None) -> torch.Tensor:
+def adaptive_pool_matrix(
+    height: int, width: int, grid: int, dtype=torch.float32, device=None
+) -> torch.Tensor:
     """(height * width, grid * grid) averaging weights with AdaptiveAvgPool2d's bins ([floor(i h/g), ceil((i+1) h/g))).
 
     Pooling as a matmul is deterministic on every device (adaptive_avg_pool2d's CUDA backward is not, and the
@@ -37,7 +39,11 @@ def adaptive_pool_matrix(height: int, width: int, grid: int, dtype=torch.float32
             m[lo:hi, i] = 1.0 / (hi - lo)
         return m
 
-    return torch.einsum("ai,bj->abij", bins(height), bins(width)).reshape(height * width, grid * grid).to(device, dtype)
+    return (
+        torch.einsum("ai,bj->abij", bins(height), bins(width))
+        .reshape(height * width, grid * grid)
+        .to(device, dtype)
+    )
 
 
 class VisionEncoder(nn.Module):
@@ -45,15 +51,25 @@ class VisionEncoder(nn.Module):
         super().__init__()
         grid = math.isqrt(n_tokens)
         if grid * grid != n_tokens or n_tokens < 1:
-            raise ValueError(f"model.vision_tokens must be a square number (tokens on a grid), got {n_tokens}")
+            raise ValueError(
+                f"model.vision_tokens must be a square number (tokens on a grid), got {n_tokens}"
+            )
         if n_cameras < 1 or not channels:
-            raise ValueError(f"need at least one camera and one CNN stage, got {n_cameras} cameras, channels {channels}")
+            raise ValueError(
+                f"need at least one camera and one CNN stage, got {n_cameras} cameras, channels {channels}"
+            )
         self.n_cameras, self.n_tokens, self.grid = n_cameras, n_tokens, grid
         layers: list[nn.Module] = []
         c_in = 3
         for c in channels:  # each stage halves the resolution: stride-2 conv, then a 3x3 conv
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), _norm(c), nn.GELU(),
-                       nn.Conv2d(c, c, 3, padding=1), _norm(c), nn.GELU()]
+            layers += [
+                nn.Conv2d(c_in, c, 3, stride=2, padding=1),
+                _norm(c),
+                nn.GELU(),
+                nn.Conv2d(c, c, 3, padding=1),
+                _norm(c),
+                nn.GELU(),
+            ]
             c_in = c
         self.cnn = nn.Sequential(*layers)
         self._pool_cache: dict[tuple, torch.Tensor] = {}
@@ -70,7 +86,9 @@ class VisionEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(B, C, 3, S, S) uint8 -> (B, C * n_tokens, d_model), camera-major (camera 0's tokens first)."""
         if images.ndim != 5 or images.shape[1] != self.n_cameras or images.shape[2] != 3:
-            raise ValueError(f"images must be (B, {self.n_cameras}, 3, S, S), got {tuple(images.shape)}")
+            raise ValueError(
+                f"images must be (B, {self.n_cameras}, 3, S, S), got {tuple(images.shape)}"
+            )
         if images.dtype != torch.uint8:
             raise ValueError(f"images must be uint8 (0..255), got {images.dtype}")
         b, c = images.shape[:2]

@@ -18,8 +18,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 
-def sleep_until(t: float, clock: Callable[[], float] = time.perf_counter,
-                sleep: Callable[[float], None] = time.sleep) -> None:
+def sleep_until(
+    t: float,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+) -> None:
     """Return once clock() >= t."""
     while (remaining := t - clock()) > 0:
         sleep(remaining)
@@ -36,8 +39,13 @@ class Tick:
 class TickClock:
     """See the module doc."""
 
-    def __init__(self, start: float, period: float, clock: Callable[[], float] = time.perf_counter,
-                 sleep: Callable[[float], None] = time.sleep):
+    def __init__(
+        self,
+        start: float,
+        period: float,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"the tick period must be finite and > 0, got {period}")
         self.start, self.period, self.clock, self.sleep = float(start), float(period), clock, sleep
@@ -45,7 +53,9 @@ class TickClock:
 
     def next(self) -> Tick:
         k = self._next
-        latest = math.floor((self.clock() - self.start) / self.period)  # the latest tick already due
+        latest = math.floor(
+            (self.clock() - self.start) / self.period
+        )  # the latest tick already due
         skipped = max(0, latest - k)
         k += skipped
         due = self.start + k * self.period

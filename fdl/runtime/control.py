@@ -41,7 +41,9 @@ class LoopSettings:
     command_deadline_s: float
     watchdog_missed_ticks: int
     teacher_timeout_s: float
-    start_lead_s: float = 0.5  # run() sets the epoch this far ahead: the children are told before the first tick
+    start_lead_s: float = (
+        0.5  # run() sets the epoch this far ahead: the children are told before the first tick
+    )
 
     @property
     def period(self) -> float:
@@ -50,8 +52,13 @@ class LoopSettings:
     @classmethod
     def from_run_config(cls, cfg: DictConfig) -> LoopSettings:
         r = cfg.realtime
-        return cls(AgentConfig.from_run_config(cfg), float(r.tick_phase_ms) / 1000.0,
-                   float(r.command_deadline_ms) / 1000.0, int(r.watchdog_missed_ticks), float(r.teacher_timeout_s))
+        return cls(
+            AgentConfig.from_run_config(cfg),
+            float(r.tick_phase_ms) / 1000.0,
+            float(r.command_deadline_ms) / 1000.0,
+            int(r.watchdog_missed_ticks),
+            float(r.teacher_timeout_s),
+        )
 
 
 def _quantile(values, q: float) -> float | None:
@@ -67,12 +74,16 @@ class LoopResult:
     timing: dict[str, np.ndarray]
     period_s: float
     skipped_ticks: int
-    references: list[tuple[float, float]]  # (t_k, the episode time it was submitted ready at), by reference id
+    references: list[
+        tuple[float, float]
+    ]  # (t_k, the episode time it was submitted ready at), by reference id
     reference_latency_ms: list[float]
     teacher_compute_ms: list[float]
     teacher_cpu_ms: list[float]
     cpu_s: float  # CPU time of the control process during the run (all its threads)
-    stopped_by: str | None  # None: ran its time | "deadlines" | "teacher" (watchdog) | "robot" (fault) | "interrupt"
+    stopped_by: (
+        str | None
+    )  # None: ran its time | "deadlines" | "teacher" (watchdog) | "robot" (fault) | "interrupt"
     stop_reason: str | None
     trace: dict[str, np.ndarray] = field(repr=False)
     student_wrench_input_max_n: float | None = None
@@ -88,11 +99,16 @@ class LoopResult:
         ticks = int(timing["index"].size) + self.skipped_ticks
         missed = int(timing["missed"].sum()) + self.skipped_ticks
         return {
-            "ticks": ticks, "missed_ticks": missed, "missed_fraction": round(missed / ticks, 5) if ticks else None,
+            "ticks": ticks,
+            "missed_ticks": missed,
+            "missed_fraction": round(missed / ticks, 5) if ticks else None,
             "skipped_ticks": self.skipped_ticks,
-            "tick_period_ms_p50": _quantile(periods, 0.5), "tick_period_ms_p99": _quantile(periods, 0.99),
+            "tick_period_ms_p50": _quantile(periods, 0.5),
+            "tick_period_ms_p99": _quantile(periods, 0.99),
             "tick_period_ms_max": _quantile(periods, 1.0),
-            "tick_start_late_ms_p99": _quantile(1000.0 * (timing["started_s"] - timing["due_s"]), 0.99),
+            "tick_start_late_ms_p99": _quantile(
+                1000.0 * (timing["started_s"] - timing["due_s"]), 0.99
+            ),
             "command_ms_p99": _quantile(self.command_ms(), 0.99),
             "reference_latency_ms_median": _quantile(self.reference_latency_ms, 0.5),
             "reference_latency_ms_p90": _quantile(self.reference_latency_ms, 0.9),
@@ -104,7 +120,8 @@ class LoopResult:
             "student_latency_ms_p99": _quantile(timing["student_ms"], 0.99),
             "student_queries": int(np.isfinite(timing["student_ms"]).sum()),
             "student_wrench_input_max_n": self.student_wrench_input_max_n,
-            "stopped_by": self.stopped_by, "stop_reason": self.stop_reason,
+            "stopped_by": self.stopped_by,
+            "stop_reason": self.stop_reason,
         }
 
 
@@ -112,9 +129,19 @@ class ControlLoop:
     """The control process's loop (see the module doc). `policy`: a fdl.deploy.policy.Policy (its executor and
     student run here; its teacher runs behind `teacher`, a fdl.runtime.teacher_server.TeacherClient)."""
 
-    def __init__(self, robot, teacher, policy, settings: LoopSettings, instruction: str, seed: int, *,
-                 ground_truth: Callable[[], np.ndarray | None] | None = None,
-                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
+    def __init__(
+        self,
+        robot,
+        teacher,
+        policy,
+        settings: LoopSettings,
+        instruction: str,
+        seed: int,
+        *,
+        ground_truth: Callable[[], np.ndarray | None] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
         if policy.sampler.not_in_realtime:
             raise ValueError(policy.sampler.not_in_realtime)
         self.robot, self.teacher, self.policy, self.settings = robot, teacher, policy, settings
@@ -124,14 +151,23 @@ class ControlLoop:
     def _reset(self, epoch: float, watchdog: Watchdog) -> None:
         policy = self.policy
         policy.reset(self.seed)
-        self.epoch, self.watchdog, self.executor, self.history = epoch, watchdog, policy.executor, policy.history()
+        self.epoch, self.watchdog, self.executor, self.history = (
+            epoch,
+            watchdog,
+            policy.executor,
+            policy.history(),
+        )
         self.hold = None  # the pose of the first state: commanded until a reference is ready
-        self.traced: list[tuple] = []  # per tick: Trace.add's arguments but the filtered force (after the run)
+        self.traced: list[
+            tuple
+        ] = []  # per tick: Trace.add's arguments but the filtered force (after the run)
         self.rows: dict[str, list] = {k: [] for k in TIMING}
         self.latency_ms: list[float] = []
         self.compute_ms: list[float] = []
         self.cpu_ms: list[float] = []
-        self.references: list[tuple[float, float]] = []  # by reference id (submission order): (t_k, ready at)
+        self.references: list[
+            tuple[float, float]
+        ] = []  # by reference id (submission order): (t_k, ready at)
         self.last_wrench = self.last_start = self.student_ready = -math.inf
         self.queries = 0
 
@@ -143,8 +179,14 @@ class ControlLoop:
         proprio, wrench, frames = robot.proprio(), robot.wrench(), robot.frames()
         if proprio is None or wrench is None or frames is None:
             return
-        obs = {"time": 0.0, "tcp_pos": proprio.tcp_pos, "tcp_rot": proprio.tcp_rot, "gripper": proprio.gripper,
-               "wrench": wrench.wrench, "images": frames.images}
+        obs = {
+            "time": 0.0,
+            "tcp_pos": proprio.tcp_pos,
+            "tcp_rot": proprio.tcp_rot,
+            "gripper": proprio.gripper,
+            "wrench": wrench.wrench,
+            "images": frames.images,
+        }
         policy.reset(self.seed)
         history = policy.history()
         history.append(0.0, wrench.wrench)
@@ -152,14 +194,18 @@ class ControlLoop:
         deadline = self.clock() + timeout_s
         while (reply := teacher.poll()) is None:
             if self.clock() > deadline or teacher.exited():
-                raise RuntimeError(f"the teacher did not answer its warm-up query within {timeout_s:g} s")
+                raise RuntimeError(
+                    f"the teacher did not answer its warm-up query within {timeout_s:g} s"
+                )
             self.sleep(0.001)
         if policy.uses_student:
             policy.executor.submit_reference(reply.reference, ready_time=0.0)
             policy.correct(policy.executor.start_student_query(0.0), obs, history)
         policy.reset(self.seed)
 
-    def run(self, seconds: float | None = None, until: Callable[[], bool] | None = None) -> LoopResult:
+    def run(
+        self, seconds: float | None = None, until: Callable[[], bool] | None = None
+    ) -> LoopResult:
         """Run until `seconds` of episode time have passed or `until()` holds (checked every tick), a stop or Ctrl-C."""
         if seconds is None and until is None:
             raise ValueError("run the loop for some seconds or until a condition holds")
@@ -167,11 +213,20 @@ class ControlLoop:
         gc.collect()
         gc.freeze()  # what exists now is never collected again: shorter collections during the run
         epoch = self.clock() + s.start_lead_s
-        watchdog = Watchdog(robot, self.teacher, epoch + s.command_deadline_s, s.period, s.watchdog_missed_ticks,
-                            s.teacher_timeout_s, self.clock)
+        watchdog = Watchdog(
+            robot,
+            self.teacher,
+            epoch + s.command_deadline_s,
+            s.period,
+            s.watchdog_missed_ticks,
+            s.teacher_timeout_s,
+            self.clock,
+        )
         self._reset(epoch, watchdog)
         ticks = TickClock(epoch + s.tick_phase_s, s.period, self.clock, self.sleep)
-        end = math.inf if seconds is None else math.ceil(seconds / s.period - 1e-6)  # ticks k < end: t = k P < seconds
+        end = (
+            math.inf if seconds is None else math.ceil(seconds / s.period - 1e-6)
+        )  # ticks k < end: t = k P < seconds
         stopped_by = reason = None
         skipped = 0
         robot.start(epoch)
@@ -201,14 +256,32 @@ class ControlLoop:
             robot.stop()
             gc.unfreeze()
         timing = {k: np.asarray(v, np.float64) for k, v in self.rows.items()}
-        timing["index"], timing["missed"] = timing["index"].astype(np.int64), timing["missed"].astype(bool)
-        return LoopResult(timing, s.period, skipped, self.references, self.latency_ms, self.compute_ms, self.cpu_ms,
-                          cpu, stopped_by, reason, self._trace(), self.policy.input_max["student"])
+        timing["index"], timing["missed"] = (
+            timing["index"].astype(np.int64),
+            timing["missed"].astype(bool),
+        )
+        return LoopResult(
+            timing,
+            s.period,
+            skipped,
+            self.references,
+            self.latency_ms,
+            self.compute_ms,
+            self.cpu_ms,
+            cpu,
+            stopped_by,
+            reason,
+            self._trace(),
+            self.policy.input_max["student"],
+        )
 
     def _trace(self) -> dict[str, np.ndarray]:
         """The run's trace (fdl.deploy.trace), built once the run is over: its filtered forces and correction
         magnitudes cost the loop nothing."""
-        recorder, peaks = Trace(self.executor), ContactPeaks(self.policy.n_arms, self.settings.agent.control_hz)
+        recorder, peaks = (
+            Trace(self.executor),
+            ContactPeaks(self.policy.n_arms, self.settings.agent.control_hz),
+        )
         for t, obs, truth, command_pos, cmd, age in self.traced:
             recorder.add(t, obs, truth, command_pos, cmd, age, peaks.update(obs["wrench"], truth))
         return recorder.arrays()
@@ -223,8 +296,13 @@ class ControlLoop:
         if sample_time > self.last_wrench + TIME_EPS:
             self.history.append(sample_time, wrench.wrench)
             self.last_wrench = sample_time
-        obs = {"time": t, "tcp_pos": proprio.tcp_pos, "tcp_rot": proprio.tcp_rot, "gripper": proprio.gripper,
-               "wrench": wrench.wrench}
+        obs = {
+            "time": t,
+            "tcp_pos": proprio.tcp_pos,
+            "tcp_rot": proprio.tcp_rot,
+            "gripper": proprio.gripper,
+            "wrench": wrench.wrench,
+        }
         if frames is not None and frames.time - epoch > t - self.settings.period + TIME_EPS:
             obs["images"] = frames.images  # taken since the previous tick: a frame tick
         if self.hold is None:
@@ -243,16 +321,22 @@ class ControlLoop:
 
     def _query_teacher(self, t: float, obs: dict) -> None:
         """The next teacher query, when it is due (the rules of fdl.deploy.loop)."""
-        if (not self.teacher.busy and "images" in obs
-                and t - self.last_start >= self.settings.agent.reference_period_s - TIME_EPS):
+        if (
+            not self.teacher.busy
+            and "images" in obs
+            and t - self.last_start >= self.settings.agent.reference_period_s - TIME_EPS
+        ):
             self.teacher.send(self.queries, t, obs, self.instruction, self.history, self.seed)
             self.queries, self.last_start = self.queries + 1, t
 
     def _student(self, tick: Tick, t: float, obs: dict) -> tuple[float, float]:
         """Run the student query of this tick, if one is due: (its wall time in ms, its ready time), NaN for none."""
         policy, executor = self.policy, self.executor
-        if not (policy.uses_student and tick.index % self.settings.agent.student_every == 0
-                and self.student_ready <= t + TIME_EPS):
+        if not (
+            policy.uses_student
+            and tick.index % self.settings.agent.student_every == 0
+            and self.student_ready <= t + TIME_EPS
+        ):
             return math.nan, math.nan
         begun = self.clock()
         query = executor.start_student_query(t)
@@ -281,12 +365,29 @@ class ControlLoop:
             # command is out, off its deadline
             self._query_teacher(t, obs)
             student_ms, student_ready = self._student(tick, t, obs)
-            self.executor.command(t + self.settings.period)  # composed ahead: the next tick finds it memoized
-        for key, value in zip(TIMING, (tick.index, tick.due - epoch, tick.started - epoch, sent - epoch,
-                                       not sent <= deadline, student_ms, student_ready), strict=True):
+            self.executor.command(
+                t + self.settings.period
+            )  # composed ahead: the next tick finds it memoized
+        for key, value in zip(
+            TIMING,
+            (
+                tick.index,
+                tick.due - epoch,
+                tick.started - epoch,
+                sent - epoch,
+                not sent <= deadline,
+                student_ms,
+                student_ready,
+            ),
+            strict=True,
+        ):
             rows[key].append(value)
         if obs is not None:  # the trace row, after the command is out
             truth = None if self.ground_truth is None else self.ground_truth()
-            truth = np.full((self.policy.n_arms, 6), np.nan) if truth is None else np.asarray(truth, np.float64)
+            truth = (
+                np.full((self.policy.n_arms, 6), np.nan)
+                if truth is None
+                else np.asarray(truth, np.float64)
+            )
             age = math.nan if cmd is None else t - self.references[cmd.reference_id][0]
             self.traced.append((t, obs, truth, command.pos, cmd, age))

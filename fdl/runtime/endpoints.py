@@ -62,7 +62,9 @@ def write_keys(directory: str | Path) -> tuple[Path, Path]:
     public, secret = key_files(directory)
     for path in (public, secret):
         if path.exists():
-            raise FileExistsError(f"{path} exists: keep that pair (its clients pinned it) or remove it first")
+            raise FileExistsError(
+                f"{path} exists: keep that pair (its clients pinned it) or remove it first"
+            )
     Path(directory).mkdir(parents=True, exist_ok=True)
     zmq.auth.create_certificates(str(directory), KEY_NAME)
     os.chmod(secret, 0o600)
@@ -71,11 +73,15 @@ def write_keys(directory: str | Path) -> tuple[Path, Path]:
 
 def _load(path: Path, secret: bool) -> tuple[bytes, bytes | None]:
     if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: write the server's keys with `fdl deploy keys DIR`")
+        raise FileNotFoundError(
+            f"{path} does not exist: write the server's keys with `fdl deploy keys DIR`"
+        )
     try:
         public, private = zmq.auth.load_certificate(str(path))
     except (ValueError, OSError) as err:
-        raise ValueError(f"{path} is no zmq CURVE key file ({err}): write one with `fdl deploy keys DIR`") from None
+        raise ValueError(
+            f"{path} is no zmq CURVE key file ({err}): write one with `fdl deploy keys DIR`"
+        ) from None
     if secret and private is None:
         raise ValueError(f"{path} holds no secret key: the server needs {KEY_NAME}.key_secret")
     return public, private
@@ -93,9 +99,11 @@ def secure_client(socket: zmq.Socket, endpoint: str, server_key: str | Path | No
     ValueError for a non-loopback endpoint without one."""
     if server_key is None:
         if not loopback(endpoint):
-            raise ValueError(f"{endpoint} is not a loopback endpoint: pin the server's public key with "
-                             "realtime.teacher_server_key=DIR/teacher-server.key (written by `fdl deploy keys DIR` "
-                             "where the server runs)")
+            raise ValueError(
+                f"{endpoint} is not a loopback endpoint: pin the server's public key with "
+                "realtime.teacher_server_key=DIR/teacher-server.key (written by `fdl deploy keys DIR` "
+                "where the server runs)"
+            )
         return
     server_public, _ = _load(Path(server_key), secret=False)
     socket.curve_publickey, socket.curve_secretkey = zmq.curve_keypair()

@@ -80,7 +80,9 @@ def interrupt_on_sigterm() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def realtime_priority(priority: int | None, key: str = "realtime.control_priority") -> Iterator[None]:
+def realtime_priority(
+    priority: int | None, key: str = "realtime.control_priority"
+) -> Iterator[None]:
     """Run the block in this thread under SCHED_FIFO at `priority` (1-99; None: unchanged); threads started inside it
     inherit it, and the thread's previous scheduling is restored after it. Needs CAP_SYS_NICE or an rtprio limit."""
     if priority is None:
@@ -90,9 +92,11 @@ def realtime_priority(priority: int | None, key: str = "realtime.control_priorit
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
     except PermissionError:
-        raise ValueError(f"{key}={priority}: this user may not schedule in real time (SCHED_FIFO needs CAP_SYS_NICE or "
-                         "an rtprio limit, e.g. '@realtime - rtprio 99' in /etc/security/limits.conf); set "
-                         f"{key}=null for the normal scheduler") from None
+        raise ValueError(
+            f"{key}={priority}: this user may not schedule in real time (SCHED_FIFO needs CAP_SYS_NICE or "
+            "an rtprio limit, e.g. '@realtime - rtprio 99' in /etc/security/limits.conf); set "
+            f"{key}=null for the normal scheduler"
+        ) from None
     try:
         yield
     finally:

@@ -55,7 +55,12 @@ class QueryLimits:
 
     @classmethod
     def of(cls, policy) -> QueryLimits:
-        return cls(int(policy.n_arms), tuple(policy.cameras), int(policy.image_size), policy.history().length + 8)
+        return cls(
+            int(policy.n_arms),
+            tuple(policy.cameras),
+            int(policy.image_size),
+            policy.history().length + 8,
+        )
 
     @property
     def max_frame_bytes(self) -> int:
@@ -91,22 +96,35 @@ def check_rotations(name: str, rot: np.ndarray) -> None:
     """rot (A, 3, 3): rotation matrices within ROTATION_TOLERANCE, else a QueryError."""
     _finite(name, rot, 1.0 + ROTATION_TOLERANCE)
     gram = np.einsum("aji,ajk->aik", rot, rot)
-    if float(np.abs(gram - np.eye(3)).max()) > ROTATION_TOLERANCE or \
-            float(np.abs(np.linalg.det(rot) - 1.0).max()) > ROTATION_TOLERANCE:
-        raise QueryError(f"{name} is not a rotation (R^T R = I, det R = 1 within {ROTATION_TOLERANCE:g})")
+    if (
+        float(np.abs(gram - np.eye(3)).max()) > ROTATION_TOLERANCE
+        or float(np.abs(np.linalg.det(rot) - 1.0).max()) > ROTATION_TOLERANCE
+    ):
+        raise QueryError(
+            f"{name} is not a rotation (R^T R = I, det R = 1 within {ROTATION_TOLERANCE:g})"
+        )
 
 
 def check_query(message: Message, limits: QueryLimits) -> None:
     """Raise QueryError unless `message` (kind query) is a query `limits`' policy can answer (see the module doc)."""
     f, a = message.fields, message.arrays
     t = f.get("t")
-    if not isinstance(t, int | float) or isinstance(t, bool) or not math.isfinite(t) or not 0.0 <= t <= TIME_BOUND_S:
-        raise QueryError(f"field t must be a finite episode time in [0, {TIME_BOUND_S:g}] s, got {t!r}")
+    if (
+        not isinstance(t, int | float)
+        or isinstance(t, bool)
+        or not math.isfinite(t)
+        or not 0.0 <= t <= TIME_BOUND_S
+    ):
+        raise QueryError(
+            f"field t must be a finite episode time in [0, {TIME_BOUND_S:g}] s, got {t!r}"
+        )
     _integer(f, "k", 0, SEED_BOUND)
     _integer(f, "seed", 0, SEED_BOUND)
     instruction = f.get("instruction")
     if not isinstance(instruction, str) or len(instruction) > INSTRUCTION_CHARS:
-        raise QueryError(f"field instruction must be a string of at most {INSTRUCTION_CHARS} characters")
+        raise QueryError(
+            f"field instruction must be a string of at most {INSTRUCTION_CHARS} characters"
+        )
     arms = limits.n_arms
     _finite("tcp_pos", _array(message, "tcp_pos", (arms, 3), "float64"), POSITION_BOUND_M)
     check_rotations("tcp_rot", _array(message, "tcp_rot", (arms, 3, 3), "float64"))
@@ -114,7 +132,9 @@ def check_query(message: Message, limits: QueryLimits) -> None:
     size = limits.image_size
     images = sorted(name.removeprefix("image/") for name in a if name.startswith("image/"))
     if images != sorted(limits.cameras):
-        raise QueryError(f"the query's images {images} are not the cameras the policy reads {sorted(limits.cameras)}")
+        raise QueryError(
+            f"the query's images {images} are not the cameras the policy reads {sorted(limits.cameras)}"
+        )
     for camera in limits.cameras:
         _array(message, f"image/{camera}", (size, size, 3), "uint8")
     times = a.get("history_times")
@@ -122,22 +142,39 @@ def check_query(message: Message, limits: QueryLimits) -> None:
         raise QueryError("the query needs history_times, float64 (n,)")
     n = times.shape[0]
     if n > limits.history_samples:
-        raise QueryError(f"the history holds {n} samples; the policy keeps at most {limits.history_samples}")
+        raise QueryError(
+            f"the history holds {n} samples; the policy keeps at most {limits.history_samples}"
+        )
     _finite("history_times", times, TIME_BOUND_S)
     if n > 1 and not bool(np.all(np.diff(times) > 0)):
         raise QueryError("history_times must increase")
-    _finite("history_values", _array(message, "history_values", (n, arms, WRENCH_PER_ARM), "float64"), WRENCH_BOUND)
+    _finite(
+        "history_values",
+        _array(message, "history_values", (n, arms, WRENCH_PER_ARM), "float64"),
+        WRENCH_BOUND,
+    )
     first = _array(message, "history_first", (), "float64")
     if not (np.isnan(first) or (np.isfinite(first) and 0.0 <= float(first) <= TIME_BOUND_S)):
         raise QueryError("history_first must be NaN (no sample yet) or a finite time")
 
 
-def check_reply(chunk: torch.Tensor, state_pos: torch.Tensor, state_rot: torch.Tensor, horizon: int,
-                action_dim: int, sent_pos: np.ndarray, sent_rot: np.ndarray) -> None:
+def check_reply(
+    chunk: torch.Tensor,
+    state_pos: torch.Tensor,
+    state_rot: torch.Tensor,
+    horizon: int,
+    action_dim: int,
+    sent_pos: np.ndarray,
+    sent_rot: np.ndarray,
+) -> None:
     """Raise QueryError unless a served reference is a finite (horizon, action_dim) chunk within CHUNK_BOUND whose
     state is the one the query sent (sent_pos (A, 3), sent_rot (A, 3, 3))."""
     if tuple(chunk.shape) != (horizon, action_dim):
-        raise QueryError(f"the served chunk is {tuple(chunk.shape)}, this run's teacher gives ({horizon}, {action_dim})")
+        raise QueryError(
+            f"the served chunk is {tuple(chunk.shape)}, this run's teacher gives ({horizon}, {action_dim})"
+        )
     _finite("the served chunk", chunk.numpy(), CHUNK_BOUND)
-    if not (np.array_equal(state_pos.numpy(), sent_pos) and np.array_equal(state_rot.numpy(), sent_rot)):
+    if not (
+        np.array_equal(state_pos.numpy(), sent_pos) and np.array_equal(state_rot.numpy(), sent_rot)
+    ):
         raise QueryError("the served chunk is relative to another state than the query's S_k")

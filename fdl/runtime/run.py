@@ -73,13 +73,21 @@ def _remote_teacher(realtime: DictConfig) -> TeacherClient | None:
     return client
 
 
-def _teacher(realtime: DictConfig, remote: TeacherClient | None, build: Callable, policy) -> TeacherClient:
+def _teacher(
+    realtime: DictConfig, remote: TeacherClient | None, build: Callable, policy
+) -> TeacherClient:
     """The run's own teacher server process, or the remote one, ready and serving this policy's models."""
     expected, shape = fingerprint(policy), (int(policy.horizon), int(policy.action_dim))
     if remote is None:
-        return start_local_server(build, 1000.0 * float(realtime.reference_delay_s), int(realtime.teacher_threads),
-                                  float(realtime.startup_timeout_s), expected, str(usable_device(realtime.teacher_device)),
-                                  shape)
+        return start_local_server(
+            build,
+            1000.0 * float(realtime.reference_delay_s),
+            int(realtime.teacher_threads),
+            float(realtime.startup_timeout_s),
+            expected,
+            str(usable_device(realtime.teacher_device)),
+            shape,
+        )
     remote.wait_ready(float(realtime.startup_timeout_s), expected, shape)
     return remote
 
@@ -94,8 +102,14 @@ class RealtimeRun:
     wall_s: float
 
 
-def run_realtime(build: Callable, robot, realtime: DictConfig, settings: LoopSettings, seed: int,
-                seconds: float | None) -> RealtimeRun:
+def run_realtime(
+    build: Callable,
+    robot,
+    realtime: DictConfig,
+    settings: LoopSettings,
+    seed: int,
+    seconds: float | None,
+) -> RealtimeRun:
     """Run the control loop of build()'s policy on `robot` (SimulatedRobot or any robot with its wait_ready,
     instruction, outcome, status, episode_ended and true_contact_wrench; its process may still be starting) with
     the teacher of `realtime` (the `realtime` config section), for `seconds` (None: until the episode ends).
@@ -106,7 +120,9 @@ def run_realtime(build: Callable, robot, realtime: DictConfig, settings: LoopSet
     with contextlib.ExitStack() as children:
         children.callback(robot.close)
         children.callback(torch.set_num_threads, threads)
-        torch.set_num_threads(1)  # the control process: the student at batch 1 gains nothing from threads
+        torch.set_num_threads(
+            1
+        )  # the control process: the student at batch 1 gains nothing from threads
         with interrupt_on_sigterm():
             remote = _remote_teacher(realtime)
             if remote is not None:
@@ -116,13 +132,24 @@ def run_realtime(build: Callable, robot, realtime: DictConfig, settings: LoopSet
             if remote is None:
                 children.callback(teacher.close)
             robot.wait_ready(float(realtime.startup_timeout_s))
-            loop = ControlLoop(robot, teacher, policy, settings, robot.instruction, seed,
-                               ground_truth=robot.true_contact_wrench)
+            loop = ControlLoop(
+                robot,
+                teacher,
+                policy,
+                settings,
+                robot.instruction,
+                seed,
+                ground_truth=robot.true_contact_wrench,
+            )
             loop.warm_up(float(realtime.startup_timeout_s))
             begun = time.perf_counter()
             with realtime_priority(realtime.control_priority):
-                result = loop.run(seconds=seconds, until=robot.episode_ended if seconds is None else None)
-            return RealtimeRun(result, robot.outcome() or {}, robot.status(), time.perf_counter() - begun)
+                result = loop.run(
+                    seconds=seconds, until=robot.episode_ended if seconds is None else None
+                )
+            return RealtimeRun(
+                result, robot.outcome() or {}, robot.status(), time.perf_counter() - begun
+            )
 
 
 def _write(out: Path, cfg: DictConfig, report: dict, result, settings: LoopSettings) -> dict:
@@ -131,23 +158,44 @@ def _write(out: Path, cfg: DictConfig, report: dict, result, settings: LoopSetti
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     trace = {**result.trace, **{f"timing_{k}": v for k, v in result.timing.items()}}
     np.savez_compressed(out / "trace.npz", **trace)
-    files = {"config": str(out / "config.yaml"), "report": str(out / "report.json"), "trace": str(out / "trace.npz")}
-    title = (f"{report['method']} on {report['task']} in real time (seed {report['seed']}, "
-             f"+{report['reference_delay_s']:g} s emulated reference delay)")
+    files = {
+        "config": str(out / "config.yaml"),
+        "report": str(out / "report.json"),
+        "trace": str(out / "trace.npz"),
+    }
+    title = (
+        f"{report['method']} on {report['task']} in real time (seed {report['seed']}, "
+        f"+{report['reference_delay_s']:g} s emulated reference delay)"
+    )
     if result.trace["time"].size:
-        plots.plot_trace(result.trace, out / "plots" / "trace.png", title=title,
-                         threshold_n=float(cfg.deploy.contact_threshold_n))
+        plots.plot_trace(
+            result.trace,
+            out / "plots" / "trace.png",
+            title=title,
+            threshold_n=float(cfg.deploy.contact_threshold_n),
+        )
         files["trace_plot"] = str(out / "plots" / "trace.png")
-    timing = {"tick_period_ms": np.diff(result.timing["started_s"]) * 1000.0, "command_ms": result.command_ms(),
-              "reference_latency_ms": result.reference_latency_ms, "student_latency_ms": result.timing["student_ms"],
-              "period_ms": 1000.0 * settings.period, "deadline_ms": 1000.0 * settings.command_deadline_s}
+    timing = {
+        "tick_period_ms": np.diff(result.timing["started_s"]) * 1000.0,
+        "command_ms": result.command_ms(),
+        "reference_latency_ms": result.reference_latency_ms,
+        "student_latency_ms": result.timing["student_ms"],
+        "period_ms": 1000.0 * settings.period,
+        "deadline_ms": 1000.0 * settings.command_deadline_s,
+    }
     files["timing_plot"] = str(plots.plot_timing(timing, out / "plots" / "timing.png", title=title))
     runs.write_json_atomic(out / "report.json", json.loads(json.dumps({**report, "files": files})))
     return files
 
 
-def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = None, seed: int | None = None,
-             out: str | Path | None = None) -> dict:
+def realtime(
+    cfg: DictConfig,
+    method: str = "full",
+    *,
+    seconds: float | None = None,
+    seed: int | None = None,
+    out: str | Path | None = None,
+) -> dict:
     """Run `method` (its trained runs: fdl.evaluate.specs) in real time on the simulated robot of cfg's task for
     `seconds` (None: realtime.seconds; null there: until the episode ends); the report (see the module doc)."""
     refused = chunk_sampler(cfg, method).not_in_realtime  # before anything loads
@@ -160,23 +208,50 @@ def realtime(cfg: DictConfig, method: str = "full", *, seconds: float | None = N
     with realtime_priority(cfg.realtime.control_priority):
         pass  # where this user may not schedule in real time, refused here, before any process starts
     settings = LoopSettings.from_run_config(cfg)
-    cell = SimulatedCell(str(cfg.task.name), env_variant(cfg), seed, int(cfg.data.image_size),
-                         deployed_approach_guard(cfg), settings.agent, settings.tick_phase_s,
-                         settings.command_deadline_s, cfg.realtime.control_priority)
+    cell = SimulatedCell(
+        str(cfg.task.name),
+        env_variant(cfg),
+        seed,
+        int(cfg.data.image_size),
+        deployed_approach_guard(cfg),
+        settings.agent,
+        settings.tick_phase_s,
+        settings.command_deadline_s,
+        cfg.realtime.control_priority,
+    )
     load = os.getloadavg()
-    deployed = run_realtime(functools.partial(build_policy, spec), SimulatedRobot(cell), cfg.realtime, settings, seed,
-                            None if seconds is None else float(seconds))
+    deployed = run_realtime(
+        functools.partial(build_policy, spec),
+        SimulatedRobot(cell),
+        cfg.realtime,
+        settings,
+        seed,
+        None if seconds is None else float(seconds),
+    )
     outcome, status = deployed.outcome, deployed.robot_status
     out = _output_dir(cfg, method, seed, out)
-    report = {"method": method, "task": str(cfg.task.name), "env_variant": env_variant(cfg), "seed": seed,
-              "seconds": seconds, "wall_s": round(deployed.wall_s, 3),
-              "reference_delay_s": float(cfg.realtime.reference_delay_s),
-              "teacher_endpoint": cfg.realtime.teacher_endpoint, **deployed.result.summary(),
-              "success": bool(outcome.get("success", False)), "episode": outcome,
-              "peak_force_n": outcome.get("peak_force_n"), "peak_true_force_n": outcome.get("peak_true_force_n"),
-              "robot_late_ticks": status["late_ticks"], "robot_held_ticks": status["held_ticks"],
-              "robot_cpu_ms_per_tick": round(1000.0 * status["cpu_s"] / status["tick"], 4) if status["tick"] else None,
-              "load_average_1min": [round(load[0], 2), round(os.getloadavg()[0], 2)], "cpus": os.cpu_count(),
-              "out": str(out)}
+    report = {
+        "method": method,
+        "task": str(cfg.task.name),
+        "env_variant": env_variant(cfg),
+        "seed": seed,
+        "seconds": seconds,
+        "wall_s": round(deployed.wall_s, 3),
+        "reference_delay_s": float(cfg.realtime.reference_delay_s),
+        "teacher_endpoint": cfg.realtime.teacher_endpoint,
+        **deployed.result.summary(),
+        "success": bool(outcome.get("success", False)),
+        "episode": outcome,
+        "peak_force_n": outcome.get("peak_force_n"),
+        "peak_true_force_n": outcome.get("peak_true_force_n"),
+        "robot_late_ticks": status["late_ticks"],
+        "robot_held_ticks": status["held_ticks"],
+        "robot_cpu_ms_per_tick": round(1000.0 * status["cpu_s"] / status["tick"], 4)
+        if status["tick"]
+        else None,
+        "load_average_1min": [round(load[0], 2), round(os.getloadavg()[0], 2)],
+        "cpus": os.cpu_count(),
+        "out": str(out),
+    }
     report["files"] = _write(out, cfg, report, deployed.result, settings)
     return json.loads(json.dumps(report))

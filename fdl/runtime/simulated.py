@@ -61,7 +61,9 @@ class SimulatedCell:
     agent: AgentConfig  # control rate and the episode end (hold_success_s, time_limit_s)
     tick_phase_s: float  # a state later than this after its tick is late
     command_deadline_s: float  # when after its state tick the robot takes the latest command
-    priority: int | None = None  # the robot process's SCHED_FIFO priority (realtime.control_priority; None: normal)
+    priority: int | None = (
+        None  # the robot process's SCHED_FIFO priority (realtime.control_priority; None: normal)
+    )
 
 
 class _Cell:
@@ -69,8 +71,13 @@ class _Cell:
 
     def __init__(self, cell: SimulatedCell, state: zmq.Socket, commands: zmq.Socket):
         self.cell, self.state, self.commands = cell, state, commands
-        self.env = make_env(cell.task, variant=cell.variant, seed=cell.seed, cameras=True,
-                            config=env_config(cell.image_size, cell.approach_guard))
+        self.env = make_env(
+            cell.task,
+            variant=cell.variant,
+            seed=cell.seed,
+            cameras=True,
+            config=env_config(cell.image_size, cell.approach_guard),
+        )
         self.period = 1.0 / cell.agent.control_hz
         self.stopped, self.fault = False, None
         self.late_ticks = self.held_ticks = 0
@@ -79,22 +86,47 @@ class _Cell:
     def _publish(self, kind: str, fields: dict, arrays: dict | None = None) -> None:
         try:
             self.state.send_multipart(encode(kind, fields, arrays), zmq.NOBLOCK)
-        except zmq.Again:  # nobody reads (the queue is full): the reader wants the latest state only
+        except (
+            zmq.Again
+        ):  # nobody reads (the queue is full): the reader wants the latest state only
             pass
 
     def _publish_state(self, obs: dict, stamp: float, tick: int, episode: dict | None) -> None:
-        arrays = {"tcp_pos": obs["tcp_pos"], "tcp_rot": obs["tcp_rot"], "gripper": obs["gripper"],
-                  "wrench": obs["wrench"], "true_wrench": self.env.true_contact_wrench()}
+        arrays = {
+            "tcp_pos": obs["tcp_pos"],
+            "tcp_rot": obs["tcp_rot"],
+            "gripper": obs["gripper"],
+            "wrench": obs["wrench"],
+            "true_wrench": self.env.true_contact_wrench(),
+        }
         arrays |= {f"image/{name}": frame for name, frame in obs.get("images", {}).items()}
-        self._publish("state", {"time": stamp, "tick": tick, "stopped": self.stopped, "fault": self.fault,
-                                "late_ticks": self.late_ticks, "held_ticks": self.held_ticks, "episode": episode,
-                                "cpu_s": time.process_time() - self.cpu_start}, arrays)
+        self._publish(
+            "state",
+            {
+                "time": stamp,
+                "tick": tick,
+                "stopped": self.stopped,
+                "fault": self.fault,
+                "late_ticks": self.late_ticks,
+                "held_ticks": self.held_ticks,
+                "episode": episode,
+                "cpu_s": time.process_time() - self.cpu_start,
+            },
+            arrays,
+        )
 
     def _episode(self, end: EpisodeEnd, peaks: ContactPeaks, tick: int, ended: bool) -> dict:
         success, failed, completion_s = end.outcome()
-        return {"ended": ended, "success": success, "failed": failed, "safety_stop": bool(self.env.safety_stopped()),
-                "completion_s": completion_s, "peak_force_n": peaks.filtered, "peak_true_force_n": peaks.true,
-                "duration_s": tick * self.period}
+        return {
+            "ended": ended,
+            "success": success,
+            "failed": failed,
+            "safety_stop": bool(self.env.safety_stopped()),
+            "completion_s": completion_s,
+            "peak_force_n": peaks.filtered,
+            "peak_true_force_n": peaks.true,
+            "duration_s": tick * self.period,
+        }
 
     def _wait_start(self) -> float | None:
         """The epoch of the start message (None: closed, or the parent is gone)."""
@@ -127,7 +159,9 @@ class _Cell:
         command = hold_command(obs)
         end, peaks = EpisodeEnd(env, cell.agent), ContactPeaks(env.n_arms, cell.agent.control_hz)
         self._publish("ready", {"n_arms": env.n_arms, "instruction": env.task.instruction})
-        self._publish_state(obs, time.perf_counter(), 0, None)  # the current state: the runtime warms up on it
+        self._publish_state(
+            obs, time.perf_counter(), 0, None
+        )  # the current state: the runtime warms up on it
         epoch = self._wait_start()
         if epoch is None:
             return
@@ -137,7 +171,9 @@ class _Cell:
             due = epoch + tick * self.period
             sleep_until(due)
             self.late_ticks += time.perf_counter() > due + cell.tick_phase_s
-            if episode is None or not episode["ended"]:  # observed like evaluation until the episode ends
+            if (
+                episode is None or not episode["ended"]
+            ):  # observed like evaluation until the episode ends
                 peaks.update(obs["wrench"], env.true_contact_wrench())
                 episode = self._episode(end, peaks, tick, end.over(tick))
             self._publish_state(obs, due, tick, episode)
@@ -153,7 +189,10 @@ class _Cell:
                 command = hold_command(obs)
                 obs = env.step(command)
             if env.safety_stopped() and not self.stopped:
-                self.fault, self.stopped = "the safety reflex stopped the arm (contact force above its threshold)", True
+                self.fault, self.stopped = (
+                    "the safety reflex stopped the arm (contact force above its threshold)",
+                    True,
+                )
             if not episode["ended"]:
                 end.stepped(tick + 1)
             tick += 1
@@ -192,11 +231,15 @@ class SimulatedRobot:
         self._context = processes.zmq_context(cell.priority)
         self._state = self._socket(zmq.PULL, endpoints["state"])
         self._commands = self._socket(zmq.PUSH, endpoints["command"])
-        self._stops = self._socket(zmq.PUSH, endpoints["stop"])  # stop() may come from the watchdog's thread
+        self._stops = self._socket(
+            zmq.PUSH, endpoints["stop"]
+        )  # stop() may come from the watchdog's thread
         self._stop_lock = threading.Lock()
-        self.process = processes.start_child(_run_cell, (cell, endpoints["state"], (endpoints["command"],
-                                                                                    endpoints["stop"])),
-                                             "fdl-simulated-robot")
+        self.process = processes.start_child(
+            _run_cell,
+            (cell, endpoints["state"], (endpoints["command"], endpoints["stop"])),
+            "fdl-simulated-robot",
+        )
         self._latest: Message | None = None
         self._frames: Frames | None = None
         self.n_arms: int | None = None
@@ -213,13 +256,20 @@ class SimulatedRobot:
         deadline = time.perf_counter() + timeout_s
         while time.perf_counter() < deadline:
             if processes.exited(self.process):
-                raise RuntimeError(f"the simulated robot exited during start-up (exit code {self.process.exitcode})")
+                raise RuntimeError(
+                    f"the simulated robot exited during start-up (exit code {self.process.exitcode})"
+                )
             if self._state.poll(int(1000 * POLL_S)):
                 message = decode(self._state.recv_multipart())
                 if message.kind == "ready":
-                    self.n_arms, self.instruction = int(message.fields["n_arms"]), str(message.fields["instruction"])
+                    self.n_arms, self.instruction = (
+                        int(message.fields["n_arms"]),
+                        str(message.fields["instruction"]),
+                    )
                     return
-        raise RuntimeError(f"the simulated robot was not ready within {timeout_s:g} s (realtime.startup_timeout_s)")
+        raise RuntimeError(
+            f"the simulated robot was not ready within {timeout_s:g} s (realtime.startup_timeout_s)"
+        )
 
     def start(self, epoch: float) -> None:
         self._commands.send_multipart(encode("start", {"epoch": float(epoch)}))
@@ -229,15 +279,27 @@ class SimulatedRobot:
             message = decode(self._state.recv_multipart(zmq.NOBLOCK))
             if message.kind == "state":
                 self._latest = message
-                images = {n.removeprefix("image/"): v for n, v in message.arrays.items() if n.startswith("image/")}
+                images = {
+                    n.removeprefix("image/"): v
+                    for n, v in message.arrays.items()
+                    if n.startswith("image/")
+                }
                 if images:
                     self._frames = Frames(float(message.fields["time"]), images)
         return self._latest
 
     def proprio(self) -> Proprio | None:
         m = self._drain()
-        return None if m is None else Proprio(float(m.fields["time"]), m.arrays["tcp_pos"], m.arrays["tcp_rot"],
-                                              m.arrays["gripper"])
+        return (
+            None
+            if m is None
+            else Proprio(
+                float(m.fields["time"]),
+                m.arrays["tcp_pos"],
+                m.arrays["tcp_rot"],
+                m.arrays["gripper"],
+            )
+        )
 
     def wrench(self) -> Wrench | None:
         m = self._drain()
@@ -255,7 +317,10 @@ class SimulatedRobot:
         """The robot process's counters of the latest state: tick, late_ticks, held_ticks, stopped, fault and cpu_s
         (the process's CPU time since the start)."""
         fields = {} if self._latest is None else self._latest.fields
-        return {k: fields.get(k) for k in ("tick", "late_ticks", "held_ticks", "stopped", "fault", "cpu_s")}
+        return {
+            k: fields.get(k)
+            for k in ("tick", "late_ticks", "held_ticks", "stopped", "fault", "cpu_s")
+        }
 
     def outcome(self) -> dict | None:
         """The episode as evaluation judges it, as of the latest state (None before the run's first)."""
@@ -266,8 +331,11 @@ class SimulatedRobot:
         return outcome is not None and bool(outcome["ended"])
 
     def send(self, command: Command) -> None:
-        arrays = {"pos": np.asarray(command.pos, np.float64), "rot": np.asarray(command.rot, np.float64),
-                  "gripper": np.asarray(command.gripper, np.float64)}
+        arrays = {
+            "pos": np.asarray(command.pos, np.float64),
+            "rot": np.asarray(command.rot, np.float64),
+            "gripper": np.asarray(command.gripper, np.float64),
+        }
         try:
             self._commands.send_multipart(encode("command", {}, arrays), zmq.NOBLOCK)
         except zmq.Again:  # the robot process is gone or stuck: fault() reports it at the next tick

@@ -61,7 +61,9 @@ def fingerprint(policy) -> str:
     return digest.hexdigest()[:16]
 
 
-def _answer(policy, limits: QueryLimits, message: Message, delay_s: float, received: float) -> list[bytes]:
+def _answer(
+    policy, limits: QueryLimits, message: Message, delay_s: float, received: float
+) -> list[bytes]:
     """The reply frames to one message."""
     if message.kind == "ping":
         return encode("ready", {"method": policy.name, "fingerprint": fingerprint(policy)})
@@ -70,26 +72,42 @@ def _answer(policy, limits: QueryLimits, message: Message, delay_s: float, recei
     check_query(message, limits)
     f, a = message.fields, message.arrays
     obs = {k: a[k] for k in ("tcp_pos", "tcp_rot", "gripper")}
-    obs["images"] = {name.removeprefix("image/"): v for name, v in a.items() if name.startswith("image/")}
+    obs["images"] = {
+        name.removeprefix("image/"): v for name, v in a.items() if name.startswith("image/")
+    }
     history = policy.history()
-    history.load({"times": a["history_times"], "values": a["history_values"], "first": a["history_first"]})
+    history.load(
+        {"times": a["history_times"], "values": a["history_values"], "first": a["history_first"]}
+    )
     eps = reference_noise(int(f["seed"]), int(f["k"]), (policy.horizon, policy.action_dim))
     cpu = time.process_time()
     reference = policy.reference(float(f["t"]), obs, str(f["instruction"]), history, eps)
     computed, cpu = time.perf_counter(), time.process_time() - cpu
     held = max(0.0, received + delay_s - computed)
     time.sleep(held)
-    return encode("reference", {"id": f["id"], "query_time": reference.query_time,
-                                "compute_ms": 1000.0 * (computed - received), "cpu_ms": 1000.0 * cpu,
-                                "held_ms": 1000.0 * held}, reference_arrays(reference))
+    return encode(
+        "reference",
+        {
+            "id": f["id"],
+            "query_time": reference.query_time,
+            "compute_ms": 1000.0 * (computed - received),
+            "cpu_ms": 1000.0 * cpu,
+            "held_ms": 1000.0 * held,
+        },
+        reference_arrays(reference),
+    )
 
 
-def _listening(context: zmq.Context, endpoint: str, keys: str | None, max_frame_bytes: int) -> zmq.Socket:
+def _listening(
+    context: zmq.Context, endpoint: str, keys: str | None, max_frame_bytes: int
+) -> zmq.Socket:
     """A ROUTER socket bound to `endpoint` that drops frames over max_frame_bytes; a one-line ValueError where the
     endpoint cannot be bound or a non-loopback endpoint has no keys."""
     if keys is None and not loopback(endpoint):
-        raise ValueError(f"{endpoint} is reachable from other machines: serve it encrypted, with the keys of "
-                         "`fdl deploy keys DIR` (--keys DIR), or bind loopback (tcp://127.0.0.1:PORT)")
+        raise ValueError(
+            f"{endpoint} is reachable from other machines: serve it encrypted, with the keys of "
+            "`fdl deploy keys DIR` (--keys DIR), or bind loopback (tcp://127.0.0.1:PORT)"
+        )
     socket = context.socket(zmq.ROUTER)
     socket.setsockopt(zmq.LINGER, 0)
     socket.setsockopt(zmq.MAXMSGSIZE, int(max_frame_bytes))
@@ -100,8 +118,10 @@ def _listening(context: zmq.Context, endpoint: str, keys: str | None, max_frame_
         socket.bind(endpoint)
     except zmq.ZMQError as err:
         socket.close()
-        raise ValueError(f"cannot bind {endpoint}: {err.strerror} (another server on that port? choose another "
-                         "--bind)") from None
+        raise ValueError(
+            f"cannot bind {endpoint}: {err.strerror} (another server on that port? choose another "
+            "--bind)"
+        ) from None
     except BaseException:
         socket.close()
         raise
@@ -118,8 +138,15 @@ def check_endpoint(endpoint: str, keys: str | None = None) -> None:
         context.term()
 
 
-def serve(build: Callable[[], object], endpoint: str, delay_ms: float = 0.0, threads: int = 1,
-          closable: bool = False, device: str = "cpu", keys: str | None = None) -> None:
+def serve(
+    build: Callable[[], object],
+    endpoint: str,
+    delay_ms: float = 0.0,
+    threads: int = 1,
+    closable: bool = False,
+    device: str = "cpu",
+    keys: str | None = None,
+) -> None:
     """Answer queries on `endpoint` (bound: loopback, ipc, or any interface with CURVE `keys`, a directory of
     `fdl deploy keys`) with the Policy build() returns, its teacher on `device`, until a `close` message (closable
     servers only: a run's own) or, in a child process, until its parent is gone."""
@@ -147,7 +174,9 @@ def serve(build: Callable[[], object], endpoint: str, delay_ms: float = 0.0, thr
                 if message.kind == "close":
                     if closable:
                         return
-                    raise ValueError("this teacher server serves several runs: it is not closed by a client")
+                    raise ValueError(
+                        "this teacher server serves several runs: it is not closed by a client"
+                    )
                 reply = _answer(policy, limits, message, delay_ms / 1000.0, received)
             except Exception as err:  # noqa: BLE001 - a bad query is answered, the server keeps serving
                 reply = encode("error", {"id": query_id, "message": f"{type(err).__name__}: {err}"})
@@ -170,13 +199,17 @@ class TeacherClient:
     """The control process's end of a teacher server (see the module doc). Not thread-safe except for
     `pending_since` and `exited()`, which the watchdog reads."""
 
-    def __init__(self, endpoint: str, process=None, cleanup: str | None = None, server_key: str | None = None):
+    def __init__(
+        self, endpoint: str, process=None, cleanup: str | None = None, server_key: str | None = None
+    ):
         self.endpoint, self.process, self._cleanup = endpoint, process, cleanup
         self._context = zmq.Context()
         self._socket = self._context.socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)
         try:
-            secure_client(self._socket, endpoint, server_key)  # the endpoint checked, the server's key pinned
+            secure_client(
+                self._socket, endpoint, server_key
+            )  # the endpoint checked, the server's key pinned
             self._socket.connect(endpoint)
         except BaseException as err:
             self._socket.close()
@@ -202,30 +235,46 @@ class TeacherClient:
         if message is not None and message.kind == "error":
             if self._pending is not None and message.fields.get("id") == self._pending[0]:
                 self._pending = self.pending_since = None  # answered, with an error
-            raise RuntimeError(f"the teacher server at {self.endpoint} failed: {message.fields.get('message')}")
+            raise RuntimeError(
+                f"the teacher server at {self.endpoint} failed: {message.fields.get('message')}"
+            )
         return message
 
-    def wait_ready(self, timeout_s: float, expected: str | None = None,
-                   chunk_shape: tuple[int, int] | None = None) -> str:
+    def wait_ready(
+        self,
+        timeout_s: float,
+        expected: str | None = None,
+        chunk_shape: tuple[int, int] | None = None,
+    ) -> str:
         """Block until the server has built its policy and answered; its fingerprint. With `expected`, refuse a server
         whose fingerprint differs; with `chunk_shape` (H, Da), refuse replies of another shape from then on."""
         self._socket.send_multipart(encode("ping"))
         deadline = time.perf_counter() + timeout_s
         while time.perf_counter() < deadline:
             if self.exited():
-                raise RuntimeError(f"the teacher server exited during start-up (exit code {self.process.exitcode})")
-            if self._socket.poll(POLL_MS) and (message := self._receive()) is not None and message.kind == "ready":
+                raise RuntimeError(
+                    f"the teacher server exited during start-up (exit code {self.process.exitcode})"
+                )
+            if (
+                self._socket.poll(POLL_MS)
+                and (message := self._receive()) is not None
+                and message.kind == "ready"
+            ):
                 served = message.fields.get("fingerprint")
                 if expected is not None and served != expected:
-                    raise ValueError(f"the teacher server at {self.endpoint} serves method "
-                                     f"{message.fields.get('method')!r} with other models (fingerprint "
-                                     f"{served}, this run's {expected}): start it with this run's config and method")
+                    raise ValueError(
+                        f"the teacher server at {self.endpoint} serves method "
+                        f"{message.fields.get('method')!r} with other models (fingerprint "
+                        f"{served}, this run's {expected}): start it with this run's config and method"
+                    )
                 if chunk_shape is not None:
                     self.chunk_shape = (int(chunk_shape[0]), int(chunk_shape[1]))
                 return str(served)
-        raise TimeoutError(f"no teacher server answered at {self.endpoint} within {timeout_s:g} s "
-                           "(realtime.startup_timeout_s): start `fdl deploy teacher-server` there, with the keys "
-                           "this run pins if it is not loopback")
+        raise TimeoutError(
+            f"no teacher server answered at {self.endpoint} within {timeout_s:g} s "
+            "(realtime.startup_timeout_s): start `fdl deploy teacher-server` there, with the keys "
+            "this run pins if it is not loopback"
+        )
 
     def send(self, k: int, t: float, obs: dict, instruction: str, history, seed: int) -> None:
         """Query k at episode time t (obs: tcp_pos, tcp_rot, gripper, images; history: a WrenchHistory)."""
@@ -234,27 +283,55 @@ class TeacherClient:
         snapshot = history.snapshot()
         arrays = {k_: np.asarray(obs[k_], np.float64) for k_ in ("tcp_pos", "tcp_rot", "gripper")}
         arrays |= {f"image/{name}": np.asarray(frame) for name, frame in obs["images"].items()}
-        arrays |= {"history_times": snapshot["times"], "history_values": snapshot["values"],
-                   "history_first": snapshot["first"]}
-        fields = {"id": self._next_id, "k": int(k), "t": float(t), "instruction": instruction, "seed": int(seed)}
+        arrays |= {
+            "history_times": snapshot["times"],
+            "history_values": snapshot["values"],
+            "history_first": snapshot["first"],
+        }
+        fields = {
+            "id": self._next_id,
+            "k": int(k),
+            "t": float(t),
+            "instruction": instruction,
+            "seed": int(seed),
+        }
         frames = encode("query", fields, arrays)
         now = time.perf_counter()
         self._socket.send_multipart(frames, zmq.NOBLOCK)
-        self._pending, self.pending_since = (self._next_id, now, arrays["tcp_pos"], arrays["tcp_rot"]), now
+        self._pending, self.pending_since = (
+            (self._next_id, now, arrays["tcp_pos"], arrays["tcp_rot"]),
+            now,
+        )
         self._next_id += 1
 
     def poll(self) -> TeacherReply | None:
         """The reply to the pending query if it has arrived (non-blocking); other messages are dropped."""
         while (message := self._receive()) is not None:
-            if message.kind == "reference" and self._pending is not None and message.fields.get("id") == self._pending[0]:
+            if (
+                message.kind == "reference"
+                and self._pending is not None
+                and message.fields.get("id") == self._pending[0]
+            ):
                 _, sent, pos, rot = self._pending
                 latency = time.perf_counter() - sent
                 self._pending = self.pending_since = None
                 reference, fields = reference_from(message), message.fields
                 if self.chunk_shape is not None:
-                    check_reply(reference.chunk, reference.state_pos, reference.state_rot, *self.chunk_shape, pos, rot)
-                return TeacherReply(reference, latency, float(fields["compute_ms"]), float(fields["cpu_ms"]),
-                                    float(fields["held_ms"]))
+                    check_reply(
+                        reference.chunk,
+                        reference.state_pos,
+                        reference.state_rot,
+                        *self.chunk_shape,
+                        pos,
+                        rot,
+                    )
+                return TeacherReply(
+                    reference,
+                    latency,
+                    float(fields["compute_ms"]),
+                    float(fields["cpu_ms"]),
+                    float(fields["held_ms"]),
+                )
         return None
 
     def close(self) -> None:
@@ -271,13 +348,22 @@ class TeacherClient:
             shutil.rmtree(self._cleanup, ignore_errors=True)
 
 
-def start_local_server(build: Callable[[], object], delay_ms: float, threads: int, timeout_s: float,
-                       expected: str, device: str = "cpu", chunk_shape: tuple[int, int] | None = None) -> TeacherClient:
+def start_local_server(
+    build: Callable[[], object],
+    delay_ms: float,
+    threads: int,
+    timeout_s: float,
+    expected: str,
+    device: str = "cpu",
+    chunk_shape: tuple[int, int] | None = None,
+) -> TeacherClient:
     """A teacher server process of this run's own (ipc socket in a fresh temporary directory), ready; its replies
     checked against `chunk_shape` (H, Da) when given."""
     folder = tempfile.mkdtemp(prefix="fdl-teacher-")
     endpoint = f"ipc://{folder}/teacher"
-    process = processes.start_child(serve, (build, endpoint, delay_ms, threads, True, device), "fdl-teacher-server")
+    process = processes.start_child(
+        serve, (build, endpoint, delay_ms, threads, True, device), "fdl-teacher-server"
+    )
     client = TeacherClient(endpoint, process, cleanup=folder)
     try:
         client.wait_ready(timeout_s, expected, chunk_shape)
@@ -285,4 +371,3 @@ def start_local_server(build: Callable[[], object], delay_ms: float, threads: in
         client.close()
         raise
     return client
-

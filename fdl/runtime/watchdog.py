@@ -24,11 +24,21 @@ from collections.abc import Callable
 class Watchdog:
     """See the module doc. `check(now)` is the decision, `start()` runs it every half period in a thread."""
 
-    def __init__(self, robot, teacher, first_deadline: float, period: float, missed_ticks: int,
-                 teacher_timeout_s: float, clock: Callable[[], float] = time.perf_counter):
+    def __init__(
+        self,
+        robot,
+        teacher,
+        first_deadline: float,
+        period: float,
+        missed_ticks: int,
+        teacher_timeout_s: float,
+        clock: Callable[[], float] = time.perf_counter,
+    ):
         self.robot, self.teacher, self.period, self.clock = robot, teacher, float(period), clock
         self.missed_ticks, self.teacher_timeout_s = int(missed_ticks), float(teacher_timeout_s)
-        self.last_met = float(first_deadline) - self.period  # as if the tick before the first had met its deadline
+        self.last_met = (
+            float(first_deadline) - self.period
+        )  # as if the tick before the first had met its deadline
         self.tripped: tuple[str, str] | None = None
         self._closing = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="fdl-watchdog", daemon=True)
@@ -39,13 +49,19 @@ class Watchdog:
     def check(self, now: float) -> tuple[str, str] | None:
         """(cause, why) the robot must stop at `now`, or None."""
         if now > self.last_met + self.missed_ticks * self.period:
-            return "deadlines", f"{self.missed_ticks} control deadlines missed in a row (realtime.watchdog_missed_ticks)"
+            return (
+                "deadlines",
+                f"{self.missed_ticks} control deadlines missed in a row (realtime.watchdog_missed_ticks)",
+            )
         if self.teacher.exited():
             return "teacher", "the teacher server process exited"
         since = self.teacher.pending_since
         if since is not None and now - since > self.teacher_timeout_s:
-            return "teacher", f"a teacher query was not answered within {self.teacher_timeout_s:g} s " \
-                              "(realtime.teacher_timeout_s)"
+            return (
+                "teacher",
+                f"a teacher query was not answered within {self.teacher_timeout_s:g} s "
+                "(realtime.teacher_timeout_s)",
+            )
         return None
 
     def _watch(self) -> None:

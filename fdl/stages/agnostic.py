@@ -36,12 +36,18 @@ def _read_checkpoint(path, map_location="cpu") -> dict:
         raise FileNotFoundError(f"no teacher checkpoint at {path}")
     ckpt = checkpoints.load(path, map_location=map_location)
     if "teacher_spec" not in ckpt or "state_dict" not in ckpt:
-        raise ValueError(f"{path} is not a stage-1/stage-2 teacher checkpoint (no teacher_spec/state_dict)")
+        raise ValueError(
+            f"{path} is not a stage-1/stage-2 teacher checkpoint (no teacher_spec/state_dict)"
+        )
     return ckpt
 
 
 def _teacher_state(ckpt: dict) -> dict[str, torch.Tensor]:
-    return {k.removeprefix("teacher."): v for k, v in ckpt["state_dict"].items() if k.startswith("teacher.")}
+    return {
+        k.removeprefix("teacher."): v
+        for k, v in ckpt["state_dict"].items()
+        if k.startswith("teacher.")
+    }
 
 
 def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> TemporalTeacher:
@@ -56,11 +62,15 @@ def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> Te
     stage = int(ckpt.get("fdl_stage", 1))
     spec = ckpt["teacher_spec"]
     architecture = spec.get("model", {}).get("architecture", CORE_ARCHITECTURE)
-    owner = network_package(architecture)  # a method's own stage-1 network, or None: the temporal teacher
+    owner = network_package(
+        architecture
+    )  # a method's own stage-1 network, or None: the temporal teacher
     if require_agnostic and owner is not None:
         raise ValueError(f"{path} holds a {architecture} network, which has no force-agnostic mode")
     if require_agnostic and stage < 2:
-        raise ValueError(f"{path} is a stage-{stage} checkpoint: its force-agnostic mode is untrained; run stage 2")
+        raise ValueError(
+            f"{path} is a stage-{stage} checkpoint: its force-agnostic mode is untrained; run stage 2"
+        )
     teacher = (TemporalTeacher if owner is None else owner.Network)(**spec)
     teacher.load_state_dict(_teacher_state(ckpt))
     teacher.trained_stage = stage
@@ -95,14 +105,25 @@ class AgnosticModule(FlowModule):
             teacher_spec, state = ckpt["teacher_spec"], _teacher_state(ckpt)
             self.teacher_source = str(teacher_ckpt)
             run = OmegaConf.to_container(self.cfg, resolve=True)
-            diff = [d for key in ("model", "flow") for d in _differences(run[key], teacher_spec[key], f"{key}.")]
+            diff = [
+                d
+                for key in ("model", "flow")
+                for d in _differences(run[key], teacher_spec[key], f"{key}.")
+            ]
             if diff:
-                warnings.warn("stage 2 uses the stage-1 teacher's model/flow settings, which differ from this run's: "
-                              + "; ".join(diff), stacklevel=2)
+                warnings.warn(
+                    "stage 2 uses the stage-1 teacher's model/flow settings, which differ from this run's: "
+                    + "; ".join(diff),
+                    stacklevel=2,
+                )
         elif teacher_spec is None:
-            raise ValueError("AgnosticModule needs teacher_ckpt (a stage-1 checkpoint) or teacher_spec")
+            raise ValueError(
+                "AgnosticModule needs teacher_ckpt (a stage-1 checkpoint) or teacher_spec"
+            )
         spec = dict(teacher_spec, adapter=OmegaConf.to_container(self.cfg.adapter, resolve=True))
-        self.save_hyperparameters({"cfg": OmegaConf.to_container(self.cfg, resolve=True), "teacher_spec": spec})
+        self.save_hyperparameters(
+            {"cfg": OmegaConf.to_container(self.cfg, resolve=True), "teacher_spec": spec}
+        )
         self.teacher = TemporalTeacher(**spec)
         if state is not None:
             self._load_theta(state)
@@ -119,8 +140,10 @@ class AgnosticModule(FlowModule):
         missing, unexpected = self.teacher.load_state_dict(theta_state, strict=False)
         lacking = sorted(set(missing) - phi)
         if lacking or unexpected:
-            raise ValueError(f"the teacher checkpoint does not match the architecture: missing {lacking}, "
-                             f"unexpected {sorted(unexpected)}")
+            raise ValueError(
+                f"the teacher checkpoint does not match the architecture: missing {lacking}, "
+                f"unexpected {sorted(unexpected)}"
+            )
 
     def train(self, mode: bool = True):
         """The frozen teacher stays in eval mode (dropout off) while phi trains."""
@@ -133,7 +156,9 @@ class AgnosticModule(FlowModule):
         # teacher). Silence that one warning until on_train_start, right after Lightning has issued it.
         self._quiet = warnings.catch_warnings()
         self._quiet.__enter__()
-        warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode", category=PossibleUserWarning)
+        warnings.filterwarnings(
+            "ignore", message=r"Found \d+ module\(s\) in eval mode", category=PossibleUserWarning
+        )
 
     def on_train_start(self) -> None:
         quiet, self._quiet = getattr(self, "_quiet", None), None
@@ -145,8 +170,12 @@ class AgnosticModule(FlowModule):
         return self.teacher.phi_named_parameters()
 
     def extra_validation(self, batch, batch_idx, prefix) -> None:
-        loss = flow_loss(self.teacher, batch, "conditioned", self._val_generator(batch_idx), prefix=prefix)
-        self.log("val/flow_loss_conditioned", loss, batch_size=batch["actions"].shape[0], sync_dist=True)
+        loss = flow_loss(
+            self.teacher, batch, "conditioned", self._val_generator(batch_idx), prefix=prefix
+        )
+        self.log(
+            "val/flow_loss_conditioned", loss, batch_size=batch["actions"].shape[0], sync_dist=True
+        )
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         super().on_save_checkpoint(checkpoint)

@@ -33,11 +33,16 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
     b, c, ch, h, w = images.shape
     flat = images.reshape(b * c, ch, h, w)
     padded = F.pad(flat.float(), (pad, pad, pad, pad), mode="replicate")
-    dy, dx = (torch.randint(0, 2 * pad + 1, (b * c,), generator=generator, device=generator.device)
-              for _ in range(2))
+    dy, dx = (
+        torch.randint(0, 2 * pad + 1, (b * c,), generator=generator, device=generator.device)
+        for _ in range(2)
+    )
     rows = (dy[:, None] + torch.arange(h, device=images.device))[:, None, :, None]  # (N, 1, h, 1)
     cols = (dx[:, None] + torch.arange(w, device=images.device))[:, None, None, :]  # (N, 1, 1, w)
     n = torch.arange(b * c, device=images.device)[:, None, None, None]
     shifted = padded[n, torch.arange(ch, device=images.device)[None, :, None, None], rows, cols]
-    return shifted.round().to(images.dtype).reshape(b, c, ch, h, w) if not images.is_floating_point() else \
-        shifted.reshape(b, c, ch, h, w)
+    return (
+        shifted.round().to(images.dtype).reshape(b, c, ch, h, w)
+        if not images.is_floating_point()
+        else shifted.reshape(b, c, ch, h, w)
+    )

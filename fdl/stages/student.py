@@ -39,7 +39,9 @@ def temporal_weights(beta: float, k_steps: int) -> torch.Tensor:
     return (w / w.sum()).float()
 
 
-def weighted_mse(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, step_mask: torch.Tensor):
+def weighted_mse(
+    pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, step_mask: torch.Tensor
+):
     """sum_j w_j mean_{samples, channels} (pred - target)^2 over valid steps. pred/target (B, K, D), mask (B, K)."""
     per_step = ((pred - target) ** 2).mean(-1) * step_mask  # (B, K)
     return (per_step.sum(0) / step_mask.sum(0).clamp_min(1) * weights).sum()
@@ -53,7 +55,9 @@ class ExplainedVariance(Metric):
     def __init__(self, k_steps: int, dim: int):
         super().__init__()
         for name in ("sse", "sum_y", "sum_y2"):
-            self.add_state(name, torch.zeros(k_steps, dim, dtype=torch.float64), dist_reduce_fx="sum")
+            self.add_state(
+                name, torch.zeros(k_steps, dim, dtype=torch.float64), dist_reduce_fx="sum"
+            )
         self.add_state("count", torch.zeros(k_steps, 1, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred: torch.Tensor, target: torch.Tensor, step_mask: torch.Tensor) -> None:
@@ -75,38 +79,67 @@ class ExplainedVariance(Metric):
 class StudentModule(L.LightningModule):
     monitor = "val/loss"
 
-    def __init__(self, cfg, n_arms: int, d_prefix: int, normalizer_state: dict | None = None,
-                 cache_ages: torch.Tensor | None = None):
+    def __init__(
+        self,
+        cfg,
+        n_arms: int,
+        d_prefix: int,
+        normalizer_state: dict | None = None,
+        cache_ages: torch.Tensor | None = None,
+    ):
         """cache_ages (N,): the training samples' t - t_k (s), summarized into self.cache_age (None: unknown)."""
         super().__init__()
-        self.cache_age = None if cache_ages is None else age_summary(torch.as_tensor(cache_ages).double().numpy())
+        self.cache_age = (
+            None
+            if cache_ages is None
+            else age_summary(torch.as_tensor(cache_ages).double().numpy())
+        )
         self.cfg = as_run_config(cfg)
-        self.save_hyperparameters({"cfg": OmegaConf.to_container(self.cfg, resolve=True), "n_arms": int(n_arms),
-                                   "d_prefix": int(d_prefix)})
+        self.save_hyperparameters(
+            {
+                "cfg": OmegaConf.to_container(self.cfg, resolve=True),
+                "n_arms": int(n_arms),
+                "d_prefix": int(d_prefix),
+            }
+        )
         config = StudentConfig.from_mapping(self.cfg.student)
         self.student = CorrectionStudent(config, n_arms, d_prefix)
         pose_dim = 9 * n_arms
         self.normalizer = Normalizer(10 * n_arms, 10 * n_arms, 6 * n_arms)
         if normalizer_state is not None:
             self.normalizer.load_state_dict(normalizer_state)
-        self.register_buffer("weights", temporal_weights(float(self.cfg.distill.beta), config.K), persistent=False)
+        self.register_buffer(
+            "weights", temporal_weights(float(self.cfg.distill.beta), config.K), persistent=False
+        )
         self.outputs = self._outputs()
-        self.fve = torch.nn.ModuleDict({name: ExplainedVariance(config.K, pose_dim) for name in self.outputs})
+        self.fve = torch.nn.ModuleDict(
+            {name: ExplainedVariance(config.K, pose_dim) for name in self.outputs}
+        )
 
     def _outputs(self) -> tuple[str, ...]:
         """Which (prediction, target) pairs this variant trains: force+delay, sum, or full."""
         if self.cfg.distill.prediction == "full_action":
             if self.cfg.student.heads != "single":
-                raise ValueError("distill.prediction=full_action needs student.heads=single (one output)")
+                raise ValueError(
+                    "distill.prediction=full_action needs student.heads=single (one output)"
+                )
             return ("full",)
         if self.cfg.distill.prediction != "corrections":
-            raise ValueError(f"distill.prediction must be corrections or full_action, got {self.cfg.distill.prediction!r}")
+            raise ValueError(
+                f"distill.prediction must be corrections or full_action, got {self.cfg.distill.prediction!r}"
+            )
         return ("sum",) if self.cfg.student.heads == "single" else ("force", "delay")
 
     def forward(self, batch: dict, student=None) -> tuple[torch.Tensor, torch.Tensor]:
         """The student's (dF_hat, dD_hat) on a batch: the module path, or `student` (its compiled inference path)."""
-        return (student or self.student)(batch["context"], batch["force"], batch["force_mask"], batch["state"],
-                                         batch["reference"], batch["timing"])
+        return (student or self.student)(
+            batch["context"],
+            batch["force"],
+            batch["force_mask"],
+            batch["state"],
+            batch["reference"],
+            batch["timing"],
+        )
 
     def pairs(self, batch: dict, student=None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """{output name: (prediction, target)} (B, K, 9A) for this variant."""
@@ -115,12 +148,20 @@ class StudentModule(L.LightningModule):
             return {"full": (d_force, batch["full_target"])}
         if self.outputs == ("sum",):
             return {"sum": (d_force, batch["force_target"] + batch["delay_target"])}
-        return {"force": (d_force, batch["force_target"]), "delay": (d_delay, batch["delay_target"])}
+        return {
+            "force": (d_force, batch["force_target"]),
+            "delay": (d_delay, batch["delay_target"]),
+        }
 
     def _losses(self, batch: dict, student=None) -> tuple[torch.Tensor, dict, dict]:
         pairs = self.pairs(batch, student)
-        mse = {name: weighted_mse(p, t, self.weights, batch["step_mask"]) for name, (p, t) in pairs.items()}
-        total = sum(mse[n] * (float(self.cfg.distill.lambda_delay) if n == "delay" else 1.0) for n in mse)
+        mse = {
+            name: weighted_mse(p, t, self.weights, batch["step_mask"])
+            for name, (p, t) in pairs.items()
+        }
+        total = sum(
+            mse[n] * (float(self.cfg.distill.lambda_delay) if n == "delay" else 1.0) for n in mse
+        )
         return total, mse, pairs
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -146,7 +187,9 @@ class StudentModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         for name, metric in self.fve.items():
             overall, per_step = metric.compute()
-            self.log(f"val/fve_{name}", overall, sync_dist=True)  # the metric is synced already: the mean of equals
+            self.log(
+                f"val/fve_{name}", overall, sync_dist=True
+            )  # the metric is synced already: the mean of equals
             for j, value in enumerate(per_step, start=1):
                 self.log(f"val/fve_{name}_step{j}", value, sync_dist=True)
             metric.reset()
@@ -154,8 +197,12 @@ class StudentModule(L.LightningModule):
     def configure_optimizers(self) -> dict:
         return adamw_warmup_cosine(self.student.named_parameters(), self.cfg.stage3)
 
-    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
-        clip = gradient_clip_val if gradient_clip_val is not None else float(self.cfg.stage3.grad_clip)
+    def configure_gradient_clipping(
+        self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None
+    ) -> None:
+        clip = (
+            gradient_clip_val if gradient_clip_val is not None else float(self.cfg.stage3.grad_clip)
+        )
         if clip > 0:
             self.clip_gradients(optimizer, gradient_clip_val=clip, gradient_clip_algorithm="norm")
 

@@ -59,26 +59,44 @@ def adamw_warmup_cosine(named_parameters, optim_cfg) -> dict:
     params = [(n, p) for n, p in named_parameters if p.requires_grad]
     if not params:
         raise ValueError("no trainable parameters")
-    groups = [{"params": [p for _, p in params if p.ndim >= 2], "weight_decay": float(optim_cfg.weight_decay)},
-              {"params": [p for _, p in params if p.ndim < 2], "weight_decay": 0.0}]
+    groups = [
+        {
+            "params": [p for _, p in params if p.ndim >= 2],
+            "weight_decay": float(optim_cfg.weight_decay),
+        },
+        {"params": [p for _, p in params if p.ndim < 2], "weight_decay": 0.0},
+    ]
     optimizer = torch.optim.AdamW([g for g in groups if g["params"]], lr=float(optim_cfg.lr))
-    schedule = functools.partial(warmup_cosine, warmup_steps=int(optim_cfg.warmup_steps),
-                                 max_steps=int(optim_cfg.max_steps))
+    schedule = functools.partial(
+        warmup_cosine, warmup_steps=int(optim_cfg.warmup_steps), max_steps=int(optim_cfg.max_steps)
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
-    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
+    return {
+        "optimizer": optimizer,
+        "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1},
+    }
 
 
 # --- open-loop action error ---------------------------------------------------------------------
-def open_loop_errors(normalizer: Normalizer, n_arms: int, state: torch.Tensor, pred: torch.Tensor,
-                     target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def open_loop_errors(
+    normalizer: Normalizer,
+    n_arms: int,
+    state: torch.Tensor,
+    pred: torch.Tensor,
+    target: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalized state (B, Ds) and relative chunks (B, H, Da) -> per-step translation error (B, H) in mm and
     rotation error (B, H) in degrees of the absolute TCP poses, averaged over arms. Always in float32 (no autocast)."""
     with torch.autocast(device_type=state.device.type, enabled=False):
         state, pred, target = state.float(), pred.float(), target.float()
-        s_pos, s_rot, _ = unpack(normalizer.unnormalize_states(state), n_arms)  # (B, A, 3), (B, A, 3, 3)
+        s_pos, s_rot, _ = unpack(
+            normalizer.unnormalize_states(state), n_arms
+        )  # (B, A, 3), (B, A, 3, 3)
         s_pos, s_rot = s_pos[:, None], s_rot[:, None]
         p_pred, r_pred, _ = to_absolute(s_pos, s_rot, normalizer.unnormalize_actions(pred), n_arms)
-        p_true, r_true, _ = to_absolute(s_pos, s_rot, normalizer.unnormalize_actions(target), n_arms)
+        p_true, r_true, _ = to_absolute(
+            s_pos, s_rot, normalizer.unnormalize_actions(target), n_arms
+        )
         translation = (p_pred - p_true).norm(dim=-1).mean(-1) * 1000.0
         rotation = torch.rad2deg(rotation_angle(r_pred, r_true)).mean(-1)
     return translation, rotation
@@ -91,8 +109,12 @@ class StepwiseMean(Metric):
 
     def __init__(self, horizon: int):
         super().__init__()
-        self.add_state("total", default=torch.zeros(horizon, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("count", default=torch.zeros(horizon, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state(
+            "total", default=torch.zeros(horizon, dtype=torch.float64), dist_reduce_fx="sum"
+        )
+        self.add_state(
+            "count", default=torch.zeros(horizon, dtype=torch.float64), dist_reduce_fx="sum"
+        )
 
     def update(self, values: torch.Tensor, mask: torch.Tensor) -> None:
         m = mask.to(torch.float64)
@@ -135,18 +157,25 @@ class FlowModule(L.LightningModule):
 
     def normalizer_state(self) -> dict:
         """The teacher's normalizer statistics (for DemoDataModule(cfg, normalizer_state=..., vocab=...))."""
-        return {k: v.detach().cpu().clone() for k, v in self.teacher.normalizer.state_dict().items()}
+        return {
+            k: v.detach().cpu().clone() for k, v in self.teacher.normalizer.state_dict().items()
+        }
 
     def on_train_start(self) -> None:
         if not bool(self.teacher.normalizer.fitted):
-            raise RuntimeError("the teacher's normalizer is not fitted: pass normalizer_state (the datamodule's "
-                               "normalizer.state_dict()), so the checkpoint carries the statistics of its data")
+            raise RuntimeError(
+                "the teacher's normalizer is not fitted: pass normalizer_state (the datamodule's "
+                "normalizer.state_dict()), so the checkpoint carries the statistics of its data"
+            )
 
     def _val_generator(self, batch_idx: int) -> torch.Generator:
-        return torch.Generator(device=self.device).manual_seed(int(self.cfg.run.seed) * 1_000_003 + 7919 + batch_idx)
+        return torch.Generator(device=self.device).manual_seed(
+            int(self.cfg.run.seed) * 1_000_003 + 7919 + batch_idx
+        )
 
-    def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
-               prefix=None) -> dict[str, torch.Tensor]:
+    def losses(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, prefix=None
+    ) -> dict[str, torch.Tensor]:
         """{"flow": the flow loss in self.mode} (stage 1 adds "torque" for a teacher with a torque head)."""
         return {"flow": flow_loss(self.teacher, batch, self.mode, generator, prefix=prefix)}
 
@@ -182,16 +211,30 @@ class FlowModule(L.LightningModule):
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         b = batch["actions"].shape[0]
         prefix = self.teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
-        for name, value in self.losses(batch, self._val_generator(batch_idx), prefix=prefix).items():
-            self.log(f"val/{name}_loss", value, prog_bar=name == "flow", batch_size=b, sync_dist=True)
+        for name, value in self.losses(
+            batch, self._val_generator(batch_idx), prefix=prefix
+        ).items():
+            self.log(
+                f"val/{name}_loss", value, prog_bar=name == "flow", batch_size=b, sync_dist=True
+            )
         self.extra_validation(batch, batch_idx, prefix)
         if batch_idx < int(self.cfg.trainer.eval_batches):
             g = self._val_generator(batch_idx + 100_003)
-            eps = torch.randn(batch["actions"].shape, generator=g, device=self.device, dtype=batch["actions"].dtype)
+            eps = torch.randn(
+                batch["actions"].shape,
+                generator=g,
+                device=self.device,
+                dtype=batch["actions"].dtype,
+            )
             history = (batch["force"], batch["force_mask"]) if self.mode == "conditioned" else None
             chunk = self.teacher.sample(prefix, batch["state"], history, eps, self.mode)
-            trans, rot = open_loop_errors(self.teacher.normalizer, self.teacher.n_arms, batch["state"], chunk,
-                                          batch["actions"])
+            trans, rot = open_loop_errors(
+                self.teacher.normalizer,
+                self.teacher.n_arms,
+                batch["state"],
+                chunk,
+                batch["actions"],
+            )
             self.val_translation.update(trans, batch["action_mask"])
             self.val_rotation.update(rot, batch["action_mask"])
 
@@ -200,13 +243,20 @@ class FlowModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         curves = {}
-        for name, metric in (("translation_error_mm", self.val_translation), ("rotation_error_deg", self.val_rotation)):
+        for name, metric in (
+            ("translation_error_mm", self.val_translation),
+            ("rotation_error_deg", self.val_rotation),
+        ):
             if not bool((metric.count > 0).any()):
                 continue
             overall, curve = metric.compute()
-            self.log(f"val/{name}", overall, sync_dist=True)  # the metric is synced already: the mean of equals
+            self.log(
+                f"val/{name}", overall, sync_dist=True
+            )  # the metric is synced already: the mean of equals
             for j in report_steps(curve.numel()):
-                if bool(torch.isfinite(curve[j - 1])):  # no valid sample reached step j in the eval batches
+                if bool(
+                    torch.isfinite(curve[j - 1])
+                ):  # no valid sample reached step j in the eval batches
                     self.log(f"val/{name}_step{j}", curve[j - 1], sync_dist=True)
             curves[name] = curve.cpu()
             metric.reset()
@@ -232,18 +282,28 @@ class FlowModule(L.LightningModule):
             ax.grid(alpha=0.3)
         fig.tight_layout()
         for lg in loggers:
-            lg.experiment.add_figure("val/open_loop_error_per_step", fig, global_step=self.global_step)
+            lg.experiment.add_figure(
+                "val/open_loop_error_per_step", fig, global_step=self.global_step
+            )
         plt.close(fig)
 
     def configure_optimizers(self) -> dict:
         """Each stage's module defines `trainable_named_parameters` (theta in stage 1, phi in stage 2)."""
         return adamw_warmup_cosine(self.trainable_named_parameters(), self.optim_cfg)
 
-    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+    def configure_gradient_clipping(
+        self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None
+    ) -> None:
         """Clip the gradient norm at stageN.grad_clip (a Trainer(gradient_clip_val=...) takes precedence)."""
-        clip = gradient_clip_val if gradient_clip_val is not None else float(self.optim_cfg.grad_clip)
+        clip = (
+            gradient_clip_val if gradient_clip_val is not None else float(self.optim_cfg.grad_clip)
+        )
         if clip and clip > 0:
-            self.clip_gradients(optimizer, gradient_clip_val=clip, gradient_clip_algorithm=gradient_clip_algorithm or "norm")
+            self.clip_gradients(
+                optimizer,
+                gradient_clip_val=clip,
+                gradient_clip_algorithm=gradient_clip_algorithm or "norm",
+            )
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["teacher_spec"] = self.teacher.spec()
@@ -257,11 +317,24 @@ class TeacherModule(FlowModule):
     stage = 1
     network = TemporalTeacher  # what stage 1 trains (fdl.methods.implicit_rdp.training_module: the ImplicitRDP policy)
 
-    def __init__(self, cfg, vocab: list[str], n_arms: int, n_cameras: int, normalizer_state: dict | None = None):
+    def __init__(
+        self,
+        cfg,
+        vocab: list[str],
+        n_arms: int,
+        n_cameras: int,
+        normalizer_state: dict | None = None,
+    ):
         super().__init__()
         self.cfg = as_run_config(cfg)
-        self.save_hyperparameters({"cfg": OmegaConf.to_container(self.cfg, resolve=True), "vocab": list(vocab),
-                                   "n_arms": int(n_arms), "n_cameras": int(n_cameras)})
+        self.save_hyperparameters(
+            {
+                "cfg": OmegaConf.to_container(self.cfg, resolve=True),
+                "vocab": list(vocab),
+                "n_arms": int(n_arms),
+                "n_cameras": int(n_cameras),
+            }
+        )
         self.teacher = self.network.from_config(self.cfg, list(vocab), n_arms, n_cameras)
         if normalizer_state is not None:
             self.teacher.normalizer.load_state_dict(normalizer_state)
@@ -270,13 +343,21 @@ class TeacherModule(FlowModule):
     def trainable_named_parameters(self) -> list:
         return self.teacher.theta_named_parameters()
 
-    def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
-               prefix=None) -> dict[str, torch.Tensor]:
+    def losses(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, prefix=None
+    ) -> dict[str, torch.Tensor]:
         if self.teacher.torque_head is None:
             return super().losses(batch, generator, prefix)
         terms = flow_terms(self.teacher, batch, self.mode, generator, prefix=prefix)
         torques = self.teacher.predict_torques(terms.hidden)
-        return {"flow": terms.loss, "torque": masked_mse(torques, batch["future_force"], batch["action_mask"])}
+        return {
+            "flow": terms.loss,
+            "torque": masked_mse(torques, batch["future_force"], batch["action_mask"]),
+        }
 
     def loss_weights(self) -> dict[str, float]:
-        return {"torque": float(self.cfg.model.torque_loss_weight)} if self.teacher.torque_head is not None else {}
+        return (
+            {"torque": float(self.cfg.model.torque_loss_weight)}
+            if self.teacher.torque_head is not None
+            else {}
+        )

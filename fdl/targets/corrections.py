@@ -24,8 +24,19 @@ from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.runs import write_json_atomic
 from fdl.targets.extract import ceiling, ensure_targets, load_shard
 
-SAMPLE_KEYS = ("force", "force_mask", "state", "reference", "timing", "force_target", "delay_target", "full_target",
-               "step_mask", "contact_force", "cache_age")
+SAMPLE_KEYS = (
+    "force",
+    "force_mask",
+    "state",
+    "reference",
+    "timing",
+    "force_target",
+    "delay_target",
+    "full_target",
+    "step_mask",
+    "contact_force",
+    "cache_age",
+)
 
 
 class CorrectionSamples(Dataset):
@@ -46,10 +57,14 @@ class CorrectionSamples(Dataset):
             "state": torch.cat([s["state"] for s in shards]),
             "reference": torch.cat([s["reference"] for s in shards]),
             "timing": torch.cat([s["timing"] for s in shards]),
-            "force_target": torch.cat([s["demo_force_target" if demo else "force_target"] for s in shards]),
+            "force_target": torch.cat(
+                [s["demo_force_target" if demo else "force_target"] for s in shards]
+            ),
             "delay_target": torch.cat([s["delay_target"] for s in shards]),
             "full_target": torch.cat([s["full_target"] for s in shards]),
-            "step_mask": torch.cat([s["demo_mask"] if demo else torch.ones_like(s["demo_mask"]) for s in shards]),
+            "step_mask": torch.cat(
+                [s["demo_mask"] if demo else torch.ones_like(s["demo_mask"]) for s in shards]
+            ),
             "contact_force": torch.cat([s["contact_force"] for s in shards]),
             "cache_age": torch.cat([s["timing"][:, 0] for s in shards]),
         }
@@ -71,8 +86,10 @@ class CorrectionSamples(Dataset):
 class CorrectionDataModule(DemoDataModule):
     def __init__(self, cfg: DictConfig, teacher: TemporalTeacher, teacher_ckpt: Path):
         if teacher.force_signal != "wrench":
-            raise ValueError(f"stage 3 distils a wrench-conditioned teacher; {teacher_ckpt} conditions on "
-                             f"model.force_signal={teacher.force_signal} (ta_vla), which is executed directly from stage 1")
+            raise ValueError(
+                f"stage 3 distils a wrench-conditioned teacher; {teacher_ckpt} conditions on "
+                f"model.force_signal={teacher.force_signal} (ta_vla), which is executed directly from stage 1"
+            )
         super().__init__(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
         self.teacher, self.teacher_ckpt = teacher, Path(teacher_ckpt)
 
@@ -80,11 +97,19 @@ class CorrectionDataModule(DemoDataModule):
         ids = self.train_episodes + self.val_episodes
         windows = dict(zip(ids, self.train_windows + self.val_windows, strict=True))
         episodes = {i: self.episodes[i] for i in ids}
-        self.targets_dir = ensure_targets(self.cfg, self.teacher, self.teacher_ckpt, episodes, windows,
-                                          progress=self.cfg.trainer.progress_bar)
+        self.targets_dir = ensure_targets(
+            self.cfg,
+            self.teacher,
+            self.teacher_ckpt,
+            episodes,
+            windows,
+            progress=self.cfg.trainer.progress_bar,
+        )
         shards = {i: load_shard(self.targets_dir, episodes[i].seed) for i in ids}
         self.ceiling = ceiling([shards[i] for i in self.train_episodes])
         write_json_atomic(self.targets_dir / "ceiling.json", self.ceiling)
         force_target = self.cfg.targets.force_target
-        return (CorrectionSamples([shards[i] for i in self.train_episodes], force_target),
-                CorrectionSamples([shards[i] for i in self.val_episodes], force_target))
+        return (
+            CorrectionSamples([shards[i] for i in self.train_episodes], force_target),
+            CorrectionSamples([shards[i] for i in self.val_episodes], force_target),
+        )

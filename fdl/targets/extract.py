@@ -35,7 +35,13 @@ from fdl.config.schema import ScheduleConfig
 from fdl.conventions.normalizer import measured_zero_history
 from fdl.conventions.timing import interpolate_chunk
 from fdl.data.schedule import sample_schedule, schedule_spec
-from fdl.data.windows import EpisodeWindows, contact_force_at, demonstrated_chunks, states_at, wrench_histories
+from fdl.data.windows import (
+    EpisodeWindows,
+    contact_force_at,
+    demonstrated_chunks,
+    states_at,
+    wrench_histories,
+)
 from fdl.digests import verify, write_digest
 from fdl.models.temporal_teacher import TemporalTeacher
 from fdl.runs import write_json_atomic
@@ -55,16 +61,32 @@ def cache_key(cfg: DictConfig, teacher_ckpt: Path) -> tuple[str, dict]:
         "teacher": digest,
         "schedule": schedule_spec(OmegaConf.to_container(cfg.schedule)),
         # Every target kind is extracted at once, so the choice of force target does not key the cache.
-        "targets": {k: v for k, v in OmegaConf.to_container(cfg.targets).items() if k not in ("batch_size", "force_target")},
-        "data": {k: cfg.data[k] for k in ("episodes", "collect_seed", "val_fraction", "split_seed", "image_size",
-                                           "force_history_s")},
-        "task": OmegaConf.to_container(cfg.task), "K": cfg.student.K,
+        "targets": {
+            k: v
+            for k, v in OmegaConf.to_container(cfg.targets).items()
+            if k not in ("batch_size", "force_target")
+        },
+        "data": {
+            k: cfg.data[k]
+            for k in (
+                "episodes",
+                "collect_seed",
+                "val_fraction",
+                "split_seed",
+                "image_size",
+                "force_history_s",
+            )
+        },
+        "task": OmegaConf.to_container(cfg.task),
+        "K": cfg.student.K,
     }
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16], spec
 
 
 @torch.no_grad()
-def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, cfg: DictConfig) -> dict:
+def extract_episode(
+    teacher: TemporalTeacher, episode, windows: EpisodeWindows, cfg: DictConfig
+) -> dict:
     """All correction samples of one episode (M of them, Q reference queries) as a dict of tensors.
 
     Student inputs: query (M,) index into query_prefix (Q, N, d)/query_mask (Q, N); state (M, 10A),
@@ -76,22 +98,37 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
     k_steps, horizon, pose_index = cfg.student.K, teacher.horizon, teacher.pose_index
     zero_ref = cfg.targets.reference == "zero_wrench"
     end = float(episode["action/time"][-1])
-    sched = sample_schedule(windows.time, end, ScheduleConfig.from_mapping(cfg.schedule),
-                            seed=(cfg.targets.schedule_seed, episode.seed), image_hz=d.image_hz)
+    sched = sample_schedule(
+        windows.time,
+        end,
+        ScheduleConfig.from_mapping(cfg.schedule),
+        seed=(cfg.targets.schedule_seed, episode.seed),
+        image_hz=d.image_hz,
+    )
     if len(sched) == 0:
-        raise ValueError(f"episode {episode.seed} is too short for its first reference query to become ready")
+        raise ValueError(
+            f"episode {episode.seed} is too short for its first reference query to become ready"
+        )
 
     # Query level: one prefix, state and noise per reference query k.
     n_q = sched.n_queries
     tokens, token_mask = teacher.encode_instructions([episode.instruction] * n_q)
-    prefix = teacher.encode_prefix(torch.from_numpy(windows.images[sched.query_frame]), tokens, token_mask)
+    prefix = teacher.encode_prefix(
+        torch.from_numpy(windows.images[sched.query_frame]), tokens, token_mask
+    )
     pos_k, rot_k, _, state_k = states_at(episode, sched.query_time)
     state_k = norm.normalize_states(torch.from_numpy(state_k))
     eps = torch.stack([sched.noise(k, (horizon, teacher.action_dim)) for k in range(n_q)])
-    history_len = wrench_histories(episode, windows.time[:1], d.force_history_s, d.control_hz)[0].shape[1]
+    history_len = wrench_histories(episode, windows.time[:1], d.force_history_s, d.control_hz)[
+        0
+    ].shape[1]
     if zero_ref:
-        a_ref = teacher.sample(prefix, state_k, measured_zero_history(norm, n_q, history_len), eps, "conditioned")
-    elif cfg.targets.reference == "conditioned":  # the chunk a directly executed teacher runs: on F_k at t_k
+        a_ref = teacher.sample(
+            prefix, state_k, measured_zero_history(norm, n_q, history_len), eps, "conditioned"
+        )
+    elif (
+        cfg.targets.reference == "conditioned"
+    ):  # the chunk a directly executed teacher runs: on F_k at t_k
         raw_k, mask_k = wrench_histories(episode, sched.query_time, d.force_history_s, d.control_hz)
         mask_k = torch.from_numpy(mask_k)
         history_k = (norm.normalize_wrench_history(torch.from_numpy(raw_k), mask_k), mask_k)
@@ -109,9 +146,16 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
     cond, ref = [], []
     for chunk in torch.arange(len(t)).split(cfg.targets.batch_size):
         kc = k[chunk]
-        reference_history = measured_zero_history(norm, len(chunk), history_len) if zero_ref else None
-        c, r = teacher.sample_pair(prefix.take(kc), state_t_n[chunk], (force[chunk], force_mask[chunk]), eps[kc],
-                                   reference_history=reference_history)
+        reference_history = (
+            measured_zero_history(norm, len(chunk), history_len) if zero_ref else None
+        )
+        c, r = teacher.sample_pair(
+            prefix.take(kc),
+            state_t_n[chunk],
+            (force[chunk], force_mask[chunk]),
+            eps[kc],
+            reference_history=reference_history,
+        )
         cond.append(c[:, :k_steps])
         ref.append(r[:, :k_steps])
     cond, ref = torch.cat(cond), torch.cat(ref)
@@ -125,14 +169,23 @@ def extract_episode(teacher: TemporalTeacher, episode, windows: EpisodeWindows, 
     demo, demo_mask = demonstrated_chunks(episode, t, pos_t, rot_t, k_steps, d.image_hz)
     demo = norm.normalize_actions(torch.from_numpy(demo))
     return {
-        "query_prefix": prefix.tokens, "query_mask": prefix.mask, "query_time": torch.from_numpy(sched.query_time),
-        "query": k, "time": torch.from_numpy(t), "state": state_t_n, "force": force, "force_mask": force_mask,
-        "reference": pose(ref_interp, pose_index), "timing": torch.from_numpy(sched.timing_features()).float(),
+        "query_prefix": prefix.tokens,
+        "query_mask": prefix.mask,
+        "query_time": torch.from_numpy(sched.query_time),
+        "query": k,
+        "time": torch.from_numpy(t),
+        "state": state_t_n,
+        "force": force,
+        "force_mask": force_mask,
+        "reference": pose(ref_interp, pose_index),
+        "timing": torch.from_numpy(sched.timing_features()).float(),
         "force_target": force_target(cond, ref, pose_index),
         "delay_target": delay_target(ref, ref_interp, gamma, pose_index),
         "full_target": pose(cond, pose_index) + gamma,
-        "demo_force_target": force_target(demo, ref, pose_index), "demo_mask": torch.from_numpy(demo_mask),
-        "cond": pose(cond, pose_index), "gamma": gamma,
+        "demo_force_target": force_target(demo, ref, pose_index),
+        "demo_mask": torch.from_numpy(demo_mask),
+        "cond": pose(cond, pose_index),
+        "gamma": gamma,
         "contact_force": torch.from_numpy(contact_force_at(episode, t)),
         "schedule": {name: torch.as_tensor(v) for name, v in sched.to_dict().items()},
     }
@@ -147,8 +200,14 @@ def _save_atomic(path: Path, payload: dict) -> None:
     write_digest(path)
 
 
-def ensure_targets(cfg: DictConfig, teacher: TemporalTeacher, teacher_ckpt: Path, episodes: dict[int, object],
-                   windows: dict[int, EpisodeWindows], progress: bool = True) -> Path:
+def ensure_targets(
+    cfg: DictConfig,
+    teacher: TemporalTeacher,
+    teacher_ckpt: Path,
+    episodes: dict[int, object],
+    windows: dict[int, EpisodeWindows],
+    progress: bool = True,
+) -> Path:
     """Extract (or reuse, or resume) the targets of these episodes; returns the cache directory."""
     key, spec = cache_key(cfg, teacher_ckpt)
     out = Path(cfg.run.root) / "targets" / key
@@ -187,18 +246,28 @@ def _extraction_lock(out: Path) -> Iterator[None]:
 def load_shard(directory: Path, seed: int) -> dict:
     """One episode's targets, verified against their digest."""
     path = directory / f"episode_{seed:06d}.pt"
-    verify(path, f"remove it and its .sha256 to extract that episode again ({directory} keeps the others)")
+    verify(
+        path,
+        f"remove it and its .sha256 to extract that episode again ({directory} keeps the others)",
+    )
     return torch.load(path, weights_only=True)
 
 
 def _binned(values: np.ndarray, by: np.ndarray, edges: tuple[float, ...], unit: str) -> list[dict]:
-    labels = [f"< {edges[0]} {unit}"] + [f"[{a}, {b}) {unit}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    labels = [f"< {edges[0]} {unit}"] + [
+        f"[{a}, {b}) {unit}" for a, b in zip(edges[:-1], edges[1:], strict=True)
+    ]
     labels.append(f">= {edges[-1]} {unit}")
     index = np.digitize(by, edges)
-    return [{"bin": label, "count": int((index == i).sum()),
-             "mean": float(values[index == i].mean()) if (index == i).any() else None,
-             "median": float(np.median(values[index == i])) if (index == i).any() else None}
-            for i, label in enumerate(labels)]
+    return [
+        {
+            "bin": label,
+            "count": int((index == i).sum()),
+            "mean": float(values[index == i].mean()) if (index == i).any() else None,
+            "median": float(np.median(values[index == i])) if (index == i).any() else None,
+        }
+        for i, label in enumerate(labels)
+    ]
 
 
 def ceiling(shards: list[dict]) -> dict:
@@ -211,6 +280,8 @@ def ceiling(shards: list[dict]) -> dict:
     delay_mag = cat("delay_target").abs().mean((1, 2)).numpy()
     contact = cat("contact_force").numpy()
     age = torch.cat([s["timing"][:, 0] for s in shards]).numpy()
-    return {"samples": int(len(force_mag)),
-            "force_target_by_contact": _binned(force_mag, contact, CONTACT_BINS_N, "N"),
-            "delay_target_by_cache_age": _binned(delay_mag, age, AGE_BINS_S, "s")}
+    return {
+        "samples": int(len(force_mag)),
+        "force_target_by_contact": _binned(force_mag, contact, CONTACT_BINS_N, "N"),
+        "delay_target_by_cache_age": _binned(delay_mag, age, AGE_BINS_S, "s"),
+    }

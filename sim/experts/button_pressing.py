@@ -22,7 +22,9 @@ STOP_N = 14.0  # above the stiffest spring at the stop (2100 N/m * 5.5 mm = 11.6
 HOVER = 0.03  # m above the cap top
 FINGERTIP = 0.004  # the closed fingertips reach this far below the TCP, m
 NOMINAL_STOP = NOMINAL_CLICK + OVERTRAVEL
-NOMINAL_PRESS = NOMINAL_STOP + NOMINAL_STIFFNESS * (NOMINAL_STOP + PRELOAD) / ImpedanceGains().translational
+NOMINAL_PRESS = (
+    NOMINAL_STOP + NOMINAL_STIFFNESS * (NOMINAL_STOP + PRELOAD) / ImpedanceGains().translational
+)
 MAX_PRESS = 0.03  # deepest command below the contact point
 HOLD_S = 0.3
 
@@ -40,7 +42,10 @@ class ButtonPressingExpert(Expert):
         force_up = wrench[0, 2]
         if self.phase in ("start", "pause"):
             self.approach(self.hover)
-        elif self.phase in ("descend", "dwell"):  # dwell: at the planned depth without feeling the cap yet
+        elif self.phase in (
+            "descend",
+            "dwell",
+        ):  # dwell: at the planned depth without feeling the cap yet
             goal = np.array([*self.aim, CAP_TOP + FINGERTIP - NOMINAL_PRESS])
             self.target, arrived = move_toward(self.target, goal, 0.03 * s)
             if force_up > CONTACT_N:

@@ -18,9 +18,18 @@ from sim.env import Command
 from sim.experts import register
 from sim.experts.base import DT, Expert, move_toward
 from sim.geometry import DOWN, clip, norm, rot_z
-from sim.tasks.cabinet_opening import BAR_RADIUS, DOOR_THICKNESS, DOOR_TOP, GRASP_OPENING, RADIUS, STANDOFF
+from sim.tasks.cabinet_opening import (
+    BAR_RADIUS,
+    DOOR_THICKNESS,
+    DOOR_TOP,
+    GRASP_OPENING,
+    RADIUS,
+    STANDOFF,
+)
 
-INNER_HALF_GAP = 0.003 + panda.FINGER_TRAVEL * GRASP_OPENING  # TCP to each finger pad's inner face, m
+INNER_HALF_GAP = (
+    0.003 + panda.FINGER_TRAVEL * GRASP_OPENING
+)  # TCP to each finger pad's inner face, m
 HOOK_Z = DOOR_TOP - 0.031  # TCP height with the palm just above the door top
 HOVER_Z = DOOR_TOP + 0.05
 PRELOAD = 0.006  # m the engage target goes past the nominal contact
@@ -59,7 +68,9 @@ class CabinetOpeningExpert(Expert):
                 self.goto("engage")
         elif self.phase == "engage":
             contact_x = self.bar[0] - (INNER_HALF_GAP - BAR_RADIUS) - PRELOAD
-            self.target, arrived = move_toward(self.target, np.array([contact_x, self.bar[1], HOOK_Z]), 0.02 * s)
+            self.target, arrived = move_toward(
+                self.target, np.array([contact_x, self.bar[1], HOOK_Z]), 0.02 * s
+            )
             if arrived or resisting > CONTACT_N:
                 self._start_arc()
         elif self.phase == "pull":

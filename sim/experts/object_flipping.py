@@ -31,7 +31,9 @@ EASE = 0.2  # below this fraction of the peak the push slows down
 PUSH_SPEED, EASE_SPEED, NUDGE_SPEED = 0.02, 0.012, 0.01  # m/s
 MAX_PUSH = 0.11  # longest push past the contact, m
 NUDGE = 0.02  # m pushed on without feeling the object before letting it fall
-TIP_MARGIN = np.deg2rad(10.0)  # the blind push goes this far past the tipping angle of a centred mass
+TIP_MARGIN = np.deg2rad(
+    10.0
+)  # the blind push goes this far past the tipping angle of a centred mass
 RIDE_GAIN = 0.002  # m/s of rise per N of upward force on the fingertips ...
 RIDE_N = 0.5  # ... above this force; below it they sink back at SINK_SPEED
 SINK_SPEED = 0.005  # m/s
@@ -58,7 +60,9 @@ class ObjectFlippingExpert(Expert):
         depth, height = seen_depth(obs), 2 * obj[2]
         self.back_x, self.y = obj[0] - depth / 2, obj[1]
         self.push_z = PUSH_HEIGHT * height + 0.004  # TCP height: the fingertips reach 4 mm below it
-        self.nominal_push = push_to_tip(depth, PUSH_HEIGHT * height, np.arctan2(depth, height) + TIP_MARGIN)
+        self.nominal_push = push_to_tip(
+            depth, PUSH_HEIGHT * height, np.arctan2(depth, height) + TIP_MARGIN
+        )
         self.target = obs["tcp_pos"][0].copy()
         self.force = 0.0  # filtered resistance: the object pushes the hand back (-x)
         self.peak = 0.0
@@ -71,23 +75,32 @@ class ObjectFlippingExpert(Expert):
         if self.phase in ("start", "pause"):
             self.approach(np.array([behind, self.y, self.push_z + 0.06]))
         elif self.phase == "descend":
-            self.target, arrived = move_toward(self.target, np.array([behind, self.y, self.push_z]), 0.05 * s)
+            self.target, arrived = move_toward(
+                self.target, np.array([behind, self.y, self.push_z]), 0.05 * s
+            )
             if arrived:
                 self.goto("approach")
         elif self.phase == "approach":
             touch_x = self.back_x - FINGER_HALF
-            self.target, arrived = move_toward(self.target, np.array([touch_x, self.y, self.push_z]), 0.03 * s)
+            self.target, arrived = move_toward(
+                self.target, np.array([touch_x, self.y, self.push_z]), 0.03 * s
+            )
             self.felt = self.force > CONTACT_N
             if self.felt or arrived:
                 self.contact_x = obs["tcp_pos"][0, 0] if self.felt else touch_x
                 self.goto("push")
         elif self.phase == "push":
             self._push(wrench, s)
-        elif self.phase == "nudge":  # balancing or leaning on the ledge: on until it has left the fingertips
+        elif (
+            self.phase == "nudge"
+        ):  # balancing or leaning on the ledge: on until it has left the fingertips
             self.target[0] += NUDGE_SPEED * s * DT
             if self.force > ZERO_N:
                 self.last_touch_x = self.target[0]
-            if self.target[0] - self.last_touch_x >= NUDGE or self.target[0] >= self.contact_x + MAX_PUSH:
+            if (
+                self.target[0] - self.last_touch_x >= NUDGE
+                or self.target[0] >= self.contact_x + MAX_PUSH
+            ):
                 self._retract()
         elif self.phase == "retract":
             self.target, arrived = move_toward(self.target, self.retract, 0.06 * s)

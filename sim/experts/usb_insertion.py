@@ -12,7 +12,9 @@ from sim.geometry import DOWN, clip
 from sim.tasks.usb_insertion import PLUG_LENGTH, SOCKET_TOP
 
 CONTACT_N = 2.5  # upward force that means the plug touches something
-INSERT_DEPTH = 0.013  # plug tip below the rim at the end (success needs 10 mm; the floor is at 15 mm)
+INSERT_DEPTH = (
+    0.013  # plug tip below the rim at the end (success needs 10 mm; the floor is at 15 mm)
+)
 SEARCH_FORCE_N = 3.0  # contact force held while searching
 SPIRAL_PITCH = 0.0007  # m per revolution
 SEARCH_SPEED = 0.010  # m/s along the spiral
@@ -46,7 +48,9 @@ class UsbInsertionExpert(Expert):
         elif self.phase == "search":
             r = max(self._radius(), 0.0003)
             self.spiral_angle += SEARCH_SPEED * s * DT / r
-            xy = self.aim + self._radius() * np.array([np.cos(self.spiral_angle), np.sin(self.spiral_angle)])
+            xy = self.aim + self._radius() * np.array(
+                [np.cos(self.spiral_angle), np.sin(self.spiral_angle)]
+            )
             # Regulate a light contact force: press deeper when it fades, back off when it grows.
             self.press = float(clip(self.press + 2e-5 * (SEARCH_FORCE_N - force_up), 0.0, 0.008))
             self.target = np.array([*xy, self.contact_z - self.press])

@@ -23,8 +23,12 @@ from sim.tasks.whiteboard_wiping import BOARD_TOP, ERASER_REACH, PATH_HALF
 CONTACT_N = 1.5  # upward force that means the eraser touches the board
 TARGET_N = 5.0  # normal force held while wiping
 STIFFNESS = ImpedanceGains().translational
-PLANNED_DEPTH = TARGET_N / STIFFNESS + 0.006  # descent goal below the seen surface: TARGET_N plus a search margin
-FORCE_GAIN = 0.01  # m/s of height command per N of force error (time constant 1 / (K * gain) = 0.125 s)
+PLANNED_DEPTH = (
+    TARGET_N / STIFFNESS + 0.006
+)  # descent goal below the seen surface: TARGET_N plus a search margin
+FORCE_GAIN = (
+    0.01  # m/s of height command per N of force error (time constant 1 / (K * gain) = 0.125 s)
+)
 HOVER = 0.03  # m above the board
 LEAD = 0.015  # the strokes reach this far beyond the strip, m
 WIPE_SPEED = 0.06  # m/s along the strip
@@ -36,7 +40,10 @@ class WhiteboardWipingExpert(Expert):
     def start(self, obs):
         board = obs["objects"]["board"][:3] + self.style.pose_noise * np.array([1, 1, 0])
         self.centre = board[:2].copy()
-        self.strokes = [board[:2] - np.array([0.0, PATH_HALF + LEAD]), board[:2] + np.array([0.0, PATH_HALF + LEAD])]
+        self.strokes = [
+            board[:2] - np.array([0.0, PATH_HALF + LEAD]),
+            board[:2] + np.array([0.0, PATH_HALF + LEAD]),
+        ]
         self.target = obs["tcp_pos"][0].copy()
         self.hover = np.array([*self.centre, BOARD_TOP + ERASER_REACH + HOVER])
         self.touched = False
@@ -58,7 +65,9 @@ class WhiteboardWipingExpert(Expert):
             xy, arrived = move_toward(self.target[:2], self.strokes[self.stroke], WIPE_SPEED * s)
             z = self.target[2]
             self.touched |= force_up > CONTACT_N
-            if self.touched:  # regulate the felt force: press deeper when it fades, back off when it grows
+            if (
+                self.touched
+            ):  # regulate the felt force: press deeper when it fades, back off when it grows
                 z += FORCE_GAIN * (force_up - TARGET_N) * DT
                 align_tilt(self.tilt, wrench[0])
             self.target = np.array([*xy, z])
@@ -67,7 +76,9 @@ class WhiteboardWipingExpert(Expert):
                 if self.stroke == len(self.strokes):
                     self.goto("lift")
         elif self.phase == "lift":
-            self.target, _ = move_toward(self.target, np.array([*self.target[:2], self.hover[2]]), 0.05 * s)
+            self.target, _ = move_toward(
+                self.target, np.array([*self.target[:2], self.hover[2]]), 0.05 * s
+            )
         tilt = self.tilt.tobytes()
         if tilt != self._rot_tilt:  # the eraser's rotation, rebuilt when its tilt changed
             self._rot, self._rot_tilt = rot_y(self.tilt[1]) @ rot_x(self.tilt[0]) @ DOWN, tilt

@@ -19,8 +19,10 @@ def register(cls: type[Task]) -> type[Task]:
     """Add a task class to the suite; it must declare a finite damage limit (success by forcing is failure)."""
     limit = getattr(cls, "damage_limit_n", None)
     if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit > 0):
-        raise TypeError(f"task {cls.__name__} declares damage_limit_n={limit!r}: every task needs a finite damage "
-                        "limit > 0 (N of true contact force), grounded in what the real parts tolerate")
+        raise TypeError(
+            f"task {cls.__name__} declares damage_limit_n={limit!r}: every task needs a finite damage "
+            "limit > 0 (N of true contact force), grounded in what the real parts tolerate"
+        )
     REGISTRY[cls.name] = cls
     return cls
 

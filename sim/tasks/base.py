@@ -24,6 +24,7 @@ from sim.scene import ArmMount, TaskFragment
 FLOOR_MARGIN = 0.03  # m
 FINGERTIP = 0.004  # the fingertips' bottoms below the TCP (sim/panda.py's finger boxes), m
 
+
 @dataclass
 class EpisodeParams:
     visible: dict[str, float] = field(default_factory=dict)
@@ -31,8 +32,10 @@ class EpisodeParams:
 
     def flat(self) -> dict[str, float]:
         """All parameters as one flat dict, hidden ones prefixed `hidden.`, for dataset attributes."""
-        return {**{f"visible.{k}": v for k, v in self.visible.items()},
-                **{f"hidden.{k}": v for k, v in self.hidden.items()}}
+        return {
+            **{f"visible.{k}": v for k, v in self.visible.items()},
+            **{f"hidden.{k}": v for k, v in self.hidden.items()},
+        }
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,9 @@ class Task(ABC):
 
     def __init__(self, variant: str = "default"):
         if variant not in self.variants:
-            raise ValueError(f"task {self.name!r} has no variant {variant!r}; choose one of {self.variants}")
+            raise ValueError(
+                f"task {self.name!r} has no variant {variant!r}; choose one of {self.variants}"
+            )
         self.variant = variant
         self.params = EpisodeParams()
         self.peak_force = 0.0
@@ -98,7 +103,9 @@ class Task(ABC):
         """Clear per-episode progress; tasks with more history extend it (calling super)."""
         self.peak_force = 0.0
 
-    def update(self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray) -> None:
+    def update(
+        self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray
+    ) -> None:
         """Called after every control tick with the true contact wrench (A, 6); tracks the peak force."""
         self.peak_force = max(self.peak_force, max_force_norm(contact_wrench))
 

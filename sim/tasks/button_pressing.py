@@ -71,11 +71,17 @@ class ButtonPressing(Task):
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         return EpisodeParams(
-            visible={"button_x": float(rng.uniform(0.45, 0.58)), "button_y": float(rng.uniform(-0.12, 0.12)),
-                     "start_dx": float(rng.uniform(-0.05, 0.05)), "start_dy": float(rng.uniform(-0.05, 0.05))},
-            hidden={"stiffness": float(np.exp(rng.uniform(*np.log(STIFFNESS)))),
-                    "click": float(rng.uniform(*CLICK)),
-                    "panel_offset": float(rng.uniform(-PANEL_OFFSET, PANEL_OFFSET))},
+            visible={
+                "button_x": float(rng.uniform(0.45, 0.58)),
+                "button_y": float(rng.uniform(-0.12, 0.12)),
+                "start_dx": float(rng.uniform(-0.05, 0.05)),
+                "start_dy": float(rng.uniform(-0.05, 0.05)),
+            },
+            hidden={
+                "stiffness": float(np.exp(rng.uniform(*np.log(STIFFNESS)))),
+                "click": float(rng.uniform(*CLICK)),
+                "panel_offset": float(rng.uniform(-PANEL_OFFSET, PANEL_OFFSET)),
+            },
         )
 
     def apply(self, model, data, params) -> None:

@@ -72,7 +72,11 @@ class CabinetOpening(Task):
             f'{DOOR_TOP}" size="{BAR_RADIUS}" {metal}/>{standoffs}</body>'
         )
         carcass_half = (0.15, (RADIUS + RADIUS_RANGE + FREE_EDGE) / 2, DOOR_TOP / 2)
-        carcass_pos = (t + 0.002 + carcass_half[0], (RADIUS + RADIUS_RANGE - FREE_EDGE) / 2, carcass_half[2])
+        carcass_pos = (
+            t + 0.002 + carcass_half[0],
+            (RADIUS + RADIUS_RANGE - FREE_EDGE) / 2,
+            carcass_half[2],
+        )
         # Cabinet frame: origin on the door's front face at the handle's y (placed per episode).
         cabinet = (
             f'<body name="cabinet" pos="0.6 0 0">'
@@ -89,11 +93,17 @@ class CabinetOpening(Task):
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         return EpisodeParams(
-            visible={"door_x": float(rng.uniform(0.60, 0.64)), "handle_y": float(rng.uniform(-0.08, -0.02)),
-                     "start_dx": float(rng.uniform(-0.04, 0.04)), "start_dy": float(rng.uniform(-0.04, 0.04))},
-            hidden={"radius": float(RADIUS + rng.uniform(-RADIUS_RANGE, RADIUS_RANGE)),
-                    "frictionloss": float(rng.uniform(*FRICTIONLOSS)),
-                    "damping": float(rng.uniform(*DAMPING))},
+            visible={
+                "door_x": float(rng.uniform(0.60, 0.64)),
+                "handle_y": float(rng.uniform(-0.08, -0.02)),
+                "start_dx": float(rng.uniform(-0.04, 0.04)),
+                "start_dy": float(rng.uniform(-0.04, 0.04)),
+            },
+            hidden={
+                "radius": float(RADIUS + rng.uniform(-RADIUS_RANGE, RADIUS_RANGE)),
+                "frictionloss": float(rng.uniform(*FRICTIONLOSS)),
+                "damping": float(rng.uniform(*DAMPING)),
+            },
         )
 
     def apply(self, model, data, params) -> None:
@@ -105,7 +115,9 @@ class CabinetOpening(Task):
 
     def start_pose(self, params) -> StartPose:
         v = params.visible
-        pos = np.array([self.handle_x(v) + v["start_dx"], v["handle_y"] + v["start_dy"], DOOR_TOP + 0.08])
+        pos = np.array(
+            [self.handle_x(v) + v["start_dx"], v["handle_y"] + v["start_dy"], DOOR_TOP + 0.08]
+        )
         return StartPose(pos[None], GRASP_ROT[None], np.array([GRASP_OPENING]))
 
     def lowest_contact(self) -> float:
@@ -120,8 +132,12 @@ class CabinetOpening(Task):
         """The closed door as seen at the start: its front face centre and the handle bar's top."""
         v = self.params.visible
         door_y = v["handle_y"] + (RADIUS - RADIUS_RANGE - FREE_EDGE) / 2
-        return {"cabinet": np.array([v["door_x"], door_y, (DOOR_TOP + DOOR_BOTTOM) / 2, 1.0, 0.0, 0.0, 0.0]),
-                "handle": np.array([self.handle_x(v), v["handle_y"], DOOR_TOP, 1.0, 0.0, 0.0, 0.0])}
+        return {
+            "cabinet": np.array(
+                [v["door_x"], door_y, (DOOR_TOP + DOOR_BOTTOM) / 2, 1.0, 0.0, 0.0, 0.0]
+            ),
+            "handle": np.array([self.handle_x(v), v["handle_y"], DOOR_TOP, 1.0, 0.0, 0.0, 0.0]),
+        }
 
     def door_angle(self, data: mujoco.MjData) -> float:
         """Opening angle of the door, rad (0 = closed)."""

@@ -104,11 +104,21 @@ class ObjectFlipping(Task):
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         size = rng.uniform(-SIZE_RANGE, SIZE_RANGE, 3)
         return EpisodeParams(
-            visible={"ledge_x": float(rng.uniform(0.52, 0.58)), "object_y": float(rng.uniform(-0.1, 0.1)),
-                     "start_dx": float(rng.uniform(-0.04, 0.04)), "start_dy": float(rng.uniform(-0.04, 0.04))},
-            hidden={"mass": float(rng.uniform(*MASS)), "friction": float(rng.uniform(*FRICTION)),
-                    "com_x": float(rng.uniform(*self.shape.com_x)), "com_z": float(rng.uniform(*self.shape.com_z)),
-                    "d_depth": float(size[0]), "d_width": float(size[1]), "d_height": float(size[2])},
+            visible={
+                "ledge_x": float(rng.uniform(0.52, 0.58)),
+                "object_y": float(rng.uniform(-0.1, 0.1)),
+                "start_dx": float(rng.uniform(-0.04, 0.04)),
+                "start_dy": float(rng.uniform(-0.04, 0.04)),
+            },
+            hidden={
+                "mass": float(rng.uniform(*MASS)),
+                "friction": float(rng.uniform(*FRICTION)),
+                "com_x": float(rng.uniform(*self.shape.com_x)),
+                "com_z": float(rng.uniform(*self.shape.com_z)),
+                "d_depth": float(size[0]),
+                "d_width": float(size[1]),
+                "d_height": float(size[2]),
+            },
         )
 
     def dims(self, hidden: dict[str, float]) -> tuple[float, float, float]:
@@ -128,9 +138,19 @@ class ObjectFlipping(Task):
         model.body_mass[self._body] = h["mass"]
         model.body_ipos[self._body] = (h["com_x"] * depth, 0.0, h["com_z"] * height)
         model.body_inertia[self._body] = h["mass"] * self._unit_inertia(depth, width, height)
-        mujoco.mj_setConst(model, data)  # the contact solver's mass scaling must follow the new inertia
+        mujoco.mj_setConst(
+            model, data
+        )  # the contact solver's mass scaling must follow the new inertia
         # Standing upright with its front face against the ledge's back face.
-        data.qpos[self._qadr:self._qadr + 7] = (v["ledge_x"] - depth / 2, v["object_y"], height / 2, 1, 0, 0, 0)
+        data.qpos[self._qadr : self._qadr + 7] = (
+            v["ledge_x"] - depth / 2,
+            v["object_y"],
+            height / 2,
+            1,
+            0,
+            0,
+            0,
+        )
 
     def _unit_inertia(self, depth: float, width: float, height: float) -> np.ndarray:
         """Principal inertia per kg of a solid object of these dimensions about its centre."""
@@ -142,7 +162,13 @@ class ObjectFlipping(Task):
 
     def start_pose(self, params) -> StartPose:
         v = params.visible
-        pos = np.array([v["ledge_x"] - self.shape.depth - 0.06 + v["start_dx"], v["object_y"] + v["start_dy"], 0.22])
+        pos = np.array(
+            [
+                v["ledge_x"] - self.shape.depth - 0.06 + v["start_dx"],
+                v["object_y"] + v["start_dy"],
+                0.22,
+            ]
+        )
         return StartPose(pos[None], DOWN[None], np.zeros(1))
 
     def lowest_contact(self) -> float:
@@ -152,8 +178,12 @@ class ObjectFlipping(Task):
     def objects(self, model, data) -> dict[str, np.ndarray]:
         """The upright object's centre as seen at the start, and the ledge's back edge on the table."""
         v, sh = self.params.visible, self.shape
-        return {"object": np.array([v["ledge_x"] - sh.depth / 2, v["object_y"], sh.height / 2, 1.0, 0.0, 0.0, 0.0]),
-                "ledge": np.array([v["ledge_x"], v["object_y"], 0.0, 1.0, 0.0, 0.0, 0.0])}
+        return {
+            "object": np.array(
+                [v["ledge_x"] - sh.depth / 2, v["object_y"], sh.height / 2, 1.0, 0.0, 0.0, 0.0]
+            ),
+            "ledge": np.array([v["ledge_x"], v["object_y"], 0.0, 1.0, 0.0, 0.0, 0.0]),
+        }
 
     def tilt(self, data: mujoco.MjData) -> float:
         """Angle between the object's up axis and the world's, rad."""
@@ -172,7 +202,7 @@ class ObjectFlipping(Task):
             return False  # not on its side
         if not norm(data.xpos[self._body, :2] - self.landing()) < PLACE_TOLERANCE:
             return False  # not placed
-        vel = data.qvel[self._dof:self._dof + 6]
+        vel = data.qvel[self._dof : self._dof + 6]
         settled = norm(vel[:3]) < SETTLED_SPEED and 0.1 * norm(vel[3:]) < SETTLED_SPEED
         return bool(settled and not self.damaged())
 

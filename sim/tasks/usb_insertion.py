@@ -49,8 +49,10 @@ class UsbInsertion(Task):
     def fragment(self) -> TaskFragment:
         hx, hy, depth = GEOMETRY[self.variant]
         ox, oy = hx + CLEARANCE, hy + CLEARANCE  # opening half extents
-        world = (f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}" '
-                 f'friction="0.3 0.005 0.0001" {CONTACT}')
+        world = (
+            f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}" '
+            f'friction="0.3 0.005 0.0001" {CONTACT}'
+        )
         floor_z = SOCKET_TOP - depth
         walls = [  # (pos, half size) of four walls around the opening and the floor block
             ((ox + WALL / 2, 0, SOCKET_TOP / 2), (WALL / 2, oy + WALL, SOCKET_TOP / 2)),
@@ -63,9 +65,7 @@ class UsbInsertion(Task):
             f'<geom type="box" pos="{panda._fmt(p)}" size="{panda._fmt(s)}" rgba="0.15 0.15 0.18 1" {world}/>'
             for p, s in walls
         )
-        plug = (
-            f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}" friction="0.3 0.005 0.0001" {CONTACT}'
-        )
+        plug = f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}" friction="0.3 0.005 0.0001" {CONTACT}'
         tip = panda.TCP_OFFSET + PLUG_LENGTH
         # Plug long side along the hand's y axis (world y when the hand points down).
         tool = (
@@ -73,7 +73,9 @@ class UsbInsertion(Task):
             f'rgba="0.1 0.3 0.8 1" {plug}/>'
             f'<geom name="plug" type="box" pos="0 0 {tip - 0.011}" size="{hx} {hy} 0.011" rgba="0.75 0.75 0.78 1" {plug}/>'
         )
-        return TaskFragment(worldbody=f'<body name="socket" pos="0.5 0 0">{geoms}</body>', tools={"a0_": tool})
+        return TaskFragment(
+            worldbody=f'<body name="socket" pos="0.5 0 0">{geoms}</body>', tools={"a0_": tool}
+        )
 
     def bind(self, model: mujoco.MjModel) -> None:
         self._socket = model.body("socket").id
@@ -81,15 +83,25 @@ class UsbInsertion(Task):
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         return EpisodeParams(
-            visible={"socket_x": float(rng.uniform(0.45, 0.58)), "socket_y": float(rng.uniform(-0.12, 0.12)),
-                     "start_dx": float(rng.uniform(-0.05, 0.05)), "start_dy": float(rng.uniform(-0.05, 0.05))},
-            hidden={"offset_x": float(rng.uniform(-self.max_offset, self.max_offset)),
-                    "offset_y": float(rng.uniform(-self.max_offset, self.max_offset))},
+            visible={
+                "socket_x": float(rng.uniform(0.45, 0.58)),
+                "socket_y": float(rng.uniform(-0.12, 0.12)),
+                "start_dx": float(rng.uniform(-0.05, 0.05)),
+                "start_dy": float(rng.uniform(-0.05, 0.05)),
+            },
+            hidden={
+                "offset_x": float(rng.uniform(-self.max_offset, self.max_offset)),
+                "offset_y": float(rng.uniform(-self.max_offset, self.max_offset)),
+            },
         )
 
     def apply(self, model, data, params) -> None:
         v, h = params.visible, params.hidden
-        model.body_pos[self._socket] = (v["socket_x"] + h["offset_x"], v["socket_y"] + h["offset_y"], 0.0)
+        model.body_pos[self._socket] = (
+            v["socket_x"] + h["offset_x"],
+            v["socket_y"] + h["offset_y"],
+            0.0,
+        )
 
     def start_pose(self, params) -> StartPose:
         v = params.visible
@@ -105,11 +117,16 @@ class UsbInsertion(Task):
         return SOCKET_TOP - GEOMETRY[self.variant][2] + PLUG_LENGTH
 
     def plug_tip(self, data) -> np.ndarray:
-        return data.site_xpos[self._site] + data.site_xmat[self._site].reshape(3, 3)[:, 2] * PLUG_LENGTH
+        return (
+            data.site_xpos[self._site]
+            + data.site_xmat[self._site].reshape(3, 3)[:, 2] * PLUG_LENGTH
+        )
 
     def success(self, model, data) -> bool:
         tip = self.plug_tip(data)
         socket = data.xpos[self._socket]
         hx, hy, _ = GEOMETRY[self.variant]
-        inside = abs(tip[0] - socket[0]) < hx + CLEARANCE and abs(tip[1] - socket[1]) < hy + CLEARANCE
+        inside = (
+            abs(tip[0] - socket[0]) < hx + CLEARANCE and abs(tip[1] - socket[1]) < hy + CLEARANCE
+        )
         return bool(inside and tip[2] < SOCKET_TOP - self.success_depth and not self.damaged())

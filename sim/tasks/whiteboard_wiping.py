@@ -70,10 +70,17 @@ class WhiteboardWiping(Task):
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         return EpisodeParams(
-            visible={"board_x": float(rng.uniform(0.46, 0.54)), "board_y": float(rng.uniform(-0.05, 0.05)),
-                     "start_dx": float(rng.uniform(-0.05, 0.05)), "start_dy": float(rng.uniform(-0.05, 0.05))},
-            hidden={"height_offset": float(rng.uniform(-HEIGHT_OFFSET, HEIGHT_OFFSET)),
-                    "tilt_x": float(rng.uniform(-TILT, TILT)), "tilt_y": float(rng.uniform(-TILT, TILT))},
+            visible={
+                "board_x": float(rng.uniform(0.46, 0.54)),
+                "board_y": float(rng.uniform(-0.05, 0.05)),
+                "start_dx": float(rng.uniform(-0.05, 0.05)),
+                "start_dy": float(rng.uniform(-0.05, 0.05)),
+            },
+            hidden={
+                "height_offset": float(rng.uniform(-HEIGHT_OFFSET, HEIGHT_OFFSET)),
+                "tilt_x": float(rng.uniform(-TILT, TILT)),
+                "tilt_y": float(rng.uniform(-TILT, TILT)),
+            },
         )
 
     def apply(self, model, data, params) -> None:
@@ -108,8 +115,14 @@ class WhiteboardWiping(Task):
         board_rot = data.xmat[self._board].reshape(3, 3)
         normal_force = float(force @ board_rot[:, 2])
         x, y, _ = board_rot.T @ (data.geom_xpos[self._eraser] - data.xpos[self._board])
-        if abs(x) < CELL_TOLERANCE and abs(y) < PATH_HALF and FORCE_BAND[0] <= normal_force <= FORCE_BAND[1]:
+        if (
+            abs(x) < CELL_TOLERANCE
+            and abs(y) < PATH_HALF
+            and FORCE_BAND[0] <= normal_force <= FORCE_BAND[1]
+        ):
             self.wiped[int((y + PATH_HALF) / (2 * PATH_HALF) * N_CELLS)] = True
 
     def success(self, model, data) -> bool:
-        return bool(np.count_nonzero(self.wiped) / N_CELLS >= SUCCESS_FRACTION and not self.damaged())  # the mean
+        return bool(
+            np.count_nonzero(self.wiped) / N_CELLS >= SUCCESS_FRACTION and not self.damaged()
+        )  # the mean

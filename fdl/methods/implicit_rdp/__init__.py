@@ -22,6 +22,10 @@ __all__ = ["DataModule", "Network", "TrainingModule", "sampler"]
 def sampler(cfg: DictConfig) -> Regeneration:
     """The deployment's sampler from deploy.implicit_rdp_*."""
     d = cfg.deploy
-    return Regeneration(settings=RegenerationSettings(latency_ratio=float(d.implicit_rdp_latency_ratio),
-                                             chunk_period_s=float(d.implicit_rdp_chunk_period_s),
-                                             every_ticks=int(d.implicit_rdp_regen_every_ticks)))
+    return Regeneration(
+        settings=RegenerationSettings(
+            latency_ratio=float(d.implicit_rdp_latency_ratio),
+            chunk_period_s=float(d.implicit_rdp_chunk_period_s),
+            every_ticks=int(d.implicit_rdp_regen_every_ticks),
+        )
+    )

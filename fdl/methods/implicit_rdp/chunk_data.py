@@ -35,24 +35,51 @@ from fdl.data.windows import EpisodeWindows, interpolate_pose, wrench_histories
 KEYS = BATCH_KEYS + ("virtual_target",)
 
 
-def wrench_streams(episode, times: np.ndarray, stream: ChunkForceStream) -> tuple[np.ndarray, np.ndarray]:
+def wrench_streams(
+    episode, times: np.ndarray, stream: ChunkForceStream
+) -> tuple[np.ndarray, np.ndarray]:
     """The chunk wrench streams of chunks queried at (N,) times: values (N, Ls, 6A) (0 where padded), mask (N, Ls)."""
-    return wrench_histories(episode, np.asarray(times, np.float64) + stream.lead_s, stream.window_s, stream.rate_hz)
+    return wrench_histories(
+        episode, np.asarray(times, np.float64) + stream.lead_s, stream.window_s, stream.rate_hz
+    )
 
 
-def virtual_targets(episode, times: np.ndarray, state_pos: np.ndarray, state_rot: np.ndarray, stream: ChunkForceStream,
-                    k_translation: float, k_rotation: float) -> np.ndarray:
+def virtual_targets(
+    episode,
+    times: np.ndarray,
+    state_pos: np.ndarray,
+    state_rot: np.ndarray,
+    stream: ChunkForceStream,
+    k_translation: float,
+    k_rotation: float,
+) -> np.ndarray:
     """(N, H, 10A) float32 virtual targets at t_j = t + (j-1)/f_A relative to the states (N, A, 3), (N, A, 3, 3)."""
-    steps = (np.asarray(times, np.float64)[:, None] + np.arange(stream.horizon)[None, :] / stream.image_hz).ravel()
-    pos, rot, grip = interpolate_pose(episode["proprio/time"], episode["proprio/tcp_pos"], episode["proprio/tcp_rot"],
-                                      episode["proprio/gripper"], steps)
+    steps = (
+        np.asarray(times, np.float64)[:, None]
+        + np.arange(stream.horizon)[None, :] / stream.image_hz
+    ).ravel()
+    pos, rot, grip = interpolate_pose(
+        episode["proprio/time"],
+        episode["proprio/tcp_pos"],
+        episode["proprio/tcp_rot"],
+        episode["proprio/gripper"],
+        steps,
+    )
     idx, _ = hold_index(episode["wrench/time"], steps)
     wrench = episode["wrench/estimated"][idx]  # (N H, A, 6)
-    turn = Rotation.from_rotvec(-wrench[..., 3:].reshape(-1, 3) / k_rotation).as_matrix().reshape(rot.shape)
+    turn = (
+        Rotation.from_rotvec(-wrench[..., 3:].reshape(-1, 3) / k_rotation)
+        .as_matrix()
+        .reshape(rot.shape)
+    )
     shape = (len(times), stream.horizon)
-    relative = to_relative(torch.from_numpy(state_pos)[:, None], torch.from_numpy(state_rot)[:, None],
-                           torch.from_numpy(pos - wrench[..., :3] / k_translation).unflatten(0, shape),
-                           torch.from_numpy(turn @ rot).unflatten(0, shape), torch.from_numpy(grip).unflatten(0, shape))
+    relative = to_relative(
+        torch.from_numpy(state_pos)[:, None],
+        torch.from_numpy(state_rot)[:, None],
+        torch.from_numpy(pos - wrench[..., :3] / k_translation).unflatten(0, shape),
+        torch.from_numpy(turn @ rot).unflatten(0, shape),
+        torch.from_numpy(grip).unflatten(0, shape),
+    )
     return relative.numpy().astype(np.float32)
 
 
@@ -72,22 +99,43 @@ class ImplicitRDPDataModule(DemoDataModule):
 
     def build_sets(self):
         d, m = self.cfg.data, self.cfg.model
-        self.stream = ChunkForceStream(float(d.force_history_s), int(m.horizon), float(d.image_hz), float(d.control_hz))
-        return (self._samples(self.train_windows, self.train_episodes),
-                self._samples(self.val_windows, self.val_episodes))
+        self.stream = ChunkForceStream(
+            float(d.force_history_s), int(m.horizon), float(d.image_hz), float(d.control_hz)
+        )
+        return (
+            self._samples(self.train_windows, self.train_episodes),
+            self._samples(self.val_windows, self.val_episodes),
+        )
 
     def _samples(self, windows: list[EpisodeWindows], episode_ids: list[int]) -> NamedTensors:
         k = self.cfg.model.implicit_rdp
         tensors = dict(zip(BATCH_KEYS, self._tensors(windows, episode_ids).tensors, strict=True))
-        streams = [wrench_streams(self.episodes[e], w.time, self.stream) for e, w in zip(episode_ids, windows, strict=True)]
-        targets = np.concatenate([virtual_targets(self.episodes[e], w.time, w.state_pos, w.state_rot, self.stream,
-                                                  float(k.stiffness_translation), float(k.stiffness_rotation))
-                                  for e, w in zip(episode_ids, windows, strict=True)])
+        streams = [
+            wrench_streams(self.episodes[e], w.time, self.stream)
+            for e, w in zip(episode_ids, windows, strict=True)
+        ]
+        targets = np.concatenate(
+            [
+                virtual_targets(
+                    self.episodes[e],
+                    w.time,
+                    w.state_pos,
+                    w.state_rot,
+                    self.stream,
+                    float(k.stiffness_translation),
+                    float(k.stiffness_rotation),
+                )
+                for e, w in zip(episode_ids, windows, strict=True)
+            ]
+        )
         mask = torch.from_numpy(np.concatenate([s[1] for s in streams]))
         with torch.no_grad():
             tensors["force"] = self.normalizer.normalize_wrench_history(
-                torch.from_numpy(np.concatenate([s[0] for s in streams])), mask)
+                torch.from_numpy(np.concatenate([s[0] for s in streams])), mask
+            )
             tensors["force_mask"] = mask
             pose = pose_indices(self.n_arms)
-            tensors["virtual_target"] = self.normalizer.normalize_actions(torch.from_numpy(targets))[..., pose]
+            tensors["virtual_target"] = self.normalizer.normalize_actions(
+                torch.from_numpy(targets)
+            )[..., pose]
         return NamedTensors(tensors)

@@ -36,8 +36,10 @@ from fdl.deploy.inputs import stack_rows
 from fdl.deploy.reference import Reference
 from fdl.models.prefix import Prefix
 
-NOT_IN_REALTIME = ("ImplicitRDP (method implicit_rdp) re-generates its chunk between teacher queries, which the "
-                   "real-time teacher server does not do: deploy another method")
+NOT_IN_REALTIME = (
+    "ImplicitRDP (method implicit_rdp) re-generates its chunk between teacher queries, which the "
+    "real-time teacher server does not do: deploy another method"
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,10 +51,16 @@ class RegenerationSettings:
     every_ticks: int = 1
 
     def __post_init__(self):
-        if not (0 < self.latency_ratio <= 1 and math.isfinite(self.chunk_period_s) and self.chunk_period_s > 0
-                and int(self.every_ticks) >= 1):
-            raise ValueError(f"ImplicitRDP's deployment needs 0 < latency_ratio <= 1, chunk_period_s > 0 and "
-                             f"every_ticks >= 1, got {self}")
+        if not (
+            0 < self.latency_ratio <= 1
+            and math.isfinite(self.chunk_period_s)
+            and self.chunk_period_s > 0
+            and int(self.every_ticks) >= 1
+        ):
+            raise ValueError(
+                f"ImplicitRDP's deployment needs 0 < latency_ratio <= 1, chunk_period_s > 0 and "
+                f"every_ticks >= 1, got {self}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,8 +93,10 @@ class Regeneration(ChunkSampler):
 
     def check(self, policy) -> None:
         if policy.stream is None or not policy.direct:
-            raise ValueError(f"method {policy.name!r}: re-generation within a chunk executes an ImplicitRDP policy's "
-                             "chunks directly (direct_chunks)")
+            raise ValueError(
+                f"method {policy.name!r}: re-generation within a chunk executes an ImplicitRDP policy's "
+                "chunks directly (direct_chunks)"
+            )
 
     def keep(self, policy, prefix, state, eps, t, pos, rot) -> None:
         policy.sampler_state = ChunkInputs(prefix, state, eps, float(t), pos, rot)
@@ -101,13 +111,21 @@ class Regeneration(ChunkSampler):
         network call; each is what its policy gives alone up to float rounding."""
         for p, (t, _) in zip(policies, queries, strict=True):
             if not self.regenerates_at(p, t):
-                raise RuntimeError(f"policy {policy.name!r} has no chunk to re-generate at t={t}: a chunk query "
-                                   "first, within its steps")
+                raise RuntimeError(
+                    f"policy {policy.name!r} has no chunk to re-generate at t={t}: a chunk query "
+                    "first, within its steps"
+                )
         chunks = [p.sampler_state for p in policies]
-        inputs = [p.force_input(c.query_time, h) for p, c, (_, h) in zip(policies, chunks, queries, strict=True)]
+        inputs = [
+            p.force_input(c.query_time, h)
+            for p, c, (_, h) in zip(policies, chunks, queries, strict=True)
+        ]
         force = tuple(stack_rows([x[i] for x in inputs]).to(policy.device) for i in range(2))
         prefix = Prefix.cat([c.prefix for c in chunks]) if len(chunks) > 1 else chunks[0].prefix
         state, eps = stack_rows([c.state for c in chunks]), stack_rows([c.eps for c in chunks])
         with torch.no_grad():
             out = policy.teacher.sample(prefix, state, force, eps, "conditioned").cpu()
-        return [Reference(out[i].double(), c.state_pos, c.state_rot, c.query_time) for i, c in enumerate(chunks)]
+        return [
+            Reference(out[i].double(), c.state_pos, c.state_rot, c.query_time)
+            for i, c in enumerate(chunks)
+        ]

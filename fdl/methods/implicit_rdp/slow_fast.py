@@ -65,8 +65,14 @@ class Context(NamedTuple):
 class MaskedBlock(ExpertBlock):
     """The action expert's block with masked self-attention onto given keys (then the prefix, then feed-forward)."""
 
-    def forward(self, x: torch.Tensor, h: torch.Tensor, keys: torch.Tensor, allowed: torch.Tensor,
-                prefix: Prefix) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        h: torch.Tensor,
+        keys: torch.Tensor,
+        allowed: torch.Tensor,
+        prefix: Prefix,
+    ) -> torch.Tensor:
         """x (B, N, d), h = norm_self(x), keys (B, M, d) normalized tokens x may attend where allowed (N, M)."""
         x = x + self.drop(self.self_attn(h, keys, allowed=allowed))
         x = x + self.drop(self.cross_attn(self.norm_cross(x), prefix.tokens, prefix.mask))
@@ -79,41 +85,70 @@ def causal_masks(horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
     Context tokens are [state, force_1..H], action token j attends [state, force_1..j | action_1..j]."""
     steps = torch.arange(horizon)
     context = torch.ones(1 + horizon, 1 + horizon, dtype=torch.bool).tril()
-    to_context = torch.cat([torch.ones(horizon, 1, dtype=torch.bool), steps[None, :] <= steps[:, None]], dim=1)
+    to_context = torch.cat(
+        [torch.ones(horizon, 1, dtype=torch.bool), steps[None, :] <= steps[:, None]], dim=1
+    )
     return context, torch.cat([to_context, steps[None, :] <= steps[:, None]], dim=1)
 
 
 class ImplicitRDP(nn.Module):
-    def __init__(self, model, flow, vocab: list[str], n_arms: int, n_cameras: int, force_stream: dict):
+    def __init__(
+        self, model, flow, vocab: list[str], n_arms: int, n_cameras: int, force_stream: dict
+    ):
         super().__init__()
         m = self.model_cfg = OmegaConf.merge(OmegaConf.structured(ModelConfig), model)
         self.flow_cfg = OmegaConf.merge(OmegaConf.structured(FlowConfig), flow)
         if m.architecture != ARCHITECTURE:
-            raise ValueError(f"ImplicitRDP needs model.architecture={ARCHITECTURE}, got {m.architecture}")
+            raise ValueError(
+                f"ImplicitRDP needs model.architecture={ARCHITECTURE}, got {m.architecture}"
+            )
         if m.force_encoder != "tcn":
-            raise ValueError(f"model.architecture={ARCHITECTURE} encodes force with the causal TCN: set "
-                             f"model.force_encoder=tcn (got {m.force_encoder})")
+            raise ValueError(
+                f"model.architecture={ARCHITECTURE} encodes force with the causal TCN: set "
+                f"model.force_encoder=tcn (got {m.force_encoder})"
+            )
         self.stream = ChunkForceStream(**force_stream)
         self.tokenizer = InstructionTokenizer(vocab)
         self.n_arms, self.n_cameras, self.horizon = int(n_arms), int(n_cameras), int(m.horizon)
         if self.stream.horizon != self.horizon:
-            raise ValueError(f"the force stream covers {self.stream.horizon} steps, the chunk has {self.horizon}")
+            raise ValueError(
+                f"the force stream covers {self.stream.horizon} steps, the chunk has {self.horizon}"
+            )
         self.state_dim = self.action_dim = PER_ARM * self.n_arms
-        self.force_signal = "wrench"  # its fast tokens read the TCP wrench stream (model.force_signal)
+        self.force_signal = (
+            "wrench"  # its fast tokens read the TCP wrench stream (model.force_signal)
+        )
         self.torque_head = None  # no auxiliary torque head (TA-VLA's; the teachers' interface)
         self.force_dim, self.pose_dim = WRENCH_PER_ARM * self.n_arms, POSE_PER_ARM * self.n_arms
         self.normalizer = Normalizer(self.state_dim, self.action_dim, self.force_dim)
         d = self.d_model = int(m.d_model)
-        self.prefix_encoder = PrefixEncoder(self.n_cameras, len(self.tokenizer), d, m.n_heads, m.prefix_layers,
-                                            list(m.vision_channels), m.vision_tokens, m.max_instruction_tokens, m.dropout)
+        self.prefix_encoder = PrefixEncoder(
+            self.n_cameras,
+            len(self.tokenizer),
+            d,
+            m.n_heads,
+            m.prefix_layers,
+            list(m.vision_channels),
+            m.vision_tokens,
+            m.max_instruction_tokens,
+            m.dropout,
+        )
         t = m.tcn
-        self.force_encoder = CausalTCN(self.force_dim, d, t.channels, t.kernel_size, list(t.dilations), m.dropout)
+        self.force_encoder = CausalTCN(
+            self.force_dim, d, t.channels, t.kernel_size, list(t.dilations), m.dropout
+        )
         self.state_in = nn.Linear(self.state_dim, d)
         self.action_in = nn.Linear(self.action_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
-        self.step_embedding = nn.Parameter(torch.randn(self.horizon, d) * 0.02)  # shared by force and action step j
-        self.type_embedding = nn.Parameter(torch.randn(3, d) * 0.02)  # 0 = state, 1 = force, 2 = action
-        self.blocks = nn.ModuleList(MaskedBlock(d, m.n_heads, m.dropout) for _ in range(m.expert_layers))
+        self.step_embedding = nn.Parameter(
+            torch.randn(self.horizon, d) * 0.02
+        )  # shared by force and action step j
+        self.type_embedding = nn.Parameter(
+            torch.randn(3, d) * 0.02
+        )  # 0 = state, 1 = force, 2 = action
+        self.blocks = nn.ModuleList(
+            MaskedBlock(d, m.n_heads, m.dropout) for _ in range(m.expert_layers)
+        )
         self.norm, self.head = nn.LayerNorm(d), nn.Linear(d, self.action_dim)
         self.force_norm, self.virtual_target_head = nn.LayerNorm(d), nn.Linear(d, self.pose_dim)
         context_mask, action_mask = causal_masks(self.horizon)
@@ -122,20 +157,35 @@ class ImplicitRDP(nn.Module):
         self.register_buffer("step_ends", torch.from_numpy(self.stream.step_ends), persistent=False)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, vocab: list[str], n_arms: int, n_cameras: int) -> ImplicitRDP:
+    def from_config(
+        cls, cfg: DictConfig, vocab: list[str], n_arms: int, n_cameras: int
+    ) -> ImplicitRDP:
         """From a full run config (its model and flow sections; the stream's rates from data)."""
         d = cfg.data
-        stream = {"history_s": float(d.force_history_s), "horizon": int(cfg.model.horizon),
-                  "image_hz": float(d.image_hz), "rate_hz": float(d.control_hz)}
+        stream = {
+            "history_s": float(d.force_history_s),
+            "horizon": int(cfg.model.horizon),
+            "image_hz": float(d.image_hz),
+            "rate_hz": float(d.control_hz),
+        }
         return cls(cfg.model, cfg.flow, vocab, n_arms, n_cameras, stream)
 
     def spec(self) -> dict:
         """The constructor arguments as plain containers: ImplicitRDP(**policy.spec()) rebuilds the architecture."""
         s = self.stream
-        return {"model": OmegaConf.to_container(self.model_cfg), "flow": OmegaConf.to_container(self.flow_cfg),
-                "vocab": self.vocab, "n_arms": self.n_arms, "n_cameras": self.n_cameras,
-                "force_stream": {"history_s": s.history_s, "horizon": s.horizon, "image_hz": s.image_hz,
-                                 "rate_hz": s.rate_hz}}
+        return {
+            "model": OmegaConf.to_container(self.model_cfg),
+            "flow": OmegaConf.to_container(self.flow_cfg),
+            "vocab": self.vocab,
+            "n_arms": self.n_arms,
+            "n_cameras": self.n_cameras,
+            "force_stream": {
+                "history_s": s.history_s,
+                "horizon": s.horizon,
+                "image_hz": s.image_hz,
+                "rate_hz": s.rate_hz,
+            },
+        }
 
     @property
     def vocab(self) -> list[str]:
@@ -147,7 +197,9 @@ class ImplicitRDP(nn.Module):
         device = self.step_ends.device
         return tokens.to(device), mask.to(device)
 
-    def encode_prefix(self, images: torch.Tensor, tokens: torch.Tensor, token_mask: torch.Tensor) -> Prefix:
+    def encode_prefix(
+        self, images: torch.Tensor, tokens: torch.Tensor, token_mask: torch.Tensor
+    ) -> Prefix:
         """The slow visual-language tokens E: (B, N, d) + mask; computed once per chunk."""
         return self.prefix_encoder(images, tokens, token_mask)
 
@@ -155,15 +207,21 @@ class ImplicitRDP(nn.Module):
         """The chunk's wrench stream (B, Ls, 6A) + mask (B, Ls) -> force tokens (B, H, d), token j from samples <= t_j."""
         shape = (force.shape[0], self.stream.length, self.force_dim)
         if tuple(force.shape) != shape:
-            raise ValueError(f"the chunk's wrench stream must be (B, Ls, 6A) = {shape}, got {tuple(force.shape)}")
+            raise ValueError(
+                f"the chunk's wrench stream must be (B, Ls, 6A) = {shape}, got {tuple(force.shape)}"
+            )
         return self.force_encoder.stream(force, force_mask)[:, self.step_ends]
 
-    def context(self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor, force_mask: torch.Tensor) -> Context:
+    def context(
+        self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor, force_mask: torch.Tensor
+    ) -> Context:
         """The state and force tokens through the causal layers (see the module doc); once per (re-)generation."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim) or prefix.batch_size != b:
-            raise ValueError(f"state must be (B, {self.state_dim}) with a prefix of the same batch, got "
-                             f"{tuple(state.shape)} and a prefix of {prefix.batch_size}")
+            raise ValueError(
+                f"state must be (B, {self.state_dim}) with a prefix of the same batch, got "
+                f"{tuple(state.shape)} and a prefix of {prefix.batch_size}"
+            )
         fast = self.force_tokens(force, force_mask) + self.step_embedding + self.type_embedding[1]
         x = torch.cat([(self.state_in(state) + self.type_embedding[0])[:, None], fast], dim=1)
         keys = []
@@ -173,13 +231,16 @@ class ImplicitRDP(nn.Module):
             x = block(x, h, h, self.context_mask, prefix)
         return Context(keys, self.force_norm(x[:, 1:]))
 
-    def velocity_with_context(self, prefix: Prefix, context: Context, x_tau: torch.Tensor,
-                              tau: torch.Tensor | float) -> torch.Tensor:
+    def velocity_with_context(
+        self, prefix: Prefix, context: Context, x_tau: torch.Tensor, tau: torch.Tensor | float
+    ) -> torch.Tensor:
         """v(x_tau, tau | E, S_t, force tokens) (B, H, Da); step j sees force tokens <= j and action tokens <= j."""
         b = x_tau.shape[0]
         if x_tau.shape != (b, self.horizon, self.action_dim):
-            raise ValueError(f"x_tau must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), "
-                             f"got {tuple(x_tau.shape)}")
+            raise ValueError(
+                f"x_tau must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), "
+                f"got {tuple(x_tau.shape)}"
+            )
         if not torch.is_tensor(tau) or tau.ndim == 0:
             tau = torch.as_tensor(tau, dtype=x_tau.dtype, device=x_tau.device).expand(b)
         time = flow_time_embedding(self.time_mlp, tau, self.d_model)
@@ -196,36 +257,70 @@ class ImplicitRDP(nn.Module):
     @staticmethod
     def _check_mode(mode: str) -> None:
         if mode != "conditioned":
-            raise ValueError(f"the {ARCHITECTURE} policy always reads the measured wrench (mode 'conditioned'); it has "
-                             f"no force-agnostic mode, got mode {mode!r}")
+            raise ValueError(
+                f"the {ARCHITECTURE} policy always reads the measured wrench (mode 'conditioned'); it has "
+                f"no force-agnostic mode, got mode {mode!r}"
+            )
 
-    def velocity(self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor, force_mask: torch.Tensor,
-                 x_tau: torch.Tensor, tau: torch.Tensor | float, mode: str = "conditioned") -> torch.Tensor:
+    def velocity(
+        self,
+        prefix: Prefix,
+        state: torch.Tensor,
+        force: torch.Tensor,
+        force_mask: torch.Tensor,
+        x_tau: torch.Tensor,
+        tau: torch.Tensor | float,
+        mode: str = "conditioned",
+    ) -> torch.Tensor:
         """v(x_tau, tau | E, S_t, stream) (B, H, Da): the teacher's signature (fdl.models.flow.flow_loss)."""
         self._check_mode(mode)
-        return self.velocity_with_context(prefix, self.context(prefix, state, force, force_mask), x_tau, tau)
+        return self.velocity_with_context(
+            prefix, self.context(prefix, state, force, force_mask), x_tau, tau
+        )
 
     @torch.no_grad()
-    def sample(self, prefix: Prefix, state: torch.Tensor, force_history: tuple[torch.Tensor, torch.Tensor],
-               eps: torch.Tensor, mode: str = "conditioned") -> torch.Tensor:
+    def sample(
+        self,
+        prefix: Prefix,
+        state: torch.Tensor,
+        force_history: tuple[torch.Tensor, torch.Tensor],
+        eps: torch.Tensor,
+        mode: str = "conditioned",
+    ) -> torch.Tensor:
         """A normalized relative chunk (B, H, Da) by flow.sample_steps Euler steps from eps: deterministic given
         (prefix, state, stream, eps)."""
         self._check_mode(mode)
         b = state.shape[0]
         if eps.shape != (b, self.horizon, self.action_dim):
-            raise ValueError(f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}")
+            raise ValueError(
+                f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}"
+            )
         context = self.context(prefix, state, *force_history)
-        return euler_sample(lambda x, tau: self.velocity_with_context(prefix, context, x, tau), eps,
-                            int(self.flow_cfg.sample_steps))
+        return euler_sample(
+            lambda x, tau: self.velocity_with_context(prefix, context, x, tau),
+            eps,
+            int(self.flow_cfg.sample_steps),
+        )
 
-    def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
-               prefix: Prefix | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def losses(
+        self,
+        batch: dict[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        prefix: Prefix | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(flow-matching loss, virtual-target loss) on a batch (fdl.methods.implicit_rdp.chunk_data), from one context pass.
 
         Teacher forcing: the stream holds the wrench recorded over the chunk's own window."""
         if prefix is None:
             prefix = self.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
         context = self.context(prefix, batch["state"], batch["force"], batch["force_mask"])
-        flow = flow_matching_loss(lambda x, tau: self.velocity_with_context(prefix, context, x, tau), batch["actions"],
-                                  batch["action_mask"], self.flow_cfg, generator)
-        return flow, masked_mse(self.virtual_targets(context), batch["virtual_target"], batch["action_mask"])
+        flow = flow_matching_loss(
+            lambda x, tau: self.velocity_with_context(prefix, context, x, tau),
+            batch["actions"],
+            batch["action_mask"],
+            self.flow_cfg,
+            generator,
+        )
+        return flow, masked_mse(
+            self.virtual_targets(context), batch["virtual_target"], batch["action_mask"]
+        )

@@ -24,8 +24,9 @@ class ImplicitRDPModule(TeacherModule):
     def trainable_named_parameters(self) -> list:
         return list(self.teacher.named_parameters())
 
-    def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
-               prefix=None) -> dict[str, torch.Tensor]:
+    def losses(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, prefix=None
+    ) -> dict[str, torch.Tensor]:
         flow, virtual = self.teacher.losses(batch, generator, prefix)
         return {"flow": flow, "virtual_target": virtual}
 

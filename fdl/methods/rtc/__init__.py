@@ -17,5 +17,11 @@ __all__ = ["sampler"]
 def sampler(cfg: DictConfig) -> RealTimeChunking:
     """The guided sampler from deploy.rtc_* and the chunk rate (data.image_hz)."""
     d = cfg.deploy
-    return RealTimeChunking(settings=RtcSettings(max_guidance=float(d.rtc_max_guidance), mask=str(d.rtc_mask),
-                                        chunk_hz=float(cfg.data.image_hz), latency_factor=float(d.rtc_latency_factor)))
+    return RealTimeChunking(
+        settings=RtcSettings(
+            max_guidance=float(d.rtc_max_guidance),
+            mask=str(d.rtc_mask),
+            chunk_hz=float(cfg.data.image_hz),
+            latency_factor=float(d.rtc_latency_factor),
+        )
+    )

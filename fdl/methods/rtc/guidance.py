@@ -30,8 +30,10 @@ from fdl.deploy.reference import previous_chunk_at
 from fdl.models.prefix import Prefix
 
 MASKS = ("exp", "linear", "hard")
-NOT_IN_REALTIME = ("real-time chunking (method rtc) guides each teacher query towards the previous chunk, which the "
-                   "real-time teacher server does not keep: deploy another method")
+NOT_IN_REALTIME = (
+    "real-time chunking (method rtc) guides each teacher query towards the previous chunk, which the "
+    "real-time teacher server does not keep: deploy another method"
+)
 
 
 @dataclass(frozen=True)
@@ -41,13 +43,17 @@ class RtcSettings:
     max_guidance: float = 5.0
     mask: str = "exp"
     chunk_hz: float = 30.0  # chunk step rate f_A (data.image_hz)
-    latency_factor: float = 1.0  # a guided query's cost over a plain one's (fdl bench deploy): scales its latency
+    latency_factor: float = (
+        1.0  # a guided query's cost over a plain one's (fdl bench deploy): scales its latency
+    )
 
     def __post_init__(self):
         if self.mask not in MASKS:
             raise ValueError(f"deploy.rtc_mask must be one of {MASKS}, got {self.mask!r}")
         if not (self.max_guidance >= 0 and self.chunk_hz > 0 and self.latency_factor >= 1):
-            raise ValueError(f"RTC needs max_guidance >= 0, chunk_hz > 0 and latency_factor >= 1, got {self}")
+            raise ValueError(
+                f"RTC needs max_guidance >= 0, chunk_hz > 0 and latency_factor >= 1, got {self}"
+            )
 
 
 def mask_weights(horizon: int, delay_steps: int, overlap: int, mask: str) -> torch.Tensor:
@@ -55,16 +61,30 @@ def mask_weights(horizon: int, delay_steps: int, overlap: int, mask: str) -> tor
     i = torch.arange(horizon, dtype=torch.float64)
     d, overlap = min(delay_steps, overlap), max(overlap, 0)
     c = ((overlap - i) / (overlap - d + 1)).clamp(0.0, 1.0)
-    decay = {"exp": c * torch.expm1(c) / math.expm1(1.0), "linear": c, "hard": torch.zeros(horizon, dtype=torch.float64)}
+    decay = {
+        "exp": c * torch.expm1(c) / math.expm1(1.0),
+        "linear": c,
+        "hard": torch.zeros(horizon, dtype=torch.float64),
+    }
     w = torch.where(i < d, torch.ones_like(i), decay[mask])
     return torch.where(i < overlap, w, torch.zeros_like(i))
 
 
-def guidance(previous, t_k: float, pos_k: torch.Tensor, rot_k: torch.Tensor, normalizer: Normalizer, n_arms: int,
-             horizon: int, settings: RtcSettings) -> tuple[torch.Tensor, torch.Tensor]:
+def guidance(
+    previous,
+    t_k: float,
+    pos_k: torch.Tensor,
+    rot_k: torch.Tensor,
+    normalizer: Normalizer,
+    n_arms: int,
+    horizon: int,
+    settings: RtcSettings,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(target (H, 10A), weights (H,)) for query k from the previous reference (a CachedReference: its ready time
     gives the delay; fdl.deploy.reference.previous_chunk_at reads it)."""
-    seen = previous_chunk_at(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, settings.chunk_hz)
+    seen = previous_chunk_at(
+        previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, settings.chunk_hz
+    )
     return seen.chunk, mask_weights(horizon, seen.delay_steps, seen.overlap, settings.mask).float()
 
 
@@ -81,15 +101,27 @@ class RealTimeChunking(ChunkSampler):
 
     def check(self, policy) -> None:
         if not policy.direct:
-            raise ValueError(f"method {policy.name!r}: real-time chunking guides directly executed chunks "
-                             "(direct_chunks)")
+            raise ValueError(
+                f"method {policy.name!r}: real-time chunking guides directly executed chunks "
+                "(direct_chunks)"
+            )
 
     def sample(self, policy, policies, queries, prefix, state, force, eps, mode):
         rows = []
         for i, (p, (t, obs, *_)) in enumerate(zip(policies, queries, strict=True)):
-            row_force = None if force is None else (force[0][i:i + 1], force[1][i:i + 1])
-            rows.append(self._guided(p, Prefix(prefix.tokens[i:i + 1], prefix.mask[i:i + 1]), state[i:i + 1],
-                                     row_force, eps[i:i + 1], mode, t, obs))
+            row_force = None if force is None else (force[0][i : i + 1], force[1][i : i + 1])
+            rows.append(
+                self._guided(
+                    p,
+                    Prefix(prefix.tokens[i : i + 1], prefix.mask[i : i + 1]),
+                    state[i : i + 1],
+                    row_force,
+                    eps[i : i + 1],
+                    mode,
+                    t,
+                    obs,
+                )
+            )
         return torch.cat(rows)
 
     def _guided(self, p, prefix, state, force, eps, mode, t: float, obs: dict) -> torch.Tensor:
@@ -97,6 +129,16 @@ class RealTimeChunking(ChunkSampler):
         previous = p.executor.references.peek(t)
         if previous is None:
             return p.teacher.sample(prefix, state, force, eps, mode)
-        target, weights = guidance(previous, t, *state_pose(obs), p.normalizer, p.n_arms, p.horizon, self.settings)
-        return p.teacher.sample_guided(prefix, state, force, eps, mode, target[None].to(p.device),
-                                       weights[None].to(p.device), self.settings.max_guidance)
+        target, weights = guidance(
+            previous, t, *state_pose(obs), p.normalizer, p.n_arms, p.horizon, self.settings
+        )
+        return p.teacher.sample_guided(
+            prefix,
+            state,
+            force,
+            eps,
+            mode,
+            target[None].to(p.device),
+            weights[None].to(p.device),
+            self.settings.max_guidance,
+        )

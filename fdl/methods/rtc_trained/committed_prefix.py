@@ -24,14 +24,18 @@ class CommittedPrefix(ChunkSampler):
     """Queries conditioned on the previous chunk's committed steps (see the module doc)."""
 
     chunk_hz: float = 30.0
-    not_in_realtime: str | None = ("training-time RTC (method rtc_trained) conditions each teacher query on the "
-                                   "previous chunk, which the real-time teacher server does not keep: deploy "
-                                   "another method")
+    not_in_realtime: str | None = (
+        "training-time RTC (method rtc_trained) conditions each teacher query on the "
+        "previous chunk, which the real-time teacher server does not keep: deploy "
+        "another method"
+    )
 
     def check(self, policy) -> None:
         if not policy.direct or not hasattr(policy.teacher, "sample_with_prefix"):
-            raise ValueError(f"method {policy.name!r}: training-time RTC executes a prefix-trained teacher's "
-                             "chunks directly (model.architecture=rtc_trained, direct_chunks)")
+            raise ValueError(
+                f"method {policy.name!r}: training-time RTC executes a prefix-trained teacher's "
+                "chunks directly (model.architecture=rtc_trained, direct_chunks)"
+            )
 
     def sample(self, policy, policies, queries, prefix, state, force, eps, mode):
         b, h, _ = eps.shape
@@ -40,7 +44,9 @@ class CommittedPrefix(ChunkSampler):
         for i, (p, (t, obs, *_)) in enumerate(zip(policies, queries, strict=True)):
             previous = p.executor.references.peek(t)
             if previous is not None:
-                seen = previous_chunk_at(previous, t, *state_pose(obs), p.normalizer, p.n_arms, h, self.chunk_hz)
+                seen = previous_chunk_at(
+                    previous, t, *state_pose(obs), p.normalizer, p.n_arms, h, self.chunk_hz
+                )
                 d[i] = min(seen.delay_steps, seen.overlap, h - 1)
                 committed[i] = seen.chunk.to(eps.device, eps.dtype)
         return policy.teacher.sample_with_prefix(prefix, state, force, eps, mode, committed, d)

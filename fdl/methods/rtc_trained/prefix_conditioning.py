@@ -22,14 +22,18 @@ from fdl.models.prefix import Prefix
 from fdl.models.temporal_teacher import TemporalTeacher
 
 
-def delay_steps(n: int, schedule, chunk_hz: float, horizon: int, generator: torch.Generator | None) -> torch.Tensor:
+def delay_steps(
+    n: int, schedule, chunk_hz: float, horizon: int, generator: torch.Generator | None
+) -> torch.Tensor:
     """(n,) int64 committed steps d = ceil(latency f_A), latency drawn as the schedule draws it, d < horizon."""
-    latency = (float(schedule.latency_mean_s) +
-               float(schedule.latency_jitter_s) * torch.randn(n, generator=generator, dtype=torch.float64))
+    latency = float(schedule.latency_mean_s) + float(schedule.latency_jitter_s) * torch.randn(
+        n, generator=generator, dtype=torch.float64
+    )
     latency = latency.clamp_min(float(schedule.latency_min_s))
     if float(schedule.latency_extra_max_s) > 0:
-        latency = latency + float(schedule.latency_extra_max_s) * torch.rand(n, generator=generator,
-                                                                             dtype=torch.float64)
+        latency = latency + float(schedule.latency_extra_max_s) * torch.rand(
+            n, generator=generator, dtype=torch.float64
+        )
     d = torch.ceil(latency * chunk_hz - 1e-9).long()
     return d.clamp(0, horizon - 1)
 
@@ -40,20 +44,30 @@ def prefix_times(tau: torch.Tensor, d: torch.Tensor, horizon: int) -> torch.Tens
     return torch.where(committed, torch.zeros_like(tau)[:, None], tau[:, None])
 
 
-def prefix_flow_loss(model, batch: dict[str, torch.Tensor], generator: torch.Generator | None, schedule,
-                     chunk_hz: float, prefix: Prefix | None = None) -> torch.Tensor:
+def prefix_flow_loss(
+    model,
+    batch: dict[str, torch.Tensor],
+    generator: torch.Generator | None,
+    schedule,
+    chunk_hz: float,
+    prefix: Prefix | None = None,
+) -> torch.Tensor:
     """The flow-matching loss (conditioned mode) with each sample's first d steps committed: clean in the input,
     left out of the loss. eps, tau, then d (delay_steps) are drawn from `generator` before the model runs."""
     actions = batch["actions"]
     b, h = actions.shape[:2]
-    eps = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+    eps = torch.randn(
+        actions.shape, generator=generator, device=actions.device, dtype=actions.dtype
+    )
     tau = sample_tau(b, model.flow_cfg, generator, actions.device).to(actions.dtype)
     d = delay_steps(b, schedule, chunk_hz, h, generator).to(actions.device)
     times = prefix_times(tau, d, h)
     if prefix is None:
         prefix = model.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
     x = times[..., None] * eps + (1.0 - times[..., None]) * actions
-    out = model.output(prefix, batch["state"], batch["force"], batch["force_mask"], x, times, "conditioned")
+    out = model.output(
+        prefix, batch["state"], batch["force"], batch["force_mask"], x, times, "conditioned"
+    )
     free = batch["action_mask"] & (torch.arange(h, device=actions.device)[None, :] >= d[:, None])
     return masked_mse(out.velocity, target_velocity(actions, eps), free)
 
@@ -62,9 +76,16 @@ class PrefixTeacher(TemporalTeacher):
     """The Temporal Teacher trained with committed prefixes: `sample_with_prefix` continues a committed chunk start."""
 
     @torch.no_grad()
-    def sample_with_prefix(self, prefix: Prefix, state: torch.Tensor,
-                           force_history: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor, mode: str,
-                           committed: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    def sample_with_prefix(
+        self,
+        prefix: Prefix,
+        state: torch.Tensor,
+        force_history: tuple[torch.Tensor, torch.Tensor] | None,
+        eps: torch.Tensor,
+        mode: str,
+        committed: torch.Tensor,
+        d: torch.Tensor,
+    ) -> torch.Tensor:
         """A chunk (B, H, Da) whose first d[b] steps are committed[b]'s exactly: Euler from x = eps with those steps
         held at the committed actions (flow time 0) at every step."""
         force, force_mask = (None, None) if force_history is None else force_history
@@ -79,5 +100,10 @@ class PrefixTeacher(TemporalTeacher):
             v = self.velocity_with_token(prefix, state, token, x, times, mode == "agnostic")
             return torch.where(held, torch.zeros_like(v), v)  # committed steps do not move
 
-        return torch.where(held, committed, euler_sample(velocity, torch.where(held, committed, eps),
-                                                         int(self.flow_cfg.sample_steps)))
+        return torch.where(
+            held,
+            committed,
+            euler_sample(
+                velocity, torch.where(held, committed, eps), int(self.flow_cfg.sample_steps)
+            ),
+        )

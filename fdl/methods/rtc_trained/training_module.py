@@ -20,7 +20,16 @@ class PrefixTrainingModule(TeacherModule):
 
     network = PrefixTeacher
 
-    def losses(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
-               prefix=None) -> dict[str, torch.Tensor]:
-        return {"flow": prefix_flow_loss(self.teacher, batch, generator, self.cfg.schedule,
-                                         float(self.cfg.data.image_hz), prefix)}
+    def losses(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, prefix=None
+    ) -> dict[str, torch.Tensor]:
+        return {
+            "flow": prefix_flow_loss(
+                self.teacher,
+                batch,
+                generator,
+                self.cfg.schedule,
+                float(self.cfg.data.image_hz),
+                prefix,
+            )
+        }

@@ -32,4 +32,6 @@ class BimanualExpert(Expert):
 
     @staticmethod
     def command(pos_world: np.ndarray, rot: np.ndarray, gripper) -> Command:
-        return Command(np.asarray(pos_world, float) - BASES, np.asarray(rot, float), np.asarray(gripper, float))
+        return Command(
+            np.asarray(pos_world, float) - BASES, np.asarray(rot, float), np.asarray(gripper, float)
+        )

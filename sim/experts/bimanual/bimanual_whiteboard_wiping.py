@@ -15,7 +15,15 @@ from sim.controller import ImpedanceGains
 from sim.experts import register
 from sim.experts.base import DT, move_toward
 from sim.experts.bimanual.base import BimanualExpert
-from sim.experts.whiteboard_wiping import CONTACT_N, FORCE_GAIN, HOVER, LEAD, PLANNED_DEPTH, TARGET_N, align_tilt
+from sim.experts.whiteboard_wiping import (
+    CONTACT_N,
+    FORCE_GAIN,
+    HOVER,
+    LEAD,
+    PLANNED_DEPTH,
+    TARGET_N,
+    align_tilt,
+)
 from sim.geometry import rot_x, rot_y, rotvec_to_matrix
 from sim.tasks.bimanual.bimanual_whiteboard_wiping import HAND_ROT
 from sim.tasks.whiteboard_wiping import ERASER_REACH
@@ -33,7 +41,9 @@ class BimanualWhiteboardWipingExpert(BimanualExpert):
         self.felt = np.zeros(6)
         board = obs["objects"]["board"][:3] + self.styles[1].pose_noise * np.array([1, 1, 0])
         self.centre = board.copy()
-        self.half = float(obs["objects"]["strip_end"][0] - obs["objects"]["board"][0])  # the seen strip's half length
+        self.half = float(
+            obs["objects"]["strip_end"][0] - obs["objects"]["board"][0]
+        )  # the seen strip's half length
         self.target = tcp[1].copy()
         self.touched = False
         self.tilt = np.zeros(2)
@@ -45,7 +55,10 @@ class BimanualWhiteboardWipingExpert(BimanualExpert):
         holder_rot = rotvec_to_matrix(-self.felt[3:] / GAINS.rotational) @ HAND_ROT
         s = self.styles[1].speed
         half = self.half
-        strokes = [self.centre[:2] - np.array([half + LEAD, 0.0]), self.centre[:2] + np.array([half + LEAD, 0.0])]
+        strokes = [
+            self.centre[:2] - np.array([half + LEAD, 0.0]),
+            self.centre[:2] + np.array([half + LEAD, 0.0]),
+        ]
         force_up = wrench[1, 2]
         if self.phase in ("start", "pause"):
             self.approach(np.array([*self.centre[:2], self.centre[2] + ERASER_REACH + HOVER]))
@@ -71,5 +84,6 @@ class BimanualWhiteboardWipingExpert(BimanualExpert):
             goal = np.array([*self.target[:2], self.centre[2] + ERASER_REACH + HOVER])
             self.target, _ = move_toward(self.target, goal, 0.05 * s)
         wiper_rot = rot_y(self.tilt[1]) @ rot_x(self.tilt[0]) @ HAND_ROT
-        return self.command(np.stack([holder, self.target]), np.stack([holder_rot, wiper_rot]), np.array([0.2, 0.0]))
-
+        return self.command(
+            np.stack([holder, self.target]), np.stack([holder_rot, wiper_rot]), np.array([0.2, 0.0])
+        )

@@ -48,9 +48,13 @@ class DrawerOpeningExpert(BimanualExpert):
         handle = obs["objects"]["handle"][:3] + self.styles[1].pose_noise * np.array([1, 1, 0])
         self.brace_target, self.target = tcp[0].copy(), tcp[1].copy()
         self.brace_spot = np.array([front[0] - PAD_REACH, front[1] + BRACE_Y, BRACE_Z + PAD_DROP])
-        self.gap = np.array([handle[0] + (BAR_RADIUS + STANDOFF) / 2, handle[1], BAR_Z + PEG_DROP - 0.012])
+        self.gap = np.array(
+            [handle[0] + (BAR_RADIUS + STANDOFF) / 2, handle[1], BAR_Z + PEG_DROP - 0.012]
+        )
         self.brace, self.brace_time = "approach", 0.0
-        self.felt = np.zeros(2)  # filtered: the brace's press (N, > 0) and the drawer's resistance to the pull
+        self.felt = np.zeros(
+            2
+        )  # filtered: the brace's press (N, > 0) and the drawer's resistance to the pull
         self.trim = 0.0
 
     def policy(self, obs, wrench):
@@ -68,7 +72,9 @@ class DrawerOpeningExpert(BimanualExpert):
             self.target, arrived = move_toward(self.target, goal, PULL_SPEED * s)
             if arrived:
                 self.goto("done")
-        return self.command(np.stack([self.brace_target, self.target]), np.stack([HAND_ROT, HAND_ROT]), np.zeros(2))
+        return self.command(
+            np.stack([self.brace_target, self.target]), np.stack([HAND_ROT, HAND_ROT]), np.zeros(2)
+        )
 
     def _brace(self) -> None:
         s = self.styles[0].speed
@@ -83,10 +89,16 @@ class DrawerOpeningExpert(BimanualExpert):
             goal = self.brace_spot + np.array([NOMINAL_BRACE_N / STIFFNESS, 0.0, 0.0])
             self.brace_target, arrived = move_toward(self.brace_target, goal, 0.02 * s)
             if press > CONTACT_N or arrived:
-                self.contact_x = self.brace_target[0] - (press / STIFFNESS if press > CONTACT_N else 0.0)
+                self.contact_x = self.brace_target[0] - (
+                    press / STIFFNESS if press > CONTACT_N else 0.0
+                )
                 self.brace, self.brace_time = "hold", 0.0
                 self.touched = press > CONTACT_N
-        elif self.brace == "hold" and self.touched:  # press with what the drawer resists, plus the preload
+        elif (
+            self.brace == "hold" and self.touched
+        ):  # press with what the drawer resists, plus the preload
             wanted = PRELOAD_N + max(0.0, resistance)
-            self.trim = float(np.clip(self.trim + BRACE_GAIN * (wanted - press) * DT, -BRACE_TRIM, BRACE_TRIM))
+            self.trim = float(
+                np.clip(self.trim + BRACE_GAIN * (wanted - press) * DT, -BRACE_TRIM, BRACE_TRIM)
+            )
             self.brace_target[0] = self.contact_x + wanted / STIFFNESS + self.trim

@@ -54,13 +54,18 @@ class PlugInsertionExpert(BimanualExpert):
             self.target, arrived = move_toward(self.target, goal, (0.012 if near_rim else 0.04) * s)
             if force_up > CONTACT_N:
                 self.goto("inserted" if tip_z < port[2] - 0.004 else "search")
-                self.contact_depth, self.press = port[2] - self.target[2], (SEARCH_FORCE_N + 1.0) / STIFFNESS
+                self.contact_depth, self.press = (
+                    port[2] - self.target[2],
+                    (SEARCH_FORCE_N + 1.0) / STIFFNESS,
+                )
             elif arrived:
                 self.goto("inserted")
         elif self.phase == "search":
             r = max(self._radius(), 0.0003)
             self.spiral_angle += SEARCH_SPEED * s * DT / r
-            xy = aim + self._radius() * np.array([np.cos(self.spiral_angle), np.sin(self.spiral_angle)])
+            xy = aim + self._radius() * np.array(
+                [np.cos(self.spiral_angle), np.sin(self.spiral_angle)]
+            )
             self.press = float(np.clip(self.press + 2e-5 * (SEARCH_FORCE_N - force_up), 0.0, 0.008))
             self.target = np.array([*xy, port[2] - self.contact_depth - self.press])
             if tip_z < port[2] - 0.003:
@@ -68,8 +73,11 @@ class PlugInsertionExpert(BimanualExpert):
         elif self.phase == "insert":
             goal = np.array([*self.target[:2], port[2] + PLUG_LENGTH - INSERT_DEPTH])
             self.target, _ = move_toward(self.target, goal, 0.02 * s)
-        return self.command(np.stack([holder, self.target]), np.stack([HAND_ROT, HAND_ROT]),
-                            np.array([HOLDER_OPENING, 0.0]))
+        return self.command(
+            np.stack([holder, self.target]),
+            np.stack([HAND_ROT, HAND_ROT]),
+            np.array([HOLDER_OPENING, 0.0]),
+        )
 
     def _radius(self) -> float:
         return SPIRAL_PITCH * self.spiral_angle / (2 * np.pi)

@@ -14,7 +14,14 @@ from sim.controller import ImpedanceGains
 from sim.experts import register
 from sim.experts.base import DT, move_toward
 from sim.experts.bimanual.base import BimanualExpert
-from sim.tasks.bimanual.plug_removal import GRIP_DEPTH, GRIP_OPENING, HAND_ROT, HOLD_Y, LIFTED, PAD_DROP
+from sim.tasks.bimanual.plug_removal import (
+    GRIP_DEPTH,
+    GRIP_OPENING,
+    HAND_ROT,
+    HOLD_Y,
+    LIFTED,
+    PAD_DROP,
+)
 
 STIFFNESS = ImpedanceGains().translational
 CONTACT_N = 1.5
@@ -37,7 +44,9 @@ class PlugRemovalExpert(BimanualExpert):
         self.spot = np.array([strip[0], strip[1] + HOLD_Y, strip[2] + PAD_DROP])
         self.grip = np.array([plug[0], plug[1], plug[2] - GRIP_DEPTH])
         self.holder, self.holder_time, self.touched = "approach", 0.0, False
-        self.felt = np.zeros(2)  # filtered: the holder's press (N, > 0) and the plug's resistance to the pull
+        self.felt = np.zeros(
+            2
+        )  # filtered: the holder's press (N, > 0) and the plug's resistance to the pull
         self.trim = 0.0
         self.opening = GRIP_OPENING
 
@@ -60,24 +69,33 @@ class PlugRemovalExpert(BimanualExpert):
             self.target, arrived = move_toward(self.target, goal, PULL_SPEED * s)
             if arrived:
                 self.goto("done")
-        return self.command(np.stack([self.hold_target, self.target]), np.stack([HAND_ROT, HAND_ROT]),
-                            np.array([0.0, self.opening]))
+        return self.command(
+            np.stack([self.hold_target, self.target]),
+            np.stack([HAND_ROT, HAND_ROT]),
+            np.array([0.0, self.opening]),
+        )
 
     def _hold(self) -> None:
         s = self.styles[0].speed
         self.holder_time += DT
         press, resistance = self.felt
         if self.holder == "approach":
-            self.hold_target, arrived = move_toward(self.hold_target, self.spot + np.array([0.0, 0.0, 0.03]), 0.1 * s)
+            self.hold_target, arrived = move_toward(
+                self.hold_target, self.spot + np.array([0.0, 0.0, 0.03]), 0.1 * s
+            )
             if arrived and self.holder_time > self.styles[0].pause:
                 self.holder, self.holder_time = "press", 0.0
         elif self.holder == "press":
             goal = self.spot - np.array([0.0, 0.0, NOMINAL_HOLD_N / STIFFNESS])
             self.hold_target, arrived = move_toward(self.hold_target, goal, 0.02 * s)
             if press > CONTACT_N or arrived:
-                self.contact_z = self.hold_target[2] + (press / STIFFNESS if press > CONTACT_N else 0.0)
+                self.contact_z = self.hold_target[2] + (
+                    press / STIFFNESS if press > CONTACT_N else 0.0
+                )
                 self.holder, self.holder_time, self.touched = "hold", 0.0, press > CONTACT_N
         elif self.holder == "hold" and self.touched:
             wanted = PRELOAD_N + max(0.0, resistance)
-            self.trim = float(np.clip(self.trim + HOLD_GAIN * (wanted - press) * DT, -HOLD_TRIM, HOLD_TRIM))
+            self.trim = float(
+                np.clip(self.trim + HOLD_GAIN * (wanted - press) * DT, -HOLD_TRIM, HOLD_TRIM)
+            )
             self.hold_target[2] = self.contact_z - wanted / STIFFNESS - self.trim

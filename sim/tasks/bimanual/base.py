@@ -30,10 +30,17 @@ from sim.tasks.base import Task
 
 ARM_Y = 0.3  # m, each base's distance from the table's centre line
 SEPARATION_Y = 0.0  # world y of the plane between the two arms' workspaces
-SEPARATION_MARGIN = 0.03  # m, each TCP stays this far on its own side (a 6 cm corridor between the hands)
+SEPARATION_MARGIN = (
+    0.03  # m, each TCP stays this far on its own side (a 6 cm corridor between the hands)
+)
 ARMS = (
     ArmMount("a0_", (0.0, -ARM_Y, 0.0)),
-    ArmMount("a1_", (0.0, ARM_Y, 0.0), contype=panda.SECOND_ARM_CONTYPE, conaffinity=panda.SECOND_ARM_CONAFFINITY),
+    ArmMount(
+        "a1_",
+        (0.0, ARM_Y, 0.0),
+        contype=panda.SECOND_ARM_CONTYPE,
+        conaffinity=panda.SECOND_ARM_CONAFFINITY,
+    ),
 )
 
 
@@ -41,7 +48,9 @@ def subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
     """Ids of body `root` and all its descendants."""
     inside = np.zeros(model.nbody, bool)
     inside[root] = True
-    for body in range(root + 1, model.nbody):  # MuJoCo orders bodies depth first: parents before children
+    for body in range(
+        root + 1, model.nbody
+    ):  # MuJoCo orders bodies depth first: parents before children
         inside[body] = inside[model.body_parentid[body]]
     return np.flatnonzero(inside)
 
@@ -50,7 +59,9 @@ class BimanualTask(Task):
     """A task for both arms of the platform. Subclasses call `super().bind(model)` and may name `working_tools`."""
 
     arms = ARMS
-    working_tools: tuple[str, ...] = ()  # geom names of tools (on different arms) meant to touch each other
+    working_tools: tuple[
+        str, ...
+    ] = ()  # geom names of tools (on different arms) meant to touch each other
 
     def bind(self, model: mujoco.MjModel) -> None:
         arm_of_body = np.full(model.nbody, -1)

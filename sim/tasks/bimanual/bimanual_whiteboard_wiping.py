@@ -26,7 +26,14 @@ from sim.scene import TaskFragment
 from sim.tasks import register
 from sim.tasks.base import EpisodeParams, StartPose
 from sim.tasks.bimanual.base import ARMS, BimanualTask
-from sim.tasks.whiteboard_wiping import DAMAGE_N, ERASER_HALF, ERASER_REACH, FELT, FORCE_BAND, SUCCESS_FRACTION
+from sim.tasks.whiteboard_wiping import (
+    DAMAGE_N,
+    ERASER_HALF,
+    ERASER_REACH,
+    FELT,
+    FORCE_BAND,
+    SUCCESS_FRACTION,
+)
 
 REACH = 0.20  # board centre from the holder's TCP along world +y, m
 BOARD_TOP = 0.005  # nominal board surface above the holder's TCP, m
@@ -89,19 +96,30 @@ class BimanualWhiteboardWiping(BimanualTask):
         self._holder_site = model.site("a0_tcp").id
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
-        hidden = {"height_offset": float(rng.uniform(-HEIGHT_OFFSET, HEIGHT_OFFSET)),
-                  "tilt_x": float(rng.uniform(-TILT, TILT)), "tilt_y": float(rng.uniform(-TILT, TILT))}
+        hidden = {
+            "height_offset": float(rng.uniform(-HEIGHT_OFFSET, HEIGHT_OFFSET)),
+            "tilt_x": float(rng.uniform(-TILT, TILT)),
+            "tilt_y": float(rng.uniform(-TILT, TILT)),
+        }
         return EpisodeParams(
-            visible={"hold_x": float(rng.uniform(0.46, 0.54)), "hold_y": float(rng.uniform(-0.12, -0.08)),
-                     "hold_z": float(rng.uniform(*HOLD_Z)),
-                     "start_dx": float(rng.uniform(-0.04, 0.04)), "start_dy": float(rng.uniform(-0.02, 0.03))},
+            visible={
+                "hold_x": float(rng.uniform(0.46, 0.54)),
+                "hold_y": float(rng.uniform(-0.12, -0.08)),
+                "hold_z": float(rng.uniform(*HOLD_Z)),
+                "start_dx": float(rng.uniform(-0.04, 0.04)),
+                "start_dy": float(rng.uniform(-0.02, 0.03)),
+            },
             hidden=hidden,
         )
 
     def apply(self, model, data, params) -> None:
         h = params.hidden
         # Tilts about world x (= hand y) and world y (= hand x); the hand's z points down, so up is -z.
-        model.body_pos[self._board] = (REACH, 0.0, panda.TCP_OFFSET - BOARD_TOP - h["height_offset"])
+        model.body_pos[self._board] = (
+            REACH,
+            0.0,
+            panda.TCP_OFFSET - BOARD_TOP - h["height_offset"],
+        )
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, (rot_x(h["tilt_y"]) @ rot_y(-h["tilt_x"])).ravel())
         model.body_quat[self._board] = quat
@@ -121,9 +139,13 @@ class BimanualWhiteboardWiping(BimanualTask):
         rot = site.xmat.reshape(3, 3)
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, rot.ravel())
-        end = site.xpos + rot @ np.array([REACH, self.path_half, -BOARD_TOP])  # the strip's +x end (board sizes differ)
-        return {"board": np.concatenate([site.xpos + rot @ np.array([REACH, 0.0, -BOARD_TOP]), quat]),
-                "strip_end": np.concatenate([end, quat])}
+        end = site.xpos + rot @ np.array(
+            [REACH, self.path_half, -BOARD_TOP]
+        )  # the strip's +x end (board sizes differ)
+        return {
+            "board": np.concatenate([site.xpos + rot @ np.array([REACH, 0.0, -BOARD_TOP]), quat]),
+            "strip_end": np.concatenate([end, quat]),
+        }
 
     def lowest_contact(self) -> float:
         """The felt on the strip's lowest point: the board held lowest, set low in the grip and tilted most."""
@@ -143,10 +165,16 @@ class BimanualWhiteboardWiping(BimanualTask):
     def update(self, model, data, contact_wrench) -> None:
         super().update(model, data, contact_wrench)
         centre, rot = self.board_frame(data)
-        normal_force = float(contact_wrench[1, :3] @ rot[:, 2])  # the board pushes the eraser along its normal
+        normal_force = float(
+            contact_wrench[1, :3] @ rot[:, 2]
+        )  # the board pushes the eraser along its normal
         x, y, _ = rot.T @ (data.geom_xpos[self._eraser] - centre)
         half = self.path_half
-        if abs(x) < CELL_TOLERANCE and abs(y) < half and FORCE_BAND[0] <= normal_force <= FORCE_BAND[1]:
+        if (
+            abs(x) < CELL_TOLERANCE
+            and abs(y) < half
+            and FORCE_BAND[0] <= normal_force <= FORCE_BAND[1]
+        ):
             self.wiped[min(int((y + half) / (2 * half) * N_CELLS), N_CELLS - 1)] = True
 
     def success(self, model, data) -> bool:

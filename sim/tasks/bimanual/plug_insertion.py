@@ -24,7 +24,9 @@ from sim.tasks.base import EpisodeParams, StartPose
 from sim.tasks.bimanual.base import ARMS, BimanualTask
 
 CLEARANCE = 0.0004  # per side, m
-CONTACT = 'solref="0.01 1" solimp="0.95 0.99 0.001"'  # slightly compliant plastic contact (usb_insertion)
+CONTACT = (
+    'solref="0.01 1" solimp="0.95 0.99 0.001"'  # slightly compliant plastic contact (usb_insertion)
+)
 WALL = 0.012
 DEPTH = 0.015  # port depth, m
 BAR_THICKNESS = 0.03
@@ -46,8 +48,16 @@ class PlugInsertion(BimanualTask):
     instruction = "hold the socket steady and insert the plug"
     time_limit = 14.0
     damage_limit_n = DAMAGE_N
-    working_tools = ("plug", "plug_housing", "socket_wall0", "socket_wall1", "socket_wall2", "socket_wall3",
-                     "socket_floor", "socket_bar")
+    working_tools = (
+        "plug",
+        "plug_housing",
+        "socket_wall0",
+        "socket_wall1",
+        "socket_wall2",
+        "socket_wall3",
+        "socket_floor",
+        "socket_bar",
+    )
 
     def fragment(self) -> TaskFragment:
         holder, inserter = ARMS
@@ -62,22 +72,30 @@ class PlugInsertion(BimanualTask):
             ((0, oy + WALL / 2, t / 2), (ox, WALL / 2, t / 2)),
             ((0, -oy - WALL / 2, t / 2), (ox, WALL / 2, t / 2)),
         ]
-        geoms = "".join(f'<geom name="socket_wall{i}" type="box" pos="{panda._fmt(p)}" size="{panda._fmt(s)}" {bits}/>'
-                        for i, (p, s) in enumerate(walls))
-        geoms += (f'<geom name="socket_floor" type="box" pos="0 0 {(DEPTH + t) / 2}" size="{ox} {oy} {(t - DEPTH) / 2}" '
-                  f'{bits}/>')
+        geoms = "".join(
+            f'<geom name="socket_wall{i}" type="box" pos="{panda._fmt(p)}" size="{panda._fmt(s)}" {bits}/>'
+            for i, (p, s) in enumerate(walls)
+        )
+        geoms += (
+            f'<geom name="socket_floor" type="box" pos="0 0 {(DEPTH + t) / 2}" size="{ox} {oy} {(t - DEPTH) / 2}" '
+            f"{bits}/>"
+        )
         bar_start, bar_end = -REACH - 0.012, -ox - WALL
-        geoms += (f'<geom name="socket_bar" type="box" pos="{(bar_start + bar_end) / 2} 0 {t / 2}" '
-                  f'size="{(bar_end - bar_start) / 2} 0.006 {t / 2}" {bits}/>')
-        socket = (f'<body name="socket" pos="{REACH} 0 {panda.TCP_OFFSET - BAR_TOP}">'
-                  f'<inertial pos="0 0 {t / 2}" mass="0.15" diaginertia="3e-4 3e-4 3e-5"/>{geoms}</body>')
+        geoms += (
+            f'<geom name="socket_bar" type="box" pos="{(bar_start + bar_end) / 2} 0 {t / 2}" '
+            f'size="{(bar_end - bar_start) / 2} 0.006 {t / 2}" {bits}/>'
+        )
+        socket = (
+            f'<body name="socket" pos="{REACH} 0 {panda.TCP_OFFSET - BAR_TOP}">'
+            f'<inertial pos="0 0 {t / 2}" mass="0.15" diaginertia="3e-4 3e-4 3e-5"/>{geoms}</body>'
+        )
         plug_bits = f'{inserter.tool_bits} friction="0.3 0.005 0.0001" {CONTACT}'
         tip = panda.TCP_OFFSET + PLUG_LENGTH
         plug = (
             f'<geom name="plug_housing" type="box" pos="0 0 {panda.TCP_OFFSET - 0.004}" size="0.005 0.009 0.012" '
             f'rgba="0.1 0.3 0.8 1" {plug_bits}/>'
             f'<geom name="plug" type="box" pos="0 0 {tip - 0.011}" size="{hx} {hy} 0.011" rgba="0.75 0.75 0.78 1" '
-            f'{plug_bits}/>'
+            f"{plug_bits}/>"
         )
         return TaskFragment(tools={holder.prefix: socket, inserter.prefix: plug})
 
@@ -89,16 +107,26 @@ class PlugInsertion(BimanualTask):
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         return EpisodeParams(
-            visible={"hold_x": float(rng.uniform(0.46, 0.56)), "hold_y": float(rng.uniform(-0.11, -0.07)),
-                     "hold_z": float(rng.uniform(0.13, 0.18)),
-                     "start_dx": float(rng.uniform(-0.04, 0.04)), "start_dy": float(rng.uniform(-0.01, 0.04))},
-            hidden={"offset_x": float(rng.uniform(-MAX_OFFSET, MAX_OFFSET)),
-                    "offset_y": float(rng.uniform(-MAX_OFFSET, MAX_OFFSET))},
+            visible={
+                "hold_x": float(rng.uniform(0.46, 0.56)),
+                "hold_y": float(rng.uniform(-0.11, -0.07)),
+                "hold_z": float(rng.uniform(0.13, 0.18)),
+                "start_dx": float(rng.uniform(-0.04, 0.04)),
+                "start_dy": float(rng.uniform(-0.01, 0.04)),
+            },
+            hidden={
+                "offset_x": float(rng.uniform(-MAX_OFFSET, MAX_OFFSET)),
+                "offset_y": float(rng.uniform(-MAX_OFFSET, MAX_OFFSET)),
+            },
         )
 
     def apply(self, model, data, params) -> None:
         h = params.hidden  # hand x = world y, hand y = world x
-        model.body_pos[self._socket] = (REACH + h["offset_y"], h["offset_x"], panda.TCP_OFFSET - BAR_TOP)
+        model.body_pos[self._socket] = (
+            REACH + h["offset_y"],
+            h["offset_x"],
+            panda.TCP_OFFSET - BAR_TOP,
+        )
 
     def start_pose(self, params) -> StartPose:
         v = params.visible

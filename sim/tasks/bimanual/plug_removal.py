@@ -27,7 +27,11 @@ from sim.tasks.bimanual.base import ARMS, BimanualTask
 
 STRIP_HALF = (0.03, 0.16, 0.0175)  # power strip box half extents (x, y along its length, z), m
 PLUG_Y, HOLD_Y = 0.09, -0.09  # plug socket and holding spot along the strip (strip frame), m
-PLUG_HALF = (0.022, 0.012, 0.0125)  # the plug body above the strip (its 44 mm side between the fingers, world x)
+PLUG_HALF = (
+    0.022,
+    0.012,
+    0.0125,
+)  # the plug body above the strip (its 44 mm side between the fingers, world x)
 PAD_HALF = (0.02, 0.02, 0.006)  # holder's rubber pad below its TCP
 PAD_DROP = 0.016  # pad face below the holder's TCP, m
 GRIP_DEPTH = 0.012  # the puller's TCP below the plug top when gripping, m
@@ -63,14 +67,18 @@ class PlugRemoval(BimanualTask):
         )
         strip = (
             '<body name="strip" pos="0.5 0 0">'
-            + "".join(f'<joint name="strip_{a}" type="slide" axis="{v}" damping="0.5"/>'
-                      for a, v in (("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1")))
+            + "".join(
+                f'<joint name="strip_{a}" type="slide" axis="{v}" damping="0.5"/>'
+                for a, v in (("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1"))
+            )
             + f'<geom name="strip" type="box" pos="0 0 {STRIP_HALF[2]}" size="{panda._fmt(STRIP_HALF)}" mass="0.4" '
             f'friction="0.3 0.005 0.0001" solref="0.02 1" rgba="0.2 0.2 0.22 1" {world}/>{plug}</body>'
         )
-        pad = (f'<geom name="pad" type="box" pos="0 0 {panda.TCP_OFFSET + PAD_DROP - PAD_HALF[2]}" '
-               f'size="{panda._fmt(PAD_HALF)}" friction="1.0 0.005 0.0001" solref="0.01 1" rgba="0.1 0.1 0.1 1" '
-               f'{holder.tool_bits}/>')
+        pad = (
+            f'<geom name="pad" type="box" pos="0 0 {panda.TCP_OFFSET + PAD_DROP - PAD_HALF[2]}" '
+            f'size="{panda._fmt(PAD_HALF)}" friction="1.0 0.005 0.0001" solref="0.01 1" rgba="0.1 0.1 0.1 1" '
+            f"{holder.tool_bits}/>"
+        )
         return TaskFragment(worldbody=strip, tools={holder.prefix: pad})
 
     def bind(self, model: mujoco.MjModel) -> None:
@@ -83,10 +91,17 @@ class PlugRemoval(BimanualTask):
 
     def sample(self, rng: np.random.Generator) -> EpisodeParams:
         return EpisodeParams(
-            visible={"strip_x": float(rng.uniform(0.46, 0.54)), "strip_y": float(rng.uniform(-0.02, 0.02)),
-                     "start_dx": float(rng.uniform(-0.03, 0.03)), "start_dy": float(rng.uniform(-0.02, 0.02))},
-            hidden={"retention": float(rng.uniform(*RETENTION)), "mass": float(rng.uniform(*MASS)),
-                    "mu": float(rng.uniform(*MU))},
+            visible={
+                "strip_x": float(rng.uniform(0.46, 0.54)),
+                "strip_y": float(rng.uniform(-0.02, 0.02)),
+                "start_dx": float(rng.uniform(-0.03, 0.03)),
+                "start_dy": float(rng.uniform(-0.02, 0.02)),
+            },
+            hidden={
+                "retention": float(rng.uniform(*RETENTION)),
+                "mass": float(rng.uniform(*MASS)),
+                "mu": float(rng.uniform(*MU)),
+            },
         )
 
     def apply(self, model, data, params) -> None:
@@ -101,7 +116,9 @@ class PlugRemoval(BimanualTask):
         strip = np.array([v["strip_x"], v["strip_y"], 0.0])
         top = 2 * STRIP_HALF[2]
         holder = strip + np.array([v["start_dx"], HOLD_Y, top + PAD_DROP + 0.06])
-        puller = strip + np.array([v["start_dx"], PLUG_Y + v["start_dy"], top + 2 * PLUG_HALF[2] + 0.08])
+        puller = strip + np.array(
+            [v["start_dx"], PLUG_Y + v["start_dy"], top + 2 * PLUG_HALF[2] + 0.08]
+        )
         pos = np.stack([self.to_base(ARMS[0], holder), self.to_base(ARMS[1], puller)])
         return StartPose(pos, np.stack([HAND_ROT, HAND_ROT]), np.array([0.0, GRIP_OPENING]))
 
@@ -109,8 +126,12 @@ class PlugRemoval(BimanualTask):
         """The strip (centre of its top face) and the plug (centre of its top) as the cameras see them at the start."""
         v = self.params.visible
         top = 2 * STRIP_HALF[2]
-        return {"strip": np.array([v["strip_x"], v["strip_y"], top, 1.0, 0.0, 0.0, 0.0]),
-                "plug": np.array([v["strip_x"], v["strip_y"] + PLUG_Y, top + 2 * PLUG_HALF[2], 1.0, 0.0, 0.0, 0.0])}
+        return {
+            "strip": np.array([v["strip_x"], v["strip_y"], top, 1.0, 0.0, 0.0, 0.0]),
+            "plug": np.array(
+                [v["strip_x"], v["strip_y"] + PLUG_Y, top + 2 * PLUG_HALF[2], 1.0, 0.0, 0.0, 0.0]
+            ),
+        }
 
     def lowest_contact(self) -> float:
         """The holder's TCP with its pad on the strip (the puller grips higher)."""
@@ -130,10 +151,16 @@ class PlugRemoval(BimanualTask):
     def update(self, model, data, contact_wrench) -> None:
         super().update(model, data, contact_wrench)
         self.max_displacement = max(self.max_displacement, self.displacement(data))
-        data.qfrc_applied[self._plug_dof] = -self.params.hidden["retention"] if self.rise(data) < CATCH_TRAVEL else 0.0
+        data.qfrc_applied[self._plug_dof] = (
+            -self.params.hidden["retention"] if self.rise(data) < CATCH_TRAVEL else 0.0
+        )
 
     def failed(self, model, data) -> bool:
         return self.damaged() or self.max_displacement > MAX_DISPLACEMENT
 
     def success(self, model, data) -> bool:
-        return bool(self.rise(data) >= LIFTED and self.max_displacement <= MAX_DISPLACEMENT and not self.damaged())
+        return bool(
+            self.rise(data) >= LIFTED
+            and self.max_displacement <= MAX_DISPLACEMENT
+            and not self.damaged()
+        )
