@@ -46,8 +46,8 @@ export MUJOCO_GL ?= egl
 STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
 
-.PHONY: help install lock graph test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
-.PHONY: eval table2 report ablations study-latency study-unseen realtime
+.PHONY: help install lock graph paper table2 latency unseen test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
+.PHONY: eval report ablations study-latency study-unseen realtime
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-14s %s\n", $$1, $$2}'
@@ -153,12 +153,19 @@ eval: $(STAMP) ## evaluate METHODS (trains what is missing): make eval PROFILE=s
 	$(BIN)/fdl eval $(PROFILE) tasks/$(TASK) $(ROOTS) $(ARGS) --methods $(METHODS) --workers $(WORKERS) \
 		$(if $(TRIALS),--trials $(TRIALS))
 
-# Table II's methods, and the profile of the tables of record (docs/evaluation.md, "Records and RESULTS.md")
-TABLE2_METHODS := no_force_vla forcevla ta_vla implicit_rdp temporal_teacher rtc rtc_trained a2c2 full
+# the tables of record (fdl.paper; docs/evaluation.md, "The tables of record"): every cell whose record is missing
+# or stale is computed, a (table, task, model seed) group at a time, its records written as soon as it ends
 RECORD_PROFILE ?= small
-table2: $(STAMP) ## Table II row of record of TASK (RECORD_PROFILE, 20 trials; trains what is missing): records under results/
-	$(BIN)/fdl eval $(RECORD_PROFILE) tasks/$(TASK) $(ROOTS) trainer.threads=1 $(ARGS) --methods $(TABLE2_METHODS) \
-		--trials $(or $(TRIALS),20) --workers $(WORKERS) --traces 2 --record table2
+TABLES ?= table2 latency unseen
+SEEDS ?= 0 1
+PAPER = $(BIN)/fdl paper $(RECORD_PROFILE) $(ROOTS) trainer.threads=1 $(ARGS) --seeds $(SEEDS) \
+	$(if $(TASKS),--tasks $(TASKS)) --workers $(WORKERS) $(if $(TRIALS),--trials $(TRIALS)) \
+	$(if $(KEEP_STALE),--keep-stale) $(if $(DRY_RUN),--dry-run)
+paper: $(STAMP) ## Tables II/III, Fig. 4 and Table V of record, resumable at the cell (TABLES= TASKS= SEEDS= DRY_RUN=1)
+	$(PAPER) --tables $(TABLES)
+
+table2 latency unseen: $(STAMP) ## one table of record (Table II/III, Fig. 4, Table V): make table2 TASKS=usb_insertion SEEDS=1
+	$(PAPER) --tables $@
 
 report: $(STAMP) ## RESULTS.md's tables from the records under results/ (CHECK=1: only check that it is current)
 	$(BIN)/fdl report $(if $(CHECK),--check)

@@ -17,3 +17,14 @@ UNSEEN_TASKS = (
     "object_flipping",
     "bimanual_whiteboard_wiping",
 )  # Table V, `unseen` variants
+TABLE2_METHODS = (
+    "no_force_vla",
+    "forcevla",
+    "ta_vla",
+    "implicit_rdp",
+    "temporal_teacher",
+    "rtc",
+    "rtc_trained",
+    "a2c2",
+    "full",
+)  # Tables II and III: the paper's rows, RTC and the two rivals

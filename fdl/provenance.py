@@ -1,6 +1,6 @@
 """Where a result came from: the machine, the libraries, the lock and the code of the run that made it.
 
-    env = environment(batch=16)     # {"cpu", "python", "platform", "packages", "lock", "git", "batch", "torch_threads"}
+    env = environment(batch=16)     # {"cpu", "python", "platform", "packages", "lock", "git", "code", ...}
     portable(report, root)          # the report with every absolute path written relative to `root`
 
 Every summary.json of an evaluation, a study or an ablation matrix holds `environment(...)` under "environment":
@@ -8,11 +8,14 @@ a result reproduces bit for bit only on the same kind of CPU (its vector kernels
 width, and statistically elsewhere (docs/reproducibility.md), so a reader must be able to tell which it is.
 `lock.sha256` is the hash of the checkout's requirements.lock and `lock.mismatches` the installed distributions
 whose versions differ from it (empty when the venv is the lock's, as `make install` builds it); `git.dirty` says
-whether tracked files differed from the commit.
+whether tracked files differed from the commit. `code.sha256` is the digest of the code a trial's result can
+depend on (code_digest): the same for two checkouts that differ only in comments, docstrings, layout or the
+modules of NOT_RESULT_CODE, so a record's cell is current while that code is (fdl.paper).
 """
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import os
 import platform
@@ -29,6 +32,22 @@ ROOT = (
 )  # the checkout (an editable install) holding requirements.lock
 LOCK_FILE = "requirements.lock"
 PACKAGES = ("torch", "mujoco", "numpy", "scipy", "lightning", "onnxruntime", "pyzmq")
+# the modules that cannot change a trial: the command line, provenance, records, reports, tables, plots,
+# benchmarks, analyses, the wall-clock runtime and the table planner (relative to the checkout; folders end in /)
+NOT_RESULT_CODE = (
+    "fdl/cli.py",
+    "fdl/provenance.py",
+    "fdl/evaluate/records.py",
+    "fdl/commands/",
+    "fdl/bench/",
+    "fdl/analysis/",
+    "fdl/runtime/",
+    "fdl/inspection.py",
+    "fdl/paper.py",
+    "fdl/evaluate/report.py",
+    "fdl/evaluate/tables.py",
+    "fdl/evaluate/plots.py",
+)
 _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)", re.MULTILINE)
 
 
@@ -56,7 +75,8 @@ def cpu() -> dict:
     }
 
 
-def _version(name: str) -> str | None:
+def version(name: str) -> str | None:
+    """The installed version of distribution `name`, None where it is not installed."""
     try:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
@@ -71,7 +91,7 @@ def lock(root: Path = ROOT) -> dict:
     text = path.read_text()
     mismatches = []
     for name, pinned in _PIN.findall(text):
-        installed = _version(name)
+        installed = version(name)
         if installed != pinned:
             mismatches.append({"package": name, "lock": pinned, "installed": installed})
     return {"sha256": hashlib.sha256(text.encode()).hexdigest(), "mismatches": mismatches}
@@ -94,15 +114,44 @@ def git(root: Path = ROOT) -> dict | None:
         return None
 
 
+def _without_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(body, list)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def code_digest(root: Path = ROOT) -> dict:
+    """{"sha256", "modules"}: sha256 over every module of fdl/ and sim/ outside NOT_RESULT_CODE, each as its path
+    and the dump of its syntax tree without docstrings (so comments, docstrings and layout do not count)."""
+    h, count = hashlib.sha256(), 0
+    for path in sorted(p for package in ("fdl", "sim") for p in (root / package).rglob("*.py")):
+        name = path.relative_to(root).as_posix()
+        if any(name == x or (x.endswith("/") and name.startswith(x)) for x in NOT_RESULT_CODE):
+            continue
+        tree = _without_docstrings(ast.parse(path.read_text(), filename=name))
+        h.update(f"{name}\n{ast.dump(tree)}\n".encode())
+        count += 1
+    return {"sha256": h.hexdigest(), "modules": count}
+
+
 def environment(batch: int) -> dict:
     """What a result depends on besides its config and seeds (see the module doc); `batch`: its lockstep width."""
     return {
         "cpu": cpu(),
         "python": platform.python_version(),
         "platform": sys.platform,
-        "packages": {name: _version(name) for name in PACKAGES},
+        "packages": {name: version(name) for name in PACKAGES},
         "lock": lock(),
         "git": git(),
+        "code": code_digest(),
         "batch": int(batch),
         "torch_threads": torch.get_num_threads(),
     }

@@ -36,7 +36,7 @@ from fdl.evaluate.rollouts import Backend, env_variant
 from fdl.experiments import LATENCY_TASKS, UNSEEN_TASKS
 
 UNSEEN_VARIANT = "unseen"
-UNSEEN_METHODS = ("full", "temporal_teacher", "no_force_vla")
+UNSEEN_METHODS = ("full", "temporal_teacher", "implicit_rdp")  # the paper's Table V rows
 
 
 def study_dir(cfg: DictConfig, study: str, tasks: list[str]) -> Path:
@@ -48,6 +48,7 @@ def latency_study(
     cfg: DictConfig,
     *,
     tasks: list[str] | None = None,
+    methods: list[str] | None = None,
     latencies: list[float] | None = None,
     trials: int | None = None,
     workers: int = 1,
@@ -57,16 +58,18 @@ def latency_study(
     progress: bool = True,
     backend: Backend | None = None,
 ) -> dict:
-    """Success and peak force vs additional reference latency of fdl.evaluate.LATENCY_METHODS; evaluate()'s report."""
+    """Success and peak force vs additional reference latency of `methods` (fdl.evaluate.LATENCY_METHODS unless
+    named); evaluate()'s report."""
     tasks = check_tasks(cfg, list(tasks or LATENCY_TASKS))
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
     if not grid or any(not x >= 0.0 for x in grid):
         raise ValueError(f"latencies must be a non-empty list of seconds >= 0, got {grid}")
     grid = sorted(set(grid))
     out = study_dir(cfg, "latency", tasks) if out is None else out
+    methods = list(methods or LATENCY_METHODS)
     return evaluate(
         cfg,
-        list(LATENCY_METHODS),
+        methods,
         tasks=tasks,
         trials=trials,
         workers=workers,
@@ -75,6 +78,7 @@ def latency_study(
         latency_study=True,
         latencies=grid,
         latency_trials=trials,
+        latency_methods=methods,
         train=train,
         progress=progress,
         backend=backend,

@@ -30,6 +30,7 @@ LAYERS = (
         "fdl.evaluate",
         "fdl.ablation_matrix",
         "fdl.studies",
+        "fdl.paper",
         "fdl.sweeps",
         "fdl.analysis",
         "fdl.bench",

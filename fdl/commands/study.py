@@ -83,7 +83,7 @@ def add_parser(sub) -> None:
     latency.set_defaults(run=run_latency)
     unseen = studies.add_parser(
         "unseen",
-        help="Table V: full, temporal_teacher, no_force_vla trained on task.variant, run on unseen objects",
+        help="Table V: full, temporal_teacher, implicit_rdp trained on task.variant, run on unseen objects",
         description="Trains (or reuses) the methods on the training variant of each task (task.variant) and "
         "evaluates them on the `unseen` env variant (deploy.env_variant=unseen); prints Table V. The "
         "last line is a JSON summary.",
@@ -99,7 +99,7 @@ def add_parser(sub) -> None:
         default=None,
         choices=list(NAMES),
         metavar="METHOD",
-        help="methods (default: full temporal_teacher no_force_vla)",
+        help="methods (default: full temporal_teacher implicit_rdp)",
     )
     unseen.set_defaults(run=run_unseen)
 

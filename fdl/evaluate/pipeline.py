@@ -337,6 +337,7 @@ class Evaluation:
     seeds: dict[str, list[int]]
     latency_seeds: dict[str, list[int]]
     latency_study: bool
+    study_methods: list[str]  # the latency study's methods (LATENCY_METHODS unless named)
     study_latencies: list[float]
     out: Path
     jobs: list[TrialJob]
@@ -358,6 +359,7 @@ def evaluate(
     latency_study: bool = False,
     latencies: list[float] | None = None,
     latency_trials: int | None = None,
+    latency_methods: list[str] | None = None,
     train: bool = True,
     progress: bool = True,
     backend: Backend | None = None,
@@ -376,6 +378,7 @@ def evaluate(
         latency_study=latency_study,
         latencies=latencies,
         latency_trials=latency_trials,
+        latency_methods=latency_methods,
         train=train,
     )
     batch = int(cfg.deploy.batch)
@@ -419,6 +422,7 @@ def plan_evaluation(
     latency_study: bool = False,
     latencies: list[float] | None = None,
     latency_trials: int | None = None,
+    latency_methods: list[str] | None = None,
     train: bool = True,
 ) -> Evaluation:
     """Steps 1-2 of an evaluation without running a trial: the runs ensured, the jobs of every trial (evaluate's args)."""
@@ -434,7 +438,9 @@ def plan_evaluation(
         if latency_study
         else []
     )
-    study_methods = list(LATENCY_METHODS) if latency_study else []
+    study_methods = list(latency_methods or LATENCY_METHODS) if latency_study else []
+    for m in study_methods:
+        fdl_method(m)
     task_cfgs = {task: task_config(cfg, task) for task in tasks}
 
     for tcfg in task_cfgs.values():
@@ -473,6 +479,7 @@ def plan_evaluation(
         seeds,
         latency_seeds,
         latency_study,
+        study_methods,
         study_latencies,
         _output_dir(cfg, tasks, out),
         jobs,
@@ -486,7 +493,7 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
     """Step 3 of an evaluation: the outputs of a plan's results (in plan.jobs order) in plan.out; returns the report."""
     ran = time.perf_counter()
     cfg, out, latency_study = plan.cfg, plan.out.resolve(), plan.latency_study
-    study_methods = list(LATENCY_METHODS) if latency_study else []
+    study_methods = plan.study_methods
     d = cfg.deploy
     main = [t for t in results if t.study == "main"]
     latency_rows = []

@@ -8,7 +8,8 @@ A cell is (table, task, method, model seed, additional latency); its record live
 `<root>/<table>/<task>/<method>-seed<model seed>[-<latency>ms].json` and holds every trial of the cell (the per-trial
 fields of fdl.evaluate.metrics.ROW_FIELDS, trace and video paths left out), the evaluation seeds, the config's
 digest (the resolved config without run.root / data.root, which say where and not what), the model seed, the
-profile, the environment variant, the seed split, the environment (fdl.provenance) and the command that made it.
+profile, the environment variant, the seed split, the environment (fdl.provenance: code digest included), the
+evaluation's timing (training and rollout seconds; absent from records made before it was kept) and the command.
 Writing a cell again replaces its record; a record that does not validate is a ValueError naming the file.
 """
 
@@ -61,6 +62,9 @@ class Record:
     command: str | None
     environment: dict
     trials: tuple[TrialResult, ...]
+    timing: dict | None = (
+        None  # the evaluation's (fdl.evaluate.pipeline): train_s, eval_s, workers, ...
+    )
 
     @property
     def successes(self) -> int:
@@ -77,6 +81,7 @@ class Record:
             **{k: getattr(self, k) for k in FIELDS[1:-1]},
             "seeds": list(self.seeds),
             "trials": rows,
+            **({"timing": self.timing} if self.timing is not None else {}),
         }
 
 
@@ -111,7 +116,8 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
             "and makes no record"
         )
     listing = json.loads((eval_dir / "trials.json").read_text())
-    environment = json.loads((eval_dir / "summary.json").read_text())["environment"]
+    summary = json.loads((eval_dir / "summary.json").read_text())
+    environment, timing = summary["environment"], summary.get("timing")
     trials = [TrialResult.from_row(row) for row in listing["trials"]]
     if table != "latency":
         trials = [t for t in trials if t.study == "main"]
@@ -133,6 +139,7 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
             command,
             environment,
             tuple(sorted(rows, key=lambda t: t.trial)),
+            timing,
         )
         for (task, method, latency), rows in cells.items()
     ]
@@ -183,6 +190,7 @@ def _parse(path: Path, root: Path) -> Record:
         **{k: payload[k] for k in FIELDS if k not in ("schema", "seeds", "trials")},
         seeds=tuple(payload["seeds"]),
         trials=trials,
+        timing=payload.get("timing"),
     )
     if path.relative_to(root) != record.relative_path():
         raise bad(f"its cell belongs at {record.relative_path()}")
