@@ -177,7 +177,8 @@ def stage_module(stage: str, cfg: DictConfig, dm: DemoDataModule) -> L.Lightning
     )
 
 
-def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
+def datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
+    """The data of `stage` for cfg (stage 3: the paired targets, extracted by its upstream teacher)."""
     if stage == "stage1":
         owner = network_package(cfg.model.architecture)
         return DemoDataModule(cfg) if owner is None else owner.DataModule(cfg)
@@ -203,7 +204,7 @@ def _strategy(name: str) -> str:
 def setup_stage(stage: str, cfg: DictConfig) -> tuple[DemoDataModule, L.LightningModule]:
     """The datamodule (data prepared and set up for fit) and the fresh module of `stage`; its upstream stage must
     be finished (its checkpoint is read)."""
-    dm = _datamodule(stage, cfg)
+    dm = datamodule(stage, cfg)
     dm.prepare_data()
     dm.setup("fit")
     return dm, stage_module(stage, cfg, dm)

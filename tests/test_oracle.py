@@ -206,3 +206,20 @@ def test_oracles_are_labelled_refused_where_they_do_not_apply_and_never_recorded
     (tmp_path / "config.yaml").write_text("deploy: {oracle: delay}\n")
     with pytest.raises(ValueError, match="an oracle is a diagnostic and makes no record"):
         from_evaluation(tmp_path, "latency")
+
+
+def test_observe_executes_the_students_corrections_and_keeps_the_true_ones_beside_them():
+    teacher, student = parts()
+    args = ("full", teacher, ExecutorConfig(**UNCLIPPED), "agnostic", CAMERAS, 16, 0.1, 100.0)
+    *_, learned = run(Policy(*args, student=student), np.random.default_rng(0))
+    *_, true = run(OraclePolicy(*args, student=student, oracle="both"), np.random.default_rng(0))
+    observer = OraclePolicy(*args, student=student, oracle="observe")
+    *_, query, result = run(observer, np.random.default_rng(0))
+    assert all(torch.equal(result[j], learned[j]) for j in range(2))
+    (seen,) = observer.observed
+    assert seen.cache_age_s == pytest.approx(0.25 - query.reference.query_time)
+    for j in range(2):
+        assert torch.equal(seen.learned[j], learned[j][0])
+        torch.testing.assert_close(seen.true[j], true[j][0], atol=1e-5, rtol=0)
+    observer.reset()
+    assert observer.observed == []

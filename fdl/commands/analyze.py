@@ -6,7 +6,7 @@ import json
 
 from fdl.config import compose, split_cli
 
-ANALYSES = ("force-sensitivity", "model-seeds", "peak-force", "target-magnitudes")
+ANALYSES = ("age-accuracy", "force-sensitivity", "model-seeds", "peak-force", "target-magnitudes")
 
 
 def add_parser(sub) -> None:
@@ -24,7 +24,10 @@ def add_parser(sub) -> None:
         "figures the executor's clipping bounds are derived from. model-seeds: "
         "the evaluations of several model seeds (--eval DIR DIR ..., one `fdl eval` "
         "or `fdl study latency` output each) side by side and pooled; writes "
-        "model_seeds.md/.json and plots/model_seeds.png under --out.",
+        "model_seeds.md/.json and plots/model_seeds.png under --out. age-accuracy: the "
+        "stage-3 student's force and delay FVE by cache age, on the validation windows and on "
+        "the queries of --episodes validation episodes per --latencies added latency (true "
+        "corrections computed live); writes age_accuracy.json into the stage-3 run.",
     )
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument(
@@ -60,10 +63,22 @@ def add_parser(sub) -> None:
         default=None,
         help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)",
     )
+    parser.add_argument(
+        "--latencies",
+        type=float,
+        nargs="+",
+        default=[0.0, 0.1, 0.2],
+        help="age-accuracy: added reference latencies (s) of the deployed episodes",
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=5, help="age-accuracy: episodes per added latency"
+    )
     parser.set_defaults(run=run)
 
 
 def run(args) -> int:
+    if args.analysis == "age-accuracy":
+        return _age_accuracy(args)
     if args.analysis == "model-seeds":
         return _model_seeds(args)
     if args.analysis == "peak-force":
@@ -82,6 +97,18 @@ def run(args) -> int:
         f"(episodes {report['val_episodes']}):"
     )
     print(force_sensitivity.markdown_table(report))
+    print(f"written: {report['path']}")
+    print(json.dumps(report))
+    return 0
+
+
+def _age_accuracy(args) -> int:
+    from fdl.analysis import age_accuracy
+
+    if args.episodes < 0 or any(not x >= 0 for x in args.latencies):
+        raise SystemExit("fdl analyze age-accuracy: --episodes and --latencies must be >= 0")
+    report = age_accuracy.run(compose(*split_cli(args.config)), args.latencies, args.episodes)
+    print(age_accuracy.markdown(report))
     print(f"written: {report['path']}")
     print(json.dumps(report))
     return 0

@@ -362,9 +362,10 @@ class DeployConfig:
     # (the max recorded in its checkpoint): extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
     # A diagnostic of the latency study (fdl.deploy.oracle): the corrections named are the true ones, computed live
-    # (force | delay | both; ForceDelta and its execution ablations), its trials labelled <method>:oracle_<which>
+    # (force | delay | both; observe: none, both kept beside the student's; ForceDelta and its execution
+    # ablations), its trials labelled <method>:oracle_<which>
     # and recorded nowhere; null: the student's.
-    oracle: str | None = value(None, OrNone(OneOf(("force", "delay", "both"))))
+    oracle: str | None = value(None, OrNone(OneOf(("force", "delay", "both", "observe"))))
     # Real-time chunking (method rtc, fdl.methods.rtc.guidance): the guidance weight clip beta and the soft mask over the
     # overlap, the authors' defaults (5, exp); rtc_latency_factor scales its simulated latency by a guided query's
     # cost over a plain one's, measured by `fdl bench deploy` (rtc_latency_factor) on this machine.

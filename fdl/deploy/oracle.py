@@ -10,10 +10,14 @@ TemporalTeacher.sample_pair), then dF = P(cond) - P(ref) and dD = P(ref) - P(A_k
 (fdl.targets.paired), at the query's own step times. `oracle` names which are true; the others stay the
 student's. With both true the composed command is the conditioned teacher's fresh chunk at S_t (before clipping),
 so an oracle that fails at a latency says the composition rule fails there, and one that holds says the learned
-student is the weak link. A diagnostic, not a method of record: fdl.evaluate.records refuses its evaluations.
+student is the weak link. `observe` replaces nothing: the policy executes the student's corrections and keeps,
+per query, the cache age, the learned and the true corrections (OraclePolicy.observed; fdl.analysis.age_accuracy
+bins them by age). A diagnostic, not a method of record: fdl.evaluate.records refuses its evaluations.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -23,7 +27,17 @@ from fdl.deploy.policy import Policy
 from fdl.models.prefix import Prefix
 from fdl.targets.paired import alignment, delay_target, force_target
 
-ORACLES = ("force", "delay", "both")
+ORACLES = ("force", "delay", "both", "observe")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One student query seen by an `observe` oracle: its cache age t_s - t_k (s) and the learned and true
+    (dF, dD), each (K, 9A) in the student's normalized output coordinates."""
+
+    cache_age_s: float
+    learned: tuple[torch.Tensor, torch.Tensor]
+    true: tuple[torch.Tensor, torch.Tensor]
 
 
 class OraclePolicy(Policy):
@@ -43,6 +57,11 @@ class OraclePolicy(Policy):
                 "agnostic reference (ForceDelta and its execution ablations)"
             )
         self.oracle = oracle
+
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode: also forget the observations (`observe`)."""
+        super().reset(seed)
+        self.observed: list[Observation] = []
 
     @torch.no_grad()
     def true_corrections(self, queries: list[tuple]) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -91,6 +110,11 @@ class OraclePolicy(Policy):
         if self.oracle == "both":
             return true
         learned = super().correct_batch(policies, queries)
+        if self.oracle == "observe":
+            for p, (q, _, _), t, s in zip(policies, queries, true, learned, strict=True):
+                age = float(q.start_time - q.reference.query_time)
+                p.observed.append(Observation(age, (s[0][0], s[1][0]), (t[0][0], t[1][0])))
+            return learned
         pick = 0 if self.oracle == "force" else 1
         return [
             tuple(t[j] if j == pick else s[j] for j in range(2))

@@ -186,7 +186,7 @@ def env_config(image_size: int, approach_guard: bool) -> EnvConfig:
     return RecorderConfig.with_image_size(image_size, approach_guard).env
 
 
-def _env(job: TrialJob):
+def trial_env(job: TrialJob):
     """The trial's env (env_config), frames drawn only when read (fdl.deploy.frames)."""
     config = env_config(job.image_size, job.approach_guard)
     return on_demand_frames(
@@ -228,7 +228,7 @@ def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
 def run_trial(job: TrialJob) -> TrialResult:
     """Worker: one episode of job.spec's method on a fresh env (cameras at the training image size)."""
     policy = _policy(job.spec)
-    env = _env(job)
+    env = trial_env(job)
     try:
         result = run_episode(
             env,
@@ -256,7 +256,7 @@ def run_batch(jobs: list[TrialJob], width: int) -> Iterator[tuple[int, TrialResu
 
     def start(i: int, job: TrialJob) -> EpisodeStart:
         def new_env():
-            env = _env(job)
+            env = trial_env(job)
             n_arms[i] = env.n_arms
             return env
 
