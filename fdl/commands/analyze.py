@@ -6,7 +6,14 @@ import json
 
 from fdl.config import compose, split_cli
 
-ANALYSES = ("age-accuracy", "force-sensitivity", "model-seeds", "peak-force", "target-magnitudes")
+ANALYSES = (
+    "age-accuracy",
+    "force-sensitivity",
+    "learning-curves",
+    "model-seeds",
+    "peak-force",
+    "target-magnitudes",
+)
 
 
 def add_parser(sub) -> None:
@@ -27,7 +34,9 @@ def add_parser(sub) -> None:
         "model_seeds.md/.json and plots/model_seeds.png under --out. age-accuracy: the "
         "stage-3 student's force and delay FVE by cache age, on the validation windows and on "
         "the queries of --episodes validation episodes per --latencies added latency (true "
-        "corrections computed live); writes age_accuracy.json into the stage-3 run.",
+        "corrections computed live); writes age_accuracy.json into the stage-3 run. "
+        "learning-curves: each finished stage's validation loss by step, its best step and "
+        "the step from which it stays within 5 % of the best (prints JSON).",
     )
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument(
@@ -83,6 +92,11 @@ def run(args) -> int:
         return _model_seeds(args)
     if args.analysis == "peak-force":
         return _peak_force(args)
+    if args.analysis == "learning-curves":
+        from fdl.analysis import learning_curves
+
+        print(json.dumps(learning_curves.run(compose(*split_cli(args.config)))))
+        return 0
     if args.analysis == "target-magnitudes":
         from fdl.analysis import target_magnitudes
 
