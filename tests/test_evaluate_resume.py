@@ -53,7 +53,7 @@ class Trials:
                 1,
                 job.seed,
                 job.trial,
-                0.0,
+                job.agent.additional_latency_s,
                 success=success,
                 failed=False,
                 completion_s=1.0 + job.seed % 5 if success else None,
@@ -64,6 +64,7 @@ class Trials:
                 student_fraction=0.0,
                 wall_s=0.1,
                 peak_true_force_n=float(job.seed % 11),
+                study=job.study,
             )
             if on_result is not None:
                 on_result(i, result)

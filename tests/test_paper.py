@@ -109,3 +109,24 @@ def test_every_table_lists_methods_of_the_methods_table_and_tasks_of_the_simulat
     for table in paper.TABLES:
         assert set(paper.TABLE_METHODS[table]) <= set(METHODS)
         assert set(paper.TABLE_TASKS[table]) <= set(TASKS)
+
+
+def test_a_latency_group_computes_only_the_methods_whose_cells_are_not_done(tmp_path, monkeypatch):
+    monkeypatch.setitem(paper.TABLE_METHODS, "latency", METHODS)
+    monkeypatch.setattr(paper, "LATENCY_GRID_MS", (0, 100))
+    roots = [f"run.root={tmp_path}/runs", f"data.root={tmp_path}/data", "deploy.batch=4"]
+    placeholder_runs(paper.group_config("latency", "usb_insertion", 0, "smoke", roots), METHODS)
+    monkeypatch.setattr(evaluation, "ensure_methods", lambda *args, **kwargs: [])
+    monkeypatch.setattr(evaluation, "trained_cache_age", lambda ckpt: None)  # placeholder weights
+    trials = Trials()
+    monkeypatch.setattr(evaluation, "run_jobs", trials)
+    argv = ["paper", "smoke", *roots, "--tables", "latency", "--tasks", "usb_insertion"]
+    argv += ["--seeds", "0", "--trials", "3", "--results", str(tmp_path / "results")]
+    assert main(argv) == 0
+    found = {(r.method, r.additional_latency_ms) for r in records.load(tmp_path / "results")}
+    assert found == {(m, ms) for m in METHODS for ms in (0, 100)}
+    for path in (tmp_path / "results" / "latency").rglob("full-*.json"):
+        path.unlink()
+    trials.calls.clear()
+    assert main(argv) == 0
+    assert {m for call in trials.calls for m, _ in call} == {"full"}

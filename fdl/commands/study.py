@@ -80,6 +80,14 @@ def add_parser(sub) -> None:
         metavar="S",
         help="additional latencies in seconds (default deploy.latency_study_s), e.g. 0 0.05 0.1 0.15 0.2",
     )
+    latency.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        choices=list(NAMES),
+        metavar="METHOD",
+        help="methods (default: full temporal_teacher rtc rtc_trained a2c2)",
+    )
     latency.set_defaults(run=run_latency)
     unseen = studies.add_parser(
         "unseen",
@@ -143,6 +151,7 @@ def run_latency(args) -> int:
         report = latency_study(
             cfg,
             tasks=args.tasks,
+            methods=args.methods,
             latencies=args.latencies,
             trials=args.trials,
             workers=args.workers,
