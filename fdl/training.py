@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from pathlib import Path
 
 import lightning as L
@@ -268,7 +269,9 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
     L.seed_everything(cfg.run.seed, workers=True, verbose=False)
     if cfg.trainer.threads > 0:
         torch.set_num_threads(cfg.trainer.threads)
-    dm, module = setup_stage(stage, cfg)
+    started = time.perf_counter()
+    dm, module = setup_stage(stage, cfg)  # the data (stage 3: its targets, extracted if missing)
+    set_up = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(to_yaml(cfg))
     optim, last = cfg[stage], runs.checkpoint(cfg, stage)
@@ -324,6 +327,9 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
         val_episodes=len(dm.val_episodes),
         train_samples=len(dm.train_set),
         val_samples=len(dm.val_set),
+        # wall seconds of this process (a resumed run: since it resumed), for fdl.paper's estimates
+        setup_s=round(set_up - started, 1),
+        train_s=round(time.perf_counter() - set_up, 1),
     )
     if (
         trainer.is_global_zero

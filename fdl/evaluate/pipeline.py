@@ -126,6 +126,24 @@ def _chain_finished(cfg: DictConfig, stage: str) -> bool:
     return True
 
 
+def run_costs(cfg: DictConfig, methods: list[str]) -> dict[str, dict]:
+    """{run directory name: {"stage", "setup_s", "train_s"}} of every finished run the methods' chains
+    hold, from their metrics.json (the seconds are None for a run that did not time itself)."""
+    costs = {}
+    for method in methods:
+        mcfg, stage = method_config(cfg, method), fdl_method(method).deploys
+        while stage is not None:
+            path = runs.run_dir(mcfg, stage) / "metrics.json"
+            if path.is_file():
+                metrics = json.loads(path.read_text())
+                costs[path.parent.name] = {
+                    "stage": stage,
+                    **{k: metrics.get(k) for k in ("setup_s", "train_s")},
+                }
+            stage = upstream(stage, mcfg)
+    return costs
+
+
 def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> list[str]:
     """Train (or, with train=False, require) the runs the methods deploy; returns the run directories used.
 
@@ -572,6 +590,10 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
         else None,
         "workers": plan.workers,
         "batch": int(d.batch),
+        "runs": {
+            task: run_costs(tcfg, list(dict.fromkeys(plan.methods + plan.study_methods)))
+            for task, tcfg in plan.task_cfgs.items()
+        },
     }
     extra = {
         "methods": plan.methods,
