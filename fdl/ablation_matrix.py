@@ -1,18 +1,23 @@
-"""The variant matrix of docs/architecture.md sec. 6 and its resumable runner (paper Table II and Table IV).
+"""The variant matrix of docs/architecture.md sec. 6 and its resumable runner (paper
+Table II and Table IV).
 
-    matrix = expand(cfg)                          # [Variant]: full, the overlay variants, the execution variants
-    plan = plan_cells(cfg, matrix, ["usb_insertion"], trials=20)    # per (variant, task): runs and cell status
-    report = run_ablations(cfg, tasks=["usb_insertion"], trials=20, workers=2)   # train, evaluate, tables
+    matrix = expand(cfg)             # [Variant]: full, the overlay variants, the execution variants
+    plan = plan_cells(cfg, matrix, ["usb_insertion"], trials=20)
+        # per (variant, task): runs and cell status
+    report = run_ablations(cfg, tasks=["usb_insertion"], trials=20, workers=2)
+        # train, evaluate, tables
 
 Expansion. One variant per method of the methods table (fdl.methods), never listed here:
   - full: ForceDelta-VLA, the run every comparison is paired with (stages 1-3 of the base config);
-  - each method with an overlay (configs/ablations/, configs/baselines/; every file there must belong to a
-    method, and sets run.variant to its name). It RETRAINS from the earliest stage whose keys
-    (fdl.training.stage_keys) the overlay changes: stage 3 for the supervision ablations (on the full teacher; on
-    stage 1 for zero_wrench_query, fdl.training.upstream), stage 1 for the baselines (a new teacher family, run.teacher);
-  - every other method (no overlay): EXECUTION variants, which change only how the full model is executed (the
-    execution ablations and temporal_teacher) and reuse its runs.
-The run a variant deploys is the stage fdl.methods names of fdl.evaluate.specs.method_config(cfg, name).
+  - each method with an overlay (configs/ablations/, configs/baselines/; every file there must
+    belong to a method, and sets run.variant to its name). It RETRAINS from the earliest stage whose
+    keys (fdl.training.stage_keys) the overlay changes: stage 3 for the supervision ablations (on
+    the full teacher; on stage 1 for zero_wrench_query, fdl.training.upstream), stage 1 for the
+    baselines (a new teacher family, run.teacher);
+  - every other method (no overlay): EXECUTION variants, which change only how the full model is
+    executed (the execution ablations and temporal_teacher) and reuse its runs.
+The run a variant deploys is the stage fdl.methods names of
+fdl.evaluate.specs.method_config(cfg, name).
 
 More: docs/evaluation.md, "The ablation matrix".
 """
@@ -52,7 +57,8 @@ from fdl.runs import STAGES
 from fdl.training import stage_keys, upstream
 
 BASE = "full"
-# deploy settings that do not change a trial's outcome (statistics, study grids, plots): not part of a cell's inputs
+# deploy settings that do not change a trial's outcome (statistics, study grids, plots): not
+# part of a cell's inputs
 NON_TRIAL_DEPLOY_KEYS = (
     "trials",
     "bootstrap_samples",
@@ -72,8 +78,10 @@ MEDIA_FIELDS = (
 class Variant:
     """One row of the matrix.
 
-    kind: full | retrain | execution;  retrain: the first stage trained anew (stage1 | stage3; None unless
-    kind == retrain);  deploy_stage: the stage whose run the method executes;  overlay: configs/... path or None;
+    kind: full | retrain | execution;
+    retrain: the first stage trained anew (stage1 | stage3; None unless kind == retrain);
+    deploy_stage: the stage whose run the method executes;
+    overlay: configs/... path or None;
     group: main (full, direct-execution baselines: Table II) | ablation (Table IV).
     """
 
@@ -138,7 +146,8 @@ def _check_base(cfg: DictConfig) -> None:
 
 
 def _check_overlays(root: Path) -> None:
-    """Every overlay file in configs/ablations/ and configs/baselines/ is the overlay of a method of fdl.methods."""
+    """Every overlay file in configs/ablations/ and configs/baselines/ is the overlay of a
+    method of fdl.methods."""
     known = {m.overlay for m in METHODS.values() if m.overlay is not None}
     for folder in METHOD_OVERLAY_FOLDERS:
         for path in sorted((root / folder).glob("*.yaml")):
@@ -146,14 +155,15 @@ def _check_overlays(root: Path) -> None:
             if overlay not in known:
                 close = difflib.get_close_matches(path.stem, list(NAMES), n=1)
                 raise ConfigError(
-                    f"overlay {path} is the overlay of no method of fdl.methods"
-                    f"{f' (did you mean {close[0]!r}?)' if close else ''}: add the method's row there, "
-                    "or move the file out of the folder"
+                    f"overlay {path} is the overlay of no method of "
+                    f"fdl.methods{f' (did you mean {close[0]!r}?)' if close else ''}: add the "
+                    "method's row there, or move the file out of the folder"
                 )
 
 
 def expand(cfg: DictConfig) -> list[Variant]:
-    """Every method of fdl.methods, classified (see the module doc); full first, then the paper's rows."""
+    """Every method of fdl.methods, classified (see the module doc); full first, then
+    the paper's rows."""
     _check_base(cfg)
     root = config_dir()
     _check_overlays(root)
@@ -188,7 +198,8 @@ def expand(cfg: DictConfig) -> list[Variant]:
 
 
 def select(matrix: list[Variant], names: list[str] | None) -> list[Variant]:
-    """The variants named (full is always kept: every comparison is paired with it); all when names is None."""
+    """The variants named (full is always kept: every comparison is paired with it); all
+    when names is None."""
     if not names:
         return list(matrix)
     known = {v.name for v in matrix}
@@ -199,7 +210,7 @@ def select(matrix: list[Variant], names: list[str] | None) -> list[Variant]:
     return [v for v in matrix if v.name in keep]
 
 
-# --- cells ------------------------------------------------------------------------------------------------
+# --- cells ----------------------------------------------------------------------------------------
 
 
 def ablation_root(cfg: DictConfig) -> Path:
@@ -215,7 +226,8 @@ def report_dir(cfg: DictConfig, tasks: list[str], trials: int) -> Path:
 
 
 def _rebased(row: dict, cell_dir: Path, out: Path) -> dict:
-    """A cell's trial row with its media paths (relative to the cell's directory) relative to `out` instead."""
+    """A cell's trial row with its media paths (relative to the cell's directory) relative
+    to `out` instead."""
     return {
         k: os.path.relpath(cell_dir / v, out) if k in MEDIA_FIELDS and v else v
         for k, v in row.items()
@@ -273,8 +285,8 @@ def read_cell(path: Path) -> dict | None:
 class Cell:
     """One (variant, task) of the plan: its directory, runs (stage, directory, finished) and status.
 
-    status: done (cell.json matches the current inputs) | missing | stale (cell.json from other inputs) |
-    untrained (a run it deploys is unfinished: trained first).
+    status: done (cell.json matches the current inputs) | missing | stale (cell.json from other
+    inputs) | untrained (a run it deploys is unfinished: trained first).
     """
 
     variant: Variant
@@ -291,7 +303,8 @@ class Cell:
 
 
 def plan_cells(cfg: DictConfig, matrix: list[Variant], tasks: list[str], trials: int) -> list[Cell]:
-    """Every (variant, task) cell with its runs and status (reads files only; trains and writes nothing)."""
+    """Every (variant, task) cell with its runs and status (reads files only; trains
+    and writes nothing)."""
     cells = []
     for task in check_tasks(cfg, tasks):
         tcfg = task_config(cfg, task)
@@ -320,7 +333,8 @@ def _clear(out: Path) -> None:
 def _cell_record(
     tcfg: DictConfig, variant: Variant, trials: int, out: Path, report: dict, start: float
 ) -> dict:
-    """The record of a cell evaluate() (or write_evaluation) has just written into `out`, written as cell.json, last."""
+    """The record of a cell evaluate() (or write_evaluation) has just written into `out`, written
+    as cell.json, last."""
     task = str(tcfg.task.name)
     seeds = eval_seeds(tcfg, task, trials)
     rows = json.loads((out / "trials.json").read_text())["trials"]
@@ -354,7 +368,8 @@ def evaluate_cell(
     videos: int = 0,
     progress: bool = True,
 ) -> dict:
-    """Evaluate one cell with fdl.evaluate.evaluate into `out`; returns its record (written as cell.json, last)."""
+    """Evaluate one cell with fdl.evaluate.evaluate into `out`; returns its record (written as
+    cell.json, last)."""
     _clear(out)
     start = time.perf_counter()
     report = evaluate(
@@ -382,9 +397,10 @@ def evaluate_cells(
     videos: int = 0,
     progress: bool = True,
 ) -> dict[tuple[str, str], dict]:
-    """Evaluate the cells together on `backend`: the trials of all of them in one stream, so a cluster runs the whole
-    matrix at once, and each cell written (cell.json last) as soon as its last trial is back; {(variant, task): record}.
-    A cell's trials, outputs and record are evaluate_cell's."""
+    """Evaluate the cells together on `backend`: the trials of all of them in one stream, so a
+    cluster runs the whole matrix at once, and each cell written (cell.json last) as soon as its
+    last trial is back; {(variant, task): record}. A cell's trials, outputs and record
+    are evaluate_cell's."""
     tcfgs, plans = [task_config(cfg, c.task) for c in cells], []
     for c, tcfg in zip(cells, tcfgs, strict=True):
         _clear(c.dir)
@@ -417,7 +433,8 @@ def evaluate_cells(
             )
             records[(c.variant.name, c.task)] = record
             _log(
-                f"cell {len(records)}/{len(cells)} finished: {c.variant.name} on {c.task} ({record['eval_s']:.0f} s)"
+                f"cell {len(records)}/{len(cells)} finished: {c.variant.name} on {c.task} "
+                f"({record['eval_s']:.0f} s)"
             )
 
     run_jobs(
@@ -431,7 +448,7 @@ def evaluate_cells(
     return records
 
 
-# --- the runner ---------------------------------------------------------------------------------------------
+# --- the runner -----------------------------------------------------------------------------------
 
 
 def _changed(stored: dict | None, cell: Cell) -> list[str]:
@@ -445,7 +462,8 @@ def _log(msg: str) -> None:
 
 
 def describe(cells: list[Cell]) -> str:
-    """The matrix as text: per cell the variant, its kind, the runs it trains or reuses, and the cell's status."""
+    """The matrix as text: per cell the variant, its kind, the runs it trains or reuses, and
+    the cell's status."""
     lines = []
     for c in cells:
         v = c.variant
@@ -468,7 +486,8 @@ def describe(cells: list[Cell]) -> str:
 def write_report(
     cfg: DictConfig, cells: list[Cell], records: dict, tasks: list[str], trials: int, timing: dict
 ) -> dict:
-    """The comparison of all cells (tables.md, summary.json, trials.json/.csv); returns the report."""
+    """The comparison of all cells (tables.md, summary.json, trials.json/.csv);
+    returns the report."""
     out = report_dir(cfg, tasks, trials).resolve()
     out.mkdir(parents=True, exist_ok=True)
     results = [
@@ -546,11 +565,12 @@ def run_ablations(
     progress: bool = True,
     backend: Backend | None = None,
 ) -> dict:
-    """Train what the missing cells need, evaluate only those cells, write the tables; returns the report.
+    """Train what the missing cells need, evaluate only those cells, write the
+    tables; returns the report.
 
-    backend None: the cells one after the other, each over `workers` processes of this machine; a backend (Ray):
-    all of them at once (evaluate_cells). The report adds to write_report's: `evaluated` and `skipped` (lists of
-    "variant/task").
+    backend None: the cells one after the other, each over `workers` processes of this machine; a
+    backend (Ray): all of them at once (evaluate_cells). The report adds to write_report's:
+    `evaluated` and `skipped` (lists of "variant/task").
     """
     start = time.perf_counter()
     tasks = check_tasks(cfg, tasks or [str(cfg.task.name)])
@@ -580,8 +600,8 @@ def run_ablations(
             else ""
         )
         _log(
-            f"cell {i}/{len(todo)}{'' if backend is None else ' queued'}: {c.variant.name} ({c.variant.label}) on "
-            f"{c.task}, {n}{why}"
+            f"cell {i}/{len(todo)}{'' if backend is None else ' queued'}: {c.variant.name} "
+            f"({c.variant.label}) on {c.task}, {n}{why}"
         )
         if backend is None:
             records[(c.variant.name, c.task)] = evaluate_cell(

@@ -1,14 +1,15 @@
-"""Checkpoint files: always loaded weights-only, verified, and carrying every random state training draws from.
+"""Checkpoint files: always loaded weights-only, verified, and carrying every random state
+training draws from.
 
     ckpt = load(path)                                    # every read of a checkpoint file
     Trainer(plugins=[WeightsOnlyIO()], callbacks=[RandomState(), ...])
 
 `load` passes weights_only=True explicitly, which torch honours even with
 TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD set, so a crafted pickle never runs; a refused, truncated or
-otherwise unreadable file is a CheckpointError naming it and what to do. Every checkpoint is written with a
-content digest beside it (fdl.digests: last.ckpt.sha256), which `load` verifies first, and a checkpoint whose
-weights hold NaN or inf is refused. WeightsOnlyIO is the CheckpointIO through which Lightning writes every
-checkpoint and reads the one it resumes from. RandomState puts the
+otherwise unreadable file is a CheckpointError naming it and what to do. Every checkpoint is written
+with a content digest beside it (fdl.digests: last.ckpt.sha256), which `load` verifies first, and a
+checkpoint whose weights hold NaN or inf is refused. WeightsOnlyIO is the CheckpointIO through which
+Lightning writes every checkpoint and reads the one it resumes from. RandomState puts the
 global torch RNG (flow-matching noise and flow times, dropout) into the checkpoint; the training
 loader's generator and position are saved by fdl.data.loader.ResumableLoader.
 """
@@ -25,7 +26,10 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from fdl.digests import DigestError, remove_digest, verify, write_digest
 
-FIX = "remove it to retrain from scratch, or replace it with a trusted copy (e.g. the run's best.ckpt to resume from there)"
+FIX = (
+    "remove it to retrain from scratch, or replace it with a trusted copy (e.g. the run's "
+    "best.ckpt to resume from there)"
+)
 
 
 class CheckpointError(ValueError):
@@ -33,8 +37,8 @@ class CheckpointError(ValueError):
 
 
 def load(path, map_location="cpu") -> dict:
-    """The checkpoint at `path`, verified against its digest, unpickled weights-only whatever the environment
-    says, its weights finite."""
+    """The checkpoint at `path`, verified against its digest, unpickled weights-only whatever the
+    environment says, its weights finite."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
@@ -72,8 +76,8 @@ def load(path, map_location="cpu") -> dict:
 
 
 class WeightsOnlyIO(TorchCheckpointIO):
-    """Lightning's checkpoint reader and writer: every file written with its digest, read through `load`
-    (verified, weights-only, clear errors)."""
+    """Lightning's checkpoint reader and writer: every file written with its digest, read through
+    `load` (verified, weights-only, clear errors)."""
 
     def save_checkpoint(self, checkpoint: dict, path, storage_options=None) -> None:
         super().save_checkpoint(checkpoint, path, storage_options)
@@ -88,7 +92,8 @@ class WeightsOnlyIO(TorchCheckpointIO):
 
 
 class RandomState(Callback):
-    """Saves the global torch RNG states with each checkpoint and restores them when training resumes."""
+    """Saves the global torch RNG states with each checkpoint and restores them when
+    training resumes."""
 
     def __init__(self):
         self._restore: dict | None = None

@@ -27,8 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv  # the command as given (a record names the command that made it)
     try:
         return int(args.run(args) or 0)
-    # bad input, a missing optional package (fdl.deploy.onnx_student.require) or a peer that never answered (a
-    # teacher server): one clear line, no traceback
+    # bad input, a missing optional package (fdl.deploy.onnx_student.require) or a peer that never
+    # answered (a teacher server): one clear line, no traceback
     except (ValueError, FileNotFoundError, ModuleNotFoundError, TimeoutError) as err:
         print(f"fdl {args.command}: error: {err}", file=sys.stderr)
         return 2

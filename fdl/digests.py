@@ -1,13 +1,16 @@
-"""Content digests: written beside every file a result is computed from, verified whenever it is read.
+"""Content digests: written beside every file a result is computed from, verified
+whenever it is read.
 
-    write_digest(path)      # path + ".sha256" beside it: "<sha256 hex>  <file name>" (sha256sum's format)
+    write_digest(path)
+        # path + ".sha256" beside it: "<sha256 hex>  <file name>" (sha256sum's format)
     verify(path)            # DigestError naming the file when its bytes differ from its digest
 
-Checkpoints (fdl.checkpoints), target shards (fdl.targets.extract) and exported students (fdl.deploy.onnx_student)
-get one when they are written, after the file itself is complete, so a digest never describes half a file; a
-flipped bit, a truncated copy or a file edited by hand is then an error on load, never a silently different result.
-A file without a digest beside it (written before digests existed, or copied without it) loads with a warning that
-names it; `sha256sum -c FILE.sha256` checks one by hand.
+Checkpoints (fdl.checkpoints), target shards (fdl.targets.extract) and exported students
+(fdl.deploy.onnx_student) get one when they are written, after the file itself is complete, so a
+digest never describes half a file; a flipped bit, a truncated copy or a file edited by hand is then
+an error on load, never a silently different result. A file without a digest beside it (written
+before digests existed, or copied without it) loads with a warning that names it;
+`sha256sum -c FILE.sha256` checks one by hand.
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ def sha256(path: str | Path) -> str:
 
 
 def write_digest(path: str | Path) -> Path:
-    """Write the digest of the complete file `path` beside it (atomically); returns the digest file."""
+    """Write the digest of the complete file `path` beside it (atomically);
+    returns the digest file."""
     path = Path(path)
     out = digest_path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{out.name}.")
@@ -55,8 +59,9 @@ def remove_digest(path: str | Path) -> None:
 
 
 def verify(path: str | Path, fix: str) -> bool:
-    """Check `path` against its digest: True when it matches, False (with a warning) when it has none; a DigestError
-    naming the file and `fix` (what to do) when the content differs or the digest file is unreadable."""
+    """Check `path` against its digest: True when it matches, False (with a warning) when it has
+    none; a DigestError naming the file and `fix` (what to do) when the content differs or the
+    digest file is unreadable."""
     path = Path(path)
     record = digest_path(path)
     if not record.is_file():

@@ -1,6 +1,8 @@
-"""The paper's experiments and the tasks each runs by default (Sec. IV), in one place for the CLI and the runners.
+"""The paper's experiments and the tasks each runs by default (Sec. IV), in one place for the
+CLI and the runners.
 
-Single-arm and bimanual tasks side by side, as in the paper's tables; `--tasks` on each command chooses others.
+Single-arm and bimanual tasks side by side, as in the paper's tables; `--tasks` on each
+command chooses others.
 """
 
 from __future__ import annotations

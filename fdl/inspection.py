@@ -1,4 +1,5 @@
-"""Dataset inspection: a summary computed from the files (rates from the timestamps) and a plot of one episode."""
+"""Dataset inspection: a summary computed from the files (rates from the timestamps) and a
+plot of one episode."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ CONTACT_ONSET_N = 1.0  # true contact force norm that marks the contact onset
 
 
 def summarize(dataset: Dataset) -> dict:
-    """Header facts plus what the episode files hold: durations, success and measured rates per stream."""
+    """Header facts plus what the episode files hold: durations, success and measured
+    rates per stream."""
     info = dataset.info
     episodes = [dataset.load(i, images=False) for i in range(len(dataset))]
     durations = np.array([e.duration_s for e in episodes])
@@ -83,7 +85,8 @@ def format_summary(s: dict) -> str:
         f"episodes   {s['episodes']} ({s['successful']} successful), seeds {seeds}, "
         f"{s['failed_seeds']} failed seeds not stored, {s['size_mb']} MB",
         f"duration   {span(s['duration_s'])} s",
-        f"cameras    {', '.join(s['cameras'])}, images {'x'.join(map(str, s['image_shape']))} uint8",
+        f"cameras    {', '.join(s['cameras'])}, images "
+        f"{'x'.join(map(str, s['image_shape']))} uint8",
         "rates      measured from the timestamps, mean over episodes",
         *(
             f"  {g:<20} {span(m)} Hz (declared {s['declared_hz'][g]})"
@@ -97,14 +100,16 @@ def format_summary(s: dict) -> str:
 
 
 def contact_onset(episode: Episode, threshold: float = CONTACT_ONSET_N) -> float | None:
-    """First time (s) the true contact force norm of any arm exceeds `threshold`; None without contact."""
+    """First time (s) the true contact force norm of any arm exceeds `threshold`;
+    None without contact."""
     force = np.linalg.norm(episode["wrench/true"][..., :3], axis=-1).max(axis=1)
     above = np.flatnonzero(force > threshold)
     return float(episode["wrench/time"][above[0]]) if len(above) else None
 
 
 def check_episode(dataset: Dataset, index: int) -> int:
-    """`index` if it is an episode position of the dataset (0 .. len - 1, seed order), else ValueError with the range."""
+    """`index` if it is an episode position of the dataset (0 .. len - 1, seed order), else
+    ValueError with the range."""
     if not len(dataset):
         raise ValueError(f"dataset {dataset.path} has no episodes: there is no episode {index}")
     if not 0 <= index < len(dataset):
@@ -116,7 +121,8 @@ def check_episode(dataset: Dataset, index: int) -> int:
 
 
 def check_plot_path(out: str | Path) -> Path:
-    """`out` as a Path if a PNG can be written there: its directory must already exist (no directory is created)."""
+    """`out` as a Path if a PNG can be written there: its directory must already exist (no
+    directory is created)."""
     out = Path(out)
     if out.is_dir():
         raise ValueError(f"{out} is a directory: pass the path of the PNG file to write")
@@ -130,9 +136,9 @@ def check_plot_path(out: str | Path) -> Path:
 
 
 def plot_episode(episode: Episode, out: str | Path, n_frames: int = 6) -> Path:
-    """PNG: estimated (solid) and true (dashed) force components per arm with the contact onset marked,
-    above a strip of `n_frames` evenly spaced frames of each camera. The directory of `out` must exist
-    (check_plot_path): nothing but the file is created."""
+    """PNG: estimated (solid) and true (dashed) force components per arm with the contact onset
+    marked, above a strip of `n_frames` evenly spaced frames of each camera. The directory of `out`
+    must exist (check_plot_path): nothing but the file is created."""
     out = check_plot_path(out)
     cameras, n_arms = episode.cameras, episode.n_arms
     fig = Figure(figsize=(2.0 * n_frames, 3.0 * n_arms + 2.0 * len(cameras)), layout="constrained")
@@ -167,7 +173,10 @@ def plot_episode(episode: Episode, out: str | Path, n_frames: int = 6) -> Path:
         ax.set(
             xlabel="time (s)",
             ylabel="force on the end effector (N)",
-            title=f"{episode.task} seed {episode.seed} arm {a}: {'success' if episode.success else 'failure'}",
+            title=(
+                f"{episode.task} seed {episode.seed} arm {a}: "
+                f"{'success' if episode.success else 'failure'}"
+            ),
         )
         ax.legend(fontsize=7, ncol=4, loc="upper left")
     frame_time = episode["images/time"]

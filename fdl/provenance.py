@@ -1,14 +1,17 @@
-"""Where a result came from: the machine, the libraries, the lock and the code of the run that made it.
+"""Where a result came from: the machine, the libraries, the lock and the code of
+the run that made it.
 
-    env = environment(batch=16)     # {"cpu", "python", "platform", "packages", "lock", "git", "batch", "torch_threads"}
+    env = environment(batch=16)
+        # {"cpu", "python", "platform", "packages", "lock", "git", "batch", "torch_threads"}
     portable(report, root)          # the report with every absolute path written relative to `root`
 
-Every summary.json of an evaluation, a study or an ablation matrix holds `environment(...)` under "environment":
-a result reproduces bit for bit only on the same kind of CPU (its vector kernels) with the same lock and batch
-width, and statistically elsewhere (docs/reproducibility.md), so a reader must be able to tell which it is.
-`lock.sha256` is the hash of the checkout's requirements.lock and `lock.mismatches` the installed distributions
-whose versions differ from it (empty when the venv is the lock's, as `make install` builds it); `git.dirty` says
-whether tracked files differed from the commit.
+Every summary.json of an evaluation, a study or an ablation matrix holds `environment(...)` under
+"environment": a result reproduces bit for bit only on the same kind of CPU (its vector kernels)
+with the same lock and batch width, and statistically elsewhere (docs/reproducibility.md), so a
+reader must be able to tell which it is. `lock.sha256` is the hash of the checkout's
+requirements.lock and `lock.mismatches` the installed distributions whose versions differ from it
+(empty when the venv is the lock's, as `make install` builds it); `git.dirty` says whether tracked
+files differed from the commit.
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)", re.MULTILINE)
 
 
 def cpu() -> dict:
-    """The CPU's model name, the vector kernels torch dispatches to and the variables that choose them."""
+    """The CPU's model name, the vector kernels torch dispatches to and the variables
+    that choose them."""
     model = platform.processor() or platform.machine()
     try:
         names = re.findall(
@@ -64,7 +68,8 @@ def _version(name: str) -> str | None:
 
 
 def lock(root: Path = ROOT) -> dict:
-    """{"sha256": the lock file's hash or None without one, "mismatches": [{"package", "lock", "installed"}]}."""
+    """{"sha256": the lock file's hash or None without one, "mismatches": [{"package",
+    "lock", "installed"}]}."""
     path = root / LOCK_FILE
     if not path.is_file():
         return {"sha256": None, "mismatches": []}
@@ -95,7 +100,8 @@ def git(root: Path = ROOT) -> dict | None:
 
 
 def environment(batch: int) -> dict:
-    """What a result depends on besides its config and seeds (see the module doc); `batch`: its lockstep width."""
+    """What a result depends on besides its config and seeds (see the module doc); `batch`:
+    its lockstep width."""
     return {
         "cpu": cpu(),
         "python": platform.python_version(),
@@ -109,8 +115,9 @@ def environment(batch: int) -> dict:
 
 
 def portable(obj, root: str | Path):
-    """A copy of a JSON-like `obj` with every string that is an absolute path made relative to `root` (a path
-    outside it becomes a relative path that climbs out), so a record names no directory of the machine it ran on."""
+    """A copy of a JSON-like `obj` with every string that is an absolute path made relative to
+    `root` (a path outside it becomes a relative path that climbs out), so a record names no
+    directory of the machine it ran on."""
     base = os.path.abspath(root)
     if isinstance(obj, dict):
         return {k: portable(v, base) for k, v in obj.items()}

@@ -7,12 +7,14 @@
         metrics.json      final metrics; present, readable and finite, it marks the run finished
 
 Stages 1 and 2 are named by the teacher family (so every stage-3 variant reuses one teacher);
-later stages by the method variant. A stage-3 run trained on a widened schedule (schedule.latency_extra_max_s
-= X > 0, fdl.data.schedule) is its own run, `...-<variant>-extra<X in ms>ms`, beside the default one and on the
-same teacher, so `fdl eval` / `fdl study latency` with that override train and deploy the covering student.
-A model seed other than 0 (run.seed = N) names every stage's run `...-seedN`: a second seed of models is a
-second chain from stage 1, beside the first; models of demonstrations collected without the approach guard
-(data.approach_guard = false) are `...-unguarded` (evaluation and study directories carry the same suffixes).
+later stages by the method variant. A stage-3 run trained on a widened schedule
+(schedule.latency_extra_max_s = X > 0, fdl.data.schedule) is its own run,
+`...-<variant>-extra<X in ms>ms`, beside the default one and on the same teacher, so
+`fdl eval` / `fdl study latency` with that override train and deploy the covering student. A model
+seed other than 0 (run.seed = N) names every stage's run `...-seedN`: a second seed of models is a
+second chain from stage 1, beside the first; models of demonstrations collected without the approach
+guard (data.approach_guard = false) are `...-unguarded` (evaluation and study directories
+carry the same suffixes).
 """
 
 from __future__ import annotations
@@ -35,9 +37,10 @@ TEACHER_STAGES = STAGES[:2]
 
 
 def model_suffix(cfg: DictConfig, stage: str = "stage3") -> str:
-    """What distinguishes a chain of models beyond task, profile and method: `-extra<ms>ms` for a stage-3 run on
-    a widened schedule, `-seed<N>` for model seed N != 0, `-unguarded` for demonstrations collected without the
-    approach guard (data.approach_guard = false); "" for the default chain."""
+    """What distinguishes a chain of models beyond task, profile and method: `-extra<ms>ms` for a
+    stage-3 run on a widened schedule, `-seed<N>` for model seed N != 0, `-unguarded` for
+    demonstrations collected without the approach guard (data.approach_guard = false); "" for
+    the default chain."""
     extra = float(cfg.schedule.latency_extra_max_s)
     widened = f"-extra{round(1000 * extra)}ms" if extra and stage not in TEACHER_STAGES else ""
     seed = int(cfg.run.seed)
@@ -64,8 +67,8 @@ def checkpoint(cfg: DictConfig, stage: str, which: str = "last") -> Path:
 
 
 def finished(cfg: DictConfig, stage: str) -> bool:
-    """Whether the run wrote its final metrics; a RunError where metrics.json is corrupt or not finite (such a file
-    never marks a run finished)."""
+    """Whether the run wrote its final metrics; a RunError where metrics.json is corrupt or not
+    finite (such a file never marks a run finished)."""
     if not (run_dir(cfg, stage) / "metrics.json").is_file():
         return False
     read_metrics(cfg, stage)
@@ -87,9 +90,9 @@ class RunError(ValueError):
 
 @contextlib.contextmanager
 def exclusive(lock: Path, what: str) -> Iterator[None]:
-    """Hold an exclusive OS lock on the file `lock` (created, with its folder) for `what` (e.g. "training of
-    DIR"), released however this process ends; a RunError naming the holder (pid, host, start) where another
-    process holds it."""
+    """Hold an exclusive OS lock on the file `lock` (created, with its folder) for `what`
+    (e.g. "training of DIR"), released however this process ends; a RunError naming the holder (pid,
+    host, start) where another process holds it."""
     lock.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -101,7 +104,8 @@ def exclusive(lock: Path, what: str) -> Iterator[None]:
         os.ftruncate(fd, 0)
         os.pwrite(
             fd,
-            f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode(),
+            f"pid {os.getpid()} on {socket.gethostname()} since "
+            f"{time.strftime('%Y-%m-%d %H:%M:%S')}".encode(),
             0,
         )
         yield
@@ -119,13 +123,13 @@ def read_metrics(cfg: DictConfig, stage: str) -> dict:
         ) from None
     if not isinstance(metrics, dict):
         raise RunError(
-            f"{path} is corrupt (a JSON {type(metrics).__name__}, not an object); remove it to finish "
-            "the run again from its last.ckpt"
+            f"{path} is corrupt (a JSON {type(metrics).__name__}, not an object); remove it to "
+            "finish the run again from its last.ckpt"
         )
     bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v))
     if bad:
         raise RunError(
-            f"{path} holds non-finite metrics ({', '.join(bad)}): the run did not finish; remove it to "
-            "finish the run again from its last.ckpt"
+            f"{path} holds non-finite metrics ({', '.join(bad)}): the run did not finish; remove "
+            "it to finish the run again from its last.ckpt"
         )
     return metrics

@@ -1,26 +1,29 @@
-"""The paper's two evaluation studies beside the main comparison (Sec. IV), on top of fdl.evaluate.evaluate.
+"""The paper's two evaluation studies beside the main comparison (Sec. IV), on top of
+fdl.evaluate.evaluate.
 
-    report = latency_study(cfg, tasks=["usb_insertion"], latencies=[0, 0.05, 0.1, 0.15, 0.2], trials=10)
+    report = latency_study(cfg, tasks=["usb_insertion"], latencies=[0, 0.05, 0.1, 0.15, 0.2],
+        trials=10)
     report["tables"]["latency"], report["latency"] (curves), plots/latency_sensitivity.png
     report = unseen_study(cfg, trials=10)      # Table V: report["tables"]["generalization"]
 
-Latency (paper Fig. "latency sensitivity"). ForceDelta-VLA (full) and the direct Temporal Teacher on the
-insertion tasks, with deploy.additional_latency_s added to every teacher query, at each latency of the grid;
-success across the tasks and mean peak force over successful trials per latency; cache_age.json and
-plots/cache_age.png compare, per latency, the cache ages of the executed student corrections with the ones the
-student was trained on (fdl.evaluate.age_report). This is evaluate()'s own
-latency study (latency_study=True, fdl.evaluate.LATENCY_METHODS): the main trials at the base latency are
-reused for that grid point (same seeds), every other point runs its own paired trials.
+Latency (paper Fig. "latency sensitivity"). ForceDelta-VLA (full) and the direct Temporal Teacher on
+the insertion tasks, with deploy.additional_latency_s added to every teacher query, at each latency
+of the grid; success across the tasks and mean peak force over successful trials per latency;
+cache_age.json and plots/cache_age.png compare, per latency, the cache ages of the executed student
+corrections with the ones the student was trained on (fdl.evaluate.age_report). This is evaluate()'s
+own latency study (latency_study=True, fdl.evaluate.LATENCY_METHODS): the main trials at the base
+latency are reused for that grid point (same seeds), every other point runs its own paired trials.
 
-Unseen objects (paper Table V). The models are trained on the training variant of each task (task.variant,
-`default`: the runs and datasets are the usual ones) and evaluated on the `unseen` env variant (a narrower,
-deeper USB-C-like port; an upright can instead of the box) through deploy.env_variant, which selects the env
-of evaluation only (fdl.evaluate.rollouts.env_variant) and is no training key. Success is pooled across the
-tasks, peak force over the successful trials.
+Unseen objects (paper Table V). The models are trained on the training variant of
+each task (task.variant,
+`default`: the runs and datasets are the usual ones) and evaluated on the `unseen` env variant (a
+narrower, deeper USB-C-like port; an upright can instead of the box) through deploy.env_variant,
+which selects the env of evaluation only (fdl.evaluate.rollouts.env_variant) and is no training key.
+Success is pooled across the tasks, peak force over the successful trials.
 
-Both run their trials where `backend` says (None: this machine; fdl.evaluate.ray_backend: Ray tasks), with the
-same results. Outputs (evaluate()'s layout) in <run.root>/studies/<latency|unseen>/<tasks>-<env variant>-<profile>/ unless
-`out` is given.
+Both run their trials where `backend` says (None: this machine; fdl.evaluate.ray_backend: Ray
+tasks), with the same results. Outputs (evaluate()'s layout) in
+<run.root>/studies/<latency|unseen>/<tasks>-<env variant>-<profile>/ unless `out` is given.
 """
 
 from __future__ import annotations
@@ -57,7 +60,8 @@ def latency_study(
     progress: bool = True,
     backend: Backend | None = None,
 ) -> dict:
-    """Success and peak force vs additional reference latency of fdl.evaluate.LATENCY_METHODS; evaluate()'s report."""
+    """Success and peak force vs additional reference latency of fdl.evaluate.LATENCY_METHODS;
+    evaluate()'s report."""
     tasks = check_tasks(cfg, list(tasks or LATENCY_TASKS))
     grid = [float(x) for x in (cfg.deploy.latency_study_s if latencies is None else latencies)]
     if not grid or any(not x >= 0.0 for x in grid):
@@ -109,7 +113,8 @@ def unseen_study(
     progress: bool = True,
     backend: Backend | None = None,
 ) -> dict:
-    """Table V: the methods trained on task.variant, evaluated on the unseen objects; evaluate()'s report."""
+    """Table V: the methods trained on task.variant, evaluated on the unseen objects;
+    evaluate()'s report."""
     ucfg = unseen_config(cfg)
     tasks = check_tasks(
         ucfg, list(tasks or UNSEEN_TASKS)

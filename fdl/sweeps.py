@@ -1,26 +1,28 @@
 """Optuna sweeps over stage-3 settings (beta, lambda_delay, ...): study files in sweeps/*.yaml.
 
-    fdl sweep sweeps/beta_lambda.yaml smoke tasks/usb_insertion [key=value...] [--trials N] [--storage URL]
-    summary = run_sweep("sweeps/beta_lambda.yaml", ["smoke", "tasks/usb_insertion"], ["run.root=/tmp/runs"])
+    fdl sweep sweeps/beta_lambda.yaml smoke tasks/usb_insertion [key=value...] [--trials N]
+              [--storage URL]
+    summary = run_sweep("sweeps/beta_lambda.yaml", ["smoke", "tasks/usb_insertion"],
+        ["run.root=/tmp/runs"])
 
 A study file (see sweeps/beta_lambda.yaml; `load_spec` checks every key, a typo is an error naming
 it) declares the objective, the search space over run-config keys, the sampler, the pruner, the
 number of trials, the storage, base overlays/overrides and where the best overlay goes.
 
-Each trial composes profile + task + the file's `base` + the command line's overlays/overrides +
-its sampled values, under its own `run.variant` (`sweep-<name>-t<trial>`, prefixed by the base
-variant when that is not `full`), and trains stage 3 through `fdl.training.ensure`: every trial has its
-own stage-3 run directory and all share the upstream stage-1/2 runs and the extracted targets
-(trained once, before the first trial). Objectives:
+Each trial composes profile + task + the file's `base` + the command line's overlays/overrides + its
+sampled values, under its own `run.variant` (`sweep-<name>-t<trial>`, prefixed by the base variant
+when that is not `full`), and trains stage 3 through `fdl.training.ensure`: every trial has its own
+stage-3 run directory and all share the upstream stage-1/2 runs and the extracted targets (trained
+once, before the first trial). Objectives:
   val_loss     the stage-3 validation error in a form comparable across trials, `val/unexplained`:
                the mean over the student's outputs (force and delay heads) of the unexplained target
-               variance 1 - FVE (val/fve_<output>, pooled uniformly over chunk steps). The training loss
-               val/loss itself weighs the heads by lambda_delay and the steps by beta, the very values
-               searched: minimising it would just pick the smallest lambda_delay. Trials are pruned on
-               val/unexplained, reported at each validation with the training step as the step.
-  sim_success  simulator success rate on `sim_seeds` (trial indices into the validation split of the evaluation
-               seeds, deploy.seed_split=validation) via `fdl.evaluate.evaluate_success(cfg, seeds)`
-               (needs the deployment module fdl.evaluate); no pruning.
+               variance 1 - FVE (val/fve_<output>, pooled uniformly over chunk steps). The training
+               loss val/loss itself weighs the heads by lambda_delay and the steps by beta, the very
+               values searched: minimising it would just pick the smallest lambda_delay. Trials are
+               pruned on val/unexplained, reported at each validation at its training step.
+  sim_success  simulator success rate on `sim_seeds` (trial indices into the validation split of the
+               evaluation seeds, deploy.seed_split=validation) by
+               `fdl.evaluate.evaluate_success(cfg, seeds)` (the deployment module); no pruning.
 A pruned trial's run directory keeps config.yaml and checkpoints, gets `pruned.json` and never a
 metrics.json, so nothing mistakes it for a finished run.
 
@@ -99,7 +101,8 @@ class StudySpec:
     source: str = "<study>"
 
 
-# ---------------------------------------------------------------------------------------------- the study file
+# ---------------------------------------------------------------------------------------------- the
+# study file
 
 TOP_KEYS = {
     "name": str,
@@ -205,13 +208,15 @@ def _param(key: str, raw, source: str, leaves: dict) -> Param:
     for end in (low, high) if rule is not None else ():
         if (problem := rule.problem(end)) is not None:
             raise SweepError(
-                f"{where} in {source}: [{low}, {high}] leaves the valid values of {key} ({key} {problem})"
+                f"{where} in {source}: [{low}, {high}] leaves the valid values of {key} ({key} "
+                f"{problem})"
             )
     return Param(key, dist, low=low, high=high)
 
 
 def parse_spec(raw, source: str = "<study>") -> StudySpec:
-    """Validate a study file's content (a mapping) into a StudySpec; any problem is a SweepError naming the key."""
+    """Validate a study file's content (a mapping) into a StudySpec; any problem is a
+    SweepError naming the key."""
     if not isinstance(raw, Mapping):
         raise SweepError(f"{source} must hold a mapping of study keys, got {type(raw).__name__}")
     _unknown(raw, TOP_KEYS, "", source)
@@ -222,7 +227,8 @@ def parse_spec(raw, source: str = "<study>") -> StudySpec:
     name = values["name"]
     if not re.fullmatch(r"[A-Za-z0-9_.]+", name):
         raise SweepError(
-            f"name in {source} must be letters, digits, '_' or '.' (it names files and runs), got {name!r}"
+            f"name in {source} must be letters, digits, '_' or '.' (it names files and runs), "
+            f"got {name!r}"
         )
     objective, direction = values["objective"], values["direction"]
     if objective not in OBJECTIVES:
@@ -251,7 +257,8 @@ def parse_spec(raw, source: str = "<study>") -> StudySpec:
         conf = sampler if section == "sampler" else pruner
         if conf.get("type") not in table:
             raise SweepError(
-                f"{section}.type in {source} must be one of {sorted(table)}, got {conf.get('type')!r}"
+                f"{section}.type in {source} must be one of {sorted(table)}, got "
+                f"{conf.get('type')!r}"
             )
         _unknown(conf, ("type", *table[conf["type"]]), f"{section}.", source)
         for key, value in conf.items():
@@ -306,7 +313,8 @@ def _check_not_searched(overrides, space, where: str) -> None:
             raise SweepError(f"{where}: {item!r} sets a key the study searches; remove it")
 
 
-# ---------------------------------------------------------------------------------------------- trials and configs
+# ----------------------------------------------------------------------------------------------
+# trials and configs
 
 
 def suggest(trial: optuna.Trial, space: tuple[Param, ...]) -> dict:
@@ -325,7 +333,8 @@ def suggest(trial: optuna.Trial, space: tuple[Param, ...]) -> dict:
 
 
 def study_name(spec: StudySpec, cfg: DictConfig) -> str:
-    """`<name>-<task>-<profile>`, plus the task variant, method variant and teacher where not the default."""
+    """`<name>-<task>-<profile>`, plus the task variant, method variant and teacher
+    where not the default."""
     extra = [
         v
         for v, default in (
@@ -344,7 +353,8 @@ def trial_variant(spec: StudySpec, base_variant: str, number: int) -> str:
 
 
 def trial_config(spec: StudySpec, overlays, overrides, values: dict, variant: str) -> DictConfig:
-    """The run config of one trial: base.yaml <- spec base <- overlays <- overrides <- trial values, variant."""
+    """The run config of one trial: base.yaml <- spec base <- overlays <- overrides <-
+    trial values, variant."""
     trial = [f"{k}={json.dumps(v) if isinstance(v, str) else v}" for k, v in values.items()]
     return compose(
         [*spec.overlays, *overlays], [*spec.overrides, *overrides, *trial, f"run.variant={variant}"]
@@ -362,8 +372,8 @@ def default_storage(spec: StudySpec, cfg: DictConfig) -> str:
 def identity(spec: StudySpec, cfg: DictConfig) -> dict:
     """What a study is about: objective, space and the config keys that define its trials' runs.
 
-    Those are fdl.training's stage-3 run keys (plus deploy for sim_success), less the searched keys and
-    the machine-local keys (fdl.training.NOT_COMPARED: data.root, worker counts).
+    Those are fdl.training's stage-3 run keys (plus deploy for sim_success), less the searched keys
+    and the machine-local keys (fdl.training.NOT_COMPARED: data.root, worker counts).
     """
     prefixes = [*stage_keys("stage3"), *(["deploy"] if spec.objective == "sim_success" else [])]
     skip = {p.key for p in spec.space} | set(NOT_COMPARED)
@@ -393,7 +403,8 @@ def display_url(url: str) -> str:
         return url
 
 
-# ---------------------------------------------------------------------------------------------- the Optuna study
+# ---------------------------------------------------------------------------------------------- the
+# Optuna study
 
 
 def make_sampler(spec: StudySpec, seed: int | None) -> optuna.samplers.BaseSampler:
@@ -419,7 +430,8 @@ def make_pruner(spec: StudySpec) -> optuna.pruners.BasePruner:
 
 
 def make_storage(url: str) -> optuna.storages.BaseStorage:
-    """An RDB storage (SQLite, PostgreSQL, MySQL URL) with heartbeats: a killed trial is failed and retried."""
+    """An RDB storage (SQLite, PostgreSQL, MySQL URL) with heartbeats: a killed trial is
+    failed and retried."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         retry = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None)  # optuna >= 4.9
@@ -447,10 +459,11 @@ def open_study(
     about: dict | None = None,
     seed: int | None = None,
 ) -> optuna.Study:
-    """Create or reopen (load_if_exists) the study; refuse to continue one that is about something else.
+    """Create or reopen (load_if_exists) the study; refuse to continue one that is
+    about something else.
 
-    The sampler's seed is `seed` (default: the file's sampler.seed) plus the number of trials already
-    in the study, so a resumed study does not redraw the first trials' values.
+    The sampler's seed is `seed` (default: the file's sampler.seed) plus the number of trials
+    already in the study, so a resumed study does not redraw the first trials' values.
     """
     seed = spec.sampler.get("seed") if seed is None else seed
     study = optuna.create_study(
@@ -477,8 +490,8 @@ def open_study(
             )  # keys only one schema has: not compared
             if changed:
                 raise SweepError(
-                    f"study {name!r} was created with different {changed}; use another study name (the "
-                    f"file's name), another storage or another run.root"
+                    f"study {name!r} was created with different {changed}; use another study name "
+                    "(the file's name), another storage or another run.root"
                 )
     existing = len(study.trials)
     if existing and seed is not None:  # continue with a fresh random stream
@@ -502,9 +515,9 @@ def _alive(pid: int) -> bool:
 
 
 def fail_dead_trials(study: optuna.Study) -> list[int]:
-    """Fail the running trials whose holder process (user attr `holder`) on this host is gone, and hand each to the
-    storage's stale-trial callback (the retry of make_storage), as Optuna's heartbeat does after its grace period;
-    returns their numbers."""
+    """Fail the running trials whose holder process (user attr `holder`) on this host is gone, and
+    hand each to the storage's stale-trial callback (the retry of make_storage), as Optuna's
+    heartbeat does after its grace period; returns their numbers."""
     here, failed = socket.gethostname(), []
     for trial in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         holder = trial.user_attrs.get("holder") or {}
@@ -543,7 +556,8 @@ def original_number(trial: optuna.Trial) -> int:
 
 
 def unexplained(metrics: Mapping) -> float:
-    """Mean over the student's outputs of 1 - FVE: independent of the loss weights beta and lambda_delay."""
+    """Mean over the student's outputs of 1 - FVE: independent of the loss weights beta
+    and lambda_delay."""
     values = [1.0 - float(v) for k, v in metrics.items() if FVE.fullmatch(k)]
     if not values:
         raise RuntimeError(
@@ -591,7 +605,8 @@ def success_rate(result) -> float:
     if isinstance(result, Mapping):
         if "success_rate" not in result:
             raise SweepError(
-                f"fdl.evaluate.evaluate_success returned a mapping without 'success_rate': {sorted(result)}"
+                "fdl.evaluate.evaluate_success returned a mapping without 'success_rate': "
+                f"{sorted(result)}"
             )
         result = result["success_rate"]
     return float(result)
@@ -626,7 +641,8 @@ class Objective:
             from fdl.evaluate.pipeline import evaluate_success
 
             ensure("stage3", cfg)
-            # on the validation seeds: a sweep is a choice, and no choice is made on the test seeds of the tables
+            # on the validation seeds: a sweep is a choice, and no choice is made on the
+            # test seeds of the tables
             validation = OmegaConf.merge(cfg, {"deploy": {"seed_split": "validation"}})
             return success_rate(evaluate_success(validation, list(self.spec.sim_seeds)))
         pruning = StepPruningCallback(trial, MONITOR)
@@ -651,11 +667,13 @@ class Objective:
         return metric(metrics, MONITOR)
 
 
-# ---------------------------------------------------------------------------------------------- results
+# ----------------------------------------------------------------------------------------------
+# results
 
 
 def best_overlay(study: optuna.Study) -> tuple[optuna.trial.FrozenTrial, str]:
-    """The best complete trial and its values as overlay YAML (`distill: {beta: ..., lambda_delay: ...}`)."""
+    """The best complete trial and its values as overlay YAML
+    (`distill: {beta: ..., lambda_delay: ...}`)."""
     try:
         best = study.best_trial
     except ValueError:
@@ -674,8 +692,9 @@ def write_best_overlay(
 ) -> optuna.trial.FrozenTrial:
     best, body = best_overlay(study)
     header = (
-        f"# Best trial of Optuna study {study.study_name} ({display_url(storage)}): trial {best.number}, "
-        f"objective value {best.value:.6g}.\n# Run dir of that trial: {best.user_attrs.get('run_dir', '?')}\n"
+        f"# Best trial of Optuna study {study.study_name} ({display_url(storage)}): trial "
+        f"{best.number}, objective value {best.value:.6g}.\n# Run dir of that trial: "
+        f"{best.user_attrs.get('run_dir', '?')}\n"
     )
     if usage:
         header += f"# {usage}\n"
@@ -723,7 +742,8 @@ def run_sweep(
     sampler_seed: int | None = None,
     log=None,
 ) -> dict:
-    """Run (or continue) the study until it holds `trials` (default n_trials) finished trials; returns the summary."""
+    """Run (or continue) the study until it holds `trials` (default n_trials) finished trials;
+    returns the summary."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     spec = load_spec(spec_path)
     if trials is not None and trials < 1:
@@ -741,7 +761,8 @@ def run_sweep(
         log(f"sweep: trials {dead} were running in processes that are gone: failed, and retried")
     todo = target - finished_trials(study)
     log(
-        f"sweep: study {name} in {display_url(url)}: {finished_trials(study)} finished trials, {max(todo, 0)} to run"
+        f"sweep: study {name} in {display_url(url)}: {finished_trials(study)} finished trials, "
+        f"{max(todo, 0)} to run"
     )
     if todo > 0:
         ensure(
@@ -756,6 +777,9 @@ def run_sweep(
             callbacks=[optuna.study.MaxTrialsCallback(target, states=FINISHED)],
         )
     path = Path(spec.best_overlay) if spec.best_overlay else sweep_dir(spec, base) / "best.yaml"
-    usage = f"Use: fdl train stage3 {' '.join([*spec.overlays, *overlays, str(path)])} run.variant=<a new name>"
+    usage = (
+        f"Use: fdl train stage3 {' '.join([*spec.overlays, *overlays, str(path)])} run.variant=<a "
+        "new name>"
+    )
     best = write_best_overlay(study, path, url, usage)
     return summary(study, url, path, best, spec)

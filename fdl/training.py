@@ -1,4 +1,5 @@
-"""The training entry point of every stage: seed -> datamodule -> module -> callbacks -> trainer -> fit.
+"""The training entry point of every stage:
+seed -> datamodule -> module -> callbacks -> trainer -> fit.
 
 `ensure(stage, cfg)` trains whatever of the stage's upstream chain is not finished yet, reusing
 finished runs, then the stage itself. A rerun of an interrupted stage resumes from its last.ckpt
@@ -35,18 +36,20 @@ from fdl.targets.corrections import CorrectionDataModule
 
 
 def upstream(stage: str, cfg: DictConfig) -> str | None:
-    """The stage whose checkpoint this one builds on (stage 3 on stage 1 for the zero_wrench_query ablation)."""
+    """The stage whose checkpoint this one builds on (stage 3 on stage 1 for the
+    zero_wrench_query ablation)."""
     if stage == "stage3":
         return "stage1" if cfg.targets.reference == "zero_wrench" else "stage2"
     return {"stage1": None, "stage2": "stage1"}[stage]
 
 
 # What a run directory is compared on: the config keys that determine what a stage trains, i.e. the
-# sections each stage reads (a stage also depends on its upstream's), minus NOT_COMPARED. Keys outside
-# them never change the result: run.root (where runs live), run.profile and task.name/variant (they
-# name the directory), trainer.accelerator, strategy, progress_bar, log_every_n_steps and threads (where,
-# how visibly and how fast it runs; the number of processes, devices x num_nodes, is compared),
-# trainer.checkpoint_every_steps (a resumed run equals an uninterrupted one) and deploy.* (evaluation only).
+# sections each stage reads (a stage also depends on its upstream's), minus NOT_COMPARED. Keys
+# outside them never change the result: run.root (where runs live), run.profile and
+# task.name/variant (they name the directory), trainer.accelerator, strategy, progress_bar,
+# log_every_n_steps and threads (where, how visibly and how fast it runs; the number of processes,
+# devices x num_nodes, is compared), trainer.checkpoint_every_steps (a resumed run equals an
+# uninterrupted one) and deploy.* (evaluation only).
 STAGE_SECTIONS = {
     "stage1": (
         "task",
@@ -64,12 +67,14 @@ STAGE_SECTIONS = {
     "stage2": ("adapter", "stage2"),
     "stage3": ("schedule", "targets", "student", "distill", "stage3", "run.variant"),
 }
-# Keys inside those sections that are machine-local: where the data lives and how many processes load it.
+# Keys inside those sections that are machine-local: where the data lives and how
+# many processes load it.
 NOT_COMPARED = ("data.root", "data.collect_workers", "data.num_workers")
 
 
 def _leaves(node, prefix: str) -> dict:
-    """{dotted key: plain value} of every leaf under `prefix` (lists are leaves, tuples become lists)."""
+    """{dotted key: plain value} of every leaf under `prefix` (lists are leaves,
+    tuples become lists)."""
     if isinstance(node, dict):
         return {
             k: v
@@ -91,20 +96,20 @@ def _compared(cfg: DictConfig, stage: str) -> dict:
 
 
 def _run_config(path: Path) -> DictConfig:
-    """The config a run directory was trained with: its compared sections (STAGE_SECTIONS), keys they predate
-    taking their defaults; sections that never change a result (e.g. deploy) are not read, so a later change
-    of their keys does not orphan a trained run."""
+    """The config a run directory was trained with: its compared sections (STAGE_SECTIONS), keys
+    they predate taking their defaults; sections that never change a result (e.g. deploy) are not
+    read, so a later change of their keys does not orphan a trained run."""
     try:
         saved = OmegaConf.load(path)
     except Exception as err:  # YAML errors, from several libraries
         raise ConfigError(
-            f"{path} is corrupt, not a different config ({str(err).splitlines()[0]}): restore it from a "
-            f"copy (the run's checkpoints are intact), or remove {path.parent} to retrain"
+            f"{path} is corrupt, not a different config ({str(err).splitlines()[0]}): restore it "
+            f"from a copy (the run's checkpoints are intact), or remove {path.parent} to retrain"
         ) from None
     if not isinstance(saved, DictConfig) or len(saved) == 0:
         raise ConfigError(
-            f"{path} is empty or corrupt, not a different config: restore it from a copy (the run's "
-            f"checkpoints are intact), or remove {path.parent} to retrain"
+            f"{path} is empty or corrupt, not a different config: restore it from a copy (the "
+            f"run's checkpoints are intact), or remove {path.parent} to retrain"
         )
     try:
         keys = [k for stage in STAGES for k in STAGE_SECTIONS[stage]]
@@ -122,7 +127,8 @@ def _run_config(path: Path) -> DictConfig:
 
 
 def check_config(cfg: DictConfig, stage: str) -> None:
-    """A run directory with a checkpoint belongs to one config: refuse to resume or reuse it under another.
+    """A run directory with a checkpoint belongs to one config: refuse to resume or
+    reuse it under another.
 
     Only the keys that determine the result are compared (see NOT_COMPARED); a directory without a
     checkpoint (e.g. one whose setup failed) takes any config.
@@ -147,7 +153,8 @@ def check_config(cfg: DictConfig, stage: str) -> None:
 
 
 def stage_keys(stage: str) -> list[str]:
-    """The config sections and keys a run of `stage` depends on: its own and those of the stages before it."""
+    """The config sections and keys a run of `stage` depends on: its own and those of the
+    stages before it."""
     return [key for s in STAGES[: STAGES.index(stage) + 1] for key in STAGE_SECTIONS[s]]
 
 
@@ -192,8 +199,8 @@ def _datamodule(stage: str, cfg: DictConfig) -> DemoDataModule:
 
 
 def _strategy(name: str) -> str:
-    """Lightning's strategy name: DDP finds unused parameters, since every stage holds some its loss does not reach
-    (stage 1 the agnostic adapter, stage 2 the frozen teacher's conditioned path)."""
+    """Lightning's strategy name: DDP finds unused parameters, since every stage holds some its loss
+    does not reach (stage 1 the agnostic adapter, stage 2 the frozen teacher's conditioned path)."""
     return {
         "ddp": "ddp_find_unused_parameters_true",
         "ddp_spawn": "ddp_spawn_find_unused_parameters_true",
@@ -201,8 +208,8 @@ def _strategy(name: str) -> str:
 
 
 def setup_stage(stage: str, cfg: DictConfig) -> tuple[DemoDataModule, L.LightningModule]:
-    """The datamodule (data prepared and set up for fit) and the fresh module of `stage`; its upstream stage must
-    be finished (its checkpoint is read)."""
+    """The datamodule (data prepared and set up for fit) and the fresh module of `stage`; its
+    upstream stage must be finished (its checkpoint is read)."""
     dm = _datamodule(stage, cfg)
     dm.prepare_data()
     dm.setup("fit")
@@ -210,10 +217,11 @@ def setup_stage(stage: str, cfg: DictConfig) -> tuple[DemoDataModule, L.Lightnin
 
 
 class LastCheckpoint(Checkpoint):
-    """Writes last.ckpt, the resume point: every `every` training steps (0: never between validations), after
-    every validation and when training ends. Not on a step that validation follows (the save after it is the
-    one to resume from, so a resume never skips a validation). A Checkpoint, so Lightning runs it after the
-    best-checkpoint callback and the saved state includes that validation's best score."""
+    """Writes last.ckpt, the resume point: every `every` training steps (0: never between
+    validations), after every validation and when training ends. Not on a step that validation
+    follows (the save after it is the one to resume from, so a resume never skips a validation). A
+    Checkpoint, so Lightning runs it after the best-checkpoint callback and the saved state includes
+    that validation's best score."""
 
     def __init__(self, path: Path, every: int, val_every: int):
         self.path, self.every, self.val_every, self._saved = path, every, val_every, -1
@@ -237,11 +245,13 @@ class LastCheckpoint(Checkpoint):
 
 
 def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
-    """Train one stage whose upstream is finished; returns its final metrics. `callbacks` join the Trainer's.
+    """Train one stage whose upstream is finished; returns its final metrics.
+    `callbacks` join the Trainer's.
 
     config.yaml is written once the datamodule and the module are set up, so a failing setup leaves
-    no run behind; metrics.json only when every metric is finite. One process trains a run directory at a time
-    (a lock beside it, runs/<stage>/.<run>.lock; the other ranks of a data-parallel run train under rank 0's).
+    no run behind; metrics.json only when every metric is finite. One process trains a run directory
+    at a time (a lock beside it, runs/<stage>/.<run>.lock; the other ranks of a data-parallel run
+    train under rank 0's).
     """
     out = runs.run_dir(cfg, stage)
     check_config(cfg, stage)
@@ -256,7 +266,8 @@ def train(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
 
 
 def _global_rank() -> int:
-    """This process's rank in a data-parallel run started by torchrun, SLURM or Lightning's launcher (else 0)."""
+    """This process's rank in a data-parallel run started by torchrun, SLURM or Lightning's
+    launcher (else 0)."""
     for variable in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
         if variable in os.environ:
             return int(os.environ[variable])
@@ -287,7 +298,8 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
         devices=cfg.trainer.devices,
         strategy=_strategy(cfg.trainer.strategy),
         num_nodes=cfg.trainer.num_nodes,
-        use_distributed_sampler=False,  # the ResumableLoader shards each epoch itself (fdl.data.loader)
+        # the ResumableLoader shards each epoch itself (fdl.data.loader)
+        use_distributed_sampler=False,
         precision=cfg.trainer.precision,
         logger=TensorBoardLogger(str(out), name="tb", version=""),
         callbacks=[
@@ -332,7 +344,8 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
 
 
 def ensure(stage: str, cfg: DictConfig, callbacks: list | None = None) -> dict:
-    """Train the upstream chain of `stage` where unfinished, then `stage` (with `callbacks`); returns its metrics."""
+    """Train the upstream chain of `stage` where unfinished, then `stage` (with `callbacks`);
+    returns its metrics."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; choose one of {STAGES}")
     architecture = cfg.model.architecture

@@ -15,8 +15,8 @@ MAX_IDLE = 8  # renderers kept for reuse per process
 
 
 class _Renderer:
-    """What `mujoco.Renderer(model, height, width)` sets up: a GL context, MuJoCo's render context with the
-    offscreen buffer selected, a scene and the default visualization options."""
+    """What `mujoco.Renderer(model, height, width)` sets up: a GL context, MuJoCo's render context
+    with the offscreen buffer selected, a scene and the default visualization options."""
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int):
         buffer = model.vis.global_
@@ -28,8 +28,9 @@ class _Renderer:
         self.pid = os.getpid()
         self.gl = mujoco.GLContext(width, height)
         self.gl.make_current()
-        # The offscreen framebuffer only as large as the images (the model's may be larger): the frames do not
-        # change (they are drawn in the same viewport at the origin), each clear and read touches less memory.
+        # The offscreen framebuffer only as large as the images (the model's may be larger): the
+        # frames do not change (they are drawn in the same viewport at the origin), each clear and
+        # read touches less memory.
         size = buffer.offwidth, buffer.offheight
         buffer.offwidth, buffer.offheight = width, height
         try:
@@ -50,11 +51,12 @@ class _Renderer:
         self.gl.free()
 
 
-# Idle renderers by (model identity, image size). MuJoCo's render context holds what it uploaded from the model
-# (meshes, textures, height fields, skins, fonts); copies of one compiled model share them, and the episode
-# parameters a task writes into its model (poses, sizes, masses, friction) are read from the model at every frame.
-# A reused renderer therefore draws exactly what a new one would, and saves the context set-up and the renderer's
-# shader compilation (tens of milliseconds per episode).
+# Idle renderers by (model identity, image size). MuJoCo's render context holds what it uploaded
+# from the model (meshes, textures, height fields, skins, fonts); copies of one compiled model share
+# them, and the episode parameters a task writes into its model (poses, sizes, masses, friction) are
+# read from the model at every frame. A reused renderer therefore draws exactly what a new one
+# would, and saves the context set-up and the renderer's shader compilation (tens of
+# milliseconds per episode).
 _IDLE: dict[tuple, list[_Renderer]] = {}
 
 
@@ -76,11 +78,13 @@ def _assets(model: mujoco.MjModel) -> str:
 
 
 class CameraRig:
-    """Renders every named camera at `rate_hz`; frame k is due on the first control tick at or after k/rate.
+    """Renders every named camera at `rate_hz`; frame k is due on the first control
+    tick at or after k/rate.
 
-    The frames are those of `mujoco.Renderer(model, height, width)` (the same context, scene, options and
-    calls), drawn by MuJoCo's own functions with one GL context switch per frame. `reuse_key` (the model's
-    MJCF text) lets a rig take over the renderer a closed rig of the same model left behind.
+    The frames are those of `mujoco.Renderer(model, height, width)` (the same context, scene,
+    options and calls), drawn by MuJoCo's own functions with one GL context switch per frame.
+    `reuse_key` (the model's MJCF text) lets a rig take over the renderer a closed rig of the
+    same model left behind.
     """
 
     def __init__(

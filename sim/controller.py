@@ -19,7 +19,8 @@ from sim.geometry import norm, rotation_error, rotvec_to_matrix
 
 
 def as_slice(index: np.ndarray) -> slice | np.ndarray:
-    """A run of consecutive indices as the slice that reads the same elements (a view, not a fancy-index copy)."""
+    """A run of consecutive indices as the slice that reads the same elements (a view, not a
+    fancy-index copy)."""
     index = np.asarray(index)
     if (
         index.ndim == 1
@@ -62,18 +63,20 @@ class SafetyLimits:
     max_angular_speed: float = 1.5  # rad/s
     max_force: float = 60.0  # N, commanded Cartesian force
     max_torque: float = 8.0  # N*m, commanded Cartesian moment
-    # A true contact force above this stops the arm for the rest of the episode (a safety stop). Far above what the
-    # experts press (mean peaks 5-15 N) and above every task's damage limit (25-40 N), so it never decides a task's
-    # outcome; it bounds what a runaway policy does after the damage, as a real arm's collision reflex does.
+    # A true contact force above this stops the arm for the rest of the episode (a safety stop). Far
+    # above what the experts press (mean peaks 5-15 N) and above every task's damage limit
+    # (25-40 N), so it never decides a task's outcome; it bounds what a runaway policy does after
+    # the damage, as a real arm's collision reflex does.
     reflex_force: float = 100.0  # N
-    # Approach guard (CartesianImpedanceController._guard_approach), on with approach_guard: while the hand, its
-    # fingers and held tool touch nothing, the target may lead the TCP towards a surface nearer than approach_zone
-    # only by the lead that drives the impedance at approach_speed (lead = D v / K); within braking_distance of the
-    # surface that is approach_speed, from there it rises linearly to max_speed at approach_zone. A rigid impact
-    # scales with the speed: a plunge at max_speed hit a panel, a door, a box or the table with 200-420 N for a
-    # tick, with the guard every task stays under 100 N. On by default, in collection as in deployment: the experts
-    # move towards objects within the zone faster than it allows, so their demonstrations with it differ from
-    # those without it (fdl bench guard; a dataset records which controller made it).
+    # Approach guard (CartesianImpedanceController._guard_approach), on with approach_guard: while
+    # the hand, its fingers and held tool touch nothing, the target may lead the TCP towards a
+    # surface nearer than approach_zone only by the lead that drives the impedance at approach_speed
+    # (lead = D v / K); within braking_distance of the surface that is approach_speed, from there it
+    # rises linearly to max_speed at approach_zone. A rigid impact scales with the speed: a plunge
+    # at max_speed hit a panel, a door, a box or the table with 200-420 N for a tick, with the guard
+    # every task stays under 100 N. On by default, in collection as in deployment: the experts move
+    # towards objects within the zone faster than it allows, so their demonstrations with it differ
+    # from those without it (fdl bench guard; a dataset records which controller made it).
     approach_guard: bool = True
     approach_speed: float = 0.06  # m/s
     braking_distance: float = 0.03  # m
@@ -138,8 +141,8 @@ class ArmHandles:
     def world_frame(self) -> bool:
         """Whether the base frame is the world frame (the base at the origin, not rotated).
 
-        Then a change of frame r^T v is v + 0.0, to the bit: BLAS's product with the identity adds zeros (a
-        -0.0 becomes +0.0), nothing else."""
+        Then a change of frame r^T v is v + 0.0, to the bit: BLAS's product with the identity adds
+        zeros (a -0.0 becomes +0.0), nothing else."""
         return bool(np.array_equal(self.base_rot, np.eye(3)) and not self.base_pos.any())
 
 
@@ -166,7 +169,8 @@ class CartesianImpedanceController:
         self._gripper = 0.0
         self._held: tuple[np.ndarray, np.ndarray, float] | None = None
         self._q_null = np.array(panda.READY_Q)
-        # Constants of the per-tick arithmetic, built once (the same values the expressions would build).
+        # Constants of the per-tick arithmetic, built once (the same values the
+        # expressions would build).
         self._workspace_low = np.array(lim.workspace_low, float)
         self._workspace_high = np.array(lim.workspace_high, float)
         self._max_step = lim.max_speed * self.control_dt
@@ -193,7 +197,8 @@ class CartesianImpedanceController:
             self.limits.approach_guard and self._model is not model
         ):  # the pairs the approach guard measures
             self._model, self._guard_pairs, self._bounds = model, *self._approach_pairs(model)
-        # One (6, nv) site Jacobian: mj_jacSite writes its translational and rotational rows in place.
+        # One (6, nv) site Jacobian: mj_jacSite writes its translational and
+        # rotational rows in place.
         self._jac_full = np.zeros((6, model.nv))
         self._jacp, self._jacr = self._jac_full[:3], self._jac_full[3:]
         self._minv_jt_full = np.zeros((6, model.nv))
@@ -206,8 +211,9 @@ class CartesianImpedanceController:
     def _approach_pairs(
         self, model: mujoco.MjModel
     ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
-        """(hand geom ids (P,), other geom ids (P,)): every pair of a hand, finger or held-tool geom of this arm
-        and a geom it can collide with, and the pairs' bounding-sphere radii summed (P,)."""
+        """(hand geom ids (P,), other geom ids (P,)): every pair of a hand, finger or held-tool geom
+        of this arm and a geom it can collide with, and the pairs' bounding-sphere
+        radii summed (P,)."""
         on_hand = np.isin(model.geom_bodyid, hand_bodies(model, self.arm.prefix))
         hand = np.flatnonzero(on_hand & ((model.geom_contype != 0) | (model.geom_conaffinity != 0)))
         pairs = [
@@ -225,7 +231,8 @@ class CartesianImpedanceController:
         return (h, g), model.geom_rbound[h] + model.geom_rbound[g]
 
     def halt(self) -> None:
-        """The safety reflex: from now on hold the current TCP pose and gripper command, ignoring commands."""
+        """The safety reflex: from now on hold the current TCP pose and gripper command,
+        ignoring commands."""
         self._target_pos, self._target_rot = self.pos.copy(), self.rot.copy()
         self._held = (self.pos.copy(), self.rot.copy(), self._gripper)
 
@@ -241,7 +248,8 @@ class CartesianImpedanceController:
         """
         arm, dof = self.arm, self._dof
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, arm.site)
-        # The layouts numpy gives [:, index] (F order) and [:, index].T (C order): BLAS's rounding depends on them.
+        # The layouts numpy gives [:, index] (F order) and [:, index].T (C order): BLAS's
+        # rounding depends on them.
         self.jac = np.asfortranarray(self._jac_full[:, dof])
         r, offset = arm.base_rot, data.site_xpos[arm.site] - arm.base_pos
         if self._world_frame:
@@ -266,8 +274,8 @@ class CartesianImpedanceController:
         max_step, max_rot_step = self._max_step, self._max_rot_step
         dist = norm(step)
         if rot.tobytes() == self._target_rot.tobytes():
-            # Holding the tracked rotation: its step rotation_error(R, R) is rounding (~1e-16 rad), never above
-            # the limit, and the rotation is kept as it is.
+            # Holding the tracked rotation: its step rotation_error(R, R) is rounding (~1e-16 rad),
+            # never above the limit, and the rotation is kept as it is.
             if dist > max_step:
                 self.report.speed += 1
                 clamped = self._target_pos + step * (max_step / dist)
@@ -283,9 +291,10 @@ class CartesianImpedanceController:
         return clamped, rot
 
     def _guard_approach(self, data: mujoco.MjData, target: np.ndarray) -> np.ndarray:
-        """The target (3,) with its lead over the TCP towards each surface nearer than approach_zone capped
-        (SafetyLimits: approach guard). Distances are MuJoCo's (mj_geomDistance) between the hand's geoms and
-        every geom they can collide with; while any of them touches, the guard is off: pressing is the task's."""
+        """The target (3,) with its lead over the TCP towards each surface nearer than approach_zone
+        capped (SafetyLimits: approach guard). Distances are MuJoCo's (mj_geomDistance) between the
+        hand's geoms and every geom they can collide with; while any of them touches, the guard is
+        off: pressing is the task's."""
         lim, (hand, other) = self.limits, self._guard_pairs
         lead = target - self.pos
         if norm(lead) <= self._lead_per_speed * lim.approach_speed or not hand.size:
@@ -317,13 +326,15 @@ class CartesianImpedanceController:
         if not capped:
             return target
         self.report.approach += 1
-        # the TCP may sit just outside the workspace box (a press below the floor): the guarded target stays inside
+        # the TCP may sit just outside the workspace box (a press below the floor): the
+        # guarded target stays inside
         return np.clip(self.pos + lead, self._workspace_low, self._workspace_high)
 
     def compute(
         self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray, gripper: float
     ) -> None:
-        """Write joint torques and finger targets for one control tick into data.ctrl (after `sense`)."""
+        """Write joint torques and finger targets for one control tick into
+        data.ctrl (after `sense`)."""
         if self._held is not None:
             pos, rot, gripper = self._held
         self._gripper = gripper
@@ -351,8 +362,8 @@ class CartesianImpedanceController:
         if m_norm > lim.max_torque:
             moment *= lim.max_torque / m_norm
         q = data.qpos[self._qpos]
-        # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques then
-        # cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
+        # Dynamically consistent null-space projector N = I - J^T (Lambda J M^-1): posture torques
+        # then cause no TCP acceleration, so the posture term cannot bias Cartesian tracking.
         op_inertia = linalg.inv(jac @ self.minv_jt + self._regularizer)  # Lambda
         null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)

@@ -28,7 +28,8 @@ Episode file, datasets. Times are float64 seconds from the episode start; A is t
     proprio/time (Nc,)           proprio/tcp_pos (Nc, A, 3), tcp_rot (Nc, A, 3, 3), gripper (Nc, A),
                                  q (Nc, A, 7), qd (Nc, A, 7), tau (Nc, A, 7)
     wrench/time (Nc,)            wrench/estimated (Nc, A, 6), wrench/true (Nc, A, 6)
-    action/time (Nc,)            action/pos (Nc, A, 3), action/rot (Nc, A, 3, 3), action/gripper (Nc, A)
+    action/time (Nc,)            action/pos (Nc, A, 3), action/rot (Nc, A, 3, 3),
+                                 action/gripper (Nc, A)
 Row i of proprio and wrench is the observation at time[i]; row i of action is the command issued
 at time[i] from that observation. Images are the frames rendered on the env's frame ticks. Wrenches
 are [force; torque] on the end effector in the arm base frame (estimated from joint torques, and the
@@ -147,7 +148,8 @@ def read_info(directory: str | Path) -> DatasetInfo:
         )
     if not directory.is_dir():
         raise ValueError(
-            f"{directory} is a file; a dataset is a directory holding {HEADER} (pass that directory)"
+            f"{directory} is a file; a dataset is a directory holding {HEADER} (pass that "
+            "directory)"
         )
     path = directory / HEADER
     if not path.is_file():
@@ -164,7 +166,8 @@ def read_info(directory: str | Path) -> DatasetInfo:
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         found = raw.get("format") if isinstance(raw, dict) else type(raw).__name__
         raise ValueError(
-            f"{path} is not an {FORMAT} header (format {found!r}); pass a directory made by `fdl collect`"
+            f"{path} is not an {FORMAT} header (format {found!r}); pass a directory made by "
+            "`fdl collect`"
         )
     if raw.get("format_version") != FORMAT_VERSION:
         raise ValueError(
@@ -199,7 +202,8 @@ def write_info(directory: str | Path, info: DatasetInfo) -> None:
 
 @dataclass
 class Episode:
-    """One episode in memory: the attributes and `data[group][key]` arrays of the file layout above."""
+    """One episode in memory: the attributes and `data[group][key]` arrays of the
+    file layout above."""
 
     task: str
     variant: str
@@ -223,7 +227,8 @@ class Episode:
         return tuple(k for k in self.data.get("images", {}) if k != "time")
 
     def check(self) -> None:
-        """Raise ValueError unless every stream has the layout's keys, dtypes and consistent shapes."""
+        """Raise ValueError unless every stream has the layout's keys, dtypes and
+        consistent shapes."""
         images = self.data.get("images", {})
         if "time" not in images:
             problems = ["images/time is missing"]
@@ -255,7 +260,8 @@ class Episode:
             raise ValueError(f"episode {self.seed} is inconsistent: " + "; ".join(problems))
 
     def nonfinite(self) -> list[str]:
-        """One line per numeric stream holding NaN or inf, e.g. "action/pos has 2 non-finite values (NaN/inf)"."""
+        """One line per numeric stream holding NaN or inf, e.g. "action/pos has 2 non-finite
+        values (NaN/inf)"."""
         return [
             f"{group}/{key} has {n} non-finite value{'s' if n > 1 else ''} (NaN/inf)"
             for group, key in [("images", "time")]
@@ -271,7 +277,8 @@ class Episode:
 def _frames_problem(
     camera: str, shape: tuple, dtype, n_frames: int, size: tuple[int, int] | None = None
 ) -> str:
-    """Why frames of `shape`/`dtype` are not (n_frames, H, W, 3) uint8 (with (H, W) = size if given), or ""."""
+    """Why frames of `shape`/`dtype` are not (n_frames, H, W, 3) uint8 (with (H, W) = size
+    if given), or ""."""
     ok = dtype == np.uint8 and len(shape) == 4 and shape[0] == n_frames and shape[3] == 3
     if ok and (size is None or tuple(shape[1:3]) == tuple(size)):
         return ""
@@ -292,9 +299,10 @@ def write_episode(directory: str | Path, episode: Episode, *, commit: bool = Tru
     """Write `episode` to <directory>/episode_<seed>.h5 atomically and return that path.
 
     The file is written under a `.partial` name first; with commit=False it is left there for
-    `commit_episode` (collection commits in seed order), otherwise it is renamed into place. A disk without room
-    for the episode's arrays (uncompressed, plus DISK_MARGIN) is a DiskFullError before anything is written (HDF5
-    may crash when a write runs out of space), and any failed write removes the partial file.
+    `commit_episode` (collection commits in seed order), otherwise it is renamed into place. A disk
+    without room for the episode's arrays (uncompressed, plus DISK_MARGIN) is a DiskFullError before
+    anything is written (HDF5 may crash when a write runs out of space), and any failed write
+    removes the partial file.
     """
     episode.check()
     final = episode_path(directory, episode.seed)
@@ -306,16 +314,16 @@ def write_episode(directory: str | Path, episode: Episode, *, commit: bool = Tru
     free = shutil.disk_usage(Path(directory)).free
     if free < needed:
         raise DiskFullError(
-            f"{directory} has {free / 1e6:.0f} MB free, an episode needs up to {needed / 1e6:.0f} MB: "
-            "free space (or choose another --out) and rerun the same command, which resumes"
+            f"{directory} has {free / 1e6:.0f} MB free, an episode needs up to {needed / 1e6:.0f} "
+            "MB: free space (or choose another --out) and rerun the same command, which resumes"
         )
     try:
         _write_h5(tmp, episode)
     except OSError as err:
         tmp.unlink(missing_ok=True)
         raise DiskFullError(
-            f"writing {tmp.name} into {directory} failed ({err}); nothing of that episode was kept: "
-            "free space (or choose another --out) and rerun the same command, which resumes"
+            f"writing {tmp.name} into {directory} failed ({err}); nothing of that episode was "
+            "kept: free space (or choose another --out) and rerun the same command, which resumes"
         ) from None
     if commit:
         return commit_episode(directory, episode.seed)
@@ -369,7 +377,8 @@ def remove_partials(directory: str | Path) -> list[Path]:
 def read_episode(
     path: str | Path, cameras: tuple[str, ...], image_size: tuple[int, int], *, images: bool = True
 ) -> Episode:
-    """Read one episode file, checking its version, attributes, keys and shapes (`images=False` skips the frames)."""
+    """Read one episode file, checking its version, attributes, keys and shapes (`images=False`
+    skips the frames)."""
     path = Path(path)
     fix = f"delete {path.name} and rerun the same `fdl collect` command to record it again"
     try:
@@ -489,7 +498,8 @@ class Dataset:
             index = self.seeds.index(seed)
         if not -len(self) <= index < len(self):
             raise ValueError(
-                f"episode index {index} is out of range: dataset {self.path} has {len(self)} episodes"
+                f"episode index {index} is out of range: dataset {self.path} has "
+                f"{len(self)} episodes"
             )
         info = self.info
         episode = read_episode(
@@ -514,11 +524,12 @@ class Dataset:
             )
 
     def validate(self, expected: Expected | None = None) -> None:
-        """Check the header and every episode against the header and `expected`; ValueError lists all problems.
+        """Check the header and every episode against the header and `expected`;
+        ValueError lists all problems.
 
-        Checks declared task/variant/arms/rates/cameras/image size/approach guard, the episodes' keys, shapes, that
-        every numeric stream is finite, and the stream rates measured from their timestamps (within
-        5% of the declared rates).
+        Checks declared task/variant/arms/rates/cameras/image size/approach guard, the episodes'
+        keys, shapes, that every numeric stream is finite, and the stream rates measured from their
+        timestamps (within 5% of the declared rates).
         """
         expected = expected or Expected()
         info, problems = self.info, []

@@ -1,4 +1,5 @@
-"""The simulated robot cell: 1 kHz physics, 100 Hz impedance control, wrench estimates, 30 Hz cameras.
+"""The simulated robot cell: 1 kHz physics, 100 Hz impedance control, wrench
+estimates, 30 Hz cameras.
 
 One `step` is one control tick (10 ms). Poses, commands and wrenches are per arm, in that
 arm's base frame, with a leading arm axis A.
@@ -77,9 +78,11 @@ class Command:
             self._check(n_arms)
 
     def _plainly_valid(self, n_arms: int) -> bool:
-        """A quick acceptance of the common command (float arrays, finite, rotations far inside ROTATION_TOL).
+        """A quick acceptance of the common command (float arrays, finite, rotations far
+        inside ROTATION_TOL).
 
-        Never accepts what `_check` rejects: anything it does not accept plainly goes through `_check`.
+        Never accepts what `_check` rejects: anything it does not accept plainly
+        goes through `_check`.
         """
         pos, rot, gripper = self.pos, self.rot, self.gripper
         if not (
@@ -142,14 +145,15 @@ class Command:
         for a in range(n_arms):
             if orthogonality[a] > ROTATION_TOL or abs(det[a] - 1.0) > ROTATION_TOL:
                 raise ValueError(
-                    f"command.rot[{a}] is not a rotation matrix (needs R^T R = I and det R = +1 within "
-                    f"{ROTATION_TOL}; max |R^T R - I| = {orthogonality[a]:.3g}, det R = {det[a]:.3g}): "
-                    f"{rot[a].tolist()}"
+                    f"command.rot[{a}] is not a rotation matrix (needs R^T R = I and det R = +1 "
+                    f"within {ROTATION_TOL}; max |R^T R - I| = {orthogonality[a]:.3g}, det R = "
+                    f"{det[a]:.3g}): {rot[a].tolist()}"
                 )
 
 
 class Env:
-    """A task in the robot cell. `reset(seed)` draws a new episode; `step(command)` advances 10 ms."""
+    """A task in the robot cell. `reset(seed)` draws a new episode;
+    `step(command)` advances 10 ms."""
 
     def __init__(self, task: Task, seed: int = 0, config: EnvConfig | None = None):
         self.task, self.config, self.seed = task, config or EnvConfig(), seed
@@ -196,7 +200,8 @@ class Env:
         self._warnings = self.data.warning.number  # a live view of MuJoCo's warning counters
 
     def _arm_limits(self, arm: ArmHandles) -> SafetyLimits:
-        """The configured limits with the workspace floor raised to the task's floor (in this arm's base frame)."""
+        """The configured limits with the workspace floor raised to the task's floor (in this
+        arm's base frame)."""
         low = self.config.limits.workspace_low
         floor = max(low[2], self.task.floor_z - float(arm.base_pos[2]))
         return self.task.arm_limits(
@@ -313,16 +318,19 @@ class Env:
         return self.task.success(self.model, self.data)
 
     def unstable(self) -> bool:
-        """Whether MuJoCo hit a diverging state (it then resets the data itself) during this episode."""
+        """Whether MuJoCo hit a diverging state (it then resets the data itself)
+        during this episode."""
         return bool(self._warnings[_BADQACC] > 0)
 
     def safety_stopped(self) -> bool:
-        """Whether the safety reflex stopped the arm in this episode (a true contact force above reflex_force, or
-        the task's own safety check, e.g. the two arms of the bimanual platform touching: Task.safety_violation)."""
+        """Whether the safety reflex stopped the arm in this episode (a true contact force above
+        reflex_force, or the task's own safety check, e.g. the two arms of the bimanual platform
+        touching: Task.safety_violation)."""
         return self._safety_stop
 
     def failed(self) -> bool:
-        """The episode is lost: the task says so, the safety reflex stopped the arm, or the physics diverged."""
+        """The episode is lost: the task says so, the safety reflex stopped the arm, or the
+        physics diverged."""
         return self.unstable() or self._safety_stop or self.task.failed(self.model, self.data)
 
     def timed_out(self) -> bool:
@@ -345,7 +353,8 @@ def _camera_names(task: Task) -> tuple[str, ...]:
 
 
 def task_cameras(task: str) -> tuple[str, ...]:
-    """The cameras an env of `task` renders: the shared external camera, then each arm's wrist camera."""
+    """The cameras an env of `task` renders: the shared external camera, then each
+    arm's wrist camera."""
     if task not in REGISTRY:
         raise ValueError(f"unknown task {task!r}; choose from {sorted(REGISTRY)}")
     return _camera_names(REGISTRY[task])
@@ -357,8 +366,9 @@ _COMPILED: dict[
 
 
 def compile_model(mjcf: str) -> mujoco.MjModel:
-    """The compiled model of an MJCF text: a copy (mj_copyModel, every field) of the model compiled the first time
-    this process saw the text. Envs change their model per episode (Task.apply), so each gets its own copy."""
+    """The compiled model of an MJCF text: a copy (mj_copyModel, every field) of the model compiled
+    the first time this process saw the text. Envs change their model per episode (Task.apply), so
+    each gets its own copy."""
     model = _COMPILED.get(mjcf)
     if model is None:
         model = _COMPILED[mjcf] = mujoco.MjModel.from_xml_string(mjcf)
@@ -385,7 +395,8 @@ def solve_ik(
     iterations: int = 200,
     tol: float = 1e-6,
 ) -> np.ndarray:
-    """Joint positions (7,) placing the TCP at (pos, rot) in the arm base frame (damped least squares)."""
+    """Joint positions (7,) placing the TCP at (pos, rot) in the arm base frame
+    (damped least squares)."""
     target_pos = arm.base_pos + arm.base_rot @ pos
     target_rot = arm.base_rot @ rot
     q = np.array(panda.READY_Q, float)

@@ -9,7 +9,8 @@ import numpy as np
 
 
 def rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) of target @ current.T: the world-frame rotation taking current to target."""
+    """Rotation vector (3,) of target @ current.T: the world-frame rotation taking
+    current to target."""
     quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, (target @ current.T).ravel())
     if quat[0] < 0:  # shortest way round
@@ -40,13 +41,15 @@ def clip(x: float, low: float, high: float) -> float:
 
 
 def norm(v: np.ndarray) -> float:
-    """np.linalg.norm of a 1-D float vector, the same float (numpy computes it as sqrt(v . v)), without its overhead."""
+    """np.linalg.norm of a 1-D float vector, the same float (numpy computes it as sqrt(v . v)),
+    without its overhead."""
     return math.sqrt(v.dot(v))
 
 
 def force_norms(wrench: np.ndarray) -> np.ndarray:
-    """(A,) norms of the forces of (A, 6) wrenches [f; tau]: np.linalg.norm(wrench[:, :3], axis=1), the same floats
-    (numpy computes it as this sum of squares), without its per-call Python overhead."""
+    """(A,) norms of the forces of (A, 6) wrenches [f; tau]: np.linalg.norm(wrench[:, :3], axis=1),
+    the same floats (numpy computes it as this sum of squares), without its
+    per-call Python overhead."""
     force = wrench[:, :3]
     return np.sqrt(np.add.reduce(force * force, axis=1))
 

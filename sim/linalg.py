@@ -1,9 +1,11 @@
-"""np.linalg.inv and np.linalg.solve for the per-tick arithmetic: numpy's own LAPACK gufuncs under numpy's own
-error handling for them (a singular matrix raises LinAlgError), without the per-call argument checks.
+"""np.linalg.inv and np.linalg.solve for the per-tick arithmetic: numpy's own LAPACK gufuncs under
+numpy's own error handling for them (a singular matrix raises LinAlgError), without the
+per-call argument checks.
 
 The results are numpy's to the bit: for a float64 square matrix, `np.linalg.inv(a)` is
-`_umath_linalg.inv(a, signature="d->d")` in this error state, `np.linalg.solve(a, b)` (b a vector) is `solve1`.
-The error state is numpy's `errstate(call=..., invalid="call", over/divide/under="ignore")`, built once.
+`_umath_linalg.inv(a, signature="d->d")` in this error state, `np.linalg.solve(a, b)` (b a vector)
+is `solve1`. The error state is numpy's
+`errstate(call=..., invalid="call", over/divide/under="ignore")`, built once.
 """
 
 from __future__ import annotations

@@ -123,8 +123,9 @@ N_JOINTS = len(LINKS)
 # Collision bits: arm geoms collide with the world but never with each other.
 ARM_CONTYPE, ARM_CONAFFINITY = 2, 1
 WORLD_CONTYPE, WORLD_CONAFFINITY = 1, 3
-# A second arm in the same scene: its geoms collide with the world (bit 1) and with the first arm (bit 2),
-# never with each other (4 & 3 == 0), so two arms that touch produce contacts a task can detect.
+# A second arm in the same scene: its geoms collide with the world (bit 1) and with the first arm
+# (bit 2), never with each other (4 & 3 == 0), so two arms that touch produce
+# contacts a task can detect.
 SECOND_ARM_CONTYPE, SECOND_ARM_CONAFFINITY = 4, 3
 
 
@@ -152,12 +153,12 @@ def arm_mjcf(
     for link in LINKS:
         (fx, fy, fz), (tx, ty, tz), radius = link.capsule
         xml.append(
-            f'<body name="{prefix}{link.name}" pos="{_fmt(link.pos)}" {_euler_attr(link.rpy)}>'
-            f'<inertial pos="{_fmt(link.com)}" mass="{link.mass}" diaginertia="{_fmt(link.inertia)}"/>'
-            f'<joint name="{prefix}j{link.name[-1]}" axis="0 0 1" range="{_fmt(link.joint_range)}" '
-            f'armature="0.1" damping="0.5"/>'
-            f'<geom type="capsule" fromto="{fx} {fy} {fz} {tx} {ty} {tz}" size="{radius}" '
-            f'rgba="0.92 0.92 0.95 1" {geom}/>'
+            f'<body name="{prefix}{link.name}" pos="{_fmt(link.pos)}" '
+            f'{_euler_attr(link.rpy)}><inertial pos="{_fmt(link.com)}" mass="{link.mass}" '
+            f'diaginertia="{_fmt(link.inertia)}"/><joint name="{prefix}j{link.name[-1]}" axis="0 '
+            f'0 1" range="{_fmt(link.joint_range)}" armature="0.1" damping="0.5"/><geom '
+            f'type="capsule" fromto="{fx} {fy} {fz} {tx} {ty} {tz}" size="{radius}" rgba="0.92 '
+            f'0.92 0.95 1" {geom}/>'
         )
         closing.append("</body>")
     finger = (
@@ -173,11 +174,13 @@ def arm_mjcf(
         f"{tool_xml}"
         f'<body name="{prefix}left_finger" pos="0 0 {FINGER_BASE}">'
         f'<inertial pos="0 0 0.02" mass="0.015" diaginertia="2e-6 2e-6 1e-6"/>'
-        f'<joint name="{prefix}finger_left" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL}" damping="5"/>'
+        f'<joint name="{prefix}finger_left" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL}" '
+        'damping="5"/>'
         f'<geom pos="0 0.009 0.027" {finger}/></body>'
         f'<body name="{prefix}right_finger" pos="0 0 {FINGER_BASE}">'
         f'<inertial pos="0 0 0.02" mass="0.015" diaginertia="2e-6 2e-6 1e-6"/>'
-        f'<joint name="{prefix}finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_TRAVEL}" damping="5"/>'
+        f'<joint name="{prefix}finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_TRAVEL}" '
+        'damping="5"/>'
         f'<geom pos="0 -0.009 0.027" {finger}/></body>'
         "</body>"
     )
@@ -215,10 +218,11 @@ def panda_urdf() -> str:
     for i, link in enumerate(LINKS):
         lo, hi = link.joint_range
         parts.append(
-            f'<link name="{link.name}">{inertial(link.mass, link.com, link.inertia)}</link>'
-            f'<joint name="j{i + 1}" type="revolute"><parent link="{parent}"/><child link="{link.name}"/>'
-            f'<origin xyz="{_fmt(link.pos)}" rpy="{_fmt(link.rpy)}"/><axis xyz="0 0 1"/>'
-            f'<limit lower="{lo}" upper="{hi}" effort="{link.torque_limit}" velocity="2.6"/></joint>'
+            f'<link name="{link.name}">{inertial(link.mass, link.com, link.inertia)}</link><joint '
+            f'name="j{i + 1}" type="revolute"><parent link="{parent}"/><child '
+            f'link="{link.name}"/><origin xyz="{_fmt(link.pos)}" rpy="{_fmt(link.rpy)}"/><axis '
+            f'xyz="0 0 1"/><limit lower="{lo}" upper="{hi}" effort="{link.torque_limit}" '
+            'velocity="2.6"/></joint>'
         )
         parent = link.name
     parts.append(

@@ -5,8 +5,8 @@ first N kept seeds (seed, seed+1, ...) using spawned worker processes; its resul
 on the worker count, and rerunning it resumes; a lock on the directory keeps a second collector out.
 `evaluate_expert` runs the same loop without cameras or recording and reports success, peak contact
 force and completion time. The peak contact force is the paper's: the peak of the low-pass filtered
-estimated contact force (sim.wrench.ContactForceLowPass, as a real robot reports it); the peak of the
-true contact force (every solver transient included) is reported beside it.
+estimated contact force (sim.wrench.ContactForceLowPass, as a real robot reports it); the peak of
+the true contact force (every solver transient included) is reported beside it.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ from sim.wrench import ContactForceLowPass
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    """How episodes are run: the env settings (camera size), the success hold and an optional time limit."""
+    """How episodes are run: the env settings (camera size), the success hold and an
+    optional time limit."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
     hold_success_s: float = (
@@ -143,7 +144,8 @@ def record_episode(
     *,
     record: bool = True,
 ) -> EpisodeRecord:
-    """Run the task's expert on `seed` until success held for `hold_success_s`, failure or the time limit.
+    """Run the task's expert on `seed` until success held for `hold_success_s`,
+    failure or the time limit.
 
     A success reached within the time limit is always followed by its hold, so a kept episode ends
     settled. With `record`, the observations, commands and frames go into `EpisodeRecord.episode`.
@@ -242,7 +244,8 @@ class _Job:
 
 
 def _collect_job(job: _Job) -> EpisodeRecord:
-    """Worker: record one episode; a kept one is written under its .partial name for the parent to commit."""
+    """Worker: record one episode; a kept one is written under its .partial name for the
+    parent to commit."""
     record = record_episode(
         job.task, job.variant, job.seed, job.blind, cameras=True, config=job.config
     )
@@ -293,10 +296,12 @@ LOCK = ".collect.lock"  # inside the dataset directory; flock-ed by the collecto
 
 @contextlib.contextmanager
 def _collection_lock(out: Path) -> Iterator[None]:
-    """Hold an exclusive OS lock on the dataset directory `out` (created if missing) while collecting.
+    """Hold an exclusive OS lock on the dataset directory `out` (created if
+    missing) while collecting.
 
-    The OS releases it when the process exits, however it exits. A second collector into the same directory
-    fails at once with the holder's pid, host and start time (written into the lock file by the holder).
+    The OS releases it when the process exits, however it exits. A second collector into the same
+    directory fails at once with the holder's pid, host and start time (written into the lock
+    file by the holder).
     """
     if out.exists() and not out.is_dir():
         raise ValueError(
@@ -329,14 +334,16 @@ def _collection_lock(out: Path) -> Iterator[None]:
 
 
 def _open_dataset(out: Path, wanted: DatasetInfo) -> DatasetInfo:
-    """Create `out` with the header `wanted`, or check that the dataset already there has the same identity."""
+    """Create `out` with the header `wanted`, or check that the dataset already there has
+    the same identity."""
     if (out / HEADER).is_file():
         info = read_info(out)
         differ = info.mismatches(wanted)
         if differ:
             raise ValueError(
-                f"{out} already holds a dataset collected with other settings ({'; '.join(differ)}, "
-                "on disk != this run); rerun with the original settings to resume, or use another --out"
+                f"{out} already holds a dataset collected with other settings "
+                f"({'; '.join(differ)}, on disk != this run); rerun with the original settings to "
+                "resume, or use another --out"
             )
         return info
     write_info(out, wanted)
@@ -344,7 +351,8 @@ def _open_dataset(out: Path, wanted: DatasetInfo) -> DatasetInfo:
 
 
 def _set_aside_unreadable(out: Path) -> None:
-    """Rename episode files that cannot be read (truncated, corrupt) to <name>.unreadable, so they are re-collected."""
+    """Rename episode files that cannot be read (truncated, corrupt) to <name>.unreadable, so they
+    are re-collected."""
     dataset = Dataset(out)
     for i, seed in enumerate(dataset.seeds):
         try:
@@ -371,7 +379,8 @@ def collect(
     progress: bool = True,
     config: RecorderConfig | None = None,
 ) -> dict:
-    """Record expert episodes into the dataset directory `out` until it holds `episodes` kept episodes.
+    """Record expert episodes into the dataset directory `out` until it holds
+    `episodes` kept episodes.
 
     Seeds seed, seed+1, ... are run by `workers` processes; results are committed in seed order, so
     the dataset is the first `episodes` kept seeds whatever the worker count (episodes that raced
@@ -379,7 +388,8 @@ def collect(
     listed in dataset.json. Rerunning resumes: seeds on disk or listed as failed are not run again
     (a dataset that already holds enough episodes is left as it is). Returns a summary: task,
     variant, episodes (kept in the dataset), attempted (seeds decided in the dataset), success_rate
-    (successful / attempted), sim_seconds (simulated time of the episodes this call decided) and wall_seconds.
+    (successful / attempted), sim_seconds (simulated time of the episodes this call
+    decided) and wall_seconds.
     """
     if episodes < 1 or workers < 1:
         raise ValueError(
@@ -457,8 +467,9 @@ def evaluate_expert(
     """Run the expert on seeds seed .. seed+episodes-1 without cameras or recording.
 
     Returns task, variant, blind, episodes, success_rate, mean_peak_force_n (mean over episodes of
-    the peak filtered estimated contact force norm, the paper's definition), mean_peak_true_force_n (the
-    same for the true contact force) and mean_completion_s (over successful episodes; None if none).
+    the peak filtered estimated contact force norm, the paper's definition), mean_peak_true_force_n
+    (the same for the true contact force) and mean_completion_s (over successful
+    episodes; None if none).
     """
     if episodes < 1 or workers < 1:
         raise ValueError(

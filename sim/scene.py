@@ -9,7 +9,8 @@ from sim import panda
 
 @dataclass(frozen=True)
 class ArmMount:
-    """Where one arm's base sits in the world (the wrench and TCP pose are reported in this frame)."""
+    """Where one arm's base sits in the world (the wrench and TCP pose are
+    reported in this frame)."""
 
     prefix: str = "a0_"
     pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -20,7 +21,8 @@ class ArmMount:
 
     @property
     def tool_bits(self) -> str:
-        """The MJCF collision attributes a tool held by this arm uses (it then never collides with its own arm)."""
+        """The MJCF collision attributes a tool held by this arm uses (it then never collides
+        with its own arm)."""
         return f'contype="{self.contype}" conaffinity="{self.conaffinity}"'
 
 
@@ -39,8 +41,8 @@ class TaskFragment:
 
 
 PHYSICS_OPTIONS = (
-    '<option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10" jacobian="dense">'
-    '<flag multiccd="enable"/></option>'
+    '<option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10" '
+    'jacobian="dense"><flag multiccd="enable"/></option>'
 )
 # Shadows and multisampling off: offscreen frames then cost well under a millisecond on a CPU.
 VISUAL = (
@@ -57,13 +59,14 @@ def build_mjcf(arms: tuple[ArmMount, ...], task: TaskFragment, name: str = "fdl"
             f'<body name="{arm.prefix}base" pos="{panda._fmt(arm.pos)}" euler="0 0 {arm.yaw}">'
             f'<geom type="cylinder" size="0.06 0.03" pos="0 0 0.03" rgba="0.9 0.9 0.92 1" '
             f'contype="0" conaffinity="0"/>'
-            f"{panda.arm_mjcf(arm.prefix, task.tools.get(arm.prefix, ''), arm.contype, arm.conaffinity)}</body>"
+            f"{panda.arm_mjcf(arm.prefix, task.tools.get(arm.prefix, ''), arm.contype, arm.conaffinity)}</body>"  # noqa: E501
         )
         actuators.append(panda.arm_actuators_mjcf(arm.prefix))
     world = (
-        f'<geom name="table" type="box" pos="0.5 0 -0.02" size="0.6 0.8 0.02" rgba="0.55 0.45 0.35 1" '
-        f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}" friction="0.6 0.005 0.0001"/>'
-        '<light pos="0.5 0 1.5" dir="0 0 -1" castshadow="false" diffuse="0.6 0.6 0.6"/>'
+        '<geom name="table" type="box" pos="0.5 0 -0.02" size="0.6 0.8 0.02" rgba="0.55 0.45 '
+        f'0.35 1" contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}" '
+        'friction="0.6 0.005 0.0001"/><light pos="0.5 0 1.5" dir="0 0 -1" castshadow="false" '
+        'diffuse="0.6 0.6 0.6"/>'
     )
     return (
         f'<mujoco model="{name}"><compiler angle="radian" eulerseq="XYZ" autolimits="true"/>'

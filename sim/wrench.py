@@ -5,8 +5,9 @@ restricted to the arm's joints (joint limits and equality rows excluded), then
 w = (J J^T + lambda^2 I)^-1 J tau_ext, expressed in the arm base frame, plus bias and noise.
 Truth: mj_contactForce summed over every contact that touches the hand, fingers or held tool,
 as the force/torque acting on the end effector about the TCP.
-Reported contact force: the estimate low-pass filtered like a real robot's (ContactForceLowPass), the
-definition of the peak contact force of the paper; the truth keeps every impact transient of the solver.
+Reported contact force: the estimate low-pass filtered like a real robot's (ContactForceLowPass),
+the definition of the peak contact force of the paper; the truth keeps every impact
+transient of the solver.
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ from scipy.signal import butter
 from sim import linalg
 from sim.controller import ArmHandles, as_slice, hand_bodies
 
-# The contact constraint types, by name: their values and their place in mjtConstraint change between MuJoCo
-# releases (4.2 added mjCNSTR_FRICTION_CAPSTAN after them).
+# The contact constraint types, by name: their values and their place in mjtConstraint change
+# between MuJoCo releases (4.2 added mjCNSTR_FRICTION_CAPSTAN after them).
 CONTACT_CONSTRAINTS = tuple(
     int(mujoco.mjtConstraint.__members__[name])
     for name in (
@@ -76,15 +77,17 @@ class WrenchEstimator:
         if rows is None:
             return self._zero.copy()
         efc_j = data.efc_J.reshape(data.nefc, -1)
-        # (7, n) in C order, the layout of numpy's efc_j[rows][:, index].T (the layouts decide BLAS's rounding)
+        # (7, n) in C order, the layout of numpy's efc_j[rows][:, index].T (the layouts
+        # decide BLAS's rounding)
         return efc_j[rows, self._dof].T.copy() @ data.efc_force[rows].copy()
 
     @staticmethod
     def _contact_rows(data: mujoco.MjData) -> slice | np.ndarray | None:
-        """The contact rows of the constraint arrays, None without any. MuJoCo groups the rows by type, contacts after
-        the equality, friction and limit rows: when the rows from there to the end start and end with a contact type,
-        they are that block (a slice); any other arrangement (rows of another type after the contacts) gives the
-        index array of the rows whose type is a contact type (contact_rows)."""
+        """The contact rows of the constraint arrays, None without any. MuJoCo groups the rows by
+        type, contacts after the equality, friction and limit rows: when the rows from there to the
+        end start and end with a contact type, they are that block (a slice); any other arrangement
+        (rows of another type after the contacts) gives the index array of the rows whose type is a
+        contact type (contact_rows)."""
         first, nefc = data.ne + data.nf + data.nl, data.nefc
         if first == nefc:
             return None
@@ -95,10 +98,11 @@ class WrenchEstimator:
         return index if len(index) else None
 
     def estimate(self, data: mujoco.MjData, jac: np.ndarray) -> np.ndarray:
-        """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac (6, 7), world frame."""
+        """(6,) wrench estimate from the current constraint forces and the TCP Jacobian jac
+        (6, 7), world frame."""
         if self._contact_rows(data) is None:
-            # No contact: tau_ext = 0 and the damped solve gives exactly 0 (a signed zero), so the estimate is
-            # 0 + bias + noise, with the same draws and the same additions.
+            # No contact: tau_ext = 0 and the damped solve gives exactly 0 (a signed zero), so the
+            # estimate is 0 + bias + noise, with the same draws and the same additions.
             return (self._zero6 + self.bias) + self.rng.normal(0.0, 1.0, 6) * self._std
         tau_ext = self.external_joint_torques(data)
         wrench = linalg.solve(jac @ jac.T + self._damping, jac @ tau_ext)
@@ -142,7 +146,8 @@ class ContactWrenchTruth:
         for row, i in enumerate(touching):
             mujoco.mj_contactForce(model, data, i, local[row])
         frames = contacts.frame[touching].reshape(n, 3, 3)
-        # frame^T f per contact: the world-frame force exerted by geom1 on geom2 (matmul's per-matrix product)
+        # frame^T f per contact: the world-frame force exerted by geom1 on geom2
+        # (matmul's per-matrix product)
         forces = (frames.transpose(0, 2, 1) @ local[:, :3, None]).reshape(n, 3).tolist()
         cx, cy, cz = data.site_xpos[self.arm.site].tolist()
         f0 = f1 = f2 = t0 = t1 = t2 = 0.0
@@ -164,20 +169,22 @@ class ContactWrenchTruth:
 
 
 class ContactForceLowPass:
-    """Causal 2nd-order Butterworth low-pass of the estimated contact force, per arm and force component.
+    """Causal 2nd-order Butterworth low-pass of the estimated contact force, per arm
+    and force component.
 
         lp = ContactForceLowPass(n_arms=A)            # 10 Hz cut-off at the 100 Hz control rate
         norm (A,) = lp.update(obs["wrench"] (A, 6))   # every control tick: filtered |f| per arm, N
 
-    A real Panda's external wrench (estimated from joint torques) is noisy and every force-control pipeline
-    low-pass filters it before using or reporting it. The cut-off is 10 Hz: contact forces the impedance
-    controller can follow (K = 800 N/m, a TCP speed limit of 0.25 m/s) change on time scales of tens of ms and
-    more, while a rigid 1 kHz solver's impact transients and the 0.2 N estimate noise last about one 10 ms
-    tick, energy near the 50 Hz Nyquist rate where the (bilinear) filter has its zeros: a one-tick spike keeps
-    28 % of its height, a step passes fully after ~0.1 s. 10 Hz is a common cut-off for force/torque signals in
-    force-control loops (libfranka's first-order filter default of 100 Hz is meant for command signals at its
-    1 kHz loop and would lie above Nyquist here).
-    Unit DC gain, maximally flat pass band, starts at rest (zero force); torques are not filtered.
+    A real Panda's external wrench (estimated from joint torques) is noisy and every force-control
+    pipeline low-pass filters it before using or reporting it. The cut-off is 10 Hz: contact forces
+    the impedance controller can follow (K = 800 N/m, a TCP speed limit of 0.25 m/s) change on time
+    scales of tens of ms and more, while a rigid 1 kHz solver's impact transients and the 0.2 N
+    estimate noise last about one 10 ms tick, energy near the 50 Hz Nyquist rate where the
+    (bilinear) filter has its zeros: a one-tick spike keeps 28 % of its height, a step passes fully
+    after ~0.1 s. 10 Hz is a common cut-off for force/torque signals in force-control loops
+    (libfranka's first-order filter default of 100 Hz is meant for command signals at its 1 kHz loop
+    and would lie above Nyquist here). Unit DC gain, maximally flat pass band, starts at rest (zero
+    force); torques are not filtered.
     """
 
     def __init__(self, n_arms: int, rate_hz: float = 100.0, cutoff_hz: float = 10.0):
@@ -196,7 +203,8 @@ class ContactForceLowPass:
         )  # direct form II transposed state per arm and component
 
     def update(self, wrench) -> np.ndarray:
-        """Filter one sample (A, 6) [f; tau] in N and N*m; returns the filtered force norm per arm (A,), N."""
+        """Filter one sample (A, 6) [f; tau] in N and N*m; returns the filtered force
+        norm per arm (A,), N."""
         x = np.asarray(wrench, np.float64)
         if x.shape != (self.n_arms, 6):
             raise ValueError(f"a wrench sample must be ({self.n_arms}, 6), got {x.shape}")

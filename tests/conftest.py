@@ -7,8 +7,9 @@ import torch  # noqa: E402
 
 import sim  # noqa: E402
 
-# The modules whose results run through float kernels that differ between CPUs (torch's AVX2 / AVX-512 paths, BLAS,
-# MuJoCo's solver): marked `numerics`, which CI runs a second time on the AVX2 kernels (make test-numerics).
+# The modules whose results run through float kernels that differ between CPUs (torch's
+# AVX2 / AVX-512 paths, BLAS, MuJoCo's solver): marked `numerics`, which CI runs a second time on
+# the AVX2 kernels (make test-numerics).
 NUMERICS_MODULES = frozenset(
     {
         "test_agent",
@@ -39,7 +40,8 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture
 def one_torch_thread():
-    """One torch thread: tiny models gain nothing from threads, and shared cores make contention costly."""
+    """One torch thread: tiny models gain nothing from threads, and shared cores make
+    contention costly."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -48,7 +50,8 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def env(request):
-    """A camera-less env of the test module's TASK (default variant), shared by the module's tests."""
+    """A camera-less env of the test module's TASK (default variant), shared by
+    the module's tests."""
     env = sim.make_env(request.module.TASK, cameras=False)
     yield env
     env.close()

@@ -4,7 +4,8 @@ import sim
 
 
 def run_expert(env, seed: int, blind: bool):
-    """Reset `env` to `seed` and let its task's expert act until the episode ends; returns the expert."""
+    """Reset `env` to `seed` and let its task's expert act until the episode ends;
+    returns the expert."""
     obs = env.reset(seed=seed)
     expert = sim.make_expert(env.task.name, blind=blind, seed=seed)
     expert.reset(obs)

@@ -1,5 +1,6 @@
-"""Fakes for the real-time runtime's tests: a fast analytic policy (also served by teacher server processes) and
-an in-process robot whose state ticks follow the host clock. Light imports: spawned servers import this module."""
+"""Fakes for the real-time runtime's tests: a fast analytic policy (also served by teacher server
+processes) and an in-process robot whose state ticks follow the host clock. Light imports: spawned
+servers import this module."""
 
 from __future__ import annotations
 
@@ -25,11 +26,12 @@ START_POS = np.array([[0.45, 0.0, 0.25]])
 class FakePolicy:
     """The Policy interface of fdl.deploy.policy with analytic networks.
 
-    reference(): x of the chunk = 1 cm per second of its query time t_k, y = eps[:, 1] / 1000 (the seeded noise),
-    and context tokens built from the images, the wrench history and the instruction, so a served reference shows
-    whether every input arrived intact; `reference_s` of sleep first; `corrupt` "nan" or "state" serves a chunk of
-    NaN or one relative to another state (what a hostile server could send). correct(): zero corrections, each
-    query's (id, start time) recorded; `hang` maps a query id to a sleep (s), `fail_at` raises at that query id."""
+    reference(): x of the chunk = 1 cm per second of its query time t_k, y = eps[:, 1] / 1000 (the
+    seeded noise), and context tokens built from the images, the wrench history and the instruction,
+    so a served reference shows whether every input arrived intact; `reference_s` of sleep first;
+    `corrupt` "nan" or "state" serves a chunk of NaN or one relative to another state (what a
+    hostile server could send). correct(): zero corrections, each query's (id, start time) recorded;
+    `hang` maps a query id to a sleep (s), `fail_at` raises at that query id."""
 
     name, n_arms, horizon, action_dim, sampler = "full", 1, 20, PER_ARM, ChunkSampler()
     cameras, image_size = ("external",), 4  # what its queries carry: one 4 x 4 frame
@@ -106,11 +108,12 @@ class FakePolicy:
 
 
 class FakeRobot:
-    """The Robot protocol (and what fdl.runtime.run.run_realtime reads besides) without physics: state n is stamped
-    epoch + n P once the clock has reached it (before, the state of its creation), frames on the 30 Hz camera ticks,
-    a wrench that changes every tick; sent commands and stop calls are recorded with their host times.
-    `interrupt_at` raises KeyboardInterrupt (as Ctrl-C would) when the loop reads the state of that tick;
-    `slow_from` = (tick, seconds): from that tick on every read of the pose takes that long (a slow driver)."""
+    """The Robot protocol (and what fdl.runtime.run.run_realtime reads besides) without physics:
+    state n is stamped epoch + n P once the clock has reached it (before, the state of its
+    creation), frames on the 30 Hz camera ticks, a wrench that changes every tick; sent commands and
+    stop calls are recorded with their host times. `interrupt_at` raises KeyboardInterrupt (as
+    Ctrl-C would) when the loop reads the state of that tick; `slow_from` = (tick, seconds): from
+    that tick on every read of the pose takes that long (a slow driver)."""
 
     n_arms, instruction = 1, "insert the usb plug into the port"
 

@@ -1,6 +1,7 @@
-"""A2C2 (configs/baselines/a2c2.yaml: a force-blind correction head on the Temporal Teacher's chunks, trained on
-the residual to the demonstration): the head never reads the wrench, in both of its paths; its reference is the
-chunk the directly executed teacher runs; its target is the demonstrated action's residual from that reference."""
+"""A2C2 (configs/baselines/a2c2.yaml: a force-blind correction head on the Temporal Teacher's
+chunks, trained on the residual to the demonstration): the head never reads the wrench, in both of
+its paths; its reference is the chunk the directly executed teacher runs; its target is the
+demonstrated action's residual from that reference."""
 
 import pytest
 import torch
@@ -60,8 +61,9 @@ def test_its_reference_is_the_executed_chunk_and_its_target_the_demonstrated_res
     torch.testing.assert_close(
         s["cond"], base["cond"], atol=1e-5, rtol=0
     )  # the same schedule and queries
-    # the summed target a2c2's one head learns is the demonstrated command's residual from the executed chunk:
-    # P(demo(t_j), relative to S_t) + Gamma - P(A_k(t_j)), on the steps the demonstration covers
+    # the summed target a2c2's one head learns is the demonstrated command's residual from the
+    # executed chunk: P(demo(t_j), relative to S_t) + Gamma - P(A_k(t_j)), on the steps the
+    # demonstration covers
     pos_t, rot_t, _, _ = states_at(episode, s["time"].numpy())
     demo, mask = demonstrated_chunks(
         episode, s["time"].numpy(), pos_t, rot_t, cfg.student.K, cfg.data.image_hz

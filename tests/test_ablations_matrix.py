@@ -1,5 +1,5 @@
-"""The ablation matrix (fdl.ablation_matrix): expansion from the overlay folders, classification, dry run,
-resumable cells."""
+"""The ablation matrix (fdl.ablation_matrix): expansion from the overlay folders, classification,
+dry run, resumable cells."""
 
 import json
 import shutil
@@ -187,7 +187,8 @@ def test_dry_run_prints_the_matrix_and_ends_with_the_variant_names(tmp_path, cap
 
 @pytest.fixture
 def fake_pipeline(tmp_path, monkeypatch):
-    """Finished (fake) runs for every variant, no training, and an evaluate() that counts its calls."""
+    """Finished (fake) runs for every variant, no training, and an evaluate() that
+    counts its calls."""
     import fdl.ablation_matrix as ab
     from fdl.evaluate import eval_seeds
     from fdl.evaluate.metrics import TrialResult
@@ -345,7 +346,7 @@ def test_fdl_ablations_end_to_end_on_the_smoke_profile_resumes(tmp_path, capsys)
     assert second["success_rate"] == first["success_rate"]
 
 
-# --- the studies (fdl.studies), on top of the same evaluate() -------------------------------------------------
+# --- the studies (fdl.studies), on top of the same evaluate() -------------------------------------
 
 
 @pytest.fixture

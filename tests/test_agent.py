@@ -1,5 +1,6 @@
-"""The deployment loop (fdl.deploy.loop, inputs, policy, trace): wrench histories as in training, the simulated
-latency model, seeded noise, method -> checkpoint resolution, and one real (untrained) rollout in the simulator."""
+"""The deployment loop (fdl.deploy.loop, inputs, policy, trace): wrench histories as in training,
+the simulated latency model, seeded noise, method -> checkpoint resolution, and one real (untrained)
+rollout in the simulator."""
 
 import math
 import time
@@ -24,7 +25,7 @@ from fdl.evaluate.specs import method_config, policy_spec
 from fdl.methods import METHODS
 from fdl.models.prefix import Prefix
 
-# --- wrench history ---------------------------------------------------------------------------------
+# --- wrench history -------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("n_arms", [1, 2])
@@ -82,7 +83,7 @@ def test_reference_noise_is_seeded_per_trial_and_query():
     assert not torch.allclose(a, reference_noise(100001, 3, (5, 10)))
 
 
-# --- the latency model on a fake env -----------------------------------------------------------------
+# --- the latency model on a fake env --------------------------------------------------------------
 
 
 def identity_normalizer() -> Normalizer:
@@ -92,7 +93,8 @@ def identity_normalizer() -> Normalizer:
 
 
 class FakeEnv:
-    """A 100 Hz env with frames on the 30 Hz camera ticks (sim.cameras rule) and a recorded command stream."""
+    """A 100 Hz env with frames on the 30 Hz camera ticks (sim.cameras rule) and a
+    recorded command stream."""
 
     n_arms = 1
 
@@ -137,7 +139,8 @@ class FakeEnv:
 
 
 class FakePolicy:
-    """The Policy interface with analytic references (x = 1 cm * query index) and zero student corrections."""
+    """The Policy interface with analytic references (x = 1 cm * query index) and zero
+    student corrections."""
 
     def __init__(self, variant="temporal_teacher", sleep_s=0.0, k_steps=5):
         self.name, self.n_arms, self.horizon, self.action_dim = variant, 1, 20, PER_ARM
@@ -271,7 +274,7 @@ def test_agent_config_validates():
     assert agent.teacher_latency_s(direct=True) == pytest.approx(0.226)
 
 
-# --- methods -> runs ----------------------------------------------------------------------------------
+# --- methods -> runs ------------------------------------------------------------------------------
 
 
 def test_every_method_has_a_config_and_a_stage(tmp_path):
@@ -308,7 +311,7 @@ def test_every_method_has_a_config_and_a_stage(tmp_path):
         method_config(compose(["smoke", "ablations/single_head"]), "full")
 
 
-# --- a real rollout ----------------------------------------------------------------------------------
+# --- a real rollout -------------------------------------------------------------------------------
 
 
 def test_a_real_rollout_on_the_smoke_profile():
@@ -343,7 +346,8 @@ def test_a_real_rollout_on_the_smoke_profile():
         np.isfinite(trace["correction_m"][20:]).all() and np.isnan(trace["correction_m"][:20]).all()
     )
     assert result.peak_force_n >= 0.0 and 0.0 < result.student_fraction < 1.0
-    # both peak figures: the filtered estimate (the trace's filtered_force_n) and the true contact force
+    # both peak figures: the filtered estimate (the trace's filtered_force_n) and
+    # the true contact force
     assert result.peak_force_n == pytest.approx(trace["filtered_force_n"].max())
     assert result.peak_true_force_n == pytest.approx(
         np.linalg.norm(trace["true_wrench"][..., :3], axis=-1).max()
@@ -500,7 +504,7 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
         assert result.row()["stale_reference_ticks"] == result.stale_reference_ticks
 
 
-# --- lockstep batches ---------------------------------------------------------------------------------
+# --- lockstep batches -----------------------------------------------------------------------------
 
 
 def test_teacher_period_ticks():
@@ -517,7 +521,8 @@ def test_teacher_period_ticks():
 
 
 def _lockstep_setup(method, mode, kwargs):
-    """A smoke policy, the envs of its episodes and five episodes of different lengths and latencies."""
+    """A smoke policy, the envs of its episodes and five episodes of different
+    lengths and latencies."""
     from fdl.deploy.frames import on_demand_frames
     from sim import make_env
     from sim.recorder import RecorderConfig
@@ -527,7 +532,8 @@ def _lockstep_setup(method, mode, kwargs):
     env_config = RecorderConfig.with_image_size(cfg.data.image_size).env
     eager_env = lambda: make_env(cfg.task.name, cameras=True, config=env_config)  # noqa: E731
     new_env = lambda: on_demand_frames(eager_env())  # noqa: E731
-    # different lengths (slots are refilled), another latency in the middle (its teacher queries fall elsewhere)
+    # different lengths (slots are refilled), another latency in the middle (its teacher
+    # queries fall elsewhere)
     agents = [
         AgentConfig.from_run_config(cfg, time_limit_s=limit, additional_latency_s=extra)
         for limit, extra in ((0.6, 0.0), (0.9, 0.0), (0.45, 0.05), (0.8, 0.0), (0.7, 0.0))
@@ -557,8 +563,9 @@ LOCKSTEP_CASES = [
 def test_an_episode_inside_a_lockstep_batch_follows_the_episode_alone(
     one_torch_thread, method, mode, kwargs
 ):
-    """A batched network call rounds differently from a batch-1 call: over these short episodes the two paths agree
-    to a tolerance far below any physical effect (micrometre commands), with the same queries."""
+    """A batched network call rounds differently from a batch-1 call: over these short episodes the
+    two paths agree to a tolerance far below any physical effect (micrometre commands), with
+    the same queries."""
     policy, eager_env, new_env, agents, seeds = _lockstep_setup(method, mode, kwargs)
     calls = {"reference": [], "correct": []}
     reference_batch, correct_batch = policy.reference_batch, policy.correct_batch
@@ -598,8 +605,9 @@ def test_an_episode_inside_a_lockstep_batch_follows_the_episode_alone(
 
 
 def test_the_same_lockstep_batches_give_the_same_episodes(one_torch_thread):
-    """Determinism on one machine: the same episodes in the same batches twice give the same results, field for
-    field and trace for trace (what `fdl eval` promises for the same command, lock and machine)."""
+    """Determinism on one machine: the same episodes in the same batches twice give the same
+    results, field for field and trace for trace (what `fdl eval` promises for the same command,
+    lock and machine)."""
     policy, _, new_env, agents, seeds = _lockstep_setup(*LOCKSTEP_CASES[0])
     first, second = (
         _lockstep(policy, new_env, agents, seeds),

@@ -1,4 +1,5 @@
-"""A two-arm episode: recorded by sim.recorder, written and read back by sim.dataset, arm axis A = 2 everywhere."""
+"""A two-arm episode: recorded by sim.recorder, written and read back by sim.dataset, arm axis
+A = 2 everywhere."""
 
 import numpy as np
 import pytest
@@ -27,10 +28,12 @@ def test_a_two_arm_episode_is_recorded_with_a_leading_arm_axis(record):
     assert ep.cameras == ("external", "a0_wrist", "a1_wrist")
     for camera in ep.cameras:
         assert ep[f"images/{camera}"].shape == (len(ep["images/time"]), 32, 32, 3)
-    # Each arm's pose is in its own base frame: the bases sit 0.6 m apart along y, the hands 6+ cm apart in the world.
+    # Each arm's pose is in its own base frame: the bases sit 0.6 m apart along y, the hands 6+
+    # cm apart in the world.
     world = ep["proprio/tcp_pos"] + np.array([m.pos for m in ARMS])[None]
     assert (world[:, 1, 1] - world[:, 0, 1]).min() > 0.06
-    # Both arms felt contact: the inserter the plug on the rim, the holder the push through the socket.
+    # Both arms felt contact: the inserter the plug on the rim, the holder the
+    # push through the socket.
     assert (
         np.abs(ep["wrench/true"][:, 1, :3]).max() > 1.0
         and np.abs(ep["wrench/true"][:, 0, :3]).max() > 1.0

@@ -1,4 +1,5 @@
-"""Cache ages: the summary (fdl.conventions.cache_age), the stage-3 record, the loop's counts and the study's report."""
+"""Cache ages: the summary (fdl.conventions.cache_age), the stage-3 record, the loop's counts and
+the study's report."""
 
 import json
 

@@ -1,4 +1,5 @@
-"""Collection end to end: the CLI's JSON line, resume, atomicity, determinism across workers, experts, inspect."""
+"""Collection end to end: the CLI's JSON line, resume, atomicity, determinism across workers,
+experts, inspect."""
 
 import json
 import os

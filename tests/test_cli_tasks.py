@@ -1,4 +1,5 @@
-"""Task names on the command line and in the entry points: one clear error before anything trains or is written."""
+"""Task names on the command line and in the entry points: one clear error before anything
+trains or is written."""
 
 import pytest
 

@@ -162,7 +162,8 @@ def test_cli_words_split_into_overlays_and_overrides():
         ("student.heads=three", r"student.heads='three' is not one of"),
         (
             "model.d_model=30",
-            r"model.d_model must be divisible by model.n_heads \(got model.d_model=30, model.n_heads=4\)",
+            r"model.d_model must be divisible by model.n_heads \(got model.d_model=30, "
+            r"model.n_heads=4\)",
         ),
         ("model.vision_tokens=5", r"model.vision_tokens must be a square number"),
         ("deploy.student_hz=30", r"deploy.student_hz must divide data.control_hz"),

@@ -1,4 +1,5 @@
-"""Cartesian impedance control: free-space tracking, IK start poses, and the enforced safety limits."""
+"""Cartesian impedance control: free-space tracking, IK start poses, and the
+enforced safety limits."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,5 @@
-"""Data-parallel training: each rank's share of an epoch, and a two-process DDP run on CPU (gloo)."""
+"""Data-parallel training: each rank's share of an epoch, and a two-process DDP
+run on CPU (gloo)."""
 
 import json
 import subprocess

@@ -1,4 +1,5 @@
-"""Evaluation: seeds, metrics, bootstrap intervals, tables in the paper's layouts, plots and the output files."""
+"""Evaluation: seeds, metrics, bootstrap intervals, tables in the paper's layouts, plots and
+the output files."""
 
 import csv
 import json
@@ -78,7 +79,7 @@ def synthetic(
     ]
 
 
-# --- seeds ------------------------------------------------------------------------------------------
+# --- seeds ----------------------------------------------------------------------------------------
 
 
 def test_eval_seeds_are_paired_per_task_and_disjoint_from_training(tmp_path):
@@ -93,7 +94,7 @@ def test_eval_seeds_are_paired_per_task_and_disjoint_from_training(tmp_path):
         eval_seeds(cfg, "usb_insertion", 1001)
 
 
-# --- metrics ----------------------------------------------------------------------------------------
+# --- metrics --------------------------------------------------------------------------------------
 
 
 def test_summaries_condition_force_and_time_on_success():
@@ -166,7 +167,7 @@ def test_contact_events():
     assert contact_events(t, f, 1.0, min_gap_s=0.01)["release_s"] == 0.3
 
 
-# --- statistics -------------------------------------------------------------------------------------
+# --- statistics -----------------------------------------------------------------------------------
 
 
 def test_bootstrap_interval_contains_the_mean_and_is_seeded():
@@ -262,7 +263,7 @@ def test_success_intervals_never_collapse_and_paired_comparisons_are_corrected_a
         statistics.paired_success_differences(always + [trial("forcevla", seed=50)], "full")
 
 
-# --- tables -----------------------------------------------------------------------------------------
+# --- tables ---------------------------------------------------------------------------------------
 
 
 def _table_rows(md: str) -> list[list[str]]:
@@ -400,7 +401,7 @@ def test_interval_and_latency_tables():
     assert [r[0] for r in rows[2:]] == ["0", "100", "200"] and len(rows[0]) == 5
 
 
-# --- plots and files --------------------------------------------------------------------------------
+# --- plots and files ------------------------------------------------------------------------------
 
 
 def _trace(n=300):
@@ -459,7 +460,7 @@ def test_trials_are_written_as_json_and_csv(tmp_path):
     assert TrialResult.from_row(data["trials"][0]).row() == trials[0].row()
 
 
-# --- end to end (trains the smoke pipeline: minutes) ---------------------------------------------------
+# --- end to end (trains the smoke pipeline: minutes) ----------------------------------------------
 
 
 @pytest.mark.slow

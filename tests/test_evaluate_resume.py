@@ -1,7 +1,7 @@
-"""An evaluation never loses its trials (fdl.evaluate.journal): outputs checked before the first trial, each trial
-kept as it ends, a killed evaluation resumed to the same table, one evaluation per output directory, no media of
-methods it did not evaluate. The trials here are synthetic (the rollouts are tested elsewhere); what is tested is
-what evaluate() does with them."""
+"""An evaluation never loses its trials (fdl.evaluate.journal): outputs checked before the first
+trial, each trial kept as it ends, a killed evaluation resumed to the same table, one evaluation per
+output directory, no media of methods it did not evaluate. The trials here are synthetic (the
+rollouts are tested elsewhere); what is tested is what evaluate() does with them."""
 
 import json
 from pathlib import Path
@@ -33,8 +33,8 @@ def placeholder_runs(cfg, methods):
 
 
 class Trials:
-    """run_jobs' stand-in: a deterministic result per job; `kill_after` raises KeyboardInterrupt (a kill) once
-    that many trials have ended in one call."""
+    """run_jobs' stand-in: a deterministic result per job; `kill_after` raises KeyboardInterrupt (a
+    kill) once that many trials have ended in one call."""
 
     def __init__(self, kill_after=None):
         self.kill_after, self.calls = kill_after, []
@@ -105,7 +105,8 @@ def test_a_killed_evaluation_resumes_to_the_table_of_an_uninterrupted_one(settin
     journal = killed / JOURNAL
     assert len(journal.read_text().splitlines()) == 1 + 9  # the plan, then every trial as it ended
     run(cfg, killed, resumed, monkeypatch)
-    # the lockstep groups of 4 (per method: 4 + 2 trials) with a trial missing ran again, whole; the rest did not
+    # the lockstep groups of 4 (per method: 4 + 2 trials) with a trial missing ran again,
+    # whole; the rest did not
     last_group = eval_seeds(cfg, trials=6)[4:]
     assert sorted(resumed.calls[0]) == sorted((m, s) for m in METHODS for s in last_group)
     assert (

@@ -1,8 +1,9 @@
-"""The deployment executor on hand-built timelines (docs/architecture.md sec. 4 "Executor", paper Sec. III-E).
+"""The deployment executor on hand-built timelines (docs/architecture.md sec. 4
+"Executor", paper Sec. III-E).
 
-A fake normalizer (set directly), analytic chunks (+1 cm per step in x) and an explicit clock: which result and
-step run at each tick, holding, expiry, pairing across a reference update, ready times, clipping, variants, and
-that a perfect student reproduces the teacher's force-conditioned action.
+A fake normalizer (set directly), analytic chunks (+1 cm per step in x) and an explicit clock: which
+result and step run at each tick, holding, expiry, pairing across a reference update, ready times,
+clipping, variants, and that a perfect student reproduces the teacher's force-conditioned action.
 """
 
 import math
@@ -40,7 +41,8 @@ def make_normalizer(n_arms=1, mean=None, std=None) -> Normalizer:
 
 
 def x_chunk(n_arms=1, step_m=0.01, gripper=0.5, horizon=H) -> torch.Tensor:
-    """(H, 10A) raw = normalized (identity normalizer): +step_m per step in x, identity rotation, fixed gripper."""
+    """(H, 10A) raw = normalized (identity normalizer): +step_m per step in x, identity
+    rotation, fixed gripper."""
     per_arm = torch.zeros(horizon, n_arms, PER_ARM, dtype=torch.float64)
     per_arm[..., 0] = step_m * torch.arange(horizon, dtype=torch.float64)[:, None]
     per_arm[..., 3:9] = torch.tensor(EYE6, dtype=torch.float64)
@@ -86,11 +88,12 @@ def expected_reference_command(ref: Reference, t, norm: Normalizer, n_arms=1):
     return to_absolute(ref.state_pos.double(), ref.state_rot.double(), raw, n_arms)
 
 
-# --- which result and step run at each tick ------------------------------------------------------------
+# --- which result and step run at each tick -------------------------------------------------------
 
 
 def run_timeline(ex: Executor, events):
-    """events: (t, "start", name, latency, result) | (t, "ref", name, Reference, ready) | (t, "cmd", expected)."""
+    """events: (t, "start", name, latency, result) | (t, "ref", name, Reference, ready) | (t,
+    "cmd", expected)."""
     names, refs, rows = {}, {}, []
     for event in sorted(events, key=lambda e: e[0]):
         t, kind = event[0], event[1]
@@ -242,7 +245,8 @@ def test_a_newer_reference_is_not_used_before_its_ready_time_and_a_stale_one_nev
     assert (cmd.source, cmd.reference_id) == ("reference", 1)
     torch.testing.assert_close(cmd.pos, expected_reference_command(r1, 0.39, norm)[0])
 
-    # overlapping queries: a reference that started earlier but finishes later is stale and never executed
+    # overlapping queries: a reference that started earlier but finishes later is
+    # stale and never executed
     ex.reset()
     ex.submit_reference(reference(0.0, pos=(0.1, 0, 0)), 0.5)
     ex.submit_reference(reference(0.1, pos=(0.2, 0, 0)), 0.3)
@@ -280,11 +284,12 @@ def test_clock_and_input_errors_are_loud():
         ex.submit_reference(bad, 0.4)
 
 
-# --- clipping -------------------------------------------------------------------------------------------
+# --- clipping -------------------------------------------------------------------------------------
 
 
 def x_corrections(f_mm: float, d_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(K, 9) dF_hat, dD_hat moving x by f_mm / d_mm (identity normalizer: normalized = raw, metres)."""
+    """(K, 9) dF_hat, dD_hat moving x by f_mm / d_mm (identity normalizer:
+    normalized = raw, metres)."""
     d_force, d_delay = (
         torch.zeros(K, 9, dtype=torch.float64),
         torch.zeros(K, 9, dtype=torch.float64),
@@ -364,7 +369,8 @@ def test_commands_of_many_executors_are_each_executors_own_commands_bit_for_bit(
 
 
 def floor_normalizer(n_arms: int) -> Normalizer:
-    """Translation std 5 cm, rotation channels at the normalizer's floor (1e-3), as for a task without turning."""
+    """Translation std 5 cm, rotation channels at the normalizer's floor (1e-3), as for a
+    task without turning."""
     per_arm = [0.05] * 3 + [1e-3] * 6 + [0.2]
     mean = [0.01, -0.02, 0.03] + EYE6 + [0.5]
     return make_normalizer(
@@ -493,7 +499,7 @@ def test_correction_clip_bounds_translation_and_rotation_per_arm_in_physical_uni
     assert clip(c, r, math.inf, math.inf).equal(c)
 
 
-# --- execution variants ---------------------------------------------------------------------------------
+# --- execution variants ---------------------------------------------------------------------------
 
 
 def variant_setup(variant: str, **overrides):
@@ -614,7 +620,8 @@ def test_huge_corrections_respect_the_physical_bounds_per_arm_for_every_variant(
     both = cfg.prediction != "corrections" or (
         cfg.use_force_correction and cfg.use_delay_correction
     )
-    # both parts (or one predicted total) reach the total bound; a single part stops at its own bound
+    # both parts (or one predicted total) reach the total bound; a single part
+    # stops at its own bound
     want_mm, want_deg = (30.0, 8.0) if both else (20.0, 5.0)
     torch.testing.assert_close(
         mm, torch.full((n_arms,), want_mm, dtype=torch.float64), rtol=0, atol=1e-6
@@ -666,7 +673,7 @@ def test_variant_table_and_config_validation():
         Executor(ExecutorConfig(), Normalizer(10, 10, 6), 1)
 
 
-# --- a perfect student reproduces the force-conditioned teacher ----------------------------------------
+# --- a perfect student reproduces the force-conditioned teacher -----------------------------------
 
 
 def perfect_student_case(n_arms, rot_k, rot_t, cond_rotation: bool, seed=0):
@@ -750,10 +757,12 @@ def test_a_perfect_student_reproduces_the_conditioned_teacher_at_s_k(n_arms, cas
 
 
 def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
-    """With rotated states AND a rotational force correction the executor still composes P(cond) + Gamma exactly.
+    """With rotated states AND a rotational force correction the executor still composes
+    P(cond) + Gamma exactly.
 
-    (Gamma is computed from ref, so P(cond) + Gamma equals cond re-expressed at S_k only up to the rotation
-    of the force correction's 6D part by R_k^T R_t - I; the translation part is always exact.)
+    (Gamma is computed from ref, so P(cond) + Gamma equals cond re-expressed at S_k only up to the
+    rotation of the force correction's 6D part by R_k^T R_t - I; the translation
+    part is always exact.)
     """
     n_arms = 1
     norm, (pos_t, rot_t), (pos_k, rot_k), cond, gamma, ref_interp, commands = perfect_student_case(
@@ -776,16 +785,16 @@ def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
         )  # translation: exact anyway
 
 
-# --- stale references: queries older than the student's trained cache ages ----------------------------------
+# --- stale references: queries older than the student's trained cache ages ------------------------
 
 TRAINED_MAX = 0.3  # s: the student saw ages up to 0.3 s
 R0_POS, R1_POS = (0.3, 0.0, 0.4), (0.35, 0.05, 0.38)
 
 
 def stale_timeline(rule: str, trained_max: float = TRAINED_MAX):
-    """The loop's pattern on a hand-built timeline: R0 (t_k = 0, ready 0.19), R1 (t_k = 0.4, ready 0.6); a student
-    query on every 10 ms tick from 0.19 (ready 2.4 ms later, +2 cm in x), a command on every tick up to 0.7 s.
-    Returns the executor, {tick: command}, {start time: query}."""
+    """The loop's pattern on a hand-built timeline: R0 (t_k = 0, ready 0.19), R1 (t_k = 0.4, ready
+    0.6); a student query on every 10 ms tick from 0.19 (ready 2.4 ms later, +2 cm in x), a command
+    on every tick up to 0.7 s. Returns the executor, {tick: command}, {start time: query}."""
     ex = executor(stale_reference=rule, trained_max_age_s=trained_max)
     ex.submit_reference(reference(0.0, pos=R0_POS), 0.19)
     commands, queries = {}, {}
@@ -801,7 +810,8 @@ def stale_timeline(rule: str, trained_max: float = TRAINED_MAX):
 
 
 def _beyond(t_s: float) -> bool:
-    """Whether the query started at t_s (paired with R0 before 0.6, R1 from 0.6) is older than TRAINED_MAX."""
+    """Whether the query started at t_s (paired with R0 before 0.6, R1 from 0.6) is older
+    than TRAINED_MAX."""
     return t_s - (0.0 if t_s < 0.6 - 1e-9 else 0.4) > TRAINED_MAX + 1e-9
 
 

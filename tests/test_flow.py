@@ -1,4 +1,5 @@
-"""Flow matching (docs/architecture.md sec. 4): tau distribution, interpolation identities, masked loss, Euler sampling."""
+"""Flow matching (docs/architecture.md sec. 4): tau distribution, interpolation identities, masked
+loss, Euler sampling."""
 
 import math
 

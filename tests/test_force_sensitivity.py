@@ -1,4 +1,5 @@
-"""Force sensitivity analysis: contact-force stratification, probe wiring, and zero sensitivity without a force input."""
+"""Force sensitivity analysis: contact-force stratification, probe wiring, and zero sensitivity
+without a force input."""
 
 import pytest
 import torch
@@ -130,7 +131,8 @@ def test_sensitivity_is_zero_without_a_force_input():
         for name in (*BINS, "contact", "all"):
             for metric in METRICS:
                 assert report[probe]["groups"][name][metric]["mean"] == 0.0, (probe, name, metric)
-    # with a trained-looking adapter the agnostic mode moves, the measured zero (no encoder to read it) does not
+    # with a trained-looking adapter the agnostic mode moves, the measured zero (no encoder
+    # to read it) does not
     with torch.no_grad():
         teacher.adapter.w_out.weight.normal_()
     moved = analyze(teacher, [batch_of(teacher)])

@@ -1,5 +1,5 @@
-"""ImplicitRDP (fdl.methods.implicit_rdp: slow_fast, chunk_data, regeneration): causality to the bit, the
-re-generation within a chunk, the virtual-target regularization and its targets."""
+"""ImplicitRDP (fdl.methods.implicit_rdp: slow_fast, chunk_data, regeneration): causality to the
+bit, the re-generation within a chunk, the virtual-target regularization and its targets."""
 
 import math
 
@@ -145,7 +145,8 @@ def test_the_training_stream_is_the_recorded_wrench_over_the_chunks_window(episo
 
 
 def test_virtual_targets_explain_the_commanded_pose_in_contact(episode):
-    """x_vt = x - K^-1 w is the impedance spring's rest pose: in contact the expert's command; K = inf gives x."""
+    """x_vt = x - K^-1 w is the impedance spring's rest pose: in contact the expert's
+    command; K = inf gives x."""
     gains = ImpedanceGains()
     stream = ChunkForceStream(0.1, 1, 30.0, 100.0)
     times = np.asarray(episode["wrench/time"], float)

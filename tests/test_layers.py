@@ -1,4 +1,5 @@
-"""The package-level import graph of fdl (docs/architecture.md sec. 2): acyclic, downward, and sim stands alone."""
+"""The package-level import graph of fdl (docs/architecture.md sec. 2): acyclic, downward, and
+sim stands alone."""
 
 import ast
 from pathlib import Path
@@ -7,7 +8,8 @@ from fdl.methods import PACKAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# docs/architecture.md sec. 2, bottom up: a package may import its own layer's packages or lower ones
+# docs/architecture.md sec. 2, bottom up: a package may import its own layer's
+# packages or lower ones
 LAYERS = (
     ("fdl.conventions",),
     (
@@ -46,7 +48,8 @@ def _module(path: Path) -> str:
 
 
 def _imports(path: Path) -> set[str]:
-    """Every module a file imports (module level and inside functions; relative imports resolved)."""
+    """Every module a file imports (module level and inside functions; relative
+    imports resolved)."""
     module, found = _module(path), set()
     package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
     for node in ast.walk(ast.parse(path.read_text())):
@@ -62,7 +65,8 @@ def _imports(path: Path) -> set[str]:
 
 
 def _package(name: str) -> str:
-    """The package of a dotted module name: its first two components, three for a method's package."""
+    """The package of a dotted module name: its first two components, three for a
+    method's package."""
     parts = name.split(".")
     return ".".join(
         parts[:3]

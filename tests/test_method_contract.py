@@ -1,6 +1,7 @@
-"""The contract every row of the methods table keeps (fdl.methods): its runs train (a few steps of every stage it
-needs, from demonstrations the simulator makes), its policy builds from them, and it runs a paired episode in the
-simulator with the outcome fields every table reads. One evaluation of all the rows, as `fdl eval` runs them."""
+"""The contract every row of the methods table keeps (fdl.methods): its runs train (a few steps of
+every stage it needs, from demonstrations the simulator makes), its policy builds from them, and it
+runs a paired episode in the simulator with the outcome fields every table reads. One evaluation of
+all the rows, as `fdl eval` runs them."""
 
 import math
 

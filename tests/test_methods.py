@@ -1,4 +1,5 @@
-"""The methods table (fdl.methods, docs/architecture.md sec. 6) agrees with the overlays and the executor."""
+"""The methods table (fdl.methods, docs/architecture.md sec. 6) agrees with the overlays
+and the executor."""
 
 import subprocess
 from pathlib import Path

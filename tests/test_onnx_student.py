@@ -1,7 +1,9 @@
-"""The exported student (fdl.deploy.onnx_student): `fdl export student` on a stage-3 run directory, onnxruntime
-against torch on the inputs of a simulated episode, the refusals, and deploy.student_backend reaching the policy.
+"""The exported student (fdl.deploy.onnx_student): `fdl export student` on a stage-3 run directory,
+onnxruntime against torch on the inputs of a simulated episode, the refusals, and
+deploy.student_backend reaching the policy.
 
-One export (several seconds) is shared by the module's tests; the other student variants are `slow`."""
+One export (several seconds) is shared by the module's tests; the other student
+variants are `slow`."""
 
 import json
 import shutil
@@ -27,8 +29,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _save_runs(root) -> DictConfig:
-    """Finished smoke runs of usb_insertion under `root` with untrained weights: a stage-2 teacher and a stage-3
-    student (checkpoints as the stages write them, config.yaml, metrics.json); returns their config."""
+    """Finished smoke runs of usb_insertion under `root` with untrained weights: a stage-2 teacher
+    and a stage-3 student (checkpoints as the stages write them, config.yaml, metrics.json);
+    returns their config."""
     cfg = compose(["smoke"], [f"run.root={root}"])
     teacher, student = untrained_networks(cfg)
     student_ckpt = {"hyper_parameters": dict(student.hparams), "state_dict": student.state_dict()}

@@ -1,6 +1,7 @@
-"""The latency diagnosis' oracle (fdl.deploy.oracle): with both corrections true, the composed command is the
-conditioned teacher's fresh chunk at the current state, re-queried from the reference's prefix and noise; a single
-true correction keeps the student's other one; oracles are labelled and make no record."""
+"""The latency diagnosis' oracle (fdl.deploy.oracle): with both corrections true, the composed
+command is the conditioned teacher's fresh chunk at the current state, re-queried from the
+reference's prefix and noise; a single true correction keeps the student's other one; oracles are
+labelled and make no record."""
 
 import math
 
@@ -63,7 +64,8 @@ def observe(t, x, rng):
 
 
 def run(policy, rng):
-    """A reference queried at t = 0 and a student query at t = 0.25 from another state; the command at 0.25."""
+    """A reference queried at t = 0 and a student query at t = 0.25 from another state;
+    the command at 0.25."""
     history = policy.history()
     history.append(0.0, rng.normal(size=(1, 6)))
     eps = torch.randn(

@@ -1,4 +1,5 @@
-"""The peak-force breakdown: each cause recognised on a hand-built trace with that cause, and no other."""
+"""The peak-force breakdown: each cause recognised on a hand-built trace with that
+cause, and no other."""
 
 import numpy as np
 
@@ -8,7 +9,8 @@ N, DT = 300, 0.01
 
 
 def _trace(force: np.ndarray, tcp_z: np.ndarray | None = None) -> dict:
-    """A one-arm trace with the given true contact force (N,) along -z, the TCP at tcp_z (N,), command = TCP."""
+    """A one-arm trace with the given true contact force (N,) along -z, the TCP at tcp_z
+    (N,), command = TCP."""
     tcp = np.zeros((N, 1, 3))
     tcp[:, 0, 2] = np.linspace(0.1, 0.05, N) if tcp_z is None else tcp_z
     wrench = np.zeros((N, 1, 6))

@@ -1,5 +1,5 @@
-"""Intervals and tests for success rates (fdl.evaluate.proportions): coverage at n = 20, no collapse at 0 or n,
-the paired difference, McNemar's exact test and Holm's correction."""
+"""Intervals and tests for success rates (fdl.evaluate.proportions): coverage at n = 20, no collapse
+at 0 or n, the paired difference, McNemar's exact test and Holm's correction."""
 
 import numpy as np
 import pytest
@@ -33,7 +33,8 @@ def test_the_rate_interval_is_wide_at_0_and_n():
     ("p_a", "p_b", "rho"), [(0.5, 0.5, 0.0), (0.7, 0.4, 0.3), (0.95, 0.9, 0.5), (0.1, 0.05, 0.0)]
 )
 def test_the_paired_difference_interval_covers_the_difference(p_a, p_b, rho):
-    """Paired Bernoulli outcomes of two methods on the same seeds, correlated through a shared latent draw."""
+    """Paired Bernoulli outcomes of two methods on the same seeds, correlated through a
+    shared latent draw."""
     rng = np.random.default_rng(1)
     shared = rng.random((REPS, N)) < rho
     u = rng.random((REPS, N))

@@ -1,7 +1,9 @@
-"""`--backend ray` (fdl.evaluate.ray_backend): the local backend's trials bit for bit, streamed back as they finish;
-the ablation matrix's cells evaluated together and still resumable; a clear error where Ray is missing.
+"""`--backend ray` (fdl.evaluate.ray_backend): the local backend's trials bit for bit, streamed back
+as they finish; the ablation matrix's cells evaluated together and still resumable; a clear error
+where Ray is missing.
 
-The tests marked `ray` start a local Ray of 2 CPUs and need the ray extra (make test-ray); the others run without it.
+The tests marked `ray` start a local Ray of 2 CPUs and need the ray extra (make test-ray); the
+others run without it.
 """
 
 import dataclasses
@@ -25,7 +27,7 @@ def _overrides(root) -> list[str]:
     return [f"run.root={root / 'runs'}", f"data.root={root / 'data'}", "deploy.time_limit_s=2.0"]
 
 
-# --- without Ray (the default suite) ------------------------------------------------------------------------
+# --- without Ray (the default suite) --------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -64,12 +66,13 @@ def test_an_address_without_the_ray_backend_is_refused(tmp_path, capsys):
     assert not (tmp_path / "runs").exists()
 
 
-# --- with a local Ray ---------------------------------------------------------------------------------------
+# --- with a local Ray -----------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A smoke dataset and the smoke runs of every method evaluated here (stages 1-3), in a tmp root."""
+    """A smoke dataset and the smoke runs of every method evaluated here (stages
+    1-3), in a tmp root."""
     from fdl.evaluate import ensure_methods
 
     root = tmp_path_factory.mktemp("ray")
@@ -123,7 +126,8 @@ def test_ray_trials_are_the_local_backends_for_the_same_batches_and_arrive_one_b
             )
             _same_trials(local, remote)
             assert sorted(arrived) == [(i, j.spec.method, j.seed) for i, j in enumerate(jobs)]
-        # a node that does not see the runs (no shared filesystem): one line naming the path and the node
+        # a node that does not see the runs (no shared filesystem): one line naming
+        # the path and the node
         elsewhere = dataclasses.replace(
             jobs[0], spec=dataclasses.replace(jobs[0].spec, teacher_ckpt="/nowhere/x.ckpt")
         )

@@ -1,6 +1,6 @@
-"""The shared training recipe (fdl.stages.recipe): the random image shift is a seeded crop of the padded image,
-applied to training batches only; the weight average's checkpoint contract is tested with the runs
-(tests/test_runs.py)."""
+"""The shared training recipe (fdl.stages.recipe): the random image shift is a seeded crop of the
+padded image, applied to training batches only; the weight average's checkpoint contract is tested
+with the runs (tests/test_runs.py)."""
 
 import types
 

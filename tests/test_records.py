@@ -1,8 +1,8 @@
-"""Committed records and the report built from them (fdl.evaluate.records, fdl.evaluate.report, `fdl report`):
-a record holds every trial of its cell and names where it came from; RESULTS.md's blocks are what the records give,
-prose outside them is kept; the comparisons are paired by evaluation seed and corrected over the table. The trials
-of the evaluations are synthetic (the rollouts are tested elsewhere); what is tested is what the records and the
-report do with them."""
+"""Committed records and the report built from them (fdl.evaluate.records, fdl.evaluate.report,
+`fdl report`): a record holds every trial of its cell and names where it came from; RESULTS.md's
+blocks are what the records give, prose outside them is kept; the comparisons are paired by
+evaluation seed and corrected over the table. The trials of the evaluations are synthetic (the
+rollouts are tested elsewhere); what is tested is what the records and the report do with them."""
 
 import json
 from pathlib import Path
@@ -169,7 +169,8 @@ def test_comparisons_are_paired_by_seed_and_corrected_over_the_whole_table():
     ] == pytest.approx(-0.4)
     assert usb["p"] == pytest.approx(proportions.mcnemar_p(0, 8))
     assert (usb["low"], usb["high"]) == pytest.approx(proportions.newcombe_paired(4, 0, 8, 8))
-    # the mean over the two tasks pools the pairs of both tasks; the vla ran on one task, so no mean of it
+    # the mean over the two tasks pools the pairs of both tasks; the vla ran on one
+    # task, so no mean of it
     mean = c.success[("mean", 0, 0, "temporal_teacher")]
     assert (mean["n"], mean["only_reference"]) == (40, 16) and (
         "mean",

@@ -1,4 +1,5 @@
-"""Real-time chunking (fdl.methods.rtc.guidance, fdl.models.flow.guided_euler_sample): guidance, mask, committed prefix."""
+"""Real-time chunking (fdl.methods.rtc.guidance, fdl.models.flow.guided_euler_sample): guidance,
+mask, committed prefix."""
 
 import math
 
@@ -69,7 +70,8 @@ def test_the_guided_chunk_matches_the_committed_prefix_where_the_plain_one_does_
     err_plain = (plain[0, :2] - target[0, :2]).abs().max()
     err_guided = (guided[0, :2] - target[0, :2]).abs().max()
     assert err_plain > 0.5 and err_guided < 0.25 * err_plain
-    # outside the overlap the guidance only acts through the network: far less change than on the committed steps
+    # outside the overlap the guidance only acts through the network: far less change than
+    # on the committed steps
     assert (guided[0, 4:] - plain[0, 4:]).abs().mean() < (guided[0, :2] - plain[0, :2]).abs().mean()
 
 
@@ -95,7 +97,7 @@ def test_the_mask_follows_the_authors_schedule():
     )
 
 
-def test_the_committed_target_is_the_previous_chunk_at_the_new_steps_re_expressed_at_the_new_state():
+def test_the_committed_target_is_the_previous_chunk_at_the_new_steps_re_expressed_at_the_new_state():  # noqa: E501
     n_arms, h, hz = 1, 8, 30.0
     norm = Normalizer(PER_ARM, PER_ARM, 6)
     norm.fit(torch.randn(64, PER_ARM), torch.randn(64, PER_ARM) * 0.01, torch.randn(64, 6))

@@ -1,6 +1,6 @@
-"""Training-time real-time chunking (fdl.methods.rtc_trained): delays as the schedule draws them, committed steps
-out of the loss, the committed prefix reproduced exactly at deployment, a plain sampler where nothing is committed,
-and a loss that falls in a tiny overfit."""
+"""Training-time real-time chunking (fdl.methods.rtc_trained): delays as the schedule draws them,
+committed steps out of the loss, the committed prefix reproduced exactly at deployment, a plain
+sampler where nothing is committed, and a loss that falls in a tiny overfit."""
 
 import types
 
@@ -111,7 +111,8 @@ def test_a_deployed_chunk_reproduces_the_committed_prefix_exactly():
         assert torch.equal(chunk[i, :n], committed[i, :n])
         assert not torch.equal(chunk[i, n:], committed[i, n:])
     plain = teacher.sample(prefix, x["state"], force, eps, "conditioned")
-    # nothing committed: the plain sampler's chunk (to float rounding: per-step flow times run other kernel shapes)
+    # nothing committed: the plain sampler's chunk (to float rounding: per-step flow times run
+    # other kernel shapes)
     torch.testing.assert_close(chunk[0], plain[0], rtol=0, atol=1e-5)
 
 

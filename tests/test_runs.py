@@ -1,4 +1,5 @@
-"""Training runs: config checked before writing, the same-config rule, finiteness, exact resume, safe checkpoints."""
+"""Training runs: config checked before writing, the same-config rule, finiteness, exact resume,
+safe checkpoints."""
 
 import os
 
@@ -41,7 +42,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    """Three short recorded episodes (2 train, 1 val): 5 training batches per epoch, the last one partial."""
+    """Three short recorded episodes (2 train, 1 val): 5 training batches per epoch, the
+    last one partial."""
     root = tmp_path_factory.mktemp("data")
     config = RecorderConfig.with_image_size(IMAGE, time_limit_s=0.6)
     path = root / f"usb_insertion-default-{IMAGE}px"
@@ -63,7 +65,8 @@ class Killed(Exception):
 
 
 class KillAt(Callback):
-    """Dies at the end of training step `step`, before any checkpoint of that step is written (like a kill)."""
+    """Dies at the end of training step `step`, before any checkpoint of that step is
+    written (like a kill)."""
 
     def __init__(self, step):
         self.step = step
@@ -77,8 +80,8 @@ def final_state(cfg, stage="stage1"):
     return torch.load(runs.checkpoint(cfg, stage), weights_only=True)["state_dict"]
 
 
-# the recipe's weight average and image shift resume too: the average and its count from the checkpoint, the
-# shifts from the run seed and the global step
+# the recipe's weight average and image shift resume too: the average and its count from the
+# checkpoint, the shifts from the run seed and the global step
 @pytest.mark.parametrize(
     "recipe", [(), ("stage1.ema_decay=0.9", "data.augment_shift_px=2")], ids=["plain", "recipe"]
 )
@@ -90,8 +93,8 @@ def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_r
     )  # epochs end in a partial batch
 
     cut = cfg_of(tmp_path / "cut", data_root, *recipe)
-    # killed at 7: resumes after the validation at step 6 (mid-epoch); killed at 11: resumes from the
-    # step checkpoint at 10 (an epoch boundary), so both kinds of resume point are crossed
+    # killed at 7: resumes after the validation at step 6 (mid-epoch); killed at 11: resumes from
+    # the step checkpoint at 10 (an epoch boundary), so both kinds of resume point are crossed
     for step in (7, 11):
         with pytest.raises(Killed):
             train("stage1", cut, callbacks=[KillAt(step)])
@@ -141,8 +144,8 @@ def test_same_config_rule_compares_result_keys_and_names_each_difference(tmp_pat
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     metrics = train("stage1", cfg)
     out = runs.run_dir(cfg, "stage1")
-    # what earlier code wrote: the full resolved config, without keys added since and with keys since removed
-    # from sections that never change a result (deploy)
+    # what earlier code wrote: the full resolved config, without keys added since and with keys
+    # since removed from sections that never change a result (deploy)
     old = OmegaConf.to_container(cfg, resolve=True)
     del old["trainer"]["checkpoint_every_steps"]
     old["deploy"]["clip_force"] = 3.0

@@ -1,7 +1,7 @@
-"""The wall-clock runtime (fdl.runtime): the tick scheduler, the wire format, the teacher server, the control loop's
-executor rules on the wall clock, the watchdog and a shutdown that leaves no process behind. Fast: a fake analytic
-policy, a fake robot and fake-policy teacher servers (tests/runtime_fakes.py); the simulator's robot and real
-networks are in the slow tests."""
+"""The wall-clock runtime (fdl.runtime): the tick scheduler, the wire format, the teacher server,
+the control loop's executor rules on the wall clock, the watchdog and a shutdown that leaves no
+process behind. Fast: a fake analytic policy, a fake robot and fake-policy teacher servers
+(tests/runtime_fakes.py); the simulator's robot and real networks are in the slow tests."""
 
 import functools
 import math
@@ -43,7 +43,8 @@ K_OVER_FA = 5 / 30.0  # a student result's life: K steps at f_A
 
 
 def settings(student_hz=100.0, missed=10_000, teacher_timeout_s=30.0) -> LoopSettings:
-    """The loop's settings; the 9 ms deadline keeps a loaded test machine from missing deadlines by itself."""
+    """The loop's settings; the 9 ms deadline keeps a loaded test machine from missing
+    deadlines by itself."""
     return LoopSettings(
         AgentConfig(student_hz=student_hz),
         tick_phase_s=0.001,
@@ -67,7 +68,8 @@ def gone(pid: int) -> bool:
 
 @pytest.fixture(scope="module")
 def server():
-    """One fake-policy teacher server (20 ms per reference) for the module; tests connect their own clients."""
+    """One fake-policy teacher server (20 ms per reference) for the module; tests connect
+    their own clients."""
     client = start_local_server(
         functools.partial(FakePolicy, reference_s=0.02), 0.0, 1, 120.0, fingerprint(FakePolicy())
     )
@@ -77,17 +79,19 @@ def server():
 
 @pytest.fixture(scope="module")
 def slow_server():
-    """A fake-policy teacher server that holds every reply until 700 ms after its query (the emulated delay)."""
+    """A fake-policy teacher server that holds every reply until 700 ms after its query
+    (the emulated delay)."""
     client = start_local_server(FakePolicy, 700.0, 1, 120.0, fingerprint(FakePolicy()))
     yield client
     client.close()
 
 
-# --- the tick scheduler --------------------------------------------------------------------------------------------
+# --- the tick scheduler ---------------------------------------------------------------------------
 
 
 class FakeClock:
-    """A clock whose sleeps overshoot by up to 0.4 ms (seeded), and work that takes what a test says."""
+    """A clock whose sleeps overshoot by up to 0.4 ms (seeded), and work that takes
+    what a test says."""
 
     def __init__(self):
         self.now, self.rng = 100.0, np.random.default_rng(0)
@@ -128,7 +132,7 @@ def test_ticks_keep_absolute_deadlines_and_skip_instead_of_catching_up():
     )  # 2000 ticks later still on the grid: no drift
 
 
-# --- the wire -------------------------------------------------------------------------------------------------------
+# --- the wire -------------------------------------------------------------------------------------
 
 
 def test_a_reference_and_a_query_survive_the_zmq_round_trip_exactly():
@@ -208,7 +212,7 @@ def test_malformed_messages_are_refused_by_name():
         encode("query", {}, {"x": np.array([None])})
 
 
-# --- the teacher server ---------------------------------------------------------------------------------------------
+# --- the teacher server ---------------------------------------------------------------------------
 
 
 def test_the_server_answers_what_the_policy_answers_for_the_same_inputs(server):
@@ -352,13 +356,14 @@ def test_a_teacher_device_this_machine_lacks_is_refused_before_anything_starts(
     assert problem in capsys.readouterr().err
 
 
-# --- the control loop on the wall clock -----------------------------------------------------------------------------
+# --- the control loop on the wall clock -----------------------------------------------------------
 
 
 def test_the_executor_rules_hold_on_the_wall_clock(server):
-    """Before the first reference arrives the robot holds its first pose; a reference is used only from the tick
-    that received it; every student step is executed inside its life and never after it (expired steps give way to
-    the latest reference alone); a tick without a fresh result repeats the held step exactly."""
+    """Before the first reference arrives the robot holds its first pose; a reference is used only
+    from the tick that received it; every student step is executed inside its life and never after
+    it (expired steps give way to the latest reference alone); a tick without a fresh result repeats
+    the held step exactly."""
     robot, policy = FakeRobot(), FakePolicy()
     client = TeacherClient(server.endpoint)
     try:
@@ -413,9 +418,10 @@ def test_the_executor_rules_hold_on_the_wall_clock(server):
 
 
 def test_the_runtime_commands_what_the_simulated_loops_order_commands(server):
-    """The same events (references ready at their ticks, student results ready when they were) replayed through a
-    fresh executor in the simulated loop's order (queries before the command, nothing composed ahead) give every
-    tick the runtime's command: sending first and composing ahead change no decision."""
+    """The same events (references ready at their ticks, student results ready when they were)
+    replayed through a fresh executor in the simulated loop's order (queries before the command,
+    nothing composed ahead) give every tick the runtime's command: sending first and composing ahead
+    change no decision."""
     robot, policy = FakeRobot(), FakePolicy()
     client = TeacherClient(server.endpoint)
     try:
@@ -532,7 +538,7 @@ def test_an_unanswered_query_stops_the_robot_after_the_teacher_timeout(slow_serv
     assert robot.epoch + 0.5 < robot.stops[0] < robot.epoch + 1.5
 
 
-# --- shutdown -------------------------------------------------------------------------------------------------------
+# --- shutdown -------------------------------------------------------------------------------------
 
 
 @pytest.fixture
@@ -593,13 +599,14 @@ class Announcing(FakeRobot):
 
 deployed = run_realtime(FakePolicy, Announcing(), realtime_section(), settings(), seed=0, seconds=60.0)
 print("stopped_by", deployed.result.stopped_by, flush=True)
-"""
+"""  # noqa: E501
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_a_signal_to_the_runtime_ends_it_and_its_children(signum):
-    """Ctrl-C and SIGTERM end the run through its shutdown; after a SIGKILL the children end themselves."""
+    """Ctrl-C and SIGTERM end the run through its shutdown; after a SIGKILL the
+    children end themselves."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     process = subprocess.Popen(
         [sys.executable, "-c", SIGNAL_SCRIPT.format(tests=str(ROOT / "tests"))],
@@ -629,7 +636,7 @@ def test_a_signal_to_the_runtime_ends_it_and_its_children(signum):
     assert all(gone(pid) for pid in children)
 
 
-# --- the simulated robot and real networks --------------------------------------------------------------------------
+# --- the simulated robot and real networks --------------------------------------------------------
 
 
 @pytest.mark.slow
@@ -684,7 +691,8 @@ def test_the_simulated_robot_keeps_real_time_and_obeys_commands_and_stop():
 
 
 def smoke_policy():
-    """The untrained smoke-profile policy of tests/untrained.py (seeded: every process builds the same networks)."""
+    """The untrained smoke-profile policy of tests/untrained.py (seeded: every process builds
+    the same networks)."""
     return untrained_policy(compose(["smoke"]))
 
 
@@ -740,7 +748,7 @@ def test_a_short_real_time_run_of_real_networks_on_the_simulated_robot(tmp_path)
     assert deployed.robot_status["fault"] is None
 
 
-# --- configuration --------------------------------------------------------------------------------------------------
+# --- configuration --------------------------------------------------------------------------------
 
 
 def test_the_realtime_section_is_validated():

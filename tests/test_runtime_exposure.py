@@ -1,6 +1,7 @@
-"""The teacher server facing a hostile or clumsy peer (fdl.runtime.endpoints, fdl.runtime.queries): loopback by
-default, CURVE with a pinned key elsewhere, oversized frames dropped unread, every query and reply checked, and
-start-up errors as one line before any model is built. Traffic only on 127.0.0.1 and ipc sockets."""
+"""The teacher server facing a hostile or clumsy peer (fdl.runtime.endpoints, fdl.runtime.queries):
+loopback by default, CURVE with a pinned key elsewhere, oversized frames dropped unread, every query
+and reply checked, and start-up errors as one line before any model is built. Traffic only on
+127.0.0.1 and ipc sockets."""
 
 import functools
 import os
@@ -76,7 +77,7 @@ class Recorder:
         return FakePolicy()
 
 
-# --- endpoints ------------------------------------------------------------------------------------------------------
+# --- endpoints ------------------------------------------------------------------------------------
 
 
 def test_endpoints_are_parsed_and_only_loopback_counts_as_local():
@@ -112,7 +113,7 @@ def test_the_server_binds_loopback_by_default():
     assert args.bind == "tcp://127.0.0.1:5555" and args.keys is None
 
 
-def test_an_exposed_bind_without_keys_a_bad_endpoint_and_a_port_in_use_fail_before_the_model_is_built():
+def test_an_exposed_bind_without_keys_a_bad_endpoint_and_a_port_in_use_fail_before_the_model_is_built():  # noqa: E501
     build = Recorder()
     for endpoint, match in (
         ("tcp://0.0.0.0:5555", "reachable from other machines"),
@@ -163,7 +164,7 @@ def test_a_run_whose_remote_server_never_answers_ends_at_once_without_building(t
         )  # off loopback: no client without a pinned key (nothing is sent)
 
 
-# --- CURVE ----------------------------------------------------------------------------------------------------------
+# --- CURVE ----------------------------------------------------------------------------------------
 
 
 def test_keys_are_written_once_with_a_private_secret(tmp_path, capsys):
@@ -212,7 +213,7 @@ def test_only_a_server_holding_the_pinned_key_can_serve_chunks(tmp_path):
         processes.end_child(server, timeout_s=0.0)
 
 
-# --- what a server accepts ------------------------------------------------------------------------------------------
+# --- what a server accepts ------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
@@ -315,7 +316,7 @@ def test_a_history_longer_than_the_policy_keeps_is_refused_unread(server):
     )
 
 
-# --- what a client accepts ------------------------------------------------------------------------------------------
+# --- what a client accepts ------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(

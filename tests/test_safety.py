@@ -1,4 +1,5 @@
-"""Safety: per-task workspace floors, the contact-force reflex (safety stop) and command validation."""
+"""Safety: per-task workspace floors, the contact-force reflex (safety stop) and
+command validation."""
 
 import numpy as np
 import pytest
@@ -36,8 +37,8 @@ def test_a_plunge_below_the_table_stops_at_the_task_floor(task):
 
 @pytest.mark.parametrize("task", sim.TASKS)
 def test_by_default_a_plunge_hits_no_surface_hard(task):
-    # the reflex lifted out of the way: what the default approach guard alone makes of a full-speed plunge onto
-    # whatever lies below
+    # the reflex lifted out of the way: what the default approach guard alone makes of a full-speed
+    # plunge onto whatever lies below
     limits = SafetyLimits(reflex_force=np.inf)
     env = sim.make_env(task, cameras=False, config=EnvConfig(limits=limits))
     peak, _ = plunge(env, seconds=2.5)

@@ -1,4 +1,5 @@
-"""Asynchronous schedule replay (docs/architecture.md sec. 5): determinism, timeline, selection, interpolation, features."""
+"""Asynchronous schedule replay (docs/architecture.md sec. 5): determinism, timeline, selection,
+interpolation, features."""
 
 import numpy as np
 import pytest
@@ -259,7 +260,8 @@ def test_chunk_time_index_and_interpolation():
         chunk, t_k, t_k[:, None] + torch.tensor([[7.5, 20.0]], dtype=torch.float64) / F_A, F_A
     )
     assert torch.equal(late, chunk[:, [7, 7]])  # held at the last step past the chunk end
-    # one chunk shared by several query times (broadcast leading dims), float32 times on a 100 Hz tick
+    # one chunk shared by several query times (broadcast leading dims), float32
+    # times on a 100 Hz tick
     shared = interpolate_chunk(chunk[0], 0.0, torch.tensor([[0.01, 0.02]]), F_A)
     assert shared.shape == (1, 2, 4) and torch.allclose(
         shared[0, 0], 0.7 * chunk[0, 0] + 0.3 * chunk[0, 1]
@@ -280,10 +282,11 @@ def test_config_validation_fails_fast():
         sample_schedule(FRAMES[::-1], END, CFG, seed=0)
 
 
-# --- the widened latency distribution (schedule.latency_extra_max_s) ----------------------------------------
+# --- the widened latency distribution (schedule.latency_extra_max_s) ------------------------------
 
-# sha256 over (query_time, ready_time, period, query_frame, noise_seed, correction_time, selected_query) of the
-# schedule sampled before latency_extra_max_s existed: the default must reproduce it bit for bit.
+# sha256 over (query_time, ready_time, period, query_frame, noise_seed, correction_time,
+# selected_query) of the schedule sampled before latency_extra_max_s existed: the default must
+# reproduce it bit for bit.
 GOLDEN = {
     7: (34, 978, "cab8502d42ca0f462bedf186ad484ad8e542cf8e17c61be5e315e26dfd66677c"),
     (0, 12): (33, 982, "fa19042a27798e5f5aced9d35879698f3a19bb3085f19af8faa4beb0223374de"),

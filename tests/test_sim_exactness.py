@@ -1,4 +1,5 @@
-"""The simulator's per-tick shortcuts compute what the plain numpy and MuJoCo expressions compute, to the bit."""
+"""The simulator's per-tick shortcuts compute what the plain numpy and MuJoCo expressions
+compute, to the bit."""
 
 import hashlib
 import os
@@ -14,7 +15,8 @@ from sim.wrench import ContactForceLowPass, contact_rows
 
 
 def _pushing_states(ticks: int = 500):
-    """The object-flipping expert's env after every tick: fingertips on the object, the object on table and ledge."""
+    """The object-flipping expert's env after every tick: fingertips on the object, the object
+    on table and ledge."""
     env = sim.make_env("object_flipping", cameras=False)
     obs = env.reset(seed=0)
     expert = sim.make_expert("object_flipping", seed=0)
@@ -25,7 +27,8 @@ def _pushing_states(ticks: int = 500):
 
 
 def _truth_by_loop(model, data, truth):
-    """The contact wrench as a loop over every contact (mj_contactForce, frame^T f, lever x force)."""
+    """The contact wrench as a loop over every contact (mj_contactForce, frame^T
+    f, lever x force)."""
     tcp, total, buf = data.site_xpos[truth.arm.site], np.zeros(6), np.zeros(6)
     for i in range(data.ncon):
         contact = data.contact[i]
@@ -102,7 +105,8 @@ print(digest.hexdigest())
 
 
 def test_the_software_rasterizer_draws_the_same_frames_in_one_thread_as_in_several():
-    """sim sets LP_NUM_THREADS=0 (llvmpipe draws in the renderer's thread) for speed; the pixels stay llvmpipe's."""
+    """sim sets LP_NUM_THREADS=0 (llvmpipe draws in the renderer's thread) for speed; the
+    pixels stay llvmpipe's."""
     digests = set()
     for threads in ("0", "2"):
         env = {**os.environ, "LP_NUM_THREADS": threads, "MUJOCO_GL": "egl"}

@@ -156,7 +156,8 @@ def test_adapter_is_inactive_in_conditioned_mode_and_identity_at_init(tmp_path):
     teacher = AgnosticModule(tiny_cfg(), teacher_ckpt=path).teacher
     b, prefix, x, tau = inputs(teacher)
     s, f, m = b["state"], b["force"], b["force_mask"]
-    # at initialisation (W_out = 0) the agnostic mode is the conditioned network with the null token in the force slot
+    # at initialisation (W_out = 0) the agnostic mode is the conditioned network with the null
+    # token in the force slot
     null = teacher.null_force.expand(3, -1)
     agnostic = teacher.velocity(prefix, s, None, None, x, tau, "agnostic")
     assert torch.equal(
@@ -179,7 +180,8 @@ def test_adapter_is_inactive_in_conditioned_mode_and_identity_at_init(tmp_path):
     assert not torch.allclose(moved[..., :9], agnostic[..., :9])  # adapter on: pose channels move
     assert torch.equal(moved[..., 9:], agnostic[..., 9:])  # the gripper channel never does
 
-    # the architecture comes from the stage-1 checkpoint; a differing run config is reported, not silently used
+    # the architecture comes from the stage-1 checkpoint; a differing run config is
+    # reported, not silently used
     with pytest.warns(UserWarning, match="flow.sample_steps"):
         other = AgnosticModule(
             tiny_cfg(overrides=["flow.sample_steps=5", "adapter.rank=2"]), teacher_ckpt=path

@@ -1,4 +1,5 @@
-"""The correction student (docs/architecture.md sec. 4, Eq. 11-13): shapes, force masking, batched two-pass Phi, overfit."""
+"""The correction student (docs/architecture.md sec. 4, Eq. 11-13): shapes, force masking, batched
+two-pass Phi, overfit."""
 
 import pytest
 import torch
@@ -152,7 +153,7 @@ def test_tiny_overfit_on_four_fixed_samples():
     assert final < 0.01 * initial, (initial, final)
 
 
-# --- the fused inference path (CorrectionStudent.compile_inference) -------------------------------------------------
+# --- the fused inference path (CorrectionStudent.compile_inference) -------------------------------
 @pytest.mark.parametrize("heads", ["separate", "single"])
 def test_fused_inference_path_matches_the_module_path(heads):
     for n_arms, batch, history, n_context in (

@@ -1,4 +1,5 @@
-"""Optuna sweeps (fdl.sweeps): study-file validation, sampling bounds, resumption, the best overlay, pruning."""
+"""Optuna sweeps (fdl.sweeps): study-file validation, sampling bounds, resumption, the best
+overlay, pruning."""
 
 import copy
 import json
@@ -99,7 +100,8 @@ def test_shipped_study_file():
         ({"base__overlay": []}, "unknown key 'base.overlay'"),
         (
             {"space__distill.betta": {"distribution": "uniform", "low": 0.1, "high": 0.9}},
-            "unknown config key 'distill.betta' in space.distill.betta of test.yaml; did you mean 'distill.beta'",
+            "unknown config key 'distill.betta' in space.distill.betta of test.yaml; did you mean "
+            "'distill.beta'",
         ),
         (
             {"space__distill.beta__high": 1.5},

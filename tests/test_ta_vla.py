@@ -1,4 +1,5 @@
-"""TA-VLA: external joint torques J(q)^T w, the torque token in the action expert, and the auxiliary torque head."""
+"""TA-VLA: external joint torques J(q)^T w, the torque token in the action expert, and the
+auxiliary torque head."""
 
 import json
 
@@ -43,7 +44,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def episodes():
-    """Recorded expert episodes: usb_insertion seeds 0 and 1 (16 px frames), plug_insertion seed 0 (two arms)."""
+    """Recorded expert episodes: usb_insertion seeds 0 and 1 (16 px frames), plug_insertion
+    seed 0 (two arms)."""
     config = RecorderConfig.with_image_size(IMAGE)
     usb = [record_episode("usb_insertion", seed=s, config=config).episode for s in (0, 1)]
     return {
@@ -53,8 +55,8 @@ def episodes():
 
 
 def mujoco_joint_torques(task: str, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
-    """J^T w with MuJoCo's mj_jacSite at each arm's TCP site, in the world frame (the wrench rotated out of the arm's
-    base frame): (N, A, 7) for q (N, A, 7) and wrench (N, A, 6)."""
+    """J^T w with MuJoCo's mj_jacSite at each arm's TCP site, in the world frame (the wrench rotated
+    out of the arm's base frame): (N, A, 7) for q (N, A, 7) and wrench (N, A, 6)."""
     env = sim.make_env(task, cameras=False)
     model, data = env.model, env.data
     out = np.zeros(q.shape)
@@ -150,12 +152,13 @@ def test_the_ta_vla_config_keys_are_validated():
         compose(["smoke"], ["model.force_signal=torque"])
 
 
-# --- a tiny TA-VLA on recorded usb_insertion windows ------------------------------------------------------------
+# --- a tiny TA-VLA on recorded usb_insertion windows ----------------------------------------------
 
 
 @pytest.fixture(scope="module")
 def data(episodes, tmp_path_factory):
-    """A two-episode dataset of the recorded usb_insertion episodes and its datamodule under the ta_vla overlay."""
+    """A two-episode dataset of the recorded usb_insertion episodes and its datamodule under
+    the ta_vla overlay."""
     root = tmp_path_factory.mktemp("data")
     cfg = compose(
         ["smoke", "tasks/usb_insertion", "baselines/ta_vla"], TINY + [f"data.root={root}"]
@@ -176,7 +179,8 @@ def data(episodes, tmp_path_factory):
 
 
 def contact_batch(dm) -> dict[str, torch.Tensor]:
-    """The 32 training windows up to the largest contact force and past it (the approach and the contact)."""
+    """The 32 training windows up to the largest contact force and past it (the approach
+    and the contact)."""
     rows = dict(zip(batch_keys(dm.cfg), dm.train_set.tensors, strict=True))
     start = max(0, int(rows["contact_force"].argmax()) - 24)
     return {k: v[start : start + 32] for k, v in rows.items()}
@@ -195,7 +199,8 @@ def test_the_datamodule_serves_normalized_torque_histories_and_future_torques(da
 
 @pytest.fixture(scope="module")
 def trained(data):
-    """A tiny TA-VLA teacher overfitted on contact windows; (module, batch, torque losses before and after)."""
+    """A tiny TA-VLA teacher overfitted on contact windows; (module, batch, torque losses
+    before and after)."""
     cfg, dm = data
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # module fixtures come before the one_torch_thread fixture
@@ -227,14 +232,15 @@ def trained(data):
 
 def test_the_auxiliary_torque_head_is_trained_with_the_flow_loss(trained):
     module, batch, before, after = trained
-    # the tiny overfit learns the future torques (a quarter off in 40 steps: 38 % on an AVX2 CPU, over 50 % on
-    # AVX-512; the loss reads hidden states of noisy actions, so it has a floor)
+    # the tiny overfit learns the future torques (a quarter off in 40 steps: 38 % on an AVX2 CPU,
+    # over 50 % on AVX-512; the loss reads hidden states of noisy actions, so it has a floor)
     assert after < 0.75 * before, (before, after)
     teacher = module.teacher.train()
     teacher.zero_grad()
     module.losses(batch, torch.Generator().manual_seed(0))["torque"].backward()
     assert float(teacher.torque_head.weight.grad.abs().sum()) > 0
-    # the torque objective shapes the shared action expert (the hidden states both outputs read), not the head alone
+    # the torque objective shapes the shared action expert (the hidden states both outputs
+    # read), not the head alone
     assert float(sum(p.grad.abs().sum() for p in teacher.expert.blocks.parameters())) > 0
     assert all(
         p.grad is None or not p.grad.any()

@@ -1,4 +1,5 @@
-"""Target magnitudes in physical units: the translation and rotation each target applies to its reference."""
+"""Target magnitudes in physical units: the translation and rotation each target applies
+to its reference."""
 
 import math
 

@@ -1,4 +1,5 @@
-"""Paired targets on real extracted samples: the target identity, Gamma, zero delay at t_k = t, the cache."""
+"""Paired targets on real extracted samples: the target identity, Gamma, zero delay at
+t_k = t, the cache."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,5 @@
-"""bimanual_whiteboard_wiping: the held board's hidden height and tilt need feel; the unseen board differs."""
+"""bimanual_whiteboard_wiping: the held board's hidden height and tilt need feel; the
+unseen board differs."""
 
 import numpy as np
 import pytest

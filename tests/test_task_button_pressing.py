@@ -1,4 +1,5 @@
-"""Button pressing: the sighted expert clicks and releases the button, misses or breaks it otherwise."""
+"""Button pressing: the sighted expert clicks and releases the button, misses or
+breaks it otherwise."""
 
 import numpy as np
 from rollout import run_expert
@@ -19,7 +20,8 @@ def _run_expert(seed: int, blind: bool):
 
 
 def _run_to(env, obs, height: float, seconds: float, speed: float = 0.05):
-    """Move the TCP above the seen button to `height` (z) and hold it there until `seconds` have passed."""
+    """Move the TCP above the seen button to `height` (z) and hold it there until
+    `seconds` have passed."""
     button = obs["objects"]["button"]
     target = obs["tcp_pos"][0].copy()
     goal = np.array([button[0], button[1], height])

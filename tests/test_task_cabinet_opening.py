@@ -1,4 +1,5 @@
-"""cabinet_opening: the door opens only by contact, the hidden hinge changes the model, force matters."""
+"""cabinet_opening: the door opens only by contact, the hidden hinge changes the
+model, force matters."""
 
 import numpy as np
 import pytest

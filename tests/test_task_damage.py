@@ -1,4 +1,5 @@
-"""Every task can be damaged: a finite damage limit in its success rule, so success by forcing is failure."""
+"""Every task can be damaged: a finite damage limit in its success rule, so success by
+forcing is failure."""
 
 import math
 
@@ -43,7 +44,8 @@ def test_a_forced_usb_insertion_is_a_failure():
 
 
 def test_bimanual_tasks_come_after_the_single_arm_ones():
-    """Evaluation seeds depend on a task's index in sim.TASKS: the bimanual tasks must not move a single-arm one."""
+    """Evaluation seeds depend on a task's index in sim.TASKS: the bimanual tasks must not move
+    a single-arm one."""
     arms = [len(REGISTRY[name].arms) for name in sim.TASKS]
     assert sim.TASKS[:5] == (
         "button_pressing",

@@ -1,4 +1,5 @@
-"""drawer_opening: the cabinet moves unless braced as hard as the drawer resists; the hidden physics is unseen."""
+"""drawer_opening: the cabinet moves unless braced as hard as the drawer resists; the hidden
+physics is unseen."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,5 @@
-"""object_flipping: the object tips only when pushed, hidden contents change the model, force matters."""
+"""object_flipping: the object tips only when pushed, hidden contents change the
+model, force matters."""
 
 import numpy as np
 import pytest

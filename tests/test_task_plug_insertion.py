@@ -1,4 +1,5 @@
-"""plug_insertion: both arms, the hidden grip offset changes the port but not what is seen, force matters."""
+"""plug_insertion: both arms, the hidden grip offset changes the port but not what is
+seen, force matters."""
 
 import numpy as np
 import pytest

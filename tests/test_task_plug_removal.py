@@ -1,4 +1,5 @@
-"""plug_removal: the strip lifts with the plug unless held down as hard as the plug resists; hidden physics unseen."""
+"""plug_removal: the strip lifts with the plug unless held down as hard as the plug resists;
+hidden physics unseen."""
 
 import numpy as np
 import pytest

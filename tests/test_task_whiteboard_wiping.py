@@ -25,7 +25,8 @@ def _run_expert(seed: int, blind: bool):
 
 
 def _stroke(env, obs, face_height: float):
-    """Lower the eraser face to `face_height` over one end of the seen strip, then sweep it to the other end."""
+    """Lower the eraser face to `face_height` over one end of the seen strip, then sweep it
+    to the other end."""
     board = obs["objects"]["board"]
     target = obs["tcp_pos"][0].copy()
     z = face_height + ERASER_REACH

@@ -1,4 +1,5 @@
-"""Stage 1: the temporal teacher's API, cached prefix, force encoders, baselines, overfit and checkpoint round trip."""
+"""Stage 1: the temporal teacher's API, cached prefix, force encoders, baselines, overfit and
+checkpoint round trip."""
 
 import pytest
 import torch

@@ -1,4 +1,5 @@
-"""Training windows on hand-built timelines: timestamps, causal wrench history, chunk steps, padding, masks."""
+"""Training windows on hand-built timelines: timestamps, causal wrench history, chunk
+steps, padding, masks."""
 
 import math
 
@@ -15,7 +16,8 @@ H, HISTORY_S, CONTROL_HZ, IMAGE_HZ = 12, 0.1, 100.0, 30.0
 
 
 class FakeEpisode:
-    """An Episode-like mapping: 1 s at 100 Hz, frames on the control ticks due at k/30 (like the env)."""
+    """An Episode-like mapping: 1 s at 100 Hz, frames on the control ticks due at
+    k/30 (like the env)."""
 
     def __init__(self, proprio_hz=100.0, duration=1.0):
         t = np.round(np.arange(0, duration + 1e-9, 0.01), 10)

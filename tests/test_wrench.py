@@ -10,7 +10,8 @@ from sim.wrench import ContactForceLowPass, WrenchNoise
 
 
 def _press(noise: WrenchNoise, rot=DOWN, depth=0.012):
-    """Lower the held plug onto the table and press; returns estimated and true (T, 6) wrenches in contact."""
+    """Lower the held plug onto the table and press; returns estimated and true (T, 6)
+    wrenches in contact."""
     env = sim.make_env("usb_insertion", cameras=False, config=EnvConfig(wrench_noise=noise))
     env.reset(seed=0)
     estimated, true = [], []

@@ -1,4 +1,5 @@
-"""Untrained networks of a profile with a plausible normalizer, and a short rollout of a policy (deployment tests)."""
+"""Untrained networks of a profile with a plausible normalizer, and a short rollout of a policy
+(deployment tests)."""
 
 import torch
 
@@ -8,8 +9,9 @@ EYE6 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
 
 
 def untrained_networks(cfg, seed: int = 0):
-    """(TemporalTeacher, StudentModule) of `cfg` with seeded random weights, one arm, sharing a hand-set normalizer
-    (actions of millimetres, states about the usb_insertion workspace, wrenches of 5 N)."""
+    """(TemporalTeacher, StudentModule) of `cfg` with seeded random weights, one arm, sharing a
+    hand-set normalizer (actions of millimetres, states about the usb_insertion workspace,
+    wrenches of 5 N)."""
     from fdl.models.language import InstructionTokenizer
     from fdl.models.temporal_teacher import TemporalTeacher
     from fdl.stages.student import StudentModule
@@ -31,7 +33,8 @@ def untrained_networks(cfg, seed: int = 0):
 
 
 def untrained_policy(cfg, method="full", mode="agnostic", **kwargs):
-    """A Policy of `method` on untrained_networks(cfg) (seeded: every process that builds it gets the same one)."""
+    """A Policy of `method` on untrained_networks(cfg) (seeded: every process that builds it
+    gets the same one)."""
     from fdl.deploy import ExecutorConfig
     from fdl.deploy.policy import Policy
     from fdl.methods import METHODS

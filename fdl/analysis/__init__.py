@@ -1,1 +1,2 @@
-"""Analyses of trained runs: each module computes one report (`fdl analyze <name>`) and writes it as JSON into a run."""
+"""Analyses of trained runs: each module computes one report (`fdl analyze <name>`) and writes it
+as JSON into a run."""

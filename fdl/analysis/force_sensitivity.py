@@ -1,6 +1,7 @@
-"""Force sensitivity of the stage-2 teacher: how much its action chunk depends on the wrench history.
+"""Force sensitivity of the stage-2 teacher: how much its action chunk depends
+on the wrench history.
 
-    report = run(cfg)                          # ensure stage 2, analyse every validation window, write JSON
+    report = run(cfg)                  # ensure stage 2, analyse every validation window, write JSON
     report = analyze(teacher, batches, seed)   # the same on any iterable of batches (tests)
 
 For every window, from one shared prefix and with the same seeded noise eps, three chunks are
@@ -16,8 +17,9 @@ and per window three distances:
 
   pose_norm       mean |difference| over the pose channels and the valid chunk steps, in normalized
                   (z-scored) relative-pose coordinates, the coordinates of the corrections
-  translation_mm  mean over the valid ones of the first K chunk steps (and over arms) of the distance
-                  between the absolute TCP positions (unnormalized, fdl.conventions.layout.to_absolute), mm
+  translation_mm  mean over the valid ones of the first K chunk steps (and over arms) of the
+                  distance between the absolute TCP positions (unnormalized,
+                  fdl.conventions.layout.to_absolute), mm
   rotation_deg    the same for the geodesic angle between the absolute TCP rotations, degrees
 
 Windows are stratified by the true contact force norm at t (batch "contact_force", never a model
@@ -73,7 +75,8 @@ def chunk_distances(
     action_mask: torch.Tensor,
     k_steps: int = K_STEPS,
 ) -> dict[str, torch.Tensor]:
-    """Per-window distances (B,) between two normalized relative chunks (B, H, Da) of the query state (B, Ds)."""
+    """Per-window distances (B,) between two normalized relative chunks (B, H, Da) of the
+    query state (B, Ds)."""
     pose = teacher.pose_index
     valid = action_mask.to(a.dtype)
     diff = (a[..., pose] - b[..., pose]).abs().mean(-1)  # (B, H)
@@ -97,7 +100,8 @@ def window_sensitivity(
     eps: torch.Tensor,
     k_steps: int = K_STEPS,
 ) -> dict[str, dict[str, torch.Tensor]]:
-    """{probe: {metric: (B,)}} for one batch; eps (B, H, Da) is shared by every chunk of a window."""
+    """{probe: {metric: (B,)}} for one batch; eps (B, H, Da) is shared by every
+    chunk of a window."""
     state, force, force_mask = batch["state"], batch["force"], batch["force_mask"]
     prefix = teacher.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
     recorded = teacher.sample(prefix, state, (force, force_mask), eps, "conditioned")
@@ -119,8 +123,9 @@ def _stats(values: np.ndarray) -> dict:
 
 
 def stratify(per_window: dict[str, np.ndarray], contact_force: torch.Tensor) -> dict[str, dict]:
-    """{metric: (N,)} per-window values and (N,) contact forces -> {group: {count, metric: {mean, median}}}
-    for every bin of BINS, "contact" (>= 1 N) and "all"; empty groups have count 0 and null statistics."""
+    """{metric: (N,)} per-window values and (N,) contact forces -> {group: {count, metric: {mean,
+    median}}} for every bin of BINS, "contact" (>= 1 N) and "all"; empty groups have count 0
+    and null statistics."""
     bins = force_bin(contact_force).numpy()
     groups = {name: bins == i for i, name in enumerate(BINS)}
     groups.update(contact=bins > 0, all=np.ones_like(bins, dtype=bool))
@@ -136,10 +141,11 @@ def analyze(
     seed: int = 0,
     k_steps: int = K_STEPS,
 ) -> dict:
-    """The force-sensitivity report of `teacher` on `batches` (the datamodule's batch contract, "contact_force" in N).
+    """The force-sensitivity report of `teacher` on `batches` (the datamodule's batch contract,
+    "contact_force" in N).
 
-    Each window's eps (H, Da) is drawn in turn from one generator seeded with `seed`, in window order,
-    so the noise of a window does not depend on how the windows are batched.
+    Each window's eps (H, Da) is drawn in turn from one generator seeded with `seed`, in window
+    order, so the noise of a window does not depend on how the windows are batched.
     """
     teacher = teacher.eval()
     g = torch.Generator().manual_seed(int(seed) + EPS_SEED_OFFSET)
@@ -180,20 +186,29 @@ def analyze(
         "bins": BIN_RANGES,
         "contact_force_n": {"mean": float(force.mean()), "max": float(force.max())},
         "metrics": {
-            "pose_norm": "mean |dP| over pose channels and valid chunk steps (normalized coordinates)",
-            "translation_mm": f"mean TCP position distance over the valid of the first {k_steps} steps, mm",
-            "rotation_deg": f"mean TCP rotation angle over the valid of the first {k_steps} steps, deg",
+            "pose_norm": (
+                "mean |dP| over pose channels and valid chunk steps (normalized coordinates)"
+            ),
+            "translation_mm": (
+                f"mean TCP position distance over the valid of the first {k_steps} steps, mm"
+            ),
+            "rotation_deg": (
+                f"mean TCP rotation angle over the valid of the first {k_steps} steps, deg"
+            ),
         },
         "probes": {
             "agnostic": "conditioned (recorded wrench) vs agnostic (no wrench history)",
-            "measured_zero": "conditioned (recorded wrench) vs conditioned (measured zero wrench, mask True)",
+            "measured_zero": (
+                "conditioned (recorded wrench) vs conditioned (measured zero wrench, mask True)"
+            ),
         },
         **{p: probes[p] for p in PROBES},
     }
 
 
 def markdown_table(report: dict) -> str:
-    """One row per contact group: count, then mean / median of pose_norm and translation_mm for both probes."""
+    """One row per contact group: count, then mean / median of pose_norm and
+    translation_mm for both probes."""
     head = ["group", "n"] + [f"{p} {m}" for p in PROBES for m in ("pose_norm", "translation_mm")]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     fmt = lambda s: "-" if s["mean"] is None else f"{s['mean']:.4g} / {s['median']:.4g}"  # noqa: E731
@@ -213,11 +228,12 @@ def markdown_table(report: dict) -> str:
 
 
 def run(cfg, threads: int | None = None) -> dict:
-    """Ensure stage 2 of `cfg` (and stage 1) is trained, analyse its teacher on all validation windows and write
-    force_sensitivity.json into the stage-2 run directory; returns the report.
+    """Ensure stage 2 of `cfg` (and stage 1) is trained, analyse its teacher on all validation
+    windows and write force_sensitivity.json into the stage-2 run directory; returns the report.
 
-    `threads` sets torch's CPU threads for the analysis (not for training), restored afterwards; None keeps
-    torch's default. On a small shared machine 1 thread is often much faster than several.
+    `threads` sets torch's CPU threads for the analysis (not for training), restored afterwards;
+    None keeps torch's default. On a small shared machine 1 thread is often much
+    faster than several.
     """
     ensure("stage2", cfg)
     default_threads = torch.get_num_threads()

@@ -1,13 +1,15 @@
-"""Evaluations of several model seeds side by side and pooled (`fdl analyze model-seeds --eval DIR DIR ...`).
+"""Evaluations of several model seeds side by side and pooled
+(`fdl analyze model-seeds --eval DIR DIR ...`).
 
-Each DIR is the output of one `fdl eval` / `fdl study latency` run (its trials.json) for one chain of models
-(run.seed = N names it `...-seedN`, fdl.runs.model_suffix); every run must use the same trials, methods and
-latencies. Per method and additional latency the report gives each seed's success rate, the spread between
-seeds, and the pooled rate with a two-stage bootstrap interval (statistics.model_seed_ci: model seeds resampled,
-then trials within each), so the interval holds how much the models themselves vary as well as the trials; with
-two seeds it is wide by design. The paired difference of every method against a reference method (the Temporal
-Teacher when present) is pooled the same way (trials are paired within a seed: the same environment seeds for
-every method); a method whose trials do not pair with the reference's is an error, not a blank.
+Each DIR is the output of one `fdl eval` / `fdl study latency` run (its trials.json) for one chain
+of models (run.seed = N names it `...-seedN`, fdl.runs.model_suffix); every run must use the same
+trials, methods and latencies. Per method and additional latency the report gives each seed's
+success rate, the spread between seeds, and the pooled rate with a two-stage bootstrap interval
+(statistics.model_seed_ci: model seeds resampled, then trials within each), so the interval holds
+how much the models themselves vary as well as the trials; with two seeds it is wide by design. The
+paired difference of every method against a reference method (the Temporal Teacher when present) is
+pooled the same way (trials are paired within a seed: the same environment seeds for every method);
+a method whose trials do not pair with the reference's is an error, not a blank.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ REFERENCE = "temporal_teacher"
 
 
 def load(dirs: list[str | Path], labels: list[str] | None = None) -> dict[str, list[TrialResult]]:
-    """{label (default: the directory's name): its trials}; a clear error for a directory without trials.json."""
+    """{label (default: the directory's name): its trials}; a clear error for a directory
+    without trials.json."""
     if labels is not None and len(labels) != len(dirs):
         raise ValueError(
             f"{len(labels)} labels for {len(dirs)} directories: give one label per directory"
@@ -70,7 +73,8 @@ def _arrays(trials: list[TrialResult]) -> list[np.ndarray]:
 def compare(
     runs: dict[str, list[TrialResult]], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
 ) -> dict:
-    """{method: {latency_s, seeds: {label: [success]}, pooled, pooled_ci, spread, difference, difference_ci, n}}."""
+    """{method: {latency_s, seeds: {label: [success]}, pooled, pooled_ci, spread, difference,
+    difference_ci, n}}."""
     labels = list(runs)
     keyed = {
         label: by_key(trials, "method", "additional_latency_s") for label, trials in runs.items()
@@ -153,9 +157,9 @@ def markdown_table(report: dict) -> str:
                 )
             rows.append(row)
     return (
-        f"**Model seeds** ({', '.join(labels)}): success per seed of models, the spread between them, and pooled "
-        f"with a {100 * report['confidence']:.0f}% two-stage bootstrap interval (model seeds, then trials).\n\n"
-        + markdown(header, rows)
+        f"**Model seeds** ({', '.join(labels)}): success per seed of models, the spread between "
+        f"them, and pooled with a {100 * report['confidence']:.0f}% two-stage bootstrap interval "
+        "(model seeds, then trials).\n\n" + markdown(header, rows)
     )
 
 
@@ -195,7 +199,8 @@ def run(
     confidence: float = 0.95,
     seed: int = 0,
 ) -> dict:
-    """Compare, write model_seeds.json, model_seeds.md and plots/model_seeds.png under out; returns the report."""
+    """Compare, write model_seeds.json, model_seeds.md and plots/model_seeds.png under out;
+    returns the report."""
     from fdl.runs import write_json_atomic
 
     out = Path(out)

@@ -1,25 +1,31 @@
-"""Where each evaluated trial's peak contact force happens, and why: a breakdown from per-tick traces.
+"""Where each evaluated trial's peak contact force happens, and why: a breakdown
+from per-tick traces.
 
-    report = analyze(eval_dir)            # trials.json + traces/*.npz of an `fdl eval ... --traces N` run
+    report = analyze(eval_dir)      # trials.json + traces/*.npz of an `fdl eval ... --traces N` run
     cause, facts = classify(trace)        # one trace (fdl.deploy.trace's arrays)
 
-The peak is the tick of the largest TRUE contact force (norm, max over arms): the signal damage limits use.
-At that tick the trace tells how the force arose; the first rule that holds names the cause:
+The peak is the tick of the largest TRUE contact force (norm, max over arms): the signal damage
+limits use. At that tick the trace tells how the force arose; the first rule that
+holds names the cause:
 
   impact            the force rose from below the contact threshold to the peak within IMPACT_S: a
-                    collision transient at contact onset (or re-contact), faster than the controller reacts
-  reference_switch  the command jumped by more than JUMP_MM within SWITCH_S before the peak, at a tick where
-                    a new reference (or a new chunk of a direct baseline) took over
-  correction_push   a student result commanded the peak tick, and its translational correction exceeds
-                    CORRECTION_MM: the correction composed onto the reference pushes into the contact
-  jam               the force stayed above half the peak for at least JAM_S while the TCP moved slower than
-                    JAM_SPEED: the tool is stuck (e.g. the plug on the rim) and the command keeps pressing
-  pressing          otherwise: a force built up over time by a command held below the contact surface
+                    collision transient at contact onset (or re-contact), faster than
+                    the controller reacts
+  reference_switch  the command jumped by more than JUMP_MM within SWITCH_S before the peak, at a
+                    tick where a new reference (or a new chunk of a direct baseline) took over
+  correction_push   a student result commanded the peak tick, and its translational correction
+                    exceeds CORRECTION_MM: the correction composed onto the reference
+                    pushes into the contact
+  jam               the force stayed above half the peak for at least JAM_S while the TCP moved
+                    slower than JAM_SPEED: the tool is stuck (e.g. the plug on the rim) and the
+                    command keeps pressing
+  pressing          otherwise: a force built up over time by a command held
+                    below the contact surface
 
-`facts` also holds the commanded spring force at the peak, K |p_cmd - p_tcp| (the controller's translational
-stiffness; capped at its max force), which separates a force the policy commanded (about equal) from a
-transient the controller did not command (peak far above it), and the approach speed: the TCP's mean speed
-over the APPROACH_S before the peak, the speed at which an impact hits.
+`facts` also holds the commanded spring force at the peak, K |p_cmd - p_tcp| (the controller's
+translational stiffness; capped at its max force), which separates a force the policy commanded
+(about equal) from a transient the controller did not command (peak far above it), and the approach
+speed: the TCP's mean speed over the APPROACH_S before the peak, the speed at which an impact hits.
 """
 
 from __future__ import annotations
@@ -46,8 +52,9 @@ def _norm_max(x: np.ndarray) -> np.ndarray:
 
 
 def _with_final_tick(trace: dict, final_peak_n: float) -> dict:
-    """The trace plus the observation that ended the episode (a trace row is taken before each step, so the
-    tick whose force damaged the object is not in it): its true force is the trial's peak, its state the last."""
+    """The trace plus the observation that ended the episode (a trace row is taken before each step,
+    so the tick whose force damaged the object is not in it): its true force is the trial's peak,
+    its state the last."""
     out = {
         k: np.concatenate([np.asarray(v), np.asarray(v)[-1:]])
         for k, v in trace.items()
@@ -67,9 +74,10 @@ def classify(
     max_force_n: float = 60.0,
     final_peak_n: float | None = None,
 ) -> tuple[str, dict]:
-    """(cause in CAUSES, facts) for one trace: time (N,), true_wrench (N, A, 6), tcp_pos / command_pos
-    (N, A, 3), source (N,), reference_id (N,), correction_m (N, A). `final_peak_n`: the trial's peak true
-    force; when the trace does not reach it, the peak is the tick that ended the episode (see _with_final_tick)."""
+    """(cause in CAUSES, facts) for one trace: time (N,), true_wrench (N, A, 6),
+    tcp_pos / command_pos (N, A, 3), source (N,), reference_id (N,), correction_m (N, A).
+    `final_peak_n`: the trial's peak true force; when the trace does not reach it, the peak is the
+    tick that ended the episode (see _with_final_tick)."""
     if final_peak_n is not None and final_peak_n > _norm_max(trace["true_wrench"]).max() + 1e-9:
         trace = _with_final_tick(trace, final_peak_n)
     time = np.asarray(trace["time"], np.float64)
@@ -140,7 +148,8 @@ def classify(
 
 
 def demonstration_trace(episode) -> dict:
-    """The classify() inputs of a recorded sim.dataset episode (the expert's commands; no references)."""
+    """The classify() inputs of a recorded sim.dataset episode (the expert's
+    commands; no references)."""
     n = len(episode["proprio/time"])
     return {
         "time": episode["proprio/time"],
@@ -173,8 +182,8 @@ def _add(methods: dict, method: str, row: dict, trace: dict, contact_threshold_n
 def analyze(
     eval_dir: str | Path, dataset: str | Path | None = None, contact_threshold_n: float = 1.0
 ) -> dict:
-    """Per method (and "expert", the demonstrations of `dataset`): cause counts over all traced trials and over
-    the successful ones, per-trial facts, and the means over successes."""
+    """Per method (and "expert", the demonstrations of `dataset`): cause counts over all traced
+    trials and over the successful ones, per-trial facts, and the means over successes."""
     eval_dir = Path(eval_dir)
     listing = eval_dir / "trials.json"
     if not listing.is_file():
@@ -185,7 +194,8 @@ def analyze(
     traced = [r for r in rows if r.get("trace_path")]
     if not traced:
         raise ValueError(
-            f"no trial in {listing} has a trace: rerun fdl eval with --traces N (N = --trials for all)"
+            f"no trial in {listing} has a trace: rerun fdl eval with --traces N (N = --trials "
+            "for all)"
         )
     methods: dict[str, dict] = {}
     for row in traced:
@@ -227,7 +237,8 @@ def _mean(values: list[float]) -> float | None:
 
 
 def markdown_table(report: dict) -> str:
-    """Cause counts per method (successful trials / all traced trials) and the mean peak of the successes."""
+    """Cause counts per method (successful trials / all traced trials) and the mean peak
+    of the successes."""
     head = (
         "| method | "
         + " | ".join(report["causes"])
@@ -239,6 +250,7 @@ def markdown_table(report: dict) -> str:
         cells = [f"{m['success'].get(c, 0)} / {m['all'].get(c, 0)}" for c in report["causes"]]
         lines.append(
             f"| {method} | " + " | ".join(cells) + f" | {fmt(m['mean_peak_success_n'])} | "
-            f"{fmt(m['mean_commanded_spring_success_n'])} | {fmt(m['mean_approach_speed_success_m_s'], 1000)} |"
+            f"{fmt(m['mean_commanded_spring_success_n'])} | "
+            f"{fmt(m['mean_approach_speed_success_m_s'], 1000)} |"
         )
     return "\n".join(lines)

@@ -1,10 +1,13 @@
-"""Physical size of the stage-3 correction targets: the figures the executor's clipping bounds come from.
+"""Physical size of the stage-3 correction targets: the figures the executor's
+clipping bounds come from.
 
-    report = run(cfg)   # the config's extracted targets (runs/targets/<key>/), train and validation episodes
+    report = run(cfg)
+        # the config's extracted targets (runs/targets/<key>/), train and validation episodes
 
-For every correction sample and chunk step, the translation (mm) and rotation (deg) that the force target
-dF, the delay target dD and their sum apply to the sample's reference pose, measured exactly as the
-executor measures a correction before clipping it (fdl.deploy.executor.CorrectionClip.magnitude), per arm.
+For every correction sample and chunk step, the translation (mm) and rotation (deg) that the force
+target dF, the delay target dD and their sum apply to the sample's reference pose, measured exactly
+as the executor measures a correction before clipping it
+(fdl.deploy.executor.CorrectionClip.magnitude), per arm.
 Reported: median, 99th and 99.9th percentiles and maximum of each.
 """
 
@@ -45,7 +48,8 @@ def magnitudes(
 
 
 def run(cfg: DictConfig) -> dict:
-    """Percentiles of the physical target magnitudes of this config's extracted targets (see the module doc)."""
+    """Percentiles of the physical target magnitudes of this config's extracted targets
+    (see the module doc)."""
     teacher_ckpt = runs.checkpoint(cfg, upstream("stage3", cfg))
     if not teacher_ckpt.is_file():
         raise FileNotFoundError(

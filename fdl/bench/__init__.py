@@ -1,1 +1,2 @@
-"""Benchmarks: each module measures one part and returns a JSON-able dict (`fdl bench <name> --json`)."""
+"""Benchmarks: each module measures one part and returns a JSON-able dict
+(`fdl bench <name> --json`)."""

@@ -1,9 +1,10 @@
 """Deployment cost on this CPU (small profile, one thread, freshly initialised networks).
 
-    figures = measure(repeats=200, episodes=2, batch=None)   # the JSON object `fdl bench deploy --json` prints
+    figures = measure(repeats=200, episodes=2, batch=None)
+        # the JSON object `fdl bench deploy --json` prints
 
-Every figure (query and tick costs per method, rollout throughput batched and not) is defined in BENCHMARKS.md,
-"How `fdl bench deploy` measures".
+Every figure (query and tick costs per method, rollout throughput batched and not) is defined in
+BENCHMARKS.md, "How `fdl bench deploy` measures".
 """
 
 from __future__ import annotations
@@ -51,10 +52,10 @@ def _median_ms(fn, repeats: int, warmup: int = 5) -> float:
 
 
 def _teacher(cfg, vocab: list[str], demo) -> TemporalTeacher:
-    """An untrained teacher of `cfg` with the statistics of one expert demonstration: corrections of an untrained
-    student then have a demonstration's scale and the executor clips them as rarely as a trained student's (with
-    statistics of random data every correction is metres and radians, and the clip's rotation path would run on
-    every tick)."""
+    """An untrained teacher of `cfg` with the statistics of one expert demonstration: corrections of
+    an untrained student then have a demonstration's scale and the executor clips them as rarely as
+    a trained student's (with statistics of random data every correction is metres and radians, and
+    the clip's rotation path would run on every tick)."""
     teacher = TemporalTeacher.from_config(
         cfg, vocab, n_arms=1, n_cameras=len(cfg.data.cameras)
     ).eval()
@@ -141,7 +142,8 @@ def _policies(cfg):
 
 
 def _package_policy(cfg, name: str, vocab, teacher, common: dict) -> Policy:
-    """The policy of a method whose package owns its network (freshly initialised, the teacher's normalizer)."""
+    """The policy of a method whose package owns its network (freshly initialised, the
+    teacher's normalizer)."""
     row = METHODS[name]
     network = (
         package(row.package)
@@ -165,7 +167,8 @@ def _package_policy(cfg, name: str, vocab, teacher, common: dict) -> Policy:
 
 
 def _implicit_rdp_ms(policy: Policy, obs, instruction, repeats: int) -> tuple[float, float]:
-    """Median ms of an ImplicitRDP chunk query at t = 0.1 s and of a re-generation of it 0.1 s later."""
+    """Median ms of an ImplicitRDP chunk query at t = 0.1 s and of a re-generation
+    of it 0.1 s later."""
     history = policy.history()
     for tick in range(21):
         history.append(tick / 100, obs["wrench"])
@@ -177,8 +180,8 @@ def _implicit_rdp_ms(policy: Policy, obs, instruction, repeats: int) -> tuple[fl
 
 
 def _committed_query_ms(policy: Policy, obs, instruction, history, eps, repeats: int) -> float:
-    """Median ms of a teacher query that follows a committed previous chunk (RTC's guidance needs autograd: call it
-    outside inference mode)."""
+    """Median ms of a teacher query that follows a committed previous chunk (RTC's guidance needs
+    autograd: call it outside inference mode)."""
     policy.reset()
     policy.executor.submit_reference(
         policy.reference(0.11, obs, instruction, history, eps), ready_time=0.3
@@ -250,7 +253,9 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
             env.close()
     ours = rollout["full"]
     return {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
+        "machine": (
+            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used"
+        ),
         "threads": 1,
         "load_average_1min": os.getloadavg()[0],
         "profile": "small",
@@ -283,10 +288,11 @@ def measure(repeats: int = 200, episodes: int = 2, batch: int | None = None, **_
 
 
 def _rollouts(env, policy, agent, episodes: int, width: int, on_demand: bool = False) -> dict:
-    """Throughput (sim s / wall s) of `episodes` episodes one at a time on `env` (every frame rendered: today's
-    path), with `on_demand` also on an env drawing only the frames read (fdl.deploy.frames), and of
-    max(width, episodes) episodes in lockstep batches of `width` on such envs (the same seeds first); whether the
-    unbatched episodes came out the same both ways, and how far the batched ones are from them in peak force."""
+    """Throughput (sim s / wall s) of `episodes` episodes one at a time on `env` (every frame
+    rendered: today's path), with `on_demand` also on an env drawing only the frames read
+    (fdl.deploy.frames), and of max(width, episodes) episodes in lockstep batches of `width` on such
+    envs (the same seeds first); whether the unbatched episodes came out the same both ways, and how
+    far the batched ones are from them in peak force."""
 
     def one_at_a_time(env):
         results, start = [], time.perf_counter()
@@ -319,6 +325,7 @@ def _rollouts(env, policy, agent, episodes: int, width: int, on_demand: bool = F
 
 
 def _same(a, b) -> bool:
-    """Equal outcomes: every field but the wall time (success, peak forces, duration, query counts, ...)."""
+    """Equal outcomes: every field but the wall time (success, peak forces, duration,
+    query counts, ...)."""
     strip = lambda r: {k: v for k, v in r.row().items() if k != "wall_s"}  # noqa: E731
     return strip(a) == strip(b)

@@ -1,10 +1,11 @@
 """Stage-2 target extraction speed and where its time goes (`fdl bench extraction --episodes N`).
 
-On the small profile's usb_insertion run (the finished stage-2 teacher in run.root and its demonstrations), the
-first N training episodes are extracted as stage 3 extracts them (fdl.targets.extract.extract_episode, one torch
-thread, nothing written), under cProfile. Reported: correction samples per second over the episodes, and the
-share of the wall time spent in each part of extract_episode (the cumulative time of the teacher methods it calls;
-"rest" is everything else: schedule sampling, state and wrench lookup, interpolation, alignment, demonstrations).
+On the small profile's usb_insertion run (the finished stage-2 teacher in run.root and its
+demonstrations), the first N training episodes are extracted as stage 3 extracts them
+(fdl.targets.extract.extract_episode, one torch thread, nothing written), under cProfile. Reported:
+correction samples per second over the episodes, and the share of the wall time spent in each part
+of extract_episode (the cumulative time of the teacher methods it calls; "rest" is everything else:
+schedule sampling, state and wrench lookup, interpolation, alignment, demonstrations).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from fdl.stages.agnostic import load_teacher
 from fdl.targets.extract import extract_episode
 
 TEACHER_FILE = os.path.join("fdl", "models", "teacher.py")
-# (part, method of fdl.models.temporal_teacher.TemporalTeacher): the teacher calls extract_episode makes
+# (part, method of fdl.models.temporal_teacher.TemporalTeacher): the teacher calls
+# extract_episode makes
 PARTS = (
     ("prefix encoding (images, instruction)", "encode_prefix"),
     ("reference chunks A_ref", "sample"),
@@ -34,7 +36,8 @@ PARTS = (
 
 
 def _cumulative(stats: pstats.Stats, function: str) -> float:
-    """Cumulative seconds spent in the teacher's `function` (none of them calls another of PARTS)."""
+    """Cumulative seconds spent in the teacher's `function` (none of them calls
+    another of PARTS)."""
     return sum(
         entry[3]
         for (path, _, name), entry in stats.stats.items()
@@ -43,7 +46,8 @@ def _cumulative(stats: pstats.Stats, function: str) -> float:
 
 
 def measure(episodes: int = 3, **_) -> dict:
-    """Samples/s and the time shares of extract_episode's parts; other `fdl bench` options are ignored."""
+    """Samples/s and the time shares of extract_episode's parts; other `fdl bench`
+    options are ignored."""
     cfg = compose(list(OVERLAYS), [])
     if not runs.finished(cfg, "stage2"):
         raise FileNotFoundError(
@@ -76,7 +80,9 @@ def measure(episodes: int = 3, **_) -> dict:
     shares = {part: _cumulative(stats, fn) / wall for part, fn in PARTS}
     shares["rest"] = 1.0 - sum(shares.values())
     return {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
+        "machine": (
+            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used"
+        ),
         "load_average_1min": os.getloadavg()[0],
         "episodes": len(chosen),
         "samples": samples,

@@ -1,15 +1,18 @@
-"""The approach guard's trade-off (sim.controller.SafetyLimits.approach_guard): impacts bounded against demonstrations
-changed, for the default guard and looser ones.
+"""The approach guard's trade-off (sim.controller.SafetyLimits.approach_guard): impacts bounded
+against demonstrations changed, for the default guard and looser ones.
 
-For every setting (approach_speed m/s, braking_distance m, approach_zone m; "off": no guard) and task:
-  plunge_peak_true_force_n   the largest true contact force (N) of a plunge: the TCP commanded 0.3 m below the table
-                             from the initial state of seeds 0-2 for 2.5 s, the contact reflex lifted (`plunge`), so
-                             the figure is what the guard alone makes of a full-speed descent onto what lies below
-  expert_guard_ticks         per expert episode (seeds 0 .. episodes-1, no cameras), the control ticks in which the
-                             guard capped the expert's command: any tick means other trajectories than the
-                             expert's without the guard
+For every setting (approach_speed m/s, braking_distance m, approach_zone m;
+"off": no guard) and task:
+  plunge_peak_true_force_n   the largest true contact force (N) of a plunge: the TCP commanded 0.3 m
+                             below the table from the initial state of seeds 0-2 for 2.5 s, the
+                             contact reflex lifted (`plunge`), so the figure is what the guard alone
+                             makes of a full-speed descent onto what lies below
+  expert_guard_ticks         per expert episode (seeds 0 .. episodes-1, no cameras), the control
+                             ticks in which the guard capped the expert's command: any tick means
+                             other trajectories than the expert's without the guard
   expert_success             expert episodes that succeeded
-Headline per setting: the worst plunge over the tasks and the number of tasks whose experts the guard touched.
+Headline per setting: the worst plunge over the tasks and the number of tasks whose
+experts the guard touched.
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ PLUNGE_SEEDS = (0, 1, 2)
 
 
 def plunge(env, seed: int = 0, seconds: float = 2.0) -> tuple[float, float]:
-    """Command every arm's TCP 0.3 m below the table from the initial state of `seed` for `seconds`: the peak true
-    contact force norm (N) and the lowest tracked (safety-limited) target height (m)."""
+    """Command every arm's TCP 0.3 m below the table from the initial state of `seed` for `seconds`:
+    the peak true contact force norm (N) and the lowest tracked (safety-limited)
+    target height (m)."""
     obs = env.reset(seed=seed)
     pos, rot = obs["tcp_pos"].copy(), obs["tcp_rot"].copy()
     gripper = env.task.start_pose(env.params).gripper

@@ -1,15 +1,17 @@
-"""Simulator speed: real-time factor of the 100 Hz control loop and of expert collection with cameras.
+"""Simulator speed: real-time factor of the 100 Hz control loop and of expert
+collection with cameras.
 
 Both run the task's scripted expert (so contacts happen as in real episodes) in this one process:
 `control` without cameras and without recording, `collect` with the recorder writing an episode
 with every camera at 30 Hz (two for a single-arm task, three for a bimanual one). Real-time
 factor = simulated seconds / elapsed seconds, reported twice: over wall time, and over the process's
-CPU time (all its threads). On a shared machine the wall figure drops with the load; the CPU figure is
-what one dedicated core delivers. The headline keys are the CPU-time figures; the load average is
+CPU time (all its threads). On a shared machine the wall figure drops with the load; the CPU figure
+is what one dedicated core delivers. The headline keys are the CPU-time figures; the load average is
 recorded beside them. `realtime_factor_control` and `realtime_factor_collect` are the means over the
 single-arm tasks; the `_bimanual` keys the means over the two-arm tasks (each task's arm count is in
-`per_task`). Both run the default controller, its approach guard on; `realtime_factor_control_unguarded`
-(and `_bimanual_unguarded`) time the control loop with the guard off, so the guard's cost is their ratio.
+`per_task`). Both run the default controller, its approach guard on;
+`realtime_factor_control_unguarded` (and `_bimanual_unguarded`) time the control loop with the guard
+off, so the guard's cost is their ratio.
 """
 
 from __future__ import annotations
@@ -93,7 +95,9 @@ def measure(episodes: int = 3, tasks: list[str] | None = None, **_) -> dict:
         return float(np.mean(values)) if values else None
 
     return {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one process",
+        "machine": (
+            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one process"
+        ),
         "load_average_1min": os.getloadavg()[0],
         "episodes_per_task": episodes,
         "per_task": per_task,

@@ -1,30 +1,30 @@
-"""Correction-student speed on one CPU thread (docs/architecture.md sec. 9), with the teacher reference and extraction.
+"""Correction-student speed on one CPU thread (docs/architecture.md sec. 9), with the teacher
+reference and extraction.
 
-Everything uses the small profile (configs/profiles/small.yaml composed with fdl.config.compose), random
-weights and random inputs in the batch contract (fdl.models.temporal_teacher.random_batch):
-
-  student      CorrectionStudent(cfg.student, n_arms, d_prefix = model.d_model) at batch 1, its fused inference
-               path (compile_inference, what deployment runs) under torch.inference_mode: both passes of Phi in
-               one call; its context is a prefix of the
-               small teacher (cameras x model.vision_tokens + model.max_instruction_tokens tokens), the wrench
-               history data.force_history_s * data.control_hz + 1 steps. Median wall time over `passes`
+Everything uses the small profile (configs/profiles/small.yaml composed with fdl.config.compose),
+random weights and random inputs in the batch contract (fdl.models.temporal_teacher.random_batch):
+  student      CorrectionStudent(cfg.student, n_arms, d_prefix = model.d_model) at batch 1, its
+               fused inference path (compile_inference, as deployed) under torch.inference_mode:
+               both passes of Phi in one call, on a small-teacher prefix (cameras x
+               model.vision_tokens + model.max_instruction_tokens tokens) and a wrench history of
+               data.force_history_s * data.control_hz + 1 steps. Median wall time over `passes`
                (>= 1000) after `warmup_passes`; also p90 and the median under torch.no_grad.
-  onnx         the same student exported to ONNX (fdl.deploy.onnx_student, opset 18) and run by onnxruntime on
-               one intra-op thread through OnnxStudent, the call deployment makes with deploy.student_backend=onnx
-               (torch tensors in and out, the inputs checked): median and p90 over the same number of passes on the
-               same inputs, timed in blocks of 100 passes alternating with the fused path's (so that the load of a
-               shared machine hits both alike); onnx_max_abs_diff = max |onnxruntime - fused path| over both outputs.
+  onnx         the student exported to ONNX (fdl.deploy.onnx_student, opset 18), run by onnxruntime
+               on one intra-op thread through OnnxStudent as with deploy.student_backend=onnx (torch
+               tensors in and out, inputs checked): median and p90 of as many passes on the same
+               inputs, in blocks of 100 alternating with the fused path's (shared-machine load hits
+               both alike); onnx_max_abs_diff = max |onnxruntime - fused| over both outputs.
   reference    TemporalTeacher at batch 1 in eval mode under torch.inference_mode: encode_prefix +
-               flow.sample_steps Euler steps of `sample` in mode agnostic (as fdl.bench.teacher, which uses
+               flow.sample_steps Euler steps of `sample` in mode agnostic (fdl.bench.teacher uses
                no_grad); median over `reference_passes` (>= 50). ratio = reference / student median.
-  extraction   the teacher work of fdl.targets.extract for `samples` correction samples sharing `queries`
-               reference queries: per query one encode_prefix and one agnostic sample (A_k^ref), then cond +
-               ref of every sample by TemporalTeacher.sample_pair in chunks of targets.batch_size, either
-               from the query prefixes (prefix.take, the reuse extract.py does) or with the prefix recomputed
-               for every correction sample (encode_prefix on the sample's query frame, same chunks).
-               samples/s = samples / median wall time over `extraction_repeats` (the two variants interleaved);
-               speedup = recompute / reuse time. The 2B-row Euler sampling of sample_pair dominates both, so
-               the speedup is about 1 + (prefix of every sample) / (whole extraction).
+  extraction   fdl.targets.extract's teacher work for `samples` correction samples sharing `queries`
+               reference queries: per query one encode_prefix and one agnostic sample (A_k^ref),
+               then cond + ref of every sample by TemporalTeacher.sample_pair in chunks of
+               targets.batch_size, from the query prefixes (prefix.take, extract.py's reuse) or
+               recomputing the prefix per sample (encode_prefix on its query frame). samples/s =
+               samples / median wall time over `extraction_repeats` (interleaved); speedup =
+               recompute / reuse time, about 1 + (prefix of every sample) / (whole extraction):
+               sample_pair's 2B-row Euler sampling dominates both.
 
 More: BENCHMARKS.md, "How `fdl bench student` measures".
 """
@@ -70,7 +70,8 @@ def _timed(fn, warmup: int, passes: int) -> list[float]:
 
 
 def _timed_together(fns: list, warmup: int, passes: int, block: int = 100) -> list[list[float]]:
-    """_timed of each function, their passes run in alternating blocks, so that load changes hit all of them alike."""
+    """_timed of each function, their passes run in alternating blocks, so that load changes hit
+    all of them alike."""
     for fn in fns:
         _timed(fn, warmup, 0)
     out = [[] for _ in fns]
@@ -166,7 +167,8 @@ def _reference_seconds(cfg, teacher, history: int, warmup: int, passes: int) -> 
 
 
 def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats: int) -> dict:
-    """Wall seconds of the extraction's teacher work with the prefix reused per query vs recomputed per sample."""
+    """Wall seconds of the extraction's teacher work with the prefix reused per query vs
+    recomputed per sample."""
     size, chunk = int(cfg.data.image_size), int(cfg.targets.batch_size)
     g = torch.Generator().manual_seed(2)
     query = random_batch(teacher, queries, image_size=size, history=history, generator=g)
@@ -178,7 +180,8 @@ def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats:
     chunks = torch.arange(samples).split(chunk)
 
     def run(reuse: bool) -> float:
-        """One pass over the samples; returns the seconds spent on the correction samples' prefixes."""
+        """One pass over the samples; returns the seconds spent on the correction
+        samples' prefixes."""
         prefix = teacher.encode_prefix(query["images"], query["tokens"], query["token_mask"])
         teacher.sample(prefix, query["state"], None, eps, "agnostic")  # A_k^ref
         prefix_s = 0.0
@@ -237,7 +240,8 @@ def measure(
     extraction_repeats: int = 5,
     **_,
 ) -> dict:
-    """Student, reference and extraction figures of the small profile; the headline keys at top level.
+    """Student, reference and extraction figures of the small profile; the
+    headline keys at top level.
 
     Other keyword arguments of `fdl bench` (episodes, tasks) do not apply and are ignored.
     """
@@ -287,7 +291,9 @@ def measure(
         "ratio": reference["ms_median"] / student["ms_median"],
         "extraction_samples_per_s": extraction["samples_per_s"],
         "extraction_speedup": extraction["speedup"],
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
+        "machine": (
+            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used"
+        ),
         "threads": 1,
         "load_average_1min": os.getloadavg()[
             0

@@ -1,17 +1,19 @@
-"""Teacher speed on one CPU thread: stage-1 training throughput and the deployed reference-action latency.
+"""Teacher speed on one CPU thread: stage-1 training throughput and the deployed
+reference-action latency.
 
 For each profile (configs/profiles/<name>.yaml composed with fdl.config.compose) a fresh stage-1
 TeacherModule (random weights, a fitted random normalizer) is measured on random batches in the
-datamodule's contract (fdl.models.temporal_teacher.random_batch) at the profile's batch and image size:
+datamodule's contract (fdl.models.temporal_teacher.random_batch) at the profile's
+batch and image size:
 
   train       a Lightning Trainer configured as fdl.training does (cpu, 32-true precision,
               deterministic, gradient clipping at stage1.grad_clip) fits on pre-built batches; each
               optimizer step (forward, backward, clip, AdamW and scheduler step; no data loading) is
               timed from on_train_batch_start to on_train_batch_end. samples/s = batch size / median
               step time after `warmup_steps` untimed steps.
-  reference   at batch 1 in eval mode without autograd: encode_prefix + flow.sample_steps Euler steps
-              of `sample` in mode agnostic (what deployment runs when the wrench is unavailable),
-              median wall time over `passes` (>= 50) after `warmup_passes`.
+  reference   at batch 1 in eval mode without autograd: encode_prefix + flow.sample_steps Euler
+              steps of `sample` in mode agnostic (what deployment runs when the wrench is
+              unavailable), median wall time over `passes` (>= 50) after `warmup_passes`.
 
 torch runs on one thread (torch.set_num_threads(1)), restored afterwards, as are torch's
 deterministic-algorithms flag and the global RNG state.
@@ -123,7 +125,8 @@ def _train_step_seconds(cfg, n_arms: int, warmup_steps: int, steps: int) -> tupl
 def _reference_seconds(
     cfg, n_arms: int, warmup_passes: int, passes: int
 ) -> tuple[list[float], list[float]]:
-    """Wall seconds of encode_prefix and of encode_prefix + agnostic sampling at batch 1, per timed pass."""
+    """Wall seconds of encode_prefix and of encode_prefix + agnostic sampling at batch
+    1, per timed pass."""
     teacher = _module(cfg, n_arms).teacher.eval()
     batch = _batches(teacher, cfg, 1, seed=0)[0]
     batch = {k: v[:1] for k, v in batch.items()}
@@ -180,7 +183,8 @@ def measure(
     n_arms: int = 1,
     **_,
 ) -> dict:
-    """Per-profile figures plus the small profile's train_samples_per_s and reference_ms_median at top level.
+    """Per-profile figures plus the small profile's train_samples_per_s and
+    reference_ms_median at top level.
 
     Other keyword arguments of `fdl bench` (episodes, tasks) do not apply and are ignored.
     """
@@ -217,7 +221,9 @@ def measure(
             lg.setLevel(level)
     headline = per_profile.get("small", per_profile[profiles[-1]])
     return {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used",
+        "machine": (
+            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one used"
+        ),
         "threads": 1,
         "load_average_1min": os.getloadavg()[
             0

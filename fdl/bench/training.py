@@ -1,12 +1,14 @@
-"""Training throughput on this machine against torch threads and data-loader workers (`fdl bench training`).
+"""Training throughput on this machine against torch threads and data-loader workers
+(`fdl bench training`).
 
-On the small profile's usb_insertion data (collected if missing) a fresh module of each stage trains as fdl.training
-configures it (cpu, 32-true, deterministic, real batches from the datamodule), nothing written: after `warmup_steps`
-untimed steps, the wall time between the starts of consecutive optimizer steps is taken for `steps` steps, so
-data loading (collation, the workers' hand-over) counts with the forward, backward and optimizer step.
-samples/s = batch size / median step time. Stage 3 needs a finished stage-2 run in run.root (its targets are
-extracted or read from the cache); without one it is skipped. Each setting's figure is reported, the fastest
-named, and the configured default's (trainer.threads, data.num_workers) given beside it.
+On the small profile's usb_insertion data (collected if missing) a fresh module of each stage trains
+as fdl.training configures it (cpu, 32-true, deterministic, real batches from the datamodule),
+nothing written: after `warmup_steps` untimed steps, the wall time between the starts of consecutive
+optimizer steps is taken for `steps` steps, so data loading (collation, the workers' hand-over)
+counts with the forward, backward and optimizer step. samples/s = batch size / median step time.
+Stage 3 needs a finished stage-2 run in run.root (its targets are extracted or read from the cache);
+without one it is skipped. Each setting's figure is reported, the fastest named, and the configured
+default's (trainer.threads, data.num_workers) given beside it.
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ class StepTimer(L.Callback):
 
 
 def _step_ms(stage: str, cfg, dm, warmup_steps: int, steps: int) -> float:
-    """Median wall ms between consecutive step starts after the warmup, for a fresh module of `stage`."""
+    """Median wall ms between consecutive step starts after the warmup, for a fresh
+    module of `stage`."""
     L.seed_everything(0, verbose=False)
     timer = StepTimer()
     trainer = L.Trainer(
@@ -71,7 +74,8 @@ def measure(
     overrides: list[str] | None = None,
     **_,
 ) -> dict:
-    """Per stage and (threads, loader workers): step ms and samples/s; the fastest and the default's at top level.
+    """Per stage and (threads, loader workers): step ms and samples/s; the fastest and the
+    default's at top level.
 
     Other keyword arguments of `fdl bench` (episodes, tasks, batch) do not apply and are ignored.
     """

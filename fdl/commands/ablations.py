@@ -1,4 +1,5 @@
-"""`fdl ablations [overlays...] [key=value...] [--tasks T ...] [--profile P] [--trials N] [--workers W] [--dry-run]`."""
+"""`fdl ablations [overlays...] [key=value...] [--tasks T ...] [--profile P] [--trials N]
+[--workers W] [--dry-run]`."""
 
 from __future__ import annotations
 
@@ -18,13 +19,19 @@ from fdl.experiments import ABLATION_TASKS
 def add_parser(sub) -> None:
     parser = sub.add_parser(
         "ablations",
-        help="the variant matrix (docs/architecture.md sec. 6): train what is missing, evaluate, Tables II, IV",
-        description="Expands the variants (full; one per overlay in configs/ablations/ and configs/baselines/, "
-        "retrained from stage 3 or stage 1; the execution-only methods of fdl.methods, which "
-        "reuse the full model), trains only the runs that are unfinished, evaluates every (variant, task) "
-        "cell on the same paired seeds and writes Table II (main comparison), Table IV (ablations), "
-        "paired differences and intervals under <run.root>/ablations/<profile>/. Finished cells are "
-        "skipped on rerun (resumable after a kill). The last line is a JSON summary.",
+        help=(
+            "the variant matrix (docs/architecture.md sec. 6): train what is missing, evaluate, "
+            "Tables II, IV"
+        ),
+        description=(
+            "Expands the variants (full; one per overlay in configs/ablations/ and "
+            "configs/baselines/, retrained from stage 3 or stage 1; the execution-only methods of "
+            "fdl.methods, which reuse the full model), trains only the runs that are unfinished, "
+            "evaluates every (variant, task) cell on the same paired seeds and writes Table II "
+            "(main comparison), Table IV (ablations), paired differences and intervals under "
+            "<run.root>/ablations/<profile>/. Finished cells are skipped on rerun (resumable "
+            "after a kill). The last line is a JSON summary."
+        ),
     )
     parser.add_argument(
         "config",
@@ -81,8 +88,10 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--dry-run",
         action="store_true",
-        help="print the matrix (variant, kind, runs trained or reused, cell status) and a JSON line "
-        "with the variant names; trains and writes nothing",
+        help=(
+            "print the matrix (variant, kind, runs trained or reused, cell status) and a JSON "
+            "line with the variant names; trains and writes nothing"
+        ),
     )
     parser.set_defaults(run=run)
 

@@ -1,4 +1,5 @@
-"""`fdl analyze <analysis> [overlays...] [key=value...]`: analyses of trained runs (trains what is missing first)."""
+"""`fdl analyze <analysis> [overlays...] [key=value...]`: analyses of trained runs (trains what
+is missing first)."""
 
 from __future__ import annotations
 
@@ -58,7 +59,10 @@ def add_parser(sub) -> None:
         "--threads",
         type=int,
         default=None,
-        help="torch CPU threads for the analysis (default: torch's; 1 is often fastest on few shared cores)",
+        help=(
+            "torch CPU threads for the analysis (default: torch's; 1 is often fastest on few "
+            "shared cores)"
+        ),
     )
     parser.set_defaults(run=run)
 
@@ -116,8 +120,8 @@ def _model_seeds(args) -> int:
 
     if not args.eval_dirs or args.out is None or args.config:
         raise SystemExit(
-            "fdl analyze model-seeds takes --eval DIR DIR ... (one evaluation per model seed), --out DIR "
-            "and no config"
+            "fdl analyze model-seeds takes --eval DIR DIR ... (one evaluation per model seed), "
+            "--out DIR and no config"
         )
     try:
         report = model_seeds.run(args.eval_dirs, args.out, args.labels)

@@ -34,7 +34,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     module = importlib.import_module(f"{bench.__name__}.{args.target}")
-    # every bench module's measure(**kwargs) takes the command's options and ignores those it does not use
+    # every bench module's measure(**kwargs) takes the command's options and ignores
+    # those it does not use
     result = module.measure(episodes=args.episodes, tasks=args.tasks, batch=args.batch)
     for key, value in result.items():
         if not isinstance(value, dict):

@@ -34,7 +34,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--no-approach-guard",
         dest="approach_guard",
         action="store_false",
-        help="collect with the controller's approach guard off (sim.controller.SafetyLimits; on by default)",
+        help=(
+            "collect with the controller's approach guard off (sim.controller.SafetyLimits; on "
+            "by default)"
+        ),
     )
     p.set_defaults(run=run)
 

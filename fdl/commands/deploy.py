@@ -1,5 +1,5 @@
-"""`fdl deploy realtime|teacher-server [overlays...] [key=value...]`, `fdl deploy keys DIR`: deployment on the wall
-clock (fdl.runtime)."""
+"""`fdl deploy realtime|teacher-server [overlays...] [key=value...]`, `fdl deploy keys DIR`:
+deployment on the wall clock (fdl.runtime)."""
 
 from __future__ import annotations
 
@@ -113,7 +113,8 @@ def add_parser(sub) -> None:
 def _config(args):
     if importlib.util.find_spec("zmq") is None:
         raise ValueError(
-            "the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install installs it)"
+            "the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install "
+            "installs it)"
         )
     overlays, overrides = split_cli(args.config)
     if args.reference_delay_s is not None:
@@ -163,7 +164,8 @@ def teacher_server_command(args) -> int:
     spec = policy_spec(cfg, args.method)
     secured = "CURVE" if args.keys is not None else "loopback, unencrypted"
     print(
-        f"serving the teacher of {args.method} on {args.bind} ({secured}), its networks on {device} (Ctrl-C ends it)"
+        f"serving the teacher of {args.method} on {args.bind} ({secured}), its networks on "
+        f"{device} (Ctrl-C ends it)"
     )
     try:
         serve(
@@ -182,7 +184,8 @@ def teacher_server_command(args) -> int:
 def keys_command(args) -> int:
     if importlib.util.find_spec("zmq") is None:
         raise ValueError(
-            "the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install installs it)"
+            "the real-time runtime needs pyzmq: pip install -e '.[realtime]' (make install "
+            "installs it)"
         )
     from fdl.runtime.endpoints import write_keys
 

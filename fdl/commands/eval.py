@@ -1,4 +1,5 @@
-"""`fdl eval [overlays...] [key=value...] --methods M1 M2 ... --trials N`: evaluate methods in the simulator."""
+"""`fdl eval [overlays...] [key=value...] --methods M1 M2 ... --trials N`: evaluate methods
+in the simulator."""
 
 from __future__ import annotations
 
@@ -13,13 +14,19 @@ from fdl.methods import NAMES
 def add_parser(sub) -> None:
     parser = sub.add_parser(
         "eval",
-        help="evaluate methods in the simulator (paired seeds, simulated latencies); trains what is missing",
-        description="Runs each method (docs/architecture.md sec. 6) on the same evaluation seeds (deploy.seed_base + "
-        "1000 * task index + trial, disjoint from the training seeds) with simulated teacher/student "
-        "latencies (deploy.*), after training whatever the methods need. Writes trials.json/.csv, "
-        "summary.json (bootstrap intervals), tables.md, plots/, traces/, videos/ and tb/ into --out "
-        "(default <run.root>/eval/<tasks>-<env variant>-<profile>), prints the comparison tables and the "
-        "plot paths; the last line is a JSON summary.",
+        help=(
+            "evaluate methods in the simulator (paired seeds, simulated latencies); trains what "
+            "is missing"
+        ),
+        description=(
+            "Runs each method (docs/architecture.md sec. 6) on the same evaluation seeds "
+            "(deploy.seed_base + 1000 * task index + trial, disjoint from the training seeds) "
+            "with simulated teacher/student latencies (deploy.*), after training whatever the "
+            "methods need. Writes trials.json/.csv, summary.json (bootstrap intervals), "
+            "tables.md, plots/, traces/, videos/ and tb/ into --out (default "
+            "<run.root>/eval/<tasks>-<env variant>-<profile>), prints the comparison tables and "
+            "the plot paths; the last line is a JSON summary."
+        ),
     )
     parser.add_argument(
         "config",
@@ -70,8 +77,10 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--latency-study",
         action="store_true",
-        help="also run the latency study's methods (full, temporal_teacher, rtc, rtc_trained, a2c2) "
-        "at every additional latency",
+        help=(
+            "also run the latency study's methods (full, temporal_teacher, rtc, rtc_trained, "
+            "a2c2) at every additional latency"
+        ),
     )
     parser.add_argument(
         "--latencies",
@@ -145,7 +154,8 @@ def run(args) -> int:
 
 
 def _pooled_peak(per_task: dict) -> float | None:
-    """Mean peak force over ALL trials of a method (not only the successful ones), pooled over its tasks."""
+    """Mean peak force over ALL trials of a method (not only the successful ones),
+    pooled over its tasks."""
     total = sum(
         s["peak_force_all_n"]["mean"] * s["peak_force_all_n"]["n"]
         for s in per_task.values()
@@ -156,8 +166,12 @@ def _pooled_peak(per_task: dict) -> float | None:
 
 
 def add_record_arguments(parser, tables: tuple[str, ...]) -> None:
-    """--record TABLE and --results DIR (fdl eval, fdl ablations, fdl study): the committed records of the run."""
-    what = "also write each cell's committed record under --results (fdl report builds RESULTS.md from them)"
+    """--record TABLE and --results DIR (fdl eval, fdl ablations, fdl study): the committed
+    records of the run."""
+    what = (
+        "also write each cell's committed record under --results (fdl report builds RESULTS.md "
+        "from them)"
+    )
     if len(tables) == 1:  # the command's own table
         parser.add_argument(
             "--record",
@@ -200,15 +214,19 @@ def add_backend_arguments(parser) -> None:
     parser.add_argument(
         "--address",
         default=None,
-        help="the Ray cluster (`ray start --head` prints its address; auto: the one running on this "
-        "machine); every node must see run.root and data.root at the same path",
+        help=(
+            "the Ray cluster (`ray start --head` prints its address; auto: the one running on "
+            "this machine); every node must see run.root and data.root at the same path"
+        ),
     )
 
 
 def open_backend(args):
-    """A context manager giving the trials' backend: None (local) or a fdl.evaluate.ray_backend.RayBackend.
+    """A context manager giving the trials' backend: None (local) or a
+    fdl.evaluate.ray_backend.RayBackend.
 
-    Fails at once, before anything trains, where Ray is missing or --address is given without --backend ray."""
+    Fails at once, before anything trains, where Ray is missing or --address is given
+    without --backend ray."""
     if args.address is not None and args.backend != "ray":
         raise ValueError("--address names a Ray cluster: add --backend ray")
     if args.backend == "local":

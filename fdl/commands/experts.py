@@ -31,7 +31,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--no-approach-guard",
         dest="approach_guard",
         action="store_false",
-        help="run with the controller's approach guard off (sim.controller.SafetyLimits; on by default)",
+        help=(
+            "run with the controller's approach guard off (sim.controller.SafetyLimits; on "
+            "by default)"
+        ),
     )
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--workers", type=int, default=1)
@@ -64,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
 def _row(r: dict) -> str:
     completion = "-" if r["mean_completion_s"] is None else f"{r['mean_completion_s']:.2f} s"
     return (
-        f"{r['task']:<24} {r['variant']:<8} {'blind' if r['blind'] else 'force':<6} episodes {r['episodes']:>4}  "
-        f"success {r['success_rate']:6.1%}  peak force {r['mean_peak_force_n']:6.1f} N "
-        f"(true {r['mean_peak_true_force_n']:6.1f} N)  completion {completion}"
+        f"{r['task']:<24} {r['variant']:<8} {'blind' if r['blind'] else 'force':<6} episodes "
+        f"{r['episodes']:>4}  success {r['success_rate']:6.1%}  peak force "
+        f"{r['mean_peak_force_n']:6.1f} N (true {r['mean_peak_true_force_n']:6.1f} N)  completion "
+        f"{completion}"
     )

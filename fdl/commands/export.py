@@ -1,4 +1,5 @@
-"""`fdl export student RUN --onnx PATH`: write the correction student of a finished stage-3 run to ONNX."""
+"""`fdl export student RUN --onnx PATH`: write the correction student of a finished
+stage-3 run to ONNX."""
 
 from __future__ import annotations
 
@@ -9,11 +10,13 @@ def add_parser(sub) -> None:
     parser = sub.add_parser(
         "export",
         help="write a trained network to a file another runtime runs (the student to ONNX)",
-        description="Writes the correction student of a finished stage-3 run (both passes: dF_hat and dD_hat) to an "
-        "ONNX file, atomically, with its input shapes, its weights' fingerprint and the run it came from "
-        "in the file's metadata (fdl.deploy.onnx_student). Evaluate with it by adding "
-        "deploy.student_backend=onnx deploy.student_onnx=PATH to fdl eval. Needs the extra onnx: "
-        "pip install -e '.[onnx]'.",
+        description=(
+            "Writes the correction student of a finished stage-3 run (both passes: dF_hat and "
+            "dD_hat) to an ONNX file, atomically, with its input shapes, its weights' fingerprint "
+            "and the run it came from in the file's metadata (fdl.deploy.onnx_student). Evaluate "
+            "with it by adding deploy.student_backend=onnx deploy.student_onnx=PATH to fdl eval. "
+            "Needs the extra onnx: pip install -e '.[onnx]'."
+        ),
     )
     parser.add_argument("network", choices=["student"], help="what to export")
     parser.add_argument(
@@ -34,8 +37,8 @@ def run(args) -> int:
 
     metadata = export_run(args.run_dir, args.onnx, args.checkpoint)
     print(
-        f"written: {args.onnx} (opset {metadata['opset']}, run {metadata['run']}, checkpoint {metadata['checkpoint']}, "
-        f"max |onnxruntime - torch| {metadata['max_abs_diff']:.2g})"
+        f"written: {args.onnx} (opset {metadata['opset']}, run {metadata['run']}, checkpoint "
+        f"{metadata['checkpoint']}, max |onnxruntime - torch| {metadata['max_abs_diff']:.2g})"
     )
     for name, spec in {**metadata["inputs"], **metadata["outputs"]}.items():
         print(f"  {name}: {spec['dtype']} {spec['shape']}")

@@ -20,14 +20,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--episode",
         type=int,
         default=None,
-        help="episode index to plot, 0..episodes-1 in seed order (default 0); an index out of range is "
-        "an error, with or without --plot",
+        help=(
+            "episode index to plot, 0..episodes-1 in seed order (default 0); an index out of "
+            "range is an error, with or without --plot"
+        ),
     )
     p.add_argument(
         "--plot",
         metavar="OUT.png",
-        help="write a PNG of the episode's forces and camera frames; OUT.png's directory must already "
-        "exist (no directory is created: an error says which one is missing)",
+        help=(
+            "write a PNG of the episode's forces and camera frames; OUT.png's directory must "
+            "already exist (no directory is created: an error says which one is missing)"
+        ),
     )
     p.set_defaults(run=run)
 

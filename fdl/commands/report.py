@@ -1,4 +1,5 @@
-"""`fdl report [--check] [--json]`: RESULTS.md's tables from the committed records under results/."""
+"""`fdl report [--check] [--json]`: RESULTS.md's tables from the committed
+records under results/."""
 
 from __future__ import annotations
 
@@ -11,12 +12,17 @@ from pathlib import Path
 def add_parser(sub) -> None:
     parser = sub.add_parser(
         "report",
-        help="rebuild RESULTS.md's tables from the records under results/ (no run directory needed)",
-        description="Reads every record under --results (fdl eval --record TABLE writes them; --add turns a "
-        "finished evaluation into records) and rewrites the generated blocks of --out (Table II, "
-        "Table III, Table IV, the latency study, Table V, the list of records) with exact intervals, "
-        "paired comparisons with ForceDelta and Holm's correction; prose outside the blocks is kept. "
-        "--check writes nothing and exits 1 when --out differs from what the records give.",
+        help=(
+            "rebuild RESULTS.md's tables from the records under results/ (no run directory needed)"
+        ),
+        description=(
+            "Reads every record under --results (fdl eval --record TABLE writes them; --add turns "
+            "a finished evaluation into records) and rewrites the generated blocks of --out "
+            "(Table II, Table III, Table IV, the latency study, Table V, the list of records) "
+            "with exact intervals, paired comparisons with ForceDelta and Holm's correction; "
+            "prose outside the blocks is kept. --check writes nothing and exits 1 when --out "
+            "differs from what the records give."
+        ),
     )
     parser.add_argument(
         "--results", default="results", help="the records' directory (default results)"
@@ -75,7 +81,8 @@ def run(args) -> int:
                 )
             )
             print(
-                f"{out} is not what the {len(found)} records under {args.results} give: run fdl report"
+                f"{out} is not what the {len(found)} records under {args.results} give: run "
+                "fdl report"
             )
             return 1
         print(f"{out} is what the {len(found)} records under {args.results} give")

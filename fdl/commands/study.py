@@ -1,4 +1,5 @@
-"""`fdl study latency|unseen [overlays...] [key=value...]`: the latency-sensitivity and unseen-object studies."""
+"""`fdl study latency|unseen [overlays...] [key=value...]`: the latency-sensitivity and
+unseen-object studies."""
 
 from __future__ import annotations
 
@@ -61,11 +62,16 @@ def add_parser(sub) -> None:
     studies = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
     latency = studies.add_parser(
         "latency",
-        help="success and peak force vs additional reference latency: full, temporal_teacher and the rivals",
-        description="ForceDelta-VLA (full), the Temporal Teacher, RTC, training-time RTC and A2C2 on the insertion "
-        "tasks (one per platform), an added reference latency (deploy.additional_latency_s) at every "
-        "grid point; prints the latency table and writes plots/latency_sensitivity.png. The last line is "
-        "a JSON summary.",
+        help=(
+            "success and peak force vs additional reference latency: full, temporal_teacher and "
+            "the rivals"
+        ),
+        description=(
+            "ForceDelta-VLA (full), the Temporal Teacher, RTC, training-time RTC and A2C2 on the "
+            "insertion tasks (one per platform), an added reference latency "
+            "(deploy.additional_latency_s) at every grid point; prints the latency table and "
+            "writes plots/latency_sensitivity.png. The last line is a JSON summary."
+        ),
     )
     _common(latency)
     add_record_arguments(latency, ("latency",))
@@ -78,15 +84,23 @@ def add_parser(sub) -> None:
         nargs="+",
         default=None,
         metavar="S",
-        help="additional latencies in seconds (default deploy.latency_study_s), e.g. 0 0.05 0.1 0.15 0.2",
+        help=(
+            "additional latencies in seconds (default deploy.latency_study_s), e.g. 0 0.05 "
+            "0.1 0.15 0.2"
+        ),
     )
     latency.set_defaults(run=run_latency)
     unseen = studies.add_parser(
         "unseen",
-        help="Table V: full, temporal_teacher, no_force_vla trained on task.variant, run on unseen objects",
-        description="Trains (or reuses) the methods on the training variant of each task (task.variant) and "
-        "evaluates them on the `unseen` env variant (deploy.env_variant=unseen); prints Table V. The "
-        "last line is a JSON summary.",
+        help=(
+            "Table V: full, temporal_teacher, no_force_vla trained on task.variant, run on "
+            "unseen objects"
+        ),
+        description=(
+            "Trains (or reuses) the methods on the training variant of each task (task.variant) "
+            "and evaluates them on the `unseen` env variant (deploy.env_variant=unseen); prints "
+            "Table V. The last line is a JSON summary."
+        ),
     )
     _common(unseen)
     add_record_arguments(unseen, ("unseen",))

@@ -1,4 +1,5 @@
-"""`fdl sweep <study.yaml> [overlays...] [key=value...] [--trials N] [--storage URL]`: an Optuna study (fdl.sweeps)."""
+"""`fdl sweep <study.yaml> [overlays...] [key=value...] [--trials N] [--storage URL]`: an Optuna
+study (fdl.sweeps)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,10 @@ def add_parser(sub) -> None:
         "--trials",
         type=int,
         default=None,
-        help="finished (complete or pruned) trials the study should hold (default: the file's n_trials)",
+        help=(
+            "finished (complete or pruned) trials the study should hold (default: the "
+            "file's n_trials)"
+        ),
     )
     parser.add_argument(
         "--storage",

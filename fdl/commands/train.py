@@ -1,4 +1,5 @@
-"""`fdl train <stage> [overlays...] [key=value...]`: train a stage (and whatever upstream is unfinished)."""
+"""`fdl train <stage> [overlays...] [key=value...]`: train a stage (and whatever
+upstream is unfinished)."""
 
 from __future__ import annotations
 

@@ -6,8 +6,8 @@ Overlays merge left to right onto configs/base.yaml; names are looked up in conf
 without `.yaml`, with or without their folder: profiles/, tasks/, ablations/, baselines/) and any
 existing file path works too. Unknown keys and wrong types raise ConfigError
 naming the key and, for a typo, the closest valid key; a value out of its key's range or choices
-(fdl.config.checks) raises ConfigError naming the key, the value and what is valid. Only OmegaConf's own `${a.b}`
-interpolation exists: no resolver evaluates config text.
+(fdl.config.checks) raises ConfigError naming the key, the value and what is valid. Only OmegaConf's
+own `${a.b}` interpolation exists: no resolver evaluates config text.
 """
 
 from __future__ import annotations
@@ -54,14 +54,15 @@ def available_overlays() -> list[str]:
 
 
 def overlay_path(name: str) -> Path:
-    """Resolve an overlay name (`smoke`, `profiles/smoke`, `tasks/usb_insertion.yaml`) or path to a file."""
+    """Resolve an overlay name (`smoke`, `profiles/smoke`, `tasks/usb_insertion.yaml`)
+    or path to a file."""
     direct = Path(name)
     if direct.suffix in (".yaml", ".yml") and direct.is_file():
         return direct
     if direct.exists() and (direct.is_dir() or direct.suffix not in ("", ".yaml", ".yml")):
         raise ConfigError(
-            f"overlay {name!r} exists but is not a .yaml file; pass an overlay file or an overlay name "
-            f"(available: {available_overlays()})"
+            f"overlay {name!r} exists but is not a .yaml file; pass an overlay file or an overlay "
+            f"name (available: {available_overlays()})"
         )
     root, stem = config_dir(), name.removesuffix(".yaml")
     candidates = [root / f"{stem}.yaml"] + [
@@ -70,7 +71,8 @@ def overlay_path(name: str) -> Path:
     found = [c for c in candidates if c.is_file()]
     if len(found) > 1:
         raise ConfigError(
-            f"overlay {name!r} is ambiguous: {[str(f.relative_to(root)) for f in found]}; name its folder"
+            f"overlay {name!r} is ambiguous: {[str(f.relative_to(root)) for f in found]}; name "
+            "its folder"
         )
     if not found:
         by_name = {Path(o).name: o for o in available_overlays()}
@@ -108,8 +110,9 @@ def _load_overlay(path: Path) -> DictConfig:
         raise ConfigError(f"overlay {path} is not valid YAML: {str(err).splitlines()[0]}") from None
     if not isinstance(layer, DictConfig):
         raise ConfigError(
-            f"overlay {path} holds a YAML {type(layer).__name__.removesuffix('Config').lower()} at its "
-            "top level; an overlay is a mapping of config keys, e.g. `model: {d_model: 64}`"
+            f"overlay {path} holds a YAML {type(layer).__name__.removesuffix('Config').lower()} "
+            "at its top level; an overlay is a mapping of config keys, e.g. `model: "
+            "{d_model: 64}`"
         )
     return layer
 
@@ -148,8 +151,9 @@ def compose(
 
 
 def for_task(cfg: DictConfig, task: str) -> DictConfig:
-    """cfg with task.name = task; cameras that are the config's task's own (data.cameras: null) become the new
-    task's (a two-arm task renders a second wrist camera), any other camera list is kept."""
+    """cfg with task.name = task; cameras that are the config's task's own (data.cameras: null)
+    become the new task's (a two-arm task renders a second wrist camera), any other
+    camera list is kept."""
     follows = cfg.data.cameras is None or list(cfg.data.cameras) == list(
         task_cameras(cfg.task.name)
     )

@@ -1,4 +1,5 @@
-"""The valid values of every config key, checked when a config is composed (before anything is written).
+"""The valid values of every config key, checked when a config is composed (before
+anything is written).
 
 A schema field declares its rule with `value(default, rule)` (fdl/config/schema.py); a section
 dataclass with a `from_mapping` constructor (schedule, student) validates itself; `RELATIONS` are
@@ -22,7 +23,8 @@ RULE = "rule"  # the dataclass field metadata key holding a field's rule
 
 @dataclass(frozen=True)
 class Range:
-    """A finite number (each element of a list, which must not be empty) within the bounds; None is unbounded."""
+    """A finite number (each element of a list, which must not be empty) within the bounds;
+    None is unbounded."""
 
     low: float | None = None
     high: float | None = None
@@ -31,7 +33,10 @@ class Range:
 
     def __str__(self) -> str:
         if self.low is not None and self.high is not None:
-            return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+            return (
+                f"in {'(' if self.low_open else '['}{self.low:g}, "
+                f"{self.high:g}{')' if self.high_open else ']'}"
+            )
         if self.low is not None:
             return f"{'>' if self.low_open else '>='} {self.low:g}"
         return (
@@ -68,7 +73,8 @@ class OneOf:
 
 @dataclass(frozen=True)
 class Name:
-    """A non-empty name usable as a path component (names run directories); with `unique_list`, a list of them."""
+    """A non-empty name usable as a path component (names run directories); with
+    `unique_list`, a list of them."""
 
     unique_list: bool = False
     PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -78,7 +84,10 @@ class Name:
         if self.unique_list and (not items or len(set(items)) != len(items)):
             return "must be a non-empty list of distinct names"
         if not all(isinstance(x, str) and self.PATTERN.match(x) for x in items):
-            return "must be a name of letters, digits, '_', '-' or '.' (not starting with '.', '_' or '-')"
+            return (
+                "must be a name of letters, digits, '_', '-' or '.' (not starting with '.', "
+                "'_' or '-')"
+            )
         return None
 
 
@@ -175,7 +184,8 @@ RELATIONS: list[tuple[tuple[str, ...], Callable[[DictConfig], bool], str]] = [
     (
         ("model.force_signal", "model.force_encoder"),
         lambda c: c.model.force_signal == "wrench" or c.model.force_encoder != "none",
-        "model.force_signal=joint_torque needs a force encoder (model.force_encoder=tcn or instant)",
+        "model.force_signal=joint_torque needs a force encoder (model.force_encoder=tcn "
+        "or instant)",
     ),
     (
         ("model.torque_head", "model.force_signal"),
@@ -190,24 +200,28 @@ RELATIONS: list[tuple[tuple[str, ...], Callable[[DictConfig], bool], str]] = [
     (
         ("deploy.student_backend", "deploy.student_onnx"),
         lambda c: c.deploy.student_backend != "onnx" or c.deploy.student_onnx is not None,
-        "deploy.student_backend=onnx needs deploy.student_onnx=PATH, the file `fdl export student RUN --onnx PATH` writes",
+        "deploy.student_backend=onnx needs deploy.student_onnx=PATH, the file `fdl export student "
+        "RUN --onnx PATH` writes",
     ),
     (
         ("deploy.student_backend", "deploy.student_onnx"),
         lambda c: c.deploy.student_backend == "onnx" or c.deploy.student_onnx is None,
-        "deploy.student_onnx is read only with deploy.student_backend=onnx: set that too, or drop deploy.student_onnx",
+        "deploy.student_onnx is read only with deploy.student_backend=onnx: set that too, or drop "
+        "deploy.student_onnx",
     ),
     (
         ("realtime.tick_phase_ms", "realtime.command_deadline_ms", "data.control_hz"),
         lambda c: (
             c.realtime.tick_phase_ms < c.realtime.command_deadline_ms <= 1000.0 / c.data.control_hz
         ),
-        "realtime.tick_phase_ms < realtime.command_deadline_ms <= the control period (1000 / data.control_hz ms) must hold",
+        "realtime.tick_phase_ms < realtime.command_deadline_ms <= the control period (1000 / "
+        "data.control_hz ms) must hold",
     ),
     (
         ("realtime.teacher_timeout_s", "realtime.reference_delay_s"),
         lambda c: c.realtime.teacher_timeout_s > c.realtime.reference_delay_s,
-        "realtime.teacher_timeout_s must exceed the emulated reference delay realtime.reference_delay_s",
+        "realtime.teacher_timeout_s must exceed the emulated reference delay "
+        "realtime.reference_delay_s",
     ),
 ]
 

@@ -1,7 +1,9 @@
-"""The structured schema of a run: every key, its type, its default and its valid values; every section's dataclass.
+"""The structured schema of a run: every key, its type, its default and its valid values; every
+section's dataclass.
 
-The defaults here are the one source: configs/base.yaml states the same values (tests/test_config.py keeps the
-two equal), and the deployment settings (fdl.deploy AgentConfig, ExecutorConfig) take theirs from these sections.
+The defaults here are the one source: configs/base.yaml states the same values (tests/test_config.py
+keeps the two equal), and the deployment settings (fdl.deploy AgentConfig, ExecutorConfig) take
+theirs from these sections.
 
 OmegaConf validates every overlay and command-line override against these dataclasses, so a typo
 or a wrong type is an error naming the key, never a silently ignored setting; each key's rule
@@ -45,7 +47,8 @@ FORCE_ENCODERS = (
 FORCE_SIGNALS = tuple(
     FORCE_PER_ARM
 )  # the force history's signal: TCP wrench | external joint torques J(q)^T w
-# the stage-1 model: the core's temporal teacher, or a method package's own network (fdl.methods.network_package)
+# the stage-1 model: the core's temporal teacher, or a method package's own network
+# (fdl.methods.network_package)
 ARCHITECTURES = (CORE_ARCHITECTURE, *NETWORK_PACKAGES)
 HEADS = ("separate", "single")  # student heads: W_force + W_delay | one head on dF + dD
 STUDENT_BACKENDS = (
@@ -82,18 +85,21 @@ class DataConfig:
     collect_seed: int = value(0, SEED)
     val_fraction: float = value(0.2, OPEN_UNIT)
     split_seed: int = value(0, SEED)
-    # null: the task's own cameras (sim.task_cameras: external, then each arm's wrist), filled in by compose
+    # null: the task's own cameras (sim.task_cameras: external, then each arm's wrist),
+    # filled in by compose
     cameras: list[str] | None = value(None, OrNone(Name(unique_list=True)))
     image_size: int = value(64, AT_LEAST_ONE)
-    # The controller's approach guard (sim.controller.SafetyLimits) while the experts demonstrate; false collects
-    # into `<task>-<variant>-<size>px-unguarded` and names every run of it `...-unguarded` (fdl.runs)
+    # The controller's approach guard (sim.controller.SafetyLimits) while the experts demonstrate;
+    # false collects into `<task>-<variant>-<size>px-unguarded` and names every run of it
+    # `...-unguarded` (fdl.runs)
     approach_guard: bool = value(True, ANY)
     image_hz: float = value(30.0, POSITIVE)
     control_hz: float = value(100.0, POSITIVE)
     force_history_s: float = value(0.1, POSITIVE)  # T_F
     batch_size: int = value(32, AT_LEAST_ONE)
     num_workers: int = value(0, NON_NEGATIVE)
-    # random shift of the training images by up to this many pixels (stages 1-2; fdl.stages.recipe); 0: off
+    # random shift of the training images by up to this many pixels (stages 1-2;
+    # fdl.stages.recipe); 0: off
     augment_shift_px: int = value(0, NON_NEGATIVE)
 
 
@@ -106,8 +112,9 @@ class TCNConfig:
 
 @dataclass
 class ImplicitRDPConfig:
-    """The implicit_rdp policy's virtual-target regularization (fdl.methods.implicit_rdp.slow_fast): its loss weight and the
-    impedance model's stiffness K, the simulated controller's (sim.controller.ImpedanceGains; a test keeps them equal)."""
+    """The implicit_rdp policy's virtual-target regularization (fdl.methods.implicit_rdp.slow_fast):
+    its loss weight and the impedance model's stiffness K, the simulated controller's
+    (sim.controller.ImpedanceGains; a test keeps them equal)."""
 
     virtual_target_weight: float = value(1.0, NON_NEGATIVE)
     stiffness_translation: float = value(800.0, POSITIVE)  # N/m
@@ -124,19 +131,21 @@ class ModelConfig:
     expert_layers: int = value(2, AT_LEAST_ONE)
     dropout: float = value(0.0, DROPOUT)
     force_encoder: str = value("tcn", OneOf(FORCE_ENCODERS))  # tcn | instant | none
-    # What the force history holds: the TCP wrench estimate (6 per arm) or the external joint torques the wrench
-    # stands for, J(q)^T w (7 per arm, fdl.data.joint_torques; TA-VLA's input, baselines/ta_vla)
+    # What the force history holds: the TCP wrench estimate (6 per arm) or the external joint
+    # torques the wrench stands for, J(q)^T w (7 per arm, fdl.data.joint_torques; TA-VLA's
+    # input, baselines/ta_vla)
     force_signal: str = value("wrench", OneOf(FORCE_SIGNALS))
-    # TA-VLA's auxiliary output: a linear head on the action tokens' final hidden states predicts the normalized
-    # joint torques at the chunk's H step times, an MSE over the valid steps added to the flow loss with
-    # torque_loss_weight (default 1: the two objectives weighed alike, as in a joint action-torque objective)
+    # TA-VLA's auxiliary output: a linear head on the action tokens' final hidden states predicts
+    # the normalized joint torques at the chunk's H step times, an MSE over the valid steps added to
+    # the flow loss with torque_loss_weight (default 1: the two objectives weighed alike, as in a
+    # joint action-torque objective)
     torque_head: bool = value(False, ANY)
     torque_loss_weight: float = value(1.0, NON_NEGATIVE)
     tcn: TCNConfig = field(default_factory=TCNConfig)
     horizon: int = value(50, AT_LEAST_ONE)  # H
     max_instruction_tokens: int = value(16, AT_LEAST_ONE)
-    # teacher: the temporal teacher (fdl.models.temporal_teacher) | implicit_rdp: the ImplicitRDP baseline's slow-fast
-    # policy (fdl.methods.implicit_rdp.slow_fast), a stage-1 run of its own
+    # teacher: the temporal teacher (fdl.models.temporal_teacher) | implicit_rdp: the ImplicitRDP
+    # baseline's slow-fast policy (fdl.methods.implicit_rdp.slow_fast), a stage-1 run of its own
     architecture: str = value("teacher", OneOf(ARCHITECTURES))
     implicit_rdp: ImplicitRDPConfig = field(default_factory=ImplicitRDPConfig)
 
@@ -162,7 +171,8 @@ class OptimConfig:
     max_steps: int = value(3000, AT_LEAST_ONE)
     grad_clip: float = value(1.0, NON_NEGATIVE)  # 0: no clipping
     val_every_steps: int = value(250, AT_LEAST_ONE)
-    # exponential moving average of the weights, validated, checkpointed and deployed (fdl.stages.recipe); 0: off
+    # exponential moving average of the weights, validated, checkpointed and deployed
+    # (fdl.stages.recipe); 0: off
     ema_decay: float = value(0.0, Range(0.0, 1.0, high_open=True))
 
 
@@ -190,7 +200,8 @@ class ScheduleConfig:
                 )
         if self.period_max_s < self.period_min_s:
             raise ValueError(
-                f"schedule.period_max_s={self.period_max_s} < schedule.period_min_s={self.period_min_s}"
+                f"schedule.period_max_s={self.period_max_s} < "
+                f"schedule.period_min_s={self.period_min_s}"
             )
         for name in ("latency_jitter_s", "latency_extra_max_s"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
@@ -218,8 +229,9 @@ class ScheduleConfig:
 class TargetsConfig:
     """Paired-target extraction with the frozen teacher (docs/architecture.md sec. 4)."""
 
-    # the reference A_k^ref the corrections are relative to: the learned agnostic mode | a measured-zero query |
-    # the teacher conditioned on the wrench history at t_k, the chunk the Temporal Teacher executes (a2c2)
+    # the reference A_k^ref the corrections are relative to: the learned agnostic mode | a
+    # measured-zero query | the teacher conditioned on the wrench history at t_k, the chunk the
+    # Temporal Teacher executes (a2c2)
     reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench", "conditioned")))
     force_target: str = value(
         "teacher", OneOf(("teacher", "demo"))
@@ -287,7 +299,8 @@ class StudentConfig:
 
 @dataclass
 class DistillConfig:
-    """The stage-3 objective: sum_j w_j [l(dF_hat, dF) + lambda_delay l(dD_hat, dD)], w_j ~ beta^(j-1)."""
+    """The stage-3 objective: sum_j w_j [l(dF_hat, dF) + lambda_delay l(dD_hat, dD)],
+    w_j ~ beta^(j-1)."""
 
     beta: float = value(0.7, Range(0, 1, low_open=True))
     lambda_delay: float = value(1.0, NON_NEGATIVE)
@@ -312,8 +325,9 @@ class TrainerConfig:
     threads: int = value(
         0, NON_NEGATIVE
     )  # torch CPU threads for training (0 = torch's default); 1 avoids contention
-    # last.ckpt every N training steps (and after every validation), so a kill loses at most N steps; 0: only
-    # after validations. The interval never changes what is trained (a resumed run equals an uninterrupted one).
+    # last.ckpt every N training steps (and after every validation), so a kill loses at most N
+    # steps; 0: only after validations. The interval never changes what is trained (a resumed run
+    # equals an uninterrupted one).
     checkpoint_every_steps: int = value(50, NON_NEGATIVE)
 
 
@@ -322,7 +336,8 @@ STALE_REFERENCE_RULES = ("extrapolate", "clamp", "reference_alone", "hold")
 
 @dataclass
 class DeployConfig:
-    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.loop, fdl.evaluate). Simulated time."""
+    """Asynchronous deployment and evaluation in the simulator (fdl.deploy.loop,
+    fdl.evaluate). Simulated time."""
 
     checkpoint: str = value(
         "last", OneOf(("last", "best"))
@@ -346,42 +361,47 @@ class DeployConfig:
     student_latency_s: float = value(
         0.0024, NON_NEGATIVE
     )  # student forward pass (paper: 2.43 ms), simulated
-    # What runs the student's network: torch (its fused inference path) | onnx (onnxruntime on student_onnx, the
-    # file `fdl export student RUN --onnx PATH` writes from the deployed run; fdl.deploy.onnx_student)
+    # What runs the student's network: torch (its fused inference path) | onnx (onnxruntime on
+    # student_onnx, the file `fdl export student RUN --onnx PATH` writes from the deployed run;
+    # fdl.deploy.onnx_student)
     student_backend: str = value("torch", OneOf(STUDENT_BACKENDS))
     student_onnx: str | None = value(
         None, OrNone(Text())
     )  # read only with student_backend = onnx, which needs it
-    # Executor bounds per arm in physical units (fdl.deploy.executor, Clipping): each of dF_hat and dD_hat,
-    # then the total of every variant that composes corrections (one bound for all of them).
+    # Executor bounds per arm in physical units (fdl.deploy.executor, Clipping): each of dF_hat and
+    # dD_hat, then the total of every variant that composes corrections (one bound for all of them).
     clip_translation_mm: float = value(30.0, POSITIVE)
     clip_rotation_deg: float = value(2.0, POSITIVE)
     clip_total_translation_mm: float = value(30.0, POSITIVE)
     clip_total_rotation_deg: float = value(2.0, POSITIVE)
-    # What the executor does with a student query whose reference is older than the student's trained cache ages
-    # (the max recorded in its checkpoint): extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
+    # What the executor does with a student query whose reference is older than the student's
+    # trained cache ages (the max recorded in its checkpoint):
+    # extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
-    # A diagnostic of the latency study (fdl.deploy.oracle): the corrections named are the true ones, computed live
-    # (force | delay | both; ForceDelta and its execution ablations), its trials labelled <method>:oracle_<which>
-    # and recorded nowhere; null: the student's.
+    # A diagnostic of the latency study (fdl.deploy.oracle): the corrections named are the true
+    # ones, computed live (force | delay | both; ForceDelta and its execution ablations), its trials
+    # labelled <method>:oracle_<which> and recorded nowhere; null: the student's.
     oracle: str | None = value(None, OrNone(OneOf(("force", "delay", "both"))))
-    # Real-time chunking (method rtc, fdl.methods.rtc.guidance): the guidance weight clip beta and the soft mask over the
-    # overlap, the authors' defaults (5, exp); rtc_latency_factor scales its simulated latency by a guided query's
-    # cost over a plain one's, measured by `fdl bench deploy` (rtc_latency_factor) on this machine.
+    # Real-time chunking (method rtc, fdl.methods.rtc.guidance): the guidance weight clip beta and
+    # the soft mask over the overlap, the authors' defaults (5, exp); rtc_latency_factor scales its
+    # simulated latency by a guided query's cost over a plain one's, measured by `fdl bench deploy`
+    # (rtc_latency_factor) on this machine.
     rtc_max_guidance: float = value(5.0, NON_NEGATIVE)
     rtc_mask: str = value("exp", OneOf(("exp", "linear", "hard")))
     rtc_latency_factor: float = value(2.2, Range(1.0))
-    # ImplicitRDP (method implicit_rdp, fdl.methods.implicit_rdp.regeneration): its simulated latency is this ratio of
-    # reference_latency_s (the paper's measured 12.86 ms against the reference action's 189.7 ms: 13 ms at 0.19 s),
-    # a new chunk (fresh images and state) every chunk_period_s, in between the chunk re-generated every
-    # regen_every_ticks control ticks whenever the serial inference process is free (at 13 ms: every 2nd tick, 50 Hz)
+    # ImplicitRDP (method implicit_rdp, fdl.methods.implicit_rdp.regeneration): its simulated
+    # latency is this ratio of reference_latency_s (the paper's measured 12.86 ms against the
+    # reference action's 189.7 ms: 13 ms at 0.19 s), a new chunk (fresh images and state) every
+    # chunk_period_s, in between the chunk re-generated every regen_every_ticks control ticks
+    # whenever the serial inference process is free (at 13 ms: every 2nd tick, 50 Hz)
     implicit_rdp_latency_ratio: float = value(
         0.0678, Range(0.0, 1.0, low_open=True)
     )  # 12.86 / 189.7
     implicit_rdp_chunk_period_s: float = value(0.2, POSITIVE)
     implicit_rdp_regen_every_ticks: int = value(1, AT_LEAST_ONE)
-    # The simulator's approach guard (sim.controller.SafetyLimits) in evaluation: caps a command's approach speed
-    # near surfaces. null: as the demonstrations were collected (data.approach_guard); rollouts.deployed_approach_guard
+    # The simulator's approach guard (sim.controller.SafetyLimits) in evaluation: caps a command's
+    # approach speed near surfaces. null: as the demonstrations were collected
+    # (data.approach_guard); rollouts.deployed_approach_guard
     approach_guard: bool | None = value(None, OrNone(OneOf((True, False))))
     hold_success_s: float = value(
         0.3, NON_NEGATIVE
@@ -391,15 +411,15 @@ class DeployConfig:
         None, OrNone(Name())
     )  # evaluation env variant (null: task.variant; unseen)
     trials: int = value(20, AT_LEAST_ONE)  # trials per method and task
-    # trials of a method stepped in lockstep per process, the networks batched across them (1: one trial at a
-    # time, the unbatched path); a width is part of the result: other widths give other trials of the same
-    # distribution (docs/reproducibility.md)
+    # trials of a method stepped in lockstep per process, the networks batched across them (1: one
+    # trial at a time, the unbatched path); a width is part of the result: other widths give other
+    # trials of the same distribution (docs/reproducibility.md)
     batch: int = value(16, AT_LEAST_ONE)
     seed_base: int = value(
         100000, SEED
     )  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i (+ the split's)
-    # which disjoint set of evaluation seeds: test (every table of record) or validation (+50000: sweeps, defaults,
-    # checkpoint and demo choices), fdl.evaluate.rollouts.eval_seeds
+    # which disjoint set of evaluation seeds: test (every table of record) or validation (+50000:
+    # sweeps, defaults, checkpoint and demo choices), fdl.evaluate.rollouts.eval_seeds
     seed_split: str = value("test", OneOf(("test", "validation")))
     bootstrap_samples: int = value(
         2000, AT_LEAST_ONE
@@ -416,20 +436,22 @@ class DeployConfig:
 
 @dataclass
 class RealtimeConfig:
-    """The wall-clock runtime (fdl.runtime, `fdl deploy realtime`): the control loop on the machine's clock at
-    data.control_hz, the teacher in its own process, the robot behind fdl.runtime.robot. Evaluation only."""
+    """The wall-clock runtime (fdl.runtime, `fdl deploy realtime`): the control loop on the
+    machine's clock at data.control_hz, the teacher in its own process, the robot behind
+    fdl.runtime.robot. Evaluation only."""
 
     seconds: float | None = value(
         None, OrNone(POSITIVE)
     )  # how long a run commands the robot (null: one episode)
-    # the teacher server holds every reply until this long after its query arrived (0.19: the paper's latency on a
-    # machine that computes faster; 0: as fast as the teacher runs)
+    # the teacher server holds every reply until this long after its query arrived (0.19: the
+    # paper's latency on a machine that computes faster; 0: as fast as the teacher runs)
     reference_delay_s: float = value(0.0, NON_NEGATIVE)
     tick_phase_ms: float = value(
         1.0, POSITIVE
     )  # a control tick starts this long after the robot's state tick
-    # a tick's command must reach the robot this long after the state tick (the simulated robot applies its latest
-    # command then); a later one is a missed deadline, and the robot keeps the previous command for that tick
+    # a tick's command must reach the robot this long after the state tick (the simulated robot
+    # applies its latest command then); a later one is a missed deadline, and the robot keeps the
+    # previous command for that tick
     command_deadline_ms: float = value(5.0, POSITIVE)
     watchdog_missed_ticks: int = value(
         10, AT_LEAST_ONE
@@ -440,16 +462,19 @@ class RealtimeConfig:
     startup_timeout_s: float = value(
         120.0, POSITIVE
     )  # the teacher server and the robot must be ready within this
-    # null: a teacher server process of the run's own; tcp://host:port: one started with `fdl deploy teacher-server`
+    # null: a teacher server process of the run's own; tcp://host:port: one started with
+    # `fdl deploy teacher-server`
     teacher_endpoint: str | None = value(None, OrNone(Text()))
-    # the public key file (DIR/teacher-server.key of `fdl deploy keys DIR`) a remote server must hold the secret of;
-    # needed for any endpoint that is not loopback (fdl.runtime.endpoints)
+    # the public key file (DIR/teacher-server.key of `fdl deploy keys DIR`) a remote server must
+    # hold the secret of; needed for any endpoint that is not loopback (fdl.runtime.endpoints)
     teacher_server_key: str | None = value(None, OrNone(Text()))
     teacher_threads: int = value(1, AT_LEAST_ONE)  # torch threads of the run's own teacher server
-    # where the teacher's networks run (cpu, cuda, cuda:1): the run's own server, and `fdl deploy teacher-server`
+    # where the teacher's networks run (cpu, cuda, cuda:1): the run's own server, and
+    # `fdl deploy teacher-server`
     teacher_device: str = value("cpu", Text())
-    # SCHED_FIFO priority (1-99) of the control loop and the simulated robot, as a robot's control loop runs; the
-    # teacher keeps the normal scheduler. null: the normal scheduler for all (needs no privilege)
+    # SCHED_FIFO priority (1-99) of the control loop and the simulated robot, as a robot's control
+    # loop runs; the teacher keeps the normal scheduler. null: the normal scheduler for all
+    # (needs no privilege)
     control_priority: int | None = value(None, OrNone(Range(1, 99)))
 
 
@@ -478,9 +503,10 @@ class Config:
 
 
 def rule_of(key: str):
-    """The rule (fdl.config.checks) of a dotted run-config key, e.g. rule_of("distill.beta") -> Range(0, 1, ...);
-    None for a key of a section that validates itself (StudentConfig, ScheduleConfig: their __post_init__); a key
-    the schema does not hold is a KeyError naming it."""
+    """The rule (fdl.config.checks) of a dotted run-config key,
+    e.g. rule_of("distill.beta") -> Range(0, 1, ...); None for a key of a section that validates
+    itself (StudentConfig, ScheduleConfig: their __post_init__); a key the schema does not hold is a
+    KeyError naming it."""
     section = Config
     *path, name = key.split(".")
     for part in path:
@@ -494,14 +520,15 @@ def rule_of(key: str):
     return fields[name].metadata.get(RULE)
 
 
-# Keys the schema renamed: (stored key, key now, factor). A stored config (a checkpoint's hyper-parameters) that
-# holds a stored key loads with its value carried over, so finished runs keep loading.
+# Keys the schema renamed: (stored key, key now, factor). A stored config (a checkpoint's
+# hyper-parameters) that holds a stored key loads with its value carried over, so
+# finished runs keep loading.
 RENAMED_KEYS = (("realtime.reference_delay_ms", "realtime.reference_delay_s", 0.001),)
 
 
 def carry_renamed(stored: dict) -> dict:
-    """A stored config (a plain dict, changed in place and returned) with every key of RENAMED_KEYS under its
-    present name."""
+    """A stored config (a plain dict, changed in place and returned) with every key of RENAMED_KEYS
+    under its present name."""
     for old, new, factor in RENAMED_KEYS:
         (section, old_name), (_, new_name) = old.split("."), new.split(".")
         values = stored.get(section)

@@ -1,1 +1,2 @@
-"""The conventions every layer shares (docs/architecture.md sec. 3): vector layout, rotations, normalization, time."""
+"""The conventions every layer shares (docs/architecture.md sec. 3): vector layout, rotations,
+normalization, time."""

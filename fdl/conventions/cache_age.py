@@ -1,12 +1,16 @@
-"""The cache-age distribution: the ages t - t_k (s) a student was trained on and the ones deployment feeds it.
+"""The cache-age distribution: the ages t - t_k (s) a student was trained on and the ones
+deployment feeds it.
 
-    s = age_summary(ages (N,))   -> {"n", "min", "max", "quantiles": {"0.5": ...}, "histogram": {"edges", "counts"}}
-    f = outside_range(ages (N,), trained=s) -> {"below", "above", "outside"}   fractions of ages outside [min, max]
+    s = age_summary(ages (N,))
+        -> {"n", "min", "max", "quantiles": {"0.5": ...}, "histogram": {"edges", "counts"}}
+    f = outside_range(ages (N,), trained=s)
+        -> {"below", "above", "outside"}   fractions of ages outside [min, max]
 
-The age of a correction is its cache age t - t_k, the first timing feature (fdl.conventions.timing): in training
-that of every stage-3 sample (fdl.data.schedule), at deployment the one the executed student query was given
-(t_s - t_k, fdl.deploy.executor). Histograms use fixed BIN_S bins from 0, so any two summaries compare bin for
-bin. Summaries are plain floats and lists (JSON and weights-only checkpoints).
+The age of a correction is its cache age t - t_k, the first timing feature (fdl.conventions.timing):
+in training that of every stage-3 sample (fdl.data.schedule), at deployment the one the executed
+student query was given (t_s - t_k, fdl.deploy.executor). Histograms use fixed BIN_S bins from 0, so
+any two summaries compare bin for bin. Summaries are plain floats and lists (JSON and
+weights-only checkpoints).
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ def histogram_edges(max_age_s: float) -> np.ndarray:
 
 
 def age_summary(ages) -> dict:
-    """Count, range, QUANTILES and the BIN_S histogram of (N,) ages in s; min/max/quantiles None when N = 0."""
+    """Count, range, QUANTILES and the BIN_S histogram of (N,) ages in s;
+    min/max/quantiles None when N = 0."""
     a = np.asarray(ages, np.float64).reshape(-1)
     if a.size == 0:
         return {
@@ -50,7 +55,8 @@ def age_summary(ages) -> dict:
 
 
 def outside_range(ages, trained: dict | None, tol: float = 1e-6) -> dict:
-    """Fractions of (N,) ages below the trained min, above the trained max, and either; None without a range."""
+    """Fractions of (N,) ages below the trained min, above the trained max, and either;
+    None without a range."""
     a = np.asarray(ages, np.float64).reshape(-1)
     if trained is None or trained.get("max") is None or a.size == 0:
         return {"below": None, "above": None, "outside": None}

@@ -15,8 +15,8 @@ PER_ARM = 10
 POSE_PER_ARM = 9
 WRENCH_PER_ARM = 6
 JOINTS_PER_ARM = 7
-# model.force_signal -> channels per arm and time step of the force history: the TCP wrench [f; tau] or the
-# external joint torques J(q)^T w (fdl.data.joint_torques)
+# model.force_signal -> channels per arm and time step of the force history: the TCP wrench [f; tau]
+# or the external joint torques J(q)^T w (fdl.data.joint_torques)
 FORCE_PER_ARM = {"wrench": WRENCH_PER_ARM, "joint_torque": JOINTS_PER_ARM}
 
 
@@ -42,7 +42,8 @@ def unpack(vec: torch.Tensor, n_arms: int):
 
 
 def to_relative(state_pos, state_rot, pos, rot, gripper) -> torch.Tensor:
-    """Absolute action poses (..., A, 3)/(..., A, 3, 3) -> relative action vectors (..., A*10) w.r.t. the state.
+    """Absolute action poses (..., A, 3)/(..., A, 3, 3) -> relative action vectors (...,
+    A*10) w.r.t. the state.
 
     state_pos/state_rot broadcast against pos/rot (e.g. (B, 1, A, 3) against a chunk (B, H, A, 3)).
     """
@@ -51,14 +52,16 @@ def to_relative(state_pos, state_rot, pos, rot, gripper) -> torch.Tensor:
 
 
 def to_absolute(state_pos, state_rot, vec: torch.Tensor, n_arms: int):
-    """Relative action vectors (..., A*10) -> absolute pos (..., A, 3), rot (..., A, 3, 3), gripper (..., A)."""
+    """Relative action vectors (..., A*10) -> absolute pos (..., A, 3), rot (..., A, 3, 3),
+    gripper (..., A)."""
     dp, r_rel, gripper = unpack(vec, n_arms)
     pos, rot = absolute_pose(state_pos, state_rot, dp, r_rel)
     return pos, rot, gripper
 
 
 def reexpress(vec: torch.Tensor, from_pos, from_rot, to_pos, to_rot, n_arms: int) -> torch.Tensor:
-    """Relative action vectors (..., 10A) w.r.t. state `from` -> relative to state `to`, same absolute poses.
+    """Relative action vectors (..., 10A) w.r.t. state `from` -> relative to state `to`,
+    same absolute poses.
 
     dp' = dp + p_from - p_to and R_rel' = R_to^T R_from R_rel, applied to the 6D columns linearly
     (no Gram-Schmidt), so it is exact for any 6D value and the identity when the states coincide.

@@ -1,9 +1,9 @@
 """z-score normalization of states, relative actions and wrenches, fitted on training episodes.
 
 The normalizer is an nn.Module whose statistics are buffers, so every checkpoint of a model that
-owns one carries it (and loads with weights_only=True). P(.) of docs/architecture.md sec. 3 is `normalize_actions`
-restricted to the pose channels; a difference of normalized poses is a raw difference divided by
-the std, which is why corrections live in normalized pose coordinates.
+owns one carries it (and loads with weights_only=True). P(.) of docs/architecture.md sec. 3 is
+`normalize_actions` restricted to the pose channels; a difference of normalized poses is a raw
+difference divided by the std, which is why corrections live in normalized pose coordinates.
 
 Wrench histories reach the networks as `normalize_wrench_history(values, mask)`: every valid sample
 normalized like any reading, padded steps 0. A MEASURED zero wrench (a sensor reading 0 N and 0 N*m)
@@ -77,14 +77,16 @@ class Normalizer(nn.Module):
         return x * self.wrench_std + self.wrench_mean
 
     def normalize_wrench_history(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Network input of a physical history: values (..., T, Dw) in N and N*m, mask (..., T) -> 0 where padded."""
+        """Network input of a physical history: values (..., T, Dw) in N and N*m, mask (...,
+        T) -> 0 where padded."""
         return self.normalize_wrenches(values) * mask[..., None]
 
 
 def measured_zero_history(
     normalizer: Normalizer, batch: int, length: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A measured zero wrench (0 N, 0 N*m) at every step, as the networks receive it: (B, T, Dw), mask (B, T) True."""
+    """A measured zero wrench (0 N, 0 N*m) at every step, as the networks receive it: (B, T, Dw),
+    mask (B, T) True."""
     dim = normalizer.wrench_mean.numel()
     values = torch.zeros(batch, length, dim, device=normalizer.wrench_mean.device)
     mask = torch.ones(batch, length, dtype=torch.bool, device=values.device)

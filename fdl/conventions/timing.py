@@ -1,29 +1,31 @@
-"""Time conventions (docs/architecture.md sec. 3): timestamp tolerance, causal history grids, chunk time.
+"""Time conventions (docs/architecture.md sec. 3): timestamp tolerance, causal
+history grids, chunk time.
 
-    idx, valid = hold_index(stream_time (M,), query (N,))    # latest sample at or before each query time
-    grid = history_grid(t (N,), history_s, rate_hz)          # (N, T) causal grid, oldest first
-    stream = ChunkForceStream(history_s, horizon, image_hz, rate_hz)   # a chunk's wrench grid (implicit_rdp)
-    j0, w = chunk_time_index(t, t_k, f_A, horizon=H)        # fractional chunk step of t
-    j0 = chunk_step(t, t_k, f_A)                             # the same j0 for one time, in plain floats
-    A_k(t) = interpolate_chunk_at(chunk (H, D) float64, t_k, t, f_A) -> (D,)   # interpolate_chunk at one time
+    idx, valid = hold_index(stream_time (M,), query (N,))  # latest sample <= each query time
+    grid = history_grid(t (N,), history_s, rate_hz)      # (N, T) causal grid, oldest first
+    stream = ChunkForceStream(history_s, horizon, image_hz, rate_hz)  # a chunk's wrench grid
+    j0, w = chunk_time_index(t, t_k, f_A, horizon=H)     # fractional chunk step of t
+    j0 = chunk_step(t, t_k, f_A)                         # the same j0 for one time, in plain floats
     A_k(t) = interpolate_chunk(chunk (..., H, D), t_k, times (..., K), f_A) -> (..., K, D)
-    xi = timing_features(t, t_k, f_A)                       # (..., 2) [cache age, phase]
+    A_k(t) = interpolate_chunk_at(chunk (H, D) float64, t_k, t, f_A) -> (D,)  # the same at one time
+    xi = timing_features(t, t_k, f_A)                    # (..., 2) [cache age, phase]
 
 Chunk time. Step j = 1..H of a chunk queried at t_k is the command for t_k + (j-1)/f_A (index j-1).
 `chunk_time_index` gives the fractional index of any time in that chunk and `interpolate_chunk` the
 linear interpolation A_k^ref(t) in normalized coordinates, held at the last step past the chunk end.
 
-Timing features xi_{t,k} = [cache age t - t_k (s), interpolation phase ((t - t_k) f_A) mod 1]. They are
-never collinear: the age grows linearly with t while the phase is a sawtooth that wraps every chunk
-step 1/f_A, so no affine map relates them (one value of the age has one phase, but the same phase
-recurs at ages 1/f_A apart). On the 100 Hz grid with queries on 30 Hz frames the phase takes the
-values {0, 0.1, ..., 0.9} (t - t_k is a multiple of 1/300 s), never a constant. Only in the
+Timing features xi_{t,k} = [cache age t - t_k (s), interpolation phase ((t - t_k) f_A) mod 1]. They
+are never collinear: the age grows linearly with t while the phase is a sawtooth that wraps every
+chunk step 1/f_A, so no affine map relates them (one value of the age has one phase, but the same
+phase recurs at ages 1/f_A apart). On the 100 Hz grid with queries on 30 Hz frames the phase takes
+the values {0, 0.1, ..., 0.9} (t - t_k is a multiple of 1/300 s), never a constant. Only in the
 current_only ablation are both identically 0, which is the point of that ablation.
 
-Chunk force stream (the implicit_rdp policy, fdl.methods.implicit_rdp.slow_fast). The wrench of a chunk queried at t lives on
-the rate grid s_i = t - (T-1)/f_c + i/f_c, i = 0..L-1: the teacher's history before t, then the chunk's own time
-window up to its last step (L = T + floor((H-1) f_c / f_A)). Step j's force token reads the samples up to the latest
-grid point at or before t_j = t + (j-1)/f_A (`step_ends`), never a later one. The stream is a history grid itself:
+Chunk force stream (the implicit_rdp policy, fdl.methods.implicit_rdp.slow_fast). The wrench of a
+chunk queried at t lives on the rate grid s_i = t - (T-1)/f_c + i/f_c, i = 0..L-1: the teacher's
+history before t, then the chunk's own time window up to its last step (L = T + floor((H-1)
+f_c / f_A)). Step j's force token reads the samples up to the latest grid point at or before
+t_j = t + (j-1)/f_A (`step_ends`), never a later one. The stream is a history grid itself:
 `grid(t)` = history_grid(t + lead_s, window_s), so it is built by the same causal zero-order hold.
 """
 
@@ -47,7 +49,8 @@ def history_grid(t: np.ndarray, history_s: float, rate_hz: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ChunkForceStream:
-    """The wrench grid of one chunk (see the module doc): the T-sample history before t and the chunk's window."""
+    """The wrench grid of one chunk (see the module doc): the T-sample history before t and
+    the chunk's window."""
 
     history_s: float  # T_F
     horizon: int  # H
@@ -62,8 +65,9 @@ class ChunkForceStream:
             and math.isclose(self.history_s * self.rate_hz, round(self.history_s * self.rate_hz))
         ):
             raise ValueError(
-                f"a chunk force stream needs H >= 1, positive rates and a history of whole samples, got "
-                f"H={self.horizon}, f_A={self.image_hz}, f_c={self.rate_hz}, T_F={self.history_s}"
+                "a chunk force stream needs H >= 1, positive rates and a history of whole "
+                f"samples, got H={self.horizon}, f_A={self.image_hz}, f_c={self.rate_hz}, "
+                f"T_F={self.history_s}"
             )
 
     @property
@@ -95,7 +99,8 @@ class ChunkForceStream:
 
     @property
     def window_s(self) -> float:
-        """The stream's span as a history length: history_grid(t + lead_s, window_s, f_c) is the stream grid."""
+        """The stream's span as a history length: history_grid(t + lead_s, window_s, f_c)
+        is the stream grid."""
         return (self.length - 1) / self.rate_hz
 
     def grid(self, t: np.ndarray) -> np.ndarray:
@@ -110,9 +115,11 @@ def hold_index(stream_time: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, 
 
 
 def timing_features(times, query_time, image_hz: float):
-    """xi_{t,k} = [t - t_k (s), ((t - t_k) f_A) mod 1] (..., 2), numpy float64 in -> float64, torch -> float32.
+    """xi_{t,k} = [t - t_k (s), ((t - t_k) f_A) mod 1] (..., 2), numpy float64
+    in -> float64, torch -> float32.
 
-    The phase is snapped to 0 within TIME_EPS of a chunk step so it does not jump to ~1 on round-off.
+    The phase is snapped to 0 within TIME_EPS of a chunk step so it does not
+    jump to ~1 on round-off.
     """
     is_torch = torch.is_tensor(times) or torch.is_tensor(query_time)
     t = torch.as_tensor(times, dtype=torch.float64)
@@ -125,8 +132,9 @@ def timing_features(times, query_time, image_hz: float):
 
 
 def timing_features_at(t: float, t_k: float, image_hz: float) -> tuple[float, float]:
-    """timing_features for one time in Python floats: the same IEEE operations in the same order, so bit for bit
-    its float64 figures (tests/test_schedule.py), at a fraction of the cost of tensor ops on scalars."""
+    """timing_features for one time in Python floats: the same IEEE operations in the same order, so
+    bit for bit its float64 figures (tests/test_schedule.py), at a fraction of the cost of
+    tensor ops on scalars."""
     age = float(t) - float(t_k)
     steps = age * image_hz
     if abs(steps - round(steps)) < TIME_EPS * image_hz:  # round: half to even, as torch.round
@@ -135,12 +143,14 @@ def timing_features_at(t: float, t_k: float, image_hz: float) -> tuple[float, fl
 
 
 def chunk_time_index(t_query, t_k, image_hz: float, horizon: int | None = None):
-    """Fractional position of t_query in a chunk queried at t_k: (j0, w) with A(t) = (1-w) A[j0] + w A[j0+1].
+    """Fractional position of t_query in a chunk queried at t_k: (j0, w) with
+    A(t) = (1-w) A[j0] + w A[j0+1].
 
-    Indices are 0-based (A[0] is step j=1, the command for t_k). Within TIME_EPS of a chunk step w is
-    exactly 0. With `horizon` H the position is clamped at the chunk end (j0 = H-1, w = 0: the last step
-    is held). t_query < t_k (beyond TIME_EPS) is an error: a query's chunk cannot serve earlier times.
-    numpy in -> numpy out (int64, float64); torch in -> torch out (int64, float64) on the input's device.
+    Indices are 0-based (A[0] is step j=1, the command for t_k). Within TIME_EPS of a chunk step w
+    is exactly 0. With `horizon` H the position is clamped at the chunk end (j0 = H-1, w = 0: the
+    last step is held). t_query < t_k (beyond TIME_EPS) is an error: a query's chunk cannot serve
+    earlier times. numpy in -> numpy out (int64, float64); torch in -> torch out (int64, float64)
+    on the input's device.
     """
     is_torch = torch.is_tensor(t_query) or torch.is_tensor(t_k)
     t = torch.as_tensor(t_query, dtype=torch.float64)
@@ -160,8 +170,9 @@ def chunk_time_index(t_query, t_k, image_hz: float, horizon: int | None = None):
 
 
 def _chunk_position(t_query: float, t_k: float, image_hz: float) -> float:
-    """chunk_time_index's snapped, non-negative fractional step s for one time, in Python floats: the same IEEE
-    operations in the same order, so bit for bit the tensor figure (tests/test_schedule.py)."""
+    """chunk_time_index's snapped, non-negative fractional step s for one time, in Python floats:
+    the same IEEE operations in the same order, so bit for bit the tensor figure
+    (tests/test_schedule.py)."""
     s = (float(t_query) - float(t_k)) * image_hz
     if s < -TIME_EPS * image_hz:
         raise ValueError("chunk_time_index: a time lies before its chunk's query time t_k")
@@ -171,18 +182,20 @@ def _chunk_position(t_query: float, t_k: float, image_hz: float) -> float:
 
 
 def chunk_step(t_query: float, t_k: float, image_hz: float) -> int:
-    """chunk_time_index's j0 (unclamped) for one time, at a fraction of the cost of tensor ops on scalars."""
+    """chunk_time_index's j0 (unclamped) for one time, at a fraction of the cost of
+    tensor ops on scalars."""
     return math.floor(_chunk_position(t_query, t_k, image_hz))
 
 
 def interpolate_chunk_at(
     chunk: torch.Tensor, t_k: float, t: float, image_hz: float
 ) -> torch.Tensor:
-    """interpolate_chunk at one time t for one float64 chunk (H, D) -> (D,), bit for bit (its weights computed in
-    Python floats by the same operations); a new tensor."""
+    """interpolate_chunk at one time t for one float64 chunk (H, D) -> (D,), bit for bit (its
+    weights computed in Python floats by the same operations); a new tensor."""
     if chunk.dtype != torch.float64 or chunk.ndim != 2:
         raise ValueError(
-            f"interpolate_chunk_at takes one float64 chunk (H, D), got {chunk.dtype} {tuple(chunk.shape)}"
+            f"interpolate_chunk_at takes one float64 chunk (H, D), got {chunk.dtype} "
+            f"{tuple(chunk.shape)}"
         )
     s = min(_chunk_position(t, t_k, image_hz), chunk.shape[0] - 1)
     j0 = math.floor(s)
@@ -195,8 +208,9 @@ def interpolate_chunk_at(
 def interpolate_chunk_times(
     chunk: torch.Tensor, t_k: float, times: list[float], image_hz: float
 ) -> torch.Tensor:
-    """interpolate_chunk at a few times for one float64 chunk (H, D) -> (N, D), bit for bit (its weights computed
-    in Python floats by the same operations, the rows by the same tensor operations)."""
+    """interpolate_chunk at a few times for one float64 chunk (H, D) -> (N, D), bit for bit (its
+    weights computed in Python floats by the same operations, the rows by the same
+    tensor operations)."""
     if chunk.dtype != torch.float64 or chunk.ndim != 2:
         raise ValueError(
             f"interpolate_chunk_times takes one float64 chunk (H, D), got {chunk.dtype} "
@@ -219,10 +233,11 @@ def interpolate_chunk_times(
 def interpolate_chunk(
     chunk: torch.Tensor, t_k, times: torch.Tensor, image_hz: float
 ) -> torch.Tensor:
-    """A_k(t) by linear interpolation between chunk steps (normalized coordinates), held past the chunk end.
+    """A_k(t) by linear interpolation between chunk steps (normalized coordinates),
+    held past the chunk end.
 
-    chunk (..., H, D) queried at t_k (...) (tensor or float), times (..., K) -> (..., K, D) in chunk's dtype.
-    At exact chunk steps the result is the chunk row itself (w = 0 exactly).
+    chunk (..., H, D) queried at t_k (...) (tensor or float), times (..., K) -> (..., K, D) in
+    chunk's dtype. At exact chunk steps the result is the chunk row itself (w = 0 exactly).
     """
     h, d = chunk.shape[-2:]
     times = torch.as_tensor(times, dtype=torch.float64, device=chunk.device)

@@ -1,4 +1,5 @@
-"""The LightningDataModule shared by all stages: demonstrations on disk -> normalized window batches.
+"""The LightningDataModule shared by all stages: demonstrations on
+disk -> normalized window batches.
 
 prepare_data collects the dataset if it holds fewer episodes than configured (collection resumes);
 setup loads the first `data.episodes` episodes in seed order, splits them by episode (seeded),
@@ -6,10 +7,10 @@ builds every frame's window (fdl.data.windows), fits the normalizer on the train
 normalizes once. Batches follow the teacher's contract:
   images (B, C, 3, S, S) uint8, tokens/token_mask (B, L), state (B, 10A), force (B, T, DA) with
   force_mask (B, T), actions (B, H, 10A) with action_mask (B, H), and metadata episode (B,),
-  time (B,), contact_force (B,); with model.torque_head also future_force (B, H, DA), the normalized force signal
-  at the chunk's step times. D is model.force_signal's width per arm: 6 (wrench) or 7 (joint torques, computed
-  from the recorded wrench and joint positions when the windows are built, fdl.data.joint_torques); the
-  normalizer's wrench statistics are fitted on that signal.
+  time (B,), contact_force (B,); with model.torque_head also future_force (B, H, DA), the normalized
+  force signal at the chunk's step times. D is model.force_signal's width per arm: 6 (wrench) or 7
+  (joint torques, computed from the recorded wrench and joint positions when the windows are built,
+  fdl.data.joint_torques); the normalizer's wrench statistics are fitted on that signal.
 """
 
 from __future__ import annotations
@@ -62,8 +63,8 @@ REQUIRED_KEYS = (
 
 
 def dataset_dir(cfg: DictConfig) -> Path:
-    """Where the demonstrations of this config live: one directory per task, variant, image size and controller
-    (`-unguarded`: collected with data.approach_guard = false)."""
+    """Where the demonstrations of this config live: one directory per task, variant, image size and
+    controller (`-unguarded`: collected with data.approach_guard = false)."""
     unguarded = "" if cfg.data.approach_guard else "-unguarded"
     return (
         Path(cfg.data.root)
@@ -72,7 +73,8 @@ def dataset_dir(cfg: DictConfig) -> Path:
 
 
 def ensure_dataset(cfg: DictConfig, progress: bool = True) -> Path:
-    """Collect (or extend, resuming) the dataset of this config until it holds `data.episodes` episodes."""
+    """Collect (or extend, resuming) the dataset of this config until it holds
+    `data.episodes` episodes."""
     path = dataset_dir(cfg)
     have = len(Dataset(path)) if (path / "dataset.json").is_file() else 0
     if have < cfg.data.episodes:
@@ -90,7 +92,8 @@ def ensure_dataset(cfg: DictConfig, progress: bool = True) -> Path:
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """Episode-level train/val split: (train indices, val indices), both sorted; at least one of each."""
+    """Episode-level train/val split: (train indices, val indices), both sorted; at
+    least one of each."""
     if n < 2:
         raise ValueError(
             f"need at least 2 episodes for a train/val split, got {n}: raise data.episodes"
@@ -104,7 +107,8 @@ class DemoDataModule(L.LightningDataModule):
     def __init__(
         self, cfg: DictConfig, normalizer_state: dict | None = None, vocab: list[str] | None = None
     ):
-        """`normalizer_state`/`vocab` from a checkpoint reuse its statistics instead of refitting."""
+        """`normalizer_state`/`vocab` from a checkpoint reuse its statistics
+        instead of refitting."""
         super().__init__()
         self.cfg = cfg
         self._normalizer_state, self._vocab = normalizer_state, vocab
@@ -133,8 +137,9 @@ class DemoDataModule(L.LightningDataModule):
         )
         if len(dataset) < d.episodes:
             raise ValueError(
-                f"dataset {dataset.path} has {len(dataset)} episodes, the config asks for {d.episodes}; "
-                "run `fdl collect` (or any `make stage*`, which collects) to extend it"
+                f"dataset {dataset.path} has {len(dataset)} episodes, the config asks for "
+                f"{d.episodes}; run `fdl collect` (or any `make stage*`, which collects) to "
+                "extend it"
             )
         return dataset
 
@@ -225,7 +230,8 @@ class DemoDataModule(L.LightningDataModule):
         return TensorDataset(*(tensors[k] for k in batch_keys(self.cfg)))
 
     def _loader(self, data: TensorDataset, shuffle: bool) -> DataLoader:
-        """Shuffled (seeded, resumable mid-epoch: fdl.data.loader) for training, in order for validation."""
+        """Shuffled (seeded, resumable mid-epoch: fdl.data.loader) for training, in
+        order for validation."""
         kwargs = dict(
             batch_size=self.cfg.data.batch_size,
             generator=torch.Generator().manual_seed(self.cfg.run.seed),
@@ -252,7 +258,8 @@ class DemoDataModule(L.LightningDataModule):
 
 
 def batch_keys(cfg: DictConfig) -> tuple[str, ...]:
-    """The keys of a window batch under this config: BATCH_KEYS, then future_force with model.torque_head."""
+    """The keys of a window batch under this config: BATCH_KEYS, then future_force with
+    model.torque_head."""
     return BATCH_KEYS + ((FUTURE_KEY,) if cfg.model.torque_head else ())
 
 

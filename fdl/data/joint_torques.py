@@ -1,24 +1,28 @@
-"""External joint torques from the TCP wrench: tau_ext = J(q)^T w per arm, batched through pytorch-kinematics.
+"""External joint torques from the TCP wrench: tau_ext = J(q)^T w per arm, batched
+through pytorch-kinematics.
 
     tau = external_joint_torques(q (..., A, 7), wrench (..., A, 6)) -> (..., A, 7) float64, N*m
-    times, tau = joint_torque_stream(episode)    # an episode's whole stream at its wrench timestamps: (Nc,), (Nc, A, 7)
+    times, tau = joint_torque_stream(episode)
+        # an episode's whole stream at its wrench timestamps: (Nc,), (Nc, A, 7)
 
-The signal a Franka reports beside its wrench is tau_ext_hat_filtered (libfranka RobotState: the estimated
-external torque on each of the 7 joints, filtered); its O_F_ext_hat_K wrench is derived from those torques.
-TA-VLA (arXiv 2509.07962) conditions on the joint torques, so that is what the method's input is here. The
-recordings hold the base-frame TCP wrench estimate w = [f; tau] and the joint positions q of every control tick
-(sim.dataset: wrench/estimated, proprio/q); the external joint torques that wrench stands for are J(q)^T w,
-with J the 6x7 TCP Jacobian [linear; angular] in the arm's base frame from the Panda URDF (sim.panda, the same
-numbers as the simulated arm; its FK and Jacobian match MuJoCo's, tests/test_kinematics.py). Every arm is in
-its own base frame, so one chain serves any number of arms.
+The signal a Franka reports beside its wrench is tau_ext_hat_filtered (libfranka RobotState: the
+estimated external torque on each of the 7 joints, filtered); its O_F_ext_hat_K wrench is derived
+from those torques. TA-VLA (arXiv 2509.07962) conditions on the joint torques, so that is what the
+method's input is here. The recordings hold the base-frame TCP wrench estimate w = [f; tau] and the
+joint positions q of every control tick (sim.dataset: wrench/estimated, proprio/q); the external
+joint torques that wrench stands for are J(q)^T w, with J the 6x7 TCP Jacobian [linear; angular] in
+the arm's base frame from the Panda URDF (sim.panda, the same numbers as the simulated arm; its FK
+and Jacobian match MuJoCo's, tests/test_kinematics.py). Every arm is in its own base frame, so one
+chain serves any number of arms.
 
-The conversion runs when an episode's training windows are built (fdl.data.windows, once per episode and run:
-60 episodes of usb_insertion take about a second) and, at deployment, on the held samples of the live history
-(fdl.deploy.inputs.JointTorqueHistory), the same function on the same (q, w) samples: the recorded datasets stay
-as collected. A real arm measures the joint torques and derives the wrench; here the wrench is what was
-recorded, so J^T w holds the part of the contact torques the TCP wrench expresses (the estimate's damped
-least squares projects them onto the row space of J): torques of a contact on a link, which no TCP wrench
-describes, are absent. In these tasks contact is at the hand and its tool.
+The conversion runs when an episode's training windows are built (fdl.data.windows, once per episode
+and run: 60 episodes of usb_insertion take about a second) and, at deployment, on the held samples
+of the live history (fdl.deploy.inputs.JointTorqueHistory), the same function on the same (q, w)
+samples: the recorded datasets stay as collected. A real arm measures the joint torques and derives
+the wrench; here the wrench is what was recorded, so J^T w holds the part of the contact torques the
+TCP wrench expresses (the estimate's damped least squares projects them onto the row space of J):
+torques of a contact on a link, which no TCP wrench describes, are absent. In these tasks contact is
+at the hand and its tool.
 """
 
 from __future__ import annotations
@@ -37,15 +41,17 @@ TCP_FRAME = "tcp"  # the URDF's end link: the TCP the wrench is expressed at
 
 @functools.lru_cache(maxsize=1)
 def panda_chain() -> pk.SerialChain:
-    """The Panda chain base -> tcp from sim.panda's URDF, float64 on the CPU (built once per process)."""
+    """The Panda chain base -> tcp from sim.panda's URDF, float64 on the CPU (built
+    once per process)."""
     return pk.build_serial_chain_from_urdf(panda.panda_urdf().encode(), TCP_FRAME).to(
         dtype=torch.float64
     )
 
 
 def external_joint_torques(q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
-    """J(q)^T w for every arm and sample: q (..., A, 7) rad, wrench (..., A, 6) [f; tau] (N, N*m) in the arm's base
-    frame at its TCP -> (..., A, 7) N*m, float64; one batched Jacobian call for all of them."""
+    """J(q)^T w for every arm and sample: q (..., A, 7) rad, wrench (..., A, 6) [f; tau] (N, N*m) in
+    the arm's base frame at its TCP -> (..., A, 7) N*m, float64; one batched Jacobian
+    call for all of them."""
     q, wrench = np.asarray(q, np.float64), np.asarray(wrench, np.float64)
     if q.shape[-1] != panda.N_JOINTS or wrench.shape[-1] != 6 or q.shape[:-1] != wrench.shape[:-1]:
         raise ValueError(
@@ -61,8 +67,9 @@ def external_joint_torques(q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
 
 
 def joint_torque_stream(episode) -> tuple[np.ndarray, np.ndarray]:
-    """An episode's external joint torques at its wrench timestamps: times (Nc,), torques (Nc, A, 7), each sample
-    from the wrench estimate and the joint positions of the same control tick (the latest q at or before it)."""
+    """An episode's external joint torques at its wrench timestamps: times (Nc,), torques (Nc, A,
+    7), each sample from the wrench estimate and the joint positions of the same control tick (the
+    latest q at or before it)."""
     wrench_time = np.asarray(episode["wrench/time"], np.float64)
     idx, _ = hold_index(np.asarray(episode["proprio/time"], np.float64), wrench_time)
     return wrench_time, external_joint_torques(

@@ -1,15 +1,17 @@
-"""The shuffling training DataLoader whose position is part of the checkpoint, so a resumed run sees the same batches.
+"""The shuffling training DataLoader whose position is part of the checkpoint, so a resumed run
+sees the same batches.
 
-    loader = ResumableLoader(dataset, batch_size=32, generator=torch.Generator().manual_seed(seed), collate_fn=...)
+    loader = ResumableLoader(dataset, batch_size=32, generator=torch.Generator().manual_seed(seed),
+        collate_fn=...)
 
 The order is exactly that of `DataLoader(dataset, shuffle=True, generator=generator)`: torch's
 RandomSampler drawing one `torch.randperm` per epoch from `generator` (and the loader drawing its
 base seed from it when an epoch starts). Lightning saves `state_dict()` with every checkpoint and
 calls `load_state_dict()` before resuming (its protocol for stateful loaders): the state is the
 generator's state when the current epoch started plus the number of batches served in it, and the
-resumed epoch replays that epoch's permutation from the first batch not yet served. Data-parallel (rank,
-world_size), each rank serves its share of the same permutation; Lightning must not replace the sampler
-(Trainer(use_distributed_sampler=False), as fdl.training sets it).
+resumed epoch replays that epoch's permutation from the first batch not yet served. Data-parallel
+(rank, world_size), each rank serves its share of the same permutation; Lightning must not replace
+the sampler (Trainer(use_distributed_sampler=False), as fdl.training sets it).
 """
 
 from __future__ import annotations
@@ -22,10 +24,10 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 
 class _OffsetRandomSampler(RandomSampler):
-    """RandomSampler whose next epoch starts `skip` samples into its permutation (once), and, data-parallel, one
-    rank's share of it: every rank draws the same permutation (the same seeded generator), padded by its first
-    samples to a multiple of world_size, and takes every world_size-th sample from its rank on, as torch's
-    DistributedSampler does."""
+    """RandomSampler whose next epoch starts `skip` samples into its permutation (once), and,
+    data-parallel, one rank's share of it: every rank draws the same permutation (the same seeded
+    generator), padded by its first samples to a multiple of world_size, and takes every
+    world_size-th sample from its rank on, as torch's DistributedSampler does."""
 
     def __init__(
         self, data: Dataset, generator: torch.Generator, rank: int = 0, world_size: int = 1

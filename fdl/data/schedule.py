@@ -1,11 +1,15 @@
-"""Asynchronous schedule replay (docs/architecture.md sec. 5, paper Sec. III-D): the cached reference each correction sees.
+"""Asynchronous schedule replay (docs/architecture.md sec. 5, paper Sec. III-D): the cached
+reference each correction sees.
 
-    cfg = ScheduleConfig(period_min_s=0.15, period_max_s=0.40, latency_mean_s=0.19, latency_extra_max_s=0.0, ...)
+    cfg = ScheduleConfig(period_min_s=0.15, period_max_s=0.40, latency_mean_s=0.19,
+        latency_extra_max_s=0.0, ...)
     sched = sample_schedule(frame_times (N,), episode_end_s, cfg, seed, image_hz=30.0) -> Schedule
-    sched.query_time (Q,) t_k   sched.ready_time (Q,) r_k   sched.query_frame (Q,)   sched.noise_seed (Q,)
+    sched.query_time (Q,) t_k   sched.ready_time (Q,) r_k   sched.query_frame (Q,)
+                                sched.noise_seed (Q,)
     sched.correction_time (M,) t   sched.selected_query (M,) k(t)   sched.timing_features() (M, 2)
     sched.noise(k, shape) -> eps_k (regenerated from the schedule seed and k)
-    np.savez(path, **sched.to_dict());  Schedule.from_dict(np.load(path))   # replayed identically every epoch
+    np.savez(path, **sched.to_dict());  Schedule.from_dict(np.load(path))
+        # replayed identically every epoch
 
 Timeline of one episode. Reference query k starts at an image frame time t_k (the first at the first
 frame), takes latency_k ~ clip(N(latency_mean, latency_jitter), latency_min) and is ready at
@@ -13,11 +17,11 @@ r_k = t_k + latency_k. With period_k ~ U(period_min, period_max) the next query 
 frame at or after max(t_k + period_k, r_k) (serial inference: one reference query in flight at a
 time, like the paper's ~5 Hz teacher) or t_k + period_k (serial=False: queries may overlap). Queries
 are drawn until no frame is left before the episode end. Correction times are the control ticks
-i / correction_hz (the absolute 100 Hz grid of the proprio/wrench streams, so S_t and F_t are samples,
-not interpolations) from the first ready time to the episode end, both inclusive. Each correction
-time t uses k(t) = the most recently STARTED query with r_k <= t (TIME_EPS tolerance); a later
-query that has started but is not ready yet is never used. Correction times before the first ready
-time are dropped (there is no reference to correct).
+i / correction_hz (the absolute 100 Hz grid of the proprio/wrench streams, so S_t and F_t are
+samples, not interpolations) from the first ready time to the episode end, both inclusive. Each
+correction time t uses k(t) = the most recently STARTED query with r_k <= t (TIME_EPS tolerance); a
+later query that has started but is not ready yet is never used. Correction times before the first
+ready time are dropped (there is no reference to correct).
 
 More: docs/training.md, "The schedule of stage 3".
 """
@@ -34,26 +38,30 @@ import torch
 from fdl.config.schema import ScheduleConfig
 from fdl.conventions.timing import TIME_EPS, timing_features
 
-# Schedule keys added after targets were first cached, with the value that reproduces the schedule without them:
-# a config at these values keys the same target cache as before they existed (fdl.targets.extract.cache_key).
+# Schedule keys added after targets were first cached, with the value that reproduces the schedule
+# without them: a config at these values keys the same target cache as before they existed
+# (fdl.targets.extract.cache_key).
 NEUTRAL_KEYS = {"latency_extra_max_s": 0.0}
 
 
 def schedule_spec(config: Mapping) -> dict:
-    """The schedule section as it keys cached targets: NEUTRAL_KEYS at their neutral value left out."""
+    """The schedule section as it keys cached targets: NEUTRAL_KEYS at their
+    neutral value left out."""
     return {
         k: v for k, v in dict(config).items() if not (k in NEUTRAL_KEYS and v == NEUTRAL_KEYS[k])
     }
 
 
-# --- timing helpers (numpy or torch) ------------------------------------------------------------------
+# --- timing helpers (numpy or torch) --------------------------------------------------------------
 
 
 def select_query(query_time, ready_time, times) -> np.ndarray:
-    """For each time t the index of the most recently started query with r_k <= t, or -1 if none is ready.
+    """For each time t the index of the most recently started query with r_k <= t, or
+    -1 if none is ready.
 
-    query_time (Q,) start times (non-decreasing), ready_time (Q,) = start + latency, times (M,) -> (M,) int64.
-    A query that started but is not ready at t is skipped in favour of the newest older one that is.
+    query_time (Q,) start times (non-decreasing), ready_time (Q,) = start + latency, times
+    (M,) -> (M,) int64. A query that started but is not ready at t is skipped in favour of the
+    newest older one that is.
     """
     start, ready = np.asarray(query_time, np.float64), np.asarray(ready_time, np.float64)
     t = np.atleast_1d(np.asarray(times, np.float64))
@@ -73,7 +81,7 @@ def select_query(query_time, ready_time, times) -> np.ndarray:
     return np.where(n_ready > 0, newest[np.maximum(n_ready - 1, 0)], -1).astype(np.int64)
 
 
-# --- the schedule -------------------------------------------------------------------------------------
+# --- the schedule ---------------------------------------------------------------------------------
 
 
 def query_noise_seed(seed: int | Sequence[int], k: int) -> int:
@@ -85,7 +93,8 @@ def query_noise_seed(seed: int | Sequence[int], k: int) -> int:
 
 @dataclass(eq=False)
 class Schedule:
-    """One episode's sampled timeline. Q reference queries, M correction times. Plain numpy arrays."""
+    """One episode's sampled timeline. Q reference queries, M correction times.
+    Plain numpy arrays."""
 
     seed: np.ndarray  # (S,) int64 entropy of the schedule's SeedSequence
     image_hz: float  # f_A, the chunk step rate used by the timing features
@@ -155,7 +164,8 @@ class Schedule:
         return torch.randn(tuple(shape), generator=g, dtype=dtype)
 
     def to_dict(self) -> dict[str, np.ndarray]:
-        """Plain arrays (np.savez / torch.save(weights_only) friendly); config fields as 'config_<name>'."""
+        """Plain arrays (np.savez / torch.save(weights_only) friendly); config fields
+        as 'config_<name>'."""
         out = {
             f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "config"
         }
@@ -165,7 +175,8 @@ class Schedule:
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Schedule:
-        """The inverse of to_dict; config fields a saved schedule predates (NEUTRAL_KEYS) take their defaults."""
+        """The inverse of to_dict; config fields a saved schedule predates (NEUTRAL_KEYS)
+        take their defaults."""
         names = [f.name for f in fields(ScheduleConfig)]
         missing = [
             k
@@ -205,10 +216,11 @@ def sample_schedule(
     seed: int | Sequence[int],
     image_hz: float = 30.0,
 ) -> Schedule:
-    """Sample one episode's schedule (see the module docstring). Deterministic in (frame_times, end, config, seed).
+    """Sample one episode's schedule (see the module docstring). Deterministic in
+    (frame_times, end, config, seed).
 
-    frame_times (N,) image frame times (s, increasing), episode_end_s the last time corrections may be
-    made (e.g. the last control sample), image_hz = f_A (data.image_hz) for the timing features.
+    frame_times (N,) image frame times (s, increasing), episode_end_s the last time corrections may
+    be made (e.g. the last control sample), image_hz = f_A (data.image_hz) for the timing features.
     An episode too short for its first query to become ready yields a schedule with M = 0.
     """
     frames = np.asarray(frame_times, np.float64)

@@ -1,18 +1,22 @@
 """Training windows of one episode, picked by timestamp (never by an assumed rate).
 
 For every image frame time t of an episode:
-  state S_t            TCP pose + gripper at t (position/gripper interpolated linearly, rotation by slerp)
+  state S_t            TCP pose + gripper at t (position/gripper interpolated
+                       linearly, rotation by slerp)
   force history F_t    samples of the force signal on the grid s_i = t - (T-1-i)/f_c, i = 0..T-1,
-                       T = round(T_F f_c) + 1, each the latest sample at or before s_i (causal zero-order
-                       hold); grid points before the first sample are left padding (mask False, value 0).
-                       The signal (model.force_signal) is the estimated TCP wrench (6 per arm) or the external
-                       joint torques J(q)^T w derived from it (7 per arm, fdl.data.joint_torques)
+                       T = round(T_F f_c) + 1, each the latest sample at or before s_i (causal
+                       zero-order hold); grid points before the first sample are left padding (mask
+                       False, value 0). The signal (model.force_signal) is the estimated TCP wrench
+                       (6 per arm) or the external joint torques J(q)^T w derived from it (7 per
+                       arm, fdl.data.joint_torques)
   action chunk         for j = 1..H the command in force at t_j = t + (j-1)/f_A (zero-order hold, as
-                       commands are piecewise constant), relative to S_t (fdl.conventions.layout); steps after
-                       the last command repeat it and are masked out
-  future force         with `future=True`: the force signal at the chunk's step times t_j (zero-order hold),
-                       the target of an auxiliary force prediction (TA-VLA's torque head); masked like the chunk
-  contact force        norm of the true contact force at t (for stratified analyses only, never an input)
+                       commands are piecewise constant), relative to S_t (fdl.conventions.layout);
+                       steps after the last command repeat it and are masked out
+  future force         with `future=True`: the force signal at the chunk's step times t_j
+                       (zero-order hold), the target of an auxiliary force prediction (TA-VLA's
+                       torque head); masked like the chunk
+  contact force        norm of the true contact force at t (for stratified analyses
+                       only, never an input)
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ from fdl.data.joint_torques import joint_torque_stream
 
 @dataclass
 class EpisodeWindows:
-    """All windows of one episode, unnormalized. N frames, A arms, T history samples, H chunk steps."""
+    """All windows of one episode, unnormalized. N frames, A arms, T history
+    samples, H chunk steps."""
 
     time: np.ndarray  # (N,) frame times
     images: np.ndarray  # (N, C, 3, S, S) uint8
@@ -67,7 +72,8 @@ def interpolate_pose(stream_time, pos, rot, gripper, query):
 
 
 def states_at(episode, times: np.ndarray):
-    """State at (N,) times: pos (N, A, 3), rot (N, A, 3, 3), gripper (N, A) and the packed vector (N, 10A)."""
+    """State at (N,) times: pos (N, A, 3), rot (N, A, 3, 3), gripper (N, A) and the
+    packed vector (N, 10A)."""
     pos, rot, grip = interpolate_pose(
         episode["proprio/time"],
         episode["proprio/tcp_pos"],
@@ -80,7 +86,8 @@ def states_at(episode, times: np.ndarray):
 
 
 def force_stream(episode, signal: str = "wrench") -> tuple[np.ndarray, np.ndarray]:
-    """An episode's force signal (model.force_signal) over the whole episode: times (Nc,), values (Nc, A, D)."""
+    """An episode's force signal (model.force_signal) over the whole episode: times (Nc,),
+    values (Nc, A, D)."""
     if signal == "wrench":
         return episode["wrench/time"], episode["wrench/estimated"]
     if signal == "joint_torque":
@@ -91,7 +98,8 @@ def force_stream(episode, signal: str = "wrench") -> tuple[np.ndarray, np.ndarra
 def causal_histories(
     stream_time: np.ndarray, stream: np.ndarray, times: np.ndarray, history_s: float, rate_hz: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Causal histories of a (Nc, A, D) stream at (N,) times: values (N, T, AD) (0 where padded) and mask (N, T)."""
+    """Causal histories of a (Nc, A, D) stream at (N,) times: values (N, T, AD) (0 where
+    padded) and mask (N, T)."""
     grid = history_grid(times, history_s, rate_hz)
     idx, valid = hold_index(stream_time, grid)
     valid &= grid >= stream_time[0] - TIME_EPS
@@ -99,7 +107,8 @@ def causal_histories(
 
 
 def wrench_histories(episode, times: np.ndarray, history_s: float, rate_hz: float):
-    """Causal estimated-wrench histories at (N,) times: values (N, T, 6A) (0 where padded) and mask (N, T)."""
+    """Causal estimated-wrench histories at (N,) times: values (N, T, 6A) (0 where
+    padded) and mask (N, T)."""
     return causal_histories(*force_stream(episode), times, history_s, rate_hz)
 
 
@@ -116,7 +125,8 @@ def demonstrated_chunks(
     horizon: int,
     image_hz: float,
 ):
-    """Commands in force at t + (j-1)/f_A, j = 1..horizon, relative to the given states: (N, H, 10A), mask (N, H)."""
+    """Commands in force at t + (j-1)/f_A, j = 1..horizon, relative to the given states: (N, H,
+    10A), mask (N, H)."""
     action_time = episode["action/time"]
     steps = chunk_step_times(times, horizon, image_hz)
     idx, _ = hold_index(action_time, steps)
@@ -150,7 +160,8 @@ def episode_windows(
     force_signal: str = "wrench",
     future: bool = False,
 ) -> EpisodeWindows:
-    """Build every frame's window of one `sim.dataset.Episode` (`future`: with the future force signal)."""
+    """Build every frame's window of one `sim.dataset.Episode` (`future`: with the
+    future force signal)."""
     t = np.asarray(episode["images/time"], float)
     images = np.stack([episode[f"images/{c}"] for c in cameras], axis=1).transpose(0, 1, 4, 2, 3)
     pos, rot, _, state = states_at(episode, t)

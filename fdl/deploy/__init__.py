@@ -1,4 +1,5 @@
-"""Asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E): reference cache and executor.
+"""Asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E):
+reference cache and executor.
 
 Simulator-free: the loop that drives a simulator (or a robot) passes the clock in. See
 fdl.deploy.executor for the contract (pairing, validity, clipping, variants).

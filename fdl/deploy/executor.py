@@ -1,17 +1,22 @@
-"""The executor of asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E), simulator-free.
+"""The executor of asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper
+Sec. III-E), simulator-free.
 
     ex = Executor(ExecutorConfig(use_delay_correction=False, ...), normalizer, n_arms=A)
-    ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context), ready_time=r_k) -> reference id
+    ex.submit_reference(Reference(chunk, pos_k, rot_k, t_k, context), ready_time=r_k)
+        -> reference id
     q = ex.start_student_query(t)          -> StudentQuery | None (None while no reference is ready)
-        q.inputs: {"context": Prefix (1, N, d_E), "reference": (1, K, 9A), "timing": (1, 2)} for the student;
+        q.inputs: {"context": Prefix (1, N, d_E), "reference": (1, K, 9A), "timing": (1, 2)}
+            for the student;
         the loop adds the normalized state S_t (1, 10A) and the wrench history (1, T, 6A) + mask
     ex.complete_student_query(q.id, (dF_hat, dD_hat) each (K, 9A) or (1, K, 9A), ready_time) -> bool
-    ex.command(t) -> Command(pos (A, 3), rot (A, 3, 3), gripper (A,), source, reference_id, query_id, step,
-                             composition, cache_age_s, beyond_range) | None
-                     (composition: the clipped correction parts it executed; cache_age_s: the age t_s - t_k its
-                      student query was given; beyond_range: older than the student's trained ages)
-    commands([ex, ...], [t, ...])          -> each executor's command(t), the poses of a lockstep batch converted
-                                              in one call (bit for bit each one's own)
+    ex.command(t) -> Command(pos (A, 3), rot (A, 3, 3), gripper (A,), source, reference_id,
+                             query_id, step, composition, cache_age_s, beyond_range) | None
+                     (composition: the clipped correction parts it executed; cache_age_s: the
+                      age t_s - t_k its student query was given; beyond_range: older than the
+                      student's trained ages)
+    commands([ex, ...], [t, ...])          -> each executor's command(t), the poses of a lockstep
+                                              batch converted in one call (bit for bit each
+                                              one's own)
 
 Its rules (references, student queries, validity, the command, clipping, stale references, flags):
 docs/evaluation.md, "The executor".
@@ -53,13 +58,15 @@ CLIP_KEYS = (
 class ExecutorConfig:
     """How deployment composes commands; validated at construction (see the module doc).
 
-    The flags come from the methods table (fdl.methods), the bounds from the `deploy` section, f_A from `data`
-    and K from `student`, with the schema's defaults (from_run_config reads them from a run config)."""
+    The flags come from the methods table (fdl.methods), the bounds from the `deploy` section, f_A
+    from `data` and K from `student`, with the schema's defaults (from_run_config reads them
+    from a run config)."""
 
     use_force_correction: bool = True
     use_delay_correction: bool = True
     direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
-    prediction: str = "corrections"  # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
+    # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
+    prediction: str = "corrections"
     clip_translation_mm: float = (
         DeployConfig.clip_translation_mm
     )  # per arm, each of dF_hat and dD_hat (math.inf: off)
@@ -93,11 +100,13 @@ class ExecutorConfig:
                 )
         if self.stale_reference not in STALE_REFERENCE_RULES:
             raise ValueError(
-                f"executor.stale_reference={self.stale_reference!r} is not one of {STALE_REFERENCE_RULES}"
+                f"executor.stale_reference={self.stale_reference!r} is not one of "
+                f"{STALE_REFERENCE_RULES}"
             )
         if math.isnan(self.trained_max_age_s) or self.trained_max_age_s <= 0:
             raise ValueError(
-                f"executor.trained_max_age_s must be > 0 (math.inf: no bound), got {self.trained_max_age_s}"
+                "executor.trained_max_age_s must be > 0 (math.inf: no bound), got "
+                f"{self.trained_max_age_s}"
             )
         if not (math.isfinite(self.image_hz) and self.image_hz > 0):
             raise ValueError(f"executor.image_hz must be finite and > 0, got {self.image_hz}")
@@ -112,19 +121,21 @@ class ExecutorConfig:
             self.use_force_correction and self.use_delay_correction
         ):
             raise ValueError(
-                f"executor.prediction={self.prediction} executes one predicted total correction; it "
-                "has no separate corrections to switch off"
+                f"executor.prediction={self.prediction} executes one predicted total correction; "
+                "it has no separate corrections to switch off"
             )
 
     @property
     def uses_student(self) -> bool:
-        """Whether student results are executed (False for direct_chunks and with both corrections off)."""
+        """Whether student results are executed (False for direct_chunks and with both
+        corrections off)."""
         return not self.direct_chunks and (self.use_force_correction or self.use_delay_correction)
 
     @classmethod
     def from_run_config(cls, cfg, **flags) -> ExecutorConfig:
-        """The bounds, stale rule, f_A and K of a run config (deploy.clip_*, deploy.stale_reference, data.image_hz,
-        student.K) with these flags; trained_max_age_s comes from the student (fdl.deploy.policy)."""
+        """The bounds, stale rule, f_A and K of a run config (deploy.clip_*, deploy.stale_reference,
+        data.image_hz, student.K) with these flags; trained_max_age_s comes from the student
+        (fdl.deploy.policy)."""
         return cls(
             **flags,
             **{k: float(cfg.deploy[k]) for k in CLIP_KEYS},
@@ -149,7 +160,8 @@ def step_times(start_time: float, k_steps: int, image_hz: float) -> list[float]:
 
 @dataclass(eq=False)
 class StudentQuery:
-    """One student query: started at t_s, paired with `reference` for good, result for t_j = t_s + (j-1)/f_A."""
+    """One student query: started at t_s, paired with `reference` for good, result for
+    t_j = t_s + (j-1)/f_A."""
 
     id: int
     start_time: float  # t_s = t_1
@@ -180,7 +192,8 @@ class StudentQuery:
         return self.start_time + self.k_steps / self.image_hz
 
     def step_at(self, t: float) -> int | None:
-        """Active step j (1-based) at t: the latest t_j <= t (TIME_EPS tolerance), or None if expired."""
+        """Active step j (1-based) at t: the latest t_j <= t (TIME_EPS tolerance),
+        or None if expired."""
         j0 = chunk_step(t, self.start_time, self.image_hz)
         return j0 + 1 if j0 < self.k_steps else None
 
@@ -212,7 +225,9 @@ class Command:
     pos: torch.Tensor  # (A, 3) float64
     rot: torch.Tensor  # (A, 3, 3) float64, orthonormal (Gram-Schmidt)
     gripper: torch.Tensor  # (A,) float64
-    source: str  # "student" (a student result's step) | "reference" (the reference alone) | "held" (stale rule hold)
+    # "student" (a student result's step) | "reference" (the reference
+    # alone) | "held" (stale rule hold)
+    source: str
     reference_id: int  # the reference whose S_k converted the command
     reference_time: float  # where the reference was evaluated: t_j (student) or t (reference alone)
     query_id: int | None = None  # student query (source "student")
@@ -228,12 +243,13 @@ class Command:
     )
 
 
-# Most corrections lie well within both bounds, and then clipping returns them as they are (through the same tensor
-# operations). CorrectionClip first decides that on Python floats, bound by bound (_moves_within, _turns_within), and
-# computes on tensors only a bound that may act: the translation norm and the turn angle agree with the tensor
-# figures of `magnitude` to ~1e-13 (tests/test_executor.py), so a figure below its bound by the relative margin below
-# means the tensor figure is below it too; anything closer to a bound takes the tensor path, which decides as it
-# always did. The outcome is bit for bit the tensor path's in every case.
+# Most corrections lie well within both bounds, and then clipping returns them as they are (through
+# the same tensor operations). CorrectionClip first decides that on Python floats, bound by bound
+# (_moves_within, _turns_within), and computes on tensors only a bound that may act: the translation
+# norm and the turn angle agree with the tensor figures of `magnitude` to ~1e-13
+# (tests/test_executor.py), so a figure below its bound by the relative margin below means the
+# tensor figure is below it too; anything closer to a bound takes the tensor path, which decides as
+# it always did. The outcome is bit for bit the tensor path's in every case.
 _SCREEN_MARGIN = 1e-9
 
 
@@ -243,8 +259,8 @@ def _moves_within(c: list[float], translation_mm: float) -> bool:
 
 
 def _turns_within(c: list[float], r: list[float], rotation_deg: float) -> bool:
-    """Whether a correction (9 raw floats of one arm) on raw reference pose r clearly stays within the rotation
-    bound."""
+    """Whether a correction (9 raw floats of one arm) on raw reference pose r clearly stays within
+    the rotation bound."""
     if math.isinf(rotation_deg):
         return True
     limit = rotation_deg * (1.0 - _SCREEN_MARGIN)
@@ -252,9 +268,10 @@ def _turns_within(c: list[float], r: list[float], rotation_deg: float) -> bool:
 
 
 def _turn_deg_bound(r6: list[float], c6: list[float]) -> float:
-    """An upper bound (deg) on the turn between the Gram-Schmidt rotations of r6 and r6 + c6, from first principles:
-    |b1' - b1| <= e1 = 2|d1|/|a1|, |b2' - b2| <= e2 = 2 (2|d2| + 2|a2| e1) / |a2 - (b1.a2) b1|, |b3' - b3| <= e1 + e2,
-    and |R' - R|_F = 2 sqrt(2) sin(angle / 2); inf where it says nothing."""
+    """An upper bound (deg) on the turn between the Gram-Schmidt rotations of r6 and r6 + c6,
+    from first principles:
+    |b1' - b1| <= e1 = 2|d1|/|a1|, |b2' - b2| <= e2 = 2 (2|d2| + 2|a2| e1) / |a2 - (b1.a2) b1|,
+    |b3' - b3| <= e1 + e2, and |R' - R|_F = 2 sqrt(2) sin(angle / 2); inf where it says nothing."""
     a1, a2, d1, d2 = r6[:3], r6[3:], c6[:3], c6[3:]
     n1, n2 = math.hypot(*a1), math.hypot(*a2)
     if n1 < 1e-6:
@@ -270,8 +287,9 @@ def _turn_deg_bound(r6: list[float], c6: list[float]) -> float:
 
 
 def _turn_deg(r6: list[float], c6: list[float]) -> float:
-    """The geodesic angle (deg) between the Gram-Schmidt rotations of the 6D columns r6 and r6 + c6, in Python
-    floats (the figure `magnitude` computes on tensors); inf where a column is near zero."""
+    """The geodesic angle (deg) between the Gram-Schmidt rotations of the 6D columns r6 and r6 + c6,
+    in Python floats (the figure `magnitude` computes on tensors); inf where a
+    column is near zero."""
     rot_a, rot_b = _gram_schmidt(r6), _gram_schmidt([x + y for x, y in zip(r6, c6, strict=True)])
     if rot_a is None or rot_b is None:
         return math.inf
@@ -286,7 +304,8 @@ def _turn_deg(r6: list[float], c6: list[float]) -> float:
 
 
 def _gram_schmidt(six: list[float]) -> list[list[float]] | None:
-    """The columns [b1, b2, b3] of six_d_to_matrix for one 6-vector of floats, None if a column is near zero."""
+    """The columns [b1, b2, b3] of six_d_to_matrix for one 6-vector of floats, None if a
+    column is near zero."""
     a1, a2 = six[:3], six[3:]
     n1 = math.hypot(*a1)
     if n1 < 1e-6:
@@ -310,10 +329,12 @@ def _gram_schmidt(six: list[float]) -> list[list[float]] | None:
 
 
 class CorrectionClip:
-    """Per-arm physical bounds on pose corrections (see Clipping in the module doc); float64 throughout.
+    """Per-arm physical bounds on pose corrections (see Clipping in the module
+    doc); float64 throughout.
 
-    clip = CorrectionClip(pose_mean (9A,), pose_std (9A,), n_arms)   # the normalizer's pose channels
-    mm (A,), deg (A,) = clip.magnitude(c (9A,), r (9A,))   # what correction c applies to reference pose r
+    clip = CorrectionClip(pose_mean (9A,), pose_std (9A,), n_arms)  # the normalizer's pose channels
+    mm (A,), deg (A,) = clip.magnitude(c (9A,), r (9A,))
+        # what correction c applies to reference pose r
     c' (9A,) = clip(c, r, translation_mm, rotation_deg)    # within both bounds, arm by arm
     """
 
@@ -326,7 +347,8 @@ class CorrectionClip:
         return (c * self.std).view(shape), (r * self.std + self.mean).view(shape)
 
     def magnitude(self, c: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Translation (mm) and rotation (deg) that correction c applies to reference pose r, per arm: (A,), (A,)."""
+        """Translation (mm) and rotation (deg) that correction c applies to reference pose r,
+        per arm: (A,), (A,)."""
         raw_c, raw_r = self._raw(c, r)
         angle = rotation_angle(
             six_d_to_matrix(raw_r[:, 3:]), six_d_to_matrix(raw_r[:, 3:] + raw_c[:, 3:])
@@ -361,8 +383,9 @@ class CorrectionClip:
         deg: torch.Tensor,
         rotation_deg: float,
     ) -> None:
-        """Replace the rotation columns of `out` (A, 9) for each arm whose turn deg (A,) exceeds the bound by the
-        rotation on the geodesic from R(raw_r) to R(raw_r + raw_c) at exactly the bound (minus raw_r)."""
+        """Replace the rotation columns of `out` (A, 9) for each arm whose turn deg (A,) exceeds the
+        bound by the rotation on the geodesic from R(raw_r) to R(raw_r + raw_c) at exactly the
+        bound (minus raw_r)."""
         for arm in torch.nonzero(deg > rotation_deg).flatten().tolist():
             r0 = six_d_to_matrix(raw_r[arm, 3:])
             turn = Rotation.from_matrix(
@@ -375,7 +398,8 @@ class CorrectionClip:
 
 
 class Executor:
-    """The deployment executor: reference cache, student queries and commands on an explicit clock."""
+    """The deployment executor: reference cache, student queries and commands on
+    an explicit clock."""
 
     def __init__(
         self, config: ExecutorConfig | Mapping | None, normalizer: Normalizer, n_arms: int
@@ -427,14 +451,16 @@ class Executor:
 
     # --- references -------------------------------------------------------------------------------
     def submit_reference(self, reference: Reference, ready_time: float) -> int:
-        """Cache a reference query (started at reference.query_time) usable from ready_time on; returns its id."""
+        """Cache a reference query (started at reference.query_time) usable from ready_time
+        on; returns its id."""
         if self.uses_student and reference.context is None:
             raise ValueError(
                 "this executor runs a student: a reference needs its pooled prefix as context"
             )
         if reference.chunk.shape[-1:] != (PER_ARM * self.n_arms,):
             raise ValueError(
-                f"Reference.chunk must be (H, {PER_ARM * self.n_arms}), got {tuple(reference.chunk.shape)}"
+                f"Reference.chunk must be (H, {PER_ARM * self.n_arms}), got "
+                f"{tuple(reference.chunk.shape)}"
             )
         return self.references.submit(reference, ready_time)
 
@@ -444,7 +470,8 @@ class Executor:
 
     # --- student queries --------------------------------------------------------------------------
     def start_student_query(self, t_start: float) -> StudentQuery | None:
-        """Start a student query at t_start, paired with the reference latest at t_start (None if there is none)."""
+        """Start a student query at t_start, paired with the reference latest at t_start (None
+        if there is none)."""
         if not self.uses_student:
             raise RuntimeError(
                 f"this executor runs no student (direct_chunks={self.config.direct_chunks}, "
@@ -479,8 +506,9 @@ class Executor:
     def complete_student_query(self, query_id: int, result, ready_time: float) -> bool:
         """Store the student's (dF_hat, dD_hat), usable from ready_time on.
 
-        Each of shape (K, 9A) or (1, K, 9A). Returns False (and stores nothing) when the query was already
-        dropped because its steps expired or a newer result superseded it; an id never issued is a KeyError.
+        Each of shape (K, 9A) or (1, K, 9A). Returns False (and stores nothing) when the query was
+        already dropped because its steps expired or a newer result superseded it; an id never
+        issued is a KeyError.
         """
         query_id = int(query_id)
         if query_id < 0 or query_id >= self._next_query:
@@ -493,7 +521,8 @@ class Executor:
         ready_time = float(ready_time)
         if not math.isfinite(ready_time) or ready_time < query.start_time - TIME_EPS:
             raise ValueError(
-                f"ready_time {ready_time} must be finite and >= the query's start {query.start_time}"
+                f"ready_time {ready_time} must be finite and >= the query's start "
+                f"{query.start_time}"
             )
         if ready_time < self.now - TIME_EPS:
             raise ValueError(f"ready_time {ready_time} lies before the current time {self.now}")
@@ -506,7 +535,8 @@ class Executor:
                 x = x[0]
             if tuple(x.shape) != shape:
                 raise ValueError(
-                    f"student result {name} must be {shape} (or batch 1 of it), got {tuple(x.shape)}"
+                    f"student result {name} must be {shape} (or batch 1 of it), got "
+                    f"{tuple(x.shape)}"
                 )
             if not bool(torch.isfinite(x).all()):
                 raise ValueError(f"student result {name} of query {query_id} contains NaN or inf")
@@ -520,11 +550,13 @@ class Executor:
 
     # --- commands ---------------------------------------------------------------------------------
     def _active(self, t: float) -> tuple[StudentQuery, int] | None:
-        """The most recently started valid result at t and its active step; drops queries never usable again."""
+        """The most recently started valid result at t and its active step; drops queries
+        never usable again."""
         for qid in sorted(self._queries, reverse=True):
             query = self._queries[qid]
             if query.valid_at(t):
-                # older queries have earlier steps: they expire no later than this one, so never win again
+                # older queries have earlier steps: they expire no later than this
+                # one, so never win again
                 self._queries = {i: q for i, q in self._queries.items() if i >= qid}
                 return query, query.step_at(t)
         self._queries = {
@@ -540,8 +572,8 @@ class Executor:
         return to_absolute(ref.state_pos, ref.state_rot, self._raw_action(vec), self.n_arms)
 
     def _composition(self, query: StudentQuery, j: int, reference: torch.Tensor) -> Composition:
-        """The clipped corrections of step j (1-based) of a completed query on its reference pose (9A,) at t_j (see
-        Clipping in the module doc)."""
+        """The clipped corrections of step j (1-based) of a completed query on its reference pose
+        (9A,) at t_j (see Clipping in the module doc)."""
         cfg, clip = self.config, self.clip
         d_force, d_delay = query.result[0][j - 1], query.result[1][j - 1]
         force = delay = None
@@ -564,7 +596,8 @@ class Executor:
         return Composition(reference, force, delay, total)
 
     def _compose(self, query: StudentQuery, j: int) -> _Composed:
-        """Step j of a completed query up to its absolute pose: the clipped corrections and the raw vector."""
+        """Step j of a completed query up to its absolute pose: the clipped corrections
+        and the raw vector."""
         vec = query.reference_steps[
             j - 1
         ].clone()  # interpolate_chunk_at(ref.chunk, ref.query_time, t_j) to the bit
@@ -575,8 +608,8 @@ class Executor:
     def _finish(
         self, step: _Composed, pos: torch.Tensor, rot: torch.Tensor, gripper: torch.Tensor
     ) -> Command:
-        """The command of a composed step from its absolute pose (A, 3), (A, 3, 3) and gripper (A,); held until the
-        active step changes."""
+        """The command of a composed step from its absolute pose (A, 3), (A, 3, 3) and gripper (A,);
+        held until the active step changes."""
         query, j = step.query, step.step
         t_j = query.step_times[j - 1]
         cmd = Command(
@@ -598,7 +631,8 @@ class Executor:
     def _reference_alone(
         self, ref: CachedReference, t: float, query: StudentQuery | None = None
     ) -> Command:
-        """The reference interpolated at t (held past its end), re-expressed with its S_k; tagged with `query`."""
+        """The reference interpolated at t (held past its end), re-expressed with its S_k;
+        tagged with `query`."""
         vec = interpolate_chunk_at(ref.chunk, ref.query_time, t, self.config.image_hz)
         pos, rot, gripper = self._absolute(ref, vec)
         if query is None:
@@ -615,7 +649,8 @@ class Executor:
         )
 
     def _stale(self, t: float, query: StudentQuery, ref: CachedReference) -> Command:
-        """The command replacing a beyond-range result under stale_reference = reference_alone | hold."""
+        """The command replacing a beyond-range result under
+        stale_reference = reference_alone | hold."""
         if self.config.stale_reference == "hold" and self._last is not None:
             return replace(
                 self._last, source="held", cache_age_s=query.cache_age_s, beyond_range=True
@@ -623,11 +658,13 @@ class Executor:
         return self._reference_alone(ref, t, query)
 
     def command(self, t: float) -> Command | None:
-        """The absolute command at t (see the module doc), or None when no reference is ready yet."""
+        """The absolute command at t (see the module doc), or None when no
+        reference is ready yet."""
         return commands([self], [t])[0]
 
     def _begin(self, t: float) -> Command | _Composed | None:
-        """command(t), or the newly composed student step it executes, whose absolute pose `commands` converts."""
+        """command(t), or the newly composed student step it executes, whose absolute pose
+        `commands` converts."""
         t = float(t)
         ref = self.references.latest(t)  # advances the clock (and checks it)
         active = self._active(t) if self.uses_student else None
@@ -645,7 +682,8 @@ class Executor:
 
 @dataclass(frozen=True, eq=False)
 class _Composed:
-    """A student step composed up to its absolute pose: `raw` (10A,) the de-normalized relative action."""
+    """A student step composed up to its absolute pose: `raw` (10A,) the
+    de-normalized relative action."""
 
     executor: Executor
     query: StudentQuery
@@ -655,8 +693,9 @@ class _Composed:
 
 
 def commands(executors: list[Executor], times: list[float]) -> list[Command | None]:
-    """Executor.command(t) of each executor at its time, the newly composed student steps of them all converted to
-    absolute poses in one call (to_absolute on a stack of rows: each row's figures are those of its own call).
+    """Executor.command(t) of each executor at its time, the newly composed student steps of them
+    all converted to absolute poses in one call (to_absolute on a stack of rows: each row's figures
+    are those of its own call).
 
     The executors control arms of the same count (replicas of one policy's executor)."""
     if len({ex.n_arms for ex in executors}) > 1:

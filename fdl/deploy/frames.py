@@ -1,14 +1,17 @@
-"""Camera frames drawn only when read: an evaluation renders the frames its teacher queries (and videos) use.
+"""Camera frames drawn only when read: an evaluation renders the frames its teacher
+queries (and videos) use.
 
-    env = on_demand_frames(make_env(task, cameras=True, config=...))   # the same env, frames deferred
+    env = on_demand_frames(make_env(task, cameras=True, config=...))
+        # the same env, frames deferred
 
-A sim Env renders every camera on every frame tick (30 Hz), but a teacher query reads one frame in six (the
-0.19 s latency puts the next query six frames later) and nothing else reads them. on_demand_frames puts a
-stand-in for the env's camera rig (sim.cameras.CameraRig): frames fall due on the rig's own schedule
-(obs["images"] is present on exactly the same ticks, with the same camera names), but each is drawn by the
-rig when the observation's images are first read, from the simulator state of that tick, so it is the frame
-the env would have drawn. Reading it after the env has stepped on is an error. Rendering changes nothing in
-the simulation, so outcomes and traces are those of the eager env (tests/test_agent.py).
+A sim Env renders every camera on every frame tick (30 Hz), but a teacher query reads one frame in
+six (the 0.19 s latency puts the next query six frames later) and nothing else reads them.
+on_demand_frames puts a stand-in for the env's camera rig (sim.cameras.CameraRig): frames fall due
+on the rig's own schedule (obs["images"] is present on exactly the same ticks, with the same camera
+names), but each is drawn by the rig when the observation's images are first read, from the
+simulator state of that tick, so it is the frame the env would have drawn. Reading it after the env
+has stepped on is an error. Rendering changes nothing in the simulation, so outcomes and traces are
+those of the eager env (tests/test_agent.py).
 """
 
 from __future__ import annotations
@@ -50,7 +53,8 @@ class DeferredFrames(Mapping):
 
 
 class _DeferredRig:
-    """Stands in for an Env's CameraRig (due / render / reset / close): the rig's schedule, deferred frames."""
+    """Stands in for an Env's CameraRig (due / render / reset / close): the rig's
+    schedule, deferred frames."""
 
     def __init__(self, rig, env):
         self.rig, self.env, self.names = rig, env, rig.names
@@ -61,7 +65,8 @@ class _DeferredRig:
         self.rig.reset()
 
     def due(self, tick: int) -> bool:
-        """Frame k is due on the first control tick at or after k / rate (sim.cameras.CameraRig.due)."""
+        """Frame k is due on the first control tick at or after k / rate
+        (sim.cameras.CameraRig.due)."""
         return tick >= math.ceil(self._next_frame * self.rig.control_hz / self.rig.rate_hz - 1e-9)
 
     def render(self, data) -> DeferredFrames:
@@ -73,7 +78,8 @@ class _DeferredRig:
 
 
 def on_demand_frames(env):
-    """`env` with its camera frames drawn only when read (see the module doc); an env without cameras unchanged."""
+    """`env` with its camera frames drawn only when read (see the module doc); an env without
+    cameras unchanged."""
     rig = getattr(env, "cameras", None)
     if rig is not None and not isinstance(rig, _DeferredRig):
         env.cameras = _DeferredRig(rig, env)

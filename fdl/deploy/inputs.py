@@ -1,16 +1,20 @@
 """The inputs of the deployed networks, built from the loop's observations as training builds them.
 
-    h = WrenchHistory(history_s=0.1, rate_hz=100.0, n_arms=A)   # the causal wrench history F_t (see the class)
-    h = force_history(signal, history_s, rate_hz, n_arms)        # of model.force_signal: WrenchHistory or
-                                                                 # JointTorqueHistory (TA-VLA's J(q)^T w)
-    state_vector(obs) -> (1, 10A) float32 absolute state;  image_batch(obs, cameras, size) -> (1, C, 3, S, S) uint8
+    h = WrenchHistory(history_s=0.1, rate_hz=100.0, n_arms=A)
+        # the causal wrench history F_t (see the class)
+    h = force_history(signal, history_s, rate_hz, n_arms)  # of model.force_signal: WrenchHistory or
+                                                           # JointTorqueHistory (TA-VLA's J(q)^T w)
+    state_vector(obs) -> (1, 10A) float32 absolute state;
+    image_batch(obs, cameras, size) -> (1, C, 3, S, S) uint8
     reference_noise(seed, k, (H, Da)) -> eps_k (1, H, Da) of reference query k of a trial
-    wrench_input_max(normalizer, force (B, T, Dw), mask (B, T)) -> per row, the largest physical component received
+    wrench_input_max(normalizer, force (B, T, Dw), mask (B, T))
+        -> per row, the largest physical component received
 
-The wrench history uses the grid and the normalization of training (fdl.conventions.timing.history_grid /
-hold_index, T = round(T_F f_c) + 1 samples, oldest first, causal zero-order hold, left padding masked, then
-Normalizer.normalize_wrench_history). A measured-zero history is fdl.conventions.normalizer.measured_zero_history.
-The loop feeds every observation to `history.observe(t, obs)`.
+The wrench history uses the grid and the normalization of training
+(fdl.conventions.timing.history_grid / hold_index, T = round(T_F f_c) + 1 samples, oldest first,
+causal zero-order hold, left padding masked, then Normalizer.normalize_wrench_history). A
+measured-zero history is fdl.conventions.normalizer.measured_zero_history. The loop feeds every
+observation to `history.observe(t, obs)`.
 """
 
 from __future__ import annotations
@@ -29,16 +33,20 @@ from fdl.data.schedule import query_noise_seed
 
 
 class WrenchHistory:
-    """The causal estimated-wrench history of training (fdl.data.windows) from samples streamed at the control rate.
+    """The causal estimated-wrench history of training (fdl.data.windows) from samples streamed
+    at the control rate.
 
         h = WrenchHistory(history_s=0.1, rate_hz=100.0, n_arms=A)
         h.append(t, obs["wrench"] (A, 6))              # every control tick, in time order
         h2.load(h.snapshot())                          # h2 (same settings) now answers as h does
-        values (T, 6A) float32, mask (T,) bool = h.raw(t)   # == fdl.data.windows.wrench_histories at t
-        force (1, T, 6A), mask (1, T) = h.normalized(t, normalizer)   # normalize_wrenches(values) * mask
+        values (T, 6A) float32, mask (T,) bool = h.raw(t)
+            # == fdl.data.windows.wrench_histories at t
+        force (1, T, 6A), mask (1, T) = h.normalized(t, normalizer)
+            # normalize_wrenches(values) * mask
 
-    Only the last T + 8 samples are kept: exact as long as samples come at least at the grid rate (the loop
-    appends one per control tick). Grid points before the first sample of the episode are padding.
+    Only the last T + 8 samples are kept: exact as long as samples come at least at the grid rate
+    (the loop appends one per control tick). Grid points before the first sample of the
+    episode are padding.
     """
 
     width = WRENCH_PER_ARM  # channels per arm of a history step
@@ -80,8 +88,9 @@ class WrenchHistory:
         self._values.append(w.copy())
 
     def snapshot(self) -> dict[str, np.ndarray]:
-        """The kept samples: times (n,) float64, values (n, A, 6) float64 and the episode's first sample time first
-        () (NaN before any); `load` on a history of the same settings makes it answer exactly as this one does."""
+        """The kept samples: times (n,) float64, values (n, A, 6) float64 and the episode's first
+        sample time first () (NaN before any); `load` on a history of the same settings makes it
+        answer exactly as this one does."""
         values = np.stack(self._values) if self._values else np.zeros((0, self.n_arms, 6))
         first = np.nan if self._first is None else self._first
         return {
@@ -91,14 +100,15 @@ class WrenchHistory:
         }
 
     def load(self, snapshot: dict[str, np.ndarray]) -> None:
-        """Replace the samples by a `snapshot` (of another process's history, e.g. a teacher query's)."""
+        """Replace the samples by a `snapshot` (of another process's history, e.g. a
+        teacher query's)."""
         times, values, first = (
             np.asarray(snapshot[k], np.float64) for k in ("times", "values", "first")
         )
         if times.ndim != 1 or values.shape != (times.size, self.n_arms, 6) or first.shape != ():
             raise ValueError(
-                f"a wrench history snapshot holds times (n,), values (n, {self.n_arms}, 6) and first (), "
-                f"got {times.shape}, {values.shape} and {first.shape}"
+                f"a wrench history snapshot holds times (n,), values (n, {self.n_arms}, 6) and "
+                f"first (), got {times.shape}, {values.shape} and {first.shape}"
             )
         self.reset()
         for t, w in zip(times.tolist(), values, strict=True):
@@ -106,7 +116,8 @@ class WrenchHistory:
         self._first = None if np.isnan(first) else float(first)
 
     def raw(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(T, DA) float32 unnormalized history at t (0 where padded) and its mask (T,) bool, D = `width`."""
+        """(T, DA) float32 unnormalized history at t (0 where padded) and its mask (T,)
+        bool, D = `width`."""
         grid = history_grid(np.array([float(t)]), self.history_s, self.rate_hz)[0]
         if not self._times:
             return np.zeros((self.length, self.width * self.n_arms), np.float32), np.zeros(
@@ -124,26 +135,31 @@ class WrenchHistory:
         return (values * valid[:, None]).astype(np.float32), valid
 
     def _signal(self, idx: np.ndarray) -> np.ndarray:
-        """(T, A, width) the history's signal at the kept samples `idx` (T,): here the wrenches themselves."""
+        """(T, A, width) the history's signal at the kept samples `idx` (T,): here the
+        wrenches themselves."""
         return np.stack(self._values)[idx]
 
     def normalized(self, t: float, normalizer: Normalizer) -> tuple[torch.Tensor, torch.Tensor]:
-        """(1, T, DA) normalized history (0 where padded) and mask (1, T), as stage 3 builds them."""
+        """(1, T, DA) normalized history (0 where padded) and mask (1, T), as
+        stage 3 builds them."""
         values, mask = (torch.from_numpy(x)[None] for x in self.raw(t))
         with torch.no_grad():
             return normalizer.normalize_wrench_history(values, mask), mask
 
 
 class JointTorqueHistory(WrenchHistory):
-    """TA-VLA's input: the causal history of the external joint torques tau = J(q)^T w (fdl.data.joint_torques).
+    """TA-VLA's input: the causal history of the external joint torques tau = J(q)^T w
+    (fdl.data.joint_torques).
 
         h = JointTorqueHistory(history_s=0.1, rate_hz=100.0, n_arms=A)
-        h.append(t, obs["wrench"] (A, 6), obs["q"] (A, 7))   # or h.observe(t, obs), every control tick
-        values (T, 7A), mask (T,) = h.raw(t)   # == fdl.data.windows.causal_histories of the episode's torque stream
+        h.append(t, obs["wrench"] (A, 6), obs["q"] (A, 7))
+            # or h.observe(t, obs), every control tick
+        values (T, 7A), mask (T,) = h.raw(t)
+            # == fdl.data.windows.causal_histories of the episode's torque stream
 
-    Each tick's wrench and joint positions are kept; the torques of the T held samples are computed in one
-    batched call when the history is read (a teacher query), with the function and kinematics that training
-    applied to the recorded streams.
+    Each tick's wrench and joint positions are kept; the torques of the T held samples are computed
+    in one batched call when the history is read (a teacher query), with the function and kinematics
+    that training applied to the recorded streams.
     """
 
     width = JOINTS_PER_ARM
@@ -170,7 +186,8 @@ class JointTorqueHistory(WrenchHistory):
 
 
 def force_history(signal: str, history_s: float, rate_hz: float, n_arms: int) -> WrenchHistory:
-    """The live history of a teacher's model.force_signal: the wrench, or the external joint torques."""
+    """The live history of a teacher's model.force_signal: the wrench, or the
+    external joint torques."""
     kinds = {"wrench": WrenchHistory, "joint_torque": JointTorqueHistory}
     if signal not in kinds:
         raise ValueError(f"force signal {signal!r} is not one of {tuple(kinds)}")
@@ -180,11 +197,12 @@ def force_history(signal: str, history_s: float, rate_hz: float, n_arms: int) ->
 def wrench_input_max(
     normalizer: Normalizer, force: torch.Tensor, mask: torch.Tensor
 ) -> list[float]:
-    """Per row, the largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T), de-normalized,
-    padding excluded: B floats.
+    """Per row, the largest |component| (N, N*m) of a network wrench input (B, T, Dw), mask (B, T),
+    de-normalized, padding excluded: B floats.
 
-    De-normalized in float64 and rounded to 1e-6 (1 uN, far below the 0.2 N estimate noise), so the float32
-    round trip of a measured 0 N reads exactly 0.0; 0.0 for a row whose every step is padded.
+    De-normalized in float64 and rounded to 1e-6 (1 uN, far below the 0.2 N estimate noise), so the
+    float32 round trip of a measured 0 N reads exactly 0.0; 0.0 for a row whose
+    every step is padded.
     """
     raw = (force.double() * normalizer.wrench_std.double() + normalizer.wrench_mean.double()).abs()
     peaks = torch.where(mask.bool()[..., None], raw, -math.inf).amax(dim=(1, 2))
@@ -192,7 +210,8 @@ def wrench_input_max(
 
 
 def state_vector(obs: dict) -> torch.Tensor:
-    """(1, 10A) float32 absolute state [p, R as 6D, gripper] per arm from an observation (unnormalized)."""
+    """(1, 10A) float32 absolute state [p, R as 6D, gripper] per arm from an
+    observation (unnormalized)."""
     pos, rot, grip = (
         torch.from_numpy(np.asarray(obs[k], np.float64)) for k in ("tcp_pos", "tcp_rot", "gripper")
     )
@@ -200,7 +219,8 @@ def state_vector(obs: dict) -> torch.Tensor:
 
 
 def stack_rows(rows: list[torch.Tensor]) -> torch.Tensor:
-    """Batch-1 tensors -> one batch (the tensor itself for one row: the unbatched call is unchanged)."""
+    """Batch-1 tensors -> one batch (the tensor itself for one row: the unbatched
+    call is unchanged)."""
     return rows[0] if len(rows) == 1 else torch.cat(rows)
 
 
@@ -213,7 +233,8 @@ def state_pose(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def image_batch(obs: dict, cameras: tuple[str, ...], size: int) -> torch.Tensor:
-    """(1, C, 3, S, S) uint8 from obs["images"] in the training camera order; a clear error for a missing camera."""
+    """(1, C, 3, S, S) uint8 from obs["images"] in the training camera order; a clear error for
+    a missing camera."""
     images = obs.get("images")
     if images is None:
         raise ValueError(
@@ -222,15 +243,16 @@ def image_batch(obs: dict, cameras: tuple[str, ...], size: int) -> torch.Tensor:
     missing = [c for c in cameras if c not in images]
     if missing:
         raise ValueError(
-            f"cameras {missing} (data.cameras) are not rendered by this env; it renders {sorted(images)}"
+            f"cameras {missing} (data.cameras) are not rendered by this env; it renders "
+            f"{sorted(images)}"
         )
     frames = []
     for cam in cameras:
         frame = np.asarray(images[cam])
         if frame.shape != (size, size, 3) or frame.dtype != np.uint8:
             raise ValueError(
-                f"camera {cam!r} gives {frame.dtype} {frame.shape}, the models were trained on uint8 "
-                f"({size}, {size}, 3) (data.image_size)"
+                f"camera {cam!r} gives {frame.dtype} {frame.shape}, the models were trained on "
+                f"uint8 ({size}, {size}, 3) (data.image_size)"
             )
         frames.append(frame)
     return torch.from_numpy(np.stack(frames).transpose(0, 3, 1, 2).copy())[None]

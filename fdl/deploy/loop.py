@@ -1,21 +1,27 @@
-"""The agent loop of asynchronous deployment: a policy drives a simulator env at the control rate on SIMULATED time.
+"""The agent loop of asynchronous deployment: a policy drives a simulator env at the control
+rate on SIMULATED time.
 
     policy = build_policy(fdl.evaluate.specs.policy_spec(cfg, "full"))   # any method of fdl.methods
-    agent = AgentConfig.from_run_config(cfg)             # latencies, rates, episode end (the `deploy` section)
-    env = make_env(task, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env)
+    agent = AgentConfig.from_run_config(cfg)  # latencies, rates, episode end (the `deploy` section)
+    env = make_env(task, cameras=True,
+        config=RecorderConfig.with_image_size(cfg.data.image_size).env)
     result = run_episode(env, policy, agent, seed=100000, trace=True) -> EpisodeResult
-        result.success, result.peak_force_n, result.peak_true_force_n, result.completion_s, result.trace ...
-    for i, result in run_episodes(policy, [EpisodeStart(make_env_fn, agent, seed), ...], width=8): ...
+        result.success, result.peak_force_n, result.peak_true_force_n, result.completion_s,
+        result.trace ...
+    for i, result in run_episodes(policy, [EpisodeStart(make_env_fn, agent, seed), ...], width=8):
+        ...
 
-Batches. run_episodes steps `width` envs in lockstep in one process: on every tick the teacher queries that start
-on it run as one network call, and so do the student queries. A batched call rounds differently from a batch-1
-call, so an episode of a batch follows run_episode's to float rounding, and a contact rollout can then diverge
-from it; the same episodes in the same batches give the same results on one machine and lock (tests/test_agent.py,
-docs/reproducibility.md). Both drive the same per-env tick logic
-(_Episode); each env keeps its own executor (Policy.replica), renderer, clocks and seeds.
+Batches. run_episodes steps `width` envs in lockstep in one process: on every tick the teacher
+queries that start on it run as one network call, and so do the student queries. A batched call
+rounds differently from a batch-1 call, so an episode of a batch follows run_episode's to float
+rounding, and a contact rollout can then diverge from it; the same episodes in the same batches give
+the same results on one machine and lock (tests/test_agent.py, docs/reproducibility.md). Both drive
+the same per-env tick logic (_Episode); each env keeps its own executor (Policy.replica),
+renderer, clocks and seeds.
 
-Its clock and rules (time, teacher queries and their latency, a sampler's own period and re-generations, student
-queries, the input audit, cache ages, the command and the episode end): docs/evaluation.md, "The agent loop".
+Its clock and rules (time, teacher queries and their latency, a sampler's own period and
+re-generations, student queries, the input audit, cache ages, the command and the episode end):
+docs/evaluation.md, "The agent loop".
 """
 
 from __future__ import annotations
@@ -46,10 +52,12 @@ _JITTER_STREAM = 7  # SeedSequence spawn key of the per-trial latency jitter
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """Rates, simulated latencies and the episode end of the loop (seconds); validated at construction.
+    """Rates, simulated latencies and the episode end of the loop (seconds);
+    validated at construction.
 
-    The fields are keys of the run config's `deploy` section (the rates: `data`) with the schema's defaults and
-    rules (fdl.config.schema.rule_of); the one rule of their own: student_hz divides control_hz."""
+    The fields are keys of the run config's `deploy` section (the rates: `data`) with the schema's
+    defaults and rules (fdl.config.schema.rule_of); the one rule of their own: student_hz
+    divides control_hz."""
 
     control_hz: float = DataConfig.control_hz
     image_hz: float = DataConfig.image_hz
@@ -85,8 +93,8 @@ class AgentConfig:
         ratio = self.control_hz / self.student_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(
-                f"deploy.student_hz={self.student_hz} must divide the control rate {self.control_hz} "
-                "(a student query starts on a control tick)"
+                f"deploy.student_hz={self.student_hz} must divide the control rate "
+                f"{self.control_hz} (a student query starts on a control tick)"
             )
 
     @property
@@ -95,8 +103,9 @@ class AgentConfig:
         return int(round(self.control_hz / self.student_hz))
 
     def teacher_latency_s(self, direct: bool, factor: float = 1.0) -> float:
-        """Nominal latency of one teacher query (before jitter), additional latency included; `factor` scales the
-        forward pass (Policy.latency_factor: real-time chunking's guided sampling)."""
+        """Nominal latency of one teacher query (before jitter), additional latency included;
+        `factor` scales the forward pass (Policy.latency_factor: real-time chunking's
+        guided sampling)."""
         base = (
             self.direct_latency_s
             if direct and self.direct_latency_s is not None
@@ -106,7 +115,8 @@ class AgentConfig:
 
     @classmethod
     def from_run_config(cls, cfg: DictConfig, **overrides) -> AgentConfig:
-        """From a run config: rates from `data`, latencies and the episode end from `deploy` (same key names)."""
+        """From a run config: rates from `data`, latencies and the episode end from `deploy`
+        (same key names)."""
         values = {
             f.name: cfg.data[f.name] if f.name in _RATES else cfg.deploy[f.name]
             for f in fields(cls)
@@ -124,7 +134,8 @@ class EpisodeResult:
     success: bool
     failed: bool  # the task failed or the physics diverged
     completion_s: float | None  # when the final, held success began
-    peak_force_n: float  # peak of the filtered estimated contact force norm (ContactForceLowPass), max over arms
+    # peak of the filtered estimated contact force norm (ContactForceLowPass), max over arms
+    peak_force_n: float
     duration_s: float  # simulated
     safety_stop: bool  # the simulator's safety reflex stopped the arm (a failed episode)
     reference_queries: int  # teacher (chunk) queries
@@ -176,8 +187,8 @@ class EpisodeResult:
 
 
 class _TeacherClock:
-    """When serial teacher queries (and re-generations) start and become ready (see the module doc), with the trial's
-    seeded jitter."""
+    """When serial teacher queries (and re-generations) start and become ready (see the module doc),
+    with the trial's seeded jitter."""
 
     def __init__(self, config: AgentConfig, direct: bool, seed: int, sampler: ChunkSampler = PLAIN):
         # a sampler with its own latency scales the reference latency, never direct_latency_s
@@ -203,7 +214,8 @@ class _TeacherClock:
         )
 
     def regeneration_due(self, t: float, tick: int) -> bool:
-        """A re-generation may start: a re-generating policy, a chunk started, its tick, the process free."""
+        """A re-generation may start: a re-generating policy, a chunk started, its tick,
+        the process free."""
         every = self.regen_every
         return (
             every is not None
@@ -229,14 +241,16 @@ class _TeacherClock:
 
 
 class ContactPeaks:
-    """Peak contact forces over the observed ticks: the filtered estimate (ContactForceLowPass) and the truth."""
+    """Peak contact forces over the observed ticks: the filtered estimate
+    (ContactForceLowPass) and the truth."""
 
     def __init__(self, n_arms: int, rate_hz: float):
         self.lowpass = ContactForceLowPass(n_arms, rate_hz=rate_hz)
         self.filtered, self.true = 0.0, 0.0
 
     def update(self, wrench, true_wrench: np.ndarray) -> np.ndarray:
-        """One tick's estimated (A, 6) and true (A, 6) wrench -> the filtered force norm per arm (A,)."""
+        """One tick's estimated (A, 6) and true (A, 6) wrench -> the filtered force
+        norm per arm (A,)."""
         self.true = max(self.true, float(np.linalg.norm(true_wrench[:, :3], axis=1).max()))
         filtered = self.lowpass.update(wrench)
         self.filtered = max(self.filtered, float(filtered.max()))
@@ -253,7 +267,8 @@ def hold_command(obs: dict) -> SimCommand:
 
 
 def sim_command(cmd) -> SimCommand:
-    """An executor Command (fdl.deploy.executor) as the sim.Command the robot receives (gripper clipped to [0, 1])."""
+    """An executor Command (fdl.deploy.executor) as the sim.Command the robot receives (gripper
+    clipped to [0, 1])."""
     return SimCommand(
         cmd.pos.numpy().copy(),
         cmd.rot.numpy().copy(),
@@ -262,9 +277,9 @@ def sim_command(cmd) -> SimCommand:
 
 
 class EpisodeEnd:
-    """When an episode ends, like sim.recorder's expert episodes: success held for hold_success_s (success; the
-    completion time is when the held success began), failure (the task failed or the physics diverged) or the time
-    limit, on the env's control ticks (0, 1, ...)."""
+    """When an episode ends, like sim.recorder's expert episodes: success held for hold_success_s
+    (success; the completion time is when the held success began), failure (the task failed or the
+    physics diverged) or the time limit, on the env's control ticks (0, 1, ...)."""
 
     def __init__(self, env, config: AgentConfig):
         limit = env.task.time_limit if config.time_limit_s is None else config.time_limit_s
@@ -276,7 +291,8 @@ class EpisodeEnd:
         self.success_tick: int | None = None
 
     def over(self, tick: int) -> bool:
-        """At the start of control tick `tick` (before the command): whether the episode has ended."""
+        """At the start of control tick `tick` (before the command): whether the
+        episode has ended."""
         if self.success_tick is not None and tick - self.success_tick >= self.hold_ticks:
             return True
         return bool(self.env.failed()) or (self.success_tick is None and tick >= self.limit_ticks)
@@ -297,11 +313,13 @@ class EpisodeEnd:
 
 
 class _Episode:
-    """One episode's per-tick logic (the timeline of the module doc), shared by run_episode and run_episodes.
+    """One episode's per-tick logic (the timeline of the module doc), shared by
+    run_episode and run_episodes.
 
-    A tick: observe() (False: the episode has ended) -> teacher_query() -> submit(reference) when a query started
-    -> student_query() -> complete(result) when a query started -> act(); result() at the end. The networks are
-    evaluated by the caller between these steps, for one env (run_episode) or for a lockstep batch (run_episodes).
+    A tick: observe() (False: the episode has ended) -> teacher_query() -> submit(reference) when a
+    query started -> student_query() -> complete(result) when a query started -> act(); result() at
+    the end. The networks are evaluated by the caller between these steps, for one env (run_episode)
+    or for a lockstep batch (run_episodes).
     """
 
     def __init__(
@@ -331,7 +349,8 @@ class _Episode:
         self._reference_ready, self._query = math.nan, None
 
     def observe(self) -> bool:
-        """The start of a tick: peaks, the episode end, the clock, the wrench history, the video frame."""
+        """The start of a tick: peaks, the episode end, the clock, the wrench
+        history, the video frame."""
         obs, env, hz, tick = self.obs, self.env, self.hz, self.tick
         self.true_wrench = np.asarray(env.true_contact_wrench(), float)
         self.filtered = self.peaks.update(obs["wrench"], self.true_wrench)
@@ -348,8 +367,8 @@ class _Episode:
         return True
 
     def teacher_query(self) -> tuple | None:
-        """policy.reference's arguments when a teacher query starts on this tick (serial queries on frame ticks; the
-        chunk is computed now and usable `latency` later), else None."""
+        """policy.reference's arguments when a teacher query starts on this tick (serial queries on
+        frame ticks; the chunk is computed now and usable `latency` later), else None."""
         teacher, policy = self.teacher, self.policy
         if not teacher.due(self.t, self.obs):
             return None
@@ -358,7 +377,8 @@ class _Episode:
         return self.t, self.obs, self.env.task.instruction, self.history, eps
 
     def regeneration_query(self) -> tuple | None:
-        """policy.regenerate's arguments when the chunk is re-generated on this tick (see the module doc), else None."""
+        """policy.regenerate's arguments when the chunk is re-generated on this tick (see the
+        module doc), else None."""
         if not (
             self.teacher.regeneration_due(self.t, self.tick) and self.policy.regenerates_at(self.t)
         ):
@@ -372,8 +392,8 @@ class _Episode:
         self.teacher.start_times[reference_id] = reference.query_time
 
     def student_query(self) -> tuple | None:
-        """policy.correct's arguments when a student query starts on this tick (on its tick grid, usable from
-        t + student_latency on: the next tick at 2.4 ms), else None."""
+        """policy.correct's arguments when a student query starts on this tick (on its tick grid,
+        usable from t + student_latency on: the next tick at 2.4 ms), else None."""
         t = self.t
         if not (
             self.policy.uses_student
@@ -391,8 +411,8 @@ class _Episode:
         self.n_student += 1
 
     def act(self, cmd) -> None:
-        """The command of this tick (executor.command(t): an executor Command, or None while no reference is ready),
-        its trace row, and the env step to the next tick."""
+        """The command of this tick (executor.command(t): an executor Command, or None while no
+        reference is ready), its trace row, and the env step to the next tick."""
         t, env = self.t, self.env
         command = self.hold if cmd is None else sim_command(cmd)
         self.student_ticks += source_code(cmd) == 2
@@ -444,12 +464,13 @@ def run_episode(
     trace: bool = False,
     video_camera: str | None = None,
 ) -> EpisodeResult:
-    """Run one episode of `policy` in `env` from `env.reset(seed)` (see the module doc for the timeline).
+    """Run one episode of `policy` in `env` from `env.reset(seed)` (see the module
+    doc for the timeline).
 
-    env: a sim Env (or anything with reset(seed) -> obs, step(sim.Command) -> obs, success(), failed(), safety_stopped(),
-    true_contact_wrench() (A, 6), n_arms and task.time_limit / task.instruction). With `trace`, result.trace
-    holds the per-tick arrays of fdl.deploy.trace. With `video_camera`, result.frames holds that camera's
-    frames (H, W, 3) uint8.
+    env: a sim Env (or anything with reset(seed) -> obs, step(sim.Command) -> obs, success(),
+    failed(), safety_stopped(), true_contact_wrench() (A, 6), n_arms and
+    task.time_limit / task.instruction). With `trace`, result.trace holds the per-tick arrays of
+    fdl.deploy.trace. With `video_camera`, result.frames holds that camera's frames (H, W, 3) uint8.
     """
     episode = _Episode(env, policy, config, seed, trace, video_camera)
     while episode.observe():
@@ -468,7 +489,8 @@ def run_episode(
 
 @dataclass(frozen=True)
 class EpisodeStart:
-    """One episode of run_episodes: `make_env()` builds its env when a slot opens (run_episodes closes it)."""
+    """One episode of run_episodes: `make_env()` builds its env when a slot opens
+    (run_episodes closes it)."""
 
     make_env: Callable[[], Any]
     config: AgentConfig
@@ -482,12 +504,13 @@ def run_episodes(
 ) -> Iterator[tuple[int, EpisodeResult]]:
     """Episodes of one policy, `width` envs stepped in lockstep, the networks batched across them.
 
-    Yields (index into `episodes`, result) as episodes end. Every tick, the teacher queries that start on it run as
-    one call (Policy.reference_batch) and so do the student queries (Policy.correct_batch): each episode follows
-    run_episode's to float rounding. Each env keeps its own executor (Policy.replica), renderer and clocks; a freed
-    slot takes the next episode on a tick that is a multiple of `align_ticks` (teacher_period_ticks: the teacher
-    queries of the episodes then fall on the same ticks). result.wall_s is the wall time the batch ran while the
-    episode did.
+    Yields (index into `episodes`, result) as episodes end. Every tick, the teacher queries that
+    start on it run as one call (Policy.reference_batch) and so do the student queries
+    (Policy.correct_batch): each episode follows run_episode's to float rounding. Each env keeps its
+    own executor (Policy.replica), renderer and clocks; a freed slot takes the next episode on a
+    tick that is a multiple of `align_ticks` (teacher_period_ticks: the teacher queries of the
+    episodes then fall on the same ticks). result.wall_s is the wall time the batch ran
+    while the episode did.
     """
     if width < 1 or align_ticks < 1:
         raise ValueError(f"width and align_ticks must be >= 1, got {width} and {align_ticks}")
@@ -563,9 +586,9 @@ def run_episodes(
 def teacher_period_ticks(
     config: AgentConfig, direct: bool = False, sampler: ChunkSampler = PLAIN
 ) -> int:
-    """Control ticks between teacher query starts when they repeat with a fixed period (no jitter; frames on the
-    image-rate grid of sim.cameras; re-generations in between, as the episode clock runs them), else 1:
-    run_episodes' align_ticks."""
+    """Control ticks between teacher query starts when they repeat with a fixed period (no jitter;
+    frames on the image-rate grid of sim.cameras; re-generations in between, as the episode clock
+    runs them), else 1: run_episodes' align_ticks."""
     if config.latency_jitter_s > 0:
         return 1
     clock, hz = _TeacherClock(config, direct, 0, sampler), config.control_hz

@@ -1,23 +1,27 @@
-"""The correction student as an ONNX file, and onnxruntime running it under the fused student's call contract.
+"""The correction student as an ONNX file, and onnxruntime running it under the fused
+student's call contract.
 
-    metadata = export_run("runs/stage3/usb_insertion-default-smoke-full", "student.onnx")   # fdl export student
+    metadata = export_run("runs/stage3/usb_insertion-default-smoke-full", "student.onnx")
+        # fdl export student
     student = OnnxStudent("student.onnx")            # onnxruntime on one intra-op thread
-    student.check_matches(module.student, "CKPT")    # ValueError unless the file was exported from these weights
+    student.check_matches(module.student, "CKPT")
+        # ValueError unless the file was exported from these weights
     dF_hat, dD_hat = student(context, force, force_mask, state, reference, timing)
 
-What the file holds. CorrectionStudent.forward, both passes of Phi (dF_hat and dD_hat) in one graph, exported
-with torch.onnx's dynamo exporter: the module path traces into one clean graph, while the fused inference path
-(fdl.models.student_inference) is the same function re-expressed with Python branches on the batch size and
-TCN matrices built per history length, which is what an exporter must not see. onnxruntime's own graph
-optimizations then fuse the module path's operators. The batch dimension is dynamic; the prefix length N, the
-history length T and every feature width are fixed by the run. Inputs `context` (B, N, d_E) float32,
-`context_mask` (B, N) bool, `force` (B, T, 6A) float32, `force_mask` (B, T) bool, `state` (B, 10A),
-`reference` (B, K, 9A), `timing` (B, 2) float32; outputs `d_force`, `d_delay` (B, K, 9A) float32 (d_delay zeros
-for student.heads = single, as forward returns them).
+What the file holds. CorrectionStudent.forward, both passes of Phi (dF_hat and dD_hat) in one graph,
+exported with torch.onnx's dynamo exporter: the module path traces into one clean graph, while the
+fused inference path (fdl.models.student_inference) is the same function re-expressed with Python
+branches on the batch size and TCN matrices built per history length, which is what an exporter must
+not see. onnxruntime's own graph optimizations then fuse the module path's operators. The batch
+dimension is dynamic; the prefix length N, the history length T and every feature width are fixed by
+the run. Inputs `context` (B, N, d_E) float32, `context_mask` (B, N) bool, `force` (B, T, 6A)
+float32, `force_mask` (B, T) bool, `state` (B, 10A), `reference` (B, K, 9A), `timing` (B, 2)
+float32; outputs `d_force`, `d_delay` (B, K, 9A) float32 (d_delay zeros for student.heads = single,
+as forward returns them).
 
 Opset 18 (OPSET): onnxruntime has run it since 1.14, and it keeps scaled_dot_product_attention as
-MatMul/Softmax. From opset 23 the exporter emits ONNX's Attention operator instead, whose CPU kernel in
-onnxruntime 1.32 rejects the student's broadcast key mask (B, 1, 1, L) at run time.
+MatMul/Softmax. From opset 23 the exporter emits ONNX's Attention operator instead, whose CPU kernel
+in onnxruntime 1.32 rejects the student's broadcast key mask (B, 1, 1, L) at run time.
 
 More: docs/evaluation.md, "The exported student's contract".
 """
@@ -59,7 +63,8 @@ INSTALL = "pip install -e '.[onnx]'"
 
 
 def require(name: str):
-    """The optional module `name` (onnx, onnxruntime, onnxscript), or a ModuleNotFoundError naming the install."""
+    """The optional module `name` (onnx, onnxruntime, onnxscript), or a ModuleNotFoundError
+    naming the install."""
     try:
         return importlib.import_module(name)
     except ImportError:
@@ -69,7 +74,8 @@ def require(name: str):
 
 
 def fingerprint(student: CorrectionStudent) -> str:
-    """sha256 of a student's weights (names, dtypes, shapes and bytes of its state dict, in order)."""
+    """sha256 of a student's weights (names, dtypes, shapes and bytes of its
+    state dict, in order)."""
     h = hashlib.sha256()
     for name, value in student.state_dict().items():
         h.update(f"{name}:{value.dtype}:{tuple(value.shape)};".encode())
@@ -92,8 +98,9 @@ class _Graph(nn.Module):
 
 @contextlib.contextmanager
 def _quiet_exporter():
-    """torch.onnx's warnings and log lines about what this graph does not use (torchvision's operators, pytree and
-    axis-naming deprecations) silenced while it exports; errors still raise."""
+    """torch.onnx's warnings and log lines about what this graph does not use (torchvision's
+    operators, pytree and axis-naming deprecations) silenced while it exports;
+    errors still raise."""
     logger = logging.getLogger("torch.onnx")
     level = logger.level
     logger.setLevel(logging.ERROR)
@@ -106,7 +113,8 @@ def _quiet_exporter():
 
 
 def _io(student: CorrectionStudent, n_context: int, history: int) -> tuple[dict, dict]:
-    """{name: {"dtype", "shape"}} of the graph's inputs and outputs ("batch" marks the dynamic dimension)."""
+    """{name: {"dtype", "shape"}} of the graph's inputs and outputs ("batch" marks the
+    dynamic dimension)."""
     k, pose, f32 = student.k_steps, student.pose_dim, "float32"
     inputs = {
         "context": (f32, [n_context, student.d_prefix]),
@@ -144,11 +152,13 @@ def _max_abs_diff(a, b) -> float:
 def export_student(
     student: CorrectionStudent, path, n_context: int, history: int, provenance: dict | None = None
 ) -> dict:
-    """Write `student` (eval mode, float32) to the ONNX file `path` atomically; returns the metadata it stores.
+    """Write `student` (eval mode, float32) to the ONNX file `path` atomically; returns
+    the metadata it stores.
 
-    n_context: the prefix length N the deployed teacher gives; history: the wrench history length T. The graph is
-    checked with onnx.checker and run by onnxruntime on random inputs of those shapes (batch 1 and 2) against the
-    fused inference path before it is written. `provenance` joins the metadata (the run's name, checkpoint, ...).
+    n_context: the prefix length N the deployed teacher gives; history: the wrench history length T.
+    The graph is checked with onnx.checker and run by onnxruntime on random inputs of those shapes
+    (batch 1 and 2) against the fused inference path before it is written. `provenance` joins the
+    metadata (the run's name, checkpoint, ...).
     """
     onnx, ort = require("onnx"), require("onnxruntime")
     require("onnxscript")
@@ -189,8 +199,8 @@ def export_student(
         )
     if not diff <= EXPORT_TOLERANCE:
         raise RuntimeError(
-            f"the exported graph differs from the fused student by {diff:.3g} > {EXPORT_TOLERANCE:g}; "
-            "not written"
+            f"the exported graph differs from the fused student by {diff:.3g} > "
+            f"{EXPORT_TOLERANCE:g}; not written"
         )
     inputs, outputs = _io(student, n_context, history)
     metadata = {
@@ -224,9 +234,13 @@ def export_student(
 
 
 def stage3_checkpoint(run_dir, which: str = "last") -> Path:
-    """The `which` checkpoint of a FINISHED stage-3 run directory; an error naming what the directory lacks."""
+    """The `which` checkpoint of a FINISHED stage-3 run directory; an error naming what
+    the directory lacks."""
     run = Path(run_dir)
-    hint = "pass a finished stage-3 run directory, runs/stage3/<task>-<task variant>-<profile>-<method>"
+    hint = (
+        "pass a finished stage-3 run directory, runs/stage3/<task>-<task "
+        "variant>-<profile>-<method>"
+    )
     if not run.is_dir():
         raise FileNotFoundError(f"{run} is not a directory: {hint}")
     ckpt = run / "checkpoints" / f"{which}.ckpt"
@@ -240,14 +254,15 @@ def stage3_checkpoint(run_dir, which: str = "last") -> Path:
         raise ValueError(f"{run} is a stage-{stage} run: the student is trained by stage 3; {hint}")
     if not (run / "metrics.json").is_file():
         raise ValueError(
-            f"{run} is not finished (no metrics.json): finish it with `fdl train stage3 ...` (a rerun "
-            "resumes it), then export"
+            f"{run} is not finished (no metrics.json): finish it with `fdl train stage3 ...` (a "
+            "rerun resumes it), then export"
         )
     return ckpt
 
 
 def export_run(run_dir, path, which: str = "last") -> dict:
-    """`fdl export student RUN --onnx PATH`: the student of a finished stage-3 run, with the run's shapes."""
+    """`fdl export student RUN --onnx PATH`: the student of a finished stage-3 run, with
+    the run's shapes."""
     ckpt = stage3_checkpoint(run_dir, which)
     run = Path(run_dir)
     module = load_student(str(ckpt))
@@ -267,7 +282,8 @@ def export_run(run_dir, path, which: str = "last") -> dict:
 
 
 def _runtime(ort, model, threads: int):
-    """onnxruntime's CPU inference on `model` (a path or the serialized bytes), `threads` intra-op threads."""
+    """onnxruntime's CPU inference on `model` (a path or the serialized bytes), `threads`
+    intra-op threads."""
     options = ort.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -275,7 +291,8 @@ def _runtime(ort, model, threads: int):
 
 
 class OnnxStudent:
-    """onnxruntime on an exported student, called like FusedStudent: torch tensors in, (dF_hat, dD_hat) out.
+    """onnxruntime on an exported student, called like FusedStudent: torch tensors in,
+    (dF_hat, dD_hat) out.
 
     threads: onnxruntime's intra-op threads (default 1, like deployment's one torch thread)."""
 
@@ -293,8 +310,8 @@ class OnnxStudent:
         metadata = json.loads(raw) if raw else {}
         if metadata.get("format") != FORMAT:
             raise ValueError(
-                f"{self.path} is not a student written by `fdl export student` (no {METADATA_KEY!r} "
-                "metadata): export it again"
+                f"{self.path} is not a student written by `fdl export student` (no "
+                f"{METADATA_KEY!r} metadata): export it again"
             )
         self.metadata = metadata
         shapes = {name: spec["shape"][1:] for name, spec in metadata["inputs"].items()}
@@ -304,13 +321,14 @@ class OnnxStudent:
         self.k_steps, self.pose_dim = shapes["reference"]
 
     def check_matches(self, student: CorrectionStudent, source: str) -> None:
-        """Raise ValueError unless this file was exported from `student`'s weights (`source`: where they are)."""
+        """Raise ValueError unless this file was exported from `student`'s weights
+        (`source`: where they are)."""
         if fingerprint(student) != self.metadata["weights_sha256"]:
             m = self.metadata
             raise ValueError(
                 f"{self.path} was exported from another student (run {m.get('run')}, checkpoint "
-                f"{m.get('checkpoint')}) than the one deployed ({source}): export that run again with "
-                f"`fdl export student RUN --onnx {self.path}`"
+                f"{m.get('checkpoint')}) than the one deployed ({source}): export that run again "
+                f"with `fdl export student RUN --onnx {self.path}`"
             )
 
     def _run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
@@ -341,14 +359,15 @@ class OnnxStudent:
         if context.tokens.shape[1] != self.n_context or force.shape[1] != self.history:
             raise ValueError(
                 f"{self.path} takes {self.n_context} prefix tokens and a wrench history of "
-                f"{self.history} steps, got {context.tokens.shape[1]} and {force.shape[1]}: export the "
-                "student of the run that is deployed"
+                f"{self.history} steps, got {context.tokens.shape[1]} and {force.shape[1]}: "
+                "export the student of the run that is deployed"
             )
         tensors = _tensors(context, force, force_mask, state, reference, timing)
         for name, x in zip(INPUTS, tensors, strict=True):
             if str(x.dtype).removeprefix("torch.") != self.metadata["inputs"][name]["dtype"]:
                 raise ValueError(
-                    f"student input {name} must be {self.metadata['inputs'][name]['dtype']}, got {x.dtype}"
+                    f"student input {name} must be {self.metadata['inputs'][name]['dtype']}, got "
+                    f"{x.dtype}"
                 )
         out = self._run(_feeds(tensors))
         return torch.from_numpy(out[0]), torch.from_numpy(out[1])

@@ -1,16 +1,18 @@
-"""An oracle for the latency diagnosis: a corrected policy whose corrections are the true ones, not the student's.
+"""An oracle for the latency diagnosis: a corrected policy whose corrections are the true
+ones, not the student's.
 
     spec = policy_spec(cfg, "full")   # with deploy.oracle = force | delay | both: PolicySpec.oracle
-    policy = build_policy(spec)       # an OraclePolicy; its trials are labelled "full:oracle_<which>"
+    policy = build_policy(spec)     # an OraclePolicy; its trials are labelled "full:oracle_<which>"
 
-At each student query (started at t_s, paired with reference k) the true corrections are the targets' definition
-computed live in the simulator: the teacher re-queried from the reference's prefix E_k and noise eps_k at the
-current state S_t, conditioned on the wrench history F_t and in its agnostic mode (one batched call,
-TemporalTeacher.sample_pair), then dF = P(cond) - P(ref) and dD = P(ref) - P(A_k^ref(t_j)) + Gamma_j(S_t, S_k)
-(fdl.targets.paired), at the query's own step times. `oracle` names which are true; the others stay the
-student's. With both true the composed command is the conditioned teacher's fresh chunk at S_t (before clipping),
-so an oracle that fails at a latency says the composition rule fails there, and one that holds says the learned
-student is the weak link. A diagnostic, not a method of record: fdl.evaluate.records refuses its evaluations.
+At each student query (started at t_s, paired with reference k) the true corrections are the
+targets' definition computed live in the simulator: the teacher re-queried from the reference's
+prefix E_k and noise eps_k at the current state S_t, conditioned on the wrench history F_t and in
+its agnostic mode (one batched call, TemporalTeacher.sample_pair), then dF = P(cond) - P(ref) and
+dD = P(ref) - P(A_k^ref(t_j)) + Gamma_j(S_t, S_k) (fdl.targets.paired), at the query's own step
+times. `oracle` names which are true; the others stay the student's. With both true the composed
+command is the conditioned teacher's fresh chunk at S_t (before clipping), so an oracle that fails
+at a latency says the composition rule fails there, and one that holds says the learned student is
+the weak link. A diagnostic, not a method of record: fdl.evaluate.records refuses its evaluations.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ ORACLES = ("force", "delay", "both")
 
 
 class OraclePolicy(Policy):
-    """A Policy (same arguments, plus `oracle`) whose named corrections are the true ones (see the module doc)."""
+    """A Policy (same arguments, plus `oracle`) whose named corrections are the true ones
+    (see the module doc)."""
 
     def __init__(self, *args, oracle: str, **kwargs):
         super().__init__(*args, **kwargs)

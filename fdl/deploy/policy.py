@@ -1,27 +1,32 @@
-"""A deployed method: how teacher queries produce references and whether (and on what) a student corrects them.
+"""A deployed method: how teacher queries produce references and whether (and on what) a
+student corrects them.
 
-    spec = PolicySpec(method, teacher_ckpt, student_ckpt, reference_mode, executor, cameras, ...)   # picklable
+    spec = PolicySpec(method, teacher_ckpt, student_ckpt, reference_mode, executor, cameras, ...)
+        # picklable
     policy = build_policy(spec)              # loads the checkpoints (CPU, eval mode)
-    policy.reference(t, obs, instruction, history, eps) -> Reference;  policy.correct(query, obs, history)
-    policy.reference_batch(replicas, queries), policy.correct_batch(replicas, queries)   # one call for many envs
-    policy.place_teacher("cuda")             # the teacher's networks on an accelerator (a policy server's)
+    policy.reference(t, obs, instruction, history, eps) -> Reference;
+    policy.correct(query, obs, history)
+    policy.reference_batch(replicas, queries), policy.correct_batch(replicas, queries)
+        # one call for many envs
+    policy.place_teacher("cuda")      # the teacher's networks on an accelerator (a policy server's)
 
-Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run directories);
-a policy only executes them. reference_mode and student_input take the values of the methods table (fdl.methods):
-the teacher in its agnostic mode, on a measured-zero wrench, or conditioned on the wrench history (direct
-execution; no_force_vla-like teachers have no force input); the student on the episode's own wrench history,
-a measured zero (mask True) or another episode's real history (fdl.deploy.wrench_bank). The student runs its
-fused inference path (CorrectionStudent.compile_inference), built once when the policy is, or, where the spec
-names an exported student (deploy.student_backend=onnx, deploy.student_onnx), onnxruntime on that file
-(fdl.deploy.onnx_student.OnnxStudent, checked to hold the checkpoint's weights); the rest of the policy
-(normalizer, trained cache ages) still comes from the checkpoint. The student's
-trained cache-age range (recorded in its checkpoint) bounds the executor: an ExecutorConfig left unbounded
-(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it (a max of 0, a student
-trained on fresh references only, leaves it unbounded). How queries become chunks is the policy's `sampler`
-(fdl.deploy.chunk_sampler: the plain one, or a method's own, e.g. fdl.methods.rtc's guidance or
-fdl.methods.implicit_rdp's re-generation, whose `regenerate_batch` the loop calls between queries). A network
-whose force input is a chunk's wrench stream exposes `stream` (fdl.conventions.timing.ChunkForceStream), and the
-policy's history is then that long.
+Which checkpoints a method deploys is decided above this layer (fdl.evaluate.specs, from the run
+directories); a policy only executes them. reference_mode and student_input take the values of the
+methods table (fdl.methods): the teacher in its agnostic mode, on a measured-zero wrench, or
+conditioned on the wrench history (direct execution; no_force_vla-like teachers have no force
+input); the student on the episode's own wrench history, a measured zero (mask True) or another
+episode's real history (fdl.deploy.wrench_bank). The student runs its fused inference path
+(CorrectionStudent.compile_inference), built once when the policy is, or, where the spec names an
+exported student (deploy.student_backend=onnx, deploy.student_onnx), onnxruntime on that file
+(fdl.deploy.onnx_student.OnnxStudent, checked to hold the checkpoint's weights); the rest of the
+policy (normalizer, trained cache ages) still comes from the checkpoint. The student's trained
+cache-age range (recorded in its checkpoint) bounds the executor: an ExecutorConfig left unbounded
+(trained_max_age_s = inf) gets the student's max, so deploy.stale_reference acts beyond it (a max of
+0, a student trained on fresh references only, leaves it unbounded). How queries become chunks is
+the policy's `sampler` (fdl.deploy.chunk_sampler: the plain one, or a method's own, e.g.
+fdl.methods.rtc's guidance or fdl.methods.implicit_rdp's re-generation, whose `regenerate_batch` the
+loop calls between queries). A network whose force input is a chunk's wrench stream exposes `stream`
+(fdl.conventions.timing.ChunkForceStream), and the policy's history is then that long.
 """
 
 from __future__ import annotations
@@ -55,18 +60,28 @@ from fdl.stages.student import load_student
 
 
 class Policy:
-    """One evaluated method: how teacher queries produce references and whether a student corrects them.
+    """One evaluated method: how teacher queries produce references and whether a
+    student corrects them.
 
-    reset(seed)                                          (a new episode: the trial seed picks a shuffled donor)
-    reference(t, obs, history, eps) -> Reference          (teacher query at frame tick t; eps (1, H, Da))
-    correct(query, obs, history) -> (dF_hat, dD_hat)     (student query; only when `uses_student`)
-    input_max: {"student": float | None, "teacher": float | None} this episode's wrench_input_max per network
-    replica() -> a policy sharing the networks with its own episode state (one per env of a lockstep batch);
-    reference_batch / correct_batch evaluate the queries of several replicas in one row-wise network call.
-    `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk baselines;
-    `student_inference` runs the student (its fused path, or the OnnxStudent build_policy passes in).
-    `device`: where the teacher's networks run (place_teacher); everything else runs on the host CPU.
-    student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled (from `wrench_bank`).
+    reset(seed)                                      (a new episode: the trial seed picks
+                                                     a shuffled donor)
+    reference(t, obs, history, eps) -> Reference     (teacher query at frame tick t;
+                                                     eps (1, H, Da))
+    correct(query, obs, history) -> (dF_hat, dD_hat) (student query; only when `uses_student`)
+    input_max: {"student": float | None, "teacher": float | None} this episode's
+        wrench_input_max per network
+    replica() -> a policy sharing the networks with its own episode state (one per env
+        of a lockstep batch);
+    reference_batch / correct_batch evaluate the queries of several replicas in one
+        row-wise network call.
+    `executor` composes the commands (fdl.deploy.executor); `direct` marks the
+        direct-chunk baselines;
+    `student_inference` runs the student (its fused path, or the OnnxStudent
+        build_policy passes in).
+    `device`: where the teacher's networks run (place_teacher); everything else
+        runs on the host CPU.
+    student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled
+        (from `wrench_bank`).
     """
 
     def __init__(
@@ -108,14 +123,15 @@ class Policy:
         if student is not None:
             if teacher.force_signal != "wrench":
                 raise ValueError(
-                    f"method {name!r}: the student reads the wrench history, its teacher conditions on "
-                    f"{teacher.force_signal}; a joint-torque teacher (ta_vla) is executed directly"
+                    f"method {name!r}: the student reads the wrench history, its teacher "
+                    f"conditions on {teacher.force_signal}; a joint-torque teacher (ta_vla) is "
+                    "executed directly"
                 )
             _check_same_normalizer(teacher.normalizer, student.normalizer)
             if student.student.k_steps != executor_config.k_steps:
                 raise ValueError(
-                    f"the student predicts K={student.student.k_steps} steps, the executor composes "
-                    f"K={executor_config.k_steps}"
+                    f"the student predicts K={student.student.k_steps} steps, the executor "
+                    f"composes K={executor_config.k_steps}"
                 )
         if student_inference is not None and student is None:
             raise ValueError("a student_inference runs a student: give its checkpoint's module too")
@@ -124,8 +140,9 @@ class Policy:
             student_inference = student.student.compile_inference()
         self.student_inference = student_inference
         trained = None if student is None else student.cache_age
-        # A student trained on fresh references only (every cache age 0: no_schedule_replay) has no range to bound
-        # it: it is executed at every age, as that ablation means, instead of every query counting as beyond it.
+        # A student trained on fresh references only (every cache age 0: no_schedule_replay) has no
+        # range to bound it: it is executed at every age, as that ablation means, instead of every
+        # query counting as beyond it.
         if (
             trained is not None
             and trained["max"] > 0
@@ -146,9 +163,9 @@ class Policy:
         self.reset()
 
     def place_teacher(self, device: str) -> None:
-        """Run the teacher's networks on `device` (e.g. cuda on a policy server's GPU). Queries are still prepared
-        on the host and references come back to it: the normalizer (a host copy), the executor and the student stay
-        on the CPU, and on the CPU itself nothing changes."""
+        """Run the teacher's networks on `device` (e.g. cuda on a policy server's GPU). Queries are
+        still prepared on the host and references come back to it: the normalizer (a host copy), the
+        executor and the student stay on the CPU, and on the CPU itself nothing changes."""
         device = usable_device(device)
         if device == self.device:
             return
@@ -171,8 +188,9 @@ class Policy:
         return int(self.teacher.action_dim)
 
     def history(self) -> WrenchHistory:
-        """The live force samples the networks read: the teacher's signal (the wrench; TA-VLA: the external joint
-        torques) over T_F, or for a network that reads a chunk's wrench stream (`stream`) that whole stream."""
+        """The live force samples the networks read: the teacher's signal (the wrench; TA-VLA: the
+        external joint torques) over T_F, or for a network that reads a chunk's wrench stream
+        (`stream`) that whole stream."""
         if self.stream is not None:
             return WrenchHistory(self.stream.window_s, self.control_hz, self.n_arms)
         return force_history(
@@ -180,13 +198,15 @@ class Policy:
         )
 
     def force_input(self, t: float, history: WrenchHistory) -> tuple[torch.Tensor, torch.Tensor]:
-        """The normalized teacher force input of a chunk queried at t: its history, or a network's chunk stream
-        (whose not yet measured part holds the latest sample), the input audit recorded."""
+        """The normalized teacher force input of a chunk queried at t: its history, or a network's
+        chunk stream (whose not yet measured part holds the latest sample), the
+        input audit recorded."""
         lead = 0.0 if self.stream is None else self.stream.lead_s
         return self._audit("teacher", *history.normalized(t + lead, self.normalizer))
 
     def reset(self, seed: int | None = None) -> None:
-        """A new episode (of the trial with this seed): forget references, queries and the input audit."""
+        """A new episode (of the trial with this seed): forget references, queries
+        and the input audit."""
         self.executor.reset()
         self.input_max: dict[str, float | None] = {"student": None, "teacher": None}
         self._replay = (
@@ -211,8 +231,8 @@ class Policy:
         return self._instruction[1]
 
     def replica(self) -> Policy:
-        """A policy that shares this one's networks and keeps its own episode state (executor, input audit, donor):
-        one per environment of a lockstep batch (fdl.deploy.loop.run_episodes)."""
+        """A policy that shares this one's networks and keeps its own episode state (executor, input
+        audit, donor): one per environment of a lockstep batch (fdl.deploy.loop.run_episodes)."""
         twin = copy.copy(self)
         twin.executor = Executor(self.executor.config, self.normalizer, self.n_arms)
         twin.reset()
@@ -227,11 +247,13 @@ class Policy:
     def correct(
         self, query: StudentQuery, obs: dict, history: WrenchHistory
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time (= the current tick)."""
+        """(dF_hat, dD_hat) (1, K, 9A) for a student query started at query.start_time
+        (= the current tick)."""
         return self.correct_batch([self], [(query, obs, history)])[0]
 
     def _teacher_inputs(self, t: float, obs: dict, instruction: str, history: WrenchHistory):
-        """One teacher query's (images, tokens, token mask, normalized state, force history | None), batch 1."""
+        """One teacher query's (images, tokens, token mask, normalized state, force
+        history | None), batch 1."""
         tokens, token_mask = self._tokens(instruction)
         images = image_batch(obs, self.cameras, self.image_size)
         state = self.normalizer.normalize_states(state_vector(obs))
@@ -241,15 +263,17 @@ class Policy:
                 "teacher", *measured_zero_history(self.normalizer, 1, history.length)
             )
         elif self.reference_mode != "agnostic" and self.teacher.force_encoder is not None:
-            # direct execution of the force-conditioned teacher (no_force_vla: no force input at all)
+            # direct execution of the force-conditioned teacher (no_force_vla:
+            # no force input at all)
             force = self.force_input(t, history)
         return images, tokens, token_mask, state, force
 
     @torch.no_grad()
     def reference_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
-        """The teacher queries (t, obs, instruction, history, eps) of `policies` (replicas of this policy, one per
-        query) in one network call; each reference is the one its policy's `reference` gives alone up to float rounding
-        (the kernels a batch gets are not the batch-1 ones: docs/reproducibility.md)."""
+        """The teacher queries (t, obs, instruction, history, eps) of `policies` (replicas of this
+        policy, one per query) in one network call; each reference is the one its policy's
+        `reference` gives alone up to float rounding (the kernels a batch gets are not the batch-1
+        ones: docs/reproducibility.md)."""
         teacher = self.teacher
         inputs = [
             p._teacher_inputs(t, obs, instruction, history)
@@ -301,11 +325,13 @@ class Policy:
         return self.sampler.regenerates_at(self, t)
 
     def regenerate(self, t: float, history: WrenchHistory) -> Reference:
-        """The current chunk re-generated at t from what the sampler kept and the wrench measured so far."""
+        """The current chunk re-generated at t from what the sampler kept and the
+        wrench measured so far."""
         return self.regenerate_batch([self], [(t, history)])[0]
 
     def regenerate_batch(self, policies: list[Policy], queries: list[tuple]) -> list[Reference]:
-        """The re-generations (t, history) of `policies` (replicas of this policy) in one network call."""
+        """The re-generations (t, history) of `policies` (replicas of this policy) in
+        one network call."""
         return self.sampler.regenerate_batch(self, policies, queries)
 
     @property
@@ -314,8 +340,9 @@ class Policy:
         return self.sampler.latency_factor
 
     def _student_history(self, t: float, history: WrenchHistory) -> tuple[np.ndarray, np.ndarray]:
-        """One student query's physical wrench input at t: (T, Dw) float32 (0 where padded) and its mask (T,) bool,
-        by student_input: the episode's own history, a measured zero at every step, or the trial's donor."""
+        """One student query's physical wrench input at t: (T, Dw) float32 (0 where padded) and its
+        mask (T,) bool, by student_input: the episode's own history, a measured zero at every step,
+        or the trial's donor."""
         if self.student_input == "zeroed":
             return np.zeros(
                 (history.length, self.normalizer.wrench_mean.numel()), np.float32
@@ -323,7 +350,8 @@ class Policy:
         if self.student_input == "shuffled":
             if self._replay is None:
                 raise RuntimeError(
-                    "student_input=shuffled: call reset(seed) first (the trial seed picks the donor)"
+                    "student_input=shuffled: call reset(seed) first (the trial seed picks "
+                    "the donor)"
                 )
             return self._replay.history(t)
         return history.raw(t)
@@ -332,9 +360,9 @@ class Policy:
     def correct_batch(
         self, policies: list[Policy], queries: list[tuple]
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """The student queries (query, obs, history) of `policies` (replicas of this policy, one per query) in one
-        network call; each result is the one its policy's `correct` gives alone up to float rounding (the inputs are
-        normalized and audited element for element)."""
+        """The student queries (query, obs, history) of `policies` (replicas of this policy, one per
+        query) in one network call; each result is the one its policy's `correct` gives alone up to
+        float rounding (the inputs are normalized and audited element for element)."""
         raw = [
             p._student_history(q.start_time, history)
             for p, (q, _, history) in zip(policies, queries, strict=True)
@@ -360,8 +388,8 @@ class Policy:
 
 
 def usable_device(name: str) -> torch.device:
-    """The torch device `name` names (cpu, cuda, cuda:1, mps), or a ValueError saying why this machine cannot use it
-    (checked without creating a context on it)."""
+    """The torch device `name` names (cpu, cuda, cuda:1, mps), or a ValueError saying why this
+    machine cannot use it (checked without creating a context on it)."""
     try:
         device = torch.device(name)
     except RuntimeError as err:
@@ -373,8 +401,9 @@ def usable_device(name: str) -> torch.device:
     }
     if counts.get(device.type, 0) <= (device.index or 0):
         raise ValueError(
-            f"device {name!r} is not usable here: this machine's torch has {counts['cuda']} CUDA and "
-            f"{counts['mps']} MPS device(s); name cpu, or serve the teacher on a machine that has the device"
+            f"device {name!r} is not usable here: this machine's torch has {counts['cuda']} CUDA "
+            f"and {counts['mps']} MPS device(s); name cpu, or serve the teacher on a machine that "
+            "has the device"
         )
     return device
 
@@ -390,8 +419,8 @@ def _check_same_normalizer(a: Normalizer, b: Normalizer) -> None:
     ]
     if bad:
         raise ValueError(
-            f"the student's normalizer differs from the teacher's in {bad}: the student was trained on "
-            "another teacher (retrain stage 3, or point run.root at the matching runs)"
+            f"the student's normalizer differs from the teacher's in {bad}: the student was "
+            "trained on another teacher (retrain stage 3, or point run.root at the matching runs)"
         )
 
 
@@ -424,7 +453,8 @@ class PolicySpec:
 
     @property
     def label(self) -> str:
-        """What its trials are called: the method's name, or `<method>:oracle_<which>` for a diagnostic."""
+        """What its trials are called: the method's name, or `<method>:oracle_<which>`
+        for a diagnostic."""
         return self.method if self.oracle is None else f"{self.method}:oracle_{self.oracle}"
 
     @property

@@ -1,26 +1,31 @@
-"""The reference cache of asynchronous deployment (docs/architecture.md sec. 4 "Executor", paper Sec. III-E).
+"""The reference cache of asynchronous deployment (docs/architecture.md sec. 4
+"Executor", paper Sec. III-E).
 
-    ref = Reference(chunk (H, 10A), state_pos (A, 3), state_rot (A, 3, 3), query_time=t_k, context=Prefix | None)
+    ref = Reference(chunk (H, 10A), state_pos (A, 3), state_rot (A, 3, 3), query_time=t_k,
+        context=Prefix | None)
     cache = ReferenceCache(n_arms=A)
     rid = cache.submit(ref, ready_time=r_k)        # usable from r_k on, never before
-    cache.latest(t) -> CachedReference | None      # the most recently STARTED reference with r_k <= t
-    seen = previous_chunk_at(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, chunk_hz)   # by query k
+    cache.latest(t) -> CachedReference | None    # the most recently STARTED reference with r_k <= t
+    seen = previous_chunk_at(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, chunk_hz)
+        # by query k
 
 A reference is the force-agnostic teacher's chunk queried at t_k from the state S_k: the chunk in
-normalized coordinates relative to S_k (fdl.conventions.layout, fdl.conventions.normalizer), S_k itself as absolute
-(pos, rot) and the pooled prefix E_bar_k with its mask (the student's context; None for the baselines
-that execute chunks directly). It becomes usable at its ready time r_k = t_k + latency_k.
+normalized coordinates relative to S_k (fdl.conventions.layout, fdl.conventions.normalizer), S_k
+itself as absolute (pos, rot) and the pooled prefix E_bar_k with its mask (the student's context;
+None for the baselines that execute chunks directly). It becomes usable at its ready time
+r_k = t_k + latency_k.
 
 Selection is the rule of schedule replay (fdl.data.schedule.select_query), so deployment sees the
 references training saw: at time t the cache answers the most recently started reference whose ready
-time is <= t (TIME_EPS tolerance). A newer reference therefore replaces an older one exactly at its own
-ready time; a reference that started earlier than one already ready is stale and is never returned
-(with serial teacher queries this cannot happen; with overlapping queries it can).
+time is <= t (TIME_EPS tolerance). A newer reference therefore replaces an older one exactly at its
+own ready time; a reference that started earlier than one already ready is stale and is never
+returned (with serial teacher queries this cannot happen; with overlapping queries it can).
 
-Clock. The cache is told the time by its callers (`latest(t)` advances it); time never goes back, and
-a reference may not be submitted with a ready time already in the past (it would change what earlier
-ticks should have seen). References that can never be selected again are dropped; a student query that
-paired itself with one keeps its own handle (CachedReference), so dropping never breaks a pairing.
+Clock. The cache is told the time by its callers (`latest(t)` advances it); time never goes back,
+and a reference may not be submitted with a ready time already in the past (it would change what
+earlier ticks should have seen). References that can never be selected again are dropped; a student
+query that paired itself with one keeps its own handle (CachedReference), so dropping
+never breaks a pairing.
 """
 
 from __future__ import annotations
@@ -40,13 +45,15 @@ from fdl.models.prefix import Prefix
 class Reference:
     """One completed force-agnostic reference query k (A arms, H chunk steps).
 
-    chunk       (H, 10A) normalized relative action chunk w.r.t. S_k (step j is the command for t_k + (j-1)/f_A)
+    chunk       (H, 10A) normalized relative action chunk w.r.t. S_k (step j is the command
+                for t_k + (j-1)/f_A)
     state_pos   (A, 3) absolute position of S_k (arm base frame, m)
     state_rot   (A, 3, 3) absolute rotation of S_k
     query_time  t_k (s, episode time)
-    context     pooled prefix E_bar_k: tokens (1, N, d_E) or (N, d_E), mask alike, bool (student context); None when
-                no student is run (direct execution of chunks)
-    noise       eps_k (1, H, Da), the query's noise (what an oracle re-queries the teacher with), or None
+    context     pooled prefix E_bar_k: tokens (1, N, d_E) or (N, d_E), mask alike, bool (student
+                context); None when no student is run (direct execution of chunks)
+    noise       eps_k (1, H, Da), the query's noise (what an oracle re-queries the
+                teacher with), or None
     """
 
     chunk: torch.Tensor
@@ -63,7 +70,8 @@ class Reference:
 
 @dataclass(frozen=True, eq=False)
 class CachedReference:
-    """A submitted reference with its id (submission order) and ready time r_k. Tensors are float64 on the CPU."""
+    """A submitted reference with its id (submission order) and ready time r_k. Tensors are
+    float64 on the CPU."""
 
     id: int
     chunk: torch.Tensor  # (H, 10A) float64, normalized, relative to S_k
@@ -91,7 +99,8 @@ def _check_reference(ref: Reference, n_arms: int) -> None:
         if ndim is not None:  # the chunk: (H, 10A), H >= 1
             if x.ndim != 2 or x.shape[1] != shape or x.shape[0] < 1:
                 raise ValueError(
-                    f"Reference.chunk must be (H, {shape}) with H >= 1 for {a} arm(s), got {tuple(x.shape)}"
+                    f"Reference.chunk must be (H, {shape}) with H >= 1 for {a} arm(s), got "
+                    f"{tuple(x.shape)}"
                 )
         elif tuple(x.shape) != shape:
             raise ValueError(
@@ -99,7 +108,8 @@ def _check_reference(ref: Reference, n_arms: int) -> None:
             )
         if not bool(torch.isfinite(x).all()):
             raise ValueError(
-                f"Reference.{name} contains NaN or inf: the teacher query produced an unusable reference"
+                f"Reference.{name} contains NaN or inf: the teacher query produced an unusable "
+                "reference"
             )
     if not math.isfinite(float(ref.query_time)):
         raise ValueError(f"Reference.query_time must be finite, got {ref.query_time}")
@@ -113,8 +123,9 @@ def _check_context(context: Prefix | None) -> Prefix | None:
         tokens, mask = tokens[None], mask[None]
     if tokens.ndim != 3 or tokens.shape[0] != 1 or tuple(mask.shape) != tuple(tokens.shape[:2]):
         raise ValueError(
-            f"Reference.context must hold tokens (N, d_E) or (1, N, d_E) and a mask of their first axes, "
-            f"got tokens {tuple(context.tokens.shape)} and mask {tuple(context.mask.shape)}"
+            "Reference.context must hold tokens (N, d_E) or (1, N, d_E) and a mask of their "
+            f"first axes, got tokens {tuple(context.tokens.shape)} and mask "
+            f"{tuple(context.mask.shape)}"
         )
     if mask.dtype != torch.bool or not bool(mask.any()):
         raise ValueError("Reference.context.mask must be bool with at least one valid token")
@@ -124,7 +135,8 @@ def _check_context(context: Prefix | None) -> Prefix | None:
 
 
 class ReferenceCache:
-    """Submitted references, answering "which reference is latest at t" under the clock (see the module doc)."""
+    """Submitted references, answering "which reference is latest at t" under the clock
+    (see the module doc)."""
 
     def __init__(self, n_arms: int):
         if int(n_arms) < 1:
@@ -145,7 +157,8 @@ class ReferenceCache:
         return self._now
 
     def advance(self, t: float) -> None:
-        """Move the clock to t (t >= the current time, TIME_EPS tolerance) and drop references never selectable again."""
+        """Move the clock to t (t >= the current time, TIME_EPS tolerance) and drop references never
+        selectable again."""
         t = float(t)
         if not math.isfinite(t):
             raise ValueError(f"time must be finite, got {t}")
@@ -161,10 +174,12 @@ class ReferenceCache:
             ]  # ids follow the start order
 
     def submit(self, reference: Reference, ready_time: float) -> int:
-        """Add reference k, usable from `ready_time` = r_k on; returns its id (0, 1, ... in submission order).
+        """Add reference k, usable from `ready_time` = r_k on; returns its id (0, 1, ...
+        in submission order).
 
-        References must be submitted in order of their query times t_k, and r_k >= t_k. r_k may lie in the
-        future (the loop computed the chunk and simulates the latency) but not before the current time.
+        References must be submitted in order of their query times t_k, and r_k >= t_k. r_k may lie
+        in the future (the loop computed the chunk and simulates the latency) but not
+        before the current time.
         """
         _check_reference(reference, self.n_arms)
         t_k, r_k = float(reference.query_time), float(ready_time)
@@ -181,8 +196,8 @@ class ReferenceCache:
             )
         if r_k < self._now - TIME_EPS:
             raise ValueError(
-                f"ready_time r_k={r_k} lies before the current time {self._now}: submit a reference no "
-                f"later than it becomes ready"
+                f"ready_time r_k={r_k} lies before the current time {self._now}: submit a "
+                "reference no later than it becomes ready"
             )
         entry = CachedReference(
             id=self._next_id,
@@ -204,7 +219,8 @@ class ReferenceCache:
         return max(ready, key=lambda e: e.id) if ready else None  # ids follow the start order
 
     def latest(self, t: float) -> CachedReference | None:
-        """The most recently started reference with r_k <= t, or None if none is ready; advances the clock to t."""
+        """The most recently started reference with r_k <= t, or None if none is ready;
+        advances the clock to t."""
         self.advance(t)
         return self._select(float(t))
 
@@ -241,10 +257,11 @@ def previous_chunk_at(
     horizon: int,
     chunk_hz: float,
 ) -> PreviousChunk:
-    """What a query started at t_k from S_k = (pos_k, rot_k) inherits of the previous reference: its chunk read at
-    the new chunk's step times as the executor reads it (interpolate_chunk) and re-expressed relative to S_k, the
-    steps it still covers, and the inference delay in steps, estimated as on a robot by the previous query's own
-    (r_{k-1} - t_{k-1}). Real-time chunking guides towards it; training-time RTC commits its first d steps."""
+    """What a query started at t_k from S_k = (pos_k, rot_k) inherits of the previous reference: its
+    chunk read at the new chunk's step times as the executor reads it (interpolate_chunk) and
+    re-expressed relative to S_k, the steps it still covers, and the inference delay in steps,
+    estimated as on a robot by the previous query's own (r_{k-1} - t_{k-1}). Real-time chunking
+    guides towards it; training-time RTC commits its first d steps."""
     f = chunk_hz
     times = t_k + torch.arange(horizon, dtype=torch.float64) / f  # the new chunk's step times
     last = previous.query_time + (previous.chunk.shape[0] - 1) / f  # the previous chunk's last step

@@ -1,15 +1,16 @@
 """The per-tick trace of an episode (fdl.deploy.loop.run_episode(trace=True)), N ticks, A arms.
 
     trace = Trace(executor)
-    trace.add(t, obs, true_wrench, command_pos, cmd, cache_age_s, filtered_force_n)   # once per tick
+    trace.add(t, obs, true_wrench, command_pos, cmd, cache_age_s, filtered_force_n)  # once per tick
     trace.arrays() -> {name: array}
 
-Arrays: time (N,), wrench / true_wrench (N, A, 6) estimated and true contact wrench, tcp_pos / command_pos
-(N, A, 3), source (N,) index into SOURCES, reference_id / query_id / step (N,) (-1 where none), cache_age_s (N,)
-t - t_k of the reference in use (NaN while holding), filtered_force_n (N, A) the filtered estimated contact force
-norm, and the translational correction of student commands (N, A) in m: correction_m (the clipped total, command
-minus the reference alone at t_j), force_correction_m / delay_correction_m (the clipped dF_hat / dD_hat parts);
-NaN elsewhere. The corrections are the parts the executor composed the command from (Command.composition).
+Arrays: time (N,), wrench / true_wrench (N, A, 6) estimated and true contact wrench,
+tcp_pos / command_pos (N, A, 3), source (N,) index into SOURCES, reference_id / query_id / step (N,)
+(-1 where none), cache_age_s (N,) t - t_k of the reference in use (NaN while holding),
+filtered_force_n (N, A) the filtered estimated contact force norm, and the translational correction
+of student commands (N, A) in m: correction_m (the clipped total, command minus the reference alone
+at t_j), force_correction_m / delay_correction_m (the clipped dF_hat / dD_hat parts); NaN elsewhere.
+The corrections are the parts the executor composed the command from (Command.composition).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class Trace:
         self.rows: dict[str, list] = {k: [] for k in FIELDS}
 
     def _corrections(self, cmd: Command | None) -> list[np.ndarray]:
-        """Translational correction per arm (m): total, force part, delay part (NaN where there is none)."""
+        """Translational correction per arm (m): total, force part, delay part (NaN
+        where there is none)."""
         nan = np.full(self.executor.n_arms, np.nan)
         parts = None if cmd is None else cmd.composition
         if parts is None:

@@ -1,20 +1,22 @@
 """The wrench source of the shuffled-force control (execution ablation shuffled_correction_input).
 
-    bank = WrenchBank.from_dataset(dataset_dir, history_s=0.1, rate_hz=100.0)   # the task's demonstrations
-    replay = bank.replay(seed)                  # the donor of the trial with this seed (deterministic)
+    bank = WrenchBank.from_dataset(dataset_dir, history_s=0.1, rate_hz=100.0)
+        # the task's demonstrations
+    replay = bank.replay(seed)               # the donor of the trial with this seed (deterministic)
     values (T, 6A) float32, mask (T,) bool = replay.history(t)    # N and N*m, every step valid
 
-The bank holds the estimated wrench stream (the simulator's joint-torque estimate, sensor noise included)
-of every episode of the task's demonstration dataset: real readings of the same sensor on the same task,
-so the same marginal statistics, from episodes whose seeds are disjoint from every evaluation seed, so the
-wrong context. A trial draws ONE donor episode and a start offset tau_0 from SeedSequence([trial seed],
-spawn_key=(SHUFFLE_STREAM,)), and the student's history at episode time t is the donor's causal history
-(fdl.data.windows.wrench_histories) at donor time
+The bank holds the estimated wrench stream (the simulator's joint-torque estimate, sensor noise
+included) of every episode of the task's demonstration dataset: real readings of the same sensor on
+the same task, so the same marginal statistics, from episodes whose seeds are disjoint from every
+evaluation seed, so the wrong context. A trial draws ONE donor episode and a start offset tau_0 from
+SeedSequence([trial seed], spawn_key=(SHUFFLE_STREAM,)), and the student's history at episode time t
+is the donor's causal history (fdl.data.windows.wrench_histories) at donor time
 
-    s(t) = t_0 + T_F + (tau_0 + t) mod (D - t_0 - T_F)      (t_0, D: the donor's first and last sample time)
+    s(t) = t_0 + T_F + (tau_0 + t) mod (D - t_0 - T_F)
+        (t_0, D: the donor's first and last sample time)
 
-a temporally coherent real signal that wraps to the donor's start past its end and is never padded. It
-depends on the trial seed and the dataset only: not on the worker count or on what ran before.
+a temporally coherent real signal that wraps to the donor's start past its end and is never padded.
+It depends on the trial seed and the dataset only: not on the worker count or on what ran before.
 """
 
 from __future__ import annotations
@@ -83,7 +85,8 @@ class WrenchBank:
         return cls(streams, history_s, rate_hz)
 
     def replay(self, seed: int) -> WrenchReplay:
-        """The donor of the trial with this seed: an episode and an offset drawn from the seed alone."""
+        """The donor of the trial with this seed: an episode and an offset drawn
+        from the seed alone."""
         rng = np.random.default_rng(
             np.random.SeedSequence([int(seed)], spawn_key=(SHUFFLE_STREAM,))
         )

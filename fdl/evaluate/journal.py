@@ -1,18 +1,21 @@
-"""An evaluation's finished trials kept durably as they end, so a killed evaluation resumes where it stopped.
+"""An evaluation's finished trials kept durably as they end, so a killed evaluation
+resumes where it stopped.
 
-    with claim(out):                                   # one evaluation per output directory (an OS lock)
-        journal = Journal(out, plan_key(jobs, batch))  # out/trials.journal.jsonl of this very plan, or a new one
-        done = journal.finished()                       # {job index: TrialResult} written by earlier attempts
-        todo = pending(jobs, batch, done)               # the job indices still to run: whole lockstep groups
-        journal.append(i, result)                       # as each trial ends: its media saved, one line, fsync'd
-        journal.remove()                                # once trials.json and the summary are written
+    with claim(out):                              # one evaluation per output directory (an OS lock)
+        journal = Journal(out, plan_key(jobs, batch))
+            # out/trials.journal.jsonl of this very plan, or a new one
+        done = journal.finished()             # {job index: TrialResult} written by earlier attempts
+        todo = pending(jobs, batch, done)      # the job indices still to run: whole lockstep groups
+        journal.append(i, result)           # as each trial ends: its media saved, one line, fsync'd
+        journal.remove()                              # once trials.json and the summary are written
 
-The journal's first line is the plan's key: a digest of every job (method, checkpoints and their content, seeds,
-loop settings, env, what is traced) and the batch width, so a journal of another plan (a changed config, a
-retrained run, another --batch) is never resumed: the evaluation refuses it by name. Each later line is one trial's
-row (fdl.evaluate.metrics.TrialResult.row, its trace and video already written under out). A lockstep batch is
-resumed whole: a group (fdl.evaluate.rollouts.batch_groups) with any trial missing runs again in full, so every
-trial of a resumed evaluation ran in the batch it runs in uninterrupted, and the results are the same.
+The journal's first line is the plan's key: a digest of every job (method, checkpoints and their
+content, seeds, loop settings, env, what is traced) and the batch width, so a journal of another
+plan (a changed config, a retrained run, another --batch) is never resumed: the evaluation refuses
+it by name. Each later line is one trial's row (fdl.evaluate.metrics.TrialResult.row, its trace and
+video already written under out). A lockstep batch is resumed whole: a group
+(fdl.evaluate.rollouts.batch_groups) with any trial missing runs again in full, so every trial of a
+resumed evaluation ran in the batch it runs in uninterrupted, and the results are the same.
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ class JournalError(ValueError):
 
 
 def _content(path: str | None) -> str | None:
-    """A checkpoint's content digest (its recorded one when it has it), so a retrained run changes the plan key."""
+    """A checkpoint's content digest (its recorded one when it has it), so a retrained run
+    changes the plan key."""
     if path is None or not Path(path).is_file():
         return None
     recorded = digest_path(path)
@@ -62,7 +66,8 @@ def plan_key(jobs: list[TrialJob], batch: int) -> str:
 
 
 def pending(jobs: list[TrialJob], batch: int, done: dict[int, TrialResult]) -> list[int]:
-    """The job indices to run: every lockstep group with a trial missing from `done`, whole (batch 1: each trial)."""
+    """The job indices to run: every lockstep group with a trial missing from `done`, whole
+    (batch 1: each trial)."""
     groups = [[i] for i in range(len(jobs))] if batch == 1 else batch_groups(jobs, batch)
     return sorted(i for group in groups if any(j not in done for j in group) for i in group)
 
@@ -100,8 +105,8 @@ class Journal:
         lines = self._lines()
         if not lines or lines[0].get("plan") != self.key:
             raise JournalError(
-                f"{self.path} holds the trials of another evaluation (another config, batch width or "
-                "trained runs): remove it, or choose another --out, to evaluate this one"
+                f"{self.path} holds the trials of another evaluation (another config, batch width "
+                "or trained runs): remove it, or choose another --out, to evaluate this one"
             )
         return {int(line["index"]): _result(line) for line in lines[1:]}
 
@@ -112,7 +117,8 @@ class Journal:
             os.fsync(f.fileno())
 
     def append(self, index: int, result: TrialResult) -> None:
-        """Record one finished trial (its media already saved and its paths set on it) with its cache ages."""
+        """Record one finished trial (its media already saved and its paths set on it)
+        with its cache ages."""
         ages = (
             None
             if result.cache_ages is None
@@ -126,8 +132,9 @@ class Journal:
 
 @contextlib.contextmanager
 def claim(out: Path) -> Iterator[None]:
-    """Hold an exclusive lock on the output directory `out` (created, checked writable) for one evaluation; a
-    ValueError naming the holder where another evaluation writes there, or where `out` cannot be written."""
+    """Hold an exclusive lock on the output directory `out` (created, checked writable) for one
+    evaluation; a ValueError naming the holder where another evaluation writes there, or where `out`
+    cannot be written."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file: name a directory (it is created)")
@@ -138,8 +145,8 @@ def claim(out: Path) -> Iterator[None]:
         probe.unlink()
     except OSError as err:
         raise ValueError(
-            f"cannot write the evaluation's outputs to {out} ({err.strerror}): choose a writable --out "
-            "or run.root"
+            f"cannot write the evaluation's outputs to {out} ({err.strerror}): choose a writable "
+            "--out or run.root"
         ) from None
     with runs.exclusive(out / LOCK, f"evaluation into {out} (choose another --out to run both)"):
         yield

@@ -1,21 +1,25 @@
-"""Per-trial records and the paper's metrics (Sec. IV): success rate, peak contact force, completion time.
+"""Per-trial records and the paper's metrics (Sec. IV): success rate, peak contact
+force, completion time.
 
-    trial = TrialResult(method, task, env_variant, n_arms, seed, trial, additional_latency_s, success, ...)
-    summarize(trials) -> {"n", "successes", "success_rate", "peak_force_n": {mean, std, n}, "completion_s": {...},
-                          "peak_true_force_n": {...}, "student_wrench_input_max_n", "teacher_wrench_input_max_n", ...}
+    trial = TrialResult(method, task, env_variant, n_arms, seed, trial, additional_latency_s,
+        success, ...)
+    summarize(trials) -> {"n", "successes", "success_rate", "peak_force_n": {mean, std, n},
+                          "completion_s": {...}, "peak_true_force_n": {...},
+                          "student_wrench_input_max_n", "teacher_wrench_input_max_n", ...}
     by_key(trials, "method", "task") -> {(method, task): [trials]}
     contact_events(time, force_n, threshold_n) -> {"onset_s", "peak_s", "peak_n", "release_s"}
 
-Conventions of the paper: the success rate is over all trials; peak contact force (the episode's peak norm
-of the robot's estimated contact force low-pass filtered like a real robot's, sim.wrench.ContactForceLowPass,
-N, max over arms) and completion time (s, when the final held success began) are means (and standard
-deviations) over the SUCCESSFUL trials only. peak_true_force_n is the same peak of the simulator's TRUE
-contact force (solver impact transients included), reported beside it. The input audit
-(student_/teacher_wrench_input_max_n: the largest physical wrench component a network received, N and
-N*m; None where it received none) is a maximum over trials; corrections_beyond_range and
-stale_reference_ticks (student corrections older than the student's trained cache ages, and the ticks
-deploy.stale_reference replaced them) are sums over trials. Pooled values (a platform, "across
-tasks") pool the trials of the tasks; the "Avg." of Table II is the mean of the per-task success rates.
+Conventions of the paper: the success rate is over all trials; peak contact force (the episode's
+peak norm of the robot's estimated contact force low-pass filtered like a real robot's,
+sim.wrench.ContactForceLowPass, N, max over arms) and completion time (s, when the final held
+success began) are means (and standard deviations) over the SUCCESSFUL trials only.
+peak_true_force_n is the same peak of the simulator's TRUE contact force (solver impact transients
+included), reported beside it. The input audit (student_/teacher_wrench_input_max_n: the largest
+physical wrench component a network received, N and N*m; None where it received none) is a maximum
+over trials; corrections_beyond_range and stale_reference_ticks (student corrections older than the
+student's trained cache ages, and the ticks deploy.stale_reference replaced them) are sums over
+trials. Pooled values (a platform, "across tasks") pool the trials of the tasks; the "Avg." of
+Table II is the mean of the per-task success rates.
 """
 
 from __future__ import annotations
@@ -57,7 +61,8 @@ ROW_FIELDS = (
 
 @dataclass
 class TrialResult:
-    """One evaluated trial; `trace` / `frames` (optional, not part of the row) from fdl.deploy.loop.run_episode."""
+    """One evaluated trial; `trace` / `frames` (optional, not part of the row) from
+    fdl.deploy.loop.run_episode."""
 
     method: str
     task: str
@@ -130,17 +135,19 @@ def _moments(values: list[float]) -> dict:
 
 
 def input_max(trials: Iterable[TrialResult], network: str) -> float | None:
-    """The largest `<network>_wrench_input_max_n` (student | teacher) over the trials; None where none got a wrench."""
+    """The largest `<network>_wrench_input_max_n` (student | teacher) over the trials; None where
+    none got a wrench."""
     values = [v for t in trials if (v := getattr(t, f"{network}_wrench_input_max_n")) is not None]
     return max(values) if values else None
 
 
 def summarize(trials: list[TrialResult]) -> dict:
-    """Success rate over all trials; peak forces and completion time (mean, std, n) over the successful ones.
+    """Success rate over all trials; peak forces and completion time (mean, std, n) over
+    the successful ones.
 
-    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition on success,
-    the input audit over all trials (input_max), the number of trials the simulator's safety reflex
-    stopped (`safety_stops`) and the stale-reference counts summed over trials.
+    Also the peak force over all trials (`peak_force_all_n`), a diagnostic that does not condition
+    on success, the input audit over all trials (input_max), the number of trials the simulator's
+    safety reflex stopped (`safety_stops`) and the stale-reference counts summed over trials.
     """
     ok = [t for t in trials if t.success]
     return {
@@ -172,12 +179,13 @@ def platform(n_arms: int) -> str:
 def contact_events(
     time: np.ndarray, force_n: np.ndarray, threshold_n: float, min_gap_s: float = 0.1
 ) -> dict:
-    """Contact onset, peak force and contact release of one episode (time (N,) s, contact force norm (N,) N).
+    """Contact onset, peak force and contact release of one episode (time (N,) s,
+    contact force norm (N,) N).
 
-    onset: the first time the force exceeds the threshold; peak: its argmax; release: the first time at or
-    after the peak from which the force stays at or below the threshold for at least `min_gap_s` (or until the
-    episode ends), so the chatter of a sliding or jammed contact is not a release; None if contact persists.
-    All None (peak_n the maximum) without contact.
+    onset: the first time the force exceeds the threshold; peak: its argmax; release: the first time
+    at or after the peak from which the force stays at or below the threshold for at least
+    `min_gap_s` (or until the episode ends), so the chatter of a sliding or jammed contact is not a
+    release; None if contact persists. All None (peak_n the maximum) without contact.
     """
     time, force_n = np.asarray(time, np.float64), np.asarray(force_n, np.float64)
     if time.shape != force_n.shape or time.ndim != 1:

@@ -3,30 +3,30 @@
     report = evaluate(cfg, ["full", "temporal_teacher", "reference_only"], trials=20, workers=2)
     report["tables"]["success"]          # Table II markdown; report["files"] lists what was written
 
-evaluate runs the three steps; plan_evaluation does steps 1-2 and runs no trial, write_evaluation writes step 3
-from the results (for callers that run the trials of several evaluations together):
+evaluate runs the three steps; plan_evaluation does steps 1-2 and runs no trial, write_evaluation
+writes step 3 from the results (for callers that run the trials of several evaluations together):
 
-  1. ensure_methods: train whatever the methods need and is not finished (fdl.training.ensure on each
-     method's config, fdl.evaluate.specs.method_config and the stage fdl.methods says it deploys), unless
-     train=False
-  2. trials of every (task, seed, method) with the paired seeds of rollouts.eval_seeds; optionally the
-     latency study (LATENCY_METHODS at every deploy.latency_study_s additional latency)
+  1. ensure_methods: unless train=False, train what the methods need and is unfinished
+     (fdl.training.ensure of each fdl.evaluate.specs.method_config to the stage fdl.methods deploys)
+  2. trials of every (task, seed, method) with the paired seeds of rollouts.eval_seeds; optionally
+     the latency study (LATENCY_METHODS at every deploy.latency_study_s additional latency)
   3. outputs in `out` (default <run.root>/eval/<tasks>-<env variant>-<profile>/):
-        config.yaml      the resolved base config
-        trials.json      every trial (rows) + seeds, methods, tasks;  trials.csv  the same rows (trace_path and
-                         video_path relative to this directory)
-        summary.json     per method x task summaries, bootstrap intervals, paired success differences vs full,
-                         latency curves, timings, the environment (fdl.provenance); its paths are relative to
-                         run.root
-        tables.md        Tables II-V (where applicable), intervals, latency table
-        plots/           trace_<method>.png (one contact episode per method), latency_sensitivity.png,
-                         cache_age.png (latency study: deployed vs trained cache ages, fdl.evaluate.age_report)
-        cache_age.json   latency study: per study point the cache ages of the executed student corrections
-                         (quantiles, histogram, fraction outside the trained range) beside the training ones
-        traces/          <method>-<task>-<seed>.npz per-tick traces (fdl.deploy.trace)
-        videos/          <method>-<task>-<seed>.gif of the external camera (when videos > 0)
-        tb/              TensorBoard scalars eval/<task>/<method>/<metric>, eval/mean/<method>/<metric>,
-                         eval/latency/<method>/<metric> (step = additional latency in ms)
+     config.yaml     the resolved base config
+     trials.json     every trial (rows) + seeds, methods, tasks; trials.csv the same rows
+                     (trace_path and video_path relative to this directory)
+     summary.json    per method x task summaries, bootstrap intervals, paired success
+                     differences vs full, latency curves, timings, the environment
+                     (fdl.provenance); its paths are relative to run.root
+     tables.md       Tables II-V (where applicable), intervals, latency table
+     plots/          trace_<method>.png (one contact episode per method), latency_sensitivity.png,
+                     cache_age.png (latency study: deployed vs trained cache ages, age_report)
+     cache_age.json  latency study: per study point the cache ages of the executed student
+                     corrections (quantiles, histogram, fraction outside the trained range)
+                     beside the training ones
+     traces/         <method>-<task>-<seed>.npz per-tick traces (fdl.deploy.trace)
+     videos/         <method>-<task>-<seed>.gif of the external camera (when videos > 0)
+     tb/             TensorBoard scalars eval/<task>/<method>/<metric>, eval/mean/<method>/<metric>,
+                     eval/latency/<method>/<metric> (step = additional latency in ms)
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ from fdl.methods import method as fdl_method
 from fdl.training import check_config, ensure, upstream
 from sim import TASKS, make_env
 
-# the methods of the latency study (Fig. 4): ForceDelta, the Temporal Teacher and the three rivals built against delay
+# the methods of the latency study (Fig. 4): ForceDelta, the Temporal Teacher and the three
+# rivals built against delay
 LATENCY_METHODS = ("full", "temporal_teacher", "rtc", "rtc_trained", "a2c2")
 PREFERRED_TRACE_TASK = "button_pressing"  # the paper's qualitative figure
 
@@ -77,11 +78,13 @@ def _has_variant(task: str, variant: str) -> bool:
 
 
 def check_tasks(cfg: DictConfig, tasks: list[str]) -> list[str]:
-    """The tasks (duplicates dropped) once each is a task of sim.TASKS with the env variants cfg needs: task.variant
-    (training data) and the evaluation's env variant (deploy.env_variant, else task.variant).
+    """The tasks (duplicates dropped) once each is a task of sim.TASKS with the env variants cfg
+    needs: task.variant (training data) and the evaluation's env variant
+    (deploy.env_variant, else task.variant).
 
-    Raises ValueError naming the bad tasks and listing the valid ones; every entry point that takes task names
-    (evaluate, the studies, the ablation matrix, task_config) checks here before it trains or writes anything.
+    Raises ValueError naming the bad tasks and listing the valid ones; every entry point that takes
+    task names (evaluate, the studies, the ablation matrix, task_config) checks here before it
+    trains or writes anything.
     """
     tasks = list(dict.fromkeys(str(t) for t in tasks))
     unknown = [t for t in tasks if t not in TASKS]
@@ -106,7 +109,8 @@ def check_tasks(cfg: DictConfig, tasks: list[str]) -> list[str]:
 
 
 def task_config(cfg: DictConfig, task: str) -> DictConfig:
-    """cfg for `task` (fdl.config.for_task: the task's cameras follow it); the task is checked first (check_tasks)."""
+    """cfg for `task` (fdl.config.for_task: the task's cameras follow it); the task is checked
+    first (check_tasks)."""
     check_tasks(cfg, [task])
     return for_task(cfg, task)
 
@@ -127,10 +131,11 @@ def _chain_finished(cfg: DictConfig, stage: str) -> bool:
 
 
 def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> list[str]:
-    """Train (or, with train=False, require) the runs the methods deploy; returns the run directories used.
+    """Train (or, with train=False, require) the runs the methods deploy; returns the
+    run directories used.
 
-    A finished chain is checked against this config like fdl.training.ensure does (check_finished_run) and reused;
-    anything unfinished is trained by fdl.training.ensure.
+    A finished chain is checked against this config like fdl.training.ensure does
+    (check_finished_run) and reused; anything unfinished is trained by fdl.training.ensure.
     """
     done: list[str] = []
     for method in methods:
@@ -188,8 +193,9 @@ def write_trials(out: Path, trials: list[TrialResult], extra: dict) -> tuple[Pat
 
 
 def _save_media(out: Path, trials: list[TrialResult]) -> None:
-    """Traces as .npz and videos as .gif; records their paths, relative to `out`, on the trials (and drops the
-    frames). A trial whose media are saved already (its trace_path set: a journaled trial) is left as it is."""
+    """Traces as .npz and videos as .gif; records their paths, relative to `out`, on the trials (and
+    drops the frames). A trial whose media are saved already (its trace_path set: a journaled trial)
+    is left as it is."""
     for t in trials:
         if t.trace_path is not None:
             continue
@@ -218,8 +224,8 @@ def _save_media(out: Path, trials: list[TrialResult]) -> None:
             t.frames = None
 
 
-# what an evaluation writes into its output directory besides its tables (other files there are left alone, e.g. the
-# dataset plot `make demo` puts into plots/)
+# what an evaluation writes into its output directory besides its tables (other files there are left
+# alone, e.g. the dataset plot `make demo` puts into plots/)
 MEDIA = (
     "traces/*.npz",
     "videos/*.gif",
@@ -230,8 +236,8 @@ MEDIA = (
 
 
 def _remove_stale_media(out: Path, written: set[Path]) -> None:
-    """Remove the traces, videos and plots an earlier evaluation left in `out` that this one did not write (the
-    media of methods, tasks or seeds it does not evaluate)."""
+    """Remove the traces, videos and plots an earlier evaluation left in `out` that this one did not
+    write (the media of methods, tasks or seeds it does not evaluate)."""
     for pattern in MEDIA:
         for path in out.glob(pattern):
             if path not in written:
@@ -239,7 +245,8 @@ def _remove_stale_media(out: Path, written: set[Path]) -> None:
 
 
 def _pick_trace(trials: list[TrialResult], threshold_n: float) -> TrialResult | None:
-    """A contact episode: the first traced successful trial with contact, else the traced trial with most force."""
+    """A contact episode: the first traced successful trial with contact, else the traced
+    trial with most force."""
     traced = [t for t in trials if t.trace is not None]
     if not traced:
         return None
@@ -249,7 +256,8 @@ def _pick_trace(trials: list[TrialResult], threshold_n: float) -> TrialResult | 
 
 
 def trace_plots(out: Path, trials: list[TrialResult], threshold_n: float) -> dict[str, dict]:
-    """One trace plot per method (on button_pressing when evaluated, else the first task with traces)."""
+    """One trace plot per method (on button_pressing when evaluated, else the first
+    task with traces)."""
     traced = [t for t in trials if t.trace is not None and t.study == "main"]
     if not traced:
         return {}
@@ -269,7 +277,8 @@ def trace_plots(out: Path, trials: list[TrialResult], threshold_n: float) -> dic
 
 
 def latency_curves(trials: list[TrialResult], n_boot: int, confidence: float, seed: int) -> dict:
-    """Per method and additional latency: success across tasks and peak force over successful trials (+ intervals)."""
+    """Per method and additional latency: success across tasks and peak force over successful
+    trials (+ intervals)."""
     curves: dict = {}
     for (method,), rows in by_key(trials, "method").items():
         c = {
@@ -327,7 +336,8 @@ def _tensorboard(out: Path, stats: dict, curves: dict) -> Path:
 
 @dataclasses.dataclass
 class Evaluation:
-    """An evaluation planned (plan_evaluation): its runs ensured, its trials as jobs, and what its report needs."""
+    """An evaluation planned (plan_evaluation): its runs ensured, its trials as jobs, and what
+    its report needs."""
 
     cfg: DictConfig
     methods: list[str]
@@ -362,8 +372,9 @@ def evaluate(
     progress: bool = True,
     backend: Backend | None = None,
 ) -> dict:
-    """Ensure, run and report an evaluation (see the module doc) on `backend` (None: this machine's processes,
-    else fdl.evaluate.ray_backend's; the results do not depend on it); returns the report (paths, tables, numbers)."""
+    """Ensure, run and report an evaluation (see the module doc) on `backend` (None: this machine's
+    processes, else fdl.evaluate.ray_backend's; the results do not depend on it); returns the report
+    (paths, tables, numbers)."""
     plan = plan_evaluation(
         cfg,
         methods,
@@ -421,7 +432,8 @@ def plan_evaluation(
     latency_trials: int | None = None,
     train: bool = True,
 ) -> Evaluation:
-    """Steps 1-2 of an evaluation without running a trial: the runs ensured, the jobs of every trial (evaluate's args)."""
+    """Steps 1-2 of an evaluation without running a trial: the runs ensured, the jobs of every trial
+    (evaluate's args)."""
     start = time.perf_counter()
     methods = list(dict.fromkeys(methods))
     for m in methods:
@@ -483,7 +495,8 @@ def plan_evaluation(
 
 
 def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
-    """Step 3 of an evaluation: the outputs of a plan's results (in plan.jobs order) in plan.out; returns the report."""
+    """Step 3 of an evaluation: the outputs of a plan's results (in plan.jobs order) in plan.out;
+    returns the report."""
     ran = time.perf_counter()
     cfg, out, latency_study = plan.cfg, plan.out.resolve(), plan.latency_study
     study_methods = list(LATENCY_METHODS) if latency_study else []
@@ -574,8 +587,10 @@ def write_evaluation(plan: Evaluation, results: list[TrialResult]) -> dict:
         "seeds": plan.seeds,
         "latency_seeds": plan.latency_seeds if latency_study else {},
         "seed_split": str(d.seed_split),
-        "seed_rule": "deploy.seed_base + split offset (test 0, validation 50000) + 1000 * sim.TASKS.index(task) "
-        "+ trial, identical for every method",
+        "seed_rule": (
+            "deploy.seed_base + split offset (test 0, validation 50000) + 1000 * "
+            "sim.TASKS.index(task) + trial, identical for every method"
+        ),
     }
     files["trials_json"], files["trials_csv"] = map(str, write_trials(out, results, extra))
     summaries = {
@@ -617,7 +632,8 @@ def contact_summary(trace: dict, threshold_n: float, arm: int = 0) -> dict:
 
 
 def print_report(report: dict, tables: tuple[str, ...] | None = None) -> None:
-    """Print a report's tables (all non-empty ones, or those named), its plot paths and its directory."""
+    """Print a report's tables (all non-empty ones, or those named), its plot paths
+    and its directory."""
     for name, table in report["tables"].items():
         if table and (tables is None or name in tables):
             print(table)
@@ -628,7 +644,8 @@ def print_report(report: dict, tables: tuple[str, ...] | None = None) -> None:
 
 
 def headline(report: dict) -> dict:
-    """Per-method mean estimates across tasks: success_rate, peak_force_n, completion_s, peak_true_force_n."""
+    """Per-method mean estimates across tasks: success_rate, peak_force_n, completion_s,
+    peak_true_force_n."""
     mean = {m: entry["mean"] for m, entry in report["statistics"].items()}
     return {
         key: {m: v[key]["estimate"] if v[key] else None for m, v in mean.items()}
@@ -637,10 +654,11 @@ def headline(report: dict) -> dict:
 
 
 def input_audit(report: dict) -> dict:
-    """Per method, the largest physical wrench component (N, N*m) the student / teacher received over all trials.
+    """Per method, the largest physical wrench component (N, N*m) the student / teacher
+    received over all trials.
 
-    {"student_wrench_input_max_n": {method: float | None}, "teacher_wrench_input_max_n": {...}}; None where that
-    network received no wrench (no student, a force-agnostic or force-free teacher).
+    {"student_wrench_input_max_n": {method: float | None}, "teacher_wrench_input_max_n": {...}};
+    None where that network received no wrench (no student, a force-agnostic or force-free teacher).
     """
     out = {}
     for key in ("student_wrench_input_max_n", "teacher_wrench_input_max_n"):
@@ -652,11 +670,13 @@ def input_audit(report: dict) -> dict:
 
 
 def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> dict:
-    """Simulator success of cfg's OWN stage-3 run, executed like ForceDelta (full), on evaluation trials.
+    """Simulator success of cfg's OWN stage-3 run, executed like ForceDelta (full),
+    on evaluation trials.
 
-    For runs whose run.variant is no method of docs/architecture.md sec. 6 (e.g. a sweep trial): the teacher comes
-    from cfg's upstream runs, the student from runs/stage3/<cfg's run>. `trials` are indices into the
-    evaluation seeds (eval_seeds), so they never overlap the training seeds. The run must be finished.
+    For runs whose run.variant is no method of docs/architecture.md sec. 6 (e.g. a sweep trial): the
+    teacher comes from cfg's upstream runs, the student from runs/stage3/<cfg's run>. `trials` are
+    indices into the evaluation seeds (eval_seeds), so they never overlap the training seeds. The
+    run must be finished.
     """
     base = OmegaConf.merge(cfg, {"run": {"variant": "full"}})
     student = runs.checkpoint(cfg, "stage3", str(cfg.deploy.checkpoint))

@@ -1,24 +1,27 @@
-"""PNG figures (matplotlib, Agg backend): the qualitative contact trace and the latency-sensitivity curves.
+"""PNG figures (matplotlib, Agg backend): the qualitative contact trace and the
+latency-sensitivity curves.
 
-plot_trace(trace, path, title=..., threshold_n=1.0) -> events     (paper Fig. "Button Pressing" trace)
+plot_trace(trace, path, title=..., threshold_n=1.0) -> events  (paper Fig. "Button Pressing" trace)
     top: estimated force components f_x, f_y, f_z of arm 0 (N) and the true contact force norm;
-    bottom: translational correction magnitude of the executed command (mm: total, force and delay parts);
-    vertical lines at contact onset, peak force and contact release (fdl.evaluate.metrics.contact_events
-    on the TRUE contact force), the returned events.
-plot_latency(curves, path) -> path                                 (paper Fig. "latency sensitivity")
+    bottom: translational correction magnitude of the executed command (mm: total, force and delay
+    parts); vertical lines at contact onset, peak force and contact release
+    (fdl.evaluate.metrics.contact_events on the TRUE contact force), the returned events.
+plot_latency(curves, path) -> path                             (paper Fig. "latency sensitivity")
     curves = {method: {"latency_s": [...], "success": [...], "success_ci": [(lo, hi)...] | None,
                        "peak_force_n": [...], "peak_ci": [...] | None}}
-    left: success rate (%) vs additional latency (ms); right: mean peak force over successful trials.
-    ForceDelta-VLA: blue solid line, circles; Temporal Teacher: gray dashed line, squares.
-plot_timing(timing, path) -> path                                  (the wall-clock runtime, fdl.runtime)
+    left: success rate (%) vs additional latency (ms); right: mean peak force over successful
+    trials. ForceDelta-VLA: blue solid line, circles; Temporal Teacher: gray dashed line, squares.
+plot_timing(timing, path) -> path                              (the wall-clock runtime, fdl.runtime)
     timing = {"tick_period_ms": (N,), "command_ms": (N,), "reference_latency_ms": (R,),
-              "student_latency_ms": (S,), "period_ms": float, "deadline_ms": float}: histograms of the tick
-    period (the nominal period marked), of when each command was sent after its state tick (the command
-    deadline marked), of the reference and of the student latency; the median marked on each.
-plot_cache_age(report, path) -> path                               (the latency study's cache ages)
-    report = fdl.evaluate.age_report.cache_age_report(...); one row per (method, task) with a student: the
-    training histogram, then one per study point (fraction of corrections per BIN_S bin), the trained
-    [min, max] marked, each point titled with its share of corrections beyond the trained max.
+              "student_latency_ms": (S,), "period_ms": float, "deadline_ms": float}: histograms of
+    the tick period (the nominal period marked), of when each command was sent after its state tick
+    (the command deadline marked), of the reference and of the student latency; the median marked on
+    each.
+plot_cache_age(report, path) -> path                           (the latency study's cache ages)
+    report = fdl.evaluate.age_report.cache_age_report(...); one row per (method, task) with a
+    student: the training histogram, then one per study point (fraction of corrections per BIN_S
+    bin), the trained [min, max] marked, each point titled with its share of corrections beyond the
+    trained max.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ STYLES = {
 def plot_trace(
     trace: dict, path: str | Path, title: str = "", threshold_n: float = 1.0, arm: int = 0
 ) -> dict:
-    """Force components and translational correction magnitude over one episode; returns the contact events."""
+    """Force components and translational correction magnitude over one episode; returns
+    the contact events."""
     t = np.asarray(trace["time"], np.float64)
     wrench = np.asarray(trace["wrench"], np.float64)[:, arm]
     true_force = np.linalg.norm(np.asarray(trace["true_wrench"], np.float64)[:, arm, :3], axis=-1)
@@ -239,7 +243,8 @@ def _band(intervals) -> tuple[np.ndarray, np.ndarray]:
 
 
 def plot_latency(curves: dict, path: str | Path, title: str = "") -> Path:
-    """Success and mean peak force (successful trials) vs additional reference latency, one line per method."""
+    """Success and mean peak force (successful trials) vs additional reference latency,
+    one line per method."""
     fig, (ax_s, ax_p) = plt.subplots(1, 2, figsize=(8.0, 3.2))
     for method, c in curves.items():
         style = STYLES.get(method, {"marker": "^", "linestyle": "-."})

@@ -1,17 +1,20 @@
-"""Intervals and tests for success rates at the sample sizes of this project (n = 20 trials per cell).
+"""Intervals and tests for success rates at the sample sizes of this project
+(n = 20 trials per cell).
 
-    clopper_pearson(successes, n, confidence)        -> (low, high)   exact interval of one rate
-    newcombe_paired(both, only_a, only_b, neither, confidence) -> (low, high)   of rate(a) - rate(b), paired
-    mcnemar_p(only_a, only_b)                        -> exact two-sided p of rate(a) == rate(b), paired
-    holm(p_values)                                   -> Holm-Bonferroni adjusted p-values, same order
+    clopper_pearson(successes, n, confidence) -> (low, high)   exact interval of one rate
+    newcombe_paired(both, only_a, only_b, neither, confidence)
+                                              -> (low, high)   of rate(a) - rate(b), paired
+    mcnemar_p(only_a, only_b)                 -> exact two-sided p of rate(a) == rate(b), paired
+    holm(p_values)                            -> Holm-Bonferroni adjusted p-values, same order
 
-Why these. A percentile bootstrap of 20 Bernoulli trials collapses to a point at 0/20 and 20/20 and under-covers
-near 0 and 1. Clopper-Pearson inverts two one-sided binomial tests: its coverage is at least the nominal level for
-every p and n (it is conservative), where Wilson's score interval, shorter, dips below it (about 92 % at n = 20,
-p = 0.05). A paired difference (the same seeds for both methods) uses Newcombe's hybrid score method (his
-method 10: Wilson limits of both margins combined with the phi correlation of the pairs), which stays wide at 0
-and n and keeps the pairing; its test is McNemar's exact test on the discordant pairs. A table compares several
-methods with one reference: its family of p-values is corrected with Holm's step-down method, which controls the
+Why these. A percentile bootstrap of 20 Bernoulli trials collapses to a point at 0/20 and 20/20 and
+under-covers near 0 and 1. Clopper-Pearson inverts two one-sided binomial tests: its coverage is at
+least the nominal level for every p and n (it is conservative), where Wilson's score interval,
+shorter, dips below it (about 92 % at n = 20, p = 0.05). A paired difference (the same seeds for
+both methods) uses Newcombe's hybrid score method (his method 10: Wilson limits of both margins
+combined with the phi correlation of the pairs), which stays wide at 0 and n and keeps the pairing;
+its test is McNemar's exact test on the discordant pairs. A table compares several methods with one
+reference: its family of p-values is corrected with Holm's step-down method, which controls the
 family-wise error without assuming independence.
 """
 
@@ -59,7 +62,8 @@ def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, flo
 def newcombe_paired(
     both: int, only_a: int, only_b: int, neither: int, confidence: float = 0.95
 ) -> tuple[float, float]:
-    """Interval of rate(a) - rate(b) from paired outcomes: trials both succeed in, only a, only b, neither."""
+    """Interval of rate(a) - rate(b) from paired outcomes: trials both succeed in, only
+    a, only b, neither."""
     a, b, c, d = (
         _count(k, v)
         for k, v in (("both", both), ("only_a", only_a), ("only_b", only_b), ("neither", neither))

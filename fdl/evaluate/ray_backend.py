@@ -1,30 +1,32 @@
-"""Evaluation trials as Ray tasks, on a cluster or on a local Ray (`--backend ray [--address ADDR]`).
+"""Evaluation trials as Ray tasks, on a cluster or a local Ray (`--backend ray [--address ADDR]`).
 
-    with RayBackend(address=None, num_cpus=2) as backend:       # a local Ray, started when first needed
+    with RayBackend(address=None, num_cpus=2) as backend:   # a local Ray, started when first needed
         results = run_jobs(jobs, batch=16, backend=backend)      # the local backend's TrialResults
 
-Units. The jobs are cut as the local backend cuts them (fdl.evaluate.rollouts): with batch = 1 one trial per task,
-else one lockstep group of batch_groups(jobs, batch) per task: the groups of the local backend, so on workers of
-the same machine kind and lock the results are the local backend's for the same seeds and batch width. Each
-task takes one CPU and runs on one torch thread; the results stream back as the tasks finish (ray.wait).
+Units. The jobs are cut as the local backend cuts them (fdl.evaluate.rollouts): with batch = 1 one
+trial per task, else one lockstep group of batch_groups(jobs, batch) per task: the groups of the
+local backend, so on workers of the same machine kind and lock the results are the local backend's
+for the same seeds and batch width. Each task takes one CPU and runs on one torch thread; the
+results stream back as the tasks finish (ray.wait).
 
-Weights travel by path, on a shared filesystem. A task carries the trials' PolicySpec (checkpoint paths, the
-exported student's file where deploy.student_onnx names one; for the shuffled-input control the dataset directory of
-its wrench bank) and the worker loads the networks itself, once per worker process (rollouts' policy cache; Ray
-reuses its workers), as the local workers do. Every node must therefore see run.root, and data.root where the
-shuffled control is evaluated, at the same path; a task on a node that does not is a one-line error naming the node.
-Why not the object store: training writes the runs there and the driver checks them there (same-config rule) before
-anything runs, a policy needs several files (teacher, student, a whole demonstration dataset for the wrench bank)
-that a worker reads once and reuses for every later task, and a shared run.root is what fdl's other multi-machine
-work (Lightning's nodes, the sweep's workers) already needs. Workers write nothing: traces and videos come back in
-the results and the driver writes every output.
+Weights travel by path, on a shared filesystem. A task carries the trials' PolicySpec (checkpoint
+paths, the exported student's file where deploy.student_onnx names one; for the shuffled-input
+control the dataset directory of its wrench bank) and the worker loads the networks itself, once per
+worker process (rollouts' policy cache; Ray reuses its workers), as the local workers do. Every node
+must therefore see run.root, and data.root where the shuffled control is evaluated, at the same
+path; a task on a node that does not is a one-line error naming the node. Why not the object store:
+training writes the runs there and the driver checks them there (same-config rule) before anything
+runs, a policy needs several files (teacher, student, a whole demonstration dataset for the wrench
+bank) that a worker reads once and reuses for every later task, and a shared run.root is what fdl's
+other multi-machine work (Lightning's nodes, the sweep's workers) already needs. Workers write
+nothing: traces and videos come back in the results and the driver writes every output.
 
-Environment. Workers get MUJOCO_GL (this process's, else egl) and one thread per math library (runtime_env
-env_vars); the code they import must be the driver's (every node has fdl installed at the same commit). A local
-Ray is started with address="local" (never another user's instance on the same machine), num_cpus CPUs, no
-dashboard and a small object store (results are small; larger ones spill to disk), when the first jobs arrive,
-so a command that finds nothing to evaluate starts none; it is shut down on exit. A cluster address is connected
-to at once, so a wrong one fails before anything trains.
+Environment. Workers get MUJOCO_GL (this process's, else egl) and one thread per math library
+(runtime_env env_vars); the code they import must be the driver's (every node has fdl installed at
+the same commit). A local Ray is started with address="local" (never another user's instance on the
+same machine), num_cpus CPUs, no dashboard and a small object store (results are small; larger ones
+spill to disk) when the first jobs arrive, so a command that finds nothing to evaluate starts none,
+and shut down on exit. A cluster address is connected to at once: a wrong one fails before training.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THRE
 
 
 def import_ray():
-    """The ray module; a ValueError (a clear one-line error) naming the install command where it cannot be imported."""
+    """The ray module; a ValueError (a clear one-line error) naming the install command where it
+    cannot be imported."""
     try:
         import ray
     except ImportError as err:
@@ -56,14 +59,15 @@ def import_ray():
 
 def _no_cluster(address: str, why) -> ValueError:
     return ValueError(
-        f"no Ray cluster at --address {address} ({why}): start one with `ray start --head`, or leave "
-        "--address out for a local Ray"
+        f"no Ray cluster at --address {address} ({why}): start one with `ray start --head`, or "
+        "leave --address out for a local Ray"
     )
 
 
 def _check_reachable(address: str) -> None:
-    """Raise _no_cluster unless a host:port address accepts a connection: ray.init retries an unreachable address
-    without end (and without heeding Ctrl-C). Other forms ("auto", "ray://...") are left to Ray."""
+    """Raise _no_cluster unless a host:port address accepts a connection: ray.init retries an
+    unreachable address without end (and without heeding Ctrl-C). Other forms ("auto",
+    "ray://...") are left to Ray."""
     host, sep, port = address.rpartition(":")
     if not sep or not port.isdigit() or "://" in address:
         return
@@ -82,7 +86,8 @@ def _needed_paths(spec: PolicySpec) -> list[str]:
 
 
 def _run_unit(batch: int, jobs: list[TrialJob]) -> list[tuple[int, TrialResult]]:
-    """A task: the trials of one unit, (index within the unit, result); first checks that this node sees the runs."""
+    """A task: the trials of one unit, (index within the unit, result); first checks that this
+    node sees the runs."""
     missing = [
         p
         for p in dict.fromkeys(p for job in jobs for p in _needed_paths(job.spec))
@@ -99,10 +104,11 @@ def _run_unit(batch: int, jobs: list[TrialJob]) -> list[tuple[int, TrialResult]]
 
 
 class RayBackend:
-    """Trials as Ray tasks (fdl.evaluate.rollouts.Backend); a context manager that shuts Ray down on exit.
+    """Trials as Ray tasks (fdl.evaluate.rollouts.Backend); a context manager that
+    shuts Ray down on exit.
 
-    address: a running cluster (`ray start --head` prints it; "auto": the one on this machine), None: a local
-    Ray of num_cpus CPUs started here when the first jobs arrive.
+    address: a running cluster (`ray start --head` prints it; "auto": the one on this machine),
+    None: a local Ray of num_cpus CPUs started here when the first jobs arrive.
     """
 
     def __init__(self, address: str | None = None, num_cpus: int = 1):
@@ -150,7 +156,8 @@ class RayBackend:
         return max(1, int(self._connect().cluster_resources().get("CPU", 1)))
 
     def stream(self, jobs: list[TrialJob], batch: int) -> Iterator[tuple[int, TrialResult]]:
-        """(job index, result) as the tasks finish; the tasks still queued are cancelled if the stream is closed."""
+        """(job index, result) as the tasks finish; the tasks still queued are cancelled if the
+        stream is closed."""
         if not jobs:
             return
         ray = self._connect()
@@ -175,7 +182,8 @@ class RayBackend:
                 ray.cancel(ref)
 
     def close(self) -> None:
-        """Shut the local Ray down (or disconnect from the cluster); a later stream connects again."""
+        """Shut the local Ray down (or disconnect from the cluster); a later
+        stream connects again."""
         if self._task is not None:
             self._ray.shutdown()
             self._task = None

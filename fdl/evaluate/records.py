@@ -1,15 +1,18 @@
-"""Committed records of the evaluations of record: one small JSON file per cell, from which `fdl report` builds
-RESULTS.md without any run directory (docs/evaluation.md, "Records and RESULTS.md").
+"""Committed records of the evaluations of record: one small JSON file per cell, from which
+`fdl report` builds RESULTS.md without any run directory (docs/evaluation.md,
+"Records and RESULTS.md").
 
-    paths = write(eval_dir, "table2", root="results", command="fdl eval ...")   # one record per cell of an evaluation
-    found = load("results")                                                      # every record, validated
+    paths = write(eval_dir, "table2", root="results", command="fdl eval ...")
+        # one record per cell of an evaluation
+    found = load("results")                                                # every record, validated
 
 A cell is (table, task, method, model seed, additional latency); its record lives at
-`<root>/<table>/<task>/<method>-seed<model seed>[-<latency>ms].json` and holds every trial of the cell (the per-trial
-fields of fdl.evaluate.metrics.ROW_FIELDS, trace and video paths left out), the evaluation seeds, the config's
-digest (the resolved config without run.root / data.root, which say where and not what), the model seed, the
-profile, the environment variant, the seed split, the environment (fdl.provenance) and the command that made it.
-Writing a cell again replaces its record; a record that does not validate is a ValueError naming the file.
+`<root>/<table>/<task>/<method>-seed<model seed>[-<latency>ms].json` and holds every trial of the
+cell (the per-trial fields of fdl.evaluate.metrics.ROW_FIELDS, trace and video paths left out), the
+evaluation seeds, the config's digest (the resolved config without run.root / data.root, which say
+where and not what), the model seed, the profile, the environment variant, the seed split, the
+environment (fdl.provenance) and the command that made it. Writing a cell again replaces its record;
+a record that does not validate is a ValueError naming the file.
 """
 
 from __future__ import annotations
@@ -81,7 +84,8 @@ class Record:
 
 
 def config_digest(config: dict) -> str:
-    """sha256 of a resolved config (a dict) without run.root and data.root, canonically serialized."""
+    """sha256 of a resolved config (a dict) without run.root and data.root,
+    canonically serialized."""
     what = json.loads(json.dumps(config))
     what.get("run", {}).pop("root", None)
     what.get("data", {}).pop("root", None)
@@ -91,8 +95,9 @@ def config_digest(config: dict) -> str:
 
 
 def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None) -> list[Record]:
-    """The cells of one finished evaluation (its trials.json, summary.json and config.yaml): per (task, method,
-    additional latency) of its trials; for `latency`, every latency of the study, else only the main trials."""
+    """The cells of one finished evaluation (its trials.json, summary.json and config.yaml): per
+    (task, method, additional latency) of its trials; for `latency`, every latency of the study,
+    else only the main trials."""
     if table not in TABLES:
         raise ValueError(f"unknown table {table!r}; choose from {TABLES}")
     eval_dir = Path(eval_dir)
@@ -107,8 +112,8 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
     config = OmegaConf.to_container(OmegaConf.load(eval_dir / "config.yaml"), resolve=True)
     if config.get("deploy", {}).get("oracle") is not None:
         raise ValueError(
-            f"{eval_dir} ran with deploy.oracle={config['deploy']['oracle']}: an oracle is a diagnostic "
-            "and makes no record"
+            f"{eval_dir} ran with deploy.oracle={config['deploy']['oracle']}: an oracle is a "
+            "diagnostic and makes no record"
         )
     listing = json.loads((eval_dir / "trials.json").read_text())
     environment = json.loads((eval_dir / "summary.json").read_text())["environment"]
@@ -141,7 +146,8 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
 def write(
     eval_dir: str | Path, table: str, root: str | Path = "results", command: str | None = None
 ) -> list[Path]:
-    """Write the records of an evaluation's cells under root (replacing those of the same cells); their paths."""
+    """Write the records of an evaluation's cells under root (replacing those of the same
+    cells); their paths."""
     paths = []
     for record in from_evaluation(eval_dir, table, command):
         path = Path(root) / record.relative_path()

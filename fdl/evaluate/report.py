@@ -1,19 +1,22 @@
 """RESULTS.md's generated tables, built from the committed records alone (fdl.evaluate.records).
 
     found = records.load("results")
-    summary(found)                 -> the JSON object of `fdl report --json` (shape: docs/evaluation.md, "Records")
+    summary(found)                 -> the JSON object of `fdl report --json` (shape:
+                                   docs/evaluation.md, "Records")
     blocks(found)                  -> {block name: markdown}, one per block of BLOCKS
-    render(text, blocks(found))    -> RESULTS.md's text with every generated block replaced (or appended)
+    render(text, blocks(found))    -> RESULTS.md's text with every generated block
+                                   replaced (or appended)
 
-A block sits between `<!-- fdl report: NAME begin -->` and `<!-- fdl report: NAME end -->`; everything outside
-the markers is prose that the report leaves alone. In every table a method is compared with ForceDelta (`full`)
-of the same task, latency and model seed over the evaluation seeds both ran: success by Newcombe's paired interval
-and McNemar's exact test, Holm-corrected over the table's whole family (every task, latency, model seed and
-method); peak force over the seeds both succeed in (Wilcoxon, Holm over its own family). Where two or more model
-seeds exist, a pooled row gives the two-stage bootstrap (model seeds, then trials) of the paired difference,
-at 95 % and at the Bonferroni level of the table's pooled family; a cell of one model seed says `single seed`.
-"Firm" on a model seed's row: McNemar's p (raw) or its Holm adjustment (corrected) below 0.05; on a pooled row:
-the 95 % or the Bonferroni interval excludes 0.
+A block sits between `<!-- fdl report: NAME begin -->` and `<!-- fdl report: NAME end -->`;
+everything outside the markers is prose that the report leaves alone. In every table a method is
+compared with ForceDelta (`full`) of the same task, latency and model seed over the evaluation seeds
+both ran: success by Newcombe's paired interval and McNemar's exact test, Holm-corrected over the
+table's whole family (every task, latency, model seed and method); peak force over the seeds both
+succeed in (Wilcoxon, Holm over its own family). Where two or more model seeds exist, a pooled row
+gives the two-stage bootstrap (model seeds, then trials) of the paired difference, at 95 % and at
+the Bonferroni level of the table's pooled family; a cell of one model seed says `single seed`.
+"Firm" on a model seed's row: McNemar's p (raw) or its Holm adjustment (corrected) below 0.05; on a
+pooled row: the 95 % or the Bonferroni interval excludes 0.
 """
 
 from __future__ import annotations
@@ -69,8 +72,8 @@ def _mean(values: list[float]) -> float | None:
 
 
 def summary(found: list[Record]) -> dict:
-    """{"records": N, "table2": {task: {method: {"per_seed": ...}}}, "table4", "latency" (a level of latency ms
-    between method and per_seed), "unseen"}; a table without records is {}."""
+    """{"records": N, "table2": {task: {method: {"per_seed": ...}}}, "table4", "latency" (a level of
+    latency ms between method and per_seed), "unseen"}; a table without records is {}."""
     out: dict = {"records": len(found)}
     for table in TABLES:
         entry: dict = {}
@@ -91,8 +94,9 @@ def _ordered(methods) -> list[str]:
 
 @dataclasses.dataclass
 class Comparisons:
-    """The comparisons of one table with ForceDelta: success and peak force per (task, latency, seed, method), the
-    pooled success difference per (task, latency, method) with two or more model seeds."""
+    """The comparisons of one table with ForceDelta: success and peak force per (task, latency,
+    seed, method), the pooled success difference per (task, latency, method) with two or
+    more model seeds."""
 
     success: dict = dataclasses.field(default_factory=dict)
     force: dict = dataclasses.field(default_factory=dict)
@@ -104,8 +108,9 @@ def _trials(records: dict[str, Record], task: str) -> list[TrialResult]:
 
 
 def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comparisons:
-    """Every comparison of a table with ForceDelta, corrected over the table (see the module doc); across_tasks:
-    also the mean over the tasks (key task "mean"), per model seed, for the methods evaluated on every task."""
+    """Every comparison of a table with ForceDelta, corrected over the table (see the module doc);
+    across_tasks: also the mean over the tasks (key task "mean"), per model seed, for the methods
+    evaluated on every task."""
     cells, out = _cells(found, table), Comparisons()
     groups = {
         key: {
@@ -152,7 +157,8 @@ def _across_tasks(groups: dict, out: Comparisons) -> None:
 
 
 def _pool(groups: dict, out: Comparisons) -> None:
-    """Two-stage bootstrap of the paired success difference over the model seeds of each (task, latency, method)."""
+    """Two-stage bootstrap of the paired success difference over the model seeds of each (task,
+    latency, method)."""
     pooled: dict = defaultdict(dict)
     for task, latency, seed, method in out.success:
         if task != "mean":
@@ -221,7 +227,8 @@ def _success_row(
 
 
 def _raw_firm(c: dict) -> bool:
-    """The uncorrected verdict on the same test as the corrected one: McNemar's p below 1 - confidence."""
+    """The uncorrected verdict on the same test as the corrected one: McNemar's p
+    below 1 - confidence."""
     return c["p"] < 1.0 - CONFIDENCE
 
 
@@ -239,7 +246,8 @@ SUCCESS_HEADER = [
 
 
 def success_block(found: list[Record], table: str, comparisons: Comparisons) -> str:
-    """A table's success comparison (compare's), one markdown table per (task, latency); "" without records."""
+    """A table's success comparison (compare's), one markdown table per (task, latency);
+    "" without records."""
     cells = _cells(found, table)
     if not cells:
         return ""
@@ -270,10 +278,11 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
                         "",
                         "",
                         "",
-                        f"{_points(pooled['estimate'])} [{_points(pooled['low'])}, {_points(pooled['high'])}]",
+                        f"{_points(pooled['estimate'])} [{_points(pooled['low'])}, "
+                        f"{_points(pooled['high'])}]",
                         "",
-                        f"[{_points(pooled['low_corrected'])}, {_points(pooled['high_corrected'])}] "
-                        f"(Bonferroni, {pooled['family']})",
+                        f"[{_points(pooled['low_corrected'])}, "
+                        f"{_points(pooled['high_corrected'])}] (Bonferroni, {pooled['family']})",
                         f"{_verdict(not pooled['low'] <= 0 <= pooled['high'])} / "
                         f"{_verdict(not pooled['low_corrected'] <= 0 <= pooled['high_corrected'])}",
                     ]
@@ -304,7 +313,8 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
 
 
 def _mean_rate(cells: dict, method: str, seed: int) -> str:
-    """The pooled success of a method over the tasks at one model seed (every task the same size: exact)."""
+    """The pooled success of a method over the tasks at one model seed (every task the
+    same size: exact)."""
     per_task = [
         np.array([t.success for t in by[method][seed].trials])
         for (task, latency), by in sorted(cells.items())
@@ -328,8 +338,9 @@ def _verdicts(success: dict) -> str:
     firm = [(k, c) for k, c in sorted(success.items()) if c["firm_holm"]]
     raw_only = [(k, c) for k, c in sorted(success.items()) if _raw_firm(c) and not c["firm_holm"]]
     return (
-        f"Differences from ForceDelta that hold after Holm's correction over the table's {len(success)} "
-        f"comparisons: {names(firm)}. Firm before the correction only: {names(raw_only)}."
+        "Differences from ForceDelta that hold after Holm's correction over the table's "
+        f"{len(success)} comparisons: {names(firm)}. Firm before the correction only: "
+        f"{names(raw_only)}."
     )
 
 
@@ -347,8 +358,8 @@ FORCE_HEADER = [
 
 
 def force_block(found: list[Record], comparisons: Comparisons) -> str:
-    """Table III from Table II's records: peak force (filtered estimate), true peak and completion time over the
-    successful trials, and the paired peak-force difference to ForceDelta."""
+    """Table III from Table II's records: peak force (filtered estimate), true peak and completion
+    time over the successful trials, and the paired peak-force difference to ForceDelta."""
     cells = _cells(found, "table2")
     if not cells:
         return ""
@@ -383,7 +394,8 @@ def force_block(found: list[Record], comparisons: Comparisons) -> str:
 
 
 def records_block(found: list[Record]) -> str:
-    """One line per evaluation behind the records: table, task, profile, split, model seed, methods, commit, CPU."""
+    """One line per evaluation behind the records: table, task, profile, split, model seed,
+    methods, commit, CPU."""
     if not found:
         return "No records yet."
     groups: dict = defaultdict(list)
@@ -456,8 +468,8 @@ def _block(name: str, text: str) -> str:
 
 
 def render(text: str, made: dict[str, str]) -> str:
-    """`text` with each block's markers enclosing its new markdown; a block without markers in `text` is appended
-    under a heading of its own."""
+    """`text` with each block's markers enclosing its new markdown; a block without markers in
+    `text` is appended under a heading of its own."""
     present = set(MARKER.findall(text))
     out = MARKER.sub(
         lambda m: _block(m.group(1), made[m.group(1)]) if m.group(1) in made else m.group(0), text

@@ -1,31 +1,32 @@
-"""Evaluation episodes in spawned worker processes: paired seeds, one fresh env per trial, policies cached per worker.
+"""Evaluation episodes in spawned worker processes: paired seeds, one fresh env per trial,
+policies cached per worker.
 
-    seeds = eval_seeds(cfg, "usb_insertion", 20)           # [100000 + 1000 * TASKS.index(task) + i for i < 20]
-    trials = run_trials(cfg, ["full", "temporal_teacher"], seeds, workers=2, traces=1)   -> [TrialResult]
-    # or: jobs = trial_jobs(cfg, methods, seeds, ...); run_jobs(jobs, workers, batch=cfg.deploy.batch)
+    seeds = eval_seeds(cfg, "usb_insertion", 20)  # [100000 + 1000 * TASKS.index(task) + i], i < 20
+    trials = run_trials(cfg, methods, seeds, workers=2, traces=1)   -> [TrialResult]
+    # or: run_jobs(trial_jobs(cfg, methods, seeds, ...), workers, batch=cfg.deploy.batch)
 
-Seeds. Trial i of a task runs initial-state seed deploy.seed_base + 1000 * TASKS.index(task) + i (plus 50000 in
-the validation split, deploy.seed_split=validation: the seeds every choice is made on) for EVERY
-method (paired evaluation: the same initial states, hidden physical parameters and wrench-noise stream),
-and `check_disjoint` refuses seeds that the task's training dataset used (collection starts at
-data.collect_seed = 0 and goes up by one per attempted episode, so the default base 100000 is far away).
+Seeds. Trial i of a task runs initial-state seed deploy.seed_base + 1000 * TASKS.index(task) + i
+(plus 50000 in the validation split, deploy.seed_split=validation: the seeds every choice is made
+on) for EVERY method (paired evaluation: the same initial states, hidden physical parameters and
+wrench-noise stream), and `check_disjoint` refuses seeds the task's training dataset used
+(data.collect_seed = 0 upward, one per attempted episode: far below the default base 100000).
 
-Workers. With workers > 1 the trials run in "spawn" processes (sim.recorder.ordered_map): each builds its
-own env, and its renderer lazily inside the worker, loads each method's checkpoints once (a per-process
-cache keyed by the picklable PolicySpec) and uses one torch thread. Results come back in job order and
-do not depend on the worker count (everything runs on simulated time from the trial seed).
+Workers. With workers > 1 the trials run in "spawn" processes (sim.recorder.ordered_map): each
+builds its own env (its renderer lazily inside the worker), loads each method's checkpoints once (a
+per-process cache keyed by the picklable PolicySpec) and uses one torch thread. Results come back in
+job order and do not depend on the worker count (all runs on simulated time from the trial seed).
 
-Batches. With batch > 1 (deploy.batch, default 16) each process runs the trials of a method `batch` at a time
-in lockstep with the networks batched across them (run_batch, fdl.deploy.loop.run_episodes). Jobs of one method are
-grouped in job order (batch_groups), so the same command gives the same batches and, on one machine and lock, the
-same trials. A batched network call rounds differently from batch-1 calls, so a trial's outcome can differ from
-its outcome at batch = 1 (run_trial, one trial at a time) or in another batch: both sample the same distribution
-of outcomes (docs/reproducibility.md).
+Batches. With batch > 1 (deploy.batch, default 16) each process runs a method's trials `batch` at a
+time in lockstep, the networks batched across them (run_batch, fdl.deploy.loop.run_episodes). Jobs
+of one method are grouped in job order (batch_groups), so the same command gives the same batches
+and, on one machine and lock, the same trials. A batched network call rounds differently from
+batch-1 calls, so a trial's outcome can differ from its outcome at batch = 1 (run_trial) or in
+another batch: both sample the same distribution of outcomes (docs/reproducibility.md).
 
-Backends. The units of work (a trial with batch = 1, a batch group otherwise) run in this process or in spawned
-workers (local_stream, results in job order), or on a Backend: Ray tasks on a cluster or a local Ray
-(fdl.evaluate.ray_backend), the same units, results in the order they finish. run_jobs reports each result as it
-arrives (progress bar, on_result) and returns them in job order either way.
+Backends. The units of work (a trial with batch = 1, a batch group otherwise) run in this process or
+in spawned workers (local_stream, results in job order), or on a Backend: Ray tasks on a cluster or
+a local Ray (fdl.evaluate.ray_backend), the same units, results in the order they finish. run_jobs
+reports each result as it arrives (progress bar, on_result) and always returns them in job order.
 """
 
 from __future__ import annotations
@@ -57,14 +58,16 @@ from sim.dataset import Dataset, read_info
 from sim.recorder import RecorderConfig, ordered_map
 
 TASK_SEED_STRIDE = 1000
-# where each split's seeds start beyond deploy.seed_base: far enough apart for every task's stride of seeds
+# where each split's seeds start beyond deploy.seed_base: far enough apart for every
+# task's stride of seeds
 SPLIT_OFFSETS = {"test": 0, "validation": 50_000}
 VIDEO_CAMERA = "external"
 
 
 @dataclass(frozen=True)
 class TrialJob:
-    """One trial: a method's policy, the loop settings, the env (task, variant, image size) and the seed."""
+    """One trial: a method's policy, the loop settings, the env (task, variant, image
+    size) and the seed."""
 
     spec: PolicySpec
     agent: AgentConfig
@@ -80,17 +83,17 @@ class TrialJob:
 
 
 def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = None) -> list[int]:
-    """The paired evaluation seeds of a task in split deploy.seed_split: deploy.seed_base + SPLIT_OFFSETS[split] +
-    1000 * TASKS.index(task) + i, i < trials. The test and validation sets never overlap (nor the training seeds:
-    check_disjoint)."""
+    """The paired evaluation seeds of a task in split deploy.seed_split:
+    deploy.seed_base + SPLIT_OFFSETS[split] + 1000 * TASKS.index(task) + i, i < trials. The test and
+    validation sets never overlap (nor the training seeds: check_disjoint)."""
     task = task or cfg.task.name
     trials = int(cfg.deploy.trials if trials is None else trials)
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose from {list(TASKS)}")
     if not 1 <= trials <= TASK_SEED_STRIDE:
         raise ValueError(
-            f"trials must be in [1, {TASK_SEED_STRIDE}] (seeds of different tasks must not collide), "
-            f"got {trials}"
+            f"trials must be in [1, {TASK_SEED_STRIDE}] (seeds of different tasks must not "
+            f"collide), got {trials}"
         )
     base = (
         int(cfg.deploy.seed_base)
@@ -101,7 +104,8 @@ def eval_seeds(cfg: DictConfig, task: str | None = None, trials: int | None = No
 
 
 def check_disjoint(cfg: DictConfig, seeds: list[int]) -> None:
-    """Refuse evaluation seeds that the training dataset of this task used (kept or failed episodes)."""
+    """Refuse evaluation seeds that the training dataset of this task used (kept or
+    failed episodes)."""
     used = set(
         range(int(cfg.data.collect_seed), int(cfg.data.collect_seed) + int(cfg.data.episodes))
     )
@@ -113,8 +117,8 @@ def check_disjoint(cfg: DictConfig, seeds: list[int]) -> None:
     clash = sorted(set(seeds) & used)
     if clash:
         raise ValueError(
-            f"evaluation seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were used to collect the "
-            f"training data in {path}: raise deploy.seed_base (now {cfg.deploy.seed_base})"
+            f"evaluation seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were used to collect "
+            f"the training data in {path}: raise deploy.seed_base (now {cfg.deploy.seed_base})"
         )
 
 
@@ -123,8 +127,8 @@ def env_variant(cfg: DictConfig) -> str:
 
 
 def deployed_approach_guard(cfg: DictConfig) -> bool:
-    """Whether the evaluation's controller runs the approach guard: deploy.approach_guard, or (null) as the
-    demonstrations were collected (data.approach_guard)."""
+    """Whether the evaluation's controller runs the approach guard: deploy.approach_guard, or (null)
+    as the demonstrations were collected (data.approach_guard)."""
     guard = cfg.deploy.approach_guard
     return bool(cfg.data.approach_guard if guard is None else guard)
 
@@ -139,8 +143,9 @@ def trial_jobs(
     videos: int = 0,
     study: str = "main",
 ) -> list[TrialJob]:
-    """Jobs for every (seed, method), seed-major so methods progress together; the first `traces` / `videos`
-    trials of each method record a per-tick trace / the external camera's frames."""
+    """Jobs for every (seed, method), seed-major so methods progress together; the first
+    `traces` / `videos` trials of each method record a per-tick trace / the
+    external camera's frames."""
     if not methods:
         raise ValueError("no methods to evaluate")
     if len(set(methods)) != len(methods):
@@ -182,7 +187,8 @@ def _policy(spec: PolicySpec) -> Policy:
 
 
 def env_config(image_size: int, approach_guard: bool) -> EnvConfig:
-    """The evaluation's env settings: cameras at the training image size, the approach guard on or off."""
+    """The evaluation's env settings: cameras at the training image size, the
+    approach guard on or off."""
     return RecorderConfig.with_image_size(image_size, approach_guard).env
 
 
@@ -226,7 +232,8 @@ def _trial_result(job: TrialJob, result, n_arms: int) -> TrialResult:
 
 
 def run_trial(job: TrialJob) -> TrialResult:
-    """Worker: one episode of job.spec's method on a fresh env (cameras at the training image size)."""
+    """Worker: one episode of job.spec's method on a fresh env (cameras at the
+    training image size)."""
     policy = _policy(job.spec)
     env = _env(job)
     try:
@@ -245,8 +252,8 @@ def run_trial(job: TrialJob) -> TrialResult:
 
 
 def run_batch(jobs: list[TrialJob], width: int) -> Iterator[tuple[int, TrialResult]]:
-    """Trials of ONE policy spec, `width` at a time in lockstep (fdl.deploy.loop.run_episodes): (index, result) as
-    they end."""
+    """Trials of ONE policy spec, `width` at a time in lockstep (fdl.deploy.loop.run_episodes):
+    (index, result) as they end."""
     spec = jobs[0].spec
     if any(job.spec != spec for job in jobs):
         raise ValueError("a lockstep batch runs one policy: group the jobs by spec")
@@ -281,15 +288,17 @@ def run_trial_one_thread(job: TrialJob) -> TrialResult:
 
 
 def run_batch_one_thread(item: tuple[list[TrialJob], int]) -> list[tuple[int, TrialResult]]:
-    """A worker's unit of work with batch > 1: one group of batch_groups, `width` at a time, on one torch thread."""
+    """A worker's unit of work with batch > 1: one group of batch_groups, `width` at a time, on
+    one torch thread."""
     torch.set_num_threads(1)
     return list(run_batch(*item))
 
 
 def batch_groups(jobs: list[TrialJob], batch: int) -> list[list[int]]:
-    """Indices of the jobs grouped for lockstep batches: one policy spec per group, in job order, each spec's jobs
-    split into groups of `batch` (the last one shorter). The groups depend on the jobs and the batch width only,
-    never on the worker count or the backend, so neither changes which trials share a batch."""
+    """Indices of the jobs grouped for lockstep batches: one policy spec per group, in job order,
+    each spec's jobs split into groups of `batch` (the last one shorter). The groups depend on the
+    jobs and the batch width only, never on the worker count or the backend, so neither changes
+    which trials share a batch."""
     by_spec: dict[PolicySpec, list[int]] = {}
     for i, job in enumerate(jobs):
         by_spec.setdefault(job.spec, []).append(i)
@@ -300,10 +309,12 @@ def batch_groups(jobs: list[TrialJob], batch: int) -> list[list[int]]:
 
 
 class Backend(Protocol):
-    """Where the trials run besides this machine's processes (fdl.evaluate.ray_backend.RayBackend)."""
+    """Where the trials run besides this machine's processes
+    (fdl.evaluate.ray_backend.RayBackend)."""
 
     def stream(self, jobs: list[TrialJob], batch: int) -> Iterator[tuple[int, TrialResult]]:
-        """(job index, result) for every job, in the order the trials finish; the results are run_trial's."""
+        """(job index, result) for every job, in the order the trials finish; the
+        results are run_trial's."""
 
 
 def local_stream(
@@ -335,12 +346,13 @@ def run_jobs(
     backend: Backend | None = None,
     on_result: Callable[[int, TrialResult], None] | None = None,
 ) -> list[TrialResult]:
-    """Run the jobs (results in job order) with a tqdm bar on stderr; `on_result(index, result)` as each one ends.
+    """Run the jobs (results in job order) with a tqdm bar on stderr;
+    `on_result(index, result)` as each one ends.
 
-    batch > 1: the trials of each method run `batch` at a time in lockstep, the networks batched across them
-    (run_batch); batch = 1: one trial at a time (run_trial). backend None: this process, or `workers` spawned
-    worker processes; else the backend's (Ray tasks). The results depend on the batch width (batch_groups), not on
-    the worker count or the backend.
+    batch > 1: the trials of each method run `batch` at a time in lockstep, the networks batched
+    across them (run_batch); batch = 1: one trial at a time (run_trial). backend None: this process,
+    or `workers` spawned worker processes; else the backend's (Ray tasks). The results depend on the
+    batch width (batch_groups), not on the worker count or the backend.
     """
     if workers < 1 or batch < 1:
         raise ValueError(f"workers and batch must be >= 1, got {workers} and {batch}")
@@ -378,8 +390,9 @@ def run_trials(
     batch: int | None = None,
     backend: Backend | None = None,
 ) -> list[TrialResult]:
-    """Evaluate `methods` on cfg's task for `seeds` (a list, a count of eval_seeds, or None: deploy.trials),
-    `batch` trials in lockstep (None: deploy.batch), on `backend` (None: this machine; the results depend on neither).
+    """Evaluate `methods` on cfg's task for `seeds` (a list, a count of eval_seeds, or None:
+    deploy.trials), `batch` trials in lockstep (None: deploy.batch), on `backend` (None: this
+    machine; the results depend on neither).
 
     The methods' checkpoints must exist (fdl.evaluate.ensure_methods trains what is missing).
     """

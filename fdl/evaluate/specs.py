@@ -1,12 +1,15 @@
-"""From a method name to what deployment executes: its run config, its checkpoints and its PolicySpec.
+"""From a method name to what deployment executes: its run config, its
+checkpoints and its PolicySpec.
 
-    mcfg = method_config(cfg, "single_head")      # the base config + configs/ablations/single_head.yaml
-    spec = policy_spec(cfg, "single_head")        # checkpoints of mcfg's finished runs + the table's settings
+    mcfg = method_config(cfg, "single_head")  # the base config + configs/ablations/single_head.yaml
+    spec = policy_spec(cfg, "single_head")
+        # checkpoints of mcfg's finished runs + the table's settings
 
-Everything a method is comes from its row of fdl.methods: its overlay, the stage it deploys, its executor flags,
-its student input and its teacher's reference mode. The checkpoints are those of the run directories of
-fdl.runs (deploy.checkpoint = last | best); the teacher of a student is the stage fdl.training.upstream names
-(stage 2, or stage 1 where the method has no stage 2, e.g. zero_wrench_query).
+Everything a method is comes from its row of fdl.methods: its overlay, the stage it deploys, its
+executor flags, its student input and its teacher's reference mode. The checkpoints are those of the
+run directories of fdl.runs (deploy.checkpoint = last | best); the teacher of a student is the
+stage fdl.training.upstream names (stage 2, or stage 1 where the method has no stage 2,
+e.g. zero_wrench_query).
 """
 
 from __future__ import annotations
@@ -24,18 +27,20 @@ from fdl.training import upstream
 
 
 def method_config(cfg: DictConfig, name: str) -> DictConfig:
-    """The run config whose checkpoints a method uses: the base config plus the method's overlay, if any.
+    """The run config whose checkpoints a method uses: the base config plus the
+    method's overlay, if any.
 
-    `cfg` must describe the full model (run.variant = run.teacher = full): methods add their own overlay
-    (fdl.methods: configs/ablations/<m>.yaml, configs/baselines/<m>.yaml), so evaluating several methods from
-    one command line needs no per-method overlays.
+    `cfg` must describe the full model (run.variant = run.teacher = full): methods add their own
+    overlay (fdl.methods: configs/ablations/<m>.yaml, configs/baselines/<m>.yaml), so evaluating
+    several methods from one command line needs no per-method overlays.
     """
     row = method(name)
     if cfg.run.variant != "full" or cfg.run.teacher != "full":
         raise ConfigError(
-            f"fdl eval composes each method's overlay itself: pass the base config (run.variant=full, "
-            f"run.teacher=full), not run.variant={cfg.run.variant} run.teacher={cfg.run.teacher} "
-            f"(drop the ablation/baseline overlay and list the method in --methods)"
+            "fdl eval composes each method's overlay itself: pass the base config "
+            f"(run.variant=full, run.teacher=full), not run.variant={cfg.run.variant} "
+            f"run.teacher={cfg.run.teacher} (drop the ablation/baseline overlay and list the "
+            "method in --methods)"
         )
     if row.overlay is None:
         return cfg
@@ -48,7 +53,8 @@ def method_config(cfg: DictConfig, name: str) -> DictConfig:
 
 
 def policy_spec(cfg: DictConfig, name: str) -> PolicySpec:
-    """Find a method's checkpoints (fdl.runs, deploy.checkpoint = last | best) and its execution settings."""
+    """Find a method's checkpoints (fdl.runs, deploy.checkpoint = last | best) and its
+    execution settings."""
     row, mcfg = method(name), method_config(cfg, name)
     which = str(cfg.deploy.checkpoint)
     executor = ExecutorConfig.from_run_config(mcfg, **row.executor)
@@ -82,7 +88,8 @@ def policy_spec(cfg: DictConfig, name: str) -> PolicySpec:
 
 
 def applied_oracle(cfg: DictConfig, row) -> str | None:
-    """deploy.oracle for the methods it applies to (a student correcting an agnostic reference), else None."""
+    """deploy.oracle for the methods it applies to (a student correcting an agnostic
+    reference), else None."""
     applies = (
         row.deploys == "stage3"
         and row.reference_mode == "agnostic"
@@ -92,6 +99,7 @@ def applied_oracle(cfg: DictConfig, row) -> str | None:
 
 
 def chunk_sampler(cfg: DictConfig, name: str) -> ChunkSampler:
-    """How the method's queries become chunks: its package's sampler (fdl.methods.package), else the plain one."""
+    """How the method's queries become chunks: its package's sampler (fdl.methods.package),
+    else the plain one."""
     row = method(name)
     return ChunkSampler() if row.package is None else package(row.package).sampler(cfg)

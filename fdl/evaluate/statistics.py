@@ -1,29 +1,32 @@
-"""Confidence intervals of the evaluation's metrics (default 95%): exact for success rates, seeded percentile
-bootstraps over episodes (2000 resamples) for the rest, and the corrected paired comparison of success.
+"""Confidence intervals (default 95%) of evaluation metrics: exact for success rates, else seeded
+percentile bootstraps over episodes (2000 resamples); corrected paired success comparisons.
 
     bootstrap_ci(values, mask=None, n_boot=2000, confidence=0.95, seed=0) -> Interval | None
-    stratified_ci([values per task], [mask per task], ...) -> Interval | None      (the mean across tasks)
-    paired_difference_ci(a, b, ...) -> Interval | None                              (mean of a - b, paired)
-    model_seed_ci([[values per task] per model seed], ...) -> Interval              (two-stage: seeds, then episodes)
-    rate_interval(successes (n,) bool, confidence) -> Interval                     (Clopper-Pearson)
-    success_across_tasks([successes per task], ...) -> Interval                     (the mean of the task rates)
-    method_statistics(trials, n_boot, confidence, seed) -> {method: {"tasks": {task: {metric: Interval}},
-                                                                     "mean": {metric: Interval}}}
-    paired_success_differences(trials, reference, ...) -> {method: {task: comparison}}   (Newcombe, McNemar, Holm)
-    paired_peak_force_differences(trials, reference, ...) -> {method: {task: comparison}}   (both succeed; Holm)
-    correct_family([comparison, ...], confidence)     Holm over a family made of several calls' comparisons
+    stratified_ci([values per task], [mask per task], ...) -> Interval | None  (mean across tasks)
+    paired_difference_ci(a, b, ...) -> Interval | None                  (mean of a - b, paired)
+    model_seed_ci([[values per task] per model seed], ...) -> Interval  (two-stage: seeds, episodes)
+    rate_interval(successes (n,) bool, confidence) -> Interval          (Clopper-Pearson)
+    success_across_tasks([successes per task], ...) -> Interval         (the mean of the task rates)
+    method_statistics(trials, n_boot, confidence, seed)
+        -> {method: {"tasks": {task: {metric: Interval}}, "mean": {metric: Interval}}}
+    paired_success_differences(trials, reference, ...) -> {method: {task: comparison}}
+        (Newcombe, McNemar, Holm)
+    paired_peak_force_differences(trials, reference, ...) -> {method: {task: comparison}}
+        (both succeed; Holm)
+    correct_family([comparison, ...], confidence)   Holm over a family of several calls' comparisons
 
-Success rates (fdl.evaluate.proportions, which says why): a task's rate has the exact Clopper-Pearson interval,
-wide at 0/n and n/n; the mean across tasks of a paired design (every task the same number of trials) is the
-pooled rate with its exact interval, and falls back to the stratified bootstrap where task sizes differ.
+Success rates (fdl.evaluate.proportions, which says why): a task's rate has the exact
+Clopper-Pearson interval, wide at 0/n and n/n; the mean across tasks of a paired design (every task
+the same number of trials) is the pooled rate with its exact interval, and falls back to the
+stratified bootstrap where task sizes differ.
 
-Resampling unit: the episode. A conditional metric (peak force or completion time over the SUCCESSFUL
-trials) resamples all episodes and averages the metric over the successful ones of each resample
-(`mask`), so the interval also reflects how many trials succeed; resamples without any success are left
-out. The mean across tasks resamples every task's episodes independently (stratified) and averages the
-per-task statistics (tasks without a success are left out of a conditional mean). The seed fixes the
-resample indices: with paired seeds (the same trials in the same order for every method) every method is
-resampled identically, so intervals of different methods are paired.
+Resampling unit: the episode. A conditional metric (peak force or completion time over the
+SUCCESSFUL trials) resamples all episodes and averages it over each resample's successful ones
+(`mask`), so the interval also reflects how many trials succeed; resamples without any success are
+left out. The mean across tasks resamples every task's episodes independently (stratified) and
+averages the per-task statistics (tasks without a success are left out of a conditional mean). The
+seed fixes the resample indices: with paired seeds (the same trials in the same order for every
+method) every method is resampled identically, so different methods' intervals are paired.
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ METRICS = ("success_rate", "peak_force_n", "completion_s", "peak_true_force_n")
 
 @dataclass(frozen=True)
 class Interval:
-    """A point estimate with its bootstrap interval [low, high] and the number of episodes behind it."""
+    """A point estimate with its bootstrap interval [low, high] and the number of
+    episodes behind it."""
 
     estimate: float
     low: float
@@ -66,7 +70,8 @@ def _check(n_boot: int, confidence: float) -> None:
 def _resampled_means(
     values: np.ndarray, mask: np.ndarray, rng: np.random.Generator, n_boot: int
 ) -> np.ndarray:
-    """(n_boot,) masked means of episode resamples (NaN where a resample holds no masked episode)."""
+    """(n_boot,) masked means of episode resamples (NaN where a resample holds
+    no masked episode)."""
     n = values.size
     idx = rng.integers(0, n, size=(n_boot, n))
     w = mask[idx].astype(np.float64)
@@ -96,7 +101,8 @@ def _prepare(values, mask) -> tuple[np.ndarray, np.ndarray]:
 def bootstrap_ci(
     values, mask=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
 ) -> Interval | None:
-    """Interval of the mean of values[mask] over episode resamples; None if no episode is masked in."""
+    """Interval of the mean of values[mask] over episode resamples; None if no
+    episode is masked in."""
     _check(n_boot, confidence)
     v, m = _prepare(values, mask)
     if not m.any():
@@ -110,7 +116,8 @@ def bootstrap_ci(
 def stratified_ci(
     groups, masks=None, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
 ) -> Interval | None:
-    """Interval of the mean over groups (tasks) of the per-group masked means; groups resampled independently."""
+    """Interval of the mean over groups (tasks) of the per-group masked means; groups
+    resampled independently."""
     _check(n_boot, confidence)
     masks = [None] * len(groups) if masks is None else masks
     prepared = [_prepare(v, m) for v, m in zip(groups, masks, strict=True)]
@@ -149,11 +156,11 @@ def paired_difference_ci(
 def model_seed_ci(
     seeds: list[list], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
 ) -> Interval:
-    """Interval of the mean over model seeds of the mean over tasks of each task's mean, by a two-stage bootstrap:
-    each resample draws the model seeds with replacement, then every drawn seed's episodes within each task (anew
-    for each draw), so the interval holds the model-to-model variance as well as the trial-to-trial one. `seeds`:
-    per model seed, its per-task arrays of values (e.g. 0/1 success, or paired differences), the same tasks for
-    every seed."""
+    """Interval of the mean over model seeds of the mean over tasks of each task's mean, by a
+    two-stage bootstrap: each resample draws the model seeds with replacement, then every drawn
+    seed's episodes within each task (anew for each draw), so the interval holds the model-to-model
+    variance as well as the trial-to-trial one. `seeds`: per model seed, its per-task arrays of
+    values (e.g. 0/1 success, or paired differences), the same tasks for every seed."""
     _check(n_boot, confidence)
     if len(seeds) < 2 or len({len(tasks) for tasks in seeds}) != 1 or not seeds[0]:
         raise ValueError("a model-seed interval needs two or more seeds with the same tasks")
@@ -185,8 +192,9 @@ def model_seed_ci(
 def success_across_tasks(
     per_task, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
 ) -> Interval:
-    """The mean over tasks of their success rates (per_task: (n_task,) outcome arrays): with every task the same
-    size (the paired design) the pooled rate with its exact interval, else the stratified bootstrap."""
+    """The mean over tasks of their success rates (per_task: (n_task,) outcome arrays): with every
+    task the same size (the paired design) the pooled rate with its exact interval, else the
+    stratified bootstrap."""
     if len({np.size(a) for a in per_task}) == 1:
         return rate_interval(np.concatenate([np.asarray(a, bool) for a in per_task]), confidence)
     return stratified_ci(
@@ -210,7 +218,8 @@ def method_statistics(
 ) -> dict:
     """Per method: per task and mean-across-tasks intervals of every metric (None where undefined).
 
-    Trials are ordered by (task, trial index) before resampling, so paired methods resample identically.
+    Trials are ordered by (task, trial index) before resampling, so paired methods
+    resample identically.
     """
     out: dict = {}
     for (method,), group in by_key(trials, "method").items():
@@ -240,7 +249,8 @@ def method_statistics(
 
 
 def _against(trials: list[TrialResult], reference: str):
-    """(method, task, its trials, the reference's trials on that task) for every method != reference."""
+    """(method, task, its trials, the reference's trials on that task) for every
+    method != reference."""
     groups = by_key(trials, "method", "task")
     for (method, task), rows in groups.items():
         base = groups.get((reference, task))
@@ -257,12 +267,13 @@ def paired_success_differences(
 ) -> dict:
     """Per method != reference and task: success(method) - success(reference) over the paired seeds.
 
-    Each comparison: estimate, low and high (Newcombe's paired interval), n (pairs), the discordant counts
-    (only_method, only_reference), p (McNemar's exact test), p_holm (Holm-adjusted over every comparison of the
-    returned family), firm (the interval excludes 0) and firm_holm (p_holm < 1 - confidence), and `unpaired`: the
-    seeds either method ran without the other (counted, never dropped silently). A method or task without any
-    pair with the reference is a ValueError. n_boot and seed are accepted for the signature of the bootstrap
-    statistics and not used: the comparison is exact."""
+    Each comparison: estimate, low and high (Newcombe's paired interval), n (pairs), the discordant
+    counts (only_method, only_reference), p (McNemar's exact test), p_holm (Holm-adjusted over every
+    comparison of the returned family), firm (the interval excludes 0) and firm_holm (p_holm < 1 -
+    confidence), and `unpaired`: the seeds either method ran without the other (counted, never
+    dropped silently). A method or task without any pair with the reference is a ValueError. n_boot
+    and seed are accepted for the signature of the bootstrap statistics and not used: the
+    comparison is exact."""
     out: dict = {}
     for method, task, rows, base in _against(trials, reference):
         mine = {t.seed: bool(t.success) for t in rows}
@@ -295,14 +306,16 @@ def paired_success_differences(
 
 
 def _correct(comparisons: dict, confidence: float) -> None:
-    """Holm-adjust the p of every comparison of one family ({method: {task: comparison}}) in place."""
+    """Holm-adjust the p of every comparison of one family ({method: {task:
+    comparison}}) in place."""
     correct_family(
         [entry for per_task in comparisons.values() for entry in per_task.values()], confidence
     )
 
 
 def correct_family(family: list[dict], confidence: float) -> None:
-    """Set p_holm (Holm-adjusted over the list) and firm_holm (p_holm < 1 - confidence) on every comparison."""
+    """Set p_holm (Holm-adjusted over the list) and firm_holm (p_holm < 1 - confidence) on
+    every comparison."""
     for entry, adjusted in zip(family, proportions.holm([e["p"] for e in family]), strict=True):
         entry["p_holm"], entry["firm_holm"] = adjusted, adjusted < 1.0 - confidence
 
@@ -314,11 +327,12 @@ def paired_peak_force_differences(
     confidence: float = 0.95,
     seed: int = 0,
 ) -> dict:
-    """Per method != reference and task: peak force (N, filtered estimate) of method minus reference over the seeds
-    both succeed in: estimate, low, high (a bootstrap of the paired differences), n (such pairs), p (Wilcoxon's
-    signed-rank test, exact at these sizes; 1.0 where every difference is 0), p_holm and firm_holm over the
-    family, and `unpaired`: seeds where only one of the two succeeded or ran. A comparison without any seed both
-    succeed in is left out of the family and listed with n = 0."""
+    """Per method != reference and task: peak force (N, filtered estimate) of method minus reference
+    over the seeds both succeed in: estimate, low, high (a bootstrap of the paired differences), n
+    (such pairs), p (Wilcoxon's signed-rank test, exact at these sizes; 1.0 where every difference
+    is 0), p_holm and firm_holm over the family, and `unpaired`: seeds where only one of the two
+    succeeded or ran. A comparison without any seed both succeed in is left out of the family and
+    listed with n = 0."""
     from scipy.stats import wilcoxon
 
     out: dict = {}

@@ -1,16 +1,23 @@
-"""Markdown tables in the layout of the paper's tables (from TrialResult lists; empty string when not applicable).
+"""Markdown tables in the layout of the paper's tables (from TrialResult lists; empty string
+when not applicable).
 
-    success_table(trials)       Table II: success rate (%) per task + Avg. (mean of the per-task rates), one row per method,
-                                and the method's safety stops (trials the simulator's safety reflex ended) over its trials
-    interaction_table(trials)   Table III: peak force and completion time, mean +- std over successful trials per platform
-    ablation_table(trials)      Table IV: execution / supervision ablation groups, success (%) and peak force per platform
-    generalization_table(trials) Table V: unseen objects, success across the tasks and peak force (mean +- std)
-    interval_table(stats)       every method x task (and the mean): 95% bootstrap intervals of the three metrics
+    success_table(trials)       Table II: success rate (%) per task + Avg. (mean of the per-task
+                                rates), one row per method, and the method's safety stops (trials
+                                the simulator's safety reflex ended) over its trials
+    interaction_table(trials)   Table III: peak force and completion time, mean +- std over
+                                successful trials per platform
+    ablation_table(trials)      Table IV: execution / supervision ablation groups, success (%) and
+                                peak force per platform
+    generalization_table(trials) Table V: unseen objects, success across the tasks and peak force
+                                (mean +- std)
+    interval_table(stats)       every method x task (and the mean): 95% bootstrap intervals
+                                of the three metrics
     latency_table(trials)       success and peak force per additional reference latency and method
 
-Peak force is the filtered estimated contact force of the paper (fdl.evaluate.metrics); the interval table
-also reports the true-contact peak. Rows follow the paper's order (baselines, Temporal Teacher, ForceDelta-VLA,
-then the ablations) for the methods present; a cell without data (e.g. peak force with no successful trial) reads "-".
+Peak force is the filtered estimated contact force of the paper (fdl.evaluate.metrics); the interval
+table also reports the true-contact peak. Rows follow the paper's order (baselines, Temporal
+Teacher, ForceDelta-VLA, then the ablations) for the methods present; a cell without data (e.g. peak
+force with no successful trial) reads "-".
 """
 
 from __future__ import annotations
@@ -103,8 +110,9 @@ def success_table(trials: list[TrialResult]) -> str:
         else ""
     )
     title = (
-        f"Task success rate (%) over {per} per method and task; Avg. is the mean across the {len(tasks)} task(s); "
-        f"safety stops: trials of the method the simulator's safety reflex ended (failures).{layout}"
+        f"Task success rate (%) over {per} per method and task; Avg. is the mean across the "
+        f"{len(tasks)} task(s); safety stops: trials of the method the simulator's safety reflex "
+        f"ended (failures).{layout}"
     )
     header = (
         ["Method"]
@@ -116,7 +124,8 @@ def success_table(trials: list[TrialResult]) -> str:
 
 
 def interaction_table(trials: list[TrialResult]) -> str:
-    """Table III: peak force (N) and completion time (s), mean +- std over successful trials pooled per platform."""
+    """Table III: peak force (N) and completion time (s), mean +- std over successful trials
+    pooled per platform."""
     trials = [t for t in trials if t.study == "main"]
     if not trials:
         return ""
@@ -136,13 +145,14 @@ def interaction_table(trials: list[TrialResult]) -> str:
             + [_pm(per[p]["completion_s"]) for p in plats]
         )
     return (
-        "**Table III.** Peak force and completion time, mean ± standard deviation over successful trials pooled "
-        "across tasks within each platform.\n\n" + markdown(header, rows)
+        "**Table III.** Peak force and completion time, mean ± standard deviation over successful "
+        "trials pooled across tasks within each platform.\n\n" + markdown(header, rows)
     )
 
 
 def ablation_table(trials: list[TrialResult]) -> str:
-    """Table IV: ablation groups (each closed by the full model) with success (%) and peak force per platform."""
+    """Table IV: ablation groups (each closed by the full model) with success (%) and peak
+    force per platform."""
     trials = [t for t in trials if t.study == "main"]
     present = {t.method for t in trials}
     groups = [
@@ -174,13 +184,15 @@ def ablation_table(trials: list[TrialResult]) -> str:
             )
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
     return (
-        f"**Table IV.** Ablations on {tasks}. Success rate pooled over the trials of each platform; peak force: "
-        "mean ± standard deviation over successful trials.\n\n" + markdown(header, rows)
+        f"**Table IV.** Ablations on {tasks}. Success rate pooled over the trials of each "
+        "platform; peak force: mean ± standard deviation over successful trials.\n\n"
+        + markdown(header, rows)
     )
 
 
 def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> str:
-    """Table V: trials on the `variant` (unseen objects) env: success across the tasks, peak force mean +- std."""
+    """Table V: trials on the `variant` (unseen objects) env: success across the tasks, peak
+    force mean +- std."""
     trials = [t for t in trials if t.study == "main" and t.env_variant == variant]
     if not trials:
         return ""
@@ -191,8 +203,8 @@ def generalization_table(trials: list[TrialResult], variant: str = "unseen") -> 
         rows.append([method_name(m), percent(s["success_rate"]), _pm(s["peak_force_n"])])
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
     return (
-        f"**Table V.** Generalization with unseen objects ({tasks}). Success rate computed across the tasks; peak "
-        "force: mean ± standard deviation over successful trials.\n\n"
+        f"**Table V.** Generalization with unseen objects ({tasks}). Success rate computed across "
+        "the tasks; peak force: mean ± standard deviation over successful trials.\n\n"
         + markdown(["Method", "Success rate (%)", "Peak force (N)"], rows)
     )
 
@@ -201,11 +213,15 @@ def _ci(entry: dict | None, scale: float = 1.0, digits: int = 1) -> str:
     if entry is None:
         return "-"
     f = f"{{:.{digits}f}}"
-    return f"{f.format(entry['estimate'] * scale)} [{f.format(entry['low'] * scale)}, {f.format(entry['high'] * scale)}]"
+    return (
+        f"{f.format(entry['estimate'] * scale)} [{f.format(entry['low'] * scale)}, "
+        f"{f.format(entry['high'] * scale)}]"
+    )
 
 
 def interval_table(stats: dict, methods: list[str] | None = None) -> str:
-    """Every method x task (and the mean across tasks) with its bootstrap intervals (fdl.evaluate.statistics)."""
+    """Every method x task (and the mean across tasks) with its bootstrap intervals
+    (fdl.evaluate.statistics)."""
     if not stats:
         return ""
     methods = (
@@ -232,9 +248,9 @@ def interval_table(stats: dict, methods: list[str] | None = None) -> str:
             )
     pct = f"{100 * conf:.0f}%" if conf else "95%"
     return (
-        f"**Intervals.** Estimate [{pct} interval]: exact (Clopper-Pearson) for success, a bootstrap over "
-        "episodes for peak force (filtered estimate), completion time and peak true contact force over successful "
-        "trials.\n\n"
+        f"**Intervals.** Estimate [{pct} interval]: exact (Clopper-Pearson) for success, a "
+        "bootstrap over episodes for peak force (filtered estimate), completion time and peak "
+        "true contact force over successful trials.\n\n"
         + markdown(
             [
                 "Method",
@@ -260,16 +276,17 @@ PAIRED = {  # quantity -> (scale, column, caption) of paired_table
     "peak_force": (
         1.0,
         "Δ peak force (N)",
-        "Peak force (filtered estimate) minus ForceDelta-VLA's over the seeds both "
-        "succeed in, N, with a bootstrap interval of the paired differences and Wilcoxon's signed-rank p",
+        "Peak force (filtered estimate) minus ForceDelta-VLA's over the seeds both succeed in, N, "
+        "with a bootstrap interval of the paired differences and Wilcoxon's signed-rank p",
     ),
 }
 
 
 def paired_table(paired: dict, quantity: str = "success") -> str:
-    """Differences vs full per method and task with their interval and p, raw and Holm-corrected over the table
-    (fdl.evaluate.statistics.paired_success_differences / paired_peak_force_differences); comparisons without a
-    pair are listed with 0 pairs."""
+    """Differences vs full per method and task with their interval and p, raw and Holm-corrected
+    over the
+    table (fdl.evaluate.statistics.paired_success_differences / paired_peak_force_differences);
+    comparisons without a pair are listed with 0 pairs."""
     scale, column, caption = PAIRED[quantity]
     rows = []
     for m in sorted(paired, key=lambda m: ROW_ORDER.index(m) if m in ROW_ORDER else len(ROW_ORDER)):
@@ -291,8 +308,8 @@ def paired_table(paired: dict, quantity: str = "success") -> str:
     if not rows:
         return ""
     return (
-        f"**Paired differences.** {caption}, raw and Holm-corrected over this table (firm: the corrected p is "
-        "below 0.05).\n\n"
+        f"**Paired differences.** {caption}, raw and Holm-corrected over this table (firm: the "
+        "corrected p is below 0.05).\n\n"
         + markdown(
             ["Method", "Task", column, "interval", "pairs", "p", "p (Holm)"], rows, "llccccc"
         )
@@ -300,7 +317,8 @@ def paired_table(paired: dict, quantity: str = "success") -> str:
 
 
 def latency_table(trials: list[TrialResult]) -> str:
-    """Success (%) and peak force (N, successful trials) per additional reference latency (ms) and method."""
+    """Success (%) and peak force (N, successful trials) per additional reference
+    latency (ms) and method."""
     if not trials:
         return ""
     methods = _methods(trials)
@@ -320,6 +338,6 @@ def latency_table(trials: list[TrialResult]) -> str:
     ]
     tasks = ", ".join(task_name(t) for t in _tasks(trials))
     return (
-        f"**Latency sensitivity** ({tasks}): success across the tasks and peak force over successful trials vs "
-        "additional reference-action latency.\n\n" + markdown(header, rows)
+        f"**Latency sensitivity** ({tasks}): success across the tasks and peak force over "
+        "successful trials vs additional reference-action latency.\n\n" + markdown(header, rows)
     )

@@ -1,29 +1,30 @@
-"""The methods of docs/architecture.md sec. 6: one row per method, plain data (no heavy import, the CLI reads it).
+"""The methods of docs/architecture.md sec. 6: one row each, plain data the CLI imports cheaply.
 
     METHODS["single_head"]    -> Method(name, kind, label, group, deploys, overlay, executor, ...)
     method("fulll")           -> KeyError naming the valid methods
-    NAMES                     the names in the paper's row order (baselines, Temporal Teacher, ForceDelta, ablations)
+    NAMES                     paper row order: baselines, Temporal Teacher, ForceDelta, ablations
 
 Columns:
-  kind            full (ForceDelta-VLA) | execution (an execution ablation of the full model's runs) | retrain (a
-                  retrain ablation: its overlay changes training keys) | baseline (a teacher executed directly)
-  label, group    its row in the tables; group main (Table II) | execution | supervision (the Table IV groups)
-  deploys         the stage whose finished run it executes (stage1: the teacher alone; stage2: the agnostic
-                  teacher alone; stage3: teacher and student); its upstream comes from fdl.training.upstream
-  overlay         configs/<overlay>.yaml composed onto the base config (retrain ablations and baselines with a
-                  teacher of their own), or None: the full model's runs
+  kind            full (ForceDelta-VLA) | execution (an execution ablation of the full model's runs)
+                  | retrain (its overlay changes training keys) | baseline (a teacher run directly)
+  label, group    its row in the tables; group main (Table II) | execution | supervision (Table IV)
+  deploys         the stage whose finished run it executes (stage1 / stage2: the teacher / agnostic
+                  teacher alone; stage3: teacher and student); upstream: fdl.training.upstream
+  overlay         configs/<overlay>.yaml composed onto the base config (retrain ablations and
+                  baselines with a teacher of their own), or None: the full model's runs
   executor        the fdl.deploy.executor.ExecutorConfig flags it sets (use_force_correction,
-                  use_delay_correction, direct_chunks, prediction); the rest come from the deploy section
-  student_input   what the student's wrench history is: measured (the episode's own) | zeroed (a measured zero,
-                  fdl.conventions.normalizer.measured_zero_history) | shuffled (another episode's,
-                  fdl.deploy.wrench_bank)
-  reference_mode  how teacher queries run: agnostic (the learned force-agnostic mode) | zero_wrench (conditioned
-                  on a measured-zero wrench) | conditioned (on the wrench history: direct execution)
-  package         the method's own package under fdl/methods/ (PACKAGES), or None: the core's code alone. The
-                  core (data, models, targets, stages, deploy) knows ForceDelta and the plain chunk-executing
-                  teacher; a package adds what its method needs (a chunk sampler, a network, its training) behind
-                  the interfaces the core calls (fdl.deploy.chunk_sampler, the stage-1 architecture registry
-                  `network_package`), and the core reaches it only through `package(name)`.
+                  use_delay_correction, direct_chunks, prediction); the rest: the deploy section
+  student_input   the student's wrench history: measured (the episode's own) | zeroed (a measured
+                  zero, fdl.conventions.normalizer.measured_zero_history) | shuffled (another
+                  episode's, fdl.deploy.wrench_bank)
+  reference_mode  how teacher queries run: agnostic (the learned agnostic mode) | zero_wrench (on a
+                  measured-zero wrench) | conditioned (on the wrench history: direct execution)
+  package         the method's own package under fdl/methods/ (PACKAGES), or None: the core's code
+                  alone. The core (data, models, targets, stages, deploy) knows ForceDelta and the
+                  plain chunk-executing teacher; a package adds its method's needs (a chunk sampler,
+                  a network, its training) behind the interfaces the core calls
+                  (fdl.deploy.chunk_sampler, the stage-1 architecture registry `network_package`),
+                  reached only through `package(name)`.
 
 Adding an execution ablation is one row; adding a retrained one is one row plus its overlay file.
 """
@@ -94,8 +95,8 @@ class Method:
             self.kind in ("full", "execution") and self.overlay is not None
         ):
             raise ValueError(
-                f"method {self.name!r}: a retrain ablation needs an overlay, the full method and the "
-                "execution ablations run the full model's runs without one"
+                f"method {self.name!r}: a retrain ablation needs an overlay, the full method and "
+                "the execution ablations run the full model's runs without one"
             )
 
 
@@ -281,14 +282,14 @@ def method(name: str) -> Method:
 
 
 def package(name: str) -> ModuleType:
-    """fdl.methods.<name> (one of PACKAGES), imported on first use: the registry through which the core reaches a
-    method's own code without importing it (its face lists what it provides)."""
+    """fdl.methods.<name> (one of PACKAGES), imported on first use: the registry through which the
+    core reaches a method's own code without importing it (its face lists what it provides)."""
     if name not in PACKAGES:
         raise KeyError(f"no method package {name!r}; the packages are {PACKAGES}")
     return importlib.import_module(f"{__name__}.{name}")
 
 
 def network_package(architecture: str) -> ModuleType | None:
-    """The package that owns a stage-1 `model.architecture` (its Network, TrainingModule, DataModule), or None for
-    the core's temporal teacher."""
+    """The package that owns a stage-1 `model.architecture` (its Network, TrainingModule,
+    DataModule), or None for the core's temporal teacher."""
     return None if architecture == CORE_ARCHITECTURE else package(architecture)

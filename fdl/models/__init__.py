@@ -1,1 +1,2 @@
-"""Networks: vision, language, prefix, force encoders, action expert, adapter, teacher, flow matching, rotations."""
+"""Networks: vision, language, prefix, force encoders, action expert, adapter, teacher, flow
+matching, rotations."""

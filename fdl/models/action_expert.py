@@ -1,12 +1,15 @@
-"""The action expert: [state token, force token?, H noisy action tokens] attending to the prefix -> velocity.
+"""The action expert: [state token, force token?, H noisy action tokens] attending to
+the prefix -> velocity.
 
     expert = ActionExpert(state_dim, action_dim, horizon, d_model, n_heads, n_layers)
-    out = expert(prefix, state (B, Ds), force_token (B, d) or None, x_tau (B, H, Da), tau (B,) or (B, H))
+    out = expert(prefix, state (B, Ds), force_token (B, d) or None, x_tau (B, H, Da),
+        tau (B,) or (B, H))
     out.velocity (B, H, Da), out.hidden (B, H, d)   # final hidden states of the action tokens
 
-Action token j = W_a x_tau,j + MLP(sinusoid(tau_j)) + step embedding j (tau_j = tau, or its own per step).
-Each layer: self-attention among the suffix tokens (bidirectional), cross-attention to the prefix tokens
-(prefix mask respected), feed-forward; pre-norm; final LayerNorm; linear velocity head.
+Action token j = W_a x_tau,j + MLP(sinusoid(tau_j)) + step embedding j (tau_j = tau, or its own per
+step). Each layer: self-attention among the suffix tokens (bidirectional), cross-attention to the
+prefix tokens (prefix mask respected), feed-forward; pre-norm; final LayerNorm;
+linear velocity head.
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ from fdl.models.prefix import Attention, FeedForward, Prefix
 def sinusoidal_embedding(
     tau: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0
 ) -> torch.Tensor:
-    """(B,) flow times in [0, 1] -> (B, dim) [sin, cos] features with geometric periods (as in pi0)."""
+    """(B,) flow times in [0, 1] -> (B, dim) [sin, cos] features with geometric
+    periods (as in pi0)."""
     if dim % 2:
         raise ValueError(f"the sinusoidal embedding needs an even width, got {dim}")
     fraction = torch.linspace(0.0, 1.0, dim // 2, device=tau.device, dtype=torch.float64)
@@ -99,8 +103,9 @@ class ActionExpert(nn.Module):
         x_tau: torch.Tensor,
         tau: torch.Tensor,
     ) -> ExpertOutput:
-        """The flow velocity (B, H, Da) and the action tokens' final hidden states (B, H, d) for state (B, Ds),
-        force_token (B, d) or None, x_tau (B, H, Da) and flow times tau (B,), or one per chunk step (B, H)."""
+        """The flow velocity (B, H, Da) and the action tokens' final hidden states (B, H, d) for
+        state (B, Ds), force_token (B, d) or None, x_tau (B, H, Da) and flow times tau (B,), or one
+        per chunk step (B, H)."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim):
             raise ValueError(f"state must be (B, {self.state_dim}), got {tuple(state.shape)}")
@@ -111,7 +116,8 @@ class ActionExpert(nn.Module):
             )
         if tau.shape not in ((b,), (b, self.horizon)):
             raise ValueError(
-                f"tau must be (B,) = ({b},) or (B, H) = ({b}, {self.horizon}), got {tuple(tau.shape)}"
+                f"tau must be (B,) = ({b},) or (B, H) = ({b}, {self.horizon}), got "
+                f"{tuple(tau.shape)}"
             )
         if prefix.batch_size != b:
             raise ValueError(f"the prefix has batch size {prefix.batch_size}, the state {b}")
@@ -119,7 +125,8 @@ class ActionExpert(nn.Module):
         if force_token is not None:
             if force_token.shape != (b, self.d_model):
                 raise ValueError(
-                    f"force_token must be (B, d) = ({b}, {self.d_model}), got {tuple(force_token.shape)}"
+                    f"force_token must be (B, d) = ({b}, {self.d_model}), got "
+                    f"{tuple(force_token.shape)}"
                 )
             suffix.append((force_token + self.type_embedding[1])[:, None])
         time = flow_time_embedding(self.time_mlp, tau.reshape(-1), self.d_model).reshape(

@@ -37,5 +37,6 @@ class PoseAdapter(nn.Module):
         return self.w_out(F.gelu(self.w_in(h)))
 
     def forward(self, v: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """v (B, H, Da) plus the pose-channel increment of the hidden states h (B, H, d) -> (B, H, Da)."""
+        """v (B, H, Da) plus the pose-channel increment of the hidden states h (B, H,
+        d) -> (B, H, Da)."""
         return v.index_add(-1, self.pose_index, self.delta(h))

@@ -1,16 +1,21 @@
-"""The correction student (docs/architecture.md sec. 4 "Student", paper Eq. 11-13): reference + force history -> corrections.
+"""The correction student (docs/architecture.md sec. 4 "Student", paper Eq. 11-13):
+reference + force history -> corrections.
 
     student = CorrectionStudent(StudentConfig(d_model=64, ...), n_arms=A, d_prefix=d_E)
     dF_hat, dD_hat = student(context, force, force_mask, state, reference, timing)
-        context    Prefix: pooled prefix E_bar_k tokens (B, N, d_E), mask (B, N) bool (>= 1 valid token per row)
-        force      (B, T, 6A) recent wrench history (normalized, oldest first), force_mask (B, T) bool
+        context    Prefix: pooled prefix E_bar_k tokens (B, N, d_E), mask (B, N) bool (>= 1
+                   valid token per row)
+        force      (B, T, 6A) recent wrench history (normalized, oldest first),
+                   force_mask (B, T) bool
         state      (B, 10A) normalized current state S_t
-        reference  (B, K, 9A) A_k^ref(t_1..t_K): the stored reference interpolated at the K correction step
-                   times (fdl.conventions.timing.interpolate_chunk), normalized pose channels
-        timing     (B, 2) xi_{t,k} = [cache age t - t_k (s), interpolation phase] (fdl.data.schedule)
+        reference  (B, K, 9A) A_k^ref(t_1..t_K): the stored reference interpolated at the K
+                   correction step times (fdl.conventions.timing.interpolate_chunk),
+                   normalized pose channels
+        timing     (B, 2) xi_{t,k} = [cache age t - t_k (s), interpolation
+                   phase] (fdl.data.schedule)
         -> dF_hat, dD_hat (B, K, 9A) force and delay corrections in normalized pose coordinates
-    With heads = single, dF_hat is the one head's total and dD_hat zeros; with force_input = false that head runs on
-    Mask_F(C_t) (the wrench never enters: the a2c2 method).
+    With heads = single, dF_hat is the one head's total and dD_hat zeros; with force_input = false
+    that head runs on Mask_F(C_t) (the wrench never enters: the a2c2 method).
 
 More: docs/training.md, "The correction student's network".
 """
@@ -49,10 +54,12 @@ def check_inputs(
     pose_dim: int,
     d_prefix: int,
 ) -> int:
-    """The batch size B of inputs in the student's contract (module doc); a ValueError naming the first wrong one.
+    """The batch size B of inputs in the student's contract (module doc); a ValueError naming
+    the first wrong one.
 
-    The wrench history is checked by its encoder (fdl.models.force_encoders). While a graph is exported
-    (torch.export, fdl.deploy.onnx_student) only shapes are checked: the values are checked by its runtime."""
+    The wrench history is checked by its encoder (fdl.models.force_encoders). While a graph is
+    exported (torch.export, fdl.deploy.onnx_student) only shapes are checked: the values are
+    checked by its runtime."""
     b = state.shape[0]
     tokens, mask = context
     n = tokens.shape[1]
@@ -122,7 +129,8 @@ class CorrectionStudent(nn.Module):
         )  # W_delay
 
     def spec(self) -> dict:
-        """Constructor arguments as plain containers: CorrectionStudent(**student.spec()) rebuilds the architecture."""
+        """Constructor arguments as plain containers: CorrectionStudent(**student.spec()) rebuilds
+        the architecture."""
         config = asdict(self.config)
         config["tcn_dilations"] = list(config["tcn_dilations"])
         return {"config": config, "n_arms": self.n_arms, "d_prefix": self.d_prefix}
@@ -142,7 +150,8 @@ class CorrectionStudent(nn.Module):
         )
 
     def context_tokens(self, context: Prefix) -> torch.Tensor:
-        """Pooled prefix (B, N, d_E) + mask -> Z_ctx (B, context_tokens, d) by masked attention pooling."""
+        """Pooled prefix (B, N, d_E) + mask -> Z_ctx (B, context_tokens, d) by masked
+        attention pooling."""
         kv = self.context_in(context.tokens)
         q = self.context_queries.expand(kv.shape[0], -1, -1)
         z = q + self.context_attn(q, kv, context.mask)
@@ -157,7 +166,8 @@ class CorrectionStudent(nn.Module):
         reference: torch.Tensor,
         timing: torch.Tensor,
     ) -> torch.Tensor:
-        """The conditioning set C_t and q_corr with type embeddings: (B, n_tokens, d), u_F at `force_slot`."""
+        """The conditioning set C_t and q_corr with type embeddings: (B, n_tokens, d),
+        u_F at `force_slot`."""
         b = self._check(context, force, force_mask, state, reference, timing)
         te = self.type_embedding
         parts = [
@@ -171,7 +181,8 @@ class CorrectionStudent(nn.Module):
         return torch.cat(parts, dim=1)
 
     def mask_force(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mask_F(C_t): the force slot's content replaced by its type embedding alone, and the key mask (B, L)."""
+        """Mask_F(C_t): the force slot's content replaced by its type embedding alone, and
+        the key mask (B, L)."""
         s = self.force_slot
         blank = self.type_embedding[1].expand(tokens.shape[0], 1, -1)
         masked = torch.cat([tokens[:, :s], blank, tokens[:, s + 1 :]], dim=1)
@@ -180,12 +191,14 @@ class CorrectionStudent(nn.Module):
         return masked, key_mask
 
     def _single_pass(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The one pass of a single head: every token, or (student.force_input = false) Mask_F of them."""
+        """The one pass of a single head: every token, or
+        (student.force_input = false) Mask_F of them."""
         return (tokens, None) if self.config.force_input else self.mask_force(tokens)
 
     # --- Phi and the heads ------------------------------------------------------------------------
     def phi(self, tokens: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """One evaluation of the shared attention module: (B, L, d), key mask (B, L) | None -> q_corr output (B, d)."""
+        """One evaluation of the shared attention module: (B, L, d), key mask (B,
+        L) | None -> q_corr output (B, d)."""
         x = tokens
         for block in self.blocks:
             x = block(x, key_mask)
@@ -203,7 +216,8 @@ class CorrectionStudent(nn.Module):
         reference: torch.Tensor,
         timing: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (dF_hat, dD_hat), each (B, K, 9A); both passes of Phi in one batched call (see the module doc)."""
+        """-> (dF_hat, dD_hat), each (B, K, 9A); both passes of Phi in one batched call
+        (see the module doc)."""
         tokens = self.tokens(context, force, force_mask, state, reference, timing)
         if self.delay_head is None:
             total = self._head(self.force_head, self.phi(*self._single_pass(tokens)))
@@ -223,7 +237,8 @@ class CorrectionStudent(nn.Module):
         reference: torch.Tensor,
         timing: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The same outputs as `forward` with the two passes of Phi run one after the other (reference/tests)."""
+        """The same outputs as `forward` with the two passes of Phi run one after the other
+        (reference/tests)."""
         if self.delay_head is None:
             return self.forward(context, force, force_mask, state, reference, timing)
         tokens = self.tokens(context, force, force_mask, state, reference, timing)
@@ -234,8 +249,9 @@ class CorrectionStudent(nn.Module):
 
     # --- inference ------------------------------------------------------------------------------
     def compile_inference(self) -> FusedStudent:
-        """The fused inference path of the CURRENT weights (fdl.models.student_inference): a callable with forward's
-        arguments and outputs, equal up to float rounding, without autograd; compile again after changing them."""
+        """The fused inference path of the CURRENT weights (fdl.models.student_inference): a
+        callable with forward's arguments and outputs, equal up to float rounding, without autograd;
+        compile again after changing them."""
         return FusedStudent(self)
 
 
@@ -246,7 +262,8 @@ def random_inputs(
     history: int = 11,
     generator: torch.Generator | None = None,
 ) -> dict:
-    """Random inputs in the student's contract (tests and benchmarks): keyword arguments of forward()."""
+    """Random inputs in the student's contract (tests and benchmarks): keyword
+    arguments of forward()."""
     g, b = generator, batch_size
     lengths = torch.randint(1, n_context + 1, (b,), generator=g)
     context_mask = torch.arange(n_context)[None, :] < lengths[:, None]

@@ -1,15 +1,17 @@
 """Flow matching as in pi0 (docs/architecture.md sec. 4, paper Eq. 5-6).
 
 tau ~ Beta(beta_a, beta_b) scaled into (tau_min, 1): tau = tau_min + (1 - tau_min) * Beta sample.
-x_tau = tau * eps + (1 - tau) * A, target velocity u = eps - A, loss = MSE over the valid chunk steps
-(action_mask) and all channels. tau = 1 is pure noise, tau = 0 the action chunk; sampling integrates
-Euler from tau = 1 to 0 starting at a caller-supplied eps.
+x_tau = tau * eps + (1 - tau) * A, target velocity u = eps - A, loss = MSE over the valid chunk
+steps (action_mask) and all channels. tau = 1 is pure noise, tau = 0 the action chunk; sampling
+integrates Euler from tau = 1 to 0 starting at a caller-supplied eps.
 
     loss = flow_loss(model, batch, mode, generator)          # model: TemporalTeacher-like
-    loss, hidden = flow_terms(model, batch, mode, generator) # and the action tokens' hidden states (B, H, d)
+    loss, hidden = flow_terms(model, batch, mode, generator)
+        # and the action tokens' hidden states (B, H, d)
     loss = flow_matching_loss(lambda x, tau: v(x, tau), actions, action_mask, flow_cfg, generator)
     chunk = euler_sample(lambda x, tau: v(x, tau), eps, steps)
-    chunk = guided_euler_sample(v, eps, steps, target, weights, max_guidance)   # real-time chunking (inpainting)
+    chunk = guided_euler_sample(v, eps, steps, target, weights, max_guidance)
+        # real-time chunking (inpainting)
 """
 
 from __future__ import annotations
@@ -60,7 +62,8 @@ def target_velocity(actions: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the valid steps (mask (B, H) True) and all channels of (B, H, D) tensors."""
+    """Mean squared error over the valid steps (mask (B, H) True) and all channels of
+    (B, H, D) tensors."""
     if mask.shape != pred.shape[:2]:
         raise ValueError(
             f"action_mask {tuple(mask.shape)} does not match the chunk {tuple(pred.shape)}"
@@ -70,7 +73,8 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 
 
 def _noise_and_time(actions: torch.Tensor, flow_cfg, generator: torch.Generator | None):
-    """eps (B, H, D), then tau (B,), drawn from `generator` in that order (every flow loss draws them so)."""
+    """eps (B, H, D), then tau (B,), drawn from `generator` in that order (every flow
+    loss draws them so)."""
     eps = torch.randn(
         actions.shape, generator=generator, device=actions.device, dtype=actions.dtype
     )
@@ -91,9 +95,11 @@ def flow_matching_loss(
     flow_cfg,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """The flow-matching loss of velocity_fn(x_tau (B, H, D), tau (B,)) on demonstrated chunks (B, H, D), mask (B, H).
+    """The flow-matching loss of velocity_fn(x_tau (B, H, D), tau (B,)) on demonstrated chunks
+    (B, H, D), mask (B, H).
 
-    eps, then tau, are drawn from `generator` (the global RNG if None) before velocity_fn is called."""
+    eps, then tau, are drawn from `generator` (the global RNG if None) before
+    velocity_fn is called."""
     eps, tau = _noise_and_time(actions, flow_cfg, generator)
     v = velocity_fn(noisy_actions(actions, eps, tau), tau)
     return masked_mse(v, target_velocity(actions, eps), action_mask)
@@ -106,10 +112,12 @@ def flow_loss(
     generator: torch.Generator | None = None,
     prefix=None,
 ) -> torch.Tensor:
-    """The flow-matching loss of `model` (encode_prefix/output/flow_cfg) on a batch, in mode conditioned|agnostic.
+    """The flow-matching loss of `model` (encode_prefix/output/flow_cfg) on a batch, in mode
+    conditioned|agnostic.
 
     eps and tau are drawn from `generator` (the global RNG if None). In mode "agnostic" the batch's
-    wrench history is not given to the model (it is unavailable by definition). `prefix` skips encoding.
+    wrench history is not given to the model (it is unavailable by definition).
+    `prefix` skips encoding.
     """
     return flow_terms(model, batch, mode, generator, prefix).loss
 
@@ -162,13 +170,15 @@ def guided_euler_sample(
     weights: torch.Tensor,
     max_guidance: float,
 ) -> torch.Tensor:
-    """euler_sample guided towards `target` where `weights` > 0: real-time chunking's inpainting (Black et al. 2025).
+    """euler_sample guided towards `target` where `weights` > 0: real-time chunking's inpainting
+    (Black et al. 2025).
 
-    target (B, H, D) the actions already committed (and, with decaying weight, the rest of the previous chunk);
-    weights (B, H) in [0, 1], the soft mask. At every step the denoised estimate A1 = x - tau v(x, tau) is pulled
-    towards the target by the vector-Jacobian product g = (dA1/dx)^T (W (target - A1)) (pseudo-inverse guidance),
-    v <- v - w(tau) g with w = min(max_guidance, tau / ((1 - tau) r^2)), r^2 = tau^2 / (tau^2 + (1 - tau)^2), the
-    authors' weight in this module's time (tau = 1 noise). max_guidance = 0 is euler_sample, bit for bit.
+    target (B, H, D) the actions already committed (and, with decaying weight, the rest of the
+    previous chunk); weights (B, H) in [0, 1], the soft mask. At every step the denoised estimate
+    A1 = x - tau v(x, tau) is pulled towards the target by the vector-Jacobian product
+    g = (dA1/dx)^T (W (target - A1)) (pseudo-inverse guidance), v <- v - w(tau) g with
+    w = min(max_guidance, tau / ((1 - tau) r^2)), r^2 = tau^2 / (tau^2 + (1 - tau)^2), the authors'
+    weight in this module's time (tau = 1 noise). max_guidance = 0 is euler_sample, bit for bit.
     Needs gradients through velocity_fn (run it outside torch.no_grad); returns a detached chunk.
     """
     if steps < 1:

@@ -1,9 +1,11 @@
 """Wrench history encoders: F_t (B, T, 6A) with validity mask (B, T) -> one force token (B, d).
 
-    CausalTCN(wrench_dim, d_model, channels, kernel_size, dilations)   # the teacher's E_T^F (Eq. 1), reusable
-    CausalTCN(...).stream(force, mask) -> (B, T, d)                    # a token per step (implicit_rdp's force)
-    InstantForceEncoder(wrench_dim, d_model)                           # ForceVLA: latest valid sample only
-    build_force_encoder(model_cfg, wrench_dim) -> module or None       # model.force_encoder: tcn | instant | none
+    CausalTCN(wrench_dim, d_model, channels, kernel_size, dilations)
+        # the teacher's E_T^F (Eq. 1), reusable
+    CausalTCN(...).stream(force, mask) -> (B, T, d)        # a token per step (implicit_rdp's force)
+    InstantForceEncoder(wrench_dim, d_model)                    # ForceVLA: latest valid sample only
+    build_force_encoder(model_cfg, wrench_dim) -> module or None
+        # model.force_encoder: tcn | instant | none
 
 The history is oldest first and its last row is time t. Padded steps (mask False, before the
 episode start) are zeroed and the mask is fed as an extra channel, so "unavailable" differs from a
@@ -26,7 +28,8 @@ def _check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> 
         raise ValueError(f"force must be (B, T, {wrench_dim}), got {tuple(force.shape)}")
     if mask.shape != force.shape[:2] or mask.dtype != torch.bool:
         raise ValueError(
-            f"force_mask must be bool (B, T) = {tuple(force.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}"
+            f"force_mask must be bool (B, T) = {tuple(force.shape[:2])}, got {mask.dtype} "
+            f"{tuple(mask.shape)}"
         )
     if (
         not torch.compiler.is_exporting() and not torch.isfinite(force[mask]).all()
@@ -35,8 +38,9 @@ def _check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> 
 
 
 def check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> None:
-    """The same checks, fast where every value is finite (a finite sum: all finite), as on almost every query: what
-    the per-query inference paths call (fdl.models.student_inference, fdl.deploy.onnx_student)."""
+    """The same checks, fast where every value is finite (a finite sum: all finite), as on almost
+    every query: what the per-query inference paths call (fdl.models.student_inference,
+    fdl.deploy.onnx_student)."""
     if (
         force.ndim != 3
         or force.shape[-1] != wrench_dim
@@ -50,7 +54,8 @@ def check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> N
 
 
 def _masked_input(force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """(B, T, D), (B, T) -> (B, T, D + 1): padded steps zeroed (NaN-safe), validity as the last channel."""
+    """(B, T, D), (B, T) -> (B, T, D + 1): padded steps zeroed (NaN-safe), validity as
+    the last channel."""
     m = mask[..., None]
     return torch.cat([torch.where(m, force, torch.zeros_like(force)), m.to(force.dtype)], dim=-1)
 
@@ -67,7 +72,8 @@ class CausalConv1d(nn.Conv1d):
 
 
 class CausalTCN(nn.Module):
-    """Dilated causal residual TCN; the feature of the last step (time t) -> Linear -> LayerNorm -> (B, d)."""
+    """Dilated causal residual TCN; the feature of the last step (time
+    t) -> Linear -> LayerNorm -> (B, d)."""
 
     def __init__(
         self,
@@ -104,7 +110,8 @@ class CausalTCN(nn.Module):
         return self.out(self._features(force, mask)[:, :, -1])
 
     def stream(self, force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """force (B, T, wrench_dim), mask (B, T) -> (B, T, d): every step's token, step s from the samples <= s."""
+        """force (B, T, wrench_dim), mask (B, T) -> (B, T, d): every step's token, step s from
+        the samples <= s."""
         return self.out(self._features(force, mask).transpose(1, 2))
 
 

@@ -2,11 +2,12 @@
 
     tok = InstructionTokenizer.from_instructions(train_instructions)
     ids, mask = tok.encode(["Insert the USB plug."], max_len=16)   # (N, L) int64, (N, L) bool
-    tok.vocab                                                      # plain list[str], for checkpoints
+    tok.vocab                                                     # plain list[str], for checkpoints
 
 Word level: lowercase, words are runs of letters/digits (punctuation dropped). [PAD] = 0, [UNK] = 1,
 then the sorted set of training words, so the same instructions always give the same vocabulary.
-An instruction longer than max_len is an error (raise model.max_instruction_tokens), never truncated.
+An instruction longer than max_len is an error (raise
+model.max_instruction_tokens), never truncated.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ class InstructionTokenizer:
         return len(self.vocab)
 
     def encode(self, instructions: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """list of N strings -> ids (N, max_len) int64 (0 = padding), mask (N, max_len) bool (True = real token)."""
+        """list of N strings -> ids (N, max_len) int64 (0 = padding), mask (N, max_len) bool
+        (True = real token)."""
         ids = torch.zeros(len(instructions), max_len, dtype=torch.long)
         for row, text in enumerate(instructions):
             seq = [self._ids.get(w, UNK_ID) for w in words(text)]
@@ -60,7 +62,8 @@ class InstructionTokenizer:
 
 
 class InstructionEmbedding(nn.Module):
-    """ids (B, L) -> (B, L, d): token embedding ([PAD] maps to zero) + learned position embedding."""
+    """ids (B, L) -> (B, L, d): token embedding ([PAD] maps to zero) + learned
+    position embedding."""
 
     def __init__(self, vocab_size: int, d_model: int, max_len: int):
         super().__init__()

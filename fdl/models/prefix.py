@@ -1,4 +1,5 @@
-"""The visual-language prefix E: vision tokens of all cameras + instruction tokens -> a transformer -> tokens + mask.
+"""The visual-language prefix E: vision tokens of all cameras + instruction tokens -> a
+transformer -> tokens + mask.
 
     encoder = PrefixEncoder(n_cameras, vocab_size, d_model, n_heads, n_layers, ...)
     prefix = encoder(images (B, C, 3, S, S) uint8, tokens (B, L) int64, token_mask (B, L) bool)
@@ -46,8 +47,9 @@ class Prefix(NamedTuple):
 
 
 class Attention(nn.Module):
-    """Multi-head attention (scaled_dot_product_attention); `key_mask` (B, Nk) bool, True = may be attended;
-    `allowed` (Nq, Nk) bool, the same for every row: which key each query may attend (e.g. a causal mask)."""
+    """Multi-head attention (scaled_dot_product_attention); `key_mask` (B, Nk) bool, True = may be
+    attended; `allowed` (Nq, Nk) bool, the same for every row: which key each query may attend
+    (e.g. a causal mask)."""
 
     def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
         super().__init__()
@@ -138,7 +140,8 @@ class PrefixEncoder(nn.Module):
             )
         if images.shape[0] != tokens.shape[0]:
             raise ValueError(
-                f"images and tokens disagree on the batch size: {images.shape[0]} vs {tokens.shape[0]}"
+                f"images and tokens disagree on the batch size: {images.shape[0]} vs "
+                f"{tokens.shape[0]}"
             )
         vis = self.vision(images) + self.type_embedding[0]
         lang = self.language(tokens) + self.type_embedding[1]

@@ -1,11 +1,14 @@
-"""The correction student's fused inference path: CorrectionStudent.forward with its weights precomputed.
+"""The correction student's fused inference path: CorrectionStudent.forward with its
+weights precomputed.
 
-    fused = student.compile_inference()        # FusedStudent of the current weights (float64-composed)
-    dF_hat, dD_hat = fused(context, force, force_mask, state, reference, timing)   # forward's contract
+    fused = student.compile_inference()     # FusedStudent of the current weights (float64-composed)
+    dF_hat, dD_hat = fused(context, force, force_mask, state, reference, timing)
+        # forward's contract
 
-Equal to the module-by-module path up to float rounding (tests/test_student.py compares them), about a third
-of its latency at batch 1 on one CPU thread (`fdl bench student`). A snapshot: weights changed afterwards are
-not seen, so compile again (stage-3 validation compiles once per validation epoch).
+Equal to the module-by-module path up to float rounding (tests/test_student.py compares them), about
+a third of its latency at batch 1 on one CPU thread (`fdl bench student`). A snapshot: weights
+changed afterwards are not seen, so compile again (stage-3 validation compiles once
+per validation epoch).
 """
 
 from __future__ import annotations
@@ -26,13 +29,15 @@ _S = 0.7071067811865476  # 1 / sqrt(2)
 
 
 def _erf_gelu(x: torch.Tensor) -> torch.Tensor:
-    """x + x erf(x) = sqrt(2) gelu(sqrt(2) x): GELU with its scales folded into the neighbouring weights."""
+    """x + x erf(x) = sqrt(2) gelu(sqrt(2) x): GELU with its scales folded into the
+    neighbouring weights."""
     return torch.addcmul(x, x, torch.erf(x))
 
 
 def _tcn_steps(steps: int, kernel_size: int, dilations: list[int]) -> list[list[int]]:
-    """History steps at which the TCN's residual stream is needed for the feature of the last step: entry l for
-    the input of residual layer l (entry 0: every step, as the input projection is per step), the last [T - 1]."""
+    """History steps at which the TCN's residual stream is needed for the feature of the last step:
+    entry l for the input of residual layer l (entry 0: every step, as the input projection is per
+    step), the last [T - 1]."""
     need = [[steps - 1]]
     for dilation in reversed(dilations):
         taps = {t - j * dilation for t in need[0] for j in range(kernel_size)}
@@ -44,8 +49,9 @@ def _tcn_steps(steps: int, kernel_size: int, dilations: list[int]) -> list[list[
 def _causal_conv_matrix(
     weight: torch.Tensor, dilation: int, inputs: list[int], outputs: list[int]
 ) -> torch.Tensor:
-    """A left-padded dilated Conv1d (weight (C_out, C_in, k)) as one matrix on time-major flattened sequences
-    known at the steps `inputs`, evaluated at the steps `outputs`: (len(inputs) * C_in) -> (len(outputs) * C_out)."""
+    """A left-padded dilated Conv1d (weight (C_out, C_in, k)) as one matrix on time-major flattened
+    sequences known at the steps `inputs`, evaluated at the steps `outputs`:
+    (len(inputs) * C_in) -> (len(outputs) * C_out)."""
     c_out, c_in, k = weight.shape
     row = {s: i for i, s in enumerate(inputs)}
     big = weight.new_zeros(len(inputs) * c_in, len(outputs) * c_out)
@@ -60,20 +66,24 @@ def _causal_conv_matrix(
 
 
 class FusedStudent:
-    """CorrectionStudent.forward for inference, re-expressed with weights precomputed at construction (no autograd).
+    """CorrectionStudent.forward for inference, re-expressed with weights precomputed at
+    construction (no autograd).
 
-    The same function as the module-by-module path up to float rounding (tests/test_student.py compares them):
-      - Z_ctx: the learned queries are constants, so their projection folds into the key weights (scores =
-        LN(P_ctx E) @ A, the key bias dropped as softmax-invariant) and the value and output projections fold
-        into one (d_model * n_heads, d_model) matrix applied to the attention-pooled normalized prefix.
-      - u_F: the TCN on the flattened history (T * channels): each causal dilated conv is one matmul with a
-        block-Toeplitz matrix built per history length T, evaluated only at the steps the feature of the last
-        step depends on (T = 11, dilations 1, 2, 4: 11 -> 6 -> 3 -> 1 steps).
+    The same function as the module-by-module path up to float rounding
+    (tests/test_student.py compares them):
+      - Z_ctx: the learned queries are constants, so their projection folds into the key weights
+        (scores = LN(P_ctx E) @ A, the key bias dropped as softmax-invariant) and the value and
+        output projections fold into one (d_model * n_heads, d_model) matrix applied to the
+        attention-pooled normalized prefix.
+      - u_F: the TCN on the flattened history (T * channels): each causal dilated conv is one matmul
+        with a block-Toeplitz matrix built per history length T, evaluated only at the steps the
+        feature of the last step depends on (T = 11, dilations 1, 2, 4: 11 -> 6 -> 3 -> 1 steps).
         The residual stream is carried scaled by 1/sqrt(2) so that every GELU is erf + addcmul.
-      - P_S, P_A and the first timing layer are one block-diagonal matmul; type embeddings sit in the biases.
-      - Phi: fused qkv; both passes as one batch of 2B (the delay rows' force slot is the type embedding
-        alone, selected by torch.where, and masked as a key: dD_hat stays exactly independent of the wrench);
-        the last block computes only the q_corr row.
+      - P_S, P_A and the first timing layer are one block-diagonal matmul; type
+        embeddings sit in the biases.
+      - Phi: fused qkv; both passes as one batch of 2B (the delay rows' force slot is the type
+        embedding alone, selected by torch.where, and masked as a key: dD_hat stays exactly
+        independent of the wrench); the last block computes only the q_corr row.
     Weights are composed in float64 and stored in the parameters' dtype and device.
     """
 
@@ -221,8 +231,9 @@ class FusedStudent:
         self.head_b = o(torch.stack([w(x.bias) for x in heads])[:, None])  # (passes, 1, K * 9A)
 
     def tcn(self, steps: int) -> list:
-        """Per residual layer for histories of `steps` steps (cached): (conv matrix, conv bias, columns of the
-        residual stream kept (None: all), mix weight, mix bias), pruned to the steps the last one depends on."""
+        """Per residual layer for histories of `steps` steps (cached): (conv matrix, conv bias,
+        columns of the residual stream kept (None: all), mix weight, mix bias), pruned to the steps
+        the last one depends on."""
         layers = self._tcn.get(steps)
         if layers is None:
             o, ch, layers = self._out, self.tcn_channels, []
@@ -275,7 +286,8 @@ class FusedStudent:
     def _inputs(
         self, state: torch.Tensor, reference: torch.Tensor, timing: torch.Tensor
     ) -> torch.Tensor:
-        """[P_S(S_t), P_A(A_ref), u_xi] (B, 3d): one block-diagonal map, then the timing MLP's second layer."""
+        """[P_S(S_t), P_A(A_ref), u_xi] (B, 3d): one block-diagonal map, then the timing
+        MLP's second layer."""
         b, d = state.shape[0], self.d
         wide, b_wide = self.inputs
         y = torch.addmm(b_wide, torch.cat([state, reference.reshape(b, -1), timing], dim=1), wide)

@@ -1,4 +1,5 @@
-"""The temporal force-conditioned flow-matching teacher T_theta and its force-agnostic mode T_theta,phi.
+"""The temporal force-conditioned flow-matching teacher T_theta and its
+force-agnostic mode T_theta,phi.
 
     teacher = TemporalTeacher.from_config(cfg, vocab, n_arms, n_cameras)
     prefix = teacher.encode_prefix(images (B, C, 3, S, S) uint8, tokens (B, L), token_mask (B, L))
@@ -6,21 +7,23 @@
                          x_tau (B, H, Da), tau (B,), mode) -> (B, H, Da)
     out = teacher.output(...same...) -> ExpertOutput(velocity (B, H, Da), hidden (B, H, d))
     torques = teacher.predict_torques(out.hidden) -> (B, H, 7A)   # model.torque_head (TA-VLA) only
-    chunk = teacher.sample(prefix, state, (force, force_mask) | None, eps (B, H, Da), mode) -> (B, H, Da)
+    chunk = teacher.sample(prefix, state, (force, force_mask) | None, eps (B, H, Da), mode)
+        -> (B, H, Da)
 
 Modes: "conditioned" feeds the force encoder's token z_t^F = E(F_t); "agnostic" (the wrench history
 is unavailable: force must be None) feeds the learned null token z_nullF instead and adds the pose
-adapter's output. phi = {null_force, adapter.*} is used only in "agnostic"; everything else is theta.
-A measured zero history (zeros, mask True) is a conditioned input, not the agnostic one. The
+adapter's output. phi = {null_force, adapter.*} is used only in "agnostic"; everything else is
+theta. A measured zero history (zeros, mask True) is a conditioned input, not the agnostic one. The
 no_force_vla teacher (model.force_encoder = none) has no force token in either mode; its agnostic
 mode is the adapter alone. All tensors are in normalized coordinates; `teacher.normalizer` holds the
 statistics and travels in every checkpoint.
 
-The force history holds model.force_signal: the TCP wrench (D = 6 per arm) or, for TA-VLA, the external joint
-torques J(q)^T w (D = 7 per arm); the normalizer's wrench statistics are then those of the torques. Either way
-it reaches the network only as the one token in the action expert's suffix, never the prefix. With
-model.torque_head a linear head reads the action tokens' final hidden states and predicts the (normalized)
-joint torques at the chunk's step times, an auxiliary output trained in stage 1 and unused at deployment.
+The force history holds model.force_signal: the TCP wrench (D = 6 per arm) or, for TA-VLA, the
+external joint torques J(q)^T w (D = 7 per arm); the normalizer's wrench statistics are then those
+of the torques. Either way it reaches the network only as the one token in the action expert's
+suffix, never the prefix. With model.torque_head a linear head reads the action tokens' final hidden
+states and predicts the (normalized) joint torques at the chunk's step times, an auxiliary output
+trained in stage 1 and unused at deployment.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ MODES = ("conditioned", "agnostic")
 
 
 def _section(value, schema) -> DictConfig:
-    """A config section (DictConfig, dataclass or plain dict) validated against its schema dataclass."""
+    """A config section (DictConfig, dataclass or plain dict) validated against its
+    schema dataclass."""
     return OmegaConf.merge(OmegaConf.structured(schema), value)
 
 
@@ -107,7 +111,8 @@ class TemporalTeacher(nn.Module):
         return cls(cfg.model, cfg.flow, cfg.adapter, vocab, n_arms, n_cameras)
 
     def spec(self) -> dict:
-        """The constructor arguments as plain containers: TemporalTeacher(**teacher.spec()) rebuilds the architecture."""
+        """The constructor arguments as plain containers: TemporalTeacher(**teacher.spec()) rebuilds
+        the architecture."""
         return {
             "model": OmegaConf.to_container(self.model_cfg),
             "flow": OmegaConf.to_container(self.flow_cfg),
@@ -124,7 +129,8 @@ class TemporalTeacher(nn.Module):
 
     # --- parameter groups -------------------------------------------------------------------------
     def phi_named_parameters(self) -> list[tuple[str, nn.Parameter]]:
-        """phi = {null_force, adapter.w_in, adapter.w_out} (the null token is absent for force_encoder = none)."""
+        """phi = {null_force, adapter.w_in, adapter.w_out} (the null token is absent for
+        force_encoder = none)."""
         named = [("null_force", self.null_force)] if self.null_force is not None else []
         return named + [(f"adapter.{n}", p) for n, p in self.adapter.named_parameters()]
 
@@ -137,7 +143,8 @@ class TemporalTeacher(nn.Module):
 
     # --- inputs -----------------------------------------------------------------------------------
     def encode_instructions(self, instructions: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Strings -> (tokens (N, L) int64, token_mask (N, L) bool) with L = model.max_instruction_tokens."""
+        """Strings -> (tokens (N, L) int64, token_mask (N, L) bool) with
+        L = model.max_instruction_tokens."""
         tokens, mask = self.tokenizer.encode(instructions, self.model_cfg.max_instruction_tokens)
         device = self.pose_index.device
         return tokens.to(device), mask.to(device)
@@ -145,7 +152,8 @@ class TemporalTeacher(nn.Module):
     def encode_prefix(
         self, images: torch.Tensor, tokens: torch.Tensor, token_mask: torch.Tensor
     ) -> Prefix:
-        """The visual-language prefix E: tokens (B, N, d), mask (B, N); compute once per query and reuse."""
+        """The visual-language prefix E: tokens (B, N, d), mask (B, N); compute once
+        per query and reuse."""
         return self.prefix_encoder(images, tokens, token_mask)
 
     def force_token(
@@ -155,7 +163,8 @@ class TemporalTeacher(nn.Module):
         mode: str,
         batch_size: int,
     ) -> torch.Tensor | None:
-        """The token in the force slot (B, d): E(F_t) (conditioned), z_nullF (agnostic) or None (no force encoder)."""
+        """The token in the force slot (B, d): E(F_t) (conditioned), z_nullF (agnostic) or None
+        (no force encoder)."""
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "agnostic":
@@ -188,8 +197,8 @@ class TemporalTeacher(nn.Module):
         tau: torch.Tensor | float,
         adapter: bool,
     ) -> ExpertOutput:
-        """The flow velocity (B, H, Da) with an explicit force-slot token (`adapter` adds the pose adapter) and the
-        action tokens' final hidden states (B, H, d)."""
+        """The flow velocity (B, H, Da) with an explicit force-slot token (`adapter` adds the pose
+        adapter) and the action tokens' final hidden states (B, H, d)."""
         if not torch.is_tensor(tau) or tau.ndim == 0:
             tau = torch.as_tensor(tau, dtype=x_tau.dtype, device=x_tau.device).expand(
                 x_tau.shape[0]
@@ -221,8 +230,8 @@ class TemporalTeacher(nn.Module):
         tau: torch.Tensor | float,
         mode: str,
     ) -> ExpertOutput:
-        """The velocity v(x_tau, tau | E, S_t, F_t) (B, H, Da) in mode conditioned (force given) or agnostic (force
-        None), and the action tokens' final hidden states (B, H, d)."""
+        """The velocity v(x_tau, tau | E, S_t, F_t) (B, H, Da) in mode conditioned (force given) or
+        agnostic (force None), and the action tokens' final hidden states (B, H, d)."""
         token = self.force_token(force, force_mask, mode, state.shape[0])
         return self.output_with_token(prefix, state, token, x_tau, tau, adapter=mode == "agnostic")
 
@@ -240,8 +249,8 @@ class TemporalTeacher(nn.Module):
         return self.output(prefix, state, force, force_mask, x_tau, tau, mode).velocity
 
     def predict_torques(self, hidden: torch.Tensor) -> torch.Tensor:
-        """The auxiliary output (model.torque_head): normalized joint torques (B, H, 7A) at the chunk's step times
-        from the action tokens' final hidden states (B, H, d)."""
+        """The auxiliary output (model.torque_head): normalized joint torques (B, H, 7A) at the
+        chunk's step times from the action tokens' final hidden states (B, H, d)."""
         if self.torque_head is None:
             raise ValueError(
                 "this teacher has no torque head: train it with model.torque_head=true "
@@ -258,7 +267,8 @@ class TemporalTeacher(nn.Module):
         eps: torch.Tensor,
         mode: str,
     ) -> torch.Tensor:
-        """A normalized relative action chunk (B, H, Da): Euler from tau = 1 (x = eps) to 0, flow.sample_steps steps.
+        """A normalized relative action chunk (B, H, Da): Euler from tau = 1 (x = eps) to 0,
+        flow.sample_steps steps.
 
         force_history = (force (B, T, 6A), force_mask (B, T)) or None (required in mode agnostic).
         Deterministic given eps: the same (prefix, state, history, eps) give the same chunk.
@@ -267,7 +277,8 @@ class TemporalTeacher(nn.Module):
         b = state.shape[0]
         if eps.shape != (b, self.horizon, self.action_dim):
             raise ValueError(
-                f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}"
+                f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got "
+                f"{tuple(eps.shape)}"
             )
         # once: it does not depend on tau
         token = self.force_token(force, force_mask, mode, b)
@@ -289,8 +300,9 @@ class TemporalTeacher(nn.Module):
         weights: torch.Tensor,
         max_guidance: float,
     ) -> torch.Tensor:
-        """`sample` guided towards the committed `target` (B, H, Da) under the soft mask `weights` (B, H)
-        (real-time chunking, fdl.models.flow.guided_euler_sample); max_guidance = 0 gives `sample`'s chunk."""
+        """`sample` guided towards the committed `target` (B, H, Da) under the soft mask `weights`
+        (B, H) (real-time chunking, fdl.models.flow.guided_euler_sample); max_guidance = 0 gives
+        `sample`'s chunk."""
         force, force_mask = (None, None) if force_history is None else force_history
         b = state.shape[0]
         with torch.no_grad():
@@ -316,9 +328,10 @@ class TemporalTeacher(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(cond, ref) chunks (B, H, Da) from shared prefix, state and eps, run as ONE batch of 2B.
 
-        cond = sample(..., force_history, eps, "conditioned"); ref = sample(..., None, eps, "agnostic"),
-        or, with `reference_history` (the zero_wrench_query ablation), the conditioned mode on that
-        history. The first half of the batch never sees the adapter, the second only in agnostic mode.
+        cond = sample(..., force_history, eps, "conditioned"); ref = sample(..., None, eps,
+        "agnostic"), or, with `reference_history` (the zero_wrench_query ablation), the conditioned
+        mode on that history. The first half of the batch never sees the adapter, the second
+        only in agnostic mode.
         """
         b = state.shape[0]
         cond_token = self.force_token(*force_history, "conditioned", b)

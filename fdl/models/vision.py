@@ -1,4 +1,5 @@
-"""Camera images -> spatial vision tokens: a small CNN shared by all cameras plus a learned camera embedding.
+"""Camera images -> spatial vision tokens: a small CNN shared by all cameras plus a
+learned camera embedding.
 
     VisionEncoder(n_cameras, channels=[16, 32, 64], d_model=96, n_tokens=16)
     forward(images (B, C, 3, S, S) uint8) -> (B, C * n_tokens, d_model)
@@ -26,10 +27,11 @@ def _norm(channels: int) -> nn.GroupNorm:
 def adaptive_pool_matrix(
     height: int, width: int, grid: int, dtype=torch.float32, device=None
 ) -> torch.Tensor:
-    """(height * width, grid * grid) averaging weights with AdaptiveAvgPool2d's bins ([floor(i h/g), ceil((i+1) h/g))).
+    """(height * width, grid * grid) averaging weights with AdaptiveAvgPool2d's bins ([floor(i
+    h/g), ceil((i+1) h/g))).
 
-    Pooling as a matmul is deterministic on every device (adaptive_avg_pool2d's CUDA backward is not, and the
-    trainer runs with deterministic algorithms).
+    Pooling as a matmul is deterministic on every device (adaptive_avg_pool2d's CUDA backward is
+    not, and the trainer runs with deterministic algorithms).
     """
 
     def bins(n: int) -> torch.Tensor:
@@ -56,7 +58,8 @@ class VisionEncoder(nn.Module):
             )
         if n_cameras < 1 or not channels:
             raise ValueError(
-                f"need at least one camera and one CNN stage, got {n_cameras} cameras, channels {channels}"
+                f"need at least one camera and one CNN stage, got {n_cameras} cameras, channels "
+                f"{channels}"
             )
         self.n_cameras, self.n_tokens, self.grid = n_cameras, n_tokens, grid
         layers: list[nn.Module] = []
@@ -84,7 +87,8 @@ class VisionEncoder(nn.Module):
         return self._pool_cache[key]
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, C, 3, S, S) uint8 -> (B, C * n_tokens, d_model), camera-major (camera 0's tokens first)."""
+        """(B, C, 3, S, S) uint8 -> (B, C * n_tokens, d_model), camera-major (camera
+        0's tokens first)."""
         if images.ndim != 5 or images.shape[1] != self.n_cameras or images.shape[2] != 3:
             raise ValueError(
                 f"images must be (B, {self.n_cameras}, 3, S, S), got {tuple(images.shape)}"

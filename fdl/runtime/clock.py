@@ -1,13 +1,14 @@
-"""Ticks on absolute deadlines of a monotonic clock: tick k is due at start + k * period, whatever came before.
+"""Ticks on absolute deadlines of a monotonic clock: tick k is due at start + k * period,
+whatever came before.
 
-    ticks = TickClock(start, period)            # time.perf_counter and time.sleep unless given others
-    tick = ticks.next()                         # waits until the next tick is due: Tick(index, due, started, skipped)
+    ticks = TickClock(start, period)          # time.perf_counter and time.sleep unless given others
+    tick = ticks.next()       # waits until the next tick is due: Tick(index, due, started, skipped)
     sleep_until(t)                              # the same wait for one absolute time
 
-A tick's due time is computed from its index, never from the previous tick's end, so an overshooting sleep or a
-long tick shifts no later tick (no drift). A tick that comes due while an earlier one still runs is late and runs
-at once; ticks whose whole period has passed are skipped (counted in `skipped`), never run in a burst to catch
-up: the next tick run is the latest one due.
+A tick's due time is computed from its index, never from the previous tick's end, so an overshooting
+sleep or a long tick shifts no later tick (no drift). A tick that comes due while an earlier one
+still runs is late and runs at once; ticks whose whole period has passed are skipped (counted in
+`skipped`), never run in a burst to catch up: the next tick run is the latest one due.
 """
 
 from __future__ import annotations

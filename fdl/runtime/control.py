@@ -1,11 +1,14 @@
-"""The control process of the wall-clock runtime: the executor and the student at the control rate on the host
-clock, teacher queries in flight to their server, commands to the robot (fdl.runtime.robot).
+"""The control process of the wall-clock runtime: the executor and the student at the control rate
+on the host clock, teacher queries in flight to their server, commands to the robot
+(fdl.runtime.robot).
 
     settings = LoopSettings.from_run_config(cfg)
-    loop = ControlLoop(robot, teacher, policy, settings, instruction, seed, ground_truth=robot.true_contact_wrench)
-    loop.warm_up(timeout_s)                # one teacher and one student query on the robot's current state
+    loop = ControlLoop(robot, teacher, policy, settings, instruction, seed,
+        ground_truth=robot.true_contact_wrench)
+    loop.warm_up(timeout_s)         # one teacher and one student query on the robot's current state
     result = loop.run(seconds=30.0)        # or loop.run(until=robot.episode_ended)
-    result.summary() -> {"ticks", "missed_ticks", "tick_period_ms_p50", ...};  result.trace: per-tick arrays
+    result.summary() -> {"ticks", "missed_ticks", "tick_period_ms_p50", ...};
+    result.trace: per-tick arrays
 
 More: docs/realtime.md, "The control loop's timeline".
 """
@@ -27,14 +30,16 @@ from fdl.deploy.trace import Trace
 from fdl.runtime.clock import Tick, TickClock
 from fdl.runtime.watchdog import Watchdog
 
-# per-tick timing arrays (times in episode seconds): the tick's index, when it was due, started and sent its command,
-# whether it missed its deadline, its student query's wall time (ms) and the time its result was ready (NaN: none)
+# per-tick timing arrays (times in episode seconds): the tick's index, when it was due, started and
+# sent its command, whether it missed its deadline, its student query's wall time (ms) and the time
+# its result was ready (NaN: none)
 TIMING = ("index", "due_s", "started_s", "sent_s", "missed", "student_ms", "student_ready_s")
 
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """The loop's rates (AgentConfig: the `data` and `deploy` keys) and its real-time keys (`realtime`)."""
+    """The loop's rates (AgentConfig: the `data` and `deploy` keys) and its real-time
+    keys (`realtime`)."""
 
     agent: AgentConfig
     tick_phase_s: float
@@ -69,7 +74,8 @@ def _quantile(values, q: float) -> float | None:
 
 @dataclass
 class LoopResult:
-    """One run of the loop: timing per tick (TIMING), the latencies, why it ended, the trace (fdl.deploy.trace)."""
+    """One run of the loop: timing per tick (TIMING), the latencies, why it ended, the trace
+    (fdl.deploy.trace)."""
 
     timing: dict[str, np.ndarray]
     period_s: float
@@ -89,7 +95,8 @@ class LoopResult:
     student_wrench_input_max_n: float | None = None
 
     def command_ms(self) -> np.ndarray:
-        """(N,) when each tick's command was sent after its state tick (ms; NaN: none was), against the deadline."""
+        """(N,) when each tick's command was sent after its state tick (ms; NaN: none was),
+        against the deadline."""
         return 1000.0 * (self.timing["sent_s"] - self.timing["index"] * self.period_s)
 
     def summary(self) -> dict:
@@ -126,8 +133,9 @@ class LoopResult:
 
 
 class ControlLoop:
-    """The control process's loop (see the module doc). `policy`: a fdl.deploy.policy.Policy (its executor and
-    student run here; its teacher runs behind `teacher`, a fdl.runtime.teacher_server.TeacherClient)."""
+    """The control process's loop (see the module doc). `policy`: a fdl.deploy.policy.Policy (its
+    executor and student run here; its teacher runs behind `teacher`, a
+    fdl.runtime.teacher_server.TeacherClient)."""
 
     def __init__(
         self,
@@ -172,9 +180,10 @@ class ControlLoop:
         self.queries = 0
 
     def warm_up(self, timeout_s: float) -> None:
-        """One teacher query (through its server) and one student query on the robot's current state before the run:
-        a network's first calls are slower (allocation, lazy initialisation). The results are discarded (the policy
-        is reset); a robot without a state yet is not warmed up with."""
+        """One teacher query (through its server) and one student query on the robot's current state
+        before the run: a network's first calls are slower (allocation, lazy initialisation). The
+        results are discarded (the policy is reset); a robot without a state yet is
+        not warmed up with."""
         robot, policy, teacher = self.robot, self.policy, self.teacher
         proprio, wrench, frames = robot.proprio(), robot.wrench(), robot.frames()
         if proprio is None or wrench is None or frames is None:
@@ -206,7 +215,8 @@ class ControlLoop:
     def run(
         self, seconds: float | None = None, until: Callable[[], bool] | None = None
     ) -> LoopResult:
-        """Run until `seconds` of episode time have passed or `until()` holds (checked every tick), a stop or Ctrl-C."""
+        """Run until `seconds` of episode time have passed or `until()` holds (checked every tick),
+        a stop or Ctrl-C."""
         if seconds is None and until is None:
             raise ValueError("run the loop for some seconds or until a condition holds")
         s, robot = self.settings, self.robot
@@ -276,8 +286,8 @@ class ControlLoop:
         )
 
     def _trace(self) -> dict[str, np.ndarray]:
-        """The run's trace (fdl.deploy.trace), built once the run is over: its filtered forces and correction
-        magnitudes cost the loop nothing."""
+        """The run's trace (fdl.deploy.trace), built once the run is over: its filtered forces and
+        correction magnitudes cost the loop nothing."""
         recorder, peaks = (
             Trace(self.executor),
             ContactPeaks(self.policy.n_arms, self.settings.agent.control_hz),
@@ -287,7 +297,8 @@ class ControlLoop:
         return recorder.arrays()
 
     def _observe(self, t: float) -> dict | None:
-        """The observation of this tick from the robot's latest readings (None before its first state)."""
+        """The observation of this tick from the robot's latest readings (None before
+        its first state)."""
         robot, epoch = self.robot, self.epoch
         proprio, wrench, frames = robot.proprio(), robot.wrench(), robot.frames()
         if proprio is None or wrench is None or proprio.time < epoch - TIME_EPS:
@@ -330,7 +341,8 @@ class ControlLoop:
             self.queries, self.last_start = self.queries + 1, t
 
     def _student(self, tick: Tick, t: float, obs: dict) -> tuple[float, float]:
-        """Run the student query of this tick, if one is due: (its wall time in ms, its ready time), NaN for none."""
+        """Run the student query of this tick, if one is due: (its wall time in ms, its ready
+        time), NaN for none."""
         policy, executor = self.policy, self.executor
         if not (
             policy.uses_student
@@ -361,8 +373,8 @@ class ControlLoop:
             sent = self.clock()
             if sent <= deadline:
                 self.watchdog.beat(deadline)
-            # queries started at t are ready after t, so command(t) could not have used them: they run once the
-            # command is out, off its deadline
+            # queries started at t are ready after t, so command(t) could not have used them: they
+            # run once the command is out, off its deadline
             self._query_teacher(t, obs)
             student_ms, student_ready = self._student(tick, t, obs)
             self.executor.command(

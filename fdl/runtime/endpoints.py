@@ -1,16 +1,19 @@
 """Where the teacher server listens, and how its peers know each other (zmq CURVE).
 
-    loopback("tcp://127.0.0.1:5555") -> True;  loopback("tcp://*:5555") -> False   # ipc:// is local: True
-    public, secret = write_keys(DIR)        # `fdl deploy keys DIR`: the server's key pair (DIR/teacher-server.key*)
+    loopback("tcp://127.0.0.1:5555") -> True;  loopback("tcp://*:5555") -> False
+        # ipc:// is local: True
+    public, secret = write_keys(DIR)
+        # `fdl deploy keys DIR`: the server's key pair (DIR/teacher-server.key*)
     secure_server(socket, DIR)              # before bind: CURVE with the server's secret key
-    secure_client(socket, endpoint, KEY)    # before connect: the client pins the server's public key
+    secure_client(socket, endpoint, KEY)   # before connect: the client pins the server's public key
 
-A server that binds anything but loopback (or ipc) must encrypt and authenticate: CURVE with a key pair written by
-`write_keys`, the secret half kept on the server. Its clients pin the public half (realtime.teacher_server_key),
-so a peer that lacks the server's secret key cannot complete the handshake and so cannot serve chunks; the
-clients' own keys are ephemeral (the server answers any client that knows its public key). A loopback server is
-reached only from its own machine and needs no keys (they are used when given). zmq.auth writes the files: the
-public one readable, the secret one mode 0600.
+A server that binds anything but loopback (or ipc) must encrypt and authenticate: CURVE with a key
+pair written by `write_keys`, the secret half kept on the server. Its clients pin the public half
+(realtime.teacher_server_key), so a peer that lacks the server's secret key cannot complete the
+handshake and so cannot serve chunks; the clients' own keys are ephemeral (the server answers any
+client that knows its public key). A loopback server is reached only from its own machine and needs
+no keys (they are used when given). zmq.auth writes the files: the public one readable, the
+secret one mode 0600.
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ LOOPBACK_NAMES = ("localhost",)
 
 
 def host_of(endpoint: str) -> str | None:
-    """The host of a tcp:// endpoint ("*" for every interface), None for ipc:// (a local socket file); a ValueError
-    for anything else."""
+    """The host of a tcp:// endpoint ("*" for every interface), None for ipc:// (a local socket
+    file); a ValueError for anything else."""
     if endpoint.startswith("ipc://") and len(endpoint) > len("ipc://"):
         return None
     if not endpoint.startswith("tcp://"):
@@ -41,7 +44,8 @@ def host_of(endpoint: str) -> str | None:
 
 
 def loopback(endpoint: str) -> bool:
-    """Whether `endpoint` is reachable from this machine only: an ipc:// socket or a loopback address."""
+    """Whether `endpoint` is reachable from this machine only: an ipc:// socket or a
+    loopback address."""
     host = host_of(endpoint)
     if host is None or host in LOOPBACK_NAMES:
         return True
@@ -58,7 +62,8 @@ def key_files(directory: str | Path) -> tuple[Path, Path]:
 
 
 def write_keys(directory: str | Path) -> tuple[Path, Path]:
-    """Write a new server key pair into `directory` (created); refuses to replace an existing pair."""
+    """Write a new server key pair into `directory` (created); refuses to replace
+    an existing pair."""
     public, secret = key_files(directory)
     for path in (public, secret):
         if path.exists():
@@ -95,14 +100,14 @@ def secure_server(socket: zmq.Socket, directory: str | Path) -> None:
 
 
 def secure_client(socket: zmq.Socket, endpoint: str, server_key: str | Path | None) -> None:
-    """Make `socket` (not yet connected) a CURVE client of the server whose public key file is `server_key`; a
-    ValueError for a non-loopback endpoint without one."""
+    """Make `socket` (not yet connected) a CURVE client of the server whose public key file is
+    `server_key`; a ValueError for a non-loopback endpoint without one."""
     if server_key is None:
         if not loopback(endpoint):
             raise ValueError(
                 f"{endpoint} is not a loopback endpoint: pin the server's public key with "
-                "realtime.teacher_server_key=DIR/teacher-server.key (written by `fdl deploy keys DIR` "
-                "where the server runs)"
+                "realtime.teacher_server_key=DIR/teacher-server.key (written by `fdl deploy keys "
+                "DIR` where the server runs)"
             )
         return
     server_public, _ = _load(Path(server_key), secret=False)

@@ -1,16 +1,18 @@
-"""The runtime's child processes (the teacher server, the simulated robot): started, watched, always ended.
+"""The runtime's child processes (the teacher server, the simulated robot): started,
+watched, always ended.
 
-    process = start_child(target, args, name)   # in it Ctrl-C is ignored: the parent ends its children
-    exited(process) -> bool                     # without reaping it, safe from any thread (the watchdog's)
-    end_child(process)                          # join, then terminate, then kill: nothing is left behind
-    parent_alive() -> bool                      # in a child: False once the parent is gone (it then ends itself)
-    with interrupt_on_sigterm(): ...            # SIGTERM raises KeyboardInterrupt like Ctrl-C (main thread)
-    with realtime_priority(80): ...             # this thread (and threads it starts) under SCHED_FIFO 80
-    context = zmq_context(80)                   # a zmq context whose I/O threads run so too (None: normally)
+    process = start_child(target, args, name)
+        # in it Ctrl-C is ignored: the parent ends its children
+    exited(process) -> bool              # without reaping it, safe from any thread (the watchdog's)
+    end_child(process)                     # join, then terminate, then kill: nothing is left behind
+    parent_alive() -> bool         # in a child: False once the parent is gone (it then ends itself)
+    with interrupt_on_sigterm(): ...    # SIGTERM raises KeyboardInterrupt like Ctrl-C (main thread)
+    with realtime_priority(80): ...        # this thread (and threads it starts) under SCHED_FIFO 80
+    context = zmq_context(80)          # a zmq context whose I/O threads run so too (None: normally)
 
-Ctrl-C sends SIGINT to the whole foreground process group, children included. They ignore it, so the parent's
-shutdown (stop the robot, close the sockets, end every child) runs in its order; a child whose parent was killed
-notices (parent_alive) and ends itself.
+Ctrl-C sends SIGINT to the whole foreground process group, children included. They ignore it, so the
+parent's shutdown (stop the robot, close the sockets, end every child) runs in its order; a child
+whose parent was killed notices (parent_alive) and ends itself.
 """
 
 from __future__ import annotations
@@ -24,9 +26,10 @@ from multiprocessing.connection import wait
 
 import zmq
 
-# Children are forked from a fork server (started once per process, with the runtime's modules imported): each
-# starts in a fraction of a second instead of importing torch, MuJoCo and the models again, and still starts clean
-# (the server itself has no threads, GL contexts or sockets; renderers are created inside the child).
+# Children are forked from a fork server (started once per process, with the runtime's modules
+# imported): each starts in a fraction of a second instead of importing torch, MuJoCo and the models
+# again, and still starts clean (the server itself has no threads, GL contexts or sockets; renderers
+# are created inside the child).
 _CONTEXT = multiprocessing.get_context("forkserver")
 _CONTEXT.set_forkserver_preload(["fdl.runtime.teacher_server", "fdl.runtime.simulated"])
 
@@ -49,7 +52,8 @@ def exited(process: multiprocessing.Process) -> bool:
 
 
 def end_child(process: multiprocessing.Process, timeout_s: float = 5.0) -> None:
-    """Wait up to timeout_s for the process to end by itself, then terminate it, then kill it; reaped on return."""
+    """Wait up to timeout_s for the process to end by itself, then terminate it, then kill it;
+    reaped on return."""
     process.join(timeout_s)
     if process.is_alive():
         process.terminate()
@@ -60,7 +64,8 @@ def end_child(process: multiprocessing.Process, timeout_s: float = 5.0) -> None:
 
 
 def parent_alive() -> bool:
-    """In a child: whether the parent still runs (True in a process that is no child of the runtime)."""
+    """In a child: whether the parent still runs (True in a process that is no
+    child of the runtime)."""
     parent = multiprocessing.parent_process()
     return parent is None or parent.is_alive()
 
@@ -71,7 +76,8 @@ def _raise_interrupt(signum, frame):
 
 @contextlib.contextmanager
 def interrupt_on_sigterm() -> Iterator[None]:
-    """SIGTERM raises KeyboardInterrupt inside the block (the previous handler is restored after it)."""
+    """SIGTERM raises KeyboardInterrupt inside the block (the previous handler is
+    restored after it)."""
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         yield
@@ -83,8 +89,9 @@ def interrupt_on_sigterm() -> Iterator[None]:
 def realtime_priority(
     priority: int | None, key: str = "realtime.control_priority"
 ) -> Iterator[None]:
-    """Run the block in this thread under SCHED_FIFO at `priority` (1-99; None: unchanged); threads started inside it
-    inherit it, and the thread's previous scheduling is restored after it. Needs CAP_SYS_NICE or an rtprio limit."""
+    """Run the block in this thread under SCHED_FIFO at `priority` (1-99; None: unchanged); threads
+    started inside it inherit it, and the thread's previous scheduling is restored after it. Needs
+    CAP_SYS_NICE or an rtprio limit."""
     if priority is None:
         yield
         return
@@ -93,9 +100,9 @@ def realtime_priority(
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
     except PermissionError:
         raise ValueError(
-            f"{key}={priority}: this user may not schedule in real time (SCHED_FIFO needs CAP_SYS_NICE or "
-            "an rtprio limit, e.g. '@realtime - rtprio 99' in /etc/security/limits.conf); set "
-            f"{key}=null for the normal scheduler"
+            f"{key}={priority}: this user may not schedule in real time (SCHED_FIFO needs "
+            "CAP_SYS_NICE or an rtprio limit, e.g. '@realtime - rtprio 99' in "
+            f"/etc/security/limits.conf); set {key}=null for the normal scheduler"
         ) from None
     try:
         yield
@@ -104,8 +111,9 @@ def realtime_priority(
 
 
 def zmq_context(priority: int | None) -> zmq.Context:
-    """A zmq context whose I/O threads run under SCHED_FIFO at `priority` (None: the normal scheduler): the messages
-    of a loop scheduled so are then not held up behind other work in the threads that carry them."""
+    """A zmq context whose I/O threads run under SCHED_FIFO at `priority` (None: the normal
+    scheduler): the messages of a loop scheduled so are then not held up behind other work in the
+    threads that carry them."""
     context = zmq.Context()
     if priority is not None:
         context.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)

@@ -1,20 +1,26 @@
-"""What a teacher server accepts: the shapes and physical bounds of a query, and what a client accepts in reply.
+"""What a teacher server accepts: the shapes and physical bounds of a query, and what a
+client accepts in reply.
 
-    limits = QueryLimits.of(policy)            # from the served policy: arms, cameras, image size, history length
-    socket.setsockopt(zmq.MAXMSGSIZE, limits.max_frame_bytes)   # before bind: a larger frame is dropped unread
+    limits = QueryLimits.of(policy)
+        # from the served policy: arms, cameras, image size, history length
+    socket.setsockopt(zmq.MAXMSGSIZE, limits.max_frame_bytes)
+        # before bind: a larger frame is dropped unread
     check_query(message, limits)               # a QueryError naming the first field out of bounds
-    check_reply(reference, horizon, action_dim, state_pos, state_rot)   # the client's check of a served chunk
+    check_reply(reference, horizon, action_dim, state_pos, state_rot)
+        # the client's check of a served chunk
 
-A query comes from the network, so every field is checked before the policy sees it: the arrays it must carry with
-their exact shapes and dtypes (one uint8 image per camera the policy reads, at its size), finite numbers, positions
-within POSITION_BOUND_M of the robot base, rotations orthonormal with determinant +1 within ROTATION_TOLERANCE,
-wrench samples within WRENCH_BOUND (no robot measures more), history times finite and increasing and at most the
-policy's kept history long (fdl.deploy.inputs.WrenchHistory keeps T + 8 samples), the query time and its seed and
-index in range, the instruction a bounded string. The largest frame a query can need sets zmq.MAXMSGSIZE; the
+A query comes from the network, so every field is checked before the policy sees it: the arrays it
+must carry with their exact shapes and dtypes (one uint8 image per camera the policy reads, at its
+size), finite numbers, positions within POSITION_BOUND_M of the robot base, rotations orthonormal
+with determinant +1 within ROTATION_TOLERANCE, wrench samples within WRENCH_BOUND (no robot measures
+more), history times finite and increasing and at most the policy's kept history long
+(fdl.deploy.inputs.WrenchHistory keeps T + 8 samples), the query time and its seed and index in
+range, the instruction a bounded string. The largest frame a query can need sets zmq.MAXMSGSIZE; the
 header frame is bounded by HEADER_BYTES.
 
-A reply is checked by the client the same way: a finite chunk of the served shape whose state is the query's own
-S_k (a server that answers for another state, or with values no teacher produces, is refused).
+A reply is checked by the client the same way: a finite chunk of the served shape whose state is the
+query's own S_k (a server that answers for another state, or with values no teacher
+produces, is refused).
 """
 
 from __future__ import annotations
@@ -31,7 +37,8 @@ from fdl.runtime.wire import Message
 HEADER_BYTES = 64 * 1024  # the JSON header frame: a query's fields and array specs take under 2 kB
 POSITION_BOUND_M = 10.0  # |tcp_pos| of any arm in its base frame
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| and |det R - 1|
-WRENCH_BOUND = 1e4  # N and N*m per component: no arm's estimate comes near it (the Panda's joints saturate far below)
+# N and N*m per component: no arm's estimate comes near it (the Panda's joints saturate far below)
+WRENCH_BOUND = 1e4
 GRIPPER_BOUND = 10.0
 TIME_BOUND_S = 1e7  # an episode's time, s
 INSTRUCTION_CHARS = 1000
@@ -45,8 +52,8 @@ class QueryError(ValueError):
 
 @dataclass(frozen=True)
 class QueryLimits:
-    """What one policy's queries hold: n_arms, the cameras it reads at image_size, at most history_samples wrench
-    samples (WrenchHistory.snapshot: WRENCH_PER_ARM channels per arm)."""
+    """What one policy's queries hold: n_arms, the cameras it reads at image_size, at most
+    history_samples wrench samples (WrenchHistory.snapshot: WRENCH_PER_ARM channels per arm)."""
 
     n_arms: int
     cameras: tuple[str, ...]
@@ -106,7 +113,8 @@ def check_rotations(name: str, rot: np.ndarray) -> None:
 
 
 def check_query(message: Message, limits: QueryLimits) -> None:
-    """Raise QueryError unless `message` (kind query) is a query `limits`' policy can answer (see the module doc)."""
+    """Raise QueryError unless `message` (kind query) is a query `limits`' policy can answer
+    (see the module doc)."""
     f, a = message.fields, message.arrays
     t = f.get("t")
     if (
@@ -133,7 +141,8 @@ def check_query(message: Message, limits: QueryLimits) -> None:
     images = sorted(name.removeprefix("image/") for name in a if name.startswith("image/"))
     if images != sorted(limits.cameras):
         raise QueryError(
-            f"the query's images {images} are not the cameras the policy reads {sorted(limits.cameras)}"
+            f"the query's images {images} are not the cameras the policy reads "
+            f"{sorted(limits.cameras)}"
         )
     for camera in limits.cameras:
         _array(message, f"image/{camera}", (size, size, 3), "uint8")
@@ -167,11 +176,12 @@ def check_reply(
     sent_pos: np.ndarray,
     sent_rot: np.ndarray,
 ) -> None:
-    """Raise QueryError unless a served reference is a finite (horizon, action_dim) chunk within CHUNK_BOUND whose
-    state is the one the query sent (sent_pos (A, 3), sent_rot (A, 3, 3))."""
+    """Raise QueryError unless a served reference is a finite (horizon, action_dim) chunk within
+    CHUNK_BOUND whose state is the one the query sent (sent_pos (A, 3), sent_rot (A, 3, 3))."""
     if tuple(chunk.shape) != (horizon, action_dim):
         raise QueryError(
-            f"the served chunk is {tuple(chunk.shape)}, this run's teacher gives ({horizon}, {action_dim})"
+            f"the served chunk is {tuple(chunk.shape)}, this run's teacher gives ({horizon}, "
+            f"{action_dim})"
         )
     _finite("the served chunk", chunk.numpy(), CHUNK_BOUND)
     if not (

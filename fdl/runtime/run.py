@@ -1,25 +1,30 @@
 """One run of the wall-clock runtime (`fdl deploy realtime`, docs/realtime.md).
 
-    report = realtime(cfg, "full", seconds=30.0)     # the run's figures (and the paths of what it wrote)
-    deployed = run_realtime(build, robot, cfg.realtime, settings, seed, seconds)   # the same with any policy / robot
+    report = realtime(cfg, "full", seconds=30.0)
+        # the run's figures (and the paths of what it wrote)
+    deployed = run_realtime(build, robot, cfg.realtime, settings, seed, seconds)
+        # the same with any policy / robot
 
-Evaluation (fdl.evaluate) simulates the teacher's and the student's latencies in simulator time; this runs the
-deployment itself: the simulated robot in real time in a process of its own (fdl.runtime.simulated, behind the
-protocol of fdl.runtime.robot), the teacher as a policy server in another (fdl.runtime.teacher_server, or a
-remote one at realtime.teacher_endpoint), and the control loop in this one (fdl.runtime.control: the executor
-and the student at data.control_hz on absolute deadlines, fdl.runtime.clock), guarded by a watchdog
-(fdl.runtime.watchdog). The policy is built as evaluation builds it (fdl.evaluate.specs.policy_spec,
-fdl.deploy.policy.build_policy), in this process for the student and in the server for the teacher. The robot's
-episode starts from the evaluation seed (default: the first evaluation trial of the task), so a run can be set
-beside `fdl eval ... --trials 1`. Every child process is ended on the way out, on an error, Ctrl-C and SIGTERM
-included (fdl.runtime.processes).
+Evaluation (fdl.evaluate) simulates the teacher's and the student's latencies in simulator time;
+this runs the deployment itself: the simulated robot in real time in a process of its own
+(fdl.runtime.simulated, behind the protocol of fdl.runtime.robot), the teacher as a policy server in
+another (fdl.runtime.teacher_server, or a remote one at realtime.teacher_endpoint), and the control
+loop in this one (fdl.runtime.control: the executor and the student at data.control_hz on absolute
+deadlines, fdl.runtime.clock), guarded by a watchdog (fdl.runtime.watchdog). The policy is built as
+evaluation builds it (fdl.evaluate.specs.policy_spec, fdl.deploy.policy.build_policy), in this
+process for the student and in the server for the teacher. The robot's episode starts from the
+evaluation seed (default: the first evaluation trial of the task), so a run can be set beside
+`fdl eval ... --trials 1`. Every child process is ended on the way out, on an error, Ctrl-C and
+SIGTERM included (fdl.runtime.processes).
 
-Outputs in `out` (default <run.root>/realtime/<task>-<env variant>-<profile><suffix>-<method>-seed<seed>):
+Outputs in `out` (default <run.root>/realtime/<task>-<env
+variant>-<profile><suffix>-<method>-seed<seed>):
     config.yaml      the resolved config
-    report.json      the figures: ticks, missed_ticks, tick_period_ms_p50/p99, reference_latency_ms_median,
-                     student_latency_ms_median, reference_updates, success, peak forces, ... (`realtime`'s return)
-    trace.npz        the per-tick trace (fdl.deploy.trace arrays, the simulator's true wrench included) and the
-                     tick timing (fdl.runtime.control.TIMING, prefixed timing_)
+    report.json      the figures: ticks, missed_ticks, tick_period_ms_p50/p99,
+                     reference_latency_ms_median, student_latency_ms_median, reference_updates,
+                     success, peak forces, ... (`realtime`'s return)
+    trace.npz        the per-tick trace (fdl.deploy.trace arrays, the simulator's true wrench
+                     included) and the tick timing (fdl.runtime.control.TIMING, prefixed timing_)
     plots/trace.png  force and corrections over the run (fdl.evaluate.plots.plot_trace)
     plots/timing.png tick periods, command times and both latencies (fdl.evaluate.plots.plot_timing)
 """
@@ -55,13 +60,17 @@ __all__ = ["RealtimeRun", "realtime", "run_realtime"]
 def _output_dir(cfg: DictConfig, method: str, seed: int, out) -> Path:
     if out is not None:
         return Path(out)
-    name = f"{cfg.task.name}-{env_variant(cfg)}-{cfg.run.profile}{runs.model_suffix(cfg)}-{method}-seed{seed}"
+    name = (
+        f"{cfg.task.name}-{env_variant(cfg)}-{cfg.run.profile}"
+        f"{runs.model_suffix(cfg)}-{method}-seed{seed}"
+    )
     return Path(cfg.run.root) / "realtime" / name
 
 
 def _remote_teacher(realtime: DictConfig) -> TeacherClient | None:
-    """A client of the remote server at realtime.teacher_endpoint once it answers (its key pinned), None for the
-    run's own server: checked before the run builds its networks, so a missing server ends it at once."""
+    """A client of the remote server at realtime.teacher_endpoint once it answers (its key pinned),
+    None for the run's own server: checked before the run builds its networks, so a missing
+    server ends it at once."""
     if realtime.teacher_endpoint is None:
         return None
     client = TeacherClient(str(realtime.teacher_endpoint), server_key=realtime.teacher_server_key)
@@ -76,7 +85,8 @@ def _remote_teacher(realtime: DictConfig) -> TeacherClient | None:
 def _teacher(
     realtime: DictConfig, remote: TeacherClient | None, build: Callable, policy
 ) -> TeacherClient:
-    """The run's own teacher server process, or the remote one, ready and serving this policy's models."""
+    """The run's own teacher server process, or the remote one, ready and serving
+    this policy's models."""
     expected, shape = fingerprint(policy), (int(policy.horizon), int(policy.action_dim))
     if remote is None:
         return start_local_server(
@@ -94,7 +104,8 @@ def _teacher(
 
 @dataclass
 class RealtimeRun:
-    """What one run of the control loop leaves: its result, the robot's episode outcome and counters."""
+    """What one run of the control loop leaves: its result, the robot's episode
+    outcome and counters."""
 
     result: LoopResult
     outcome: dict
@@ -110,12 +121,14 @@ def run_realtime(
     seed: int,
     seconds: float | None,
 ) -> RealtimeRun:
-    """Run the control loop of build()'s policy on `robot` (SimulatedRobot or any robot with its wait_ready,
-    instruction, outcome, status, episode_ended and true_contact_wrench; its process may still be starting) with
-    the teacher of `realtime` (the `realtime` config section), for `seconds` (None: until the episode ends).
+    """Run the control loop of build()'s policy on `robot` (SimulatedRobot or any robot with its
+    wait_ready, instruction, outcome, status, episode_ended and true_contact_wrench; its process may
+    still be starting) with the teacher of `realtime` (the `realtime` config section), for `seconds`
+    (None: until the episode ends).
 
-    Owns both children: the teacher and the robot are closed on the way out, whatever ends the run (the end of its
-    time, a stop, Ctrl-C or SIGTERM, an error), and every process is ended (fdl.runtime.processes)."""
+    Owns both children: the teacher and the robot are closed on the way out, whatever ends the run
+    (the end of its time, a stop, Ctrl-C or SIGTERM, an error), and every process is ended
+    (fdl.runtime.processes)."""
     threads = torch.get_num_threads()
     with contextlib.ExitStack() as children:
         children.callback(robot.close)
@@ -196,8 +209,9 @@ def realtime(
     seed: int | None = None,
     out: str | Path | None = None,
 ) -> dict:
-    """Run `method` (its trained runs: fdl.evaluate.specs) in real time on the simulated robot of cfg's task for
-    `seconds` (None: realtime.seconds; null there: until the episode ends); the report (see the module doc)."""
+    """Run `method` (its trained runs: fdl.evaluate.specs) in real time on the simulated robot of
+    cfg's task for `seconds` (None: realtime.seconds; null there: until the episode ends); the
+    report (see the module doc)."""
     refused = chunk_sampler(cfg, method).not_in_realtime  # before anything loads
     if refused:
         raise ValueError(refused)
@@ -206,7 +220,8 @@ def realtime(
     check_disjoint(cfg, [seed])
     seconds = cfg.realtime.seconds if seconds is None else seconds
     with realtime_priority(cfg.realtime.control_priority):
-        pass  # where this user may not schedule in real time, refused here, before any process starts
+        # where this user may not schedule in real time, refused here, before any process starts
+        pass
     settings = LoopSettings.from_run_config(cfg)
     cell = SimulatedCell(
         str(cfg.task.name),

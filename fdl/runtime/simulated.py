@@ -1,30 +1,32 @@
-"""The simulator as the robot: a sim env stepped in real time by a process of its own, behind fdl.runtime.robot.
+"""The simulator as the robot (fdl.runtime.robot): a sim env run in real time in its own process.
 
-    robot = SimulatedRobot(SimulatedCell(task, variant, seed, image_size, approach_guard, agent, phase, deadline))
-    robot.wait_ready(timeout_s)            # the env is built and reset (seed: the evaluation's initial state);
-                                           # its current state can be read from here on, stamped with the time
+    robot = SimulatedRobot(SimulatedCell(task, variant, seed, image_size, approach_guard, agent,
+                                         phase, deadline))
+    robot.wait_ready(timeout_s)    # the env built and reset (seed: the evaluation's initial state);
+                                   # its state readable from then on, stamped with the time
     robot.start(epoch); robot.proprio(); robot.send(command); ...   # the Robot protocol
-    robot.true_contact_wrench()            # (A, 6) the simulator's truth of the latest state (traces only)
-    robot.outcome()                        # the episode as evaluation judges it (success, peak forces, ...)
+    robot.true_contact_wrench()    # (A, 6) the simulator's truth of the latest state (traces only)
+    robot.outcome()                # the episode as evaluation judges it (success, peak forces, ...)
     robot.close()
 
 Timeline of the robot process, control tick n at d_n = epoch + n / control_hz (host clock):
-  at d_n                 publish state n: pose, gripper, estimated and true wrench, the camera frames when tick n is
-                         a frame tick (sim.cameras: 30 Hz), each stamped d_n, the time the physics state describes;
-  at d_n + deadline      take the latest command received (realtime.command_deadline_ms after the state), or keep
-                         the previous one when none came (a tick the robot held: `held_ticks`), and step the physics
-                         one control tick (10 ms, the impedance controller's 100 Hz) to state n + 1, rendering its
-                         frames on frame ticks, all before d_{n+1}.
-So a control loop that reads state n shortly after d_n and answers before the deadline commands tick n exactly as
-the simulated-time loop does (fdl.deploy.loop: the command of tick n is computed from the observation of tick n).
-A state published later than realtime.tick_phase_ms after its d_n counts as `late_ticks` (the control tick may
-have read the previous state); a process that falls behind steps on without waiting until it has caught up.
+  at d_n             publish state n (pose, gripper, estimated and true wrench; frames on frame
+                     ticks, sim.cameras: 30 Hz) stamped d_n, the time the physics state describes;
+  at d_n + deadline  take the latest command received (realtime.command_deadline_ms after the
+                     state), else keep the previous one (a tick the robot held: `held_ticks`), and
+                     step the physics one control tick (10 ms, the impedance controller's 100 Hz) to
+                     state n + 1, rendering frames on frame ticks, all before d_{n+1}.
+So a loop that reads state n soon after d_n and answers before the deadline commands tick n exactly
+as the simulated-time loop does (fdl.deploy.loop: tick n's command is from tick n's observation). A
+state published later than realtime.tick_phase_ms after its d_n counts as `late_ticks` (the tick may
+have read the previous state); a process that falls behind steps on without waiting to catch up.
 
-The episode is judged as evaluation judges it (fdl.deploy.loop.EpisodeEnd, ContactPeaks): success held for
-deploy.hold_success_s, failure or the time limit; the peaks of the filtered estimated and of the true contact force
-until then. The robot keeps running after the episode ends (the run lasts as long as it was asked to).
-stop(): the process holds the pose measured when the stop arrived and ignores every later command. The safety
-reflex (sim's) and an invalid command stop it likewise and report a fault.
+The episode is judged as evaluation judges it (fdl.deploy.loop.EpisodeEnd, ContactPeaks): success
+held for deploy.hold_success_s, failure or the time limit; the peaks of the filtered estimated and
+of the true contact force until then. The robot keeps running after the episode ends (the run lasts
+as long as it was asked to).
+stop(): the process holds the pose measured when the stop arrived and ignores every later command.
+The safety reflex (sim's) and an invalid command stop it likewise and report a fault.
 """
 
 from __future__ import annotations
@@ -55,7 +57,9 @@ class SimulatedCell:
 
     task: str
     variant: str
-    seed: int  # the env's reset seed: initial state, hidden parameters, wrench noise (as evaluation's trial seed)
+    # the env's reset seed: initial state, hidden parameters, wrench noise (as
+    # evaluation's trial seed)
+    seed: int
     image_size: int
     approach_guard: bool
     agent: AgentConfig  # control rate and the episode end (hold_success_s, time_limit_s)
@@ -140,7 +144,8 @@ class _Cell:
         return None
 
     def _take_commands(self, command: Command, obs: dict) -> tuple[Command, bool, bool]:
-        """(the command to apply, whether a fresh one came, whether to close) after draining the command queue."""
+        """(the command to apply, whether a fresh one came, whether to close) after draining
+        the command queue."""
         fresh = False
         while self.commands.poll(0):
             message = decode(self.commands.recv_multipart(zmq.NOBLOCK))
@@ -199,8 +204,8 @@ class _Cell:
 
 
 def _run_cell(cell: SimulatedCell, state_endpoint: str, command_endpoints: tuple[str, ...]) -> None:
-    """The robot process's main function. It connects to the parent's sockets (a connecting socket queues what it
-    sends until the connection stands, so no message of the start is lost)."""
+    """The robot process's main function. It connects to the parent's sockets (a connecting socket
+    queues what it sends until the connection stands, so no message of the start is lost)."""
     context = processes.zmq_context(cell.priority)
     state, commands = context.socket(zmq.PUSH), context.socket(zmq.PULL)
     for socket in (state, commands):
@@ -257,7 +262,8 @@ class SimulatedRobot:
         while time.perf_counter() < deadline:
             if processes.exited(self.process):
                 raise RuntimeError(
-                    f"the simulated robot exited during start-up (exit code {self.process.exitcode})"
+                    "the simulated robot exited during start-up (exit code "
+                    f"{self.process.exitcode})"
                 )
             if self._state.poll(int(1000 * POLL_S)):
                 message = decode(self._state.recv_multipart())
@@ -314,8 +320,8 @@ class SimulatedRobot:
         return None if self._latest is None else self._latest.arrays["true_wrench"]
 
     def status(self) -> dict:
-        """The robot process's counters of the latest state: tick, late_ticks, held_ticks, stopped, fault and cpu_s
-        (the process's CPU time since the start)."""
+        """The robot process's counters of the latest state: tick, late_ticks, held_ticks, stopped,
+        fault and cpu_s (the process's CPU time since the start)."""
         fields = {} if self._latest is None else self._latest.fields
         return {
             k: fields.get(k)
@@ -323,7 +329,8 @@ class SimulatedRobot:
         }
 
     def outcome(self) -> dict | None:
-        """The episode as evaluation judges it, as of the latest state (None before the run's first)."""
+        """The episode as evaluation judges it, as of the latest state (None before
+        the run's first)."""
         return None if self._latest is None else self._latest.fields["episode"]
 
     def episode_ended(self) -> bool:

@@ -1,29 +1,30 @@
-"""The teacher as a policy server in a process of its own, reached over zmq (messages of fdl.runtime.wire).
+"""The teacher as a policy server in a process of its own, over zmq (messages: fdl.runtime.wire).
 
-    serve(build, "tcp://127.0.0.1:5555", delay_ms=190.0, device="cuda")   # the server: build() -> a Policy; until closed
-    serve(build, "tcp://0.0.0.0:5555", keys="keys/")   # any other interface: CURVE with the keys of `fdl deploy keys`
-    client = start_local_server(build, delay_ms, threads, timeout_s, fingerprint(policy), device)   # the run's own
-    client = TeacherClient("tcp://gpu-host:5555", server_key="keys/teacher-server.key")   # a remote one (pinned key)
-    client.wait_ready(timeout_s, fingerprint(policy))   # or wait_ready(timeout_s): up, whatever it serves
-    client.send(k, t, obs, instruction, history, seed)    # one query; serial: the next one once its reply arrived
-    reply = client.poll()                                 # non-blocking: a TeacherReply once the reference arrived
-    client.close()                                        # the run's own server is ended with it
+    serve(build, "tcp://127.0.0.1:5555", delay_ms=190.0, device="cuda")  # build() -> a Policy
+    serve(build, "tcp://0.0.0.0:5555", keys="keys/")   # another interface: CURVE, `fdl deploy keys`
+    client = start_local_server(build, delay_ms, threads, timeout_s, fingerprint(policy), device)
+    client = TeacherClient("tcp://gpu-host:5555", server_key="keys/teacher-server.key")  # remote
+    client.wait_ready(timeout_s, fingerprint(policy))  # or (timeout_s): up, whatever it serves
+    client.send(k, t, obs, instruction, history, seed)  # serial: the next once its reply arrived
+    reply = client.poll()                  # non-blocking: a TeacherReply once the reference arrived
+    client.close()                         # the run's own server is ended with it
 
-A query is what fdl.deploy.loop gives Policy.reference: fields t (t_k, episode seconds), instruction, seed (the
-trial's: the server draws eps_k = fdl.deploy.inputs.reference_noise(seed, k), the simulated loop's noise), k and
-id; arrays tcp_pos (A, 3), tcp_rot (A, 3, 3), gripper (A,) (S_k), image/<camera> (H, W, 3) uint8 and the wrench
-history (history_times, history_values, history_first: fdl.deploy.inputs.WrenchHistory.snapshot), which the
-force-conditioned teachers of the direct baselines read. The reply is the Reference (reference_arrays: the
-chunk, S_k and the pooled prefix the student reads) with its id, the server's compute_ms (wall), cpu_ms and
-held_ms.
+A query is what fdl.deploy.loop gives Policy.reference: fields t (t_k, episode seconds),
+instruction, seed (the trial's: the server draws eps_k = fdl.deploy.inputs.reference_noise(seed, k),
+the simulated loop's noise), k and id; arrays tcp_pos (A, 3), tcp_rot (A, 3, 3), gripper (A,) (S_k),
+image/<camera> (H, W, 3) uint8 and the wrench history (history_times, history_values, history_first:
+fdl.deploy.inputs.WrenchHistory.snapshot), which the force-conditioned teachers of the direct
+baselines read. The reply is the Reference (reference_arrays: the chunk, S_k and the pooled prefix
+the student reads) with its id, the server's compute_ms (wall), cpu_ms and held_ms.
 
-`device` places the teacher's networks (Policy.place_teacher: cuda on a GPU host); queries are prepared and
-references returned on the host CPU.
+`device` places the teacher's networks (Policy.place_teacher: cuda on a GPU host); queries are
+prepared and references returned on the host CPU.
 
-Latency emulation: with delay_ms = X the server holds each reply until X ms after its query arrived (when the
-forward pass took less), so a fast machine answers like the paper's 190 ms teacher; measured on the server, it
-holds across a network. A failed query is answered with an error message, never fatal to the server. The
-client's `pending_since` (host clock) and `exited()` are what the watchdog reads from its own thread.
+Latency emulation: with delay_ms = X the server holds each reply until X ms after its query arrived
+(when the forward pass took less), so a fast machine answers like the paper's 190 ms teacher;
+measured on the server, it holds across a network. A failed query is answered with an error message,
+never fatal to the server. The watchdog reads the client's `pending_since` (host clock) and
+`exited()` from its own thread.
 
 More: docs/realtime.md, "The teacher server".
 """
@@ -53,7 +54,8 @@ RECEIVE_QUEUE = 8  # messages queued per peer (zmq.RCVHWM); a client has one que
 
 
 def fingerprint(policy) -> str:
-    """A digest of what a reference depends on besides the query: the method, chunk shape and normalizer."""
+    """A digest of what a reference depends on besides the query: the method, chunk
+    shape and normalizer."""
     digest = hashlib.sha256(f"{policy.name}:{policy.horizon}:{policy.action_dim}".encode())
     for key, value in sorted(policy.normalizer.state_dict().items()):
         digest.update(key.encode())
@@ -101,8 +103,8 @@ def _answer(
 def _listening(
     context: zmq.Context, endpoint: str, keys: str | None, max_frame_bytes: int
 ) -> zmq.Socket:
-    """A ROUTER socket bound to `endpoint` that drops frames over max_frame_bytes; a one-line ValueError where the
-    endpoint cannot be bound or a non-loopback endpoint has no keys."""
+    """A ROUTER socket bound to `endpoint` that drops frames over max_frame_bytes; a one-line
+    ValueError where the endpoint cannot be bound or a non-loopback endpoint has no keys."""
     if keys is None and not loopback(endpoint):
         raise ValueError(
             f"{endpoint} is reachable from other machines: serve it encrypted, with the keys of "
@@ -129,8 +131,8 @@ def _listening(
 
 
 def check_endpoint(endpoint: str, keys: str | None = None) -> None:
-    """What `serve` checks before it builds the policy: the endpoint, the keys and that it can bind (a probe
-    socket, closed again); a one-line ValueError or FileNotFoundError otherwise."""
+    """What `serve` checks before it builds the policy: the endpoint, the keys and that it can bind
+    (a probe socket, closed again); a one-line ValueError or FileNotFoundError otherwise."""
     context = zmq.Context()
     try:
         _listening(context, endpoint, keys, HEADER_BYTES).close()
@@ -147,9 +149,10 @@ def serve(
     device: str = "cpu",
     keys: str | None = None,
 ) -> None:
-    """Answer queries on `endpoint` (bound: loopback, ipc, or any interface with CURVE `keys`, a directory of
-    `fdl deploy keys`) with the Policy build() returns, its teacher on `device`, until a `close` message (closable
-    servers only: a run's own) or, in a child process, until its parent is gone."""
+    """Answer queries on `endpoint` (bound: loopback, ipc, or any interface with CURVE `keys`, a
+    directory of `fdl deploy keys`) with the Policy build() returns, its teacher on `device`, until
+    a `close` message (closable servers only: a run's own) or, in a child process, until
+    its parent is gone."""
     check_endpoint(endpoint, keys)
     torch.set_num_threads(int(threads))
     policy = build()
@@ -196,8 +199,8 @@ class TeacherReply:
 
 
 class TeacherClient:
-    """The control process's end of a teacher server (see the module doc). Not thread-safe except for
-    `pending_since` and `exited()`, which the watchdog reads."""
+    """The control process's end of a teacher server (see the module doc). Not thread-safe except
+    for `pending_since` and `exited()`, which the watchdog reads."""
 
     def __init__(
         self, endpoint: str, process=None, cleanup: str | None = None, server_key: str | None = None
@@ -227,7 +230,8 @@ class TeacherClient:
         return self._pending is not None
 
     def exited(self) -> bool:
-        """Whether the run's own server process has ended (False for a remote server: the timeout covers it)."""
+        """Whether the run's own server process has ended (False for a remote server: the
+        timeout covers it)."""
         return self.process is not None and processes.exited(self.process)
 
     def _receive(self) -> Message | None:
@@ -246,8 +250,9 @@ class TeacherClient:
         expected: str | None = None,
         chunk_shape: tuple[int, int] | None = None,
     ) -> str:
-        """Block until the server has built its policy and answered; its fingerprint. With `expected`, refuse a server
-        whose fingerprint differs; with `chunk_shape` (H, Da), refuse replies of another shape from then on."""
+        """Block until the server has built its policy and answered; its fingerprint. With
+        `expected`, refuse a server whose fingerprint differs; with `chunk_shape` (H, Da), refuse
+        replies of another shape from then on."""
         self._socket.send_multipart(encode("ping"))
         deadline = time.perf_counter() + timeout_s
         while time.perf_counter() < deadline:
@@ -265,7 +270,8 @@ class TeacherClient:
                     raise ValueError(
                         f"the teacher server at {self.endpoint} serves method "
                         f"{message.fields.get('method')!r} with other models (fingerprint "
-                        f"{served}, this run's {expected}): start it with this run's config and method"
+                        f"{served}, this run's {expected}): start it with this run's config "
+                        "and method"
                     )
                 if chunk_shape is not None:
                     self.chunk_shape = (int(chunk_shape[0]), int(chunk_shape[1]))
@@ -277,7 +283,8 @@ class TeacherClient:
         )
 
     def send(self, k: int, t: float, obs: dict, instruction: str, history, seed: int) -> None:
-        """Query k at episode time t (obs: tcp_pos, tcp_rot, gripper, images; history: a WrenchHistory)."""
+        """Query k at episode time t (obs: tcp_pos, tcp_rot, gripper, images; history:
+        a WrenchHistory)."""
         if self._pending is not None:
             raise RuntimeError("teacher queries are serial: the previous one has not been answered")
         snapshot = history.snapshot()
@@ -305,7 +312,8 @@ class TeacherClient:
         self._next_id += 1
 
     def poll(self) -> TeacherReply | None:
-        """The reply to the pending query if it has arrived (non-blocking); other messages are dropped."""
+        """The reply to the pending query if it has arrived (non-blocking); other
+        messages are dropped."""
         while (message := self._receive()) is not None:
             if (
                 message.kind == "reference"
@@ -335,7 +343,8 @@ class TeacherClient:
         return None
 
     def close(self) -> None:
-        """Close the connection; the run's own server is told to close, then ended (fdl.runtime.processes)."""
+        """Close the connection; the run's own server is told to close, then ended
+        (fdl.runtime.processes)."""
         if self.process is not None:
             try:
                 self._socket.send_multipart(encode("close"), zmq.NOBLOCK)
@@ -357,8 +366,8 @@ def start_local_server(
     device: str = "cpu",
     chunk_shape: tuple[int, int] | None = None,
 ) -> TeacherClient:
-    """A teacher server process of this run's own (ipc socket in a fresh temporary directory), ready; its replies
-    checked against `chunk_shape` (H, Da) when given."""
+    """A teacher server process of this run's own (ipc socket in a fresh temporary directory),
+    ready; its replies checked against `chunk_shape` (H, Da) when given."""
     folder = tempfile.mkdtemp(prefix="fdl-teacher-")
     endpoint = f"ipc://{folder}/teacher"
     process = processes.start_child(

@@ -1,17 +1,18 @@
-"""The runtime's watchdog: a thread of its own that stops the robot when the control loop or the teacher fails.
+"""The runtime's watchdog: a thread of its own that stops the robot when the control loop
+or the teacher fails.
 
     watchdog = Watchdog(robot, teacher, first_deadline, period, missed_ticks, teacher_timeout_s)
     watchdog.start()
     watchdog.beat(deadline)      # the control loop: a command reached the robot by this deadline
-    watchdog.tripped             # None, or (cause, why) it stopped the robot: cause "deadlines" | "teacher"
+    watchdog.tripped     # None, or (cause, why) it stopped the robot: cause "deadlines" | "teacher"
     watchdog.close()
 
 It trips, calls robot.stop() once and ends, when
-  - `missed_ticks` control deadlines in a row have passed without a command on time: the clock is past the last
-    deadline met + missed_ticks periods. Because it reads the clock in its own thread, a loop that hangs inside a
-    tick (and so never reports its misses) stops the robot all the same;
-  - the teacher server's process has exited (a server of the run's own), or a teacher query has gone unanswered
-    for teacher_timeout_s (any server, a remote one included).
+  - `missed_ticks` control deadlines in a row have passed without a command on time: the clock is
+    past the last deadline met + missed_ticks periods. Because it reads the clock in its own thread,
+    a loop that hangs inside a tick (and so never reports its misses) stops the robot all the same;
+  - the teacher server's process has exited (a server of the run's own), or a teacher query has gone
+    unanswered for teacher_timeout_s (any server, a remote one included).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from collections.abc import Callable
 
 
 class Watchdog:
-    """See the module doc. `check(now)` is the decision, `start()` runs it every half period in a thread."""
+    """See the module doc. `check(now)` is the decision, `start()` runs it every half
+    period in a thread."""
 
     def __init__(
         self,
@@ -51,7 +53,8 @@ class Watchdog:
         if now > self.last_met + self.missed_ticks * self.period:
             return (
                 "deadlines",
-                f"{self.missed_ticks} control deadlines missed in a row (realtime.watchdog_missed_ticks)",
+                f"{self.missed_ticks} control deadlines missed in a row "
+                "(realtime.watchdog_missed_ticks)",
             )
         if self.teacher.exited():
             return "teacher", "the teacher server process exited"

@@ -4,12 +4,12 @@
     socket.send_multipart(frames)
     message = decode(socket.recv_multipart())   # Message(kind, fields, arrays)
 
-A message is one zmq multipart message: frame 0 is a UTF-8 JSON object {"format", "kind", "fields", "arrays"},
-where `fields` holds JSON values and `arrays` lists {"name", "dtype", "shape"} of the frames that follow, one
-C-contiguous buffer each. Decoding accepts only the dtypes of DTYPES and checks every buffer's size against its
-shape, so a peer (the teacher server may sit across the network) can send nothing but numbers and text; anything
-else is a WireError naming the problem. Decoded arrays are writable copies (the messages are small: a frame of
-two 64 px cameras is 24 kB).
+A message is one zmq multipart message: frame 0 is a UTF-8 JSON object {"format", "kind", "fields",
+"arrays"}, where `fields` holds JSON values and `arrays` lists {"name", "dtype", "shape"} of the
+frames that follow, one C-contiguous buffer each. Decoding accepts only the dtypes of DTYPES and
+checks every buffer's size against its shape, so a peer (the teacher server may sit across the
+network) can send nothing but numbers and text; anything else is a WireError naming the problem.
+Decoded arrays are writable copies (the messages are small: a frame of two 64 px cameras is 24 kB).
 """
 
 from __future__ import annotations
@@ -96,15 +96,16 @@ def decode(frames: list) -> Message:
         expected = math.prod(shape) * np.dtype(dtype).itemsize
         if buffer.nbytes != expected:
             raise WireError(
-                f"array {name!r}: {buffer.nbytes} bytes for {dtype} {tuple(shape)} ({expected} expected)"
+                f"array {name!r}: {buffer.nbytes} bytes for {dtype} {tuple(shape)} ({expected} "
+                "expected)"
             )
         arrays[name] = np.frombuffer(buffer, dtype=dtype).reshape(shape).copy()
     return Message(kind, fields, arrays)
 
 
 def reference_arrays(reference: Reference) -> dict[str, np.ndarray]:
-    """A Reference's tensors as arrays: chunk (H, 10A), state_pos (A, 3), state_rot (A, 3, 3) float64 and, when it
-    has one, its context tokens (1, N, d_E) float32 and mask (1, N) bool."""
+    """A Reference's tensors as arrays: chunk (H, 10A), state_pos (A, 3), state_rot (A, 3, 3)
+    float64 and, when it has one, its context tokens (1, N, d_E) float32 and mask (1, N) bool."""
     out = {
         "chunk": reference.chunk,
         "state_pos": reference.state_pos,

@@ -1,9 +1,10 @@
-"""Stage 2: learn the force-agnostic mode phi = {z_nullF, W_in, W_out} with the stage-1 teacher theta frozen.
+"""Stage 2: learn the force-agnostic mode phi = {z_nullF, W_in, W_out} with the stage-1
+teacher theta frozen.
 
     module = AgnosticModule(cfg, teacher_ckpt="runs/.../stage1/last.ckpt")
     dm = DemoDataModule(cfg, normalizer_state=module.normalizer_state(), vocab=module.vocab)
     trainer.fit(module, dm)
-    teacher = load_teacher("runs/.../stage2/last.ckpt")      # theta + phi, for stages 3 and deployment
+    teacher = load_teacher("runs/.../stage2/last.ckpt")   # theta + phi, for stages 3 and deployment
 
 The same flow-matching loss as stage 1 (paper Eq. 5-6), in mode "agnostic" (the wrench history is
 not an input). theta has requires_grad False and the whole teacher stays in eval mode (dropout off)
@@ -51,12 +52,12 @@ def _teacher_state(ckpt: dict) -> dict[str, torch.Tensor]:
 
 
 def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> TemporalTeacher:
-    """The TemporalTeacher (normalizer included) of a stage-1 or stage-2 checkpoint, frozen and in eval mode; for a
-    stage-1 checkpoint of another model.architecture, that method's network (fdl.methods.network_package; it has
-    no agnostic mode).
+    """The TemporalTeacher (normalizer included) of a stage-1 or stage-2 checkpoint, frozen and in
+    eval mode; for a stage-1 checkpoint of another model.architecture, that method's network
+    (fdl.methods.network_package; it has no agnostic mode).
 
-    `teacher.trained_stage` says which stage wrote it; a stage-1 teacher's agnostic mode is untrained,
-    so pass require_agnostic=True where the agnostic mode will be used.
+    `teacher.trained_stage` says which stage wrote it; a stage-1 teacher's agnostic mode is
+    untrained, so pass require_agnostic=True where the agnostic mode will be used.
     """
     ckpt = _read_checkpoint(path, map_location)
     stage = int(ckpt.get("fdl_stage", 1))
@@ -69,7 +70,8 @@ def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> Te
         raise ValueError(f"{path} holds a {architecture} network, which has no force-agnostic mode")
     if require_agnostic and stage < 2:
         raise ValueError(
-            f"{path} is a stage-{stage} checkpoint: its force-agnostic mode is untrained; run stage 2"
+            f"{path} is a stage-{stage} checkpoint: its force-agnostic mode is untrained; "
+            "run stage 2"
         )
     teacher = (TemporalTeacher if owner is None else owner.Network)(**spec)
     teacher.load_state_dict(_teacher_state(ckpt))
@@ -89,8 +91,9 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 class AgnosticModule(FlowModule):
-    """The stage-2 LightningModule. Give `teacher_ckpt` (a stage-1 checkpoint) to start a run; Lightning's
-    load_from_checkpoint rebuilds from the stored `teacher_spec` and state dict (the stage-1 file is not needed)."""
+    """The stage-2 LightningModule. Give `teacher_ckpt` (a stage-1 checkpoint) to start a run;
+    Lightning's load_from_checkpoint rebuilds from the stored `teacher_spec` and state dict (the
+    stage-1 file is not needed)."""
 
     mode = "agnostic"
     stage = 2
@@ -112,8 +115,8 @@ class AgnosticModule(FlowModule):
             ]
             if diff:
                 warnings.warn(
-                    "stage 2 uses the stage-1 teacher's model/flow settings, which differ from this run's: "
-                    + "; ".join(diff),
+                    "stage 2 uses the stage-1 teacher's model/flow settings, which differ from "
+                    "this run's: " + "; ".join(diff),
                     stacklevel=2,
                 )
         elif teacher_spec is None:
@@ -152,8 +155,9 @@ class AgnosticModule(FlowModule):
         return self
 
     def on_fit_start(self) -> None:
-        # Lightning warns about modules in eval mode at the start of training; here that is the point (frozen
-        # teacher). Silence that one warning until on_train_start, right after Lightning has issued it.
+        # Lightning warns about modules in eval mode at the start of training; here that is the
+        # point (frozen teacher). Silence that one warning until on_train_start, right after
+        # Lightning has issued it.
         self._quiet = warnings.catch_warnings()
         self._quiet.__enter__()
         warnings.filterwarnings(

@@ -1,15 +1,18 @@
 """The training recipe every stage shares beyond its loss: weight averaging and image augmentation.
 
-    callback = weight_averaging(cfg.stage1)        # EMAWeightAveraging at stageN.ema_decay, or None (0: off)
-    images = random_shift(images, pad=4, generator=g)   # (B, C, 3, S, S) uint8 -> the same, each image shifted
+    callback = weight_averaging(cfg.stage1)
+        # EMAWeightAveraging at stageN.ema_decay, or None (0: off)
+    images = random_shift(images, pad=4, generator=g)
+        # (B, C, 3, S, S) uint8 -> the same, each image shifted
 
-Weight averaging is Lightning's EMAWeightAveraging: the average is updated after every optimizer step, validation
-and the final validation run on it, and every checkpoint's `state_dict` holds the average (what evaluation, the
-teacher server and the ONNX export load) with the raw weights under `current_model_state` and the average's
-count under `averaging_state`, so a resumed run continues both. Augmentation is a random shift (DrQ, Kostrikov et
-al. 2020; diffusion_policy's crop): each camera image is replicate-padded by `pad` pixels and cropped back to its
-size at an offset drawn from `generator`, in training only (FlowModule.on_after_batch_transfer); the draws depend
-on the run seed and the global step alone, so a resumed run draws what an uninterrupted one does.
+Weight averaging is Lightning's EMAWeightAveraging: the average is updated after every optimizer
+step, validation and the final validation run on it, and every checkpoint's `state_dict` holds the
+average (what evaluation, the teacher server and the ONNX export load) with the raw weights under
+`current_model_state` and the average's count under `averaging_state`, so a resumed run continues
+both. Augmentation is a random shift (DrQ, Kostrikov et al. 2020; diffusion_policy's crop): each
+camera image is replicate-padded by `pad` pixels and cropped back to its size at an offset drawn
+from `generator`, in training only (FlowModule.on_after_batch_transfer); the draws depend on the run
+seed and the global step alone, so a resumed run draws what an uninterrupted one does.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ def weight_averaging(optim_cfg) -> EMAWeightAveraging | None:
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """(B, C, 3, S, S) images, each (sample, camera) shifted by up to `pad` pixels in x and y (replicate padding),
-    in the input's dtype; `pad` 0 returns the input itself."""
+    """(B, C, 3, S, S) images, each (sample, camera) shifted by up to `pad` pixels in x and y
+    (replicate padding), in the input's dtype; `pad` 0 returns the input itself."""
     if pad <= 0:
         return images
     b, c, ch, h, w = images.shape

@@ -11,9 +11,10 @@ fraction of target variance explained (FVE = 1 - SSE / SST) overall and per chun
 
 Trained cache ages. The module is given the training samples' cache ages t - t_k (the datamodule's
 train_set `cache_age`, (N,) s) and every checkpoint records their summary under `cache_age`
-(fdl.conventions.cache_age.age_summary: min, max, quantiles, histogram); `load_student(...).cache_age`
-reads it back (None for a checkpoint that predates it). Deployment bounds the executor with its max
-(fdl.deploy.executor, deploy.stale_reference) and the latency study compares deployed ages with it.
+(fdl.conventions.cache_age.age_summary: min, max, quantiles, histogram);
+`load_student(...).cache_age` reads it back (None for a checkpoint that predates it). Deployment
+bounds the executor with its max (fdl.deploy.executor, deploy.stale_reference) and the latency study
+compares deployed ages with it.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ def temporal_weights(beta: float, k_steps: int) -> torch.Tensor:
 def weighted_mse(
     pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, step_mask: torch.Tensor
 ):
-    """sum_j w_j mean_{samples, channels} (pred - target)^2 over valid steps. pred/target (B, K, D), mask (B, K)."""
+    """sum_j w_j mean_{samples, channels} (pred - target)^2 over valid steps. pred/target (B,
+    K, D), mask (B, K)."""
     per_step = ((pred - target) ** 2).mean(-1) * step_mask  # (B, K)
     return (per_step.sum(0) / step_mask.sum(0).clamp_min(1) * weights).sum()
 
@@ -87,7 +89,8 @@ class StudentModule(L.LightningModule):
         normalizer_state: dict | None = None,
         cache_ages: torch.Tensor | None = None,
     ):
-        """cache_ages (N,): the training samples' t - t_k (s), summarized into self.cache_age (None: unknown)."""
+        """cache_ages (N,): the training samples' t - t_k (s), summarized into
+        self.cache_age (None: unknown)."""
         super().__init__()
         self.cache_age = (
             None
@@ -126,12 +129,14 @@ class StudentModule(L.LightningModule):
             return ("full",)
         if self.cfg.distill.prediction != "corrections":
             raise ValueError(
-                f"distill.prediction must be corrections or full_action, got {self.cfg.distill.prediction!r}"
+                "distill.prediction must be corrections or full_action, got "
+                f"{self.cfg.distill.prediction!r}"
             )
         return ("sum",) if self.cfg.student.heads == "single" else ("force", "delay")
 
     def forward(self, batch: dict, student=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The student's (dF_hat, dD_hat) on a batch: the module path, or `student` (its compiled inference path)."""
+        """The student's (dF_hat, dD_hat) on a batch: the module path, or `student` (its
+        compiled inference path)."""
         return (student or self.student)(
             batch["context"],
             batch["force"],

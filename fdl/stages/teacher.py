@@ -1,6 +1,8 @@
-"""Stage 1: train the temporal force-conditioned flow-matching teacher T_theta (paper Sec. III-A, Eq. 1-2).
+"""Stage 1: train the temporal force-conditioned flow-matching teacher T_theta (paper
+Sec. III-A, Eq. 1-2).
 
-    module = TeacherModule(cfg, vocab, n_arms, n_cameras, normalizer_state=datamodule.normalizer.state_dict())
+    module = TeacherModule(cfg, vocab, n_arms, n_cameras,
+        normalizer_state=datamodule.normalizer.state_dict())
     trainer.fit(module, datamodule)
 
 Logs train/flow_loss and train/lr; val/flow_loss (seeded noise, comparable across validations) and,
@@ -11,10 +13,11 @@ val/rotation_error_deg (mean over valid steps) and the same at chunk steps 1, H/
 figure. Checkpoints hold plain hyper-parameters and the teacher spec, so they load with
 torch.load(weights_only=True); the teacher (normalizer included) is `module.teacher`.
 
-A teacher with TA-VLA's torque head (model.torque_head) also learns its auxiliary output: the MSE of the predicted
-normalized joint torques at the chunk's step times against the recorded ones (batch future_force, valid steps),
-from the same forward pass as the flow loss, added with model.torque_loss_weight; logged as train/torque_loss,
-val/torque_loss and train/loss (the sum that is minimised). best.ckpt still minimises val/flow_loss.
+A teacher with TA-VLA's torque head (model.torque_head) also learns its auxiliary output: the MSE of
+the predicted normalized joint torques at the chunk's step times against the recorded ones (batch
+future_force, valid steps), from the same forward pass as the flow loss, added with
+model.torque_loss_weight; logged as train/torque_loss, val/torque_loss and train/loss (the sum that
+is minimised). best.ckpt still minimises val/flow_loss.
 """
 
 from __future__ import annotations
@@ -38,8 +41,8 @@ from fdl.stages.recipe import random_shift
 
 
 def as_run_config(cfg) -> DictConfig:
-    """A full run config (DictConfig or the plain dict stored in a checkpoint, its renamed keys carried over:
-    fdl.config.schema.RENAMED_KEYS) validated against the schema."""
+    """A full run config (DictConfig or the plain dict stored in a checkpoint, its renamed keys
+    carried over: fdl.config.schema.RENAMED_KEYS) validated against the schema."""
     if not isinstance(cfg, DictConfig):
         cfg = carry_renamed(copy.deepcopy(dict(cfg)))
     return OmegaConf.merge(OmegaConf.structured(Config), cfg)
@@ -47,7 +50,8 @@ def as_run_config(cfg) -> DictConfig:
 
 # --- optimisation -------------------------------------------------------------------------------
 def warmup_cosine(step: int, warmup_steps: int, max_steps: int) -> float:
-    """LR factor: linear warmup over warmup_steps to 1, then cosine decay to 0 at max_steps (0 afterwards)."""
+    """LR factor: linear warmup over warmup_steps to 1, then cosine decay to 0 at
+    max_steps (0 afterwards)."""
     if step < warmup_steps:
         return (step + 1) / warmup_steps
     progress = min(1.0, (step - warmup_steps) / max(1, max_steps - warmup_steps))
@@ -55,7 +59,8 @@ def warmup_cosine(step: int, warmup_steps: int, max_steps: int) -> float:
 
 
 def adamw_warmup_cosine(named_parameters, optim_cfg) -> dict:
-    """AdamW (no weight decay on biases, norms and other 1-D parameters) with a per-step warmup-cosine schedule."""
+    """AdamW (no weight decay on biases, norms and other 1-D parameters) with a per-step
+    warmup-cosine schedule."""
     params = [(n, p) for n, p in named_parameters if p.requires_grad]
     if not params:
         raise ValueError("no trainable parameters")
@@ -85,8 +90,9 @@ def open_loop_errors(
     pred: torch.Tensor,
     target: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normalized state (B, Ds) and relative chunks (B, H, Da) -> per-step translation error (B, H) in mm and
-    rotation error (B, H) in degrees of the absolute TCP poses, averaged over arms. Always in float32 (no autocast)."""
+    """Normalized state (B, Ds) and relative chunks (B, H, Da) -> per-step translation error (B, H)
+    in mm and rotation error (B, H) in degrees of the absolute TCP poses, averaged over arms. Always
+    in float32 (no autocast)."""
     with torch.autocast(device_type=state.device.type, enabled=False):
         state, pred, target = state.float(), pred.float(), target.float()
         s_pos, s_rot, _ = unpack(
@@ -103,7 +109,8 @@ def open_loop_errors(
 
 
 class StepwiseMean(Metric):
-    """Mean of a (B, H) quantity over valid entries, overall and per chunk step: compute() -> (overall, (H,) curve)."""
+    """Mean of a (B, H) quantity over valid entries, overall and per chunk step:
+    compute() -> (overall, (H,) curve)."""
 
     full_state_update = False
 
@@ -134,7 +141,8 @@ def report_steps(horizon: int) -> list[int]:
 
 
 class FlowModule(L.LightningModule):
-    """What stages 1 and 2 share: a `self.teacher`, the flow loss in `self.mode`, validation with open-loop errors."""
+    """What stages 1 and 2 share: a `self.teacher`, the flow loss in `self.mode`, validation with
+    open-loop errors."""
 
     mode = "conditioned"
     stage = 1
@@ -156,7 +164,8 @@ class FlowModule(L.LightningModule):
         return self.teacher.vocab
 
     def normalizer_state(self) -> dict:
-        """The teacher's normalizer statistics (for DemoDataModule(cfg, normalizer_state=..., vocab=...))."""
+        """The teacher's normalizer statistics (for DemoDataModule(cfg,
+        normalizer_state=..., vocab=...))."""
         return {
             k: v.detach().cpu().clone() for k, v in self.teacher.normalizer.state_dict().items()
         }
@@ -176,16 +185,18 @@ class FlowModule(L.LightningModule):
     def losses(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, prefix=None
     ) -> dict[str, torch.Tensor]:
-        """{"flow": the flow loss in self.mode} (stage 1 adds "torque" for a teacher with a torque head)."""
+        """{"flow": the flow loss in self.mode} (stage 1 adds "torque" for a teacher
+        with a torque head)."""
         return {"flow": flow_loss(self.teacher, batch, self.mode, generator, prefix=prefix)}
 
     def loss_weights(self) -> dict[str, float]:
-        """The weight of every loss term of `losses` beside "flow" in the minimised sum (none here)."""
+        """The weight of every loss term of `losses` beside "flow" in the
+        minimised sum (none here)."""
         return {}
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
-        """Training batches get the recipe's random image shift (data.augment_shift_px; validation's never do),
-        drawn from the run seed and the global step."""
+        """Training batches get the recipe's random image shift (data.augment_shift_px; validation's
+        never do), drawn from the run seed and the global step."""
         pad = int(self.cfg.data.augment_shift_px)
         if pad and self.trainer is not None and self.trainer.training and "images" in batch:
             seed = int(self.cfg.run.seed) * 1_000_003 + 104_729 + int(self.trainer.global_step)
@@ -239,7 +250,8 @@ class FlowModule(L.LightningModule):
             self.val_rotation.update(rot, batch["action_mask"])
 
     def extra_validation(self, batch: dict[str, torch.Tensor], batch_idx: int, prefix) -> None:
-        """Hook for further validation metrics (stage 2 logs the frozen teacher's conditioned loss)."""
+        """Hook for further validation metrics (stage 2 logs the frozen teacher's
+        conditioned loss)."""
 
     def on_validation_epoch_end(self) -> None:
         curves = {}
@@ -288,13 +300,15 @@ class FlowModule(L.LightningModule):
         plt.close(fig)
 
     def configure_optimizers(self) -> dict:
-        """Each stage's module defines `trainable_named_parameters` (theta in stage 1, phi in stage 2)."""
+        """Each stage's module defines `trainable_named_parameters` (theta in
+        stage 1, phi in stage 2)."""
         return adamw_warmup_cosine(self.trainable_named_parameters(), self.optim_cfg)
 
     def configure_gradient_clipping(
         self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None
     ) -> None:
-        """Clip the gradient norm at stageN.grad_clip (a Trainer(gradient_clip_val=...) takes precedence)."""
+        """Clip the gradient norm at stageN.grad_clip (a Trainer(gradient_clip_val=...)
+        takes precedence)."""
         clip = (
             gradient_clip_val if gradient_clip_val is not None else float(self.optim_cfg.grad_clip)
         )
@@ -311,11 +325,13 @@ class FlowModule(L.LightningModule):
 
 
 class TeacherModule(FlowModule):
-    """The stage-1 LightningModule: trains theta (everything but the agnostic mode's phi) in mode "conditioned"."""
+    """The stage-1 LightningModule: trains theta (everything but the agnostic mode's phi) in
+    mode "conditioned"."""
 
     mode = "conditioned"
     stage = 1
-    network = TemporalTeacher  # what stage 1 trains (fdl.methods.implicit_rdp.training_module: the ImplicitRDP policy)
+    # what stage 1 trains (fdl.methods.implicit_rdp.training_module: the ImplicitRDP policy)
+    network = TemporalTeacher
 
     def __init__(
         self,

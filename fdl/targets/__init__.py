@@ -1,1 +1,2 @@
-"""Paired correction targets (docs/architecture.md sec. 4): the equations in `paired`, offline extraction in `extract`."""
+"""Paired correction targets (docs/architecture.md sec. 4): the equations in `paired`, offline
+extraction in `extract`."""

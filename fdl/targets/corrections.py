@@ -88,7 +88,8 @@ class CorrectionDataModule(DemoDataModule):
         if teacher.force_signal != "wrench":
             raise ValueError(
                 f"stage 3 distils a wrench-conditioned teacher; {teacher_ckpt} conditions on "
-                f"model.force_signal={teacher.force_signal} (ta_vla), which is executed directly from stage 1"
+                f"model.force_signal={teacher.force_signal} (ta_vla), which is executed directly "
+                "from stage 1"
             )
         super().__init__(cfg, normalizer_state=teacher.normalizer.state_dict(), vocab=teacher.vocab)
         self.teacher, self.teacher_ckpt = teacher, Path(teacher_ckpt)

@@ -5,15 +5,16 @@ sample A_k^ref = T(E_k, S_k, None, eps_k, agnostic); then for every correction t
 selected query k, sample cond_{t|k} and ref_{t|k} as ONE batch from the shared E_k and eps_k
 (TemporalTeacher.sample_pair), and form the targets (fdl.targets.paired). With
 `targets.reference = zero_wrench` a measured-zero wrench history (0 N and 0 N*m normalized like any
-reading, mask True: fdl.conventions.normalizer.measured_zero_history) replaces the agnostic mode for A_k^ref
-and ref_{t|k} alike (the zero_wrench_query ablation); with `conditioned` A_k^ref is the teacher conditioned on
-the wrench history at t_k (the chunk the Temporal Teacher executes: the a2c2 method's base).
+reading, mask True: fdl.conventions.normalizer.measured_zero_history) replaces the agnostic mode for
+A_k^ref and ref_{t|k} alike (the zero_wrench_query ablation); with `conditioned` A_k^ref is the
+teacher conditioned on the wrench history at t_k (the chunk the Temporal Teacher executes: the
+a2c2 method's base).
 
 Cache: runs/targets/<key>/ with one shard per episode (`episode_<seed>.pt`, written atomically,
 so an interrupted extraction resumes) and `targets.json` (the key's contents and the ceiling
 report). The key hashes the teacher checkpoint's bytes, the schedule and target settings, the data
-selection and TARGETS_FORMAT (the version of the extraction's semantics), so any change extracts anew
-and an unchanged config reuses the cache.
+selection and TARGETS_FORMAT (the version of the extraction's semantics), so any change extracts
+anew and an unchanged config reuses the cache.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ def cache_key(cfg: DictConfig, teacher_ckpt: Path) -> tuple[str, dict]:
         "format": TARGETS_FORMAT,
         "teacher": digest,
         "schedule": schedule_spec(OmegaConf.to_container(cfg.schedule)),
-        # Every target kind is extracted at once, so the choice of force target does not key the cache.
+        # Every target kind is extracted at once, so the choice of force target
+        # does not key the cache.
         "targets": {
             k: v
             for k, v in OmegaConf.to_container(cfg.targets).items()
@@ -92,7 +94,8 @@ def extract_episode(
     Student inputs: query (M,) index into query_prefix (Q, N, d)/query_mask (Q, N); state (M, 10A),
     force (M, T, 6A), force_mask (M, T), reference = P(A_k^ref(t_j)) (M, K, 9A), timing (M, 2).
     Targets (M, K, 9A): force_target, delay_target, full_target = P(cond) + Gamma, demo_force_target
-    (with demo_mask (M, K)); also cond = P(cond), gamma, and metadata time, query_time, contact_force.
+    (with demo_mask (M, K)); also cond = P(cond), gamma, and metadata time,
+    query_time, contact_force.
     """
     d, norm, n_arms = cfg.data, teacher.normalizer, teacher.n_arms
     k_steps, horizon, pose_index = cfg.student.K, teacher.horizon, teacher.pose_index
@@ -230,11 +233,13 @@ EXTRACT_LOCK = ".extract.lock"  # inside a target cache directory
 
 @contextlib.contextmanager
 def _extraction_lock(out: Path) -> Iterator[None]:
-    """Wait for an exclusive OS lock on the cache directory `out` (released by the OS however the holder exits).
+    """Wait for an exclusive OS lock on the cache directory `out` (released by the OS
+    however the holder exits).
 
-    Processes that need the same targets at once take turns: the first extracts, the next finds its shards. That
-    is the case of data-parallel ranks started each on its own (torchrun, SLURM), which set up their data before
-    any process group exists; Lightning's own launcher starts the other ranks after rank 0 has set up."""
+    Processes that need the same targets at once take turns: the first extracts, the next finds its
+    shards. That is the case of data-parallel ranks started each on its own (torchrun, SLURM), which
+    set up their data before any process group exists; Lightning's own launcher starts the other
+    ranks after rank 0 has set up."""
     fd = os.open(out / EXTRACT_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
@@ -271,7 +276,8 @@ def _binned(values: np.ndarray, by: np.ndarray, edges: tuple[float, ...], unit: 
 
 
 def ceiling(shards: list[dict]) -> dict:
-    """Target magnitudes before any student: |dF| by true contact force, |dD| by cache age (normalized units).
+    """Target magnitudes before any student: |dF| by true contact force, |dD| by cache
+    age (normalized units).
 
     Magnitude of a sample = mean absolute value over its K steps and pose channels.
     """

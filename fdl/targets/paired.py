@@ -25,7 +25,8 @@ def pose(vec: torch.Tensor, pose_index: torch.Tensor) -> torch.Tensor:
 def realign(
     vec: torch.Tensor, normalizer: Normalizer, n_arms: int, from_pos, from_rot, to_pos, to_rot
 ) -> torch.Tensor:
-    """Normalized relative actions (B, K, 10A) w.r.t. state `from` -> the same absolute poses relative to `to`.
+    """Normalized relative actions (B, K, 10A) w.r.t. state `from` -> the same absolute
+    poses relative to `to`.
 
     from_/to_pos (B, A, 3), from_/to_rot (B, A, 3, 3): absolute states (arm base frame).
     """
@@ -49,7 +50,8 @@ def alignment(
     state_t,
     state_k,
 ):
-    """Gamma (B, K, 9A): re-expression of ref (rel. S_t) relative to S_k, minus ref, in normalized pose coords.
+    """Gamma (B, K, 9A): re-expression of ref (rel. S_t) relative to S_k, minus ref, in
+    normalized pose coords.
 
     state_t/state_k = (pos (B, A, 3), rot (B, A, 3, 3)).
     """

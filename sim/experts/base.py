@@ -70,7 +70,8 @@ class Expert(ABC):
         self.phase, self.phase_time = phase, 0.0
 
     def approach(self, hover: np.ndarray, speed: float = 0.12) -> None:
-        """The common opening (phases start -> pause -> descend): move to `hover`, then hesitate style.pause."""
+        """The common opening (phases start -> pause -> descend): move to `hover`, then
+        hesitate style.pause."""
         if self.phase == "start":
             self.target, arrived = move_toward(self.target, hover, speed * self.style.speed)
             if arrived:
@@ -84,4 +85,5 @@ class Expert(ABC):
 
     @abstractmethod
     def policy(self, obs: dict, wrench: np.ndarray) -> Command:
-        """The command for this tick given the observation and the (possibly blinded) wrench (A, 6)."""
+        """The command for this tick given the observation and the (possibly
+        blinded) wrench (A, 6)."""

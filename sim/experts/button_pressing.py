@@ -18,7 +18,8 @@ from sim.geometry import DOWN
 from sim.tasks.button_pressing import CAP_TOP, NOMINAL_CLICK, NOMINAL_STIFFNESS, OVERTRAVEL, PRELOAD
 
 CONTACT_N = 1.5  # upward force that means the fingertips touch the cap
-STOP_N = 14.0  # above the stiffest spring at the stop (2100 N/m * 5.5 mm = 11.6 N): the cap has bottomed out
+# above the stiffest spring at the stop (2100 N/m * 5.5 mm = 11.6 N): the cap has bottomed out
+STOP_N = 14.0
 HOVER = 0.03  # m above the cap top
 FINGERTIP = 0.004  # the closed fingertips reach this far below the TCP, m
 NOMINAL_STOP = NOMINAL_CLICK + OVERTRAVEL

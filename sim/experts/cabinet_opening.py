@@ -95,7 +95,8 @@ class CabinetOpeningExpert(Expert):
         self.goto("pull")
 
     def _pull(self, speed: float) -> None:
-        """One tick along the arc; the lateral force (toward the hinge > 0) bends and shifts the path."""
+        """One tick along the arc; the lateral force (toward the hinge > 0) bends
+        and shifts the path."""
         pull = np.array([np.cos(self.heading), np.sin(self.heading)])
         inward = np.array([np.sin(self.heading), -np.cos(self.heading)])
         lateral = float(self.force @ inward)

@@ -26,7 +26,8 @@ PUSH_HEIGHT = 0.75  # fingertip height as a fraction of the seen object height
 CONTACT_N = 0.5  # resistance that means the fingertips touch the object
 TIPPED = 0.08  # resistance below this fraction of its peak (or below ZERO_N) ...
 ZERO_N = 0.2
-TIPPED_S = 0.25  # ... for this long (longer than a light object rocking off the fingertips): it balances or falls
+# ... for this long (longer than a light object rocking off the fingertips): it balances or falls
+TIPPED_S = 0.25
 EASE = 0.2  # below this fraction of the peak the push slows down
 PUSH_SPEED, EASE_SPEED, NUDGE_SPEED = 0.02, 0.012, 0.01  # m/s
 MAX_PUSH = 0.11  # longest push past the contact, m

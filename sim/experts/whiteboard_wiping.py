@@ -86,8 +86,8 @@ class WhiteboardWipingExpert(Expert):
 
 
 def align_tilt(tilt: np.ndarray, wrench: np.ndarray) -> None:
-    """Tilt (2,) the eraser, in place, toward the felt centre of pressure until its face lies flat on the board
-    (wrench (6,) in the base frame; nothing without contact)."""
+    """Tilt (2,) the eraser, in place, toward the felt centre of pressure until its face lies flat
+    on the board (wrench (6,) in the base frame; nothing without contact)."""
     fx, fy, fz, tx, ty, _ = wrench
     if fz < CONTACT_N:
         return

@@ -19,8 +19,8 @@ from sim.geometry import max_force_norm
 from sim.scene import ArmMount, TaskFragment
 
 # The floor lies this far below a task's lowest working contact. A command at the floor presses that
-# surface with at most K * FLOOR_MARGIN = 24 N (K = 800 N/m), under every task's damage limit (25-40 N),
-# and still leaves the 3 cm the deepest expert press (button_pressing's MAX_PRESS) needs.
+# surface with at most K * FLOOR_MARGIN = 24 N (K = 800 N/m), under every task's damage limit
+# (25-40 N), and still leaves the 3 cm the deepest expert press (button_pressing's MAX_PRESS) needs.
 FLOOR_MARGIN = 0.03  # m
 FINGERTIP = 0.004  # the fingertips' bottoms below the TCP (sim/panda.py's finger boxes), m
 
@@ -31,7 +31,8 @@ class EpisodeParams:
     hidden: dict[str, float] = field(default_factory=dict)
 
     def flat(self) -> dict[str, float]:
-        """All parameters as one flat dict, hidden ones prefixed `hidden.`, for dataset attributes."""
+        """All parameters as one flat dict, hidden ones prefixed `hidden.`, for
+        dataset attributes."""
         return {
             **{f"visible.{k}": v for k, v in self.visible.items()},
             **{f"hidden.{k}": v for k, v in self.hidden.items()},
@@ -53,9 +54,9 @@ class Task(ABC):
     time_limit: float  # s
     variants: tuple[str, ...] = ("default",)
     arms: tuple[ArmMount, ...] = (ArmMount(),)
-    # A true contact force this high damages the object or the tool: the episode is lost (success by forcing is
-    # failure). Every task sets a finite value grounded in what the real parts tolerate (docs/simulator.md's task
-    # table).
+    # A true contact force this high damages the object or the tool: the episode is lost (success by
+    # forcing is failure). Every task sets a finite value grounded in what the real parts tolerate
+    # (docs/simulator.md's task table).
     damage_limit_n: float
 
     def __init__(self, variant: str = "default"):
@@ -88,15 +89,18 @@ class Task(ABC):
 
     @abstractmethod
     def objects(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        """Coarse object poses {name: (7,) xyz + wxyz quat} as a camera or a person would see them."""
+        """Coarse object poses {name: (7,) xyz + wxyz quat} as a camera or a
+        person would see them."""
 
     @abstractmethod
     def lowest_contact(self) -> float:
-        """World height of the TCP at the lowest contact the task needs (the hand pointing down), m."""
+        """World height of the TCP at the lowest contact the task needs (the hand
+        pointing down), m."""
 
     @property
     def floor_z(self) -> float:
-        """The lowest world height the TCP may be commanded to: FLOOR_MARGIN below `lowest_contact`."""
+        """The lowest world height the TCP may be commanded to: FLOOR_MARGIN below
+        `lowest_contact`."""
         return self.lowest_contact() - FLOOR_MARGIN
 
     def reset_progress(self) -> None:
@@ -106,7 +110,8 @@ class Task(ABC):
     def update(
         self, model: mujoco.MjModel, data: mujoco.MjData, contact_wrench: np.ndarray
     ) -> None:
-        """Called after every control tick with the true contact wrench (A, 6); tracks the peak force."""
+        """Called after every control tick with the true contact wrench (A, 6);
+        tracks the peak force."""
         self.peak_force = max(self.peak_force, max_force_norm(contact_wrench))
 
     def damaged(self) -> bool:
@@ -117,14 +122,16 @@ class Task(ABC):
         """Whether the task is accomplished in the current state (and history)."""
 
     def arm_limits(self, prefix: str, limits: SafetyLimits) -> SafetyLimits:
-        """The safety limits of the arm `prefix` (its floor already set): a bimanual task narrows each arm's box."""
+        """The safety limits of the arm `prefix` (its floor already set): a bimanual task
+        narrows each arm's box."""
         return limits
 
     def safety_violation(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        """Checked every control tick: True stops the arms and ends the episode as a safety stop (e.g. the arms
-        touching each other on the bimanual platform). Single-arm tasks have none."""
+        """Checked every control tick: True stops the arms and ends the episode as a safety stop
+        (e.g. the arms touching each other on the bimanual platform). Single-arm tasks have none."""
         return False
 
     def failed(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        """Whether the episode is irrecoverably lost (ends it early); default: the object was damaged."""
+        """Whether the episode is irrecoverably lost (ends it early); default: the
+        object was damaged."""
         return self.damaged()

@@ -3,9 +3,9 @@
 The cap slides on a vertical joint against a preloaded spring and bottoms out on a hard stop
 OVERTRAVEL past the click point. Hidden per episode, and revealed only by contact: the spring
 stiffness (700..2100 N/m), the travel to the click (1.5..4 mm) and the panel height (+-5 mm).
-A press to a fixed depth therefore under-presses a stiff, deep or low button. Success needs the click at some
-point, a release afterwards (cap back at rest, finger off it) and a peak contact force below
-DAMAGE_N throughout: a panel push button is rated for about that much before it breaks.
+A press to a fixed depth therefore under-presses a stiff, deep or low button. Success needs the
+click at some point, a release afterwards (cap back at rest, finger off it) and a peak contact force
+below DAMAGE_N throughout: a panel push button is rated for about that much before it breaks.
 """
 
 from __future__ import annotations
@@ -48,18 +48,17 @@ class ButtonPressing(Task):
         # The joint guides the cap through its hole in the panel, so it collides with the arm only.
         cap = f'contype="0" conaffinity="{panda.ARM_CONTYPE}"'
         button = (
-            f'<body name="button" pos="0 0 {PANEL_TOP}">'
-            f'<joint name="button" type="slide" axis="0 0 1" range="{-(NOMINAL_CLICK + OVERTRAVEL)} 0" '
-            f'stiffness="{NOMINAL_STIFFNESS}" springref="{PRELOAD}" damping="1.0" '
-            f'solreflimit="0.002 1" solimplimit="0.95 0.99 0.001"/>'
-            f'<geom name="button_cap" type="cylinder" size="{CAP_RADIUS} {CAP_HALF_HEIGHT}" '
-            f'pos="0 0 {CAP_PROTRUSION - CAP_HALF_HEIGHT}" mass="0.03" friction="0.8 0.005 0.0001" '
-            f'rgba="0.8 0.1 0.1 1" {cap}/></body>'
+            f'<body name="button" pos="0 0 {PANEL_TOP}"><joint name="button" type="slide" axis="0 '
+            f'0 1" range="{-(NOMINAL_CLICK + OVERTRAVEL)} 0" stiffness="{NOMINAL_STIFFNESS}" '
+            f'springref="{PRELOAD}" damping="1.0" solreflimit="0.002 1" solimplimit="0.95 0.99 '
+            f'0.001"/><geom name="button_cap" type="cylinder" size="{CAP_RADIUS} '
+            f'{CAP_HALF_HEIGHT}" pos="0 0 {CAP_PROTRUSION - CAP_HALF_HEIGHT}" mass="0.03" '
+            f'friction="0.8 0.005 0.0001" rgba="0.8 0.1 0.1 1" {cap}/></body>'
         )
         panel = (
-            f'<body name="panel" pos="0.5 0 0">'
-            f'<geom name="panel" type="box" pos="0 0 {PANEL_TOP - PANEL_HALF[2]}" size="{panda._fmt(PANEL_HALF)}" '
-            f'rgba="0.25 0.25 0.28 1" {world}/>{button}</body>'
+            '<body name="panel" pos="0.5 0 0"><geom name="panel" type="box" pos="0 0 '
+            f'{PANEL_TOP - PANEL_HALF[2]}" size="{panda._fmt(PANEL_HALF)}" rgba="0.25 0.25 0.28 '
+            f'1" {world}/>{button}</body>'
         )
         return TaskFragment(worldbody=panel)
 

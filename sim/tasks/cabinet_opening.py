@@ -1,4 +1,5 @@
-"""Cabinet opening: pull a cabinet door open by its vertical bar handle, the fingertips hooked behind it.
+"""Cabinet opening: pull a cabinet door open by its vertical bar handle, the
+fingertips hooked behind it.
 
 The door faces the robot (-x) and swings toward it on a vertical hinge on its +y side. The hinge
 sits on a cranked arm hidden behind the cabinet side, so the handle-to-hinge distance (the radius
@@ -57,19 +58,19 @@ class CabinetOpening(Task):
         t, half_z = DOOR_THICKNESS, (DOOR_TOP - DOOR_BOTTOM) / 2
         panel_half_y = (RADIUS - RADIUS_RANGE + FREE_EDGE) / 2  # hinge edge at the shortest radius
         standoffs = "".join(
-            f'<geom type="box" pos="{-STANDOFF / 2} {-RADIUS} {z}" size="{STANDOFF / 2} 0.005 0.005" {metal}/>'
+            f'<geom type="box" pos="{-STANDOFF / 2} {-RADIUS} {z}" size="{STANDOFF / 2} 0.005 '
+            f'0.005" {metal}/>'
             for z in (BAR_LOW + 0.01, BAR_LOW + 0.035)
         )
-        # Door frame: on its front face at the nominal hinge's y; the hinge axis (at the back face) moves
-        # within it per episode.
+        # Door frame: on its front face at the nominal hinge's y; the hinge axis (at the back face)
+        # moves within it per episode.
         door_body = (
-            f'<body name="door" pos="0 {RADIUS} 0">'
-            f'<joint name="hinge" type="hinge" pos="{t} 0 0" axis="0 0 -1" range="0 1.9" damping="0.5" '
-            f'frictionloss="0.5"/>'
-            f'<geom name="door" type="box" pos="{t / 2} {-RADIUS_RANGE - panel_half_y} {DOOR_BOTTOM + half_z}" '
-            f'size="{t / 2} {panel_half_y} {half_z}" density="600" rgba="0.85 0.8 0.7 1" {door}/>'
-            f'<geom name="handle" type="capsule" fromto="{-STANDOFF} {-RADIUS} {BAR_LOW} {-STANDOFF} {-RADIUS} '
-            f'{DOOR_TOP}" size="{BAR_RADIUS}" {metal}/>{standoffs}</body>'
+            f'<body name="door" pos="0 {RADIUS} 0"><joint name="hinge" type="hinge" pos="{t} 0 0" '
+            'axis="0 0 -1" range="0 1.9" damping="0.5" frictionloss="0.5"/><geom name="door" '
+            f'type="box" pos="{t / 2} {-RADIUS_RANGE - panel_half_y} {DOOR_BOTTOM + half_z}" '
+            f'size="{t / 2} {panel_half_y} {half_z}" density="600" rgba="0.85 0.8 0.7 1" '
+            f'{door}/><geom name="handle" type="capsule" fromto="{-STANDOFF} {-RADIUS} {BAR_LOW} '
+            f'{-STANDOFF} {-RADIUS} {DOOR_TOP}" size="{BAR_RADIUS}" {metal}/>{standoffs}</body>'
         )
         carcass_half = (0.15, (RADIUS + RADIUS_RANGE + FREE_EDGE) / 2, DOOR_TOP / 2)
         carcass_pos = (
@@ -79,9 +80,9 @@ class CabinetOpening(Task):
         )
         # Cabinet frame: origin on the door's front face at the handle's y (placed per episode).
         cabinet = (
-            f'<body name="cabinet" pos="0.6 0 0">'
-            f'<geom name="carcass" type="box" pos="{panda._fmt(carcass_pos)}" size="{panda._fmt(carcass_half)}" '
-            f'rgba="0.6 0.55 0.5 1" {world}/>{door_body}</body>'
+            '<body name="cabinet" pos="0.6 0 0"><geom name="carcass" type="box" '
+            f'pos="{panda._fmt(carcass_pos)}" size="{panda._fmt(carcass_half)}" rgba="0.6 0.55 '
+            f'0.5 1" {world}/>{door_body}</body>'
         )
         return TaskFragment(worldbody=cabinet)
 

@@ -40,7 +40,8 @@ SETTLED_SPEED = 0.01  # m/s of the centre, and of a point 10 cm off it from spin
 class Shape:
     """Nominal object: MuJoCo geom type, depth along the push (x), width (y) and height, m, and the
     hidden centre-of-mass shift ranges along the depth (+ toward the ledge) and the height, as
-    fractions of them (contents settle low; a can's stay on its axis, or it would roll once down)."""
+    fractions of them (contents settle low; a can's stay on its axis, or it
+    would roll once down)."""
 
     geom: str
     depth: float
@@ -77,10 +78,10 @@ class ObjectFlipping(Task):
         world = f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}"'
         sh = self.shape
         size = panda._fmt(sh.geom_size(sh.depth, sh.width, sh.height))
-        # priority: the object's (hidden) friction governs all its contacts, fingertips included; its soft
-        # contact (cardboard) keeps impacts to a few newtons.
-        # The explicit inertial sits off the body origin so MuJoCo does not compile the body as "same
-        # frame" (which would ignore the per-episode centre-of-mass shift written in `apply`).
+        # priority: the object's (hidden) friction governs all its contacts, fingertips included;
+        # its soft contact (cardboard) keeps impacts to a few newtons.
+        # The explicit inertial sits off the body origin so MuJoCo does not compile the body as
+        # "same frame" (which would ignore the per-episode centre-of-mass shift written in `apply`).
         inertia = panda._fmt(0.5 * self._unit_inertia(sh.depth, sh.width, sh.height))
         obj = (
             f'<body name="object" pos="0.5 0 {sh.height / 2}"><freejoint name="object"/>'
@@ -89,8 +90,9 @@ class ObjectFlipping(Task):
             f'friction="0.7 0.005 0.0001" solref="0.01 1" rgba="0.85 0.55 0.2 1" {world}/></body>'
         )
         ledge = (
-            f'<body name="ledge" pos="0.5 0 0"><geom name="ledge" type="box" pos="{LEDGE_HALF[0]} 0 {LEDGE_HALF[2]}" '
-            f'size="{panda._fmt(LEDGE_HALF)}" rgba="0.3 0.3 0.35 1" {world}/></body>'
+            f'<body name="ledge" pos="0.5 0 0"><geom name="ledge" type="box" pos="{LEDGE_HALF[0]} '
+            f'0 {LEDGE_HALF[2]}" size="{panda._fmt(LEDGE_HALF)}" rgba="0.3 0.3 0.35 1" '
+            f"{world}/></body>"
         )
         return TaskFragment(worldbody=ledge + obj)
 
@@ -172,11 +174,13 @@ class ObjectFlipping(Task):
         return StartPose(pos[None], DOWN[None], np.zeros(1))
 
     def lowest_contact(self) -> float:
-        """The fingertips halfway up the smallest object's back face: a push tips it from the upper half."""
+        """The fingertips halfway up the smallest object's back face: a push tips it
+        from the upper half."""
         return (self.shape.height - SIZE_RANGE) / 2 + FINGERTIP
 
     def objects(self, model, data) -> dict[str, np.ndarray]:
-        """The upright object's centre as seen at the start, and the ledge's back edge on the table."""
+        """The upright object's centre as seen at the start, and the ledge's back
+        edge on the table."""
         v, sh = self.params.visible, self.shape
         return {
             "object": np.array(

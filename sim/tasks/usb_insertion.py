@@ -4,10 +4,11 @@ while a misaligned one jams on the rim: only contact reveals the offset.
 
 Variant `unseen`: a narrower, deeper port (USB-C-like plug, 8.4 x 2.6 mm) with the same clearance.
 
-Damage: a plug forced in at DAMAGE_N or more is a lost episode. USB 2.0 rates a Standard-A connector for at
-most 35 N of insertion force (USB Type-C for 5-20 N); pressing past that bends the receptacle's contacts or
-its shell. 40 N is also twice the Cartesian collision threshold that libfranka's example setup gives a Panda
-(20 N), so a real arm would have stopped too. The expert peaks at 13.6 N on average (docs/simulator.md).
+Damage: a plug forced in at DAMAGE_N or more is a lost episode. USB 2.0 rates a Standard-A connector
+for at most 35 N of insertion force (USB Type-C for 5-20 N); pressing past that bends the
+receptacle's contacts or its shell. 40 N is also twice the Cartesian collision threshold that
+libfranka's example setup gives a Panda (20 N), so a real arm would have stopped too. The expert
+peaks at 13.6 N on average (docs/simulator.md).
 """
 
 from __future__ import annotations
@@ -62,16 +63,20 @@ class UsbInsertion(Task):
             ((0, 0, floor_z / 2), (ox, oy, floor_z / 2)),
         ]
         geoms = "".join(
-            f'<geom type="box" pos="{panda._fmt(p)}" size="{panda._fmt(s)}" rgba="0.15 0.15 0.18 1" {world}/>'
+            f'<geom type="box" pos="{panda._fmt(p)}" size="{panda._fmt(s)}" rgba="0.15 0.15 0.18 '
+            f'1" {world}/>'
             for p, s in walls
         )
-        plug = f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}" friction="0.3 0.005 0.0001" {CONTACT}'
+        plug = (
+            f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}" friction="0.3 '
+            f'0.005 0.0001" {CONTACT}'
+        )
         tip = panda.TCP_OFFSET + PLUG_LENGTH
         # Plug long side along the hand's y axis (world y when the hand points down).
         tool = (
-            f'<geom name="plug_housing" type="box" pos="0 0 {panda.TCP_OFFSET - 0.004}" size="0.005 0.009 0.012" '
-            f'rgba="0.1 0.3 0.8 1" {plug}/>'
-            f'<geom name="plug" type="box" pos="0 0 {tip - 0.011}" size="{hx} {hy} 0.011" rgba="0.75 0.75 0.78 1" {plug}/>'
+            f'<geom name="plug_housing" type="box" pos="0 0 {panda.TCP_OFFSET - 0.004}" '
+            f'size="0.005 0.009 0.012" rgba="0.1 0.3 0.8 1" {plug}/><geom name="plug" type="box" '
+            f'pos="0 0 {tip - 0.011}" size="{hx} {hy} 0.011" rgba="0.75 0.75 0.78 1" {plug}/>'
         )
         return TaskFragment(
             worldbody=f'<body name="socket" pos="0.5 0 0">{geoms}</body>', tools={"a0_": tool}

@@ -28,8 +28,8 @@ ERASER_REACH = 0.03  # felt face below the TCP, m
 PATH_HALF = 0.10  # the strip spans board y in [-PATH_HALF, PATH_HALF]
 N_CELLS = 10
 CELL_TOLERANCE = 0.02  # eraser centre within this of the strip's centre line (board x), m
-# Felt: a soft, priority contact (about 1.4 mm of compression at 5 N) spreads the load over the face.
-# A rigid box on the board rides on its edges and chatters once friction acts while sliding.
+# Felt: a soft, priority contact (about 1.4 mm of compression at 5 N) spreads the load over the
+# face. A rigid box on the board rides on its edges and chatters once friction acts while sliding.
 FELT = 'priority="1" solref="0.05 1" solimp="0.1 0.95 0.01" friction="0.3 0.005 0.0001"'
 FORCE_BAND = (2.0, 12.0)  # normal force that wipes, N
 DAMAGE_N = 30.0
@@ -48,18 +48,18 @@ class WhiteboardWiping(Task):
     def fragment(self) -> TaskFragment:
         world = f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}"'
         board = (
-            f'<body name="board" pos="0.5 0 {BOARD_TOP}">'
-            f'<geom name="board" type="box" pos="0 0 {-BOARD_HALF[2]}" size="{panda._fmt(BOARD_HALF)}" '
-            f'friction="0.3 0.005 0.0001" rgba="0.96 0.96 0.98 1" {world}/>'
-            f'<geom type="box" pos="0 0 {-2 * BOARD_HALF[2] - STAND_HALF[2]}" size="{panda._fmt(STAND_HALF)}" '
-            f'rgba="0.4 0.4 0.45 1" {world}/></body>'
+            f'<body name="board" pos="0.5 0 {BOARD_TOP}"><geom name="board" type="box" pos="0 0 '
+            f'{-BOARD_HALF[2]}" size="{panda._fmt(BOARD_HALF)}" friction="0.3 0.005 0.0001" '
+            f'rgba="0.96 0.96 0.98 1" {world}/><geom type="box" pos="0 0 '
+            f'{-2 * BOARD_HALF[2] - STAND_HALF[2]}" size="{panda._fmt(STAND_HALF)}" rgba="0.4 0.4 '
+            f'0.45 1" {world}/></body>'
         )
         tool = f'contype="{panda.ARM_CONTYPE}" conaffinity="{panda.ARM_CONAFFINITY}"'
         top = ERASER_REACH - 2 * ERASER_HALF[2]  # felt block top below the TCP
         eraser = (  # a thin handle between the closed fingertips, the felt block below them
-            f'<geom type="box" pos="0 0 {panda.TCP_OFFSET + top / 2 - 0.005}" size="0.01 0.003 {top / 2 + 0.005}" '
-            f'rgba="0.15 0.15 0.15 1" {tool}/>'
-            f'<geom name="eraser" type="box" pos="0 0 {panda.TCP_OFFSET + top + ERASER_HALF[2]}" '
+            f'<geom type="box" pos="0 0 {panda.TCP_OFFSET + top / 2 - 0.005}" size="0.01 0.003 '
+            f'{top / 2 + 0.005}" rgba="0.15 0.15 0.15 1" {tool}/><geom name="eraser" type="box" '
+            f'pos="0 0 {panda.TCP_OFFSET + top + ERASER_HALF[2]}" '
             f'size="{panda._fmt(ERASER_HALF)}" rgba="0.2 0.3 0.7 1" {FELT} {tool}/>'
         )
         return TaskFragment(worldbody=board, tools={"a0_": eraser})
@@ -96,7 +96,8 @@ class WhiteboardWiping(Task):
         return StartPose(pos[None], DOWN[None], np.zeros(1))
 
     def lowest_contact(self) -> float:
-        """The felt on the strip's lowest point: the board at its lowest and tilted most (felt corners included)."""
+        """The felt on the strip's lowest point: the board at its lowest and tilted most (felt
+        corners included)."""
         drop = (PATH_HALF + ERASER_HALF[1] + CELL_TOLERANCE + ERASER_HALF[0]) * np.sin(TILT)
         return BOARD_TOP - HEIGHT_OFFSET - drop + ERASER_REACH
 
@@ -109,7 +110,8 @@ class WhiteboardWiping(Task):
         self.wiped = np.zeros(N_CELLS, bool)
 
     def update(self, model, data, contact_wrench) -> None:
-        # The arm base is the world frame here, so the base-frame wrench meets world-frame board poses.
+        # The arm base is the world frame here, so the base-frame wrench meets
+        # world-frame board poses.
         super().update(model, data, contact_wrench)
         force = contact_wrench[0, :3]
         board_rot = data.xmat[self._board].reshape(3, 3)

@@ -1,10 +1,14 @@
-"""ImplicitRDP (Chen et al. 2025, arXiv 2512.10946), Table II's end-to-end slow-fast visual-force baseline: the
-method `implicit_rdp` and the stage-1 architecture `model.architecture: implicit_rdp` (configs/baselines/).
+"""ImplicitRDP (Chen et al. 2025, arXiv 2512.10946), Table II's end-to-end slow-fast visual-force
+baseline: the method `implicit_rdp` and the stage-1 architecture `model.architecture: implicit_rdp`
+(configs/baselines/).
 
-    Network          the slow-fast policy (slow_fast.ImplicitRDP): one flow-matching network, causal force tokens
+    Network          the slow-fast policy (slow_fast.ImplicitRDP): one flow-matching
+                     network, causal force tokens
     TrainingModule   its stage-1 training with the virtual-target regularization (training_module)
-    DataModule       the teacher's windows with each chunk's wrench stream and virtual targets (chunk_data)
-    sampler(cfg)     its deployment: the chunk re-generated within itself as wrench samples arrive (regeneration)
+    DataModule       the teacher's windows with each chunk's wrench stream and virtual
+                     targets (chunk_data)
+    sampler(cfg)     its deployment: the chunk re-generated within itself as wrench samples
+                     arrive (regeneration)
 
 docs/evaluation.md ("ImplicitRDP") states the method, its deviations from the paper and its tests.
 """

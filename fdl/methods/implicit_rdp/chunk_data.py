@@ -1,23 +1,26 @@
-"""Training samples of the implicit_rdp policy (slow_fast): the teacher's frame windows with the chunk's
-own wrench stream as the force input, and the virtual targets of its steps.
+"""Training samples of the implicit_rdp policy (slow_fast): the teacher's frame windows with the
+chunk's own wrench stream as the force input, and the virtual targets of its steps.
 
-    dm = ImplicitRDPDataModule(cfg)   # a DemoDataModule: the same episodes, split and normalizer; batches are
-                                      # BATCH_KEYS with force (B, Ls, 6A), force_mask (B, Ls) the chunk's wrench
-                                      # stream, plus virtual_target (B, H, 9A)
-    force, mask = wrench_streams(episode, times, stream)                       # (N, Ls, 6A), (N, Ls)
-    targets = virtual_targets(episode, times, state_pos, state_rot, stream, k_translation, k_rotation)   # (N, H, 10A)
+    dm = ImplicitRDPDataModule(cfg)
+        # a DemoDataModule: the same episodes, split and normalizer; batches are
+        # BATCH_KEYS with force (B, Ls, 6A), force_mask (B, Ls) the chunk's wrench
+        # stream, plus virtual_target (B, H, 9A)
+    force, mask = wrench_streams(episode, times, stream)                      # (N, Ls, 6A), (N, Ls)
+    targets = virtual_targets(episode, times, state_pos, state_rot, stream, k_translation,
+        k_rotation)   # (N, H, 10A)
 
-Teacher forcing. The stream of the chunk queried at frame time t is the recorded estimated wrench on the grid of
-fdl.conventions.timing.ChunkForceStream (from t - T_F to the chunk's last step), causal zero-order hold, left padding
-masked; past the episode's last sample the last one is held, as deployment holds the latest sample for the not yet
-measured part of a chunk.
+Teacher forcing. The stream of the chunk queried at frame time t is the recorded estimated wrench on
+the grid of fdl.conventions.timing.ChunkForceStream (from t - T_F to the chunk's last step), causal
+zero-order hold, left padding masked; past the episode's last sample the last one is held, as
+deployment holds the latest sample for the not yet measured part of a chunk.
 
-Virtual targets. At each step time t_j the recorded TCP pose (p, R) and estimated wrench w = [f; tau] (on the end
-effector, base frame) give the rest pose of the Cartesian impedance spring that holds that wrench: the controller
-commands F = K_t (p_cmd - p) and K_r log(R_cmd R^T) (sim.controller), so at equilibrium with the contact
+Virtual targets. At each step time t_j the recorded TCP pose (p, R) and estimated wrench w = [f;
+tau] (on the end effector, base frame) give the rest pose of the Cartesian impedance spring that
+holds that wrench: the controller commands F = K_t (p_cmd - p) and K_r log(R_cmd R^T)
+(sim.controller), so at equilibrium with the contact
     p_vt = p - f / K_t,   R_vt = Exp(-tau / K_r) R,
-expressed like an action, relative to the chunk's state S_t (fdl.conventions.layout.to_relative). In quasi-static
-contact it is the command the demonstrator gave; in free space the measured pose.
+expressed like an action, relative to the chunk's state S_t (fdl.conventions.layout.to_relative). In
+quasi-static contact it is the command the demonstrator gave; in free space the measured pose.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ KEYS = BATCH_KEYS + ("virtual_target",)
 def wrench_streams(
     episode, times: np.ndarray, stream: ChunkForceStream
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The chunk wrench streams of chunks queried at (N,) times: values (N, Ls, 6A) (0 where padded), mask (N, Ls)."""
+    """The chunk wrench streams of chunks queried at (N,) times: values (N, Ls, 6A) (0 where
+    padded), mask (N, Ls)."""
     return wrench_histories(
         episode, np.asarray(times, np.float64) + stream.lead_s, stream.window_s, stream.rate_hz
     )
@@ -53,7 +57,8 @@ def virtual_targets(
     k_translation: float,
     k_rotation: float,
 ) -> np.ndarray:
-    """(N, H, 10A) float32 virtual targets at t_j = t + (j-1)/f_A relative to the states (N, A, 3), (N, A, 3, 3)."""
+    """(N, H, 10A) float32 virtual targets at t_j = t + (j-1)/f_A relative to the states (N, A,
+    3), (N, A, 3, 3)."""
     steps = (
         np.asarray(times, np.float64)[:, None]
         + np.arange(stream.horizon)[None, :] / stream.image_hz

@@ -1,31 +1,32 @@
-"""ImplicitRDP (Chen et al. 2025, arXiv 2512.10946) at our scale: slow visual tokens and a fast, causal force-token
-sequence aligned with the action chunk, in one flow-matching network.
+"""ImplicitRDP (Chen et al. 2025, arXiv 2512.10946) at our scale: slow visual tokens and a fast,
+causal force-token sequence aligned with the action chunk, in one flow-matching network.
 
     policy = ImplicitRDP.from_config(cfg, vocab, n_arms, n_cameras)
-    prefix = policy.encode_prefix(images (B, C, 3, S, S), tokens (B, L), token_mask (B, L))   # slow: once per chunk
-    chunk = policy.sample(prefix, state (B, Ds), (force (B, Ls, 6A), force_mask (B, Ls)), eps (B, H, Da))
-    flow, virtual = policy.losses(batch)                     # training: flow matching + virtual-target regularization
+    prefix = policy.encode_prefix(images (B, C, 3, S, S), tokens, token_mask (B, L))  # once a chunk
+    chunk = policy.sample(prefix, state (B, Ds), (force (B, Ls, 6A), force_mask), eps (B, H, Da))
+    flow, virtual = policy.losses(batch)   # training: flow matching + virtual-target regularization
 
-Tokens. Slow: the visual-language prefix E (the teacher's PrefixEncoder) and a state token S_t. Fast: one force token
-per chunk step j, the teacher's causal TCN run along the chunk's wrench stream (fdl.conventions.timing.
-ChunkForceStream: the history before t, then the chunk's own time window; Ls samples) and read at the latest sample
-at or before t_j = t + (j-1)/f_A. Action tokens: the H noisy steps with a flow-time embedding, as in the teacher.
+Tokens. Slow: the visual-language prefix E (the teacher's PrefixEncoder) and a state token S_t.
+Fast: a force token per chunk step j, the teacher's causal TCN along the chunk's wrench stream
+(fdl.conventions.timing.ChunkForceStream: history before t, then the chunk's window; Ls samples)
+read at the latest sample <= t_j = t + (j-1)/f_A. Action tokens: the H noisy steps with a flow-time
+embedding, as in the teacher.
 
-Causality. One transformer whose self-attention is masked: the state token sees itself, force token j the state and
-the force tokens <= j, action token j the state, the force tokens <= j and the action tokens <= j; every token
-cross-attends to E. Step j of the velocity, and so of a chunk sampled from a given eps, depends on the wrench up to
-t_j only, bit for bit (tests/test_implicit_rdp.py). The state and force tokens never attend to actions, so their
-normalized per-layer keys (`context`) are computed once per chunk and reused by every Euler step.
+Causality. Masked attention: the state token sees itself, force token j the state and force tokens
+<= j, action token j the state, force tokens <= j and action tokens <= j; every token cross-attends
+to E. Velocity step j (so a chunk from a given eps) depends on the wrench up to t_j only, bit for
+bit (tests/test_implicit_rdp.py). State and force tokens never attend to actions: their normalized
+per-layer keys (`context`) are computed once per chunk for all Euler steps.
 
-Virtual-target regularization. A linear head on the final state of force token j predicts the virtual target of an
-impedance model at t_j, x_vt = x - K^-1 w (the rest pose of the controller's spring that holds the measured wrench w
-on the end effector; K = model.implicit_rdp.stiffness_*), relative to S_t in normalized action coordinates (pose
-channels): the force mapped into the space of the actions (the targets: fdl.methods.implicit_rdp.chunk_data).
+Virtual-target loss. A linear head on force token j's final state predicts an impedance model's
+virtual target at t_j, x_vt = x - K^-1 w (the rest pose of the controller's spring holding the
+measured wrench w on the end effector; K = model.implicit_rdp.stiffness_*), relative to S_t,
+normalized (pose channels): the force mapped into action space (targets: chunk_data).
 
-Deviations from the paper: flow matching with Euler steps (ours) instead of DDIM diffusion (both deterministic from
-a fixed noise); the teacher's causal TCN instead of a GRU as the causal force encoder (the masked attention over the
-force tokens carries the longer memory); the regularization target from our controller's fixed stiffness instead of
-the paper's force-adaptive one. Deployment re-generates the chunk as wrench samples arrive (regeneration).
+Deviations from the paper: flow matching with Euler steps, not DDIM diffusion (both deterministic
+given the noise); the teacher's causal TCN, not a GRU, as force encoder (the masked force-token
+attention carries the longer memory); virtual targets from our controller's fixed stiffness, not the
+paper's force-adaptive one. Deployment re-generates chunks as wrench samples arrive (regeneration).
 """
 
 from __future__ import annotations
@@ -55,15 +56,17 @@ def is_implicit_rdp(spec: dict) -> bool:
 
 
 class Context(NamedTuple):
-    """What a chunk's state and force tokens give the action tokens: per layer the normalized keys (B, 1 + H, d),
-    and the final, normalized force-token states (B, H, d) the virtual-target head reads."""
+    """What a chunk's state and force tokens give the action tokens: per layer the normalized keys
+    (B, 1 + H, d), and the final, normalized force-token states (B, H, d) the
+    virtual-target head reads."""
 
     keys: list[torch.Tensor]
     force: torch.Tensor
 
 
 class MaskedBlock(ExpertBlock):
-    """The action expert's block with masked self-attention onto given keys (then the prefix, then feed-forward)."""
+    """The action expert's block with masked self-attention onto given keys (then the prefix,
+    then feed-forward)."""
 
     def forward(
         self,
@@ -73,16 +76,19 @@ class MaskedBlock(ExpertBlock):
         allowed: torch.Tensor,
         prefix: Prefix,
     ) -> torch.Tensor:
-        """x (B, N, d), h = norm_self(x), keys (B, M, d) normalized tokens x may attend where allowed (N, M)."""
+        """x (B, N, d), h = norm_self(x), keys (B, M, d) normalized tokens x may attend
+        where allowed (N, M)."""
         x = x + self.drop(self.self_attn(h, keys, allowed=allowed))
         x = x + self.drop(self.cross_attn(self.norm_cross(x), prefix.tokens, prefix.mask))
         return x + self.drop(self.ff(self.norm_ff(x)))
 
 
 def causal_masks(horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(context (1 + H, 1 + H), actions (H, 1 + 2H)) bool: which keys each token may attend (see the module doc).
+    """(context (1 + H, 1 + H), actions (H, 1 + 2H)) bool: which keys each token may attend
+    (see the module doc).
 
-    Context tokens are [state, force_1..H], action token j attends [state, force_1..j | action_1..j]."""
+    Context tokens are [state, force_1..H], action token j attends [state,
+    force_1..j | action_1..j]."""
     steps = torch.arange(horizon)
     context = torch.ones(1 + horizon, 1 + horizon, dtype=torch.bool).tril()
     to_context = torch.cat(
@@ -171,7 +177,8 @@ class ImplicitRDP(nn.Module):
         return cls(cfg.model, cfg.flow, vocab, n_arms, n_cameras, stream)
 
     def spec(self) -> dict:
-        """The constructor arguments as plain containers: ImplicitRDP(**policy.spec()) rebuilds the architecture."""
+        """The constructor arguments as plain containers: ImplicitRDP(**policy.spec()) rebuilds
+        the architecture."""
         s = self.stream
         return {
             "model": OmegaConf.to_container(self.model_cfg),
@@ -204,7 +211,8 @@ class ImplicitRDP(nn.Module):
         return self.prefix_encoder(images, tokens, token_mask)
 
     def force_tokens(self, force: torch.Tensor, force_mask: torch.Tensor) -> torch.Tensor:
-        """The chunk's wrench stream (B, Ls, 6A) + mask (B, Ls) -> force tokens (B, H, d), token j from samples <= t_j."""
+        """The chunk's wrench stream (B, Ls, 6A) + mask (B, Ls) -> force tokens (B, H, d), token j
+        from samples <= t_j."""
         shape = (force.shape[0], self.stream.length, self.force_dim)
         if tuple(force.shape) != shape:
             raise ValueError(
@@ -215,7 +223,8 @@ class ImplicitRDP(nn.Module):
     def context(
         self, prefix: Prefix, state: torch.Tensor, force: torch.Tensor, force_mask: torch.Tensor
     ) -> Context:
-        """The state and force tokens through the causal layers (see the module doc); once per (re-)generation."""
+        """The state and force tokens through the causal layers (see the module doc); once
+        per (re-)generation."""
         b = state.shape[0]
         if state.shape != (b, self.state_dim) or prefix.batch_size != b:
             raise ValueError(
@@ -234,7 +243,8 @@ class ImplicitRDP(nn.Module):
     def velocity_with_context(
         self, prefix: Prefix, context: Context, x_tau: torch.Tensor, tau: torch.Tensor | float
     ) -> torch.Tensor:
-        """v(x_tau, tau | E, S_t, force tokens) (B, H, Da); step j sees force tokens <= j and action tokens <= j."""
+        """v(x_tau, tau | E, S_t, force tokens) (B, H, Da); step j sees force tokens <= j and
+        action tokens <= j."""
         b = x_tau.shape[0]
         if x_tau.shape != (b, self.horizon, self.action_dim):
             raise ValueError(
@@ -251,15 +261,16 @@ class ImplicitRDP(nn.Module):
         return self.head(self.norm(x))
 
     def virtual_targets(self, context: Context) -> torch.Tensor:
-        """(B, H, 9A) the predicted virtual target of each step, relative to S_t, normalized pose channels."""
+        """(B, H, 9A) the predicted virtual target of each step, relative to S_t,
+        normalized pose channels."""
         return self.virtual_target_head(context.force)
 
     @staticmethod
     def _check_mode(mode: str) -> None:
         if mode != "conditioned":
             raise ValueError(
-                f"the {ARCHITECTURE} policy always reads the measured wrench (mode 'conditioned'); it has "
-                f"no force-agnostic mode, got mode {mode!r}"
+                f"the {ARCHITECTURE} policy always reads the measured wrench (mode "
+                f"'conditioned'); it has no force-agnostic mode, got mode {mode!r}"
             )
 
     def velocity(
@@ -272,7 +283,8 @@ class ImplicitRDP(nn.Module):
         tau: torch.Tensor | float,
         mode: str = "conditioned",
     ) -> torch.Tensor:
-        """v(x_tau, tau | E, S_t, stream) (B, H, Da): the teacher's signature (fdl.models.flow.flow_loss)."""
+        """v(x_tau, tau | E, S_t, stream) (B, H, Da): the teacher's signature
+        (fdl.models.flow.flow_loss)."""
         self._check_mode(mode)
         return self.velocity_with_context(
             prefix, self.context(prefix, state, force, force_mask), x_tau, tau
@@ -287,13 +299,14 @@ class ImplicitRDP(nn.Module):
         eps: torch.Tensor,
         mode: str = "conditioned",
     ) -> torch.Tensor:
-        """A normalized relative chunk (B, H, Da) by flow.sample_steps Euler steps from eps: deterministic given
-        (prefix, state, stream, eps)."""
+        """A normalized relative chunk (B, H, Da) by flow.sample_steps Euler steps from eps:
+        deterministic given (prefix, state, stream, eps)."""
         self._check_mode(mode)
         b = state.shape[0]
         if eps.shape != (b, self.horizon, self.action_dim):
             raise ValueError(
-                f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got {tuple(eps.shape)}"
+                f"eps must be (B, H, Da) = ({b}, {self.horizon}, {self.action_dim}), got "
+                f"{tuple(eps.shape)}"
             )
         context = self.context(prefix, state, *force_history)
         return euler_sample(
@@ -308,7 +321,8 @@ class ImplicitRDP(nn.Module):
         generator: torch.Generator | None = None,
         prefix: Prefix | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(flow-matching loss, virtual-target loss) on a batch (fdl.methods.implicit_rdp.chunk_data), from one context pass.
+        """(flow-matching loss, virtual-target loss) on a batch
+        (fdl.methods.implicit_rdp.chunk_data), from one context pass.
 
         Teacher forcing: the stream holds the wrench recorded over the chunk's own window."""
         if prefix is None:

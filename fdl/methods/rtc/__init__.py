@@ -1,10 +1,12 @@
-"""Real-time chunking (Black et al. 2025), inference-time guidance on the directly executed Temporal Teacher: the
-method `rtc`.
+"""Real-time chunking (Black et al. 2025), inference-time guidance on the directly executed Temporal
+Teacher: the method `rtc`.
 
-    sampler(cfg)     every query after an episode's first guided towards the previous chunk's committed steps
-                     (guidance.RealTimeChunking; the weights and the mask: guidance.guidance)
+    sampler(cfg)     every query after an episode's first guided towards the previous chunk's
+                     committed steps (guidance.RealTimeChunking; the weights and the
+                     mask: guidance.guidance)
 
-docs/evaluation.md ("Real-time chunking") states the method, its deviations from the paper and its tests.
+docs/evaluation.md ("Real-time chunking") states the method, its deviations from the
+paper and its tests.
 """
 
 from omegaconf import DictConfig

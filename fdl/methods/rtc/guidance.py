@@ -1,19 +1,23 @@
-"""Real-time chunking (Black et al. 2025) on a directly executed teacher: the committed prefix and its soft mask.
+"""Real-time chunking (Black et al. 2025) on a directly executed teacher: the committed
+prefix and its soft mask.
 
     settings = RtcSettings(max_guidance=5.0, mask="exp", chunk_hz=30.0)
     target, weights = guidance(previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, settings)
-    policy = Policy(..., sampler=RealTimeChunking(settings=settings))   # the rtc method's chunk sampler
+    policy = Policy(..., sampler=RealTimeChunking(settings=settings))
+        # the rtc method's chunk sampler
 
-While query k runs, the arm keeps executing the previous chunk: its steps that fall inside the inference delay
-are committed, and the new chunk should agree with them and, less and less, with the rest of the overlap. The
-previous chunk (relative to its own S_{k-1}) is read at the new chunk's step times t_k + i / f_A as the executor
-reads it (fdl.conventions.timing.interpolate_chunk) and re-expressed relative to S_k
-(fdl.conventions.layout.reexpress). The delay is estimated as the authors do on a robot, by the previous
-query's own (r_{k-1} - t_{k-1}). Weights over the new chunk's H steps: 1 for the d = ceil(delay f_A) committed
-steps, then over the rest of the overlap (the O steps the previous chunk still covers) the authors' exponential
-decay c (e^c - 1) / (e - 1), c = (O - i) / (O - d + 1) (mask "exp"), a linear ramp c ("linear") or 0 ("hard":
-the committed steps alone); 0 where the previous chunk has no step. The teacher then samples with
-fdl.models.flow.guided_euler_sample. Without a previous chunk (the first query) the sampler is the plain one.
+While query k runs, the arm keeps executing the previous chunk: its steps that fall inside the
+inference delay are committed, and the new chunk should agree with them and, less and less, with the
+rest of the overlap. The previous chunk (relative to its own S_{k-1}) is read at the new chunk's
+step times t_k + i / f_A as the executor reads it (fdl.conventions.timing.interpolate_chunk) and
+re-expressed relative to S_k (fdl.conventions.layout.reexpress). The delay is estimated as the
+authors do on a robot, by the previous query's own (r_{k-1} - t_{k-1}). Weights over the new chunk's
+H steps: 1 for the d = ceil(delay f_A) committed steps, then over the rest of the overlap (the O
+steps the previous chunk still covers) the authors' exponential decay c (e^c - 1) / (e - 1),
+c = (O - i) / (O - d + 1) (mask "exp"), a linear ramp c ("linear") or 0 ("hard": the committed steps
+alone); 0 where the previous chunk has no step. The teacher then samples with
+fdl.models.flow.guided_euler_sample. Without a previous chunk (the first query) the
+sampler is the plain one.
 """
 
 from __future__ import annotations
@@ -31,14 +35,15 @@ from fdl.models.prefix import Prefix
 
 MASKS = ("exp", "linear", "hard")
 NOT_IN_REALTIME = (
-    "real-time chunking (method rtc) guides each teacher query towards the previous chunk, which the "
-    "real-time teacher server does not keep: deploy another method"
+    "real-time chunking (method rtc) guides each teacher query towards the previous chunk, which "
+    "the real-time teacher server does not keep: deploy another method"
 )
 
 
 @dataclass(frozen=True)
 class RtcSettings:
-    """deploy.rtc_* : the guidance weight clip beta (authors: 5), the mask schedule, and the chunk rate."""
+    """deploy.rtc_* : the guidance weight clip beta (authors: 5), the mask schedule,
+    and the chunk rate."""
 
     max_guidance: float = 5.0
     mask: str = "exp"
@@ -57,7 +62,8 @@ class RtcSettings:
 
 
 def mask_weights(horizon: int, delay_steps: int, overlap: int, mask: str) -> torch.Tensor:
-    """(H,) soft mask: 1 on the first min(d, overlap) steps, the schedule's decay up to `overlap`, 0 after."""
+    """(H,) soft mask: 1 on the first min(d, overlap) steps, the schedule's decay up to
+    `overlap`, 0 after."""
     i = torch.arange(horizon, dtype=torch.float64)
     d, overlap = min(delay_steps, overlap), max(overlap, 0)
     c = ((overlap - i) / (overlap - d + 1)).clamp(0.0, 1.0)
@@ -80,8 +86,8 @@ def guidance(
     horizon: int,
     settings: RtcSettings,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(target (H, 10A), weights (H,)) for query k from the previous reference (a CachedReference: its ready time
-    gives the delay; fdl.deploy.reference.previous_chunk_at reads it)."""
+    """(target (H, 10A), weights (H,)) for query k from the previous reference (a CachedReference:
+    its ready time gives the delay; fdl.deploy.reference.previous_chunk_at reads it)."""
     seen = previous_chunk_at(
         previous, t_k, pos_k, rot_k, normalizer, n_arms, horizon, settings.chunk_hz
     )
@@ -90,8 +96,9 @@ def guidance(
 
 @dataclass(frozen=True, kw_only=True)
 class RealTimeChunking(ChunkSampler):
-    """The rtc method's sampler: every query after an episode's first is guided towards its previous chunk, one row
-    at a time as at batch 1 (each row its own episode's committed prefix); latency scaled by the guidance's cost."""
+    """The rtc method's sampler: every query after an episode's first is guided towards its previous
+    chunk, one row at a time as at batch 1 (each row its own episode's committed prefix); latency
+    scaled by the guidance's cost."""
 
     settings: RtcSettings = RtcSettings()
     not_in_realtime: str | None = NOT_IN_REALTIME
@@ -125,7 +132,8 @@ class RealTimeChunking(ChunkSampler):
         return torch.cat(rows)
 
     def _guided(self, p, prefix, state, force, eps, mode, t: float, obs: dict) -> torch.Tensor:
-        """The chunk (1, H, Da) guided towards p's previous chunk; the plain sampler for an episode's first query."""
+        """The chunk (1, H, Da) guided towards p's previous chunk; the plain sampler for an
+        episode's first query."""
         previous = p.executor.references.peek(t)
         if previous is None:
             return p.teacher.sample(prefix, state, force, eps, mode)

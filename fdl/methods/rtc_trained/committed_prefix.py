@@ -3,9 +3,10 @@
     policy = Policy(..., sampler=CommittedPrefix(chunk_hz=30.0))
 
 For each query after an episode's first, the previous reference as the query sees it
-(fdl.deploy.reference.previous_chunk_at) gives the steps that execute while the query runs, d of them (the
-previous query's own delay, in chunk steps); the network holds them clean and samples the rest
-(PrefixTeacher.sample_with_prefix), one network call for the batch. No guidance: the latency is a plain query's.
+(fdl.deploy.reference.previous_chunk_at) gives the steps that execute while the query runs, d of
+them (the previous query's own delay, in chunk steps); the network holds them clean and samples the
+rest (PrefixTeacher.sample_with_prefix), one network call for the batch. No guidance: the
+latency is a plain query's.
 """
 
 from __future__ import annotations

@@ -1,15 +1,19 @@
-"""Training-time real-time chunking (Black, Ren, Equi, Levine 2025, arXiv 2512.05964) on the Temporal Teacher.
+"""Training-time real-time chunking (Black, Ren, Equi, Levine 2025, arXiv 2512.05964) on
+the Temporal Teacher.
 
-    d = delay_steps(n, cfg.schedule, chunk_hz, horizon, generator)              # (n,) committed steps per sample
-    loss = prefix_flow_loss(teacher, batch, generator, cfg.schedule, chunk_hz)  # training (draws its own d)
+    d = delay_steps(n, cfg.schedule, chunk_hz, horizon, generator)
+        # (n,) committed steps per sample
+    loss = prefix_flow_loss(teacher, batch, generator, cfg.schedule, chunk_hz)
+        # training (draws its own d)
     chunk = teacher.sample_with_prefix(prefix, state, force, eps, mode, committed, d)   # deployment
 
-In training each sample draws an inference delay from the stage-3 schedule's latency distribution (the delays the
-student's schedule replay trains on: clip(N(latency_mean, latency_jitter), latency_min) + U(0, latency_extra_max)),
-d = ceil(delay f_A) chunk steps; its first d steps are given clean (flow time 0 in this project's convention,
-tau = 1 being noise) and left out of the loss, the rest are noised at the sample's tau as usual, so the network
-learns to continue a committed prefix. At deployment the first d steps of each query are the previous chunk's
-steps that execute while it runs (fdl.deploy.reference.previous_chunk_at), held clean at every Euler step; no
+In training each sample draws an inference delay from the stage-3 schedule's latency distribution
+(the delays the student's schedule replay trains on: clip(N(latency_mean, latency_jitter),
+latency_min) + U(0, latency_extra_max)), d = ceil(delay f_A) chunk steps; its first d steps are
+given clean (flow time 0 in this project's convention, tau = 1 being noise) and left out of the
+loss, the rest are noised at the sample's tau as usual, so the network learns to continue a
+committed prefix. At deployment the first d steps of each query are the previous chunk's steps that
+execute while it runs (fdl.deploy.reference.previous_chunk_at), held clean at every Euler step; no
 guidance, so a query costs what a plain one does. An episode's first query samples plainly.
 """
 
@@ -25,7 +29,8 @@ from fdl.models.temporal_teacher import TemporalTeacher
 def delay_steps(
     n: int, schedule, chunk_hz: float, horizon: int, generator: torch.Generator | None
 ) -> torch.Tensor:
-    """(n,) int64 committed steps d = ceil(latency f_A), latency drawn as the schedule draws it, d < horizon."""
+    """(n,) int64 committed steps d = ceil(latency f_A), latency drawn as the schedule
+    draws it, d < horizon."""
     latency = float(schedule.latency_mean_s) + float(schedule.latency_jitter_s) * torch.randn(
         n, generator=generator, dtype=torch.float64
     )
@@ -52,8 +57,9 @@ def prefix_flow_loss(
     chunk_hz: float,
     prefix: Prefix | None = None,
 ) -> torch.Tensor:
-    """The flow-matching loss (conditioned mode) with each sample's first d steps committed: clean in the input,
-    left out of the loss. eps, tau, then d (delay_steps) are drawn from `generator` before the model runs."""
+    """The flow-matching loss (conditioned mode) with each sample's first d steps committed: clean
+    in the input, left out of the loss. eps, tau, then d (delay_steps) are drawn from `generator`
+    before the model runs."""
     actions = batch["actions"]
     b, h = actions.shape[:2]
     eps = torch.randn(
@@ -73,7 +79,8 @@ def prefix_flow_loss(
 
 
 class PrefixTeacher(TemporalTeacher):
-    """The Temporal Teacher trained with committed prefixes: `sample_with_prefix` continues a committed chunk start."""
+    """The Temporal Teacher trained with committed prefixes: `sample_with_prefix` continues a
+    committed chunk start."""
 
     @torch.no_grad()
     def sample_with_prefix(
@@ -86,8 +93,8 @@ class PrefixTeacher(TemporalTeacher):
         committed: torch.Tensor,
         d: torch.Tensor,
     ) -> torch.Tensor:
-        """A chunk (B, H, Da) whose first d[b] steps are committed[b]'s exactly: Euler from x = eps with those steps
-        held at the committed actions (flow time 0) at every step."""
+        """A chunk (B, H, Da) whose first d[b] steps are committed[b]'s exactly: Euler from x = eps
+        with those steps held at the committed actions (flow time 0) at every step."""
         force, force_mask = (None, None) if force_history is None else force_history
         b, h = eps.shape[:2]
         token = self.force_token(force, force_mask, mode, b)

@@ -1,10 +1,12 @@
-"""Stage 1 of model.architecture = rtc_trained: the Temporal Teacher trained with committed prefixes.
+"""Stage 1 of model.architecture = rtc_trained: the Temporal Teacher trained
+with committed prefixes.
 
-    module = PrefixTrainingModule(cfg, vocab, n_arms, n_cameras, normalizer_state=...)   # fdl.training picks it
+    module = PrefixTrainingModule(cfg, vocab, n_arms, n_cameras, normalizer_state=...)
+        # fdl.training picks it
 
-Each batch draws its samples' delays from the run's schedule after the flow noise and time, from the same
-generator (prefix_conditioning.prefix_flow_loss), so every validation pass draws the same delays and a resumed run
-the draws of an uninterrupted one.
+Each batch draws its samples' delays from the run's schedule after the flow noise and time, from the
+same generator (prefix_conditioning.prefix_flow_loss), so every validation pass draws the same
+delays and a resumed run the draws of an uninterrupted one.
 """
 
 from __future__ import annotations

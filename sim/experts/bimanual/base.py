@@ -17,7 +17,8 @@ BASES = np.array([m.pos for m in ARMS], float)  # (2, 3) world positions of the 
 
 
 class BimanualExpert(Expert):
-    """`self.style` drives arm a0_, `self.styles[1]` arm a1_ (drawn after it from the same seeded generator)."""
+    """`self.style` drives arm a0_, `self.styles[1]` arm a1_ (drawn after it from the same
+    seeded generator)."""
 
     def reset(self, obs: dict) -> None:
         self.style = HumanStyle.sample(self.rng)

@@ -1,10 +1,11 @@
-"""Bimanual whiteboard wiping expert: the holder keeps the board where it was by pushing back against the
-force and moment it feels; the wiper runs whiteboard_wiping's script on the seen board: hover over the
-middle of the strip, descend until the eraser touches, stroke to one end and back across to the other,
-holding TARGET_N with an integral force loop and tilting the eraser flat by the felt centre of pressure.
+"""Bimanual whiteboard wiping expert: the holder keeps the board where it was by pushing back
+against the force and moment it feels; the wiper runs whiteboard_wiping's script on the seen board:
+hover over the middle of the strip, descend until the eraser touches, stroke to one end and back
+across to the other, holding TARGET_N with an integral force loop and tilting the eraser flat by the
+felt centre of pressure.
 
-Blind, the holder lets the board sag and tip under the press, and the wiper descends to its planned depth
-below the seen surface and strokes level at that height.
+Blind, the holder lets the board sag and tip under the press, and the wiper descends to its planned
+depth below the seen surface and strokes level at that height.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
-"""Drawer opening expert: the brace hand moves its pad onto the seen cabinet front until it feels the touch,
-then presses as hard as the drawer resists the pull (what the pulling hand feels) plus a light preload,
-so the cabinet feels no net push either way; the pulling hand lowers its peg behind the handle bar,
-waits for the brace and pulls the drawer straight out.
+"""Drawer opening expert: the brace hand moves its pad onto the seen cabinet front until it feels
+the touch, then presses as hard as the drawer resists the pull (what the pulling hand feels) plus a
+light preload, so the cabinet feels no net push either way; the pulling hand lowers its peg behind
+the handle bar, waits for the brace and pulls the drawer straight out.
 
-Blind, the pad presses to a planned depth past the seen front (a nominal brace force, off by the hidden
-front offset) and keeps it whatever the drawer does: a light cabinet is shoved, a stiff drawer drags the
-cabinet along.
+Blind, the pad presses to a planned depth past the seen front (a nominal brace force, off by the
+hidden front offset) and keeps it whatever the drawer does: a light cabinet is shoved, a stiff
+drawer drags the cabinet along.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
-"""Plug insertion expert: the holder keeps the socket bar where it was by pushing back against what it feels;
-the inserter approaches the seen port, descends until the plug touches, spiral-searches with a light
-regulated press when the plug jams on the rim, and pushes home once it drops in (usb_insertion's script,
-following the port as the holder's hand moves).
+"""Plug insertion expert: the holder keeps the socket bar where it was by pushing back against what
+it feels; the inserter approaches the seen port, descends until the plug touches, spiral-searches
+with a light regulated press when the plug jams on the rim, and pushes home once it drops in
+(usb_insertion's script, following the port as the holder's hand moves).
 
-Blind, the holder does not push back (the bar sags by the insertion force over the holder's stiffness)
-and the inserter presses at the aimed point to its planned depth: it jams on the rim whenever the
-grip offset exceeds the clearance.
+Blind, the holder does not push back (the bar sags by the insertion force over the holder's
+stiffness) and the inserter presses at the aimed point to its planned depth: it jams on the rim
+whenever the grip offset exceeds the clearance.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
-"""Plug removal expert: the holder lowers its pad onto the seen strip until it feels the touch and then presses
-as hard as the plug resists the pull (what the pulling hand feels) plus a light preload; the puller opens
-around the seen plug, closes on it, waits for the holder and pulls straight up.
+"""Plug removal expert: the holder lowers its pad onto the seen strip until it feels the touch and
+then presses as hard as the plug resists the pull (what the pulling hand feels) plus a light
+preload; the puller opens around the seen plug, closes on it, waits for the holder
+and pulls straight up.
 
-Blind, the pad presses to a planned depth into the seen strip (a nominal hold-down force) whatever the plug
-does: a plug held tighter than the strip's weight and that force lifts the strip with it.
+Blind, the pad presses to a planned depth into the seen strip (a nominal hold-down force) whatever
+the plug does: a plug held tighter than the strip's weight and that force lifts the strip with it.
 """
 
 from __future__ import annotations

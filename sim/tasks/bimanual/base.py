@@ -1,19 +1,20 @@
 """The bimanual platform: two Pandas side by side on one table, both facing the work area (+x).
 
-Arm `a0_` stands at y = -ARM_Y, arm `a1_` at y = +ARM_Y; each has its own impedance controller, safety
-limits, floor, joint-torque wrench estimate and wrist camera, and the scene keeps the one external
-camera. Every pose, command and wrench carries the leading arm axis (a0_ first), each in its arm's
-base frame (yaw 0: the base frames are the world frame shifted by the base position).
+Arm `a0_` stands at y = -ARM_Y, arm `a1_` at y = +ARM_Y; each has its own impedance controller,
+safety limits, floor, joint-torque wrench estimate and wrist camera, and the scene keeps the one
+external camera. Every pose, command and wrench carries the leading arm axis (a0_ first), each in
+its arm's base frame (yaw 0: the base frames are the world frame shifted by the base position).
 
 The arms never collide with each other, in two layers:
-  1. Workspace separation: arm a0_'s TCP is confined to world y <= SEPARATION_Y - SEPARATION_MARGIN and
-     arm a1_'s to y >= SEPARATION_Y + SEPARATION_MARGIN (each controller clamps its commands to that half,
-     counted in its safety report), so the two hands work on their own sides of a plane.
-  2. Contact check: the second arm's geoms carry collision bits that collide with the first arm's (and the
-     world), never with its own (sim.panda.SECOND_ARM_CONTYPE), so arms that do meet (elbows, links, a tool
-     on the other hand) produce contacts. Any contact between a body of one arm and a body of the other,
-     except between the tools a task means to touch (`working_tools`, e.g. plug and socket), is a safety
-     violation: both arms halt and the episode ends as a safety stop (Env.safety_stopped).
+  1. Workspace separation: arm a0_'s TCP is confined to world y <= SEPARATION_Y - SEPARATION_MARGIN
+     and arm a1_'s to y >= SEPARATION_Y + SEPARATION_MARGIN (each controller clamps its commands to
+     that half, counted in its safety report), so the two hands work on their own sides of a plane.
+  2. Contact check: the second arm's geoms carry collision bits that collide with the first arm's
+     (and the world), never with its own (sim.panda.SECOND_ARM_CONTYPE), so arms that do meet
+     (elbows, links, a tool on the other hand) produce contacts. Any contact between a body of one
+     arm and a body of the other, except between the tools a task means to touch (`working_tools`,
+     e.g. plug and socket), is a safety violation: both arms halt and the episode ends as a safety
+     stop (Env.safety_stopped).
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
 
 
 class BimanualTask(Task):
-    """A task for both arms of the platform. Subclasses call `super().bind(model)` and may name `working_tools`."""
+    """A task for both arms of the platform. Subclasses call `super().bind(model)` and may
+    name `working_tools`."""
 
     arms = ARMS
     working_tools: tuple[

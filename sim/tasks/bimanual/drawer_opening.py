@@ -1,14 +1,16 @@
-"""Drawer opening (bimanual): a drawer cabinet stands loose on a slippery surface; arm a0_ braces the cabinet
-front with a rubber pad while arm a1_ hooks the drawer's bar handle with a peg and pulls the drawer open.
+"""Drawer opening (bimanual): a drawer cabinet stands loose on a slippery surface; arm a0_ braces
+the cabinet front with a rubber pad while arm a1_ hooks the drawer's bar handle with a peg and
+pulls the drawer open.
 
-The cabinet slides (x and y; its wide feet keep it from turning) against dry friction mu * m * g with its
-mass and the surface friction hidden, and the drawer resists with hidden dry friction plus a catch that
-holds it shut until pulled with a hidden break-away force. Whatever the pull does not match on the brace
-moves the cabinet: too little brace and it follows the drawer, too much and it is pushed away. The
-cameras also place the cabinet front only to within FRONT_OFFSET (hidden), so a brace pressed to a planned
-depth either misses or shoves. Only the felt forces (the puller's resistance, the brace's own press) tell
-how hard to brace. Success: the drawer open SUCCESS_OPEN with the cabinet never displaced more than
-MAX_DISPLACEMENT from where it stood, and no contact force at DAMAGE_N.
+The cabinet slides (x and y; its wide feet keep it from turning) against dry friction mu * m * g
+with its mass and the surface friction hidden, and the drawer resists with hidden dry friction plus
+a catch that holds it shut until pulled with a hidden break-away force. Whatever the pull does not
+match on the brace moves the cabinet: too little brace and it follows the drawer, too much and it is
+pushed away. The cameras also place the cabinet front only to within FRONT_OFFSET (hidden), so a
+brace pressed to a planned depth either misses or shoves. Only the felt forces (the puller's
+resistance, the brace's own press) tell how hard to brace. Success: the drawer open SUCCESS_OPEN
+with the cabinet never displaced more than MAX_DISPLACEMENT from where it stood, and no
+contact force at DAMAGE_N.
 
 Damage: DAMAGE_N on either hand: a drawer bar handle screwed into chipboard tears out at about 40 N
 (cabinet_opening's limit, for the same fitting). Time limit 15 s.
@@ -68,7 +70,8 @@ class DrawerOpening(BimanualTask):
 
     def fragment(self) -> TaskFragment:
         brace, puller = ARMS
-        arms_only = f'contype="0" conaffinity="{brace.contype | puller.contype}"'  # the carcass touches the hands only
+        # the carcass touches the hands only
+        arms_only = f'contype="0" conaffinity="{brace.contype | puller.contype}"'
         carcass = (
             f'<geom name="carcass" type="box" pos="{DEPTH / 2} 0 {HEIGHT / 2 + 0.001}" '
             f'size="{DEPTH / 2} {HALF_WIDTH} {HEIGHT / 2 - 0.001}" friction="0.8 0.005 0.0001" '
@@ -78,15 +81,16 @@ class DrawerOpening(BimanualTask):
         front_half_z = (HEIGHT - DRAWER_LOW) / 2
         bar_x = -FRONT - STANDOFF
         drawer = (
-            f'<body name="drawer" pos="0 {DRAWER_Y} 0">'
-            f'<joint name="drawer" type="slide" axis="-1 0 0" range="0 0.2" damping="2" frictionloss="5"/>'
-            f'<inertial pos="{DEPTH / 2 - FRONT} 0 {DRAWER_LOW + front_half_z}" mass="1.0" diaginertia="0.01 0.01 0.01"/>'
-            f'<geom name="drawer_front" type="box" pos="{-FRONT / 2} 0 {DRAWER_LOW + front_half_z}" '
-            f'size="{FRONT / 2} {DRAWER_HALF_WIDTH} {front_half_z - 0.001}" rgba="0.85 0.8 0.7 1" {arms_only}/>'
-            f'<geom name="handle" type="capsule" fromto="{bar_x} {-BAR_HALF} {BAR_Z} {bar_x} {BAR_HALF} {BAR_Z}" '
-            f'size="{BAR_RADIUS}" {metal}/>'
+            f'<body name="drawer" pos="0 {DRAWER_Y} 0"><joint name="drawer" type="slide" axis="-1 '
+            f'0 0" range="0 0.2" damping="2" frictionloss="5"/><inertial pos="{DEPTH / 2 - FRONT} '
+            f'0 {DRAWER_LOW + front_half_z}" mass="1.0" diaginertia="0.01 0.01 0.01"/><geom '
+            f'name="drawer_front" type="box" pos="{-FRONT / 2} 0 {DRAWER_LOW + front_half_z}" '
+            f'size="{FRONT / 2} {DRAWER_HALF_WIDTH} {front_half_z - 0.001}" rgba="0.85 0.8 0.7 1" '
+            f'{arms_only}/><geom name="handle" type="capsule" fromto="{bar_x} {-BAR_HALF} {BAR_Z} '
+            f'{bar_x} {BAR_HALF} {BAR_Z}" size="{BAR_RADIUS}" {metal}/>'
             + "".join(
-                f'<geom type="box" pos="{(bar_x - FRONT) / 2} {y} {BAR_Z}" size="{(STANDOFF) / 2} 0.004 0.004" '
+                f'<geom type="box" pos="{(bar_x - FRONT) / 2} {y} {BAR_Z}" size="{(STANDOFF) / 2} '
+                '0.004 0.004" '
                 f"{metal}/>"
                 for y in (-BAR_HALF, BAR_HALF)
             )
@@ -99,17 +103,21 @@ class DrawerOpening(BimanualTask):
             f'<inertial pos="{DEPTH / 2} 0 {HEIGHT / 2}" mass="6" diaginertia="0.1 0.1 0.1"/>'
             f"{carcass}{drawer}</body>"
         )
-        rubber = f'{brace.tool_bits} friction="1.0 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"'
+        rubber = (
+            f'{brace.tool_bits} friction="1.0 0.005 0.0001" solref="0.01 1" solimp="0.95 '
+            '0.99 0.001"'
+        )
         # Brace hand frame: hand x = world y, hand y = world x, z down.
         pad = (
-            f'<geom type="box" pos="0 0.01 {panda.TCP_OFFSET + PAD_DROP / 2}" size="0.008 0.008 {PAD_DROP / 2}" '
-            f'rgba="0.3 0.3 0.3 1" {brace.tool_bits}/>'
-            f'<geom name="pad" type="box" pos="0 {PAD_REACH - 0.01} {panda.TCP_OFFSET + PAD_DROP}" '
-            f'size="0.03 0.01 0.015" rgba="0.1 0.1 0.1 1" {rubber}/>'
+            f'<geom type="box" pos="0 0.01 {panda.TCP_OFFSET + PAD_DROP / 2}" size="0.008 0.008 '
+            f'{PAD_DROP / 2}" rgba="0.3 0.3 0.3 1" {brace.tool_bits}/><geom name="pad" type="box" '
+            f'pos="0 {PAD_REACH - 0.01} {panda.TCP_OFFSET + PAD_DROP}" size="0.03 0.01 0.015" '
+            f'rgba="0.1 0.1 0.1 1" {rubber}/>'
         )
         peg = (
             f'<geom name="peg" type="box" pos="0 0 {panda.TCP_OFFSET + PEG_DROP / 2 - 0.003}" '
-            f'size="0.012 0.005 {PEG_DROP / 2 + 0.003}" friction="0.3 0.005 0.0001" rgba="0.2 0.3 0.7 1" '
+            f'size="0.012 0.005 {PEG_DROP / 2 + 0.003}" friction="0.3 0.005 0.0001" rgba="0.2 '
+            '0.3 0.7 1" '
             f"{puller.tool_bits}/>"
         )
         return TaskFragment(worldbody=cabinet, tools={brace.prefix: pad, puller.prefix: peg})
@@ -168,7 +176,8 @@ class DrawerOpening(BimanualTask):
         return StartPose(pos, np.stack([HAND_ROT, HAND_ROT]), np.zeros(2))
 
     def objects(self, model, data) -> dict[str, np.ndarray]:
-        """The cabinet front (centre of its bottom edge) and the handle bar as the cameras see them at the start."""
+        """The cabinet front (centre of its bottom edge) and the handle bar as the cameras see
+        them at the start."""
         v = self.params.visible
         front = np.array([v["cabinet_x"], v["cabinet_y"], 0.0])
         return {
@@ -195,7 +204,8 @@ class DrawerOpening(BimanualTask):
     def update(self, model, data, contact_wrench) -> None:
         super().update(model, data, contact_wrench)
         self.max_displacement = max(self.max_displacement, self.displacement(data))
-        # The catch: a closing force over the first CATCH_TRAVEL of the drawer's travel (acts between drawer and carcass).
+        # The catch: a closing force over the first CATCH_TRAVEL of the drawer's travel (acts
+        # between drawer and carcass).
         data.qfrc_applied[self._drawer_dof] = (
             -self.params.hidden["catch"] if self.opening(data) < CATCH_TRAVEL else 0.0
         )

@@ -1,10 +1,12 @@
-"""Plug insertion (bimanual): arm a0_ holds a socket bar steady in the air, arm a1_ inserts a plug into its port.
+"""Plug insertion (bimanual): arm a0_ holds a socket bar steady in the air, arm a1_ inserts
+a plug into its port.
 
-The socket is a bar gripped at one end by a0_'s hand (its port REACH along the bar, opening up); nothing
-but a0_'s impedance keeps it in place, so every push of the plug moves it unless the holder pushes
-back. a1_ holds a plug like usb_insertion's and inserts it from above. Hidden, only contact reveals it:
-where the bar sits in a0_'s grip, up to MAX_OFFSET per horizontal axis, so the port lies that far from
-where the cameras (which see the holder's hand and the bar coarsely) put it, with CLEARANCE per side.
+The socket is a bar gripped at one end by a0_'s hand (its port REACH along the bar, opening up);
+nothing but a0_'s impedance keeps it in place, so every push of the plug moves it unless the holder
+pushes back. a1_ holds a plug like usb_insertion's and inserts it from above. Hidden, only contact
+reveals it: where the bar sits in a0_'s grip, up to MAX_OFFSET per horizontal axis, so the port lies
+that far from where the cameras (which see the holder's hand and the bar coarsely) put it,
+with CLEARANCE per side.
 Success: the plug tip SUCCESS_DEPTH inside the port (in the socket's frame), undamaged.
 
 Damage: DAMAGE_N of true contact force on either hand (USB 2.0 rates a Standard-A connector for at
@@ -31,15 +33,18 @@ WALL = 0.012
 DEPTH = 0.015  # port depth, m
 BAR_THICKNESS = 0.03
 BAR_TOP = 0.005  # the bar's top face above the holder's TCP, m
-REACH = 0.16  # port centre from the holder's TCP along the bar (world +y), m: keeps the wrists 3 cm apart
+# port centre from the holder's TCP along the bar (world +y), m: keeps the wrists 3 cm apart
+REACH = 0.16
 PLUG_HALF = (0.00225, 0.006)  # plug half extents along hand x (world y) and hand y (world x)
 PLUG_LENGTH = 0.03  # plug tip below the inserter's TCP
 MAX_OFFSET = 0.0025  # hidden grip offset bound per axis, m
 SUCCESS_DEPTH = 0.010
 DAMAGE_N = 40.0
-# Both hands point down with the fingers closing along world x (hand y): thin along the y between them.
+# Both hands point down with the fingers closing along world x (hand y): thin
+# along the y between them.
 HAND_ROT = rot_z(np.pi / 2) @ DOWN
-HOLDER_OPENING = 0.2  # the fingers around the bar's 12 mm wide grip end (cosmetic: the bar is welded in the hand)
+# the fingers around the bar's 12 mm wide grip end (cosmetic: the bar is welded in the hand)
+HOLDER_OPENING = 0.2
 
 
 @register
@@ -65,7 +70,8 @@ class PlugInsertion(BimanualTask):
         ox, oy = hx + CLEARANCE, hy + CLEARANCE
         bits = f'{holder.tool_bits} friction="0.3 0.005 0.0001" {CONTACT} rgba="0.15 0.15 0.18 1"'
         t = BAR_THICKNESS
-        # Socket frame: hand axes (x = world y along the bar, z down), origin at the port opening's centre.
+        # Socket frame: hand axes (x = world y along the bar, z down), origin at the
+        # port opening's centre.
         walls = [
             ((ox + WALL / 2, 0, t / 2), (WALL / 2, oy + WALL, t / 2)),
             ((-ox - WALL / 2, 0, t / 2), (WALL / 2, oy + WALL, t / 2)),
@@ -73,11 +79,13 @@ class PlugInsertion(BimanualTask):
             ((0, -oy - WALL / 2, t / 2), (ox, WALL / 2, t / 2)),
         ]
         geoms = "".join(
-            f'<geom name="socket_wall{i}" type="box" pos="{panda._fmt(p)}" size="{panda._fmt(s)}" {bits}/>'
+            f'<geom name="socket_wall{i}" type="box" pos="{panda._fmt(p)}" '
+            f'size="{panda._fmt(s)}" {bits}/>'
             for i, (p, s) in enumerate(walls)
         )
         geoms += (
-            f'<geom name="socket_floor" type="box" pos="0 0 {(DEPTH + t) / 2}" size="{ox} {oy} {(t - DEPTH) / 2}" '
+            f'<geom name="socket_floor" type="box" pos="0 0 {(DEPTH + t) / 2}" size="{ox} {oy} '
+            f'{(t - DEPTH) / 2}" '
             f"{bits}/>"
         )
         bar_start, bar_end = -REACH - 0.012, -ox - WALL
@@ -92,9 +100,11 @@ class PlugInsertion(BimanualTask):
         plug_bits = f'{inserter.tool_bits} friction="0.3 0.005 0.0001" {CONTACT}'
         tip = panda.TCP_OFFSET + PLUG_LENGTH
         plug = (
-            f'<geom name="plug_housing" type="box" pos="0 0 {panda.TCP_OFFSET - 0.004}" size="0.005 0.009 0.012" '
+            f'<geom name="plug_housing" type="box" pos="0 0 {panda.TCP_OFFSET - 0.004}" '
+            'size="0.005 0.009 0.012" '
             f'rgba="0.1 0.3 0.8 1" {plug_bits}/>'
-            f'<geom name="plug" type="box" pos="0 0 {tip - 0.011}" size="{hx} {hy} 0.011" rgba="0.75 0.75 0.78 1" '
+            f'<geom name="plug" type="box" pos="0 0 {tip - 0.011}" size="{hx} {hy} 0.011" '
+            'rgba="0.75 0.75 0.78 1" '
             f"{plug_bits}/>"
         )
         return TaskFragment(tools={holder.prefix: socket, inserter.prefix: plug})
@@ -137,7 +147,8 @@ class PlugInsertion(BimanualTask):
         return StartPose(pos, np.stack([HAND_ROT, HAND_ROT]), np.array([HOLDER_OPENING, 0.0]))
 
     def objects(self, model, data) -> dict[str, np.ndarray]:
-        """The port where the cameras put it: the holder's hand pose with the bar where a grip normally holds it."""
+        """The port where the cameras put it: the holder's hand pose with the bar where a grip
+        normally holds it."""
         site = data.site(self._holder_site)
         rot = site.xmat.reshape(3, 3)
         port = site.xpos + rot @ np.array([REACH, 0.0, -BAR_TOP])

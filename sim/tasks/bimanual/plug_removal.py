@@ -1,16 +1,17 @@
-"""Plug removal (bimanual): a plug sits in a socket of a power strip lying loose on the table; arm a0_ holds the
-strip down with a rubber pad while arm a1_ grips the plug and pulls it out.
+"""Plug removal (bimanual): a plug sits in a socket of a power strip lying loose on the table; arm
+a0_ holds the strip down with a rubber pad while arm a1_ grips the plug and pulls it out.
 
-The strip slides and lifts freely (no rotation: it stays flat) on the table, held by its weight and its
-friction; the plug rides a guide straight up out of its socket (its cable) against a hidden retention
-force over its first CATCH_TRAVEL (the contacts' grip), then the pins' light friction. Hidden, only contact
-reveals it: the retention force, the strip's mass and its friction on the table. A pull the holder does
-not answer lifts the strip off the table with the plug, so the holder has to press as hard as the plug
-resists (what the pulling hand feels), less the strip's weight. Success: the plug out of the socket and
-lifted to LIFTED above its seat, the strip never displaced more than MAX_DISPLACEMENT, no force at DAMAGE_N.
+The strip slides and lifts freely (no rotation: it stays flat) on the table, held by its weight and
+its friction; the plug rides a guide straight up out of its socket (its cable) against a hidden
+retention force over its first CATCH_TRAVEL (the contacts' grip), then the pins' light friction.
+Hidden, only contact reveals it: the retention force, the strip's mass and its friction on the
+table. A pull the holder does not answer lifts the strip off the table with the plug, so the holder
+has to press as hard as the plug resists (what the pulling hand feels), less the strip's weight.
+Success: the plug out of the socket and lifted to LIFTED above its seat, the strip never displaced
+more than MAX_DISPLACEMENT, no force at DAMAGE_N.
 
-Damage: DAMAGE_N on either hand: IEC 60884-1 bounds the withdrawal force of a household plug at about 40 N;
-pulling harder strains the socket's contacts (and the strip's housing). Time limit 12 s.
+Damage: DAMAGE_N on either hand: IEC 60884-1 bounds the withdrawal force of a household plug at
+about 40 N; pulling harder strains the socket's contacts (and the strip's housing). Time limit 12 s.
 """
 
 from __future__ import annotations
@@ -59,11 +60,11 @@ class PlugRemoval(BimanualTask):
         world = f'contype="{panda.WORLD_CONTYPE}" conaffinity="{panda.WORLD_CONAFFINITY}"'
         arms_only = f'contype="0" conaffinity="{holder.contype | puller.contype}"'
         plug = (
-            f'<body name="plug" pos="0 {PLUG_Y} {2 * STRIP_HALF[2]}">'
-            f'<joint name="plug" type="slide" axis="0 0 1" range="0 0.1" damping="1" frictionloss="1" '
-            f'solreflimit="0.002 1" solimplimit="0.95 0.99 0.001"/>'
-            f'<geom name="plug" type="box" pos="0 0 {PLUG_HALF[2]}" size="{panda._fmt(PLUG_HALF)}" mass="0.05" '
-            f'friction="1.0 0.005 0.0001" rgba="0.95 0.95 0.95 1" {arms_only}/></body>'
+            f'<body name="plug" pos="0 {PLUG_Y} {2 * STRIP_HALF[2]}"><joint name="plug" '
+            'type="slide" axis="0 0 1" range="0 0.1" damping="1" frictionloss="1" '
+            'solreflimit="0.002 1" solimplimit="0.95 0.99 0.001"/><geom name="plug" type="box" '
+            f'pos="0 0 {PLUG_HALF[2]}" size="{panda._fmt(PLUG_HALF)}" mass="0.05" friction="1.0 '
+            f'0.005 0.0001" rgba="0.95 0.95 0.95 1" {arms_only}/></body>'
         )
         strip = (
             '<body name="strip" pos="0.5 0 0">'
@@ -71,12 +72,14 @@ class PlugRemoval(BimanualTask):
                 f'<joint name="strip_{a}" type="slide" axis="{v}" damping="0.5"/>'
                 for a, v in (("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1"))
             )
-            + f'<geom name="strip" type="box" pos="0 0 {STRIP_HALF[2]}" size="{panda._fmt(STRIP_HALF)}" mass="0.4" '
-            f'friction="0.3 0.005 0.0001" solref="0.02 1" rgba="0.2 0.2 0.22 1" {world}/>{plug}</body>'
+            + f'<geom name="strip" type="box" pos="0 0 {STRIP_HALF[2]}" '
+            f'size="{panda._fmt(STRIP_HALF)}" mass="0.4" friction="0.3 0.005 0.0001" '
+            f'solref="0.02 1" rgba="0.2 0.2 0.22 1" {world}/>{plug}</body>'
         )
         pad = (
             f'<geom name="pad" type="box" pos="0 0 {panda.TCP_OFFSET + PAD_DROP - PAD_HALF[2]}" '
-            f'size="{panda._fmt(PAD_HALF)}" friction="1.0 0.005 0.0001" solref="0.01 1" rgba="0.1 0.1 0.1 1" '
+            f'size="{panda._fmt(PAD_HALF)}" friction="1.0 0.005 0.0001" solref="0.01 1" rgba="0.1 '
+            '0.1 0.1 1" '
             f"{holder.tool_bits}/>"
         )
         return TaskFragment(worldbody=strip, tools={holder.prefix: pad})
@@ -123,7 +126,8 @@ class PlugRemoval(BimanualTask):
         return StartPose(pos, np.stack([HAND_ROT, HAND_ROT]), np.array([0.0, GRIP_OPENING]))
 
     def objects(self, model, data) -> dict[str, np.ndarray]:
-        """The strip (centre of its top face) and the plug (centre of its top) as the cameras see them at the start."""
+        """The strip (centre of its top face) and the plug (centre of its top) as the cameras see
+        them at the start."""
         v = self.params.visible
         top = 2 * STRIP_HALF[2]
         return {
