@@ -1,16 +1,19 @@
-"""Where a result came from: the machine, the libraries, the lock and the code of the run that made it.
+"""Where a result came from: the machine, the libraries, the lock and the code of
+the run that made it.
 
-    env = environment(batch=16)     # {"cpu", "python", "platform", "packages", "lock", "git", "code", ...}
+    env = environment(batch=16)     # {"cpu", "python", "packages", "lock", "git", "code", ...}
     portable(report, root)          # the report with every absolute path written relative to `root`
 
-Every summary.json of an evaluation, a study or an ablation matrix holds `environment(...)` under "environment":
-a result reproduces bit for bit only on the same kind of CPU (its vector kernels) with the same lock and batch
-width, and statistically elsewhere (docs/reproducibility.md), so a reader must be able to tell which it is.
-`lock.sha256` is the hash of the checkout's requirements.lock and `lock.mismatches` the installed distributions
-whose versions differ from it (empty when the venv is the lock's, as `make install` builds it); `git.dirty` says
-whether tracked files differed from the commit. `code.sha256` is the digest of the code a trial's result can
-depend on (code_digest): the same for two checkouts that differ only in comments, docstrings, layout or the
-modules of NOT_RESULT_CODE, so a record's cell is current while that code is (fdl.paper).
+Every summary.json of an evaluation, a study or an ablation matrix holds `environment(...)` under
+"environment": a result reproduces bit for bit only on the same kind of CPU (its vector kernels)
+with the same lock and batch width, and statistically elsewhere (docs/reproducibility.md), so a
+reader must be able to tell which it is. `lock.sha256` is the hash of the checkout's
+requirements.lock and `lock.mismatches` the installed distributions whose versions differ from it
+(empty when the venv is the lock's, as `make install` builds it); `git.dirty` says whether tracked
+files differed from the commit. `code.sha256` is the digest of the code a trial's result can
+depend on (code_digest): equal for two checkouts that differ only in comments, docstrings, layout
+or the modules of NOT_RESULT_CODE, so a record's cell stays current while that code does
+(fdl.paper).
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ ROOT = (
 )  # the checkout (an editable install) holding requirements.lock
 LOCK_FILE = "requirements.lock"
 PACKAGES = ("torch", "mujoco", "numpy", "scipy", "lightning", "onnxruntime", "pyzmq")
-# the modules that cannot change a trial: the command line, provenance, records, reports, tables, plots,
-# benchmarks, analyses, the wall-clock runtime and the table planner (relative to the checkout; folders end in /)
+# the modules that cannot change a trial: the command line, provenance, records, reports, tables,
+# plots, benchmarks, analyses, the wall-clock runtime and the table planner (paths relative to the
+# checkout; a folder ends in /)
 NOT_RESULT_CODE = (
     "fdl/cli.py",
     "fdl/provenance.py",
@@ -52,7 +56,8 @@ _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)", re.MULTILINE)
 
 
 def cpu() -> dict:
-    """The CPU's model name, the vector kernels torch dispatches to and the variables that choose them."""
+    """The CPU's model name, the vector kernels torch dispatches to and the variables
+    that choose them."""
     model = platform.processor() or platform.machine()
     try:
         names = re.findall(
@@ -84,7 +89,8 @@ def version(name: str) -> str | None:
 
 
 def lock(root: Path = ROOT) -> dict:
-    """{"sha256": the lock file's hash or None without one, "mismatches": [{"package", "lock", "installed"}]}."""
+    """{"sha256": the lock file's hash or None without one, "mismatches": [{"package",
+    "lock", "installed"}]}."""
     path = root / LOCK_FILE
     if not path.is_file():
         return {"sha256": None, "mismatches": []}
@@ -129,8 +135,9 @@ def _without_docstrings(tree: ast.AST) -> ast.AST:
 
 
 def code_digest(root: Path = ROOT) -> dict:
-    """{"sha256", "modules"}: sha256 over every module of fdl/ and sim/ outside NOT_RESULT_CODE, each as its path
-    and the dump of its syntax tree without docstrings (so comments, docstrings and layout do not count)."""
+    """{"sha256", "modules"}: sha256 over every module of fdl/ and sim/ outside NOT_RESULT_CODE,
+    each as its path and the dump of its syntax tree without docstrings (comments, docstrings and
+    layout do not count)."""
     h, count = hashlib.sha256(), 0
     for path in sorted(p for package in ("fdl", "sim") for p in (root / package).rglob("*.py")):
         name = path.relative_to(root).as_posix()
@@ -143,7 +150,8 @@ def code_digest(root: Path = ROOT) -> dict:
 
 
 def environment(batch: int) -> dict:
-    """What a result depends on besides its config and seeds (see the module doc); `batch`: its lockstep width."""
+    """What a result depends on besides its config and seeds (see the module doc); `batch`:
+    its lockstep width."""
     return {
         "cpu": cpu(),
         "python": platform.python_version(),
@@ -158,8 +166,9 @@ def environment(batch: int) -> dict:
 
 
 def portable(obj, root: str | Path):
-    """A copy of a JSON-like `obj` with every string that is an absolute path made relative to `root` (a path
-    outside it becomes a relative path that climbs out), so a record names no directory of the machine it ran on."""
+    """A copy of a JSON-like `obj` with every string that is an absolute path made relative to
+    `root` (a path outside it becomes a relative path that climbs out), so a record names no
+    directory of the machine it ran on."""
     base = os.path.abspath(root)
     if isinstance(obj, dict):
         return {k: portable(v, base) for k, v in obj.items()}
