@@ -20,6 +20,7 @@ LAYERS = (
         "fdl.digests",
     ),
     ("fdl.models", "fdl.data"),
+    ("fdl.interop",),  # datasets to and from other formats (LeRobot)
     ("fdl.targets",),
     ("fdl.stages", "fdl.training"),
     ("fdl.deploy",),

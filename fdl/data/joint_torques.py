@@ -2,6 +2,7 @@
 
     tau = external_joint_torques(q (..., A, 7), wrench (..., A, 6)) -> (..., A, 7) float64, N*m
     times, tau = joint_torque_stream(episode)    # an episode's whole stream at its wrench timestamps: (Nc,), (Nc, A, 7)
+    w = tcp_wrenches(urdf_chain(path, "tcp"), q (..., A, n), tau (..., A, n))   # back: (..., A, 6)
 
 The signal a Franka reports beside its wrench is tau_ext_hat_filtered (libfranka RobotState: the estimated
 external torque on each of the 7 joints, filtered); its O_F_ext_hat_K wrench is derived from those torques.
@@ -19,11 +20,15 @@ as collected. A real arm measures the joint torques and derives the wrench; here
 recorded, so J^T w holds the part of the contact torques the TCP wrench expresses (the estimate's damped
 least squares projects them onto the row space of J): torques of a contact on a link, which no TCP wrench
 describes, are absent. In these tasks contact is at the hand and its tool.
+The way back, for a recording that holds joint torques rather than a wrench (fdl import lerobot), is
+the estimator's own damped least squares w = (J J^T + lambda^2 I)^-1 J tau (sim.wrench, lambda =
+1e-3) on the chain of the robot's own URDF.
 """
 
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 import pytorch_kinematics as pk
@@ -68,3 +73,40 @@ def joint_torque_stream(episode) -> tuple[np.ndarray, np.ndarray]:
     return wrench_time, external_joint_torques(
         episode["proprio/q"][idx], episode["wrench/estimated"]
     )
+
+
+WRENCH_DAMPING = (
+    1e-3  # lambda of the damped pseudo-inverse, the simulator's estimator's (sim.wrench)
+)
+
+
+def urdf_chain(urdf: str | Path, end_link: str) -> pk.SerialChain:
+    """The serial chain base -> `end_link` of a URDF file, float64 on the CPU."""
+    path = Path(urdf)
+    if not path.is_file():
+        raise FileNotFoundError(f"URDF {path} does not exist; pass the robot's URDF file (--urdf)")
+    try:
+        chain = pk.build_serial_chain_from_urdf(path.read_bytes(), end_link)
+    except (KeyError, ValueError) as err:
+        raise ValueError(
+            f"{path} has no chain to a link {end_link!r} ({err}); name the end-effector link the "
+            "wrench is expressed at (--end-link)"
+        ) from None
+    return chain.to(dtype=torch.float64)
+
+
+def tcp_wrenches(chain: pk.SerialChain, q: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """The end-effector wrench [f; tau] (N, N*m, base frame) that external joint torques stand for:
+    q, tau (..., A, n) rad and N*m -> (..., A, 6) float64, w = (J J^T + lambda^2 I)^-1 J tau per
+    sample and arm, one batched Jacobian call; n is the chain's joint count."""
+    q, tau = np.asarray(q, np.float64), np.asarray(tau, np.float64)
+    n = len(chain.get_joint_parameter_names())
+    if q.shape != tau.shape or q.shape[-1] != n:
+        raise ValueError(
+            f"joint positions and torques must both be (..., A, {n}) for this chain, got {q.shape} "
+            f"and {tau.shape}"
+        )
+    jac = chain.jacobian(torch.from_numpy(q.reshape(-1, n)))  # (M, 6, n)
+    gram = jac @ jac.transpose(1, 2) + WRENCH_DAMPING**2 * torch.eye(6, dtype=torch.float64)
+    rhs = jac @ torch.from_numpy(tau.reshape(-1, n))[..., None]
+    return torch.linalg.solve(gram, rhs)[..., 0].numpy().reshape(*q.shape[:-1], 6)
