@@ -13,6 +13,7 @@ RAY_LOCK := requirements-ray.lock
 TORCH_VERSION ?= $(shell sed -n 's/^torch==\([^ ]*\).*/\1/p' $(LOCK))
 LOCK_TOOLS := .venv-lock
 LATEST_VENV := .venv-latest
+LEROBOT_VENV := .venv-lerobot
 TASK ?= usb_insertion
 PROFILE ?= smoke
 EPISODES ?= 20
@@ -45,8 +46,9 @@ export MUJOCO_GL ?= egl
 
 STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: help install lock graph test test-latest test-numerics test-slow test-ray lint data demo bench experts stage1 stage2 stage3 sweep clean
+.PHONY: help install lock graph test test-latest test-numerics test-slow test-ray test-lerobot lint data demo bench experts stage1 stage2 stage3 sweep clean
 .PHONY: eval table2 report ablations study-latency study-unseen realtime
 
 help: ## list the targets
@@ -79,21 +81,21 @@ lock: ## re-resolve both locks from pyproject.toml's ranges (keeps pins that sti
 	@test -n "$(TORCH_VERSION)" || { echo "no torch pin in $(LOCK): name the build, make lock TORCH_VERSION=2.13.0+cpu"; exit 2; }
 	test -x $(LOCK_TOOLS)/bin/pip-compile || { $(PYTHON) -m venv $(LOCK_TOOLS) && $(LOCK_TOOLS)/bin/pip install --quiet pip-tools==7.7.0; }
 	echo "torch==$(TORCH_VERSION)" > $(LOCK_TOOLS)/torch.txt
-	$(COMPILE) --extra dev --extra onnx --output-file $(LOCK) pyproject.toml
-	$(COMPILE) --extra dev --extra onnx --extra ray --output-file $(RAY_LOCK) pyproject.toml
+	$(COMPILE) --extra dev --extra onnx --extra lerobot --output-file $(LOCK) pyproject.toml
+	$(COMPILE) --extra dev --extra onnx --extra lerobot --extra ray --output-file $(RAY_LOCK) pyproject.toml
 
 test: $(STAMP) ## the fast test suite (under 10 minutes on 2 cores)
 	$(BIN)/pytest -q
 
 test-numerics: $(STAMP) ## the tests that touch float kernels, on the AVX2 kernels (what an AVX2-only CPU runs)
-	ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 $(BIN)/pytest -q -m "numerics and not slow and not sim and not ray"
+	ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 $(BIN)/pytest -q -m "numerics and not slow and not sim and not ray and not lerobot"
 
 # torch stays the lock's CPU build (a newer one from the index is a multi-GB CUDA build); everything else moves
 test-latest: ## the fast suite in .venv-latest, every other dependency at the newest version its range allows
 	test -x $(LATEST_VENV)/bin/python || $(PYTHON) -m venv $(LATEST_VENV)
 	echo "torch==$(TORCH_VERSION)" > $(LATEST_VENV)/torch.txt
 	$(LATEST_VENV)/bin/pip install --quiet --upgrade --upgrade-strategy eager --constraint $(LATEST_VENV)/torch.txt \
-		-e '.[dev,onnx]'
+		-e '.[dev,onnx,lerobot]'
 	$(LATEST_VENV)/bin/pip list --format=freeze | grep -i -E '^(mujoco|numpy|torch|lightning|scipy)=='
 	$(LATEST_VENV)/bin/pytest -q
 
@@ -107,6 +109,23 @@ $(RAY_STAMP): $(STAMP) $(RAY_LOCK)
 
 test-ray: $(RAY_STAMP) ## the Ray backend's tests (installs the ray extra first; starts a local Ray of 2 CPUs)
 	$(BIN)/pytest -q -m ray
+
+# LeRobot's own reader, apart from fdl: lerobot-dataset (LeRobot's dataset code, import name ledataset, without
+# lerobot's torch pin) with the lock's CPU torch, installed first and held by a constraint so that nothing pulls a
+# CUDA build, and torchcodec 0.13, the newest release on PyPI built without CUDA (it decodes through the system's
+# FFmpeg 4-7 libraries). tests/lerobot_reader.py says why no torchvision is installed.
+LEROBOT_READER := lerobot-dataset==0.4.4 torchcodec==0.13.0
+
+$(LEROBOT_STAMP): $(STAMP)
+	test -x $(LEROBOT_VENV)/bin/python || $(PYTHON) -m venv $(LEROBOT_VENV)
+	echo "torch==$(TORCH_VERSION)" > $(LEROBOT_VENV)/torch.txt
+	$(LEROBOT_VENV)/bin/pip install --quiet --constraint $(LEROBOT_VENV)/torch.txt "torch==$(TORCH_VERSION)"
+	$(LEROBOT_VENV)/bin/pip install --quiet --constraint $(LEROBOT_VENV)/torch.txt $(LEROBOT_READER)
+	touch $@
+
+test-lerobot: $(LEROBOT_STAMP) ## fdl's LeRobot export read by LeRobot's own LeRobotDataset (builds .venv-lerobot; needs FFmpeg's libraries)
+	@ldconfig -p | grep -q 'libavcodec\.so' || { echo "torchcodec decodes through FFmpeg's shared libraries: install them (Debian: apt-get install ffmpeg)"; exit 2; }
+	$(BIN)/pytest -q -s -m lerobot
 
 graph: $(STAMP) ## print fdl's package graph layer by layer (tests/test_layers.py keeps it acyclic and downward)
 	$(BIN)/python tests/test_layers.py

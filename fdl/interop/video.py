@@ -6,11 +6,11 @@
     frames = read_frames(path, times, size)   # (M, H, W, 3) uint8 at (M,) times (S x S if given)
 
 Encoding follows LeRobot's defaults (lerobot.datasets.video_utils): pix_fmt yuv420p, a keyframe
-every 2 frames (g=2: any frame decodes from the frame before it), crf 30; libsvtav1 at preset 12, or
-h264 (libx264). Frame k of a file is stamped k/fps, so a frame's time is its row's time plus the
-episode's start in the file (from_timestamp). yuv420p halves the chroma resolution and crf 30 is
-lossy: decoded frames differ from the source by a few grey levels (tests/test_lerobot.py measures
-it).
+every 2 frames (g=2: any frame decodes from the frame before it), libsvtav1 at crf 30 and preset 12;
+or h264 (libx264) at crf 23, x264's default (at LeRobot's crf 30 it loses twice as much). Frame k of
+a file is stamped k/fps, so a frame's time is its row's time plus the episode's start in the file
+(from_timestamp). yuv420p halves the chroma resolution and the codecs are lossy: decoded frames
+differ from the source by a few grey levels (tests/test_lerobot.py bounds the mean at 5 of 255).
 """
 
 from __future__ import annotations
@@ -23,22 +23,22 @@ import numpy as np
 
 from fdl.interop.lerobot_format import require
 
-CODECS = ("libsvtav1", "h264")
-GOP, CRF, SVT_PRESET = 2, 30, 12
+GOP, SVT_PRESET = 2, 12
+CRF = {"libsvtav1": 30, "h264": 23}  # LeRobot's 30 for AV1; x264's own default, of like quality
 
 
 class VideoWriter:
     """One MP4 file of one camera, written frame by frame; `frames` counts what it holds."""
 
     def __init__(self, path: Path, fps: int, codec: str, height: int, width: int):
-        if codec not in CODECS:
-            raise ValueError(f"video codec {codec!r} is not one of {CODECS}")
+        if codec not in CRF:
+            raise ValueError(f"video codec {codec!r} is not one of {tuple(CRF)}")
         av = require("av")
         os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration otherwise
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path, self.fps, self.frames = path, fps, 0
         self._container = av.open(str(path), "w")
-        options = {"g": str(GOP), "crf": str(CRF)}
+        options = {"g": str(GOP), "crf": str(CRF[codec])}
         if codec == "libsvtav1":
             options["preset"] = str(SVT_PRESET)
         self._stream = self._container.add_stream(codec, rate=fps, options=options)
@@ -66,7 +66,7 @@ def video_info(path: Path) -> dict:
         return {
             "video.height": stream.height,
             "video.width": stream.width,
-            "video.codec": stream.codec_context.codec.name,
+            "video.codec": stream.codec_context.codec.canonical_name,
             "video.pix_fmt": stream.pix_fmt,
             "video.is_depth_map": False,
             "video.fps": int(stream.base_rate),
