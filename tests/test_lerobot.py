@@ -3,6 +3,7 @@ with pyarrow and PyAV; the round trip; the mapping and its errors; joint torques
 
 import json
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -113,6 +114,34 @@ def test_export_then_import_gives_back_the_arrays_and_the_metadata(source, expor
                     assert np.abs(got.astype(float) - value).mean() < VIDEO_MAE
                 else:
                     np.testing.assert_allclose(got, value, **F32, err_msg=f"{group}/{key}")
+
+
+def test_two_arms_go_out_and_come_back_arm_by_arm(tmp_path):
+    source = record_dataset(tmp_path / "data", seconds=0.3, task="plug_insertion")
+    export_dataset(source, tmp_path / "two")
+    info = json.loads((tmp_path / "two" / fmt.INFO).read_text())
+    assert info["features"]["observation.wrench"]["shape"] == [12]
+    assert info["features"]["action"]["names"][8] == "a1.pos.x"
+    assert import_dataset(tmp_path / "two", tmp_path / "back")["arms"] == 2
+    a, b = Dataset(source).load(1), Dataset(tmp_path / "back").load(1)
+    for key in ("proprio/tcp_pos", "proprio/tcp_rot", "wrench/estimated", "action/rot"):
+        np.testing.assert_allclose(b[key], a[key], **F32, err_msg=key)
+    assert np.abs(b["images/a1_wrist"].astype(float) - a["images/a1_wrist"]).mean() < VIDEO_MAE
+
+
+def test_without_the_extra_the_commands_name_the_install(
+    source, exported, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setitem(sys.modules, "av", None)  # as if not installed
+    for argv in (
+        ["export", "dataset", str(source), "--format", "lerobot", "--out", str(tmp_path / "a")],
+        ["import", "lerobot", str(exported), "--out", str(tmp_path / "b")],
+    ):
+        assert main(argv) == 2
+        assert "need av, in fdl's optional extra lerobot: pip install -e '.[lerobot]'" in (
+            capsys.readouterr().err
+        )
+    assert not list(tmp_path.iterdir())  # nothing begun
 
 
 def test_the_map_parses_slices_and_names_a_wrong_key_or_form():

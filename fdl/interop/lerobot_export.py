@@ -238,6 +238,7 @@ def _episode_meta(episode: Episode, info: DatasetInfo) -> dict:
 def export_dataset(source: str | Path, out: str | Path, codec: str = "libsvtav1") -> dict:
     """Write the fdl dataset `source` as a LeRobotDataset v3.0 directory `out` (a new one)."""
     start = time.perf_counter()
+    fmt.require_extra()
     dataset, out = Dataset(source), Path(out)
     info = dataset.info
     if out.exists():

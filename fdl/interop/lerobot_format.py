@@ -124,6 +124,12 @@ def require(name: str):
         ) from None
 
 
+def require_extra() -> None:
+    """Fail before any work when the extra lerobot is not installed."""
+    for name in ("pyarrow.parquet", "av"):
+        require(name)
+
+
 def chunk_file(file_number: int) -> dict[str, int]:
     """The chunk and file indices of the `file_number`-th file of one kind (CHUNKS_SIZE a chunk)."""
     return {"chunk_index": file_number // CHUNKS_SIZE, "file_index": file_number % CHUNKS_SIZE}

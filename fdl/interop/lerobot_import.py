@@ -322,6 +322,7 @@ def import_dataset(
     `end_link` convert joint_torques to the wrench. Returns a summary: out, episodes, task, arms,
     cameras, control_hz, image_hz, filled (slot -> what stands in), seconds."""
     start, root, out = time.perf_counter(), Path(source), Path(out)
+    fmt.require_extra()
     if out.exists():
         raise ValueError(f"{out} exists; choose another --out or delete it")
     mapping = mapping or {}
