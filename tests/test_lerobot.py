@@ -166,6 +166,15 @@ def test_what_fdl_needs_and_the_dataset_lacks_is_an_error_naming_the_feature_and
         import_dataset(exported, out, parse_map(["wrench=observation.ft"]))
     with pytest.raises(ValueError, match=r"takes 3 values per arm.*--map tcp_pos="):
         import_dataset(exported, out, parse_map(["tcp_pos=observation.state[0:4]"]))
+    with pytest.raises(ValueError, match=r"no feature 'observation.qvel' for fdl's qd"):
+        import_dataset(exported, out, parse_map(["qd=observation.qvel"]))  # optional, but named
+    own = tmp_path / "own_state"  # a recording whose observation.state is its own (joint angles)
+    shutil.copytree(exported, own)
+    info = json.loads((own / fmt.INFO).read_text())
+    info["features"]["observation.state"]["names"] = [f"joint{i}" for i in range(22)]
+    (own / fmt.INFO).write_text(json.dumps(info))
+    with pytest.raises(ValueError, match=r"'observation.state' is not fdl's.*--map tcp_pos="):
+        import_dataset(own, out)
     argv = ["import", "lerobot", str(exported), "--out", str(out), "--map", "images.top=obs.top"]
     assert main(argv) == 2
     err = capsys.readouterr().err

@@ -114,6 +114,17 @@ def names(feature: str, n_arms: int) -> list[str]:
     ]
 
 
+def is_fdl_layout(key: str, feature: dict) -> bool:
+    """Whether a dataset's feature `key` is fdl's per-arm feature of that name (by its names)."""
+    n = len(feature.get("names") or [])
+    return (
+        key in PARTS
+        and n > 0
+        and n % width(key) == 0
+        and feature["names"] == names(key, n // width(key))
+    )
+
+
 def require(name: str):
     """The optional module `name` (pyarrow, av), or a ModuleNotFoundError naming the install."""
     try:

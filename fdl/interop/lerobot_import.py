@@ -9,8 +9,9 @@ unmapped slots read fdl's own export layout (lerobot_format.DEFAULT_MAP), `image
 choose the cameras (default: every video feature observation.images.<camera>). A joint-torque stream
 (`joint_torques=...`) replaces the wrench, converted per arm through the URDF's chain
 (fdl.data.joint_torques.tcp_wrenches). A required slot the dataset lacks is an error naming the
-feature and the --map key; the optional slots (OPTIONAL) are filled as stated there and listed in
-the summary's "filled".
+feature and the --map key, and so is an unmapped slot whose default feature exists with other names
+than fdl's (a recording's own observation.state); unmapped optional slots (OPTIONAL) that are not
+there are filled as stated there and listed in the summary's "filled".
 
 Rows are control ticks (control_hz = fps); timestamps within 1e-4 s of frame_index/fps are snapped
 to it. The camera frames are the rows where observation.camera_frame_index changes (fdl's export),
@@ -123,8 +124,19 @@ def _resolve(
             "trains on camera frames: name each camera with --map images.<camera>=FEATURE"
         )
     for slot, source in list(slots.items()):
-        if source.feature not in features:
+        mapped = slot in mapping
+        feature = features.get(source.feature)
+        if feature is not None and not mapped and not fmt.is_fdl_layout(source.feature, feature):
             if slot in OPTIONAL:
+                slots.pop(slot)
+                continue
+            raise ValueError(
+                f"the dataset's {source.feature!r} is not fdl's (its names: "
+                f"{feature.get('names')}), so fdl's {slot} ({SLOTS[slot][0]}) is not at its "
+                f"default place; name the feature that holds it: --map {slot}=FEATURE[a:b]"
+            )
+        if feature is None:
+            if slot in OPTIONAL and not mapped:
                 slots.pop(slot)
                 continue
             alternative = (
