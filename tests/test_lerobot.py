@@ -95,6 +95,11 @@ def test_the_export_holds_the_hdf5_source_at_100_fps_with_the_30_hz_frames_held(
     stats = json.loads((exported / fmt.STATS).read_text())
     assert np.shape(stats["observation.images.external"]["mean"]) == (3, 1, 1)
     assert stats["observation.state"]["count"] == [sum(lengths)]
+    wrench = np.concatenate([e["wrench/estimated"][:, 0] for e in episodes])
+    np.testing.assert_allclose(stats["observation.wrench"]["mean"], wrench.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats["observation.wrench"]["std"], wrench.std(0), rtol=1e-4)
+    q = np.array([stats["observation.wrench"][k] for k in ("min", "q01", "q50", "q99", "max")])
+    assert np.all(np.diff(q, axis=0) >= 0)  # the quantiles: LeRobot's envelope of the episodes
 
 
 def test_export_then_import_gives_back_the_arrays_and_the_metadata(source, exported, tmp_path):

@@ -4,7 +4,7 @@
     DIR/meta/tasks.parquet                   task (the instruction), task_index
     DIR/meta/episodes/chunk-000/file-000.parquet   one row per episode: its rows, video spans,
                                              stats/..., fdl's per-episode metadata (EPISODE_META)
-    DIR/meta/stats.json                      per feature min, max, mean, std, count over the dataset
+    DIR/meta/stats.json                      per feature min, max, mean, std, q01 ... q99, count
     DIR/data/chunk-CCC/file-FFF.parquet      one row per control tick: index, episode_index,
                                              frame_index, timestamp, task_index, the features below
     DIR/videos/<key>/chunk-CCC/file-FFF.mp4  each camera at the rows' rate, many episodes per file
@@ -146,36 +146,45 @@ def chunk_file(file_number: int) -> dict[str, int]:
     return {"chunk_index": file_number // CHUNKS_SIZE, "file_index": file_number % CHUNKS_SIZE}
 
 
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's, stored as q01 ... q99
+
+
 def feature_stats(values: np.ndarray, axes: tuple[int, ...] = (0,)) -> dict[str, np.ndarray]:
-    """LeRobot's statistics of (N, ...) values over `axes`: min, max, mean, std and count (1,)."""
+    """LeRobot's statistics of (N, ...) values over `axes`: min, max, mean, std, the QUANTILES
+    (q01 ... q99) and count (1,); images (N, 3, H, W) over (0, 2, 3) give (3, 1, 1) per channel."""
     x = np.asarray(values, np.float64)
     if x.ndim == 1:
         x = x[:, None]  # a scalar feature has shape (1,)
-    keep = len(axes) > 1  # images (N, 3, H, W) over (0, 2, 3): per channel, (3, 1, 1)
+    keep = len(axes) > 1
     out = {
         name: getattr(x, name)(axis=axes, keepdims=keep) for name in ("min", "max", "mean", "std")
     }
-    return {
-        **{k: v[0] if keep else v for k, v in out.items()},
-        "count": np.array([len(x)]),
-    }
+    quantiles = np.quantile(x, QUANTILES, axis=axes, keepdims=keep)
+    out.update({f"q{round(q * 100):02d}": v for q, v in zip(QUANTILES, quantiles, strict=True)})
+    return {**{k: v[0] if keep else v for k, v in out.items()}, "count": np.array([len(x)])}
 
 
 def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """The statistics of the union of episodes (pooled mean and variance), LeRobot's aggregate."""
+    """The statistics of the union of episodes as LeRobot aggregates them: the pooled mean and
+    variance, and for each quantile the envelope of the episodes' (the least of q01 ... q50, the
+    greatest of q90 and q99), since a quantile of a union is not found from its parts'."""
     counts = np.array([s["count"][0] for s in per_episode], np.float64)
     weights = counts / counts.sum()
     shape = (-1,) + (1,) * per_episode[0]["mean"].ndim
     means = np.stack([s["mean"] for s in per_episode])
     mean = (weights.reshape(shape) * means).sum(0)
     second = np.stack([s["std"] ** 2 + s["mean"] ** 2 for s in per_episode])
-    return {
+    out = {
         "min": np.min([s["min"] for s in per_episode], axis=0),
         "max": np.max([s["max"] for s in per_episode], axis=0),
         "mean": mean,
         "std": np.sqrt(np.maximum((weights.reshape(shape) * second).sum(0) - mean**2, 0.0)),
         "count": np.array([int(counts.sum())]),
     }
+    for q in QUANTILES:
+        key, envelope = f"q{round(q * 100):02d}", np.min if q <= 0.5 else np.max
+        out[key] = envelope([s[key] for s in per_episode], axis=0)
+    return out
 
 
 def write_json(path: Path, content: dict) -> None:
