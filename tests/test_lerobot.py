@@ -121,6 +121,13 @@ def test_export_then_import_gives_back_the_arrays_and_the_metadata(source, expor
                     np.testing.assert_allclose(got, value, **F32, err_msg=f"{group}/{key}")
 
 
+def test_the_import_resizes_the_frames_when_asked(exported, tmp_path):
+    import_dataset(exported, tmp_path / "small", image_size=16)
+    small = Dataset(tmp_path / "small")
+    assert (small.info.image_height, small.info.image_width) == (16, 16)
+    assert small.load(0)["images/external"].shape[1:] == (16, 16, 3)
+
+
 def test_two_arms_go_out_and_come_back_arm_by_arm(tmp_path):
     source = record_dataset(tmp_path / "data", seconds=0.3, task="plug_insertion")
     export_dataset(source, tmp_path / "two")
