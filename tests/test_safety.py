@@ -156,10 +156,10 @@ def test_one_setting_guards_collection_and_evaluation_and_unguarded_data_and_run
 
 
 def test_deploy_approach_guard_reaches_the_evaluation_env():
-    from fdl.evaluate.rollouts import TrialJob, _env
+    from fdl.evaluate.rollouts import TrialJob, trial_env
 
     for guard in (False, True):
         job = TrialJob(None, None, "usb_insertion", "default", 0, 0, 32, approach_guard=guard)
-        env = _env(job)
+        env = trial_env(job)
         assert [c.limits.approach_guard for c in env.controllers] == [guard]
         env.close()
