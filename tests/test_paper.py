@@ -4,6 +4,7 @@ computes nothing that is current. The trials are synthetic (rollouts are tested 
 tested is the planning."""
 
 import json
+from dataclasses import replace
 
 import pytest
 from test_evaluate_resume import Trials, placeholder_runs
@@ -86,15 +87,27 @@ def test_the_code_digest_ignores_comments_docstrings_and_layout(tmp_path):
     assert code_digest(tmp_path)["modules"] == 1
 
 
-def test_the_estimate_uses_the_recorded_trial_times_of_each_method(tables, capsys):
+def test_the_estimate_shares_an_evaluations_rollout_time_among_its_trials(tables, capsys):
     assert main(tables) == 0
-    found = records.load(tables[-1])
+    found = records.load(tables[-1])  # one evaluation: 4 trials of each method
+
+    def timed(timing, walls):
+        return [
+            replace(
+                r, timing=timing, trials=tuple(replace(t, wall_s=walls[r.method]) for t in r.trials)
+            )
+            for r in found
+        ]
+
+    walls = {"temporal_teacher": 1.0, "full": 3.0}  # the batch overlaps them: 16 s of wall times
     cells = [paper.Cell("table2", "plug_insertion", m, 0, 0, "missing") for m in METHODS]
-    cost = paper.estimate(cells, found, "smoke", trials=10)
-    per_method = {r.method: sorted(t.wall_s for t in r.trials) for r in found}
-    median = {m: (w[1] + w[2]) / 2 for m, w in per_method.items()}  # 4 trials each
-    assert cost["rollout_core_s"] == round(10 * sum(median.values()))
-    assert paper.estimate(cells, found, "small")["unknown"] == list(sorted(METHODS))
+    cost = paper.estimate(
+        cells, timed({"eval_s": 4.0, "workers": 2, "train_s": 120.0}, walls), "smoke", 10
+    )
+    assert (cost["rollout_core_s"], cost["training_core_s"]) == (10 * 0.5 + 10 * 1.5, 120)
+    untimed = paper.estimate(cells, timed(None, walls), "smoke", 10)  # wall times as an upper bound
+    assert (untimed["rollout_core_s"], untimed["training_core_s"]) == (40, None)
+    assert paper.estimate(cells, found, "small")["unknown"] == sorted(METHODS)
 
 
 def test_an_unknown_table_is_refused_by_name():
