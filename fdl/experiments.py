@@ -7,6 +7,8 @@ command chooses others.
 
 from __future__ import annotations
 
+from fdl.methods import METHODS, NAMES
+
 ABLATION_TASKS = (
     "usb_insertion",
     "whiteboard_wiping",
@@ -19,14 +21,5 @@ UNSEEN_TASKS = (
     "object_flipping",
     "bimanual_whiteboard_wiping",
 )  # Table V, `unseen` variants
-TABLE2_METHODS = (
-    "no_force_vla",
-    "forcevla",
-    "ta_vla",
-    "implicit_rdp",
-    "temporal_teacher",
-    "rtc",
-    "rtc_trained",
-    "a2c2",
-    "full",
-)  # Tables II and III: the paper's rows, RTC and the two rivals
+# Tables II and III: the methods table's rows of group main, in its (the paper's) order
+TABLE2_METHODS = tuple(name for name in NAMES if METHODS[name].group == "main")
