@@ -30,9 +30,8 @@ from pathlib import Path
 
 import torch
 
-ROOT = (
-    Path(__file__).resolve().parents[1]
-)  # the checkout (an editable install) holding requirements.lock
+# the checkout (an editable install) holding requirements.lock
+ROOT = Path(__file__).resolve().parents[1]
 LOCK_FILE = "requirements.lock"
 PACKAGES = ("torch", "mujoco", "numpy", "scipy", "lightning", "onnxruntime", "pyzmq")
 # the modules that cannot change a trial: the command line, provenance, records, reports, tables,

@@ -119,9 +119,8 @@ def unseen_study(
     """Table V: the methods trained on task.variant, evaluated on the unseen objects;
     evaluate()'s report."""
     ucfg = unseen_config(cfg)
-    tasks = check_tasks(
-        ucfg, list(tasks or UNSEEN_TASKS)
-    )  # each needs the unseen variant; fails before anything trains
+    # each needs the unseen variant; fails before anything trains
+    tasks = check_tasks(ucfg, list(tasks or UNSEEN_TASKS))
     out = study_dir(ucfg, "unseen", tasks) if out is None else out
     return evaluate(
         ucfg,

@@ -202,9 +202,8 @@ def _param(key: str, raw, source: str, leaves: dict) -> Param:
         raise SweepError(f"{where} in {source}: low ({low}) must be below high ({high})")
     if dist == "log_uniform" and low <= 0:
         raise SweepError(f"{where} in {source}: a log_uniform range needs low > 0, got {low}")
-    rule = rule_of(
-        key
-    )  # the schema's own rule of the key: a range leaving it could only give failed trials
+    # the schema's own rule of the key: a range leaving it could only give failed trials
+    rule = rule_of(key)
     for end in (low, high) if rule is not None else ():
         if (problem := rule.problem(end)) is not None:
             raise SweepError(
@@ -485,9 +484,8 @@ def open_study(
                 if stored.get(k) != about.get(k)
             ]
             old, new = stored.get("config", {}), about["config"]
-            changed += sorted(
-                k for k in set(old) & set(new) if old[k] != new[k]
-            )  # keys only one schema has: not compared
+            # keys only one schema has: not compared
+            changed += sorted(k for k in set(old) & set(new) if old[k] != new[k])
             if changed:
                 raise SweepError(
                     f"study {name!r} was created with different {changed}; use another study name "
@@ -765,9 +763,8 @@ def run_sweep(
         f"{max(todo, 0)} to run"
     )
     if todo > 0:
-        ensure(
-            upstream("stage3", base), base
-        )  # the shared stage-1/2 runs, once, before the first trial
+        # the shared stage-1/2 runs, once, before the first trial
+        ensure(upstream("stage3", base), base)
         objective = Objective(
             spec, [*overlays], [*overrides], base_variant=base.run.variant, log=log
         )

@@ -162,9 +162,8 @@ def stage_keys(stage: str) -> list[str]:
 def stage_module(stage: str, cfg: DictConfig, dm: DemoDataModule) -> L.LightningModule:
     """A fresh LightningModule of `stage` for the data of `dm` (set up)."""
     if stage == "stage1":
-        owner = network_package(
-            cfg.model.architecture
-        )  # a method's own stage-1 network, or the temporal teacher
+        # a method's own stage-1 network, or the temporal teacher
+        owner = network_package(cfg.model.architecture)
         module = TeacherModule if owner is None else owner.TrainingModule
         return module(
             cfg,

@@ -185,9 +185,8 @@ class CartesianImpedanceController:
         self._dof, self._qpos = as_slice(arm.dof), as_slice(arm.qpos)
         self._motors, self._fingers = as_slice(arm.motors), as_slice(arm.fingers)
         self._world_frame = arm.world_frame
-        self._lead_per_speed = (
-            self._kd_t / g.translational
-        )  # s: the target lead that drives the TCP at 1 m/s
+        # s: the target lead that drives the TCP at 1 m/s
+        self._lead_per_speed = self._kd_t / g.translational
         self._model: mujoco.MjModel | None = None
         self._fromto = np.zeros(6)  # mj_geomDistance's nearest points, geom1's then geom2's
 
@@ -266,9 +265,8 @@ class CartesianImpedanceController:
         if low[0] <= x <= high[0] and low[1] <= y <= high[1] and low[2] <= z <= high[2]:
             clamped = pos.copy()
         else:
-            clamped = np.minimum(
-                np.maximum(pos, self._workspace_low), self._workspace_high
-            )  # np.clip's values
+            # np.clip's values
+            clamped = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)
             self.report.workspace += 1
         step = clamped - self._target_pos
         max_step, max_rot_step = self._max_step, self._max_rot_step
@@ -367,9 +365,8 @@ class CartesianImpedanceController:
         op_inertia = linalg.inv(jac @ self.minv_jt + self._regularizer)  # Lambda
         null = self._eye - jac.T @ op_inertia @ self.minv_jt.T
         tau_null = null @ (g.nullspace_stiffness * (self._q_null - q) - g.nullspace_damping * qd)
-        data.ctrl[self._motors] = (
-            jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]
-        )  # MuJoCo clamps to the limits
+        # MuJoCo clamps to the limits
+        data.ctrl[self._motors] = jac.T @ wrench + tau_null + data.qfrc_bias[self._dof]
         opening = float(gripper)  # np.clip(gripper, 0, 1) for a finite opening
         opening = opening if opening > 0.0 else 0.0
         data.ctrl[self._fingers] = (opening if opening < 1.0 else 1.0) * panda.FINGER_TRAVEL

@@ -174,9 +174,8 @@ def read_info(directory: str | Path) -> DatasetInfo:
             f"{path} has format_version {raw.get('format_version')!r}, this reader reads "
             f"{FORMAT_VERSION}; collect the data again with this version of `fdl collect`"
         )
-    raw.setdefault(
-        "approach_guard", False
-    )  # headers from before the guard existed: collected without it
+    # headers from before the guard existed: collected without it
+    raw.setdefault("approach_guard", False)
     names = {f.name for f in dataclasses.fields(DatasetInfo)}
     missing, unknown = sorted(names - set(raw)), sorted(set(raw) - names)
     if missing or unknown:
@@ -286,9 +285,8 @@ def _frames_problem(
     return f"images/{camera} is {dtype} {tuple(shape)}, expected uint8 ({n_frames}, {hw}, 3)"
 
 
-DISK_MARGIN = (
-    64 * 1024 * 1024
-)  # bytes kept free beyond an episode's arrays (HDF5 metadata, other writers)
+# bytes kept free beyond an episode's arrays (HDF5 metadata, other writers)
+DISK_MARGIN = 64 * 1024 * 1024
 
 
 class DiskFullError(ValueError):
@@ -564,9 +562,8 @@ class Dataset:
         ] = []  # episode files with a problem of their own: re-recording them repairs the dataset
         for index, path in enumerate(self.episodes):
             try:
-                episode = self.load(
-                    index, images=False
-                )  # frame shapes are checked from the file's metadata
+                # frame shapes are checked from the file's metadata
+                episode = self.load(index, images=False)
             except ValueError as err:
                 problems.append(str(err))
                 continue

@@ -32,9 +32,8 @@ CONTROL_HZ = 100
 PHYSICS_HZ = 1000
 IMAGE_HZ = 30
 _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
-ROTATION_TOL = (
-    1e-4  # a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
-)
+# a commanded rotation's allowed error from orthonormality (float32 policies reach ~1e-6)
+ROTATION_TOL = 1e-4
 
 
 @dataclass(frozen=True)
@@ -54,9 +53,8 @@ class EnvConfig:
     settle_s: float = 0.15  # physics run with the controller holding the start pose before t = 0
 
 
-_PLAIN_ROTATIONS: set[bytes] = (
-    set()
-)  # rotation stacks (their bytes) that Command._plainly_valid accepted
+# rotation stacks (their bytes) that Command._plainly_valid accepted
+_PLAIN_ROTATIONS: set[bytes] = set()
 
 
 @dataclass

@@ -57,9 +57,8 @@ class RecorderConfig:
     optional time limit."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
-    hold_success_s: float = (
-        0.3  # keep recording this long after success so the settled state is recorded
-    )
+    # keep recording this long after success so the settled state is recorded
+    hold_success_s: float = 0.3
     time_limit_s: float | None = None  # None: the task's own time limit
 
     @classmethod
@@ -264,9 +263,8 @@ def dataset_info(
     task: str, variant: str, seed: int, keep_failed: bool, blind: bool, config: RecorderConfig
 ) -> DatasetInfo:
     """The header a collection with these settings writes (cameras and arms from the task's env)."""
-    env = make_env(
-        task, variant=variant, cameras=True, config=config.env
-    )  # compiles the model; renders nothing
+    # compiles the model; renders nothing
+    env = make_env(task, variant=variant, cameras=True, config=config.env)
     try:
         cam = config.env.cameras
         return DatasetInfo(

@@ -198,9 +198,8 @@ class ContactForceLowPass:
         self.reset()
 
     def reset(self) -> None:
-        self._z = np.zeros(
-            (2, self.n_arms, 3)
-        )  # direct form II transposed state per arm and component
+        # direct form II transposed state per arm and component
+        self._z = np.zeros((2, self.n_arms, 3))
 
     def update(self, wrench) -> np.ndarray:
         """Filter one sample (A, 6) [f; tau] in N and N*m; returns the filtered force

@@ -92,9 +92,8 @@ class FakePolicy:
         if self.corrupt == "nan":
             chunk[:, 2] = math.nan
         elif self.corrupt == "state":
-            pos = (
-                pos - 2.0
-            )  # 2 m below: the chunk would be executed from a state the robot is not in
+            # 2 m below: the chunk would be executed from a state the robot is not in
+            pos = pos - 2.0
         return Reference(
             chunk, pos, rot, float(t), Prefix(tokens, torch.ones(1, 2, dtype=torch.bool))
         )
@@ -156,9 +155,8 @@ class FakeRobot:
 
     def frames(self):
         stamp, n = self._reading()
-        frame = math.floor(
-            n * 30 / 100
-        )  # the latest camera frame k (due at tick ceil(k * 100 / 30)) at tick n
+        # the latest camera frame k (due at tick ceil(k * 100 / 30)) at tick n
+        frame = math.floor(n * 30 / 100)
         frame_stamp = stamp + (math.ceil(frame * 100 / 30 - 1e-9) - n) * self.period
         return Frames(frame_stamp, {"external": np.full((4, 4, 3), frame % 251, np.uint8)})
 

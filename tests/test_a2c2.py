@@ -40,9 +40,8 @@ def test_the_head_never_reads_the_wrench_in_either_path(n_arms):
     torch.testing.assert_close(fused(**x)[0], student(**x)[0], rtol=1e-5, atol=1e-5)
     seeing = CorrectionStudent(StudentConfig(heads="single"), n_arms=n_arms, d_prefix=32).eval()
     seeing.load_state_dict(student.state_dict())
-    assert not torch.equal(
-        seeing(**x)[0], seeing(**other)[0]
-    )  # the same weights with the force token do read it
+    # the same weights with the force token do read it
+    assert not torch.equal(seeing(**x)[0], seeing(**other)[0])
 
 
 def test_a_blind_head_needs_the_single_head():
@@ -58,9 +57,8 @@ def test_its_reference_is_the_executed_chunk_and_its_target_the_demonstrated_res
     assert (
         s["reference"] - base["reference"]
     ).abs().max() > 1e-3  # the conditioned chunk, not the agnostic one
-    torch.testing.assert_close(
-        s["cond"], base["cond"], atol=1e-5, rtol=0
-    )  # the same schedule and queries
+    # the same schedule and queries
+    torch.testing.assert_close(s["cond"], base["cond"], atol=1e-5, rtol=0)
     # the summed target a2c2's one head learns is the demonstrated command's residual from the
     # executed chunk: P(demo(t_j), relative to S_t) + Gamma - P(A_k(t_j)), on the steps the
     # demonstration covers

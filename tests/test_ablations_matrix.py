@@ -180,9 +180,8 @@ def test_dry_run_prints_the_matrix_and_ends_with_the_variant_names(tmp_path, cap
         assert name in heads, name
         assert summary["kinds"][name] in heads[name]
     assert any("stage3" in line and "single_head" in line and "train" in line for line in lines)
-    assert (
-        not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()
-    )  # trains and writes nothing
+    # trains and writes nothing
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()
 
 
 @pytest.fixture
@@ -404,9 +403,8 @@ def test_latency_study_runs_its_methods_over_the_latency_grid(tmp_path, fake_eva
     assert call["latency_trials"] == 2
     assert Path(call["out"]).parent == tmp_path / "runs" / "studies" / "latency"
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["study"] == "latency"
-    assert (
-        main(["study", "latency", "smoke", "--latencies", "-0.1"]) == 2
-    )  # a clear error, nothing run
+    # a clear error, nothing run
+    assert main(["study", "latency", "smoke", "--latencies", "-0.1"]) == 2
 
 
 def test_unseen_study_trains_on_the_default_objects_and_evaluates_on_the_unseen_ones(

@@ -210,9 +210,8 @@ def test_a_reference_is_used_exactly_its_latency_after_its_frame_tick(additional
             assert not [f for f in env.frame_ticks if ready_prev - 1e-9 <= f / 100 < t_k - 1e-9]
         first = first_tick_of(trace, k)
         if first is not None:
-            assert first == math.ceil(
-                (t_k + latency) * 100 - 1e-6
-            )  # usable exactly `latency` later, not before
+            # usable exactly `latency` later, not before
+            assert first == math.ceil((t_k + latency) * 100 - 1e-6)
     # nothing but holding before the first reference is ready
     ready0 = math.ceil(latency * 100 - 1e-6)
     assert (trace["source"][:ready0] == SOURCES.index("hold")).all()
@@ -232,9 +231,8 @@ def test_student_results_are_used_from_the_tick_after_their_query():
     result = run_episode(env, policy, AgentConfig(student_latency_s=0.0024), seed=0, trace=True)
     trace = result.trace
     src = trace["source"]
-    assert src[19] == SOURCES.index(
-        "reference"
-    )  # t = 0.19: the reference is ready, no student result yet
+    # t = 0.19: the reference is ready, no student result yet
+    assert src[19] == SOURCES.index("reference")
     assert (src[20:] == SOURCES.index("student")).all()
     assert (
         trace["query_id"][20:] == np.arange(len(src) - 20)
@@ -248,9 +246,8 @@ def test_student_results_are_used_from_the_tick_after_their_query():
         seed=0,
         trace=True,
     )
-    assert result.student_queries == len(
-        range(20, 50, 2)
-    )  # even ticks once a reference is ready (t >= 0.19)
+    # even ticks once a reference is ready (t >= 0.19)
+    assert result.student_queries == len(range(20, 50, 2))
     # a student slower than a tick: its result arrives later
     slow = run_episode(
         FakeEnv(time_limit=0.5),
@@ -304,9 +301,8 @@ def test_every_method_has_a_config_and_a_stage(tmp_path):
         and METHODS["temporal_teacher"].deploys == "stage1"
     )
     zero = method_config(cfg, "zero_wrench_query")
-    assert runs.run_dir(zero, "stage1") == runs.run_dir(
-        cfg, "stage1"
-    )  # the full family's stage-1 teacher
+    # the full family's stage-1 teacher
+    assert runs.run_dir(zero, "stage1") == runs.run_dir(cfg, "stage1")
     with pytest.raises(ConfigError, match="base config"):
         method_config(compose(["smoke", "ablations/single_head"]), "full")
 
@@ -352,9 +348,8 @@ def test_a_real_rollout_on_the_smoke_profile():
     assert result.peak_true_force_n == pytest.approx(
         np.linalg.norm(trace["true_wrench"][..., :3], axis=-1).max()
     )
-    assert (
-        result.student_wrench_input_max_n > 0.0 and result.teacher_wrench_input_max_n is None
-    )  # agnostic teacher
+    # agnostic teacher
+    assert result.student_wrench_input_max_n > 0.0 and result.teacher_wrench_input_max_n is None
     # the same seed replays the same episode
     env = make_env(
         cfg.task.name, cameras=True, config=RecorderConfig.with_image_size(cfg.data.image_size).env
@@ -395,9 +390,8 @@ def test_measured_zero_inputs_at_deployment_are_the_normalized_physical_zero():
         cfg, "zeroed_correction_input", mode="zero_wrench", student_input="zeroed"
     )
     norm = policy.normalizer
-    norm.wrench_mean.copy_(
-        torch.tensor([1.5, -2.0, 3.0, 0.1, -0.2, 0.05])
-    )  # the normalized 0 would read this
+    # the normalized 0 would read this
+    norm.wrench_mean.copy_(torch.tensor([1.5, -2.0, 3.0, 0.1, -0.2, 0.05]))
     seen = _spy(policy)
     result = rollout(policy)
     zero = norm.normalize_wrenches(torch.zeros(6))
@@ -444,9 +438,8 @@ def test_the_shuffled_input_is_another_episodes_real_wrench_deterministic_per_se
         received = norm.unnormalize_wrenches(force[0]).numpy()
         values, valid = replay.history(time_s)
         assert mask.all() and valid.all()
-        np.testing.assert_allclose(
-            received, values, rtol=1e-5, atol=1e-4
-        )  # the donor's real history at s(t)
+        # the donor's real history at s(t)
+        np.testing.assert_allclose(received, values, rtol=1e-5, atol=1e-4)
         assert np.abs(received - own.raw(time_s)[0]).max() > 0.05  # not the trial's own history
     assert result.student_wrench_input_max_n > 0.1 and result.teacher_wrench_input_max_n is None
 
@@ -471,12 +464,10 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
         cfg.data.control_hz,
         student=base.student,
     )
-    assert (
-        policy.executor.config.trained_max_age_s == 0.25
-    )  # the student's record bounds the executor
-    base.student.cache_age = age_summary(
-        [0.0, 0.0]
-    )  # no_schedule_replay: trained on fresh references only
+    # the student's record bounds the executor
+    assert policy.executor.config.trained_max_age_s == 0.25
+    # no_schedule_replay: trained on fresh references only
+    base.student.cache_age = age_summary([0.0, 0.0])
     fresh = Policy(
         "no_schedule_replay",
         base.teacher,
@@ -492,9 +483,8 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
     result = rollout(policy, time_limit_s=0.8)
     source, ages = result.trace["source"], result.correction_cache_ages_s
     assert len(ages) == int((source == SOURCES.index("student")).sum()) > 0
-    assert (
-        ages.min() >= 0.19 - 1e-9
-    )  # a reference is used from its ready time, 0.19 s after its frame
+    # a reference is used from its ready time, 0.19 s after its frame
+    assert ages.min() >= 0.19 - 1e-9
     beyond = int((ages > 0.25 + 1e-6).sum())
     assert result.corrections_beyond_range == beyond
     if rule == "extrapolate":
@@ -510,14 +500,12 @@ def test_a_rollout_records_the_cache_ages_and_counts_the_corrections_beyond_the_
 def test_teacher_period_ticks():
     from fdl.deploy.loop import teacher_period_ticks
 
-    assert (
-        teacher_period_ticks(AgentConfig()) == 20
-    )  # 0.19 s latency, 30 Hz frames: a query every 0.2 s
+    # 0.19 s latency, 30 Hz frames: a query every 0.2 s
+    assert teacher_period_ticks(AgentConfig()) == 20
     assert teacher_period_ticks(AgentConfig(latency_jitter_s=0.01)) == 1
     assert teacher_period_ticks(AgentConfig(additional_latency_s=0.01)) == 20
-    assert (
-        teacher_period_ticks(AgentConfig(additional_latency_s=0.05)) == 1
-    )  # 0.24 s: the gaps alternate
+    # 0.24 s: the gaps alternate
+    assert teacher_period_ticks(AgentConfig(additional_latency_s=0.05)) == 1
 
 
 def _lockstep_setup(method, mode, kwargs):
@@ -647,9 +635,8 @@ def test_on_demand_frames_are_the_frames_the_env_draws():
                     stale = b["images"]
             a, b = eager.step(hold), lazy.step(hold)
         assert frame_ticks == [0, 4, 7, 10, 14, 17, 20, 24]
-        assert len(renders) == sum(
-            t % 2 == 0 for t in frame_ticks
-        )  # only the frames read were drawn
+        # only the frames read were drawn
+        assert len(renders) == sum(t % 2 == 0 for t in frame_ticks)
         with pytest.raises(RuntimeError, match="before the env steps"):
             stale["external"]
     finally:

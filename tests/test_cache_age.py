@@ -113,8 +113,7 @@ def test_the_report_compares_every_study_point_with_the_training_ages(tmp_path):
     json.dumps(report)
     path = plots.plot_cache_age(report, tmp_path / "plots" / "cache_age.png")
     assert path.is_file() and path.stat().st_size > 1000
-    unknown = cache_age_report(
-        trials, {("full", "usb_insertion"): None}
-    )  # a checkpoint without the record
+    # a checkpoint without the record
+    unknown = cache_age_report(trials, {("full", "usb_insertion"): None})
     assert unknown["groups"][0]["points"][1]["fraction"]["above"] is None
     assert plots.plot_cache_age(unknown, tmp_path / "unknown.png").is_file()

@@ -16,12 +16,10 @@ from fdl.cli import main
 from sim.dataset import Dataset, episode_path, read_info
 from sim.recorder import RecorderConfig, collect
 
-SHORT = RecorderConfig.with_image_size(
-    16, time_limit_s=0.3
-)  # keep_failed runs: 0.3 s episodes, all failures
-LIMITED = RecorderConfig.with_image_size(
-    16, time_limit_s=5.0
-)  # the usb expert finishes some seeds, not all
+# keep_failed runs: 0.3 s episodes, all failures
+SHORT = RecorderConfig.with_image_size(16, time_limit_s=0.3)
+# the usb expert finishes some seeds, not all
+LIMITED = RecorderConfig.with_image_size(16, time_limit_s=5.0)
 
 
 def _last_json(capsys) -> object:
@@ -76,9 +74,8 @@ def test_rerun_adds_only_the_missing_episodes(collected, tmp_path, capsys):
     assert _last_json(capsys)["episodes"] == 3
     dataset = Dataset(out)
     assert dataset.seeds[:2] == seeds and len(dataset.seeds) == 3 and dataset.seeds[2] > seeds[1]
-    assert all(
-        p.stat().st_mtime_ns == before[p.name] for p in dataset.episodes[:2]
-    )  # not rewritten
+    # not rewritten
+    assert all(p.stat().st_mtime_ns == before[p.name] for p in dataset.episodes[:2])
     assert _collect_cli(out, "--episodes", "3") == 0  # nothing left to do
     assert _last_json(capsys)["sim_seconds"] == 0 and Dataset(out).seeds == dataset.seeds
     dataset.validate()
@@ -117,15 +114,13 @@ def test_a_crash_mid_collection_leaves_whole_episodes_and_a_rerun_completes(tmp_
     monkeypatch.undo()
     assert Dataset(tmp_path).seeds == [0] and not episode_path(tmp_path, 1).exists()
     first = episode_path(tmp_path, 0).stat().st_mtime_ns
-    (tmp_path / "episode_000001.h5.partial").write_bytes(
-        b"left by a kill"
-    )  # what a SIGKILL leaves behind
+    # what a SIGKILL leaves behind
+    (tmp_path / "episode_000001.h5.partial").write_bytes(b"left by a kill")
     summary = collect("usb_insertion", 3, tmp_path, keep_failed=True, progress=False, config=SHORT)
     assert Dataset(tmp_path).seeds == [0, 1, 2] and not list(tmp_path.glob("*.partial"))
     assert episode_path(tmp_path, 0).stat().st_mtime_ns == first
-    assert (
-        summary["episodes"] == 3 and summary["success_rate"] == 0.0
-    )  # failures kept, none successful
+    # failures kept, none successful
+    assert summary["episodes"] == 3 and summary["success_rate"] == 0.0
     Dataset(tmp_path).validate()
 
 
@@ -254,9 +249,8 @@ def test_inspect_an_episode_out_of_range_is_an_error_with_the_valid_range(
             ), err
             assert out == ""  # checked before the summary
     assert not png.exists()
-    assert (
-        main(["inspect", str(collected), "--episode", "1"]) == 0
-    )  # in range, no plot: the summary only
+    # in range, no plot: the summary only
+    assert main(["inspect", str(collected), "--episode", "1"]) == 0
     assert "episodes   2" in capsys.readouterr().out
 
 

@@ -77,9 +77,8 @@ def test_base_yaml_states_exactly_the_schema_defaults():
         "external",
         "a0_wrist",
     ]
-    composed["data"]["cameras"] = (
-        None  # null in the schema: the task's cameras, filled in by compose
-    )
+    # null in the schema: the task's cameras, filled in by compose
+    composed["data"]["cameras"] = None
     assert composed == schema
 
 

@@ -75,9 +75,8 @@ def test_commanded_force_limit_caps_the_contact_force():
     env = sim.make_env("usb_insertion", cameras=False, config=EnvConfig(limits=limits))
     env.reset(seed=0)
     _hold(env, np.array([0.35, 0.25, 0.08]), DOWN, 1.0)
-    obs = _hold(
-        env, np.array([0.35, 0.25, -0.02]), DOWN, 1.5
-    )  # held at the task floor, 1.5 cm deep: 12 N unclipped
+    # held at the task floor, 1.5 cm deep: 12 N unclipped
+    obs = _hold(env, np.array([0.35, 0.25, -0.02]), DOWN, 1.5)
     true_force = env.true_contact_wrench()[0, :3]
     assert env.safety_report()[0]["force"] > 0
     assert np.linalg.norm(true_force) < limits.max_force * 1.1

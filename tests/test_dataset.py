@@ -236,9 +236,8 @@ def test_partial_files_are_not_episodes(root, episode):
 
 
 def test_the_header_records_the_collections_approach_guard_and_a_consumer_can_require_it(root):
-    assert (
-        json.loads((root / HEADER).read_text())["approach_guard"] is True
-    )  # the controller's default
+    # the controller's default
+    assert json.loads((root / HEADER).read_text())["approach_guard"] is True
     Dataset(root).validate(Expected(approach_guard=True))
     with pytest.raises(ValueError, match="approach_guard is True, required False"):
         Dataset(root).validate(Expected(approach_guard=False))

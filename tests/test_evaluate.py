@@ -125,12 +125,10 @@ def test_summaries_report_the_true_peak_and_the_input_audit():
         trial("temporal_teacher", seed=0, teacher_input=9.0),
     ]
     s = summarize(trials[:3])
-    assert s["peak_true_force_n"]["mean"] == pytest.approx(
-        24.0
-    )  # over the successful trials, like peak_force_n
-    assert (
-        s["student_wrench_input_max_n"] == 7.25 and s["teacher_wrench_input_max_n"] is None
-    )  # over all trials
+    # over the successful trials, like peak_force_n
+    assert s["peak_true_force_n"]["mean"] == pytest.approx(24.0)
+    # over all trials
+    assert s["student_wrench_input_max_n"] == 7.25 and s["teacher_wrench_input_max_n"] is None
     report = {
         "summaries": {
             m: {"usb_insertion": summarize([t for t in trials if t.method == m])}
@@ -249,9 +247,8 @@ def test_success_intervals_never_collapse_and_paired_comparisons_are_corrected_a
         diffs["reference_only"]["usb_insertion"],
         diffs["temporal_teacher"]["usb_insertion"],
     )
-    assert (
-        worst["estimate"] == -1.0 and worst["low"] < worst["high"] < -0.75
-    )  # wide even at 0 against n
+    # wide even at 0 against n
+    assert worst["estimate"] == -1.0 and worst["low"] < worst["high"] < -0.75
     assert worst["only_reference"] == 20 and worst["p"] == pytest.approx(2 * 0.5**20)
     assert worst["unpaired"] == 1  # seed 99: full only, counted
     # Holm over the family of two: the smaller p doubled, the larger one at least as large as that
@@ -544,9 +541,8 @@ def test_the_test_and_validation_seeds_and_the_demonstration_seeds_are_disjoint(
         }
         for split in SPLIT_OFFSETS
     }
-    assert (
-        len(splits["test"]) == len(splits["validation"]) == 1000 * len(TASKS)
-    )  # no collision between tasks
+    # no collision between tasks
+    assert len(splits["test"]) == len(splits["validation"]) == 1000 * len(TASKS)
     assert (
         not splits["test"] & splits["validation"]
         and not (splits["test"] | splits["validation"]) & demos
@@ -568,13 +564,11 @@ def test_peak_force_is_compared_over_the_seeds_both_methods_succeed_in():
     never = [trial("reference_only", seed=s, success=False) for s in range(20)]
     diffs = statistics.paired_peak_force_differences(full + harder + never, "full", n_boot=500)
     entry = diffs["temporal_teacher"]["usb_insertion"]
-    assert (
-        entry["n"] == 8 and entry["unpaired"] == 12
-    )  # even seeds below 16 pair; the other 12 are counted
+    # even seeds below 16 pair; the other 12 are counted
+    assert entry["n"] == 8 and entry["unpaired"] == 12
     assert entry["estimate"] == pytest.approx(np.mean([2.0 + 0.01 * s for s in range(0, 16, 2)]))
-    assert (
-        entry["low"] > 1.9 and entry["p"] < 0.01 and entry["p_holm"] == entry["p"]
-    )  # a family of one
+    # a family of one
+    assert entry["low"] > 1.9 and entry["p"] < 0.01 and entry["p_holm"] == entry["p"]
     assert diffs["reference_only"]["usb_insertion"] == {"n": 0, "unpaired": 20, "confidence": 0.95}
     rows = _table_rows(tables.paired_table(diffs, "peak_force"))
     assert (

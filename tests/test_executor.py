@@ -146,9 +146,8 @@ def test_a_valid_step_is_held_until_its_next_timestamp_then_the_next_step_runs()
     d_force = torch.zeros(K, 9, dtype=torch.float64)
     d_force[:, 0] = 0.001 * torch.arange(1, K + 1, dtype=torch.float64)  # step j pushes x by j mm
     assert ex.complete_student_query(q.id, (d_force, torch.zeros_like(d_force)), 0.1)
-    ticks = (
-        0.1 + np.arange(0, 17) / 100.0
-    )  # 100 Hz control ticks covering all 5 steps (0.1 .. 0.26)
+    # 100 Hz control ticks covering all 5 steps (0.1 .. 0.26)
+    ticks = 0.1 + np.arange(0, 17) / 100.0
     held = {}
     for t in ticks:
         cmd = ex.command(t)
@@ -170,9 +169,8 @@ def test_steps_before_a_late_result_are_skipped_and_a_result_ready_after_expiry_
     late = ex.start_student_query(0.2)
     ex.complete_student_query(late.id, corrections(0.1), 0.27)  # ready during step 3
     too_late = ex.start_student_query(0.21)
-    ex.complete_student_query(
-        too_late.id, corrections(0.2), 0.21 + K / F_A + 0.01
-    )  # ready after its expiry
+    # ready after its expiry
+    ex.complete_student_query(too_late.id, corrections(0.2), 0.21 + K / F_A + 0.01)
     assert ex.command(0.269).source == "reference"
     first = ex.command(0.27)
     assert (first.query_id, first.step) == (
@@ -201,9 +199,8 @@ def test_a_query_stays_paired_with_its_reference_across_a_reference_update():
     assert qa.reference.id == id0
     step_times = torch.from_numpy(0.38 + np.arange(K) / F_A)
     want_ref = interpolate_chunk(r0.chunk, 0.0, step_times, F_A)[:, pose_indices(1)].float()
-    torch.testing.assert_close(
-        qa.inputs["reference"], want_ref[None]
-    )  # the student sees R0 at t_1..t_K
+    # the student sees R0 at t_1..t_K
+    torch.testing.assert_close(qa.inputs["reference"], want_ref[None])
     torch.testing.assert_close(
         qa.inputs["timing"],
         torch.from_numpy(np.asarray(timing_features(0.38, 0.0, F_A))).float()[None],
@@ -216,9 +213,8 @@ def test_a_query_stays_paired_with_its_reference_across_a_reference_update():
     torch.testing.assert_close(
         cmd.pos[0], torch.tensor([0.3 + x0 + 0.02, 0.02, 0.42], dtype=torch.float64)
     )
-    torch.testing.assert_close(
-        cmd.rot[0], r0.state_rot[0]
-    )  # converted with S_k0's rotation, not S_k1's
+    # converted with S_k0's rotation, not S_k1's
+    torch.testing.assert_close(cmd.rot[0], r0.state_rot[0])
 
     qb = ex.start_student_query(0.40)  # started after R1 became ready: adopts it
     assert qb.reference.id == id1
@@ -273,9 +269,8 @@ def test_clock_and_input_errors_are_loud():
         ex.complete_student_query(q.id, (torch.zeros(K, 10), torch.zeros(K, 9)), 0.3)
     with pytest.raises(ValueError, match="NaN"):
         ex.complete_student_query(q.id, (torch.full((K, 9), math.nan), torch.zeros(K, 9)), 0.3)
-    assert ex.complete_student_query(
-        q.id, (torch.zeros(1, K, 9), torch.zeros(1, K, 9)), 0.3
-    )  # batch 1 accepted
+    # batch 1 accepted
+    assert ex.complete_student_query(q.id, (torch.zeros(1, K, 9), torch.zeros(1, K, 9)), 0.3)
     with pytest.raises(ValueError, match="already completed"):
         ex.complete_student_query(q.id, corrections(), 0.3)
     bad = reference(0.3)
@@ -481,9 +476,8 @@ def test_correction_clip_bounds_translation_and_rotation_per_arm_in_physical_uni
     r = (raw_r - norm.action_mean.double()[pose]) / norm.action_std.double()[pose]
     g = torch.Generator().manual_seed(0)
     c = torch.zeros(18, dtype=torch.float64)
-    c[:9] = (
-        torch.randn(9, generator=g, dtype=torch.float64) * 1e3
-    )  # arm 1: huge translation and rotation
+    # arm 1: huge translation and rotation
+    c[:9] = torch.randn(9, generator=g, dtype=torch.float64) * 1e3
     c[9:12] = 0.01  # arm 2: 0.5 mm in each axis, no rotation: untouched
     mm, deg = clip.magnitude(c, r)
     assert mm[0] > 1e3 and deg[0] > 45.0 and deg[1] == 0.0
@@ -530,17 +524,14 @@ def test_correction_variants_compose_the_enabled_corrections(variant, force, del
     q = ex.start_student_query(0.2)
     ex.complete_student_query(q.id, corrections(0.04, 0.01), 0.2)  # a few mm: within every bound
     cmd = ex.command(0.2)
-    want_pos, want_rot, want_grip = expected_reference_command(
-        ref, 0.2, norm
-    )  # t_1 = 0.2: A_ref(t_1)
+    # t_1 = 0.2: A_ref(t_1)
+    want_pos, want_rot, want_grip = expected_reference_command(ref, 0.2, norm)
     shift = (0.04 if force else 0.0) + (0.01 if delay else 0.0)
-    torch.testing.assert_close(
-        cmd.pos, want_pos + shift * std[:3]
-    )  # normalized units times the std
+    # normalized units times the std
+    torch.testing.assert_close(cmd.pos, want_pos + shift * std[:3])
     torch.testing.assert_close(cmd.rot, want_rot)
-    torch.testing.assert_close(
-        cmd.gripper, want_grip
-    )  # the gripper always comes from the reference
+    # the gripper always comes from the reference
+    torch.testing.assert_close(cmd.gripper, want_grip)
 
 
 @pytest.mark.parametrize(
@@ -742,18 +733,16 @@ def test_a_perfect_student_reproduces_the_conditioned_teacher_at_s_k(n_arms, cas
         n_arms, r_k, r_t, cond_rotation=case == "same_rotation_rotational_force"
     )
     raw_cond = cond * norm.action_std.double() + norm.action_mean.double()
-    want_pos, want_rot, _ = to_absolute(
-        pos_t, rot_t, raw_cond, n_arms
-    )  # cond_j made absolute from S_t
+    # cond_j made absolute from S_t
+    want_pos, want_rot, _ = to_absolute(pos_t, rot_t, raw_cond, n_arms)
     grip = (ref_interp * norm.action_std.double() + norm.action_mean.double())[
         :, [i * PER_ARM + 9 for i in range(n_arms)]
     ]
     for j, cmd in enumerate(commands):
         torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-5)
         torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-5)
-        torch.testing.assert_close(
-            cmd.gripper, grip[j], rtol=0, atol=1e-9
-        )  # gripper from A_ref(t_j)
+        # gripper from A_ref(t_j)
+        torch.testing.assert_close(cmd.gripper, grip[j], rtol=0, atol=1e-9)
 
 
 def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
@@ -780,9 +769,8 @@ def test_a_perfect_student_executes_p_cond_plus_gamma_in_general():
     for j, cmd in enumerate(commands):
         torch.testing.assert_close(cmd.pos, want_pos[j], rtol=0, atol=1e-9)
         torch.testing.assert_close(cmd.rot, want_rot[j], rtol=0, atol=1e-9)
-        torch.testing.assert_close(
-            cmd.pos, exact_pos[j], rtol=0, atol=1e-9
-        )  # translation: exact anyway
+        # translation: exact anyway
+        torch.testing.assert_close(cmd.pos, exact_pos[j], rtol=0, atol=1e-9)
 
 
 # --- stale references: queries older than the student's trained cache ages ------------------------
@@ -822,9 +810,8 @@ def test_every_rule_flags_the_queries_beyond_the_trained_ages_alike(rule):
         assert q.cache_age_s == pytest.approx(t_s - (0.0 if t_s < 0.6 - 1e-9 else 0.4))
         assert q.beyond_range == _beyond(t_s), t_s
     for t, cmd in commands.items():
-        active = round(
-            t - 0.01, 2
-        )  # the query of the previous tick commands (ready 2.4 ms after its start)
+        # the query of the previous tick commands (ready 2.4 ms after its start)
+        active = round(t - 0.01, 2)
         if t == 0.19:
             assert cmd.source == "reference" and cmd.cache_age_s is None and not cmd.beyond_range
             continue
@@ -858,9 +845,8 @@ def test_clamp_feeds_the_trained_max_age_with_the_true_phase_and_executes_the_co
         age, phase = (float(x) for x in q.inputs["timing"][0])
         true = timing_features(np.float64(t_s), np.float64(t_s - q.cache_age_s), F_A)
         assert age == pytest.approx(TRAINED_MAX if q.beyond_range else q.cache_age_s, abs=1e-6)
-        assert phase == pytest.approx(
-            float(true[1]), abs=1e-6
-        )  # where t_j falls between chunk steps
+        # where t_j falls between chunk steps
+        assert phase == pytest.approx(float(true[1]), abs=1e-6)
     for t, cmd in commands.items():  # a perfect-in-range student: the same commands as extrapolate
         assert cmd.source == extrapolated[t].source and torch.equal(cmd.pos, extrapolated[t].pos)
 
@@ -871,9 +857,8 @@ def test_reference_alone_executes_the_latest_reference_alone_for_beyond_range_re
     for t, cmd in commands.items():
         if cmd.beyond_range:
             assert cmd.source == "reference" and cmd.query_id is None and cmd.composition is None
-            latest = (
-                reference(0.0, pos=R0_POS) if t < 0.6 else reference(0.4, pos=R1_POS)
-            )  # R1 ready at 0.6
+            # R1 ready at 0.6
+            latest = reference(0.0, pos=R0_POS) if t < 0.6 else reference(0.4, pos=R1_POS)
             pos, rot, _ = expected_reference_command(latest, t, norm)
             torch.testing.assert_close(cmd.pos, pos)
             torch.testing.assert_close(cmd.rot, rot)
@@ -882,9 +867,8 @@ def test_reference_alone_executes_the_latest_reference_alone_for_beyond_range_re
     assert [t for t, c in commands.items() if c.beyond_range] == [
         round(0.32 + i / 100, 2) for i in range(29)
     ]
-    assert (
-        commands[0.61].source == "student" and commands[0.61].reference_id == 1
-    )  # R1 brings the ages back
+    # R1 brings the ages back
+    assert commands[0.61].source == "student" and commands[0.61].reference_id == 1
 
 
 def test_hold_repeats_the_last_command_while_the_active_result_is_beyond_range():

@@ -64,9 +64,8 @@ def test_interpolation_and_target_identities():
     assert torch.allclose(
         x, tau[:, None, None] * eps + (1 - tau[:, None, None]) * actions, atol=1e-15
     )
-    assert torch.allclose(
-        x, actions + tau[:, None, None] * u, atol=1e-14
-    )  # straight path, velocity u
+    # straight path, velocity u
+    assert torch.allclose(x, actions + tau[:, None, None] * u, atol=1e-14)
     x2 = noisy_actions(actions, eps, tau + 0.01)
     assert torch.allclose((x2 - x) / 0.01, u, atol=1e-10)
 
@@ -121,8 +120,7 @@ def test_flow_loss_is_seeded_and_agnostic_mode_never_reads_the_force():
     b = flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(5))
     assert torch.equal(a, b) and math.isfinite(a.detach().item())
     batch["force"] = torch.full_like(batch["force"], float("nan"))
-    flow_loss(
-        teacher, batch, "agnostic", torch.Generator().manual_seed(5)
-    )  # force unused: no error
+    # force unused: no error
+    flow_loss(teacher, batch, "agnostic", torch.Generator().manual_seed(5))
     with pytest.raises(ValueError, match="NaN"):
         flow_loss(teacher, batch, "conditioned", torch.Generator().manual_seed(5))

@@ -105,9 +105,8 @@ def test_windows_land_in_their_bins_and_batching_does_not_change_the_report():
                 per_window[probe][metric][free].double().mean().item(), rel=1e-6
             )
             assert stats["mean"] > 0  # this teacher reads the wrench: both probes move the chunk
-    again = analyze(
-        teacher, split(batch, 3), seed=3
-    )  # eps follow the window order, not the batches
+    # eps follow the window order, not the batches
+    again = analyze(teacher, split(batch, 3), seed=3)
     for probe in PROBES:
         for name in (*BINS, "all"):
             for metric in METRICS:
@@ -117,9 +116,8 @@ def test_windows_land_in_their_bins_and_batching_does_not_change_the_report():
                 )
                 assert a == pytest.approx(b, rel=1e-4, abs=1e-9)
     table = markdown_table(report)
-    assert (
-        table.count("\n| ") == len(BINS) + 2
-    )  # after the header: one row per bin, "contact" and "all"
+    # after the header: one row per bin, "contact" and "all"
+    assert table.count("\n| ") == len(BINS) + 2
 
 
 def test_sensitivity_is_zero_without_a_force_input():

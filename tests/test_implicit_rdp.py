@@ -86,9 +86,8 @@ def test_a_step_is_independent_of_the_force_after_it_bit_for_bit(n_arms):
         assert torch.equal(v[:, : s + 1], velocity[:, : s + 1]) and torch.equal(
             c[:, : s + 1], chunk[:, : s + 1]
         ), s
-        assert not torch.allclose(c[:, s + 1 :], chunk[:, s + 1 :]), (
-            s
-        )  # the later steps do read that force
+        # the later steps do read that force
+        assert not torch.allclose(c[:, s + 1 :], chunk[:, s + 1 :]), s
     # an action step does not read the later noisy actions either (causal action tokens)
     noisy = eps.clone()
     noisy[:, 4:] += 1.0
@@ -129,9 +128,8 @@ def test_the_training_stream_is_the_recorded_wrench_over_the_chunks_window(episo
     assert values.shape == (3, stream.length, 6) and mask.shape == (3, stream.length)
     times, wrench = episode["wrench/time"], episode["wrench/estimated"][:, 0]
     grid = stream.grid(t)
-    assert (
-        not mask[0, : stream.history_samples].any() and mask[0, stream.history_samples :].all()
-    )  # left padding
+    # left padding
+    assert not mask[0, : stream.history_samples].any() and mask[0, stream.history_samples :].all()
     inside = np.flatnonzero(grid[1] <= times[-1])
     for i in inside[
         ::17
@@ -139,9 +137,8 @@ def test_the_training_stream_is_the_recorded_wrench_over_the_chunks_window(episo
         np.testing.assert_allclose(
             values[1, i], wrench[np.searchsorted(times, grid[1, i] + 1e-6) - 1], rtol=1e-6
         )
-    np.testing.assert_allclose(
-        values[2, -1], wrench[-1], rtol=1e-6
-    )  # past the episode: the last sample held
+    # past the episode: the last sample held
+    np.testing.assert_allclose(values[2, -1], wrench[-1], rtol=1e-6)
 
 
 def test_virtual_targets_explain_the_commanded_pose_in_contact(episode):
@@ -185,9 +182,8 @@ def test_virtual_targets_explain_the_commanded_pose_in_contact(episode):
         - pos0[0]
     )
     np.testing.assert_allclose(x[:, :3], measured, atol=1e-6)
-    assert (
-        gains.translational == compose([]).model.implicit_rdp.stiffness_translation
-    )  # the config's K is the controller's
+    # the config's K is the controller's
+    assert gains.translational == compose([]).model.implicit_rdp.stiffness_translation
     assert gains.rotational == compose([]).model.implicit_rdp.stiffness_rotation
 
 
@@ -200,12 +196,10 @@ def test_the_virtual_target_regularization_is_computed_and_trained():
     x["force_mask"] = torch.ones_like(x["force_mask"])
     first = model.losses(x, torch.Generator().manual_seed(0))[1]
     first.backward()
-    assert (
-        model.force_encoder.inp.weight.grad.abs().sum() > 0
-    )  # it reaches the force encoder through the tokens
-    assert (
-        model.action_in.weight.grad is None
-    )  # and only the state/force side (tokens never read the actions)
+    # it reaches the force encoder through the tokens
+    assert model.force_encoder.inp.weight.grad.abs().sum() > 0
+    # and only the state/force side (tokens never read the actions)
+    assert model.action_in.weight.grad is None
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     for step in range(80):
         optimizer.zero_grad()
@@ -311,20 +305,17 @@ def test_the_episode_loop_regenerates_between_chunk_queries_at_the_latency_ratio
     model = tiny_policy(horizon=12)
     policy = policy_of(model, chunk_sampler(compose([]), "implicit_rdp"))
     config = AgentConfig(reference_latency_s=0.19, direct_latency_s=0.5, time_limit_s=1.0)
-    assert config.teacher_latency_s(False, policy.latency_factor) == pytest.approx(
-        0.19 * 0.0678
-    )  # not direct_latency_s
+    # not direct_latency_s
+    assert config.teacher_latency_s(False, policy.latency_factor) == pytest.approx(0.19 * 0.0678)
     result = run_episode(Frames32(), policy, config, seed=3, trace=True)
     ref, age = result.trace["reference_id"], result.trace["cache_age_s"]
     assert result.reference_queries == 5  # a new chunk every 0.2 s
     assert result.regenerations == 100 // 2 - 5  # every second tick (13 ms outlasts one) is a call
     starts = np.flatnonzero(np.diff(ref) > 0) + 1
-    assert (
-        ref[0] == -1 and starts[0] == 2 and set(np.diff(starts)) == {2}
-    )  # each result used 13 ms after its tick
-    assert age[21] == pytest.approx(0.21) and age[22] == pytest.approx(
-        0.02
-    )  # the chunk of t = 0.2 s from 0.213 s on
+    # each result used 13 ms after its tick
+    assert ref[0] == -1 and starts[0] == 2 and set(np.diff(starts)) == {2}
+    # the chunk of t = 0.2 s from 0.213 s on
+    assert age[21] == pytest.approx(0.21) and age[22] == pytest.approx(0.02)
     assert teacher_period_ticks(config, True, policy.sampler) == 20
 
 

@@ -39,9 +39,8 @@ def test_the_executor_flags_and_inputs_of_every_method_are_consistent():
         if (
             m.reference_mode == "conditioned" and not config.direct_chunks
         ):  # a conditioned chunk that is corrected:
-            overlay = OmegaConf.load(
-                ROOT / "configs" / f"{m.overlay}.yaml"
-            )  # only by a head blind to the wrench
+            # only by a head blind to the wrench
+            overlay = OmegaConf.load(ROOT / "configs" / f"{m.overlay}.yaml")
             assert (
                 overlay.student.force_input is False and overlay.targets.reference == "conditioned"
             ), m.name

@@ -102,9 +102,8 @@ def test_pooling_model_seeds_keeps_the_spread_between_them_in_the_interval():
     assert two_stage.estimate == pytest.approx(0.475) == pytest.approx(trials_only.estimate)
     assert two_stage.high - two_stage.low > 1.3 * (trials_only.high - trials_only.low)
     assert two_stage.low < 0.35 and two_stage.high > 0.6  # both models' rates stay inside
-    same = statistics.model_seed_ci(
-        [[weak], [weak.copy()]], n_boot=4000
-    )  # identical models: no extra width
+    # identical models: no extra width
+    same = statistics.model_seed_ci([[weak], [weak.copy()]], n_boot=4000)
     pooled = statistics.stratified_ci([weak, weak.copy()], None, n_boot=4000)
     assert same.high - same.low == pytest.approx(pooled.high - pooled.low, abs=0.05)
     with pytest.raises(ValueError, match="two or more seeds"):

@@ -73,9 +73,8 @@ def test_onnxruntime_matches_torch_on_the_inputs_of_a_simulated_episode(exported
     assert spec.student_onnx == str(path)
     policy = build_policy(spec)  # deploy.student_backend=onnx reaches the policy
     assert isinstance(policy.student_inference, OnnxStudent)
-    assert isinstance(
-        build_policy(policy_spec(cfg, "full")).student_inference, FusedStudent
-    )  # the default: torch
+    # the default: torch
+    assert isinstance(build_policy(policy_spec(cfg, "full")).student_inference, FusedStudent)
     assert policy_spec(_onnx_config(*exported), "reference_only").student_onnx is None  # no student
 
     calls = []
@@ -87,9 +86,8 @@ def test_onnxruntime_matches_torch_on_the_inputs_of_a_simulated_episode(exported
         return out
 
     policy.student_inference = recorded
-    result = rollout(
-        policy
-    )  # 0.5 s of usb_insertion: every student query on a real observation and wrench history
+    # 0.5 s of usb_insertion: every student query on a real observation and wrench history
+    result = rollout(policy)
     assert result.student_queries == len(calls) > 20
     fused = policy.student.student.compile_inference()
     largest = 0.0
@@ -99,9 +97,8 @@ def test_onnxruntime_matches_torch_on_the_inputs_of_a_simulated_episode(exported
             torch.testing.assert_close(a, b, rtol=0, atol=EXPORT_TOLERANCE)
             largest = max(largest, float(b.abs().max()))
     assert largest > 0.1  # corrections of a size at which the tolerance means something
-    assert (
-        torch.cat([args[1] for args, _ in calls]).abs().max() > 0
-    )  # the episode's wrench reached the student
+    # the episode's wrench reached the student
+    assert torch.cat([args[1] for args, _ in calls]).abs().max() > 0
 
     # a batch of those inputs in one call: every row within the tolerance of its own call
     batch = [Prefix.cat([args[0] for args, _ in calls[:5]])] + [

@@ -110,9 +110,8 @@ def test_both_true_corrections_command_the_conditioned_teachers_fresh_chunk():
     force = policy.normalizer.normalize_wrench_history(
         torch.from_numpy(raw)[None], torch.from_numpy(mask)[None]
     )
-    fresh = teacher.sample(
-        prefix, state, (force, torch.from_numpy(mask)[None]), eps, "conditioned"
-    )  # at S_t
+    # at S_t
+    fresh = teacher.sample(prefix, state, (force, torch.from_numpy(mask)[None]), eps, "conditioned")
     pos, rot, _ = to_absolute(
         torch.from_numpy(now["tcp_pos"]),
         torch.from_numpy(now["tcp_rot"]),

@@ -77,9 +77,8 @@ def test_a_large_student_correction_at_the_peak_is_a_correction_push():
 
 def test_the_approach_speed_is_the_tcp_speed_just_before_the_peak():
     tcp_z = np.full(N, 0.05)
-    tcp_z[:151] = (
-        0.05 + 0.02 * (150 - np.arange(151)) * DT
-    )  # descending at 20 mm/s until the hit at tick 150
+    # descending at 20 mm/s until the hit at tick 150
+    tcp_z[:151] = 0.05 + 0.02 * (150 - np.arange(151)) * DT
     force = np.zeros(N)
     force[150] = 30.0
     cause, facts = classify(_trace(force, tcp_z=tcp_z))
@@ -89,7 +88,6 @@ def test_the_approach_speed_is_the_tcp_speed_just_before_the_peak():
 def test_a_peak_on_the_tick_that_ended_the_episode_counts_though_the_trace_stops_before_it():
     trace = _trace(np.zeros(N))  # free space until the end of the trace
     assert classify(trace)[1]["peak_n"] == 0.0
-    cause, facts = classify(
-        trace, final_peak_n=84.0
-    )  # the trial's peak: the damaging hit after the last row
+    # the trial's peak: the damaging hit after the last row
+    cause, facts = classify(trace, final_peak_n=84.0)
     assert cause == "impact" and facts["peak_n"] == 84.0 and abs(facts["peak_s"] - N * DT) < 1e-9

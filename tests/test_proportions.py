@@ -61,9 +61,8 @@ def test_mcnemar_and_holm():
     assert mcnemar_p(0, 6) == pytest.approx(2 * 0.5**6) and mcnemar_p(0, 0) == 1.0
     assert mcnemar_p(3, 3) == 1.0
     adjusted = holm([0.01, 0.04, 0.03, 0.005])
-    assert adjusted == pytest.approx(
-        [0.03, 0.06, 0.06, 0.02]
-    )  # 4 x 0.005, 3 x 0.01, then max(2 x 0.03, ...)
+    # 4 x 0.005, 3 x 0.01, then max(2 x 0.03, ...)
+    assert adjusted == pytest.approx([0.03, 0.06, 0.06, 0.02])
     assert holm([]) == []
     with pytest.raises(ValueError, match="p-values"):
         holm([1.5])

@@ -44,15 +44,13 @@ def test_backend_ray_without_ray_is_one_line_naming_the_install_before_anything_
 ):
     from fdl.cli import main
 
-    monkeypatch.setitem(
-        sys.modules, "ray", None
-    )  # `import ray` raises ImportError, as where it is not installed
+    # `import ray` raises ImportError, as where it is not installed
+    monkeypatch.setitem(sys.modules, "ray", None)
     assert main([*head, *_overrides(tmp_path), *flags, "--trials", "1", "--backend", "ray"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and INSTALL in err[0] and "--backend ray" in err[0], err
-    assert (
-        not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()
-    )  # nothing collected or trained
+    # nothing collected or trained
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()
 
 
 def test_an_address_without_the_ray_backend_is_refused(tmp_path, capsys):
@@ -111,9 +109,8 @@ def test_ray_trials_are_the_local_backends_for_the_same_batches_and_arrive_one_b
             1,
         ):  # lockstep groups of 2 and 1 trial (two tasks per method), and one trial per task
             local = run_jobs(jobs, progress=False, batch=batch)  # the same groups in this process
-            assert (
-                len({r.peak_force_n for r in local}) > 1
-            )  # the trials differ: equality below is no coincidence
+            # the trials differ: equality below is no coincidence
+            assert len({r.peak_force_n for r in local}) > 1
             arrived: list[tuple[int, str, int]] = []
             remote = run_jobs(
                 jobs,
@@ -228,9 +225,8 @@ def test_the_matrix_on_ray_evaluates_its_cells_together_and_stays_resumable(trai
     out, err = capsys.readouterr()
     remote = json.loads(out.strip().splitlines()[-1])
     assert sorted(remote["evaluated"]) == sorted(local["evaluated"]) and remote["skipped"] == []
-    assert (
-        "cell 1/2 queued" in err and "cell 2/2 finished" in err
-    )  # both queued before either was written
+    # both queued before either was written
+    assert "cell 1/2 queued" in err and "cell 2/2 finished" in err
 
     def strip(rows):
         return [{k: v for k, v in r.items() if k not in ("wall_s", "trace_path")} for r in rows]
@@ -240,8 +236,7 @@ def test_the_matrix_on_ray_evaluates_its_cells_together_and_stays_resumable(trai
     assert open(remote["tables"]).read() == local_tables
     assert remote["success_rate"] == local["success_rate"]
 
-    assert (
-        main([*args, "--backend", "ray"]) == 0
-    )  # finished cells are skipped: nothing for Ray to do
+    # finished cells are skipped: nothing for Ray to do
+    assert main([*args, "--backend", "ray"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["evaluated"] == [] and sorted(again["skipped"]) == sorted(local["evaluated"])

@@ -33,9 +33,8 @@ def test_a_shift_is_a_crop_of_the_replicate_padded_image_at_a_seeded_offset():
         assert found, f"image {i} is no crop of its padded image"
         offsets.add(found[0])
     assert len(offsets) > 1  # the images of a batch move independently
-    assert torch.equal(
-        out, random_shift(x, pad, torch.Generator().manual_seed(5))
-    )  # the same seed, the same shifts
+    # the same seed, the same shifts
+    assert torch.equal(out, random_shift(x, pad, torch.Generator().manual_seed(5)))
     assert not torch.equal(out, random_shift(x, pad, torch.Generator().manual_seed(6)))
     assert random_shift(x, 0, torch.Generator()) is x
 
@@ -54,9 +53,8 @@ def test_only_training_batches_are_shifted():
         assert torch.equal(out["state"], batch["state"])
         assert torch.equal(out["images"], batch["images"]) != training
     again = module.on_after_batch_transfer(batch, 0)
-    assert torch.equal(
-        again["images"], out["images"]
-    )  # drawn from the run seed and the global step
+    # drawn from the run seed and the global step
+    assert torch.equal(again["images"], out["images"])
 
 
 @pytest.mark.parametrize("decay, made", [(0.0, False), (0.99, True)])

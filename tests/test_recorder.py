@@ -35,9 +35,8 @@ def test_a_successful_episode_is_recorded_with_its_settled_end(record):
         lowpass.update(w)[0] for w in ep["wrench/estimated"]
     ]  # the recorded estimate, filtered
     assert record.peak_force_n >= max(filtered) > 0.0
-    assert (
-        record.peak_true_force_n > 1.0
-    )  # the plug touched the socket (briefly: the filtered peak is lower)
+    # the plug touched the socket (briefly: the filtered peak is lower)
+    assert record.peak_true_force_n > 1.0
     assert "hidden.offset_x" in ep.params and set(ep.safety[0]) == {
         "workspace",
         "speed",

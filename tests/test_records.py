@@ -218,9 +218,8 @@ def test_model_seeds_pool_as_a_level_and_a_single_seed_says_so():
         <= pooled["high_corrected"]
     )
     text = report.blocks(found)["table2"]
-    assert (
-        "0+1 (two-stage)" in text and "0 (single seed)" in text
-    )  # forcevla ran on model seed 0 only
+    # forcevla ran on model seed 0 only
+    assert "0+1 (two-stage)" in text and "0 (single seed)" in text
     assert (
         text.count("Temporal Teacher | 0 |") == 1
         and "Temporal Teacher | 0 (single seed)" not in text

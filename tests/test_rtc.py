@@ -115,9 +115,8 @@ def test_the_committed_target_is_the_previous_chunk_at_the_new_steps_re_expresse
     )
     t_k = 2 / hz  # two chunk steps later
     target, weights = guidance(previous, t_k, pos, rot, norm, n_arms, h, RtcSettings(chunk_hz=hz))
-    torch.testing.assert_close(
-        target[: h - 2].double(), chunk[2:], atol=1e-5, rtol=0
-    )  # same state: step i + 2
+    # same state: step i + 2
+    torch.testing.assert_close(target[: h - 2].double(), chunk[2:], atol=1e-5, rtol=0)
     assert weights[:3].tolist() == [1.0, 1.0, 1.0]  # ceil(0.1 s * 30 Hz) = 3 committed steps
     assert weights[h - 2 :].tolist() == [0.0, 0.0]  # beyond the previous chunk's last step
     moved = guidance(

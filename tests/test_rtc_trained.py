@@ -49,9 +49,8 @@ def schedule(**changes):
 
 def test_delays_are_the_schedules_latencies_in_chunk_steps():
     g = torch.Generator().manual_seed(0)
-    assert (
-        delay_steps(5, schedule(latency_jitter_s=0.0), HZ, 8, g).tolist() == [6] * 5
-    )  # ceil(0.19 * 30)
+    # ceil(0.19 * 30)
+    assert delay_steps(5, schedule(latency_jitter_s=0.0), HZ, 8, g).tolist() == [6] * 5
     assert (
         delay_steps(
             3, schedule(latency_mean_s=0.06, latency_jitter_s=0.0, latency_min_s=0.1), HZ, 8, g
@@ -59,12 +58,10 @@ def test_delays_are_the_schedules_latencies_in_chunk_steps():
         == [3] * 3
     )  # clipped below at latency_min: ceil(0.1 * 30)
     d = delay_steps(4000, schedule(), HZ, 8, g)
-    assert (
-        set(d.tolist()) <= {4, 5, 6, 7} and 5.7 < d.double().mean().item() < 6.7
-    )  # ceil(30 L), L ~ N(0.19, 0.02)
-    assert (
-        delay_steps(100, schedule(latency_mean_s=2.0), HZ, 8, g).max().item() == 7
-    )  # never the whole chunk
+    # ceil(30 L), L ~ N(0.19, 0.02)
+    assert set(d.tolist()) <= {4, 5, 6, 7} and 5.7 < d.double().mean().item() < 6.7
+    # never the whole chunk
+    assert delay_steps(100, schedule(latency_mean_s=2.0), HZ, 8, g).max().item() == 7
 
 
 def test_the_loss_leaves_the_committed_steps_out():
@@ -182,9 +179,8 @@ def test_the_policy_commits_what_executes_while_its_query_runs():
     first = policy.reference(
         0.0, obs(0.0, 0.40), "insert the usb plug into the port", history, eps[0]
     )
-    policy.executor.submit_reference(
-        first, ready_time=0.19
-    )  # a 0.19 s query: 6 steps of the next chunk committed
+    # a 0.19 s query: 6 steps of the next chunk committed
+    policy.executor.submit_reference(first, ready_time=0.19)
     for tick in range(1, 21):
         history.append(tick / 100, rng.normal(size=(1, 6)))
     second = policy.reference(
@@ -200,8 +196,7 @@ def test_the_policy_commits_what_executes_while_its_query_runs():
         HZ,
     )
     assert (seen.delay_steps, seen.overlap) == (6, 6)
-    assert torch.equal(
-        second.chunk[:6], seen.chunk[:6].double()
-    )  # the steps executing during the query, exactly
+    # the steps executing during the query, exactly
+    assert torch.equal(second.chunk[:6], seen.chunk[:6].double())
     assert not torch.equal(second.chunk[6:], seen.chunk[6:].double())  # the rest is the network's
     assert policy.latency_factor == 1.0  # no guidance: a plain query's latency

@@ -88,9 +88,8 @@ def final_state(cfg, stage="stage1"):
 def test_kill_and_resume_ends_exactly_like_an_uninterrupted_run(tmp_path, data_root, recipe):
     whole = cfg_of(tmp_path / "whole", data_root, *recipe)
     expected = train("stage1", whole)
-    assert (
-        expected["steps"] == 12 and expected["train_samples"] % 8 != 0
-    )  # epochs end in a partial batch
+    # epochs end in a partial batch
+    assert expected["steps"] == 12 and expected["train_samples"] % 8 != 0
 
     cut = cfg_of(tmp_path / "cut", data_root, *recipe)
     # killed at 7: resumes after the validation at step 6 (mid-epoch); killed at 11: resumes from
@@ -211,9 +210,8 @@ def test_corrupt_run_files_are_named_with_what_to_do(tmp_path, data_root):
     metrics.write_text('{"val/flow_loss": 1.0')
     with pytest.raises(runs.RunError, match=rf"{metrics} is corrupt .*remove it"):
         train("stage1", cfg)
-    metrics.write_text(
-        '{"val/flow_loss": NaN, "train/flow_loss": 1.0}'
-    )  # valid JSON to Python, never finished
+    # valid JSON to Python, never finished
+    metrics.write_text('{"val/flow_loss": NaN, "train/flow_loss": 1.0}')
     with pytest.raises(
         runs.RunError, match=r"non-finite metrics \(val/flow_loss\): the run did not finish"
     ):
@@ -233,9 +231,8 @@ def test_a_checkpoint_whose_bytes_changed_or_whose_weights_are_not_finite_is_ref
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     train("stage1", cfg)
     best = runs.checkpoint(cfg, "stage1", "best")
-    assert verify(best, "") and verify(
-        runs.checkpoint(cfg, "stage1"), ""
-    )  # both written with their digests
+    # both written with their digests
+    assert verify(best, "") and verify(runs.checkpoint(cfg, "stage1"), "")
     ckpt = torch.load(best, weights_only=True)
     data = bytearray(best.read_bytes())
     data[len(data) // 2 : len(data) // 2 + 16] = bytes(16)  # 16 bytes flipped inside the weights
@@ -243,9 +240,8 @@ def test_a_checkpoint_whose_bytes_changed_or_whose_weights_are_not_finite_is_ref
     with pytest.raises(CheckpointError, match=rf"^{best} is not the file that was written"):
         load_teacher(best)
     name = next(k for k, v in ckpt["state_dict"].items() if v.is_floating_point())
-    ckpt["state_dict"][name].view(-1)[0] = float(
-        "inf"
-    )  # what a diverged run would save, with a valid digest
+    # what a diverged run would save, with a valid digest
+    ckpt["state_dict"][name].view(-1)[0] = float("inf")
     torch.save(ckpt, best)
     write_digest(best)
     with pytest.raises(
@@ -277,9 +273,8 @@ def test_a_crafted_checkpoint_never_runs_even_when_the_environment_allows_pickle
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     with pytest.raises(CheckpointError, match=rf"^{last} is not the file that was written"):
         train("stage1", cfg)  # its digest tells first
-    write_digest(
-        last
-    )  # a crafted file with a digest to match: the weights-only load still refuses it
+    # a crafted file with a digest to match: the weights-only load still refuses it
+    write_digest(last)
     with pytest.raises(CheckpointError, match=rf"untrusted or corrupt checkpoint: {last}"):
         train("stage1", cfg)
     assert not marker.exists()

@@ -110,26 +110,21 @@ def test_ticks_keep_absolute_deadlines_and_skip_instead_of_catching_up():
     for i in range(2000):
         tick = ticks.next()
         seen.append(tick)
-        clock.now += (
-            0.0325 if i == 500 else clock.rng.uniform(0.0, 0.005)
-        )  # one tick runs 3.25 periods
+        # one tick runs 3.25 periods
+        clock.now += 0.0325 if i == 500 else clock.rng.uniform(0.0, 0.005)
     index = np.array([t.index for t in seen])
     lateness = np.array([t.started - t.due for t in seen])
-    assert all(
-        t.due == 100.5 + t.index * 0.01 for t in seen
-    )  # due from the index: nothing accumulates
-    assert (
-        lateness.min() >= 0.0 and np.delete(lateness, 501).max() <= 4e-4
-    )  # only the overshoot of one sleep
+    # due from the index: nothing accumulates
+    assert all(t.due == 100.5 + t.index * 0.01 for t in seen)
+    # only the overshoot of one sleep
+    assert lateness.min() >= 0.0 and np.delete(lateness, 501).max() <= 4e-4
     assert 0.002 < lateness[501] < 0.003  # the tick due when the long one ended runs at once, late
     steps = np.diff(index)
-    assert (
-        seen[501].skipped == 2 and steps[500] == 3
-    )  # the two whose period passed are skipped, not run in a burst
+    # the two whose period passed are skipped, not run in a burst
+    assert seen[501].skipped == 2 and steps[500] == 3
     assert (np.delete(steps, 500) == 1).all() and seen[-1].index == 2001
-    assert (
-        seen[-1].started - (100.5 + 2001 * 0.01) <= 4e-4
-    )  # 2000 ticks later still on the grid: no drift
+    # 2000 ticks later still on the grid: no drift
+    assert seen[-1].started - (100.5 + 2001 * 0.01) <= 4e-4
 
 
 # --- the wire -------------------------------------------------------------------------------------
@@ -299,9 +294,8 @@ def test_real_time_scheduling_is_applied_inside_its_block_and_restored_or_refuse
         ]  # threads started inside inherit it
         threads = lambda: {int(t.name) for t in Path("/proc/self/task").iterdir()}  # noqa: E731
         others = threads()
-        context = processes.zmq_context(
-            7
-        )  # the transport's I/O threads too (started with the first socket)
+        # the transport's I/O threads too (started with the first socket)
+        context = processes.zmq_context(7)
         context.socket(zmq.PUSH).close()
         io = threads() - others
 
@@ -381,19 +375,16 @@ def test_the_executor_rules_hold_on_the_wall_clock(server):
     assert (source[:first] == SOURCES.index("hold")).all() and t[first] >= refs[0][1] - 1e-9
     assert np.allclose(trace["command_pos"][:first], START_POS)  # the first state's pose, held
     ready = np.array([r[1] for r in refs])
-    assert all(
-        ready[r] <= ti + 1e-9 for r, ti in zip(rid[first:], t[first:], strict=True)
-    )  # never before arrival
+    # never before arrival
+    assert all(ready[r] <= ti + 1e-9 for r, ti in zip(rid[first:], t[first:], strict=True))
     starts = dict(policy.queries)
     student, reference = source == SOURCES.index("student"), source == SOURCES.index("reference")
     for i in np.flatnonzero(student):
         age = t[i] - starts[qid[i]]
-        assert (
-            0 < age < K_OVER_FA - 1e-9
-        )  # from the tick after the query, never after its last step
-        assert (
-            rid[i] == np.searchsorted(ready, starts[qid[i]] + 1e-9) - 1
-        )  # paired with the latest at its start
+        # from the tick after the query, never after its last step
+        assert 0 < age < K_OVER_FA - 1e-9
+        # paired with the latest at its start
+        assert rid[i] == np.searchsorted(ready, starts[qid[i]] + 1e-9) - 1
     for i in np.flatnonzero(
         reference
     ):  # the fallback: the latest reference alone, never a stale one
@@ -471,9 +462,8 @@ def test_the_runtime_commands_what_the_simulated_loops_order_commands(server):
 
 
 def test_the_watchdog_stops_the_robot_after_missed_deadlines(server):
-    robot = FakeRobot(
-        slow_from=(50, 0.012)
-    )  # from tick 50 on every command comes after its 9 ms deadline
+    # from tick 50 on every command comes after its 9 ms deadline
+    robot = FakeRobot(slow_from=(50, 0.012))
     client = TeacherClient(server.endpoint)
     try:
         result = ControlLoop(
@@ -483,9 +473,8 @@ def test_the_watchdog_stops_the_robot_after_missed_deadlines(server):
         client.close()
     assert result.stopped_by == "deadlines" and robot.stops
     slow_start = robot.epoch + 0.5
-    assert (
-        slow_start + 0.19 < robot.stops[0] < slow_start + 0.5
-    )  # 20 periods (missed or skipped ticks) later
+    # 20 periods (missed or skipped ticks) later
+    assert slow_start + 0.19 < robot.stops[0] < slow_start + 0.5
     missed = result.timing["missed"][result.timing["index"] >= 50]
     assert missed.all() and result.summary()["missed_ticks"] >= 20
 
@@ -500,9 +489,8 @@ def test_the_watchdog_stops_the_robot_while_the_loop_hangs(server):
     finally:
         client.close()
     hang_start = robot.epoch + dict(policy.queries)[10]
-    assert (
-        result.stopped_by == "deadlines" and hang_start < robot.stops[0] < hang_start + 1.0
-    )  # while it hangs
+    # while it hangs
+    assert result.stopped_by == "deadlines" and hang_start < robot.stops[0] < hang_start + 1.0
 
 
 def test_the_watchdog_stops_the_robot_when_the_teacher_process_dies():
@@ -648,9 +636,8 @@ def test_the_simulated_robot_keeps_real_time_and_obeys_commands_and_stop():
         robot.wait_ready(300.0)
         assert robot.n_arms == 1 and robot.instruction == "insert the usb plug into the port"
         time.sleep(0.1)
-        current = (
-            robot.proprio()
-        )  # the state is readable before the start, stamped when it was published
+        # the state is readable before the start, stamped when it was published
+        current = robot.proprio()
         assert (
             current is not None and current.time < time.perf_counter() and robot.outcome() is None
         )
@@ -674,9 +661,8 @@ def test_the_simulated_robot_keeps_real_time_and_obeys_commands_and_stop():
         assert len(frames) >= 10 and frames <= {
             math.ceil(k * 100 / 30 - 1e-9) for k in range(40)
         }  # 30 Hz ticks
-        assert (
-            states[max(states)].tcp_pos[0, 2] - first.tcp_pos[0, 2] > 0.005
-        )  # it followed the command
+        # it followed the command
+        assert states[max(states)].tcp_pos[0, 2] - first.tcp_pos[0, 2] > 0.005
         robot.stop()
         time.sleep(0.2)
         held = robot.proprio().tcp_pos.copy()

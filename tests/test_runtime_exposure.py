@@ -159,9 +159,8 @@ def test_a_run_whose_remote_server_never_answers_ends_at_once_without_building(t
         )
     assert build.calls == 0
     with pytest.raises(ValueError, match="realtime.teacher_server_key"):
-        TeacherClient(
-            "tcp://192.0.2.7:5555"
-        )  # off loopback: no client without a pinned key (nothing is sent)
+        # off loopback: no client without a pinned key (nothing is sent)
+        TeacherClient("tcp://192.0.2.7:5555")
 
 
 # --- CURVE ----------------------------------------------------------------------------------------
@@ -239,16 +238,14 @@ def test_an_oversized_frame_is_dropped_before_the_server_allocates_it(server):
     rogue.connect(server.endpoint)
     try:
         for _ in range(3):
-            rogue.send_multipart(
-                encode("query", {"t": 0.1}, {"x": np.zeros(4_000_000)})
-            )  # 32 MB frames
+            # 32 MB frames
+            rogue.send_multipart(encode("query", {"t": 0.1}, {"x": np.zeros(4_000_000)}))
         assert not rogue.poll(1500)  # dropped: no answer, not even an error
     finally:
         rogue.close()
         context.term()
-    assert (
-        limit < 1_000_000 and vm_peak_kb(server.process.pid) - before < 16_000
-    )  # never held a 32 MB frame
+    # never held a 32 MB frame
+    assert limit < 1_000_000 and vm_peak_kb(server.process.pid) - before < 16_000
     assert answer(server, obs(), history()).reference.query_time == 0.2  # and it still serves
 
 

@@ -18,12 +18,10 @@ def test_a_plunge_below_the_table_stops_at_the_task_floor(task):
     floor = env.task.floor_z
     assert floor == pytest.approx(env.task.lowest_contact() - 0.03)
     peak, lowest = plunge(env)
-    assert (
-        lowest >= floor - 1e-12 and env.safety_report()[0]["workspace"] > 0
-    )  # not the box's -0.02 under the table
-    collided = getattr(
-        env.task, "arm_collision", False
-    )  # bimanual: the two arms touched (a safety stop too)
+    # not the box's -0.02 under the table
+    assert lowest >= floor - 1e-12 and env.safety_report()[0]["workspace"] > 0
+    # bimanual: the two arms touched (a safety stop too)
+    collided = getattr(env.task, "arm_collision", False)
     assert env.safety_stopped() == (peak > env.config.limits.reflex_force or collided)
     if env.safety_stopped():  # the reflex ended the episode and holds the arm still
         assert env.failed()
@@ -42,9 +40,8 @@ def test_by_default_a_plunge_hits_no_surface_hard(task):
     limits = SafetyLimits(reflex_force=np.inf)
     env = sim.make_env(task, cameras=False, config=EnvConfig(limits=limits))
     peak, _ = plunge(env, seconds=2.5)
-    assert (
-        peak < 150.0
-    )  # without the guard: up to 420 N on button_pressing, usb_insertion, object_flipping, ...
+    # without the guard: up to 420 N on button_pressing, usb_insertion, object_flipping, ...
+    assert peak < 150.0
 
 
 def test_the_approach_guard_caps_only_the_lead_towards_a_near_surface():
@@ -61,9 +58,8 @@ def test_the_approach_guard_caps_only_the_lead_towards_a_near_surface():
     for e in (free, guarded):
         e.step(aside)  # sideways, far above the panel: nothing near
     assert guarded.controllers[0].report.approach == 0
-    plunge = Command.single(
-        obs["tcp_pos"][0] + [0.0, 0.3, -0.5], obs["tcp_rot"][0], 0.0
-    )  # down and aside
+    # down and aside
+    plunge = Command.single(obs["tcp_pos"][0] + [0.0, 0.3, -0.5], obs["tcp_rot"][0], 0.0)
     for _ in range(200):
         for e in (free, guarded):
             e.step(plunge)

@@ -46,9 +46,8 @@ def test_same_seed_replays_identically_and_a_different_seed_differs(tmp_path):
     np.savez(tmp_path / "schedule.npz", **da)
     with np.load(tmp_path / "schedule.npz") as f:
         loaded = Schedule.from_dict(dict(f))
-    torch.save(
-        {k: torch.as_tensor(v) for k, v in da.items()}, tmp_path / "schedule.pt"
-    )  # as tensors: weights_only
+    # as tensors: weights_only
+    torch.save({k: torch.as_tensor(v) for k, v in da.items()}, tmp_path / "schedule.pt")
     loaded_pt = Schedule.from_dict(torch.load(tmp_path / "schedule.pt", weights_only=True))
     for other in (loaded, loaded_pt):
         assert all(np.array_equal(da[k], v) for k, v in other.to_dict().items())
@@ -90,9 +89,8 @@ def test_parallel_schedule_can_overlap_and_selection_matches_the_definition():
         period_min_s=0.1, period_max_s=0.12, latency_mean_s=0.3, latency_jitter_s=0.1, serial=False
     )
     s = sample_schedule(FRAMES, END, cfg, seed=1)
-    assert np.any(
-        s.query_time[1:] < s.ready_time[:-1]
-    )  # a query started while the previous one was in flight
+    # a query started while the previous one was in flight
+    assert np.any(s.query_time[1:] < s.ready_time[:-1])
     assert np.any(np.diff(s.ready_time) < 0)  # and some later query finished first
     for i in range(0, len(s), 7):
         assert s.selected_query[i] == brute_force_selection(s, s.correction_time[i])
@@ -119,9 +117,8 @@ def test_correction_times_before_the_first_ready_time_are_dropped_and_lie_on_the
     s = sample_schedule(FRAMES, END, CFG, seed=2)
     first_ready = s.ready_time.min()
     assert s.correction_time[0] >= first_ready - TIME_EPS
-    assert (
-        s.correction_time[0] - 0.01 < first_ready
-    )  # the first tick at or after it, none dropped beyond
+    # the first tick at or after it, none dropped beyond
+    assert s.correction_time[0] - 0.01 < first_ready
     ticks = s.correction_time * CFG.correction_hz
     assert np.allclose(ticks, np.round(ticks), atol=1e-6)
     assert np.allclose(np.diff(s.correction_time), 0.01)
@@ -248,9 +245,8 @@ def test_chunk_time_index_and_interpolation():
     chunk = torch.randn(3, 8, 4, generator=g)
     t_k = torch.tensor([0.0, 1.0, 2.7], dtype=torch.float64)
     steps = t_k[:, None] + torch.arange(8, dtype=torch.float64)[None] / F_A
-    assert torch.equal(
-        interpolate_chunk(chunk, t_k, steps, F_A), chunk
-    )  # exact chunk steps: the chunk itself
+    # exact chunk steps: the chunk itself
+    assert torch.equal(interpolate_chunk(chunk, t_k, steps, F_A), chunk)
     mid = interpolate_chunk(
         chunk, t_k, t_k[:, None] + torch.tensor([[0.5, 2.25]], dtype=torch.float64) / F_A, F_A
     )
@@ -335,9 +331,8 @@ def test_a_widened_latency_covers_the_asked_range_and_keeps_the_noise():
     )
     ages = np.concatenate([w.cache_age() for w in wide])
     base_max = max(b.cache_age().max() for b in base)
-    assert (
-        base_max < 0.7 and ages.max() > 0.79
-    )  # +200 ms deployment (L = 0.39 s) reaches 2 L = 0.78 s
+    # +200 ms deployment (L = 0.39 s) reaches 2 L = 0.78 s
+    assert base_max < 0.7 and ages.max() > 0.79
     assert np.mean(ages > base_max) > 0.02
     for b, w in zip(
         base, wide, strict=True
@@ -363,16 +358,14 @@ def test_the_default_schedule_keys_the_same_targets_and_runs_as_before():
 
     cfg = compose(["smoke"], [])
     before = {k: v for k, v in dict(cfg.schedule).items() if k != "latency_extra_max_s"}
-    assert (
-        schedule_spec(cfg.schedule) == before
-    )  # the targets cache key of today's configs is unchanged
+    # the targets cache key of today's configs is unchanged
+    assert schedule_spec(cfg.schedule) == before
     assert runs.run_name(cfg, "stage3") == "usb_insertion-default-smoke-full"
     wide = compose(["smoke"], ["schedule.latency_extra_max_s=0.2"])
     assert schedule_spec(wide.schedule)["latency_extra_max_s"] == 0.2
     assert runs.run_name(wide, "stage3") == "usb_insertion-default-smoke-full-extra200ms"
     assert runs.run_name(wide, "stage2") == runs.run_name(cfg, "stage2")  # the same teacher
     seeded = compose(["smoke"], ["schedule.latency_extra_max_s=0.2", "run.seed=1"])
-    assert (
-        runs.run_name(seeded, "stage1") == "usb_insertion-default-smoke-full-seed1"
-    )  # a chain from stage 1
+    # a chain from stage 1
+    assert runs.run_name(seeded, "stage1") == "usb_insertion-default-smoke-full-seed1"
     assert runs.run_name(seeded, "stage3") == "usb_insertion-default-smoke-full-extra200ms-seed1"

@@ -89,9 +89,8 @@ def test_camera_frames_are_mujoco_renderers_also_when_a_renderer_is_reused():
         renderer.close()
         frames.append(obs["images"])
         env.close()
-    assert not np.array_equal(
-        frames[0]["external"], frames[1]["external"]
-    )  # different episodes, different frames
+    # different episodes, different frames
+    assert not np.array_equal(frames[0]["external"], frames[1]["external"])
 
 
 FRAMES_DIGEST = """

@@ -112,9 +112,8 @@ def test_stage2_trains_phi_only_and_round_trips(tmp_path):
     assert all(p.requires_grad == (n in phi) for n, p in module.teacher.named_parameters())
     stage1_state = {k.removeprefix("teacher."): v for k, v in stage1.state_dict().items()}
     before = {k: v.clone() for k, v in module.teacher.state_dict().items()}
-    assert all(
-        torch.equal(before[k], stage1_state[k]) for k in before if k not in phi
-    )  # theta from stage 1
+    # theta from stage 1
+    assert all(torch.equal(before[k], stage1_state[k]) for k in before if k not in phi)
     assert torch.count_nonzero(before["adapter.w_out.weight"]) == 0
 
     data = batches(module.teacher)
@@ -173,9 +172,8 @@ def test_adapter_is_inactive_in_conditioned_mode_and_identity_at_init(tmp_path):
     conditioned = teacher.velocity(prefix, s, f, m, x, tau, "conditioned")
     with torch.no_grad():
         teacher.adapter.w_out.weight.normal_()
-    assert torch.equal(
-        teacher.velocity(prefix, s, f, m, x, tau, "conditioned"), conditioned
-    )  # adapter off
+    # adapter off
+    assert torch.equal(teacher.velocity(prefix, s, f, m, x, tau, "conditioned"), conditioned)
     moved = teacher.velocity(prefix, s, None, None, x, tau, "agnostic")
     assert not torch.allclose(moved[..., :9], agnostic[..., :9])  # adapter on: pose channels move
     assert torch.equal(moved[..., 9:], agnostic[..., 9:])  # the gripper channel never does

@@ -42,9 +42,8 @@ def test_two_arms_delay_output_ignores_either_arms_wrench_and_the_force_output_f
     d_f, d_d = student(**x)
     for arm in (0, 1):
         force = x["force"].clone()
-        force[..., 6 * arm : 6 * arm + 6] = (
-            force[..., 6 * arm : 6 * arm + 6] * -3.0 + 5.0
-        )  # only this arm's wrench
+        # only this arm's wrench
+        force[..., 6 * arm : 6 * arm + 6] = force[..., 6 * arm : 6 * arm + 6] * -3.0 + 5.0
         d_f2, d_d2 = student(**dict(x, force=force))
         assert torch.equal(d_d, d_d2)
         assert (d_f - d_f2).abs().amax(dim=(1, 2)).min() > 1e-4

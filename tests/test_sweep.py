@@ -222,16 +222,14 @@ def test_resumed_study_continues_its_trial_count(tmp_path):
     assert [t.number for t in again.trials] == [0, 1, 2, 3, 4]
     assert all(t.state == optuna.trial.TrialState.COMPLETE for t in again.trials)
     assert [t.params for t in again.trials[:3]] == first
-    assert all(
-        t.params not in first for t in again.trials[3:]
-    )  # the reseeded sampler draws new values
+    # the reseeded sampler draws new values
+    assert all(t.params not in first for t in again.trials[3:])
 
     changed = compose(["smoke"], [f"run.root={tmp_path}", "student.d_model=16"])
     with pytest.raises(SweepError, match="student.d_model"):
         open_study(spec, "resume-test", make_storage(url), identity(spec, changed))
-    elsewhere = compose(
-        ["smoke"], [f"run.root={tmp_path}/other", "data.root=/elsewhere"]
-    )  # machine-local keys
+    # machine-local keys
+    elsewhere = compose(["smoke"], [f"run.root={tmp_path}/other", "data.root=/elsewhere"])
     assert (
         len(open_study(spec, "resume-test", make_storage(url), identity(spec, elsewhere)).trials)
         == 5
@@ -327,9 +325,8 @@ class Tiny(L.LightningModule):
 
 def tiny_fit(tmp_path, trial, steps=6):
     torch.manual_seed(0)
-    data = DataLoader(
-        TensorDataset(torch.randn(64, 2), torch.randn(64, 1)), batch_size=8
-    )  # 8 steps per epoch
+    # 8 steps per epoch
+    data = DataLoader(TensorDataset(torch.randn(64, 2), torch.randn(64, 1)), batch_size=8)
     trainer = L.Trainer(
         max_steps=steps,
         max_epochs=-1,
@@ -346,9 +343,8 @@ def tiny_fit(tmp_path, trial, steps=6):
     )
     module = Tiny()
     trainer.fit(module, data, data)
-    trainer.validate(
-        module, data, verbose=False
-    )  # as fdl.training.train does after fit: must not report or prune
+    # as fdl.training.train does after fit: must not report or prune
+    trainer.validate(module, data, verbose=False)
     return trainer
 
 
@@ -362,9 +358,8 @@ def test_pruning_reports_at_training_steps_and_only_while_fitting(tmp_path):
         6,
     ]  # global steps, several per epoch
 
-    pruning = optuna.create_study(
-        pruner=optuna.pruners.ThresholdPruner(upper=-1.0)
-    )  # prunes at any report
+    # prunes at any report
+    pruning = optuna.create_study(pruner=optuna.pruners.ThresholdPruner(upper=-1.0))
     trial = pruning.ask()
     with pytest.raises(optuna.TrialPruned, match="pruned at step 2"):
         tiny_fit(tmp_path, trial)
@@ -456,9 +451,8 @@ def test_a_trial_whose_process_is_gone_is_failed_and_retried_at_once(tmp_path):
         study.ask(),
     )
     killed.set_user_attr("holder", {"pid": dead_pid, "host": socket.gethostname()})
-    running.set_user_attr(
-        "holder", {"pid": os.getpid(), "host": socket.gethostname()}
-    )  # alive: left alone
+    # alive: left alone
+    running.set_user_attr("holder", {"pid": os.getpid(), "host": socket.gethostname()})
     assert fail_dead_trials(study) == [killed.number]
     states = {t.number: t.state for t in study.trials}
     assert states[killed.number] == optuna.trial.TrialState.FAIL

@@ -89,12 +89,10 @@ def test_batched_joint_torques_equal_mujocos_jacobian_transpose_on_recorded_stat
     reference = mujoco_joint_torques(task, q[rows], wrench[rows])
     assert ours.shape == (len(rows), episode.n_arms, 7)
     np.testing.assert_allclose(ours, reference, rtol=0, atol=1e-6)
-    assert (
-        np.abs(reference[np.isin(rows, contact)]).max() > 0.5
-    )  # contact torques of N*m, not zeros
-    times, stream = joint_torque_stream(
-        episode
-    )  # the whole episode in one call: the same values per sample
+    # contact torques of N*m, not zeros
+    assert np.abs(reference[np.isin(rows, contact)]).max() > 0.5
+    # the whole episode in one call: the same values per sample
+    times, stream = joint_torque_stream(episode)
     np.testing.assert_array_equal(times, episode["wrench/time"])
     np.testing.assert_allclose(stream[rows], ours, rtol=0, atol=1e-12)
 
@@ -117,9 +115,8 @@ def test_training_windows_and_the_live_history_hold_the_same_torques(episodes):
     frames = iter(enumerate(w.time))
     i, frame_time = next(frames)
     for t, q, wrench in zip(times, episode["proprio/q"], episode["wrench/estimated"], strict=True):
-        live.observe(
-            t, {"q": q, "wrench": wrench}
-        )  # as the loop feeds it, one observation per control tick
+        # as the loop feeds it, one observation per control tick
+        live.observe(t, {"q": q, "wrench": wrench})
         if abs(t - frame_time) < 1e-6:
             values, mask = live.raw(t)
             np.testing.assert_array_equal(mask, w.force_mask[i])
@@ -139,9 +136,8 @@ def test_the_ta_vla_config_keys_are_validated():
     )
     assert cfg.run.teacher == cfg.run.variant == "ta_vla" and cfg.model.force_encoder == "tcn"
     base = compose(["smoke"])
-    assert (
-        base.model.force_signal == "wrench" and not base.model.torque_head
-    )  # every other teacher: unchanged
+    # every other teacher: unchanged
+    assert base.model.force_signal == "wrench" and not base.model.torque_head
     with pytest.raises(ConfigError, match="model.torque_head=true predicts joint torques"):
         compose(["smoke"], ["model.torque_head=true"])
     with pytest.raises(ConfigError, match="needs a force encoder"):
@@ -192,9 +188,8 @@ def test_the_datamodule_serves_normalized_torque_histories_and_future_torques(da
     assert batch["force"].shape[-1] == 7 and batch["future_force"].shape == (32, 12, 7)
     assert dm.normalizer.wrench_mean.numel() == 7  # the force statistics are the torques'
     raw = dm.normalizer.unnormalize_wrenches(batch["force"][:, -1])
-    assert (
-        float(raw.abs().max()) > 0.5 and float(batch["contact_force"].max()) > 1.0
-    )  # N*m in contact
+    # N*m in contact
+    assert float(raw.abs().max()) > 0.5 and float(batch["contact_force"].max()) > 1.0
 
 
 @pytest.fixture(scope="module")
@@ -255,18 +250,16 @@ def test_the_auxiliary_torque_head_is_trained_with_the_flow_loss(trained):
     mean_guess = masked_mse(
         torch.zeros_like(batch["future_force"]), batch["future_force"], batch["action_mask"]
     )
-    assert float(terms["torque"]) < float(
-        mean_guess
-    )  # better than predicting the training mean torque
+    # better than predicting the training mean torque
+    assert float(terms["torque"]) < float(mean_guess)
 
 
 def test_the_torque_history_changes_the_chunk_in_contact_and_enters_only_the_action_expert(trained):
     module, batch, _, _ = trained
     teacher = module.teacher
     touching = int(batch["contact_force"].argmax())
-    free = int(
-        torch.nonzero(batch["contact_force"][:touching] == 0)[-1]
-    )  # the last free window before it
+    # the last free window before it
+    free = int(torch.nonzero(batch["contact_force"][:touching] == 0)[-1])
     assert float(batch["contact_force"][touching]) > 1.0 and batch["force_mask"][free].all()
     seen = {}
     hooks = [
@@ -302,9 +295,8 @@ def test_the_torque_history_changes_the_chunk_in_contact_and_enters_only_the_act
         for hook in hooks:
             hook.remove()
     assert torch.equal(prefix_own, prefix_other)  # the prefix never sees the torques
-    assert not torch.allclose(
-        token_own, token_other
-    )  # they reach the expert as its one force token
+    # they reach the expert as its one force token
+    assert not torch.allclose(token_own, token_other)
     torch.testing.assert_close(
         token_own,
         teacher.force_encoder(
@@ -375,9 +367,8 @@ def test_a_ta_vla_policy_feeds_the_live_torque_history_to_its_teacher(trained):
     finally:
         env.close()
     assert result.reference_queries == 3
-    assert (
-        result.teacher_wrench_input_max_n > 0.0
-    )  # the largest joint torque the teacher received, N*m
+    # the largest joint torque the teacher received, N*m
+    assert result.teacher_wrench_input_max_n > 0.0
 
 
 @pytest.mark.slow
@@ -408,6 +399,5 @@ def test_fdl_eval_trains_and_runs_ta_vla_on_the_smoke_profile(tmp_path, capsys):
     metrics = json.loads(
         (root / "stage1" / "usb_insertion-default-smoke-ta_vla" / "metrics.json").read_text()
     )
-    assert (
-        np.isfinite(metrics["val/torque_loss"]) and not (root / "stage2").exists()
-    )  # stage 1 alone, executed directly
+    # stage 1 alone, executed directly
+    assert np.isfinite(metrics["val/torque_loss"]) and not (root / "stage2").exists()

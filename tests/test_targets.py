@@ -112,9 +112,8 @@ def test_two_arms_the_target_identity_holds_per_arm(two_arms):
         torch.testing.assert_close(
             lhs[..., cols], (s["cond"] + s["gamma"])[..., cols], atol=1e-5, rtol=0
         )
-        assert (
-            s["force_target"][..., cols].abs().max() > 1e-4
-        )  # each arm's chunk differs between the modes
+        # each arm's chunk differs between the modes
+        assert s["force_target"][..., cols].abs().max() > 1e-4
     # Gamma per arm: each arm's own normalized TCP offset between t and t_k
     p_t = states_at(episode, s["time"].numpy())[0]
     p_k = states_at(episode, s["query_time"][s["query"]].numpy())[0]
@@ -153,9 +152,8 @@ def test_zero_wrench_query_changes_the_reference_source_only(setup):
     zero = extract_episode(
         teacher, episode, windows, OmegaConf.merge(cfg, {"targets": {"reference": "zero_wrench"}})
     )
-    torch.testing.assert_close(
-        zero["cond"], base["cond"], atol=1e-5, rtol=0
-    )  # conditioned query unchanged
+    # conditioned query unchanged
+    torch.testing.assert_close(zero["cond"], base["cond"], atol=1e-5, rtol=0)
     assert (
         zero["reference"] - base["reference"]
     ).abs().max() > 1e-3  # A_ref from the zero-wrench query
@@ -211,9 +209,8 @@ def test_schedule_is_saved_with_the_targets_and_replays_identically(setup, tmp_p
 def test_zero_wrench_references_receive_the_normalized_physical_zero(setup, monkeypatch):
     cfg, episode, windows, teacher = setup
     norm = teacher.normalizer
-    assert (
-        norm.wrench_mean.abs().max() > 0.05
-    )  # so the normalized 0 (the training-mean wrench) would differ
+    # so the normalized 0 (the training-mean wrench) would differ
+    assert norm.wrench_mean.abs().max() > 0.05
     seen = []
     force_token = teacher.force_token
 
@@ -234,9 +231,8 @@ def test_zero_wrench_references_receive_the_normalized_physical_zero(setup, monk
     n_chunks = -(-len(s["time"]) // cfg.targets.batch_size)
     assert len(measured) == 1 + n_chunks  # A_k^ref once, then ref_{t|k} in every batched chunk
     assert all(m.all() for _, m in measured)
-    torch.testing.assert_close(
-        torch.cat(conditioned), s["force"]
-    )  # the recorded histories of cond_{t|k}
+    # the recorded histories of cond_{t|k}
+    torch.testing.assert_close(torch.cat(conditioned), s["force"])
     torch.testing.assert_close(
         norm.unnormalize_wrenches(measured[0][0]),
         torch.zeros_like(measured[0][0]),
@@ -252,9 +248,8 @@ def test_the_cache_key_carries_the_targets_format(setup, tmp_path, monkeypatch):
     ckpt = tmp_path / "teacher.ckpt"
     torch.save(teacher.state_dict(), ckpt)
     key, spec = cache_key(cfg, ckpt)
-    assert (
-        spec["format"] == extract.TARGETS_FORMAT >= 2
-    )  # 1 fed the normalized 0 as the zero-wrench query
+    # 1 fed the normalized 0 as the zero-wrench query
+    assert spec["format"] == extract.TARGETS_FORMAT >= 2
     monkeypatch.setattr(extract, "TARGETS_FORMAT", extract.TARGETS_FORMAT + 1)
     assert cache_key(cfg, ckpt)[0] != key
 
@@ -291,9 +286,8 @@ def test_processes_needing_the_same_targets_take_turns_and_extract_each_episode_
     )
     os.close(holder)  # the holder is done
     waiting.join(60)
-    assert (
-        not waiting.is_alive() and not calls and (out / "targets.json").is_file()
-    )  # it used the holder's shard
+    # it used the holder's shard
+    assert not waiting.is_alive() and not calls and (out / "targets.json").is_file()
 
 
 def test_a_target_shard_is_written_with_its_digest_and_refused_once_changed(tmp_path):

@@ -40,9 +40,8 @@ def test_hidden_grip_moves_the_board_but_not_what_is_seen(env):
         centre, rot = env.task.board_frame(env.data)
         tops.append((centre[2], rot[:, 2]))
     assert tops[1][0] - tops[0][0] == pytest.approx(0.02, abs=1e-6)
-    assert (
-        np.sign(tops[0][1][:2]).tolist() == (-np.sign(tops[1][1][:2])).tolist()
-    )  # tilted the other way
+    # tilted the other way
+    assert np.sign(tops[0][1][:2]).tolist() == (-np.sign(tops[1][1][:2])).tolist()
     for name in seen[0]:
         np.testing.assert_array_equal(seen[0][name], seen[1][name])
 

@@ -40,9 +40,8 @@ def test_sighted_expert_clicks_then_releases_without_damage():
 
 
 def test_blind_expert_under_presses_a_stiff_button():
-    env = _run_expert(
-        seed=0, blind=True
-    )  # seed 0: a stiff spring the nominal press does not overcome
+    # seed 0: a stiff spring the nominal press does not overcome
+    env = _run_expert(seed=0, blind=True)
     assert env.params.hidden["stiffness"] > 1500.0
     assert not env.success()
     assert not env.task.clicked
@@ -60,9 +59,8 @@ def test_hovering_above_the_button_never_clicks_it():
 def test_ramming_the_button_breaks_it():
     env = sim.make_env(TASK, cameras=False)
     obs = env.reset(seed=0)
-    _run_to(
-        env, obs, CAP_TOP - 0.05, seconds=4.0
-    )  # 5 cm past the cap top: the stop takes the arm's full push
+    # 5 cm past the cap top: the stop takes the arm's full push
+    _run_to(env, obs, CAP_TOP - 0.05, seconds=4.0)
     assert env.task.clicked
     assert env.failed()
     assert env.task.peak_force >= DAMAGE_N

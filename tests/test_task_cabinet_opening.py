@@ -22,15 +22,13 @@ def test_sighted_expert_opens_the_door(env):
 def test_blind_expert_slips_off_where_feel_follows_the_hinge(env):
     seed = 3
     run_expert(env, seed, blind=False)
-    assert (
-        env.params.hidden["radius"] < 0.22
-    )  # the hinge sits over 2 cm closer to the handle than nominal
+    # the hinge sits over 2 cm closer to the handle than nominal
+    assert env.params.hidden["radius"] < 0.22
     assert env.success()
     expert = run_expert(env, seed, blind=True)
     assert not env.success()
-    assert (
-        expert.phase == "done"
-    )  # it pulled its whole nominal arc: the bar slipped off the fingertip
+    # it pulled its whole nominal arc: the bar slipped off the fingertip
+    assert expert.phase == "done"
     assert env.task.door_angle(env.data) < SUCCESS_ANGLE
 
 

@@ -36,9 +36,8 @@ def test_a_forced_usb_insertion_is_a_failure():
     run_expert(env, seed=0, blind=False)
     assert env.success() and not env.failed()
     assert env.task.peak_force < USB_DAMAGE_N
-    env.task.peak_force = (
-        USB_DAMAGE_N + 1.0
-    )  # the same state reached by pressing past the damage limit
+    # the same state reached by pressing past the damage limit
+    env.task.peak_force = USB_DAMAGE_N + 1.0
     assert not env.success()
     assert env.failed()
 

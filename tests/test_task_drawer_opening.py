@@ -25,9 +25,8 @@ def test_blind_brace_lets_the_cabinet_move(env, seed, how):
     assert not env.success() and env.failed() and not env.safety_stopped()
     assert env.task.max_displacement > MAX_DISPLACEMENT
     cabinet_x = env.data.qpos[env.task._cab_qpos[0]]
-    assert (
-        (cabinet_x < 0) if how == "dragged" else (cabinet_x > 0)
-    )  # toward the puller, or pushed away
+    # toward the puller, or pushed away
+    assert (cabinet_x < 0) if how == "dragged" else (cabinet_x > 0)
     if how == "shoved":
         assert env.task.opening(env.data) < 0.001  # before the pull began
 
@@ -70,9 +69,8 @@ def test_damage_and_displacement_rules(env):
     env.task.peak_force = DAMAGE_N + 1.0
     assert not env.success() and env.failed()
     env.task.peak_force = 0.0
-    env.task.max_displacement = (
-        MAX_DISPLACEMENT + 0.001
-    )  # the same state after the cabinet had slid away
+    # the same state after the cabinet had slid away
+    env.task.max_displacement = MAX_DISPLACEMENT + 0.001
     assert not env.success() and env.failed()
 
 

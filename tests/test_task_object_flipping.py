@@ -33,9 +33,8 @@ def test_blind_push_leaves_a_back_heavy_object_standing(env):
     assert env.params.hidden["com_z"] < -0.1
     run_expert(env, seed, blind=True)
     assert not env.success()
-    assert env.task.tilt(env.data) < np.deg2rad(
-        5
-    )  # pushed short of its tipping point, it fell back
+    # pushed short of its tipping point, it fell back
+    assert env.task.tilt(env.data) < np.deg2rad(5)
 
 
 def test_motion_that_never_touches_the_object_fails(env):

@@ -26,9 +26,8 @@ def test_sighted_expert_inserts_and_blind_jams_on_the_rim(env):
     run_expert(env, seed, blind=False)
     assert env.success() and not env.failed()
     assert env.task.tip_in_socket(env.data)[2] > SUCCESS_DEPTH and env.task.peak_force < DAMAGE_N
-    assert (
-        max(abs(env.params.hidden["offset_x"]), abs(env.params.hidden["offset_y"])) > 0.0004
-    )  # beyond clearance
+    # beyond clearance
+    assert max(abs(env.params.hidden["offset_x"]), abs(env.params.hidden["offset_y"])) > 0.0004
     run_expert(env, seed, blind=True)
     assert not env.success() and env.timed_out() and not env.safety_stopped()
 
@@ -64,14 +63,12 @@ def test_the_arms_touching_is_a_safety_stop(env):
         env.step(sim.Command(target, rot, np.array([0.2, 0.0])))
         if env.failed():
             break
-    assert (
-        min(c["workspace"] for c in env.safety_report()) > 0
-    )  # the corridor clamped both hands' commands
+    # the corridor clamped both hands' commands
+    assert min(c["workspace"] for c in env.safety_report()) > 0
     assert env.task.arm_collision and env.safety_stopped() and env.failed()
     held = [ctrl.target[0].copy() for ctrl in env.controllers]
-    env.step(
-        sim.Command(obs["tcp_pos"], rot, np.array([0.2, 0.0]))
-    )  # both arms halted: commands are ignored
+    # both arms halted: commands are ignored
+    env.step(sim.Command(obs["tcp_pos"], rot, np.array([0.2, 0.0])))
     for ctrl, pos in zip(env.controllers, held, strict=True):
         np.testing.assert_allclose(ctrl.target[0], pos)
 

@@ -18,14 +18,12 @@ def test_sighted_expert_pulls_the_plug_and_blind_lifts_the_strip(env):
     assert env.success() and env.task.rise(env.data) >= LIFTED > PINS_OUT
     assert env.task.max_displacement < MAX_DISPLACEMENT / 5 and env.task.peak_force < DAMAGE_N
     hidden = env.params.hidden
-    assert (
-        hidden["retention"] > hidden["mass"] * 9.81 + 10.0
-    )  # holds tighter than the weight and a nominal press
+    # holds tighter than the weight and a nominal press
+    assert hidden["retention"] > hidden["mass"] * 9.81 + 10.0
     run_expert(env, seed, blind=True)
     assert not env.success() and env.failed() and not env.safety_stopped()
-    assert (
-        env.task.max_displacement > MAX_DISPLACEMENT and env.task.rise(env.data) < PINS_OUT
-    )  # came up with it
+    # came up with it
+    assert env.task.max_displacement > MAX_DISPLACEMENT and env.task.rise(env.data) < PINS_OUT
 
 
 def test_hidden_physics_changes_the_model_but_not_what_is_seen(env):

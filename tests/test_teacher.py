@@ -311,9 +311,8 @@ def test_teacher_module_trains_logs_and_round_trips_a_weights_only_checkpoint(tm
     assert teacher.vocab == VOCAB and teacher.spec() == ckpt["teacher_spec"]
     b = batches[0]
     eps = torch.randn(2, 6, 10, generator=torch.Generator().manual_seed(0))
-    module.teacher.eval().requires_grad_(
-        False
-    )  # same kernels as the frozen copy (CPU GEMM paths differ in the last bit)
+    # same kernels as the frozen copy (CPU GEMM paths differ in the last bit)
+    module.teacher.eval().requires_grad_(False)
     outs = [
         t.sample(
             t.encode_prefix(b["images"], b["tokens"], b["token_mask"]),

@@ -85,9 +85,8 @@ def test_chunk_steps_are_the_commands_in_force_at_t_plus_j_over_30_relative_to_t
     frame = 3  # t = 0.10
     t_j = 0.10 + np.arange(H) / IMAGE_HZ
     held = np.floor(t_j * 100 + 1e-6) / 100  # command issued at or before t_j
-    np.testing.assert_allclose(
-        w.actions[frame, :, 0], held + 0.001 - 0.10, atol=1e-9
-    )  # dp_x in base frame
+    # dp_x in base frame
+    np.testing.assert_allclose(w.actions[frame, :, 0], held + 0.001 - 0.10, atol=1e-9)
     # R_rel = R_S^T R_A: a yaw difference of (held - t), expressed in 6D columns.
     yaw = np.arctan2(w.actions[frame, :, 4], w.actions[frame, :, 3])
     np.testing.assert_allclose(yaw, held - 0.10, atol=1e-9)

@@ -53,9 +53,8 @@ def test_bias_is_constant_within_an_episode_and_redrawn_on_reset():
     obs = env.reset(seed=1)
     first = obs["wrench"][0].copy()
     hold = Command.single(obs["tcp_pos"][0], DOWN, 0.0)
-    np.testing.assert_allclose(
-        env.step(hold)["wrench"][0], first, atol=1e-6
-    )  # free space: bias only
+    # free space: bias only
+    np.testing.assert_allclose(env.step(hold)["wrench"][0], first, atol=1e-6)
     assert np.abs(first[:3]).max() > 0.0
     second = env.reset(seed=2)["wrench"][0]
     assert not np.allclose(first, second)

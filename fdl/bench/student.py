@@ -173,9 +173,8 @@ def _extraction(cfg, teacher, history: int, queries: int, samples: int, repeats:
     g = torch.Generator().manual_seed(2)
     query = random_batch(teacher, queries, image_size=size, history=history, generator=g)
     corr = random_batch(teacher, samples, image_size=size, history=history, generator=g)
-    k = (
-        torch.arange(samples) * queries // samples
-    )  # the query selected by each correction sample (sorted in time)
+    # the query selected by each correction sample (sorted in time)
+    k = torch.arange(samples) * queries // samples
     eps = torch.randn(queries, teacher.horizon, teacher.action_dim, generator=g)
     chunks = torch.arange(samples).split(chunk)
 

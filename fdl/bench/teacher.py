@@ -96,9 +96,8 @@ def _train_step_seconds(cfg, n_arms: int, warmup_steps: int, steps: int) -> tupl
     module = _module(cfg, n_arms)
     n_params = sum(p.numel() for p in module.teacher.parameters())
     total = warmup_steps + steps
-    data = _batches(
-        module.teacher, cfg, min(total, 4), seed=1
-    )  # cycled: the data content does not matter
+    # cycled: the data content does not matter
+    data = _batches(module.teacher, cfg, min(total, 4), seed=1)
     timer = StepTimer()
     with tempfile.TemporaryDirectory() as tmp:
         trainer = L.Trainer(

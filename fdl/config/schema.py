@@ -44,9 +44,8 @@ FORCE_ENCODERS = (
     "instant",
     "none",
 )  # TCN over the history | latest wrench only | no force input
-FORCE_SIGNALS = tuple(
-    FORCE_PER_ARM
-)  # the force history's signal: TCP wrench | external joint torques J(q)^T w
+# the force history's signal: TCP wrench | external joint torques J(q)^T w
+FORCE_SIGNALS = tuple(FORCE_PER_ARM)
 # the stage-1 model: the core's temporal teacher, or a method package's own network
 # (fdl.methods.network_package)
 ARCHITECTURES = (CORE_ARCHITECTURE, *NETWORK_PACKAGES)
@@ -62,9 +61,8 @@ PRECISIONS = ("32-true", "32", "64-true", "64", "16-mixed", "bf16-mixed", "16-tr
 class RunConfig:
     profile: str = value("small", Name())  # smoke | small | paper (the profile overlays set it)
     teacher: str = value("full", Name())  # which stage-1 teacher: full | forcevla | no_force_vla
-    variant: str = value(
-        "full", Name()
-    )  # method variant (docs/architecture.md sec. 6), names the stage-3 run
+    # method variant (docs/architecture.md sec. 6), names the stage-3 run
+    variant: str = value("full", Name())
     root: str = value("runs", Text())
     seed: int = value(0, SEED)
 
@@ -78,9 +76,8 @@ class TaskConfig:
 @dataclass
 class DataConfig:
     root: str = value("data", Text())
-    episodes: int = value(
-        60, Range(2)
-    )  # demonstrations to collect and train on (>= 2: a train/val split)
+    # demonstrations to collect and train on (>= 2: a train/val split)
+    episodes: int = value(60, Range(2))
     collect_workers: int = value(2, AT_LEAST_ONE)
     collect_seed: int = value(0, SEED)
     val_fraction: float = value(0.2, OPEN_UNIT)
@@ -185,9 +182,8 @@ class ScheduleConfig:
     latency_mean_s: float = 0.19
     latency_jitter_s: float = 0.02  # std of the normal latency distribution
     latency_min_s: float = 0.05  # the latency distribution is clipped below at this value
-    latency_extra_max_s: float = (
-        0.0  # + U(0, max) per query: widens the ages to deployment's (0: today's schedule)
-    )
+    # + U(0, max) per query: widens the ages to deployment's (0: today's schedule)
+    latency_extra_max_s: float = 0.0
     serial: bool = True  # a new reference query starts only once the previous one is ready
     correction_hz: float = 100.0
     current_only: bool = False  # no_schedule_replay ablation: t_k = t, zero latency
@@ -233,9 +229,8 @@ class TargetsConfig:
     # measured-zero query | the teacher conditioned on the wrench history at t_k, the chunk the
     # Temporal Teacher executes (a2c2)
     reference: str = value("agnostic", OneOf(("agnostic", "zero_wrench", "conditioned")))
-    force_target: str = value(
-        "teacher", OneOf(("teacher", "demo"))
-    )  # P(cond) - P(ref) | P(demonstrated) - P(ref)
+    # P(cond) - P(ref) | P(demonstrated) - P(ref)
+    force_target: str = value("teacher", OneOf(("teacher", "demo")))
     schedule_seed: int = value(0, SEED)
     batch_size: int = value(128, AT_LEAST_ONE)  # correction samples per batched teacher call
 
@@ -247,12 +242,10 @@ class StudentConfig:
     n_layers: int = 2  # SelfAttentionBlocks of Phi
     context_tokens: int = 4  # Z_ctx tokens read out of the pooled prefix
     K: int = 5  # correction steps predicted per query
-    heads: str = (
-        "separate"  # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
-    )
-    force_input: bool = (
-        True  # false: the force token is masked in its pass, a head blind to the wrench (a2c2)
-    )
+    # separate (W_force + W_delay, two passes) | single (one head on dF + dD)
+    heads: str = "separate"
+    # false: the force token is masked in its pass, a head blind to the wrench (a2c2)
+    force_input: bool = True
     tcn_channels: int = 32
     tcn_kernel_size: int = 3
     tcn_dilations: tuple[int, ...] = (1, 2, 4)
@@ -312,19 +305,16 @@ class DistillConfig:
 class TrainerConfig:
     accelerator: str = value("cpu", OneOf(ACCELERATORS))
     devices: int = value(1, AT_LEAST_ONE)  # per node; > 1 (or num_nodes > 1) trains data-parallel
-    strategy: str = value(
-        "auto", OneOf(("auto", "ddp", "ddp_spawn"))
-    )  # Lightning's strategy (auto: one device)
+    # Lightning's strategy (auto: one device)
+    strategy: str = value("auto", OneOf(("auto", "ddp", "ddp_spawn")))
     num_nodes: int = value(1, AT_LEAST_ONE)
     precision: str = value("32-true", OneOf(PRECISIONS))
     log_every_n_steps: int = value(10, AT_LEAST_ONE)
     progress_bar: bool = value(True, ANY)
-    eval_batches: int = value(
-        4, NON_NEGATIVE
-    )  # validation batches used for sampled open-loop action error
-    threads: int = value(
-        0, NON_NEGATIVE
-    )  # torch CPU threads for training (0 = torch's default); 1 avoids contention
+    # validation batches used for sampled open-loop action error
+    eval_batches: int = value(4, NON_NEGATIVE)
+    # torch CPU threads for training (0 = torch's default); 1 avoids contention
+    threads: int = value(0, NON_NEGATIVE)
     # last.ckpt every N training steps (and after every validation), so a kill loses at most N
     # steps; 0: only after validations. The interval never changes what is trained (a resumed run
     # equals an uninterrupted one).
@@ -339,35 +329,27 @@ class DeployConfig:
     """Asynchronous deployment and evaluation in the simulator (fdl.deploy.loop,
     fdl.evaluate). Simulated time."""
 
-    checkpoint: str = value(
-        "last", OneOf(("last", "best"))
-    )  # which checkpoint of each run is deployed
-    reference_latency_s: float = value(
-        0.19, NON_NEGATIVE
-    )  # teacher forward pass (paper: 189.7 ms), simulated
-    direct_latency_s: float | None = value(
-        None, OrNone(NON_NEGATIVE)
-    )  # direct-chunk baselines (null: reference)
-    latency_jitter_s: float = value(
-        0.0, NON_NEGATIVE
-    )  # std of a seeded normal jitter per teacher query
-    additional_latency_s: float = value(
-        0.0, NON_NEGATIVE
-    )  # added to every teacher query (latency study)
-    reference_period_s: float = value(
-        0.0, NON_NEGATIVE
-    )  # minimum time between teacher query starts (0: when ready)
+    # which checkpoint of each run is deployed
+    checkpoint: str = value("last", OneOf(("last", "best")))
+    # teacher forward pass (paper: 189.7 ms), simulated
+    reference_latency_s: float = value(0.19, NON_NEGATIVE)
+    # direct-chunk baselines (null: reference)
+    direct_latency_s: float | None = value(None, OrNone(NON_NEGATIVE))
+    # std of a seeded normal jitter per teacher query
+    latency_jitter_s: float = value(0.0, NON_NEGATIVE)
+    # added to every teacher query (latency study)
+    additional_latency_s: float = value(0.0, NON_NEGATIVE)
+    # minimum time between teacher query starts (0: when ready)
+    reference_period_s: float = value(0.0, NON_NEGATIVE)
     student_hz: float = value(100.0, POSITIVE)  # student query rate (must divide data.control_hz)
-    student_latency_s: float = value(
-        0.0024, NON_NEGATIVE
-    )  # student forward pass (paper: 2.43 ms), simulated
+    # student forward pass (paper: 2.43 ms), simulated
+    student_latency_s: float = value(0.0024, NON_NEGATIVE)
     # What runs the student's network: torch (its fused inference path) | onnx (onnxruntime on
     # student_onnx, the file `fdl export student RUN --onnx PATH` writes from the deployed run;
     # fdl.deploy.onnx_student)
     student_backend: str = value("torch", OneOf(STUDENT_BACKENDS))
-    student_onnx: str | None = value(
-        None, OrNone(Text())
-    )  # read only with student_backend = onnx, which needs it
+    # read only with student_backend = onnx, which needs it
+    student_onnx: str | None = value(None, OrNone(Text()))
     # Executor bounds per arm in physical units (fdl.deploy.executor, Clipping): each of dF_hat and
     # dD_hat, then the total of every variant that composes corrections (one bound for all of them).
     clip_translation_mm: float = value(30.0, POSITIVE)
@@ -395,44 +377,37 @@ class DeployConfig:
     # reference action's 189.7 ms: 13 ms at 0.19 s), a new chunk (fresh images and state) every
     # chunk_period_s, in between the chunk re-generated every regen_every_ticks control ticks
     # whenever the serial inference process is free (at 13 ms: every 2nd tick, 50 Hz)
-    implicit_rdp_latency_ratio: float = value(
-        0.0678, Range(0.0, 1.0, low_open=True)
-    )  # 12.86 / 189.7
+    # 12.86 / 189.7
+    implicit_rdp_latency_ratio: float = value(0.0678, Range(0.0, 1.0, low_open=True))
     implicit_rdp_chunk_period_s: float = value(0.2, POSITIVE)
     implicit_rdp_regen_every_ticks: int = value(1, AT_LEAST_ONE)
     # The simulator's approach guard (sim.controller.SafetyLimits) in evaluation: caps a command's
     # approach speed near surfaces. null: as the demonstrations were collected
     # (data.approach_guard); rollouts.deployed_approach_guard
     approach_guard: bool | None = value(None, OrNone(OneOf((True, False))))
-    hold_success_s: float = value(
-        0.3, NON_NEGATIVE
-    )  # an episode succeeds once success has held this long
+    # an episode succeeds once success has held this long
+    hold_success_s: float = value(0.3, NON_NEGATIVE)
     time_limit_s: float | None = value(None, OrNone(POSITIVE))  # null: the task's own time limit
-    env_variant: str | None = value(
-        None, OrNone(Name())
-    )  # evaluation env variant (null: task.variant; unseen)
+    # evaluation env variant (null: task.variant; unseen)
+    env_variant: str | None = value(None, OrNone(Name()))
     trials: int = value(20, AT_LEAST_ONE)  # trials per method and task
     # trials of a method stepped in lockstep per process, the networks batched across them (1: one
     # trial at a time, the unbatched path); a width is part of the result: other widths give other
     # trials of the same distribution (docs/reproducibility.md)
     batch: int = value(16, AT_LEAST_ONE)
-    seed_base: int = value(
-        100000, SEED
-    )  # trial i of task TASKS[n] runs seed seed_base + 1000 n + i (+ the split's)
+    # trial i of task TASKS[n] runs seed seed_base + 1000 n + i (+ the split's)
+    seed_base: int = value(100000, SEED)
     # which disjoint set of evaluation seeds: test (every table of record) or validation (+50000:
     # sweeps, defaults, checkpoint and demo choices), fdl.evaluate.rollouts.eval_seeds
     seed_split: str = value("test", OneOf(("test", "validation")))
-    bootstrap_samples: int = value(
-        2000, AT_LEAST_ONE
-    )  # resamples of the 95% bootstrap confidence intervals
+    # resamples of the 95% bootstrap confidence intervals
+    bootstrap_samples: int = value(2000, AT_LEAST_ONE)
     confidence: float = value(0.95, OPEN_UNIT)
     bootstrap_seed: int = value(0, SEED)
-    latency_study_s: list[float] = value(
-        [0.0, 0.05, 0.1, 0.2], NON_NEGATIVE
-    )  # additional latencies
-    contact_threshold_n: float = value(
-        1.0, POSITIVE
-    )  # true contact force marking contact onset/release in plots
+    # additional latencies
+    latency_study_s: list[float] = value([0.0, 0.05, 0.1, 0.2], NON_NEGATIVE)
+    # true contact force marking contact onset/release in plots
+    contact_threshold_n: float = value(1.0, POSITIVE)
 
 
 @dataclass
@@ -441,28 +416,23 @@ class RealtimeConfig:
     machine's clock at data.control_hz, the teacher in its own process, the robot behind
     fdl.runtime.robot. Evaluation only."""
 
-    seconds: float | None = value(
-        None, OrNone(POSITIVE)
-    )  # how long a run commands the robot (null: one episode)
+    # how long a run commands the robot (null: one episode)
+    seconds: float | None = value(None, OrNone(POSITIVE))
     # the teacher server holds every reply until this long after its query arrived (0.19: the
     # paper's latency on a machine that computes faster; 0: as fast as the teacher runs)
     reference_delay_s: float = value(0.0, NON_NEGATIVE)
-    tick_phase_ms: float = value(
-        1.0, POSITIVE
-    )  # a control tick starts this long after the robot's state tick
+    # a control tick starts this long after the robot's state tick
+    tick_phase_ms: float = value(1.0, POSITIVE)
     # a tick's command must reach the robot this long after the state tick (the simulated robot
     # applies its latest command then); a later one is a missed deadline, and the robot keeps the
     # previous command for that tick
     command_deadline_ms: float = value(5.0, POSITIVE)
-    watchdog_missed_ticks: int = value(
-        10, AT_LEAST_ONE
-    )  # this many missed deadlines in a row stop the robot
-    teacher_timeout_s: float = value(
-        2.0, POSITIVE
-    )  # a teacher query unanswered this long stops the robot
-    startup_timeout_s: float = value(
-        120.0, POSITIVE
-    )  # the teacher server and the robot must be ready within this
+    # this many missed deadlines in a row stop the robot
+    watchdog_missed_ticks: int = value(10, AT_LEAST_ONE)
+    # a teacher query unanswered this long stops the robot
+    teacher_timeout_s: float = value(2.0, POSITIVE)
+    # the teacher server and the robot must be ready within this
+    startup_timeout_s: float = value(120.0, POSITIVE)
     # null: a teacher server process of the run's own; tcp://host:port: one started with
     # `fdl deploy teacher-server`
     teacher_endpoint: str | None = value(None, OrNone(Text()))

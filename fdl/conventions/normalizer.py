@@ -16,9 +16,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-MIN_STD = (
-    1e-3  # channels that never vary (e.g. a gripper kept closed) are scaled as if std were this
-)
+# channels that never vary (e.g. a gripper kept closed) are scaled as if std were this
+MIN_STD = 1e-3
 
 
 class Normalizer(nn.Module):

@@ -45,9 +45,8 @@ BATCH_KEYS = (
     "time",
     "contact_force",
 )
-FUTURE_KEY = (
-    "future_force"  # the torque head's target, after BATCH_KEYS when model.torque_head is set
-)
+# the torque head's target, after BATCH_KEYS when model.torque_head is set
+FUTURE_KEY = "future_force"
 REQUIRED_KEYS = (
     "images/time",
     "proprio/tcp_pos",
@@ -244,9 +243,8 @@ class DemoDataModule(L.LightningDataModule):
             not shuffle
         ):  # every rank validates on all of it (the same figures on each, averaged by sync_dist)
             return DataLoader(data, shuffle=False, drop_last=False, **kwargs)
-        trainer = (
-            self.trainer
-        )  # data-parallel: this rank's share of each epoch (None outside a Trainer)
+        # data-parallel: this rank's share of each epoch (None outside a Trainer)
+        trainer = self.trainer
         rank, world = (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
         return ResumableLoader(data, rank=rank, world_size=world, **kwargs)
 

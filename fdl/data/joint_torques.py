@@ -80,9 +80,8 @@ def joint_torque_stream(episode) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-WRENCH_DAMPING = (
-    1e-3  # lambda of the damped pseudo-inverse, the simulator's estimator's (sim.wrench)
-)
+# lambda of the damped pseudo-inverse, the simulator's estimator's (sim.wrench)
+WRENCH_DAMPING = 1e-3
 
 
 def urdf_chain(urdf: str | Path, end_link: str) -> pk.SerialChain:

@@ -98,14 +98,12 @@ class Schedule:
 
     seed: np.ndarray  # (S,) int64 entropy of the schedule's SeedSequence
     image_hz: float  # f_A, the chunk step rate used by the timing features
-    query_time: (
-        np.ndarray
-    )  # (Q,) float64 t_k, on image frame times (current_only: = correction time)
+    # (Q,) float64 t_k, on image frame times (current_only: = correction time)
+    query_time: np.ndarray
     ready_time: np.ndarray  # (Q,) float64 r_k = t_k + latency_k
     period: np.ndarray  # (Q,) float64 sampled period_k (current_only: 1 / correction_hz)
-    query_frame: (
-        np.ndarray
-    )  # (Q,) int64 index of the image frame of query k (its prefix E_k, state S_k)
+    # (Q,) int64 index of the image frame of query k (its prefix E_k, state S_k)
+    query_frame: np.ndarray
     noise_seed: np.ndarray  # (Q,) int64 torch seed of eps_k
     correction_time: np.ndarray  # (M,) float64 t on the correction grid
     selected_query: np.ndarray  # (M,) int64 k(t)
@@ -262,9 +260,8 @@ def sample_schedule(
             earliest = t_k + period
             if config.serial:
                 earliest = max(earliest, t_k + latency)
-            idx = int(
-                np.searchsorted(frames, earliest - TIME_EPS, side="left")
-            )  # first frame at or after it
+            # first frame at or after it
+            idx = int(np.searchsorted(frames, earliest - TIME_EPS, side="left"))
             if idx >= frames.size or frames[idx] > episode_end_s + TIME_EPS:
                 break
         query_frame = np.asarray(starts, np.int64)

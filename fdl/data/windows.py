@@ -47,9 +47,8 @@ class EpisodeWindows:
     actions: np.ndarray  # (N, H, 10A) relative chunks
     action_mask: np.ndarray  # (N, H) bool
     contact_force: np.ndarray  # (N,) true contact force norm (N) at t, max over arms
-    future_force: np.ndarray | None = (
-        None  # (N, H, DA) the force signal at the chunk's step times (future=True)
-    )
+    # (N, H, DA) the force signal at the chunk's step times (future=True)
+    future_force: np.ndarray | None = None
 
 
 def interpolate_pose(stream_time, pos, rot, gripper, query):

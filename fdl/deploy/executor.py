@@ -67,22 +67,17 @@ class ExecutorConfig:
     direct_chunks: bool = False  # baselines: execute the submitted chunks directly, no student
     # corrections | combined (dF_hat is the total) | full_action (P(cond) + Gamma)
     prediction: str = "corrections"
-    clip_translation_mm: float = (
-        DeployConfig.clip_translation_mm
-    )  # per arm, each of dF_hat and dD_hat (math.inf: off)
+    # per arm, each of dF_hat and dD_hat (math.inf: off)
+    clip_translation_mm: float = DeployConfig.clip_translation_mm
     clip_rotation_deg: float = DeployConfig.clip_rotation_deg  # per arm, each of dF_hat and dD_hat
-    clip_total_translation_mm: float = (
-        DeployConfig.clip_total_translation_mm
-    )  # per arm, the composed correction
-    clip_total_rotation_deg: float = (
-        DeployConfig.clip_total_rotation_deg
-    )  # per arm, the composed correction
-    stale_reference: str = (
-        DeployConfig.stale_reference
-    )  # STALE_REFERENCE_RULES, for queries beyond the trained ages
-    trained_max_age_s: float = (
-        math.inf
-    )  # the student's largest trained cache age (its checkpoint; inf: unknown)
+    # per arm, the composed correction
+    clip_total_translation_mm: float = DeployConfig.clip_total_translation_mm
+    # per arm, the composed correction
+    clip_total_rotation_deg: float = DeployConfig.clip_total_rotation_deg
+    # STALE_REFERENCE_RULES, for queries beyond the trained ages
+    stale_reference: str = DeployConfig.stale_reference
+    # the student's largest trained cache age (its checkpoint; inf: unknown)
+    trained_max_age_s: float = math.inf
     image_hz: float = DataConfig.image_hz  # f_A, the chunk step rate
     k_steps: int = StudentConfig.K  # K, correction steps per student result
 
@@ -170,9 +165,8 @@ class StudentQuery:
     image_hz: float
     inputs: dict  # student inputs built from the paired reference (see the module doc)
     reference_steps: torch.Tensor  # (K, 10A) float64: the paired reference interpolated at t_1..t_K
-    beyond_range: bool = (
-        False  # its cache age exceeds the student's trained ages (see Stale references)
-    )
+    # its cache age exceeds the student's trained ages (see Stale references)
+    beyond_range: bool = False
     result: tuple[torch.Tensor, torch.Tensor] | None = None  # (dF_hat, dD_hat) (K, 9A) float64
     ready_time: float | None = None
 
@@ -211,9 +205,8 @@ class Composition:
     """The corrections of one student step, normalized pose channels (9A,), clipped as executed."""
 
     reference: torch.Tensor  # P(A_ref(t_j))
-    force: (
-        torch.Tensor | None
-    )  # the clipped dF_hat part (0 when switched off; None: no separate parts)
+    # the clipped dF_hat part (0 when switched off; None: no separate parts)
+    force: torch.Tensor | None
     delay: torch.Tensor | None  # the clipped dD_hat part (likewise)
     total: torch.Tensor  # the clipped total: P(A_cmd) = reference + total
 
@@ -232,15 +225,12 @@ class Command:
     reference_time: float  # where the reference was evaluated: t_j (student) or t (reference alone)
     query_id: int | None = None  # student query (source "student")
     step: int | None = None  # its active step j, 1-based (source "student")
-    composition: Composition | None = (
-        None  # the clipped correction parts executed (source "student")
-    )
-    cache_age_s: float | None = (
-        None  # the age t_s - t_k of the active student query (None: no active result)
-    )
-    beyond_range: bool = (
-        False  # the active student query is beyond the trained ages (see Stale references)
-    )
+    # the clipped correction parts executed (source "student")
+    composition: Composition | None = None
+    # the age t_s - t_k of the active student query (None: no active result)
+    cache_age_s: float | None = None
+    # the active student query is beyond the trained ages (see Stale references)
+    beyond_range: bool = False
 
 
 # Most corrections lie well within both bounds, and then clipping returns them as they are (through
@@ -436,9 +426,8 @@ class Executor:
             int, StudentQuery
         ] = {}  # live queries by id (ids follow the start order)
         self._next_query = 0
-        self._memo: tuple[int, int, Command] | None = (
-            None  # (query id, step, command) of the held step
-        )
+        # (query id, step, command) of the held step
+        self._memo: tuple[int, int, Command] | None = None
         self._last: Command | None = None  # the last command returned (stale rule hold)
 
     @property
@@ -484,9 +473,8 @@ class Executor:
             return None
         cfg = self.config
         times = step_times(t_start, cfg.k_steps, cfg.image_hz)
-        interp = interpolate_chunk_times(
-            ref.chunk, ref.query_time, times, cfg.image_hz
-        )  # (K, 10A) float64
+        # (K, 10A) float64
+        interp = interpolate_chunk_times(ref.chunk, ref.query_time, times, cfg.image_hz)
         age, phase = timing_features_at(t_start, ref.query_time, cfg.image_hz)
         beyond = age > cfg.trained_max_age_s + TIME_EPS
         if beyond and cfg.stale_reference == "clamp":

@@ -61,27 +61,20 @@ class AgentConfig:
 
     control_hz: float = DataConfig.control_hz
     image_hz: float = DataConfig.image_hz
-    reference_latency_s: float = (
-        DeployConfig.reference_latency_s
-    )  # teacher forward pass (paper: 189.7 ms)
-    direct_latency_s: float | None = (
-        DeployConfig.direct_latency_s
-    )  # the direct baselines' (None: reference_latency_s)
-    latency_jitter_s: float = (
-        DeployConfig.latency_jitter_s
-    )  # std of a normal jitter per teacher query, clipped at >= 0
-    additional_latency_s: float = (
-        DeployConfig.additional_latency_s
-    )  # added to every teacher query (latency study)
-    reference_period_s: float = (
-        DeployConfig.reference_period_s
-    )  # minimum time between teacher query starts
-    student_hz: float = (
-        DeployConfig.student_hz
-    )  # student query rate; control_hz / student_hz must be an integer
-    student_latency_s: float = (
-        DeployConfig.student_latency_s
-    )  # student forward pass (paper: 2.43 ms)
+    # teacher forward pass (paper: 189.7 ms)
+    reference_latency_s: float = DeployConfig.reference_latency_s
+    # the direct baselines' (None: reference_latency_s)
+    direct_latency_s: float | None = DeployConfig.direct_latency_s
+    # std of a normal jitter per teacher query, clipped at >= 0
+    latency_jitter_s: float = DeployConfig.latency_jitter_s
+    # added to every teacher query (latency study)
+    additional_latency_s: float = DeployConfig.additional_latency_s
+    # minimum time between teacher query starts
+    reference_period_s: float = DeployConfig.reference_period_s
+    # student query rate; control_hz / student_hz must be an integer
+    student_hz: float = DeployConfig.student_hz
+    # student forward pass (paper: 2.43 ms)
+    student_latency_s: float = DeployConfig.student_latency_s
     hold_success_s: float = DeployConfig.hold_success_s
     time_limit_s: float | None = DeployConfig.time_limit_s  # None: the task's own limit
 
@@ -142,20 +135,16 @@ class EpisodeResult:
     student_queries: int
     student_fraction: float  # fraction of ticks commanded by a student result
     wall_s: float  # evaluating machine, for information only
-    peak_true_force_n: float = (
-        math.nan
-    )  # peak norm of the true contact force over the episode and arms
-    student_wrench_input_max_n: float | None = (
-        None  # Policy.input_max (None: the network got no wrench)
-    )
+    # peak norm of the true contact force over the episode and arms
+    peak_true_force_n: float = math.nan
+    # Policy.input_max (None: the network got no wrench)
+    student_wrench_input_max_n: float | None = None
     teacher_wrench_input_max_n: float | None = None
-    corrections_beyond_range: int = (
-        0  # student-commanded ticks whose query was older than the trained ages
-    )
+    # student-commanded ticks whose query was older than the trained ages
+    corrections_beyond_range: int = 0
     stale_reference_ticks: int = 0  # ticks deploy.stale_reference replaced such a correction
-    correction_cache_ages_s: np.ndarray | None = field(
-        default=None, repr=False
-    )  # (ticks commanded by a student,)
+    # (ticks commanded by a student,)
+    correction_cache_ages_s: np.ndarray | None = field(default=None, repr=False)
     trace: dict[str, np.ndarray] | None = None
     frames: list[np.ndarray] | None = field(default=None, repr=False)
     regenerations: int = 0  # chunk re-generations (implicit_rdp)
@@ -545,9 +534,8 @@ def run_episodes(
             if all(slot is None for slot in slots):
                 if exhausted:
                     return
-                tick = (
-                    -(-tick // align_ticks) * align_ticks
-                )  # nothing runs: straight to the next start tick
+                # nothing runs: straight to the next start tick
+                tick = -(-tick // align_ticks) * align_ticks
                 continue
             live = []
             for s, slot in enumerate(slots):

@@ -52,9 +52,8 @@ from fdl.models.prefix import Prefix
 from fdl.stages.student import load_student
 
 OPSET = 18
-EXPORT_TOLERANCE = (
-    1e-4  # max |onnxruntime - fused path| accepted at export, in normalized pose coordinates
-)
+# max |onnxruntime - fused path| accepted at export, in normalized pose coordinates
+EXPORT_TOLERANCE = 1e-4
 INPUTS = ("context", "context_mask", "force", "force_mask", "state", "reference", "timing")
 OUTPUTS = ("d_force", "d_delay")
 METADATA_KEY = "fdl"

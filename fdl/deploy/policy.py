@@ -60,28 +60,23 @@ from fdl.stages.student import load_student
 
 
 class Policy:
-    """One evaluated method: how teacher queries produce references and whether a
-    student corrects them.
+    """One evaluated method: how teacher queries produce references and whether a student corrects
+    them.
 
-    reset(seed)                                      (a new episode: the trial seed picks
-                                                     a shuffled donor)
-    reference(t, obs, history, eps) -> Reference     (teacher query at frame tick t;
-                                                     eps (1, H, Da))
-    correct(query, obs, history) -> (dF_hat, dD_hat) (student query; only when `uses_student`)
-    input_max: {"student": float | None, "teacher": float | None} this episode's
-        wrench_input_max per network
-    replica() -> a policy sharing the networks with its own episode state (one per env
-        of a lockstep batch);
-    reference_batch / correct_batch evaluate the queries of several replicas in one
-        row-wise network call.
-    `executor` composes the commands (fdl.deploy.executor); `direct` marks the
-        direct-chunk baselines;
-    `student_inference` runs the student (its fused path, or the OnnxStudent
-        build_policy passes in).
-    `device`: where the teacher's networks run (place_teacher); everything else
-        runs on the host CPU.
-    student_input: measured (the episode's own history) | zeroed (measured zero) | shuffled
-        (from `wrench_bank`).
+    reset(seed)                                   a new episode (the trial seed picks the donor)
+    reference(t, obs, history, eps) -> Reference  the teacher query at frame tick t; eps (1, H, Da)
+    correct(query, obs, history) -> (dF, dD)      a student query (only when `uses_student`)
+    replica() -> Policy                           the networks shared, its own episode state (one
+                                                  per env of a lockstep batch)
+    reference_batch / correct_batch               several replicas' queries in one network call
+    input_max                                     {"student", "teacher"}: this episode's
+                                                  wrench_input_max per network (float | None)
+
+    `executor` composes the commands (fdl.deploy.executor); `direct` marks the direct-chunk
+    baselines; `student_inference` runs the student (its fused path, or the OnnxStudent
+    build_policy passes in); `device` is where the teacher's networks run (place_teacher), all else
+    runs on the host CPU; student_input: measured (the episode's own history) | zeroed (a measured
+    zero) | shuffled (from `wrench_bank`).
     """
 
     def __init__(
@@ -153,9 +148,8 @@ class Policy:
         if self.uses_student and student is None:
             raise ValueError(f"method {name!r} executes student corrections: it needs a student")
         self.direct = executor_config.direct_chunks
-        self.stream = getattr(
-            teacher, "stream", None
-        )  # a network whose force input is a chunk's wrench stream
+        # a network whose force input is a chunk's wrench stream
+        self.stream = getattr(teacher, "stream", None)
         self.sampler = ChunkSampler() if sampler is None else sampler
         self.sampler.check(self)
         self.device = torch.device("cpu")
@@ -438,18 +432,14 @@ class PolicySpec:
     history_s: float
     control_hz: float
     student_input: str = "measured"  # STUDENT_INPUTS
-    wrench_bank: str | None = (
-        None  # dataset directory of the shuffled donors (student_input=shuffled)
-    )
-    student_onnx: str | None = (
-        None  # the student exported to ONNX, run by onnxruntime instead of the fused path
-    )
-    sampler: ChunkSampler = (
-        ChunkSampler()
-    )  # how queries become chunks (a method's own, e.g. fdl.methods.rtc)
-    oracle: str | None = (
-        None  # force | delay | both: a diagnostic whose corrections are true (fdl.deploy.oracle)
-    )
+    # dataset directory of the shuffled donors (student_input=shuffled)
+    wrench_bank: str | None = None
+    # the student exported to ONNX, run by onnxruntime instead of the fused path
+    student_onnx: str | None = None
+    # how queries become chunks (a method's own, e.g. fdl.methods.rtc)
+    sampler: ChunkSampler = ChunkSampler()
+    # force | delay | both: a diagnostic whose corrections are true (fdl.deploy.oracle)
+    oracle: str | None = None
 
     @property
     def label(self) -> str:

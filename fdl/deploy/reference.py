@@ -240,9 +240,8 @@ class ReferenceCache:
 class PreviousChunk:
     """The previous reference as a new query k sees it (previous_chunk_at)."""
 
-    chunk: (
-        torch.Tensor
-    )  # (H, 10A) float32 normalized, its steps read at t_k + i / f_A, relative to S_k
+    # (H, 10A) float32 normalized, its steps read at t_k + i / f_A, relative to S_k
+    chunk: torch.Tensor
     overlap: int  # the new chunk's steps the previous one still covers
     delay_steps: int  # d = ceil(delay f_A): the new chunk's steps that execute while query k runs
 
@@ -266,9 +265,8 @@ def previous_chunk_at(
     times = t_k + torch.arange(horizon, dtype=torch.float64) / f  # the new chunk's step times
     last = previous.query_time + (previous.chunk.shape[0] - 1) / f  # the previous chunk's last step
     overlap = int((times <= last + TIME_EPS).sum())
-    committed = interpolate_chunk(
-        previous.chunk.double(), previous.query_time, times, f
-    )  # A_{k-1}(t_k + i / f)
+    # A_{k-1}(t_k + i / f)
+    committed = interpolate_chunk(previous.chunk.double(), previous.query_time, times, f)
     raw = normalizer.unnormalize_actions(committed)
     moved = reexpress(
         raw,

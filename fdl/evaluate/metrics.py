@@ -82,26 +82,20 @@ class TrialResult:
     wall_s: float
     safety_stop: bool = False  # the simulator's safety reflex stopped the arm (a failed trial)
     study: str = "main"  # main | latency
-    trace_path: str | None = (
-        None  # relative to the directory of the trials.json that lists the trial
-    )
+    # relative to the directory of the trials.json that lists the trial
+    trace_path: str | None = None
     video_path: str | None = None
     peak_true_force_n: float = math.nan  # peak of the true contact force norm (N)
-    student_wrench_input_max_n: float | None = (
-        None  # largest physical wrench component the student received
-    )
-    teacher_wrench_input_max_n: float | None = (
-        None  # the same for the teacher (None: it received no wrench)
-    )
-    corrections_beyond_range: int = (
-        0  # ticks a student correction older than its trained cache ages commanded
-    )
-    stale_reference_ticks: int = (
-        0  # ticks deploy.stale_reference replaced such a correction (reference_alone, hold)
-    )
-    cache_ages: np.ndarray | None = field(
-        default=None, repr=False
-    )  # (ticks a student commanded,) s: t_s - t_k
+    # largest physical wrench component the student received
+    student_wrench_input_max_n: float | None = None
+    # the same for the teacher (None: it received no wrench)
+    teacher_wrench_input_max_n: float | None = None
+    # ticks a student correction older than its trained cache ages commanded
+    corrections_beyond_range: int = 0
+    # ticks deploy.stale_reference replaced such a correction (reference_alone, hold)
+    stale_reference_ticks: int = 0
+    # (ticks a student commanded,) s: t_s - t_k
+    cache_ages: np.ndarray | None = field(default=None, repr=False)
     trace: dict | None = field(default=None, repr=False)
     frames: list | None = field(default=None, repr=False)
 

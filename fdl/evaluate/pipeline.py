@@ -713,9 +713,8 @@ def evaluate_success(cfg: DictConfig, trials: list[int], workers: int = 1) -> di
         raise FileNotFoundError(
             f"{student} does not exist: train the run first (fdl train stage3 ...)"
         )
-    mode = (
-        "zero_wrench" if cfg.targets.reference == "zero_wrench" else "agnostic"
-    )  # the teacher it was trained on
+    # the teacher it was trained on
+    mode = "zero_wrench" if cfg.targets.reference == "zero_wrench" else "agnostic"
     spec = dataclasses.replace(
         policy_spec(base, "full"),
         method=str(cfg.run.variant),

@@ -66,9 +66,8 @@ class Record:
     command: str | None
     environment: dict
     trials: tuple[TrialResult, ...]
-    timing: dict | None = (
-        None  # the evaluation's (fdl.evaluate.pipeline): train_s, eval_s, workers, ...
-    )
+    # the evaluation's (fdl.evaluate.pipeline): train_s, eval_s, workers, ...
+    timing: dict | None = None
 
     @property
     def successes(self) -> int:

@@ -451,9 +451,8 @@ def records_block(found: list[Record]) -> str:
 
 def blocks(found: list[Record]) -> dict[str, str]:
     """Every generated block's markdown ("No records yet." for a table without records)."""
-    table2 = compare(
-        found, "table2", across_tasks=True
-    )  # Table III reads the same comparisons' peak forces
+    # Table III reads the same comparisons' peak forces
+    table2 = compare(found, "table2", across_tasks=True)
     made = {
         "records": records_block(found),
         "table2": success_block(found, "table2", table2),

@@ -127,9 +127,8 @@ def stratified_ci(
     rng = np.random.default_rng(seed)
     per_group = np.stack([_resampled_means(v, m, rng, n_boot) for v, m in prepared])  # (G, n_boot)
     with warnings.catch_warnings():
-        warnings.simplefilter(
-            "ignore", RuntimeWarning
-        )  # a resample in which no group has a masked episode
+        # a resample in which no group has a masked episode
+        warnings.simplefilter("ignore", RuntimeWarning)
         stats = np.nanmean(per_group, axis=0)
     estimate = float(np.mean([v[m].mean() for v, m in prepared]))
     return _interval(estimate, stats, int(sum(m.sum() for _, m in prepared)), confidence)

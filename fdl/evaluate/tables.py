@@ -78,9 +78,8 @@ def success_table(trials: list[TrialResult]) -> str:
         return ""
     arms = {t.task: platform(t.n_arms) for t in trials}
     plats = _platforms(trials)
-    tasks = sorted(
-        _tasks(trials), key=lambda task: plats.index(arms[task])
-    )  # single-arm tasks first (stable)
+    # single-arm tasks first (stable)
+    tasks = sorted(_tasks(trials), key=lambda task: plats.index(arms[task]))
     groups = by_key(trials, "method", "task")
     split = len(plats) > 1  # both platforms: a mean per platform before the mean across all tasks
 

@@ -50,9 +50,8 @@ NETWORK_PACKAGES = (
     "implicit_rdp",
     "rtc_trained",
 )  # those that train a stage-1 network of their own
-CORE_ARCHITECTURE = (
-    "teacher"  # model.architecture of the core's temporal teacher; any other names its package
-)
+# model.architecture of the core's temporal teacher; any other names its package
+CORE_ARCHITECTURE = "teacher"
 EXECUTOR_FLAGS = ("use_force_correction", "use_delay_correction", "direct_chunks", "prediction")
 
 

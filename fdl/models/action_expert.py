@@ -88,9 +88,8 @@ class ActionExpert(nn.Module):
             nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model)
         )
         self.step_embedding = nn.Parameter(torch.randn(horizon, d_model) * 0.02)
-        self.type_embedding = nn.Parameter(
-            torch.randn(3, d_model) * 0.02
-        )  # 0 = state, 1 = force, 2 = action
+        # 0 = state, 1 = force, 2 = action
+        self.type_embedding = nn.Parameter(torch.randn(3, d_model) * 0.02)
         self.blocks = nn.ModuleList(ExpertBlock(d_model, n_heads, dropout) for _ in range(n_layers))
         self.norm = nn.LayerNorm(d_model)
         self.head = nn.Linear(d_model, action_dim)

@@ -121,12 +121,10 @@ class CorrectionStudent(nn.Module):
             SelfAttentionBlock(d, cfg.n_heads, cfg.dropout) for _ in range(cfg.n_layers)
         )
         self.norm = nn.LayerNorm(d)
-        self.force_head = nn.Linear(
-            d, cfg.K * self.pose_dim
-        )  # W_force (the sum's head when heads = single)
-        self.delay_head = (
-            nn.Linear(d, cfg.K * self.pose_dim) if cfg.heads == "separate" else None
-        )  # W_delay
+        # W_force (the sum's head when heads = single)
+        self.force_head = nn.Linear(d, cfg.K * self.pose_dim)
+        # W_delay
+        self.delay_head = nn.Linear(d, cfg.K * self.pose_dim) if cfg.heads == "separate" else None
 
     def spec(self) -> dict:
         """Constructor arguments as plain containers: CorrectionStudent(**student.spec()) rebuilds

@@ -83,9 +83,8 @@ def _noise_and_time(actions: torch.Tensor, flow_cfg, generator: torch.Generator 
 
 class FlowTerms(NamedTuple):
     loss: torch.Tensor  # the flow-matching MSE
-    hidden: (
-        torch.Tensor
-    )  # (B, H, d) the action tokens' final hidden states of the same pass (auxiliary heads)
+    # (B, H, d) the action tokens' final hidden states of the same pass (auxiliary heads)
+    hidden: torch.Tensor
 
 
 def flow_matching_loss(

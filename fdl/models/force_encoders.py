@@ -48,9 +48,8 @@ def check_history(force: torch.Tensor, mask: torch.Tensor, wrench_dim: int) -> N
         or mask.dtype != torch.bool
         or not isfinite(force.sum())
     ):
-        _check_history(
-            force, mask, wrench_dim
-        )  # raises, unless non-finite values sit only at padded steps
+        # raises, unless non-finite values sit only at padded steps
+        _check_history(force, mask, wrench_dim)
 
 
 def _masked_input(force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -93,9 +92,8 @@ class CausalTCN(nn.Module):
         self.mixes = nn.ModuleList(nn.Conv1d(channels, channels, 1) for _ in dilations)
         self.drop = nn.Dropout(dropout)
         self.out = nn.Sequential(nn.Linear(channels, d_model), nn.LayerNorm(d_model))
-        self.receptive_field = 1 + (kernel_size - 1) * sum(
-            dilations
-        )  # history steps that reach the output
+        # history steps that reach the output
+        self.receptive_field = 1 + (kernel_size - 1) * sum(dilations)
 
     def _features(self, force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(B, c, T): the causal feature of every step."""
@@ -132,9 +130,8 @@ class InstantForceEncoder(nn.Module):
     def forward(self, force: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         _check_history(force, mask, self.wrench_dim)
         steps = torch.arange(mask.shape[1], device=mask.device)
-        last = (
-            torch.where(mask, steps, -1).amax(dim=1).clamp_min(0)
-        )  # latest valid step (0 if none)
+        # latest valid step (0 if none)
+        last = torch.where(mask, steps, -1).amax(dim=1).clamp_min(0)
         x = _masked_input(force, mask)[
             torch.arange(force.shape[0], device=force.device), last
         ]  # (B, D + 1)

@@ -122,9 +122,8 @@ class PrefixEncoder(nn.Module):
         super().__init__()
         self.vision = VisionEncoder(n_cameras, list(vision_channels), d_model, vision_tokens)
         self.language = InstructionEmbedding(vocab_size, d_model, max_instruction_tokens)
-        self.type_embedding = nn.Parameter(
-            torch.randn(2, d_model) * 0.02
-        )  # 0 = vision, 1 = language
+        # 0 = vision, 1 = language
+        self.type_embedding = nn.Parameter(torch.randn(2, d_model) * 0.02)
         self.blocks = nn.ModuleList(
             SelfAttentionBlock(d_model, n_heads, dropout) for _ in range(n_layers)
         )

@@ -61,9 +61,8 @@ class TemporalTeacher(nn.Module):
         self.n_arms, self.n_cameras, self.horizon = int(n_arms), int(n_cameras), int(m.horizon)
         self.state_dim = self.action_dim = PER_ARM * self.n_arms
         self.force_signal = m.force_signal
-        self.force_dim = (
-            FORCE_PER_ARM[self.force_signal] * self.n_arms
-        )  # channels of a force-history step
+        # channels of a force-history step
+        self.force_dim = FORCE_PER_ARM[self.force_signal] * self.n_arms
         self.force_kind = m.force_encoder
         self.normalizer = Normalizer(self.state_dim, self.action_dim, self.force_dim)
         self.prefix_encoder = PrefixEncoder(
@@ -87,9 +86,8 @@ class TemporalTeacher(nn.Module):
             m.expert_layers,
             m.dropout,
         )
-        self.torque_head = (
-            nn.Linear(m.d_model, self.force_dim) if m.torque_head else None
-        )  # part of theta
+        # part of theta
+        self.torque_head = nn.Linear(m.d_model, self.force_dim) if m.torque_head else None
         # phi: used only in the agnostic mode
         self.null_force = (
             nn.Parameter(torch.randn(m.d_model) * 0.02) if self.force_encoder is not None else None

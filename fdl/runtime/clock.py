@@ -54,9 +54,8 @@ class TickClock:
 
     def next(self) -> Tick:
         k = self._next
-        latest = math.floor(
-            (self.clock() - self.start) / self.period
-        )  # the latest tick already due
+        # the latest tick already due
+        latest = math.floor((self.clock() - self.start) / self.period)
         skipped = max(0, latest - k)
         k += skipped
         due = self.start + k * self.period

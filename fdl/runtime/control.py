@@ -46,9 +46,8 @@ class LoopSettings:
     command_deadline_s: float
     watchdog_missed_ticks: int
     teacher_timeout_s: float
-    start_lead_s: float = (
-        0.5  # run() sets the epoch this far ahead: the children are told before the first tick
-    )
+    # run() sets the epoch this far ahead: the children are told before the first tick
+    start_lead_s: float = 0.5
 
     @property
     def period(self) -> float:
@@ -87,9 +86,8 @@ class LoopResult:
     teacher_compute_ms: list[float]
     teacher_cpu_ms: list[float]
     cpu_s: float  # CPU time of the control process during the run (all its threads)
-    stopped_by: (
-        str | None
-    )  # None: ran its time | "deadlines" | "teacher" (watchdog) | "robot" (fault) | "interrupt"
+    # None: ran its time | "deadlines" | "teacher" (watchdog) | "robot" (fault) | "interrupt"
+    stopped_by: str | None
     stop_reason: str | None
     trace: dict[str, np.ndarray] = field(repr=False)
     student_wrench_input_max_n: float | None = None
@@ -234,9 +232,8 @@ class ControlLoop:
         )
         self._reset(epoch, watchdog)
         ticks = TickClock(epoch + s.tick_phase_s, s.period, self.clock, self.sleep)
-        end = (
-            math.inf if seconds is None else math.ceil(seconds / s.period - 1e-6)
-        )  # ticks k < end: t = k P < seconds
+        # ticks k < end: t = k P < seconds
+        end = math.inf if seconds is None else math.ceil(seconds / s.period - 1e-6)
         stopped_by = reason = None
         skipped = 0
         robot.start(epoch)
@@ -377,9 +374,8 @@ class ControlLoop:
             # run once the command is out, off its deadline
             self._query_teacher(t, obs)
             student_ms, student_ready = self._student(tick, t, obs)
-            self.executor.command(
-                t + self.settings.period
-            )  # composed ahead: the next tick finds it memoized
+            # composed ahead: the next tick finds it memoized
+            self.executor.command(t + self.settings.period)
         for key, value in zip(
             TIMING,
             (

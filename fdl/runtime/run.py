@@ -133,9 +133,8 @@ def run_realtime(
     with contextlib.ExitStack() as children:
         children.callback(robot.close)
         children.callback(torch.set_num_threads, threads)
-        torch.set_num_threads(
-            1
-        )  # the control process: the student at batch 1 gains nothing from threads
+        # the control process: the student at batch 1 gains nothing from threads
+        torch.set_num_threads(1)
         with interrupt_on_sigterm():
             remote = _remote_teacher(realtime)
             if remote is not None:

@@ -65,9 +65,8 @@ class SimulatedCell:
     agent: AgentConfig  # control rate and the episode end (hold_success_s, time_limit_s)
     tick_phase_s: float  # a state later than this after its tick is late
     command_deadline_s: float  # when after its state tick the robot takes the latest command
-    priority: int | None = (
-        None  # the robot process's SCHED_FIFO priority (realtime.control_priority; None: normal)
-    )
+    # the robot process's SCHED_FIFO priority (realtime.control_priority; None: normal)
+    priority: int | None = None
 
 
 class _Cell:
@@ -164,9 +163,8 @@ class _Cell:
         command = hold_command(obs)
         end, peaks = EpisodeEnd(env, cell.agent), ContactPeaks(env.n_arms, cell.agent.control_hz)
         self._publish("ready", {"n_arms": env.n_arms, "instruction": env.task.instruction})
-        self._publish_state(
-            obs, time.perf_counter(), 0, None
-        )  # the current state: the runtime warms up on it
+        # the current state: the runtime warms up on it
+        self._publish_state(obs, time.perf_counter(), 0, None)
         epoch = self._wait_start()
         if epoch is None:
             return
@@ -236,9 +234,8 @@ class SimulatedRobot:
         self._context = processes.zmq_context(cell.priority)
         self._state = self._socket(zmq.PULL, endpoints["state"])
         self._commands = self._socket(zmq.PUSH, endpoints["command"])
-        self._stops = self._socket(
-            zmq.PUSH, endpoints["stop"]
-        )  # stop() may come from the watchdog's thread
+        # stop() may come from the watchdog's thread
+        self._stops = self._socket(zmq.PUSH, endpoints["stop"])
         self._stop_lock = threading.Lock()
         self.process = processes.start_child(
             _run_cell,

@@ -210,9 +210,8 @@ class TeacherClient:
         self._socket = self._context.socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)
         try:
-            secure_client(
-                self._socket, endpoint, server_key
-            )  # the endpoint checked, the server's key pinned
+            # the endpoint checked, the server's key pinned
+            secure_client(self._socket, endpoint, server_key)
             self._socket.connect(endpoint)
         except BaseException as err:
             self._socket.close()

@@ -38,9 +38,8 @@ class Watchdog:
     ):
         self.robot, self.teacher, self.period, self.clock = robot, teacher, float(period), clock
         self.missed_ticks, self.teacher_timeout_s = int(missed_ticks), float(teacher_timeout_s)
-        self.last_met = (
-            float(first_deadline) - self.period
-        )  # as if the tick before the first had met its deadline
+        # as if the tick before the first had met its deadline
+        self.last_met = float(first_deadline) - self.period
         self.tripped: tuple[str, str] | None = None
         self._closing = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="fdl-watchdog", daemon=True)

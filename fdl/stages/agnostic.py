@@ -63,9 +63,8 @@ def load_teacher(path, map_location="cpu", require_agnostic: bool = False) -> Te
     stage = int(ckpt.get("fdl_stage", 1))
     spec = ckpt["teacher_spec"]
     architecture = spec.get("model", {}).get("architecture", CORE_ARCHITECTURE)
-    owner = network_package(
-        architecture
-    )  # a method's own stage-1 network, or None: the temporal teacher
+    # a method's own stage-1 network, or None: the temporal teacher
+    owner = network_package(architecture)
     if require_agnostic and owner is not None:
         raise ValueError(f"{path} holds a {architecture} network, which has no force-agnostic mode")
     if require_agnostic and stage < 2:

@@ -192,9 +192,8 @@ class StudentModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         for name, metric in self.fve.items():
             overall, per_step = metric.compute()
-            self.log(
-                f"val/fve_{name}", overall, sync_dist=True
-            )  # the metric is synced already: the mean of equals
+            # the metric is synced already: the mean of equals
+            self.log(f"val/fve_{name}", overall, sync_dist=True)
             for j, value in enumerate(per_step, start=1):
                 self.log(f"val/fve_{name}_step{j}", value, sync_dist=True)
             metric.reset()

@@ -95,9 +95,8 @@ def open_loop_errors(
     in float32 (no autocast)."""
     with torch.autocast(device_type=state.device.type, enabled=False):
         state, pred, target = state.float(), pred.float(), target.float()
-        s_pos, s_rot, _ = unpack(
-            normalizer.unnormalize_states(state), n_arms
-        )  # (B, A, 3), (B, A, 3, 3)
+        # (B, A, 3), (B, A, 3, 3)
+        s_pos, s_rot, _ = unpack(normalizer.unnormalize_states(state), n_arms)
         s_pos, s_rot = s_pos[:, None], s_rot[:, None]
         p_pred, r_pred, _ = to_absolute(s_pos, s_rot, normalizer.unnormalize_actions(pred), n_arms)
         p_true, r_true, _ = to_absolute(
@@ -262,9 +261,8 @@ class FlowModule(L.LightningModule):
             if not bool((metric.count > 0).any()):
                 continue
             overall, curve = metric.compute()
-            self.log(
-                f"val/{name}", overall, sync_dist=True
-            )  # the metric is synced already: the mean of equals
+            # the metric is synced already: the mean of equals
+            self.log(f"val/{name}", overall, sync_dist=True)
             for j in report_steps(curve.numel()):
                 if bool(
                     torch.isfinite(curve[j - 1])

@@ -27,9 +27,8 @@ from sim.tasks.cabinet_opening import (
     STANDOFF,
 )
 
-INNER_HALF_GAP = (
-    0.003 + panda.FINGER_TRAVEL * GRASP_OPENING
-)  # TCP to each finger pad's inner face, m
+# TCP to each finger pad's inner face, m
+INNER_HALF_GAP = 0.003 + panda.FINGER_TRAVEL * GRASP_OPENING
 HOOK_Z = DOOR_TOP - 0.031  # TCP height with the palm just above the door top
 HOVER_Z = DOOR_TOP + 0.05
 PRELOAD = 0.006  # m the engage target goes past the nominal contact

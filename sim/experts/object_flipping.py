@@ -32,9 +32,8 @@ EASE = 0.2  # below this fraction of the peak the push slows down
 PUSH_SPEED, EASE_SPEED, NUDGE_SPEED = 0.02, 0.012, 0.01  # m/s
 MAX_PUSH = 0.11  # longest push past the contact, m
 NUDGE = 0.02  # m pushed on without feeling the object before letting it fall
-TIP_MARGIN = np.deg2rad(
-    10.0
-)  # the blind push goes this far past the tipping angle of a centred mass
+# the blind push goes this far past the tipping angle of a centred mass
+TIP_MARGIN = np.deg2rad(10.0)
 RIDE_GAIN = 0.002  # m/s of rise per N of upward force on the fingertips ...
 RIDE_N = 0.5  # ... above this force; below it they sink back at SINK_SPEED
 SINK_SPEED = 0.005  # m/s

@@ -12,9 +12,8 @@ from sim.geometry import DOWN, clip
 from sim.tasks.usb_insertion import PLUG_LENGTH, SOCKET_TOP
 
 CONTACT_N = 2.5  # upward force that means the plug touches something
-INSERT_DEPTH = (
-    0.013  # plug tip below the rim at the end (success needs 10 mm; the floor is at 15 mm)
-)
+# plug tip below the rim at the end (success needs 10 mm; the floor is at 15 mm)
+INSERT_DEPTH = 0.013
 SEARCH_FORCE_N = 3.0  # contact force held while searching
 SPIRAL_PITCH = 0.0007  # m per revolution
 SEARCH_SPEED = 0.010  # m/s along the spiral

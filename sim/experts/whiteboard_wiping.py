@@ -23,12 +23,10 @@ from sim.tasks.whiteboard_wiping import BOARD_TOP, ERASER_REACH, PATH_HALF
 CONTACT_N = 1.5  # upward force that means the eraser touches the board
 TARGET_N = 5.0  # normal force held while wiping
 STIFFNESS = ImpedanceGains().translational
-PLANNED_DEPTH = (
-    TARGET_N / STIFFNESS + 0.006
-)  # descent goal below the seen surface: TARGET_N plus a search margin
-FORCE_GAIN = (
-    0.01  # m/s of height command per N of force error (time constant 1 / (K * gain) = 0.125 s)
-)
+# descent goal below the seen surface: TARGET_N plus a search margin
+PLANNED_DEPTH = TARGET_N / STIFFNESS + 0.006
+# m/s of height command per N of force error (time constant 1 / (K * gain) = 0.125 s)
+FORCE_GAIN = 0.01
 HOVER = 0.03  # m above the board
 LEAD = 0.015  # the strokes reach this far beyond the strip, m
 WIPE_SPEED = 0.06  # m/s along the strip

@@ -140,9 +140,8 @@ class ObjectFlipping(Task):
         model.body_mass[self._body] = h["mass"]
         model.body_ipos[self._body] = (h["com_x"] * depth, 0.0, h["com_z"] * height)
         model.body_inertia[self._body] = h["mass"] * self._unit_inertia(depth, width, height)
-        mujoco.mj_setConst(
-            model, data
-        )  # the contact solver's mass scaling must follow the new inertia
+        # the contact solver's mass scaling must follow the new inertia
+        mujoco.mj_setConst(model, data)
         # Standing upright with its front face against the ledge's back face.
         data.qpos[self._qadr : self._qadr + 7] = (
             v["ledge_x"] - depth / 2,

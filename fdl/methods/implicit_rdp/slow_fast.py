@@ -121,9 +121,8 @@ class ImplicitRDP(nn.Module):
                 f"the force stream covers {self.stream.horizon} steps, the chunk has {self.horizon}"
             )
         self.state_dim = self.action_dim = PER_ARM * self.n_arms
-        self.force_signal = (
-            "wrench"  # its fast tokens read the TCP wrench stream (model.force_signal)
-        )
+        # its fast tokens read the TCP wrench stream (model.force_signal)
+        self.force_signal = "wrench"
         self.torque_head = None  # no auxiliary torque head (TA-VLA's; the teachers' interface)
         self.force_dim, self.pose_dim = WRENCH_PER_ARM * self.n_arms, POSE_PER_ARM * self.n_arms
         self.normalizer = Normalizer(self.state_dim, self.action_dim, self.force_dim)
@@ -146,12 +145,10 @@ class ImplicitRDP(nn.Module):
         self.state_in = nn.Linear(self.state_dim, d)
         self.action_in = nn.Linear(self.action_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
-        self.step_embedding = nn.Parameter(
-            torch.randn(self.horizon, d) * 0.02
-        )  # shared by force and action step j
-        self.type_embedding = nn.Parameter(
-            torch.randn(3, d) * 0.02
-        )  # 0 = state, 1 = force, 2 = action
+        # shared by force and action step j
+        self.step_embedding = nn.Parameter(torch.randn(self.horizon, d) * 0.02)
+        # 0 = state, 1 = force, 2 = action
+        self.type_embedding = nn.Parameter(torch.randn(3, d) * 0.02)
         self.blocks = nn.ModuleList(
             MaskedBlock(d, m.n_heads, m.dropout) for _ in range(m.expert_layers)
         )

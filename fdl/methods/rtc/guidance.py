@@ -48,9 +48,8 @@ class RtcSettings:
     max_guidance: float = 5.0
     mask: str = "exp"
     chunk_hz: float = 30.0  # chunk step rate f_A (data.image_hz)
-    latency_factor: float = (
-        1.0  # a guided query's cost over a plain one's (fdl bench deploy): scales its latency
-    )
+    # a guided query's cost over a plain one's (fdl bench deploy): scales its latency
+    latency_factor: float = 1.0
 
     def __post_init__(self):
         if self.mask not in MASKS:

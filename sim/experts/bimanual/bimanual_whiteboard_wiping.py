@@ -42,9 +42,8 @@ class BimanualWhiteboardWipingExpert(BimanualExpert):
         self.felt = np.zeros(6)
         board = obs["objects"]["board"][:3] + self.styles[1].pose_noise * np.array([1, 1, 0])
         self.centre = board.copy()
-        self.half = float(
-            obs["objects"]["strip_end"][0] - obs["objects"]["board"][0]
-        )  # the seen strip's half length
+        # the seen strip's half length
+        self.half = float(obs["objects"]["strip_end"][0] - obs["objects"]["board"][0])
         self.target = tcp[1].copy()
         self.touched = False
         self.tilt = np.zeros(2)

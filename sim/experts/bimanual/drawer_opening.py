@@ -52,9 +52,8 @@ class DrawerOpeningExpert(BimanualExpert):
             [handle[0] + (BAR_RADIUS + STANDOFF) / 2, handle[1], BAR_Z + PEG_DROP - 0.012]
         )
         self.brace, self.brace_time = "approach", 0.0
-        self.felt = np.zeros(
-            2
-        )  # filtered: the brace's press (N, > 0) and the drawer's resistance to the pull
+        # filtered: the brace's press (N, > 0) and the drawer's resistance to the pull
+        self.felt = np.zeros(2)
         self.trim = 0.0
 
     def policy(self, obs, wrench):

@@ -45,9 +45,8 @@ class PlugRemovalExpert(BimanualExpert):
         self.spot = np.array([strip[0], strip[1] + HOLD_Y, strip[2] + PAD_DROP])
         self.grip = np.array([plug[0], plug[1], plug[2] - GRIP_DEPTH])
         self.holder, self.holder_time, self.touched = "approach", 0.0, False
-        self.felt = np.zeros(
-            2
-        )  # filtered: the holder's press (N, > 0) and the plug's resistance to the pull
+        # filtered: the holder's press (N, > 0) and the plug's resistance to the pull
+        self.felt = np.zeros(2)
         self.trim = 0.0
         self.opening = GRIP_OPENING
 

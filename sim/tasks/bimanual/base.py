@@ -31,9 +31,8 @@ from sim.tasks.base import Task
 
 ARM_Y = 0.3  # m, each base's distance from the table's centre line
 SEPARATION_Y = 0.0  # world y of the plane between the two arms' workspaces
-SEPARATION_MARGIN = (
-    0.03  # m, each TCP stays this far on its own side (a 6 cm corridor between the hands)
-)
+# m, each TCP stays this far on its own side (a 6 cm corridor between the hands)
+SEPARATION_MARGIN = 0.03
 ARMS = (
     ArmMount("a0_", (0.0, -ARM_Y, 0.0)),
     ArmMount(

@@ -147,9 +147,8 @@ class BimanualWhiteboardWiping(BimanualTask):
         rot = site.xmat.reshape(3, 3)
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, rot.ravel())
-        end = site.xpos + rot @ np.array(
-            [REACH, self.path_half, -BOARD_TOP]
-        )  # the strip's +x end (board sizes differ)
+        # the strip's +x end (board sizes differ)
+        end = site.xpos + rot @ np.array([REACH, self.path_half, -BOARD_TOP])
         return {
             "board": np.concatenate([site.xpos + rot @ np.array([REACH, 0.0, -BOARD_TOP]), quat]),
             "strip_end": np.concatenate([end, quat]),
@@ -175,9 +174,8 @@ class BimanualWhiteboardWiping(BimanualTask):
     def update(self, model, data, contact_wrench) -> None:
         super().update(model, data, contact_wrench)
         centre, rot = self.board_frame(data)
-        normal_force = float(
-            contact_wrench[1, :3] @ rot[:, 2]
-        )  # the board pushes the eraser along its normal
+        # the board pushes the eraser along its normal
+        normal_force = float(contact_wrench[1, :3] @ rot[:, 2])
         x, y, _ = rot.T @ (data.geom_xpos[self._eraser] - centre)
         half = self.path_half
         if (

@@ -153,9 +153,8 @@ class DrawerOpening(BimanualTask):
         model.body_pos[self._cabinet] = (v["cabinet_x"] + h["front_offset"], v["cabinet_y"], 0.0)
         model.body_mass[self._cabinet] = h["mass"]
         model.body_inertia[self._cabinet] = self._base_inertia * h["mass"] / 6.0
-        model.dof_frictionloss[self._cab_dofs] = (
-            h["mu"] * (h["mass"] + 1.0) * G
-        )  # the drawer's weight included
+        # the drawer's weight included
+        model.dof_frictionloss[self._cab_dofs] = h["mu"] * (h["mass"] + 1.0) * G
         model.dof_frictionloss[self._drawer_dof] = h["drawer_friction"]
         data.qfrc_applied[self._drawer_dof] = -h["catch"]
 

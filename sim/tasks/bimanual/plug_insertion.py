@@ -26,9 +26,8 @@ from sim.tasks.base import EpisodeParams, StartPose
 from sim.tasks.bimanual.base import ARMS, BimanualTask
 
 CLEARANCE = 0.0004  # per side, m
-CONTACT = (
-    'solref="0.01 1" solimp="0.95 0.99 0.001"'  # slightly compliant plastic contact (usb_insertion)
-)
+# slightly compliant plastic contact (usb_insertion)
+CONTACT = 'solref="0.01 1" solimp="0.95 0.99 0.001"'
 WALL = 0.012
 DEPTH = 0.015  # port depth, m
 BAR_THICKNESS = 0.03
