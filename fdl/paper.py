@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from fdl import provenance
 from fdl.config import compose
-from fdl.evaluate import LATENCY_METHODS, eval_seeds, evaluate, task_config
+from fdl.evaluate import LATENCY_METHODS, costs, eval_seeds, evaluate, task_config
 from fdl.evaluate import records as records_of
 from fdl.experiments import LATENCY_TASKS, TABLE2_METHODS, UNSEEN_TASKS
 from fdl.studies import UNSEEN_METHODS, latency_study, unseen_config, unseen_study
@@ -132,30 +132,17 @@ def to_compute(cells: list[Cell], keep_stale: bool = False) -> list[Cell]:
 def estimate(
     cells: list[Cell], on_record: list[records_of.Record], profile: str, trials: int = 20
 ) -> dict:
-    """Core-seconds of rollouts and training for the cells, from the records at `profile`.
-
-    A trial's cost is its method's median recorded trial cost; a recorded trial's cost is its wall
-    time scaled so that the trials of one evaluation add up to that evaluation's rollout
-    core-seconds (timing eval_s x workers: lockstep batches overlap their trials' wall times), or
-    its wall time alone for a record without timing (an upper bound). A group's training is the
-    median training core-seconds of the recorded evaluations that trained. Methods without a
-    recorded trial are listed under `unknown`."""
+    """Core-seconds of rollouts and training for the cells, from the records at `profile`: a trial
+    at its method's median recorded trial cost (fdl.evaluate.costs.trial_costs), a group at the
+    median training time of the recorded evaluations that trained. Methods without a recorded trial
+    are listed under `unknown`."""
     mine = [r for r in on_record if r.profile == profile]
-    evaluations: dict[tuple, list[records_of.Record]] = {}
-    for r in mine:
-        evaluations.setdefault((r.command, r.model_seed, r.task), []).append(r)
-    per_trial: dict[str, list[float]] = {}
-    trained = []
-    for group in evaluations.values():
-        timing = group[0].timing
-        walls = sum(t.wall_s for r in group for t in r.trials)
-        scale = 1.0
-        if timing and walls > 0:
-            scale = timing["eval_s"] * timing.get("workers", 1) / walls
-            if timing.get("train_s", 0) > 60:  # an evaluation that trained its models
-                trained.append(timing["train_s"])
-        for r in group:
-            per_trial.setdefault(r.method, []).extend(scale * t.wall_s for t in r.trials)
+    per_trial = costs.trial_costs(mine)
+    trained = [
+        g[0].timing["train_s"]
+        for g in costs.evaluations(mine)
+        if g[0].timing and g[0].timing.get("train_s", 0) > 60  # an evaluation that trained
+    ]
     rollout_s, unknown = 0.0, set()
     for c in cells:
         if c.method in per_trial:

@@ -5,6 +5,7 @@ evaluation seed and corrected over the table. The trials of the evaluations are 
 rollouts are tested elsewhere); what is tested is what the records and the report do with them."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from test_evaluate_resume import Trials, placeholder_runs
 import fdl.evaluate.pipeline as evaluation
 from fdl.cli import main
 from fdl.config import compose
-from fdl.evaluate import proportions, records, report
+from fdl.evaluate import costs, proportions, records, report
 from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.records import Record
 
@@ -300,12 +301,26 @@ def test_fdl_report_rewrites_only_its_blocks_and_check_fails_until_it_has(evalua
     assert main(["report", "--check", "--results", str(results), "--out", str(doc)]) == 0
 
 
-def test_results_md_is_what_the_committed_records_give():
+def test_results_md_and_the_costs_in_benchmarks_md_are_what_the_committed_records_give():
     root = Path(__file__).resolve().parents[1]
-    text = (root / "RESULTS.md").read_text()
-    assert report.render(text, report.blocks(records.load(root / "results"))) == text, (
-        "run fdl report (make report)"
-    )
+    found = records.load(root / "results")
+    for name, made in (
+        ("RESULTS.md", report.blocks(found)),
+        ("BENCHMARKS.md", {"costs": costs.costs_block(found)}),
+    ):
+        text = (root / name).read_text()
+        assert report.render(text, made) == text, f"run fdl report (make report): {name}"
+
+
+def test_the_costs_count_each_run_once_and_share_an_evaluations_rollouts(evaluated):
+    (found,) = [records.from_evaluation(evaluated / "e", "table2")]
+    run_costs = {"usb_insertion": {"r1": {"stage": "stage1", "setup_s": 1800.0, "train_s": 1800.0}}}
+    timing = {"eval_s": 1800.0, "workers": 2, "train_s": 3600.0, "runs": run_costs}
+    timed = [replace(r, timing=timing) for r in found]
+    other = [replace(r, command="another", timing=timing) for r in found]  # the same run, reused
+    text = costs.costs_block(timed + other)
+    assert "| table2 | smoke | 2 | 4 | 24 | 2.00 | 2.00 |" in text  # 1 core-h of rollouts each
+    assert "| stage1 | 1 | 1.00 |" in text
 
 
 def test_fdl_eval_record_writes_the_cells_of_its_evaluation_with_its_command(

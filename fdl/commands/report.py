@@ -1,5 +1,5 @@
-"""`fdl report [--check] [--json]`: RESULTS.md's tables from the committed
-records under results/."""
+"""`fdl report [--check] [--json]`: RESULTS.md's tables and BENCHMARKS.md's costs, from the
+committed records under results/."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ def add_parser(sub) -> None:
             "a finished evaluation into records) and rewrites the generated blocks of --out "
             "(Table II, Table III, Table IV, the latency study, Table V, the list of records) "
             "with exact intervals, paired comparisons with ForceDelta and Holm's correction; "
-            "prose outside the blocks is kept. --check writes nothing and exits 1 when --out "
-            "differs from what the records give."
+            "prose outside the blocks is kept; and the costs block of --benchmarks (what the "
+            "tables cost, from the records' timings). --check writes nothing and exits 1 when "
+            "either differs from what the records give."
         ),
     )
     parser.add_argument(
@@ -31,7 +32,14 @@ def add_parser(sub) -> None:
         "--out", default="RESULTS.md", help="the document holding the blocks (default RESULTS.md)"
     )
     parser.add_argument(
-        "--check", action="store_true", help="exit 1 if --out is not what the records give"
+        "--benchmarks",
+        default="BENCHMARKS.md",
+        help="the document holding the costs block (default BENCHMARKS.md)",
+    )
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1 if --out or --benchmarks is not what the records give",
     )
     parser.add_argument(
         "--json",
@@ -56,7 +64,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.evaluate import records, report
+    from fdl.evaluate import costs, records, report
 
     if (args.add is None) != (args.table is None):
         raise ValueError(
@@ -66,29 +74,36 @@ def run(args) -> int:
         for path in records.write(args.add, args.table, args.results, args.command):
             print(f"recorded {path}")
     found = records.load(args.results)
-    out = Path(args.out)
-    current = out.read_text() if out.is_file() else ""
-    made = report.render(current, report.blocks(found))
-    if args.check:
-        if made != current:
-            sys.stdout.writelines(
-                difflib.unified_diff(
-                    current.splitlines(True),
-                    made.splitlines(True),
-                    str(out),
-                    "from the records",
-                    n=1,
-                )
-            )
-            print(
-                f"{out} is not what the {len(found)} records under {args.results} give: run "
-                "fdl report"
-            )
-            return 1
-        print(f"{out} is what the {len(found)} records under {args.results} give")
-    elif made != current:
-        out.write_text(made)
-        print(f"written: {out} ({len(found)} records)")
+    documents = [
+        (Path(args.out), report.blocks(found)),
+        (Path(args.benchmarks), {"costs": costs.costs_block(found)}),
+    ]
+    stale = [out for out, made in documents if not _current(out, made, args.check, len(found))]
+    if args.check and stale:
+        print(f"not what the {len(found)} records under {args.results} give: run fdl report")
+        return 1
     if args.json:
         print(json.dumps(report.summary(found)))
     return 0
+
+
+def _current(out: Path, made: dict[str, str], check: bool, n_records: int) -> bool:
+    """Whether `out` holds the blocks `made`; unless `check`, rewrite it where it does not (check:
+    print the difference instead)."""
+    from fdl.evaluate import report
+
+    current = out.read_text() if out.is_file() else ""
+    wanted = report.render(current, made)
+    if wanted == current:
+        if check:
+            print(f"{out} is what the {n_records} records give")
+        return True
+    if check:
+        diff = difflib.unified_diff(
+            current.splitlines(True), wanted.splitlines(True), str(out), "from the records", n=1
+        )
+        sys.stdout.writelines(diff)
+    else:
+        out.write_text(wanted)
+        print(f"written: {out} ({n_records} records)")
+    return False

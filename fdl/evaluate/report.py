@@ -41,6 +41,7 @@ TITLES = {
     "table4": "Table IV: the ablation matrix",
     "latency": "Fig. 4: added reference latency",
     "unseen": "Table V: unseen variants",
+    "costs": "What the tables cost",
 }
 CONFIDENCE = 0.95
 BOOTSTRAP = 2000
@@ -459,7 +460,7 @@ def blocks(found: list[Record]) -> dict[str, str]:
         "table3": force_block(found, table2),
         **{t: success_block(found, t, compare(found, t)) for t in ("table4", "latency", "unseen")},
     }
-    return {name: text or "No records yet." for name, text in made.items()}
+    return {name: made[name] or "No records yet." for name in BLOCKS}
 
 
 def _block(name: str, text: str) -> str:
@@ -473,7 +474,7 @@ def render(text: str, made: dict[str, str]) -> str:
     out = MARKER.sub(
         lambda m: _block(m.group(1), made[m.group(1)]) if m.group(1) in made else m.group(0), text
     )
-    for name in BLOCKS:
+    for name in made:
         if name not in present:
             out = (
                 out.rstrip("\n")
