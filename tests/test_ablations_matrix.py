@@ -416,7 +416,7 @@ def test_unseen_study_trains_on_the_default_objects_and_evaluates_on_the_unseen_
     cfg = _cfg(tmp_path)
     unseen_study(cfg, trials=2)
     (call,) = fake_evaluate
-    assert call["methods"] == ["full", "temporal_teacher", "no_force_vla"]
+    assert call["methods"] == ["full", "temporal_teacher", "implicit_rdp"]
     assert call["tasks"] == ["usb_insertion", "object_flipping", "bimanual_whiteboard_wiping"]
     ucfg = call["cfg"]
     assert ucfg.deploy.env_variant == "unseen" and ucfg.task.variant == "default"
