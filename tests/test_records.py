@@ -152,6 +152,24 @@ def _record(method, task, outcomes, model_seed=0, table="table2", forces=None, l
     )
 
 
+def test_means_span_every_task_and_each_platform_of_two_or_more_tasks():
+    four = {"usb_insertion": 1, "plug_insertion": 2, "drawer_opening": 2, "object_flipping": 1}
+    assert report.mean_groups(four) == {
+        "mean": sorted(four),
+        "mean single-arm": ["object_flipping", "usb_insertion"],
+        "mean bimanual": ["drawer_opening", "plug_insertion"],
+    }
+    one_bimanual = {"usb_insertion": 1, "object_flipping": 1, "plug_insertion": 2}
+    assert report.mean_groups(one_bimanual) == {  # the bimanual mean would be plug_insertion
+        "mean": sorted(one_bimanual),
+        "mean single-arm": ["object_flipping", "usb_insertion"],
+    }
+    assert report.mean_groups({"usb_insertion": 1, "plug_insertion": 1}) == {
+        "mean": ["plug_insertion", "usb_insertion"]
+    }
+    assert report.mean_groups({"usb_insertion": 1}) == {}
+
+
 def test_comparisons_are_paired_by_seed_and_corrected_over_the_whole_table():
     full = [1] * 12 + [0] * 8
     teacher = [0] * 8 + [1] * 4 + [0] * 8  # 8 seeds only ForceDelta succeeds in, none the other way

@@ -33,8 +33,8 @@ def add_parser(sub) -> None:
     )
     parser.add_argument(
         "--benchmarks",
-        default="BENCHMARKS.md",
-        help="the document holding the costs block (default BENCHMARKS.md)",
+        default=None,
+        help="the document holding the costs block (default: BENCHMARKS.md beside --out)",
     )
     parser.add_argument(
         "--check",
@@ -76,11 +76,14 @@ def run(args) -> int:
     found = records.load(args.results)
     documents = [
         (Path(args.out), report.blocks(found)),
-        (Path(args.benchmarks), {"costs": costs.costs_block(found)}),
+        (
+            Path(args.benchmarks or Path(args.out).with_name("BENCHMARKS.md")),
+            {"costs": costs.costs_block(found)},
+        ),
     ]
     stale = [out for out, made in documents if not _current(out, made, args.check, len(found))]
     if args.check and stale:
-        print(f"not what the {len(found)} records under {args.results} give: run fdl report")
+        print(f"run fdl report: {args.results} holds {len(found)} records")
         return 1
     if args.json:
         print(json.dumps(report.summary(found)))
@@ -103,6 +106,7 @@ def _current(out: Path, made: dict[str, str], check: bool, n_records: int) -> bo
             current.splitlines(True), wanted.splitlines(True), str(out), "from the records", n=1
         )
         sys.stdout.writelines(diff)
+        print(f"{out} is not what the {n_records} records give")
     else:
         out.write_text(wanted)
         print(f"written: {out} ({n_records} records)")

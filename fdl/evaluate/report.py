@@ -139,22 +139,46 @@ def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comp
     return out
 
 
-def _across_tasks(groups: dict, out: Comparisons) -> None:
-    tasks = sorted({task for task, _ in groups})
+PLATFORMS = {1: "single-arm", 2: "bimanual"}
+
+
+def mean_groups(arms: dict[str, int]) -> dict[str, list[str]]:
+    """{mean row: its tasks} for tasks of {task: number of arms}: "mean" over all of them, and
+    "mean <platform>" over each platform's when the tasks span both platforms and that platform has
+    two or more of them (a mean over one task is the task; over every task, "mean")."""
+    tasks = sorted(arms)
     if len(tasks) < 2:
-        return
-    for seed in sorted({s for per in groups.values() for s in per}):
-        per_task = [groups[(task, 0)].get(seed, {}) for task in tasks if (task, 0) in groups]
-        if len(per_task) < len(tasks):
-            continue
-        shared = set.intersection(*(set(records) for records in per_task))
-        if REFERENCE not in shared or len(shared) < 2:
-            continue
-        trials = [
-            t for records in per_task for t in _trials({m: records[m] for m in shared}, "mean")
-        ]
-        for method, entry in statistics.paired_success_differences(trials, REFERENCE).items():
-            out.success[("mean", 0, seed, method)] = entry["mean"]
+        return {}
+    groups = {"mean": tasks}
+    by_platform = {p: [t for t in tasks if arms[t] == n] for n, p in PLATFORMS.items()}
+    if all(by_platform.values()):
+        groups |= {f"mean {p}": ts for p, ts in by_platform.items() if len(ts) >= 2}
+    return groups
+
+
+def is_mean(task: str) -> bool:
+    return task == "mean" or task.startswith("mean ")
+
+
+def _across_tasks(groups: dict, out: Comparisons) -> None:
+    arms = {
+        task: next(iter(next(iter(seeds.values())).values())).trials[0].n_arms
+        for (task, latency), seeds in groups.items()
+        if latency == 0 and seeds
+    }
+    for name, tasks in mean_groups(arms).items():
+        for seed in sorted({s for per in groups.values() for s in per}):
+            per_task = [groups[(task, 0)].get(seed, {}) for task in tasks]
+            if not all(per_task):
+                continue
+            shared = set.intersection(*(set(records) for records in per_task))
+            if REFERENCE not in shared or len(shared) < 2:
+                continue
+            trials = [
+                t for records in per_task for t in _trials({m: records[m] for m in shared}, name)
+            ]
+            for method, entry in statistics.paired_success_differences(trials, REFERENCE).items():
+                out.success[(name, 0, seed, method)] = entry[name]
 
 
 def _pool(groups: dict, out: Comparisons) -> None:
@@ -162,7 +186,7 @@ def _pool(groups: dict, out: Comparisons) -> None:
     latency, method)."""
     pooled: dict = defaultdict(dict)
     for task, latency, seed, method in out.success:
-        if task != "mean":
+        if not is_mean(task):
             pooled[(task, latency, method)][seed] = groups[(task, latency)][seed]
     family = {k: v for k, v in pooled.items() if len(v) >= 2}
     corrected = 1.0 - (1.0 - CONFIDENCE) / max(1, len(family))
@@ -290,36 +314,40 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
                 )
         heading = task_name(task) + (f", +{latency} ms" if table == "latency" else "")
         parts.append(f"{heading}:\n\n" + markdown(SUCCESS_HEADER, rows))
-    means = {k: v for k, v in comparisons.success.items() if k[0] == "mean"}
-    if means:
+    arms = {task: next(iter(by.values()))[0].trials[0].n_arms for (task, _), by in cells.items()}
+    for name, tasks in mean_groups(arms).items():
+        means = {k: v for k, v in comparisons.success.items() if k[0] == name}
+        if not means:
+            continue
         seeds = {seed for _, _, seed, _ in means}
         rows = [
             _success_row(
                 method,
                 str(seed),
-                _mean_rate(cells, method, seed),
+                _mean_rate(cells, method, seed, tasks),
                 "",
                 "",
-                means.get(("mean", 0, seed, method)),
+                means.get((name, 0, seed, method)),
             )
             for method in _ordered({m for *_, m in means} | {REFERENCE})
             for seed in sorted(seeds)
         ]
+        over = "the tasks" if name == "mean" else f"the {name.removeprefix('mean ')} tasks"
         parts.append(
-            "Mean over the tasks (the pairs of every task together):\n\n"
+            f"Mean over {over} (the pairs of every task together):\n\n"
             + markdown(SUCCESS_HEADER, rows)
         )
     parts.append(_verdicts(comparisons.success))
     return "\n\n".join(parts)
 
 
-def _mean_rate(cells: dict, method: str, seed: int) -> str:
-    """The pooled success of a method over the tasks at one model seed (every task the
-    same size: exact)."""
+def _mean_rate(cells: dict, method: str, seed: int, tasks: list[str]) -> str:
+    """The pooled success of a method over `tasks` at one model seed (every task the same size:
+    exact)."""
     per_task = [
         np.array([t.success for t in by[method][seed].trials])
         for (task, latency), by in sorted(cells.items())
-        if latency == 0 and seed in by.get(method, {})
+        if latency == 0 and task in tasks and seed in by.get(method, {})
     ]
     ci = statistics.success_across_tasks(per_task, BOOTSTRAP, CONFIDENCE)
     return f"{100 * ci.estimate:.0f} [{100 * ci.low:.0f}, {100 * ci.high:.0f}]"
@@ -329,7 +357,7 @@ def _verdicts(success: dict) -> str:
     def names(firm: list) -> str:
         return (
             "; ".join(
-                f"{method_name(m)} on {task_name(t) if t != 'mean' else 'the mean'}"
+                f"{method_name(m)} on {task_name(t) if not is_mean(t) else 'the ' + t}"
                 f"{f' +{lat} ms' if lat else ''} (seed {s}, {_points(c['estimate'])} pts)"
                 for (t, lat, s, m), c in firm
             )
