@@ -4,6 +4,7 @@
         config.yaml       the fully resolved config of the run
         checkpoints/      last.ckpt (resume point) and best.ckpt (lowest validation loss)
         tb/               TensorBoard logs
+        timing.json       the wall seconds the last training process spent (setup_s, train_s)
         metrics.json      final metrics; present, readable and finite, it marks the run finished
 
 Stages 1 and 2 are named by the teacher family (so every stage-3 variant reuses one teacher);

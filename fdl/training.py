@@ -339,13 +339,16 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
         val_episodes=len(dm.val_episodes),
         train_samples=len(dm.train_set),
         val_samples=len(dm.val_set),
-        # wall seconds of this process (a resumed run: since it resumed), for fdl.paper's estimates
-        setup_s=round(set_up - started, 1),
-        train_s=round(time.perf_counter() - set_up, 1),
     )
     if (
         trainer.is_global_zero
     ):  # data-parallel: one writer (every rank holds the same synced figures)
+        # wall seconds of this process (a resumed run: since it resumed), the tables' costs
+        timing = {
+            "setup_s": round(set_up - started, 1),
+            "train_s": round(time.perf_counter() - set_up, 1),
+        }
+        runs.write_json_atomic(out / "timing.json", timing)
         runs.write_json_atomic(out / "metrics.json", metrics)
     return metrics
 

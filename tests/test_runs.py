@@ -1,6 +1,7 @@
 """Training runs: config checked before writing, the same-config rule, finiteness, exact resume,
 safe checkpoints."""
 
+import json
 import os
 
 import numpy as np
@@ -142,7 +143,8 @@ def test_a_config_error_writes_nothing_and_a_failed_setup_locks_nothing(tmp_path
 def test_same_config_rule_compares_result_keys_and_names_each_difference(tmp_path, data_root):
     cfg = cfg_of(tmp_path, data_root, "stage1.max_steps=6")
     metrics = train("stage1", cfg)
-    assert metrics["train_s"] > 0 and metrics["setup_s"] >= 0  # its wall time, for the estimates
+    timing = json.loads((runs.run_dir(cfg, "stage1") / "timing.json").read_text())
+    assert timing["train_s"] > 0 and timing["setup_s"] >= 0  # its wall time, for the estimates
     out = runs.run_dir(cfg, "stage1")
     # what earlier code wrote: the full resolved config, without keys added since and with keys
     # since removed from sections that never change a result (deploy)

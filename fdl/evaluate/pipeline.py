@@ -131,19 +131,15 @@ def _chain_finished(cfg: DictConfig, stage: str) -> bool:
 
 
 def run_costs(cfg: DictConfig, methods: list[str]) -> dict[str, dict]:
-    """{run directory name: {"stage", "setup_s", "train_s"}} of every finished run of the methods'
-    chains, from their metrics.json (the seconds are None for a run that did not time itself)."""
+    """{run directory name: {"stage", "setup_s", "train_s"}} of every run of the methods' chains
+    that timed itself (its timing.json, fdl.training)."""
     costs = {}
     for method in methods:
         mcfg, stage = method_config(cfg, method), fdl_method(method).deploys
         while stage is not None:
-            path = runs.run_dir(mcfg, stage) / "metrics.json"
+            path = runs.run_dir(mcfg, stage) / "timing.json"
             if path.is_file():
-                metrics = json.loads(path.read_text())
-                costs[path.parent.name] = {
-                    "stage": stage,
-                    **{k: metrics.get(k) for k in ("setup_s", "train_s")},
-                }
+                costs[path.parent.name] = {"stage": stage, **json.loads(path.read_text())}
             stage = upstream(stage, mcfg)
     return costs
 
