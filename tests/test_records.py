@@ -170,6 +170,17 @@ def test_means_span_every_task_and_each_platform_of_two_or_more_tasks():
     assert report.mean_groups({"usb_insertion": 1}) == {}
 
 
+def test_a_method_recorded_at_another_model_seed_only_gets_its_rows():
+    found = [
+        _record(m, task, [1, 0, 1, 1], model_seed=seed)
+        for task in ("usb_insertion", "plug_insertion")
+        for m, seed in (("full", 0), ("full", 1), ("temporal_teacher", 0), ("a2c2", 1))
+    ]
+    text = report.blocks(found)["table2"]
+    assert "A2C2 (correction head without force) | 1 (single seed)" in text
+    assert "Mean over the tasks" in text
+
+
 def test_comparisons_are_paired_by_seed_and_corrected_over_the_whole_table():
     full = [1] * 12 + [0] * 8
     teacher = [0] * 8 + [1] * 4 + [0] * 8  # 8 seeds only ForceDelta succeeds in, none the other way

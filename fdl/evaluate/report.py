@@ -160,12 +160,13 @@ def is_mean(task: str) -> bool:
     return task == "mean" or task.startswith("mean ")
 
 
+def _arms(nested: dict) -> int:
+    """The number of arms of the trials of a {key: {key: Record}} of one task."""
+    return next(iter(next(iter(nested.values())).values())).trials[0].n_arms
+
+
 def _across_tasks(groups: dict, out: Comparisons) -> None:
-    arms = {
-        task: next(iter(next(iter(seeds.values())).values())).trials[0].n_arms
-        for (task, latency), seeds in groups.items()
-        if latency == 0 and seeds
-    }
+    arms = {task: _arms(seeds) for (task, latency), seeds in groups.items() if latency == 0}
     for name, tasks in mean_groups(arms).items():
         for seed in sorted({s for per in groups.values() for s in per}):
             per_task = [groups[(task, 0)].get(seed, {}) for task in tasks]
@@ -314,7 +315,7 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
                 )
         heading = task_name(task) + (f", +{latency} ms" if table == "latency" else "")
         parts.append(f"{heading}:\n\n" + markdown(SUCCESS_HEADER, rows))
-    arms = {task: next(iter(by.values()))[0].trials[0].n_arms for (task, _), by in cells.items()}
+    arms = {task: _arms(by) for (task, _), by in cells.items()}
     for name, tasks in mean_groups(arms).items():
         means = {k: v for k, v in comparisons.success.items() if k[0] == name}
         if not means:
@@ -331,6 +332,7 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
             )
             for method in _ordered({m for *_, m in means} | {REFERENCE})
             for seed in sorted(seeds)
+            if (name, 0, seed, method) in means or method == REFERENCE
         ]
         over = "the tasks" if name == "mean" else f"the {name.removeprefix('mean ')} tasks"
         parts.append(
