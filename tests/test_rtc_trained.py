@@ -3,6 +3,7 @@ committed steps out of the loss, the committed prefix reproduced exactly at depl
 sampler where nothing is committed, and a loss that falls in a tiny overfit."""
 
 import types
+import unittest.mock
 
 import numpy as np
 import pytest
@@ -10,7 +11,9 @@ import torch
 
 from fdl.config import compose
 from fdl.methods.rtc_trained.prefix_conditioning import (
+    PLAIN_FRACTION,
     PrefixTeacher,
+    committed_steps,
     delay_steps,
     prefix_flow_loss,
     prefix_times,
@@ -19,6 +22,7 @@ from fdl.models.language import InstructionTokenizer
 from fdl.models.temporal_teacher import random_batch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+PREFIX_MODULE = "fdl.methods.rtc_trained.prefix_conditioning"
 HZ = 30.0
 
 
@@ -113,20 +117,42 @@ def test_a_deployed_chunk_reproduces_the_committed_prefix_exactly():
     torch.testing.assert_close(chunk[0], plain[0], rtol=0, atol=1e-5)
 
 
-def test_prefix_conditioning_learns_in_a_tiny_overfit():
+def test_a_share_of_the_training_samples_commits_nothing():
+    d = torch.full((4000,), 6)
+    plain = committed_steps(d, torch.Generator().manual_seed(0)) == 0
+    assert abs(plain.double().mean().item() - PLAIN_FRACTION) < 0.03
+    assert set(committed_steps(d, torch.Generator().manual_seed(1)).tolist()) == {0, 6}
+
+
+def _overfit(plain_fraction: float):
+    """A tiny teacher after 60 steps of prefix_flow_loss on 4 samples; (its first loss, the
+    batch's final loss, its final loss when nothing is committed)."""
     teacher = tiny()
     batch = random_batch(teacher, 4, image_size=16, generator=torch.Generator().manual_seed(5))
     optimizer = torch.optim.Adam(teacher.parameters(), lr=3e-3)
-    sched = schedule()
-    first = None
-    for step in range(60):
-        loss = prefix_flow_loss(teacher, batch, torch.Generator().manual_seed(step % 4), sched, HZ)
-        first = loss.item() if first is None else first
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    final = prefix_flow_loss(teacher, batch, torch.Generator().manual_seed(0), sched, HZ).item()
+    sched, first = schedule(), None
+    with unittest.mock.patch(f"{PREFIX_MODULE}.PLAIN_FRACTION", plain_fraction):
+        for step in range(60):
+            g = torch.Generator().manual_seed(step % 4)
+            loss = prefix_flow_loss(teacher, batch, g, sched, HZ)
+            first = loss.item() if first is None else first
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        final = prefix_flow_loss(teacher, batch, torch.Generator().manual_seed(0), sched, HZ)
+    with unittest.mock.patch(f"{PREFIX_MODULE}.PLAIN_FRACTION", 1.0):
+        plain = [
+            prefix_flow_loss(teacher, batch, torch.Generator().manual_seed(s), sched, HZ).item()
+            for s in range(4)
+        ]
+    return first, final.item(), float(np.mean(plain))
+
+
+def test_prefix_conditioning_learns_and_plain_sampling_with_it_in_a_tiny_overfit():
+    first, final, plain = _overfit(PLAIN_FRACTION)
     assert final < 0.5 * first
+    # an episode's first query samples plainly: without plain samples that stays unlearned
+    assert plain < 0.75 * _overfit(0.0)[2]
 
 
 def test_the_policy_commits_what_executes_while_its_query_runs():

@@ -12,7 +12,10 @@ In training each sample draws an inference delay from the stage-3 schedule's lat
 latency_min) + U(0, latency_extra_max)), d = ceil(delay f_A) chunk steps; its first d steps are
 given clean (flow time 0 in this project's convention, tau = 1 being noise) and left out of the
 loss, the rest are noised at the sample's tau as usual, so the network learns to continue a
-committed prefix. At deployment the first d steps of each query are the previous chunk's steps that
+committed prefix. A share PLAIN_FRACTION of the samples commits nothing (d = 0): an episode's first
+query has no previous chunk and samples plainly, which a network that only ever saw prefixes does
+not learn (its plain chunks then miss the demonstrations by centimetres, and every episode starts
+from one). At deployment the first d steps of each query are the previous chunk's steps that
 execute while it runs (fdl.deploy.reference.previous_chunk_at), held clean at every Euler step; no
 guidance, so a query costs what a plain one does. An episode's first query samples plainly.
 """
@@ -24,6 +27,8 @@ import torch
 from fdl.models.flow import euler_sample, masked_mse, sample_tau, target_velocity
 from fdl.models.prefix import Prefix
 from fdl.models.temporal_teacher import TemporalTeacher
+
+PLAIN_FRACTION = 0.25  # training samples without a committed prefix (see the module doc)
 
 
 def delay_steps(
@@ -43,6 +48,12 @@ def delay_steps(
     return d.clamp(0, horizon - 1)
 
 
+def committed_steps(d: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """(n,) the delays d with a share PLAIN_FRACTION of them (drawn from `generator`) set to 0."""
+    plain = torch.rand(d.shape, generator=generator, dtype=torch.float64) < PLAIN_FRACTION
+    return torch.where(plain, torch.zeros_like(d), d)
+
+
 def prefix_times(tau: torch.Tensor, d: torch.Tensor, horizon: int) -> torch.Tensor:
     """(B, H) flow times: 0 (clean) on each sample's first d steps, its tau on the rest."""
     committed = torch.arange(horizon, device=tau.device)[None, :] < d.to(tau.device)[:, None]
@@ -58,15 +69,16 @@ def prefix_flow_loss(
     prefix: Prefix | None = None,
 ) -> torch.Tensor:
     """The flow-matching loss (conditioned mode) with each sample's first d steps committed: clean
-    in the input, left out of the loss. eps, tau, then d (delay_steps) are drawn from `generator`
-    before the model runs."""
+    in the input, left out of the loss. eps, tau, d (delay_steps), then which samples commit
+    nothing (PLAIN_FRACTION, committed_steps) are drawn from `generator` before the model runs."""
     actions = batch["actions"]
     b, h = actions.shape[:2]
     eps = torch.randn(
         actions.shape, generator=generator, device=actions.device, dtype=actions.dtype
     )
     tau = sample_tau(b, model.flow_cfg, generator, actions.device).to(actions.dtype)
-    d = delay_steps(b, schedule, chunk_hz, h, generator).to(actions.device)
+    d = committed_steps(delay_steps(b, schedule, chunk_hz, h, generator), generator)
+    d = d.to(actions.device)
     times = prefix_times(tau, d, h)
     if prefix is None:
         prefix = model.encode_prefix(batch["images"], batch["tokens"], batch["token_mask"])
