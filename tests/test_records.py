@@ -386,3 +386,10 @@ def test_fdl_eval_record_writes_the_cells_of_its_evaluation_with_its_command(
     assert {r.method for r in found} == set(METHODS) and {r.command for r in found} == {
         "fdl " + " ".join(argv)
     }
+
+
+def test_a_recorded_command_names_no_directory_of_the_machine():
+    command = "fdl eval small run.root=/srv/x/runs data.root=data trainer.threads=1 --trials 20"
+    assert records.portable_command(command) == (
+        "fdl eval small data.root=data trainer.threads=1 --trials 20"
+    )

@@ -1,6 +1,7 @@
 """How well the student predicts each correction as the reference ages: its FVE by cache age.
 
     report = run(cfg, latencies=[0.0, 0.1, 0.2], episodes=5)   # age_accuracy.json, stage-3 run
+                                                 # (its paths relative to run.root)
 
 Two sources of (learned, true) correction pairs, each binned by the query's cache age t_s - t_k:
   held_out  the stage-3 validation windows (targets extracted from the demonstrations)
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from fdl import runs
+from fdl import provenance, runs
 from fdl.deploy.loop import run_episode
 from fdl.deploy.policy import build_policy
 from fdl.evaluate.rollouts import eval_seeds, trial_env, trial_jobs
@@ -143,7 +144,7 @@ def run(cfg: DictConfig, latencies: list[float], episodes: int) -> dict:
     }
     report["seconds"] = round(time.perf_counter() - start, 1)
     out = runs.run_dir(cfg, "stage3") / "age_accuracy.json"
-    runs.write_json_atomic(out, report)
+    runs.write_json_atomic(out, provenance.portable(report, cfg.run.root))
     return report | {"path": str(out)}
 
 

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,6 +90,20 @@ class Record:
         }
 
 
+def portable_command(command: str | None) -> str | None:
+    """The command without the run.root= / data.root= overrides that name absolute paths (where a
+    machine kept its runs, not what they are; the config digest leaves them out too)."""
+    if command is None:
+        return None
+    words = shlex.split(command)
+    kept = [
+        w
+        for w in words
+        if not (w.startswith(("run.root=", "data.root=")) and os.path.isabs(w.split("=", 1)[1]))
+    ]
+    return shlex.join(kept)
+
+
 def config_digest(config: dict) -> str:
     """sha256 of a resolved config (a dict) without run.root and data.root,
     canonically serialized."""
@@ -141,7 +157,7 @@ def from_evaluation(eval_dir: str | Path, table: str, command: str | None = None
             str(listing["seed_split"]),
             tuple(sorted({t.seed for t in rows})),
             config_digest(config),
-            command,
+            portable_command(command),
             environment,
             tuple(sorted(rows, key=lambda t: t.trial)),
             timing,
