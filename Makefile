@@ -58,7 +58,7 @@ help: ## list the targets
 	@echo "             RUN_ROOT=$(RUN_ROOT) DATA_ROOT=$(DATA_ROOT) (run.root / data.root of demo, eval, ablations, study-*)"
 	@echo "             TRIALS= trials per method and task (eval, ablations, study-*; Optuna trials for sweep)"
 	@echo "             TASKS='t1 t2' (ablations, study-*, paper) METHODS='$(METHODS)' (eval) LATENCIES='0 0.1 0.2' (study-latency)"
-	@echo "             TABLES='$(TABLES)' SEEDS='$(SEEDS)' KEEP_STALE=1 (paper, table2, latency, unseen; DRY_RUN=1: plan only)"
+	@echo "             TABLES='$(TABLES)' SEEDS='$(SEEDS)' ONLY_METHODS= KEEP_STALE=1 (paper, table2, latency, unseen; DRY_RUN=1: plan only)"
 	@echo "             RECORD=1 (ablations, study-*: also write the committed records under results/)"
 	@echo "             DEMO_TASK=$(DEMO_TASK) DEMO_PROFILE=$(DEMO_PROFILE) DEMO_TRIALS=$(DEMO_TRIALS) (demo) DRY_RUN=1 (ablations: print the matrix only)"
 	@echo "             SECONDS=$(SECONDS) DELAY=0.19 (realtime: run length; emulated reference latency, s)"
@@ -179,7 +179,8 @@ RECORD_PROFILE ?= small
 TABLES ?= table2 latency unseen
 SEEDS ?= 0 1
 PAPER = $(BIN)/fdl paper $(RECORD_PROFILE) $(ROOTS) trainer.threads=1 $(ARGS) --seeds $(SEEDS) \
-	$(if $(TASKS),--tasks $(TASKS)) --workers $(WORKERS) $(if $(TRIALS),--trials $(TRIALS)) \
+	$(if $(TASKS),--tasks $(TASKS)) $(if $(ONLY_METHODS),--methods $(ONLY_METHODS)) --workers $(WORKERS) \
+	$(if $(TRIALS),--trials $(TRIALS)) \
 	$(if $(KEEP_STALE),--keep-stale) $(if $(DRY_RUN),--dry-run)
 paper: $(STAMP) ## Tables II/III, Fig. 4 and Table V of record, resumable at the cell (TABLES= TASKS= SEEDS= DRY_RUN=1)
 	$(PAPER) --tables $(TABLES)

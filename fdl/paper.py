@@ -1,7 +1,7 @@
 """The paper's tables of record as cells: planned against the records, estimated, computed.
 
     cells = plan(["table2", "latency"], "small", seeds=[0, 1], overrides=["trainer.threads=1"])
-    print(describe(cells, estimate(cells, records.load("results"))))
+    print(describe(cells, estimate(cells, records.load("results"), "small")))
     compute(cells, "small", results="results")   # one evaluation per (table, task, model seed)
 
 A cell is a record's key (table, task, method, model seed, additional latency): `table2` holds
@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from fdl import provenance
 from fdl.config import compose
-from fdl.evaluate import LATENCY_METHODS, costs, eval_seeds, evaluate, task_config
+from fdl.evaluate import LATENCY_METHODS, costs, eval_seeds, evaluate, task_config, trained
 from fdl.evaluate import records as records_of
 from fdl.experiments import LATENCY_TASKS, TABLE2_METHODS, UNSEEN_TASKS
 from fdl.studies import UNSEEN_METHODS, latency_study, unseen_config, unseen_study
@@ -49,6 +49,7 @@ class Cell:
     additional_latency_ms: int
     status: str
     reasons: tuple[str, ...] = ()
+    trained: bool = False  # every run it deploys has finished (computing it trains nothing)
 
     @property
     def group(self) -> tuple[str, str, int]:
@@ -92,11 +93,13 @@ def plan(
     *,
     seeds: list[int],
     tasks: list[str] | None = None,
+    methods: list[str] | None = None,
     overrides: list[str] | None = None,
     trials: int = 20,
     results: str | Path = "results",
 ) -> list[Cell]:
-    """Every cell of `tables` (each table's tasks, or those of `tasks` it has) with its status."""
+    """Every cell of `tables` (each table's tasks and methods, or those of `tasks` and `methods` it
+    has) with its status."""
     unknown = [t for t in tables if t not in TABLES]
     if unknown:
         raise ValueError(
@@ -115,12 +118,13 @@ def plan(
                 cfg = group_config(table, task, seed, profile, list(overrides or []))
                 inputs = current_inputs(cfg, trials, code, packages)
                 latencies = LATENCY_GRID_MS if table == "latency" else (0,)
-                for method in TABLE_METHODS[table]:
+                for method in [m for m in TABLE_METHODS[table] if methods is None or m in methods]:
                     for ms in latencies:
                         record = found.get((table, task, method, seed, ms))
                         reasons = () if record is None else differences(record, inputs)
                         status = "missing" if record is None else "stale" if reasons else "done"
-                        cells.append(Cell(table, task, method, seed, ms, status, reasons))
+                        made = trained(task_config(cfg, task), method)
+                        cells.append(Cell(table, task, method, seed, ms, status, reasons, made))
     return cells
 
 
@@ -133,12 +137,13 @@ def estimate(
     cells: list[Cell], on_record: list[records_of.Record], profile: str, trials: int = 20
 ) -> dict:
     """Core-seconds of rollouts and training for the cells, from the records at `profile`: a trial
-    at its method's median recorded trial cost (fdl.evaluate.costs.trial_costs), a group at the
-    median training time of the recorded evaluations that trained. Methods without a recorded trial
+    at its method's median recorded trial cost (fdl.evaluate.costs.trial_costs), each (task, model
+    seed) with a cell whose runs are unfinished at the median training time of the recorded
+    evaluations that trained. Methods without a recorded trial
     are listed under `unknown`."""
     mine = [r for r in on_record if r.profile == profile]
     per_trial = costs.trial_costs(mine)
-    trained = [
+    spent = [
         g[0].timing["train_s"]
         for g in costs.evaluations(mine)
         if g[0].timing and g[0].timing.get("train_s", 0) > 60  # an evaluation that trained
@@ -150,10 +155,12 @@ def estimate(
         else:
             unknown.add(c.method)
     groups = {c.group for c in cells}
-    training_s = statistics.median(trained) * len(groups) if trained else None
+    untrained = {(c.task, c.model_seed) for c in cells if not c.trained}  # tables share runs
+    training_s = statistics.median(spent) * len(untrained) if spent else None
     return {
         "cells": len(cells),
         "groups": len(groups),
+        "untrained": len(untrained),
         "rollout_core_s": round(rollout_s),
         "training_core_s": None if training_s is None else round(training_s),
         "unknown": sorted(unknown),
@@ -177,7 +184,8 @@ def describe(cells: list[Cell], cost: dict) -> str:
         f"{cost['rollout_core_s'] / 3600:.1f} core-h of rollouts",
         "training unknown (no record timed one)"
         if cost["training_core_s"] is None
-        else f"{cost['training_core_s'] / 3600:.1f} core-h of training ({cost['groups']} groups)",
+        else f"{cost['training_core_s'] / 3600:.1f} core-h of training "
+        f"({cost['untrained']} task and model seed pairs to train)",
     ]
     lines.append(
         f"{len(cells)} cells: {counts['done']} done, {counts['stale']} stale, {counts['missing']} "

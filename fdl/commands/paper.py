@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
     parser.add_argument("--tables", nargs="+", choices=TABLES, default=list(TABLES))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="model seeds")
     parser.add_argument("--tasks", nargs="+", default=None, help="only these of each table's tasks")
+    parser.add_argument(
+        "--methods", nargs="+", default=None, help="only these of each table's methods"
+    )
     parser.add_argument("--trials", type=int, default=20, help="paired trials per cell")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
     parser.add_argument(
@@ -64,6 +67,7 @@ def run(args) -> int:
         profile,
         seeds=args.seeds,
         tasks=args.tasks,
+        methods=args.methods,
         overrides=overrides,
         trials=args.trials,
         results=args.results,

@@ -26,6 +26,7 @@ from fdl.evaluate.pipeline import (
     plan_evaluation,
     print_report,
     task_config,
+    trained,
     write_evaluation,
     write_trials,
 )
@@ -46,6 +47,7 @@ __all__ = [
     "print_report",
     "run_trials",
     "task_config",
+    "trained",
     "write_evaluation",
     "write_trials",
 ]

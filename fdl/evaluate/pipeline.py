@@ -144,6 +144,11 @@ def run_costs(cfg: DictConfig, methods: list[str]) -> dict[str, dict]:
     return costs
 
 
+def trained(cfg: DictConfig, method: str) -> bool:
+    """Whether every run the method deploys (its stage and those upstream) has finished."""
+    return _chain_finished(method_config(cfg, method), fdl_method(method).deploys)
+
+
 def ensure_methods(cfg: DictConfig, methods: list[str], train: bool = True) -> list[str]:
     """Train (or, with train=False, require) the runs the methods deploy; returns the
     run directories used.
