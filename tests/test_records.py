@@ -384,7 +384,7 @@ def test_fdl_eval_record_writes_the_cells_of_its_evaluation_with_its_command(
     assert capsys.readouterr().out.count("recorded ") == 2
     found = records.load(tmp_path / "results")
     assert {r.method for r in found} == set(METHODS) and {r.command for r in found} == {
-        "fdl " + " ".join(argv)
+        records.portable_command("fdl " + " ".join(argv))
     }
 
 
@@ -393,3 +393,14 @@ def test_a_recorded_command_names_no_directory_of_the_machine():
     assert records.portable_command(command) == (
         "fdl eval small data.root=data trainer.threads=1 --trials 20"
     )
+
+
+def test_the_latency_loss_is_each_methods_paired_change_from_zero_added_latency():
+    found = [
+        _record("full", "usb_insertion", [1, 1, 1, 1, 0], table="latency", latency_ms=0),
+        _record("full", "usb_insertion", [1, 0, 0, 0, 0], table="latency", latency_ms=200),
+    ]
+    text = report.latency_loss_block(found)
+    row = next(line for line in text.splitlines() if line.startswith("| ForceDelta"))
+    assert "| 80 / 20 | +200 ms | -60 [" in row  # 3 of the 4 successes at +0 ms lost, none gained
+    assert report.latency_loss_block(found[1:]) == ""  # no +0 ms to compare with

@@ -34,12 +34,13 @@ from fdl.evaluate.tables import markdown, method_name, task_name
 from fdl.methods import NAMES
 
 REFERENCE = "full"
-BLOCKS = ("records", "table2", "table3", "table4", "latency", "unseen")
+BLOCKS = ("records", "table2", "table3", "table4", "latency", "latency_loss", "unseen")
 TITLES = {
     "table2": "Table II: success",
     "table3": "Table III: peak force and completion time (Table II's trials)",
     "table4": "Table IV: the ablation matrix",
     "latency": "Fig. 4: added reference latency",
+    "latency_loss": "Fig. 4: what each method loses to added latency",
     "unseen": "Table V: unseen variants",
     "costs": "What the tables cost",
 }
@@ -480,6 +481,70 @@ def records_block(found: list[Record]) -> str:
     )
 
 
+LOSS_HEADER = [
+    "Method",
+    "model seed",
+    "success % by added latency",
+    "change at",
+    "pts [95 % Newcombe]",
+    "p (McNemar)",
+    "p (Holm)",
+    "firm: raw / corrected",
+]
+
+
+def _loss_order(key: tuple[str, str, int]) -> tuple:
+    task, method, seed = key
+    return task, NAMES.index(method) if method in NAMES else len(NAMES), seed
+
+
+def latency_loss_block(found: list[Record]) -> str:
+    """What each method loses to added latency: per (task, method, model seed) its success at every
+    latency and, at each added one, the paired change from +0 ms over the same seeds (Newcombe,
+    McNemar, Holm over every change of the block); "" without latency records at +0 ms."""
+    runs: dict = defaultdict(dict)
+    for r in found:
+        if r.table == "latency":
+            runs[(r.task, r.method, r.model_seed)][r.additional_latency_ms] = r
+    changes = {}
+    for (task, method, seed), by_ms in runs.items():
+        if 0 not in by_ms or len(by_ms) < 2:
+            continue
+        trials = [
+            dataclasses.replace(t, method=str(ms)) for ms, r in by_ms.items() for t in r.trials
+        ]
+        for ms, entry in statistics.paired_success_differences(trials, "0").items():
+            changes[(task, method, seed, int(ms))] = entry[task]
+    if not changes:
+        return ""
+    statistics.correct_family(list(changes.values()), CONFIDENCE)
+    rows = []
+    for task, method, seed in sorted({k[:3] for k in changes}, key=_loss_order):
+        by_ms = runs[(task, method, seed)]
+        rates = " / ".join(
+            f"{100 * by_ms[ms].successes / len(by_ms[ms].trials):.0f}" for ms in sorted(by_ms)
+        )
+        for ms in sorted(m for m in by_ms if m):
+            c = changes[(task, method, seed, ms)]
+            rows.append(
+                [
+                    f"{method_name(method)} ({task_name(task)})",
+                    str(seed),
+                    rates,
+                    f"+{ms} ms",
+                    f"{_points(c['estimate'])} [{_points(c['low'])}, {_points(c['high'])}]",
+                    f"{c['p']:.3f}",
+                    f"{c['p_holm']:.3f}",
+                    f"{_verdict(_raw_firm(c))} / {_verdict(c['firm_holm'])}",
+                ]
+            )
+    grid = sorted({ms for by_ms in runs.values() for ms in by_ms})
+    return (
+        f"Success at +{' / +'.join(map(str, grid))} ms and the change from +0 ms:\n\n"
+        + markdown(LOSS_HEADER, rows)
+    )
+
+
 def blocks(found: list[Record]) -> dict[str, str]:
     """Every generated block's markdown ("No records yet." for a table without records)."""
     # Table III reads the same comparisons' peak forces
@@ -489,6 +554,7 @@ def blocks(found: list[Record]) -> dict[str, str]:
         "table2": success_block(found, "table2", table2),
         "table3": force_block(found, table2),
         **{t: success_block(found, t, compare(found, t)) for t in ("table4", "latency", "unseen")},
+        "latency_loss": latency_loss_block(found),
     }
     return {name: made[name] or "No records yet." for name in BLOCKS}
 
