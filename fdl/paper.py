@@ -6,13 +6,13 @@
 
 A cell is a record's key (table, task, method, model seed, additional latency): `table2` holds
 Tables II and III (TABLE2_METHODS on every task), `latency` Fig. 4 (LATENCY_METHODS on LATENCY_TASKS
-at LATENCY_GRID_MS), `unseen` Table V (UNSEEN_METHODS on UNSEEN_TASKS' unseen variants); Table IV is
-`fdl ablations --record`'s own resumable matrix. A cell is `done` when its record has the config
-digest, code digest (fdl.provenance.code_digest), library versions and evaluation seeds the cell
-would have now, `stale` (naming what differs) when its record has others, `missing` without one.
-compute() evaluates every cell that is not done (keep_stale: only the missing ones), a group at a
-time, and writes the group's records as soon as its evaluation ends: a rerun resumes at the group,
-and inside it at the trial (the evaluation's journal).
+at deploy.latency_study_s), `unseen` Table V (UNSEEN_METHODS on UNSEEN_TASKS' unseen variants);
+Table IV is `fdl ablations --record`'s own resumable matrix. A cell is `done` when its record has
+the config digest, code digest (fdl.provenance.code_digest), library versions and evaluation seeds
+the cell would have now, `stale` (naming what differs) when its record has others, `missing`
+without one. compute() evaluates every cell that is not done (keep_stale: only the missing ones),
+a group at a time, and writes the group's records as soon as its evaluation ends: a rerun resumes
+at the group, and inside it at the trial (the evaluation's journal).
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ from fdl.studies import UNSEEN_METHODS, latency_study, unseen_config, unseen_stu
 from sim import TASKS
 
 TABLES = ("table2", "latency", "unseen")
-LATENCY_GRID_MS = (0, 50, 100, 200)
 TABLE_TASKS = {"table2": tuple(TASKS), "latency": LATENCY_TASKS, "unseen": UNSEEN_TASKS}
 TABLE_METHODS = {"table2": TABLE2_METHODS, "latency": LATENCY_METHODS, "unseen": UNSEEN_METHODS}
 
@@ -62,6 +61,11 @@ def group_config(
     """The configuration a group's evaluation runs with (its digest: the records' config_sha256)."""
     cfg = compose([profile, f"tasks/{task}"], [*overrides, f"run.seed={model_seed}"])
     return unseen_config(cfg) if table == "unseen" else cfg
+
+
+def latency_grid_ms(cfg: DictConfig) -> list[int]:
+    """The latency study's added latencies (deploy.latency_study_s) in the records' milliseconds."""
+    return sorted({round(1000.0 * float(x)) for x in cfg.deploy.latency_study_s})
 
 
 def current_inputs(cfg: DictConfig, trials: int, code: str, packages: dict) -> dict:
@@ -117,13 +121,13 @@ def plan(
             for seed in seeds:
                 cfg = group_config(table, task, seed, profile, list(overrides or []))
                 inputs = current_inputs(cfg, trials, code, packages)
-                latencies = LATENCY_GRID_MS if table == "latency" else (0,)
+                latencies = latency_grid_ms(cfg) if table == "latency" else [0]
                 for method in [m for m in TABLE_METHODS[table] if methods is None or m in methods]:
+                    made = trained(task_config(cfg, task), method)
                     for ms in latencies:
                         record = found.get((table, task, method, seed, ms))
                         reasons = () if record is None else differences(record, inputs)
                         status = "missing" if record is None else "stale" if reasons else "done"
-                        made = trained(task_config(cfg, task), method)
                         cells.append(Cell(table, task, method, seed, ms, status, reasons, made))
     return cells
 
@@ -227,7 +231,6 @@ def compute(
                 cfg,
                 tasks=[task],
                 methods=methods,
-                latencies=[ms / 1000.0 for ms in LATENCY_GRID_MS],
                 trials=trials,
                 out=out,
                 **evaluate_args,

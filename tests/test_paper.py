@@ -126,8 +126,8 @@ def test_every_table_lists_methods_of_the_methods_table_and_tasks_of_the_simulat
 
 def test_a_latency_group_computes_only_the_methods_whose_cells_are_not_done(tmp_path, monkeypatch):
     monkeypatch.setitem(paper.TABLE_METHODS, "latency", METHODS)
-    monkeypatch.setattr(paper, "LATENCY_GRID_MS", (0, 100))
     roots = [f"run.root={tmp_path}/runs", f"data.root={tmp_path}/data", "deploy.batch=4"]
+    roots.append("deploy.latency_study_s=[0.0,0.1]")
     placeholder_runs(paper.group_config("latency", "usb_insertion", 0, "smoke", roots), METHODS)
     monkeypatch.setattr(evaluation, "ensure_methods", lambda *args, **kwargs: [])
     monkeypatch.setattr(evaluation, "trained_cache_age", lambda ckpt: None)  # placeholder weights

@@ -322,6 +322,8 @@ class TrainerConfig:
 
 
 STALE_REFERENCE_RULES = ("extrapolate", "clamp", "reference_alone", "hold")
+# the latency diagnosis' oracles (fdl.deploy.oracle): which corrections are the true ones
+ORACLES = ("force", "delay", "both", "observe")
 
 
 @dataclass
@@ -364,7 +366,7 @@ class DeployConfig:
     # ones, computed live (force | delay | both; observe: none, both kept beside the student's;
     # ForceDelta and its execution ablations), its trials labelled <method>:oracle_<which> and
     # recorded nowhere; null: the student's.
-    oracle: str | None = value(None, OrNone(OneOf(("force", "delay", "both", "observe"))))
+    oracle: str | None = value(None, OrNone(OneOf(ORACLES)))
     # Real-time chunking (method rtc, fdl.methods.rtc.guidance): the guidance weight clip beta and
     # the soft mask over the overlap, the authors' defaults (5, exp); rtc_latency_factor scales its
     # simulated latency by a guided query's cost over a plain one's, measured by `fdl bench deploy`

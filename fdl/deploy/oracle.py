@@ -25,12 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from fdl.config.schema import ORACLES
 from fdl.deploy.inputs import stack_rows, state_vector
 from fdl.deploy.policy import Policy
 from fdl.models.prefix import Prefix
 from fdl.targets.paired import alignment, delay_target, force_target
-
-ORACLES = ("force", "delay", "both", "observe")
 
 
 @dataclass(frozen=True)

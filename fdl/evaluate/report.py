@@ -495,7 +495,7 @@ LOSS_HEADER = [
 
 def _loss_order(key: tuple[str, str, int]) -> tuple:
     task, method, seed = key
-    return task, NAMES.index(method) if method in NAMES else len(NAMES), seed
+    return task, NAMES.index(method), seed  # records hold methods of the table only
 
 
 def latency_loss_block(found: list[Record]) -> str:

@@ -188,5 +188,8 @@ def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.nd
 
 
 def write_json(path: Path, content: dict) -> None:
+    """`content` as LeRobot writes its metadata: keys in their order (info.json's features order the
+    cameras), not sorted as fdl.runs.write_json_atomic sorts them; the export is renamed into place
+    whole, so the file needs no atomic write of its own."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(content, indent=4) + "\n")
