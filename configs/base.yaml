@@ -141,6 +141,8 @@ deploy:                  # asynchronous deployment + evaluation in the simulator
   clip_total_translation_mm: 30.0
   clip_total_rotation_deg: 2.0
   stale_reference: extrapolate  # student queries older than the trained cache ages: extrapolate | clamp | reference_alone | hold
+  delay_correction_max_age_s: 0.4  # older student queries execute no delay correction (null: no limit; docs/evaluation.md)
+  delay_correction_fade_s: 0.0  # the delay correction fades linearly to 0 over this span before the limit
   oracle: null                  # a diagnostic: force | delay | both corrections true, computed live (fdl.deploy.oracle)
   rtc_max_guidance: 5.0   # real-time chunking (method rtc): guidance weight clip (authors: 5)
   rtc_mask: exp           # soft mask over the overlap: exp (authors) | linear | hard

@@ -906,3 +906,58 @@ def test_stale_reference_settings_are_validated_and_read_from_the_deploy_section
     cfg = compose(["smoke"], ["deploy.stale_reference=clamp"])
     assert ExecutorConfig.from_run_config(cfg).stale_reference == "clamp"
     assert ExecutorConfig.from_run_config(compose(["smoke"])).stale_reference == "extrapolate"
+
+
+# --- the delay correction's age limit -------------------------------------------------------------
+
+LIMIT = {"delay_max_age_s": 0.4, "delay_fade_s": 0.1}
+
+
+@pytest.mark.parametrize(
+    "age, weight", [(0.2, 1.0), (0.3, 1.0), (0.35, 0.5), (0.4, 0.0), (0.5, 0.0)]
+)
+def test_the_delay_correction_fades_to_zero_at_its_age_limit_and_the_force_correction_stays(
+    age, weight
+):
+    ex, ref, norm, std = variant_setup("full", **LIMIT)
+    q = ex.start_student_query(age)  # the reference was observed at t_k = 0
+    assert q.cache_age_s == pytest.approx(age)
+    ex.complete_student_query(q.id, corrections(0.04, 0.01), age)
+    cmd = ex.command(age)
+    assert cmd.source == "student"
+    force, delay = corrections(0.04, 0.01)
+    torch.testing.assert_close(cmd.composition.force, force[0])
+    torch.testing.assert_close(cmd.composition.delay, weight * delay[0], rtol=0, atol=1e-12)
+    want_pos, _, _ = expected_reference_command(ref, age, norm)
+    torch.testing.assert_close(cmd.pos, want_pos + (0.04 + weight * 0.01) * std[:3])
+
+
+def test_a_zero_fade_cuts_the_delay_correction_just_past_the_limit():
+    cut = ExecutorConfig(delay_max_age_s=0.4)
+    assert cut.delay_weight(0.4) == 1.0 and cut.delay_weight(0.401) == 0.0
+    assert ExecutorConfig(delay_max_age_s=math.inf).delay_weight(100.0) == 1.0  # no limit
+
+
+def test_a_single_predicted_correction_has_no_delay_part_to_limit():
+    ex, ref, norm, std = variant_setup("single_head", **LIMIT)
+    q = ex.start_student_query(0.5)
+    ex.complete_student_query(q.id, corrections(0.04, 0.01), 0.5)
+    want_pos, _, _ = expected_reference_command(ref, 0.5, norm)
+    torch.testing.assert_close(ex.command(0.5).pos, want_pos + 0.05 * std[:3])
+
+
+def test_the_age_limit_is_validated_and_read_from_the_deploy_section():
+    with pytest.raises(ValueError, match="delay_max_age_s"):
+        ExecutorConfig(delay_max_age_s=0.0)
+    with pytest.raises(ValueError, match="delay_fade_s"):
+        ExecutorConfig(delay_fade_s=-0.1)
+    from fdl.config import compose
+
+    cfg = compose(
+        ["smoke"],
+        ["deploy.delay_correction_max_age_s=0.45", "deploy.delay_correction_fade_s=0.1"],
+    )
+    limited = ExecutorConfig.from_run_config(cfg)
+    assert (limited.delay_max_age_s, limited.delay_fade_s) == (0.45, 0.1)
+    with pytest.raises(ValueError, match="delay_correction_fade_s"):
+        compose(["smoke"], ["deploy.delay_correction_fade_s=-1"])

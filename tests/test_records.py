@@ -16,7 +16,7 @@ from test_evaluate_resume import Trials, placeholder_runs
 import fdl.evaluate.pipeline as evaluation
 from fdl.cli import main
 from fdl.config import compose
-from fdl.evaluate import costs, proportions, records, report
+from fdl.evaluate import costs, figures, proportions, records, report
 from fdl.evaluate.metrics import TrialResult
 from fdl.evaluate.records import Record
 
@@ -404,3 +404,20 @@ def test_the_latency_loss_is_each_methods_paired_change_from_zero_added_latency(
     row = next(line for line in text.splitlines() if line.startswith("| ForceDelta"))
     assert "| 80 / 20 | +200 ms | -60 [" in row  # 3 of the 4 successes at +0 ms lost, none gained
     assert report.latency_loss_block(found[1:]) == ""  # no +0 ms to compare with
+
+
+def test_fig4_is_the_mean_over_model_seeds_with_the_seeds_range_as_its_band(tmp_path):
+    found = [
+        _record("full", "usb_insertion", [1, 1, 1, 0], 0, "latency", [4.0, 6.0, 8.0, 1.0]),
+        _record("full", "usb_insertion", [1, 0, 0, 0], 1, "latency", [10.0, 1.0, 1.0, 1.0]),
+        _record("full", "usb_insertion", [0, 0, 0, 0], 0, "latency", latency_ms=200),
+        _record("full", "usb_insertion", [1, 1, 0, 0], 0, "table2"),  # not the latency study
+    ]
+    curve = figures.latency_curves(found, "usb_insertion")["full"]
+    assert curve["latency_s"] == [0.0, 0.2] and curve["seeds"] == [2, 1]
+    assert curve["success"] == [pytest.approx(0.5), 0.0]
+    assert curve["success_ci"] == [(0.25, 0.75), None]  # a single seed has no band
+    # each seed's mean over its successes (6 N and 10 N), then their mean
+    assert curve["peak_force_n"] == [pytest.approx(8.0), None]
+    assert curve["peak_ci"] == [(6.0, 10.0), None]
+    assert [p.name for p in figures.write_figures(found, tmp_path)] == ["fig4-usb_insertion.png"]

@@ -52,13 +52,7 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--workers", type=int, default=1, help="worker processes (results do not depend on it)"
     )
-    parser.add_argument(
-        "--batch",
-        type=int,
-        default=None,
-        help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
-        "time, the unbatched path); results do not depend on it",
-    )
+    add_batch_argument(parser)
     add_backend_arguments(parser)
     parser.add_argument("--out", default=None, help="output directory")
     parser.add_argument(
@@ -199,6 +193,18 @@ def record(args, eval_dirs: list[str]) -> None:
     for eval_dir in eval_dirs:
         for path in records.write(eval_dir, args.record, args.results, command):
             print(f"recorded {path}")
+
+
+def add_batch_argument(parser) -> None:
+    """--batch: the lockstep width of an evaluation (deploy.batch)."""
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
+        "time, the unbatched path); the width is part of the result: another width gives other "
+        "trials of the same distribution (docs/reproducibility.md)",
+    )
 
 
 def add_backend_arguments(parser) -> None:

@@ -21,8 +21,9 @@ def add_parser(sub) -> None:
             "(Table II, Table III, Table IV, the latency study, Table V, the list of records) "
             "with exact intervals, paired comparisons with ForceDelta and Holm's correction; "
             "prose outside the blocks is kept; and the costs block of --benchmarks (what the "
-            "tables cost, from the records' timings). --check writes nothing and exits 1 when "
-            "either differs from what the records give."
+            "tables cost, from the records' timings); and draws Fig. 4 per task under --figures. "
+            "--check writes nothing and exits 1 when either document differs from what the "
+            "records give."
         ),
     )
     parser.add_argument(
@@ -35,6 +36,12 @@ def add_parser(sub) -> None:
         "--benchmarks",
         default=None,
         help="the document holding the costs block (default: BENCHMARKS.md beside --out)",
+    )
+    parser.add_argument(
+        "--figures",
+        default=None,
+        help="the directory of the figures drawn from the records (Fig. 4 per task; default: "
+        "figures/ beside --out); --check leaves them alone",
     )
     parser.add_argument(
         "--check",
@@ -64,7 +71,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.evaluate import costs, records, report
+    from fdl.evaluate import costs, figures, records, report
 
     if (args.add is None) != (args.table is None):
         raise ValueError(
@@ -82,6 +89,11 @@ def run(args) -> int:
         ),
     ]
     stale = [out for out, made in documents if not _current(out, made, args.check, len(found))]
+    if not args.check:
+        for path in figures.write_figures(
+            found, args.figures or Path(args.out).with_name("figures")
+        ):
+            print(f"drawn: {path}")
     if args.check and stale:
         print(f"run fdl report: {args.results} holds {len(found)} records")
         return 1

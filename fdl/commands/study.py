@@ -7,6 +7,7 @@ import json
 
 from fdl.commands.eval import (
     add_backend_arguments,
+    add_batch_argument,
     add_record_arguments,
     batch_override,
     open_backend,
@@ -33,13 +34,7 @@ def _common(parser) -> None:
     parser.add_argument(
         "--workers", type=int, default=1, help="worker processes (results do not depend on it)"
     )
-    parser.add_argument(
-        "--batch",
-        type=int,
-        default=None,
-        help="trials stepped in lockstep with batched networks (default deploy.batch; 1: one at a "
-        "time, the unbatched path); results do not depend on it",
-    )
+    add_batch_argument(parser)
     add_backend_arguments(parser)
     parser.add_argument(
         "--out",

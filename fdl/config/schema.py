@@ -362,6 +362,13 @@ class DeployConfig:
     # trained cache ages (the max recorded in its checkpoint):
     # extrapolate | clamp | reference_alone | hold (fdl.deploy.executor).
     stale_reference: str = value("extrapolate", OneOf(STALE_REFERENCE_RULES))
+    # The delay correction's age limit (docs/evaluation.md, "The executor"): a student query whose
+    # reference is older than delay_correction_max_age_s executes no delay correction (the force
+    # correction stays), with a linear fade over the delay_correction_fade_s before it; null: no
+    # limit. Applies to the separate corrections (prediction corrections). 0.4 s: about the oldest
+    # age of the nominal deployment (2 x 0.19 s + a chunk step), chosen on validation seeds.
+    delay_correction_max_age_s: float | None = value(0.4, OrNone(POSITIVE))
+    delay_correction_fade_s: float = value(0.0, NON_NEGATIVE)
     # A diagnostic of the latency study (fdl.deploy.oracle): the corrections named are the true
     # ones, computed live (force | delay | both; observe: none, both kept beside the student's;
     # ForceDelta and its execution ablations), its trials labelled <method>:oracle_<which> and

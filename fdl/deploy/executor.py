@@ -76,6 +76,9 @@ class ExecutorConfig:
     clip_total_rotation_deg: float = DeployConfig.clip_total_rotation_deg
     # STALE_REFERENCE_RULES, for queries beyond the trained ages
     stale_reference: str = DeployConfig.stale_reference
+    # the delay correction's age limit and the fade before it (math.inf: no limit)
+    delay_max_age_s: float = DeployConfig.delay_correction_max_age_s
+    delay_fade_s: float = DeployConfig.delay_correction_fade_s
     # the student's largest trained cache age (its checkpoint; inf: unknown)
     trained_max_age_s: float = math.inf
     image_hz: float = DataConfig.image_hz  # f_A, the chunk step rate
@@ -97,6 +100,15 @@ class ExecutorConfig:
             raise ValueError(
                 f"executor.stale_reference={self.stale_reference!r} is not one of "
                 f"{STALE_REFERENCE_RULES}"
+            )
+        if math.isnan(self.delay_max_age_s) or self.delay_max_age_s <= 0:
+            raise ValueError(
+                "executor.delay_max_age_s must be > 0 (math.inf: no limit), got "
+                f"{self.delay_max_age_s}"
+            )
+        if not (math.isfinite(self.delay_fade_s) and self.delay_fade_s >= 0):
+            raise ValueError(
+                f"executor.delay_fade_s must be finite and >= 0, got {self.delay_fade_s}"
             )
         if math.isnan(self.trained_max_age_s) or self.trained_max_age_s <= 0:
             raise ValueError(
@@ -126,17 +138,34 @@ class ExecutorConfig:
         corrections off)."""
         return not self.direct_chunks and (self.use_force_correction or self.use_delay_correction)
 
+    def delay_weight(self, cache_age_s: float) -> float:
+        """The factor on the delay correction of a query of this age: 1 up to
+        delay_max_age_s - delay_fade_s, falling linearly to 0 at delay_max_age_s, 0 beyond (a zero
+        fade: 1 up to the limit, TIME_EPS tolerance, 0 beyond)."""
+        over = float(cache_age_s) - self.delay_max_age_s
+        if over > TIME_EPS:
+            return 0.0
+        if self.delay_fade_s == 0 or over <= -self.delay_fade_s:
+            return 1.0
+        return max(0.0, -over / self.delay_fade_s)
+
     @classmethod
     def from_run_config(cls, cfg, **flags) -> ExecutorConfig:
-        """The bounds, stale rule, f_A and K of a run config (deploy.clip_*, deploy.stale_reference,
-        data.image_hz, student.K) with these flags; trained_max_age_s comes from the student
-        (fdl.deploy.policy)."""
+        """The bounds, stale rule, delay age limit, f_A and K of a run config (deploy.clip_*,
+        deploy.stale_reference, deploy.delay_correction_*, data.image_hz, student.K) with these
+        flags; trained_max_age_s comes from the student (fdl.deploy.policy)."""
         return cls(
             **flags,
             **{k: float(cfg.deploy[k]) for k in CLIP_KEYS},
             image_hz=float(cfg.data.image_hz),
             k_steps=int(cfg.student.K),
             stale_reference=str(cfg.deploy.stale_reference),
+            delay_max_age_s=(
+                math.inf
+                if cfg.deploy.delay_correction_max_age_s is None
+                else float(cfg.deploy.delay_correction_max_age_s)
+            ),
+            delay_fade_s=float(cfg.deploy.delay_correction_fade_s),
         )
 
     @classmethod
@@ -579,6 +608,9 @@ class Executor:
                     (d_delay, cfg.use_delay_correction),
                 )
             )
+            weight = cfg.delay_weight(query.cache_age_s)
+            if weight < 1.0:
+                delay = delay * weight
             total = force + delay
         total = clip(total, reference, cfg.clip_total_translation_mm, cfg.clip_total_rotation_deg)
         return Composition(reference, force, delay, total)

@@ -1,0 +1,81 @@
+"""The paper's figures drawn from the committed records alone (fdl.evaluate.records).
+
+    curves = latency_curves(found, task)
+        -> {method: {"latency_s": [s...], "success": [rate...], "success_ci": [(lo, hi) | None...],
+                     "peak_force_n": [N | None...], "peak_ci": [(lo, hi) | None...],
+                     "seeds": [n...]}}
+    write_figures(found, directory) -> [path...]   # fig4-<task>.png per task of the latency study
+
+Fig. 4 in the paper's form: success and peak force (successful trials) against the added reference
+latency, one line per method. A line is the mean over the model seeds recorded at that latency (a
+seed's success rate, a seed's mean peak force over its successes); the band spans the lowest to
+the highest seed, so it shows how far two trainings of the same config lie apart, not a confidence
+interval (those are RESULTS.md's). A point of one model seed has no band.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from fdl.evaluate.records import Record
+from fdl.evaluate.tables import task_name
+
+
+def _seed_points(by_seed: dict[int, Record]) -> tuple[list[float], list[float]]:
+    """The seeds' success rates and their mean peak forces over successes (seeds without one
+    left out of the second list)."""
+    rates = [r.successes / len(r.trials) for r in by_seed.values()]
+    peaks = [
+        float(np.mean([t.peak_force_n for t in r.trials if t.success]))
+        for r in by_seed.values()
+        if r.successes
+    ]
+    return rates, peaks
+
+
+def _band(values: list[float]) -> tuple[float, float] | None:
+    return (min(values), max(values)) if len(values) > 1 else None
+
+
+def latency_curves(found: list[Record], task: str) -> dict:
+    """The latency study's curves of `task` (module doc), methods in record order."""
+    cells: dict = defaultdict(lambda: defaultdict(dict))
+    for r in found:
+        if r.table == "latency" and r.task == task:
+            cells[r.method][r.additional_latency_ms][r.model_seed] = r
+    curves = {}
+    for method, by_latency in cells.items():
+        curve: dict = {k: [] for k in ("latency_s", "success", "success_ci", "peak_force_n")}
+        curve.update(peak_ci=[], seeds=[])
+        for ms, by_seed in sorted(by_latency.items()):
+            rates, peaks = _seed_points(by_seed)
+            curve["latency_s"].append(ms / 1000.0)
+            curve["success"].append(float(np.mean(rates)))
+            curve["success_ci"].append(_band(rates))
+            curve["peak_force_n"].append(float(np.mean(peaks)) if peaks else None)
+            curve["peak_ci"].append(_band(peaks))
+            curve["seeds"].append(len(by_seed))
+        curves[method] = curve
+    return curves
+
+
+def write_figures(found: list[Record], directory: str | Path) -> list[Path]:
+    """Fig. 4 of every task with latency records, as `directory`/fig4-<task>.png."""
+    from fdl.evaluate.plots import plot_latency
+
+    tasks = sorted({r.task for r in found if r.table == "latency"})
+    written = []
+    for task in tasks:
+        curves = latency_curves(found, task)
+        seeds = sorted({r.model_seed for r in found if r.table == "latency" and r.task == task})
+        title = (
+            f"{task_name(task)}: mean over model seeds {', '.join(map(str, seeds))} (band: lowest "
+            "to highest seed)"
+            if len(seeds) > 1
+            else f"{task_name(task)}: model seed {seeds[0]}"
+        )
+        written.append(plot_latency(curves, Path(directory) / f"fig4-{task}.png", title))
+    return written
