@@ -236,7 +236,7 @@ class Composition:
     reference: torch.Tensor  # P(A_ref(t_j))
     # the clipped dF_hat part (0 when switched off; None: no separate parts)
     force: torch.Tensor | None
-    delay: torch.Tensor | None  # the clipped dD_hat part (likewise)
+    delay: torch.Tensor | None  # the clipped dD_hat part times its age weight (likewise)
     total: torch.Tensor  # the clipped total: P(A_cmd) = reference + total
 
 

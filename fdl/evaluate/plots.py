@@ -40,6 +40,9 @@ from fdl.evaluate.tables import method_name  # noqa: E402
 STYLES = {
     "full": {"color": "tab:blue", "linestyle": "-", "marker": "o"},
     "temporal_teacher": {"color": "gray", "linestyle": "--", "marker": "s"},
+    "a2c2": {"color": "tab:green", "linestyle": "-.", "marker": "^"},
+    "rtc": {"color": "tab:orange", "linestyle": ":", "marker": "v"},
+    "rtc_trained": {"color": "tab:red", "linestyle": "-.", "marker": "D"},
 }
 
 
@@ -250,15 +253,17 @@ def plot_latency(curves: dict, path: str | Path, title: str = "") -> Path:
         style = STYLES.get(method, {"marker": "^", "linestyle": "-."})
         ms = 1000.0 * np.asarray(c["latency_s"], np.float64)
         success = 100.0 * np.asarray(c["success"], np.float64)
-        ax_s.plot(ms, success, label=method_name(method), **style)
+        (line,) = ax_s.plot(ms, success, label=method_name(method), **style)
+        # the line's own colour (the cycle's where the style names none), for its band and its force
+        color = line.get_color()
         if c.get("success_ci"):
             lo, hi = _band(c["success_ci"])
-            ax_s.fill_between(ms, 100.0 * lo, 100.0 * hi, color=style.get("color"), alpha=0.15)
+            ax_s.fill_between(ms, 100.0 * lo, 100.0 * hi, color=color, alpha=0.15)
         peak = np.asarray([np.nan if p is None else p for p in c["peak_force_n"]], np.float64)
-        ax_p.plot(ms, peak, label=method_name(method), **style)
+        ax_p.plot(ms, peak, label=method_name(method), **{**style, "color": color})
         if c.get("peak_ci"):
             lo, hi = _band(c["peak_ci"])
-            ax_p.fill_between(ms, lo, hi, color=style.get("color"), alpha=0.15)
+            ax_p.fill_between(ms, lo, hi, color=color, alpha=0.15)
     if not any(p is not None for c in curves.values() for p in c["peak_force_n"]):
         ax_p.text(
             0.5,
@@ -276,7 +281,7 @@ def plot_latency(curves: dict, path: str | Path, title: str = "") -> Path:
     ax_s.set_ylim(-5, 105)
     ax_p.set_xlabel("additional reference latency (ms)")
     ax_p.set_ylabel("peak force, successful trials (N)")
-    ax_s.legend(fontsize=7)
+    ax_s.legend(fontsize=6, framealpha=0.6)
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()

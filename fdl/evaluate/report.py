@@ -427,7 +427,7 @@ def force_block(found: list[Record], comparisons: Comparisons) -> str:
 
 def records_block(found: list[Record]) -> str:
     """One line per evaluation behind the records: table, task, profile, split, model seed,
-    methods, commit, CPU."""
+    methods, commit, code digest (fdl.provenance.code_digest: what a dirty checkout ran), CPU."""
     if not found:
         return "No records yet."
     groups: dict = defaultdict(list)
@@ -441,6 +441,7 @@ def records_block(found: list[Record]) -> str:
             r.seed_split,
             r.model_seed,
             (git.get("commit") or "?")[:7] + ("+dirty" if git.get("dirty") else ""),
+            (r.environment.get("code") or {}).get("sha256", "-")[:8],
             r.environment.get("cpu", {}).get("model", "?"),
             r.environment.get("packages", {}).get("mujoco", "?"),
         )
@@ -454,12 +455,13 @@ def records_block(found: list[Record]) -> str:
             split,
             str(seed),
             commit,
+            code,
             cpu,
             mujoco,
             ", ".join(_ordered({r.method for r in rs})),
             str(len(rs[0].trials)),
         ]
-        for (table, task, variant, profile, split, seed, commit, cpu, mujoco), rs in sorted(
+        for (table, task, variant, profile, split, seed, commit, code, cpu, mujoco), rs in sorted(
             groups.items()
         )
     ]
@@ -472,6 +474,7 @@ def records_block(found: list[Record]) -> str:
             "seed split",
             "model seed",
             "commit",
+            "code",
             "CPU",
             "MuJoCo",
             "methods",
