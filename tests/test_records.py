@@ -350,6 +350,10 @@ def test_the_costs_count_each_run_once_and_share_an_evaluations_rollouts(evaluat
     text = costs.costs_block(timed + other)
     assert "| table2 | smoke | 2 | 4 | 24 | 2.00 | 2.00 |" in text  # 1 core-h of rollouts each
     assert "| stage1 | 1 | 1.00 |" in text
+    # one command (fdl paper) evaluating two tables of a task and seed made two evaluations
+    latency = [replace(r, table="latency", timing=timing) for r in found]
+    assert len(costs.evaluations(timed + latency)) == 2
+    assert "| latency | smoke | 1 | 2 | 12 | 1.00 | 1.00 |" in costs.costs_block(timed + latency)
 
 
 def test_fdl_eval_record_writes_the_cells_of_its_evaluation_with_its_command(

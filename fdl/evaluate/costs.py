@@ -21,10 +21,11 @@ from fdl.evaluate.records import Record
 
 
 def evaluations(found: list[Record]) -> list[list[Record]]:
-    """The records grouped by the evaluation that made them (command, task, model seed)."""
+    """The records grouped by the evaluation that made them (command, table, task, model seed: one
+    `fdl paper` command evaluates each table's group of a task and model seed on its own)."""
     groups: dict[tuple, list[Record]] = {}
     for r in found:
-        groups.setdefault((r.command, r.task, r.model_seed), []).append(r)
+        groups.setdefault((r.command, r.table, r.task, r.model_seed), []).append(r)
     return list(groups.values())
 
 
