@@ -188,7 +188,7 @@ paper: $(STAMP) ## Tables II/III, Fig. 4 and Table V of record, resumable at the
 table2 latency unseen: $(STAMP) ## one table of record (Table II/III, Fig. 4, Table V): make table2 TASKS=usb_insertion SEEDS=1
 	$(PAPER) --tables $@
 
-report: $(STAMP) ## RESULTS.md's tables from the records under results/ (CHECK=1: only check that it is current)
+report: $(STAMP) ## RESULTS.md's tables and figures/ from the records under results/ (CHECK=1: only check the tables)
 	$(BIN)/fdl report $(if $(CHECK),--check)
 
 ablations: $(STAMP) ## every sec. 6 variant on the paper's 4 ablation tasks (or TASK=), resumable; Tables II, IV
