@@ -417,7 +417,7 @@ def test_fig4_is_the_mean_over_model_seeds_with_the_seeds_range_as_its_band(tmp_
         _record("full", "usb_insertion", [0, 0, 0, 0], 0, "latency", latency_ms=200),
         _record("full", "usb_insertion", [1, 1, 0, 0], 0, "table2"),  # not the latency study
     ]
-    curve = figures.latency_curves(found, "usb_insertion")["full"]
+    curve = figures.latency_curves(report.summary(found), "usb_insertion")["full"]
     assert curve["latency_s"] == [0.0, 0.2] and curve["seeds"] == [2, 1]
     assert curve["success"] == [pytest.approx(0.5), 0.0]
     assert curve["success_ci"] == [(0.25, 0.75), None]  # a single seed has no band

@@ -1,6 +1,6 @@
 """The paper's figures drawn from the committed records alone (fdl.evaluate.records).
 
-    curves = latency_curves(found, task)
+    curves = latency_curves(summary(found), task)     # summary: fdl.evaluate.report's
         -> {method: {"latency_s": [s...], "success": [rate...], "success_ci": [(lo, hi) | None...],
                      "peak_force_n": [N | None...], "peak_ci": [(lo, hi) | None...],
                      "seeds": [n...]}}
@@ -15,49 +15,36 @@ interval (those are RESULTS.md's). A point of one model seed has no band.
 
 from __future__ import annotations
 
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from fdl.evaluate.records import Record
+from fdl.evaluate.report import summary
 from fdl.evaluate.tables import task_name
-
-
-def _seed_points(by_seed: dict[int, Record]) -> tuple[list[float], list[float]]:
-    """The seeds' success rates and their mean peak forces over successes (seeds without one
-    left out of the second list)."""
-    rates = [r.successes / len(r.trials) for r in by_seed.values()]
-    peaks = [
-        float(np.mean([t.peak_force_n for t in r.trials if t.success]))
-        for r in by_seed.values()
-        if r.successes
-    ]
-    return rates, peaks
 
 
 def _band(values: list[float]) -> tuple[float, float] | None:
     return (min(values), max(values)) if len(values) > 1 else None
 
 
-def latency_curves(found: list[Record], task: str) -> dict:
-    """The latency study's curves of `task` (module doc), methods in record order."""
-    cells: dict = defaultdict(lambda: defaultdict(dict))
-    for r in found:
-        if r.table == "latency" and r.task == task:
-            cells[r.method][r.additional_latency_ms][r.model_seed] = r
+def latency_curves(counts: dict, task: str) -> dict:
+    """The latency study's curves of `task` (module doc) from the records' per-seed counts,
+    `counts` = fdl.evaluate.report.summary(found) (what `fdl report --json` prints)."""
     curves = {}
-    for method, by_latency in cells.items():
+    for method, by_ms in counts["latency"].get(task, {}).items():
         curve: dict = {k: [] for k in ("latency_s", "success", "success_ci", "peak_force_n")}
         curve.update(peak_ci=[], seeds=[])
-        for ms, by_seed in sorted(by_latency.items()):
-            rates, peaks = _seed_points(by_seed)
-            curve["latency_s"].append(ms / 1000.0)
+        for ms, cell in sorted(by_ms.items(), key=lambda item: int(item[0])):
+            seeds = cell["per_seed"].values()
+            rates = [s["successes"] / s["trials"] for s in seeds]
+            peaks = [s["peak_force_n"] for s in seeds if s["peak_force_n"] is not None]
+            curve["latency_s"].append(int(ms) / 1000.0)
             curve["success"].append(float(np.mean(rates)))
             curve["success_ci"].append(_band(rates))
             curve["peak_force_n"].append(float(np.mean(peaks)) if peaks else None)
             curve["peak_ci"].append(_band(peaks))
-            curve["seeds"].append(len(by_seed))
+            curve["seeds"].append(len(rates))
         curves[method] = curve
     return curves
 
@@ -66,10 +53,10 @@ def write_figures(found: list[Record], directory: str | Path) -> list[Path]:
     """Fig. 4 of every task with latency records, as `directory`/fig4-<task>.png."""
     from fdl.evaluate.plots import plot_latency
 
-    tasks = sorted({r.task for r in found if r.table == "latency"})
+    counts = summary(found)
     written = []
-    for task in tasks:
-        curves = latency_curves(found, task)
+    for task in sorted(counts["latency"]):
+        curves = latency_curves(counts, task)
         seeds = sorted({r.model_seed for r in found if r.table == "latency" and r.task == task})
         title = (
             f"{task_name(task)}: mean over model seeds {', '.join(map(str, seeds))} (band: lowest "
