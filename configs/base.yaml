@@ -83,6 +83,7 @@ trainer:
   eval_batches: 4
   threads: 0             # torch CPU threads (0 = torch default)
   checkpoint_every_steps: 50  # last.ckpt every N steps and after every validation (0: after validations only)
+  snapshot_every_steps: 0  # checkpoints/step-<S>.ckpt every N steps, kept (rollout curves; 0: none)
 schedule:                # asynchronous schedule replay (docs/architecture.md sec. 5)
   period_min_s: 0.15
   period_max_s: 0.40

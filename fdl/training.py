@@ -295,6 +295,18 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
         enable_version_counter=False,
     )
     resume_point = LastCheckpoint(last, cfg.trainer.checkpoint_every_steps, optim.val_every_steps)
+    snapshots = (
+        ModelCheckpoint(
+            dirpath=last.parent,
+            filename="step-{step}",
+            auto_insert_metric_name=False,
+            every_n_train_steps=int(cfg.trainer.snapshot_every_steps),
+            save_top_k=-1,
+            enable_version_counter=False,
+        )
+        if cfg.trainer.snapshot_every_steps > 0
+        else None
+    )
     trainer = L.Trainer(
         max_steps=optim.max_steps,
         max_epochs=-1,
@@ -311,7 +323,7 @@ def _train(stage: str, cfg: DictConfig, out, callbacks: list | None) -> dict:
             resume_point,
             RandomState(),
             LearningRateMonitor(logging_interval="step"),
-            *filter(None, [weight_averaging(optim)]),
+            *filter(None, [snapshots, weight_averaging(optim)]),
             *(callbacks or []),
         ],
         plugins=[WeightsOnlyIO()],

@@ -575,3 +575,17 @@ def test_peak_force_is_compared_over_the_seeds_both_methods_succeed_in():
         rows[0][2] == "Δ peak force (N)"
         and ["Reference action only", "USB Insertion", "", "", "0", "", ""] in rows
     )
+
+
+def test_run_costs_keep_every_stage_of_a_chain_whose_runs_share_one_name(tmp_path):
+    from fdl import runs
+    from fdl.evaluate.pipeline import run_costs
+
+    cfg = compose(["smoke"], [f"run.root={tmp_path}"])
+    for stage, seconds in (("stage1", 30.0), ("stage2", 20.0), ("stage3", 10.0)):
+        runs.write_json_atomic(
+            runs.run_dir(cfg, stage) / "timing.json", {"setup_s": 1.0, "train_s": seconds}
+        )
+    costs = run_costs(cfg, ["full", "temporal_teacher"])
+    assert sorted(c["stage"] for c in costs.values()) == ["stage1", "stage2", "stage3"]
+    assert sum(c["train_s"] for c in costs.values()) == 60.0

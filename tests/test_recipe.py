@@ -3,12 +3,13 @@ padded image, applied to training batches only; the weight average's checkpoint 
 with the runs (tests/test_runs.py)."""
 
 import types
+from functools import partial
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from fdl.stages.recipe import random_shift, weight_averaging
+from fdl.stages.recipe import ema_update, random_shift, warmed_up_decay, weight_averaging
 
 
 def images(seed=0, b=3, c=2, s=8):
@@ -61,3 +62,24 @@ def test_only_training_batches_are_shifted():
 def test_weight_averaging_is_on_exactly_when_a_decay_is_set(decay, made):
     callback = weight_averaging(types.SimpleNamespace(ema_decay=decay))
     assert (callback is not None) == made
+
+
+def test_the_average_warms_up_then_decays_at_the_configured_rate():
+    assert [warmed_up_decay(0.999, n) for n in (1, 11)] == [0.1, 0.55]
+    assert warmed_up_decay(0.999, 100_000) == 0.999
+    # a weight followed from 0 to 1 after ten updates at 0: the early zeros fade as the
+    # warmed-up weights say, far faster than 0.999 ** updates
+    model = torch.nn.Linear(1, 1, bias=False)
+    averaged = torch.optim.swa_utils.AveragedModel(model, avg_fn=partial(ema_update, decay=0.999))
+    with torch.no_grad():
+        model.weight.zero_()
+        for _ in range(10):
+            averaged.update_parameters(model)
+        model.weight.fill_(1.0)
+        for _ in range(300):
+            averaged.update_parameters(model)
+    remaining = 1.0
+    for n in range(11, 311):
+        remaining *= warmed_up_decay(0.999, n)
+    assert averaged.module.weight.item() == pytest.approx(1.0 - remaining, rel=1e-5)
+    assert remaining < 0.04 < 0.999**300

@@ -3,6 +3,7 @@ safe checkpoints."""
 
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,9 +12,12 @@ from lightning.pytorch.callbacks import Callback
 from omegaconf import OmegaConf
 
 from fdl import runs
+from fdl.analysis import rollout_curve
+from fdl.analysis.rollout_curve import snapshots
 from fdl.checkpoints import CheckpointError
 from fdl.config import ConfigError, compose, to_yaml
 from fdl.digests import digest_path, verify, write_digest
+from fdl.evaluate.rollouts import eval_seeds
 from fdl.stages.agnostic import load_teacher
 from fdl.training import train
 from sim.dataset import write_episode, write_info
@@ -123,6 +127,59 @@ def test_the_weight_average_is_what_a_checkpoint_deploys_and_the_raw_weights_rid
         for k, v in average.items()
         if k.startswith("teacher.") and k.removeprefix("teacher.") in deployed
     )
+
+
+def test_snapshots_keep_the_weight_average_every_n_steps_and_never_change_the_run(
+    tmp_path, data_root
+):
+    plain = cfg_of(tmp_path / "plain", data_root, "stage1.ema_decay=0.9")
+    kept = cfg_of(
+        tmp_path / "kept", data_root, "stage1.ema_decay=0.9", "trainer.snapshot_every_steps=4"
+    )
+    assert train("stage1", kept) == train("stage1", plain)
+    found = snapshots(runs.run_dir(kept, "stage1"))
+    assert list(found) == [4, 8, 12]
+    final = torch.load(found[12], weights_only=True)
+    last = torch.load(runs.checkpoint(kept, "stage1"), weights_only=True)
+    assert int(final["averaging_state"]["n_averaged"]) == 12
+    assert all(torch.equal(v, last["state_dict"][k]) for k, v in final["state_dict"].items())
+    early = torch.load(found[4], weights_only=True)["state_dict"]
+    assert any(not torch.equal(v, final["state_dict"][k]) for k, v in early.items())
+    a, b = final_state(plain), final_state(kept)
+    assert [k for k in a if not torch.equal(a[k], b[k])] == []
+
+
+def test_the_rollout_curve_deploys_each_snapshot_on_the_validation_seeds(
+    tmp_path, data_root, monkeypatch
+):
+    # the rollouts are faked (they are tested elsewhere): what is tested is which checkpoint and
+    # seeds each trial gets, and how the outcomes come back per step
+    cfg = cfg_of(tmp_path, data_root, "trainer.snapshot_every_steps=4")
+    train("stage1", cfg)
+    deployed = []
+
+    def fake_rollouts(jobs, workers, progress, batch):
+        deployed.extend((job.spec.teacher_ckpt, job.seed) for job in jobs)
+        return [
+            SimpleNamespace(success=job.spec.teacher_ckpt.endswith("step-8.ckpt")) for job in jobs
+        ]
+
+    monkeypatch.setattr(rollout_curve, "run_jobs", fake_rollouts)
+    report = rollout_curve.run(cfg, "temporal_teacher", trials=4)
+    validation = eval_seeds(
+        OmegaConf.merge(cfg, {"deploy": {"seed_split": "validation"}}), trials=4
+    )
+    assert [seed for _, seed in deployed] == validation * 3
+    assert [path.rsplit("/", 1)[1] for path, _ in deployed[::4]] == [
+        "step-4.ckpt",
+        "step-8.ckpt",
+        "step-12.ckpt",
+    ]
+    assert report["successes"] == {"4": 0, "8": 4, "12": 0}
+    assert [f["chosen_step"] for f in report["folds"]] == [8, 8]
+    assert report["selection_gain"] == 1.0
+    written = runs.run_dir(cfg, "stage1") / "rollout_curve-temporal_teacher.json"
+    assert json.loads(written.read_text())["successes"] == report["successes"]
 
 
 def test_a_config_error_writes_nothing_and_a_failed_setup_locks_nothing(tmp_path, data_root):

@@ -13,6 +13,7 @@ ANALYSES = (
     "learning-curves",
     "model-seeds",
     "peak-force",
+    "rollout-curve",
     "target-magnitudes",
 )
 
@@ -37,7 +38,11 @@ def add_parser(sub) -> None:
         "the queries of --episodes validation episodes per --latencies added latency (true "
         "corrections computed live); writes age_accuracy.json into the stage-3 run. "
         "learning-curves: each finished stage's validation loss by step, its best step and "
-        "the step from which it stays within 5 % of the best (prints JSON).",
+        "the step from which it stays within 5 % of the best (prints JSON). rollout-curve: "
+        "--method's success on --trials validation seeds at every snapshot of the run it "
+        "deploys (trainer.snapshot_every_steps) and at last.ckpt, and what choosing the step by "
+        "rollouts buys, cross-fitted over two halves of the trials; writes "
+        "rollout_curve-<method>.json into the run (prints JSON).",
     )
     parser.add_argument("analysis", choices=ANALYSES)
     parser.add_argument(
@@ -86,6 +91,13 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--episodes", type=int, default=5, help="age-accuracy: episodes per added latency"
     )
+    parser.add_argument(
+        "--method", default="temporal_teacher", help="rollout-curve: the method deployed"
+    )
+    parser.add_argument(
+        "--trials", type=int, default=20, help="rollout-curve: validation trials per checkpoint"
+    )
+    parser.add_argument("--workers", type=int, default=1, help="rollout-curve: trial processes")
     parser.set_defaults(run=run)
 
 
@@ -100,6 +112,12 @@ def run(args) -> int:
         from fdl.analysis import learning_curves
 
         print(json.dumps(learning_curves.run(compose(*split_cli(args.config)))))
+        return 0
+    if args.analysis == "rollout-curve":
+        from fdl.analysis import rollout_curve
+
+        cfg = compose(*split_cli(args.config))
+        print(json.dumps(rollout_curve.run(cfg, args.method, args.trials, args.workers)))
         return 0
     if args.analysis == "target-magnitudes":
         from fdl.analysis import target_magnitudes

@@ -319,6 +319,9 @@ class TrainerConfig:
     # steps; 0: only after validations. The interval never changes what is trained (a resumed run
     # equals an uninterrupted one).
     checkpoint_every_steps: int = value(50, NON_NEGATIVE)
+    # checkpoints/step-<S>.ckpt every N training steps, kept (the rollout curve and the choice of
+    # a checkpoint by rollouts read them: fdl.analysis.rollout_curve); 0: none
+    snapshot_every_steps: int = value(0, NON_NEGATIVE)
 
 
 STALE_REFERENCE_RULES = ("extrapolate", "clamp", "reference_alone", "hold")

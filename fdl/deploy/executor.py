@@ -196,6 +196,8 @@ class StudentQuery:
     reference_steps: torch.Tensor  # (K, 10A) float64: the paired reference interpolated at t_1..t_K
     # its cache age exceeds the student's trained ages (see Stale references)
     beyond_range: bool = False
+    # the factor on its delay correction, ExecutorConfig.delay_weight of its cache age
+    delay_weight: float = 1.0
     result: tuple[torch.Tensor, torch.Tensor] | None = None  # (dF_hat, dD_hat) (K, 9A) float64
     ready_time: float | None = None
 
@@ -514,7 +516,15 @@ class Executor:
             "timing": torch.tensor([[age, phase]], dtype=torch.float32),
         }  # rounded as .float() rounds
         query = StudentQuery(
-            self._next_query, t_start, ref, cfg.k_steps, cfg.image_hz, inputs, interp, beyond
+            self._next_query,
+            t_start,
+            ref,
+            cfg.k_steps,
+            cfg.image_hz,
+            inputs,
+            interp,
+            beyond,
+            delay_weight=cfg.delay_weight(t_start - ref.query_time),
         )
         self._queries[query.id] = query
         self._next_query += 1
@@ -608,9 +618,8 @@ class Executor:
                     (d_delay, cfg.use_delay_correction),
                 )
             )
-            weight = cfg.delay_weight(query.cache_age_s)
-            if weight < 1.0:
-                delay = delay * weight
+            if query.delay_weight < 1.0:
+                delay = delay * query.delay_weight
             total = force + delay
         total = clip(total, reference, cfg.clip_total_translation_mm, cfg.clip_total_rotation_deg)
         return Composition(reference, force, delay, total)

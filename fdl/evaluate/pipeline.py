@@ -131,15 +131,19 @@ def _chain_finished(cfg: DictConfig, stage: str) -> bool:
 
 
 def run_costs(cfg: DictConfig, methods: list[str]) -> dict[str, dict]:
-    """{run directory name: {"stage", "setup_s", "train_s"}} of every run of the methods' chains
-    that timed itself (its timing.json, fdl.training)."""
+    """{"<stage>/<run directory name>": {"stage", "setup_s", "train_s"}} of every run of the
+    methods' chains that timed itself (its timing.json, fdl.training); the stage is part of the key
+    because a method's runs of every stage share one directory name."""
     costs = {}
     for method in methods:
         mcfg, stage = method_config(cfg, method), fdl_method(method).deploys
         while stage is not None:
             path = runs.run_dir(mcfg, stage) / "timing.json"
             if path.is_file():
-                costs[path.parent.name] = {"stage": stage, **json.loads(path.read_text())}
+                costs[f"{stage}/{path.parent.name}"] = {
+                    "stage": stage,
+                    **json.loads(path.read_text()),
+                }
             stage = upstream(stage, mcfg)
     return costs
 

@@ -1,15 +1,20 @@
 """The training recipe every stage shares beyond its loss: weight averaging and image augmentation.
 
     callback = weight_averaging(cfg.stage1)
-        # EMAWeightAveraging at stageN.ema_decay, or None (0: off)
+        # a warmed-up EMA at stageN.ema_decay (WarmedUpEMA), or None (0: off)
     images = random_shift(images, pad=4, generator=g)
         # (B, C, 3, S, S) uint8 -> the same, each image shifted
 
-Weight averaging is Lightning's EMAWeightAveraging: the average is updated after every optimizer
-step, validation and the final validation run on it, and every checkpoint's `state_dict` holds the
-average (what evaluation, the teacher server and the ONNX export load) with the raw weights under
-`current_model_state` and the average's count under `averaging_state`, so a resumed run continues
-both. Augmentation is a random shift (DrQ, Kostrikov et al. 2020; diffusion_policy's crop): each
+Weight averaging is an exponential moving average on Lightning's WeightAveraging callback whose
+decay warms up: the n-th update (n = 1, 2, ...) mixes in the weights with 1 - d_n,
+d_n = min(decay, n / (n + 9)) (the num_updates rule of TensorFlow's ExponentialMovingAverage), so
+the first weights of a short run fade in a few hundred steps instead of weighing decay^steps at
+its end. The average is updated after every optimizer step, validation and the final validation
+run on it, and every checkpoint's `state_dict` holds the average (what evaluation, the teacher
+server and the ONNX export load) with the raw weights under `current_model_state` and the
+average's count under `averaging_state`, so a resumed run continues both.
+
+Augmentation is a random shift (DrQ, Kostrikov et al. 2020; diffusion_policy's crop): each
 camera image is replicate-padded by `pad` pixels and cropped back to its size at an offset drawn
 from `generator`, in training only (FlowModule.on_after_batch_transfer); the draws depend on the run
 seed and the global step alone, so a resumed run draws what an uninterrupted one does.
@@ -17,15 +22,41 @@ seed and the global step alone, so a resumed run draws what an uninterrupted one
 
 from __future__ import annotations
 
+from functools import partial
+
 import torch
 import torch.nn.functional as F
-from lightning.pytorch.callbacks import EMAWeightAveraging
+from lightning.pytorch.callbacks import WeightAveraging
 
 
-def weight_averaging(optim_cfg) -> EMAWeightAveraging | None:
+def warmed_up_decay(decay: float, updates: int) -> float:
+    """The decay of the `updates`-th update (1, 2, ...): min(decay, updates / (updates + 9))."""
+    return min(decay, updates / (updates + 9))
+
+
+def ema_update(
+    averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor, decay: float
+) -> torch.Tensor:
+    """torch.optim.swa_utils.AveragedModel's avg_fn: the average after one more update
+    (`num_averaged` updates so far, the first of which copied the weights); an integer buffer
+    (a counter) takes the current value."""
+    if not averaged.is_floating_point():
+        return current
+    return averaged.lerp(current, 1.0 - warmed_up_decay(decay, int(num_averaged) + 1))
+
+
+class WarmedUpEMA(WeightAveraging):
+    """Lightning's weight averaging with the warmed-up exponential moving average (module
+    docstring), updated after every optimizer step, buffers averaged too."""
+
+    def __init__(self, decay: float):
+        super().__init__(use_buffers=True, avg_fn=partial(ema_update, decay=decay))
+
+
+def weight_averaging(optim_cfg) -> WarmedUpEMA | None:
     """The stage's EMA callback (decay optim_cfg.ema_decay), or None when the decay is 0."""
     decay = float(optim_cfg.ema_decay)
-    return EMAWeightAveraging(decay=decay) if decay > 0 else None
+    return WarmedUpEMA(decay) if decay > 0 else None
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
