@@ -6,7 +6,7 @@
         # (B, C, 3, S, S) uint8 -> the same, each image shifted
 
 Weight averaging is an exponential moving average on Lightning's WeightAveraging callback whose
-decay warms up: the n-th update (n = 1, 2, ...) mixes in the weights with 1 - d_n,
+decay warms up: the first update copies the weights, the n-th (n >= 2) mixes them in with 1 - d_n,
 d_n = min(decay, n / (n + 9)) (the num_updates rule of TensorFlow's ExponentialMovingAverage), so
 the first weights of a short run fade in a few hundred steps instead of weighing decay^steps at
 its end. The average is updated after every optimizer step, validation and the final validation
@@ -30,7 +30,8 @@ from lightning.pytorch.callbacks import WeightAveraging
 
 
 def warmed_up_decay(decay: float, updates: int) -> float:
-    """The decay of the `updates`-th update (1, 2, ...): min(decay, updates / (updates + 9))."""
+    """The decay of the `updates`-th update (2, 3, ...; the first copies the weights):
+    min(decay, updates / (updates + 9))."""
     return min(decay, updates / (updates + 9))
 
 
