@@ -70,7 +70,9 @@ def test_the_average_warms_up_then_decays_at_the_configured_rate():
     # a weight followed from 0 to 1 after ten updates at 0: the early zeros fade as the
     # warmed-up weights say, far faster than 0.999 ** updates
     model = torch.nn.Linear(1, 1, bias=False)
-    averaged = torch.optim.swa_utils.AveragedModel(model, avg_fn=partial(ema_update, decay=0.999))
+    averaged = torch.optim.swa_utils.AveragedModel(
+        model, multi_avg_fn=partial(ema_update, decay=0.999)
+    )
     with torch.no_grad():
         model.weight.zero_()
         for _ in range(10):

@@ -57,7 +57,14 @@ def write_figures(found: list[Record], directory: str | Path) -> list[Path]:
     written = []
     for task in sorted(counts["latency"]):
         curves = latency_curves(counts, task)
-        seeds = sorted({r.model_seed for r in found if r.table == "latency" and r.task == task})
+        seeds = sorted(
+            {
+                int(seed)
+                for by_ms in counts["latency"][task].values()
+                for c in by_ms.values()
+                for seed in c["per_seed"]
+            }
+        )
         title = (
             f"{task_name(task)}: mean over model seeds {', '.join(map(str, seeds))} (band: lowest "
             "to highest seed)"

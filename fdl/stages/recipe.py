@@ -36,14 +36,20 @@ def warmed_up_decay(decay: float, updates: int) -> float:
 
 
 def ema_update(
-    averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor, decay: float
-) -> torch.Tensor:
-    """torch.optim.swa_utils.AveragedModel's avg_fn: the average after one more update
-    (`num_averaged` updates so far, the first of which copied the weights); an integer buffer
-    (a counter) takes the current value."""
-    if not averaged.is_floating_point():
-        return current
-    return averaged.lerp(current, 1.0 - warmed_up_decay(decay, int(num_averaged) + 1))
+    averaged: list[torch.Tensor],
+    current: list[torch.Tensor],
+    num_averaged: torch.Tensor,
+    decay: float,
+) -> None:
+    """torch.optim.swa_utils.AveragedModel's multi_avg_fn: one more update of a group of averaged
+    tensors of one device and dtype, in place (`num_averaged` updates so far, the first of which
+    copied the weights; the decay is computed once per group); integer buffers (counters) take the
+    current values."""
+    if not averaged[0].is_floating_point():
+        for a, c in zip(averaged, current, strict=True):
+            a.copy_(c)
+        return
+    torch._foreach_lerp_(averaged, current, 1.0 - warmed_up_decay(decay, int(num_averaged) + 1))
 
 
 class WarmedUpEMA(WeightAveraging):
@@ -51,7 +57,7 @@ class WarmedUpEMA(WeightAveraging):
     docstring), updated after every optimizer step, buffers averaged too."""
 
     def __init__(self, decay: float):
-        super().__init__(use_buffers=True, avg_fn=partial(ema_update, decay=decay))
+        super().__init__(use_buffers=True, multi_avg_fn=partial(ema_update, decay=decay))
 
 
 def weight_averaging(optim_cfg) -> WarmedUpEMA | None:
