@@ -256,6 +256,52 @@ def test_model_seeds_pool_as_a_level_and_a_single_seed_says_so():
     )
 
 
+ZERO_DIGEST = {"config_sha256": "0" * 64}  # _record's
+
+
+def test_only_records_of_forcedeltas_config_are_compared_with_it():
+    """A record of another config digest (another recipe, say) keeps its rate, is marked, and
+    enters no comparison, no correction family, no pooled row and no mean; the latency block
+    compares a method's latencies only within the config of its +0 ms record."""
+    full = [1] * 12 + [0] * 8
+    teacher = [0] * 8 + [1] * 4 + [0] * 8
+    found = []
+    for seed in (0, 1):
+        for task in ("usb_insertion", "plug_insertion"):
+            found += [
+                _record("full", task, full, seed),
+                _record("temporal_teacher", task, teacher, seed),
+            ]
+    other = replace(found[1], config_sha256="1" * 64)  # usb_insertion, seed 0
+    mixed = [other if r is found[1] else r for r in found]
+    c = report.compare(mixed, "table2", across_tasks=True)
+    assert ("usb_insertion", 0, 0, "temporal_teacher") not in c.success
+    assert ("usb_insertion", 0, 1, "temporal_teacher") in c.success
+    assert ("mean", 0, 0, "temporal_teacher") not in c.success  # one of its tasks is unpaired
+    assert ("usb_insertion", 0, "temporal_teacher") not in c.pooled  # one seed left
+    assert ("plug_insertion", 0, "temporal_teacher") in c.pooled
+    same = report.compare(found, "table2", across_tasks=True)
+    assert len(c.success) == len(same.success) - 2
+    text = report.blocks(mixed)["table2"]
+    assert "| Temporal Teacher | 0 (other config) | 20 [" in text
+    assert "| Temporal Teacher | 1 | 20 [" in text
+    assert "(other config)" not in report.blocks(found)["table2"]
+    assert (
+        report.summary(mixed)["table2"]["usb_insertion"]["temporal_teacher"]["per_seed"]["0"][
+            "config_sha256"
+        ]
+        == "1" * 64
+    )
+    latency = [
+        _record("full", "usb_insertion", [1, 1, 1, 1, 0], table="latency", latency_ms=0),
+        replace(
+            _record("full", "usb_insertion", [1, 0, 0, 0, 0], table="latency", latency_ms=200),
+            config_sha256="1" * 64,
+        ),
+    ]
+    assert report.latency_loss_block(latency) == ""
+
+
 def test_the_json_summary_has_the_documented_shape():
     found = [
         _record("full", "usb_insertion", [1, 0, 1]),
@@ -273,8 +319,8 @@ def test_the_json_summary_has_the_documented_shape():
             "usb_insertion": {
                 "full": {
                     "per_seed": {
-                        "0": {"trials": 3, "successes": 2, "peak_force_n": 5.0},
-                        "1": {"trials": 3, "successes": 3, "peak_force_n": 5.0},
+                        "0": {"trials": 3, "successes": 2, "peak_force_n": 5.0, **ZERO_DIGEST},
+                        "1": {"trials": 3, "successes": 3, "peak_force_n": 5.0, **ZERO_DIGEST},
                     }
                 }
             }
@@ -282,7 +328,11 @@ def test_the_json_summary_has_the_documented_shape():
         "latency": {
             "plug_insertion": {
                 "full": {
-                    "100": {"per_seed": {"0": {"trials": 2, "successes": 1, "peak_force_n": 4.0}}}
+                    "100": {
+                        "per_seed": {
+                            "0": {"trials": 2, "successes": 1, "peak_force_n": 4.0, **ZERO_DIGEST}
+                        }
+                    }
                 }
             }
         },

@@ -16,7 +16,11 @@ succeed in (Wilcoxon, Holm over its own family). Where two or more model seeds e
 gives the two-stage bootstrap (model seeds, then trials) of the paired difference, at 95 % and at
 the Bonferroni level of the table's pooled family; a cell of one model seed says `single seed`.
 "Firm" on a model seed's row: McNemar's p (raw) or its Holm adjustment (corrected) below 0.05; on a
-pooled row: the 95 % or the Bonferroni interval excludes 0.
+pooled row: the 95 % or the Bonferroni interval excludes 0. Only records of one configuration are
+paired (the same config digest: the same recipe, data and deployment, fdl.paper's group config); a
+record whose digest differs from ForceDelta's of the same task, latency and model seed is shown with
+its own rate and marked `other config`, never compared, and the same holds for the latency block's
+changes from +0 ms.
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ def _per_seed(by_seed: dict[int, Record]) -> dict:
             "trials": len(r.trials),
             "successes": r.successes,
             "peak_force_n": _mean([t.peak_force_n for t in r.trials if t.success]),
+            "config_sha256": r.config_sha256,
         }
         for seed, r in sorted(by_seed.items())
     }
@@ -109,14 +114,35 @@ def _trials(records: dict[str, Record], task: str) -> list[TrialResult]:
     return [dataclasses.replace(t, task=task) for r in records.values() for t in r.trials]
 
 
+def comparable(records: dict[str, Record]) -> dict[str, Record]:
+    """The records of one (task, latency, model seed), {method: record}, that can be paired with
+    ForceDelta's: those of its config digest (all of them when ForceDelta has no record there)."""
+    if REFERENCE not in records:
+        return records
+    config = records[REFERENCE].config_sha256
+    return {m: r for m, r in records.items() if r.config_sha256 == config}
+
+
+def other_config(cells: dict, task: str, latency: int, seed: int, method: str) -> bool:
+    """Whether a method's record at (task, latency, seed) has another config digest than
+    ForceDelta's there (so it is not compared with it)."""
+    methods = cells[(task, latency)]
+    return (
+        REFERENCE in methods
+        and seed in methods[REFERENCE]
+        and (methods[method][seed].config_sha256 != methods[REFERENCE][seed].config_sha256)
+    )
+
+
 def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comparisons:
     """Every comparison of a table with ForceDelta, corrected over the table (see the module doc);
     across_tasks: also the mean over the tasks (key task "mean"), per model seed, for the methods
-    evaluated on every task."""
+    evaluated on every task. Only the records of ForceDelta's config digest are compared
+    (comparable)."""
     cells, out = _cells(found, table), Comparisons()
     groups = {
         key: {
-            seed: {m: by[seed] for m, by in methods.items() if seed in by}
+            seed: comparable({m: by[seed] for m, by in methods.items() if seed in by})
             for seed in {s for by in methods.values() for s in by}
         }
         for key, methods in cells.items()
@@ -286,10 +312,11 @@ def success_block(found: list[Record], table: str, comparisons: Comparisons) -> 
             single = " (single seed)" if len(by_seed) == 1 else ""
             for seed, r in sorted(by_seed.items()):
                 force = _mean([t.peak_force_n for t in r.trials if t.success])
+                other = other_config(cells, task, latency, seed, method)
                 rows.append(
                     _success_row(
                         method,
-                        f"{seed}{single}",
+                        f"{seed}{single}{' (other config)' if other else ''}",
                         _rate(r),
                         _ends(r),
                         "-" if force is None else f"{force:.1f}",
@@ -405,7 +432,8 @@ def force_block(found: list[Record], comparisons: Comparisons) -> str:
                     _mean([getattr(t, k) for t in ok])
                     for k in ("peak_force_n", "peak_true_force_n", "completion_s")
                 ]
-                row = [method_name(method), str(seed)] + [
+                other = other_config(cells, task, latency, seed, method)
+                row = [method_name(method), f"{seed}{' (other config)' if other else ''}"] + [
                     "-" if v is None else f"{v:.1f}" for v in values
                 ]
                 c = comparisons.force.get((task, latency, seed, method))
@@ -427,7 +455,8 @@ def force_block(found: list[Record], comparisons: Comparisons) -> str:
 
 def records_block(found: list[Record]) -> str:
     """One line per evaluation behind the records: table, task, profile, split, model seed,
-    methods, commit, code digest (fdl.provenance.code_digest: what a dirty checkout ran), CPU."""
+    config digest (its first 8 hex digits), methods, commit, code digest
+    (fdl.provenance.code_digest: what a dirty checkout ran), CPU."""
     if not found:
         return "No records yet."
     groups: dict = defaultdict(list)
@@ -440,6 +469,7 @@ def records_block(found: list[Record]) -> str:
             r.profile,
             r.seed_split,
             r.model_seed,
+            r.config_sha256[:8],
             (git.get("commit") or "?")[:7] + ("+dirty" if git.get("dirty") else ""),
             (r.environment.get("code") or {}).get("sha256", "-")[:8],
             r.environment.get("cpu", {}).get("model", "?"),
@@ -454,6 +484,7 @@ def records_block(found: list[Record]) -> str:
             profile,
             split,
             str(seed),
+            config,
             commit,
             code,
             cpu,
@@ -461,9 +492,10 @@ def records_block(found: list[Record]) -> str:
             ", ".join(_ordered({r.method for r in rs})),
             str(len(rs[0].trials)),
         ]
-        for (table, task, variant, profile, split, seed, commit, code, cpu, mujoco), rs in sorted(
-            groups.items()
-        )
+        for (
+            (table, task, variant, profile, split, seed, config, commit, code, cpu, mujoco),
+            rs,
+        ) in sorted(groups.items())
     ]
     return markdown(
         [
@@ -473,6 +505,7 @@ def records_block(found: list[Record]) -> str:
             "profile",
             "seed split",
             "model seed",
+            "config",
             "commit",
             "code",
             "CPU",
@@ -510,9 +543,13 @@ def latency_loss_block(found: list[Record]) -> str:
         if r.table == "latency":
             runs[(r.task, r.method, r.model_seed)][r.additional_latency_ms] = r
     changes = {}
-    for (task, method, seed), by_ms in runs.items():
+    for key, by_ms in runs.items():
+        if 0 in by_ms:  # a change from +0 ms only within its configuration
+            by_ms = {ms: r for ms, r in by_ms.items() if r.config_sha256 == by_ms[0].config_sha256}
+            runs[key] = by_ms
         if 0 not in by_ms or len(by_ms) < 2:
             continue
+        task, method, seed = key
         trials = [
             dataclasses.replace(t, method=str(ms)) for ms, r in by_ms.items() for t in r.trials
         ]
