@@ -476,7 +476,10 @@ def test_the_watchdog_stops_the_robot_after_missed_deadlines(server):
     # 20 periods (missed or skipped ticks) later
     assert slow_start + 0.19 < robot.stops[0] < slow_start + 0.5
     missed = result.timing["missed"][result.timing["index"] >= 50]
-    assert missed.all() and result.summary()["missed_ticks"] >= 20
+    # the watchdog trips on the clock, in its own thread, as the 20th deadline passes: the tick of
+    # that deadline may be the one the loop meets the trip at and never runs, so the loop has
+    # counted (missed or skipped) at least 19 of them
+    assert missed.all() and result.summary()["missed_ticks"] >= 19
 
 
 def test_the_watchdog_stops_the_robot_while_the_loop_hangs(server):
