@@ -12,7 +12,8 @@ the config digest, code digest (fdl.provenance.code_digest), library versions an
 the cell would have now, `stale` (naming what differs) when its record has others, `missing`
 without one. compute() evaluates every cell that is not done (keep_stale: only the missing ones),
 a group at a time, and writes the group's records as soon as its evaluation ends: a rerun resumes
-at the group, and inside it at the trial (the evaluation's journal).
+at the group, and inside it at the trial (the evaluation's journal). The Table II group of
+button_pressing with ForceDelta also keeps Fig. 3's trace (fdl.evaluate.trace_record).
 """
 
 from __future__ import annotations
@@ -26,7 +27,15 @@ from omegaconf import DictConfig, OmegaConf
 
 from fdl import provenance
 from fdl.config import compose
-from fdl.evaluate import LATENCY_METHODS, costs, eval_seeds, evaluate, task_config, trained
+from fdl.evaluate import (
+    LATENCY_METHODS,
+    costs,
+    eval_seeds,
+    evaluate,
+    task_config,
+    trace_record,
+    trained,
+)
 from fdl.evaluate import records as records_of
 from fdl.experiments import LATENCY_TASKS, TABLE2_METHODS, UNSEEN_TASKS
 from fdl.studies import UNSEEN_METHODS, latency_study, unseen_config, unseen_study
@@ -240,8 +249,21 @@ def compute(
                 cfg, tasks=[task], methods=methods, trials=trials, out=out, **evaluate_args
             )
         else:
-            report = evaluate(cfg, methods, tasks=[task], trials=trials, out=out, **evaluate_args)
+            # Fig. 3's group traces every ForceDelta trial, so its figure can show a success
+            traced = task == trace_record.TASK and trace_record.METHOD in methods
+            report = evaluate(
+                cfg,
+                methods,
+                tasks=[task],
+                trials=trials,
+                out=out,
+                **({"traces": trials} if traced else {}),
+                **evaluate_args,
+            )
         for path in records_of.write(report["out"], table, results, command):
             written.append(path)
             log(f"recorded {path}")
+        if table == "table2" and (kept := trace_record.write(report["out"], results, command)):
+            written.append(kept)
+            log(f"kept Fig. 3's trace {kept}")
     return written

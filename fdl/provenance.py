@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 LOCK_FILE = "requirements.lock"
 PACKAGES = ("torch", "mujoco", "numpy", "scipy", "lightning", "onnxruntime", "pyzmq")
 # the modules that cannot change a trial: the command line, provenance, records, reports, tables,
-# plots, figures, costs, benchmarks, analyses, the wall-clock runtime and the table planner (paths
-# relative to the checkout; a folder ends in /)
+# plots, figures, costs, kept traces, benchmarks, analyses, the wall-clock runtime and the table
+# planner (paths relative to the checkout; a folder ends in /)
 NOT_RESULT_CODE = (
     "fdl/cli.py",
     "fdl/provenance.py",
@@ -52,6 +52,7 @@ NOT_RESULT_CODE = (
     "fdl/evaluate/plots.py",
     "fdl/evaluate/figures.py",
     "fdl/evaluate/costs.py",
+    "fdl/evaluate/trace_record.py",
 )
 _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)", re.MULTILINE)
 

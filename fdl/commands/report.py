@@ -21,7 +21,8 @@ def add_parser(sub) -> None:
             "(Table II, Table III, Table IV, the latency study, Table V, the list of records) "
             "with exact intervals, paired comparisons with ForceDelta and Holm's correction; "
             "prose outside the blocks is kept; and the costs block of --benchmarks (what the "
-            "tables cost, from the records' timings); and draws Fig. 4 per task under --figures. "
+            "tables cost, from the records' timings); and draws Fig. 4 per task and Fig. 3 per "
+            "kept trace (results/fig3/) under --figures. "
             "--check writes nothing and exits 1 when either document differs from what the "
             "records give."
         ),
@@ -40,7 +41,8 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--figures",
         default=None,
-        help="the directory of the figures drawn from the records (Fig. 4 per task; default: "
+        help="the directory of the figures drawn from the records (Fig. 4 per task, Fig. 3 per "
+        "kept trace; default: "
         "figures/ beside --out); --check leaves them alone",
     )
     parser.add_argument(
@@ -71,7 +73,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from fdl.evaluate import costs, figures, records, report
+    from fdl.evaluate import costs, figures, records, report, trace_record
 
     if (args.add is None) != (args.table is None):
         raise ValueError(
@@ -90,8 +92,9 @@ def run(args) -> int:
     ]
     stale = [out for out, made in documents if not _current(out, made, args.check, len(found))]
     if not args.check:
-        for path in figures.write_figures(
-            found, args.figures or Path(args.out).with_name("figures")
+        directory = args.figures or Path(args.out).with_name("figures")
+        for path in figures.write_figures(found, directory) + figures.write_trace_figures(
+            trace_record.load(args.results), directory
         ):
             print(f"drawn: {path}")
     if args.check and stale:

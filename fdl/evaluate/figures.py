@@ -5,6 +5,7 @@
                      "peak_force_n": [N | None...], "peak_ci": [(lo, hi) | None...],
                      "seeds": [n...]}}
     write_figures(found, directory) -> [path...]   # fig4-<task>.png per task of the latency study
+    write_trace_figures(traces, directory) -> [path...]   # fig3-<task>-seed<N>.png per kept trace
 
 Fig. 4 in the paper's form: success and peak force (successful trials) against the added reference
 latency, one line per method. A line is the mean over the model seeds recorded at that latency (a
@@ -72,4 +73,24 @@ def write_figures(found: list[Record], directory: str | Path) -> list[Path]:
             else f"{task_name(task)}: model seed {seeds[0]}"
         )
         written.append(plot_latency(curves, Path(directory) / f"fig4-{task}.png", title))
+    return written
+
+
+def write_trace_figures(traces: list[tuple[dict, dict]], directory: str | Path) -> list[Path]:
+    """Fig. 3 of every kept trace (fdl.evaluate.trace_record.load's (meta, arrays)), as
+    `directory`/fig3-<task>-seed<model seed>.png: the estimated force and the executed correction of
+    that trial (fdl.evaluate.plots.plot_trace)."""
+    from fdl.evaluate.plots import plot_trace
+    from fdl.evaluate.tables import method_name
+
+    written = []
+    for meta, arrays in traces:
+        path = Path(directory) / f"fig3-{meta['task']}-seed{meta['model_seed']}.png"
+        title = (
+            f"{method_name(meta['method'])} on {task_name(meta['task'])}, model seed "
+            f"{meta['model_seed']}, trial seed {meta['seed']} ({meta['seed_split']}): "
+            f"{'success' if meta['success'] else 'failure'}, peak {meta['peak_force_n']:.1f} N"
+        )
+        plot_trace(arrays, path, title=title)
+        written.append(path)
     return written
