@@ -10,10 +10,10 @@ with the same lock and batch width, and statistically elsewhere (docs/reproducib
 reader must be able to tell which it is. `lock.sha256` is the hash of the checkout's
 requirements.lock and `lock.mismatches` the installed distributions whose versions differ from it
 (empty when the venv is the lock's, as `make install` builds it); `git.dirty` says whether tracked
-files differed from the commit. `code.sha256` is the digest of the code a trial's result can
-depend on (code_digest): equal for two checkouts that differ only in comments, docstrings, layout
-or the modules of NOT_RESULT_CODE, so a record's cell stays current while that code does
-(fdl.paper).
+files other than the tables' outputs (OUTPUTS) differed from the commit. `code.sha256` is the
+digest of the code a trial's result can depend on (code_digest): equal for two checkouts that
+differ only in comments, docstrings, layout or the modules of NOT_RESULT_CODE, so a record's cell
+stays current while that code does (fdl.paper).
 """
 
 from __future__ import annotations
@@ -105,8 +105,15 @@ def lock(root: Path = ROOT) -> dict:
     return {"sha256": hashlib.sha256(text.encode()).hexdigest(), "mismatches": mismatches}
 
 
+# what the table commands write into the checkout (the records and what the report makes of
+# them): a change there is their output, never a change of what computed it, so it leaves a
+# checkout clean (two table commands on one machine must not mark each other's records dirty)
+OUTPUTS = ("results", "RESULTS.md", "BENCHMARKS.md", "figures")
+
+
 def git(root: Path = ROOT) -> dict | None:
-    """{"commit", "dirty"} of the checkout, None where it is no git checkout (or git is missing)."""
+    """{"commit", "dirty"} of the checkout, None where it is no git checkout (or git is missing);
+    dirty: a tracked file outside OUTPUTS differs from the commit."""
 
     def run(*args: str) -> str:
         return subprocess.run(
@@ -116,7 +123,16 @@ def git(root: Path = ROOT) -> dict | None:
     try:
         return {
             "commit": run("rev-parse", "HEAD"),
-            "dirty": bool(run("status", "--porcelain", "--untracked-files=no")),
+            "dirty": bool(
+                run(
+                    "status",
+                    "--porcelain",
+                    "--untracked-files=no",
+                    "--",
+                    ".",
+                    *(f":(exclude){path}" for path in OUTPUTS),
+                )
+            ),
         }
     except (OSError, subprocess.SubprocessError):
         return None

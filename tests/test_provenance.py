@@ -2,6 +2,7 @@
 
 import hashlib
 import os
+import subprocess
 
 import numpy as np
 import torch
@@ -69,3 +70,22 @@ def test_portable_records_name_no_directory_of_the_machine(tmp_path):
         "elsewhere": os.path.join("..", "other", "c.npz"),
     }
     assert str(tmp_path) not in repr(got)
+
+
+def test_a_checkout_is_dirty_by_its_code_not_by_the_records_written_into_it(tmp_path):
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "cell.json").write_text("{}")
+    (tmp_path / "RESULTS.md").write_text("tables")
+    (tmp_path / "model.py").write_text("x = 1")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    assert provenance.git(tmp_path)["dirty"] is False
+    (tmp_path / "results" / "cell.json").write_text('{"trials": []}')
+    (tmp_path / "RESULTS.md").write_text("other tables")
+    assert provenance.git(tmp_path)["dirty"] is False  # a table command's outputs
+    (tmp_path / "model.py").write_text("x = 2")
+    assert provenance.git(tmp_path)["dirty"] is True
