@@ -18,6 +18,7 @@ button_pressing with ForceDelta also keeps Fig. 3's trace (fdl.evaluate.trace_re
 
 from __future__ import annotations
 
+import re
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from fdl import provenance
+from fdl import provenance, runs
 from fdl.config import compose
 from fdl.evaluate import (
     LATENCY_METHODS,
@@ -37,8 +38,11 @@ from fdl.evaluate import (
     trained,
 )
 from fdl.evaluate import records as records_of
+from fdl.evaluate.specs import method_config
 from fdl.experiments import LATENCY_TASKS, TABLE2_METHODS, UNSEEN_TASKS
+from fdl.methods import method as method_row
 from fdl.studies import UNSEEN_METHODS, latency_study, unseen_config, unseen_study
+from fdl.training import upstream
 from sim import TASKS
 
 TABLES = ("table2", "latency", "unseen")
@@ -57,7 +61,9 @@ class Cell:
     additional_latency_ms: int
     status: str
     reasons: tuple[str, ...] = ()
-    trained: bool = False  # every run it deploys has finished (computing it trains nothing)
+    # what computing it trains: the unfinished runs of the method's chain, "<stage>/<run directory
+    # name>" (unfinished_runs; none when every run it deploys has finished)
+    to_train: tuple[str, ...] = ()
 
     @property
     def group(self) -> tuple[str, str, int]:
@@ -132,13 +138,61 @@ def plan(
                 inputs = current_inputs(cfg, trials, code, packages)
                 latencies = latency_grid_ms(cfg) if table == "latency" else [0]
                 for method in [m for m in TABLE_METHODS[table] if methods is None or m in methods]:
-                    made = trained(task_config(cfg, task), method)
+                    to_train = unfinished_runs(task_config(cfg, task), method)
                     for ms in latencies:
                         record = found.get((table, task, method, seed, ms))
                         reasons = () if record is None else differences(record, inputs)
                         status = "missing" if record is None else "stale" if reasons else "done"
-                        cells.append(Cell(table, task, method, seed, ms, status, reasons, made))
+                        cells.append(Cell(table, task, method, seed, ms, status, reasons, to_train))
     return cells
+
+
+def unfinished_runs(cfg: DictConfig, method: str) -> tuple[str, ...]:
+    """The runs of the method's chain (its deployed stage and those upstream) that have not
+    finished, as "<stage>/<run directory name>" (the keys of the evaluations' timing["runs"])."""
+    if trained(cfg, method):
+        return ()
+    mcfg, stage = method_config(cfg, method), method_row(method).deploys
+    unfinished = []
+    while stage is not None:
+        if not runs.finished(mcfg, stage):
+            unfinished.append(f"{stage}/{runs.run_dir(mcfg, stage).name}")
+        stage = upstream(stage, mcfg)
+    return tuple(unfinished)
+
+
+def run_kind(task: str, run: str) -> str:
+    """What a run is, across tasks and model seeds: "<stage>/<run directory name>" without the task
+    and the model seed (e.g. stage1/default-small-full)."""
+    stage, name = run.split("/", 1)
+    return f"{stage}/{re.sub(r'-seed[0-9]+$', '', name.removeprefix(f'{task}-'))}"
+
+
+def recorded_run_costs(found: list[records_of.Record]) -> dict[tuple[str, str], list[float]]:
+    """{(task, run kind): [core-seconds]} of the runs the records' evaluations timed (set-up and
+    training, one core each: trainer.threads=1), each run once."""
+    seen: dict[tuple[str, str], float] = {}
+    for group in costs.evaluations(found):
+        timing = group[0].timing or {}
+        for task, by_run in (timing.get("runs") or {}).items():
+            for run, cost in by_run.items():
+                # keyed by the run directory's name alone in the records made before the stage
+                key = f"{cost['stage']}/{run.rsplit('/', 1)[-1]}"
+                seen[(task, key)] = float(cost.get("setup_s", 0.0)) + float(cost["train_s"])
+    out: dict[tuple[str, str], list[float]] = {}
+    for (task, run), seconds in seen.items():
+        out.setdefault((task, run_kind(task, run)), []).append(seconds)
+    return out
+
+
+def run_cost(recorded: dict[tuple[str, str], list[float]], task: str, run: str) -> float | None:
+    """A run's estimated core-seconds: the median of the recorded runs of its kind on its task, else
+    of its kind on any task; None where no run of its kind was timed."""
+    kind = run_kind(task, run)
+    same = recorded.get((task, kind)) or [
+        x for (_, k), xs in recorded.items() if k == kind for x in xs
+    ]
+    return statistics.median(same) if same else None
 
 
 def to_compute(cells: list[Cell], keep_stale: bool = False) -> list[Cell]:
@@ -150,33 +204,27 @@ def estimate(
     cells: list[Cell], on_record: list[records_of.Record], profile: str, trials: int = 20
 ) -> dict:
     """Core-seconds of rollouts and training for the cells, from the records at `profile`: a trial
-    at its method's median recorded trial cost (fdl.evaluate.costs.trial_costs), each (task, model
-    seed) with a cell whose runs are unfinished at the median training time of the recorded
-    evaluations that trained. Methods without a recorded trial
-    are listed under `unknown`."""
+    at its method's median recorded trial cost (fdl.evaluate.costs.trial_costs), each run the cells
+    would train (once per task, however many cells share it) at run_cost. Methods without a
+    recorded trial are listed under `unknown`, runs of a kind never timed under `untimed`."""
     mine = [r for r in on_record if r.profile == profile]
-    per_trial = costs.trial_costs(mine)
-    spent = [
-        g[0].timing["train_s"]
-        for g in costs.evaluations(mine)
-        if g[0].timing and g[0].timing.get("train_s", 0) > 60  # an evaluation that trained
-    ]
+    per_trial, recorded = costs.trial_costs(mine), recorded_run_costs(mine)
     rollout_s, unknown = 0.0, set()
     for c in cells:
         if c.method in per_trial:
             rollout_s += statistics.median(per_trial[c.method]) * trials
         else:
             unknown.add(c.method)
-    groups = {c.group for c in cells}
-    untrained = {(c.task, c.model_seed) for c in cells if not c.trained}  # tables share runs
-    training_s = statistics.median(spent) * len(untrained) if spent else None
+    to_train = {(c.task, run) for c in cells for run in c.to_train}  # tables share runs
+    timed = {key: run_cost(recorded, *key) for key in to_train}
     return {
         "cells": len(cells),
-        "groups": len(groups),
-        "untrained": len(untrained),
+        "groups": len({c.group for c in cells}),
+        "runs_to_train": len(to_train),
         "rollout_core_s": round(rollout_s),
-        "training_core_s": None if training_s is None else round(training_s),
+        "training_core_s": round(sum(x for x in timed.values() if x is not None)),
         "unknown": sorted(unknown),
+        "untimed": sorted({run_kind(*key) for key, x in timed.items() if x is None}),
     }
 
 
@@ -195,10 +243,8 @@ def describe(cells: list[Cell], cost: dict) -> str:
     counts = {s: sum(c.status == s for c in cells) for s in ("done", "stale", "missing")}
     hours = [
         f"{cost['rollout_core_s'] / 3600:.1f} core-h of rollouts",
-        "training unknown (no record timed one)"
-        if cost["training_core_s"] is None
-        else f"{cost['training_core_s'] / 3600:.1f} core-h of training "
-        f"({cost['untrained']} task and model seed pairs to train)",
+        f"{cost['training_core_s'] / 3600:.1f} core-h of training ({cost['runs_to_train']} runs to "
+        f"train, {len(cost['untimed'])} kinds of them never timed)",
     ]
     lines.append(
         f"{len(cells)} cells: {counts['done']} done, {counts['stale']} stale, {counts['missing']} "
@@ -208,6 +254,8 @@ def describe(cells: list[Cell], cost: dict) -> str:
         lines.append(
             f"no timing on record for {', '.join(cost['unknown'])} (left out of the estimate)"
         )
+    if cost["untimed"]:
+        lines.append(f"runs never timed (left out of the estimate): {', '.join(cost['untimed'])}")
     return "\n".join(lines)
 
 

@@ -101,13 +101,62 @@ def test_the_estimate_shares_an_evaluations_rollout_time_among_its_trials(tables
 
     walls = {"temporal_teacher": 1.0, "full": 3.0}  # the batch overlaps them: 16 s of wall times
     cells = [paper.Cell("table2", "plug_insertion", m, 0, 0, "missing") for m in METHODS]
-    cost = paper.estimate(
-        cells, timed({"eval_s": 4.0, "workers": 2, "train_s": 120.0}, walls), "smoke", 10
-    )
-    assert (cost["rollout_core_s"], cost["training_core_s"]) == (10 * 0.5 + 10 * 1.5, 120)
+    cost = paper.estimate(cells, timed({"eval_s": 4.0, "workers": 2}, walls), "smoke", 10)
+    assert (cost["rollout_core_s"], cost["training_core_s"]) == (10 * 0.5 + 10 * 1.5, 0)
     untimed = paper.estimate(cells, timed(None, walls), "smoke", 10)  # wall times as an upper bound
-    assert (untimed["rollout_core_s"], untimed["training_core_s"]) == (40, None)
+    assert untimed["rollout_core_s"] == 40
     assert paper.estimate(cells, found, "small")["unknown"] == sorted(METHODS)
+
+
+def test_the_training_estimate_counts_each_run_to_train_once_at_its_kinds_recorded_cost(tables):
+    assert main(tables) == 0
+    [record, *_] = records.load(tables[-1])
+    timing = {  # usb_insertion's evaluation timed its teacher's stage 1 and ForceDelta's stage 3
+        "eval_s": 4.0,
+        "workers": 2,
+        "runs": {
+            "usb_insertion": {
+                "stage1/usb_insertion-default-smoke-full": {
+                    "stage": "stage1",
+                    "setup_s": 10.0,
+                    "train_s": 90.0,
+                },
+                # a record made before the key named the stage
+                "usb_insertion-default-smoke-full": {
+                    "stage": "stage3",
+                    "setup_s": 5.0,
+                    "train_s": 25.0,
+                },
+            }
+        },
+    }
+    timed = [replace(record, timing=timing)]
+    chain = (
+        "stage3/plug_insertion-default-smoke-full-seed1",
+        "stage2/plug_insertion-default-smoke-full-seed1",
+        "stage1/plug_insertion-default-smoke-full-seed1",
+    )
+    cells = [  # two cells share the unfinished teacher; stage 2 was never timed
+        paper.Cell("table2", "plug_insertion", "temporal_teacher", 1, 0, "missing", (), chain[2:]),
+        paper.Cell("table2", "plug_insertion", "full", 1, 0, "missing", (), chain),
+    ]
+    cost = paper.estimate(cells, timed, "smoke")
+    # stage 1 and stage 3 at usb_insertion's cost of their kind (no plug_insertion run was timed)
+    assert (cost["runs_to_train"], cost["training_core_s"]) == (3, 100 + 30)
+    assert cost["untimed"] == ["stage2/default-smoke-full"]
+    assert paper.run_kind("plug_insertion", chain[0]) == "stage3/default-smoke-full"
+
+
+def test_a_cell_trains_the_unfinished_runs_of_its_methods_chain(tables, tmp_path):
+    cfg = paper.group_config("table2", "plug_insertion", 0, "smoke", [f"run.root={tmp_path}/r"])
+    assert paper.unfinished_runs(cfg, "full") == (
+        "stage3/plug_insertion-default-smoke-full",
+        "stage2/plug_insertion-default-smoke-full",
+        "stage1/plug_insertion-default-smoke-full",
+    )
+    assert paper.unfinished_runs(cfg, "temporal_teacher") == (
+        "stage1/plug_insertion-default-smoke-full",
+    )
 
 
 def test_an_unknown_table_is_refused_by_name():
