@@ -297,7 +297,8 @@ def compute(
                 cfg, tasks=[task], methods=methods, trials=trials, out=out, **evaluate_args
             )
         else:
-            # Fig. 3's group traces every ForceDelta trial, so its figure can show a success
+            # Fig. 3's group traces every trial (the count is per method), so the kept ForceDelta
+            # trace can be a success wherever the model has one
             traced = task == trace_record.TASK and trace_record.METHOD in methods
             report = evaluate(
                 cfg,

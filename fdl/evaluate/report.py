@@ -124,14 +124,10 @@ def comparable(records: dict[str, Record]) -> dict[str, Record]:
 
 
 def other_config(cells: dict, task: str, latency: int, seed: int, method: str) -> bool:
-    """Whether a method's record at (task, latency, seed) has another config digest than
-    ForceDelta's there (so it is not compared with it)."""
-    methods = cells[(task, latency)]
-    return (
-        REFERENCE in methods
-        and seed in methods[REFERENCE]
-        and (methods[method][seed].config_sha256 != methods[REFERENCE][seed].config_sha256)
-    )
+    """Whether a method's record at (task, latency, seed) is left out of the comparisons with
+    ForceDelta there (comparable: another config digest than ForceDelta's)."""
+    records = {m: by[seed] for m, by in cells[(task, latency)].items() if seed in by}
+    return method not in comparable(records)
 
 
 def compare(found: list[Record], table: str, across_tasks: bool = False) -> Comparisons:

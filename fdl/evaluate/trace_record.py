@@ -21,11 +21,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
 
 from fdl.deploy.trace import FIELDS
+from fdl.evaluate import records as records_of
 from fdl.evaluate.pipeline import PREFERRED_TRACE_TASK as TASK  # the paper's qualitative figure
-from fdl.evaluate.records import config_digest, portable_command
 
 METHOD = "full"
 DIRECTORY = "fig3"
@@ -42,26 +41,26 @@ def write(
     picked = (summary.get("traces") or {}).get(METHOD)
     if picked is None or picked["task"] != TASK:
         return None
-    listing = json.loads((eval_dir / "trials.json").read_text())
-    row = next(
+    # the cell's record (fdl.evaluate.records) carries the trial and its provenance
+    record = next(
         r
-        for r in listing["trials"]
-        if (r["method"], r["task"], r["seed"], r["study"]) == (METHOD, TASK, picked["seed"], "main")
+        for r in records_of.from_evaluation(eval_dir, "table2", command)
+        if (r.task, r.method) == (TASK, METHOD)
     )
-    config = OmegaConf.to_container(OmegaConf.load(eval_dir / "config.yaml"), resolve=True)
+    trial = next(t for t in record.trials if t.seed == picked["seed"])
     meta = {
         "task": TASK,
         "method": METHOD,
-        "model_seed": int(config["run"]["seed"]),
-        "seed": int(row["seed"]),
-        "seed_split": str(listing["seed_split"]),
-        "success": bool(row["success"]),
-        "peak_force_n": float(row["peak_force_n"]),
-        "config_sha256": config_digest(config),
-        "code_sha256": (summary["environment"].get("code") or {}).get("sha256"),
-        "command": portable_command(command),
+        "model_seed": record.model_seed,
+        "seed": trial.seed,
+        "seed_split": record.seed_split,
+        "success": bool(trial.success),
+        "peak_force_n": float(trial.peak_force_n),
+        "config_sha256": record.config_sha256,
+        "code_sha256": (record.environment.get("code") or {}).get("sha256"),
+        "command": record.command,
     }
-    with np.load(eval_dir / row["trace_path"]) as saved:
+    with np.load(eval_dir / trial.trace_path) as saved:
         arrays = {k: saved[k] for k in FIELDS}
     path = Path(root) / DIRECTORY / f"{TASK}-{METHOD}-seed{meta['model_seed']}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
